@@ -1,0 +1,43 @@
+"""ros2_projfusion: an ament_python package that `colcon build` and `pip install` both accept."""
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = "ros2_projfusion"
+
+setup(
+    name=package_name,
+    version="0.1.0",
+    packages=find_packages(include=["projfusion_core", "projfusion_core.*",
+                                    "ros2_projfusion", "ros2_projfusion.*"]),
+    package_data={"projfusion_core": ["weights/*.pt", "weights/*.json", "weights/*.md"]},
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
+        ("share/" + package_name, ["package.xml"]),
+        ("share/" + package_name + "/config", sorted(glob("config/*.yaml"))),
+    ],
+    python_requires=">=3.10",
+    install_requires=["numpy", "pyyaml", "opencv-python-headless", "rosbags", "mcap",
+                      "mcap-ros2-support"],
+    extras_require={
+        "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],
+        "test": ["pytest"],
+        "lzf": ["lzf"],
+    },
+    zip_safe=True,
+    maintainer="ros2_projfusion developers",
+    maintainer_email="projfusion@localhost",
+    description="Online camera-LiDAR extrinsic recalibration (ProjFusion) for ROS 2 Jazzy.",
+    license="Apache-2.0",
+    entry_points={
+        "console_scripts": [
+            "calibration_node = ros2_projfusion.calibration_node:main",
+            "replay = ros2_projfusion.replay:main",
+            "make_bag = ros2_projfusion.make_bag:main",
+            "projfusion-train = projfusion_core.train:main",
+            "projfusion-eval = projfusion_core.evaluate:main",
+            "projfusion-bench = projfusion_core.bench:main",
+            "projfusion-import-reference = projfusion_core.checkpoint:import_reference_main",
+        ],
+    },
+)
