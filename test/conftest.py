@@ -1,0 +1,43 @@
+"""Shared test helpers: where the reference data lives (``../shared`` beside the repository).
+
+Use the fixture ``shared_dir`` or, in any test module, ``from conftest import require_shared``.
+When the data is missing, tests skip with a reason — except under ``CI=true``, where they fail.
+"""
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+if str(REPO_ROOT) not in sys.path:  # import projfusion_core without installing it
+    sys.path.insert(0, str(REPO_ROOT))
+
+
+def shared_path() -> Path:
+    """``<repo>/../shared`` (may not exist)."""
+    return REPO_ROOT.parent / "shared"
+
+
+def _in_ci() -> bool:
+    return os.environ.get("CI", "").strip().lower() == "true"
+
+
+def require_shared(relpath: str | os.PathLike = "") -> Path:
+    """Path of ``../shared/<relpath>``; skips the calling test (or module) when it is missing,
+    or fails it when the environment variable ``CI`` is ``true``."""
+    p = shared_path() / relpath
+    if not p.exists():
+        msg = f"reference data not found: {p} (expected ../shared beside the repository)"
+        if _in_ci():
+            pytest.fail(msg + "; CI=true, so missing data is an error", pytrace=False)
+        pytest.skip(msg, allow_module_level=True)
+    return p
+
+
+@pytest.fixture
+def shared_dir() -> Path:
+    """The ``../shared`` directory (skip-or-fail like :func:`require_shared` if absent)."""
+    return require_shared()
