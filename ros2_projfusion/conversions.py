@@ -1,0 +1,681 @@
+"""Conversions between ROS 2 sensor messages and numpy arrays.
+
+Every function here is pure and duck-typed on message attributes, so it accepts
+messages created by ``rclpy`` (``sensor_msgs.msg.*``) as well as messages
+built or deserialised by ``rosbags`` (whose ``data`` fields are numpy arrays).
+Nothing here imports rclpy; OpenCV is imported lazily where it is needed.
+
+Byte payloads (``msg.data``) may be ``bytes``, ``bytearray``, ``memoryview``,
+``array.array('B')`` (rclpy), a numpy ``uint8`` array (rosbags) or a plain
+list of ints.
+
+Malformed input raises ``ValueError`` whose message names the offending
+message field (e.g. ``PointCloud2.row_step``) and what was expected.
+"""
+from __future__ import annotations
+
+import array
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "INT8", "UINT8", "INT16", "UINT16", "INT32", "UINT32", "FLOAT32", "FLOAT64",
+    "CameraIntrinsics", "Rectifier",
+    "image_to_rgb", "compressed_image_to_rgb", "rgb_to_image_fields",
+    "camera_info_to_intrinsics",
+    "pointcloud2_to_xyzi", "xyzi_to_pointcloud2_fields", "make_pointcloud2_dict",
+    "transform_to_matrix", "matrix_to_transform_fields",
+    "matrix_from_quaternion", "quaternion_from_matrix",
+    "stamp_to_ns", "stamp_from_ns",
+]
+
+# sensor_msgs/msg/PointField datatype constants.
+INT8, UINT8, INT16, UINT16, INT32, UINT32, FLOAT32, FLOAT64 = range(1, 9)
+_POINTFIELD_CODES = {INT8: "i1", UINT8: "u1", INT16: "i2", UINT16: "u2",
+                     INT32: "i4", UINT32: "u4", FLOAT32: "f4", FLOAT64: "f8"}
+_POINTFIELD_NAMES = {INT8: "INT8", UINT8: "UINT8", INT16: "INT16", UINT16: "UINT16",
+                     INT32: "INT32", UINT32: "UINT32", FLOAT32: "FLOAT32", FLOAT64: "FLOAT64"}
+#: Field names accepted as the intensity channel, in order of preference.
+_INTENSITY_NAMES = ("intensity", "i")
+
+
+# --------------------------------------------------------------------------- #
+# helpers
+# --------------------------------------------------------------------------- #
+def _byte_buffer(data, what: str) -> np.ndarray:
+    """Return ``data`` as a 1-D uint8 numpy array (a zero-copy view when possible)."""
+    if data is None:
+        return np.zeros(0, np.uint8)
+    if isinstance(data, np.ndarray):
+        if data.dtype.itemsize == 1 and data.dtype.kind in "uib":
+            return np.ascontiguousarray(data).reshape(-1).view(np.uint8)
+        arr = data.reshape(-1)
+    elif isinstance(data, (bytes, bytearray, memoryview)):
+        return np.frombuffer(data, dtype=np.uint8)
+    elif isinstance(data, array.array):
+        if data.typecode in ("B", "b"):
+            return np.frombuffer(data, dtype=np.uint8)
+        arr = np.asarray(data.tolist())
+    else:
+        arr = np.asarray(list(data))
+    if arr.size == 0:
+        return np.zeros(0, np.uint8)
+    if arr.dtype.kind not in "ui" or arr.min() < 0 or arr.max() > 255:
+        raise ValueError(f"{what}: expected bytes or a sequence of uint8 values, "
+                         f"got {type(data).__name__} of {arr.dtype}")
+    return arr.astype(np.uint8)
+
+
+def _frame_id(msg) -> str:
+    header = getattr(msg, "header", None)
+    return str(getattr(header, "frame_id", "") or "") if header is not None else ""
+
+
+# --------------------------------------------------------------------------- #
+# time
+# --------------------------------------------------------------------------- #
+def stamp_to_ns(stamp) -> int:
+    """Nanoseconds since the epoch of a stamp.
+
+    Accepts a ``builtin_interfaces/Time`` (``sec``/``nanosec``), a header or a
+    message with a ``header`` (its ``stamp`` is used), an ``rclpy.time.Time``
+    (``nanoseconds``), a ``(sec, nanosec)`` tuple, an int (already ns) or a
+    float (seconds).
+    """
+    if isinstance(stamp, (bool, np.bool_)):
+        raise ValueError(f"stamp: expected a Time, got {stamp!r}")
+    if isinstance(stamp, (int, np.integer)):
+        return int(stamp)
+    if isinstance(stamp, (float, np.floating)):
+        if not np.isfinite(stamp):
+            raise ValueError(f"stamp: expected a finite time in seconds, got {stamp!r}")
+        return int(round(float(stamp) * 1e9))
+    if isinstance(stamp, (tuple, list)) and len(stamp) == 2:
+        return int(stamp[0]) * 1_000_000_000 + int(stamp[1])
+    if hasattr(stamp, "sec") and hasattr(stamp, "nanosec"):
+        return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+    if hasattr(stamp, "secs") and hasattr(stamp, "nsecs"):
+        return int(stamp.secs) * 1_000_000_000 + int(stamp.nsecs)
+    if hasattr(stamp, "nanoseconds"):
+        return int(stamp.nanoseconds)
+    if hasattr(stamp, "stamp"):
+        return stamp_to_ns(stamp.stamp)
+    if hasattr(stamp, "header"):
+        return stamp_to_ns(stamp.header)
+    raise ValueError(f"stamp: expected an object with sec/nanosec, got {type(stamp).__name__}")
+
+
+def stamp_from_ns(ns) -> tuple[int, int]:
+    """``(sec, nanosec)`` of ``ns`` nanoseconds (or of anything :func:`stamp_to_ns` accepts)."""
+    sec, nanosec = divmod(stamp_to_ns(ns), 1_000_000_000)
+    return int(sec), int(nanosec)
+
+
+# --------------------------------------------------------------------------- #
+# images
+# --------------------------------------------------------------------------- #
+# encoding -> (channels, bytes per channel, channel order to produce RGB)
+_IMAGE_ENCODINGS = {
+    "rgb8": (3, 1, (0, 1, 2)),
+    "bgr8": (3, 1, (2, 1, 0)),
+    "rgba8": (4, 1, (0, 1, 2)),
+    "bgra8": (4, 1, (2, 1, 0)),
+    "mono8": (1, 1, None),
+    "8uc1": (1, 1, None),
+    "mono16": (1, 2, None),
+    "16uc1": (1, 2, None),
+}
+SUPPORTED_IMAGE_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8", "mono16")
+
+
+def _scale_mono16(gray: np.ndarray, mode: str) -> np.ndarray:
+    if mode == "full":
+        # round(v * 255 / 65535) == round(v / 257)
+        return ((gray.astype(np.uint32) + 128) // 257).astype(np.uint8)
+    if mode == "minmax":
+        lo, hi = int(gray.min()), int(gray.max())
+        if hi <= lo:
+            return np.zeros(gray.shape, np.uint8)
+        g = (gray.astype(np.float32) - lo) * (255.0 / (hi - lo))
+        return np.clip(np.rint(g), 0, 255).astype(np.uint8)
+    raise ValueError(f"mono16_scaling: expected 'full' or 'minmax', got {mode!r}")
+
+
+def image_to_rgb(msg, *, mono16_scaling: str = "full") -> np.ndarray:
+    """Convert a ``sensor_msgs/Image`` to a C-contiguous H×W×3 uint8 RGB array (a copy).
+
+    Encodings: rgb8, bgr8, rgba8, bgra8 (alpha dropped), mono8 / 8UC1 and
+    mono16 / 16UC1 (grey replicated to three channels).  mono16 honours
+    ``is_bigendian`` and is scaled to 8 bit: ``mono16_scaling="full"`` maps
+    0..65535 to 0..255, ``"minmax"`` stretches the image's own range.
+    Rows may be padded (``step`` > ``width`` × bytes per pixel).
+    """
+    encoding = str(getattr(msg, "encoding", ""))
+    spec = _IMAGE_ENCODINGS.get(encoding.strip().lower())
+    if spec is None:
+        raise ValueError(f"Image.encoding {encoding!r} is not supported; expected one of "
+                         f"{', '.join(SUPPORTED_IMAGE_ENCODINGS)}")
+    channels, size, order = spec
+    height, width, step = int(msg.height), int(msg.width), int(msg.step)
+    if height <= 0:
+        raise ValueError(f"Image.height is {height}; expected > 0")
+    if width <= 0:
+        raise ValueError(f"Image.width is {width}; expected > 0")
+    bpp = channels * size
+    if step < width * bpp:
+        raise ValueError(f"Image.step is {step}; expected at least width*bytes_per_pixel = "
+                         f"{width}*{bpp} = {width * bpp} for encoding {encoding!r}")
+    buf = _byte_buffer(msg.data, "Image.data")
+    needed = step * (height - 1) + width * bpp  # the last row's padding may be omitted
+    if buf.size < needed:
+        raise ValueError(f"Image.data has {buf.size} bytes; expected step*height = "
+                         f"{step}*{height} = {step * height}")
+    endian = ">" if (size > 1 and bool(msg.is_bigendian)) else "<"
+    dtype = np.dtype(f"{endian}u{size}")
+    view = np.ndarray(shape=(height, width, channels), dtype=dtype, buffer=buf,
+                      strides=(step, bpp, size))
+    out = np.empty((height, width, 3), np.uint8)  # always a fresh, writable copy
+    if order is not None:
+        for dst, src in enumerate(order):
+            out[..., dst] = view[..., src]
+        return out
+    gray = view[..., 0]
+    if size == 2:
+        gray = _scale_mono16(gray, mono16_scaling)
+    out[...] = gray[..., None]
+    return out
+
+
+def compressed_image_to_rgb(msg) -> np.ndarray:
+    """Decode a ``sensor_msgs/CompressedImage`` (jpeg or png) to H×W×3 uint8 RGB."""
+    fmt = str(getattr(msg, "format", ""))
+    low = fmt.lower()
+    if "compresseddepth" in low:
+        raise ValueError(f"CompressedImage.format {fmt!r}: compressedDepth images are not "
+                         "supported; expected a colour/mono jpeg or png")
+    if not any(k in low for k in ("jpeg", "jpg", "png")):
+        raise ValueError(f"CompressedImage.format {fmt!r} is not supported; "
+                         "expected a format containing 'jpeg' or 'png'")
+    buf = _byte_buffer(msg.data, "CompressedImage.data")
+    if buf.size == 0:
+        raise ValueError("CompressedImage.data is empty; expected an encoded jpeg/png image")
+    import cv2  # lazy: keep module import light
+
+    try:
+        bgr = cv2.imdecode(np.ascontiguousarray(buf), cv2.IMREAD_COLOR)
+    except cv2.error as exc:  # pragma: no cover - depends on OpenCV build
+        raise ValueError(f"CompressedImage.data could not be decoded as {fmt!r}: {exc}") from exc
+    if bgr is None or bgr.size == 0:
+        raise ValueError(f"CompressedImage.data ({buf.size} bytes) could not be decoded "
+                         f"as {fmt!r}")
+    if bgr.ndim == 2:
+        bgr = cv2.cvtColor(bgr, cv2.COLOR_GRAY2BGR)
+    return np.ascontiguousarray(bgr[..., ::-1])
+
+
+def rgb_to_image_fields(rgb, encoding: str = "rgb8", frame_id: str = "", stamp=0) -> dict:
+    """Plain field values for a ``sensor_msgs/Image`` holding ``rgb``.
+
+    ``rgb`` is H×W×3 uint8 RGB (or H×W / H×W×1 for ``mono8``).  ``encoding``
+    is one of rgb8, bgr8, rgba8, bgra8 (alpha 255), mono8.  Returns a dict with
+    ``height, width, encoding, is_bigendian, step, data`` (bytes) plus
+    ``frame_id, stamp_sec, stamp_nanosec`` for the header.
+    """
+    img = np.asarray(rgb)
+    if img.dtype != np.uint8:
+        raise ValueError(f"rgb: expected a uint8 array, got {img.dtype}")
+    enc = encoding.lower()
+    if enc == "mono8":
+        if img.ndim == 3 and img.shape[2] == 1:
+            img = img[..., 0]
+        if img.ndim != 2:
+            raise ValueError(f"rgb: encoding mono8 expects an H×W array, got shape {img.shape}")
+        out = img
+    else:
+        if img.ndim != 3 or img.shape[2] != 3:
+            raise ValueError(f"rgb: expected an H×W×3 array, got shape {img.shape}")
+        if enc == "rgb8":
+            out = img
+        elif enc == "bgr8":
+            out = img[..., ::-1]
+        elif enc in ("rgba8", "bgra8"):
+            out = np.empty(img.shape[:2] + (4,), np.uint8)
+            out[..., :3] = img if enc == "rgba8" else img[..., ::-1]
+            out[..., 3] = 255
+        else:
+            raise ValueError(f"encoding {encoding!r} is not supported; expected rgb8, bgr8, "
+                             "rgba8, bgra8 or mono8")
+    out = np.ascontiguousarray(out)
+    sec, nanosec = stamp_from_ns(stamp)
+    channels = 1 if out.ndim == 2 else out.shape[2]
+    return {
+        "height": int(out.shape[0]),
+        "width": int(out.shape[1]),
+        "encoding": enc,
+        "is_bigendian": False,
+        "step": int(out.shape[1] * channels),
+        "data": out.tobytes(),
+        "frame_id": str(frame_id),
+        "stamp_sec": sec,
+        "stamp_nanosec": nanosec,
+    }
+
+
+# --------------------------------------------------------------------------- #
+# camera info
+# --------------------------------------------------------------------------- #
+#: Accepted distortion models and their accepted coefficient counts (first = default).
+_DISTORTION_LENGTHS = {
+    "plumb_bob": (5, 4, 8, 12, 14),
+    "rational_polynomial": (8, 12, 14),
+    "equidistant": (4,),
+}
+
+
+@dataclass(frozen=True, eq=False)
+class CameraIntrinsics:
+    """Validated pinhole intrinsics from a ``sensor_msgs/CameraInfo``.
+
+    Attributes:
+        K: 3×3 float64 camera matrix.
+        D: 1-D float64 distortion coefficients (length fits ``distortion_model``).
+        distortion_model: "plumb_bob", "rational_polynomial" or "equidistant".
+        width, height: image size in pixels.
+        frame_id: the camera optical frame.
+    """
+
+    K: np.ndarray
+    D: np.ndarray
+    distortion_model: str
+    width: int
+    height: int
+    frame_id: str = ""
+
+    @property
+    def fx(self) -> float:
+        return float(self.K[0, 0])
+
+    @property
+    def fy(self) -> float:
+        return float(self.K[1, 1])
+
+    @property
+    def cx(self) -> float:
+        return float(self.K[0, 2])
+
+    @property
+    def cy(self) -> float:
+        return float(self.K[1, 2])
+
+    @property
+    def has_distortion(self) -> bool:
+        return bool(np.any(self.D != 0.0))
+
+    def key(self) -> tuple:
+        """Hashable identity of the calibration (K, D, model, size), not the frame id."""
+        return (self.K.tobytes(), self.D.tobytes(), self.distortion_model,
+                int(self.width), int(self.height))
+
+    def same_calibration(self, other: "CameraIntrinsics") -> bool:
+        return self.key() == other.key()
+
+    def rectified(self) -> "CameraIntrinsics":
+        """Intrinsics of the image produced by :class:`Rectifier` (same K, zero D)."""
+        return CameraIntrinsics(self.K.copy(), np.zeros_like(self.D), self.distortion_model,
+                                self.width, self.height, self.frame_id)
+
+
+def _first_attr(msg, names):
+    for n in names:
+        if hasattr(msg, n):
+            return getattr(msg, n)
+    raise ValueError(f"CameraInfo.{names[0]} is missing")
+
+
+def camera_info_to_intrinsics(msg) -> CameraIntrinsics:
+    """Validate a ``sensor_msgs/CameraInfo`` and return :class:`CameraIntrinsics`.
+
+    Checks: ``k`` has 9 finite values with fx, fy > 0; width and height > 0;
+    distortion_model is plumb_bob, rational_polynomial or equidistant with a
+    matching number of finite ``d`` coefficients (an empty ``d`` means zero
+    distortion).  An empty distortion_model is accepted only with an all-zero
+    (or empty) ``d`` and is then treated as undistorted plumb_bob.
+    """
+    K = np.asarray(_first_attr(msg, ("k", "K")), dtype=np.float64).reshape(-1)
+    if K.size != 9:
+        raise ValueError(f"CameraInfo.k has {K.size} values; expected 9 (row-major 3x3)")
+    K = K.reshape(3, 3).copy()
+    if not np.all(np.isfinite(K)):
+        raise ValueError("CameraInfo.k contains non-finite values; expected a finite 3x3 matrix")
+    if not (K[0, 0] > 0 and K[1, 1] > 0):
+        raise ValueError(f"CameraInfo.k has fx={float(K[0, 0])!r}, fy={float(K[1, 1])!r}; "
+                         "expected fx > 0 and fy > 0 (is the camera calibrated?)")
+    width, height = int(msg.width), int(msg.height)
+    if width <= 0 or height <= 0:
+        raise ValueError(f"CameraInfo.width/height are {width}x{height}; expected both > 0")
+    D = np.asarray(_first_attr(msg, ("d", "D")), dtype=np.float64).reshape(-1).copy()
+    model = str(getattr(msg, "distortion_model", "")).strip()
+    if model == "" and not np.any(D):
+        model, D = "plumb_bob", np.zeros(0)
+    lengths = _DISTORTION_LENGTHS.get(model)
+    if lengths is None:
+        raise ValueError(f"CameraInfo.distortion_model {model!r} is not supported; expected "
+                         f"one of {', '.join(_DISTORTION_LENGTHS)}")
+    if D.size == 0:
+        D = np.zeros(lengths[0])
+    elif D.size not in lengths:
+        raise ValueError(f"CameraInfo.d has {D.size} coefficients; distortion_model {model!r} "
+                         f"expects one of {sorted(lengths)}")
+    if not np.all(np.isfinite(D)):
+        raise ValueError("CameraInfo.d contains non-finite values")
+    return CameraIntrinsics(K=K, D=D, distortion_model=model, width=width, height=height,
+                            frame_id=_frame_id(msg))
+
+
+class Rectifier:
+    """Undistorts images with maps built once per distinct calibration.
+
+    The rectified image keeps the camera matrix ``K`` and has zero distortion
+    (see :meth:`CameraIntrinsics.rectified`).  Maps are cached keyed on
+    (K, D, model, size); receiving the same CameraInfo again costs nothing.
+    When ``D`` is all zero, :meth:`rectify` returns its input unchanged.
+    """
+
+    def __init__(self, camera_info=None, *, max_cache: int = 4):
+        self._lock = threading.Lock()
+        self._maps: OrderedDict = OrderedDict()
+        self._max_cache = max(1, int(max_cache))
+        self._intrinsics: CameraIntrinsics | None = None
+        #: number of map pairs built so far (for diagnostics and tests)
+        self.maps_built = 0
+        if camera_info is not None:
+            self.set_camera_info(camera_info)
+
+    @staticmethod
+    def _as_intrinsics(info) -> CameraIntrinsics:
+        return info if isinstance(info, CameraIntrinsics) else camera_info_to_intrinsics(info)
+
+    def set_camera_info(self, info) -> CameraIntrinsics:
+        """Set the default calibration (a CameraInfo message or CameraIntrinsics)."""
+        intr = self._as_intrinsics(info)
+        with self._lock:
+            self._intrinsics = intr
+        return intr
+
+    @property
+    def intrinsics(self) -> CameraIntrinsics | None:
+        return self._intrinsics
+
+    @property
+    def rectified_intrinsics(self) -> CameraIntrinsics | None:
+        return None if self._intrinsics is None else self._intrinsics.rectified()
+
+    def _get_maps(self, intr: CameraIntrinsics):
+        key = intr.key()
+        with self._lock:
+            maps = self._maps.get(key)
+            if maps is not None:
+                self._maps.move_to_end(key)
+                return maps
+        import cv2
+
+        size = (int(intr.width), int(intr.height))
+        if intr.distortion_model == "equidistant":
+            m1, m2 = cv2.fisheye.initUndistortRectifyMap(
+                intr.K, intr.D.reshape(4, 1), np.eye(3), intr.K, size, cv2.CV_16SC2)
+        else:
+            m1, m2 = cv2.initUndistortRectifyMap(intr.K, intr.D, None, intr.K, size,
+                                                 cv2.CV_16SC2)
+        with self._lock:
+            self._maps[key] = (m1, m2)
+            self.maps_built += 1
+            while len(self._maps) > self._max_cache:
+                self._maps.popitem(last=False)
+        return m1, m2
+
+    def rectify(self, image: np.ndarray, camera_info=None) -> np.ndarray:
+        """Undistort ``image`` (H×W or H×W×C) with ``camera_info`` or the default calibration."""
+        intr = self._intrinsics if camera_info is None else self._as_intrinsics(camera_info)
+        if intr is None:
+            raise ValueError("Rectifier has no CameraInfo; call set_camera_info() first")
+        img = np.asarray(image)
+        if img.shape[:2] != (intr.height, intr.width):
+            raise ValueError(f"image is {img.shape[1]}x{img.shape[0]} but CameraInfo.width/height"
+                             f" are {intr.width}x{intr.height}")
+        if not intr.has_distortion:
+            return image
+        import cv2
+
+        m1, m2 = self._get_maps(intr)
+        return cv2.remap(img, m1, m2, interpolation=cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT)
+
+
+# --------------------------------------------------------------------------- #
+# point clouds
+# --------------------------------------------------------------------------- #
+def _field_dtype(name: str, datatype: int) -> str:
+    code = _POINTFIELD_CODES.get(int(datatype))
+    if code is None:
+        raise ValueError(f"PointCloud2.fields['{name}'].datatype is {datatype}; expected a "
+                         "PointField datatype 1..8 (INT8..FLOAT64)")
+    return code
+
+
+def pointcloud2_to_xyzi(msg) -> np.ndarray:
+    """Convert a ``sensor_msgs/PointCloud2`` to an N×4 float32 array (x, y, z, intensity).
+
+    * x, y, z must be FLOAT32 or FLOAT64; ``intensity`` (or ``i``) may have any
+      PointField datatype and is zero when absent.  Intensity is returned as
+      stored (not normalised).
+    * Any field offsets, ``point_step``, ``row_step`` (organised clouds with
+      padded rows) and ``is_bigendian`` are honoured; the conversion is one
+      strided numpy view plus four column copies.
+    * Points with non-finite x, y or z are dropped; a non-finite intensity
+      becomes 0.  Organised clouds are flattened row-major.
+    * An empty cloud (width or height 0) gives a (0, 4) array.
+    """
+    height, width = int(msg.height), int(msg.width)
+    if height * width == 0:
+        return np.zeros((0, 4), np.float32)
+    point_step, row_step = int(msg.point_step), int(msg.row_step)
+    if point_step <= 0:
+        raise ValueError(f"PointCloud2.point_step is {point_step}; expected > 0 bytes")
+
+    fields = {}
+    for f in msg.fields:
+        name = str(f.name)
+        datatype = int(f.datatype)
+        offset, count = int(f.offset), max(1, int(f.count))
+        code = _field_dtype(name, datatype)
+        nbytes = np.dtype(code).itemsize * count
+        if offset < 0 or offset + nbytes > point_step:
+            raise ValueError(f"PointCloud2.point_step is {point_step}; smaller than field "
+                             f"'{name}' needs (offset {offset} + {nbytes} bytes = "
+                             f"{offset + nbytes})")
+        fields.setdefault(name, (offset, datatype, code))
+
+    present = [str(f.name) for f in msg.fields]
+    for name in ("x", "y", "z"):
+        if name not in fields:
+            raise ValueError(f"PointCloud2.fields has no '{name}' field (has {present}); "
+                             "expected x, y and z")
+        if fields[name][1] not in (FLOAT32, FLOAT64):
+            dt = fields[name][1]
+            raise ValueError(f"PointCloud2.fields['{name}'].datatype is {dt} "
+                             f"({_POINTFIELD_NAMES.get(dt, '?')}); expected FLOAT32 (7) or "
+                             "FLOAT64 (8)")
+    if row_step < width * point_step:
+        raise ValueError(f"PointCloud2.row_step is {row_step}; expected at least "
+                         f"width*point_step = {width}*{point_step} = {width * point_step}")
+    buf = _byte_buffer(msg.data, "PointCloud2.data")
+    if buf.size != row_step * height:
+        raise ValueError(f"PointCloud2.data has {buf.size} bytes; expected row_step*height = "
+                         f"{row_step}*{height} = {row_step * height}")
+
+    endian = ">" if bool(msg.is_bigendian) else "<"
+    use = {"x": fields["x"], "y": fields["y"], "z": fields["z"]}
+    for alias in _INTENSITY_NAMES:
+        if alias in fields:
+            use["intensity"] = fields[alias]
+            break
+    names = list(use)
+    dtype = np.dtype({"names": names,
+                      "formats": [endian + use[n][2] for n in names],
+                      "offsets": [use[n][0] for n in names],
+                      "itemsize": point_step})
+    cloud = np.ndarray(shape=(height, width), dtype=dtype, buffer=buf,
+                       strides=(row_step, point_step))
+
+    out = np.empty((height, width, 4), np.float32)
+    with np.errstate(over="ignore", invalid="ignore"):  # FLOAT64 beyond float32 -> inf, dropped
+        out[..., 0] = cloud["x"]
+        out[..., 1] = cloud["y"]
+        out[..., 2] = cloud["z"]
+        if "intensity" in use:
+            out[..., 3] = cloud["intensity"]
+        else:
+            out[..., 3] = 0.0
+    out = out.reshape(-1, 4)
+    finite = np.isfinite(out)
+    if not finite.all():
+        out[~finite[:, 3], 3] = 0.0
+        keep = finite[:, :3].all(axis=1)
+        if not keep.all():
+            out = out[keep]
+    return out
+
+
+def xyzi_to_pointcloud2_fields() -> list[tuple[str, int, int, int]]:
+    """``(name, offset, datatype, count)`` of the x, y, z, intensity FLOAT32 layout (16 bytes)."""
+    return [("x", 0, FLOAT32, 1), ("y", 4, FLOAT32, 1), ("z", 8, FLOAT32, 1),
+            ("intensity", 12, FLOAT32, 1)]
+
+
+def make_pointcloud2_dict(points, frame_id: str = "", stamp=0) -> dict:
+    """Plain field values for an unorganised x, y, z, intensity FLOAT32 ``PointCloud2``.
+
+    ``points`` is N×4 (x, y, z, intensity) or N×3 (intensity 0).  ``stamp`` is
+    anything :func:`stamp_to_ns` accepts.  Returns a dict with ``height`` (1),
+    ``width``, ``fields`` (list of (name, offset, datatype, count) tuples),
+    ``is_bigendian`` (False), ``point_step`` (16), ``row_step``, ``data``
+    (little-endian bytes), ``is_dense`` plus ``frame_id``, ``stamp_sec`` and
+    ``stamp_nanosec`` for the header.  Fill an rclpy message with
+    ``data=d["data"]``; a rosbags one with ``data=np.frombuffer(d["data"], np.uint8)``.
+    """
+    pts = np.asarray(points, dtype=np.float32)
+    if pts.ndim == 1 and pts.size == 0:
+        pts = pts.reshape(0, 4)
+    if pts.ndim != 2 or pts.shape[1] not in (3, 4):
+        raise ValueError(f"points: expected an N×3 or N×4 array, got shape {pts.shape}")
+    if pts.shape[1] == 3:
+        pts = np.concatenate([pts, np.zeros((pts.shape[0], 1), np.float32)], axis=1)
+    data = np.ascontiguousarray(pts, dtype="<f4").tobytes()
+    n = int(pts.shape[0])
+    sec, nanosec = stamp_from_ns(stamp)
+    return {
+        "height": 1,
+        "width": n,
+        "fields": xyzi_to_pointcloud2_fields(),
+        "is_bigendian": False,
+        "point_step": 16,
+        "row_step": 16 * n,
+        "data": data,
+        "is_dense": bool(np.isfinite(pts[:, :3]).all()),
+        "frame_id": str(frame_id),
+        "stamp_sec": sec,
+        "stamp_nanosec": nanosec,
+    }
+
+
+# --------------------------------------------------------------------------- #
+# transforms
+# --------------------------------------------------------------------------- #
+def matrix_from_quaternion(q) -> np.ndarray:
+    """3×3 rotation matrix of the quaternion ``q = (x, y, z, w)`` (normalised here)."""
+    q = np.asarray(q, dtype=np.float64).reshape(-1)
+    if q.size != 4 or not np.all(np.isfinite(q)):
+        raise ValueError(f"quaternion: expected 4 finite values (x, y, z, w), got {q}")
+    n = float(np.linalg.norm(q))
+    if n < 1e-12:
+        raise ValueError("quaternion has zero norm; expected a unit quaternion (x, y, z, w)")
+    x, y, z, w = q / n
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def quaternion_from_matrix(R) -> np.ndarray:
+    """Unit quaternion (x, y, z, w), w >= 0, of a 3×3 rotation matrix (Shepperd's method)."""
+    R = np.asarray(R, dtype=np.float64)[:3, :3]
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    diag = (R[0, 0], R[1, 1], R[2, 2])
+    if tr >= max(diag):
+        s = 2.0 * np.sqrt(max(1.0 + tr, 0.0))
+        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, s / 4]
+    elif diag[0] >= diag[1] and diag[0] >= diag[2]:
+        s = 2.0 * np.sqrt(max(1.0 + R[0, 0] - R[1, 1] - R[2, 2], 0.0))
+        q = [s / 4, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s, (R[2, 1] - R[1, 2]) / s]
+    elif diag[1] >= diag[2]:
+        s = 2.0 * np.sqrt(max(1.0 - R[0, 0] + R[1, 1] - R[2, 2], 0.0))
+        q = [(R[0, 1] + R[1, 0]) / s, s / 4, (R[1, 2] + R[2, 1]) / s, (R[0, 2] - R[2, 0]) / s]
+    else:
+        s = 2.0 * np.sqrt(max(1.0 - R[0, 0] - R[1, 1] + R[2, 2], 0.0))
+        q = [(R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, s / 4, (R[1, 0] - R[0, 1]) / s]
+    q = np.asarray(q, dtype=np.float64)
+    q /= np.linalg.norm(q)
+    return -q if q[3] < 0 else q
+
+
+def transform_to_matrix(msg) -> np.ndarray:
+    """4×4 float64 homogeneous matrix of a ``TransformStamped`` or ``Transform``.
+
+    The quaternion is normalised; a zero-norm or non-finite one raises ValueError.
+    """
+    tf = getattr(msg, "transform", msg)
+    try:
+        t = tf.translation
+        r = tf.rotation
+        trans = np.array([t.x, t.y, t.z], dtype=np.float64)
+        quat = np.array([r.x, r.y, r.z, r.w], dtype=np.float64)
+    except AttributeError as exc:
+        raise ValueError(f"Transform: expected translation.x/y/z and rotation.x/y/z/w ({exc})") \
+            from exc
+    if not np.all(np.isfinite(trans)):
+        raise ValueError(f"Transform.translation {trans.tolist()} is not finite")
+    if not np.all(np.isfinite(quat)):
+        raise ValueError(f"Transform.rotation {quat.tolist()} is not finite")
+    if np.linalg.norm(quat) < 1e-12:
+        raise ValueError("Transform.rotation quaternion has zero norm; expected a unit "
+                         "quaternion (x, y, z, w)")
+    T = np.eye(4)
+    T[:3, :3] = matrix_from_quaternion(quat)
+    T[:3, 3] = trans
+    return T
+
+
+def matrix_to_transform_fields(T) -> tuple[np.ndarray, np.ndarray]:
+    """``(translation xyz, quaternion xyzw)`` of a 4×4 (or 3×4) rigid transform.
+
+    Non-finite values, a non-rigid bottom row or a rotation block that is not
+    a proper rotation (tolerance 1e-3) raise ValueError.  Small numerical
+    deviations are removed by projecting onto SO(3).
+    """
+    M = np.asarray(T, dtype=np.float64)
+    if M.shape not in ((4, 4), (3, 4)):
+        raise ValueError(f"transform matrix: expected shape 4x4 or 3x4, got {M.shape}")
+    if not np.all(np.isfinite(M)):
+        raise ValueError("transform matrix contains non-finite values")
+    if M.shape == (4, 4) and not np.allclose(M[3], [0, 0, 0, 1], atol=1e-6):
+        raise ValueError(f"transform matrix bottom row is {M[3].tolist()}; expected [0, 0, 0, 1]")
+    R = M[:3, :3]
+    if np.abs(R.T @ R - np.eye(3)).max() > 1e-3 or np.linalg.det(R) <= 0:
+        raise ValueError("transform matrix rotation block is not a proper rotation matrix")
+    u, _, vt = np.linalg.svd(R)
+    R = u @ vt
+    return M[:3, 3].copy(), quaternion_from_matrix(R)
