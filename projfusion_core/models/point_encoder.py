@@ -1,0 +1,549 @@
+"""Point encoder: PointGPT-style grouping, mini-PointNet group tokens and a GPT-block transformer.
+
+Pipeline (numerics as ``../shared/fixtures/README.md`` section 2):
+
+1. Grouping: ``farthest_point_sample`` picks G centres, ``knn_indices`` takes each centre's k
+   nearest input points, ``chain_order`` orders the groups by a greedy nearest-neighbour
+   chain; neighbourhood = neighbour xyz − centre xyz (the centre is the FPS seed point).
+2. :class:`MiniPointNet` turns each (k, 3) neighbourhood into one token.
+3. :func:`sine_position_embedding` of the centres is re-added before every :class:`GPTBlock`;
+   a final LayerNorm ``ln_f`` gives the features.
+
+**Units.** The encoder works in whatever units it is given. ProjFusion divides metric points by
+the maximum depth (50 m) *before* calling it, so the returned centres are in 1/50 m; the
+encoder itself never rescales.
+
+State-dict names of :class:`PointEncoder` (ours; :func:`convert_reference_point_encoder_state_dict`
+maps the reference PointGPT names onto them)::
+
+    mini_pointnet.conv1.{weight [128, 3], bias}        mini_pointnet.bn1.{weight, bias, running_mean, running_var, num_batches_tracked}
+    mini_pointnet.conv2.{weight [256, 128], bias}      mini_pointnet.conv3.{weight [512, 512], bias}
+    mini_pointnet.bn2.{...}                            mini_pointnet.conv4.{weight [E, 512], bias}
+    blocks.{i}.ln_1.{weight, bias}                     blocks.{i}.attn.in_proj_weight [3C, C], blocks.{i}.attn.in_proj_bias [3C]
+    blocks.{i}.attn.out_proj.{weight, bias}            blocks.{i}.ln_2.{weight, bias}
+    blocks.{i}.mlp.0.{weight [4C, C], bias}            blocks.{i}.mlp.2.{weight [C, 4C], bias}
+    ln_f.{weight, bias}
+    (token_proj.{weight, bias} only when encoder_dims != width; not in the reference)
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from typing import Dict, List, Mapping, Optional, Tuple
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = [
+    "farthest_point_sample",
+    "knn_indices",
+    "chain_order",
+    "group_points",
+    "MiniPointNet",
+    "sine_position_embedding",
+    "SinePositionEmbedding",
+    "SelfAttention",
+    "GPTBlock",
+    "PointEncoder",
+    "pointgpt_tiny",
+    "point_encoder_cpu",
+    "convert_reference_point_encoder_state_dict",
+    "infer_point_encoder_config",
+    "REFERENCE_POINT_ENCODER_PREFIX",
+    "MAX_DEPTH_M",
+]
+
+#: Prefix of the point encoder's keys inside a reference ProjFusion checkpoint.
+REFERENCE_POINT_ENCODER_PREFIX = "encoder.fnet_3d.module."
+#: Metric points are divided by this (metres) before the encoder, by the caller.
+MAX_DEPTH_M = 50.0
+
+_FPS_INIT = 1e10
+
+
+# ============================================================================ grouping
+def _fps_numpy(xyz: np.ndarray, n_samples: int) -> np.ndarray:
+    """FPS on a (B, N, 3) float32 array; per iteration six vector ops on planar (3, B, N) data."""
+    B, N, _ = xyz.shape
+    P = np.ascontiguousarray(xyz.transpose(2, 0, 1), dtype=np.float32)  # (3, B, N)
+    T = np.empty_like(P)
+    t = np.empty((B, N), dtype=np.float32)
+    dist = np.full((B, N), _FPS_INIT, dtype=np.float32)
+    out = np.empty((B, n_samples), dtype=np.int64)
+    rows = np.arange(B)
+    far = np.zeros(B, dtype=np.int64)
+    for i in range(n_samples):
+        out[:, i] = far
+        np.subtract(P, P[:, rows, far][:, :, None], out=T)
+        np.multiply(T, T, out=T)
+        np.add(T[0], T[1], out=t)  # squared distance accumulated x, then y, then z, in float32
+        t += T[2]
+        np.minimum(dist, t, out=dist)
+        far = dist.argmax(axis=1)  # first maximum on ties
+    return out
+
+
+def _fps_torch(xyz: torch.Tensor, n_samples: int) -> torch.Tensor:
+    """Same algorithm in torch ops (for non-CPU tensors)."""
+    B, N, _ = xyz.shape
+    planar = xyz.permute(2, 0, 1).contiguous()  # (3, B, N)
+    dist = torch.full((B, N), _FPS_INIT, dtype=torch.float32, device=xyz.device)
+    t = torch.empty_like(dist)
+    u = torch.empty_like(dist)
+    out = torch.empty(B, n_samples, dtype=torch.long, device=xyz.device)
+    far = torch.zeros(B, 1, dtype=torch.long, device=xyz.device)
+    for i in range(n_samples):
+        out[:, i : i + 1] = far
+        c = planar.gather(2, far.unsqueeze(0).expand(3, B, 1))  # (3, B, 1)
+        torch.sub(planar[0], c[0], out=t)
+        t.mul_(t)
+        torch.sub(planar[1], c[1], out=u)
+        t.add_(u.mul_(u))  # separate multiply and add (no FMA), as the numpy path
+        torch.sub(planar[2], c[2], out=u)
+        t.add_(u.mul_(u))
+        torch.minimum(dist, t, out=dist)
+        far = dist.argmax(dim=1, keepdim=True)
+    return out
+
+
+def farthest_point_sample(xyz: torch.Tensor, n_samples: int, backend: str = "auto") -> torch.Tensor:
+    """Farthest point sampling: (B, N, 3) → indices (B, n_samples) int64, in selection order.
+
+    Starts at index 0; keeps the running minimum (initial 1e10) of float32 squared distances
+    (accumulated x, y, z) to the chosen set; the next index is the argmax, ties to the lowest
+    index. ``backend`` is "numpy" (CPU, lowest per-iteration overhead), "torch", or "auto"
+    (numpy for CPU tensors).
+    """
+    if xyz.dim() != 3 or xyz.shape[-1] != 3:
+        raise ValueError(f"xyz must be (B, N, 3), got {tuple(xyz.shape)}")
+    B, N, _ = xyz.shape
+    if not 1 <= n_samples <= N:
+        raise ValueError(f"cannot sample {n_samples} of {N} points")
+    xyz = xyz.detach().to(torch.float32)
+    if backend == "auto":
+        backend = "numpy" if xyz.device.type == "cpu" else "torch"
+    if backend == "numpy":
+        return torch.from_numpy(_fps_numpy(xyz.cpu().numpy(), n_samples)).to(xyz.device)
+    if backend == "torch":
+        return _fps_torch(xyz, n_samples)
+    raise ValueError(f"unknown backend {backend!r}")
+
+
+def _squared_distances(query: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+    """(B, G, 3), (B, N, 3) → (B, G, N) float32, sum of (q − r)² accumulated x, y, z."""
+    q = query.to(torch.float32)
+    r = ref.to(torch.float32).transpose(1, 2)  # (B, 3, N)
+    d = (q[:, :, 0:1] - r[:, 0:1, :]).square_()
+    u = torch.sub(q[:, :, 1:2], r[:, 1:2, :])
+    d.add_(u.square_())  # separate square and add (no FMA): (dx² + dy²) + dz²
+    torch.sub(q[:, :, 2:3], r[:, 2:3, :], out=u)
+    d.add_(u.square_())
+    return d
+
+
+def knn_indices(query: torch.Tensor, ref: torch.Tensor, k: int) -> torch.Tensor:
+    """k nearest reference points of every query: (B, G, 3), (B, N, 3) → (B, G, k) int64.
+
+    Ascending squared distance; equal distances are ordered by index (lower first), also at the
+    k-th/(k+1)-th boundary — the result equals a stable ascending sort truncated to k.
+    """
+    N = ref.shape[1]
+    if not 1 <= k <= N:
+        raise ValueError(f"cannot take {k} neighbours of {N} points")
+    with torch.no_grad():
+        d = _squared_distances(query, ref)
+        kk = min(k + 1, N)  # one extra to detect a tie across the k-th/(k+1)-th boundary
+        vals, idx = d.topk(kk, dim=-1, largest=False, sorted=True)
+        boundary_tie = (vals[..., k - 1] == vals[..., k]) if kk > k else None
+        vals, idx = vals[..., :k], idx[..., :k]
+        # Ties inside the selection: re-sort by (distance, index).
+        if bool((vals[..., 1:] == vals[..., :-1]).any()):
+            idx, perm = idx.sort(dim=-1)
+            vals = vals.gather(-1, perm)
+            vals, perm = vals.sort(dim=-1, stable=True)
+            idx = idx.gather(-1, perm)
+        # An unselected point as near as the k-th: exact (stable full sort) for those rows.
+        if boundary_tie is not None and bool(boundary_tie.any()):
+            rows = boundary_tie.nonzero(as_tuple=True)
+            idx = idx.clone()
+            idx[rows] = d[rows].sort(dim=-1, stable=True)[1][:, :k]
+    return idx
+
+
+def chain_order(centers: torch.Tensor, backend: str = "auto") -> torch.Tensor:
+    """Greedy nearest-neighbour chain over the centres: (B, G, 3) → permutation (B, G) int64.
+
+    Starts at group 0; each next element is the not-yet-visited centre nearest (squared
+    Euclidean distance, argmin, ties to the lowest index) to the previous one. (The reference
+    calls this "Morton sorting".) ``backend``: "numpy", "torch" or "auto" (numpy on CPU).
+    """
+    B, G, _ = centers.shape
+    if backend == "auto":
+        backend = "numpy" if centers.device.type == "cpu" else "torch"
+    if backend not in ("numpy", "torch"):
+        raise ValueError(f"unknown backend {backend!r}")
+    with torch.no_grad():
+        d = _squared_distances(centers, centers)
+        if backend == "numpy":
+            D = d.cpu().numpy().copy()
+            rows = np.arange(B)
+            order = np.empty((B, G), dtype=np.int64)
+            cur = np.zeros(B, dtype=np.int64)
+            order[:, 0] = 0
+            for i in range(1, G):
+                D[rows, :, cur] = np.inf  # mark visited
+                cur = D[rows, cur].argmin(axis=1)
+                order[:, i] = cur
+            return torch.from_numpy(order).to(centers.device)
+        rows = torch.arange(B, device=centers.device)
+        order = torch.zeros(B, G, dtype=torch.long, device=centers.device)
+        cur = torch.zeros(B, dtype=torch.long, device=centers.device)
+        for i in range(1, G):
+            d[rows, :, cur] = float("inf")
+            cur = d[rows, cur].argmin(dim=1)
+            order[:, i] = cur
+        return order
+
+
+def group_points(points: torch.Tensor, num_groups: int, group_size: int):
+    """Group a point cloud: (B, N, 3) → (neighborhood, centers, fps_idx, knn_idx, order).
+
+    - ``fps_idx`` (B, G): FPS indices into ``points``, selection order.
+    - ``knn_idx`` (B, G, k): neighbour indices, groups in FPS order, ascending distance.
+    - ``order`` (B, G): chain order; final group j is FPS group ``order[:, j]``.
+    - ``centers`` (B, G, 3) = points[fps_idx[order]] (chain order).
+    - ``neighborhood`` (B, G, k, 3) = neighbours − centre, chain order.
+    """
+    if points.dim() != 3 or points.shape[-1] != 3:
+        raise ValueError(f"points must be (B, N, 3), got {tuple(points.shape)}")
+    B, N, _ = points.shape
+    if N < group_size:
+        raise ValueError(f"need at least group_size={group_size} points, got {N}")
+    fps_idx = farthest_point_sample(points, num_groups)
+    rows = torch.arange(B, device=points.device)[:, None]
+    fps_centers = points[rows, fps_idx]  # (B, G, 3), FPS order
+    knn_idx = knn_indices(fps_centers, points, group_size)
+    order = chain_order(fps_centers)
+    centers = fps_centers[rows, order]
+    neighbors = points[rows[:, :, None], knn_idx[rows, order]]  # (B, G, k, 3)
+    neighborhood = neighbors - centers.unsqueeze(2)
+    return neighborhood, centers, fps_idx, knn_idx, order
+
+
+# ============================================================================ tokens
+class MiniPointNet(nn.Module):
+    """Per-group PointNet: (B, G, k, 3) → (B, G, out_dim).
+
+    conv1 3→128, bn1, ReLU, conv2 128→256, max over points → g; [g broadcast | per-point]
+    (global first, 512) → conv3 512→512, bn2, ReLU, conv4 512→out_dim, max over points.
+    The 1×1 convolutions are ``nn.Linear`` on channels-last (M, C) rows; conv3's product with
+    the broadcast global half is computed once per group.
+    """
+
+    def __init__(self, out_dim: int):
+        super().__init__()
+        self.out_dim = out_dim
+        self.conv1 = nn.Linear(3, 128)
+        self.bn1 = nn.BatchNorm1d(128)
+        self.conv2 = nn.Linear(128, 256)
+        self.conv3 = nn.Linear(512, 512)
+        self.bn2 = nn.BatchNorm1d(512)
+        self.conv4 = nn.Linear(512, out_dim)
+
+    def forward(self, neighborhood: torch.Tensor) -> torch.Tensor:
+        B, G, k, _ = neighborhood.shape
+        x = neighborhood.reshape(B * G * k, 3)
+        if self.training:
+            f = self.conv2(F.relu(self.bn1(self.conv1(x))))
+            f = f.view(B * G, k, 256)
+            g = f.amax(dim=1)  # (BG, 256)
+            w_g, w_f = self.conv3.weight[:, :256], self.conv3.weight[:, 256:]
+            y = F.linear(f, w_f) + F.linear(g, w_g, self.conv3.bias).unsqueeze(1)  # (BG, k, 512)
+            y = F.relu(self.bn2(y.view(B * G * k, 512)))
+            y = self.conv4(y).view(B * G, k, self.out_dim).amax(dim=1)
+            return y.view(B, G, self.out_dim)
+        # Eval: bn1 (running statistics) folded into conv1; conv3 as one batched GEMM on the
+        # per-point half plus the per-group global half; conv4's bias added after the max
+        # (exact: rounding is monotonic). bn2 is not folded (folding it costs ~2e-6 accuracy).
+        w1, b1 = _fold_bn(self.conv1, self.bn1)
+        f = self.conv2(F.linear(x, w1, b1).relu_()).view(B * G, k, 256)
+        g = f.amax(dim=1)
+        w3 = self.conv3.weight
+        y = torch.baddbmm(F.linear(g, w3[:, :256], self.conv3.bias).unsqueeze(1), f,
+                          w3[:, 256:].t().expand(B * G, 256, 512))  # (BG, k, 512)
+        y = self.bn2(y.view(B * G * k, 512)).relu_()
+        y = F.linear(y, self.conv4.weight).view(B * G, k, self.out_dim).amax(dim=1) + self.conv4.bias
+        return y.view(B, G, self.out_dim)
+
+
+def _fold_bn(lin: nn.Linear, bn: nn.BatchNorm1d) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Weight and bias of ``bn(lin(x))`` with the BatchNorm in eval mode (running statistics)."""
+    scale = bn.running_var.add(bn.eps).rsqrt()
+    if bn.weight is not None:
+        scale = scale * bn.weight
+    shift = -bn.running_mean * scale
+    if bn.bias is not None:
+        shift = shift + bn.bias
+    return lin.weight * scale.unsqueeze(1), lin.bias * scale + shift
+
+
+def sine_position_embedding(xyz: torch.Tensor, dim: int, temperature: float = 1.0) -> torch.Tensor:
+    """Sine embedding of 3-D coordinates: (..., 3) → (..., dim), no parameters.
+
+    With p = 2·floor(dim/6) channels per coordinate, coordinate c fills channels
+    [c·p, (c+1)·p): channel c·p + 2j is sin(2π·x_c / T^(2j/p)) and c·p + 2j + 1 the cos of the
+    same argument (T = temperature; with T = 1 every pair is [sin(2πx), cos(2πx)]). 2π·x is
+    one float32 multiply. For dim divisible by 6 (the reference: 384 → 128 per coordinate)
+    that is every channel; otherwise the last dim − 3p channels are zero (e.g. 2 of 128).
+    """
+    if dim < 6:
+        raise ValueError(f"dim must be at least 6, got {dim}")
+    per = 2 * (dim // 6)
+    x = xyz.to(torch.float32) * (2 * math.pi)  # (..., 3)
+    if temperature != 1.0:
+        j = torch.arange(per // 2, dtype=torch.float32, device=xyz.device)
+        x = x.unsqueeze(-1) / (temperature ** (2 * j / per))  # (..., 3, per/2)
+    else:
+        x = x.unsqueeze(-1).expand(*x.shape, per // 2)
+    emb = torch.stack([x.sin(), x.cos()], dim=-1).reshape(*xyz.shape[:-1], 3 * per)
+    if 3 * per != dim:
+        emb = F.pad(emb, (0, dim - 3 * per))
+    return emb
+
+
+class SinePositionEmbedding(nn.Module):
+    """Module form of :func:`sine_position_embedding` (no parameters)."""
+
+    def __init__(self, dim: int, temperature: float = 1.0):
+        super().__init__()
+        if dim < 6:
+            raise ValueError(f"dim must be at least 6, got {dim}")
+        self.dim = dim
+        self.temperature = temperature
+
+    def forward(self, xyz: torch.Tensor) -> torch.Tensor:
+        return sine_position_embedding(xyz, self.dim, self.temperature)
+
+
+# ============================================================================ transformer
+class SelfAttention(nn.Module):
+    """nn.MultiheadAttention-compatible self-attention (batch first, no mask, no dropout).
+
+    ``in_proj_weight`` rows [0:C] → q, [C:2C] → k, [2C:3C] → v; heads are head-major channel
+    slices; softmax scale 1/sqrt(C / num_heads); ``out_proj`` with bias.
+    """
+
+    def __init__(self, dim: int, num_heads: int):
+        super().__init__()
+        if dim % num_heads:
+            raise ValueError(f"width {dim} is not divisible by num_heads {num_heads}")
+        self.num_heads = num_heads
+        self.in_proj_weight = nn.Parameter(torch.empty(3 * dim, dim))
+        self.in_proj_bias = nn.Parameter(torch.zeros(3 * dim))
+        self.out_proj = nn.Linear(dim, dim)
+        nn.init.xavier_uniform_(self.in_proj_weight)
+        nn.init.zeros_(self.out_proj.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        B, L, C = x.shape
+        qkv = F.linear(x, self.in_proj_weight, self.in_proj_bias)
+        qkv = qkv.view(B, L, 3, self.num_heads, C // self.num_heads).permute(2, 0, 3, 1, 4)
+        out = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2])
+        return self.out_proj(out.transpose(1, 2).reshape(B, L, C))
+
+
+class GPTBlock(nn.Module):
+    """PointGPT block: x = ln_1(h + pos); x = x + attn(x); h = x + mlp(ln_2(x)).
+
+    Note the attention residual is added to the *normalised* x (as the reference).
+    """
+
+    def __init__(self, dim: int, num_heads: int, mlp_ratio: float = 4.0):
+        super().__init__()
+        self.ln_1 = nn.LayerNorm(dim, eps=1e-5)
+        self.attn = SelfAttention(dim, num_heads)
+        self.ln_2 = nn.LayerNorm(dim, eps=1e-5)
+        hidden = int(dim * mlp_ratio)
+        self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
+
+    def forward(self, h: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+        x = self.ln_1(h + pos)
+        x = x + self.attn(x)
+        return x + self.mlp(self.ln_2(x))
+
+
+class PointEncoder(nn.Module):
+    """PointGPT-style point-cloud encoder.
+
+    Args:
+        num_groups: G, number of FPS centres / groups.
+        group_size: k, neighbours per group (any input with N ≥ k points is accepted).
+        width: transformer width C (the reference's trans_dim); divisible by num_heads
+            (and best by 6, else the position embedding leaves ``width % 6`` channels zero).
+        depth: number of GPT blocks.
+        num_heads: attention heads.
+        mlp_ratio: GPT MLP hidden width / C.
+        encoder_dims: mini-PointNet output width (None → width; if different, a Linear
+            ``token_proj`` maps it to width — the reference always has them equal).
+        pos_temperature: temperature of the sine position embedding (1.0 as the reference).
+
+    ``forward(points)`` takes (B, N, 3) points already in model units (metric / 50 for
+    ProjFusion; the caller divides) and returns ``(features (B, G, C), centers (B, G, 3))``,
+    both in chain order; centres are FPS input points.
+    """
+
+    def __init__(
+        self,
+        num_groups: int = 128,
+        group_size: int = 64,
+        width: int = 384,
+        depth: int = 6,
+        num_heads: int = 6,
+        mlp_ratio: float = 4.0,
+        encoder_dims: Optional[int] = None,
+        pos_temperature: float = 1.0,
+    ):
+        super().__init__()
+        encoder_dims = width if encoder_dims is None else encoder_dims
+        self.num_groups = num_groups
+        self.group_size = group_size
+        self.width = width
+        self.num_heads = num_heads
+        self.mini_pointnet = MiniPointNet(encoder_dims)
+        self.token_proj = nn.Linear(encoder_dims, width) if encoder_dims != width else None
+        self.pos_embed = SinePositionEmbedding(width, pos_temperature)
+        self.blocks = nn.ModuleList(GPTBlock(width, num_heads, mlp_ratio) for _ in range(depth))
+        self.ln_f = nn.LayerNorm(width, eps=1e-5)
+
+    def group(self, points: torch.Tensor):
+        """(neighborhood, centers, fps_idx, knn_idx, order); see :func:`group_points`."""
+        return group_points(points, self.num_groups, self.group_size)
+
+    def embed(self, neighborhood: torch.Tensor) -> torch.Tensor:
+        """Group tokens (B, G, C) from neighbourhoods (B, G, k, 3)."""
+        tokens = self.mini_pointnet(neighborhood)
+        return tokens if self.token_proj is None else self.token_proj(tokens)
+
+    def transform(self, tokens: torch.Tensor, centers: torch.Tensor) -> torch.Tensor:
+        """GPT blocks with the centres' position embedding re-added each layer, then ln_f."""
+        pos = self.pos_embed(centers)
+        h = tokens
+        for blk in self.blocks:
+            h = blk(h, pos)
+        return self.ln_f(h)
+
+    def forward(self, points: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        neighborhood, centers, _, _, _ = self.group(points)
+        return self.transform(self.embed(neighborhood), centers), centers
+
+
+def pointgpt_tiny(**kwargs) -> PointEncoder:
+    """The paper's PointGPT-tiny: G 128, k 64, width 384, depth 6, 6 heads."""
+    cfg = dict(num_groups=128, group_size=64, width=384, depth=6, num_heads=6)
+    cfg.update(kwargs)
+    return PointEncoder(**cfg)
+
+
+def point_encoder_cpu(num_groups: int = 64, group_size: int = 32, width: int = 128, depth: int = 2,
+                      num_heads: int = 4, **kwargs) -> PointEncoder:
+    """A small point encoder for CPU training (width 128: the position embedding uses 126
+    channels, 42 per coordinate, and leaves the last 2 zero)."""
+    return PointEncoder(num_groups=num_groups, group_size=group_size, width=width, depth=depth,
+                        num_heads=num_heads, **kwargs)
+
+
+# ============================================================================ conversion
+_UNUSED_RE = re.compile(
+    r"^(cls_token|cls_pos|sos_pos|norm\.(weight|bias)|blocks\.sos|blocks\.increase_dim\..*"
+    r"|generator_blocks\..*)$"
+)
+_PN_MAP = {
+    "encoder.first_conv.0": "mini_pointnet.conv1",
+    "encoder.first_conv.1": "mini_pointnet.bn1",
+    "encoder.first_conv.3": "mini_pointnet.conv2",
+    "encoder.second_conv.0": "mini_pointnet.conv3",
+    "encoder.second_conv.1": "mini_pointnet.bn2",
+    "encoder.second_conv.3": "mini_pointnet.conv4",
+}
+_PN_RE = re.compile(r"^(encoder\.(?:first|second)_conv\.\d)\.(weight|bias|running_mean|running_var"
+                    r"|num_batches_tracked)$")
+_BLOCK_RE = re.compile(r"^blocks\.layers\.(\d+)\.(ln_1\.(?:weight|bias)|ln_2\.(?:weight|bias)"
+                       r"|attn\.in_proj_weight|attn\.in_proj_bias|attn\.out_proj\.(?:weight|bias)"
+                       r"|mlp\.[02]\.(?:weight|bias))$")
+_LNF_RE = re.compile(r"^blocks\.ln_f\.(weight|bias)$")
+
+
+def _map_reference_key(key: str) -> Optional[str]:
+    m = _PN_RE.match(key)
+    if m and m.group(1) in _PN_MAP:
+        return f"{_PN_MAP[m.group(1)]}.{m.group(2)}"
+    m = _BLOCK_RE.match(key)
+    if m:
+        return f"blocks.{m.group(1)}.{m.group(2)}"
+    m = _LNF_RE.match(key)
+    if m:
+        return f"ln_f.{m.group(1)}"
+    return None
+
+
+def convert_reference_point_encoder_state_dict(
+    sd: Mapping[str, torch.Tensor],
+) -> Tuple[Dict[str, torch.Tensor], List[str]]:
+    """Reference PointGPT ``PointTransformer`` state dict (prefix ``encoder.fnet_3d.module.``
+    already stripped) → (our :class:`PointEncoder` state dict, unused reference keys).
+
+    Conv1d weights [C_out, C_in, 1] become Linear weights [C_out, C_in]; floating tensors become
+    float32; ``num_batches_tracked`` stays int64. Keys that inference never uses (cls_token,
+    cls_pos, sos_pos, norm.*, blocks.sos, blocks.increase_dim.*, generator_blocks.*) are
+    returned in the second list; any other unknown key raises ``KeyError`` naming it.
+    """
+    ours: Dict[str, torch.Tensor] = {}
+    unused: List[str] = []
+    unknown: List[str] = []
+    for key, value in sd.items():
+        new = _map_reference_key(key)
+        if new is None:
+            (unused if _UNUSED_RE.match(key) else unknown).append(key)
+            continue
+        v = value.detach()
+        if v.is_floating_point():
+            v = v.to(torch.float32)
+        if new.startswith("mini_pointnet.conv") and new.endswith(".weight"):
+            if v.dim() != 3 or v.shape[-1] != 1:
+                raise ValueError(f"{key}: expected a Conv1d kernel-1 weight, got {tuple(v.shape)}")
+            v = v.squeeze(-1)
+        ours[new] = v
+    if unknown:
+        raise KeyError(f"unrecognised point-encoder keys (strip '{REFERENCE_POINT_ENCODER_PREFIX}'?): "
+                       f"{unknown[:10]}")
+    return ours, unused
+
+
+def infer_point_encoder_config(sd: Mapping[str, torch.Tensor], num_heads: Optional[int] = None,
+                               num_groups: int = 128, group_size: int = 64) -> dict:
+    """PointEncoder constructor arguments from a reference (or converted) state dict's shapes.
+
+    depth = number of ``blocks.layers.i`` (or ``blocks.i``); width from ``ln_f``; encoder_dims
+    from the last mini-PointNet conv; mlp_ratio from the first MLP layer. Heads and the
+    grouping sizes are not in the shapes: num_heads defaults to 6 for width 384, else
+    width // 64 (at least 1); num_groups / group_size default to the paper's 128 / 64.
+    """
+    converted = any(k.startswith("mini_pointnet.") for k in sd)
+    if not converted:
+        sd, _ = convert_reference_point_encoder_state_dict(sd)
+    if "ln_f.weight" not in sd:
+        raise KeyError("no ln_f weight (blocks.ln_f.weight) in the state dict")
+    width = int(sd["ln_f.weight"].shape[0])
+    layers = {int(m.group(1)) for k in sd for m in [re.match(r"^blocks\.(\d+)\.", k)] if m}
+    depth = len(layers)
+    if layers != set(range(depth)):
+        raise ValueError(f"block indices are not contiguous: {sorted(layers)}")
+    encoder_dims = int(sd["mini_pointnet.conv4.weight"].shape[0])
+    mlp_ratio = float(sd["blocks.0.mlp.0.weight"].shape[0]) / width if depth else 4.0
+    if num_heads is None:
+        num_heads = 6 if width == 384 else max(1, width // 64)
+    return dict(num_groups=num_groups, group_size=group_size, width=width, depth=depth,
+                num_heads=num_heads, mlp_ratio=mlp_ratio, encoder_dims=encoder_dims)
