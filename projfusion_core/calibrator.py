@@ -1,0 +1,199 @@
+"""``Calibrator``: the user-facing entry point that turns one frame into a refined ``T_cl``."""
+from __future__ import annotations
+
+import contextlib
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from .data.preprocessing import crop_to_frustum, resize_image, sample_points, scale_K
+from .geometry import se3_exp
+from .models.projfusion import EncoderCache, ProjFusion
+
+PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
+DEFAULT_MODEL = Path(__file__).resolve().parent / "weights" / "small_cpu_synthetic.pt"
+
+# Scales of the placeholder convergence confidence (see ``convergence_confidence``).
+CONVERGENCE_ROT_RAD = np.deg2rad(1.0)
+CONVERGENCE_TRANS_M = 0.025
+
+
+@dataclass
+class CalibrationResult:
+    """Result of one calibration.
+
+    ``T_cl``: 4×4 float64 LiDAR → camera optical after the last step; ``per_step``: the extrinsic
+    after each step; ``xi_last``: the last update [ω (rad), v (m)]; ``confidence`` in [0, 1];
+    ``timings``: milliseconds per stage.
+    """
+
+    T_cl: np.ndarray
+    per_step: list[np.ndarray]
+    confidence: float
+    xi_last: np.ndarray
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def convergence_confidence(xi_last: np.ndarray) -> float:
+    """exp(−(‖ω‖/1° + ‖v‖/2.5 cm)) of the last update: 1 when the last step no longer moves.
+
+    A convergence measure only; the pipeline's confidence combines stronger signals.
+    """
+    rot = float(np.linalg.norm(xi_last[:3])) / CONVERGENCE_ROT_RAD
+    trans = float(np.linalg.norm(xi_last[3:])) / CONVERGENCE_TRANS_M
+    return float(np.exp(-(rot + trans)))
+
+
+class Calibrator:
+    """Runs a ``ProjFusion`` model on frames: preprocessing, encoders once, refinement steps.
+
+    Args:
+        model: the network (set to eval mode here).
+        device: "cpu", "cuda", "cuda:1", ….
+        precision: "fp32", "bf16" or "fp16" (autocast).
+        metadata: what the checkpoint says about the model (training data, metrics, …).
+        seed: seed of the point sub-sampling, so that a frame always gives the same result.
+    """
+
+    def __init__(self, model: ProjFusion, device: str = "cpu", precision: str = "fp32",
+                 metadata: dict | None = None, seed: int = 0) -> None:
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval()
+        self.precision = precision
+        self.metadata = metadata or {}
+        self.seed = seed
+        self.config = model.config
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path | None = None, device: str = "cpu",
+                        precision: str = "fp32") -> "Calibrator":
+        """Load a checkpoint written by ``save_checkpoint``; ``None`` = the shipped model."""
+        from .checkpoint import load_checkpoint
+        if path is None or str(path) == "":
+            path = DEFAULT_MODEL
+            if not path.is_file():
+                raise FileNotFoundError(
+                    f"no default model is installed (expected {path}); pass a checkpoint path or "
+                    "train one with projfusion-train")
+        model, metadata = load_checkpoint(path, map_location="cpu")
+        return cls(model, device=device, precision=precision, metadata=metadata)
+
+    # ------------------------------------------------------------------ preprocessing
+    def _autocast(self):
+        dtype = PRECISIONS[self.precision]
+        if dtype is None:
+            return contextlib.nullcontext()
+        return torch.autocast(device_type=self.device.type, dtype=dtype)
+
+    def prepare(self, image_rgb: np.ndarray, points: np.ndarray, K: np.ndarray,
+                T_init: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Resize the image to the model size (K scaled) and pick the model's number of points.
+
+        Returns (image H×W×3 uint8, points n×3 float32 metres, K of the resized image). A frame
+        with exactly the model's number of points is used as given, in order; with more, points
+        inside the INITIAL extrinsic's widened frustum are preferred; with fewer, some repeat.
+        """
+        image_rgb = np.asarray(image_rgb)
+        if image_rgb.ndim != 3 or image_rgb.shape[2] != 3 or image_rgb.dtype != np.uint8:
+            raise ValueError(f"image_rgb must be H×W×3 uint8, got {image_rgb.shape} {image_rgb.dtype}")
+        points = np.asarray(points, dtype=np.float32)
+        if points.ndim != 2 or points.shape[1] < 3:
+            raise ValueError(f"points must be N×3 or N×4, got shape {points.shape}")
+        K = np.asarray(K, dtype=np.float64)
+        if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise ValueError(f"K must be a finite 3×3 camera matrix with fx, fy > 0, got {K.tolist()}")
+        h, w = self.config.image_size
+        n = self.config.point_encoder.num_points
+        xyz = points[:, :3]
+        xyz = xyz[np.all(np.isfinite(xyz), axis=1)]
+        if len(xyz) < self.config.point_encoder.group_size:
+            raise ValueError(f"points: need at least {self.config.point_encoder.group_size} finite "
+                             f"points, got {len(xyz)}")
+        if len(xyz) > n and self.config.crop_widen > 0:
+            cropped = crop_to_frustum(xyz, T_init, K, image_rgb.shape[1], image_rgb.shape[0],
+                                      widen=self.config.crop_widen)
+            if len(cropped) >= self.config.point_encoder.num_groups * 4:
+                xyz = cropped
+        if len(xyz) != n:
+            xyz = sample_points(xyz, n, np.random.default_rng(self.seed))
+        if image_rgb.shape[:2] == (h, w):
+            image, K_model = image_rgb, K
+        else:
+            image, sx, sy = resize_image(image_rgb, (w, h))
+            K_model = scale_K(K, sx, sy)
+        return image, np.ascontiguousarray(xyz[:, :3], dtype=np.float32), K_model
+
+    # ------------------------------------------------------------------ inference
+    @torch.inference_mode()
+    def encode(self, images: Sequence[np.ndarray], points: Sequence[np.ndarray]) -> EncoderCache:
+        """Encode prepared frames (model-size images, n×3 points) as one batch."""
+        img = torch.from_numpy(np.stack(images)).to(self.device)
+        pts = torch.from_numpy(np.stack(points)).to(self.device)
+        with self._autocast():
+            cache = self.model.encode_uint8(img, pts)
+        return cache
+
+    def calibrate(self, image_rgb: np.ndarray, points: np.ndarray, K: np.ndarray,
+                  T_init: np.ndarray, steps: int = 3) -> CalibrationResult:
+        """Refine ``T_init`` (4×4 ``T_cl``, metres) for one frame (image H×W×3 uint8, points N×3/4)."""
+        return self.calibrate_hypotheses(image_rgb, points, K, np.asarray(T_init)[None], steps)[0]
+
+    def calibrate_hypotheses(self, image_rgb: np.ndarray, points: np.ndarray, K: np.ndarray,
+                             T_inits: np.ndarray, steps: int = 3) -> list[CalibrationResult]:
+        """Refine M extrinsic hypotheses (M×4×4) of one frame; the encoders run once."""
+        T_inits = np.asarray(T_inits, dtype=np.float64).reshape(-1, 4, 4)
+        return self.calibrate_batch([(image_rgb, points, K, T_inits)], steps)[0]
+
+    @torch.inference_mode()
+    def calibrate_batch(self, frames: Sequence[tuple], steps: int = 3) -> list[list[CalibrationResult]]:
+        """Frames ``(image_rgb, points, K, T_inits M×4×4)`` → per frame, a result per hypothesis.
+
+        All frames are encoded in one batch; all hypotheses of all frames refine in one batch.
+        """
+        t0 = time.perf_counter()
+        prepared, owners, T_list, K_list = [], [], [], []
+        for i, (image_rgb, points, K, T_inits) in enumerate(frames):
+            T_inits = np.asarray(T_inits, dtype=np.float64).reshape(-1, 4, 4)
+            if not np.all(np.isfinite(T_inits)):
+                raise ValueError("T_init must be finite")
+            image, xyz, K_model = self.prepare(image_rgb, points, K, T_inits[0])
+            prepared.append((image, xyz))
+            owners += [i] * len(T_inits)
+            T_list.append(T_inits)
+            K_list += [K_model] * len(T_inits)
+        t1 = time.perf_counter()
+        cache = self.encode([p[0] for p in prepared], [p[1] for p in prepared])
+        t2 = time.perf_counter()
+        index = torch.tensor(owners, device=self.device)
+        if len(owners) != len(frames):
+            cache = cache.select(index)
+        T = torch.from_numpy(np.concatenate(T_list)).to(self.device, torch.float32)
+        K_t = torch.from_numpy(np.stack(K_list)).to(self.device, torch.float32)
+        per_step, step_ms = [], []
+        xi = torch.zeros(len(owners), 6, device=self.device)
+        with self._autocast():
+            for _ in range(steps):
+                ts = time.perf_counter()
+                xi = self.model.step(cache, T, K_t).float()
+                T = se3_exp(xi) @ T
+                per_step.append(T.double().cpu().numpy())
+                step_ms.append((time.perf_counter() - ts) * 1e3)
+        t3 = time.perf_counter()
+        xi_last = xi.double().cpu().numpy()
+        timings = {"preprocess_ms": (t1 - t0) * 1e3, "encoders_ms": (t2 - t1) * 1e3,
+                   "steps_ms": step_ms, "total_ms": (t3 - t0) * 1e3}
+        results: list[list[CalibrationResult]] = [[] for _ in frames]
+        for j, owner in enumerate(owners):
+            T_final = per_step[-1][j] if per_step else T_list[owner][0]
+            if not np.all(np.isfinite(T_final)):
+                raise FloatingPointError("the network produced a non-finite extrinsic")
+            results[owner].append(CalibrationResult(
+                T_cl=T_final, per_step=[s[j] for s in per_step],
+                confidence=convergence_confidence(xi_last[j]), xi_last=xi_last[j], timings=timings))
+        return results
