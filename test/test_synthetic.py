@@ -233,3 +233,10 @@ def test_any_resolution_same_scene_and_scan():
     z1 = d1[56 + b[:, None], 112 + a[None, :]]
     z2 = d2[56 + 2 * b[:, None], 112 + 2 * a[None, :]]
     assert np.allclose(z1, z2, rtol=1e-3)
+
+
+def test_large_and_negative_seeds_are_distinct_scenes():
+    world = SyntheticWorld(SMALL)
+    T = [world.scene(s).T_cl for s in (5, 5 + 2 ** 32, -5, 2 ** 40 + 5)]
+    assert len({t.tobytes() for t in T}) == 4
+    assert generate_frame(2 ** 32 + 1, dataclasses.replace(SMALL, scan_lidar=False)).frame_id == f"synthetic/seed={2 ** 32 + 1}"

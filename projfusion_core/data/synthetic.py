@@ -24,9 +24,11 @@ Same seed → bitwise identical frame.  The scene, ``T_gt`` and the LiDAR scan d
 on the seed and the scene/LiDAR settings, never on the image size, so the same seed rendered
 at 224×112 (``SyntheticConfig.with_image_size``) gives the same scan as at full size.
 
-Measured (median of 3, one core of a busy 2-core CPU, numpy float32):
-1242×375 image + HDL-64 scan (64×2083 rays) ≈ 0.50 s/frame; 224×112 image + HDL-64 scan
-≈ 0.21 s/frame; 320×96 image alone ≈ 0.03 s (``scripts/time_synthetic.py``).
+Measured (median of 3, ``scripts/time_synthetic.py``, numpy float32, one thread on a 2-core CPU
+shared with other jobs; CPU time, wall time in brackets): 1242×375 image + HDL-64 scan
+(64×2083 = 133k rays) ≈ 0.50 s/frame (0.75 s); 224×112 image + the same full scan ≈ 0.11 s/frame
+(0.17 s), of which the scan is ≈ 0.09 s and the render ≈ 0.025 s; nuScenes-like 1600×900 + HDL-32
+≈ 1.2 s/frame.
 
 Public API: ``SyntheticConfig`` (+ ``.kitti()``, ``.nuscenes()``, ``.with_image_size()``),
 ``SyntheticWorld(config).frame(seed)`` / ``.scene(seed)``, ``generate_frame(seed, config)``,
