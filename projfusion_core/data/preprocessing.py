@@ -270,11 +270,17 @@ def crop_to_frustum(points: np.ndarray, T_init: np.ndarray, K: np.ndarray, width
     bring into view. Returns the kept points (and the boolean mask if ``return_mask``).
     """
     points = np.asarray(points)
-    uv, z = project_points(points, T_init, K)
+    # Pinhole test without division, in float32 (a hot path of training and inference):
+    # |u − cx_img| ≤ widen·cx_img ⇔ |fx·x + s·y + (cx − cx_img)·z| ≤ widen·cx_img·z for z > 0.
+    T = np.asarray(T_init, dtype=np.float32)
+    K = np.asarray(K, dtype=np.float32)
+    P = np.asarray(points[:, :3], dtype=np.float32)
+    pc = P @ T[:3, :3].T + T[:3, 3]
+    x, y, z = pc[:, 0], pc[:, 1], pc[:, 2]
     cx, cy = width / 2.0, height / 2.0
+    du = K[0, 0] * x + K[0, 1] * y + (K[0, 2] - cx) * z
+    dv = K[1, 1] * y + (K[1, 2] - cy) * z
     with np.errstate(invalid="ignore"):
-        mask = (z > min_depth) & (np.abs(uv[:, 0] - cx) <= widen * cx) & \
-               (np.abs(uv[:, 1] - cy) <= widen * cy)
-    mask &= np.isfinite(uv).all(axis=1)
+        mask = (z > min_depth) & (np.abs(du) <= widen * cx * z) & (np.abs(dv) <= widen * cy * z)
     kept = points[mask]
     return (kept, mask) if return_mask else kept
