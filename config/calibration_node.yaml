@@ -1,0 +1,70 @@
+# Parameters of the ProjFusion calibration node (node name: projfusion_calibrator).
+#
+#   ros2 run ros2_projfusion calibration_node --ros-args --params-file config/calibration_node.yaml
+#
+# The offline replay runner reads the same file (ros2_projfusion.params.load_params_file).
+# Every value below is the default. "(runtime)" = may be changed while the node runs
+# (ros2 param set /projfusion_calibrator <name> <value>); the others are read at start-up only.
+projfusion_calibrator:
+  ros__parameters:
+    # --- inputs ---------------------------------------------------------------------------
+    # Camera image topic, sensor_msgs/Image (rgb8, bgr8, rgba8, bgra8, mono8, mono16).
+    # With use_compressed: the sensor_msgs/CompressedImage topic ("/compressed" is appended
+    # unless the name already ends with it). Default: "/camera/image_raw".
+    image_topic: "/camera/image_raw"
+    # sensor_msgs/CameraInfo of the image (the latest one is used; D != 0 => the image is
+    # undistorted before calibration). Default: "/camera/camera_info".
+    camera_info_topic: "/camera/camera_info"
+    # LiDAR sensor_msgs/PointCloud2 with x, y, z (FLOAT32/FLOAT64) and optional intensity.
+    # Default: "/lidar/points".
+    points_topic: "/lidar/points"
+    # Subscribe to sensor_msgs/CompressedImage (jpeg/png) instead of Image. Default: false.
+    use_compressed: false
+    # Reliability of the image, camera info and point cloud subscriptions:
+    #   "best_effort" = sensor-data QoS, matches every publisher (default);
+    #   "reliable"    = only matches reliable publishers, every message arrives.
+    qos_reliability: "best_effort"
+
+    # --- model ------------------------------------------------------------------------------
+    # ProjFusion checkpoint (.pt written by projfusion-train); "" = the model shipped with the
+    # package. Default: "".
+    checkpoint: ""
+    # Torch device: "cpu", "cuda", "cuda:1", ... Default: "cpu".
+    device: "cpu"
+    # Inference precision: "fp32", "bf16" or "fp16". Default: "fp32".
+    precision: "fp32"
+    # Refinement iterations of the network per frame, >= 1. Default: 3. (runtime)
+    steps: 3
+
+    # --- calibration ------------------------------------------------------------------------
+    # Period of the calibration timer, seconds (> 0); each tick calibrates the newest
+    # synchronised frame. Default: 1.0. (runtime)
+    period_s: 1.0
+    # Initial extrinsic T_cl, LiDAR -> camera optical frame (p_cam = R * p_lidar + t):
+    # x y z (metres) qx qy qz qw (unit quaternion). Calibration starts here and returns here on
+    # ~/reset. Default: LiDAR at the camera origin with body axes (x forward, y left, z up)
+    # turned into optical axes (x right, y down, z forward): [0, 0, 0, 0.5, -0.5, 0.5, 0.5].
+    initial_extrinsic: [0.0, 0.0, 0.0, 0.5, -0.5, 0.5, 0.5]
+    # Frame ids of the outputs (header.frame_id = camera optical frame, child_frame_id = LiDAR
+    # frame); "" = the frame_id of the image / point cloud messages. Default: "" and "".
+    camera_frame: ""
+    lidar_frame: ""
+    # Estimates with confidence >= min_confidence are accepted and published on ~/extrinsic;
+    # unitless, in [0, 1]. Default: 0.5. (runtime)
+    min_confidence: 0.5
+
+    # --- outputs ----------------------------------------------------------------------------
+    # Broadcast the accepted extrinsic on /tf_static (only when tf2_ros is installed).
+    # Default: false.
+    publish_tf: false
+    # Publish ~/overlay (sensor_msgs/Image rgb8): the LiDAR points coloured by depth, projected
+    # on the camera image with the accepted extrinsic. Default: false. (runtime)
+    publish_overlay: false
+
+    # --- synchronisation ----------------------------------------------------------------------
+    sync:
+      # Largest |t_points - t_image| of a synchronised frame, seconds (>= 0). Default: 0.05.
+      slop_s: 0.05
+      # Unmatched messages kept per input stream (>= 1); also the subscriptions' queue depth,
+      # messages. Default: 10.
+      queue_size: 10

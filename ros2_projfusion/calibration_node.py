@@ -1,0 +1,487 @@
+"""``calibration_node``: online camera–LiDAR extrinsic recalibration with ProjFusion.
+
+Run::
+
+    ros2 run ros2_projfusion calibration_node --ros-args --params-file config/calibration_node.yaml
+
+Node ``projfusion_calibrator``. Subscribes to an image (or compressed image), its CameraInfo and
+a LiDAR PointCloud2; a timer takes the newest synchronised image/cloud pair and runs the
+:class:`~ros2_projfusion.pipeline.CalibrationPipeline` on it in its own callback group, so the
+subscriptions keep draining (MultiThreadedExecutor) while the network runs.
+
+Publishes
+    ``~/extrinsic_raw`` (geometry_msgs/TransformStamped): every finite estimate;
+    ``~/extrinsic`` (TransformStamped, transient local): the accepted extrinsic;
+        header.frame_id = camera optical frame, child_frame_id = LiDAR frame (T_cl);
+    ``~/confidence`` (std_msgs/Float32): confidence of every estimate;
+    ``/diagnostics`` (diagnostic_msgs/DiagnosticArray, 1 Hz): counters, rejections by reason,
+        latency, last confidence, last error, synchroniser counters;
+    ``~/overlay`` (sensor_msgs/Image rgb8) when ``publish_overlay``: the points on the image;
+    ``/tf_static`` when ``publish_tf`` and tf2_ros is importable.
+Services
+    ``~/calibrate_now`` (std_srvs/Trigger): calibrate the newest frame now;
+    ``~/reset`` (std_srvs/Trigger): back to ``initial_extrinsic``.
+
+Malformed messages are counted (by reason, in /diagnostics), logged (throttled) and skipped; the
+node never publishes a non-finite transform.
+"""
+from __future__ import annotations
+
+import contextlib
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Iterator
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import TransformStamped
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
+                       qos_profile_sensor_data)
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
+from std_msgs.msg import Float32
+from std_srvs.srv import Trigger
+
+from projfusion_core.overlay import draw_overlay
+
+from .conversions import (camera_info_to_intrinsics, compressed_image_to_rgb, image_to_rgb,
+                          matrix_to_transform_fields, pointcloud2_to_xyzi, rgb_to_image_fields,
+                          stamp_from_ns, stamp_to_ns)
+from .params import NODE_NAME, PARAM_SPECS, RUNTIME_PARAMS, PipelineParams
+from .pipeline import CalibrationPipeline, Estimate, PipelineFrame, message_error_reason
+from .sync import FrameSynchronizer
+
+try:  # optional: /tf_static only where tf2_ros is installed
+    from tf2_ros import StaticTransformBroadcaster
+except ImportError:  # pragma: no cover - depends on the installation
+    StaticTransformBroadcaster = None
+
+DIAGNOSTICS_PERIOD_S = 1.0
+WARN_PERIOD_S = 5.0  # the same kind of warning is logged at most once per this many seconds
+
+
+@dataclass(frozen=True)
+class _Stamped:
+    """A converted message waiting in the synchroniser."""
+
+    data: np.ndarray
+    frame_id: str
+
+
+class CalibrationNode(Node):
+    """The ``projfusion_calibrator`` node (see the module docstring)."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(NODE_NAME, **kwargs)
+        for spec in PARAM_SPECS:
+            unit = f" Unit: {spec.unit}." if spec.unit and spec.unit != "-" else ""
+            when = "" if spec.runtime else " Read at start-up only."
+            self.declare_parameter(spec.name, spec.default, ParameterDescriptor(
+                name=spec.name, description=spec.description + unit + when,
+                dynamic_typing=True))
+        self.params = PipelineParams.from_dict(
+            {spec.name: self.get_parameter(spec.name).value for spec in PARAM_SPECS},
+            source=f"the parameters of node {self.get_fully_qualified_name()}")
+        self._warn_unknown_overrides()
+
+        p = self.params
+        self.pipeline = CalibrationPipeline.from_params(p)
+        self.sync = FrameSynchronizer(slop_s=p.sync_slop_s, queue_size=p.sync_queue_size)
+        self._received = {"image": 0, "camera_info": 0, "points": 0}
+        self._published = {"extrinsic_raw": 0, "extrinsic": 0, "overlay": 0}
+        self._last_frame: PipelineFrame | None = None
+        self._last_estimate: Estimate | None = None
+        self._state_lock = threading.Lock()
+        self._last_warned: dict[str, float] = {}
+
+        # callback groups: inputs, the calibration (timer + calibrate_now), everything else
+        self._inputs_group = MutuallyExclusiveCallbackGroup()
+        self._work_group = MutuallyExclusiveCallbackGroup()
+        self._misc_group = MutuallyExclusiveCallbackGroup()
+
+        # ---------------------------------------------------------------- QoS, explicitly
+        depth = max(1, p.sync_queue_size)
+        if p.qos_reliability == "reliable":
+            in_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                                reliability=ReliabilityPolicy.RELIABLE,
+                                durability=DurabilityPolicy.VOLATILE)
+        else:
+            in_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST,
+                                depth=max(depth, qos_profile_sensor_data.depth),
+                                reliability=ReliabilityPolicy.BEST_EFFORT,
+                                durability=DurabilityPolicy.VOLATILE)
+        out_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                             reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.VOLATILE)
+        latched_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                                 reliability=ReliabilityPolicy.RELIABLE,
+                                 durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        overlay_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2,
+                                 reliability=ReliabilityPolicy.RELIABLE,
+                                 durability=DurabilityPolicy.VOLATILE)
+
+        # ---------------------------------------------------------------- inputs
+        image_topic = p.image_topic_resolved
+        if p.use_compressed:
+            self.create_subscription(CompressedImage, image_topic, self._on_compressed_image,
+                                     in_qos, callback_group=self._inputs_group)
+        else:
+            self.create_subscription(Image, image_topic, self._on_image, in_qos,
+                                     callback_group=self._inputs_group)
+        self.create_subscription(CameraInfo, p.camera_info_topic, self._on_camera_info,
+                                 in_qos, callback_group=self._inputs_group)
+        self.create_subscription(PointCloud2, p.points_topic, self._on_points, in_qos,
+                                 callback_group=self._inputs_group)
+
+        # ---------------------------------------------------------------- outputs
+        self._raw_pub = self.create_publisher(TransformStamped, "~/extrinsic_raw", out_qos)
+        self._accepted_pub = self.create_publisher(TransformStamped, "~/extrinsic", latched_qos)
+        self._confidence_pub = self.create_publisher(Float32, "~/confidence", out_qos)
+        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", out_qos)
+        self._overlay_pub = self.create_publisher(Image, "~/overlay", overlay_qos)
+        self._tf_broadcaster = None
+        if p.publish_tf:
+            if StaticTransformBroadcaster is None:
+                self.get_logger().warning("publish_tf is true but tf2_ros is not importable; "
+                                          "not publishing /tf_static")
+            else:
+                self._tf_broadcaster = StaticTransformBroadcaster(self)
+
+        # ---------------------------------------------------------------- services, timers
+        self.create_service(Trigger, "~/calibrate_now", self._on_calibrate_now,
+                            callback_group=self._work_group)
+        self.create_service(Trigger, "~/reset", self._on_reset, callback_group=self._misc_group)
+        self._timer = self.create_timer(p.period_s, self._on_timer,
+                                        callback_group=self._work_group)
+        self._diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics,
+                                             callback_group=self._misc_group)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        meta = getattr(self.pipeline.calibrator, "metadata", {}) or {}
+        self.get_logger().info(
+            f"calibrating every {p.period_s:g} s: image {image_topic!r}"
+            f"{' (compressed)' if p.use_compressed else ''}, camera info "
+            f"{p.camera_info_topic!r}, points {p.points_topic!r} ({p.qos_reliability}); model "
+            f"{p.checkpoint or 'shipped'} on {p.device}/{p.precision}"
+            f"{', trained on ' + str(meta['dataset']) if 'dataset' in meta else ''}")
+
+    # ------------------------------------------------------------------ parameters
+    def _warn_unknown_overrides(self) -> None:
+        overrides = getattr(self, "_parameter_overrides", {}) or {}
+        known = {s.name for s in PARAM_SPECS} | {"use_sim_time", "start_type_description_service"}
+        for name in sorted(set(overrides) - known):
+            self.get_logger().warning(f"ignoring unknown parameter {name!r} (known: "
+                                      f"{', '.join(s.name for s in PARAM_SPECS)})")
+
+    def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
+        changes: dict[str, Any] = {}
+        for param in params:
+            if param.name not in {s.name for s in PARAM_SPECS}:
+                continue  # e.g. use_sim_time: rclpy handles it
+            if param.name not in RUNTIME_PARAMS:
+                return SetParametersResult(
+                    successful=False,
+                    reason=f"parameter {param.name!r} cannot be changed while the node runs "
+                           f"(only {', '.join(sorted(RUNTIME_PARAMS))} can); restart the node")
+            changes[param.name] = param.value
+        if not changes:
+            return SetParametersResult(successful=True)
+        try:
+            new = self.params.replace(**changes)
+        except ValueError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        self.params = new
+        self.pipeline.min_confidence = new.min_confidence
+        self.pipeline.steps = new.steps
+        if "period_s" in changes:
+            self._timer.timer_period_ns = int(round(new.period_s * 1e9))
+        self.get_logger().info("parameters changed: " + ", ".join(
+            f"{k}={getattr(new, k)!r}" for k in changes))
+        return SetParametersResult(successful=True)
+
+    # ------------------------------------------------------------------ inputs
+    def _warn(self, key: str, text: str) -> None:
+        """A warning, throttled per ``key`` (a reason code), so every kind of bad input is seen
+        in the log without flooding it."""
+        now = time.monotonic()
+        if now - self._last_warned.get(key, -np.inf) >= WARN_PERIOD_S:
+            self._last_warned[key] = now
+            self.get_logger().warning(text)
+
+    def _reject_message(self, kind: str, exc: ValueError) -> None:
+        reason = message_error_reason(exc, kind)
+        self.pipeline.record_rejection(reason, str(exc))
+        self._warn(reason, f"skipping a malformed {kind} message ({reason}): {exc}")
+
+    def _add_image(self, rgb: np.ndarray, msg: Any) -> None:
+        intr = self.sync.camera_info
+        if intr is not None and rgb.shape[:2] != (intr.height, intr.width):
+            detail = (f"image is {rgb.shape[1]}x{rgb.shape[0]} but CameraInfo says "
+                      f"{intr.width}x{intr.height}")
+            self.pipeline.record_rejection("image_size_mismatch", detail)
+            self._warn("image_size_mismatch", f"skipping an image: {detail}")
+            return
+        self.sync.add_image(stamp_to_ns(msg.header.stamp),
+                            _Stamped(rgb, str(msg.header.frame_id)))
+
+    def _on_image(self, msg: Image) -> None:
+        self._received["image"] += 1
+        try:
+            rgb = image_to_rgb(msg)
+        except ValueError as exc:
+            self._reject_message("image", exc)
+            return
+        self._add_image(rgb, msg)
+
+    def _on_compressed_image(self, msg: CompressedImage) -> None:
+        self._received["image"] += 1
+        try:
+            rgb = compressed_image_to_rgb(msg)
+        except ValueError as exc:
+            self._reject_message("image", exc)
+            return
+        self._add_image(rgb, msg)
+
+    def _on_camera_info(self, msg: CameraInfo) -> None:
+        self._received["camera_info"] += 1
+        try:
+            intr = camera_info_to_intrinsics(msg)
+        except ValueError as exc:
+            self._reject_message("camera_info", exc)
+            return
+        self.sync.set_camera_info(intr)
+
+    def _on_points(self, msg: PointCloud2) -> None:
+        self._received["points"] += 1
+        try:
+            xyzi = pointcloud2_to_xyzi(msg)
+        except ValueError as exc:
+            self._reject_message("points", exc)
+            return
+        if len(xyzi) == 0:
+            self.pipeline.record_rejection("empty_cloud", "a PointCloud2 without finite points")
+            self._warn("empty_cloud", "skipping a point cloud without finite points")
+            return
+        self.sync.add_points(stamp_to_ns(msg.header.stamp),
+                             _Stamped(xyzi, str(msg.header.frame_id)))
+
+    # ------------------------------------------------------------------ calibration
+    def _next_frame(self, reuse_last: bool) -> PipelineFrame | None:
+        pair = self.sync.pop_newest()
+        if pair is None:
+            return self._last_frame if reuse_last else None
+        intr = pair.camera_info
+        frame = PipelineFrame(
+            image=pair.image.data, points=pair.points.data, intrinsics=intr,
+            image_stamp_ns=pair.image_stamp_ns, points_stamp_ns=pair.points_stamp_ns,
+            camera_frame=pair.image.frame_id or (intr.frame_id if intr is not None else ""),
+            lidar_frame=pair.points.frame_id)
+        self._last_frame = frame
+        return frame
+
+    def _calibrate(self, reuse_last: bool = False) -> Estimate | None:
+        frame = self._next_frame(reuse_last)
+        if frame is None:
+            return None
+        est = self.pipeline.process(frame)
+        with self._state_lock:
+            self._last_estimate = est
+        if est.rejected:
+            self._warn(est.reason, f"frame rejected ({est.reason}): {est.detail}")
+        self._publish_estimate(est)
+        return est
+
+    def _on_timer(self) -> None:
+        try:
+            self._calibrate()
+        except Exception as exc:  # noqa: BLE001 - the node must keep running
+            if not self.context.ok():
+                return  # shutting down: the publishers are gone
+            self.pipeline.record_rejection("internal_error", f"{type(exc).__name__}: {exc}")
+            self.get_logger().error(f"calibration failed: {type(exc).__name__}: {exc}",
+                                    throttle_duration_sec=5.0)
+
+    def _on_calibrate_now(self, request: Trigger.Request,
+                          response: Trigger.Response) -> Trigger.Response:
+        try:
+            est = self._calibrate(reuse_last=True)
+        except Exception as exc:  # noqa: BLE001
+            self.pipeline.record_rejection("internal_error", f"{type(exc).__name__}: {exc}")
+            response.success, response.message = False, f"calibration failed: {exc}"
+            return response
+        if est is None:
+            response.success = False
+            response.message = "no synchronised image/point cloud frame received yet"
+        elif est.rejected:
+            response.success = False
+            response.message = f"frame rejected: {est.reason}: {est.detail}"
+        else:
+            response.success = True
+            state = "accepted" if est.accepted else f"not accepted ({est.reason})"
+            response.message = (f"estimate at stamp {est.stamp_ns * 1e-9:.3f} s: confidence "
+                                f"{est.confidence:.3f}, {state}, "
+                                f"{est.timings.get('pipeline_ms', float('nan')):.0f} ms")
+        return response
+
+    def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        self.pipeline.reset()
+        response.success = True
+        response.message = "extrinsic reset to initial_extrinsic; nothing accepted yet"
+        self.get_logger().info(response.message)
+        return response
+
+    # ------------------------------------------------------------------ outputs
+    def _transform_msg(self, T: np.ndarray, est: Estimate) -> TransformStamped | None:
+        try:
+            t, q = matrix_to_transform_fields(T)
+        except ValueError as exc:  # never publish a non-finite / non-rigid transform
+            self.pipeline.record_rejection("publish_refused", str(exc))
+            return None
+        msg = TransformStamped()
+        msg.header.stamp.sec, msg.header.stamp.nanosec = stamp_from_ns(est.stamp_ns)
+        msg.header.frame_id = est.camera_frame
+        msg.child_frame_id = est.lidar_frame
+        msg.transform.translation.x, msg.transform.translation.y, \
+            msg.transform.translation.z = (float(v) for v in t)
+        msg.transform.rotation.x, msg.transform.rotation.y, msg.transform.rotation.z, \
+            msg.transform.rotation.w = (float(v) for v in q)
+        return msg
+
+    def _publish_estimate(self, est: Estimate) -> None:
+        if est.T_raw is not None and est.confidence is not None:
+            raw = self._transform_msg(est.T_raw, est)
+            if raw is not None:
+                self._raw_pub.publish(raw)
+                self._published["extrinsic_raw"] += 1
+                self._confidence_pub.publish(Float32(data=float(est.confidence)))
+        if est.accepted and est.T_accepted is not None:
+            acc = self._transform_msg(est.T_accepted, est)
+            if acc is not None:
+                self._accepted_pub.publish(acc)
+                self._published["extrinsic"] += 1
+                if self._tf_broadcaster is not None:
+                    self._tf_broadcaster.sendTransform(acc)
+        if self.params.publish_overlay and est.image_rect is not None and est.K is not None:
+            try:
+                img = draw_overlay(est.image_rect, est.points, est.K, self.pipeline.T_current)
+                fields = rgb_to_image_fields(img, "rgb8", est.camera_frame, est.stamp_ns)
+            except ValueError as exc:
+                self.get_logger().warning(f"overlay failed: {exc}", throttle_duration_sec=5.0)
+                return
+            msg = Image()
+            msg.header.stamp.sec, msg.header.stamp.nanosec = fields["stamp_sec"], \
+                fields["stamp_nanosec"]
+            msg.header.frame_id = fields["frame_id"]
+            msg.height, msg.width = fields["height"], fields["width"]
+            msg.encoding, msg.is_bigendian = fields["encoding"], fields["is_bigendian"]
+            msg.step, msg.data = fields["step"], fields["data"]
+            self._overlay_pub.publish(msg)
+            self._published["overlay"] += 1
+
+    def diagnostic_status(self) -> DiagnosticStatus:
+        """The node's DiagnosticStatus (what /diagnostics carries)."""
+        s = self.pipeline.stats
+        sync = self.sync.stats()
+        with self._state_lock:
+            last = self._last_estimate
+        if s.frames_processed == 0:
+            level, message = DiagnosticStatus.WARN, "waiting for synchronised frames"
+        elif last is not None and last.rejected:
+            level, message = DiagnosticStatus.WARN, f"last frame rejected: {last.reason}"
+        elif last is not None and not last.accepted:
+            level, message = DiagnosticStatus.WARN, \
+                f"last estimate not accepted: {last.reason} {last.detail}".strip()
+        elif self.pipeline.T_accepted is None:
+            level, message = DiagnosticStatus.WARN, "no estimate accepted yet"
+        else:
+            level, message = DiagnosticStatus.OK, "calibrating"
+
+        def fmt(v: Any) -> str:
+            if v is None:
+                return ""
+            if isinstance(v, float):
+                return f"{v:.6g}"
+            return str(v)
+
+        dropped = (sync.get("unmatched_dropped", 0) + sync.get("queue_overflow", 0)
+                   + sync.get("late", 0) + sync.get("superseded", 0))
+        values = [
+            ("frames_processed", s.frames_processed), ("estimates", s.estimates),
+            ("accepted", s.accepted), ("rejected", s.rejected_total), ("dropped", dropped),
+            ("last_confidence", s.last_confidence), ("min_confidence", self.params.min_confidence),
+            ("last_reason", s.last_reason), ("last_error", s.last_error),
+            ("latency_ms.last", s.last_latency_ms), ("latency_ms.mean", s.mean_latency_ms),
+            ("latency_ms.max", s.max_latency_ms), ("resets", s.resets),
+        ]
+        values += [(f"rejected.{k}", v) for k, v in sorted(s.rejected.items())]
+        values += [(f"not_accepted.{k}", v) for k, v in sorted(s.not_accepted.items())]
+        values += [(f"received.{k}", v) for k, v in self._received.items()]
+        values += [(f"published.{k}", v) for k, v in self._published.items()]
+        values += [(f"sync.{k}", v) for k, v in sorted(sync.items())]
+        T = self.pipeline.T_current
+        try:
+            t, q = matrix_to_transform_fields(T)
+            values.append(("extrinsic.xyz_qxyzw", " ".join(f"{v:.6f}" for v in (*t, *q))))
+        except ValueError:  # pragma: no cover - T_current is always checked
+            pass
+        values.append(("extrinsic.accepted", self.pipeline.T_accepted is not None))
+        return DiagnosticStatus(
+            level=level, name=f"{self.get_name()}: extrinsic calibration", message=message,
+            hardware_id=self.params.camera_frame or (last.camera_frame if last else ""),
+            values=[KeyValue(key=k, value=fmt(v)) for k, v in values])
+
+    def _publish_diagnostics(self) -> None:
+        try:
+            msg = DiagnosticArray()
+            msg.header.stamp = self.get_clock().now().to_msg()
+            msg.status = [self.diagnostic_status()]
+            self._diag_pub.publish(msg)
+        except Exception as exc:  # noqa: BLE001 - diagnostics must never take the node down
+            self.get_logger().error(f"diagnostics failed: {exc}", throttle_duration_sec=10.0)
+
+
+@contextlib.contextmanager
+def _ros_session(argv: list[str] | None) -> Iterator[None]:
+    """``with rclpy.init(args=argv):`` where rclpy supports it, else init + try_shutdown."""
+    ctx = rclpy.init(args=argv)
+    if hasattr(ctx, "__enter__"):
+        with ctx:
+            yield
+        return
+    try:
+        yield
+    finally:
+        rclpy.try_shutdown()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``ros2 run ros2_projfusion calibration_node``."""
+    argv = sys.argv if argv is None else argv
+    try:
+        with _ros_session(argv):
+            try:
+                node = CalibrationNode()
+            except Exception as exc:  # noqa: BLE001 - bad parameters, missing checkpoint, ...
+                rclpy.logging.get_logger(NODE_NAME).fatal(f"cannot start: {exc}")
+                return 1
+            executor = MultiThreadedExecutor(num_threads=4)
+            executor.add_node(node)
+            try:
+                executor.spin()
+            finally:
+                executor.shutdown()
+                node.destroy_node()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

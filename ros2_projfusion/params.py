@@ -1,0 +1,347 @@
+"""Parameters of the calibration node, shared by the live node and the offline replay runner.
+
+One table (:data:`PARAM_SPECS`) names every parameter with its default, unit, description and
+whether it may change while the node runs. The node declares exactly these parameters; the
+replay runner reads the same ROS params file with :func:`load_params_file`:
+
+.. code-block:: yaml
+
+    projfusion_calibrator:        # or "/**" (all nodes), or "/<namespace>/projfusion_calibrator"
+      ros__parameters:
+        steps: 3
+        sync:
+          slop_s: 0.05
+
+No rclpy import here: this module is pure Python (PyYAML, numpy).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+__all__ = ["NODE_NAME", "ParamSpec", "PARAM_SPECS", "RUNTIME_PARAMS", "PipelineParams",
+           "load_params_file", "DEFAULT_INITIAL_EXTRINSIC"]
+
+#: The node's name (and the params-file section it reads).
+NODE_NAME = "projfusion_calibrator"
+
+#: LiDAR at the camera's origin, axes rotated from a LiDAR/body frame (x forward, y left, z up)
+#: to the camera optical frame (x right, y down, z forward): x y z qx qy qz qw.
+DEFAULT_INITIAL_EXTRINSIC = (0.0, 0.0, 0.0, 0.5, -0.5, 0.5, 0.5)
+
+#: Parameters a params file may also carry that the pipeline does not use.
+_IGNORED_KEYS = frozenset({"use_sim_time", "start_type_description_service"})
+
+QOS_CHOICES = ("best_effort", "reliable")
+PRECISION_CHOICES = ("fp32", "bf16", "fp16")
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One node parameter: ROS name (dotted for nested ones), dataclass field, default, docs."""
+
+    name: str
+    attr: str
+    default: Any
+    unit: str
+    description: str
+    runtime: bool = False  # may be changed while the node runs (ros2 param set)
+
+
+PARAM_SPECS: tuple[ParamSpec, ...] = (
+    ParamSpec("image_topic", "image_topic", "/camera/image_raw", "",
+              "Camera image topic (sensor_msgs/Image; with use_compressed, the CompressedImage "
+              "topic, '/compressed' appended when missing)."),
+    ParamSpec("camera_info_topic", "camera_info_topic", "/camera/camera_info", "",
+              "sensor_msgs/CameraInfo of the image topic (the latest one is used)."),
+    ParamSpec("points_topic", "points_topic", "/lidar/points", "",
+              "LiDAR sensor_msgs/PointCloud2 (x, y, z FLOAT32/FLOAT64, optional intensity)."),
+    ParamSpec("use_compressed", "use_compressed", False, "",
+              "Subscribe to sensor_msgs/CompressedImage (jpeg/png) instead of Image."),
+    ParamSpec("qos_reliability", "qos_reliability", "best_effort", "",
+              "Reliability of the three input subscriptions: 'best_effort' (sensor data QoS, "
+              "matches every publisher) or 'reliable' (only matches reliable publishers)."),
+    ParamSpec("checkpoint", "checkpoint", "", "",
+              "Path of a ProjFusion checkpoint; empty = the model shipped with the package."),
+    ParamSpec("device", "device", "cpu", "",
+              "Torch device of the network: 'cpu', 'cuda', 'cuda:1', ..."),
+    ParamSpec("precision", "precision", "fp32", "",
+              "Inference precision: 'fp32', 'bf16' or 'fp16' (autocast)."),
+    ParamSpec("steps", "steps", 3, "",
+              "Refinement iterations of the network per frame (>= 1).", runtime=True),
+    ParamSpec("period_s", "period_s", 1.0, "s",
+              "Period of the calibration timer: each tick calibrates the newest synchronised "
+              "frame (> 0).", runtime=True),
+    ParamSpec("initial_extrinsic", "initial_extrinsic", list(DEFAULT_INITIAL_EXTRINSIC), "m, -",
+              "Initial LiDAR -> camera optical extrinsic T_cl as x y z qx qy qz qw (metres, unit "
+              "quaternion): p_camera = R p_lidar + t. Calibration starts here and returns here on "
+              "~/reset."),
+    ParamSpec("camera_frame", "camera_frame", "", "",
+              "Camera optical frame id of the outputs; empty = the image messages' frame_id."),
+    ParamSpec("lidar_frame", "lidar_frame", "", "",
+              "LiDAR frame id of the outputs; empty = the point cloud messages' frame_id."),
+    ParamSpec("min_confidence", "min_confidence", 0.5, "-",
+              "An estimate is accepted (published on ~/extrinsic) when its confidence is at "
+              "least this, in [0, 1].", runtime=True),
+    ParamSpec("publish_tf", "publish_tf", False, "",
+              "Also broadcast the accepted extrinsic on /tf_static (needs tf2_ros)."),
+    ParamSpec("publish_overlay", "publish_overlay", False, "",
+              "Publish ~/overlay: the LiDAR points coloured by depth on the camera image, "
+              "projected with the accepted extrinsic.", runtime=True),
+    ParamSpec("sync.slop_s", "sync_slop_s", 0.05, "s",
+              "Largest |t_points - t_image| of a synchronised frame (>= 0)."),
+    ParamSpec("sync.queue_size", "sync_queue_size", 10, "messages",
+              "Unmatched messages kept per input stream while waiting for a partner (>= 1); also "
+              "the subscriptions' queue depth."),
+)
+
+_BY_NAME = {s.name: s for s in PARAM_SPECS}
+_BY_ATTR = {s.attr: s for s in PARAM_SPECS}
+#: ROS names of the parameters that may change while the node runs.
+RUNTIME_PARAMS = frozenset(s.name for s in PARAM_SPECS if s.runtime)
+
+
+def _coerce(spec: ParamSpec, value: Any, where: str) -> Any:
+    """``value`` converted to the type of ``spec.default``; ValueError naming the parameter."""
+    default = spec.default
+    bad = ValueError(f"parameter {spec.name!r}{where}: expected {_type_name(default)}, "
+                     f"got {value!r}")
+    if isinstance(default, bool):
+        if isinstance(value, (bool, np.bool_)):
+            return bool(value)
+        raise bad
+    if isinstance(default, int):
+        if isinstance(value, (bool, np.bool_)):
+            raise bad
+        if isinstance(value, (int, np.integer)):
+            return int(value)
+        if isinstance(value, (float, np.floating)) and float(value).is_integer():
+            return int(value)
+        raise bad
+    if isinstance(default, float):
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.number)):
+            raise bad
+        return float(value)
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise bad
+        return value
+    if isinstance(default, list):
+        if isinstance(value, (str, bytes)) or not hasattr(value, "__iter__"):
+            raise bad
+        out = []
+        for v in value:
+            if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.number)):
+                raise bad
+            out.append(float(v))
+        return out
+    raise bad  # pragma: no cover - every spec has one of the types above
+
+
+def _type_name(default: Any) -> str:
+    if isinstance(default, bool):
+        return "a boolean"
+    if isinstance(default, int):
+        return "an integer"
+    if isinstance(default, float):
+        return "a number"
+    if isinstance(default, str):
+        return "a string"
+    return f"a list of {len(default)} numbers"
+
+
+def _flatten(data: Mapping, prefix: str = "") -> dict[str, Any]:
+    """``{"sync": {"slop_s": 1}}`` → ``{"sync.slop_s": 1}`` (dotted keys are kept as they are)."""
+    out: dict[str, Any] = {}
+    for key, value in data.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            out.update(_flatten(value, name + "."))
+        else:
+            out[name] = value
+    return out
+
+
+@dataclass
+class PipelineParams:
+    """The node's parameters (see :data:`PARAM_SPECS` for meaning and units).
+
+    Nested ROS names map to flat fields: ``sync.slop_s`` → ``sync_slop_s``.
+    """
+
+    image_topic: str = "/camera/image_raw"
+    camera_info_topic: str = "/camera/camera_info"
+    points_topic: str = "/lidar/points"
+    use_compressed: bool = False
+    qos_reliability: str = "best_effort"
+    checkpoint: str = ""
+    device: str = "cpu"
+    precision: str = "fp32"
+    steps: int = 3
+    period_s: float = 1.0
+    initial_extrinsic: list[float] = field(default_factory=lambda: list(DEFAULT_INITIAL_EXTRINSIC))
+    camera_frame: str = ""
+    lidar_frame: str = ""
+    min_confidence: float = 0.5
+    publish_tf: bool = False
+    publish_overlay: bool = False
+    sync_slop_s: float = 0.05
+    sync_queue_size: int = 10
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any] | None, source: str = "") -> "PipelineParams":
+        """Build from ROS names (``{"steps": 3, "sync": {"slop_s": 0.1}}`` or ``"sync.slop_s"``).
+
+        Missing keys keep their defaults; ``use_sim_time`` is accepted and ignored; an unknown key
+        or a value of the wrong type raises ``ValueError`` naming the key (and ``source``).
+        """
+        where = f" in {source}" if source else ""
+        if data is None:
+            data = {}
+        if not isinstance(data, Mapping):
+            raise ValueError(f"parameters{where}: expected a mapping, got {type(data).__name__}")
+        kwargs = {}
+        for name, value in _flatten(data).items():
+            if name in _IGNORED_KEYS:
+                continue
+            spec = _BY_NAME.get(name)
+            if spec is None:
+                raise ValueError(f"unknown parameter {name!r}{where}; expected one of: "
+                                 f"{', '.join(s.name for s in PARAM_SPECS)}")
+            kwargs[spec.attr] = _coerce(spec, value, where)
+        try:
+            return cls(**kwargs)
+        except ValueError as exc:
+            raise ValueError(f"{exc}{where}") from None
+
+    def to_ros_dict(self) -> dict[str, Any]:
+        """``{ROS name: value}`` (dotted names for nested parameters)."""
+        return {s.name: getattr(self, s.attr) for s in PARAM_SPECS}
+
+    def replace(self, **ros_values: Any) -> "PipelineParams":
+        """A copy with some parameters changed, given by ROS name (``**{"sync.slop_s": 0.1}``)."""
+        merged = self.to_ros_dict()
+        for name, value in ros_values.items():
+            if name not in _BY_NAME:
+                raise ValueError(f"unknown parameter {name!r}")
+            merged[name] = _coerce(_BY_NAME[name], value, "")
+        return PipelineParams.from_dict(merged)
+
+    # ------------------------------------------------------------------ checks
+    def validate(self) -> None:
+        """ValueError naming the first parameter out of its range."""
+        for spec in PARAM_SPECS:  # types, in case the dataclass was built by hand
+            setattr(self, spec.attr, _coerce(spec, getattr(self, spec.attr), ""))
+        if self.qos_reliability not in QOS_CHOICES:
+            raise ValueError(f"parameter 'qos_reliability': expected one of {QOS_CHOICES}, got "
+                             f"{self.qos_reliability!r}")
+        if self.precision not in PRECISION_CHOICES:
+            raise ValueError(f"parameter 'precision': expected one of {PRECISION_CHOICES}, got "
+                             f"{self.precision!r}")
+        if self.steps < 1:
+            raise ValueError(f"parameter 'steps': expected >= 1, got {self.steps}")
+        if not (math.isfinite(self.period_s) and self.period_s > 0):
+            raise ValueError(f"parameter 'period_s': expected > 0 seconds, got {self.period_s}")
+        if not (0.0 <= self.min_confidence <= 1.0):
+            raise ValueError(f"parameter 'min_confidence': expected a value in [0, 1], got "
+                             f"{self.min_confidence}")
+        if not (math.isfinite(self.sync_slop_s) and self.sync_slop_s >= 0):
+            raise ValueError(f"parameter 'sync.slop_s': expected >= 0 seconds, got "
+                             f"{self.sync_slop_s}")
+        if self.sync_queue_size < 1:
+            raise ValueError(f"parameter 'sync.queue_size': expected >= 1, got "
+                             f"{self.sync_queue_size}")
+        for name in ("image_topic", "camera_info_topic", "points_topic"):
+            if not getattr(self, name).strip():
+                raise ValueError(f"parameter {name!r}: expected a topic name, got ''")
+        self.initial_extrinsic_matrix()  # raises for a bad one
+
+    def initial_extrinsic_matrix(self) -> np.ndarray:
+        """4×4 float64 ``T_cl`` of ``initial_extrinsic`` (x y z qx qy qz qw)."""
+        v = np.asarray(self.initial_extrinsic, dtype=np.float64)
+        if v.shape != (7,) or not np.all(np.isfinite(v)):
+            raise ValueError("parameter 'initial_extrinsic': expected 7 finite numbers "
+                             f"x y z qx qy qz qw, got {list(self.initial_extrinsic)}")
+        q = v[3:]
+        n = float(np.linalg.norm(q))
+        if n < 1e-9:
+            raise ValueError("parameter 'initial_extrinsic': the quaternion qx qy qz qw has zero "
+                             "norm")
+        x, y, z, w = q / n
+        T = np.eye(4)
+        T[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
+        T[:3, 3] = v[:3]
+        return T
+
+    @property
+    def image_topic_resolved(self) -> str:
+        """The topic actually subscribed: ``image_topic`` (+ ``/compressed`` with use_compressed)."""
+        if self.use_compressed and not self.image_topic.rstrip("/").endswith("/compressed"):
+            return self.image_topic.rstrip("/") + "/compressed"
+        return self.image_topic
+
+
+def _section_matches(key: str, node_name: str) -> int:
+    """0: no; 1: a wildcard section (``/**``); 2: this node (``name``, ``/ns/name``, ``/**/name``)."""
+    k = str(key).strip()
+    if k in ("/**", "**"):
+        return 1
+    if k.rstrip("/").split("/")[-1] == node_name:
+        return 2
+    return 0
+
+
+def load_params_file(path: str | Path, node_name: str = NODE_NAME) -> PipelineParams:
+    """Read a ROS 2 params file into :class:`PipelineParams`.
+
+    The sections ``/**`` (all nodes) and ``<node_name>`` (also ``/<ns>/<node_name>`` or
+    ``/**/<node_name>``) are read, the wildcard first so the node's own section wins. Each needs
+    a ``ros__parameters`` mapping. Unknown keys or wrong types raise ``ValueError`` naming the
+    key and the file; so does a file without any matching section.
+    """
+    import yaml
+
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ValueError(f"cannot read params file {path}: {exc}") from exc
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ValueError(f"params file {path} is not valid YAML: {exc}") from exc
+    if not isinstance(data, Mapping):
+        raise ValueError(f"params file {path}: expected a mapping of node names to "
+                         "'ros__parameters', got " + type(data).__name__)
+    sections = sorted(((m, k) for k in data if (m := _section_matches(k, node_name))),
+                      key=lambda mk: mk[0])
+    if not sections:
+        raise ValueError(f"params file {path} has no section for node {node_name!r} (nor "
+                         f"'/**'); sections found: {', '.join(map(str, data)) or 'none'}")
+    merged: dict[str, Any] = {}
+    for _, key in sections:
+        section = data[key]
+        if not isinstance(section, Mapping) or "ros__parameters" not in section:
+            raise ValueError(f"params file {path}: section {key!r} needs a 'ros__parameters' "
+                             "mapping")
+        extra = sorted(set(section) - {"ros__parameters"})
+        if extra:
+            raise ValueError(f"params file {path}: section {key!r} has unknown key(s) "
+                             f"{', '.join(map(str, extra))}; expected only 'ros__parameters'")
+        params = section["ros__parameters"] or {}
+        if not isinstance(params, Mapping):
+            raise ValueError(f"params file {path}: {key}.ros__parameters must be a mapping")
+        merged.update(_flatten(params))
+    return PipelineParams.from_dict(merged, source=f"params file {path}")
+

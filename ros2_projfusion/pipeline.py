@@ -1,0 +1,581 @@
+"""``CalibrationPipeline``: one synchronised frame in, one extrinsic estimate out.
+
+The one copy of the frame → estimate logic, shared by the live node (``calibration_node``) and
+the offline replay runner. No rclpy here: inputs are numpy arrays and
+:class:`~ros2_projfusion.conversions.CameraIntrinsics`, outputs are :class:`Estimate` objects.
+
+Per frame:
+
+1. validation (:func:`validate_frame`): a frame that cannot be used raises
+   :class:`FrameRejected` with a short ``reason`` code (see :data:`REJECT_REASONS`);
+   :meth:`CalibrationPipeline.process` catches it, counts it and returns an ``Estimate`` with
+   ``T_raw=None, accepted=False, reason=<code>``;
+2. rectification when the camera has distortion (``conversions.Rectifier``, maps cached);
+3. calibration by the ``Calibrator``, starting from the current extrinsic;
+4. a confidence (``confidence_fn(frame, result) -> float``; default: the calibrator's);
+5. temporal fusion / gating (``fusion.update(T, confidence, stamp_ns) -> T_accepted | None``;
+   default :class:`ThresholdFusion`: accept when confidence ≥ ``min_confidence``).
+
+No non-finite (or non-rigid) transform ever leaves: such a result is rejected with a reason.
+"""
+from __future__ import annotations
+
+import math
+import re
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Protocol
+
+import numpy as np
+
+from .conversions import CameraIntrinsics, Rectifier
+
+__all__ = ["FrameRejected", "PipelineFrame", "Estimate", "PipelineStats", "Fusion",
+           "ThresholdFusion", "CalibrationPipeline", "REJECT_REASONS", "validate_intrinsics",
+           "validate_image", "validate_points", "validate_frame", "check_transform",
+           "message_error_reason", "default_confidence"]
+
+#: Reason codes of rejected frames (the keys of ``PipelineStats.rejected``). Messages that fail
+#: to convert are counted under ``message_error_reason`` codes such as ``PointCloud2.point_step``.
+REJECT_REASONS = {
+    "no_camera_info": "no CameraInfo received yet for this image",
+    "bad_intrinsics": "K is not a finite camera matrix with fx, fy > 0, or D is not finite",
+    "bad_image": "the image is not H×W×3 uint8",
+    "image_size_mismatch": "image size differs from CameraInfo width/height",
+    "bad_points": "the points are not an N×3/N×4 array",
+    "empty_cloud": "the point cloud has no (finite) points",
+    "too_few_points": "fewer finite points than the network needs",
+    "stamps_far_apart": "image and point cloud stamps differ by more than the limit",
+    "out_of_order": "the frame is older than the previous one (bag loop, clock reset)",
+    "rectification_failed": "undistortion of the image failed",
+    "calibration_error": "the calibrator raised an error",
+    "non_finite_transform": "the network produced a non-finite extrinsic",
+    "invalid_transform": "the network produced a transform that is not a rigid motion",
+    "non_finite_confidence": "the confidence is not a finite number",
+    "reset_during_calibration": "~/reset was called while the frame was being calibrated",
+}
+
+
+class FrameRejected(Exception):
+    """A frame the pipeline cannot use. ``reason``: a short code; ``detail``: for humans."""
+
+    def __init__(self, reason: str, detail: str = "") -> None:
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
+        self.detail = detail
+
+
+_MSG_FIELD = re.compile(r"^\s*((?:Image|CompressedImage|CameraInfo|PointCloud2|Transform)"
+                        r"(?:\.[A-Za-z_][A-Za-z0-9_]*)?)")
+
+
+def message_error_reason(exc: BaseException, kind: str = "message") -> str:
+    """Reason code of a conversion ``ValueError``: the message field it names
+    (``"PointCloud2.point_step"``, ``"Image.encoding"``, ``"CameraInfo.k"``, ...), else
+    ``"bad_<kind>"``."""
+    m = _MSG_FIELD.match(str(exc))
+    return m.group(1) if m else f"bad_{kind}"
+
+
+# ------------------------------------------------------------------------------ data types
+@dataclass
+class PipelineFrame:
+    """A synchronised frame.
+
+    Attributes:
+        image: H×W×3 uint8 RGB (as received: distorted when ``intrinsics.D`` ≠ 0).
+        points: N×4 (or N×3) float32 LiDAR points, metres.
+        intrinsics: the camera's K, D, model and size (``None`` = no CameraInfo yet).
+        image_stamp_ns / points_stamp_ns: stamps (nanoseconds); ``points_stamp_ns=None`` = same
+            as the image.
+        camera_frame / lidar_frame: the messages' frame ids.
+    """
+
+    image: np.ndarray
+    points: np.ndarray
+    intrinsics: CameraIntrinsics | None
+    image_stamp_ns: int = 0
+    points_stamp_ns: int | None = None
+    camera_frame: str = ""
+    lidar_frame: str = ""
+
+    @property
+    def stamp_ns(self) -> int:
+        return int(self.image_stamp_ns)
+
+    @property
+    def dt_ns(self) -> int:
+        """``points_stamp_ns − image_stamp_ns``."""
+        p = self.image_stamp_ns if self.points_stamp_ns is None else self.points_stamp_ns
+        return int(p) - int(self.image_stamp_ns)
+
+    @classmethod
+    def from_frame(cls, frame: Any, stamp_ns: int = 0, camera_frame: str = "",
+                   lidar_frame: str = "", points_stamp_ns: int | None = None) -> "PipelineFrame":
+        """From a ``projfusion_core.data.frame.Frame`` (image, points, K, D, distortion_model)."""
+        image = np.asarray(frame.image)
+        D = np.asarray(getattr(frame, "D", np.zeros(0)), dtype=np.float64).reshape(-1)
+        model = getattr(frame, "distortion_model", "") or "plumb_bob"
+        intr = CameraIntrinsics(K=np.asarray(frame.K, dtype=np.float64), D=D,
+                                distortion_model=model, width=int(image.shape[1]),
+                                height=int(image.shape[0]), frame_id=camera_frame)
+        return cls(image=image, points=np.asarray(frame.points), intrinsics=intr,
+                   image_stamp_ns=int(stamp_ns), points_stamp_ns=points_stamp_ns,
+                   camera_frame=camera_frame, lidar_frame=lidar_frame)
+
+
+@dataclass
+class Estimate:
+    """What the pipeline made of one frame.
+
+    Attributes:
+        stamp_ns: the frame's (image) stamp.
+        T_init: 4×4 extrinsic the calibration started from.
+        T_raw: 4×4 finite rigid estimate of this frame, or ``None`` when the frame was rejected.
+        confidence: in [0, 1], ``None`` when rejected.
+        accepted: the fusion accepted it (``T_accepted`` was updated by this frame).
+        T_accepted: the accepted extrinsic after this frame (``None`` until one is accepted).
+        reason: "" when accepted; else why not (a :data:`REJECT_REASONS` code or the fusion's).
+        detail: human-readable detail of ``reason``.
+        timings: milliseconds (``total_ms`` of the pipeline, the calibrator's stages).
+        camera_frame / lidar_frame: frame ids the outputs use.
+        image_rect: the (rectified) image the network saw, for overlays.
+        points: the frame's points, for overlays.
+        K: the camera matrix of ``image_rect``.
+    """
+
+    stamp_ns: int
+    T_init: np.ndarray
+    T_raw: np.ndarray | None
+    confidence: float | None
+    accepted: bool
+    T_accepted: np.ndarray | None
+    reason: str = ""
+    detail: str = ""
+    timings: dict = field(default_factory=dict)
+    camera_frame: str = ""
+    lidar_frame: str = ""
+    image_rect: np.ndarray | None = field(default=None, repr=False)
+    points: np.ndarray | None = field(default=None, repr=False)
+    K: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def rejected(self) -> bool:
+        """True when the frame gave no estimate at all."""
+        return self.T_raw is None
+
+
+@dataclass
+class PipelineStats:
+    """Counters of a pipeline (read a consistent copy with ``CalibrationPipeline.stats``)."""
+
+    frames_processed: int = 0  # frames given to process()
+    estimates: int = 0  # finite estimates produced
+    accepted: int = 0  # estimates the fusion accepted
+    rejected: dict[str, int] = field(default_factory=dict)  # frames/messages by reason
+    not_accepted: dict[str, int] = field(default_factory=dict)  # estimates refused by the fusion
+    last_error: str = ""  # the latest rejection, "<reason>: <detail>"
+    last_reason: str = ""  # reason of the latest processed frame ("" = accepted)
+    last_confidence: float | None = None
+    last_stamp_ns: int | None = None
+    last_latency_ms: float | None = None
+    mean_latency_ms: float | None = None
+    max_latency_ms: float | None = None
+    resets: int = 0
+
+    @property
+    def rejected_total(self) -> int:
+        return int(sum(self.rejected.values()))
+
+    def copy(self) -> "PipelineStats":
+        c = PipelineStats(**{k: v for k, v in self.__dict__.items()})
+        c.rejected = dict(self.rejected)
+        c.not_accepted = dict(self.not_accepted)
+        return c
+
+    def as_dict(self) -> dict:
+        d = dict(self.__dict__)
+        d["rejected"] = dict(self.rejected)
+        d["not_accepted"] = dict(self.not_accepted)
+        d["rejected_total"] = self.rejected_total
+        return d
+
+
+# ------------------------------------------------------------------------------ interfaces
+def default_confidence(frame: PipelineFrame, result: Any) -> float:
+    """The calibrator's own confidence (``CalibrationResult.confidence``)."""
+    return float(result.confidence)
+
+
+class Fusion(Protocol):
+    """Temporal fusion + gating of per-frame estimates."""
+
+    def update(self, estimate: np.ndarray, confidence: float,
+               stamp_ns: int) -> np.ndarray | None:
+        """Feed one finite estimate; return the extrinsic to accept now, or None (set
+        ``last_reason`` to say why)."""
+
+    def reset(self) -> None:
+        """Forget the history (called by ``CalibrationPipeline.reset`` and on time jumps)."""
+
+
+class ThresholdFusion:
+    """No temporal fusion: accept an estimate as it is when ``confidence ≥ min_confidence``."""
+
+    def __init__(self, min_confidence: float = 0.5) -> None:
+        self.min_confidence = float(min_confidence)
+        self.last_reason = ""
+
+    def update(self, estimate: np.ndarray, confidence: float,
+               stamp_ns: int) -> np.ndarray | None:
+        if confidence >= self.min_confidence:
+            self.last_reason = ""
+            return np.array(estimate, dtype=np.float64, copy=True)
+        self.last_reason = "low_confidence"
+        return None
+
+    def reset(self) -> None:
+        self.last_reason = ""
+
+
+# ------------------------------------------------------------------------------ validation
+def validate_intrinsics(intr: CameraIntrinsics | None) -> None:
+    """FrameRejected unless K is a finite 3×3 matrix with fx, fy > 0, D finite, size > 0."""
+    if intr is None:
+        raise FrameRejected("no_camera_info", "no CameraInfo received yet")
+    K = np.asarray(intr.K, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise FrameRejected("bad_intrinsics", f"K has shape {K.shape}; expected 3×3")
+    if not np.all(np.isfinite(K)):
+        raise FrameRejected("bad_intrinsics", "K contains non-finite values")
+    if not (K[0, 0] > 0 and K[1, 1] > 0):
+        raise FrameRejected("bad_intrinsics",
+                            f"K has fx={K[0, 0]:g}, fy={K[1, 1]:g}; expected both > 0")
+    D = np.asarray(intr.D, dtype=np.float64)
+    if not np.all(np.isfinite(D)):
+        raise FrameRejected("bad_intrinsics", "D contains non-finite values")
+    if int(intr.width) <= 0 or int(intr.height) <= 0:
+        raise FrameRejected("bad_intrinsics",
+                            f"CameraInfo size {intr.width}x{intr.height}; expected > 0")
+
+
+def validate_image(image: np.ndarray, intr: CameraIntrinsics | None) -> None:
+    """FrameRejected unless ``image`` is H×W×3 uint8 of the CameraInfo's size."""
+    img = np.asarray(image)
+    if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8 or img.size == 0:
+        raise FrameRejected("bad_image",
+                            f"image is {img.shape} {img.dtype}; expected H×W×3 uint8")
+    if intr is not None and img.shape[:2] != (int(intr.height), int(intr.width)):
+        raise FrameRejected("image_size_mismatch",
+                            f"image is {img.shape[1]}x{img.shape[0]} but CameraInfo says "
+                            f"{intr.width}x{intr.height}")
+
+
+def validate_points(points: np.ndarray, min_points: int = 1) -> None:
+    """FrameRejected unless ``points`` is N×3/N×4 with at least ``min_points`` finite points."""
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape[1] < 3:
+        raise FrameRejected("bad_points", f"points have shape {pts.shape}; expected N×3 or N×4")
+    if len(pts) == 0:
+        raise FrameRejected("empty_cloud", "the point cloud is empty")
+    n = int(np.count_nonzero(np.all(np.isfinite(pts[:, :3]), axis=1)))
+    if n == 0:
+        raise FrameRejected("empty_cloud", "the point cloud has no finite point")
+    if n < min_points:
+        raise FrameRejected("too_few_points", f"{n} finite points; the network needs at least "
+                                              f"{min_points}")
+
+
+def validate_frame(frame: PipelineFrame, max_stamp_diff_s: float | None = None,
+                   min_points: int = 1) -> None:
+    """All checks of a frame (intrinsics, image, points, stamps); FrameRejected on the first."""
+    validate_intrinsics(frame.intrinsics)
+    validate_image(frame.image, frame.intrinsics)
+    validate_points(frame.points, min_points)
+    if max_stamp_diff_s is not None:
+        dt = abs(frame.dt_ns) * 1e-9
+        if dt > max_stamp_diff_s:
+            raise FrameRejected("stamps_far_apart",
+                                f"image and points stamps differ by {dt:.3f} s "
+                                f"(limit {max_stamp_diff_s:.3f} s)")
+
+
+def check_transform(T: Any, what: str = "extrinsic") -> np.ndarray:
+    """``T`` as a 4×4 float64 array if finite and rigid (orthonormal R, det +1), else
+    FrameRejected (``non_finite_transform`` / ``invalid_transform``)."""
+    try:
+        M = np.asarray(T, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise FrameRejected("invalid_transform", f"{what} is not a matrix: {exc}") from None
+    if M.shape != (4, 4):
+        raise FrameRejected("invalid_transform", f"{what} has shape {M.shape}; expected 4×4")
+    if not np.all(np.isfinite(M)):
+        raise FrameRejected("non_finite_transform", f"{what} contains non-finite values")
+    R = M[:3, :3]
+    if (np.abs(R.T @ R - np.eye(3)).max() > 1e-3 or np.linalg.det(R) <= 0
+            or not np.allclose(M[3], [0, 0, 0, 1], atol=1e-6)):
+        raise FrameRejected("invalid_transform", f"{what} is not a rigid transform")
+    return M.copy()
+
+
+# ------------------------------------------------------------------------------ pipeline
+class CalibrationPipeline:
+    """Owns the calibrator, the current and the accepted extrinsic, and the statistics.
+
+    Args:
+        calibrator: a ``projfusion_core.calibrator.Calibrator`` (or anything with its
+            ``calibrate(image, points, K, T_init, steps)`` and ``config``).
+        T_initial: 4×4 LiDAR → camera optical extrinsic to start from (and return to on reset).
+        steps: refinement steps per frame.
+        min_confidence: threshold of the default fusion.
+        max_stamp_diff_s: largest |t_points − t_image| accepted (None: not checked).
+        confidence_fn: ``(frame, CalibrationResult) -> float``; default: the calibrator's.
+        fusion: an object with ``update(T, confidence, stamp_ns) -> T | None`` and ``reset()``;
+            default :class:`ThresholdFusion` (``min_confidence``).
+        camera_frame / lidar_frame: frame ids of the outputs; "" = the frame's own ids.
+
+    The calibration of frame k starts from ``T_current``: the accepted extrinsic, or
+    ``T_initial`` while none has been accepted. ``process`` is serialised internally; ``reset``,
+    the properties and ``stats`` may be called from any thread at any time.
+    """
+
+    def __init__(self, calibrator: Any, T_initial: np.ndarray | None = None, *, steps: int = 3,
+                 min_confidence: float = 0.5, max_stamp_diff_s: float | None = 0.05,
+                 confidence_fn: Callable[[PipelineFrame, Any], float] | None = None,
+                 fusion: Fusion | None = None, rectifier: Rectifier | None = None,
+                 camera_frame: str = "", lidar_frame: str = "") -> None:
+        self.calibrator = calibrator
+        T0 = np.eye(4) if T_initial is None else T_initial
+        try:
+            self._T_initial = check_transform(T0, "T_initial")
+        except FrameRejected as exc:
+            raise ValueError(f"T_initial: {exc.detail}") from None
+        self.steps = int(steps)
+        self.max_stamp_diff_s = max_stamp_diff_s
+        self.confidence_fn = confidence_fn or default_confidence
+        self.fusion: Fusion = fusion if fusion is not None else ThresholdFusion(min_confidence)
+        self._min_confidence = float(min_confidence)
+        self.rectifier = rectifier or Rectifier()
+        self.camera_frame = camera_frame
+        self.lidar_frame = lidar_frame
+        self._lock = threading.RLock()
+        self._process_lock = threading.Lock()
+        self._generation = 0
+        self._T_accepted: np.ndarray | None = None
+        self._T_last_raw: np.ndarray | None = None
+        self._stats = PipelineStats()
+        self._latency_sum = 0.0
+        self._latency_n = 0
+
+    @classmethod
+    def from_params(cls, params: Any, calibrator: Any = None, **kwargs: Any) -> "CalibrationPipeline":
+        """From a ``PipelineParams``; loads the calibrator (``checkpoint``, ``device``,
+        ``precision``) unless one is given."""
+        if calibrator is None:
+            from projfusion_core.calibrator import Calibrator
+            calibrator = Calibrator.from_checkpoint(params.checkpoint or None,
+                                                    device=params.device,
+                                                    precision=params.precision)
+        return cls(calibrator, params.initial_extrinsic_matrix(), steps=params.steps,
+                   min_confidence=params.min_confidence, max_stamp_diff_s=params.sync_slop_s,
+                   camera_frame=params.camera_frame, lidar_frame=params.lidar_frame, **kwargs)
+
+    # ------------------------------------------------------------------ state
+    @property
+    def T_initial(self) -> np.ndarray:
+        return self._T_initial.copy()
+
+    @property
+    def T_accepted(self) -> np.ndarray | None:
+        """The accepted extrinsic, or None until one is accepted (and after ``reset``)."""
+        with self._lock:
+            return None if self._T_accepted is None else self._T_accepted.copy()
+
+    @property
+    def T_current(self) -> np.ndarray:
+        """Where the next calibration starts: the accepted extrinsic, else the initial one."""
+        with self._lock:
+            T = self._T_initial if self._T_accepted is None else self._T_accepted
+            return T.copy()
+
+    @property
+    def T_last_raw(self) -> np.ndarray | None:
+        with self._lock:
+            return None if self._T_last_raw is None else self._T_last_raw.copy()
+
+    @property
+    def min_confidence(self) -> float:
+        return self._min_confidence
+
+    @min_confidence.setter
+    def min_confidence(self, value: float) -> None:
+        value = float(value)
+        if not 0.0 <= value <= 1.0:
+            raise ValueError(f"min_confidence must be in [0, 1], got {value}")
+        self._min_confidence = value
+        if hasattr(self.fusion, "min_confidence"):
+            self.fusion.min_confidence = value
+
+    @property
+    def stats(self) -> PipelineStats:
+        """A consistent copy of the counters."""
+        with self._lock:
+            return self._stats.copy()
+
+    @property
+    def min_points(self) -> int:
+        cfg = getattr(self.calibrator, "config", None)
+        try:
+            return int(cfg.point_encoder.group_size)
+        except AttributeError:
+            return 1
+
+    def reset(self) -> None:
+        """Back to the initial extrinsic: forget the accepted one and the fusion's history. A
+        frame being calibrated meanwhile is discarded (``reset_during_calibration``)."""
+        with self._lock:
+            self._generation += 1
+            self._T_accepted = None
+            self._T_last_raw = None
+            self._stats.last_stamp_ns = None
+            self._stats.resets += 1
+            self.fusion.reset()
+
+    def record_rejection(self, reason: str, detail: str = "") -> None:
+        """Count something rejected outside ``process`` (e.g. a message that failed to convert)."""
+        with self._lock:
+            self._stats.rejected[reason] = self._stats.rejected.get(reason, 0) + 1
+            self._stats.last_error = f"{reason}: {detail}" if detail else reason
+
+    # ------------------------------------------------------------------ processing
+    def validate(self, frame: PipelineFrame) -> None:
+        """FrameRejected if the frame cannot be used (see :func:`validate_frame`)."""
+        validate_frame(frame, self.max_stamp_diff_s, self.min_points)
+
+    def _frame_ids(self, frame: PipelineFrame) -> tuple[str, str]:
+        intr_frame = getattr(frame.intrinsics, "frame_id", "") if frame.intrinsics else ""
+        cam = self.camera_frame or frame.camera_frame or intr_frame or "camera_optical"
+        lidar = self.lidar_frame or frame.lidar_frame or "lidar"
+        return cam, lidar
+
+    def process(self, frame: PipelineFrame) -> Estimate:
+        """Calibrate one frame. Never raises for bad input: a rejected frame comes back as an
+        ``Estimate`` with ``T_raw=None``, ``accepted=False`` and ``reason`` set (and is
+        counted in ``stats.rejected``)."""
+        with self._process_lock:
+            return self._process(frame)
+
+    def _process(self, frame: PipelineFrame) -> Estimate:
+        t0 = time.perf_counter()
+        with self._lock:
+            generation = self._generation
+            T_init = self.T_current
+            steps = self.steps
+            self._stats.frames_processed += 1
+        cam, lidar = self._frame_ids(frame)
+        est = Estimate(stamp_ns=frame.stamp_ns, T_init=T_init, T_raw=None, confidence=None,
+                       accepted=False, T_accepted=self.T_accepted, camera_frame=cam,
+                       lidar_frame=lidar)
+        timings: dict[str, Any] = {}
+        try:
+            self.validate(frame)
+            self._check_order(frame)
+            image = np.asarray(frame.image)
+            intr = frame.intrinsics
+            if intr.has_distortion:
+                tr = time.perf_counter()
+                try:
+                    image = self.rectifier.rectify(image, intr)
+                except Exception as exc:  # noqa: BLE001 - cv2 raises its own error types
+                    raise FrameRejected("rectification_failed", str(exc)) from None
+                timings["rectify_ms"] = (time.perf_counter() - tr) * 1e3
+            K = np.asarray(intr.K, dtype=np.float64)
+            est.image_rect, est.points, est.K = image, np.asarray(frame.points), K
+            try:
+                result = self.calibrator.calibrate(image, frame.points, K, T_init, steps=steps)
+            except FloatingPointError as exc:
+                raise FrameRejected("non_finite_transform", str(exc)) from None
+            except Exception as exc:  # noqa: BLE001 - a bad frame must never kill the caller
+                raise FrameRejected("calibration_error", f"{type(exc).__name__}: {exc}") from None
+            timings.update(getattr(result, "timings", {}) or {})
+            T_raw = check_transform(result.T_cl, "the estimated extrinsic")
+            try:
+                conf = float(self.confidence_fn(frame, result))
+            except Exception as exc:  # noqa: BLE001
+                raise FrameRejected("non_finite_confidence",
+                                    f"confidence_fn raised {type(exc).__name__}: {exc}") from None
+            if not math.isfinite(conf):
+                raise FrameRejected("non_finite_confidence", f"confidence is {conf}")
+            conf = min(1.0, max(0.0, conf))
+        except FrameRejected as rej:
+            est.reason, est.detail = rej.reason, rej.detail
+            est.timings = self._finish(t0, timings, rej.reason, None, rejected=rej)
+            return est
+
+        est.T_raw, est.confidence = T_raw, conf
+        with self._lock:
+            if generation != self._generation:
+                est.T_raw = None  # computed from a pre-reset extrinsic: drop it
+                est.T_accepted = self.T_accepted
+                est.reason = "reset_during_calibration"
+                est.detail = "~/reset was called while this frame was calibrated"
+                est.timings = self._finish(t0, timings, est.reason, None,
+                                           rejected=FrameRejected(est.reason, est.detail))
+                return est
+            self._T_last_raw = T_raw.copy()
+            accepted_T = self.fusion.update(T_raw.copy(), conf, frame.stamp_ns)
+            if accepted_T is not None:
+                try:
+                    accepted_T = check_transform(accepted_T, "the fused extrinsic")
+                except FrameRejected as bad:
+                    accepted_T = None
+                    est.reason, est.detail = "fusion_" + bad.reason, bad.detail
+            else:
+                est.reason = getattr(self.fusion, "last_reason", "") or "not_accepted"
+                if est.reason == "low_confidence":
+                    est.detail = f"confidence {conf:.3f} < min_confidence {self.min_confidence:g}"
+            if accepted_T is not None:
+                self._T_accepted = accepted_T
+                est.accepted = True
+                est.reason = ""
+            est.T_accepted = None if self._T_accepted is None else self._T_accepted.copy()
+            est.timings = self._finish(t0, timings, est.reason, conf, accepted=est.accepted)
+        return est
+
+    def _check_order(self, frame: PipelineFrame) -> None:
+        """out_of_order for a frame older than the previous one; the stream then continues from
+        the new (older) stamps, with the fusion's history forgotten."""
+        with self._lock:
+            last = self._stats.last_stamp_ns
+            self._stats.last_stamp_ns = frame.stamp_ns
+            if last is not None and frame.stamp_ns < last:
+                self.fusion.reset()
+                raise FrameRejected("out_of_order",
+                                    f"stamp went back by {(last - frame.stamp_ns) * 1e-9:.3f} s")
+
+    def _finish(self, t0: float, timings: dict, reason: str, conf: float | None, *,
+                accepted: bool = False, rejected: FrameRejected | None = None) -> dict:
+        latency = (time.perf_counter() - t0) * 1e3
+        timings = dict(timings)
+        timings["pipeline_ms"] = latency
+        with self._lock:
+            s = self._stats
+            s.last_reason = reason
+            if rejected is not None:
+                s.rejected[rejected.reason] = s.rejected.get(rejected.reason, 0) + 1
+                s.last_error = str(rejected)
+                return timings
+            s.estimates += 1
+            s.last_confidence = conf
+            if accepted:
+                s.accepted += 1
+            else:
+                s.not_accepted[reason] = s.not_accepted.get(reason, 0) + 1
+            s.last_latency_ms = latency
+            self._latency_sum += latency
+            self._latency_n += 1
+            s.mean_latency_ms = self._latency_sum / self._latency_n
+            s.max_latency_ms = latency if s.max_latency_ms is None else max(s.max_latency_ms,
+                                                                             latency)
+        return timings

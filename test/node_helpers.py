@@ -1,0 +1,317 @@
+"""Helpers for the pipeline and node tests: a tiny random checkpoint, synthetic frames, ROS
+messages built with the conversions module, and the node run as a subprocess.
+
+Everything ROS stays on loopback (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``) in a random
+``ROS_DOMAIN_ID`` per test process, so parallel runs do not cross-talk.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import yaml
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+if str(REPO_ROOT) not in sys.path:
+    sys.path.insert(0, str(REPO_ROOT))
+
+
+# ------------------------------------------------------------------------------ model
+def tiny_model_config():
+    """``small_cpu`` shrunk to a few thousand weights: fast on CPU, random outputs."""
+    from projfusion_core.config import load_model_config
+
+    cfg = load_model_config("small_cpu")
+    r = dataclasses.replace
+    return r(cfg, name="tiny_test", image_size=(56, 112),
+             image_encoder=r(cfg.image_encoder, embed_dim=32, depth=1, num_heads=2),
+             point_encoder=r(cfg.point_encoder, num_points=512, num_groups=16, group_size=16,
+                             width=32, depth=1, num_heads=2),
+             attention=r(cfg.attention, num_heads=2, head_dim=16),
+             aggregation=r(cfg.aggregation, planes=8), head=r(cfg.head, hidden=(32,)))
+
+
+def make_tiny_checkpoint(path: str | os.PathLike, seed: int = 0) -> Path:
+    """A random-weight ProjFusion checkpoint at ``path`` (we test plumbing, not accuracy)."""
+    import torch
+
+    from projfusion_core.checkpoint import save_checkpoint
+    from projfusion_core.models.projfusion import ProjFusion
+
+    torch.manual_seed(seed)
+    return save_checkpoint(path, ProjFusion(tiny_model_config()),
+                           metadata={"dataset": "random (tests)"})
+
+
+# ------------------------------------------------------------------------------ frames
+#: LiDAR (x forward, y left, z up) → camera optical (x right, y down, z forward), 10 cm offset.
+T_LIDAR_TO_CAM = np.array([[0.0, -1.0, 0.0, 0.0],
+                           [0.0, 0.0, -1.0, -0.1],
+                           [1.0, 0.0, 0.0, 0.0],
+                           [0.0, 0.0, 0.0, 1.0]])
+
+
+def synthetic_frame(width: int = 160, height: int = 120, n_points: int = 3000, seed: int = 0):
+    """A random image, K, and N×4 LiDAR points in front of the camera (LiDAR frame)."""
+    rng = np.random.default_rng(seed)
+    image = rng.integers(0, 256, (height, width, 3), dtype=np.uint8)
+    f = 0.8 * width
+    K = np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
+    fwd = rng.uniform(3.0, 30.0, n_points)
+    left = rng.uniform(-0.5, 0.5, n_points) * fwd
+    up = rng.uniform(-0.3, 0.3, n_points) * fwd
+    points = np.stack([fwd, left, up, rng.uniform(0, 1, n_points)], 1).astype(np.float32)
+    return image, points, K
+
+
+# ------------------------------------------------------------------------------ ROS env
+def ros_env(domain_id: int) -> dict[str, str]:
+    """Environment of a ROS subprocess: this domain, loopback only, the repo importable."""
+    env = dict(os.environ)
+    env["ROS_DOMAIN_ID"] = str(domain_id)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env.pop("ROS_LOCALHOST_ONLY", None)
+    env.pop("ROS_STATIC_PEERS", None)
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT)] + [p for p in env.get(
+        "PYTHONPATH", "").split(os.pathsep) if p])
+    env["PYTHONUNBUFFERED"] = "1"
+    env["RCUTILS_LOGGING_BUFFERED_STREAM"] = "0"
+    env["OMP_NUM_THREADS"] = "1"
+    return env
+
+
+def pick_domain_id() -> int:
+    """A random ROS_DOMAIN_ID in 1..200 (distinct test processes rarely collide)."""
+    return random.SystemRandom().randint(1, 200)
+
+
+def write_params(path: str | os.PathLike, params: dict, node: str = "projfusion_calibrator") -> Path:
+    path = Path(path)
+    path.write_text(yaml.safe_dump({node: {"ros__parameters": params}}, sort_keys=False))
+    return path
+
+
+class NodeProcess:
+    """``python -m ros2_projfusion.calibration_node --ros-args --params-file <yaml>``, its
+    output in a log file; ``stop()`` sends SIGINT and waits."""
+
+    def __init__(self, params_file: Path, domain_id: int, log_path: Path,
+                 extra_args: tuple[str, ...] = ()) -> None:
+        self.log_path = Path(log_path)
+        self._log = open(self.log_path, "wb")
+        cmd = [sys.executable, "-m", "ros2_projfusion.calibration_node", "--ros-args",
+               "--params-file", str(params_file), *extra_args]
+        self.proc = subprocess.Popen(cmd, cwd=str(REPO_ROOT), env=ros_env(domain_id),
+                                     stdout=self._log, stderr=subprocess.STDOUT)
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def log(self) -> str:
+        self._log.flush()
+        return self.log_path.read_text(errors="replace")
+
+    def stop(self, timeout: float = 10.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        self._log.close()
+        return self.proc.returncode
+
+
+# ------------------------------------------------------------------------------ messages
+def _header(msg: Any, stamp_ns: int, frame_id: str) -> Any:
+    from ros2_projfusion.conversions import stamp_from_ns
+
+    msg.header.stamp.sec, msg.header.stamp.nanosec = stamp_from_ns(int(stamp_ns))
+    msg.header.frame_id = frame_id
+    return msg
+
+
+def image_msg(rgb: np.ndarray, stamp_ns: int, frame_id: str = "cam_optical",
+              encoding: str = "rgb8"):
+    from sensor_msgs.msg import Image
+
+    from ros2_projfusion.conversions import rgb_to_image_fields
+
+    f = rgb_to_image_fields(rgb, encoding, frame_id, int(stamp_ns))
+    msg = _header(Image(), stamp_ns, frame_id)
+    msg.height, msg.width, msg.encoding = f["height"], f["width"], f["encoding"]
+    msg.is_bigendian, msg.step, msg.data = f["is_bigendian"], f["step"], f["data"]
+    return msg
+
+
+def camera_info_msg(K: np.ndarray, width: int, height: int, stamp_ns: int = 0,
+                    frame_id: str = "cam_optical", D=(0.0, 0.0, 0.0, 0.0, 0.0)):
+    from sensor_msgs.msg import CameraInfo
+
+    msg = _header(CameraInfo(), stamp_ns, frame_id)
+    msg.width, msg.height = int(width), int(height)
+    msg.distortion_model = "plumb_bob"
+    msg.d = [float(v) for v in D]
+    msg.k = [float(v) for v in np.asarray(K, dtype=np.float64).reshape(-1)]
+    msg.r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+    P = np.zeros((3, 4))
+    P[:, :3] = np.asarray(K, dtype=np.float64)
+    msg.p = [float(v) for v in P.reshape(-1)]
+    return msg
+
+
+def pointcloud_msg(points: np.ndarray, stamp_ns: int, frame_id: str = "lidar"):
+    from sensor_msgs.msg import PointCloud2, PointField
+
+    from ros2_projfusion.conversions import make_pointcloud2_dict
+
+    d = make_pointcloud2_dict(points, frame_id, int(stamp_ns))
+    msg = _header(PointCloud2(), stamp_ns, frame_id)
+    msg.height, msg.width = d["height"], d["width"]
+    msg.fields = [PointField(name=n, offset=o, datatype=t, count=c) for n, o, t, c in d["fields"]]
+    msg.is_bigendian, msg.point_step, msg.row_step = d["is_bigendian"], d["point_step"], \
+        d["row_step"]
+    msg.data, msg.is_dense = d["data"], d["is_dense"]
+    return msg
+
+
+# ------------------------------------------------------------------------------ test client
+class RosClient:
+    """An rclpy node in the test process (own context, this domain): publishes the three inputs,
+    records the node's outputs, calls its services."""
+
+    def __init__(self, domain_id: int, node_name: str = "projfusion_test_client",
+                 target: str = "/projfusion_calibrator") -> None:
+        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import TransformStamped
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+        from std_msgs.msg import Float32
+        from std_srvs.srv import Trigger
+
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=domain_id,
+                   signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+        self.node = rclpy.create_node(node_name, context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        rel = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self.image_pub = self.node.create_publisher(Image, "/test/image", rel)
+        self.info_pub = self.node.create_publisher(CameraInfo, "/test/camera_info", rel)
+        self.points_pub = self.node.create_publisher(PointCloud2, "/test/points", rel)
+        self.raw: list = []
+        self.accepted: list = []
+        self.confidence: list = []
+        self.diagnostics: list = []
+        self.overlay: list = []
+        n = self.node
+        n.create_subscription(TransformStamped, f"{target}/extrinsic_raw", self.raw.append, rel)
+        n.create_subscription(TransformStamped, f"{target}/extrinsic", self.accepted.append,
+                              latched)
+        n.create_subscription(Float32, f"{target}/confidence", self.confidence.append, rel)
+        n.create_subscription(DiagnosticArray, "/diagnostics", self.diagnostics.append, rel)
+        n.create_subscription(Image, f"{target}/overlay", self.overlay.append, rel)
+        self.calibrate_now = n.create_client(Trigger, f"{target}/calibrate_now")
+        self.reset = n.create_client(Trigger, f"{target}/reset")
+        self.target = target
+        self.info_sent = 0
+
+    def spin_until(self, cond: Callable[[], Any], timeout: float, alive: Callable[[], bool]
+                   = lambda: True) -> Any:
+        """Spin until ``cond()`` is truthy (returned) or ``timeout`` s pass (None)."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            value = cond()
+            if value:
+                return value
+            if not alive():
+                return None
+            self.executor.spin_once(timeout_sec=0.05)
+        return cond() or None
+
+    def wait_connected(self, timeout: float = 30.0, alive: Callable[[], bool] = lambda: True) -> bool:
+        pubs = (self.image_pub, self.info_pub, self.points_pub)
+        return bool(self.spin_until(
+            lambda: all(p.get_subscription_count() > 0 for p in pubs)
+            and self.calibrate_now.service_is_ready() and self.reset.service_is_ready(),
+            timeout, alive))
+
+    def publish_camera_info(self, msg: Any) -> None:
+        self.info_pub.publish(msg)
+        self.info_sent += 1
+
+    def wait_camera_info_received(self, timeout: float = 30.0,
+                                  alive: Callable[[], bool] = lambda: True) -> bool:
+        """Until the node's diagnostics count every CameraInfo sent so far (messages on
+        different topics may be handled in any order)."""
+        def done():
+            d = self.latest_diagnostics()
+            return d is not None and int(d.get("received.camera_info", "0")) >= self.info_sent
+        return bool(self.spin_until(done, timeout, alive))
+
+    def send_frame(self, image: np.ndarray, points: np.ndarray, K: np.ndarray, stamp_ns: int,
+                   camera_frame: str = "cam_optical", lidar_frame: str = "lidar",
+                   alive: Callable[[], bool] = lambda: True) -> None:
+        """CameraInfo (waiting until the node has it), then image and points, same stamp."""
+        h, w = image.shape[:2]
+        self.publish_camera_info(camera_info_msg(K, w, h, stamp_ns, camera_frame))
+        assert self.wait_camera_info_received(alive=alive), "the node did not get the CameraInfo"
+        self.image_pub.publish(image_msg(image, stamp_ns, camera_frame))
+        self.points_pub.publish(pointcloud_msg(points, stamp_ns, lidar_frame))
+
+    def call(self, client: Any, timeout: float = 20.0):
+        from std_srvs.srv import Trigger
+
+        future = client.call_async(Trigger.Request())
+        self.spin_until(future.done, timeout)
+        return future.result() if future.done() else None
+
+    def set_parameter(self, name: str, value: Any, timeout: float = 10.0):
+        """SetParametersResult of setting one parameter of the node (None on timeout)."""
+        from rcl_interfaces.srv import SetParameters
+        from rclpy.parameter import Parameter
+
+        client = self.node.create_client(SetParameters, f"{self.target}/set_parameters")
+        if not self.spin_until(client.service_is_ready, timeout):
+            return None
+        future = client.call_async(SetParameters.Request(
+            parameters=[Parameter(name, value=value).to_parameter_msg()]))
+        self.spin_until(future.done, timeout)
+        self.node.destroy_client(client)
+        return future.result().results[0] if future.done() else None
+
+    def latest_diagnostics(self) -> dict[str, str] | None:
+        """key → value of the node's latest DiagnosticStatus."""
+        for arr in reversed(self.diagnostics):
+            for status in arr.status:
+                if status.name.startswith("projfusion_calibrator"):
+                    return {kv.key: kv.value for kv in status.values}
+        return None
+
+    def close(self) -> None:
+        import rclpy
+
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+
+def transform_matrix(msg) -> np.ndarray:
+    from ros2_projfusion.conversions import transform_to_matrix
+
+    return transform_to_matrix(msg)

@@ -1,0 +1,228 @@
+"""The calibration node as a subprocess (``python -m ros2_projfusion.calibration_node --ros-args
+--params-file <tmp yaml>``), fed by an rclpy publisher in this process.
+
+Loopback only, in a random ROS_DOMAIN_ID; a tiny random checkpoint (plumbing, not accuracy).
+"""
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from conftest import require_shared
+from node_helpers import (NodeProcess, RosClient, camera_info_msg, image_msg, make_tiny_checkpoint,
+                          pick_domain_id, pointcloud_msg, synthetic_frame, transform_matrix,
+                          write_params)
+
+TIMEOUT = 30.0  # seconds, per wait; every wait ends as soon as its condition holds
+
+
+class Harness:
+    def __init__(self, proc: NodeProcess, client: RosClient):
+        self.proc = proc
+        self.client = client
+        self._stamps = itertools.count(1_000_000)
+
+    def next_stamp(self) -> int:
+        """Increasing stamps, 100 ms apart (ns)."""
+        return next(self._stamps) * 100_000_000
+
+    def wait(self, cond, timeout: float = TIMEOUT):
+        value = self.client.spin_until(cond, timeout, alive=self.proc.alive)
+        assert self.proc.alive(), "the node died:\n" + self.proc.log()[-4000:]
+        return value
+
+    def raw_at(self, stamp_ns: int):
+        for m in self.client.raw:
+            if m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec == stamp_ns:
+                return m
+        return None
+
+    def diag_at_least(self, minimum: dict[str, int]):
+        d = self.client.latest_diagnostics()
+        if d is None:
+            return None
+        ok = all(int(float(d.get(k, "0") or 0)) >= v for k, v in minimum.items())
+        return d if ok else None
+
+
+@pytest.fixture(scope="module")
+def harness(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("node")
+    ckpt = make_tiny_checkpoint(tmp / "tiny.pt")
+    params = write_params(tmp / "params.yaml", {
+        "image_topic": "/test/image", "camera_info_topic": "/test/camera_info",
+        "points_topic": "/test/points", "qos_reliability": "reliable",
+        "checkpoint": str(ckpt), "period_s": 0.2, "steps": 2, "min_confidence": 0.0,
+        "publish_overlay": True, "initial_extrinsic": [0.0, -0.1, 0.0, 0.5, -0.5, 0.5, 0.5],
+        "sync": {"slop_s": 0.05, "queue_size": 10},
+    })
+    domain = pick_domain_id()
+    proc = NodeProcess(params, domain, tmp / "node.log")
+    client = RosClient(domain)
+    h = Harness(proc, client)
+    try:
+        assert client.wait_connected(60.0, alive=proc.alive), \
+            "the node did not come up:\n" + proc.log()[-4000:]
+        yield h
+    finally:
+        client.close()
+        proc.stop()
+
+
+def send_synthetic(h: Harness, seed: int = 0) -> int:
+    image, points, K = synthetic_frame(seed=seed)
+    stamp = h.next_stamp()
+    h.client.send_frame(image, points, K, stamp, alive=h.proc.alive)
+    return stamp
+
+
+def assert_finite_transform(msg, camera_frame="cam_optical", lidar_frame="lidar"):
+    T = transform_matrix(msg)
+    assert np.all(np.isfinite(T))
+    np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6)
+    assert msg.header.frame_id == camera_frame and msg.child_frame_id == lidar_frame
+    return T
+
+
+def test_publishes_finite_extrinsic_and_confidence(harness):
+    h = harness
+    stamp = send_synthetic(h)
+    raw = h.wait(lambda: h.raw_at(stamp))
+    assert raw is not None, "no ~/extrinsic_raw for the frame:\n" + h.proc.log()[-4000:]
+    assert_finite_transform(raw)
+    conf = h.wait(lambda: h.client.confidence)
+    assert conf and all(0.0 <= c.data <= 1.0 for c in conf)
+    # min_confidence is 0 in the test params: the estimate is accepted, ~/extrinsic is latched
+    acc = h.wait(lambda: h.client.accepted)
+    assert acc
+    assert_finite_transform(acc[-1])
+    overlay = h.wait(lambda: h.client.overlay)
+    assert overlay and overlay[-1].encoding == "rgb8"
+    assert (overlay[-1].width, overlay[-1].height) == (160, 120)
+    d = h.wait(lambda: h.diag_at_least({"estimates": 1, "sync.matched": 1}))
+    assert d is not None and float(d["latency_ms.last"]) > 0
+
+
+def test_survives_malformed_messages_and_reports_them(harness):
+    h = harness
+    c = h.client
+    image, points, K = synthetic_frame(seed=3)
+    c.publish_camera_info(camera_info_msg(K, 160, 120, h.next_stamp()))
+    assert c.wait_camera_info_received(alive=h.proc.alive)
+
+    bad_step = pointcloud_msg(points, h.next_stamp())
+    bad_step.point_step = 8  # fields need 16 bytes
+    no_z = pointcloud_msg(points, h.next_stamp())
+    no_z.fields = [f for f in no_z.fields if f.name != "z"]
+    empty = pointcloud_msg(np.zeros((0, 4), np.float32), h.next_stamp())
+    bad_encoding = image_msg(image, h.next_stamp())
+    bad_encoding.encoding = "yuv422_nonsense"
+    nan_k = camera_info_msg(np.full((3, 3), np.nan), 160, 120, h.next_stamp())
+    small = image_msg(image[:60, :80].copy(), h.next_stamp())  # CameraInfo says 160x120
+    for _ in range(2):
+        for pub, msg in ((c.points_pub, bad_step), (c.points_pub, no_z), (c.points_pub, empty),
+                         (c.image_pub, bad_encoding), (c.info_pub, nan_k), (c.image_pub, small)):
+            pub.publish(msg)
+            c.info_sent += pub is c.info_pub
+    # a bag loop: a valid frame 50 s in the past
+    old = h.next_stamp() - 50_000_000_000
+    c.send_frame(image, points, K, old, alive=h.proc.alive)
+
+    d = h.wait(lambda: h.diag_at_least({
+        "rejected.PointCloud2.point_step": 2, "rejected.PointCloud2.fields": 2,
+        "rejected.empty_cloud": 2, "rejected.Image.encoding": 2, "rejected.CameraInfo.k": 2,
+        "rejected.image_size_mismatch": 2, "sync.out_of_order": 1,
+        "rejected.out_of_order": 1}))
+    assert d is not None, f"diagnostics: {c.latest_diagnostics()}\n" + h.proc.log()[-4000:]
+    assert int(d["rejected"]) >= 13
+    assert "received.points" in d and int(d["received.points"]) >= 7
+    assert d["last_error"]
+
+    # still calibrating, with the last good CameraInfo
+    stamp = send_synthetic(h, seed=4)
+    raw = h.wait(lambda: h.raw_at(stamp))
+    assert raw is not None, h.proc.log()[-4000:]
+    assert_finite_transform(raw)
+    for m in c.raw + c.accepted:  # nothing non-finite was ever published
+        assert np.all(np.isfinite(transform_matrix(m)))
+    assert h.proc.alive()
+
+
+def test_services_answer(harness):
+    h = harness
+    stamp = send_synthetic(h, seed=5)
+    assert h.wait(lambda: h.raw_at(stamp)) is not None
+    res = h.client.call(h.client.reset)
+    assert res is not None and res.success and "initial_extrinsic" in res.message
+    d = h.wait(lambda: h.diag_at_least({"resets": 1}))
+    assert d is not None
+    n_raw = len(h.client.raw)
+    res = h.client.call(h.client.calibrate_now)  # re-runs the newest frame
+    assert res is not None and res.success, res
+    assert "confidence" in res.message
+    assert h.wait(lambda: len(h.client.raw) > n_raw)
+
+
+def test_runtime_parameters(harness):
+    h = harness
+    ok = h.client.set_parameter("min_confidence", 0.25)
+    assert ok is not None and ok.successful
+    refused = h.client.set_parameter("checkpoint", "/elsewhere.pt")
+    assert refused is not None and not refused.successful
+    assert "checkpoint" in refused.reason and "restart" in refused.reason
+    refused = h.client.set_parameter("image_topic", "/other")
+    assert refused is not None and not refused.successful
+    bad = h.client.set_parameter("steps", 0)
+    assert bad is not None and not bad.successful and "steps" in bad.reason
+    assert h.client.set_parameter("period_s", 0.25).successful
+    assert h.client.set_parameter("min_confidence", 0.0).successful
+    d = h.wait(lambda: (lambda v: v if v and v.get("min_confidence") == "0" else None)(
+        h.client.latest_diagnostics()))
+    assert d is not None
+
+
+def test_kitti_frame_round_trip(harness):
+    """Done when: a real KITTI frame on the three topics gets ~/extrinsic_raw and ~/confidence
+    back (random tiny model: this checks the plumbing, not the accuracy)."""
+    root = require_shared("data/real/kitti_object")
+    from projfusion_core.data.kitti import KittiObject
+
+    frame = KittiObject(root)[0]
+    h = harness
+    stamp = h.next_stamp()
+    n_conf = len(h.client.confidence)
+    h.client.send_frame(frame.image, frame.points, frame.K, stamp, camera_frame="camera_2",
+                        lidar_frame="velodyne", alive=h.proc.alive)
+    raw = h.wait(lambda: h.raw_at(stamp), timeout=60.0)
+    assert raw is not None, (f"no ~/extrinsic_raw for the KITTI frame; diagnostics: "
+                             f"{h.client.latest_diagnostics()}\n" + h.proc.log()[-4000:])
+    assert_finite_transform(raw, "camera_2", "velodyne")
+    assert h.wait(lambda: len(h.client.confidence) > n_conf)
+    assert np.isfinite(h.client.confidence[-1].data)
+
+
+@pytest.mark.parametrize("params, needle", [
+    ({"steps": 0}, "'steps'"),
+    ({"qos_reliability": "sometimes"}, "qos_reliability"),
+    ({"checkpoint": "/nonexistent/model.pt"}, "does not exist"),
+])
+def test_bad_parameters_stop_the_node_with_a_reason(tmp_path, params, needle):
+    path = write_params(tmp_path / "bad.yaml", params)
+    proc = NodeProcess(path, pick_domain_id(), tmp_path / "node.log")
+    try:
+        rc = proc.proc.wait(60)
+    finally:
+        proc.stop()
+    log = proc.log_path.read_text(errors="replace")
+    assert rc == 1, log
+    assert "cannot start" in log and needle in log, log
+    assert "Traceback" not in log, log
+
+
+def test_clean_shutdown(harness):
+    rc = harness.proc.stop()
+    log = harness.proc.log_path.read_text(errors="replace")
+    assert rc == 0, log[-4000:]
+    assert "Traceback" not in log, log[-4000:]

@@ -1,0 +1,361 @@
+"""CalibrationPipeline (frame → estimate, rejections with reasons, reset, non-finite guard),
+the params file loader and the overlay drawing."""
+from __future__ import annotations
+
+import dataclasses
+import textwrap
+
+import numpy as np
+import pytest
+
+from node_helpers import T_LIDAR_TO_CAM, make_tiny_checkpoint, synthetic_frame
+from projfusion_core.calibrator import Calibrator, CalibrationResult
+from projfusion_core.overlay import depth_colors, draw_overlay
+from ros2_projfusion.conversions import CameraIntrinsics, camera_info_to_intrinsics
+from ros2_projfusion.params import (PARAM_SPECS, RUNTIME_PARAMS, PipelineParams,
+                                    load_params_file)
+from ros2_projfusion.pipeline import (REJECT_REASONS, CalibrationPipeline, Estimate,
+                                      FrameRejected, PipelineFrame, ThresholdFusion,
+                                      message_error_reason)
+from conftest import REPO_ROOT
+
+MS = 1_000_000
+
+
+@pytest.fixture(scope="module")
+def calibrator(tmp_path_factory):
+    path = make_tiny_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny.pt")
+    return Calibrator.from_checkpoint(path)
+
+
+def make_frame(stamp_ns=1_000 * MS, dt_ns=0, D=None, seed=0, **kw) -> PipelineFrame:
+    image, points, K = synthetic_frame(seed=seed)
+    intr = CameraIntrinsics(K=K, D=np.zeros(5) if D is None else np.asarray(D, float),
+                            distortion_model="plumb_bob", width=image.shape[1],
+                            height=image.shape[0], frame_id="cam_info_frame")
+    fields = dict(image=image, points=points, intrinsics=intr, image_stamp_ns=stamp_ns,
+                  points_stamp_ns=stamp_ns + dt_ns, camera_frame="cam", lidar_frame="velo")
+    fields.update(kw)
+    return PipelineFrame(**fields)
+
+
+@pytest.fixture
+def pipeline(calibrator):
+    return CalibrationPipeline(calibrator, T_LIDAR_TO_CAM, steps=2, min_confidence=0.0,
+                               max_stamp_diff_s=0.05)
+
+
+# ------------------------------------------------------------------------------ estimates
+def test_finite_estimate(pipeline):
+    est = pipeline.process(make_frame())
+    assert isinstance(est, Estimate)
+    assert not est.rejected and est.reason == "" and est.accepted
+    assert est.T_raw.shape == (4, 4) and np.all(np.isfinite(est.T_raw))
+    np.testing.assert_allclose(est.T_raw[:3, :3].T @ est.T_raw[:3, :3], np.eye(3), atol=1e-5)
+    np.testing.assert_array_equal(est.T_init, T_LIDAR_TO_CAM)
+    assert 0.0 <= est.confidence <= 1.0
+    np.testing.assert_array_equal(est.T_accepted, est.T_raw)
+    np.testing.assert_array_equal(pipeline.T_current, est.T_raw)
+    assert (est.camera_frame, est.lidar_frame) == ("cam", "velo")
+    assert est.timings["pipeline_ms"] > 0 and "encoders_ms" in est.timings
+    s = pipeline.stats
+    assert (s.frames_processed, s.estimates, s.accepted, s.rejected_total) == (1, 1, 1, 0)
+    assert s.last_confidence == est.confidence and s.last_latency_ms > 0
+
+    # the next frame starts from the accepted extrinsic
+    est2 = pipeline.process(make_frame(stamp_ns=2_000 * MS, seed=1))
+    np.testing.assert_array_equal(est2.T_init, est.T_raw)
+
+
+def test_gating_and_frame_ids(calibrator):
+    p = CalibrationPipeline(calibrator, T_LIDAR_TO_CAM, min_confidence=1.0,
+                            camera_frame="cam_param", lidar_frame="")
+    est = p.process(make_frame(camera_frame=""))
+    assert not est.rejected and not est.accepted
+    assert est.reason == "low_confidence" and "min_confidence" in est.detail
+    assert est.T_accepted is None and p.T_accepted is None
+    np.testing.assert_array_equal(p.T_current, T_LIDAR_TO_CAM)
+    assert (est.camera_frame, est.lidar_frame) == ("cam_param", "velo")
+    assert p.stats.not_accepted == {"low_confidence": 1}
+    p.min_confidence = 0.0  # runtime change reaches the default fusion
+    assert p.process(make_frame(stamp_ns=2_000 * MS)).accepted
+    with pytest.raises(ValueError):
+        p.min_confidence = 1.5
+
+
+def test_custom_confidence_and_fusion(calibrator):
+    seen = []
+
+    class KeepFirst:
+        def __init__(self):
+            self.first = None
+
+        def update(self, estimate, confidence, stamp_ns):
+            seen.append((confidence, stamp_ns))
+            if self.first is None:
+                self.first = estimate
+                return estimate
+            self.last_reason = "not_first"
+            return None
+
+        def reset(self):
+            self.first = None
+
+    p = CalibrationPipeline(calibrator, T_LIDAR_TO_CAM, fusion=KeepFirst(),
+                            confidence_fn=lambda frame, result: 0.25)
+    a = p.process(make_frame(stamp_ns=5 * MS))
+    b = p.process(make_frame(stamp_ns=6 * MS))
+    assert a.accepted and a.confidence == 0.25
+    assert not b.accepted and b.reason == "not_first"
+    assert seen == [(0.25, 5 * MS), (0.25, 6 * MS)]
+
+
+def test_rectification_with_distortion(pipeline):
+    frame = make_frame(D=[-0.2, 0.05, 0.0, 0.0, 0.0])
+    est = pipeline.process(frame)
+    assert not est.rejected and np.all(np.isfinite(est.T_raw))
+    assert pipeline.rectifier.maps_built == 1
+    assert not np.array_equal(est.image_rect, frame.image)  # undistorted
+    pipeline.process(make_frame(stamp_ns=2_000 * MS, D=[-0.2, 0.05, 0.0, 0.0, 0.0]))
+    assert pipeline.rectifier.maps_built == 1  # maps cached per calibration
+
+
+# ------------------------------------------------------------------------------ rejections
+def _bad_frames():
+    nan_K = np.full((3, 3), np.nan)
+    zero_K = np.zeros((3, 3))
+    f = make_frame()
+    intr = f.intrinsics
+    return {
+        "no_camera_info": make_frame(intrinsics=None),
+        "bad_intrinsics": make_frame(intrinsics=dataclasses.replace(intr, K=nan_K)),
+        "bad_intrinsics/zero": make_frame(intrinsics=dataclasses.replace(intr, K=zero_K)),
+        "image_size_mismatch": make_frame(intrinsics=dataclasses.replace(intr, width=320)),
+        "bad_image": make_frame(image=f.image[..., 0]),
+        "bad_points": make_frame(points=np.zeros((10, 2), np.float32)),
+        "empty_cloud": make_frame(points=np.zeros((0, 4), np.float32)),
+        "empty_cloud/nan": make_frame(points=np.full((50, 4), np.nan, np.float32)),
+        "too_few_points": make_frame(points=f.points[:3]),
+        "stamps_far_apart": make_frame(dt_ns=200 * MS),
+    }
+
+
+@pytest.mark.parametrize("case", list(_bad_frames()))
+def test_rejections_have_reasons(pipeline, case):
+    reason = case.split("/")[0]
+    assert reason in REJECT_REASONS
+    frame = _bad_frames()[case]
+    with pytest.raises(FrameRejected) as info:
+        pipeline.validate(frame)
+    assert info.value.reason == reason and info.value.detail
+    est = pipeline.process(frame)
+    assert est.rejected and not est.accepted and est.T_raw is None and est.confidence is None
+    assert est.reason == reason
+    s = pipeline.stats
+    assert s.rejected == {reason: 1} and s.estimates == 0 and s.frames_processed == 1
+    assert s.last_error.startswith(reason)
+
+
+def test_out_of_order_after_a_bag_loop(pipeline):
+    assert not pipeline.process(make_frame(stamp_ns=10_000 * MS)).rejected
+    assert not pipeline.process(make_frame(stamp_ns=11_000 * MS)).rejected
+    est = pipeline.process(make_frame(stamp_ns=1_000 * MS))  # the bag starts again
+    assert est.reason == "out_of_order"
+    assert not pipeline.process(make_frame(stamp_ns=1_100 * MS)).rejected  # the new timeline
+    assert pipeline.stats.rejected == {"out_of_order": 1}
+
+
+def test_calibrator_errors_are_rejections(pipeline, monkeypatch):
+    def boom(*a, **k):
+        raise RuntimeError("CUDA out of memory")
+
+    monkeypatch.setattr(pipeline.calibrator, "calibrate", boom)
+    est = pipeline.process(make_frame())
+    assert est.reason == "calibration_error" and "out of memory" in est.detail
+
+
+@pytest.mark.parametrize("bad", ["nan", "inf", "fpe", "not_rigid", "nan_confidence"])
+def test_non_finite_guard(pipeline, monkeypatch, bad):
+    real = pipeline.calibrator.calibrate
+    first = pipeline.process(make_frame(stamp_ns=1 * MS))
+    assert first.accepted
+
+    def broken(image, points, K, T_init, steps=3):
+        r = real(image, points, K, T_init, steps)
+        T = r.T_cl.copy()
+        if bad == "fpe":
+            raise FloatingPointError("the network produced a non-finite extrinsic")
+        if bad == "nan":
+            T[0, 3] = np.nan
+        elif bad == "inf":
+            T[:3, :3] = np.inf
+        elif bad == "not_rigid":
+            T[:3, :3] *= 2.0
+        conf = float("nan") if bad == "nan_confidence" else r.confidence
+        return CalibrationResult(T_cl=T, per_step=[T], confidence=conf, xi_last=r.xi_last)
+
+    monkeypatch.setattr(pipeline.calibrator, "calibrate", broken)
+    est = pipeline.process(make_frame(stamp_ns=2 * MS))
+    expected = {"nan": "non_finite_transform", "inf": "non_finite_transform",
+                "fpe": "non_finite_transform", "not_rigid": "invalid_transform",
+                "nan_confidence": "non_finite_confidence"}[bad]
+    assert est.reason == expected and est.T_raw is None and not est.accepted
+    # nothing non-finite came out, and the accepted extrinsic is still the good one
+    np.testing.assert_array_equal(est.T_accepted, first.T_raw)
+    np.testing.assert_array_equal(pipeline.T_current, first.T_raw)
+    assert np.all(np.isfinite(pipeline.T_current))
+
+
+def test_non_finite_fusion_output_is_not_accepted(calibrator):
+    class NaNFusion(ThresholdFusion):
+        def update(self, estimate, confidence, stamp_ns):
+            return np.full((4, 4), np.nan)
+
+    p = CalibrationPipeline(calibrator, T_LIDAR_TO_CAM, fusion=NaNFusion())
+    est = p.process(make_frame())
+    assert not est.accepted and est.reason == "fusion_non_finite_transform"
+    assert p.T_accepted is None and np.all(np.isfinite(p.T_current))
+
+
+def test_reset(pipeline):
+    est = pipeline.process(make_frame(stamp_ns=50_000 * MS))
+    assert est.accepted and not np.array_equal(pipeline.T_current, T_LIDAR_TO_CAM)
+    pipeline.reset()
+    assert pipeline.T_accepted is None
+    np.testing.assert_array_equal(pipeline.T_current, T_LIDAR_TO_CAM)
+    assert pipeline.stats.resets == 1
+    # after a reset an older stamp is not "out of order"
+    est = pipeline.process(make_frame(stamp_ns=1 * MS))
+    assert not est.rejected
+    np.testing.assert_array_equal(est.T_init, T_LIDAR_TO_CAM)
+
+
+def test_reset_during_calibration_discards_the_result(pipeline, monkeypatch):
+    real = pipeline.calibrator.calibrate
+
+    def reset_meanwhile(*a, **k):
+        r = real(*a, **k)
+        pipeline.reset()
+        return r
+
+    monkeypatch.setattr(pipeline.calibrator, "calibrate", reset_meanwhile)
+    est = pipeline.process(make_frame())
+    assert est.reason == "reset_during_calibration" and not est.accepted
+    assert pipeline.T_accepted is None
+
+
+def test_message_error_reasons_and_record_rejection(pipeline):
+    class Msg:
+        k = [float("nan")] * 9
+        width = height = 10
+        d = []
+        distortion_model = "plumb_bob"
+
+    with pytest.raises(ValueError) as info:
+        camera_info_to_intrinsics(Msg())
+    assert message_error_reason(info.value, "camera_info") == "CameraInfo.k"
+    assert message_error_reason(ValueError("PointCloud2.point_step is 4; ..."),
+                                "points") == "PointCloud2.point_step"
+    assert message_error_reason(ValueError("something else"), "image") == "bad_image"
+    pipeline.record_rejection("Image.encoding", "'yuv422' is not supported")
+    s = pipeline.stats
+    assert s.rejected == {"Image.encoding": 1} and "yuv422" in s.last_error
+
+
+def test_from_frame_and_from_params(calibrator):
+    from projfusion_core.data.frame import Frame
+
+    image, points, K = synthetic_frame()
+    f = PipelineFrame.from_frame(Frame(image=image, points=points, K=K), stamp_ns=7,
+                                 camera_frame="c", lidar_frame="l")
+    assert f.intrinsics.width == image.shape[1] and not f.intrinsics.has_distortion
+    params = PipelineParams(steps=1, min_confidence=0.0, initial_extrinsic=[0, 0, 0, 0, 0, 0, 1])
+    p = CalibrationPipeline.from_params(params, calibrator=calibrator)
+    assert p.steps == 1 and p.max_stamp_diff_s == params.sync_slop_s
+    np.testing.assert_array_equal(p.T_initial, np.eye(4))
+    est = p.process(f)
+    assert est.accepted and (est.camera_frame, est.lidar_frame) == ("c", "l")
+
+
+# ------------------------------------------------------------------------------ params
+def test_params_defaults_match_the_shipped_yaml():
+    shipped = load_params_file(REPO_ROOT / "config" / "calibration_node.yaml")
+    assert shipped == PipelineParams()
+    fields = [f.name for f in dataclasses.fields(PipelineParams)]
+    assert fields == [s.attr for s in PARAM_SPECS]
+    for s in PARAM_SPECS:
+        assert getattr(PipelineParams(), s.attr) == s.default, s.name
+        assert s.description
+    text = (REPO_ROOT / "config" / "calibration_node.yaml").read_text()
+    for s in PARAM_SPECS:  # every parameter is documented in the yaml
+        assert f"{s.name.split('.')[-1]}:" in text, s.name
+    assert RUNTIME_PARAMS == {"min_confidence", "period_s", "steps", "publish_overlay"}
+
+
+def test_load_params_file_sections_and_nesting(tmp_path):
+    p = tmp_path / "p.yaml"
+    p.write_text(textwrap.dedent("""
+        /**:
+          ros__parameters:
+            use_sim_time: true
+            steps: 5
+            period_s: 2
+        /vehicle/projfusion_calibrator:
+          ros__parameters:
+            steps: 4
+            sync:
+              slop_s: 0.1
+            sync.queue_size: 3
+            initial_extrinsic: [1, 2, 3, 0, 0, 0, 1]
+        other_node:
+          ros__parameters: {anything: 1}
+    """))
+    params = load_params_file(p)
+    assert params.steps == 4 and params.period_s == 2.0 and isinstance(params.period_s, float)
+    assert params.sync_slop_s == 0.1 and params.sync_queue_size == 3
+    np.testing.assert_array_equal(params.initial_extrinsic_matrix()[:3, 3], [1, 2, 3])
+    assert PipelineParams.from_dict({"sync": {"slop_s": 0.2}}).sync_slop_s == 0.2
+    assert params.replace(**{"sync.slop_s": 0.3}).sync_slop_s == 0.3
+
+
+@pytest.mark.parametrize("body, needle", [
+    ("projfusion_calibrator:\n  ros__parameters:\n    stepz: 3\n", "'stepz'"),
+    ("projfusion_calibrator:\n  ros__parameters:\n    sync: {slop: 1}\n", "'sync.slop'"),
+    ("/**:\n  ros__parameters:\n    foo: 1\n", "'foo'"),
+    ("projfusion_calibrator:\n  ros__parameters:\n    steps: 0\n", "'steps'"),
+    ("projfusion_calibrator:\n  ros__parameters:\n    steps: three\n", "'steps'"),
+    ("projfusion_calibrator:\n  ros__parameters:\n    qos_reliability: fast\n", "qos_reliability"),
+    ("projfusion_calibrator:\n  ros__parameters:\n    initial_extrinsic: [0, 0, 0]\n",
+     "initial_extrinsic"),
+    ("projfusion_calibrator:\n  ros__parameters:\n    publish_tf: 1\n", "'publish_tf'"),
+    ("projfusion_calibrator:\n  parameters: {}\n", "ros__parameters"),
+    ("some_other_node:\n  ros__parameters: {}\n", "no section"),
+    ("[1, 2]\n", "mapping"),
+])
+def test_load_params_file_errors_name_key_and_file(tmp_path, body, needle):
+    p = tmp_path / "bad.yaml"
+    p.write_text(body)
+    with pytest.raises(ValueError) as info:
+        load_params_file(p)
+    assert needle in str(info.value) and str(p) in str(info.value)
+
+
+def test_use_compressed_topic():
+    assert PipelineParams(use_compressed=True).image_topic_resolved == "/camera/image_raw/compressed"
+    assert PipelineParams(use_compressed=True, image_topic="/a/compressed").image_topic_resolved \
+        == "/a/compressed"
+    assert PipelineParams().image_topic_resolved == "/camera/image_raw"
+
+
+# ------------------------------------------------------------------------------ overlay
+def test_draw_overlay():
+    image, points, K = synthetic_frame()
+    out = draw_overlay(image, points, K, T_LIDAR_TO_CAM, max_depth=30)
+    assert out.shape == image.shape and out.dtype == np.uint8
+    assert not np.array_equal(out, image)
+    assert np.array_equal(image, synthetic_frame()[0])  # input untouched
+    behind = draw_overlay(image, points, K, np.diag([1.0, 1.0, -1.0, 1.0]) @ T_LIDAR_TO_CAM)
+    assert np.array_equal(behind, image)  # every point behind the camera
+    c = depth_colors(np.array([0.0, 25.0, 50.0, 500.0]), 50.0)
+    assert c[0].tolist() == [255, 0, 0] and c[2].tolist() == [0, 0, 255]
+    assert c[3].tolist() == c[2].tolist()
