@@ -16,7 +16,6 @@ No rclpy import here: this module is pure Python (PyYAML, numpy).
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -302,6 +301,20 @@ def _section_matches(key: str, node_name: str) -> int:
     return 0
 
 
+def _sections(data: Mapping, node_name: str, prefix: str = "") -> list[tuple[str, Any]]:
+    """``(node path, section)`` pairs; namespaces may nest (``/ns: {node: {ros__parameters}}``)."""
+    out = []
+    for key, value in data.items():
+        name = f"{prefix}/{str(key).strip('/')}" if prefix else str(key)
+        if (isinstance(value, Mapping) and value and "ros__parameters" not in value
+                and all(isinstance(v, Mapping) for v in value.values())
+                and _section_matches(name, node_name) == 0):
+            out += _sections(value, node_name, name)
+        else:
+            out.append((name, value))
+    return out
+
+
 def load_params_file(path: str | Path, node_name: str = NODE_NAME) -> PipelineParams:
     """Read a ROS 2 params file into :class:`PipelineParams`.
 
@@ -324,14 +337,13 @@ def load_params_file(path: str | Path, node_name: str = NODE_NAME) -> PipelinePa
     if not isinstance(data, Mapping):
         raise ValueError(f"params file {path}: expected a mapping of node names to "
                          "'ros__parameters', got " + type(data).__name__)
-    sections = sorted(((m, k) for k in data if (m := _section_matches(k, node_name))),
-                      key=lambda mk: mk[0])
+    sections = sorted(((m, k, sec) for k, sec in _sections(data, node_name)
+                       if (m := _section_matches(k, node_name))), key=lambda t: t[0])
     if not sections:
         raise ValueError(f"params file {path} has no section for node {node_name!r} (nor "
                          f"'/**'); sections found: {', '.join(map(str, data)) or 'none'}")
     merged: dict[str, Any] = {}
-    for _, key in sections:
-        section = data[key]
+    for _, key, section in sections:
         if not isinstance(section, Mapping) or "ros__parameters" not in section:
             raise ValueError(f"params file {path}: section {key!r} needs a 'ros__parameters' "
                              "mapping")

@@ -10,6 +10,8 @@ import itertools
 import numpy as np
 import pytest
 
+pytest.importorskip("rclpy", reason="the node tests need ROS 2 (rclpy)")
+
 from conftest import require_shared
 from node_helpers import (NodeProcess, RosClient, camera_info_msg, image_msg, make_tiny_checkpoint,
                           pick_domain_id, pointcloud_msg, synthetic_frame, transform_matrix,

@@ -24,8 +24,13 @@ MS = 1_000_000
 
 @pytest.fixture(scope="module")
 def calibrator(tmp_path_factory):
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny model: threads only add contention on shared cores
     path = make_tiny_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny.pt")
-    return Calibrator.from_checkpoint(path)
+    yield Calibrator.from_checkpoint(path)
+    torch.set_num_threads(threads)
 
 
 def make_frame(stamp_ns=1_000 * MS, dt_ns=0, D=None, seed=0, **kw) -> PipelineFrame:
@@ -315,6 +320,10 @@ def test_load_params_file_sections_and_nesting(tmp_path):
     assert params.sync_slop_s == 0.1 and params.sync_queue_size == 3
     np.testing.assert_array_equal(params.initial_extrinsic_matrix()[:3, 3], [1, 2, 3])
     assert PipelineParams.from_dict({"sync": {"slop_s": 0.2}}).sync_slop_s == 0.2
+    nested = tmp_path / "nested.yaml"  # namespaces may also nest
+    nested.write_text("/robot:\n  camera_front:\n    projfusion_calibrator:\n"
+                      "      ros__parameters: {steps: 7}\n")
+    assert load_params_file(nested).steps == 7
     assert params.replace(**{"sync.slop_s": 0.3}).sync_slop_s == 0.3
 
 
@@ -345,6 +354,16 @@ def test_use_compressed_topic():
     assert PipelineParams(use_compressed=True, image_topic="/a/compressed").image_topic_resolved \
         == "/a/compressed"
     assert PipelineParams().image_topic_resolved == "/camera/image_raw"
+
+
+def test_pipeline_and_params_do_not_import_rclpy():
+    import subprocess
+    import sys
+
+    code = ("import sys; import ros2_projfusion.pipeline, ros2_projfusion.params, "
+            "projfusion_core.overlay; bad = [m for m in sys.modules if m.split('.')[0] in "
+            "('rclpy', 'sensor_msgs', 'geometry_msgs')]; assert not bad, bad")
+    subprocess.run([sys.executable, "-c", code], cwd=REPO_ROOT, check=True, timeout=60)
 
 
 # ------------------------------------------------------------------------------ overlay
