@@ -57,6 +57,9 @@ class ProjFusion(nn.Module):
         self.image_encoder = build_image_encoder(embed_dim=ic.embed_dim, depth=ic.depth,
                                                  num_heads=ic.num_heads, mlp_ratio=ic.mlp_ratio,
                                                  patch_size=ic.patch_size, img_size=ic.img_size)
+        # DINOv2's mask token (masked-image pre-training) is kept for the official key set but
+        # never used here: frozen so that optimisers and DDP do not wait for its gradient.
+        self.image_encoder.mask_token.requires_grad_(False)
         self.point_encoder = PointEncoder(num_groups=pc.num_groups, group_size=pc.group_size,
                                           width=pc.width, depth=pc.depth, num_heads=pc.num_heads,
                                           mlp_ratio=pc.mlp_ratio)

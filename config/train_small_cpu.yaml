@@ -1,0 +1,27 @@
+# The shipped model: small_cpu trained from scratch on the synthetic world, on this 2-core CPU.
+# Encoders are trained (no pretrained weights are available offline); fp32 (bf16 autocast measured slower for this small model on this CPU).
+train:
+  model: small_cpu
+  data:
+    source: synthetic
+    synthetic_preset: kitti
+    train_seeds: [0, 500]
+    val_seeds: [1000000, 1000064]
+    cache_dir: scratch/scenes
+  max_rot_deg: 10.0
+  max_trans_m: 0.5
+  batch_size: 16
+  epochs: 8
+  steps_per_epoch: 500
+  lr: 5.0e-4
+  weight_decay: 1.0e-2
+  grad_clip: 1.0
+  warmup_epochs: 0.5
+  precision: fp32
+  freeze_image_encoder: false
+  freeze_point_encoder: false
+  val_every: 500
+  val_frames: 64
+  checkpoint_every: 100
+  seed: 0
+  out_dir: runs/small_cpu

@@ -1,0 +1,141 @@
+"""Training / evaluation samples: a frame, a perturbed initial extrinsic and the target update.
+
+A sample is what one single-step training example needs: the model-size image, the model's
+number of points (chosen with the INITIAL extrinsic's widened frustum, never the ground truth),
+the scaled K, ``T_init = G · T_gt`` and the target ``ξ* = log(T_gt · T_init⁻¹)`` so that
+``exp(ξ*) · T_init = T_gt``.
+"""
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+
+from ..config import ModelConfig
+from ..geometry import se3_log_np
+from .frame import Frame
+from .perturbation import perturb, sample_perturbation
+from .preprocessing import crop_to_frustum, resize_image, sample_points, scale_K
+
+
+@dataclass
+class PreparedFrame:
+    """A frame reduced to the model's input size (image at the model size, K scaled)."""
+
+    image: np.ndarray        # h×w×3 uint8
+    points: np.ndarray       # N×3 float32, metres, LiDAR frame (all finite points)
+    K: np.ndarray            # 3×3 of ``image``
+    T_gt: np.ndarray         # 4×4
+    full_size: tuple[int, int]  # (width, height) of the original image
+    K_full: np.ndarray       # 3×3 of the original image
+    frame_id: str = ""
+
+
+def prepare_frame(frame: Frame, config: ModelConfig, forward_only: bool = True) -> PreparedFrame:
+    """Resize the image to the model size (K scaled); keep the finite xyz of the cloud."""
+    h, w = config.image_size
+    image, sx, sy = resize_image(frame.image, (w, h))
+    xyz = np.asarray(frame.points[:, :3], dtype=np.float32)
+    xyz = xyz[np.all(np.isfinite(xyz), axis=1)]
+    if forward_only:
+        # The reference's filter (range > 0.1 m, x > 0): the LiDAR's forward half-space, a fact of
+        # the rig, not of the ground truth. The widened frustum of any T_init within the paper's
+        # ranges lies inside it, so the later crop is unchanged; it halves the work per sample.
+        xyz = xyz[(xyz[:, 0] > 0) & (np.einsum("ij,ij->i", xyz, xyz) > 0.01)]
+    return PreparedFrame(image=image, points=xyz, K=scale_K(frame.K, sx, sy),
+                         T_gt=np.asarray(frame.T_gt, dtype=np.float64),
+                         full_size=(frame.width, frame.height), K_full=np.asarray(frame.K),
+                         frame_id=frame.frame_id)
+
+
+def choose_points(prepared: PreparedFrame, T_init: np.ndarray, config: ModelConfig,
+                  rng: np.random.Generator) -> np.ndarray:
+    """The Calibrator's point choice: the T_init frustum (widened) first, then sample n."""
+    n = config.point_encoder.num_points
+    xyz = prepared.points
+    if len(xyz) > n and config.crop_widen > 0:
+        cropped = crop_to_frustum(xyz, T_init, prepared.K_full, prepared.full_size[0],
+                                  prepared.full_size[1], widen=config.crop_widen)
+        if len(cropped) >= config.point_encoder.num_groups * 4:
+            xyz = cropped
+    return sample_points(xyz, n, rng) if len(xyz) != n else xyz
+
+
+def sample_seed(*parts: int | str) -> int:
+    """A stable 63-bit seed from its parts (process- and platform-independent)."""
+    digest = hashlib.sha256("/".join(str(p) for p in parts).encode()).digest()
+    return int.from_bytes(digest[:8], "little") >> 1
+
+
+class PerturbedSamples(torch.utils.data.Dataset):
+    """Samples over ``frames`` with on-the-fly perturbations of the paper's protocol.
+
+    Args:
+        frames: prepared frames (a list, or anything indexable).
+        config: the model config (image size, point count, crop).
+        max_rot_deg, max_trans_m: the perturbation range (e.g. 10°, 0.5 m).
+        length: number of samples per epoch (frames are cycled).
+        seed: base seed; sample i of epoch e always gets the same perturbation and points.
+    """
+
+    def __init__(self, frames: Sequence[PreparedFrame], config: ModelConfig, max_rot_deg: float,
+                 max_trans_m: float, length: int | None = None, seed: int = 0) -> None:
+        self.frames = frames
+        self.config = config
+        self.max_rot_deg = max_rot_deg
+        self.max_trans_m = max_trans_m
+        self.length = length or len(frames)
+        self.seed = seed
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return self.length
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        rng = np.random.default_rng(sample_seed(self.seed, self.epoch, index))
+        frame = self.frames[index % len(self.frames)]
+        xi_g = sample_perturbation(rng, self.max_rot_deg, self.max_trans_m)[0]
+        T_init = perturb(frame.T_gt, xi_g)
+        points = choose_points(frame, T_init, self.config, rng)
+        target = se3_log_np(frame.T_gt @ np.linalg.inv(T_init))
+        return {"image": torch.from_numpy(np.ascontiguousarray(frame.image)),
+                "points": torch.from_numpy(np.ascontiguousarray(points, dtype=np.float32)),
+                "K": torch.from_numpy(frame.K.astype(np.float32)),
+                "T_init": torch.from_numpy(T_init.astype(np.float32)),
+                "T_gt": torch.from_numpy(frame.T_gt.astype(np.float32)),
+                "target": torch.from_numpy(target.astype(np.float32))}
+
+
+def load_or_make_frames(seeds: Sequence[int], make: Callable[[int], Frame], config: ModelConfig,
+                        cache_dir: str | Path | None = None, log: Callable[[str], None] = print
+                        ) -> list[PreparedFrame]:
+    """Prepared frames for ``seeds``, generated with ``make(seed)`` and cached as .npz files."""
+    out = []
+    cache = Path(cache_dir) if cache_dir else None
+    if cache:
+        cache.mkdir(parents=True, exist_ok=True)
+    for i, seed in enumerate(seeds):
+        path = cache / f"{config.image_size[0]}x{config.image_size[1]}_{seed}.npz" if cache else None
+        if path is not None and path.is_file():
+            z = np.load(path)
+            out.append(PreparedFrame(z["image"], z["points"], z["K"], z["T_gt"],
+                                     tuple(int(v) for v in z["full_size"]), z["K_full"], str(z["frame_id"])))
+            continue
+        prepared = prepare_frame(make(seed), config)
+        if path is not None:
+            tmp = path.with_suffix(".tmp.npz")
+            np.savez(tmp, image=prepared.image, points=prepared.points, K=prepared.K,
+                     T_gt=prepared.T_gt, full_size=np.array(prepared.full_size),
+                     K_full=prepared.K_full, frame_id=prepared.frame_id)
+            tmp.replace(path)
+        out.append(prepared)
+        if (i + 1) % 50 == 0:
+            log(f"prepared {i + 1}/{len(seeds)} frames")
+    return out

@@ -1,0 +1,177 @@
+"""``projfusion-eval``: the paper's metrics (Table I columns) per refinement step.
+
+Frames come from the synthetic world (scenes derived from ``--seed``, disjoint from training
+seeds, which are below 2**32) or from a dataset loader; each frame gets ``T_init = G · T_gt``
+with ``G`` drawn per the paper's protocol (``--perturb DEG M``) or read from a fixed file
+(``--perturb-file``, the authors' format).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Iterable, Iterator
+
+import numpy as np
+
+from .calibrator import Calibrator
+from .data.frame import Frame
+from .data.perturbation import perturb, read_perturbation_file, sample_perturbation
+from .geometry import calibration_errors, summarize_errors
+
+EVAL_SEED_OFFSET = 1 << 32   # synthetic evaluation scenes: offset + seed·100000 + i
+DATASETS = ("synthetic", "kitti_odometry", "kitti_object", "nuscenes", "opencalib", "real")
+METRIC_KEYS = ("rot_rmse_deg", "rot_mae_deg", "trans_rmse_cm", "trans_mae_cm")
+
+
+def synthetic_eval_seeds(seed: int, frames: int) -> list[int]:
+    """Scene seeds of a synthetic evaluation: never among the training seeds (< 2**32)."""
+    return [EVAL_SEED_OFFSET + seed * 100_000 + i for i in range(frames)]
+
+
+def iter_frames(dataset: str, root: str | None, frames: int | None, seed: int,
+                sequence: str | None = None, preset: str = "kitti") -> Iterator[Frame]:
+    """Frames of the evaluation set, in order."""
+    if dataset == "synthetic":
+        from .data.synthetic import SyntheticConfig, generate_frame
+        cfg = getattr(SyntheticConfig, preset)()
+        for s in synthetic_eval_seeds(seed, frames or 200):
+            yield generate_frame(s, cfg)
+        return
+    if not root:
+        raise ValueError(f"--root is required for --dataset {dataset}")
+    if dataset == "real":
+        from .data.real import load_real_frames
+        items: Iterable[Frame] = load_real_frames(root)
+    else:
+        from .data.real import open_dataset
+        kwargs = {"sequence": sequence} if dataset == "kitti_odometry" else {}
+        items = open_dataset(dataset, root, **kwargs)
+    n = len(items) if frames is None else min(frames, len(items))  # type: ignore[arg-type]
+    for i in range(n):
+        yield items[i]  # type: ignore[index]
+
+
+def per_step_summary(errors: list[list[dict]]) -> list[dict]:
+    """``errors[step]`` = per-frame error dicts → the JSON ``per_step`` list."""
+    out = []
+    for s, errs in enumerate(errors):
+        summary = summarize_errors(errs)
+        out.append({"step": s + 1, **{k: summary[k] for k in METRIC_KEYS},
+                    "L1": summary["L1"], "L2": summary["L2"]})
+    return out
+
+
+def format_table(per_step: list[dict], title: str = "") -> str:
+    """The paper's Table I columns, one row a step."""
+    head = (f"{'step':>4} | {'rot RMSE (°)':>15} | {'rot MAE (°)':>15} | {'trans RMSE (cm)':>15} | "
+            f"{'trans MAE (cm)':>15} | {'L1':>6} | {'L2':>6}")
+    lines = [title] if title else []
+    lines += [head, "-" * len(head)]
+    for r in per_step:
+        cells = [f"{r[k]['mean']:7.3f}±{r[k]['std']:<7.3f}" if r[k] is not None else f"{'–':>15}"
+                 for k in METRIC_KEYS]
+        l1 = f"{100 * r['L1']:5.1f}%" if r["L1"] is not None else "   –  "
+        l2 = f"{100 * r['L2']:5.1f}%" if r["L2"] is not None else "   –  "
+        lines.append(f"{r['step']:>4} | " + " | ".join(cells) + f" | {l1} | {l2}")
+    return "\n".join(lines)
+
+
+def evaluate(calibrator: Calibrator, frames: Iterable[Frame], steps: int,
+             perturb_range: tuple[float, float] | None, perturb_rows: np.ndarray | None,
+             seed: int, draws: int = 1, batch: int = 4, progress: bool = True) -> dict:
+    """Calibrate every frame (``draws`` perturbations each) and summarise per step."""
+    rng = np.random.default_rng(seed)
+    errors: list[list[dict]] = [[] for _ in range(steps)]
+    pending: list[tuple[Frame, np.ndarray]] = []
+    n_frames, n_samples, row, t0 = 0, 0, 0, time.time()
+    latencies: list[float] = []
+
+    def flush() -> None:
+        nonlocal n_samples
+        if not pending:
+            return
+        results = calibrator.calibrate_batch(
+            [(f.image, f.points, f.K, T) for f, T in pending], steps)
+        for (frame, _), res in zip(pending, results):
+            for r in res:
+                for s in range(steps):
+                    errors[s].append(calibration_errors(r.per_step[s], frame.T_gt))
+                n_samples += 1
+            latencies.append(res[0].timings["total_ms"] / max(len(pending), 1))
+        pending.clear()
+
+    for frame in frames:
+        if frame.T_gt is None:
+            raise ValueError(f"frame {frame.frame_id}: no ground-truth extrinsic to evaluate against")
+        if perturb_rows is not None:
+            if row + draws > len(perturb_rows):
+                raise ValueError(f"perturbation file has {len(perturb_rows)} rows, "
+                                 f"fewer than frames × draws")
+            xi = perturb_rows[row:row + draws]
+            row += draws
+        else:
+            xi = sample_perturbation(rng, perturb_range[0], perturb_range[1], draws)
+        pending.append((frame, np.stack([perturb(frame.T_gt, x) for x in xi])))
+        n_frames += 1
+        if len(pending) >= batch:
+            flush()
+        if progress and n_frames % 10 == 0:
+            rate = n_frames / (time.time() - t0)
+            print(f"  {n_frames} frames ({rate:.2f} frames/s)", file=sys.stderr, flush=True)
+    flush()
+    if n_frames == 0:
+        raise ValueError("no frames to evaluate")
+    return {"frames": n_frames, "samples": n_samples, "per_step": per_step_summary(errors),
+            "latency_ms": {"median_per_frame": float(np.median(latencies))}}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="projfusion-eval", description=__doc__.splitlines()[0])
+    p.add_argument("--checkpoint", default=None, help="checkpoint (default: the shipped model)")
+    p.add_argument("--dataset", choices=DATASETS, default="synthetic")
+    p.add_argument("--root", default=None, help="dataset root (not for synthetic)")
+    p.add_argument("--sequence", default=None, help="KITTI odometry sequence, e.g. 13")
+    p.add_argument("--preset", default="kitti", help="synthetic world preset: kitti or nuscenes")
+    p.add_argument("--seed", type=int, default=12345)
+    p.add_argument("--frames", type=int, default=None, help="number of frames (synthetic default 200)")
+    p.add_argument("--draws", type=int, default=1, help="perturbations per frame")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--perturb", type=float, nargs=2, metavar=("DEG", "M"), default=None)
+    g.add_argument("--perturb-file", default=None, help="fixed perturbations, the authors' format")
+    p.add_argument("--steps", type=int, default=3)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "fp16"))
+    p.add_argument("--batch", type=int, default=4, help="frames per encoder batch")
+    p.add_argument("--json", default=None, help="write the summary as JSON here")
+    p.add_argument("--quiet", action="store_true")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        calibrator = Calibrator.from_checkpoint(args.checkpoint, args.device, args.precision)
+        rows = read_perturbation_file(args.perturb_file) if args.perturb_file else None
+        rng_range = tuple(args.perturb) if args.perturb else (10.0, 0.5)
+        frames = iter_frames(args.dataset, args.root, args.frames, args.seed, args.sequence, args.preset)
+        result = evaluate(calibrator, frames, args.steps, None if rows is not None else rng_range,
+                          rows, args.seed, args.draws, args.batch, progress=not args.quiet)
+    except (OSError, ValueError, ImportError) as exc:
+        print(f"projfusion-eval: error: {exc}", file=sys.stderr)
+        return 2
+    what = (f"perturbation file {args.perturb_file}" if rows is not None
+            else f"perturbation {rng_range[0]:g}°/{rng_range[1]:g} m")
+    print(format_table(result["per_step"], f"{args.dataset}: {result['frames']} frames, "
+                                           f"{result['samples']} samples, {what}"))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        with open(args.json, "w") as f:
+            json.dump(result, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

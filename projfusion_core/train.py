@@ -1,0 +1,354 @@
+"""``projfusion-train --config FILE``: single-step training of ProjFusion on perturbed frames.
+
+The default recipe is the reference's (DESIGN.md): L1 loss on ξ = [ω, v] with equal weights,
+AdamW (lr 5e-4, betas 0.9/0.999, wd 1e-2), grad-norm clip 1.0, cosine schedule with 2 warm-up
+epochs from 0.1×lr, 30 epochs of 1,024 batches of 16, floor 0.05×lr, fp32, frozen encoders.
+Runs resume from ``OUT/last.pt``; validation every N steps runs the 3-step refinement and keeps
+``OUT/best.pt`` (highest L2, then lowest rotation error). Multi-GPU / multi-process through
+``torchrun`` (DDP; gloo on CPU).
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import random
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import yaml
+
+from .checkpoint import load_state_dict_strict, save_checkpoint
+from .config import ModelConfig, from_dict, load_model_config
+from .data.dataset import PerturbedSamples, load_or_make_frames
+from .geometry import calibration_errors, se3_exp, summarize_errors
+from .models.image_encoder import normalize_image
+from .models.projfusion import ProjFusion
+
+
+@dataclass
+class DataConfig:
+    """Where frames come from. ``source``: synthetic | kitti_odometry | kitti_object | nuscenes | opencalib."""
+
+    source: str = "synthetic"
+    root: str = ""
+    train_seeds: tuple[int, int] = (0, 1000)     # synthetic: seeds [a, b)
+    val_seeds: tuple[int, int] = (1_000_000, 1_000_064)
+    sequences: tuple[str, ...] = ()              # kitti_odometry training sequences
+    val_sequences: tuple[str, ...] = ()
+    synthetic_preset: str = "kitti"
+    synthetic_image_size: tuple[int, ...] = ()   # (width, height) to render smaller frames
+    synthetic_azimuth_step_deg: float = 0.0      # > 0: a coarser LiDAR azimuth step
+    cache_dir: str = ""
+
+
+@dataclass
+class TrainConfig:
+    model: str = "paper_kitti"                   # model config name or YAML path
+    data: DataConfig = field(default_factory=DataConfig)
+    max_rot_deg: float = 10.0
+    max_trans_m: float = 0.5
+    batch_size: int = 16
+    epochs: int = 30
+    steps_per_epoch: int = 1024
+    lr: float = 5e-4
+    betas: tuple[float, float] = (0.9, 0.999)
+    weight_decay: float = 1e-2
+    grad_clip: float = 1.0
+    warmup_epochs: float = 2.0
+    warmup_start: float = 0.1
+    lr_floor: float = 0.05
+    rot_weight: float = 1.0
+    trans_weight: float = 1.0
+    precision: str = "fp32"                      # fp32 | bf16 (autocast)
+    freeze_image_encoder: bool = True
+    freeze_point_encoder: bool = True
+    pretrained_image_encoder: str = ""           # official dinov2 weights (strict load)
+    val_every: int = 1024
+    val_frames: int = 64
+    val_steps: int = 3
+    checkpoint_every: int = 200
+    num_workers: int = 0
+    threads: int = 0
+    seed: int = 0
+    out_dir: str = "runs/train"
+
+
+def load_train_config(path: str | Path, overrides: list[str] | None = None) -> TrainConfig:
+    """Read a ``train:`` YAML file; ``overrides`` are ``key=value`` (dotted for ``data.*``)."""
+    path = Path(path)
+    with open(path) as f:
+        raw = yaml.safe_load(f) or {}
+    if "train" not in raw:
+        raise ValueError(f"training config {path}: expected a top-level 'train:' mapping")
+    data = raw["train"]
+    for item in overrides or []:
+        key, _, value = item.partition("=")
+        target = data
+        *parents, leaf = key.split(".")
+        for p in parents:
+            target = target.setdefault(p, {})
+        target[leaf] = yaml.safe_load(value)
+    try:
+        return from_dict(TrainConfig, data, "train")
+    except (KeyError, TypeError) as exc:
+        raise ValueError(f"training config {path}: {exc.args[0]}") from exc
+
+
+def lr_factor(step: int, cfg: TrainConfig) -> float:
+    """Warm-up from ``warmup_start`` then cosine to ``lr_floor`` (fractions of ``lr``)."""
+    total = cfg.epochs * cfg.steps_per_epoch
+    warm = cfg.warmup_epochs * cfg.steps_per_epoch
+    if step < warm:
+        return cfg.warmup_start + (1 - cfg.warmup_start) * step / max(warm, 1)
+    progress = min(1.0, (step - warm) / max(total - warm, 1))
+    return cfg.lr_floor + (1 - cfg.lr_floor) * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+def frame_maker(data: DataConfig, model_cfg: ModelConfig):
+    """(seeds or indices, make(i) → Frame) for the training and validation sets."""
+    if data.source == "synthetic":
+        from .data.synthetic import SyntheticConfig, generate_frame
+        overrides = ({"lidar_azimuth_step_deg": data.synthetic_azimuth_step_deg}
+                     if data.synthetic_azimuth_step_deg > 0 else {})
+        preset = getattr(SyntheticConfig, data.synthetic_preset)(**overrides)
+        if data.synthetic_image_size:
+            preset = preset.with_image_size(*data.synthetic_image_size)
+        return (range(*data.train_seeds), range(*data.val_seeds),
+                lambda s: generate_frame(s, preset))
+    from .data.real import open_dataset
+    if data.source == "kitti_odometry":
+        train = [(s, i) for s in data.sequences for i in range(len(open_dataset(data.source, data.root, sequence=s)))]
+        val = [(s, i) for s in data.val_sequences for i in range(len(open_dataset(data.source, data.root, sequence=s)))]
+        cache: dict = {}
+
+        def make(key):
+            seq, i = key
+            if seq not in cache:
+                cache[seq] = open_dataset(data.source, data.root, sequence=seq)
+            return cache[seq][i]
+        return train, val, make
+    ds = open_dataset(data.source, data.root)
+    n = len(ds)
+    split = max(1, int(0.9 * n))
+    return range(split), range(split, n), lambda i: ds[i]
+
+
+class Progress:
+    """A one-line progress bar: step, loss, lr, samples/s, ETA (only on a terminal or every N)."""
+
+    def __init__(self, total: int, start: int = 0, stream=sys.stderr) -> None:
+        self.total, self.start, self.t0 = total, start, time.time()
+        self.stream = stream
+        self.tty = stream.isatty()
+        self.last = 0.0
+
+    def update(self, step: int, **values: float) -> None:
+        now = time.time()
+        if not self.tty and now - self.last < 30 and step != self.total:
+            return
+        self.last = now
+        done = step - self.start
+        rate = done / max(now - self.t0, 1e-9)
+        eta = (self.total - step) / max(rate, 1e-9)
+        bar = "#" * int(20 * step / max(self.total, 1))
+        text = " ".join(f"{k} {v:.4g}" for k, v in values.items())
+        line = f"[{bar:<20}] {step}/{self.total} {text} {rate:.2f} it/s ETA {eta / 60:.1f} min"
+        self.stream.write(("\r" + line) if self.tty else (line + "\n"))
+        self.stream.flush()
+
+
+@torch.no_grad()
+def validate(model: ProjFusion, samples: PerturbedSamples, steps: int, batch_size: int,
+             precision: str = "fp32") -> list[dict]:
+    """Run the ``steps``-step refinement on every sample; the paper's metrics after each step."""
+    was_training = model.training
+    model.eval()
+    device = next(model.parameters()).device
+    per_step: list[list[dict]] = [[] for _ in range(steps)]
+    loader = torch.utils.data.DataLoader(samples, batch_size=batch_size, shuffle=False)
+    amp = torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
+    for batch in loader:
+        batch = {k: v.to(device) for k, v in batch.items()}
+        with amp:
+            cache = model.encode_uint8(batch["image"], batch["points"])
+            T = batch["T_init"]
+            for s in range(steps):
+                xi = model.step(cache, T, batch["K"]).float()
+                T = se3_exp(xi) @ T
+                per_step[s].append(calibration_errors(T, batch["T_gt"]))
+    model.train(was_training)
+    out = []
+    for s in range(steps):
+        summary = summarize_errors(per_step[s])
+        summary.pop("n", None)
+        out.append({"step": s + 1, **summary})
+    return out
+
+
+def train_step(model: torch.nn.Module, batch: dict, optimizer, scheduler, params: list,
+               weights: torch.Tensor, precision: str = "fp32", grad_clip: float = 1.0
+               ) -> tuple[float, float]:
+    """One single-step update: weighted L1 between predicted ξ and the target ξ*."""
+    device = weights.device
+    batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
+        xi = model(normalize_image(batch["image"]), batch["points"], batch["K"], batch["T_init"])
+    loss = ((xi.float() - batch["target"]).abs() * weights).mean()
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    grad_norm = torch.nn.utils.clip_grad_norm_(params, grad_clip)
+    optimizer.step()
+    if scheduler is not None:
+        scheduler.step()
+    return loss.item(), float(grad_norm)
+
+
+def _set_trainable(model: ProjFusion, cfg: TrainConfig) -> None:
+    for p in model.image_encoder.parameters():
+        p.requires_grad_(not cfg.freeze_image_encoder)
+    for p in model.point_encoder.parameters():
+        p.requires_grad_(not cfg.freeze_point_encoder)
+    model.image_encoder.mask_token.requires_grad_(False)  # never used (see ProjFusion)
+
+
+def train(cfg: TrainConfig, resume: bool = True, log=print) -> dict:
+    """Train per ``cfg``; returns the best validation summary. Checkpoints go to ``cfg.out_dir``."""
+    distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
+    rank, world = 0, 1
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if distributed:
+        backend = "nccl" if device.type == "cuda" else "gloo"
+        dist.init_process_group(backend)
+        rank, world = dist.get_rank(), dist.get_world_size()
+        if device.type == "cuda":
+            device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+            torch.cuda.set_device(device)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    random.seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    out = Path(cfg.out_dir)
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+    model_cfg = load_model_config(cfg.model)
+    model = ProjFusion(model_cfg)
+    if cfg.pretrained_image_encoder:
+        state = torch.load(cfg.pretrained_image_encoder, map_location="cpu", weights_only=True)
+        load_state_dict_strict(model.image_encoder, state, cfg.pretrained_image_encoder)
+    _set_trainable(model, cfg)
+    model.to(device)
+    params = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(params, lr=cfg.lr, betas=tuple(cfg.betas), weight_decay=cfg.weight_decay)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, cfg))
+    step, best = 0, None
+    last = out / "last.pt"
+    if resume and last.is_file():
+        state = torch.load(last, map_location="cpu", weights_only=False)
+        load_state_dict_strict(model, state["model"], str(last))
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        step, best = state["step"], state.get("best")
+        log(f"resumed from {last} at step {step}")
+    train_keys, val_keys, make = frame_maker(cfg.data, model_cfg)
+    cache_dir = cfg.data.cache_dir or None
+    frames = load_or_make_frames(list(train_keys), make, model_cfg, cache_dir, log)
+    val_frames = load_or_make_frames(list(val_keys)[:cfg.val_frames], make, model_cfg, cache_dir, log)
+    total = cfg.epochs * cfg.steps_per_epoch
+    samples = PerturbedSamples(frames, model_cfg, cfg.max_rot_deg, cfg.max_trans_m,
+                               length=cfg.steps_per_epoch * cfg.batch_size, seed=cfg.seed * 1000 + rank)
+    val_samples = PerturbedSamples(val_frames, model_cfg, cfg.max_rot_deg, cfg.max_trans_m,
+                                   seed=987_654_321)
+    ddp_model = (torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=False)
+                 if distributed else model)
+    weights = torch.tensor([cfg.rot_weight] * 3 + [cfg.trans_weight] * 3, device=device)
+    progress = Progress(total, step) if rank == 0 else None
+    model.train()
+    # Frozen encoders always run in eval mode (BatchNorm with running statistics).
+    if cfg.freeze_image_encoder:
+        model.image_encoder.eval()
+    if cfg.freeze_point_encoder:
+        model.point_encoder.eval()
+    history_path = out / "history.jsonl"
+    while step < total:
+        epoch = step // cfg.steps_per_epoch
+        samples.set_epoch(epoch)
+        start = step % cfg.steps_per_epoch
+        sampler = range(start * cfg.batch_size, cfg.steps_per_epoch * cfg.batch_size)
+        loader = torch.utils.data.DataLoader(samples, batch_size=cfg.batch_size,
+                                             sampler=list(sampler), num_workers=cfg.num_workers,
+                                             persistent_workers=False)
+        for batch in loader:
+            loss, grad_norm = train_step(ddp_model, batch, optimizer, scheduler, params, weights,
+                                         cfg.precision, cfg.grad_clip)
+            step += 1
+            if progress:
+                progress.update(step, loss=loss, lr=scheduler.get_last_lr()[0], grad=grad_norm)
+            if rank == 0 and (step % cfg.val_every == 0 or step == total):
+                summary = validate(model, val_samples, cfg.val_steps, cfg.batch_size, cfg.precision)
+                if cfg.freeze_image_encoder:
+                    model.image_encoder.eval()
+                if cfg.freeze_point_encoder:
+                    model.point_encoder.eval()
+                final = summary[-1]
+                log(f"\nvalidation step {step}: " + " | ".join(
+                    f"s{r['step']} L2 {r['L2']:.3f} L1 {r['L1']:.3f} rot {r['rot_rmse_deg']['mean']:.2f}° "
+                    f"trans {r['trans_rmse_cm']['mean']:.2f} cm" for r in summary))
+                with open(history_path, "a") as f:
+                    f.write(yaml.safe_dump({"step": step, "loss": loss, "val": summary},
+                                           default_flow_style=True, width=10_000))
+                score = (final["L2"], final["L1"], -final["rot_rmse_deg"]["mean"])
+                if best is None or tuple(best["score"]) < score:
+                    best = {"score": list(score), "step": step, "summary": summary}
+                    save_checkpoint(out / "best.pt", model, _metadata(cfg, step, summary))
+            if rank == 0 and (step % cfg.checkpoint_every == 0 or step == total):
+                tmp = out / "last.tmp.pt"
+                torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                            "scheduler": scheduler.state_dict(), "step": step, "best": best,
+                            "config": asdict(cfg)}, tmp)
+                tmp.replace(last)
+            if step >= total or (step % cfg.steps_per_epoch == 0):
+                break
+    if rank == 0:
+        save_checkpoint(out / "final.pt", model, _metadata(cfg, step, best["summary"] if best else None))
+    if distributed:
+        dist.barrier()
+        dist.destroy_process_group()
+    return best or {}
+
+
+def _metadata(cfg: TrainConfig, step: int, summary: list | None) -> dict:
+    return {"training": {"config": asdict(cfg), "step": step,
+                         "command": "projfusion-train " + " ".join(sys.argv[1:]),
+                         "seed": cfg.seed},
+            "training_data": f"{cfg.data.source} {cfg.data.train_seeds if cfg.data.source == 'synthetic' else cfg.data.sequences}",
+            "perturbation": {"max_rot_deg": cfg.max_rot_deg, "max_trans_m": cfg.max_trans_m},
+            "validation": summary}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="projfusion-train", description=__doc__.splitlines()[0])
+    parser.add_argument("--config", required=True, help="training YAML (config/train_*.yaml)")
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                        help="override config entries, e.g. --set epochs=2 data.train_seeds=[0,10]")
+    parser.add_argument("--no-resume", action="store_true", help="start afresh even if OUT/last.pt exists")
+    args = parser.parse_args(argv)
+    try:
+        cfg = load_train_config(args.config, args.set)
+    except (OSError, ValueError) as exc:
+        print(f"projfusion-train: error: {exc}", file=sys.stderr)
+        return 2
+    best = train(cfg, resume=not args.no_resume)
+    if best:
+        print(f"best validation at step {best['step']}: {best['summary'][-1]}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,110 @@
+"""Training smoke tests: the loss falls on a fixed batch; a run checkpoints, resumes, and runs
+as two DDP processes (gloo) through torchrun."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from conftest import REPO_ROOT
+from projfusion_core.config import load_model_config
+from projfusion_core.data.dataset import PerturbedSamples, prepare_frame
+from projfusion_core.data.synthetic import SyntheticConfig, generate_frame
+from projfusion_core.models.projfusion import ProjFusion
+from projfusion_core.train import lr_factor, load_train_config, train, train_step, TrainConfig
+
+TINY_MODEL = {
+    "name": "tiny_test", "image_size": [56, 112],
+    "image_encoder": {"embed_dim": 48, "depth": 1, "num_heads": 2},
+    "point_encoder": {"num_points": 1024, "num_groups": 16, "group_size": 16, "width": 48,
+                      "depth": 1, "num_heads": 2},
+    "attention": {"num_heads": 2, "head_dim": 16}, "aggregation": {"planes": 8},
+    "head": {"hidden": [32, 32]},
+}
+SMALL_WORLD = dict(lidar_azimuth_step_deg=0.6)
+
+
+@pytest.fixture(scope="module")
+def tiny_model_yaml(tmp_path_factory):
+    path = tmp_path_factory.mktemp("cfg") / "tiny.yaml"
+    path.write_text(yaml.safe_dump({"model": TINY_MODEL}))
+    return path
+
+
+def test_loss_falls_on_a_fixed_batch(tiny_model_yaml):
+    torch.manual_seed(0)
+    cfg = load_model_config(tiny_model_yaml)
+    world = SyntheticConfig.kitti(**SMALL_WORLD).with_image_size(448, 135)
+    frames = [prepare_frame(generate_frame(s, world), cfg) for s in range(2)]
+    samples = PerturbedSamples(frames, cfg, 10.0, 0.5, length=8, seed=1)
+    batch = torch.utils.data.default_collate([samples[i] for i in range(8)])
+    model = ProjFusion(cfg).train()
+    params = list(model.parameters())
+    opt = torch.optim.AdamW(params, lr=2e-3)
+    weights = torch.ones(6)
+    losses = [train_step(model, batch, opt, None, params, weights)[0] for _ in range(30)]
+    assert np.mean(losses[-5:]) < 0.6 * np.mean(losses[:5]), losses
+
+
+def test_schedule_warmup_cosine_floor():
+    cfg = TrainConfig(epochs=10, steps_per_epoch=100, warmup_epochs=2, warmup_start=0.1, lr_floor=0.05)
+    assert lr_factor(0, cfg) == pytest.approx(0.1)
+    assert lr_factor(200, cfg) == pytest.approx(1.0)
+    assert lr_factor(600, cfg) == pytest.approx(0.05 + 0.95 * 0.5)
+    assert lr_factor(1000, cfg) == pytest.approx(0.05)
+
+
+def _train_yaml(tmp_path, tiny_model_yaml, **extra) -> str:
+    data = {"train": {
+        "model": str(tiny_model_yaml),
+        "data": {"source": "synthetic", "train_seeds": [0, 3], "val_seeds": [1000000, 1000002],
+                 "synthetic_image_size": [448, 135], "synthetic_azimuth_step_deg": 0.6,
+                 "cache_dir": str(tmp_path / "scenes")},
+        "batch_size": 2, "epochs": 1, "steps_per_epoch": 4, "val_every": 2, "val_frames": 2,
+        "checkpoint_every": 2, "warmup_epochs": 0.5, "freeze_image_encoder": False,
+        "freeze_point_encoder": False, "out_dir": str(tmp_path / "run"), "seed": 3, **extra}}
+    path = tmp_path / "train.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return str(path)
+
+
+def test_train_checkpoints_and_resumes(tmp_path, tiny_model_yaml):
+    cfg = load_train_config(_train_yaml(tmp_path, tiny_model_yaml))
+    best = train(cfg, log=lambda *_: None)
+    run = tmp_path / "run"
+    assert (run / "best.pt").is_file() and (run / "final.pt").is_file()
+    assert best["step"] in (2, 4) and 0.0 <= best["summary"][-1]["L2"] <= 1.0
+    state = torch.load(run / "last.pt", weights_only=False)
+    assert state["step"] == 4
+    # Resume with more epochs continues from step 4, not from 0.
+    cfg2 = load_train_config(_train_yaml(tmp_path, tiny_model_yaml), ["epochs=2"])
+    logs: list[str] = []
+    train(cfg2, log=logs.append)
+    assert any("resumed" in line and "step 4" in line for line in logs)
+    assert torch.load(run / "last.pt", weights_only=False)["step"] == 8
+    from projfusion_core.calibrator import Calibrator
+    meta = Calibrator.from_checkpoint(run / "final.pt").metadata
+    assert meta["training"]["seed"] == 3 and meta["perturbation"]["max_trans_m"] == 0.5
+
+
+def test_unknown_training_key_is_named(tmp_path, tiny_model_yaml):
+    path = _train_yaml(tmp_path, tiny_model_yaml, learning_rat=1.0)
+    with pytest.raises(ValueError, match="train.learning_rat"):
+        load_train_config(path)
+
+
+def test_ddp_two_processes_gloo(tmp_path, tiny_model_yaml):
+    path = _train_yaml(tmp_path, tiny_model_yaml)
+    env = dict(os.environ, OMP_NUM_THREADS="1", MASTER_ADDR="127.0.0.1")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+           "--master_addr", "127.0.0.1", "--master_port", str(29500 + os.getpid() % 1000),
+           "-m", "projfusion_core.train", "--config", path, "--set", "threads=1"]
+    run = subprocess.run(cmd, cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=400)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert (tmp_path / "run" / "final.pt").is_file()
+    assert torch.load(tmp_path / "run" / "last.pt", weights_only=False)["step"] == 4
