@@ -1,0 +1,215 @@
+"""``make_bag``: write a rosbag2 bag of the calibration node's inputs, with ground truth.
+
+Sources: the synthetic street world (``--synthetic N --seed S``) or a folder of KITTI frames
+(``--kitti DIR``: the object layout ``DIR/{calib,image_2,velodyne}`` or an odometry sequence
+``DIR/{calib.txt,image_2,velodyne}``, or ``DIR/sequences/<NN>`` with ``--sequence``).
+
+Topics (the node's defaults)::
+
+    /camera/image_raw     sensor_msgs/msg/Image        rgb8, frame_id camera_optical
+    /camera/camera_info   sensor_msgs/msg/CameraInfo   K, D, size of the image
+    /lidar/points         sensor_msgs/msg/PointCloud2  x, y, z, intensity FLOAT32, frame_id lidar
+    /tf_static            tf2_msgs/msg/TFMessage       camera_optical <- lidar (T_cl, ground truth)
+
+Frame k is stamped ``start + k / rate`` (10 Hz by default) on the camera, the LiDAR
+``--lidar-offset-ms`` later (a few milliseconds, as from two unsynchronised drivers); the log
+time of every message is its header stamp. ``/tf_static`` is written once before the first
+frame and again whenever the ground truth changes (KITTI object frames carry their own
+calibration; ``--extrinsic per-scene`` synthetic scenes each have their own mount).
+
+Storage: MCAP (default) or sqlite3 (``--storage sqlite3``), written with rosbags.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from .bag_io import (CAMERA_INFO, IMAGE, POINTCLOUD2, STORAGE_CHOICES, TF_MESSAGE, BagError,
+                     BagWriter, build_camera_info, build_image, build_pointcloud2,
+                     build_tf_message)
+
+__all__ = ["main", "build_parser", "write_bag", "synthetic_frames", "kitti_frames"]
+
+IMAGE_TOPIC = "/camera/image_raw"
+CAMERA_INFO_TOPIC = "/camera/camera_info"
+POINTS_TOPIC = "/lidar/points"
+TF_STATIC_TOPIC = "/tf_static"
+CAMERA_FRAME = "camera_optical"
+LIDAR_FRAME = "lidar"
+DEFAULT_START_S = 1_700_000_000.0
+
+
+def synthetic_frames(n: int, seed: int, width: int | None = None, height: int | None = None,
+                     preset: str = "kitti", azimuth_step_deg: float | None = None,
+                     per_scene_extrinsic: bool = False) -> Iterator:
+    """``n`` synthetic frames, scene seeds ``seed .. seed + n - 1``.
+
+    Without ``per_scene_extrinsic`` the rig is fixed: every frame has the preset's nominal
+    mount (no per-scene jitter), as one car recorded over time.
+    """
+    from projfusion_core.data.synthetic import SyntheticConfig, generate_frame
+    if preset not in ("kitti", "nuscenes"):
+        raise ValueError(f"--preset: expected kitti or nuscenes, got {preset!r}")
+    cfg = getattr(SyntheticConfig, preset)()
+    if width or height:
+        cfg = cfg.with_image_size(int(width or cfg.width), int(height or cfg.height))
+    if azimuth_step_deg:
+        cfg = dataclasses.replace(cfg, lidar_azimuth_step_deg=float(azimuth_step_deg))
+    if not per_scene_extrinsic:
+        cfg = dataclasses.replace(cfg, rot_jitter_deg=0.0, trans_jitter_m=0.0)
+    for i in range(int(n)):
+        yield generate_frame(int(seed) + i, cfg)
+
+
+def kitti_frames(root: str | Path, sequence: str | None = None, limit: int | None = None,
+                 camera: int = 2) -> Iterator:
+    """Frames of a KITTI object folder or odometry sequence (``ValueError`` when empty)."""
+    from projfusion_core.data.kitti import KittiObject, KittiOdometry
+    root = Path(root)
+    if not root.is_dir():
+        raise ValueError(f"--kitti {root}: not a folder")
+    if (root / "calib").is_dir():
+        ds = KittiObject(root, camera=camera)
+    elif (root / "calib.txt").is_file() or (root / "sequences").is_dir() or sequence:
+        ds = KittiOdometry(root, sequence=sequence, camera=camera)
+    else:
+        raise ValueError(f"--kitti {root}: neither the KITTI object layout (calib/, "
+                         f"image_{camera}/, velodyne/) nor an odometry sequence (calib.txt, "
+                         f"image_{camera}/, velodyne/; or sequences/ with --sequence)")
+    if len(ds) == 0:
+        raise ValueError(f"--kitti {root}: no frames (no file stem present in all of the "
+                         f"calibration, image_{camera}/*.png and velodyne/*.bin)")
+    n = len(ds) if limit is None else min(int(limit), len(ds))
+    for i in range(n):
+        yield ds[i]
+
+
+def write_bag(out: str | Path, frames, storage: str = "mcap", rate_hz: float = 10.0,
+              lidar_offset_ms: float = 4.0, start_s: float = DEFAULT_START_S,
+              camera_frame: str = CAMERA_FRAME, lidar_frame: str = LIDAR_FRAME,
+              progress: bool = False) -> dict:
+    """Write ``frames`` (``projfusion_core`` Frames with ``T_gt``) into a rosbag2 bag.
+
+    Returns ``{"frames": n, "counts": {topic: n}, "path": str}``. When a frame fails to load,
+    the bag is closed with the frames written so far and the error propagates.
+    """
+    if not rate_hz > 0:
+        raise ValueError(f"--rate: expected > 0 Hz, got {rate_hz}")
+    period_ns = int(round(1e9 / rate_hz))
+    offset_ns = int(round(lidar_offset_ms * 1e6))
+    if abs(offset_ns) >= period_ns:
+        raise ValueError(f"--lidar-offset-ms {lidar_offset_ms} is not below the frame period "
+                         f"({period_ns * 1e-6:g} ms)")
+    t0 = int(round(start_s * 1e9))
+    n = 0
+    last_gt = None
+    with BagWriter(out, storage=storage) as bag:
+        ts = bag.ts
+        for k, frame in enumerate(frames):
+            t_cam = t0 + k * period_ns
+            t_lidar = t_cam + offset_ns
+            if frame.T_gt is not None and (last_gt is None
+                                           or not np.array_equal(last_gt, frame.T_gt)):
+                t_tf = min(t_cam, t_lidar) - 1_000_000 if n else t0 - period_ns // 2
+                bag.write(TF_STATIC_TOPIC, TF_MESSAGE, t_tf,
+                          build_tf_message(ts, [(camera_frame, lidar_frame, frame.T_gt)], t_tf))
+                last_gt = np.array(frame.T_gt, copy=True)
+            h, w = frame.image.shape[:2]
+            D = np.asarray(frame.D, dtype=np.float64).reshape(-1)
+            info = build_camera_info(ts, frame.K, w, h, camera_frame, t_cam, D=D,
+                                     distortion_model=frame.distortion_model or "plumb_bob")
+            events = [(t_cam, CAMERA_INFO_TOPIC, CAMERA_INFO, info),
+                      (t_cam, IMAGE_TOPIC, IMAGE, build_image(ts, frame.image, camera_frame,
+                                                              t_cam)),
+                      (t_lidar, POINTS_TOPIC, POINTCLOUD2,
+                       build_pointcloud2(ts, frame.points, lidar_frame, t_lidar))]
+            for t, topic, msgtype, msg in sorted(events, key=lambda e: e[0]):
+                bag.write(topic, msgtype, t, msg)
+            n += 1
+            if progress:
+                print(f"\rmake_bag: {n} frames", end="", file=sys.stderr, flush=True)
+        counts = dict(bag.counts)
+    if progress and n:
+        print(file=sys.stderr)
+    if n == 0:
+        raise ValueError("no frames to write")
+    return {"frames": n, "counts": counts, "path": str(out)}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="make_bag", description=__doc__.splitlines()[0],
+        epilog="Topics: /camera/image_raw, /camera/camera_info, /lidar/points, /tf_static "
+               "(camera_optical <- lidar = ground truth).")
+    p.add_argument("out", help="output bag directory (must not exist)")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--synthetic", type=int, metavar="N", help="N synthetic frames")
+    src.add_argument("--kitti", metavar="DIR", help="a folder of KITTI frames (object layout "
+                                                    "or odometry sequence)")
+    p.add_argument("--seed", type=int, default=0, help="first synthetic scene seed (default 0)")
+    p.add_argument("--preset", default="kitti", choices=("kitti", "nuscenes"),
+                   help="synthetic sensor preset (default kitti)")
+    p.add_argument("--width", type=int, default=None, help="synthetic image width (pixels; K "
+                                                           "is scaled)")
+    p.add_argument("--height", type=int, default=None, help="synthetic image height (pixels)")
+    p.add_argument("--azimuth-step", type=float, default=None, metavar="DEG",
+                   help="synthetic LiDAR azimuth step in degrees (coarser = fewer points)")
+    p.add_argument("--extrinsic", choices=("fixed", "per-scene"), default="fixed",
+                   help="synthetic ground truth: 'fixed' = the nominal mount for all frames "
+                        "(default), 'per-scene' = each scene's own jittered mount")
+    p.add_argument("--sequence", default=None, help="KITTI odometry sequence (with sequences/)")
+    p.add_argument("--camera", type=int, default=2, choices=(2, 3), help="KITTI camera")
+    p.add_argument("--max-frames", type=int, default=None, help="KITTI: at most this many")
+    p.add_argument("--storage", choices=STORAGE_CHOICES, default="mcap",
+                   help="rosbag2 storage plugin (default mcap)")
+    p.add_argument("--rate", type=float, default=10.0, help="frame rate in Hz (default 10)")
+    p.add_argument("--lidar-offset-ms", type=float, default=4.0,
+                   help="LiDAR stamp minus camera stamp, milliseconds (default 4)")
+    p.add_argument("--start", type=float, default=DEFAULT_START_S,
+                   help="stamp of the first frame, seconds since the epoch")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    out = Path(args.out)
+    try:
+        if out.exists():
+            raise BagError(f"output {out} already exists; remove it or choose another path")
+        if args.synthetic is not None:
+            if args.synthetic < 1:
+                raise ValueError(f"--synthetic: expected at least 1 frame, got {args.synthetic}")
+            frames = synthetic_frames(args.synthetic, args.seed, args.width, args.height,
+                                      args.preset, args.azimuth_step,
+                                      per_scene_extrinsic=args.extrinsic == "per-scene")
+            what = f"{args.synthetic} synthetic frames (seed {args.seed})"
+        else:
+            frames = kitti_frames(args.kitti, args.sequence, args.max_frames, args.camera)
+            first = next(frames)  # raises for an empty / malformed folder before the bag exists
+            frames = _chain(first, frames)
+            what = f"KITTI frames from {args.kitti}"
+        result = write_bag(out, frames, storage=args.storage, rate_hz=args.rate,
+                           lidar_offset_ms=args.lidar_offset_ms, start_s=args.start,
+                           progress=not args.quiet and sys.stderr.isatty())
+    except (BagError, ValueError, OSError, KeyError) as exc:
+        msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
+        print(f"make_bag: error: {msg}", file=sys.stderr)
+        return 2
+    counts = ", ".join(f"{t} {n}" for t, n in sorted(result["counts"].items()))
+    print(f"make_bag: wrote {result['path']} ({args.storage}): {what}; messages: {counts}")
+    return 0
+
+
+def _chain(first, rest):
+    yield first
+    yield from rest
+
+
+if __name__ == "__main__":
+    sys.exit(main())
