@@ -25,6 +25,7 @@ import re
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Callable, Protocol
 
 import numpy as np
@@ -373,10 +374,13 @@ class CalibrationPipeline:
         """From a ``PipelineParams``; loads the calibrator (``checkpoint``, ``device``,
         ``precision``) unless one is given."""
         if calibrator is None:
+            if params.checkpoint and not Path(params.checkpoint).expanduser().is_file():
+                raise FileNotFoundError(f"parameter 'checkpoint': {params.checkpoint} does not "
+                                        "exist (empty = the shipped model)")
             from projfusion_core.calibrator import Calibrator
-            calibrator = Calibrator.from_checkpoint(params.checkpoint or None,
-                                                    device=params.device,
-                                                    precision=params.precision)
+            calibrator = Calibrator.from_checkpoint(
+                str(Path(params.checkpoint).expanduser()) if params.checkpoint else None,
+                device=params.device, precision=params.precision)
         return cls(calibrator, params.initial_extrinsic_matrix(), steps=params.steps,
                    min_confidence=params.min_confidence, max_stamp_diff_s=params.sync_slop_s,
                    camera_frame=params.camera_frame, lidar_frame=params.lidar_frame, **kwargs)
