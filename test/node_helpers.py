@@ -230,6 +230,7 @@ class RosClient:
         self.reset = n.create_client(Trigger, f"{target}/reset")
         self.target = target
         self.info_sent = 0
+        self._info_key: tuple | None = None
 
     def spin_until(self, cond: Callable[[], Any], timeout: float, alive: Callable[[], bool]
                    = lambda: True) -> Any:
@@ -270,7 +271,10 @@ class RosClient:
         """CameraInfo (waiting until the node has it), then image and points, same stamp."""
         h, w = image.shape[:2]
         self.publish_camera_info(camera_info_msg(K, w, h, stamp_ns, camera_frame))
-        assert self.wait_camera_info_received(alive=alive), "the node did not get the CameraInfo"
+        key = (np.asarray(K, dtype=np.float64).tobytes(), w, h)
+        if key != self._info_key:  # a new calibration must be there before the image
+            assert self.wait_camera_info_received(alive=alive), "the node missed the CameraInfo"
+            self._info_key = key
         self.image_pub.publish(image_msg(image, stamp_ns, camera_frame))
         self.points_pub.publish(pointcloud_msg(points, stamp_ns, lidar_frame))
 
