@@ -1,0 +1,820 @@
+"""``replay``: run the calibration node's pipeline over recorded bags, offline, in bag time.
+
+Reads rosbag2 bags (directories, ``.db3`` / ``.mcap`` storage files; sqlite3 or MCAP) and ROS 1
+``.bag`` files through rosbags, and plain ``.mcap`` files through ``mcap`` +
+``mcap-ros2-support`` (no ROS install needed). It takes the node's own params file
+(``--params-file``: topics, checkpoint, steps, thresholds, initial extrinsic) and feeds the
+messages, in log-time order, through the node's ``FrameSynchronizer`` and
+``CalibrationPipeline``: every synchronised image/cloud pair is calibrated (or, with
+``--node-timer``, the newest pair once per ``period_s`` of bag time, as the live node does).
+
+Ground truth (``--ground-truth auto``): the params entry ``ground_truth_extrinsic`` (x y z qx qy
+qz qw) when given, else the bag's ``/tf_static`` (the transform between the camera frame of the
+images and the LiDAR frame of the clouds: ``header.frame_id = camera``, ``child_frame_id =
+lidar`` gives T_cl; the inverse direction and chains through other frames are resolved too),
+else none (metrics are then null).
+
+Initial extrinsic: the params file's ``initial_extrinsic`` (the node's behaviour: each frame
+starts from the latest accepted estimate), or with ``--perturb DEG M`` the ground truth
+perturbed by the paper's protocol (``T_init = G · T_gt``, rotation up to DEG degrees and
+translation up to M metres), drawn with ``--seed``:
+
+* ``--perturb-mode frame`` (default, recommended): a new draw for every frame, each frame
+  calibrated from its own ``T_init`` — the per-step metrics are the paper's (as
+  ``projfusion-eval``);
+* ``--perturb-mode bag``: one draw per bag; the first frame starts there and later frames start
+  from the accepted extrinsic, as on the robot (online recalibration).
+
+Outputs in ``--out DIR``: ``results.csv`` (one row a frame, written as it goes),
+``summary.json`` (``{"frames": N, "per_step": [...], ...}``: the per-step fields of
+``projfusion-eval``, plus latency, acceptance and the accepted extrinsic's error over time) and
+overlay PNGs (LiDAR points on the image with the initial extrinsic above and the estimate
+below) of the first, worst and last frames.
+
+A bag that is corrupt, truncated, lacks a topic or has one of the wrong type stops the replay
+with one error line (exit code 1); the frames processed before stay in the outputs.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import inspect
+import json
+import os
+import sys
+import tempfile
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+from .bag_io import (CAMERA_INFO, COMPRESSED_IMAGE, IMAGE, POINTCLOUD2, TF_MESSAGE, BagError,
+                     BagReader, StaticTfBuffer, open_bag)
+from .conversions import (camera_info_to_intrinsics, compressed_image_to_rgb, image_to_rgb,
+                          matrix_from_quaternion, matrix_to_transform_fields, pointcloud2_to_xyzi,
+                          stamp_to_ns)
+
+__all__ = ["main", "build_parser", "ReplayError", "ReplayOptions", "Replay", "load_replay_params",
+           "RESULTS_COLUMNS", "PERTURB_MODES", "GROUND_TRUTH_SOURCES"]
+
+PERTURB_MODES = ("frame", "bag")
+GROUND_TRUTH_SOURCES = ("auto", "params", "tf_static", "none")
+GT_PARAM = "ground_truth_extrinsic"
+POSE_FIELDS = ("x", "y", "z", "qx", "qy", "qz", "qw")
+ERROR_FIELDS = ("rot_err_deg", "trans_err_cm")
+
+RESULTS_COLUMNS = (
+    ["bag", "frame", "image_stamp_ns", "points_stamp_ns", "dt_ms", "camera_frame", "lidar_frame"]
+    + [f"init_{f}" for f in POSE_FIELDS] + [f"est_{f}" for f in POSE_FIELDS]
+    + ["confidence", "accepted", "reason", "latency_ms"]
+    + [f"gt_{f}" for f in POSE_FIELDS]
+    + [f"init_{f}" for f in ERROR_FIELDS] + [f"est_{f}" for f in ERROR_FIELDS]
+    + ["est_L1", "est_L2"] + [f"accepted_{f}" for f in ERROR_FIELDS]
+)
+
+
+class ReplayError(Exception):
+    """A replay that cannot go on (bad bag, missing topic, ...): one line for the user."""
+
+
+# ------------------------------------------------------------------------------ parameters
+def _strip_key(data: Any, key: str) -> list:
+    """Remove ``key`` from every ``ros__parameters`` mapping of a params YAML; the values."""
+    found = []
+    if isinstance(data, dict):
+        params = data.get("ros__parameters")
+        if isinstance(params, dict) and key in params:
+            found.append(params.pop(key))
+        for k, v in data.items():
+            if k != "ros__parameters":
+                found += _strip_key(v, key)
+    return found
+
+
+def _gt_matrix(values: Any, where: str) -> np.ndarray:
+    v = np.asarray(values, dtype=np.float64).reshape(-1) if values is not None else np.zeros(0)
+    if v.shape != (7,) or not np.all(np.isfinite(v)) or np.linalg.norm(v[3:]) < 1e-9:
+        raise ValueError(f"{where}: {GT_PARAM} must be 7 finite numbers x y z qx qy qz qw with a "
+                         f"non-zero quaternion, got {values!r}")
+    T = np.eye(4)
+    T[:3, :3] = matrix_from_quaternion(v[3:])
+    T[:3, 3] = v[:3]
+    return T
+
+
+def load_replay_params(path: str | Path | None) -> tuple[Any, np.ndarray | None]:
+    """``(PipelineParams, ground-truth T_cl or None)`` of the node's params file (defaults when
+    ``path`` is None). ``ground_truth_extrinsic`` (7 numbers) is read here: it is not a node
+    parameter (ValueError for a bad file, naming the file)."""
+    from .params import PipelineParams, load_params_file
+    if path is None:
+        return PipelineParams(), None
+    path = Path(path)
+    gt_values: list = []
+    try:
+        import yaml
+        data = yaml.safe_load(path.read_text())
+        gt_values = _strip_key(data, GT_PARAM)
+    except Exception:  # noqa: BLE001 - load_params_file below reports the problem properly
+        data = None
+    if not gt_values:
+        params = load_params_file(path)
+        gt = getattr(params, GT_PARAM, None)
+        return params, (_gt_matrix(gt, f"params file {path}") if gt else None)
+    # the node's loader does not know ground_truth_extrinsic: load the file without it
+    import yaml
+    fd, tmp = tempfile.mkstemp(suffix=".yaml", prefix="replay_params_")
+    try:
+        with os.fdopen(fd, "w") as f:
+            yaml.safe_dump(data, f)
+        try:
+            params = load_params_file(tmp)
+        except ValueError as exc:
+            raise ValueError(str(exc).replace(tmp, str(path))) from None
+    finally:
+        os.unlink(tmp)
+    return params, _gt_matrix(gt_values[-1], f"params file {path}")
+
+
+def _pose(T: np.ndarray | None) -> list:
+    if T is None:
+        return [""] * 7
+    t, q = matrix_to_transform_fields(T)
+    return [float(v) for v in (*t, *q)]
+
+
+# ------------------------------------------------------------------------------ helpers
+class _RecordingCalibrator:
+    """The pipeline's calibrator, unchanged, remembering its last result (for per-step errors
+    when the pipeline's ``Estimate`` does not carry ``per_step``)."""
+
+    def __init__(self, calibrator: Any) -> None:
+        self._inner = calibrator
+        self.last = None
+
+    def calibrate(self, *args: Any, **kwargs: Any) -> Any:
+        self.last = None
+        self.last = self._inner.calibrate(*args, **kwargs)
+        return self.last
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._inner, name)
+
+
+class _Progress:
+    """A one-line progress bar on stderr (only when enabled)."""
+
+    def __init__(self, total: int | None, enabled: bool) -> None:
+        self.total, self.enabled = total, enabled
+        self.t0 = time.monotonic()
+        self._last = 0.0
+        self._shown = False
+
+    def update(self, images: int, frames: int, force: bool = False) -> None:
+        if not self.enabled:
+            return
+        now = time.monotonic()
+        if not force and now - self._last < 0.2:
+            return
+        self._last = now
+        rate = frames / max(now - self.t0, 1e-9)
+        if self.total:
+            frac = min(1.0, images / self.total)
+            bar = "#" * int(round(30 * frac))
+            head = f"[{bar:<30}] {images}/{self.total} images"
+        else:
+            head = f"{images} images"
+        print(f"\rreplay: {head}, {frames} frames, {rate:.2f} frames/s", end="",
+              file=sys.stderr, flush=True)
+        self._shown = True
+
+    def close(self) -> None:
+        if self._shown:
+            print(file=sys.stderr, flush=True)
+            self._shown = False
+
+
+@dataclass
+class _Msg:
+    """A converted message in the synchroniser (as the node keeps it)."""
+
+    data: np.ndarray
+    frame_id: str
+
+
+@dataclass
+class ReplayOptions:
+    """What to replay and how (see :func:`build_parser` for the meaning)."""
+
+    bags: list[str]
+    params: Any
+    out_dir: str
+    gt_params: np.ndarray | None = None
+    ground_truth: str = "auto"
+    perturb: tuple[float, float] | None = None
+    perturb_mode: str = "frame"
+    seed: int = 0
+    max_frames: int | None = None
+    node_timer: bool = False
+    tf_topic: str = "/tf_static"
+    overlays: bool = True
+    progress: bool = False
+
+
+@dataclass
+class _Record:
+    """What is kept of a frame for the summary and the overlays."""
+
+    index: int
+    stamp_ns: int
+    estimate: Any
+    T_gt: np.ndarray | None
+    per_step: list | None
+    badness: float | None = None
+
+
+@dataclass
+class _Stats:
+    frames: int = 0
+    estimates: int = 0
+    accepted: int = 0
+    images: int = 0
+    reasons: Counter = field(default_factory=Counter)
+    message_rejects: Counter = field(default_factory=Counter)
+    latencies: list = field(default_factory=list)
+    step_errors: list = field(default_factory=list)
+    init_errors: list = field(default_factory=list)
+    accepted_over_time: list = field(default_factory=list)
+    sync: dict = field(default_factory=dict)
+
+
+# ------------------------------------------------------------------------------ replay
+class Replay:
+    """Runs :class:`ReplayOptions` (use :meth:`run`); writes the outputs as it goes."""
+
+    def __init__(self, options: ReplayOptions, calibrator: Any = None) -> None:
+        from .pipeline import CalibrationPipeline
+        self.opt = options
+        self.params = options.params
+        if options.perturb_mode not in PERTURB_MODES:
+            raise ValueError(f"--perturb-mode: expected one of {PERTURB_MODES}")
+        if options.ground_truth not in GROUND_TRUTH_SOURCES:
+            raise ValueError(f"--ground-truth: expected one of {GROUND_TRUTH_SOURCES}")
+        if options.ground_truth == "params" and options.gt_params is None:
+            raise ValueError(f"--ground-truth params: the params file has no {GT_PARAM}")
+        if options.perturb is not None and options.ground_truth == "none":
+            raise ValueError("--perturb needs a ground truth; not with --ground-truth none")
+        if options.perturb is not None and not (options.perturb[0] >= 0
+                                                and options.perturb[1] >= 0):
+            raise ValueError(f"--perturb: expected DEG >= 0 and M >= 0, got {options.perturb}")
+        self._pipeline_cls = CalibrationPipeline
+        self._native_T_init = "T_init" in inspect.signature(CalibrationPipeline.process).parameters
+        self._given_calibrator = calibrator
+        self.calibrator: _RecordingCalibrator | None = None  # loaded by run(), after the checks
+        self.out = Path(options.out_dir)
+        self.rng = np.random.default_rng(options.seed)
+        self.stats = _Stats()
+        self.records: dict[str, _Record] = {}
+        self.error: str | None = None
+        self.complete = False
+        self.gt_sources: Counter = Counter()
+        self.bag_infos: list[dict] = []
+        self._csv = None
+        self._writer = None
+
+    # -------------------------------------------------------------- topics
+    def _expected_topics(self) -> dict[str, tuple[str, str]]:
+        p = self.params
+        image_type = COMPRESSED_IMAGE if p.use_compressed else IMAGE
+        return {"image_topic": (p.image_topic_resolved, image_type),
+                "camera_info_topic": (p.camera_info_topic, CAMERA_INFO),
+                "points_topic": (p.points_topic, POINTCLOUD2)}
+
+    def check_bag(self, bag: BagReader) -> None:
+        """ReplayError unless the bag has the three input topics with the right types."""
+        topics = bag.topics
+        listing = ", ".join(f"{t} ({m})" for t, m in sorted(topics.items())) or "none"
+        for param, (topic, msgtype) in self._expected_topics().items():
+            if topic not in topics:
+                hint = " (it is not written by the recorder; is it in another bag?)" \
+                    if param == "camera_info_topic" else ""
+                raise ReplayError(f"{bag.path}: topic {topic!r} ({param}) is not in the bag"
+                                  f"{hint}; topics in the bag: {listing}")
+            if topics[topic] != msgtype:
+                raise ReplayError(f"{bag.path}: topic {topic!r} ({param}) has type "
+                                  f"{topics[topic]}; expected {msgtype}")
+            if bag.counts.get(topic) == 0:
+                raise ReplayError(f"{bag.path}: topic {topic!r} ({param}) has no messages")
+
+    # -------------------------------------------------------------- outputs
+    def _open_outputs(self) -> None:
+        self.out.mkdir(parents=True, exist_ok=True)
+        self._csv = open(self.out / "results.csv", "w", newline="")
+        self._writer = csv.writer(self._csv)
+        self._writer.writerow(RESULTS_COLUMNS)
+        self._csv.flush()
+
+    def _write_row(self, row: list) -> None:
+        self._writer.writerow(["" if v is None else v for v in row])
+        self._csv.flush()
+
+    # -------------------------------------------------------------- ground truth
+    def _read_tf(self, bag: BagReader) -> StaticTfBuffer:
+        buf = StaticTfBuffer()
+        topic = self.opt.tf_topic
+        if self.opt.ground_truth in ("params", "none") or topic not in bag.topics:
+            return buf
+        if bag.topics[topic] != TF_MESSAGE:
+            print(f"replay: warning: {bag.path}: {topic} has type {bag.topics[topic]}, not "
+                  f"{TF_MESSAGE}; ignored", file=sys.stderr)
+            return buf
+        try:
+            for m in bag.messages([topic]):
+                buf.add_message(m.msg, m.log_time_ns)
+        except BagError as exc:
+            if not len(buf):
+                raise
+            print(f"replay: warning: {exc} (while reading {topic})", file=sys.stderr)
+        return buf
+
+    def _ground_truth(self, tf: StaticTfBuffer, camera: str, lidar: str,
+                      stamp_ns: int) -> tuple[np.ndarray | None, str]:
+        mode = self.opt.ground_truth
+        if mode in ("auto", "params") and self.opt.gt_params is not None:
+            return self.opt.gt_params, "params"
+        if mode in ("auto", "tf_static"):
+            T = tf.lookup(camera, lidar, stamp_ns)
+            if T is not None:
+                return T, "tf_static"
+        return None, "none"
+
+    # -------------------------------------------------------------- frames
+    def _new_pipeline(self, T_initial: np.ndarray | None) -> Any:
+        params = self.params
+        if T_initial is not None:
+            t, q = matrix_to_transform_fields(T_initial)
+            params = params.replace(initial_extrinsic=[float(v) for v in (*t, *q)])
+        return self._pipeline_cls.from_params(params, calibrator=self.calibrator)
+
+    def _draw_init(self, T_gt: np.ndarray) -> np.ndarray:
+        from projfusion_core.data.perturbation import perturb, sample_perturbation
+        deg, m = self.opt.perturb
+        xi = sample_perturbation(self.rng, deg, m, 1)[0]
+        return perturb(T_gt, xi)
+
+    def _process(self, bag_state: dict, pair: Any) -> None:
+        from projfusion_core.geometry import calibration_errors
+        from .pipeline import PipelineFrame
+        intr = pair.camera_info
+        camera = pair.image.frame_id or (intr.frame_id if intr is not None else "") \
+            or self.params.camera_frame
+        lidar = pair.points.frame_id or self.params.lidar_frame
+        frame = PipelineFrame(image=pair.image.data, points=pair.points.data, intrinsics=intr,
+                              image_stamp_ns=pair.image_stamp_ns,
+                              points_stamp_ns=pair.points_stamp_ns, camera_frame=camera,
+                              lidar_frame=lidar)
+        T_gt, source = self._ground_truth(bag_state["tf"], camera, lidar, pair.image_stamp_ns)
+        self.gt_sources[source] += 1
+        if self.opt.perturb is not None and T_gt is None:
+            frames = ", ".join(bag_state["tf"].frames()) or "none"
+            raise ReplayError(f"{bag_state['path']}: --perturb needs the ground truth, but there "
+                              f"is no {self.opt.tf_topic} transform between {camera!r} and "
+                              f"{lidar!r} (frames in {self.opt.tf_topic}: {frames}) and no "
+                              f"{GT_PARAM} in the params file")
+        T_init = None
+        pipeline = bag_state.get("pipeline")
+        if self.opt.perturb is not None and self.opt.perturb_mode == "frame":
+            T_init = self._draw_init(T_gt)
+            if pipeline is None or not self._native_T_init:
+                pipeline = self._new_pipeline(T_init)
+                bag_state["pipeline"] = pipeline
+        elif pipeline is None:
+            T0 = self._draw_init(T_gt) if self.opt.perturb is not None else None
+            pipeline = bag_state["pipeline"] = self._new_pipeline(T0)
+
+        self.calibrator.last = None
+        if T_init is not None and self._native_T_init:
+            est = pipeline.process(frame, T_init=T_init)
+        else:
+            est = pipeline.process(frame)
+        per_step = getattr(est, "per_step", None)
+        if per_step is None and est.T_raw is not None and self.calibrator.last is not None:
+            per_step = list(self.calibrator.last.per_step)
+
+        s = self.stats
+        index = s.frames
+        s.frames += 1
+        if est.T_accepted is not None:
+            bag_state["accepted"] = est.T_accepted
+        T_acc = bag_state.get("accepted")
+        latency = est.timings.get("pipeline_ms")
+        if est.T_raw is not None:
+            s.estimates += 1
+            if latency is not None:
+                s.latencies.append(float(latency))
+        if est.accepted:
+            s.accepted += 1
+        s.reasons[est.reason or "accepted"] += 1
+
+        init_err = est_err = acc_err = None
+        badness = None
+        if T_gt is not None:
+            init_err = calibration_errors(est.T_init, T_gt)
+            s.init_errors.append(init_err)
+            if est.T_raw is not None and per_step:
+                step_errs = [calibration_errors(T, T_gt) for T in per_step]
+                while len(s.step_errors) < len(step_errs):
+                    s.step_errors.append([])
+                for k, e in enumerate(step_errs):
+                    s.step_errors[k].append(e)
+                est_err = step_errs[-1]
+                badness = (float(est_err["rot_rmse_deg"][0])
+                           + float(est_err["trans_rmse_cm"][0]) / 2.5)
+            if T_acc is not None:
+                acc_err = calibration_errors(T_acc, T_gt)
+                s.accepted_over_time.append({
+                    "frame": index, "stamp_ns": int(est.stamp_ns),
+                    "rot_rmse_deg": float(acc_err["rot_rmse_deg"][0]),
+                    "trans_rmse_cm": float(acc_err["trans_rmse_cm"][0])})
+        elif est.T_raw is not None and est.confidence is not None:
+            badness = 1.0 - float(est.confidence)
+
+        def err(e, key):
+            return "" if e is None else float(e[key][0])
+
+        self._write_row(
+            [bag_state["name"], index, int(pair.image_stamp_ns), int(pair.points_stamp_ns),
+             (pair.points_stamp_ns - pair.image_stamp_ns) * 1e-6, est.camera_frame,
+             est.lidar_frame]
+            + _pose(est.T_init) + _pose(est.T_raw)
+            + ["" if est.confidence is None else float(est.confidence), int(bool(est.accepted)),
+               est.reason, "" if latency is None else float(latency)]
+            + _pose(T_gt)
+            + [err(init_err, "rot_rmse_deg"), err(init_err, "trans_rmse_cm"),
+               err(est_err, "rot_rmse_deg"), err(est_err, "trans_rmse_cm"),
+               "" if est_err is None else int(bool(est_err["L1"][0])),
+               "" if est_err is None else int(bool(est_err["L2"][0])),
+               err(acc_err, "rot_rmse_deg"), err(acc_err, "trans_rmse_cm")])
+
+        if est.T_raw is not None and est.image_rect is not None:
+            rec = _Record(index, int(est.stamp_ns), est, T_gt, per_step, badness)
+            if "first" not in self.records:
+                self.records["first"] = rec
+            self.records["last"] = rec
+            worst = self.records.get("worst")
+            if badness is not None and (worst is None or worst.badness is None
+                                        or badness > worst.badness):
+                self.records["worst"] = rec
+
+    # -------------------------------------------------------------- one bag
+    def _replay_bag(self, path: str) -> None:
+        from .sync import FrameSynchronizer
+        p = self.params
+        with open_bag(path) as bag:
+            self.check_bag(bag)
+            info = {"path": str(path), "kind": bag.kind, "frames": 0}
+            self.bag_infos.append(info)
+            tf = self._read_tf(bag)
+            info["tf_static_transforms"] = len(tf)
+            state: dict[str, Any] = {"path": str(path), "name": Path(path).name, "tf": tf}
+            sync = FrameSynchronizer(slop_s=p.sync_slop_s, queue_size=p.sync_queue_size)
+            topics = self._expected_topics()
+            image_topic = topics["image_topic"][0]
+            info_topic = topics["camera_info_topic"][0]
+            points_topic = topics["points_topic"][0]
+            period_ns = int(round(p.period_s * 1e9))
+            next_tick: int | None = None
+            frames_before = self.stats.frames
+
+            def handle(pairs: Iterable) -> None:
+                for pair in pairs:
+                    if self._done():
+                        return
+                    self._process(state, pair)
+                    self._progress.update(self.stats.images, self.stats.frames)
+
+            try:
+                for m in bag.messages([image_topic, info_topic, points_topic]):
+                    pairs: list = []
+                    if m.topic == info_topic:
+                        try:
+                            sync.set_camera_info(camera_info_to_intrinsics(m.msg))
+                        except ValueError as exc:
+                            self._reject_message("camera_info", exc)
+                    elif m.topic == image_topic:
+                        self.stats.images += 1
+                        try:
+                            rgb = (compressed_image_to_rgb(m.msg) if p.use_compressed
+                                   else image_to_rgb(m.msg))
+                            pairs = sync.add_image(stamp_to_ns(m.msg.header.stamp),
+                                                   _Msg(rgb, str(m.msg.header.frame_id)))
+                        except ValueError as exc:
+                            self._reject_message("image", exc)
+                    else:
+                        try:
+                            xyzi = pointcloud2_to_xyzi(m.msg)
+                            pairs = sync.add_points(stamp_to_ns(m.msg.header.stamp),
+                                                    _Msg(xyzi, str(m.msg.header.frame_id)))
+                        except ValueError as exc:
+                            self._reject_message("points", exc)
+                    if self.opt.node_timer:
+                        # the node's timer in bag time: the newest pair once per period_s
+                        if next_tick is None:
+                            next_tick = m.log_time_ns + period_ns
+                        while m.log_time_ns >= next_tick and not self._done():
+                            next_tick += period_ns
+                            pair = sync.pop_newest()
+                            if pair is not None:
+                                handle([pair])
+                    else:
+                        handle(pairs)
+                    if self._done():
+                        break
+                    self._progress.update(self.stats.images, self.stats.frames)
+                if not self._done():  # end of the bag: what the synchroniser still holds
+                    rest = sync.flush()
+                    if self.opt.node_timer:
+                        pair = sync.pop_newest()
+                        rest = [pair] if pair is not None else []
+                    handle(rest)
+            finally:
+                self.stats.sync = _add_counts(self.stats.sync, sync.stats())
+                info["frames"] = self.stats.frames - frames_before
+
+    def _reject_message(self, kind: str, exc: ValueError) -> None:
+        from .pipeline import message_error_reason
+        reason = message_error_reason(exc, kind)
+        if not self.stats.message_rejects[reason]:
+            print(f"replay: warning: skipping a malformed {kind} message ({reason}): {exc}",
+                  file=sys.stderr)
+        self.stats.message_rejects[reason] += 1
+
+    def _done(self) -> bool:
+        return self.opt.max_frames is not None and self.stats.frames >= self.opt.max_frames
+
+    # -------------------------------------------------------------- run
+    def run(self) -> dict:
+        """Replay every bag; returns the summary (also written to ``summary.json``). Raises
+        ReplayError / BagError after writing what was done."""
+        totals = []
+        for path in self.opt.bags:  # check every bag before the long work starts
+            with open_bag(path) as bag:
+                self.check_bag(bag)
+                totals.append(bag.counts.get(self._expected_topics()["image_topic"][0]))
+        total = None if any(t is None for t in totals) else int(sum(totals))
+        if self.opt.max_frames is not None and total is not None:
+            total = min(total, int(self.opt.max_frames))
+        if self.calibrator is None:  # the model is loaded once the bags look right
+            base = self._pipeline_cls.from_params(self.params, calibrator=self._given_calibrator)
+            self.calibrator = _RecordingCalibrator(base.calibrator)
+        self._progress = _Progress(total, self.opt.progress)
+        self._open_outputs()
+        try:
+            for path in self.opt.bags:
+                if self._done():
+                    break
+                self._replay_bag(path)
+            self.complete = True
+        except (BagError, ReplayError) as exc:
+            self.error = str(exc)
+            raise
+        except KeyboardInterrupt:
+            self.error = "interrupted"
+            raise
+        finally:
+            self._progress.close()
+            if self._csv is not None:
+                self._csv.close()
+            summary = self.summary()
+            with open(self.out / "summary.json", "w") as f:
+                json.dump(summary, f, indent=2)
+        return summary
+
+    # -------------------------------------------------------------- summary
+    def _null_per_step(self) -> list[dict]:
+        from projfusion_core.evaluate import METRIC_KEYS
+        return [{"step": k + 1, **{key: None for key in METRIC_KEYS}, "L1": None, "L2": None}
+                for k in range(int(self.params.steps))]
+
+    def summary(self) -> dict:
+        from projfusion_core.evaluate import per_step_summary
+        from projfusion_core.geometry import summarize_errors
+        s = self.stats
+        per_step = per_step_summary(s.step_errors) if s.step_errors and s.step_errors[0] \
+            else self._null_per_step()
+        initial = None
+        if s.init_errors:
+            summ = summarize_errors(s.init_errors)
+            initial = {k: summ[k] for k in ("rot_rmse_deg", "rot_mae_deg", "trans_rmse_cm",
+                                            "trans_mae_cm", "L1", "L2")}
+        lat = np.asarray(s.latencies, dtype=np.float64)
+        latency = ({"median_per_frame": float(np.median(lat)), "mean": float(lat.mean()),
+                    "p95": float(np.percentile(lat, 95)), "max": float(lat.max())}
+                   if lat.size else {"median_per_frame": None, "mean": None, "p95": None,
+                                     "max": None})
+        over_time = s.accepted_over_time
+        overlays = self.write_overlays() if self.opt.overlays else {}
+        perturb = None
+        if self.opt.perturb is not None:
+            perturb = {"max_rot_deg": self.opt.perturb[0], "max_trans_m": self.opt.perturb[1],
+                       "mode": self.opt.perturb_mode, "seed": self.opt.seed,
+                       "draw": "one per frame" if self.opt.perturb_mode == "frame"
+                       else "one per bag"}
+        sources = {k: v for k, v in self.gt_sources.items()}
+        return {
+            "frames": s.frames,
+            "samples": len(s.step_errors[0]) if s.step_errors else 0,
+            "per_step": per_step,
+            "initial_error": initial,
+            "latency_ms": latency,
+            "acceptance": {
+                "estimates": s.estimates,
+                "accepted": s.accepted,
+                "accepted_fraction": (s.accepted / s.frames) if s.frames else None,
+                "outcomes": dict(s.reasons),
+                "messages_rejected": dict(s.message_rejects),
+            },
+            "accepted_extrinsic": {
+                "final_error": over_time[-1] if over_time else None,
+                "error_over_time": over_time,
+            },
+            "initial_extrinsic": ("perturbed ground truth" if perturb
+                                  else "params initial_extrinsic, then the accepted estimate"),
+            "perturbation": perturb,
+            "ground_truth": {"mode": self.opt.ground_truth, "frames_by_source": sources},
+            "steps": int(self.params.steps),
+            "min_confidence": float(self.params.min_confidence),
+            "node_timer": bool(self.opt.node_timer),
+            "bags": self.bag_infos,
+            "sync": s.sync,
+            "images": s.images,
+            "overlays": overlays,
+            "complete": bool(self.complete),
+            "error": self.error,
+        }
+
+    def write_overlays(self) -> dict[str, str]:
+        """``overlay_{first,worst,last}.png``: initial extrinsic (top) vs estimate (bottom)."""
+        import cv2
+        from projfusion_core.overlay import draw_overlay
+        out = {}
+        for which in ("first", "worst", "last"):
+            rec = self.records.get(which)
+            if rec is None:
+                continue
+            est = rec.estimate
+            top = draw_overlay(est.image_rect, est.points, est.K, est.T_init)
+            bottom = draw_overlay(est.image_rect, est.points, est.K, est.T_raw)
+            for img, label in ((top, "initial"), (bottom, "estimate")):
+                cv2.putText(img, f"{label} (frame {rec.index})", (5, 15),
+                            cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+            panel = np.concatenate([top, np.full((2, top.shape[1], 3), 255, np.uint8), bottom])
+            path = self.out / f"overlay_{which}.png"
+            if cv2.imwrite(str(path), np.ascontiguousarray(panel[..., ::-1])):
+                out[which] = str(path)
+        return out
+
+
+def _add_counts(a: dict, b: dict) -> dict:
+    out = dict(a)
+    for k, v in b.items():
+        if isinstance(v, (int, float)):
+            out[k] = out.get(k, 0) + v
+    return out
+
+
+# ------------------------------------------------------------------------------ CLI
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="replay", formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Run the calibration node's pipeline over recorded bags (rosbag2 sqlite3 / "
+                    "MCAP, ROS 1 .bag, plain .mcap), offline, in bag time.",
+        epilog="Outputs: DIR/results.csv (one row a frame), DIR/summary.json (per-step metrics "
+               "as projfusion-eval, latency, acceptance), DIR/overlay_{first,worst,last}.png.\n"
+               "Exit codes: 0 done, 1 a bag problem (frames processed before it are kept), "
+               "2 bad arguments or params file.")
+    p.add_argument("bags", nargs="+", metavar="BAG",
+                   help="rosbag2 directory, .db3/.mcap file or ROS 1 .bag; several are replayed "
+                        "one after the other (the calibration restarts at each)")
+    p.add_argument("--params-file", default=None,
+                   help="the node's params file (projfusion_calibrator: ros__parameters: ...); "
+                        f"may also hold {GT_PARAM}: [x, y, z, qx, qy, qz, qw]")
+    p.add_argument("--out", default="replay_out", help="output folder (default replay_out)")
+    p.add_argument("--checkpoint", default=None, help="override the params file's checkpoint")
+    p.add_argument("--device", default=None, help="override the params file's device")
+    p.add_argument("--steps", type=int, default=None, help="override the params file's steps")
+    p.add_argument("--perturb", type=float, nargs=2, metavar=("DEG", "M"), default=None,
+                   help="start from the ground truth perturbed by the paper's protocol "
+                        "(rotation up to DEG degrees, translation up to M metres)")
+    p.add_argument("--perturb-mode", choices=PERTURB_MODES, default="frame",
+                   help="'frame' (default, recommended: the paper's metrics): a new draw for "
+                        "every frame, each calibrated from its own perturbed start; 'bag': one "
+                        "draw per bag, later frames start from the accepted estimate")
+    p.add_argument("--seed", type=int, default=0, help="seed of the perturbation draws")
+    p.add_argument("--max-frames", type=int, default=None, metavar="N",
+                   help="stop after N synchronised frames")
+    p.add_argument("--ground-truth", choices=GROUND_TRUTH_SOURCES, default="auto",
+                   help=f"'auto' (default): the params file's {GT_PARAM}, else the bag's "
+                        "/tf_static, else none")
+    p.add_argument("--tf-topic", default="/tf_static", help="static transforms topic")
+    p.add_argument("--node-timer", action="store_true",
+                   help="like the live node: calibrate the newest pair once per period_s of bag "
+                        "time (default: every synchronised pair)")
+    p.add_argument("--no-overlays", action="store_true", help="write no overlay images")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--progress", dest="progress", action="store_true", default=None,
+                   help="show a progress bar on stderr (default: when stderr is a terminal)")
+    g.add_argument("--no-progress", dest="progress", action="store_false")
+    return p
+
+
+def _format_report(summary: dict) -> str:
+    from projfusion_core.evaluate import format_table
+    lines = []
+    pert = summary["perturbation"]
+    what = (f"perturbation {pert['max_rot_deg']:g}°/{pert['max_trans_m']:g} m, {pert['draw']}"
+            if pert else "initial extrinsic from the params file")
+    title = f"replay: {summary['frames']} frames, {summary['samples']} with ground truth, {what}"
+    if summary["samples"]:
+        lines.append(format_table(summary["per_step"], title))
+    else:
+        lines.append(title)
+        lines.append("no ground truth (no ground_truth_extrinsic, no /tf_static path between "
+                     "the frames): per-step metrics are null")
+    acc = summary["acceptance"]
+    frac = acc["accepted_fraction"]
+    lines.append(f"accepted: {acc['accepted']}/{summary['frames']}"
+                 + (f" ({100 * frac:.1f}%)" if frac is not None else "")
+                 + f"; estimates: {acc['estimates']}; outcomes: "
+                 + ", ".join(f"{k} {v}" for k, v in sorted(acc["outcomes"].items())))
+    final = summary["accepted_extrinsic"]["final_error"]
+    if final:
+        lines.append(f"accepted extrinsic at the end: rot {final['rot_rmse_deg']:.3f}°, trans "
+                     f"{final['trans_rmse_cm']:.2f} cm")
+    lat = summary["latency_ms"]
+    if lat["median_per_frame"] is not None:
+        lines.append(f"latency per frame: median {lat['median_per_frame']:.0f} ms, p95 "
+                     f"{lat['p95']:.0f} ms, max {lat['max']:.0f} ms")
+    for which, path in summary["overlays"].items():
+        lines.append(f"overlay ({which}): {path}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    progress = sys.stderr.isatty() if args.progress is None else args.progress
+    try:
+        params, gt = load_replay_params(args.params_file)
+        overrides = {k: v for k, v in (("checkpoint", args.checkpoint), ("device", args.device),
+                                       ("steps", args.steps)) if v is not None}
+        if overrides:
+            params = params.replace(**overrides)
+        if args.max_frames is not None and args.max_frames < 1:
+            raise ValueError(f"--max-frames: expected >= 1, got {args.max_frames}")
+        opts = ReplayOptions(bags=list(args.bags), params=params, out_dir=args.out,
+                             gt_params=gt, ground_truth=args.ground_truth,
+                             perturb=tuple(args.perturb) if args.perturb else None,
+                             perturb_mode=args.perturb_mode, seed=args.seed,
+                             max_frames=args.max_frames, node_timer=args.node_timer,
+                             tf_topic=args.tf_topic, overlays=not args.no_overlays,
+                             progress=progress)
+        replay = Replay(opts)
+    except (ValueError, OSError, ImportError, RuntimeError) as exc:
+        print(f"replay: error: {_line(exc)}", file=sys.stderr)
+        return 2
+    try:
+        summary = replay.run()
+    except (BagError, ReplayError) as exc:
+        return _fail(replay, exc, 1)
+    except KeyboardInterrupt:
+        return _fail(replay, "interrupted", 130)
+    except (ValueError, ImportError, RuntimeError, OSError) as exc:
+        if replay.calibrator is None:  # loading the model: a bad checkpoint / device
+            return _fail(replay, exc, 2)
+        if not isinstance(exc, OSError):
+            raise
+        return _fail(replay, exc, 1)  # writing the outputs
+    print(_format_report(summary))
+    print(f"results: {replay.out / 'results.csv'}, summary: {replay.out / 'summary.json'}")
+    return 0
+
+
+def _fail(replay: Replay, exc: BaseException | str, code: int) -> int:
+    """The one error line (with where the frames processed before it went); the exit code."""
+    kept = ""
+    if replay.stats.frames:
+        kept = (f" ({replay.stats.frames} frames processed before it are in "
+                f"{replay.out / 'results.csv'} and {replay.out / 'summary.json'})")
+    print(f"replay: error: {_line(exc)}{kept}", file=sys.stderr)
+    return code
+
+
+def _line(exc: BaseException | str) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+if __name__ == "__main__":
+    sys.exit(main())
