@@ -143,7 +143,9 @@ def write_bag(out: str | Path, frames, storage: str = "mcap", rate_hz: float = 1
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="make_bag", description=__doc__.splitlines()[0],
+        prog="make_bag",
+        description="Write a rosbag2 bag (MCAP or sqlite3) of the calibration node's inputs with "
+                    "the ground truth on /tf_static, from the synthetic world or KITTI frames.",
         epilog="Topics: /camera/image_raw, /camera/camera_info, /lidar/points, /tf_static "
                "(camera_optical <- lidar = ground truth).")
     p.add_argument("out", help="output bag directory (must not exist)")

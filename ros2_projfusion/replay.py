@@ -708,7 +708,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=None, help="override the params file's steps")
     p.add_argument("--perturb", type=float, nargs=2, metavar=("DEG", "M"), default=None,
                    help="start from the ground truth perturbed by the paper's protocol "
-                        "(rotation up to DEG degrees, translation up to M metres)")
+                        "(rotation up to DEG degrees, translation up to M metres); a new draw "
+                        "per frame unless --perturb-mode bag")
     p.add_argument("--perturb-mode", choices=PERTURB_MODES, default="frame",
                    help="'frame' (default, recommended: the paper's metrics): a new draw for "
                         "every frame, each calibrated from its own perturbed start; 'bag': one "
