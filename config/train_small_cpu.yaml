@@ -10,18 +10,19 @@ train:
     cache_dir: scratch/scenes
   max_rot_deg: 10.0
   max_trans_m: 0.5
-  batch_size: 16
-  epochs: 8
-  steps_per_epoch: 500
+  batch_size: 32
+  perturbations_per_frame: 4     # 8 scenes × 4 initial extrinsics: encoders run once per scene
+  epochs: 7
+  steps_per_epoch: 250
   lr: 5.0e-4
   weight_decay: 1.0e-2
   grad_clip: 1.0
-  warmup_epochs: 0.5
+  warmup_epochs: 0.4
   precision: fp32
   freeze_image_encoder: false
   freeze_point_encoder: false
-  val_every: 500
-  val_frames: 64
+  val_every: 250
+  val_frames: 48
   checkpoint_every: 100
   seed: 0
   out_dir: runs/small_cpu

@@ -53,7 +53,8 @@ class TrainConfig:
     data: DataConfig = field(default_factory=DataConfig)
     max_rot_deg: float = 10.0
     max_trans_m: float = 0.5
-    batch_size: int = 16
+    batch_size: int = 16                         # samples (frames × perturbations_per_frame)
+    perturbations_per_frame: int = 1             # >1: frames share one encoder pass
     epochs: int = 30
     steps_per_epoch: int = 1024
     lr: float = 5e-4
@@ -261,8 +262,13 @@ def train(cfg: TrainConfig, resume: bool = True, log=print) -> dict:
     frames = load_or_make_frames(list(train_keys), make, model_cfg, cache_dir, log)
     val_frames = load_or_make_frames(list(val_keys)[:cfg.val_frames], make, model_cfg, cache_dir, log)
     total = cfg.epochs * cfg.steps_per_epoch
+    per_frame = cfg.perturbations_per_frame
+    if cfg.batch_size % per_frame:
+        raise ValueError(f"batch_size {cfg.batch_size} is not a multiple of perturbations_per_frame {per_frame}")
+    frames_per_batch = cfg.batch_size // per_frame
     samples = PerturbedSamples(frames, model_cfg, cfg.max_rot_deg, cfg.max_trans_m,
-                               length=cfg.steps_per_epoch * cfg.batch_size, seed=cfg.seed * 1000 + rank)
+                               length=cfg.steps_per_epoch * frames_per_batch, seed=cfg.seed * 1000 + rank,
+                               perturbations=per_frame)
     val_samples = PerturbedSamples(val_frames, model_cfg, cfg.max_rot_deg, cfg.max_trans_m,
                                    seed=987_654_321)
     ddp_model = (torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=False)
@@ -280,8 +286,8 @@ def train(cfg: TrainConfig, resume: bool = True, log=print) -> dict:
         epoch = step // cfg.steps_per_epoch
         samples.set_epoch(epoch)
         start = step % cfg.steps_per_epoch
-        sampler = range(start * cfg.batch_size, cfg.steps_per_epoch * cfg.batch_size)
-        loader = torch.utils.data.DataLoader(samples, batch_size=cfg.batch_size,
+        sampler = range(start * frames_per_batch, cfg.steps_per_epoch * frames_per_batch)
+        loader = torch.utils.data.DataLoader(samples, batch_size=frames_per_batch,
                                              sampler=list(sampler), num_workers=cfg.num_workers,
                                              persistent_workers=False)
         for batch in loader:

@@ -78,18 +78,24 @@ class PerturbedSamples(torch.utils.data.Dataset):
         frames: prepared frames (a list, or anything indexable).
         config: the model config (image size, point count, crop).
         max_rot_deg, max_trans_m: the perturbation range (e.g. 10°, 0.5 m).
-        length: number of samples per epoch (frames are cycled).
-        seed: base seed; sample i of epoch e always gets the same perturbation and points.
+        length: number of items per epoch (frames are cycled).
+        seed: base seed; item i of epoch e always gets the same perturbations and points.
+        perturbations: extrinsic hypotheses per item. With more than one, an item holds one frame
+            and ``perturbations`` initial extrinsics (``T_init`` (P, 4, 4), ``target`` (P, 6)),
+            its points chosen with the first one — as ``Calibrator.calibrate_hypotheses`` does —
+            so that the encoders run once for all of them.
     """
 
     def __init__(self, frames: Sequence[PreparedFrame], config: ModelConfig, max_rot_deg: float,
-                 max_trans_m: float, length: int | None = None, seed: int = 0) -> None:
+                 max_trans_m: float, length: int | None = None, seed: int = 0,
+                 perturbations: int = 1) -> None:
         self.frames = frames
         self.config = config
         self.max_rot_deg = max_rot_deg
         self.max_trans_m = max_trans_m
         self.length = length or len(frames)
         self.seed = seed
+        self.perturbations = perturbations
         self.epoch = 0
 
     def set_epoch(self, epoch: int) -> None:
@@ -101,10 +107,12 @@ class PerturbedSamples(torch.utils.data.Dataset):
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         rng = np.random.default_rng(sample_seed(self.seed, self.epoch, index))
         frame = self.frames[index % len(self.frames)]
-        xi_g = sample_perturbation(rng, self.max_rot_deg, self.max_trans_m)[0]
-        T_init = perturb(frame.T_gt, xi_g)
-        points = choose_points(frame, T_init, self.config, rng)
-        target = se3_log_np(frame.T_gt @ np.linalg.inv(T_init))
+        xi_g = sample_perturbation(rng, self.max_rot_deg, self.max_trans_m, self.perturbations)
+        T_init = perturb(frame.T_gt, xi_g)                      # (P, 4, 4)
+        points = choose_points(frame, T_init[0], self.config, rng)
+        target = se3_log_np(frame.T_gt @ np.linalg.inv(T_init))  # (P, 6)
+        if self.perturbations == 1:
+            T_init, target = T_init[0], target[0]
         return {"image": torch.from_numpy(np.ascontiguousarray(frame.image)),
                 "points": torch.from_numpy(np.ascontiguousarray(points, dtype=np.float32)),
                 "K": torch.from_numpy(frame.K.astype(np.float32)),

@@ -7,7 +7,7 @@ State-dict names are an API (checkpoints and the reference converter depend on t
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from torch import nn
@@ -18,7 +18,7 @@ from .aggregation import Aggregation
 from .alignment import CoordinateAlignment, HarmonicEmbedding, patch_grid_coordinates
 from .cross_attention import ExtrinsicCrossAttention
 from .heads import MLPHead
-from .image_encoder import build_image_encoder, normalize_image
+from .image_encoder import _version_of, build_image_encoder, normalize_image
 from .point_encoder import PointEncoder
 
 
@@ -36,11 +36,15 @@ class EncoderCache:
     centers: torch.Tensor
     grid_hw: tuple[int, int]
     image_hw: tuple[int, int]
+    #: extrinsic-independent per-frame products of the step (the attention queries, the point
+    #: part of the key projection), filled by ``ProjFusion.step`` in no-grad inference.
+    derived: dict = field(default_factory=dict, repr=False, compare=False)
 
     def select(self, index: torch.Tensor) -> "EncoderCache":
         """Rows ``index`` of the batch (e.g. repeat a frame for several extrinsic hypotheses)."""
         return EncoderCache(self.image_tokens[index], self.point_tokens[index], self.centers[index],
-                            self.grid_hw, self.image_hw)
+                            self.grid_hw, self.image_hw,
+                            {k: v[index] for k, v in self.derived.items()})
 
 
 class ProjFusion(nn.Module):
@@ -107,27 +111,53 @@ class ProjFusion(nn.Module):
             self._grid_embedding[key] = emb
         return emb
 
+    def _frame_terms(self, cache: EncoderCache, prefix: str, attention) -> tuple:
+        """(q, point part of kv) of one branch: they do not depend on the extrinsic, so in
+        no-grad inference they are computed once per frame and kept in ``cache.derived``."""
+        reuse = not torch.is_grad_enabled()
+        if reuse:
+            w = attention.q_proj.weight
+            key = (prefix, w.data_ptr(), _version_of(w), w.dtype, torch.is_autocast_enabled(w.device.type))
+            hit = cache.derived.get(key)
+            if hit is not None:
+                return hit
+        b = cache.image_tokens.shape[0]
+        harm_2d = self.grid_embedding(cache.grid_hw, cache.image_tokens)
+        queries = torch.cat([cache.image_tokens, harm_2d.expand(b, -1, -1)], dim=-1)
+        terms = (attention.project_queries(queries), attention.project_point_keys(cache.point_tokens))
+        if reuse:
+            for k in [k for k in cache.derived if k[0] == prefix]:
+                del cache.derived[k]
+            cache.derived[key] = terms
+        return terms
+
     def step(self, cache: EncoderCache, T_cl: torch.Tensor, K: torch.Tensor,
              return_intermediates: bool = False):
         """Predict ξ = [ω (rad), v (m)] (B, 6) for extrinsics ``T_cl`` (B, 4, 4).
 
-        ``K`` (B, 3, 3) is the camera matrix of the model-size image.
+        ``K`` (B, 3, 3) is the camera matrix of the model-size image. Only the keys' harmonic
+        embedding depends on ``T_cl``; the queries and the point-token part of the key
+        projection are computed once per ``cache`` (in no-grad mode) and reused by later steps.
         """
         proj = self.alignment.project(cache.centers, T_cl, K, cache.grid_hw, cache.image_hw)
         harm_3d = self.harmonic(proj["uv"])
-        harm_2d = self.grid_embedding(cache.grid_hw, cache.image_tokens)
-        b = cache.image_tokens.shape[0]
-        queries = torch.cat([cache.image_tokens, harm_2d.expand(b, -1, -1)], dim=-1)
-        keys = torch.cat([cache.point_tokens, harm_3d.to(cache.point_tokens.dtype)], dim=-1)
-        outputs, inter = [], {"proj": proj, "harmonic_3d": harm_3d, "harmonic_2d": harm_2d,
-                              "queries": queries, "keys": keys}
+        outputs, inter = [], {}
+        if return_intermediates:
+            harm_2d = self.grid_embedding(cache.grid_hw, cache.image_tokens)
+            b = cache.image_tokens.shape[0]
+            inter = {"proj": proj, "harmonic_3d": harm_3d, "harmonic_2d": harm_2d,
+                     "queries": torch.cat([cache.image_tokens, harm_2d.expand(b, -1, -1)], dim=-1),
+                     "keys": torch.cat([cache.point_tokens, harm_3d.to(cache.point_tokens.dtype)], dim=-1)}
         for br in self.branches:
             prefix = f"{br}_" if br else ""
-            attended = getattr(self, prefix + "attention")(queries, keys)
+            attention = getattr(self, prefix + "attention")
+            q, point_kv = self._frame_terms(cache, prefix, attention)
+            attended = attention(q, point_kv, embedding=harm_3d)
             aggregated = getattr(self, prefix + "aggregation")(attended, cache.grid_hw)
             outputs.append(getattr(self, prefix + "head")(aggregated))
-            inter[prefix + "attention"] = attended
-            inter[prefix + "aggregation"] = aggregated
+            if return_intermediates:
+                inter[prefix + "attention"] = attended
+                inter[prefix + "aggregation"] = aggregated
         xi = torch.cat(outputs, dim=-1)
         return (xi, inter) if return_intermediates else xi
 
@@ -144,8 +174,18 @@ class ProjFusion(nn.Module):
 
     def forward(self, images: torch.Tensor, points: torch.Tensor, K: torch.Tensor,
                 T_init: torch.Tensor) -> torch.Tensor:
-        """Single-step training forward: ξ (B, 6) for normalised images, metric points, K, T_init."""
-        return self.step(self.encode(images, points), T_init, K)
+        """Single-step training forward for normalised images, metric points, K (B, 3, 3).
+
+        ``T_init`` (B, 4, 4) → ξ (B, 6); or (B, P, 4, 4) → ξ (B, P, 6): P hypotheses per frame
+        share one encoder pass.
+        """
+        cache = self.encode(images, points)
+        if T_init.dim() == 3:
+            return self.step(cache, T_init, K)
+        b, p = T_init.shape[:2]
+        index = torch.arange(b, device=T_init.device).repeat_interleave(p)
+        xi = self.step(cache.select(index), T_init.reshape(b * p, 4, 4), K[index])
+        return xi.view(b, p, -1)
 
     def parameter_counts(self) -> dict[str, int]:
         """Parameter counts of the encoders, the extrinsic-dependent part and the whole model."""
