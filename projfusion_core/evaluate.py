@@ -81,8 +81,19 @@ def format_table(per_step: list[dict], title: str = "") -> str:
 
 def evaluate(calibrator: Calibrator, frames: Iterable[Frame], steps: int,
              perturb_range: tuple[float, float] | None, perturb_rows: np.ndarray | None,
-             seed: int, draws: int = 1, batch: int = 4, progress: bool = True) -> dict:
-    """Calibrate every frame (``draws`` perturbations each) and summarise per step."""
+             seed: int, draws: int = 1, batch: int = 4, progress: bool = True,
+             confidence: bool = False) -> dict:
+    """Calibrate every frame (``draws`` perturbations each) and summarise per step.
+
+    With ``confidence``, each sample goes through the ``ConfidenceEstimator`` (K hypotheses and
+    the alignment signal) and the result gains the ``"confidence"`` block.
+    """
+    estimator = None
+    confidences: list[float] = []
+    labels: list[bool] = []
+    if confidence:
+        from .confidence import ConfidenceEstimator
+        estimator = ConfidenceEstimator(calibrator)
     rng = np.random.default_rng(seed)
     errors: list[list[dict]] = [[] for _ in range(steps)]
     pending: list[tuple[Frame, np.ndarray]] = []
@@ -93,8 +104,17 @@ def evaluate(calibrator: Calibrator, frames: Iterable[Frame], steps: int,
         nonlocal n_samples
         if not pending:
             return
-        results = calibrator.calibrate_batch(
-            [(f.image, f.points, f.K, T) for f, T in pending], steps)
+        if estimator is not None:
+            results = []
+            for f, Ts in pending:
+                res = [estimator(f.image, f.points, f.K, T, steps, f.D, f.distortion_model) for T in Ts]
+                for r in res:
+                    confidences.append(r.confidence)
+                    labels.append(bool(calibration_errors(r.result.T_cl, f.T_gt)["L2"][0]))
+                results.append([r.result for r in res])
+        else:
+            results = calibrator.calibrate_batch(
+                [(f.image, f.points, f.K, T) for f, T in pending], steps)
         for (frame, _), res in zip(pending, results):
             for r in res:
                 for s in range(steps):
@@ -124,8 +144,14 @@ def evaluate(calibrator: Calibrator, frames: Iterable[Frame], steps: int,
     flush()
     if n_frames == 0:
         raise ValueError("no frames to evaluate")
-    return {"frames": n_frames, "samples": n_samples, "per_step": per_step_summary(errors),
-            "latency_ms": {"median_per_frame": float(np.median(latencies))}}
+    out = {"frames": n_frames, "samples": n_samples, "per_step": per_step_summary(errors),
+           "latency_ms": {"median_per_frame": float(np.median(latencies))}}
+    if estimator is not None:
+        from .confidence import confidence_report
+        out["confidence"] = confidence_report(np.array(confidences), np.array(labels),
+                                              estimator.mapping.threshold)
+        out["confidence"]["mapping"] = estimator.mapping.fit
+    return out
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -145,6 +171,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu")
     p.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "fp16"))
     p.add_argument("--batch", type=int, default=4, help="frames per encoder batch")
+    p.add_argument("--confidence", action="store_true",
+                   help="also score each estimate's confidence (K = 8 hypotheses + alignment) and "
+                        "report its AUROC for L2 success")
+    p.add_argument("--detect-miscalibration", type=float, nargs=2, metavar=("DEG", "M"), default=None,
+                   help="run the network-free alignment detector on the frames: reference extrinsic "
+                        "vs --trials perturbations of exactly DEG degrees and M metres")
+    p.add_argument("--trials", type=int, default=20)
     p.add_argument("--json", default=None, help="write the summary as JSON here")
     p.add_argument("--quiet", action="store_true")
     return p
@@ -152,13 +185,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.detect_miscalibration is not None:
+        return detect_main(args)
     try:
         calibrator = Calibrator.from_checkpoint(args.checkpoint, args.device, args.precision)
         rows = read_perturbation_file(args.perturb_file) if args.perturb_file else None
         rng_range = tuple(args.perturb) if args.perturb else (10.0, 0.5)
         frames = iter_frames(args.dataset, args.root, args.frames, args.seed, args.sequence, args.preset)
         result = evaluate(calibrator, frames, args.steps, None if rows is not None else rng_range,
-                          rows, args.seed, args.draws, args.batch, progress=not args.quiet)
+                          rows, args.seed, args.draws, args.batch, progress=not args.quiet,
+                          confidence=args.confidence)
     except (OSError, ValueError, ImportError) as exc:
         print(f"projfusion-eval: error: {exc}", file=sys.stderr)
         return 2
@@ -166,10 +202,51 @@ def main(argv: list[str] | None = None) -> int:
             else f"perturbation {rng_range[0]:g}°/{rng_range[1]:g} m")
     print(format_table(result["per_step"], f"{args.dataset}: {result['frames']} frames, "
                                            f"{result['samples']} samples, {what}"))
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        with open(args.json, "w") as f:
+    if "confidence" in result:
+        c = result["confidence"]
+        print(f"confidence: AUROC(L2) {c['auroc_L2']}, threshold {c['threshold']:.3f}: "
+              f"{c['fraction_above_threshold']:.1%} of samples above, L2 among them "
+              f"{c['L2_above_threshold']}")
+    _write_json(args.json, result)
+    return 0
+
+
+def _write_json(path: str | None, result: dict) -> None:
+    if path:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "w") as f:
             json.dump(result, f, indent=2)
+
+
+def detect_main(args: argparse.Namespace) -> int:
+    """``--detect-miscalibration DEG M``: AUROC of the alignment detector per dataset."""
+    from .alignment_score import miscalibration_auroc
+    deg, m = args.detect_miscalibration
+    try:
+        if args.dataset == "synthetic":
+            frames = list(iter_frames("synthetic", None, args.frames or 20, args.seed, preset=args.preset))
+            groups = {"synthetic": frames}
+        else:
+            frames = list(iter_frames(args.dataset, args.root, args.frames, args.seed, args.sequence))
+            groups: dict[str, list] = {}
+            for f in frames:
+                groups.setdefault(f.frame_id.split("/")[0] if args.dataset == "real" else args.dataset,
+                                  []).append(f)
+        per_dataset = {name: miscalibration_auroc(fs, deg, m, args.trials, args.seed)
+                       for name, fs in groups.items()}
+    except (OSError, ValueError, ImportError) as exc:
+        print(f"projfusion-eval: error: {exc}", file=sys.stderr)
+        return 2
+    overall = miscalibration_auroc(frames, deg, m, args.trials, args.seed)
+    print(f"miscalibration detection at {deg:g}°/{m:g} m, {args.trials} trials per frame:")
+    for name, r in per_dataset.items():
+        print(f"  {name:<16} AUROC {r['auroc']:.3f} ({r['frames']} frames)")
+    print(f"  {'all':<16} AUROC {overall['auroc']:.3f} ({overall['frames']} frames)")
+    result = {"miscalibration": {"auroc": overall["auroc"], "frames": overall["frames"],
+                                 "trials": args.trials,
+                                 "per_dataset": {k: {"auroc": v["auroc"], "frames": v["frames"]}
+                                                 for k, v in per_dataset.items()}}}
+    _write_json(args.json, result)
     return 0
 
 

@@ -1,0 +1,60 @@
+"""Confidence: hypothesis offsets, the logistic mapping, the estimator's single encoder pass."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from projfusion_core.calibrator import Calibrator
+from projfusion_core.confidence import (FEATURES, ConfidenceEstimator, ConfidenceMapping,
+                                        confidence_report, default_mapping, hypothesis_offsets)
+from projfusion_core.models.projfusion import ProjFusion
+from test_network import kitti_like_T, random_frame, tiny_config
+
+
+def test_hypothesis_offsets_have_the_requested_magnitudes():
+    G = hypothesis_offsets(8, 2.0, 0.1, seed=3)
+    assert G.shape == (8, 4, 4) and np.allclose(G[0], np.eye(4))
+    for g in G[1:]:
+        angle = np.degrees(np.arccos((np.trace(g[:3, :3]) - 1) / 2))
+        assert angle == pytest.approx(2.0, abs=1e-9)
+        assert np.allclose(g[:3, :3] @ g[:3, :3].T, np.eye(3), atol=1e-12)
+    np.testing.assert_array_equal(G, hypothesis_offsets(8, 2.0, 0.1, seed=3))
+
+
+def test_logistic_fit_separates_and_picks_a_precise_threshold():
+    rng = np.random.default_rng(0)
+    n = 400
+    y = rng.random(n) < 0.6
+    x = rng.normal(size=(n, len(FEATURES)))
+    x[:, 0] -= 2.0 * y          # small spread ⇒ success
+    x[:, 2] += 1.5 * y          # alignment optimum ⇒ success
+    m = ConfidenceMapping.fit_logistic(x, y.astype(float), fit_info={"seed": 0})
+    conf = m.predict(x)
+    assert m.weights[0] < 0 and m.weights[2] > 0
+    rep = confidence_report(conf, y, m.threshold)
+    assert rep["auroc_L2"] > 0.9 and rep["L2_above_threshold"] >= 0.95
+    assert m.fit["seed"] == 0 and m.fit["samples"] == n
+    again = ConfidenceMapping.from_dict(m.to_dict())
+    np.testing.assert_allclose(again.predict(x), conf)
+
+
+def test_confidence_report_by_hand():
+    conf = np.array([0.9, 0.8, 0.3, 0.2])
+    labels = np.array([True, False, True, False])
+    rep = confidence_report(conf, labels, threshold=0.5)
+    # Pairs (pos, neg): (0.9, 0.8) ✓, (0.9, 0.2) ✓, (0.3, 0.8) ✗, (0.3, 0.2) ✓ → 3/4.
+    assert rep["auroc_L2"] == pytest.approx(0.75)
+    assert rep["fraction_above_threshold"] == 0.5 and rep["L2_above_threshold"] == 0.5
+
+
+def test_estimator_runs_the_encoders_once_for_eight_hypotheses():
+    model = ProjFusion(tiny_config())
+    calls = {"image": 0}
+    model.image_encoder.register_forward_hook(lambda *a: calls.__setitem__("image", calls["image"] + 1))
+    est = ConfidenceEstimator(Calibrator(model), mapping=default_mapping())
+    image, pts, K = random_frame(np.random.default_rng(5), n=4000)
+    out = est(image, pts, K, kitti_like_T(), steps=2)
+    assert calls["image"] == 1 and len(out.hypotheses) == 8
+    assert set(out.features) == set(FEATURES)
+    assert all(np.isfinite(v) for v in out.features.values())
+    assert 0.0 <= out.confidence <= 1.0 and out.result.confidence == out.confidence
