@@ -45,6 +45,11 @@ projfusion_calibrator:
     # ~/reset. Default: LiDAR at the camera origin with body axes (x forward, y left, z up)
     # turned into optical axes (x right, y down, z forward): [0, 0, 0, 0.5, -0.5, 0.5, 0.5].
     initial_extrinsic: [0.0, 0.0, 0.0, 0.5, -0.5, 0.5, 0.5]
+    # Known extrinsic T_cl, for evaluation only: x y z (metres) qx qy qz qw, as
+    # initial_extrinsic. The offline replay runner (ros2_projfusion.replay) measures its errors
+    # against it (else against the bag's /tf_static); the node accepts it and does not use it.
+    # Default: [] (none).
+    ground_truth_extrinsic: []
     # Frame ids of the outputs (header.frame_id = camera optical frame, child_frame_id = LiDAR
     # frame); "" = the frame_id of the image / point cloud messages. Default: "" and "".
     camera_frame: ""

@@ -80,6 +80,10 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "Initial LiDAR -> camera optical extrinsic T_cl as x y z qx qy qz qw (metres, unit "
               "quaternion): p_camera = R p_lidar + t. Calibration starts here and returns here on "
               "~/reset."),
+    ParamSpec("ground_truth_extrinsic", "ground_truth_extrinsic", [], "m, -",
+              "Known LiDAR -> camera optical extrinsic T_cl as x y z qx qy qz qw, for evaluation "
+              "only (the offline replay runner's ground truth); empty = none. The node accepts "
+              "it and does not use it for calibration."),
     ParamSpec("camera_frame", "camera_frame", "", "",
               "Camera optical frame id of the outputs; empty = the image messages' frame_id."),
     ParamSpec("lidar_frame", "lidar_frame", "", "",
@@ -131,6 +135,8 @@ def _coerce(spec: ParamSpec, value: Any, where: str) -> Any:
             raise bad
         return value
     if isinstance(default, list):
+        if value is None and not default:
+            return []  # an optional list left empty: rcl reads "name: []" as not set
         if isinstance(value, (str, bytes)) or not hasattr(value, "__iter__"):
             raise bad
         out = []
@@ -151,7 +157,7 @@ def _type_name(default: Any) -> str:
         return "a number"
     if isinstance(default, str):
         return "a string"
-    return f"a list of {len(default)} numbers"
+    return f"a list of {len(default)} numbers" if default else "a list of numbers"
 
 
 def _flatten(data: Mapping, prefix: str = "") -> dict[str, Any]:
@@ -184,6 +190,7 @@ class PipelineParams:
     steps: int = 3
     period_s: float = 1.0
     initial_extrinsic: list[float] = field(default_factory=lambda: list(DEFAULT_INITIAL_EXTRINSIC))
+    ground_truth_extrinsic: list[float] = field(default_factory=list)
     camera_frame: str = ""
     lidar_frame: str = ""
     min_confidence: float = 0.5
@@ -262,26 +269,19 @@ class PipelineParams:
         for name in ("image_topic", "camera_info_topic", "points_topic"):
             if not getattr(self, name).strip():
                 raise ValueError(f"parameter {name!r}: expected a topic name, got ''")
-        self.initial_extrinsic_matrix()  # raises for a bad one
+        self.initial_extrinsic_matrix()  # raise for bad ones
+        self.ground_truth_extrinsic_matrix()
 
     def initial_extrinsic_matrix(self) -> np.ndarray:
         """4×4 float64 ``T_cl`` of ``initial_extrinsic`` (x y z qx qy qz qw)."""
-        v = np.asarray(self.initial_extrinsic, dtype=np.float64)
-        if v.shape != (7,) or not np.all(np.isfinite(v)):
-            raise ValueError("parameter 'initial_extrinsic': expected 7 finite numbers "
-                             f"x y z qx qy qz qw, got {list(self.initial_extrinsic)}")
-        q = v[3:]
-        n = float(np.linalg.norm(q))
-        if n < 1e-9:
-            raise ValueError("parameter 'initial_extrinsic': the quaternion qx qy qz qw has zero "
-                             "norm")
-        x, y, z, w = q / n
-        T = np.eye(4)
-        T[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
-        T[:3, 3] = v[:3]
-        return T
+        return _pose_matrix("initial_extrinsic", self.initial_extrinsic)
+
+    def ground_truth_extrinsic_matrix(self) -> np.ndarray | None:
+        """4×4 float64 ``T_cl`` of ``ground_truth_extrinsic``, or None when it is empty."""
+        if not self.ground_truth_extrinsic:
+            return None
+        return _pose_matrix("ground_truth_extrinsic", self.ground_truth_extrinsic,
+                            " (or [] for none)")
 
     @property
     def image_topic_resolved(self) -> str:
@@ -289,6 +289,26 @@ class PipelineParams:
         if self.use_compressed and not self.image_topic.rstrip("/").endswith("/compressed"):
             return self.image_topic.rstrip("/") + "/compressed"
         return self.image_topic
+
+
+def _pose_matrix(name: str, values: list[float], alternative: str = "") -> np.ndarray:
+    """4×4 float64 transform of ``x y z qx qy qz qw`` (the quaternion is normalised);
+    ValueError naming parameter ``name``."""
+    v = np.asarray(values, dtype=np.float64)
+    if v.shape != (7,) or not np.all(np.isfinite(v)):
+        raise ValueError(f"parameter {name!r}: expected 7 finite numbers x y z qx qy qz qw"
+                         f"{alternative}, got {list(values)}")
+    q = v[3:]
+    n = float(np.linalg.norm(q))
+    if n < 1e-9:
+        raise ValueError(f"parameter {name!r}: the quaternion qx qy qz qw has zero norm")
+    x, y, z, w = q / n
+    T = np.eye(4)
+    T[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                 [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                 [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
+    T[:3, 3] = v[:3]
+    return T
 
 
 def _section_matches(key: str, node_name: str) -> int:

@@ -11,7 +11,8 @@ Per frame:
    :meth:`CalibrationPipeline.process` catches it, counts it and returns an ``Estimate`` with
    ``T_raw=None, accepted=False, reason=<code>``;
 2. rectification when the camera has distortion (``conversions.Rectifier``, maps cached);
-3. calibration by the ``Calibrator``, starting from the current extrinsic;
+3. calibration by the ``Calibrator``, starting from the current extrinsic (or the ``T_init``
+   given to :meth:`CalibrationPipeline.process`);
 4. a confidence (``confidence_fn(frame, result) -> float``; default: the calibrator's);
 5. temporal fusion / gating (``fusion.update(T, confidence, stamp_ns) -> T_accepted | None``;
    default :class:`ThresholdFusion`: accept when confidence ≥ ``min_confidence``).
@@ -35,7 +36,7 @@ from .conversions import CameraIntrinsics, Rectifier
 __all__ = ["FrameRejected", "PipelineFrame", "Estimate", "PipelineStats", "Fusion",
            "ThresholdFusion", "CalibrationPipeline", "REJECT_REASONS", "validate_intrinsics",
            "validate_image", "validate_points", "validate_frame", "check_transform",
-           "message_error_reason", "default_confidence"]
+           "message_error_reason", "default_confidence", "load_calibrator"]
 
 #: Reason codes of rejected frames (the keys of ``PipelineStats.rejected``). Messages that fail
 #: to convert are counted under ``message_error_reason`` codes such as ``PointCloud2.point_step``.
@@ -134,6 +135,9 @@ class Estimate:
         stamp_ns: the frame's (image) stamp.
         T_init: 4×4 extrinsic the calibration started from.
         T_raw: 4×4 finite rigid estimate of this frame, or ``None`` when the frame was rejected.
+        per_step: the calibrator's 4×4 extrinsic after each refinement step (``steps`` entries,
+            the last one equal to ``T_raw``; ``[T_raw]`` for a calibrator whose result has no
+            ``per_step``); empty when the frame was rejected.
         confidence: in [0, 1], ``None`` when rejected.
         accepted: the fusion accepted it (``T_accepted`` was updated by this frame).
         T_accepted: the accepted extrinsic after this frame (``None`` until one is accepted).
@@ -160,6 +164,7 @@ class Estimate:
     image_rect: np.ndarray | None = field(default=None, repr=False)
     points: np.ndarray | None = field(default=None, repr=False)
     K: np.ndarray | None = field(default=None, repr=False)
+    per_step: list[np.ndarray] = field(default_factory=list, repr=False)
 
     @property
     def rejected(self) -> bool:
@@ -321,6 +326,18 @@ def check_transform(T: Any, what: str = "extrinsic") -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------ pipeline
+def load_calibrator(params: Any) -> Any:
+    """The ``Calibrator`` of a ``PipelineParams`` (``checkpoint``, ``device``, ``precision``); a
+    missing checkpoint is reported (FileNotFoundError) before torch loads."""
+    if params.checkpoint and not Path(params.checkpoint).expanduser().is_file():
+        raise FileNotFoundError(f"parameter 'checkpoint': {params.checkpoint} does not "
+                                "exist (empty = the shipped model)")
+    from projfusion_core.calibrator import Calibrator
+    return Calibrator.from_checkpoint(
+        str(Path(params.checkpoint).expanduser()) if params.checkpoint else None,
+        device=params.device, precision=params.precision)
+
+
 class CalibrationPipeline:
     """Owns the calibrator, the current and the accepted extrinsic, and the statistics.
 
@@ -337,8 +354,9 @@ class CalibrationPipeline:
         camera_frame / lidar_frame: frame ids of the outputs; "" = the frame's own ids.
 
     The calibration of frame k starts from ``T_current``: the accepted extrinsic, or
-    ``T_initial`` while none has been accepted. ``process`` is serialised internally; ``reset``,
-    the properties and ``stats`` may be called from any thread at any time.
+    ``T_initial`` while none has been accepted (``process(frame, T_init=...)`` starts one frame
+    elsewhere). ``process`` is serialised internally; ``reset``, the properties and ``stats``
+    may be called from any thread at any time.
     """
 
     def __init__(self, calibrator: Any, T_initial: np.ndarray | None = None, *, steps: int = 3,
@@ -371,16 +389,10 @@ class CalibrationPipeline:
 
     @classmethod
     def from_params(cls, params: Any, calibrator: Any = None, **kwargs: Any) -> "CalibrationPipeline":
-        """From a ``PipelineParams``; loads the calibrator (``checkpoint``, ``device``,
-        ``precision``) unless one is given."""
+        """From a ``PipelineParams``; loads the calibrator (:func:`load_calibrator`) unless one
+        is given."""
         if calibrator is None:
-            if params.checkpoint and not Path(params.checkpoint).expanduser().is_file():
-                raise FileNotFoundError(f"parameter 'checkpoint': {params.checkpoint} does not "
-                                        "exist (empty = the shipped model)")
-            from projfusion_core.calibrator import Calibrator
-            calibrator = Calibrator.from_checkpoint(
-                str(Path(params.checkpoint).expanduser()) if params.checkpoint else None,
-                device=params.device, precision=params.precision)
+            calibrator = load_calibrator(params)
         return cls(calibrator, params.initial_extrinsic_matrix(), steps=params.steps,
                    min_confidence=params.min_confidence, max_stamp_diff_s=params.sync_slop_s,
                    camera_frame=params.camera_frame, lidar_frame=params.lidar_frame, **kwargs)
@@ -463,18 +475,28 @@ class CalibrationPipeline:
         lidar = self.lidar_frame or frame.lidar_frame or "lidar"
         return cam, lidar
 
-    def process(self, frame: PipelineFrame) -> Estimate:
-        """Calibrate one frame. Never raises for bad input: a rejected frame comes back as an
-        ``Estimate`` with ``T_raw=None``, ``accepted=False`` and ``reason`` set (and is
-        counted in ``stats.rejected``)."""
-        with self._process_lock:
-            return self._process(frame)
+    def process(self, frame: PipelineFrame, T_init: np.ndarray | None = None) -> Estimate:
+        """Calibrate one frame, starting from ``T_init`` (4×4 ``T_cl``) when given, else from
+        ``T_current``. ``T_init`` is for this frame only: ``T_initial`` stays as it is, while
+        the fusion, the accepted extrinsic and the statistics update as for any frame.
 
-    def _process(self, frame: PipelineFrame) -> Estimate:
+        Never raises for bad input data: a rejected frame comes back as an ``Estimate`` with
+        ``T_raw=None``, ``accepted=False`` and ``reason`` set (and is counted in
+        ``stats.rejected``). A ``T_init`` that is not a finite rigid transform is the caller's
+        error: ValueError, nothing counted."""
+        if T_init is not None:
+            try:
+                T_init = check_transform(T_init, "T_init")
+            except FrameRejected as exc:
+                raise ValueError(f"T_init: {exc.detail}") from None
+        with self._process_lock:
+            return self._process(frame, T_init)
+
+    def _process(self, frame: PipelineFrame, T_start: np.ndarray | None) -> Estimate:
         t0 = time.perf_counter()
         with self._lock:
             generation = self._generation
-            T_init = self.T_current
+            T_init = self.T_current if T_start is None else T_start
             steps = self.steps
             self._stats.frames_processed += 1
         cam, lidar = self._frame_ids(frame)
@@ -504,6 +526,10 @@ class CalibrationPipeline:
                 raise FrameRejected("calibration_error", f"{type(exc).__name__}: {exc}") from None
             timings.update(getattr(result, "timings", {}) or {})
             T_raw = check_transform(result.T_cl, "the estimated extrinsic")
+            reported = getattr(result, "per_step", None)
+            per_step = ([check_transform(T, f"the extrinsic after step {k + 1}")
+                         for k, T in enumerate(reported)]
+                        if reported is not None and len(reported) else [T_raw.copy()])
             try:
                 conf = float(self.confidence_fn(frame, result))
             except Exception as exc:  # noqa: BLE001
@@ -517,10 +543,10 @@ class CalibrationPipeline:
             est.timings = self._finish(t0, timings, rej.reason, None, rejected=rej)
             return est
 
-        est.T_raw, est.confidence = T_raw, conf
+        est.T_raw, est.confidence, est.per_step = T_raw, conf, per_step
         with self._lock:
             if generation != self._generation:
-                est.T_raw = None  # computed from a pre-reset extrinsic: drop it
+                est.T_raw, est.per_step = None, []  # calibrated across a reset: drop it
                 est.T_accepted = self.T_accepted
                 est.reason = "reset_during_calibration"
                 est.detail = "~/reset was called while this frame was calibrated"

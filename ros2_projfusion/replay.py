@@ -38,11 +38,8 @@ from __future__ import annotations
 
 import argparse
 import csv
-import inspect
 import json
-import os
 import sys
-import tempfile
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -54,11 +51,11 @@ import numpy as np
 from .bag_io import (CAMERA_INFO, COMPRESSED_IMAGE, IMAGE, POINTCLOUD2, TF_MESSAGE, BagError,
                      BagReader, StaticTfBuffer, open_bag)
 from .conversions import (camera_info_to_intrinsics, compressed_image_to_rgb, image_to_rgb,
-                          matrix_from_quaternion, matrix_to_transform_fields, pointcloud2_to_xyzi,
-                          stamp_to_ns)
+                          matrix_to_transform_fields, pointcloud2_to_xyzi, stamp_to_ns)
+from .params import PipelineParams, load_params_file
 
-__all__ = ["main", "build_parser", "ReplayError", "ReplayOptions", "Replay", "load_replay_params",
-           "RESULTS_COLUMNS", "PERTURB_MODES", "GROUND_TRUTH_SOURCES"]
+__all__ = ["main", "build_parser", "ReplayError", "ReplayOptions", "Replay", "RESULTS_COLUMNS",
+           "PERTURB_MODES", "GROUND_TRUTH_SOURCES"]
 
 PERTURB_MODES = ("frame", "bag")
 GROUND_TRUTH_SOURCES = ("auto", "params", "tf_static", "none")
@@ -80,88 +77,12 @@ class ReplayError(Exception):
     """A replay that cannot go on (bad bag, missing topic, ...): one line for the user."""
 
 
-# ------------------------------------------------------------------------------ parameters
-def _strip_key(data: Any, key: str) -> list:
-    """Remove ``key`` from every ``ros__parameters`` mapping of a params YAML; the values."""
-    found = []
-    if isinstance(data, dict):
-        params = data.get("ros__parameters")
-        if isinstance(params, dict) and key in params:
-            found.append(params.pop(key))
-        for k, v in data.items():
-            if k != "ros__parameters":
-                found += _strip_key(v, key)
-    return found
-
-
-def _gt_matrix(values: Any, where: str) -> np.ndarray:
-    v = np.asarray(values, dtype=np.float64).reshape(-1) if values is not None else np.zeros(0)
-    if v.shape != (7,) or not np.all(np.isfinite(v)) or np.linalg.norm(v[3:]) < 1e-9:
-        raise ValueError(f"{where}: {GT_PARAM} must be 7 finite numbers x y z qx qy qz qw with a "
-                         f"non-zero quaternion, got {values!r}")
-    T = np.eye(4)
-    T[:3, :3] = matrix_from_quaternion(v[3:])
-    T[:3, 3] = v[:3]
-    return T
-
-
-def load_replay_params(path: str | Path | None) -> tuple[Any, np.ndarray | None]:
-    """``(PipelineParams, ground-truth T_cl or None)`` of the node's params file (defaults when
-    ``path`` is None). ``ground_truth_extrinsic`` (7 numbers) is read here: it is not a node
-    parameter (ValueError for a bad file, naming the file)."""
-    from .params import PipelineParams, load_params_file
-    if path is None:
-        return PipelineParams(), None
-    path = Path(path)
-    gt_values: list = []
-    try:
-        import yaml
-        data = yaml.safe_load(path.read_text())
-        gt_values = _strip_key(data, GT_PARAM)
-    except Exception:  # noqa: BLE001 - load_params_file below reports the problem properly
-        data = None
-    if not gt_values:
-        params = load_params_file(path)
-        gt = getattr(params, GT_PARAM, None)
-        return params, (_gt_matrix(gt, f"params file {path}") if gt else None)
-    # the node's loader does not know ground_truth_extrinsic: load the file without it
-    import yaml
-    fd, tmp = tempfile.mkstemp(suffix=".yaml", prefix="replay_params_")
-    try:
-        with os.fdopen(fd, "w") as f:
-            yaml.safe_dump(data, f)
-        try:
-            params = load_params_file(tmp)
-        except ValueError as exc:
-            raise ValueError(str(exc).replace(tmp, str(path))) from None
-    finally:
-        os.unlink(tmp)
-    return params, _gt_matrix(gt_values[-1], f"params file {path}")
-
-
+# ------------------------------------------------------------------------------ helpers
 def _pose(T: np.ndarray | None) -> list:
     if T is None:
         return [""] * 7
     t, q = matrix_to_transform_fields(T)
     return [float(v) for v in (*t, *q)]
-
-
-# ------------------------------------------------------------------------------ helpers
-class _RecordingCalibrator:
-    """The pipeline's calibrator, unchanged, remembering its last result (for per-step errors
-    when the pipeline's ``Estimate`` does not carry ``per_step``)."""
-
-    def __init__(self, calibrator: Any) -> None:
-        self._inner = calibrator
-        self.last = None
-
-    def calibrate(self, *args: Any, **kwargs: Any) -> Any:
-        self.last = None
-        self.last = self._inner.calibrate(*args, **kwargs)
-        return self.last
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._inner, name)
 
 
 class _Progress:
@@ -212,7 +133,6 @@ class ReplayOptions:
     bags: list[str]
     params: Any
     out_dir: str
-    gt_params: np.ndarray | None = None
     ground_truth: str = "auto"
     perturb: tuple[float, float] | None = None
     perturb_mode: str = "frame"
@@ -232,7 +152,6 @@ class _Record:
     stamp_ns: int
     estimate: Any
     T_gt: np.ndarray | None
-    per_step: list | None
     badness: float | None = None
 
 
@@ -256,24 +175,21 @@ class Replay:
     """Runs :class:`ReplayOptions` (use :meth:`run`); writes the outputs as it goes."""
 
     def __init__(self, options: ReplayOptions, calibrator: Any = None) -> None:
-        from .pipeline import CalibrationPipeline
         self.opt = options
         self.params = options.params
+        self.gt_params = self.params.ground_truth_extrinsic_matrix()
         if options.perturb_mode not in PERTURB_MODES:
             raise ValueError(f"--perturb-mode: expected one of {PERTURB_MODES}")
         if options.ground_truth not in GROUND_TRUTH_SOURCES:
             raise ValueError(f"--ground-truth: expected one of {GROUND_TRUTH_SOURCES}")
-        if options.ground_truth == "params" and options.gt_params is None:
+        if options.ground_truth == "params" and self.gt_params is None:
             raise ValueError(f"--ground-truth params: the params file has no {GT_PARAM}")
         if options.perturb is not None and options.ground_truth == "none":
             raise ValueError("--perturb needs a ground truth; not with --ground-truth none")
         if options.perturb is not None and not (options.perturb[0] >= 0
                                                 and options.perturb[1] >= 0):
             raise ValueError(f"--perturb: expected DEG >= 0 and M >= 0, got {options.perturb}")
-        self._pipeline_cls = CalibrationPipeline
-        self._native_T_init = "T_init" in inspect.signature(CalibrationPipeline.process).parameters
-        self._given_calibrator = calibrator
-        self.calibrator: _RecordingCalibrator | None = None  # loaded by run(), after the checks
+        self.calibrator = calibrator  # None: loaded by run(), once the bags look right
         self.out = Path(options.out_dir)
         self.rng = np.random.default_rng(options.seed)
         self.stats = _Stats()
@@ -343,8 +259,8 @@ class Replay:
     def _ground_truth(self, tf: StaticTfBuffer, camera: str, lidar: str,
                       stamp_ns: int) -> tuple[np.ndarray | None, str]:
         mode = self.opt.ground_truth
-        if mode in ("auto", "params") and self.opt.gt_params is not None:
-            return self.opt.gt_params, "params"
+        if mode in ("auto", "params") and self.gt_params is not None:
+            return self.gt_params, "params"
         if mode in ("auto", "tf_static"):
             T = tf.lookup(camera, lidar, stamp_ns)
             if T is not None:
@@ -353,11 +269,13 @@ class Replay:
 
     # -------------------------------------------------------------- frames
     def _new_pipeline(self, T_initial: np.ndarray | None) -> Any:
+        """The bag's pipeline, from ``T_initial`` (None: the params' ``initial_extrinsic``)."""
+        from .pipeline import CalibrationPipeline
         params = self.params
         if T_initial is not None:
             t, q = matrix_to_transform_fields(T_initial)
             params = params.replace(initial_extrinsic=[float(v) for v in (*t, *q)])
-        return self._pipeline_cls.from_params(params, calibrator=self.calibrator)
+        return CalibrationPipeline.from_params(params, calibrator=self.calibrator)
 
     def _draw_init(self, T_gt: np.ndarray) -> np.ndarray:
         from projfusion_core.data.perturbation import perturb, sample_perturbation
@@ -384,32 +302,18 @@ class Replay:
                               f"is no {self.opt.tf_topic} transform between {camera!r} and "
                               f"{lidar!r} (frames in {self.opt.tf_topic}: {frames}) and no "
                               f"{GT_PARAM} in the params file")
-        T_init = None
+        per_frame_draw = self.opt.perturb is not None and self.opt.perturb_mode == "frame"
         pipeline = bag_state.get("pipeline")
-        if self.opt.perturb is not None and self.opt.perturb_mode == "frame":
-            T_init = self._draw_init(T_gt)
-            if pipeline is None or not self._native_T_init:
-                pipeline = self._new_pipeline(T_init)
-                bag_state["pipeline"] = pipeline
-        elif pipeline is None:
-            T0 = self._draw_init(T_gt) if self.opt.perturb is not None else None
-            pipeline = bag_state["pipeline"] = self._new_pipeline(T0)
-
-        self.calibrator.last = None
-        if T_init is not None and self._native_T_init:
-            est = pipeline.process(frame, T_init=T_init)
-        else:
-            est = pipeline.process(frame)
-        per_step = getattr(est, "per_step", None)
-        if per_step is None and est.T_raw is not None and self.calibrator.last is not None:
-            per_step = list(self.calibrator.last.per_step)
+        if pipeline is None:  # one pipeline a bag: fusion, accepted extrinsic, stats go on
+            per_bag_draw = self.opt.perturb is not None and not per_frame_draw
+            pipeline = bag_state["pipeline"] = self._new_pipeline(
+                self._draw_init(T_gt) if per_bag_draw else None)
+        est = pipeline.process(frame, T_init=self._draw_init(T_gt) if per_frame_draw else None)
 
         s = self.stats
         index = s.frames
         s.frames += 1
-        if est.T_accepted is not None:
-            bag_state["accepted"] = est.T_accepted
-        T_acc = bag_state.get("accepted")
+        T_acc = est.T_accepted
         latency = est.timings.get("pipeline_ms")
         if est.T_raw is not None:
             s.estimates += 1
@@ -424,8 +328,8 @@ class Replay:
         if T_gt is not None:
             init_err = calibration_errors(est.T_init, T_gt)
             s.init_errors.append(init_err)
-            if est.T_raw is not None and per_step:
-                step_errs = [calibration_errors(T, T_gt) for T in per_step]
+            if est.T_raw is not None and est.per_step:
+                step_errs = [calibration_errors(T, T_gt) for T in est.per_step]
                 while len(s.step_errors) < len(step_errs):
                     s.step_errors.append([])
                 for k, e in enumerate(step_errs):
@@ -460,7 +364,7 @@ class Replay:
                err(acc_err, "rot_rmse_deg"), err(acc_err, "trans_rmse_cm")])
 
         if est.T_raw is not None and est.image_rect is not None:
-            rec = _Record(index, int(est.stamp_ns), est, T_gt, per_step, badness)
+            rec = _Record(index, int(est.stamp_ns), est, T_gt, badness)
             if "first" not in self.records:
                 self.records["first"] = rec
             self.records["last"] = rec
@@ -568,8 +472,8 @@ class Replay:
         if self.opt.max_frames is not None and total is not None:
             total = min(total, int(self.opt.max_frames))
         if self.calibrator is None:  # the model is loaded once the bags look right
-            base = self._pipeline_cls.from_params(self.params, calibrator=self._given_calibrator)
-            self.calibrator = _RecordingCalibrator(base.calibrator)
+            from .pipeline import load_calibrator
+            self.calibrator = load_calibrator(self.params)
         self._progress = _Progress(total, self.opt.progress)
         self._open_outputs()
         try:
@@ -768,7 +672,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     progress = sys.stderr.isatty() if args.progress is None else args.progress
     try:
-        params, gt = load_replay_params(args.params_file)
+        params = (load_params_file(args.params_file) if args.params_file is not None
+                  else PipelineParams())
         overrides = {k: v for k, v in (("checkpoint", args.checkpoint), ("device", args.device),
                                        ("steps", args.steps)) if v is not None}
         if overrides:
@@ -776,7 +681,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.max_frames is not None and args.max_frames < 1:
             raise ValueError(f"--max-frames: expected >= 1, got {args.max_frames}")
         opts = ReplayOptions(bags=list(args.bags), params=params, out_dir=args.out,
-                             gt_params=gt, ground_truth=args.ground_truth,
+                             ground_truth=args.ground_truth,
                              perturb=tuple(args.perturb) if args.perturb else None,
                              perturb_mode=args.perturb_mode, seed=args.seed,
                              max_frames=args.max_frames, node_timer=args.node_timer,

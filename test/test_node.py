@@ -12,7 +12,7 @@ import pytest
 
 pytest.importorskip("rclpy", reason="the node tests need ROS 2 (rclpy)")
 
-from conftest import require_shared
+from conftest import REPO_ROOT, require_shared
 from node_helpers import (NodeProcess, RosClient, camera_info_msg, image_msg, make_tiny_checkpoint,
                           pick_domain_id, pointcloud_msg, synthetic_frame, transform_matrix,
                           write_params)
@@ -58,6 +58,8 @@ def harness(tmp_path_factory):
         "points_topic": "/test/points", "qos_reliability": "reliable",
         "checkpoint": str(ckpt), "period_s": 0.2, "steps": 2, "min_confidence": 0.0,
         "publish_overlay": True, "initial_extrinsic": [0.0, -0.1, 0.0, 0.5, -0.5, 0.5, 0.5],
+        # the replay runner's ground truth: the node accepts it (and does not calibrate with it)
+        "ground_truth_extrinsic": [0.0, -0.08, 0.0, 0.5, -0.5, 0.5, 0.5],
         "sync": {"slop_s": 0.05, "queue_size": 10},
     })
     domain = pick_domain_id()
@@ -209,6 +211,7 @@ def test_kitti_frame_round_trip(harness):
     ({"steps": 0}, "'steps'"),
     ({"qos_reliability": "sometimes"}, "qos_reliability"),
     ({"checkpoint": "/nonexistent/model.pt"}, "does not exist"),
+    ({"ground_truth_extrinsic": [0.0, 0.0, 0.0]}, "'ground_truth_extrinsic'"),
 ])
 def test_bad_parameters_stop_the_node_with_a_reason(tmp_path, params, needle):
     path = write_params(tmp_path / "bad.yaml", params)
@@ -220,6 +223,23 @@ def test_bad_parameters_stop_the_node_with_a_reason(tmp_path, params, needle):
     log = proc.log_path.read_text(errors="replace")
     assert rc == 1, log
     assert "cannot start" in log and needle in log, log
+    assert "Traceback" not in log, log
+
+
+def test_shipped_params_file_is_accepted(tmp_path):
+    """config/calibration_node.yaml goes through rcl and the node's checks (rcl hands its
+    ``ground_truth_extrinsic: []`` over as a parameter that is not set); the node then stops at
+    the checkpoint given on the command line, before it loads any model."""
+    missing = tmp_path / "missing.pt"
+    proc = NodeProcess(REPO_ROOT / "config" / "calibration_node.yaml", pick_domain_id(),
+                       tmp_path / "node.log", extra_args=("-p", f"checkpoint:={missing}"))
+    try:
+        rc = proc.proc.wait(60)
+    finally:
+        proc.stop()
+    log = proc.log_path.read_text(errors="replace")
+    assert rc == 1, log
+    assert f"cannot start: parameter 'checkpoint': {missing} does not exist" in log, log
     assert "Traceback" not in log, log
 
 

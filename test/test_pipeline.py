@@ -72,6 +72,56 @@ def test_finite_estimate(pipeline):
     np.testing.assert_array_equal(est2.T_init, est.T_raw)
 
 
+def test_T_init_override_leaves_T_initial_unchanged(pipeline, monkeypatch):
+    from projfusion_core.data.perturbation import perturb
+
+    T_start = perturb(T_LIDAR_TO_CAM, np.array([0.05, -0.03, 0.08, 0.1, -0.05, 0.2]))
+    real = pipeline.calibrator.calibrate
+    starts = []
+
+    def recording(image, points, K, T_init, steps=3):
+        starts.append(np.array(T_init, copy=True))
+        return real(image, points, K, T_init, steps)
+
+    monkeypatch.setattr(pipeline.calibrator, "calibrate", recording)
+    est = pipeline.process(make_frame(), T_init=T_start)
+    np.testing.assert_array_equal(starts[-1], T_start)  # the calibrator started there
+    np.testing.assert_array_equal(est.T_init, T_start)
+    np.testing.assert_array_equal(pipeline.T_initial, T_LIDAR_TO_CAM)  # unchanged
+    # the fusion and the accepted extrinsic update as for any frame
+    assert est.accepted
+    np.testing.assert_array_equal(pipeline.T_accepted, est.T_raw)
+    np.testing.assert_array_equal(pipeline.T_current, est.T_raw)
+    s = pipeline.stats
+    assert (s.frames_processed, s.estimates, s.accepted) == (1, 1, 1)
+    # without T_init the next frame starts from the accepted extrinsic, as usual
+    est2 = pipeline.process(make_frame(stamp_ns=2_000 * MS, seed=1))
+    np.testing.assert_array_equal(starts[-1], est.T_raw)
+    np.testing.assert_array_equal(est2.T_init, est.T_raw)
+    # a reset goes back to T_initial, not to the override
+    pipeline.reset()
+    np.testing.assert_array_equal(pipeline.T_current, T_LIDAR_TO_CAM)
+    # an override that is not a rigid transform is the caller's error; nothing is counted
+    for bad in (np.full((4, 4), np.nan), 2.0 * np.eye(4), np.eye(3)):
+        with pytest.raises(ValueError, match="T_init"):
+            pipeline.process(make_frame(stamp_ns=3_000 * MS), T_init=bad)
+    assert pipeline.stats.frames_processed == 2 and len(starts) == 2
+
+
+def test_per_step_extrinsics(pipeline):
+    est = pipeline.process(make_frame())
+    assert len(est.per_step) == pipeline.steps == 2
+    for T in est.per_step:
+        assert T.shape == (4, 4) and np.all(np.isfinite(T))
+        np.testing.assert_allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-5)
+    np.testing.assert_array_equal(est.per_step[-1], est.T_raw)
+    pipeline.steps = 3  # one entry a step
+    est = pipeline.process(make_frame(stamp_ns=2_000 * MS), T_init=T_LIDAR_TO_CAM)
+    assert len(est.per_step) == 3
+    np.testing.assert_array_equal(est.per_step[-1], est.T_raw)
+    assert pipeline.process(make_frame(stamp_ns=3_000 * MS, intrinsics=None)).per_step == []
+
+
 def test_gating_and_frame_ids(calibrator):
     p = CalibrationPipeline(calibrator, T_LIDAR_TO_CAM, min_confidence=1.0,
                             camera_frame="cam_param", lidar_frame="")
@@ -179,7 +229,8 @@ def test_calibrator_errors_are_rejections(pipeline, monkeypatch):
     assert est.reason == "calibration_error" and "out of memory" in est.detail
 
 
-@pytest.mark.parametrize("bad", ["nan", "inf", "fpe", "not_rigid", "nan_confidence"])
+@pytest.mark.parametrize("bad", ["nan", "inf", "fpe", "not_rigid", "nan_confidence",
+                                 "nan_step"])
 def test_non_finite_guard(pipeline, monkeypatch, bad):
     real = pipeline.calibrator.calibrate
     first = pipeline.process(make_frame(stamp_ns=1 * MS))
@@ -197,14 +248,15 @@ def test_non_finite_guard(pipeline, monkeypatch, bad):
         elif bad == "not_rigid":
             T[:3, :3] *= 2.0
         conf = float("nan") if bad == "nan_confidence" else r.confidence
-        return CalibrationResult(T_cl=T, per_step=[T], confidence=conf, xi_last=r.xi_last)
+        steps = [np.full((4, 4), np.nan), T] if bad == "nan_step" else [T]
+        return CalibrationResult(T_cl=T, per_step=steps, confidence=conf, xi_last=r.xi_last)
 
     monkeypatch.setattr(pipeline.calibrator, "calibrate", broken)
     est = pipeline.process(make_frame(stamp_ns=2 * MS))
     expected = {"nan": "non_finite_transform", "inf": "non_finite_transform",
                 "fpe": "non_finite_transform", "not_rigid": "invalid_transform",
-                "nan_confidence": "non_finite_confidence"}[bad]
-    assert est.reason == expected and est.T_raw is None and not est.accepted
+                "nan_confidence": "non_finite_confidence", "nan_step": "non_finite_transform"}[bad]
+    assert est.reason == expected and est.T_raw is None and not est.accepted and not est.per_step
     # nothing non-finite came out, and the accepted extrinsic is still the good one
     np.testing.assert_array_equal(est.T_accepted, first.T_raw)
     np.testing.assert_array_equal(pipeline.T_current, first.T_raw)
@@ -327,6 +379,28 @@ def test_load_params_file_sections_and_nesting(tmp_path):
     assert params.replace(**{"sync.slop_s": 0.3}).sync_slop_s == 0.3
 
 
+def test_ground_truth_extrinsic_parameter(tmp_path):
+    assert PipelineParams().ground_truth_extrinsic == []
+    assert PipelineParams().ground_truth_extrinsic_matrix() is None
+    p = tmp_path / "gt.yaml"
+    p.write_text("projfusion_calibrator:\n  ros__parameters:\n"
+                 "    ground_truth_extrinsic: [0.1, -0.2, 0.3, 0, 0, 0, 2]\n")
+    params = load_params_file(p)
+    assert params.ground_truth_extrinsic == [0.1, -0.2, 0.3, 0.0, 0.0, 0.0, 2.0]
+    T = params.ground_truth_extrinsic_matrix()
+    np.testing.assert_allclose(T[:3, :3], np.eye(3), atol=1e-12)  # quaternion normalised
+    np.testing.assert_allclose(T[:3, 3], [0.1, -0.2, 0.3])
+    np.testing.assert_array_equal(params.initial_extrinsic_matrix(),
+                                  PipelineParams().initial_extrinsic_matrix())  # not used for it
+    assert params.replace(steps=2).ground_truth_extrinsic == params.ground_truth_extrinsic
+    # rcl gives "ground_truth_extrinsic: []" to the node as a parameter that is not set
+    assert PipelineParams.from_dict({"ground_truth_extrinsic": None}).ground_truth_extrinsic == []
+    with pytest.raises(ValueError, match="ground_truth_extrinsic.*zero norm"):
+        PipelineParams(ground_truth_extrinsic=[0, 0, 0, 0, 0, 0, 0])
+    with pytest.raises(ValueError, match="'ground_truth_extrinsic'"):
+        PipelineParams.from_dict({"ground_truth_extrinsic": "none"})
+
+
 @pytest.mark.parametrize("body, needle", [
     ("projfusion_calibrator:\n  ros__parameters:\n    stepz: 3\n", "'stepz'"),
     ("projfusion_calibrator:\n  ros__parameters:\n    sync: {slop: 1}\n", "'sync.slop'"),
@@ -336,6 +410,10 @@ def test_load_params_file_sections_and_nesting(tmp_path):
     ("projfusion_calibrator:\n  ros__parameters:\n    qos_reliability: fast\n", "qos_reliability"),
     ("projfusion_calibrator:\n  ros__parameters:\n    initial_extrinsic: [0, 0, 0]\n",
      "initial_extrinsic"),
+    ("projfusion_calibrator:\n  ros__parameters:\n    ground_truth_extrinsic: [0, 0, 0]\n",
+     "'ground_truth_extrinsic'"),
+    ("projfusion_calibrator:\n  ros__parameters:\n    ground_truth_extrinsic: [0, 0, 0, 0, 0, "
+     "0, .nan]\n", "'ground_truth_extrinsic'"),
     ("projfusion_calibrator:\n  ros__parameters:\n    publish_tf: 1\n", "'publish_tf'"),
     ("projfusion_calibrator:\n  parameters: {}\n", "ros__parameters"),
     ("some_other_node:\n  ros__parameters: {}\n", "no section"),

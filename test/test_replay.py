@@ -17,11 +17,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from projfusion_core.checkpoint import save_checkpoint
-from projfusion_core.config import load_model_config
+from node_helpers import make_tiny_checkpoint
 from projfusion_core.data.synthetic import SyntheticConfig, generate_frame
 from projfusion_core.evaluate import METRIC_KEYS
-from projfusion_core.models.projfusion import ProjFusion
 from ros2_projfusion import make_bag, replay
 from ros2_projfusion.conversions import matrix_to_transform_fields
 
@@ -38,9 +36,7 @@ def work(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def checkpoint(work):
-    path = work / "tiny.pt"
-    save_checkpoint(path, ProjFusion(load_model_config("small_cpu")))
-    return path
+    return make_tiny_checkpoint(work / "tiny.pt")
 
 
 @pytest.fixture(scope="module")
@@ -153,6 +149,42 @@ def test_replay_per_bag_draw_max_frames_and_progress(work, bags, checkpoint, cap
     init1 = [float(rows[1][f"init_{k}"]) for k in replay.POSE_FIELDS]
     np.testing.assert_allclose(init1, est0, atol=1e-9)
     assert "rot RMSE" in cap.out
+
+
+def test_one_pipeline_per_bag_and_a_start_per_frame(work, bags, checkpoint, monkeypatch):
+    from ros2_projfusion.params import load_params_file
+    from ros2_projfusion.pipeline import CalibrationPipeline
+
+    calls = []
+    real = CalibrationPipeline.process
+
+    def spy(self, frame, T_init=None):
+        est = real(self, frame, T_init=T_init)
+        calls.append((self, T_init, est))
+        return est
+
+    monkeypatch.setattr(CalibrationPipeline, "process", spy)
+    params = load_params_file(write_params(work / "params_one.yaml", steps=2)).replace(
+        checkpoint=str(checkpoint))
+    opts = replay.ReplayOptions(bags=[str(bags["mcap"]), str(bags["sqlite3"])], params=params,
+                                out_dir=str(work / "out_one"), perturb=(10.0, 0.25),
+                                overlays=False)
+    summary = replay.Replay(opts).run()
+    assert summary["frames"] == 2 * N and len(calls) == 2 * N
+    pipes = [c[0] for c in calls]
+    assert all(p is pipes[0] for p in pipes[:N]) and all(p is pipes[N] for p in pipes[N:])
+    assert pipes[0] is not pipes[N]  # the calibration restarts at each bag
+    for p in (pipes[0], pipes[N]):  # its statistics and accepted extrinsic ran over the bag
+        assert p.stats.frames_processed == N and p.stats.accepted == N
+        np.testing.assert_allclose(p.T_initial, params.initial_extrinsic_matrix(), atol=1e-12)
+    rows = read_rows(work / "out_one")
+    for (p, T_init, est), row in zip(calls, rows):  # each frame from its own draw
+        assert T_init is not None
+        np.testing.assert_array_equal(est.T_init, T_init)
+        assert len(est.per_step) == 2
+        np.testing.assert_allclose([float(row[f"est_{k}"]) for k in replay.POSE_FIELDS],
+                                   replay._pose(est.per_step[-1]), atol=1e-9)
+    assert not np.allclose(calls[0][1], calls[1][1])
 
 
 def test_replay_without_ground_truth_gives_null_metrics(work, bags, checkpoint, capsys):
