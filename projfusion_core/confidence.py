@@ -166,6 +166,14 @@ class ConfidenceEstimator:
             feats["align_fraction"], feats["align_margin"] = 0.5, 0.0
         return main, feats, [r.T_cl for r in results]
 
+    def calibrate(self, image: np.ndarray, points: np.ndarray, K: np.ndarray, T_init: np.ndarray,
+                  steps: int = 3) -> CalibrationResult:
+        """``Calibrator.calibrate`` with the fitted confidence (for an undistorted image); the
+        features are added to ``result.timings["confidence_features"]``."""
+        out = self(image, points, K, T_init, steps)
+        out.result.timings = dict(out.result.timings, confidence_features=out.features)
+        return out.result
+
     def __call__(self, image, points, K, T_init, steps: int = 3, D=None,
                  distortion_model: str = "") -> ConfidentResult:
         main, feats, finals = self.features(image, points, K, T_init, steps, D, distortion_model)
