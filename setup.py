@@ -21,7 +21,8 @@ setup(
                       "mcap-ros2-support"],
     extras_require={
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],
-        "test": ["pytest"],
+        "test": ["pytest", "colcon-core", "colcon-ros", "colcon-python-setup-py",
+                 "colcon-package-selection", "ros-jazzy-ament-package"],
         "lzf": ["lzf"],
     },
     zip_safe=True,
