@@ -12,7 +12,7 @@ train:
   max_trans_m: 0.5
   batch_size: 32
   perturbations_per_frame: 4     # 8 scenes × 4 initial extrinsics: encoders run once per scene
-  epochs: 7
+  epochs: 10
   steps_per_epoch: 250
   lr: 5.0e-4
   weight_decay: 1.0e-2

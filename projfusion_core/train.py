@@ -4,7 +4,7 @@ The default recipe is the reference's (DESIGN.md): L1 loss on ξ = [ω, v] with 
 AdamW (lr 5e-4, betas 0.9/0.999, wd 1e-2), grad-norm clip 1.0, cosine schedule with 2 warm-up
 epochs from 0.1×lr, 30 epochs of 1,024 batches of 16, floor 0.05×lr, fp32, frozen encoders.
 Runs resume from ``OUT/last.pt``; validation every N steps runs the 3-step refinement and keeps
-``OUT/best.pt`` (highest L2, then lowest rotation error). Multi-GPU / multi-process through
+``OUT/best.pt`` (highest L2, then L1, then lowest error relative to the L2 bounds). Multi-GPU / multi-process through
 ``torchrun`` (DDP; gloo on CPU).
 """
 from __future__ import annotations
@@ -309,7 +309,9 @@ def train(cfg: TrainConfig, resume: bool = True, log=print) -> dict:
                 with open(history_path, "a") as f:
                     f.write(yaml.safe_dump({"step": step, "loss": loss, "val": summary},
                                            default_flow_style=True, width=10_000))
-                score = (final["L2"], final["L1"], -final["rot_rmse_deg"]["mean"])
+                # L2, then L1, then the errors in units of the L2 bounds (2°, 5 cm).
+                score = (final["L2"], final["L1"], -(final["rot_rmse_deg"]["mean"] / 2.0
+                                                     + final["trans_rmse_cm"]["mean"] / 5.0))
                 if best is None or tuple(best["score"]) < score:
                     best = {"score": list(score), "step": step, "summary": summary}
                     save_checkpoint(out / "best.pt", model, _metadata(cfg, step, summary))
