@@ -54,9 +54,41 @@ projfusion_calibrator:
     # frame); "" = the frame_id of the image / point cloud messages. Default: "" and "".
     camera_frame: ""
     lidar_frame: ""
-    # Estimates with confidence >= min_confidence are accepted and published on ~/extrinsic;
-    # unitless, in [0, 1]. Default: 0.5. (runtime)
+    # The gate, unitless, in [0, 1]: an estimate with confidence < min_confidence is only
+    # published on ~/extrinsic_raw (and counted as "low_confidence" in /diagnostics); the
+    # others go to the fusion, whose accepted extrinsic is published on ~/extrinsic.
+    # Default: 0.5. (runtime)
     min_confidence: 0.5
+    # Confidence of an estimate, number of hypotheses K (>= 1): K > 1 = the fitted confidence
+    # (the frame is refined from K starts around the current extrinsic in one batch; their
+    # spread and the network-free LiDAR-edge / image-edge alignment are mapped to [0, 1] by
+    # the mapping fitted into the checkpoint, else a hand-set default). Costs about K times the
+    # refinement steps (the encoders run once) plus one edge map a frame. 1 = the network's own
+    # convergence confidence (fastest, weakest). Default: 8.
+    confidence_hypotheses: 8
+
+    # --- temporal fusion ----------------------------------------------------------------------
+    # The accepted extrinsic starts at initial_extrinsic and follows the robust SE(3) mean of
+    # the recent estimates that passed min_confidence: it moves only when enough of them agree,
+    # by at most max_step_* per update. ~/extrinsic_cov carries the window's covariance.
+    fusion:
+      # Estimates in the window (>= 1); 1 = no fusion: every estimate that passes
+      # min_confidence is accepted as it is. Default: 10.
+      window_size: 10
+      # Estimates older than this many seconds (stamp time, relative to the newest one) leave
+      # the window (> 0). Default: 10.0.
+      max_age_s: 10.0
+      # Estimates that must agree with the window's mean before the accepted extrinsic moves,
+      # 1..window_size. Default: 3.
+      min_agree: 3
+      # Rate limit of the accepted extrinsic per update: rotation in degrees and translation in
+      # metres (> 0). Default: 0.5 and 0.02.
+      max_step_rot_deg: 0.5
+      max_step_trans_m: 0.02
+      # "Agree": rotation within agree_rot_deg degrees and translation within agree_trans_m
+      # metres of the window's mean (> 0). Default: 1.0 and 0.03.
+      agree_rot_deg: 1.0
+      agree_trans_m: 0.03
 
     # --- outputs ----------------------------------------------------------------------------
     # Broadcast the accepted extrinsic on /tf_static (only when tf2_ros is installed).

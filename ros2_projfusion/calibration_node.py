@@ -14,10 +14,21 @@ Publishes
     ``~/extrinsic`` (TransformStamped, transient local): the accepted extrinsic;
         header.frame_id = camera optical frame, child_frame_id = LiDAR frame (T_cl);
     ``~/confidence`` (std_msgs/Float32): confidence of every estimate;
+    ``~/extrinsic_cov`` (geometry_msgs/PoseWithCovarianceStamped), for every estimate: pose =
+        the accepted T_cl (the initial extrinsic while none is accepted; header.frame_id =
+        camera optical frame, the pose of the LiDAR in it), covariance = the fusion window's
+        6×6 spread, row-major 36, ROS order x y z rot_x rot_y rot_z (m², m·rad, rad²; rotations
+        about the fixed camera axes); with ``fusion.window_size`` 1 a fixed prior
+        (``pipeline.PRIOR_COVARIANCE``);
     ``/diagnostics`` (diagnostic_msgs/DiagnosticArray, 1 Hz): counters, rejections by reason,
         latency, last confidence, last error, synchroniser counters;
     ``~/overlay`` (sensor_msgs/Image rgb8) when ``publish_overlay``: the points on the image;
-    ``/tf_static`` when ``publish_tf`` and tf2_ros is importable.
+    ``/tf_static`` when ``publish_tf`` and tf2_ros is importable: the accepted extrinsic.
+
+Confidence and gating: ``confidence_hypotheses`` > 1 gives the fitted confidence
+(``projfusion_core.confidence.ConfidenceEstimator``); estimates below ``min_confidence`` only
+appear on ``~/extrinsic_raw`` (reason ``low_confidence`` in /diagnostics); the others go to the
+temporal fusion (``fusion.*``), whose accepted extrinsic starts at ``initial_extrinsic``.
 Services
     ``~/calibrate_now`` (std_srvs/Trigger): calibrate the newest frame now;
     ``~/reset`` (std_srvs/Trigger): back to ``initial_extrinsic``.
@@ -37,7 +48,7 @@ from typing import Any, Iterator
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import TransformStamped
+from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
@@ -55,7 +66,8 @@ from .conversions import (camera_info_to_intrinsics, compressed_image_to_rgb, im
                           matrix_to_transform_fields, pointcloud2_to_xyzi, rgb_to_image_fields,
                           stamp_from_ns, stamp_to_ns)
 from .params import NODE_NAME, PARAM_SPECS, RUNTIME_PARAMS, PipelineParams
-from .pipeline import CalibrationPipeline, Estimate, PipelineFrame, message_error_reason
+from .pipeline import (PRIOR_COVARIANCE, CalibrationPipeline, Estimate, PipelineFrame,
+                       base_calibrator, message_error_reason)
 from .sync import FrameSynchronizer
 
 try:  # optional: /tf_static only where tf2_ros is installed
@@ -95,7 +107,8 @@ class CalibrationNode(Node):
         self.pipeline = CalibrationPipeline.from_params(p)
         self.sync = FrameSynchronizer(slop_s=p.sync_slop_s, queue_size=p.sync_queue_size)
         self._received = {"image": 0, "camera_info": 0, "points": 0}
-        self._published = {"extrinsic_raw": 0, "extrinsic": 0, "overlay": 0}
+        self._published = {"extrinsic_raw": 0, "extrinsic": 0, "extrinsic_cov": 0,
+                           "overlay": 0}
         self._last_frame: PipelineFrame | None = None
         self._last_estimate: Estimate | None = None
         self._state_lock = threading.Lock()
@@ -144,6 +157,8 @@ class CalibrationNode(Node):
         self._raw_pub = self.create_publisher(TransformStamped, "~/extrinsic_raw", out_qos)
         self._accepted_pub = self.create_publisher(TransformStamped, "~/extrinsic", latched_qos)
         self._confidence_pub = self.create_publisher(Float32, "~/confidence", out_qos)
+        self._cov_pub = self.create_publisher(PoseWithCovarianceStamped, "~/extrinsic_cov",
+                                              out_qos)
         self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", out_qos)
         self._overlay_pub = self.create_publisher(Image, "~/overlay", overlay_qos)
         self._tf_broadcaster = None
@@ -164,13 +179,16 @@ class CalibrationNode(Node):
                                              callback_group=self._misc_group)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
-        meta = getattr(self.pipeline.calibrator, "metadata", {}) or {}
+        meta = getattr(base_calibrator(self.pipeline.calibrator), "metadata", {}) or {}
+        fusion = (f"temporal fusion over {p.fusion_window_size} estimates"
+                  if p.fusion_window_size > 1 else "no temporal fusion")
         self.get_logger().info(
             f"calibrating every {p.period_s:g} s: image {image_topic!r}"
             f"{' (compressed)' if p.use_compressed else ''}, camera info "
             f"{p.camera_info_topic!r}, points {p.points_topic!r} ({p.qos_reliability}); model "
             f"{p.checkpoint or 'shipped'} on {p.device}/{p.precision}"
-            f"{', trained on ' + str(meta['dataset']) if 'dataset' in meta else ''}")
+            f"{', trained on ' + str(meta['dataset']) if 'dataset' in meta else ''}; "
+            f"confidence from {p.confidence_hypotheses} hypotheses, {fusion}")
 
     # ------------------------------------------------------------------ parameters
     def _warn_unknown_overrides(self) -> None:
@@ -354,6 +372,29 @@ class CalibrationNode(Node):
             msg.transform.rotation.w = (float(v) for v in q)
         return msg
 
+    def _covariance_msg(self, est: Estimate) -> PoseWithCovarianceStamped | None:
+        """The accepted extrinsic (the initial one while none is accepted) with the fusion's
+        covariance (a fixed prior when the fusion reports none)."""
+        T = est.T_accepted if est.T_accepted is not None else self.pipeline.T_initial
+        try:
+            t, q = matrix_to_transform_fields(T)
+        except ValueError as exc:
+            self.pipeline.record_rejection("publish_refused", str(exc))
+            return None
+        cov = PRIOR_COVARIANCE if est.covariance is None else np.asarray(est.covariance)
+        cov = np.asarray(cov, dtype=np.float64).reshape(6, 6)
+        if not np.all(np.isfinite(cov)):  # pragma: no cover - the pipeline drops those
+            cov = PRIOR_COVARIANCE
+        msg = PoseWithCovarianceStamped()
+        msg.header.stamp.sec, msg.header.stamp.nanosec = stamp_from_ns(est.stamp_ns)
+        msg.header.frame_id = est.camera_frame
+        pose = msg.pose.pose
+        pose.position.x, pose.position.y, pose.position.z = (float(v) for v in t)
+        pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = \
+            (float(v) for v in q)
+        msg.pose.covariance = [float(v) for v in cov.reshape(-1)]
+        return msg
+
     def _publish_estimate(self, est: Estimate) -> None:
         if est.T_raw is not None and est.confidence is not None:
             raw = self._transform_msg(est.T_raw, est)
@@ -361,6 +402,11 @@ class CalibrationNode(Node):
                 self._raw_pub.publish(raw)
                 self._published["extrinsic_raw"] += 1
                 self._confidence_pub.publish(Float32(data=float(est.confidence)))
+        if est.T_raw is not None:
+            cov = self._covariance_msg(est)
+            if cov is not None:
+                self._cov_pub.publish(cov)
+                self._published["extrinsic_cov"] += 1
         if est.accepted and est.T_accepted is not None:
             acc = self._transform_msg(est.T_accepted, est)
             if acc is not None:
@@ -419,7 +465,18 @@ class CalibrationNode(Node):
             ("last_reason", s.last_reason), ("last_error", s.last_error),
             ("latency_ms.last", s.last_latency_ms), ("latency_ms.mean", s.mean_latency_ms),
             ("latency_ms.max", s.max_latency_ms), ("resets", s.resets),
+            ("confidence_hypotheses", self.params.confidence_hypotheses),
+            ("fusion.window_size", self.params.fusion_window_size),
+            ("fusion.last_reason", last.fusion_reason if last is not None else ""),
         ]
+        update = getattr(self.pipeline.fusion, "last_update", None)
+        if update is not None:
+            values += [("fusion.window", update.window), ("fusion.inliers", update.inliers),
+                       ("fusion.agree", update.agree)]
+        if last is not None and last.covariance is not None:
+            d = np.sqrt(np.clip(np.diag(last.covariance), 0.0, None))
+            values += [("extrinsic.std_xyz_m", " ".join(f"{v:.4g}" for v in d[:3])),
+                       ("extrinsic.std_rot_deg", " ".join(f"{v:.4g}" for v in np.degrees(d[3:])))]
         values += [(f"rejected.{k}", v) for k, v in sorted(s.rejected.items())]
         values += [(f"not_accepted.{k}", v) for k, v in sorted(s.not_accepted.items())]
         values += [(f"received.{k}", v) for k, v in self._received.items()]

@@ -89,8 +89,36 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("lidar_frame", "lidar_frame", "", "",
               "LiDAR frame id of the outputs; empty = the point cloud messages' frame_id."),
     ParamSpec("min_confidence", "min_confidence", 0.5, "-",
-              "An estimate is accepted (published on ~/extrinsic) when its confidence is at "
-              "least this, in [0, 1].", runtime=True),
+              "The gate: an estimate whose confidence is below this, in [0, 1], is only "
+              "published on ~/extrinsic_raw (reason low_confidence in /diagnostics); the others "
+              "go to the fusion, whose accepted extrinsic is published on ~/extrinsic.",
+              runtime=True),
+    ParamSpec("confidence_hypotheses", "confidence_hypotheses", 8, "hypotheses",
+              "Confidence of an estimate: K > 1 = the fitted confidence (the frame refined from "
+              "K starts around the current extrinsic in one batch, their spread plus the "
+              "network-free edge-alignment signal, mapped by the checkpoint's fitted mapping or "
+              "a hand-set default); 1 = the network's own convergence confidence (fastest)."),
+    ParamSpec("fusion.window_size", "fusion_window_size", 10, "estimates",
+              "Temporal fusion: the accepted extrinsic follows the robust mean of the last this "
+              "many estimates (with hysteresis and a rate limit); 1 = no fusion, every estimate "
+              "above min_confidence is accepted as it is."),
+    ParamSpec("fusion.max_age_s", "fusion_max_age_s", 10.0, "s",
+              "Estimates older than this (stamp time, relative to the newest) leave the fusion "
+              "window (> 0)."),
+    ParamSpec("fusion.min_agree", "fusion_min_agree", 3, "estimates",
+              "The accepted extrinsic moves only when at least this many window estimates agree "
+              "with the window's robust mean (within fusion.agree_rot_deg / agree_trans_m); "
+              "1..fusion.window_size."),
+    ParamSpec("fusion.max_step_rot_deg", "fusion_max_step_rot_deg", 0.5, "deg",
+              "Rate limit: largest rotation of the accepted extrinsic per update (> 0)."),
+    ParamSpec("fusion.max_step_trans_m", "fusion_max_step_trans_m", 0.02, "m",
+              "Rate limit: largest translation of the accepted extrinsic per update (> 0)."),
+    ParamSpec("fusion.agree_rot_deg", "fusion_agree_rot_deg", 1.0, "deg",
+              "An estimate agrees with the window's mean when its rotation differs by at most "
+              "this (> 0)."),
+    ParamSpec("fusion.agree_trans_m", "fusion_agree_trans_m", 0.03, "m",
+              "An estimate agrees with the window's mean when its translation differs by at "
+              "most this (> 0); also the scale of the robust (Huber) translation mean."),
     ParamSpec("publish_tf", "publish_tf", False, "",
               "Also broadcast the accepted extrinsic on /tf_static (needs tf2_ros)."),
     ParamSpec("publish_overlay", "publish_overlay", False, "",
@@ -194,6 +222,14 @@ class PipelineParams:
     camera_frame: str = ""
     lidar_frame: str = ""
     min_confidence: float = 0.5
+    confidence_hypotheses: int = 8
+    fusion_window_size: int = 10
+    fusion_max_age_s: float = 10.0
+    fusion_min_agree: int = 3
+    fusion_max_step_rot_deg: float = 0.5
+    fusion_max_step_trans_m: float = 0.02
+    fusion_agree_rot_deg: float = 1.0
+    fusion_agree_trans_m: float = 0.03
     publish_tf: bool = False
     publish_overlay: bool = False
     sync_slop_s: float = 0.05
@@ -260,6 +296,21 @@ class PipelineParams:
         if not (0.0 <= self.min_confidence <= 1.0):
             raise ValueError(f"parameter 'min_confidence': expected a value in [0, 1], got "
                              f"{self.min_confidence}")
+        if self.confidence_hypotheses < 1:
+            raise ValueError(f"parameter 'confidence_hypotheses': expected >= 1, got "
+                             f"{self.confidence_hypotheses}")
+        if self.fusion_window_size < 1:
+            raise ValueError(f"parameter 'fusion.window_size': expected >= 1, got "
+                             f"{self.fusion_window_size}")
+        if self.fusion_min_agree < 1 or (self.fusion_window_size > 1
+                                         and self.fusion_min_agree > self.fusion_window_size):
+            raise ValueError(f"parameter 'fusion.min_agree': expected 1..fusion.window_size "
+                             f"({self.fusion_window_size}), got {self.fusion_min_agree}")
+        for name in ("max_age_s", "max_step_rot_deg", "max_step_trans_m", "agree_rot_deg",
+                     "agree_trans_m"):
+            v = getattr(self, f"fusion_{name}")
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"parameter 'fusion.{name}': expected > 0, got {v}")
         if not (math.isfinite(self.sync_slop_s) and self.sync_slop_s >= 0):
             raise ValueError(f"parameter 'sync.slop_s': expected >= 0 seconds, got "
                              f"{self.sync_slop_s}")

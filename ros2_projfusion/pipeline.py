@@ -13,9 +13,15 @@ Per frame:
 2. rectification when the camera has distortion (``conversions.Rectifier``, maps cached);
 3. calibration by the ``Calibrator``, starting from the current extrinsic (or the ``T_init``
    given to :meth:`CalibrationPipeline.process`);
-4. a confidence (``confidence_fn(frame, result) -> float``; default: the calibrator's);
+4. a confidence (``confidence_fn(frame, result) -> float``; default: the calibrator's, which
+   for a ``projfusion_core.confidence.ConfidenceEstimator`` — :func:`load_calibrator` with
+   ``confidence_hypotheses`` > 1 — is the fitted confidence of K hypotheses and the alignment
+   signal, computed on the rectified image);
 5. temporal fusion / gating (``fusion.update(T, confidence, stamp_ns) -> T_accepted | None``;
-   default :class:`ThresholdFusion`: accept when confidence ≥ ``min_confidence``).
+   :class:`ThresholdFusion`: accept when confidence ≥ ``min_confidence``;
+   :class:`TemporalFusionAdapter`: ``projfusion_core.fusion.TemporalFusion`` — a robust
+   sliding-window mean with hysteresis and a rate limit, starting at ``T_initial``; it is what
+   :meth:`CalibrationPipeline.from_params` builds when ``fusion.window_size`` > 1).
 
 No non-finite (or non-rigid) transform ever leaves: such a result is rejected with a reason.
 """
@@ -34,9 +40,11 @@ import numpy as np
 from .conversions import CameraIntrinsics, Rectifier
 
 __all__ = ["FrameRejected", "PipelineFrame", "Estimate", "PipelineStats", "Fusion",
-           "ThresholdFusion", "CalibrationPipeline", "REJECT_REASONS", "validate_intrinsics",
+           "ThresholdFusion", "TemporalFusionAdapter", "CalibrationPipeline", "REJECT_REASONS",
+           "FUSION_ACCEPT_REASONS", "FUSION_REFUSE_REASONS", "validate_intrinsics",
            "validate_image", "validate_points", "validate_frame", "check_transform",
-           "message_error_reason", "default_confidence", "load_calibrator"]
+           "message_error_reason", "default_confidence", "load_calibrator",
+           "with_confidence", "fusion_from_params", "base_calibrator"]
 
 #: Reason codes of rejected frames (the keys of ``PipelineStats.rejected``). Messages that fail
 #: to convert are counted under ``message_error_reason`` codes such as ``PointCloud2.point_step``.
@@ -148,6 +156,18 @@ class Estimate:
         image_rect: the (rectified) image the network saw, for overlays.
         points: the frame's points, for overlays.
         K: the camera matrix of ``image_rect``.
+        fusion_reason: the fusion's own outcome for this estimate (:class:`TemporalFusionAdapter`:
+            ``moved``, ``moved_rate_limited``, ``within_deadband``, ``initialized`` when
+            accepted; ``low_confidence``, ``too_few_estimates``, ``no_agreement``,
+            ``invalid_estimate`` when not; :class:`ThresholdFusion`: ``accepted`` or
+            ``low_confidence``); "" when the frame never reached the fusion.
+        changed: the accepted extrinsic moved with this frame (an accepted estimate inside the
+            fusion's deadband confirms it without moving it).
+        covariance: 6×6 covariance of the accepted extrinsic after this frame, order
+            x y z rot_x rot_y rot_z (m², m·rad, rad²; the fusion's ``last_covariance``), or
+            ``None`` when the fusion reports none or the frame never reached it.
+        confidence_features: the features the confidence was computed from (a
+            ``ConfidenceEstimator``'s; empty otherwise).
     """
 
     stamp_ns: int
@@ -165,6 +185,10 @@ class Estimate:
     points: np.ndarray | None = field(default=None, repr=False)
     K: np.ndarray | None = field(default=None, repr=False)
     per_step: list[np.ndarray] = field(default_factory=list, repr=False)
+    fusion_reason: str = ""
+    changed: bool = False
+    covariance: np.ndarray | None = field(default=None, repr=False)
+    confidence_features: dict = field(default_factory=dict, repr=False)
 
     @property
     def rejected(self) -> bool:
@@ -215,7 +239,15 @@ def default_confidence(frame: PipelineFrame, result: Any) -> float:
 
 
 class Fusion(Protocol):
-    """Temporal fusion + gating of per-frame estimates."""
+    """Temporal fusion + gating of per-frame estimates.
+
+    Required: ``update``, ``reset``. Optional, used when present: ``min_confidence`` (set by
+    ``CalibrationPipeline.min_confidence``), ``last_reason``, ``last_covariance`` (6×6, order
+    x y z rot_x rot_y rot_z; copied into ``Estimate.covariance``), ``last_update`` (an object
+    with ``reason``), ``bind_initial(T)`` (called with the pipeline's ``T_initial``) and
+    ``forget_window()`` (empty the history but keep the accepted extrinsic; called when the
+    stream jumps back in time — else ``reset``).
+    """
 
     def update(self, estimate: np.ndarray, confidence: float,
                stamp_ns: int) -> np.ndarray | None:
@@ -226,12 +258,21 @@ class Fusion(Protocol):
         """Forget the history (called by ``CalibrationPipeline.reset`` and on time jumps)."""
 
 
+#: 6×6 covariance reported without a window (:class:`ThresholdFusion`): a fixed "barely
+#: known" prior, (5 cm)² on x y z and (2°)² on rot_x rot_y rot_z — the L2 success bounds and
+#: ``TemporalFusion``'s default outlier thresholds.
+PRIOR_COVARIANCE = np.diag([0.05 ** 2] * 3 + [math.radians(2.0) ** 2] * 3)
+
+
 class ThresholdFusion:
-    """No temporal fusion: accept an estimate as it is when ``confidence ≥ min_confidence``."""
+    """No temporal fusion: accept an estimate as it is when ``confidence ≥ min_confidence``.
+
+    ``last_covariance`` is always :data:`PRIOR_COVARIANCE` (one estimate has no spread)."""
 
     def __init__(self, min_confidence: float = 0.5) -> None:
         self.min_confidence = float(min_confidence)
         self.last_reason = ""
+        self.last_covariance = PRIOR_COVARIANCE.copy()
 
     def update(self, estimate: np.ndarray, confidence: float,
                stamp_ns: int) -> np.ndarray | None:
@@ -243,6 +284,98 @@ class ThresholdFusion:
 
     def reset(self) -> None:
         self.last_reason = ""
+
+
+#: ``TemporalFusion`` reasons for which the adapter returns the accepted extrinsic.
+FUSION_ACCEPT_REASONS = frozenset({"initialized", "moved", "moved_rate_limited",
+                                   "within_deadband"})
+#: ``TemporalFusion`` reasons for which the adapter returns None (``last_reason`` says which).
+FUSION_REFUSE_REASONS = frozenset({"low_confidence", "invalid_estimate", "too_few_estimates",
+                                   "no_agreement"})
+
+
+class TemporalFusionAdapter:
+    """:class:`Fusion` over ``projfusion_core.fusion.TemporalFusion`` (robust sliding-window
+    SE(3) mean, agreement hysteresis, deadband, rate limit).
+
+    Args:
+        T_initial: the accepted extrinsic to start from and to return to on :meth:`reset`. A
+            :class:`CalibrationPipeline` binds it to its own ``T_initial`` (:meth:`bind_initial`),
+            so the accepted extrinsic always starts at the pipeline's initial extrinsic.
+        window_size, max_age_s, min_confidence, min_agree, agree_rot_deg, agree_trans_m,
+        max_step_rot_deg, max_step_trans_m, **kwargs: ``TemporalFusion``'s (degrees, metres,
+            seconds).
+
+    :meth:`update` takes the stamp in nanoseconds (``TemporalFusion`` works in seconds) and
+    returns the fusion's accepted extrinsic when its reason is one of
+    :data:`FUSION_ACCEPT_REASONS` — also ``within_deadband``: the window agrees with the accepted
+    extrinsic, which is confirmed without moving — else None, with ``last_reason`` the
+    fusion's reason (:data:`FUSION_REFUSE_REASONS`). ``last_update`` is the whole
+    ``FusionUpdate``; ``last_covariance`` its 6×6 window covariance (order x y z rot_x rot_y
+    rot_z).
+    """
+
+    def __init__(self, T_initial: np.ndarray | None = None, *, window_size: int = 10,
+                 max_age_s: float = 10.0, min_confidence: float = 0.5, min_agree: int = 3,
+                 agree_rot_deg: float = 1.0, agree_trans_m: float = 0.03,
+                 max_step_rot_deg: float = 0.5, max_step_trans_m: float = 0.02,
+                 **kwargs: Any) -> None:
+        from projfusion_core.fusion import TemporalFusion
+
+        self._T_initial = None if T_initial is None else np.array(T_initial, dtype=np.float64)
+        self.fusion = TemporalFusion(
+            window_size=int(window_size), max_age_s=float(max_age_s),
+            min_confidence=float(min_confidence), min_agree=int(min_agree),
+            agree_rot_deg=float(agree_rot_deg), agree_trans_m=float(agree_trans_m),
+            max_step_rot_deg=float(max_step_rot_deg), max_step_trans_m=float(max_step_trans_m),
+            T_initial=self._T_initial, **kwargs)
+        self.last_reason = ""
+        self.last_update: Any = None
+        self.last_covariance: np.ndarray | None = None
+
+    @property
+    def min_confidence(self) -> float:
+        return float(self.fusion.min_confidence)
+
+    @min_confidence.setter
+    def min_confidence(self, value: float) -> None:
+        self.fusion.min_confidence = float(value)
+
+    @property
+    def T_initial(self) -> np.ndarray | None:
+        return None if self._T_initial is None else self._T_initial.copy()
+
+    @property
+    def accepted_T(self) -> np.ndarray | None:
+        """The fusion's accepted extrinsic (``T_initial`` until the window moves it)."""
+        return self.fusion.accepted_T
+
+    def bind_initial(self, T_initial: np.ndarray) -> None:
+        """Use ``T_initial`` from now on, and :meth:`reset` to it."""
+        self._T_initial = np.array(T_initial, dtype=np.float64)
+        self.reset()
+
+    def update(self, estimate: np.ndarray, confidence: float,
+               stamp_ns: int) -> np.ndarray | None:
+        u = self.fusion.update(estimate, float(confidence), int(stamp_ns) * 1e-9)
+        self.last_update = u
+        self.last_covariance = np.array(u.covariance, dtype=np.float64, copy=True)
+        self.last_reason = u.reason
+        if u.reason in FUSION_ACCEPT_REASONS and u.accepted_T is not None:
+            return np.array(u.accepted_T, dtype=np.float64, copy=True)
+        return None
+
+    def reset(self) -> None:
+        """Empty the window; the accepted extrinsic goes back to ``T_initial``."""
+        self.fusion.reset(self._T_initial)
+        self.last_reason = ""
+        self.last_update = None
+        self.last_covariance = None
+
+    def forget_window(self) -> None:
+        """Empty the window, keeping the accepted extrinsic (the stream jumped back in time)."""
+        self.fusion.reset(self.fusion.accepted_T)
+        self.last_update = None
 
 
 # ------------------------------------------------------------------------------ validation
@@ -327,15 +460,52 @@ def check_transform(T: Any, what: str = "extrinsic") -> np.ndarray:
 
 # ------------------------------------------------------------------------------ pipeline
 def load_calibrator(params: Any) -> Any:
-    """The ``Calibrator`` of a ``PipelineParams`` (``checkpoint``, ``device``, ``precision``); a
-    missing checkpoint is reported (FileNotFoundError) before torch loads."""
+    """The calibrator of a ``PipelineParams``: the ``Calibrator`` of ``checkpoint``, ``device``,
+    ``precision``, wrapped by :func:`with_confidence` (``confidence_hypotheses``); a missing
+    checkpoint is reported (FileNotFoundError) before torch loads."""
     if params.checkpoint and not Path(params.checkpoint).expanduser().is_file():
         raise FileNotFoundError(f"parameter 'checkpoint': {params.checkpoint} does not "
                                 "exist (empty = the shipped model)")
     from projfusion_core.calibrator import Calibrator
-    return Calibrator.from_checkpoint(
+    calibrator = Calibrator.from_checkpoint(
         str(Path(params.checkpoint).expanduser()) if params.checkpoint else None,
         device=params.device, precision=params.precision)
+    return with_confidence(calibrator, params)
+
+
+def with_confidence(calibrator: Any, params: Any) -> Any:
+    """``calibrator`` wrapped in a ``projfusion_core.confidence.ConfidenceEstimator`` with
+    ``params.confidence_hypotheses`` hypotheses when that is > 1 (the fitted confidence: the
+    mapping of the checkpoint's metadata, else the hand-set default); as it is when it is 1
+    (the calibrator's own convergence confidence) or already an estimator."""
+    k = int(getattr(params, "confidence_hypotheses", 1))
+    if k <= 1:
+        return calibrator
+    from projfusion_core.confidence import ConfidenceEstimator
+    if isinstance(calibrator, ConfidenceEstimator):
+        return calibrator
+    return ConfidenceEstimator(calibrator, hypotheses=k)
+
+
+def base_calibrator(calibrator: Any) -> Any:
+    """The ``Calibrator`` inside a ``ConfidenceEstimator`` (else ``calibrator`` itself)."""
+    inner = getattr(calibrator, "calibrator", None)
+    return inner if inner is not None and hasattr(inner, "calibrate") else calibrator
+
+
+def fusion_from_params(params: Any, T_initial: np.ndarray | None = None) -> Fusion:
+    """The fusion of a ``PipelineParams``: :class:`TemporalFusionAdapter` (``fusion.*``,
+    ``min_confidence``, starting at ``T_initial``, default the params' ``initial_extrinsic``)
+    when ``fusion.window_size`` > 1, else :class:`ThresholdFusion` (``min_confidence``)."""
+    if int(params.fusion_window_size) <= 1:
+        return ThresholdFusion(params.min_confidence)
+    return TemporalFusionAdapter(
+        params.initial_extrinsic_matrix() if T_initial is None else T_initial,
+        window_size=params.fusion_window_size, max_age_s=params.fusion_max_age_s,
+        min_confidence=params.min_confidence, min_agree=params.fusion_min_agree,
+        agree_rot_deg=params.fusion_agree_rot_deg, agree_trans_m=params.fusion_agree_trans_m,
+        max_step_rot_deg=params.fusion_max_step_rot_deg,
+        max_step_trans_m=params.fusion_max_step_trans_m)
 
 
 class CalibrationPipeline:
@@ -350,7 +520,9 @@ class CalibrationPipeline:
         max_stamp_diff_s: largest |t_points − t_image| accepted (None: not checked).
         confidence_fn: ``(frame, CalibrationResult) -> float``; default: the calibrator's.
         fusion: an object with ``update(T, confidence, stamp_ns) -> T | None`` and ``reset()``;
-            default :class:`ThresholdFusion` (``min_confidence``).
+            default :class:`ThresholdFusion` (``min_confidence``). One with ``bind_initial``
+            (:class:`TemporalFusionAdapter`) is bound to ``T_initial``: its accepted extrinsic
+            starts there and returns there on reset.
         camera_frame / lidar_frame: frame ids of the outputs; "" = the frame's own ids.
 
     The calibration of frame k starts from ``T_current``: the accepted extrinsic, or
@@ -374,6 +546,8 @@ class CalibrationPipeline:
         self.max_stamp_diff_s = max_stamp_diff_s
         self.confidence_fn = confidence_fn or default_confidence
         self.fusion: Fusion = fusion if fusion is not None else ThresholdFusion(min_confidence)
+        if hasattr(self.fusion, "bind_initial"):
+            self.fusion.bind_initial(self._T_initial.copy())
         self._min_confidence = float(min_confidence)
         self.rectifier = rectifier or Rectifier()
         self.camera_frame = camera_frame
@@ -389,11 +563,16 @@ class CalibrationPipeline:
 
     @classmethod
     def from_params(cls, params: Any, calibrator: Any = None, **kwargs: Any) -> "CalibrationPipeline":
-        """From a ``PipelineParams``; loads the calibrator (:func:`load_calibrator`) unless one
-        is given."""
+        """From a ``PipelineParams``; loads the calibrator (:func:`load_calibrator`, with the
+        ``confidence_hypotheses`` wrapper) unless one is given — a given one is used as it is
+        (wrap it with :func:`with_confidence` for the fitted confidence). The fusion is
+        :func:`fusion_from_params` unless ``fusion=`` is given."""
         if calibrator is None:
             calibrator = load_calibrator(params)
-        return cls(calibrator, params.initial_extrinsic_matrix(), steps=params.steps,
+        T_initial = params.initial_extrinsic_matrix()
+        if kwargs.get("fusion") is None:
+            kwargs["fusion"] = fusion_from_params(params, T_initial)
+        return cls(calibrator, T_initial, steps=params.steps,
                    min_confidence=params.min_confidence, max_stamp_diff_s=params.sync_slop_s,
                    camera_frame=params.camera_frame, lidar_frame=params.lidar_frame, **kwargs)
 
@@ -441,7 +620,7 @@ class CalibrationPipeline:
 
     @property
     def min_points(self) -> int:
-        cfg = getattr(self.calibrator, "config", None)
+        cfg = getattr(base_calibrator(self.calibrator), "config", None)
         try:
             return int(cfg.point_encoder.group_size)
         except AttributeError:
@@ -525,6 +704,9 @@ class CalibrationPipeline:
             except Exception as exc:  # noqa: BLE001 - a bad frame must never kill the caller
                 raise FrameRejected("calibration_error", f"{type(exc).__name__}: {exc}") from None
             timings.update(getattr(result, "timings", {}) or {})
+            features = timings.pop("confidence_features", None)
+            if isinstance(features, dict):
+                est.confidence_features = dict(features)
             T_raw = check_transform(result.T_cl, "the estimated extrinsic")
             reported = getattr(result, "per_step", None)
             per_step = ([check_transform(T, f"the extrinsic after step {k + 1}")
@@ -554,7 +736,17 @@ class CalibrationPipeline:
                                            rejected=FrameRejected(est.reason, est.detail))
                 return est
             self._T_last_raw = T_raw.copy()
+            previous = self._T_initial if self._T_accepted is None else self._T_accepted
             accepted_T = self.fusion.update(T_raw.copy(), conf, frame.stamp_ns)
+            update = getattr(self.fusion, "last_update", None)
+            reason = getattr(update, "reason", None)
+            est.fusion_reason = reason if reason else (
+                "accepted" if accepted_T is not None
+                else getattr(self.fusion, "last_reason", "") or "not_accepted")
+            cov = getattr(self.fusion, "last_covariance", None)
+            if cov is not None:
+                cov = np.array(cov, dtype=np.float64).reshape(6, 6)
+                est.covariance = cov if np.all(np.isfinite(cov)) else None
             if accepted_T is not None:
                 try:
                     accepted_T = check_transform(accepted_T, "the fused extrinsic")
@@ -565,10 +757,15 @@ class CalibrationPipeline:
                 est.reason = getattr(self.fusion, "last_reason", "") or "not_accepted"
                 if est.reason == "low_confidence":
                     est.detail = f"confidence {conf:.3f} < min_confidence {self.min_confidence:g}"
+                elif update is not None and est.reason in ("too_few_estimates", "no_agreement"):
+                    need = getattr(getattr(self.fusion, "fusion", None), "min_agree", "?")
+                    est.detail = (f"{update.window} estimates in the window, {update.agree} "
+                                  f"agreeing with its mean; {need} needed")
             if accepted_T is not None:
                 self._T_accepted = accepted_T
                 est.accepted = True
                 est.reason = ""
+                est.changed = not np.array_equal(previous, accepted_T)
             est.T_accepted = None if self._T_accepted is None else self._T_accepted.copy()
             est.timings = self._finish(t0, timings, est.reason, conf, accepted=est.accepted)
         return est
@@ -580,7 +777,8 @@ class CalibrationPipeline:
             last = self._stats.last_stamp_ns
             self._stats.last_stamp_ns = frame.stamp_ns
             if last is not None and frame.stamp_ns < last:
-                self.fusion.reset()
+                # forget the history, keep the accepted extrinsic (as the pipeline does)
+                getattr(self.fusion, "forget_window", self.fusion.reset)()
                 raise FrameRejected("out_of_order",
                                     f"stamp went back by {(last - frame.stamp_ns) * 1e-9:.3f} s")
 

@@ -25,9 +25,15 @@ translation up to M metres), drawn with ``--seed``:
 * ``--perturb-mode bag``: one draw per bag; the first frame starts there and later frames start
   from the accepted extrinsic, as on the robot (online recalibration).
 
-Outputs in ``--out DIR``: ``results.csv`` (one row a frame, written as it goes),
+Outputs in ``--out DIR``: ``results.csv`` (one row a frame, written as it goes: the raw
+estimate ``est_*`` and its confidence, whether the fusion ``accepted`` it, its
+``fusion_reason``, whether the accepted extrinsic ``changed``, and the accepted extrinsic in
+effect after the frame ``accepted_*`` with its errors),
 ``summary.json`` (``{"frames": N, "per_step": [...], ...}``: the per-step fields of
-``projfusion-eval``, plus latency, acceptance and the accepted extrinsic's error over time) and
+``projfusion-eval`` for the raw per-frame estimates, plus latency, acceptance — how many frames
+were accepted, how many moved the accepted extrinsic, the fusion's outcomes — and the error of
+the accepted extrinsic after every frame: ``accepted_extrinsic.error_over_time``, which starts
+at the initial extrinsic until the fusion accepts one) and
 overlay PNGs (LiDAR points on the image with the initial extrinsic above and the estimate
 below) of the first, worst and last frames.
 
@@ -70,6 +76,7 @@ RESULTS_COLUMNS = (
     + [f"gt_{f}" for f in POSE_FIELDS]
     + [f"init_{f}" for f in ERROR_FIELDS] + [f"est_{f}" for f in ERROR_FIELDS]
     + ["est_L1", "est_L2"] + [f"accepted_{f}" for f in ERROR_FIELDS]
+    + ["fusion_reason", "changed"] + [f"accepted_{f}" for f in POSE_FIELDS]
 )
 
 
@@ -160,7 +167,9 @@ class _Stats:
     frames: int = 0
     estimates: int = 0
     accepted: int = 0
+    changed: int = 0
     images: int = 0
+    fusion_reasons: Counter = field(default_factory=Counter)
     reasons: Counter = field(default_factory=Counter)
     message_rejects: Counter = field(default_factory=Counter)
     latencies: list = field(default_factory=list)
@@ -313,7 +322,9 @@ class Replay:
         s = self.stats
         index = s.frames
         s.frames += 1
-        T_acc = est.T_accepted
+        # the accepted extrinsic in effect after this frame: it starts at the initial extrinsic
+        T_acc = est.T_accepted if est.T_accepted is not None else pipeline.T_initial
+        acc_source = "accepted" if est.T_accepted is not None else "initial"
         latency = est.timings.get("pipeline_ms")
         if est.T_raw is not None:
             s.estimates += 1
@@ -321,6 +332,10 @@ class Replay:
                 s.latencies.append(float(latency))
         if est.accepted:
             s.accepted += 1
+        if est.changed:
+            s.changed += 1
+        if est.fusion_reason:
+            s.fusion_reasons[est.fusion_reason] += 1
         s.reasons[est.reason or "accepted"] += 1
 
         init_err = est_err = acc_err = None
@@ -337,12 +352,13 @@ class Replay:
                 est_err = step_errs[-1]
                 badness = (float(est_err["rot_rmse_deg"][0])
                            + float(est_err["trans_rmse_cm"][0]) / 2.5)
-            if T_acc is not None:
-                acc_err = calibration_errors(T_acc, T_gt)
-                s.accepted_over_time.append({
-                    "frame": index, "stamp_ns": int(est.stamp_ns),
-                    "rot_rmse_deg": float(acc_err["rot_rmse_deg"][0]),
-                    "trans_rmse_cm": float(acc_err["trans_rmse_cm"][0])})
+            acc_err = calibration_errors(T_acc, T_gt)
+            s.accepted_over_time.append({
+                "frame": index, "stamp_ns": int(est.stamp_ns),
+                "rot_rmse_deg": float(acc_err["rot_rmse_deg"][0]),
+                "trans_rmse_cm": float(acc_err["trans_rmse_cm"][0]),
+                "L2": bool(acc_err["L2"][0]), "accepted": bool(est.accepted),
+                "changed": bool(est.changed), "source": acc_source})
         elif est.T_raw is not None and est.confidence is not None:
             badness = 1.0 - float(est.confidence)
 
@@ -361,7 +377,9 @@ class Replay:
                err(est_err, "rot_rmse_deg"), err(est_err, "trans_rmse_cm"),
                "" if est_err is None else int(bool(est_err["L1"][0])),
                "" if est_err is None else int(bool(est_err["L2"][0])),
-               err(acc_err, "rot_rmse_deg"), err(acc_err, "trans_rmse_cm")])
+               err(acc_err, "rot_rmse_deg"), err(acc_err, "trans_rmse_cm"),
+               est.fusion_reason, int(bool(est.changed))]
+            + _pose(T_acc))
 
         if est.T_raw is not None and est.image_rect is not None:
             rec = _Record(index, int(est.stamp_ns), est, T_gt, badness)
@@ -538,11 +556,17 @@ class Replay:
                 "estimates": s.estimates,
                 "accepted": s.accepted,
                 "accepted_fraction": (s.accepted / s.frames) if s.frames else None,
+                "changed": s.changed,
                 "outcomes": dict(s.reasons),
+                "fusion_outcomes": dict(s.fusion_reasons),
                 "messages_rejected": dict(s.message_rejects),
             },
             "accepted_extrinsic": {
                 "final_error": over_time[-1] if over_time else None,
+                "frames_within_L2": sum(e["L2"] for e in over_time) if over_time else None,
+                "max_rot_rmse_deg": max((e["rot_rmse_deg"] for e in over_time), default=None),
+                "max_trans_rmse_cm": max((e["trans_rmse_cm"] for e in over_time),
+                                         default=None),
                 "error_over_time": over_time,
             },
             "initial_extrinsic": ("perturbed ground truth" if perturb
@@ -551,6 +575,8 @@ class Replay:
             "ground_truth": {"mode": self.opt.ground_truth, "frames_by_source": sources},
             "steps": int(self.params.steps),
             "min_confidence": float(self.params.min_confidence),
+            "confidence_hypotheses": int(self.params.confidence_hypotheses),
+            "fusion": self._fusion_summary(),
             "node_timer": bool(self.opt.node_timer),
             "bags": self.bag_infos,
             "sync": s.sync,
@@ -559,6 +585,17 @@ class Replay:
             "complete": bool(self.complete),
             "error": self.error,
         }
+
+    def _fusion_summary(self) -> dict:
+        p = self.params
+        if p.fusion_window_size <= 1:
+            return {"kind": "threshold", "window_size": 1}
+        return {"kind": "temporal", "window_size": p.fusion_window_size,
+                "max_age_s": p.fusion_max_age_s, "min_agree": p.fusion_min_agree,
+                "max_step_rot_deg": p.fusion_max_step_rot_deg,
+                "max_step_trans_m": p.fusion_max_step_trans_m,
+                "agree_rot_deg": p.fusion_agree_rot_deg,
+                "agree_trans_m": p.fusion_agree_trans_m}
 
     def write_overlays(self) -> dict[str, str]:
         """``overlay_{first,worst,last}.png``: initial extrinsic (top) vs estimate (bottom)."""
@@ -655,10 +692,18 @@ def _format_report(summary: dict) -> str:
                  + (f" ({100 * frac:.1f}%)" if frac is not None else "")
                  + f"; estimates: {acc['estimates']}; outcomes: "
                  + ", ".join(f"{k} {v}" for k, v in sorted(acc["outcomes"].items())))
-    final = summary["accepted_extrinsic"]["final_error"]
+    fusion = summary["fusion"]
+    lines.append(f"fusion: {fusion['kind']} (window {fusion['window_size']}); the accepted "
+                 f"extrinsic moved {acc['changed']} times"
+                 + ("; fusion outcomes: " + ", ".join(
+                     f"{k} {v}" for k, v in sorted(acc["fusion_outcomes"].items()))
+                    if acc["fusion_outcomes"] else ""))
+    ext = summary["accepted_extrinsic"]
+    final = ext["final_error"]
     if final:
         lines.append(f"accepted extrinsic at the end: rot {final['rot_rmse_deg']:.3f}°, trans "
-                     f"{final['trans_rmse_cm']:.2f} cm")
+                     f"{final['trans_rmse_cm']:.2f} cm; within L2 after "
+                     f"{ext['frames_within_L2']}/{len(ext['error_over_time'])} frames")
     lat = summary["latency_ms"]
     if lat["median_per_frame"] is not None:
         lines.append(f"latency per frame: median {lat['median_per_frame']:.0f} ms, p95 "

@@ -194,7 +194,7 @@ class RosClient:
         os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
-        from geometry_msgs.msg import TransformStamped
+        from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
         from rclpy.context import Context
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -217,6 +217,7 @@ class RosClient:
         self.raw: list = []
         self.accepted: list = []
         self.confidence: list = []
+        self.covariance: list = []
         self.diagnostics: list = []
         self.overlay: list = []
         n = self.node
@@ -224,6 +225,8 @@ class RosClient:
         n.create_subscription(TransformStamped, f"{target}/extrinsic", self.accepted.append,
                               latched)
         n.create_subscription(Float32, f"{target}/confidence", self.confidence.append, rel)
+        n.create_subscription(PoseWithCovarianceStamped, f"{target}/extrinsic_cov",
+                              self.covariance.append, rel)
         n.create_subscription(DiagnosticArray, "/diagnostics", self.diagnostics.append, rel)
         n.create_subscription(Image, f"{target}/overlay", self.overlay.append, rel)
         self.calibrate_now = n.create_client(Trigger, f"{target}/calibrate_now")
@@ -245,7 +248,8 @@ class RosClient:
             self.executor.spin_once(timeout_sec=0.05)
         return cond() or None
 
-    def wait_connected(self, timeout: float = 30.0, alive: Callable[[], bool] = lambda: True) -> bool:
+    def wait_connected(self, timeout: float = 30.0,
+                       alive: Callable[[], bool] = lambda: True) -> bool:
         pubs = (self.image_pub, self.info_pub, self.points_pub)
         return bool(self.spin_until(
             lambda: all(p.get_subscription_count() > 0 for p in pubs)

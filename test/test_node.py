@@ -57,6 +57,9 @@ def harness(tmp_path_factory):
         "image_topic": "/test/image", "camera_info_topic": "/test/camera_info",
         "points_topic": "/test/points", "qos_reliability": "reliable",
         "checkpoint": str(ckpt), "period_s": 0.2, "steps": 2, "min_confidence": 0.0,
+        # one hypothesis (fast); a short temporal fusion that accepts from the first estimate,
+        # so ~/extrinsic comes at once and ~/extrinsic_cov carries a real window covariance
+        "confidence_hypotheses": 1, "fusion": {"window_size": 3, "min_agree": 1},
         "publish_overlay": True, "initial_extrinsic": [0.0, -0.1, 0.0, 0.5, -0.5, 0.5, 0.5],
         # the replay runner's ground truth: the node accepts it (and does not calibrate with it)
         "ground_truth_extrinsic": [0.0, -0.08, 0.0, 0.5, -0.5, 0.5, 0.5],
@@ -90,6 +93,29 @@ def assert_finite_transform(msg, camera_frame="cam_optical", lidar_frame="lidar"
     return T
 
 
+def stamp_of(msg) -> int:
+    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+
+
+def assert_pose_with_covariance(msg, accepted, camera_frame="cam_optical"):
+    """A finite pose equal to the accepted extrinsic with a finite, symmetric, positive
+    semi-definite 6×6 covariance (x y z rot_x rot_y rot_z, row-major 36)."""
+    assert msg.header.frame_id == camera_frame
+    p, o = msg.pose.pose.position, msg.pose.pose.orientation
+    pose = np.array([p.x, p.y, p.z, o.x, o.y, o.z, o.w])
+    assert np.all(np.isfinite(pose)) and abs(np.linalg.norm(pose[3:]) - 1.0) < 1e-6
+    t, r = accepted.transform.translation, accepted.transform.rotation
+    acc = np.array([t.x, t.y, t.z, r.x, r.y, r.z, r.w])
+    np.testing.assert_allclose(pose[:3], acc[:3], atol=1e-9)
+    assert np.allclose(pose[3:], acc[3:], atol=1e-9) or np.allclose(pose[3:], -acc[3:], atol=1e-9)
+    cov = np.asarray(msg.pose.covariance, dtype=np.float64)
+    assert cov.shape == (36,) and np.all(np.isfinite(cov))
+    C = cov.reshape(6, 6)
+    np.testing.assert_allclose(C, C.T, atol=1e-12)
+    assert np.linalg.eigvalsh(C).min() > -1e-12 and np.trace(C) > 0
+    return C
+
+
 def test_publishes_finite_extrinsic_and_confidence(harness):
     h = harness
     stamp = send_synthetic(h)
@@ -102,11 +128,17 @@ def test_publishes_finite_extrinsic_and_confidence(harness):
     acc = h.wait(lambda: h.client.accepted)
     assert acc
     assert_finite_transform(acc[-1])
+    cov = h.wait(lambda: [m for m in h.client.covariance if stamp_of(m) == stamp])
+    assert cov, "no ~/extrinsic_cov for the frame:\n" + h.proc.log()[-4000:]
+    assert_pose_with_covariance(cov[-1], acc[-1])
     overlay = h.wait(lambda: h.client.overlay)
     assert overlay and overlay[-1].encoding == "rgb8"
     assert (overlay[-1].width, overlay[-1].height) == (160, 120)
-    d = h.wait(lambda: h.diag_at_least({"estimates": 1, "sync.matched": 1}))
+    d = h.wait(lambda: h.diag_at_least({"estimates": 1, "sync.matched": 1,
+                                         "published.extrinsic_cov": 1}))
     assert d is not None and float(d["latency_ms.last"]) > 0
+    assert d["fusion.window_size"] == "3" and d["confidence_hypotheses"] == "1"
+    assert d["fusion.last_reason"] in ("moved", "moved_rate_limited", "within_deadband")
 
 
 def test_survives_malformed_messages_and_reports_them(harness):

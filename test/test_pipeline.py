@@ -326,12 +326,47 @@ def test_from_frame_and_from_params(calibrator):
     f = PipelineFrame.from_frame(Frame(image=image, points=points, K=K), stamp_ns=7,
                                  camera_frame="c", lidar_frame="l")
     assert f.intrinsics.width == image.shape[1] and not f.intrinsics.has_distortion
-    params = PipelineParams(steps=1, min_confidence=0.0, initial_extrinsic=[0, 0, 0, 0, 0, 0, 1])
+    params = PipelineParams(steps=1, min_confidence=0.0, initial_extrinsic=[0, 0, 0, 0, 0, 0, 1],
+                            confidence_hypotheses=1, fusion_window_size=1)
     p = CalibrationPipeline.from_params(params, calibrator=calibrator)
     assert p.steps == 1 and p.max_stamp_diff_s == params.sync_slop_s
+    assert isinstance(p.fusion, ThresholdFusion) and p.calibrator is calibrator
     np.testing.assert_array_equal(p.T_initial, np.eye(4))
     est = p.process(f)
     assert est.accepted and (est.camera_frame, est.lidar_frame) == ("c", "l")
+
+
+def test_from_params_defaults_fitted_confidence_and_temporal_fusion(tmp_path):
+    """The defaults: the checkpoint's Calibrator inside a ConfidenceEstimator (8 hypotheses) and
+    the temporal fusion, whose accepted extrinsic starts at the initial one."""
+    import torch
+
+    from projfusion_core.confidence import FEATURES, ConfidenceEstimator
+    from ros2_projfusion.pipeline import TemporalFusionAdapter, base_calibrator, load_calibrator
+
+    ckpt = make_tiny_checkpoint(tmp_path / "tiny.pt")
+    params = PipelineParams(checkpoint=str(ckpt), steps=1, min_confidence=0.0)
+    assert (params.confidence_hypotheses, params.fusion_window_size) == (8, 10)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        p = CalibrationPipeline.from_params(params)
+        assert isinstance(p.calibrator, ConfidenceEstimator) and len(p.calibrator.offsets) == 8
+        assert isinstance(base_calibrator(p.calibrator), Calibrator)
+        assert p.min_points == 16  # the wrapped network's group size
+        assert isinstance(p.fusion, TemporalFusionAdapter)
+        np.testing.assert_allclose(p.fusion.accepted_T, p.T_initial)
+        est = p.process(make_frame())
+        one = load_calibrator(params.replace(confidence_hypotheses=1))
+        assert isinstance(one, Calibrator)
+    finally:
+        torch.set_num_threads(threads)
+    assert not est.rejected and 0.0 <= est.confidence <= 1.0
+    assert set(est.confidence_features) == set(FEATURES)
+    assert "confidence_features" not in est.timings
+    assert not est.accepted and est.reason == "too_few_estimates" and "window" in est.detail
+    assert est.fusion_reason == "too_few_estimates" and est.T_accepted is None
+    assert est.covariance.shape == (6, 6) and np.all(np.isfinite(est.covariance))
 
 
 # ------------------------------------------------------------------------------ params

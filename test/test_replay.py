@@ -21,7 +21,7 @@ from node_helpers import make_tiny_checkpoint
 from projfusion_core.data.synthetic import SyntheticConfig, generate_frame
 from projfusion_core.evaluate import METRIC_KEYS
 from ros2_projfusion import make_bag, replay
-from ros2_projfusion.conversions import matrix_to_transform_fields
+from ros2_projfusion.conversions import matrix_from_quaternion, matrix_to_transform_fields
 
 REPO = Path(__file__).resolve().parents[1]
 N = 2
@@ -57,6 +57,9 @@ def small_frames(n, seed=20):
 
 
 def write_params(path, steps=2, **entries):
+    """The node's params file; one hypothesis and no temporal fusion (every estimate accepted)
+    unless ``entries`` say otherwise."""
+    entries = {"confidence_hypotheses": 1, "fusion.window_size": 1, **entries}
     lines = ["projfusion_calibrator:", "  ros__parameters:", f"    steps: {steps}",
              "    min_confidence: 0.0"]
     for k, v in entries.items():
@@ -185,6 +188,102 @@ def test_one_pipeline_per_bag_and_a_start_per_frame(work, bags, checkpoint, monk
         np.testing.assert_allclose([float(row[f"est_{k}"]) for k in replay.POSE_FIELDS],
                                    replay._pose(est.per_step[-1]), atol=1e-9)
     assert not np.allclose(calls[0][1], calls[1][1])
+
+
+class _ScriptedCalibrator:
+    """A fake calibrator: frame k's estimate and confidence are ``script[k]``."""
+
+    def __init__(self, script):
+        self.script = list(script)
+        self.calls = 0
+
+    def calibrate(self, image, points, K, T_init, steps=3):
+        from projfusion_core.calibrator import CalibrationResult
+        T, conf = self.script[self.calls]
+        self.calls += 1
+        return CalibrationResult(T_cl=T.copy(), per_step=[T.copy()] * steps, confidence=conf,
+                                 xi_last=np.zeros(6))
+
+
+def test_replay_with_the_temporal_fusion_reports_the_accepted_extrinsic(work, capsys):
+    """Windowed fusion: results.csv has the raw and the accepted extrinsic of every frame;
+    summary.json counts the accepted frames and gives the accepted extrinsic's error after
+    every frame, starting at the initial extrinsic."""
+    from projfusion_core.geometry import calibration_errors, se3_exp_np, so3_exp_np
+    from ros2_projfusion.params import load_params_file
+
+    n = 8
+    bag = work / "bag_long"
+    assert make_bag.main([str(bag), "--synthetic", str(n), "--seed", "5", "--storage", "mcap",
+                          "--quiet", *SMALL]) == 0
+    T_gt = small_frames(1, seed=5)[0].T_gt
+    T0 = se3_exp_np(np.array([0.0, 0.02, 0.015, 0.03, 0.0, -0.02])) @ T_gt  # ~1.4°, ~3.6 cm
+    t0, q0 = matrix_to_transform_fields(T0)
+    rng = np.random.default_rng(0)
+    script = []
+    for k in range(n):
+        T = T_gt.copy()
+        T[:3, :3] = so3_exp_np(rng.normal(0, np.radians(0.1), 3)) @ T[:3, :3]
+        T[:3, 3] += rng.normal(0, 0.003, 3)
+        script.append((T, 0.9))
+    script[3] = (se3_exp_np(np.array([0.3, 0.2, -0.1, 0.5, 0.0, 0.2])) @ T_gt, 0.1)  # gated
+    script[5] = (se3_exp_np(np.array([-0.4, 0.3, 0.2, -0.3, 0.4, 0.0])) @ T_gt, 0.95)  # junk
+    params = load_params_file(write_params(
+        work / "params_fusion.yaml", steps=1, initial_extrinsic=[*map(float, t0), *map(float, q0)],
+        **{"fusion.window_size": 4, "fusion.min_agree": 2, "min_confidence": 0.5}))
+    assert params.fusion_window_size == 4 and params.min_confidence == 0.5
+    out = work / "out_fusion"
+    opts = replay.ReplayOptions(bags=[str(bag)], params=params, out_dir=str(out), overlays=False)
+    r = replay.Replay(opts, calibrator=_ScriptedCalibrator(script))
+    summary = r.run()
+    assert summary == read_summary(out) and summary["frames"] == n
+    assert summary["fusion"]["kind"] == "temporal" and summary["fusion"]["window_size"] == 4
+    rows = read_rows(out)
+    assert [row["reason"] for row in rows[:1]] == ["too_few_estimates"]
+    assert rows[3]["reason"] == "low_confidence" and rows[3]["accepted"] == "0"
+    accepted = [row["accepted"] == "1" for row in rows]
+    assert accepted == [False, True, True, False, True, True, True, True]
+    acc = summary["acceptance"]
+    assert acc["accepted"] == sum(accepted) == 6 and acc["estimates"] == n
+    assert acc["outcomes"] == {"too_few_estimates": 1, "low_confidence": 1, "accepted": 6}
+    assert acc["changed"] == sum(row["changed"] == "1" for row in rows) >= 1
+    assert sum(acc["fusion_outcomes"].values()) == n
+
+    over_time = summary["accepted_extrinsic"]["error_over_time"]
+    assert [e["frame"] for e in over_time] == list(range(n))
+    assert [e["accepted"] for e in over_time] == accepted
+    assert over_time[0]["source"] == "initial" and over_time[-1]["source"] == "accepted"
+    e0 = calibration_errors(T0, T_gt)  # nothing accepted yet: the initial extrinsic's error
+    assert over_time[0]["rot_rmse_deg"] == pytest.approx(float(e0["rot_rmse_deg"][0]))
+    assert over_time[0]["trans_rmse_cm"] == pytest.approx(float(e0["trans_rmse_cm"][0]))
+    prev = None
+    for row, e in zip(rows, over_time):
+        pose_acc = [float(row[f"accepted_{k}"]) for k in replay.POSE_FIELDS]
+        T_acc = np.eye(4)
+        T_acc[:3, :3] = matrix_from_quaternion(pose_acc[3:])
+        T_acc[:3, 3] = pose_acc[:3]
+        err = calibration_errors(T_acc, T_gt)
+        assert e["rot_rmse_deg"] == pytest.approx(float(err["rot_rmse_deg"][0]), abs=1e-6)
+        assert e["trans_rmse_cm"] == pytest.approx(float(err["trans_rmse_cm"][0]), abs=1e-5)
+        assert float(row["accepted_rot_err_deg"]) == pytest.approx(e["rot_rmse_deg"], abs=1e-9)
+        assert e["L2"]  # the gated and the junk estimates never reached the accepted extrinsic
+        if prev is not None:  # the rate limit, per update
+            D = T_acc @ np.linalg.inv(prev)
+            ang = np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1)))
+            assert ang <= params.fusion_max_step_rot_deg + 1e-6
+            assert np.linalg.norm(D[:3, 3]) <= params.fusion_max_step_trans_m + 1e-6
+        prev = T_acc
+    # the raw estimate of the junk frame is far off; the accepted extrinsic is not
+    assert float(rows[5]["est_rot_err_deg"]) > 10.0 and float(rows[5]["accepted_rot_err_deg"]) < 2
+    final = summary["accepted_extrinsic"]["final_error"]
+    assert final == over_time[-1]
+    assert final["rot_rmse_deg"] < over_time[0]["rot_rmse_deg"]
+    assert final["trans_rmse_cm"] < over_time[0]["trans_rmse_cm"]
+    assert summary["accepted_extrinsic"]["frames_within_L2"] == n
+    assert summary["accepted_extrinsic"]["max_rot_rmse_deg"] == pytest.approx(
+        max(e["rot_rmse_deg"] for e in over_time))
+    report = replay._format_report(summary)
+    assert "fusion: temporal (window 4)" in report and "within L2 after 8/8 frames" in report
 
 
 def test_replay_without_ground_truth_gives_null_metrics(work, bags, checkpoint, capsys):
