@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# Reproduce the shipped model: train small_cpu on the synthetic world (resumes from
+# runs/small_cpu/last.pt), install the best checkpoint, fit the confidence mapping on held-out
+# synthetic scenes (seeds 2,000,000+), and evaluate it (scenes from --seed 12345, >= 2**32).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+. "${PROJFUSION_VENV:-.venv}/bin/activate"
+W=projfusion_core/weights
+mkdir -p "$W" runs
+projfusion-train --config config/train_small_cpu.yaml
+cp runs/small_cpu/best.pt "$W/small_cpu_synthetic.pt"
+python -m projfusion_core.confidence --checkpoint "$W/small_cpu_synthetic.pt" --frames 150 --seed 777 \
+    --rows runs/confidence_fit_rows.json
+projfusion-eval --dataset synthetic --seed 12345 --frames 200 --perturb 10 0.5 --steps 3 \
+    --json "$W/eval_synthetic_r10_t0.5.json"
+projfusion-eval --dataset synthetic --seed 12345 --frames 100 --perturb 10 0.5 --steps 3 --confidence \
+    --json "$W/eval_synthetic_confidence.json"
+projfusion-eval --dataset real --root ../shared/data/real --perturb 10 0.5 --draws 5 --seed 0 \
+    --json "$W/eval_real_r10_t0.5.json"
+projfusion-eval --dataset real --root ../shared/data/real --detect-miscalibration 2 0.05 --trials 20 \
+    --json "$W/miscalibration_real_r2_t0.05.json"
