@@ -39,14 +39,61 @@ class ExtrinsicCrossAttention(nn.Module):
         b, n, _ = x.shape
         return x.view(b, n, self.num_heads, self.head_dim).transpose(1, 2)
 
-    def forward(self, queries: torch.Tensor, keys: torch.Tensor) -> torch.Tensor:
-        """queries (B, Nq, query_dim), keys (B, Nk, key_dim) → (B, Nq, heads·head_dim)."""
+    # The forward pass in three parts, so that a refinement loop can compute the parts that do
+    # not depend on the extrinsic once per frame (see ``ProjFusion.step``).
+    def project_queries(self, queries: torch.Tensor) -> torch.Tensor:
+        """Normalised, gained queries (B, heads, Nq, head_dim); independent of the extrinsic."""
         q = self._heads(self.q_proj(self.query_norm(queries)))
-        k, v = self.kv_proj(keys).chunk(2, dim=-1)
-        k, v = self._heads(k), self._heads(v)
-        scale = self.head_dim ** 0.5
-        q = F.normalize(q, dim=-1, eps=1e-12) * (scale * self.q_gain)
-        k = F.normalize(k, dim=-1, eps=1e-12) * (scale * self.k_gain)
-        out = F.scaled_dot_product_attention(q, k, v, scale=1.0)
+        return self._rms(q, self.q_gain)
+
+    def project_point_keys(self, point_tokens: torch.Tensor) -> torch.Tensor:
+        """The point-token part of the key/value projection, (B, Nk, 2·inner).
+
+        ``kv_proj(cat[point_tokens, e]) = project_point_keys(point_tokens) + (the embedding
+        part)``, so the first term is computed once per frame.
+        """
+        return F.linear(point_tokens, self.kv_proj.weight[:, : point_tokens.shape[-1]])
+
+    def keys_from_parts(self, point_kv: torch.Tensor, embedding: torch.Tensor):
+        """(k, v) of the heads from the cached point part and the extrinsic-dependent embedding.
+
+        The embedding part (a product with only 2·(2·n_h + 1) inputs) and everything after it
+        run in float32 even under reduced-precision autocast: it carries the geometry.
+        """
+        c = point_kv.shape[-1] // 2
+        w_e = self.kv_proj.weight[:, self.kv_proj.in_features - embedding.shape[-1]:]
+        with torch.autocast(device_type=embedding.device.type, enabled=False):
+            kv = point_kv.float() + F.linear(embedding.float(), w_e.float())
+        k, v = self._heads(kv[..., :c]), self._heads(kv[..., c:])
+        return self._rms(k, self.k_gain), v
+
+    def attend(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """softmax(q·kᵀ)·v (scale 1) and the output projection → (B, Nq, heads·head_dim).
+
+        The attention itself runs in float32 (logits reach ±head_dim·gain², where bfloat16
+        would round them by a quarter); the output projection follows the autocast state.
+        """
+        with torch.autocast(device_type=q.device.type, enabled=False):
+            out = F.scaled_dot_product_attention(q.float(), k.float(), v.float(), scale=1.0)
         b, _, n, _ = out.shape
         return self.out_proj(out.transpose(1, 2).reshape(b, n, -1))
+
+    def _rms(self, x: torch.Tensor, gain: torch.Tensor) -> torch.Tensor:
+        with torch.autocast(device_type=x.device.type, enabled=False):
+            return F.normalize(x.float(), dim=-1, eps=1e-12) * (self.head_dim ** 0.5 * gain.float())
+
+    def forward(self, queries: torch.Tensor, keys: torch.Tensor,
+                embedding: torch.Tensor | None = None) -> torch.Tensor:
+        """queries (B, Nq, query_dim), keys (B, Nk, key_dim) → (B, Nq, heads·head_dim).
+
+        With ``embedding`` (B, Nk, 2·(2·n_h + 1)) the call takes the per-frame parts instead:
+        ``queries`` = :meth:`project_queries` of the queries, ``keys`` =
+        :meth:`project_point_keys` of the point tokens, and ``embedding`` the keys' harmonic
+        embedding, i.e. the key input is ``cat[point_tokens, embedding]``.
+        """
+        if embedding is not None:
+            return self.attend(queries, *self.keys_from_parts(keys, embedding))
+        q = self.project_queries(queries)
+        k, v = self.kv_proj(keys).chunk(2, dim=-1)
+        k, v = self._heads(k), self._heads(v)
+        return self.attend(q, self._rms(k, self.k_gain), v)
