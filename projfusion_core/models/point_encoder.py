@@ -144,15 +144,57 @@ def _squared_distances(query: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
     return d
 
 
-def knn_indices(query: torch.Tensor, ref: torch.Tensor, k: int) -> torch.Tensor:
+def _knn_numpy(query: np.ndarray, ref: np.ndarray, k: int) -> np.ndarray:
+    """:func:`knn_indices` on float32 arrays: the same distances (x, then y, then z, float32,
+    no FMA), a partial selection of the k + 1 nearest, then an exact (distance, index) sort."""
+    B, G, _ = query.shape
+    N = ref.shape[1]
+    P = np.ascontiguousarray(ref.transpose(0, 2, 1))  # (B, 3, N)
+    kk = min(k + 1, N)
+    out = np.empty((B, G, k), dtype=np.int64)
+    d = np.empty((G, N), dtype=np.float32)
+    u = np.empty_like(d)
+    for b in range(B):
+        q = query[b]
+        np.subtract(q[:, 0:1], P[b, 0:1], out=d)
+        np.multiply(d, d, out=d)
+        np.subtract(q[:, 1:2], P[b, 1:2], out=u)
+        np.multiply(u, u, out=u)
+        np.add(d, u, out=d)
+        np.subtract(q[:, 2:3], P[b, 2:3], out=u)
+        np.multiply(u, u, out=u)
+        np.add(d, u, out=d)
+        sel = np.argpartition(d, kk - 1, axis=1)[:, :kk] if kk < N else np.tile(np.arange(N), (G, 1))
+        vals = np.take_along_axis(d, sel, axis=1)
+        order = np.lexsort((sel, vals), axis=-1)  # by distance, ties by index
+        sel = np.take_along_axis(sel, order, axis=1)
+        vals = np.take_along_axis(vals, order, axis=1)
+        if kk > k:  # an unselected point as near as the k-th: a stable full sort of that row
+            for g in np.flatnonzero(vals[:, k - 1] == vals[:, k]):
+                sel[g, :k] = np.argsort(d[g], kind="stable")[:k]
+        out[b] = sel[:, :k]
+    return out
+
+
+def knn_indices(query: torch.Tensor, ref: torch.Tensor, k: int, backend: str = "auto") -> torch.Tensor:
     """k nearest reference points of every query: (B, G, 3), (B, N, 3) → (B, G, k) int64.
 
     Ascending squared distance; equal distances are ordered by index (lower first), also at the
     k-th/(k+1)-th boundary — the result equals a stable ascending sort truncated to k.
+    ``backend``: "numpy" (partial selection; about 2× faster on a CPU), "torch" (top-k), or
+    "auto" (numpy for CPU tensors); both give identical indices.
     """
     N = ref.shape[1]
     if not 1 <= k <= N:
         raise ValueError(f"cannot take {k} neighbours of {N} points")
+    if backend == "auto":
+        backend = "numpy" if query.device.type == "cpu" and ref.device.type == "cpu" else "torch"
+    if backend == "numpy":
+        q = query.detach().to(torch.float32).cpu().numpy()
+        r = ref.detach().to(torch.float32).cpu().numpy()
+        return torch.from_numpy(_knn_numpy(q, r, k)).to(query.device)
+    if backend != "torch":
+        raise ValueError(f"unknown backend {backend!r}")
     with torch.no_grad():
         d = _squared_distances(query, ref)
         kk = min(k + 1, N)  # one extra to detect a tie across the k-th/(k+1)-th boundary

@@ -1,0 +1,727 @@
+"""A network-independent camera–LiDAR alignment signal (after Levinson & Thrun, RSS 2013).
+
+Depth discontinuities seen by the LiDAR should project onto intensity edges of the image. With a
+correct extrinsic ``T_cl`` the weighted sum "LiDAR edge strength × image edge value" over the
+projected LiDAR edge points is a local maximum; after a miscalibration it is not, and a small
+step in some direction raises it. Comparing the score at ``T`` with the scores at small probe
+perturbations of ``T`` (Levinson's ``F_c``: the fraction of probes that score lower; or the
+normalised margin) gives a per-frame normalised miscalibration detector that needs no network
+and no training.
+
+Pieces (numpy, vectorised; OpenCV for the image filters):
+
+* :func:`lidar_rings` — a ring (laser) label per point: from the storage order when the cloud
+  is stored ring after ring (KITTI ``.bin``), else by clustering elevation angles (peaks of a
+  fine elevation histogram, adjacent peaks without a clear valley merged; nuScenes, OpenCalib).
+* :func:`lidar_edges` — depth discontinuities ALONG each ring (points sorted by azimuth; jump
+  ``max(r[i−1] − r[i], r[i+1] − r[i], 0)``, positive on the FOREGROUND side) and ACROSS
+  adjacent rings (same rule between the nearest-azimuth points of the rings above/below, with a
+  test that rejects the steady range growth of the ground, and the point moved halfway towards
+  the background ray). Weight ``min(jump, max_jump)^0.5``.
+* :func:`image_edge_map` — grayscale → Gaussian blur → Sobel; two ORIENTED maps, ``|gx|`` for
+  the along-ring LiDAR edges (scan lines run roughly horizontally through the image, so a
+  discontinuity along a ring sits on a mostly vertical image edge) and ``|gy|`` for the
+  across-ring ones; each normalised by a high percentile of the gradient magnitude, then
+  Levinson's inverse distance transform ``D = α·E + (1 − α)·max_q E(q)·γ^{‖p − q‖_∞}`` (computed
+  exactly for the chessboard distance in two raster passes). The fall-off length is an
+  angle (``decay_deg``) turned into pixels with the focal length, so the map has the same
+  angular width on every camera.
+* :class:`AlignmentScorer` — caches one frame's edge maps and LiDAR edge points and scores many
+  extrinsics at once (batched projection, bilinear look-up).
+
+Score (:meth:`AlignmentScorer.scores`): ``J(T) = Σ_i w_i·D_{k_i}(π(T·p_i)) / Σ_i w_i`` over the
+LiDAR edge points ``p_i`` (weights ``w_i``, kinds ``k_i``); points behind the camera or outside
+the image contribute 0 and the denominator is the same for every ``T``, so the scores of one
+frame are directly comparable (scores of different frames are not: use the local-optimality
+statistics to compare across frames).
+
+Distortion: a distorted frame (``D`` non-zero with a model) is handled by rectifying the image
+ONCE with :func:`projfusion_core.data.preprocessing.undistort` (new camera matrix = ``K``); every
+projection after that is a plain pinhole projection with ``K``. This keeps the batched inner loop
+free of the distortion polynomial; the price is the few pixels cropped at the rectified border.
+
+Miscalibration detection (:func:`miscalibration_auroc`) — measured on ``../shared/data/real`` at
+2°/5 cm, 20 trials per frame (``scripts/miscalibration_eval.py``): see that script's docstring
+for the numbers. Probe defaults: ±1° about each camera axis, ±5 cm along each, plus 24 seeded
+random 1°/5 cm probes; statistic: the normalised margin ``(J(T) − mean_probes J)/J(T)``.
+"""
+from __future__ import annotations
+
+import math
+import zlib
+from dataclasses import dataclass
+
+import numpy as np
+
+from projfusion_core.data.preprocessing import undistort
+from projfusion_core.geometry import so3_exp_np
+
+__all__ = [
+    "lidar_rings",
+    "lidar_edges",
+    "image_edge_map",
+    "AlignmentScorer",
+    "alignment_score",
+    "local_optimality",
+    "probe_perturbations",
+    "fixed_magnitude_perturbations",
+    "auroc",
+    "detector_statistic",
+    "miscalibration_auroc",
+    "LidarEdges",
+]
+
+
+# default probes of the local-optimality test: ±1° about each camera axis, ±5 cm along each,
+# plus 24 seeded random (1° about a random axis + 5 cm in a random direction)
+PROBE_DEG = (1.0,)
+PROBE_M = (0.05,)
+PROBE_N = 24
+
+
+def _cv2():
+    import cv2  # noqa: PLC0415  (OpenCV is needed for the image filters only)
+
+    return cv2
+
+
+# ---------------------------------------------------------------------------------------------
+# LiDAR side
+# ---------------------------------------------------------------------------------------------
+
+def _scan_order_rings(az: np.ndarray, min_rings: int = 8, max_rings: int = 256,
+                      min_monotonic: float = 0.8) -> np.ndarray | None:
+    """Rings from the storage order when the cloud is stored ring after ring (one azimuth sweep
+    per ring, as KITTI's ``.bin``): a new ring starts where the azimuth wraps by more than 180°.
+    Returns None when the order does not look like that (too few / many segments, azimuth not
+    monotonic within segments, short segments, or segments spanning less than 180°)."""
+    n = az.size
+    if n < 2 * min_rings:
+        return None
+    d = np.diff(az)
+    breaks = np.flatnonzero(np.abs(d) > 180.0)
+    nseg = breaks.size + 1
+    if not (min_rings <= nseg <= max_rings):
+        return None
+    # within a ring the azimuth moves one way (a few noisy back-steps allowed)
+    inner = np.ones(d.size, bool)
+    inner[breaks] = False
+    dd = d[inner]
+    dd = dd[dd != 0]
+    if dd.size == 0:
+        return None
+    if max((dd > 0).mean(), (dd < 0).mean()) < min_monotonic:
+        return None
+    lengths = np.diff(np.concatenate(([0], breaks + 1, [n])))
+    if np.median(lengths) < 100:
+        return None
+    ring = np.zeros(n, np.int64)
+    ring[breaks + 1] = 1
+    ring = np.cumsum(ring)
+    # each ring is (most of) a full sweep: the azimuth span of a typical segment is > 180°
+    spans = []
+    for s, e in zip(np.concatenate(([0], breaks + 1)), np.concatenate((breaks + 1, [n]))):
+        a = np.sort(az[s:e])
+        gaps = np.diff(np.concatenate((a, [a[0] + 360.0])))
+        spans.append(360.0 - gaps.max())
+    if np.median(spans) < 180.0:
+        return None
+    return ring
+
+
+def _elevation_rings(el_deg: np.ndarray, rng_m: np.ndarray, bin_deg: float = 0.02,
+                     min_range_m: float = 4.0, smooth_bins: float = 1.5,
+                     min_peak_frac: float = 0.05, max_valley: float = 0.6) -> np.ndarray:
+    """Rings by clustering elevation angles: peaks of a fine, lightly smoothed histogram of the
+    elevations of points beyond ``min_range_m`` (near points are blurred by the lasers' offsets
+    from the sensor origin); ring boundaries at the histogram minimum between adjacent peaks;
+    every point goes to the interval it falls in. Adjacent peaks whose separating minimum is
+    above ``max_valley`` × the lower peak are merged (one laser, not two)."""
+    sel = rng_m > min_range_m
+    if sel.sum() < 100:
+        sel = np.ones_like(sel)
+    e = el_deg[sel]
+    lo, hi = float(e.min()) - 5 * bin_deg, float(e.max()) + 5 * bin_deg
+    nb = max(int(math.ceil((hi - lo) / bin_deg)), 1)
+    h, edges = np.histogram(e, bins=nb, range=(lo, hi))
+    h = h.astype(np.float64)
+    if smooth_bins > 0:
+        r = int(math.ceil(3 * smooth_bins))
+        x = np.arange(-r, r + 1)
+        g = np.exp(-0.5 * (x / smooth_bins) ** 2)
+        h = np.convolve(h, g / g.sum(), mode="same")
+    # local maxima (plateaus: first bin), at least a fraction of the median peak height
+    left = np.concatenate(([-1.0], h[:-1]))
+    right = np.concatenate((h[1:], [-1.0]))
+    peaks = np.flatnonzero((h > left) & (h >= right) & (h > 0))
+    if peaks.size == 0:
+        return np.zeros(el_deg.shape, np.int64)
+    peaks = list(peaks[h[peaks] >= min_peak_frac * np.median(h[peaks])])
+
+    def valley(a, b):
+        return a + int(np.argmin(h[a:b + 1]))
+
+    # merge adjacent peaks not separated by a clear valley (valley > max_valley × lower peak)
+    while len(peaks) > 1:
+        ratios = [h[valley(a, b)] / min(h[a], h[b]) for a, b in zip(peaks[:-1], peaks[1:])]
+        k = int(np.argmax(ratios))
+        if ratios[k] <= max_valley:
+            break
+        a, b = peaks[k], peaks[k + 1]
+        peaks[k:k + 2] = [a if h[a] >= h[b] else b]
+    bounds = [edges[valley(a, b)] + 0.5 * bin_deg for a, b in zip(peaks[:-1], peaks[1:])]
+    return np.digitize(el_deg, np.asarray(bounds)).astype(np.int64)
+
+
+def lidar_rings(points: np.ndarray, method: str = "auto") -> np.ndarray:
+    """Ring index (N,) int64 for each point of a cloud (N×3+, LiDAR frame).
+
+    ``method``: ``"scan_order"`` (the cloud is stored ring by ring; a new ring at each azimuth
+    wrap), ``"elevation"`` (cluster elevation angles) or ``"auto"`` (scan order when it looks
+    like one, else elevation). Ring indices are arbitrary labels (not laser ids).
+    """
+    P = np.asarray(points, dtype=np.float64)[:, :3]
+    az = np.degrees(np.arctan2(P[:, 1], P[:, 0]))
+    if method in ("auto", "scan_order"):
+        rings = _scan_order_rings(az)
+        if rings is not None:
+            return rings
+        if method == "scan_order":
+            raise ValueError("lidar_rings: the point order does not look like ring-by-ring scans")
+    elif method != "elevation":
+        raise ValueError(f"lidar_rings: unknown method {method!r} (auto, scan_order, elevation)")
+    r = np.linalg.norm(P, axis=1)
+    el = np.degrees(np.arcsin(np.clip(P[:, 2] / np.maximum(r, 1e-9), -1.0, 1.0)))
+    return _elevation_rings(el, r)
+
+
+@dataclass
+class LidarEdges:
+    """LiDAR edge points: ``xyz`` (M, 3) float64 (LiDAR frame), ``weight`` (M,) and ``kind`` (M,)
+    int: 0 = a discontinuity ALONG a ring (scan lines are roughly horizontal in the image, so it
+    lies on a mostly vertical image edge: matched with the horizontal image gradient), 1 = a
+    discontinuity ACROSS rings (a mostly horizontal image edge: vertical gradient)."""
+
+    xyz: np.ndarray
+    weight: np.ndarray
+    kind: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.weight.size)
+
+
+def _ring_order(ring: np.ndarray, el: np.ndarray) -> np.ndarray:
+    """Rank (0 = lowest) of each point's ring by the ring's median elevation."""
+    labels, inv = np.unique(ring, return_inverse=True)
+    med = np.array([np.median(el[inv == k]) for k in range(labels.size)])
+    rank = np.empty(labels.size, np.int64)
+    rank[np.argsort(med, kind="mergesort")] = np.arange(labels.size)
+    return rank[inv]
+
+
+def _halfway(p_fg: np.ndarray, r_fg: np.ndarray, p_bg: np.ndarray, r_bg: np.ndarray) -> np.ndarray:
+    """Point at the foreground range on the ray halfway (in angle) between a foreground point and
+    its background neighbour: the occluding contour lies somewhere between the two rays."""
+    d = p_fg / r_fg[:, None] + p_bg / r_bg[:, None]
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    return d * r_fg[:, None]
+
+
+def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_range_m: float = 1.0,
+                min_jump_m: float = 0.3, rel_jump: float = 0.03, max_jump_m: float = 10.0,
+                gamma: float = 0.5, max_gap_deg: float = 2.0, cross_ring: bool = True,
+                cross_ratio: float = 3.0, cross_weight: float = 0.3,
+                cross_midpoint: bool = True) -> LidarEdges:
+    """LiDAR depth-discontinuity points (Levinson & Thrun), along and across scan rings.
+
+    Along a ring (kind 0): points sorted by azimuth; with ranges ``r`` the jump of point ``i`` is
+    ``max(r[i−1] − r[i], r[i+1] − r[i], 0)`` — only the near (foreground) side of a discontinuity
+    gets one. Neighbours more than ``max_gap_deg`` apart in azimuth are not compared (a gap is
+    missing data, not a measured jump); the ring wraps around at ±180°. A point is an edge point
+    when its jump exceeds ``max(min_jump_m, rel_jump·r)``; its weight is
+    ``min(jump, max_jump_m) ** gamma``.
+
+    Across rings (kind 1, ``cross_ring``): rings ordered by median elevation; each point's
+    neighbours are the nearest-azimuth points of the rings just above and below. Point ``i`` is
+    the foreground side of a vertical discontinuity when the range jumps by more than the
+    threshold to one of them (``r_above − r_i``, say) AND that jump is more than ``cross_ratio``
+    times the range step to the other side (``|r_i − r_below|``): a flat ground, where ranges grow
+    steadily from ring to ring, gives no edge, a car roof in front of a wall does. Rings are
+    ~0.4–1.3° apart, so the occluding contour may lie anywhere between the two rays: with
+    ``cross_midpoint`` the edge point is placed on the ray halfway between them (at the
+    foreground range), which removes a bias of half a ring spacing. Weights as above, times
+    ``cross_weight`` (these edges are less precise than the ones along a ring).
+    """
+    P = np.asarray(points)[:, :3].astype(np.float64)
+    ok = np.isfinite(P).all(axis=1)
+    r_all = np.linalg.norm(np.where(ok[:, None], P, 0.0), axis=1)
+    ok &= r_all >= min_range_m
+    empty = LidarEdges(np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int64))
+    if rings is None:
+        rings = np.full(P.shape[0], -1, np.int64)
+        if ok.any():
+            rings[ok] = lidar_rings(P[ok])
+    rings = np.asarray(rings, dtype=np.int64)
+    idx = np.flatnonzero(ok)
+    if idx.size < 3:
+        return empty
+    P, r, ring = P[idx], r_all[idx], rings[idx]
+    az = np.arctan2(P[:, 1], P[:, 0])
+    el = np.arcsin(np.clip(P[:, 2] / r, -1.0, 1.0))
+    ring = _ring_order(ring, el)
+    order = np.lexsort((az, ring))
+    P, r, ring, az = P[order], r[order], ring[order], az[order]
+    n = r.size
+    ar = np.arange(n)
+    max_gap = math.radians(max_gap_deg)
+    thr = np.maximum(min_jump_m, rel_jump * r)
+
+    def azgap(j):
+        d = np.abs(az - az[j])
+        return np.minimum(d, 2 * math.pi - d)
+
+    # --- along the ring: neighbours wrap around (first <-> last point of each ring)
+    starts = np.flatnonzero(np.concatenate(([True], ring[1:] != ring[:-1])))
+    ends = np.concatenate((starts[1:], [n])) - 1
+    prev, nxt = ar - 1, ar + 1
+    prev[starts] = ends
+    nxt[ends] = starts
+    near_p = (azgap(prev) <= max_gap) & (prev != ar)
+    near_n = (azgap(nxt) <= max_gap) & (nxt != ar)
+    jp = np.where(near_p, r[prev] - r, 0.0)
+    jn = np.where(near_n, r[nxt] - r, 0.0)
+    jump = np.maximum(np.maximum(jp, jn), 0.0)
+    keep = jump > thr
+    w_along = np.minimum(jump, max_jump_m) ** gamma
+    out_p, out_w, out_k = [P[keep]], [w_along[keep]], [np.zeros(int(keep.sum()), np.int64)]
+
+    # --- across rings
+    if cross_ring and starts.size >= 3:
+        key = ring * 10.0 + (az + math.pi)  # sorted ascending (az + π ∈ [0, 2π] < 10)
+
+        def nearest_in_ring(target_ring):
+            valid = (target_ring >= 0) & (target_ring <= ring[-1])
+            q = target_ring * 10.0 + (az + math.pi)
+            pos = np.searchsorted(key, q)
+            lo = np.clip(pos - 1, 0, n - 1)
+            hi = np.clip(pos, 0, n - 1)
+            d_lo = np.where(ring[lo] == target_ring, np.abs(key[lo] - q), np.inf)
+            d_hi = np.where(ring[hi] == target_ring, np.abs(key[hi] - q), np.inf)
+            j = np.where(d_lo <= d_hi, lo, hi)
+            good = valid & (np.minimum(d_lo, d_hi) <= max_gap)
+            return j, good
+
+        up, up_ok = nearest_in_ring(ring + 1)
+        dn, dn_ok = nearest_in_ring(ring - 1)
+        ju = np.where(up_ok, r[up] - r, np.nan)
+        jd = np.where(dn_ok, r[dn] - r, np.nan)
+        both = up_ok & dn_ok
+        with np.errstate(invalid="ignore"):
+            e_up = both & (ju > thr) & (ju > cross_ratio * np.abs(jd))
+            e_dn = both & (jd > thr) & (jd > cross_ratio * np.abs(ju))
+        cj = np.where(e_up, ju, np.where(e_dn, jd, 0.0))
+        ck = (e_up | e_dn) & ~keep
+        # the occluding contour lies between the two rings: put the edge point on the ray
+        # halfway to the background neighbour, at the foreground range
+        other = np.where(e_up, up, dn)[ck]
+        out_p.append(_halfway(P[ck], r[ck], P[other], r[other]) if cross_midpoint else P[ck])
+        out_w.append(cross_weight * np.minimum(cj[ck], max_jump_m) ** gamma)
+        out_k.append(np.ones(int(ck.sum()), np.int64))
+
+    return LidarEdges(np.concatenate(out_p), np.concatenate(out_w), np.concatenate(out_k))
+
+
+# ---------------------------------------------------------------------------------------------
+# image side
+# ---------------------------------------------------------------------------------------------
+
+def _max_decay_transform(E: np.ndarray, gamma: float) -> np.ndarray:
+    """``max_q E(q)·γ^{‖p − q‖_∞}`` over the whole image (Levinson's inverse distance transform
+    for the chessboard distance), exactly, in two raster passes.
+
+    In the log domain it is a generalised distance transform, ``−log D(p) = min_q (−log E(q) +
+    λ·‖p − q‖_∞)`` with ``λ = −log γ``: a forward pass (each row takes the previous row's three
+    neighbours plus λ, then propagates along itself in both directions) and a backward pass (the
+    same from the row below). The propagation along a row, ``min_{x'} c(x') + λ|x − x'|``, is two
+    running minima (``minimum.accumulate`` of ``c ∓ λx``), so each row costs a few vectorised
+    operations.
+    """
+    H, W = E.shape
+    lam = -math.log(gamma)
+    C = -np.log(np.maximum(E.astype(np.float64), 1e-30))
+    ramp = np.arange(W) * lam
+    inf = np.array([np.inf])
+
+    def along_row(c):
+        fwd = np.minimum.accumulate(c - ramp) + ramp
+        bwd = np.minimum.accumulate((c + ramp)[::-1])[::-1] - ramp
+        return np.minimum(fwd, bwd)
+
+    def from_row(p):
+        return np.minimum(p, np.minimum(np.concatenate((inf, p[:-1])), np.concatenate((p[1:], inf))))
+
+    C[0] = along_row(C[0])
+    for y in range(1, H):
+        C[y] = along_row(np.minimum(C[y], from_row(C[y - 1]) + lam))
+    for y in range(H - 2, -1, -1):
+        C[y] = along_row(np.minimum(C[y], from_row(C[y + 1]) + lam))
+    return np.exp(-C).astype(np.float32)
+
+
+def image_edge_map(image: np.ndarray, fx: float, *, blur_px: float = 1.0,
+                   decay_deg: float = 0.5, alpha: float = 1.0 / 3.0, norm_percentile: float = 99.0,
+                   oriented: bool = True) -> np.ndarray:
+    """Image edge maps (2, H, W) float32 in [0, 1] with a smooth fall-off around edges.
+
+    Grayscale → Gaussian blur (``blur_px``) → Sobel derivatives ``gx``, ``gy``. Map 0 is built
+    from ``|gx|`` (vertical image edges, for LiDAR edges of kind 0), map 1 from ``|gy|``
+    (horizontal edges, kind 1); with ``oriented=False`` both are the gradient magnitude. Each is
+    normalised by the ``norm_percentile`` of the gradient magnitude, clipped to 1 and passed
+    through Levinson's inverse distance transform
+    ``D = α·E + (1 − α)·max_q E(q)·γ^{d_∞(p, q)}`` with ``γ = exp(−1/L)``, ``L = fx·tan(decay_deg)``
+    pixels (the e-folding length, so the fall-off has the same angular width on every camera).
+    """
+    cv2 = _cv2()
+    img = np.asarray(image)
+    if img.ndim == 3:
+        gray = cv2.cvtColor(np.ascontiguousarray(img[:, :, :3]), cv2.COLOR_RGB2GRAY)
+    else:
+        gray = img
+    g = gray.astype(np.float32)
+    if blur_px > 0:
+        g = cv2.GaussianBlur(g, (0, 0), blur_px)
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
+    mag = np.sqrt(gx * gx + gy * gy)
+    scale = float(np.percentile(mag, norm_percentile))
+    if scale <= 0:
+        return np.zeros((2,) + mag.shape, np.float32)
+    L = max(float(fx) * math.tan(math.radians(decay_deg)), 1e-3)
+    gam = math.exp(-1.0 / L)
+    comps = (np.abs(gx), np.abs(gy)) if oriented else (mag,)
+    maps = []
+    for c in comps:
+        E = np.clip(c / scale, 0.0, 1.0)
+        maps.append((alpha * E + (1.0 - alpha) * _max_decay_transform(E, gam)))
+    if len(maps) == 1:
+        maps = maps * 2
+    return np.stack(maps).astype(np.float32)
+
+
+# ---------------------------------------------------------------------------------------------
+# scorer
+# ---------------------------------------------------------------------------------------------
+
+def _bilinear(M: np.ndarray, u: np.ndarray, v: np.ndarray, row0: np.ndarray | int = 0,
+              H: int | None = None) -> np.ndarray:
+    """Bilinear look-up of the image ``M[row0 : row0 + H]`` at pixel coordinates (centre of pixel
+    (0, 0) at (0, 0)); the caller guarantees ``0 ≤ u ≤ W−1`` and ``0 ≤ v ≤ H−1``."""
+    W = M.shape[1]
+    H = M.shape[0] if H is None else H
+    u0 = np.minimum(np.floor(u).astype(np.int64), W - 2)
+    vf = np.minimum(np.floor(v).astype(np.int64), H - 2)
+    du = u - u0
+    dv = v - vf
+    v0 = vf + row0
+    a = M[v0, u0]
+    b = M[v0, u0 + 1]
+    c = M[v0 + 1, u0]
+    d = M[v0 + 1, u0 + 1]
+    return (a * (1 - du) + b * du) * (1 - dv) + (c * (1 - du) + d * du) * dv
+
+
+class AlignmentScorer:
+    """One frame's precomputations (edge map, LiDAR edge points) for scoring many extrinsics.
+
+    Args:
+        image: H×W×3 uint8 RGB (or H×W gray).
+        points: N×3+ LiDAR points (metres, LiDAR frame).
+        K: 3×3 camera matrix of ``image``.
+        D, model: distortion coefficients and model (``"plumb_bob"``, ...); a distorted image is
+            rectified once with ``K`` kept as the camera matrix (see the module docstring).
+        rings: optional ring index per point (else :func:`lidar_rings`).
+        edge_kw / lidar_kw: overrides for :func:`image_edge_map` / :func:`lidar_edges`.
+        T_ref, crop_margin_deg: optional speed-up when only extrinsics near ``T_ref`` will be
+            scored: keep just the edge points that ``T_ref`` puts within the image's angular
+            extent widened by ``crop_margin_deg`` (the others score 0 for every extrinsic within
+            that margin, so scores change only by the constant normalisation).
+
+    Scores are normalised by the total weight of the scorer's edge points (all of them, or the
+    ones the ``T_ref`` crop kept), a constant per scorer.
+    """
+
+    def __init__(self, image: np.ndarray, points: np.ndarray, K: np.ndarray, D=None,
+                 model: str = "", rings: np.ndarray | None = None, edge_kw: dict | None = None,
+                 lidar_kw: dict | None = None, T_ref: np.ndarray | None = None,
+                 crop_margin_deg: float = 15.0):
+        self.K = np.asarray(K, dtype=np.float64)
+        img = np.asarray(image)
+        Darr = np.zeros(0) if D is None else np.asarray(D, dtype=np.float64).ravel()
+        if model and Darr.size and np.any(Darr):
+            img = undistort(img, self.K, Darr, model)
+        self.height, self.width = int(img.shape[0]), int(img.shape[1])
+        fx = float(self.K[0, 0])
+        self.edge_maps = image_edge_map(img, fx, **(edge_kw or {}))
+        self.edges = lidar_edges(points, rings, **(lidar_kw or {}))
+        if T_ref is not None:
+            keep = self._in_widened_view(self.edges.xyz, T_ref, crop_margin_deg)
+            self.edges = LidarEdges(self.edges.xyz[keep], self.edges.weight[keep],
+                                    self.edges.kind[keep])
+        self.edge_points, self.edge_weights = self.edges.xyz, self.edges.weight
+        self.total_weight = float(self.edge_weights.sum())
+        # flat look-up table: kind k's map occupies rows [k·H, (k+1)·H)
+        self._flat_maps = self.edge_maps.reshape(-1, self.width)
+        self._row_offset = self.edges.kind * self.height
+
+    def _in_widened_view(self, xyz: np.ndarray, T: np.ndarray, margin_deg: float) -> np.ndarray:
+        """Mask of the points whose viewing angles under ``T`` (``atan2(x, z)``, ``atan2(y, z)``
+        in the camera frame) lie within the image's angular extent widened by ``margin_deg``."""
+        T = np.asarray(T, dtype=np.float64)
+        pc = xyz @ T[:3, :3].T + T[:3, 3]
+        K = self.K
+        ax = np.arctan2(pc[:, 0], pc[:, 2])
+        ay = np.arctan2(pc[:, 1], pc[:, 2])
+        m = math.radians(margin_deg)
+        ux = np.arctan(np.array([0.0 - K[0, 2], self.width - 1 - K[0, 2]]) / K[0, 0])
+        vy = np.arctan(np.array([0.0 - K[1, 2], self.height - 1 - K[1, 2]]) / K[1, 1])
+        return (ax >= ux[0] - m) & (ax <= ux[1] + m) & (ay >= vy[0] - m) & (ay <= vy[1] + m)
+
+    def scores(self, T: np.ndarray, chunk: int = 32) -> np.ndarray:
+        """Scores (B,) of a batch of extrinsics ``T`` (B, 4, 4) (or one (4, 4) → shape (1,))."""
+        T = np.asarray(T, dtype=np.float64).reshape(-1, 4, 4)
+        out = np.zeros(T.shape[0])
+        if self.total_weight <= 0:
+            return out
+        P = self.edge_points
+        w = self.edge_weights
+        K = self.K
+        W1, H1 = self.width - 1, self.height - 1
+        for s in range(0, T.shape[0], chunk):
+            Tb = T[s:s + chunk]
+            pc = np.einsum("bij,mj->bmi", Tb[:, :3, :3], P) + Tb[:, None, :3, 3]
+            z = pc[..., 2]
+            front = z > 1e-3
+            zs = np.where(front, z, 1.0)
+            x = pc[..., 0] / zs
+            y = pc[..., 1] / zs
+            u = K[0, 0] * x + K[0, 1] * y + K[0, 2]
+            v = K[1, 1] * y + K[1, 2]
+            inside = front & (u >= 0) & (u <= W1) & (v >= 0) & (v <= H1)
+            bi, mi = np.nonzero(inside)
+            vals = _bilinear(self._flat_maps, u[bi, mi], v[bi, mi], self._row_offset[mi],
+                             self.height) * w[mi]
+            out[s:s + Tb.shape[0]] = np.bincount(bi, weights=vals, minlength=Tb.shape[0])
+        return out / self.total_weight
+
+    def score(self, T: np.ndarray) -> float:
+        """Score of one extrinsic ``T_cl`` (4, 4)."""
+        return float(self.scores(T)[0])
+
+    def local_optimality(self, T: np.ndarray, deltas_deg=PROBE_DEG, deltas_m=PROBE_M,
+                         n: int = PROBE_N, seed: int = 0) -> dict:
+        """Compare ``J(T)`` with ``J(G·T)`` for the probes ``G`` of :func:`probe_perturbations`.
+
+        Returns ``{"score", "fraction_lower" (Levinson's F_c; ties count half), "n",
+        "mean_perturbed", "max_perturbed", "margin" = (J − mean)/J, "max_margin" = (J − max)/J,
+        "zscore" = (J − mean)/std}``.
+        """
+        G = probe_perturbations(deltas_deg, deltas_m, n, seed)
+        T = np.asarray(T, dtype=np.float64)
+        S = self.scores(np.concatenate([T[None], G @ T], axis=0))
+        return _optimality_stats(S[0], S[1:])
+
+
+def _optimality_stats(s0: float, sp: np.ndarray) -> dict:
+    s0 = float(s0)
+    frac = float(((sp < s0).sum() + 0.5 * (sp == s0).sum()) / max(sp.size, 1))
+    mean = float(sp.mean()) if sp.size else s0
+    mx = float(sp.max()) if sp.size else s0
+    std = float(sp.std()) if sp.size else 0.0
+    denom = s0 if s0 > 0 else 1.0
+    return {
+        "score": s0,
+        "fraction_lower": frac,
+        "n": int(sp.size),
+        "mean_perturbed": mean,
+        "max_perturbed": mx,
+        "margin": (s0 - mean) / denom,
+        "max_margin": (s0 - mx) / denom,
+        "zscore": (s0 - mean) / std if std > 0 else 0.0,
+    }
+
+
+def probe_perturbations(deltas_deg=(1.0,), deltas_m=(0.05,), n: int = 0, seed: int = 0) -> np.ndarray:
+    """Probe transforms ``G`` (P, 4, 4), applied as ``G·T`` (camera-frame axes).
+
+    For each ``δ`` in ``deltas_deg``: a rotation of ±δ about each camera axis x, y, z (6 probes);
+    for each ``δ`` in ``deltas_m``: a translation of ±δ along each axis (6 probes); plus ``n``
+    seeded random probes: a rotation of ``max(deltas_deg)`` about a random axis combined with a
+    translation of ``max(deltas_m)`` in a random direction.
+    """
+    Gs = []
+    for d in deltas_deg:
+        for k in range(3):
+            for sgn in (1.0, -1.0):
+                w = np.zeros(3)
+                w[k] = sgn * math.radians(d)
+                G = np.eye(4)
+                G[:3, :3] = so3_exp_np(w)
+                Gs.append(G)
+    for d in deltas_m:
+        for k in range(3):
+            for sgn in (1.0, -1.0):
+                G = np.eye(4)
+                G[k, 3] = sgn * d
+                Gs.append(G)
+    if n > 0:
+        rng = np.random.default_rng(seed)
+        dr = max(deltas_deg) if len(deltas_deg) else 0.0
+        dt = max(deltas_m) if len(deltas_m) else 0.0
+        Gs.extend(fixed_magnitude_perturbations(rng, dr, dt, n))
+    return np.stack(Gs) if Gs else np.zeros((0, 4, 4))
+
+
+def fixed_magnitude_perturbations(rng: np.random.Generator, deg: float, m: float,
+                                  n: int) -> np.ndarray:
+    """``n`` transforms ``G`` (n, 4, 4) of FIXED magnitude: a rotation of exactly ``deg`` degrees
+    about a uniformly random axis and a translation of exactly ``m`` metres in a uniformly random
+    direction, ``G = [R | t]`` (used as ``T = G·T_gt``, as the protocol's perturbations).
+
+    Draw order: axes (n, 3) normal, then directions (n, 3) normal.
+    """
+    axes = rng.normal(size=(n, 3))
+    dirs = rng.normal(size=(n, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    G = np.tile(np.eye(4), (n, 1, 1))
+    if n:
+        G[:, :3, :3] = so3_exp_np(axes * math.radians(deg))
+        G[:, :3, 3] = dirs * m
+    return G
+
+
+# ---------------------------------------------------------------------------------------------
+# functional API
+# ---------------------------------------------------------------------------------------------
+
+def alignment_score(image, points, K, T_cl, D=None, model: str = "", **kw) -> float:
+    """Score of ``T_cl`` for one frame (see :class:`AlignmentScorer`; ``kw`` go to it). For many
+    extrinsics of one frame build the scorer once instead."""
+    return AlignmentScorer(image, points, K, D, model, **kw).score(T_cl)
+
+
+def local_optimality(image, points, K, T_cl, D=None, model: str = "", deltas_deg=PROBE_DEG,
+                     deltas_m=PROBE_M, n: int = PROBE_N, seed: int = 0, **kw) -> dict:
+    """:meth:`AlignmentScorer.local_optimality` of ``T_cl`` for one frame."""
+    sc = AlignmentScorer(image, points, K, D, model, **kw)
+    return sc.local_optimality(T_cl, deltas_deg, deltas_m, n, seed)
+
+
+# ---------------------------------------------------------------------------------------------
+# detection evaluation
+# ---------------------------------------------------------------------------------------------
+
+def auroc(pos_scores, neg_scores) -> float:
+    """Area under the ROC curve for "positive scores higher": the Mann–Whitney probability
+    ``P(s⁺ > s⁻) + ½·P(s⁺ = s⁻)`` over all (positive, negative) pairs, computed from mid-ranks
+    (ties get the average rank). Raises ``ValueError`` when either set is empty."""
+    p = np.asarray(pos_scores, dtype=np.float64).ravel()
+    q = np.asarray(neg_scores, dtype=np.float64).ravel()
+    if p.size == 0 or q.size == 0:
+        raise ValueError("auroc: needs at least one positive and one negative score")
+    if not (np.isfinite(p).all() and np.isfinite(q).all()):
+        raise ValueError("auroc: scores must be finite")
+    allv = np.concatenate([p, q])
+    order = np.argsort(allv, kind="mergesort")
+    sv = allv[order]
+    ranks = np.empty(allv.size)
+    # mid-ranks (1-based) of tie groups
+    starts = np.flatnonzero(np.concatenate(([True], sv[1:] != sv[:-1])))
+    ends = np.concatenate((starts[1:], [sv.size]))
+    mid = 0.5 * (starts + 1 + ends)
+    ranks[order] = np.repeat(mid, ends - starts)
+    rp = ranks[: p.size].sum()
+    return float((rp - p.size * (p.size + 1) / 2.0) / (p.size * q.size))
+
+
+DETECTOR_STATISTICS = ("margin", "fraction", "max_margin", "zscore", "fraction+margin")
+
+
+def detector_statistic(stats: dict, statistic: str = "margin") -> float:
+    """The calibrated-vs-miscalibrated statistic (higher = more likely calibrated) from the dict
+    of :meth:`AlignmentScorer.local_optimality`: ``"margin"`` (default: ``(J − mean J_probes)/J``),
+    ``"fraction"`` (Levinson's F_c), ``"max_margin"``, ``"zscore"`` or ``"fraction+margin"`` (F_c
+    with ties broken by the margin: ``F_c + 1e-3·tanh(margin)``)."""
+    if statistic == "fraction+margin":
+        return stats["fraction_lower"] + 1e-3 * math.tanh(stats["margin"])
+    if statistic == "fraction":
+        return stats["fraction_lower"]
+    if statistic in ("margin", "max_margin", "zscore"):
+        return stats[statistic]
+    raise ValueError(f"unknown detector statistic {statistic!r}; known: {DETECTOR_STATISTICS}")
+
+
+def miscalibration_auroc(frames, deg: float = 2.0, m: float = 0.05, trials: int = 20,
+                         seed: int = 0, statistic: str = "margin", probe_deg=PROBE_DEG,
+                         probe_m=PROBE_M, probe_n: int = PROBE_N, scorer_kw: dict | None = None,
+                         return_scores: bool = False, scorers=None) -> dict:
+    """AUROC of the local-optimality detector for "calibrated" (positive) vs "miscalibrated".
+
+    For each frame with a reference extrinsic ``T_gt``: the positive is the detector statistic
+    (:func:`detector_statistic`) at ``T_gt``; the negatives are the statistic at ``trials``
+    seeded perturbations ``G·T_gt`` of FIXED magnitude (:func:`fixed_magnitude_perturbations`:
+    a rotation of exactly ``deg`` about a uniformly random axis plus a translation of exactly
+    ``m`` metres in a uniformly random direction — the protocol's left-multiplied perturbation,
+    at its maximum magnitude rather than uniform in [0, max]). The perturbations of a frame come
+    from ``numpy.random.default_rng([seed, crc32(frame_id)])``, so they do not depend on which
+    other frames are evaluated. Every extrinsic is probed with the same probes
+    (:func:`probe_perturbations` with ``probe_deg``, ``probe_m``, ``probe_n``, ``seed``). For
+    speed the scorer keeps only the edge points within ``max(15°, 3·(deg + probe))`` of the
+    image's view under ``T_gt`` (``T_ref`` crop; it does not change any comparison).
+
+    The AUROC pools all frames: each frame contributes ``trials`` negatives and its positive
+    counted ``trials`` times (the same AUROC as counting it once per frame, with every frame
+    weighted equally).
+
+    ``scorers``: optional prebuilt :class:`AlignmentScorer` per frame (same order as ``frames``;
+    ``scorer_kw`` and the crop are then not used).
+
+    Returns ``{"auroc", "frames", "trials", "per_frame": {frame_id: that frame's AUROC}}``
+    (+ ``"pos"``, ``"neg"``: the statistics, when ``return_scores``).
+    """
+    pos, neg = [], []
+    per_frame = {}
+    nframes = 0
+    Pr = probe_perturbations(probe_deg, probe_m, probe_n, seed)
+    frames = list(frames)
+    if scorers is not None and len(scorers) != len(frames):
+        raise ValueError(f"miscalibration_auroc: {len(scorers)} scorers for {len(frames)} frames")
+    for i, f in enumerate(frames):
+        if f.T_gt is None:
+            continue
+        nframes += 1
+        T_gt = np.asarray(f.T_gt, dtype=np.float64)
+        if scorers is not None:
+            sc = scorers[i]
+        else:
+            kw = {"T_ref": T_gt,
+                  "crop_margin_deg": max(15.0, 3.0 * (deg + max(probe_deg, default=0)))}
+            kw.update(scorer_kw or {})
+            sc = AlignmentScorer(f.image, f.points, f.K, f.D, f.distortion_model, **kw)
+        rng = np.random.default_rng([int(seed), zlib.crc32(str(f.frame_id).encode())])
+        G = fixed_magnitude_perturbations(rng, deg, m, trials)
+        Ts = np.concatenate([T_gt[None], G @ T_gt], axis=0)
+        allT = (Pr[None] @ Ts[:, None]).reshape(-1, 4, 4)
+        S = sc.scores(np.concatenate([Ts, allT], axis=0))
+        s0, sp = S[: Ts.shape[0]], S[Ts.shape[0]:].reshape(Ts.shape[0], -1)
+        st = [detector_statistic(_optimality_stats(s0[i], sp[i]), statistic)
+              for i in range(Ts.shape[0])]
+        per_frame[f.frame_id] = auroc(st[:1], st[1:]) if trials else float("nan")
+        pos.extend(st[:1] * trials)
+        neg.extend(st[1:])
+    if not pos:
+        raise ValueError("miscalibration_auroc: no frames with a reference extrinsic (or trials=0)")
+    out = {"auroc": auroc(pos, neg), "frames": nframes, "trials": trials, "per_frame": per_frame}
+    if return_scores:
+        out["pos"], out["neg"] = pos, neg
+    return out

@@ -1,0 +1,284 @@
+"""The Levinson-style alignment score (projfusion_core.alignment_score): synthetic analytic case,
+AUROC, ring recovery, and the real frames in ../shared/data/real."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from projfusion_core.alignment_score import (AlignmentScorer, alignment_score, auroc,
+                                             fixed_magnitude_perturbations, lidar_edges,
+                                             lidar_rings, local_optimality, miscalibration_auroc,
+                                             probe_perturbations)
+from projfusion_core.data.frame import Frame
+from projfusion_core.geometry import so3_exp_np, so3_log_np
+
+# LiDAR (x forward, y left, z up) -> camera optical (z forward, x right, y down)
+R_CL = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
+W, H = 640, 480
+
+
+def _T(R=R_CL, t=(0.0, 0.0, 0.0)):
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = t
+    return T
+
+
+def _rot(axis, deg):
+    w = np.zeros(3)
+    w[axis] = math.radians(deg)
+    G = np.eye(4)
+    G[:3, :3] = so3_exp_np(w)
+    return G
+
+
+def _step_scene(n_rings=16, az_step_deg=0.1, shuffle=True, seed=0):
+    """A wall at x = 10 m covering y ≥ 0 (the left half of the view) in front of a background at
+    x = 30 m; its vertical right edge projects (with T = [R_CL | 0]) onto the image column
+    u = cx = 320. The image is bright left of u = 320 and dark right of it."""
+    el = np.radians(np.linspace(-8.0, 8.0, n_rings))
+    az = np.radians(np.arange(-35.0, 35.0, az_step_deg))
+    E, A = np.meshgrid(el, az, indexing="ij")
+    d = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3)
+    rng_wall = 10.0 / d[:, 0]
+    rng_bg = 30.0 / d[:, 0]
+    on_wall = d[:, 1] >= 0  # y ≥ 0: left of the optical axis
+    r = np.where(on_wall, rng_wall, rng_bg)
+    pts = (d * r[:, None]).astype(np.float32)
+    pts = np.concatenate([pts, np.full((pts.shape[0], 1), 0.5, np.float32)], 1)
+    if shuffle:  # not stored ring by ring: rings must come from the elevations
+        pts = pts[np.random.default_rng(seed).permutation(pts.shape[0])]
+    img = np.full((H, W, 3), 40, np.uint8)
+    img[:, :320] = 200
+    return img, pts
+
+
+# ---------------------------------------------------------------------------------------------
+# AUROC
+# ---------------------------------------------------------------------------------------------
+
+def test_auroc_against_hand_computed_values():
+    assert auroc([3.0, 4.0], [1.0, 2.0]) == 1.0
+    assert auroc([1.0, 2.0], [3.0, 4.0]) == 0.0
+    # pairs: (3>1) (3>2) (2>1) and the tie (2=2) counts half → 3.5 / 4
+    assert auroc([3.0, 2.0], [1.0, 2.0]) == pytest.approx(0.875)
+    # all tied → 0.5
+    assert auroc([1.0, 1.0, 1.0], [1.0, 1.0]) == pytest.approx(0.5)
+    # pos [0.9, 0.5, 0.5], neg [0.5, 0.1, 0.7, 0.5]:
+    # 0.9 beats all 4 → 4; each 0.5 beats 0.1 (1), ties two 0.5s (2 × ½), loses to 0.7 → 2 each
+    assert auroc([0.9, 0.5, 0.5], [0.5, 0.1, 0.7, 0.5]) == pytest.approx((4 + 2 + 2) / 12)
+    # order does not matter; lists, tuples, arrays
+    assert auroc(np.array([0.5, 0.9, 0.5]), (0.7, 0.5, 0.5, 0.1)) == pytest.approx(8 / 12)
+    with pytest.raises(ValueError):
+        auroc([], [1.0])
+    with pytest.raises(ValueError):
+        auroc([1.0], [np.nan])
+
+
+def test_auroc_matches_the_pairwise_definition():
+    rng = np.random.default_rng(0)
+    p = rng.integers(0, 5, 17).astype(float)
+    q = rng.integers(0, 5, 23).astype(float)
+    pairs = (p[:, None] > q[None]).mean() + 0.5 * (p[:, None] == q[None]).mean()
+    assert auroc(p, q) == pytest.approx(pairs)
+
+
+# ---------------------------------------------------------------------------------------------
+# LiDAR side
+# ---------------------------------------------------------------------------------------------
+
+def test_rings_from_elevations_and_from_scan_order():
+    _, pts = _step_scene(shuffle=True)
+    rings = lidar_rings(pts)
+    el = np.degrees(np.arcsin(pts[:, 2] / np.linalg.norm(pts[:, :3], axis=1)))
+    true = np.rint((el + 8.0) / (16.0 / 15)).astype(int)
+    assert len(np.unique(rings)) == 16
+    # one label per true ring and vice versa
+    for k in range(16):
+        assert len(np.unique(rings[true == k])) == 1
+    # stored ring by ring, each a full 360° sweep: rings from the azimuth wraps
+    el_r = np.radians(np.linspace(-10, 10, 12))
+    az = np.radians(np.arange(-180.0, 180.0, 0.5))
+    E, A = np.meshgrid(el_r, az, indexing="ij")
+    d = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3)
+    scan = lidar_rings(d * 20.0, method="scan_order")
+    np.testing.assert_array_equal(scan, np.repeat(np.arange(12), az.size))
+    with pytest.raises(ValueError):
+        lidar_rings(d[np.random.default_rng(0).permutation(len(d))] * 20, method="scan_order")
+
+
+def test_lidar_edges_are_the_foreground_side_of_the_wall_edge():
+    _, pts = _step_scene()
+    e = lidar_edges(pts)
+    assert len(e) > 0
+    along = e.kind == 0
+    assert along.sum() >= 16  # one per ring at the wall's right edge (x = 10 m, y ≈ 0)
+    xyz = e.xyz[along]
+    np.testing.assert_allclose(xyz[:, 0], 10.0, atol=1e-3)  # foreground, not background
+    assert np.all(np.abs(xyz[:, 1]) < 0.05)
+    assert np.all(e.weight > 0)
+    # the wall's other, outer edge at the end of the azimuth range is a gap, not an edge; the
+    # flat wall gives no edges across rings
+    assert not np.any(e.kind == 1)
+
+
+def test_cross_ring_edges_reject_ground_and_find_a_box_top():
+    # flat ground 1.7 m below the sensor seen by 20 rings plus a box (x = 8 m, 1 m tall)
+    el = np.radians(np.linspace(-20.0, 2.0, 20))
+    az = np.radians(np.arange(-20.0, 20.0, 0.2))
+    E, A = np.meshgrid(el, az, indexing="ij")
+    d = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3)
+    r = np.full(d.shape[0], 60.0)  # far background (a wall at 60 m)
+    down = d[:, 2] < 0
+    r[down] = np.minimum(r[down], -1.7 / d[down, 2])
+    box_r = 8.0 / d[:, 0]
+    hits_box = (np.abs(d[:, 1] * box_r) < 1.0) & (d[:, 2] * box_r > -1.7) & (d[:, 2] * box_r < -0.7)
+    r = np.where(hits_box, np.minimum(r, box_r), r)
+    pts = d * r[:, None]
+    e = lidar_edges(pts)
+    cross = e.xyz[e.kind == 1]
+    assert len(cross) > 0
+    # every cross-ring edge is on the box (its top, at x = 8 m), none on the ground
+    np.testing.assert_allclose(cross[:, 0], 8.0, atol=0.5)
+    assert np.all(np.abs(cross[:, 1]) < 1.1)
+
+
+# ---------------------------------------------------------------------------------------------
+# synthetic analytic case: a vertical step edge
+# ---------------------------------------------------------------------------------------------
+
+def test_score_peaks_at_the_true_extrinsic_on_a_step_edge():
+    img, pts = _step_scene()
+    T_true = _T()
+    sc = AlignmentScorer(img, pts, K)
+    s0 = sc.score(T_true)
+    assert s0 > 0.9  # the edge points sit on the image edge (map value ~1)
+    assert alignment_score(img, pts, K, T_true) == pytest.approx(s0)
+    # yaw about the camera's y axis moves the edge sideways: the score falls on both sides
+    # (the edge map saturates over the ~2 px where |gx| exceeds its 99th percentile, so within
+    # ±0.25° (2.2 px) the score may stay at the peak value)
+    yaws = [-3.0, -2.0, -1.0, -0.5, -0.25, 0.25, 0.5, 1.0, 2.0, 3.0]
+    S = sc.scores(np.stack([_rot(1, a) @ T_true for a in yaws]))
+    assert np.all(S <= s0 + 1e-12)
+    assert np.all(S[[0, 1, 2, 3, 6, 7, 8, 9]] < s0)
+    assert S[0] < S[1] < S[2] < S[3] and S[-1] < S[-2] < S[-3] < S[-4]  # monotone away
+    # sideways translations too
+    shifts = [-0.3, -0.15, -0.08, 0.08, 0.15, 0.3]  # at 10 m: 4 px and more
+    S = sc.scores(np.stack([_T(t=(dx, 0.0, 0.0)) for dx in shifts]))
+    assert np.all(S < s0)
+    # batched and single scoring agree
+    assert sc.scores(T_true[None])[0] == pytest.approx(s0)
+    # the local-optimality test: every sideways probe is lower, so F_c (ties counted half) is
+    # high; rotating about the optical axis or moving along it barely changes a vertical edge
+    lo = sc.local_optimality(T_true, deltas_deg=(1.0,), deltas_m=(0.05,), n=0)
+    assert lo["n"] == 12 and lo["fraction_lower"] >= 0.5 and lo["margin"] > 0
+    lo_y = sc.local_optimality(T_true, deltas_deg=(0.5, 1.0), deltas_m=(), n=0)
+    Gy = probe_perturbations((0.5, 1.0), (), 0)
+    Sy = sc.scores(Gy @ T_true)
+    assert np.all(Sy[[2, 3, 8, 9]] < s0)  # ±0.5°, ±1° about y
+    assert lo_y["max_perturbed"] <= s0 + 1e-12
+    lo_f = local_optimality(img, pts, K, T_true, deltas_deg=(1.0,), deltas_m=(0.05,), n=0)
+    assert lo_f["fraction_lower"] == pytest.approx(lo["fraction_lower"])
+
+
+def test_t_ref_crop_only_rescales_the_scores():
+    img, pts = _step_scene()
+    behind = pts.copy()
+    behind[:, :2] *= -1.0  # the same scene behind the sensor (azimuth + 180°)
+    pts = np.concatenate([pts, behind])
+    T_true = _T()
+    full = AlignmentScorer(img, pts, K)
+    near = AlignmentScorer(img, pts, K, T_ref=T_true, crop_margin_deg=10.0)
+    assert 0 < len(near.edge_weights) < len(full.edge_weights)
+    Ts = np.stack([_rot(1, a) @ _T(t=(0.02 * a, 0.0, 0.0)) for a in np.linspace(-3, 3, 13)])
+    np.testing.assert_allclose(near.scores(Ts) * near.total_weight,
+                               full.scores(Ts) * full.total_weight, rtol=1e-12, atol=1e-12)
+
+
+def test_probe_and_fixed_magnitude_perturbations():
+    G = probe_perturbations((0.5, 1.0), (0.02,), n=5, seed=3)
+    assert G.shape == (12 + 6 + 5, 4, 4)
+    ang = np.degrees(np.linalg.norm(so3_log_np(G[:, :3, :3]), axis=1))
+    np.testing.assert_allclose(ang[:6], 0.5, atol=1e-9)
+    np.testing.assert_allclose(ang[6:12], 1.0, atol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(G[12:18, :3, 3], axis=1), 0.02)
+    np.testing.assert_allclose(ang[18:], 1.0, atol=1e-9)
+    np.testing.assert_array_equal(G, probe_perturbations((0.5, 1.0), (0.02,), n=5, seed=3))
+    F = fixed_magnitude_perturbations(np.random.default_rng(0), 2.0, 0.05, 50)
+    np.testing.assert_allclose(np.degrees(np.linalg.norm(so3_log_np(F[:, :3, :3]), axis=1)), 2.0)
+    np.testing.assert_allclose(np.linalg.norm(F[:, :3, 3], axis=1), 0.05)
+
+
+def test_miscalibration_auroc_on_the_synthetic_scene():
+    img, pts = _step_scene()
+    frame = Frame(image=img, points=pts, K=K, T_gt=_T(), frame_id="synthetic/step")
+    res = miscalibration_auroc([frame], deg=2.0, m=0.05, trials=6, seed=0)
+    assert set(res) >= {"auroc", "frames", "trials"}
+    assert res["frames"] == 1 and res["trials"] == 6
+    assert 0.0 <= res["auroc"] <= 1.0
+    # seeded: the same numbers again
+    assert miscalibration_auroc([frame], 2.0, 0.05, 6, 0)["auroc"] == res["auroc"]
+
+
+# ---------------------------------------------------------------------------------------------
+# real frames
+# ---------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def real_frames():
+    from conftest import require_shared
+
+    from projfusion_core.data.real import load_real_frames
+
+    root = require_shared("data/real")
+    frames = load_real_frames(root)
+    assert len(frames) == 11
+    return frames
+
+
+@pytest.fixture(scope="module")
+def real_scorers(real_frames):
+    # cropped to the edge points near the reference view (exact for the extrinsics scored here)
+    return [AlignmentScorer(f.image, f.points, f.K, f.D, f.distortion_model, T_ref=f.T_gt)
+            for f in real_frames]
+
+
+def test_reference_extrinsic_beats_2deg_5cm_perturbations_on_real_frames(real_frames, real_scorers):
+    per_frame = {}
+    for f, sc in zip(real_frames, real_scorers):
+        G = fixed_magnitude_perturbations(np.random.default_rng(11), 2.0, 0.05, 10)
+        S = sc.scores(np.concatenate([f.T_gt[None], G @ f.T_gt]))
+        per_frame[f.frame_id] = float((S[1:] < S[0]).mean())
+    assert all(v >= 0.7 for v in per_frame.values()), per_frame
+    assert np.mean(list(per_frame.values())) >= 0.9, per_frame
+
+
+def test_distorted_frames_are_rectified_before_scoring(real_frames, real_scorers):
+    for f, sc in zip(real_frames, real_scorers):
+        if f.distortion_model:
+            # rectifying with K kept: the score maps are the image's size
+            assert sc.edge_maps.shape == (2, f.height, f.width)
+            raw = AlignmentScorer(f.image, f.points, f.K)  # treat the distorted image as pinhole
+            G = fixed_magnitude_perturbations(np.random.default_rng(0), 2.0, 0.05, 10)
+            Ts = np.concatenate([f.T_gt[None], G @ f.T_gt])
+            assert (sc.scores(Ts)[1:] < sc.score(f.T_gt)).mean() >= \
+                (raw.scores(Ts)[1:] < raw.score(f.T_gt)).mean() - 0.1
+
+
+def test_miscalibration_auroc_per_real_dataset(real_frames, real_scorers):
+    """A smaller run of the evaluation (scripts/miscalibration_eval.py: 20 trials) — the
+    detector separates calibrated from 2°/5 cm-miscalibrated extrinsics on every data set."""
+    pairs = list(zip(real_frames, real_scorers))
+    groups = {"kitti": [p for p in pairs if p[0].frame_id.startswith("kitti")],
+              "nuscenes_front": [p for p in pairs if p[0].frame_id.startswith("nuscenes")
+                                 and "FRONT" in p[0].frame_id],
+              "opencalib": [p for p in pairs if p[0].frame_id.startswith("opencalib")]}
+    out = {k: miscalibration_auroc([p[0] for p in v], 2.0, 0.05, trials=6, seed=0,
+                                   scorers=[p[1] for p in v])
+           for k, v in groups.items()}
+    for k, res in out.items():
+        assert res["frames"] == len(groups[k]) > 0
+        assert res["auroc"] >= 0.85, {k: r["auroc"] for k, r in out.items()}
