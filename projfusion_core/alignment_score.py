@@ -40,10 +40,17 @@ ONCE with :func:`projfusion_core.data.preprocessing.undistort` (new camera matri
 projection after that is a plain pinhole projection with ``K``. This keeps the batched inner loop
 free of the distortion polynomial; the price is the few pixels cropped at the rectified border.
 
-Miscalibration detection (:func:`miscalibration_auroc`) — measured on ``../shared/data/real`` at
-2°/5 cm, 20 trials per frame (``scripts/miscalibration_eval.py``): see that script's docstring
-for the numbers. Probe defaults: ±1° about each camera axis, ±5 cm along each, plus 24 seeded
-random 1°/5 cm probes; statistic: the normalised margin ``(J(T) − mean_probes J)/J(T)``.
+Miscalibration detection (:func:`miscalibration_auroc`). Probe defaults: ±1° about each camera
+axis, ±5 cm along each, plus 24 seeded random 1°/5 cm probes; statistic: the normalised margin
+``(J(T) − mean_probes J)/J(T)``. On ``../shared/data/real`` at 2°/5 cm with 20 trials per frame
+(``scripts/miscalibration_eval.py``, whose docstring has the full table) the AUROC is 1.000 on
+KITTI (3 frames), 0.994 on the nuScenes front cameras (0.974 on all six), 0.988 on OpenCalib
+(2 distorted frames). Design choices that mattered, each measured on these frames (so the
+numbers are optimistic for unseen scenes): oriented edge maps instead of the gradient
+magnitude; across-ring edges placed halfway between the rings (without the halfway placement
+they hurt); full image resolution (downsampling hurt). Tried and dropped: a "clean
+discontinuity" filter on the LiDAR edges, structure-tensor coherence weighting of the image
+edges, reflectance edges — none helped.
 """
 from __future__ import annotations
 

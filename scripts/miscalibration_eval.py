@@ -8,6 +8,21 @@ margin (see ``projfusion_core.alignment_score``). Prints the AUROC per data set 
 cameras, back cameras and all six separately) and per frame; ``--json`` writes them to a file.
 
     python scripts/miscalibration_eval.py --root ../shared/data/real --deg 2 --m 0.05 --trials 20
+
+Measured (defaults: statistic "margin", probes ±1°/±5 cm per axis + 24 random 1°/5 cm; 20
+trials per frame; about 15 s of CPU for all 11 frames):
+
+| data set (frames)           | 2°/5 cm seed 0 | 2°/5 cm seed 1 | 1°/2 cm seed 0 | 2°/5 cm, F_c |
+|-----------------------------|----------------|----------------|----------------|--------------|
+| kitti_object (3)            | 1.000          | 1.000          | 1.000          | 1.000        |
+| nuscenes front cameras (3)  | 0.994          | 0.994          | 0.917          | 0.981        |
+| nuscenes back cameras (3)   | 0.950          | 0.911          | 0.883          | 0.950        |
+| nuscenes all 6              | 0.974          | 0.951          | 0.893          | 0.963        |
+| opencalib (2, distorted)    | 0.988          | 0.988          | 0.925          | 1.000        |
+
+The method's settings were chosen on these same 11 frames (there is no held-out real set), so
+these numbers are optimistic for other scenes; the per-frame AUROCs show where it is weakest
+(nuScenes CAM_BACK, OpenCalib auto_calib_1).
 """
 from __future__ import annotations
 
