@@ -307,15 +307,15 @@ class MiniPointNet(nn.Module):
             y = F.relu(self.bn2(y.view(B * G * k, 512)))
             y = self.conv4(y).view(B * G, k, self.out_dim).amax(dim=1)
             return y.view(B, G, self.out_dim)
-        # Eval: bn1 (running statistics) folded into conv1; conv3 as one batched GEMM on the
-        # per-point half plus the per-group global half; conv4's bias added after the max
+        # Eval: bn1 (running statistics) folded into conv1; conv3 as one GEMM on the per-point
+        # half plus the per-group global half; conv4's bias added after the max
         # (exact: rounding is monotonic). bn2 is not folded (folding it costs ~2e-6 accuracy).
         w1, b1 = _fold_bn(self.conv1, self.bn1)
         f = self.conv2(F.linear(x, w1, b1).relu_()).view(B * G, k, 256)
         g = f.amax(dim=1)
         w3 = self.conv3.weight
-        y = torch.baddbmm(F.linear(g, w3[:, :256], self.conv3.bias).unsqueeze(1), f,
-                          w3[:, 256:].t().expand(B * G, 256, 512))  # (BG, k, 512)
+        # (A batched GEMM against the expanded weight materialised a (BG, 256, 512) copy of it.)
+        y = F.linear(f, w3[:, 256:]).add_(F.linear(g, w3[:, :256], self.conv3.bias).unsqueeze(1))
         y = self.bn2(y.view(B * G * k, 512)).relu_()
         y = F.linear(y, self.conv4.weight).view(B * G, k, self.out_dim).amax(dim=1) + self.conv4.bias
         return y.view(B, G, self.out_dim)
