@@ -2,11 +2,37 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
+def _version_of(t: torch.Tensor) -> int:
+    try:
+        return t._version
+    except RuntimeError:  # inference tensors have no version counter
+        return -1
+
+
+def _fold_conv_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> tuple[torch.Tensor, torch.Tensor]:
+    """Weight and bias of ``bn(conv(x))`` with the BatchNorm in eval mode (running statistics),
+    computed in float32 and stored in the conv weight's dtype, channels-last."""
+    scale = (bn.running_var.float() + bn.eps).rsqrt()
+    if bn.weight is not None:
+        scale = scale * bn.weight.float()
+    shift = -bn.running_mean.float() * scale
+    if bn.bias is not None:
+        shift = shift + bn.bias.float()
+    dtype = conv.weight.dtype
+    w = (conv.weight.float() * scale[:, None, None, None]).to(dtype)
+    return w.contiguous(memory_format=torch.channels_last), shift.to(dtype)
+
+
 class BasicBlock(nn.Module):
-    """3×3 conv–BN–SiLU–3×3 conv–BN plus a 1×1 conv–BN shortcut (always, as the reference), SiLU."""
+    """3×3 conv–BN–SiLU–3×3 conv–BN plus a 1×1 conv–BN shortcut (always, as the reference), SiLU.
+
+    In eval mode without autograd the BatchNorms are folded into the convolutions (weights
+    cached until a parameter or statistic changes), which removes three normalisation passes.
+    """
 
     def __init__(self, in_channels: int, out_channels: int) -> None:
         super().__init__()
@@ -17,11 +43,28 @@ class BasicBlock(nn.Module):
         self.shortcut = nn.Sequential(nn.Conv2d(in_channels, out_channels, 1, bias=False),
                                       nn.BatchNorm2d(out_channels))
         self.act = nn.SiLU()
+        self._folded: tuple = ((), None)
+
+    def _pairs(self):
+        return ((self.conv1, self.bn1), (self.conv2, self.bn2), (self.shortcut[0], self.shortcut[1]))
+
+    def folded(self) -> tuple:
+        """((w1, b1), (w2, b2), (ws, bs)) of the BN-folded eval convolutions (cached)."""
+        key = tuple((t.data_ptr(), _version_of(t), t.dtype) for conv, bn in self._pairs()
+                    for t in (conv.weight, bn.weight, bn.bias, bn.running_mean, bn.running_var))
+        if self._folded[0] != key:
+            self._folded = (key, tuple(_fold_conv_bn(c, b) for c, b in self._pairs()))
+        return self._folded[1]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = self.act(self.bn1(self.conv1(x)))
-        y = self.bn2(self.conv2(y))
-        return self.act(y + self.shortcut(x))
+        if self.training or torch.is_grad_enabled():
+            y = self.act(self.bn1(self.conv1(x)))
+            y = self.bn2(self.conv2(y))
+            return self.act(y + self.shortcut(x))
+        (w1, b1), (w2, b2), (ws, bs) = self.folded()
+        y = F.silu(F.conv2d(x, w1, b1, padding=1))
+        y = F.conv2d(y, w2, b2, padding=1)
+        return F.silu(y + F.conv2d(x, ws, bs))
 
 
 class Aggregation(nn.Module):
@@ -31,6 +74,8 @@ class Aggregation(nn.Module):
         in_channels: attention output width (384 in the paper).
         planes: output channels of the second block (96 in the paper).
         pool: adaptive average pool size (2, 4 in the paper).
+
+    The row-major token sequence is viewed as a channels-last (B, C, H_p, W_p) image (no copy).
     """
 
     def __init__(self, in_channels: int, planes: int = 96, pool: tuple[int, int] = (2, 4)) -> None:
@@ -42,5 +87,5 @@ class Aggregation(nn.Module):
 
     def forward(self, tokens: torch.Tensor, grid_hw: tuple[int, int]) -> torch.Tensor:
         b, n, c = tokens.shape
-        x = tokens.transpose(1, 2).reshape(b, c, grid_hw[0], grid_hw[1])
+        x = tokens.reshape(b, grid_hw[0], grid_hw[1], c).permute(0, 3, 1, 2)
         return self.act(self.pool(self.blocks(x)).flatten(1))
