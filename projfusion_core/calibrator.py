@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import contextlib
+import copy
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -9,9 +10,11 @@ from typing import Sequence
 
 import numpy as np
 import torch
+from torch import nn
 
 from .data.preprocessing import crop_to_frustum, resize_image, sample_points, scale_K
 from .geometry import se3_exp
+from .models.heads import MLPHead
 from .models.projfusion import EncoderCache, ProjFusion
 
 PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
@@ -48,6 +51,31 @@ def convergence_confidence(xi_last: np.ndarray) -> float:
     return float(np.exp(-(rot + trans)))
 
 
+def cast_for_inference(model: nn.Module, dtype: torch.dtype) -> nn.Module:
+    """A copy of ``model`` whose matrix-product weights (``nn.Linear``/``nn.Conv*`` weights and
+    biases, attention ``in_proj_*``) are stored in ``dtype``, for reduced-precision inference.
+
+    Under autocast these weights are then used as they are instead of being converted on every
+    call (those conversions were the largest cost of bf16 autocast inference). Norms, the
+    position tables, the attention gains and the MLP heads (which produce ξ) stay float32;
+    the geometry (projection, harmonic embedding, the embedding part of the key projection and
+    the attention itself) runs in float32 regardless (see the model modules). State-dict key
+    names are unchanged; only the dtypes of those tensors differ. ``model`` is not modified.
+    """
+    out = copy.deepcopy(model)
+    keep = {id(p) for m in out.modules() if isinstance(m, MLPHead) for p in m.parameters()}
+    for m in out.modules():
+        if isinstance(m, (nn.Linear, nn.Conv1d, nn.Conv2d, nn.Conv3d)):
+            names = ("weight", "bias")
+        else:
+            names = ("in_proj_weight", "in_proj_bias")
+        for name in names:
+            p = getattr(m, name, None)
+            if isinstance(p, nn.Parameter) and p.is_floating_point() and id(p) not in keep:
+                p.data = p.data.to(dtype)
+    return out
+
+
 class Calibrator:
     """Runs a ``ProjFusion`` model on frames: preprocessing, encoders once, refinement steps.
 
@@ -57,14 +85,20 @@ class Calibrator:
         precision: "fp32", "bf16" or "fp16" (autocast).
         metadata: what the checkpoint says about the model (training data, metrics, …).
         seed: seed of the point sub-sampling, so that a frame always gives the same result.
+        cast_weights: for "bf16"/"fp16", run a copy of the model whose matrix-product weights
+            are stored in that precision (see :func:`cast_for_inference`; ``model`` itself is
+            left alone) instead of converting them on every call; False = plain autocast.
     """
 
     def __init__(self, model: ProjFusion, device: str = "cpu", precision: str = "fp32",
-                 metadata: dict | None = None, seed: int = 0) -> None:
+                 metadata: dict | None = None, seed: int = 0, cast_weights: bool = True) -> None:
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
         self.device = torch.device(device)
-        self.model = model.to(self.device).eval()
+        model = model.to(self.device).eval()
+        if PRECISIONS[precision] is not None and cast_weights:
+            model = cast_for_inference(model, PRECISIONS[precision]).eval()
+        self.model = model
         self.precision = precision
         self.metadata = metadata or {}
         self.seed = seed
@@ -85,11 +119,14 @@ class Calibrator:
         return cls(model, device=device, precision=precision, metadata=metadata)
 
     # ------------------------------------------------------------------ preprocessing
-    def _autocast(self):
+    def precision_context(self):
+        """The context the model runs in: autocast for "bf16"/"fp16", nothing for "fp32"."""
         dtype = PRECISIONS[self.precision]
         if dtype is None:
             return contextlib.nullcontext()
         return torch.autocast(device_type=self.device.type, dtype=dtype)
+
+    _autocast = precision_context
 
     def prepare(self, image_rgb: np.ndarray, points: np.ndarray, K: np.ndarray,
                 T_init: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -90,7 +90,15 @@ class CoordinateAlignment(nn.Module):
 
         Returns ``xyz_cam`` (B, G, 3), ``uv_patch`` (B, G, 2) and ``uv`` (B, G, 2) normalised and
         clamped, and ``in_front`` (B, G) bool.
+
+        Always computed in float32 with autocast off: under bf16 inference the projection of a
+        50 m point would otherwise carry errors of a fraction of a metre.
         """
+        with torch.autocast(device_type=centers.device.type, enabled=False):
+            return self._project(centers.float(), T_cl.float(), K.float(), grid_hw, image_hw)
+
+    def _project(self, centers: torch.Tensor, T_cl: torch.Tensor, K: torch.Tensor,
+                 grid_hw: tuple[int, int], image_hw: tuple[int, int]) -> dict[str, torch.Tensor]:
         R = T_cl[:, :3, :3]
         t = T_cl[:, :3, 3]
         xyz = centers if self.translation_scale_quirk else centers * self.point_scale

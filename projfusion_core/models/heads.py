@@ -16,6 +16,10 @@ class MLPHead(nn.Module):
         self.out = nn.Linear(dims[-1], out_dim, bias=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        for layer in self.hidden:
-            x = self.act(layer(x))
-        return self.out(x)
+        # Tiny and it produces the update itself: float32 even under reduced-precision autocast
+        # (a bfloat16 ξ would round 0.1 rad by 0.02°).
+        with torch.autocast(device_type=x.device.type, enabled=False):
+            x = x.to(self.out.weight.dtype)
+            for layer in self.hidden:
+                x = self.act(layer(x))
+            return self.out(x)
