@@ -148,7 +148,10 @@ class Calibrator:
         h, w = self.config.image_size
         n = self.config.point_encoder.num_points
         xyz = points[:, :3]
-        xyz = xyz[np.all(np.isfinite(xyz), axis=1)]
+        if np.isfinite(xyz).all():  # the usual case: one contiguous copy, no row mask
+            xyz = np.ascontiguousarray(xyz)
+        else:
+            xyz = xyz[np.isfinite(xyz).all(axis=1)]
         if len(xyz) < self.config.point_encoder.group_size:
             raise ValueError(f"points: need at least {self.config.point_encoder.group_size} finite "
                              f"points, got {len(xyz)}")
