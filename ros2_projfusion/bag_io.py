@@ -444,8 +444,10 @@ class BagWriter:
         self.path = Path(path)
         if self.path.exists():
             raise BagError(f"output {self.path} already exists; remove it or choose another path")
-        if not self.path.parent.is_dir():
-            raise BagError(f"output folder {self.path.parent} does not exist")
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise BagError(f"output folder {self.path.parent} cannot be created: {exc}") from None
         self.ts = typestore or jazzy_typestore()
         plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
         self._writer = Writer(self.path, version=version, storage_plugin=plugin)

@@ -7,5 +7,5 @@ bash scripts/setup_env.sh
 . "${PROJFUSION_VENV:-.venv}/bin/activate"
 OUT=${1:-demo_out}
 rm -rf "$OUT/bag"
-make_bag --synthetic ${DEMO_FRAMES:-20} --seed 12345 --out "$OUT/bag"
+make_bag "$OUT/bag" --synthetic ${DEMO_FRAMES:-20} --seed 12345
 replay "$OUT/bag" --params-file config/calibration_node.yaml --perturb 10 0.5 --seed 0 --out "$OUT/replay"
