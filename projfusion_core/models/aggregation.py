@@ -5,12 +5,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-
-def _version_of(t: torch.Tensor) -> int:
-    try:
-        return t._version
-    except RuntimeError:  # inference tensors have no version counter
-        return -1
+from . import fast
 
 
 def _fold_conv_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> tuple[torch.Tensor, torch.Tensor]:
@@ -43,21 +38,19 @@ class BasicBlock(nn.Module):
         self.shortcut = nn.Sequential(nn.Conv2d(in_channels, out_channels, 1, bias=False),
                                       nn.BatchNorm2d(out_channels))
         self.act = nn.SiLU()
-        self._folded: tuple = ((), None)
 
     def _pairs(self):
         return ((self.conv1, self.bn1), (self.conv2, self.bn2), (self.shortcut[0], self.shortcut[1]))
 
     def folded(self) -> tuple:
         """((w1, b1), (w2, b2), (ws, bs)) of the BN-folded eval convolutions (cached)."""
-        key = tuple((t.data_ptr(), _version_of(t), t.dtype) for conv, bn in self._pairs()
-                    for t in (conv.weight, bn.weight, bn.bias, bn.running_mean, bn.running_var))
-        if self._folded[0] != key:
-            self._folded = (key, tuple(_fold_conv_bn(c, b) for c, b in self._pairs()))
-        return self._folded[1]
+        sources = tuple(t for conv, bn in self._pairs()
+                        for t in (conv.weight, bn.weight, bn.bias, bn.running_mean, bn.running_var))
+        return fast.cached(self, "folded", sources,
+                           lambda: tuple(_fold_conv_bn(c, b) for c, b in self._pairs()))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self.training or torch.is_grad_enabled():
+        if not fast.active(self):
             y = self.act(self.bn1(self.conv1(x)))
             y = self.bn2(self.conv2(y))
             return self.act(y + self.shortcut(x))

@@ -24,6 +24,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from . import fast
+
 __all__ = [
     "IMAGENET_MEAN",
     "IMAGENET_STD",
@@ -166,8 +168,23 @@ class Block(nn.Module):
         self.ls2 = LayerScale(dim, init_values)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if fast.active(self) and self.attn.qkv.weight.dtype == torch.bfloat16:
+            return self._forward_inference(x)
         x = x + self.ls1(self.attn(self.norm1(x)))
         return x + self.ls2(self.mlp(self.norm2(x)))
+
+    def _forward_inference(self, x: torch.Tensor) -> torch.Tensor:
+        """The same block without autograd for bf16 weights: LayerScales folded into attn.proj /
+        mlp.fc2, the bias and the GELU fused into oneDNN's packed products (``fast.linear``).
+        (fp32 keeps the plain path: no faster there, and it stays bit-identical.)"""
+        a, m = self.attn, self.mlp
+        B, N, C = x.shape
+        qkv = fast.linear(self.norm1(x), a, "qkv", a.qkv.weight, a.qkv.bias)
+        qkv = qkv.view(B, N, 3, a.num_heads, C // a.num_heads).permute(2, 0, 3, 1, 4)
+        o = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2]).transpose(1, 2).reshape(B, N, C)
+        x = x + fast.linear(o, a, "proj_ls", a.proj.weight, a.proj.bias, scale=self.ls1.gamma)
+        h = fast.linear(self.norm2(x), m, "fc1_gelu", m.fc1.weight, m.fc1.bias, gelu=True)
+        return x + fast.linear(h, m, "fc2_ls", m.fc2.weight, m.fc2.bias, scale=self.ls2.gamma)
 
 
 def _version_of(t: torch.Tensor) -> int:

@@ -1,0 +1,131 @@
+"""Inference-only fast paths: folded / pre-packed weights cached on the modules, with fallbacks.
+
+Used only in eval mode with autograd off (``torch.inference_mode`` or ``torch.no_grad``), so
+training and anything that needs gradients run the plain modules. Cached tensors live in a
+module-level weak dictionary keyed by the module (never in the state dict, never copied by
+``copy.deepcopy`` or pickled with the module) and are rebuilt whenever a source parameter
+changes (its storage or version counter) or its dtype does.
+
+On x86 CPUs with oneDNN, linear layers use oneDNN's pre-packed weights with the bias (and for
+MLPs the exact GELU) fused into the matrix product — ``torch.ops.mkldnn._linear_pointwise``,
+the kernels that ``torch.compile`` emits for CPU. Where that operator is missing or refuses the
+arguments, the same arithmetic runs through ``F.linear`` / ``F.gelu``. Set ``ENABLED = False``
+(or the environment variable ``PROJFUSION_FAST=0``) to run the plain module code everywhere.
+"""
+from __future__ import annotations
+
+import os
+import weakref
+from typing import Callable
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+ENABLED = os.environ.get("PROJFUSION_FAST", "1") != "0"
+_MKLDNN: dict = {}
+_CACHES: "weakref.WeakKeyDictionary[nn.Module, dict]" = weakref.WeakKeyDictionary()
+
+
+def active(module: nn.Module) -> bool:
+    """True when ``module`` may use its fast inference path."""
+    return ENABLED and not module.training and not torch.is_grad_enabled()
+
+
+def _version_of(t: torch.Tensor) -> int:
+    try:
+        return t._version
+    except RuntimeError:  # inference tensors have no version counter
+        return -1
+
+
+def key_of(*tensors) -> tuple:
+    return tuple((t.data_ptr(), _version_of(t), t.dtype, t.device) if t is not None else None
+                 for t in tensors)
+
+
+def cached(module: nn.Module, name: str, sources: tuple, build: Callable[[], object]):
+    """``build()`` cached on ``module`` under ``name`` until one of ``sources`` changes."""
+    cache = _CACHES.setdefault(module, {})
+    key = key_of(*sources)
+    hit = cache.get(name)
+    if hit is not None and hit[0] == key:
+        return hit[1]
+    value = build()
+    cache[name] = (key, value)
+    return value
+
+
+def _run_dtype(weight: torch.Tensor, x: torch.Tensor) -> torch.dtype | None:
+    """The dtype the product runs in, or None when the fused kernel must not be used (it would
+    change what autocast would have done, or the device/dtype is not supported)."""
+    if weight.device.type != "cpu" or x.device.type != "cpu":
+        return None
+    if torch.is_autocast_enabled("cpu"):
+        dt = torch.get_autocast_dtype("cpu")
+        return dt if weight.dtype == dt == torch.bfloat16 else None
+    if weight.dtype == torch.float32 and x.dtype == torch.float32:
+        return torch.float32
+    if weight.dtype == torch.bfloat16 and x.dtype in (torch.bfloat16, torch.float32):
+        return torch.bfloat16
+    return None
+
+
+def _mkldnn_ok(dtype: torch.dtype) -> bool:
+    ok = _MKLDNN.get(dtype)
+    if ok is None:
+        try:
+            ops = torch.ops.mkldnn
+            ok = bool(torch.backends.mkldnn.is_available()) and hasattr(ops, "_linear_pointwise") \
+                and hasattr(ops, "_reorder_linear_weight")
+            if ok and dtype == torch.bfloat16:
+                ok = bool(ops._is_mkldnn_bf16_supported())
+        except Exception:  # noqa: BLE001 - any failure means: use the fallback
+            ok = False
+        _MKLDNN[dtype] = ok
+    return ok
+
+
+def linear(x: torch.Tensor, owner: nn.Module, name: str, weight: torch.Tensor,
+           bias: torch.Tensor | None, gelu: bool = False,
+           scale: torch.Tensor | None = None) -> torch.Tensor:
+    """``[gelu](x @ W'.T + b')`` with ``W' = scale[:, None]·W`` and ``b' = scale·b`` (a LayerScale
+    folded into the layer; none when ``scale`` is None). The packed/folded weights are cached on
+    ``owner`` under ``name``."""
+    def fold():
+        if scale is None:
+            return weight, bias
+        s = scale.float()
+        w = (weight.float() * s[:, None]).to(weight.dtype)
+        return w, None if bias is None else (bias.float() * s).to(bias.dtype)
+
+    dtype = _run_dtype(weight, x)
+
+    def build():
+        w, b = fold()
+        packed = None
+        if dtype is not None:
+            w = w.to(dtype).contiguous()
+            b = None if b is None else b.to(dtype).contiguous()
+            # fp32: MKL's sgemm (F.linear) is as fast as oneDNN's packed product; only the
+            # fused GELU gains. bf16: oneDNN's packed AMX product gains on every layer.
+            if _mkldnn_ok(dtype) and (gelu or dtype == torch.bfloat16):
+                try:
+                    packed = torch.ops.mkldnn._reorder_linear_weight(w, max(1, x.numel() // x.shape[-1]))
+                except Exception:  # noqa: BLE001
+                    packed = None
+        return w, b, packed
+
+    sources = (weight, bias, scale)
+    slot = f"{name}:{dtype}"
+    w, b, packed = cached(owner, slot, sources, build)
+    if dtype is not None:
+        x = x.to(dtype)
+    if packed is not None:
+        try:
+            return torch.ops.mkldnn._linear_pointwise(x, packed, b, "gelu" if gelu else "none", [],
+                                                      "none" if gelu else "")
+        except Exception:  # noqa: BLE001 - this layer falls back for good
+            _CACHES[owner][slot] = (key_of(*sources), (w, b, None))
+    y = F.linear(x, w, b)
+    return F.gelu(y) if gelu else y
