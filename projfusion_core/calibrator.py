@@ -51,6 +51,41 @@ def convergence_confidence(xi_last: np.ndarray) -> float:
     return float(np.exp(-(rot + trans)))
 
 
+def set_numpy_blas_threads(n: int) -> int | None:
+    """Set the thread count of the OpenBLAS that numpy loaded (process-wide, Linux); returns the
+    previous count, or None when no OpenBLAS is found (e.g. numpy built against another BLAS).
+
+    Why: numpy's OpenBLAS keeps its worker threads spinning for a while after a product, so the
+    frustum crop's (N×3)·(3×3) product in ``prepare`` left a thread competing with torch's
+    threads for the 2 cores during the encoders (measured: encode 279 -> 337 ms right after a
+    crop; unchanged with one OpenBLAS thread). The products numpy does here are tiny.
+    """
+    import ctypes
+    try:
+        with open("/proc/self/maps") as f:
+            paths = {line.split()[-1] for line in f if "openblas" in line.lower() and "/" in line}
+    except OSError:
+        return None
+    previous = None
+    for path in sorted(paths):
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for suffix in ("64_", "", "_64"):
+            for prefix in ("scipy_openblas", "openblas"):
+                setter = getattr(lib, f"{prefix}_set_num_threads{suffix}", None)
+                getter = getattr(lib, f"{prefix}_get_num_threads{suffix}", None)
+                if setter is None:
+                    continue
+                if getter is not None:
+                    getter.restype = ctypes.c_int
+                    previous = int(getter())
+                setter(ctypes.c_int(int(n)))
+                return previous
+    return previous
+
+
 def cast_for_inference(model: nn.Module, dtype: torch.dtype) -> nn.Module:
     """A copy of ``model`` whose matrix-product weights (``nn.Linear``/``nn.Conv*`` weights and
     biases, attention ``in_proj_*``) are stored in ``dtype``, for reduced-precision inference.
@@ -88,12 +123,17 @@ class Calibrator:
         cast_weights: for "bf16"/"fp16", run a copy of the model whose matrix-product weights
             are stored in that precision (see :func:`cast_for_inference`; ``model`` itself is
             left alone) instead of converting them on every call; False = plain autocast.
+        numpy_blas_threads: threads of numpy's OpenBLAS, set process-wide when the calibrator
+            is made (see :func:`set_numpy_blas_threads`); None leaves them alone.
     """
 
     def __init__(self, model: ProjFusion, device: str = "cpu", precision: str = "fp32",
-                 metadata: dict | None = None, seed: int = 0, cast_weights: bool = True) -> None:
+                 metadata: dict | None = None, seed: int = 0, cast_weights: bool = True,
+                 numpy_blas_threads: int | None = 1) -> None:
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
+        if numpy_blas_threads is not None:
+            set_numpy_blas_threads(numpy_blas_threads)
         self.device = torch.device(device)
         model = model.to(self.device).eval()
         if PRECISIONS[precision] is not None and cast_weights:
