@@ -42,22 +42,31 @@ class BasicBlock(nn.Module):
     def _pairs(self):
         return ((self.conv1, self.bn1), (self.conv2, self.bn2), (self.shortcut[0], self.shortcut[1]))
 
-    def folded(self) -> tuple:
-        """((w1, b1), (w2, b2), (ws, bs)) of the BN-folded eval convolutions (cached)."""
+    def folded(self, x: torch.Tensor | None = None) -> tuple:
+        """((w1, b1, p1), (w2, b2, p2), (ws, bs, ps)) of the BN-folded eval convolutions, with
+        oneDNN pre-packed forms ``p*`` for bf16 weights (None otherwise); cached."""
         sources = tuple(t for conv, bn in self._pairs()
                         for t in (conv.weight, bn.weight, bn.bias, bn.running_mean, bn.running_var))
-        return fast.cached(self, "folded", sources,
-                           lambda: tuple(_fold_conv_bn(c, b) for c, b in self._pairs()))
+
+        def build():
+            out = []
+            for (conv, bn), pad in zip(self._pairs(), (1, 1, 0)):
+                w, b = _fold_conv_bn(conv, bn)
+                shape = [1, w.shape[1], *(x.shape[-2:] if x is not None else (16, 32))]
+                out.append((w, b, fast.pack_conv2d(w, pad, shape)))
+            return tuple(out)
+
+        return fast.cached(self, "folded", sources, build)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not fast.active(self):
             y = self.act(self.bn1(self.conv1(x)))
             y = self.bn2(self.conv2(y))
             return self.act(y + self.shortcut(x))
-        (w1, b1), (w2, b2), (ws, bs) = self.folded()
-        y = F.silu(F.conv2d(x, w1, b1, padding=1))
-        y = F.conv2d(y, w2, b2, padding=1)
-        return F.silu(y + F.conv2d(x, ws, bs))
+        (w1, b1, p1), (w2, b2, p2), (ws, bs, ps) = self.folded(x)
+        y = fast.conv2d(x, w1, p1, b1, 1, silu=True)
+        y = fast.conv2d(y, w2, p2, b2, 1)
+        return F.silu(y + fast.conv2d(x, ws, ps, bs, 0))
 
 
 class Aggregation(nn.Module):

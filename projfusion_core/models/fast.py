@@ -129,3 +129,44 @@ def linear(x: torch.Tensor, owner: nn.Module, name: str, weight: torch.Tensor,
             _CACHES[owner][slot] = (key_of(*sources), (w, b, None))
     y = F.linear(x, w, b)
     return F.gelu(y) if gelu else y
+
+
+def _conv_pack_ok() -> bool:
+    ok = _MKLDNN.get("conv")
+    if ok is None:
+        try:
+            ok = (_mkldnn_ok(torch.bfloat16) and hasattr(torch.ops.mkldnn, "_convolution_pointwise")
+                  and hasattr(torch._C._nn, "mkldnn_reorder_conv2d_weight"))
+        except Exception:  # noqa: BLE001
+            ok = False
+        _MKLDNN["conv"] = ok
+    return ok
+
+
+def pack_conv2d(weight: torch.Tensor, padding: int, input_shape) -> torch.Tensor | None:
+    """oneDNN's pre-packed form of a bf16 conv weight (stride 1, no groups), or None."""
+    if weight.dtype != torch.bfloat16 or weight.device.type != "cpu" or not _conv_pack_ok():
+        return None
+    try:
+        return torch._C._nn.mkldnn_reorder_conv2d_weight(
+            weight.contiguous(memory_format=torch.channels_last).to_mkldnn(), [padding] * 2,
+            [1, 1], [1, 1], 1, list(input_shape))
+    except Exception:  # noqa: BLE001
+        return None
+
+
+def conv2d(x: torch.Tensor, weight: torch.Tensor, packed: torch.Tensor | None,
+           bias: torch.Tensor | None, padding: int, silu: bool = False) -> torch.Tensor:
+    """``[silu](conv2d(x, weight, bias, padding))``; with ``packed`` (see :func:`pack_conv2d`)
+    oneDNN's pre-packed kernel with the SiLU fused, else ``F.conv2d``."""
+    autocast = torch.is_autocast_enabled("cpu")
+    bf16 = torch.get_autocast_dtype("cpu") == torch.bfloat16 if autocast else x.dtype == torch.bfloat16
+    if packed is not None and bf16:
+        try:
+            return torch.ops.mkldnn._convolution_pointwise(
+                x.to(torch.bfloat16), packed, bias, [padding] * 2, [1, 1], [1, 1], 1,
+                "swish" if silu else "none", [], "")
+        except Exception:  # noqa: BLE001
+            pass
+    y = F.conv2d(x, weight, bias, padding=padding)
+    return F.silu(y) if silu else y
