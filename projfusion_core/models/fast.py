@@ -170,3 +170,30 @@ def conv2d(x: torch.Tensor, weight: torch.Tensor, packed: torch.Tensor | None,
             pass
     y = F.conv2d(x, weight, bias, padding=padding)
     return F.silu(y) if silu else y
+
+
+def prepack_linear(weight: torch.Tensor, bias: torch.Tensor | None, rows_hint: int) -> tuple:
+    """(weight, bias, packed) for :func:`run_linear`: bf16 weights get oneDNN's packed form."""
+    w = weight.contiguous()
+    packed = None
+    if w.dtype == torch.bfloat16 and w.device.type == "cpu" and _mkldnn_ok(torch.bfloat16):
+        try:
+            packed = torch.ops.mkldnn._reorder_linear_weight(w, max(1, int(rows_hint)))
+        except Exception:  # noqa: BLE001
+            packed = None
+    return w, None if bias is None else bias.to(w.dtype).contiguous(), packed
+
+
+def run_linear(x: torch.Tensor, prepacked: tuple, act: str = "none") -> torch.Tensor:
+    """``act(x @ W.T + b)`` (act "none", "relu" or "gelu") with a :func:`prepack_linear` triple;
+    ``x`` is converted to the weight dtype."""
+    w, b, packed = prepacked
+    x = x.to(w.dtype)
+    if packed is not None:
+        try:
+            return torch.ops.mkldnn._linear_pointwise(x, packed, b, act, [],
+                                                      "none" if act == "gelu" else "")
+        except Exception:  # noqa: BLE001
+            pass
+    y = F.linear(x, w, b)
+    return {"none": lambda t: t, "relu": F.relu, "gelu": F.gelu}[act](y)

@@ -37,6 +37,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from . import fast
+
 __all__ = [
     "farthest_point_sample",
     "knn_indices",
@@ -307,6 +309,8 @@ class MiniPointNet(nn.Module):
             y = F.relu(self.bn2(y.view(B * G * k, 512)))
             y = self.conv4(y).view(B * G, k, self.out_dim).amax(dim=1)
             return y.view(B, G, self.out_dim)
+        if fast.active(self) and self.conv2.weight.dtype == torch.bfloat16:
+            return self._forward_bf16(x, B, G, k)
         # Eval: bn1 (running statistics) folded into conv1; conv3 as one GEMM on the per-point
         # half plus the per-group global half; conv4's bias added after the max
         # (exact: rounding is monotonic). bn2 is not folded (folding it costs ~2e-6 accuracy).
@@ -319,6 +323,45 @@ class MiniPointNet(nn.Module):
         y = self.bn2(y.view(B * G * k, 512)).relu_()
         y = F.linear(y, self.conv4.weight).view(B * G, k, self.out_dim).amax(dim=1) + self.conv4.bias
         return y.view(B, G, self.out_dim)
+
+
+    def _forward_bf16(self, x: torch.Tensor, B: int, G: int, k: int) -> torch.Tensor:
+        """Eval with bf16 weights (no autograd): both BatchNorms folded (bn2 into both halves of
+        conv3), oneDNN packed products with the ReLUs fused where they follow a product."""
+        rows = B * G * k
+        sources = tuple(t for m in (self.conv1, self.bn1, self.conv2, self.conv3, self.bn2, self.conv4)
+                        for t in m.parameters(recurse=False)) + \
+            (self.bn1.running_mean, self.bn1.running_var, self.bn2.running_mean, self.bn2.running_var)
+
+        def build():
+            dt = self.conv2.weight.dtype
+            w1, b1 = _fold_bn(self.conv1, self.bn1)
+            s2, t2 = _bn_scale_shift(self.bn2)
+            w3 = self.conv3.weight.float() * s2[:, None]
+            b3 = self.conv3.bias.float() * s2 + t2
+            return {"c1": fast.prepack_linear(w1.to(dt), b1, rows),
+                    "c2": fast.prepack_linear(self.conv2.weight, self.conv2.bias, rows),
+                    "c3f": fast.prepack_linear(w3[:, 256:].to(dt), None, rows),
+                    "c3g": fast.prepack_linear(w3[:, :256].to(dt), b3, B * G),
+                    "c4": fast.prepack_linear(self.conv4.weight, None, rows)}
+
+        P = fast.cached(self, "bf16", sources, build)
+        f = fast.run_linear(fast.run_linear(x, P["c1"], "relu"), P["c2"]).view(B * G, k, 256)
+        y = fast.run_linear(f.reshape(rows, 256), P["c3f"]).view(B * G, k, 512)
+        y = y.add_(fast.run_linear(f.amax(dim=1), P["c3g"]).unsqueeze(1)).relu_()
+        y = fast.run_linear(y.view(rows, 512), P["c4"]).view(B * G, k, self.out_dim).amax(dim=1)
+        return (y + self.conv4.bias.to(y.dtype)).view(B, G, self.out_dim)
+
+
+def _bn_scale_shift(bn: nn.BatchNorm1d) -> Tuple[torch.Tensor, torch.Tensor]:
+    """(scale, shift) float32 of an eval BatchNorm: bn(y) = y·scale + shift."""
+    scale = (bn.running_var.float() + bn.eps).rsqrt()
+    if bn.weight is not None:
+        scale = scale * bn.weight.float()
+    shift = -bn.running_mean.float() * scale
+    if bn.bias is not None:
+        shift = shift + bn.bias.float()
+    return scale, shift
 
 
 def _fold_bn(lin: nn.Linear, bn: nn.BatchNorm1d) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -413,8 +456,21 @@ class GPTBlock(nn.Module):
 
     def forward(self, h: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
         x = self.ln_1(h + pos)
+        if fast.active(self) and self.attn.in_proj_weight.dtype == torch.bfloat16:
+            return self._forward_bf16(x)
         x = x + self.attn(x)
         return x + self.mlp(self.ln_2(x))
+
+    def _forward_bf16(self, x: torch.Tensor) -> torch.Tensor:
+        """Eval with bf16 weights (no autograd): packed products, bias and GELU fused."""
+        a, fc1, fc2 = self.attn, self.mlp[0], self.mlp[2]
+        B, L, C = x.shape
+        qkv = fast.linear(x, a, "in_proj", a.in_proj_weight, a.in_proj_bias)
+        qkv = qkv.view(B, L, 3, a.num_heads, C // a.num_heads).permute(2, 0, 3, 1, 4)
+        o = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2]).transpose(1, 2).reshape(B, L, C)
+        x = x + fast.linear(o, a, "out_proj", a.out_proj.weight, a.out_proj.bias)
+        hid = fast.linear(self.ln_2(x), self, "fc1_gelu", fc1.weight, fc1.bias, gelu=True)
+        return x + fast.linear(hid, self, "fc2", fc2.weight, fc2.bias)
 
 
 class PointEncoder(nn.Module):
