@@ -146,10 +146,25 @@ def _squared_distances(query: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
     return d
 
 
-def _knn_numpy(query: np.ndarray, ref: np.ndarray, k: int) -> np.ndarray:
+_KNN_POOL: dict = {}
+
+
+def _knn_numpy(query: np.ndarray, ref: np.ndarray, k: int, workers: int = 1) -> np.ndarray:
     """:func:`knn_indices` on float32 arrays: the same distances (x, then y, then z, float32,
-    no FMA), a partial selection of the k + 1 nearest, then an exact (distance, index) sort."""
+    no FMA), a partial selection of the k + 1 nearest, then an exact (distance, index) sort.
+
+    With ``workers`` > 1 the query rows are split over that many threads (numpy releases the
+    GIL in these loops; each row's result does not depend on the split)."""
     B, G, _ = query.shape
+    if workers > 1 and G >= 2 * workers and G * ref.shape[1] >= (1 << 18):
+        from concurrent.futures import ThreadPoolExecutor
+        pool = _KNN_POOL.get(workers)
+        if pool is None:
+            pool = _KNN_POOL[workers] = ThreadPoolExecutor(workers, thread_name_prefix="knn")
+        bounds = np.linspace(0, G, workers + 1).astype(int)
+        parts = pool.map(lambda ab: _knn_numpy(query[:, ab[0]:ab[1]], ref, k),
+                         zip(bounds[:-1], bounds[1:]))
+        return np.concatenate(list(parts), axis=1)
     N = ref.shape[1]
     P = np.ascontiguousarray(ref.transpose(0, 2, 1))  # (B, 3, N)
     kk = min(k + 1, N)
@@ -194,7 +209,7 @@ def knn_indices(query: torch.Tensor, ref: torch.Tensor, k: int, backend: str = "
     if backend == "numpy":
         q = query.detach().to(torch.float32).cpu().numpy()
         r = ref.detach().to(torch.float32).cpu().numpy()
-        return torch.from_numpy(_knn_numpy(q, r, k)).to(query.device)
+        return torch.from_numpy(_knn_numpy(q, r, k, torch.get_num_threads())).to(query.device)
     if backend != "torch":
         raise ValueError(f"unknown backend {backend!r}")
     with torch.no_grad():
