@@ -370,7 +370,10 @@ def _run_worker(config: str, precision: str, args) -> list[dict]:
     cmd = [sys.executable, "-m", "projfusion_core.bench", "--_worker", config, precision,
            "--repeats", str(args.repeats), "--warmup", str(args.warmup),
            "--threads", str(args.threads), "--batch", *map(str, args.batch)]
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    env = dict(os.environ)
+    if args.omp_passive:
+        env["OMP_WAIT_POLICY"] = "PASSIVE"
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
     for line in proc.stdout.splitlines():
         if line.startswith("BENCH-JSON "):
             return json.loads(line[len("BENCH-JSON "):])
@@ -436,6 +439,10 @@ def main(argv=None) -> int:
     ap.add_argument("--in-process", action="store_true",
                     help="measure every configuration in this process (peak RSS then covers all "
                          "of them so far)")
+    ap.add_argument("--omp-passive", action="store_true",
+                    help="run the measurement subprocesses with OMP_WAIT_POLICY=PASSIVE (on a "
+                         "machine shared with other jobs, spinning OpenMP threads collapse 2-thread "
+                         "timings; on an idle machine the default is faster)")
     ap.add_argument("--_worker", nargs=2, metavar=("CONFIG", "PRECISION"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args._worker:
@@ -477,6 +484,8 @@ def main(argv=None) -> int:
         "cpu": cpu_model_name(),
         "cores": os.cpu_count(),
         "threads": args.threads,
+        "omp_wait_policy": "PASSIVE" if args.omp_passive and not args.in_process
+        else os.environ.get("OMP_WAIT_POLICY", "default"),
         "torch": torch.__version__,
         "load_avg": list(os.getloadavg()),
         "steal_fraction": (steal1 - steal0) / max(busy1 - busy0, 1.0),
