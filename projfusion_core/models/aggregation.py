@@ -52,11 +52,14 @@ class BasicBlock(nn.Module):
             out = []
             for (conv, bn), pad in zip(self._pairs(), (1, 1, 0)):
                 w, b = _fold_conv_bn(conv, bn)
-                shape = [1, w.shape[1], *(x.shape[-2:] if x is not None else (16, 32))]
+                shape = [x.shape[0] if x is not None else 1, w.shape[1],
+                         *(x.shape[-2:] if x is not None else (16, 32))]
                 out.append((w, b, fast.pack_conv2d(w, pad, shape)))
             return tuple(out)
 
-        return fast.cached(self, "folded", sources, build)
+        # oneDNN packs for one input shape: a batch-1 packing used at batch 8 was 4x slower.
+        shape = tuple(x.shape) if x is not None and self.conv1.weight.dtype == torch.bfloat16 else ()
+        return fast.cached(self, f"folded{shape}", sources, build)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not fast.active(self):
