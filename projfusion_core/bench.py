@@ -230,10 +230,9 @@ def bench_confidence(calibrator, frame: tuple, repeats: int, warmup: int) -> dic
 
 
 def count_flops(model, cfg, precision_ctx) -> dict:
-    """GFLOP of the image encoder, the point encoder and one step at batch 1 (FlopCounterMode)."""
+    """GFLOP at batch 1 (FlopCounterMode): image encoder, point encoder, the first step (which
+    also computes the per-frame attention terms) and a later step."""
     torch = _torch()
-    from torch.utils.flop_counter import FlopCounterMode
-    from projfusion_core.models.image_encoder import normalize_image
     h, w = cfg.image_size
     n = cfg.point_encoder.num_points
     img = torch.zeros(1, h, w, 3, dtype=torch.uint8)
@@ -241,19 +240,34 @@ def count_flops(model, cfg, precision_ctx) -> dict:
     K = torch.tensor(K_RAW, dtype=torch.float32)[None] * torch.tensor([[w / RAW_W], [h / RAW_H], [1.0]])
     T = torch.from_numpy(kitti_T()).float()[None]
     out = {}
-    with torch.inference_mode(), precision_ctx():
-        x = normalize_image(img)
-        with FlopCounterMode(display=False) as fc:
-            model.image_encoder(x)
-        out["image_encoder"] = fc.get_total_flops() / 1e9
-        with FlopCounterMode(display=False) as fc:
-            model.point_encoder(pts / cfg.point_encoder.point_scale)
-        out["point_encoder"] = fc.get_total_flops() / 1e9
-        cache = model.encode(x, pts)
+    # The fused oneDNN kernels of the bf16 fast paths are invisible to FlopCounterMode: count
+    # the same arithmetic through the plain modules.
+    from projfusion_core.models import fast
+    enabled, fast.ENABLED = fast.ENABLED, False
+    try:
+        with torch.inference_mode(), precision_ctx():
+            return _count(model, cfg, img, pts, K, T, out)
+    finally:
+        fast.ENABLED = enabled
+
+
+def _count(model, cfg, img, pts, K, T, out) -> dict:
+    from torch.utils.flop_counter import FlopCounterMode
+    from projfusion_core.models.image_encoder import normalize_image
+    x = normalize_image(img)
+    with FlopCounterMode(display=False) as fc:
+        model.image_encoder(x)
+    out["image_encoder"] = fc.get_total_flops() / 1e9
+    with FlopCounterMode(display=False) as fc:
+        model.point_encoder(pts / cfg.point_encoder.point_scale)
+    out["point_encoder"] = fc.get_total_flops() / 1e9
+    cache = model.encode(x, pts)
+    with FlopCounterMode(display=False) as fc:  # the first step also makes the per-frame terms
         model.step(cache, T, K)
-        with FlopCounterMode(display=False) as fc:
-            model.step(cache, T, K)
-        out["step"] = fc.get_total_flops() / 1e9
+    out["step_first"] = fc.get_total_flops() / 1e9
+    with FlopCounterMode(display=False) as fc:
+        model.step(cache, T, K)
+    out["step"] = fc.get_total_flops() / 1e9
     return out
 
 
@@ -331,8 +345,8 @@ def bench_config(name: str, precision: str, batches: list[int], repeats: int,
                                                 repeats, warmup)
             if st["confidence"].get("ms") is not None:
                 st["confidence_extra"] = {"ms": st["confidence"]["ms"] - total3["ms"]}
-        gflop_frame_3 = flops["image_encoder"] + flops["point_encoder"] + 3 * flops["step"]
-        gflop_frame_1 = flops["image_encoder"] + flops["point_encoder"] + flops["step"]
+        gflop_frame_1 = flops["image_encoder"] + flops["point_encoder"] + flops["step_first"]
+        gflop_frame_3 = gflop_frame_1 + 2 * flops["step"]
         frame3 = total3["ms"] / batch
         frame1 = total1["ms"] / batch
         rows.append({
