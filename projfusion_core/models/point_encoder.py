@@ -29,6 +29,7 @@ maps the reference PointGPT names onto them)::
 from __future__ import annotations
 
 import math
+import os
 import re
 from typing import Dict, List, Mapping, Optional, Tuple
 
@@ -158,9 +159,10 @@ def _knn_numpy(query: np.ndarray, ref: np.ndarray, k: int, workers: int = 1) -> 
     B, G, _ = query.shape
     if workers > 1 and G >= 2 * workers and G * ref.shape[1] >= (1 << 18):
         from concurrent.futures import ThreadPoolExecutor
-        pool = _KNN_POOL.get(workers)
+        key = (workers, os.getpid())  # a pool inherited through fork has no threads
+        pool = _KNN_POOL.get(key)
         if pool is None:
-            pool = _KNN_POOL[workers] = ThreadPoolExecutor(workers, thread_name_prefix="knn")
+            pool = _KNN_POOL[key] = ThreadPoolExecutor(workers, thread_name_prefix="knn")
         bounds = np.linspace(0, G, workers + 1).astype(int)
         parts = pool.map(lambda ab: _knn_numpy(query[:, ab[0]:ab[1]], ref, k),
                          zip(bounds[:-1], bounds[1:]))
