@@ -242,7 +242,10 @@ def count_flops(model, cfg, precision_ctx) -> dict:
     out = {}
     # The fused oneDNN kernels of the bf16 fast paths are invisible to FlopCounterMode: count
     # the same arithmetic through the plain modules.
-    from projfusion_core.models import fast
+    try:
+        from projfusion_core.models import fast
+    except ImportError:  # a tree without the fast paths
+        fast = SimpleNamespace(ENABLED=False)
     enabled, fast.ENABLED = fast.ENABLED, False
     try:
         with torch.inference_mode(), precision_ctx():
