@@ -12,7 +12,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from .data.preprocessing import crop_to_frustum, resize_image, sample_points, scale_K
+from .data.dataset import select_model_points
+from .data.preprocessing import resize_image, scale_K
 from .geometry import se3_exp
 from .models.heads import MLPHead
 from .models.projfusion import EncoderCache, ProjFusion
@@ -186,7 +187,6 @@ class Calibrator:
         if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
             raise ValueError(f"K must be a finite 3×3 camera matrix with fx, fy > 0, got {K.tolist()}")
         h, w = self.config.image_size
-        n = self.config.point_encoder.num_points
         xyz = points[:, :3]
         if np.isfinite(xyz).all():  # the usual case: one contiguous copy, no row mask
             xyz = np.ascontiguousarray(xyz)
@@ -195,13 +195,8 @@ class Calibrator:
         if len(xyz) < self.config.point_encoder.group_size:
             raise ValueError(f"points: need at least {self.config.point_encoder.group_size} finite "
                              f"points, got {len(xyz)}")
-        if len(xyz) > n and self.config.crop_widen > 0:
-            cropped = crop_to_frustum(xyz, T_init, K, image_rgb.shape[1], image_rgb.shape[0],
-                                      widen=self.config.crop_widen)
-            if len(cropped) >= self.config.point_encoder.num_groups * 4:
-                xyz = cropped
-        if len(xyz) != n:
-            xyz = sample_points(xyz, n, np.random.default_rng(self.seed))
+        xyz = select_model_points(xyz, T_init, K, (image_rgb.shape[1], image_rgb.shape[0]),
+                                  self.config, np.random.default_rng(self.seed))
         if image_rgb.shape[:2] == (h, w):
             image, K_model = image_rgb, K
         else:

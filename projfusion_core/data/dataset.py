@@ -52,17 +52,24 @@ def prepare_frame(frame: Frame, config: ModelConfig, forward_only: bool = True) 
                          frame_id=frame.frame_id)
 
 
-def choose_points(prepared: PreparedFrame, T_init: np.ndarray, config: ModelConfig,
-                  rng: np.random.Generator) -> np.ndarray:
-    """The Calibrator's point choice: the T_init frustum (widened) first, then sample n."""
+def select_model_points(xyz: np.ndarray, T_init: np.ndarray, K: np.ndarray, size: tuple[int, int],
+                        config: ModelConfig, rng: np.random.Generator) -> np.ndarray:
+    """The model's points from finite xyz (metres): with more than needed, those in the INITIAL
+    extrinsic's frustum widened by ``config.crop_widen`` (image ``size`` = (width, height) of
+    ``K``) when enough remain; then exactly ``num_points`` (a cloud of that size is kept as given)."""
     n = config.point_encoder.num_points
-    xyz = prepared.points
     if len(xyz) > n and config.crop_widen > 0:
-        cropped = crop_to_frustum(xyz, T_init, prepared.K_full, prepared.full_size[0],
-                                  prepared.full_size[1], widen=config.crop_widen)
+        cropped = crop_to_frustum(xyz, T_init, K, size[0], size[1], widen=config.crop_widen)
         if len(cropped) >= config.point_encoder.num_groups * 4:
             xyz = cropped
     return sample_points(xyz, n, rng) if len(xyz) != n else xyz
+
+
+def choose_points(prepared: PreparedFrame, T_init: np.ndarray, config: ModelConfig,
+                  rng: np.random.Generator) -> np.ndarray:
+    """The Calibrator's point choice for a prepared frame (see ``select_model_points``)."""
+    return select_model_points(prepared.points, T_init, prepared.K_full, prepared.full_size,
+                               config, rng)
 
 
 def sample_seed(*parts: int | str) -> int:
