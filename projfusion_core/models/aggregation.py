@@ -6,17 +6,13 @@ import torch.nn.functional as F
 from torch import nn
 
 from . import fast
+from .point_encoder import bn_scale_shift
 
 
 def _fold_conv_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> tuple[torch.Tensor, torch.Tensor]:
     """Weight and bias of ``bn(conv(x))`` with the BatchNorm in eval mode (running statistics),
     computed in float32 and stored in the conv weight's dtype, channels-last."""
-    scale = (bn.running_var.float() + bn.eps).rsqrt()
-    if bn.weight is not None:
-        scale = scale * bn.weight.float()
-    shift = -bn.running_mean.float() * scale
-    if bn.bias is not None:
-        shift = shift + bn.bias.float()
+    scale, shift = bn_scale_shift(bn)
     dtype = conv.weight.dtype
     w = (conv.weight.float() * scale[:, None, None, None]).to(dtype)
     return w.contiguous(memory_format=torch.channels_last), shift.to(dtype)

@@ -353,7 +353,7 @@ class MiniPointNet(nn.Module):
         def build():
             dt = self.conv2.weight.dtype
             w1, b1 = _fold_bn(self.conv1, self.bn1)
-            s2, t2 = _bn_scale_shift(self.bn2)
+            s2, t2 = bn_scale_shift(self.bn2)
             w3 = self.conv3.weight.float() * s2[:, None]
             b3 = self.conv3.bias.float() * s2 + t2
             return {"c1": fast.prepack_linear(w1.to(dt), b1, rows),
@@ -370,7 +370,7 @@ class MiniPointNet(nn.Module):
         return (y + self.conv4.bias.to(y.dtype)).view(B, G, self.out_dim)
 
 
-def _bn_scale_shift(bn: nn.BatchNorm1d) -> Tuple[torch.Tensor, torch.Tensor]:
+def bn_scale_shift(bn: nn.modules.batchnorm._BatchNorm) -> Tuple[torch.Tensor, torch.Tensor]:
     """(scale, shift) float32 of an eval BatchNorm: bn(y) = y·scale + shift."""
     scale = (bn.running_var.float() + bn.eps).rsqrt()
     if bn.weight is not None:
