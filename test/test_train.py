@@ -3,6 +3,7 @@ as two DDP processes (gloo) through torchrun."""
 from __future__ import annotations
 
 import os
+import socket
 import subprocess
 import sys
 
@@ -101,8 +102,11 @@ def test_unknown_training_key_is_named(tmp_path, tiny_model_yaml):
 def test_ddp_two_processes_gloo(tmp_path, tiny_model_yaml):
     path = _train_yaml(tmp_path, tiny_model_yaml)
     env = dict(os.environ, OMP_NUM_THREADS="1", MASTER_ADDR="127.0.0.1")
+    with socket.socket() as sock:  # a free loopback port, not a guessed one
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
-           "--master_addr", "127.0.0.1", "--master_port", str(29500 + os.getpid() % 1000),
+           "--master_addr", "127.0.0.1", "--master_port", str(port),
            "-m", "projfusion_core.train", "--config", path, "--set", "threads=1"]
     run = subprocess.run(cmd, cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=400)
     assert run.returncode == 0, run.stderr[-3000:]
