@@ -23,7 +23,7 @@ import torch
 import torch.distributed as dist
 import yaml
 
-from .checkpoint import load_state_dict_strict, save_checkpoint
+from .checkpoint import load_checkpoint, load_state_dict_strict, save_checkpoint
 from .config import ModelConfig, from_dict, load_model_config
 from .data.dataset import PerturbedSamples, load_or_make_frames
 from .geometry import calibration_errors, se3_exp, summarize_errors
@@ -55,6 +55,9 @@ class TrainConfig:
     max_trans_m: float = 0.5
     batch_size: int = 16                         # samples (frames × perturbations_per_frame)
     perturbations_per_frame: int = 1             # >1: frames share one encoder pass
+    small_perturbations: int = 0                 # of those, how many come from the small range
+    small_max_rot_deg: float = 2.0               # (training the regime of refinement steps 2-3)
+    small_max_trans_m: float = 0.1
     epochs: int = 30
     steps_per_epoch: int = 1024
     lr: float = 5e-4
@@ -70,6 +73,8 @@ class TrainConfig:
     freeze_image_encoder: bool = True
     freeze_point_encoder: bool = True
     pretrained_image_encoder: str = ""           # official dinov2 weights (strict load)
+    init_checkpoint: str = ""                    # start from these weights (a projfusion checkpoint
+                                                 # of the same model config); not a resume
     val_every: int = 1024
     val_frames: int = 64
     val_steps: int = 3
@@ -243,6 +248,13 @@ def train(cfg: TrainConfig, resume: bool = True, log=print) -> dict:
     if cfg.pretrained_image_encoder:
         state = torch.load(cfg.pretrained_image_encoder, map_location="cpu", weights_only=True)
         load_state_dict_strict(model.image_encoder, state, cfg.pretrained_image_encoder)
+    if cfg.init_checkpoint:
+        init_model, _ = load_checkpoint(cfg.init_checkpoint)
+        if init_model.config.to_dict() != model_cfg.to_dict():
+            raise ValueError(f"init_checkpoint {cfg.init_checkpoint}: its model config "
+                             f"{init_model.config.name!r} differs from the training model {model_cfg.name!r}")
+        model.load_state_dict(init_model.state_dict())
+        log(f"initialised from {cfg.init_checkpoint}")
     _set_trainable(model, cfg)
     model.to(device)
     params = [p for p in model.parameters() if p.requires_grad]
@@ -268,7 +280,9 @@ def train(cfg: TrainConfig, resume: bool = True, log=print) -> dict:
     frames_per_batch = cfg.batch_size // per_frame
     samples = PerturbedSamples(frames, model_cfg, cfg.max_rot_deg, cfg.max_trans_m,
                                length=cfg.steps_per_epoch * frames_per_batch, seed=cfg.seed * 1000 + rank,
-                               perturbations=per_frame)
+                               perturbations=per_frame,
+                               small_range=(cfg.small_max_rot_deg, cfg.small_max_trans_m),
+                               small_count=cfg.small_perturbations)
     val_samples = PerturbedSamples(val_frames, model_cfg, cfg.max_rot_deg, cfg.max_trans_m,
                                    seed=987_654_321)
     ddp_model = (torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=False)

@@ -93,6 +93,56 @@ def test_train_checkpoints_and_resumes(tmp_path, tiny_model_yaml):
     assert meta["training"]["seed"] == 3 and meta["perturbation"]["max_trans_m"] == 0.5
 
 
+def test_init_checkpoint_starts_from_its_weights(tmp_path, tiny_model_yaml):
+    first = tmp_path / "first"
+    first.mkdir()
+    cfg = load_train_config(_train_yaml(first, tiny_model_yaml))
+    train(cfg, log=lambda *_: None)
+    from projfusion_core.checkpoint import load_checkpoint
+    start, _ = load_checkpoint(first / "run" / "final.pt")
+    # lr 0: the second run's weights must equal the initial checkpoint's exactly.
+    second = tmp_path / "second"
+    second.mkdir()
+    cfg2 = load_train_config(_train_yaml(second, tiny_model_yaml, lr=0.0, weight_decay=0.0,
+                                         init_checkpoint=str(first / "run" / "final.pt")))
+    logs: list[str] = []
+    train(cfg2, log=logs.append)
+    assert any("initialised from" in line for line in logs)
+    after, _ = load_checkpoint(second / "run" / "final.pt")
+    ref, new = start.state_dict(), after.state_dict()
+    trained = [k for k in ref if ref[k].dtype.is_floating_point and "running" not in k]
+    assert trained and all(torch.equal(ref[k], new[k]) for k in trained)
+    # A checkpoint of another model config is refused by name.
+    other = tmp_path / "other.yaml"
+    other.write_text(yaml.safe_dump({"model": {**TINY_MODEL, "name": "tiny_other",
+                                               "head": {"hidden": [16, 16]}}}))
+    cfg3 = load_train_config(_train_yaml(tmp_path, other, init_checkpoint=str(first / "run" / "final.pt")))
+    with pytest.raises(ValueError, match="init_checkpoint .*differs"):
+        train(cfg3, resume=False, log=lambda *_: None)
+
+
+def test_small_range_hypotheses_stay_in_their_range(tiny_model_yaml):
+    from projfusion_core.geometry import se3_log_np
+    cfg = load_model_config(tiny_model_yaml)
+    world = SyntheticConfig.kitti(**SMALL_WORLD).with_image_size(448, 135)
+    frames = [prepare_frame(generate_frame(0, world), cfg)]
+    samples = PerturbedSamples(frames, cfg, 10.0, 0.5, length=40, seed=2, perturbations=4,
+                               small_range=(1.0, 0.02), small_count=2)
+    big_t, small_rot, small_t = [], [], []
+    for i in range(40):
+        item = samples[i]
+        G = item["T_init"].double().numpy() @ np.linalg.inv(frames[0].T_gt)   # T_init = G·T_gt
+        t = np.abs(G[:, :3, 3])
+        rot = np.abs(se3_log_np(G)[:, :3])
+        big_t.append(t[:2].max())
+        small_t.append(t[2:].max())
+        small_rot.append(rot[2:].max())
+    assert max(small_t) <= 0.02 + 1e-5 and np.degrees(max(small_rot)) <= 1.0 + 1e-3
+    assert max(big_t) > 0.2          # the first two come from the full 50 cm range
+    with pytest.raises(ValueError, match="small_count"):
+        PerturbedSamples(frames, cfg, 10.0, 0.5, perturbations=2, small_range=(1.0, 0.02), small_count=2)
+
+
 def test_unknown_training_key_is_named(tmp_path, tiny_model_yaml):
     path = _train_yaml(tmp_path, tiny_model_yaml, learning_rat=1.0)
     with pytest.raises(ValueError, match="train.learning_rat"):

@@ -91,11 +91,22 @@ class PerturbedSamples(torch.utils.data.Dataset):
             and ``perturbations`` initial extrinsics (``T_init`` (P, 4, 4), ``target`` (P, 6)),
             its points chosen with the first one — as ``Calibrator.calibrate_hypotheses`` does —
             so that the encoders run once for all of them.
+        small_range: ``(max_rot_deg, max_trans_m)`` of a narrower range, or ``None``.
+        small_count: how many of the ``perturbations`` (the last ones) are drawn from
+            ``small_range`` — residuals like those the 2nd and 3rd refinement steps see.
     """
 
     def __init__(self, frames: Sequence[PreparedFrame], config: ModelConfig, max_rot_deg: float,
                  max_trans_m: float, length: int | None = None, seed: int = 0,
-                 perturbations: int = 1) -> None:
+                 perturbations: int = 1, small_range: tuple[float, float] | None = None,
+                 small_count: int = 0) -> None:
+        if small_count and small_range is None:
+            raise ValueError("PerturbedSamples: small_count > 0 needs small_range (max_rot_deg, max_trans_m)")
+        if not 0 <= small_count < perturbations:
+            raise ValueError(f"PerturbedSamples: small_count must be in [0, perturbations), got "
+                             f"{small_count} of {perturbations} (the first one sets the point crop)")
+        self.small_range = small_range
+        self.small_count = small_count
         self.frames = frames
         self.config = config
         self.max_rot_deg = max_rot_deg
@@ -114,7 +125,10 @@ class PerturbedSamples(torch.utils.data.Dataset):
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         rng = np.random.default_rng(sample_seed(self.seed, self.epoch, index))
         frame = self.frames[index % len(self.frames)]
-        xi_g = sample_perturbation(rng, self.max_rot_deg, self.max_trans_m, self.perturbations)
+        xi_g = sample_perturbation(rng, self.max_rot_deg, self.max_trans_m,
+                                   self.perturbations - self.small_count)
+        if self.small_count:
+            xi_g = np.concatenate([xi_g, sample_perturbation(rng, *self.small_range, self.small_count)])
         T_init = perturb(frame.T_gt, xi_g)                      # (P, 4, 4)
         points = choose_points(frame, T_init[0], self.config, rng)
         target = se3_log_np(frame.T_gt @ np.linalg.inv(T_init))  # (P, 6)
