@@ -23,6 +23,7 @@ train:
   freeze_point_encoder: false
   val_every: 250
   val_frames: 48
+  bn_recalibration_batches: 0    # stage 1 ran before precise-BN existed (its best.pt was chosen without it)
   checkpoint_every: 100
   seed: 0
   out_dir: runs/small_cpu

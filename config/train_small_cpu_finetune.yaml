@@ -19,7 +19,7 @@ train:
   small_perturbations: 1         # one of the four from 2°/10 cm: the residuals steps 2-3 see
   small_max_rot_deg: 2.0
   small_max_trans_m: 0.1
-  epochs: 18
+  epochs: 28
   steps_per_epoch: 250
   lr: 3.0e-4
   weight_decay: 1.0e-2

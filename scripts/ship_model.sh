@@ -1,14 +1,18 @@
 #!/usr/bin/env bash
-# Reproduce the shipped model: train small_cpu on the synthetic world (resumes from
-# runs/small_cpu/last.pt), install the best checkpoint, fit the confidence mapping on held-out
+# Reproduce the shipped model: train small_cpu on the synthetic world in two stages (each resumes
+# from its runs/*/last.pt), install the best checkpoint, fit the confidence mapping on held-out
 # synthetic scenes (seeds 2,000,000+), and evaluate it (scenes from --seed 12345, >= 2**32).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 . "${PROJFUSION_VENV:-.venv}/bin/activate"
 W=projfusion_core/weights
 mkdir -p "$W" runs
-projfusion-train --config config/train_small_cpu.yaml
-cp runs/small_cpu/best.pt "$W/small_cpu_synthetic.pt"
+python scripts/cache_scenes.py --config config/train_small_cpu_finetune.yaml --shard 0 --shards 2 &
+python scripts/cache_scenes.py --config config/train_small_cpu_finetune.yaml --shard 1 --shards 2
+wait
+projfusion-train --config config/train_small_cpu.yaml            # stage 1: 500 scenes, from scratch
+projfusion-train --config config/train_small_cpu_finetune.yaml   # stage 2: 4,000 scenes, from stage 1
+cp runs/small_cpu_ft/best.pt "$W/small_cpu_synthetic.pt"
 python -m projfusion_core.confidence --checkpoint "$W/small_cpu_synthetic.pt" --frames 150 --seed 777 \
     --rows runs/confidence_fit_rows.json
 projfusion-eval --dataset synthetic --seed 12345 --frames 200 --perturb 10 0.5 --steps 3 \

@@ -162,3 +162,30 @@ def test_ddp_two_processes_gloo(tmp_path, tiny_model_yaml):
     assert run.returncode == 0, run.stderr[-3000:]
     assert (tmp_path / "run" / "final.pt").is_file()
     assert torch.load(tmp_path / "run" / "last.pt", weights_only=False)["step"] == 4
+
+
+def test_recalibrate_batchnorm_gives_population_statistics():
+    from projfusion_core.train import recalibrate_batchnorm
+
+    class PointMeanBN(torch.nn.Module):
+        """BatchNorm over the per-sample mean point: its population statistics are known."""
+
+        def __init__(self):
+            super().__init__()
+            self.bn = torch.nn.BatchNorm1d(3)
+
+        def forward(self, image, points, K, T_init):
+            return self.bn(points.mean(1))
+
+    gen = torch.Generator().manual_seed(0)
+    batches = [{"image": torch.zeros(4, 8, 8, 3, dtype=torch.uint8),
+                "points": torch.randn(4, 5, 3, generator=gen) * (i + 1) + i,
+                "K": torch.eye(3).expand(4, 3, 3), "T_init": torch.eye(4).expand(4, 4, 4)}
+               for i in range(6)]
+    model = PointMeanBN().eval()
+    model.bn.running_mean.fill_(100.0)          # stale statistics
+    assert recalibrate_batchnorm(model, batches) == 1
+    x = [b["points"].mean(1) for b in batches]
+    assert torch.allclose(model.bn.running_mean, torch.cat(x).mean(0), atol=1e-5)
+    assert torch.allclose(model.bn.running_var, torch.stack([v.var(0) for v in x]).mean(0), atol=1e-4)
+    assert model.bn.momentum == 0.1 and not model.training
