@@ -220,7 +220,10 @@ class LidarEdges:
 def _ring_order(ring: np.ndarray, el: np.ndarray) -> np.ndarray:
     """Rank (0 = lowest) of each point's ring by the ring's median elevation."""
     labels, inv = np.unique(ring, return_inverse=True)
-    med = np.array([np.median(el[inv == k]) for k in range(labels.size)])
+    counts = np.bincount(inv, minlength=labels.size)
+    sorted_el = el[np.lexsort((el, inv))]                 # elevations grouped by ring, ascending
+    start = np.concatenate(([0], np.cumsum(counts)[:-1]))
+    med = 0.5 * (sorted_el[start + (counts - 1) // 2] + sorted_el[start + counts // 2])
     rank = np.empty(labels.size, np.int64)
     rank[np.argsort(med, kind="mergesort")] = np.arange(labels.size)
     return rank[inv]
@@ -238,7 +241,7 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
                 min_jump_m: float = 0.3, rel_jump: float = 0.03, max_jump_m: float = 10.0,
                 gamma: float = 0.5, max_gap_deg: float = 2.0, cross_ring: bool = True,
                 cross_ratio: float = 3.0, cross_weight: float = 0.3,
-                cross_midpoint: bool = True) -> LidarEdges:
+                cross_midpoint: bool = True, rings_are_ranks: bool = False) -> LidarEdges:
     """LiDAR depth-discontinuity points (Levinson & Thrun), along and across scan rings.
 
     Along a ring (kind 0): points sorted by azimuth; with ranges ``r`` the jump of point ``i`` is
@@ -275,7 +278,8 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
     P, r, ring = P[idx], r_all[idx], rings[idx]
     az = np.arctan2(P[:, 1], P[:, 0])
     el = np.arcsin(np.clip(P[:, 2] / r, -1.0, 1.0))
-    ring = _ring_order(ring, el)
+    if not rings_are_ranks:
+        ring = _ring_order(ring, el)
     order = np.lexsort((az, ring))
     P, r, ring, az = P[order], r[order], ring[order], az[order]
     n = r.size
@@ -344,7 +348,8 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
 
 def _max_decay_transform(E: np.ndarray, gamma: float) -> np.ndarray:
     """``max_q E(q)·γ^{‖p − q‖_∞}`` over the whole image (Levinson's inverse distance transform
-    for the chessboard distance), exactly, in two raster passes.
+    for the chessboard distance), exactly, in two raster passes. ``E`` (H, W) or a stack (C, H, W)
+    of maps transformed independently (one pass over the rows for all of them).
 
     In the log domain it is a generalised distance transform, ``−log D(p) = min_q (−log E(q) +
     λ·‖p − q‖_∞)`` with ``λ = −log γ``: a forward pass (each row takes the previous row's three
@@ -353,26 +358,33 @@ def _max_decay_transform(E: np.ndarray, gamma: float) -> np.ndarray:
     running minima (``minimum.accumulate`` of ``c ∓ λx``), so each row costs a few vectorised
     operations.
     """
-    H, W = E.shape
+    single = E.ndim == 2
+    C = -np.log(np.maximum(np.asarray(E, dtype=np.float64), 1e-30))
+    if single:
+        C = C[None]
+    C = np.ascontiguousarray(C.transpose(1, 0, 2))          # (H, C, W): a row of every map
+    H, _, W = C.shape
     lam = -math.log(gamma)
-    C = -np.log(np.maximum(E.astype(np.float64), 1e-30))
     ramp = np.arange(W) * lam
-    inf = np.array([np.inf])
 
-    def along_row(c):
-        fwd = np.minimum.accumulate(c - ramp) + ramp
-        bwd = np.minimum.accumulate((c + ramp)[::-1])[::-1] - ramp
+    def along_row(c):                                       # (C, W)
+        fwd = np.minimum.accumulate(c - ramp, axis=-1) + ramp
+        bwd = np.minimum.accumulate((c + ramp)[:, ::-1], axis=-1)[:, ::-1] - ramp
         return np.minimum(fwd, bwd)
 
     def from_row(p):
-        return np.minimum(p, np.minimum(np.concatenate((inf, p[:-1])), np.concatenate((p[1:], inf))))
+        q = p.copy()
+        np.minimum(q[:, 1:], p[:, :-1], out=q[:, 1:])
+        np.minimum(q[:, :-1], p[:, 1:], out=q[:, :-1])
+        return q
 
     C[0] = along_row(C[0])
     for y in range(1, H):
         C[y] = along_row(np.minimum(C[y], from_row(C[y - 1]) + lam))
     for y in range(H - 2, -1, -1):
         C[y] = along_row(np.minimum(C[y], from_row(C[y + 1]) + lam))
-    return np.exp(-C).astype(np.float32)
+    out = np.exp(-C.transpose(1, 0, 2)).astype(np.float32)
+    return out[0] if single else out
 
 
 def image_edge_map(image: np.ndarray, fx: float, *, blur_px: float = 1.0,
@@ -405,14 +417,12 @@ def image_edge_map(image: np.ndarray, fx: float, *, blur_px: float = 1.0,
         return np.zeros((2,) + mag.shape, np.float32)
     L = max(float(fx) * math.tan(math.radians(decay_deg)), 1e-3)
     gam = math.exp(-1.0 / L)
-    comps = (np.abs(gx), np.abs(gy)) if oriented else (mag,)
-    maps = []
-    for c in comps:
-        E = np.clip(c / scale, 0.0, 1.0)
-        maps.append((alpha * E + (1.0 - alpha) * _max_decay_transform(E, gam)))
-    if len(maps) == 1:
-        maps = maps * 2
-    return np.stack(maps).astype(np.float32)
+    comps = np.stack((np.abs(gx), np.abs(gy)) if oriented else (mag,))
+    E = np.clip(comps / scale, 0.0, 1.0)
+    maps = alpha * E + (1.0 - alpha) * _max_decay_transform(E, gam)
+    if maps.shape[0] == 1:
+        maps = np.concatenate([maps, maps])
+    return maps.astype(np.float32)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -469,7 +479,27 @@ class AlignmentScorer:
         self.height, self.width = int(img.shape[0]), int(img.shape[1])
         fx = float(self.K[0, 0])
         self.edge_maps = image_edge_map(img, fx, **(edge_kw or {}))
-        self.edges = lidar_edges(points, rings, **(lidar_kw or {}))
+        lidar_kw = dict(lidar_kw or {})
+        if T_ref is not None:
+            # Edges need only the neighbourhood of the view: label the rings on the whole cloud
+            # (as lidar_edges would), then extract edges from the points near the view only
+            # (the along-/across-ring neighbours of a kept point lie within a few degrees).
+            points = np.asarray(points)
+            P = points[:, :3].astype(np.float64)
+            ok = np.isfinite(P).all(axis=1)
+            ok &= np.linalg.norm(np.where(ok[:, None], P, 0.0), axis=1) >= lidar_kw.get("min_range_m", 1.0)
+            ranks = np.full(P.shape[0], -1, np.int64)
+            if ok.any():
+                Pk = P[ok]
+                rk = lidar_rings(Pk) if rings is None else np.asarray(rings, np.int64)[ok]
+                r = np.linalg.norm(Pk, axis=1)
+                ranks[ok] = _ring_order(rk, np.arcsin(np.clip(Pk[:, 2] / r, -1.0, 1.0)))
+            rings = ranks                       # ranks on the whole cloud: adjacency kept
+            lidar_kw["rings_are_ranks"] = True
+            extra = 3.0 * lidar_kw.get("max_gap_deg", 2.0) + 5.0
+            near = ok & self._in_widened_view(np.where(ok[:, None], P, 0.0), T_ref, crop_margin_deg + extra)
+            points, rings = points[near], np.asarray(rings)[near]
+        self.edges = lidar_edges(points, rings, **lidar_kw)
         if T_ref is not None:
             keep = self._in_widened_view(self.edges.xyz, T_ref, crop_margin_deg)
             self.edges = LidarEdges(self.edges.xyz[keep], self.edges.weight[keep],
@@ -486,12 +516,17 @@ class AlignmentScorer:
         T = np.asarray(T, dtype=np.float64)
         pc = xyz @ T[:3, :3].T + T[:3, 3]
         K = self.K
+        m = math.radians(margin_deg)
+        ux = np.arctan(np.array([0.0 - K[0, 2], self.width - 1 - K[0, 2]]) / K[0, 0]) + [-m, m]
+        vy = np.arctan(np.array([0.0 - K[1, 2], self.height - 1 - K[1, 2]]) / K[1, 1]) + [-m, m]
+        if np.abs(np.concatenate([ux, vy])).max() < math.radians(89.0):
+            # every bound within ±89°: atan2(x, z) ∈ [a, b] ⇔ z > 0 and x ∈ [z·tan a, z·tan b]
+            x, y, z = pc[:, 0], pc[:, 1], pc[:, 2]
+            tx, ty = np.tan(ux), np.tan(vy)
+            return (z > 0) & (x >= z * tx[0]) & (x <= z * tx[1]) & (y >= z * ty[0]) & (y <= z * ty[1])
         ax = np.arctan2(pc[:, 0], pc[:, 2])
         ay = np.arctan2(pc[:, 1], pc[:, 2])
-        m = math.radians(margin_deg)
-        ux = np.arctan(np.array([0.0 - K[0, 2], self.width - 1 - K[0, 2]]) / K[0, 0])
-        vy = np.arctan(np.array([0.0 - K[1, 2], self.height - 1 - K[1, 2]]) / K[1, 1])
-        return (ax >= ux[0] - m) & (ax <= ux[1] + m) & (ay >= vy[0] - m) & (ay <= vy[1] + m)
+        return (ax >= ux[0]) & (ax <= ux[1]) & (ay >= vy[0]) & (ay <= vy[1])
 
     def scores(self, T: np.ndarray, chunk: int = 32) -> np.ndarray:
         """Scores (B,) of a batch of extrinsics ``T`` (B, 4, 4) (or one (4, 4) → shape (1,))."""

@@ -158,7 +158,10 @@ class ConfidenceEstimator:
                  "log_step_rot_deg": float(np.log1p(np.degrees(np.linalg.norm(main.xi_last[:3])))),
                  "log_step_trans_cm": float(np.log1p(100 * np.linalg.norm(main.xi_last[3:])))}
         if self.use_alignment:
-            scorer = AlignmentScorer(image, points, K, D, distortion_model)
+            # Only extrinsics within a few degrees of the estimate are scored: edge points
+            # far outside its view never contribute (see AlignmentScorer's T_ref).
+            scorer = AlignmentScorer(image, points, K, D, distortion_model, T_ref=main.T_cl,
+                                     crop_margin_deg=5.0)
             stats = scorer.local_optimality(main.T_cl, deltas_deg=(1.0,), deltas_m=(0.05,))
             feats["align_fraction"] = float(stats["fraction_lower"])
             feats["align_margin"] = float(np.tanh(stats["margin"]))

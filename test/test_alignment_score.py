@@ -282,3 +282,43 @@ def test_miscalibration_auroc_per_real_dataset(real_frames, real_scorers):
     for k, res in out.items():
         assert res["frames"] == len(groups[k]) > 0
         assert res["auroc"] >= 0.85, {k: r["auroc"] for k, r in out.items()}
+
+
+def test_max_decay_transform_matches_brute_force_for_one_map_and_a_stack():
+    from projfusion_core.alignment_score import _max_decay_transform
+    rng = np.random.default_rng(3)
+    maps = (rng.random((2, 9, 13)) ** 6).astype(np.float32)      # sparse-ish edges
+    maps[1, :, :] = 0.0
+    maps[1, 4, 6] = 1.0                                             # one point: a pure cone
+    gamma = 0.7
+    yy, xx = np.mgrid[0:9, 0:13]
+
+    def brute(E):
+        out = np.zeros_like(E, dtype=np.float64)
+        for y in range(9):
+            for x in range(13):
+                d = np.maximum(np.abs(yy - y), np.abs(xx - x))
+                out[y, x] = (E * gamma ** d).max()
+        return out
+
+    stacked = _max_decay_transform(maps, gamma)
+    assert stacked.shape == maps.shape
+    for c in range(2):
+        np.testing.assert_allclose(stacked[c], brute(maps[c]), rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(_max_decay_transform(maps[c], gamma), stacked[c], rtol=0, atol=0)
+    np.testing.assert_allclose(stacked[1], gamma ** np.maximum(np.abs(yy - 4), np.abs(xx - 6)), rtol=1e-5)
+
+
+def test_t_ref_crop_matches_the_whole_cloud_on_real_frames(real_frames, real_scorers):
+    # The T_ref path extracts edges from the points near the view only (rings ranked on the
+    # whole cloud first); for extrinsics near T_ref the weighted scores must match those of a
+    # scorer built on the whole cloud (up to edge points at the ±180° azimuth seam: ≤ 1 %).
+    worst = {}
+    for f, near in zip(real_frames, real_scorers):
+        full = AlignmentScorer(f.image, f.points, f.K, f.D, f.distortion_model)
+        assert len(near.edges) < len(full.edges)
+        G = probe_perturbations((1.0,), (0.05,), 12, seed=4) @ f.T_gt
+        a, b = full.scores(G) * full.total_weight, near.scores(G) * near.total_weight
+        worst[f.frame_id] = float(np.abs(a - b).max() / np.abs(a).max())
+    assert max(worst.values()) < 1e-2, worst
+    assert sorted(worst.values())[len(worst) // 2] < 1e-9, worst   # exact on most frames
