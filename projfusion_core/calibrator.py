@@ -225,12 +225,63 @@ class Calibrator:
         T_inits = np.asarray(T_inits, dtype=np.float64).reshape(-1, 4, 4)
         return self.calibrate_batch([(image_rgb, points, K, T_inits)], steps)[0]
 
+    def _refine(self, cache: EncoderCache, T_inits: np.ndarray, K_model: np.ndarray, steps: int
+                ) -> tuple[list[np.ndarray], np.ndarray, list[float]]:
+        """``steps`` updates of the extrinsics ``T_inits`` (M, 4, 4) with a cache of M rows →
+        (the extrinsics after each step, each (M, 4, 4) float64; the last ξ (M, 6); ms per step)."""
+        T = torch.from_numpy(np.asarray(T_inits, dtype=np.float64)).to(self.device, torch.float32)
+        K_t = torch.from_numpy(np.asarray(K_model, dtype=np.float64)).to(self.device, torch.float32)
+        per_step, step_ms = [], []
+        xi = torch.zeros(T.shape[0], 6, device=self.device)
+        with self._autocast():
+            for _ in range(steps):
+                ts = time.perf_counter()
+                xi = self.model.step(cache, T, K_t).float()
+                T = se3_exp(xi) @ T
+                per_step.append(T.double().cpu().numpy())
+                step_ms.append((time.perf_counter() - ts) * 1e3)
+        return per_step, xi.double().cpu().numpy(), step_ms
+
+    @torch.inference_mode()
+    def calibrate_probed(self, image_rgb: np.ndarray, points: np.ndarray, K: np.ndarray,
+                         T_init: np.ndarray, steps: int, probe_offsets: np.ndarray,
+                         probe_steps: int = 1) -> tuple[CalibrationResult, list[CalibrationResult]]:
+        """Calibrate from ``T_init`` (``steps`` steps), then refine the probes ``G·T_cl`` — the
+        offsets ``probe_offsets`` (M, 4, 4) applied to the estimate — for ``probe_steps`` steps
+        in one batch; the encoders run once for all: (main result, the M probe results)."""
+        t0 = time.perf_counter()
+        cache, owners, T_all, K_all, timings = self._prepare_encode([(image_rgb, points, K, T_init)])
+        per_step, xi_last, step_ms = self._refine(cache, T_all, K_all, steps)
+        main = self._results(owners, 1, T_all, per_step, xi_last,
+                             dict(timings, steps_ms=step_ms))[0][0]
+        t1 = time.perf_counter()
+        starts = np.asarray(probe_offsets, dtype=np.float64).reshape(-1, 4, 4) @ main.T_cl
+        m = starts.shape[0]
+        per_step, xi_last, probe_ms = self._refine(
+            cache.select(torch.zeros(m, dtype=torch.long, device=self.device)), starts,
+            np.repeat(K_all[:1], m, axis=0), probe_steps)
+        t2 = time.perf_counter()
+        main.timings.update(probe_steps_ms=probe_ms, total_ms=(t1 - t0) * 1e3,
+                            total_with_probes_ms=(t2 - t0) * 1e3)
+        probes = self._results([0] * m, 1, starts, per_step, xi_last, main.timings)[0]
+        return main, probes
+
     @torch.inference_mode()
     def calibrate_batch(self, frames: Sequence[tuple], steps: int = 3) -> list[list[CalibrationResult]]:
         """Frames ``(image_rgb, points, K, T_inits M×4×4)`` → per frame, a result per hypothesis.
 
         All frames are encoded in one batch; all hypotheses of all frames refine in one batch.
         """
+        t0 = time.perf_counter()
+        cache, owners, T_all, K_all, timings = self._prepare_encode(frames)
+        per_step, xi_last, step_ms = self._refine(cache, T_all, K_all, steps)
+        timings.update(steps_ms=step_ms, total_ms=(time.perf_counter() - t0) * 1e3)
+        return self._results(owners, len(frames), T_all, per_step, xi_last, timings)
+
+    def _prepare_encode(self, frames: Sequence[tuple]):
+        """Prepare and encode frames ``(image_rgb, points, K, T_inits)`` → (the cache with one row
+        per hypothesis, the owning frame of each, T_inits (M, 4, 4), model-size K (M, 3, 3),
+        timings)."""
         t0 = time.perf_counter()
         prepared, owners, T_list, K_list = [], [], [], []
         for i, (image_rgb, points, K, T_inits) in enumerate(frames):
@@ -245,27 +296,17 @@ class Calibrator:
         t1 = time.perf_counter()
         cache = self.encode([p[0] for p in prepared], [p[1] for p in prepared])
         t2 = time.perf_counter()
-        index = torch.tensor(owners, device=self.device)
         if len(owners) != len(frames):
-            cache = cache.select(index)
-        T = torch.from_numpy(np.concatenate(T_list)).to(self.device, torch.float32)
-        K_t = torch.from_numpy(np.stack(K_list)).to(self.device, torch.float32)
-        per_step, step_ms = [], []
-        xi = torch.zeros(len(owners), 6, device=self.device)
-        with self._autocast():
-            for _ in range(steps):
-                ts = time.perf_counter()
-                xi = self.model.step(cache, T, K_t).float()
-                T = se3_exp(xi) @ T
-                per_step.append(T.double().cpu().numpy())
-                step_ms.append((time.perf_counter() - ts) * 1e3)
-        t3 = time.perf_counter()
-        xi_last = xi.double().cpu().numpy()
-        timings = {"preprocess_ms": (t1 - t0) * 1e3, "encoders_ms": (t2 - t1) * 1e3,
-                   "steps_ms": step_ms, "total_ms": (t3 - t0) * 1e3}
-        results: list[list[CalibrationResult]] = [[] for _ in frames]
+            cache = cache.select(torch.tensor(owners, device=self.device))
+        timings = {"preprocess_ms": (t1 - t0) * 1e3, "encoders_ms": (t2 - t1) * 1e3}
+        return cache, owners, np.concatenate(T_list), np.stack(K_list), timings
+
+    @staticmethod
+    def _results(owners: list[int], n_frames: int, T_inits: np.ndarray, per_step: list[np.ndarray],
+                 xi_last: np.ndarray, timings: dict) -> list[list[CalibrationResult]]:
+        results: list[list[CalibrationResult]] = [[] for _ in range(n_frames)]
         for j, owner in enumerate(owners):
-            T_final = per_step[-1][j] if per_step else T_list[owner][0]
+            T_final = per_step[-1][j] if per_step else T_inits[j]
             if not np.all(np.isfinite(T_final)):
                 raise FloatingPointError("the network produced a non-finite extrinsic")
             results[owner].append(CalibrationResult(

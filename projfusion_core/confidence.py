@@ -131,26 +131,48 @@ class ConfidenceEstimator:
         calibrator: the ``Calibrator``.
         mapping: the fitted mapping (default: the calibrator's checkpoint metadata
             ``confidence_mapping``; without one, a documented hand-set mapping).
-        hypotheses: K (8 by default), including ``T_init`` itself.
+        hypotheses: K (8 by default), including the main run itself.
         hypothesis_rot_deg, hypothesis_trans_m: the offsets of the other starts.
+        origin: where the K − 1 other starts are placed. ``"estimate"`` (default): around the
+            main run's final estimate, refined ``hypothesis_steps`` (1) steps — a fixed-point
+            test, one batched step for all (for K = 8 the frame costs < 2× a plain run);
+            ``"initial"``: around ``T_init``, each refined the full ``steps`` like the main run
+            (K × the refinement cost). A mapping records the settings it was fitted with; they
+            are the defaults when the mapping comes from a checkpoint.
         use_alignment: compute the alignment signal (costs one edge map per frame).
     """
 
     def __init__(self, calibrator: Calibrator, mapping: ConfidenceMapping | None = None,
                  hypotheses: int = 8, hypothesis_rot_deg: float = 2.0, hypothesis_trans_m: float = 0.1,
-                 use_alignment: bool = True, seed: int = 0) -> None:
+                 use_alignment: bool = True, seed: int = 0, origin: str | None = None,
+                 hypothesis_steps: int | None = None) -> None:
         self.calibrator = calibrator
         meta = calibrator.metadata.get("confidence_mapping") if calibrator.metadata else None
         self.mapping = mapping or (ConfidenceMapping.from_dict(meta) if meta else default_mapping())
+        fitted = self.mapping.fit.get("estimator", {}) if self.mapping.fit else {}
+        # mappings fitted before the option existed used starts around T_init
+        self.origin = origin or fitted.get("origin", "initial" if self.mapping.fit.get("samples") else "estimate")
+        if self.origin not in ("estimate", "initial"):
+            raise ValueError(f"ConfidenceEstimator: origin must be 'estimate' or 'initial', got {self.origin!r}")
+        self.hypothesis_steps = int(hypothesis_steps or fitted.get("hypothesis_steps", 1))
         self.offsets = hypothesis_offsets(hypotheses, hypothesis_rot_deg, hypothesis_trans_m, seed)
         self.use_alignment = use_alignment
+        self.settings = {"origin": self.origin, "hypotheses": int(hypotheses),
+                         "hypothesis_rot_deg": hypothesis_rot_deg, "hypothesis_trans_m": hypothesis_trans_m,
+                         "hypothesis_steps": self.hypothesis_steps if self.origin == "estimate" else None,
+                         "seed": seed}
 
     def features(self, image: np.ndarray, points: np.ndarray, K: np.ndarray, T_init: np.ndarray,
                  steps: int = 3, D=None, distortion_model: str = "") -> tuple[CalibrationResult, dict, list]:
         """Run the K hypotheses; returns (main result, features, the K final extrinsics)."""
-        T_inits = self.offsets @ np.asarray(T_init, dtype=np.float64)
-        results = self.calibrator.calibrate_hypotheses(image, points, K, T_inits, steps)
-        main = results[0]
+        T_init = np.asarray(T_init, dtype=np.float64)
+        if self.origin == "estimate":
+            main, others = self.calibrator.calibrate_probed(image, points, K, T_init, steps,
+                                                            self.offsets[1:], self.hypothesis_steps)
+            results = [main, *others]
+        else:
+            results = self.calibrator.calibrate_hypotheses(image, points, K, self.offsets @ T_init, steps)
+            main = results[0]
         dists = np.array([_distance(r.T_cl, main.T_cl) for r in results[1:]]) if len(results) > 1 \
             else np.zeros((1, 2))
         feats = {"log_spread_rot_deg": float(np.log1p(np.median(dists[:, 0]))),
@@ -238,10 +260,13 @@ def fit_main(argv: list[str] | None = None) -> int:
     p.add_argument("--first-scene", type=int, default=2_000_000,
                    help="synthetic scene seeds [first, first+frames): disjoint from training and evaluation")
     p.add_argument("--perturb", type=float, nargs=2, default=(10.0, 0.5))
+    p.add_argument("--origin", choices=("estimate", "initial"), default="estimate",
+                   help="where the hypotheses start (see ConfidenceEstimator)")
     p.add_argument("--rows", default=None, help="write the per-frame features as JSON here")
     args = p.parse_args(argv)
     model, meta = load_checkpoint(args.checkpoint)
-    estimator = ConfidenceEstimator(Calibrator(model, metadata=meta), mapping=default_mapping())
+    estimator = ConfidenceEstimator(Calibrator(model, metadata=meta), mapping=default_mapping(),
+                                    origin=args.origin)
     world = SyntheticConfig.kitti()
     seeds = range(args.first_scene, args.first_scene + args.frames)
     frames = (generate_frame(s, world) for s in seeds)
@@ -249,6 +274,7 @@ def fit_main(argv: list[str] | None = None) -> int:
     mapping = ConfidenceMapping.fit_logistic(
         x, y, fit_info={"data": f"synthetic kitti scenes {seeds.start}..{seeds.stop - 1}",
                         "perturbation": list(args.perturb), "seed": args.seed,
+                        "estimator": estimator.settings,
                         "command": "python -m projfusion_core.confidence " + " ".join(argv or sys.argv[1:])})
     meta["confidence_mapping"] = mapping.to_dict()
     save_checkpoint(args.checkpoint, model, meta)

@@ -3,9 +3,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from projfusion_core.calibrator import Calibrator
-from projfusion_core.confidence import (FEATURES, ConfidenceEstimator, ConfidenceMapping,
+from projfusion_core.confidence import (FEATURES, ConfidenceEstimator, ConfidenceMapping, hypothesis_offsets,
                                         confidence_report, default_mapping, hypothesis_offsets)
 from projfusion_core.models.projfusion import ProjFusion
 from test_network import kitti_like_T, random_frame, tiny_config
@@ -47,14 +48,32 @@ def test_confidence_report_by_hand():
     assert rep["fraction_above_threshold"] == 0.5 and rep["L2_above_threshold"] == 0.5
 
 
-def test_estimator_runs_the_encoders_once_for_eight_hypotheses():
+@pytest.mark.parametrize("origin", ["estimate", "initial"])
+def test_estimator_runs_the_encoders_once_for_eight_hypotheses(origin):
     model = ProjFusion(tiny_config())
     calls = {"image": 0}
     model.image_encoder.register_forward_hook(lambda *a: calls.__setitem__("image", calls["image"] + 1))
-    est = ConfidenceEstimator(Calibrator(model), mapping=default_mapping())
+    est = ConfidenceEstimator(Calibrator(model), mapping=default_mapping(), origin=origin)
+    assert est.settings["origin"] == origin
     image, pts, K = random_frame(np.random.default_rng(5), n=4000)
     out = est(image, pts, K, kitti_like_T(), steps=2)
     assert calls["image"] == 1 and len(out.hypotheses) == 8
     assert set(out.features) == set(FEATURES)
     assert all(np.isfinite(v) for v in out.features.values())
     assert 0.0 <= out.confidence <= 1.0 and out.result.confidence == out.confidence
+
+
+def test_probes_continue_from_the_estimate_like_more_steps():
+    # A probe with the identity offset, refined one step, is the main run's 4th step.
+    torch.manual_seed(1)
+    cal = Calibrator(ProjFusion(tiny_config()))
+    image, pts, K = random_frame(np.random.default_rng(6), n=4000)
+    T0 = kitti_like_T()
+    offsets = hypothesis_offsets(3, 2.0, 0.1, seed=0)
+    main, probes = cal.calibrate_probed(image, pts, K, T0, 3, offsets, probe_steps=1)
+    four = cal.calibrate(image, pts, K, T0, 4)
+    np.testing.assert_allclose(main.T_cl, four.per_step[2], atol=1e-6)
+    np.testing.assert_allclose(probes[0].T_cl, four.T_cl, atol=1e-5)
+    assert len(probes) == 3 and len(probes[1].per_step) == 1
+    # the other probes started at G·T_cl
+    assert not np.allclose(probes[1].T_cl, four.T_cl, atol=1e-3)

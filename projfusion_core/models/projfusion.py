@@ -44,7 +44,8 @@ class EncoderCache:
         """Rows ``index`` of the batch (e.g. repeat a frame for several extrinsic hypotheses)."""
         return EncoderCache(self.image_tokens[index], self.point_tokens[index], self.centers[index],
                             self.grid_hw, self.image_hw,
-                            {k: v[index] for k, v in self.derived.items()})
+                            {k: tuple(t[index] for t in v) if isinstance(v, tuple) else v[index]
+                             for k, v in self.derived.items()})
 
 
 class ProjFusion(nn.Module):
