@@ -221,7 +221,8 @@ def _ring_order(ring: np.ndarray, el: np.ndarray) -> np.ndarray:
     """Rank (0 = lowest) of each point's ring by the ring's median elevation."""
     labels, inv = np.unique(ring, return_inverse=True)
     counts = np.bincount(inv, minlength=labels.size)
-    sorted_el = el[np.lexsort((el, inv))]                 # elevations grouped by ring, ascending
+    # elevations grouped by ring, ascending within each (|el| ≤ π/2 < 2: one sort of ring·4 + el)
+    sorted_el = el[np.argsort(inv * 4.0 + el)]
     start = np.concatenate(([0], np.cumsum(counts)[:-1]))
     med = 0.5 * (sorted_el[start + (counts - 1) // 2] + sorted_el[start + counts // 2])
     rank = np.empty(labels.size, np.int64)
@@ -359,13 +360,14 @@ def _max_decay_transform(E: np.ndarray, gamma: float) -> np.ndarray:
     operations.
     """
     single = E.ndim == 2
-    C = -np.log(np.maximum(np.asarray(E, dtype=np.float64), 1e-30))
+    C = -np.log(np.maximum(np.asarray(E, dtype=np.float32), np.float32(1e-30)))   # float32: ≤ 1e-5 relative
     if single:
         C = C[None]
     C = np.ascontiguousarray(C.transpose(1, 0, 2))          # (H, C, W): a row of every map
     H, _, W = C.shape
     lam = -math.log(gamma)
-    ramp = np.arange(W) * lam
+    ramp = (np.arange(W) * lam).astype(np.float32)
+    lam = np.float32(lam)
 
     def along_row(c):                                       # (C, W)
         fwd = np.minimum.accumulate(c - ramp, axis=-1) + ramp
@@ -540,7 +542,7 @@ class AlignmentScorer:
         W1, H1 = self.width - 1, self.height - 1
         for s in range(0, T.shape[0], chunk):
             Tb = T[s:s + chunk]
-            pc = np.einsum("bij,mj->bmi", Tb[:, :3, :3], P) + Tb[:, None, :3, 3]
+            pc = P[None] @ Tb[:, :3, :3].transpose(0, 2, 1) + Tb[:, None, :3, 3]   # (b, M, 3)
             z = pc[..., 2]
             front = z > 1e-3
             zs = np.where(front, z, 1.0)

@@ -244,26 +244,28 @@ class Calibrator:
 
     @torch.inference_mode()
     def calibrate_probed(self, image_rgb: np.ndarray, points: np.ndarray, K: np.ndarray,
-                         T_init: np.ndarray, steps: int, probe_offsets: np.ndarray,
-                         probe_steps: int = 1) -> tuple[CalibrationResult, list[CalibrationResult]]:
-        """Calibrate from ``T_init`` (``steps`` steps), then refine the probes ``G·T_cl`` — the
-        offsets ``probe_offsets`` (M, 4, 4) applied to the estimate — for ``probe_steps`` steps
-        in one batch; the encoders run once for all: (main result, the M probe results)."""
-        t0 = time.perf_counter()
+                         T_init: np.ndarray, steps: int, probe_offsets: np.ndarray
+                         ) -> tuple[CalibrationResult, list[CalibrationResult]]:
+        """Calibrate from ``T_init`` (``steps`` ≥ 1 steps) with probes: the last step runs in one
+        batch for the estimate before it, ``T_prev``, and for the M probes ``G_j·T_prev``
+        (``probe_offsets`` (M, 4, 4)); the encoders run once. Returns (main result, the M probe
+        results, each one step from its start) — a probe that lands near the main estimate says
+        the network's update is consistent around it."""
+        if steps < 1:
+            raise ValueError(f"calibrate_probed: steps must be >= 1, got {steps}")
         cache, owners, T_all, K_all, timings = self._prepare_encode([(image_rgb, points, K, T_init)])
-        per_step, xi_last, step_ms = self._refine(cache, T_all, K_all, steps)
-        main = self._results(owners, 1, T_all, per_step, xi_last,
-                             dict(timings, steps_ms=step_ms))[0][0]
-        t1 = time.perf_counter()
-        starts = np.asarray(probe_offsets, dtype=np.float64).reshape(-1, 4, 4) @ main.T_cl
-        m = starts.shape[0]
-        per_step, xi_last, probe_ms = self._refine(
-            cache.select(torch.zeros(m, dtype=torch.long, device=self.device)), starts,
-            np.repeat(K_all[:1], m, axis=0), probe_steps)
-        t2 = time.perf_counter()
-        main.timings.update(probe_steps_ms=probe_ms, total_ms=(t1 - t0) * 1e3,
-                            total_with_probes_ms=(t2 - t0) * 1e3)
-        probes = self._results([0] * m, 1, starts, per_step, xi_last, main.timings)[0]
+        per_step, _, step_ms = self._refine(cache, T_all, K_all, steps - 1)
+        T_prev = per_step[-1] if per_step else T_all
+        starts = np.concatenate([T_prev, np.asarray(probe_offsets, dtype=np.float64).reshape(-1, 4, 4)
+                                 @ T_prev[0]])
+        n = starts.shape[0]
+        last, xi_last, last_ms = self._refine(
+            cache.select(torch.zeros(n, dtype=torch.long, device=self.device)), starts,
+            np.repeat(K_all[:1], n, axis=0), 1)
+        timings.update(steps_ms=step_ms + last_ms, probes=n - 1,
+                       total_ms=timings["preprocess_ms"] + timings["encoders_ms"] + sum(step_ms + last_ms))
+        main = self._results([0], 1, T_all, [*per_step, last[0][:1]], xi_last[:1], timings)[0][0]
+        probes = self._results([0] * (n - 1), 1, starts[1:], [last[0][1:]], xi_last[1:], timings)[0]
         return main, probes
 
     @torch.inference_mode()

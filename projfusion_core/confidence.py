@@ -134,8 +134,9 @@ class ConfidenceEstimator:
         hypotheses: K (8 by default), including the main run itself.
         hypothesis_rot_deg, hypothesis_trans_m: the offsets of the other starts.
         origin: where the K − 1 other starts are placed. ``"estimate"`` (default): around the
-            main run's final estimate, refined ``hypothesis_steps`` (1) steps — a fixed-point
-            test, one batched step for all (for K = 8 the frame costs < 2× a plain run);
+            main run's estimate before its last step, refined in one batch with that last step
+            (``Calibrator.calibrate_probed``) — a fixed-point test; for K = 8 the frame costs
+            < 2× a plain run;
             ``"initial"``: around ``T_init``, each refined the full ``steps`` like the main run
             (K × the refinement cost). A mapping records the settings it was fitted with; they
             are the defaults when the mapping comes from a checkpoint.
@@ -144,8 +145,7 @@ class ConfidenceEstimator:
 
     def __init__(self, calibrator: Calibrator, mapping: ConfidenceMapping | None = None,
                  hypotheses: int = 8, hypothesis_rot_deg: float = 2.0, hypothesis_trans_m: float = 0.1,
-                 use_alignment: bool = True, seed: int = 0, origin: str | None = None,
-                 hypothesis_steps: int | None = None) -> None:
+                 use_alignment: bool = True, seed: int = 0, origin: str | None = None) -> None:
         self.calibrator = calibrator
         meta = calibrator.metadata.get("confidence_mapping") if calibrator.metadata else None
         self.mapping = mapping or (ConfidenceMapping.from_dict(meta) if meta else default_mapping())
@@ -154,12 +154,10 @@ class ConfidenceEstimator:
         self.origin = origin or fitted.get("origin", "initial" if self.mapping.fit.get("samples") else "estimate")
         if self.origin not in ("estimate", "initial"):
             raise ValueError(f"ConfidenceEstimator: origin must be 'estimate' or 'initial', got {self.origin!r}")
-        self.hypothesis_steps = int(hypothesis_steps or fitted.get("hypothesis_steps", 1))
         self.offsets = hypothesis_offsets(hypotheses, hypothesis_rot_deg, hypothesis_trans_m, seed)
         self.use_alignment = use_alignment
         self.settings = {"origin": self.origin, "hypotheses": int(hypotheses),
                          "hypothesis_rot_deg": hypothesis_rot_deg, "hypothesis_trans_m": hypothesis_trans_m,
-                         "hypothesis_steps": self.hypothesis_steps if self.origin == "estimate" else None,
                          "seed": seed}
 
     def features(self, image: np.ndarray, points: np.ndarray, K: np.ndarray, T_init: np.ndarray,
@@ -168,7 +166,7 @@ class ConfidenceEstimator:
         T_init = np.asarray(T_init, dtype=np.float64)
         if self.origin == "estimate":
             main, others = self.calibrator.calibrate_probed(image, points, K, T_init, steps,
-                                                            self.offsets[1:], self.hypothesis_steps)
+                                                            self.offsets[1:])
             results = [main, *others]
         else:
             results = self.calibrator.calibrate_hypotheses(image, points, K, self.offsets @ T_init, steps)

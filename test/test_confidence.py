@@ -63,17 +63,25 @@ def test_estimator_runs_the_encoders_once_for_eight_hypotheses(origin):
     assert 0.0 <= out.confidence <= 1.0 and out.result.confidence == out.confidence
 
 
-def test_probes_continue_from_the_estimate_like_more_steps():
-    # A probe with the identity offset, refined one step, is the main run's 4th step.
+def test_probes_run_with_the_last_step():
+    # Probes start at G·T_prev (T_prev: the estimate before the last step) and take one step in
+    # the last step's batch: the identity probe is the main run's last step itself, and the main
+    # run equals a plain calibration.
     torch.manual_seed(1)
     cal = Calibrator(ProjFusion(tiny_config()))
     image, pts, K = random_frame(np.random.default_rng(6), n=4000)
     T0 = kitti_like_T()
     offsets = hypothesis_offsets(3, 2.0, 0.1, seed=0)
-    main, probes = cal.calibrate_probed(image, pts, K, T0, 3, offsets, probe_steps=1)
-    four = cal.calibrate(image, pts, K, T0, 4)
-    np.testing.assert_allclose(main.T_cl, four.per_step[2], atol=1e-6)
-    np.testing.assert_allclose(probes[0].T_cl, four.T_cl, atol=1e-5)
-    assert len(probes) == 3 and len(probes[1].per_step) == 1
-    # the other probes started at G·T_cl
-    assert not np.allclose(probes[1].T_cl, four.T_cl, atol=1e-3)
+    main, probes = cal.calibrate_probed(image, pts, K, T0, 3, offsets)
+    plain = cal.calibrate(image, pts, K, T0, 3)
+    for a, b in zip(main.per_step, plain.per_step):
+        np.testing.assert_allclose(a, b, atol=1e-5)
+    np.testing.assert_allclose(probes[0].T_cl, plain.T_cl, atol=1e-5)
+    assert len(probes) == 3 and len(probes[1].per_step) == 1 and len(main.timings["steps_ms"]) == 3
+    # probe 1 started at G_1·T_prev: one step from there, as a plain 1-step run from that start
+    start = offsets[1] @ plain.per_step[1]
+    # (the points are chosen with T_init's crop, so compare with a run that shares that crop)
+    shared = cal.calibrate_hypotheses(image, pts, K, np.stack([T0, start]), 1)[1]
+    np.testing.assert_allclose(probes[1].T_cl, shared.T_cl, atol=1e-5)
+    with pytest.raises(ValueError, match="steps must be >= 1"):
+        cal.calibrate_probed(image, pts, K, T0, 0, offsets)
