@@ -8,6 +8,7 @@ the scaled K, ``T_init = G · T_gt`` and the target ``ξ* = log(T_gt · T_init�
 from __future__ import annotations
 
 import hashlib
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
@@ -159,7 +160,9 @@ def load_or_make_frames(seeds: Sequence[int], make: Callable[[int], Frame], conf
             continue
         prepared = prepare_frame(make(seed), config)
         if path is not None:
-            tmp = path.with_suffix(".tmp.npz")
+            # one temporary name per process: DDP ranks (or parallel cache_scenes shards)
+            # may write the same scene at once, and each replace must move a complete file
+            tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
             np.savez(tmp, image=prepared.image, points=prepared.points, K=prepared.K,
                      T_gt=prepared.T_gt, full_size=np.array(prepared.full_size),
                      K_full=prepared.K_full, frame_id=prepared.frame_id)
