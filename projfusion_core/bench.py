@@ -225,7 +225,9 @@ def bench_confidence(calibrator, frame: tuple, repeats: int, warmup: int) -> dic
         t = timed(lambda: est(image, points, K, T, 3), repeats, warmup)
     except Exception as exc:  # noqa: BLE001 - a benchmark reports, it does not fail
         return {"ms": None, "note": f"ConfidenceEstimator failed: {type(exc).__name__}: {exc}"}
-    t["note"] = f"ConfidenceEstimator(calibrator)(image, points, K, T_init, 3), {hyp} hypotheses"
+    origin = getattr(est, "origin", None)
+    t["note"] = (f"ConfidenceEstimator(calibrator)(image, points, K, T_init, 3), {hyp} hypotheses"
+                 + (f" around the {origin}" if origin else ""))
     return t
 
 
@@ -347,7 +349,8 @@ def bench_config(name: str, precision: str, batches: list[int], repeats: int,
             st["confidence"] = bench_confidence(calibrator, (image0, cloud0, K_RAW, T),
                                                 repeats, warmup)
             if st["confidence"].get("ms") is not None:
-                st["confidence_extra"] = {"ms": st["confidence"]["ms"] - total3["ms"]}
+                st["confidence_extra"] = {"ms": st["confidence"]["ms"] - total3["ms"],
+                                          "ratio_to_3step": st["confidence"]["ms"] / total3["ms"]}
         gflop_frame_1 = flops["image_encoder"] + flops["point_encoder"] + flops["step_first"]
         gflop_frame_3 = gflop_frame_1 + 2 * flops["step"]
         frame3 = total3["ms"] / batch
