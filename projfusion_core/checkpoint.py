@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import re
 import subprocess
 import sys
@@ -45,8 +46,10 @@ def save_checkpoint(path: str | Path, model: ProjFusion, metadata: dict | None =
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")   # readers never see a partial file
     torch.save({"format": FORMAT, "version": VERSION, "config": model.config.to_dict(),
-                "state_dict": state, "metadata": meta}, path)
+                "state_dict": state, "metadata": meta}, tmp)
+    tmp.replace(path)
     return path
 
 
