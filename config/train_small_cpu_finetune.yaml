@@ -20,6 +20,7 @@ train:
   small_max_rot_deg: 2.0
   small_max_trans_m: 0.1
   epochs: 28
+  stop_at_step: 6000             # stopped for time at 6,000 of the 7,000 steps of its schedule
   steps_per_epoch: 250
   lr: 3.0e-4
   weight_decay: 1.0e-2

@@ -78,6 +78,7 @@ class TrainConfig:
     val_every: int = 1024
     val_frames: int = 64
     val_steps: int = 3
+    stop_at_step: int = 0                        # > 0: stop there (the schedule still spans all epochs)
     bn_recalibration_batches: int = 50           # precise-BN batches before each validation (0: off)
     checkpoint_every: int = 200
     num_workers: int = 0
@@ -339,7 +340,9 @@ def train(cfg: TrainConfig, resume: bool = True, log=print) -> dict:
     if cfg.freeze_point_encoder:
         model.point_encoder.eval()
     history_path = out / "history.jsonl"
-    while step < total:
+    end = min(total, cfg.stop_at_step) if cfg.stop_at_step > 0 else total
+    last_val = None
+    while step < end:
         epoch = step // cfg.steps_per_epoch
         samples.set_epoch(epoch)
         start = step % cfg.steps_per_epoch
@@ -353,7 +356,7 @@ def train(cfg: TrainConfig, resume: bool = True, log=print) -> dict:
             step += 1
             if progress:
                 progress.update(step, loss=loss, lr=scheduler.get_last_lr()[0], grad=grad_norm)
-            if rank == 0 and (step % cfg.val_every == 0 or step == total):
+            if rank == 0 and (step % cfg.val_every == 0 or step == end):
                 recalibrate_batchnorm(model, bn_batches, cfg.precision)
                 summary = validate(model, val_samples, cfg.val_steps, cfg.batch_size, cfg.precision)
                 if cfg.freeze_image_encoder:
@@ -361,6 +364,7 @@ def train(cfg: TrainConfig, resume: bool = True, log=print) -> dict:
                 if cfg.freeze_point_encoder:
                     model.point_encoder.eval()
                 final = summary[-1]
+                last_val = (step, summary)
                 log(f"\nvalidation step {step}: " + " | ".join(
                     f"s{r['step']} L2 {r['L2']:.3f} L1 {r['L1']:.3f} rot {r['rot_rmse_deg']['mean']:.2f}° "
                     f"trans {r['trans_rmse_cm']['mean']:.2f} cm" for r in summary))
@@ -373,16 +377,21 @@ def train(cfg: TrainConfig, resume: bool = True, log=print) -> dict:
                 if best is None or tuple(best["score"]) < score:
                     best = {"score": list(score), "step": step, "summary": summary}
                     save_checkpoint(out / "best.pt", model, _metadata(cfg, step, summary))
-            if rank == 0 and (step % cfg.checkpoint_every == 0 or step == total):
+            if rank == 0 and (step % cfg.checkpoint_every == 0 or step == end):
                 tmp = out / "last.tmp.pt"
                 torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
                             "scheduler": scheduler.state_dict(), "step": step, "best": best,
                             "config": asdict(cfg)}, tmp)
                 tmp.replace(last)
-            if step >= total or (step % cfg.steps_per_epoch == 0):
+            if step >= end or (step % cfg.steps_per_epoch == 0):
                 break
     if rank == 0:
-        save_checkpoint(out / "final.pt", model, _metadata(cfg, step, best["summary"] if best else None))
+        # final.pt carries a validation of its own weights (run now if this call made none at
+        # its last step, e.g. a resume of a finished or stopped run)
+        if last_val is None or last_val[0] != step:
+            recalibrate_batchnorm(model, bn_batches, cfg.precision)
+            last_val = (step, validate(model, val_samples, cfg.val_steps, cfg.batch_size, cfg.precision))
+        save_checkpoint(out / "final.pt", model, _metadata(cfg, step, last_val[1]))
     if distributed:
         dist.barrier()
         dist.destroy_process_group()

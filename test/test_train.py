@@ -189,3 +189,16 @@ def test_recalibrate_batchnorm_gives_population_statistics():
     assert torch.allclose(model.bn.running_mean, torch.cat(x).mean(0), atol=1e-5)
     assert torch.allclose(model.bn.running_var, torch.stack([v.var(0) for v in x]).mean(0), atol=1e-4)
     assert model.bn.momentum == 0.1 and not model.training
+
+
+def test_stop_at_step_keeps_the_schedule_and_validates_the_final_weights(tmp_path, tiny_model_yaml):
+    cfg = load_train_config(_train_yaml(tmp_path, tiny_model_yaml, stop_at_step=3, val_every=100))
+    train(cfg, log=lambda *_: None)
+    state = torch.load(tmp_path / "run" / "last.pt", weights_only=False)
+    assert state["step"] == 3
+    # the schedule still spans 4 steps: lr after 3 steps is the cosine value, not the floor
+    assert state["scheduler"]["_last_lr"][0] == pytest.approx(cfg.lr * lr_factor(3, cfg))
+    assert lr_factor(3, cfg) > cfg.lr_floor + 1e-6
+    from projfusion_core.calibrator import Calibrator
+    meta = Calibrator.from_checkpoint(tmp_path / "run" / "final.pt").metadata
+    assert meta["training"]["step"] == 3 and len(meta["validation"]) == cfg.val_steps
