@@ -244,28 +244,33 @@ class Calibrator:
 
     @torch.inference_mode()
     def calibrate_probed(self, image_rgb: np.ndarray, points: np.ndarray, K: np.ndarray,
-                         T_init: np.ndarray, steps: int, probe_offsets: np.ndarray
-                         ) -> tuple[CalibrationResult, list[CalibrationResult]]:
-        """Calibrate from ``T_init`` (``steps`` ≥ 1 steps) with probes: the last step runs in one
-        batch for the estimate before it, ``T_prev``, and for the M probes ``G_j·T_prev``
-        (``probe_offsets`` (M, 4, 4)); the encoders run once. Returns (main result, the M probe
-        results, each one step from its start) — a probe that lands near the main estimate says
-        the network's update is consistent around it."""
-        if steps < 1:
-            raise ValueError(f"calibrate_probed: steps must be >= 1, got {steps}")
+                         T_init: np.ndarray, steps: int, probe_offsets: np.ndarray,
+                         probe_step: int | None = None) -> tuple[CalibrationResult, list[CalibrationResult]]:
+        """Calibrate from ``T_init`` (``steps`` ≥ 1 steps) with probes: step ``probe_step``
+        (1-based; default the last) runs in one batch for the estimate before it, ``T_prev``, and
+        for the M probes ``G_j·T_prev`` (``probe_offsets`` (M, 4, 4)); the encoders run once.
+        Returns (main result, the M probe results, each one step from its start) — probes that
+        land near the main run's result of that step say the network's update is consistent."""
+        probe_step = steps if probe_step is None else probe_step
+        if steps < 1 or not 1 <= probe_step <= steps:
+            raise ValueError(f"calibrate_probed: steps must be >= 1 and 1 <= probe_step <= steps, "
+                             f"got steps={steps}, probe_step={probe_step}")
         cache, owners, T_all, K_all, timings = self._prepare_encode([(image_rgb, points, K, T_init)])
-        per_step, _, step_ms = self._refine(cache, T_all, K_all, steps - 1)
-        T_prev = per_step[-1] if per_step else T_all
+        before, _, ms_before = self._refine(cache, T_all, K_all, probe_step - 1)
+        T_prev = before[-1] if before else T_all
         starts = np.concatenate([T_prev, np.asarray(probe_offsets, dtype=np.float64).reshape(-1, 4, 4)
                                  @ T_prev[0]])
         n = starts.shape[0]
-        last, xi_last, last_ms = self._refine(
+        probed, xi_probed, ms_probed = self._refine(
             cache.select(torch.zeros(n, dtype=torch.long, device=self.device)), starts,
             np.repeat(K_all[:1], n, axis=0), 1)
-        timings.update(steps_ms=step_ms + last_ms, probes=n - 1,
-                       total_ms=timings["preprocess_ms"] + timings["encoders_ms"] + sum(step_ms + last_ms))
-        main = self._results([0], 1, T_all, [*per_step, last[0][:1]], xi_last[:1], timings)[0][0]
-        probes = self._results([0] * (n - 1), 1, starts[1:], [last[0][1:]], xi_last[1:], timings)[0]
+        after, xi_after, ms_after = self._refine(cache, probed[0][:1], K_all, steps - probe_step)
+        step_ms = ms_before + ms_probed + ms_after
+        timings.update(steps_ms=step_ms, probes=n - 1, probe_step=probe_step,
+                       total_ms=timings["preprocess_ms"] + timings["encoders_ms"] + sum(step_ms))
+        xi_last = xi_after if after else xi_probed[:1]
+        main = self._results([0], 1, T_all, [*before, probed[0][:1], *after], xi_last, timings)[0][0]
+        probes = self._results([0] * (n - 1), 1, starts[1:], [probed[0][1:]], xi_probed[1:], timings)[0]
         return main, probes
 
     @torch.inference_mode()

@@ -24,6 +24,7 @@ from .alignment_score import AlignmentScorer, auroc
 from .calibrator import CalibrationResult, Calibrator
 from .geometry import calibration_errors, se3_exp_np
 
+ORIGINS = ("estimate", "first_step", "initial")
 FEATURES = ("log_spread_rot_deg", "log_spread_trans_cm", "align_fraction", "align_margin",
             "log_step_rot_deg", "log_step_trans_cm")
 
@@ -136,7 +137,8 @@ class ConfidenceEstimator:
         origin: where the K − 1 other starts are placed. ``"estimate"`` (default): around the
             main run's estimate before its last step, refined in one batch with that last step
             (``Calibrator.calibrate_probed``) — a fixed-point test; for K = 8 the frame costs
-            < 2× a plain run;
+            about 2× a plain run; ``"first_step"``: around ``T_init``, refined one step in the
+            batch of the main run's first step and compared with its result (same cost);
             ``"initial"``: around ``T_init``, each refined the full ``steps`` like the main run
             (K × the refinement cost). A mapping records the settings it was fitted with; they
             are the defaults when the mapping comes from a checkpoint.
@@ -152,8 +154,8 @@ class ConfidenceEstimator:
         fitted = self.mapping.fit.get("estimator", {}) if self.mapping.fit else {}
         # mappings fitted before the option existed used starts around T_init
         self.origin = origin or fitted.get("origin", "initial" if self.mapping.fit.get("samples") else "estimate")
-        if self.origin not in ("estimate", "initial"):
-            raise ValueError(f"ConfidenceEstimator: origin must be 'estimate' or 'initial', got {self.origin!r}")
+        if self.origin not in ORIGINS:
+            raise ValueError(f"ConfidenceEstimator: origin must be one of {ORIGINS}, got {self.origin!r}")
         self.offsets = hypothesis_offsets(hypotheses, hypothesis_rot_deg, hypothesis_trans_m, seed)
         self.use_alignment = use_alignment
         self.settings = {"origin": self.origin, "hypotheses": int(hypotheses),
@@ -164,15 +166,17 @@ class ConfidenceEstimator:
                  steps: int = 3, D=None, distortion_model: str = "") -> tuple[CalibrationResult, dict, list]:
         """Run the K hypotheses; returns (main result, features, the K final extrinsics)."""
         T_init = np.asarray(T_init, dtype=np.float64)
-        if self.origin == "estimate":
+        if self.origin in ("estimate", "first_step"):
+            k = steps if self.origin == "estimate" else 1
             main, others = self.calibrator.calibrate_probed(image, points, K, T_init, steps,
-                                                            self.offsets[1:])
-            results = [main, *others]
+                                                            self.offsets[1:], probe_step=k)
+            ref = main.per_step[k - 1] if main.per_step else main.T_cl   # main's result of step k
         else:
             results = self.calibrator.calibrate_hypotheses(image, points, K, self.offsets @ T_init, steps)
-            main = results[0]
-        dists = np.array([_distance(r.T_cl, main.T_cl) for r in results[1:]]) if len(results) > 1 \
-            else np.zeros((1, 2))
+            main, others = results[0], results[1:]
+            ref = main.T_cl
+        results = [main, *others]
+        dists = np.array([_distance(r.T_cl, ref) for r in others]) if others else np.zeros((1, 2))
         feats = {"log_spread_rot_deg": float(np.log1p(np.median(dists[:, 0]))),
                  "log_spread_trans_cm": float(np.log1p(np.median(dists[:, 1]))),
                  "log_step_rot_deg": float(np.log1p(np.degrees(np.linalg.norm(main.xi_last[:3])))),
@@ -258,7 +262,7 @@ def fit_main(argv: list[str] | None = None) -> int:
     p.add_argument("--first-scene", type=int, default=2_000_000,
                    help="synthetic scene seeds [first, first+frames): disjoint from training and evaluation")
     p.add_argument("--perturb", type=float, nargs=2, default=(10.0, 0.5))
-    p.add_argument("--origin", choices=("estimate", "initial"), default="estimate",
+    p.add_argument("--origin", choices=ORIGINS, default="estimate",
                    help="where the hypotheses start (see ConfidenceEstimator)")
     p.add_argument("--rows", default=None, help="write the per-frame features as JSON here")
     args = p.parse_args(argv)

@@ -48,7 +48,7 @@ def test_confidence_report_by_hand():
     assert rep["fraction_above_threshold"] == 0.5 and rep["L2_above_threshold"] == 0.5
 
 
-@pytest.mark.parametrize("origin", ["estimate", "initial"])
+@pytest.mark.parametrize("origin", ["estimate", "first_step", "initial"])
 def test_estimator_runs_the_encoders_once_for_eight_hypotheses(origin):
     model = ProjFusion(tiny_config())
     calls = {"image": 0}
@@ -83,5 +83,9 @@ def test_probes_run_with_the_last_step():
     # (the points are chosen with T_init's crop, so compare with a run that shares that crop)
     shared = cal.calibrate_hypotheses(image, pts, K, np.stack([T0, start]), 1)[1]
     np.testing.assert_allclose(probes[1].T_cl, shared.T_cl, atol=1e-5)
+    # probes in the first step's batch: the identity probe is the main run's first step
+    main1, probes1 = cal.calibrate_probed(image, pts, K, T0, 3, offsets, probe_step=1)
+    np.testing.assert_allclose(probes1[0].T_cl, plain.per_step[0], atol=1e-5)
+    np.testing.assert_allclose(main1.T_cl, plain.T_cl, atol=1e-5)
     with pytest.raises(ValueError, match="steps must be >= 1"):
         cal.calibrate_probed(image, pts, K, T0, 0, offsets)
