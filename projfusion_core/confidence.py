@@ -134,14 +134,15 @@ class ConfidenceEstimator:
             ``confidence_mapping``; without one, a documented hand-set mapping).
         hypotheses: K (8 by default), including the main run itself.
         hypothesis_rot_deg, hypothesis_trans_m: the offsets of the other starts.
-        origin: where the K − 1 other starts are placed. ``"estimate"`` (default): around the
+        origin: where the K − 1 other starts are placed. ``"estimate"``: around the
             main run's estimate before its last step, refined in one batch with that last step
             (``Calibrator.calibrate_probed``) — a fixed-point test; for K = 8 the frame costs
-            about 2× a plain run; ``"first_step"``: around ``T_init``, refined one step in the
+            about 2× a plain run; ``"first_step"`` (default): around ``T_init``, refined one step in the
             batch of the main run's first step and compared with its result (same cost);
             ``"initial"``: around ``T_init``, each refined the full ``steps`` like the main run
             (K × the refinement cost). A mapping records the settings it was fitted with; they
-            are the defaults when the mapping comes from a checkpoint.
+            are the defaults when the mapping comes from a checkpoint. Held-out AUROC(L2) of the
+            shipped model's fitted mappings: first_step 0.77, initial 0.76, estimate 0.46.
         use_alignment: compute the alignment signal (costs one edge map per frame).
     """
 
@@ -153,7 +154,7 @@ class ConfidenceEstimator:
         self.mapping = mapping or (ConfidenceMapping.from_dict(meta) if meta else default_mapping())
         fitted = self.mapping.fit.get("estimator", {}) if self.mapping.fit else {}
         # mappings fitted before the option existed used starts around T_init
-        self.origin = origin or fitted.get("origin", "initial" if self.mapping.fit.get("samples") else "estimate")
+        self.origin = origin or fitted.get("origin", "initial" if self.mapping.fit.get("samples") else "first_step")
         if self.origin not in ORIGINS:
             raise ValueError(f"ConfidenceEstimator: origin must be one of {ORIGINS}, got {self.origin!r}")
         self.offsets = hypothesis_offsets(hypotheses, hypothesis_rot_deg, hypothesis_trans_m, seed)
@@ -262,7 +263,7 @@ def fit_main(argv: list[str] | None = None) -> int:
     p.add_argument("--first-scene", type=int, default=2_000_000,
                    help="synthetic scene seeds [first, first+frames): disjoint from training and evaluation")
     p.add_argument("--perturb", type=float, nargs=2, default=(10.0, 0.5))
-    p.add_argument("--origin", choices=ORIGINS, default="estimate",
+    p.add_argument("--origin", choices=ORIGINS, default="first_step",
                    help="where the hypotheses start (see ConfidenceEstimator)")
     p.add_argument("--rows", default=None, help="write the per-frame features as JSON here")
     args = p.parse_args(argv)

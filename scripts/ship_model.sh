@@ -13,7 +13,7 @@ wait
 projfusion-train --config config/train_small_cpu.yaml            # stage 1: 500 scenes, from scratch
 projfusion-train --config config/train_small_cpu_finetune.yaml   # stage 2: 4,000 scenes, from stage 1
 cp runs/small_cpu_ft/final.pt "$W/small_cpu_synthetic.pt"
-python -m projfusion_core.confidence --checkpoint "$W/small_cpu_synthetic.pt" --frames 150 --seed 777 --origin initial \
+python -m projfusion_core.confidence --checkpoint "$W/small_cpu_synthetic.pt" --frames 150 --seed 777 --origin first_step \
     --rows runs/confidence_fit_rows.json
 projfusion-eval --dataset synthetic --seed 12345 --frames 200 --perturb 10 0.5 --steps 3 \
     --json "$W/eval_synthetic_r10_t0.5.json"
