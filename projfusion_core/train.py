@@ -183,7 +183,8 @@ def recalibrate_batchnorm(model: torch.nn.Module, batches, precision: str = "fp3
     """
     norms = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)
              and m.track_running_stats]
-    if not norms:
+    batches = list(batches)
+    if not norms or not batches:          # nothing to average over: keep the statistics as they are
         return 0
     was_training = model.training
     momenta = [m.momentum for m in norms]

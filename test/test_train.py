@@ -184,6 +184,9 @@ def test_recalibrate_batchnorm_gives_population_statistics():
                for i in range(6)]
     model = PointMeanBN().eval()
     model.bn.running_mean.fill_(100.0)          # stale statistics
+    # no batches (bn_recalibration_batches: 0): the statistics stay, they are not reset
+    assert recalibrate_batchnorm(model, []) == 0
+    assert torch.all(model.bn.running_mean == 100.0) and torch.all(model.bn.running_var == 1.0)
     assert recalibrate_batchnorm(model, batches) == 1
     x = [b["points"].mean(1) for b in batches]
     assert torch.allclose(model.bn.running_mean, torch.cat(x).mean(0), atol=1e-5)
