@@ -242,7 +242,7 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
                 min_jump_m: float = 0.3, rel_jump: float = 0.03, max_jump_m: float = 10.0,
                 gamma: float = 0.5, max_gap_deg: float = 2.0, cross_ring: bool = True,
                 cross_ratio: float = 3.0, cross_weight: float = 0.3,
-                cross_midpoint: bool = True, rings_are_ranks: bool = False) -> LidarEdges:
+                cross_midpoint: bool = True, within: np.ndarray | None = None) -> LidarEdges:
     """LiDAR depth-discontinuity points (Levinson & Thrun), along and across scan rings.
 
     Along a ring (kind 0): points sorted by azimuth; with ranges ``r`` the jump of point ``i`` is
@@ -262,6 +262,10 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
     ``cross_midpoint`` the edge point is placed on the ray halfway between them (at the
     foreground range), which removes a bias of half a ring spacing. Weights as above, times
     ``cross_weight`` (these edges are less precise than the ones along a ring).
+
+    ``within`` (N,) bool: search only these points for edges; rings are still labelled and
+    ranked on the whole cloud, so ring adjacency does not depend on the selection (used to
+    extract just the edges near a camera's view).
     """
     P = np.asarray(points)[:, :3].astype(np.float64)
     ok = np.isfinite(P).all(axis=1)
@@ -277,10 +281,13 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
     if idx.size < 3:
         return empty
     P, r, ring = P[idx], r_all[idx], rings[idx]
+    ring = _ring_order(ring, np.arcsin(np.clip(P[:, 2] / r, -1.0, 1.0)))
+    if within is not None:
+        sub = np.asarray(within, dtype=bool)[idx]
+        if sub.sum() < 3:
+            return empty
+        P, r, ring = P[sub], r[sub], ring[sub]
     az = np.arctan2(P[:, 1], P[:, 0])
-    el = np.arcsin(np.clip(P[:, 2] / r, -1.0, 1.0))
-    if not rings_are_ranks:
-        ring = _ring_order(ring, el)
     order = np.lexsort((az, ring))
     P, r, ring, az = P[order], r[order], ring[order], az[order]
     n = r.size
@@ -483,24 +490,12 @@ class AlignmentScorer:
         self.edge_maps = image_edge_map(img, fx, **(edge_kw or {}))
         lidar_kw = dict(lidar_kw or {})
         if T_ref is not None:
-            # Edges need only the neighbourhood of the view: label the rings on the whole cloud
-            # (as lidar_edges would), then extract edges from the points near the view only
-            # (the along-/across-ring neighbours of a kept point lie within a few degrees).
-            points = np.asarray(points)
-            P = points[:, :3].astype(np.float64)
-            ok = np.isfinite(P).all(axis=1)
-            ok &= np.linalg.norm(np.where(ok[:, None], P, 0.0), axis=1) >= lidar_kw.get("min_range_m", 1.0)
-            ranks = np.full(P.shape[0], -1, np.int64)
-            if ok.any():
-                Pk = P[ok]
-                rk = lidar_rings(Pk) if rings is None else np.asarray(rings, np.int64)[ok]
-                r = np.linalg.norm(Pk, axis=1)
-                ranks[ok] = _ring_order(rk, np.arcsin(np.clip(Pk[:, 2] / r, -1.0, 1.0)))
-            rings = ranks                       # ranks on the whole cloud: adjacency kept
-            lidar_kw["rings_are_ranks"] = True
+            # Edges are needed only near the view: search the points within a few degrees more
+            # than the crop (the along-/across-ring neighbours of a kept point lie that close).
+            P = np.asarray(points)[:, :3].astype(np.float64)
+            P = np.where(np.isfinite(P).all(axis=1, keepdims=True), P, 0.0)
             extra = 3.0 * lidar_kw.get("max_gap_deg", 2.0) + 5.0
-            near = ok & self._in_widened_view(np.where(ok[:, None], P, 0.0), T_ref, crop_margin_deg + extra)
-            points, rings = points[near], np.asarray(rings)[near]
+            lidar_kw["within"] = self._in_widened_view(P, T_ref, crop_margin_deg + extra)
         self.edges = lidar_edges(points, rings, **lidar_kw)
         if T_ref is not None:
             keep = self._in_widened_view(self.edges.xyz, T_ref, crop_margin_deg)
