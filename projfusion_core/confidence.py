@@ -140,8 +140,8 @@ class ConfidenceEstimator:
             about 2× a plain run; ``"first_step"`` (default): around ``T_init``, refined one step in the
             batch of the main run's first step and compared with its result (same cost);
             ``"initial"``: around ``T_init``, each refined the full ``steps`` like the main run
-            (K × the refinement cost). A mapping records the settings it was fitted with; they
-            are the defaults when the mapping comes from a checkpoint. Held-out AUROC(L2) of the
+            (K × the refinement cost). A fitted mapping records the estimator settings it was
+            fitted with (``fit.estimator``); its origin is the default here. Held-out AUROC(L2) of the
             shipped model's fitted mappings: first_step 0.77, initial 0.76, estimate 0.46.
         use_alignment: compute the alignment signal (costs one edge map per frame).
     """
