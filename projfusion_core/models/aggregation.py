@@ -39,8 +39,9 @@ class BasicBlock(nn.Module):
         return ((self.conv1, self.bn1), (self.conv2, self.bn2), (self.shortcut[0], self.shortcut[1]))
 
     def folded(self, x: torch.Tensor | None = None) -> tuple:
-        """((w1, b1, p1), (w2, b2, p2), (ws, bs, ps)) of the BN-folded eval convolutions, with
-        oneDNN pre-packed forms ``p*`` for bf16 weights (None otherwise); cached."""
+        """((w1, b1, p1, u1), (w2, b2, p2, u2), (ws, bs, ps, us)) of the BN-folded eval
+        convolutions, with oneDNN pre-packed forms ``p*`` for bf16 weights and Winograd forms
+        ``u*`` for wide float32 3×3 ones (None otherwise); cached."""
         sources = tuple(t for conv, bn in self._pairs()
                         for t in (conv.weight, bn.weight, bn.bias, bn.running_mean, bn.running_var))
 
@@ -50,7 +51,7 @@ class BasicBlock(nn.Module):
                 w, b = _fold_conv_bn(conv, bn)
                 shape = [x.shape[0] if x is not None else 1, w.shape[1],
                          *(x.shape[-2:] if x is not None else (16, 32))]
-                out.append((w, b, fast.pack_conv2d(w, pad, shape)))
+                out.append((w, b, fast.pack_conv2d(w, pad, shape), fast.winograd_weight(w)))
             return tuple(out)
 
         # oneDNN packs for one input shape: a batch-1 packing used at batch 8 was 4x slower.
@@ -62,9 +63,9 @@ class BasicBlock(nn.Module):
             y = self.act(self.bn1(self.conv1(x)))
             y = self.bn2(self.conv2(y))
             return self.act(y + self.shortcut(x))
-        (w1, b1, p1), (w2, b2, p2), (ws, bs, ps) = self.folded(x)
-        y = fast.conv2d(x, w1, p1, b1, 1, silu=True)
-        y = fast.conv2d(y, w2, p2, b2, 1)
+        (w1, b1, p1, u1), (w2, b2, p2, u2), (ws, bs, ps, _) = self.folded(x)
+        y = fast.conv2d(x, w1, p1, b1, 1, silu=True, winograd=u1)
+        y = fast.conv2d(y, w2, p2, b2, 1, winograd=u2)
         return F.silu(y + fast.conv2d(x, ws, ps, bs, 0))
 
 

@@ -155,12 +155,74 @@ def pack_conv2d(weight: torch.Tensor, padding: int, input_shape) -> torch.Tensor
         return None
 
 
+# Winograd F(2×2, 3×3): Y = Aᵀ [(G g Gᵀ) ⊙ (Bᵀ d B)] A on 4×4 input tiles with stride 2.
+_WINOGRAD_G = ((1.0, 0.0, 0.0), (0.5, 0.5, 0.5), (0.5, -0.5, 0.5), (0.0, 0.0, 1.0))
+# Where it pays (fp32, 2 cores, (1, 384, 16, 32), 384 → 384): 7.8 ms direct, 4.8 ms Winograd
+# (2.25× fewer multiplications; the tile transforms are memory-bound, so from ~8 frames on, or
+# with few channels, the direct convolution is as fast or faster).
+WINOGRAD_MIN_CHANNELS = 256
+WINOGRAD_MAX_TILES = 512
+
+
+def winograd_weight(weight: torch.Tensor) -> torch.Tensor | None:
+    """``G g Gᵀ`` of a float32 3×3 conv weight (C_out, C_in, 3, 3) as (16, C_in, C_out) (tile
+    position-major; computed in float64), or None where :func:`conv2d` would not use it."""
+    c_out, c_in = weight.shape[:2]
+    if (weight.dtype != torch.float32 or weight.shape[2:] != (3, 3)
+            or min(c_out, c_in) < WINOGRAD_MIN_CHANNELS):
+        return None
+    g = torch.tensor(_WINOGRAD_G, dtype=torch.float64, device=weight.device)
+    u = (g @ weight.double() @ g.T).float()                       # (C_out, C_in, 4, 4)
+    return u.permute(2, 3, 1, 0).reshape(16, c_in, c_out).contiguous()
+
+
+def _input_transform(a: torch.Tensor, dim: int) -> tuple:
+    """Bᵀ d along ``dim`` of the 4-wide, stride-2 windows of ``a`` → 4 tensors, one per row of
+    Bᵀ = [[1, 0, -1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, 1, 0, -1]], window index along ``dim``."""
+    n = a.shape[dim] - 3
+    index = (slice(None),) * dim + (slice(0, None, 2),)
+    d0, d1, d2, d3 = (a.narrow(dim, k, n)[index] for k in range(4))
+    return d0 - d2, d1 + d2, d2 - d1, d1 - d3
+
+
+def conv3x3_winograd(x: torch.Tensor, u: torch.Tensor, bias: torch.Tensor | None = None,
+                     silu: bool = False) -> torch.Tensor:
+    """``[silu](conv2d(x, g, bias, padding=1))`` for float32 ``x`` (B, C_in, H, W) with H, W even,
+    ``u = winograd_weight(g)``; returns a channels-last (B, C_out, H, W) tensor. Equal to the direct
+    convolution up to float32 rounding (~3e-6 of the output's magnitude at 384 channels)."""
+    b, c_in, h, w = x.shape
+    th, tw = h // 2, w // 2
+    xp = F.pad(x.permute(0, 2, 3, 1), (0, 0, 1, 1, 1, 1))        # (B, H+2, W+2, C_in)
+    v = torch.stack([c for r in _input_transform(xp, 1) for c in _input_transform(r, 2)])
+    m = torch.bmm(v.view(16, b * th * tw, c_in), u)               # (16, tiles, C_out)
+    c_out = u.shape[2]
+    m = m.view(4, 4, b, th, tw, c_out)
+    out = torch.empty(b, th, 2, tw, 2, c_out, dtype=m.dtype, device=m.device)
+    # Aᵀ = [[1, 1, 1, 0], [0, 1, -1, -1]] along the tile rows, then the tile columns.
+    for i, r in enumerate((m[0] + m[1] + m[2], m[1] - m[2] - m[3])):
+        torch.add(r[0] + r[1], r[2], out=out[:, :, i, :, 0])
+        torch.sub(r[1] - r[2], r[3], out=out[:, :, i, :, 1])
+    y = out.view(b, h, w, c_out)
+    if bias is not None:
+        y += bias
+    if silu:
+        F.silu(y, inplace=True)
+    return y.permute(0, 3, 1, 2)
+
+
 def conv2d(x: torch.Tensor, weight: torch.Tensor, packed: torch.Tensor | None,
-           bias: torch.Tensor | None, padding: int, silu: bool = False) -> torch.Tensor:
+           bias: torch.Tensor | None, padding: int, silu: bool = False,
+           winograd: torch.Tensor | None = None) -> torch.Tensor:
     """``[silu](conv2d(x, weight, bias, padding))``; with ``packed`` (see :func:`pack_conv2d`)
-    oneDNN's pre-packed kernel with the SiLU fused, else ``F.conv2d``."""
+    oneDNN's pre-packed kernel with the SiLU fused; with ``winograd`` (see
+    :func:`winograd_weight`) Winograd F(2×2, 3×3) for float32 inputs of at most
+    ``WINOGRAD_MAX_TILES`` output tiles and even H, W; else ``F.conv2d``."""
     autocast = torch.is_autocast_enabled("cpu")
     bf16 = torch.get_autocast_dtype("cpu") == torch.bfloat16 if autocast else x.dtype == torch.bfloat16
+    if (winograd is not None and not autocast and x.dtype == torch.float32 and padding == 1
+            and x.shape[2] % 2 == 0 and x.shape[3] % 2 == 0
+            and x.shape[0] * x.shape[2] * x.shape[3] // 4 <= WINOGRAD_MAX_TILES):
+        return conv3x3_winograd(x, winograd, bias, silu)
     if packed is not None and bf16:
         try:
             return torch.ops.mkldnn._convolution_pointwise(

@@ -1,0 +1,75 @@
+"""Inference fast paths (``projfusion_core.models.fast``) against the plain arithmetic."""
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from projfusion_core.models import fast
+from projfusion_core.models.aggregation import BasicBlock
+
+
+def _direct_float64(x, w, b, silu):
+    y = F.conv2d(x.double(), w.double(), b.double(), padding=1)
+    return F.silu(y) if silu else y
+
+
+@pytest.mark.parametrize("batch,h,w,silu", [(1, 16, 32, True), (3, 6, 10, False)])
+def test_winograd_conv_equals_direct_convolution(batch, h, w, silu):
+    g = torch.Generator().manual_seed(batch)
+    x = torch.randn(batch, 256, h, w, generator=g)
+    weight = torch.randn(260, 256, 3, 3, generator=g) * 0.03
+    bias = torch.randn(260, generator=g)
+    u = fast.winograd_weight(weight)
+    assert u.shape == (16, 256, 260)
+    with torch.inference_mode():
+        got = fast.conv3x3_winograd(x, u, bias, silu)
+    expected = _direct_float64(x, weight, bias, silu)
+    assert got.shape == expected.shape and got.dtype == torch.float32
+    scale = expected.abs().max().item()
+    assert (got.double() - expected).abs().max().item() < 1e-5 * scale
+    # the border rows/columns (zero padding) are included in that comparison; check one directly
+    assert torch.allclose(got[:, :, 0, 0].double(), expected[:, :, 0, 0], atol=1e-5 * scale, rtol=0)
+
+
+def test_winograd_weight_only_for_wide_float32_3x3():
+    assert fast.winograd_weight(torch.zeros(384, 384, 3, 3)) is not None
+    assert fast.winograd_weight(torch.zeros(96, 384, 3, 3)) is None         # too few channels
+    assert fast.winograd_weight(torch.zeros(384, 384, 1, 1)) is None        # not 3×3
+    assert fast.winograd_weight(torch.zeros(384, 384, 3, 3, dtype=torch.bfloat16)) is None
+
+
+def test_conv2d_uses_winograd_only_where_it_applies(monkeypatch):
+    calls = []
+    real = fast.conv3x3_winograd
+    monkeypatch.setattr(fast, "conv3x3_winograd", lambda *a, **k: calls.append(a[0].shape) or real(*a, **k))
+    weight = torch.randn(256, 256, 3, 3) * 0.03
+    u = fast.winograd_weight(weight)
+    with torch.inference_mode():
+        fast.conv2d(torch.randn(1, 256, 16, 32), weight, None, None, 1, winograd=u)
+        assert len(calls) == 1
+        odd = torch.randn(1, 256, 15, 32)
+        assert torch.equal(fast.conv2d(odd, weight, None, None, 1, winograd=u),
+                           F.conv2d(odd, weight, padding=1))
+        too_many_tiles = torch.randn(1, 256, 2 * 32, 4 * fast.WINOGRAD_MAX_TILES // 32)
+        fast.conv2d(too_many_tiles, weight, None, None, 1, winograd=u)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            fast.conv2d(torch.randn(1, 256, 16, 32), weight, None, None, 1, winograd=u)
+    assert len(calls) == 1
+
+
+def test_basic_block_fast_path_matches_the_plain_modules(monkeypatch):
+    torch.manual_seed(0)
+    block = BasicBlock(256, 256)
+    for bn in (block.bn1, block.bn2, block.shortcut[1]):  # non-trivial running statistics
+        bn.running_mean.uniform_(-0.2, 0.2)
+        bn.running_var.uniform_(0.5, 2.0)
+        bn.weight.data.uniform_(0.5, 1.5)
+        bn.bias.data.uniform_(-0.1, 0.1)
+    block.eval()
+    x = torch.randn(1, 256, 16, 32).contiguous(memory_format=torch.channels_last)
+    with torch.inference_mode():
+        got = block(x)
+        monkeypatch.setattr(fast, "ENABLED", False)
+        plain = block(x)
+    assert torch.allclose(got, plain, atol=1e-5 * plain.abs().max().item(), rtol=0)
