@@ -31,7 +31,8 @@ projfusion_calibrator:
     checkpoint: ""
     # Torch device: "cpu", "cuda", "cuda:1", ... Default: "cpu".
     device: "cpu"
-    # Inference precision: "fp32", "bf16" or "fp16". Default: "fp32".
+    # Inference precision: "fp32"; "bf16" (image encoder in bf16, results as fp32's);
+    # "bf16-all" or "fp16" (every part reduced: faster, ~0.5 cm off fp32). Default: "fp32".
     precision: "fp32"
     # Refinement iterations of the network per frame, >= 1. Default: 3. (runtime)
     steps: 3

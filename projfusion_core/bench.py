@@ -15,7 +15,8 @@ One run measures
   (``confidence``: its whole call, which replaces a plain calibration; ``confidence_extra``:
   that minus the plain 3-step frame; null when the module is missing);
 * the FLOPs per stage (counted with ``torch.utils.flop_counter.FlopCounterMode``) and the achieved
-  GFLOP/s as a fraction of the matmul peak of the precision used;
+  GFLOP/s; ``efficiency`` = the time that arithmetic takes at the matmul peak of the dtype each
+  part runs in (``floor_ms_3step``) / the measured 3-step frame;
 * the peak RSS of each configuration × precision, each measured in its own subprocess so that
   configurations do not inflate each other's figure.
 
@@ -46,7 +47,7 @@ from typing import Callable
 import numpy as np
 
 CONFIGS = ("paper_kitti", "small_cpu")
-PRECISIONS = ("fp32", "bf16")
+PRECISIONS = ("fp32", "bf16", "bf16-all")
 RAW_W, RAW_H = 1242, 375          # a KITTI frame
 CLOUD_POINTS = 120_000            # a 64-beam scan
 K_RAW = np.array([[721.5377, 0.0, 609.5593], [0.0, 721.5377, 172.854], [0.0, 0.0, 1.0]])
@@ -250,7 +251,7 @@ def count_flops(model, cfg, precision_ctx) -> dict:
         fast = SimpleNamespace(ENABLED=False)
     enabled, fast.ENABLED = fast.ENABLED, False
     try:
-        with torch.inference_mode(), precision_ctx():
+        with torch.inference_mode(), precision_ctx("image_encoder"):
             return _count(model, cfg, img, pts, K, T, out)
     finally:
         fast.ENABLED = enabled
@@ -290,7 +291,7 @@ def bench_config(name: str, precision: str, batches: list[int], repeats: int,
     cfg = load_model_config(name)
     calibrator = Calibrator(ProjFusion(cfg), precision=precision)
     model = calibrator.model
-    ctx = getattr(calibrator, "precision_context", None) or calibrator._autocast
+    ctx = calibrator.precision_context
     h, w = cfg.image_size
     pc = cfg.point_encoder
     flops = count_flops(model, cfg, ctx)
@@ -315,11 +316,11 @@ def bench_config(name: str, precision: str, batches: list[int], repeats: int,
         pts = torch.from_numpy(np.stack([p[1] for p in prep]))
 
         def image_encoder():
-            with torch.inference_mode(), ctx():
+            with torch.inference_mode(), ctx("image_encoder"):
                 return model.image_encoder(normalize_image(img))
 
         def point_encoder():
-            with torch.inference_mode(), ctx():
+            with torch.inference_mode(), ctx("point_encoder"):
                 return model.point_encoder(pts / pc.point_scale)
 
         st["image_encoder"] = timed(image_encoder, repeats, warmup)
@@ -373,6 +374,19 @@ def bench_config(name: str, precision: str, batches: list[int], repeats: int,
     return rows
 
 
+def arithmetic_floor_ms(gflop_stages: dict, precision: str, peak: dict) -> float:
+    """ms a batch-1 3-step frame's counted arithmetic takes at the matmul peak (GFLOP/s, keys
+    "fp32"/"bf16") of the dtype each part runs in under ``precision`` (``Calibrator`` policy:
+    "bf16" reduces only the image encoder)."""
+    from projfusion_core.calibrator import PRECISIONS
+    _, reduced = PRECISIONS[precision]
+    low = "bf16" if reduced else "fp32"
+    parts = {"image_encoder": gflop_stages["image_encoder"],
+             "point_encoder": gflop_stages["point_encoder"],
+             "step": gflop_stages["step_first"] + 2 * gflop_stages["step"]}
+    return sum(g / peak[low if part in reduced else "fp32"] for part, g in parts.items()) * 1e3
+
+
 # ----------------------------------------------------------------------------------- driver
 def _worker(args) -> int:
     torch = _torch()
@@ -424,12 +438,12 @@ def format_table(result: dict) -> str:
                  f"1242×375 → RGB {conv['image_to_rgb']:.2f} ms; rectify {conv['rectify']:.2f} ms; "
                  f"FPS+kNN 8192 pts {result['fps_knn_ms_8192']:.2f} ms")
     lines.append("")
-    hdr = (f"{'config':<12} {'prec':<5} {'B':>2} {'1 step':>8} {'3 steps':>8} {'3/1':>5} "
+    hdr = (f"{'config':<12} {'prec':<8} {'B':>2} {'1 step':>8} {'3 steps':>8} {'3/1':>5} "
            f"{'cpu 3st':>8} {'GFLOP':>6} {'GFLOP/s':>8} {'eff':>5} {'RSS MB':>7}")
     lines.append("per frame (ms)")
     lines.append(hdr)
     for r in result["runs"]:
-        lines.append(f"{r['config']:<12} {r['precision']:<5} {r['batch']:>2} "
+        lines.append(f"{r['config']:<12} {r['precision']:<8} {r['batch']:>2} "
                      f"{r['frame_ms_1step']:>8.1f} {r['frame_ms_3step']:>8.1f} "
                      f"{r['ratio_3step_1step']:>5.2f} {r['frame_cpu_ms_3step']:>8.1f} "
                      f"{r['gflop']:>6.1f} {r['gflops_achieved']:>8.0f} {r['efficiency']:>5.2f} "
@@ -488,7 +502,8 @@ def main(argv=None) -> int:
             else:
                 rows = _run_worker(name, prec, args)
             for r in rows:
-                r["efficiency"] = r["gflops_achieved"] / peak[prec]
+                r["floor_ms_3step"] = arithmetic_floor_ms(r["gflop_stages"], prec, peak)
+                r["efficiency"] = r["floor_ms_3step"] / r["frame_ms_3step"]
             runs += rows
             print(f"[{name}/{prec}] done, load {os.getloadavg()[0]:.2f}", file=sys.stderr)
     busy1, steal1 = _cpu_times()

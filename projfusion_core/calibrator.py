@@ -18,7 +18,15 @@ from .geometry import se3_exp
 from .models.heads import MLPHead
 from .models.projfusion import EncoderCache, ProjFusion
 
-PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
+#: the parts of the network a reduced precision can apply to
+PARTS = ("image_encoder", "point_encoder", "step")
+#: precision name → (autocast dtype or None, the parts that run in it; the rest run float32).
+#: "bf16" reduces only the image encoder: with the shipped model, the point encoder and the
+#: refinement step in bf16 moved results by ~0.4 cm each (point tokens and the aggregation's
+#: first block carry the translation in small differences), the image encoder by ~0.001 cm.
+#: "bf16-all" is the fastest mode and does not keep that agreement.
+PRECISIONS = {"fp32": (None, ()), "bf16": (torch.bfloat16, ("image_encoder",)),
+              "bf16-all": (torch.bfloat16, PARTS), "fp16": (torch.float16, PARTS)}
 DEFAULT_MODEL = Path(__file__).resolve().parent / "weights" / "small_cpu_synthetic.pt"
 
 # Scales of the placeholder convergence confidence (see ``convergence_confidence``).
@@ -87,9 +95,10 @@ def set_numpy_blas_threads(n: int) -> int | None:
     return previous
 
 
-def cast_for_inference(model: nn.Module, dtype: torch.dtype) -> nn.Module:
+def cast_for_inference(model: nn.Module, dtype: torch.dtype, parts: Sequence[str] = PARTS) -> nn.Module:
     """A copy of ``model`` whose matrix-product weights (``nn.Linear``/``nn.Conv*`` weights and
-    biases, attention ``in_proj_*``) are stored in ``dtype``, for reduced-precision inference.
+    biases, attention ``in_proj_*``) in ``parts`` (of :data:`PARTS`; "step" = everything outside
+    the two encoders) are stored in ``dtype``, for reduced-precision inference.
 
     Under autocast these weights are then used as they are instead of being converted on every
     call (those conversions were the largest cost of bf16 autocast inference). Norms, the
@@ -98,8 +107,18 @@ def cast_for_inference(model: nn.Module, dtype: torch.dtype) -> nn.Module:
     the attention itself) runs in float32 regardless (see the model modules). State-dict key
     names are unchanged; only the dtypes of those tensors differ. ``model`` is not modified.
     """
+    unknown = set(parts) - set(PARTS)
+    if unknown:
+        raise ValueError(f"cast_for_inference: unknown parts {sorted(unknown)}; expected some of {PARTS}")
     out = copy.deepcopy(model)
     keep = {id(p) for m in out.modules() if isinstance(m, MLPHead) for p in m.parameters()}
+    encoders = {"image_encoder": out.image_encoder, "point_encoder": out.point_encoder}
+    for name, module in encoders.items():
+        if name not in parts:
+            keep |= {id(p) for p in module.parameters()}
+    if "step" not in parts:
+        inside = {id(p) for module in encoders.values() for p in module.parameters()}
+        keep |= {id(p) for p in out.parameters() if id(p) not in inside}
     for m in out.modules():
         if isinstance(m, (nn.Linear, nn.Conv1d, nn.Conv2d, nn.Conv3d)):
             names = ("weight", "bias")
@@ -118,7 +137,8 @@ class Calibrator:
     Args:
         model: the network (set to eval mode here).
         device: "cpu", "cuda", "cuda:1", ….
-        precision: "fp32", "bf16" or "fp16" (autocast).
+        precision: a key of :data:`PRECISIONS`: "fp32"; "bf16" (autocast on the image encoder
+            only, results as fp32's); "bf16-all" or "fp16" (autocast on all parts).
         metadata: what the checkpoint says about the model (training data, metrics, …).
         seed: seed of the point sub-sampling, so that a frame always gives the same result.
         cast_weights: for "bf16"/"fp16", run a copy of the model whose matrix-product weights
@@ -137,8 +157,9 @@ class Calibrator:
             set_numpy_blas_threads(numpy_blas_threads)
         self.device = torch.device(device)
         model = model.to(self.device).eval()
-        if PRECISIONS[precision] is not None and cast_weights:
-            model = cast_for_inference(model, PRECISIONS[precision]).eval()
+        dtype, parts = PRECISIONS[precision]
+        if dtype is not None and cast_weights:
+            model = cast_for_inference(model, dtype, parts).eval()
         self.model = model
         self.precision = precision
         self.metadata = metadata or {}
@@ -160,14 +181,15 @@ class Calibrator:
         return cls(model, device=device, precision=precision, metadata=metadata)
 
     # ------------------------------------------------------------------ preprocessing
-    def precision_context(self):
-        """The context the model runs in: autocast for "bf16"/"fp16", nothing for "fp32"."""
-        dtype = PRECISIONS[self.precision]
-        if dtype is None:
+    def precision_context(self, part: str):
+        """The context ``part`` (of :data:`PARTS`) runs in: autocast where the precision reduces
+        it, nothing otherwise."""
+        if part not in PARTS:
+            raise ValueError(f"precision_context: part must be one of {PARTS}, got {part!r}")
+        dtype, parts = PRECISIONS[self.precision]
+        if dtype is None or part not in parts:
             return contextlib.nullcontext()
         return torch.autocast(device_type=self.device.type, dtype=dtype)
-
-    _autocast = precision_context
 
     def prepare(self, image_rgb: np.ndarray, points: np.ndarray, K: np.ndarray,
                 T_init: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -210,8 +232,9 @@ class Calibrator:
         """Encode prepared frames (model-size images, n×3 points) as one batch."""
         img = torch.from_numpy(np.stack(images)).to(self.device)
         pts = torch.from_numpy(np.stack(points)).to(self.device)
-        with self._autocast():
-            cache = self.model.encode_uint8(img, pts)
+        reduced = PRECISIONS[self.precision][1]
+        with self.precision_context("image_encoder"):
+            cache = self.model.encode_uint8(img, pts, point_encoder_fp32="point_encoder" not in reduced)
         return cache
 
     def calibrate(self, image_rgb: np.ndarray, points: np.ndarray, K: np.ndarray,
@@ -233,7 +256,7 @@ class Calibrator:
         K_t = torch.from_numpy(np.asarray(K_model, dtype=np.float64)).to(self.device, torch.float32)
         per_step, step_ms = [], []
         xi = torch.zeros(T.shape[0], 6, device=self.device)
-        with self._autocast():
+        with self.precision_context("step"):
             for _ in range(steps):
                 ts = time.perf_counter()
                 xi = self.model.step(cache, T, K_t).float()

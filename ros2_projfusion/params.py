@@ -37,7 +37,7 @@ DEFAULT_INITIAL_EXTRINSIC = (0.0, 0.0, 0.0, 0.5, -0.5, 0.5, 0.5)
 _IGNORED_KEYS = frozenset({"use_sim_time", "start_type_description_service"})
 
 QOS_CHOICES = ("best_effort", "reliable")
-PRECISION_CHOICES = ("fp32", "bf16", "fp16")
+PRECISION_CHOICES = ("fp32", "bf16", "bf16-all", "fp16")
 
 
 @dataclass(frozen=True)
@@ -70,7 +70,8 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("device", "device", "cpu", "",
               "Torch device of the network: 'cpu', 'cuda', 'cuda:1', ..."),
     ParamSpec("precision", "precision", "fp32", "",
-              "Inference precision: 'fp32', 'bf16' or 'fp16' (autocast)."),
+              "Inference precision: 'fp32'; 'bf16' (the image encoder in bf16, results as "
+              "fp32's); 'bf16-all' or 'fp16' (every part reduced: faster, ~0.5 cm off fp32)."),
     ParamSpec("steps", "steps", 3, "",
               "Refinement iterations of the network per frame (>= 1).", runtime=True),
     ParamSpec("period_s", "period_s", 1.0, "s",

@@ -174,15 +174,32 @@ def test_alignment_conventions():
     torch.testing.assert_close(e[0, 24:], x[0])
 
 
-@pytest.mark.parametrize("precision", ["bf16"])
-def test_reduced_precision_close_to_fp32(precision):
+@pytest.mark.parametrize("precision,atol", [("bf16", 5e-3), ("bf16-all", 0.05)])
+def test_reduced_precision_close_to_fp32(precision, atol):
     model = ProjFusion(tiny_config())
     image, pts, K = random_frame(np.random.default_rng(3))
     T = kitti_like_T()
     a = Calibrator(model, precision="fp32").calibrate(image, pts, K, T, steps=1)
     b = Calibrator(model, precision=precision).calibrate(image, pts, K, T, steps=1)
     assert np.all(np.isfinite(b.T_cl))
-    assert np.abs(a.T_cl - b.T_cl).max() < 0.05
+    assert np.abs(a.T_cl - b.T_cl).max() < atol
+
+
+def test_bf16_reduces_only_the_image_encoder():
+    model = ProjFusion(tiny_config())
+    image, pts, K = random_frame(np.random.default_rng(4))
+    fp32, bf16 = Calibrator(model, precision="fp32"), Calibrator(model, precision="bf16")
+    assert bf16.model.image_encoder.blocks[0].attn.qkv.weight.dtype == torch.bfloat16
+    assert all(p.dtype == torch.float32 for n, p in bf16.model.named_parameters()
+               if not n.startswith("image_encoder."))
+    assert model.image_encoder.blocks[0].attn.qkv.weight.dtype == torch.float32  # not modified
+    img, xyz, _ = fp32.prepare(image, pts, K, kitti_like_T())
+    a, b = fp32.encode([img], [xyz]), bf16.encode([img], [xyz])
+    assert torch.equal(a.point_tokens, b.point_tokens)        # the point encoder ran in fp32
+    assert not torch.equal(a.image_tokens, b.image_tokens)    # the image encoder did not
+    torch.testing.assert_close(b.image_tokens.float(), a.image_tokens, atol=0.1, rtol=0.05)
+    with pytest.raises(ValueError, match="part must be one of"):
+        bf16.precision_context("heads")
 
 
 def test_missing_default_model_message(monkeypatch, tmp_path):

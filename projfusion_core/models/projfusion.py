@@ -7,6 +7,8 @@ State-dict names are an API (checkpoints and the reference converter depend on t
 """
 from __future__ import annotations
 
+from contextlib import nullcontext
+
 from dataclasses import dataclass, field
 
 import torch
@@ -91,17 +93,23 @@ class ProjFusion(nn.Module):
         self._grid_embedding: dict = {}
 
     # ------------------------------------------------------------------ encoders (once a frame)
-    def encode(self, images: torch.Tensor, points: torch.Tensor) -> EncoderCache:
-        """images (B, 3, H, W) ImageNet-normalised at the model size; points (B, N, 3) metres."""
+    def encode(self, images: torch.Tensor, points: torch.Tensor,
+               point_encoder_fp32: bool = False) -> EncoderCache:
+        """images (B, 3, H, W) ImageNet-normalised at the model size; points (B, N, 3) metres.
+
+        ``point_encoder_fp32``: run the point encoder in float32 even under autocast."""
         H, W = images.shape[-2:]
         image_tokens = self.image_encoder(images)
-        point_tokens, centers = self.point_encoder(points / self.config.point_encoder.point_scale)
+        fp32 = torch.autocast(points.device.type, enabled=False) if point_encoder_fp32 else nullcontext()
+        with fp32:
+            point_tokens, centers = self.point_encoder(points.float() / self.config.point_encoder.point_scale)
         return EncoderCache(image_tokens, point_tokens, centers,
                             self.image_encoder.patch_grid(H, W), (H, W))
 
-    def encode_uint8(self, images_uint8: torch.Tensor, points: torch.Tensor) -> EncoderCache:
+    def encode_uint8(self, images_uint8: torch.Tensor, points: torch.Tensor,
+                     point_encoder_fp32: bool = False) -> EncoderCache:
         """images (B, H, W, 3) uint8 RGB at the model size; points (B, N, 3) metres."""
-        return self.encode(normalize_image(images_uint8), points)
+        return self.encode(normalize_image(images_uint8), points, point_encoder_fp32)
 
     # ------------------------------------------------------------------ one refinement step
     def grid_embedding(self, grid_hw: tuple[int, int], like: torch.Tensor) -> torch.Tensor:
