@@ -4,7 +4,9 @@ The default recipe is the reference's (DESIGN.md): L1 loss on ξ = [ω, v] with 
 AdamW (lr 5e-4, betas 0.9/0.999, wd 1e-2), grad-norm clip 1.0, cosine schedule with 2 warm-up
 epochs from 0.1×lr, 30 epochs of 1,024 batches of 16, floor 0.05×lr, fp32, frozen encoders.
 Runs resume from ``OUT/last.pt``; validation every N steps runs the 3-step refinement and keeps
-``OUT/best.pt`` (highest L2, then L1, then lowest error relative to the L2 bounds). Multi-GPU / multi-process through
+``OUT/best.pt`` (``select_by: L2``: highest L2, then L1, then lowest error relative to the L2
+bounds; ``select_by: error``: lowest error relative to the L2 bounds, which is less noisy while
+success rates are low). Multi-GPU / multi-process through
 ``torchrun`` (DDP; gloo on CPU).
 """
 from __future__ import annotations
@@ -78,6 +80,7 @@ class TrainConfig:
     val_every: int = 1024
     val_frames: int = 64
     val_steps: int = 3
+    select_by: str = "L2"                        # best.pt rule: L2 (then L1, then error) | error
     stop_at_step: int = 0                        # > 0: stop there (the schedule still spans all epochs)
     bn_recalibration_batches: int = 50           # precise-BN batches before each validation (0: off)
     checkpoint_every: int = 200
@@ -171,6 +174,23 @@ class Progress:
         self.stream.flush()
 
 
+SELECT_BY = ("L2", "error")
+
+
+def selection_score(final: dict, select_by: str = "L2") -> tuple[float, ...]:
+    """Best-model score of a validation's last step (higher is better).
+
+    ``L2``: L2 rate, then L1 rate, then minus the mean errors in units of the L2 bounds
+    (rotation / 2°, translation / 5 cm); ``error``: that error term alone.
+    """
+    error = final["rot_rmse_deg"]["mean"] / 2.0 + final["trans_rmse_cm"]["mean"] / 5.0
+    if select_by == "L2":
+        return (final["L2"], final["L1"], -error)
+    if select_by == "error":
+        return (-error,)
+    raise ValueError(f"select_by: expected one of {SELECT_BY}, got {select_by!r}")
+
+
 @torch.no_grad()
 def recalibrate_batchnorm(model: torch.nn.Module, batches, precision: str = "fp32") -> int:
     """Replace every BatchNorm's running statistics by their population values over ``batches``
@@ -260,6 +280,8 @@ def _set_trainable(model: ProjFusion, cfg: TrainConfig) -> None:
 
 def train(cfg: TrainConfig, resume: bool = True, log=print) -> dict:
     """Train per ``cfg``; returns the best validation summary. Checkpoints go to ``cfg.out_dir``."""
+    if cfg.select_by not in SELECT_BY:
+        raise ValueError(f"train.select_by: expected one of {SELECT_BY}, got {cfg.select_by!r}")
     distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
     rank, world = 0, 1
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -372,9 +394,7 @@ def train(cfg: TrainConfig, resume: bool = True, log=print) -> dict:
                 with open(history_path, "a") as f:
                     f.write(yaml.safe_dump({"step": step, "loss": loss, "val": summary},
                                            default_flow_style=True, width=10_000))
-                # L2, then L1, then the errors in units of the L2 bounds (2°, 5 cm).
-                score = (final["L2"], final["L1"], -(final["rot_rmse_deg"]["mean"] / 2.0
-                                                     + final["trans_rmse_cm"]["mean"] / 5.0))
+                score = selection_score(final, cfg.select_by)
                 if best is None or tuple(best["score"]) < score:
                     best = {"score": list(score), "step": step, "summary": summary}
                     save_checkpoint(out / "best.pt", model, _metadata(cfg, step, summary))

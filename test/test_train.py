@@ -205,3 +205,18 @@ def test_stop_at_step_keeps_the_schedule_and_validates_the_final_weights(tmp_pat
     from projfusion_core.calibrator import Calibrator
     meta = Calibrator.from_checkpoint(tmp_path / "run" / "final.pt").metadata
     assert meta["training"]["step"] == 3 and len(meta["validation"]) == cfg.val_steps
+
+
+def test_selection_score_rules():
+    from projfusion_core.train import selection_score
+
+    def summary(l2, l1, rot, trans):
+        return {"L2": l2, "L1": l1, "rot_rmse_deg": {"mean": rot}, "trans_rmse_cm": {"mean": trans}}
+
+    noisy_rate, lower_error = summary(0.20, 0.0, 1.6, 10.0), summary(0.15, 0.0, 1.0, 7.5)
+    # "L2" ranks by success rate first; "error" by 1.6/2 + 10/5 = 2.8 vs 1.0/2 + 7.5/5 = 2.0
+    assert selection_score(noisy_rate, "L2") > selection_score(lower_error, "L2")
+    assert selection_score(lower_error, "error") > selection_score(noisy_rate, "error")
+    assert selection_score(lower_error, "error") == pytest.approx((-2.0,))
+    with pytest.raises(ValueError, match="select_by"):
+        selection_score(lower_error, "loss")
