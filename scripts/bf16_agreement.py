@@ -7,7 +7,8 @@
 
 Frames: ``generate_frame`` of the synthetic world (evaluation seeds, disjoint from training);
 ``T_init = G · T_gt`` with G drawn by the paper's protocol (``--perturb`` degrees metres, default
-10° / 50 cm). One fp32 and one bf16 ``Calibrator`` share the model (bf16 by default runs the
+10° / 50 cm). One fp32 and one ``--precision`` (default "bf16": the image encoder only;
+"bf16-all": every part) ``Calibrator`` share the model (the reduced one by default runs the
 weight-cast copy, ``--autocast`` for plain autocast). Per frame and step, the difference of the
 two results is ``calibration_errors(T_bf16, T_fp32)`` (rotation: norm of the XYZ Euler angles of
 ΔR in degrees; translation: norm of Δt in cm); the accuracy of each against ``T_gt`` is reported
@@ -65,6 +66,8 @@ def main(argv=None) -> int:
     ap.add_argument("--perturb", nargs=2, type=float, default=(10.0, 0.5), metavar=("DEG", "M"))
     ap.add_argument("--steps", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--precision", default="bf16", choices=("bf16", "bf16-all", "fp16"),
+                    help="the reduced precision compared with fp32 (Calibrator precision names)")
     ap.add_argument("--autocast", action="store_true", help="bf16 by plain autocast (no weight cast)")
     ap.add_argument("--max-rot-deg", type=float, default=0.05)
     ap.add_argument("--max-trans-cm", type=float, default=0.1)
@@ -75,7 +78,7 @@ def main(argv=None) -> int:
 
     model, info = load_model(args)
     fp32 = Calibrator(model, precision="fp32")
-    bf16 = Calibrator(model, precision="bf16", cast_weights=not args.autocast)
+    bf16 = Calibrator(model, precision=args.precision, cast_weights=not args.autocast)
     rng = np.random.default_rng(args.seed)
     cfg = SyntheticConfig.kitti()
     steps = args.steps
@@ -108,6 +111,7 @@ def main(argv=None) -> int:
                   flush=True)
     summary = {
         **info, "frames": args.frames, "steps": steps, "perturb": list(args.perturb),
+        "precision": args.precision,
         "bf16_mode": "autocast" if args.autocast else "weight cast",
         "threads": args.threads, "load_avg": list(os.getloadavg()),
         "duration_s": time.time() - t_start,
@@ -123,7 +127,7 @@ def main(argv=None) -> int:
           and summary["diff_trans_cm"][last]["mean"] < args.max_trans_cm)
     summary["pass"] = bool(ok)
     print(f"\n{info['model']}: {args.frames} frames, {steps} steps, perturbation "
-          f"{args.perturb[0]:g} deg / {args.perturb[1]:g} m, bf16 {summary['bf16_mode']}, "
+          f"{args.perturb[0]:g} deg / {args.perturb[1]:g} m, {args.precision} {summary['bf16_mode']}, "
           f"load {summary['load_avg'][0]:.2f}")
     print(f"{'step':<6} {'rot diff deg mean / p95 / max':>32} {'trans diff cm mean / p95 / max':>34}")
     for k in range(steps):
