@@ -16,7 +16,9 @@ One run measures
   that minus the plain 3-step frame; null when the module is missing);
 * the FLOPs per stage (counted with ``torch.utils.flop_counter.FlopCounterMode``) and the achieved
   GFLOP/s; ``efficiency`` = the time that arithmetic takes at the matmul peak of the dtype each
-  part runs in (``floor_ms_3step``) / the measured 3-step frame;
+  part runs in (``floor_ms_3step``) / the measured 3-step frame. FLOPs are those of the plain
+  modules (direct convolutions): the fp32 Winograd path of the wide 3×3 convolutions does 2.25×
+  fewer multiplications there, so it can beat that "floor";
 * the peak RSS of each configuration × precision, each measured in its own subprocess so that
   configurations do not inflate each other's figure.
 
@@ -378,9 +380,12 @@ def arithmetic_floor_ms(gflop_stages: dict, precision: str, peak: dict) -> float
     """ms a batch-1 3-step frame's counted arithmetic takes at the matmul peak (GFLOP/s, keys
     "fp32"/"bf16") of the dtype each part runs in under ``precision`` (``Calibrator`` policy:
     "bf16" reduces only the image encoder)."""
+    import torch
     from projfusion_core.calibrator import PRECISIONS
-    _, reduced = PRECISIONS[precision]
-    low = "bf16" if reduced else "fp32"
+    dtype, reduced = PRECISIONS[precision]
+    if dtype not in (None, torch.bfloat16):
+        raise ValueError(f"arithmetic_floor_ms: no matmul peak is measured for {precision!r}")
+    low = "bf16" if dtype is torch.bfloat16 else "fp32"
     parts = {"image_encoder": gflop_stages["image_encoder"],
              "point_encoder": gflop_stages["point_encoder"],
              "step": gflop_stages["step_first"] + 2 * gflop_stages["step"]}
@@ -451,10 +456,10 @@ def format_table(result: dict) -> str:
     lines.append("")
     lines.append("stages (ms for the whole batch; preprocessing per frame)")
     names = [s for s in STAGE_ORDER if any(s in r["stages_ms"] for r in result["runs"])]
-    lines.append(f"{'config/prec/B':<20} " + " ".join(f"{s[:9]:>9}" for s in names))
+    lines.append(f"{'config/prec/B':<23} " + " ".join(f"{s[:9]:>9}" for s in names))
     for r in result["runs"]:
         tag = f"{r['config'][:10]}/{r['precision']}/{r['batch']}"
-        lines.append(f"{tag:<20} " + " ".join(f"{_fmt(r['stages_ms'].get(s)):>9}" for s in names))
+        lines.append(f"{tag:<23} " + " ".join(f"{_fmt(r['stages_ms'].get(s)):>9}" for s in names))
     return "\n".join(lines)
 
 

@@ -141,8 +141,8 @@ class Calibrator:
             only, results as fp32's); "bf16-all" or "fp16" (autocast on all parts).
         metadata: what the checkpoint says about the model (training data, metrics, …).
         seed: seed of the point sub-sampling, so that a frame always gives the same result.
-        cast_weights: for "bf16"/"fp16", run a copy of the model whose matrix-product weights
-            are stored in that precision (see :func:`cast_for_inference`; ``model`` itself is
+        cast_weights: for a reduced precision, run a copy of the model whose matrix-product
+            weights in the reduced parts are stored in that precision (see :func:`cast_for_inference`; ``model`` itself is
             left alone) instead of converting them on every call; False = plain autocast.
         numpy_blas_threads: threads of numpy's OpenBLAS, set process-wide when the calibrator
             is made (see :func:`set_numpy_blas_threads`); None leaves them alone.

@@ -16,7 +16,7 @@ from typing import Iterable, Iterator
 
 import numpy as np
 
-from .calibrator import Calibrator
+from .calibrator import PRECISIONS, Calibrator
 from .data.frame import Frame
 from .data.perturbation import perturb, read_perturbation_file, sample_perturbation
 from .geometry import calibration_errors, summarize_errors
@@ -169,7 +169,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--perturb-file", default=None, help="fixed perturbations, the authors' format")
     p.add_argument("--steps", type=int, default=3)
     p.add_argument("--device", default="cpu")
-    p.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "bf16-all", "fp16"))
+    p.add_argument("--precision", default="fp32", choices=list(PRECISIONS))
     p.add_argument("--batch", type=int, default=4, help="frames per encoder batch")
     p.add_argument("--confidence", action="store_true",
                    help="also score each estimate's confidence (K = 8 hypotheses + alignment) and "

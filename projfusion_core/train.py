@@ -191,6 +191,15 @@ def selection_score(final: dict, select_by: str = "L2") -> tuple[float, ...]:
     raise ValueError(f"select_by: expected one of {SELECT_BY}, got {select_by!r}")
 
 
+def rescore_best(best: dict | None, select_by: str) -> dict | None:
+    """The kept best validation of a resumed run, scored by ``select_by`` (scores of two rules do
+    not compare; checkpoints from before ``select_by`` existed used "L2")."""
+    if best is None or best.get("select_by", "L2") == select_by:
+        return best
+    return {**best, "select_by": select_by,
+            "score": list(selection_score(best["summary"][-1], select_by))}
+
+
 @torch.no_grad()
 def recalibrate_batchnorm(model: torch.nn.Module, batches, precision: str = "fp32") -> int:
     """Replace every BatchNorm's running statistics by their population values over ``batches``
@@ -325,6 +334,7 @@ def train(cfg: TrainConfig, resume: bool = True, log=print) -> dict:
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         step, best = state["step"], state.get("best")
+        best = rescore_best(best, cfg.select_by)
         log(f"resumed from {last} at step {step}")
     train_keys, val_keys, make = frame_maker(cfg.data, model_cfg)
     cache_dir = cfg.data.cache_dir or None
@@ -396,7 +406,8 @@ def train(cfg: TrainConfig, resume: bool = True, log=print) -> dict:
                                            default_flow_style=True, width=10_000))
                 score = selection_score(final, cfg.select_by)
                 if best is None or tuple(best["score"]) < score:
-                    best = {"score": list(score), "step": step, "summary": summary}
+                    best = {"score": list(score), "step": step, "summary": summary,
+                            "select_by": cfg.select_by}
                     save_checkpoint(out / "best.pt", model, _metadata(cfg, step, summary))
             if rank == 0 and (step % cfg.checkpoint_every == 0 or step == end):
                 tmp = out / "last.tmp.pt"

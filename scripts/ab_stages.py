@@ -55,7 +55,11 @@ for prec in args["precision"]:
             Tt = torch.from_numpy(np.stack([T] * args["batch"])).float()
             Kt = torch.from_numpy(np.stack([prep[0][2]] * args["batch"])).float()
             def step():
-                with torch.inference_mode(), cal.precision_context("step"):
+                try:  # trees before the per-part precision policy take no argument
+                    ctx = cal.precision_context("step")
+                except TypeError:
+                    ctx = cal.precision_context()
+                with torch.inference_mode(), ctx:
                     return cal.model.step(cache, Tt, Kt)
             out[f"{prec}/step"] = t(step)
     del cal

@@ -51,14 +51,22 @@ def test_conv2d_uses_winograd_only_where_it_applies(monkeypatch):
         odd = torch.randn(1, 256, 15, 32)
         assert torch.equal(fast.conv2d(odd, weight, None, None, 1, winograd=u),
                            F.conv2d(odd, weight, padding=1))
-        too_many_tiles = torch.randn(1, 256, 2 * 32, 4 * fast.WINOGRAD_MAX_TILES // 32)
+        at_limit = torch.randn(1, 256, 2 * 16, 4 * fast.WINOGRAD_MAX_TILES // 32)
+        assert at_limit.shape[2] * at_limit.shape[3] // 4 == fast.WINOGRAD_MAX_TILES
+        fast.conv2d(at_limit, weight, None, None, 1, winograd=u)
+        assert len(calls) == 2
+        too_many_tiles = torch.randn(1, 256, 2 * 16 + 2, 4 * fast.WINOGRAD_MAX_TILES // 32)
         fast.conv2d(too_many_tiles, weight, None, None, 1, winograd=u)
         with torch.autocast("cpu", dtype=torch.bfloat16):
             fast.conv2d(torch.randn(1, 256, 16, 32), weight, None, None, 1, winograd=u)
-    assert len(calls) == 1
+    assert len(calls) == 2
 
 
 def test_basic_block_fast_path_matches_the_plain_modules(monkeypatch):
+    calls = []
+    real = fast.conv3x3_winograd
+    monkeypatch.setattr(fast, "conv3x3_winograd", lambda *a, **k: calls.append(1) or real(*a, **k))
+    monkeypatch.setattr(fast, "ENABLED", True)
     torch.manual_seed(0)
     block = BasicBlock(256, 256)
     for bn in (block.bn1, block.bn2, block.shortcut[1]):  # non-trivial running statistics
@@ -70,6 +78,7 @@ def test_basic_block_fast_path_matches_the_plain_modules(monkeypatch):
     x = torch.randn(1, 256, 16, 32).contiguous(memory_format=torch.channels_last)
     with torch.inference_mode():
         got = block(x)
+        assert len(calls) == 2  # conv1 and conv2 ran as Winograd; the 1×1 shortcut did not
         monkeypatch.setattr(fast, "ENABLED", False)
         plain = block(x)
     assert torch.allclose(got, plain, atol=1e-5 * plain.abs().max().item(), rtol=0)

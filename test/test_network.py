@@ -1,6 +1,7 @@
 """Network-level behaviour: configs, shapes and parameter counts, encode-once, where T enters."""
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 from pathlib import Path
 
@@ -200,6 +201,20 @@ def test_bf16_reduces_only_the_image_encoder():
     torch.testing.assert_close(b.image_tokens.float(), a.image_tokens, atol=0.1, rtol=0.05)
     with pytest.raises(ValueError, match="part must be one of"):
         bf16.precision_context("heads")
+    # the steps run outside autocast: spy on the autocast state inside the step
+    seen = []
+    real_step = bf16.model.step
+    bf16.model.step = lambda *a, **k: seen.append(torch.is_autocast_enabled("cpu")) or real_step(*a, **k)
+    bf16.calibrate(image, pts, K, kitti_like_T(), steps=2)
+    assert seen == [False, False]
+    assert isinstance(bf16.precision_context("point_encoder"), contextlib.nullcontext)
+    assert isinstance(bf16.precision_context("image_encoder"), torch.autocast)
+
+
+def test_precision_names_agree_with_the_node_parameters():
+    from ros2_projfusion.params import PRECISION_CHOICES
+    from projfusion_core.calibrator import PRECISIONS
+    assert set(PRECISION_CHOICES) == set(PRECISIONS)
 
 
 def test_missing_default_model_message(monkeypatch, tmp_path):

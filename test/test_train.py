@@ -220,3 +220,14 @@ def test_selection_score_rules():
     assert selection_score(lower_error, "error") == pytest.approx((-2.0,))
     with pytest.raises(ValueError, match="select_by"):
         selection_score(lower_error, "loss")
+
+
+def test_resumed_best_is_rescored_under_the_new_rule():
+    from projfusion_core.train import rescore_best, selection_score
+    final = {"L2": 0.2, "L1": 0.0, "rot_rmse_deg": {"mean": 1.0}, "trans_rmse_cm": {"mean": 5.0}}
+    old = {"score": [0.2, 0.0, -1.5], "step": 500, "summary": [final]}  # saved without select_by
+    assert rescore_best(old, "L2") is old
+    new = rescore_best(old, "error")
+    assert new["score"] == [-1.5] and new["select_by"] == "error" and new["step"] == 500
+    assert tuple(new["score"]) == selection_score(final, "error")
+    assert rescore_best(None, "error") is None

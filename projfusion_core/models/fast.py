@@ -157,9 +157,10 @@ def pack_conv2d(weight: torch.Tensor, padding: int, input_shape) -> torch.Tensor
 
 # Winograd F(2×2, 3×3): Y = Aᵀ [(G g Gᵀ) ⊙ (Bᵀ d B)] A on 4×4 input tiles with stride 2.
 _WINOGRAD_G = ((1.0, 0.0, 0.0), (0.5, 0.5, 0.5), (0.5, -0.5, 0.5), (0.0, 0.0, 1.0))
-# Where it pays (fp32, 2 cores, (1, 384, 16, 32), 384 → 384): 7.8 ms direct, 4.8 ms Winograd
-# (2.25× fewer multiplications; the tile transforms are memory-bound, so from ~8 frames on, or
-# with few channels, the direct convolution is as fast or faster).
+# Where it pays (CPU, fp32, 2 cores, (1, 384, 16, 32), 384 → 384): 6.5–7.8 ms direct, 4.3–5.0 ms
+# Winograd (2.25× fewer multiplications; the tile transforms are memory-bound, so from ~8 frames
+# on, or with few channels, the direct convolution is as fast or faster). CPU only (GPUs have
+# cuDNN's own).
 WINOGRAD_MIN_CHANNELS = 256
 WINOGRAD_MAX_TILES = 512
 
@@ -215,11 +216,12 @@ def conv2d(x: torch.Tensor, weight: torch.Tensor, packed: torch.Tensor | None,
            winograd: torch.Tensor | None = None) -> torch.Tensor:
     """``[silu](conv2d(x, weight, bias, padding))``; with ``packed`` (see :func:`pack_conv2d`)
     oneDNN's pre-packed kernel with the SiLU fused; with ``winograd`` (see
-    :func:`winograd_weight`) Winograd F(2×2, 3×3) for float32 inputs of at most
+    :func:`winograd_weight`) Winograd F(2×2, 3×3) for float32 CPU inputs of at most
     ``WINOGRAD_MAX_TILES`` output tiles and even H, W; else ``F.conv2d``."""
     autocast = torch.is_autocast_enabled("cpu")
     bf16 = torch.get_autocast_dtype("cpu") == torch.bfloat16 if autocast else x.dtype == torch.bfloat16
     if (winograd is not None and not autocast and x.dtype == torch.float32 and padding == 1
+            and x.device.type == "cpu"
             and x.shape[2] % 2 == 0 and x.shape[3] % 2 == 0
             and x.shape[0] * x.shape[2] * x.shape[3] // 4 <= WINOGRAD_MAX_TILES):
         return conv3x3_winograd(x, winograd, bias, silu)
