@@ -71,7 +71,8 @@ class TrainConfig:
     lr_floor: float = 0.05
     rot_weight: float = 1.0
     trans_weight: float = 1.0
-    precision: str = "fp32"                      # fp32 | bf16 (autocast)
+    precision: str = "fp32"                      # fp32 | bf16 (autocast on every part, as
+                                                 # inference's "bf16-all")
     freeze_image_encoder: bool = True
     freeze_point_encoder: bool = True
     pretrained_image_encoder: str = ""           # official dinov2 weights (strict load)
