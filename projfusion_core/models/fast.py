@@ -10,7 +10,8 @@ On x86 CPUs with oneDNN, linear layers use oneDNN's pre-packed weights with the 
 MLPs the exact GELU) fused into the matrix product — ``torch.ops.mkldnn._linear_pointwise``,
 the kernels that ``torch.compile`` emits for CPU. Where that operator is missing or refuses the
 arguments, the same arithmetic runs through ``F.linear`` / ``F.gelu``. Set ``ENABLED = False``
-(or the environment variable ``PROJFUSION_FAST=0``) to run the plain module code everywhere.
+(or the environment variable ``PROJFUSION_FAST=0``) to run the plain module code everywhere;
+``PROJFUSION_WINOGRAD_MAX_TILES=0`` turns off only the Winograd convolutions (for A/B timing).
 """
 from __future__ import annotations
 
@@ -162,7 +163,7 @@ _WINOGRAD_G = ((1.0, 0.0, 0.0), (0.5, 0.5, 0.5), (0.5, -0.5, 0.5), (0.0, 0.0, 1.
 # on, or with few channels, the direct convolution is as fast or faster). CPU only (GPUs have
 # cuDNN's own).
 WINOGRAD_MIN_CHANNELS = 256
-WINOGRAD_MAX_TILES = 512
+WINOGRAD_MAX_TILES = int(os.environ.get("PROJFUSION_WINOGRAD_MAX_TILES", "512"))  # 0: off
 
 
 def winograd_weight(weight: torch.Tensor) -> torch.Tensor | None:
