@@ -328,18 +328,40 @@ class MiniPointNet(nn.Module):
             return y.view(B, G, self.out_dim)
         if fast.active(self) and self.conv2.weight.dtype == torch.bfloat16:
             return self._forward_bf16(x, B, G, k)
-        # Eval: bn1 (running statistics) folded into conv1; conv3 as one GEMM on the per-point
-        # half plus the per-group global half; conv4's bias added after the max
-        # (exact: rounding is monotonic). bn2 is not folded (folding it costs ~2e-6 accuracy).
-        w1, b1 = _fold_bn(self.conv1, self.bn1)
+        # Eval: bn1 and bn2 (running statistics) folded into conv1 and conv3 (bn2's fold moves
+        # the tokens by ~2e-6, and saves a pass over the (B·G·k, 512) activations); conv3 as
+        # one GEMM on the per-point half plus the per-group global half; conv4's bias added
+        # after the max (exact: rounding is monotonic).
+        folded = fast.active(self)
+        w1, b1, w3f, w3g, b3 = self._folded_fp32() if folded else self._folded_plain()
         f = self.conv2(F.linear(x, w1, b1).relu_()).view(B * G, k, 256)
         g = f.amax(dim=1)
-        w3 = self.conv3.weight
         # (A batched GEMM against the expanded weight materialised a (BG, 256, 512) copy of it.)
-        y = F.linear(f, w3[:, 256:]).add_(F.linear(g, w3[:, :256], self.conv3.bias).unsqueeze(1))
-        y = self.bn2(y.view(B * G * k, 512)).relu_()
+        y = F.linear(f, w3f).add_(F.linear(g, w3g, b3).unsqueeze(1)).view(B * G * k, 512)
+        y = (y if folded else self.bn2(y)).relu_()
         y = F.linear(y, self.conv4.weight).view(B * G, k, self.out_dim).amax(dim=1) + self.conv4.bias
         return y.view(B, G, self.out_dim)
+
+    def _folded_plain(self) -> tuple:
+        """(w1, b1, conv3's per-point and global halves, conv3's bias): bn1 folded only."""
+        w1, b1 = _fold_bn(self.conv1, self.bn1)
+        w3 = self.conv3.weight
+        return w1, b1, w3[:, 256:], w3[:, :256], self.conv3.bias
+
+    def _folded_fp32(self) -> tuple:
+        """As :meth:`_folded_plain` with bn2 folded into conv3 too; cached on the module."""
+        sources = tuple(t for m in (self.conv1, self.bn1, self.conv3, self.bn2)
+                        for t in m.parameters(recurse=False)) + \
+            (self.bn1.running_mean, self.bn1.running_var, self.bn2.running_mean, self.bn2.running_var)
+
+        def build():
+            w1, b1 = _fold_bn(self.conv1, self.bn1)
+            s2, t2 = bn_scale_shift(self.bn2)
+            w3 = self.conv3.weight * s2[:, None]
+            return (w1, b1, w3[:, 256:].contiguous(), w3[:, :256].contiguous(),
+                    self.conv3.bias * s2 + t2)
+
+        return fast.cached(self, "fp32", sources, build)
 
 
     def _forward_bf16(self, x: torch.Tensor, B: int, G: int, k: int) -> torch.Tensor:
