@@ -27,6 +27,10 @@ PARTS = ("image_encoder", "point_encoder", "step")
 #: "bf16-all" is the fastest mode and does not keep that agreement.
 PRECISIONS = {"fp32": (None, ()), "bf16": (torch.bfloat16, ("image_encoder",)),
               "bf16-all": (torch.bfloat16, PARTS), "fp16": (torch.float16, PARTS)}
+# Calibrator.encode runs both encoders inside the image encoder's context and can only switch
+# autocast off for the point encoder: a policy may not reduce the point encoder alone.
+assert all("image_encoder" in parts for _, parts in PRECISIONS.values()
+           if "point_encoder" in parts), "PRECISIONS: the point encoder needs the image encoder's dtype"
 DEFAULT_MODEL = Path(__file__).resolve().parent / "weights" / "small_cpu_synthetic.pt"
 
 # Scales of the placeholder convergence confidence (see ``convergence_confidence``).
