@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Reproduce the shipped model: train small_cpu on the synthetic world in two stages (each resumes
+# Reproduce the shipped model: train small_cpu on the synthetic world in three stages (each resumes
 # from its runs/*/last.pt), install the best checkpoint, fit the confidence mapping on held-out
 # synthetic scenes (seeds 2,000,000+), and evaluate it (scenes from --seed 12345, >= 2**32).
 set -euo pipefail
@@ -12,7 +12,8 @@ python scripts/cache_scenes.py --config config/train_small_cpu_finetune.yaml --s
 wait
 projfusion-train --config config/train_small_cpu.yaml            # stage 1: 500 scenes, from scratch
 projfusion-train --config config/train_small_cpu_finetune.yaml   # stage 2: 4,000 scenes, from stage 1
-cp runs/small_cpu_ft/final.pt "$W/small_cpu_synthetic.pt"
+projfusion-train --config config/train_small_cpu_stage3.yaml     # stage 3: same scenes, from stage 2, lower lr
+cp runs/small_cpu_s3/best.pt "$W/small_cpu_synthetic.pt"
 python -m projfusion_core.confidence --checkpoint "$W/small_cpu_synthetic.pt" --frames 150 --seed 777 --origin first_step \
     --rows runs/confidence_fit_rows.json
 projfusion-eval --dataset synthetic --seed 12345 --frames 200 --perturb 10 0.5 --steps 3 \
