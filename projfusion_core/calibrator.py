@@ -146,8 +146,9 @@ class Calibrator:
         metadata: what the checkpoint says about the model (training data, metrics, …).
         seed: seed of the point sub-sampling, so that a frame always gives the same result.
         cast_weights: for a reduced precision, run a copy of the model whose matrix-product
-            weights in the reduced parts are stored in that precision (see :func:`cast_for_inference`; ``model`` itself is
-            left alone) instead of converting them on every call; False = plain autocast.
+            weights in the reduced parts are stored in that precision (see
+            :func:`cast_for_inference`; ``model`` itself is left alone) instead of converting
+            them on every call; False = plain autocast.
         numpy_blas_threads: threads of numpy's OpenBLAS, set process-wide when the calibrator
             is made (see :func:`set_numpy_blas_threads`); None leaves them alone.
     """

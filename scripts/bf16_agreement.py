@@ -31,7 +31,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 import torch  # noqa: E402
 
-from projfusion_core.calibrator import DEFAULT_MODEL, Calibrator  # noqa: E402
+from projfusion_core.calibrator import DEFAULT_MODEL, PRECISIONS, Calibrator  # noqa: E402
 from projfusion_core.data.perturbation import perturb, sample_perturbation  # noqa: E402
 from projfusion_core.data.synthetic import SyntheticConfig, generate_frame  # noqa: E402
 from projfusion_core.geometry import calibration_errors  # noqa: E402
@@ -66,7 +66,7 @@ def main(argv=None) -> int:
     ap.add_argument("--perturb", nargs=2, type=float, default=(10.0, 0.5), metavar=("DEG", "M"))
     ap.add_argument("--steps", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--precision", default="bf16", choices=("bf16", "bf16-all", "fp16"),
+    ap.add_argument("--precision", default="bf16", choices=[p for p in PRECISIONS if p != "fp32"],
                     help="the reduced precision compared with fp32 (Calibrator precision names)")
     ap.add_argument("--autocast", action="store_true", help="bf16 by plain autocast (no weight cast)")
     ap.add_argument("--max-rot-deg", type=float, default=0.05)

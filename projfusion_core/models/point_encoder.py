@@ -348,18 +348,23 @@ class MiniPointNet(nn.Module):
         w3 = self.conv3.weight
         return w1, b1, w3[:, 256:], w3[:, :256], self.conv3.bias
 
+    def _fold_norms(self) -> tuple:
+        """(w1, b1, conv3's per-point and global halves, conv3's bias) with bn1 folded into conv1
+        and bn2 into conv3 (conv3's terms in float32): the eval fast paths' weights."""
+        w1, b1 = _fold_bn(self.conv1, self.bn1)
+        s2, t2 = bn_scale_shift(self.bn2)
+        w3 = self.conv3.weight.float() * s2[:, None]
+        return w1, b1, w3[:, 256:], w3[:, :256], self.conv3.bias.float() * s2 + t2
+
     def _folded_fp32(self) -> tuple:
-        """As :meth:`_folded_plain` with bn2 folded into conv3 too; cached on the module."""
+        """:meth:`_fold_norms` with contiguous conv3 halves, cached on the module."""
         sources = tuple(t for m in (self.conv1, self.bn1, self.conv3, self.bn2)
                         for t in m.parameters(recurse=False)) + \
             (self.bn1.running_mean, self.bn1.running_var, self.bn2.running_mean, self.bn2.running_var)
 
         def build():
-            w1, b1 = _fold_bn(self.conv1, self.bn1)
-            s2, t2 = bn_scale_shift(self.bn2)
-            w3 = self.conv3.weight * s2[:, None]
-            return (w1, b1, w3[:, 256:].contiguous(), w3[:, :256].contiguous(),
-                    self.conv3.bias * s2 + t2)
+            w1, b1, w3f, w3g, b3 = self._fold_norms()
+            return w1, b1, w3f.contiguous(), w3g.contiguous(), b3
 
         return fast.cached(self, "fp32", sources, build)
 
@@ -374,14 +379,11 @@ class MiniPointNet(nn.Module):
 
         def build():
             dt = self.conv2.weight.dtype
-            w1, b1 = _fold_bn(self.conv1, self.bn1)
-            s2, t2 = bn_scale_shift(self.bn2)
-            w3 = self.conv3.weight.float() * s2[:, None]
-            b3 = self.conv3.bias.float() * s2 + t2
+            w1, b1, w3f, w3g, b3 = self._fold_norms()
             return {"c1": fast.prepack_linear(w1.to(dt), b1, rows),
                     "c2": fast.prepack_linear(self.conv2.weight, self.conv2.bias, rows),
-                    "c3f": fast.prepack_linear(w3[:, 256:].to(dt), None, rows),
-                    "c3g": fast.prepack_linear(w3[:, :256].to(dt), b3, B * G),
+                    "c3f": fast.prepack_linear(w3f.to(dt), None, rows),
+                    "c3g": fast.prepack_linear(w3g.to(dt), b3, B * G),
                     "c4": fast.prepack_linear(self.conv4.weight, None, rows)}
 
         P = fast.cached(self, "bf16", sources, build)
