@@ -22,8 +22,8 @@ Pieces (numpy, vectorised; OpenCV for the image filters):
   the along-ring LiDAR edges (scan lines run roughly horizontally through the image, so a
   discontinuity along a ring sits on a mostly vertical image edge) and ``|gy|`` for the
   across-ring ones; each normalised by a high percentile of the gradient magnitude, then
-  Levinson's inverse distance transform ``D = α·E + (1 − α)·max_q E(q)·γ^{‖p − q‖_∞}`` (computed
-  exactly for the chessboard distance in two raster passes). The fall-off length is an
+  Levinson's inverse distance transform ``D = α·E + (1 − α)·max_q E(q)·γ^{‖p − q‖_∞}`` (for the
+  chessboard distance, exactly up to the range where ``γ^d`` falls below 1e-5: diagonal passes). The fall-off length is an
   angle (``decay_deg``) turned into pixels with the focal length, so the map has the same
   angular width on every camera.
 * :class:`AlignmentScorer` — caches one frame's edge maps and LiDAR edge points and scores many
@@ -59,6 +59,7 @@ import zlib
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.lib.stride_tricks import as_strided
 
 from projfusion_core.data.preprocessing import undistort
 from projfusion_core.geometry import so3_exp_np
@@ -354,46 +355,63 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
 # image side
 # ---------------------------------------------------------------------------------------------
 
-def _max_decay_transform(E: np.ndarray, gamma: float) -> np.ndarray:
-    """``max_q E(q)·γ^{‖p − q‖_∞}`` over the whole image (Levinson's inverse distance transform
-    for the chessboard distance), exactly, in two raster passes. ``E`` (H, W) or a stack (C, H, W)
-    of maps transformed independently (one pass over the rows for all of them).
+DECAY_TOLERANCE = 1e-5   # _max_decay_transform drops contributions E(q)·γ^d below this
 
-    In the log domain it is a generalised distance transform, ``−log D(p) = min_q (−log E(q) +
-    λ·‖p − q‖_∞)`` with ``λ = −log γ``: a forward pass (each row takes the previous row's three
-    neighbours plus λ, then propagates along itself in both directions) and a backward pass (the
-    same from the row below). The propagation along a row, ``min_{x'} c(x') + λ|x − x'|``, is two
-    running minima (``minimum.accumulate`` of ``c ∓ λx``), so each row costs a few vectorised
-    operations.
+
+def _max_decay_transform(E: np.ndarray, gamma: float, tol: float = DECAY_TOLERANCE) -> np.ndarray:
+    """``max_q E(q)·γ^{‖p − q‖_∞}`` (Levinson's inverse distance transform for the chessboard
+    distance) of ``E`` (H, W) or of a stack (C, H, W) of maps transformed independently, for
+    ``E`` in [0, 1]: exact for every pair ``p, q`` up to ``n = ⌈log(tol)/log(γ)⌉`` pixels apart;
+    farther pairs, whose term is below ``tol``, are dropped (absolute error < ``tol``).
+
+    In the log domain it is a generalised distance transform, ``−log D(p) = min_q (c(q) +
+    λ·‖p − q‖_∞)`` with ``c = −log E`` and ``λ = −log γ``. The chessboard cone is not separable
+    along the image axes, but it is along the diagonals: ``‖d‖_∞ = (|d_x + d_y| + |d_x − d_y|)/2``,
+    so a displacement of even parity is ``a`` diagonal plus ``b`` anti-diagonal moves at ``λ`` each
+    with ``max(|d_x|, |d_y|) = |a| + |b|``, and one of odd parity needs one axis move first (its
+    cost λ keeps the total exact). So: one relaxation by the four axis neighbours, then a 1-D
+    min-plus propagation (``b[k] = min(b[k], b[k ∓ 1] + λ)``, both ways) along every diagonal and
+    then along every anti-diagonal. The image is sheared (a strided view of a wider buffer) so
+    that diagonals become columns: each pass is a loop over rows with whole-row operations. The
+    border is padded by ``n`` so that no path within range leaves the buffer.
     """
     single = E.ndim == 2
     C = -np.log(np.maximum(np.asarray(E, dtype=np.float32), np.float32(1e-30)))   # float32: ≤ 1e-5 relative
     if single:
         C = C[None]
-    C = np.ascontiguousarray(C.transpose(1, 0, 2))          # (H, C, W): a row of every map
-    H, _, W = C.shape
-    lam = -math.log(gamma)
-    ramp = (np.arange(W) * lam).astype(np.float32)
-    lam = np.float32(lam)
-
-    def along_row(c):                                       # (C, W)
-        fwd = np.minimum.accumulate(c - ramp, axis=-1) + ramp
-        bwd = np.minimum.accumulate((c + ramp)[:, ::-1], axis=-1)[:, ::-1] - ramp
-        return np.minimum(fwd, bwd)
-
-    def from_row(p):
-        q = p.copy()
-        np.minimum(q[:, 1:], p[:, :-1], out=q[:, 1:])
-        np.minimum(q[:, :-1], p[:, 1:], out=q[:, :-1])
-        return q
-
-    C[0] = along_row(C[0])
-    for y in range(1, H):
-        C[y] = along_row(np.minimum(C[y], from_row(C[y - 1]) + lam))
-    for y in range(H - 2, -1, -1):
-        C[y] = along_row(np.minimum(C[y], from_row(C[y + 1]) + lam))
-    out = np.exp(-C.transpose(1, 0, 2)).astype(np.float32)
-    return out[0] if single else out
+    maps, H, W = C.shape
+    lam = np.float32(-math.log(gamma))
+    pad = min(int(math.ceil(-math.log(tol) / float(lam))), max(H, W))
+    Hp, Wp = H + 2 * pad, W + 2 * pad
+    # one axis move (cost λ) before the diagonal ones
+    r = C.copy()
+    np.minimum(r[:, 1:], C[:, :-1] + lam, out=r[:, 1:])
+    np.minimum(r[:, :-1], C[:, 1:] + lam, out=r[:, :-1])
+    np.minimum(r[:, :, 1:], C[:, :, :-1] + lam, out=r[:, :, 1:])
+    np.minimum(r[:, :, :-1], C[:, :, 1:] + lam, out=r[:, :, :-1])
+    P = np.full((Hp, maps, Wp), np.inf, np.float32)                 # rows outermost: one op a row
+    P[pad:pad + H, :, pad:pad + W] = r.transpose(1, 0, 2)
+    row = Wp + Hp - 1
+    tmp = np.empty((maps, row), np.float32)
+    for sheared_by in (1, -1):
+        B = np.full((Hp, maps, row), np.inf, np.float32)
+        flat = B.reshape(-1)
+        it = flat.itemsize
+        if sheared_by > 0:    # V[y, :, x] = B[y, :, x + y]: a column of B is an anti-diagonal
+            V = as_strided(flat, shape=(Hp, maps, Wp), strides=((maps * row + 1) * it, row * it, it))
+        else:                 # V[y, :, x] = B[y, :, x − y + Hp − 1]: a column is a diagonal
+            V = as_strided(flat[Hp - 1:], shape=(Hp, maps, Wp),
+                           strides=((maps * row - 1) * it, row * it, it))
+        V[...] = P
+        for y in range(1, Hp):
+            np.add(B[y - 1], lam, out=tmp)
+            np.minimum(B[y], tmp, out=B[y])
+        for y in range(Hp - 2, -1, -1):
+            np.add(B[y + 1], lam, out=tmp)
+            np.minimum(B[y], tmp, out=B[y])
+        P = V.copy()
+    out = np.exp(-P[pad:pad + H, :, pad:pad + W].transpose(1, 0, 2))
+    return out[0] if single else np.ascontiguousarray(out)
 
 
 def image_edge_map(image: np.ndarray, fx: float, *, blur_px: float = 1.0,

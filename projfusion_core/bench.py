@@ -48,6 +48,8 @@ from typing import Callable
 
 import numpy as np
 
+from projfusion_core.hardware import cpu_flags, has_amx  # noqa: F401  (re-exported)
+
 CONFIGS = ("paper_kitti", "small_cpu")
 PRECISIONS = ("fp32", "bf16", "bf16-all")
 RAW_W, RAW_H = 1242, 375          # a KITTI frame
@@ -71,23 +73,6 @@ def cpu_model_name() -> str:
     except OSError:
         pass
     return platform.processor() or platform.machine()
-
-
-def cpu_flags() -> set[str]:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("flags"):
-                    return set(line.split(":", 1)[1].split())
-    except OSError:
-        pass
-    return set()
-
-
-def has_amx() -> bool:
-    """True when /proc/cpuinfo lists the AMX bf16 and tile flags."""
-    flags = cpu_flags()
-    return "amx_bf16" in flags and "amx_tile" in flags
 
 
 def _cpu_times() -> tuple[float, float]:

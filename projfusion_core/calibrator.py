@@ -31,6 +31,14 @@ PRECISIONS = {"fp32": (None, ()), "bf16": (torch.bfloat16, ("image_encoder",)),
 # autocast off for the point encoder: a policy may not reduce the point encoder alone.
 assert all("image_encoder" in parts for _, parts in PRECISIONS.values()
            if "point_encoder" in parts), "PRECISIONS: the point encoder needs the image encoder's dtype"
+
+
+def part_dtype(precision: str, part: str):
+    """The reduced dtype ``part`` (of :data:`PARTS`) runs in under ``precision``; None = float32."""
+    dtype, parts = PRECISIONS[precision]
+    return dtype if part in parts else None
+
+
 DEFAULT_MODEL = Path(__file__).resolve().parent / "weights" / "small_cpu_synthetic.pt"
 
 # Scales of the placeholder convergence confidence (see ``convergence_confidence``).
@@ -186,12 +194,16 @@ class Calibrator:
         return cls(model, device=device, precision=precision, metadata=metadata)
 
     # ------------------------------------------------------------------ preprocessing
-    def precision_context(self, part: str):
-        """The context ``part`` (of :data:`PARTS`) runs in: autocast where the precision reduces
-        it, nothing otherwise."""
+    def precision_context(self, part: str, precision: str | None = None):
+        """The context ``part`` (of :data:`PARTS`) runs in under ``precision`` (a key of
+        :data:`PRECISIONS`; default the calibrator's): autocast where the precision reduces it,
+        nothing otherwise."""
         if part not in PARTS:
             raise ValueError(f"precision_context: part must be one of {PARTS}, got {part!r}")
-        dtype, parts = PRECISIONS[self.precision]
+        precision = self.precision if precision is None else precision
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {tuple(PRECISIONS)}, got {precision!r}")
+        dtype, parts = PRECISIONS[precision]
         if dtype is None or part not in parts:
             return contextlib.nullcontext()
         return torch.autocast(device_type=self.device.type, dtype=dtype)
@@ -253,15 +265,17 @@ class Calibrator:
         T_inits = np.asarray(T_inits, dtype=np.float64).reshape(-1, 4, 4)
         return self.calibrate_batch([(image_rgb, points, K, T_inits)], steps)[0]
 
-    def _refine(self, cache: EncoderCache, T_inits: np.ndarray, K_model: np.ndarray, steps: int
-                ) -> tuple[list[np.ndarray], np.ndarray, list[float]]:
+    def _refine(self, cache: EncoderCache, T_inits: np.ndarray, K_model: np.ndarray, steps: int,
+                precision: str | None = None) -> tuple[list[np.ndarray], np.ndarray, list[float]]:
         """``steps`` updates of the extrinsics ``T_inits`` (M, 4, 4) with a cache of M rows →
-        (the extrinsics after each step, each (M, 4, 4) float64; the last ξ (M, 6); ms per step)."""
+        (the extrinsics after each step, each (M, 4, 4) float64; the last ξ (M, 6); ms per step).
+        The steps run in ``precision``'s context for the ``step`` part (default: the
+        calibrator's precision)."""
         T = torch.from_numpy(np.asarray(T_inits, dtype=np.float64)).to(self.device, torch.float32)
         K_t = torch.from_numpy(np.asarray(K_model, dtype=np.float64)).to(self.device, torch.float32)
         per_step, step_ms = [], []
         xi = torch.zeros(T.shape[0], 6, device=self.device)
-        with self.precision_context("step"):
+        with self.precision_context("step", precision):
             for _ in range(steps):
                 ts = time.perf_counter()
                 xi = self.model.step(cache, T, K_t).float()
@@ -273,32 +287,55 @@ class Calibrator:
     @torch.inference_mode()
     def calibrate_probed(self, image_rgb: np.ndarray, points: np.ndarray, K: np.ndarray,
                          T_init: np.ndarray, steps: int, probe_offsets: np.ndarray,
-                         probe_step: int | None = None) -> tuple[CalibrationResult, list[CalibrationResult]]:
-        """Calibrate from ``T_init`` (``steps`` ≥ 1 steps) with probes: step ``probe_step``
-        (1-based; default the last) runs in one batch for the estimate before it, ``T_prev``, and
-        for the M probes ``G_j·T_prev`` (``probe_offsets`` (M, 4, 4)); the encoders run once.
+                         probe_step: int | None = None, probe_precision: str | None = None
+                         ) -> tuple[CalibrationResult, list[CalibrationResult]]:
+        """Calibrate from ``T_init`` (``steps`` ≥ 1 steps) with probes: at step ``probe_step``
+        (1-based; default the last) the M probes ``G_j·T_prev`` (``probe_offsets`` (M, 4, 4);
+        ``T_prev`` the estimate before that step) take one step as well; the encoders run once.
         Returns (main result, the M probe results, each one step from its start) — probes that
-        land near the main run's result of that step say the network's update is consistent."""
+        land near the main run's result of that step say the network's update is consistent.
+
+        ``probe_precision`` (a key of :data:`PRECISIONS`): None runs the probes in the main run's
+        batch, in the calibrator's precision; a precision runs them in a batch of their own with
+        that precision's step (e.g. ``"bf16-all"``: on an AMX CPU a batch of 7 probe steps costs
+        ~0.4× fp32's); the main run is the same either way."""
         probe_step = steps if probe_step is None else probe_step
         if steps < 1 or not 1 <= probe_step <= steps:
             raise ValueError(f"calibrate_probed: steps must be >= 1 and 1 <= probe_step <= steps, "
                              f"got steps={steps}, probe_step={probe_step}")
+        if probe_precision is not None and probe_precision not in PRECISIONS:
+            raise ValueError(f"calibrate_probed: probe_precision must be None or one of "
+                             f"{tuple(PRECISIONS)}, got {probe_precision!r}")
         cache, owners, T_all, K_all, timings = self._prepare_encode([(image_rgb, points, K, T_init)])
         before, _, ms_before = self._refine(cache, T_all, K_all, probe_step - 1)
         T_prev = before[-1] if before else T_all
-        starts = np.concatenate([T_prev, np.asarray(probe_offsets, dtype=np.float64).reshape(-1, 4, 4)
-                                 @ T_prev[0]])
-        n = starts.shape[0]
-        probed, xi_probed, ms_probed = self._refine(
-            cache.select(torch.zeros(n, dtype=torch.long, device=self.device)), starts,
-            np.repeat(K_all[:1], n, axis=0), 1)
-        after, xi_after, ms_after = self._refine(cache, probed[0][:1], K_all, steps - probe_step)
+        probe_starts = np.asarray(probe_offsets, dtype=np.float64).reshape(-1, 4, 4) @ T_prev[0]
+        m = probe_starts.shape[0]
+
+        def one_step(starts: np.ndarray, precision: str | None):
+            return self._refine(cache.select(torch.zeros(len(starts), dtype=torch.long,
+                                                         device=self.device)),
+                                starts, np.repeat(K_all[:1], len(starts), axis=0), 1, precision)
+
+        if probe_precision is None:
+            stepped, xi_stepped, ms_probed = one_step(np.concatenate([T_prev, probe_starts]), None)
+            main_step, probe_T, xi_probes = stepped[0][:1], stepped[0][1:], xi_stepped[1:]
+            xi_main = xi_stepped[:1]
+        else:
+            own, xi_main, ms_main = one_step(T_prev, None)
+            probe_T, xi_probes, ms_p = (one_step(probe_starts, probe_precision) if m
+                                        else ([np.zeros((0, 4, 4))], np.zeros((0, 6)), [0.0]))
+            probe_T = probe_T[0]
+            main_step = own[0]
+            ms_probed = [ms_main[0] + ms_p[0]]
+        after, xi_after, ms_after = self._refine(cache, main_step, K_all, steps - probe_step)
         step_ms = ms_before + ms_probed + ms_after
-        timings.update(steps_ms=step_ms, probes=n - 1, probe_step=probe_step,
+        timings.update(steps_ms=step_ms, probes=m, probe_step=probe_step,
+                       probe_precision=probe_precision or self.precision,
                        total_ms=timings["preprocess_ms"] + timings["encoders_ms"] + sum(step_ms))
-        xi_last = xi_after if after else xi_probed[:1]
-        main = self._results([0], 1, T_all, [*before, probed[0][:1], *after], xi_last, timings)[0][0]
-        probes = self._results([0] * (n - 1), 1, starts[1:], [probed[0][1:]], xi_probed[1:], timings)[0]
+        xi_last = xi_after if after else xi_main
+        main = self._results([0], 1, T_all, [*before, main_step, *after], xi_last, timings)[0][0]
+        probes = self._results([0] * m, 1, probe_starts, [probe_T], xi_probes, timings)[0]
         return main, probes
 
     @torch.inference_mode()

@@ -21,10 +21,13 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from .alignment_score import AlignmentScorer, auroc
-from .calibrator import CalibrationResult, Calibrator
+from .calibrator import PRECISIONS, CalibrationResult, Calibrator, part_dtype
 from .geometry import calibration_errors, se3_exp_np
+from .hardware import bf16_is_fast
 
 ORIGINS = ("estimate", "first_step", "initial")
+# the probes' step precision where bf16 is fast (ConfidenceEstimator's probe_precision="auto")
+DEFAULT_PROBE_PRECISION = "bf16-all"
 FEATURES = ("log_spread_rot_deg", "log_spread_trans_cm", "align_fraction", "align_margin",
             "log_step_rot_deg", "log_step_trans_cm")
 
@@ -144,11 +147,21 @@ class ConfidenceEstimator:
             fitted with (``fit.estimator``); its origin is the default here. Held-out AUROC(L2) of the
             shipped model's fitted mappings: first_step 0.77, initial 0.76, estimate 0.46.
         use_alignment: compute the alignment signal (costs one edge map per frame).
+        probe_precision: the precision (a key of ``calibrator.PRECISIONS``) of the K − 1 other
+            starts' step with the ``estimate`` and ``first_step`` origins; the main run keeps the
+            calibrator's precision and its result is that of a plain calibration. ``"auto"``
+            (default): the fitted mapping's setting (``fit.estimator.probe_precision``; else
+            ``DEFAULT_PROBE_PRECISION``, ``"bf16-all"``) where
+            bf16 is fast on the calibrator's device (``hardware.bf16_is_fast``), else None;
+            None (also chosen when the precision's step dtype is the calibrator's own): the starts
+            run in the main run's batch and precision. The spreads are measured
+            in degrees and centimetres; bf16's effect on them (~0.4 cm) is far below their scale.
     """
 
     def __init__(self, calibrator: Calibrator, mapping: ConfidenceMapping | None = None,
                  hypotheses: int = 8, hypothesis_rot_deg: float = 2.0, hypothesis_trans_m: float = 0.1,
-                 use_alignment: bool = True, seed: int = 0, origin: str | None = None) -> None:
+                 use_alignment: bool = True, seed: int = 0, origin: str | None = None,
+                 probe_precision: str | None = "auto") -> None:
         self.calibrator = calibrator
         meta = calibrator.metadata.get("confidence_mapping") if calibrator.metadata else None
         self.mapping = mapping or (ConfidenceMapping.from_dict(meta) if meta else default_mapping())
@@ -157,11 +170,23 @@ class ConfidenceEstimator:
         self.origin = origin or fitted.get("origin", "initial" if self.mapping.fit.get("samples") else "first_step")
         if self.origin not in ORIGINS:
             raise ValueError(f"ConfidenceEstimator: origin must be one of {ORIGINS}, got {self.origin!r}")
+        if probe_precision == "auto":
+            wanted = fitted.get("probe_precision", DEFAULT_PROBE_PRECISION)
+            fast = bf16_is_fast(getattr(calibrator, "device", "cpu"))
+            probe_precision = wanted if wanted is None or fast else None
+        if probe_precision is not None and probe_precision not in PRECISIONS:
+            raise ValueError(f"ConfidenceEstimator: probe_precision must be 'auto', None or one of "
+                             f"{tuple(PRECISIONS)}, got {probe_precision!r}")
+        own = getattr(calibrator, "precision", "fp32")
+        if probe_precision is not None and own in PRECISIONS and \
+                part_dtype(probe_precision, "step") == part_dtype(own, "step"):
+            probe_precision = None            # the same step dtype: share the main run's batch
+        self.probe_precision = probe_precision
         self.offsets = hypothesis_offsets(hypotheses, hypothesis_rot_deg, hypothesis_trans_m, seed)
         self.use_alignment = use_alignment
         self.settings = {"origin": self.origin, "hypotheses": int(hypotheses),
                          "hypothesis_rot_deg": hypothesis_rot_deg, "hypothesis_trans_m": hypothesis_trans_m,
-                         "seed": seed}
+                         "seed": seed, "probe_precision": probe_precision}
 
     def features(self, image: np.ndarray, points: np.ndarray, K: np.ndarray, T_init: np.ndarray,
                  steps: int = 3, D=None, distortion_model: str = "") -> tuple[CalibrationResult, dict, list]:
@@ -170,7 +195,8 @@ class ConfidenceEstimator:
         if self.origin in ("estimate", "first_step"):
             k = steps if self.origin == "estimate" else 1
             main, others = self.calibrator.calibrate_probed(image, points, K, T_init, steps,
-                                                            self.offsets[1:], probe_step=k)
+                                                            self.offsets[1:], probe_step=k,
+                                                            probe_precision=self.probe_precision)
             ref = main.per_step[k - 1] if main.per_step else main.T_cl   # main's result of step k
         else:
             results = self.calibrator.calibrate_hypotheses(image, points, K, self.offsets @ T_init, steps)

@@ -309,6 +309,25 @@ def test_max_decay_transform_matches_brute_force_for_one_map_and_a_stack():
     np.testing.assert_allclose(stacked[1], gamma ** np.maximum(np.abs(yy - 4), np.abs(xx - 6)), rtol=1e-5)
 
 
+def test_max_decay_transform_range_and_borders():
+    # A pure cone from one edge pixel near a corner of a wide, short image: the transform is
+    # γ^d∞ up to the range where it falls below the tolerance (paths that run diagonally out of
+    # the image and back must not be lost), and below the tolerance beyond it.
+    from projfusion_core.alignment_score import DECAY_TOLERANCE, _max_decay_transform
+    gamma = 0.8
+    E = np.zeros((7, 300), np.float32)
+    E[1, 2] = 1.0
+    E[6, 290] = 0.5
+    yy, xx = np.mgrid[0:7, 0:300]
+    cone = np.maximum(gamma ** np.maximum(np.abs(yy - 1), np.abs(xx - 2)),
+                      0.5 * gamma ** np.maximum(np.abs(yy - 6), np.abs(xx - 290)))
+    out = _max_decay_transform(E, gamma)
+    near = cone >= DECAY_TOLERANCE
+    np.testing.assert_allclose(out[near], cone[near], rtol=2e-5)
+    assert np.all(np.abs(out - cone) < DECAY_TOLERANCE)
+    assert near.sum() < near.size                 # the test does reach beyond the range
+
+
 def test_t_ref_crop_matches_the_whole_cloud_on_real_frames(real_frames, real_scorers):
     # The T_ref path extracts edges from the points near the view only (rings ranked on the
     # whole cloud first); for extrinsics near T_ref the weighted scores must match those of a

@@ -89,3 +89,44 @@ def test_probes_run_with_the_last_step():
     np.testing.assert_allclose(main1.T_cl, plain.T_cl, atol=1e-5)
     with pytest.raises(ValueError, match="steps must be >= 1"):
         cal.calibrate_probed(image, pts, K, T0, 0, offsets)
+
+
+def test_probes_in_their_own_reduced_precision_batch():
+    # probe_precision runs the probes' step in a batch of its own under bf16 autocast: the main
+    # run stays exactly the plain fp32 calibration, the probes move by bf16 rounding only.
+    torch.manual_seed(1)
+    cal = Calibrator(ProjFusion(tiny_config()))
+    image, pts, K = random_frame(np.random.default_rng(6), n=4000)
+    T0 = kitti_like_T()
+    offsets = hypothesis_offsets(4, 2.0, 0.1, seed=0)[1:]
+    plain = cal.calibrate(image, pts, K, T0, 3)
+    ref_main, ref_probes = cal.calibrate_probed(image, pts, K, T0, 3, offsets, probe_step=1)
+    main, probes = cal.calibrate_probed(image, pts, K, T0, 3, offsets, probe_step=1,
+                                        probe_precision="bf16-all")
+    for a, b in zip(main.per_step, plain.per_step):
+        np.testing.assert_allclose(a, b, atol=1e-5)
+    assert len(probes) == 3 and main.timings["probe_precision"] == "bf16-all"
+    moved = [np.abs(p.T_cl - r.T_cl).max() for p, r in zip(probes, ref_probes)]
+    assert 0 < max(moved) < 5e-3          # bf16 (8-bit mantissa) changed them, a little
+    with pytest.raises(ValueError, match="probe_precision"):
+        cal.calibrate_probed(image, pts, K, T0, 3, offsets, probe_precision="int4")
+
+
+def test_probe_precision_choice(monkeypatch):
+    import projfusion_core.confidence as confidence
+    model = ProjFusion(tiny_config())
+    fp32, all16 = Calibrator(model), Calibrator(model, precision="bf16-all")
+    monkeypatch.setattr(confidence, "bf16_is_fast", lambda device: True)
+    assert ConfidenceEstimator(fp32, mapping=default_mapping()).probe_precision == "bf16-all"
+    # the calibrator's step already runs in bf16: the probes share its batch
+    assert ConfidenceEstimator(all16, mapping=default_mapping()).probe_precision is None
+    # a mapping fitted with fp32 probes keeps them
+    fitted = default_mapping()
+    fitted.fit = {"samples": 10, "estimator": {"origin": "first_step", "probe_precision": None}}
+    assert ConfidenceEstimator(fp32, mapping=fitted).probe_precision is None
+    assert ConfidenceEstimator(fp32, mapping=fitted, probe_precision="bf16-all").probe_precision == "bf16-all"
+    monkeypatch.setattr(confidence, "bf16_is_fast", lambda device: False)
+    est = ConfidenceEstimator(fp32, mapping=default_mapping())
+    assert est.probe_precision is None and est.settings["probe_precision"] is None
+    with pytest.raises(ValueError, match="probe_precision"):
+        ConfidenceEstimator(fp32, mapping=default_mapping(), probe_precision="fp8")

@@ -284,7 +284,8 @@ class StationaryCalibrator:
         return [CalibrationResult(T_cl=np.array(T, dtype=np.float64), per_step=[T] * steps,
                                   confidence=1.0, xi_last=np.zeros(6)) for T in T_inits]
 
-    def calibrate_probed(self, image, points, K, T_init, steps, probe_offsets, probe_step=None):
+    def calibrate_probed(self, image, points, K, T_init, steps, probe_offsets, probe_step=None,
+                         probe_precision=None):
         main = self.calibrate_hypotheses(image, points, K, np.asarray(T_init)[None], steps)[0]
         return main, self.calibrate_hypotheses(image, points, K, probe_offsets @ main.T_cl, 1)
 
