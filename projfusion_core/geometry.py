@@ -461,6 +461,3 @@ def project_points_np(points_cam: np.ndarray, K: np.ndarray,
     return uv.numpy(), valid.numpy()
 
 
-def scale_intrinsics_np(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
-    """numpy float64 version of :func:`scale_intrinsics`: ``diag(sx, sy, 1)·K``."""
-    return np.diag([float(sx), float(sy), 1.0]) @ np.asarray(K, dtype=np.float64)

@@ -270,7 +270,9 @@ def test_scale_intrinsics():
     Ks = g.scale_intrinsics(K, 0.5, 0.25)
     expected = torch.tensor([[350.0, 0.0, 300.0], [0.0, 177.5, 45.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
     assert torch.equal(Ks, expected)
-    np.testing.assert_array_equal(g.scale_intrinsics_np(K.numpy(), 0.5, 0.25), expected.numpy())
+    # the numpy twin used by preprocessing agrees
+    from projfusion_core.data.preprocessing import scale_K
+    np.testing.assert_array_equal(scale_K(K.numpy(), 0.5, 0.25), expected.numpy())
     # a point projects to the scaled pixel coordinate
     p = torch.tensor([[1.0, -0.5, 4.0]], dtype=torch.float64)
     uv, _ = g.project_points(p, K)
