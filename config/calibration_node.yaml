@@ -61,11 +61,12 @@ projfusion_calibrator:
     # Default: 0.5. (runtime)
     min_confidence: 0.5
     # Confidence of an estimate, number of hypotheses K (>= 1): K > 1 = the fitted confidence
-    # (the frame is refined from K starts around the current extrinsic in one batch; their
-    # spread and the network-free LiDAR-edge / image-edge alignment are mapped to [0, 1] by
-    # the mapping fitted into the checkpoint, else a hand-set default). Costs about K times the
-    # refinement steps (the encoders run once) plus one edge map a frame. 1 = the network's own
-    # convergence confidence (fastest, weakest). Default: 8.
+    # (K - 1 starts around the initial extrinsic take the first refinement step beside the
+    # main run, sharing its encoder outputs - in bf16 where bf16 is fast; their spread and the
+    # network-free LiDAR-edge / image-edge alignment are mapped to [0, 1] by the mapping fitted
+    # into the checkpoint, else a hand-set default). Costs K - 1 extra steps plus one edge map
+    # a frame: with K = 8, 1.6x a plain 3-step frame of the paper's network on a 2-core AMX
+    # CPU. 1 = the network's own convergence confidence (fastest, weakest). Default: 8.
     confidence_hypotheses: 8
 
     # --- temporal fusion ----------------------------------------------------------------------

@@ -13,7 +13,8 @@ One run measures
   refinement step, the per-frame total of the real ``Calibrator.calibrate_batch`` path for 1 and
   3 steps, and (batch 1) ``projfusion_core.confidence.ConfidenceEstimator`` on the frame
   (``confidence``: its whole call, which replaces a plain calibration; ``confidence_extra``:
-  that minus the plain 3-step frame; null when the module is missing);
+  that minus the plain 3-step frame; ``confidence_ratio_3step``: their ratio, the "K = 8 costs
+  < 2× a plain run" figure; null when the module is missing);
 * the FLOPs per stage (counted with ``torch.utils.flop_counter.FlopCounterMode``) and the achieved
   GFLOP/s; ``efficiency`` = the time that arithmetic takes at the matmul peak of the dtype each
   part runs in (``floor_ms_3step``) / the measured 3-step frame. FLOPs are those of the plain
@@ -353,6 +354,7 @@ def bench_config(name: str, precision: str, batches: list[int], repeats: int,
             "stages_ms": {k: (None if v is None else v.get("ms")) for k, v in st.items()},
             "stages_cpu_ms": {k: v.get("cpu_ms") for k, v in st.items() if v and "cpu_ms" in v},
             "confidence_note": (st.get("confidence") or {}).get("note"),
+            "confidence_ratio_3step": (st.get("confidence_extra") or {}).get("ratio_to_3step"),
             "gflop": gflop_frame_3, "gflop_1step": gflop_frame_1,
             "gflop_stages": flops,
             "gflops_achieved": gflop_frame_3 / (frame3 * 1e-3),
@@ -429,7 +431,7 @@ def format_table(result: dict) -> str:
                  f"FPS+kNN 8192 pts {result['fps_knn_ms_8192']:.2f} ms")
     lines.append("")
     hdr = (f"{'config':<12} {'prec':<8} {'B':>2} {'1 step':>8} {'3 steps':>8} {'3/1':>5} "
-           f"{'cpu 3st':>8} {'GFLOP':>6} {'GFLOP/s':>8} {'eff':>5} {'RSS MB':>7}")
+           f"{'cpu 3st':>8} {'GFLOP':>6} {'GFLOP/s':>8} {'eff':>5} {'RSS MB':>7} {'conf/3st':>8}")
     lines.append("per frame (ms)")
     lines.append(hdr)
     for r in result["runs"]:
@@ -437,11 +439,12 @@ def format_table(result: dict) -> str:
                      f"{r['frame_ms_1step']:>8.1f} {r['frame_ms_3step']:>8.1f} "
                      f"{r['ratio_3step_1step']:>5.2f} {r['frame_cpu_ms_3step']:>8.1f} "
                      f"{r['gflop']:>6.1f} {r['gflops_achieved']:>8.0f} {r['efficiency']:>5.2f} "
-                     f"{r['peak_rss_mb']:>7.0f}")
+                     f"{r['peak_rss_mb']:>7.0f} {_fmt(r.get('confidence_ratio_3step'), 2):>8}")
     lines.append("")
     lines.append("stages (ms for the whole batch; preprocessing per frame)")
     names = [s for s in STAGE_ORDER if any(s in r["stages_ms"] for r in result["runs"])]
-    lines.append(f"{'config/prec/B':<23} " + " ".join(f"{s[:9]:>9}" for s in names))
+    label = {"confidence": "conf", "confidence_extra": "conf_xtra"}
+    lines.append(f"{'config/prec/B':<23} " + " ".join(f"{label.get(s, s)[:9]:>9}" for s in names))
     for r in result["runs"]:
         tag = f"{r['config'][:10]}/{r['precision']}/{r['batch']}"
         lines.append(f"{tag:<23} " + " ".join(f"{_fmt(r['stages_ms'].get(s)):>9}" for s in names))

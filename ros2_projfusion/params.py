@@ -95,10 +95,11 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "go to the fusion, whose accepted extrinsic is published on ~/extrinsic.",
               runtime=True),
     ParamSpec("confidence_hypotheses", "confidence_hypotheses", 8, "hypotheses",
-              "Confidence of an estimate: K > 1 = the fitted confidence (the frame refined from "
-              "K starts around the current extrinsic in one batch, their spread plus the "
-              "network-free edge-alignment signal, mapped by the checkpoint's fitted mapping or "
-              "a hand-set default); 1 = the network's own convergence confidence (fastest)."),
+              "Confidence of an estimate: K > 1 = the fitted confidence (K - 1 starts around the "
+              "initial extrinsic take the first refinement step beside the main run, their spread "
+              "plus the network-free edge-alignment signal, mapped by the checkpoint's fitted "
+              "mapping or a hand-set default; K - 1 extra steps and one edge map a frame); 1 = the "
+              "network's own convergence confidence (fastest)."),
     ParamSpec("fusion.window_size", "fusion_window_size", 10, "estimates",
               "Temporal fusion: the accepted extrinsic follows the robust mean of the last this "
               "many estimates (with hysteresis and a rate limit); 1 = no fusion, every estimate "

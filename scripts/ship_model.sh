@@ -14,11 +14,11 @@ projfusion-train --config config/train_small_cpu.yaml            # stage 1: 500 
 projfusion-train --config config/train_small_cpu_finetune.yaml   # stage 2: 4,000 scenes, from stage 1
 projfusion-train --config config/train_small_cpu_stage3.yaml     # stage 3: same scenes, from stage 2, lower lr
 cp runs/small_cpu_s3/best.pt "$W/small_cpu_synthetic.pt"
-python -m projfusion_core.confidence --checkpoint "$W/small_cpu_synthetic.pt" --frames 150 --seed 777 --origin first_step \
+python -m projfusion_core.confidence --checkpoint "$W/small_cpu_synthetic.pt" --frames 450 --seed 777 --origin first_step \
     --rows runs/confidence_fit_rows.json
 projfusion-eval --dataset synthetic --seed 12345 --frames 200 --perturb 10 0.5 --steps 3 \
     --json "$W/eval_synthetic_r10_t0.5.json"
-projfusion-eval --dataset synthetic --seed 12345 --frames 100 --perturb 10 0.5 --steps 3 --confidence \
+projfusion-eval --dataset synthetic --seed 12345 --frames 300 --perturb 10 0.5 --steps 3 --confidence \
     --json "$W/eval_synthetic_confidence.json"
 projfusion-eval --dataset real --root ../shared/data/real --perturb 10 0.5 --draws 5 --seed 0 \
     --json "$W/eval_real_r10_t0.5.json"
