@@ -380,8 +380,12 @@ def _max_decay_transform(E: np.ndarray, gamma: float, tol: float = DECAY_TOLERAN
     if single:
         C = C[None]
     maps, H, W = C.shape
+    if not (0.0 < gamma <= 1.0 and 0.0 < tol < 1.0):
+        raise ValueError(f"_max_decay_transform: needs 0 < gamma <= 1 and 0 < tol < 1, got {gamma}, {tol}")
     lam = np.float32(-math.log(gamma))
-    pad = min(int(math.ceil(-math.log(tol) / float(lam))), max(H, W))
+    # farther than max(H, W) − 1 no two pixels are; γ = 1 (no decay) needs that whole range
+    reach = int(math.ceil(-math.log(tol) / float(lam))) if lam > 0 else max(H, W)
+    pad = max(1, min(reach, max(H, W) - 1))
     Hp, Wp = H + 2 * pad, W + 2 * pad
     # one axis move (cost λ) before the diagonal ones
     r = C.copy()

@@ -298,7 +298,8 @@ class Calibrator:
         ``probe_precision`` (a key of :data:`PRECISIONS`): None runs the probes in the main run's
         batch, in the calibrator's precision; a precision runs them in a batch of their own with
         that precision's step (e.g. ``"bf16-all"``: on an AMX CPU a batch of 7 probe steps costs
-        ~0.4× fp32's); the main run is the same either way."""
+        ~0.4× fp32's); the main run equals a plain calibration either way (to float rounding:
+        a batch of one instead of 1 + M)."""
         probe_step = steps if probe_step is None else probe_step
         if steps < 1 or not 1 <= probe_step <= steps:
             raise ValueError(f"calibrate_probed: steps must be >= 1 and 1 <= probe_step <= steps, "

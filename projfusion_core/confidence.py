@@ -182,11 +182,14 @@ class ConfidenceEstimator:
                 part_dtype(probe_precision, "step") == part_dtype(own, "step"):
             probe_precision = None            # the same step dtype: share the main run's batch
         self.probe_precision = probe_precision
+        # what the probes' step really runs in (recorded with a fitted mapping): the probe
+        # precision, else the calibrator's own where that reduces the step
+        ran_in = probe_precision or (own if own in PRECISIONS and part_dtype(own, "step") else None)
         self.offsets = hypothesis_offsets(hypotheses, hypothesis_rot_deg, hypothesis_trans_m, seed)
         self.use_alignment = use_alignment
         self.settings = {"origin": self.origin, "hypotheses": int(hypotheses),
                          "hypothesis_rot_deg": hypothesis_rot_deg, "hypothesis_trans_m": hypothesis_trans_m,
-                         "seed": seed, "probe_precision": probe_precision}
+                         "seed": seed, "probe_precision": ran_in}
 
     def features(self, image: np.ndarray, points: np.ndarray, K: np.ndarray, T_init: np.ndarray,
                  steps: int = 3, D=None, distortion_model: str = "") -> tuple[CalibrationResult, dict, list]:

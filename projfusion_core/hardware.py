@@ -37,5 +37,9 @@ def bf16_is_fast(device) -> bool:
 
     device = torch.device(device)
     if device.type == "cuda":
-        return bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
+        if not torch.cuda.is_available():
+            return False
+        # native bf16 tensor cores from compute capability 8 (Ampere) on; older GPUs emulate it
+        major, _ = torch.cuda.get_device_capability(device)
+        return major >= 8
     return device.type == "cpu" and has_amx()

@@ -328,6 +328,22 @@ def test_max_decay_transform_range_and_borders():
     assert near.sum() < near.size                 # the test does reach beyond the range
 
 
+@pytest.mark.parametrize("shape", [(1, 1), (1, 7), (7, 1), (2, 2), (11, 3), (13, 4)])
+def test_max_decay_transform_small_and_tall_images(shape):
+    from projfusion_core.alignment_score import _max_decay_transform
+    rng = np.random.default_rng(sum(shape))
+    E = (rng.random(shape) ** 4).astype(np.float32)
+    yy, xx = np.mgrid[0:shape[0], 0:shape[1]]
+    for gamma in (0.3, 0.9):
+        brute = np.array([[(E * gamma ** np.maximum(np.abs(yy - y), np.abs(xx - x))).max()
+                           for x in range(shape[1])] for y in range(shape[0])])
+        np.testing.assert_allclose(_max_decay_transform(E, gamma), brute, rtol=1e-5, atol=1e-7)
+    # no decay: every pixel sees the maximum
+    np.testing.assert_allclose(_max_decay_transform(E, 1.0), np.full(shape, E.max()), rtol=1e-6)
+    with pytest.raises(ValueError, match="gamma"):
+        _max_decay_transform(E, 0.0)
+
+
 def test_t_ref_crop_matches_the_whole_cloud_on_real_frames(real_frames, real_scorers):
     # The T_ref path extracts edges from the points near the view only (rings ranked on the
     # whole cloud first); for extrinsics near T_ref the weighted scores must match those of a

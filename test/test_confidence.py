@@ -108,6 +108,19 @@ def test_probes_in_their_own_reduced_precision_batch():
     assert len(probes) == 3 and main.timings["probe_precision"] == "bf16-all"
     moved = [np.abs(p.T_cl - r.T_cl).max() for p, r in zip(probes, ref_probes)]
     assert 0 < max(moved) < 5e-3          # bf16 (8-bit mantissa) changed them, a little
+    # probes at the last step: the main run's last update is its own, not a probe's
+    main3, probes3 = cal.calibrate_probed(image, pts, K, T0, 3, offsets, probe_precision="bf16-all")
+    np.testing.assert_allclose(main3.T_cl, plain.T_cl, atol=1e-5)
+    np.testing.assert_allclose(main3.xi_last, plain.xi_last, atol=1e-5)
+    _, ref3 = cal.calibrate_probed(image, pts, K, T0, 3, offsets)
+    for p, r in zip(probes3, ref3):   # each probe's update is its own (bf16 rounding apart)
+        np.testing.assert_allclose(p.xi_last, r.xi_last, atol=5e-3)
+    assert len({tuple(np.round(p.xi_last, 8)) for p in probes3}) == len(probes3)   # not copies
+    # no probes at all
+    main0, none = cal.calibrate_probed(image, pts, K, T0, 3, offsets[:0], probe_step=1,
+                                       probe_precision="bf16-all")
+    assert none == [] and main0.timings["probes"] == 0
+    np.testing.assert_allclose(main0.T_cl, plain.T_cl, atol=1e-5)
     with pytest.raises(ValueError, match="probe_precision"):
         cal.calibrate_probed(image, pts, K, T0, 3, offsets, probe_precision="int4")
 
@@ -118,8 +131,10 @@ def test_probe_precision_choice(monkeypatch):
     fp32, all16 = Calibrator(model), Calibrator(model, precision="bf16-all")
     monkeypatch.setattr(confidence, "bf16_is_fast", lambda device: True)
     assert ConfidenceEstimator(fp32, mapping=default_mapping()).probe_precision == "bf16-all"
-    # the calibrator's step already runs in bf16: the probes share its batch
-    assert ConfidenceEstimator(all16, mapping=default_mapping()).probe_precision is None
+    # the calibrator's step already runs in bf16: the probes share its batch (and the mapping
+    # records that they ran in bf16)
+    shared = ConfidenceEstimator(all16, mapping=default_mapping())
+    assert shared.probe_precision is None and shared.settings["probe_precision"] == "bf16-all"
     # a mapping fitted with fp32 probes keeps them
     fitted = default_mapping()
     fitted.fit = {"samples": 10, "estimator": {"origin": "first_step", "probe_precision": None}}
