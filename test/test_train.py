@@ -231,3 +231,25 @@ def test_resumed_best_is_rescored_under_the_new_rule():
     assert new["score"] == [-1.5] and new["select_by"] == "error" and new["step"] == 500
     assert tuple(new["score"]) == selection_score(final, "error")
     assert rescore_best(None, "error") is None
+
+
+def test_change_model_config_script_moves_weights_to_a_larger_image(tmp_path):
+    # scripts/change_model_config.py: the experiment config (a 224×448 small_cpu) takes the
+    # shipped weights unchanged, and its encoder runs at the new grid; a config whose shapes
+    # differ is refused with the file names in the message.
+    sys.path.insert(0, str(REPO_ROOT / "scripts"))
+    import change_model_config
+    from projfusion_core.checkpoint import load_checkpoint
+    out = tmp_path / "448.pt"
+    shipped = REPO_ROOT / "projfusion_core" / "weights" / "small_cpu_synthetic.pt"
+    exp = REPO_ROOT / "config" / "experiments" / "small_cpu_448.yaml"
+    assert change_model_config.main([str(shipped), str(exp), str(out)]) == 0
+    big, meta = load_checkpoint(out)
+    small, _ = load_checkpoint(shipped)
+    assert big.config.image_size == (224, 448) and "confidence_mapping" not in meta
+    for (k, a), (_, b) in zip(small.state_dict().items(), big.state_dict().items()):
+        assert torch.equal(a, b), k
+    with torch.no_grad():
+        tokens = big.image_encoder(torch.zeros(1, 3, 224, 448))
+    assert tokens.shape[1] == 16 * 32
+    assert change_model_config.main([str(shipped), "paper_kitti", str(tmp_path / "x.pt")]) == 2
