@@ -3,6 +3,13 @@
 # the image resolution limits the translation. First:
 #   python scripts/change_model_config.py projfusion_core/weights/small_cpu_synthetic.pt \
 #       config/experiments/small_cpu_448.yaml runs/small_cpu_448_init.pt
+# Result (session 4, seed 3, 2,000 steps = 64 k samples, ~50 min on the 2-core CPU; best.pt = step
+# 2,000): on its 64 validation scenes, step 3, 1.03° / 9.25 cm / L2 20.3 % against the shipped
+# 112×224 model's 1.155° / 9.42 cm / 7.8 % on the same scenes and perturbations;
+# `projfusion-eval --checkpoint runs/small_cpu_448/best.pt --dataset synthetic --seed 12345
+# --frames 200 --perturb 10 0.5 --steps 3`: 1.054° / 9.213 cm / L1 1.0 % / L2 14.5 % against
+# the shipped 1.148° / 9.235 cm / 0.5 % / 11.0 %. Rotation improves, translation does not move
+# in this budget: twice the resolution is not what holds the translation at 9 cm short-term.
 train:
   model: config/experiments/small_cpu_448.yaml
   init_checkpoint: runs/small_cpu_448_init.pt
