@@ -249,9 +249,9 @@ class Calibrator:
         """Encode prepared frames (model-size images, n×3 points) as one batch."""
         img = torch.from_numpy(np.stack(images)).to(self.device)
         pts = torch.from_numpy(np.stack(points)).to(self.device)
-        reduced = PRECISIONS[self.precision][1]
         with self.precision_context("image_encoder"):
-            cache = self.model.encode_uint8(img, pts, point_encoder_fp32="point_encoder" not in reduced)
+            cache = self.model.encode_uint8(
+                img, pts, point_encoder_fp32=part_dtype(self.precision, "point_encoder") is None)
         return cache
 
     def calibrate(self, image_rgb: np.ndarray, points: np.ndarray, K: np.ndarray,
@@ -318,16 +318,14 @@ class Calibrator:
                                                          device=self.device)),
                                 starts, np.repeat(K_all[:1], len(starts), axis=0), 1, precision)
 
-        if probe_precision is None:
+        if probe_precision is None or m == 0:
             stepped, xi_stepped, ms_probed = one_step(np.concatenate([T_prev, probe_starts]), None)
             main_step, probe_T, xi_probes = stepped[0][:1], stepped[0][1:], xi_stepped[1:]
             xi_main = xi_stepped[:1]
         else:
             own, xi_main, ms_main = one_step(T_prev, None)
-            probe_T, xi_probes, ms_p = (one_step(probe_starts, probe_precision) if m
-                                        else ([np.zeros((0, 4, 4))], np.zeros((0, 6)), [0.0]))
-            probe_T = probe_T[0]
-            main_step = own[0]
+            probed, xi_probes, ms_p = one_step(probe_starts, probe_precision)
+            main_step, probe_T = own[0], probed[0]
             ms_probed = [ms_main[0] + ms_p[0]]
         after, xi_after, ms_after = self._refine(cache, main_step, K_all, steps - probe_step)
         step_ms = ms_before + ms_probed + ms_after

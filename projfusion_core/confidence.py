@@ -178,13 +178,13 @@ class ConfidenceEstimator:
             raise ValueError(f"ConfidenceEstimator: probe_precision must be 'auto', None or one of "
                              f"{tuple(PRECISIONS)}, got {probe_precision!r}")
         own = getattr(calibrator, "precision", "fp32")
-        if probe_precision is not None and own in PRECISIONS and \
-                part_dtype(probe_precision, "step") == part_dtype(own, "step"):
+        own_step = part_dtype(own, "step") if own in PRECISIONS else None
+        if probe_precision is not None and part_dtype(probe_precision, "step") == own_step:
             probe_precision = None            # the same step dtype: share the main run's batch
         self.probe_precision = probe_precision
         # what the probes' step really runs in (recorded with a fitted mapping): the probe
         # precision, else the calibrator's own where that reduces the step
-        ran_in = probe_precision or (own if own in PRECISIONS and part_dtype(own, "step") else None)
+        ran_in = probe_precision or (own if own_step is not None else None)
         self.offsets = hypothesis_offsets(hypotheses, hypothesis_rot_deg, hypothesis_trans_m, seed)
         self.use_alignment = use_alignment
         self.settings = {"origin": self.origin, "hypotheses": int(hypotheses),

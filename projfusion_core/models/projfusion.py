@@ -8,7 +8,6 @@ State-dict names are an API (checkpoints and the reference converter depend on t
 from __future__ import annotations
 
 from contextlib import nullcontext
-
 from dataclasses import dataclass, field
 
 import torch
