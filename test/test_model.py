@@ -89,10 +89,15 @@ def test_step1_intermediates(converted, fixtures):
     proj = got["proj"]
     torch.testing.assert_close(proj["xyz_cam"], inter["xyz_cam"], atol=1e-6, rtol=0)
     torch.testing.assert_close(proj["uv"], inter["proj_uv"], atol=1e-5, rtol=0)
-    torch.testing.assert_close(got["harmonic_3d"], inter["harmonic_3d"], atol=1e-5, rtol=0)
+    # sin/cos(ω·uv) moves by at most ω_max·|Δuv|: float rounding of uv (which differs between
+    # CPUs, e.g. AVX2 vs AVX-512 kernels) is amplified by the highest frequency (~10.7).
+    uv_diff = float((proj["uv"] - inter["proj_uv"]).abs().max())
+    atol_h3 = 1e-5 + float(model.harmonic.frequencies.max()) * uv_diff
+    torch.testing.assert_close(got["harmonic_3d"], inter["harmonic_3d"], atol=atol_h3, rtol=0)
     torch.testing.assert_close(got["harmonic_2d"], inter["harmonic_2d"][0], atol=1e-5, rtol=0)
     torch.testing.assert_close(got["queries"], inter["rot_q_in"], atol=1e-5, rtol=0)
-    torch.testing.assert_close(got["keys"], inter["rot_kv_in"], atol=1e-5, rtol=0)
+    # keys = point tokens ‖ the same harmonic embedding
+    torch.testing.assert_close(got["keys"], inter["rot_kv_in"], atol=max(1e-5, atol_h3), rtol=0)
     torch.testing.assert_close(got["rot_attention"], inter["rot_cross_out"], atol=1e-5, rtol=0)
     torch.testing.assert_close(got["tsl_attention"], inter["tsl_cross_out"], atol=1e-5, rtol=0)
     torch.testing.assert_close(got["rot_aggregation"], inter["rot_agg"], atol=1e-5, rtol=0)
