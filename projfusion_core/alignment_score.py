@@ -77,6 +77,8 @@ __all__ = [
     "detector_statistic",
     "miscalibration_auroc",
     "LidarEdges",
+    "in_widened_view",
+    "view_edges",
 ]
 
 
@@ -243,7 +245,8 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
                 min_jump_m: float = 0.3, rel_jump: float = 0.03, max_jump_m: float = 10.0,
                 gamma: float = 0.5, max_gap_deg: float = 2.0, cross_ring: bool = True,
                 cross_ratio: float = 3.0, cross_weight: float = 0.3,
-                cross_midpoint: bool = True, within: np.ndarray | None = None) -> LidarEdges:
+                cross_midpoint: bool = True, along_midpoint: bool = False,
+                within: np.ndarray | None = None) -> LidarEdges:
     """LiDAR depth-discontinuity points (Levinson & Thrun), along and across scan rings.
 
     Along a ring (kind 0): points sorted by azimuth; with ranges ``r`` the jump of point ``i`` is
@@ -263,6 +266,9 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
     ``cross_midpoint`` the edge point is placed on the ray halfway between them (at the
     foreground range), which removes a bias of half a ring spacing. Weights as above, times
     ``cross_weight`` (these edges are less precise than the ones along a ring).
+
+    ``along_midpoint``: place the along-ring edge points on the ray halfway to their background
+    neighbour too (half an azimuth step outwards, where the silhouette lies on average).
 
     ``within`` (N,) bool: search only these points for edges; rings are still labelled and
     ranked on the whole cloud, so ring adjacency does not depend on the selection (used to
@@ -313,7 +319,12 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
     jump = np.maximum(np.maximum(jp, jn), 0.0)
     keep = jump > thr
     w_along = np.minimum(jump, max_jump_m) ** gamma
-    out_p, out_w, out_k = [P[keep]], [w_along[keep]], [np.zeros(int(keep.sum()), np.int64)]
+    p_along = P[keep]
+    if along_midpoint and keep.any():
+        # the silhouette lies between the foreground point and its background neighbour
+        bg = np.where(jp >= jn, prev, nxt)[keep]
+        p_along = _halfway(p_along, r[keep], P[bg], r[bg])
+    out_p, out_w, out_k = [p_along], [w_along[keep]], [np.zeros(int(keep.sum()), np.int64)]
 
     # --- across rings
     if cross_ring and starts.size >= 3:
@@ -457,6 +468,48 @@ def image_edge_map(image: np.ndarray, fx: float, *, blur_px: float = 1.0,
 
 
 # ---------------------------------------------------------------------------------------------
+# the camera's view
+# ---------------------------------------------------------------------------------------------
+
+def in_widened_view(xyz: np.ndarray, T_cl: np.ndarray, K: np.ndarray, width: int, height: int,
+                    margin_deg: float) -> np.ndarray:
+    """Mask (N,) of the LiDAR points ``xyz`` (N, 3) whose viewing angles under ``T_cl``
+    (``atan2(x, z)``, ``atan2(y, z)`` in the camera frame) lie within the angular extent of a
+    ``width`` × ``height`` image with camera matrix ``K``, widened by ``margin_deg`` degrees."""
+    T = np.asarray(T_cl, dtype=np.float64)
+    pc = np.asarray(xyz, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
+    K = np.asarray(K, dtype=np.float64)
+    m = math.radians(margin_deg)
+    ux = np.arctan(np.array([0.0 - K[0, 2], width - 1 - K[0, 2]]) / K[0, 0]) + [-m, m]
+    vy = np.arctan(np.array([0.0 - K[1, 2], height - 1 - K[1, 2]]) / K[1, 1]) + [-m, m]
+    if np.abs(np.concatenate([ux, vy])).max() < math.radians(89.0):
+        # every bound within ±89°: atan2(x, z) ∈ [a, b] ⇔ z > 0 and x ∈ [z·tan a, z·tan b]
+        x, y, z = pc[:, 0], pc[:, 1], pc[:, 2]
+        tx, ty = np.tan(ux), np.tan(vy)
+        return (z > 0) & (x >= z * tx[0]) & (x <= z * tx[1]) & (y >= z * ty[0]) & (y <= z * ty[1])
+    ax = np.arctan2(pc[:, 0], pc[:, 2])
+    ay = np.arctan2(pc[:, 1], pc[:, 2])
+    return (ax >= ux[0]) & (ax <= ux[1]) & (ay >= vy[0]) & (ay <= vy[1])
+
+
+def view_edges(points: np.ndarray, T_ref: np.ndarray, K: np.ndarray, width: int, height: int,
+               margin_deg: float = 15.0, rings: np.ndarray | None = None,
+               lidar_kw: dict | None = None) -> LidarEdges:
+    """The :func:`lidar_edges` of a cloud that lie within ``margin_deg`` of the camera's view
+    under ``T_ref`` (:func:`in_widened_view`). Only the points a few degrees beyond that crop are
+    searched (the along-/across-ring neighbours of a kept point lie that close); rings are
+    labelled and ranked on the whole cloud, so the edges equal those of the whole cloud there."""
+    lidar_kw = dict(lidar_kw or {})
+    P = np.asarray(points)[:, :3].astype(np.float64)
+    P = np.where(np.isfinite(P).all(axis=1, keepdims=True), P, 0.0)
+    extra = 3.0 * lidar_kw.get("max_gap_deg", 2.0) + 5.0
+    lidar_kw["within"] = in_widened_view(P, T_ref, K, width, height, margin_deg + extra)
+    edges = lidar_edges(points, rings, **lidar_kw)
+    keep = in_widened_view(edges.xyz, T_ref, K, width, height, margin_deg)
+    return LidarEdges(edges.xyz[keep], edges.weight[keep], edges.kind[keep])
+
+
+# ---------------------------------------------------------------------------------------------
 # scorer
 # ---------------------------------------------------------------------------------------------
 
@@ -510,42 +563,16 @@ class AlignmentScorer:
         self.height, self.width = int(img.shape[0]), int(img.shape[1])
         fx = float(self.K[0, 0])
         self.edge_maps = image_edge_map(img, fx, **(edge_kw or {}))
-        lidar_kw = dict(lidar_kw or {})
-        if T_ref is not None:
-            # Edges are needed only near the view: search the points within a few degrees more
-            # than the crop (the along-/across-ring neighbours of a kept point lie that close).
-            P = np.asarray(points)[:, :3].astype(np.float64)
-            P = np.where(np.isfinite(P).all(axis=1, keepdims=True), P, 0.0)
-            extra = 3.0 * lidar_kw.get("max_gap_deg", 2.0) + 5.0
-            lidar_kw["within"] = self._in_widened_view(P, T_ref, crop_margin_deg + extra)
-        self.edges = lidar_edges(points, rings, **lidar_kw)
-        if T_ref is not None:
-            keep = self._in_widened_view(self.edges.xyz, T_ref, crop_margin_deg)
-            self.edges = LidarEdges(self.edges.xyz[keep], self.edges.weight[keep],
-                                    self.edges.kind[keep])
+        if T_ref is None:
+            self.edges = lidar_edges(points, rings, **(lidar_kw or {}))
+        else:
+            self.edges = view_edges(points, T_ref, self.K, self.width, self.height,
+                                    crop_margin_deg, rings, lidar_kw)
         self.edge_points, self.edge_weights = self.edges.xyz, self.edges.weight
         self.total_weight = float(self.edge_weights.sum())
         # flat look-up table: kind k's map occupies rows [k·H, (k+1)·H)
         self._flat_maps = self.edge_maps.reshape(-1, self.width)
         self._row_offset = self.edges.kind * self.height
-
-    def _in_widened_view(self, xyz: np.ndarray, T: np.ndarray, margin_deg: float) -> np.ndarray:
-        """Mask of the points whose viewing angles under ``T`` (``atan2(x, z)``, ``atan2(y, z)``
-        in the camera frame) lie within the image's angular extent widened by ``margin_deg``."""
-        T = np.asarray(T, dtype=np.float64)
-        pc = xyz @ T[:3, :3].T + T[:3, 3]
-        K = self.K
-        m = math.radians(margin_deg)
-        ux = np.arctan(np.array([0.0 - K[0, 2], self.width - 1 - K[0, 2]]) / K[0, 0]) + [-m, m]
-        vy = np.arctan(np.array([0.0 - K[1, 2], self.height - 1 - K[1, 2]]) / K[1, 1]) + [-m, m]
-        if np.abs(np.concatenate([ux, vy])).max() < math.radians(89.0):
-            # every bound within ±89°: atan2(x, z) ∈ [a, b] ⇔ z > 0 and x ∈ [z·tan a, z·tan b]
-            x, y, z = pc[:, 0], pc[:, 1], pc[:, 2]
-            tx, ty = np.tan(ux), np.tan(vy)
-            return (z > 0) & (x >= z * tx[0]) & (x <= z * tx[1]) & (y >= z * ty[0]) & (y <= z * ty[1])
-        ax = np.arctan2(pc[:, 0], pc[:, 2])
-        ay = np.arctan2(pc[:, 1], pc[:, 2])
-        return (ax >= ux[0]) & (ax <= ux[1]) & (ay >= vy[0]) & (ay <= vy[1])
 
     def scores(self, T: np.ndarray, chunk: int = 32) -> np.ndarray:
         """Scores (B,) of a batch of extrinsics ``T`` (B, 4, 4) (or one (4, 4) → shape (1,))."""
