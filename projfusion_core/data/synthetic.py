@@ -46,7 +46,7 @@ import numpy as np
 from .frame import Frame
 
 __all__ = [
-    "SyntheticConfig", "SyntheticWorld", "StreetScene", "generate_frame",
+    "SyntheticConfig", "SyntheticWorld", "StreetScene", "generate_frame", "rig_extrinsic",
     "nominal_extrinsic", "scale_intrinsics", "rotvec_to_matrix", "matrix_to_rotvec",
     "BEAM_PRESETS", "MATERIAL_NAMES",
     "MAT_NONE", "MAT_ROAD", "MAT_MARKING", "MAT_VERGE", "MAT_SIDEWALK", "MAT_FACADE",
@@ -113,6 +113,12 @@ class SyntheticConfig:
     lidar_range_noise: float = 0.015
     lidar_dropout: float = 0.03
     lidar_intensity_noise: float = 0.03
+    # beam footprint (full width) along the scan and across rings: at a depth discontinuity the
+    # nearer surface returns when it covers enough of the footprint, so foreground points bleed
+    # past the silhouette (HDL-64E: ~2 mrad); 0 = infinitely thin rays. Across rings it is 0 by
+    # default: real KITTI scans show no such bleeding (no vertical bias of edge alignment)
+    lidar_beam_divergence_deg: float = 0.12
+    lidar_vertical_divergence_deg: float = 0.0
     # camera
     image_noise_std: float = 2.0  # in 0..255 units
     cam_offset_m: tuple[float, float, float] = (0.27, 0.0, -0.08)
@@ -382,16 +388,16 @@ class _RayGrid:
 class StreetScene:
     """One procedurally generated street with its sensors' poses; renders and scans itself."""
 
-    def __init__(self, seed: int, config: SyntheticConfig):
+    def __init__(self, seed: int, config: SyntheticConfig, T_cl: np.ndarray | None = None):
         self.seed = int(seed)
         self.config = config
         ss = np.random.SeedSequence([abs(self.seed), int(self.seed < 0), 0x5EED, 2024])
-        self._seeds = ss.spawn(4)  # scene, extrinsic, lidar noise, image noise
+        self._seeds = ss.spawn(5)  # scene, extrinsic, lidar noise, image noise, beam footprint
         self._build(np.random.default_rng(self._seeds[0]))
-        self._extrinsic(np.random.default_rng(self._seeds[1]))
+        self._extrinsic(np.random.default_rng(self._seeds[1]), T_cl)
 
     # ---- generation -------------------------------------------------------------------
-    def _extrinsic(self, rng):
+    def _extrinsic(self, rng, T_cl=None):
         cfg = self.config
         self.T_nominal = nominal_extrinsic(cfg.cam_offset_m)
         rv = rng.uniform(-1.0, 1.0, 3) * math.radians(cfg.rot_jitter_deg)
@@ -399,6 +405,9 @@ class StreetScene:
         Td = np.eye(4)
         Td[:3, :3] = rotvec_to_matrix(rv)
         Td[:3, 3] = dt
+        if T_cl is not None:   # a given rig (a drive's): its offset from the nominal mount
+            Td = np.asarray(T_cl, dtype=np.float64) @ np.linalg.inv(self.T_nominal)
+            rv, dt = matrix_to_rotvec(Td[:3, :3]), Td[:3, 3].copy()
         self.perturbation_rotvec = rv
         self.perturbation_translation = dt
         self.T_cl = Td @ self.T_nominal
@@ -849,6 +858,8 @@ class StreetScene:
             grid.trace(self, k, regions)
         t = grid.t.reshape(-1)
         ids = grid.id.reshape(-1)
+        if cfg.lidar_beam_divergence_deg > 0 or cfg.lidar_vertical_divergence_deg > 0:
+            t, ids = self._bleed(t.reshape(B, C), ids.reshape(B, C), np.degrees(el))
         keep = (ids >= 0) & (t <= cfg.lidar_max_range) & (t >= cfg.lidar_min_range)
         idx = np.flatnonzero(keep)
         th = t[idx]
@@ -871,6 +882,49 @@ class StreetScene:
         pts[:, :3] = dl * r[:, None]
         pts[:, 3] = np.clip(inten, 0.0, 1.0)
         return pts[alive], b[alive].astype(np.uint8), mat[alive]
+
+    def _bleed(self, T: np.ndarray, I: np.ndarray, el_deg: np.ndarray):
+        """First-return footprint model on the (beams, columns) range image ``T`` / hit ids ``I``
+        (``lidar_beam_divergence_deg`` along a ring, ``lidar_vertical_divergence_deg`` across).
+
+        A beam of full width δ next to a nearer neighbour (a depth discontinuity, or the sky
+        behind) returns the nearer surface when that surface covers its footprint's edge: with
+        the silhouette uniformly placed between the two ray centres (spacing Δ), that happens
+        with probability δ/(2Δ). The ground (id 0) is no occluder (its range grows steadily from
+        beam to beam). Such a ray then reports the neighbour's range and surface along
+        its own direction, so on average the foreground extends δ/2 past its silhouette, as
+        with real sensors. Along a ring Δ is the azimuth step (rings wrap around); across rings
+        the elevation gap. Returns flat ``(t, ids)``."""
+        div = float(self.config.lidar_beam_divergence_deg)
+        div_v = float(self.config.lidar_vertical_divergence_deg)
+        B, C = T.shape
+        rng = np.random.default_rng(self._seeds[4])
+        T0, I0 = T, I
+        T, I = T0.copy(), I0.copy()
+        taken = np.zeros(T.shape, bool)
+
+        def take_from(N, NI, p):
+            # an occluding neighbour: another primitive, not the ground (which never occludes
+            # the beam above or beside it), clearly nearer (or the sky behind)
+            with np.errstate(invalid="ignore"):   # inf − inf where both rays miss
+                fg = (NI > 0) & (NI != I0) & np.isfinite(N) & (N < T0 - np.maximum(0.3, 0.03 * N))
+            sel = fg & ~taken & (rng.random(T.shape, dtype=np.float32) < p)
+            T[sel], I[sel] = N[sel], NI[sel]
+            taken[sel] = True
+
+        p_az = min(1.0, div / (2.0 * 360.0 / C))
+        for shift in (1, -1):
+            take_from(np.roll(T0, shift, axis=1), np.roll(I0, shift, axis=1), p_az)
+        if B > 1 and div_v > 0:
+            gap = np.maximum(np.abs(np.diff(el_deg)), 1e-6)
+            inf = np.full((1, C), np.inf, T0.dtype)
+            none = np.full((1, C), -1, I0.dtype)
+            # the beam below (row b−1) as neighbour of row b, then the beam above
+            p_dn = np.concatenate([[0.0], np.minimum(1.0, div_v / (2.0 * gap))])[:, None]
+            take_from(np.concatenate([inf, T0[:-1]]), np.concatenate([none, I0[:-1]]), p_dn)
+            p_up = np.concatenate([np.minimum(1.0, div_v / (2.0 * gap)), [0.0]])[:, None]
+            take_from(np.concatenate([T0[1:], inf]), np.concatenate([I0[1:], none]), p_up)
+        return T.reshape(-1), I.reshape(-1)
 
     def cast(self, origin, dirs):
         """Cast arbitrary rays (world frame) against the scene, no culling.
@@ -1201,15 +1255,40 @@ class SyntheticWorld:
     def __init__(self, config: SyntheticConfig | None = None):
         self.config = config if config is not None else SyntheticConfig()
 
-    def scene(self, seed: int) -> StreetScene:
-        return StreetScene(seed, self.config)
+    def scene(self, seed: int, T_cl: np.ndarray | None = None) -> StreetScene:
+        """The scene of ``seed``; ``T_cl`` (4×4) fixes the rig instead of drawing its jitter."""
+        return StreetScene(seed, self.config, T_cl)
 
-    def frame(self, seed: int) -> Frame:
-        return self.scene(seed).frame()
+    def frame(self, seed: int, T_cl: np.ndarray | None = None) -> Frame:
+        return self.scene(seed, T_cl).frame()
 
     __call__ = frame
 
 
-def generate_frame(seed: int, config: SyntheticConfig | None = None) -> Frame:
-    """One deterministic synthetic frame: same seed and config → bitwise identical Frame."""
-    return SyntheticWorld(config).frame(seed)
+def generate_frame(seed: int, config: SyntheticConfig | None = None,
+                   T_cl: np.ndarray | None = None) -> Frame:
+    """One deterministic synthetic frame: same seed and config → bitwise identical Frame.
+    ``T_cl`` (4×4, LiDAR → camera optical) fixes the rig (e.g. one rig for all frames of a
+    drive); by default it is the nominal mount with the config's per-scene jitter."""
+    return SyntheticWorld(config).frame(seed, T_cl)
+
+
+def rig_extrinsic(rng: np.random.Generator, config: SyntheticConfig | None = None,
+                  offset_m: float = 0.0, offset_deg: float = 0.0) -> np.ndarray:
+    """A rig ``T_cl`` away from the nominal mount: the nominal extrinsic moved by exactly
+    ``offset_m`` metres in a uniformly random direction and ``offset_deg`` degrees about a
+    uniformly random axis (camera frame, left-multiplied), then the config's usual jitter
+    (uniform per component in ±``rot_jitter_deg`` / ±``trans_jitter_m``).
+
+    Draw order: offset axis (3 normals), offset direction (3 normals), jitter rotation (3
+    uniforms), jitter translation (3 uniforms)."""
+    cfg = config if config is not None else SyntheticConfig()
+    axis = rng.normal(size=3)
+    direction = rng.normal(size=3)
+    O = np.eye(4)
+    O[:3, :3] = rotvec_to_matrix(axis / np.linalg.norm(axis) * math.radians(offset_deg))
+    O[:3, 3] = direction / np.linalg.norm(direction) * float(offset_m)
+    J = np.eye(4)
+    J[:3, :3] = rotvec_to_matrix(rng.uniform(-1.0, 1.0, 3) * math.radians(cfg.rot_jitter_deg))
+    J[:3, 3] = rng.uniform(-1.0, 1.0, 3) * cfg.trans_jitter_m
+    return J @ O @ nominal_extrinsic(cfg.cam_offset_m)
