@@ -76,18 +76,21 @@ class ConfidenceMapping:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> "ConfidenceMapping":
+    def from_dict(cls, d: dict, features: tuple[str, ...] = FEATURES) -> "ConfidenceMapping":
+        """The mapping of :meth:`to_dict`; ValueError unless it uses ``features``."""
         d = dict(d)
-        d["features"] = tuple(d.get("features", FEATURES))
-        if d["features"] != FEATURES:
-            raise ValueError(f"confidence mapping uses features {d['features']}, expected {FEATURES}")
+        d["features"] = tuple(d.get("features", features))
+        if d["features"] != tuple(features):
+            raise ValueError(f"confidence mapping uses features {d['features']}, expected {tuple(features)}")
         return cls(**d)
 
     @classmethod
     def fit_logistic(cls, x: np.ndarray, y: np.ndarray, l2: float = 1e-2, iters: int = 50,
-                     target_precision: float = 0.95, fit_info: dict | None = None) -> "ConfidenceMapping":
-        """Fit by Newton's method (L2-regularised); threshold = the lowest one whose accepted set
-        reaches ``target_precision`` L2 success on the fit data (0.5 if none does)."""
+                     target_precision: float = 0.95, fit_info: dict | None = None,
+                     features: tuple[str, ...] = FEATURES) -> "ConfidenceMapping":
+        """Fit by Newton's method (L2-regularised) on the columns ``features`` of ``x``;
+        threshold = the lowest one whose accepted set reaches ``target_precision`` L2 success on
+        the fit data (0.5 if none does)."""
         x = np.asarray(x, dtype=np.float64)
         y = np.asarray(y, dtype=np.float64)
         mean, std = x.mean(0), x.std(0) + 1e-9
@@ -103,7 +106,7 @@ class ConfidenceMapping:
             w -= step
             if np.abs(step).max() < 1e-8:
                 break
-        m = cls(FEATURES, mean.tolist(), std.tolist(), w[:-1].tolist(), float(w[-1]), 0.5,
+        m = cls(tuple(features), mean.tolist(), std.tolist(), w[:-1].tolist(), float(w[-1]), 0.5,
                 dict(fit_info or {}))
         conf = m.predict(x)
         threshold = 0.5

@@ -1,0 +1,186 @@
+"""One frame's alignment evidence: what the windowed refinement keeps of a frame.
+
+A :class:`FrameEvidence` holds, for one rectified (pinhole) frame,
+
+* the LiDAR depth-discontinuity points near the camera's view (:func:`view_edges`, LiDAR frame,
+  with weights and kinds),
+* the image edge maps at every pyramid level (:class:`PyramidLevel`: the image area-downsampled
+  by ``downsample``, Levinson's inverse distance transform with an angular fall-off
+  ``decay_deg``, stored as uint8 = 255·D; a wide fall-off at a coarse level gives a wide basin, a narrow one at full
+  resolution a precise optimum), and
+* a view descriptor (a normalised thumbnail of the image gradient magnitude) that the window
+  uses to tell a new view from a repeated one (a standing car).
+
+Scores use the full-resolution camera matrix ``K``: a level's pixel coordinates are
+``(u + 0.5)/s − 0.5`` (pixel centres at integers, ``s`` the downsampling factor). The edge
+points are fixed at construction (cropped around ``T_ref`` with ``crop_margin_deg``), so one
+frame's scores are comparable for every extrinsic within that margin of ``T_ref``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from projfusion_core.alignment_score import image_edge_map, view_edges
+
+__all__ = ["PyramidLevel", "DEFAULT_LEVELS", "REFINE_LIDAR_KW", "FrameEvidence",
+           "view_descriptor", "descriptor_similarity"]
+
+
+@dataclass(frozen=True)
+class PyramidLevel:
+    """One level of the coarse-to-fine objective.
+
+    Attributes:
+        downsample: integer factor the image is area-downsampled by before its edge map.
+        decay_deg: angular e-folding length of the edge map's fall-off, degrees.
+        max_points: LiDAR edge points per frame scored at this level (evenly strided over the
+            frame's edges, which are ordered by ring and azimuth); 0 = all.
+        cross_weight: weight of the edges ACROSS rings (kind 1) relative to those along the
+            rings at this level; 0 = not used.
+    """
+
+    downsample: int
+    decay_deg: float
+    max_points: int = 0
+    cross_weight: float = 0.0
+
+    def __post_init__(self) -> None:
+        if int(self.downsample) < 1 or not (self.decay_deg > 0) or int(self.max_points) < 0:
+            raise ValueError(f"PyramidLevel: needs downsample >= 1, decay_deg > 0 and "
+                             f"max_points >= 0, got {self}")
+
+
+#: Coarse to fine: 1/4 resolution with a 2° fall-off, 1/2 with 1°, full resolution with 0.5°
+#: (the miscalibration detector's map).
+DEFAULT_LEVELS = (PyramidLevel(4, 2.0, 600), PyramidLevel(2, 1.0, 1500), PyramidLevel(1, 0.5, 0))
+
+DESCRIPTOR_SIZE = (64, 20)   # width, height of the gradient thumbnail
+
+#: LiDAR edges of the refinement: only the discontinuities along the rings, at the foreground
+#: point. Measured (10 frames of the shared KITTI drive, 12 starts at 2°/10 cm): with the
+#: across-ring edges (weight 0.3) the optimum moved 0.41° / 6.8 cm from the reference (L2 0 %),
+#: without them 0.21° / 2.8 cm (L2 100 %); moving the along-ring points halfway to their
+#: background neighbour (right for infinitely thin rays) gave 6.2 cm: a real beam's footprint
+#: makes the foreground bleed about as far as half a scan step.
+REFINE_LIDAR_KW = {"cross_ring": False, "along_midpoint": False}
+
+
+def _cv2():
+    import cv2  # noqa: PLC0415  (OpenCV is needed for the image filters only)
+
+    return cv2
+
+
+def _gray(image: np.ndarray) -> np.ndarray:
+    img = np.asarray(image)
+    if img.ndim == 3:
+        return _cv2().cvtColor(np.ascontiguousarray(img[:, :, :3]), _cv2().COLOR_RGB2GRAY)
+    return img
+
+
+def view_descriptor(gray: np.ndarray, size: tuple[int, int] = DESCRIPTOR_SIZE) -> np.ndarray:
+    """Zero-mean, unit-norm thumbnail (``size`` = width, height) of the gradient magnitude of a
+    grayscale image (blurred by 2 px first): two views of the same scene from the same place
+    correlate near 1, a car that moved a few metres far less."""
+    cv2 = _cv2()
+    g = cv2.GaussianBlur(np.asarray(gray, dtype=np.float32), (0, 0), 2.0)
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
+    t = cv2.resize(np.sqrt(gx * gx + gy * gy), size, interpolation=cv2.INTER_AREA)
+    t = t.astype(np.float64) - t.mean()
+    n = float(np.linalg.norm(t))
+    return (t / n if n > 0 else t).astype(np.float32)
+
+
+def descriptor_similarity(a: np.ndarray, b: np.ndarray) -> float:
+    """Correlation in [−1, 1] of two :func:`view_descriptor` thumbnails (0 if shapes differ)."""
+    if a.shape != b.shape:
+        return 0.0
+    return float(np.dot(a.ravel(), b.ravel()))
+
+
+class FrameEvidence:
+    """Precomputed edge evidence of one rectified frame (see the module docstring).
+
+    Args:
+        image: H×W×3 uint8 RGB (or H×W gray), rectified: a pinhole camera with ``K``.
+        points: N×3+ LiDAR points, metres, LiDAR frame.
+        K: 3×3 camera matrix of ``image``.
+        T_ref: 4×4 ``T_cl`` the edges are cropped around (the current estimate).
+        stamp_ns: the frame's stamp (nanoseconds); identifies the frame in the window.
+        levels: the pyramid, coarse to fine.
+        crop_margin_deg: edges within this many degrees of the image's view under ``T_ref``
+            are kept; the objective is exact for extrinsics within that margin of ``T_ref``.
+        rings: optional ring index per point (else found from the cloud).
+        lidar_kw: overrides for ``lidar_edges``; by default only the edges ALONG the rings, at
+            the foreground point (:data:`REFINE_LIDAR_KW`).
+        edge_kw: overrides for ``image_edge_map``.
+    """
+
+    def __init__(self, image: np.ndarray, points: np.ndarray, K: np.ndarray, T_ref: np.ndarray,
+                 *, stamp_ns: int = 0, levels: tuple[PyramidLevel, ...] = DEFAULT_LEVELS,
+                 crop_margin_deg: float = 15.0, rings: np.ndarray | None = None,
+                 lidar_kw: dict | None = None, edge_kw: dict | None = None) -> None:
+        if not levels:
+            raise ValueError("FrameEvidence: needs at least one pyramid level")
+        self.K = np.asarray(K, dtype=np.float64)
+        self.stamp_ns = int(stamp_ns)
+        self.levels = tuple(levels)
+        self.T_ref = np.asarray(T_ref, dtype=np.float64).copy()
+        gray = _gray(image)
+        self.height, self.width = int(gray.shape[0]), int(gray.shape[1])
+        kw = dict(REFINE_LIDAR_KW)
+        if any(lv.cross_weight > 0 for lv in self.levels):
+            kw.update(cross_ring=True, cross_weight=1.0)    # weighted per level below
+        kw.update(lidar_kw or {})
+        self.edges = view_edges(points, self.T_ref, self.K, self.width, self.height,
+                                crop_margin_deg, rings, kw)
+        self.descriptor = view_descriptor(gray)
+        cv2 = _cv2()
+        self.maps: list[np.ndarray] = []          # per level (2, H_l, W_l) uint8, D·255
+        for lv in self.levels:
+            s = int(lv.downsample)
+            g = gray
+            if s > 1:
+                size = (max(self.width // s, 2), max(self.height // s, 2))
+                g = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
+            D = image_edge_map(g, self.K[0, 0] / s, decay_deg=lv.decay_deg, **(edge_kw or {}))
+            # a quarter of the memory of float32 and faster look-ups; the 1/255 steps average
+            # out over the thousands of points a score sums
+            self.maps.append(np.rint(D * 255.0).astype(np.uint8))
+        self.level_points: list[np.ndarray] = []   # per level: indices into the edges
+        self.level_weights: list[np.ndarray] = []  # and their weights at that level
+        for lv in self.levels:
+            idx = np.flatnonzero((self.edges.kind == 0) | (lv.cross_weight > 0))
+            idx = self._subsample(idx, lv.max_points)
+            w = self.edges.weight[idx] * np.where(self.edges.kind[idx] == 1, lv.cross_weight, 1.0)
+            self.level_points.append(idx)
+            self.level_weights.append(w)
+
+    @staticmethod
+    def _subsample(idx: np.ndarray, n: int) -> np.ndarray:
+        m = idx.size
+        if n <= 0 or m <= n:
+            return idx
+        return idx[np.unique(np.linspace(0, m - 1, n).round().astype(np.int64))]
+
+    def __len__(self) -> int:
+        """Number of LiDAR edge points (at full resolution)."""
+        return len(self.edges)
+
+    @property
+    def nbytes(self) -> int:
+        """Memory held by the arrays of this frame."""
+        return int(sum(m.nbytes for m in self.maps) + self.edges.xyz.nbytes
+                   + self.edges.weight.nbytes + self.edges.kind.nbytes + self.descriptor.nbytes
+                   + sum(i.nbytes for i in self.level_points)
+                   + sum(w.nbytes for w in self.level_weights))
+
+    def level_scale(self, level: int) -> tuple[float, float, int, int]:
+        """``(sx, sy, W_l, H_l)``: full-resolution pixels per level pixel along u and v, and the
+        map size of ``level``."""
+        m = self.maps[level]
+        H_l, W_l = int(m.shape[1]), int(m.shape[2])
+        return self.width / W_l, self.height / H_l, W_l, H_l

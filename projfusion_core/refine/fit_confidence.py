@@ -1,0 +1,109 @@
+"""Fit the windowed refinement's confidence mapping and covariance scale from evaluated windows.
+
+    python -m projfusion_core.refine.fit_confidence ROWS.json [ROWS.json ...] --out MAPPING.json
+
+``ROWS.json``: the per-window rows of ``projfusion-eval --window N --rows ROWS.json`` (features
+of the final estimate, its per-axis standard deviations, its errors). Two things are fitted:
+
+* the **covariance scale**: the factor ``c`` by which the reported variances must be multiplied
+  so that the normalised squared errors ``(e_i/σ_i)²`` of all windows and axes have median
+  0.455 (the median of χ² with one degree of freedom) — a robust "errors look like the
+  covariance says" — reported as the ``information_scale`` to use (``κ / c``);
+* the **confidence**: a logistic mapping of :data:`REFINE_FEATURES` to P(L2 success), with the
+  threshold at which the windows above reach 95 % L2 on the fit data.
+
+The output JSON is a ``ConfidenceMapping`` (what ``load_refine_mapping`` reads) whose ``fit``
+records the data, the command and the fitted covariance scale.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from projfusion_core.confidence import ConfidenceMapping
+
+from .search import SearchSettings
+from .windowed import REFINE_FEATURES
+
+__all__ = ["load_rows", "covariance_scale", "fit_mapping", "main"]
+
+CHI2_1_MEDIAN = 0.454936
+
+
+def load_rows(paths) -> list[dict]:
+    """Rows of one or more ``--rows`` files (each tagged with its file name)."""
+    rows = []
+    for p in paths:
+        p = Path(p)
+        try:
+            data = json.loads(p.read_text())
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"{p}: cannot read window rows: {exc}") from None
+        if not isinstance(data, list) or not all(isinstance(r, dict) for r in data):
+            raise ValueError(f"{p}: expected a JSON list of window rows (projfusion-eval --rows)")
+        for r in data:
+            missing = [k for k in ("features", "std", "refined", "refined_error_vector")
+                       if k not in r]
+            if missing:
+                raise ValueError(f"{p}: a row lacks {missing}")
+            rows.append({**r, "source": p.name})
+    if not rows:
+        raise ValueError("no window rows")
+    return rows
+
+
+def covariance_scale(rows: list[dict]) -> float:
+    """``c`` with median over windows and axes of ``e²/(c·σ²)`` = the χ²₁ median (see the
+    module docstring); errors in cm / degrees, σ in m / rad as the rows store them."""
+    e = np.array([r["refined_error_vector"] for r in rows], dtype=np.float64)   # cm ×3, deg ×3
+    s = np.array([r["std"] for r in rows], dtype=np.float64)                    # m ×3, rad ×3
+    s = s * np.array([100.0] * 3 + [math.degrees(1.0)] * 3)
+    z2 = (e / s) ** 2
+    return float(np.median(z2) / CHI2_1_MEDIAN)
+
+
+def fit_mapping(rows: list[dict], info: dict) -> ConfidenceMapping:
+    """The logistic mapping of :data:`REFINE_FEATURES` to L2 success of the refined estimate."""
+    x = np.array([[r["features"][k] for k in REFINE_FEATURES] for r in rows], dtype=np.float64)
+    y = np.array([float(r["refined"]["L2"]) for r in rows])
+    if y.min() == y.max():
+        raise ValueError("the rows are all successes or all failures: nothing to fit")
+    return ConfidenceMapping.fit_logistic(x, y, fit_info=info, features=REFINE_FEATURES)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m projfusion_core.refine.fit_confidence",
+                                 description=__doc__.split("\n\n")[0])
+    ap.add_argument("rows", nargs="+", help="window rows (projfusion-eval --window ... --rows)")
+    ap.add_argument("--out", required=True, help="mapping JSON to write")
+    ap.add_argument("--note", default="", help="free text stored with the fit (e.g. the commands)")
+    args = ap.parse_args(argv)
+    try:
+        rows = load_rows(args.rows)
+        c = covariance_scale(rows)
+        kappa = SearchSettings().information_scale
+        info = {"data": sorted({r["source"] for r in rows}), "windows": len(rows),
+                "covariance_scale": c, "information_scale_used": kappa,
+                "information_scale_fitted": kappa / c, "note": args.note,
+                "command": "python -m projfusion_core.refine.fit_confidence "
+                           + " ".join(argv if argv is not None else sys.argv[1:])}
+        mapping = fit_mapping(rows, info)
+    except ValueError as exc:
+        print(f"fit_confidence: error: {exc}", file=sys.stderr)
+        return 2
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(mapping.to_dict(), indent=1))
+    f = mapping.fit
+    print(f"fitted on {f['samples']} windows ({f['positives']} within L2): AUROC on the fit data "
+          f"{f['auroc_fit']:.3f}, threshold {mapping.threshold:.3f}; covariance scale {c:.3g} "
+          f"(information_scale {kappa:g} -> {kappa / c:.3g}); wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,160 @@
+"""The windowed alignment objective at one pyramid level, for batches of candidate extrinsics.
+
+Candidates are perturbations ``δ = [ω (rad, 3), δt (m, 3)]`` of a base extrinsic ``T_base``,
+applied on the left in the camera frame as in the project's error convention:
+
+    T(δ) = G(δ)·T_base,   G(δ) = [exp(ω^) | δt],
+
+so that ``δ`` is exactly the error ``ΔT = T(δ)·T_base⁻¹`` (rotation vector, translation) of
+``T(δ)`` against ``T_base``. The value of a candidate is the sum over the window's frames of
+each frame's normalised edge score ``J_f`` (``Σ_i w_i·D(π(T·p_i)) / Σ_i w_i`` over its LiDAR
+edge points, see ``projfusion_core.alignment_score``), so every frame counts equally and more
+frames give more curvature.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from projfusion_core.geometry import so3_exp_np
+
+from .evidence import FrameEvidence
+
+__all__ = ["perturbation_matrices", "WindowObjective"]
+
+
+def perturbation_matrices(delta: np.ndarray) -> np.ndarray:
+    """``G(δ)`` (B, 4, 4) of perturbations ``δ`` (B, 6) = ``[ω (rad), δt (m)]``."""
+    d = np.asarray(delta, dtype=np.float64).reshape(-1, 6)
+    G = np.tile(np.eye(4), (d.shape[0], 1, 1))
+    if d.shape[0]:
+        G[:, :3, :3] = so3_exp_np(d[:, :3])
+        G[:, :3, 3] = d[:, 3:]
+    return G
+
+
+class WindowObjective:
+    """``Σ_f J_f(G(δ)·T_base)`` of a set of frames at one pyramid level.
+
+    Args:
+        frames: the window's :class:`FrameEvidence` (all of one image size).
+        level: index into the frames' pyramid.
+        T_base: 4×4 ``T_cl`` the perturbations apply to.
+
+    The frames' edge points are moved into the camera frame by ``T_base`` once; a candidate
+    costs one rotation, projection and bilinear look-up per point.
+    """
+
+    def __init__(self, frames: Sequence[FrameEvidence], level: int, T_base: np.ndarray) -> None:
+        frames = list(frames)
+        if not frames:
+            raise ValueError("WindowObjective: no frames")
+        sizes = {(f.width, f.height) for f in frames}
+        if len(sizes) != 1:
+            raise ValueError(f"WindowObjective: frames of different image sizes {sorted(sizes)}")
+        self.T_base = np.asarray(T_base, dtype=np.float64).copy()
+        self.level = int(level)
+        self.n_frames = len(frames)
+        sx, sy, W, H = frames[0].level_scale(level)
+        self.width, self.height = W, H
+        R, t = self.T_base[:3, :3], self.T_base[:3, 3]
+        pts, wts, rows, kk, owner = [], [], [], [], []
+        maps = []
+        for k, f in enumerate(frames):
+            idx = f.level_points[level]
+            e = f.edges
+            w = f.level_weights[level]
+            total = float(w.sum())
+            maps.append(f.maps[level].reshape(-1, W))
+            if total <= 0 or idx.size == 0:
+                continue
+            pts.append(e.xyz[idx] @ R.T + t)
+            wts.append(w / total)
+            rows.append((2 * k + e.kind[idx]) * H)
+            kk.append(np.broadcast_to(f.K[[0, 0, 1, 1, 0], [0, 2, 1, 2, 1]], (idx.size, 5)))
+            owner.append(np.full(idx.size, k, np.int64))
+        self._maps = np.concatenate(maps, axis=0).ravel()   # (frames·2·H·W,) uint8 = 255·D
+        if pts:
+            self._p = np.concatenate(pts).astype(np.float64)
+            self._w = np.concatenate(wts)
+            self._row0 = np.concatenate(rows).astype(np.int64)
+            self._owner = np.concatenate(owner)
+            kk = np.concatenate(kk)
+            # u_l = (fx·x/z + cx + 0.5)/sx − 0.5 (pixel centres at integers): fold the level's
+            # scale into K
+            self._fx = kk[:, 0] / sx
+            self._cx = (kk[:, 1] + 0.5) / sx - 0.5
+            self._fy = kk[:, 2] / sy
+            self._cy = (kk[:, 3] + 0.5) / sy - 0.5
+            self._skew = kk[:, 4] / sx
+        else:
+            self._p = np.zeros((0, 3))
+            self._w = np.zeros(0)
+            self._row0 = np.zeros(0, np.int64)
+            self._owner = np.zeros(0, np.int64)
+            self._fx = self._cx = self._fy = self._cy = self._skew = np.zeros(0)
+        self.evaluations = 0
+
+    @property
+    def n_points(self) -> int:
+        return int(self._w.size)
+
+    def values(self, delta: np.ndarray, chunk: int = 16) -> np.ndarray:
+        """Objective (B,) of perturbations ``δ`` (B, 6) (or (6,) → shape (1,))."""
+        G = perturbation_matrices(delta)
+        return self.values_of(G, chunk)
+
+    def values_of(self, G: np.ndarray, chunk: int = 16) -> np.ndarray:
+        """Objective (B,) of left perturbations ``G`` (B, 4, 4) of ``T_base``."""
+        return self._evaluate(G, chunk, per_frame=False)
+
+    def per_frame_values(self, G: np.ndarray, chunk: int = 16) -> np.ndarray:
+        """Each frame's score ``J_f`` (B, frames) of left perturbations ``G`` (B, 4, 4)."""
+        return self._evaluate(G, chunk, per_frame=True)
+
+    def _evaluate(self, G: np.ndarray, chunk: int, per_frame: bool) -> np.ndarray:
+        G = np.asarray(G, dtype=np.float64).reshape(-1, 4, 4)
+        B = G.shape[0]
+        self.evaluations += B
+        F = self.n_frames
+        out = np.zeros((B, F)) if per_frame else np.zeros(B)
+        if self._w.size == 0:
+            return out
+        W = self.width
+        W1, H1 = self.width - 1, self.height - 1
+        p, M = self._p, self._maps
+        base = self._row0 * W
+        for s0 in range(0, B, chunk):
+            Gb = G[s0:s0 + chunk]
+            b = Gb.shape[0]
+            pc = p[None] @ Gb[:, :3, :3].transpose(0, 2, 1) + Gb[:, None, :3, 3]   # (b, M, 3)
+            z = pc[..., 2]
+            front = z > 1e-3
+            inv = 1.0 / np.where(front, z, 1.0)
+            x = pc[..., 0] * inv
+            y = pc[..., 1] * inv
+            u = self._fx * x + self._skew * y + self._cx
+            v = self._fy * y + self._cy
+            inside = front & (u >= 0) & (u <= W1) & (v >= 0) & (v <= H1)
+            np.clip(u, 0, W1, out=u)
+            np.clip(v, 0, H1, out=v)
+            u0 = np.minimum(u.astype(np.int64), W1 - 1)
+            v0 = np.minimum(v.astype(np.int64), H1 - 1)
+            du = u - u0
+            dv = v - v0
+            i00 = base + v0 * W + u0
+            a = M.take(i00).astype(np.float32)
+            bb = M.take(i00 + 1).astype(np.float32)
+            c = M.take(i00 + W).astype(np.float32)
+            d = M.take(i00 + W + 1).astype(np.float32)
+            val = (a + (bb - a) * du) * (1 - dv) + (c + (d - c) * du) * dv
+            val *= inside
+            val *= self._w * (1.0 / 255.0)
+            if per_frame:
+                key = np.arange(b)[:, None] * F + self._owner[None]
+                out[s0:s0 + b] = np.bincount(key.ravel(), weights=val.ravel(),
+                                             minlength=b * F).reshape(b, F)
+            else:
+                out[s0:s0 + b] = val.sum(axis=1)
+        return out

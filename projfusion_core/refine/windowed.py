@@ -1,0 +1,335 @@
+"""The network proposes, the geometry decides: per-frame calibration over a window of views.
+
+:class:`WindowedCalibrator` is the one policy the ROS pipeline (node and replay) and
+``projfusion-eval --window`` share. For each frame (rectified image, points, ``K``, stamp):
+
+1. the frame's edge evidence joins the :class:`EvidenceWindow` (diverse views only);
+2. **detector**: the window's local optimality at the current estimate (the summed score
+   against ±1° / ±5 cm probes about every camera axis); a margin below
+   ``detector_margin`` means "looks far off";
+3. **network** (``network``: ``"auto"`` = when the estimate looks off or has never been
+   verified, ``"always"``, ``"never"``): the learned calibrator refines the frame from the
+   current estimate; its proposal is taken only if it raises the window's objective (at the
+   coarsest level, whose wide basin compares far-apart extrinsics fairly);
+4. **refinement** (:func:`refine_extrinsic`) from the chosen start, with the prior at it: the
+   global stage (several starts, coarse to fine) when the estimate looked off, the proposal
+   was taken, nothing was verified yet or a quarter of the window is new since the last one;
+   else a polish at the two finest levels. The global stage also searches from the extrinsic
+   the window started from (its anchor) and from a proposal that was not taken: an estimate
+   made from the first few frames may sit in another basin than the full window's optimum;
+5. **confidence**: the window's and each frame's local optimality at the refined estimate, the
+   predicted error (covariance) and the window fill, mapped to [0, 1] by a logistic mapping
+   (:data:`REFINE_FEATURES`; fitted by ``python -m projfusion_core.refine.fit_confidence``).
+
+The refined estimate becomes the current estimate of the next frame, accepted or not; what is
+published is the pipeline's (fusion/gating) decision.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from projfusion_core.alignment_score import probe_perturbations
+from projfusion_core.confidence import ConfidenceMapping
+
+from .evidence import DEFAULT_LEVELS, FrameEvidence
+from .objective import WindowObjective
+from .search import RefinementResult, SearchSettings, refine_extrinsic, relative_error
+from .window import EvidenceWindow
+
+__all__ = ["RefineSettings", "WindowEstimate", "WindowedCalibrator", "REFINE_FEATURES",
+           "NETWORK_MODES", "window_optimality", "default_refine_mapping", "load_refine_mapping",
+           "SHIPPED_MAPPING"]
+
+NETWORK_MODES = ("auto", "always", "never")
+#: features of the refinement's confidence (see :meth:`WindowedCalibrator.features`)
+REFINE_FEATURES = ("window_margin", "frame_fraction", "frame_margin_median", "log_frames",
+                   "log_std_trans_cm", "log_std_rot_deg")
+#: the shipped, fitted mapping (``python -m projfusion_core.refine.fit_confidence``)
+SHIPPED_MAPPING = Path(__file__).resolve().parents[1] / "weights" / "refine_confidence.json"
+
+
+class NetworkCalibrator(Protocol):
+    """What the policy needs of the learned calibrator (``projfusion_core.Calibrator``)."""
+
+    def calibrate(self, image_rgb: np.ndarray, points: np.ndarray, K: np.ndarray,
+                  T_init: np.ndarray, steps: int = 3) -> Any:
+        """A result with ``T_cl`` (4×4)."""
+
+
+@dataclass(frozen=True)
+class RefineSettings:
+    """The ``refine.*`` parameters (degrees, metres).
+
+    Attributes:
+        window_size: views held (>= 1).
+        diversity_threshold: view-descriptor correlation above which a frame replaces its
+            look-alike instead of taking a slot.
+        max_rot_deg / max_trans_m: bound of one update's move from its start.
+        prior_rot_deg / prior_trans_m / prior_weight: the prior around the current estimate
+            (σ per axis; weight in frames' worth of the objective).
+        network: when the learned calibrator is asked (:data:`NETWORK_MODES`).
+        detector_margin: the window's local-optimality margin below which the current
+            estimate looks far off (network + global stage).
+        crop_margin_deg: edges within this many degrees of the view are kept per frame.
+        starts: extra starts of the global stage.
+        min_information: see :class:`SearchSettings` (constrained directions).
+        information_scale: see :class:`SearchSettings` (covariance scale).
+        level_steps: the pattern search's steps per pyramid level (see :class:`SearchSettings`).
+    """
+
+    window_size: int = 20
+    diversity_threshold: float = 0.95
+    max_rot_deg: float = 5.0
+    max_trans_m: float = 0.5
+    prior_rot_deg: float = 2.0
+    prior_trans_m: float = 0.10
+    prior_weight: float = 0.02
+    network: str = "auto"
+    detector_margin: float = 0.0
+    crop_margin_deg: float = 15.0
+    starts: int = 8
+    min_information: float = 4.0
+    information_scale: float = 1000.0
+    level_steps: tuple = SearchSettings().level_steps
+
+    def __post_init__(self) -> None:
+        if self.window_size < 1:
+            raise ValueError(f"refine.window_size: expected >= 1, got {self.window_size}")
+        if self.network not in NETWORK_MODES:
+            raise ValueError(f"refine.network: expected one of {NETWORK_MODES}, got "
+                             f"{self.network!r}")
+        if not (self.crop_margin_deg > 0):
+            raise ValueError(f"refine.crop_margin_deg: expected > 0, got {self.crop_margin_deg}")
+        self.search()   # the search settings check the rest
+
+    def search(self, global_stage: bool = True) -> SearchSettings:
+        """The :class:`SearchSettings` of an update (global stage, or the two finest levels)."""
+        base = SearchSettings()
+        steps = tuple(tuple(float(v) for v in lv) for lv in self.level_steps)
+        first = 0 if global_stage else max(len(steps) - 2, 0)
+        return SearchSettings(
+            level_steps=steps[first:], first_level=first,
+            max_rot_deg=self.max_rot_deg, max_trans_m=self.max_trans_m,
+            prior_rot_deg=self.prior_rot_deg, prior_trans_m=self.prior_trans_m,
+            prior_weight=self.prior_weight, starts=self.starts if global_stage else 0,
+            keep=base.keep if global_stage else 1, min_information=self.min_information,
+            information_scale=self.information_scale)
+
+
+@dataclass
+class WindowEstimate:
+    """One frame's outcome of :meth:`WindowedCalibrator.update`.
+
+    Attributes:
+        T_cl: 4×4 refined extrinsic (``T_cl``).
+        T_start: where the refinement started (the current estimate or the proposal).
+        T_current: the current estimate the frame came with.
+        T_network: the network's proposal, or None when it was not asked.
+        network_taken: the proposal raised the window's objective and became the start.
+        looked_off: the detector's verdict on ``T_current``.
+        detector_margin: the window's local-optimality margin at ``T_current``.
+        refinement: the :class:`RefinementResult`.
+        confidence: in [0, 1] (P(L2 success) under the mapping).
+        features: the confidence features (:data:`REFINE_FEATURES`) and more.
+        window: ``{"frames", "outcome", "bytes"}``.
+        timings: milliseconds per stage.
+    """
+
+    T_cl: np.ndarray
+    T_start: np.ndarray
+    T_current: np.ndarray
+    T_network: np.ndarray | None
+    network_taken: bool
+    looked_off: bool
+    detector_margin: float
+    refinement: RefinementResult
+    confidence: float
+    features: dict
+    window: dict
+    timings: dict = field(default_factory=dict)
+
+    @property
+    def covariance(self) -> np.ndarray:
+        return self.refinement.covariance
+
+
+def window_optimality(frames, T: np.ndarray, level: int = -1) -> dict:
+    """Local optimality of ``T`` for a window: ``J`` at ``T`` against the 12 axis probes
+    (±1° about, ±5 cm along each camera axis) at ``level`` (default the finest).
+
+    Returns ``{"margin": (ΣJ(T) − mean_probes ΣJ)/ΣJ(T), "frame_fraction": the fraction of
+    frames whose own score beats their probes' mean, "frame_margin_median": the median of the
+    frames' own margins, "score": ΣJ(T)}``."""
+    frames = list(frames)
+    lv = level % len(frames[0].levels)
+    obj = WindowObjective(frames, lv, T)
+    G = np.concatenate([np.eye(4)[None], probe_perturbations((1.0,), (0.05,), 0)])
+    V = obj.per_frame_values(G)                    # (13, frames)
+    s0, sp = V[0], V[1:].mean(axis=0)
+    total = float(s0.sum())
+    with np.errstate(divide="ignore", invalid="ignore"):
+        m_f = np.where(s0 > 0, (s0 - sp) / s0, 0.0)
+    return {"margin": float((total - sp.sum()) / total) if total > 0 else 0.0,
+            "frame_fraction": float(np.mean(s0 > sp)), "frame_margin_median": float(np.median(m_f)),
+            "score": total}
+
+
+def default_refine_mapping() -> ConfidenceMapping:
+    """Hand-set mapping used when no fitted one is found: confident when most frames are locally
+    optimal and the predicted translation error is small."""
+    return ConfidenceMapping(REFINE_FEATURES, mean=[0.05, 0.75, 0.02, math.log(8.0), 0.0, -2.0],
+                             std=[0.05, 0.15, 0.02, 1.0, 1.0, 1.0],
+                             weights=[1.0, 1.5, 1.0, 0.5, -0.5, 0.0], bias=0.0, threshold=0.5,
+                             fit={"kind": "hand-set default, not fitted"})
+
+
+def load_refine_mapping(path: str | Path | None = None) -> ConfidenceMapping:
+    """The fitted mapping at ``path`` (default: the shipped one), else the hand-set default."""
+    p = Path(path) if path else SHIPPED_MAPPING
+    if not p.is_file():
+        if path:
+            raise FileNotFoundError(f"refinement confidence mapping {p}: no such file")
+        return default_refine_mapping()
+    try:
+        return ConfidenceMapping.from_dict(json.loads(p.read_text()), features=REFINE_FEATURES)
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"refinement confidence mapping {p}: {exc}") from None
+
+
+class WindowedCalibrator:
+    """Per-frame "network proposes, geometry decides" calibration (see the module docstring).
+
+    Args:
+        network: the learned calibrator (``calibrate(image, points, K, T_init, steps)``), or
+            None (geometry only).
+        settings: :class:`RefineSettings`.
+        mapping: confidence mapping over :data:`REFINE_FEATURES` (default: the shipped one).
+        levels: the evidence pyramid.
+    """
+
+    def __init__(self, network: NetworkCalibrator | None = None,
+                 settings: RefineSettings | None = None, mapping: ConfidenceMapping | None = None,
+                 levels=DEFAULT_LEVELS) -> None:
+        self.network = network
+        self.settings = settings or RefineSettings()
+        self.mapping = mapping if mapping is not None else load_refine_mapping()
+        self.levels = tuple(levels)
+        self.window = EvidenceWindow(self.settings.window_size, self.settings.diversity_threshold)
+        self._verified = False
+        self._new_since_global = 0
+        self._anchor: np.ndarray | None = None
+        self.last: WindowEstimate | None = None
+
+    def reset(self) -> None:
+        """Forget the window and the verification state."""
+        self.window.clear()
+        self._verified = False
+        self._new_since_global = 0
+        self._anchor = None
+        self.last = None
+
+    def configure(self, settings: RefineSettings) -> None:
+        """New settings; the window keeps its frames (trimmed to the new size)."""
+        self.settings = settings
+        self.window.max_frames = settings.window_size
+        self.window.diversity_threshold = settings.diversity_threshold
+        frames = self.window.frames
+        if len(frames) > settings.window_size:
+            self.window.clear()
+            for f in frames[-settings.window_size:]:
+                self.window.add(f)
+
+    def evidence(self, image: np.ndarray, points: np.ndarray, K: np.ndarray,
+                 T_ref: np.ndarray, stamp_ns: int) -> FrameEvidence:
+        """One frame's evidence, cropped around ``T_ref``."""
+        return FrameEvidence(image, points, K, T_ref, stamp_ns=stamp_ns, levels=self.levels,
+                             crop_margin_deg=self.settings.crop_margin_deg)
+
+    def update(self, image: np.ndarray, points: np.ndarray, K: np.ndarray, stamp_ns: int,
+               T_current: np.ndarray, steps: int = 3) -> WindowEstimate:
+        """Add the frame (rectified ``image``, ``points`` in the LiDAR frame, ``K``) and refine
+        the window's estimate from ``T_current`` (see the module docstring)."""
+        st = self.settings
+        T_current = np.asarray(T_current, dtype=np.float64)
+        timings: dict[str, float] = {}
+        t0 = time.perf_counter()
+        ev = self.evidence(image, points, K, T_current, stamp_ns)
+        outcome = self.window.add(ev)
+        frames = self.window.frames
+        timings["evidence_ms"] = (time.perf_counter() - t0) * 1e3
+
+        t1 = time.perf_counter()
+        det = window_optimality(frames, T_current)
+        looked_off = det["margin"] < st.detector_margin
+        timings["detector_ms"] = (time.perf_counter() - t1) * 1e3
+
+        T_start, T_net, taken = T_current, None, False
+        ask = (st.network == "always" or (st.network == "auto" and (looked_off or not self._verified)))
+        if self.network is not None and ask:
+            t2 = time.perf_counter()
+            try:
+                res = self.network.calibrate(image, points, K, T_current, steps=steps)
+                T_net = np.asarray(getattr(res, "T_cl", res), dtype=np.float64)
+                if not np.all(np.isfinite(T_net)):
+                    T_net = None
+            except FloatingPointError:
+                T_net = None
+            timings["network_ms"] = (time.perf_counter() - t2) * 1e3
+            if T_net is not None:
+                obj = WindowObjective(frames, 0, T_current)
+                v = obj.values(relative_error(np.stack([T_current, T_net]), T_current))
+                taken = bool(v[1] > v[0])
+                if taken:
+                    T_start = T_net
+
+        t3 = time.perf_counter()
+        global_stage = (looked_off or taken or not self._verified
+                        or self._new_since_global >= max(1, len(frames) // 4))
+        self._new_since_global = 0 if global_stage else self._new_since_global + (
+            outcome in ("added", "evicted_oldest", "replaced_similar"))
+        if self._anchor is None:
+            self._anchor = T_current.copy()
+        extra = [self._anchor] if global_stage else []
+        if T_net is not None and not taken and global_stage:
+            extra.append(T_net)
+        ref = refine_extrinsic(frames, T_start, T_start, st.search(global_stage), extra)
+        timings["refine_ms"] = (time.perf_counter() - t3) * 1e3
+
+        t4 = time.perf_counter()
+        feats = self.features(frames, ref)
+        conf = float(self.mapping.predict(np.array([[feats[k] for k in REFINE_FEATURES]]))[0])
+        timings["confidence_ms"] = (time.perf_counter() - t4) * 1e3
+        if conf >= self.mapping.threshold:
+            self._verified = True
+        feats.update({"detector_margin": det["margin"], "looked_off": looked_off,
+                      "network_taken": taken, "global_stage": global_stage,
+                      "gain": ref.gain, "constrained_directions": ref.constrained_directions})
+        timings["window_update_ms"] = (time.perf_counter() - t1) * 1e3
+        est = WindowEstimate(T_cl=ref.T_cl, T_start=T_start, T_current=T_current, T_network=T_net,
+                             network_taken=taken, looked_off=looked_off,
+                             detector_margin=det["margin"], refinement=ref, confidence=conf,
+                             features=feats,
+                             window={"frames": len(frames), "outcome": outcome,
+                                     "bytes": self.window.nbytes},
+                             timings=timings)
+        self.last = est
+        return est
+
+    @staticmethod
+    def features(frames, ref: RefinementResult) -> dict:
+        """The confidence features of a refinement (:data:`REFINE_FEATURES`)."""
+        opt = window_optimality(frames, ref.T_cl)
+        std_t = float(np.max(ref.std[:3])) * 100.0
+        std_r = math.degrees(float(np.max(ref.std[3:])))
+        return {"window_margin": opt["margin"], "frame_fraction": opt["frame_fraction"],
+                "frame_margin_median": opt["frame_margin_median"],
+                "log_frames": math.log(max(len(frames), 1)),
+                "log_std_trans_cm": math.log(std_t), "log_std_rot_deg": math.log(std_r)}
+

@@ -1,0 +1,287 @@
+"""The windowed geometric refinement (projfusion_core.refine): parametrisation, objective,
+window, search, covariance, the propose-and-verify policy and its gate."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from conftest import require_shared
+from projfusion_core.alignment_score import AlignmentScorer
+from projfusion_core.data.drives import spread_indices, synthetic_drive
+from projfusion_core.data.perturbation import perturb
+from projfusion_core.data.synthetic import SyntheticConfig
+from projfusion_core.fusion import RefinementGate, error_vector
+from projfusion_core.geometry import calibration_errors, se3_exp_np
+from projfusion_core.refine.evidence import FrameEvidence, PyramidLevel, REFINE_LIDAR_KW
+from projfusion_core.refine.objective import WindowObjective, perturbation_matrices
+from projfusion_core.refine.search import (SearchSettings, _hessian_from, hessian_stencil,
+                                           refine_extrinsic, relative_error)
+from projfusion_core.refine.window import EvidenceWindow
+from projfusion_core.refine.windowed import (RefineSettings, WindowedCalibrator,
+                                             window_optimality)
+
+
+def errors(T, T_gt):
+    e = calibration_errors(T, T_gt)
+    return float(e["rot_rmse_deg"][0]), float(e["trans_rmse_cm"][0])
+
+
+@pytest.fixture(scope="module")
+def drive():
+    """Six full-resolution synthetic scenes seen through one rig 0.3 m / 5° off nominal."""
+    d = synthetic_drive(5, 6, SyntheticConfig.kitti(), rig_offset=(0.3, 5.0))
+    return d, list(d)
+
+
+# 1.7° / 9.3 cm, in the paper's perturbation parametrisation (T_init = exp(ξ)·T_gt)
+XI = np.array([0.02, -0.02, 0.01, 0.05, -0.05, 0.06])
+
+
+# ------------------------------------------------------------------------------ parametrisation
+def test_perturbation_is_the_error_of_the_perturbed_extrinsic():
+    rng = np.random.default_rng(0)
+    T = se3_exp_np(rng.normal(size=6) * [0.3, 0.3, 0.3, 1.0, 1.0, 1.0])
+    delta = rng.normal(size=(5, 6)) * [0.05, 0.05, 0.05, 0.2, 0.2, 0.2]
+    G = perturbation_matrices(delta)
+    np.testing.assert_allclose(relative_error(G @ T, T), delta, atol=1e-12)
+    # and the project's error metric sees exactly δ's translation and rotation angle
+    e = calibration_errors(G @ T, np.broadcast_to(T, (5, 4, 4)))
+    np.testing.assert_allclose(e["trans_rmse_cm"], 100 * np.linalg.norm(delta[:, 3:], axis=1),
+                               atol=1e-9)
+    np.testing.assert_allclose(error_vector(G[0] @ T, T), np.r_[delta[0, 3:], delta[0, :3]],
+                               atol=1e-12)
+
+
+def test_hessian_stencil_is_exact_on_a_quadratic():
+    rng = np.random.default_rng(1)
+    A = rng.normal(size=(6, 6))
+    H = A + A.T
+    g = rng.normal(size=6)
+    h = np.array([0.01] * 3 + [0.02] * 3)
+    X = hessian_stencil(h)
+    assert X.shape == (73, 6)
+    vals = 3.0 + X @ g + 0.5 * np.einsum("bi,ij,bj->b", X, H, X)
+    np.testing.assert_allclose(_hessian_from(vals, h), H, atol=1e-8)
+
+
+# ------------------------------------------------------------------------------ objective
+def test_objective_equals_the_alignment_scorer_on_one_frame(drive):
+    """The window objective of one frame at full resolution is the AlignmentScorer's score of
+    the same edges and edge map (up to the 1/255 steps of the stored map)."""
+    d, frames = drive
+    f = frames[0]
+    lv = (PyramidLevel(1, 0.5, 0),)
+    ev = FrameEvidence(f.image, f.points, f.K, d.T_gt, levels=lv)
+    sc = AlignmentScorer(f.image, f.points, f.K, T_ref=d.T_gt, lidar_kw=dict(REFINE_LIDAR_KW))
+    np.testing.assert_array_equal(sc.edges.xyz, ev.edges.xyz)
+    delta = np.random.default_rng(2).normal(size=(8, 6)) * [0.01] * 3 + [0.0]
+    delta[:, 3:] = np.random.default_rng(3).normal(size=(8, 3)) * 0.05
+    ours = WindowObjective([ev], 0, d.T_gt).values(delta)
+    ref = sc.scores(perturbation_matrices(delta) @ d.T_gt)
+    np.testing.assert_allclose(ours, ref, atol=2.5e-3)
+    assert np.ptp(ref) > 0.02          # the candidates do differ
+
+
+def test_objective_sums_frames_and_per_frame_values_split_it(drive):
+    d, frames = drive
+    ev = [FrameEvidence(f.image, f.points, f.K, d.T_gt, stamp_ns=i) for i, f in
+          enumerate(frames[:3])]
+    delta = np.zeros((2, 6))
+    delta[1, 0] = math.radians(1.0)
+    for level in range(3):
+        obj = WindowObjective(ev, level, d.T_gt)
+        per = obj.per_frame_values(perturbation_matrices(delta))
+        single = np.stack([WindowObjective([e], level, d.T_gt).values(delta) for e in ev], 1)
+        np.testing.assert_allclose(per, single, atol=1e-9)
+        np.testing.assert_allclose(obj.values(delta), per.sum(1), atol=1e-9)
+        assert per[0].sum() > per[1].sum()     # the true rig beats a 1° error at every level
+
+
+# ------------------------------------------------------------------------------ window
+class _View:
+    """Stands in for FrameEvidence: a stamp, an image size and a view descriptor."""
+
+    def __init__(self, stamp, descriptor, size=(64, 20)):
+        self.stamp_ns = stamp
+        self.descriptor = np.asarray(descriptor, np.float32)
+        self.width, self.height = size
+        self.nbytes = 1000
+
+
+def _unit(v):
+    v = np.asarray(v, np.float64)
+    return v / np.linalg.norm(v)
+
+
+def test_window_keeps_different_views_and_each_frame_once():
+    w = EvidenceWindow(max_frames=3, diversity_threshold=0.9)
+    e = np.eye(6)
+    assert w.add(_View(1, e[0])) == "added"
+    assert w.add(_View(1, e[0])) == "duplicate" and len(w) == 1          # same stamp: once
+    assert w.add(_View(2, _unit(e[0] + 0.1 * e[1]))) == "replaced_similar"  # a standing car
+    assert [f.stamp_ns for f in w.frames] == [2] and len(w) == 1
+    assert w.add(_View(3, e[2])) == "added"
+    assert w.add(_View(4, e[3])) == "added"
+    assert w.add(_View(5, e[4])) == "evicted_oldest"
+    assert [f.stamp_ns for f in w.frames] == [3, 4, 5] and w.nbytes == 3000  # bounded
+    assert w.add(_View(6, e[5], size=(32, 10))) == "camera_changed"
+    assert [f.stamp_ns for f in w.frames] == [6]
+
+
+def test_view_descriptor_tells_a_standing_car_from_a_moving_one():
+    d = require_shared("data/sequences/kitti_raw_2011_09_26")
+    from projfusion_core.data.kitti import KittiOdometry
+    from projfusion_core.refine.evidence import descriptor_similarity, view_descriptor
+    from projfusion_core.refine.evidence import _gray
+    ds = KittiOdometry(d)
+    desc = {i: view_descriptor(_gray(ds[i].image)) for i in (0, 1, 10, 33, 34)}
+    # the car stands at the end of the drive (frames 33, 34), drives at the start (0, 1, 10)
+    assert descriptor_similarity(desc[33], desc[34]) > 0.97
+    assert descriptor_similarity(desc[0], desc[1]) < 0.95
+    assert descriptor_similarity(desc[0], desc[10]) < 0.6
+
+
+# ------------------------------------------------------------------------------ search
+def test_refinement_of_a_synthetic_drive_shrinks_the_error(drive):
+    d, frames = drive
+    T0 = perturb(d.T_gt, XI)
+    ev = [FrameEvidence(f.image, f.points, f.K, T0, stamp_ns=i) for i, f in enumerate(frames)]
+    r0, t0 = errors(T0, d.T_gt)
+    res = refine_extrinsic(ev, T0)
+    r1, t1 = errors(res.T_cl, d.T_gt)
+    assert (r0, t0) > (1.5, 9.0)
+    assert r1 < 0.5 and t1 < 4.0, (r1, t1)
+    assert res.gain > 0 and res.objective["final"] > res.objective["start"]
+    # fewer views: less curvature, larger predicted errors
+    few = refine_extrinsic(ev[:2], T0)
+    assert np.all(few.std[:3] > res.std[:3]) and np.trace(few.covariance) > np.trace(
+        res.covariance)
+
+
+def test_a_direction_without_data_keeps_the_prior_value(drive):
+    """With a prior far stronger than the data no direction is constrained: the result is the
+    prior's extrinsic exactly, whatever the search found."""
+    d, frames = drive
+    T0 = perturb(d.T_gt, XI)
+    ev = [FrameEvidence(frames[0].image, frames[0].points, frames[0].K, T0)]
+    st = SearchSettings(prior_weight=1e6, starts=0)
+    res = refine_extrinsic(ev, T0, settings=st)
+    assert res.constrained_directions == 0 and not res.constrained.any()
+    np.testing.assert_allclose(res.T_cl, T0, atol=1e-12)
+
+
+def test_bounds_hold_the_move(drive):
+    d, frames = drive
+    T0 = perturb(d.T_gt, XI)
+    ev = [FrameEvidence(f.image, f.points, f.K, T0, stamp_ns=i) for i, f in enumerate(frames)]
+    st = SearchSettings(max_rot_deg=0.3, max_trans_m=0.02, min_information=0.0)
+    res = refine_extrinsic(ev, T0, settings=st)
+    moved = relative_error(res.T_cl, T0)[0]
+    assert np.linalg.norm(moved[:3]) <= math.radians(0.3) + 1e-9
+    assert np.linalg.norm(moved[3:]) <= 0.02 + 1e-9
+
+
+# ------------------------------------------------------------------------------ policy + gate
+def test_windowed_calibrator_geometry_only_on_a_synthetic_drive(drive):
+    d, frames = drive
+    T = T0 = perturb(d.T_gt, XI)
+    wc = WindowedCalibrator(None, RefineSettings(network="never"))
+    for i, f in enumerate(frames):
+        est = wc.update(f.image, f.points, f.K, i * 100_000_000, T)
+        T = est.T_cl
+        assert est.T_network is None and not est.network_taken
+        assert est.window["frames"] == i + 1
+        assert 0.0 <= est.confidence <= 1.0 and np.isfinite(est.covariance).all()
+    r1, t1 = errors(T, d.T_gt)
+    assert r1 < 0.5 and t1 < 4.0, (r1, t1)
+    assert errors(T, d.T_gt) < errors(T0, d.T_gt)
+    # a repeated frame does not take a slot
+    est = wc.update(frames[-1].image, frames[-1].points, frames[-1].K, 5 * 100_000_000, T)
+    assert est.window["outcome"] == "duplicate" and est.window["frames"] == 6
+
+
+class _WrongNetwork:
+    """A 'network' that always answers 3° / 20 cm away from where it starts."""
+
+    calls = 0
+
+    def calibrate(self, image, points, K, T_init, steps=3):
+        self.calls += 1
+        return se3_exp_np(np.array([0.05, 0.0, 0.0, 0.2, 0.0, 0.0])) @ T_init
+
+
+def test_a_proposal_that_lowers_the_alignment_is_not_taken(drive):
+    d, frames = drive
+    net = _WrongNetwork()
+    wc = WindowedCalibrator(net, RefineSettings(network="always"))
+    T = d.T_gt
+    for i, f in enumerate(frames[:3]):
+        est = wc.update(f.image, f.points, f.K, i, T)
+        assert est.T_network is not None and not est.network_taken
+        T = est.T_cl
+    assert net.calls == 3
+    r, t = errors(T, d.T_gt)
+    assert r < 0.3 and t < 5.0, (r, t)       # started at the truth, it stays within L2
+
+
+def test_the_refinement_from_the_reference_stays_on_the_real_drive():
+    """The shared real KITTI drive: started at the reference calibration, ten views spread over
+    the drive keep the estimate near it (measured 0.26° / 2.4 cm: the edge objective's optimum
+    on this drive lies ~0.2° in roll from the reference); from a fixed 2° / 10 cm start the
+    error shrinks to L2."""
+    from projfusion_core.data.kitti import KittiOdometry
+    ds = KittiOdometry(require_shared("data/sequences/kitti_raw_2011_09_26"))
+    idx = spread_indices(len(ds), 10, np.random.default_rng(0))
+    frames = [ds[i] for i in idx]
+    T_gt = ds.T_gt
+
+    def run(T0):
+        wc = WindowedCalibrator(None, RefineSettings(network="never"))
+        T = T0
+        for k, f in enumerate(frames):
+            T = wc.update(f.image, f.points, f.K, k * 100_000_000, T).T_cl
+        return T
+
+    r, t = errors(run(T_gt), T_gt)
+    assert r < 0.35 and t < 3.0, (r, t)
+    # 2°/10 cm: 1.2° about x, 1.6° about y, 6 / −6 / 5 cm
+    T0 = perturb(T_gt, np.array([0.021, -0.028, 0.0, 0.06, -0.06, 0.05]))
+    assert errors(T0, T_gt) > (1.9, 9.5)
+    r, t = errors(run(T0), T_gt)
+    assert r < 0.5 and t < 5.0, (r, t)
+
+
+def test_refinement_gate_deadband_rate_limit_and_floor():
+    T0 = np.eye(4)
+    cov = np.diag([0.01 ** 2] * 3 + [math.radians(0.1) ** 2] * 3)
+    g = RefinementGate(min_confidence=0.5, deadband_sigma=2.0, max_step_rot_deg=0.5,
+                       max_step_trans_m=0.02, T_initial=T0)
+    near = se3_exp_np(np.array([0, 0, 0, 0.005, 0, 0]))
+    assert g.update(near, 0.4, cov).reason == "low_confidence"
+    np.testing.assert_array_equal(g.accepted_T, T0)
+    u = g.update(near, 0.9, cov)                      # the first passing estimate is adopted
+    assert u.reason == "initialized" and u.changed
+    np.testing.assert_allclose(g.accepted_T, near)
+    tiny = se3_exp_np(np.array([0, 0, 0, 0.005 + 0.01, 0, 0]))   # 1 sigma away: deadband
+    assert g.update(tiny, 0.9, cov).reason == "within_deadband"
+    np.testing.assert_allclose(g.accepted_T, near)
+    far = se3_exp_np(np.array([0, 0, 0, 0.205, 0, 0]))           # 20 sigma: moves, limited
+    u = g.update(far, 0.9, cov)
+    assert u.reason == "moved_rate_limited"
+    np.testing.assert_allclose(g.accepted_T[:3, 3], [0.025, 0, 0], atol=1e-9)
+    # a vanishing covariance is floored (2 mm, 0.02°), never reported as ~0
+    u = g.update(far, 0.9, np.zeros((6, 6)))
+    assert np.diag(u.covariance)[0] == pytest.approx(0.002 ** 2)
+    assert np.diag(u.covariance)[3] == pytest.approx(math.radians(0.02) ** 2)
+
+
+def test_window_optimality_is_higher_at_the_truth(drive):
+    d, frames = drive
+    ev = [FrameEvidence(f.image, f.points, f.K, d.T_gt, stamp_ns=i) for i, f in
+          enumerate(frames)]
+    at_truth = window_optimality(ev, d.T_gt)
+    off = window_optimality(ev, perturb(d.T_gt, XI))
+    assert at_truth["margin"] > 0.05 > off["margin"]
+    assert at_truth["frame_fraction"] == 1.0 and off["frame_fraction"] < 0.5
