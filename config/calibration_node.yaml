@@ -69,7 +69,48 @@ projfusion_calibrator:
     # CPU. 1 = the network's own convergence confidence (fastest, weakest). Default: 8.
     confidence_hypotheses: 8
 
-    # --- temporal fusion ----------------------------------------------------------------------
+    # --- windowed geometric refinement --------------------------------------------------------
+    # The network proposes, the geometry decides: each frame's LiDAR depth edges and image edges
+    # join a window of recent, different views; the extrinsic is refined by maximising their
+    # summed alignment (coarse to fine, several starts, a prior at the current estimate). The
+    # network is asked for a proposal when the alignment says the estimate is off (refine.network)
+    # and its proposal is used only if it raises the window's alignment. The refinement's
+    # confidence (local optimality of the window and of each view, predicted error) is published
+    # and gated by min_confidence; ~/extrinsic_cov carries its covariance. With refine.enabled
+    # the fusion.* window is not used (its max_step_* still limit each move of ~/extrinsic), nor
+    # confidence_hypotheses.
+    refine:
+      # true = the refinement decides (default); false = the network's per-frame estimates with
+      # confidence_hypotheses and the temporal fusion below. Read at start-up only.
+      enabled: true
+      # Views kept (>= 1); ~1.3 MB each at 1242x375. Default: 20. (runtime)
+      window_size: 20
+      # A view whose gradient thumbnail correlates above this with a held view (a standing car)
+      # replaces it instead of taking a slot; > 1 keeps every frame. Default: 0.95. (runtime)
+      diversity_threshold: 0.95
+      # Bound of one update's move from where it starts: degrees and metres (> 0).
+      # Default: 5.0 and 0.5. (runtime)
+      max_rot_deg: 5.0
+      max_trans_m: 0.5
+      # Prior around the current estimate: standard deviations (degrees, metres; > 0) and weight
+      # in views' worth of the alignment objective (>= 0). A direction the window constrains
+      # less than 4x the prior keeps the current estimate's value. Default: 2.0, 0.10, 0.02.
+      # (runtime)
+      prior_rot_deg: 2.0
+      prior_trans_m: 0.10
+      prior_weight: 0.02
+      # When the network is asked for a proposal: "auto" (the alignment says the estimate is
+      # off, or nothing was verified yet), "always", "never" (geometry only, no model loaded).
+      # Default: "auto". (runtime; "never" at start-up means no model is loaded)
+      network: "auto"
+      # The estimate looks off when the window's alignment at it beats +-1 deg / +-5 cm probes by
+      # less than this fraction. Default: 0.0. (runtime)
+      detector_margin: 0.0
+      # ~/extrinsic moves only to an estimate more than this many standard deviations
+      # (Mahalanobis, refinement covariance) away from it (>= 0). Default: 2.0. (runtime)
+      deadband_sigma: 2.0
+
+    # --- temporal fusion (with refine.enabled: false) -----------------------------------------
     # The accepted extrinsic starts at initial_extrinsic and follows the robust SE(3) mean of
     # the recent estimates that passed min_confidence: it moves only when enough of them agree,
     # by at most max_step_* per update. ~/extrinsic_cov carries the window's covariance.

@@ -42,8 +42,9 @@ import numpy as np
 
 from projfusion_core.geometry import se3_exp_np, se3_log_np, so3_exp_np, so3_log_np
 
-__all__ = ["FusionUpdate", "TemporalFusion", "robust_se3_mean", "karcher_mean_rotation",
-           "chordal_mean_rotation", "weighted_median", "huber_mean", "transform_distance"]
+__all__ = ["FusionUpdate", "TemporalFusion", "RefinementGate", "robust_se3_mean",
+           "karcher_mean_rotation", "chordal_mean_rotation", "weighted_median", "huber_mean",
+           "transform_distance", "step_towards", "error_vector"]
 
 # reasons reported by TemporalFusion.update
 REASON_LOW_CONFIDENCE = "low_confidence"
@@ -193,6 +194,34 @@ def robust_se3_mean(Ts: np.ndarray, w: np.ndarray | None = None, outlier_rot_rad
 # ---------------------------------------------------------------------------------------------
 # temporal fusion
 # ---------------------------------------------------------------------------------------------
+
+def step_towards(A: np.ndarray, M: np.ndarray, max_rot_deg: float,
+                 max_trans_m: float) -> tuple[np.ndarray, bool]:
+    """``(exp(s·log(M·A⁻¹))·A, limited)``: from ``A`` along the SE(3) geodesic towards ``M`` with
+    the largest ``s ≤ 1`` whose step ``ΔT = A'·A⁻¹`` stays within the rotation (degrees) and
+    translation (metres) limits; ``limited`` when ``s < 1``."""
+    xi = se3_log_np(M @ _inv(A))
+    max_r = math.radians(max_rot_deg)
+    max_t = max_trans_m
+
+    def within(s: float) -> bool:
+        D = se3_exp_np(s * xi)
+        ang, tr = transform_distance(D, np.eye(4))
+        return ang <= max_r * (1 + 1e-9) and tr <= max_t * (1 + 1e-9)
+
+    if within(1.0):
+        return np.array(M, dtype=np.float64, copy=True), False
+    # rotation angle of exp(s·ξ) is s·θ exactly; its translation grows ~linearly in s:
+    # try s0 and a few smaller values in one batched evaluation, largest admissible wins
+    th = float(np.linalg.norm(xi[:3]))
+    vn = float(np.linalg.norm(xi[3:]))
+    s0 = min(1.0, max_r / th if th > 0 else 1.0, max_t / vn if vn > 0 else 1.0)
+    cand = s0 * np.linspace(1.0, 0.5, 51)
+    ang, tr = transform_distance(se3_exp_np(cand[:, None] * xi[None]), np.eye(4)[None])
+    ok = (ang <= max_r * (1 + 1e-9)) & (tr <= max_t * (1 + 1e-9))
+    s = float(cand[int(np.argmax(ok))]) if ok.any() else 0.0
+    return se3_exp_np(s * xi) @ A, True
+
 
 @dataclass
 class FusionUpdate:
@@ -355,30 +384,7 @@ class TemporalFusion:
         return self._result(True, REASON_MOVED_LIMITED if limited else REASON_MOVED, **res)
 
     def _step_towards(self, M: np.ndarray) -> tuple[np.ndarray, bool]:
-        """``exp(s·log(M·A⁻¹))·A`` with the largest ``s ≤ 1`` whose step ``ΔT = A'·A⁻¹`` stays
-        within the rotation and translation limits."""
-        A = self._accepted
-        xi = se3_log_np(M @ _inv(A))
-        max_r = math.radians(self.max_step_rot_deg)
-        max_t = self.max_step_trans_m
-
-        def within(s: float) -> bool:
-            D = se3_exp_np(s * xi)
-            ang, tr = transform_distance(D, np.eye(4))
-            return ang <= max_r * (1 + 1e-9) and tr <= max_t * (1 + 1e-9)
-
-        if within(1.0):
-            return M.copy(), False
-        # rotation angle of exp(s·ξ) is s·θ exactly; its translation grows ~linearly in s:
-        # try s0 and a few smaller values in one batched evaluation, largest admissible wins
-        th = float(np.linalg.norm(xi[:3]))
-        vn = float(np.linalg.norm(xi[3:]))
-        s0 = min(1.0, max_r / th if th > 0 else 1.0, max_t / vn if vn > 0 else 1.0)
-        cand = s0 * np.linspace(1.0, 0.5, 51)
-        ang, tr = transform_distance(se3_exp_np(cand[:, None] * xi[None]), np.eye(4)[None])
-        ok = (ang <= max_r * (1 + 1e-9)) & (tr <= max_t * (1 + 1e-9))
-        s = float(cand[int(np.argmax(ok))]) if ok.any() else 0.0
-        return se3_exp_np(s * xi) @ A, True
+        return step_towards(self._accepted, M, self.max_step_rot_deg, self.max_step_trans_m)
 
     @staticmethod
     def _covariance(Ts: np.ndarray, w: np.ndarray, M: np.ndarray) -> np.ndarray:
@@ -388,3 +394,91 @@ class TemporalFusion:
         X = np.concatenate([dt, dr], axis=1)
         wn = w / w.sum()
         return np.einsum("n,ni,nj->ij", wn, X, X)
+
+
+# ---------------------------------------------------------------------------------------------
+# gating of windowed refinements
+# ---------------------------------------------------------------------------------------------
+
+def error_vector(T: np.ndarray, T_ref: np.ndarray) -> np.ndarray:
+    """``[x, y, z, rot_x, rot_y, rot_z]`` (m, rad) of ``ΔT = T·T_ref⁻¹``: its translation and the
+    rotation vector of its rotation (the covariance order of ``geometry_msgs``)."""
+    D = np.asarray(T, dtype=np.float64) @ _inv(np.asarray(T_ref, dtype=np.float64))
+    return np.concatenate([D[:3, 3], so3_log_np(D[:3, :3]).reshape(3)])
+
+
+@dataclass
+class RefinementGate:
+    """Gating of estimates that already integrate a window of frames (the windowed refinement):
+    no second averaging — consecutive window estimates share most of their frames.
+
+    An estimate with ``confidence < min_confidence`` (or non-rigid, or without a finite
+    covariance) changes nothing. The first passing one is adopted (``initialized``); later ones
+    move the accepted extrinsic only when they differ from it by more than ``deadband_sigma``
+    (Mahalanobis distance under the estimate's covariance; else ``within_deadband``: the
+    accepted extrinsic is confirmed), by at most ``max_step_rot_deg`` / ``max_step_trans_m`` per
+    update (``moved_rate_limited``). The reported covariance is the estimate's, floored at
+    ``min_std_trans_m`` / ``min_std_rot_deg`` per axis. ``T_initial`` only sets where the
+    accepted extrinsic starts; it is not an accepted estimate (the first passing estimate is
+    adopted whatever its distance from it).
+    """
+
+    min_confidence: float = 0.5
+    deadband_sigma: float = 2.0
+    max_step_rot_deg: float = 0.5
+    max_step_trans_m: float = 0.02
+    min_std_trans_m: float = 0.002
+    min_std_rot_deg: float = 0.02
+    T_initial: np.ndarray | None = None
+    _accepted: np.ndarray | None = field(init=False, repr=False, default=None)
+    _adopted: bool = field(init=False, repr=False, default=False)
+
+    def __post_init__(self):
+        if self.max_step_rot_deg <= 0 or self.max_step_trans_m <= 0 or self.deadband_sigma < 0:
+            raise ValueError("RefinementGate: max steps must be > 0 and deadband_sigma >= 0")
+        self.reset(self.T_initial)
+
+    def reset(self, T_initial: np.ndarray | None = None) -> None:
+        self._accepted = None if T_initial is None else np.array(T_initial, dtype=np.float64)
+        self._adopted = False
+
+    @property
+    def accepted_T(self) -> np.ndarray | None:
+        return None if self._accepted is None else self._accepted.copy()
+
+    def floored(self, cov: np.ndarray) -> np.ndarray:
+        """``cov`` (6×6) with each axis' variance at least the floor's (and symmetric)."""
+        c = 0.5 * (np.asarray(cov, dtype=np.float64) + np.asarray(cov, dtype=np.float64).T)
+        floor = np.array([self.min_std_trans_m] * 3 + [math.radians(self.min_std_rot_deg)] * 3) ** 2
+        d = np.diag(c)
+        return c + np.diag(np.maximum(floor - d, 0.0))
+
+    def update(self, T: np.ndarray, confidence: float, covariance: np.ndarray,
+               stamp_s: float | None = None) -> FusionUpdate:
+        T = np.asarray(T, dtype=np.float64)
+        cov = np.asarray(covariance, dtype=np.float64).reshape(6, 6)
+        ok = _is_rigid(T) and math.isfinite(float(confidence)) and np.isfinite(cov).all()
+        report = self.floored(cov) if np.isfinite(cov).all() else np.diag(
+            [0.05 ** 2] * 3 + [math.radians(2.0) ** 2] * 3)
+        if not ok:
+            return FusionUpdate(self.accepted_T, False, REASON_INVALID, report, 0, 1)
+        if confidence < self.min_confidence:
+            return FusionUpdate(self.accepted_T, False, REASON_LOW_CONFIDENCE, report, 0, 1)
+        if not self._adopted or self._accepted is None:
+            start = self._accepted
+            if start is None:
+                new, limited = T.copy(), False
+            else:
+                new, limited = step_towards(start, T, self.max_step_rot_deg, self.max_step_trans_m)
+            self._accepted, self._adopted = new, not limited
+            reason = REASON_MOVED_LIMITED if limited else REASON_INITIALIZED
+            return FusionUpdate(self.accepted_T, True, reason, report, 1, 1, T.copy(), 1)
+        e = error_vector(T, self._accepted)
+        d2 = float(e @ np.linalg.solve(report, e))
+        if d2 <= self.deadband_sigma ** 2:
+            return FusionUpdate(self.accepted_T, False, REASON_DEADBAND, report, 1, 1, T.copy(), 1)
+        new, limited = step_towards(self._accepted, T, self.max_step_rot_deg, self.max_step_trans_m)
+        self._accepted = new
+        return FusionUpdate(self.accepted_T, True,
+                            REASON_MOVED_LIMITED if limited else REASON_MOVED, report, 1, 1,
+                            T.copy(), 1)

@@ -182,13 +182,17 @@ class CalibrationNode(Node):
         meta = getattr(base_calibrator(self.pipeline.calibrator), "metadata", {}) or {}
         fusion = (f"temporal fusion over {p.fusion_window_size} estimates"
                   if p.fusion_window_size > 1 else "no temporal fusion")
+        if p.refine_enabled:
+            fusion = (f"windowed refinement over {p.refine_window_size} views (network: "
+                      f"{p.refine_network}), gate with a {p.refine_deadband_sigma:g}-sigma deadband")
         self.get_logger().info(
             f"calibrating every {p.period_s:g} s: image {image_topic!r}"
             f"{' (compressed)' if p.use_compressed else ''}, camera info "
             f"{p.camera_info_topic!r}, points {p.points_topic!r} ({p.qos_reliability}); model "
             f"{p.checkpoint or 'shipped'} on {p.device}/{p.precision}"
             f"{', trained on ' + str(meta['dataset']) if 'dataset' in meta else ''}; "
-            f"confidence from {p.confidence_hypotheses} hypotheses, {fusion}")
+            + (f"confidence from {p.confidence_hypotheses} hypotheses, " if not p.refine_enabled
+               else "") + fusion)
 
     # ------------------------------------------------------------------ parameters
     def _warn_unknown_overrides(self) -> None:
@@ -218,6 +222,8 @@ class CalibrationNode(Node):
         self.params = new
         self.pipeline.min_confidence = new.min_confidence
         self.pipeline.steps = new.steps
+        if any(k.startswith("refine.") for k in changes):
+            self.pipeline.configure_refinement(new.refine_settings(), new.refine_deadband_sigma)
         if "period_s" in changes:
             self._timer.timer_period_ns = int(round(new.period_s * 1e9))
         self.get_logger().info("parameters changed: " + ", ".join(
@@ -473,6 +479,19 @@ class CalibrationNode(Node):
         if update is not None:
             values += [("fusion.window", update.window), ("fusion.inliers", update.inliers),
                        ("fusion.agree", update.agree)]
+        ref = last.refinement if last is not None else {}
+        if ref:
+            values += [("refine.window_frames", ref["frames"]),
+                       ("refine.window_size", self.params.refine_window_size),
+                       ("refine.last_outcome", ref["outcome"]),
+                       ("refine.std_xyz_m", " ".join(f"{v:.4g}" for v in ref["std_xyz_m"])),
+                       ("refine.std_rot_deg", " ".join(f"{v:.4g}" for v in ref["std_rot_deg"])),
+                       ("refine.constrained_xyz_rxyz",
+                        " ".join("1" if c else "0" for c in ref["constrained"])),
+                       ("refine.last_gain", ref["gain"]),
+                       ("refine.network_asked", ref["network_asked"]),
+                       ("refine.network_taken", ref["network_taken"]),
+                       ("refine.looked_off", ref["looked_off"])]
         if last is not None and last.covariance is not None:
             d = np.sqrt(np.clip(np.diag(last.covariance), 0.0, None))
             values += [("extrinsic.std_xyz_m", " ".join(f"{v:.4g}" for v in d[:3])),

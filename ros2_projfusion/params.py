@@ -24,7 +24,7 @@ from typing import Any, Mapping
 import numpy as np
 
 __all__ = ["NODE_NAME", "ParamSpec", "PARAM_SPECS", "RUNTIME_PARAMS", "PipelineParams",
-           "load_params_file", "DEFAULT_INITIAL_EXTRINSIC"]
+           "pose_matrix", "load_params_file", "DEFAULT_INITIAL_EXTRINSIC"]
 
 #: The node's name (and the params-file section it reads).
 NODE_NAME = "projfusion_calibrator"
@@ -38,6 +38,7 @@ _IGNORED_KEYS = frozenset({"use_sim_time", "start_type_description_service"})
 
 QOS_CHOICES = ("best_effort", "reliable")
 PRECISION_CHOICES = ("fp32", "bf16", "bf16-all", "fp16")
+REFINE_NETWORK_CHOICES = ("auto", "always", "never")
 
 
 @dataclass(frozen=True)
@@ -121,6 +122,44 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("fusion.agree_trans_m", "fusion_agree_trans_m", 0.03, "m",
               "An estimate agrees with the window's mean when its translation differs by at "
               "most this (> 0); also the scale of the robust (Huber) translation mean."),
+    ParamSpec("refine.enabled", "refine_enabled", True, "",
+              "Windowed geometric refinement: the network proposes, the LiDAR-edge / image-edge "
+              "alignment of a window of recent views decides (its confidence and covariance "
+              "replace the network's, and the fusion becomes a gate with a deadband); false = "
+              "the network's per-frame estimates with confidence_hypotheses and fusion.*."),
+    ParamSpec("refine.window_size", "refine_window_size", 20, "frames",
+              "Views the refinement keeps (>= 1); memory ~1.3 MB a view at 1242x375.",
+              runtime=True),
+    ParamSpec("refine.diversity_threshold", "refine_diversity_threshold", 0.95, "-",
+              "A new view whose gradient thumbnail correlates above this (in (-1, 1]) with a "
+              "held view (a standing car) replaces that view instead of taking a slot; > 1 "
+              "keeps every frame.", runtime=True),
+    ParamSpec("refine.max_rot_deg", "refine_max_rot_deg", 5.0, "deg",
+              "Bound of one update's rotation away from where it starts (> 0).", runtime=True),
+    ParamSpec("refine.max_trans_m", "refine_max_trans_m", 0.5, "m",
+              "Bound of one update's translation away from where it starts (> 0).", runtime=True),
+    ParamSpec("refine.prior_rot_deg", "refine_prior_rot_deg", 2.0, "deg",
+              "Standard deviation of the prior around the current estimate, rotation (> 0).",
+              runtime=True),
+    ParamSpec("refine.prior_trans_m", "refine_prior_trans_m", 0.10, "m",
+              "Standard deviation of the prior around the current estimate, translation (> 0).",
+              runtime=True),
+    ParamSpec("refine.prior_weight", "refine_prior_weight", 0.02, "frames",
+              "Weight of the prior, in views' worth of the alignment objective (>= 0); a "
+              "direction the window constrains less than 4x the prior keeps its prior value.",
+              runtime=True),
+    ParamSpec("refine.network", "refine_network", "auto", "",
+              "When the network is asked for a proposal: 'auto' (when the window's alignment says "
+              "the estimate is off, or nothing was verified yet), 'always', 'never' (geometry "
+              "only; the model is not loaded). A proposal is taken only if it raises the "
+              "window's alignment.", runtime=True),
+    ParamSpec("refine.detector_margin", "refine_detector_margin", 0.0, "-",
+              "The estimate looks off (network + global search) when the window's alignment at "
+              "it beats ±1 deg / ±5 cm probes by less than this fraction.", runtime=True),
+    ParamSpec("refine.deadband_sigma", "refine_deadband_sigma", 2.0, "sigma",
+              "The accepted extrinsic moves only to an estimate more than this many standard "
+              "deviations (Mahalanobis, under the refinement's covariance) away from it (>= 0); "
+              "fusion.max_step_* limit each move.", runtime=True),
     ParamSpec("publish_tf", "publish_tf", False, "",
               "Also broadcast the accepted extrinsic on /tf_static (needs tf2_ros)."),
     ParamSpec("publish_overlay", "publish_overlay", False, "",
@@ -232,6 +271,17 @@ class PipelineParams:
     fusion_max_step_trans_m: float = 0.02
     fusion_agree_rot_deg: float = 1.0
     fusion_agree_trans_m: float = 0.03
+    refine_enabled: bool = True
+    refine_window_size: int = 20
+    refine_diversity_threshold: float = 0.95
+    refine_max_rot_deg: float = 5.0
+    refine_max_trans_m: float = 0.5
+    refine_prior_rot_deg: float = 2.0
+    refine_prior_trans_m: float = 0.10
+    refine_prior_weight: float = 0.02
+    refine_network: str = "auto"
+    refine_detector_margin: float = 0.0
+    refine_deadband_sigma: float = 2.0
     publish_tf: bool = False
     publish_overlay: bool = False
     sync_slop_s: float = 0.05
@@ -313,6 +363,25 @@ class PipelineParams:
             v = getattr(self, f"fusion_{name}")
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"parameter 'fusion.{name}': expected > 0, got {v}")
+        if self.refine_window_size < 1:
+            raise ValueError(f"parameter 'refine.window_size': expected >= 1, got "
+                             f"{self.refine_window_size}")
+        if not (-1.0 < self.refine_diversity_threshold):
+            raise ValueError(f"parameter 'refine.diversity_threshold': expected > -1, got "
+                             f"{self.refine_diversity_threshold}")
+        for name in ("max_rot_deg", "max_trans_m", "prior_rot_deg", "prior_trans_m"):
+            v = getattr(self, f"refine_{name}")
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"parameter 'refine.{name}': expected > 0, got {v}")
+        for name in ("prior_weight", "deadband_sigma"):
+            v = getattr(self, f"refine_{name}")
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"parameter 'refine.{name}': expected >= 0, got {v}")
+        if self.refine_network not in REFINE_NETWORK_CHOICES:
+            raise ValueError(f"parameter 'refine.network': expected one of "
+                             f"{REFINE_NETWORK_CHOICES}, got {self.refine_network!r}")
+        if not math.isfinite(self.refine_detector_margin):
+            raise ValueError("parameter 'refine.detector_margin': expected a finite number")
         if not (math.isfinite(self.sync_slop_s) and self.sync_slop_s >= 0):
             raise ValueError(f"parameter 'sync.slop_s': expected >= 0 seconds, got "
                              f"{self.sync_slop_s}")
@@ -327,14 +396,25 @@ class PipelineParams:
 
     def initial_extrinsic_matrix(self) -> np.ndarray:
         """4×4 float64 ``T_cl`` of ``initial_extrinsic`` (x y z qx qy qz qw)."""
-        return _pose_matrix("initial_extrinsic", self.initial_extrinsic)
+        return pose_matrix("initial_extrinsic", self.initial_extrinsic)
 
     def ground_truth_extrinsic_matrix(self) -> np.ndarray | None:
         """4×4 float64 ``T_cl`` of ``ground_truth_extrinsic``, or None when it is empty."""
         if not self.ground_truth_extrinsic:
             return None
-        return _pose_matrix("ground_truth_extrinsic", self.ground_truth_extrinsic,
+        return pose_matrix("ground_truth_extrinsic", self.ground_truth_extrinsic,
                             " (or [] for none)")
+
+    def refine_settings(self) -> Any:
+        """The ``projfusion_core.refine.RefineSettings`` of the ``refine.*`` parameters."""
+        from projfusion_core.refine.windowed import RefineSettings
+        return RefineSettings(
+            window_size=self.refine_window_size,
+            diversity_threshold=self.refine_diversity_threshold,
+            max_rot_deg=self.refine_max_rot_deg, max_trans_m=self.refine_max_trans_m,
+            prior_rot_deg=self.refine_prior_rot_deg, prior_trans_m=self.refine_prior_trans_m,
+            prior_weight=self.refine_prior_weight, network=self.refine_network,
+            detector_margin=self.refine_detector_margin)
 
     @property
     def image_topic_resolved(self) -> str:
@@ -344,8 +424,8 @@ class PipelineParams:
         return self.image_topic
 
 
-def _pose_matrix(name: str, values: list[float], alternative: str = "") -> np.ndarray:
-    """4×4 float64 transform of ``x y z qx qy qz qw`` (the quaternion is normalised);
+def pose_matrix(name: str, values: list[float], alternative: str = "") -> np.ndarray:
+    """4×4 float64 transform of ``x y z qx qy qz qw`` (metres, a quaternion that is normalised);
     ValueError naming parameter ``name``."""
     v = np.asarray(values, dtype=np.float64)
     if v.shape != (7,) or not np.all(np.isfinite(v)):

@@ -40,11 +40,12 @@ import numpy as np
 from .conversions import CameraIntrinsics, Rectifier
 
 __all__ = ["FrameRejected", "PipelineFrame", "Estimate", "PipelineStats", "Fusion",
-           "ThresholdFusion", "TemporalFusionAdapter", "CalibrationPipeline", "REJECT_REASONS",
+           "ThresholdFusion", "TemporalFusionAdapter", "RefinementGateAdapter",
+           "CalibrationPipeline", "REJECT_REASONS",
            "FUSION_ACCEPT_REASONS", "FUSION_REFUSE_REASONS", "validate_intrinsics",
            "validate_image", "validate_points", "validate_frame", "check_transform",
            "message_error_reason", "default_confidence", "load_calibrator",
-           "with_confidence", "fusion_from_params", "base_calibrator"]
+           "with_confidence", "fusion_from_params", "base_calibrator", "refinement_summary"]
 
 #: Reason codes of rejected frames (the keys of ``PipelineStats.rejected``). Messages that fail
 #: to convert are counted under ``message_error_reason`` codes such as ``PointCloud2.point_step``.
@@ -167,7 +168,9 @@ class Estimate:
             x y z rot_x rot_y rot_z (m², m·rad, rad²; the fusion's ``last_covariance``), or
             ``None`` when the fusion reports none or the frame never reached it.
         confidence_features: the features the confidence was computed from (a
-            ``ConfidenceEstimator``'s; empty otherwise).
+            ``ConfidenceEstimator``'s or the refinement's; empty otherwise).
+        refinement: with a refiner, :func:`refinement_summary` of its update (window fill,
+            per-axis standard deviations, objective gain, network use); empty otherwise.
     """
 
     stamp_ns: int
@@ -189,6 +192,7 @@ class Estimate:
     changed: bool = False
     covariance: np.ndarray | None = field(default=None, repr=False)
     confidence_features: dict = field(default_factory=dict, repr=False)
+    refinement: dict = field(default_factory=dict, repr=False)
 
     @property
     def rejected(self) -> bool:
@@ -378,6 +382,71 @@ class TemporalFusionAdapter:
         self.last_update = None
 
 
+class RefinementGateAdapter:
+    """:class:`Fusion` over ``projfusion_core.fusion.RefinementGate``: estimates of the windowed
+    refinement pass when confident, and move the accepted extrinsic only beyond the deadband
+    (Mahalanobis, under their own covariance), rate-limited. ``update`` takes the estimate's
+    covariance (order x y z rot_x rot_y rot_z); ``last_covariance`` is it, floored."""
+
+    takes_covariance = True
+
+    def __init__(self, T_initial: np.ndarray | None = None, *, min_confidence: float = 0.5,
+                 deadband_sigma: float = 2.0, max_step_rot_deg: float = 0.5,
+                 max_step_trans_m: float = 0.02) -> None:
+        from projfusion_core.fusion import RefinementGate
+
+        self._T_initial = None if T_initial is None else np.array(T_initial, dtype=np.float64)
+        self.fusion = RefinementGate(min_confidence=float(min_confidence),
+                                     deadband_sigma=float(deadband_sigma),
+                                     max_step_rot_deg=float(max_step_rot_deg),
+                                     max_step_trans_m=float(max_step_trans_m),
+                                     T_initial=self._T_initial)
+        self.last_reason = ""
+        self.last_update: Any = None
+        self.last_covariance: np.ndarray | None = None
+
+    @property
+    def min_confidence(self) -> float:
+        return float(self.fusion.min_confidence)
+
+    @min_confidence.setter
+    def min_confidence(self, value: float) -> None:
+        self.fusion.min_confidence = float(value)
+
+    @property
+    def deadband_sigma(self) -> float:
+        return float(self.fusion.deadband_sigma)
+
+    @deadband_sigma.setter
+    def deadband_sigma(self, value: float) -> None:
+        self.fusion.deadband_sigma = float(value)
+
+    def bind_initial(self, T_initial: np.ndarray) -> None:
+        self._T_initial = np.array(T_initial, dtype=np.float64)
+        self.reset()
+
+    def update(self, estimate: np.ndarray, confidence: float, stamp_ns: int,
+               covariance: np.ndarray | None = None) -> np.ndarray | None:
+        cov = PRIOR_COVARIANCE if covariance is None else covariance
+        u = self.fusion.update(estimate, float(confidence), cov, int(stamp_ns) * 1e-9)
+        self.last_update = u
+        self.last_covariance = np.array(u.covariance, dtype=np.float64, copy=True)
+        self.last_reason = u.reason
+        if u.reason in FUSION_ACCEPT_REASONS and u.accepted_T is not None:
+            return np.array(u.accepted_T, dtype=np.float64, copy=True)
+        return None
+
+    def reset(self) -> None:
+        self.fusion.reset(self._T_initial)
+        self.last_reason = ""
+        self.last_update = None
+        self.last_covariance = None
+
+    def forget_window(self) -> None:
+        """Nothing to forget: the gate keeps no window (the refinement's window is cleared)."""
+        self.last_update = None
+
+
 # ------------------------------------------------------------------------------ validation
 def validate_intrinsics(intr: CameraIntrinsics | None) -> None:
     """FrameRejected unless K is a finite 3×3 matrix with fx, fy > 0, D finite, size > 0."""
@@ -458,11 +527,34 @@ def check_transform(T: Any, what: str = "extrinsic") -> np.ndarray:
     return M.copy()
 
 
+def refinement_summary(result: Any) -> dict:
+    """What the pipeline reports of a ``projfusion_core.refine.WindowEstimate``: ``frames``
+    (window fill), ``outcome`` (what the window did with the frame), ``std_xyz_m`` and
+    ``std_rot_deg`` (3 each), ``constrained`` (6 bools, x y z rot_x rot_y rot_z), ``gain``
+    (objective gain of the update), ``network_asked``, ``network_taken``, ``looked_off``,
+    ``global_stage``, ``evaluations``."""
+    ref = result.refinement
+    return {"frames": int(result.window["frames"]), "outcome": str(result.window["outcome"]),
+            "bytes": int(result.window["bytes"]),
+            "std_xyz_m": [float(v) for v in ref.std[:3]],
+            "std_rot_deg": [math.degrees(float(v)) for v in ref.std[3:]],
+            "constrained": [bool(v) for v in ref.constrained], "gain": float(ref.gain),
+            "network_asked": result.T_network is not None,
+            "network_taken": bool(result.network_taken), "looked_off": bool(result.looked_off),
+            "global_stage": bool(result.features.get("global_stage", False)),
+            "evaluations": int(ref.evaluations)}
+
+
 # ------------------------------------------------------------------------------ pipeline
 def load_calibrator(params: Any) -> Any:
     """The calibrator of a ``PipelineParams``: the ``Calibrator`` of ``checkpoint``, ``device``,
-    ``precision``, wrapped by :func:`with_confidence` (``confidence_hypotheses``); a missing
-    checkpoint is reported (FileNotFoundError) before torch loads."""
+    ``precision``, wrapped by :func:`with_confidence` (``confidence_hypotheses``) unless the
+    refinement gives the confidence (``refine.enabled``); None with ``refine.network: never``
+    (no model is loaded). A missing checkpoint is reported (FileNotFoundError) before torch
+    loads."""
+    refine = bool(getattr(params, "refine_enabled", False))
+    if refine and getattr(params, "refine_network", "auto") == "never":
+        return None
     if params.checkpoint and not Path(params.checkpoint).expanduser().is_file():
         raise FileNotFoundError(f"parameter 'checkpoint': {params.checkpoint} does not "
                                 "exist (empty = the shipped model)")
@@ -470,7 +562,7 @@ def load_calibrator(params: Any) -> Any:
     calibrator = Calibrator.from_checkpoint(
         str(Path(params.checkpoint).expanduser()) if params.checkpoint else None,
         device=params.device, precision=params.precision)
-    return with_confidence(calibrator, params)
+    return calibrator if refine else with_confidence(calibrator, params)
 
 
 def with_confidence(calibrator: Any, params: Any) -> Any:
@@ -494,9 +586,17 @@ def base_calibrator(calibrator: Any) -> Any:
 
 
 def fusion_from_params(params: Any, T_initial: np.ndarray | None = None) -> Fusion:
-    """The fusion of a ``PipelineParams``: :class:`TemporalFusionAdapter` (``fusion.*``,
+    """The fusion of a ``PipelineParams``: with ``refine.enabled`` the
+    :class:`RefinementGateAdapter` (``min_confidence``, ``refine.deadband_sigma``,
+    ``fusion.max_step_*``); else :class:`TemporalFusionAdapter` (``fusion.*``,
     ``min_confidence``, starting at ``T_initial``, default the params' ``initial_extrinsic``)
     when ``fusion.window_size`` > 1, else :class:`ThresholdFusion` (``min_confidence``)."""
+    if getattr(params, "refine_enabled", False):
+        return RefinementGateAdapter(
+            params.initial_extrinsic_matrix() if T_initial is None else T_initial,
+            min_confidence=params.min_confidence, deadband_sigma=params.refine_deadband_sigma,
+            max_step_rot_deg=params.fusion_max_step_rot_deg,
+            max_step_trans_m=params.fusion_max_step_trans_m)
     if int(params.fusion_window_size) <= 1:
         return ThresholdFusion(params.min_confidence)
     return TemporalFusionAdapter(
@@ -535,8 +635,11 @@ class CalibrationPipeline:
                  min_confidence: float = 0.5, max_stamp_diff_s: float | None = 0.05,
                  confidence_fn: Callable[[PipelineFrame, Any], float] | None = None,
                  fusion: Fusion | None = None, rectifier: Rectifier | None = None,
-                 camera_frame: str = "", lidar_frame: str = "") -> None:
+                 camera_frame: str = "", lidar_frame: str = "", refiner: Any = None) -> None:
         self.calibrator = calibrator
+        self.refiner = refiner
+        if refiner is None and calibrator is None:
+            raise ValueError("CalibrationPipeline: needs a calibrator, a refiner or both")
         T0 = np.eye(4) if T_initial is None else T_initial
         try:
             self._T_initial = check_transform(T0, "T_initial")
@@ -557,6 +660,7 @@ class CalibrationPipeline:
         self._generation = 0
         self._T_accepted: np.ndarray | None = None
         self._T_last_raw: np.ndarray | None = None
+        self._T_estimate: np.ndarray | None = None   # the refinement's latest estimate
         self._stats = PipelineStats()
         self._latency_sum = 0.0
         self._latency_n = 0
@@ -564,14 +668,20 @@ class CalibrationPipeline:
     @classmethod
     def from_params(cls, params: Any, calibrator: Any = None, **kwargs: Any) -> "CalibrationPipeline":
         """From a ``PipelineParams``; loads the calibrator (:func:`load_calibrator`, with the
-        ``confidence_hypotheses`` wrapper) unless one is given — a given one is used as it is
-        (wrap it with :func:`with_confidence` for the fitted confidence). The fusion is
-        :func:`fusion_from_params` unless ``fusion=`` is given."""
+        ``confidence_hypotheses`` wrapper unless ``refine.enabled``) unless one is given — a
+        given one is used as it is (wrap it with :func:`with_confidence` for the fitted
+        confidence). The fusion is :func:`fusion_from_params` unless ``fusion=`` is given; with
+        ``refine.enabled`` the refiner is a ``projfusion_core.refine.WindowedCalibrator`` over
+        the calibrator (none with ``refine.network: never``) unless ``refiner=`` is given."""
         if calibrator is None:
             calibrator = load_calibrator(params)
         T_initial = params.initial_extrinsic_matrix()
         if kwargs.get("fusion") is None:
             kwargs["fusion"] = fusion_from_params(params, T_initial)
+        if getattr(params, "refine_enabled", False) and kwargs.get("refiner") is None:
+            from projfusion_core.refine.windowed import WindowedCalibrator
+            network = None if params.refine_network == "never" else base_calibrator(calibrator)
+            kwargs["refiner"] = WindowedCalibrator(network, params.refine_settings())
         return cls(calibrator, T_initial, steps=params.steps,
                    min_confidence=params.min_confidence, max_stamp_diff_s=params.sync_slop_s,
                    camera_frame=params.camera_frame, lidar_frame=params.lidar_frame, **kwargs)
@@ -619,7 +729,25 @@ class CalibrationPipeline:
             return self._stats.copy()
 
     @property
+    def T_estimate(self) -> np.ndarray | None:
+        """The refinement's latest estimate (accepted or not; where its next update starts),
+        or None without a refiner or before its first estimate."""
+        with self._lock:
+            return None if self._T_estimate is None else self._T_estimate.copy()
+
+    def configure_refinement(self, settings: Any, deadband_sigma: float | None = None) -> None:
+        """New ``RefineSettings`` (and gate deadband) for a running pipeline."""
+        if self.refiner is None:
+            return
+        with self._process_lock:
+            self.refiner.configure(settings)
+            if deadband_sigma is not None and hasattr(self.fusion, "deadband_sigma"):
+                self.fusion.deadband_sigma = float(deadband_sigma)
+
+    @property
     def min_points(self) -> int:
+        if self.calibrator is None:
+            return 1
         cfg = getattr(base_calibrator(self.calibrator), "config", None)
         try:
             return int(cfg.point_encoder.group_size)
@@ -633,9 +761,12 @@ class CalibrationPipeline:
             self._generation += 1
             self._T_accepted = None
             self._T_last_raw = None
+            self._T_estimate = None
             self._stats.last_stamp_ns = None
             self._stats.resets += 1
             self.fusion.reset()
+            if self.refiner is not None:
+                self.refiner.reset()
 
     def record_rejection(self, reason: str, detail: str = "") -> None:
         """Count something rejected outside ``process`` (e.g. a message that failed to convert)."""
@@ -675,7 +806,12 @@ class CalibrationPipeline:
         t0 = time.perf_counter()
         with self._lock:
             generation = self._generation
-            T_init = self.T_current if T_start is None else T_start
+            if T_start is not None:
+                T_init = T_start
+            elif self.refiner is not None and self._T_estimate is not None:
+                T_init = self._T_estimate.copy()
+            else:
+                T_init = self.T_current
             steps = self.steps
             self._stats.frames_processed += 1
         cam, lidar = self._frame_ids(frame)
@@ -698,12 +834,20 @@ class CalibrationPipeline:
             K = np.asarray(intr.K, dtype=np.float64)
             est.image_rect, est.points, est.K = image, np.asarray(frame.points), K
             try:
-                result = self.calibrator.calibrate(image, frame.points, K, T_init, steps=steps)
+                if self.refiner is not None:
+                    result = self.refiner.update(image, frame.points, K, frame.stamp_ns, T_init,
+                                                 steps=steps)
+                else:
+                    result = self.calibrator.calibrate(image, frame.points, K, T_init,
+                                                       steps=steps)
             except FloatingPointError as exc:
                 raise FrameRejected("non_finite_transform", str(exc)) from None
             except Exception as exc:  # noqa: BLE001 - a bad frame must never kill the caller
                 raise FrameRejected("calibration_error", f"{type(exc).__name__}: {exc}") from None
             timings.update(getattr(result, "timings", {}) or {})
+            if self.refiner is not None:
+                est.refinement = refinement_summary(result)
+                est.confidence_features = dict(result.features)
             features = timings.pop("confidence_features", None)
             if isinstance(features, dict):
                 est.confidence_features = dict(features)
@@ -737,7 +881,13 @@ class CalibrationPipeline:
                 return est
             self._T_last_raw = T_raw.copy()
             previous = self._T_initial if self._T_accepted is None else self._T_accepted
-            accepted_T = self.fusion.update(T_raw.copy(), conf, frame.stamp_ns)
+            if self.refiner is not None:
+                self._T_estimate = T_raw.copy()
+            if getattr(self.fusion, "takes_covariance", False):
+                accepted_T = self.fusion.update(T_raw.copy(), conf, frame.stamp_ns,
+                                                covariance=getattr(result, "covariance", None))
+            else:
+                accepted_T = self.fusion.update(T_raw.copy(), conf, frame.stamp_ns)
             update = getattr(self.fusion, "last_update", None)
             reason = getattr(update, "reason", None)
             est.fusion_reason = reason if reason else (
@@ -779,6 +929,8 @@ class CalibrationPipeline:
             if last is not None and frame.stamp_ns < last:
                 # forget the history, keep the accepted extrinsic (as the pipeline does)
                 getattr(self.fusion, "forget_window", self.fusion.reset)()
+                if self.refiner is not None:
+                    self.refiner.window.clear()
                 raise FrameRejected("out_of_order",
                                     f"stamp went back by {(last - frame.stamp_ns) * 1e-9:.3f} s")
 

@@ -108,7 +108,7 @@ def pose(T):
 
 def pipeline_for(script, T_initial, **params):
     p = PipelineParams(initial_extrinsic=pose(T_initial), min_confidence=0.5,
-                       confidence_hypotheses=1, **params)
+                       confidence_hypotheses=1, refine_enabled=False, **params)
     cal = ScriptedCalibrator(script)
     return CalibrationPipeline.from_params(p, calibrator=cal), cal, p
 

@@ -327,7 +327,7 @@ def test_from_frame_and_from_params(calibrator):
                                  camera_frame="c", lidar_frame="l")
     assert f.intrinsics.width == image.shape[1] and not f.intrinsics.has_distortion
     params = PipelineParams(steps=1, min_confidence=0.0, initial_extrinsic=[0, 0, 0, 0, 0, 0, 1],
-                            confidence_hypotheses=1, fusion_window_size=1)
+                            confidence_hypotheses=1, fusion_window_size=1, refine_enabled=False)
     p = CalibrationPipeline.from_params(params, calibrator=calibrator)
     assert p.steps == 1 and p.max_stamp_diff_s == params.sync_slop_s
     assert isinstance(p.fusion, ThresholdFusion) and p.calibrator is calibrator
@@ -345,7 +345,8 @@ def test_from_params_defaults_fitted_confidence_and_temporal_fusion(tmp_path):
     from ros2_projfusion.pipeline import TemporalFusionAdapter, base_calibrator, load_calibrator
 
     ckpt = make_tiny_checkpoint(tmp_path / "tiny.pt")
-    params = PipelineParams(checkpoint=str(ckpt), steps=1, min_confidence=0.0)
+    params = PipelineParams(checkpoint=str(ckpt), steps=1, min_confidence=0.0,
+                            refine_enabled=False)
     assert (params.confidence_hypotheses, params.fusion_window_size) == (8, 10)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -381,7 +382,10 @@ def test_params_defaults_match_the_shipped_yaml():
     text = (REPO_ROOT / "config" / "calibration_node.yaml").read_text()
     for s in PARAM_SPECS:  # every parameter is documented in the yaml
         assert f"{s.name.split('.')[-1]}:" in text, s.name
-    assert RUNTIME_PARAMS == {"min_confidence", "period_s", "steps", "publish_overlay"}
+    assert RUNTIME_PARAMS == {"min_confidence", "period_s", "steps", "publish_overlay"} | {
+        f"refine.{k}" for k in ("window_size", "diversity_threshold", "max_rot_deg", "max_trans_m",
+                                "prior_rot_deg", "prior_trans_m", "prior_weight", "network",
+                                "detector_margin", "deadband_sigma")}
 
 
 def test_load_params_file_sections_and_nesting(tmp_path):
