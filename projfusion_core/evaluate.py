@@ -178,6 +178,24 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run the network-free alignment detector on the frames: reference extrinsic "
                         "vs --trials perturbations of exactly DEG degrees and M metres")
     p.add_argument("--trials", type=int, default=20)
+    w = p.add_argument_group("windows (drives through the windowed calibrator)")
+    w.add_argument("--window", type=int, default=None, metavar="N",
+                   help="window mode: N frames a drive (synthetic) or N frames spread over the "
+                        "sequence for each start (real), fed in order from one perturbed start "
+                        "through the windowed calibrator (default perturbation 2°/0.1 m)")
+    w.add_argument("--drives", type=int, default=50, help="synthetic drives (window mode)")
+    w.add_argument("--starts", type=int, default=30, help="starts on a real sequence (window mode)")
+    w.add_argument("--rig-offset", type=float, nargs=2, metavar=("M", "DEG"), default=(0.0, 0.0),
+                   help="synthetic drives: each drive's rig is the nominal one moved by M metres "
+                        "and DEG degrees in random directions (plus the usual jitter)")
+    w.add_argument("--refine-network", choices=("auto", "always", "never"), default="auto",
+                   help="when the windowed calibrator asks the network (refine.network)")
+    w.add_argument("--refine-mapping", default=None,
+                   help="confidence mapping JSON of the refinement (default: the shipped one)")
+    w.add_argument("--render-workers", type=int, default=1,
+                   help="processes rendering synthetic drives ahead (0: render in line)")
+    w.add_argument("--rows", default=None, help="write the per-window rows as JSON here")
+    w.add_argument("--keep-rows", action="store_true", help="keep the rows in --json too")
     p.add_argument("--json", default=None, help="write the summary as JSON here")
     p.add_argument("--quiet", action="store_true")
     return p
@@ -187,6 +205,12 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.detect_miscalibration is not None:
         return detect_main(args)
+    if args.window is not None:
+        from .evaluate_window import window_main
+        if args.window < 1:
+            print("projfusion-eval: error: --window must be >= 1", file=sys.stderr)
+            return 2
+        return window_main(args)
     try:
         calibrator = Calibrator.from_checkpoint(args.checkpoint, args.device, args.precision)
         rows = read_perturbation_file(args.perturb_file) if args.perturb_file else None

@@ -1,0 +1,252 @@
+"""``projfusion-eval --window N``: drives through the windowed calibrator, errors per window.
+
+A *window* is one drive's frames (synthetic: a drive of N scenes through one rig,
+``--rig-offset M DEG`` away from the nominal mount; real: N frames spread over a sequence, a
+different set for each of ``--starts`` starts) fed in order, from ONE perturbed start, through
+:class:`projfusion_core.refine.WindowedCalibrator` — the policy the node and the replay use.
+Each window gives the errors against the drive's ground truth of
+
+* ``initial``: the start,
+* ``network``: the network alone on the window's last frame from the start (3 steps),
+* ``refined``: the windowed calibrator's final estimate,
+
+and, for synthetic drives, ``nominal_baseline``: the error of answering the nominal rig (what a
+model that learnt the training rig would say). The confidence is the one the node would
+publish for the final estimate; its AUROC for L2 success is over the windows.
+
+Synthetic scenes are rendered in a worker process while the previous drive is calibrated.
+"""
+from __future__ import annotations
+
+import concurrent.futures as futures
+import sys
+import time
+from typing import Any, Iterator
+
+import numpy as np
+
+from .data.drives import Drive, sequence_drive, spread_indices, synthetic_drive
+from .data.perturbation import perturb, sample_perturbation
+from .geometry import calibration_errors
+
+__all__ = ["window_stage_summary", "evaluate_windows", "iter_drives", "format_window_table",
+           "STAGES"]
+
+STAGES = ("initial", "network", "refined")
+
+
+def _stats(x: np.ndarray) -> dict:
+    return {"mean": float(np.mean(x)), "median": float(np.median(x)), "std": float(np.std(x))}
+
+
+def window_stage_summary(stage: str, errors: list[dict]) -> dict:
+    """The JSON block of one stage: rotation / translation error statistics and L1 / L2 rates
+    over the windows (``errors``: ``calibration_errors`` dicts, one a window)."""
+    rot = np.array([float(e["rot_rmse_deg"][0]) for e in errors])
+    tr = np.array([float(e["trans_rmse_cm"][0]) for e in errors])
+    return {"stage": stage, "rot_rmse_deg": _stats(rot), "trans_rmse_cm": _stats(tr),
+            "L1": float(np.mean([bool(e["L1"][0]) for e in errors])),
+            "L2": float(np.mean([bool(e["L2"][0]) for e in errors])), "n": int(rot.size)}
+
+
+def _render_drive(seed: int, frames: int, preset: str, rig_offset) -> tuple[Drive, list]:
+    from .data.synthetic import SyntheticConfig
+    cfg = getattr(SyntheticConfig, preset)()
+    d = synthetic_drive(seed, frames, cfg, tuple(rig_offset))
+    return d, list(d)
+
+
+def _render_frames(seed: int, frames: int, preset: str, rig_offset) -> list:
+    d, fr = _render_drive(seed, frames, preset, rig_offset)
+    for f in fr:        # what crosses the process boundary: no scene metadata
+        f.meta = {}
+    return fr
+
+
+def iter_drives(dataset: str, root: str | None, seed: int, drives: int, window: int,
+                starts: int, rig_offset=(0.0, 0.0), sequence: str | None = None,
+                preset: str = "kitti", workers: int = 1) -> Iterator[tuple[Drive, list]]:
+    """``(drive, frames)`` of each window, in order: synthetic drives ``seed·1000 + d`` (rendered
+    ``workers`` drives ahead in worker processes), or for a real data set ``starts`` sets of
+    ``window`` frames spread over it (``spread_indices`` with a generator seeded by ``seed``)."""
+    if dataset == "synthetic":
+        seeds = [seed * 1000 + d for d in range(drives)]
+        if workers <= 0:
+            for s in seeds:
+                yield _render_drive(s, window, preset, rig_offset)
+            return
+        from .data.synthetic import SyntheticConfig
+        cfg = getattr(SyntheticConfig, preset)()
+        with futures.ProcessPoolExecutor(max_workers=workers) as pool:
+            pending = [pool.submit(_render_frames, s, window, preset, rig_offset)
+                       for s in seeds[:workers + 1]]
+            for k, s in enumerate(seeds):
+                frames = pending[k].result()
+                pending[k] = None
+                if k + workers + 1 < len(seeds):
+                    pending.append(pool.submit(_render_frames, seeds[k + workers + 1], window,
+                                               preset, rig_offset))
+                yield synthetic_drive(s, window, cfg, tuple(rig_offset)), frames
+        return
+    if not root:
+        raise ValueError(f"--root is required for --dataset {dataset}")
+    from .data.real import open_dataset
+    kwargs = {"sequence": sequence} if dataset == "kitti_odometry" else {}
+    ds = open_dataset(dataset, root, **kwargs)
+    rng = np.random.default_rng([int(seed), 0x5EC])
+    for _ in range(starts):
+        idx = spread_indices(len(ds), window, rng)
+        d = sequence_drive(ds, idx)
+        yield d, list(d)
+
+
+def evaluate_windows(windowed_factory, network: Any, drives, perturb_range: tuple[float, float],
+                     seed: int, steps: int = 3, progress: bool = True) -> dict:
+    """Run every window (see the module docstring). ``windowed_factory()`` makes a fresh
+    ``WindowedCalibrator`` per window; ``network`` (or None) gives the ``network`` stage."""
+    rng = np.random.default_rng([int(seed), 0xA11])
+    errs: dict[str, list] = {s: [] for s in STAGES}
+    nominal: list = []
+    rows: list[dict] = []
+    confidences, labels = [], []
+    t0 = time.time()
+    update_ms: list[float] = []
+    for w, (drive, frames) in enumerate(drives):
+        T_gt = drive.T_gt
+        if T_gt is None:
+            raise ValueError(f"{drive.name}: no ground-truth extrinsic to evaluate against")
+        xi = sample_perturbation(rng, perturb_range[0], perturb_range[1], 1)[0]
+        T0 = perturb(T_gt, xi)
+        wc = windowed_factory()
+        T = T0
+        est = None
+        for i, f in enumerate(frames):
+            est = wc.update(f.image, f.points, f.K, drive.stamp_ns(i), T, steps=steps)
+            T = est.T_cl
+            update_ms.append(est.timings["window_update_ms"] + est.timings["evidence_ms"])
+        e_init = calibration_errors(T0, T_gt)
+        e_ref = calibration_errors(T, T_gt)
+        errs["initial"].append(e_init)
+        errs["refined"].append(e_ref)
+        row = {"window": w, "drive": drive.name, "frames": len(frames),
+               "window_frames": est.window["frames"], "confidence": est.confidence,
+               "initial": _err_row(e_init), "refined": _err_row(e_ref),
+               "refined_error_vector": _err_vector(e_ref),
+               "std": [float(v) for v in est.refinement.std],
+               "features": {k: (bool(v) if isinstance(v, (bool, np.bool_)) else float(v))
+                            for k, v in est.features.items()}}
+        if network is not None:
+            last = frames[-1]
+            res = network.calibrate(last.image, last.points, last.K, T0, steps=steps)
+            e_net = calibration_errors(res.T_cl, T_gt)
+            errs["network"].append(e_net)
+            row["network"] = _err_row(e_net)
+        if drive.T_nominal is not None:
+            e_nom = calibration_errors(drive.T_nominal, T_gt)
+            nominal.append(e_nom)
+            row["nominal"] = _err_row(e_nom)
+        rows.append(row)
+        confidences.append(est.confidence)
+        labels.append(bool(e_ref["L2"][0]))
+        if progress:
+            r = row["refined"]
+            print(f"  window {w + 1}: {row['initial']['rot']:.2f}°/{row['initial']['trans']:.1f} cm"
+                  f" -> {r['rot']:.3f}°/{r['trans']:.2f} cm, confidence {est.confidence:.2f} "
+                  f"({time.time() - t0:.0f} s)", file=sys.stderr, flush=True)
+    if not rows:
+        raise ValueError("no windows to evaluate")
+    out = {"mode": "window", "windows": len(rows),
+           "stages": [window_stage_summary(s, errs[s]) for s in STAGES if errs[s]],
+           "perturbation": {"max_rot_deg": perturb_range[0], "max_trans_m": perturb_range[1],
+                            "seed": seed},
+           "latency_ms": {"frame_update_median": float(np.median(update_ms)),
+                          "frame_update_p95": float(np.percentile(update_ms, 95))},
+           "rows": rows}
+    if nominal:
+        out["nominal_baseline"] = window_stage_summary("nominal_baseline", nominal)
+    from .confidence import confidence_report
+    conf = np.array(confidences)
+    lab = np.array(labels)
+    threshold = float(getattr(getattr(windowed_factory(), "mapping", None), "threshold", 0.5))
+    out["confidence"] = confidence_report(conf, lab, threshold)
+    return out
+
+
+def _err_row(e: dict) -> dict:
+    return {"rot": float(e["rot_rmse_deg"][0]), "trans": float(e["trans_rmse_cm"][0]),
+            "L1": bool(e["L1"][0]), "L2": bool(e["L2"][0])}
+
+
+def _err_vector(e: dict) -> list[float]:
+    """Translation (cm) then rotation (deg) errors per camera axis."""
+    return [float(v) for v in e["trans_err_cm"][0]] + [float(v) for v in e["rot_err_deg"][0]]
+
+
+def format_window_table(result: dict, title: str = "") -> str:
+    """One row a stage (and the nominal-rig baseline): errors over the windows."""
+    head = (f"{'stage':>16} | {'rot (°) mean / median':>22} | {'trans (cm) mean / median':>25} | "
+            f"{'L1':>6} | {'L2':>6}")
+    lines = [title] if title else []
+    lines += [head, "-" * len(head)]
+    blocks = list(result["stages"])
+    if "nominal_baseline" in result:
+        blocks.append(result["nominal_baseline"])
+    for b in blocks:
+        r, t = b["rot_rmse_deg"], b["trans_rmse_cm"]
+        lines.append(f"{b['stage']:>16} | {r['mean']:9.3f} / {r['median']:<10.3f} | "
+                     f"{t['mean']:10.2f} / {t['median']:<12.2f} | {100 * b['L1']:5.1f}% | "
+                     f"{100 * b['L2']:5.1f}%")
+    c = result.get("confidence")
+    if c:
+        au = "n/a" if c["auroc_L2"] is None else f"{c['auroc_L2']:.3f}"
+        above = c["L2_above_threshold"]
+        lines.append(f"confidence: AUROC(L2) {au}; {100 * c['fraction_above_threshold']:.1f}% of "
+                     f"windows at or above {c['threshold']:.2f}, "
+                     + ("none" if above is None else f"{100 * above:.1f}% of them within L2"))
+    return "\n".join(lines)
+
+
+def window_main(args) -> int:
+    """``projfusion-eval --window N`` (argparse namespace of ``evaluate.build_parser``)."""
+    import json
+    from pathlib import Path
+
+    from .refine.windowed import RefineSettings, WindowedCalibrator, load_refine_mapping
+    try:
+        network = None
+        if args.refine_network != "never":
+            from .calibrator import Calibrator
+            network = Calibrator.from_checkpoint(args.checkpoint, args.device, args.precision)
+        settings = RefineSettings(window_size=args.window, network=args.refine_network)
+        mapping = load_refine_mapping(args.refine_mapping)
+
+        def factory():
+            return WindowedCalibrator(network, settings, mapping)
+
+        perturb_range = tuple(args.perturb) if args.perturb else (2.0, 0.1)
+        drives = iter_drives(args.dataset, args.root, args.seed, args.drives, args.window,
+                             args.starts, tuple(args.rig_offset), args.sequence, args.preset,
+                             workers=args.render_workers)
+        result = evaluate_windows(factory, network, drives, perturb_range, args.seed,
+                                  args.steps, progress=not args.quiet)
+    except (OSError, ValueError, ImportError) as exc:
+        print(f"projfusion-eval: error: {exc}", file=sys.stderr)
+        return 2
+    result["settings"] = {"window": args.window, "network": args.refine_network,
+                          "rig_offset": list(args.rig_offset), "dataset": args.dataset,
+                          "drives" if args.dataset == "synthetic" else "starts":
+                              args.drives if args.dataset == "synthetic" else args.starts}
+    title = (f"{args.dataset}: {result['windows']} windows of {args.window} frames, start "
+             f"{perturb_range[0]:g}°/{perturb_range[1]:g} m"
+             + (f", rig offset {args.rig_offset[0]:g} m / {args.rig_offset[1]:g}°"
+                if args.dataset == "synthetic" else ""))
+    print(format_window_table(result, title))
+    if args.rows:
+        Path(args.rows).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.rows).write_text(json.dumps(result["rows"], indent=1))
+    if not args.keep_rows:
+        result.pop("rows")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(result, indent=2))
+    return 0
