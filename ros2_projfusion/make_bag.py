@@ -46,13 +46,18 @@ DEFAULT_START_S = 1_700_000_000.0
 
 def synthetic_frames(n: int, seed: int, width: int | None = None, height: int | None = None,
                      preset: str = "kitti", azimuth_step_deg: float | None = None,
-                     per_scene_extrinsic: bool = False) -> Iterator:
+                     per_scene_extrinsic: bool = False,
+                     rig_offset: tuple[float, float] | None = None,
+                     rig_extrinsic: np.ndarray | None = None) -> Iterator:
     """``n`` synthetic frames, scene seeds ``seed .. seed + n - 1``.
 
-    Without ``per_scene_extrinsic`` the rig is fixed: every frame has the preset's nominal
-    mount (no per-scene jitter), as one car recorded over time.
+    Without ``per_scene_extrinsic`` the rig is fixed, as one car recorded over time: the given
+    ``rig_extrinsic`` (4×4 ``T_cl``), else one drawn ``rig_offset = (metres, degrees)`` away from
+    the preset's nominal mount in random directions plus the usual jitter (seeded by ``seed``),
+    else the nominal mount itself.
     """
     from projfusion_core.data.synthetic import SyntheticConfig, generate_frame
+    from projfusion_core.data.synthetic import rig_extrinsic as draw_rig
     if preset not in ("kitti", "nuscenes"):
         raise ValueError(f"--preset: expected kitti or nuscenes, got {preset!r}")
     cfg = getattr(SyntheticConfig, preset)()
@@ -60,10 +65,16 @@ def synthetic_frames(n: int, seed: int, width: int | None = None, height: int | 
         cfg = cfg.with_image_size(int(width or cfg.width), int(height or cfg.height))
     if azimuth_step_deg:
         cfg = dataclasses.replace(cfg, lidar_azimuth_step_deg=float(azimuth_step_deg))
+    T_rig = None
     if not per_scene_extrinsic:
+        if rig_extrinsic is not None:
+            T_rig = np.asarray(rig_extrinsic, dtype=np.float64)
+        elif rig_offset is not None:
+            T_rig = draw_rig(np.random.default_rng([int(seed), 0x816]), cfg,
+                                  float(rig_offset[0]), float(rig_offset[1]))
         cfg = dataclasses.replace(cfg, rot_jitter_deg=0.0, trans_jitter_m=0.0)
     for i in range(int(n)):
-        yield generate_frame(int(seed) + i, cfg)
+        yield generate_frame(int(seed) + i, cfg, T_rig)
 
 
 def kitti_frames(root: str | Path, sequence: str | None = None, limit: int | None = None,
@@ -164,6 +175,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--extrinsic", choices=("fixed", "per-scene"), default="fixed",
                    help="synthetic ground truth: 'fixed' = the nominal mount for all frames "
                         "(default), 'per-scene' = each scene's own jittered mount")
+    rig = p.add_mutually_exclusive_group()
+    rig.add_argument("--rig-offset", type=float, nargs=2, metavar=("M", "DEG"), default=None,
+                     help="synthetic, fixed extrinsic: the rig is the nominal mount moved by M "
+                          "metres and DEG degrees in random directions (seeded by --seed) plus "
+                          "the usual jitter (default: the nominal mount)")
+    rig.add_argument("--rig-extrinsic", type=float, nargs=7, default=None,
+                     metavar=("X", "Y", "Z", "QX", "QY", "QZ", "QW"),
+                     help="synthetic, fixed extrinsic: this T_cl (LiDAR -> camera optical, metres "
+                          "and a unit quaternion) for every frame")
     p.add_argument("--sequence", default=None, help="KITTI odometry sequence (with sequences/)")
     p.add_argument("--camera", type=int, default=2, choices=(2, 3), help="KITTI camera")
     p.add_argument("--max-frames", type=int, default=None, help="KITTI: at most this many")
@@ -187,10 +207,22 @@ def main(argv: list[str] | None = None) -> int:
         if args.synthetic is not None:
             if args.synthetic < 1:
                 raise ValueError(f"--synthetic: expected at least 1 frame, got {args.synthetic}")
+            if args.extrinsic == "per-scene" and (args.rig_offset or args.rig_extrinsic):
+                raise ValueError("--rig-offset / --rig-extrinsic fix the rig; not with "
+                                 "--extrinsic per-scene")
+            T_rig = None
+            if args.rig_extrinsic is not None:
+                from .params import pose_matrix
+                T_rig = pose_matrix("--rig-extrinsic", list(args.rig_extrinsic))
             frames = synthetic_frames(args.synthetic, args.seed, args.width, args.height,
                                       args.preset, args.azimuth_step,
-                                      per_scene_extrinsic=args.extrinsic == "per-scene")
-            what = f"{args.synthetic} synthetic frames (seed {args.seed})"
+                                      per_scene_extrinsic=args.extrinsic == "per-scene",
+                                      rig_offset=args.rig_offset, rig_extrinsic=T_rig)
+            rig = ("one mount per scene" if args.extrinsic == "per-scene" else
+                   "the given rig" if T_rig is not None else
+                   f"a rig {args.rig_offset[0]:g} m / {args.rig_offset[1]:g}° off the nominal "
+                   "mount" if args.rig_offset else "the nominal mount")
+            what = f"{args.synthetic} synthetic frames (seed {args.seed}, {rig})"
         else:
             frames = kitti_frames(args.kitti, args.sequence, args.max_frames, args.camera)
             first = next(frames)  # raises for an empty / malformed folder before the bag exists

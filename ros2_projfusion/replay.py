@@ -19,11 +19,13 @@ starts from the latest accepted estimate), or with ``--perturb DEG M`` the groun
 perturbed by the paper's protocol (``T_init = G · T_gt``, rotation up to DEG degrees and
 translation up to M metres), drawn with ``--seed``:
 
-* ``--perturb-mode frame`` (default, recommended): a new draw for every frame, each frame
-  calibrated from its own ``T_init`` — the per-step metrics are the paper's (as
-  ``projfusion-eval``);
+* ``--perturb-mode frame``: a new draw for every frame, each frame calibrated from its own
+  ``T_init`` — the per-step metrics are the paper's (as ``projfusion-eval``);
 * ``--perturb-mode bag``: one draw per bag; the first frame starts there and later frames start
-  from the accepted extrinsic, as on the robot (online recalibration).
+  from the estimate before (the refinement's, else the accepted one), as on the robot (online
+  recalibration);
+* ``--perturb-mode auto`` (default): ``bag`` with ``refine.enabled`` (the windowed refinement
+  follows one start), else ``frame``.
 
 Outputs in ``--out DIR``: ``results.csv`` (one row a frame, written as it goes: the raw
 estimate ``est_*`` and its confidence, whether the fusion ``accepted`` it, its
@@ -63,7 +65,7 @@ from .params import PipelineParams, load_params_file
 __all__ = ["main", "build_parser", "ReplayError", "ReplayOptions", "Replay", "RESULTS_COLUMNS",
            "PERTURB_MODES", "GROUND_TRUTH_SOURCES"]
 
-PERTURB_MODES = ("frame", "bag")
+PERTURB_MODES = ("auto", "frame", "bag")
 GROUND_TRUTH_SOURCES = ("auto", "params", "tf_static", "none")
 GT_PARAM = "ground_truth_extrinsic"
 POSE_FIELDS = ("x", "y", "z", "qx", "qy", "qz", "qw")
@@ -142,7 +144,7 @@ class ReplayOptions:
     out_dir: str
     ground_truth: str = "auto"
     perturb: tuple[float, float] | None = None
-    perturb_mode: str = "frame"
+    perturb_mode: str = "auto"
     seed: int = 0
     max_frames: int | None = None
     node_timer: bool = False
@@ -189,6 +191,8 @@ class Replay:
         self.gt_params = self.params.ground_truth_extrinsic_matrix()
         if options.perturb_mode not in PERTURB_MODES:
             raise ValueError(f"--perturb-mode: expected one of {PERTURB_MODES}")
+        if options.perturb_mode == "auto":   # a window refinement follows one start per bag
+            options.perturb_mode = "bag" if self.params.refine_enabled else "frame"
         if options.ground_truth not in GROUND_TRUTH_SOURCES:
             raise ValueError(f"--ground-truth: expected one of {GROUND_TRUTH_SOURCES}")
         if options.ground_truth == "params" and self.gt_params is None:
@@ -564,6 +568,8 @@ class Replay:
             "accepted_extrinsic": {
                 "final_error": over_time[-1] if over_time else None,
                 "frames_within_L2": sum(e["L2"] for e in over_time) if over_time else None,
+                "frames_until_L2": _frames_until_within(over_time),
+                "stays_within_L2_from": _stays_within_from(over_time),
                 "max_rot_rmse_deg": max((e["rot_rmse_deg"] for e in over_time), default=None),
                 "max_trans_rmse_cm": max((e["trans_rmse_cm"] for e in over_time),
                                          default=None),
@@ -588,6 +594,11 @@ class Replay:
 
     def _fusion_summary(self) -> dict:
         p = self.params
+        if p.refine_enabled:
+            return {"kind": "refinement", "window_size": p.refine_window_size,
+                    "network": p.refine_network, "deadband_sigma": p.refine_deadband_sigma,
+                    "max_step_rot_deg": p.fusion_max_step_rot_deg,
+                    "max_step_trans_m": p.fusion_max_step_trans_m}
         if p.fusion_window_size <= 1:
             return {"kind": "threshold", "window_size": 1}
         return {"kind": "temporal", "window_size": p.fusion_window_size,
@@ -617,6 +628,26 @@ class Replay:
             if cv2.imwrite(str(path), np.ascontiguousarray(panel[..., ::-1])):
                 out[which] = str(path)
         return out
+
+
+def _frames_until_within(over_time: list[dict]) -> int | None:
+    """Frames processed until the accepted extrinsic is first within L2 (1 = after the first
+    frame); None without ground truth or when it never is."""
+    for e in over_time:
+        if e["L2"]:
+            return int(e["frame"]) + 1
+    return None
+
+
+def _stays_within_from(over_time: list[dict]) -> int | None:
+    """The first frame from which the accepted extrinsic stays within L2 to the end (None when
+    it is not within L2 at the end)."""
+    if not over_time or not over_time[-1]["L2"]:
+        return None
+    k = len(over_time) - 1
+    while k > 0 and over_time[k - 1]["L2"]:
+        k -= 1
+    return int(over_time[k]["frame"])
 
 
 def _add_counts(a: dict, b: dict) -> dict:
@@ -651,10 +682,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="start from the ground truth perturbed by the paper's protocol "
                         "(rotation up to DEG degrees, translation up to M metres); a new draw "
                         "per frame unless --perturb-mode bag")
-    p.add_argument("--perturb-mode", choices=PERTURB_MODES, default="frame",
-                   help="'frame' (default, recommended: the paper's metrics): a new draw for "
-                        "every frame, each calibrated from its own perturbed start; 'bag': one "
-                        "draw per bag, later frames start from the accepted estimate")
+    p.add_argument("--perturb-mode", choices=PERTURB_MODES, default="auto",
+                   help="'frame' (the paper's per-frame metrics): a new draw for every frame, "
+                        "each calibrated from its own perturbed start; 'bag': one draw per bag, "
+                        "later frames start from the estimate before (online recalibration); "
+                        "'auto' (default): 'bag' with refine.enabled, else 'frame'")
     p.add_argument("--seed", type=int, default=0, help="seed of the perturbation draws")
     p.add_argument("--max-frames", type=int, default=None, metavar="N",
                    help="stop after N synchronised frames")
@@ -701,9 +733,15 @@ def _format_report(summary: dict) -> str:
     ext = summary["accepted_extrinsic"]
     final = ext["final_error"]
     if final:
-        lines.append(f"accepted extrinsic at the end: rot {final['rot_rmse_deg']:.3f}°, trans "
-                     f"{final['trans_rmse_cm']:.2f} cm; within L2 after "
-                     f"{ext['frames_within_L2']}/{len(ext['error_over_time'])} frames")
+        what = ("the accepted extrinsic" if final.get("source") == "accepted"
+                else "the initial extrinsic (nothing accepted)")
+        until = ext.get("frames_until_L2")
+        lines.append(f"at the end {what}: rot {final['rot_rmse_deg']:.3f}°, trans "
+                     f"{final['trans_rmse_cm']:.2f} cm; within L2 in "
+                     f"{ext['frames_within_L2']}/{len(ext['error_over_time'])} frames"
+                     + (f", first after {until} frames" if until is not None else ", never")
+                     + (f", from frame {ext['stays_within_L2_from']} to the end"
+                        if ext.get("stays_within_L2_from") is not None else ""))
     lat = summary["latency_ms"]
     if lat["median_per_frame"] is not None:
         lines.append(f"latency per frame: median {lat['median_per_frame']:.0f} ms, p95 "

@@ -1,11 +1,13 @@
 #!/usr/bin/env bash
-# The main job on an embedded default: write a synthetic rosbag2 (MCAP), replay it through the
-# shipped model with a 10°/50 cm perturbation per frame, print the metrics table and overlays.
+# The main job on an embedded default: write a synthetic rosbag2 (MCAP) of one rig 0.3 m / 5°
+# away from the nominal mount the shipped model was trained on, replay it from the ground truth
+# perturbed by up to 10°/50 cm (one start for the bag, as on a vehicle), print the metrics table,
+# the accepted extrinsic's error and the overlay paths.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup_env.sh
 . "${PROJFUSION_VENV:-.venv}/bin/activate"
 OUT=${1:-demo_out}
 rm -rf "$OUT/bag"
-make_bag "$OUT/bag" --synthetic ${DEMO_FRAMES:-20} --seed 12345
+make_bag "$OUT/bag" --synthetic ${DEMO_FRAMES:-20} --seed 12345 --rig-offset 0.3 5
 replay "$OUT/bag" --params-file config/calibration_node.yaml --perturb 10 0.5 --seed 0 --out "$OUT/replay"

@@ -57,9 +57,11 @@ def small_frames(n, seed=20):
 
 
 def write_params(path, steps=2, **entries):
-    """The node's params file; one hypothesis and no temporal fusion (every estimate accepted)
-    unless ``entries`` say otherwise."""
-    entries = {"confidence_hypotheses": 1, "fusion.window_size": 1, **entries}
+    """The node's params file: the network's per-frame path (no windowed refinement), one
+    hypothesis and no temporal fusion (every estimate accepted) unless ``entries`` say
+    otherwise."""
+    entries = {"refine.enabled": False, "confidence_hypotheses": 1, "fusion.window_size": 1,
+               **entries}
     lines = ["projfusion_calibrator:", "  ros__parameters:", f"    steps: {steps}",
              "    min_confidence: 0.0"]
     for k, v in entries.items():
@@ -283,7 +285,7 @@ def test_replay_with_the_temporal_fusion_reports_the_accepted_extrinsic(work, ca
     assert summary["accepted_extrinsic"]["max_rot_rmse_deg"] == pytest.approx(
         max(e["rot_rmse_deg"] for e in over_time))
     report = replay._format_report(summary)
-    assert "fusion: temporal (window 4)" in report and "within L2 after 8/8 frames" in report
+    assert "fusion: temporal (window 4)" in report and "within L2 in 8/8 frames" in report
 
 
 def test_replay_without_ground_truth_gives_null_metrics(work, bags, checkpoint, capsys):
