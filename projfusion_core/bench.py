@@ -363,6 +363,44 @@ def bench_config(name: str, precision: str, batches: list[int], repeats: int,
     return rows
 
 
+def bench_refinement(frames: int = 20, repeats: int = 3, seed: int = 7) -> dict:
+    """The windowed refinement on a synthetic drive of ``frames`` full-resolution scenes
+    (1242×375, ~110–120 k points each, one rig 0.3 m / 5° off nominal) from a 2°/10 cm start:
+    adding a frame (its edge evidence + the window's bookkeeping; median over the frames), one
+    window update of the full window (global stage and polish; median of ``repeats``), and the
+    per-frame update as the pipeline runs it (median over the drive)."""
+    from .data.drives import synthetic_drive
+    from .data.perturbation import perturb
+    from .refine.search import refine_extrinsic
+    from .refine.windowed import RefineSettings, WindowedCalibrator
+    drive = synthetic_drive(seed, frames, rig_offset=(0.3, 5.0))
+    fr = list(drive)
+    T0 = perturb(drive.T_gt, np.array([0.02, -0.02, 0.01, 0.05, -0.05, 0.06]))
+    wc = WindowedCalibrator(None, RefineSettings(network="never", window_size=frames))
+    add_ms, update_ms, T = [], [], T0
+    for i, f in enumerate(fr):
+        t0 = time.perf_counter()
+        ev = wc.evidence(f.image, f.points, f.K, T, drive.stamp_ns(i))
+        wc.window.add(ev)
+        add_ms.append((time.perf_counter() - t0) * 1e3)
+    window = wc.window.frames
+    st = wc.settings
+    full = timed(lambda: refine_extrinsic(window, T0, T0, st.search(True), [T0]), repeats, 0)
+    polish = timed(lambda: refine_extrinsic(window, T0, T0, st.search(False)), repeats, 0)
+    wc = WindowedCalibrator(None, RefineSettings(network="never", window_size=frames))
+    for i, f in enumerate(fr):
+        t0 = time.perf_counter()
+        T = wc.update(f.image, f.points, f.K, drive.stamp_ns(i), T).T_cl
+        update_ms.append((time.perf_counter() - t0) * 1e3)
+    return {"frames": frames, "points_per_frame": float(np.mean([len(f.points) for f in fr])),
+            "edges_per_frame": float(np.mean([len(e) for e in window])),
+            "window_views": len(window), "window_mb": wc.window.nbytes / 1e6,
+            "add_frame_ms": float(np.median(add_ms)), "add_frame_p95_ms": float(np.percentile(add_ms, 95)),
+            "window_update_global_ms": full["ms"], "window_update_polish_ms": polish["ms"],
+            "pipeline_update_median_ms": float(np.median(update_ms)),
+            "pipeline_update_p95_ms": float(np.percentile(update_ms, 95))}
+
+
 def arithmetic_floor_ms(gflop_stages: dict, precision: str, peak: dict) -> float:
     """ms a batch-1 3-step frame's counted arithmetic takes at the matmul peak (GFLOP/s, keys
     "fp32"/"bf16") of the dtype each part runs in under ``precision`` (``Calibrator`` policy:
@@ -448,13 +486,32 @@ def format_table(result: dict) -> str:
     for r in result["runs"]:
         tag = f"{r['config'][:10]}/{r['precision']}/{r['batch']}"
         lines.append(f"{tag:<23} " + " ".join(f"{_fmt(r['stages_ms'].get(s)):>9}" for s in names))
+    ref = result.get("refinement")
+    if ref:
+        f32 = mm["fp32"]
+        lines.append("")
+        lines.append(f"windowed refinement: synthetic drive of {ref['frames']} frames at 1242×375, "
+                     f"{ref['points_per_frame'] / 1e3:.0f} k points, {ref['edges_per_frame']:.0f} "
+                     f"edge points a frame, {ref['window_views']} views ({ref['window_mb']:.0f} MB)")
+        lines.append(f"  add a frame {ref['add_frame_ms']:.0f} ms (p95 {ref['add_frame_p95_ms']:.0f}); "
+                     f"window update: global stage {ref['window_update_global_ms']:.0f} ms, polish "
+                     f"{ref['window_update_polish_ms']:.0f} ms; per frame as the pipeline runs it: "
+                     f"median {ref['pipeline_update_median_ms']:.0f} ms, p95 "
+                     f"{ref['pipeline_update_p95_ms']:.0f} ms")
+        mm_ms = 2.0 * 2048 ** 3 / (f32 * 1e9) * 1e3
+        lines.append(f"  (numpy; ratio to one 2048³ fp32 matmul of this run, {mm_ms:.0f} ms: add a "
+                     f"frame {ref['add_frame_ms'] / mm_ms:.1f}×, global update "
+                     f"{ref['window_update_global_ms'] / mm_ms:.1f}×)")
     return "\n".join(lines)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="projfusion-bench", description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--config", nargs="+", default=list(CONFIGS), choices=CONFIGS)
+    ap.add_argument("--config", nargs="+", default=None, choices=CONFIGS,
+                    help="network configurations (default: all, or none with --refine)")
+    ap.add_argument("--refine", action="store_true",
+                    help="time the windowed refinement: adding a frame and a 20-view window update")
     ap.add_argument("--precision", nargs="+", default=list(PRECISIONS), choices=PRECISIONS)
     ap.add_argument("--batch", nargs="+", type=int, default=[1, 8],
                     help="batch sizes (frames per calibrate_batch call), default 1 8")
@@ -476,6 +533,8 @@ def main(argv=None) -> int:
         args.worker_config, args.worker_precision = args._worker
         return _worker(args)
 
+    if args.config is None:
+        args.config = [] if args.refine else list(CONFIGS)
     torch = _torch()
     torch.set_num_threads(args.threads)
     busy0, steal0 = _cpu_times()
@@ -483,6 +542,7 @@ def main(argv=None) -> int:
     peak = {p: matmul_peak(p) for p in ("fp32", "bf16")}
     conv = bench_conversions(args.repeats * 4, 2)
     g = bench_grouping(8192, 128, 64, 1, args.repeats * 2, 2)
+    refine = bench_refinement(repeats=args.repeats) if args.refine else None
     runs = []
     for name in args.config:
         for prec in args.precision:
@@ -519,6 +579,8 @@ def main(argv=None) -> int:
         "steal_fraction": (steal1 - steal0) / max(busy1 - busy0, 1.0),
         "duration_s": time.time() - t_start,
     }
+    if refine is not None:
+        result["refinement"] = refine
     print(format_table(result))
     if args.json:
         with open(args.json, "w") as f:
