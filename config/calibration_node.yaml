@@ -106,9 +106,10 @@ projfusion_calibrator:
       # The estimate looks off when the window's alignment at it beats +-1 deg / +-5 cm probes by
       # less than this fraction. Default: 0.0. (runtime)
       detector_margin: 0.0
-      # ~/extrinsic moves only to an estimate more than this many standard deviations
-      # (Mahalanobis, refinement covariance) away from it (>= 0). Default: 2.0. (runtime)
-      deadband_sigma: 2.0
+      # ~/extrinsic (starting at initial_extrinsic) moves only to an estimate more than this many
+      # standard deviations (Mahalanobis, refinement covariance) away from it (>= 0); 3.5 is the
+      # 95 % region of 6 dimensions, so a correct extrinsic is kept. Default: 3.5. (runtime)
+      deadband_sigma: 3.5
 
     # --- temporal fusion (with refine.enabled: false) -----------------------------------------
     # The accepted extrinsic starts at initial_extrinsic and follows the robust SE(3) mean of

@@ -413,25 +413,26 @@ class RefinementGate:
     no second averaging — consecutive window estimates share most of their frames.
 
     An estimate with ``confidence < min_confidence`` (or non-rigid, or without a finite
-    covariance) changes nothing. The first passing one is adopted (``initialized``); later ones
-    move the accepted extrinsic only when they differ from it by more than ``deadband_sigma``
-    (Mahalanobis distance under the estimate's covariance; else ``within_deadband``: the
-    accepted extrinsic is confirmed), by at most ``max_step_rot_deg`` / ``max_step_trans_m`` per
-    update (``moved_rate_limited``). The reported covariance is the estimate's, floored at
-    ``min_std_trans_m`` / ``min_std_rot_deg`` per axis. ``T_initial`` only sets where the
-    accepted extrinsic starts; it is not an accepted estimate (the first passing estimate is
-    adopted whatever its distance from it).
+    covariance) changes nothing. A passing one moves the accepted extrinsic — which starts at
+    ``T_initial`` — only when it differs from it by more than ``deadband_sigma`` (Mahalanobis
+    distance under the estimate's covariance; else ``within_deadband``: the accepted extrinsic
+    is confirmed as it is), by at most ``max_step_rot_deg`` / ``max_step_trans_m`` per update
+    (``moved_rate_limited``; a move goes on, deadband or not, until a step reaches the
+    estimate): a correct initial extrinsic is kept, not replaced by an estimate
+    that agrees with it within its uncertainty. Without ``T_initial`` the first passing
+    estimate is adopted (``initialized``). The reported covariance is the estimate's, floored at
+    ``min_std_trans_m`` / ``min_std_rot_deg`` per axis.
     """
 
     min_confidence: float = 0.5
-    deadband_sigma: float = 2.0
+    deadband_sigma: float = 3.5
     max_step_rot_deg: float = 0.5
     max_step_trans_m: float = 0.02
     min_std_trans_m: float = 0.002
     min_std_rot_deg: float = 0.02
     T_initial: np.ndarray | None = None
     _accepted: np.ndarray | None = field(init=False, repr=False, default=None)
-    _adopted: bool = field(init=False, repr=False, default=False)
+    _moving: bool = field(init=False, repr=False, default=False)
 
     def __post_init__(self):
         if self.max_step_rot_deg <= 0 or self.max_step_trans_m <= 0 or self.deadband_sigma < 0:
@@ -440,7 +441,7 @@ class RefinementGate:
 
     def reset(self, T_initial: np.ndarray | None = None) -> None:
         self._accepted = None if T_initial is None else np.array(T_initial, dtype=np.float64)
-        self._adopted = False
+        self._moving = False
 
     @property
     def accepted_T(self) -> np.ndarray | None:
@@ -464,21 +465,19 @@ class RefinementGate:
             return FusionUpdate(self.accepted_T, False, REASON_INVALID, report, 0, 1)
         if confidence < self.min_confidence:
             return FusionUpdate(self.accepted_T, False, REASON_LOW_CONFIDENCE, report, 0, 1)
-        if not self._adopted or self._accepted is None:
-            start = self._accepted
-            if start is None:
-                new, limited = T.copy(), False
-            else:
-                new, limited = step_towards(start, T, self.max_step_rot_deg, self.max_step_trans_m)
-            self._accepted, self._adopted = new, not limited
-            reason = REASON_MOVED_LIMITED if limited else REASON_INITIALIZED
-            return FusionUpdate(self.accepted_T, True, reason, report, 1, 1, T.copy(), 1)
+        if self._accepted is None:
+            self._accepted = T.copy()
+            return FusionUpdate(self.accepted_T, True, REASON_INITIALIZED, report, 1, 1,
+                                T.copy(), 1)
         e = error_vector(T, self._accepted)
         d2 = float(e @ np.linalg.solve(report, e))
-        if d2 <= self.deadband_sigma ** 2:
+        if d2 <= self.deadband_sigma ** 2 and not self._moving:
             return FusionUpdate(self.accepted_T, False, REASON_DEADBAND, report, 1, 1, T.copy(), 1)
+        # once it moves, it follows the estimates until a step reaches one (hysteresis: a move
+        # does not stop at the deadband's edge)
         new, limited = step_towards(self._accepted, T, self.max_step_rot_deg, self.max_step_trans_m)
         self._accepted = new
+        self._moving = limited
         return FusionUpdate(self.accepted_T, True,
                             REASON_MOVED_LIMITED if limited else REASON_MOVED, report, 1, 1,
                             T.copy(), 1)

@@ -156,9 +156,10 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("refine.detector_margin", "refine_detector_margin", 0.0, "-",
               "The estimate looks off (network + global search) when the window's alignment at "
               "it beats ±1 deg / ±5 cm probes by less than this fraction.", runtime=True),
-    ParamSpec("refine.deadband_sigma", "refine_deadband_sigma", 2.0, "sigma",
-              "The accepted extrinsic moves only to an estimate more than this many standard "
-              "deviations (Mahalanobis, under the refinement's covariance) away from it (>= 0); "
+    ParamSpec("refine.deadband_sigma", "refine_deadband_sigma", 3.5, "sigma",
+              "The accepted extrinsic (starting at initial_extrinsic) moves only to an estimate "
+              "more than this many standard deviations (Mahalanobis, under the refinement's "
+              "covariance) away from it (>= 0; 3.5 = the 95 % region in 6 dimensions); "
               "fusion.max_step_* limit each move.", runtime=True),
     ParamSpec("publish_tf", "publish_tf", False, "",
               "Also broadcast the accepted extrinsic on /tf_static (needs tf2_ros)."),
@@ -281,7 +282,7 @@ class PipelineParams:
     refine_prior_weight: float = 0.02
     refine_network: str = "auto"
     refine_detector_margin: float = 0.0
-    refine_deadband_sigma: float = 2.0
+    refine_deadband_sigma: float = 3.5
     publish_tf: bool = False
     publish_overlay: bool = False
     sync_slop_s: float = 0.05

@@ -391,7 +391,7 @@ class RefinementGateAdapter:
     takes_covariance = True
 
     def __init__(self, T_initial: np.ndarray | None = None, *, min_confidence: float = 0.5,
-                 deadband_sigma: float = 2.0, max_step_rot_deg: float = 0.5,
+                 deadband_sigma: float = 3.5, max_step_rot_deg: float = 0.5,
                  max_step_trans_m: float = 0.02) -> None:
         from projfusion_core.fusion import RefinementGate
 

@@ -256,25 +256,30 @@ def test_the_refinement_from_the_reference_stays_on_the_real_drive():
 def test_refinement_gate_deadband_rate_limit_and_floor():
     T0 = np.eye(4)
     cov = np.diag([0.01 ** 2] * 3 + [math.radians(0.1) ** 2] * 3)
-    g = RefinementGate(min_confidence=0.5, deadband_sigma=2.0, max_step_rot_deg=0.5,
+    g = RefinementGate(min_confidence=0.5, deadband_sigma=3.5, max_step_rot_deg=0.5,
                        max_step_trans_m=0.02, T_initial=T0)
-    near = se3_exp_np(np.array([0, 0, 0, 0.005, 0, 0]))
+    near = se3_exp_np(np.array([0, 0, 0, 0.02, 0, 0]))           # 2 sigma from T_initial
     assert g.update(near, 0.4, cov).reason == "low_confidence"
     np.testing.assert_array_equal(g.accepted_T, T0)
-    u = g.update(near, 0.9, cov)                      # the first passing estimate is adopted
-    assert u.reason == "initialized" and u.changed
-    np.testing.assert_allclose(g.accepted_T, near)
-    tiny = se3_exp_np(np.array([0, 0, 0, 0.005 + 0.01, 0, 0]))   # 1 sigma away: deadband
-    assert g.update(tiny, 0.9, cov).reason == "within_deadband"
-    np.testing.assert_allclose(g.accepted_T, near)
-    far = se3_exp_np(np.array([0, 0, 0, 0.205, 0, 0]))           # 20 sigma: moves, limited
+    u = g.update(near, 0.9, cov)              # agrees with the initial extrinsic: kept as it is
+    assert u.reason == "within_deadband" and not u.changed
+    np.testing.assert_array_equal(g.accepted_T, T0)
+    far = se3_exp_np(np.array([0, 0, 0, 0.2, 0, 0]))             # 20 sigma: moves, limited
     u = g.update(far, 0.9, cov)
-    assert u.reason == "moved_rate_limited"
-    np.testing.assert_allclose(g.accepted_T[:3, 3], [0.025, 0, 0], atol=1e-9)
+    assert u.reason == "moved_rate_limited" and u.changed
+    np.testing.assert_allclose(g.accepted_T[:3, 3], [0.02, 0, 0], atol=1e-9)
+    for _ in range(9):
+        g.update(far, 0.9, cov)
+    np.testing.assert_allclose(g.accepted_T[:3, 3], [0.2, 0, 0], atol=1e-9)
     # a vanishing covariance is floored (2 mm, 0.02°), never reported as ~0
     u = g.update(far, 0.9, np.zeros((6, 6)))
+    assert u.reason == "within_deadband"
     assert np.diag(u.covariance)[0] == pytest.approx(0.002 ** 2)
     assert np.diag(u.covariance)[3] == pytest.approx(math.radians(0.02) ** 2)
+    # without an initial extrinsic the first passing estimate is adopted
+    g = RefinementGate(min_confidence=0.5)
+    assert g.update(near, 0.9, cov).reason == "initialized"
+    np.testing.assert_allclose(g.accepted_T, near)
 
 
 def test_window_optimality_is_higher_at_the_truth(drive):

@@ -59,12 +59,14 @@ DEFAULT_LEVELS = (PyramidLevel(4, 2.0, 600), PyramidLevel(2, 1.0, 1500), Pyramid
 DESCRIPTOR_SIZE = (64, 20)   # width, height of the gradient thumbnail
 
 #: LiDAR edges of the refinement: only the discontinuities along the rings, at the foreground
-#: point. Measured (10 frames of the shared KITTI drive, 12 starts at 2°/10 cm): with the
-#: across-ring edges (weight 0.3) the optimum moved 0.41° / 6.8 cm from the reference (L2 0 %),
-#: without them 0.21° / 2.8 cm (L2 100 %); moving the along-ring points halfway to their
-#: background neighbour (right for infinitely thin rays) gave 6.2 cm: a real beam's footprint
-#: makes the foreground bleed about as far as half a scan step.
-REFINE_LIDAR_KW = {"cross_ring": False, "along_midpoint": False}
+#: point, weighted by jump^0.25. Measured (the shared KITTI drive, 12-16 starts at 2°/10 cm, and
+#: 8 synthetic drives of 20 frames): with the across-ring edges (weight 0.3) the KITTI optimum
+#: moved 0.41° / 6.8 cm from the reference (L2 0 %), without them 0.21° / 2.8 cm (L2 100 %);
+#: moving the along-ring points halfway to their background neighbour (right for infinitely
+#: thin rays) gave 6.2 cm: a real beam's footprint makes the foreground bleed about as far as
+#: half a scan step. Weights jump^γ: γ = 0 / 0.25 / 0.5 gave KITTI rotation medians 0.16 / 0.18
+#: / 0.21° and translations 3.4 / 3.1 / 2.7 cm, synthetic L1 75 / 78 / 69 %.
+REFINE_LIDAR_KW = {"cross_ring": False, "along_midpoint": False, "gamma": 0.25}
 
 
 def _cv2():

@@ -26,7 +26,7 @@
 The covariance (order x y z rot_x rot_y rot_z, m and rad, as ``geometry_msgs``) is
 ``(κ·(−H_data⁺ + w·diag(σ⁻²)))⁻¹`` with ``−H_data⁺`` the data information with negative
 eigenvalues clipped to 0 and ``κ`` = ``information_scale`` (objective units → log-likelihood),
-floored at ``min_std`` per axis.
+plus a systematic ``min_std`` per axis in quadrature.
 """
 from __future__ import annotations
 
@@ -63,8 +63,12 @@ class SearchSettings:
         curvature_rot_deg / curvature_trans_m: central-difference steps of the Hessian.
         min_information: a direction is constrained when its data curvature is at least this
             many times the prior's (prior-whitened coordinates).
-        information_scale: κ, objective units → log-likelihood, for the covariance.
-        min_std_rot_deg / min_std_trans_m: floor of the reported standard deviations.
+        information_scale: κ, objective units → log-likelihood, for the covariance. Fitted
+            (``refine.fit_confidence``) so that the errors of evaluated windows match the
+            reported variances; see ``projfusion_core/weights/README.md``.
+        min_std_rot_deg / min_std_trans_m: a systematic error added in quadrature to every
+            axis: the objective's optimum itself lies ~1 cm / ~0.1° from the truth on the
+            drives measured (synthetic and real), which no curvature shows.
         seed: of the global stage's start directions.
         first_level: the pyramid level ``level_steps[0]`` belongs to (a polish skips the
             coarse levels).
@@ -84,9 +88,9 @@ class SearchSettings:
     curvature_rot_deg: float = 0.1
     curvature_trans_m: float = 0.01
     min_information: float = 4.0
-    information_scale: float = 1000.0
-    min_std_rot_deg: float = 0.02
-    min_std_trans_m: float = 0.002
+    information_scale: float = 135.0
+    min_std_rot_deg: float = 0.1
+    min_std_trans_m: float = 0.01
     seed: int = 0
     first_level: int = 0
 
@@ -122,6 +126,8 @@ class RefinementResult:
         covariance: 6×6, order x y z rot_x rot_y rot_z (m², m·rad, rad²), camera frame, of the
             error ``T_cl·T_true⁻¹``.
         std: per-axis standard deviations (6,) in that order (m, rad).
+        std_curvature: the part of ``std`` that the curvature gives (without the systematic
+            term): what the window's data determine.
         constrained: (6,) bool per axis x y z rot_x rot_y rot_z: the window determines it
             (its standard deviation is below half the prior's).
         information: eigenvalues (6,) of the data information in prior-whitened coordinates,
@@ -144,6 +150,7 @@ class RefinementResult:
     frames: int
     evaluations: int
     hessian: np.ndarray = field(repr=False)
+    std_curvature: np.ndarray = field(default_factory=lambda: np.zeros(6))
 
     @property
     def gain(self) -> float:
@@ -356,9 +363,10 @@ def refine_extrinsic(frames: Sequence[FrameEvidence], T_start: np.ndarray,
     info_w = V @ np.diag(lam + w_prior) @ V.T                  # posterior precision, whitened
     cov_w = np.linalg.inv(info_w) / st.information_scale
     cov_rt = S @ cov_w @ S                                     # [ω, δt] order
+    perm = [3, 4, 5, 0, 1, 2]                                   # → x y z rot_x rot_y rot_z
+    std_curvature = np.sqrt(np.diag(cov_rt))[perm]
     floor = np.array([math.radians(st.min_std_rot_deg)] * 3 + [st.min_std_trans_m] * 3)
     cov_rt = cov_rt + np.diag(floor ** 2)
-    perm = [3, 4, 5, 0, 1, 2]                                   # → x y z rot_x rot_y rot_z
     cov = cov_rt[np.ix_(perm, perm)]
     std = np.sqrt(np.diag(cov))
     prior_std = np.sqrt(np.diag(S @ S / (w_prior * st.information_scale)))[perm]
@@ -372,4 +380,5 @@ def refine_extrinsic(frames: Sequence[FrameEvidence], T_start: np.ndarray,
         T_cl=T_final, covariance=0.5 * (cov + cov.T), std=std, constrained=constrained,
         information=lam[::-1] / w_prior, constrained_directions=int(keep_dir.sum()),
         objective={"start": float(f_start), "final": float(f_final), "prior": float(f_prior)},
-        frames=len(frames), evaluations=int(evaluations), hessian=H)
+        frames=len(frames), evaluations=int(evaluations), hessian=H,
+        std_curvature=std_curvature)

@@ -18,7 +18,7 @@
    the window started from (its anchor) and from a proposal that was not taken: an estimate
    made from the first few frames may sit in another basin than the full window's optimum;
 5. **confidence**: the window's and each frame's local optimality at the refined estimate, the
-   predicted error (covariance) and the window fill, mapped to [0, 1] by a logistic mapping
+   error its curvature predicts and the window fill, mapped to [0, 1] by a logistic mapping
    (:data:`REFINE_FEATURES`; fitted by ``python -m projfusion_core.refine.fit_confidence``).
 
 The refined estimate becomes the current estimate of the next frame, accepted or not; what is
@@ -49,8 +49,8 @@ __all__ = ["RefineSettings", "WindowEstimate", "WindowedCalibrator", "REFINE_FEA
 
 NETWORK_MODES = ("auto", "always", "never")
 #: features of the refinement's confidence (see :meth:`WindowedCalibrator.features`)
-REFINE_FEATURES = ("window_margin", "frame_fraction", "frame_margin_median", "log_frames",
-                   "log_std_trans_cm", "log_std_rot_deg")
+REFINE_FEATURES = ("window_margin", "frame_margin_median", "log_frames", "log_std_trans_cm",
+                   "log_std_rot_deg")
 #: the shipped, fitted mapping (``python -m projfusion_core.refine.fit_confidence``)
 SHIPPED_MAPPING = Path(__file__).resolve().parents[1] / "weights" / "refine_confidence.json"
 
@@ -96,7 +96,7 @@ class RefineSettings:
     crop_margin_deg: float = 15.0
     starts: int = 8
     min_information: float = 4.0
-    information_scale: float = 1000.0
+    information_scale: float = 135.0
     level_steps: tuple = SearchSettings().level_steps
 
     def __post_init__(self) -> None:
@@ -184,9 +184,9 @@ def window_optimality(frames, T: np.ndarray, level: int = -1) -> dict:
 def default_refine_mapping() -> ConfidenceMapping:
     """Hand-set mapping used when no fitted one is found: confident when most frames are locally
     optimal and the predicted translation error is small."""
-    return ConfidenceMapping(REFINE_FEATURES, mean=[0.05, 0.75, 0.02, math.log(8.0), 0.0, -2.0],
-                             std=[0.05, 0.15, 0.02, 1.0, 1.0, 1.0],
-                             weights=[1.0, 1.5, 1.0, 0.5, -0.5, 0.0], bias=0.0, threshold=0.5,
+    return ConfidenceMapping(REFINE_FEATURES, mean=[0.1, 0.1, math.log(8.0), 0.0, -2.0],
+                             std=[0.02, 0.02, 1.0, 1.0, 1.0],
+                             weights=[1.0, 0.5, 0.5, -1.0, -1.0], bias=0.0, threshold=0.5,
                              fit={"kind": "hand-set default, not fitted"})
 
 
@@ -326,8 +326,8 @@ class WindowedCalibrator:
     def features(frames, ref: RefinementResult) -> dict:
         """The confidence features of a refinement (:data:`REFINE_FEATURES`)."""
         opt = window_optimality(frames, ref.T_cl)
-        std_t = float(np.max(ref.std[:3])) * 100.0
-        std_r = math.degrees(float(np.max(ref.std[3:])))
+        std_t = max(float(np.max(ref.std_curvature[:3])) * 100.0, 1e-6)
+        std_r = max(math.degrees(float(np.max(ref.std_curvature[3:]))), 1e-6)
         return {"window_margin": opt["margin"], "frame_fraction": opt["frame_fraction"],
                 "frame_margin_median": opt["frame_margin_median"],
                 "log_frames": math.log(max(len(frames), 1)),

@@ -1,0 +1,114 @@
+"""The CalibrationPipeline with the windowed refinement (the default): wiring, acceptance, the
+gate, repeated frames and time jumps."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from node_helpers import make_tiny_checkpoint
+from projfusion_core.data.drives import synthetic_drive
+from projfusion_core.data.perturbation import perturb
+from projfusion_core.data.synthetic import SyntheticConfig
+from projfusion_core.geometry import calibration_errors
+from projfusion_core.refine.windowed import WindowedCalibrator
+from ros2_projfusion.params import PipelineParams, load_params_file
+from ros2_projfusion.pipeline import (CalibrationPipeline, PipelineFrame, RefinementGateAdapter,
+                                      load_calibrator)
+from conftest import REPO_ROOT
+
+S = 100_000_000  # 100 ms in ns
+
+
+def pose(T):
+    from ros2_projfusion.conversions import matrix_to_transform_fields
+    t, q = matrix_to_transform_fields(T)
+    return [float(v) for v in (*t, *q)]
+
+
+@pytest.fixture(scope="module")
+def drive():
+    d = synthetic_drive(11, 6, SyntheticConfig.kitti(), rig_offset=(0.3, 5.0))
+    return d, list(d)
+
+
+def errors(T, T_gt):
+    e = calibration_errors(T, T_gt)
+    return float(e["rot_rmse_deg"][0]), float(e["trans_rmse_cm"][0])
+
+
+def geometry_pipeline(T_initial, **params) -> CalibrationPipeline:
+    p = PipelineParams(initial_extrinsic=pose(T_initial), refine_network="never", **params)
+    return CalibrationPipeline.from_params(p)
+
+
+def test_defaults_refine_with_the_network_unwrapped(tmp_path):
+    """The shipped defaults: refinement on, the network asked 'auto', its calibrator not wrapped
+    in the K-hypothesis confidence (the refinement gives the confidence), the gate."""
+    from projfusion_core.calibrator import Calibrator
+    shipped = load_params_file(REPO_ROOT / "config" / "calibration_node.yaml")
+    assert shipped.refine_enabled and shipped.refine_network == "auto"
+    params = shipped.replace(checkpoint=str(make_tiny_checkpoint(tmp_path / "tiny.pt")))
+    p = CalibrationPipeline.from_params(params)
+    assert isinstance(p.calibrator, Calibrator)
+    assert isinstance(p.refiner, WindowedCalibrator) and p.refiner.network is p.calibrator
+    assert p.refiner.settings.window_size == 20
+    assert isinstance(p.fusion, RefinementGateAdapter)
+    assert p.fusion.deadband_sigma == shipped.refine_deadband_sigma
+    # geometry only: no model is loaded at all
+    assert load_calibrator(params.replace(**{"refine.network": "never"})) is None
+
+
+def test_a_drive_is_refined_and_accepted(drive):
+    d, frames = drive
+    T0 = perturb(d.T_gt, np.array([0.02, -0.02, 0.01, 0.05, -0.05, 0.06]))
+    pipe = geometry_pipeline(T0, min_confidence=0.0)
+    for i, f in enumerate(frames):
+        est = pipe.process(PipelineFrame.from_frame(f, stamp_ns=(i + 1) * S))
+        assert not est.rejected and est.accepted, est.reason
+        assert est.refinement["frames"] == i + 1
+        assert est.covariance is not None and np.all(np.linalg.eigvalsh(est.covariance) > 0)
+        np.testing.assert_array_equal(pipe.T_estimate, est.T_raw)
+    r, t = errors(pipe.T_estimate, d.T_gt)
+    assert r < 0.5 and t < 4.0, (r, t)
+    assert errors(pipe.T_accepted, d.T_gt) < errors(T0, d.T_gt)
+
+
+def test_started_at_the_truth_the_accepted_extrinsic_stays(drive):
+    d, frames = drive
+    pipe = geometry_pipeline(d.T_gt, min_confidence=0.0)
+    for i, f in enumerate(frames):
+        pipe.process(PipelineFrame.from_frame(f, stamp_ns=(i + 1) * S))
+    r, t = errors(pipe.T_accepted, d.T_gt)
+    assert r < 0.15 and t < 3.0, (r, t)
+
+
+def test_a_repeated_frame_counts_once(drive):
+    """The same stamp three times (a calibrate_now on a stale frame): one window view, and the
+    gate does not move the accepted extrinsic on the repeats."""
+    d, frames = drive
+    pipe = geometry_pipeline(d.T_gt, min_confidence=0.0)
+    for i, f in enumerate(frames[:3]):
+        pipe.process(PipelineFrame.from_frame(f, stamp_ns=(i + 1) * S))
+    accepted = pipe.T_accepted
+    stale = PipelineFrame.from_frame(frames[2], stamp_ns=3 * S)
+    for _ in range(3):
+        est = pipe.process(stale)
+        assert est.refinement["outcome"] == "duplicate" and est.refinement["frames"] == 3
+    rot = math.degrees(np.arccos(np.clip((np.trace(pipe.T_accepted[:3, :3] @ accepted[:3, :3].T)
+                                          - 1) / 2, -1, 1)))
+    assert rot < 0.05 and np.linalg.norm(pipe.T_accepted[:3, 3] - accepted[:3, 3]) < 0.005
+
+
+def test_low_confidence_is_gated_and_time_going_back_clears_the_window(drive):
+    d, frames = drive
+    pipe = geometry_pipeline(d.T_gt, min_confidence=1.0)     # nothing can pass
+    for i, f in enumerate(frames[:3]):
+        est = pipe.process(PipelineFrame.from_frame(f, stamp_ns=(i + 10) * S))
+        assert not est.accepted and est.reason == "low_confidence"
+    assert pipe.T_accepted is None and pipe.T_estimate is not None
+    est = pipe.process(PipelineFrame.from_frame(frames[3], stamp_ns=1 * S))   # a bag loop
+    assert est.reason == "out_of_order" and len(pipe.refiner.window) == 0
+    pipe.reset()
+    assert pipe.T_estimate is None and len(pipe.refiner.window) == 0
