@@ -395,7 +395,8 @@ def bench_refinement(frames: int = 20, repeats: int = 3, seed: int = 7) -> dict:
     return {"frames": frames, "points_per_frame": float(np.mean([len(f.points) for f in fr])),
             "edges_per_frame": float(np.mean([len(e) for e in window])),
             "window_views": len(window), "window_mb": wc.window.nbytes / 1e6,
-            "add_frame_ms": float(np.median(add_ms)), "add_frame_p95_ms": float(np.percentile(add_ms, 95)),
+            "add_frame_ms": float(np.median(add_ms)),
+            "add_frame_p95_ms": float(np.percentile(add_ms, 95)),
             "window_update_global_ms": full["ms"], "window_update_polish_ms": polish["ms"],
             "pipeline_update_median_ms": float(np.median(update_ms)),
             "pipeline_update_p95_ms": float(np.percentile(update_ms, 95))}

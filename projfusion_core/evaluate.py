@@ -190,6 +190,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "and DEG degrees in random directions (plus the usual jitter)")
     w.add_argument("--refine-network", choices=("auto", "always", "never"), default="auto",
                    help="when the windowed calibrator asks the network (refine.network)")
+    w.add_argument("--refine-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="set a RefineSettings field (e.g. prior_weight=0.1); repeatable")
     w.add_argument("--refine-mapping", default=None,
                    help="confidence mapping JSON of the refinement (default: the shipped one)")
     w.add_argument("--render-workers", type=int, default=1,

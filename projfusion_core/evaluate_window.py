@@ -2,7 +2,9 @@
 
 A *window* is one drive's frames (synthetic: a drive of N scenes through one rig,
 ``--rig-offset M DEG`` away from the nominal mount; real: N frames spread over a sequence, a
-different set for each of ``--starts`` starts) fed in order, from ONE perturbed start, through
+different set for each of ``--starts`` starts; ``--dataset real``: each single frame of a
+``real/`` folder, ``--starts`` times; distorted images are rectified first, as the pipeline
+does) fed in order, from ONE perturbed start, through
 :class:`projfusion_core.refine.WindowedCalibrator` — the policy the node and the replay use.
 Each window gives the errors against the drive's ground truth of
 
@@ -90,6 +92,15 @@ def iter_drives(dataset: str, root: str | None, seed: int, drives: int, window: 
         return
     if not root:
         raise ValueError(f"--root is required for --dataset {dataset}")
+    from .data.preprocessing import undistort_frame
+    if dataset == "real":      # every frame is a drive of its own (window 1), ``starts`` times
+        from .data.real import load_real_frames
+        for f in load_real_frames(root):
+            f = undistort_frame(f)          # the pipeline rectifies before calibrating too
+            for _ in range(starts):
+                yield (Drive(name=f.frame_id, T_gt=f.T_gt, T_nominal=None, length=1,
+                             load=lambda i, f=f: f), [f])
+        return
     from .data.real import open_dataset
     kwargs = {"sequence": sequence} if dataset == "kitti_odometry" else {}
     ds = open_dataset(dataset, root, **kwargs)
@@ -97,7 +108,7 @@ def iter_drives(dataset: str, root: str | None, seed: int, drives: int, window: 
     for _ in range(starts):
         idx = spread_indices(len(ds), window, rng)
         d = sequence_drive(ds, idx)
-        yield d, list(d)
+        yield d, [undistort_frame(f) for f in d]
 
 
 def evaluate_windows(windowed_factory, network: Any, drives, perturb_range: tuple[float, float],
@@ -206,6 +217,26 @@ def format_window_table(result: dict, title: str = "") -> str:
     return "\n".join(lines)
 
 
+def _settings_overrides(pairs: list[str]) -> dict:
+    """``["prior_weight=0.1", ...]`` → ``{"prior_weight": 0.1}`` for ``RefineSettings``."""
+    import dataclasses
+    import json
+
+    from .refine.windowed import RefineSettings
+    fields = {f.name for f in dataclasses.fields(RefineSettings)}
+    out = {}
+    for item in pairs:
+        key, sep, value = item.partition("=")
+        if not sep or key not in fields:
+            raise ValueError(f"--refine-set {item!r}: expected KEY=VALUE with KEY one of "
+                             f"{', '.join(sorted(fields))}")
+        try:
+            out[key] = json.loads(value)
+        except ValueError:
+            out[key] = value
+    return out
+
+
 def window_main(args) -> int:
     """``projfusion-eval --window N`` (argparse namespace of ``evaluate.build_parser``)."""
     import json
@@ -217,7 +248,8 @@ def window_main(args) -> int:
         if args.refine_network != "never":
             from .calibrator import Calibrator
             network = Calibrator.from_checkpoint(args.checkpoint, args.device, args.precision)
-        settings = RefineSettings(window_size=args.window, network=args.refine_network)
+        settings = RefineSettings(window_size=args.window, network=args.refine_network,
+                                  **_settings_overrides(args.refine_set))
         mapping = load_refine_mapping(args.refine_mapping)
 
         def factory():

@@ -298,7 +298,59 @@ FUSION_REFUSE_REASONS = frozenset({"low_confidence", "invalid_estimate", "too_fe
                                    "no_agreement"})
 
 
-class TemporalFusionAdapter:
+class _FusionAdapter:
+    """What the adapters over a ``projfusion_core.fusion`` object (``self.fusion``, with
+    ``update``, ``reset(T)``, ``min_confidence`` and ``accepted_T``) share: the initial extrinsic
+    they start from and return to, the gate threshold, and the record of the last update."""
+
+    fusion: Any
+
+    def _start(self, T_initial: np.ndarray | None) -> None:
+        self._T_initial = None if T_initial is None else np.array(T_initial, dtype=np.float64)
+        self.last_reason = ""
+        self.last_update: Any = None
+        self.last_covariance: np.ndarray | None = None
+
+    @property
+    def min_confidence(self) -> float:
+        return float(self.fusion.min_confidence)
+
+    @min_confidence.setter
+    def min_confidence(self, value: float) -> None:
+        self.fusion.min_confidence = float(value)
+
+    @property
+    def T_initial(self) -> np.ndarray | None:
+        return None if self._T_initial is None else self._T_initial.copy()
+
+    @property
+    def accepted_T(self) -> np.ndarray | None:
+        """The fusion's accepted extrinsic (``T_initial`` until an update moves it)."""
+        return self.fusion.accepted_T
+
+    def bind_initial(self, T_initial: np.ndarray) -> None:
+        """Use ``T_initial`` from now on, and :meth:`reset` to it."""
+        self._T_initial = np.array(T_initial, dtype=np.float64)
+        self.reset()
+
+    def _record(self, u: Any) -> np.ndarray | None:
+        """Keep the ``FusionUpdate``; the accepted extrinsic for the accepting reasons."""
+        self.last_update = u
+        self.last_covariance = np.array(u.covariance, dtype=np.float64, copy=True)
+        self.last_reason = u.reason
+        if u.reason in FUSION_ACCEPT_REASONS and u.accepted_T is not None:
+            return np.array(u.accepted_T, dtype=np.float64, copy=True)
+        return None
+
+    def reset(self) -> None:
+        """The accepted extrinsic goes back to ``T_initial``; the history is forgotten."""
+        self.fusion.reset(self._T_initial)
+        self.last_reason = ""
+        self.last_update = None
+        self.last_covariance = None
+
+
+class TemporalFusionAdapter(_FusionAdapter):
     """:class:`Fusion` over ``projfusion_core.fusion.TemporalFusion`` (robust sliding-window
     SE(3) mean, agreement hysteresis, deadband, rate limit).
 
@@ -326,55 +378,18 @@ class TemporalFusionAdapter:
                  **kwargs: Any) -> None:
         from projfusion_core.fusion import TemporalFusion
 
-        self._T_initial = None if T_initial is None else np.array(T_initial, dtype=np.float64)
+        self._start(T_initial)
         self.fusion = TemporalFusion(
             window_size=int(window_size), max_age_s=float(max_age_s),
             min_confidence=float(min_confidence), min_agree=int(min_agree),
             agree_rot_deg=float(agree_rot_deg), agree_trans_m=float(agree_trans_m),
             max_step_rot_deg=float(max_step_rot_deg), max_step_trans_m=float(max_step_trans_m),
             T_initial=self._T_initial, **kwargs)
-        self.last_reason = ""
-        self.last_update: Any = None
-        self.last_covariance: np.ndarray | None = None
-
-    @property
-    def min_confidence(self) -> float:
-        return float(self.fusion.min_confidence)
-
-    @min_confidence.setter
-    def min_confidence(self, value: float) -> None:
-        self.fusion.min_confidence = float(value)
-
-    @property
-    def T_initial(self) -> np.ndarray | None:
-        return None if self._T_initial is None else self._T_initial.copy()
-
-    @property
-    def accepted_T(self) -> np.ndarray | None:
-        """The fusion's accepted extrinsic (``T_initial`` until the window moves it)."""
-        return self.fusion.accepted_T
-
-    def bind_initial(self, T_initial: np.ndarray) -> None:
-        """Use ``T_initial`` from now on, and :meth:`reset` to it."""
-        self._T_initial = np.array(T_initial, dtype=np.float64)
-        self.reset()
 
     def update(self, estimate: np.ndarray, confidence: float,
                stamp_ns: int) -> np.ndarray | None:
-        u = self.fusion.update(estimate, float(confidence), int(stamp_ns) * 1e-9)
-        self.last_update = u
-        self.last_covariance = np.array(u.covariance, dtype=np.float64, copy=True)
-        self.last_reason = u.reason
-        if u.reason in FUSION_ACCEPT_REASONS and u.accepted_T is not None:
-            return np.array(u.accepted_T, dtype=np.float64, copy=True)
-        return None
-
-    def reset(self) -> None:
-        """Empty the window; the accepted extrinsic goes back to ``T_initial``."""
-        self.fusion.reset(self._T_initial)
-        self.last_reason = ""
-        self.last_update = None
-        self.last_covariance = None
+        return self._record(self.fusion.update(estimate, float(confidence),
+                                               int(stamp_ns) * 1e-9))
 
     def forget_window(self) -> None:
         """Empty the window, keeping the accepted extrinsic (the stream jumped back in time)."""
@@ -382,7 +397,7 @@ class TemporalFusionAdapter:
         self.last_update = None
 
 
-class RefinementGateAdapter:
+class RefinementGateAdapter(_FusionAdapter):
     """:class:`Fusion` over ``projfusion_core.fusion.RefinementGate``: estimates of the windowed
     refinement pass when confident, and move the accepted extrinsic only beyond the deadband
     (Mahalanobis, under their own covariance), rate-limited. ``update`` takes the estimate's
@@ -395,23 +410,12 @@ class RefinementGateAdapter:
                  max_step_trans_m: float = 0.02) -> None:
         from projfusion_core.fusion import RefinementGate
 
-        self._T_initial = None if T_initial is None else np.array(T_initial, dtype=np.float64)
+        self._start(T_initial)
         self.fusion = RefinementGate(min_confidence=float(min_confidence),
                                      deadband_sigma=float(deadband_sigma),
                                      max_step_rot_deg=float(max_step_rot_deg),
                                      max_step_trans_m=float(max_step_trans_m),
                                      T_initial=self._T_initial)
-        self.last_reason = ""
-        self.last_update: Any = None
-        self.last_covariance: np.ndarray | None = None
-
-    @property
-    def min_confidence(self) -> float:
-        return float(self.fusion.min_confidence)
-
-    @min_confidence.setter
-    def min_confidence(self, value: float) -> None:
-        self.fusion.min_confidence = float(value)
 
     @property
     def deadband_sigma(self) -> float:
@@ -421,26 +425,11 @@ class RefinementGateAdapter:
     def deadband_sigma(self, value: float) -> None:
         self.fusion.deadband_sigma = float(value)
 
-    def bind_initial(self, T_initial: np.ndarray) -> None:
-        self._T_initial = np.array(T_initial, dtype=np.float64)
-        self.reset()
-
     def update(self, estimate: np.ndarray, confidence: float, stamp_ns: int,
                covariance: np.ndarray | None = None) -> np.ndarray | None:
         cov = PRIOR_COVARIANCE if covariance is None else covariance
-        u = self.fusion.update(estimate, float(confidence), cov, int(stamp_ns) * 1e-9)
-        self.last_update = u
-        self.last_covariance = np.array(u.covariance, dtype=np.float64, copy=True)
-        self.last_reason = u.reason
-        if u.reason in FUSION_ACCEPT_REASONS and u.accepted_T is not None:
-            return np.array(u.accepted_T, dtype=np.float64, copy=True)
-        return None
-
-    def reset(self) -> None:
-        self.fusion.reset(self._T_initial)
-        self.last_reason = ""
-        self.last_update = None
-        self.last_covariance = None
+        return self._record(self.fusion.update(estimate, float(confidence), cov,
+                                               int(stamp_ns) * 1e-9))
 
     def forget_window(self) -> None:
         """Nothing to forget: the gate keeps no window (the refinement's window is cleared)."""

@@ -57,8 +57,9 @@ def harness(tmp_path_factory):
         "image_topic": "/test/image", "camera_info_topic": "/test/camera_info",
         "points_topic": "/test/points", "qos_reliability": "reliable",
         "checkpoint": str(ckpt), "period_s": 0.2, "steps": 2, "min_confidence": 0.0,
-        # one hypothesis (fast); a short temporal fusion that accepts from the first estimate,
-        # so ~/extrinsic comes at once and ~/extrinsic_cov carries a real window covariance
+        # the default windowed refinement decides (min_confidence 0: every estimate passes the
+        # gate, so ~/extrinsic comes at once and ~/extrinsic_cov carries the refinement's
+        # covariance); the network path's settings below are reported but unused
         "confidence_hypotheses": 1, "fusion": {"window_size": 3, "min_agree": 1},
         "publish_overlay": True, "initial_extrinsic": [0.0, -0.1, 0.0, 0.5, -0.5, 0.5, 0.5],
         # the replay runner's ground truth: the node accepts it (and does not calibrate with it)
@@ -139,6 +140,11 @@ def test_publishes_finite_extrinsic_and_confidence(harness):
     assert d is not None and float(d["latency_ms.last"]) > 0
     assert d["fusion.window_size"] == "3" and d["confidence_hypotheses"] == "1"
     assert d["fusion.last_reason"] in ("moved", "moved_rate_limited", "within_deadband")
+    # the refinement's state: window fill, per-axis standard deviations, constrained axes
+    assert int(d["refine.window_frames"]) >= 1 and d["refine.window_size"] == "20"
+    std = [float(v) for v in d["refine.std_xyz_m"].split()]
+    assert len(std) == 3 and all(v >= 0.01 for v in std)     # at least the systematic 1 cm
+    assert len(d["refine.constrained_xyz_rxyz"].split()) == 6
 
 
 def test_survives_malformed_messages_and_reports_them(harness):

@@ -112,3 +112,16 @@ def test_low_confidence_is_gated_and_time_going_back_clears_the_window(drive):
     assert est.reason == "out_of_order" and len(pipe.refiner.window) == 0
     pipe.reset()
     assert pipe.T_estimate is None and len(pipe.refiner.window) == 0
+
+
+def test_refine_parameters_default_to_the_settings_defaults():
+    """One set of defaults: the node's refine.* parameters are RefineSettings' defaults."""
+    from projfusion_core.refine.windowed import RefineSettings
+    p, r = PipelineParams(), RefineSettings()
+    assert p.refine_settings() == r
+    with pytest.raises(ValueError, match="refine.network"):
+        PipelineParams(refine_network="sometimes")
+    with pytest.raises(ValueError, match="refine.window_size"):
+        PipelineParams(refine_window_size=0)
+    with pytest.raises(ValueError, match="refine.max_trans_m"):
+        PipelineParams(refine_max_trans_m=0.0)

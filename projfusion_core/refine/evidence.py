@@ -6,8 +6,8 @@ A :class:`FrameEvidence` holds, for one rectified (pinhole) frame,
   with weights and kinds),
 * the image edge maps at every pyramid level (:class:`PyramidLevel`: the image area-downsampled
   by ``downsample``, Levinson's inverse distance transform with an angular fall-off
-  ``decay_deg``, stored as uint8 = 255·D; a wide fall-off at a coarse level gives a wide basin, a narrow one at full
-  resolution a precise optimum), and
+  ``decay_deg``, stored as uint8 = 255·D; a wide fall-off at a coarse level gives a wide
+  basin, a narrow one at full resolution a precise optimum), and
 * a view descriptor (a normalised thumbnail of the image gradient magnitude) that the window
   uses to tell a new view from a repeated one (a standing car).
 

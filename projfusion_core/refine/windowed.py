@@ -271,7 +271,8 @@ class WindowedCalibrator:
         timings["detector_ms"] = (time.perf_counter() - t1) * 1e3
 
         T_start, T_net, taken = T_current, None, False
-        ask = (st.network == "always" or (st.network == "auto" and (looked_off or not self._verified)))
+        ask = st.network == "always" or (st.network == "auto"
+                                         and (looked_off or not self._verified))
         if self.network is not None and ask:
             t2 = time.perf_counter()
             try:
