@@ -32,13 +32,19 @@ def synthetic_eval_seeds(seed: int, frames: int) -> list[int]:
 
 
 def iter_frames(dataset: str, root: str | None, frames: int | None, seed: int,
-                sequence: str | None = None, preset: str = "kitti") -> Iterator[Frame]:
-    """Frames of the evaluation set, in order."""
+                sequence: str | None = None, preset: str = "kitti",
+                rig_offset: tuple[float, float] = (0.0, 0.0)) -> Iterator[Frame]:
+    """Frames of the evaluation set, in order. Synthetic with ``rig_offset = (M, DEG)`` other
+    than zero: each scene's rig is the nominal one moved by M metres and DEG degrees in random
+    directions (seeded by the scene), plus the usual jitter."""
     if dataset == "synthetic":
-        from .data.synthetic import SyntheticConfig, generate_frame
+        from .data.synthetic import SyntheticConfig, generate_frame, rig_extrinsic
         cfg = getattr(SyntheticConfig, preset)()
         for s in synthetic_eval_seeds(seed, frames or 200):
-            yield generate_frame(s, cfg)
+            T_rig = None
+            if any(rig_offset):
+                T_rig = rig_extrinsic(np.random.default_rng([s, 0x816]), cfg, *rig_offset)
+            yield generate_frame(s, cfg, T_rig)
         return
     if not root:
         raise ValueError(f"--root is required for --dataset {dataset}")
@@ -64,18 +70,30 @@ def per_step_summary(errors: list[list[dict]]) -> list[dict]:
     return out
 
 
-def format_table(per_step: list[dict], title: str = "") -> str:
-    """The paper's Table I columns, one row a step."""
-    head = (f"{'step':>4} | {'rot RMSE (°)':>15} | {'rot MAE (°)':>15} | {'trans RMSE (cm)':>15} | "
+def baseline_summary(errors: list[dict]) -> dict:
+    """The ``per_step`` fields (without ``step``) of a baseline: the start's errors, or those of
+    answering the nominal rig."""
+    row = per_step_summary([errors])[0]
+    row.pop("step")
+    return row
+
+
+def format_table(per_step: list[dict], title: str = "", baselines: dict | None = None) -> str:
+    """The paper's Table I columns, one row a step; ``baselines`` (``{name: row}``, e.g. the
+    start and the nominal rig) are rows of their own below."""
+    rows = [(str(r["step"]), r) for r in per_step]
+    rows += [(name, r) for name, r in (baselines or {}).items() if r is not None]
+    wl = max(4, *(len(label) for label, _ in rows)) if rows else 4
+    head = (f"{'step':>{wl}} | {'rot RMSE (°)':>15} | {'rot MAE (°)':>15} | {'trans RMSE (cm)':>15} | "
             f"{'trans MAE (cm)':>15} | {'L1':>6} | {'L2':>6}")
     lines = [title] if title else []
     lines += [head, "-" * len(head)]
-    for r in per_step:
+    for label, r in rows:
         cells = [f"{r[k]['mean']:7.3f}±{r[k]['std']:<7.3f}" if r[k] is not None else f"{'–':>15}"
                  for k in METRIC_KEYS]
         l1 = f"{100 * r['L1']:5.1f}%" if r["L1"] is not None else "   –  "
         l2 = f"{100 * r['L2']:5.1f}%" if r["L2"] is not None else "   –  "
-        lines.append(f"{r['step']:>4} | " + " | ".join(cells) + f" | {l1} | {l2}")
+        lines.append(f"{label:>{wl}} | " + " | ".join(cells) + f" | {l1} | {l2}")
     return "\n".join(lines)
 
 
@@ -96,6 +114,8 @@ def evaluate(calibrator: Calibrator, frames: Iterable[Frame], steps: int,
         estimator = ConfidenceEstimator(calibrator)
     rng = np.random.default_rng(seed)
     errors: list[list[dict]] = [[] for _ in range(steps)]
+    initial: list[dict] = []
+    nominal: list[dict] = []
     pending: list[tuple[Frame, np.ndarray]] = []
     n_frames, n_samples, row, t0 = 0, 0, 0, time.time()
     latencies: list[float] = []
@@ -115,7 +135,11 @@ def evaluate(calibrator: Calibrator, frames: Iterable[Frame], steps: int,
         else:
             results = calibrator.calibrate_batch(
                 [(f.image, f.points, f.K, T) for f, T in pending], steps)
-        for (frame, _), res in zip(pending, results):
+        for (frame, T_inits), res in zip(pending, results):
+            initial.append(calibration_errors(T_inits, np.broadcast_to(frame.T_gt, T_inits.shape)))
+            T_nom = frame.meta.get("T_nominal") if isinstance(frame.meta, dict) else None
+            if T_nom is not None:
+                nominal.append(calibration_errors(T_nom, frame.T_gt))
             for r in res:
                 for s in range(steps):
                     errors[s].append(calibration_errors(r.per_step[s], frame.T_gt))
@@ -145,7 +169,10 @@ def evaluate(calibrator: Calibrator, frames: Iterable[Frame], steps: int,
     if n_frames == 0:
         raise ValueError("no frames to evaluate")
     out = {"frames": n_frames, "samples": n_samples, "per_step": per_step_summary(errors),
+           "initial": baseline_summary(initial),
            "latency_ms": {"median_per_frame": float(np.median(latencies))}}
+    if nominal:
+        out["nominal_baseline"] = baseline_summary(nominal)
     if estimator is not None:
         from .confidence import confidence_report
         out["confidence"] = confidence_report(np.array(confidences), np.array(labels),
@@ -185,9 +212,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "through the windowed calibrator (default perturbation 2°/0.1 m)")
     w.add_argument("--drives", type=int, default=50, help="synthetic drives (window mode)")
     w.add_argument("--starts", type=int, default=30, help="starts on a real sequence (window mode)")
-    w.add_argument("--rig-offset", type=float, nargs=2, metavar=("M", "DEG"), default=(0.0, 0.0),
-                   help="synthetic drives: each drive's rig is the nominal one moved by M metres "
-                        "and DEG degrees in random directions (plus the usual jitter)")
+    p.add_argument("--rig-offset", type=float, nargs=2, metavar=("M", "DEG"), default=(0.0, 0.0),
+                   help="synthetic: each scene's (window mode: each drive's) rig is the nominal "
+                        "one moved by M metres and DEG degrees in random directions (plus the "
+                        "usual jitter)")
     w.add_argument("--refine-network", choices=("auto", "always", "never"), default="auto",
                    help="when the windowed calibrator asks the network (refine.network)")
     w.add_argument("--refine-set", action="append", default=[], metavar="KEY=VALUE",
@@ -217,7 +245,8 @@ def main(argv: list[str] | None = None) -> int:
         calibrator = Calibrator.from_checkpoint(args.checkpoint, args.device, args.precision)
         rows = read_perturbation_file(args.perturb_file) if args.perturb_file else None
         rng_range = tuple(args.perturb) if args.perturb else (10.0, 0.5)
-        frames = iter_frames(args.dataset, args.root, args.frames, args.seed, args.sequence, args.preset)
+        frames = iter_frames(args.dataset, args.root, args.frames, args.seed, args.sequence,
+                             args.preset, tuple(args.rig_offset))
         result = evaluate(calibrator, frames, args.steps, None if rows is not None else rng_range,
                           rows, args.seed, args.draws, args.batch, progress=not args.quiet,
                           confidence=args.confidence)
@@ -227,7 +256,9 @@ def main(argv: list[str] | None = None) -> int:
     what = (f"perturbation file {args.perturb_file}" if rows is not None
             else f"perturbation {rng_range[0]:g}°/{rng_range[1]:g} m")
     print(format_table(result["per_step"], f"{args.dataset}: {result['frames']} frames, "
-                                           f"{result['samples']} samples, {what}"))
+                                           f"{result['samples']} samples, {what}",
+                       {"start": result["initial"],
+                        "nominal rig": result.get("nominal_baseline")}))
     if "confidence" in result:
         c = result["confidence"]
         print(f"confidence: AUROC(L2) {c['auroc_L2']}, threshold {c['threshold']:.3f}: "

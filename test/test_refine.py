@@ -290,3 +290,48 @@ def test_window_optimality_is_higher_at_the_truth(drive):
     off = window_optimality(ev, perturb(d.T_gt, XI))
     assert at_truth["margin"] > 0.05 > off["margin"]
     assert at_truth["frame_fraction"] == 1.0 and off["frame_fraction"] < 0.5
+
+
+# ------------------------------------------------------------------------------ fitting
+def _rows(n, rng, scale):
+    """Window rows whose errors are drawn with variance ``scale`` × the reported one."""
+    from projfusion_core.refine.windowed import REFINE_FEATURES
+    rows = []
+    for i in range(n):
+        std = rng.uniform(0.005, 0.02, 3).tolist() + rng.uniform(0.001, 0.003, 3).tolist()
+        s = np.array(std) * np.array([100.0] * 3 + [math.degrees(1.0)] * 3)   # cm, deg
+        err = rng.normal(size=6) * s * math.sqrt(scale)
+        ok = bool(np.linalg.norm(err[:3]) < 5.0 and np.linalg.norm(err[3:]) < 2.0)
+        feats = {k: float(rng.normal()) for k in REFINE_FEATURES}
+        feats["window_margin"] = (0.12 if ok else 0.08) + 0.01 * float(rng.normal())
+        rows.append({"features": feats, "std": std, "refined_error_vector": err.tolist(),
+                     "refined": {"L2": ok}})
+    return rows
+
+
+def test_covariance_scale_recovers_the_factor_errors_exceed_the_variances_by():
+    from projfusion_core.refine.fit_confidence import covariance_scale
+    rng = np.random.default_rng(4)
+    for c in (1.0, 7.0):
+        assert covariance_scale(_rows(400, rng, c)) == pytest.approx(c, rel=0.15)
+
+
+def test_fitted_mapping_ranks_by_the_informative_feature(tmp_path):
+    import json
+
+    from projfusion_core.refine.fit_confidence import main
+    from projfusion_core.refine.windowed import load_refine_mapping
+    rng = np.random.default_rng(5)
+    rows = _rows(300, rng, 16.0)             # many failures: σ·4 errors
+    assert 0.2 < np.mean([r["refined"]["L2"] for r in rows]) < 0.9
+    (tmp_path / "rows.json").write_text(json.dumps(rows))
+    out = tmp_path / "m.json"
+    assert main([str(tmp_path / "rows.json"), "--out", str(out)]) == 0
+    m = load_refine_mapping(out)
+    assert m.fit["auroc_fit"] > 0.95 and m.fit["covariance_scale"] == pytest.approx(16, rel=0.2)
+    w = dict(zip(m.features, m.weights))
+    assert w["window_margin"] > 0 and abs(w["window_margin"]) == max(abs(v) for v in w.values())
+    with pytest.raises(FileNotFoundError):
+        load_refine_mapping(tmp_path / "missing.json")
+    (tmp_path / "bad.json").write_text("[1, 2]")
+    assert main([str(tmp_path / "bad.json"), "--out", str(out)]) == 2

@@ -1,0 +1,69 @@
+"""projfusion-eval's bookkeeping: errors per step and the baselines beside them."""
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+
+from projfusion_core.data.frame import Frame
+from projfusion_core.data.perturbation import perturb, sample_perturbation
+from projfusion_core.data.synthetic import nominal_extrinsic
+from projfusion_core.evaluate import evaluate, format_table
+from projfusion_core.geometry import calibration_errors, se3_exp_np, se3_log_np
+
+
+class _Halfway:
+    """A stand-in calibrator that knows each frame's ground truth (by its image): step k moves
+    half of the remaining se(3) way to it, so the expected errors are known in closed form."""
+
+    def __init__(self, truth_of_image: dict):
+        self.truth = truth_of_image
+
+    def calibrate_batch(self, items, steps):
+        out = []
+        for image, _, _, T_inits in items:
+            gt = self.truth[id(image)]
+            res = []
+            for T in np.asarray(T_inits):
+                per_step = []
+                for _ in range(steps):
+                    T = se3_exp_np(0.5 * se3_log_np(T @ np.linalg.inv(gt))) @ gt
+                    per_step.append(T)
+                res.append(SimpleNamespace(per_step=per_step, T_cl=T, timings={"total_ms": 1.0}))
+            out.append(res)
+        return out
+
+
+def test_per_step_errors_and_baselines_against_independent_expectations(monkeypatch):
+    rng = np.random.default_rng(0)
+    T_nom = nominal_extrinsic()
+    frames = []
+    for i in range(5):
+        T_gt = se3_exp_np(rng.normal(size=6) * 0.05) @ T_nom
+        frames.append(Frame(image=np.zeros((4, 4, 3), np.uint8), points=np.zeros((1, 4)),
+                            K=np.eye(3), T_gt=T_gt, frame_id=str(i),
+                            meta={"T_nominal": T_nom}))
+    cal = _Halfway({id(f.image): f.T_gt for f in frames})
+    out = evaluate(cal, frames, steps=2, perturb_range=(10.0, 0.5), perturb_rows=None,
+                   seed=3, batch=2, progress=False)
+    # the start: the protocol's draws from the same seed, in frame order
+    r2 = np.random.default_rng(3)
+    T0 = [perturb(f.T_gt, sample_perturbation(r2, 10.0, 0.5, 1)[0]) for f in frames]
+    e0 = calibration_errors(np.stack(T0), np.stack([f.T_gt for f in frames]))
+    assert np.isclose(out["initial"]["rot_rmse_deg"]["mean"], e0["rot_rmse_deg"].mean())
+    assert np.isclose(out["initial"]["trans_rmse_cm"]["mean"], e0["trans_rmse_cm"].mean())
+    # halfway per step: the rotation angle and the se(3) log halve, so step k's rotation error
+    # is 2^-k of the start's (rotation RMSE is Euler-angle based: compare against the same)
+    for k, row in enumerate(out["per_step"], start=1):
+        Tk = [se3_exp_np(0.5 ** k * se3_log_np(t @ np.linalg.inv(f.T_gt))) @ f.T_gt
+              for t, f in zip(T0, frames)]
+        ek = calibration_errors(np.stack(Tk), np.stack([f.T_gt for f in frames]))
+        assert np.isclose(row["rot_rmse_deg"]["mean"], ek["rot_rmse_deg"].mean())
+        assert np.isclose(row["trans_rmse_cm"]["mean"], ek["trans_rmse_cm"].mean())
+        assert row["rot_rmse_deg"]["mean"] < out["initial"]["rot_rmse_deg"]["mean"]
+    # the nominal rig's baseline: the error of answering T_nominal
+    en = calibration_errors(np.stack([T_nom] * 5), np.stack([f.T_gt for f in frames]))
+    assert np.isclose(out["nominal_baseline"]["trans_rmse_cm"]["mean"], en["trans_rmse_cm"].mean())
+    table = format_table(out["per_step"], "t", {"start": out["initial"],
+                                                "nominal rig": out["nominal_baseline"]})
+    assert "start" in table and "nominal rig" in table
