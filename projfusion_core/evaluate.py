@@ -226,6 +226,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="processes rendering synthetic drives ahead (0: render in line)")
     w.add_argument("--rows", default=None, help="write the per-window rows as JSON here")
     w.add_argument("--keep-rows", action="store_true", help="keep the rows in --json too")
+    w.add_argument("--rows-every-frame", action="store_true",
+                   help="--rows also get the estimate after every earlier frame of each window "
+                        "(partly filled windows: what the node publishes; for fitting)")
     p.add_argument("--json", default=None, help="write the summary as JSON here")
     p.add_argument("--quiet", action="store_true")
     return p

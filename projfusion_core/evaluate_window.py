@@ -112,13 +112,17 @@ def iter_drives(dataset: str, root: str | None, seed: int, drives: int, window: 
 
 
 def evaluate_windows(windowed_factory, network: Any, drives, perturb_range: tuple[float, float],
-                     seed: int, steps: int = 3, progress: bool = True) -> dict:
+                     seed: int, steps: int = 3, progress: bool = True,
+                     every_frame: bool = False) -> dict:
     """Run every window (see the module docstring). ``windowed_factory()`` makes a fresh
-    ``WindowedCalibrator`` per window; ``network`` (or None) gives the ``network`` stage."""
+    ``WindowedCalibrator`` per window; ``network`` (or None) gives the ``network`` stage. With
+    ``every_frame`` the result's ``frame_rows`` hold the estimate after every earlier frame of
+    each window too (partly filled windows, as the node publishes them)."""
     rng = np.random.default_rng([int(seed), 0xA11])
     errs: dict[str, list] = {s: [] for s in STAGES}
     nominal: list = []
     rows: list[dict] = []
+    frame_rows: list[dict] = []
     confidences, labels = [], []
     t0 = time.time()
     update_ms: list[float] = []
@@ -135,17 +139,15 @@ def evaluate_windows(windowed_factory, network: Any, drives, perturb_range: tupl
             est = wc.update(f.image, f.points, f.K, drive.stamp_ns(i), T, steps=steps)
             T = est.T_cl
             update_ms.append(est.timings["window_update_ms"] + est.timings["evidence_ms"])
+            if every_frame and i < len(frames) - 1:
+                frame_rows.append({"window": w, "drive": drive.name, "frame": i,
+                                   **_estimate_row(est, calibration_errors(T, T_gt))})
         e_init = calibration_errors(T0, T_gt)
         e_ref = calibration_errors(T, T_gt)
         errs["initial"].append(e_init)
         errs["refined"].append(e_ref)
         row = {"window": w, "drive": drive.name, "frames": len(frames),
-               "window_frames": est.window["frames"], "confidence": est.confidence,
-               "initial": _err_row(e_init), "refined": _err_row(e_ref),
-               "refined_error_vector": _err_vector(e_ref),
-               "std": [float(v) for v in est.refinement.std],
-               "features": {k: (bool(v) if isinstance(v, (bool, np.bool_)) else float(v))
-                            for k, v in est.features.items()}}
+               "initial": _err_row(e_init), **_estimate_row(est, e_ref)}
         if network is not None:
             last = frames[-1]
             res = network.calibrate(last.image, last.points, last.K, T0, steps=steps)
@@ -173,6 +175,8 @@ def evaluate_windows(windowed_factory, network: Any, drives, perturb_range: tupl
            "latency_ms": {"frame_update_median": float(np.median(update_ms)),
                           "frame_update_p95": float(np.percentile(update_ms, 95))},
            "rows": rows}
+    if every_frame:
+        out["frame_rows"] = frame_rows
     if nominal:
         out["nominal_baseline"] = window_stage_summary("nominal_baseline", nominal)
     from .confidence import confidence_report
@@ -181,6 +185,15 @@ def evaluate_windows(windowed_factory, network: Any, drives, perturb_range: tupl
     threshold = float(getattr(getattr(windowed_factory(), "mapping", None), "threshold", 0.5))
     out["confidence"] = confidence_report(conf, lab, threshold)
     return out
+
+
+def _estimate_row(est: Any, e: dict) -> dict:
+    """What a row keeps of an estimate: confidence, window fill, errors, std, features."""
+    return {"window_frames": est.window["frames"], "confidence": est.confidence,
+            "refined": _err_row(e), "refined_error_vector": _err_vector(e),
+            "std": [float(v) for v in est.refinement.std],
+            "features": {k: (bool(v) if isinstance(v, (bool, np.bool_)) else float(v))
+                         for k, v in est.features.items()}}
 
 
 def _err_row(e: dict) -> dict:
@@ -260,7 +273,8 @@ def window_main(args) -> int:
                              args.starts, tuple(args.rig_offset), args.sequence, args.preset,
                              workers=args.render_workers)
         result = evaluate_windows(factory, network, drives, perturb_range, args.seed,
-                                  args.steps, progress=not args.quiet)
+                                  args.steps, progress=not args.quiet,
+                                  every_frame=args.rows_every_frame)
     except (OSError, ValueError, ImportError) as exc:
         print(f"projfusion-eval: error: {exc}", file=sys.stderr)
         return 2
@@ -275,7 +289,9 @@ def window_main(args) -> int:
     print(format_window_table(result, title))
     if args.rows:
         Path(args.rows).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.rows).write_text(json.dumps(result["rows"], indent=1))
+        Path(args.rows).write_text(json.dumps(result["rows"] + result.get("frame_rows", []),
+                                              indent=1))
+    result.pop("frame_rows", None)
     if not args.keep_rows:
         result.pop("rows")
     if args.json:

@@ -88,7 +88,7 @@ class SearchSettings:
     curvature_rot_deg: float = 0.1
     curvature_trans_m: float = 0.01
     min_information: float = 4.0
-    information_scale: float = 135.0
+    information_scale: float = 200.0
     min_std_rot_deg: float = 0.1
     min_std_trans_m: float = 0.01
     seed: int = 0

@@ -96,7 +96,7 @@ class RefineSettings:
     crop_margin_deg: float = 15.0
     starts: int = 8
     min_information: float = 4.0
-    information_scale: float = 135.0
+    information_scale: float = 200.0
     level_steps: tuple = SearchSettings().level_steps
 
     def __post_init__(self) -> None:
