@@ -17,8 +17,9 @@
    else a polish at the two finest levels. The global stage also searches from the extrinsic
    the window started from (its anchor) and from a proposal that was not taken: an estimate
    made from the first few frames may sit in another basin than the full window's optimum;
-5. **confidence**: the window's and each frame's local optimality at the refined estimate, the
-   error its curvature predicts and the window fill, mapped to [0, 1] by a logistic mapping
+5. **confidence**: the window's local optimality at the refined estimate, the error its
+   curvature predicts, the window fill and how far the estimate still moves (this update, the
+   last few), mapped to [0, 1] by a logistic mapping
    (:data:`REFINE_FEATURES`; fitted by ``python -m projfusion_core.refine.fit_confidence``).
 
 The refined estimate becomes the current estimate of the next frame, accepted or not; what is
@@ -49,8 +50,10 @@ __all__ = ["RefineSettings", "WindowEstimate", "WindowedCalibrator", "REFINE_FEA
 
 NETWORK_MODES = ("auto", "always", "never")
 #: features of the refinement's confidence (see :meth:`WindowedCalibrator.features`)
-REFINE_FEATURES = ("window_margin", "frame_margin_median", "log_frames", "log_std_trans_cm",
-                   "log_std_rot_deg")
+REFINE_FEATURES = ("window_margin", "log_frames", "log_std_trans_cm", "log_std_rot_deg",
+                   "log_move_trans_cm", "log_drift_trans_cm", "log_drift_rot_deg")
+#: updates over which the drift feature measures how far the estimate still moves
+DRIFT_UPDATES = 5
 #: the shipped, fitted mapping (``python -m projfusion_core.refine.fit_confidence``)
 SHIPPED_MAPPING = Path(__file__).resolve().parents[1] / "weights" / "refine_confidence.json"
 
@@ -184,10 +187,10 @@ def window_optimality(frames, T: np.ndarray, level: int = -1) -> dict:
 def default_refine_mapping() -> ConfidenceMapping:
     """Hand-set mapping used when no fitted one is found: confident when most frames are locally
     optimal and the predicted translation error is small."""
-    return ConfidenceMapping(REFINE_FEATURES, mean=[0.1, 0.1, math.log(8.0), 0.0, -2.0],
-                             std=[0.02, 0.02, 1.0, 1.0, 1.0],
-                             weights=[1.0, 0.5, 0.5, -1.0, -1.0], bias=0.0, threshold=0.5,
-                             fit={"kind": "hand-set default, not fitted"})
+    return ConfidenceMapping(REFINE_FEATURES, mean=[0.1, math.log(8.0), 0.0, -2.0, 0.0, 0.0, -1.0],
+                             std=[0.02, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0],
+                             weights=[1.0, 0.5, -1.0, -1.0, -0.5, -0.5, -0.5], bias=0.0,
+                             threshold=0.5, fit={"kind": "hand-set default, not fitted"})
 
 
 def load_refine_mapping(path: str | Path | None = None) -> ConfidenceMapping:
@@ -225,6 +228,7 @@ class WindowedCalibrator:
         self._verified = False
         self._new_since_global = 0
         self._anchor: np.ndarray | None = None
+        self._history: list[np.ndarray] = []
         self.last: WindowEstimate | None = None
 
     def reset(self) -> None:
@@ -233,6 +237,7 @@ class WindowedCalibrator:
         self._verified = False
         self._new_since_global = 0
         self._anchor = None
+        self._history = []
         self.last = None
 
     def configure(self, settings: RefineSettings) -> None:
@@ -305,6 +310,7 @@ class WindowedCalibrator:
 
         t4 = time.perf_counter()
         feats = self.features(frames, ref)
+        feats.update(self._motion_features(ref.T_cl, T_current))
         conf = float(self.mapping.predict(np.array([[feats[k] for k in REFINE_FEATURES]]))[0])
         timings["confidence_ms"] = (time.perf_counter() - t4) * 1e3
         if conf >= self.mapping.threshold:
@@ -322,6 +328,20 @@ class WindowedCalibrator:
                              timings=timings)
         self.last = est
         return est
+
+    def _motion_features(self, T: np.ndarray, T_current: np.ndarray) -> dict:
+        """How far this update moved the estimate, and how far it moved over the last
+        :data:`DRIFT_UPDATES` updates (log cm / log deg, floored): an estimate still on the move
+        has not converged."""
+        move = relative_error(T, T_current)[0]
+        self._history.append(T.copy())
+        del self._history[:-(DRIFT_UPDATES + 1)]
+        drift = relative_error(T, self._history[0])[0]
+        return {"log_move_trans_cm": math.log(max(100.0 * float(np.linalg.norm(move[3:])), 0.01)),
+                "log_drift_trans_cm": math.log(max(100.0 * float(np.linalg.norm(drift[3:])),
+                                                   0.01)),
+                "log_drift_rot_deg": math.log(max(math.degrees(float(np.linalg.norm(drift[:3]))),
+                                                  0.001))}
 
     @staticmethod
     def features(frames, ref: RefinementResult) -> dict:
