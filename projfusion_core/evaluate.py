@@ -218,6 +218,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "usual jitter)")
     w.add_argument("--refine-network", choices=("auto", "always", "never"), default="auto",
                    help="when the windowed calibrator asks the network (refine.network)")
+    w.add_argument("--min-confidence", type=float, default=0.5,
+                   help="the gate of the 'accepted' stage (the node's min_confidence)")
     w.add_argument("--refine-set", action="append", default=[], metavar="KEY=VALUE",
                    help="set a RefineSettings field (e.g. prior_weight=0.1); repeatable")
     w.add_argument("--refine-mapping", default=None,

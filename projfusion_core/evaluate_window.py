@@ -11,6 +11,8 @@ Each window gives the errors against the drive's ground truth of
 * ``initial``: the start,
 * ``network``: the network alone on the window's last frame from the start (3 steps),
 * ``refined``: the windowed calibrator's final estimate,
+* ``accepted``: the extrinsic the node's gate (``RefinementGate``: ``--min-confidence``, the
+  3.5-σ deadband, 0.5° / 2 cm a frame) has accepted at the end, starting at the start,
 
 and, for synthetic drives, ``nominal_baseline``: the error of answering the nominal rig (what a
 model that learnt the training rig would say). The confidence is the one the node would
@@ -34,7 +36,7 @@ from .geometry import calibration_errors
 __all__ = ["window_stage_summary", "evaluate_windows", "iter_drives", "format_window_table",
            "STAGES"]
 
-STAGES = ("initial", "network", "refined")
+STAGES = ("initial", "network", "refined", "accepted")
 
 
 def _stats(x: np.ndarray) -> dict:
@@ -113,9 +115,11 @@ def iter_drives(dataset: str, root: str | None, seed: int, drives: int, window: 
 
 def evaluate_windows(windowed_factory, network: Any, drives, perturb_range: tuple[float, float],
                      seed: int, steps: int = 3, progress: bool = True,
-                     every_frame: bool = False) -> dict:
+                     every_frame: bool = False, gate_factory=None) -> dict:
     """Run every window (see the module docstring). ``windowed_factory()`` makes a fresh
-    ``WindowedCalibrator`` per window; ``network`` (or None) gives the ``network`` stage. With
+    ``WindowedCalibrator`` per window; ``network`` (or None) gives the ``network`` stage;
+    ``gate_factory(T_start)`` (or None) the node's gate, whose accepted extrinsic at the end of
+    the window is the ``accepted`` stage (what ``~/extrinsic`` would say). With
     ``every_frame`` the result's ``frame_rows`` hold the estimate after every earlier frame of
     each window too (partly filled windows, as the node publishes them)."""
     rng = np.random.default_rng([int(seed), 0xA11])
@@ -133,11 +137,14 @@ def evaluate_windows(windowed_factory, network: Any, drives, perturb_range: tupl
         xi = sample_perturbation(rng, perturb_range[0], perturb_range[1], 1)[0]
         T0 = perturb(T_gt, xi)
         wc = windowed_factory()
+        gate = gate_factory(T0) if gate_factory is not None else None
         T = T0
         est = None
         for i, f in enumerate(frames):
             est = wc.update(f.image, f.points, f.K, drive.stamp_ns(i), T, steps=steps)
             T = est.T_cl
+            if gate is not None:
+                gate.update(T, est.confidence, est.covariance, drive.stamp_ns(i) * 1e-9)
             update_ms.append(est.timings["window_update_ms"] + est.timings["evidence_ms"])
             if every_frame and i < len(frames) - 1:
                 frame_rows.append({"window": w, "drive": drive.name, "frame": i,
@@ -146,8 +153,12 @@ def evaluate_windows(windowed_factory, network: Any, drives, perturb_range: tupl
         e_ref = calibration_errors(T, T_gt)
         errs["initial"].append(e_init)
         errs["refined"].append(e_ref)
+        if gate is not None:
+            errs["accepted"].append(calibration_errors(gate.accepted_T, T_gt))
         row = {"window": w, "drive": drive.name, "frames": len(frames),
                "initial": _err_row(e_init), **_estimate_row(est, e_ref)}
+        if gate is not None:
+            row["accepted"] = _err_row(errs["accepted"][-1])
         if network is not None:
             last = frames[-1]
             res = network.calibrate(last.image, last.points, last.K, T0, steps=steps)
@@ -272,9 +283,14 @@ def window_main(args) -> int:
         drives = iter_drives(args.dataset, args.root, args.seed, args.drives, args.window,
                              args.starts, tuple(args.rig_offset), args.sequence, args.preset,
                              workers=args.render_workers)
+        from .fusion import RefinementGate
+
+        def gate(T0):      # the node's gate with the shipped defaults (min_confidence 0.5, ...)
+            return RefinementGate(min_confidence=args.min_confidence, T_initial=T0)
+
         result = evaluate_windows(factory, network, drives, perturb_range, args.seed,
                                   args.steps, progress=not args.quiet,
-                                  every_frame=args.rows_every_frame)
+                                  every_frame=args.rows_every_frame, gate_factory=gate)
     except (OSError, ValueError, ImportError) as exc:
         print(f"projfusion-eval: error: {exc}", file=sys.stderr)
         return 2

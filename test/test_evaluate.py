@@ -67,3 +67,30 @@ def test_per_step_errors_and_baselines_against_independent_expectations(monkeypa
     table = format_table(out["per_step"], "t", {"start": out["initial"],
                                                 "nominal rig": out["nominal_baseline"]})
     assert "start" in table and "nominal rig" in table
+
+
+def test_window_mode_stages_baselines_and_json(tmp_path):
+    """projfusion-eval --window on two small synthetic drives: the stages, the nominal-rig
+    baseline (checked against the drives' own rigs) and the JSON layout the issue names."""
+    import json
+
+    from projfusion_core.data.drives import synthetic_drive
+    from projfusion_core.evaluate import main
+    out = tmp_path / "w.json"
+    rc = main(["--dataset", "synthetic", "--seed", "9", "--drives", "2", "--window", "3",
+               "--rig-offset", "0.3", "5", "--perturb", "2", "0.1", "--refine-network", "never",
+               "--render-workers", "0", "--quiet", "--json", str(out)])
+    assert rc == 0
+    res = json.loads(out.read_text())
+    assert res["mode"] == "window" and res["windows"] == 2
+    stages = {s["stage"]: s for s in res["stages"]}
+    assert set(stages) == {"initial", "refined", "accepted"}      # no network asked
+    for s in stages.values():
+        assert set(s["rot_rmse_deg"]) == {"mean", "median", "std"} and 0 <= s["L2"] <= 1
+    nominal = [calibration_errors(d.T_nominal, d.T_gt)["trans_rmse_cm"][0]
+               for d in (synthetic_drive(9 * 1000 + k, 3, rig_offset=(0.3, 5.0)) for k in range(2))]
+    assert np.isclose(res["nominal_baseline"]["trans_rmse_cm"]["mean"], np.mean(nominal))
+    assert res["nominal_baseline"]["trans_rmse_cm"]["mean"] > 20.0     # 0.3 m off nominal
+    assert set(res["confidence"]) == {"auroc_L2", "threshold", "L2_above_threshold",
+                                      "fraction_above_threshold"}
+    assert stages["refined"]["rot_rmse_deg"]["mean"] < stages["initial"]["rot_rmse_deg"]["mean"]
