@@ -134,7 +134,10 @@ class RefinementResult:
             descending, in units of the prior's (1 = as informative as the prior).
         constrained_directions: how many eigen-directions the window constrains.
         objective: Φ data term Σ_f J_f at the finest level: ``start`` (at T_start), ``final``
-            (at T_cl), ``prior`` (at T_prior); ``gain`` = final − start.
+            (at T_cl), ``prior`` (at T_prior); ``gain`` = final − start; ``candidates``
+            refined to the finest level and ``runner_up``: the best of them in another basin
+            (farther than 0.1° / 1 cm) with ``gap`` (Φ below the best, per frame), ``rot_deg``,
+            ``trans_m`` (its distance), or None.
         frames: frames in the window.
         evaluations: candidate extrinsics scored.
         hessian: 6×6 data Hessian in ``[ω, δt]`` coordinates (objective units per rad², m²).
@@ -339,6 +342,17 @@ def refine_extrinsic(frames: Sequence[FrameEvidence], T_start: np.ndarray,
         candidates = [T for _, T in refined]
     T_best = candidates[0]
     fine = first + n_levels - 1
+    # the best candidate of another basin: how much worse it is, per frame (an ambiguous window
+    # has two optima of nearly the same value)
+    runner_up = None
+    if n_levels > 1:
+        for f, T in refined[1:]:
+            d = relative_error(T, T_best)[0]
+            if np.linalg.norm(d[:3]) > math.radians(0.1) or np.linalg.norm(d[3:]) > 0.01:
+                runner_up = {"gap": (refined[0][0] - f) / len(frames),
+                             "rot_deg": math.degrees(float(np.linalg.norm(d[:3]))),
+                             "trans_m": float(np.linalg.norm(d[3:]))}
+                break
 
     # 3. curvature of the data term at the result (finest level)
     h = np.array([math.radians(st.curvature_rot_deg)] * 3 + [st.curvature_trans_m] * 3)
@@ -379,6 +393,7 @@ def refine_extrinsic(frames: Sequence[FrameEvidence], T_start: np.ndarray,
     return RefinementResult(
         T_cl=T_final, covariance=0.5 * (cov + cov.T), std=std, constrained=constrained,
         information=lam[::-1] / w_prior, constrained_directions=int(keep_dir.sum()),
-        objective={"start": float(f_start), "final": float(f_final), "prior": float(f_prior)},
+        objective={"start": float(f_start), "final": float(f_final), "prior": float(f_prior),
+                   "candidates": len(candidates), "runner_up": runner_up},
         frames=len(frames), evaluations=int(evaluations), hessian=H,
         std_curvature=std_curvature)

@@ -18,8 +18,9 @@
    the window started from (its anchor) and from a proposal that was not taken: an estimate
    made from the first few frames may sit in another basin than the full window's optimum;
 5. **confidence**: the window's local optimality at the refined estimate, the error its
-   curvature predicts, the window fill and how far the estimate still moves (this update, the
-   last few), mapped to [0, 1] by a logistic mapping
+   curvature predicts, the window fill, how far the estimate still moves (this update, the
+   last few) and how close the best optimum of another basin comes (an ambiguous window),
+   mapped to [0, 1] by a logistic mapping
    (:data:`REFINE_FEATURES`; fitted by ``python -m projfusion_core.refine.fit_confidence``).
 
 The refined estimate becomes the current estimate of the next frame, accepted or not; what is
@@ -51,7 +52,10 @@ __all__ = ["RefineSettings", "WindowEstimate", "WindowedCalibrator", "REFINE_FEA
 NETWORK_MODES = ("auto", "always", "never")
 #: features of the refinement's confidence (see :meth:`WindowedCalibrator.features`)
 REFINE_FEATURES = ("window_margin", "log_frames", "log_std_trans_cm", "log_std_rot_deg",
-                   "log_move_trans_cm", "log_drift_trans_cm", "log_drift_rot_deg")
+                   "log_move_trans_cm", "log_drift_trans_cm", "log_drift_rot_deg",
+                   "log_runner_up_gap")
+#: log_runner_up_gap when no candidate of another basin was found (an unambiguous window)
+NO_RUNNER_UP_GAP = 1e-2
 #: updates over which the drift feature measures how far the estimate still moves
 DRIFT_UPDATES = 5
 #: the shipped, fitted mapping (``python -m projfusion_core.refine.fit_confidence``)
@@ -187,9 +191,10 @@ def window_optimality(frames, T: np.ndarray, level: int = -1) -> dict:
 def default_refine_mapping() -> ConfidenceMapping:
     """Hand-set mapping used when no fitted one is found: confident when most frames are locally
     optimal and the predicted translation error is small."""
-    return ConfidenceMapping(REFINE_FEATURES, mean=[0.1, math.log(8.0), 0.0, -2.0, 0.0, 0.0, -1.0],
-                             std=[0.02, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0],
-                             weights=[1.0, 0.5, -1.0, -1.0, -0.5, -0.5, -0.5], bias=0.0,
+    return ConfidenceMapping(REFINE_FEATURES,
+                             mean=[0.1, math.log(8.0), 0.0, -2.0, 0.0, 0.0, -1.0, -6.0],
+                             std=[0.02, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0],
+                             weights=[1.0, 0.5, -1.0, -1.0, -0.5, -0.5, -0.5, 0.5], bias=0.0,
                              threshold=0.5, fit={"kind": "hand-set default, not fitted"})
 
 
@@ -229,6 +234,7 @@ class WindowedCalibrator:
         self._new_since_global = 0
         self._anchor: np.ndarray | None = None
         self._history: list[np.ndarray] = []
+        self._runner_up_gap = NO_RUNNER_UP_GAP
         self.last: WindowEstimate | None = None
 
     def reset(self) -> None:
@@ -238,6 +244,7 @@ class WindowedCalibrator:
         self._new_since_global = 0
         self._anchor = None
         self._history = []
+        self._runner_up_gap = NO_RUNNER_UP_GAP
         self.last = None
 
     def configure(self, settings: RefineSettings) -> None:
@@ -311,6 +318,10 @@ class WindowedCalibrator:
         t4 = time.perf_counter()
         feats = self.features(frames, ref)
         feats.update(self._motion_features(ref.T_cl, T_current))
+        if global_stage:       # a polish has one candidate: the last global stage's verdict holds
+            ru = ref.objective.get("runner_up")
+            self._runner_up_gap = NO_RUNNER_UP_GAP if ru is None else max(ru["gap"], 1e-6)
+        feats["log_runner_up_gap"] = math.log(self._runner_up_gap)
         conf = float(self.mapping.predict(np.array([[feats[k] for k in REFINE_FEATURES]]))[0])
         timings["confidence_ms"] = (time.perf_counter() - t4) * 1e3
         if conf >= self.mapping.threshold:
