@@ -93,7 +93,7 @@ projfusion_calibrator:
       max_rot_deg: 5.0
       max_trans_m: 0.5
       # Prior around the current estimate: standard deviations (degrees, metres; > 0) and weight
-      # in views' worth of the alignment objective (>= 0). A direction the window constrains
+      # in views' worth of the alignment objective (> 0). A direction the window constrains
       # less than 4x the prior keeps the current estimate's value. Default: 2.0, 0.10, 0.02.
       # (runtime)
       prior_rot_deg: 2.0
@@ -101,7 +101,8 @@ projfusion_calibrator:
       prior_weight: 0.02
       # When the network is asked for a proposal: "auto" (the alignment says the estimate is
       # off, or nothing was verified yet), "always", "never" (geometry only, no model loaded).
-      # Default: "auto". (runtime; "never" at start-up means no model is loaded)
+      # Default: "auto". (runtime; started with "never", no model is loaded and a change is
+      # refused)
       network: "auto"
       # The estimate looks off when the window's alignment at it beats +-1 deg / +-5 cm probes by
       # less than this fraction. Default: 0.0. (runtime)

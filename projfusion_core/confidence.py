@@ -88,9 +88,9 @@ class ConfidenceMapping:
     def fit_logistic(cls, x: np.ndarray, y: np.ndarray, l2: float = 1e-2, iters: int = 50,
                      target_precision: float = 0.95, fit_info: dict | None = None,
                      features: tuple[str, ...] = FEATURES) -> "ConfidenceMapping":
-        """Fit by Newton's method (L2-regularised) on the columns ``features`` of ``x``;
-        threshold = the lowest one whose accepted set reaches ``target_precision`` L2 success on
-        the fit data (0.5 if none does)."""
+        """Fit by Newton's method (L2-regularised); ``x`` (n, len(features)) holds the features
+        in the order of ``features``; threshold = the lowest one whose accepted set reaches
+        ``target_precision`` L2 success on the fit data (0.5 if none does)."""
         x = np.asarray(x, dtype=np.float64)
         y = np.asarray(y, dtype=np.float64)
         mean, std = x.mean(0), x.std(0) + 1e-9

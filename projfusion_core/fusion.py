@@ -420,8 +420,9 @@ class RefinementGate:
     (``moved_rate_limited``; a move goes on, deadband or not, until a step reaches the
     estimate): a correct initial extrinsic is kept, not replaced by an estimate
     that agrees with it within its uncertainty. Without ``T_initial`` the first passing
-    estimate is adopted (``initialized``). The reported covariance is the estimate's, floored at
-    ``min_std_trans_m`` / ``min_std_rot_deg`` per axis.
+    estimate is adopted (``initialized``). The reported covariance is the accepted
+    extrinsic's (see :meth:`update`), the estimate's part floored at ``min_std_trans_m`` /
+    ``min_std_rot_deg`` per axis; before any estimate passed, a "barely known" 5 cm / 2°.
     """
 
     min_confidence: float = 0.5
@@ -433,6 +434,7 @@ class RefinementGate:
     T_initial: np.ndarray | None = None
     _accepted: np.ndarray | None = field(init=False, repr=False, default=None)
     _moving: bool = field(init=False, repr=False, default=False)
+    _report: np.ndarray | None = field(init=False, repr=False, default=None)
 
     def __post_init__(self):
         if self.max_step_rot_deg <= 0 or self.max_step_trans_m <= 0 or self.deadband_sigma < 0:
@@ -442,6 +444,7 @@ class RefinementGate:
     def reset(self, T_initial: np.ndarray | None = None) -> None:
         self._accepted = None if T_initial is None else np.array(T_initial, dtype=np.float64)
         self._moving = False
+        self._report = None
 
     @property
     def accepted_T(self) -> np.ndarray | None:
@@ -456,28 +459,41 @@ class RefinementGate:
 
     def update(self, T: np.ndarray, confidence: float, covariance: np.ndarray,
                stamp_s: float | None = None) -> FusionUpdate:
+        """Gate one estimate ``T`` with its ``confidence`` and 6×6 ``covariance``. The returned
+        covariance is that of the ACCEPTED extrinsic: the estimate's (floored) widened by the
+        outer product of what still separates the two (inside the deadband, or while a
+        rate-limited move goes on); after a refused estimate, the last one reported."""
         T = np.asarray(T, dtype=np.float64)
         cov = np.asarray(covariance, dtype=np.float64).reshape(6, 6)
         ok = _is_rigid(T) and math.isfinite(float(confidence)) and np.isfinite(cov).all()
-        report = self.floored(cov) if np.isfinite(cov).all() else np.diag(
-            [0.05 ** 2] * 3 + [math.radians(2.0) ** 2] * 3)
         if not ok:
-            return FusionUpdate(self.accepted_T, False, REASON_INVALID, report, 0, 1)
+            return FusionUpdate(self.accepted_T, False, REASON_INVALID, self._last_report(), 0, 1)
         if confidence < self.min_confidence:
-            return FusionUpdate(self.accepted_T, False, REASON_LOW_CONFIDENCE, report, 0, 1)
+            return FusionUpdate(self.accepted_T, False, REASON_LOW_CONFIDENCE,
+                                self._last_report(), 0, 1)
+        est_cov = self.floored(cov)
         if self._accepted is None:
             self._accepted = T.copy()
-            return FusionUpdate(self.accepted_T, True, REASON_INITIALIZED, report, 1, 1,
-                                T.copy(), 1)
+            return self._done(True, REASON_INITIALIZED, est_cov, T)
         e = error_vector(T, self._accepted)
-        d2 = float(e @ np.linalg.solve(report, e))
+        d2 = float(e @ np.linalg.solve(est_cov, e))
         if d2 <= self.deadband_sigma ** 2 and not self._moving:
-            return FusionUpdate(self.accepted_T, False, REASON_DEADBAND, report, 1, 1, T.copy(), 1)
+            return self._done(False, REASON_DEADBAND, est_cov, T)
         # once it moves, it follows the estimates until a step reaches one (hysteresis: a move
         # does not stop at the deadband's edge)
         new, limited = step_towards(self._accepted, T, self.max_step_rot_deg, self.max_step_trans_m)
         self._accepted = new
         self._moving = limited
-        return FusionUpdate(self.accepted_T, True,
-                            REASON_MOVED_LIMITED if limited else REASON_MOVED, report, 1, 1,
+        return self._done(True, REASON_MOVED_LIMITED if limited else REASON_MOVED, est_cov, T)
+
+    def _done(self, changed: bool, reason: str, est_cov: np.ndarray,
+              T: np.ndarray) -> FusionUpdate:
+        gap = error_vector(T, self._accepted)
+        self._report = est_cov + np.outer(gap, gap)
+        return FusionUpdate(self.accepted_T, changed, reason, self._report.copy(), 1, 1,
                             T.copy(), 1)
+
+    def _last_report(self) -> np.ndarray:
+        if self._report is not None:
+            return self._report.copy()
+        return np.diag([0.05 ** 2] * 3 + [math.radians(2.0) ** 2] * 3)

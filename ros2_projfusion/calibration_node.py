@@ -16,19 +16,27 @@ Publishes
     ``~/confidence`` (std_msgs/Float32): confidence of every estimate;
     ``~/extrinsic_cov`` (geometry_msgs/PoseWithCovarianceStamped), for every estimate: pose =
         the accepted T_cl (the initial extrinsic while none is accepted; header.frame_id =
-        camera optical frame, the pose of the LiDAR in it), covariance = the fusion window's
-        6×6 spread, row-major 36, ROS order x y z rot_x rot_y rot_z (m², m·rad, rad²; rotations
-        about the fixed camera axes); with ``fusion.window_size`` 1 a fixed prior
-        (``pipeline.PRIOR_COVARIANCE``);
+        camera optical frame, the pose of the LiDAR in it), covariance = the accepted
+        extrinsic's, row-major 36, ROS order x y z rot_x rot_y rot_z (m², m·rad, rad²; rotations
+        about the fixed camera axes): with the refinement (default) the refinement's covariance
+        widened by what still separates estimate and accepted extrinsic; with
+        ``refine.enabled: false`` the fusion window's 6×6 spread, with ``fusion.window_size`` 1
+        a fixed prior (``pipeline.PRIOR_COVARIANCE``);
     ``/diagnostics`` (diagnostic_msgs/DiagnosticArray, 1 Hz): counters, rejections by reason,
-        latency, last confidence, last error, synchroniser counters;
+        latency, last confidence, last error, synchroniser counters; the refinement's window
+        fill, per-axis standard deviations, constrained axes, last gain and network use;
     ``~/overlay`` (sensor_msgs/Image rgb8) when ``publish_overlay``: the points on the image;
     ``/tf_static`` when ``publish_tf`` and tf2_ros is importable: the accepted extrinsic.
 
-Confidence and gating: ``confidence_hypotheses`` > 1 gives the fitted confidence
-(``projfusion_core.confidence.ConfidenceEstimator``); estimates below ``min_confidence`` only
-appear on ``~/extrinsic_raw`` (reason ``low_confidence`` in /diagnostics); the others go to the
-temporal fusion (``fusion.*``), whose accepted extrinsic starts at ``initial_extrinsic``.
+Confidence and gating: with ``refine.enabled`` (default) the windowed refinement
+(``projfusion_core.refine``: the network proposes, the edge alignment of a window of views
+decides) gives the estimate, its confidence and covariance, and the gate moves the accepted
+extrinsic — starting at ``initial_extrinsic`` — only to a confident estimate outside a
+``refine.deadband_sigma`` deadband, by at most ``fusion.max_step_*`` a frame; otherwise
+``confidence_hypotheses`` > 1 gives the network's fitted confidence
+(``projfusion_core.confidence.ConfidenceEstimator``) and the temporal fusion (``fusion.*``)
+accepts. Estimates below ``min_confidence`` only appear on ``~/extrinsic_raw`` (reason
+``low_confidence`` in /diagnostics).
 Services
     ``~/calibrate_now`` (std_srvs/Trigger): calibrate the newest frame now;
     ``~/reset`` (std_srvs/Trigger): back to ``initial_extrinsic``.
@@ -219,6 +227,13 @@ class CalibrationNode(Node):
             new = self.params.replace(**changes)
         except ValueError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
+        refiner = self.pipeline.refiner
+        if (refiner is not None and refiner.network is None and new.refine_network != "never"
+                and "refine.network" in changes):
+            return SetParametersResult(
+                successful=False,
+                reason="refine.network: the node was started with 'never', so no model is "
+                       "loaded; restart it with refine.network auto or always")
         self.params = new
         self.pipeline.min_confidence = new.min_confidence
         self.pipeline.steps = new.steps

@@ -145,14 +145,14 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "Standard deviation of the prior around the current estimate, translation (> 0).",
               runtime=True),
     ParamSpec("refine.prior_weight", "refine_prior_weight", 0.02, "frames",
-              "Weight of the prior, in views' worth of the alignment objective (>= 0); a "
+              "Weight of the prior, in views' worth of the alignment objective (> 0); a "
               "direction the window constrains less than 4x the prior keeps its prior value.",
               runtime=True),
     ParamSpec("refine.network", "refine_network", "auto", "",
               "When the network is asked for a proposal: 'auto' (when the window's alignment says "
               "the estimate is off, or nothing was verified yet), 'always', 'never' (geometry "
-              "only; the model is not loaded). A proposal is taken only if it raises the "
-              "window's alignment.", runtime=True),
+              "only; the model is not loaded, so a node started with 'never' refuses to change "
+              "it). A proposal is taken only if it raises the window's alignment.", runtime=True),
     ParamSpec("refine.detector_margin", "refine_detector_margin", 0.0, "-",
               "The estimate looks off (network + global search) when the window's alignment at "
               "it beats ±1 deg / ±5 cm probes by less than this fraction.", runtime=True),
@@ -374,10 +374,12 @@ class PipelineParams:
             v = getattr(self, f"refine_{name}")
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"parameter 'refine.{name}': expected > 0, got {v}")
-        for name in ("prior_weight", "deadband_sigma"):
-            v = getattr(self, f"refine_{name}")
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"parameter 'refine.{name}': expected >= 0, got {v}")
+        if not (math.isfinite(self.refine_prior_weight) and self.refine_prior_weight > 0):
+            raise ValueError(f"parameter 'refine.prior_weight': expected > 0, got "
+                             f"{self.refine_prior_weight}")
+        if not (math.isfinite(self.refine_deadband_sigma) and self.refine_deadband_sigma >= 0):
+            raise ValueError(f"parameter 'refine.deadband_sigma': expected >= 0, got "
+                             f"{self.refine_deadband_sigma}")
         if self.refine_network not in REFINE_NETWORK_CHOICES:
             raise ValueError(f"parameter 'refine.network': expected one of "
                              f"{REFINE_NETWORK_CHOICES}, got {self.refine_network!r}")

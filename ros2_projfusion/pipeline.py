@@ -65,6 +65,8 @@ REJECT_REASONS = {
     "invalid_transform": "the network produced a transform that is not a rigid motion",
     "non_finite_confidence": "the confidence is not a finite number",
     "reset_during_calibration": "~/reset was called while the frame was being calibrated",
+    "no_evidence": "no LiDAR edges in view / no image edges in any view of the refinement's "
+                   "window (dark or washed-out images, or no points in the camera's view)",
 }
 
 
@@ -615,9 +617,11 @@ class CalibrationPipeline:
         camera_frame / lidar_frame: frame ids of the outputs; "" = the frame's own ids.
 
     The calibration of frame k starts from ``T_current``: the accepted extrinsic, or
-    ``T_initial`` while none has been accepted (``process(frame, T_init=...)`` starts one frame
-    elsewhere). ``process`` is serialised internally; ``reset``, the properties and ``stats``
-    may be called from any thread at any time.
+    ``T_initial`` while none has been accepted — with a refiner, from its latest estimate
+    (``T_estimate``, accepted or not) once there is one (``process(frame, T_init=...)`` starts
+    one frame elsewhere). ``process`` is serialised internally; ``reset``, the properties and
+    ``stats`` may be called from any thread at any time (the refiner's state is reset by the
+    next ``process``, never under a running one).
     """
 
     def __init__(self, calibrator: Any, T_initial: np.ndarray | None = None, *, steps: int = 3,
@@ -650,6 +654,7 @@ class CalibrationPipeline:
         self._T_accepted: np.ndarray | None = None
         self._T_last_raw: np.ndarray | None = None
         self._T_estimate: np.ndarray | None = None   # the refinement's latest estimate
+        self._refiner_generation = 0                  # the reset the refiner's state is of
         self._stats = PipelineStats()
         self._latency_sum = 0.0
         self._latency_n = 0
@@ -754,8 +759,8 @@ class CalibrationPipeline:
             self._stats.last_stamp_ns = None
             self._stats.resets += 1
             self.fusion.reset()
-            if self.refiner is not None:
-                self.refiner.reset()
+            # the refiner is reset by the next process() (under the process lock: a frame
+            # being refined right now must not see its window cleared under it)
 
     def record_rejection(self, reason: str, detail: str = "") -> None:
         """Count something rejected outside ``process`` (e.g. a message that failed to convert)."""
@@ -776,8 +781,10 @@ class CalibrationPipeline:
 
     def process(self, frame: PipelineFrame, T_init: np.ndarray | None = None) -> Estimate:
         """Calibrate one frame, starting from ``T_init`` (4×4 ``T_cl``) when given, else from
-        ``T_current``. ``T_init`` is for this frame only: ``T_initial`` stays as it is, while
-        the fusion, the accepted extrinsic and the statistics update as for any frame.
+        ``T_current`` (with a refiner: its latest estimate). ``T_init`` is for this frame only:
+        ``T_initial`` stays as it is, while the fusion, the accepted extrinsic and the
+        statistics update as for any frame — and with a refiner its result becomes the
+        refinement's estimate, where the next frame starts.
 
         Never raises for bad input data: a rejected frame comes back as an ``Estimate`` with
         ``T_raw=None``, ``accepted=False`` and ``reason`` set (and is counted in
@@ -795,6 +802,9 @@ class CalibrationPipeline:
         t0 = time.perf_counter()
         with self._lock:
             generation = self._generation
+            if self.refiner is not None and self._refiner_generation != generation:
+                self.refiner.reset()
+                self._refiner_generation = generation
             if T_start is not None:
                 T_init = T_start
             elif self.refiner is not None and self._T_estimate is not None:
@@ -832,6 +842,8 @@ class CalibrationPipeline:
             except FloatingPointError as exc:
                 raise FrameRejected("non_finite_transform", str(exc)) from None
             except Exception as exc:  # noqa: BLE001 - a bad frame must never kill the caller
+                if type(exc).__name__ == "NoEvidence":
+                    raise FrameRejected("no_evidence", str(exc)) from None
                 raise FrameRejected("calibration_error", f"{type(exc).__name__}: {exc}") from None
             timings.update(getattr(result, "timings", {}) or {})
             if self.refiner is not None:
@@ -918,8 +930,8 @@ class CalibrationPipeline:
             if last is not None and frame.stamp_ns < last:
                 # forget the history, keep the accepted extrinsic (as the pipeline does)
                 getattr(self.fusion, "forget_window", self.fusion.reset)()
-                if self.refiner is not None:
-                    self.refiner.window.clear()
+                if self.refiner is not None:   # a new recording: its views, not the estimate
+                    self.refiner.reset()
                 raise FrameRejected("out_of_order",
                                     f"stamp went back by {(last - frame.stamp_ns) * 1e-9:.3f} s")
 

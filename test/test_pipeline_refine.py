@@ -110,8 +110,9 @@ def test_low_confidence_is_gated_and_time_going_back_clears_the_window(drive):
     assert pipe.T_accepted is None and pipe.T_estimate is not None
     est = pipe.process(PipelineFrame.from_frame(frames[3], stamp_ns=1 * S))   # a bag loop
     assert est.reason == "out_of_order" and len(pipe.refiner.window) == 0
+    assert pipe.T_estimate is not None      # a bag loop keeps the estimate, not the views
     pipe.reset()
-    assert pipe.T_estimate is None and len(pipe.refiner.window) == 0
+    assert pipe.T_estimate is None
 
 
 def test_refine_parameters_default_to_the_settings_defaults():
@@ -125,3 +126,56 @@ def test_refine_parameters_default_to_the_settings_defaults():
         PipelineParams(refine_window_size=0)
     with pytest.raises(ValueError, match="refine.max_trans_m"):
         PipelineParams(refine_max_trans_m=0.0)
+
+
+def test_reset_during_a_calibration_resets_the_refiner_with_the_next_frame(drive):
+    """~/reset while a frame is refined: that frame is discarded, and the refiner's window and
+    verification are gone when the next frame is processed (never cleared under a running
+    update)."""
+    d, frames = drive
+    pipe = geometry_pipeline(d.T_gt, min_confidence=0.0)
+    for i, f in enumerate(frames[:2]):
+        pipe.process(PipelineFrame.from_frame(f, stamp_ns=(i + 1) * S))
+    real_update = pipe.refiner.update
+
+    def update_then_reset(*args, **kwargs):
+        out = real_update(*args, **kwargs)
+        pipe.reset()                     # arrives while this frame is being refined
+        return out
+
+    pipe.refiner.update = update_then_reset
+    est = pipe.process(PipelineFrame.from_frame(frames[2], stamp_ns=3 * S))
+    assert est.reason == "reset_during_calibration" and est.T_raw is None
+    assert len(pipe.refiner.window) == 3            # untouched by the reset itself
+    pipe.refiner.update = real_update
+    est = pipe.process(PipelineFrame.from_frame(frames[3], stamp_ns=4 * S))
+    assert est.refinement["frames"] == 1 and est.refinement["global_stage"]
+    np.testing.assert_allclose(est.T_init, d.T_gt, atol=1e-12)   # back at the initial extrinsic
+
+
+def test_runtime_refinement_settings_apply(drive):
+    from dataclasses import replace
+    d, frames = drive
+    pipe = geometry_pipeline(d.T_gt, min_confidence=0.0)
+    for i, f in enumerate(frames[:4]):
+        pipe.process(PipelineFrame.from_frame(f, stamp_ns=(i + 1) * S))
+    pipe.configure_refinement(replace(pipe.refiner.settings, window_size=2), deadband_sigma=1.0)
+    assert len(pipe.refiner.window) == 2 and pipe.fusion.deadband_sigma == 1.0
+    est = pipe.process(PipelineFrame.from_frame(frames[4], stamp_ns=5 * S))
+    assert est.refinement["frames"] == 2 and est.refinement["outcome"] == "evicted_oldest"
+    with pytest.raises(ValueError, match="level_steps"):
+        pipe.configure_refinement(replace(pipe.refiner.settings, level_steps=((1, 0.1, 0.5, 0.05),)))
+
+
+def test_a_dark_frame_gives_no_evidence_and_is_counted():
+    from projfusion_core.data.frame import Frame
+    rng = np.random.default_rng(0)
+    pts = np.c_[rng.uniform(5, 30, (5000, 1)), rng.uniform(-5, 5, (5000, 2)),
+                np.ones((5000, 1))].astype(np.float32)
+    dark = Frame(image=np.zeros((120, 160, 3), np.uint8), points=pts,
+                 K=np.array([[100.0, 0, 80], [0, 100.0, 60], [0, 0, 1]]))
+    T = np.array([[0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1.0]])
+    pipe = geometry_pipeline(T, min_confidence=0.0)
+    est = pipe.process(PipelineFrame.from_frame(dark, stamp_ns=S))
+    assert est.reason == "no_evidence" and pipe.stats.rejected == {"no_evidence": 1}
+    assert pipe.T_accepted is None and pipe.T_estimate is None

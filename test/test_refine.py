@@ -76,8 +76,8 @@ def test_objective_equals_the_alignment_scorer_on_one_frame(drive):
     ev = FrameEvidence(f.image, f.points, f.K, d.T_gt, levels=lv)
     sc = AlignmentScorer(f.image, f.points, f.K, T_ref=d.T_gt, lidar_kw=dict(REFINE_LIDAR_KW))
     np.testing.assert_array_equal(sc.edges.xyz, ev.edges.xyz)
-    delta = np.random.default_rng(2).normal(size=(8, 6)) * [0.01] * 3 + [0.0]
-    delta[:, 3:] = np.random.default_rng(3).normal(size=(8, 3)) * 0.05
+    delta = np.random.default_rng(2).normal(size=(8, 6)) * 0.01          # ~0.6° rotations
+    delta[:, 3:] = np.random.default_rng(3).normal(size=(8, 3)) * 0.05   # ~5 cm translations
     ours = WindowObjective([ev], 0, d.T_gt).values(delta)
     ref = sc.scores(perturbation_matrices(delta) @ d.T_gt)
     np.testing.assert_allclose(ours, ref, atol=2.5e-3)
@@ -103,11 +103,12 @@ def test_objective_sums_frames_and_per_frame_values_split_it(drive):
 class _View:
     """Stands in for FrameEvidence: a stamp, an image size and a view descriptor."""
 
-    def __init__(self, stamp, descriptor, size=(64, 20)):
+    def __init__(self, stamp, descriptor, size=(64, 20), has_evidence=True):
         self.stamp_ns = stamp
         self.descriptor = np.asarray(descriptor, np.float32)
         self.width, self.height = size
         self.nbytes = 1000
+        self.has_evidence = has_evidence
 
 
 def _unit(v):
@@ -127,6 +128,8 @@ def test_window_keeps_different_views_and_each_frame_once():
     assert w.add(_View(5, e[4])) == "evicted_oldest"
     assert [f.stamp_ns for f in w.frames] == [3, 4, 5] and w.nbytes == 3000  # bounded
     assert w.add(_View(6, e[5], size=(32, 10))) == "camera_changed"
+    assert [f.stamp_ns for f in w.frames] == [6]
+    assert w.add(_View(7, e[0], size=(32, 10), has_evidence=False)) == "no_edges"
     assert [f.stamp_ns for f in w.frames] == [6]
 
 
@@ -276,6 +279,13 @@ def test_refinement_gate_deadband_rate_limit_and_floor():
     assert u.reason == "within_deadband"
     assert np.diag(u.covariance)[0] == pytest.approx(0.002 ** 2)
     assert np.diag(u.covariance)[3] == pytest.approx(math.radians(0.02) ** 2)
+    # the covariance is the ACCEPTED extrinsic's: while a rate-limited move goes on it includes
+    # the distance still to go; a refused estimate leaves the last report as it was
+    g = RefinementGate(T_initial=T0)
+    u = g.update(far, 0.9, cov)
+    assert u.reason == "moved_rate_limited"
+    assert np.diag(u.covariance)[0] == pytest.approx(0.01 ** 2 + 0.18 ** 2)
+    assert np.allclose(g.update(near, 0.1, np.eye(6)).covariance, u.covariance)
     # without an initial extrinsic the first passing estimate is adopted
     g = RefinementGate(min_confidence=0.5)
     assert g.update(near, 0.9, cov).reason == "initialized"
@@ -314,6 +324,15 @@ def test_covariance_scale_recovers_the_factor_errors_exceed_the_variances_by():
     rng = np.random.default_rng(4)
     for c in (1.0, 7.0):
         assert covariance_scale(_rows(400, rng, c)) == pytest.approx(c, rel=0.15)
+    # with the curvature part and a fixed systematic term: the factor of the curvature part
+    rows = []
+    for _ in range(600):
+        sc = np.r_[rng.uniform(0.005, 0.02, 3), rng.uniform(0.001, 0.003, 3)]   # m, rad
+        ss = np.r_[[0.01] * 3, [math.radians(0.1)] * 3]
+        s_true = np.sqrt(4.0 * sc ** 2 + ss ** 2) * np.r_[[100.0] * 3, [math.degrees(1)] * 3]
+        rows.append({"std_curvature": sc.tolist(), "systematic_std": [0.01, 0.1],
+                     "refined_error_vector": (rng.normal(size=6) * s_true).tolist()})
+    assert covariance_scale(rows) == pytest.approx(4.0, rel=0.2)
 
 
 def test_fitted_mapping_ranks_by_the_informative_feature(tmp_path):

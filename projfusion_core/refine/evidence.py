@@ -173,6 +173,11 @@ class FrameEvidence:
         return len(self.edges)
 
     @property
+    def has_evidence(self) -> bool:
+        """There are LiDAR edges near the view and image edges at the finest level."""
+        return len(self.edges) > 0 and bool(self.maps[-1].any())
+
+    @property
     def nbytes(self) -> int:
         """Memory held by the arrays of this frame."""
         return int(sum(m.nbytes for m in self.maps) + self.edges.xyz.nbytes

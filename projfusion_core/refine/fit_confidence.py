@@ -5,10 +5,11 @@
 ``ROWS.json``: the per-window rows of ``projfusion-eval --window N --rows ROWS.json`` (features
 of the final estimate, its per-axis standard deviations, its errors). Two things are fitted:
 
-* the **covariance scale**: the factor ``c`` by which the reported variances must be multiplied
-  so that the normalised squared errors ``(e_i/σ_i)²`` of all windows and axes have median
-  0.455 (the median of χ² with one degree of freedom) — a robust "errors look like the
-  covariance says" — reported as the ``information_scale`` to use (``κ / c``);
+* the **covariance scale**: the factor ``c`` by which the curvature variances must be multiplied
+  (the systematic term held fixed) so that the normalised squared errors of all windows and
+  axes have median 0.455 (the median of χ² with one degree of freedom) — a robust "errors look
+  like the covariance says" — reported as the ``information_scale`` to use (``κ / c``, κ the
+  one the rows were made with);
 * the **confidence**: a logistic mapping of :data:`REFINE_FEATURES` to P(L2 success), with the
   threshold at which the windows above reach 95 % L2 on the fit data.
 
@@ -58,11 +59,23 @@ def load_rows(paths) -> list[dict]:
 
 
 def covariance_scale(rows: list[dict]) -> float:
-    """``c`` with median over windows and axes of ``e²/(c·σ²)`` = the χ²₁ median (see the
-    module docstring); errors in cm / degrees, σ in m / rad as the rows store them."""
+    """``c`` with median over windows and axes of ``e²/(c·σ_c² + σ_s²)`` = the χ²₁ median: the
+    factor the CURVATURE variances ``σ_c²`` need, the systematic term ``σ_s`` held fixed (rows
+    with ``std_curvature`` / ``systematic_std``); for rows without them, the factor of the whole
+    reported variance (``e²/(c·σ²)``). Errors in cm / degrees, σ in m / rad as rows store them."""
     e = np.array([r["refined_error_vector"] for r in rows], dtype=np.float64)   # cm ×3, deg ×3
-    s = np.array([r["std"] for r in rows], dtype=np.float64)                    # m ×3, rad ×3
-    s = s * np.array([100.0] * 3 + [math.degrees(1.0)] * 3)
+    to = np.array([100.0] * 3 + [math.degrees(1.0)] * 3)
+    if all("std_curvature" in r and "systematic_std" in r for r in rows):
+        sc = np.array([r["std_curvature"] for r in rows], dtype=np.float64) * to
+        ss = np.array([[r["systematic_std"][0]] * 3 + [math.radians(r["systematic_std"][1])] * 3
+                       for r in rows], dtype=np.float64) * to
+        lo, hi = -7.0, 7.0                       # log c; the median falls as c grows
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            z2 = e ** 2 / (math.exp(mid) * sc ** 2 + ss ** 2)
+            lo, hi = (mid, hi) if np.median(z2) > CHI2_1_MEDIAN else (lo, mid)
+        return float(math.exp(0.5 * (lo + hi)))
+    s = np.array([r["std"] for r in rows], dtype=np.float64) * to
     z2 = (e / s) ** 2
     return float(np.median(z2) / CHI2_1_MEDIAN)
 
@@ -86,7 +99,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rows = load_rows(args.rows)
         c = covariance_scale(rows)
-        kappa = SearchSettings().information_scale
+        used = {float(r["information_scale"]) for r in rows if "information_scale" in r}
+        if len(used) > 1:
+            raise ValueError(f"the rows were made with different information_scale {sorted(used)}")
+        kappa = used.pop() if used else SearchSettings().information_scale
         info = {"data": sorted({r["source"] for r in rows}), "windows": len(rows),
                 "covariance_scale": c, "information_scale_used": kappa,
                 "information_scale_fitted": kappa / c, "note": args.note,

@@ -101,9 +101,10 @@ class SearchSettings:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"SearchSettings.{name}: expected > 0, got {v}")
-        if self.prior_weight < 0 or self.min_information < 0 or self.starts < 0 or self.keep < 1:
-            raise ValueError("SearchSettings: prior_weight, min_information, starts must be >= 0 "
-                             "and keep >= 1")
+        if not self.prior_weight > 0 or self.min_information < 0 or self.starts < 0 \
+                or self.keep < 1:
+            raise ValueError("SearchSettings: prior_weight must be > 0, min_information and "
+                             "starts >= 0, keep >= 1")
         for steps in self.level_steps:
             if len(steps) != 4 or not all(s > 0 for s in steps) or steps[2] > steps[0] \
                     or steps[3] > steps[1]:
@@ -319,11 +320,14 @@ def refine_extrinsic(frames: Sequence[FrameEvidence], T_start: np.ndarray,
     # the start itself goes on to the finer levels as it is too: the coarse level's optimum
     # may lie in another basin than the finer levels' (the finest Φ decides between them)
     candidates = [T_start] if n_levels > 1 else []
+    found = []
     for k in order:
         if not np.isfinite(v0[k]):
             continue
         x, f = _pattern_search(prob, starts[k], float(v0[k]), step0, end0)
-        candidates.append(perturbation_matrices(x)[0] @ T_start)
+        found.append((f, perturbation_matrices(x)[0] @ T_start))
+    found.sort(key=lambda t: -t[0])        # with one level, the best of the searches wins
+    candidates += [T for _, T in found]
     evaluations += prob.obj.evaluations
 
     # 2. coarse to fine
@@ -368,7 +372,7 @@ def refine_extrinsic(frames: Sequence[FrameEvidence], T_start: np.ndarray,
     A = 0.5 * (A + A.T)
     lam, V = np.linalg.eigh(A)
     lam = np.clip(lam, 0.0, None)
-    w_prior = max(st.prior_weight, 1e-12)
+    w_prior = st.prior_weight
     keep_dir = lam >= st.min_information * w_prior
     # the result: data along constrained directions, the prior's value along the others
     z = relative_error(T_best, T_prior)[0] / sigma            # whitened offset from the prior

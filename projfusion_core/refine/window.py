@@ -3,7 +3,8 @@
 Rules of :meth:`EvidenceWindow.add`, in order:
 
 1. a frame whose stamp is already held is not added again (``"duplicate"``): a frame counts
-   once, however often it is offered;
+   once, however often it is offered; a frame without LiDAR edges in view or without image
+   edges (a black or washed-out image) is not added (``"no_edges"``): it would say nothing;
 2. a frame of another image size than the held ones empties the window first
    (``"camera_changed"``): the objective compares one camera's views;
 3. a frame whose view descriptor correlates above ``diversity_threshold`` with a held frame's
@@ -20,7 +21,8 @@ from .evidence import FrameEvidence, descriptor_similarity
 
 __all__ = ["EvidenceWindow", "ADD_OUTCOMES"]
 
-ADD_OUTCOMES = ("added", "evicted_oldest", "replaced_similar", "duplicate", "camera_changed")
+ADD_OUTCOMES = ("added", "evicted_oldest", "replaced_similar", "duplicate", "camera_changed",
+                "no_edges")
 
 
 class EvidenceWindow:
@@ -74,6 +76,8 @@ class EvidenceWindow:
     def _add(self, evidence: FrameEvidence) -> str:
         if any(f.stamp_ns == evidence.stamp_ns for f in self._frames):
             return "duplicate"
+        if not evidence.has_evidence:
+            return "no_edges"
         changed = bool(self._frames) and (self._frames[0].width, self._frames[0].height) != (
             evidence.width, evidence.height)
         if changed:

@@ -45,7 +45,7 @@ from .objective import WindowObjective
 from .search import RefinementResult, SearchSettings, refine_extrinsic, relative_error
 from .window import EvidenceWindow
 
-__all__ = ["RefineSettings", "WindowEstimate", "WindowedCalibrator", "REFINE_FEATURES",
+__all__ = ["RefineSettings", "WindowEstimate", "WindowedCalibrator", "REFINE_FEATURES", "NoEvidence",
            "NETWORK_MODES", "window_optimality", "default_refine_mapping", "load_refine_mapping",
            "SHIPPED_MAPPING"]
 
@@ -60,6 +60,10 @@ NO_RUNNER_UP_GAP = 1e-2
 DRIFT_UPDATES = 5
 #: the shipped, fitted mapping (``python -m projfusion_core.refine.fit_confidence``)
 SHIPPED_MAPPING = Path(__file__).resolve().parents[1] / "weights" / "refine_confidence.json"
+
+
+class NoEvidence(ValueError):
+    """The window holds no frame with alignment evidence (no update is possible)."""
 
 
 class NetworkCalibrator(Protocol):
@@ -229,6 +233,7 @@ class WindowedCalibrator:
         self.settings = settings or RefineSettings()
         self.mapping = mapping if mapping is not None else load_refine_mapping()
         self.levels = tuple(levels)
+        self._check_levels(self.settings)
         self.window = EvidenceWindow(self.settings.window_size, self.settings.diversity_threshold)
         self._verified = False
         self._new_since_global = 0
@@ -238,17 +243,27 @@ class WindowedCalibrator:
         self.last: WindowEstimate | None = None
 
     def reset(self) -> None:
-        """Forget the window and the verification state."""
+        """Forget the window and everything built on it (verification, anchor, history)."""
         self.window.clear()
+        self._forget_progress()
+        self.last = None
+
+    def _check_levels(self, settings: RefineSettings) -> None:
+        if len(settings.level_steps) != len(self.levels):
+            raise ValueError(f"refine: {len(settings.level_steps)} level_steps for "
+                             f"{len(self.levels)} pyramid levels; give one per level")
+
+    def _forget_progress(self) -> None:
+        """The state built on the window's views (not the views themselves)."""
         self._verified = False
         self._new_since_global = 0
         self._anchor = None
         self._history = []
         self._runner_up_gap = NO_RUNNER_UP_GAP
-        self.last = None
 
     def configure(self, settings: RefineSettings) -> None:
         """New settings; the window keeps its frames (trimmed to the new size)."""
+        self._check_levels(settings)
         self.settings = settings
         self.window.max_frames = settings.window_size
         self.window.diversity_threshold = settings.diversity_threshold
@@ -274,8 +289,13 @@ class WindowedCalibrator:
         t0 = time.perf_counter()
         ev = self.evidence(image, points, K, T_current, stamp_ns)
         outcome = self.window.add(ev)
+        if outcome == "camera_changed":       # another camera: what was verified was for the old
+            self._forget_progress()
         frames = self.window.frames
         timings["evidence_ms"] = (time.perf_counter() - t0) * 1e3
+        if not frames:
+            raise NoEvidence("no frame of the window has LiDAR edges near the camera's view "
+                             "and image edges (dark or washed-out images, or no points in view)")
 
         t1 = time.perf_counter()
         det = window_optimality(frames, T_current)
