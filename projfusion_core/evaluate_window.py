@@ -115,11 +115,14 @@ def iter_drives(dataset: str, root: str | None, seed: int, drives: int, window: 
 
 def evaluate_windows(windowed_factory, network: Any, drives, perturb_range: tuple[float, float],
                      seed: int, steps: int = 3, progress: bool = True,
-                     every_frame: bool = False, gate_factory=None) -> dict:
+                     every_frame: bool = False, gate_factory=None,
+                     confidence_threshold: float = 0.5) -> dict:
     """Run every window (see the module docstring). ``windowed_factory()`` makes a fresh
     ``WindowedCalibrator`` per window; ``network`` (or None) gives the ``network`` stage;
     ``gate_factory(T_start)`` (or None) the node's gate, whose accepted extrinsic at the end of
-    the window is the ``accepted`` stage (what ``~/extrinsic`` would say). With
+    the window is the ``accepted`` stage (what ``~/extrinsic`` would say);
+    ``confidence_threshold``: the gate the confidence block reports against (the node's
+    ``min_confidence``). With
     ``every_frame`` the result's ``frame_rows`` hold the estimate after every earlier frame of
     each window too (partly filled windows, as the node publishes them)."""
     rng = np.random.default_rng([int(seed), 0xA11])
@@ -195,8 +198,7 @@ def evaluate_windows(windowed_factory, network: Any, drives, perturb_range: tupl
     from .confidence import confidence_report
     conf = np.array(confidences)
     lab = np.array(labels)
-    threshold = float(getattr(getattr(windowed_factory(), "mapping", None), "threshold", 0.5))
-    out["confidence"] = confidence_report(conf, lab, threshold)
+    out["confidence"] = confidence_report(conf, lab, confidence_threshold)
     return out
 
 
@@ -298,7 +300,8 @@ def window_main(args) -> int:
 
         result = evaluate_windows(factory, network, drives, perturb_range, args.seed,
                                   args.steps, progress=not args.quiet,
-                                  every_frame=args.rows_every_frame, gate_factory=gate)
+                                  every_frame=args.rows_every_frame, gate_factory=gate,
+                                  confidence_threshold=args.min_confidence)
     except (OSError, ValueError, ImportError) as exc:
         print(f"projfusion-eval: error: {exc}", file=sys.stderr)
         return 2
