@@ -10,7 +10,8 @@ setup(
     version="0.1.0",
     packages=find_packages(include=["projfusion_core", "projfusion_core.*",
                                     "ros2_projfusion", "ros2_projfusion.*"]),
-    package_data={"projfusion_core": ["weights/*.pt", "weights/*.json", "weights/*.md"]},
+    package_data={"projfusion_core": ["weights/*.pt", "weights/*.pt.sha256", "weights/*.json",
+                                    "weights/*.md"]},
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),

@@ -1,12 +1,15 @@
 """Self-contained checkpoints, and import of the authors' released ProjFusion checkpoints.
 
 Our format: one ``torch.save`` file ``{"format": "projfusion", "version": 1, "config": {...},
-"state_dict": {...}, "metadata": {...}}`` loaded strictly: a mismatch lists every missing and
-unexpected key.
+"state_dict": {...}, "state_sha256": "...", "metadata": {...}}`` loaded strictly: a mismatch
+lists every missing and unexpected key, and weights that do not match their digest (a corrupt
+file) are refused. Files written before the digest existed load without it; a
+``<file>.sha256`` next to one (the shipped model has one) is checked against its bytes.
 """
 from __future__ import annotations
 
 import argparse
+import hashlib
 import math
 import os
 import re
@@ -39,8 +42,20 @@ def git_commit() -> str:
         return ""
 
 
+def state_digest(state_dict: dict) -> str:
+    """SHA-256 (hex) of a state dict: every tensor's name, dtype, shape and bytes, in key order.
+    Stored with the weights by ``save_checkpoint``; a corrupt file no longer loads silently."""
+    h = hashlib.sha256()
+    for key in sorted(state_dict):
+        t = state_dict[key].detach().cpu().contiguous()
+        h.update(f"{key}|{t.dtype}|{tuple(t.shape)}|".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
 def save_checkpoint(path: str | Path, model: ProjFusion, metadata: dict | None = None) -> Path:
-    """Write config, weights and metadata (training data, range, metrics, git commit) to ``path``."""
+    """Write config, weights, their :func:`state_digest` and metadata (training data, range,
+    metrics, git commit) to ``path``."""
     meta = dict(metadata or {})
     meta.setdefault("git_commit", git_commit())
     path = Path(path)
@@ -48,9 +63,34 @@ def save_checkpoint(path: str | Path, model: ProjFusion, metadata: dict | None =
     state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")   # readers never see a partial file
     torch.save({"format": FORMAT, "version": VERSION, "config": model.config.to_dict(),
-                "state_dict": state, "metadata": meta}, tmp)
+                "state_dict": state, "state_sha256": state_digest(state), "metadata": meta}, tmp)
     tmp.replace(path)
     return path
+
+
+def file_sha256(path: str | Path) -> str:
+    """SHA-256 (hex) of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _check_sidecar(path: Path) -> None:
+    """A ``<checkpoint>.sha256`` file next to the checkpoint (``sha256sum`` format: the hex digest
+    first) must match the checkpoint's bytes (how the shipped model, saved before
+    ``state_sha256`` existed, is protected)."""
+    side = path.with_name(path.name + ".sha256")
+    if not side.is_file():
+        return
+    words = side.read_text().split()
+    if not words or len(words[0]) != 64:
+        raise ValueError(f"checkpoint {path}: {side.name} does not start with a SHA-256 digest")
+    actual = file_sha256(path)
+    if actual != words[0].lower():
+        raise ValueError(f"checkpoint {path}: its SHA-256 {actual[:12]}… does not match "
+                         f"{side.name} ({words[0][:12]}…): the file is corrupt or was replaced")
 
 
 def load_state_dict_strict(model: torch.nn.Module, state_dict: dict, source: str = "") -> None:
@@ -78,6 +118,7 @@ def load_checkpoint(path: str | Path, map_location: str = "cpu") -> tuple[ProjFu
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path} does not exist")
+    _check_sidecar(path)
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # noqa: BLE001 - torch raises many types for a bad file
@@ -89,6 +130,10 @@ def load_checkpoint(path: str | Path, map_location: str = "cpu") -> tuple[ProjFu
     if ckpt.get("version") != VERSION:
         raise ValueError(f"checkpoint {path}: version {ckpt.get('version')} is not supported "
                          f"(expected {VERSION})")
+    digest = ckpt.get("state_sha256")
+    if digest is not None and state_digest(ckpt["state_dict"]) != digest:
+        raise ValueError(f"checkpoint {path}: the weights do not match the SHA-256 stored with "
+                         "them: the file is corrupt (copy or download it again)")
     config = from_dict(ModelConfig, ckpt["config"])
     model = ProjFusion(config)
     load_state_dict_strict(model, ckpt["state_dict"], str(path))
