@@ -25,7 +25,7 @@ __all__ = [
     "INT8", "UINT8", "INT16", "UINT16", "INT32", "UINT32", "FLOAT32", "FLOAT64",
     "CameraIntrinsics", "Rectifier",
     "image_to_rgb", "compressed_image_to_rgb", "rgb_to_image_fields",
-    "camera_info_to_intrinsics",
+    "camera_info_to_intrinsics", "intrinsics_problem", "FOCAL_RANGE_WIDTHS",
     "pointcloud2_to_xyzi", "xyzi_to_pointcloud2_fields", "make_pointcloud2_dict",
     "transform_to_matrix", "matrix_to_transform_fields",
     "matrix_from_quaternion", "quaternion_from_matrix",
@@ -335,6 +335,33 @@ def _first_attr(msg, names):
     raise ValueError(f"CameraInfo.{names[0]} is missing")
 
 
+#: Plausible focal lengths, in image widths: 0.05 is a 169° field of view, 100 a 0.57° one.
+FOCAL_RANGE_WIDTHS = (0.05, 100.0)
+
+
+def intrinsics_problem(K, width: int, height: int) -> str:
+    """What makes ``K`` (3×3, pixels) impossible for a ``width``×``height`` camera, or "".
+
+    Beyond finite values and fx, fy > 0: the last row must be (0, 0, 1), fx and fy within
+    :data:`FOCAL_RANGE_WIDTHS` image widths, and the principal point within one image size of
+    the image."""
+    K = np.asarray(K, dtype=np.float64).reshape(3, 3)
+    if not np.all(np.isfinite(K)):
+        return "contains non-finite values; expected a finite 3x3 matrix"
+    if not np.allclose(K[2], (0.0, 0.0, 1.0), atol=1e-6):
+        return f"last row is {K[2].tolist()}; expected [0, 0, 1]"
+    lo, hi = FOCAL_RANGE_WIDTHS
+    for name, f in (("fx", K[0, 0]), ("fy", K[1, 1])):
+        if not lo * width <= f <= hi * width:
+            return (f"{name}={float(f):g} px is not a focal length of a {width} px wide camera "
+                    f"(expected {lo * width:g}..{hi * width:g} px)")
+    cx, cy = float(K[0, 2]), float(K[1, 2])
+    if not (-width <= cx <= 2 * width and -height <= cy <= 2 * height):
+        return (f"principal point ({cx:g}, {cy:g}) px is far outside the {width}x{height} "
+                "image")
+    return ""
+
+
 def camera_info_to_intrinsics(msg) -> CameraIntrinsics:
     """Validate a ``sensor_msgs/CameraInfo`` and return :class:`CameraIntrinsics`.
 
@@ -356,6 +383,9 @@ def camera_info_to_intrinsics(msg) -> CameraIntrinsics:
     width, height = int(msg.width), int(msg.height)
     if width <= 0 or height <= 0:
         raise ValueError(f"CameraInfo.width/height are {width}x{height}; expected both > 0")
+    problem = intrinsics_problem(K, width, height)
+    if problem:
+        raise ValueError(f"CameraInfo.k: {problem}")
     D = np.asarray(_first_attr(msg, ("d", "D")), dtype=np.float64).reshape(-1).copy()
     model = str(getattr(msg, "distortion_model", "")).strip()
     if model == "" and not np.any(D):

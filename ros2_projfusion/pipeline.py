@@ -37,13 +37,13 @@ from typing import Any, Callable, Protocol
 
 import numpy as np
 
-from .conversions import CameraIntrinsics, Rectifier
+from .conversions import CameraIntrinsics, Rectifier, intrinsics_problem
 
 __all__ = ["FrameRejected", "PipelineFrame", "Estimate", "PipelineStats", "Fusion",
            "ThresholdFusion", "TemporalFusionAdapter", "RefinementGateAdapter",
            "CalibrationPipeline", "REJECT_REASONS",
            "FUSION_ACCEPT_REASONS", "FUSION_REFUSE_REASONS", "validate_intrinsics",
-           "validate_image", "validate_points", "validate_frame", "check_transform",
+           "validate_image", "validate_image_content", "validate_points", "validate_frame", "check_transform",
            "message_error_reason", "default_confidence", "load_calibrator",
            "with_confidence", "fusion_from_params", "base_calibrator", "refinement_summary"]
 
@@ -53,6 +53,11 @@ REJECT_REASONS = {
     "no_camera_info": "no CameraInfo received yet for this image",
     "bad_intrinsics": "K is not a finite camera matrix with fx, fy > 0, or D is not finite",
     "bad_image": "the image is not H×W×3 uint8",
+    "image_too_dark": "nearly all of the image is black (lens covered, night, dead camera)",
+    "image_overexposed": "nearly all of the image is saturated white (blinded, overexposed)",
+    "image_uniform": "the image has no contrast (one grey level: a frozen or blank camera)",
+    "image_no_structure": "the image has no structure beyond single pixels (sensor noise, a "
+                          "test pattern)",
     "image_size_mismatch": "image size differs from CameraInfo width/height",
     "bad_points": "the points are not an N×3/N×4 array",
     "empty_cloud": "the point cloud has no (finite) points",
@@ -457,6 +462,9 @@ def validate_intrinsics(intr: CameraIntrinsics | None) -> None:
     if int(intr.width) <= 0 or int(intr.height) <= 0:
         raise FrameRejected("bad_intrinsics",
                             f"CameraInfo size {intr.width}x{intr.height}; expected > 0")
+    problem = intrinsics_problem(K, int(intr.width), int(intr.height))
+    if problem:
+        raise FrameRejected("bad_intrinsics", f"K {problem}")
 
 
 def validate_image(image: np.ndarray, intr: CameraIntrinsics | None) -> None:
@@ -469,6 +477,61 @@ def validate_image(image: np.ndarray, intr: CameraIntrinsics | None) -> None:
         raise FrameRejected("image_size_mismatch",
                             f"image is {img.shape[1]}x{img.shape[0]} but CameraInfo says "
                             f"{intr.width}x{intr.height}")
+    validate_image_content(img)
+
+
+#: Limits of :func:`validate_image_content`: grey levels counted as black / white, the fraction
+#: of such pixels that rejects an image, the least grey standard deviation, and the least
+#: ratio of coarse to fine gradient energy (real frames of KITTI, nuScenes, OpenCalib and the
+#: synthetic scenes: 0.35-0.66; uniform noise 0.06, one-pixel stripes 0).
+DARK_LEVEL, WHITE_LEVEL, EXPOSURE_FRACTION, MIN_GREY_STD = 8, 247, 0.95, 2.0
+MIN_STRUCTURE_RATIO = 0.15
+
+
+def structure_ratio(grey: np.ndarray) -> float:
+    """Mean gradient magnitude of ``grey`` area-downsampled 4×, per full-resolution pixel,
+    over the full resolution's: ~0.4-0.6 for natural images, ~0 for pixel noise."""
+    import cv2
+
+    g = np.ascontiguousarray(grey, dtype=np.float32)
+    h, w = g.shape
+    if h < 16 or w < 16:
+        return 1.0  # too small to tell
+    small = cv2.resize(g, (w // 4, h // 4), interpolation=cv2.INTER_AREA)
+
+    def energy(x: np.ndarray) -> float:
+        return float(np.hypot(cv2.Sobel(x, cv2.CV_32F, 1, 0), cv2.Sobel(x, cv2.CV_32F, 0, 1))
+                     .mean())
+
+    fine = energy(g)
+    return energy(small) / 4.0 / fine if fine > 0 else 0.0
+
+
+def validate_image_content(image: np.ndarray) -> None:
+    """FrameRejected for an image that shows nothing: ≥ 95 % black (``image_too_dark``), ≥ 95 %
+    white (``image_overexposed``), of one grey level (``image_uniform``; these three judged on
+    every 3rd pixel of every 3rd row), or without structure at a coarser scale than pixels
+    (``image_no_structure``: noise, a test pattern)."""
+    grey = np.asarray(image)[::3, ::3].astype(np.float32).mean(axis=2)
+    n = max(1, grey.size)
+    dark = np.count_nonzero(grey <= DARK_LEVEL) / n
+    if dark >= EXPOSURE_FRACTION:
+        raise FrameRejected("image_too_dark", f"{100 * dark:.0f} % of the image is black "
+                            f"(grey <= {DARK_LEVEL}): lens covered, night or a dead camera")
+    white = np.count_nonzero(grey >= WHITE_LEVEL) / n
+    if white >= EXPOSURE_FRACTION:
+        raise FrameRejected("image_overexposed", f"{100 * white:.0f} % of the image is white "
+                            f"(grey >= {WHITE_LEVEL}): blinded or overexposed")
+    std = float(grey.std())
+    if std < MIN_GREY_STD:
+        raise FrameRejected("image_uniform", f"the image has no contrast (grey standard "
+                            f"deviation {std:.2f} < {MIN_GREY_STD:g})")
+    img = np.asarray(image)
+    ratio = structure_ratio(img.astype(np.float32).mean(axis=2))
+    if ratio < MIN_STRUCTURE_RATIO:
+        raise FrameRejected("image_no_structure", f"the image has no structure beyond single "
+                            f"pixels (coarse/fine gradient ratio {ratio:.3f} < "
+                            f"{MIN_STRUCTURE_RATIO:g}): sensor noise or a test pattern")
 
 
 def validate_points(points: np.ndarray, min_points: int = 1) -> None:
@@ -829,6 +892,7 @@ class CalibrationPipeline:
                     image = self.rectifier.rectify(image, intr)
                 except Exception as exc:  # noqa: BLE001 - cv2 raises its own error types
                     raise FrameRejected("rectification_failed", str(exc)) from None
+                validate_image_content(image)  # implausible D can leave nothing in view
                 timings["rectify_ms"] = (time.perf_counter() - tr) * 1e3
             K = np.asarray(intr.K, dtype=np.float64)
             est.image_rect, est.points, est.K = image, np.asarray(frame.points), K

@@ -62,7 +62,9 @@ T_LIDAR_TO_CAM = np.array([[0.0, -1.0, 0.0, 0.0],
 def synthetic_frame(width: int = 160, height: int = 120, n_points: int = 3000, seed: int = 0):
     """A random image, K, and N×4 LiDAR points in front of the camera (LiDAR frame)."""
     rng = np.random.default_rng(seed)
-    image = rng.integers(0, 256, (height, width, 3), dtype=np.uint8)
+    # random 8×8-pixel blocks: content with structure (pixel noise is rejected as no image)
+    blocks = rng.integers(0, 256, (-(-height // 8), -(-width // 8), 3), dtype=np.uint8)
+    image = np.ascontiguousarray(blocks.repeat(8, 0).repeat(8, 1)[:height, :width])
     f = 0.8 * width
     K = np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
     fwd = rng.uniform(3.0, 30.0, n_points)

@@ -57,7 +57,7 @@ class ScriptedCalibrator:
 
 def tiny_frame(stamp_ns):
     rng = np.random.default_rng(0)
-    image = np.zeros((12, 16, 3), np.uint8)
+    image = rng.integers(0, 256, (12, 16, 3), dtype=np.uint8)  # any content: fakes calibrate
     K = np.array([[12.0, 0, 8], [0, 12.0, 6], [0, 0, 1]])
     intr = CameraIntrinsics(K=K, D=np.zeros(5), distortion_model="plumb_bob", width=16,
                             height=12, frame_id="cam")
@@ -349,6 +349,12 @@ def test_confidence_drops_on_corrupted_frames(synthetic_frame_448):
     clean = confidence(f.image, f.points, 1)
     assert clean.confidence > 0.5 and clean.accepted
     for k, (name, (image, points)) in enumerate(corrupted_inputs(f).items(), start=2):
+        if name == "black image":  # the pipeline refuses it before any calibrator sees it
+            frame = PipelineFrame.from_frame(dataclass_replace(f, image=image, points=points),
+                                             stamp_ns=k * S)
+            est = pipe.process(frame, T_init=f.T_gt)
+            assert est.rejected and est.reason == "image_too_dark" and not est.accepted
+            continue
         est = confidence(image, points, k)
         assert est.confidence < clean.confidence, (name, est.confidence, clean.confidence)
         if name != "half the cloud missing":  # far below: the gate refuses them

@@ -167,12 +167,14 @@ def test_runtime_refinement_settings_apply(drive):
         pipe.configure_refinement(replace(pipe.refiner.settings, level_steps=((1, 0.1, 0.5, 0.05),)))
 
 
-def test_a_dark_frame_gives_no_evidence_and_is_counted():
+def test_a_frame_without_edges_in_view_gives_no_evidence_and_is_counted():
+    """A textured image, but every point behind the camera: no LiDAR edge in view."""
     from projfusion_core.data.frame import Frame
     rng = np.random.default_rng(0)
-    pts = np.c_[rng.uniform(5, 30, (5000, 1)), rng.uniform(-5, 5, (5000, 2)),
+    pts = np.c_[rng.uniform(-30, -5, (5000, 1)), rng.uniform(-5, 5, (5000, 2)),
                 np.ones((5000, 1))].astype(np.float32)
-    dark = Frame(image=np.zeros((120, 160, 3), np.uint8), points=pts,
+    blocks = rng.integers(0, 256, (15, 20, 3), dtype=np.uint8).repeat(8, 0).repeat(8, 1)
+    dark = Frame(image=np.ascontiguousarray(blocks), points=pts,
                  K=np.array([[100.0, 0, 80], [0, 100.0, 60], [0, 0, 1]]))
     T = np.array([[0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1.0]])
     pipe = geometry_pipeline(T, min_confidence=0.0)

@@ -3,7 +3,10 @@
 :class:`WindowedCalibrator` is the one policy the ROS pipeline (node and replay) and
 ``projfusion-eval --window`` share. For each frame (rectified image, points, ``K``, stamp):
 
-1. the frame's edge evidence joins the :class:`EvidenceWindow` (diverse views only);
+1. the frame's edge evidence joins the :class:`EvidenceWindow` (diverse views only); a frame
+   without LiDAR edges in view or without image edges gives no estimate (:class:`NoEvidence`):
+   the window would be unchanged, and an estimate published for such a frame would not rest
+   on it;
 2. **detector**: the window's local optimality at the current estimate (the summed score
    against ±1° / ±5 cm probes about every camera axis); a margin below
    ``detector_margin`` means "looks far off";
@@ -63,7 +66,7 @@ SHIPPED_MAPPING = Path(__file__).resolve().parents[1] / "weights" / "refine_conf
 
 
 class NoEvidence(ValueError):
-    """The window holds no frame with alignment evidence (no update is possible)."""
+    """No estimate: the frame, or every frame of the window, has no alignment evidence."""
 
 
 class NetworkCalibrator(Protocol):
@@ -296,6 +299,9 @@ class WindowedCalibrator:
         if not frames:
             raise NoEvidence("no frame of the window has LiDAR edges near the camera's view "
                              "and image edges (dark or washed-out images, or no points in view)")
+        if outcome == "no_edges":  # the window did not change: no estimate from this frame
+            raise NoEvidence("this frame has no LiDAR edges near the camera's view or no image "
+                             f"edges; it was not added to the window ({len(frames)} views)")
 
         t1 = time.perf_counter()
         det = window_optimality(frames, T_current)
