@@ -41,6 +41,9 @@ projfusion_calibrator:
     # Period of the calibration timer, seconds (> 0); each tick calibrates the newest
     # synchronised frame. Default: 1.0. (runtime)
     period_s: 1.0
+    # /diagnostics turns STALE when no image or no point cloud has arrived for this many
+    # seconds (> 0). Default: 5.0. (runtime)
+    stale_after_s: 5.0
     # Initial extrinsic T_cl, LiDAR -> camera optical frame (p_cam = R * p_lidar + t):
     # x y z (metres) qx qy qz qw (unit quaternion). Calibration starts here and returns here on
     # ~/reset. Default: LiDAR at the camera origin with body axes (x forward, y left, z up)

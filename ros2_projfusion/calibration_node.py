@@ -24,7 +24,9 @@ Publishes
         a fixed prior (``pipeline.PRIOR_COVARIANCE``);
     ``/diagnostics`` (diagnostic_msgs/DiagnosticArray, 1 Hz): counters, rejections by reason,
         latency, last confidence, last error, synchroniser counters; the refinement's window
-        fill, per-axis standard deviations, constrained axes, last gain and network use;
+        fill, per-axis standard deviations, constrained axes, last gain and network use; the
+        age of each input (``age_s.*``); level STALE while no image or no point cloud has
+        arrived for ``stale_after_s``;
     ``~/overlay`` (sensor_msgs/Image rgb8) when ``publish_overlay``: the points on the image;
     ``/tf_static`` when ``publish_tf`` and tf2_ros is importable: the accepted extrinsic.
 
@@ -115,6 +117,8 @@ class CalibrationNode(Node):
         self.pipeline = CalibrationPipeline.from_params(p)
         self.sync = FrameSynchronizer(slop_s=p.sync_slop_s, queue_size=p.sync_queue_size)
         self._received = {"image": 0, "camera_info": 0, "points": 0}
+        self._received_at: dict[str, float] = {}  # monotonic time of the latest of each input
+        self._started_at = time.monotonic()
         self._published = {"extrinsic_raw": 0, "extrinsic": 0, "extrinsic_cov": 0,
                            "overlay": 0}
         self._last_frame: PipelineFrame | None = None
@@ -272,6 +276,7 @@ class CalibrationNode(Node):
 
     def _on_image(self, msg: Image) -> None:
         self._received["image"] += 1
+        self._received_at["image"] = time.monotonic()
         try:
             rgb = image_to_rgb(msg)
         except ValueError as exc:
@@ -281,6 +286,7 @@ class CalibrationNode(Node):
 
     def _on_compressed_image(self, msg: CompressedImage) -> None:
         self._received["image"] += 1
+        self._received_at["image"] = time.monotonic()
         try:
             rgb = compressed_image_to_rgb(msg)
         except ValueError as exc:
@@ -290,6 +296,7 @@ class CalibrationNode(Node):
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
         self._received["camera_info"] += 1
+        self._received_at["camera_info"] = time.monotonic()
         try:
             intr = camera_info_to_intrinsics(msg)
         except ValueError as exc:
@@ -299,6 +306,7 @@ class CalibrationNode(Node):
 
     def _on_points(self, msg: PointCloud2) -> None:
         self._received["points"] += 1
+        self._received_at["points"] = time.monotonic()
         try:
             xyzi = pointcloud2_to_xyzi(msg)
         except ValueError as exc:
@@ -458,7 +466,18 @@ class CalibrationNode(Node):
         sync = self.sync.stats()
         with self._state_lock:
             last = self._last_estimate
-        if s.frames_processed == 0:
+        now = time.monotonic()
+        ages = {k: now - self._received_at.get(k, self._started_at)
+                for k in ("image", "camera_info", "points")}
+        stale = [k for k in ("image", "points") if ages[k] > self.params.stale_after_s]
+        if stale:
+            level = DiagnosticStatus.STALE
+            message = "; ".join(
+                (f"no {'point cloud' if k == 'points' else k} for {ages[k]:.1f} s"
+                 if k in self._received_at else
+                 f"no {'point cloud' if k == 'points' else k} received yet")
+                for k in stale) + f" (stale_after_s {self.params.stale_after_s:g})"
+        elif s.frames_processed == 0:
             level, message = DiagnosticStatus.WARN, "waiting for synchronised frames"
         elif last is not None and last.rejected:
             level, message = DiagnosticStatus.WARN, f"last frame rejected: {last.reason}"
@@ -514,6 +533,7 @@ class CalibrationNode(Node):
         values += [(f"rejected.{k}", v) for k, v in sorted(s.rejected.items())]
         values += [(f"not_accepted.{k}", v) for k, v in sorted(s.not_accepted.items())]
         values += [(f"received.{k}", v) for k, v in self._received.items()]
+        values += [(f"age_s.{k}", ages[k] if k in self._received_at else None) for k in ages]
         values += [(f"published.{k}", v) for k, v in self._published.items()]
         values += [(f"sync.{k}", v) for k, v in sorted(sync.items())]
         T = self.pipeline.T_current

@@ -78,6 +78,9 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("period_s", "period_s", 1.0, "s",
               "Period of the calibration timer: each tick calibrates the newest synchronised "
               "frame (> 0).", runtime=True),
+    ParamSpec("stale_after_s", "stale_after_s", 5.0, "s",
+              "/diagnostics turns STALE when no image or no point cloud has arrived for this "
+              "long (> 0).", runtime=True),
     ParamSpec("initial_extrinsic", "initial_extrinsic", list(DEFAULT_INITIAL_EXTRINSIC), "m, -",
               "Initial LiDAR -> camera optical extrinsic T_cl as x y z qx qy qz qw (metres, unit "
               "quaternion): p_camera = R p_lidar + t. Calibration starts here and returns here on "
@@ -259,6 +262,7 @@ class PipelineParams:
     precision: str = "fp32"
     steps: int = 3
     period_s: float = 1.0
+    stale_after_s: float = 5.0
     initial_extrinsic: list[float] = field(default_factory=lambda: list(DEFAULT_INITIAL_EXTRINSIC))
     ground_truth_extrinsic: list[float] = field(default_factory=list)
     camera_frame: str = ""
@@ -346,6 +350,9 @@ class PipelineParams:
             raise ValueError(f"parameter 'steps': expected >= 1, got {self.steps}")
         if not (math.isfinite(self.period_s) and self.period_s > 0):
             raise ValueError(f"parameter 'period_s': expected > 0 seconds, got {self.period_s}")
+        if not (math.isfinite(self.stale_after_s) and self.stale_after_s > 0):
+            raise ValueError(f"parameter 'stale_after_s': expected > 0 seconds, got "
+                             f"{self.stale_after_s}")
         if not (0.0 <= self.min_confidence <= 1.0):
             raise ValueError(f"parameter 'min_confidence': expected a value in [0, 1], got "
                              f"{self.min_confidence}")

@@ -3,6 +3,7 @@ the params file loader and the overlay drawing."""
 from __future__ import annotations
 
 import dataclasses
+import math
 import textwrap
 
 import numpy as np
@@ -58,7 +59,13 @@ def test_finite_estimate(pipeline):
     assert est.T_raw.shape == (4, 4) and np.all(np.isfinite(est.T_raw))
     np.testing.assert_allclose(est.T_raw[:3, :3].T @ est.T_raw[:3, :3], np.eye(3), atol=1e-5)
     np.testing.assert_array_equal(est.T_init, T_LIDAR_TO_CAM)
-    assert 0.0 <= est.confidence <= 1.0
+    # the published confidence is the calibrator's own for this frame and start (the same
+    # network run directly), not a placeholder
+    f = make_frame()
+    direct = pipeline.calibrator.calibrate(f.image, f.points, f.intrinsics.K, T_LIDAR_TO_CAM,
+                                           steps=2)
+    assert est.confidence == pytest.approx(float(direct.confidence), abs=1e-6)
+    np.testing.assert_allclose(est.T_raw, direct.T_cl, atol=1e-6)
     np.testing.assert_array_equal(est.T_accepted, est.T_raw)
     np.testing.assert_array_equal(pipeline.T_current, est.T_raw)
     assert (est.camera_frame, est.lidar_frame) == ("cam", "velo")
@@ -362,8 +369,12 @@ def test_from_params_defaults_fitted_confidence_and_temporal_fusion(tmp_path):
         assert isinstance(one, Calibrator)
     finally:
         torch.set_num_threads(threads)
-    assert not est.rejected and 0.0 <= est.confidence <= 1.0
-    assert set(est.confidence_features) == set(FEATURES)
+    assert not est.rejected and set(est.confidence_features) == set(FEATURES)
+    # the confidence is the fitted logistic mapping of the reported features, recomputed here
+    m = p.calibrator.mapping
+    z = [(est.confidence_features[k] - mu) / sd for k, mu, sd in zip(m.features, m.mean, m.std)]
+    expected = 1.0 / (1.0 + math.exp(-(sum(w * v for w, v in zip(m.weights, z)) + m.bias)))
+    assert est.confidence == pytest.approx(expected, abs=1e-9)
     assert "confidence_features" not in est.timings
     assert not est.accepted and est.reason == "too_few_estimates" and "window" in est.detail
     assert est.fusion_reason == "too_few_estimates" and est.T_accepted is None
@@ -382,7 +393,8 @@ def test_params_defaults_match_the_shipped_yaml():
     text = (REPO_ROOT / "config" / "calibration_node.yaml").read_text()
     for s in PARAM_SPECS:  # every parameter is documented in the yaml
         assert f"{s.name.split('.')[-1]}:" in text, s.name
-    assert RUNTIME_PARAMS == {"min_confidence", "period_s", "steps", "publish_overlay"} | {
+    assert RUNTIME_PARAMS == {"min_confidence", "period_s", "stale_after_s", "steps",
+                              "publish_overlay"} | {
         f"refine.{k}" for k in ("window_size", "diversity_threshold", "max_rot_deg", "max_trans_m",
                                 "prior_rot_deg", "prior_trans_m", "prior_weight", "network",
                                 "detector_margin", "deadband_sigma")}
