@@ -134,56 +134,7 @@ class NodeProcess:
 
 
 # ------------------------------------------------------------------------------ messages
-def _header(msg: Any, stamp_ns: int, frame_id: str) -> Any:
-    from ros2_projfusion.conversions import stamp_from_ns
-
-    msg.header.stamp.sec, msg.header.stamp.nanosec = stamp_from_ns(int(stamp_ns))
-    msg.header.frame_id = frame_id
-    return msg
-
-
-def image_msg(rgb: np.ndarray, stamp_ns: int, frame_id: str = "cam_optical",
-              encoding: str = "rgb8"):
-    from sensor_msgs.msg import Image
-
-    from ros2_projfusion.conversions import rgb_to_image_fields
-
-    f = rgb_to_image_fields(rgb, encoding, frame_id, int(stamp_ns))
-    msg = _header(Image(), stamp_ns, frame_id)
-    msg.height, msg.width, msg.encoding = f["height"], f["width"], f["encoding"]
-    msg.is_bigendian, msg.step, msg.data = f["is_bigendian"], f["step"], f["data"]
-    return msg
-
-
-def camera_info_msg(K: np.ndarray, width: int, height: int, stamp_ns: int = 0,
-                    frame_id: str = "cam_optical", D=(0.0, 0.0, 0.0, 0.0, 0.0)):
-    from sensor_msgs.msg import CameraInfo
-
-    msg = _header(CameraInfo(), stamp_ns, frame_id)
-    msg.width, msg.height = int(width), int(height)
-    msg.distortion_model = "plumb_bob"
-    msg.d = [float(v) for v in D]
-    msg.k = [float(v) for v in np.asarray(K, dtype=np.float64).reshape(-1)]
-    msg.r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
-    P = np.zeros((3, 4))
-    P[:, :3] = np.asarray(K, dtype=np.float64)
-    msg.p = [float(v) for v in P.reshape(-1)]
-    return msg
-
-
-def pointcloud_msg(points: np.ndarray, stamp_ns: int, frame_id: str = "lidar"):
-    from sensor_msgs.msg import PointCloud2, PointField
-
-    from ros2_projfusion.conversions import make_pointcloud2_dict
-
-    d = make_pointcloud2_dict(points, frame_id, int(stamp_ns))
-    msg = _header(PointCloud2(), stamp_ns, frame_id)
-    msg.height, msg.width = d["height"], d["width"]
-    msg.fields = [PointField(name=n, offset=o, datatype=t, count=c) for n, o, t, c in d["fields"]]
-    msg.is_bigendian, msg.point_step, msg.row_step = d["is_bigendian"], d["point_step"], \
-        d["row_step"]
-    msg.data, msg.is_dense = d["data"], d["is_dense"]
-    return msg
+from ros2_projfusion.messages import camera_info_msg, image_msg, pointcloud_msg  # noqa: E402,F401
 
 
 # ------------------------------------------------------------------------------ test client
