@@ -5,11 +5,100 @@ import numpy as np
 import pytest
 import torch
 
-from projfusion_core.calibrator import Calibrator
-from projfusion_core.confidence import (FEATURES, ConfidenceEstimator, ConfidenceMapping, hypothesis_offsets,
-                                        confidence_report, default_mapping, hypothesis_offsets)
+from projfusion_core.calibrator import CalibrationResult, Calibrator
+from projfusion_core.confidence import (FEATURES, ConfidenceEstimator, ConfidenceMapping, confidence_report,
+                                        default_mapping, hypothesis_offsets)
 from projfusion_core.models.projfusion import ProjFusion
 from test_network import kitti_like_T, random_frame, tiny_config
+
+
+def logistic_confidence(mapping: ConfidenceMapping, features: dict[str, float]) -> float:
+    """The documented mapping, recomputed: σ(Σ_i w_i·(x_i − mean_i)/std_i + bias)."""
+    z = sum(w * (features[name] - m) / sd for name, w, m, sd in
+            zip(mapping.features, mapping.weights, mapping.mean, mapping.std))
+    return float(1.0 / (1.0 + np.exp(-(z + mapping.bias))))
+
+
+def rotation_deg(axis: np.ndarray, angle_deg: float) -> np.ndarray:
+    """Rodrigues: the rotation by ``angle_deg`` about ``axis``."""
+    a = np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis)
+    A = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    t = np.radians(angle_deg)
+    return np.eye(3) + np.sin(t) * A + (1 - np.cos(t)) * A @ A
+
+
+def rigid(R: np.ndarray, t) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T
+
+
+class DisagreeingCalibrator:
+    """Stand-in calibrator with scripted hypotheses. The main run moves ``T_init`` by the same
+    update ``STEP`` each step; every other hypothesis lands at ``D_j · ref``, ``ref`` the main
+    result the estimator must compare with (its step-k result for probes at step k, its final
+    result for full runs), so that ``D_j`` IS the disagreement of hypothesis j."""
+
+    metadata: dict = {}
+    STEP = rigid(rotation_deg([0.3, -1.0, 0.2], 0.7), [0.01, -0.004, 0.02])
+
+    def __init__(self, disagreements: np.ndarray) -> None:
+        self.disagreements = np.asarray(disagreements, dtype=np.float64)
+
+    def _main(self, T_init: np.ndarray, steps: int) -> CalibrationResult:
+        per_step, T = [], np.asarray(T_init, dtype=np.float64)
+        for _ in range(steps):
+            T = self.STEP @ T
+            per_step.append(T)
+        return CalibrationResult(T_cl=T, per_step=per_step, confidence=1.0, xi_last=np.zeros(6))
+
+    def _landed(self, ref: np.ndarray, count: int) -> list[CalibrationResult]:
+        assert count == len(self.disagreements)
+        return [CalibrationResult(T_cl=D @ ref, per_step=[D @ ref], confidence=1.0, xi_last=np.zeros(6))
+                for D in self.disagreements]
+
+    def calibrate_hypotheses(self, image, points, K, T_inits, steps=3):
+        main = self._main(T_inits[0], steps)
+        return [main, *self._landed(main.T_cl, len(T_inits) - 1)]
+
+    def calibrate_probed(self, image, points, K, T_init, steps, probe_offsets, probe_step=None,
+                         probe_precision=None):
+        main = self._main(T_init, steps)
+        k = steps if probe_step is None else probe_step
+        return main, self._landed(main.per_step[k - 1], len(probe_offsets))
+
+
+@pytest.mark.parametrize("origin", ["estimate", "first_step", "initial"])
+def test_confidence_drops_when_the_hypotheses_disagree(origin: str):
+    """The self-consistency features are log1p of the hypotheses' rotation (°) and translation
+    (cm) distance from the main result, and the confidence falls as that disagreement grows —
+    checked against features computed from the scripted disagreements themselves."""
+    rng = np.random.default_rng(11)
+    mapping = default_mapping()
+    image = np.zeros((8, 8, 3), np.uint8)                 # unused: no alignment, scripted runs
+    points, K = np.zeros((16, 3), np.float32), np.eye(3)
+
+    def estimate(rot_deg: float, trans_cm: float) -> tuple[float, dict]:
+        # 7 other hypotheses, each off by exactly rot_deg and trans_cm along its own axes
+        D = [rigid(rotation_deg(rng.normal(size=3), rot_deg),
+                   trans_cm / 100 * (u := rng.normal(size=3)) / np.linalg.norm(u)) for _ in range(7)]
+        est = ConfidenceEstimator(DisagreeingCalibrator(np.stack(D)), mapping=mapping, origin=origin,
+                                  use_alignment=False)
+        out = est(image, points, K, kitti_like_T(), steps=3)
+        expected = {"log_spread_rot_deg": np.log1p(rot_deg), "log_spread_trans_cm": np.log1p(trans_cm),
+                    "align_fraction": 0.5, "align_margin": 0.0,      # the no-alignment values
+                    "log_step_rot_deg": 0.0, "log_step_trans_cm": 0.0}
+        assert out.features == pytest.approx(expected, abs=1e-6)
+        assert out.confidence == pytest.approx(logistic_confidence(mapping, expected), rel=1e-6, abs=1e-12)
+        return out.confidence, out.features
+
+    agree, _ = estimate(0.0, 0.0)
+    spreads = [(0.3, 0.8), (1.0, 2.5), (2.0, 5.0), (8.0, 20.0)]
+    confidences = [estimate(r, t)[0] for r, t in spreads]
+    assert agree > mapping.threshold > estimate(2.0, 5.0)[0]    # agreeing passes, 2°/5 cm fails
+    assert all(a > b for a, b in zip([agree, *confidences], confidences))   # strictly falling
+    # each kind of disagreement counts on its own
+    assert estimate(2.0, 0.0)[0] < agree and estimate(0.0, 5.0)[0] < agree
 
 
 def test_hypothesis_offsets_have_the_requested_magnitudes():
@@ -60,7 +149,9 @@ def test_estimator_runs_the_encoders_once_for_eight_hypotheses(origin):
     assert calls["image"] == 1 and len(out.hypotheses) == 8
     assert set(out.features) == set(FEATURES)
     assert all(np.isfinite(v) for v in out.features.values())
-    assert 0.0 <= out.confidence <= 1.0 and out.result.confidence == out.confidence
+    # the confidence is the mapping's logistic of these features, recomputed here
+    assert out.confidence == pytest.approx(logistic_confidence(default_mapping(), out.features), abs=1e-12)
+    assert out.result.confidence == out.confidence
 
 
 def test_probes_run_with_the_last_step():

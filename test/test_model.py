@@ -16,6 +16,7 @@ from projfusion_core.checkpoint import (convert_reference_state_dict, load_check
 from projfusion_core.config import load_model_config
 from projfusion_core.geometry import se3_exp
 from projfusion_core.models.projfusion import EncoderCache, ProjFusion
+from test_network import expected_convergence_confidence
 
 FIXTURES = "fixtures"
 
@@ -145,7 +146,12 @@ def test_done_when_reference_checkpoint_to_three_extrinsics(fixtures, tmp_path):
     result = calibrator.calibrate(image, points, K, head["T_init"][0].numpy(), steps=3)
     for k in range(3):
         np.testing.assert_allclose(result.per_step[k], head["T_steps"][0, k].numpy(), atol=2e-5, rtol=0)
-    assert 0.0 <= result.confidence <= 1.0
+    # The confidence is the documented exp(−(‖ω‖/1° + ‖v‖/2.5 cm)) of the last update, here
+    # recomputed from the REFERENCE's third ξ (≈ 3e-5: compared in log space, −log ≈ 10.4).
+    # The chain reproduces that ξ to ~1e-5, i.e. −log(confidence) to ~1e-3.
+    expected = expected_convergence_confidence(head["xi_steps"][0, 2].double().numpy())
+    assert result.confidence > 0.0
+    np.testing.assert_allclose(-np.log(result.confidence), -np.log(expected), atol=0.01, rtol=0)
 
 
 def test_checkpoint_round_trip_and_strict_errors(tmp_path):

@@ -45,6 +45,41 @@ def random_frame(rng: np.random.Generator, n: int = 3000, size=(375, 1242)):
     return image, pts, K
 
 
+#: The documented scales of ``CalibrationResult.confidence`` (``calibrator.convergence_confidence``):
+#: exp(−(‖ω‖/1° + ‖v‖/2.5 cm)) of the last update ξ = [ω (rad), v (m)]. Written out here, not
+#: imported, so that the tests check the code against the documentation.
+CONFIDENCE_ROT_SCALE_RAD = np.pi / 180.0
+CONFIDENCE_TRANS_SCALE_M = 0.025
+
+
+def expected_convergence_confidence(xi: np.ndarray) -> float:
+    """The documented convergence confidence of a last update ``xi`` = [ω (rad), v (m)]."""
+    xi = np.asarray(xi, dtype=np.float64)
+    return float(np.exp(-(np.linalg.norm(xi[:3]) / CONFIDENCE_ROT_SCALE_RAD
+                          + np.linalg.norm(xi[3:]) / CONFIDENCE_TRANS_SCALE_M)))
+
+
+@contextlib.contextmanager
+def recorded_updates(model: ProjFusion):
+    """Forward hooks on the network's heads: yields a list that, on exit, holds ξ of each step
+    (numpy (B, 6) float64) assembled from the heads' raw outputs — the network's own update,
+    read without going through the calibrator."""
+    outputs: dict[str, list[torch.Tensor]] = {b: [] for b in model.branches}
+    handles = []
+    for b in model.branches:
+        head = getattr(model, f"{b}_head" if b else "head")
+        handles.append(head.register_forward_hook(
+            lambda module, args, out, b=b: outputs[b].append(out.detach().double().clone())))
+    steps: list[np.ndarray] = []
+    try:
+        yield steps
+    finally:
+        for h in handles:
+            h.remove()
+        for parts in zip(*(outputs[b] for b in model.branches)):
+            steps.append(torch.cat(parts, dim=-1).numpy())
+
+
 def test_config_unknown_key_is_named(tmp_path):
     path = tmp_path / "bad.yaml"
     path.write_text("model:\n  point_encoder: {num_grops: 3}\n")
@@ -110,9 +145,19 @@ def test_encoders_run_once_for_three_steps_and_hypotheses():
     model.rot_attention.register_forward_hook(lambda *a: calls.__setitem__("step", calls["step"] + 1))
     cal = Calibrator(model)
     image, pts, K = random_frame(np.random.default_rng(1))
-    res = cal.calibrate(image, pts, K, kitti_like_T(), steps=3)
+    with recorded_updates(model) as updates:
+        res = cal.calibrate(image, pts, K, kitti_like_T(), steps=3)
     assert calls == {"image": 1, "point": 1, "step": 3}
-    assert len(res.per_step) == 3 and np.all(np.isfinite(res.T_cl)) and 0 <= res.confidence <= 1
+    assert len(res.per_step) == 3 and np.all(np.isfinite(res.T_cl))
+    # The confidence is the documented exp(−(‖ω‖/1° + ‖v‖/2.5 cm)) of the network's LAST update,
+    # read from the heads: that ξ is what took per_step[1] to per_step[2].
+    assert len(updates) == 3
+    xi_last = updates[-1][0]
+    np.testing.assert_allclose(se3_exp(torch.from_numpy(xi_last)).numpy() @ res.per_step[1],
+                               res.per_step[2], atol=1e-5)
+    assert res.confidence > 0.0          # compared in log space below: must not underflow
+    np.testing.assert_allclose(-np.log(res.confidence),
+                               -np.log(expected_convergence_confidence(xi_last)), rtol=1e-5)
     # Eight hypotheses of one frame: still one encoder pass, one batched pass per step.
     T0 = kitti_like_T()
     hyps = np.stack([se3_exp(torch.tensor([0.01 * i, 0, 0, 0, 0.02 * i, 0], dtype=torch.float64)).numpy() @ T0
@@ -175,15 +220,59 @@ def test_alignment_conventions():
     torch.testing.assert_close(e[0, 24:], x[0])
 
 
-@pytest.mark.parametrize("precision,atol", [("bf16", 5e-3), ("bf16-all", 0.05)])
-def test_reduced_precision_close_to_fp32(precision, atol):
+def test_convergence_confidence_falls_as_the_last_update_grows():
+    """With one step, ξ is linear in the heads' last (bias-free) layers: scaling them scales ω or
+    v exactly, and the confidence must follow exp(−(‖ω‖/1° + ‖v‖/2.5 cm)) — 1 for a zero update,
+    strictly lower for larger ones, each term with its own documented scale."""
+    torch.manual_seed(0)
+    model = ProjFusion(tiny_config())
+    cal = Calibrator(model)                      # fp32: runs ``model`` itself, not a copy
+    original = {b: getattr(model, f"{b}_head").out.weight.detach().clone() for b in ("rot", "tsl")}
+    image, pts, K = random_frame(np.random.default_rng(7))
+    T = kitti_like_T()
+
+    def run(rot_gain: float, tsl_gain: float) -> tuple[float, np.ndarray]:
+        with torch.no_grad():
+            model.rot_head.out.weight.copy_(original["rot"] * rot_gain)
+            model.tsl_head.out.weight.copy_(original["tsl"] * tsl_gain)
+        with recorded_updates(model) as updates:
+            res = cal.calibrate(image, pts, K, T, steps=1)
+        return res.confidence, updates[-1][0]
+
+    c1, xi1 = run(1.0, 1.0)
+    rot = np.linalg.norm(xi1[:3]) / CONFIDENCE_ROT_SCALE_RAD
+    trans = np.linalg.norm(xi1[3:]) / CONFIDENCE_TRANS_SCALE_M
+    assert rot > 0.1 and trans > 0.1 and c1 > 1e-6      # a real, non-saturated update
+    assert run(0.0, 0.0)[0] == 1.0                      # no update: fully converged
+    c_rot2, xi_rot2 = run(2.0, 1.0)
+    c_tsl2, xi_tsl2 = run(1.0, 2.0)
+    np.testing.assert_allclose(xi_rot2, xi1 * [2, 2, 2, 1, 1, 1], rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(xi_tsl2, xi1 * [1, 1, 1, 2, 2, 2], rtol=1e-6, atol=1e-9)
+    assert 1.0 > c1 > c_rot2 and c1 > c_tsl2
+    # doubling ω adds ‖ω‖/1° to −log(confidence), doubling v adds ‖v‖/2.5 cm
+    np.testing.assert_allclose(-np.log(c1), rot + trans, rtol=1e-5)
+    np.testing.assert_allclose(np.log(c1) - np.log(c_rot2), rot, rtol=1e-4)
+    np.testing.assert_allclose(np.log(c1) - np.log(c_tsl2), trans, rtol=1e-4)
+
+
+# Largest error of a reduced-precision 1-step result, as a fraction of the fp32 update's size
+# (max |T_fp32 − T_init|, ~0.01–0.04 for these random networks). Measured on an AVX2 CPU without
+# AMX (bf16 emulated), over 20 random initialisations: bf16 ≤ 2e-4, bf16-all ≤ 0.13 (0.010 for
+# the seed used here). A path that returns T_init unchanged has error 1.0 of the update.
+@pytest.mark.parametrize("precision,max_fraction", [("bf16", 0.01), ("bf16-all", 0.25)])
+def test_reduced_precision_close_to_fp32(precision: str, max_fraction: float):
+    """A reduced-precision step gives the fp32 update up to a small fraction of that update."""
+    torch.manual_seed(0)
     model = ProjFusion(tiny_config())
     image, pts, K = random_frame(np.random.default_rng(3))
     T = kitti_like_T()
     a = Calibrator(model, precision="fp32").calibrate(image, pts, K, T, steps=1)
     b = Calibrator(model, precision=precision).calibrate(image, pts, K, T, steps=1)
+    update = np.abs(a.T_cl - T).max()
+    assert update > 5e-3                     # the fp32 step really moves T (not a no-op model)
     assert np.all(np.isfinite(b.T_cl))
-    assert np.abs(a.T_cl - b.T_cl).max() < atol
+    error = np.abs(a.T_cl - b.T_cl).max()
+    assert 0.0 < error < max_fraction * update, (error, update)   # > 0: it did run reduced
 
 
 def test_bf16_reduces_only_the_image_encoder():
