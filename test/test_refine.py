@@ -229,6 +229,30 @@ def test_a_proposal_that_lowers_the_alignment_is_not_taken(drive):
     assert r < 0.3 and t < 5.0, (r, t)       # started at the truth, it stays within L2
 
 
+class _TruthNetwork:
+    """A 'network' that always answers the truth."""
+
+    def __init__(self, T_gt):
+        self.T_gt = T_gt
+
+    def calibrate(self, image, points, K, T_init, steps=3):
+        return self.T_gt.copy()
+
+
+def test_a_proposal_is_taken_only_within_twice_the_bounds(drive):
+    """The truth proposed from 6° / 40 cm off wins at every level and is taken; proposed from
+    12° off (beyond 2 × max_rot_deg = 10°, the network's range) it is refused unscored — a
+    single view once took a network answer 7 m away because its coarse map preferred it."""
+    d, frames = drive
+    f = frames[0]
+    near = se3_exp_np(np.array([0.0, math.radians(6.0), 0.0, 0.4, 0.0, 0.0])) @ d.T_gt
+    far = se3_exp_np(np.array([0.0, math.radians(12.0), 0.0, 0.0, 0.0, 0.0])) @ d.T_gt
+    for start, taken in ((near, True), (far, False)):
+        wc = WindowedCalibrator(_TruthNetwork(d.T_gt), RefineSettings(network="always"))
+        est = wc.update(f.image, f.points, f.K, 1, start)
+        assert est.T_network is not None and est.network_taken is taken
+
+
 def test_the_refinement_from_the_reference_stays_on_the_real_drive():
     """The shared real KITTI drive: started at the reference calibration, ten views spread over
     the drive keep the estimate near it (measured 0.26° / 2.4 cm: the edge objective's optimum

@@ -12,8 +12,11 @@
    ``detector_margin`` means "looks far off";
 3. **network** (``network``: ``"auto"`` = when the estimate looks off or has never been
    verified, ``"always"``, ``"never"``): the learned calibrator refines the frame from the
-   current estimate; its proposal is taken only if it raises the window's objective (at the
-   coarsest level, whose wide basin compares far-apart extrinsics fairly);
+   current estimate; its proposal is considered only within twice the bounds of a move
+   (``2 × max_rot_deg`` / ``2 × max_trans_m`` of the current estimate: the network's training
+   range, beyond which its answer means nothing) and taken only if it raises the window's
+   objective at every pyramid level (the coarsest, whose wide basin compares far-apart
+   extrinsics fairly, and the finer ones, which a single view's coarse map cannot fool);
 4. **refinement** (:func:`refine_extrinsic`) from the chosen start, with the prior at it: the
    global stage (several starts, coarse to fine) when the estimate looked off, the proposal
    was taken, nothing was verified yet or a quarter of the window is new since the last one;
@@ -282,6 +285,21 @@ class WindowedCalibrator:
         return FrameEvidence(image, points, K, T_ref, stamp_ns=stamp_ns, levels=self.levels,
                              crop_margin_deg=self.settings.crop_margin_deg)
 
+    def _proposal_wins(self, frames: list, T_current: np.ndarray, T_net: np.ndarray) -> bool:
+        """The network's proposal ``T_net`` lies within twice the move bounds of ``T_current``
+        and scores higher than it at every pyramid level of the window's objective."""
+        st = self.settings
+        move = relative_error(T_net[None], T_current)[0]
+        if (np.linalg.norm(move[:3]) > 2.0 * math.radians(st.max_rot_deg)
+                or np.linalg.norm(move[3:]) > 2.0 * st.max_trans_m):
+            return False
+        pair = relative_error(np.stack([T_current, T_net]), T_current)
+        for level in range(len(frames[0].levels)):
+            v = WindowObjective(frames, level, T_current).values(pair)
+            if not v[1] > v[0]:
+                return False
+        return True
+
     def update(self, image: np.ndarray, points: np.ndarray, K: np.ndarray, stamp_ns: int,
                T_current: np.ndarray, steps: int = 3) -> WindowEstimate:
         """Add the frame (rectified ``image``, ``points`` in the LiDAR frame, ``K``) and refine
@@ -322,9 +340,7 @@ class WindowedCalibrator:
                 T_net = None
             timings["network_ms"] = (time.perf_counter() - t2) * 1e3
             if T_net is not None:
-                obj = WindowObjective(frames, 0, T_current)
-                v = obj.values(relative_error(np.stack([T_current, T_net]), T_current))
-                taken = bool(v[1] > v[0])
+                taken = self._proposal_wins(frames, T_current, T_net)
                 if taken:
                     T_start = T_net
 
