@@ -40,9 +40,6 @@ import argparse
 import dataclasses
 import json
 import math
-import os
-import signal
-import subprocess
 import sys
 import tempfile
 import time
@@ -58,6 +55,7 @@ if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
 from ros2_projfusion.messages import set_header  # noqa: E402
+from ros2_projfusion.node_process import NodeProcess  # noqa: E402
 
 TICK_NS = 100_000_000  # 10 Hz
 START_NS = 1_700_000_000 * 1_000_000_000
@@ -529,6 +527,11 @@ class Report:
     failures: list[str] = dataclasses.field(default_factory=list)
     seconds: float = 0.0
 
+    def count(self, m: Mutant) -> None:
+        """One more message of ``m``'s kind and mutation."""
+        key = f"{m.kind}.{m.label}"
+        self.by_label[key] = self.by_label.get(key, 0) + 1
+
     def fail(self, text: str) -> None:
         if len(self.failures) < 50:
             self.failures.append(text)
@@ -578,7 +581,7 @@ def fuzz_in_process(n_messages: int, seed: int, width: int, height: int,
                           if m.kind == "camera_info")
             for m in tick.messages:
                 rep.messages += 1
-                rep.by_label[f"{m.kind}.{m.label}"] = rep.by_label.get(f"{m.kind}.{m.label}", 0) + 1
+                rep.count(m)
                 before = node.pipeline.stats.rejected_total
                 try:
                     callbacks[m.kind](m.msg)
@@ -656,17 +659,6 @@ def _account_accepted(rep: Report, msg: Any, T_gt: np.ndarray,
 
 
 # ------------------------------------------------------------------------------ live node
-def _ros_env(domain_id: int) -> dict[str, str]:
-    env = dict(os.environ)
-    env.update(ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               PYTHONUNBUFFERED="1", RCUTILS_LOGGING_BUFFERED_STREAM="0", OMP_NUM_THREADS="1")
-    env.pop("ROS_LOCALHOST_ONLY", None)
-    env.pop("ROS_STATIC_PEERS", None)
-    env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT)] + [
-        p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
-    return env
-
-
 def _diagnostic_values(array_msg: Any) -> dict[str, str]:
     for status in array_msg.status:
         if "extrinsic calibration" in status.name:
@@ -698,10 +690,8 @@ def fuzz_live(n_messages: int, seed: int, width: int, height: int, rate_hz: floa
     params = tmp / "params.yaml"
     params.write_text(yaml.safe_dump({"/**": {"ros__parameters": node_parameters(T_gt, 0.3)}}))
     log_path = tmp / "node.log"
-    log = open(log_path, "wb")
-    proc = subprocess.Popen([sys.executable, "-m", "ros2_projfusion.calibration_node",
-                             "--ros-args", "--params-file", str(params)], cwd=str(REPO_ROOT),
-                            env=_ros_env(domain), stdout=log, stderr=subprocess.STDOUT)
+    node_proc = NodeProcess(params, domain, log_path)
+    proc = node_proc.proc
     context = Context()
     rclpy.init(context=context, domain_id=domain,
                signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
@@ -756,7 +746,7 @@ def fuzz_live(n_messages: int, seed: int, width: int, height: int, rate_hz: floa
                 pubs[m.kind].publish(m.msg)
                 rep.messages += 1
                 sent[m.kind] += 1
-                rep.by_label[f"{m.kind}.{m.label}"] = rep.by_label.get(f"{m.kind}.{m.label}", 0) + 1
+                rep.count(m)
                 if m.cls == "reject":
                     rep.expected_rejections += 1
                 next_t += period
@@ -806,14 +796,7 @@ def fuzz_live(n_messages: int, seed: int, width: int, height: int, rate_hz: floa
         node.destroy_node()
     finally:
         rclpy.try_shutdown(context=context)
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(5)
-        log.close()
+        node_proc.stop(15.0)
         text = log_path.read_text(errors="replace")
         tracebacks = text.count("Traceback (most recent call last)")
         if tracebacks:

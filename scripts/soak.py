@@ -25,9 +25,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import signal
-import subprocess
 import sys
 import tempfile
 import time
@@ -181,6 +178,7 @@ def soak_live(bag_frames: list[dict], minutes: float, sample_s: float, warmup_mi
                                              pointcloud2_to_xyzi)
     from ros2_projfusion.make_bag import CAMERA_INFO_TOPIC, IMAGE_TOPIC, POINTS_TOPIC
     from ros2_projfusion.messages import camera_info_msg, image_msg, pointcloud_msg, set_header
+    from ros2_projfusion.node_process import NodeProcess, pick_domain_id
 
     # rclpy messages of each bag frame, built once (stamps are set per publication)
     built = []
@@ -190,16 +188,10 @@ def soak_live(bag_frames: list[dict], minutes: float, sample_s: float, warmup_mi
                                       intr.D, intr.distortion_model),
                       image_msg(image_to_rgb(m["image"]), 0, "camera_optical"),
                       pointcloud_msg(pointcloud2_to_xyzi(m["points"]), 0, "lidar")))
-    domain = int(np.random.default_rng().integers(1, 200))
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               PYTHONUNBUFFERED="1")
-    env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT)] + [
-        p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
+    domain = pick_domain_id()
     log_path = Path(tempfile.mkdtemp(prefix="projfusion_soak_")) / "node.log"
-    log = open(log_path, "wb")
-    proc = subprocess.Popen([sys.executable, "-m", "ros2_projfusion.calibration_node",
-                             "--ros-args", "--params-file", str(params_file)],
-                            cwd=str(REPO_ROOT), env=env, stdout=log, stderr=subprocess.STDOUT)
+    node_proc = NodeProcess(params_file, domain, log_path)
+    proc = node_proc.proc
     context = Context()
     rclpy.init(context=context, domain_id=domain,
                signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
@@ -256,13 +248,7 @@ def soak_live(bag_frames: list[dict], minutes: float, sample_s: float, warmup_mi
         node.destroy_node()
     finally:
         rclpy.try_shutdown(context=context)
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-        log.close()
+        node_proc.stop(15.0)
     text = log_path.read_text(errors="replace")
     exceptions = text.count("Traceback (most recent call last)") + int(crashed) + int(
         diag_values.get("rejected.internal_error", 0) or 0)

@@ -8,9 +8,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import random
-import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -74,63 +71,29 @@ def synthetic_frame(width: int = 160, height: int = 120, n_points: int = 3000, s
     return image, points, K
 
 
+def pose(T: np.ndarray) -> list[float]:
+    """``x y z qx qy qz qw`` of a 4×4 ``T`` (the form of ``initial_extrinsic``)."""
+    from ros2_projfusion.conversions import matrix_to_transform_fields
+    t, q = matrix_to_transform_fields(T)
+    return [float(v) for v in (*t, *q)]
+
+
+def geometry_pipeline(T_initial: np.ndarray, **params: Any):
+    """The node's pipeline with the refinement and no network (no model is loaded)."""
+    from ros2_projfusion.params import PipelineParams
+    from ros2_projfusion.pipeline import CalibrationPipeline
+    p = PipelineParams(initial_extrinsic=pose(T_initial), refine_network="never", **params)
+    return CalibrationPipeline.from_params(p)
+
+
 # ------------------------------------------------------------------------------ ROS env
-def ros_env(domain_id: int) -> dict[str, str]:
-    """Environment of a ROS subprocess: this domain, loopback only, the repo importable."""
-    env = dict(os.environ)
-    env["ROS_DOMAIN_ID"] = str(domain_id)
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    env.pop("ROS_LOCALHOST_ONLY", None)
-    env.pop("ROS_STATIC_PEERS", None)
-    env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT)] + [p for p in env.get(
-        "PYTHONPATH", "").split(os.pathsep) if p])
-    env["PYTHONUNBUFFERED"] = "1"
-    env["RCUTILS_LOGGING_BUFFERED_STREAM"] = "0"
-    env["OMP_NUM_THREADS"] = "1"
-    return env
-
-
-def pick_domain_id() -> int:
-    """A random ROS_DOMAIN_ID in 1..200 (distinct test processes rarely collide)."""
-    return random.SystemRandom().randint(1, 200)
+from ros2_projfusion.node_process import NodeProcess, pick_domain_id, ros_env  # noqa: E402,F401
 
 
 def write_params(path: str | os.PathLike, params: dict, node: str = "projfusion_calibrator") -> Path:
     path = Path(path)
     path.write_text(yaml.safe_dump({node: {"ros__parameters": params}}, sort_keys=False))
     return path
-
-
-class NodeProcess:
-    """``python -m ros2_projfusion.calibration_node --ros-args --params-file <yaml>``, its
-    output in a log file; ``stop()`` sends SIGINT and waits."""
-
-    def __init__(self, params_file: Path, domain_id: int, log_path: Path,
-                 extra_args: tuple[str, ...] = ()) -> None:
-        self.log_path = Path(log_path)
-        self._log = open(self.log_path, "wb")
-        cmd = [sys.executable, "-m", "ros2_projfusion.calibration_node", "--ros-args",
-               "--params-file", str(params_file), *extra_args]
-        self.proc = subprocess.Popen(cmd, cwd=str(REPO_ROOT), env=ros_env(domain_id),
-                                     stdout=self._log, stderr=subprocess.STDOUT)
-
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
-    def log(self) -> str:
-        self._log.flush()
-        return self.log_path.read_text(errors="replace")
-
-    def stop(self, timeout: float = 10.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        self._log.close()
-        return self.proc.returncode
 
 
 # ------------------------------------------------------------------------------ messages

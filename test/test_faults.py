@@ -11,22 +11,15 @@ import numpy as np
 import pytest
 
 from conftest import REPO_ROOT, require_shared
-from node_helpers import (camera_info_msg, image_msg, make_tiny_checkpoint, pick_domain_id,
-                          pointcloud_msg, write_params)
+from node_helpers import (camera_info_msg, geometry_pipeline, image_msg, make_tiny_checkpoint,
+                          pick_domain_id, pointcloud_msg, write_params)
 from projfusion_core.checkpoint import load_checkpoint
 from projfusion_core.data.drives import synthetic_drive
 from projfusion_core.data.synthetic import SyntheticConfig
-from ros2_projfusion.params import PipelineParams
 from ros2_projfusion.pipeline import (CalibrationPipeline, PipelineFrame, structure_ratio,
                                       validate_image_content)
 
 S = 100_000_000  # 100 ms in ns
-
-
-def pose(T):
-    from ros2_projfusion.conversions import matrix_to_transform_fields
-    t, q = matrix_to_transform_fields(T)
-    return [float(v) for v in (*t, *q)]
 
 
 @pytest.fixture(scope="module")
@@ -82,11 +75,6 @@ def test_the_node_refuses_a_truncated_checkpoint_with_one_line(tmp_path, capfd):
 
 
 # ------------------------------------------------------------------------------ images
-def _geometry_pipeline(T_initial, **params) -> CalibrationPipeline:
-    p = PipelineParams(initial_extrinsic=pose(T_initial), refine_network="never", **params)
-    return CalibrationPipeline.from_params(p)
-
-
 def _bad_images(image: np.ndarray, rng: np.random.Generator) -> dict[str, np.ndarray]:
     h, w = image.shape[:2]
     return {
@@ -103,7 +91,7 @@ def test_images_that_show_nothing_are_rejected_by_name(drive):
     """Black, white, one-grey, noise and stripe images, in the middle of a good drive: each is
     rejected with its reason and counted; the accepted extrinsic does not move."""
     d, frames = drive
-    pipe = _geometry_pipeline(d.T_gt, min_confidence=0.0)
+    pipe = geometry_pipeline(d.T_gt, min_confidence=0.0)
     for i, f in enumerate(frames[:3]):
         assert not pipe.process(PipelineFrame.from_frame(f, stamp_ns=(i + 1) * S)).rejected
     accepted = pipe.T_accepted.copy()
@@ -161,7 +149,7 @@ def test_no_points_in_view_for_minutes_then_back(drive):
     """Two minutes of clouds entirely behind the camera: every frame is rejected as no_evidence
     and nothing is accepted; when the points come back, estimates resume."""
     d, frames = drive
-    pipe = _geometry_pipeline(d.T_gt, min_confidence=0.0)
+    pipe = geometry_pipeline(d.T_gt, min_confidence=0.0)
     assert not pipe.process(PipelineFrame.from_frame(frames[0], stamp_ns=S)).rejected
     accepted = pipe.T_accepted.copy()
     behind = frames[1].points.copy()
@@ -182,7 +170,7 @@ def test_clock_jumps_forward_and_back(drive):
     """A jump forward (a year) is just a later frame; a jump back is a bag loop: counted as
     out_of_order, the window emptied, and the frames after it are used again."""
     d, frames = drive
-    pipe = _geometry_pipeline(d.T_gt, min_confidence=0.0)
+    pipe = geometry_pipeline(d.T_gt, min_confidence=0.0)
     year = 365 * 86400 * 10 * S
     assert not pipe.process(PipelineFrame.from_frame(frames[0], stamp_ns=S)).rejected
     est = pipe.process(PipelineFrame.from_frame(frames[1], stamp_ns=S + year))

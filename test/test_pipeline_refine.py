@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from node_helpers import make_tiny_checkpoint
+from node_helpers import geometry_pipeline, make_tiny_checkpoint
 from projfusion_core.data.drives import synthetic_drive
 from projfusion_core.data.perturbation import perturb
 from projfusion_core.data.synthetic import SyntheticConfig
@@ -21,12 +21,6 @@ from conftest import REPO_ROOT
 S = 100_000_000  # 100 ms in ns
 
 
-def pose(T):
-    from ros2_projfusion.conversions import matrix_to_transform_fields
-    t, q = matrix_to_transform_fields(T)
-    return [float(v) for v in (*t, *q)]
-
-
 @pytest.fixture(scope="module")
 def drive():
     d = synthetic_drive(11, 6, SyntheticConfig.kitti(), rig_offset=(0.3, 5.0))
@@ -36,11 +30,6 @@ def drive():
 def errors(T, T_gt):
     e = calibration_errors(T, T_gt)
     return float(e["rot_rmse_deg"][0]), float(e["trans_rmse_cm"][0])
-
-
-def geometry_pipeline(T_initial, **params) -> CalibrationPipeline:
-    p = PipelineParams(initial_extrinsic=pose(T_initial), refine_network="never", **params)
-    return CalibrationPipeline.from_params(p)
 
 
 def test_defaults_refine_with_the_network_unwrapped(tmp_path):

@@ -1,0 +1,77 @@
+"""The calibration node as a child process on loopback: for tests, the fuzzer and the soak run.
+
+``ros_env`` keeps ROS traffic on this machine (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``) in
+one ``ROS_DOMAIN_ID``; :class:`NodeProcess` runs ``python -m ros2_projfusion.calibration_node``
+with a params file, its output in a log file, and stops it with SIGINT.
+"""
+from __future__ import annotations
+
+import os
+import random
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+__all__ = ["REPO_ROOT", "ros_env", "pick_domain_id", "NodeProcess"]
+
+#: The source tree this module belongs to (put first on the child's PYTHONPATH).
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def ros_env(domain_id: int) -> dict[str, str]:
+    """Environment of a ROS child process: this domain, loopback only, this tree importable,
+    unbuffered output, one OpenMP thread."""
+    env = dict(os.environ)
+    env["ROS_DOMAIN_ID"] = str(domain_id)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env.pop("ROS_LOCALHOST_ONLY", None)
+    env.pop("ROS_STATIC_PEERS", None)
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT)] + [p for p in env.get(
+        "PYTHONPATH", "").split(os.pathsep) if p])
+    env["PYTHONUNBUFFERED"] = "1"
+    env["RCUTILS_LOGGING_BUFFERED_STREAM"] = "0"
+    env["OMP_NUM_THREADS"] = "1"
+    return env
+
+
+def pick_domain_id() -> int:
+    """A random ROS_DOMAIN_ID in 1..200 (distinct processes rarely collide)."""
+    return random.SystemRandom().randint(1, 200)
+
+
+class NodeProcess:
+    """``python -m ros2_projfusion.calibration_node --ros-args --params-file <yaml>``, its
+    output in ``log_path``; ``stop()`` sends SIGINT and waits (then kills)."""
+
+    def __init__(self, params_file: Path, domain_id: int, log_path: Path,
+                 extra_args: tuple[str, ...] = ()) -> None:
+        self.log_path = Path(log_path)
+        self._log = open(self.log_path, "wb")
+        cmd = [sys.executable, "-m", "ros2_projfusion.calibration_node", "--ros-args",
+               "--params-file", str(params_file), *extra_args]
+        self.proc = subprocess.Popen(cmd, cwd=str(REPO_ROOT), env=ros_env(domain_id),
+                                     stdout=self._log, stderr=subprocess.STDOUT)
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def log(self) -> str:
+        self._log.flush()
+        return self.log_path.read_text(errors="replace")
+
+    def stop(self, timeout: float = 10.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        if not self._log.closed:
+            self._log.close()
+        return self.proc.returncode
