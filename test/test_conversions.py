@@ -9,9 +9,6 @@ import math
 import os
 import re
 import struct
-import subprocess
-import sys
-import time
 
 import numpy as np
 import pytest
@@ -165,16 +162,7 @@ def mk(request):
 RNG = np.random.default_rng(1234)
 
 
-# --------------------------------------------------------------------------- #
-# module hygiene
-# --------------------------------------------------------------------------- #
-def test_modules_do_not_import_rclpy():
-    code = ("import sys; import ros2_projfusion.conversions, ros2_projfusion.sync; "
-            "bad = [m for m in ('rclpy', 'cv2') if m in sys.modules]; "
-            "sys.exit(1 if bad else 0)")
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    res = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True)
-    assert res.returncode == 0, res.stderr.decode()
+# (that conversions and sync import neither rclpy nor cv2: test_layering.py)
 
 
 # --------------------------------------------------------------------------- #
@@ -598,12 +586,14 @@ def test_make_pointcloud2_dict_roundtrip(mk):
 
 
 @pytest.mark.parametrize("backend", ["rclpy", "rosbags_cdr"])
-def test_pointcloud_120k_timing(backend):
+def test_pointcloud_120k_dense_and_organised_padded(backend):
+    """A full 120k-point scan, dense (x y z i, 16 bytes) and as a padded Ouster-like organised
+    64 × 1875 cloud (48 bytes a point): every point comes back exactly. (Its timing is in
+    scripts/bench_micro.py.)"""
     mk = Builder(backend)
     n = 120_000
     pts = RNG.normal(0, 30, (n, 4)).astype(np.float32)
     msg = mk.cloud_from_dict(C.make_pointcloud2_dict(pts, "lidar", 0))
-    # padded Ouster-like layout, organised 64 x 1875
     fields = LAYOUTS["ouster_like_padding"][0]
     rec = np.zeros((64, 1875), dtype={"names": ["x", "y", "z", "intensity"],
                                       "formats": ["<f4"] * 4, "offsets": [0, 4, 8, 16],
@@ -612,18 +602,10 @@ def test_pointcloud_120k_timing(backend):
         rec[name] = pts[:, k].reshape(64, 1875)
     msg_pad = mk.cloud(height=64, width=1875, fields=fields, point_step=48,
                        row_step=48 * 1875, data=rec.tobytes())
-    results = {}
-    for label, m in (("xyzi16", msg), ("ouster48_organised", msg_pad)):
-        best = math.inf
-        for _ in range(5):
-            t0 = time.perf_counter()
-            out = C.pointcloud2_to_xyzi(m)
-            best = min(best, time.perf_counter() - t0)
+    for m in (msg, msg_pad):
+        out = C.pointcloud2_to_xyzi(m)
+        assert out.dtype == np.float32
         np.testing.assert_array_equal(out, pts)
-        results[label] = best * 1e3
-    print(f"\n120k-point pointcloud2_to_xyzi [{backend}]: "
-          + ", ".join(f"{k} {v:.2f} ms" for k, v in results.items()))
-    assert max(results.values()) < 100.0
 
 
 # --------------------------------------------------------------------------- #

@@ -8,7 +8,6 @@ from __future__ import annotations
 import ast
 import os
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -391,22 +390,4 @@ def test_point_encoder_cpu_forward():
         m(torch.rand(1, 16, 3))  # fewer points than group_size
 
 
-def test_grouping_speed(pgpt):
-    """Printed, not asserted tightly: FPS + kNN for 8192 points → 128 groups of 64."""
-    pts = pgpt["input_points"]
-
-    def med(fn, n=7):
-        ts = []
-        for _ in range(n):
-            t0 = time.perf_counter()
-            fn()
-            ts.append(time.perf_counter() - t0)
-        return sorted(ts)[n // 2] * 1e3
-
-    centers = pts[0, pgpt["fps_idx"][0]][None]
-    t_fps = med(lambda: farthest_point_sample(pts, 128))
-    t_knn = med(lambda: knn_indices(centers, pts, 64))
-    t_chain = med(lambda: chain_order(centers))
-    print(f"\nFPS {t_fps:.2f} ms, kNN {t_knn:.2f} ms, chain {t_chain:.2f} ms "
-          f"(8192 pts, 128 groups, k 64, {torch.get_num_threads()} threads)")
-    assert t_fps + t_knn < 1000
+# (the FPS / kNN / chain-order timings: scripts/bench_micro.py)

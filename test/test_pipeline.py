@@ -485,16 +485,6 @@ def test_use_compressed_topic():
     assert PipelineParams().image_topic_resolved == "/camera/image_raw"
 
 
-def test_pipeline_and_params_do_not_import_rclpy():
-    import subprocess
-    import sys
-
-    code = ("import sys; import ros2_projfusion.pipeline, ros2_projfusion.params, "
-            "projfusion_core.overlay; bad = [m for m in sys.modules if m.split('.')[0] in "
-            "('rclpy', 'sensor_msgs', 'geometry_msgs')]; assert not bad, bad")
-    subprocess.run([sys.executable, "-c", code], cwd=REPO_ROOT, check=True, timeout=60)
-
-
 # ------------------------------------------------------------------------------ overlay
 def test_draw_overlay():
     image, points, K = synthetic_frame()

@@ -1,8 +1,12 @@
 """``replay``: bags of make_bag (MCAP and sqlite3), of another rosbags writer, a plain MCAP file
 written with mcap_ros2, and broken bags (truncated, missing CameraInfo, wrong type).
 
-The model is a tiny random checkpoint: these tests check the plumbing and the metrics, not the
-accuracy.
+The model is a tiny random checkpoint (or a scripted calibrator): these tests check the plumbing
+and the metrics, not the accuracy. The metrics are checked against expectations computed here,
+independently of replay: the ground truth is the extrinsic the test wrote into the bag, the
+initial extrinsics are redrawn from the documented perturbation protocol, and the errors, the
+L1/L2 success flags and the convergence confidence are recomputed with the small formulas below,
+never with ``projfusion_core.geometry``.
 """
 from __future__ import annotations
 
@@ -21,14 +25,161 @@ from node_helpers import make_tiny_checkpoint
 from projfusion_core.data.synthetic import SyntheticConfig, generate_frame
 from projfusion_core.evaluate import METRIC_KEYS
 from ros2_projfusion import make_bag, replay
-from ros2_projfusion.conversions import matrix_from_quaternion, matrix_to_transform_fields
+from ros2_projfusion.conversions import matrix_to_transform_fields
 
 REPO = Path(__file__).resolve().parents[1]
 N = 2
 SMALL = ["--width", "320", "--height", "96", "--azimuth-step", "2.0"]
 PER_STEP_KEYS = {"step", *METRIC_KEYS, "L1", "L2"}
+POSE = ("x", "y", "z", "qx", "qy", "qz", "qw")  # the pose columns of results.csv
+
+# The rig written into the make_bag bags (--rig-extrinsic, x y z qx qy qz qw): the KITTI-like
+# nominal mount (LiDAR x forward, y left, z up → camera optical x right, y down, z forward),
+# quaternion (0.5, −0.5, 0.5, 0.5), turned by 5° about the axis (1, 2, −1)/√6 and moved, so that
+# no error formula can pass by the rig being a signed permutation.
+
+# The success criteria documented by projfusion_core.geometry.calibration_errors.
+L1_ROT_DEG, L1_TRANS_CM = 1.0, 2.5
+L2_ROT_DEG, L2_TRANS_CM = 2.0, 5.0
+# projfusion_core.calibrator.convergence_confidence: exp(-(|ω|/1° + |v|/2.5 cm)) of the last update
+CONF_ROT_RAD, CONF_TRANS_M = np.radians(1.0), 0.025
 
 
+# ------------------------------------------------------------------------------ expectations
+# Rotations written here (no scipy: not a dependency of the project; no projfusion_core).
+def hat(w) -> np.ndarray:
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def rot_exp(w) -> np.ndarray:
+    """Rodrigues: R = I + (sin θ/θ)·W + ((1 − cos θ)/θ²)·W² of the rotation vector ``w``."""
+    w = np.asarray(w, dtype=np.float64)
+    th = float(np.linalg.norm(w))
+    W = hat(w)
+    if th < 1e-12:
+        return np.eye(3) + W
+    return np.eye(3) + np.sin(th) / th * W + (1 - np.cos(th)) / th**2 * W @ W
+
+
+def rot_log(R) -> np.ndarray:
+    """The rotation vector of R (angles below 170°)."""
+    th = float(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)))
+    assert th < np.radians(170.0)
+    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2
+    return v if th < 1e-12 else v * th / np.sin(th)
+
+
+def quat_R(q) -> np.ndarray:
+    """Rotation matrix of the (normalised) quaternion ``x y z w``."""
+    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def R_quat(R) -> np.ndarray:
+    """``x y z w`` of a rotation matrix, via its rotation vector."""
+    w = rot_log(R)
+    th = float(np.linalg.norm(w))
+    axis = w / th if th > 0 else np.zeros(3)
+    return np.array([*(np.sin(th / 2) * axis), np.cos(th / 2)])
+
+
+def euler_R(a, b, c) -> np.ndarray:
+    """Extrinsic x-y-z Euler angles (radians): R = Rz(c)·Ry(b)·Rx(a)."""
+    return rot_exp([0.0, 0.0, c]) @ rot_exp([0.0, b, 0.0]) @ rot_exp([a, 0.0, 0.0])
+
+
+def R_euler(R) -> np.ndarray:
+    """[a, b, c] with R = Rz(c)·Ry(b)·Rx(a), |b| < 90°."""
+    return np.array([np.arctan2(R[2, 1], R[2, 2]), np.arctan2(-R[2, 0], np.hypot(R[0, 0], R[1, 0])),
+                     np.arctan2(R[1, 0], R[0, 0])])
+
+
+def pose_T(values) -> np.ndarray:
+    """4×4 of ``x y z qx qy qz qw``."""
+    v = np.asarray(values, dtype=np.float64)
+    T = np.eye(4)
+    T[:3, :3] = quat_R(v[3:])
+    T[:3, 3] = v[:3]
+    return T
+
+
+_RIG_R = rot_exp(np.radians(5.0) * np.array([1.0, 2.0, -1.0]) / np.sqrt(6.0)) \
+    @ quat_R([0.5, -0.5, 0.5, 0.5])
+RIG = [0.06, -0.11, -0.31, *(float(v) for v in R_quat(_RIG_R))]
+RIG_ARGS = ["--rig-extrinsic", *(repr(v) for v in RIG)]
+RIG_T = pose_T(RIG)
+
+
+def row_T(row, prefix) -> np.ndarray:
+    return pose_T([float(row[f"{prefix}_{k}"]) for k in POSE])
+
+
+def rigid(euler_xyz_deg=(0.0, 0.0, 0.0), t_cm=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """[R | t] with R from extrinsic x-y-z Euler angles (R = Rz·Ry·Rx) and t in centimetres."""
+    D = np.eye(4)
+    D[:3, :3] = euler_R(*np.radians(euler_xyz_deg))
+    D[:3, 3] = np.asarray(t_cm, dtype=np.float64) / 100.0
+    return D
+
+
+def expected_errors(T_est, T_gt) -> dict:
+    """The definition documented by ``calibration_errors``, computed here: ΔT = T_est·T_gt⁻¹;
+    rotation error = ΔR's extrinsic x-y-z Euler angles (degrees), translation error = ΔT's
+    translation (cm); "RMSE" = the 3-vector's L2 norm, "MAE" = the mean of its absolute values;
+    L1: rot < 1° and trans < 2.5 cm, L2: rot < 2° and trans < 5 cm (on the norms)."""
+    T_est, T_gt = np.asarray(T_est, np.float64), np.asarray(T_gt, np.float64)
+    dR = T_est[:3, :3] @ T_gt[:3, :3].T
+    dt = T_est[:3, 3] - dR @ T_gt[:3, 3]
+    rot = np.degrees(R_euler(dR))
+    trans = 100.0 * dt
+    r, t = float(np.linalg.norm(rot)), float(np.linalg.norm(trans))
+    return {"rot_rmse_deg": r, "rot_mae_deg": float(np.abs(rot).mean()),
+            "trans_rmse_cm": t, "trans_mae_cm": float(np.abs(trans).mean()),
+            "L1": r < L1_ROT_DEG and t < L1_TRANS_CM, "L2": r < L2_ROT_DEG and t < L2_TRANS_CM}
+
+
+def se3_log(T) -> np.ndarray:
+    """[ω, v] with T = [exp(ω^) | V(ω)·v], V = I + (1 − cos θ)/θ² W + (θ − sin θ)/θ³ W²."""
+    w = rot_log(T[:3, :3])
+    th = float(np.linalg.norm(w))
+    W = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    V = np.eye(3) if th < 1e-9 else (np.eye(3) + (1 - np.cos(th)) / th**2 * W
+                                     + (th - np.sin(th)) / th**3 * W @ W)
+    return np.concatenate([w, np.linalg.solve(V, T[:3, 3])])
+
+
+def expected_confidence(T_before, T_after) -> float:
+    xi = se3_log(np.asarray(T_after, np.float64) @ np.linalg.inv(T_before))  # T_after = exp(ξ)·T_before
+    return float(np.exp(-(np.linalg.norm(xi[:3]) / CONF_ROT_RAD
+                          + np.linalg.norm(xi[3:]) / CONF_TRANS_M)))
+
+
+def protocol_inits(T_gt, seed, n, max_deg, max_m) -> list[np.ndarray]:
+    """``n`` initial extrinsics ``G·T_gt`` drawn as the protocol of
+    ``projfusion_core.data.perturbation`` documents (one draw at a time from
+    ``default_rng(seed)``, in the order a, b, ω, t): a ~ U[0, R], b ~ U[0, T],
+    ω_k ~ U[−a, a], t_k ~ U[−b, b], G = [exp(ω^) | t]."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        a = rng.uniform(0.0, np.radians(max_deg), 1)
+        b = rng.uniform(0.0, max_m, 1)
+        w = rng.uniform(-a, a, 3)
+        t = rng.uniform(-b, b, 3)
+        G = np.eye(4)
+        G[:3, :3] = rot_exp(w)
+        G[:3, 3] = t
+        out.append(G @ T_gt)
+    return out
+
+
+def assert_pose(row, prefix, T, atol=1e-9):
+    np.testing.assert_allclose(row_T(row, prefix), T, atol=atol, err_msg=prefix)
+
+
+# ------------------------------------------------------------------------------ fixtures
 @pytest.fixture(scope="module")
 def work(tmp_path_factory):
     return tmp_path_factory.mktemp("replay")
@@ -45,8 +196,24 @@ def bags(work):
     for storage in ("mcap", "sqlite3"):
         out[storage] = work / f"bag_{storage}"
         assert make_bag.main([str(out[storage]), "--synthetic", str(N), "--seed", "5",
-                              "--storage", storage, "--quiet", *SMALL]) == 0
+                              "--storage", storage, "--quiet", *SMALL, *RIG_ARGS]) == 0
     return out
+
+
+@pytest.fixture
+def estimates(monkeypatch):
+    """The estimates of every frame, as the pipeline returned them to replay."""
+    from ros2_projfusion.pipeline import CalibrationPipeline
+    seen = []
+    real = CalibrationPipeline.process
+
+    def spy(self, frame, T_init=None):
+        est = real(self, frame, T_init=T_init)
+        seen.append(est)
+        return est
+
+    monkeypatch.setattr(CalibrationPipeline, "process", spy)
+    return seen
 
 
 def small_frames(n, seed=20):
@@ -86,57 +253,88 @@ def read_summary(out_dir):
     return json.loads((Path(out_dir) / "summary.json").read_text())
 
 
-def check_metrics(summary, frames, steps):
-    assert summary["frames"] == frames
+def check_metrics(summary, rows, ests, T_gt, steps, convergence_confidence=True):
+    """summary.json and results.csv against errors recomputed here from the ground truth
+    ``T_gt`` (what the test put into the bag) and the estimates the pipeline returned."""
+    assert summary["frames"] == len(rows) == len(ests) and summary["samples"] == len(rows)
     assert len(summary["per_step"]) == steps
-    for k, row in enumerate(summary["per_step"]):
-        assert set(row) == PER_STEP_KEYS and row["step"] == k + 1
+    for row, est in zip(rows, ests):
+        assert_pose(row, "gt", T_gt)
+        assert len(est.per_step) == steps
+        # the CSV's poses are the frame's start and its last step's estimate
+        assert_pose(row, "init", est.T_init)
+        assert_pose(row, "est", est.per_step[-1], atol=1e-6)  # a float32 estimate
+        for prefix in ("init", "est"):
+            e = expected_errors(row_T(row, prefix), T_gt)
+            # (the CSV's quaternion is the float32 estimate made orthonormal: ~1e-7 apart)
+            assert float(row[f"{prefix}_rot_err_deg"]) == pytest.approx(e["rot_rmse_deg"],
+                                                                        rel=1e-6, abs=1e-5)
+            assert float(row[f"{prefix}_trans_err_cm"]) == pytest.approx(e["trans_rmse_cm"],
+                                                                         rel=1e-6, abs=1e-5)
+        e = expected_errors(row_T(row, "est"), T_gt)
+        assert (row["est_L1"], row["est_L2"]) == (str(int(e["L1"])), str(int(e["L2"])))
+        if convergence_confidence:  # one hypothesis: the convergence of the last update
+            before = est.per_step[-2] if steps > 1 else est.T_init
+            assert float(row["confidence"]) == pytest.approx(
+                expected_confidence(before, est.per_step[-1]), rel=1e-3, abs=1e-12)
+    for k, got in enumerate(summary["per_step"]):
+        assert set(got) == PER_STEP_KEYS and got["step"] == k + 1
+        errs = [expected_errors(est.per_step[k], T_gt) for est in ests]
         for key in METRIC_KEYS:
-            assert row[key] is not None and np.isfinite(row[key]["mean"])
-            assert set(row[key]) == {"mean", "std"}
-        assert 0.0 <= row["L1"] <= 1.0 and 0.0 <= row["L2"] <= 1.0
+            vals = np.array([e[key] for e in errs])
+            assert got[key]["mean"] == pytest.approx(vals.mean(), rel=1e-6, abs=1e-6), (k, key)
+            assert got[key]["std"] == pytest.approx(vals.std(), rel=1e-5, abs=1e-6), (k, key)
+        assert got["L1"] == pytest.approx(np.mean([e["L1"] for e in errs]))
+        assert got["L2"] == pytest.approx(np.mean([e["L2"] for e in errs]))
+    init = [expected_errors(est.T_init, T_gt) for est in ests]
+    for key in METRIC_KEYS:
+        assert summary["initial_error"][key]["mean"] == pytest.approx(
+            np.mean([e[key] for e in init]), rel=1e-6, abs=1e-6)
 
 
 # ------------------------------------------------------------------------------ make_bag bags
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
-def test_replay_make_bag_metrics_from_tf_static(work, bags, checkpoint, storage, capsys):
+def test_replay_make_bag_metrics_from_tf_static(work, bags, checkpoint, storage, capsys,
+                                                estimates):
     out = work / f"out_{storage}"
     params = write_params(work / f"params_{storage}.yaml")
     rc, cap = run_replay([bags[storage], "--params-file", params, "--checkpoint", checkpoint,
                           "--perturb", 10, 0.25, "--seed", 3, "--out", out], capsys)
     assert rc == 0, cap.err
     summary = read_summary(out)
-    check_metrics(summary, N, steps=2)
+    rows = read_rows(out)
+    assert len(rows) == N
+    # the ground truth is the rig the bag was written with; the errors, L1/L2, confidence and
+    # per-step statistics are recomputed here from it and the estimates
+    check_metrics(summary, rows, estimates, RIG_T, steps=2)
     assert summary["samples"] == N and summary["complete"] and summary["error"] is None
     assert summary["ground_truth"]["frames_by_source"] == {"tf_static": N}
     assert summary["perturbation"]["draw"] == "one per frame"
+    # one draw per frame, as the protocol documents, from --seed 3, on the left: G·T_gt
+    for row, T_init in zip(rows, protocol_inits(RIG_T, 3, N, 10.0, 0.25)):
+        assert_pose(row, "init", T_init, atol=1e-9)
     acc = summary["acceptance"]
     assert acc["estimates"] == N and acc["accepted"] == N and acc["accepted_fraction"] == 1.0
-    assert len(summary["accepted_extrinsic"]["error_over_time"]) == N
+    # min_confidence 0, no fusion: the accepted extrinsic after each frame is its estimate
+    over_time = summary["accepted_extrinsic"]["error_over_time"]
+    assert len(over_time) == N
+    for row, e in zip(rows, over_time):
+        want = expected_errors(row_T(row, "est"), RIG_T)
+        assert e["rot_rmse_deg"] == pytest.approx(want["rot_rmse_deg"], rel=1e-6, abs=1e-5)
+        assert e["trans_rmse_cm"] == pytest.approx(want["trans_rmse_cm"], rel=1e-6, abs=1e-5)
+        assert e["L2"] == want["L2"]
+        assert_pose(row, "accepted", row_T(row, "est"))
     assert summary["latency_ms"]["median_per_frame"] > 0
-    rows = read_rows(out)
-    assert len(rows) == N
-    T_gt = small_frames(1, seed=5)[0].T_gt
-    t, q = matrix_to_transform_fields(T_gt)
     for row in rows:
         assert row["accepted"] == "1" and row["reason"] == ""
-        assert float(row["confidence"]) >= 0.0
-        np.testing.assert_allclose([float(row[f"gt_{k}"]) for k in replay.POSE_FIELDS],
-                                   [*t, *q], atol=1e-9)
-        for k in replay.POSE_FIELDS:
-            float(row[f"init_{k}"]), float(row[f"est_{k}"])
-        assert float(row["init_rot_err_deg"]) <= 10.0 * np.sqrt(3) + 1e-6
-        assert abs(float(row["dt_ms"]) - 4.0) < 1e-6
-    # per-step metrics = the mean of the per-frame errors of the last step
-    last = np.mean([float(r["est_rot_err_deg"]) for r in rows])
-    assert summary["per_step"][-1]["rot_rmse_deg"]["mean"] == pytest.approx(last)
+        assert abs(float(row["dt_ms"]) - 4.0) < 1e-6  # make_bag's default LiDAR offset
     for which in ("first", "worst", "last"):
         assert Path(summary["overlays"][which]).is_file()
         assert f"overlay ({which})" in cap.out
     assert "rot RMSE" in cap.out and "step" in cap.out
 
 
-def test_replay_per_bag_draw_max_frames_and_progress(work, bags, checkpoint, capsys):
+def test_replay_per_bag_draw_max_frames_and_progress(work, bags, checkpoint, capsys, estimates):
     out = work / "out_per_bag"
     params = write_params(work / "params_bag.yaml", steps=1)
     rc, cap = run_replay([bags["mcap"], "--params-file", params, "--checkpoint", checkpoint,
@@ -145,14 +343,14 @@ def test_replay_per_bag_draw_max_frames_and_progress(work, bags, checkpoint, cap
     assert rc == 0, cap.err
     assert "replay: [" in cap.err  # the progress bar
     summary = read_summary(out)
-    check_metrics(summary, 2, steps=1)
-    assert summary["perturbation"]["draw"] == "one per bag"
     rows = read_rows(out)
     assert len(rows) == 2
-    # one draw per bag: the second frame starts from the accepted estimate of the first
-    est0 = [float(rows[0][f"est_{k}"]) for k in replay.POSE_FIELDS]
-    init1 = [float(rows[1][f"init_{k}"]) for k in replay.POSE_FIELDS]
-    np.testing.assert_allclose(init1, est0, atol=1e-9)
+    check_metrics(summary, rows, estimates, RIG_T, steps=1)
+    assert summary["perturbation"]["draw"] == "one per bag"
+    # one draw per bag (--seed's default 0): the first frame starts there, the second from the
+    # accepted estimate of the first
+    assert_pose(rows[0], "init", protocol_inits(RIG_T, 0, 1, 5.0, 0.1)[0])
+    assert_pose(rows[1], "init", row_T(rows[0], "est"))
     assert "rot RMSE" in cap.out
 
 
@@ -187,13 +385,14 @@ def test_one_pipeline_per_bag_and_a_start_per_frame(work, bags, checkpoint, monk
         assert T_init is not None
         np.testing.assert_array_equal(est.T_init, T_init)
         assert len(est.per_step) == 2
-        np.testing.assert_allclose([float(row[f"est_{k}"]) for k in replay.POSE_FIELDS],
-                                   replay._pose(est.per_step[-1]), atol=1e-9)
+        assert_pose(row, "init", T_init)
+        assert_pose(row, "est", est.per_step[-1], atol=1e-6)  # a float32 estimate
     assert not np.allclose(calls[0][1], calls[1][1])
 
 
 class _ScriptedCalibrator:
-    """A fake calibrator: frame k's estimate and confidence are ``script[k]``."""
+    """A fake calibrator: frame k's estimate and confidence are ``script[k]``; the estimate is
+    one 4×4 (the same after every step) or a list of one 4×4 per step."""
 
     def __init__(self, script):
         self.script = list(script)
@@ -203,33 +402,99 @@ class _ScriptedCalibrator:
         from projfusion_core.calibrator import CalibrationResult
         T, conf = self.script[self.calls]
         self.calls += 1
-        return CalibrationResult(T_cl=T.copy(), per_step=[T.copy()] * steps, confidence=conf,
+        per_step = [np.array(t, copy=True) for t in T] if isinstance(T, list) \
+            else [T.copy()] * steps
+        assert len(per_step) == steps
+        return CalibrationResult(T_cl=per_step[-1].copy(), per_step=per_step, confidence=conf,
                                  xi_last=np.zeros(6))
+
+
+# Per frame and step of the scripted run: ΔT = T_est·T_gt⁻¹ as (Euler x-y-z degrees, t cm),
+# chosen about the L1/L2 thresholds; the expected errors follow from the construction alone.
+SCRIPTED_ERRORS = [
+    # frame 0: far off (a large rotation: the Euler norm, not the angle of ΔR), then
+    # rot RMSE 1.13° > 1° although its MAE is 0.53° (L1 is on the norm): L2 only
+    [((12.0, -9.0, 6.0), (4.0, -3.0, 0.0)), ((0.8, 0.8, 0.0), (1.0, 1.0, 1.0))],
+    # frame 1: 1.5°, 4.5 cm: L2 only; then 0.54°, 2.08 cm: L1 and L2
+    [((0.0, 0.0, 1.5), (0.0, 0.0, 4.5)), ((0.3, -0.2, 0.4), (1.5, -1.2, 0.8))],
+]
+
+
+def test_replay_metrics_match_errors_known_by_construction(work, bags):
+    """A scripted calibrator whose every per-step estimate is a known rigid offset D of the
+    bag's rig (T_est = D·T_gt): the per-frame errors, L1/L2 and the per-step means/stds in
+    results.csv and summary.json are those of D."""
+    from ros2_projfusion.params import load_params_file
+    steps = 2
+    script = [([rigid(e, t) @ RIG_T for e, t in frame], conf)
+              for frame, conf in zip(SCRIPTED_ERRORS, (0.8, 0.3))]
+    params = load_params_file(write_params(work / "params_scripted.yaml", steps=steps))
+    out = work / "out_scripted"
+    opts = replay.ReplayOptions(bags=[str(bags["sqlite3"])], params=params, out_dir=str(out),
+                                overlays=False)
+    summary = replay.Replay(opts, calibrator=_ScriptedCalibrator(script)).run()
+    rows = read_rows(out)
+    assert summary["frames"] == len(rows) == N == len(SCRIPTED_ERRORS)
+
+    def known(e, t):  # the errors of D = [R_xyz(e) | t]: its Euler angles and translation
+        e, t = np.array(e), np.array(t)
+        r, tr = float(np.linalg.norm(e)), float(np.linalg.norm(t))
+        return {"rot_rmse_deg": r, "rot_mae_deg": float(np.abs(e).mean()),
+                "trans_rmse_cm": tr, "trans_mae_cm": float(np.abs(t).mean()),
+                "L1": r < L1_ROT_DEG and tr < L1_TRANS_CM, "L2": r < L2_ROT_DEG and tr < L2_TRANS_CM}
+
+    want = [[known(*d) for d in frame] for frame in SCRIPTED_ERRORS]
+    # the construction straddles the thresholds: step 1 has L1 0/2 and L2 1/2, step 2 1/2, 2/2
+    assert [np.mean([w[k]["L1"] for w in want]) for k in range(steps)] == [0.0, 0.5]
+    assert [np.mean([w[k]["L2"] for w in want]) for k in range(steps)] == [0.5, 1.0]
+    for row, w, (_, conf) in zip(rows, want, script):
+        last = w[-1]
+        assert float(row["est_rot_err_deg"]) == pytest.approx(last["rot_rmse_deg"], abs=1e-9)
+        assert float(row["est_trans_err_cm"]) == pytest.approx(last["trans_rmse_cm"], abs=1e-8)
+        assert (row["est_L1"], row["est_L2"]) == (str(int(last["L1"])), str(int(last["L2"])))
+        assert float(row["accepted_rot_err_deg"]) == pytest.approx(last["rot_rmse_deg"], abs=1e-9)
+        assert float(row["confidence"]) == pytest.approx(conf)
+        assert_pose(row, "gt", RIG_T)
+        # the formula of this file gives the same from the CSV's poses
+        e = expected_errors(row_T(row, "est"), row_T(row, "gt"))
+        assert e["rot_rmse_deg"] == pytest.approx(last["rot_rmse_deg"], abs=1e-7)
+        assert e["trans_rmse_cm"] == pytest.approx(last["trans_rmse_cm"], abs=1e-6)
+    for k, got in enumerate(summary["per_step"]):
+        assert got["step"] == k + 1
+        for key in METRIC_KEYS:
+            vals = np.array([w[k][key] for w in want])
+            assert got[key]["mean"] == pytest.approx(vals.mean(), abs=1e-8), (k, key)
+            assert got[key]["std"] == pytest.approx(vals.std(), abs=1e-8), (k, key)  # ddof 0
+        assert got["L1"] == np.mean([w[k]["L1"] for w in want])
+        assert got["L2"] == np.mean([w[k]["L2"] for w in want])
+    ext = summary["accepted_extrinsic"]
+    assert [e["L2"] for e in ext["error_over_time"]] == [w[-1]["L2"] for w in want]
+    assert ext["final_error"]["rot_rmse_deg"] == pytest.approx(want[-1][-1]["rot_rmse_deg"],
+                                                               abs=1e-9)
 
 
 def test_replay_with_the_temporal_fusion_reports_the_accepted_extrinsic(work, capsys):
     """Windowed fusion: results.csv has the raw and the accepted extrinsic of every frame;
     summary.json counts the accepted frames and gives the accepted extrinsic's error after
     every frame, starting at the initial extrinsic."""
-    from projfusion_core.geometry import calibration_errors, se3_exp_np, so3_exp_np
     from ros2_projfusion.params import load_params_file
 
     n = 8
     bag = work / "bag_long"
     assert make_bag.main([str(bag), "--synthetic", str(n), "--seed", "5", "--storage", "mcap",
-                          "--quiet", *SMALL]) == 0
-    T_gt = small_frames(1, seed=5)[0].T_gt
-    T0 = se3_exp_np(np.array([0.0, 0.02, 0.015, 0.03, 0.0, -0.02])) @ T_gt  # ~1.4°, ~3.6 cm
-    t0, q0 = matrix_to_transform_fields(T0)
+                          "--quiet", *SMALL, *RIG_ARGS]) == 0
+    T_gt = RIG_T
+    T0 = rigid((1.0, -0.8, 0.5), (2.0, -2.5, 1.5)) @ T_gt  # ~1.4°, ~3.5 cm
+    t0, q0 = T0[:3, 3], R_quat(T0[:3, :3])
     rng = np.random.default_rng(0)
     script = []
     for k in range(n):
         T = T_gt.copy()
-        T[:3, :3] = so3_exp_np(rng.normal(0, np.radians(0.1), 3)) @ T[:3, :3]
+        T[:3, :3] = rot_exp(rng.normal(0, np.radians(0.1), 3)) @ T[:3, :3]
         T[:3, 3] += rng.normal(0, 0.003, 3)
         script.append((T, 0.9))
-    script[3] = (se3_exp_np(np.array([0.3, 0.2, -0.1, 0.5, 0.0, 0.2])) @ T_gt, 0.1)  # gated
-    script[5] = (se3_exp_np(np.array([-0.4, 0.3, 0.2, -0.3, 0.4, 0.0])) @ T_gt, 0.95)  # junk
+    script[3] = (rigid((17.0, 11.0, -6.0), (50.0, 0.0, 20.0)) @ T_gt, 0.1)  # gated
+    script[5] = (rigid((-23.0, 17.0, 11.0), (-30.0, 40.0, 0.0)) @ T_gt, 0.95)  # junk
     params = load_params_file(write_params(
         work / "params_fusion.yaml", steps=1, initial_extrinsic=[*map(float, t0), *map(float, q0)],
         **{"fusion.window_size": 4, "fusion.min_agree": 2, "min_confidence": 0.5}))
@@ -255,19 +520,19 @@ def test_replay_with_the_temporal_fusion_reports_the_accepted_extrinsic(work, ca
     assert [e["frame"] for e in over_time] == list(range(n))
     assert [e["accepted"] for e in over_time] == accepted
     assert over_time[0]["source"] == "initial" and over_time[-1]["source"] == "accepted"
-    e0 = calibration_errors(T0, T_gt)  # nothing accepted yet: the initial extrinsic's error
-    assert over_time[0]["rot_rmse_deg"] == pytest.approx(float(e0["rot_rmse_deg"][0]))
-    assert over_time[0]["trans_rmse_cm"] == pytest.approx(float(e0["trans_rmse_cm"][0]))
+    e0 = expected_errors(T0, T_gt)  # nothing accepted yet: the initial extrinsic's error
+    assert over_time[0]["rot_rmse_deg"] == pytest.approx(e0["rot_rmse_deg"], abs=1e-6)
+    assert over_time[0]["trans_rmse_cm"] == pytest.approx(e0["trans_rmse_cm"], abs=1e-5)
     prev = None
     for row, e in zip(rows, over_time):
-        pose_acc = [float(row[f"accepted_{k}"]) for k in replay.POSE_FIELDS]
-        T_acc = np.eye(4)
-        T_acc[:3, :3] = matrix_from_quaternion(pose_acc[3:])
-        T_acc[:3, 3] = pose_acc[:3]
-        err = calibration_errors(T_acc, T_gt)
-        assert e["rot_rmse_deg"] == pytest.approx(float(err["rot_rmse_deg"][0]), abs=1e-6)
-        assert e["trans_rmse_cm"] == pytest.approx(float(err["trans_rmse_cm"][0]), abs=1e-5)
-        assert float(row["accepted_rot_err_deg"]) == pytest.approx(e["rot_rmse_deg"], abs=1e-9)
+        T_acc = row_T(row, "accepted")
+        err = expected_errors(T_acc, T_gt)
+        assert e["rot_rmse_deg"] == pytest.approx(err["rot_rmse_deg"], abs=1e-6)
+        assert e["trans_rmse_cm"] == pytest.approx(err["trans_rmse_cm"], abs=1e-5)
+        assert float(row["accepted_rot_err_deg"]) == pytest.approx(err["rot_rmse_deg"], abs=1e-6)
+        assert float(row["accepted_trans_err_cm"]) == pytest.approx(err["trans_rmse_cm"],
+                                                                    abs=1e-5)
+        assert e["L2"] == err["L2"]
         assert e["L2"]  # the gated and the junk estimates never reached the accepted extrinsic
         if prev is not None:  # the rate limit, per update
             D = T_acc @ np.linalg.inv(prev)
@@ -276,14 +541,17 @@ def test_replay_with_the_temporal_fusion_reports_the_accepted_extrinsic(work, ca
             assert np.linalg.norm(D[:3, 3]) <= params.fusion_max_step_trans_m + 1e-6
         prev = T_acc
     # the raw estimate of the junk frame is far off; the accepted extrinsic is not
-    assert float(rows[5]["est_rot_err_deg"]) > 10.0 and float(rows[5]["accepted_rot_err_deg"]) < 2
+    junk = expected_errors(script[5][0], T_gt)["rot_rmse_deg"]
+    assert junk > 10.0 and float(rows[5]["est_rot_err_deg"]) == pytest.approx(junk, abs=1e-6)
+    assert float(rows[5]["accepted_rot_err_deg"]) < 2
     final = summary["accepted_extrinsic"]["final_error"]
     assert final == over_time[-1]
     assert final["rot_rmse_deg"] < over_time[0]["rot_rmse_deg"]
     assert final["trans_rmse_cm"] < over_time[0]["trans_rmse_cm"]
     assert summary["accepted_extrinsic"]["frames_within_L2"] == n
     assert summary["accepted_extrinsic"]["max_rot_rmse_deg"] == pytest.approx(
-        max(e["rot_rmse_deg"] for e in over_time))
+        max(expected_errors(row_T(row, "accepted"), T_gt)["rot_rmse_deg"] for row in rows),
+        abs=1e-6)
     report = replay._format_report(summary)
     assert "fusion: temporal (window 4)" in report and "within L2 in 8/8 frames" in report
 
@@ -393,7 +661,7 @@ def other_frames():
     return small_frames(N, seed=40)
 
 
-def test_replay_bag_of_another_writer(work, checkpoint, other_frames, capsys):
+def test_replay_bag_of_another_writer(work, checkpoint, other_frames, capsys, estimates):
     bag = write_other_bag(work / "other", other_frames)
     params = write_params(work / "params_other.yaml", steps=2, **OTHER_TOPICS,
                           sync={"slop_s": 0.02})
@@ -402,17 +670,15 @@ def test_replay_bag_of_another_writer(work, checkpoint, other_frames, capsys):
                           "--perturb", 10, 0.25, "--out", out], capsys)
     assert rc == 0, cap.err
     summary = read_summary(out)
-    check_metrics(summary, N, steps=2)
     rows = read_rows(out)
+    # the inverse /tf_static resolved: the ground truth is the frames' T_gt the bag was made of
+    check_metrics(summary, rows, estimates, other_frames[0].T_gt, steps=2)
     assert {r["camera_frame"] for r in rows} == {"front_cam_optical"}
     assert {r["lidar_frame"] for r in rows} == {"velo_link"}
     assert all(abs(float(r["dt_ms"]) + 7.0) < 1e-6 for r in rows)
-    t, q = matrix_to_transform_fields(other_frames[0].T_gt)  # inverse /tf_static resolved
-    np.testing.assert_allclose([float(rows[0][f"gt_{k}"]) for k in replay.POSE_FIELDS],
-                               [*t, *q], atol=1e-9)
 
 
-def test_ground_truth_from_params_entry(work, checkpoint, other_frames, capsys):
+def test_ground_truth_from_params_entry(work, checkpoint, other_frames, capsys, estimates):
     bag = work / "other"
     if not bag.exists():
         write_other_bag(bag, other_frames)
@@ -425,12 +691,11 @@ def test_ground_truth_from_params_entry(work, checkpoint, other_frames, capsys):
     assert rc == 0, cap.err
     summary = read_summary(out)
     assert summary["ground_truth"]["frames_by_source"] == {"params": 1}
-    check_metrics(summary, 1, steps=1)
-    row = read_rows(out)[0]
-    np.testing.assert_allclose([float(row[f"gt_{k}"]) for k in replay.POSE_FIELDS], gt,
-                               atol=1e-9)
+    rows = read_rows(out)
+    check_metrics(summary, rows, estimates, pose_T(gt), steps=1)
+    np.testing.assert_allclose([float(rows[0][f"gt_{k}"]) for k in POSE], gt, atol=1e-9)
     # no --perturb: the node's behaviour, starting from the params file's initial_extrinsic
-    np.testing.assert_allclose([float(row[f"init_{k}"]) for k in replay.POSE_FIELDS],
+    np.testing.assert_allclose([float(rows[0][f"init_{k}"]) for k in POSE],
                                [0, 0, 0, 0.5, -0.5, 0.5, 0.5], atol=1e-9)
 
 
@@ -479,7 +744,7 @@ def schema_text(msgtype):
     return text + "".join(f"{sep}\nMSG: {d}\n{MSGDEFS[d]}" for d in deps)
 
 
-def test_replay_plain_mcap_file(work, checkpoint, capsys):
+def test_replay_plain_mcap_file(work, checkpoint, capsys, estimates):
     from mcap_ros2.writer import Writer
     frames = small_frames(N, seed=60)
     path = work / "plain.mcap"
@@ -535,12 +800,9 @@ def test_replay_plain_mcap_file(work, checkpoint, capsys):
                           "--perturb", 10, 0.25, "--out", out], capsys)
     assert rc == 0, cap.err
     summary = read_summary(out)
-    check_metrics(summary, N, steps=1)
     assert summary["bags"][0]["kind"] == "mcap"
-    t, q = matrix_to_transform_fields(frames[0].T_gt)
-    row = read_rows(out)[0]
-    np.testing.assert_allclose([float(row[f"gt_{k}"]) for k in replay.POSE_FIELDS], [*t, *q],
-                               atol=1e-9)
+    # the ground truth through the base_link chain is the frames' T_gt
+    check_metrics(summary, read_rows(out), estimates, frames[0].T_gt, steps=1)
 
 
 # ------------------------------------------------------------------------------ broken bags
@@ -550,12 +812,12 @@ def error_lines(cap):
     return lines
 
 
-def test_truncated_mcap_keeps_the_frames_before_the_cut(work, checkpoint, capsys):
+def test_truncated_mcap_keeps_the_frames_before_the_cut(work, checkpoint, capsys, estimates):
     from mcap.reader import make_reader
     src = work / "bag_trunc_src"
     # ~0.7 MB a frame, 1 MiB chunks: two frames in the first chunk, the third in the last
     assert make_bag.main([str(src), "--synthetic", "3", "--seed", "9", "--quiet", "--width", "320",
-                          "--height", "96", "--azimuth-step", "0.5"]) == 0
+                          "--height", "96", "--azimuth-step", "0.5", *RIG_ARGS]) == 0
     cut = work / "bag_trunc"
     shutil.copytree(src, cut)
     mcap_file = next(cut.glob("*.mcap"))
@@ -578,7 +840,7 @@ def test_truncated_mcap_keeps_the_frames_before_the_cut(work, checkpoint, capsys
     summary = read_summary(out)
     assert summary["frames"] == len(rows) and not summary["complete"]
     assert "truncated" in summary["error"]
-    check_metrics(summary, len(rows), steps=1)
+    check_metrics(summary, rows, estimates, RIG_T, steps=1)
 
 
 def test_truncated_sqlite3_bag_is_one_clear_line(work, bags, checkpoint, capsys):

@@ -1,5 +1,6 @@
-"""Training smoke tests: the loss falls on a fixed batch; a run checkpoints, resumes, and runs
-as two DDP processes (gloo) through torchrun."""
+"""Training: the targets take the start to the ground truth (exp(ξ*)·T_init = T_gt); smoke
+tests: the loss falls on a fixed batch; a run checkpoints, resumes, and runs as two DDP
+processes (gloo) through torchrun."""
 from __future__ import annotations
 
 import os
@@ -14,7 +15,7 @@ import yaml
 
 from conftest import REPO_ROOT
 from projfusion_core.config import load_model_config
-from projfusion_core.data.dataset import PerturbedSamples, prepare_frame
+from projfusion_core.data.dataset import PerturbedSamples, prepare_frame, sample_seed
 from projfusion_core.data.synthetic import SyntheticConfig, generate_frame
 from projfusion_core.models.projfusion import ProjFusion
 from projfusion_core.train import lr_factor, load_train_config, train, train_step, TrainConfig
@@ -30,6 +31,16 @@ TINY_MODEL = {
 SMALL_WORLD = dict(lidar_azimuth_step_deg=0.6)
 
 
+@pytest.fixture(autouse=True)
+def _restore_torch_threads():
+    """The tests below train with one torch thread (a tiny model: on a 2-core machine shared
+    with other jobs, two threads ran it ~6× slower, in CPU time too); train() sets the count
+    process-wide, so it is put back after each test."""
+    n = torch.get_num_threads()
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="module")
 def tiny_model_yaml(tmp_path_factory):
     path = tmp_path_factory.mktemp("cfg") / "tiny.yaml"
@@ -37,19 +48,90 @@ def tiny_model_yaml(tmp_path_factory):
     return path
 
 
-def test_loss_falls_on_a_fixed_batch(tiny_model_yaml):
-    torch.manual_seed(0)
+BATCH = 8
+
+
+@pytest.fixture(scope="module")
+def fixed_batch(tiny_model_yaml):
+    """One training batch of PerturbedSamples (what ``train`` feeds ``train_step``): 8 items
+    cycling over 2 synthetic frames, perturbed up to 10° / 0.5 m."""
     cfg = load_model_config(tiny_model_yaml)
     world = SyntheticConfig.kitti(**SMALL_WORLD).with_image_size(448, 135)
     frames = [prepare_frame(generate_frame(s, world), cfg) for s in range(2)]
-    samples = PerturbedSamples(frames, cfg, 10.0, 0.5, length=8, seed=1)
-    batch = torch.utils.data.default_collate([samples[i] for i in range(8)])
+    samples = PerturbedSamples(frames, cfg, 10.0, 0.5, length=BATCH, seed=1)
+    batch = torch.utils.data.default_collate([samples[i] for i in range(BATCH)])
+    return cfg, frames, batch
+
+
+def test_loss_falls_on_a_fixed_batch(fixed_batch):
+    """The training smoke test: on one fixed batch, a few steps drive the loss down (that the
+    targets are the right ones is test_training_targets_take_the_start_to_the_ground_truth)."""
+    cfg, _, batch = fixed_batch
+    batch = {k: v[:4] for k, v in batch.items()}  # 4 items learn as surely as 8, in half the time
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
     model = ProjFusion(cfg).train()
     params = list(model.parameters())
     opt = torch.optim.AdamW(params, lr=2e-3)
     weights = torch.ones(6)
-    losses = [train_step(model, batch, opt, None, params, weights)[0] for _ in range(30)]
+    losses = [train_step(model, batch, opt, None, params, weights)[0] for _ in range(15)]
+    assert np.all(np.isfinite(losses)), losses
     assert np.mean(losses[-5:]) < 0.6 * np.mean(losses[:5]), losses
+
+
+def _hat(w):
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def _se3_exp(xi):
+    """SE(3) exponential of ξ = [ω, v], written here: R = I + (sin θ/θ)·W + ((1 − cos θ)/θ²)·W²
+    (Rodrigues), t = V·v with V = I + ((1 − cos θ)/θ²)·W + ((θ − sin θ)/θ³)·W²."""
+    w, v = np.asarray(xi[:3], np.float64), np.asarray(xi[3:], np.float64)
+    th = float(np.linalg.norm(w))
+    W = _hat(w)
+    if th < 1e-8:
+        R, V = np.eye(3) + W, np.eye(3) + W / 2
+    else:
+        A, B, C = np.sin(th) / th, (1 - np.cos(th)) / th**2, (th - np.sin(th)) / th**3
+        R = np.eye(3) + A * W + B * W @ W
+        V = np.eye(3) + B * W + C * W @ W
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, V @ v
+    return T
+
+
+def test_training_targets_take_the_start_to_the_ground_truth(fixed_batch):
+    """The batch's actual targets ξ* satisfy exp(ξ*)·T_init = T_gt (the update is applied on
+    the left, as ``validate`` and the calibrator apply the network's ξ), with an exp map written
+    here; T_init is the frame's ground truth perturbed on the left within the sampled range."""
+    _, frames, batch = fixed_batch
+    T_init = batch["T_init"].double().numpy()
+    T_gt = batch["T_gt"].double().numpy()
+    target = batch["target"].double().numpy()
+    assert T_init.shape == (BATCH, 4, 4) and target.shape == (BATCH, 6)
+    for i in range(BATCH):
+        # the item's ground truth is its frame's (items cycle over the frames)
+        np.testing.assert_allclose(T_gt[i], frames[i % len(frames)].T_gt, atol=1e-6)
+        E = _se3_exp(target[i])
+        R = E[:3, :3]  # a rotation about the target's ω (sanity of the exp map above)
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+        np.testing.assert_allclose(R @ target[i, :3], target[i, :3], atol=1e-12)
+        np.testing.assert_allclose(E @ T_init[i], T_gt[i], atol=2e-5, err_msg=f"item {i}")
+        # not a degenerate batch: the update on the other side misses the ground truth
+        assert np.abs(T_init[i] @ E - T_gt[i]).max() > 1e-2, i
+        # T_init = G·T_gt with G redrawn here by the documented protocol (item i of epoch 0 of
+        # seed 1; draws a, b, ω, t): a ~ U[0, 10°], b ~ U[0, 0.5 m], ω_k ~ U[−a, a],
+        # t_k ~ U[−b, b], G = [exp(ω^) | t]
+        rng = np.random.default_rng(sample_seed(1, 0, i))
+        a = rng.uniform(0.0, np.radians(10.0), 1)
+        b = rng.uniform(0.0, 0.5, 1)
+        w, t = rng.uniform(-a, a, 3), rng.uniform(-b, b, 3)
+        G = _se3_exp(np.concatenate([w, np.zeros(3)]))  # [exp(ω^) | 0]
+        G[:3, 3] = t
+        np.testing.assert_allclose(T_init[i], G @ frames[i % len(frames)].T_gt, atol=1e-6,
+                                   err_msg=f"item {i}")
+    # the items differ: 8 perturbations, not one repeated
+    assert len({tuple(np.round(t, 5)) for t in target}) == BATCH
 
 
 def test_schedule_warmup_cosine_floor():
@@ -68,7 +150,8 @@ def _train_yaml(tmp_path, tiny_model_yaml, **extra) -> str:
                  "cache_dir": str(tmp_path / "scenes")},
         "batch_size": 2, "epochs": 1, "steps_per_epoch": 4, "val_every": 2, "val_frames": 2,
         "checkpoint_every": 2, "warmup_epochs": 0.5, "freeze_image_encoder": False,
-        "freeze_point_encoder": False, "out_dir": str(tmp_path / "run"), "seed": 3, **extra}}
+        "freeze_point_encoder": False, "out_dir": str(tmp_path / "run"), "seed": 3,
+        "threads": 1, **extra}}
     path = tmp_path / "train.yaml"
     path.write_text(yaml.safe_dump(data))
     return str(path)
