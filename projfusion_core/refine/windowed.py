@@ -17,7 +17,8 @@
    range, beyond which its answer means nothing) and taken only if it raises the window's
    objective at every pyramid level (the coarsest, whose wide basin compares far-apart
    extrinsics fairly, and the finer ones, which a single view's coarse map cannot fool);
-4. **refinement** (:func:`refine_extrinsic`) from the chosen start, with the prior at it: the
+4. **refinement** (:func:`refine_extrinsic`) from the chosen start, with the prior at the
+   current estimate (a taken proposal is where the search starts, not what it believes): the
    global stage (several starts, coarse to fine) when the estimate looked off, the proposal
    was taken, nothing was verified yet or a quarter of the window is new since the last one;
    else a polish at the two finest levels. The global stage also searches from the extrinsic
@@ -354,7 +355,9 @@ class WindowedCalibrator:
         extra = [self._anchor] if global_stage else []
         if T_net is not None and not taken and global_stage:
             extra.append(T_net)
-        ref = refine_extrinsic(frames, T_start, T_start, st.search(global_stage), extra)
+        # the prior stays at the current estimate: a proposal is a start, not a belief (the
+        # network answers its training rig; a prior at its answer held a one-view window there)
+        ref = refine_extrinsic(frames, T_start, T_current, st.search(global_stage), extra)
         timings["refine_ms"] = (time.perf_counter() - t3) * 1e3
 
         t4 = time.perf_counter()
