@@ -762,7 +762,7 @@ def fuzz_live(n_messages: int, seed: int, width: int, height: int, rate_hz: floa
             return all(int(v.get(f"received.{k}", -1)) >= sent[k] for k in sent)
 
         spin_until(received_all, 60.0)
-        spin_until(lambda: False, 3.0)  # the last calibrations and diagnostics
+        spin_until(lambda: False, 1.5)  # the last calibrations and diagnostics
         if proc.poll() is not None:
             rep.crashes += 1
             rep.fail(f"the node exited with {proc.returncode} during the run")

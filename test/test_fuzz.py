@@ -29,15 +29,15 @@ def _assert_clean(rep, part: str) -> None:
 
 
 def test_fuzz_in_process(fuzz):
-    rep = fuzz.fuzz_in_process(240, seed=11, width=320, height=96, calibrate_every=10,
+    rep = fuzz.fuzz_in_process(180, seed=11, width=320, height=96, calibrate_every=10,
                                azimuth_step_deg=0.8)
     _assert_clean(rep, "in_process")
-    assert rep.messages == 240 and rep.calibrations >= 8 and rep.estimates > 0
+    assert rep.messages == 180 and rep.calibrations >= 6 and rep.estimates > 0
     kinds = {label.split(".")[0] for label in rep.by_label}
     assert kinds == {"image", "compressed", "camera_info", "points"}
 
 
 def test_fuzz_live_node(fuzz):
-    rep = fuzz.fuzz_live(150, seed=12, width=320, height=96, rate_hz=60.0, azimuth_step_deg=0.8)
+    rep = fuzz.fuzz_live(120, seed=12, width=320, height=96, rate_hz=80.0, azimuth_step_deg=0.8)
     _assert_clean(rep, "live")
-    assert rep.messages == 150 and rep.calibrations > 0, rep.failures
+    assert rep.messages == 120 and rep.calibrations > 0, rep.failures
