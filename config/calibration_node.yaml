@@ -114,6 +114,9 @@ projfusion_calibrator:
       # standard deviations (Mahalanobis, refinement covariance) away from it (>= 0); 3.5 is the
       # 95 % region of 6 dimensions, so a correct extrinsic is kept. Default: 3.5. (runtime)
       deadband_sigma: 3.5
+      # Nothing is accepted from a window of fewer views (>= 1): one view's edges do not fix
+      # an extrinsic; the estimate still appears on ~/extrinsic_raw. Default: 3. (runtime)
+      min_views: 3
 
     # --- temporal fusion (with refine.enabled: false) -----------------------------------------
     # The accepted extrinsic starts at initial_extrinsic and follows the robust SE(3) mean of

@@ -242,7 +242,8 @@ class CalibrationNode(Node):
         self.pipeline.min_confidence = new.min_confidence
         self.pipeline.steps = new.steps
         if any(k.startswith("refine.") for k in changes):
-            self.pipeline.configure_refinement(new.refine_settings(), new.refine_deadband_sigma)
+            self.pipeline.configure_refinement(new.refine_settings(), new.refine_deadband_sigma,
+                                               new.refine_min_views)
         if "period_s" in changes:
             self._timer.timer_period_ns = int(round(new.period_s * 1e9))
         self.get_logger().info("parameters changed: " + ", ".join(

@@ -164,6 +164,10 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "more than this many standard deviations (Mahalanobis, under the refinement's "
               "covariance) away from it (>= 0; 3.5 = the 95 % region in 6 dimensions); "
               "fusion.max_step_* limit each move.", runtime=True),
+    ParamSpec("refine.min_views", "refine_min_views", 3, "views",
+              "Nothing is accepted from a window of fewer views (>= 1): one view's edges do not "
+              "fix an extrinsic (on the 33 single real frames its confidence ranked nothing); "
+              "the estimate still appears on ~/extrinsic_raw.", runtime=True),
     ParamSpec("publish_tf", "publish_tf", False, "",
               "Also broadcast the accepted extrinsic on /tf_static (needs tf2_ros)."),
     ParamSpec("publish_overlay", "publish_overlay", False, "",
@@ -287,6 +291,7 @@ class PipelineParams:
     refine_network: str = "auto"
     refine_detector_margin: float = 0.0
     refine_deadband_sigma: float = 3.5
+    refine_min_views: int = 3
     publish_tf: bool = False
     publish_overlay: bool = False
     sync_slop_s: float = 0.05
@@ -387,6 +392,9 @@ class PipelineParams:
         if not (math.isfinite(self.refine_deadband_sigma) and self.refine_deadband_sigma >= 0):
             raise ValueError(f"parameter 'refine.deadband_sigma': expected >= 0, got "
                              f"{self.refine_deadband_sigma}")
+        if self.refine_min_views < 1:
+            raise ValueError(f"parameter 'refine.min_views': expected >= 1, got "
+                             f"{self.refine_min_views}")
         if self.refine_network not in REFINE_NETWORK_CHOICES:
             raise ValueError(f"parameter 'refine.network': expected one of "
                              f"{REFINE_NETWORK_CHOICES}, got {self.refine_network!r}")

@@ -302,7 +302,7 @@ FUSION_ACCEPT_REASONS = frozenset({"initialized", "moved", "moved_rate_limited",
                                    "within_deadband"})
 #: ``TemporalFusion`` reasons for which the adapter returns None (``last_reason`` says which).
 FUSION_REFUSE_REASONS = frozenset({"low_confidence", "invalid_estimate", "too_few_estimates",
-                                   "no_agreement"})
+                                   "no_agreement", "too_few_views"})
 
 
 class _FusionAdapter:
@@ -694,6 +694,8 @@ class CalibrationPipeline:
                  camera_frame: str = "", lidar_frame: str = "", refiner: Any = None) -> None:
         self.calibrator = calibrator
         self.refiner = refiner
+        #: with a refiner: nothing is accepted from a window of fewer views (``too_few_views``)
+        self.min_views = 1
         if refiner is None and calibrator is None:
             raise ValueError("CalibrationPipeline: needs a calibrator, a refiner or both")
         T0 = np.eye(4) if T_initial is None else T_initial
@@ -739,9 +741,11 @@ class CalibrationPipeline:
             from projfusion_core.refine.windowed import WindowedCalibrator
             network = None if params.refine_network == "never" else base_calibrator(calibrator)
             kwargs["refiner"] = WindowedCalibrator(network, params.refine_settings())
-        return cls(calibrator, T_initial, steps=params.steps,
+        pipe = cls(calibrator, T_initial, steps=params.steps,
                    min_confidence=params.min_confidence, max_stamp_diff_s=params.sync_slop_s,
                    camera_frame=params.camera_frame, lidar_frame=params.lidar_frame, **kwargs)
+        pipe.min_views = int(getattr(params, "refine_min_views", 1))
+        return pipe
 
     # ------------------------------------------------------------------ state
     @property
@@ -792,14 +796,18 @@ class CalibrationPipeline:
         with self._lock:
             return None if self._T_estimate is None else self._T_estimate.copy()
 
-    def configure_refinement(self, settings: Any, deadband_sigma: float | None = None) -> None:
-        """New ``RefineSettings`` (and gate deadband) for a running pipeline."""
+    def configure_refinement(self, settings: Any, deadband_sigma: float | None = None,
+                             min_views: int | None = None) -> None:
+        """New ``RefineSettings`` (and gate deadband, least window views) for a running
+        pipeline."""
         if self.refiner is None:
             return
         with self._process_lock:
             self.refiner.configure(settings)
             if deadband_sigma is not None and hasattr(self.fusion, "deadband_sigma"):
                 self.fusion.deadband_sigma = float(deadband_sigma)
+            if min_views is not None:
+                self.min_views = int(min_views)
 
     @property
     def min_points(self) -> int:
@@ -948,16 +956,22 @@ class CalibrationPipeline:
             previous = self._T_initial if self._T_accepted is None else self._T_accepted
             if self.refiner is not None:
                 self._T_estimate = T_raw.copy()
-            if getattr(self.fusion, "takes_covariance", False):
+            views = est.refinement.get("frames") if self.refiner is not None else None
+            few_views = views is not None and views < self.min_views
+            if few_views:  # the gate does not see it: one view's edges do not fix an extrinsic
+                accepted_T, update = None, None
+                est.fusion_reason = "too_few_views"
+            elif getattr(self.fusion, "takes_covariance", False):
                 accepted_T = self.fusion.update(T_raw.copy(), conf, frame.stamp_ns,
                                                 covariance=getattr(result, "covariance", None))
             else:
                 accepted_T = self.fusion.update(T_raw.copy(), conf, frame.stamp_ns)
-            update = getattr(self.fusion, "last_update", None)
-            reason = getattr(update, "reason", None)
-            est.fusion_reason = reason if reason else (
-                "accepted" if accepted_T is not None
-                else getattr(self.fusion, "last_reason", "") or "not_accepted")
+            if not few_views:
+                update = getattr(self.fusion, "last_update", None)
+                reason = getattr(update, "reason", None)
+                est.fusion_reason = reason if reason else (
+                    "accepted" if accepted_T is not None
+                    else getattr(self.fusion, "last_reason", "") or "not_accepted")
             cov = getattr(self.fusion, "last_covariance", None)
             if cov is not None:
                 cov = np.array(cov, dtype=np.float64).reshape(6, 6)
@@ -968,6 +982,10 @@ class CalibrationPipeline:
                 except FrameRejected as bad:
                     accepted_T = None
                     est.reason, est.detail = "fusion_" + bad.reason, bad.detail
+            elif few_views:
+                est.reason = "too_few_views"
+                est.detail = (f"{views} view(s) in the window; refine.min_views {self.min_views} "
+                              "needed before anything is accepted")
             else:
                 est.reason = getattr(self.fusion, "last_reason", "") or "not_accepted"
                 if est.reason == "low_confidence":

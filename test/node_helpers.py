@@ -79,9 +79,11 @@ def pose(T: np.ndarray) -> list[float]:
 
 
 def geometry_pipeline(T_initial: np.ndarray, **params: Any):
-    """The node's pipeline with the refinement and no network (no model is loaded)."""
+    """The node's pipeline with the refinement and no network (no model is loaded); the gate
+    sees every window from the first view on unless ``refine_min_views`` is given."""
     from ros2_projfusion.params import PipelineParams
     from ros2_projfusion.pipeline import CalibrationPipeline
+    params.setdefault("refine_min_views", 1)
     p = PipelineParams(initial_extrinsic=pose(T_initial), refine_network="never", **params)
     return CalibrationPipeline.from_params(p)
 

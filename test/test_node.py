@@ -61,6 +61,7 @@ def harness(tmp_path_factory):
         # gate, so ~/extrinsic comes at once and ~/extrinsic_cov carries the refinement's
         # covariance); the network path's settings below are reported but unused
         "confidence_hypotheses": 1, "fusion": {"window_size": 3, "min_agree": 1},
+        "refine": {"min_views": 1},  # the gate sees the first view's estimate too
         "publish_overlay": True, "initial_extrinsic": [0.0, -0.1, 0.0, 0.5, -0.5, 0.5, 0.5],
         # the replay runner's ground truth: the node accepts it (and does not calibrate with it)
         "ground_truth_extrinsic": [0.0, -0.08, 0.0, 0.5, -0.5, 0.5, 0.5],

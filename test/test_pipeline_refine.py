@@ -52,12 +52,16 @@ def test_defaults_refine_with_the_network_unwrapped(tmp_path):
 def test_a_drive_is_refined_and_accepted(drive):
     d, frames = drive
     T0 = perturb(d.T_gt, np.array([0.02, -0.02, 0.01, 0.05, -0.05, 0.06]))
-    pipe = geometry_pipeline(T0, min_confidence=0.0)
+    pipe = geometry_pipeline(T0, min_confidence=0.0, refine_min_views=3)
     for i, f in enumerate(frames):
         est = pipe.process(PipelineFrame.from_frame(f, stamp_ns=(i + 1) * S))
-        assert not est.rejected and est.accepted, est.reason
+        # nothing is accepted before the window holds refine.min_views (3) views
+        assert not est.rejected and est.accepted == (i >= 2), est.reason
+        if i < 2:
+            assert est.reason == "too_few_views" and pipe.T_accepted is None
+        else:
+            assert np.all(np.linalg.eigvalsh(est.covariance) > 0)
         assert est.refinement["frames"] == i + 1
-        assert est.covariance is not None and np.all(np.linalg.eigvalsh(est.covariance) > 0)
         np.testing.assert_array_equal(pipe.T_estimate, est.T_raw)
     r, t = errors(pipe.T_estimate, d.T_gt)
     assert r < 0.5 and t < 4.0, (r, t)
