@@ -72,7 +72,9 @@ def test_shipped_defaults_correct_a_drive_through_replay(tmp_path):
     assert replay.main([str(bag), "--params-file", str(params_file), "--out", str(out),
                         "--no-overlays", "--no-progress"]) == 0
     rows = list(csv.DictReader(open(out / "results.csv")))
-    assert len(rows) == FRAMES and all(r["reason"] in ("", "low_confidence") for r in rows)
+    assert len(rows) == FRAMES and all(r["reason"] in ("", "low_confidence", "too_few_views")
+                                       for r in rows)
+    assert {r["reason"] for r in rows[:2]} == {"too_few_views"}  # refine.min_views 3
     last = rows[-1]
     T = _matrix(*(float(last[f"accepted_{k}"]) for k in ("x", "y", "z", "qx", "qy", "qz", "qw")))
     rot, trans = _rot_deg(T[:3, :3], T_gt[:3, :3]), 100 * np.linalg.norm(T[:3, 3] - T_gt[:3, 3])
