@@ -610,11 +610,7 @@ def fuzz_in_process(n_messages: int, seed: int, width: int, height: int,
                     rep.internal_errors += 1
                     rep.fail(f"internal error: {node.pipeline.stats.last_error}")
                 for name, msg in published:
-                    if not message_finite(msg):
-                        rep.nonfinite_published += 1
-                        rep.fail(f"{name} published a non-finite value: {msg}")
-                    if name == "_accepted_pub":
-                        _account_accepted(rep, msg, T_gt, hostile_stamps)
+                    _check_output(rep, name, msg, name == "_accepted_pub", T_gt, hostile_stamps)
             if time_limit_s is not None and time.monotonic() - t0 > time_limit_s:
                 rep.fail(f"stopped at the time limit ({time_limit_s:g} s)")
                 break
@@ -630,6 +626,16 @@ def fuzz_in_process(n_messages: int, seed: int, width: int, height: int,
         rclpy.try_shutdown(context=context)
     rep.seconds = time.monotonic() - t0
     return rep
+
+
+def _check_output(rep: Report, name: str, msg: Any, accepted: bool, T_gt: np.ndarray,
+                  hostile_stamps: dict[int, str]) -> None:
+    """One published message: non-finite values counted; ``~/extrinsic`` accounted."""
+    if not message_finite(msg):
+        rep.nonfinite_published += 1
+        rep.fail(f"{name} published a non-finite value: {msg}")
+    if accepted:
+        _account_accepted(rep, msg, T_gt, hostile_stamps)
 
 
 def _account_accepted(rep: Report, msg: Any, T_gt: np.ndarray,
@@ -788,11 +794,7 @@ def fuzz_live(n_messages: int, seed: int, width: int, height: int, rate_hz: floa
                 rep.fail(f"{rep.expected_rejections} malformed messages sent, "
                          f"{msg_reasons} message rejections counted: {rep.rejected_by_reason}")
         for name, msg in outputs:
-            if not message_finite(msg):
-                rep.nonfinite_published += 1
-                rep.fail(f"{name} published a non-finite value")
-            if name == "extrinsic":
-                _account_accepted(rep, msg, T_gt, hostile_stamps)
+            _check_output(rep, name, msg, name == "extrinsic", T_gt, hostile_stamps)
         node.destroy_node()
     finally:
         rclpy.try_shutdown(context=context)
