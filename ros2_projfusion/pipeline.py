@@ -302,7 +302,7 @@ FUSION_ACCEPT_REASONS = frozenset({"initialized", "moved", "moved_rate_limited",
                                    "within_deadband"})
 #: ``TemporalFusion`` reasons for which the adapter returns None (``last_reason`` says which).
 FUSION_REFUSE_REASONS = frozenset({"low_confidence", "invalid_estimate", "too_few_estimates",
-                                   "no_agreement", "too_few_views"})
+                                   "no_agreement"})
 
 
 class _FusionAdapter:
@@ -512,7 +512,8 @@ def validate_image_content(image: np.ndarray) -> None:
     white (``image_overexposed``), of one grey level (``image_uniform``; these three judged on
     every 3rd pixel of every 3rd row), or without structure at a coarser scale than pixels
     (``image_no_structure``: noise, a test pattern)."""
-    grey = np.asarray(image)[::3, ::3].astype(np.float32).mean(axis=2)
+    full = np.asarray(image).astype(np.float32).mean(axis=2)  # one grey image for all checks
+    grey = full[::3, ::3]
     n = max(1, grey.size)
     dark = np.count_nonzero(grey <= DARK_LEVEL) / n
     if dark >= EXPOSURE_FRACTION:
@@ -526,8 +527,7 @@ def validate_image_content(image: np.ndarray) -> None:
     if std < MIN_GREY_STD:
         raise FrameRejected("image_uniform", f"the image has no contrast (grey standard "
                             f"deviation {std:.2f} < {MIN_GREY_STD:g})")
-    img = np.asarray(image)
-    ratio = structure_ratio(img.astype(np.float32).mean(axis=2))
+    ratio = structure_ratio(full)
     if ratio < MIN_STRUCTURE_RATIO:
         raise FrameRejected("image_no_structure", f"the image has no structure beyond single "
                             f"pixels (coarse/fine gradient ratio {ratio:.3f} < "
@@ -961,12 +961,12 @@ class CalibrationPipeline:
             if few_views:  # the gate does not see it: one view's edges do not fix an extrinsic
                 accepted_T, update = None, None
                 est.fusion_reason = "too_few_views"
-            elif getattr(self.fusion, "takes_covariance", False):
-                accepted_T = self.fusion.update(T_raw.copy(), conf, frame.stamp_ns,
-                                                covariance=getattr(result, "covariance", None))
             else:
-                accepted_T = self.fusion.update(T_raw.copy(), conf, frame.stamp_ns)
-            if not few_views:
+                if getattr(self.fusion, "takes_covariance", False):
+                    accepted_T = self.fusion.update(T_raw.copy(), conf, frame.stamp_ns,
+                                                    covariance=getattr(result, "covariance", None))
+                else:
+                    accepted_T = self.fusion.update(T_raw.copy(), conf, frame.stamp_ns)
                 update = getattr(self.fusion, "last_update", None)
                 reason = getattr(update, "reason", None)
                 est.fusion_reason = reason if reason else (
