@@ -66,6 +66,7 @@ from projfusion_core.geometry import so3_exp_np
 
 __all__ = [
     "lidar_rings",
+    "scan_continuity",
     "lidar_edges",
     "image_edge_map",
     "AlignmentScorer",
@@ -139,6 +140,11 @@ def _scan_order_rings(az: np.ndarray, min_rings: int = 8, max_rings: int = 256,
     return ring
 
 
+#: candidate elevation peaks beyond which a cloud has no rings (real 64-beam KITTI / 32-beam
+#: nuScenes / OpenCalib clouds: 64-116 candidates; 120,000 uniformly scattered points: 1,097)
+MAX_RING_PEAKS = 512
+
+
 def _elevation_rings(el_deg: np.ndarray, rng_m: np.ndarray, bin_deg: float = 0.02,
                      min_range_m: float = 4.0, smooth_bins: float = 1.5,
                      min_peak_frac: float = 0.05, max_valley: float = 0.6) -> np.ndarray:
@@ -167,6 +173,8 @@ def _elevation_rings(el_deg: np.ndarray, rng_m: np.ndarray, bin_deg: float = 0.0
     if peaks.size == 0:
         return np.zeros(el_deg.shape, np.int64)
     peaks = list(peaks[h[peaks] >= min_peak_frac * np.median(h[peaks])])
+    if len(peaks) > MAX_RING_PEAKS:   # no beams: scattered points (one label; merging would
+        return np.zeros(el_deg.shape, np.int64)  # take seconds and find nothing)
 
     def valley(a, b):
         return a + int(np.argmin(h[a:b + 1]))
@@ -188,7 +196,8 @@ def lidar_rings(points: np.ndarray, method: str = "auto") -> np.ndarray:
 
     ``method``: ``"scan_order"`` (the cloud is stored ring by ring; a new ring at each azimuth
     wrap), ``"elevation"`` (cluster elevation angles) or ``"auto"`` (scan order when it looks
-    like one, else elevation). Ring indices are arbitrary labels (not laser ids).
+    like one, else elevation). Ring indices are arbitrary labels (not laser ids). A cloud whose
+    elevations show more than :data:`MAX_RING_PEAKS` candidate beams has none: one label.
     """
     P = np.asarray(points, dtype=np.float64)[:, :3]
     az = np.degrees(np.arctan2(P[:, 1], P[:, 0]))
@@ -203,6 +212,32 @@ def lidar_rings(points: np.ndarray, method: str = "auto") -> np.ndarray:
     r = np.linalg.norm(P, axis=1)
     el = np.degrees(np.arcsin(np.clip(P[:, 2] / np.maximum(r, 1e-9), -1.0, 1.0)))
     return _elevation_rings(el, r)
+
+
+def scan_continuity(points: np.ndarray, rings: np.ndarray | None = None,
+                    max_rel_jump: float = 0.05) -> float:
+    """Fraction of azimuth neighbours along a ring whose ranges differ by less than
+    ``max_rel_jump`` of the nearer one: how much a cloud looks like a scan of surfaces.
+
+    A spinning LiDAR's ring sweeps over surfaces, so most neighbours are at nearly the same range
+    (measured: 0.81-0.97 on the real KITTI, nuScenes and OpenCalib frames, 0.99 on synthetic
+    scans); points scattered at random ranges are not (0.12 for a uniform cloud in a 100 m
+    cube). ``points``: N×3+, LiDAR frame, finite; ``rings``: labels (default
+    :func:`lidar_rings`). 0.0 for fewer than 3 points."""
+    P = np.asarray(points, dtype=np.float64)[:, :3]
+    if len(P) < 3:
+        return 0.0
+    if rings is None:
+        rings = lidar_rings(P)
+    r = np.linalg.norm(P, axis=1)
+    az = np.arctan2(P[:, 1], P[:, 0])
+    order = np.lexsort((az, np.asarray(rings)))
+    same_ring = np.asarray(rings)[order][1:] == np.asarray(rings)[order][:-1]
+    rr = r[order]
+    near = np.maximum(np.minimum(rr[1:], rr[:-1]), 0.1)
+    smooth = np.abs(np.diff(rr)) < max_rel_jump * near
+    n = int(np.count_nonzero(same_ring))
+    return float(np.count_nonzero(smooth & same_ring)) / n if n else 0.0
 
 
 @dataclass

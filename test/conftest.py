@@ -37,6 +37,16 @@ def require_shared(relpath: str | os.PathLike = "") -> Path:
     return p
 
 
+@pytest.fixture(scope="session")
+def real_frames():
+    """The 11 real frames of ../shared/data/real (KITTI, nuScenes, OpenCalib), loaded once."""
+    from projfusion_core.data.real import load_real_frames
+
+    frames = load_real_frames(require_shared("data/real"))
+    assert len(frames) == 11
+    return frames
+
+
 @pytest.fixture
 def shared_dir() -> Path:
     """The ``../shared`` directory (skip-or-fail like :func:`require_shared` if absent)."""

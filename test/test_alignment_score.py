@@ -10,7 +10,7 @@ import pytest
 from projfusion_core.alignment_score import (AlignmentScorer, alignment_score, auroc,
                                              fixed_magnitude_perturbations, lidar_edges,
                                              lidar_rings, local_optimality, miscalibration_auroc,
-                                             probe_perturbations)
+                                             probe_perturbations, scan_continuity)
 from projfusion_core.data.frame import Frame
 from projfusion_core.geometry import so3_exp_np, so3_log_np
 
@@ -108,6 +108,22 @@ def test_rings_from_elevations_and_from_scan_order():
     np.testing.assert_array_equal(scan, np.repeat(np.arange(12), az.size))
     with pytest.raises(ValueError):
         lidar_rings(d[np.random.default_rng(0).permutation(len(d))] * 20, method="scan_order")
+
+
+def test_scan_continuity_of_hand_made_rings():
+    """12 rings of 720 points: at one range everywhere every neighbour pair is smooth (1.0);
+    ranges alternating 10 m / 20 m none is (0.0); one jump per ring in 720 costs 1/719."""
+    el_r = np.radians(np.linspace(-10, 10, 12))
+    az = np.radians(np.arange(-180.0, 180.0, 0.5))
+    E, A = np.meshgrid(el_r, az, indexing="ij")
+    d = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3)
+    rings = np.repeat(np.arange(12), az.size)
+    assert scan_continuity(d * 20.0, rings) == 1.0
+    alternating = np.where(np.arange(len(d)) % 2 == 0, 10.0, 20.0)[:, None]
+    assert scan_continuity(d * alternating, rings) == 0.0
+    step = np.where(np.tile(np.arange(az.size), 12) < 360, 10.0, 20.0)[:, None]
+    assert scan_continuity(d * step, rings) == pytest.approx(1.0 - 1.0 / (az.size - 1))
+    assert scan_continuity(d[:2] * 20.0) == 0.0  # too few points to tell
 
 
 def test_lidar_edges_are_the_foreground_side_of_the_wall_edge():
@@ -226,18 +242,6 @@ def test_miscalibration_auroc_on_the_synthetic_scene():
 # ---------------------------------------------------------------------------------------------
 # real frames
 # ---------------------------------------------------------------------------------------------
-
-@pytest.fixture(scope="module")
-def real_frames():
-    from conftest import require_shared
-
-    from projfusion_core.data.real import load_real_frames
-
-    root = require_shared("data/real")
-    frames = load_real_frames(root)
-    assert len(frames) == 11
-    return frames
-
 
 @pytest.fixture(scope="module")
 def real_scorers(real_frames):
