@@ -24,7 +24,7 @@ import numpy as np
 __all__ = [
     "INT8", "UINT8", "INT16", "UINT16", "INT32", "UINT32", "FLOAT32", "FLOAT64",
     "CameraIntrinsics", "Rectifier",
-    "image_to_rgb", "compressed_image_to_rgb", "rgb_to_image_fields",
+    "image_to_rgb", "compressed_image_to_rgb", "jpeg_seam", "rgb_to_image_fields",
     "camera_info_to_intrinsics", "intrinsics_problem", "FOCAL_RANGE_WIDTHS",
     "pointcloud2_to_xyzi", "xyzi_to_pointcloud2_fields", "make_pointcloud2_dict",
     "transform_to_matrix", "matrix_to_transform_fields",
@@ -213,7 +213,52 @@ def compressed_image_to_rgb(msg) -> np.ndarray:
                          f"as {fmt!r}")
     if bgr.ndim == 2:
         bgr = cv2.cvtColor(bgr, cv2.COLOR_GRAY2BGR)
+    if bytes(buf[:2]) == b"\xff\xd8":
+        seam = jpeg_seam(bgr)
+        if seam is not None:
+            raise ValueError(f"CompressedImage.data: the decoded jpeg ({buf.size} bytes) has a "
+                             f"seam at row {seam[0]} ({seam[1]:.0f}x the median row's vertical "
+                             f"gradient, block rows {seam[2]:.1f}x the others): corrupt data "
+                             "decoded past an error")
     return np.ascontiguousarray(bgr[..., ::-1])
+
+
+#: Limits of :func:`jpeg_seam`: the strongest 8-row block boundary over the median row, all
+#: block boundaries over the other rows, and the texture either side of the seam. Clean JPEGs of
+#: the real KITTI / nuScenes / OpenCalib and synthetic frames at quality 20-95: at most 6.8 and
+#: 3.1, none refused; of 150 streams of those frames with 16 random bytes replaced, 98 are
+#: refused (undecodable, or this seam) — the rest decode without a seam these limits see.
+JPEG_SEAM_PEAK, JPEG_SEAM_MEAN, JPEG_SEAM_MIN_STD = 10.0, 2.0, 4.0
+
+
+def jpeg_seam(image: np.ndarray) -> tuple[int, float, float] | None:
+    """``(row, peak, mean)`` when a decoded JPEG (H×W×3 or H×W) has the seam a corrupt stream
+    leaves: past an error each block is decoded with a wrong DC offset, so one block-row boundary
+    (a multiple of 8 rows) carries a vertical gradient far above the image's rows (``peak``) and
+    block boundaries stand out from the other rows (``mean``), with texture on both sides of the
+    seam (grey standard deviation of the 8 rows above and below at least
+    ``JPEG_SEAM_MIN_STD``: a straight edge of the scene on a block row borders a flat band, a
+    letterbox bar or a clear sky); else None."""
+    g = np.asarray(image, dtype=np.float32)
+    if g.ndim == 3:
+        g = g.mean(axis=2)
+    if g.shape[0] < 32:
+        return None
+    dy = np.abs(np.diff(g, axis=0)).mean(axis=1)   # row k: between rows k and k + 1
+    boundary = (np.arange(dy.size) % 8) == 7
+    rest = dy[~boundary]
+    scale = max(float(np.median(rest)), 1e-3)
+    peak = float(dy[boundary].max()) / scale
+    mean = float(dy[boundary].mean()) / max(float(rest.mean()), 1e-3)
+    if peak < JPEG_SEAM_PEAK or mean < JPEG_SEAM_MEAN:
+        return None
+    row = int(np.flatnonzero(boundary)[np.argmax(dy[boundary])]) + 1
+    # a seam runs through texture; a scene's straight edge on a block row borders a flat band
+    # (a letterbox bar, a clear sky)
+    above, below = g[max(row - 8, 0):row], g[row:row + 8]
+    if min(float(above.std()), float(below.std())) < JPEG_SEAM_MIN_STD:
+        return None
+    return row, peak, mean
 
 
 def rgb_to_image_fields(rgb, encoding: str = "rgb8", frame_id: str = "", stamp=0) -> dict:

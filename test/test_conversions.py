@@ -287,6 +287,49 @@ def test_compressed_jpeg(mk, fmt):
     assert np.abs(out.astype(int) - rgb).mean() < 4  # lossy, but channels in RGB order
 
 
+def _scene(seed: int = 0, h: int = 184, w: int = 320) -> np.ndarray:
+    """A smooth image with a few rectangles (edges not on 8-pixel rows)."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:h, 0:w]
+    img = 90 + 40 * np.sin(xx / 23.0) + 30 * np.cos(yy / 17.0)
+    for _ in range(8):
+        y0, x0 = rng.integers(0, h - 30), rng.integers(0, w - 40)
+        img[y0:y0 + rng.integers(5, 30), x0:x0 + rng.integers(5, 40)] += rng.uniform(-60, 60)
+    return np.repeat(np.clip(img, 0, 255).astype(np.uint8)[..., None], 3, axis=2)
+
+
+def test_a_jpeg_decoded_past_corrupt_data_is_refused(mk):
+    """Bytes of the entropy-coded data overwritten: libjpeg decodes past the error with wrong
+    block offsets (a seam at a block row); the message is refused. Clean JPEGs of the same scene
+    at quality 20-95, and one with a black bar 16 rows high (an edge on a block row), pass."""
+    import cv2
+
+    img = _scene()
+    for q in (20, 50, 95):
+        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, q])
+        C.compressed_image_to_rgb(mk.compressed(format="jpeg", data=buf.tobytes()))
+    bar = img.copy()
+    bar[:16] = 0
+    C.compressed_image_to_rgb(mk.compressed(format="jpeg", data=_encode(bar, ".jpg")))
+    data = _encode(img, ".jpg")
+    start = data.find(b"\xff\xda") + 20           # past the start-of-scan header
+    bad = bytearray(data)
+    bad[start + (len(data) - start) // 3] ^= 0x5A  # one byte a third into the scan
+    with pytest.raises(ValueError, match=r"CompressedImage\.data: .*seam at row \d+"):
+        C.compressed_image_to_rgb(mk.compressed(format="jpeg", data=bytes(bad)))
+
+
+def test_jpeg_seam_on_a_hand_made_offset():
+    """An image whose lower part is brighter by 40 grey levels from row 64 on (what a wrong DC
+    offset does) has its seam found at row 64; the image without the offset has none."""
+    img = _scene(1).astype(np.float32)
+    assert C.jpeg_seam(img) is None
+    shifted = img.copy()
+    shifted[64:] += 40.0
+    found = C.jpeg_seam(shifted)
+    assert found is not None and found[0] == 64
+
+
 @pytest.mark.parametrize("fmt, data, field", [
     ("tiff", b"\x89PNG....", "CompressedImage.format"),
     ("png", b"definitely not a png", "CompressedImage.data"),
