@@ -12,7 +12,8 @@ Each window gives the errors against the drive's ground truth of
 * ``network``: the network alone on the window's last frame from the start (3 steps),
 * ``refined``: the windowed calibrator's final estimate,
 * ``accepted``: the extrinsic the node's gate (``RefinementGate``: ``--min-confidence``, the
-  3.5-σ deadband, 0.5° / 2 cm a frame) has accepted at the end, starting at the start,
+  3.5-σ deadband, 0.5° / 2 cm a frame, moves backed by the window's views, nothing from
+  fewer than 3 views) has accepted at the end, starting at the start,
 
 and, for synthetic drives, ``nominal_baseline``: the error of answering the nominal rig (what a
 model that learnt the training rig would say). The confidence is the one the node would
@@ -116,13 +117,15 @@ def iter_drives(dataset: str, root: str | None, seed: int, drives: int, window: 
 def evaluate_windows(windowed_factory, network: Any, drives, perturb_range: tuple[float, float],
                      seed: int, steps: int = 3, progress: bool = True,
                      every_frame: bool = False, gate_factory=None,
-                     confidence_threshold: float = 0.5) -> dict:
+                     confidence_threshold: float = 0.5, min_views: int = 3) -> dict:
     """Run every window (see the module docstring). ``windowed_factory()`` makes a fresh
     ``WindowedCalibrator`` per window; ``network`` (or None) gives the ``network`` stage;
     ``gate_factory(T_start)`` (or None) the node's gate, whose accepted extrinsic at the end of
     the window is the ``accepted`` stage (what ``~/extrinsic`` would say);
     ``confidence_threshold``: the gate the confidence block reports against (the node's
-    ``min_confidence``). With
+    ``min_confidence``); as in the node, the gate sees no estimate of a window of fewer than
+    ``min_views`` views (``refine.min_views``) and moves only where the window's views back the
+    move (``WindowedCalibrator.supports``). With
     ``every_frame`` the result's ``frame_rows`` hold the estimate after every earlier frame of
     each window too (partly filled windows, as the node publishes them)."""
     rng = np.random.default_rng([int(seed), 0xA11])
@@ -146,8 +149,9 @@ def evaluate_windows(windowed_factory, network: Any, drives, perturb_range: tupl
         for i, f in enumerate(frames):
             est = wc.update(f.image, f.points, f.K, drive.stamp_ns(i), T, steps=steps)
             T = est.T_cl
-            if gate is not None:
-                gate.update(T, est.confidence, est.covariance, drive.stamp_ns(i) * 1e-9)
+            if gate is not None and est.window["frames"] >= min_views:
+                gate.update(T, est.confidence, est.covariance, drive.stamp_ns(i) * 1e-9,
+                            support=wc.supports)
             update_ms.append(est.timings["window_update_ms"] + est.timings["evidence_ms"])
             if every_frame and i < len(frames) - 1:
                 frame_rows.append({"window": w, "drive": drive.name, "frame": i,

@@ -37,6 +37,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
@@ -55,6 +56,8 @@ REASON_DEADBAND = "within_deadband"
 REASON_INITIALIZED = "initialized"
 REASON_MOVED = "moved"
 REASON_MOVED_LIMITED = "moved_rate_limited"
+# reported by RefinementGate.update when the views of the estimate's window do not back a move
+REASON_VIEWS_DISAGREE = "views_disagree"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -230,7 +233,8 @@ class FusionUpdate:
     ``accepted_T``: the accepted extrinsic after this update (4×4 copy; None until one is known —
     no ``T_initial`` and no agreeing window yet); ``changed``: whether this update moved it;
     ``reason``: one of ``low_confidence``, ``invalid_estimate``, ``too_few_estimates``,
-    ``no_agreement``, ``within_deadband``, ``initialized``, ``moved``, ``moved_rate_limited``;
+    ``no_agreement``, ``within_deadband``, ``initialized``, ``moved``, ``moved_rate_limited``
+    (and :class:`RefinementGate`'s ``views_disagree``);
     ``covariance``: 6×6 window spread (module docstring; order x y z rot_x rot_y rot_z);
     ``inliers``: number of window inliers; ``window``: number of estimates in the window;
     ``mean_T``: the window's robust mean (None when the window is empty); ``agree``: inliers
@@ -419,7 +423,9 @@ class RefinementGate:
     is confirmed as it is), by at most ``max_step_rot_deg`` / ``max_step_trans_m`` per update
     (``moved_rate_limited``; a move goes on, deadband or not, until a step reaches the
     estimate): a correct initial extrinsic is kept, not replaced by an estimate
-    that agrees with it within its uncertainty. Without ``T_initial`` the first passing
+    that agrees with it within its uncertainty. A move is made only when the ``support``
+    given to :meth:`update` (if any) backs it (else ``views_disagree``: nothing moves). Without
+    ``T_initial`` the first passing
     estimate is adopted (``initialized``). The reported covariance is the accepted
     extrinsic's (see :meth:`update`), the estimate's part floored at ``min_std_trans_m`` /
     ``min_std_rot_deg`` per axis; before any estimate passed, a "barely known" 5 cm / 2°.
@@ -458,11 +464,16 @@ class RefinementGate:
         return c + np.diag(np.maximum(floor - d, 0.0))
 
     def update(self, T: np.ndarray, confidence: float, covariance: np.ndarray,
-               stamp_s: float | None = None) -> FusionUpdate:
+               stamp_s: float | None = None,
+               support: Callable[[np.ndarray, np.ndarray], bool] | None = None) -> FusionUpdate:
         """Gate one estimate ``T`` with its ``confidence`` and 6×6 ``covariance``. The returned
         covariance is that of the ACCEPTED extrinsic: the estimate's (floored) widened by the
         outer product of what still separates the two (inside the deadband, or while a
-        rate-limited move goes on); after a refused estimate, the last one reported."""
+        rate-limited move goes on); after a refused estimate, the last one reported.
+
+        ``support(T_new, T_accepted)``: whether the evidence behind ``T`` backs moving the
+        accepted extrinsic to ``T_new`` (the rate-limited step); a move it does not back is
+        refused (``views_disagree``)."""
         T = np.asarray(T, dtype=np.float64)
         cov = np.asarray(covariance, dtype=np.float64).reshape(6, 6)
         ok = _is_rigid(T) and math.isfinite(float(confidence)) and np.isfinite(cov).all()
@@ -482,6 +493,9 @@ class RefinementGate:
         # once it moves, it follows the estimates until a step reaches one (hysteresis: a move
         # does not stop at the deadband's edge)
         new, limited = step_towards(self._accepted, T, self.max_step_rot_deg, self.max_step_trans_m)
+        if support is not None and not support(new, self._accepted):
+            return FusionUpdate(self.accepted_T, False, REASON_VIEWS_DISAGREE,
+                                self._last_report(), 0, 1, T.copy(), 0)
         self._accepted = new
         self._moving = limited
         return self._done(True, REASON_MOVED_LIMITED if limited else REASON_MOVED, est_cov, T)

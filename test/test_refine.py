@@ -257,26 +257,35 @@ def test_the_refinement_from_the_reference_stays_on_the_real_drive():
     """The shared real KITTI drive: started at the reference calibration, ten views spread over
     the drive keep the estimate near it (measured 0.26° / 2.4 cm: the edge objective's optimum
     on this drive lies ~0.2° in roll from the reference); from a fixed 2° / 10 cm start the
-    error shrinks to L2."""
+    error shrinks to L2. (Nine views join the window as evidence, the tenth is an update: one
+    global refinement of the full window, what the per-frame updates end in. The evidence is
+    cropped once, around the 2° / 10 cm start; the objective is exact within 15° of the crop.)"""
     from projfusion_core.data.kitti import KittiOdometry
     ds = KittiOdometry(require_shared("data/sequences/kitti_raw_2011_09_26"))
     idx = spread_indices(len(ds), 10, np.random.default_rng(0))
     frames = [ds[i] for i in idx]
     T_gt = ds.T_gt
 
+    # 2°/10 cm: 1.2° about x, 1.6° about y, 6 / −6 / 5 cm
+    T_start = perturb(T_gt, np.array([0.021, -0.028, 0.0, 0.06, -0.06, 0.05]))
+    maker = WindowedCalibrator(None, RefineSettings(network="never"))
+    evidence = [maker.evidence(f.image, f.points, f.K, T_start, k * 100_000_000)
+                for k, f in enumerate(frames[:-1])]
+
     def run(T0):
         wc = WindowedCalibrator(None, RefineSettings(network="never"))
-        T = T0
-        for k, f in enumerate(frames):
-            T = wc.update(f.image, f.points, f.K, k * 100_000_000, T).T_cl
-        return T
+        for ev in evidence:
+            assert wc.window.add(ev) in ("added", "replaced_similar")
+        f = frames[-1]
+        est = wc.update(f.image, f.points, f.K, len(frames) * 100_000_000, T0)
+        assert est.features["global_stage"] and est.window["frames"] >= 8
+        return est.T_cl
 
     r, t = errors(run(T_gt), T_gt)
     assert r < 0.35 and t < 3.0, (r, t)
-    # 2°/10 cm: 1.2° about x, 1.6° about y, 6 / −6 / 5 cm
-    T0 = perturb(T_gt, np.array([0.021, -0.028, 0.0, 0.06, -0.06, 0.05]))
-    assert errors(T0, T_gt) > (1.9, 9.5)
-    r, t = errors(run(T0), T_gt)
+    r0, t0 = errors(T_start, T_gt)
+    assert r0 > 1.9 and t0 > 9.5, (r0, t0)
+    r, t = errors(run(T_start), T_gt)
     assert r < 0.5 and t < 5.0, (r, t)
 
 
@@ -314,6 +323,64 @@ def test_refinement_gate_deadband_rate_limit_and_floor():
     g = RefinementGate(min_confidence=0.5)
     assert g.update(near, 0.9, cov).reason == "initialized"
     np.testing.assert_allclose(g.accepted_T, near)
+
+
+def test_refinement_gate_moves_only_where_the_support_backs_the_step():
+    """``support(T_new, T_accepted)`` is asked with the rate-limited step; a move it does not
+    back is refused (views_disagree) and the accepted extrinsic stays; estimates inside the
+    deadband are confirmed without asking."""
+    T0 = np.eye(4)
+    cov = np.diag([0.01 ** 2] * 3 + [math.radians(0.1) ** 2] * 3)
+    far = se3_exp_np(np.array([0, 0, 0, 0.2, 0, 0]))
+    asked = []
+
+    def refuse(T_new, T_old):
+        asked.append((T_new.copy(), T_old.copy()))
+        return False
+
+    g = RefinementGate(T_initial=T0)
+    u = g.update(far, 0.9, cov, support=refuse)
+    assert u.reason == "views_disagree" and not u.changed
+    np.testing.assert_array_equal(g.accepted_T, T0)
+    np.testing.assert_allclose(asked[0][0][:3, 3], [0.02, 0, 0], atol=1e-12)  # the step
+    np.testing.assert_array_equal(asked[0][1], T0)
+    near = se3_exp_np(np.array([0, 0, 0, 0.01, 0, 0]))
+    assert g.update(near, 0.9, cov, support=refuse).reason == "within_deadband"
+    assert len(asked) == 1
+    u = g.update(far, 0.9, cov, support=lambda T_new, T_old: True)
+    assert u.reason == "moved_rate_limited"
+    np.testing.assert_allclose(g.accepted_T[:3, 3], [0.02, 0, 0], atol=1e-12)
+
+
+def _lying_evidence(wc, f, T_gt, T_claim, stamp_ns):
+    """The evidence of frame ``f`` with its points moved so that ``T_claim`` aligns them as
+    ``T_gt`` aligns the real ones: a view whose own optimum is ``T_claim``."""
+    pts = np.asarray(f.points, dtype=np.float64).copy()
+    M = np.linalg.inv(T_claim) @ T_gt
+    pts[:, :3] = pts[:, :3] @ M[:3, :3].T + M[:3, 3]
+    return wc.evidence(f.image, pts, f.K, T_gt, stamp_ns)
+
+
+def test_window_support_needs_most_views_and_more_than_the_newest(drive):
+    """Views rendered at the truth back a move from 1.7°/9 cm off towards the truth and not the
+    way back; a newest view that claims the wrong extrinsic backs its claim alone (half of a
+    two-view window), which is not enough: the other view must too."""
+    d, frames = drive
+    T_gt = d.T_gt
+    T_off = perturb(T_gt, XI)
+    wc = WindowedCalibrator(None, RefineSettings(network="never"))
+    for i, f in enumerate(frames[:3]):
+        wc.window.add(wc.evidence(f.image, f.points, f.K, T_gt, (i + 1) * 10 ** 8))
+    to_truth, away = wc.support(T_gt, T_off), wc.support(T_off, T_gt)
+    assert to_truth["backed"] and to_truth["fraction"] == 1.0, to_truth
+    assert not away["backed"] and away["fraction"] == 0.0 and away["gain_without_newest"] < 0
+    wc = WindowedCalibrator(None, RefineSettings(network="never"))
+    wc.window.add(wc.evidence(frames[0].image, frames[0].points, frames[0].K, T_gt, 10 ** 8))
+    wc.window.add(_lying_evidence(wc, frames[1], T_gt, T_off, 2 * 10 ** 8))
+    claim = wc.support(T_off, T_gt)
+    assert claim["views"] == 2 and claim["fraction"] == 0.5, claim
+    assert claim["gain_without_newest"] < 0 and not claim["backed"]
+    assert not wc.supports(T_off, T_gt) and wc.last_support == claim
 
 
 def test_window_optimality_is_higher_at_the_truth(drive):

@@ -54,7 +54,7 @@ from .window import EvidenceWindow
 
 __all__ = ["RefineSettings", "WindowEstimate", "WindowedCalibrator", "REFINE_FEATURES", "NoEvidence",
            "NETWORK_MODES", "window_optimality", "default_refine_mapping", "load_refine_mapping",
-           "SHIPPED_MAPPING"]
+           "SHIPPED_MAPPING", "SUPPORT_MIN_FRACTION"]
 
 NETWORK_MODES = ("auto", "always", "never")
 #: features of the refinement's confidence (see :meth:`WindowedCalibrator.features`)
@@ -65,6 +65,9 @@ REFINE_FEATURES = ("window_margin", "log_frames", "log_std_trans_cm", "log_std_r
 NO_RUNNER_UP_GAP = 1e-2
 #: updates over which the drift feature measures how far the estimate still moves
 DRIFT_UPDATES = 5
+#: :meth:`WindowedCalibrator.supports`: the least fraction of the window's views whose own score
+#: a move must raise
+SUPPORT_MIN_FRACTION = 0.5
 #: the shipped, fitted mapping (``python -m projfusion_core.refine.fit_confidence``)
 SHIPPED_MAPPING = Path(__file__).resolve().parents[1] / "weights" / "refine_confidence.json"
 
@@ -248,6 +251,8 @@ class WindowedCalibrator:
         self._history: list[np.ndarray] = []
         self._runner_up_gap = NO_RUNNER_UP_GAP
         self.last: WindowEstimate | None = None
+        #: the latest :meth:`support` asked through :meth:`supports`
+        self.last_support: dict | None = None
 
     def reset(self) -> None:
         """Forget the window and everything built on it (verification, anchor, history)."""
@@ -384,6 +389,36 @@ class WindowedCalibrator:
                              timings=timings)
         self.last = est
         return est
+
+    def support(self, T_new: np.ndarray, T_old: np.ndarray) -> dict:
+        """What the window's views say of moving the extrinsic from ``T_old`` to ``T_new``
+        (4×4 ``T_cl``), each view on its own, at the finest pyramid level.
+
+        Returns ``{"views", "fraction"`` (of views whose own score is higher at ``T_new``),
+        ``"gain_without_newest"`` (the summed score change of all views but the newest: the
+        frame an update is published on), ``"backed"``: a fraction of at least
+        :data:`SUPPORT_MIN_FRACTION` and, from two views on, a positive gain without the
+        newest view}``. (How many views an accepted estimate needs is the pipeline's
+        ``refine.min_views``: a one-view window is judged by its view alone.)"""
+        frames = self.window.frames
+        if not frames:
+            return {"views": 0, "fraction": 0.0, "gain_without_newest": 0.0, "backed": False}
+        T_old = np.asarray(T_old, dtype=np.float64)
+        G = np.stack([np.eye(4), np.asarray(T_new, dtype=np.float64) @ np.linalg.inv(T_old)])
+        V = WindowObjective(frames, len(frames[0].levels) - 1, T_old).per_frame_values(G)
+        gain = V[1] - V[0]
+        newest = int(np.argmax([f.stamp_ns for f in frames]))
+        without = float(gain.sum() - gain[newest])
+        fraction = float(np.mean(gain > 0))
+        return {"views": len(frames), "fraction": fraction, "gain_without_newest": without,
+                "backed": fraction >= SUPPORT_MIN_FRACTION and (len(frames) < 2 or without > 0)}
+
+    def supports(self, T_new: np.ndarray, T_old: np.ndarray) -> bool:
+        """Whether the window backs moving the extrinsic from ``T_old`` to ``T_new``: at least
+        :data:`SUPPORT_MIN_FRACTION` of its views score higher there, and the views without the
+        newest one do too (no single frame moves it; see :meth:`support`)."""
+        self.last_support = self.support(T_new, T_old)
+        return bool(self.last_support["backed"])
 
     def _motion_features(self, T: np.ndarray, T_current: np.ndarray) -> dict:
         """How far this update moved the estimate, and how far it moved over the last
