@@ -43,7 +43,7 @@ __all__ = ["FrameRejected", "PipelineFrame", "Estimate", "PipelineStats", "Fusio
            "ThresholdFusion", "TemporalFusionAdapter", "RefinementGateAdapter",
            "CalibrationPipeline", "REJECT_REASONS",
            "FUSION_ACCEPT_REASONS", "FUSION_REFUSE_REASONS", "validate_intrinsics",
-           "validate_image", "validate_image_content", "validate_points", "validate_frame", "check_transform",
+           "validate_image", "validate_image_content", "validate_points", "usable_points", "validate_frame", "check_transform",
            "message_error_reason", "default_confidence", "load_calibrator",
            "with_confidence", "fusion_from_params", "base_calibrator", "refinement_summary"]
 
@@ -54,7 +54,7 @@ REJECT_REASONS = {
     "bad_intrinsics": "K is not a finite camera matrix with fx, fy > 0, or D is not finite",
     "bad_image": "the image is not H×W×3 uint8",
     "image_too_dark": "nearly all of the image is black (lens covered, night, dead camera)",
-    "image_overexposed": "nearly all of the image is saturated white (blinded, overexposed)",
+    "image_overexposed": "40 % or more of the image is clipped white (blinded, overexposed)",
     "image_uniform": "the image has no contrast (one grey level: a frozen or blank camera)",
     "image_no_structure": "the image has no structure beyond single pixels (sensor noise, a "
                           "test pattern)",
@@ -62,6 +62,9 @@ REJECT_REASONS = {
     "bad_points": "the points are not an N×3/N×4 array",
     "empty_cloud": "the point cloud has no (finite) points",
     "too_few_points": "fewer finite points than the network needs",
+    "points_out_of_range": "no finite point within 1 km: not a LiDAR scan in metres",
+    "points_no_scan_structure": "the ranges jump between most neighbours along the rings: "
+                                "scattered points, not a scan of surfaces",
     "stamps_far_apart": "image and point cloud stamps differ by more than the limit",
     "out_of_order": "the frame is older than the previous one (bag loop, clock reset)",
     "rectification_failed": "undistortion of the image failed",
@@ -302,7 +305,7 @@ FUSION_ACCEPT_REASONS = frozenset({"initialized", "moved", "moved_rate_limited",
                                    "within_deadband"})
 #: ``TemporalFusion`` reasons for which the adapter returns None (``last_reason`` says which).
 FUSION_REFUSE_REASONS = frozenset({"low_confidence", "invalid_estimate", "too_few_estimates",
-                                   "no_agreement"})
+                                   "no_agreement", "views_disagree"})
 
 
 class _FusionAdapter:
@@ -433,10 +436,14 @@ class RefinementGateAdapter(_FusionAdapter):
         self.fusion.deadband_sigma = float(value)
 
     def update(self, estimate: np.ndarray, confidence: float, stamp_ns: int,
-               covariance: np.ndarray | None = None) -> np.ndarray | None:
+               covariance: np.ndarray | None = None,
+               support: Callable[[np.ndarray, np.ndarray], bool] | None = None
+               ) -> np.ndarray | None:
+        """``support(T_new, T_accepted)``: whether the estimate's evidence backs a move (the
+        refinement's :meth:`~projfusion_core.refine.WindowedCalibrator.supports`)."""
         cov = PRIOR_COVARIANCE if covariance is None else covariance
         return self._record(self.fusion.update(estimate, float(confidence), cov,
-                                               int(stamp_ns) * 1e-9))
+                                               int(stamp_ns) * 1e-9, support=support))
 
     def forget_window(self) -> None:
         """Nothing to forget: the gate keeps no window (the refinement's window is cleared)."""
@@ -486,6 +493,15 @@ def validate_image(image: np.ndarray, intr: CameraIntrinsics | None) -> None:
 #: synthetic scenes: 0.35-0.66; uniform noise 0.06, one-pixel stripes 0).
 DARK_LEVEL, WHITE_LEVEL, EXPOSURE_FRACTION, MIN_GREY_STD = 8, 247, 0.95, 2.0
 MIN_STRUCTURE_RATIO = 0.15
+#: the fraction of clipped-white pixels that rejects an image: the border of a clipped region is
+#: the exposure's edge, not the scene's (real KITTI, nuScenes and OpenCalib frames: at most 17 %
+#: clipped, the KITTI drive 16 %). A dark image is only rejected when (nearly) all black: night
+#: scenes are dark without false edges.
+CLIPPED_FRACTION = 0.40
+#: Limits of :func:`usable_points`: the farthest plausible return (no automotive LiDAR measures
+#: beyond a few hundred metres), and the least :func:`scan_continuity` of a cloud of at least
+#: ``MIN_SCAN_POINTS`` points (real frames 0.81-0.97, synthetic scans 0.99, random points 0.13).
+MAX_RANGE_M, MIN_SCAN_CONTINUITY, MIN_SCAN_POINTS = 1000.0, 0.4, 100
 
 
 def structure_ratio(grey: np.ndarray) -> float:
@@ -511,7 +527,8 @@ def validate_image_content(image: np.ndarray) -> None:
     """FrameRejected for an image that shows nothing: ≥ 95 % black (``image_too_dark``), ≥ 95 %
     white (``image_overexposed``), of one grey level (``image_uniform``; these three judged on
     every 3rd pixel of every 3rd row), or without structure at a coarser scale than pixels
-    (``image_no_structure``: noise, a test pattern)."""
+    (``image_no_structure``: noise, a test pattern) — and one with structure but ≥ 40 % clipped
+    white (``image_overexposed``: the clipped region's border is no edge of the scene)."""
     full = np.asarray(image).astype(np.float32).mean(axis=2)  # one grey image for all checks
     grey = full[::3, ::3]
     n = max(1, grey.size)
@@ -532,6 +549,10 @@ def validate_image_content(image: np.ndarray) -> None:
         raise FrameRejected("image_no_structure", f"the image has no structure beyond single "
                             f"pixels (coarse/fine gradient ratio {ratio:.3f} < "
                             f"{MIN_STRUCTURE_RATIO:g}): sensor noise or a test pattern")
+    if white >= CLIPPED_FRACTION:   # an image with structure, but much of it clipped
+        raise FrameRejected("image_overexposed", f"{100 * white:.0f} % of the image is clipped "
+                            f"white (grey >= {WHITE_LEVEL}; limit {100 * CLIPPED_FRACTION:.0f} %): "
+                            "blinded (sun, headlights) or overexposed")
 
 
 def validate_points(points: np.ndarray, min_points: int = 1) -> None:
@@ -547,6 +568,34 @@ def validate_points(points: np.ndarray, min_points: int = 1) -> None:
     if n < min_points:
         raise FrameRejected("too_few_points", f"{n} finite points; the network needs at least "
                                               f"{min_points}")
+
+
+def usable_points(points: np.ndarray) -> np.ndarray:
+    """The finite points of ``points`` (N×3+, metres, LiDAR frame) within ``MAX_RANGE_M``;
+    FrameRejected when none is (``points_out_of_range``) or when a cloud of at least
+    ``MIN_SCAN_POINTS`` does not look like a scan of surfaces (``points_no_scan_structure``:
+    ranges that jump between most azimuth neighbours of a ring, see
+    ``projfusion_core.alignment_score.scan_continuity``)."""
+    from projfusion_core.alignment_score import scan_continuity
+
+    pts = np.asarray(points)
+    finite = np.all(np.isfinite(pts[:, :3]), axis=1)
+    rng = np.linalg.norm(np.where(finite[:, None], pts[:, :3], 0.0).astype(np.float64), axis=1)
+    keep = finite & (rng <= MAX_RANGE_M)
+    if not keep.any():
+        raise FrameRejected("points_out_of_range", f"no finite point within {MAX_RANGE_M:g} m "
+                            f"(nearest at {float(rng[finite].min()):.3g} m): not a LiDAR scan "
+                            "in metres")
+    if not keep.all():
+        pts = pts[keep]
+    if len(pts) >= MIN_SCAN_POINTS:
+        c = scan_continuity(pts)
+        if c < MIN_SCAN_CONTINUITY:
+            raise FrameRejected("points_no_scan_structure", f"only {100 * c:.0f} % of the ring "
+                                f"neighbours are at similar ranges (limit "
+                                f"{100 * MIN_SCAN_CONTINUITY:.0f} %): scattered points, not a "
+                                "scan of surfaces")
+    return pts
 
 
 def validate_frame(frame: PipelineFrame, max_stamp_diff_s: float | None = None,
@@ -892,6 +941,7 @@ class CalibrationPipeline:
         try:
             self.validate(frame)
             self._check_order(frame)
+            points = usable_points(frame.points)
             image = np.asarray(frame.image)
             intr = frame.intrinsics
             if intr.has_distortion:
@@ -903,14 +953,13 @@ class CalibrationPipeline:
                 validate_image_content(image)  # implausible D can leave nothing in view
                 timings["rectify_ms"] = (time.perf_counter() - tr) * 1e3
             K = np.asarray(intr.K, dtype=np.float64)
-            est.image_rect, est.points, est.K = image, np.asarray(frame.points), K
+            est.image_rect, est.points, est.K = image, points, K
             try:
                 if self.refiner is not None:
-                    result = self.refiner.update(image, frame.points, K, frame.stamp_ns, T_init,
+                    result = self.refiner.update(image, points, K, frame.stamp_ns, T_init,
                                                  steps=steps)
                 else:
-                    result = self.calibrator.calibrate(image, frame.points, K, T_init,
-                                                       steps=steps)
+                    result = self.calibrator.calibrate(image, points, K, T_init, steps=steps)
             except FloatingPointError as exc:
                 raise FrameRejected("non_finite_transform", str(exc)) from None
             except Exception as exc:  # noqa: BLE001 - a bad frame must never kill the caller
@@ -963,8 +1012,11 @@ class CalibrationPipeline:
                 est.fusion_reason = "too_few_views"
             else:
                 if getattr(self.fusion, "takes_covariance", False):
+                    # a move must be backed by the window's views (not the newest one alone)
+                    support = getattr(self.refiner, "supports", None)
                     accepted_T = self.fusion.update(T_raw.copy(), conf, frame.stamp_ns,
-                                                    covariance=getattr(result, "covariance", None))
+                                                    covariance=getattr(result, "covariance", None),
+                                                    support=support)
                 else:
                     accepted_T = self.fusion.update(T_raw.copy(), conf, frame.stamp_ns)
                 update = getattr(self.fusion, "last_update", None)
@@ -990,6 +1042,12 @@ class CalibrationPipeline:
                 est.reason = getattr(self.fusion, "last_reason", "") or "not_accepted"
                 if est.reason == "low_confidence":
                     est.detail = f"confidence {conf:.3f} < min_confidence {self.min_confidence:g}"
+                elif est.reason == "views_disagree":
+                    sup = getattr(self.refiner, "last_support", None) or {}
+                    est.detail = (f"the move is backed by {100 * sup.get('fraction', 0.0):.0f} % "
+                                  f"of the window's {sup.get('views', 0)} views (score change "
+                                  f"without the newest {sup.get('gain_without_newest', 0.0):+.3g}"
+                                  "); a move needs half of them and more than the newest view")
                 elif update is not None and est.reason in ("too_few_estimates", "no_agreement"):
                     need = getattr(getattr(self.fusion, "fusion", None), "min_agree", "?")
                     est.detail = (f"{update.window} estimates in the window, {update.agree} "

@@ -57,16 +57,26 @@ T_LIDAR_TO_CAM = np.array([[0.0, -1.0, 0.0, 0.0],
 
 
 def synthetic_frame(width: int = 160, height: int = 120, n_points: int = 3000, seed: int = 0):
-    """A random image, K, and N×4 LiDAR points in front of the camera (LiDAR frame)."""
+    """A random image, K, and N×4 LiDAR points in front of the camera (LiDAR frame): a scan of
+    16 rings over ±26° of azimuth and −16°…+14° of elevation, of a smooth surface 6-24 m away
+    with random boxes in front (scattered points are rejected as no scan)."""
     rng = np.random.default_rng(seed)
     # random 8×8-pixel blocks: content with structure (pixel noise is rejected as no image)
     blocks = rng.integers(0, 256, (-(-height // 8), -(-width // 8), 3), dtype=np.uint8)
     image = np.ascontiguousarray(blocks.repeat(8, 0).repeat(8, 1)[:height, :width])
     f = 0.8 * width
     K = np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
-    fwd = rng.uniform(3.0, 30.0, n_points)
-    left = rng.uniform(-0.5, 0.5, n_points) * fwd
-    up = rng.uniform(-0.3, 0.3, n_points) * fwd
+    rings = 16
+    per_ring = -(-n_points // rings)
+    el = np.radians(np.repeat(np.linspace(-16.0, 14.0, rings), per_ring))[:n_points]
+    az = np.radians(np.tile(np.linspace(-26.0, 26.0, per_ring), rings))[:n_points]
+    rng_m = 15.0 + 9.0 * np.sin(3.0 * az + rng.uniform(0, 2 * np.pi)) * np.cos(2.0 * el)
+    for c, half, depth in zip(rng.uniform(-0.4, 0.4, 6), rng.uniform(0.03, 0.1, 6),
+                              rng.uniform(3.0, 8.0, 6)):
+        rng_m = np.where(np.abs(az - c) < half, np.minimum(rng_m, depth), rng_m)
+    fwd = rng_m * np.cos(el) * np.cos(az)
+    left = rng_m * np.cos(el) * np.sin(az)
+    up = rng_m * np.sin(el)
     points = np.stack([fwd, left, up, rng.uniform(0, 1, n_points)], 1).astype(np.float32)
     return image, points, K
 

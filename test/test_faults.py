@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import REPO_ROOT, require_shared
+from conftest import REPO_ROOT
 from node_helpers import (camera_info_msg, geometry_pipeline, image_msg, make_tiny_checkpoint,
                           pick_domain_id, pointcloud_msg, write_params)
 from projfusion_core.checkpoint import load_checkpoint
@@ -128,16 +128,13 @@ def test_the_network_path_never_sees_a_black_image():
     assert est.reason == "image_too_dark" and not calls
 
 
-def test_real_frames_pass_the_image_checks():
+def test_real_frames_pass_the_image_checks(real_frames):
     """Every real frame in ../shared/data/real (KITTI, nuScenes, OpenCalib) passes, and with a
     margin above the no-structure limit; pixel noise of the same size does not."""
-    from projfusion_core.data.real import load_real_frames
     from ros2_projfusion.pipeline import MIN_STRUCTURE_RATIO
 
-    frames = load_real_frames(require_shared("data/real"))
-    assert len(frames) >= 10
     rng = np.random.default_rng(1)
-    for f in frames:
+    for f in real_frames:
         validate_image_content(f.image)
         assert structure_ratio(f.image.astype(np.float32).mean(axis=2)) > 2 * MIN_STRUCTURE_RATIO
         noise = rng.integers(0, 256, f.image.shape, dtype=np.uint8).astype(np.float32)
@@ -163,6 +160,74 @@ def test_no_points_in_view_for_minutes_then_back(drive):
     assert pipe.stats.rejected == {"no_evidence": 6}
     est = pipe.process(PipelineFrame.from_frame(frames[2], stamp_ns=2000 * S))
     assert not est.rejected and est.refinement["frames"] == 2
+
+
+def test_clouds_that_are_no_scan_are_rejected_by_name(drive):
+    """Points at 1e30 m (a cloud in the wrong unit or garbage), and points scattered at random:
+    each rejected with its reason, the accepted extrinsic unchanged; a cloud with a few returns
+    beyond 1 km keeps its other points (they are dropped, not the frame)."""
+    d, frames = drive
+    pipe = geometry_pipeline(d.T_gt, min_confidence=0.0)
+    for i, f in enumerate(frames[:3]):
+        assert not pipe.process(PipelineFrame.from_frame(f, stamp_ns=(i + 1) * S)).rejected
+    accepted = pipe.T_accepted.copy()
+    rng = np.random.default_rng(0)
+    good = frames[3].points
+    bad = {"points_out_of_range": good * np.array([1e30, 1e30, 1e30, 1.0], np.float32),
+           "points_no_scan_structure": rng.uniform(-50, 50, good.shape).astype(np.float32)}
+    for k, (reason, points) in enumerate(bad.items()):
+        frame = PipelineFrame.from_frame(frames[3], stamp_ns=(10 + k) * S)
+        frame.points = points
+        est = pipe.process(frame)
+        assert est.reason == reason and not est.accepted, (reason, est.reason, est.detail)
+        assert np.array_equal(pipe.T_accepted, accepted)
+    assert pipe.stats.rejected == {"points_out_of_range": 1, "points_no_scan_structure": 1}
+    far = good.copy()
+    far[:50, :3] *= 1e4  # 50 returns thousands of kilometres away
+    frame = PipelineFrame.from_frame(frames[3], stamp_ns=20 * S)
+    frame.points = far
+    est = pipe.process(frame)
+    assert not est.rejected, est.detail
+    assert len(est.points) == len(good) - 50
+    assert np.linalg.norm(est.points[:, :3], axis=1).max() < 1000.0
+
+
+def test_real_clouds_look_like_scans(real_frames):
+    """Every real cloud in ../shared/data/real passes the scan check with a margin; the same
+    number of points scattered over the same bounding box does not."""
+    from projfusion_core.alignment_score import scan_continuity
+    from ros2_projfusion.pipeline import MIN_SCAN_CONTINUITY, usable_points
+
+    rng = np.random.default_rng(2)
+    # nuScenes' six cameras see one cloud
+    clouds = {(len(f.points), f.points[:1].tobytes()): f.points for f in real_frames}
+    assert len(clouds) >= 6
+    for points in clouds.values():
+        pts = usable_points(points)
+        assert scan_continuity(pts) > 1.8 * MIN_SCAN_CONTINUITY
+        lo, hi = pts[:, :3].min(axis=0), pts[:, :3].max(axis=0)
+        scattered = rng.uniform(lo, hi, (len(pts), 3))
+        assert scan_continuity(scattered) < MIN_SCAN_CONTINUITY
+
+
+def test_a_half_clipped_image_is_rejected_and_real_frames_are_not_clipped(drive, real_frames):
+    """The upper half blown out to white (sun in the lens): the border of the clipped region is
+    no edge of the scene, so the frame is rejected as image_overexposed; the real frames stay
+    far below the 40 % limit."""
+    from ros2_projfusion.pipeline import CLIPPED_FRACTION, WHITE_LEVEL, FrameRejected
+
+    d, frames = drive
+    img = frames[0].image.copy()
+    img[: img.shape[0] // 2] = 255
+    with pytest.raises(FrameRejected) as err:
+        validate_image_content(img)
+    assert err.value.reason == "image_overexposed" and "limit 40 %" in err.value.detail
+    img = frames[0].image.copy()
+    img[: img.shape[0] // 4] = 255  # a quarter: allowed
+    validate_image_content(img)
+    for f in real_frames:
+        grey = f.image.astype(np.float32).mean(axis=2)
+        assert np.mean(grey >= WHITE_LEVEL) < CLIPPED_FRACTION / 2
 
 
 # ------------------------------------------------------------------------------ clock jumps

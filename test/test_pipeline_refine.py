@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from node_helpers import geometry_pipeline, make_tiny_checkpoint
+from node_helpers import geometry_pipeline, make_tiny_checkpoint, synthetic_frame
 from projfusion_core.data.drives import synthetic_drive
 from projfusion_core.data.perturbation import perturb
 from projfusion_core.data.synthetic import SyntheticConfig
@@ -161,11 +161,11 @@ def test_runtime_refinement_settings_apply(drive):
 
 
 def test_a_frame_without_edges_in_view_gives_no_evidence_and_is_counted():
-    """A textured image, but every point behind the camera: no LiDAR edge in view."""
+    """A textured image, but every point of a scan behind the camera: no LiDAR edge in view."""
     from projfusion_core.data.frame import Frame
     rng = np.random.default_rng(0)
-    pts = np.c_[rng.uniform(-30, -5, (5000, 1)), rng.uniform(-5, 5, (5000, 2)),
-                np.ones((5000, 1))].astype(np.float32)
+    pts = synthetic_frame(n_points=5000)[1]
+    pts[:, 0] = -pts[:, 0]
     blocks = rng.integers(0, 256, (15, 20, 3), dtype=np.uint8).repeat(8, 0).repeat(8, 1)
     dark = Frame(image=np.ascontiguousarray(blocks), points=pts,
                  K=np.array([[100.0, 0, 80], [0, 100.0, 60], [0, 0, 1]]))
