@@ -573,6 +573,10 @@ def _ros_session(argv: list[str] | None) -> Iterator[None]:
         rclpy.try_shutdown()
 
 
+#: the GIL switch interval of the node process (seconds; Python's default is 0.005)
+GIL_SWITCH_INTERVAL_S = 0.0005
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``ros2 run ros2_projfusion calibration_node``."""
     argv = sys.argv if argv is None else argv
@@ -583,6 +587,10 @@ def main(argv: list[str] | None = None) -> int:
             except Exception as exc:  # noqa: BLE001 - bad parameters, missing checkpoint, ...
                 rclpy.logging.get_logger(NODE_NAME).fatal(f"cannot start: {exc}")
                 return 1
+            # the calibration thread is CPU-bound Python: with the default 5 ms GIL switch
+            # interval the input callbacks waited up to 5 ms per GIL hand-over and fell behind
+            # 10 Hz streams (KEEP_LAST then dropped messages); 0.5 ms keeps them drained
+            sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
             executor = MultiThreadedExecutor(num_threads=4)
             executor.add_node(node)
             try:

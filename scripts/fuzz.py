@@ -832,7 +832,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="size of the base frames (default 621 188)")
     p.add_argument("--calibrate-every", type=int, default=5,
                    help="in process: calibrate every N ticks (default 5)")
-    p.add_argument("--rate", type=float, default=50.0, help="live: messages per second")
+    p.add_argument("--rate", type=float, default=50.0,
+                   help="live: messages per second (default 50; a camera and a LiDAR at 10 Hz "
+                        "send 30)")
     p.add_argument("--time-limit", type=float, default=None,
                    help="in process: stop after this many seconds")
     return p
