@@ -1,12 +1,15 @@
-"""LiDAR points drawn on a camera image, coloured by depth (pure numpy; no ROS).
+"""LiDAR points drawn on a camera image, coloured by depth (numpy and OpenCV; no ROS).
 
-Used by the calibration node's ``~/overlay`` topic and by the offline replay runner.
+Used by the calibration node's ``~/overlay`` topic and by the offline replay runner, whose
+:func:`comparison_panel` puts several extrinsics of one frame side by side with magnified crops
+of the strongest LiDAR depth edges, where an error of a few centimetres shows.
 """
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["depth_colors", "project_to_image", "draw_overlay"]
+__all__ = ["depth_colors", "project_to_image", "draw_overlay", "edge_points", "edge_crops",
+           "comparison_panel"]
 
 
 def depth_colors(depth: np.ndarray, max_depth: float = 50.0) -> np.ndarray:
@@ -50,12 +53,16 @@ def project_to_image(points: np.ndarray, K: np.ndarray, T: np.ndarray, width: in
 
 
 def draw_overlay(image: np.ndarray, points: np.ndarray, K: np.ndarray, T: np.ndarray,
-                 max_depth: float = 50.0, radius: int = 1, min_depth: float = 0.1) -> np.ndarray:
+                 max_depth: float = 50.0, radius: int = 1, min_depth: float = 0.1,
+                 alpha: float = 1.0) -> np.ndarray:
     """A copy of ``image`` (H×W×3 uint8 RGB) with the points (N×≥3, LiDAR frame, metres)
     projected through ``T`` (4×4 LiDAR → camera optical) and ``K`` drawn as
     (2·radius+1)-pixel squares coloured by depth (see :func:`depth_colors`); nearer points are
-    drawn over farther ones."""
-    img = np.array(image, dtype=np.uint8, copy=True)
+    drawn over farther ones; ``alpha`` < 1 blends them with the image (semi-transparent)."""
+    if not 0.0 < alpha <= 1.0:
+        raise ValueError(f"alpha: expected in (0, 1], got {alpha}")
+    base = np.asarray(image, dtype=np.uint8)
+    img = np.array(base, copy=True)
     if img.ndim != 3 or img.shape[2] != 3:
         raise ValueError(f"image: expected H×W×3 uint8, got shape {img.shape}")
     h, w = img.shape[:2]
@@ -71,4 +78,88 @@ def draw_overlay(image: np.ndarray, points: np.ndarray, K: np.ndarray, T: np.nda
             uu = np.clip(uv[:, 0] + du, 0, w - 1)
             vv = np.clip(uv[:, 1] + dv, 0, h - 1)
             img[vv, uu] = colors
+    if alpha < 1.0:
+        drawn = np.any(img != base, axis=2)
+        mix = np.round(alpha * img.astype(np.float32) + (1.0 - alpha) * base.astype(np.float32))
+        img[drawn] = mix[drawn].astype(np.uint8)
     return img
+
+
+def edge_points(points: np.ndarray) -> np.ndarray:
+    """The LiDAR depth-edge points of a cloud (M×3, LiDAR frame): the foreground side of each
+    range discontinuity along the rings (``alignment_score.lidar_edges``), where a calibration
+    error shows as an offset from the image's edge."""
+    from projfusion_core.alignment_score import lidar_edges
+
+    pts = np.asarray(points, dtype=np.float64)
+    pts = pts[np.all(np.isfinite(pts[:, :3]), axis=1)]
+    if len(pts) < 3:
+        return np.zeros((0, 3))
+    e = lidar_edges(pts, cross_ring=False)
+    return e.xyz
+
+
+def edge_crops(points: np.ndarray, K: np.ndarray, T: np.ndarray, width: int, height: int,
+               n: int = 3, size: int | None = None) -> list[tuple[int, int, int]]:
+    """Up to ``n`` non-overlapping square crops ``(u0, v0, size)`` (pixels) of a
+    ``width``×``height`` image holding the most LiDAR edge points (:func:`edge_points`) projected
+    through ``T`` and ``K``; ``size`` defaults to a quarter of the image height (at least 24)."""
+    size = int(size or max(24, height // 4))
+    size = min(size, width, height)
+    uv, _ = project_to_image(edge_points(points), K, T, width, height)
+    crops: list[tuple[int, int, int]] = []
+    if len(uv) == 0:
+        return crops
+    cell = max(size // 4, 1)
+    gw, gh = -(-width // cell), -(-height // cell)
+    grid = np.zeros((gh, gw), np.int64)
+    np.add.at(grid, (uv[:, 1] // cell, uv[:, 0] // cell), 1)
+    k = size // cell
+    # points per size×size window on the cell grid (summed-area table)
+    sat = np.pad(grid.cumsum(0).cumsum(1), ((1, 0), (1, 0)))
+    counts = sat[k:, k:] - sat[:-k, k:] - sat[k:, :-k] + sat[:-k, :-k]
+    taken = np.zeros_like(counts, dtype=bool)
+    for _ in range(n):
+        c = np.where(taken, -1, counts)
+        j = int(np.argmax(c))
+        if c.flat[j] <= 0:
+            break
+        r, q = divmod(j, c.shape[1])
+        u0, v0 = min(q * cell, width - size), min(r * cell, height - size)
+        crops.append((int(u0), int(v0), size))
+        taken[max(r - k + 1, 0):r + k, max(q - k + 1, 0):q + k] = True   # no overlap
+    return crops
+
+
+def comparison_panel(image: np.ndarray, points: np.ndarray, K: np.ndarray,
+                     transforms: list[tuple[str, np.ndarray]], reference: np.ndarray | None = None,
+                     n_crops: int = 3, alpha: float = 0.7, max_depth: float = 50.0) -> np.ndarray:
+    """One row per ``(label, T)``: the image with the points through ``T`` (small,
+    semi-transparent, coloured by depth), then the same ``n_crops`` crops in every row,
+    magnified to the image height with the LiDAR edge points drawn over them. The crops are the
+    regions with the most edge points under ``reference`` (default: the last transform) — the
+    depth edges where an error of a few centimetres is seen against the image's edges."""
+    import cv2
+
+    img = np.asarray(image, dtype=np.uint8)
+    h, w = img.shape[:2]
+    ref = transforms[-1][1] if reference is None else reference
+    crops = edge_crops(points, K, ref, w, h, n_crops)
+    edges = edge_points(points)
+    rows = []
+    for label, T in transforms:
+        full = draw_overlay(img, points, K, T, max_depth=max_depth, radius=0, alpha=alpha)
+        outlined = draw_overlay(img, edges, K, T, max_depth=max_depth, radius=0)
+        parts = [full]
+        for u0, v0, size in crops:
+            c = cv2.resize(outlined[v0:v0 + size, u0:u0 + size], (h, h),
+                           interpolation=cv2.INTER_NEAREST)
+            parts += [np.full((h, 3, 3), 255, np.uint8), c]
+            cv2.rectangle(full, (u0, v0), (u0 + size - 1, v0 + size - 1), (255, 255, 255), 1)
+        row = np.concatenate(parts, axis=1)
+        cv2.putText(row, label, (5, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 3,
+                    cv2.LINE_AA)
+        cv2.putText(row, label, (5, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1,
+                    cv2.LINE_AA)
+        rows += [row, np.full((3, row.shape[1], 3), 255, np.uint8)]
+    return np.concatenate(rows[:-1], axis=0)
