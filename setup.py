@@ -35,7 +35,9 @@ setup(
         "console_scripts": [
             "calibration_node = ros2_projfusion.calibration_node:main",
             "replay = ros2_projfusion.replay:main",
+            "projfusion-replay = ros2_projfusion.replay:main",
             "make_bag = ros2_projfusion.make_bag:main",
+            "projfusion-make-bag = ros2_projfusion.make_bag:main",
             "projfusion-train = projfusion_core.train:main",
             "projfusion-eval = projfusion_core.evaluate:main",
             "projfusion-bench = projfusion_core.bench:main",

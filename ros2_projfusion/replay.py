@@ -36,8 +36,9 @@ effect after the frame ``accepted_*`` with its errors),
 were accepted, how many moved the accepted extrinsic, the fusion's outcomes — and the error of
 the accepted extrinsic after every frame: ``accepted_extrinsic.error_over_time``, which starts
 at the initial extrinsic until the fusion accepts one) and
-overlay PNGs (LiDAR points on the image with the initial extrinsic above and the estimate
-below) of the first, worst and last frames.
+overlay PNGs of the first, worst and last frames (the initial extrinsic, the estimate and the
+ground truth one row each, with magnified crops of the strongest LiDAR depth edges) and
+``report.png`` (errors, confidence and the gate's decisions over the frames).
 
 A bag that is corrupt, truncated, lacks a topic or has one of the wrong type stops the replay
 with one error line (exit code 1); the frames processed before stay in the outputs.
@@ -178,6 +179,8 @@ class _Stats:
     step_errors: list = field(default_factory=list)
     init_errors: list = field(default_factory=list)
     accepted_over_time: list = field(default_factory=list)
+    frame_log: list = field(default_factory=list)   # per frame: errors, confidence, acceptance
+    false_accepts: int = 0
     sync: dict = field(default_factory=dict)
 
 
@@ -369,6 +372,17 @@ class Replay:
         def err(e, key):
             return "" if e is None else float(e[key][0])
 
+        def val(e, key):
+            return None if e is None else float(e[key][0])
+
+        false_accept = bool(est.accepted and est_err is not None and not est_err["L2"][0])
+        s.false_accepts += false_accept
+        s.frame_log.append({
+            "frame": index, "confidence": est.confidence, "accepted": bool(est.accepted),
+            "changed": bool(est.changed), "false_accept": false_accept,
+            "est_rot_deg": val(est_err, "rot_rmse_deg"), "est_trans_cm": val(est_err, "trans_rmse_cm"),
+            "acc_rot_deg": val(acc_err, "rot_rmse_deg"), "acc_trans_cm": val(acc_err, "trans_rmse_cm")})
+
         self._write_row(
             [bag_state["name"], index, int(pair.image_stamp_ns), int(pair.points_stamp_ns),
              (pair.points_stamp_ns - pair.image_stamp_ns) * 1e-6, est.camera_frame,
@@ -543,6 +557,7 @@ class Replay:
                                      "max": None})
         over_time = s.accepted_over_time
         overlays = self.write_overlays() if self.opt.overlays else {}
+        report = self.write_report()
         perturb = None
         if self.opt.perturb is not None:
             perturb = {"max_rot_deg": self.opt.perturb[0], "max_trans_m": self.opt.perturb[1],
@@ -561,11 +576,15 @@ class Replay:
                 "accepted": s.accepted,
                 "accepted_fraction": (s.accepted / s.frames) if s.frames else None,
                 "changed": s.changed,
+                "false_accepts": s.false_accepts if s.init_errors else None,
                 "outcomes": dict(s.reasons),
                 "fusion_outcomes": dict(s.fusion_reasons),
                 "messages_rejected": dict(s.message_rejects),
             },
             "accepted_extrinsic": {
+                "start_error": ({"rot_rmse_deg": float(s.init_errors[0]["rot_rmse_deg"][0]),
+                                 "trans_rmse_cm": float(s.init_errors[0]["trans_rmse_cm"][0])}
+                                if s.init_errors else None),
                 "final_error": over_time[-1] if over_time else None,
                 "frames_within_L2": sum(e["L2"] for e in over_time) if over_time else None,
                 "frames_until_L2": _frames_until_within(over_time),
@@ -588,6 +607,8 @@ class Replay:
             "sync": s.sync,
             "images": s.images,
             "overlays": overlays,
+            "overlay_notes": list(getattr(self, "overlay_notes", [])),
+            "report": report,
             "complete": bool(self.complete),
             "error": self.error,
         }
@@ -608,25 +629,76 @@ class Replay:
                 "agree_rot_deg": p.fusion_agree_rot_deg,
                 "agree_trans_m": p.fusion_agree_trans_m}
 
-    def write_overlays(self) -> dict[str, str]:
-        """``overlay_{first,worst,last}.png``: initial extrinsic (top) vs estimate (bottom)."""
+    def write_report(self) -> str | None:
+        """``report.png``: the raw estimates' and the accepted extrinsic's rotation and
+        translation errors over the frames (with ground truth), and the confidence against
+        ``min_confidence`` with the frames the gate accepted and moved on. None without
+        frames."""
         import cv2
-        from projfusion_core.overlay import draw_overlay
-        out = {}
+        from projfusion_core.plots import Panel, Series, render_report
+        log = self.stats.frame_log
+        if not log:
+            return None
+        x = [e["frame"] for e in log]
+        panels = []
+        if any(e["acc_rot_deg"] is not None for e in log):
+            for key, unit, bound, name in (("rot", "deg", 2.0, "rotation"),
+                                           ("trans", "cm", 5.0, "translation")):
+                panels.append(Panel(f"{name} error (RMSE)", "frame", unit, [
+                    Series("raw estimate", x, [e[f"est_{key}_{unit}"] for e in log]),
+                    Series("accepted extrinsic", x, [e[f"acc_{key}_{unit}"] for e in log]),
+                    Series(f"L2 bound ({bound:g} {unit})", [x[0], x[-1]], [bound, bound],
+                           color=(130, 130, 130), dashed=True)]))
+        thr = float(self.params.min_confidence)
+        moved = [e["frame"] for e in log if e["changed"]]
+        kept = [e["frame"] for e in log if e["accepted"] and not e["changed"]]
+        bad = [e["frame"] for e in log if e["false_accept"]]
+        panels.append(Panel("confidence and the gate", "frame", "confidence", [
+            Series("confidence", x, [e["confidence"] for e in log]),
+            Series(f"min_confidence {thr:g}", [x[0], x[-1]], [thr, thr], color=(130, 130, 130),
+                   dashed=True),
+            Series("accepted, moved", moved, [1.0] * len(moved), color=(0, 158, 115),
+                   markers=True),
+            Series("accepted, kept", kept, [0.96] * len(kept), color=(86, 180, 233),
+                   markers=True),
+            Series("accepted outside L2", bad, [0.92] * len(bad), color=(213, 94, 0),
+                   markers=True)], y_min=0.0, y_max=1.05))
+        names = ", ".join(Path(b).name for b in self.opt.bags)
+        img = render_report(f"replay of {names}: {len(log)} frames", panels)
+        path = self.out / "report.png"
+        if not cv2.imwrite(str(path), np.ascontiguousarray(img[..., ::-1])):
+            return None
+        return str(path)
+
+    def write_overlays(self) -> dict[str, str]:
+        """``overlay_{first,worst,last}.png``: one row each for the initial extrinsic, the
+        estimate and (when known) the ground truth, with magnified crops of the strongest LiDAR
+        depth edges (``projfusion_core.overlay.comparison_panel``). A frame that is two of them
+        (the worst is the first, say) is written once; ``overlay_notes`` says so."""
+        import cv2
+        from projfusion_core.overlay import comparison_panel
+        out: dict[str, str] = {}
+        self.overlay_notes: list[str] = []
+        written: dict[int, str] = {}
         for which in ("first", "worst", "last"):
             rec = self.records.get(which)
             if rec is None:
                 continue
+            if id(rec) in written:
+                out[which] = out[written[id(rec)]]
+                self.overlay_notes.append(f"the {which} frame is the {written[id(rec)]} "
+                                          f"(frame {rec.index})")
+                continue
             est = rec.estimate
-            top = draw_overlay(est.image_rect, est.points, est.K, est.T_init)
-            bottom = draw_overlay(est.image_rect, est.points, est.K, est.T_raw)
-            for img, label in ((top, "initial"), (bottom, "estimate")):
-                cv2.putText(img, f"{label} (frame {rec.index})", (5, 15),
-                            cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
-            panel = np.concatenate([top, np.full((2, top.shape[1], 3), 255, np.uint8), bottom])
+            rows = [(f"initial (frame {rec.index})", est.T_init), ("estimate", est.T_raw)]
+            if rec.T_gt is not None:
+                rows.append(("ground truth", rec.T_gt))
+            panel = comparison_panel(est.image_rect, est.points, est.K, rows,
+                                     reference=rec.T_gt if rec.T_gt is not None else est.T_raw)
             path = self.out / f"overlay_{which}.png"
             if cv2.imwrite(str(path), np.ascontiguousarray(panel[..., ::-1])):
                 out[which] = str(path)
+                written[id(rec)] = which
         return out
 
 
@@ -665,7 +737,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Run the calibration node's pipeline over recorded bags (rosbag2 sqlite3 / "
                     "MCAP, ROS 1 .bag, plain .mcap), offline, in bag time.",
         epilog="Outputs: DIR/results.csv (one row a frame), DIR/summary.json (per-step metrics "
-               "as projfusion-eval, latency, acceptance), DIR/overlay_{first,worst,last}.png.\n"
+               "as projfusion-eval, latency, acceptance), DIR/overlay_{first,worst,last}.png, "
+               "DIR/report.png; with --sweep: DIR/sweep.csv, DIR/best.yaml, DIR/runs/.\n"
                "Exit codes: 0 done, 1 a bag problem (frames processed before it are kept), "
                "2 bad arguments or params file.")
     p.add_argument("bags", nargs="+", metavar="BAG",
@@ -698,6 +771,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="like the live node: calibrate the newest pair once per period_s of bag "
                         "time (default: every synchronised pair)")
     p.add_argument("--no-overlays", action="store_true", help="write no overlay images")
+    p.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2,...",
+                   help="a parameter sweep (repeatable: the grid of all combinations); every "
+                        "combination is replayed on every bag and seed, see --seeds, --jobs; "
+                        "writes OUT/sweep.csv, a ranked table and OUT/best.yaml")
+    p.add_argument("--seeds", type=int, default=1, metavar="N",
+                   help="with --sweep: the perturbation seeds 0..N-1 of every combination")
+    p.add_argument("--jobs", type=int, default=0, metavar="N",
+                   help="with --sweep: runs at a time (default: the CPU cores)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--progress", dest="progress", action="store_true", default=None,
                    help="show a progress bar on stderr (default: when stderr is a terminal)")
@@ -732,6 +813,12 @@ def _format_report(summary: dict) -> str:
                     if acc["fusion_outcomes"] else ""))
     ext = summary["accepted_extrinsic"]
     final = ext["final_error"]
+    start = ext.get("start_error")
+    if start:
+        lines.append(f"at the start (the first frame's initial extrinsic): rot "
+                     f"{start['rot_rmse_deg']:.3f}°, trans {start['trans_rmse_cm']:.2f} cm")
+    if acc.get("false_accepts") is not None:
+        lines.append(f"accepted estimates outside L2 (false accepts): {acc['false_accepts']}")
     if final:
         what = ("the accepted extrinsic" if final.get("source") == "accepted"
                 else "the initial extrinsic (nothing accepted)")
@@ -748,6 +835,10 @@ def _format_report(summary: dict) -> str:
                      f"{lat['p95']:.0f} ms, max {lat['max']:.0f} ms")
     for which, path in summary["overlays"].items():
         lines.append(f"overlay ({which}): {path}")
+    for note in summary.get("overlay_notes", []):
+        lines.append(f"overlays: {note}")
+    if summary.get("report"):
+        lines.append(f"report: {summary['report']}")
     return "\n".join(lines)
 
 
@@ -763,6 +854,11 @@ def main(argv: list[str] | None = None) -> int:
             params = params.replace(**overrides)
         if args.max_frames is not None and args.max_frames < 1:
             raise ValueError(f"--max-frames: expected >= 1, got {args.max_frames}")
+        if args.sweep:
+            from .sweep import run_sweep
+            run_sweep(list(args.bags), args.params_file, params, args.sweep, args.seeds,
+                      tuple(args.perturb) if args.perturb else None, args.out, args.jobs)
+            return 0
         opts = ReplayOptions(bags=list(args.bags), params=params, out_dir=args.out,
                              ground_truth=args.ground_truth,
                              perturb=tuple(args.perturb) if args.perturb else None,
