@@ -44,6 +44,9 @@ projfusion_calibrator:
     # /diagnostics turns STALE when no image or no point cloud has arrived for this many
     # seconds (> 0). Default: 5.0. (runtime)
     stale_after_s: 5.0
+    # One INFO summary line every this many estimates (accepted, refused and why); 0 = none.
+    # Every update of ~/extrinsic is logged on its own line. Default: 20. (runtime)
+    log_every_n_estimates: 20
     # Initial extrinsic T_cl, LiDAR -> camera optical frame (p_cam = R * p_lidar + t):
     # x y z (metres) qx qy qz qw (unit quaternion). Calibration starts here and returns here on
     # ~/reset. Default: LiDAR at the camera origin with body axes (x forward, y left, z up)

@@ -49,6 +49,7 @@ node never publishes a non-finite transform.
 from __future__ import annotations
 
 import contextlib
+import math
 import sys
 import threading
 import time
@@ -125,6 +126,8 @@ class CalibrationNode(Node):
         self._last_estimate: Estimate | None = None
         self._state_lock = threading.Lock()
         self._last_warned: dict[str, float] = {}
+        self._log_counts: dict[str, int] = {}   # outcomes since the last summary line
+        self._logged_T: np.ndarray | None = None   # ~/extrinsic at the last update line
 
         # callback groups: inputs, the calibration (timer + calibrate_now), everything else
         self._inputs_group = MutuallyExclusiveCallbackGroup()
@@ -344,7 +347,23 @@ class CalibrationNode(Node):
         if est.rejected:
             self._warn(est.reason, f"frame rejected ({est.reason}): {est.detail}")
         self._publish_estimate(est)
+        self._log_estimate(est)
         return est
+
+    def _log_estimate(self, est: Estimate) -> None:
+        """One INFO line per update of ``~/extrinsic``; every ``log_every_n_estimates``
+        frames a summary of what happened to them."""
+        outcome = "accepted" if est.accepted else (est.reason or "not_accepted")
+        self._log_counts[outcome] = self._log_counts.get(outcome, 0) + 1
+        if est.changed and est.T_accepted is not None:
+            previous = self._logged_T if self._logged_T is not None else self.pipeline.T_initial
+            self.get_logger().info(update_line(est, previous))
+        self._logged_T = None if est.T_accepted is None else est.T_accepted.copy()
+        n = self.params.log_every_n_estimates
+        total = sum(self._log_counts.values())
+        if n and total >= n:
+            self.get_logger().info(summary_line(self._log_counts, est))
+            self._log_counts = {}
 
     def _on_timer(self) -> None:
         try:
@@ -575,6 +594,40 @@ def _ros_session(argv: list[str] | None) -> Iterator[None]:
 
 #: the GIL switch interval of the node process (seconds; Python's default is 0.005)
 GIL_SWITCH_INTERVAL_S = 0.0005
+
+
+def _rpy_deg(R: np.ndarray) -> np.ndarray:
+    """Roll, pitch, yaw (degrees; R = Rz·Ry·Rx) of a rotation matrix."""
+    return np.degrees([math.atan2(R[2, 1], R[2, 2]), math.asin(max(-1.0, min(1.0, -R[2, 0]))),
+                       math.atan2(R[1, 0], R[0, 0])])
+
+
+def update_line(est: Estimate, previous: np.ndarray | None) -> str:
+    """The log line of an update of ``~/extrinsic`` (``T_cl``: metres, degrees)."""
+    T = est.T_accepted
+    t = [round(float(v), 4) + 0.0 for v in T[:3, 3]]   # + 0.0: no "-0.0000"
+    rpy = [round(float(v), 3) + 0.0 for v in _rpy_deg(T[:3, :3])]
+    line = (f"~/extrinsic updated ({est.fusion_reason or 'accepted'}): t = "
+            f"[{t[0]:.4f}, {t[1]:.4f}, {t[2]:.4f}] m, rpy = "
+            f"[{rpy[0]:.3f}, {rpy[1]:.3f}, {rpy[2]:.3f}] deg")
+    if previous is not None:
+        D = T @ np.linalg.inv(previous)
+        angle = math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(D[:3, :3]) - 1.0) / 2.0))))
+        line += f"; moved {angle:.3f} deg / {100 * np.linalg.norm(D[:3, 3]):.2f} cm"
+    if est.confidence is not None:
+        line += f"; confidence {est.confidence:.2f}"
+    views = (est.refinement or {}).get("frames")
+    if views is not None:
+        line += f", {views} views"
+    return line
+
+
+def summary_line(counts: dict[str, int], est: Estimate) -> str:
+    """The periodic summary: how many of the last estimates were accepted, refused and why."""
+    total = sum(counts.values())
+    parts = ", ".join(f"{k} {v}" for k, v in sorted(counts.items(), key=lambda kv: -kv[1]))
+    conf = "" if est.confidence is None else f"; last confidence {est.confidence:.2f}"
+    return f"last {total} frames: {parts}{conf}"
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -81,6 +81,9 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("stale_after_s", "stale_after_s", 5.0, "s",
               "/diagnostics turns STALE when no image or no point cloud has arrived for this "
               "long (> 0).", runtime=True),
+    ParamSpec("log_every_n_estimates", "log_every_n_estimates", 20, "",
+              "Log one INFO summary line every this many estimates (accepted, refused and why; "
+              "0 = none); every update of ~/extrinsic is logged on its own line.", runtime=True),
     ParamSpec("initial_extrinsic", "initial_extrinsic", list(DEFAULT_INITIAL_EXTRINSIC), "m, -",
               "Initial LiDAR -> camera optical extrinsic T_cl as x y z qx qy qz qw (metres, unit "
               "quaternion): p_camera = R p_lidar + t. Calibration starts here and returns here on "
@@ -267,6 +270,7 @@ class PipelineParams:
     steps: int = 3
     period_s: float = 1.0
     stale_after_s: float = 5.0
+    log_every_n_estimates: int = 20
     initial_extrinsic: list[float] = field(default_factory=lambda: list(DEFAULT_INITIAL_EXTRINSIC))
     ground_truth_extrinsic: list[float] = field(default_factory=list)
     camera_frame: str = ""
@@ -355,6 +359,9 @@ class PipelineParams:
             raise ValueError(f"parameter 'steps': expected >= 1, got {self.steps}")
         if not (math.isfinite(self.period_s) and self.period_s > 0):
             raise ValueError(f"parameter 'period_s': expected > 0 seconds, got {self.period_s}")
+        if self.log_every_n_estimates < 0:
+            raise ValueError("parameter 'log_every_n_estimates': expected >= 0, got "
+                             f"{self.log_every_n_estimates}")
         if not (math.isfinite(self.stale_after_s) and self.stale_after_s > 0):
             raise ValueError(f"parameter 'stale_after_s': expected > 0 seconds, got "
                              f"{self.stale_after_s}")

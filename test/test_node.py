@@ -287,3 +287,28 @@ def test_clean_shutdown(harness):
     log = harness.proc.log_path.read_text(errors="replace")
     assert rc == 0, log[-4000:]
     assert "Traceback" not in log, log[-4000:]
+
+
+def test_the_update_and_summary_log_lines():
+    """What the node logs when ~/extrinsic moves: the new T_cl (metres, roll/pitch/yaw in
+    degrees) and how far it moved from the previous one (0.5° about the camera's z, 2 cm along
+    x); and the periodic summary of outcomes, most frequent first."""
+    from ros2_projfusion.calibration_node import summary_line, update_line
+    from ros2_projfusion.pipeline import Estimate
+
+    a = np.radians(0.5)
+    previous = np.eye(4)
+    T = np.eye(4)
+    T[:3, :3] = [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]
+    T[:3, 3] = [0.02, 0.0, 0.0]
+    est = Estimate(stamp_ns=1, T_init=previous, T_raw=T, confidence=0.8, accepted=True,
+                   T_accepted=T, camera_frame="cam", lidar_frame="lidar",
+                   fusion_reason="moved_rate_limited", changed=True)
+    est.refinement = {"frames": 7}
+    line = update_line(est, previous)
+    assert line.startswith("~/extrinsic updated (moved_rate_limited): t = [0.0200, 0.0000, "
+                           "0.0000] m, rpy = [0.000, 0.000, 0.500] deg")
+    assert "moved 0.500 deg / 2.00 cm" in line and "confidence 0.80, 7 views" in line
+    text = summary_line({"accepted": 3, "low_confidence": 12, "too_few_views": 2}, est)
+    assert text == ("last 17 frames: low_confidence 12, accepted 3, too_few_views 2; last "
+                    "confidence 0.80")

@@ -394,6 +394,7 @@ def test_params_defaults_match_the_shipped_yaml():
     for s in PARAM_SPECS:  # every parameter is documented in the yaml
         assert f"{s.name.split('.')[-1]}:" in text, s.name
     assert RUNTIME_PARAMS == {"min_confidence", "period_s", "stale_after_s", "steps",
+                              "log_every_n_estimates",
                               "publish_overlay"} | {
         f"refine.{k}" for k in ("window_size", "diversity_threshold", "max_rot_deg", "max_trans_m",
                                 "prior_rot_deg", "prior_trans_m", "prior_weight", "network",
