@@ -174,3 +174,43 @@ def test_a_frame_without_edges_in_view_gives_no_evidence_and_is_counted():
     est = pipe.process(PipelineFrame.from_frame(dark, stamp_ns=S))
     assert est.reason == "no_evidence" and pipe.stats.rejected == {"no_evidence": 1}
     assert pipe.T_accepted is None and pipe.T_estimate is None
+
+
+def _lying(frame, T_gt, T_claim):
+    """``frame`` with its points moved so that ``T_claim`` aligns them as ``T_gt`` aligns the
+    real ones: a view that says the extrinsic is ``T_claim``."""
+    pts = np.asarray(frame.points, dtype=np.float64).copy()
+    M = np.linalg.inv(T_claim) @ T_gt
+    pts[:, :3] = pts[:, :3] @ M[:3, :3].T + M[:3, 3]
+    return pts.astype(np.float32)
+
+
+@pytest.mark.parametrize("backed", [True, False])
+def test_views_that_lie_do_not_move_the_accepted_extrinsic(drive, backed):
+    """Started at the truth, three good views, then a view whose points claim an extrinsic 8 cm
+    off, the gate without a deadband: the window's estimate leans towards it, but the other views
+    do not back the move — the accepted extrinsic stays exactly where it was (views_disagree).
+    With the support check bypassed (``backed=False``: every move backed) the same frame moves
+    it: the check is what holds it. (A small move backed by half of the views passes: the check
+    stops a single frame and a minority, not noise.)"""
+    d, frames = drive
+    pipe = geometry_pipeline(d.T_gt, min_confidence=0.0, refine_deadband_sigma=0.0)
+    if not backed:
+        pipe.refiner.supports = lambda T_new, T_old: True
+    for i, f in enumerate(frames[:3]):
+        assert not pipe.process(PipelineFrame.from_frame(f, stamp_ns=(i + 1) * S)).rejected
+    before = pipe.T_accepted.copy()
+    T_claim = d.T_gt.copy()
+    T_claim[:3, 3] += [0.08, 0.0, 0.0]
+    reasons = []
+    for i, f in enumerate(frames[3:4]):
+        frame = PipelineFrame.from_frame(f, stamp_ns=(i + 4) * S)
+        frame.points = _lying(f, d.T_gt, T_claim)
+        est = pipe.process(frame)
+        reasons.append(est.reason or est.fusion_reason)
+    if backed:
+        assert reasons == ["views_disagree"], reasons
+        assert np.array_equal(pipe.T_accepted, before)
+        assert "views" in est.detail and "newest" in est.detail
+    else:
+        assert not np.array_equal(pipe.T_accepted, before), reasons
