@@ -133,9 +133,11 @@ def edge_crops(points: np.ndarray, K: np.ndarray, T: np.ndarray, width: int, hei
 
 def comparison_panel(image: np.ndarray, points: np.ndarray, K: np.ndarray,
                      transforms: list[tuple[str, np.ndarray]], reference: np.ndarray | None = None,
-                     n_crops: int = 3, alpha: float = 0.7, max_depth: float = 50.0) -> np.ndarray:
+                     n_crops: int = 3, alpha: float = 0.7, max_depth: float = 50.0,
+                     edges_only: bool = False) -> np.ndarray:
     """One row per ``(label, T)``: the image with the points through ``T`` (small,
-    semi-transparent, coloured by depth), then the same ``n_crops`` crops in every row,
+    semi-transparent, coloured by depth; with ``edges_only`` only the LiDAR edge points), then
+    the same ``n_crops`` crops in every row,
     magnified to the image height with the LiDAR edge points drawn over them. The crops are the
     regions with the most edge points under ``reference`` (default: the last transform) — the
     depth edges where an error of a few centimetres is seen against the image's edges."""
@@ -148,7 +150,8 @@ def comparison_panel(image: np.ndarray, points: np.ndarray, K: np.ndarray,
     edges = edge_points(points)
     rows = []
     for label, T in transforms:
-        full = draw_overlay(img, points, K, T, max_depth=max_depth, radius=0, alpha=alpha)
+        full = draw_overlay(img, edges if edges_only else points, K, T, max_depth=max_depth,
+                            radius=0, alpha=alpha)
         outlined = draw_overlay(img, edges, K, T, max_depth=max_depth, radius=0)
         parts = [full]
         for u0, v0, size in crops:

@@ -151,6 +151,7 @@ class ReplayOptions:
     node_timer: bool = False
     tf_topic: str = "/tf_static"
     overlays: bool = True
+    overlay_edges_only: bool = False
     progress: bool = False
 
 
@@ -694,7 +695,8 @@ class Replay:
             if rec.T_gt is not None:
                 rows.append(("ground truth", rec.T_gt))
             panel = comparison_panel(est.image_rect, est.points, est.K, rows,
-                                     reference=rec.T_gt if rec.T_gt is not None else est.T_raw)
+                                     reference=rec.T_gt if rec.T_gt is not None else est.T_raw,
+                                     edges_only=self.opt.overlay_edges_only)
             path = self.out / f"overlay_{which}.png"
             if cv2.imwrite(str(path), np.ascontiguousarray(panel[..., ::-1])):
                 out[which] = str(path)
@@ -771,6 +773,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="like the live node: calibrate the newest pair once per period_s of bag "
                         "time (default: every synchronised pair)")
     p.add_argument("--no-overlays", action="store_true", help="write no overlay images")
+    p.add_argument("--overlay-edges-only", action="store_true",
+                   help="overlays: draw only the LiDAR depth-edge points on the whole image too "
+                        "(the magnified crops always do)")
     p.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2,...",
                    help="a parameter sweep (repeatable: the grid of all combinations); every "
                         "combination is replayed on every bag and seed, see --seeds, --jobs; "
@@ -865,6 +870,7 @@ def main(argv: list[str] | None = None) -> int:
                              perturb_mode=args.perturb_mode, seed=args.seed,
                              max_frames=args.max_frames, node_timer=args.node_timer,
                              tf_topic=args.tf_topic, overlays=not args.no_overlays,
+                             overlay_edges_only=args.overlay_edges_only,
                              progress=progress)
         replay = Replay(opts)
     except (ValueError, OSError, ImportError, RuntimeError) as exc:

@@ -178,9 +178,12 @@ def aggregate(summaries: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
 
 
 def rank(rows: Sequence[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
-    """Rows best first by :data:`RANKING` (a missing figure ranks last)."""
+    """Rows best first by :data:`RANKING` (a missing figure ranks last). Figures are compared
+    to 9 significant digits (sums of the same errors in another order differ in the last bits);
+    rows still equal keep the grid's order."""
     def key(row):
-        return tuple(math.inf if row.get(k) is None else float(row[k]) for k in RANKING)
+        return tuple(math.inf if row.get(k) is None else float(f"{float(row[k]):.9g}")
+                     for k in RANKING)
     return sorted(rows, key=key)
 
 

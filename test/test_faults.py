@@ -87,14 +87,19 @@ def _bad_images(image: np.ndarray, rng: np.random.Generator) -> dict[str, np.nda
     }
 
 
+def _after_good_frames(d, frames, n: int = 3):
+    """The geometry pipeline at the truth after ``n`` good frames, and its accepted extrinsic."""
+    pipe = geometry_pipeline(d.T_gt, min_confidence=0.0)
+    for i, f in enumerate(frames[:n]):
+        assert not pipe.process(PipelineFrame.from_frame(f, stamp_ns=(i + 1) * S)).rejected
+    return pipe, pipe.T_accepted.copy()
+
+
 def test_images_that_show_nothing_are_rejected_by_name(drive):
     """Black, white, one-grey, noise and stripe images, in the middle of a good drive: each is
     rejected with its reason and counted; the accepted extrinsic does not move."""
     d, frames = drive
-    pipe = geometry_pipeline(d.T_gt, min_confidence=0.0)
-    for i, f in enumerate(frames[:3]):
-        assert not pipe.process(PipelineFrame.from_frame(f, stamp_ns=(i + 1) * S)).rejected
-    accepted = pipe.T_accepted.copy()
+    pipe, accepted = _after_good_frames(d, frames)
     rng = np.random.default_rng(0)
     for k, (reason, image) in enumerate(_bad_images(frames[3].image, rng).items()):
         f = frames[3]
@@ -167,10 +172,7 @@ def test_clouds_that_are_no_scan_are_rejected_by_name(drive):
     each rejected with its reason, the accepted extrinsic unchanged; a cloud with a few returns
     beyond 1 km keeps its other points (they are dropped, not the frame)."""
     d, frames = drive
-    pipe = geometry_pipeline(d.T_gt, min_confidence=0.0)
-    for i, f in enumerate(frames[:3]):
-        assert not pipe.process(PipelineFrame.from_frame(f, stamp_ns=(i + 1) * S)).rejected
-    accepted = pipe.T_accepted.copy()
+    pipe, accepted = _after_good_frames(d, frames)
     rng = np.random.default_rng(0)
     good = frames[3].points
     bad = {"points_out_of_range": good * np.array([1e30, 1e30, 1e30, 1.0], np.float32),

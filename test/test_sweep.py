@@ -90,6 +90,10 @@ def test_ranking_fewest_false_accepts_then_error_then_time():
             {"id": "d", "false_accepts": 0, "final_error": 0.5, "frames_to_L2": 3},
             {"id": "e", "false_accepts": None, "final_error": None, "frames_to_L2": None}]
     assert [r["id"] for r in rank(rows)] == ["d", "c", "b", "a", "e"]
+    # the same errors summed in another order tie, and keep the grid's order
+    tie = [{"id": k, "false_accepts": 0, "final_error": v, "frames_to_L2": 4.0}
+           for k, v in (("x", 0.48661282337954), ("y", 0.48661282337953987))]
+    assert [r["id"] for r in rank(tie)] == ["x", "y"]
 
 
 # ------------------------------------------------------------------------------ best params
