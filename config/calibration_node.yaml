@@ -52,6 +52,14 @@ projfusion_calibrator:
     # ~/reset. Default: LiDAR at the camera origin with body axes (x forward, y left, z up)
     # turned into optical axes (x right, y down, z forward): [0, 0, 0, 0.5, -0.5, 0.5, 0.5].
     initial_extrinsic: [0.0, 0.0, 0.0, 0.5, -0.5, 0.5, 0.5]
+    # A calibration file (as ~/save_calibration writes it) to start from instead of
+    # initial_extrinsic; empty = none. Default: "".
+    initial_extrinsic_file: ""
+    # Where ~/save_calibration (and save_on_shutdown) write the calibration YAML; empty =
+    # $ROS_HOME/projfusion_calibration.yaml ($ROS_HOME defaults to ~/.ros). Default: "".
+    output_path: ""
+    # Write the calibration file when the node shuts down. Default: false.
+    save_on_shutdown: false
     # Known extrinsic T_cl, for evaluation only: x y z (metres) qx qy qz qw, as
     # initial_extrinsic. The offline replay runner (ros2_projfusion.replay) measures its errors
     # against it (else against the bag's /tf_static); the node accepts it and does not use it.

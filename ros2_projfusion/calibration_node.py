@@ -188,6 +188,8 @@ class CalibrationNode(Node):
         self.create_service(Trigger, "~/calibrate_now", self._on_calibrate_now,
                             callback_group=self._work_group)
         self.create_service(Trigger, "~/reset", self._on_reset, callback_group=self._misc_group)
+        self.create_service(Trigger, "~/save_calibration", self._on_save_calibration,
+                            callback_group=self._misc_group)
         self._timer = self.create_timer(p.period_s, self._on_timer,
                                         callback_group=self._work_group)
         self._diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics,
@@ -395,6 +397,43 @@ class CalibrationNode(Node):
             response.message = (f"estimate at stamp {est.stamp_ns * 1e-9:.3f} s: confidence "
                                 f"{est.confidence:.3f}, {state}, "
                                 f"{est.timings.get('pipeline_ms', float('nan')):.0f} ms")
+        return response
+
+    def save_calibration(self) -> str:
+        """Write the calibration file (``output_path``): the accepted extrinsic, else the
+        current estimate marked ``accepted: false``, else the initial extrinsic (``frames_used:
+        0``). Returns what was written; raises OSError / ValueError."""
+        from .calibration_file import write_calibration
+        with self._state_lock:
+            est = self._last_estimate
+        T_acc = self.pipeline.T_accepted
+        T_est = self.pipeline.T_estimate if self.pipeline.T_estimate is not None else (
+            est.T_raw if est is not None else None)
+        accepted = T_acc is not None
+        T = T_acc if accepted else (T_est if T_est is not None else self.pipeline.T_initial)
+        frames = (est.refinement or {}).get("frames") if est is not None else None
+        cov = est.covariance if est is not None and accepted else None
+        path = write_calibration(
+            self.params.output_file(), T, covariance=cov,
+            camera_frame=(est.camera_frame if est is not None else "") or self.params.camera_frame,
+            lidar_frame=(est.lidar_frame if est is not None else "") or self.params.lidar_frame,
+            stamp_ns=est.stamp_ns if est is not None else 0,
+            frames_used=frames if T_est is not None or accepted else 0,
+            confidence=est.confidence if est is not None else None, accepted=accepted)
+        what = ("the accepted extrinsic" if accepted else "the current estimate (not accepted)"
+                if T_est is not None else "the initial extrinsic (nothing estimated yet)")
+        return f"wrote {what} to {path}"
+
+    def _on_save_calibration(self, request: Trigger.Request,
+                             response: Trigger.Response) -> Trigger.Response:
+        try:
+            response.message = self.save_calibration()
+            response.success = True
+            self.get_logger().info(response.message)
+        except (OSError, ValueError) as exc:
+            response.success = False
+            response.message = f"cannot write the calibration file: {exc}"
+            self.get_logger().error(response.message)
         return response
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
@@ -650,6 +689,11 @@ def main(argv: list[str] | None = None) -> int:
                 executor.spin()
             finally:
                 executor.shutdown()
+                if node.params.save_on_shutdown:
+                    try:
+                        node.get_logger().info(node.save_calibration())
+                    except (OSError, ValueError) as exc:
+                        node.get_logger().error(f"save_on_shutdown: {exc}")
                 node.destroy_node()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

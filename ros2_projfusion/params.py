@@ -17,6 +17,7 @@ No rclpy import here: this module is pure Python (PyYAML, numpy).
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
@@ -88,6 +89,14 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "Initial LiDAR -> camera optical extrinsic T_cl as x y z qx qy qz qw (metres, unit "
               "quaternion): p_camera = R p_lidar + t. Calibration starts here and returns here on "
               "~/reset."),
+    ParamSpec("initial_extrinsic_file", "initial_extrinsic_file", "", "",
+              "A calibration file (as ~/save_calibration writes) to start from instead of "
+              "initial_extrinsic; empty = none."),
+    ParamSpec("output_path", "output_path", "", "",
+              "Where ~/save_calibration (and save_on_shutdown) write the calibration YAML; "
+              "empty = $ROS_HOME/projfusion_calibration.yaml ($ROS_HOME: ~/.ros)."),
+    ParamSpec("save_on_shutdown", "save_on_shutdown", False, "",
+              "Write the calibration file when the node shuts down."),
     ParamSpec("ground_truth_extrinsic", "ground_truth_extrinsic", [], "m, -",
               "Known LiDAR -> camera optical extrinsic T_cl as x y z qx qy qz qw, for evaluation "
               "only (the offline replay runner's ground truth); empty = none. The node accepts "
@@ -272,6 +281,9 @@ class PipelineParams:
     stale_after_s: float = 5.0
     log_every_n_estimates: int = 20
     initial_extrinsic: list[float] = field(default_factory=lambda: list(DEFAULT_INITIAL_EXTRINSIC))
+    initial_extrinsic_file: str = ""
+    output_path: str = ""
+    save_on_shutdown: bool = False
     ground_truth_extrinsic: list[float] = field(default_factory=list)
     camera_frame: str = ""
     lidar_frame: str = ""
@@ -420,8 +432,23 @@ class PipelineParams:
         self.ground_truth_extrinsic_matrix()
 
     def initial_extrinsic_matrix(self) -> np.ndarray:
-        """4×4 float64 ``T_cl`` of ``initial_extrinsic`` (x y z qx qy qz qw)."""
+        """4×4 float64 ``T_cl``: of ``initial_extrinsic_file`` when given (a calibration file),
+        else of ``initial_extrinsic`` (x y z qx qy qz qw)."""
+        if self.initial_extrinsic_file:
+            from .calibration_file import read_calibration
+            try:
+                return read_calibration(self.initial_extrinsic_file)
+            except ValueError as exc:
+                raise ValueError(f"parameter 'initial_extrinsic_file': {exc}") from None
         return pose_matrix("initial_extrinsic", self.initial_extrinsic)
+
+    def output_file(self) -> Path:
+        """Where the calibration file is written (``output_path``, else
+        ``$ROS_HOME/projfusion_calibration.yaml``, ``$ROS_HOME`` defaulting to ``~/.ros``)."""
+        if self.output_path:
+            return Path(self.output_path).expanduser()
+        home = os.environ.get("ROS_HOME") or str(Path("~/.ros").expanduser())
+        return Path(home) / "projfusion_calibration.yaml"
 
     def ground_truth_extrinsic_matrix(self) -> np.ndarray | None:
         """4×4 float64 ``T_cl`` of ``ground_truth_extrinsic``, or None when it is empty."""

@@ -159,6 +159,7 @@ class RosClient:
         n.create_subscription(Image, f"{target}/overlay", self.overlay.append, rel)
         self.calibrate_now = n.create_client(Trigger, f"{target}/calibrate_now")
         self.reset = n.create_client(Trigger, f"{target}/reset")
+        self.save_calibration = n.create_client(Trigger, f"{target}/save_calibration")
         self.target = target
         self.info_sent = 0
         self._info_key: tuple | None = None

@@ -9,6 +9,7 @@ import itertools
 
 import numpy as np
 import pytest
+import yaml
 
 pytest.importorskip("rclpy", reason="the node tests need ROS 2 (rclpy)")
 
@@ -66,11 +67,13 @@ def harness(tmp_path_factory):
         # the replay runner's ground truth: the node accepts it (and does not calibrate with it)
         "ground_truth_extrinsic": [0.0, -0.08, 0.0, 0.5, -0.5, 0.5, 0.5],
         "sync": {"slop_s": 0.05, "queue_size": 10},
+        "output_path": str(tmp / "calibration.yaml"), "save_on_shutdown": True,
     })
     domain = pick_domain_id()
     proc = NodeProcess(params, domain, tmp / "node.log")
     client = RosClient(domain)
     h = Harness(proc, client)
+    h.calibration_file = tmp / "calibration.yaml"
     try:
         assert client.wait_connected(60.0, alive=proc.alive), \
             "the node did not come up:\n" + proc.log()[-4000:]
@@ -206,6 +209,17 @@ def test_services_answer(harness):
     assert res is not None and res.success, res
     assert "confidence" in res.message
     assert h.wait(lambda: len(h.client.raw) > n_raw)
+    # the calibration file: the accepted extrinsic (min_confidence 0: the gate took one), as
+    # ~/extrinsic says, and it reads back as a start
+    from ros2_projfusion.calibration_file import read_calibration
+    from ros2_projfusion.conversions import transform_to_matrix
+    res = h.client.call(h.client.save_calibration)
+    assert res is not None and res.success and str(h.calibration_file) in res.message, res
+    data = yaml.safe_load(h.calibration_file.read_text())
+    assert data["accepted"] is True and data["frames_used"] >= 1 and data["version"] == 1
+    assert h.client.accepted, "no ~/extrinsic"
+    np.testing.assert_allclose(read_calibration(h.calibration_file),
+                               transform_to_matrix(h.client.accepted[-1].transform), atol=1e-6)
 
 
 def test_runtime_parameters(harness):
@@ -283,7 +297,9 @@ def test_shipped_params_file_is_accepted(tmp_path):
 
 
 def test_clean_shutdown(harness):
+    harness.calibration_file.unlink(missing_ok=True)
     rc = harness.proc.stop()
+    assert harness.calibration_file.is_file(), "save_on_shutdown wrote nothing"
     log = harness.proc.log_path.read_text(errors="replace")
     assert rc == 0, log[-4000:]
     assert "Traceback" not in log, log[-4000:]
