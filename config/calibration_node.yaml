@@ -156,6 +156,10 @@ projfusion_calibrator:
     # Broadcast the accepted extrinsic on /tf_static (only when tf2_ros is installed).
     # Default: false.
     publish_tf: false
+    # Child frame of that /tf_static transform (parent: the camera optical frame); empty =
+    # "<lidar frame>_calibrated", a frame of its own: the LiDAR frame of the URDF keeps its one
+    # parent. Default: "".
+    tf_child_frame: ""
     # Publish ~/overlay (sensor_msgs/Image rgb8): the LiDAR points coloured by depth, projected
     # on the camera image with the accepted extrinsic. Default: false. (runtime)
     publish_overlay: false

@@ -501,7 +501,7 @@ class CalibrationNode(Node):
                 self._accepted_pub.publish(acc)
                 self._published["extrinsic"] += 1
                 if self._tf_broadcaster is not None:
-                    self._tf_broadcaster.sendTransform(acc)
+                    self._tf_broadcaster.sendTransform(calibrated_tf(acc, self.params))
         if self.params.publish_overlay and est.image_rect is not None and est.K is not None:
             try:
                 img = draw_overlay(est.image_rect, est.points, est.K, self.pipeline.T_current)
@@ -633,6 +633,17 @@ def _ros_session(argv: list[str] | None) -> Iterator[None]:
 
 #: the GIL switch interval of the node process (seconds; Python's default is 0.005)
 GIL_SWITCH_INTERVAL_S = 0.0005
+
+
+def calibrated_tf(acc: TransformStamped, params: PipelineParams) -> TransformStamped:
+    """The /tf_static message of the accepted extrinsic ``acc``: the same transform, from the
+    camera optical frame to ``tf_child_frame`` (default ``<lidar frame>_calibrated``), never to
+    the LiDAR frame itself, which the vehicle's URDF may already give a parent."""
+    out = TransformStamped()
+    out.header = acc.header
+    out.transform = acc.transform
+    out.child_frame_id = params.tf_child_frame or f"{acc.child_frame_id or 'lidar'}_calibrated"
+    return out
 
 
 def _rpy_deg(R: np.ndarray) -> np.ndarray:

@@ -181,7 +181,11 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "fix an extrinsic (on the 33 single real frames its confidence ranked nothing); "
               "the estimate still appears on ~/extrinsic_raw.", runtime=True),
     ParamSpec("publish_tf", "publish_tf", False, "",
-              "Also broadcast the accepted extrinsic on /tf_static (needs tf2_ros)."),
+              "Also broadcast the accepted extrinsic on /tf_static (needs tf2_ros), from the "
+              "camera optical frame to tf_child_frame: a frame of its own, so that a LiDAR "
+              "frame the URDF already places keeps its one parent."),
+    ParamSpec("tf_child_frame", "tf_child_frame", "", "",
+              "Child frame of the /tf_static transform; empty = '<lidar frame>_calibrated'."),
     ParamSpec("publish_overlay", "publish_overlay", False, "",
               "Publish ~/overlay: the LiDAR points coloured by depth on the camera image, "
               "projected with the accepted extrinsic.", runtime=True),
@@ -309,6 +313,7 @@ class PipelineParams:
     refine_deadband_sigma: float = 3.5
     refine_min_views: int = 3
     publish_tf: bool = False
+    tf_child_frame: str = ""
     publish_overlay: bool = False
     sync_slop_s: float = 0.05
     sync_queue_size: int = 10

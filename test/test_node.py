@@ -328,3 +328,21 @@ def test_the_update_and_summary_log_lines():
     text = summary_line({"accepted": 3, "low_confidence": 12, "too_few_views": 2}, est)
     assert text == ("last 17 frames: low_confidence 12, accepted 3, too_few_views 2; last "
                     "confidence 0.80")
+
+
+def test_the_tf_goes_to_a_frame_of_its_own():
+    """/tf_static: camera optical → '<lidar>_calibrated' (or tf_child_frame), the transform of
+    ~/extrinsic unchanged; the LiDAR frame itself never gets a (second) parent."""
+    from geometry_msgs.msg import TransformStamped
+
+    from ros2_projfusion.calibration_node import calibrated_tf
+    from ros2_projfusion.params import PipelineParams
+
+    acc = TransformStamped()
+    acc.header.frame_id, acc.child_frame_id = "cam_optical", "velodyne"
+    acc.transform.translation.x, acc.transform.rotation.w = 0.3, 1.0
+    tf = calibrated_tf(acc, PipelineParams())
+    assert (tf.header.frame_id, tf.child_frame_id) == ("cam_optical", "velodyne_calibrated")
+    assert tf.transform.translation.x == 0.3 and acc.child_frame_id == "velodyne"
+    tf = calibrated_tf(acc, PipelineParams(tf_child_frame="lidar_from_camera"))
+    assert tf.child_frame_id == "lidar_from_camera"
