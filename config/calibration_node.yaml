@@ -5,7 +5,10 @@
 # The offline replay runner reads the same file (ros2_projfusion.params.load_params_file).
 # Every value below is the default. "(runtime)" = may be changed while the node runs
 # (ros2 param set /projfusion_calibrator <name> <value>); the others are read at start-up only.
-projfusion_calibrator:
+# "/**" applies to the node under any name and namespace (-r __ns:=/sensing/front); a section
+# named after the node ("projfusion_calibrator:", "/sensing/front/projfusion_calibrator:")
+# overrides it, in the node and in replay alike.
+/**:
   ros__parameters:
     # --- inputs ---------------------------------------------------------------------------
     # Camera image topic, sensor_msgs/Image (rgb8, bgr8, rgba8, bgra8, mono8, mono16).

@@ -747,7 +747,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="rosbag2 directory, .db3/.mcap file or ROS 1 .bag; several are replayed "
                         "one after the other (the calibration restarts at each)")
     p.add_argument("--params-file", default=None,
-                   help="the node's params file (projfusion_calibrator: ros__parameters: ...); "
+                   help="the node's params file (/** or projfusion_calibrator: ros__parameters: ...); "
                         f"may also hold {GT_PARAM}: [x, y, z, qx, qy, qz, qw]")
     p.add_argument("--out", default="replay_out", help="output folder (default replay_out)")
     p.add_argument("--checkpoint", default=None, help="override the params file's checkpoint")

@@ -346,3 +346,31 @@ def test_the_tf_goes_to_a_frame_of_its_own():
     assert tf.transform.translation.x == 0.3 and acc.child_frame_id == "velodyne"
     tf = calibrated_tf(acc, PipelineParams(tf_child_frame="lidar_from_camera"))
     assert tf.child_frame_id == "lidar_from_camera"
+
+
+def test_the_shipped_params_file_applies_under_a_namespace_and_another_name(tmp_path):
+    """A '/**' params file (the shipped file's form) reaches the node started as
+    /sensing/front/cal_front (its start-up line reports the period and topics of the file), and
+    replay's loader reads the same values for that name; the section named after the node wins
+    over '/**' in both."""
+    from ros2_projfusion.params import load_params_file
+
+    ckpt = make_tiny_checkpoint(tmp_path / "tiny.pt")
+    params = tmp_path / "p.yaml"
+    params.write_text(yaml.safe_dump({
+        "/**": {"ros__parameters": {"checkpoint": str(ckpt), "period_s": 0.7,
+                                    "image_topic": "/ns_test/image", "steps": 2}},
+        "/sensing/front/cal_front": {"ros__parameters": {"period_s": 0.9}}}))
+    proc = NodeProcess(params, pick_domain_id(), tmp_path / "node.log",
+                       ("-r", "__ns:=/sensing/front", "-r", "__node:=cal_front"))
+    try:
+        import time
+        end = time.monotonic() + 60.0
+        while time.monotonic() < end and proc.alive() and "calibrating every" not in proc.log():
+            time.sleep(0.2)
+        log = proc.log()
+        assert "calibrating every 0.9 s: image '/ns_test/image'" in log, log[-3000:]
+    finally:
+        assert proc.stop() == 0, proc.log()[-3000:]
+    got = load_params_file(params, node_name="cal_front")
+    assert (got.period_s, got.image_topic, got.steps) == (0.9, "/ns_test/image", 2)

@@ -62,7 +62,7 @@ def test_shipped_defaults_correct_a_drive_through_replay(tmp_path):
     assert abs(rot0 - 1.0) < 1e-9 and abs(trans0 - 4.0) < 1e-9
 
     shipped = yaml.safe_load((REPO_ROOT / "config" / "calibration_node.yaml").read_text())
-    params = shipped["projfusion_calibrator"]["ros__parameters"]
+    params = shipped["/**"]["ros__parameters"]
     assert params["refine"]["enabled"] and params["min_confidence"] == 0.5
     params["initial_extrinsic"] = [float(v) for v in (*start[:3, 3], *_quaternion(start[:3, :3]))]
     params_file = tmp_path / "params.yaml"
