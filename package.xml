@@ -14,11 +14,13 @@
   <exec_depend>std_srvs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>builtin_interfaces</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-opencv</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
-  <exec_depend>python3-pytorch</exec_depend>
-  <exec_depend condition="$ROS_VERSION == 2">tf2_ros</exec_depend>
+  <exec_depend>python3-torch</exec_depend>
+  <!-- optional at run time (publish_tf): the Python tf2_ros module comes from tf2_ros_py -->
+  <exec_depend condition="$ROS_VERSION == 2">tf2_ros_py</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 

@@ -49,3 +49,28 @@ def test_colcon_build_installs_the_ros_layout(tmp_path):
     out = subprocess.run([str(lib / "make_bag"), "--help"], capture_output=True, text=True, timeout=120,
                          cwd=tmp_path)
     assert out.returncode == 0 and "--synthetic" in out.stdout
+
+
+def test_package_xml_declares_every_ros_package_the_shell_imports():
+    """Every ROS package imported by ros2_projfusion (import statements, any depth) is an
+    exec_depend of package.xml, tf2_ros by its Python package tf2_ros_py; the rosdep key of
+    PyTorch is python3-torch (rosdistro has no python3-pytorch)."""
+    import ast
+    import xml.etree.ElementTree as ET
+
+    ros_packages = {"rclpy", "sensor_msgs", "geometry_msgs", "std_msgs", "std_srvs",
+                    "diagnostic_msgs", "builtin_interfaces", "rcl_interfaces", "tf2_ros",
+                    "tf2_msgs", "lifecycle_msgs", "launch", "launch_ros"}
+    imported = set()
+    for path in (REPO_ROOT / "ros2_projfusion").glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                imported |= {a.name.split(".")[0] for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+                imported.add(node.module.split(".")[0])
+    declared = {e.text for e in ET.parse(REPO_ROOT / "package.xml").getroot()
+                if e.tag.endswith("depend")}
+    python_package = {"tf2_ros": "tf2_ros_py"}
+    missing = {python_package.get(p, p) for p in imported & ros_packages} - declared
+    assert not missing, f"package.xml lacks {sorted(missing)}"
+    assert "python3-torch" in declared and "python3-pytorch" not in declared
