@@ -76,6 +76,7 @@ from projfusion_core.overlay import draw_overlay
 from .conversions import (camera_info_to_intrinsics, compressed_image_to_rgb, image_to_rgb,
                           matrix_to_transform_fields, pointcloud2_to_xyzi, rgb_to_image_fields,
                           stamp_from_ns, stamp_to_ns)
+from .health import HealthMonitor, health
 from .params import NODE_NAME, PARAM_SPECS, RUNTIME_PARAMS, PipelineParams
 from .pipeline import (PRIOR_COVARIANCE, CalibrationPipeline, Estimate, PipelineFrame,
                        base_calibrator, message_error_reason)
@@ -126,6 +127,9 @@ class CalibrationNode(Node):
         self._last_estimate: Estimate | None = None
         self._state_lock = threading.Lock()
         self._last_warned: dict[str, float] = {}
+        self._health = HealthMonitor()   # recent outcomes behind /diagnostics' level
+        self._health_lock = threading.Lock()
+        self._frame_ids = {"image": "", "points": ""}   # of the latest messages that passed
         self._log_counts: dict[str, int] = {}   # outcomes since the last summary line
         self._logged_T: np.ndarray | None = None   # ~/extrinsic at the last update line
 
@@ -264,8 +268,16 @@ class CalibrationNode(Node):
             self._last_warned[key] = now
             self.get_logger().warning(text)
 
+    def _note_message(self, kind: str, rejected_reason: str = "", frame_id: str = "") -> None:
+        """One message's outcome for /diagnostics' health (and its frame id when it passed)."""
+        with self._health_lock:
+            self._health.message(time.monotonic(), kind, rejected_reason)
+            if frame_id and not rejected_reason:
+                self._frame_ids[kind] = frame_id
+
     def _reject_message(self, kind: str, exc: ValueError) -> None:
         reason = message_error_reason(exc, kind)
+        self._note_message(kind, reason)
         self.pipeline.record_rejection(reason, str(exc))
         self._warn(reason, f"skipping a malformed {kind} message ({reason}): {exc}")
 
@@ -274,9 +286,11 @@ class CalibrationNode(Node):
         if intr is not None and rgb.shape[:2] != (intr.height, intr.width):
             detail = (f"image is {rgb.shape[1]}x{rgb.shape[0]} but CameraInfo says "
                       f"{intr.width}x{intr.height}")
+            self._note_message("image", "image_size_mismatch")
             self.pipeline.record_rejection("image_size_mismatch", detail)
             self._warn("image_size_mismatch", f"skipping an image: {detail}")
             return
+        self._note_message("image", frame_id=str(msg.header.frame_id))
         self.sync.add_image(stamp_to_ns(msg.header.stamp),
                             _Stamped(rgb, str(msg.header.frame_id)))
 
@@ -308,6 +322,7 @@ class CalibrationNode(Node):
         except ValueError as exc:
             self._reject_message("camera_info", exc)
             return
+        self._note_message("camera_info")
         self.sync.set_camera_info(intr)
 
     def _on_points(self, msg: PointCloud2) -> None:
@@ -319,9 +334,11 @@ class CalibrationNode(Node):
             self._reject_message("points", exc)
             return
         if len(xyzi) == 0:
+            self._note_message("points", "empty_cloud")
             self.pipeline.record_rejection("empty_cloud", "a PointCloud2 without finite points")
             self._warn("empty_cloud", "skipping a point cloud without finite points")
             return
+        self._note_message("points", frame_id=str(msg.header.frame_id))
         self.sync.add_points(stamp_to_ns(msg.header.stamp),
                              _Stamped(xyzi, str(msg.header.frame_id)))
 
@@ -346,6 +363,8 @@ class CalibrationNode(Node):
         est = self.pipeline.process(frame)
         with self._state_lock:
             self._last_estimate = est
+        with self._health_lock:
+            self._health.frame(time.monotonic(), est.reason if est.rejected else "")
         if est.rejected:
             self._warn(est.reason, f"frame rejected ({est.reason}): {est.detail}")
         self._publish_estimate(est)
@@ -529,24 +548,21 @@ class CalibrationNode(Node):
         ages = {k: now - self._received_at.get(k, self._started_at)
                 for k in ("image", "camera_info", "points")}
         stale = [k for k in ("image", "points") if ages[k] > self.params.stale_after_s]
-        if stale:
-            level = DiagnosticStatus.STALE
-            message = "; ".join(
-                (f"no {'point cloud' if k == 'points' else k} for {ages[k]:.1f} s"
-                 if k in self._received_at else
-                 f"no {'point cloud' if k == 'points' else k} received yet")
-                for k in stale) + f" (stale_after_s {self.params.stale_after_s:g})"
-        elif s.frames_processed == 0:
-            level, message = DiagnosticStatus.WARN, "waiting for synchronised frames"
-        elif last is not None and last.rejected:
-            level, message = DiagnosticStatus.WARN, f"last frame rejected: {last.reason}"
-        elif last is not None and not last.accepted:
-            level, message = DiagnosticStatus.WARN, \
-                f"last estimate not accepted: {last.reason} {last.detail}".strip()
-        elif self.pipeline.T_accepted is None:
-            level, message = DiagnosticStatus.WARN, "no estimate accepted yet"
-        else:
-            level, message = DiagnosticStatus.OK, "calibrating"
+        stale_text = "; ".join(
+            (f"no {'point cloud' if k == 'points' else k} for {ages[k]:.1f} s"
+             if k in self._received_at else
+             f"no {'point cloud' if k == 'points' else k} received yet")
+            for k in stale) + f" (stale_after_s {self.params.stale_after_s:g})" if stale else ""
+        with self._health_lock:
+            level, message = health(
+                self._health, now, stale=stale_text, period_s=self.params.period_s,
+                frames_processed=s.frames_processed,
+                last_rejected_reason=last.reason if last is not None and last.rejected else "",
+                last_gate_reason=(last.reason if last is not None and not last.rejected
+                                  and not last.accepted else ""),
+                accepted_any=self.pipeline.T_accepted is not None)
+            frame_hz, image_hz = self._health.rates(now)
+            frame_ids = dict(self._frame_ids)
 
         def fmt(v: Any) -> str:
             if v is None:
@@ -602,9 +618,14 @@ class CalibrationNode(Node):
         except ValueError:  # pragma: no cover - T_current is always checked
             pass
         values.append(("extrinsic.accepted", self.pipeline.T_accepted is not None))
+        camera = self.params.camera_frame or frame_ids.get("image", "")
+        lidar = self.params.lidar_frame or frame_ids.get("points", "")
+        values += [("camera_frame", camera), ("lidar_frame", lidar),
+                   ("rate_hz.estimates", frame_hz), ("rate_hz.images", image_hz),
+                   ("rate_hz.asked", 1.0 / self.params.period_s)]
         return DiagnosticStatus(
-            level=level, name=f"{self.get_name()}: extrinsic calibration", message=message,
-            hardware_id=self.params.camera_frame or (last.camera_frame if last else ""),
+            level=bytes([level]), name=f"{self.get_name()}: extrinsic calibration",
+            message=message, hardware_id=f"{camera} <- {lidar}" if camera or lidar else "",
             values=[KeyValue(key=k, value=fmt(v)) for k, v in values])
 
     def _publish_diagnostics(self) -> None:

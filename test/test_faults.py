@@ -299,3 +299,30 @@ def test_an_input_that_stops_makes_diagnostics_stale_until_it_is_back(node_in_pr
     st = node.diagnostic_status()
     assert st.level == DiagnosticStatus.STALE
     assert "no image for" in st.message and "no point cloud for" in st.message
+
+
+def test_a_burst_of_malformed_input_is_an_error_until_good_input_returns(node_in_process, drive):
+    """/diagnostics is ERROR (not OK) while most recent messages are refused, names the reason,
+    and leaves ERROR once good messages are the majority again; the frame ids come from the
+    messages."""
+    from diagnostic_msgs.msg import DiagnosticStatus
+    node = node_in_process
+    _, frames = drive
+    f = frames[0]
+    h, w = f.image.shape[:2]
+    bad = pointcloud_msg(f.points, S)
+    bad.point_step = 0
+    for k in range(25):
+        node._on_image(image_msg(f.image, (10 + k) * S))
+        node._on_points(bad)
+        node._on_points(bad)
+    st = node.diagnostic_status()
+    assert st.level == DiagnosticStatus.ERROR, st.message
+    assert "PointCloud2.point_step" in st.message
+    for k in range(25):
+        node._on_camera_info(camera_info_msg(f.K, w, h, (40 + k) * S))
+        node._on_points(pointcloud_msg(f.points, (40 + k) * S, "velodyne_top"))
+    st = node.diagnostic_status()
+    assert st.level != DiagnosticStatus.ERROR, st.message
+    values = {kv.key: kv.value for kv in st.values}
+    assert values["lidar_frame"] == "velodyne_top" and "velodyne_top" in st.hardware_id
