@@ -44,6 +44,7 @@ def test_colcon_build_installs_the_ros_layout(tmp_path):
     share = prefix / "share" / "ros2_projfusion"
     assert (share / "package.xml").is_file()
     assert (share / "config" / "calibration_node.yaml").is_file()
+    assert (share / "launch" / "calibration.launch.py").is_file()
     assert (prefix / "share" / "ament_index" / "resource_index" / "packages" / "ros2_projfusion").is_file()
     # What `ros2 run ros2_projfusion make_bag --help` executes.
     out = subprocess.run([str(lib / "make_bag"), "--help"], capture_output=True, text=True, timeout=120,
@@ -74,3 +75,40 @@ def test_package_xml_declares_every_ros_package_the_shell_imports():
     missing = {python_package.get(p, p) for p in imported & ros_packages} - declared
     assert not missing, f"package.xml lacks {sorted(missing)}"
     assert "python3-torch" in declared and "python3-pytorch" not in declared
+
+
+def test_the_launch_file_names_what_the_package_installs():
+    """launch/calibration.launch.py (launch is not installed here: its paths are checked): the
+    executable it starts is a console script, the params file it defaults to is installed to
+    share/<package>/config, and the topics it remaps are the shipped params file's."""
+    import ast
+
+    import yaml
+    path = REPO_ROOT / "launch" / "calibration.launch.py"
+    tree = ast.parse(path.read_text())
+    consts = {n.value for n in ast.walk(tree) if isinstance(n, ast.Constant)
+              and isinstance(n.value, str)}
+    assert {"ros2_projfusion", "calibration_node", "config", "calibration_node.yaml"} <= consts
+    assert "calibration_node = ros2_projfusion.calibration_node:main" in (
+        REPO_ROOT / "setup.py").read_text()
+    topics = next(ast.literal_eval(n.value) for n in ast.walk(tree)
+                  if isinstance(n, ast.Assign) and getattr(n.targets[0], "id", "") == "INPUT_TOPICS")
+    shipped = yaml.safe_load((REPO_ROOT / "config" / "calibration_node.yaml").read_text())
+    p = shipped["/**"]["ros__parameters"]
+    assert topics == {"image": p["image_topic"], "camera_info": p["camera_info_topic"],
+                      "points": p["points_topic"]}
+
+
+def test_the_launch_file_builds_its_description():
+    try:   # (the repository's own launch/ folder is importable as a namespace package)
+        from launch import LaunchDescription  # noqa: F401
+        import launch_ros  # noqa: F401
+    except ImportError:
+        pytest.skip("ROS 2 launch / launch_ros are not installed (no wheels of them): the "
+                    "launch file's paths are checked by the test above")
+    import importlib.util
+    path = REPO_ROOT / "launch" / "calibration.launch.py"
+    spec = importlib.util.spec_from_file_location("calibration_launch", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.generate_launch_description().entities
