@@ -222,11 +222,8 @@ def write_best_params(params_file: str | Path | None, combo: Mapping[str, Any],
 
 
 def _fmt(v: Any) -> str:
-    if v is None:
-        return "–"
-    if isinstance(v, float):
-        return f"{v:.3f}"
-    return str(v)
+    """A table cell: 3 decimals for floats, a dash for a missing figure."""
+    return "–" if v is None else f"{v:.3f}" if isinstance(v, float) else str(v)
 
 
 def run_sweep(bags: Sequence[str], params_file: str | None, params: PipelineParams,
