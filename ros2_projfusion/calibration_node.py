@@ -109,7 +109,7 @@ class CalibrationNode(Node):
             when = "" if spec.runtime else " Read at start-up only."
             self.declare_parameter(spec.name, spec.default, ParameterDescriptor(
                 name=spec.name, description=spec.description + unit + when,
-                dynamic_typing=True))
+                read_only=not spec.runtime, dynamic_typing=True))
         self.params = PipelineParams.from_dict(
             {spec.name: self.get_parameter(spec.name).value for spec in PARAM_SPECS},
             source=f"the parameters of node {self.get_fully_qualified_name()}")
@@ -198,7 +198,8 @@ class CalibrationNode(Node):
                                         callback_group=self._work_group)
         self._diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics,
                                              callback_group=self._misc_group)
-        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.add_on_set_parameters_callback(self._on_set_parameters)       # checks
+        self.add_post_set_parameters_callback(self._on_parameters_set)     # applies
 
         meta = getattr(base_calibrator(self.pipeline.calibrator), "metadata", {}) or {}
         fusion = (f"temporal fusion over {p.fusion_window_size} estimates"
@@ -247,6 +248,14 @@ class CalibrationNode(Node):
                 successful=False,
                 reason="refine.network: the node was started with 'never', so no model is "
                        "loaded; restart it with refine.network auto or always")
+        return SetParametersResult(successful=True)
+
+    def _on_parameters_set(self, params: list[Parameter]) -> None:
+        """After ROS has set them (the check above passed): apply the runtime changes."""
+        changes = {p.name: p.value for p in params if p.name in RUNTIME_PARAMS}
+        if not changes:
+            return
+        new = self.params.replace(**changes)
         self.params = new
         self.pipeline.min_confidence = new.min_confidence
         self.pipeline.steps = new.steps
@@ -256,8 +265,7 @@ class CalibrationNode(Node):
         if "period_s" in changes:
             self._timer.timer_period_ns = int(round(new.period_s * 1e9))
         self.get_logger().info("parameters changed: " + ", ".join(
-            f"{k}={getattr(new, k)!r}" for k in changes))
-        return SetParametersResult(successful=True)
+            f"{k}={v!r}" for k, v in changes.items()))
 
     # ------------------------------------------------------------------ inputs
     def _warn(self, key: str, text: str) -> None:

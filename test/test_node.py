@@ -226,9 +226,9 @@ def test_runtime_parameters(harness):
     h = harness
     ok = h.client.set_parameter("min_confidence", 0.25)
     assert ok is not None and ok.successful
-    refused = h.client.set_parameter("checkpoint", "/elsewhere.pt")
+    refused = h.client.set_parameter("checkpoint", "/elsewhere.pt")   # read_only
     assert refused is not None and not refused.successful
-    assert "checkpoint" in refused.reason and "restart" in refused.reason
+    assert "checkpoint" in refused.reason and "read-only" in refused.reason, refused.reason
     refused = h.client.set_parameter("image_topic", "/other")
     assert refused is not None and not refused.successful
     bad = h.client.set_parameter("steps", 0)
