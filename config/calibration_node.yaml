@@ -58,6 +58,11 @@
     # A calibration file (as ~/save_calibration writes it) to start from instead of
     # initial_extrinsic; empty = none. Default: "".
     initial_extrinsic_file: ""
+    # Start from the TF tree's camera_frame <- lidar_frame transform instead (needs tf2_ros and
+    # both frame parameters below). Default: false.
+    initial_extrinsic_from_tf: false
+    # How long that start waits for the transform at start-up, seconds (> 0). Default: 5.0.
+    tf_timeout_s: 5.0
     # Where ~/save_calibration (and save_on_shutdown) write the calibration YAML; empty =
     # $ROS_HOME/projfusion_calibration.yaml ($ROS_HOME defaults to ~/.ros). Default: "".
     output_path: ""

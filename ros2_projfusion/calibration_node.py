@@ -75,17 +75,43 @@ from projfusion_core.overlay import draw_overlay
 
 from .conversions import (camera_info_to_intrinsics, compressed_image_to_rgb, image_to_rgb,
                           matrix_to_transform_fields, pointcloud2_to_xyzi, rgb_to_image_fields,
-                          stamp_from_ns, stamp_to_ns)
+                          stamp_from_ns, stamp_to_ns, transform_to_matrix)
 from .health import HealthMonitor, health
 from .params import NODE_NAME, PARAM_SPECS, RUNTIME_PARAMS, PipelineParams
 from .pipeline import (PRIOR_COVARIANCE, CalibrationPipeline, Estimate, PipelineFrame,
                        base_calibrator, message_error_reason)
 from .sync import FrameSynchronizer
 
-try:  # optional: /tf_static only where tf2_ros is installed
-    from tf2_ros import StaticTransformBroadcaster
+try:  # optional: /tf_static and a start from the TF tree only where tf2_ros is installed
+    from tf2_ros import Buffer, StaticTransformBroadcaster, TransformListener
 except ImportError:  # pragma: no cover - depends on the installation
-    StaticTransformBroadcaster = None
+    Buffer = StaticTransformBroadcaster = TransformListener = None
+
+
+def tf_buffer(node: Node) -> Any:
+    """A tf2 buffer filled by a listener of ``node`` (None without tf2_ros)."""
+    if Buffer is None:
+        return None
+    buffer = Buffer()
+    node._tf_listener = TransformListener(buffer, node, spin_thread=True)
+    return buffer
+
+
+def extrinsic_from_tf(buffer: Any, camera_frame: str, lidar_frame: str,
+                      timeout_s: float) -> np.ndarray:
+    """4×4 ``T_cl`` from a tf2 buffer: the transform taking LiDAR points into the camera frame
+    (``lookup_transform(target=camera_frame, source=lidar_frame)``); ValueError naming the
+    frames when there is none within ``timeout_s``."""
+    from rclpy.duration import Duration
+    from rclpy.time import Time
+    try:
+        msg = buffer.lookup_transform(camera_frame, lidar_frame, Time(),
+                                      timeout=Duration(seconds=float(timeout_s)))
+    except Exception as exc:  # noqa: BLE001 - tf2's Lookup/Connectivity/Extrapolation errors
+        raise ValueError(f"initial_extrinsic_from_tf: no transform {camera_frame!r} <- "
+                         f"{lidar_frame!r} in the TF tree within {timeout_s:g} s "
+                         f"({type(exc).__name__}: {exc})") from None
+    return transform_to_matrix(msg)
 
 DIAGNOSTICS_PERIOD_S = 1.0
 WARN_PERIOD_S = 5.0  # the same kind of warning is logged at most once per this many seconds
@@ -116,6 +142,16 @@ class CalibrationNode(Node):
         self._warn_unknown_overrides()
 
         p = self.params
+        if p.initial_extrinsic_from_tf:
+            buffer = tf_buffer(self)
+            if buffer is None:
+                raise ValueError("initial_extrinsic_from_tf: tf2_ros is not importable here; "
+                                 "give initial_extrinsic (or initial_extrinsic_file) instead")
+            T0 = extrinsic_from_tf(buffer, p.camera_frame, p.lidar_frame, p.tf_timeout_s)
+            t0, q0 = matrix_to_transform_fields(T0)
+            p = self.params = p.replace(initial_extrinsic=[float(v) for v in (*t0, *q0)])
+            self.get_logger().info(f"starting from the TF tree's {p.camera_frame} <- "
+                                   f"{p.lidar_frame}: {p.initial_extrinsic}")
         self.pipeline = CalibrationPipeline.from_params(p)
         self.sync = FrameSynchronizer(slop_s=p.sync_slop_s, queue_size=p.sync_queue_size)
         self._received = {"image": 0, "camera_info": 0, "points": 0}

@@ -92,6 +92,11 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("initial_extrinsic_file", "initial_extrinsic_file", "", "",
               "A calibration file (as ~/save_calibration writes) to start from instead of "
               "initial_extrinsic; empty = none."),
+    ParamSpec("initial_extrinsic_from_tf", "initial_extrinsic_from_tf", False, "",
+              "Start from the TF tree's camera_frame <- lidar_frame transform (needs tf2_ros and "
+              "both frame parameters) instead of initial_extrinsic."),
+    ParamSpec("tf_timeout_s", "tf_timeout_s", 5.0, "s",
+              "How long initial_extrinsic_from_tf waits for the transform at start-up (> 0)."),
     ParamSpec("output_path", "output_path", "", "",
               "Where ~/save_calibration (and save_on_shutdown) write the calibration YAML; "
               "empty = $ROS_HOME/projfusion_calibration.yaml ($ROS_HOME: ~/.ros)."),
@@ -286,6 +291,8 @@ class PipelineParams:
     log_every_n_estimates: int = 20
     initial_extrinsic: list[float] = field(default_factory=lambda: list(DEFAULT_INITIAL_EXTRINSIC))
     initial_extrinsic_file: str = ""
+    initial_extrinsic_from_tf: bool = False
+    tf_timeout_s: float = 5.0
     output_path: str = ""
     save_on_shutdown: bool = False
     ground_truth_extrinsic: list[float] = field(default_factory=list)
@@ -376,6 +383,16 @@ class PipelineParams:
             raise ValueError(f"parameter 'steps': expected >= 1, got {self.steps}")
         if not (math.isfinite(self.period_s) and self.period_s > 0):
             raise ValueError(f"parameter 'period_s': expected > 0 seconds, got {self.period_s}")
+        if self.initial_extrinsic_from_tf and self.initial_extrinsic_file:
+            raise ValueError("parameters 'initial_extrinsic_from_tf' and "
+                             "'initial_extrinsic_file': give one start, not both")
+        if self.initial_extrinsic_from_tf and not (self.camera_frame and self.lidar_frame):
+            raise ValueError("parameter 'initial_extrinsic_from_tf': needs camera_frame and "
+                             "lidar_frame (the frames to look up), got "
+                             f"{self.camera_frame!r} and {self.lidar_frame!r}")
+        if not (math.isfinite(self.tf_timeout_s) and self.tf_timeout_s > 0):
+            raise ValueError(f"parameter 'tf_timeout_s': expected > 0 seconds, got "
+                             f"{self.tf_timeout_s}")
         if self.log_every_n_estimates < 0:
             raise ValueError("parameter 'log_every_n_estimates': expected >= 0, got "
                              f"{self.log_every_n_estimates}")

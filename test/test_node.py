@@ -374,3 +374,60 @@ def test_the_shipped_params_file_applies_under_a_namespace_and_another_name(tmp_
         assert proc.stop() == 0, proc.log()[-3000:]
     got = load_params_file(params, node_name="cal_front")
     assert (got.period_s, got.image_topic, got.steps) == (0.9, "/ns_test/image", 2)
+
+
+class _StandInBuffer:
+    """What the node asks of a tf2 buffer: ``lookup_transform(target, source, time, timeout)``,
+    the transform taking ``source`` points into ``target``; unknown pairs raise as tf2 does."""
+
+    def __init__(self, transforms):
+        self.transforms = transforms
+        self.asked = []
+
+    def lookup_transform(self, target, source, time, timeout=None):
+        self.asked.append((target, source, timeout.nanoseconds * 1e-9))
+        if (target, source) not in self.transforms:
+            raise LookupError(f'"{target}" passed to lookupTransform argument target_frame '
+                              "does not exist")
+        return self.transforms[(target, source)]
+
+
+def test_the_start_from_the_tf_tree(monkeypatch):
+    """initial_extrinsic_from_tf: the node asks the buffer for camera_frame <- lidar_frame
+    and starts there (T_cl: LiDAR points into the camera frame); a missing transform is a clear
+    start-up error naming both frames; without both frame parameters the parameters refuse it."""
+    import rclpy
+    from geometry_msgs.msg import TransformStamped
+    from rclpy.context import Context
+    from rclpy.parameter import Parameter
+
+    import ros2_projfusion.calibration_node as cn
+    from ros2_projfusion.params import PipelineParams
+
+    msg = TransformStamped()
+    msg.header.frame_id, msg.child_frame_id = "cam_optical", "velo"
+    msg.transform.translation.x, msg.transform.translation.y = 0.05, -0.3
+    msg.transform.rotation.x, msg.transform.rotation.y = 0.5, -0.5
+    msg.transform.rotation.z, msg.transform.rotation.w = 0.5, 0.5
+    buffer = _StandInBuffer({("cam_optical", "velo"): msg})
+    monkeypatch.setattr(cn, "tf_buffer", lambda node: buffer)
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=pick_domain_id(),
+               signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    try:
+        params = {"initial_extrinsic_from_tf": True, "camera_frame": "cam_optical",
+                  "lidar_frame": "velo", "tf_timeout_s": 2.0, "refine.network": "never"}
+        node = cn.CalibrationNode(context=ctx, parameter_overrides=[
+            Parameter(k, value=v) for k, v in params.items()])
+        assert buffer.asked == [("cam_optical", "velo", 2.0)]
+        expected = np.array([[0, -1, 0, 0.05], [0, 0, -1, -0.3], [1, 0, 0, 0], [0, 0, 0, 1.0]])
+        np.testing.assert_allclose(node.pipeline.T_initial, expected, atol=1e-12)
+        node.destroy_node()
+        params["lidar_frame"] = "lidar_top"
+        with pytest.raises(ValueError, match="'cam_optical' <- 'lidar_top'.*2 s"):
+            cn.CalibrationNode(context=ctx, parameter_overrides=[
+                Parameter(k, value=v) for k, v in params.items()])
+    finally:
+        rclpy.try_shutdown(context=ctx)
+    with pytest.raises(ValueError, match="needs camera_frame and lidar_frame"):
+        PipelineParams(initial_extrinsic_from_tf=True, camera_frame="cam_optical")
