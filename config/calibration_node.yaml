@@ -41,6 +41,9 @@
     steps: 3
 
     # --- calibration ------------------------------------------------------------------------
+    # Configure and activate the managed node at start; false: it waits for its lifecycle
+    # transitions (configure loads the model, activate subscribes). Default: true.
+    autostart: true
     # Period of the calibration timer, seconds (> 0); each tick calibrates the newest
     # synchronised frame. Default: 1.0. (runtime)
     period_s: 1.0

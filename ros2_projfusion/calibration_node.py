@@ -63,6 +63,7 @@ from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
@@ -125,8 +126,14 @@ class _Stamped:
     frame_id: str
 
 
-class CalibrationNode(Node):
-    """The ``projfusion_calibrator`` node (see the module docstring)."""
+class CalibrationNode(LifecycleNode):
+    """The ``projfusion_calibrator`` node (see the module docstring): a managed node.
+
+    The constructor declares the parameters; ``configure`` validates them, loads the model and
+    creates the outputs, services and diagnostics; ``activate`` subscribes to the inputs and
+    starts the calibration timer; ``deactivate`` and ``cleanup`` undo them. With ``autostart``
+    (default) the constructor runs configure and activate, and raises what configure raised.
+    """
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
@@ -136,6 +143,87 @@ class CalibrationNode(Node):
             self.declare_parameter(spec.name, spec.default, ParameterDescriptor(
                 name=spec.name, description=spec.description + unit + when,
                 read_only=not spec.runtime, dynamic_typing=True))
+        self._configured = False
+        self._inputs: list = []          # subscriptions while active
+        self._timer = None               # the calibration timer while active
+        self._configure_error: Exception | None = None
+        self.add_on_set_parameters_callback(self._on_set_parameters)       # checks
+        self.add_post_set_parameters_callback(self._on_parameters_set)     # applies
+        if self.get_parameter("autostart").value:
+            self.trigger_configure()
+            if self._configure_error is not None:
+                raise self._configure_error
+            self.trigger_activate()
+
+    # ------------------------------------------------------------------ lifecycle
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            self._configure()
+        except Exception as exc:  # noqa: BLE001 - bad parameters, a missing checkpoint, ...
+            self._configure_error = exc
+            self.get_logger().error(f"configure failed: {exc}")
+            return TransitionCallbackReturn.FAILURE
+        self._configure_error = None
+        self._configured = True
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        p = self.params
+        image_topic = p.image_topic_resolved
+        if p.use_compressed:
+            self._inputs.append(self.create_subscription(
+                CompressedImage, image_topic, self._on_compressed_image, self._in_qos,
+                callback_group=self._inputs_group))
+        else:
+            self._inputs.append(self.create_subscription(
+                Image, image_topic, self._on_image, self._in_qos,
+                callback_group=self._inputs_group))
+        self._inputs.append(self.create_subscription(
+            CameraInfo, p.camera_info_topic, self._on_camera_info, self._in_qos,
+            callback_group=self._inputs_group))
+        self._inputs.append(self.create_subscription(
+            PointCloud2, p.points_topic, self._on_points, self._in_qos,
+            callback_group=self._inputs_group))
+        self._timer = self.create_timer(p.period_s, self._on_timer,
+                                        callback_group=self._work_group)
+        self.get_logger().info("active: subscribed to the inputs, calibrating")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._stop_inputs()
+        self.get_logger().info("inactive: inputs unsubscribed, calibration stopped")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._stop_inputs()
+        self._release()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._stop_inputs()
+        return TransitionCallbackReturn.SUCCESS
+
+    def _stop_inputs(self) -> None:
+        for sub in self._inputs:
+            self.destroy_subscription(sub)
+        self._inputs = []
+        if self._timer is not None:
+            self.destroy_timer(self._timer)
+            self._timer = None
+
+    def _release(self) -> None:
+        """Undo :meth:`_configure`: outputs, services, diagnostics timer, the model."""
+        for pub in self._publishers_made:
+            self.destroy_publisher(pub)
+        for srv in self._services_made:
+            self.destroy_service(srv)
+        self.destroy_timer(self._diag_timer)
+        self._publishers_made, self._services_made = [], []
+        self.pipeline = None
+        self._configured = False
+
+    def _configure(self) -> None:
+        """Validate the parameters, load the model, create outputs, services, diagnostics."""
         self.params = PipelineParams.from_dict(
             {spec.name: self.get_parameter(spec.name).value for spec in PARAM_SPECS},
             source=f"the parameters of node {self.get_fully_qualified_name()}")
@@ -195,18 +283,7 @@ class CalibrationNode(Node):
                                  reliability=ReliabilityPolicy.RELIABLE,
                                  durability=DurabilityPolicy.VOLATILE)
 
-        # ---------------------------------------------------------------- inputs
-        image_topic = p.image_topic_resolved
-        if p.use_compressed:
-            self.create_subscription(CompressedImage, image_topic, self._on_compressed_image,
-                                     in_qos, callback_group=self._inputs_group)
-        else:
-            self.create_subscription(Image, image_topic, self._on_image, in_qos,
-                                     callback_group=self._inputs_group)
-        self.create_subscription(CameraInfo, p.camera_info_topic, self._on_camera_info,
-                                 in_qos, callback_group=self._inputs_group)
-        self.create_subscription(PointCloud2, p.points_topic, self._on_points, in_qos,
-                                 callback_group=self._inputs_group)
+        self._in_qos = in_qos   # the inputs are subscribed on activate
 
         # ---------------------------------------------------------------- outputs
         self._raw_pub = self.create_publisher(TransformStamped, "~/extrinsic_raw", out_qos)
@@ -216,6 +293,8 @@ class CalibrationNode(Node):
                                               out_qos)
         self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", out_qos)
         self._overlay_pub = self.create_publisher(Image, "~/overlay", overlay_qos)
+        self._publishers_made = [self._raw_pub, self._accepted_pub, self._confidence_pub,
+                                 self._cov_pub, self._diag_pub, self._overlay_pub]
         self._tf_broadcaster = None
         if p.publish_tf:
             if StaticTransformBroadcaster is None:
@@ -225,17 +304,15 @@ class CalibrationNode(Node):
                 self._tf_broadcaster = StaticTransformBroadcaster(self)
 
         # ---------------------------------------------------------------- services, timers
-        self.create_service(Trigger, "~/calibrate_now", self._on_calibrate_now,
-                            callback_group=self._work_group)
-        self.create_service(Trigger, "~/reset", self._on_reset, callback_group=self._misc_group)
-        self.create_service(Trigger, "~/save_calibration", self._on_save_calibration,
-                            callback_group=self._misc_group)
-        self._timer = self.create_timer(p.period_s, self._on_timer,
-                                        callback_group=self._work_group)
+        self._services_made = [
+            self.create_service(Trigger, "~/calibrate_now", self._on_calibrate_now,
+                                callback_group=self._work_group),
+            self.create_service(Trigger, "~/reset", self._on_reset,
+                                callback_group=self._misc_group),
+            self.create_service(Trigger, "~/save_calibration", self._on_save_calibration,
+                                callback_group=self._misc_group)]
         self._diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics,
                                              callback_group=self._misc_group)
-        self.add_on_set_parameters_callback(self._on_set_parameters)       # checks
-        self.add_post_set_parameters_callback(self._on_parameters_set)     # applies
 
         meta = getattr(base_calibrator(self.pipeline.calibrator), "metadata", {}) or {}
         fusion = (f"temporal fusion over {p.fusion_window_size} estimates"
@@ -244,7 +321,7 @@ class CalibrationNode(Node):
             fusion = (f"windowed refinement over {p.refine_window_size} views (network: "
                       f"{p.refine_network}), gate with a {p.refine_deadband_sigma:g}-sigma deadband")
         self.get_logger().info(
-            f"calibrating every {p.period_s:g} s: image {image_topic!r}"
+            f"calibrating every {p.period_s:g} s: image {p.image_topic_resolved!r}"
             f"{' (compressed)' if p.use_compressed else ''}, camera info "
             f"{p.camera_info_topic!r}, points {p.points_topic!r} ({p.qos_reliability}); model "
             f"{p.checkpoint or 'shipped'} on {p.device}/{p.precision}"
@@ -271,7 +348,7 @@ class CalibrationNode(Node):
                     reason=f"parameter {param.name!r} cannot be changed while the node runs "
                            f"(only {', '.join(sorted(RUNTIME_PARAMS))} can); restart the node")
             changes[param.name] = param.value
-        if not changes:
+        if not changes or not self._configured:   # unconfigured: configure checks them
             return SetParametersResult(successful=True)
         try:
             new = self.params.replace(**changes)
@@ -287,9 +364,10 @@ class CalibrationNode(Node):
         return SetParametersResult(successful=True)
 
     def _on_parameters_set(self, params: list[Parameter]) -> None:
-        """After ROS has set them (the check above passed): apply the runtime changes."""
+        """After ROS has set them (the check above passed): apply the runtime changes (an
+        unconfigured node reads them when it is configured)."""
         changes = {p.name: p.value for p in params if p.name in RUNTIME_PARAMS}
-        if not changes:
+        if not changes or not self._configured:
             return
         new = self.params.replace(**changes)
         self.params = new
@@ -298,7 +376,7 @@ class CalibrationNode(Node):
         if any(k.startswith("refine.") for k in changes):
             self.pipeline.configure_refinement(new.refine_settings(), new.refine_deadband_sigma,
                                                new.refine_min_views)
-        if "period_s" in changes:
+        if "period_s" in changes and self._timer is not None:
             self._timer.timer_period_ns = int(round(new.period_s * 1e9))
         self.get_logger().info("parameters changed: " + ", ".join(
             f"{k}={v!r}" for k, v in changes.items()))

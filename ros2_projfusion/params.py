@@ -76,6 +76,9 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "fp32's); 'bf16-all' or 'fp16' (every part reduced: faster, ~0.5 cm off fp32)."),
     ParamSpec("steps", "steps", 3, "",
               "Refinement iterations of the network per frame (>= 1).", runtime=True),
+    ParamSpec("autostart", "autostart", True, "",
+              "Configure and activate the (managed) node at start; false: it waits for its "
+              "lifecycle transitions (configure loads the model, activate subscribes)."),
     ParamSpec("period_s", "period_s", 1.0, "s",
               "Period of the calibration timer: each tick calibrates the newest synchronised "
               "frame (> 0).", runtime=True),
@@ -286,6 +289,7 @@ class PipelineParams:
     device: str = "cpu"
     precision: str = "fp32"
     steps: int = 3
+    autostart: bool = True
     period_s: float = 1.0
     stale_after_s: float = 5.0
     log_every_n_estimates: int = 20

@@ -371,7 +371,8 @@ def test_the_shipped_params_file_applies_under_a_namespace_and_another_name(tmp_
         log = proc.log()
         assert "calibrating every 0.9 s: image '/ns_test/image'" in log, log[-3000:]
     finally:
-        assert proc.stop() == 0, proc.log()[-3000:]
+        rc = proc.stop()
+        assert rc == 0, proc.log_path.read_text(errors="replace")[-3000:]
     got = load_params_file(params, node_name="cal_front")
     assert (got.period_s, got.image_topic, got.steps) == (0.9, "/ns_test/image", 2)
 
@@ -431,3 +432,53 @@ def test_the_start_from_the_tf_tree(monkeypatch):
         rclpy.try_shutdown(context=ctx)
     with pytest.raises(ValueError, match="needs camera_frame and lidar_frame"):
         PipelineParams(initial_extrinsic_from_tf=True, camera_frame="cam_optical")
+
+
+def test_lifecycle_transitions_through_the_lifecycle_services(tmp_path):
+    """autostart false: the node waits unconfigured and subscribes to nothing; configure (the
+    model loads) leaves it inactive and still unsubscribed; activate subscribes; deactivate
+    unsubscribes; the states come back from ~/get_state."""
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState, GetState
+
+    ckpt = make_tiny_checkpoint(tmp_path / "tiny.pt")
+    params = write_params(tmp_path / "p.yaml", {
+        "image_topic": "/test/image", "camera_info_topic": "/test/camera_info",
+        "points_topic": "/test/points", "qos_reliability": "reliable", "checkpoint": str(ckpt),
+        "autostart": False})
+    domain = pick_domain_id()
+    proc = NodeProcess(params, domain, tmp_path / "node.log")
+    client = RosClient(domain)
+    try:
+        n = client.node
+        get = n.create_client(GetState, "/projfusion_calibrator/get_state")
+        change = n.create_client(ChangeState, "/projfusion_calibrator/change_state")
+        assert client.spin_until(lambda: get.service_is_ready() and change.service_is_ready(),
+                                 60.0, proc.alive), proc.log()[-3000:]
+
+        def call(cli, req):
+            fut = cli.call_async(req)
+            client.spin_until(fut.done, 30.0, proc.alive)
+            return fut.result()
+
+        def state() -> str:
+            return call(get, GetState.Request()).current_state.label
+
+        def subscribed() -> bool:
+            return client.image_pub.get_subscription_count() > 0
+
+        assert state() == "unconfigured"
+        client.spin_until(lambda: False, 0.5)
+        assert not subscribed()
+        for transition, label, subs in ((Transition.TRANSITION_CONFIGURE, "inactive", False),
+                                        (Transition.TRANSITION_ACTIVATE, "active", True),
+                                        (Transition.TRANSITION_DEACTIVATE, "inactive", False)):
+            req = ChangeState.Request()
+            req.transition.id = transition
+            assert call(change, req).success, proc.log()[-3000:]
+            assert state() == label
+            assert client.spin_until(lambda: subscribed() == subs, 10.0, proc.alive), label
+    finally:
+        client.close()
+        rc = proc.stop()
+        assert rc == 0, proc.log_path.read_text(errors="replace")[-3000:]
