@@ -156,19 +156,23 @@ def test_a_sweep_ranks_resumes_and_its_best_file_reproduces_the_row(sweep_setup,
     # best.yaml holds the first row's value and replay with it reproduces the row
     best = load_params_file(out / "best.yaml")
     assert str(best.refine_min_views) == rows[0]["refine.min_views"]
-    finals = []
-    for bag in bags:
-        o = work / f"check_{len(finals)}"
-        assert replay.main([bag, "--params-file", str(out / "best.yaml"), "--perturb", "2", "0.1",
-                            "--seed", "0", "--out", str(o), "--no-overlays",
-                            "--no-progress"]) == 0
-        finals.append(json.loads((o / "summary.json").read_text())["accepted_extrinsic"]
-                      ["final_error"])
-    capsys.readouterr()
+    # the row is the mean of its runs, and replay with best.yaml gives a run's figures again
+    best_runs = sorted((out / "runs" / combination_name(
+        {"refine.min_views": best.refine_min_views})).glob("*/summary.json"))
+    finals = [json.loads(p.read_text())["accepted_extrinsic"]["final_error"] for p in best_runs]
+    assert len(finals) == 2
     assert float(rows[0]["final_rot_deg"]) == pytest.approx(
         np.mean([f["rot_rmse_deg"] for f in finals]), rel=1e-9)
     assert float(rows[0]["final_trans_cm"]) == pytest.approx(
         np.mean([f["trans_rmse_cm"] for f in finals]), rel=1e-9)
+    o = work / "check"
+    assert replay.main([bags[1], "--params-file", str(out / "best.yaml"), "--perturb", "2", "0.1",
+                        "--seed", "0", "--out", str(o), "--no-overlays", "--no-progress"]) == 0
+    capsys.readouterr()
+    again = json.loads((o / "summary.json").read_text())["accepted_extrinsic"]["final_error"]
+    run = json.loads((best_runs[1].parent / "summary.json").read_text())
+    assert best_runs[1].parent.name == "bag1-seed0"
+    assert again == run["accepted_extrinsic"]["final_error"]
 
 
 def test_run_one_reads_a_complete_run_back_without_replaying(tmp_path):
