@@ -34,23 +34,15 @@ __all__ = ["CALIBRATION_FILE_VERSION", "write_calibration", "read_calibration", 
 CALIBRATION_FILE_VERSION = 1
 
 
-def _rpy(R: np.ndarray) -> tuple[float, float, float]:
-    """URDF roll, pitch, yaw (radians) of ``R``: ``R = Rz(yaw) · Ry(pitch) · Rx(roll)``."""
-    pitch = math.asin(max(-1.0, min(1.0, -float(R[2, 0]))))
-    if abs(R[2, 0]) < 1.0 - 1e-12:
-        roll = math.atan2(float(R[2, 1]), float(R[2, 2]))
-        yaw = math.atan2(float(R[1, 0]), float(R[0, 0]))
-    else:  # gimbal lock: yaw carries the whole rotation about z
-        roll, yaw = 0.0, math.atan2(-float(R[0, 1]), float(R[1, 1]))
-    return roll, pitch, yaw
-
-
 def urdf_origin(T: np.ndarray) -> str:
     """``<origin xyz="x y z" rpy="r p y"/>`` of ``T`` (metres, radians): for a joint whose
-    parent is the camera optical frame and whose child is the LiDAR, ``T_cl`` is its origin."""
+    parent is the camera optical frame and whose child is the LiDAR, ``T_cl`` is its origin.
+    URDF's rpy are extrinsic x-y-z angles (``R = Rz(yaw)·Ry(pitch)·Rx(roll)``)."""
+    from projfusion_core.geometry import euler_xyz_from_matrix_np
+
     T = np.asarray(T, dtype=np.float64)
     xyz = " ".join(f"{v:.6f}" for v in T[:3, 3])
-    rpy = " ".join(f"{v:.6f}" for v in _rpy(T[:3, :3]))
+    rpy = " ".join(f"{v:.6f}" for v in euler_xyz_from_matrix_np(T[:3, :3]))
     return f'<origin xyz="{xyz}" rpy="{rpy}"/>'
 
 

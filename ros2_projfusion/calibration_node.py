@@ -72,6 +72,8 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from std_msgs.msg import Float32
 from std_srvs.srv import Trigger
 
+from projfusion_core.fusion import transform_distance
+from projfusion_core.geometry import euler_xyz_from_matrix_np
 from projfusion_core.overlay import draw_overlay
 
 from .conversions import (camera_info_to_intrinsics, compressed_image_to_rgb, image_to_rgb,
@@ -789,24 +791,17 @@ def calibrated_tf(acc: TransformStamped, params: PipelineParams) -> TransformSta
     return out
 
 
-def _rpy_deg(R: np.ndarray) -> np.ndarray:
-    """Roll, pitch, yaw (degrees; R = Rz·Ry·Rx) of a rotation matrix."""
-    return np.degrees([math.atan2(R[2, 1], R[2, 2]), math.asin(max(-1.0, min(1.0, -R[2, 0]))),
-                       math.atan2(R[1, 0], R[0, 0])])
-
-
 def update_line(est: Estimate, previous: np.ndarray | None) -> str:
     """The log line of an update of ``~/extrinsic`` (``T_cl``: metres, degrees)."""
     T = est.T_accepted
     t = [round(float(v), 4) + 0.0 for v in T[:3, 3]]   # + 0.0: no "-0.0000"
-    rpy = [round(float(v), 3) + 0.0 for v in _rpy_deg(T[:3, :3])]
+    rpy = [round(float(v), 3) + 0.0 for v in np.degrees(euler_xyz_from_matrix_np(T[:3, :3]))]
     line = (f"~/extrinsic updated ({est.fusion_reason or 'accepted'}): t = "
             f"[{t[0]:.4f}, {t[1]:.4f}, {t[2]:.4f}] m, rpy = "
             f"[{rpy[0]:.3f}, {rpy[1]:.3f}, {rpy[2]:.3f}] deg")
     if previous is not None:
-        D = T @ np.linalg.inv(previous)
-        angle = math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(D[:3, :3]) - 1.0) / 2.0))))
-        line += f"; moved {angle:.3f} deg / {100 * np.linalg.norm(D[:3, 3]):.2f} cm"
+        angle, dist = transform_distance(T, previous)
+        line += f"; moved {math.degrees(float(angle)):.3f} deg / {100 * float(dist):.2f} cm"
     if est.confidence is not None:
         line += f"; confidence {est.confidence:.2f}"
     views = (est.refinement or {}).get("frames")
