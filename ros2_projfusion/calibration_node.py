@@ -80,7 +80,7 @@ from .conversions import (camera_info_to_intrinsics, compressed_image_to_rgb, im
                           matrix_to_transform_fields, pointcloud2_to_xyzi, rgb_to_image_fields,
                           stamp_from_ns, stamp_to_ns, transform_to_matrix)
 from .health import HealthMonitor, health
-from .params import NODE_NAME, PARAM_SPECS, RUNTIME_PARAMS, PipelineParams
+from .params import NODE_NAME, PARAM_SPECS, RUNTIME_PARAMS, PipelineParams, pose_values
 from .pipeline import (PRIOR_COVARIANCE, CalibrationPipeline, Estimate, PipelineFrame,
                        base_calibrator, message_error_reason)
 from .sync import FrameSynchronizer
@@ -238,8 +238,7 @@ class CalibrationNode(LifecycleNode):
                 raise ValueError("initial_extrinsic_from_tf: tf2_ros is not importable here; "
                                  "give initial_extrinsic (or initial_extrinsic_file) instead")
             T0 = extrinsic_from_tf(buffer, p.camera_frame, p.lidar_frame, p.tf_timeout_s)
-            t0, q0 = matrix_to_transform_fields(T0)
-            p = self.params = p.replace(initial_extrinsic=[float(v) for v in (*t0, *q0)])
+            p = self.params = p.replace(initial_extrinsic=pose_values(T0))
             self.get_logger().info(f"starting from the TF tree's {p.camera_frame} <- "
                                    f"{p.lidar_frame}: {p.initial_extrinsic}")
         self.pipeline = CalibrationPipeline.from_params(p)

@@ -502,6 +502,15 @@ class PipelineParams:
         return self.image_topic
 
 
+def pose_values(T: np.ndarray) -> list[float]:
+    """``x y z qx qy qz qw`` of a 4×4 ``T`` (the form of ``initial_extrinsic``; the inverse of
+    :func:`pose_matrix`); ValueError for a non-finite or non-rigid ``T``."""
+    from .conversions import matrix_to_transform_fields
+
+    t, q = matrix_to_transform_fields(T)
+    return [float(v) for v in (*t, *q)]
+
+
 def pose_matrix(name: str, values: list[float], alternative: str = "") -> np.ndarray:
     """4×4 float64 transform of ``x y z qx qy qz qw`` (metres, a quaternion that is normalised);
     ValueError naming parameter ``name``."""

@@ -60,8 +60,8 @@ import numpy as np
 from .bag_io import (CAMERA_INFO, COMPRESSED_IMAGE, IMAGE, POINTCLOUD2, TF_MESSAGE, BagError,
                      BagReader, StaticTfBuffer, open_bag)
 from .conversions import (camera_info_to_intrinsics, compressed_image_to_rgb, image_to_rgb,
-                          matrix_to_transform_fields, pointcloud2_to_xyzi, stamp_to_ns)
-from .params import PipelineParams, load_params_file
+                          pointcloud2_to_xyzi, stamp_to_ns)
+from .params import PipelineParams, load_params_file, pose_values
 
 __all__ = ["main", "build_parser", "ReplayError", "ReplayOptions", "Replay", "RESULTS_COLUMNS",
            "PERTURB_MODES", "GROUND_TRUTH_SOURCES"]
@@ -89,10 +89,7 @@ class ReplayError(Exception):
 
 # ------------------------------------------------------------------------------ helpers
 def _pose(T: np.ndarray | None) -> list:
-    if T is None:
-        return [""] * 7
-    t, q = matrix_to_transform_fields(T)
-    return [float(v) for v in (*t, *q)]
+    return [""] * 7 if T is None else pose_values(T)
 
 
 class _Progress:
@@ -290,8 +287,7 @@ class Replay:
         from .pipeline import CalibrationPipeline
         params = self.params
         if T_initial is not None:
-            t, q = matrix_to_transform_fields(T_initial)
-            params = params.replace(initial_extrinsic=[float(v) for v in (*t, *q)])
+            params = params.replace(initial_extrinsic=pose_values(T_initial))
         return CalibrationPipeline.from_params(params, calibrator=self.calibrator)
 
     def _draw_init(self, T_gt: np.ndarray) -> np.ndarray:

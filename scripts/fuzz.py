@@ -56,6 +56,7 @@ if str(REPO_ROOT) not in sys.path:
 
 from ros2_projfusion.messages import set_header  # noqa: E402
 from ros2_projfusion.node_process import NodeProcess  # noqa: E402
+from ros2_projfusion.params import pose_values  # noqa: E402
 
 TICK_NS = 100_000_000  # 10 Hz
 START_NS = 1_700_000_000 * 1_000_000_000
@@ -477,20 +478,12 @@ def transform_error(msg: Any, T_gt: np.ndarray) -> tuple[float, float]:
     return math.degrees(math.acos(c)), float(np.linalg.norm(T[:3, 3] - T_gt[:3, 3]))
 
 
-def _transform_values(T: np.ndarray) -> list[float]:
-    """``x y z qx qy qz qw`` of ``T``, as ``matrix_to_transform_fields`` publishes it."""
-    from ros2_projfusion.conversions import matrix_to_transform_fields
-
-    t, q = matrix_to_transform_fields(T)
-    return [float(v) for v in (*t, *q)]
-
-
 def node_parameters(T_gt: np.ndarray, period_s: float = 0.5) -> dict[str, Any]:
     """The shipped defaults, plus the fuzz topics, the true extrinsic as the start and reliable
     QoS (so that a live run loses no message on the way)."""
     return {"image_topic": TOPICS["image"], "camera_info_topic": TOPICS["camera_info"],
             "points_topic": TOPICS["points"], "qos_reliability": "reliable",
-            "initial_extrinsic": _transform_values(T_gt), "period_s": float(period_s),
+            "initial_extrinsic": pose_values(T_gt), "period_s": float(period_s),
             "sync.queue_size": 50}
 
 
@@ -552,7 +545,7 @@ def fuzz_in_process(n_messages: int, seed: int, width: int, height: int,
     rng = np.random.default_rng(seed)
     base = base_frames(4, 7000 + seed, width, height, azimuth_step_deg)
     T_gt = base[0].T_gt
-    rep = Report(initial=_transform_values(T_gt))
+    rep = Report(initial=pose_values(T_gt))
     context = Context()
     rclpy.init(context=context, domain_id=int(rng.integers(100, 230)),
                signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
@@ -691,7 +684,7 @@ def fuzz_live(n_messages: int, seed: int, width: int, height: int, rate_hz: floa
     base = base_frames(4, 8000 + seed, width, height, azimuth_step_deg)
     T_gt = base[0].T_gt
     domain = int(rng.integers(1, 100))
-    rep = Report(initial=_transform_values(T_gt))
+    rep = Report(initial=pose_values(T_gt))
     tmp = Path(tempfile.mkdtemp(prefix="projfusion_fuzz_"))
     params = tmp / "params.yaml"
     params.write_text(yaml.safe_dump({"/**": {"ros__parameters": node_parameters(T_gt, 0.3)}}))

@@ -83,9 +83,8 @@ def synthetic_frame(width: int = 160, height: int = 120, n_points: int = 3000, s
 
 def pose(T: np.ndarray) -> list[float]:
     """``x y z qx qy qz qw`` of a 4×4 ``T`` (the form of ``initial_extrinsic``)."""
-    from ros2_projfusion.conversions import matrix_to_transform_fields
-    t, q = matrix_to_transform_fields(T)
-    return [float(v) for v in (*t, *q)]
+    from ros2_projfusion.params import pose_values
+    return pose_values(T)
 
 
 def geometry_pipeline(T_initial: np.ndarray, **params: Any):
