@@ -99,14 +99,15 @@ def edge_points(points: np.ndarray) -> np.ndarray:
     return e.xyz
 
 
-def edge_crops(points: np.ndarray, K: np.ndarray, T: np.ndarray, width: int, height: int,
+def edge_crops(edges: np.ndarray, K: np.ndarray, T: np.ndarray, width: int, height: int,
                n: int = 3, size: int | None = None) -> list[tuple[int, int, int]]:
     """Up to ``n`` non-overlapping square crops ``(u0, v0, size)`` (pixels) of a
-    ``width``×``height`` image holding the most LiDAR edge points (:func:`edge_points`) projected
-    through ``T`` and ``K``; ``size`` defaults to a quarter of the image height (at least 24)."""
+    ``width``×``height`` image holding the most LiDAR edge points ``edges`` (M×3, LiDAR frame:
+    :func:`edge_points` of a cloud) projected through ``T`` and ``K``; ``size`` defaults to a
+    quarter of the image height (at least 24)."""
     size = int(size or max(24, height // 4))
     size = min(size, width, height)
-    uv, _ = project_to_image(edge_points(points), K, T, width, height)
+    uv, _ = project_to_image(edges, K, T, width, height)
     crops: list[tuple[int, int, int]] = []
     if len(uv) == 0:
         return crops
@@ -146,8 +147,8 @@ def comparison_panel(image: np.ndarray, points: np.ndarray, K: np.ndarray,
     img = np.asarray(image, dtype=np.uint8)
     h, w = img.shape[:2]
     ref = transforms[-1][1] if reference is None else reference
-    crops = edge_crops(points, K, ref, w, h, n_crops)
     edges = edge_points(points)
+    crops = edge_crops(edges, K, ref, w, h, n_crops)
     rows = []
     for label, T in transforms:
         full = draw_overlay(img, edges if edges_only else points, K, T, max_depth=max_depth,

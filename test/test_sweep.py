@@ -227,7 +227,7 @@ def test_edge_crops_find_the_edge_and_the_panel_shows_the_error():
     """A wall 20 m away with a box 8 m in front of it in one corner of the view: the crop with
     the most LiDAR edge points is around the box; the rows of a panel differ where the points
     of an extrinsic 10 cm off fall, and only there."""
-    from projfusion_core.overlay import comparison_panel, edge_crops
+    from projfusion_core.overlay import comparison_panel, edge_crops, edge_points
     w, h = 320, 160
     K = np.array([[200.0, 0, w / 2], [0, 200.0, h / 2], [0, 0, 1]])
     T = np.array([[0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1.0]])  # LiDAR → optical
@@ -237,7 +237,7 @@ def test_edge_crops_find_the_edge_and_the_panel_shows_the_error():
     rng_m = np.where((A > np.radians(20)) & (A < np.radians(30)) & (E > 0), 8.0, 20.0)
     d = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1)
     pts = (d * rng_m[..., None]).reshape(-1, 3)
-    crops = edge_crops(pts, K, T, w, h, n=2)
+    crops = edge_crops(edge_points(pts), K, T, w, h, n=2)
     assert crops, "no edge found"
     u0, v0, size = crops[0]
     # the box is left of centre (LiDAR y > 0 is image left) and above the middle (z > 0)
@@ -247,7 +247,7 @@ def test_edge_crops_find_the_edge_and_the_panel_shows_the_error():
     off[0, 3] += 0.10
     panel = comparison_panel(image, pts, K, [("a", T), ("b", off), ("c", T)], reference=T)
     rows = [panel[k * (h + 3):k * (h + 3) + h] for k in range(3)]
-    n3 = len(edge_crops(pts, K, T, w, h, n=3))              # the panel's three crops
+    n3 = len(edge_crops(edge_points(pts), K, T, w, h, n=3))              # the panel's three crops
     assert panel.shape[0] == 3 * h + 6 and panel.shape[1] == w + n3 * (h + 3)
     diff_ac = np.any(rows[0][20:] != rows[2][20:], axis=2)  # below the label
     diff_ab = np.any(rows[0][20:] != rows[1][20:], axis=2)
