@@ -227,12 +227,11 @@ def scan_continuity(points: np.ndarray, rings: np.ndarray | None = None,
     P = np.asarray(points, dtype=np.float64)[:, :3]
     if len(P) < 3:
         return 0.0
-    if rings is None:
-        rings = lidar_rings(P)
+    rings = lidar_rings(P) if rings is None else np.asarray(rings)
     r = np.linalg.norm(P, axis=1)
     az = np.arctan2(P[:, 1], P[:, 0])
-    order = np.lexsort((az, np.asarray(rings)))
-    same_ring = np.asarray(rings)[order][1:] == np.asarray(rings)[order][:-1]
+    order = np.lexsort((az, rings))
+    same_ring = rings[order][1:] == rings[order][:-1]
     rr = r[order]
     near = np.maximum(np.minimum(rr[1:], rr[:-1]), 0.1)
     smooth = np.abs(np.diff(rr)) < max_rel_jump * near

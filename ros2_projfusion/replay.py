@@ -178,7 +178,6 @@ class _Stats:
     init_errors: list = field(default_factory=list)
     accepted_over_time: list = field(default_factory=list)
     frame_log: list = field(default_factory=list)   # per frame: errors, confidence, acceptance
-    false_accepts: int = 0
     sync: dict = field(default_factory=dict)
 
 
@@ -373,7 +372,6 @@ class Replay:
             return None if e is None else float(e[key][0])
 
         false_accept = bool(est.accepted and est_err is not None and not est_err["L2"][0])
-        s.false_accepts += false_accept
         s.frame_log.append({
             "frame": index, "confidence": est.confidence, "accepted": bool(est.accepted),
             "changed": bool(est.changed), "false_accept": false_accept,
@@ -573,7 +571,8 @@ class Replay:
                 "accepted": s.accepted,
                 "accepted_fraction": (s.accepted / s.frames) if s.frames else None,
                 "changed": s.changed,
-                "false_accepts": s.false_accepts if s.init_errors else None,
+                "false_accepts": (sum(e["false_accept"] for e in s.frame_log)
+                                  if s.init_errors else None),
                 "outcomes": dict(s.reasons),
                 "fusion_outcomes": dict(s.fusion_reasons),
                 "messages_rejected": dict(s.message_rejects),
