@@ -21,6 +21,7 @@ params file plus the combination; a run whose ``summary.json`` is complete is no
 """
 from __future__ import annotations
 
+import contextlib
 import csv
 import hashlib
 import itertools
@@ -243,19 +244,14 @@ def run_sweep(bags: Sequence[str], params_file: str | None, params: PipelinePara
     log(f"sweep: {len(grid)} combinations × {len(bags)} bags × {seeds} seeds = {len(runs)} "
         f"runs, {jobs} at a time; {sum(_finished(r) is not None for r in runs)} already done")
     results: dict[int, dict | str] = {}
-    if jobs == 1:
-        for job in todo:
-            k, res = _run_job(job)
+    import multiprocessing
+    pool = (contextlib.nullcontext() if jobs == 1 else
+            ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")))
+    with pool:
+        for k, res in (map if jobs == 1 else pool.map)(_run_job, todo):
             results[k] = res
             log(f"  {k + 1}/{len(runs)} {Path(runs[k].out_dir).relative_to(out)}"
                 + (" (done before)" if isinstance(res, dict) and res.get("resumed") else ""))
-    else:
-        import multiprocessing
-        with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-            for k, res in pool.map(_run_job, todo):
-                results[k] = res
-                log(f"  {k + 1}/{len(runs)} {Path(runs[k].out_dir).relative_to(out)}"
-                    + (" (done before)" if isinstance(res, dict) and res.get("resumed") else ""))
     failed = {k: r for k, r in results.items() if isinstance(r, str)}
     for k, msg in failed.items():
         log(f"sweep: run {Path(runs[k].out_dir).relative_to(out)} failed: {msg}")
