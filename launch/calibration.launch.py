@@ -24,7 +24,7 @@ INPUT_TOPICS = {"image": "/camera/image_raw", "camera_info": "/camera/camera_inf
 
 
 def default_params_file() -> str:
-    """The installed ``share/ros2_projfusion/config/calibration_node.yaml``."""
+    """Return the installed ``share/ros2_projfusion/config/calibration_node.yaml``."""
     return os.path.join(get_package_share_directory(PACKAGE), "config", "calibration_node.yaml")
 
 

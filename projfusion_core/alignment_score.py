@@ -23,9 +23,9 @@ Pieces (numpy, vectorised; OpenCV for the image filters):
   discontinuity along a ring sits on a mostly vertical image edge) and ``|gy|`` for the
   across-ring ones; each normalised by a high percentile of the gradient magnitude, then
   Levinson's inverse distance transform ``D = α·E + (1 − α)·max_q E(q)·γ^{‖p − q‖_∞}`` (for the
-  chessboard distance, exactly up to the range where ``γ^d`` falls below 1e-5: diagonal passes). The fall-off length is an
-  angle (``decay_deg``) turned into pixels with the focal length, so the map has the same
-  angular width on every camera.
+  chessboard distance, exactly up to the range where ``γ^d`` falls below 1e-5: diagonal passes).
+  The fall-off length is an angle (``decay_deg``) turned into pixels with the focal length, so
+  the map has the same angular width on every camera.
 * :class:`AlignmentScorer` — caches one frame's edge maps and LiDAR edge points and scores many
   extrinsics at once (batched projection, bilinear look-up).
 
@@ -54,9 +54,9 @@ edges, reflectance edges — none helped.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 import math
 import zlib
-from dataclasses import dataclass
 
 import numpy as np
 from numpy.lib.stride_tricks import as_strided
@@ -102,10 +102,12 @@ def _cv2():
 
 def _scan_order_rings(az: np.ndarray, min_rings: int = 8, max_rings: int = 256,
                       min_monotonic: float = 0.8) -> np.ndarray | None:
-    """Rings from the storage order when the cloud is stored ring after ring (one azimuth sweep
-    per ring, as KITTI's ``.bin``): a new ring starts where the azimuth wraps by more than 180°.
-    Returns None when the order does not look like that (too few / many segments, azimuth not
-    monotonic within segments, short segments, or segments spanning less than 180°)."""
+    """Rings from the storage order when the cloud is stored ring after ring.
+
+    One azimuth sweep per ring, as KITTI's ``.bin``: a new ring starts where the azimuth wraps by
+    more than 180°. Returns None when the order does not look like that (too few / many segments,
+    azimuth not monotonic within segments, short segments, or segments spanning less than 180°).
+    """
     n = az.size
     if n < 2 * min_rings:
         return None
@@ -148,11 +150,14 @@ MAX_RING_PEAKS = 512
 def _elevation_rings(el_deg: np.ndarray, rng_m: np.ndarray, bin_deg: float = 0.02,
                      min_range_m: float = 4.0, smooth_bins: float = 1.5,
                      min_peak_frac: float = 0.05, max_valley: float = 0.6) -> np.ndarray:
-    """Rings by clustering elevation angles: peaks of a fine, lightly smoothed histogram of the
-    elevations of points beyond ``min_range_m`` (near points are blurred by the lasers' offsets
-    from the sensor origin); ring boundaries at the histogram minimum between adjacent peaks;
-    every point goes to the interval it falls in. Adjacent peaks whose separating minimum is
-    above ``max_valley`` × the lower peak are merged (one laser, not two)."""
+    """Rings by clustering elevation angles.
+
+    Peaks of a fine, lightly smoothed histogram of the elevations of points beyond
+    ``min_range_m`` (near points are blurred by the lasers' offsets from the sensor origin); ring
+    boundaries at the histogram minimum between adjacent peaks; every point goes to the interval
+    it falls in. Adjacent peaks whose separating minimum is above ``max_valley`` × the lower peak
+    are merged (one laser, not two).
+    """
     sel = rng_m > min_range_m
     if sel.sum() < 100:
         sel = np.ones_like(sel)
@@ -216,14 +221,17 @@ def lidar_rings(points: np.ndarray, method: str = "auto") -> np.ndarray:
 
 def scan_continuity(points: np.ndarray, rings: np.ndarray | None = None,
                     max_rel_jump: float = 0.05) -> float:
-    """Fraction of azimuth neighbours along a ring whose ranges differ by less than
-    ``max_rel_jump`` of the nearer one: how much a cloud looks like a scan of surfaces.
+    """Measure how much a cloud looks like a scan of surfaces.
+
+    The fraction of azimuth neighbours along a ring whose ranges differ by less than
+    ``max_rel_jump`` of the nearer one.
 
     A spinning LiDAR's ring sweeps over surfaces, so most neighbours are at nearly the same range
     (measured: 0.81-0.97 on the real KITTI, nuScenes and OpenCalib frames, 0.99 on synthetic
     scans); points scattered at random ranges are not (0.12 for a uniform cloud in a 100 m
     cube). ``points``: N×3+, LiDAR frame, finite; ``rings``: labels (default
-    :func:`lidar_rings`). 0.0 for fewer than 3 points."""
+    :func:`lidar_rings`). 0.0 for fewer than 3 points.
+    """
     P = np.asarray(points, dtype=np.float64)[:, :3]
     if len(P) < 3:
         return 0.0
@@ -241,10 +249,13 @@ def scan_continuity(points: np.ndarray, rings: np.ndarray | None = None,
 
 @dataclass
 class LidarEdges:
-    """LiDAR edge points: ``xyz`` (M, 3) float64 (LiDAR frame), ``weight`` (M,) and ``kind`` (M,)
-    int: 0 = a discontinuity ALONG a ring (scan lines are roughly horizontal in the image, so it
-    lies on a mostly vertical image edge: matched with the horizontal image gradient), 1 = a
-    discontinuity ACROSS rings (a mostly horizontal image edge: vertical gradient)."""
+    """LiDAR edge points.
+
+    ``xyz`` (M, 3) float64 (LiDAR frame), ``weight`` (M,) and ``kind`` (M,) int: 0 = a
+    discontinuity ALONG a ring (scan lines are roughly horizontal in the image, so it lies on a
+    mostly vertical image edge: matched with the horizontal image gradient), 1 = a discontinuity
+    ACROSS rings (a mostly horizontal image edge: vertical gradient).
+    """
 
     xyz: np.ndarray
     weight: np.ndarray
@@ -268,8 +279,11 @@ def _ring_order(ring: np.ndarray, el: np.ndarray) -> np.ndarray:
 
 
 def _halfway(p_fg: np.ndarray, r_fg: np.ndarray, p_bg: np.ndarray, r_bg: np.ndarray) -> np.ndarray:
-    """Point at the foreground range on the ray halfway (in angle) between a foreground point and
-    its background neighbour: the occluding contour lies somewhere between the two rays."""
+    """Point at the foreground range on the ray halfway between a point and its neighbour.
+
+    The ray is halfway (in angle) between a foreground point and its background neighbour: the
+    occluding contour lies somewhere between the two rays.
+    """
     d = p_fg / r_fg[:, None] + p_bg / r_bg[:, None]
     d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
     return d * r_fg[:, None]
@@ -281,7 +295,7 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
                 cross_ratio: float = 3.0, cross_weight: float = 0.3,
                 cross_midpoint: bool = True, along_midpoint: bool = False,
                 within: np.ndarray | None = None) -> LidarEdges:
-    """LiDAR depth-discontinuity points (Levinson & Thrun), along and across scan rings.
+    """Return the LiDAR depth-discontinuity points (Levinson & Thrun), along and across scan rings.
 
     Along a ring (kind 0): points sorted by azimuth; with ranges ``r`` the jump of point ``i`` is
     ``max(r[i−1] − r[i], r[i+1] − r[i], 0)`` — only the near (foreground) side of a discontinuity
@@ -404,10 +418,12 @@ DECAY_TOLERANCE = 1e-5   # _max_decay_transform drops contributions E(q)·γ^d b
 
 
 def _max_decay_transform(E: np.ndarray, gamma: float, tol: float = DECAY_TOLERANCE) -> np.ndarray:
-    """``max_q E(q)·γ^{‖p − q‖_∞}`` (Levinson's inverse distance transform for the chessboard
-    distance) of ``E`` (H, W) or of a stack (C, H, W) of maps transformed independently, for
-    ``E`` in [0, 1]: exact for every pair ``p, q`` up to ``n = ⌈log(tol)/log(γ)⌉`` pixels apart;
-    farther pairs, whose term is below ``tol``, are dropped (absolute error < ``tol``).
+    """Return ``max_q E(q)·γ^{‖p − q‖_∞}`` of ``E`` (H, W) or of a stack (C, H, W) of maps.
+
+    Levinson's inverse distance transform for the chessboard distance; the maps of a stack are
+    transformed independently, for ``E`` in [0, 1]: exact for every pair ``p, q`` up to
+    ``n = ⌈log(tol)/log(γ)⌉`` pixels apart; farther pairs, whose term is below ``tol``, are
+    dropped (absolute error < ``tol``).
 
     In the log domain it is a generalised distance transform, ``−log D(p) = min_q (c(q) +
     λ·‖p − q‖_∞)`` with ``c = −log E`` and ``λ = −log γ``. The chessboard cone is not separable
@@ -421,12 +437,14 @@ def _max_decay_transform(E: np.ndarray, gamma: float, tol: float = DECAY_TOLERAN
     border is padded by ``n`` so that no path within range leaves the buffer.
     """
     single = E.ndim == 2
-    C = -np.log(np.maximum(np.asarray(E, dtype=np.float32), np.float32(1e-30)))   # float32: ≤ 1e-5 relative
+    # float32: ≤ 1e-5 relative
+    C = -np.log(np.maximum(np.asarray(E, dtype=np.float32), np.float32(1e-30)))
     if single:
         C = C[None]
     maps, H, W = C.shape
     if not (0.0 < gamma <= 1.0 and 0.0 < tol < 1.0):
-        raise ValueError(f"_max_decay_transform: needs 0 < gamma <= 1 and 0 < tol < 1, got {gamma}, {tol}")
+        raise ValueError("_max_decay_transform: needs 0 < gamma <= 1 and 0 < tol < 1, "
+                         f"got {gamma}, {tol}")
     lam = np.float32(-math.log(gamma))
     # farther than max(H, W) − 1 no two pixels are; γ = 1 (no decay) needs that whole range
     reach = int(math.ceil(-math.log(tol) / float(lam))) if lam > 0 else max(H, W)
@@ -447,7 +465,8 @@ def _max_decay_transform(E: np.ndarray, gamma: float, tol: float = DECAY_TOLERAN
         flat = B.reshape(-1)
         it = flat.itemsize
         if sheared_by > 0:    # V[y, :, x] = B[y, :, x + y]: a column of B is an anti-diagonal
-            V = as_strided(flat, shape=(Hp, maps, Wp), strides=((maps * row + 1) * it, row * it, it))
+            V = as_strided(flat, shape=(Hp, maps, Wp),
+                           strides=((maps * row + 1) * it, row * it, it))
         else:                 # V[y, :, x] = B[y, :, x − y + Hp − 1]: a column is a diagonal
             V = as_strided(flat[Hp - 1:], shape=(Hp, maps, Wp),
                            strides=((maps * row - 1) * it, row * it, it))
@@ -507,9 +526,12 @@ def image_edge_map(image: np.ndarray, fx: float, *, blur_px: float = 1.0,
 
 def in_widened_view(xyz: np.ndarray, T_cl: np.ndarray, K: np.ndarray, width: int, height: int,
                     margin_deg: float) -> np.ndarray:
-    """Mask (N,) of the LiDAR points ``xyz`` (N, 3) whose viewing angles under ``T_cl``
-    (``atan2(x, z)``, ``atan2(y, z)`` in the camera frame) lie within the angular extent of a
-    ``width`` × ``height`` image with camera matrix ``K``, widened by ``margin_deg`` degrees."""
+    """Mask (N,) of the LiDAR points ``xyz`` (N, 3) that lie within a widened camera view.
+
+    The points whose viewing angles under ``T_cl`` (``atan2(x, z)``, ``atan2(y, z)`` in the
+    camera frame) lie within the angular extent of a ``width`` × ``height`` image with camera
+    matrix ``K``, widened by ``margin_deg`` degrees.
+    """
     T = np.asarray(T_cl, dtype=np.float64)
     pc = np.asarray(xyz, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
     K = np.asarray(K, dtype=np.float64)
@@ -529,10 +551,12 @@ def in_widened_view(xyz: np.ndarray, T_cl: np.ndarray, K: np.ndarray, width: int
 def view_edges(points: np.ndarray, T_ref: np.ndarray, K: np.ndarray, width: int, height: int,
                margin_deg: float = 15.0, rings: np.ndarray | None = None,
                lidar_kw: dict | None = None) -> LidarEdges:
-    """The :func:`lidar_edges` of a cloud that lie within ``margin_deg`` of the camera's view
-    under ``T_ref`` (:func:`in_widened_view`). Only the points a few degrees beyond that crop are
-    searched (the along-/across-ring neighbours of a kept point lie that close); rings are
-    labelled and ranked on the whole cloud, so the edges equal those of the whole cloud there."""
+    """Return the :func:`lidar_edges` of a cloud within ``margin_deg`` of the camera's view.
+
+    The view under ``T_ref`` (:func:`in_widened_view`). Only the points a few degrees beyond that
+    crop are searched (the along-/across-ring neighbours of a kept point lie that close); rings are
+    labelled and ranked on the whole cloud, so the edges equal those of the whole cloud there.
+    """
     lidar_kw = dict(lidar_kw or {})
     P = np.asarray(points)[:, :3].astype(np.float64)
     P = np.where(np.isfinite(P).all(axis=1, keepdims=True), P, 0.0)
@@ -549,8 +573,11 @@ def view_edges(points: np.ndarray, T_ref: np.ndarray, K: np.ndarray, width: int,
 
 def _bilinear(M: np.ndarray, u: np.ndarray, v: np.ndarray, row0: np.ndarray | int = 0,
               H: int | None = None) -> np.ndarray:
-    """Bilinear look-up of the image ``M[row0 : row0 + H]`` at pixel coordinates (centre of pixel
-    (0, 0) at (0, 0)); the caller guarantees ``0 ≤ u ≤ W−1`` and ``0 ≤ v ≤ H−1``."""
+    """Bilinear look-up of the image ``M[row0 : row0 + H]`` at pixel coordinates.
+
+    The centre of pixel (0, 0) is at (0, 0); the caller guarantees ``0 ≤ u ≤ W−1`` and
+    ``0 ≤ v ≤ H−1``.
+    """
     W = M.shape[1]
     H = M.shape[0] if H is None else H
     u0 = np.minimum(np.floor(u).astype(np.int64), W - 2)
@@ -672,7 +699,8 @@ def _optimality_stats(s0: float, sp: np.ndarray) -> dict:
     }
 
 
-def probe_perturbations(deltas_deg=(1.0,), deltas_m=(0.05,), n: int = 0, seed: int = 0) -> np.ndarray:
+def probe_perturbations(deltas_deg=(1.0,), deltas_m=(0.05,), n: int = 0,
+                        seed: int = 0) -> np.ndarray:
     """Probe transforms ``G`` (P, 4, 4), applied as ``G·T`` (camera-frame axes).
 
     For each ``δ`` in ``deltas_deg``: a rotation of ±δ about each camera axis x, y, z (6 probes);
@@ -705,9 +733,11 @@ def probe_perturbations(deltas_deg=(1.0,), deltas_m=(0.05,), n: int = 0, seed: i
 
 def fixed_magnitude_perturbations(rng: np.random.Generator, deg: float, m: float,
                                   n: int) -> np.ndarray:
-    """``n`` transforms ``G`` (n, 4, 4) of FIXED magnitude: a rotation of exactly ``deg`` degrees
-    about a uniformly random axis and a translation of exactly ``m`` metres in a uniformly random
-    direction, ``G = [R | t]`` (used as ``T = G·T_gt``, as the protocol's perturbations).
+    """Draw ``n`` transforms ``G`` (n, 4, 4) of FIXED magnitude.
+
+    A rotation of exactly ``deg`` degrees about a uniformly random axis and a translation of
+    exactly ``m`` metres in a uniformly random direction, ``G = [R | t]`` (used as ``T = G·T_gt``,
+    as the protocol's perturbations).
 
     Draw order: axes (n, 3) normal, then directions (n, 3) normal.
     """
@@ -727,8 +757,10 @@ def fixed_magnitude_perturbations(rng: np.random.Generator, deg: float, m: float
 # ---------------------------------------------------------------------------------------------
 
 def alignment_score(image, points, K, T_cl, D=None, model: str = "", **kw) -> float:
-    """Score of ``T_cl`` for one frame (see :class:`AlignmentScorer`; ``kw`` go to it). For many
-    extrinsics of one frame build the scorer once instead."""
+    """Score of ``T_cl`` for one frame (see :class:`AlignmentScorer`; ``kw`` go to it).
+
+    For many extrinsics of one frame build the scorer once instead.
+    """
     return AlignmentScorer(image, points, K, D, model, **kw).score(T_cl)
 
 
@@ -744,9 +776,12 @@ def local_optimality(image, points, K, T_cl, D=None, model: str = "", deltas_deg
 # ---------------------------------------------------------------------------------------------
 
 def auroc(pos_scores, neg_scores) -> float:
-    """Area under the ROC curve for "positive scores higher": the Mann–Whitney probability
-    ``P(s⁺ > s⁻) + ½·P(s⁺ = s⁻)`` over all (positive, negative) pairs, computed from mid-ranks
-    (ties get the average rank). Raises ``ValueError`` when either set is empty."""
+    """Area under the ROC curve for "positive scores higher".
+
+    The Mann–Whitney probability ``P(s⁺ > s⁻) + ½·P(s⁺ = s⁻)`` over all (positive, negative)
+    pairs, computed from mid-ranks (ties get the average rank). Raises ``ValueError`` when either
+    set is empty.
+    """
     p = np.asarray(pos_scores, dtype=np.float64).ravel()
     q = np.asarray(neg_scores, dtype=np.float64).ravel()
     if p.size == 0 or q.size == 0:
@@ -770,10 +805,12 @@ DETECTOR_STATISTICS = ("margin", "fraction", "max_margin", "zscore", "fraction+m
 
 
 def detector_statistic(stats: dict, statistic: str = "margin") -> float:
-    """The calibrated-vs-miscalibrated statistic (higher = more likely calibrated) from the dict
-    of :meth:`AlignmentScorer.local_optimality`: ``"margin"`` (default: ``(J − mean J_probes)/J``),
-    ``"fraction"`` (Levinson's F_c), ``"max_margin"``, ``"zscore"`` or ``"fraction+margin"`` (F_c
-    with ties broken by the margin: ``F_c + 1e-3·tanh(margin)``)."""
+    """Return the calibrated-vs-miscalibrated statistic (higher = more likely calibrated).
+
+    From the dict of :meth:`AlignmentScorer.local_optimality`: ``"margin"`` (default:
+    ``(J − mean J_probes)/J``), ``"fraction"`` (Levinson's F_c), ``"max_margin"``, ``"zscore"`` or
+    ``"fraction+margin"`` (F_c with ties broken by the margin: ``F_c + 1e-3·tanh(margin)``).
+    """
     if statistic == "fraction+margin":
         return stats["fraction_lower"] + 1e-3 * math.tanh(stats["margin"])
     if statistic == "fraction":

@@ -12,15 +12,15 @@ import argparse
 import hashlib
 import math
 import os
+from pathlib import Path
 import re
 import subprocess
 import sys
-from pathlib import Path
 
 import torch
 
-from .config import (AggregationConfig, AlignmentConfig, AttentionConfig, CompatConfig,
-                     HeadConfig, ImageEncoderConfig, ModelConfig, PointEncoderConfig, from_dict)
+from .config import (AggregationConfig, AlignmentConfig, AttentionConfig, CompatConfig, from_dict,
+                     HeadConfig, ImageEncoderConfig, ModelConfig, PointEncoderConfig)
 from .models.point_encoder import (convert_reference_point_encoder_state_dict,
                                    infer_point_encoder_config)
 from .models.projfusion import ProjFusion
@@ -33,7 +33,7 @@ REF_HARMONIC = "encoder.harmonic_embedding."
 
 
 def git_commit() -> str:
-    """The current git commit of this source tree, or "" outside a checkout."""
+    """Return the current git commit of this source tree, or "" outside a checkout."""
     try:
         out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
                              capture_output=True, text=True, timeout=5)
@@ -44,7 +44,9 @@ def git_commit() -> str:
 
 def state_digest(state_dict: dict) -> str:
     """SHA-256 (hex) of a state dict: every tensor's name, dtype, shape and bytes, in key order.
-    Stored with the weights by ``save_checkpoint``; a corrupt file no longer loads silently."""
+
+    Stored with the weights by ``save_checkpoint``; a corrupt file no longer loads silently.
+    """
     h = hashlib.sha256()
     for key in sorted(state_dict):
         t = state_dict[key].detach().cpu().contiguous()
@@ -54,8 +56,10 @@ def state_digest(state_dict: dict) -> str:
 
 
 def save_checkpoint(path: str | Path, model: ProjFusion, metadata: dict | None = None) -> Path:
-    """Write config, weights, their :func:`state_digest` and metadata (training data, range,
-    metrics, git commit) to ``path``."""
+    """Write config, weights, their :func:`state_digest` and metadata to ``path``.
+
+    The metadata: training data, range, metrics, git commit.
+    """
     meta = dict(metadata or {})
     meta.setdefault("git_commit", git_commit())
     path = Path(path)
@@ -78,9 +82,11 @@ def file_sha256(path: str | Path) -> str:
 
 
 def _check_sidecar(path: Path) -> None:
-    """A ``<checkpoint>.sha256`` file next to the checkpoint (``sha256sum`` format: the hex digest
-    first) must match the checkpoint's bytes (how the shipped model, saved before
-    ``state_sha256`` existed, is protected)."""
+    """Check a ``<checkpoint>.sha256`` file next to the checkpoint against its bytes.
+
+    The file (``sha256sum`` format: the hex digest first) must match the checkpoint's bytes (how
+    the shipped model, saved before ``state_sha256`` existed, is protected).
+    """
     side = path.with_name(path.name + ".sha256")
     if not side.is_file():
         return
@@ -124,7 +130,8 @@ def load_checkpoint(path: str | Path, map_location: str = "cpu") -> tuple[ProjFu
     except Exception as exc:  # noqa: BLE001 - torch raises many types for a bad file
         raise ValueError(f"checkpoint {path}: cannot be read ({exc})") from exc
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
-        hint = (" (it looks like an authors' checkpoint: convert it with projfusion-import-reference)"
+        hint = (" (it looks like an authors' checkpoint: convert it with "
+                "projfusion-import-reference)"
                 if isinstance(ckpt, dict) and "model" in ckpt else "")
         raise ValueError(f"checkpoint {path}: not a {FORMAT} checkpoint{hint}")
     if ckpt.get("version") != VERSION:
@@ -142,7 +149,10 @@ def load_checkpoint(path: str | Path, map_location: str = "cpu") -> tuple[ProjFu
 
 # ---------------------------------------------------------------------- reference import
 def _head_key(key: str) -> str | None:
-    """Map one reference head key (everything after the encoders) to ours; None if not a head key."""
+    """Map one reference head key (everything after the encoders) to ours.
+
+    None if it is not a head key.
+    """
     m = re.fullmatch(r"encoder\.(rot|tsl)_cross_attention\.(.+)", key)
     if m:
         names = {"norm.gamma": "query_norm.weight", "norm.beta": "query_norm.bias",
@@ -161,7 +171,9 @@ def _head_key(key: str) -> str | None:
 
 def convert_reference_state_dict(reference: dict, image_size: tuple[int, int] = (224, 448),
                                  margin: float = 2.0) -> tuple[ModelConfig, dict, dict]:
-    """Authors' ``ckpt['model']`` (or the whole ckpt) → (our config, our state dict, report).
+    """Convert the authors' ``ckpt['model']`` (or the whole ckpt) to ours.
+
+    Returns (our config, our state dict, report).
 
     The architecture (depths, widths, heads, harmonic frequencies) is inferred from the keys and
     shapes; the compatibility switches are set. Every reference key is either mapped or listed in
@@ -175,8 +187,8 @@ def convert_reference_state_dict(reference: dict, image_size: tuple[int, int] = 
     rest = {k: v for k, v in sd.items()
             if not k.startswith((REF_IMAGE, REF_POINT, REF_HARMONIC))}
     if not image or not point:
-        raise ValueError(f"not a ProjFusion reference checkpoint: expected keys under {REF_IMAGE!r} "
-                         f"and {REF_POINT!r}")
+        raise ValueError("not a ProjFusion reference checkpoint: expected keys under "
+                         f"{REF_IMAGE!r} and {REF_POINT!r}")
 
     # Image encoder: DINOv2 names are ours.
     embed = image["cls_token"].shape[-1]
@@ -197,7 +209,8 @@ def convert_reference_state_dict(reference: dict, image_size: tuple[int, int] = 
         raise ValueError("reference checkpoint has no encoder.harmonic_embedding._frequencies")
     omega0 = float(freqs[0]) / math.pi
     half_pi = harmonic.get("_zero_half_pi")
-    if half_pi is not None and not torch.allclose(half_pi.float(), torch.tensor([0.0, math.pi / 2])):
+    if half_pi is not None and not torch.allclose(half_pi.float(),
+                                                  torch.tensor([0.0, math.pi / 2])):
         raise ValueError(f"unexpected harmonic _zero_half_pi {half_pi.tolist()}")
     # Head.
     head, mlp = {}, {}
@@ -229,9 +242,11 @@ def convert_reference_state_dict(reference: dict, image_size: tuple[int, int] = 
         name="reference_import", image_size=tuple(image_size), image_encoder=image_cfg,
         point_encoder=point_cfg,
         alignment=AlignmentConfig(margin=margin, num_harmonics=len(freqs), omega0=omega0),
-        attention=AttentionConfig(num_heads=heads_shape[0], head_dim=heads_shape[-1], dual_branch=True),
+        attention=AttentionConfig(num_heads=heads_shape[0], head_dim=heads_shape[-1],
+                                  dual_branch=True),
         aggregation=AggregationConfig(planes=planes, pool=pool), head=HeadConfig(hidden=hidden),
-        compat=CompatConfig(translation_scale_quirk=True, mirror_behind_camera=True, index_grid=True))
+        compat=CompatConfig(translation_scale_quirk=True, mirror_behind_camera=True,
+                            index_grid=True))
     ours = {f"image_encoder.{k}": v for k, v in image.items()}
     ours |= {f"point_encoder.{k}": v for k, v in point_ours.items()}
     ours |= head
@@ -252,7 +267,8 @@ def import_reference(src: str | Path, dst: str | Path, image_size: tuple[int, in
     config, state, report = convert_reference_state_dict(reference, image_size, margin)
     model = ProjFusion(config)
     load_state_dict_strict(model, state, str(src))
-    extra = {k: reference[k] for k in ("epoch", "best_loss") if isinstance(reference, dict) and k in reference}
+    extra = {k: reference[k] for k in ("epoch", "best_loss")
+             if isinstance(reference, dict) and k in reference}
     save_checkpoint(dst, model, {"source": f"reference checkpoint {src.name}", "reference": extra,
                                  "conversion": report})
     return report
@@ -261,12 +277,13 @@ def import_reference(src: str | Path, dst: str | Path, image_size: tuple[int, in
 def import_reference_main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="projfusion-import-reference",
-        description="Convert an authors' ProjFusion checkpoint (model_kitti_r10_t0.5.pth, …) into a "
-                    "projfusion checkpoint that Calibrator.from_checkpoint loads.")
+        description="Convert an authors' ProjFusion checkpoint (model_kitti_r10_t0.5.pth, …) "
+                    "into a projfusion checkpoint that Calibrator.from_checkpoint loads.")
     parser.add_argument("input", help="the authors' .pth file")
     parser.add_argument("output", help="where to write our checkpoint")
     parser.add_argument("--image-size", type=int, nargs=2, default=(224, 448), metavar=("H", "W"))
-    parser.add_argument("--margin", type=float, default=2.0, help="projection margin r_p (default 2)")
+    parser.add_argument("--margin", type=float, default=2.0,
+                        help="projection margin r_p (default 2)")
     args = parser.parse_args(argv)
     try:
         report = import_reference(args.input, args.output, tuple(args.image_size), args.margin)

@@ -14,14 +14,14 @@ scenes (``fit_confidence``) and stored in the checkpoint's metadata with its dat
 from __future__ import annotations
 
 import argparse
+from dataclasses import asdict, dataclass, field
 import json
 import sys
-from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
 from .alignment_score import AlignmentScorer, auroc
-from .calibrator import PRECISIONS, CalibrationResult, Calibrator, part_dtype
+from .calibrator import CalibrationResult, Calibrator, part_dtype, PRECISIONS
 from .geometry import calibration_errors, se3_exp_np
 from .hardware import bf16_is_fast
 
@@ -33,16 +33,18 @@ FEATURES = ("log_spread_rot_deg", "log_spread_trans_cm", "align_fraction", "alig
 
 
 def hypothesis_offsets(count: int, rot_deg: float, trans_m: float, seed: int = 0) -> np.ndarray:
-    """``count`` fixed start offsets G (count, 4, 4), the first the identity, applied as ``G·T_init``.
+    """Return ``count`` fixed start offsets G (count, 4, 4), applied as ``G·T_init``.
 
-    The others rotate by ``rot_deg`` about and translate by ``trans_m`` along seeded random axes.
+    The first is the identity. The others rotate by ``rot_deg`` about and translate by ``trans_m``
+    along seeded random axes.
     """
     rng = np.random.default_rng(seed)
     out = [np.eye(4)]
     for _ in range(count - 1):
         a = rng.normal(size=3)
         b = rng.normal(size=3)
-        xi = np.concatenate([a / np.linalg.norm(a) * np.deg2rad(rot_deg), b / np.linalg.norm(b) * trans_m])
+        xi = np.concatenate([a / np.linalg.norm(a) * np.deg2rad(rot_deg),
+                             b / np.linalg.norm(b) * trans_m])
         out.append(se3_exp_np(xi))
     return np.stack(out)
 
@@ -56,7 +58,10 @@ def _distance(Ta: np.ndarray, Tb: np.ndarray) -> tuple[float, float]:
 
 @dataclass
 class ConfidenceMapping:
-    """Logistic map of standardised features to a confidence in [0, 1]; ``threshold`` the default."""
+    """Logistic map of standardised features to a confidence in [0, 1].
+
+    ``threshold`` is the default.
+    """
 
     features: tuple[str, ...] = FEATURES
     mean: list[float] = field(default_factory=lambda: [0.0] * len(FEATURES))
@@ -77,20 +82,24 @@ class ConfidenceMapping:
 
     @classmethod
     def from_dict(cls, d: dict, features: tuple[str, ...] = FEATURES) -> "ConfidenceMapping":
-        """The mapping of :meth:`to_dict`; ValueError unless it uses ``features``."""
+        """Rebuild the mapping of :meth:`to_dict`; ValueError unless it uses ``features``."""
         d = dict(d)
         d["features"] = tuple(d.get("features", features))
         if d["features"] != tuple(features):
-            raise ValueError(f"confidence mapping uses features {d['features']}, expected {tuple(features)}")
+            raise ValueError(f"confidence mapping uses features {d['features']}, "
+                             f"expected {tuple(features)}")
         return cls(**d)
 
     @classmethod
     def fit_logistic(cls, x: np.ndarray, y: np.ndarray, l2: float = 1e-2, iters: int = 50,
                      target_precision: float = 0.95, fit_info: dict | None = None,
                      features: tuple[str, ...] = FEATURES) -> "ConfidenceMapping":
-        """Fit by Newton's method (L2-regularised); ``x`` (n, len(features)) holds the features
-        in the order of ``features``; threshold = the lowest one whose accepted set reaches
-        ``target_precision`` L2 success on the fit data (0.5 if none does)."""
+        """Fit by Newton's method (L2-regularised).
+
+        ``x`` (n, len(features)) holds the features in the order of ``features``; threshold = the
+        lowest one whose accepted set reaches ``target_precision`` L2 success on the fit data (0.5
+        if none does).
+        """
         x = np.asarray(x, dtype=np.float64)
         y = np.asarray(y, dtype=np.float64)
         mean, std = x.mean(0), x.std(0) + 1e-9
@@ -117,7 +126,8 @@ class ConfidenceMapping:
                 break
         m.threshold = threshold
         m.fit.update({"samples": int(len(y)), "positives": int(y.sum()),
-                      "auroc_fit": float(auroc(conf[y > 0], conf[y == 0])) if 0 < y.sum() < len(y) else None})
+                      "auroc_fit": (float(auroc(conf[y > 0], conf[y == 0]))
+                                    if 0 < y.sum() < len(y) else None)})
         return m
 
 
@@ -143,12 +153,12 @@ class ConfidenceEstimator:
         origin: where the K − 1 other starts are placed. ``"estimate"``: around the
             main run's estimate before its last step, refined in one batch with that last step
             (``Calibrator.calibrate_probed``) — a fixed-point test; for K = 8 the frame costs
-            about 2× a plain run; ``"first_step"`` (default): around ``T_init``, refined one step in the
-            batch of the main run's first step and compared with its result (same cost);
+            about 2× a plain run; ``"first_step"`` (default): around ``T_init``, refined one step
+            in the batch of the main run's first step and compared with its result (same cost);
             ``"initial"``: around ``T_init``, each refined the full ``steps`` like the main run
             (K × the refinement cost). A fitted mapping records the estimator settings it was
-            fitted with (``fit.estimator``); its origin is the default here. Held-out AUROC(L2) of the
-            shipped model's fitted mappings: first_step 0.77, initial 0.76, estimate 0.46.
+            fitted with (``fit.estimator``); its origin is the default here. Held-out AUROC(L2) of
+            the shipped model's fitted mappings: first_step 0.77, initial 0.76, estimate 0.46.
         use_alignment: compute the alignment signal (costs one edge map per frame).
         probe_precision: the precision (a key of ``calibrator.PRECISIONS``) of the K − 1 other
             starts' step with the ``estimate`` and ``first_step`` origins; the main run keeps the
@@ -162,7 +172,8 @@ class ConfidenceEstimator:
     """
 
     def __init__(self, calibrator: Calibrator, mapping: ConfidenceMapping | None = None,
-                 hypotheses: int = 8, hypothesis_rot_deg: float = 2.0, hypothesis_trans_m: float = 0.1,
+                 hypotheses: int = 8, hypothesis_rot_deg: float = 2.0,
+                 hypothesis_trans_m: float = 0.1,
                  use_alignment: bool = True, seed: int = 0, origin: str | None = None,
                  probe_precision: str | None = "auto") -> None:
         self.calibrator = calibrator
@@ -170,9 +181,11 @@ class ConfidenceEstimator:
         self.mapping = mapping or (ConfidenceMapping.from_dict(meta) if meta else default_mapping())
         fitted = self.mapping.fit.get("estimator", {}) if self.mapping.fit else {}
         # mappings fitted before the option existed used starts around T_init
-        self.origin = origin or fitted.get("origin", "initial" if self.mapping.fit.get("samples") else "first_step")
+        self.origin = origin or fitted.get(
+            "origin", "initial" if self.mapping.fit.get("samples") else "first_step")
         if self.origin not in ORIGINS:
-            raise ValueError(f"ConfidenceEstimator: origin must be one of {ORIGINS}, got {self.origin!r}")
+            raise ValueError(f"ConfidenceEstimator: origin must be one of {ORIGINS}, "
+                             f"got {self.origin!r}")
         if probe_precision == "auto":
             wanted = fitted.get("probe_precision", DEFAULT_PROBE_PRECISION)
             fast = bf16_is_fast(getattr(calibrator, "device", "cpu"))
@@ -191,11 +204,13 @@ class ConfidenceEstimator:
         self.offsets = hypothesis_offsets(hypotheses, hypothesis_rot_deg, hypothesis_trans_m, seed)
         self.use_alignment = use_alignment
         self.settings = {"origin": self.origin, "hypotheses": int(hypotheses),
-                         "hypothesis_rot_deg": hypothesis_rot_deg, "hypothesis_trans_m": hypothesis_trans_m,
+                         "hypothesis_rot_deg": hypothesis_rot_deg,
+                         "hypothesis_trans_m": hypothesis_trans_m,
                          "seed": seed, "probe_precision": ran_in}
 
     def features(self, image: np.ndarray, points: np.ndarray, K: np.ndarray, T_init: np.ndarray,
-                 steps: int = 3, D=None, distortion_model: str = "") -> tuple[CalibrationResult, dict, list]:
+                 steps: int = 3, D=None,
+                 distortion_model: str = "") -> tuple[CalibrationResult, dict, list]:
         """Run the K hypotheses; returns (main result, features, the K final extrinsics)."""
         T_init = np.asarray(T_init, dtype=np.float64)
         if self.origin in ("estimate", "first_step"):
@@ -205,7 +220,8 @@ class ConfidenceEstimator:
                                                             probe_precision=self.probe_precision)
             ref = main.per_step[k - 1] if main.per_step else main.T_cl   # main's result of step k
         else:
-            results = self.calibrator.calibrate_hypotheses(image, points, K, self.offsets @ T_init, steps)
+            results = self.calibrator.calibrate_hypotheses(image, points, K,
+                                                           self.offsets @ T_init, steps)
             main, others = results[0], results[1:]
             ref = main.T_cl
         results = [main, *others]
@@ -228,8 +244,10 @@ class ConfidenceEstimator:
 
     def calibrate(self, image: np.ndarray, points: np.ndarray, K: np.ndarray, T_init: np.ndarray,
                   steps: int = 3) -> CalibrationResult:
-        """``Calibrator.calibrate`` with the fitted confidence (for an undistorted image); the
-        features are added to ``result.timings["confidence_features"]``."""
+        """Run ``Calibrator.calibrate`` with the fitted confidence (for an undistorted image).
+
+        The features are added to ``result.timings["confidence_features"]``.
+        """
         out = self(image, points, K, T_init, steps)
         out.result.timings = dict(out.result.timings, confidence_features=out.features)
         return out.result
@@ -246,7 +264,8 @@ class ConfidenceEstimator:
 def default_mapping() -> ConfidenceMapping:
     """Hand-set mapping used before a fit exists: spread 1°/2.5 cm and alignment F_c 0.75 → 0.5."""
     return ConfidenceMapping(FEATURES, mean=[np.log1p(1.0), np.log1p(2.5), 0.75, 0.0, 0.0, 0.0],
-                             std=[0.3, 0.3, 0.15, 1.0, 1.0, 1.0], weights=[-1.5, -1.5, 1.0, 0.0, 0.0, 0.0],
+                             std=[0.3, 0.3, 0.15, 1.0, 1.0, 1.0],
+                             weights=[-1.5, -1.5, 1.0, 0.0, 0.0, 0.0],
                              bias=0.0, threshold=0.5, fit={"kind": "hand-set default, not fitted"})
 
 
@@ -273,7 +292,7 @@ def collect(estimator: ConfidenceEstimator, frames, perturb_range: tuple[float, 
 
 
 def confidence_report(conf: np.ndarray, labels: np.ndarray, threshold: float) -> dict:
-    """The JSON block of ``projfusion-eval --confidence``."""
+    """Build the JSON block of ``projfusion-eval --confidence``."""
     labels = np.asarray(labels) > 0.5
     above = conf >= threshold
     au = float(auroc(conf[labels], conf[~labels])) if labels.any() and (~labels).any() else None
@@ -283,17 +302,22 @@ def confidence_report(conf: np.ndarray, labels: np.ndarray, threshold: float) ->
 
 
 def fit_main(argv: list[str] | None = None) -> int:
-    """``python -m projfusion_core.confidence --checkpoint P --frames N --seed S``: fit the mapping
-    on synthetic validation scenes and store it (with its data and seed) in the checkpoint."""
+    """Fit the mapping on synthetic validation scenes and store it in the checkpoint.
+
+    ``python -m projfusion_core.confidence --checkpoint P --frames N --seed S``: the mapping is
+    stored with its data and seed.
+    """
     import torch
     from .checkpoint import load_checkpoint, save_checkpoint
     from .data.synthetic import SyntheticConfig, generate_frame
-    p = argparse.ArgumentParser(prog="python -m projfusion_core.confidence", description=fit_main.__doc__)
+    p = argparse.ArgumentParser(prog="python -m projfusion_core.confidence",
+                                description=fit_main.__doc__)
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--frames", type=int, default=150)
     p.add_argument("--seed", type=int, default=777)
     p.add_argument("--first-scene", type=int, default=2_000_000,
-                   help="synthetic scene seeds [first, first+frames): disjoint from training and evaluation")
+                   help="synthetic scene seeds [first, first+frames): disjoint from training and "
+                        "evaluation")
     p.add_argument("--perturb", type=float, nargs=2, default=(10.0, 0.5))
     p.add_argument("--origin", choices=ORIGINS, default="first_step",
                    help="where the hypotheses start (see ConfidenceEstimator)")
@@ -310,7 +334,8 @@ def fit_main(argv: list[str] | None = None) -> int:
         x, y, fit_info={"data": f"synthetic kitti scenes {seeds.start}..{seeds.stop - 1}",
                         "perturbation": list(args.perturb), "seed": args.seed,
                         "estimator": estimator.settings,
-                        "command": "python -m projfusion_core.confidence " + " ".join(argv or sys.argv[1:])})
+                        "command": ("python -m projfusion_core.confidence "
+                                    + " ".join(argv or sys.argv[1:]))})
     meta["confidence_mapping"] = mapping.to_dict()
     save_checkpoint(args.checkpoint, model, meta)
     if args.rows:

@@ -59,7 +59,10 @@ class AlignmentConfig:
 
 @dataclass
 class AttentionConfig:
-    """Extrinsic-aware cross-attention; ``dual_branch=False`` is the paper's single-branch ablation."""
+    """Extrinsic-aware cross-attention.
+
+    ``dual_branch=False`` is the paper's single-branch ablation.
+    """
 
     num_heads: int = 6
     head_dim: int = 64
@@ -103,7 +106,8 @@ class ModelConfig:
     aggregation: AggregationConfig = field(default_factory=AggregationConfig)
     head: HeadConfig = field(default_factory=HeadConfig)
     compat: CompatConfig = field(default_factory=CompatConfig)
-    crop_widen: float = 2.5  # when a frame has more points than needed, prefer the T_init frustum ×this
+    # when a frame has more points than needed, prefer the T_init frustum ×this
+    crop_widen: float = 2.5
 
     @property
     def harmonic_omega0(self) -> float:
@@ -126,7 +130,8 @@ def from_dict(cls: type, data: dict | None, path: str = "") -> Any:
     """Build dataclass ``cls`` from a nested dict; unknown keys raise ``KeyError`` naming them."""
     data = {} if data is None else data
     if not isinstance(data, dict):
-        raise TypeError(f"config {path or cls.__name__}: expected a mapping, got {type(data).__name__}")
+        raise TypeError(f"config {path or cls.__name__}: expected a mapping, "
+                        f"got {type(data).__name__}")
     hints = get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - names)

@@ -45,8 +45,11 @@ def _stats(x: np.ndarray) -> dict:
 
 
 def window_stage_summary(stage: str, errors: list[dict]) -> dict:
-    """The JSON block of one stage: rotation / translation error statistics and L1 / L2 rates
-    over the windows (``errors``: ``calibration_errors`` dicts, one a window)."""
+    """Build the JSON block of one stage.
+
+    Rotation / translation error statistics and L1 / L2 rates over the windows (``errors``:
+    ``calibration_errors`` dicts, one a window).
+    """
     rot = np.array([float(e["rot_rmse_deg"][0]) for e in errors])
     tr = np.array([float(e["trans_rmse_cm"][0]) for e in errors])
     return {"stage": stage, "rot_rmse_deg": _stats(rot), "trans_rmse_cm": _stats(tr),
@@ -71,9 +74,12 @@ def _render_frames(seed: int, frames: int, preset: str, rig_offset) -> list:
 def iter_drives(dataset: str, root: str | None, seed: int, drives: int, window: int,
                 starts: int, rig_offset=(0.0, 0.0), sequence: str | None = None,
                 preset: str = "kitti", workers: int = 1) -> Iterator[tuple[Drive, list]]:
-    """``(drive, frames)`` of each window, in order: synthetic drives ``seed·1000 + d`` (rendered
-    ``workers`` drives ahead in worker processes), or for a real data set ``starts`` sets of
-    ``window`` frames spread over it (``spread_indices`` with a generator seeded by ``seed``)."""
+    """Yield ``(drive, frames)`` of each window, in order.
+
+    Synthetic drives ``seed·1000 + d`` (rendered ``workers`` drives ahead in worker processes), or
+    for a real data set ``starts`` sets of ``window`` frames spread over it (``spread_indices``
+    with a generator seeded by ``seed``).
+    """
     if dataset == "synthetic":
         seeds = [seed * 1000 + d for d in range(drives)]
         if workers <= 0:
@@ -118,16 +124,18 @@ def evaluate_windows(windowed_factory, network: Any, drives, perturb_range: tupl
                      seed: int, steps: int = 3, progress: bool = True,
                      every_frame: bool = False, gate_factory=None,
                      confidence_threshold: float = 0.5, min_views: int = 3) -> dict:
-    """Run every window (see the module docstring). ``windowed_factory()`` makes a fresh
-    ``WindowedCalibrator`` per window; ``network`` (or None) gives the ``network`` stage;
-    ``gate_factory(T_start)`` (or None) the node's gate, whose accepted extrinsic at the end of
-    the window is the ``accepted`` stage (what ``~/extrinsic`` would say);
+    """Run every window (see the module docstring).
+
+    ``windowed_factory()`` makes a fresh ``WindowedCalibrator`` per window; ``network`` (or None)
+    gives the ``network`` stage; ``gate_factory(T_start)`` (or None) the node's gate, whose accepted
+    extrinsic at the end of the window is the ``accepted`` stage (what ``~/extrinsic`` would say);
     ``confidence_threshold``: the gate the confidence block reports against (the node's
     ``min_confidence``); as in the node, the gate sees no estimate of a window of fewer than
-    ``min_views`` views (``refine.min_views``) and moves only where the window's views back the
-    move (``WindowedCalibrator.supports``). With
-    ``every_frame`` the result's ``frame_rows`` hold the estimate after every earlier frame of
-    each window too (partly filled windows, as the node publishes them)."""
+    ``min_views`` views (``refine.min_views``) and moves only where the window's views back the move
+    (``WindowedCalibrator.supports``). With ``every_frame`` the result's ``frame_rows`` hold the
+    estimate after every earlier frame of each window too (partly filled windows, as the node
+    publishes them).
+    """
     rng = np.random.default_rng([int(seed), 0xA11])
     errs: dict[str, list] = {s: [] for s in STAGES}
     nominal: list = []
@@ -207,8 +215,11 @@ def evaluate_windows(windowed_factory, network: Any, drives, perturb_range: tupl
 
 
 def _estimate_row(est: Any, e: dict, information_scale: float) -> dict:
-    """What a row keeps of an estimate: confidence, window fill, errors, std (and its curvature
-    part, the covariance scale and systematic term it was made with), features."""
+    """Return what a row keeps of an estimate.
+
+    Confidence, window fill, errors, std (and its curvature part, the covariance scale and
+    systematic term it was made with), features.
+    """
     from .refine.search import SearchSettings
     st = SearchSettings()
     return {"window_frames": est.window["frames"], "confidence": est.confidence,
@@ -227,7 +238,7 @@ def _err_row(e: dict) -> dict:
 
 
 def _err_vector(e: dict) -> list[float]:
-    """Translation (cm) then rotation (deg) errors per camera axis."""
+    """List the translation (cm) then rotation (deg) errors per camera axis."""
     return [float(v) for v in e["trans_err_cm"][0]] + [float(v) for v in e["rot_err_deg"][0]]
 
 

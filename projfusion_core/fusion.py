@@ -34,9 +34,9 @@ two inliers it is ``diag(outlier_trans_m², …, outlier_rot², …)`` (a "barel
 """
 from __future__ import annotations
 
-import math
 from collections import deque
 from dataclasses import dataclass, field
+import math
 from typing import Callable
 
 import numpy as np
@@ -76,8 +76,10 @@ def _inv(T: np.ndarray) -> np.ndarray:
 
 
 def transform_distance(T1: np.ndarray, T2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(rotation angle in rad, translation norm in m)`` of ``ΔT = T1·T2⁻¹`` (broadcasts over
-    leading dimensions)."""
+    """Return ``(rotation angle in rad, translation norm in m)`` of ``ΔT = T1·T2⁻¹``.
+
+    Broadcasts over leading dimensions.
+    """
     D = np.asarray(T1, dtype=np.float64) @ _inv(np.asarray(T2, dtype=np.float64))
     R = D[..., :3, :3]
     c = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
@@ -103,10 +105,12 @@ def chordal_mean_rotation(R: np.ndarray, w: np.ndarray | None = None) -> np.ndar
 
 def karcher_mean_rotation(R: np.ndarray, w: np.ndarray | None = None, iters: int = 50,
                           tol: float = 1e-12) -> np.ndarray:
-    """Weighted geodesic (Karcher) mean of rotations (n, 3, 3): the minimiser of
-    ``Σ wᵢ ‖log(Rᵢ·Mᵀ)‖²``, by the fixed-point iteration ``M ← exp(Σ wᵢ log(Rᵢ Mᵀ) / Σ wᵢ)·M``
-    started at the chordal mean. For rotations about one axis (angles within π of each other)
-    it is the rotation by the weighted mean angle."""
+    """Weighted geodesic (Karcher) mean of rotations (n, 3, 3).
+
+    The minimiser of ``Σ wᵢ ‖log(Rᵢ·Mᵀ)‖²``, by the fixed-point iteration
+    ``M ← exp(Σ wᵢ log(Rᵢ Mᵀ) / Σ wᵢ)·M`` started at the chordal mean. For rotations about one
+    axis (angles within π of each other) it is the rotation by the weighted mean angle.
+    """
     R = np.asarray(R, dtype=np.float64)
     w = np.ones(R.shape[0]) if w is None else np.asarray(w, dtype=np.float64)
     w = w / w.sum()
@@ -121,8 +125,11 @@ def karcher_mean_rotation(R: np.ndarray, w: np.ndarray | None = None, iters: int
 
 
 def weighted_median(x: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Per-column weighted median of ``x`` (n, d) with weights ``w`` (n,) (the lower weighted
-    median; the average of the two middle values when the cumulative weight hits exactly ½)."""
+    """Per-column weighted median of ``x`` (n, d) with weights ``w`` (n,).
+
+    The lower weighted median; the average of the two middle values when the cumulative weight
+    hits exactly ½.
+    """
     x = np.asarray(x, dtype=np.float64)
     w = np.asarray(w, dtype=np.float64)
     out = np.empty(x.shape[1])
@@ -138,9 +145,11 @@ def weighted_median(x: np.ndarray, w: np.ndarray) -> np.ndarray:
 
 
 def huber_mean(x: np.ndarray, w: np.ndarray, delta: float, iters: int = 20) -> np.ndarray:
-    """Weighted Huber M-estimate of the centre of points ``x`` (n, d) (on the Euclidean norm of
-    the residual, scale ``delta``), by iteratively reweighted least squares from the weighted
-    median."""
+    """Weighted Huber M-estimate of the centre of points ``x`` (n, d).
+
+    On the Euclidean norm of the residual, scale ``delta``; by iteratively reweighted least
+    squares from the weighted median.
+    """
     x = np.asarray(x, dtype=np.float64)
     w = np.asarray(w, dtype=np.float64)
     c = weighted_median(x, w)
@@ -163,12 +172,15 @@ class RobustMean:
     inliers: np.ndarray
 
 
-def robust_se3_mean(Ts: np.ndarray, w: np.ndarray | None = None, outlier_rot_rad: float = math.radians(2.0),
+def robust_se3_mean(Ts: np.ndarray, w: np.ndarray | None = None,
+                    outlier_rot_rad: float = math.radians(2.0),
                     outlier_trans_m: float = 0.05, huber_m: float = 0.03,
                     max_iters: int = 10) -> RobustMean:
-    """Robust confidence-weighted mean of transforms ``Ts`` (n, 4, 4) — see the module docstring
-    (medoid start, threshold outlier rejection, Karcher rotation mean, Huber translation mean,
-    iterated until the inlier set is stable)."""
+    """Robust confidence-weighted mean of transforms ``Ts`` (n, 4, 4).
+
+    See the module docstring (medoid start, threshold outlier rejection, Karcher rotation mean,
+    Huber translation mean, iterated until the inlier set is stable).
+    """
     Ts = np.asarray(Ts, dtype=np.float64)
     n = Ts.shape[0]
     w = np.ones(n) if w is None else np.asarray(w, dtype=np.float64)
@@ -200,9 +212,12 @@ def robust_se3_mean(Ts: np.ndarray, w: np.ndarray | None = None, outlier_rot_rad
 
 def step_towards(A: np.ndarray, M: np.ndarray, max_rot_deg: float,
                  max_trans_m: float) -> tuple[np.ndarray, bool]:
-    """``(exp(s·log(M·A⁻¹))·A, limited)``: from ``A`` along the SE(3) geodesic towards ``M`` with
-    the largest ``s ≤ 1`` whose step ``ΔT = A'·A⁻¹`` stays within the rotation (degrees) and
-    translation (metres) limits; ``limited`` when ``s < 1``."""
+    """Step from ``A`` along the SE(3) geodesic towards ``M``.
+
+    Returns ``(exp(s·log(M·A⁻¹))·A, limited)`` with the largest ``s ≤ 1`` whose step
+    ``ΔT = A'·A⁻¹`` stays within the rotation (degrees) and translation (metres) limits;
+    ``limited`` when ``s < 1``.
+    """
     xi = se3_log_np(M @ _inv(A))
     max_r = math.radians(max_rot_deg)
     max_t = max_trans_m
@@ -268,9 +283,11 @@ def _is_rigid(T: np.ndarray, atol: float = 1e-3) -> bool:
 
 @dataclass
 class TemporalFusion:
-    """Sliding-window fusion of per-frame extrinsic estimates with gating and hysteresis
-    (see the module docstring). Thresholds in degrees / metres; ``T_initial`` (optional) is the
-    accepted extrinsic to start from (else the first agreeing window's mean is adopted as is)."""
+    """Sliding-window fusion of per-frame extrinsic estimates with gating and hysteresis.
+
+    See the module docstring. Thresholds in degrees / metres; ``T_initial`` (optional) is the
+    accepted extrinsic to start from (else the first agreeing window's mean is adopted as is).
+    """
 
     window_size: int = 10
     max_age_s: float = 10.0
@@ -324,7 +341,8 @@ class TemporalFusion:
 
     # -- update ------------------------------------------------------------------------------
     def _prior_covariance(self) -> np.ndarray:
-        return np.diag([self.outlier_trans_m ** 2] * 3 + [math.radians(self.outlier_rot_deg) ** 2] * 3)
+        return np.diag([self.outlier_trans_m ** 2] * 3
+                       + [math.radians(self.outlier_rot_deg) ** 2] * 3)
 
     def _result(self, changed: bool, reason: str, cov: np.ndarray | None = None, inliers: int = 0,
                 mean_T: np.ndarray | None = None, agree: int = 0) -> FusionUpdate:
@@ -336,9 +354,12 @@ class TemporalFusion:
         while self._window and self._window[0].stamp_s < stamp_s - self.max_age_s:
             self._window.popleft()
 
-    def update(self, T: np.ndarray, confidence: float = 1.0, stamp_s: float | None = None) -> FusionUpdate:
-        """Feed one estimate; returns the :class:`FusionUpdate`. ``stamp_s`` defaults to the
-        previous stamp + 1 s (or 0)."""
+    def update(self, T: np.ndarray, confidence: float = 1.0,
+               stamp_s: float | None = None) -> FusionUpdate:
+        """Feed one estimate; returns the :class:`FusionUpdate`.
+
+        ``stamp_s`` defaults to the previous stamp + 1 s (or 0).
+        """
         if stamp_s is None:
             stamp_s = 0.0 if self._last_stamp is None else self._last_stamp + 1.0
         stamp_s = float(stamp_s)
@@ -357,8 +378,10 @@ class TemporalFusion:
         return self._evaluate()
 
     def _evaluate(self, gated: str | None = None) -> FusionUpdate:
-        """Robust mean of the window; move the accepted extrinsic if the window agrees (never
-        when this call's estimate was gated: then the state is reported unchanged)."""
+        """Take the robust mean of the window; move the accepted extrinsic if the window agrees.
+
+        Never when this call's estimate was gated: then the state is reported unchanged.
+        """
         if not self._window:
             return self._result(False, gated or REASON_TOO_FEW)
         Ts = np.stack([e.T for e in self._window])
@@ -369,8 +392,9 @@ class TemporalFusion:
         n_in = int(inl.sum())
         cov = self._covariance(Ts[inl], w[inl], M) if n_in >= 2 else None
         r_rot, r_tr = transform_distance(Ts[inl], M[None])
-        agree = int(((r_rot <= math.radians(self.agree_rot_deg)) & (r_tr <= self.agree_trans_m)).sum())
-        res = dict(cov=cov, inliers=n_in, mean_T=M, agree=agree)
+        agree = int(((r_rot <= math.radians(self.agree_rot_deg))
+                     & (r_tr <= self.agree_trans_m)).sum())
+        res = {"cov": cov, "inliers": n_in, "mean_T": M, "agree": agree}
         if gated is not None:
             return self._result(False, gated, **res)
         if len(self._window) < self.min_agree:
@@ -405,16 +429,20 @@ class TemporalFusion:
 # ---------------------------------------------------------------------------------------------
 
 def error_vector(T: np.ndarray, T_ref: np.ndarray) -> np.ndarray:
-    """``[x, y, z, rot_x, rot_y, rot_z]`` (m, rad) of ``ΔT = T·T_ref⁻¹``: its translation and the
-    rotation vector of its rotation (the covariance order of ``geometry_msgs``)."""
+    """Return ``[x, y, z, rot_x, rot_y, rot_z]`` (m, rad) of ``ΔT = T·T_ref⁻¹``.
+
+    Its translation and the rotation vector of its rotation (the covariance order of
+    ``geometry_msgs``).
+    """
     D = np.asarray(T, dtype=np.float64) @ _inv(np.asarray(T_ref, dtype=np.float64))
     return np.concatenate([D[:3, 3], so3_log_np(D[:3, :3]).reshape(3)])
 
 
 @dataclass
 class RefinementGate:
-    """Gating of estimates that already integrate a window of frames (the windowed refinement):
-    no second averaging — consecutive window estimates share most of their frames.
+    """Gating of estimates that already integrate a window of frames (the windowed refinement).
+
+    No second averaging — consecutive window estimates share most of their frames.
 
     An estimate with ``confidence < min_confidence`` (or non-rigid, or without a finite
     covariance) changes nothing. A passing one moves the accepted extrinsic — which starts at
@@ -466,14 +494,16 @@ class RefinementGate:
     def update(self, T: np.ndarray, confidence: float, covariance: np.ndarray,
                stamp_s: float | None = None,
                support: Callable[[np.ndarray, np.ndarray], bool] | None = None) -> FusionUpdate:
-        """Gate one estimate ``T`` with its ``confidence`` and 6×6 ``covariance``. The returned
-        covariance is that of the ACCEPTED extrinsic: the estimate's (floored) widened by the
-        outer product of what still separates the two (inside the deadband, or while a
+        """Gate one estimate ``T`` with its ``confidence`` and 6×6 ``covariance``.
+
+        The returned covariance is that of the ACCEPTED extrinsic: the estimate's (floored) widened
+        by the outer product of what still separates the two (inside the deadband, or while a
         rate-limited move goes on); after a refused estimate, the last one reported.
 
         ``support(T_new, T_accepted)``: whether the evidence behind ``T`` backs moving the
         accepted extrinsic to ``T_new`` (the rate-limited step); a move it does not back is
-        refused (``views_disagree``)."""
+        refused (``views_disagree``).
+        """
         T = np.asarray(T, dtype=np.float64)
         cov = np.asarray(covariance, dtype=np.float64).reshape(6, 6)
         ok = _is_rigid(T) and math.isfinite(float(confidence)) and np.isfinite(cov).all()

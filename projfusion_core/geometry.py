@@ -1,4 +1,6 @@
-"""Rigid-body geometry for camera–LiDAR extrinsics: SO(3)/SE(3), Euler, quaternions, projection, errors.
+"""Rigid-body geometry for camera–LiDAR extrinsics.
+
+SO(3)/SE(3), Euler, quaternions, projection, errors.
 
 Conventions (see DESIGN.md "Conventions"):
 
@@ -44,9 +46,9 @@ def _eye(n: int, like: Tensor) -> Tensor:
 
 
 def hat(w: Tensor) -> Tensor:
-    """Skew-symmetric matrix of ``w`` (..., 3) → (..., 3, 3), so that ``hat(w) @ p = w × p``.
+    """Skew-symmetric matrix of ``w`` (..., 3) → (..., 3, 3).
 
-    ``hat(w) = [[0, −w3, w2], [w3, 0, −w1], [−w2, w1, 0]]``.
+    So that ``hat(w) @ p = w × p``: ``hat(w) = [[0, −w3, w2], [w3, 0, −w1], [−w2, w1, 0]]``.
     """
     w1, w2, w3 = w.unbind(-1)
     z = torch.zeros_like(w1)
@@ -72,7 +74,10 @@ def _theta_sq(w: Tensor) -> Tensor:
 
 
 def _safe_theta(theta2: Tensor, small: Tensor) -> Tensor:
-    """θ = sqrt(θ²) where not ``small``; 1 elsewhere (keeps the unused branch finite for autograd)."""
+    """θ = sqrt(θ²) where not ``small``; 1 elsewhere.
+
+    (The 1 keeps the unused branch finite for autograd.)
+    """
     return torch.sqrt(torch.where(small, torch.ones_like(theta2), theta2))
 
 
@@ -149,7 +154,8 @@ def so3_log(R: Tensor) -> Tensor:
     c = 0.5 * (tr - 1.0)
     s2 = _theta_sq(a)
     pos = s2 > 0
-    s = torch.where(pos, torch.sqrt(torch.where(pos, s2, torch.ones_like(s2))), torch.zeros_like(s2))
+    s = torch.where(pos, torch.sqrt(torch.where(pos, s2, torch.ones_like(s2))),
+                    torch.zeros_like(s2))
     theta = torch.atan2(s, c)
     # cos θ ≥ 0 branch: ω = a·θ/sin θ; for tiny sin θ, θ/sin θ = asin(s)/s = 1 + s²/6 + 3s⁴/40 + ...
     tiny = s2 < _LOG_SMALL_SIN**2
@@ -190,16 +196,18 @@ def se3_exp(xi: Tensor) -> Tensor:
     s1, s2, s3 = _sinc_coeffs(w)
     W = hat(w)
     W2 = W @ W
-    I = _eye(3, xi)
-    R = I + s1[..., None, None] * W + s2[..., None, None] * W2
-    V = I + s2[..., None, None] * W + s3[..., None, None] * W2
+    eye3 = _eye(3, xi)
+    R = eye3 + s1[..., None, None] * W + s2[..., None, None] * W2
+    V = eye3 + s2[..., None, None] * W + s3[..., None, None] * W2
     t = (V @ v[..., None]).squeeze(-1)
     return _compose_rt(R, t)
 
 
 def se3_log(T: Tensor) -> Tensor:
-    """Twist ``[ω (rad), v (m)]`` (..., 6) of a transform (..., 4, 4): ``ω = so3_log(R)``,
-    ``v = V(ω)⁻¹·t``; ``se3_exp(se3_log(T)) = T`` for rotation angles up to π."""
+    """Twist ``[ω (rad), v (m)]`` (..., 6) of a transform (..., 4, 4).
+
+    ``ω = so3_log(R)``, ``v = V(ω)⁻¹·t``; ``se3_exp(se3_log(T)) = T`` for rotation angles up to π.
+    """
     R, t = T[..., :3, :3], T[..., :3, 3]
     w = so3_log(R)
     v = (so3_left_jacobian_inv(w) @ t[..., None]).squeeze(-1)
@@ -214,12 +222,15 @@ def se3_inverse(T: Tensor) -> Tensor:
 
 
 def se3_compose(A: Tensor, B: Tensor) -> Tensor:
-    """``A @ B`` (..., 4, 4): apply ``B`` first, then ``A`` (``T_ac = T_ab · T_bc``)."""
+    """Return ``A @ B`` (..., 4, 4): apply ``B`` first, then ``A`` (``T_ac = T_ab · T_bc``)."""
     return A @ B
 
 
 def transform_points(T: Tensor, p: Tensor) -> Tensor:
-    """Apply ``T`` (..., 4, 4) to points ``p`` (..., N, 3): ``R·p + t`` (metres), returns (..., N, 3)."""
+    """Apply ``T`` (..., 4, 4) to points ``p`` (..., N, 3).
+
+    ``R·p + t`` (metres), returns (..., N, 3).
+    """
     R = T[..., :3, :3]
     t = T[..., :3, 3]
     return p @ R.transpose(-1, -2) + t[..., None, :]
@@ -242,8 +253,10 @@ def _rot_axis(angle: Tensor, axis: int) -> Tensor:
 
 
 def matrix_from_euler_xyz(angles: Tensor) -> Tensor:
-    """Rotation matrix (..., 3, 3) from extrinsic x-y-z Euler angles ``[a, b, c]`` (..., 3), radians:
-    ``R = Rz(c)·Ry(b)·Rx(a)`` (scipy ``Rotation.from_euler("xyz", ...)``)."""
+    """Rotation matrix (..., 3, 3) from extrinsic x-y-z Euler angles ``[a, b, c]`` (..., 3).
+
+    Radians: ``R = Rz(c)·Ry(b)·Rx(a)`` (scipy ``Rotation.from_euler("xyz", ...)``).
+    """
     a, b, c = angles.unbind(-1)
     return _rot_axis(c, 2) @ _rot_axis(b, 1) @ _rot_axis(a, 0)
 
@@ -271,7 +284,7 @@ def euler_xyz_from_matrix(R: Tensor) -> Tensor:
 
 
 def quaternion_from_matrix(R: Tensor) -> Tensor:
-    """Unit quaternion ``(x, y, z, w)`` (..., 4) with ``w ≥ 0`` of a rotation matrix (..., 3, 3).
+    """Return the unit quaternion ``(x, y, z, w)`` (..., 4), ``w ≥ 0``, of a rotation (..., 3, 3).
 
     Shepperd's method: of the four algebraically equivalent formulas, each sample uses the one with
     the largest pivot, so the result is accurate for every rotation.
@@ -303,8 +316,11 @@ def quaternion_from_matrix(R: Tensor) -> Tensor:
 
 
 def matrix_from_quaternion(q: Tensor) -> Tensor:
-    """Rotation matrix (..., 3, 3) of a quaternion ``(x, y, z, w)`` (..., 4); ``q`` is normalised
-    first. Raises ``ValueError`` if any quaternion has zero (or non-finite) norm."""
+    """Rotation matrix (..., 3, 3) of a quaternion ``(x, y, z, w)`` (..., 4).
+
+    ``q`` is normalised first. Raises ``ValueError`` if any quaternion has zero (or non-finite)
+    norm.
+    """
     n2 = (q * q).sum(-1, keepdim=True)
     bad = ~torch.isfinite(n2) | (n2 == 0)
     if bool(bad.any()):
@@ -326,10 +342,11 @@ def matrix_from_quaternion(q: Tensor) -> Tensor:
 # ---------------------------------------------------------------------------------------------
 
 def project_points(points_cam: Tensor, K: Tensor, min_depth: float = 1e-3) -> tuple[Tensor, Tensor]:
-    """Pinhole projection of camera-frame points (..., N, 3) (metres) with ``K`` (3, 3) or (..., 3, 3).
+    """Pinhole projection of camera-frame points (..., N, 3) (metres).
 
-    Returns ``uv`` (..., N, 2) in pixels (``u = fx·x/z + s·y/z + cx``, ``v = fy·y/z + cy``) and the
-    mask ``valid`` (..., N) = ``z > min_depth``. Points failing the mask are projected with depth
+    ``K`` is (3, 3) or (..., 3, 3). Returns ``uv`` (..., N, 2) in pixels
+    (``u = fx·x/z + s·y/z + cx``, ``v = fy·y/z + cy``) and the mask ``valid`` (..., N) =
+    ``z > min_depth``. Points failing the mask are projected with depth
     clamped to ``min_depth`` so that ``uv`` stays finite (never NaN); ignore them via the mask.
     """
     z = points_cam[..., 2]
@@ -367,8 +384,9 @@ def _as_double_tensor(x) -> Tensor:
 
 
 def calibration_errors(T_pred, T_gt) -> dict[str, np.ndarray]:
-    """Per-sample calibration errors of ``T_pred`` against ``T_gt`` (each (4, 4) or (B, 4, 4),
-    torch or numpy; computed in float64).
+    """Per-sample calibration errors of ``T_pred`` against ``T_gt``.
+
+    Each is (4, 4) or (B, 4, 4), torch or numpy; computed in float64.
 
     ``ΔT = T_pred · T_gt⁻¹``. Returns numpy arrays (a single (4, 4) pair counts as B = 1):
 
@@ -400,9 +418,11 @@ def calibration_errors(T_pred, T_gt) -> dict[str, np.ndarray]:
 
 
 def summarize_errors(errors: Mapping[str, np.ndarray] | Iterable[Mapping[str, np.ndarray]]) -> dict:
-    """Aggregate per-sample errors into ``{key: {"mean", "std"}}`` for rot_rmse_deg, rot_mae_deg,
-    trans_rmse_cm, trans_mae_cm (std is the POPULATION std, ddof = 0), plus ``"L1"`` and ``"L2"``
-    (fraction of successful samples) and ``"n"`` (number of samples).
+    """Aggregate per-sample errors into ``{key: {"mean", "std"}}``.
+
+    For rot_rmse_deg, rot_mae_deg, trans_rmse_cm, trans_mae_cm (std is the POPULATION std,
+    ddof = 0), plus ``"L1"`` and ``"L2"`` (fraction of successful samples) and ``"n"`` (number of
+    samples).
 
     ``errors`` is one dict from :func:`calibration_errors` or an iterable of such dicts (scalars or
     arrays per key; they are concatenated). Raises ``ValueError`` if there are no samples.
@@ -456,8 +476,9 @@ matrix_from_quaternion_np = _np_wrap(matrix_from_quaternion)
 
 def project_points_np(points_cam: np.ndarray, K: np.ndarray,
                       min_depth: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
-    """numpy float64 version of :func:`project_points`: returns ``(uv (..., N, 2), valid (..., N))``."""
+    """Run :func:`project_points` in numpy float64.
+
+    Returns ``(uv (..., N, 2), valid (..., N))``.
+    """
     uv, valid = project_points(_np_in(points_cam), _np_in(K), min_depth)
     return uv.numpy(), valid.numpy()
-
-

@@ -13,8 +13,11 @@ __all__ = ["depth_colors", "project_to_image", "draw_overlay", "edge_points", "e
 
 
 def depth_colors(depth: np.ndarray, max_depth: float = 50.0) -> np.ndarray:
-    """N×3 uint8 RGB colours of depths (metres): red when near, through yellow, green, cyan, to
-    blue at ``max_depth`` and beyond (hue 0° → 240°)."""
+    """N×3 uint8 RGB colours of depths (metres).
+
+    Red when near, through yellow, green, cyan, to blue at ``max_depth`` and beyond
+    (hue 0° → 240°).
+    """
     d = np.asarray(depth, dtype=np.float64).reshape(-1)
     f = np.clip(d / max(float(max_depth), 1e-6), 0.0, 1.0)
     f = np.where(np.isfinite(f), f, 1.0)
@@ -33,8 +36,11 @@ def depth_colors(depth: np.ndarray, max_depth: float = 50.0) -> np.ndarray:
 
 def project_to_image(points: np.ndarray, K: np.ndarray, T: np.ndarray, width: int, height: int,
                      min_depth: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
-    """Integer pixels (M×2, u then v) and depths (M,) of the points (N×≥3, LiDAR frame) that land
-    in a ``width``×``height`` image through ``T`` (4×4 LiDAR → camera) and ``K`` (3×3)."""
+    """Integer pixels (M×2, u then v) and depths (M,) of the points that land in the image.
+
+    The points (N×≥3, LiDAR frame) that land in a ``width``×``height`` image through ``T`` (4×4
+    LiDAR → camera) and ``K`` (3×3).
+    """
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] < 3 or len(pts) == 0:
         return np.zeros((0, 2), np.int64), np.zeros(0)
@@ -55,10 +61,13 @@ def project_to_image(points: np.ndarray, K: np.ndarray, T: np.ndarray, width: in
 def draw_overlay(image: np.ndarray, points: np.ndarray, K: np.ndarray, T: np.ndarray,
                  max_depth: float = 50.0, radius: int = 1, min_depth: float = 0.1,
                  alpha: float = 1.0) -> np.ndarray:
-    """A copy of ``image`` (H×W×3 uint8 RGB) with the points (N×≥3, LiDAR frame, metres)
-    projected through ``T`` (4×4 LiDAR → camera optical) and ``K`` drawn as
-    (2·radius+1)-pixel squares coloured by depth (see :func:`depth_colors`); nearer points are
-    drawn over farther ones; ``alpha`` < 1 blends them with the image (semi-transparent)."""
+    """Return a copy of ``image`` (H×W×3 uint8 RGB) with the points drawn on it.
+
+    The points (N×≥3, LiDAR frame, metres) projected through ``T`` (4×4 LiDAR → camera optical)
+    and ``K`` drawn as (2·radius+1)-pixel squares coloured by depth (see :func:`depth_colors`);
+    nearer points are drawn over farther ones; ``alpha`` < 1 blends them with the image
+    (semi-transparent).
+    """
     if not 0.0 < alpha <= 1.0:
         raise ValueError(f"alpha: expected in (0, 1], got {alpha}")
     base = np.asarray(image, dtype=np.uint8)
@@ -86,9 +95,12 @@ def draw_overlay(image: np.ndarray, points: np.ndarray, K: np.ndarray, T: np.nda
 
 
 def edge_points(points: np.ndarray) -> np.ndarray:
-    """The LiDAR depth-edge points of a cloud (M×3, LiDAR frame): the foreground side of each
-    range discontinuity along the rings (``alignment_score.lidar_edges``), where a calibration
-    error shows as an offset from the image's edge."""
+    """Return the LiDAR depth-edge points of a cloud (M×3, LiDAR frame).
+
+    The foreground side of each range discontinuity along the rings
+    (``alignment_score.lidar_edges``), where a calibration error shows as an offset from the
+    image's edge.
+    """
     from projfusion_core.alignment_score import lidar_edges
 
     pts = np.asarray(points, dtype=np.float64)
@@ -101,10 +113,12 @@ def edge_points(points: np.ndarray) -> np.ndarray:
 
 def edge_crops(edges: np.ndarray, K: np.ndarray, T: np.ndarray, width: int, height: int,
                n: int = 3, size: int | None = None) -> list[tuple[int, int, int]]:
-    """Up to ``n`` non-overlapping square crops ``(u0, v0, size)`` (pixels) of a
-    ``width``×``height`` image holding the most LiDAR edge points ``edges`` (M×3, LiDAR frame:
-    :func:`edge_points` of a cloud) projected through ``T`` and ``K``; ``size`` defaults to a
-    quarter of the image height (at least 24)."""
+    """Up to ``n`` non-overlapping square crops ``(u0, v0, size)`` (pixels) of the image.
+
+    The crops of a ``width``×``height`` image holding the most LiDAR edge points ``edges`` (M×3,
+    LiDAR frame: :func:`edge_points` of a cloud) projected through ``T`` and ``K``; ``size``
+    defaults to a quarter of the image height (at least 24).
+    """
     size = int(size or max(24, height // 4))
     size = min(size, width, height)
     uv, _ = project_to_image(edges, K, T, width, height)
@@ -136,12 +150,14 @@ def comparison_panel(image: np.ndarray, points: np.ndarray, K: np.ndarray,
                      transforms: list[tuple[str, np.ndarray]], reference: np.ndarray | None = None,
                      n_crops: int = 3, alpha: float = 0.7, max_depth: float = 50.0,
                      edges_only: bool = False) -> np.ndarray:
-    """One row per ``(label, T)``: the image with the points through ``T`` (small,
-    semi-transparent, coloured by depth; with ``edges_only`` only the LiDAR edge points), then
-    the same ``n_crops`` crops in every row,
+    """Compare extrinsics of one frame: one row per ``(label, T)``.
+
+    The image with the points through ``T`` (small, semi-transparent, coloured by depth; with
+    ``edges_only`` only the LiDAR edge points), then the same ``n_crops`` crops in every row,
     magnified to the image height with the LiDAR edge points drawn over them. The crops are the
     regions with the most edge points under ``reference`` (default: the last transform) — the
-    depth edges where an error of a few centimetres is seen against the image's edges."""
+    depth edges where an error of a few centimetres is seen against the image's edges.
+    """
     import cv2
 
     img = np.asarray(image, dtype=np.uint8)

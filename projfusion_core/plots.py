@@ -1,5 +1,6 @@
-"""Line charts drawn with OpenCV into an RGB image (no plotting library): the replay's report of
-error, confidence and acceptance over the frames of a run.
+"""Line charts drawn with OpenCV into an RGB image (no plotting library).
+
+The replay's report of error, confidence and acceptance over the frames of a run.
 
 A :class:`Series` is one line (or a set of markers) of ``(x, y)`` values; a :class:`Panel` is
 one chart of series sharing axes; :func:`render_report` stacks panels into one image.
@@ -7,8 +8,8 @@ Missing values (None or NaN) break a line instead of being drawn as zero.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
+import math
 from typing import Sequence
 
 import numpy as np
@@ -42,8 +43,10 @@ class Series:
 
 @dataclass
 class Panel:
-    """One chart: a title, axis labels and its series; ``y_min`` / ``y_max`` fix the range
-    (default: from the data, from 0 when every value is ≥ 0)."""
+    """One chart: a title, axis labels and its series.
+
+    ``y_min`` / ``y_max`` fix the range (default: from the data, from 0 when every value is ≥ 0).
+    """
 
     title: str
     x_label: str
@@ -177,7 +180,7 @@ def _draw_panel(img: np.ndarray, p: Panel, top: int, width: int, height: int) ->
 
 def render_report(title: str, panels: Sequence[Panel], width: int = 1000,
                   panel_height: int = 240) -> np.ndarray:
-    """The panels stacked under a title: an RGB image (H×W×3 uint8) to save as PNG."""
+    """Stack the panels under a title: an RGB image (H×W×3 uint8) to save as PNG."""
     height = 34 + panel_height * len(panels)
     img = np.full((height, width, 3), 255, np.uint8)
     _text(img, title, 10, 22, 0.55, bold=True)

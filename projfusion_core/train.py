@@ -12,13 +12,13 @@ success rates are low). Multi-GPU / multi-process through
 from __future__ import annotations
 
 import argparse
+from dataclasses import asdict, dataclass, field
 import math
 import os
+from pathlib import Path
 import random
 import sys
 import time
-from dataclasses import asdict, dataclass, field
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -26,8 +26,8 @@ import torch.distributed as dist
 import yaml
 
 from .checkpoint import load_checkpoint, load_state_dict_strict, save_checkpoint
-from .config import ModelConfig, from_dict, load_model_config
-from .data.dataset import PerturbedSamples, load_or_make_frames
+from .config import from_dict, load_model_config, ModelConfig
+from .data.dataset import load_or_make_frames, PerturbedSamples
 from .geometry import calibration_errors, se3_exp, summarize_errors
 from .models.image_encoder import normalize_image
 from .models.projfusion import ProjFusion
@@ -35,7 +35,10 @@ from .models.projfusion import ProjFusion
 
 @dataclass
 class DataConfig:
-    """Where frames come from. ``source``: synthetic | kitti_odometry | kitti_object | nuscenes | opencalib."""
+    """Where frames come from.
+
+    ``source``: synthetic | kitti_odometry | kitti_object | nuscenes | opencalib.
+    """
 
     source: str = "synthetic"
     root: str = ""
@@ -71,19 +74,21 @@ class TrainConfig:
     lr_floor: float = 0.05
     rot_weight: float = 1.0
     trans_weight: float = 1.0
-    precision: str = "fp32"                      # fp32 | bf16 (autocast on every part, as
-                                                 # inference's "bf16-all")
+    # fp32 | bf16 (autocast on every part, as inference's "bf16-all")
+    precision: str = "fp32"
     freeze_image_encoder: bool = True
     freeze_point_encoder: bool = True
     pretrained_image_encoder: str = ""           # official dinov2 weights (strict load)
-    init_checkpoint: str = ""                    # start from these weights (a projfusion checkpoint
-                                                 # of the same model config); not a resume
+    # start from these weights (a projfusion checkpoint of the same model config); not a resume
+    init_checkpoint: str = ""
     val_every: int = 1024
     val_frames: int = 64
     val_steps: int = 3
     select_by: str = "L2"                        # best.pt rule: L2 (then L1, then error) | error
-    stop_at_step: int = 0                        # > 0: stop there (the schedule still spans all epochs)
-    bn_recalibration_batches: int = 50           # precise-BN batches before each validation (0: off)
+    # > 0: stop there (the schedule still spans all epochs)
+    stop_at_step: int = 0
+    # precise-BN batches before each validation (0: off)
+    bn_recalibration_batches: int = 50
     checkpoint_every: int = 200
     num_workers: int = 0
     threads: int = 0
@@ -135,8 +140,10 @@ def frame_maker(data: DataConfig, model_cfg: ModelConfig):
                 lambda s: generate_frame(s, preset))
     from .data.real import open_dataset
     if data.source == "kitti_odometry":
-        train = [(s, i) for s in data.sequences for i in range(len(open_dataset(data.source, data.root, sequence=s)))]
-        val = [(s, i) for s in data.val_sequences for i in range(len(open_dataset(data.source, data.root, sequence=s)))]
+        train = [(s, i) for s in data.sequences
+                 for i in range(len(open_dataset(data.source, data.root, sequence=s)))]
+        val = [(s, i) for s in data.val_sequences
+               for i in range(len(open_dataset(data.source, data.root, sequence=s)))]
         cache: dict = {}
 
         def make(key):
@@ -193,8 +200,10 @@ def selection_score(final: dict, select_by: str = "L2") -> tuple[float, ...]:
 
 
 def rescore_best(best: dict | None, select_by: str) -> dict | None:
-    """The kept best validation of a resumed run, scored by ``select_by`` (scores of two rules do
-    not compare; checkpoints from before ``select_by`` existed used "L2")."""
+    """Return the kept best validation of a resumed run, scored by ``select_by``.
+
+    Scores of two rules do not compare; checkpoints from before ``select_by`` existed used "L2".
+    """
     if best is None or best.get("select_by", "L2") == select_by:
         return best
     return {**best, "select_by": select_by,
@@ -203,8 +212,9 @@ def rescore_best(best: dict | None, select_by: str) -> dict | None:
 
 @torch.no_grad()
 def recalibrate_batchnorm(model: torch.nn.Module, batches, precision: str = "fp32") -> int:
-    """Replace every BatchNorm's running statistics by their population values over ``batches``
-    (forward passes in training mode, no gradients; "precise BN"); returns the module count.
+    """Replace every BatchNorm's running statistics by their population values over ``batches``.
+
+    Forward passes in training mode, no gradients ("precise BN"); returns the module count.
 
     Measured on the shipped stage-1 model: the momentum-0.1 running statistics left after training
     put the translation error at 18.7 cm (3 steps, 32 validation scenes) although the same weights
@@ -293,12 +303,12 @@ def train(cfg: TrainConfig, resume: bool = True, log=print) -> dict:
     if cfg.select_by not in SELECT_BY:
         raise ValueError(f"train.select_by: expected one of {SELECT_BY}, got {cfg.select_by!r}")
     distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
-    rank, world = 0, 1
+    rank = 0
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if distributed:
         backend = "nccl" if device.type == "cuda" else "gloo"
         dist.init_process_group(backend)
-        rank, world = dist.get_rank(), dist.get_world_size()
+        rank = dist.get_rank()
         if device.type == "cuda":
             device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
             torch.cuda.set_device(device)
@@ -319,13 +329,15 @@ def train(cfg: TrainConfig, resume: bool = True, log=print) -> dict:
         init_model, _ = load_checkpoint(cfg.init_checkpoint)
         if init_model.config.to_dict() != model_cfg.to_dict():
             raise ValueError(f"init_checkpoint {cfg.init_checkpoint}: its model config "
-                             f"{init_model.config.name!r} differs from the training model {model_cfg.name!r}")
+                             f"{init_model.config.name!r} differs from the training model "
+                             f"{model_cfg.name!r}")
         model.load_state_dict(init_model.state_dict())
         log(f"initialised from {cfg.init_checkpoint}")
     _set_trainable(model, cfg)
     model.to(device)
     params = [p for p in model.parameters() if p.requires_grad]
-    optimizer = torch.optim.AdamW(params, lr=cfg.lr, betas=tuple(cfg.betas), weight_decay=cfg.weight_decay)
+    optimizer = torch.optim.AdamW(params, lr=cfg.lr, betas=tuple(cfg.betas),
+                                  weight_decay=cfg.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, cfg))
     step, best = 0, None
     last = out / "last.pt"
@@ -340,14 +352,17 @@ def train(cfg: TrainConfig, resume: bool = True, log=print) -> dict:
     train_keys, val_keys, make = frame_maker(cfg.data, model_cfg)
     cache_dir = cfg.data.cache_dir or None
     frames = load_or_make_frames(list(train_keys), make, model_cfg, cache_dir, log)
-    val_frames = load_or_make_frames(list(val_keys)[:cfg.val_frames], make, model_cfg, cache_dir, log)
+    val_frames = load_or_make_frames(list(val_keys)[:cfg.val_frames], make, model_cfg, cache_dir,
+                                     log)
     total = cfg.epochs * cfg.steps_per_epoch
     per_frame = cfg.perturbations_per_frame
     if cfg.batch_size % per_frame:
-        raise ValueError(f"batch_size {cfg.batch_size} is not a multiple of perturbations_per_frame {per_frame}")
+        raise ValueError(f"batch_size {cfg.batch_size} is not a multiple of "
+                         f"perturbations_per_frame {per_frame}")
     frames_per_batch = cfg.batch_size // per_frame
     samples = PerturbedSamples(frames, model_cfg, cfg.max_rot_deg, cfg.max_trans_m,
-                               length=cfg.steps_per_epoch * frames_per_batch, seed=cfg.seed * 1000 + rank,
+                               length=cfg.steps_per_epoch * frames_per_batch,
+                               seed=cfg.seed * 1000 + rank,
                                perturbations=per_frame,
                                small_range=(cfg.small_max_rot_deg, cfg.small_max_trans_m),
                                small_count=cfg.small_perturbations)
@@ -360,7 +375,8 @@ def train(cfg: TrainConfig, resume: bool = True, log=print) -> dict:
     bn_order = np.random.default_rng(cfg.seed).permutation(len(frames))
     bn_batches = [torch.utils.data.default_collate(
         [bn_samples[int(bn_order[j % len(frames)])] for j in range(i, i + frames_per_batch)])
-        for i in range(0, len(bn_samples), frames_per_batch)] if cfg.bn_recalibration_batches else []
+        for i in range(0, len(bn_samples), frames_per_batch)
+    ] if cfg.bn_recalibration_batches else []
     val_samples = PerturbedSamples(val_frames, model_cfg, cfg.max_rot_deg, cfg.max_trans_m,
                                    seed=987_654_321)
     ddp_model = (torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=False)
@@ -400,7 +416,8 @@ def train(cfg: TrainConfig, resume: bool = True, log=print) -> dict:
                 final = summary[-1]
                 last_val = (step, summary)
                 log(f"\nvalidation step {step}: " + " | ".join(
-                    f"s{r['step']} L2 {r['L2']:.3f} L1 {r['L1']:.3f} rot {r['rot_rmse_deg']['mean']:.2f}° "
+                    f"s{r['step']} L2 {r['L2']:.3f} L1 {r['L1']:.3f} "
+                    f"rot {r['rot_rmse_deg']['mean']:.2f}° "
                     f"trans {r['trans_rmse_cm']['mean']:.2f} cm" for r in summary))
                 with open(history_path, "a") as f:
                     f.write(yaml.safe_dump({"step": step, "loss": loss, "val": summary},
@@ -423,7 +440,8 @@ def train(cfg: TrainConfig, resume: bool = True, log=print) -> dict:
         # its last step, e.g. a resume of a finished or stopped run)
         if last_val is None or last_val[0] != step:
             recalibrate_batchnorm(model, bn_batches, cfg.precision)
-            last_val = (step, validate(model, val_samples, cfg.val_steps, cfg.batch_size, cfg.precision))
+            last_val = (step, validate(model, val_samples, cfg.val_steps, cfg.batch_size,
+                                       cfg.precision))
         save_checkpoint(out / "final.pt", model, _metadata(cfg, step, last_val[1]))
     if distributed:
         dist.barrier()
@@ -432,10 +450,11 @@ def train(cfg: TrainConfig, resume: bool = True, log=print) -> dict:
 
 
 def _metadata(cfg: TrainConfig, step: int, summary: list | None) -> dict:
+    train_data = cfg.data.train_seeds if cfg.data.source == "synthetic" else cfg.data.sequences
     return {"training": {"config": asdict(cfg), "step": step,
                          "command": "projfusion-train " + " ".join(sys.argv[1:]),
                          "seed": cfg.seed},
-            "training_data": f"{cfg.data.source} {cfg.data.train_seeds if cfg.data.source == 'synthetic' else cfg.data.sequences}",
+            "training_data": f"{cfg.data.source} {train_data}",
             "perturbation": {"max_rot_deg": cfg.max_rot_deg, "max_trans_m": cfg.max_trans_m},
             "validation": summary}
 
@@ -445,7 +464,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--config", required=True, help="training YAML (config/train_*.yaml)")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                         help="override config entries, e.g. --set epochs=2 data.train_seeds=[0,10]")
-    parser.add_argument("--no-resume", action="store_true", help="start afresh even if OUT/last.pt exists")
+    parser.add_argument("--no-resume", action="store_true",
+                        help="start afresh even if OUT/last.pt exists")
     args = parser.parse_args(argv)
     try:
         cfg = load_train_config(args.config, args.set)

@@ -25,11 +25,11 @@ Ground truth: :class:`StaticTfBuffer` keeps the ``/tf_static`` transforms of a b
 """
 from __future__ import annotations
 
-import warnings
 from contextlib import suppress
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Sequence
+import warnings
 
 import numpy as np
 
@@ -71,7 +71,7 @@ def normalize_msgtype(name: str) -> str:
 
 
 def jazzy_typestore():
-    """The rosbags typestore of ROS 2 Jazzy's standard messages."""
+    """Return the rosbags typestore of ROS 2 Jazzy's standard messages."""
     from rosbags.typesys import Stores, get_typestore
     return get_typestore(Stores.ROS2_JAZZY)
 
@@ -327,7 +327,7 @@ def bag_kind(path: str | Path) -> str:
 
 
 def _mcap_storage_files(path: Path) -> list[Path]:
-    """The MCAP storage files of a rosbag2 bag (directory or file), in metadata order."""
+    """List the MCAP storage files of a rosbag2 bag (directory or file), in metadata order."""
     if path.is_file():
         return [path] if path.suffix.lower() == ".mcap" else []
     import yaml

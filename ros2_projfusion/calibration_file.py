@@ -35,9 +35,11 @@ CALIBRATION_FILE_VERSION = 1
 
 
 def urdf_origin(T: np.ndarray) -> str:
-    """``<origin xyz="x y z" rpy="r p y"/>`` of ``T`` (metres, radians): for a joint whose
-    parent is the camera optical frame and whose child is the LiDAR, ``T_cl`` is its origin.
-    URDF's rpy are extrinsic x-y-z angles (``R = Rz(yaw)·Ry(pitch)·Rx(roll)``)."""
+    """Return ``<origin xyz="x y z" rpy="r p y"/>`` of ``T`` (metres, radians).
+
+    For a joint whose parent is the camera optical frame and whose child is the LiDAR, ``T_cl`` is
+    its origin. URDF's rpy are extrinsic x-y-z angles (``R = Rz(yaw)·Ry(pitch)·Rx(roll)``).
+    """
     from projfusion_core.geometry import euler_xyz_from_matrix_np
 
     T = np.asarray(T, dtype=np.float64)
@@ -49,7 +51,7 @@ def urdf_origin(T: np.ndarray) -> str:
 def calibration_dict(T: np.ndarray, *, covariance: np.ndarray | None, camera_frame: str,
                      lidar_frame: str, stamp_ns: int, frames_used: int | None,
                      confidence: float | None, accepted: bool) -> dict[str, Any]:
-    """The file's content (see the module docstring) for ``T`` (4×4 ``T_cl``)."""
+    """Return the file's content (see the module docstring) for ``T`` (4×4 ``T_cl``)."""
     t, q = matrix_to_transform_fields(T)   # ValueError for a non-finite or non-rigid T
     T = np.asarray(T, dtype=np.float64)
     cov = (np.full(36, float("nan")) if covariance is None
@@ -68,9 +70,11 @@ def calibration_dict(T: np.ndarray, *, covariance: np.ndarray | None, camera_fra
 
 
 def write_calibration(path: str | Path, T: np.ndarray, **fields: Any) -> Path:
-    """Write the calibration file (:func:`calibration_dict` with ``fields``) to ``path``
-    (folders made; written to a temporary file first and renamed, so a reader never sees half
-    a file)."""
+    """Write the calibration file (:func:`calibration_dict` with ``fields``) to ``path``.
+
+    Folders are made; it is written to a temporary file first and renamed, so a reader never sees
+    half a file.
+    """
     import yaml
 
     data = calibration_dict(T, **fields)
@@ -132,4 +136,3 @@ def read_calibration(path: str | Path) -> np.ndarray:
         raise ValueError(f"calibration file {path}: 'matrix' and 'translation' / "
                          "'rotation_xyzw' disagree")
     return T
-

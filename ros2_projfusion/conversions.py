@@ -15,9 +15,9 @@ message field (e.g. ``PointCloud2.row_step``) and what was expected.
 from __future__ import annotations
 
 import array
-import threading
 from collections import OrderedDict
 from dataclasses import dataclass
+import threading
 
 import numpy as np
 
@@ -232,13 +232,15 @@ JPEG_SEAM_PEAK, JPEG_SEAM_MEAN, JPEG_SEAM_MIN_STD = 10.0, 2.0, 4.0
 
 
 def jpeg_seam(image: np.ndarray) -> tuple[int, float, float] | None:
-    """``(row, peak, mean)`` when a decoded JPEG (H×W×3 or H×W) has the seam a corrupt stream
-    leaves: past an error each block is decoded with a wrong DC offset, so one block-row boundary
-    (a multiple of 8 rows) carries a vertical gradient far above the image's rows (``peak``) and
-    block boundaries stand out from the other rows (``mean``), with texture on both sides of the
-    seam (grey standard deviation of the 8 rows above and below at least
-    ``JPEG_SEAM_MIN_STD``: a straight edge of the scene on a block row borders a flat band, a
-    letterbox bar or a clear sky); else None."""
+    """Find the seam a corrupt stream leaves in a decoded JPEG (H×W×3 or H×W).
+
+    Returns ``(row, peak, mean)`` when the image has that seam: past an error each block is decoded
+    with a wrong DC offset, so one block-row boundary (a multiple of 8 rows) carries a vertical
+    gradient far above the image's rows (``peak``) and block boundaries stand out from the other
+    rows (``mean``), with texture on both sides of the seam (grey standard deviation of the 8 rows
+    above and below at least ``JPEG_SEAM_MIN_STD``: a straight edge of the scene on a block row
+    borders a flat band, a letterbox bar or a clear sky); else None.
+    """
     g = np.asarray(image, dtype=np.float32)
     if g.ndim == 3:
         g = g.mean(axis=2)
@@ -385,11 +387,12 @@ FOCAL_RANGE_WIDTHS = (0.05, 100.0)
 
 
 def intrinsics_problem(K, width: int, height: int) -> str:
-    """What makes ``K`` (3×3, pixels) impossible for a ``width``×``height`` camera, or "".
+    """Tell what makes ``K`` (3×3, pixels) impossible for a ``width``×``height`` camera, or "".
 
     Beyond finite values and fx, fy > 0: the last row must be (0, 0, 1), fx and fy within
     :data:`FOCAL_RANGE_WIDTHS` image widths, and the principal point within one image size of
-    the image."""
+    the image.
+    """
     K = np.asarray(K, dtype=np.float64).reshape(3, 3)
     if not np.all(np.isfinite(K)):
         return "contains non-finite values; expected a finite 3x3 matrix"
@@ -686,7 +689,10 @@ def matrix_from_quaternion(q) -> np.ndarray:
 
 
 def quaternion_from_matrix(R) -> np.ndarray:
-    """Unit quaternion (x, y, z, w), w >= 0, of a 3×3 rotation matrix (Shepperd's method)."""
+    """Return the unit quaternion (x, y, z, w), w >= 0, of a 3×3 rotation matrix.
+
+    By Shepperd's method.
+    """
     R = np.asarray(R, dtype=np.float64)[:3, :3]
     tr = R[0, 0] + R[1, 1] + R[2, 2]
     diag = (R[0, 0], R[1, 1], R[2, 2])
@@ -735,7 +741,7 @@ def transform_to_matrix(msg) -> np.ndarray:
 
 
 def matrix_to_transform_fields(T) -> tuple[np.ndarray, np.ndarray]:
-    """``(translation xyz, quaternion xyzw)`` of a 4×4 (or 3×4) rigid transform.
+    """Return ``(translation xyz, quaternion xyzw)`` of a 4×4 (or 3×4) rigid transform.
 
     Non-finite values, a non-rigid bottom row or a rotation block that is not
     a proper rotation (tolerance 1e-3) raise ValueError.  Small numerical

@@ -40,15 +40,17 @@ class HealthMonitor:
     started: float | None = None
 
     def message(self, time: float, kind: str, rejected_reason: str = "") -> None:
-        """A message of ``kind`` (image, camera_info, points) arrived; refused when a reason is
-        given."""
+        """Record that a message of ``kind`` (image, camera_info, points) arrived.
+
+        It was refused when a reason is given.
+        """
         self.started = time if self.started is None else self.started
         self.messages.append(rejected_reason)
         if kind == "image":
             self._push(self.image_times, time)
 
     def frame(self, time: float, rejected_reason: str = "") -> None:
-        """A frame was processed (estimated, or rejected with ``rejected_reason``)."""
+        """Record that a frame was processed (estimated, or rejected with ``rejected_reason``)."""
         self.started = time if self.started is None else self.started
         self.frames.append(rejected_reason)
         self._push(self.frame_times, time)
@@ -60,8 +62,10 @@ class HealthMonitor:
             times.popleft()
 
     def rates(self, now: float) -> tuple[float | None, float | None]:
-        """(frames per second, images per second) over the last :data:`RATE_WINDOW_S` seconds;
-        None until that long has been observed."""
+        """Return (frames per second, images per second) over the last :data:`RATE_WINDOW_S` s.
+
+        None until that long has been observed.
+        """
         if self.started is None or now - self.started < RATE_WINDOW_S:
             return None, None
 
@@ -80,10 +84,12 @@ def _mostly_refused(outcomes: deque, n: int) -> tuple[int, str] | None:
 def health(monitor: HealthMonitor, now: float, *, stale: str = "", period_s: float,
            frames_processed: int, last_rejected_reason: str = "", last_gate_reason: str = "",
            accepted_any: bool = False) -> tuple[int, str]:
-    """The level and message (see the module docstring). ``stale``: the STALE message ("" when
-    the inputs are fresh); ``last_rejected_reason``: why the last frame was rejected ("" when
-    it was estimated); ``last_gate_reason``: why its estimate was not accepted ("" when it
-    was)."""
+    """Return the level and message (see the module docstring).
+
+    ``stale``: the STALE message ("" when the inputs are fresh); ``last_rejected_reason``: why the
+    last frame was rejected ("" when it was estimated); ``last_gate_reason``: why its estimate was
+    not accepted ("" when it was).
+    """
     if stale:
         return STALE, stale
     for outcomes, n, what in ((monitor.messages, RECENT_MESSAGES, "messages"),

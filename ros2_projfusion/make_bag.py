@@ -23,15 +23,14 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
 from pathlib import Path
+import sys
 from typing import Iterator
 
 import numpy as np
 
-from .bag_io import (CAMERA_INFO, IMAGE, POINTCLOUD2, STORAGE_CHOICES, TF_MESSAGE, BagError,
-                     BagWriter, build_camera_info, build_image, build_pointcloud2,
-                     build_tf_message)
+from .bag_io import (BagError, BagWriter, build_camera_info, build_image, build_pointcloud2,
+                     build_tf_message, CAMERA_INFO, IMAGE, POINTCLOUD2, STORAGE_CHOICES, TF_MESSAGE)
 
 __all__ = ["main", "build_parser", "write_bag", "synthetic_frames", "kitti_frames"]
 
@@ -71,7 +70,7 @@ def synthetic_frames(n: int, seed: int, width: int | None = None, height: int | 
             T_rig = np.asarray(rig_extrinsic, dtype=np.float64)
         elif rig_offset is not None:
             T_rig = draw_rig(np.random.default_rng([int(seed), 0x816]), cfg,
-                                  float(rig_offset[0]), float(rig_offset[1]))
+                             float(rig_offset[0]), float(rig_offset[1]))
         cfg = dataclasses.replace(cfg, rot_jitter_deg=0.0, trans_jitter_m=0.0)
     for i in range(int(n)):
         yield generate_frame(int(seed) + i, cfg, T_rig)

@@ -1,6 +1,8 @@
-"""rclpy messages of the node's inputs built from numpy arrays (tests, the fuzzer, the soak run,
-any publisher of synthetic data). The field values come from :mod:`.conversions`, so a message
-built here converts back to the same arrays."""
+"""rclpy messages of the node's inputs built from numpy arrays.
+
+For the tests, the fuzzer, the soak run, any publisher of synthetic data. The field values come
+from :mod:`.conversions`, so a message built here converts back to the same arrays.
+"""
 from __future__ import annotations
 
 from typing import Any, Sequence
@@ -21,7 +23,7 @@ def set_header(msg: Any, stamp_ns: int, frame_id: str) -> Any:
 
 def image_msg(rgb: np.ndarray, stamp_ns: int, frame_id: str = "cam_optical",
               encoding: str = "rgb8") -> Any:
-    """A ``sensor_msgs/Image`` of an H×W×3 uint8 RGB array."""
+    """Build a ``sensor_msgs/Image`` of an H×W×3 uint8 RGB array."""
     from sensor_msgs.msg import Image
 
     f = rgb_to_image_fields(rgb, encoding, frame_id, int(stamp_ns))
@@ -34,7 +36,7 @@ def image_msg(rgb: np.ndarray, stamp_ns: int, frame_id: str = "cam_optical",
 def camera_info_msg(K: np.ndarray, width: int, height: int, stamp_ns: int = 0,
                     frame_id: str = "cam_optical", D: Sequence[float] = (0.0,) * 5,
                     distortion_model: str = "plumb_bob") -> Any:
-    """A ``sensor_msgs/CameraInfo`` of a 3×3 ``K`` (pixels), identity R and P = [K | 0]."""
+    """Build a ``sensor_msgs/CameraInfo`` of a 3×3 ``K`` (pixels), identity R and P = [K | 0]."""
     from sensor_msgs.msg import CameraInfo
 
     msg = set_header(CameraInfo(), stamp_ns, frame_id)
@@ -50,7 +52,7 @@ def camera_info_msg(K: np.ndarray, width: int, height: int, stamp_ns: int = 0,
 
 
 def pointcloud_msg(points: np.ndarray, stamp_ns: int, frame_id: str = "lidar") -> Any:
-    """A ``sensor_msgs/PointCloud2`` of N×3/N×4 points (x, y, z in metres, intensity)."""
+    """Build a ``sensor_msgs/PointCloud2`` of N×3/N×4 points (x, y, z in metres, intensity)."""
     from sensor_msgs.msg import PointCloud2, PointField
 
     d = make_pointcloud2_dict(points, frame_id, int(stamp_ns))

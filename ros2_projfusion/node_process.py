@@ -7,11 +7,11 @@ with a params file, its output in a log file, and stops it with SIGINT.
 from __future__ import annotations
 
 import os
+from pathlib import Path
 import random
 import signal
 import subprocess
 import sys
-from pathlib import Path
 
 __all__ = ["REPO_ROOT", "ros_env", "pick_domain_id", "NodeProcess"]
 
@@ -20,8 +20,10 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
 def ros_env(domain_id: int) -> dict[str, str]:
-    """Environment of a ROS child process: this domain, loopback only, this tree importable,
-    unbuffered output, one OpenMP thread."""
+    """Environment of a ROS child process.
+
+    This domain, loopback only, this tree importable, unbuffered output, one OpenMP thread.
+    """
     env = dict(os.environ)
     env["ROS_DOMAIN_ID"] = str(domain_id)
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
@@ -36,13 +38,16 @@ def ros_env(domain_id: int) -> dict[str, str]:
 
 
 def pick_domain_id() -> int:
-    """A random ROS_DOMAIN_ID in 1..200 (distinct processes rarely collide)."""
+    """Pick a random ROS_DOMAIN_ID in 1..200 (distinct processes rarely collide)."""
     return random.SystemRandom().randint(1, 200)
 
 
 class NodeProcess:
-    """``python -m ros2_projfusion.calibration_node --ros-args --params-file <yaml>``, its
-    output in ``log_path``; ``stop()`` sends SIGINT and waits (then kills)."""
+    """The calibration node run as a child process.
+
+    ``python -m ros2_projfusion.calibration_node --ros-args --params-file <yaml>``, its output in
+    ``log_path``; ``stop()`` sends SIGINT and waits (then kills).
+    """
 
     def __init__(self, params_file: Path, domain_id: int, log_path: Path,
                  extra_args: tuple[str, ...] = ()) -> None:

@@ -1,5 +1,7 @@
-"""Parameter sweeps over bags: ``projfusion-replay BAG... --params-file P --sweep KEY=V1,V2,...
-[--sweep ...] --perturb DEG M --seeds N --out DIR``.
+"""Parameter sweeps over bags.
+
+Usage: ``projfusion-replay BAG... --params-file P --sweep KEY=V1,V2,... [--sweep ...] --perturb
+DEG M --seeds N --out DIR``.
 
 Every combination of the swept values (the grid, in the order given) is replayed on every bag
 with every seed ``0 .. N-1`` (the seed of the perturbation draw), in parallel processes up to
@@ -21,20 +23,20 @@ params file plus the combination; a run whose ``summary.json`` is complete is no
 """
 from __future__ import annotations
 
+from concurrent.futures import ProcessPoolExecutor
 import contextlib
 import csv
+from dataclasses import dataclass
 import hashlib
 import itertools
 import json
 import math
 import os
-import re
-from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
 from pathlib import Path
+import re
 from typing import Any, Mapping, Sequence
 
-from .params import NODE_NAME, PipelineParams, _section_matches, _sections, load_params_file
+from .params import _section_matches, _sections, load_params_file, NODE_NAME, PipelineParams
 
 __all__ = ["parse_sweep", "expand_grid", "combination_name", "Run", "plan_runs", "run_one",
            "aggregate", "rank", "write_best_params", "run_sweep", "RANKING", "SWEEP_COLUMNS"]
@@ -47,9 +49,12 @@ SWEEP_COLUMNS = ("runs", "false_accepts", "final_error", "final_rot_deg", "final
 
 
 def parse_sweep(specs: Sequence[str]) -> list[tuple[str, list[Any]]]:
-    """``["KEY=V1,V2", ...]`` → ``[(KEY, [V1, V2]), ...]``; values are YAML scalars (``3``,
-    ``0.5``, ``true``, ``auto``), each checked against the parameter's type. ValueError for an
-    unknown key, a key swept twice, no value, or a value of the wrong type."""
+    """Parse ``["KEY=V1,V2", ...]`` → ``[(KEY, [V1, V2]), ...]``.
+
+    Values are YAML scalars (``3``, ``0.5``, ``true``, ``auto``), each checked against the
+    parameter's type. ValueError for an unknown key, a key swept twice, no value, or a value of
+    the wrong type.
+    """
     import yaml
 
     axes: list[tuple[str, list[Any]]] = []
@@ -75,8 +80,11 @@ def expand_grid(axes: Sequence[tuple[str, Sequence[Any]]]) -> list[dict[str, Any
 
 
 def combination_name(combo: Mapping[str, Any]) -> str:
-    """A folder name for a combination: ``key=value`` parts (unsafe characters replaced) and a
-    short digest of the exact values, so that two combinations never share a folder."""
+    """Return a folder name for a combination.
+
+    ``key=value`` parts (unsafe characters replaced) and a short digest of the exact values, so
+    that two combinations never share a folder.
+    """
     text = "__".join(f"{k}={v}" for k, v in combo.items()) or "defaults"
     safe = re.sub(r"[^A-Za-z0-9_.=+-]", "_", text)[:120]
     digest = hashlib.sha1(json.dumps(combo, sort_keys=True, default=str).encode()).hexdigest()[:8]
@@ -99,7 +107,7 @@ class Run:
 
 def plan_runs(bags: Sequence[str], seeds: int, grid: Sequence[Mapping[str, Any]],
               out: str | Path) -> list[Run]:
-    """The runs of a sweep: every combination × bag × seed ``0 .. seeds-1``."""
+    """List the runs of a sweep: every combination × bag × seed ``0 .. seeds-1``."""
     if seeds < 1:
         raise ValueError(f"--seeds: expected >= 1, got {seeds}")
     runs = []
@@ -126,8 +134,10 @@ def _finished(run: Run) -> dict | None:
 
 def run_one(run: Run, params: PipelineParams, perturb: tuple[float, float] | None,
             threads: int = 0) -> dict:
-    """Replay one run (or read its complete ``summary.json``: the sweep resumes); returns the
-    summary, with ``"resumed": True`` when it was read back."""
+    """Replay one run (or read its complete ``summary.json``: the sweep resumes).
+
+    Returns the summary, with ``"resumed": True`` when it was read back.
+    """
     done = _finished(run)
     if done is not None:
         return {**done, "resumed": True}
@@ -151,7 +161,10 @@ def _run_job(job: tuple) -> tuple[int, dict | str]:
 
 
 def aggregate(summaries: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """The figures of one combination (see the module docstring) from its runs' summaries."""
+    """Compute the figures of one combination from its runs' summaries.
+
+    See the module docstring.
+    """
     finals = [s["accepted_extrinsic"]["final_error"] for s in summaries]
     if not summaries or any(f is None for f in finals):
         return {"runs": len(summaries), "false_accepts": None, "final_error": None,
@@ -179,9 +192,11 @@ def aggregate(summaries: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
 
 
 def rank(rows: Sequence[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
-    """Rows best first by :data:`RANKING` (a missing figure ranks last). Figures are compared
-    to 9 significant digits (sums of the same errors in another order differ in the last bits);
-    rows still equal keep the grid's order."""
+    """Rows best first by :data:`RANKING` (a missing figure ranks last).
+
+    Figures are compared to 9 significant digits (sums of the same errors in another order differ in
+    the last bits); rows still equal keep the grid's order.
+    """
     def key(row):
         return tuple(math.inf if row.get(k) is None else float(f"{float(row[k]):.9g}")
                      for k in RANKING)
@@ -190,9 +205,12 @@ def rank(rows: Sequence[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
 
 def write_best_params(params_file: str | Path | None, combo: Mapping[str, Any],
                       path: str | Path, node_name: str = NODE_NAME) -> Path:
-    """Write the params file with ``combo`` (ROS names, dotted for nested ones) set in the
-    section that wins for ``node_name`` (its own, else ``/**``; a new ``/**`` section when there
-    is no file), and check that it loads back to exactly the combination's parameters."""
+    """Write the params file with ``combo`` set, and check that it loads back.
+
+    ``combo`` (ROS names, dotted for nested ones) is set in the section that wins for
+    ``node_name`` (its own, else ``/**``; a new ``/**`` section when there is no file), and the
+    file must load back to exactly the combination's parameters.
+    """
     import yaml
 
     data: dict = {}
@@ -223,15 +241,14 @@ def write_best_params(params_file: str | Path | None, combo: Mapping[str, Any],
 
 
 def _fmt(v: Any) -> str:
-    """A table cell: 3 decimals for floats, a dash for a missing figure."""
+    """Format a table cell: 3 decimals for floats, a dash for a missing figure."""
     return "–" if v is None else f"{v:.3f}" if isinstance(v, float) else str(v)
 
 
 def run_sweep(bags: Sequence[str], params_file: str | None, params: PipelineParams,
               sweeps: Sequence[str], seeds: int, perturb: tuple[float, float] | None,
               out: str | Path, jobs: int = 0, log=print) -> list[dict]:
-    """Run a sweep (see the module docstring); returns the ranked rows (also in
-    ``sweep.csv``)."""
+    """Run a sweep (see the module docstring); returns the ranked rows (also in ``sweep.csv``)."""
     axes = parse_sweep(sweeps)
     grid = expand_grid(axes)
     out = Path(out)

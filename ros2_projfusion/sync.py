@@ -47,10 +47,10 @@ Counters (:meth:`FrameSynchronizer.stats`)
 from __future__ import annotations
 
 import bisect
-import itertools
-import threading
 from collections import deque
 from dataclasses import dataclass
+import itertools
+import threading
 from typing import Any, Iterable, Iterator
 
 __all__ = ["SyncedPair", "FrameSynchronizer"]
@@ -120,8 +120,8 @@ class FrameSynchronizer:
         self._lock = threading.RLock()
         self._seq = itertools.count()
         self._camera_info = None
-        self._counters = dict(matched=0, unmatched_dropped=0, queue_overflow=0,
-                              out_of_order=0, late=0, superseded=0)
+        self._counters = {"matched": 0, "unmatched_dropped": 0, "queue_overflow": 0,
+                          "out_of_order": 0, "late": 0, "superseded": 0}
         self._clear_state()
 
     # ------------------------------------------------------------------ state

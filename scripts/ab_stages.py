@@ -18,7 +18,7 @@ import os
 import subprocess
 import sys
 
-CHILD = r'''
+CHILD = r"""
 import json, sys, time, os
 import numpy as np, torch
 args = json.loads(sys.argv[1])
@@ -47,7 +47,8 @@ for prec in args["precision"]:
         elif st == "frame1": out[f"{prec}/frame1"] = t(lambda: cal.calibrate_batch(frame, 1))
         elif st == "encode":
             prep = [cal.prepare(img, cloud, K_RAW, T)] * args["batch"]
-            out[f"{prec}/encode"] = t(lambda: cal.encode([p[0] for p in prep], [p[1] for p in prep]))
+            out[f"{prec}/encode"] = t(lambda: cal.encode([p[0] for p in prep],
+                                                         [p[1] for p in prep]))
         elif st == "prepare": out[f"{prec}/prepare"] = t(lambda: cal.prepare(img, cloud, K_RAW, T))
         elif st == "step":
             prep = [cal.prepare(img, cloud, K_RAW, T)] * args["batch"]
@@ -69,11 +70,12 @@ if "knn" in args["stages"] or "fps" in args["stages"]:
     out["fps_8192"] = t(lambda: farthest_point_sample(pts, 128))
     out["knn_8192"] = t(lambda: knn_indices(c, pts, 64))
 print("AB-JSON " + json.dumps(out))
-'''
+"""
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--trees", nargs=2, required=True)
     ap.add_argument("--config", default="paper_kitti")
     ap.add_argument("--precision", nargs="+", default=["fp32"])
@@ -83,8 +85,8 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--batch", type=int, default=1)
     args = ap.parse_args(argv)
-    payload = json.dumps({k: getattr(args, k) for k in ("config", "precision", "stages", "repeats",
-                                                         "threads", "batch")})
+    payload = json.dumps({k: getattr(args, k) for k in ("config", "precision", "stages",
+                                                        "repeats", "threads", "batch")})
     best: dict = {t: {} for t in args.trees}
     for r in range(args.rounds):
         for tree in args.trees:
@@ -104,7 +106,7 @@ def main(argv=None):
           f"min over {args.rounds} rounds × {args.repeats} repeats; ms CPU (wall)")
     for k in best[a]:
         ca, wa = best[a][k]
-        cb, wb = best[b].get(k, (float('nan'), float('nan')))
+        cb, wb = best[b].get(k, (float("nan"), float("nan")))
         print(f"{k:<16} A {ca:8.1f} ({wa:8.1f})   B {cb:8.1f} ({wb:8.1f})   B/A cpu {cb / ca:5.2f}")
 
 

@@ -1,6 +1,7 @@
 #!/usr/bin/env python3
-"""Micro-benchmarks (the timings that used to print from the test suite), beside this machine's
-fp32 matmul peak measured in the same run.
+"""Micro-benchmarks, beside this machine's fp32 matmul peak measured in the same run.
+
+The timings that used to print from the test suite.
 
     python scripts/bench_micro.py [--repeats 7] [--warmup 2] [--threads 2] [--json OUT]
 
@@ -25,10 +26,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
+from pathlib import Path
 import platform
 import sys
 import time
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np

@@ -31,9 +31,9 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 import torch  # noqa: E402
 
-from projfusion_core.calibrator import DEFAULT_MODEL, PRECISIONS, Calibrator  # noqa: E402
+from projfusion_core.calibrator import Calibrator, DEFAULT_MODEL, PRECISIONS  # noqa: E402
 from projfusion_core.data.perturbation import perturb, sample_perturbation  # noqa: E402
-from projfusion_core.data.synthetic import SyntheticConfig, generate_frame  # noqa: E402
+from projfusion_core.data.synthetic import generate_frame, SyntheticConfig  # noqa: E402
 from projfusion_core.geometry import calibration_errors  # noqa: E402
 
 EVAL_SEED_BASE = (1 << 32) + 7_000_000  # synthetic scenes never used for training (< 2**32)
@@ -57,10 +57,12 @@ def summarize(values: np.ndarray) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     src = ap.add_mutually_exclusive_group()
     src.add_argument("--checkpoint", help="model checkpoint (default: the shipped model)")
-    src.add_argument("--random", metavar="CONFIG", help="a random-weight model of this config instead")
+    src.add_argument("--random", metavar="CONFIG",
+                     help="a random-weight model of this config instead")
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0, help="perturbation (and random-weight) seed")
     ap.add_argument("--perturb", nargs=2, type=float, default=(10.0, 0.5), metavar=("DEG", "M"))
@@ -68,7 +70,8 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--precision", default="bf16", choices=[p for p in PRECISIONS if p != "fp32"],
                     help="the reduced precision compared with fp32 (Calibrator precision names)")
-    ap.add_argument("--autocast", action="store_true", help="bf16 by plain autocast (no weight cast)")
+    ap.add_argument("--autocast", action="store_true",
+                    help="bf16 by plain autocast (no weight cast)")
     ap.add_argument("--max-rot-deg", type=float, default=0.05)
     ap.add_argument("--max-trans-cm", type=float, default=0.1)
     ap.add_argument("--json", help="write the per-frame differences and the summary here")
@@ -117,8 +120,10 @@ def main(argv=None) -> int:
         "duration_s": time.time() - t_start,
         "diff_rot_deg": {f"step_{k + 1}": summarize(d_rot[:, k]) for k in range(steps)},
         "diff_trans_cm": {f"step_{k + 1}": summarize(d_trans[:, k]) for k in range(steps)},
-        "error_vs_gt_fp32": {"rot_deg": float(e32[:, 0].mean()), "trans_cm": float(e32[:, 1].mean())},
-        "error_vs_gt_bf16": {"rot_deg": float(e16[:, 0].mean()), "trans_cm": float(e16[:, 1].mean())},
+        "error_vs_gt_fp32": {"rot_deg": float(e32[:, 0].mean()),
+                             "trans_cm": float(e32[:, 1].mean())},
+        "error_vs_gt_bf16": {"rot_deg": float(e16[:, 0].mean()),
+                             "trans_cm": float(e16[:, 1].mean())},
         "calibrate_ms_median": {k: float(np.median(v)) for k, v in ms.items()},
         "limits": {"rot_deg": args.max_rot_deg, "trans_cm": args.max_trans_cm},
     }
@@ -127,18 +132,22 @@ def main(argv=None) -> int:
           and summary["diff_trans_cm"][last]["mean"] < args.max_trans_cm)
     summary["pass"] = bool(ok)
     print(f"\n{info['model']}: {args.frames} frames, {steps} steps, perturbation "
-          f"{args.perturb[0]:g} deg / {args.perturb[1]:g} m, {args.precision} {summary['bf16_mode']}, "
+          f"{args.perturb[0]:g} deg / {args.perturb[1]:g} m, {args.precision} "
+          f"{summary['bf16_mode']}, "
           f"load {summary['load_avg'][0]:.2f}")
-    print(f"{'step':<6} {'rot diff deg mean / p95 / max':>32} {'trans diff cm mean / p95 / max':>34}")
+    print(f"{'step':<6} {'rot diff deg mean / p95 / max':>32} "
+          f"{'trans diff cm mean / p95 / max':>34}")
     for k in range(steps):
         r, t = summary["diff_rot_deg"][f"step_{k + 1}"], summary["diff_trans_cm"][f"step_{k + 1}"]
         print(f"{k + 1:<6} {r['mean']:>10.4f} {r['p95']:>10.4f} {r['max']:>10.4f} "
               f"{t['mean']:>11.4f} {t['p95']:>11.4f} {t['max']:>11.4f}")
-    print(f"error vs T_gt after step {steps}: fp32 {e32[:, 0].mean():.3f} deg / {e32[:, 1].mean():.2f} cm, "
+    print(f"error vs T_gt after step {steps}: fp32 {e32[:, 0].mean():.3f} deg / "
+          f"{e32[:, 1].mean():.2f} cm, "
           f"bf16 {e16[:, 0].mean():.3f} deg / {e16[:, 1].mean():.2f} cm")
     print(f"median calibrate ms: fp32 {summary['calibrate_ms_median']['fp32']:.0f}, "
           f"bf16 {summary['calibrate_ms_median']['bf16']:.0f}")
-    print(f"{'PASS' if ok else 'FAIL'}: mean difference after step {steps} < {args.max_rot_deg} deg and "
+    print(f"{'PASS' if ok else 'FAIL'}: mean difference after step {steps} < {args.max_rot_deg} "
+          f"deg and "
           f"< {args.max_trans_cm} cm")
     if args.json:
         with open(args.json, "w") as f:

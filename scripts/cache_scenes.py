@@ -1,8 +1,9 @@
 """Fill a training config's scene cache in parallel shards, before training starts.
 
-``python scripts/cache_scenes.py --config config/train_small_cpu_finetune.yaml --shard 0 --shards 2``
-renders the training and validation scenes with ``seed % shards == shard`` into ``data.cache_dir``
-(the same files ``projfusion-train`` would write, one process per core instead of one in all).
+``python scripts/cache_scenes.py --config config/train_small_cpu_finetune.yaml
+--shard 0 --shards 2`` renders the training and validation scenes with
+``seed % shards == shard`` into ``data.cache_dir`` (the same files ``projfusion-train`` would
+write, one process per core instead of one in all).
 """
 from __future__ import annotations
 

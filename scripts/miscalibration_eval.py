@@ -28,14 +28,14 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 import sys
 import time
-from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from projfusion_core.alignment_score import (  # noqa: E402
-    DETECTOR_STATISTICS, PROBE_DEG, PROBE_M, PROBE_N, auroc, miscalibration_auroc)
+    auroc, DETECTOR_STATISTICS, miscalibration_auroc, PROBE_DEG, PROBE_M, PROBE_N)
 from projfusion_core.data.real import load_real_frames  # noqa: E402
 
 
@@ -49,8 +49,10 @@ def _group(frame) -> list[str]:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--root", default=str(Path(__file__).resolve().parents[2] / "shared" / "data" / "real"))
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--root",
+                    default=str(Path(__file__).resolve().parents[2] / "shared" / "data" / "real"))
     ap.add_argument("--deg", type=float, default=2.0, help="perturbation rotation (degrees)")
     ap.add_argument("--m", type=float, default=0.05, help="perturbation translation (metres)")
     ap.add_argument("--trials", type=int, default=20, help="perturbations per frame")
@@ -81,7 +83,8 @@ def main(argv=None) -> int:
         res = {"auroc": auroc(pos, neg), "frames": len(fr), "trials": a.trials,
                "per_frame": {f.frame_id: per[f.frame_id][2] for f in fr}}
         results[name] = res
-        print(f"{name:16s} AUROC {res['auroc']:.3f}  ({res['frames']} frames x {res['trials']} trials)")
+        print(f"{name:16s} AUROC {res['auroc']:.3f}  "
+              f"({res['frames']} frames x {res['trials']} trials)")
         for fid, v in res["per_frame"].items():
             print(f"    {fid:60s} {v:.3f}")
     print(f"({time.time() - t0:.1f} s; deg={a.deg} m={a.m} seed={a.seed} statistic={a.statistic} "

@@ -1,7 +1,9 @@
 #!/usr/bin/env python3
 """Profile one Calibrator.calibrate call (random weights) with torch.profiler.
 
-    python scripts/profile_calibrator.py --config paper_kitti --precision bf16 [--steps 3] [--rows 25]
+Usage:
+
+  python scripts/profile_calibrator.py --config paper_kitti --precision bf16 [--steps 3] [--rows 25]
 """
 from __future__ import annotations
 
@@ -35,7 +37,8 @@ def main(argv=None):
     rng = np.random.default_rng(0)
     h, w = cfg.image_size
     img = rng.integers(0, 256, (375, 1242, 3), dtype=np.uint8)
-    pts = np.concatenate([rng.uniform(-40, 40, (120000, 3)), rng.uniform(0, 1, (120000, 1))], 1).astype(np.float32)
+    pts = np.concatenate([rng.uniform(-40, 40, (120000, 3)), rng.uniform(0, 1, (120000, 1))],
+                         1).astype(np.float32)
     pts[:, 0] = np.abs(pts[:, 0]) + 2
     K = np.array([[718.0, 0, 607], [0, 718, 185], [0, 0, 1]])
     T = np.array([[0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1]], float)

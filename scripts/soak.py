@@ -1,6 +1,8 @@
 #!/usr/bin/env python3
-"""Soak run: a bag replayed in a loop at 10 Hz through the calibration pipeline with the shipped
-defaults (or through a live node process), memory and latency sampled over time.
+"""Soak run: a bag replayed in a loop at 10 Hz, memory and latency sampled over time.
+
+The bag goes through the calibration pipeline with the shipped defaults (or through a live node
+process).
 
     python scripts/soak.py --minutes 30 --json soak.json            # the pipeline, in process
     python scripts/soak.py --minutes 30 --live --json soak_live.json  # a node process over rclpy
@@ -25,11 +27,11 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 import sys
 import tempfile
 import time
 import traceback
-from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
@@ -52,7 +54,7 @@ def rss_mb(pid: int | None = None) -> float:
 
 
 def make_default_bag(folder: Path, frames: int = 20, seed: int = 4242) -> Path:
-    """A synthetic drive at KITTI size (1242×375, ~120 k points) with the rig off nominal."""
+    """Write a synthetic drive at KITTI size (1242×375, ~120 k points) with the rig off nominal."""
     from ros2_projfusion.make_bag import synthetic_frames, write_bag
 
     out = folder / "soak_bag"
@@ -61,8 +63,10 @@ def make_default_bag(folder: Path, frames: int = 20, seed: int = 4242) -> Path:
 
 
 def read_bag(path: Path) -> list[dict[str, Any]]:
-    """The bag's frames as message triples ``{"info", "image", "points"}`` (deserialised
-    messages, converted on every replay), paired by index in stamp order."""
+    """Read the bag's frames as message triples ``{"info", "image", "points"}``.
+
+    Deserialised messages, converted on every replay, paired by index in stamp order.
+    """
     from ros2_projfusion.bag_io import open_bag
     from ros2_projfusion.make_bag import CAMERA_INFO_TOPIC, IMAGE_TOPIC, POINTS_TOPIC
 
@@ -84,7 +88,7 @@ def _percentile(values: list[float], q: float) -> float | None:
 
 def summarise(minutes: float, frames: int, exceptions: int, rss: list[tuple[float, float]],
               latency: list[tuple[float, float]], warmup_min: float) -> dict[str, Any]:
-    """The JSON summary of samples ``rss`` and ``latency`` (``(seconds since start, value)``)."""
+    """Summarise samples ``rss`` and ``latency`` (``(seconds since start, value)``) as JSON."""
     warm = warmup_min * 60.0
     after = [v for t, v in rss if t >= warm] or [v for _, v in rss]
     rss_after, rss_end = (after[0], after[-1]) if after else (None, None)
@@ -109,7 +113,7 @@ def summarise(minutes: float, frames: int, exceptions: int, rss: list[tuple[floa
 # ------------------------------------------------------------------------------ in process
 def soak_pipeline(bag_frames: list[dict], minutes: float, sample_s: float, warmup_min: float,
                   params_file: Path, progress: Callable[[str], None]) -> dict[str, Any]:
-    """The shipped pipeline in this process; frames 'arrive' at 10 Hz by wall-clock time."""
+    """Soak the shipped pipeline in this process; frames 'arrive' at 10 Hz by wall-clock time."""
     from ros2_projfusion.conversions import (camera_info_to_intrinsics, image_to_rgb,
                                              pointcloud2_to_xyzi)
     from ros2_projfusion.params import load_params_file
@@ -166,7 +170,7 @@ def soak_pipeline(bag_frames: list[dict], minutes: float, sample_s: float, warmu
 # ------------------------------------------------------------------------------ live node
 def soak_live(bag_frames: list[dict], minutes: float, sample_s: float, warmup_min: float,
               params_file: Path, progress: Callable[[str], None]) -> dict[str, Any]:
-    """The node as its own process with ``params_file``; this process publishes at 10 Hz."""
+    """Soak the node as its own process with ``params_file``; this process publishes at 10 Hz."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.context import Context

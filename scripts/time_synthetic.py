@@ -1,6 +1,8 @@
 #!/usr/bin/env python3
 """Time the synthetic street world: seconds per frame, median of N runs (wall and CPU time).
 
+Usage:
+
     python scripts/time_synthetic.py [--runs 3] [--seed 0]
 """
 from __future__ import annotations
@@ -14,7 +16,8 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from projfusion_core.data.synthetic import SyntheticConfig, SyntheticWorld, generate_frame  # noqa: E402
+from projfusion_core.data.synthetic import (  # noqa: E402
+    generate_frame, SyntheticConfig, SyntheticWorld)
 
 
 def _time(fn, runs):
@@ -43,7 +46,8 @@ def main(argv=None):
         ("  render 1242x375 only", lambda: scene.render()),
         ("  render 224x112 only", lambda: scene.render(224, 112, small.camera_matrix())),
         ("  scan hdl64 only", lambda: scene.scan()),
-        ("nuscenes 1600x900 + hdl32", lambda: generate_frame(args.seed, SyntheticConfig.nuscenes())),
+        ("nuscenes 1600x900 + hdl32",
+         lambda: generate_frame(args.seed, SyntheticConfig.nuscenes())),
     ]
     print(f"median of {args.runs} runs, seed {args.seed}, {os.cpu_count()} CPUs visible")
     for name, fn in cases:

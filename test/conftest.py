@@ -6,8 +6,8 @@ When the data is missing, tests skip with a reason — except under ``CI=true``,
 from __future__ import annotations
 
 import os
-import sys
 from pathlib import Path
+import sys
 
 import pytest
 
@@ -26,8 +26,11 @@ def _in_ci() -> bool:
 
 
 def require_shared(relpath: str | os.PathLike = "") -> Path:
-    """Path of ``../shared/<relpath>``; skips the calling test (or module) when it is missing,
-    or fails it when the environment variable ``CI`` is ``true``."""
+    """Return the path of ``../shared/<relpath>``; skip or fail when it is missing.
+
+    Skips the calling test (or module) when it is missing, or fails it when the environment
+    variable ``CI`` is ``true``.
+    """
     p = shared_path() / relpath
     if not p.exists():
         msg = f"reference data not found: {p} (expected ../shared beside the repository)"
@@ -39,7 +42,7 @@ def require_shared(relpath: str | os.PathLike = "") -> Path:
 
 @pytest.fixture(scope="session")
 def real_frames():
-    """The 11 real frames of ../shared/data/real (KITTI, nuScenes, OpenCalib), loaded once."""
+    """Load the 11 real frames of ../shared/data/real (KITTI, nuScenes, OpenCalib), once."""
     from projfusion_core.data.real import load_real_frames
 
     frames = load_real_frames(require_shared("data/real"))
@@ -49,5 +52,5 @@ def real_frames():
 
 @pytest.fixture
 def shared_dir() -> Path:
-    """The ``../shared`` directory (skip-or-fail like :func:`require_shared` if absent)."""
+    """Return the ``../shared`` directory (skip-or-fail like :func:`require_shared` if absent)."""
     return require_shared()

@@ -1,5 +1,7 @@
-"""The Levinson-style alignment score (projfusion_core.alignment_score): synthetic analytic case,
-AUROC, ring recovery, and the real frames in ../shared/data/real."""
+"""The Levinson-style alignment score (projfusion_core.alignment_score).
+
+Synthetic analytic case, AUROC, ring recovery, and the real frames in ../shared/data/real.
+"""
 from __future__ import annotations
 
 import math
@@ -7,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from projfusion_core.alignment_score import (AlignmentScorer, alignment_score, auroc,
+from projfusion_core.alignment_score import (alignment_score, AlignmentScorer, auroc,
                                              fixed_magnitude_perturbations, lidar_edges,
                                              lidar_rings, local_optimality, miscalibration_auroc,
                                              probe_perturbations, scan_continuity)
@@ -36,9 +38,12 @@ def _rot(axis, deg):
 
 
 def _step_scene(n_rings=16, az_step_deg=0.1, shuffle=True, seed=0):
-    """A wall at x = 10 m covering y ≥ 0 (the left half of the view) in front of a background at
+    """Build a step scene: a wall in front of a background, and an image with its edge.
+
+    A wall at x = 10 m covering y ≥ 0 (the left half of the view) in front of a background at
     x = 30 m; its vertical right edge projects (with T = [R_CL | 0]) onto the image column
-    u = cx = 320. The image is bright left of u = 320 and dark right of it."""
+    u = cx = 320. The image is bright left of u = 320 and dark right of it.
+    """
     el = np.radians(np.linspace(-8.0, 8.0, n_rings))
     az = np.radians(np.arange(-35.0, 35.0, az_step_deg))
     E, A = np.meshgrid(el, az, indexing="ij")
@@ -111,8 +116,11 @@ def test_rings_from_elevations_and_from_scan_order():
 
 
 def test_scan_continuity_of_hand_made_rings():
-    """12 rings of 720 points: at one range everywhere every neighbour pair is smooth (1.0);
-    ranges alternating 10 m / 20 m none is (0.0); one jump per ring in 720 costs 1/719."""
+    """12 rings of 720 points: the continuity of smooth, alternating and one-jump rings.
+
+    At one range everywhere every neighbour pair is smooth (1.0); ranges alternating 10 m / 20 m
+    none is (0.0); one jump per ring in 720 costs 1/719.
+    """
     el_r = np.radians(np.linspace(-10, 10, 12))
     az = np.radians(np.arange(-180.0, 180.0, 0.5))
     E, A = np.meshgrid(el_r, az, indexing="ij")
@@ -273,8 +281,10 @@ def test_distorted_frames_are_rectified_before_scoring(real_frames, real_scorers
 
 
 def test_miscalibration_auroc_per_real_dataset(real_frames, real_scorers):
-    """A smaller run of the evaluation (scripts/miscalibration_eval.py: 20 trials) — the
-    detector separates calibrated from 2°/5 cm-miscalibrated extrinsics on every data set."""
+    """A smaller run of the evaluation (scripts/miscalibration_eval.py: 20 trials).
+
+    The detector separates calibrated from 2°/5 cm-miscalibrated extrinsics on every data set.
+    """
     pairs = list(zip(real_frames, real_scorers))
     groups = {"kitti": [p for p in pairs if p[0].frame_id.startswith("kitti")],
               "nuscenes_front": [p for p in pairs if p[0].frame_id.startswith("nuscenes")
@@ -310,7 +320,8 @@ def test_max_decay_transform_matches_brute_force_for_one_map_and_a_stack():
     for c in range(2):
         np.testing.assert_allclose(stacked[c], brute(maps[c]), rtol=1e-5, atol=1e-7)
         np.testing.assert_allclose(_max_decay_transform(maps[c], gamma), stacked[c], rtol=0, atol=0)
-    np.testing.assert_allclose(stacked[1], gamma ** np.maximum(np.abs(yy - 4), np.abs(xx - 6)), rtol=1e-5)
+    np.testing.assert_allclose(stacked[1], gamma ** np.maximum(np.abs(yy - 4), np.abs(xx - 6)),
+                               rtol=1e-5)
 
 
 def test_max_decay_transform_range_and_borders():

@@ -30,8 +30,9 @@ def test_write_read_round_trip_and_keys(tmp_path):
     T = _T()
     cov = np.diag([1e-4] * 3 + [1e-6] * 3)
     path = write_calibration(tmp_path / "sub" / "calib.yaml", T, covariance=cov,
-                             camera_frame="cam_optical", lidar_frame="velo", stamp_ns=12_500_000_000,
-                             frames_used=17, confidence=0.83, accepted=True)
+                             camera_frame="cam_optical", lidar_frame="velo",
+                             stamp_ns=12_500_000_000, frames_used=17, confidence=0.83,
+                             accepted=True)
     data = yaml.safe_load(path.read_text())
     assert list(data) == ["version", "translation", "rotation_xyzw", "matrix", "covariance",
                           "camera_frame", "lidar_frame", "stamp", "frames_used", "confidence",

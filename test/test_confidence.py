@@ -3,17 +3,17 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_network import kitti_like_T, random_frame, tiny_config
 import torch
 
 from projfusion_core.calibrator import CalibrationResult, Calibrator
-from projfusion_core.confidence import (FEATURES, ConfidenceEstimator, ConfidenceMapping, confidence_report,
-                                        default_mapping, hypothesis_offsets)
+from projfusion_core.confidence import (confidence_report, ConfidenceEstimator, ConfidenceMapping,
+                                        default_mapping, FEATURES, hypothesis_offsets)
 from projfusion_core.models.projfusion import ProjFusion
-from test_network import kitti_like_T, random_frame, tiny_config
 
 
 def logistic_confidence(mapping: ConfidenceMapping, features: dict[str, float]) -> float:
-    """The documented mapping, recomputed: σ(Σ_i w_i·(x_i − mean_i)/std_i + bias)."""
+    """Recompute the documented mapping: σ(Σ_i w_i·(x_i − mean_i)/std_i + bias)."""
     z = sum(w * (features[name] - m) / sd for name, w, m, sd in
             zip(mapping.features, mapping.weights, mapping.mean, mapping.std))
     return float(1.0 / (1.0 + np.exp(-(z + mapping.bias))))
@@ -34,10 +34,13 @@ def rigid(R: np.ndarray, t) -> np.ndarray:
 
 
 class DisagreeingCalibrator:
-    """Stand-in calibrator with scripted hypotheses. The main run moves ``T_init`` by the same
-    update ``STEP`` each step; every other hypothesis lands at ``D_j · ref``, ``ref`` the main
-    result the estimator must compare with (its step-k result for probes at step k, its final
-    result for full runs), so that ``D_j`` IS the disagreement of hypothesis j."""
+    """Stand-in calibrator with scripted hypotheses.
+
+    The main run moves ``T_init`` by the same update ``STEP`` each step; every other hypothesis
+    lands at ``D_j · ref``, ``ref`` the main result the estimator must compare with (its step-k
+    result for probes at step k, its final result for full runs), so that ``D_j`` IS the
+    disagreement of hypothesis j.
+    """
 
     metadata: dict = {}
     STEP = rigid(rotation_deg([0.3, -1.0, 0.2], 0.7), [0.01, -0.004, 0.02])
@@ -54,7 +57,8 @@ class DisagreeingCalibrator:
 
     def _landed(self, ref: np.ndarray, count: int) -> list[CalibrationResult]:
         assert count == len(self.disagreements)
-        return [CalibrationResult(T_cl=D @ ref, per_step=[D @ ref], confidence=1.0, xi_last=np.zeros(6))
+        return [CalibrationResult(T_cl=D @ ref, per_step=[D @ ref], confidence=1.0,
+                                  xi_last=np.zeros(6))
                 for D in self.disagreements]
 
     def calibrate_hypotheses(self, image, points, K, T_inits, steps=3):
@@ -70,9 +74,12 @@ class DisagreeingCalibrator:
 
 @pytest.mark.parametrize("origin", ["estimate", "first_step", "initial"])
 def test_confidence_drops_when_the_hypotheses_disagree(origin: str):
-    """The self-consistency features are log1p of the hypotheses' rotation (°) and translation
-    (cm) distance from the main result, and the confidence falls as that disagreement grows —
-    checked against features computed from the scripted disagreements themselves."""
+    """The confidence falls as the hypotheses' disagreement grows.
+
+    The self-consistency features are log1p of the hypotheses' rotation (°) and translation (cm)
+    distance from the main result, and the confidence falls as that disagreement grows — checked
+    against features computed from the scripted disagreements themselves.
+    """
     rng = np.random.default_rng(11)
     mapping = default_mapping()
     image = np.zeros((8, 8, 3), np.uint8)                 # unused: no alignment, scripted runs
@@ -81,15 +88,18 @@ def test_confidence_drops_when_the_hypotheses_disagree(origin: str):
     def estimate(rot_deg: float, trans_cm: float) -> tuple[float, dict]:
         # 7 other hypotheses, each off by exactly rot_deg and trans_cm along its own axes
         D = [rigid(rotation_deg(rng.normal(size=3), rot_deg),
-                   trans_cm / 100 * (u := rng.normal(size=3)) / np.linalg.norm(u)) for _ in range(7)]
-        est = ConfidenceEstimator(DisagreeingCalibrator(np.stack(D)), mapping=mapping, origin=origin,
-                                  use_alignment=False)
+                   trans_cm / 100 * (u := rng.normal(size=3)) / np.linalg.norm(u))
+             for _ in range(7)]
+        est = ConfidenceEstimator(DisagreeingCalibrator(np.stack(D)), mapping=mapping,
+                                  origin=origin, use_alignment=False)
         out = est(image, points, K, kitti_like_T(), steps=3)
-        expected = {"log_spread_rot_deg": np.log1p(rot_deg), "log_spread_trans_cm": np.log1p(trans_cm),
+        expected = {"log_spread_rot_deg": np.log1p(rot_deg),
+                    "log_spread_trans_cm": np.log1p(trans_cm),
                     "align_fraction": 0.5, "align_margin": 0.0,      # the no-alignment values
                     "log_step_rot_deg": 0.0, "log_step_trans_cm": 0.0}
         assert out.features == pytest.approx(expected, abs=1e-6)
-        assert out.confidence == pytest.approx(logistic_confidence(mapping, expected), rel=1e-6, abs=1e-12)
+        assert out.confidence == pytest.approx(logistic_confidence(mapping, expected), rel=1e-6,
+                                               abs=1e-12)
         return out.confidence, out.features
 
     agree, _ = estimate(0.0, 0.0)
@@ -141,7 +151,8 @@ def test_confidence_report_by_hand():
 def test_estimator_runs_the_encoders_once_for_eight_hypotheses(origin):
     model = ProjFusion(tiny_config())
     calls = {"image": 0}
-    model.image_encoder.register_forward_hook(lambda *a: calls.__setitem__("image", calls["image"] + 1))
+    model.image_encoder.register_forward_hook(
+        lambda *a: calls.__setitem__("image", calls["image"] + 1))
     est = ConfidenceEstimator(Calibrator(model), mapping=default_mapping(), origin=origin)
     assert est.settings["origin"] == origin
     image, pts, K = random_frame(np.random.default_rng(5), n=4000)
@@ -150,7 +161,8 @@ def test_estimator_runs_the_encoders_once_for_eight_hypotheses(origin):
     assert set(out.features) == set(FEATURES)
     assert all(np.isfinite(v) for v in out.features.values())
     # the confidence is the mapping's logistic of these features, recomputed here
-    assert out.confidence == pytest.approx(logistic_confidence(default_mapping(), out.features), abs=1e-12)
+    assert out.confidence == pytest.approx(logistic_confidence(default_mapping(), out.features),
+                                           abs=1e-12)
     assert out.result.confidence == out.confidence
 
 
@@ -230,7 +242,8 @@ def test_probe_precision_choice(monkeypatch):
     fitted = default_mapping()
     fitted.fit = {"samples": 10, "estimator": {"origin": "first_step", "probe_precision": None}}
     assert ConfidenceEstimator(fp32, mapping=fitted).probe_precision is None
-    assert ConfidenceEstimator(fp32, mapping=fitted, probe_precision="bf16-all").probe_precision == "bf16-all"
+    assert ConfidenceEstimator(fp32, mapping=fitted,
+                               probe_precision="bf16-all").probe_precision == "bf16-all"
     monkeypatch.setattr(confidence, "bf16_is_fast", lambda device: False)
     est = ConfidenceEstimator(fp32, mapping=default_mapping())
     assert est.probe_precision is None and est.settings["probe_precision"] is None

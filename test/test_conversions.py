@@ -82,14 +82,15 @@ class Builder:
 
     # -- messages
     def image(self, *, height, width, encoding, step, data, is_bigendian=0, frame_id="cam"):
-        kw = dict(header=self.header(frame_id), height=height, width=width, encoding=encoding,
-                  is_bigendian=is_bigendian, step=step, data=self._data(data))
+        kw = {"header": self.header(frame_id), "height": height, "width": width,
+              "encoding": encoding, "is_bigendian": is_bigendian, "step": step,
+              "data": self._data(data)}
         if self.backend == "rclpy":
             return _sm.Image(**kw)
         return self._finish(self._t("sensor_msgs/msg/Image")(**kw), "sensor_msgs/msg/Image")
 
-    def compressed(self, *, format, data):
-        kw = dict(header=self.header("cam"), format=format, data=self._data(data))
+    def compressed(self, *, format, data):  # noqa: A002 - the CompressedImage.format field's name
+        kw = {"header": self.header("cam"), "format": format, "data": self._data(data)}
         if self.backend == "rclpy":
             return _sm.CompressedImage(**kw)
         return self._finish(self._t("sensor_msgs/msg/CompressedImage")(**kw),
@@ -246,14 +247,14 @@ def test_image_accepts_list_and_array_data():
 
 
 @pytest.mark.parametrize("kw, field", [
-    (dict(encoding="yuv422"), "Image.encoding 'yuv422' is not supported"),
-    (dict(step=8), "Image.step is 8; expected at least width*bytes_per_pixel = 3*3 = 9"),
-    (dict(data=b"\0" * 10), "Image.data has 10 bytes; expected step*height"),
-    (dict(height=0, data=b""), "Image.height"),
-    (dict(width=0), "Image.width"),
+    ({"encoding": "yuv422"}, "Image.encoding 'yuv422' is not supported"),
+    ({"step": 8}, "Image.step is 8; expected at least width*bytes_per_pixel = 3*3 = 9"),
+    ({"data": b"\0" * 10}, "Image.data has 10 bytes; expected step*height"),
+    ({"height": 0, "data": b""}, "Image.height"),
+    ({"width": 0}, "Image.width"),
 ])
 def test_image_errors(mk, kw, field):
-    args = dict(height=2, width=3, encoding="rgb8", step=9, data=b"\0" * 18)
+    args = {"height": 2, "width": 3, "encoding": "rgb8", "step": 9, "data": b"\0" * 18}
     args.update(kw)
     msg = mk.image(**args)
     with pytest.raises(ValueError, match=re.escape(field)):
@@ -288,7 +289,7 @@ def test_compressed_jpeg(mk, fmt):
 
 
 def _scene(seed: int = 0, h: int = 184, w: int = 320) -> np.ndarray:
-    """A smooth image with a few rectangles (edges not on 8-pixel rows)."""
+    """Draw a smooth image with a few rectangles (edges not on 8-pixel rows)."""
     rng = np.random.default_rng(seed)
     yy, xx = np.mgrid[0:h, 0:w]
     img = 90 + 40 * np.sin(xx / 23.0) + 30 * np.cos(yy / 17.0)
@@ -299,9 +300,12 @@ def _scene(seed: int = 0, h: int = 184, w: int = 320) -> np.ndarray:
 
 
 def test_a_jpeg_decoded_past_corrupt_data_is_refused(mk):
-    """Bytes of the entropy-coded data overwritten: libjpeg decodes past the error with wrong
-    block offsets (a seam at a block row); the message is refused. Clean JPEGs of the same scene
-    at quality 20-95, and one with a black bar 16 rows high (an edge on a block row), pass."""
+    """Bytes of the entropy-coded data overwritten: the message is refused.
+
+    libjpeg decodes past the error with wrong block offsets (a seam at a block row). Clean JPEGs
+    of the same scene at quality 20-95, and one with a black bar 16 rows high (an edge on a block
+    row), pass.
+    """
     import cv2
 
     img = _scene()
@@ -320,8 +324,11 @@ def test_a_jpeg_decoded_past_corrupt_data_is_refused(mk):
 
 
 def test_jpeg_seam_on_a_hand_made_offset():
-    """An image whose lower part is brighter by 40 grey levels from row 64 on (what a wrong DC
-    offset does) has its seam found at row 64; the image without the offset has none."""
+    """A seam made by hand (a wrong DC offset) is found at its row.
+
+    An image whose lower part is brighter by 40 grey levels from row 64 on (what a wrong DC offset
+    does) has its seam found at row 64; the image without the offset has none.
+    """
     img = _scene(1).astype(np.float32)
     assert C.jpeg_seam(img) is None
     shifted = img.copy()
@@ -384,17 +391,17 @@ def test_camera_info_empty_d(mk):
 
 
 @pytest.mark.parametrize("change, field", [
-    (dict(K=np.zeros((3, 3))), "CameraInfo.k has fx=0.0"),
-    (dict(K=np.where(np.eye(3) > 0, np.nan, 0)), "CameraInfo.k contains non-finite"),
-    (dict(K=np.diag([400.0, -1.0, 1.0])), "fy=-1.0; expected fx > 0 and fy > 0"),
-    (dict(width=0), "CameraInfo.width/height are 0x480"),
-    (dict(height=0), "CameraInfo.width/height are 640x0"),
-    (dict(model="kannala_brandt_9"), "CameraInfo.distortion_model 'kannala_brandt_9'"),
-    (dict(D=[0.1, 0.2, 0.3]), "CameraInfo.d has 3 coefficients"),
-    (dict(D=[0.1, np.inf, 0, 0, 0]), "CameraInfo.d contains non-finite"),
+    ({"K": np.zeros((3, 3))}, "CameraInfo.k has fx=0.0"),
+    ({"K": np.where(np.eye(3) > 0, np.nan, 0)}, "CameraInfo.k contains non-finite"),
+    ({"K": np.diag([400.0, -1.0, 1.0])}, "fy=-1.0; expected fx > 0 and fy > 0"),
+    ({"width": 0}, "CameraInfo.width/height are 0x480"),
+    ({"height": 0}, "CameraInfo.width/height are 640x0"),
+    ({"model": "kannala_brandt_9"}, "CameraInfo.distortion_model 'kannala_brandt_9'"),
+    ({"D": [0.1, 0.2, 0.3]}, "CameraInfo.d has 3 coefficients"),
+    ({"D": [0.1, np.inf, 0, 0, 0]}, "CameraInfo.d contains non-finite"),
 ])
 def test_camera_info_errors(mk, change, field):
-    args = dict(K=K0, D=[0.0] * 5, model="plumb_bob")
+    args = {"K": K0, "D": [0.0] * 5, "model": "plumb_bob"}
     args.update(change)
     with pytest.raises(ValueError, match=re.escape(field)):
         C.camera_info_to_intrinsics(mk.camera_info(**args))
@@ -586,23 +593,24 @@ XYZI = [("x", 0, 7, 1), ("y", 4, 7, 1), ("z", 8, 7, 1), ("intensity", 12, 7, 1)]
 
 
 @pytest.mark.parametrize("change, field", [
-    (dict(point_step=12),                                      # intensity at 12 does not fit
+    ({"point_step": 12},                                       # intensity at 12 does not fit
      "PointCloud2.point_step is 12; smaller than field 'intensity' needs"),
-    (dict(point_step=0, row_step=0, data=b""), "PointCloud2.point_step is 0"),
-    (dict(fields=XYZI[:2] + XYZI[3:]), "PointCloud2.fields has no 'z' field"),
-    (dict(fields=[("x", 0, 7, 1), ("y", 4, 7, 1), ("z", 8, 2, 1)]),
+    ({"point_step": 0, "row_step": 0, "data": b""}, "PointCloud2.point_step is 0"),
+    ({"fields": XYZI[:2] + XYZI[3:]}, "PointCloud2.fields has no 'z' field"),
+    ({"fields": [("x", 0, 7, 1), ("y", 4, 7, 1), ("z", 8, 2, 1)]},
      "PointCloud2.fields['z'].datatype is 2 (UINT8); expected FLOAT32 (7) or FLOAT64 (8)"),
-    (dict(fields=XYZI[:3] + [("intensity", 12, 9, 1)]),
+    ({"fields": XYZI[:3] + [("intensity", 12, 9, 1)]},
      "PointCloud2.fields['intensity'].datatype is 9"),
-    (dict(fields=XYZI[:3] + [("intensity", 12, 0, 1)]),
+    ({"fields": XYZI[:3] + [("intensity", 12, 0, 1)]},
      "PointCloud2.fields['intensity'].datatype is 0"),
-    (dict(data=b"\0" * 63), "PointCloud2.data has 63 bytes; expected row_step*height = 64*1"),
-    (dict(data=b"\0" * 65), "PointCloud2.data has 65 bytes"),
-    (dict(row_step=32), "PointCloud2.row_step is 32; expected at least width*point_step"),
-    (dict(height=2), "PointCloud2.data has 64 bytes; expected row_step*height = 64*2"),
+    ({"data": b"\0" * 63}, "PointCloud2.data has 63 bytes; expected row_step*height = 64*1"),
+    ({"data": b"\0" * 65}, "PointCloud2.data has 65 bytes"),
+    ({"row_step": 32}, "PointCloud2.row_step is 32; expected at least width*point_step"),
+    ({"height": 2}, "PointCloud2.data has 64 bytes; expected row_step*height = 64*2"),
 ])
 def test_pointcloud_errors(mk, change, field):
-    args = dict(height=1, width=4, fields=XYZI, point_step=16, row_step=64, data=b"\0" * 64)
+    args = {"height": 1, "width": 4, "fields": XYZI, "point_step": 16, "row_step": 64,
+            "data": b"\0" * 64}
     args.update(change)
     msg = mk.cloud(**args)
     with pytest.raises(ValueError, match=re.escape(field)):
@@ -630,9 +638,11 @@ def test_make_pointcloud2_dict_roundtrip(mk):
 
 @pytest.mark.parametrize("backend", ["rclpy", "rosbags_cdr"])
 def test_pointcloud_120k_dense_and_organised_padded(backend):
-    """A full 120k-point scan, dense (x y z i, 16 bytes) and as a padded Ouster-like organised
-    64 × 1875 cloud (48 bytes a point): every point comes back exactly. (Its timing is in
-    scripts/bench_micro.py.)"""
+    """A full 120k-point scan, dense and organised padded: every point comes back exactly.
+
+    Dense (x y z i, 16 bytes) and as a padded Ouster-like organised 64 × 1875 cloud (48 bytes a
+    point). (Its timing is in scripts/bench_micro.py.)
+    """
     mk = Builder(backend)
     n = 120_000
     pts = RNG.normal(0, 30, (n, 4)).astype(np.float32)

@@ -7,8 +7,8 @@ from __future__ import annotations
 
 import ast
 import os
-import sys
 from pathlib import Path
+import sys
 
 import pytest
 import torch
@@ -30,24 +30,24 @@ except ImportError:  # stand-alone fallback with the same behaviour
         return p
 
 from projfusion_core.models.image_encoder import (  # noqa: E402
-    DinoVisionTransformer,
-    ImageNormalizer,
     build_image_encoder,
     convert_reference_image_encoder_state_dict,
+    DinoVisionTransformer,
+    ImageNormalizer,
     normalize_image,
     vit_small,
     vit_tiny_cpu,
 )
 from projfusion_core.models.point_encoder import (  # noqa: E402
-    REFERENCE_POINT_ENCODER_PREFIX,
-    PointEncoder,
     chain_order,
     convert_reference_point_encoder_state_dict,
     farthest_point_sample,
     infer_point_encoder_config,
     knn_indices,
     point_encoder_cpu,
+    PointEncoder,
     pointgpt_tiny,
+    REFERENCE_POINT_ENCODER_PREFIX,
     sine_position_embedding,
 )
 
@@ -181,7 +181,8 @@ def test_vit_small_official_keys_strict():
     with pytest.raises(ValueError, match="blocks.11.ls2.gamma"):
         convert_reference_image_encoder_state_dict(missing, model=m)
     with pytest.raises(KeyError):
-        convert_reference_image_encoder_state_dict({"encoder.fnet_2d.module._net.norm.weight": torch.ones(384)})
+        convert_reference_image_encoder_state_dict(
+            {"encoder.fnet_2d.module._net.norm.weight": torch.ones(384)})
     # parameter count of the official model (pos_embed, cls_token and mask_token included)
     assert sum(p.numel() for p in m.parameters()) == 22_056_576
     assert sum(n for _, s in rows for n in [torch.Size(s).numel()]) == 22_056_576
@@ -206,7 +207,8 @@ def pgpt():
 @pytest.fixture(scope="module")
 def pgpt_model(pgpt):
     sd, unused = convert_reference_point_encoder_state_dict(pgpt["state_dict"])
-    assert set(unused) == {"cls_token", "cls_pos", "sos_pos", "norm.weight", "norm.bias", "blocks.sos",
+    assert set(unused) == {"cls_token", "cls_pos", "sos_pos", "norm.weight", "norm.bias",
+                           "blocks.sos",
                            "blocks.increase_dim.0.weight", "blocks.increase_dim.0.bias",
                            "generator_blocks.sos", "generator_blocks.ln_f.weight",
                            "generator_blocks.ln_f.bias", "generator_blocks.increase_dim.0.weight",
@@ -231,7 +233,8 @@ def test_pointgpt_grouping_exact(pgpt, pgpt_model):
     assert torch.equal(knn_idx, pgpt["knn_idx"])
     assert torch.equal(order, pgpt["sort_order"])
     assert torch.equal(farthest_point_sample(pts, 128, backend="torch"), pgpt["fps_idx"])
-    d_c, d_n = _maxdiff(centers, pgpt["centers"]), _maxdiff(nb, pgpt["intermediates"]["neighborhood"])
+    d_c, d_n = (_maxdiff(centers, pgpt["centers"]),
+                _maxdiff(nb, pgpt["intermediates"]["neighborhood"]))
     print(f"\nPointGPT centers {d_c:.2e}, neighborhood {d_n:.2e}")
     assert d_c <= 1e-7 and d_n <= 1e-7
 
@@ -287,7 +290,8 @@ def _ref_fps(xyz, n):
     idx, dist, far = [], torch.full((xyz.shape[0],), 1e10), 0
     for _ in range(n):
         idx.append(far)
-        d = (xyz[:, 0] - xyz[far, 0]) ** 2 + (xyz[:, 1] - xyz[far, 1]) ** 2 + (xyz[:, 2] - xyz[far, 2]) ** 2
+        d = ((xyz[:, 0] - xyz[far, 0]) ** 2 + (xyz[:, 1] - xyz[far, 1]) ** 2
+             + (xyz[:, 2] - xyz[far, 2]) ** 2)
         dist = torch.minimum(dist, d)
         far = int(dist.argmax())
     return torch.tensor(idx)
@@ -357,10 +361,12 @@ def test_sine_position_embedding_general():
 
 
 def test_pointgpt_tiny_matches_reference_checkpoint_keys():
-    rows = [(k[len(REFERENCE_POINT_ENCODER_PREFIX):], s) for k, s in _read_tsv("reference_checkpoint_keys.tsv")
+    rows = [(k[len(REFERENCE_POINT_ENCODER_PREFIX):], s)
+            for k, s in _read_tsv("reference_checkpoint_keys.tsv")
             if k.startswith(REFERENCE_POINT_ENCODER_PREFIX)]
     assert len(rows) == 153
-    sd = {k: (torch.zeros(s, dtype=torch.int64) if k.endswith("num_batches_tracked") else torch.zeros(s))
+    sd = {k: (torch.zeros(s, dtype=torch.int64) if k.endswith("num_batches_tracked")
+              else torch.zeros(s))
           for k, s in rows}
     ours, unused = convert_reference_point_encoder_state_dict(sd)
     assert all(k.startswith("generator_blocks.") or k in (
@@ -378,7 +384,8 @@ def test_pointgpt_tiny_matches_reference_checkpoint_keys():
     with pytest.raises(KeyError, match="foo.bar"):
         convert_reference_point_encoder_state_dict({**sd, "foo.bar": torch.zeros(1)})
     with pytest.raises(KeyError):
-        convert_reference_point_encoder_state_dict({"encoder.fnet_3d.module.norm.weight": torch.ones(384)})
+        convert_reference_point_encoder_state_dict(
+            {"encoder.fnet_3d.module.norm.weight": torch.ones(384)})
 
 
 def test_point_encoder_cpu_forward():

@@ -13,8 +13,11 @@ from projfusion_core.geometry import calibration_errors, se3_exp_np, se3_log_np
 
 
 class _Halfway:
-    """A stand-in calibrator that knows each frame's ground truth (by its image): step k moves
-    half of the remaining se(3) way to it, so the expected errors are known in closed form."""
+    """A stand-in calibrator that knows each frame's ground truth (by its image).
+
+    Step k moves half of the remaining se(3) way to it, so the expected errors are known in closed
+    form.
+    """
 
     def __init__(self, truth_of_image: dict):
         self.truth = truth_of_image
@@ -70,8 +73,11 @@ def test_per_step_errors_and_baselines_against_independent_expectations(monkeypa
 
 
 def test_window_mode_stages_baselines_and_json(tmp_path):
-    """projfusion-eval --window on two small synthetic drives: the stages, the nominal-rig
-    baseline (checked against the drives' own rigs) and the JSON layout the issue names."""
+    """projfusion-eval --window on two small synthetic drives: stages, baselines, JSON.
+
+    The stages, the nominal-rig baseline (checked against the drives' own rigs) and the JSON
+    layout the issue names.
+    """
     import json
 
     from projfusion_core.data.drives import synthetic_drive

@@ -42,7 +42,8 @@ def test_winograd_weight_only_for_wide_float32_3x3():
 def test_conv2d_uses_winograd_only_where_it_applies(monkeypatch):
     calls = []
     real = fast.conv3x3_winograd
-    monkeypatch.setattr(fast, "conv3x3_winograd", lambda *a, **k: calls.append(a[0].shape) or real(*a, **k))
+    monkeypatch.setattr(fast, "conv3x3_winograd",
+                        lambda *a, **k: calls.append(a[0].shape) or real(*a, **k))
     weight = torch.randn(256, 256, 3, 3) * 0.03
     u = fast.winograd_weight(weight)
     with torch.inference_mode():

@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from projfusion_core.fusion import (TemporalFusion, chordal_mean_rotation, huber_mean,
-                                    karcher_mean_rotation, robust_se3_mean, transform_distance,
+from projfusion_core.fusion import (chordal_mean_rotation, huber_mean, karcher_mean_rotation,
+                                    robust_se3_mean, TemporalFusion, transform_distance,
                                     weighted_median)
 from projfusion_core.geometry import calibration_errors, se3_exp_np, so3_exp_np
 
@@ -18,8 +18,10 @@ T_GT = np.array([[0.0, -1.0, 0.0, 0.06],
 
 
 def _noisy(rng, T, rot_sigma_deg=0.15, trans_sigma_m=0.004):
-    """``T`` with its rotation turned about the fixed camera axes and its translation shifted
-    (the residuals the covariance is made of)."""
+    """Return ``T`` with its rotation turned about the fixed camera axes, its translation shifted.
+
+    These are the residuals the covariance is made of.
+    """
     out = np.array(T, dtype=np.float64)
     out[:3, :3] = so3_exp_np(rng.normal(0, math.radians(rot_sigma_deg), 3)) @ out[:3, :3]
     out[:3, 3] += rng.normal(0, trans_sigma_m, 3)

@@ -1,18 +1,21 @@
-"""A short run of the fuzzer (scripts/fuzz.py): malformed and hostile messages through an
-in-process node's callbacks and through a live node process over rclpy."""
+"""A short run of the fuzzer (scripts/fuzz.py).
+
+Malformed and hostile messages through an in-process node's callbacks and through a live node
+process over rclpy.
+"""
 from __future__ import annotations
 
 import importlib.util
 import sys
 
-import pytest
-
 from conftest import REPO_ROOT
+import pytest
 
 
 @pytest.fixture(scope="module")
 def fuzz():
-    spec = importlib.util.spec_from_file_location("projfusion_fuzz", REPO_ROOT / "scripts" / "fuzz.py")
+    spec = importlib.util.spec_from_file_location("projfusion_fuzz",
+                                                  REPO_ROOT / "scripts" / "fuzz.py")
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # dataclasses look their module up
     spec.loader.exec_module(module)

@@ -9,8 +9,8 @@ corrupted inputs a lower confidence than the clean frame at the ground truth.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
+import math
 
 import numpy as np
 import pytest
@@ -18,8 +18,8 @@ import pytest
 from projfusion_core.geometry import calibration_errors, se3_exp_np, so3_exp_np
 from ros2_projfusion.conversions import CameraIntrinsics, matrix_to_transform_fields
 from ros2_projfusion.params import PipelineParams
-from ros2_projfusion.pipeline import (CalibrationPipeline, PipelineFrame, TemporalFusionAdapter,
-                                      ThresholdFusion, fusion_from_params, with_confidence)
+from ros2_projfusion.pipeline import (CalibrationPipeline, fusion_from_params, PipelineFrame,
+                                      TemporalFusionAdapter, ThresholdFusion, with_confidence)
 
 S = 1_000_000_000  # ns
 
@@ -75,8 +75,11 @@ def noisy(rng, T, rot_deg=0.2, trans_m=0.005):
 
 
 def corrupted(rng, T, kind):
-    """``kind`` 0: rotated by 30° (confident enough to pass the gate); 1: far off with a LOW
-    confidence; 2: junk with a HIGH confidence."""
+    """Return a corrupted estimate of ``kind``.
+
+    ``kind`` 0: rotated by 30° (confident enough to pass the gate); 1: far off with a LOW
+    confidence; 2: junk with a HIGH confidence.
+    """
     if kind == 0:
         axis = rng.normal(size=3)
         R = so3_exp_np(axis / np.linalg.norm(axis) * math.radians(30.0))
@@ -274,8 +277,10 @@ def test_a_drift_of_the_rig_is_followed_at_the_rate_limit():
 
 # ------------------------------------------------------------------------------ (c)
 class StationaryCalibrator:
-    """A 'network' that returns its start unchanged (converged, no spread): the confidence of a
-    ``ConfidenceEstimator`` around it depends on the alignment signal only."""
+    """A 'network' that returns its start unchanged (converged, no spread).
+
+    The confidence of a ``ConfidenceEstimator`` around it depends on the alignment signal only.
+    """
 
     metadata: dict = {}
 
@@ -303,7 +308,7 @@ def corrupted_inputs(frame):
     return {
         "black image": (np.zeros_like(frame.image), P),
         "LiDAR rotated 30°": (frame.image,
-                               np.concatenate([P[:, :3] @ R30.T, P[:, 3:]], 1).astype(np.float32)),
+                              np.concatenate([P[:, :3] @ R30.T, P[:, 3:]], 1).astype(np.float32)),
         "half the cloud missing": (frame.image, P[rng.random(len(P)) < 0.5]),
     }
 
@@ -321,9 +326,12 @@ def test_alignment_signal_is_lower_on_corrupted_inputs(synthetic_frame_448):
 
 
 def test_confidence_drops_on_corrupted_frames(synthetic_frame_448):
-    """The real ConfidenceEstimator in the pipeline, its mapping weighing the alignment features
-    only (Levinson's F_c and the normalised margin; the self-consistency features are those of a
-    converged network and weigh nothing), at the ground truth."""
+    """The confidence drops on corrupted frames.
+
+    The real ConfidenceEstimator in the pipeline, its mapping weighing the alignment features only
+    (Levinson's F_c and the normalised margin; the self-consistency features are those of a
+    converged network and weigh nothing), at the ground truth.
+    """
     from projfusion_core.confidence import FEATURES, ConfidenceEstimator, ConfidenceMapping
 
     f = synthetic_frame_448

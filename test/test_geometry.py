@@ -3,11 +3,11 @@ from __future__ import annotations
 
 import math
 
+from conftest import require_shared
 import numpy as np
 import pytest
 import torch
 
-from conftest import require_shared
 from projfusion_core import geometry as g
 
 THETAS = [0.0, 1e-8, 1e-3, 1.0, math.pi - 1e-6]
@@ -48,7 +48,8 @@ def _twist_matrix(xi: torch.Tensor) -> torch.Tensor:
 def test_hat_is_cross_product():
     w = torch.tensor([0.3, -1.2, 2.0], dtype=torch.float64)
     p = torch.tensor([[1.0, 2.0, 3.0], [-0.5, 0.1, 4.0]], dtype=torch.float64)
-    np.testing.assert_allclose((g.hat(w) @ p.T).T.numpy(), np.cross(w.numpy(), p.numpy()), atol=1e-15)
+    np.testing.assert_allclose((g.hat(w) @ p.T).T.numpy(), np.cross(w.numpy(), p.numpy()),
+                               atol=1e-15)
     np.testing.assert_allclose(g.vee(g.hat(w)).numpy(), w.numpy())
 
 
@@ -96,7 +97,8 @@ def test_so3_log_at_pi_gives_angle_pi():
 
 def test_rotation_about_z_by_90_degrees():
     w = torch.tensor([0.0, 0.0, math.pi / 2], dtype=torch.float64)
-    expected = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    expected = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]],
+                            dtype=torch.float64)
     R = g.so3_exp(w)
     assert torch.allclose(R, expected, atol=1e-15)
     assert torch.allclose(R @ torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64),
@@ -144,7 +146,8 @@ def test_inverse_and_compose():
     assert torch.allclose(g.se3_inverse(T), torch.linalg.inv(T), atol=1e-13)
     # composing exps of the same axis adds the twist
     a = torch.tensor([0.1, 0.2, -0.3, 1.0, 2.0, 3.0], dtype=torch.float64)
-    assert torch.allclose(g.se3_compose(g.se3_exp(a), g.se3_exp(2 * a)), g.se3_exp(3 * a), atol=1e-14)
+    assert torch.allclose(g.se3_compose(g.se3_exp(a), g.se3_exp(2 * a)), g.se3_exp(3 * a),
+                          atol=1e-14)
 
 
 def test_transform_points():
@@ -189,7 +192,8 @@ def test_euler_closed_forms():
     np.testing.assert_allclose(R @ [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], atol=1e-15)
     # a 1° rotation about x gives Euler angles (1°, 0, 0)
     R = g.so3_exp_np(np.array([math.radians(1.0), 0.0, 0.0]))
-    np.testing.assert_allclose(np.rad2deg(g.euler_xyz_from_matrix_np(R)), [1.0, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(np.rad2deg(g.euler_xyz_from_matrix_np(R)), [1.0, 0.0, 0.0],
+                               atol=1e-12)
 
 
 def test_euler_round_trip_and_gimbal_lock():
@@ -220,13 +224,15 @@ def test_known_quaternions():
     ]
     for R, q in cases:
         np.testing.assert_allclose(g.quaternion_from_matrix_np(R), q, atol=1e-15)
-        np.testing.assert_allclose(g.matrix_from_quaternion_np(np.array(q, dtype=float)), R, atol=1e-15)
+        np.testing.assert_allclose(g.matrix_from_quaternion_np(np.array(q, dtype=float)), R,
+                                   atol=1e-15)
 
 
 def test_quaternion_round_trip_and_normalisation():
     gen = torch.Generator().manual_seed(5)
     w = torch.randn(500, 3, generator=gen, dtype=torch.float64)
-    w = w / w.norm(dim=-1, keepdim=True) * torch.rand(500, 1, generator=gen, dtype=torch.float64) * math.pi
+    w = (w / w.norm(dim=-1, keepdim=True)
+         * torch.rand(500, 1, generator=gen, dtype=torch.float64) * math.pi)
     R = g.so3_exp(w)
     q = g.quaternion_from_matrix(R)
     assert (q[:, 3] >= 0).all()
@@ -246,7 +252,8 @@ def test_quaternion_round_trip_and_normalisation():
 # --- camera ----------------------------------------------------------------------------------
 
 def test_project_points_known_values():
-    K = torch.tensor([[500.0, 0.0, 320.0], [0.0, 400.0, 240.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    K = torch.tensor([[500.0, 0.0, 320.0], [0.0, 400.0, 240.0], [0.0, 0.0, 1.0]],
+                     dtype=torch.float64)
     p = torch.tensor([[1.0, 2.0, 10.0], [0.0, 0.0, 5.0], [1.0, 1.0, -2.0], [1.0, 1.0, 0.0],
                       [-3.0, 1.5, 1e-4]], dtype=torch.float64)
     uv, valid = g.project_points(p, K)
@@ -266,9 +273,11 @@ def test_project_points_known_values():
 
 
 def test_scale_intrinsics():
-    K = torch.tensor([[700.0, 0.0, 600.0], [0.0, 710.0, 180.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    K = torch.tensor([[700.0, 0.0, 600.0], [0.0, 710.0, 180.0], [0.0, 0.0, 1.0]],
+                     dtype=torch.float64)
     Ks = g.scale_intrinsics(K, 0.5, 0.25)
-    expected = torch.tensor([[350.0, 0.0, 300.0], [0.0, 177.5, 45.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    expected = torch.tensor([[350.0, 0.0, 300.0], [0.0, 177.5, 45.0], [0.0, 0.0, 1.0]],
+                            dtype=torch.float64)
     assert torch.equal(Ks, expected)
     # the numpy twin used by preprocessing agrees
     from projfusion_core.data.preprocessing import scale_K
@@ -315,8 +324,8 @@ def test_calibration_errors_thresholds():
         T[:3, 3] = [0.0, 0.0, trans_cm / 100]
         return T
 
-    e = g.calibration_errors(np.stack([pred(0.99, 2.49), pred(1.01, 0), pred(0, 2.51), pred(1.99, 4.99),
-                                       pred(2.01, 0), pred(0, 5.01)]), T_gt)
+    e = g.calibration_errors(np.stack([pred(0.99, 2.49), pred(1.01, 0), pred(0, 2.51),
+                                       pred(1.99, 4.99), pred(2.01, 0), pred(0, 5.01)]), T_gt)
     assert e["L1"].tolist() == [True, False, False, False, False, False]
     assert e["L2"].tolist() == [True, True, True, True, False, False]
 
@@ -342,7 +351,8 @@ def test_summarize_errors_population_std():
         assert batched[k]["mean"] == pytest.approx(per[k]["mean"])
         assert batched[k]["std"] == pytest.approx(per[k]["std"])
         vals = g.calibration_errors(T_pred, T_gt)[k]
-        assert batched[k]["std"] == pytest.approx(float(np.sqrt(np.mean((vals - vals.mean()) ** 2))))
+        assert batched[k]["std"] == pytest.approx(
+            float(np.sqrt(np.mean((vals - vals.mean()) ** 2))))
     with pytest.raises(ValueError):
         g.summarize_errors([])
 
@@ -360,7 +370,8 @@ def test_numpy_wrappers_are_float64():
 
 def test_se3_exp_matches_reference_fixture():
     """The reference's T_init = exp(xi_perturb)·T_gt and its 3 refinement updates (float32)."""
-    d = torch.load(require_shared("fixtures/projfusion_head.pt"), map_location="cpu", weights_only=True)
+    d = torch.load(require_shared("fixtures/projfusion_head.pt"), map_location="cpu",
+                   weights_only=True)
     T_init = g.se3_exp(d["xi_perturb"]) @ d["T_gt"]
     assert torch.allclose(T_init, d["T_init"], atol=2e-6, rtol=0)
     T = d["T_init"]

@@ -1,10 +1,12 @@
-"""/diagnostics' level from what the node saw (ros2_projfusion.health): STALE, ERROR when most
-recent inputs are refused, WARN for a missing or slow estimate stream, OK while the gate does its
-work."""
+"""/diagnostics' level from what the node saw (ros2_projfusion.health).
+
+STALE, ERROR when most recent inputs are refused, WARN for a missing or slow estimate stream, OK
+while the gate does its work.
+"""
 from __future__ import annotations
 
-from ros2_projfusion.health import (ERROR, OK, RATE_WINDOW_S, RECENT_FRAMES, RECENT_MESSAGES, STALE,
-                                    WARN, HealthMonitor, health)
+from ros2_projfusion.health import (ERROR, health, HealthMonitor, OK, RATE_WINDOW_S, RECENT_FRAMES,
+                                    RECENT_MESSAGES, STALE, WARN)
 
 
 def _running(monitor: HealthMonitor, seconds: float, frame_hz: float, image_hz: float,

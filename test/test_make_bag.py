@@ -1,4 +1,7 @@
-"""``make_bag``: synthetic and KITTI sources, both storages, topics, stamps, ground truth, errors."""
+"""Tests of ``make_bag``.
+
+Synthetic and KITTI sources, both storages, topics, stamps, ground truth, errors.
+"""
 from __future__ import annotations
 
 import dataclasses
@@ -10,9 +13,9 @@ import numpy as np
 import pytest
 import yaml
 
-from projfusion_core.data.synthetic import SyntheticConfig, generate_frame
+from projfusion_core.data.synthetic import generate_frame, SyntheticConfig
 from ros2_projfusion import make_bag
-from ros2_projfusion.bag_io import StaticTfBuffer, open_bag
+from ros2_projfusion.bag_io import open_bag, StaticTfBuffer
 from ros2_projfusion.conversions import (camera_info_to_intrinsics, image_to_rgb,
                                          pointcloud2_to_xyzi, stamp_to_ns)
 

@@ -1,22 +1,25 @@
-"""The head fixture (everything after the encoders), the reference-checkpoint converter and the
-end-to-end chain image + points → T after 3 steps, against tensors from the authors' code."""
+"""The head, the checkpoint converter and the end-to-end chain against the authors' code.
+
+The head fixture (everything after the encoders), the reference-checkpoint converter and the
+end-to-end chain image + points → T after 3 steps, against tensors from the authors' code.
+"""
 from __future__ import annotations
 
 import subprocess
 import sys
 
+from conftest import REPO_ROOT, require_shared
 import numpy as np
 import pytest
+from test_network import expected_convergence_confidence
 import torch
 
-from conftest import REPO_ROOT, require_shared
 from projfusion_core.calibrator import Calibrator
 from projfusion_core.checkpoint import (convert_reference_state_dict, load_checkpoint,
                                         load_state_dict_strict)
 from projfusion_core.config import load_model_config
 from projfusion_core.geometry import se3_exp
 from projfusion_core.models.projfusion import EncoderCache, ProjFusion
-from test_network import expected_convergence_confidence
 
 FIXTURES = "fixtures"
 
@@ -32,7 +35,7 @@ def fixtures() -> dict:
 
 
 def reference_checkpoint(fx: dict) -> dict:
-    """A reference-format checkpoint assembled from the three fixtures' state dicts."""
+    """Assemble a reference-format checkpoint from the three fixtures' state dicts."""
     model = {f"encoder.fnet_2d.module._net.{k}": v for k, v in fx["dino"]["state_dict"].items()}
     model |= {f"encoder.fnet_3d.module.{k}": v for k, v in fx["point"]["state_dict"].items()}
     model |= dict(fx["head"]["state_dict"])
@@ -55,7 +58,8 @@ def _cache(fx: dict) -> EncoderCache:
 def _K(fx: dict) -> torch.Tensor:
     ci = fx["head"]["camera_info"]
     K = torch.zeros(1, 3, 3)
-    K[0, 0, 0], K[0, 1, 1], K[0, 0, 2], K[0, 1, 2], K[0, 2, 2] = ci["fx"], ci["fy"], ci["cx"], ci["cy"], 1
+    K[0, 0, 0], K[0, 1, 1], K[0, 0, 2], K[0, 1, 2], K[0, 2, 2] = (ci["fx"], ci["fy"], ci["cx"],
+                                                                  ci["cy"], 1)
     return K
 
 
@@ -66,7 +70,8 @@ def test_converter_infers_the_fixture_architecture(converted, fixtures):
     assert cfg.point_encoder.depth == 2 and cfg.point_encoder.width == 384
     assert cfg.attention.num_heads == 6 and cfg.attention.head_dim == 64
     assert cfg.alignment.num_harmonics == 6 and abs(cfg.harmonic_omega0 - 0.33) < 1e-6
-    assert cfg.compat.translation_scale_quirk and cfg.compat.mirror_behind_camera and cfg.compat.index_grid
+    assert (cfg.compat.translation_scale_quirk and cfg.compat.mirror_behind_camera
+            and cfg.compat.index_grid)
     n_ref = len(reference_checkpoint(fixtures)["model"])
     assert report["mapped"] + len(report["unused"]) + len(report["constants"]) == n_ref
     # The harmonic constants the reference stores equal the ones we derive from the config.
@@ -86,7 +91,8 @@ def test_step1_intermediates(converted, fixtures):
     fx = fixtures["head"]
     inter = fx["intermediates_step1"]
     with torch.inference_mode():
-        xi, got = model.step(_cache(fixtures), fx["T_init"], _K(fixtures), return_intermediates=True)
+        xi, got = model.step(_cache(fixtures), fx["T_init"], _K(fixtures),
+                             return_intermediates=True)
     proj = got["proj"]
     torch.testing.assert_close(proj["xyz_cam"], inter["xyz_cam"], atol=1e-6, rtol=0)
     torch.testing.assert_close(proj["uv"], inter["proj_uv"], atol=1e-5, rtol=0)
@@ -145,7 +151,8 @@ def test_done_when_reference_checkpoint_to_three_extrinsics(fixtures, tmp_path):
     points = fixtures["point"]["input_points_m"][0].numpy()
     result = calibrator.calibrate(image, points, K, head["T_init"][0].numpy(), steps=3)
     for k in range(3):
-        np.testing.assert_allclose(result.per_step[k], head["T_steps"][0, k].numpy(), atol=2e-5, rtol=0)
+        np.testing.assert_allclose(result.per_step[k], head["T_steps"][0, k].numpy(), atol=2e-5,
+                                   rtol=0)
     # The confidence is the documented exp(−(‖ω‖/1° + ‖v‖/2.5 cm)) of the last update, here
     # recomputed from the REFERENCE's third ξ (≈ 3e-5: compared in log space, −log ≈ 10.4).
     # The chain reproduces that ξ to ~1e-5, i.e. −log(confidence) to ~1e-3.
@@ -166,7 +173,8 @@ def test_checkpoint_round_trip_and_strict_errors(tmp_path):
     state = dict(model.state_dict())
     state.pop("rot_head.out.weight")
     state["bogus.key"] = torch.zeros(1)
-    with pytest.raises(RuntimeError, match=r"missing keys.*rot_head\.out\.weight.*unexpected keys.*bogus\.key"):
+    with pytest.raises(RuntimeError, match=r"missing keys.*rot_head\.out\.weight"
+                                           r".*unexpected keys.*bogus\.key"):
         load_state_dict_strict(ProjFusion(cfg), state)
     with pytest.raises(FileNotFoundError, match="does not exist"):
         load_checkpoint(tmp_path / "nope.pt")

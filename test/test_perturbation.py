@@ -4,11 +4,11 @@ from __future__ import annotations
 import math
 import re
 
+from conftest import require_shared
 import numpy as np
 import pytest
 import torch
 
-from conftest import require_shared
 from projfusion_core import geometry as g
 from projfusion_core.data.perturbation import (PAPER_RANGES, perturb, read_gt_file,
                                                read_perturbation_file, sample_perturbation,
@@ -18,13 +18,15 @@ PROTOCOL = "data/projfusion_protocol"
 
 
 def _translation(xi: np.ndarray) -> np.ndarray:
-    """t of G = se3_exp(xi), i.e. V(ω)·v."""
+    """Return t of G = se3_exp(xi), i.e. V(ω)·v."""
     return g.se3_exp_np(xi)[..., :3, 3]
 
 
 def _cdf_max_of_row(z: np.ndarray) -> np.ndarray:
-    """CDF of max_k |x_k| / R for a ~ U[0, R] shared by the row and x_k ~ U[-a, a], k = 1..3:
-    P(A·M ≤ z) with M the max of 3 uniforms = 1.5 z − 0.5 z³."""
+    """CDF of max_k |x_k| / R for a ~ U[0, R] shared by the row and x_k ~ U[-a, a], k = 1..3.
+
+    P(A·M ≤ z) with M the max of 3 uniforms = 1.5 z − 0.5 z³.
+    """
     return 1.5 * z - 0.5 * z**3
 
 
@@ -134,7 +136,8 @@ def test_protocol_files_respect_paper_bounds(dirname):
     # v itself is NOT bounded by T (it is V⁻¹t), which shows the files hold log(G)
     assert np.abs(xi[:, 3:]).max() > trans_m
     if dirname == "kitti_r10_t0.5":
-        # the per-row shared magnitude fits the authors' draw (n = 9345; see test_sampler_distribution)
+        # the per-row shared magnitude fits the authors' draw (n = 9345; see
+        # test_sampler_distribution)
         assert _ks(np.abs(w).max(1) / math.radians(rot_deg), _cdf_max_of_row) < 0.03
         assert _ks(np.abs(t).max(1) / trans_m, _cdf_max_of_row) < 0.03
 
@@ -142,7 +145,8 @@ def test_protocol_files_respect_paper_bounds(dirname):
 def test_first_row_of_test_13():
     f = require_shared(f"{PROTOCOL}/kitti_r10_t0.5/test_13.txt")
     xi = read_perturbation_file(f)
-    np.testing.assert_array_equal(xi[0], [0.142036, -0.131417, 0.114980, -0.024958, 0.044128, 0.187832])
+    np.testing.assert_array_equal(xi[0], [0.142036, -0.131417, 0.114980,
+                                          -0.024958, 0.044128, 0.187832])
 
 
 def test_write_read_round_trip_reproduces_reference_format(tmp_path):
@@ -164,7 +168,8 @@ def test_write_read_round_trip_reproduces_reference_format(tmp_path):
     "content, lineno, expect",
     [
         ("0.1 0.2 0.3 0.4 0.5 0.6\n0.1 0.2 0.3 0.4 0.5\n", 2, "expected 6"),
-        ("0.1 0.2 0.3 0.4 0.5 0.6\n0.1 0.2 0.3 0.4 0.5 0.6\n0.1 0.2 abc 0.4 0.5 0.6\n", 3, "expected 6"),
+        ("0.1 0.2 0.3 0.4 0.5 0.6\n0.1 0.2 0.3 0.4 0.5 0.6\n0.1 0.2 abc 0.4 0.5 0.6\n", 3,
+         "expected 6"),
         ("0.1 0.2 0.3 0.4 0.5 nan\n", 1, "finite"),
     ],
 )

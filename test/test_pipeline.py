@@ -1,24 +1,25 @@
-"""CalibrationPipeline (frame → estimate, rejections with reasons, reset, non-finite guard),
-the params file loader and the overlay drawing."""
+"""CalibrationPipeline, the params file loader and the overlay drawing.
+
+The pipeline: frame → estimate, rejections with reasons, reset, non-finite guard.
+"""
 from __future__ import annotations
 
 import dataclasses
 import math
 import textwrap
 
+from conftest import REPO_ROOT
 import numpy as np
 import pytest
 
-from node_helpers import T_LIDAR_TO_CAM, make_tiny_checkpoint, synthetic_frame
-from projfusion_core.calibrator import Calibrator, CalibrationResult
+from node_helpers import make_tiny_checkpoint, synthetic_frame, T_LIDAR_TO_CAM
+from projfusion_core.calibrator import CalibrationResult, Calibrator
 from projfusion_core.overlay import depth_colors, draw_overlay
-from ros2_projfusion.conversions import CameraIntrinsics, camera_info_to_intrinsics
-from ros2_projfusion.params import (PARAM_SPECS, RUNTIME_PARAMS, PipelineParams,
-                                    load_params_file)
-from ros2_projfusion.pipeline import (REJECT_REASONS, CalibrationPipeline, Estimate,
-                                      FrameRejected, PipelineFrame, ThresholdFusion,
-                                      message_error_reason)
-from conftest import REPO_ROOT
+from ros2_projfusion.conversions import camera_info_to_intrinsics, CameraIntrinsics
+from ros2_projfusion.params import load_params_file, PARAM_SPECS, PipelineParams, RUNTIME_PARAMS
+from ros2_projfusion.pipeline import (CalibrationPipeline, Estimate, FrameRejected,
+                                      message_error_reason, PipelineFrame, REJECT_REASONS,
+                                      ThresholdFusion)
 
 MS = 1_000_000
 
@@ -39,8 +40,8 @@ def make_frame(stamp_ns=1_000 * MS, dt_ns=0, D=None, seed=0, **kw) -> PipelineFr
     intr = CameraIntrinsics(K=K, D=np.zeros(5) if D is None else np.asarray(D, float),
                             distortion_model="plumb_bob", width=image.shape[1],
                             height=image.shape[0], frame_id="cam_info_frame")
-    fields = dict(image=image, points=points, intrinsics=intr, image_stamp_ns=stamp_ns,
-                  points_stamp_ns=stamp_ns + dt_ns, camera_frame="cam", lidar_frame="velo")
+    fields = {"image": image, "points": points, "intrinsics": intr, "image_stamp_ns": stamp_ns,
+              "points_stamp_ns": stamp_ns + dt_ns, "camera_frame": "cam", "lidar_frame": "velo"}
     fields.update(kw)
     return PipelineFrame(**fields)
 
@@ -149,6 +150,7 @@ def test_custom_confidence_and_fusion(calibrator):
     seen = []
 
     class KeepFirst:
+
         def __init__(self):
             self.first = None
 
@@ -272,6 +274,7 @@ def test_non_finite_guard(pipeline, monkeypatch, bad):
 
 def test_non_finite_fusion_output_is_not_accepted(calibrator):
     class NaNFusion(ThresholdFusion):
+
         def update(self, estimate, confidence, stamp_ns):
             return np.full((4, 4), np.nan)
 
@@ -344,8 +347,11 @@ def test_from_frame_and_from_params(calibrator):
 
 
 def test_from_params_defaults_fitted_confidence_and_temporal_fusion(tmp_path):
-    """The defaults: the checkpoint's Calibrator inside a ConfidenceEstimator (8 hypotheses) and
-    the temporal fusion, whose accepted extrinsic starts at the initial one."""
+    """The defaults: a fitted confidence around the calibrator, and the temporal fusion.
+
+    The checkpoint's Calibrator inside a ConfidenceEstimator (8 hypotheses) and the temporal
+    fusion, whose accepted extrinsic starts at the initial one.
+    """
     import torch
 
     from projfusion_core.confidence import FEATURES, ConfidenceEstimator
@@ -480,7 +486,8 @@ def test_load_params_file_errors_name_key_and_file(tmp_path, body, needle):
 
 
 def test_use_compressed_topic():
-    assert PipelineParams(use_compressed=True).image_topic_resolved == "/camera/image_raw/compressed"
+    assert (PipelineParams(use_compressed=True).image_topic_resolved
+            == "/camera/image_raw/compressed")
     assert PipelineParams(use_compressed=True, image_topic="/a/compressed").image_topic_resolved \
         == "/a/compressed"
     assert PipelineParams().image_topic_resolved == "/camera/image_raw"

@@ -1,9 +1,12 @@
-"""The CalibrationPipeline with the windowed refinement (the default): wiring, acceptance, the
-gate, repeated frames and time jumps."""
+"""The CalibrationPipeline with the windowed refinement (the default).
+
+Wiring, acceptance, the gate, repeated frames and time jumps.
+"""
 from __future__ import annotations
 
 import math
 
+from conftest import REPO_ROOT
 import numpy as np
 import pytest
 
@@ -13,10 +16,9 @@ from projfusion_core.data.perturbation import perturb
 from projfusion_core.data.synthetic import SyntheticConfig
 from projfusion_core.geometry import calibration_errors
 from projfusion_core.refine.windowed import WindowedCalibrator
-from ros2_projfusion.params import PipelineParams, load_params_file
-from ros2_projfusion.pipeline import (CalibrationPipeline, PipelineFrame, RefinementGateAdapter,
-                                      load_calibrator)
-from conftest import REPO_ROOT
+from ros2_projfusion.params import load_params_file, PipelineParams
+from ros2_projfusion.pipeline import (CalibrationPipeline, load_calibrator, PipelineFrame,
+                                      RefinementGateAdapter)
 
 S = 100_000_000  # 100 ms in ns
 
@@ -33,8 +35,11 @@ def errors(T, T_gt):
 
 
 def test_defaults_refine_with_the_network_unwrapped(tmp_path):
-    """The shipped defaults: refinement on, the network asked 'auto', its calibrator not wrapped
-    in the K-hypothesis confidence (the refinement gives the confidence), the gate."""
+    """The shipped defaults: refinement on, the network asked 'auto', unwrapped, the gate.
+
+    The network's calibrator is not wrapped in the K-hypothesis confidence (the refinement gives
+    the confidence).
+    """
     from projfusion_core.calibrator import Calibrator
     shipped = load_params_file(REPO_ROOT / "config" / "calibration_node.yaml")
     assert shipped.refine_enabled and shipped.refine_network == "auto"
@@ -78,8 +83,10 @@ def test_started_at_the_truth_the_accepted_extrinsic_stays(drive):
 
 
 def test_a_repeated_frame_counts_once(drive):
-    """The same stamp three times (a calibrate_now on a stale frame): one window view, and the
-    gate does not move the accepted extrinsic on the repeats."""
+    """The same stamp three times (a calibrate_now on a stale frame): one window view.
+
+    And the gate does not move the accepted extrinsic on the repeats.
+    """
     d, frames = drive
     pipe = geometry_pipeline(d.T_gt, min_confidence=0.0)
     for i, f in enumerate(frames[:3]):
@@ -122,9 +129,11 @@ def test_refine_parameters_default_to_the_settings_defaults():
 
 
 def test_reset_during_a_calibration_resets_the_refiner_with_the_next_frame(drive):
-    """~/reset while a frame is refined: that frame is discarded, and the refiner's window and
-    verification are gone when the next frame is processed (never cleared under a running
-    update)."""
+    """~/reset while a frame is refined: that frame is discarded, the refiner reset.
+
+    The refiner's window and verification are gone when the next frame is processed (never
+    cleared under a running update).
+    """
     d, frames = drive
     pipe = geometry_pipeline(d.T_gt, min_confidence=0.0)
     for i, f in enumerate(frames[:2]):
@@ -157,7 +166,8 @@ def test_runtime_refinement_settings_apply(drive):
     est = pipe.process(PipelineFrame.from_frame(frames[4], stamp_ns=5 * S))
     assert est.refinement["frames"] == 2 and est.refinement["outcome"] == "evicted_oldest"
     with pytest.raises(ValueError, match="level_steps"):
-        pipe.configure_refinement(replace(pipe.refiner.settings, level_steps=((1, 0.1, 0.5, 0.05),)))
+        pipe.configure_refinement(replace(pipe.refiner.settings,
+                                          level_steps=((1, 0.1, 0.5, 0.05),)))
 
 
 def test_a_frame_without_edges_in_view_gives_no_evidence_and_is_counted():
@@ -177,8 +187,10 @@ def test_a_frame_without_edges_in_view_gives_no_evidence_and_is_counted():
 
 
 def _lying(frame, T_gt, T_claim):
-    """``frame`` with its points moved so that ``T_claim`` aligns them as ``T_gt`` aligns the
-    real ones: a view that says the extrinsic is ``T_claim``."""
+    """Return ``frame`` with its points moved: a view that says the extrinsic is ``T_claim``.
+
+    The points are moved so that ``T_claim`` aligns them as ``T_gt`` aligns the real ones.
+    """
     pts = np.asarray(frame.points, dtype=np.float64).copy()
     M = np.linalg.inv(T_claim) @ T_gt
     pts[:, :3] = pts[:, :3] @ M[:3, :3].T + M[:3, 3]
@@ -187,12 +199,15 @@ def _lying(frame, T_gt, T_claim):
 
 @pytest.mark.parametrize("backed", [True, False])
 def test_views_that_lie_do_not_move_the_accepted_extrinsic(drive, backed):
-    """Started at the truth, three good views, then a view whose points claim an extrinsic 8 cm
-    off, the gate without a deadband: the window's estimate leans towards it, but the other views
-    do not back the move — the accepted extrinsic stays exactly where it was (views_disagree).
+    """A view that lies does not move the accepted extrinsic: the other views do not back it.
+
+    Started at the truth, three good views, then a view whose points claim an extrinsic 8 cm off,
+    the gate without a deadband: the window's estimate leans towards it, but the other views do
+    not back the move — the accepted extrinsic stays exactly where it was (views_disagree).
     With the support check bypassed (``backed=False``: every move backed) the same frame moves
     it: the check is what holds it. (A small move backed by half of the views passes: the check
-    stops a single frame and a minority, not noise.)"""
+    stops a single frame and a minority, not noise.)
+    """
     d, frames = drive
     pipe = geometry_pipeline(d.T_gt, min_confidence=0.0, refine_deadband_sigma=0.0)
     if not backed:

@@ -6,9 +6,9 @@ when it is absent, and fail under ``CI=true``.
 from __future__ import annotations
 
 import os
+from pathlib import Path
 import struct
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -29,7 +29,8 @@ except ImportError:  # conftest not there: the same behaviour, locally
             pytest.skip(msg)
         return p
 
-from projfusion_core.data import kitti, nuscenes, opencalib, pcd, preprocessing as pp, real  # noqa: E402
+from projfusion_core.data import (kitti, nuscenes, opencalib, pcd,  # noqa: E402
+                                  preprocessing as pp, real)
 from projfusion_core.data.frame import Frame  # noqa: E402
 
 cv2 = pytest.importorskip("cv2")  # the loaders read PNG/JPEG through OpenCV
@@ -49,8 +50,10 @@ def frames(real_root) -> dict[str, Frame]:
 
 
 def in_image_fraction(frame: Frame, T=None) -> float:
-    """Fraction of the points with positive depth whose projection (with distortion, if any)
-    lands inside the image."""
+    """Fraction of the points with positive depth whose projection lands inside the image.
+
+    The projection is with distortion, if any.
+    """
     T = frame.T_gt if T is None else T
     uv, z = pp.project_points(frame.points, T, frame.K, frame.D, frame.distortion_model)
     pos = z > 0
@@ -260,8 +263,9 @@ class _FakeNuScenes:
         ego2global = np.asarray(calib["ego2global"])
         rec("calibrated_sensor", "cs_lidar", **pose(lidar2ego))
         rec("ego_pose", "ep_lidar", **pose(ego2global))
-        rec("sample_data", "sd_lidar", filename=calib["lidar_path"], calibrated_sensor_token="cs_lidar",
-            ego_pose_token="ep_lidar", timestamp=int(calib["timestamp"] * 1e6))
+        rec("sample_data", "sd_lidar", filename=calib["lidar_path"],
+            calibrated_sensor_token="cs_lidar", ego_pose_token="ep_lidar",
+            timestamp=int(calib["timestamp"] * 1e6))
         data = {"LIDAR_TOP": "sd_lidar"}
         for cam, c in calib["cameras"].items():
             cam2ego = np.asarray(c["cam2ego"])
@@ -270,8 +274,9 @@ class _FakeNuScenes:
             egoc2global = ego2global @ lidar2ego @ np.linalg.inv(lidar2cam) @ np.linalg.inv(cam2ego)
             rec("calibrated_sensor", f"cs_{cam}", camera_intrinsic=c["cam2img"], **pose(cam2ego))
             rec("ego_pose", f"ep_{cam}", **pose(egoc2global))
-            rec("sample_data", f"sd_{cam}", filename=c["img_path"], calibrated_sensor_token=f"cs_{cam}",
-                ego_pose_token=f"ep_{cam}", timestamp=int(c["timestamp"] * 1e6))
+            rec("sample_data", f"sd_{cam}", filename=c["img_path"],
+                calibrated_sensor_token=f"cs_{cam}", ego_pose_token=f"ep_{cam}",
+                timestamp=int(c["timestamp"] * 1e6))
             data[cam] = f"sd_{cam}"
         rec("sample", "s0", data=data, next="", prev="")
         self.scene = [{"name": "scene-0001", "first_sample_token": "s0"}]
@@ -286,7 +291,8 @@ def test_nuscenes_devkit_composition(real_root, camera):
     sample = nuscenes.NuScenesSample(root, camera=camera)
     ds = nuscenes.NuScenesDevkit(root, camera=camera, nusc=_FakeNuScenes(root, sample.calib))
     assert len(ds) == 1
-    T = ds.extrinsic(ds.nusc.get("sample_data", "sd_lidar"), ds.nusc.get("sample_data", f"sd_{camera}"))
+    T = ds.extrinsic(ds.nusc.get("sample_data", "sd_lidar"),
+                     ds.nusc.get("sample_data", f"sd_{camera}"))
     ref = np.asarray(sample.calib["cameras"][camera]["lidar2cam"])
     assert np.allclose(T, ref, atol=1e-5)
     if camera == "CAM_FRONT":
@@ -342,7 +348,8 @@ def test_pcd_ascii_and_lzf_give_the_same_kind_of_cloud(real_root):
         assert pts.dtype == np.float32 and pts.shape == (hdr.points, 4)
         assert np.isfinite(pts).all() and info["intensity_scale"] == 255.0
         r = np.linalg.norm(pts[:, :3], axis=1)
-        assert 0 < np.median(r) < 60 and r.max() < 300 and -30 < pts[:, 2].min() < 0 < pts[:, 2].max() < 40
+        assert (0 < np.median(r) < 60 and r.max() < 300
+                and -30 < pts[:, 2].min() < 0 < pts[:, 2].max() < 40)
         assert 0 <= pts[:, 3].min() and 0.5 < pts[:, 3].max() <= 1
         clouds[name] = pts
     a, b = clouds.values()
@@ -372,7 +379,7 @@ def test_pure_python_lzf_matches_native(real_root):
 
 
 def _literal_lzf(data: bytes) -> bytes:
-    """A valid LZF stream made only of literal runs (≤ 32 bytes each)."""
+    """Encode ``data`` as a valid LZF stream made only of literal runs (≤ 32 bytes each)."""
     out = bytearray()
     for i in range(0, len(data), 32):
         chunk = data[i:i + 32]
@@ -442,12 +449,14 @@ BAD_PCDS = {
     "corrupt_lzf": lambda r: (lambda b: b[:400] + bytes([0xff]) * 200 + b[600:])(
         (r / "opencalib/auto_calib_1/calib.pcd").read_bytes()),
     "truncated_ascii": lambda r: (r / "opencalib/manual_calib/0.pcd").read_bytes()[:5000],
-    "truncated_binary": lambda r: (b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
+    "truncated_binary": lambda r: (b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\n"
+                                   b"COUNT 1 1 1\n"
                                    b"WIDTH 10\nHEIGHT 1\nPOINTS 10\nDATA binary\n" + bytes(50)),
     "no_data_line": lambda r: b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\n",
     "bad_type": lambda r: b"FIELDS x y z\nSIZE 4 4 4\nTYPE F Q F\nPOINTS 0\nDATA ascii\n",
     "count_mismatch": lambda r: b"FIELDS x y z\nSIZE 4 4\nTYPE F F F\nPOINTS 0\nDATA ascii\n",
-    "not_a_number": lambda r: b"FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 1\nDATA ascii\n1 2 abc\n",
+    "not_a_number": lambda r: (b"FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 1\nDATA ascii\n"
+                               b"1 2 abc\n"),
 }
 
 

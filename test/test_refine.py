@@ -1,26 +1,28 @@
-"""The windowed geometric refinement (projfusion_core.refine): parametrisation, objective,
-window, search, covariance, the propose-and-verify policy and its gate."""
+"""The windowed geometric refinement (projfusion_core.refine).
+
+Parametrisation, objective, window, search, covariance, the propose-and-verify policy and its
+gate.
+"""
 from __future__ import annotations
 
 import math
 
+from conftest import require_shared
 import numpy as np
 import pytest
 
-from conftest import require_shared
 from projfusion_core.alignment_score import AlignmentScorer
 from projfusion_core.data.drives import spread_indices, synthetic_drive
 from projfusion_core.data.perturbation import perturb
 from projfusion_core.data.synthetic import SyntheticConfig
-from projfusion_core.fusion import RefinementGate, error_vector
+from projfusion_core.fusion import error_vector, RefinementGate
 from projfusion_core.geometry import calibration_errors, se3_exp_np
 from projfusion_core.refine.evidence import FrameEvidence, PyramidLevel, REFINE_LIDAR_KW
-from projfusion_core.refine.objective import WindowObjective, perturbation_matrices
-from projfusion_core.refine.search import (SearchSettings, _hessian_from, hessian_stencil,
-                                           refine_extrinsic, relative_error)
+from projfusion_core.refine.objective import perturbation_matrices, WindowObjective
+from projfusion_core.refine.search import (_hessian_from, hessian_stencil, refine_extrinsic,
+                                           relative_error, SearchSettings)
 from projfusion_core.refine.window import EvidenceWindow
-from projfusion_core.refine.windowed import (RefineSettings, WindowedCalibrator,
-                                             window_optimality)
+from projfusion_core.refine.windowed import RefineSettings, window_optimality, WindowedCalibrator
 
 
 def errors(T, T_gt):
@@ -68,8 +70,10 @@ def test_hessian_stencil_is_exact_on_a_quadratic():
 
 # ------------------------------------------------------------------------------ objective
 def test_objective_equals_the_alignment_scorer_on_one_frame(drive):
-    """The window objective of one frame at full resolution is the AlignmentScorer's score of
-    the same edges and edge map (up to the 1/255 steps of the stored map)."""
+    """The window objective of one frame at full resolution is the AlignmentScorer's score.
+
+    The score of the same edges and edge map (up to the 1/255 steps of the stored map).
+    """
     d, frames = drive
     f = frames[0]
     lv = (PyramidLevel(1, 0.5, 0),)
@@ -164,8 +168,10 @@ def test_refinement_of_a_synthetic_drive_shrinks_the_error(drive):
 
 
 def test_a_direction_without_data_keeps_the_prior_value(drive):
-    """With a prior far stronger than the data no direction is constrained: the result is the
-    prior's extrinsic exactly, whatever the search found."""
+    """With a prior far stronger than the data no direction is constrained.
+
+    The result is the prior's extrinsic exactly, whatever the search found.
+    """
     d, frames = drive
     T0 = perturb(d.T_gt, XI)
     ev = [FrameEvidence(frames[0].image, frames[0].points, frames[0].K, T0)]
@@ -240,9 +246,12 @@ class _TruthNetwork:
 
 
 def test_a_proposal_is_taken_only_within_twice_the_bounds(drive):
-    """The truth proposed from 6° / 40 cm off wins at every level and is taken; proposed from
-    12° off (beyond 2 × max_rot_deg = 10°, the network's range) it is refused unscored — a
-    single view once took a network answer 7 m away because its coarse map preferred it."""
+    """A proposal is taken only within twice the bounds.
+
+    The truth proposed from 6° / 40 cm off wins at every level and is taken; proposed from 12° off
+    (beyond 2 × max_rot_deg = 10°, the network's range) it is refused unscored — a single view once
+    took a network answer 7 m away because its coarse map preferred it.
+    """
     d, frames = drive
     f = frames[0]
     near = se3_exp_np(np.array([0.0, math.radians(6.0), 0.0, 0.4, 0.0, 0.0])) @ d.T_gt
@@ -254,12 +263,15 @@ def test_a_proposal_is_taken_only_within_twice_the_bounds(drive):
 
 
 def test_the_refinement_from_the_reference_stays_on_the_real_drive():
-    """The shared real KITTI drive: started at the reference calibration, ten views spread over
-    the drive keep the estimate near it (measured 0.26° / 2.4 cm: the edge objective's optimum
-    on this drive lies ~0.2° in roll from the reference); from a fixed 2° / 10 cm start the
-    error shrinks to L2. (Nine views join the window as evidence, the tenth is an update: one
-    global refinement of the full window, what the per-frame updates end in. The evidence is
-    cropped once, around the 2° / 10 cm start; the objective is exact within 15° of the crop.)"""
+    """The shared real KITTI drive: the estimate stays near the reference, and converges to it.
+
+    Started at the reference calibration, ten views spread over the drive keep the estimate near it
+    (measured 0.26° / 2.4 cm: the edge objective's optimum on this drive lies ~0.2° in roll from the
+    reference); from a fixed 2° / 10 cm start the error shrinks to L2. (Nine views join the window
+    as evidence, the tenth is an update: one global refinement of the full window, what the
+    per-frame updates end in. The evidence is cropped once, around the 2° / 10 cm start; the
+    objective is exact within 15° of the crop.)
+    """
     from projfusion_core.data.kitti import KittiOdometry
     ds = KittiOdometry(require_shared("data/sequences/kitti_raw_2011_09_26"))
     idx = spread_indices(len(ds), 10, np.random.default_rng(0))
@@ -326,9 +338,12 @@ def test_refinement_gate_deadband_rate_limit_and_floor():
 
 
 def test_refinement_gate_moves_only_where_the_support_backs_the_step():
-    """``support(T_new, T_accepted)`` is asked with the rate-limited step; a move it does not
-    back is refused (views_disagree) and the accepted extrinsic stays; estimates inside the
-    deadband are confirmed without asking."""
+    """The gate moves only where ``support`` backs the step.
+
+    ``support(T_new, T_accepted)`` is asked with the rate-limited step; a move it does not back is
+    refused (views_disagree) and the accepted extrinsic stays; estimates inside the deadband are
+    confirmed without asking.
+    """
     T0 = np.eye(4)
     cov = np.diag([0.01 ** 2] * 3 + [math.radians(0.1) ** 2] * 3)
     far = se3_exp_np(np.array([0, 0, 0, 0.2, 0, 0]))
@@ -353,8 +368,10 @@ def test_refinement_gate_moves_only_where_the_support_backs_the_step():
 
 
 def _lying_evidence(wc, f, T_gt, T_claim, stamp_ns):
-    """The evidence of frame ``f`` with its points moved so that ``T_claim`` aligns them as
-    ``T_gt`` aligns the real ones: a view whose own optimum is ``T_claim``."""
+    """Return the evidence of a view of frame ``f`` whose own optimum is ``T_claim``.
+
+    Its points are moved so that ``T_claim`` aligns them as ``T_gt`` aligns the real ones.
+    """
     pts = np.asarray(f.points, dtype=np.float64).copy()
     M = np.linalg.inv(T_claim) @ T_gt
     pts[:, :3] = pts[:, :3] @ M[:3, :3].T + M[:3, 3]
@@ -362,9 +379,12 @@ def _lying_evidence(wc, f, T_gt, T_claim, stamp_ns):
 
 
 def test_window_support_needs_most_views_and_more_than_the_newest(drive):
-    """Views rendered at the truth back a move from 1.7°/9 cm off towards the truth and not the
-    way back; a newest view that claims the wrong extrinsic backs its claim alone (half of a
-    two-view window), which is not enough: the other view must too."""
+    """Window support needs most views, and more than the newest one.
+
+    Views rendered at the truth back a move from 1.7°/9 cm off towards the truth and not the way
+    back; a newest view that claims the wrong extrinsic backs its claim alone (half of a two-view
+    window), which is not enough: the other view must too.
+    """
     d, frames = drive
     T_gt = d.T_gt
     T_off = perturb(T_gt, XI)

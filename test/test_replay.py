@@ -1,5 +1,7 @@
-"""``replay``: bags of make_bag (MCAP and sqlite3), of another rosbags writer, a plain MCAP file
-written with mcap_ros2, and broken bags (truncated, missing CameraInfo, wrong type).
+"""Tests of ``replay`` on good and broken bags.
+
+Bags of make_bag (MCAP and sqlite3), of another rosbags writer, a plain MCAP file written with
+mcap_ros2, and broken bags (truncated, missing CameraInfo, wrong type).
 
 The model is a tiny random checkpoint (or a scripted calibrator): these tests check the plumbing
 and the metrics, not the accuracy. The metrics are checked against expectations computed here,
@@ -13,16 +15,16 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+from pathlib import Path
 import shutil
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from node_helpers import make_tiny_checkpoint
-from projfusion_core.data.synthetic import SyntheticConfig, generate_frame
+from projfusion_core.data.synthetic import generate_frame, SyntheticConfig
 from projfusion_core.evaluate import METRIC_KEYS
 from ros2_projfusion import make_bag, replay
 from ros2_projfusion.conversions import matrix_to_transform_fields
@@ -62,7 +64,7 @@ def rot_exp(w) -> np.ndarray:
 
 
 def rot_log(R) -> np.ndarray:
-    """The rotation vector of R (angles below 170°)."""
+    """Return the rotation vector of R (angles below 170°)."""
     th = float(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)))
     assert th < np.radians(170.0)
     v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2
@@ -91,7 +93,7 @@ def euler_R(a, b, c) -> np.ndarray:
 
 
 def R_euler(R) -> np.ndarray:
-    """[a, b, c] with R = Rz(c)·Ry(b)·Rx(a), |b| < 90°."""
+    """Return [a, b, c] with R = Rz(c)·Ry(b)·Rx(a), |b| < 90°."""
     return np.array([np.arctan2(R[2, 1], R[2, 2]), np.arctan2(-R[2, 0], np.hypot(R[0, 0], R[1, 0])),
                      np.arctan2(R[1, 0], R[0, 0])])
 
@@ -125,10 +127,13 @@ def rigid(euler_xyz_deg=(0.0, 0.0, 0.0), t_cm=(0.0, 0.0, 0.0)) -> np.ndarray:
 
 
 def expected_errors(T_est, T_gt) -> dict:
-    """The definition documented by ``calibration_errors``, computed here: ΔT = T_est·T_gt⁻¹;
-    rotation error = ΔR's extrinsic x-y-z Euler angles (degrees), translation error = ΔT's
-    translation (cm); "RMSE" = the 3-vector's L2 norm, "MAE" = the mean of its absolute values;
-    L1: rot < 1° and trans < 2.5 cm, L2: rot < 2° and trans < 5 cm (on the norms)."""
+    """Compute the errors by the definition documented by ``calibration_errors``.
+
+    ΔT = T_est·T_gt⁻¹; rotation error = ΔR's extrinsic x-y-z Euler angles (degrees), translation
+    error = ΔT's translation (cm); "RMSE" = the 3-vector's L2 norm, "MAE" = the mean of its
+    absolute values; L1: rot < 1° and trans < 2.5 cm, L2: rot < 2° and trans < 5 cm (on the
+    norms).
+    """
     T_est, T_gt = np.asarray(T_est, np.float64), np.asarray(T_gt, np.float64)
     dR = T_est[:3, :3] @ T_gt[:3, :3].T
     dt = T_est[:3, 3] - dR @ T_gt[:3, 3]
@@ -151,16 +156,19 @@ def se3_log(T) -> np.ndarray:
 
 
 def expected_confidence(T_before, T_after) -> float:
-    xi = se3_log(np.asarray(T_after, np.float64) @ np.linalg.inv(T_before))  # T_after = exp(ξ)·T_before
+    # T_after = exp(ξ)·T_before
+    xi = se3_log(np.asarray(T_after, np.float64) @ np.linalg.inv(T_before))
     return float(np.exp(-(np.linalg.norm(xi[:3]) / CONF_ROT_RAD
                           + np.linalg.norm(xi[3:]) / CONF_TRANS_M)))
 
 
 def protocol_inits(T_gt, seed, n, max_deg, max_m) -> list[np.ndarray]:
-    """``n`` initial extrinsics ``G·T_gt`` drawn as the protocol of
-    ``projfusion_core.data.perturbation`` documents (one draw at a time from
+    """Draw ``n`` initial extrinsics ``G·T_gt`` as the perturbation protocol documents.
+
+    The protocol of ``projfusion_core.data.perturbation`` (one draw at a time from
     ``default_rng(seed)``, in the order a, b, ω, t): a ~ U[0, R], b ~ U[0, T],
-    ω_k ~ U[−a, a], t_k ~ U[−b, b], G = [exp(ω^) | t]."""
+    ω_k ~ U[−a, a], t_k ~ U[−b, b], G = [exp(ω^) | t].
+    """
     rng = np.random.default_rng(seed)
     out = []
     for _ in range(n):
@@ -202,7 +210,7 @@ def bags(work):
 
 @pytest.fixture
 def estimates(monkeypatch):
-    """The estimates of every frame, as the pipeline returned them to replay."""
+    """Return the estimates of every frame, as the pipeline returned them to replay."""
     from ros2_projfusion.pipeline import CalibrationPipeline
     seen = []
     real = CalibrationPipeline.process
@@ -224,9 +232,11 @@ def small_frames(n, seed=20):
 
 
 def write_params(path, steps=2, **entries):
-    """The node's params file: the network's per-frame path (no windowed refinement), one
-    hypothesis and no temporal fusion (every estimate accepted) unless ``entries`` say
-    otherwise."""
+    """Write the node's params file.
+
+    The network's per-frame path (no windowed refinement), one hypothesis and no temporal fusion
+    (every estimate accepted) unless ``entries`` say otherwise.
+    """
     entries = {"refine.enabled": False, "confidence_hypotheses": 1, "fusion.window_size": 1,
                **entries}
     lines = ["projfusion_calibrator:", "  ros__parameters:", f"    steps: {steps}",
@@ -254,8 +264,11 @@ def read_summary(out_dir):
 
 
 def check_metrics(summary, rows, ests, T_gt, steps, convergence_confidence=True):
-    """summary.json and results.csv against errors recomputed here from the ground truth
-    ``T_gt`` (what the test put into the bag) and the estimates the pipeline returned."""
+    """Check summary.json and results.csv against errors recomputed here.
+
+    Recomputed from the ground truth ``T_gt`` (what the test put into the bag) and the estimates
+    the pipeline returned.
+    """
     assert summary["frames"] == len(rows) == len(ests) and summary["samples"] == len(rows)
     assert len(summary["per_step"]) == steps
     for row, est in zip(rows, ests):
@@ -391,8 +404,10 @@ def test_one_pipeline_per_bag_and_a_start_per_frame(work, bags, checkpoint, monk
 
 
 class _ScriptedCalibrator:
-    """A fake calibrator: frame k's estimate and confidence are ``script[k]``; the estimate is
-    one 4×4 (the same after every step) or a list of one 4×4 per step."""
+    """A fake calibrator: frame k's estimate and confidence are ``script[k]``.
+
+    The estimate is one 4×4 (the same after every step) or a list of one 4×4 per step.
+    """
 
     def __init__(self, script):
         self.script = list(script)
@@ -421,9 +436,12 @@ SCRIPTED_ERRORS = [
 
 
 def test_replay_metrics_match_errors_known_by_construction(work, bags):
-    """A scripted calibrator whose every per-step estimate is a known rigid offset D of the
-    bag's rig (T_est = D·T_gt): the per-frame errors, L1/L2 and the per-step means/stds in
-    results.csv and summary.json are those of D."""
+    """Every per-step estimate is a known rigid offset D of the rig: the metrics are D's.
+
+    A scripted calibrator whose every per-step estimate is a known rigid offset D of the bag's
+    rig (T_est = D·T_gt): the per-frame errors, L1/L2 and the per-step means/stds in results.csv
+    and summary.json are those of D.
+    """
     from ros2_projfusion.params import load_params_file
     steps = 2
     script = [([rigid(e, t) @ RIG_T for e, t in frame], conf)
@@ -441,7 +459,8 @@ def test_replay_metrics_match_errors_known_by_construction(work, bags):
         r, tr = float(np.linalg.norm(e)), float(np.linalg.norm(t))
         return {"rot_rmse_deg": r, "rot_mae_deg": float(np.abs(e).mean()),
                 "trans_rmse_cm": tr, "trans_mae_cm": float(np.abs(t).mean()),
-                "L1": r < L1_ROT_DEG and tr < L1_TRANS_CM, "L2": r < L2_ROT_DEG and tr < L2_TRANS_CM}
+                "L1": r < L1_ROT_DEG and tr < L1_TRANS_CM,
+                "L2": r < L2_ROT_DEG and tr < L2_TRANS_CM}
 
     want = [[known(*d) for d in frame] for frame in SCRIPTED_ERRORS]
     # the construction straddles the thresholds: step 1 has L1 0/2 and L2 1/2, step 2 1/2, 2/2
@@ -474,9 +493,12 @@ def test_replay_metrics_match_errors_known_by_construction(work, bags):
 
 
 def test_replay_with_the_temporal_fusion_reports_the_accepted_extrinsic(work, capsys):
-    """Windowed fusion: results.csv has the raw and the accepted extrinsic of every frame;
-    summary.json counts the accepted frames and gives the accepted extrinsic's error after
-    every frame, starting at the initial extrinsic."""
+    """Windowed fusion: the results report the raw and the accepted extrinsic.
+
+    results.csv has the raw and the accepted extrinsic of every frame; summary.json counts the
+    accepted frames and gives the accepted extrinsic's error after every frame, starting at the
+    initial extrinsic.
+    """
     from ros2_projfusion.params import load_params_file
 
     n = 8
@@ -576,8 +598,11 @@ def test_replay_without_ground_truth_gives_null_metrics(work, bags, checkpoint, 
 
 # ------------------------------------------------------------------------------ another writer
 def write_other_bag(path, frames, *, camera_info=True, points_type="sensor_msgs/msg/PointCloud2"):
-    """A rosbag2 (sqlite3, version 8) written with rosbags directly: own topic names and frame
-    ids, bgr8 images, a padded point layout, /tf_static in the LiDAR ← camera direction."""
+    """Write a rosbag2 (sqlite3, version 8) with rosbags directly.
+
+    Own topic names and frame ids, bgr8 images, a padded point layout, /tf_static in the
+    LiDAR ← camera direction.
+    """
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
     ts = get_typestore(Stores.ROS2_JAZZY)
@@ -652,8 +677,8 @@ def _quat(R):
     return matrix_to_transform_fields(np.block([[R, np.zeros((3, 1))], [np.zeros((1, 3)), 1]]))[1]
 
 
-OTHER_TOPICS = dict(image_topic="/front/image_color", camera_info_topic="/front/info",
-                    points_topic="/velodyne_points")
+OTHER_TOPICS = {"image_topic": "/front/image_color", "camera_info_topic": "/front/info",
+                "points_topic": "/velodyne_points"}
 
 
 @pytest.fixture(scope="module")

@@ -1,18 +1,19 @@
-"""The shipped defaults end to end: config/calibration_node.yaml unchanged (the shipped model,
-refinement with network 'auto', the gate at min_confidence 0.5) replaying a multi-frame bag of a
-rig off nominal, from an extrinsic 1°/4 cm off. The errors are computed here from the drive's
-known rig and the accepted extrinsic replay wrote per frame. (The shipped network answers its
-training rig, 0.3 m from this one: with the refinement's prior at a taken proposal, this drive
-stayed 20-35 cm off.)"""
+"""The shipped defaults end to end, on a bag of a rig off nominal.
+
+config/calibration_node.yaml unchanged (the shipped model, refinement with network 'auto', the gate
+at min_confidence 0.5) replaying a multi-frame bag of a rig off nominal, from an extrinsic 1°/4 cm
+off. The errors are computed here from the drive's known rig and the accepted extrinsic replay wrote
+per frame. (The shipped network answers its training rig, 0.3 m from this one: with the refinement's
+prior at a taken proposal, this drive stayed 20-35 cm off.)
+"""
 from __future__ import annotations
 
 import csv
 import math
 
+from conftest import REPO_ROOT
 import numpy as np
 import yaml
-
-from conftest import REPO_ROOT
 
 SEED, FRAMES, SIZE = 500, 8, (621, 188)
 

@@ -1,23 +1,26 @@
-"""Parameter sweeps (``projfusion-replay --sweep``): the grid, the ranking rule, the figures of a
-combination, resuming, the best params file's round trip, and a small sweep end to end whose
-best row replay reproduces. Report and overlay images: what they draw, where."""
+"""Parameter sweeps (``projfusion-replay --sweep``), and the report and overlay images.
+
+The grid, the ranking rule, the figures of a combination, resuming, the best params file's round
+trip, and a small sweep end to end whose best row replay reproduces. Report and overlay images:
+what they draw, where.
+"""
 from __future__ import annotations
 
 import csv
 import json
 import math
 
+from conftest import REPO_ROOT
 import numpy as np
 import pytest
 import yaml
 
-from conftest import REPO_ROOT
 from node_helpers import make_tiny_checkpoint
-from projfusion_core.plots import Panel, Series, nice_ticks, render_report
+from projfusion_core.plots import nice_ticks, Panel, render_report, Series
 from ros2_projfusion import make_bag, replay
-from ros2_projfusion.params import PipelineParams, load_params_file
-from ros2_projfusion.sweep import (RANKING, Run, aggregate, combination_name, expand_grid,
-                                   parse_sweep, plan_runs, rank, run_one, write_best_params)
+from ros2_projfusion.params import load_params_file, PipelineParams
+from ros2_projfusion.sweep import (aggregate, combination_name, expand_grid, parse_sweep, plan_runs,
+                                   rank, RANKING, Run, run_one, write_best_params)
 
 SHIPPED = REPO_ROOT / "config" / "calibration_node.yaml"
 
@@ -105,8 +108,8 @@ def test_best_params_round_trip_shipped_flat_and_none(tmp_path):
     rest = {k: v for k, v in load_params_file(SHIPPED).to_ros_dict().items() if k not in combo}
     assert {k: got.to_ros_dict()[k] for k in rest} == rest      # nothing else changed
     flat = tmp_path / "flat.yaml"
-    flat.write_text(yaml.safe_dump({"/**": {"ros__parameters": {"refine.min_views": 2,
-                                                                 "steps": 2}}}))
+    flat.write_text(yaml.safe_dump(
+        {"/**": {"ros__parameters": {"refine.min_views": 2, "steps": 2}}}))
     best = write_best_params(flat, {"refine.min_views": 4}, tmp_path / "best_flat.yaml")
     section = yaml.safe_load(best.read_text())["/**"]["ros__parameters"]
     assert section == {"refine.min_views": 4, "steps": 2}        # kept flat, not duplicated
@@ -195,8 +198,11 @@ def test_nice_ticks_are_round_and_cover_the_range():
 
 
 def test_the_report_draws_each_series_where_its_values_are():
-    """A constant series at 1.0 on a 0..2 axis is a horizontal line of its colour halfway up
-    the plot box; a series broken by a missing value leaves a gap; markers are dots."""
+    """The report draws each series where its values are.
+
+    A constant series at 1.0 on a 0..2 axis is a horizontal line of its colour halfway up the plot
+    box; a series broken by a missing value leaves a gap; markers are dots.
+    """
     x = list(range(21))
     line = Series("one", x, [1.0] * 21, color=(255, 0, 0))
     gap = Series("gap", x, [0.5 if i != 10 else None for i in x], color=(0, 0, 255))
@@ -224,9 +230,12 @@ def test_the_report_draws_each_series_where_its_values_are():
 
 
 def test_edge_crops_find_the_edge_and_the_panel_shows_the_error():
-    """A wall 20 m away with a box 8 m in front of it in one corner of the view: the crop with
-    the most LiDAR edge points is around the box; the rows of a panel differ where the points
-    of an extrinsic 10 cm off fall, and only there."""
+    """Edge crops find the edge, and the panel shows the error.
+
+    A wall 20 m away with a box 8 m in front of it in one corner of the view: the crop with the
+    most LiDAR edge points is around the box; the rows of a panel differ where the points of an
+    extrinsic 10 cm off fall, and only there.
+    """
     from projfusion_core.overlay import comparison_panel, edge_crops, edge_points
     w, h = 320, 160
     K = np.array([[200.0, 0, w / 2], [0, 200.0, h / 2], [0, 0, 1]])

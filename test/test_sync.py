@@ -317,7 +317,7 @@ def test_reset_and_argument_validation():
     sync.add_image(T0, "i")
     sync.reset()
     assert sync.stats()["pending_images"] == 0
-    for kw in (dict(slop_s=-1), dict(queue_size=0), dict(max_lateness_s=-0.1),
-               dict(loop_threshold_s=0)):
+    for kw in ({"slop_s": -1}, {"queue_size": 0}, {"max_lateness_s": -0.1},
+               {"loop_threshold_s": 0}):
         with pytest.raises(ValueError):
             FrameSynchronizer(**kw)

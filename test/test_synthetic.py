@@ -1,4 +1,7 @@
-"""Tests of the procedural street world (small images, reduced LiDAR: the whole file runs in seconds)."""
+"""Tests of the procedural street world.
+
+Small images, reduced LiDAR: the whole file runs in seconds.
+"""
 from __future__ import annotations
 
 import dataclasses
@@ -8,13 +11,13 @@ import numpy as np
 import pytest
 
 from projfusion_core.data.frame import Frame
-from projfusion_core.data.synthetic import (
-    MAT_MARKING, MAT_ROAD, MAT_VERGE, SyntheticConfig, SyntheticWorld, generate_frame,
-    nominal_extrinsic, scale_intrinsics,
-)
+from projfusion_core.data.synthetic import (generate_frame, MAT_MARKING, MAT_ROAD, MAT_VERGE,
+                                            nominal_extrinsic, scale_intrinsics, SyntheticConfig,
+                                            SyntheticWorld)
 
 # 320×96 image with K scaled from the KITTI-like default, HDL-64 beams at a coarse 0.5° azimuth step
-SMALL = dataclasses.replace(SyntheticConfig.kitti().with_image_size(320, 96), lidar_azimuth_step_deg=0.5)
+SMALL = dataclasses.replace(SyntheticConfig.kitti().with_image_size(320, 96),
+                            lidar_azimuth_step_deg=0.5)
 
 
 def _log_rotation(R):
@@ -140,13 +143,17 @@ def test_lidar_projects_onto_same_surface(frame_depth):
 
 
 def test_exact_rays_through_projected_points():
-    """Cast camera rays through the exact projections of LiDAR points: same depth up to range noise."""
+    """Cast camera rays through the exact projections of LiDAR points.
+
+    Same depth up to range noise.
+    """
     world = SyntheticWorld(SMALL)
     sc = world.scene(21)
     pts, ring, mat = sc.scan()
     K = SMALL.camera_matrix()
     uv, z, front = _project(pts, sc.T_cl, K)
-    inside = front & (uv[:, 0] >= 0) & (uv[:, 0] <= SMALL.width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= SMALL.height - 1)
+    inside = (front & (uv[:, 0] >= 0) & (uv[:, 0] <= SMALL.width - 1) & (uv[:, 1] >= 0)
+              & (uv[:, 1] <= SMALL.height - 1))
     sel = np.flatnonzero(inside)[::3]
     o, d = sc.camera_rays(uv[sel], K)
     t, ids = sc.cast(o, d)
@@ -157,7 +164,8 @@ def test_exact_rays_through_projected_points():
 
 
 def test_beam_geometry():
-    cfg = dataclasses.replace(SyntheticConfig.kitti(), lidar_azimuth_step_deg=1.0, render_image=False)
+    cfg = dataclasses.replace(SyntheticConfig.kitti(), lidar_azimuth_step_deg=1.0,
+                              render_image=False)
     f = generate_frame(4, cfg)
     p = f.points
     beams = np.array(cfg.beam_elevations_deg())
@@ -167,7 +175,8 @@ def test_beam_geometry():
     ring = f.meta["point_ring"]
     assert np.abs(el - beams[ring]).max() < 0.01
     assert np.abs(beams[None, :] - el[:, None]).min(1).max() < 0.01
-    assert set(np.unique(ring)) >= set(np.flatnonzero(beams < -1.0))  # every down beam hits the ground
+    # every down beam hits the ground
+    assert set(np.unique(ring)) >= set(np.flatnonzero(beams < -1.0))
     assert len(np.unique(ring)) >= 60
     assert el.min() > -24.8 - 0.01 and el.max() < 2.0 + 0.01
     assert r.max() <= cfg.lidar_max_range and r.min() >= cfg.lidar_min_range - 0.1
@@ -189,7 +198,8 @@ def test_beam_geometry():
 
 
 def test_hdl32_preset():
-    cfg = dataclasses.replace(SyntheticConfig.nuscenes(), lidar_azimuth_step_deg=1.0, render_image=False)
+    cfg = dataclasses.replace(SyntheticConfig.nuscenes(), lidar_azimuth_step_deg=1.0,
+                              render_image=False)
     assert cfg.width == 1600 and cfg.height == 900 and abs(cfg.fx - 1266) < 1
     f = generate_frame(2, cfg)
     beams = cfg.beam_elevations_deg()
@@ -215,14 +225,17 @@ def test_any_resolution_same_scene_and_scan():
     full = SyntheticConfig.kitti()
     small = full.with_image_size(224, 112)
     assert np.isclose(small.fx, full.fx * 224 / 1242) and np.isclose(small.fy, full.fy * 112 / 375)
-    assert np.allclose(small.camera_matrix(), scale_intrinsics(full.camera_matrix(), 224 / 1242, 112 / 375))
+    assert np.allclose(small.camera_matrix(),
+                       scale_intrinsics(full.camera_matrix(), 224 / 1242, 112 / 375))
     sc_small = SyntheticWorld(dataclasses.replace(small, lidar_azimuth_step_deg=1.0)).scene(9)
     sc_full = SyntheticWorld(dataclasses.replace(full, lidar_azimuth_step_deg=1.0)).scene(9)
     assert np.array_equal(sc_small.T_cl, sc_full.T_cl)
-    assert np.array_equal(sc_small.scan()[0], sc_full.scan()[0])  # scan is independent of the image size
+    # scan is independent of the image size
+    assert np.array_equal(sc_small.scan()[0], sc_full.scan()[0])
     img, depth = sc_small.render(return_depth=True)
     assert img.shape == (112, 224, 3) and depth.shape == (112, 224)
-    # rendering with an arbitrary K: pixel (c + 2a) of a 2x zoom sees the ray of pixel (c + a) of the plain one
+    # rendering with an arbitrary K: pixel (c + 2a) of a 2x zoom sees the ray of pixel (c + a) of
+    # the plain one
     K = np.array([[120.0, 0, 112], [0, 120.0, 56], [0, 0, 1]])
     Kz = K.copy()
     Kz[0, 0] = Kz[1, 1] = 240.0
@@ -239,4 +252,5 @@ def test_large_and_negative_seeds_are_distinct_scenes():
     world = SyntheticWorld(SMALL)
     T = [world.scene(s).T_cl for s in (5, 5 + 2 ** 32, -5, 2 ** 40 + 5)]
     assert len({t.tobytes() for t in T}) == 4
-    assert generate_frame(2 ** 32 + 1, dataclasses.replace(SMALL, scan_lidar=False)).frame_id == f"synthetic/seed={2 ** 32 + 1}"
+    frame = generate_frame(2 ** 32 + 1, dataclasses.replace(SMALL, scan_lidar=False))
+    assert frame.frame_id == f"synthetic/seed={2 ** 32 + 1}"

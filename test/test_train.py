@@ -1,6 +1,9 @@
-"""Training: the targets take the start to the ground truth (exp(ξ*)·T_init = T_gt); smoke
-tests: the loss falls on a fixed batch; a run checkpoints, resumes, and runs as two DDP
-processes (gloo) through torchrun."""
+"""Training: the targets, and smoke tests of the loss, checkpoints, resume and DDP.
+
+The targets take the start to the ground truth (exp(ξ*)·T_init = T_gt); smoke tests: the loss
+falls on a fixed batch; a run checkpoints, resumes, and runs as two DDP processes (gloo) through
+torchrun.
+"""
 from __future__ import annotations
 
 import os
@@ -8,17 +11,17 @@ import socket
 import subprocess
 import sys
 
+from conftest import REPO_ROOT
 import numpy as np
 import pytest
 import torch
 import yaml
 
-from conftest import REPO_ROOT
 from projfusion_core.config import load_model_config
 from projfusion_core.data.dataset import PerturbedSamples, prepare_frame, sample_seed
-from projfusion_core.data.synthetic import SyntheticConfig, generate_frame
+from projfusion_core.data.synthetic import generate_frame, SyntheticConfig
 from projfusion_core.models.projfusion import ProjFusion
-from projfusion_core.train import lr_factor, load_train_config, train, train_step, TrainConfig
+from projfusion_core.train import load_train_config, lr_factor, train, train_step, TrainConfig
 
 TINY_MODEL = {
     "name": "tiny_test", "image_size": [56, 112],
@@ -28,14 +31,17 @@ TINY_MODEL = {
     "attention": {"num_heads": 2, "head_dim": 16}, "aggregation": {"planes": 8},
     "head": {"hidden": [32, 32]},
 }
-SMALL_WORLD = dict(lidar_azimuth_step_deg=0.6)
+SMALL_WORLD = {"lidar_azimuth_step_deg": 0.6}
 
 
 @pytest.fixture(autouse=True)
 def _restore_torch_threads():
-    """The tests below train with one torch thread (a tiny model: on a 2-core machine shared
-    with other jobs, two threads ran it ~6× slower, in CPU time too); train() sets the count
-    process-wide, so it is put back after each test."""
+    """Put the torch thread count back after each test.
+
+    The tests below train with one torch thread (a tiny model: on a 2-core machine shared with
+    other jobs, two threads ran it ~6× slower, in CPU time too); train() sets the count
+    process-wide, so it is put back after each test.
+    """
     n = torch.get_num_threads()
     yield
     torch.set_num_threads(n)
@@ -53,8 +59,10 @@ BATCH = 8
 
 @pytest.fixture(scope="module")
 def fixed_batch(tiny_model_yaml):
-    """One training batch of PerturbedSamples (what ``train`` feeds ``train_step``): 8 items
-    cycling over 2 synthetic frames, perturbed up to 10° / 0.5 m."""
+    """One training batch of PerturbedSamples (what ``train`` feeds ``train_step``).
+
+    8 items cycling over 2 synthetic frames, perturbed up to 10° / 0.5 m.
+    """
     cfg = load_model_config(tiny_model_yaml)
     world = SyntheticConfig.kitti(**SMALL_WORLD).with_image_size(448, 135)
     frames = [prepare_frame(generate_frame(s, world), cfg) for s in range(2)]
@@ -64,8 +72,11 @@ def fixed_batch(tiny_model_yaml):
 
 
 def test_loss_falls_on_a_fixed_batch(fixed_batch):
-    """The training smoke test: on one fixed batch, a few steps drive the loss down (that the
-    targets are the right ones is test_training_targets_take_the_start_to_the_ground_truth)."""
+    """The training smoke test: on one fixed batch, a few steps drive the loss down.
+
+    (That the targets are the right ones is
+    test_training_targets_take_the_start_to_the_ground_truth.)
+    """
     cfg, _, batch = fixed_batch
     batch = {k: v[:4] for k, v in batch.items()}  # 4 items learn as surely as 8, in half the time
     torch.set_num_threads(1)
@@ -84,8 +95,11 @@ def _hat(w):
 
 
 def _se3_exp(xi):
-    """SE(3) exponential of ξ = [ω, v], written here: R = I + (sin θ/θ)·W + ((1 − cos θ)/θ²)·W²
-    (Rodrigues), t = V·v with V = I + ((1 − cos θ)/θ²)·W + ((θ − sin θ)/θ³)·W²."""
+    """SE(3) exponential of ξ = [ω, v], written here.
+
+    R = I + (sin θ/θ)·W + ((1 − cos θ)/θ²)·W² (Rodrigues), t = V·v with
+    V = I + ((1 − cos θ)/θ²)·W + ((θ − sin θ)/θ³)·W².
+    """
     w, v = np.asarray(xi[:3], np.float64), np.asarray(xi[3:], np.float64)
     th = float(np.linalg.norm(w))
     W = _hat(w)
@@ -101,9 +115,12 @@ def _se3_exp(xi):
 
 
 def test_training_targets_take_the_start_to_the_ground_truth(fixed_batch):
-    """The batch's actual targets ξ* satisfy exp(ξ*)·T_init = T_gt (the update is applied on
-    the left, as ``validate`` and the calibrator apply the network's ξ), with an exp map written
-    here; T_init is the frame's ground truth perturbed on the left within the sampled range."""
+    """The batch's actual targets ξ* satisfy exp(ξ*)·T_init = T_gt.
+
+    The update is applied on the left, as ``validate`` and the calibrator apply the network's ξ;
+    checked with an exp map written here; T_init is the frame's ground truth perturbed on the left
+    within the sampled range.
+    """
     _, frames, batch = fixed_batch
     T_init = batch["T_init"].double().numpy()
     T_gt = batch["T_gt"].double().numpy()
@@ -135,7 +152,8 @@ def test_training_targets_take_the_start_to_the_ground_truth(fixed_batch):
 
 
 def test_schedule_warmup_cosine_floor():
-    cfg = TrainConfig(epochs=10, steps_per_epoch=100, warmup_epochs=2, warmup_start=0.1, lr_floor=0.05)
+    cfg = TrainConfig(epochs=10, steps_per_epoch=100, warmup_epochs=2, warmup_start=0.1,
+                      lr_floor=0.05)
     assert lr_factor(0, cfg) == pytest.approx(0.1)
     assert lr_factor(200, cfg) == pytest.approx(1.0)
     assert lr_factor(600, cfg) == pytest.approx(0.05 + 0.95 * 0.5)
@@ -199,7 +217,8 @@ def test_init_checkpoint_starts_from_its_weights(tmp_path, tiny_model_yaml):
     other = tmp_path / "other.yaml"
     other.write_text(yaml.safe_dump({"model": {**TINY_MODEL, "name": "tiny_other",
                                                "head": {"hidden": [16, 16]}}}))
-    cfg3 = load_train_config(_train_yaml(tmp_path, other, init_checkpoint=str(first / "run" / "final.pt")))
+    cfg3 = load_train_config(_train_yaml(tmp_path, other,
+                                         init_checkpoint=str(first / "run" / "final.pt")))
     with pytest.raises(ValueError, match="init_checkpoint .*differs"):
         train(cfg3, resume=False, log=lambda *_: None)
 
@@ -223,7 +242,8 @@ def test_small_range_hypotheses_stay_in_their_range(tiny_model_yaml):
     assert max(small_t) <= 0.02 + 1e-5 and np.degrees(max(small_rot)) <= 1.0 + 1e-3
     assert max(big_t) > 0.2          # the first two come from the full 50 cm range
     with pytest.raises(ValueError, match="small_count"):
-        PerturbedSamples(frames, cfg, 10.0, 0.5, perturbations=2, small_range=(1.0, 0.02), small_count=2)
+        PerturbedSamples(frames, cfg, 10.0, 0.5, perturbations=2, small_range=(1.0, 0.02),
+                         small_count=2)
 
 
 def test_unknown_training_key_is_named(tmp_path, tiny_model_yaml):
@@ -273,7 +293,8 @@ def test_recalibrate_batchnorm_gives_population_statistics():
     assert recalibrate_batchnorm(model, batches) == 1
     x = [b["points"].mean(1) for b in batches]
     assert torch.allclose(model.bn.running_mean, torch.cat(x).mean(0), atol=1e-5)
-    assert torch.allclose(model.bn.running_var, torch.stack([v.var(0) for v in x]).mean(0), atol=1e-4)
+    assert torch.allclose(model.bn.running_var, torch.stack([v.var(0) for v in x]).mean(0),
+                          atol=1e-4)
     assert model.bn.momentum == 0.1 and not model.training
 
 

@@ -7,20 +7,20 @@ the scaled K, ``T_init = G · T_gt`` and the target ``ξ* = log(T_gt · T_init�
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 import hashlib
 import os
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 import torch
 
-from ..config import ModelConfig
-from ..geometry import se3_log_np
 from .frame import Frame
 from .perturbation import perturb, sample_perturbation
 from .preprocessing import crop_to_frustum, resize_image, sample_points, scale_K
+from ..config import ModelConfig
+from ..geometry import se3_log_np
 
 
 @dataclass
@@ -55,9 +55,12 @@ def prepare_frame(frame: Frame, config: ModelConfig, forward_only: bool = True) 
 
 def select_model_points(xyz: np.ndarray, T_init: np.ndarray, K: np.ndarray, size: tuple[int, int],
                         config: ModelConfig, rng: np.random.Generator) -> np.ndarray:
-    """The model's points from finite xyz (metres): with more than needed, those in the INITIAL
-    extrinsic's frustum widened by ``config.crop_widen`` (image ``size`` = (width, height) of
-    ``K``) when enough remain; then exactly ``num_points`` (a cloud of that size is kept as given)."""
+    """Select the model's points from finite xyz (metres).
+
+    With more than needed, those in the INITIAL extrinsic's frustum widened by
+    ``config.crop_widen`` (image ``size`` = (width, height) of ``K``) when enough remain; then
+    exactly ``num_points`` (a cloud of that size is kept as given).
+    """
     n = config.point_encoder.num_points
     if len(xyz) > n and config.crop_widen > 0:
         cropped = crop_to_frustum(xyz, T_init, K, size[0], size[1], widen=config.crop_widen)
@@ -68,13 +71,13 @@ def select_model_points(xyz: np.ndarray, T_init: np.ndarray, K: np.ndarray, size
 
 def choose_points(prepared: PreparedFrame, T_init: np.ndarray, config: ModelConfig,
                   rng: np.random.Generator) -> np.ndarray:
-    """The Calibrator's point choice for a prepared frame (see ``select_model_points``)."""
+    """Make the Calibrator's point choice for a prepared frame (see ``select_model_points``)."""
     return select_model_points(prepared.points, T_init, prepared.K_full, prepared.full_size,
                                config, rng)
 
 
 def sample_seed(*parts: int | str) -> int:
-    """A stable 63-bit seed from its parts (process- and platform-independent)."""
+    """Return a stable 63-bit seed from its parts (process- and platform-independent)."""
     digest = hashlib.sha256("/".join(str(p) for p in parts).encode()).digest()
     return int.from_bytes(digest[:8], "little") >> 1
 
@@ -102,10 +105,12 @@ class PerturbedSamples(torch.utils.data.Dataset):
                  perturbations: int = 1, small_range: tuple[float, float] | None = None,
                  small_count: int = 0) -> None:
         if small_count and small_range is None:
-            raise ValueError("PerturbedSamples: small_count > 0 needs small_range (max_rot_deg, max_trans_m)")
+            raise ValueError("PerturbedSamples: small_count > 0 needs small_range "
+                             "(max_rot_deg, max_trans_m)")
         if not 0 <= small_count < perturbations:
             raise ValueError(f"PerturbedSamples: small_count must be in [0, perturbations), got "
-                             f"{small_count} of {perturbations} (the first one sets the point crop)")
+                             f"{small_count} of {perturbations} "
+                             "(the first one sets the point crop)")
         self.small_range = small_range
         self.small_count = small_count
         self.frames = frames
@@ -129,7 +134,8 @@ class PerturbedSamples(torch.utils.data.Dataset):
         xi_g = sample_perturbation(rng, self.max_rot_deg, self.max_trans_m,
                                    self.perturbations - self.small_count)
         if self.small_count:
-            xi_g = np.concatenate([xi_g, sample_perturbation(rng, *self.small_range, self.small_count)])
+            xi_g = np.concatenate([xi_g, sample_perturbation(rng, *self.small_range,
+                                                             self.small_count)])
         T_init = perturb(frame.T_gt, xi_g)                      # (P, 4, 4)
         points = choose_points(frame, T_init[0], self.config, rng)
         target = se3_log_np(frame.T_gt @ np.linalg.inv(T_init))  # (P, 6)
@@ -146,17 +152,22 @@ class PerturbedSamples(torch.utils.data.Dataset):
 def load_or_make_frames(seeds: Sequence[int], make: Callable[[int], Frame], config: ModelConfig,
                         cache_dir: str | Path | None = None, log: Callable[[str], None] = print
                         ) -> list[PreparedFrame]:
-    """Prepared frames for ``seeds``, generated with ``make(seed)`` and cached as .npz files."""
+    """Load or make the prepared frames for ``seeds``.
+
+    Generated with ``make(seed)`` and cached as .npz files.
+    """
     out = []
     cache = Path(cache_dir) if cache_dir else None
     if cache:
         cache.mkdir(parents=True, exist_ok=True)
     for i, seed in enumerate(seeds):
-        path = cache / f"{config.image_size[0]}x{config.image_size[1]}_{seed}.npz" if cache else None
+        path = (cache / f"{config.image_size[0]}x{config.image_size[1]}_{seed}.npz" if cache
+                else None)
         if path is not None and path.is_file():
             z = np.load(path)
             out.append(PreparedFrame(z["image"], z["points"], z["K"], z["T_gt"],
-                                     tuple(int(v) for v in z["full_size"]), z["K_full"], str(z["frame_id"])))
+                                     tuple(int(v) for v in z["full_size"]), z["K_full"],
+                                     str(z["frame_id"])))
             continue
         prepared = prepare_frame(make(seed), config)
         if path is not None:

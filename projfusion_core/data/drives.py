@@ -59,9 +59,11 @@ class Drive:
 
 def synthetic_drive(seed: int, frames: int, config=None,
                     rig_offset: tuple[float, float] = (0.0, 0.0)) -> Drive:
-    """A synthetic drive: ``frames`` scenes, one rig (``rig_offset`` = metres, degrees away from
-    the nominal mount in random directions, plus the config's jitter; see
-    ``synthetic.rig_extrinsic``). Same arguments → the same drive."""
+    """Make a synthetic drive: ``frames`` scenes, one rig.
+
+    ``rig_offset`` = metres, degrees away from the nominal mount in random directions, plus the
+    config's jitter; see ``synthetic.rig_extrinsic``. Same arguments → the same drive.
+    """
     from .synthetic import SyntheticConfig, SyntheticWorld, nominal_extrinsic, rig_extrinsic
 
     if frames < 1:
@@ -82,8 +84,10 @@ def synthetic_drive(seed: int, frames: int, config=None,
 
 
 def spread_indices(total: int, n: int, rng: np.random.Generator) -> list[int]:
-    """``min(n, total)`` sorted indices of ``range(total)`` spread over it: one drawn uniformly
-    from each of ``n`` equal strata (all indices when ``n >= total``)."""
+    """Draw ``min(n, total)`` sorted indices of ``range(total)`` spread over it.
+
+    One drawn uniformly from each of ``n`` equal strata (all indices when ``n >= total``).
+    """
     if total < 1 or n < 1:
         raise ValueError(f"spread_indices: needs total >= 1 and n >= 1, got {total}, {n}")
     if n >= total:
@@ -98,7 +102,7 @@ def spread_indices(total: int, n: int, rng: np.random.Generator) -> list[int]:
 
 def sequence_drive(dataset: Sequence[Frame], indices: Sequence[int], name: str = "",
                    T_nominal: np.ndarray | None = None, period_s: float = 0.1) -> Drive:
-    """A drive of some frames (``indices``, in order) of an indexable data set of one rig."""
+    """Make a drive of some frames (``indices``, in order) of an indexable data set of one rig."""
     idx = [int(i) for i in indices]
     if not idx:
         raise ValueError("sequence_drive: no frame indices")

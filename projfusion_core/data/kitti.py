@@ -7,7 +7,8 @@ camera-2 (left colour camera, rectified optical frame) extrinsic and whose ``K``
   ``Tr`` line maps velodyne → rectified camera 0, and ``P2 = K·[I | t₂]``, so
   ``T_cam2_velo = [I | K⁻¹·P2[:, 3]] · Tr``.
 * Object (``<root>/{calib/*.txt, image_2/*.png, velodyne/*.bin}``): ``x_img = P2 · R0_rect ·
-  Tr_velo_to_cam · x``, so ``T_cam2_velo = [I | K⁻¹·P2[:, 3]] · R0_rect(4×4) · Tr_velo_to_cam(4×4)``.
+  Tr_velo_to_cam · x``, so
+  ``T_cam2_velo = [I | K⁻¹·P2[:, 3]] · R0_rect(4×4) · Tr_velo_to_cam(4×4)``.
 
 The velodyne ``.bin`` files are float32 ``x, y, z, reflectance`` (reflectance already in [0, 1]).
 The images are rectified (no distortion): ``Frame.D`` is empty and ``distortion_model`` is "".
@@ -77,7 +78,8 @@ def kitti_cam_from_projection(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return K, T
 
 
-def kitti_odometry_extrinsic(calib: dict[str, np.ndarray], camera: int = 2) -> tuple[np.ndarray, np.ndarray]:
+def kitti_odometry_extrinsic(calib: dict[str, np.ndarray],
+                             camera: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """``(K, T_cam_velo)`` from an odometry ``calib.txt`` dict: ``[I | K⁻¹·P[:, 3]] · Tr``."""
     P = calib[f"P{camera}"]
     tr = calib.get("Tr", calib.get("Tr_velo_to_cam"))
@@ -87,16 +89,20 @@ def kitti_odometry_extrinsic(calib: dict[str, np.ndarray], camera: int = 2) -> t
     return K, T_cam_cam0 @ _to4x4(np.asarray(tr).reshape(3, 4))
 
 
-def kitti_object_extrinsic(calib: dict[str, np.ndarray], camera: int = 2) -> tuple[np.ndarray, np.ndarray]:
-    """``(K, T_cam_velo)`` from an object ``calib/*.txt`` dict:
-    ``[I | K⁻¹·P[:, 3]] · R0_rect · Tr_velo_to_cam`` (R0_rect and Tr padded to 4×4)."""
+def kitti_object_extrinsic(calib: dict[str, np.ndarray],
+                           camera: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Return ``(K, T_cam_velo)`` from an object ``calib/*.txt`` dict.
+
+    ``[I | K⁻¹·P[:, 3]] · R0_rect · Tr_velo_to_cam`` (R0_rect and Tr padded to 4×4).
+    """
     P = calib[f"P{camera}"]
     R0 = calib.get("R0_rect", calib.get("R_rect"))
     tr = calib.get("Tr_velo_to_cam", calib.get("Tr_velo_cam"))
     if R0 is None or tr is None:
         raise KeyError("calibration needs 'R0_rect' and 'Tr_velo_to_cam'")
     K, T_cam_rect = kitti_cam_from_projection(P)
-    return K, T_cam_rect @ _to4x4(np.asarray(R0).reshape(3, 3)) @ _to4x4(np.asarray(tr).reshape(3, 4))
+    return K, (T_cam_rect @ _to4x4(np.asarray(R0).reshape(3, 3))
+               @ _to4x4(np.asarray(tr).reshape(3, 4)))
 
 
 def read_velodyne_bin(path) -> np.ndarray:
@@ -146,7 +152,8 @@ class KittiOdometry(_IndexedFrames):
     Args:
         root: the odometry ``dataset`` folder (holding ``sequences/``), the ``sequences`` folder
             itself, or the sequence folder (holding ``calib.txt``).
-        sequence: sequence number (``13`` or ``"13"``); ignored when ``root`` is the sequence folder.
+        sequence: sequence number (``13`` or ``"13"``); ignored when ``root`` is the sequence
+            folder.
         camera: 2 (left colour, default) or 3 (right colour).
 
     ``frame_ids`` are the file stems (``"000000"``...) present in both the image and velodyne
@@ -162,7 +169,8 @@ class KittiOdometry(_IndexedFrames):
             if sequence is None:
                 raise ValueError(f"{root}: no calib.txt here; pass the sequence number")
             name = f"{int(sequence):02d}" if str(sequence).isdigit() else str(sequence)
-            seq_dir = next((d for d in (root / "sequences" / name, root / name) if d.is_dir()), None)
+            seq_dir = next((d for d in (root / "sequences" / name, root / name) if d.is_dir()),
+                           None)
             if seq_dir is None:
                 raise FileNotFoundError(f"{root}: no sequence folder {name!r} "
                                         f"(looked in {root / 'sequences'} and {root})")

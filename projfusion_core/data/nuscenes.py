@@ -105,7 +105,8 @@ class NuScenesSample:
         try:
             self.calib = json.loads(calib_path.read_text())
         except FileNotFoundError:
-            raise FileNotFoundError(f"{self.root}: no calib.json (nuScenes sample layout)") from None
+            raise FileNotFoundError(
+                f"{self.root}: no calib.json (nuScenes sample layout)") from None
         except json.JSONDecodeError as exc:
             raise ValueError(f"{calib_path}: not valid JSON ({exc})") from None
         cams = self.calib.get("cameras", {})
@@ -126,7 +127,7 @@ class NuScenesSample:
             yield self[i]
 
     def points(self) -> np.ndarray:
-        """The sweep as N×4 float32 (x, y, z, intensity/255), read once and cached."""
+        """Return the sweep as N×4 float32 (x, y, z, intensity/255), read once and cached."""
         if self._points is None:
             self._raw = read_nuscenes_bin(self.root / self.calib["lidar_path"])
             self._points = _xyzi(self._raw)
@@ -161,8 +162,9 @@ class NuScenesSample:
 
 
 class NuScenesDevkit:
-    """Frames of a nuScenes release read through the official devkit (``pip install
-    nuscenes-devkit``; not a dependency of this project).
+    """Frames of a nuScenes release read through the official devkit.
+
+    ``pip install nuscenes-devkit``; it is not a dependency of this project.
 
     Args:
         dataroot: the nuScenes root (holding ``samples/``, ``sweeps/``, ``v1.0-*``).

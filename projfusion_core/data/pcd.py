@@ -18,9 +18,9 @@ Every problem raises :class:`PCDError` (a ``ValueError``) whose message starts w
 """
 from __future__ import annotations
 
-import struct
 from dataclasses import dataclass, field
 from pathlib import Path
+import struct
 
 import numpy as np
 
@@ -64,7 +64,10 @@ class PCDHeader:
         return int(sum(s * c for s, c in zip(self.sizes, self.counts)))
 
     def dtype(self) -> np.dtype:
-        """Packed little-endian structured dtype of one point (fields with COUNT > 1 are sub-arrays)."""
+        """Packed little-endian structured dtype of one point.
+
+        Fields with COUNT > 1 are sub-arrays.
+        """
         names = _unique_names(self.fields)
         formats = []
         for t, s, c in zip(self.types, self.sizes, self.counts):
@@ -266,7 +269,8 @@ def _parse_header(raw: bytes, path: str) -> PCDHeader:
         raise PCDError(f"{path}: unsupported DATA encoding {data!r} "
                        "(expected ascii, binary or binary_compressed)")
     try:
-        viewpoint = [float(v) for v in entries.get("VIEWPOINT", ["0", "0", "0", "1", "0", "0", "0"])]
+        viewpoint = [float(v)
+                     for v in entries.get("VIEWPOINT", ["0", "0", "0", "1", "0", "0", "0"])]
     except ValueError:
         raise PCDError(f"{path}: VIEWPOINT values must be numbers") from None
     version = entries.get("VERSION", [""])[0] if entries.get("VERSION") else ""
@@ -400,7 +404,8 @@ def pcd_to_xyzi(cloud: np.ndarray, *, intensity_scale: float | str = "auto",
     names = cloud.dtype.names or ()
     missing = [c for c in ("x", "y", "z") if c not in names]
     if missing:
-        raise PCDError(f"{path}: cloud has no {', '.join(missing)} field(s) (fields: {list(names)})")
+        raise PCDError(f"{path}: cloud has no {', '.join(missing)} field(s) "
+                       f"(fields: {list(names)})")
     n = cloud.shape[0]
     pts = np.zeros((n, 4), dtype=np.float64)
     for j, c in enumerate(("x", "y", "z")):

@@ -1,4 +1,6 @@
-"""Extrinsic perturbations (the paper's protocol) and the reference's perturbation / ground-truth files.
+"""Extrinsic perturbations (the paper's protocol).
+
+And the reference's perturbation / ground-truth files.
 
 Protocol (``../shared/data/README.md``): per sample, magnitudes ``a ~ U[0, R]`` (R in radians) and
 ``b ~ U[0, T]`` (metres); each rotation-vector component ``~ U[−a, a]`` and each translation
@@ -28,8 +30,10 @@ PathLike = str | os.PathLike
 
 def sample_perturbation(rng: np.random.Generator, max_rot_deg: float, max_trans_m: float,
                         n: int = 1) -> np.ndarray:
-    """Draw ``n`` perturbations per the protocol; returns ``xi`` (n, 6) float64 = ``[ω (rad), v (m)]``
-    with ``se3_exp(xi[i]) = G_i = [exp(ω^) | t]``, ``|ω_k| ≤ a_i ≤ max_rot_deg`` (in radians) and
+    """Draw ``n`` perturbations per the protocol.
+
+    Returns ``xi`` (n, 6) float64 = ``[ω (rad), v (m)]`` with
+    ``se3_exp(xi[i]) = G_i = [exp(ω^) | t]``, ``|ω_k| ≤ a_i ≤ max_rot_deg`` (in radians) and
     ``|t_k| ≤ b_i ≤ max_trans_m``.
 
     Draw order (fixed, for reproducibility): ``a`` (n), ``b`` (n), ``ω`` (n, 3), ``t`` (n, 3).
@@ -72,8 +76,9 @@ def _read_rows(path: PathLike, ncols: int, what: str) -> np.ndarray:
         if not fields:
             continue
         if len(fields) != ncols:
-            raise ValueError(f"{path}, line {lineno}: expected {ncols} whitespace-separated numbers "
-                             f"({what}), found {len(fields)} fields: {line.strip()[:80]!r}")
+            raise ValueError(f"{path}, line {lineno}: expected {ncols} whitespace-separated "
+                             f"numbers ({what}), found {len(fields)} fields: "
+                             f"{line.strip()[:80]!r}")
         try:
             vals = [float(f) for f in fields]
         except ValueError:
@@ -97,8 +102,11 @@ def read_perturbation_file(path: PathLike) -> np.ndarray:
 
 
 def write_perturbation_file(path: PathLike, xi: np.ndarray) -> None:
-    """Write twists (N, 6) in the reference format: six ``%.6f`` numbers separated by single spaces,
-    one line per row, each line ending in a newline."""
+    """Write twists (N, 6) in the reference format.
+
+    Six ``%.6f`` numbers separated by single spaces, one line per row, each line ending in a
+    newline.
+    """
     xi = np.asarray(xi, dtype=np.float64)
     if xi.ndim == 1:
         xi = xi[None]
@@ -111,8 +119,10 @@ def write_perturbation_file(path: PathLike, xi: np.ndarray) -> None:
 
 
 def read_gt_file(path: PathLike, atol: float = 1e-4) -> np.ndarray:
-    """Read a ground-truth extrinsic file (``kitti_gt/seq_SS.txt``, ``nuscenes_gt/scene-XXXX.txt``):
-    four lines of four numbers, a LiDAR→camera ``T_cl`` → (4, 4) float64.
+    """Read a ground-truth extrinsic file: a LiDAR→camera ``T_cl`` → (4, 4) float64.
+
+    The file (``kitti_gt/seq_SS.txt``, ``nuscenes_gt/scene-XXXX.txt``) has four lines of four
+    numbers.
 
     Raises ``ValueError`` (naming the file, and the line where one is at fault) unless there are
     exactly 4 rows, the last row is ``0 0 0 1`` and the rotation block is orthonormal with
@@ -120,9 +130,11 @@ def read_gt_file(path: PathLike, atol: float = 1e-4) -> np.ndarray:
     """
     T = _read_rows(path, 4, "a row of the 4x4 LiDAR->camera matrix")
     if T.shape[0] != 4:
-        raise ValueError(f"{path}: expected 4 lines of 4 numbers (a 4x4 matrix), found {T.shape[0]}")
+        raise ValueError(f"{path}: expected 4 lines of 4 numbers (a 4x4 matrix), "
+                         f"found {T.shape[0]}")
     if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=atol, rtol=0):
-        raise ValueError(f"{path}, line 4: expected the homogeneous row '0 0 0 1', got {T[3].tolist()}")
+        raise ValueError(f"{path}, line 4: expected the homogeneous row '0 0 0 1', "
+                         f"got {T[3].tolist()}")
     R = T[:3, :3]
     if not np.allclose(R @ R.T, np.eye(3), atol=atol, rtol=0) or np.linalg.det(R) < 0:
         raise ValueError(f"{path}, lines 1-3: expected a rotation matrix (orthonormal, det +1) in "

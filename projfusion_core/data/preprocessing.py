@@ -129,7 +129,7 @@ def undistort(image: np.ndarray, K: np.ndarray, D, model: str = "plumb_bob") -> 
 
 
 def undistort_frame(frame):
-    """A copy of ``frame`` with a rectified image, ``D`` emptied and ``distortion_model`` "".
+    """Return a copy of ``frame`` with a rectified image, ``D`` emptied, ``distortion_model`` "".
 
     ``K`` is unchanged; the original distortion is kept in ``meta["original_D"]``.
     """
@@ -242,8 +242,11 @@ def sample_points(points, n: int, rng=None):
 
 def filter_points(points: np.ndarray, min_range: float = 0.1,
                   max_range: float | None = None) -> np.ndarray:
-    """Drop points with a non-finite coordinate and those nearer than ``min_range`` metres to the
-    sensor origin (and farther than ``max_range`` when given); order is kept."""
+    """Drop points with a non-finite coordinate, or out of range; order is kept.
+
+    Dropped: points with a non-finite coordinate and those nearer than ``min_range`` metres to the
+    sensor origin (and farther than ``max_range`` when given).
+    """
     points = np.asarray(points)
     xyz = points[:, :3].astype(np.float64)
     ok = np.isfinite(xyz).all(axis=1)

@@ -12,7 +12,7 @@ from pathlib import Path
 from .frame import Frame
 from .kitti import KittiObject, KittiOdometry
 from .nuscenes import NuScenesDevkit, NuScenesSample
-from .opencalib import OpenCalib, detect_opencalib_layout
+from .opencalib import detect_opencalib_layout, OpenCalib
 
 __all__ = ["DATASETS", "open_dataset", "find_real_datasets", "load_real_frames"]
 

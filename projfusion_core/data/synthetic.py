@@ -38,8 +38,8 @@ Public API: ``SyntheticConfig`` (+ ``.kitti()``, ``.nuscenes()``, ``.with_image_
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass
+import math
 
 import numpy as np
 
@@ -69,7 +69,8 @@ _MAT_DROPOUT[MAT_FOLIAGE] = 0.08
 # −8.33° (1/3° apart) and a lower block of 32 from −8.83° to −24.8° (≈1/2° apart); HDL-32E-like:
 # 32 lasers evenly from −30.67° to +10.67° (4/3° apart).
 BEAM_PRESETS = {
-    "hdl64": tuple(np.round(np.concatenate([np.linspace(-24.8, -8.83, 32), np.linspace(-8.33, 2.0, 32)]), 4)),
+    "hdl64": tuple(np.round(np.concatenate([np.linspace(-24.8, -8.83, 32),
+                                            np.linspace(-8.33, 2.0, 32)]), 4)),
     "hdl32": tuple(np.round(np.linspace(-30.67, 10.67, 32), 4)),
 }
 
@@ -142,14 +143,17 @@ class SyntheticConfig:
     @classmethod
     def nuscenes(cls, **overrides) -> "SyntheticConfig":
         """nuScenes-like: 1600×900 front camera (fx≈1266), HDL-32 at 1.84 m."""
-        base = dict(width=1600, height=900, fx=1266.417, fy=1266.417, cx=816.267, cy=491.507,
-                    lidar_beams="hdl32", lidar_azimuth_step_deg=1.0 / 3.0, lidar_height=1.84,
-                    cam_offset_m=(0.76, 0.0, -0.33))
+        base = {"width": 1600, "height": 900, "fx": 1266.417, "fy": 1266.417, "cx": 816.267,
+                "cy": 491.507, "lidar_beams": "hdl32", "lidar_azimuth_step_deg": 1.0 / 3.0,
+                "lidar_height": 1.84, "cam_offset_m": (0.76, 0.0, -0.33)}
         base.update(overrides)
         return cls(**base)
 
     def with_image_size(self, width: int, height: int) -> "SyntheticConfig":
-        """Same scene/LiDAR settings, image resized to width×height with K scaled to match."""
+        """Return the same scene/LiDAR settings with the image resized to width×height.
+
+        K is scaled to match.
+        """
         K = scale_intrinsics(self.camera_matrix(), width / self.width, height / self.height)
         return dataclasses.replace(self, width=int(width), height=int(height),
                                    fx=float(K[0, 0]), fy=float(K[1, 1]),
@@ -166,7 +170,8 @@ class SyntheticConfig:
         if self.lidar_elevations_deg is not None:
             return np.sort(np.asarray(self.lidar_elevations_deg, dtype=np.float64))
         if self.lidar_beams not in BEAM_PRESETS:
-            raise ValueError(f"unknown lidar_beams {self.lidar_beams!r}; use {sorted(BEAM_PRESETS)}")
+            raise ValueError(f"unknown lidar_beams {self.lidar_beams!r}; "
+                             f"use {sorted(BEAM_PRESETS)}")
         return np.array(BEAM_PRESETS[self.lidar_beams], dtype=np.float64)
 
     @property
@@ -210,7 +215,10 @@ def matrix_to_rotvec(R) -> np.ndarray:
 
 
 def nominal_extrinsic(cam_offset_m=(0.27, 0.0, -0.08)) -> np.ndarray:
-    """Nominal ``T_cl``: axis swap LiDAR (x fwd, y left, z up) → optical, camera at ``cam_offset_m``."""
+    """Nominal ``T_cl``: axis swap LiDAR (x fwd, y left, z up) → optical.
+
+    The camera is at ``cam_offset_m``.
+    """
     T = np.eye(4)
     T[:3, :3] = _R_OPTICAL_FROM_LIDAR
     T[:3, 3] = -_R_OPTICAL_FROM_LIDAR @ np.asarray(cam_offset_m, dtype=np.float64)
@@ -455,7 +463,8 @@ class StreetScene:
         self.g_lines = lines
         self.g_dash = (rng.uniform(2.5, 4.0), rng.uniform(7.0, 10.0), rng.uniform(0, 10))
         self.g_centre_yellow = bool(rng.random() < 0.5)
-        self.g_cross = (rng.uniform(12.0, 45.0), rng.uniform(3.0, 5.0)) if rng.random() < 0.45 else None
+        self.g_cross = ((rng.uniform(12.0, 45.0), rng.uniform(3.0, 5.0)) if rng.random() < 0.45
+                        else None)
         self.g_road = (y_curb_r, y_curb_l, y_lane0, y_lane1)
         self.g_asphalt = jitter((0.32, 0.32, 0.33), 0.18, 0.025)
         self.g_salt = int(rng.integers(0, 2 ** 31))
@@ -476,8 +485,9 @@ class StreetScene:
         self.g_sidewalk_outer = (y_curb_r - sw_r, y_curb_l + sw_l)
 
         # buildings
-        wall_palette = [(0.80, 0.74, 0.62), (0.62, 0.30, 0.22), (0.60, 0.60, 0.60), (0.88, 0.86, 0.82),
-                        (0.75, 0.62, 0.50), (0.55, 0.58, 0.66), (0.84, 0.78, 0.55), (0.45, 0.40, 0.38)]
+        wall_palette = [(0.80, 0.74, 0.62), (0.62, 0.30, 0.22), (0.60, 0.60, 0.60),
+                        (0.88, 0.86, 0.82), (0.75, 0.62, 0.50), (0.55, 0.58, 0.66),
+                        (0.84, 0.78, 0.55), (0.45, 0.40, 0.38)]
         for side in (-1, 1):
             y_front = (y_curb_r - sw_r) if side < 0 else (y_curb_l + sw_l)
             x = x_back + rng.uniform(0, 6)
@@ -525,7 +535,8 @@ class StreetScene:
             hb = rng.uniform(0.75, 0.95)
             col = jitter(car_palette[int(rng.integers(len(car_palette)))], 0.05)
             glass = jitter((0.10, 0.12, 0.15), 0.2)
-            add(_K_BOX, _C_CAR, (xc, yc, 0.12 + hb / 2), (L / 2, W / 2, hb / 2), yaw, col=col, col2=glass)
+            add(_K_BOX, _C_CAR, (xc, yc, 0.12 + hb / 2), (L / 2, W / 2, hb / 2), yaw, col=col,
+                col2=glass)
             cl = L * rng.uniform(0.45, 0.6)
             ch = rng.uniform(0.4, 0.6)
             shift = -L * rng.uniform(0.02, 0.1)
@@ -542,7 +553,8 @@ class StreetScene:
                 slot = rng.uniform(5.0, 7.0)
                 if rng.random() < occupancy:
                     yc = y_edge + side * (width / 2 + rng.uniform(-0.1, 0.15))
-                    add_car(x + slot / 2, yc, math.radians(rng.uniform(-3, 3)) + (0 if rng.random() < .8 else math.pi))
+                    add_car(x + slot / 2, yc, math.radians(rng.uniform(-3, 3))
+                            + (0 if rng.random() < .8 else math.pi))
                 x += slot
         moving = []
         for _ in range(int(rng.poisson(1.5 * dens))):
@@ -608,7 +620,8 @@ class StreetScene:
         # lighting
         sun_el = math.radians(rng.uniform(20.0, 65.0))
         sun_az = rng.uniform(0, 2 * math.pi)
-        self.sun_dir = np.array([math.cos(sun_el) * math.cos(sun_az), math.cos(sun_el) * math.sin(sun_az),
+        self.sun_dir = np.array([math.cos(sun_el) * math.cos(sun_az),
+                                 math.cos(sun_el) * math.sin(sun_az),
                                  math.sin(sun_el)])
         self.sun_col = np.asarray(jitter((1.0, 0.96, 0.88), 0.05)) * rng.uniform(0.6, 0.95)
         self.ambient = np.asarray(jitter((0.42, 0.45, 0.52), 0.0, 0.04)) * rng.uniform(0.7, 1.1)
@@ -722,7 +735,10 @@ class StreetScene:
 
     # ---- shading ------------------------------------------------------------------------
     def _box_local(self, p, ids):
-        """Hit points in box coordinates → (local p, half extents, face axis, face sign, world normal)."""
+        """Hit points in box coordinates.
+
+        Returns (local p, half extents, face axis, face sign, world normal).
+        """
         c = self.c[ids].astype(np.float32)
         h = self.h[ids].astype(np.float32)
         rx = p[:, 0] - c[:, 0]
@@ -750,7 +766,8 @@ class StreetScene:
         """Albedo (n,3), normal (n,3), material code (n,) and LiDAR reflectivity (n,) at hits.
 
         ``footprint`` (n,): size of a pixel at the hit, facing the ray (distance / focal);
-        with ``dirs`` (n,3, unit) it lets fine patterns fade out instead of aliasing."""
+        with ``dirs`` (n,3, unit) it lets fine patterns fade out instead of aliasing.
+        """
         n = len(ids)
         alb = np.empty((n, 3), np.float32)
         nrm = np.empty((n, 3), np.float32)
@@ -768,7 +785,9 @@ class StreetScene:
     # ---- sensors ------------------------------------------------------------------------
     def render(self, width: int | None = None, height: int | None = None, K=None,
                return_depth: bool = False, add_noise: bool = True):
-        """Render the camera image (H×W×3 uint8); with ``return_depth`` also the z-depth (H×W float32, 0 = sky).
+        """Render the camera image (H×W×3 uint8).
+
+        With ``return_depth`` also the z-depth (H×W float32, 0 = sky).
 
         ``width``/``height``/``K`` default to the config's.  Any K works (e.g. a scaled one).
         """
@@ -811,7 +830,8 @@ class StreetScene:
             amb = 0.75 + 0.25 * nrm[:, 2]
             amb *= np.where(mat == MAT_ROAD, 1.0, 0.72 + 0.28 * np.minimum(p[:, 2] * 2.0, 1.0))
             f = np.exp(dist * np.float32(-1.0 / self.fog_dist))
-            light = amb[:, None] * self.ambient.astype(np.float32) + ndl[:, None] * self.sun_col.astype(np.float32)
+            light = (amb[:, None] * self.ambient.astype(np.float32)
+                     + ndl[:, None] * self.sun_col.astype(np.float32))
             light *= f[:, None]
             alb *= light
             alb += (1.0 - f)[:, None] * self.sky_horizon.astype(np.float32)
@@ -820,7 +840,8 @@ class StreetScene:
         img = img.reshape(H, W, 3)
         if add_noise and cfg.image_noise_std > 0:
             rng = np.random.default_rng(self._image_seed(W, H))
-            img += rng.standard_normal((H, W, 3), dtype=np.float32) * np.float32(cfg.image_noise_std)
+            img += (rng.standard_normal((H, W, 3), dtype=np.float32)
+                    * np.float32(cfg.image_noise_std))
         img += 0.5
         image = np.clip(img, 0, 255, out=img).astype(np.uint8)
         if return_depth:
@@ -839,7 +860,10 @@ class StreetScene:
         return el, az
 
     def scan(self):
-        """LiDAR scan → (points N×4 float32 in the LiDAR frame, ring N uint8, material N uint8)."""
+        """Scan with the LiDAR.
+
+        Returns (points N×4 float32 in the LiDAR frame, ring N uint8, material N uint8).
+        """
         cfg = self.config
         el, az = self.lidar_directions()
         B, C = len(el), len(az)
@@ -854,7 +878,8 @@ class StreetScene:
         dy = ce * saz_w
         dz = np.broadcast_to(se, (B, C)).copy()
         grid = _RayGrid(o, dx, dy, dz)
-        for k, regions in self._lidar_rects(o, self.ego_yaw, el, 2 * np.pi / C, C, cfg.lidar_max_range):
+        for k, regions in self._lidar_rects(o, self.ego_yaw, el, 2 * np.pi / C, C,
+                                            cfg.lidar_max_range):
             grid.trace(self, k, regions)
         t = grid.t.reshape(-1)
         ids = grid.id.reshape(-1)
@@ -883,9 +908,11 @@ class StreetScene:
         pts[:, 3] = np.clip(inten, 0.0, 1.0)
         return pts[alive], b[alive].astype(np.uint8), mat[alive]
 
-    def _bleed(self, T: np.ndarray, I: np.ndarray, el_deg: np.ndarray):
-        """First-return footprint model on the (beams, columns) range image ``T`` / hit ids ``I``
-        (``lidar_beam_divergence_deg`` along a ring, ``lidar_vertical_divergence_deg`` across).
+    def _bleed(self, T: np.ndarray, hit_ids: np.ndarray, el_deg: np.ndarray):
+        """First-return footprint model on the (beams, columns) range image.
+
+        The range image is ``T``, its hit ids ``hit_ids`` (``lidar_beam_divergence_deg`` along a
+        ring, ``lidar_vertical_divergence_deg`` across).
 
         A beam of full width δ next to a nearer neighbour (a depth discontinuity, or the sky
         behind) returns the nearer surface when that surface covers its footprint's edge: with
@@ -894,13 +921,14 @@ class StreetScene:
         beam to beam). Such a ray then reports the neighbour's range and surface along
         its own direction, so on average the foreground extends δ/2 past its silhouette, as
         with real sensors. Along a ring Δ is the azimuth step (rings wrap around); across rings
-        the elevation gap. Returns flat ``(t, ids)``."""
+        the elevation gap. Returns flat ``(t, ids)``.
+        """
         div = float(self.config.lidar_beam_divergence_deg)
         div_v = float(self.config.lidar_vertical_divergence_deg)
         B, C = T.shape
         rng = np.random.default_rng(self._seeds[4])
-        T0, I0 = T, I
-        T, I = T0.copy(), I0.copy()
+        T0, I0 = T, hit_ids
+        T, hit_ids = T0.copy(), I0.copy()
         taken = np.zeros(T.shape, bool)
 
         def take_from(N, NI, p):
@@ -909,7 +937,7 @@ class StreetScene:
             with np.errstate(invalid="ignore"):   # inf − inf where both rays miss
                 fg = (NI > 0) & (NI != I0) & np.isfinite(N) & (N < T0 - np.maximum(0.3, 0.03 * N))
             sel = fg & ~taken & (rng.random(T.shape, dtype=np.float32) < p)
-            T[sel], I[sel] = N[sel], NI[sel]
+            T[sel], hit_ids[sel] = N[sel], NI[sel]
             taken[sel] = True
 
         p_az = min(1.0, div / (2.0 * 360.0 / C))
@@ -924,20 +952,25 @@ class StreetScene:
             take_from(np.concatenate([inf, T0[:-1]]), np.concatenate([none, I0[:-1]]), p_dn)
             p_up = np.concatenate([np.minimum(1.0, div_v / (2.0 * gap)), [0.0]])[:, None]
             take_from(np.concatenate([T0[1:], inf]), np.concatenate([I0[1:], none]), p_up)
-        return T.reshape(-1), I.reshape(-1)
+        return T.reshape(-1), hit_ids.reshape(-1)
 
     def cast(self, origin, dirs):
         """Cast arbitrary rays (world frame) against the scene, no culling.
 
-        Returns (t, ids): ray parameter (inf = miss) and primitive id (0 ground, −1 miss)."""
+        Returns (t, ids): ray parameter (inf = miss) and primitive id (0 ground, −1 miss).
+        """
         d = np.asarray(dirs, np.float32).reshape(-1, 3)
-        grid = _RayGrid(np.asarray(origin, np.float64), d[:, 0].copy(), d[:, 1].copy(), d[:, 2].copy())
+        grid = _RayGrid(np.asarray(origin, np.float64), d[:, 0].copy(), d[:, 1].copy(),
+                        d[:, 2].copy())
         for k in range(1, self.n_primitives + 1):
             grid.trace(self, k, [slice(None)])
         return grid.t, grid.id
 
     def camera_rays(self, uv, K=None):
-        """World-frame origin and (unnormalised, z_cam = 1) directions through pixel coordinates uv (N×2)."""
+        """World-frame origin and directions through pixel coordinates uv (N×2).
+
+        The directions are unnormalised, with z_cam = 1.
+        """
         K = self.config.camera_matrix() if K is None else np.asarray(K, np.float64)
         uv = np.asarray(uv, np.float64).reshape(-1, 2)
         dc = np.linalg.inv(K) @ np.vstack([uv.T, np.ones(len(uv))])
@@ -976,11 +1009,13 @@ class StreetScene:
         if cfg.scan_lidar:
             points, ring, mat = self.scan()
         else:
-            points, ring, mat = np.zeros((0, 4), np.float32), np.zeros(0, np.uint8), np.zeros(0, np.uint8)
+            points, ring, mat = (np.zeros((0, 4), np.float32), np.zeros(0, np.uint8),
+                                 np.zeros(0, np.uint8))
         meta["point_ring"] = ring
         meta["point_material"] = mat
         return Frame(image=image, points=points, K=K, D=np.zeros(5), T_gt=self.T_cl.copy(),
-                     frame_id=f"synthetic/seed={self.seed}", distortion_model="plumb_bob", meta=meta)
+                     frame_id=f"synthetic/seed={self.seed}", distortion_model="plumb_bob",
+                     meta=meta)
 
 
 # ----------------------------------------------------------------------------- shaders
@@ -1021,7 +1056,8 @@ def _shade_ground(sc: StreetScene, p, ids, fpd):
     if len(ri):
         xr, yrr = x[ri], y[ri]
         wf = None if w_fine is None else w_fine[ri]
-        nz = 0.55 * _vnoise(xr * 0.35, yrr * 0.35, salt) + 0.25 * _vnoise(xr * 3.0, yrr * 3.0, salt + 1) \
+        nz = 0.55 * _vnoise(xr * 0.35, yrr * 0.35, salt) \
+            + 0.25 * _vnoise(xr * 3.0, yrr * 3.0, salt + 1) \
             + 0.2 * _mix(wf, _cell(xr * 25.0, yrr * 25.0, salt + 2), 0.5)
         patch = _cell(xr * 0.2 + 0.37, yrr * 0.25, salt + 3) < 0.12
         shade = (0.75 + 0.5 * nz) * np.where(patch, 0.78, 1.0)
@@ -1045,7 +1081,8 @@ def _shade_ground(sc: StreetScene, p, ids, fpd):
             xc, wc = sc.g_cross
             mark |= (xr > xc) & (xr < xc + wc) & (yrr > y0) & (yrr < y1) & (_frac(yrr / 1.0) < 0.5)
         mark &= _cell(xr * 12.0, yrr * 12.0, salt + 4) > 0.06  # worn paint
-        mcol = np.where(yellow[:, None], np.float32([0.88, 0.7, 0.16]), np.float32([0.88, 0.88, 0.85]))
+        mcol = np.where(yellow[:, None], np.float32([0.88, 0.7, 0.16]),
+                        np.float32([0.88, 0.88, 0.85]))
         alb[ri] = np.where(mark[:, None], mcol * (0.9 + 0.15 * nz[:, None]), a)
         mat[ri] = np.where(mark, MAT_MARKING, MAT_ROAD)
         refl[ri] = np.where(mark, 0.72 + 0.15 * nz, 0.07 + 0.1 * nz)
@@ -1053,7 +1090,8 @@ def _shade_ground(sc: StreetScene, p, ids, fpd):
     if len(vi):
         xv, yv = x[vi], y[vi]
         wf = None if w_fine is None else w_fine[vi]
-        nz = 0.6 * _vnoise(xv * 0.8, yv * 0.8, salt + 5) + 0.4 * _mix(wf, _cell(xv * 10.0, yv * 10.0, salt + 6), 0.5)
+        nz = 0.6 * _vnoise(xv * 0.8, yv * 0.8, salt + 5) \
+            + 0.4 * _mix(wf, _cell(xv * 10.0, yv * 10.0, salt + 6), 0.5)
         base = np.where((yv > 0)[:, None], np.float32(sc.g_verge[1]), np.float32(sc.g_verge[0]))
         alb[vi] = base * (0.65 + 0.6 * nz)[:, None]
         refl[vi] = 0.18 + 0.2 * nz
@@ -1070,7 +1108,8 @@ def _shade_sidewalk(sc, p, ids, fpd):
     top = ax == 2
     w = _fade(fpd, nrm, 0.12, len(ids))
     f = _mix(w, np.where(grout, 0.72, 0.88 + 0.2 * var), 0.96)
-    col = np.where(top[:, None], sc.col[ids] * f[:, None], sc.col2[ids] * (0.9 + 0.1 * var)[:, None])
+    col = np.where(top[:, None], sc.col[ids] * f[:, None],
+                   sc.col2[ids] * (0.9 + 0.1 * var)[:, None])
     refl = np.where(top, 0.25 + 0.1 * var, 0.35)
     return col, nrm, np.full(len(ids), MAT_SIDEWALK, np.uint8), refl
 
@@ -1111,7 +1150,8 @@ def _shade_building(sc, p, ids, fpd):
         sel = np.flatnonzero(vi == v)
         sv, zv, bv = s[sel], z[sel], base[sel]
         if v == 1:  # brick
-            w = _fade(None if fpd is None else (fpd[0][sel], fpd[1][sel]), nrm[sel], 0.077, len(sel))
+            w = _fade(None if fpd is None else (fpd[0][sel], fpd[1][sel]), nrm[sel], 0.077,
+                      len(sel))
             mean = bv * 0.82 + 0.18 * _MORTAR
             if w is not None and not w.any():
                 wall[sel] = mean
@@ -1119,7 +1159,8 @@ def _shade_building(sc, p, ids, fpd):
             row = np.floor(zv * (1 / 0.077))
             bs = sv * (1 / 0.23) + np.mod(row, 2.0) * 0.5
             mortar = (zv * (1 / 0.077) - row < 0.14) | (_frac(bs) < 0.06)
-            br = bv * (0.78 + 0.4 * _hash(np.floor(bs).astype(np.int32), row.astype(np.int32), 12))[:, None]
+            br = bv * (0.78 + 0.4 * _hash(np.floor(bs).astype(np.int32), row.astype(np.int32),
+                                          12))[:, None]
             wall[sel] = _mix(w, np.where(mortar[:, None], _MORTAR, br), mean)
         elif v == 2:  # concrete panels
             seam = (_frac(sv / 1.5) < 0.02) | (zf[sel] < 0.03)
@@ -1190,7 +1231,8 @@ def _cyl_normal(sc, p, ids):
     ry = p[:, 1] - c[:, 1]
     rr = np.sqrt(rx * rx + ry * ry) + np.float32(1e-12)
     cap = p[:, 2] >= c[:, 2] + h[:, 2] - 1e-3
-    nrm = np.stack([np.where(cap, 0, rx / rr), np.where(cap, 0, ry / rr), cap], 1).astype(np.float32)
+    nrm = np.stack([np.where(cap, 0, rx / rr), np.where(cap, 0, ry / rr), cap],
+                   1).astype(np.float32)
     return nrm, rx, ry
 
 
@@ -1217,7 +1259,8 @@ def _foliage(sc, p, ids, nrm, fpd):
     bump = (_cell3(p[:, 0] * 3.0 + 0.5, p[:, 1] * 3.0, p[:, 2] * 3.0, 25) - 0.5) * 0.8
     nrm = nrm + bump[:, None] * np.float32([0.6, -0.4, 0.7])
     nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
-    return col, nrm.astype(np.float32), np.full(len(ids), MAT_FOLIAGE, np.uint8), (0.2 + 0.2 * v).astype(np.float32)
+    return (col, nrm.astype(np.float32), np.full(len(ids), MAT_FOLIAGE, np.uint8),
+            (0.2 + 0.2 * v).astype(np.float32))
 
 
 def _shade_crown(sc, p, ids, fpd):
@@ -1236,7 +1279,8 @@ def _shade_sign(sc, p, ids, fpd):
     pl, h, ax, sgn, nrm = sc._box_local(p, ids)
     face = (ax == 0) & (sgn < 0)
     border = (np.abs(pl[:, 1]) > h[:, 1] * 0.85) | (np.abs(pl[:, 2]) > h[:, 2] * 0.85)
-    col = np.where(face[:, None], np.where(border[:, None], np.float32([0.92, 0.92, 0.92]), sc.col[ids]),
+    col = np.where(face[:, None],
+                   np.where(border[:, None], np.float32([0.92, 0.92, 0.92]), sc.col[ids]),
                    sc.col2[ids])
     mat = np.where(face, MAT_SIGN, MAT_POLE).astype(np.uint8)
     refl = np.where(face, 0.95, 0.4).astype(np.float32)
@@ -1244,8 +1288,9 @@ def _shade_sign(sc, p, ids, fpd):
 
 
 _SHADERS = {_C_GROUND: _shade_ground, _C_SIDEWALK: _shade_sidewalk, _C_BUILDING: _shade_building,
-            _C_CAR: _shade_car, _C_CABIN: _shade_cabin, _C_POLE: _shade_pole, _C_TRUNK: _shade_trunk,
-            _C_CROWN: _shade_crown, _C_SIGN: _shade_sign, _C_HEDGE: _shade_hedge}
+            _C_CAR: _shade_car, _C_CABIN: _shade_cabin, _C_POLE: _shade_pole,
+            _C_TRUNK: _shade_trunk, _C_CROWN: _shade_crown, _C_SIGN: _shade_sign,
+            _C_HEDGE: _shade_hedge}
 
 
 # ----------------------------------------------------------------------------- public entry points
@@ -1256,7 +1301,10 @@ class SyntheticWorld:
         self.config = config if config is not None else SyntheticConfig()
 
     def scene(self, seed: int, T_cl: np.ndarray | None = None) -> StreetScene:
-        """The scene of ``seed``; ``T_cl`` (4×4) fixes the rig instead of drawing its jitter."""
+        """Return the scene of ``seed``.
+
+        ``T_cl`` (4×4) fixes the rig instead of drawing its jitter.
+        """
         return StreetScene(seed, self.config, T_cl)
 
     def frame(self, seed: int, T_cl: np.ndarray | None = None) -> Frame:
@@ -1268,27 +1316,31 @@ class SyntheticWorld:
 def generate_frame(seed: int, config: SyntheticConfig | None = None,
                    T_cl: np.ndarray | None = None) -> Frame:
     """One deterministic synthetic frame: same seed and config → bitwise identical Frame.
+
     ``T_cl`` (4×4, LiDAR → camera optical) fixes the rig (e.g. one rig for all frames of a
-    drive); by default it is the nominal mount with the config's per-scene jitter."""
+    drive); by default it is the nominal mount with the config's per-scene jitter.
+    """
     return SyntheticWorld(config).frame(seed, T_cl)
 
 
 def rig_extrinsic(rng: np.random.Generator, config: SyntheticConfig | None = None,
                   offset_m: float = 0.0, offset_deg: float = 0.0) -> np.ndarray:
-    """A rig ``T_cl`` away from the nominal mount: the nominal extrinsic moved by exactly
-    ``offset_m`` metres in a uniformly random direction and ``offset_deg`` degrees about a
-    uniformly random axis (camera frame, left-multiplied), then the config's usual jitter
-    (uniform per component in ±``rot_jitter_deg`` / ±``trans_jitter_m``).
+    """Draw a rig ``T_cl`` away from the nominal mount.
+
+    The nominal extrinsic moved by exactly ``offset_m`` metres in a uniformly random direction and
+    ``offset_deg`` degrees about a uniformly random axis (camera frame, left-multiplied), then the
+    config's usual jitter (uniform per component in ±``rot_jitter_deg`` / ±``trans_jitter_m``).
 
     Draw order: offset axis (3 normals), offset direction (3 normals), jitter rotation (3
-    uniforms), jitter translation (3 uniforms)."""
+    uniforms), jitter translation (3 uniforms).
+    """
     cfg = config if config is not None else SyntheticConfig()
     axis = rng.normal(size=3)
     direction = rng.normal(size=3)
-    O = np.eye(4)
-    O[:3, :3] = rotvec_to_matrix(axis / np.linalg.norm(axis) * math.radians(offset_deg))
-    O[:3, 3] = direction / np.linalg.norm(direction) * float(offset_m)
+    T_off = np.eye(4)
+    T_off[:3, :3] = rotvec_to_matrix(axis / np.linalg.norm(axis) * math.radians(offset_deg))
+    T_off[:3, 3] = direction / np.linalg.norm(direction) * float(offset_m)
     J = np.eye(4)
     J[:3, :3] = rotvec_to_matrix(rng.uniform(-1.0, 1.0, 3) * math.radians(cfg.rot_jitter_deg))
     J[:3, 3] = rng.uniform(-1.0, 1.0, 3) * cfg.trans_jitter_m
-    return J @ O @ nominal_extrinsic(cfg.cam_offset_m)
+    return J @ T_off @ nominal_extrinsic(cfg.cam_offset_m)

@@ -2,16 +2,18 @@
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import nn
+import torch.nn.functional as F
 
 from . import fast
 from .point_encoder import bn_scale_shift
 
 
 def _fold_conv_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> tuple[torch.Tensor, torch.Tensor]:
-    """Weight and bias of ``bn(conv(x))`` with the BatchNorm in eval mode (running statistics),
-    computed in float32 and stored in the conv weight's dtype, channels-last."""
+    """Weight and bias of ``bn(conv(x))`` with the BatchNorm in eval mode (running statistics).
+
+    Computed in float32 and stored in the conv weight's dtype, channels-last.
+    """
     scale, shift = bn_scale_shift(bn)
     dtype = conv.weight.dtype
     w = (conv.weight.float() * scale[:, None, None, None]).to(dtype)
@@ -36,12 +38,16 @@ class BasicBlock(nn.Module):
         self.act = nn.SiLU()
 
     def _pairs(self):
-        return ((self.conv1, self.bn1), (self.conv2, self.bn2), (self.shortcut[0], self.shortcut[1]))
+        return ((self.conv1, self.bn1), (self.conv2, self.bn2),
+                (self.shortcut[0], self.shortcut[1]))
 
     def folded(self, x: torch.Tensor | None = None) -> tuple:
-        """((w1, b1, p1, u1), (w2, b2, p2, u2), (ws, bs, ps, us)) of the BN-folded eval
-        convolutions, with oneDNN pre-packed forms ``p*`` for bf16 weights and Winograd forms
-        ``u*`` for wide float32 3×3 ones (None otherwise); cached."""
+        """Return the BN-folded eval convolutions (cached).
+
+        ((w1, b1, p1, u1), (w2, b2, p2, u2), (ws, bs, ps, us)), with oneDNN pre-packed forms
+        ``p*`` for bf16 weights and Winograd forms ``u*`` for wide float32 3×3 ones (None
+        otherwise).
+        """
         sources = tuple(t for conv, bn in self._pairs()
                         for t in (conv.weight, bn.weight, bn.bias, bn.running_mean, bn.running_var))
 
@@ -55,7 +61,8 @@ class BasicBlock(nn.Module):
             return tuple(out)
 
         # oneDNN packs for one input shape: a batch-1 packing used at batch 8 was 4x slower.
-        shape = tuple(x.shape) if x is not None and self.conv1.weight.dtype == torch.bfloat16 else ()
+        shape = (tuple(x.shape) if x is not None and self.conv1.weight.dtype == torch.bfloat16
+                 else ())
         return fast.cached(self, f"folded{shape}", sources, build)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -82,7 +89,8 @@ class Aggregation(nn.Module):
 
     def __init__(self, in_channels: int, planes: int = 96, pool: tuple[int, int] = (2, 4)) -> None:
         super().__init__()
-        self.blocks = nn.Sequential(BasicBlock(in_channels, in_channels), BasicBlock(in_channels, planes))
+        self.blocks = nn.Sequential(BasicBlock(in_channels, in_channels),
+                                    BasicBlock(in_channels, planes))
         self.pool = nn.AdaptiveAvgPool2d(tuple(pool))
         self.act = nn.SiLU()
         self.out_dim = planes * pool[0] * pool[1]

@@ -31,14 +31,15 @@ class HarmonicEmbedding(nn.Module):
         self.omega0 = omega0
         freqs = (2.0 ** torch.arange(num_harmonics, dtype=torch.float32) * omega0) * math.pi
         self.register_buffer("frequencies", freqs, persistent=False)
-        self.register_buffer("half_pi", torch.tensor(math.pi / 2, dtype=torch.float32), persistent=False)
+        self.register_buffer("half_pi", torch.tensor(math.pi / 2, dtype=torch.float32),
+                             persistent=False)
 
     @property
     def out_dim(self) -> int:
         return 2 * (2 * self.num_harmonics + 1)
 
     def forward(self, xy: torch.Tensor) -> torch.Tensor:
-        """xy (..., 2) → (..., 2·(2·n_h + 1))."""
+        """Embed xy (..., 2) → (..., 2·(2·n_h + 1))."""
         angles = (xy[..., None] * self.frequencies.to(xy.dtype)).flatten(-2)
         # cos(a) written as sin(a + π/2): one transcendental kernel, as the reference computes it.
         return torch.cat([angles.sin(), (angles + self.half_pi.to(xy.dtype)).sin(), xy], dim=-1)
@@ -51,8 +52,12 @@ def normalise_patch_coordinates(uv_patch: torch.Tensor, grid_hw: tuple[int, int]
     return uv_patch * scale - 1.0
 
 
-def patch_grid_coordinates(grid_hw: tuple[int, int], device=None, dtype=torch.float32) -> torch.Tensor:
-    """Normalised coordinates of every patch token, row-major (token = row·W_p + col): (H_p·W_p, 2)."""
+def patch_grid_coordinates(grid_hw: tuple[int, int], device=None,
+                           dtype=torch.float32) -> torch.Tensor:
+    """Normalised coordinates of every patch token, row-major: (H_p·W_p, 2).
+
+    Token = row·W_p + col.
+    """
     h, w = grid_hw
     rows, cols = torch.meshgrid(torch.arange(h, device=device, dtype=dtype),
                                 torch.arange(w, device=device, dtype=dtype), indexing="ij")
@@ -86,7 +91,9 @@ class CoordinateAlignment(nn.Module):
 
     def project(self, centers: torch.Tensor, T_cl: torch.Tensor, K: torch.Tensor,
                 grid_hw: tuple[int, int], image_hw: tuple[int, int]) -> dict[str, torch.Tensor]:
-        """centers (B, G, 3) model units, T_cl (B, 4, 4) metres, K (B, 3, 3) of the model image.
+        """Project the group centres into the model image.
+
+        centers (B, G, 3) model units, T_cl (B, 4, 4) metres, K (B, 3, 3) of the model image.
 
         Returns ``xyz_cam`` (B, G, 3), ``uv_patch`` (B, G, 2) and ``uv`` (B, G, 2) normalised and
         clamped, and ``in_front`` (B, G) bool.

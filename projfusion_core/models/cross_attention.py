@@ -1,9 +1,12 @@
-"""Extrinsic-aware, scale-free cross-attention (queries: image patches; keys/values: point groups)."""
+"""Extrinsic-aware, scale-free cross-attention.
+
+Queries: image patches; keys/values: point groups.
+"""
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import nn
+import torch.nn.functional as F
 
 
 class ExtrinsicCrossAttention(nn.Module):
@@ -19,7 +22,8 @@ class ExtrinsicCrossAttention(nn.Module):
     No residual, no FFN.
     """
 
-    def __init__(self, query_dim: int, key_dim: int, num_heads: int = 6, head_dim: int = 64) -> None:
+    def __init__(self, query_dim: int, key_dim: int, num_heads: int = 6,
+                 head_dim: int = 64) -> None:
         super().__init__()
         inner = num_heads * head_dim
         self.num_heads = num_heads
@@ -47,7 +51,7 @@ class ExtrinsicCrossAttention(nn.Module):
         return self._rms(q, self.q_gain)
 
     def project_point_keys(self, point_tokens: torch.Tensor) -> torch.Tensor:
-        """The point-token part of the key/value projection, (B, Nk, 2·inner).
+        """Project the point-token part of the key/value projection, (B, Nk, 2·inner).
 
         ``kv_proj(cat[point_tokens, e]) = project_point_keys(point_tokens) + (the embedding
         part)``, so the first term is computed once per frame.
@@ -84,7 +88,7 @@ class ExtrinsicCrossAttention(nn.Module):
 
     def forward(self, queries: torch.Tensor, keys: torch.Tensor,
                 embedding: torch.Tensor | None = None) -> torch.Tensor:
-        """queries (B, Nq, query_dim), keys (B, Nk, key_dim) → (B, Nq, heads·head_dim).
+        """Attend: queries (B, Nq, query_dim), keys (B, Nk, key_dim) → (B, Nq, heads·head_dim).
 
         With ``embedding`` (B, Nk, 2·(2·n_h + 1)) the call takes the per-frame parts instead:
         ``queries`` = :meth:`project_queries` of the queries, ``keys`` =

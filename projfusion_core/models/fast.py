@@ -16,12 +16,12 @@ arguments, the same arithmetic runs through ``F.linear`` / ``F.gelu``. Set ``ENA
 from __future__ import annotations
 
 import os
-import weakref
 from typing import Callable
+import weakref
 
 import torch
-import torch.nn.functional as F
 from torch import nn
+import torch.nn.functional as F
 
 ENABLED = os.environ.get("PROJFUSION_FAST", "1") != "0"
 _MKLDNN: dict = {}
@@ -29,7 +29,7 @@ _CACHES: "weakref.WeakKeyDictionary[nn.Module, dict]" = weakref.WeakKeyDictionar
 
 
 def active(module: nn.Module) -> bool:
-    """True when ``module`` may use its fast inference path."""
+    """Tell whether ``module`` may use its fast inference path."""
     return ENABLED and not module.training and not torch.is_grad_enabled()
 
 
@@ -58,8 +58,11 @@ def cached(module: nn.Module, name: str, sources: tuple, build: Callable[[], obj
 
 
 def _run_dtype(weight: torch.Tensor, x: torch.Tensor) -> torch.dtype | None:
-    """The dtype the product runs in, or None when the fused kernel must not be used (it would
-    change what autocast would have done, or the device/dtype is not supported)."""
+    """Return the dtype the product runs in, or None when the fused kernel must not be used.
+
+    It must not be used when it would change what autocast would have done, or when the
+    device/dtype is not supported.
+    """
     if weight.device.type != "cpu" or x.device.type != "cpu":
         return None
     if torch.is_autocast_enabled("cpu"):
@@ -90,9 +93,11 @@ def _mkldnn_ok(dtype: torch.dtype) -> bool:
 def linear(x: torch.Tensor, owner: nn.Module, name: str, weight: torch.Tensor,
            bias: torch.Tensor | None, gelu: bool = False,
            scale: torch.Tensor | None = None) -> torch.Tensor:
-    """``[gelu](x @ W'.T + b')`` with ``W' = scale[:, None]·W`` and ``b' = scale·b`` (a LayerScale
-    folded into the layer; none when ``scale`` is None). The packed/folded weights are cached on
-    ``owner`` under ``name``."""
+    """Compute ``[gelu](x @ W'.T + b')`` with ``W' = scale[:, None]·W`` and ``b' = scale·b``.
+
+    A LayerScale folded into the layer; none when ``scale`` is None. The packed/folded weights
+    are cached on ``owner`` under ``name``.
+    """
     def fold():
         if scale is None:
             return weight, bias
@@ -112,7 +117,8 @@ def linear(x: torch.Tensor, owner: nn.Module, name: str, weight: torch.Tensor,
             # fused GELU gains. bf16: oneDNN's packed AMX product gains on every layer.
             if _mkldnn_ok(dtype) and (gelu or dtype == torch.bfloat16):
                 try:
-                    packed = torch.ops.mkldnn._reorder_linear_weight(w, max(1, x.numel() // x.shape[-1]))
+                    packed = torch.ops.mkldnn._reorder_linear_weight(
+                        w, max(1, x.numel() // x.shape[-1]))
                 except Exception:  # noqa: BLE001
                     packed = None
         return w, b, packed
@@ -145,7 +151,7 @@ def _conv_pack_ok() -> bool:
 
 
 def pack_conv2d(weight: torch.Tensor, padding: int, input_shape) -> torch.Tensor | None:
-    """oneDNN's pre-packed form of a bf16 conv weight (stride 1, no groups), or None."""
+    """Return oneDNN's pre-packed form of a bf16 conv weight (stride 1, no groups), or None."""
     if weight.dtype != torch.bfloat16 or weight.device.type != "cpu" or not _conv_pack_ok():
         return None
     try:
@@ -167,8 +173,10 @@ WINOGRAD_MAX_TILES = int(os.environ.get("PROJFUSION_WINOGRAD_MAX_TILES", "512"))
 
 
 def winograd_weight(weight: torch.Tensor) -> torch.Tensor | None:
-    """``G g Gᵀ`` of a float32 3×3 conv weight (C_out, C_in, 3, 3) as (16, C_in, C_out) (tile
-    position-major; computed in float64), or None where :func:`conv2d` would not use it."""
+    """Return ``G g Gᵀ`` of a float32 3×3 conv weight (C_out, C_in, 3, 3) as (16, C_in, C_out).
+
+    Tile position-major; computed in float64. None where :func:`conv2d` would not use it.
+    """
     c_out, c_in = weight.shape[:2]
     if (weight.dtype != torch.float32 or weight.shape[2:] != (3, 3)
             or min(c_out, c_in) < WINOGRAD_MIN_CHANNELS):
@@ -179,8 +187,11 @@ def winograd_weight(weight: torch.Tensor) -> torch.Tensor | None:
 
 
 def _input_transform(a: torch.Tensor, dim: int) -> tuple:
-    """Bᵀ d along ``dim`` of the 4-wide, stride-2 windows of ``a`` → 4 tensors, one per row of
-    Bᵀ = [[1, 0, -1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, 1, 0, -1]], window index along ``dim``."""
+    """Compute Bᵀ d along ``dim`` of the 4-wide, stride-2 windows of ``a``.
+
+    Returns 4 tensors, one per row of Bᵀ = [[1, 0, -1, 0], [0, 1, 1, 0], [0, -1, 1, 0],
+    [0, 1, 0, -1]], window index along ``dim``.
+    """
     n = a.shape[dim] - 3
     index = (slice(None),) * dim + (slice(0, None, 2),)
     d0, d1, d2, d3 = (a.narrow(dim, k, n)[index] for k in range(4))
@@ -189,9 +200,12 @@ def _input_transform(a: torch.Tensor, dim: int) -> tuple:
 
 def conv3x3_winograd(x: torch.Tensor, u: torch.Tensor, bias: torch.Tensor | None = None,
                      silu: bool = False) -> torch.Tensor:
-    """``[silu](conv2d(x, g, bias, padding=1))`` for float32 ``x`` (B, C_in, H, W) with H, W even,
-    ``u = winograd_weight(g)``; returns a channels-last (B, C_out, H, W) tensor. Equal to the direct
-    convolution up to float32 rounding (~3e-6 of the output's magnitude at 384 channels)."""
+    """Compute ``[silu](conv2d(x, g, bias, padding=1))`` by Winograd F(2×2, 3×3).
+
+    For float32 ``x`` (B, C_in, H, W) with H, W even, ``u = winograd_weight(g)``; returns a
+    channels-last (B, C_out, H, W) tensor. Equal to the direct convolution up to float32 rounding
+    (~3e-6 of the output's magnitude at 384 channels).
+    """
     b, c_in, h, w = x.shape
     th, tw = h // 2, w // 2
     xp = F.pad(x.permute(0, 2, 3, 1), (0, 0, 1, 1, 1, 1))        # (B, H+2, W+2, C_in)
@@ -215,12 +229,16 @@ def conv3x3_winograd(x: torch.Tensor, u: torch.Tensor, bias: torch.Tensor | None
 def conv2d(x: torch.Tensor, weight: torch.Tensor, packed: torch.Tensor | None,
            bias: torch.Tensor | None, padding: int, silu: bool = False,
            winograd: torch.Tensor | None = None) -> torch.Tensor:
-    """``[silu](conv2d(x, weight, bias, padding))``; with ``packed`` (see :func:`pack_conv2d`)
-    oneDNN's pre-packed kernel with the SiLU fused; with ``winograd`` (see
+    """Convolve ``x`` by ``weight`` (with an optional SiLU) on the fastest kernel available.
+
+    Computes ``[silu](conv2d(x, weight, bias, padding))``; with ``packed`` (see
+    :func:`pack_conv2d`) oneDNN's pre-packed kernel with the SiLU fused; with ``winograd`` (see
     :func:`winograd_weight`) Winograd F(2×2, 3×3) for float32 CPU inputs of at most
-    ``WINOGRAD_MAX_TILES`` output tiles and even H, W; else ``F.conv2d``."""
+    ``WINOGRAD_MAX_TILES`` output tiles and even H, W; else ``F.conv2d``.
+    """
     autocast = torch.is_autocast_enabled("cpu")
-    bf16 = torch.get_autocast_dtype("cpu") == torch.bfloat16 if autocast else x.dtype == torch.bfloat16
+    bf16 = (torch.get_autocast_dtype("cpu") == torch.bfloat16 if autocast
+            else x.dtype == torch.bfloat16)
     if (winograd is not None and not autocast and x.dtype == torch.float32 and padding == 1
             and x.device.type == "cpu"
             and x.shape[2] % 2 == 0 and x.shape[3] % 2 == 0
@@ -250,8 +268,10 @@ def prepack_linear(weight: torch.Tensor, bias: torch.Tensor | None, rows_hint: i
 
 
 def run_linear(x: torch.Tensor, prepacked: tuple, act: str = "none") -> torch.Tensor:
-    """``act(x @ W.T + b)`` (act "none", "relu" or "gelu") with a :func:`prepack_linear` triple;
-    ``x`` is converted to the weight dtype."""
+    """Compute ``act(x @ W.T + b)`` with a :func:`prepack_linear` triple.
+
+    act is "none", "relu" or "gelu"; ``x`` is converted to the weight dtype.
+    """
     w, b, packed = prepacked
     x = x.to(w.dtype)
     if packed is not None:

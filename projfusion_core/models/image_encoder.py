@@ -21,8 +21,8 @@ import re
 from typing import Dict, Mapping, Optional, Tuple
 
 import torch
-import torch.nn.functional as F
 from torch import nn
+import torch.nn.functional as F
 
 from . import fast
 
@@ -174,9 +174,12 @@ class Block(nn.Module):
         return x + self.ls2(self.mlp(self.norm2(x)))
 
     def _forward_inference(self, x: torch.Tensor) -> torch.Tensor:
-        """The same block without autograd for bf16 weights: LayerScales folded into attn.proj /
-        mlp.fc2, the bias and the GELU fused into oneDNN's packed products (``fast.linear``).
-        (fp32 keeps the plain path: no faster there, and it stays bit-identical.)"""
+        """Run the same block without autograd for bf16 weights.
+
+        LayerScales folded into attn.proj / mlp.fc2, the bias and the GELU fused into oneDNN's
+        packed products (``fast.linear``).
+        (fp32 keeps the plain path: no faster there, and it stays bit-identical.)
+        """
         a, m = self.attn, self.mlp
         B, N, C = x.shape
         qkv = fast.linear(self.norm1(x), a, "qkv", a.qkv.weight, a.qkv.bias)
@@ -188,8 +191,11 @@ class Block(nn.Module):
 
 
 def _version_of(t: torch.Tensor) -> int:
-    """In-place modification counter of ``t``; -1 for inference tensors (they have none, so
-    only ``load_state_dict``/``train()``/a new storage invalidates the cache for them)."""
+    """In-place modification counter of ``t``; -1 for inference tensors.
+
+    They have none, so only ``load_state_dict``/``train()``/a new storage invalidates the cache
+    for them.
+    """
     try:
         return t._version
     except RuntimeError:
@@ -315,7 +321,8 @@ class DinoVisionTransformer(nn.Module):
             align_corners=False, antialias=self.interpolate_antialias,
         )
         if grid.shape[-2:] != (h, w):
-            raise RuntimeError(f"position grid resized to {tuple(grid.shape[-2:])}, expected {(h, w)}")
+            raise RuntimeError(f"position grid resized to {tuple(grid.shape[-2:])}, "
+                               f"expected {(h, w)}")
         grid = grid.to(self.pos_embed.dtype).permute(0, 2, 3, 1).reshape(1, h * w, -1)
         return torch.cat([cls_pos, grid], dim=1)
 
@@ -352,7 +359,10 @@ def build_image_encoder(
     img_size: int = 518,
     **kwargs,
 ) -> DinoVisionTransformer:
-    """Generic factory; DINOv2's interpolation arguments are the defaults."""
+    """Build an image encoder (generic factory).
+
+    DINOv2's interpolation arguments are the defaults.
+    """
     return DinoVisionTransformer(
         img_size=img_size, patch_size=patch_size, embed_dim=embed_dim, depth=depth,
         num_heads=num_heads, mlp_ratio=mlp_ratio, **kwargs,
@@ -364,15 +374,17 @@ def vit_small(**kwargs) -> DinoVisionTransformer:
     return build_image_encoder(384, 12, 6, **kwargs)
 
 
-def vit_tiny_cpu(embed_dim: int = 128, depth: int = 4, num_heads: int = 4, **kwargs) -> DinoVisionTransformer:
-    """A small ViT/14 for CPU training (same class, 37×37 stored position grid)."""
+def vit_tiny_cpu(embed_dim: int = 128, depth: int = 4, num_heads: int = 4,
+                 **kwargs) -> DinoVisionTransformer:
+    """Build a small ViT/14 for CPU training (same class, 37×37 stored position grid)."""
     return build_image_encoder(embed_dim, depth, num_heads, **kwargs)
 
 
 _IMAGE_KEY_RE = re.compile(
     r"^(cls_token|pos_embed|mask_token|patch_embed\.proj\.(weight|bias)|norm\.(weight|bias)"
     r"|blocks\.\d+\.(norm1\.(weight|bias)|attn\.qkv\.(weight|bias)|attn\.proj\.(weight|bias)"
-    r"|ls1\.gamma|norm2\.(weight|bias)|mlp\.fc1\.(weight|bias)|mlp\.fc2\.(weight|bias)|ls2\.gamma))$"
+    r"|ls1\.gamma|norm2\.(weight|bias)|mlp\.fc1\.(weight|bias)|mlp\.fc2\.(weight|bias)"
+    r"|ls2\.gamma))$"
 )
 
 
@@ -388,7 +400,8 @@ def convert_reference_image_encoder_state_dict(
     """
     bad = [k for k in sd if not _IMAGE_KEY_RE.match(k)]
     if bad:
-        raise KeyError(f"not DINOv2 ViT keys (strip '{REFERENCE_IMAGE_ENCODER_PREFIX}'?): {bad[:10]}")
+        raise KeyError(f"not DINOv2 ViT keys (strip '{REFERENCE_IMAGE_ENCODER_PREFIX}'?): "
+                       f"{bad[:10]}")
     out: Dict[str, torch.Tensor] = {}
     for k, v in sd.items():
         if not torch.is_tensor(v) or not v.is_floating_point():

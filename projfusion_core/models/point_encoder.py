@@ -16,10 +16,12 @@ encoder itself never rescales.
 State-dict names of :class:`PointEncoder` (ours; :func:`convert_reference_point_encoder_state_dict`
 maps the reference PointGPT names onto them)::
 
-    mini_pointnet.conv1.{weight [128, 3], bias}        mini_pointnet.bn1.{weight, bias, running_mean, running_var, num_batches_tracked}
+    mini_pointnet.conv1.{weight [128, 3], bias}
+    mini_pointnet.bn1.{weight, bias, running_mean, running_var, num_batches_tracked}
     mini_pointnet.conv2.{weight [256, 128], bias}      mini_pointnet.conv3.{weight [512, 512], bias}
     mini_pointnet.bn2.{...}                            mini_pointnet.conv4.{weight [E, 512], bias}
-    blocks.{i}.ln_1.{weight, bias}                     blocks.{i}.attn.in_proj_weight [3C, C], blocks.{i}.attn.in_proj_bias [3C]
+    blocks.{i}.ln_1.{weight, bias}
+    blocks.{i}.attn.in_proj_weight [3C, C], blocks.{i}.attn.in_proj_bias [3C]
     blocks.{i}.attn.out_proj.{weight, bias}            blocks.{i}.ln_2.{weight, bias}
     blocks.{i}.mlp.0.{weight [4C, C], bias}            blocks.{i}.mlp.2.{weight [C, 4C], bias}
     ln_f.{weight, bias}
@@ -35,8 +37,8 @@ from typing import Dict, List, Mapping, Optional, Tuple
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import nn
+import torch.nn.functional as F
 
 from . import fast
 
@@ -90,7 +92,7 @@ def _fps_numpy(xyz: np.ndarray, n_samples: int) -> np.ndarray:
 
 
 def _fps_torch(xyz: torch.Tensor, n_samples: int) -> torch.Tensor:
-    """Same algorithm in torch ops (for non-CPU tensors)."""
+    """Run the same algorithm in torch ops (for non-CPU tensors)."""
     B, N, _ = xyz.shape
     planar = xyz.permute(2, 0, 1).contiguous()  # (3, B, N)
     dist = torch.full((B, N), _FPS_INIT, dtype=torch.float32, device=xyz.device)
@@ -99,7 +101,7 @@ def _fps_torch(xyz: torch.Tensor, n_samples: int) -> torch.Tensor:
     out = torch.empty(B, n_samples, dtype=torch.long, device=xyz.device)
     far = torch.zeros(B, 1, dtype=torch.long, device=xyz.device)
     for i in range(n_samples):
-        out[:, i : i + 1] = far
+        out[:, i:i + 1] = far
         c = planar.gather(2, far.unsqueeze(0).expand(3, B, 1))  # (3, B, 1)
         torch.sub(planar[0], c[0], out=t)
         t.mul_(t)
@@ -151,11 +153,14 @@ _KNN_POOL: dict = {}
 
 
 def _knn_numpy(query: np.ndarray, ref: np.ndarray, k: int, workers: int = 1) -> np.ndarray:
-    """:func:`knn_indices` on float32 arrays: the same distances (x, then y, then z, float32,
-    no FMA), a partial selection of the k + 1 nearest, then an exact (distance, index) sort.
+    """Run :func:`knn_indices` on float32 arrays.
+
+    The same distances (x, then y, then z, float32, no FMA), a partial selection of the k + 1
+    nearest, then an exact (distance, index) sort.
 
     With ``workers`` > 1 the query rows are split over that many threads (numpy releases the
-    GIL in these loops; each row's result does not depend on the split)."""
+    GIL in these loops; each row's result does not depend on the split).
+    """
     B, G, _ = query.shape
     if workers > 1 and G >= 2 * workers and G * ref.shape[1] >= (1 << 18):
         from concurrent.futures import ThreadPoolExecutor
@@ -183,7 +188,8 @@ def _knn_numpy(query: np.ndarray, ref: np.ndarray, k: int, workers: int = 1) -> 
         np.subtract(q[:, 2:3], P[b, 2:3], out=u)
         np.multiply(u, u, out=u)
         np.add(d, u, out=d)
-        sel = np.argpartition(d, kk - 1, axis=1)[:, :kk] if kk < N else np.tile(np.arange(N), (G, 1))
+        sel = (np.argpartition(d, kk - 1, axis=1)[:, :kk] if kk < N
+               else np.tile(np.arange(N), (G, 1)))
         vals = np.take_along_axis(d, sel, axis=1)
         order = np.lexsort((sel, vals), axis=-1)  # by distance, ties by index
         sel = np.take_along_axis(sel, order, axis=1)
@@ -195,8 +201,9 @@ def _knn_numpy(query: np.ndarray, ref: np.ndarray, k: int, workers: int = 1) -> 
     return out
 
 
-def knn_indices(query: torch.Tensor, ref: torch.Tensor, k: int, backend: str = "auto") -> torch.Tensor:
-    """k nearest reference points of every query: (B, G, 3), (B, N, 3) → (B, G, k) int64.
+def knn_indices(query: torch.Tensor, ref: torch.Tensor, k: int,
+                backend: str = "auto") -> torch.Tensor:
+    """Find the k nearest reference points of every query: (B, G, 3), (B, N, 3) → (B, G, k) int64.
 
     Ascending squared distance; equal distances are ordered by index (lower first), also at the
     k-th/(k+1)-th boundary — the result equals a stable ascending sort truncated to k.
@@ -339,7 +346,8 @@ class MiniPointNet(nn.Module):
         # (A batched GEMM against the expanded weight materialised a (BG, 256, 512) copy of it.)
         y = F.linear(f, w3f).add_(F.linear(g, w3g, b3).unsqueeze(1)).view(B * G * k, 512)
         y = (y if folded else self.bn2(y)).relu_()
-        y = F.linear(y, self.conv4.weight).view(B * G, k, self.out_dim).amax(dim=1) + self.conv4.bias
+        y = (F.linear(y, self.conv4.weight).view(B * G, k, self.out_dim).amax(dim=1)
+             + self.conv4.bias)
         return y.view(B, G, self.out_dim)
 
     def _folded_plain(self) -> tuple:
@@ -349,8 +357,11 @@ class MiniPointNet(nn.Module):
         return w1, b1, w3[:, 256:], w3[:, :256], self.conv3.bias
 
     def _fold_norms(self) -> tuple:
-        """(w1, b1, conv3's per-point and global halves, conv3's bias) with bn1 folded into conv1
-        and bn2 into conv3 (conv3's terms in float32): the eval fast paths' weights."""
+        """Fold the BatchNorms: the eval fast paths' weights.
+
+        Returns (w1, b1, conv3's per-point and global halves, conv3's bias) with bn1 folded into
+        conv1 and bn2 into conv3 (conv3's terms in float32).
+        """
         w1, b1 = _fold_bn(self.conv1, self.bn1)
         s2, t2 = bn_scale_shift(self.bn2)
         w3 = self.conv3.weight.float() * s2[:, None]
@@ -360,7 +371,8 @@ class MiniPointNet(nn.Module):
         """:meth:`_fold_norms` with contiguous conv3 halves, cached on the module."""
         sources = tuple(t for m in (self.conv1, self.bn1, self.conv3, self.bn2)
                         for t in m.parameters(recurse=False)) + \
-            (self.bn1.running_mean, self.bn1.running_var, self.bn2.running_mean, self.bn2.running_var)
+            (self.bn1.running_mean, self.bn1.running_var, self.bn2.running_mean,
+             self.bn2.running_var)
 
         def build():
             w1, b1, w3f, w3g, b3 = self._fold_norms()
@@ -368,14 +380,18 @@ class MiniPointNet(nn.Module):
 
         return fast.cached(self, "fp32", sources, build)
 
-
     def _forward_bf16(self, x: torch.Tensor, B: int, G: int, k: int) -> torch.Tensor:
-        """Eval with bf16 weights (no autograd): both BatchNorms folded (bn2 into both halves of
-        conv3), oneDNN packed products with the ReLUs fused where they follow a product."""
+        """Eval with bf16 weights (no autograd).
+
+        Both BatchNorms folded (bn2 into both halves of conv3), oneDNN packed products with the
+        ReLUs fused where they follow a product.
+        """
         rows = B * G * k
-        sources = tuple(t for m in (self.conv1, self.bn1, self.conv2, self.conv3, self.bn2, self.conv4)
+        sources = tuple(t for m in (self.conv1, self.bn1, self.conv2, self.conv3, self.bn2,
+                                    self.conv4)
                         for t in m.parameters(recurse=False)) + \
-            (self.bn1.running_mean, self.bn1.running_var, self.bn2.running_mean, self.bn2.running_var)
+            (self.bn1.running_mean, self.bn1.running_var, self.bn2.running_mean,
+             self.bn2.running_var)
 
         def build():
             dt = self.conv2.weight.dtype
@@ -580,16 +596,19 @@ class PointEncoder(nn.Module):
 
 
 def pointgpt_tiny(**kwargs) -> PointEncoder:
-    """The paper's PointGPT-tiny: G 128, k 64, width 384, depth 6, 6 heads."""
-    cfg = dict(num_groups=128, group_size=64, width=384, depth=6, num_heads=6)
+    """Build the paper's PointGPT-tiny: G 128, k 64, width 384, depth 6, 6 heads."""
+    cfg = {"num_groups": 128, "group_size": 64, "width": 384, "depth": 6, "num_heads": 6}
     cfg.update(kwargs)
     return PointEncoder(**cfg)
 
 
 def point_encoder_cpu(num_groups: int = 64, group_size: int = 32, width: int = 128, depth: int = 2,
                       num_heads: int = 4, **kwargs) -> PointEncoder:
-    """A small point encoder for CPU training (width 128: the position embedding uses 126
-    channels, 42 per coordinate, and leaves the last 2 zero)."""
+    """Build a small point encoder for CPU training.
+
+    Width 128: the position embedding uses 126 channels, 42 per coordinate, and leaves the last 2
+    zero.
+    """
     return PointEncoder(num_groups=num_groups, group_size=group_size, width=width, depth=depth,
                         num_heads=num_heads, **kwargs)
 
@@ -631,8 +650,10 @@ def _map_reference_key(key: str) -> Optional[str]:
 def convert_reference_point_encoder_state_dict(
     sd: Mapping[str, torch.Tensor],
 ) -> Tuple[Dict[str, torch.Tensor], List[str]]:
-    """Reference PointGPT ``PointTransformer`` state dict (prefix ``encoder.fnet_3d.module.``
-    already stripped) → (our :class:`PointEncoder` state dict, unused reference keys).
+    """Convert a reference PointGPT ``PointTransformer`` state dict to ours.
+
+    Prefix ``encoder.fnet_3d.module.`` already stripped → (our :class:`PointEncoder` state dict,
+    unused reference keys).
 
     Conv1d weights [C_out, C_in, 1] become Linear weights [C_out, C_in]; floating tensors become
     float32; ``num_batches_tracked`` stays int64. Keys that inference never uses (cls_token,
@@ -656,19 +677,19 @@ def convert_reference_point_encoder_state_dict(
             v = v.squeeze(-1)
         ours[new] = v
     if unknown:
-        raise KeyError(f"unrecognised point-encoder keys (strip '{REFERENCE_POINT_ENCODER_PREFIX}'?): "
-                       f"{unknown[:10]}")
+        raise KeyError("unrecognised point-encoder keys "
+                       f"(strip '{REFERENCE_POINT_ENCODER_PREFIX}'?): {unknown[:10]}")
     return ours, unused
 
 
 def infer_point_encoder_config(sd: Mapping[str, torch.Tensor], num_heads: Optional[int] = None,
                                num_groups: int = 128, group_size: int = 64) -> dict:
-    """PointEncoder constructor arguments from a reference (or converted) state dict's shapes.
+    """Infer PointEncoder constructor arguments from a reference (or converted) state dict.
 
-    depth = number of ``blocks.layers.i`` (or ``blocks.i``); width from ``ln_f``; encoder_dims
-    from the last mini-PointNet conv; mlp_ratio from the first MLP layer. Heads and the
-    grouping sizes are not in the shapes: num_heads defaults to 6 for width 384, else
-    width // 64 (at least 1); num_groups / group_size default to the paper's 128 / 64.
+    From the state dict's shapes: depth = number of ``blocks.layers.i`` (or ``blocks.i``); width
+    from ``ln_f``; encoder_dims from the last mini-PointNet conv; mlp_ratio from the first MLP
+    layer. Heads and the grouping sizes are not in the shapes: num_heads defaults to 6 for width
+    384, else width // 64 (at least 1); num_groups / group_size default to the paper's 128 / 64.
     """
     converted = any(k.startswith("mini_pointnet.") for k in sd)
     if not converted:
@@ -684,5 +705,5 @@ def infer_point_encoder_config(sd: Mapping[str, torch.Tensor], num_heads: Option
     mlp_ratio = float(sd["blocks.0.mlp.0.weight"].shape[0]) / width if depth else 4.0
     if num_heads is None:
         num_heads = 6 if width == 384 else max(1, width // 64)
-    return dict(num_groups=num_groups, group_size=group_size, width=width, depth=depth,
-                num_heads=num_heads, mlp_ratio=mlp_ratio, encoder_dims=encoder_dims)
+    return {"num_groups": num_groups, "group_size": group_size, "width": width, "depth": depth,
+            "num_heads": num_heads, "mlp_ratio": mlp_ratio, "encoder_dims": encoder_dims}

@@ -13,14 +13,14 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from ..config import ModelConfig
-from ..geometry import se3_exp
 from .aggregation import Aggregation
 from .alignment import CoordinateAlignment, HarmonicEmbedding, patch_grid_coordinates
 from .cross_attention import ExtrinsicCrossAttention
 from .heads import MLPHead
 from .image_encoder import _version_of, build_image_encoder, normalize_image
 from .point_encoder import PointEncoder
+from ..config import ModelConfig
+from ..geometry import se3_exp
 
 
 @dataclass
@@ -88,26 +88,35 @@ class ProjFusion(nn.Module):
                                       tuple(config.aggregation.pool))
             self.add_module(prefix + "attention", attention)
             self.add_module(prefix + "aggregation", aggregation)
-            self.add_module(prefix + "head", MLPHead(aggregation.out_dim, tuple(config.head.hidden), out_dim))
+            self.add_module(prefix + "head",
+                            MLPHead(aggregation.out_dim, tuple(config.head.hidden), out_dim))
         self._grid_embedding: dict = {}
 
     # ------------------------------------------------------------------ encoders (once a frame)
     def encode(self, images: torch.Tensor, points: torch.Tensor,
                point_encoder_fp32: bool = False) -> EncoderCache:
-        """images (B, 3, H, W) ImageNet-normalised at the model size; points (B, N, 3) metres.
+        """Encode images and points into an :class:`EncoderCache`.
 
-        ``point_encoder_fp32``: run the point encoder in float32 even under autocast."""
+        images (B, 3, H, W) ImageNet-normalised at the model size; points (B, N, 3) metres.
+
+        ``point_encoder_fp32``: run the point encoder in float32 even under autocast.
+        """
         H, W = images.shape[-2:]
         image_tokens = self.image_encoder(images)
-        fp32 = torch.autocast(points.device.type, enabled=False) if point_encoder_fp32 else nullcontext()
+        fp32 = (torch.autocast(points.device.type, enabled=False) if point_encoder_fp32
+                else nullcontext())
         with fp32:
-            point_tokens, centers = self.point_encoder(points.float() / self.config.point_encoder.point_scale)
+            point_tokens, centers = self.point_encoder(
+                points.float() / self.config.point_encoder.point_scale)
         return EncoderCache(image_tokens, point_tokens, centers,
                             self.image_encoder.patch_grid(H, W), (H, W))
 
     def encode_uint8(self, images_uint8: torch.Tensor, points: torch.Tensor,
                      point_encoder_fp32: bool = False) -> EncoderCache:
-        """images (B, H, W, 3) uint8 RGB at the model size; points (B, N, 3) metres."""
+        """Encode uint8 images and points into an :class:`EncoderCache`.
+
+        images (B, H, W, 3) uint8 RGB at the model size; points (B, N, 3) metres.
+        """
         return self.encode(normalize_image(images_uint8), points, point_encoder_fp32)
 
     # ------------------------------------------------------------------ one refinement step
@@ -120,19 +129,24 @@ class ProjFusion(nn.Module):
         return emb
 
     def _frame_terms(self, cache: EncoderCache, prefix: str, attention) -> tuple:
-        """(q, point part of kv) of one branch: they do not depend on the extrinsic, so in
-        no-grad inference they are computed once per frame and kept in ``cache.derived``."""
+        """Return (q, point part of kv) of one branch.
+
+        They do not depend on the extrinsic, so in no-grad inference they are computed once per
+        frame and kept in ``cache.derived``.
+        """
         reuse = not torch.is_grad_enabled()
         if reuse:
             w = attention.q_proj.weight
-            key = (prefix, w.data_ptr(), _version_of(w), w.dtype, torch.is_autocast_enabled(w.device.type))
+            key = (prefix, w.data_ptr(), _version_of(w), w.dtype,
+                   torch.is_autocast_enabled(w.device.type))
             hit = cache.derived.get(key)
             if hit is not None:
                 return hit
         b = cache.image_tokens.shape[0]
         harm_2d = self.grid_embedding(cache.grid_hw, cache.image_tokens)
         queries = torch.cat([cache.image_tokens, harm_2d.expand(b, -1, -1)], dim=-1)
-        terms = (attention.project_queries(queries), attention.project_point_keys(cache.point_tokens))
+        terms = (attention.project_queries(queries),
+                 attention.project_point_keys(cache.point_tokens))
         if reuse:
             for k in [k for k in cache.derived if k[0] == prefix]:
                 del cache.derived[k]
@@ -155,7 +169,8 @@ class ProjFusion(nn.Module):
             b = cache.image_tokens.shape[0]
             inter = {"proj": proj, "harmonic_3d": harm_3d, "harmonic_2d": harm_2d,
                      "queries": torch.cat([cache.image_tokens, harm_2d.expand(b, -1, -1)], dim=-1),
-                     "keys": torch.cat([cache.point_tokens, harm_3d.to(cache.point_tokens.dtype)], dim=-1)}
+                     "keys": torch.cat([cache.point_tokens, harm_3d.to(cache.point_tokens.dtype)],
+                                       dim=-1)}
         for br in self.branches:
             prefix = f"{br}_" if br else ""
             attention = getattr(self, prefix + "attention")
@@ -201,4 +216,5 @@ class ProjFusion(nn.Module):
             return sum(p.numel() for p in m.parameters())
         image, point, total = count(self.image_encoder), count(self.point_encoder), count(self)
         return {"image_encoder": image, "point_encoder": point, "refinement": total - image - point,
-                "total": total, "trainable": sum(p.numel() for p in self.parameters() if p.requires_grad)}
+                "total": total,
+                "trainable": sum(p.numel() for p in self.parameters() if p.requires_grad)}

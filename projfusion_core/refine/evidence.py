@@ -83,9 +83,11 @@ def _gray(image: np.ndarray) -> np.ndarray:
 
 
 def view_descriptor(gray: np.ndarray, size: tuple[int, int] = DESCRIPTOR_SIZE) -> np.ndarray:
-    """Zero-mean, unit-norm thumbnail (``size`` = width, height) of the gradient magnitude of a
-    grayscale image (blurred by 2 px first): two views of the same scene from the same place
-    correlate near 1, a car that moved a few metres far less."""
+    """Zero-mean, unit-norm thumbnail of the gradient magnitude of a grayscale image.
+
+    ``size`` = width, height; the image is blurred by 2 px first. Two views of the same scene from
+    the same place correlate near 1, a car that moved a few metres far less.
+    """
     cv2 = _cv2()
     g = cv2.GaussianBlur(np.asarray(gray, dtype=np.float32), (0, 0), 2.0)
     gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
@@ -169,7 +171,7 @@ class FrameEvidence:
         return idx[np.unique(np.linspace(0, m - 1, n).round().astype(np.int64))]
 
     def __len__(self) -> int:
-        """Number of LiDAR edge points (at full resolution)."""
+        """Return the number of LiDAR edge points (at full resolution)."""
         return len(self.edges)
 
     @property
@@ -186,8 +188,10 @@ class FrameEvidence:
                    + sum(w.nbytes for w in self.level_weights))
 
     def level_scale(self, level: int) -> tuple[float, float, int, int]:
-        """``(sx, sy, W_l, H_l)``: full-resolution pixels per level pixel along u and v, and the
-        map size of ``level``."""
+        """Return ``(sx, sy, W_l, H_l)`` of ``level``.
+
+        Full-resolution pixels per level pixel along u and v, and the map size of ``level``.
+        """
         m = self.maps[level]
         H_l, W_l = int(m.shape[1]), int(m.shape[2])
         return self.width / W_l, self.height / H_l, W_l, H_l

@@ -21,13 +21,12 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 from pathlib import Path
+import sys
 
 import numpy as np
 
 from projfusion_core.confidence import ConfidenceMapping
-
 from .search import SearchSettings
 from .windowed import REFINE_FEATURES
 
@@ -59,10 +58,13 @@ def load_rows(paths) -> list[dict]:
 
 
 def covariance_scale(rows: list[dict]) -> float:
-    """``c`` with median over windows and axes of ``e²/(c·σ_c² + σ_s²)`` = the χ²₁ median: the
+    """Fit the covariance scale ``c``: the factor the CURVATURE variances ``σ_c²`` need.
+
+    ``c`` with median over windows and axes of ``e²/(c·σ_c² + σ_s²)`` = the χ²₁ median: the
     factor the CURVATURE variances ``σ_c²`` need, the systematic term ``σ_s`` held fixed (rows
     with ``std_curvature`` / ``systematic_std``); for rows without them, the factor of the whole
-    reported variance (``e²/(c·σ²)``). Errors in cm / degrees, σ in m / rad as rows store them."""
+    reported variance (``e²/(c·σ²)``). Errors in cm / degrees, σ in m / rad as rows store them.
+    """
     e = np.array([r["refined_error_vector"] for r in rows], dtype=np.float64)   # cm ×3, deg ×3
     to = np.array([100.0] * 3 + [math.degrees(1.0)] * 3)
     if all("std_curvature" in r and "systematic_std" in r for r in rows):
@@ -81,7 +83,7 @@ def covariance_scale(rows: list[dict]) -> float:
 
 
 def fit_mapping(rows: list[dict], info: dict) -> ConfidenceMapping:
-    """The logistic mapping of :data:`REFINE_FEATURES` to L2 success of the refined estimate."""
+    """Fit the logistic mapping of :data:`REFINE_FEATURES` to L2 success of the refined estimate."""
     x = np.array([[r["features"][k] for k in REFINE_FEATURES] for r in rows], dtype=np.float64)
     y = np.array([float(r["refined"]["L2"]) for r in rows])
     if y.min() == y.max():

@@ -30,16 +30,15 @@ plus a systematic ``min_std`` per axis in quadrature.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
+import math
 from typing import Sequence
 
 import numpy as np
 
-from projfusion_core.geometry import so3_exp_np, so3_log_np
-
+from projfusion_core.geometry import so3_log_np
 from .evidence import FrameEvidence
-from .objective import WindowObjective, perturbation_matrices
+from .objective import perturbation_matrices, WindowObjective
 
 __all__ = ["SearchSettings", "RefinementResult", "refine_extrinsic", "relative_error",
            "hessian_stencil"]
@@ -171,8 +170,10 @@ def relative_error(T: np.ndarray, T_ref: np.ndarray) -> np.ndarray:
 
 
 def hessian_stencil(h: np.ndarray) -> np.ndarray:
-    """Perturbations (73, 6) for a central-difference Hessian with steps ``h`` (6,): the centre,
-    ±h_i (12), then (±h_i, ±h_j) for i < j (60)."""
+    """Perturbations (73, 6) for a central-difference Hessian with steps ``h`` (6,).
+
+    The centre, ±h_i (12), then (±h_i, ±h_j) for i < j (60).
+    """
     n = len(h)
     rows = [np.zeros(n)]
     for i in range(n):
@@ -268,7 +269,7 @@ def _pattern_search(prob: _Problem, x: np.ndarray, f: float, step: np.ndarray,
 
 
 def _start_offsets(settings: SearchSettings) -> np.ndarray:
-    """``starts`` perturbations (n, 6) of fixed magnitude in seeded directions."""
+    """Return ``starts`` perturbations (n, 6) of fixed magnitude in seeded directions."""
     n = settings.starts
     if n == 0:
         return np.zeros((0, 6))
@@ -289,7 +290,8 @@ def refine_extrinsic(frames: Sequence[FrameEvidence], T_start: np.ndarray,
     ``T_prior`` (default ``T_start``): the centre of the prior, and the value kept along the
     directions the window does not constrain. ``extra_starts``: further 4×4 hypotheses (e.g.
     the extrinsic the window started from) searched like the global stage's best ones; the
-    bounds stay relative to ``T_start``."""
+    bounds stay relative to ``T_start``.
+    """
     st = settings or SearchSettings()
     frames = list(frames)
     if not frames:

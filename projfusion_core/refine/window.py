@@ -17,7 +17,7 @@ Memory is bounded by ``max_frames`` × one frame's evidence (``FrameEvidence.nby
 """
 from __future__ import annotations
 
-from .evidence import FrameEvidence, descriptor_similarity
+from .evidence import descriptor_similarity, FrameEvidence
 
 __all__ = ["EvidenceWindow", "ADD_OUTCOMES"]
 
@@ -58,8 +58,10 @@ class EvidenceWindow:
         self._frames.clear()
 
     def most_similar(self, evidence: FrameEvidence) -> tuple[int, float]:
-        """``(index, correlation)`` of the held frame most like ``evidence`` (``(-1, -inf)`` when
-        empty)."""
+        """Return ``(index, correlation)`` of the held frame most like ``evidence``.
+
+        ``(-1, -inf)`` when empty.
+        """
         best, sim = -1, float("-inf")
         for i, f in enumerate(self._frames):
             s = descriptor_similarity(f.descriptor, evidence.descriptor)

@@ -35,26 +35,25 @@ published is the pipeline's (fusion/gating) decision.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 import json
 import math
-import time
-from dataclasses import dataclass, field
 from pathlib import Path
+import time
 from typing import Any, Protocol
 
 import numpy as np
 
 from projfusion_core.alignment_score import probe_perturbations
 from projfusion_core.confidence import ConfidenceMapping
-
 from .evidence import DEFAULT_LEVELS, FrameEvidence
 from .objective import WindowObjective
-from .search import RefinementResult, SearchSettings, refine_extrinsic, relative_error
+from .search import refine_extrinsic, RefinementResult, relative_error, SearchSettings
 from .window import EvidenceWindow
 
-__all__ = ["RefineSettings", "WindowEstimate", "WindowedCalibrator", "REFINE_FEATURES", "NoEvidence",
-           "NETWORK_MODES", "window_optimality", "default_refine_mapping", "load_refine_mapping",
-           "SHIPPED_MAPPING", "SUPPORT_MIN_FRACTION"]
+__all__ = ["RefineSettings", "WindowEstimate", "WindowedCalibrator", "REFINE_FEATURES",
+           "NoEvidence", "NETWORK_MODES", "window_optimality", "default_refine_mapping",
+           "load_refine_mapping", "SHIPPED_MAPPING", "SUPPORT_MIN_FRACTION"]
 
 NETWORK_MODES = ("auto", "always", "never")
 #: features of the refinement's confidence (see :meth:`WindowedCalibrator.features`)
@@ -81,7 +80,7 @@ class NetworkCalibrator(Protocol):
 
     def calibrate(self, image_rgb: np.ndarray, points: np.ndarray, K: np.ndarray,
                   T_init: np.ndarray, steps: int = 3) -> Any:
-        """A result with ``T_cl`` (4×4)."""
+        """Return a result with ``T_cl`` (4×4)."""
 
 
 @dataclass(frozen=True)
@@ -131,7 +130,10 @@ class RefineSettings:
         self.search()   # the search settings check the rest
 
     def search(self, global_stage: bool = True) -> SearchSettings:
-        """The :class:`SearchSettings` of an update (global stage, or the two finest levels)."""
+        """Return the :class:`SearchSettings` of an update.
+
+        Of the global stage, or of the two finest levels.
+        """
         base = SearchSettings()
         steps = tuple(tuple(float(v) for v in lv) for lv in self.level_steps)
         first = 0 if global_stage else max(len(steps) - 2, 0)
@@ -182,12 +184,15 @@ class WindowEstimate:
 
 
 def window_optimality(frames, T: np.ndarray, level: int = -1) -> dict:
-    """Local optimality of ``T`` for a window: ``J`` at ``T`` against the 12 axis probes
-    (±1° about, ±5 cm along each camera axis) at ``level`` (default the finest).
+    """Local optimality of ``T`` for a window.
+
+    ``J`` at ``T`` against the 12 axis probes (±1° about, ±5 cm along each camera axis) at
+    ``level`` (default the finest).
 
     Returns ``{"margin": (ΣJ(T) − mean_probes ΣJ)/ΣJ(T), "frame_fraction": the fraction of
     frames whose own score beats their probes' mean, "frame_margin_median": the median of the
-    frames' own margins, "score": ΣJ(T)}``."""
+    frames' own margins, "score": ΣJ(T)}``.
+    """
     frames = list(frames)
     lv = level % len(frames[0].levels)
     obj = WindowObjective(frames, lv, T)
@@ -203,8 +208,10 @@ def window_optimality(frames, T: np.ndarray, level: int = -1) -> dict:
 
 
 def default_refine_mapping() -> ConfidenceMapping:
-    """Hand-set mapping used when no fitted one is found: confident when most frames are locally
-    optimal and the predicted translation error is small."""
+    """Hand-set mapping used when no fitted one is found.
+
+    Confident when most frames are locally optimal and the predicted translation error is small.
+    """
     return ConfidenceMapping(REFINE_FEATURES,
                              mean=[0.1, math.log(8.0), 0.0, -2.0, 0.0, 0.0, -1.0, -6.0],
                              std=[0.02, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0],
@@ -213,7 +220,7 @@ def default_refine_mapping() -> ConfidenceMapping:
 
 
 def load_refine_mapping(path: str | Path | None = None) -> ConfidenceMapping:
-    """The fitted mapping at ``path`` (default: the shipped one), else the hand-set default."""
+    """Load the fitted mapping at ``path`` (default: the shipped one), else the hand-set default."""
     p = Path(path) if path else SHIPPED_MAPPING
     if not p.is_file():
         if path:
@@ -266,7 +273,7 @@ class WindowedCalibrator:
                              f"{len(self.levels)} pyramid levels; give one per level")
 
     def _forget_progress(self) -> None:
-        """The state built on the window's views (not the views themselves)."""
+        """Forget the state built on the window's views (not the views themselves)."""
         self._verified = False
         self._new_since_global = 0
         self._anchor = None
@@ -274,7 +281,7 @@ class WindowedCalibrator:
         self._runner_up_gap = NO_RUNNER_UP_GAP
 
     def configure(self, settings: RefineSettings) -> None:
-        """New settings; the window keeps its frames (trimmed to the new size)."""
+        """Apply new settings; the window keeps its frames (trimmed to the new size)."""
         self._check_levels(settings)
         self.settings = settings
         self.window.max_frames = settings.window_size
@@ -292,8 +299,11 @@ class WindowedCalibrator:
                              crop_margin_deg=self.settings.crop_margin_deg)
 
     def _proposal_wins(self, frames: list, T_current: np.ndarray, T_net: np.ndarray) -> bool:
-        """The network's proposal ``T_net`` lies within twice the move bounds of ``T_current``
-        and scores higher than it at every pyramid level of the window's objective."""
+        """Tell whether the network's proposal ``T_net`` wins over ``T_current``.
+
+        It does when it lies within twice the move bounds of ``T_current`` and scores higher than
+        it at every pyramid level of the window's objective.
+        """
         st = self.settings
         move = relative_error(T_net[None], T_current)[0]
         if (np.linalg.norm(move[:3]) > 2.0 * math.radians(st.max_rot_deg)
@@ -308,8 +318,11 @@ class WindowedCalibrator:
 
     def update(self, image: np.ndarray, points: np.ndarray, K: np.ndarray, stamp_ns: int,
                T_current: np.ndarray, steps: int = 3) -> WindowEstimate:
-        """Add the frame (rectified ``image``, ``points`` in the LiDAR frame, ``K``) and refine
-        the window's estimate from ``T_current`` (see the module docstring)."""
+        """Add the frame and refine the window's estimate from ``T_current``.
+
+        The frame: rectified ``image``, ``points`` in the LiDAR frame, ``K``. See the module
+        docstring.
+        """
         st = self.settings
         T_current = np.asarray(T_current, dtype=np.float64)
         timings: dict[str, float] = {}
@@ -391,15 +404,17 @@ class WindowedCalibrator:
         return est
 
     def support(self, T_new: np.ndarray, T_old: np.ndarray) -> dict:
-        """What the window's views say of moving the extrinsic from ``T_old`` to ``T_new``
-        (4×4 ``T_cl``), each view on its own, at the finest pyramid level.
+        """Report what the window's views say of moving the extrinsic from ``T_old`` to ``T_new``.
+
+        Both 4×4 ``T_cl``; each view on its own, at the finest pyramid level.
 
         Returns ``{"views", "fraction"`` (of views whose own score is higher at ``T_new``),
         ``"gain_without_newest"`` (the summed score change of all views but the newest: the
         frame an update is published on), ``"backed"``: a fraction of at least
         :data:`SUPPORT_MIN_FRACTION` and, from two views on, a positive gain without the
         newest view}``. (How many views an accepted estimate needs is the pipeline's
-        ``refine.min_views``: a one-view window is judged by its view alone.)"""
+        ``refine.min_views``: a one-view window is judged by its view alone.)
+        """
         frames = self.window.frames
         if not frames:
             return {"views": 0, "fraction": 0.0, "gain_without_newest": 0.0, "backed": False}
@@ -414,16 +429,20 @@ class WindowedCalibrator:
                 "backed": fraction >= SUPPORT_MIN_FRACTION and (len(frames) < 2 or without > 0)}
 
     def supports(self, T_new: np.ndarray, T_old: np.ndarray) -> bool:
-        """Whether the window backs moving the extrinsic from ``T_old`` to ``T_new``: at least
-        :data:`SUPPORT_MIN_FRACTION` of its views score higher there, and the views without the
-        newest one do too (no single frame moves it; see :meth:`support`)."""
+        """Tell whether the window backs moving the extrinsic from ``T_old`` to ``T_new``.
+
+        It does when at least :data:`SUPPORT_MIN_FRACTION` of its views score higher there, and
+        the views without the newest one do too (no single frame moves it; see :meth:`support`).
+        """
         self.last_support = self.support(T_new, T_old)
         return bool(self.last_support["backed"])
 
     def _motion_features(self, T: np.ndarray, T_current: np.ndarray) -> dict:
-        """How far this update moved the estimate, and how far it moved over the last
-        :data:`DRIFT_UPDATES` updates (log cm / log deg, floored): an estimate still on the move
-        has not converged."""
+        """Measure how far this update moved the estimate, and over the last updates.
+
+        The last :data:`DRIFT_UPDATES` updates (log cm / log deg, floored): an estimate still on
+        the move has not converged.
+        """
         move = relative_error(T, T_current)[0]
         self._history.append(T.copy())
         del self._history[:-(DRIFT_UPDATES + 1)]
@@ -436,7 +455,7 @@ class WindowedCalibrator:
 
     @staticmethod
     def features(frames, ref: RefinementResult) -> dict:
-        """The confidence features of a refinement (:data:`REFINE_FEATURES`)."""
+        """Return the confidence features of a refinement (:data:`REFINE_FEATURES`)."""
         opt = window_optimality(frames, ref.T_cl)
         std_t = max(float(np.max(ref.std_curvature[:3])) * 100.0, 1e-6)
         std_r = max(math.degrees(float(np.max(ref.std_curvature[3:]))), 1e-6)
@@ -444,4 +463,3 @@ class WindowedCalibrator:
                 "frame_margin_median": opt["frame_margin_median"],
                 "log_frames": math.log(max(len(frames), 1)),
                 "log_std_trans_cm": math.log(std_t), "log_std_rot_deg": math.log(std_r)}
-
