@@ -1,4 +1,4 @@
-"""``projfusion-bench``: how fast is ProjFusion on this machine, stage by stage?
+"""``projfusion-bench``: time ProjFusion on this machine, stage by stage.
 
     projfusion-bench --config paper_kitti small_cpu --precision fp32 bf16 --json bench.json
 
@@ -35,7 +35,6 @@ shared machine the timings are only as good as the CPU time the benchmark got.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import importlib
 import json
 import os
@@ -115,8 +114,10 @@ def matmul_peak(dtype_name: str, n: int = 2048, repeats: int = 5) -> float:
 
 # ----------------------------------------------------------------------------------- inputs
 def synthetic_cloud(n: int = CLOUD_POINTS, seed: int = 0) -> np.ndarray:
-    """A LiDAR-like N×4 float32 cloud in the LiDAR frame (x forward): 64 rings over 360°, a
-    ground plane and walls, ranges 2–80 m, intensity in [0, 1]."""
+    """Make a LiDAR-like N×4 float32 cloud in the LiDAR frame (x forward).
+
+    64 rings over 360°, a ground plane and walls, ranges 2–80 m, intensity in [0, 1].
+    """
     rng = np.random.default_rng(seed)
     az = rng.uniform(-np.pi, np.pi, n)
     el = np.deg2rad(rng.choice(np.linspace(-24.9, 2.0, 64), n))
@@ -195,11 +196,13 @@ def bench_grouping(num_points: int, num_groups: int, group_size: int, batch: int
 
 
 def bench_confidence(calibrator, frame: tuple, repeats: int, warmup: int) -> dict:
-    """Time ``projfusion_core.confidence.ConfidenceEstimator`` on one frame: its call refines
-    the frame from its K hypotheses in one batch and scores the estimate (network-free
-    alignment signal included), so it *replaces* a plain ``calibrate``. ``ms`` is its whole
-    time; the caller subtracts the plain 3-step frame for the extra cost. ``ms`` is None when
-    the module (or the class) is not available."""
+    """Time ``projfusion_core.confidence.ConfidenceEstimator`` on one frame.
+
+    Its call refines the frame from its K hypotheses in one batch and scores the estimate
+    (network-free alignment signal included), so it *replaces* a plain ``calibrate``. ``ms`` is its
+    whole time; the caller subtracts the plain 3-step frame for the extra cost. ``ms`` is None when
+    the module (or the class) is not available.
+    """
     try:
         mod = importlib.import_module("projfusion_core.confidence")
     except ImportError as exc:
@@ -221,14 +224,18 @@ def bench_confidence(calibrator, frame: tuple, repeats: int, warmup: int) -> dic
 
 
 def count_flops(model, cfg, precision_ctx) -> dict:
-    """GFLOP at batch 1 (FlopCounterMode): image encoder, point encoder, the first step (which
-    also computes the per-frame attention terms) and a later step."""
+    """Count the GFLOP at batch 1 (FlopCounterMode).
+
+    Image encoder, point encoder, the first step (which also computes the per-frame attention
+    terms) and a later step.
+    """
     torch = _torch()
     h, w = cfg.image_size
     n = cfg.point_encoder.num_points
     img = torch.zeros(1, h, w, 3, dtype=torch.uint8)
     pts = torch.from_numpy(synthetic_cloud(n)[None, :, :3].copy())
-    K = torch.tensor(K_RAW, dtype=torch.float32)[None] * torch.tensor([[w / RAW_W], [h / RAW_H], [1.0]])
+    K = (torch.tensor(K_RAW, dtype=torch.float32)[None]
+         * torch.tensor([[w / RAW_W], [h / RAW_H], [1.0]]))
     T = torch.from_numpy(kitti_T()).float()[None]
     out = {}
     # The fused oneDNN kernels of the bf16 fast paths are invisible to FlopCounterMode: count
@@ -284,7 +291,8 @@ def bench_config(name: str, precision: str, batches: list[int], repeats: int,
     pc = cfg.point_encoder
     flops = count_flops(model, cfg, ctx)
     T = kitti_T()
-    frames = [(synthetic_image(s), synthetic_cloud(seed=s), K_RAW, T[None]) for s in range(max(batches))]
+    frames = [(synthetic_image(s), synthetic_cloud(seed=s), K_RAW, T[None])
+              for s in range(max(batches))]
     image0, cloud0 = frames[0][0], frames[0][1]
     rows = []
     for batch in batches:
@@ -297,7 +305,8 @@ def bench_config(name: str, precision: str, batches: list[int], repeats: int,
         st["sample"] = timed(lambda: sample_points(cropped, pc.num_points,
                                                    np.random.default_rng(0)), repeats, warmup)
         st["prepare"] = timed(lambda: calibrator.prepare(image0, cloud0, K_RAW, T), repeats, warmup)
-        st.update(bench_grouping(pc.num_points, pc.num_groups, pc.group_size, batch, repeats, warmup))
+        st.update(bench_grouping(pc.num_points, pc.num_groups, pc.group_size, batch, repeats,
+                                 warmup))
         # -- encoders on prepared inputs, in the calibrator's precision
         prep = [calibrator.prepare(f[0], f[1], f[2], f[3][0]) for f in frames[:batch]]
         img = torch.from_numpy(np.stack([p[0] for p in prep]))
@@ -345,7 +354,8 @@ def bench_config(name: str, precision: str, batches: list[int], repeats: int,
         frame3 = total3["ms"] / batch
         frame1 = total1["ms"] / batch
         rows.append({
-            "config": name, "precision": precision, "batch": batch, "threads": threads,
+            "config": name, "precision": precision, "precision_run": calibrator.precision,
+            "precision_reason": calibrator.precision_reason, "batch": batch, "threads": threads,
             "frame_ms_1step": frame1, "frame_ms_3step": frame3,
             "frame_cpu_ms_1step": total1["cpu_ms"] / batch,
             "frame_cpu_ms_3step": total3["cpu_ms"] / batch,
@@ -364,11 +374,13 @@ def bench_config(name: str, precision: str, batches: list[int], repeats: int,
 
 
 def bench_refinement(frames: int = 20, repeats: int = 3, seed: int = 7) -> dict:
-    """The windowed refinement on a synthetic drive of ``frames`` full-resolution scenes
-    (1242×375, ~110–120 k points each, one rig 0.3 m / 5° off nominal) from a 2°/10 cm start:
-    adding a frame (its edge evidence + the window's bookkeeping; median over the frames), one
-    window update of the full window (global stage and polish; median of ``repeats``), and the
-    per-frame update as the pipeline runs it (median over the drive)."""
+    """Time the windowed refinement on a synthetic drive of ``frames`` full-resolution scenes.
+
+    Scenes of 1242×375, ~110–120 k points each, one rig 0.3 m / 5° off nominal, from a 2°/10 cm
+    start: adding a frame (its edge evidence + the window's bookkeeping; median over the frames),
+    one window update of the full window (global stage and polish; median of ``repeats``), and the
+    per-frame update as the pipeline runs it (median over the drive).
+    """
     from .data.drives import synthetic_drive
     from .data.perturbation import perturb
     from .refine.search import refine_extrinsic
@@ -403,9 +415,11 @@ def bench_refinement(frames: int = 20, repeats: int = 3, seed: int = 7) -> dict:
 
 
 def arithmetic_floor_ms(gflop_stages: dict, precision: str, peak: dict) -> float:
-    """ms a batch-1 3-step frame's counted arithmetic takes at the matmul peak (GFLOP/s, keys
-    "fp32"/"bf16") of the dtype each part runs in under ``precision`` (``Calibrator`` policy:
-    "bf16" reduces only the image encoder)."""
+    """Return the ms a batch-1 3-step frame's counted arithmetic takes at the matmul peak.
+
+    The peak (GFLOP/s, keys "fp32"/"bf16") of the dtype each part runs in under ``precision``
+    (``Calibrator`` policy: "bf16" reduces only the image encoder).
+    """
     import torch
     from projfusion_core.calibrator import PRECISIONS
     dtype, reduced = PRECISIONS[precision]
@@ -474,7 +488,8 @@ def format_table(result: dict) -> str:
     lines.append("per frame (ms)")
     lines.append(hdr)
     for r in result["runs"]:
-        lines.append(f"{r['config']:<12} {r['precision']:<8} {r['batch']:>2} "
+        prec = r["precision"] if r["precision"] != "auto" else f"auto={r['precision_run']}"
+        lines.append(f"{r['config']:<12} {prec:<8} {r['batch']:>2} "
                      f"{r['frame_ms_1step']:>8.1f} {r['frame_ms_3step']:>8.1f} "
                      f"{r['ratio_3step_1step']:>5.2f} {r['frame_cpu_ms_3step']:>8.1f} "
                      f"{r['gflop']:>6.1f} {r['gflops_achieved']:>8.0f} {r['efficiency']:>5.2f} "
@@ -493,8 +508,10 @@ def format_table(result: dict) -> str:
         lines.append("")
         lines.append(f"windowed refinement: synthetic drive of {ref['frames']} frames at 1242×375, "
                      f"{ref['points_per_frame'] / 1e3:.0f} k points, {ref['edges_per_frame']:.0f} "
-                     f"edge points a frame, {ref['window_views']} views ({ref['window_mb']:.0f} MB)")
-        lines.append(f"  add a frame {ref['add_frame_ms']:.0f} ms (p95 {ref['add_frame_p95_ms']:.0f}); "
+                     f"edge points a frame, {ref['window_views']} views "
+                     f"({ref['window_mb']:.0f} MB)")
+        lines.append(f"  add a frame {ref['add_frame_ms']:.0f} ms "
+                     f"(p95 {ref['add_frame_p95_ms']:.0f}); "
                      f"window update: global stage {ref['window_update_global_ms']:.0f} ms, polish "
                      f"{ref['window_update_polish_ms']:.0f} ms; per frame as the pipeline runs it: "
                      f"median {ref['pipeline_update_median_ms']:.0f} ms, p95 "
@@ -513,7 +530,10 @@ def main(argv=None) -> int:
                     help="network configurations (default: all, or none with --refine)")
     ap.add_argument("--refine", action="store_true",
                     help="time the windowed refinement: adding a frame and a 20-view window update")
-    ap.add_argument("--precision", nargs="+", default=list(PRECISIONS), choices=PRECISIONS)
+    ap.add_argument("--precision", nargs="+", default=["fp32", "auto"],
+                    choices=[*PRECISIONS, "auto"],
+                    help="precisions to time (default fp32 auto; auto = what the node runs by "
+                         "default: bf16 where it is native and measured faster, else fp32)")
     ap.add_argument("--batch", nargs="+", type=int, default=[1, 8],
                     help="batch sizes (frames per calibrate_batch call), default 1 8")
     ap.add_argument("--repeats", type=int, default=5, help="timed runs per measurement (median)")
@@ -526,8 +546,8 @@ def main(argv=None) -> int:
                          "of them so far)")
     ap.add_argument("--omp-passive", action="store_true",
                     help="run the measurement subprocesses with OMP_WAIT_POLICY=PASSIVE (on a "
-                         "machine shared with other jobs, spinning OpenMP threads collapse 2-thread "
-                         "timings; on an idle machine the default is faster)")
+                         "machine shared with other jobs, spinning OpenMP threads collapse "
+                         "2-thread timings; on an idle machine the default is faster)")
     ap.add_argument("--_worker", nargs=2, metavar=("CONFIG", "PRECISION"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args._worker:
@@ -556,7 +576,8 @@ def main(argv=None) -> int:
             else:
                 rows = _run_worker(name, prec, args)
             for r in rows:
-                r["floor_ms_3step"] = arithmetic_floor_ms(r["gflop_stages"], prec, peak)
+                r["floor_ms_3step"] = arithmetic_floor_ms(r["gflop_stages"],
+                                                          r.get("precision_run", prec), peak)
                 r["efficiency"] = r["floor_ms_3step"] / r["frame_ms_3step"]
             runs += rows
             print(f"[{name}/{prec}] done, load {os.getloadavg()[0]:.2f}", file=sys.stderr)

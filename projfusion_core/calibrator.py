@@ -3,9 +3,9 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
+import time
 from typing import Sequence
 
 import numpy as np
@@ -15,6 +15,7 @@ from torch import nn
 from .data.dataset import select_model_points
 from .data.preprocessing import resize_image, scale_K
 from .geometry import se3_exp
+from .hardware import resolve_precision
 from .models.heads import MLPHead
 from .models.projfusion import EncoderCache, ProjFusion
 
@@ -30,11 +31,15 @@ PRECISIONS = {"fp32": (None, ()), "bf16": (torch.bfloat16, ("image_encoder",)),
 # Calibrator.encode runs both encoders inside the image encoder's context and can only switch
 # autocast off for the point encoder: a policy may not reduce the point encoder alone.
 assert all("image_encoder" in parts for _, parts in PRECISIONS.values()
-           if "point_encoder" in parts), "PRECISIONS: the point encoder needs the image encoder's dtype"
+           if "point_encoder" in parts), \
+    "PRECISIONS: the point encoder needs the image encoder's dtype"
 
 
 def part_dtype(precision: str, part: str):
-    """The reduced dtype ``part`` (of :data:`PARTS`) runs in under ``precision``; None = float32."""
+    """Return the reduced dtype ``part`` (of :data:`PARTS`) runs in under ``precision``.
+
+    None = float32.
+    """
     dtype, parts = PRECISIONS[precision]
     return dtype if part in parts else None
 
@@ -73,8 +78,10 @@ def convergence_confidence(xi_last: np.ndarray) -> float:
 
 
 def set_numpy_blas_threads(n: int) -> int | None:
-    """Set the thread count of the OpenBLAS that numpy loaded (process-wide, Linux); returns the
-    previous count, or None when no OpenBLAS is found (e.g. numpy built against another BLAS).
+    """Set the thread count of the OpenBLAS that numpy loaded (process-wide, Linux).
+
+    Returns the previous count, or None when no OpenBLAS is found (e.g. numpy built against
+    another BLAS).
 
     Why: numpy's OpenBLAS keeps its worker threads spinning for a while after a product, so the
     frustum crop's (N×3)·(3×3) product in ``prepare`` left a thread competing with torch's
@@ -107,10 +114,13 @@ def set_numpy_blas_threads(n: int) -> int | None:
     return previous
 
 
-def cast_for_inference(model: nn.Module, dtype: torch.dtype, parts: Sequence[str] = PARTS) -> nn.Module:
-    """A copy of ``model`` whose matrix-product weights (``nn.Linear``/``nn.Conv*`` weights and
-    biases, attention ``in_proj_*``) in ``parts`` (of :data:`PARTS`; "step" = everything outside
-    the two encoders) are stored in ``dtype``, for reduced-precision inference.
+def cast_for_inference(model: nn.Module, dtype: torch.dtype,
+                       parts: Sequence[str] = PARTS) -> nn.Module:
+    """Return a copy of ``model`` for reduced-precision inference.
+
+    Its matrix-product weights (``nn.Linear``/``nn.Conv*`` weights and biases, attention
+    ``in_proj_*``) in ``parts`` (of :data:`PARTS`; "step" = everything outside the two encoders)
+    are stored in ``dtype``.
 
     Under autocast these weights are then used as they are instead of being converted on every
     call (those conversions were the largest cost of bf16 autocast inference). Norms, the
@@ -121,7 +131,8 @@ def cast_for_inference(model: nn.Module, dtype: torch.dtype, parts: Sequence[str
     """
     unknown = set(parts) - set(PARTS)
     if unknown:
-        raise ValueError(f"cast_for_inference: unknown parts {sorted(unknown)}; expected some of {PARTS}")
+        raise ValueError(f"cast_for_inference: unknown parts {sorted(unknown)}; "
+                         f"expected some of {PARTS}")
     out = copy.deepcopy(model)
     keep = {id(p) for m in out.modules() if isinstance(m, MLPHead) for p in m.parameters()}
     encoders = {"image_encoder": out.image_encoder, "point_encoder": out.point_encoder}
@@ -150,7 +161,10 @@ class Calibrator:
         model: the network (set to eval mode here).
         device: "cpu", "cuda", "cuda:1", ….
         precision: a key of :data:`PRECISIONS`: "fp32"; "bf16" (autocast on the image encoder
-            only, results as fp32's); "bf16-all" or "fp16" (autocast on all parts).
+            only, results as fp32's); "bf16-all" or "fp16" (autocast on all parts); or "auto":
+            bf16 where it is native and measured faster on ``device``, else fp32
+            (:func:`~projfusion_core.hardware.resolve_precision`; the choice is in
+            ``precision`` and why in ``precision_reason``).
         metadata: what the checkpoint says about the model (training data, metrics, …).
         seed: seed of the point sub-sampling, so that a frame always gives the same result.
         cast_weights: for a reduced precision, run a copy of the model whose matrix-product
@@ -164,8 +178,10 @@ class Calibrator:
     def __init__(self, model: ProjFusion, device: str = "cpu", precision: str = "fp32",
                  metadata: dict | None = None, seed: int = 0, cast_weights: bool = True,
                  numpy_blas_threads: int | None = 1) -> None:
-        if precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
+        if precision != "auto" and precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {sorted(PRECISIONS)} or 'auto', got "
+                             f"{precision!r}")
+        precision, self.precision_reason = resolve_precision(precision, device)
         if numpy_blas_threads is not None:
             set_numpy_blas_threads(numpy_blas_threads)
         self.device = torch.device(device)
@@ -195,9 +211,11 @@ class Calibrator:
 
     # ------------------------------------------------------------------ preprocessing
     def precision_context(self, part: str, precision: str | None = None):
-        """The context ``part`` (of :data:`PARTS`) runs in under ``precision`` (a key of
-        :data:`PRECISIONS`; default the calibrator's): autocast where the precision reduces it,
-        nothing otherwise."""
+        """Return the context ``part`` (of :data:`PARTS`) runs in under ``precision``.
+
+        ``precision`` is a key of :data:`PRECISIONS` (default the calibrator's): autocast where
+        the precision reduces it, nothing otherwise.
+        """
         if part not in PARTS:
             raise ValueError(f"precision_context: part must be one of {PARTS}, got {part!r}")
         precision = self.precision if precision is None else precision
@@ -218,13 +236,15 @@ class Calibrator:
         """
         image_rgb = np.asarray(image_rgb)
         if image_rgb.ndim != 3 or image_rgb.shape[2] != 3 or image_rgb.dtype != np.uint8:
-            raise ValueError(f"image_rgb must be H×W×3 uint8, got {image_rgb.shape} {image_rgb.dtype}")
+            raise ValueError(f"image_rgb must be H×W×3 uint8, "
+                             f"got {image_rgb.shape} {image_rgb.dtype}")
         points = np.asarray(points, dtype=np.float32)
         if points.ndim != 2 or points.shape[1] < 3:
             raise ValueError(f"points must be N×3 or N×4, got shape {points.shape}")
         K = np.asarray(K, dtype=np.float64)
         if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
-            raise ValueError(f"K must be a finite 3×3 camera matrix with fx, fy > 0, got {K.tolist()}")
+            raise ValueError(f"K must be a finite 3×3 camera matrix with fx, fy > 0, "
+                             f"got {K.tolist()}")
         h, w = self.config.image_size
         xyz = points[:, :3]
         if np.isfinite(xyz).all():  # the usual case: one contiguous copy, no row mask
@@ -256,7 +276,10 @@ class Calibrator:
 
     def calibrate(self, image_rgb: np.ndarray, points: np.ndarray, K: np.ndarray,
                   T_init: np.ndarray, steps: int = 3) -> CalibrationResult:
-        """Refine ``T_init`` (4×4 ``T_cl``, metres) for one frame (image H×W×3 uint8, points N×3/4)."""
+        """Refine ``T_init`` (4×4 ``T_cl``, metres) for one frame.
+
+        The image is H×W×3 uint8, the points N×3/4.
+        """
         return self.calibrate_hypotheses(image_rgb, points, K, np.asarray(T_init)[None], steps)[0]
 
     def calibrate_hypotheses(self, image_rgb: np.ndarray, points: np.ndarray, K: np.ndarray,
@@ -267,10 +290,12 @@ class Calibrator:
 
     def _refine(self, cache: EncoderCache, T_inits: np.ndarray, K_model: np.ndarray, steps: int,
                 precision: str | None = None) -> tuple[list[np.ndarray], np.ndarray, list[float]]:
-        """``steps`` updates of the extrinsics ``T_inits`` (M, 4, 4) with a cache of M rows →
-        (the extrinsics after each step, each (M, 4, 4) float64; the last ξ (M, 6); ms per step).
-        The steps run in ``precision``'s context for the ``step`` part (default: the
-        calibrator's precision)."""
+        """Run ``steps`` updates of the extrinsics ``T_inits`` (M, 4, 4) with a cache of M rows.
+
+        Returns (the extrinsics after each step, each (M, 4, 4) float64; the last ξ (M, 6); ms per
+        step). The steps run in ``precision``'s context for the ``step`` part (default: the
+        calibrator's precision).
+        """
         T = torch.from_numpy(np.asarray(T_inits, dtype=np.float64)).to(self.device, torch.float32)
         K_t = torch.from_numpy(np.asarray(K_model, dtype=np.float64)).to(self.device, torch.float32)
         per_step, step_ms = [], []
@@ -289,17 +314,20 @@ class Calibrator:
                          T_init: np.ndarray, steps: int, probe_offsets: np.ndarray,
                          probe_step: int | None = None, probe_precision: str | None = None
                          ) -> tuple[CalibrationResult, list[CalibrationResult]]:
-        """Calibrate from ``T_init`` (``steps`` ≥ 1 steps) with probes: at step ``probe_step``
-        (1-based; default the last) the M probes ``G_j·T_prev`` (``probe_offsets`` (M, 4, 4);
-        ``T_prev`` the estimate before that step) take one step as well; the encoders run once.
-        Returns (main result, the M probe results, each one step from its start) — probes that
-        land near the main run's result of that step say the network's update is consistent.
+        """Calibrate from ``T_init`` (``steps`` ≥ 1 steps) with probes.
+
+        At step ``probe_step`` (1-based; default the last) the M probes ``G_j·T_prev``
+        (``probe_offsets`` (M, 4, 4); ``T_prev`` the estimate before that step) take one step as
+        well; the encoders run once. Returns (main result, the M probe results, each one step from
+        its start) — probes that land near the main run's result of that step say the network's
+        update is consistent.
 
         ``probe_precision`` (a key of :data:`PRECISIONS`): None runs the probes in the main run's
         batch, in the calibrator's precision; a precision runs them in a batch of their own with
         that precision's step (e.g. ``"bf16-all"``: on an AMX CPU a batch of 7 probe steps costs
         ~0.4× fp32's); the main run equals a plain calibration either way (to float rounding:
-        a batch of one instead of 1 + M)."""
+        a batch of one instead of 1 + M).
+        """
         probe_step = steps if probe_step is None else probe_step
         if steps < 1 or not 1 <= probe_step <= steps:
             raise ValueError(f"calibrate_probed: steps must be >= 1 and 1 <= probe_step <= steps, "
@@ -307,7 +335,8 @@ class Calibrator:
         if probe_precision is not None and probe_precision not in PRECISIONS:
             raise ValueError(f"calibrate_probed: probe_precision must be None or one of "
                              f"{tuple(PRECISIONS)}, got {probe_precision!r}")
-        cache, owners, T_all, K_all, timings = self._prepare_encode([(image_rgb, points, K, T_init)])
+        cache, owners, T_all, K_all, timings = self._prepare_encode(
+            [(image_rgb, points, K, T_init)])
         before, _, ms_before = self._refine(cache, T_all, K_all, probe_step - 1)
         T_prev = before[-1] if before else T_all
         probe_starts = np.asarray(probe_offsets, dtype=np.float64).reshape(-1, 4, 4) @ T_prev[0]
@@ -338,7 +367,8 @@ class Calibrator:
         return main, probes
 
     @torch.inference_mode()
-    def calibrate_batch(self, frames: Sequence[tuple], steps: int = 3) -> list[list[CalibrationResult]]:
+    def calibrate_batch(self, frames: Sequence[tuple],
+                        steps: int = 3) -> list[list[CalibrationResult]]:
         """Frames ``(image_rgb, points, K, T_inits M×4×4)`` → per frame, a result per hypothesis.
 
         All frames are encoded in one batch; all hypotheses of all frames refine in one batch.
@@ -350,9 +380,11 @@ class Calibrator:
         return self._results(owners, len(frames), T_all, per_step, xi_last, timings)
 
     def _prepare_encode(self, frames: Sequence[tuple]):
-        """Prepare and encode frames ``(image_rgb, points, K, T_inits)`` → (the cache with one row
-        per hypothesis, the owning frame of each, T_inits (M, 4, 4), model-size K (M, 3, 3),
-        timings)."""
+        """Prepare and encode frames ``(image_rgb, points, K, T_inits)``.
+
+        Returns (the cache with one row per hypothesis, the owning frame of each, T_inits
+        (M, 4, 4), model-size K (M, 3, 3), timings).
+        """
         t0 = time.perf_counter()
         prepared, owners, T_list, K_list = [], [], [], []
         for i, (image_rgb, points, K, T_inits) in enumerate(frames):

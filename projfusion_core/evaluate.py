@@ -9,14 +9,14 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 import sys
 import time
-from pathlib import Path
 from typing import Iterable, Iterator
 
 import numpy as np
 
-from .calibrator import PRECISIONS, Calibrator
+from .calibrator import Calibrator, PRECISIONS
 from .data.frame import Frame
 from .data.perturbation import perturb, read_perturbation_file, sample_perturbation
 from .geometry import calibration_errors, summarize_errors
@@ -34,9 +34,12 @@ def synthetic_eval_seeds(seed: int, frames: int) -> list[int]:
 def iter_frames(dataset: str, root: str | None, frames: int | None, seed: int,
                 sequence: str | None = None, preset: str = "kitti",
                 rig_offset: tuple[float, float] = (0.0, 0.0)) -> Iterator[Frame]:
-    """Frames of the evaluation set, in order. Synthetic with ``rig_offset = (M, DEG)`` other
-    than zero: each scene's rig is the nominal one moved by M metres and DEG degrees in random
-    directions (seeded by the scene), plus the usual jitter."""
+    """Frames of the evaluation set, in order.
+
+    Synthetic with ``rig_offset = (M, DEG)`` other than zero: each scene's rig is the nominal one
+    moved by M metres and DEG degrees in random directions (seeded by the scene), plus the usual
+    jitter.
+    """
     if dataset == "synthetic":
         from .data.synthetic import SyntheticConfig, generate_frame, rig_extrinsic
         cfg = getattr(SyntheticConfig, preset)()
@@ -71,21 +74,26 @@ def per_step_summary(errors: list[list[dict]]) -> list[dict]:
 
 
 def baseline_summary(errors: list[dict]) -> dict:
-    """The ``per_step`` fields (without ``step``) of a baseline: the start's errors, or those of
-    answering the nominal rig."""
+    """Return the ``per_step`` fields (without ``step``) of a baseline.
+
+    The start's errors, or those of answering the nominal rig.
+    """
     row = per_step_summary([errors])[0]
     row.pop("step")
     return row
 
 
 def format_table(per_step: list[dict], title: str = "", baselines: dict | None = None) -> str:
-    """The paper's Table I columns, one row a step; ``baselines`` (``{name: row}``, e.g. the
-    start and the nominal rig) are rows of their own below."""
+    """Format the paper's Table I columns, one row a step.
+
+    ``baselines`` (``{name: row}``, e.g. the start and the nominal rig) are rows of their own
+    below.
+    """
     rows = [(str(r["step"]), r) for r in per_step]
     rows += [(name, r) for name, r in (baselines or {}).items() if r is not None]
     wl = max(4, *(len(label) for label, _ in rows)) if rows else 4
-    head = (f"{'step':>{wl}} | {'rot RMSE (°)':>15} | {'rot MAE (°)':>15} | {'trans RMSE (cm)':>15} | "
-            f"{'trans MAE (cm)':>15} | {'L1':>6} | {'L2':>6}")
+    head = (f"{'step':>{wl}} | {'rot RMSE (°)':>15} | {'rot MAE (°)':>15} | "
+            f"{'trans RMSE (cm)':>15} | {'trans MAE (cm)':>15} | {'L1':>6} | {'L2':>6}")
     lines = [title] if title else []
     lines += [head, "-" * len(head)]
     for label, r in rows:
@@ -127,7 +135,8 @@ def evaluate(calibrator: Calibrator, frames: Iterable[Frame], steps: int,
         if estimator is not None:
             results = []
             for f, Ts in pending:
-                res = [estimator(f.image, f.points, f.K, T, steps, f.D, f.distortion_model) for T in Ts]
+                res = [estimator(f.image, f.points, f.K, T, steps, f.D, f.distortion_model)
+                       for T in Ts]
                 for r in res:
                     confidences.append(r.confidence)
                     labels.append(bool(calibration_errors(r.result.T_cl, f.T_gt)["L2"][0]))
@@ -149,7 +158,8 @@ def evaluate(calibrator: Calibrator, frames: Iterable[Frame], steps: int,
 
     for frame in frames:
         if frame.T_gt is None:
-            raise ValueError(f"frame {frame.frame_id}: no ground-truth extrinsic to evaluate against")
+            raise ValueError(f"frame {frame.frame_id}: no ground-truth extrinsic to evaluate "
+                             "against")
         if perturb_rows is not None:
             if row + draws > len(perturb_rows):
                 raise ValueError(f"perturbation file has {len(perturb_rows)} rows, "
@@ -189,21 +199,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sequence", default=None, help="KITTI odometry sequence, e.g. 13")
     p.add_argument("--preset", default="kitti", help="synthetic world preset: kitti or nuscenes")
     p.add_argument("--seed", type=int, default=12345)
-    p.add_argument("--frames", type=int, default=None, help="number of frames (synthetic default 200)")
+    p.add_argument("--frames", type=int, default=None,
+                   help="number of frames (synthetic default 200)")
     p.add_argument("--draws", type=int, default=1, help="perturbations per frame")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--perturb", type=float, nargs=2, metavar=("DEG", "M"), default=None)
     g.add_argument("--perturb-file", default=None, help="fixed perturbations, the authors' format")
     p.add_argument("--steps", type=int, default=3)
     p.add_argument("--device", default="cpu")
-    p.add_argument("--precision", default="fp32", choices=list(PRECISIONS))
+    p.add_argument("--precision", default="auto", choices=[*PRECISIONS, "auto"],
+                   help="inference precision (default auto: bf16 where it is native and "
+                        "measured faster, else fp32; the choice is printed)")
     p.add_argument("--batch", type=int, default=4, help="frames per encoder batch")
     p.add_argument("--confidence", action="store_true",
                    help="also score each estimate's confidence (K = 8 hypotheses + alignment) and "
                         "report its AUROC for L2 success")
-    p.add_argument("--detect-miscalibration", type=float, nargs=2, metavar=("DEG", "M"), default=None,
-                   help="run the network-free alignment detector on the frames: reference extrinsic "
-                        "vs --trials perturbations of exactly DEG degrees and M metres")
+    p.add_argument("--detect-miscalibration", type=float, nargs=2, metavar=("DEG", "M"),
+                   default=None,
+                   help="run the network-free alignment detector on the frames: reference "
+                        "extrinsic vs --trials perturbations of exactly DEG degrees and M metres")
     p.add_argument("--trials", type=int, default=20)
     w = p.add_argument_group("windows (drives through the windowed calibrator)")
     w.add_argument("--window", type=int, default=None, metavar="N",
@@ -248,6 +262,9 @@ def main(argv: list[str] | None = None) -> int:
         return window_main(args)
     try:
         calibrator = Calibrator.from_checkpoint(args.checkpoint, args.device, args.precision)
+        if not args.quiet:
+            print(f"precision {calibrator.precision} ({calibrator.precision_reason})",
+                  file=sys.stderr)
         rows = read_perturbation_file(args.perturb_file) if args.perturb_file else None
         rng_range = tuple(args.perturb) if args.perturb else (10.0, 0.5)
         frames = iter_frames(args.dataset, args.root, args.frames, args.seed, args.sequence,
@@ -286,14 +303,16 @@ def detect_main(args: argparse.Namespace) -> int:
     deg, m = args.detect_miscalibration
     try:
         if args.dataset == "synthetic":
-            frames = list(iter_frames("synthetic", None, args.frames or 20, args.seed, preset=args.preset))
+            frames = list(iter_frames("synthetic", None, args.frames or 20, args.seed,
+                                      preset=args.preset))
             groups = {"synthetic": frames}
         else:
-            frames = list(iter_frames(args.dataset, args.root, args.frames, args.seed, args.sequence))
+            frames = list(iter_frames(args.dataset, args.root, args.frames, args.seed,
+                                      args.sequence))
             groups: dict[str, list] = {}
             for f in frames:
-                groups.setdefault(f.frame_id.split("/")[0] if args.dataset == "real" else args.dataset,
-                                  []).append(f)
+                groups.setdefault(f.frame_id.split("/")[0] if args.dataset == "real"
+                                  else args.dataset, []).append(f)
         per_dataset = {name: miscalibration_auroc(fs, deg, m, args.trials, args.seed)
                        for name, fs in groups.items()}
     except (OSError, ValueError, ImportError) as exc:
