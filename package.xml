@@ -4,7 +4,7 @@
   <name>ros2_projfusion</name>
   <version>0.1.0</version>
   <description>Online camera-LiDAR extrinsic recalibration with the ProjFusion network: a calibration node, an offline bag replay runner and a synthetic bag writer.</description>
-  <maintainer email="projfusion@localhost">ros2_projfusion developers</maintainer>
+  <maintainer email="maintainers@ros2-projfusion.org">ros2_projfusion developers</maintainer>
   <license>Apache-2.0</license>
 
   <exec_depend>rclpy</exec_depend>

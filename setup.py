@@ -11,10 +11,10 @@ setup(
     packages=find_packages(include=["projfusion_core", "projfusion_core.*",
                                     "ros2_projfusion", "ros2_projfusion.*"]),
     package_data={"projfusion_core": ["weights/*.pt", "weights/*.pt.sha256", "weights/*.json",
-                                    "weights/*.md"]},
+                                      "weights/*.md"]},
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
-        ("share/" + package_name, ["package.xml"]),
+        ("share/" + package_name, ["package.xml", "LICENSE"]),
         ("share/" + package_name + "/config", sorted(glob("config/*.yaml"))),
         ("share/" + package_name + "/launch", sorted(glob("launch/*.launch.py"))),
     ],
@@ -24,12 +24,19 @@ setup(
     extras_require={
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],
         "test": ["pytest", "colcon-core", "colcon-ros", "colcon-python-setup-py",
-                 "colcon-package-selection", "ros-jazzy-ament-package"],
+                 "colcon-package-selection", "ros-jazzy-ament-package",
+                 # the lint test: ament_flake8 and the flake8 plugins it runs
+                 # (pinned: another plugin version finds other things)
+                 "ros-jazzy-ament-flake8==0.17.3", "flake8==7.5.0", "flake8-blind-except==0.2.1",
+                 "flake8-builtins==3.2.0", "flake8-class-newline==1.6.0",
+                 "flake8-comprehensions==3.17.0", "flake8-deprecated==2.4.0",
+                 "flake8-docstrings==1.7.0", "pydocstyle==6.3.0", "flake8-import-order==0.19.2",
+                 "flake8-quotes==3.4.0"],
         "lzf": ["lzf"],
     },
     zip_safe=True,
     maintainer="ros2_projfusion developers",
-    maintainer_email="projfusion@localhost",
+    maintainer_email="maintainers@ros2-projfusion.org",
     description="Online camera-LiDAR extrinsic recalibration (ProjFusion) for ROS 2 Jazzy.",
     license="Apache-2.0",
     entry_points={

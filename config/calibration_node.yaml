@@ -10,6 +10,22 @@
 # overrides it, in the node and in replay alike.
 /**:
   ros__parameters:
+    # --- cameras ---------------------------------------------------------------------------
+    # Several cameras against the one LiDAR in one process (one model, one point cloud
+    # subscription): list their names, and give each its topics and start; any per-camera
+    # parameter below may be overridden as <name>.<parameter> (not points_topic, lidar_frame,
+    # qos_reliability, checkpoint, device, precision, autostart: one value for the node).
+    # Outputs and services move under ~/<name>/ (~/front/extrinsic, ~/front/calibrate_now),
+    # /diagnostics has a status per camera, and each camera saves its own file
+    # (output_path with "_<name>" before the suffix unless <name>.output_path is given):
+    #   cameras: ["front", "rear"]
+    #   front:
+    #     image_topic: "/front/image_raw"
+    #     camera_info_topic: "/front/camera_info"
+    #     initial_extrinsic: [0.0, -0.08, -0.27, 0.5, -0.5, 0.5, 0.5]
+    #   rear: {image_topic: ..., camera_info_topic: ..., initial_extrinsic_file: "rear.yaml"}
+    # Default: [] (one camera: the top-level parameters below).
+    cameras: []
     # --- inputs ---------------------------------------------------------------------------
     # Camera image topic, sensor_msgs/Image (rgb8, bgr8, rgba8, bgra8, mono8, mono16).
     # With use_compressed: the sensor_msgs/CompressedImage topic ("/compressed" is appended
@@ -34,9 +50,12 @@
     checkpoint: ""
     # Torch device: "cpu", "cuda", "cuda:1", ... Default: "cpu".
     device: "cpu"
-    # Inference precision: "fp32"; "bf16" (image encoder in bf16, results as fp32's);
-    # "bf16-all" or "fp16" (every part reduced: faster, ~0.5 cm off fp32). Default: "fp32".
-    precision: "fp32"
+    # Inference precision: "auto" (default: bf16 where the device has native bf16 — AMX or
+    # AVX512-BF16 on a CPU, compute capability >= 8 on CUDA — and a matmul measures >= 1.3x
+    # faster in it, else fp32; the choice is logged and in /diagnostics); "fp32"; "bf16" (image
+    # encoder in bf16, results as fp32's); "bf16-all" / "fp16" (every part reduced: faster,
+    # ~0.5 cm off fp32).
+    precision: "auto"
     # Refinement iterations of the network per frame, >= 1. Default: 3. (runtime)
     steps: 3
 

@@ -16,16 +16,18 @@ No rclpy import here: this module is pure Python (PyYAML, numpy).
 """
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 import math
 import os
-from dataclasses import dataclass, field
 from pathlib import Path
+import re
 from typing import Any, Mapping
 
 import numpy as np
 
-__all__ = ["NODE_NAME", "ParamSpec", "PARAM_SPECS", "RUNTIME_PARAMS", "PipelineParams",
-           "pose_matrix", "load_params_file", "DEFAULT_INITIAL_EXTRINSIC"]
+__all__ = ["NODE_NAME", "ParamSpec", "PARAM_SPECS", "RUNTIME_PARAMS", "CAMERA_PARAMS",
+           "PipelineParams", "camera_params", "pose_matrix", "load_params_file",
+           "load_camera_params_file", "DEFAULT_INITIAL_EXTRINSIC"]
 
 #: The node's name (and the params-file section it reads).
 NODE_NAME = "projfusion_calibrator"
@@ -38,7 +40,7 @@ DEFAULT_INITIAL_EXTRINSIC = (0.0, 0.0, 0.0, 0.5, -0.5, 0.5, 0.5)
 _IGNORED_KEYS = frozenset({"use_sim_time", "start_type_description_service"})
 
 QOS_CHOICES = ("best_effort", "reliable")
-PRECISION_CHOICES = ("fp32", "bf16", "bf16-all", "fp16")
+PRECISION_CHOICES = ("auto", "fp32", "bf16", "bf16-all", "fp16")
 REFINE_NETWORK_CHOICES = ("auto", "always", "never")
 
 
@@ -52,42 +54,70 @@ class ParamSpec:
     unit: str
     description: str
     runtime: bool = False  # may be changed while the node runs (ros2 param set)
+    #: (lowest, highest) allowed value, inclusive: the ROS descriptor's range and a check here
+    bounds: tuple[float, float] | None = None
+    #: one value for the whole node (one model, one LiDAR); False: ``<camera>.<name>`` may
+    #: override it per camera when ``cameras`` lists several
+    node_wide: bool = False
+    #: element type of a list parameter
+    item_type: type = float
 
 
 PARAM_SPECS: tuple[ParamSpec, ...] = (
+    ParamSpec("cameras", "cameras", [], "",
+              "Names of the cameras this node calibrates against the one LiDAR (one model, one "
+              "point cloud subscription); each needs <name>.image_topic, "
+              "<name>.camera_info_topic and a start (<name>.initial_extrinsic, "
+              "<name>.initial_extrinsic_file or <name>.initial_extrinsic_from_tf), and may "
+              "override any per-camera parameter as <name>.<parameter>; outputs, services, "
+              "diagnostics and the calibration file are per camera (~/<name>/extrinsic, ...). "
+              "Empty = one camera given by the top-level parameters.",
+              node_wide=True, item_type=str),
     ParamSpec("image_topic", "image_topic", "/camera/image_raw", "",
               "Camera image topic (sensor_msgs/Image; with use_compressed, the CompressedImage "
               "topic, '/compressed' appended when missing)."),
     ParamSpec("camera_info_topic", "camera_info_topic", "/camera/camera_info", "",
               "sensor_msgs/CameraInfo of the image topic (the latest one is used)."),
     ParamSpec("points_topic", "points_topic", "/lidar/points", "",
-              "LiDAR sensor_msgs/PointCloud2 (x, y, z FLOAT32/FLOAT64, optional intensity)."),
+              "LiDAR sensor_msgs/PointCloud2 (x, y, z FLOAT32/FLOAT64, optional intensity).",
+              node_wide=True),
     ParamSpec("use_compressed", "use_compressed", False, "",
               "Subscribe to sensor_msgs/CompressedImage (jpeg/png) instead of Image."),
     ParamSpec("qos_reliability", "qos_reliability", "best_effort", "",
               "Reliability of the three input subscriptions: 'best_effort' (sensor data QoS, "
-              "matches every publisher) or 'reliable' (only matches reliable publishers)."),
+              "matches every publisher) or 'reliable' (only matches reliable publishers).",
+              node_wide=True),
     ParamSpec("checkpoint", "checkpoint", "", "",
-              "Path of a ProjFusion checkpoint; empty = the model shipped with the package."),
+              "Path of a ProjFusion checkpoint; empty = the model shipped with the package.",
+              node_wide=True),
     ParamSpec("device", "device", "cpu", "",
-              "Torch device of the network: 'cpu', 'cuda', 'cuda:1', ..."),
-    ParamSpec("precision", "precision", "fp32", "",
-              "Inference precision: 'fp32'; 'bf16' (the image encoder in bf16, results as "
-              "fp32's); 'bf16-all' or 'fp16' (every part reduced: faster, ~0.5 cm off fp32)."),
+              "Torch device of the network: 'cpu', 'cuda', 'cuda:1', ...",
+              node_wide=True),
+    ParamSpec("precision", "precision", "auto", "",
+              "Inference precision: 'auto' (bf16 where the device has native bf16 and a matmul "
+              "measures faster in it, else fp32; the choice is logged and in /diagnostics); "
+              "'fp32'; 'bf16' (the image encoder in bf16, results as fp32's); 'bf16-all' or "
+              "'fp16' (every part reduced: faster, ~0.5 cm off fp32).",
+              node_wide=True),
     ParamSpec("steps", "steps", 3, "",
-              "Refinement iterations of the network per frame (>= 1).", runtime=True),
+              "Refinement iterations of the network per frame (>= 1).", runtime=True,
+              bounds=(1, 100)),
     ParamSpec("autostart", "autostart", True, "",
               "Configure and activate the (managed) node at start; false: it waits for its "
-              "lifecycle transitions (configure loads the model, activate subscribes)."),
+              "lifecycle transitions (configure loads the model, activate subscribes).",
+              node_wide=True),
     ParamSpec("period_s", "period_s", 1.0, "s",
               "Period of the calibration timer: each tick calibrates the newest synchronised "
-              "frame (> 0).", runtime=True),
+              "frame (> 0).", runtime=True,
+              bounds=(0.001, 3600.0)),
     ParamSpec("stale_after_s", "stale_after_s", 5.0, "s",
               "/diagnostics turns STALE when no image or no point cloud has arrived for this "
-              "long (> 0).", runtime=True),
+              "long (> 0).", runtime=True,
+              bounds=(0.01, 3600.0)),
     ParamSpec("log_every_n_estimates", "log_every_n_estimates", 20, "",
               "Log one INFO summary line every this many estimates (accepted, refused and why; "
-              "0 = none); every update of ~/extrinsic is logged on its own line.", runtime=True),
+              "0 = none); every update of ~/extrinsic is logged on its own line.", runtime=True,
+              bounds=(0, 1000000)),
     ParamSpec("initial_extrinsic", "initial_extrinsic", list(DEFAULT_INITIAL_EXTRINSIC), "m, -",
               "Initial LiDAR -> camera optical extrinsic T_cl as x y z qx qy qz qw (metres, unit "
               "quaternion): p_camera = R p_lidar + t. Calibration starts here and returns here on "
@@ -99,7 +129,8 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "Start from the TF tree's camera_frame <- lidar_frame transform (needs tf2_ros and "
               "both frame parameters) instead of initial_extrinsic."),
     ParamSpec("tf_timeout_s", "tf_timeout_s", 5.0, "s",
-              "How long initial_extrinsic_from_tf waits for the transform at start-up (> 0)."),
+              "How long initial_extrinsic_from_tf waits for the transform at start-up (> 0).",
+              bounds=(0.01, 600.0)),
     ParamSpec("output_path", "output_path", "", "",
               "Where ~/save_calibration (and save_on_shutdown) write the calibration YAML; "
               "empty = $ROS_HOME/projfusion_calibration.yaml ($ROS_HOME: ~/.ros)."),
@@ -112,39 +143,49 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("camera_frame", "camera_frame", "", "",
               "Camera optical frame id of the outputs; empty = the image messages' frame_id."),
     ParamSpec("lidar_frame", "lidar_frame", "", "",
-              "LiDAR frame id of the outputs; empty = the point cloud messages' frame_id."),
+              "LiDAR frame id of the outputs; empty = the point cloud messages' frame_id.",
+              node_wide=True),
     ParamSpec("min_confidence", "min_confidence", 0.5, "-",
               "The gate: an estimate whose confidence is below this, in [0, 1], is only "
               "published on ~/extrinsic_raw (reason low_confidence in /diagnostics); the others "
               "go to the fusion, whose accepted extrinsic is published on ~/extrinsic.",
-              runtime=True),
+              runtime=True,
+              bounds=(0.0, 1.0)),
     ParamSpec("confidence_hypotheses", "confidence_hypotheses", 8, "hypotheses",
               "Confidence of an estimate: K > 1 = the fitted confidence (K - 1 starts around the "
               "initial extrinsic take the first refinement step beside the main run, their spread "
               "plus the network-free edge-alignment signal, mapped by the checkpoint's fitted "
               "mapping or a hand-set default; K - 1 extra steps and one edge map a frame); 1 = the "
-              "network's own convergence confidence (fastest)."),
+              "network's own convergence confidence (fastest).",
+              bounds=(1, 64)),
     ParamSpec("fusion.window_size", "fusion_window_size", 10, "estimates",
               "Temporal fusion: the accepted extrinsic follows the robust mean of the last this "
               "many estimates (with hysteresis and a rate limit); 1 = no fusion, every estimate "
-              "above min_confidence is accepted as it is."),
+              "above min_confidence is accepted as it is.",
+              bounds=(1, 1000)),
     ParamSpec("fusion.max_age_s", "fusion_max_age_s", 10.0, "s",
               "Estimates older than this (stamp time, relative to the newest) leave the fusion "
-              "window (> 0)."),
+              "window (> 0).",
+              bounds=(0.001, 86400.0)),
     ParamSpec("fusion.min_agree", "fusion_min_agree", 3, "estimates",
               "The accepted extrinsic moves only when at least this many window estimates agree "
               "with the window's robust mean (within fusion.agree_rot_deg / agree_trans_m); "
-              "1..fusion.window_size."),
+              "1..fusion.window_size.",
+              bounds=(1, 1000)),
     ParamSpec("fusion.max_step_rot_deg", "fusion_max_step_rot_deg", 0.5, "deg",
-              "Rate limit: largest rotation of the accepted extrinsic per update (> 0)."),
+              "Rate limit: largest rotation of the accepted extrinsic per update (> 0).",
+              bounds=(0.001, 180.0)),
     ParamSpec("fusion.max_step_trans_m", "fusion_max_step_trans_m", 0.02, "m",
-              "Rate limit: largest translation of the accepted extrinsic per update (> 0)."),
+              "Rate limit: largest translation of the accepted extrinsic per update (> 0).",
+              bounds=(0.0001, 100.0)),
     ParamSpec("fusion.agree_rot_deg", "fusion_agree_rot_deg", 1.0, "deg",
               "An estimate agrees with the window's mean when its rotation differs by at most "
-              "this (> 0)."),
+              "this (> 0).",
+              bounds=(0.001, 180.0)),
     ParamSpec("fusion.agree_trans_m", "fusion_agree_trans_m", 0.03, "m",
               "An estimate agrees with the window's mean when its translation differs by at "
-              "most this (> 0); also the scale of the robust (Huber) translation mean."),
+              "most this (> 0); also the scale of the robust (Huber) translation mean.",
+              bounds=(0.0001, 100.0)),
     ParamSpec("refine.enabled", "refine_enabled", True, "",
               "Windowed geometric refinement: the network proposes, the LiDAR-edge / image-edge "
               "alignment of a window of recent views decides (its confidence and covariance "
@@ -152,25 +193,32 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "the network's per-frame estimates with confidence_hypotheses and fusion.*."),
     ParamSpec("refine.window_size", "refine_window_size", 20, "frames",
               "Views the refinement keeps (>= 1); memory ~1.3 MB a view at 1242x375.",
-              runtime=True),
+              runtime=True,
+              bounds=(1, 1000)),
     ParamSpec("refine.diversity_threshold", "refine_diversity_threshold", 0.95, "-",
               "A new view whose gradient thumbnail correlates above this (in (-1, 1]) with a "
               "held view (a standing car) replaces that view instead of taking a slot; > 1 "
-              "keeps every frame.", runtime=True),
+              "keeps every frame.", runtime=True,
+              bounds=(-0.999, 2.0)),
     ParamSpec("refine.max_rot_deg", "refine_max_rot_deg", 5.0, "deg",
-              "Bound of one update's rotation away from where it starts (> 0).", runtime=True),
+              "Bound of one update's rotation away from where it starts (> 0).", runtime=True,
+              bounds=(0.001, 180.0)),
     ParamSpec("refine.max_trans_m", "refine_max_trans_m", 0.5, "m",
-              "Bound of one update's translation away from where it starts (> 0).", runtime=True),
+              "Bound of one update's translation away from where it starts (> 0).", runtime=True,
+              bounds=(0.0001, 100.0)),
     ParamSpec("refine.prior_rot_deg", "refine_prior_rot_deg", 2.0, "deg",
               "Standard deviation of the prior around the current estimate, rotation (> 0).",
-              runtime=True),
+              runtime=True,
+              bounds=(0.001, 180.0)),
     ParamSpec("refine.prior_trans_m", "refine_prior_trans_m", 0.10, "m",
               "Standard deviation of the prior around the current estimate, translation (> 0).",
-              runtime=True),
+              runtime=True,
+              bounds=(0.0001, 100.0)),
     ParamSpec("refine.prior_weight", "refine_prior_weight", 0.02, "frames",
               "Weight of the prior, in views' worth of the alignment objective (> 0); a "
               "direction the window constrains less than 4x the prior keeps its prior value.",
-              runtime=True),
+              runtime=True,
+              bounds=(1e-06, 1000000.0)),
     ParamSpec("refine.network", "refine_network", "auto", "",
               "When the network is asked for a proposal: 'auto' (when the window's alignment says "
               "the estimate is off, or nothing was verified yet), 'always', 'never' (geometry "
@@ -178,16 +226,19 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "it). A proposal is taken only if it raises the window's alignment.", runtime=True),
     ParamSpec("refine.detector_margin", "refine_detector_margin", 0.0, "-",
               "The estimate looks off (network + global search) when the window's alignment at "
-              "it beats ±1 deg / ±5 cm probes by less than this fraction.", runtime=True),
+              "it beats ±1 deg / ±5 cm probes by less than this fraction.", runtime=True,
+              bounds=(-1.0, 1.0)),
     ParamSpec("refine.deadband_sigma", "refine_deadband_sigma", 3.5, "sigma",
               "The accepted extrinsic (starting at initial_extrinsic) moves only to an estimate "
               "more than this many standard deviations (Mahalanobis, under the refinement's "
               "covariance) away from it (>= 0; 3.5 = the 95 % region in 6 dimensions); "
-              "fusion.max_step_* limit each move.", runtime=True),
+              "fusion.max_step_* limit each move.", runtime=True,
+              bounds=(0.0, 100.0)),
     ParamSpec("refine.min_views", "refine_min_views", 3, "views",
               "Nothing is accepted from a window of fewer views (>= 1): one view's edges do not "
               "fix an extrinsic (on the 33 single real frames its confidence ranked nothing); "
-              "the estimate still appears on ~/extrinsic_raw.", runtime=True),
+              "the estimate still appears on ~/extrinsic_raw.", runtime=True,
+              bounds=(1, 1000)),
     ParamSpec("publish_tf", "publish_tf", False, "",
               "Also broadcast the accepted extrinsic on /tf_static (needs tf2_ros), from the "
               "camera optical frame to tf_child_frame: a frame of its own, so that a LiDAR "
@@ -198,13 +249,21 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "Publish ~/overlay: the LiDAR points coloured by depth on the camera image, "
               "projected with the accepted extrinsic.", runtime=True),
     ParamSpec("sync.slop_s", "sync_slop_s", 0.05, "s",
-              "Largest |t_points - t_image| of a synchronised frame (>= 0)."),
+              "Largest |t_points - t_image| of a synchronised frame (>= 0).",
+              bounds=(0.0, 10.0)),
     ParamSpec("sync.queue_size", "sync_queue_size", 10, "messages",
               "Unmatched messages kept per input stream while waiting for a partner (>= 1); also "
-              "the subscriptions' queue depth."),
+              "the subscriptions' queue depth.",
+              bounds=(1, 1000)),
 )
 
 _BY_NAME = {s.name: s for s in PARAM_SPECS}
+#: a camera's name: one ROS name token (it becomes a parameter prefix and a topic namespace)
+_CAMERA_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]*")
+#: prefixes that already name parameter groups
+_RESERVED_PREFIXES = frozenset(s.name.split(".")[0] for s in PARAM_SPECS if "." in s.name)
+#: ROS names of the parameters a camera may override (``<camera>.<name>``)
+CAMERA_PARAMS = tuple(s.name for s in PARAM_SPECS if not s.node_wide)
 _BY_ATTR = {s.attr: s for s in PARAM_SPECS}
 #: ROS names of the parameters that may change while the node runs.
 RUNTIME_PARAMS = frozenset(s.name for s in PARAM_SPECS if s.runtime)
@@ -242,6 +301,11 @@ def _coerce(spec: ParamSpec, value: Any, where: str) -> Any:
             raise bad
         out = []
         for v in value:
+            if spec.item_type is str:
+                if not isinstance(v, str):
+                    raise bad
+                out.append(v)
+                continue
             if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.number)):
                 raise bad
             out.append(float(v))
@@ -258,7 +322,7 @@ def _type_name(default: Any) -> str:
         return "a number"
     if isinstance(default, str):
         return "a string"
-    return f"a list of {len(default)} numbers" if default else "a list of numbers"
+    return f"a list of {len(default)} numbers" if default else "a list"
 
 
 def _flatten(data: Mapping, prefix: str = "") -> dict[str, Any]:
@@ -280,6 +344,7 @@ class PipelineParams:
     Nested ROS names map to flat fields: ``sync.slop_s`` → ``sync_slop_s``.
     """
 
+    cameras: list[str] = field(default_factory=list)
     image_topic: str = "/camera/image_raw"
     camera_info_topic: str = "/camera/camera_info"
     points_topic: str = "/lidar/points"
@@ -287,7 +352,7 @@ class PipelineParams:
     qos_reliability: str = "best_effort"
     checkpoint: str = ""
     device: str = "cpu"
-    precision: str = "fp32"
+    precision: str = "auto"
     steps: int = 3
     autostart: bool = True
     period_s: float = 1.0
@@ -364,7 +429,10 @@ class PipelineParams:
         return {s.name: getattr(self, s.attr) for s in PARAM_SPECS}
 
     def replace(self, **ros_values: Any) -> "PipelineParams":
-        """A copy with some parameters changed, given by ROS name (``**{"sync.slop_s": 0.1}``)."""
+        """Return a copy with some parameters changed, given by ROS name.
+
+        For example ``replace(**{"sync.slop_s": 0.1})``.
+        """
         merged = self.to_ros_dict()
         for name, value in ros_values.items():
             if name not in _BY_NAME:
@@ -374,9 +442,20 @@ class PipelineParams:
 
     # ------------------------------------------------------------------ checks
     def validate(self) -> None:
-        """ValueError naming the first parameter out of its range."""
+        """Raise ValueError naming the first parameter out of its range."""
         for spec in PARAM_SPECS:  # types, in case the dataclass was built by hand
-            setattr(self, spec.attr, _coerce(spec, getattr(self, spec.attr), ""))
+            value = _coerce(spec, getattr(self, spec.attr), "")
+            setattr(self, spec.attr, value)
+            if spec.bounds is not None and not (spec.bounds[0] <= value <= spec.bounds[1]):
+                raise ValueError(f"parameter {spec.name!r}: expected a value in "
+                                 f"[{spec.bounds[0]:g}, {spec.bounds[1]:g}], got {value}")
+        for name in self.cameras:
+            if not _CAMERA_NAME.fullmatch(name) or name in _RESERVED_PREFIXES:
+                raise ValueError(f"parameter 'cameras': {name!r} is not a usable camera name "
+                                 "(letters, digits and '_', starting with a letter; not "
+                                 f"{', '.join(sorted(_RESERVED_PREFIXES))})")
+        if len(set(self.cameras)) != len(self.cameras):
+            raise ValueError(f"parameter 'cameras': names repeat in {self.cameras}")
         if self.qos_reliability not in QOS_CHOICES:
             raise ValueError(f"parameter 'qos_reliability': expected one of {QOS_CHOICES}, got "
                              f"{self.qos_reliability!r}")
@@ -458,8 +537,11 @@ class PipelineParams:
         self.ground_truth_extrinsic_matrix()
 
     def initial_extrinsic_matrix(self) -> np.ndarray:
-        """4×4 float64 ``T_cl``: of ``initial_extrinsic_file`` when given (a calibration file),
-        else of ``initial_extrinsic`` (x y z qx qy qz qw)."""
+        """Return the 4×4 float64 ``T_cl`` the calibration starts from.
+
+        Of ``initial_extrinsic_file`` when given (a calibration file), else of
+        ``initial_extrinsic`` (x y z qx qy qz qw).
+        """
         if self.initial_extrinsic_file:
             from .calibration_file import read_calibration
             try:
@@ -469,22 +551,25 @@ class PipelineParams:
         return pose_matrix("initial_extrinsic", self.initial_extrinsic)
 
     def output_file(self) -> Path:
-        """Where the calibration file is written (``output_path``, else
-        ``$ROS_HOME/projfusion_calibration.yaml``, ``$ROS_HOME`` defaulting to ``~/.ros``)."""
+        """Return where the calibration file is written.
+
+        ``output_path``, else ``$ROS_HOME/projfusion_calibration.yaml`` (``$ROS_HOME``
+        defaulting to ``~/.ros``).
+        """
         if self.output_path:
             return Path(self.output_path).expanduser()
         home = os.environ.get("ROS_HOME") or str(Path("~/.ros").expanduser())
         return Path(home) / "projfusion_calibration.yaml"
 
     def ground_truth_extrinsic_matrix(self) -> np.ndarray | None:
-        """4×4 float64 ``T_cl`` of ``ground_truth_extrinsic``, or None when it is empty."""
+        """Return the 4×4 float64 ``T_cl`` of ``ground_truth_extrinsic`` (None when empty)."""
         if not self.ground_truth_extrinsic:
             return None
         return pose_matrix("ground_truth_extrinsic", self.ground_truth_extrinsic,
-                            " (or [] for none)")
+                           " (or [] for none)")
 
     def refine_settings(self) -> Any:
-        """The ``projfusion_core.refine.RefineSettings`` of the ``refine.*`` parameters."""
+        """Return the ``projfusion_core.refine.RefineSettings`` of the ``refine.*`` parameters."""
         from projfusion_core.refine.windowed import RefineSettings
         return RefineSettings(
             window_size=self.refine_window_size,
@@ -496,15 +581,20 @@ class PipelineParams:
 
     @property
     def image_topic_resolved(self) -> str:
-        """The topic actually subscribed: ``image_topic`` (+ ``/compressed`` with use_compressed)."""
+        """The topic actually subscribed.
+
+        ``image_topic`` (+ ``/compressed`` with use_compressed).
+        """
         if self.use_compressed and not self.image_topic.rstrip("/").endswith("/compressed"):
             return self.image_topic.rstrip("/") + "/compressed"
         return self.image_topic
 
 
 def pose_values(T: np.ndarray) -> list[float]:
-    """``x y z qx qy qz qw`` of a 4×4 ``T`` (the form of ``initial_extrinsic``; the inverse of
-    :func:`pose_matrix`); ValueError for a non-finite or non-rigid ``T``."""
+    """Return ``x y z qx qy qz qw`` of a 4×4 ``T`` (the form of ``initial_extrinsic``).
+
+    The inverse of :func:`pose_matrix`; ValueError for a non-finite or non-rigid ``T``.
+    """
     from .conversions import matrix_to_transform_fields
 
     t, q = matrix_to_transform_fields(T)
@@ -512,8 +602,10 @@ def pose_values(T: np.ndarray) -> list[float]:
 
 
 def pose_matrix(name: str, values: list[float], alternative: str = "") -> np.ndarray:
-    """4×4 float64 transform of ``x y z qx qy qz qw`` (metres, a quaternion that is normalised);
-    ValueError naming parameter ``name``."""
+    """Return the 4×4 float64 transform of ``x y z qx qy qz qw``.
+
+    Metres, and a quaternion that is normalised; ValueError naming parameter ``name``.
+    """
     v = np.asarray(values, dtype=np.float64)
     if v.shape != (7,) or not np.all(np.isfinite(v)):
         raise ValueError(f"parameter {name!r}: expected 7 finite numbers x y z qx qy qz qw"
@@ -532,7 +624,10 @@ def pose_matrix(name: str, values: list[float], alternative: str = "") -> np.nda
 
 
 def _section_matches(key: str, node_name: str) -> int:
-    """0: no; 1: a wildcard section (``/**``); 2: this node (``name``, ``/ns/name``, ``/**/name``)."""
+    """Return how section ``key`` matches ``node_name``.
+
+    0: no; 1: a wildcard section (``/**``); 2: this node (``name``, ``/ns/name``, ``/**/name``).
+    """
     k = str(key).strip()
     if k in ("/**", "**"):
         return 1
@@ -555,13 +650,116 @@ def _sections(data: Mapping, node_name: str, prefix: str = "") -> list[tuple[str
     return out
 
 
-def load_params_file(path: str | Path, node_name: str = NODE_NAME) -> PipelineParams:
+#: the parameters that say where a camera's calibration starts (a camera's own replace the
+#: top-level ones)
+_START_PARAMS = ("initial_extrinsic", "initial_extrinsic_file", "initial_extrinsic_from_tf")
+
+
+def camera_params(values: Mapping[str, Any], source: str = "") -> dict[str, PipelineParams]:
+    """Each camera's :class:`PipelineParams` of a node's parameter values (ROS names).
+
+    Without ``cameras``: ``{"": params}`` (one camera, the top-level parameters). With
+    ``cameras: [a, b]``: ``{"a": ..., "b": ...}`` in that order, each the top-level values
+    overridden by ``a.<parameter>``. A camera must give ``image_topic``, ``camera_info_topic``
+    and one start (``initial_extrinsic``, ``initial_extrinsic_file`` or
+    ``initial_extrinsic_from_tf``), which replaces the top-level start. Without its own
+    ``output_path`` a camera writes ``<stem>_<camera><suffix>`` beside the top-level file, and
+    without its own ``tf_child_frame`` a top-level one gets ``_<camera>`` appended. ValueError
+    (naming ``source``) for an unknown or node-wide per-camera parameter, a missing one, or two
+    cameras that would publish the same TF child frame.
+    """
+    where = f" in {source}" if source else ""
+    if not isinstance(values, Mapping):
+        raise ValueError(f"parameters{where}: expected a mapping, got {type(values).__name__}")
+    flat = _flatten(values)
+    cameras = _coerce(_BY_NAME["cameras"], flat.get("cameras"), where)
+    for key in flat:
+        head, _, rest = key.partition(".")
+        if head not in cameras and head not in _RESERVED_PREFIXES and rest in CAMERA_PARAMS:
+            raise ValueError(f"parameter {key!r}{where}: {head!r} is not one of the cameras "
+                             f"{cameras} (list it in 'cameras')")
+    top = PipelineParams.from_dict(
+        {k: v for k, v in flat.items() if k.split(".")[0] not in cameras}, source)
+    if not top.cameras:
+        return {"": top}
+    out: dict[str, PipelineParams] = {}
+    for name in top.cameras:
+        own = {k[len(name) + 1:]: v for k, v in flat.items()
+               if k.startswith(name + ".") and v is not None}
+        for key in own:
+            spec = _BY_NAME.get(key)
+            if spec is None:
+                raise ValueError(f"unknown parameter '{name}.{key}'{where}; a camera may set "
+                                 f"{', '.join(CAMERA_PARAMS)}")
+            if spec.node_wide:
+                raise ValueError(f"parameter '{name}.{key}'{where}: {key!r} is one value for "
+                                 f"the whole node (one model, one LiDAR); set {key!r} instead")
+        missing = [k for k in ("image_topic", "camera_info_topic") if k not in own]
+        if not any(k in own for k in _START_PARAMS):
+            missing.append(" or ".join(_START_PARAMS))
+        if missing:
+            raise ValueError(f"camera {name!r}{where}: needs "
+                             + ", ".join(f"'{name}.{m}'" if " or " not in m else m
+                                         for m in missing))
+        merged = top.to_ros_dict()
+        merged.update({"cameras": [], "initial_extrinsic_file": "",
+                       "initial_extrinsic_from_tf": False})
+        merged.update(own)
+        if "output_path" not in own:
+            file = top.output_file()
+            merged["output_path"] = str(file.with_name(f"{file.stem}_{name}{file.suffix}"))
+        if "tf_child_frame" not in own and top.tf_child_frame:
+            merged["tf_child_frame"] = f"{top.tf_child_frame}_{name}"
+        try:
+            out[name] = PipelineParams.from_dict(merged)
+        except ValueError as exc:
+            raise ValueError(f"camera {name!r}{where}: {exc}") from None
+    children = [p.tf_child_frame for p in out.values() if p.publish_tf and p.tf_child_frame]
+    if len(set(children)) != len(children):
+        raise ValueError(f"parameters{where}: cameras publish the same tf_child_frame "
+                         f"({children}); give each camera its own")
+    return out
+
+
+def load_camera_params_file(path: str | Path,
+                            node_name: str = NODE_NAME) -> dict[str, PipelineParams]:
+    """Return each camera's parameters of a ROS 2 params file.
+
+    :func:`camera_params` of the sections :func:`load_params_file` reads: ``{"": params}`` for a
+    file without ``cameras``.
+    """
+    return camera_params(_params_file_values(Path(path), node_name),
+                         source=f"params file {path}")
+
+
+def load_params_file(path: str | Path, node_name: str = NODE_NAME,
+                     camera: str = "") -> PipelineParams:
     """Read a ROS 2 params file into :class:`PipelineParams`.
+
+    Of ``camera`` when the file lists ``cameras``; ValueError naming them when ``camera`` is not
+    one of them.
 
     The sections ``/**`` (all nodes) and ``<node_name>`` (also ``/<ns>/<node_name>`` or
     ``/**/<node_name>``) are read, the wildcard first so the node's own section wins. Each needs
     a ``ros__parameters`` mapping. Unknown keys or wrong types raise ``ValueError`` naming the
     key and the file; so does a file without any matching section.
+    """
+    cameras = load_camera_params_file(path, node_name)
+    if "" in cameras:
+        if camera:
+            raise ValueError(f"params file {path} lists no cameras, so there is no camera "
+                             f"{camera!r}")
+        return cameras[""]
+    if camera not in cameras:
+        raise ValueError(f"params file {path} lists cameras {list(cameras)}: choose one"
+                         + (f" (not {camera!r})" if camera else ""))
+    return cameras[camera]
+
+
+def _params_file_values(path: Path, node_name: str) -> dict[str, Any]:
+    """Return the merged flat ``{ROS name: value}`` of a params file's sections for a node.
+
+    The sections read are those for ``node_name`` (see :func:`load_params_file`).
     """
     import yaml
 
@@ -595,5 +793,4 @@ def load_params_file(path: str | Path, node_name: str = NODE_NAME) -> PipelinePa
         if not isinstance(params, Mapping):
             raise ValueError(f"params file {path}: {key}.ros__parameters must be a mapping")
         merged.update(_flatten(params))
-    return PipelineParams.from_dict(merged, source=f"params file {path}")
-
+    return merged

@@ -27,23 +27,24 @@ No non-finite (or non-rigid) transform ever leaves: such a result is rejected wi
 """
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 import math
+from pathlib import Path
 import re
 import threading
 import time
-from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any, Callable, Protocol
+from typing import Any, Callable, Mapping, Protocol
 
 import numpy as np
 
-from .conversions import CameraIntrinsics, Rectifier, intrinsics_problem
+from .conversions import CameraIntrinsics, intrinsics_problem, Rectifier
 
 __all__ = ["FrameRejected", "PipelineFrame", "Estimate", "PipelineStats", "Fusion",
            "ThresholdFusion", "TemporalFusionAdapter", "RefinementGateAdapter",
            "CalibrationPipeline", "REJECT_REASONS",
            "FUSION_ACCEPT_REASONS", "FUSION_REFUSE_REASONS", "validate_intrinsics",
-           "validate_image", "validate_image_content", "validate_points", "usable_points", "validate_frame", "check_transform",
+           "validate_image", "validate_image_content", "validate_points", "usable_points",
+           "validate_frame", "check_transform",
            "message_error_reason", "default_confidence", "load_calibrator",
            "with_confidence", "fusion_from_params", "base_calibrator", "refinement_summary"]
 
@@ -92,9 +93,11 @@ _MSG_FIELD = re.compile(r"^\s*((?:Image|CompressedImage|CameraInfo|PointCloud2|T
 
 
 def message_error_reason(exc: BaseException, kind: str = "message") -> str:
-    """Reason code of a conversion ``ValueError``: the message field it names
-    (``"PointCloud2.point_step"``, ``"Image.encoding"``, ``"CameraInfo.k"``, ...), else
-    ``"bad_<kind>"``."""
+    """Return the reason code of a conversion ``ValueError``.
+
+    The message field it names (``"PointCloud2.point_step"``, ``"Image.encoding"``,
+    ``"CameraInfo.k"``, ...), else ``"bad_<kind>"``.
+    """
     m = _MSG_FIELD.match(str(exc))
     return m.group(1) if m else f"bad_{kind}"
 
@@ -233,7 +236,7 @@ class PipelineStats:
         return int(sum(self.rejected.values()))
 
     def copy(self) -> "PipelineStats":
-        c = PipelineStats(**{k: v for k, v in self.__dict__.items()})
+        c = PipelineStats(**self.__dict__)
         c.rejected = dict(self.rejected)
         c.not_accepted = dict(self.not_accepted)
         return c
@@ -248,7 +251,7 @@ class PipelineStats:
 
 # ------------------------------------------------------------------------------ interfaces
 def default_confidence(frame: PipelineFrame, result: Any) -> float:
-    """The calibrator's own confidence (``CalibrationResult.confidence``)."""
+    """Return the calibrator's own confidence (``CalibrationResult.confidence``)."""
     return float(result.confidence)
 
 
@@ -265,8 +268,10 @@ class Fusion(Protocol):
 
     def update(self, estimate: np.ndarray, confidence: float,
                stamp_ns: int) -> np.ndarray | None:
-        """Feed one finite estimate; return the extrinsic to accept now, or None (set
-        ``last_reason`` to say why)."""
+        """Feed one finite estimate; return the extrinsic to accept now, or None.
+
+        When it returns None, set ``last_reason`` to say why.
+        """
 
     def reset(self) -> None:
         """Forget the history (called by ``CalibrationPipeline.reset`` and on time jumps)."""
@@ -281,7 +286,8 @@ PRIOR_COVARIANCE = np.diag([0.05 ** 2] * 3 + [math.radians(2.0) ** 2] * 3)
 class ThresholdFusion:
     """No temporal fusion: accept an estimate as it is when ``confidence ≥ min_confidence``.
 
-    ``last_covariance`` is always :data:`PRIOR_COVARIANCE` (one estimate has no spread)."""
+    ``last_covariance`` is always :data:`PRIOR_COVARIANCE` (one estimate has no spread).
+    """
 
     def __init__(self, min_confidence: float = 0.5) -> None:
         self.min_confidence = float(min_confidence)
@@ -309,9 +315,12 @@ FUSION_REFUSE_REASONS = frozenset({"low_confidence", "invalid_estimate", "too_fe
 
 
 class _FusionAdapter:
-    """What the adapters over a ``projfusion_core.fusion`` object (``self.fusion``, with
-    ``update``, ``reset(T)``, ``min_confidence`` and ``accepted_T``) share: the initial extrinsic
-    they start from and return to, the gate threshold, and the record of the last update."""
+    """The part the adapters over a ``projfusion_core.fusion`` object share.
+
+    The object is ``self.fusion``, with ``update``, ``reset(T)``, ``min_confidence`` and
+    ``accepted_T``; shared are the initial extrinsic the adapters start from and return to, the
+    gate threshold, and the record of the last update.
+    """
 
     fusion: Any
 
@@ -353,7 +362,7 @@ class _FusionAdapter:
         return None
 
     def reset(self) -> None:
-        """The accepted extrinsic goes back to ``T_initial``; the history is forgotten."""
+        """Return the accepted extrinsic to ``T_initial`` and forget the history."""
         self.fusion.reset(self._T_initial)
         self.last_reason = ""
         self.last_update = None
@@ -361,8 +370,10 @@ class _FusionAdapter:
 
 
 class TemporalFusionAdapter(_FusionAdapter):
-    """:class:`Fusion` over ``projfusion_core.fusion.TemporalFusion`` (robust sliding-window
-    SE(3) mean, agreement hysteresis, deadband, rate limit).
+    """:class:`Fusion` over ``projfusion_core.fusion.TemporalFusion``.
+
+    ``TemporalFusion``: a robust sliding-window SE(3) mean, agreement hysteresis, deadband,
+    rate limit.
 
     Args:
         T_initial: the accepted extrinsic to start from and to return to on :meth:`reset`. A
@@ -408,10 +419,13 @@ class TemporalFusionAdapter(_FusionAdapter):
 
 
 class RefinementGateAdapter(_FusionAdapter):
-    """:class:`Fusion` over ``projfusion_core.fusion.RefinementGate``: estimates of the windowed
-    refinement pass when confident, and move the accepted extrinsic only beyond the deadband
-    (Mahalanobis, under their own covariance), rate-limited. ``update`` takes the estimate's
-    covariance (order x y z rot_x rot_y rot_z); ``last_covariance`` is it, floored."""
+    """:class:`Fusion` over ``projfusion_core.fusion.RefinementGate``.
+
+    Estimates of the windowed refinement pass when confident, and move the accepted extrinsic
+    only beyond the deadband (Mahalanobis, under their own covariance), rate-limited.
+    ``update`` takes the estimate's covariance (order x y z rot_x rot_y rot_z);
+    ``last_covariance`` is it, floored.
+    """
 
     takes_covariance = True
 
@@ -439,8 +453,11 @@ class RefinementGateAdapter(_FusionAdapter):
                covariance: np.ndarray | None = None,
                support: Callable[[np.ndarray, np.ndarray], bool] | None = None
                ) -> np.ndarray | None:
-        """``support(T_new, T_accepted)``: whether the estimate's evidence backs a move (the
-        refinement's :meth:`~projfusion_core.refine.WindowedCalibrator.supports`)."""
+        """Feed one estimate with its covariance; return the extrinsic to accept now, or None.
+
+        ``support(T_new, T_accepted)``: whether the estimate's evidence backs a move (the
+        refinement's :meth:`~projfusion_core.refine.WindowedCalibrator.supports`).
+        """
         cov = PRIOR_COVARIANCE if covariance is None else covariance
         return self._record(self.fusion.update(estimate, float(confidence), cov,
                                                int(stamp_ns) * 1e-9, support=support))
@@ -452,7 +469,7 @@ class RefinementGateAdapter(_FusionAdapter):
 
 # ------------------------------------------------------------------------------ validation
 def validate_intrinsics(intr: CameraIntrinsics | None) -> None:
-    """FrameRejected unless K is a finite 3×3 matrix with fx, fy > 0, D finite, size > 0."""
+    """Raise FrameRejected unless K is a finite 3×3 matrix with fx, fy > 0, D finite, size > 0."""
     if intr is None:
         raise FrameRejected("no_camera_info", "no CameraInfo received yet")
     K = np.asarray(intr.K, dtype=np.float64)
@@ -475,7 +492,7 @@ def validate_intrinsics(intr: CameraIntrinsics | None) -> None:
 
 
 def validate_image(image: np.ndarray, intr: CameraIntrinsics | None) -> None:
-    """FrameRejected unless ``image`` is H×W×3 uint8 of the CameraInfo's size."""
+    """Raise FrameRejected unless ``image`` is H×W×3 uint8 of the CameraInfo's size."""
     img = np.asarray(image)
     if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8 or img.size == 0:
         raise FrameRejected("bad_image",
@@ -505,8 +522,11 @@ MAX_RANGE_M, MIN_SCAN_CONTINUITY, MIN_SCAN_POINTS = 1000.0, 0.4, 100
 
 
 def structure_ratio(grey: np.ndarray) -> float:
-    """Mean gradient magnitude of ``grey`` area-downsampled 4×, per full-resolution pixel,
-    over the full resolution's: ~0.4-0.6 for natural images, ~0 for pixel noise."""
+    """Return the coarse-to-fine gradient ratio of ``grey``.
+
+    Mean gradient magnitude of ``grey`` area-downsampled 4×, per full-resolution pixel, over
+    the full resolution's: ~0.4-0.6 for natural images, ~0 for pixel noise.
+    """
     import cv2
 
     g = np.ascontiguousarray(grey, dtype=np.float32)
@@ -524,11 +544,14 @@ def structure_ratio(grey: np.ndarray) -> float:
 
 
 def validate_image_content(image: np.ndarray) -> None:
-    """FrameRejected for an image that shows nothing: ≥ 95 % black (``image_too_dark``), ≥ 95 %
-    white (``image_overexposed``), of one grey level (``image_uniform``; these three judged on
-    every 3rd pixel of every 3rd row), or without structure at a coarser scale than pixels
-    (``image_no_structure``: noise, a test pattern) — and one with structure but ≥ 40 % clipped
-    white (``image_overexposed``: the clipped region's border is no edge of the scene)."""
+    """Raise FrameRejected for an image that shows nothing.
+
+    That is: ≥ 95 % black (``image_too_dark``), ≥ 95 % white (``image_overexposed``), of one
+    grey level (``image_uniform``; these three judged on every 3rd pixel of every 3rd row), or
+    without structure at a coarser scale than pixels (``image_no_structure``: noise, a test
+    pattern) — and one with structure but ≥ 40 % clipped white (``image_overexposed``: the
+    clipped region's border is no edge of the scene).
+    """
     full = np.asarray(image).astype(np.float32).mean(axis=2)  # one grey image for all checks
     grey = full[::3, ::3]
     n = max(1, grey.size)
@@ -556,7 +579,10 @@ def validate_image_content(image: np.ndarray) -> None:
 
 
 def validate_points(points: np.ndarray, min_points: int = 1) -> None:
-    """FrameRejected unless ``points`` is N×3/N×4 with at least ``min_points`` finite points."""
+    """Raise FrameRejected unless ``points`` is N×3/N×4 with enough finite points.
+
+    Enough: at least ``min_points``.
+    """
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] < 3:
         raise FrameRejected("bad_points", f"points have shape {pts.shape}; expected N×3 or N×4")
@@ -571,11 +597,13 @@ def validate_points(points: np.ndarray, min_points: int = 1) -> None:
 
 
 def usable_points(points: np.ndarray) -> np.ndarray:
-    """The finite points of ``points`` (N×3+, metres, LiDAR frame) within ``MAX_RANGE_M``;
+    """Return the finite points of ``points`` (N×3+, metres, LiDAR frame) within ``MAX_RANGE_M``.
+
     FrameRejected when none is (``points_out_of_range``) or when a cloud of at least
     ``MIN_SCAN_POINTS`` does not look like a scan of surfaces (``points_no_scan_structure``:
     ranges that jump between most azimuth neighbours of a ring, see
-    ``projfusion_core.alignment_score.scan_continuity``)."""
+    ``projfusion_core.alignment_score.scan_continuity``).
+    """
     from projfusion_core.alignment_score import scan_continuity
 
     pts = np.asarray(points)
@@ -613,8 +641,10 @@ def validate_frame(frame: PipelineFrame, max_stamp_diff_s: float | None = None,
 
 
 def check_transform(T: Any, what: str = "extrinsic") -> np.ndarray:
-    """``T`` as a 4×4 float64 array if finite and rigid (orthonormal R, det +1), else
-    FrameRejected (``non_finite_transform`` / ``invalid_transform``)."""
+    """Return ``T`` as a 4×4 float64 array if finite and rigid (orthonormal R, det +1).
+
+    Else raise FrameRejected (``non_finite_transform`` / ``invalid_transform``).
+    """
     try:
         M = np.asarray(T, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -631,11 +661,13 @@ def check_transform(T: Any, what: str = "extrinsic") -> np.ndarray:
 
 
 def refinement_summary(result: Any) -> dict:
-    """What the pipeline reports of a ``projfusion_core.refine.WindowEstimate``: ``frames``
-    (window fill), ``outcome`` (what the window did with the frame), ``std_xyz_m`` and
-    ``std_rot_deg`` (3 each), ``constrained`` (6 bools, x y z rot_x rot_y rot_z), ``gain``
+    """Return what the pipeline reports of a ``projfusion_core.refine.WindowEstimate``.
+
+    ``frames`` (window fill), ``outcome`` (what the window did with the frame), ``std_xyz_m``
+    and ``std_rot_deg`` (3 each), ``constrained`` (6 bools, x y z rot_x rot_y rot_z), ``gain``
     (objective gain of the update), ``network_asked``, ``network_taken``, ``looked_off``,
-    ``global_stage``, ``evaluations``."""
+    ``global_stage``, ``evaluations``.
+    """
     ref = result.refinement
     return {"frames": int(result.window["frames"]), "outcome": str(result.window["outcome"]),
             "bytes": int(result.window["bytes"]),
@@ -649,30 +681,69 @@ def refinement_summary(result: Any) -> dict:
 
 
 # ------------------------------------------------------------------------------ pipeline
-def load_calibrator(params: Any) -> Any:
-    """The calibrator of a ``PipelineParams``: the ``Calibrator`` of ``checkpoint``, ``device``,
-    ``precision``, wrapped by :func:`with_confidence` (``confidence_hypotheses``) unless the
-    refinement gives the confidence (``refine.enabled``); None with ``refine.network: never``
-    (no model is loaded). A missing checkpoint is reported (FileNotFoundError) before torch
-    loads."""
-    refine = bool(getattr(params, "refine_enabled", False))
-    if refine and getattr(params, "refine_network", "auto") == "never":
-        return None
+def needs_network(params: Any) -> bool:
+    """Whether a ``PipelineParams`` needs the network (all but ``refine.network: never``)."""
+    return not (bool(getattr(params, "refine_enabled", False))
+                and getattr(params, "refine_network", "auto") == "never")
+
+
+def load_network(params: Any) -> Any:
+    """Load the ``Calibrator`` of ``checkpoint``, ``device`` and ``precision``.
+
+    A missing checkpoint is reported (FileNotFoundError) before torch loads.
+    """
     if params.checkpoint and not Path(params.checkpoint).expanduser().is_file():
         raise FileNotFoundError(f"parameter 'checkpoint': {params.checkpoint} does not "
                                 "exist (empty = the shipped model)")
     from projfusion_core.calibrator import Calibrator
-    calibrator = Calibrator.from_checkpoint(
+    return Calibrator.from_checkpoint(
         str(Path(params.checkpoint).expanduser()) if params.checkpoint else None,
         device=params.device, precision=params.precision)
-    return calibrator if refine else with_confidence(calibrator, params)
+
+
+def calibrator_for(params: Any, network: Any) -> Any:
+    """Return the calibrator a ``PipelineParams`` asks for, over a loaded ``network``.
+
+    The network itself with the refinement (``refine.enabled``: it gives the confidence), None
+    with ``refine.network: never``, else the network wrapped by :func:`with_confidence`
+    (``confidence_hypotheses``).
+    """
+    if not needs_network(params):
+        return None
+    return (network if getattr(params, "refine_enabled", False)
+            else with_confidence(network, params))
+
+
+def load_calibrator(params: Any) -> Any:
+    """Load the calibrator of a ``PipelineParams`` (:func:`load_network`, :func:`calibrator_for`).
+
+    None with ``refine.network: never``: no model is loaded.
+    """
+    return calibrator_for(params, load_network(params)) if needs_network(params) else None
+
+
+def camera_pipelines(params_by_camera: Mapping[str, Any]) -> dict[str, "CalibrationPipeline"]:
+    """Build one pipeline per camera over one network (loaded once, when any camera needs it).
+
+    ``params_by_camera`` as :func:`ros2_projfusion.params.camera_params` gives it; every
+    camera's ``checkpoint``, ``device`` and ``precision`` are the node's. Each pipeline keeps
+    its own fusion and refinement windows; callers run them one at a time (the network is
+    shared).
+    """
+    wanting = [p for p in params_by_camera.values() if needs_network(p)]
+    network = load_network(wanting[0]) if wanting else None
+    return {name: CalibrationPipeline.from_params(p, calibrator=calibrator_for(p, network))
+            for name, p in params_by_camera.items()}
 
 
 def with_confidence(calibrator: Any, params: Any) -> Any:
-    """``calibrator`` wrapped in a ``projfusion_core.confidence.ConfidenceEstimator`` with
+    """Return ``calibrator`` wrapped in a ``ConfidenceEstimator`` when asked for.
+
+    Wrapped in a ``projfusion_core.confidence.ConfidenceEstimator`` with
     ``params.confidence_hypotheses`` hypotheses when that is > 1 (the fitted confidence: the
     mapping of the checkpoint's metadata, else the hand-set default); as it is when it is 1
-    (the calibrator's own convergence confidence) or already an estimator."""
+    (the calibrator's own convergence confidence) or already an estimator.
+    """
     k = int(getattr(params, "confidence_hypotheses", 1))
     if k <= 1:
         return calibrator
@@ -683,17 +754,20 @@ def with_confidence(calibrator: Any, params: Any) -> Any:
 
 
 def base_calibrator(calibrator: Any) -> Any:
-    """The ``Calibrator`` inside a ``ConfidenceEstimator`` (else ``calibrator`` itself)."""
+    """Return the ``Calibrator`` inside a ``ConfidenceEstimator`` (else ``calibrator`` itself)."""
     inner = getattr(calibrator, "calibrator", None)
     return inner if inner is not None and hasattr(inner, "calibrate") else calibrator
 
 
 def fusion_from_params(params: Any, T_initial: np.ndarray | None = None) -> Fusion:
-    """The fusion of a ``PipelineParams``: with ``refine.enabled`` the
-    :class:`RefinementGateAdapter` (``min_confidence``, ``refine.deadband_sigma``,
-    ``fusion.max_step_*``); else :class:`TemporalFusionAdapter` (``fusion.*``,
-    ``min_confidence``, starting at ``T_initial``, default the params' ``initial_extrinsic``)
-    when ``fusion.window_size`` > 1, else :class:`ThresholdFusion` (``min_confidence``)."""
+    """Return the fusion of a ``PipelineParams``.
+
+    With ``refine.enabled`` the :class:`RefinementGateAdapter` (``min_confidence``,
+    ``refine.deadband_sigma``, ``fusion.max_step_*``); else :class:`TemporalFusionAdapter`
+    (``fusion.*``, ``min_confidence``, starting at ``T_initial``, default the params'
+    ``initial_extrinsic``) when ``fusion.window_size`` > 1, else :class:`ThresholdFusion`
+    (``min_confidence``).
+    """
     if getattr(params, "refine_enabled", False):
         return RefinementGateAdapter(
             params.initial_extrinsic_matrix() if T_initial is None else T_initial,
@@ -774,13 +848,17 @@ class CalibrationPipeline:
         self._latency_n = 0
 
     @classmethod
-    def from_params(cls, params: Any, calibrator: Any = None, **kwargs: Any) -> "CalibrationPipeline":
-        """From a ``PipelineParams``; loads the calibrator (:func:`load_calibrator`, with the
-        ``confidence_hypotheses`` wrapper unless ``refine.enabled``) unless one is given — a
-        given one is used as it is (wrap it with :func:`with_confidence` for the fitted
-        confidence). The fusion is :func:`fusion_from_params` unless ``fusion=`` is given; with
-        ``refine.enabled`` the refiner is a ``projfusion_core.refine.WindowedCalibrator`` over
-        the calibrator (none with ``refine.network: never``) unless ``refiner=`` is given."""
+    def from_params(cls, params: Any, calibrator: Any = None,
+                    **kwargs: Any) -> "CalibrationPipeline":
+        """Build a pipeline from a ``PipelineParams``.
+
+        Loads the calibrator (:func:`load_calibrator`, with the ``confidence_hypotheses``
+        wrapper unless ``refine.enabled``) unless one is given — a given one is used as it is
+        (wrap it with :func:`with_confidence` for the fitted confidence). The fusion is
+        :func:`fusion_from_params` unless ``fusion=`` is given; with ``refine.enabled`` the
+        refiner is a ``projfusion_core.refine.WindowedCalibrator`` over the calibrator (none
+        with ``refine.network: never``) unless ``refiner=`` is given.
+        """
         if calibrator is None:
             calibrator = load_calibrator(params)
         T_initial = params.initial_extrinsic_matrix()
@@ -840,15 +918,20 @@ class CalibrationPipeline:
 
     @property
     def T_estimate(self) -> np.ndarray | None:
-        """The refinement's latest estimate (accepted or not; where its next update starts),
-        or None without a refiner or before its first estimate."""
+        """The refinement's latest estimate (accepted or not; where its next update starts).
+
+        None without a refiner or before its first estimate.
+        """
         with self._lock:
             return None if self._T_estimate is None else self._T_estimate.copy()
 
     def configure_refinement(self, settings: Any, deadband_sigma: float | None = None,
                              min_views: int | None = None) -> None:
-        """New ``RefineSettings`` (and gate deadband, least window views) for a running
-        pipeline."""
+        """Apply new ``RefineSettings`` to a running pipeline.
+
+        Also a new gate deadband (``deadband_sigma``) and least number of window views
+        (``min_views``) when given.
+        """
         if self.refiner is None:
             return
         with self._process_lock:
@@ -869,8 +952,10 @@ class CalibrationPipeline:
             return 1
 
     def reset(self) -> None:
-        """Back to the initial extrinsic: forget the accepted one and the fusion's history. A
-        frame being calibrated meanwhile is discarded (``reset_during_calibration``)."""
+        """Go back to the initial extrinsic: forget the accepted one and the fusion's history.
+
+        A frame being calibrated meanwhile is discarded (``reset_during_calibration``).
+        """
         with self._lock:
             self._generation += 1
             self._T_accepted = None
@@ -890,7 +975,7 @@ class CalibrationPipeline:
 
     # ------------------------------------------------------------------ processing
     def validate(self, frame: PipelineFrame) -> None:
-        """FrameRejected if the frame cannot be used (see :func:`validate_frame`)."""
+        """Raise FrameRejected if the frame cannot be used (see :func:`validate_frame`)."""
         validate_frame(frame, self.max_stamp_diff_s, self.min_points)
 
     def _frame_ids(self, frame: PipelineFrame) -> tuple[str, str]:
@@ -900,16 +985,18 @@ class CalibrationPipeline:
         return cam, lidar
 
     def process(self, frame: PipelineFrame, T_init: np.ndarray | None = None) -> Estimate:
-        """Calibrate one frame, starting from ``T_init`` (4×4 ``T_cl``) when given, else from
-        ``T_current`` (with a refiner: its latest estimate). ``T_init`` is for this frame only:
-        ``T_initial`` stays as it is, while the fusion, the accepted extrinsic and the
-        statistics update as for any frame — and with a refiner its result becomes the
+        """Calibrate one frame, starting from ``T_init`` (4×4 ``T_cl``) when given.
+
+        Else from ``T_current`` (with a refiner: its latest estimate). ``T_init`` is for this
+        frame only: ``T_initial`` stays as it is, while the fusion, the accepted extrinsic and
+        the statistics update as for any frame — and with a refiner its result becomes the
         refinement's estimate, where the next frame starts.
 
         Never raises for bad input data: a rejected frame comes back as an ``Estimate`` with
         ``T_raw=None``, ``accepted=False`` and ``reason`` set (and is counted in
         ``stats.rejected``). A ``T_init`` that is not a finite rigid transform is the caller's
-        error: ValueError, nothing counted."""
+        error: ValueError, nothing counted.
+        """
         if T_init is not None:
             try:
                 T_init = check_transform(T_init, "T_init")
@@ -1062,8 +1149,11 @@ class CalibrationPipeline:
         return est
 
     def _check_order(self, frame: PipelineFrame) -> None:
-        """out_of_order for a frame older than the previous one; the stream then continues from
-        the new (older) stamps, with the fusion's history forgotten."""
+        """Reject a frame older than the previous one (``out_of_order``).
+
+        The stream then continues from the new (older) stamps, with the fusion's history
+        forgotten.
+        """
         with self._lock:
             last = self._stats.last_stamp_ns
             self._stats.last_stamp_ns = frame.stamp_ns
@@ -1097,6 +1187,6 @@ class CalibrationPipeline:
             self._latency_sum += latency
             self._latency_n += 1
             s.mean_latency_ms = self._latency_sum / self._latency_n
-            s.max_latency_ms = latency if s.max_latency_ms is None else max(s.max_latency_ms,
-                                                                             latency)
+            s.max_latency_ms = (latency if s.max_latency_ms is None
+                                else max(s.max_latency_ms, latency))
         return timings

@@ -46,22 +46,22 @@ with one error line (exit code 1); the frames processed before stay in the outpu
 from __future__ import annotations
 
 import argparse
+from collections import Counter
 import csv
+from dataclasses import dataclass, field
 import json
+from pathlib import Path
 import sys
 import time
-from collections import Counter
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Iterable
 
 import numpy as np
 
-from .bag_io import (CAMERA_INFO, COMPRESSED_IMAGE, IMAGE, POINTCLOUD2, TF_MESSAGE, BagError,
-                     BagReader, StaticTfBuffer, open_bag)
+from .bag_io import (BagError, BagReader, CAMERA_INFO, COMPRESSED_IMAGE, IMAGE, open_bag,
+                     POINTCLOUD2, StaticTfBuffer, TF_MESSAGE)
 from .conversions import (camera_info_to_intrinsics, compressed_image_to_rgb, image_to_rgb,
                           pointcloud2_to_xyzi, stamp_to_ns)
-from .params import PipelineParams, load_params_file, pose_values
+from .params import load_params_file, PipelineParams, pose_values
 
 __all__ = ["main", "build_parser", "ReplayError", "ReplayOptions", "Replay", "RESULTS_COLUMNS",
            "PERTURB_MODES", "GROUND_TRUTH_SOURCES"]
@@ -223,7 +223,7 @@ class Replay:
                 "points_topic": (p.points_topic, POINTCLOUD2)}
 
     def check_bag(self, bag: BagReader) -> None:
-        """ReplayError unless the bag has the three input topics with the right types."""
+        """Raise ReplayError unless the bag has the three input topics with the right types."""
         topics = bag.topics
         listing = ", ".join(f"{t} ({m})" for t, m in sorted(topics.items())) or "none"
         for param, (topic, msgtype) in self._expected_topics().items():
@@ -282,7 +282,10 @@ class Replay:
 
     # -------------------------------------------------------------- frames
     def _new_pipeline(self, T_initial: np.ndarray | None) -> Any:
-        """The bag's pipeline, from ``T_initial`` (None: the params' ``initial_extrinsic``)."""
+        """Return the bag's pipeline, starting from ``T_initial``.
+
+        ``T_initial`` None: from the params' ``initial_extrinsic``.
+        """
         from .pipeline import CalibrationPipeline
         params = self.params
         if T_initial is not None:
@@ -375,8 +378,10 @@ class Replay:
         s.frame_log.append({
             "frame": index, "confidence": est.confidence, "accepted": bool(est.accepted),
             "changed": bool(est.changed), "false_accept": false_accept,
-            "est_rot_deg": val(est_err, "rot_rmse_deg"), "est_trans_cm": val(est_err, "trans_rmse_cm"),
-            "acc_rot_deg": val(acc_err, "rot_rmse_deg"), "acc_trans_cm": val(acc_err, "trans_rmse_cm")})
+            "est_rot_deg": val(est_err, "rot_rmse_deg"),
+            "est_trans_cm": val(est_err, "trans_rmse_cm"),
+            "acc_rot_deg": val(acc_err, "rot_rmse_deg"),
+            "acc_trans_cm": val(acc_err, "trans_rmse_cm")})
 
         self._write_row(
             [bag_state["name"], index, int(pair.image_stamp_ns), int(pair.points_stamp_ns),
@@ -492,8 +497,10 @@ class Replay:
 
     # -------------------------------------------------------------- run
     def run(self) -> dict:
-        """Replay every bag; returns the summary (also written to ``summary.json``). Raises
-        ReplayError / BagError after writing what was done."""
+        """Replay every bag; return the summary (also written to ``summary.json``).
+
+        Raises ReplayError / BagError after writing what was done.
+        """
         totals = []
         for path in self.opt.bags:  # check every bag before the long work starts
             with open_bag(path) as bag:
@@ -531,7 +538,7 @@ class Replay:
     # -------------------------------------------------------------- summary
     def _null_per_step(self) -> list[dict]:
         from projfusion_core.evaluate import METRIC_KEYS
-        return [{"step": k + 1, **{key: None for key in METRIC_KEYS}, "L1": None, "L2": None}
+        return [{"step": k + 1, **dict.fromkeys(METRIC_KEYS), "L1": None, "L2": None}
                 for k in range(int(self.params.steps))]
 
     def summary(self) -> dict:
@@ -559,7 +566,7 @@ class Replay:
                        "mode": self.opt.perturb_mode, "seed": self.opt.seed,
                        "draw": "one per frame" if self.opt.perturb_mode == "frame"
                        else "one per bag"}
-        sources = {k: v for k, v in self.gt_sources.items()}
+        sources = dict(self.gt_sources)
         return {
             "frames": s.frames,
             "samples": len(s.step_errors[0]) if s.step_errors else 0,
@@ -626,10 +633,12 @@ class Replay:
                 "agree_trans_m": p.fusion_agree_trans_m}
 
     def write_report(self) -> str | None:
-        """``report.png``: the raw estimates' and the accepted extrinsic's rotation and
+        """Write ``report.png``; return its path (None without frames).
+
+        The report shows the raw estimates' and the accepted extrinsic's rotation and
         translation errors over the frames (with ground truth), and the confidence against
-        ``min_confidence`` with the frames the gate accepted and moved on. None without
-        frames."""
+        ``min_confidence`` with the frames the gate accepted and moved on.
+        """
         import cv2
         from projfusion_core.plots import Panel, Series, render_report
         log = self.stats.frame_log
@@ -667,10 +676,13 @@ class Replay:
         return str(path)
 
     def write_overlays(self) -> dict[str, str]:
-        """``overlay_{first,worst,last}.png``: one row each for the initial extrinsic, the
-        estimate and (when known) the ground truth, with magnified crops of the strongest LiDAR
-        depth edges (``projfusion_core.overlay.comparison_panel``). A frame that is two of them
-        (the worst is the first, say) is written once; ``overlay_notes`` says so."""
+        """Write ``overlay_{first,worst,last}.png``; return ``{which: path}``.
+
+        One row each for the initial extrinsic, the estimate and (when known) the ground truth,
+        with magnified crops of the strongest LiDAR depth edges
+        (``projfusion_core.overlay.comparison_panel``). A frame that is two of them (the worst
+        is the first, say) is written once; ``overlay_notes`` says so.
+        """
         import cv2
         from projfusion_core.overlay import comparison_panel
         out: dict[str, str] = {}
@@ -700,8 +712,10 @@ class Replay:
 
 
 def _frames_until_within(over_time: list[dict]) -> int | None:
-    """Frames processed until the accepted extrinsic is first within L2 (1 = after the first
-    frame); None without ground truth or when it never is."""
+    """Return the frames processed until the accepted extrinsic is first within L2.
+
+    1 = after the first frame; None without ground truth or when it never is.
+    """
     for e in over_time:
         if e["L2"]:
             return int(e["frame"]) + 1
@@ -709,8 +723,10 @@ def _frames_until_within(over_time: list[dict]) -> int | None:
 
 
 def _stays_within_from(over_time: list[dict]) -> int | None:
-    """The first frame from which the accepted extrinsic stays within L2 to the end (None when
-    it is not within L2 at the end)."""
+    """Return the first frame from which the accepted extrinsic stays within L2 to the end.
+
+    None when it is not within L2 at the end.
+    """
     if not over_time or not over_time[-1]["L2"]:
         return None
     k = len(over_time) - 1
@@ -742,8 +758,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="rosbag2 directory, .db3/.mcap file or ROS 1 .bag; several are replayed "
                         "one after the other (the calibration restarts at each)")
     p.add_argument("--params-file", default=None,
-                   help="the node's params file (/** or projfusion_calibrator: ros__parameters: ...); "
+                   help="the node's params file (/** or projfusion_calibrator: "
+                        "ros__parameters: ...); "
                         f"may also hold {GT_PARAM}: [x, y, z, qx, qy, qz, qw]")
+    p.add_argument("--camera", default="", metavar="NAME",
+                   help="with a params file that lists cameras: the one to replay (its "
+                        "<NAME>.* parameters over the top-level ones, as the node reads them)")
     p.add_argument("--out", default="replay_out", help="output folder (default replay_out)")
     p.add_argument("--checkpoint", default=None, help="override the params file's checkpoint")
     p.add_argument("--device", default=None, help="override the params file's device")
@@ -846,8 +866,10 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     progress = sys.stderr.isatty() if args.progress is None else args.progress
     try:
-        params = (load_params_file(args.params_file) if args.params_file is not None
-                  else PipelineParams())
+        if args.camera and args.params_file is None:
+            raise ValueError("--camera: needs a --params-file that lists cameras")
+        params = (load_params_file(args.params_file, camera=args.camera)
+                  if args.params_file is not None else PipelineParams())
         overrides = {k: v for k, v in (("checkpoint", args.checkpoint), ("device", args.device),
                                        ("steps", args.steps)) if v is not None}
         if overrides:
@@ -855,6 +877,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.max_frames is not None and args.max_frames < 1:
             raise ValueError(f"--max-frames: expected >= 1, got {args.max_frames}")
         if args.sweep:
+            if args.camera:
+                raise ValueError("--sweep: tunes the top-level parameters of a one-camera "
+                                 "params file; --camera is not supported with it")
             from .sweep import run_sweep
             run_sweep(list(args.bags), args.params_file, params, args.sweep, args.seeds,
                       tuple(args.perturb) if args.perturb else None, args.out, args.jobs)
@@ -889,7 +914,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _fail(replay: Replay, exc: BaseException | str, code: int) -> int:
-    """The one error line (with where the frames processed before it went); the exit code."""
+    """Print the one error line; return the exit code.
+
+    The line says where the frames processed before it went.
+    """
     kept = ""
     if replay.stats.frames:
         kept = (f" ({replay.stats.frames} frames processed before it are in "

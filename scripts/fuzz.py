@@ -1,6 +1,7 @@
 #!/usr/bin/env python3
-"""Fuzz the calibration node's inputs: malformed and hostile Image, CompressedImage, CameraInfo and
-PointCloud2 messages, in process and through a live node over rclpy.
+"""Fuzz the calibration node's inputs, in process and through a live node over rclpy.
+
+Malformed and hostile Image, CompressedImage, CameraInfo and PointCloud2 messages.
 
     python scripts/fuzz.py --messages 10000 --live-messages 1000 --seed 0 --json fuzz.json
 
@@ -37,15 +38,15 @@ figures per part under ``"in_process"`` and ``"live"``.
 from __future__ import annotations
 
 import argparse
+from collections import Counter
 import dataclasses
 import json
 import math
+from pathlib import Path
 import sys
 import tempfile
 import time
 import traceback
-from collections import Counter
-from pathlib import Path
 from typing import Any, Callable, Iterator
 
 import numpy as np
@@ -68,8 +69,11 @@ TOPICS = {"image": "/fuzz/image", "camera_info": "/fuzz/camera_info", "points": 
 # ------------------------------------------------------------------------------ messages
 @dataclasses.dataclass
 class Mutant:
-    """One message of the stream: ``kind`` (image, compressed, camera_info, points), the
-    mutation's ``label`` and ``cls`` (reject, benign, hostile)."""
+    """One message of the stream.
+
+    ``kind`` (image, compressed, camera_info, points), the mutation's ``label`` and ``cls``
+    (reject, benign, hostile).
+    """
 
     kind: str
     label: str
@@ -133,7 +137,7 @@ def _cloud(points: np.ndarray, stamp_ns: int, fields: list[tuple[str, int, int, 
            data: bytes | None = None, point_step: int | None = None, width: int | None = None,
            height: int = 1, row_step: int | None = None, big_endian: bool = False,
            frame_id: str = LIDAR_FRAME) -> Any:
-    """A PointCloud2; by default float32 x, y, z, intensity of ``points``."""
+    """Build a PointCloud2; by default float32 x, y, z, intensity of ``points``."""
     from sensor_msgs.msg import PointCloud2, PointField
 
     pts = np.ascontiguousarray(points, dtype=">f4" if big_endian else "<f4")
@@ -152,7 +156,8 @@ def _cloud(points: np.ndarray, stamp_ns: int, fields: list[tuple[str, int, int, 
     return msg
 
 
-def _compressed(rgb: np.ndarray, stamp_ns: int, fmt: str = "jpeg", data: bytes | None = None) -> Any:
+def _compressed(rgb: np.ndarray, stamp_ns: int, fmt: str = "jpeg",
+                data: bytes | None = None) -> Any:
     import cv2
     from sensor_msgs.msg import CompressedImage
 
@@ -226,8 +231,9 @@ class MessageFuzzer:
                    12: ("over_exposed", np.full_like(rgb, 255)),
                    13: ("noise", rng.integers(0, 256, rgb.shape, dtype=np.uint8)),
                    14: ("constant_grey", np.full_like(rgb, int(rng.integers(0, 256)))),
-                   15: ("stripes", np.repeat((np.arange(w) % 2 * 255).astype(np.uint8)[None, :, None],
-                                             h, 0).repeat(3, 2)),
+                   15: ("stripes",
+                        np.repeat((np.arange(w) % 2 * 255).astype(np.uint8)[None, :, None],
+                                  h, 0).repeat(3, 2)),
                    16: ("flipped", np.ascontiguousarray(rgb[::-1, ::-1])),
                    17: ("saturated_half", np.where(np.arange(h)[:, None, None] < h // 2, 255,
                                                    rgb).astype(np.uint8))}
@@ -348,8 +354,9 @@ class MessageFuzzer:
                                 ("z", 8, 7, 1), ("intensity", 12, 7, 1)])
         if choice == 7:
             return "offset_beyond_step", "reject", _cloud(
-                pts, stamp_ns, [("x", 0, 7, 1), ("y", 4, 7, 1), ("z", int(rng.integers(13, 10**6)),
-                                                                7, 1), ("intensity", 12, 7, 1)])
+                pts, stamp_ns, [("x", 0, 7, 1), ("y", 4, 7, 1),
+                                ("z", int(rng.integers(13, 10**6)), 7, 1),
+                                ("intensity", 12, 7, 1)])
         if choice == 8:
             return "point_step_zero", "reject", _cloud(pts, stamp_ns, point_step=0)
         if choice == 9:
@@ -413,7 +420,8 @@ class MessageFuzzer:
             else:
                 stamp += TICK_NS
             transport = "compressed" if self.compressed and rng.random() < 0.3 else "image"
-            mutate = rng.choice(["none", transport, "camera_info", "points"], p=[0.3, 0.3, 0.1, 0.3])
+            mutate = rng.choice(["none", transport, "camera_info", "points"],
+                                p=[0.3, 0.3, 0.1, 0.3])
             msgs: list[Mutant] = []
             for kind in ("camera_info", transport, "points"):
                 clean = mutate != kind
@@ -453,7 +461,10 @@ def transform_msg_finite(msg: Any) -> bool:
 
 
 def message_finite(msg: Any) -> bool:
-    """False when a published output carries a non-finite number (or a non-unit quaternion)."""
+    """Return False when a published output carries a non-finite number.
+
+    Or a non-unit quaternion.
+    """
     if hasattr(msg, "transform"):
         return transform_msg_finite(msg)
     if hasattr(msg, "pose") and hasattr(msg.pose, "covariance"):
@@ -479,8 +490,11 @@ def transform_error(msg: Any, T_gt: np.ndarray) -> tuple[float, float]:
 
 
 def node_parameters(T_gt: np.ndarray, period_s: float = 0.5) -> dict[str, Any]:
-    """The shipped defaults, plus the fuzz topics, the true extrinsic as the start and reliable
-    QoS (so that a live run loses no message on the way)."""
+    """Return the node's parameters: the shipped defaults, plus the fuzz settings.
+
+    The fuzz topics, the true extrinsic as the start and reliable QoS (so that a live run loses no
+    message on the way).
+    """
     return {"image_topic": TOPICS["image"], "camera_info_topic": TOPICS["camera_info"],
             "points_topic": TOPICS["points"], "qos_reliability": "reliable",
             "initial_extrinsic": pose_values(T_gt), "period_s": float(period_s),
@@ -489,8 +503,10 @@ def node_parameters(T_gt: np.ndarray, period_s: float = 0.5) -> dict[str, Any]:
 
 def base_frames(n: int, seed: int, width: int, height: int,
                 azimuth_step_deg: float | None = None) -> list:
-    """``n`` synthetic frames of one rig (the make_bag drive); a coarser LiDAR azimuth step
-    makes smaller clouds."""
+    """Make ``n`` synthetic frames of one rig (the make_bag drive).
+
+    A coarser LiDAR azimuth step makes smaller clouds.
+    """
     from ros2_projfusion.make_bag import synthetic_frames
 
     return list(synthetic_frames(n, seed, width, height, azimuth_step_deg=azimuth_step_deg))
@@ -554,8 +570,9 @@ def fuzz_in_process(n_messages: int, seed: int, width: int, height: int,
         overrides = [Parameter(k, value=v) for k, v in node_parameters(T_gt).items()]
         node = CalibrationNode(context=context, parameter_overrides=overrides)
         published: list[tuple[str, Any]] = []
-        for name in ("_raw_pub", "_accepted_pub", "_confidence_pub", "_cov_pub"):
-            pub = getattr(node, name)
+        channel = node.channel
+        for name in ("raw_pub", "accepted_pub", "confidence_pub", "cov_pub"):
+            pub = getattr(channel, name)
             real = pub.publish
 
             def publish(msg: Any, _real=real, _name=name) -> None:
@@ -563,8 +580,8 @@ def fuzz_in_process(n_messages: int, seed: int, width: int, height: int,
                 _real(msg)
 
             pub.publish = publish
-        callbacks = {"image": node._on_image, "compressed": node._on_compressed_image,
-                     "camera_info": node._on_camera_info, "points": node._on_points}
+        callbacks = {"image": channel.on_image, "compressed": channel.on_compressed_image,
+                     "camera_info": channel.on_camera_info, "points": node._on_points}
         hostile_stamps: dict[int, str] = {}
         fuzzer = MessageFuzzer(base, rng, compressed=True)
         for i, tick in enumerate(fuzzer.ticks(n_messages)):
@@ -575,7 +592,7 @@ def fuzz_in_process(n_messages: int, seed: int, width: int, height: int,
             for m in tick.messages:
                 rep.messages += 1
                 rep.count(m)
-                before = node.pipeline.stats.rejected_total
+                before = channel.pipeline.stats.rejected_total
                 try:
                     callbacks[m.kind](m.msg)
                 except Exception as exc:  # noqa: BLE001 - what the fuzzer is looking for
@@ -583,7 +600,7 @@ def fuzz_in_process(n_messages: int, seed: int, width: int, height: int,
                     rep.fail(f"{m.kind}.{m.label}: {type(exc).__name__}: {exc}\n"
                              + traceback.format_exc(limit=4))
                     continue
-                counted = node.pipeline.stats.rejected_total - before
+                counted = channel.pipeline.stats.rejected_total - before
                 if m.cls == "reject":
                     rep.expected_rejections += 1
                     if counted == 0:
@@ -593,24 +610,24 @@ def fuzz_in_process(n_messages: int, seed: int, width: int, height: int,
                       and not m.label.startswith("size_change")):
                     rep.benign_rejected += 1
                     rep.fail(f"{m.kind}.{m.label}: valid but rejected "
-                             f"({node.pipeline.stats.last_error})")
+                             f"({channel.pipeline.stats.last_error})")
             if i % calibrate_every == calibrate_every - 1:
                 published.clear()
-                errors_before = node.pipeline.stats.rejected.get("internal_error", 0)
-                node._on_timer()  # catches everything, counts internal_error
+                errors_before = channel.pipeline.stats.rejected.get("internal_error", 0)
+                channel.on_timer()  # catches everything, counts internal_error
                 rep.calibrations += 1
-                if node.pipeline.stats.rejected.get("internal_error", 0) > errors_before:
+                if channel.pipeline.stats.rejected.get("internal_error", 0) > errors_before:
                     rep.internal_errors += 1
-                    rep.fail(f"internal error: {node.pipeline.stats.last_error}")
+                    rep.fail(f"internal error: {channel.pipeline.stats.last_error}")
                 for name, msg in published:
-                    _check_output(rep, name, msg, name == "_accepted_pub", T_gt, hostile_stamps)
+                    _check_output(rep, name, msg, name == "accepted_pub", T_gt, hostile_stamps)
             if time_limit_s is not None and time.monotonic() - t0 > time_limit_s:
                 rep.fail(f"stopped at the time limit ({time_limit_s:g} s)")
                 break
             if i % 200 == 0:
                 progress(f"in-process: {rep.messages} messages, {rep.calibrations} calibrations, "
                          f"{time.monotonic() - t0:.0f} s")
-        stats = node.pipeline.stats
+        stats = channel.pipeline.stats
         rep.rejected_counted = stats.rejected_total
         rep.rejected_by_reason = dict(stats.rejected)
         rep.estimates = stats.estimates
@@ -633,9 +650,11 @@ def _check_output(rep: Report, name: str, msg: Any, accepted: bool, T_gt: np.nda
 
 def _account_accepted(rep: Report, msg: Any, T_gt: np.ndarray,
                       hostile_stamps: dict[int, str]) -> None:
-    """Count one ``~/extrinsic`` message: an update (its value changed) on a frame with a
-    hostile input is ``accepted_from_bad_input``; the unchanged extrinsic confirmed on such a
-    frame is ``confirmed_on_bad_input``."""
+    """Count one ``~/extrinsic`` message.
+
+    An update (its value changed) on a frame with a hostile input is ``accepted_from_bad_input``;
+    the unchanged extrinsic confirmed on such a frame is ``confirmed_on_bad_input``.
+    """
     from ros2_projfusion.conversions import stamp_to_ns
 
     rep.accepted_total += 1
@@ -854,9 +873,10 @@ def main(argv: list[str] | None = None) -> int:
               f"({rep.expected_rejections} malformed sent, {rep.uncounted_rejections} uncounted), "
               f"{rep.benign_rejected} valid messages rejected, {rep.internal_errors} internal "
               f"errors; {rep.calibrations} calibrations, {rep.estimates} estimates, "
-              f"{rep.accepted_total} accepted ({rep.accepted_from_bad_input} updates from bad input, "
-              f"{rep.confirmed_on_bad_input} unchanged confirmations on bad input, "
-              f"worst {rep.accepted_max_error[0]:.2f} deg / {100 * rep.accepted_max_error[1]:.1f} cm)")
+              f"{rep.accepted_total} accepted ({rep.accepted_from_bad_input} updates from bad "
+              f"input, {rep.confirmed_on_bad_input} unchanged confirmations on bad input, "
+              f"worst {rep.accepted_max_error[0]:.2f} deg / "
+              f"{100 * rep.accepted_max_error[1]:.1f} cm)")
         for line in rep.failures[:10]:
             print("  " + line.replace("\n", "\n    "))
     print(json.dumps({k: out[k] for k in SUMMED}))

@@ -1,5 +1,7 @@
-"""Helpers for the pipeline and node tests: a tiny random checkpoint, synthetic frames, ROS
-messages built with the conversions module, and the node run as a subprocess.
+"""Helpers for the pipeline and node tests.
+
+A tiny random checkpoint, synthetic frames, ROS messages built with the conversions module, and
+the node run as a subprocess.
 
 Everything ROS stays on loopback (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``) in a random
 ``ROS_DOMAIN_ID`` per test process, so parallel runs do not cross-talk.
@@ -8,9 +10,9 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from pathlib import Path
 import sys
 import time
-from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
@@ -19,6 +21,10 @@ import yaml
 REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
+
+# re-exported for the tests: ROS messages built with the conversions module, the node process
+from ros2_projfusion.messages import camera_info_msg, image_msg, pointcloud_msg  # noqa: E402,F401
+from ros2_projfusion.node_process import NodeProcess, pick_domain_id, ros_env  # noqa: E402,F401
 
 
 # ------------------------------------------------------------------------------ model
@@ -37,7 +43,7 @@ def tiny_model_config():
 
 
 def make_tiny_checkpoint(path: str | os.PathLike, seed: int = 0) -> Path:
-    """A random-weight ProjFusion checkpoint at ``path`` (we test plumbing, not accuracy)."""
+    """Write a random-weight ProjFusion checkpoint at ``path`` (we test plumbing, not accuracy)."""
     import torch
 
     from projfusion_core.checkpoint import save_checkpoint
@@ -57,9 +63,12 @@ T_LIDAR_TO_CAM = np.array([[0.0, -1.0, 0.0, 0.0],
 
 
 def synthetic_frame(width: int = 160, height: int = 120, n_points: int = 3000, seed: int = 0):
-    """A random image, K, and N×4 LiDAR points in front of the camera (LiDAR frame): a scan of
-    16 rings over ±26° of azimuth and −16°…+14° of elevation, of a smooth surface 6-24 m away
-    with random boxes in front (scattered points are rejected as no scan)."""
+    """Return a random image, K, and N×4 LiDAR points in front of the camera (LiDAR frame).
+
+    The points are a scan of 16 rings over ±26° of azimuth and −16°…+14° of elevation, of a
+    smooth surface 6-24 m away with random boxes in front (scattered points are rejected as no
+    scan).
+    """
     rng = np.random.default_rng(seed)
     # random 8×8-pixel blocks: content with structure (pixel noise is rejected as no image)
     blocks = rng.integers(0, 256, (-(-height // 8), -(-width // 8), 3), dtype=np.uint8)
@@ -88,8 +97,10 @@ def pose(T: np.ndarray) -> list[float]:
 
 
 def geometry_pipeline(T_initial: np.ndarray, **params: Any):
-    """The node's pipeline with the refinement and no network (no model is loaded); the gate
-    sees every window from the first view on unless ``refine_min_views`` is given."""
+    """Return the node's pipeline with the refinement and no network (no model is loaded).
+
+    The gate sees every window from the first view on unless ``refine_min_views`` is given.
+    """
     from ros2_projfusion.params import PipelineParams
     from ros2_projfusion.pipeline import CalibrationPipeline
     params.setdefault("refine_min_views", 1)
@@ -98,26 +109,23 @@ def geometry_pipeline(T_initial: np.ndarray, **params: Any):
 
 
 # ------------------------------------------------------------------------------ ROS env
-from ros2_projfusion.node_process import NodeProcess, pick_domain_id, ros_env  # noqa: E402,F401
-
-
-def write_params(path: str | os.PathLike, params: dict, node: str = "projfusion_calibrator") -> Path:
+def write_params(path: str | os.PathLike, params: dict,
+                 node: str = "projfusion_calibrator") -> Path:
     path = Path(path)
     path.write_text(yaml.safe_dump({node: {"ros__parameters": params}}, sort_keys=False))
     return path
 
 
-# ------------------------------------------------------------------------------ messages
-from ros2_projfusion.messages import camera_info_msg, image_msg, pointcloud_msg  # noqa: E402,F401
-
-
 # ------------------------------------------------------------------------------ test client
 class RosClient:
-    """An rclpy node in the test process (own context, this domain): publishes the three inputs,
-    records the node's outputs, calls its services."""
+    """An rclpy node in the test process (own context, this domain).
+
+    It publishes the three inputs, records the node's outputs, calls its services.
+    """
 
     def __init__(self, domain_id: int, node_name: str = "projfusion_test_client",
-                 target: str = "/projfusion_calibrator") -> None:
+                 target: str = "/projfusion_calibrator", inputs: str = "/test",
+                 points_topic: str = "/test/points", status: str = "") -> None:
         os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
@@ -138,9 +146,10 @@ class RosClient:
         rel = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        self.image_pub = self.node.create_publisher(Image, "/test/image", rel)
-        self.info_pub = self.node.create_publisher(CameraInfo, "/test/camera_info", rel)
-        self.points_pub = self.node.create_publisher(PointCloud2, "/test/points", rel)
+        self.image_pub = self.node.create_publisher(Image, f"{inputs}/image", rel)
+        self.info_pub = self.node.create_publisher(CameraInfo, f"{inputs}/camera_info", rel)
+        self.points_pub = self.node.create_publisher(PointCloud2, points_topic, rel)
+        self.status = status  # the DiagnosticStatus read: the node's, or the name's end
         self.raw: list = []
         self.accepted: list = []
         self.confidence: list = []
@@ -190,8 +199,10 @@ class RosClient:
 
     def wait_camera_info_received(self, timeout: float = 30.0,
                                   alive: Callable[[], bool] = lambda: True) -> bool:
-        """Until the node's diagnostics count every CameraInfo sent so far (messages on
-        different topics may be handled in any order)."""
+        """Wait until the node's diagnostics count every CameraInfo sent so far.
+
+        Messages on different topics may be handled in any order.
+        """
         def done():
             d = self.latest_diagnostics()
             return d is not None and int(d.get("received.camera_info", "0")) >= self.info_sent
@@ -200,7 +211,7 @@ class RosClient:
     def send_frame(self, image: np.ndarray, points: np.ndarray, K: np.ndarray, stamp_ns: int,
                    camera_frame: str = "cam_optical", lidar_frame: str = "lidar",
                    alive: Callable[[], bool] = lambda: True) -> None:
-        """CameraInfo (waiting until the node has it), then image and points, same stamp."""
+        """Send CameraInfo (waiting until the node has it), then image and points, same stamp."""
         h, w = image.shape[:2]
         self.publish_camera_info(camera_info_msg(K, w, h, stamp_ns, camera_frame))
         key = (np.asarray(K, dtype=np.float64).tobytes(), w, h)
@@ -218,7 +229,7 @@ class RosClient:
         return future.result() if future.done() else None
 
     def set_parameter(self, name: str, value: Any, timeout: float = 10.0):
-        """SetParametersResult of setting one parameter of the node (None on timeout)."""
+        """Set one parameter of the node; return the SetParametersResult (None on timeout)."""
         from rcl_interfaces.srv import SetParameters
         from rclpy.parameter import Parameter
 
@@ -232,10 +243,11 @@ class RosClient:
         return future.result().results[0] if future.done() else None
 
     def latest_diagnostics(self) -> dict[str, str] | None:
-        """key → value of the node's latest DiagnosticStatus."""
+        """Return key → value of the node's latest DiagnosticStatus."""
         for arr in reversed(self.diagnostics):
             for status in arr.status:
-                if status.name.startswith("projfusion_calibrator"):
+                if status.name.startswith("projfusion_calibrator") and status.name.endswith(
+                        self.status):
                     return {kv.key: kv.value for kv in status.values}
         return None
 

@@ -1,5 +1,8 @@
-"""The same tree builds with colcon (ament_python): `ros2 run ros2_projfusion EXE` runs
-install/ros2_projfusion/lib/ros2_projfusion/EXE, so that path is what we check."""
+"""The same tree builds with colcon (ament_python).
+
+`ros2 run ros2_projfusion EXE` runs install/ros2_projfusion/lib/ros2_projfusion/EXE, so that path
+is what we check.
+"""
 from __future__ import annotations
 
 import os
@@ -7,9 +10,8 @@ import shutil
 import subprocess
 import sys
 
-import pytest
-
 from conftest import REPO_ROOT
+import pytest
 
 EXECUTABLES = ("calibration_node", "replay", "make_bag", "projfusion-train", "projfusion-eval",
                "projfusion-bench", "projfusion-import-reference")
@@ -20,7 +22,8 @@ def _colcon() -> str:
     if not os.path.exists(exe):
         if os.environ.get("CI") == "true":
             pytest.fail("colcon is not installed (pip install '.[test]' brings it)")
-        pytest.skip("colcon is not installed (pip install colcon-core colcon-ros colcon-python-setup-py)")
+        pytest.skip("colcon is not installed "
+                    "(pip install colcon-core colcon-ros colcon-python-setup-py)")
     return exe
 
 
@@ -37,6 +40,10 @@ def test_colcon_build_installs_the_ros_layout(tmp_path):
     run = subprocess.run([colcon, "build", "--base-paths", "src"], cwd=tmp_path,
                          capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
+    # a manifest colcon cannot parse (e.g. an invalid maintainer email) is only a warning
+    assert "WARNING:colcon" not in run.stderr, run.stderr[-2000:]
+    assert (tmp_path / "install" / "ros2_projfusion" / "share" / "ros2_projfusion"
+            / "LICENSE").is_file()
     prefix = tmp_path / "install" / "ros2_projfusion"
     lib = prefix / "lib" / "ros2_projfusion"
     for exe in EXECUTABLES:
@@ -45,17 +52,20 @@ def test_colcon_build_installs_the_ros_layout(tmp_path):
     assert (share / "package.xml").is_file()
     assert (share / "config" / "calibration_node.yaml").is_file()
     assert (share / "launch" / "calibration.launch.py").is_file()
-    assert (prefix / "share" / "ament_index" / "resource_index" / "packages" / "ros2_projfusion").is_file()
+    assert (prefix / "share" / "ament_index" / "resource_index" / "packages"
+            / "ros2_projfusion").is_file()
     # What `ros2 run ros2_projfusion make_bag --help` executes.
-    out = subprocess.run([str(lib / "make_bag"), "--help"], capture_output=True, text=True, timeout=120,
-                         cwd=tmp_path)
+    out = subprocess.run([str(lib / "make_bag"), "--help"], capture_output=True, text=True,
+                         timeout=120, cwd=tmp_path)
     assert out.returncode == 0 and "--synthetic" in out.stdout
 
 
 def test_package_xml_declares_every_ros_package_the_shell_imports():
-    """Every ROS package imported by ros2_projfusion (import statements, any depth) is an
-    exec_depend of package.xml, tf2_ros by its Python package tf2_ros_py; the rosdep key of
-    PyTorch is python3-torch (rosdistro has no python3-pytorch)."""
+    """Every ROS package imported by ros2_projfusion is an exec_depend of package.xml.
+
+    Imported by import statements, at any depth; tf2_ros by its Python package tf2_ros_py; the
+    rosdep key of PyTorch is python3-torch (rosdistro has no python3-pytorch).
+    """
     import ast
     import xml.etree.ElementTree as ET
 
@@ -78,9 +88,12 @@ def test_package_xml_declares_every_ros_package_the_shell_imports():
 
 
 def test_the_launch_file_names_what_the_package_installs():
-    """launch/calibration.launch.py (launch is not installed here: its paths are checked): the
+    """The launch file names what the package installs.
+
+    launch/calibration.launch.py (launch is not installed here: its paths are checked): the
     executable it starts is a console script, the params file it defaults to is installed to
-    share/<package>/config, and the topics it remaps are the shipped params file's."""
+    share/<package>/config, and the topics it remaps are the shipped params file's.
+    """
     import ast
 
     import yaml
@@ -92,7 +105,8 @@ def test_the_launch_file_names_what_the_package_installs():
     assert "calibration_node = ros2_projfusion.calibration_node:main" in (
         REPO_ROOT / "setup.py").read_text()
     topics = next(ast.literal_eval(n.value) for n in ast.walk(tree)
-                  if isinstance(n, ast.Assign) and getattr(n.targets[0], "id", "") == "INPUT_TOPICS")
+                  if isinstance(n, ast.Assign)
+                  and getattr(n.targets[0], "id", "") == "INPUT_TOPICS")
     shipped = yaml.safe_load((REPO_ROOT / "config" / "calibration_node.yaml").read_text())
     p = shipped["/**"]["ros__parameters"]
     assert topics == {"image": p["image_topic"], "camera_info": p["camera_info_topic"],

@@ -1,16 +1,19 @@
-"""Faults: a bad checkpoint, images that show nothing, no LiDAR points in view for minutes, an
+"""Faults end with a clear message or a counted, named rejection.
+
+Faults: a bad checkpoint, images that show nothing, no LiDAR points in view for minutes, an
 input that stops and comes back, clock jumps. Each ends with a clear message or a counted,
 named rejection, and never with an accepted estimate from the bad data. (A bag cut mid-message
-and a bag loop: test_replay.py, test_sync.py, test_pipeline_refine.py.)"""
+and a bag loop: test_replay.py, test_sync.py, test_pipeline_refine.py.)
+"""
 from __future__ import annotations
 
 import hashlib
 import time
 
+from conftest import REPO_ROOT
 import numpy as np
 import pytest
 
-from conftest import REPO_ROOT
 from node_helpers import (camera_info_msg, geometry_pipeline, image_msg, make_tiny_checkpoint,
                           pick_domain_id, pointcloud_msg, write_params)
 from projfusion_core.checkpoint import load_checkpoint
@@ -57,7 +60,8 @@ def test_the_shipped_model_is_checked_against_its_sha256_file(tmp_path):
     assert (shipped.parent / (shipped.name + ".sha256")).read_text().split()[0] == digest
     copy = make_tiny_checkpoint(tmp_path / "copy.pt")
     (tmp_path / "copy.pt.sha256").write_text(digest + "  copy.pt\n")  # another file's digest
-    with pytest.raises(ValueError, match=r"copy\.pt: its SHA-256 .* does not match copy\.pt\.sha256"):
+    with pytest.raises(ValueError,
+                       match=r"copy\.pt: its SHA-256 .* does not match copy\.pt\.sha256"):
         load_checkpoint(copy)
 
 
@@ -88,7 +92,10 @@ def _bad_images(image: np.ndarray, rng: np.random.Generator) -> dict[str, np.nda
 
 
 def _after_good_frames(d, frames, n: int = 3):
-    """The geometry pipeline at the truth after ``n`` good frames, and its accepted extrinsic."""
+    """Return the geometry pipeline at the truth after ``n`` good frames.
+
+    And its accepted extrinsic.
+    """
     pipe = geometry_pipeline(d.T_gt, min_confidence=0.0)
     for i, f in enumerate(frames[:n]):
         assert not pipe.process(PipelineFrame.from_frame(f, stamp_ns=(i + 1) * S)).rejected
@@ -96,8 +103,10 @@ def _after_good_frames(d, frames, n: int = 3):
 
 
 def test_images_that_show_nothing_are_rejected_by_name(drive):
-    """Black, white, one-grey, noise and stripe images, in the middle of a good drive: each is
-    rejected with its reason and counted; the accepted extrinsic does not move."""
+    """Black, white, one-grey, noise and stripe images, in the middle of a good drive.
+
+    Each is rejected with its reason and counted; the accepted extrinsic does not move.
+    """
     d, frames = drive
     pipe, accepted = _after_good_frames(d, frames)
     rng = np.random.default_rng(0)
@@ -120,6 +129,7 @@ def test_the_network_path_never_sees_a_black_image():
     calls = []
 
     class Recorder:
+
         def calibrate(self, image, points, K, T_init, steps=3):
             calls.append(1)
             raise AssertionError("the calibrator must not be called")
@@ -134,8 +144,10 @@ def test_the_network_path_never_sees_a_black_image():
 
 
 def test_real_frames_pass_the_image_checks(real_frames):
-    """Every real frame in ../shared/data/real (KITTI, nuScenes, OpenCalib) passes, and with a
-    margin above the no-structure limit; pixel noise of the same size does not."""
+    """Every real frame in ../shared/data/real (KITTI, nuScenes, OpenCalib) passes.
+
+    And with a margin above the no-structure limit; pixel noise of the same size does not.
+    """
     from ros2_projfusion.pipeline import MIN_STRUCTURE_RATIO
 
     rng = np.random.default_rng(1)
@@ -148,8 +160,11 @@ def test_real_frames_pass_the_image_checks(real_frames):
 
 # ------------------------------------------------------------------------------ LiDAR
 def test_no_points_in_view_for_minutes_then_back(drive):
-    """Two minutes of clouds entirely behind the camera: every frame is rejected as no_evidence
-    and nothing is accepted; when the points come back, estimates resume."""
+    """Two minutes of clouds entirely behind the camera, then points in view again.
+
+    Every frame is rejected as no_evidence and nothing is accepted; when the points come back,
+    estimates resume.
+    """
     d, frames = drive
     pipe = geometry_pipeline(d.T_gt, min_confidence=0.0)
     assert not pipe.process(PipelineFrame.from_frame(frames[0], stamp_ns=S)).rejected
@@ -168,9 +183,12 @@ def test_no_points_in_view_for_minutes_then_back(drive):
 
 
 def test_clouds_that_are_no_scan_are_rejected_by_name(drive):
-    """Points at 1e30 m (a cloud in the wrong unit or garbage), and points scattered at random:
-    each rejected with its reason, the accepted extrinsic unchanged; a cloud with a few returns
-    beyond 1 km keeps its other points (they are dropped, not the frame)."""
+    """Clouds that are no scan are rejected by name; a few far returns are dropped.
+
+    Points at 1e30 m (a cloud in the wrong unit or garbage), and points scattered at random: each
+    rejected with its reason, the accepted extrinsic unchanged; a cloud with a few returns beyond
+    1 km keeps its other points (they are dropped, not the frame).
+    """
     d, frames = drive
     pipe, accepted = _after_good_frames(d, frames)
     rng = np.random.default_rng(0)
@@ -195,8 +213,10 @@ def test_clouds_that_are_no_scan_are_rejected_by_name(drive):
 
 
 def test_real_clouds_look_like_scans(real_frames):
-    """Every real cloud in ../shared/data/real passes the scan check with a margin; the same
-    number of points scattered over the same bounding box does not."""
+    """Every real cloud in ../shared/data/real passes the scan check with a margin.
+
+    The same number of points scattered over the same bounding box does not.
+    """
     from projfusion_core.alignment_score import scan_continuity
     from ros2_projfusion.pipeline import MIN_SCAN_CONTINUITY, usable_points
 
@@ -213,9 +233,11 @@ def test_real_clouds_look_like_scans(real_frames):
 
 
 def test_a_half_clipped_image_is_rejected_and_real_frames_are_not_clipped(drive, real_frames):
-    """The upper half blown out to white (sun in the lens): the border of the clipped region is
-    no edge of the scene, so the frame is rejected as image_overexposed; the real frames stay
-    far below the 40 % limit."""
+    """The upper half blown out to white (sun in the lens): rejected as image_overexposed.
+
+    The border of the clipped region is no edge of the scene, so the frame is rejected as
+    image_overexposed; the real frames stay far below the 40 % limit.
+    """
     from ros2_projfusion.pipeline import CLIPPED_FRACTION, WHITE_LEVEL, FrameRejected
 
     d, frames = drive
@@ -234,8 +256,11 @@ def test_a_half_clipped_image_is_rejected_and_real_frames_are_not_clipped(drive,
 
 # ------------------------------------------------------------------------------ clock jumps
 def test_clock_jumps_forward_and_back(drive):
-    """A jump forward (a year) is just a later frame; a jump back is a bag loop: counted as
-    out_of_order, the window emptied, and the frames after it are used again."""
+    """A jump forward (a year) is just a later frame; a jump back is a bag loop.
+
+    The jump back is counted as out_of_order, the window emptied, and the frames after it are
+    used again.
+    """
     d, frames = drive
     pipe = geometry_pipeline(d.T_gt, min_confidence=0.0)
     year = 365 * 86400 * 10 * S
@@ -252,8 +277,10 @@ def test_clock_jumps_forward_and_back(drive):
 # ------------------------------------------------------------------------------ the node
 @pytest.fixture()
 def node_in_process():
-    """A CalibrationNode in this process (geometry only: no model), its callbacks called
-    directly."""
+    """Start a CalibrationNode in this process (geometry only: no model).
+
+    Its callbacks are called directly.
+    """
     import rclpy
     from rclpy.context import Context
     from rclpy.parameter import Parameter
@@ -277,34 +304,36 @@ def test_an_input_that_stops_makes_diagnostics_stale_until_it_is_back(node_in_pr
     h, w = f.image.shape[:2]
 
     def send(k, image=True, points=True):
-        node._on_camera_info(camera_info_msg(f.K, w, h, k * S))
+        node.channel.on_camera_info(camera_info_msg(f.K, w, h, k * S))
         if image:
-            node._on_image(image_msg(f.image, k * S))
+            node.channel.on_image(image_msg(f.image, k * S))
         if points:
             node._on_points(pointcloud_msg(f.points, k * S))
 
     send(1)
-    assert node.diagnostic_status().level != DiagnosticStatus.STALE
+    assert node.channel.diagnostic_status().level != DiagnosticStatus.STALE
     t0 = time.monotonic()
     while time.monotonic() - t0 < 0.6:  # the LiDAR stops; images go on
         send(2, points=False)
         time.sleep(0.05)
-    st = node.diagnostic_status()
+    st = node.channel.diagnostic_status()
     values = {kv.key: kv.value for kv in st.values}
     assert st.level == DiagnosticStatus.STALE and "no point cloud for" in st.message, st.message
     assert float(values["age_s.points"]) > 0.4 > float(values["age_s.image"])
     send(3)  # back
-    assert node.diagnostic_status().level != DiagnosticStatus.STALE
+    assert node.channel.diagnostic_status().level != DiagnosticStatus.STALE
     time.sleep(0.5)  # everything stops
-    st = node.diagnostic_status()
+    st = node.channel.diagnostic_status()
     assert st.level == DiagnosticStatus.STALE
     assert "no image for" in st.message and "no point cloud for" in st.message
 
 
 def test_a_burst_of_malformed_input_is_an_error_until_good_input_returns(node_in_process, drive):
-    """/diagnostics is ERROR (not OK) while most recent messages are refused, names the reason,
-    and leaves ERROR once good messages are the majority again; the frame ids come from the
-    messages."""
+    """/diagnostics is ERROR (not OK) while most recent messages are refused.
+
+    It names the reason, and leaves ERROR once good messages are the majority again; the frame ids
+    come from the messages.
+    """
     from diagnostic_msgs.msg import DiagnosticStatus
     node = node_in_process
     _, frames = drive
@@ -313,16 +342,16 @@ def test_a_burst_of_malformed_input_is_an_error_until_good_input_returns(node_in
     bad = pointcloud_msg(f.points, S)
     bad.point_step = 0
     for k in range(25):
-        node._on_image(image_msg(f.image, (10 + k) * S))
+        node.channel.on_image(image_msg(f.image, (10 + k) * S))
         node._on_points(bad)
         node._on_points(bad)
-    st = node.diagnostic_status()
+    st = node.channel.diagnostic_status()
     assert st.level == DiagnosticStatus.ERROR, st.message
     assert "PointCloud2.point_step" in st.message
     for k in range(25):
-        node._on_camera_info(camera_info_msg(f.K, w, h, (40 + k) * S))
+        node.channel.on_camera_info(camera_info_msg(f.K, w, h, (40 + k) * S))
         node._on_points(pointcloud_msg(f.points, (40 + k) * S, "velodyne_top"))
-    st = node.diagnostic_status()
+    st = node.channel.diagnostic_status()
     assert st.level != DiagnosticStatus.ERROR, st.message
     values = {kv.key: kv.value for kv in st.values}
     assert values["lidar_frame"] == "velodyne_top" and "velodyne_top" in st.hardware_id

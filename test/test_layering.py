@@ -1,5 +1,7 @@
-"""Layering: ``projfusion_core`` (the network and the geometry) never imports ROS or the ROS
-shell, and the ROS shell's offline modules (everything but the node) import without ROS.
+"""Layering: the core never imports ROS, and the ROS shell's offline modules need no ROS.
+
+``projfusion_core`` (the network and the geometry) never imports ROS or the ROS shell, and the
+ROS shell's offline modules (everything but the node) import without ROS.
 
 Every module is found by walking the packages (so a new module is checked without a new test)
 and checked twice:
@@ -16,10 +18,10 @@ from __future__ import annotations
 import ast
 import json
 import os
+from pathlib import Path
 import pkgutil
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
@@ -44,16 +46,19 @@ KNOWN_CORE_EXCEPTIONS = {
         "layering defect, filed separately"),
 }
 
-#: The modules of the ROS shell that need ROS: the node. The others (conversions, sync,
-#: pipeline, params, bag I/O, replay, make_bag) run offline, without a ROS install.
-SHELL_NODE_MODULES = {"ros2_projfusion.calibration_node"}
+#: The modules of the ROS shell that need ROS: the node and its per-camera channel. The others
+#: (conversions, sync, pipeline, params, bag I/O, replay, make_bag) run offline, without a ROS
+#: install.
+SHELL_NODE_MODULES = {"ros2_projfusion.calibration_node", "ros2_projfusion.camera_channel"}
 #: conversions and sync must not pull OpenCV in at import time either.
 NO_CV2_AT_IMPORT = ("ros2_projfusion.conversions", "ros2_projfusion.sync")
 
 
 def walk(package) -> list[tuple[str, Path]]:
-    """(module name, source file) of ``package`` and all its submodules, without importing
-    them."""
+    """List (module name, source file) of ``package`` and all its submodules.
+
+    Without importing them.
+    """
     out = [(package.__name__, Path(package.__file__))]
 
     def visit(paths, prefix):
@@ -131,9 +136,11 @@ print("LAYERING-RESULT " + json.dumps({"attempts": attempts, "errors": errors,
 
 
 def import_report(modules, forbidden, watched=()) -> dict:
-    """Import ``modules`` in order in a fresh interpreter that refuses ``forbidden`` (and
-    records ``watched``) packages; returns the attempts, the import errors and what was loaded
-    before the first import."""
+    """Import ``modules`` in order in a fresh interpreter that refuses ``forbidden`` packages.
+
+    It also records ``watched`` packages; returns the attempts, the import errors and what was
+    loaded before the first import.
+    """
     roots = [str(Path(projfusion_core.__file__).parents[1]),
              str(Path(ros2_projfusion.__file__).parents[1])]
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(
@@ -216,8 +223,10 @@ def test_conversions_and_sync_do_not_import_cv2(shell_report, module):
 
 
 def static_imports(path: Path, module: str) -> set[str]:
-    """Absolute names of the modules every import in the source of ``module`` names (relative
-    ones resolved)."""
+    """Absolute names of the modules every import in the source of ``module`` names.
+
+    Relative ones resolved.
+    """
     tree = ast.parse(path.read_text(encoding="utf-8"), str(path))
     package = module if path.name == "__init__.py" else module.rpartition(".")[0]
     names = set()

@@ -3,17 +3,17 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-from pathlib import Path
 
+from conftest import require_shared
 import numpy as np
 import pytest
 import torch
 
-from conftest import require_shared
 from projfusion_core.calibrator import Calibrator
-from projfusion_core.config import ModelConfig, load_model_config
+from projfusion_core.config import load_model_config, ModelConfig
 from projfusion_core.geometry import se3_exp
-from projfusion_core.models.alignment import CoordinateAlignment, HarmonicEmbedding, patch_grid_coordinates
+from projfusion_core.models.alignment import (CoordinateAlignment, HarmonicEmbedding,
+                                              patch_grid_coordinates)
 from projfusion_core.models.projfusion import ProjFusion
 
 TSV = "fixtures/reference_checkpoint_keys.tsv"
@@ -45,15 +45,16 @@ def random_frame(rng: np.random.Generator, n: int = 3000, size=(375, 1242)):
     return image, pts, K
 
 
-#: The documented scales of ``CalibrationResult.confidence`` (``calibrator.convergence_confidence``):
-#: exp(−(‖ω‖/1° + ‖v‖/2.5 cm)) of the last update ξ = [ω (rad), v (m)]. Written out here, not
-#: imported, so that the tests check the code against the documentation.
+#: The documented scales of ``CalibrationResult.confidence``
+#: (``calibrator.convergence_confidence``): exp(−(‖ω‖/1° + ‖v‖/2.5 cm)) of the last update
+#: ξ = [ω (rad), v (m)]. Written out here, not imported, so that the tests check the code against
+#: the documentation.
 CONFIDENCE_ROT_SCALE_RAD = np.pi / 180.0
 CONFIDENCE_TRANS_SCALE_M = 0.025
 
 
 def expected_convergence_confidence(xi: np.ndarray) -> float:
-    """The documented convergence confidence of a last update ``xi`` = [ω (rad), v (m)]."""
+    """Return the documented convergence confidence of a last update ``xi`` = [ω (rad), v (m)]."""
     xi = np.asarray(xi, dtype=np.float64)
     return float(np.exp(-(np.linalg.norm(xi[:3]) / CONFIDENCE_ROT_SCALE_RAD
                           + np.linalg.norm(xi[3:]) / CONFIDENCE_TRANS_SCALE_M)))
@@ -61,9 +62,11 @@ def expected_convergence_confidence(xi: np.ndarray) -> float:
 
 @contextlib.contextmanager
 def recorded_updates(model: ProjFusion):
-    """Forward hooks on the network's heads: yields a list that, on exit, holds ξ of each step
-    (numpy (B, 6) float64) assembled from the heads' raw outputs — the network's own update,
-    read without going through the calibrator."""
+    """Record ξ of each step with forward hooks on the network's heads.
+
+    Yields a list that, on exit, holds ξ of each step (numpy (B, 6) float64) assembled from the
+    heads' raw outputs — the network's own update, read without going through the calibrator.
+    """
     outputs: dict[str, list[torch.Tensor]] = {b: [] for b in model.branches}
     handles = []
     for b in model.branches:
@@ -130,7 +133,8 @@ def test_shapes_small_and_single_branch():
         assert cache.image_tokens.shape == (2, 4 * 8, 48) and cache.grid_hw == (4, 8)
         assert cache.point_tokens.shape == (2, 16, 48) and cache.centers.shape == (2, 16, 3)
         assert model.step(cache, T, K).shape == (2, 6)
-    single = ProjFusion(dataclasses.replace(cfg, attention=dataclasses.replace(cfg.attention, dual_branch=False)))
+    single = ProjFusion(dataclasses.replace(
+        cfg, attention=dataclasses.replace(cfg.attention, dual_branch=False)))
     names = {k.split(".")[0] for k in single.state_dict()}
     assert {"attention", "aggregation", "head"} <= names and "rot_attention" not in names
     with torch.inference_mode():
@@ -140,9 +144,12 @@ def test_shapes_small_and_single_branch():
 def test_encoders_run_once_for_three_steps_and_hypotheses():
     model = ProjFusion(tiny_config())
     calls = {"image": 0, "point": 0, "step": 0}
-    model.image_encoder.register_forward_hook(lambda *a: calls.__setitem__("image", calls["image"] + 1))
-    model.point_encoder.register_forward_hook(lambda *a: calls.__setitem__("point", calls["point"] + 1))
-    model.rot_attention.register_forward_hook(lambda *a: calls.__setitem__("step", calls["step"] + 1))
+    model.image_encoder.register_forward_hook(
+        lambda *a: calls.__setitem__("image", calls["image"] + 1))
+    model.point_encoder.register_forward_hook(
+        lambda *a: calls.__setitem__("point", calls["point"] + 1))
+    model.rot_attention.register_forward_hook(
+        lambda *a: calls.__setitem__("step", calls["step"] + 1))
     cal = Calibrator(model)
     image, pts, K = random_frame(np.random.default_rng(1))
     with recorded_updates(model) as updates:
@@ -160,7 +167,8 @@ def test_encoders_run_once_for_three_steps_and_hypotheses():
                                -np.log(expected_convergence_confidence(xi_last)), rtol=1e-5)
     # Eight hypotheses of one frame: still one encoder pass, one batched pass per step.
     T0 = kitti_like_T()
-    hyps = np.stack([se3_exp(torch.tensor([0.01 * i, 0, 0, 0, 0.02 * i, 0], dtype=torch.float64)).numpy() @ T0
+    hyps = np.stack([se3_exp(torch.tensor([0.01 * i, 0, 0, 0, 0.02 * i, 0],
+                                          dtype=torch.float64)).numpy() @ T0
                      for i in range(8)])
     out = cal.calibrate_hypotheses(image, pts, K, hyps, steps=3)
     assert len(out) == 8 and calls == {"image": 2, "point": 2, "step": 6}
@@ -185,7 +193,8 @@ def test_T_init_enters_only_through_the_positional_embedding():
         # Queries never depend on T; point tokens are the same; only the harmonic part differs.
         torch.testing.assert_close(inter1["queries"], inter2["queries"], rtol=0, atol=0)
         width = model.config.point_encoder.width
-        torch.testing.assert_close(inter1["keys"][..., :width], inter2["keys"][..., :width], rtol=0, atol=0)
+        torch.testing.assert_close(inter1["keys"][..., :width], inter2["keys"][..., :width],
+                                   rtol=0, atol=0)
         assert not torch.equal(inter1["keys"][..., width:], inter2["keys"][..., width:])
         assert not torch.allclose(xi1, xi2)
         # The embedding is a function of the projected coordinates alone.
@@ -193,11 +202,12 @@ def test_T_init_enters_only_through_the_positional_embedding():
 
 
 def test_alignment_conventions():
-    """Pixel-centre grid: a point projecting onto a patch centre lands on that token's coordinate."""
+    """Pixel-centre grid: a point projecting onto a patch centre lands on its token's coordinate."""
     align = CoordinateAlignment(patch_size=14, margin=2.0, point_scale=50.0)
     grid = (16, 32)
     K = torch.tensor([[[300.0, 0, 224], [0, 300, 112], [0, 0, 1]]])
-    # A point at depth 10 m that projects to pixel (14·5 + 6.5, 14·3 + 6.5) = centre of token (3, 5).
+    # A point at depth 10 m that projects to pixel (14·5 + 6.5, 14·3 + 6.5) = centre of token
+    # (3, 5).
     u, v, z = 14 * 5 + 6.5, 14 * 3 + 6.5, 10.0
     p = torch.tensor([[[(u - 224) * z / 300, (v - 112) * z / 300, z]]]) / 50.0
     out = align.project(p, torch.eye(4)[None], K, grid, (224, 448))
@@ -221,9 +231,12 @@ def test_alignment_conventions():
 
 
 def test_convergence_confidence_falls_as_the_last_update_grows():
-    """With one step, ξ is linear in the heads' last (bias-free) layers: scaling them scales ω or
-    v exactly, and the confidence must follow exp(−(‖ω‖/1° + ‖v‖/2.5 cm)) — 1 for a zero update,
-    strictly lower for larger ones, each term with its own documented scale."""
+    """The confidence follows exp(−(‖ω‖/1° + ‖v‖/2.5 cm)) of the last update.
+
+    With one step, ξ is linear in the heads' last (bias-free) layers: scaling them scales ω or v
+    exactly, and the confidence must follow exp(−(‖ω‖/1° + ‖v‖/2.5 cm)) — 1 for a zero update,
+    strictly lower for larger ones, each term with its own documented scale.
+    """
     torch.manual_seed(0)
     model = ProjFusion(tiny_config())
     cal = Calibrator(model)                      # fp32: runs ``model`` itself, not a copy
@@ -293,7 +306,8 @@ def test_bf16_reduces_only_the_image_encoder():
     # the steps run outside autocast: spy on the autocast state inside the step
     seen = []
     real_step = bf16.model.step
-    bf16.model.step = lambda *a, **k: seen.append(torch.is_autocast_enabled("cpu")) or real_step(*a, **k)
+    bf16.model.step = (lambda *a, **k: seen.append(torch.is_autocast_enabled("cpu"))
+                       or real_step(*a, **k))
     bf16.calibrate(image, pts, K, kitti_like_T(), steps=2)
     assert seen == [False, False]
     assert isinstance(bf16.precision_context("point_encoder"), contextlib.nullcontext)
@@ -303,7 +317,7 @@ def test_bf16_reduces_only_the_image_encoder():
 def test_precision_names_agree_with_the_node_parameters():
     from ros2_projfusion.params import PRECISION_CHOICES
     from projfusion_core.calibrator import PRECISIONS
-    assert set(PRECISION_CHOICES) == set(PRECISIONS)
+    assert set(PRECISION_CHOICES) == set(PRECISIONS) | {"auto"}
 
 
 def test_missing_default_model_message(monkeypatch, tmp_path):

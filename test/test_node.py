@@ -1,27 +1,29 @@
-"""The calibration node as a subprocess (``python -m ros2_projfusion.calibration_node --ros-args
---params-file <tmp yaml>``), fed by an rclpy publisher in this process.
+"""The calibration node as a subprocess, fed by an rclpy publisher in this process.
 
-Loopback only, in a random ROS_DOMAIN_ID; a tiny random checkpoint (plumbing, not accuracy).
+The node runs as ``python -m ros2_projfusion.calibration_node --ros-args --params-file
+<tmp yaml>``. Loopback only, in a random ROS_DOMAIN_ID; a tiny random checkpoint (plumbing, not
+accuracy).
 """
 from __future__ import annotations
 
 import itertools
 
+from conftest import REPO_ROOT, require_shared
 import numpy as np
 import pytest
 import yaml
 
-pytest.importorskip("rclpy", reason="the node tests need ROS 2 (rclpy)")
+from node_helpers import (camera_info_msg, image_msg, make_tiny_checkpoint, NodeProcess,
+                          pick_domain_id, pointcloud_msg, RosClient, synthetic_frame,
+                          transform_matrix, write_params)
 
-from conftest import REPO_ROOT, require_shared
-from node_helpers import (NodeProcess, RosClient, camera_info_msg, image_msg, make_tiny_checkpoint,
-                          pick_domain_id, pointcloud_msg, synthetic_frame, transform_matrix,
-                          write_params)
+pytest.importorskip("rclpy", reason="the node tests need ROS 2 (rclpy)")
 
 TIMEOUT = 30.0  # seconds, per wait; every wait ends as soon as its condition holds
 
 
 class Harness:
+
     def __init__(self, proc: NodeProcess, client: RosClient):
         self.proc = proc
         self.client = client
@@ -103,8 +105,11 @@ def stamp_of(msg) -> int:
 
 
 def assert_pose_with_covariance(msg, accepted, camera_frame="cam_optical"):
-    """A finite pose equal to the accepted extrinsic with a finite, symmetric, positive
-    semi-definite 6×6 covariance (x y z rot_x rot_y rot_z, row-major 36)."""
+    """Assert a finite pose equal to the accepted extrinsic with a valid covariance.
+
+    The covariance: a finite, symmetric, positive semi-definite 6×6 matrix (x y z rot_x rot_y
+    rot_z, row-major 36).
+    """
     assert msg.header.frame_id == camera_frame
     p, o = msg.pose.pose.position, msg.pose.pose.orientation
     pose = np.array([p.x, p.y, p.z, o.x, o.y, o.z, o.w])
@@ -140,7 +145,7 @@ def test_publishes_finite_extrinsic_and_confidence(harness):
     assert overlay and overlay[-1].encoding == "rgb8"
     assert (overlay[-1].width, overlay[-1].height) == (160, 120)
     d = h.wait(lambda: h.diag_at_least({"estimates": 1, "sync.matched": 1,
-                                         "published.extrinsic_cov": 1}))
+                                        "published.extrinsic_cov": 1}))
     assert d is not None and float(d["latency_ms.last"]) > 0
     assert d["fusion.window_size"] == "3" and d["confidence_hypotheses"] == "1"
     assert d["fusion.last_reason"] in ("moved", "moved_rate_limited", "within_deadband")
@@ -241,8 +246,11 @@ def test_runtime_parameters(harness):
 
 
 def test_kitti_frame_round_trip(harness):
-    """Done when: a real KITTI frame on the three topics gets ~/extrinsic_raw and ~/confidence
-    back (random tiny model: this checks the plumbing, not the accuracy)."""
+    """Done when: a real KITTI frame on the three topics gets outputs back.
+
+    The outputs: ~/extrinsic_raw and ~/confidence (random tiny model: this checks the plumbing,
+    not the accuracy).
+    """
     root = require_shared("data/real/kitti_object")
     from projfusion_core.data.kitti import KittiObject
 
@@ -260,14 +268,8 @@ def test_kitti_frame_round_trip(harness):
     assert np.isfinite(h.client.confidence[-1].data)
 
 
-@pytest.mark.parametrize("params, needle", [
-    ({"steps": 0}, "'steps'"),
-    ({"qos_reliability": "sometimes"}, "qos_reliability"),
-    ({"checkpoint": "/nonexistent/model.pt"}, "does not exist"),
-    ({"ground_truth_extrinsic": [0.0, 0.0, 0.0]}, "'ground_truth_extrinsic'"),
-])
-def test_bad_parameters_stop_the_node_with_a_reason(tmp_path, params, needle):
-    path = write_params(tmp_path / "bad.yaml", params)
+def test_bad_parameters_stop_the_node_process_with_a_reason(tmp_path):
+    path = write_params(tmp_path / "bad.yaml", {"steps": 0})
     proc = NodeProcess(path, pick_domain_id(), tmp_path / "node.log")
     try:
         rc = proc.proc.wait(60)
@@ -275,14 +277,36 @@ def test_bad_parameters_stop_the_node_with_a_reason(tmp_path, params, needle):
         proc.stop()
     log = proc.log_path.read_text(errors="replace")
     assert rc == 1, log
+    assert "cannot start" in log and "'steps'" in log and "[1, 100]" in log, log
+    assert "Traceback" not in log, log
+
+
+@pytest.mark.parametrize("params, needle", [
+    ({"qos_reliability": "sometimes"}, "qos_reliability"),
+    ({"checkpoint": "/nonexistent/model.pt"}, "does not exist"),
+    ({"ground_truth_extrinsic": [0.0, 0.0, 0.0]}, "'ground_truth_extrinsic'"),
+])
+def test_bad_parameters_stop_the_node_with_a_reason(tmp_path, monkeypatch, capfd, params,
+                                                    needle):
+    """The entry point of ``ros2 run`` (here in this process, on loopback): exit code 1 and one
+    line naming the parameter."""
+    from ros2_projfusion.calibration_node import main
+
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(pick_domain_id()))
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    path = write_params(tmp_path / "bad.yaml", params)
+    assert main(["calibration_node", "--ros-args", "--params-file", str(path)]) == 1
+    log = capfd.readouterr().err
     assert "cannot start" in log and needle in log, log
     assert "Traceback" not in log, log
 
 
 def test_shipped_params_file_is_accepted(tmp_path):
-    """config/calibration_node.yaml goes through rcl and the node's checks (rcl hands its
-    ``ground_truth_extrinsic: []`` over as a parameter that is not set); the node then stops at
-    the checkpoint given on the command line, before it loads any model."""
+    """config/calibration_node.yaml goes through rcl and the node's checks.
+
+    rcl hands its ``ground_truth_extrinsic: []`` over as a parameter that is not set; the node
+    then stops at the checkpoint given on the command line, before it loads any model.
+    """
     missing = tmp_path / "missing.pt"
     proc = NodeProcess(REPO_ROOT / "config" / "calibration_node.yaml", pick_domain_id(),
                        tmp_path / "node.log", extra_args=("-p", f"checkpoint:={missing}"))
@@ -306,10 +330,13 @@ def test_clean_shutdown(harness):
 
 
 def test_the_update_and_summary_log_lines():
-    """What the node logs when ~/extrinsic moves: the new T_cl (metres, roll/pitch/yaw in
-    degrees) and how far it moved from the previous one (0.5° about the camera's z, 2 cm along
-    x); and the periodic summary of outcomes, most frequent first."""
-    from ros2_projfusion.calibration_node import summary_line, update_line
+    """What the node logs when ~/extrinsic moves, and the periodic summary of outcomes.
+
+    The update line: the new T_cl (metres, roll/pitch/yaw in degrees) and how far it moved from
+    the previous one (0.5° about the camera's z, 2 cm along x); the summary: outcomes, most
+    frequent first.
+    """
+    from ros2_projfusion.camera_channel import summary_line, update_line
     from ros2_projfusion.pipeline import Estimate
 
     a = np.radians(0.5)
@@ -331,11 +358,13 @@ def test_the_update_and_summary_log_lines():
 
 
 def test_the_tf_goes_to_a_frame_of_its_own():
-    """/tf_static: camera optical → '<lidar>_calibrated' (or tf_child_frame), the transform of
-    ~/extrinsic unchanged; the LiDAR frame itself never gets a (second) parent."""
+    """/tf_static: camera optical → '<lidar>_calibrated' (or tf_child_frame).
+
+    The transform of ~/extrinsic unchanged; the LiDAR frame itself never gets a (second) parent.
+    """
     from geometry_msgs.msg import TransformStamped
 
-    from ros2_projfusion.calibration_node import calibrated_tf
+    from ros2_projfusion.camera_channel import calibrated_tf
     from ros2_projfusion.params import PipelineParams
 
     acc = TransformStamped()
@@ -349,10 +378,12 @@ def test_the_tf_goes_to_a_frame_of_its_own():
 
 
 def test_the_shipped_params_file_applies_under_a_namespace_and_another_name(tmp_path):
-    """A '/**' params file (the shipped file's form) reaches the node started as
-    /sensing/front/cal_front (its start-up line reports the period and topics of the file), and
-    replay's loader reads the same values for that name; the section named after the node wins
-    over '/**' in both."""
+    """A '/**' params file (the shipped file's form) reaches a renamed, namespaced node.
+
+    The node is started as /sensing/front/cal_front (its start-up line reports the period and
+    topics of the file), and replay's loader reads the same values for that name; the section
+    named after the node wins over '/**' in both.
+    """
     from ros2_projfusion.params import load_params_file
 
     ckpt = make_tiny_checkpoint(tmp_path / "tiny.pt")
@@ -378,8 +409,11 @@ def test_the_shipped_params_file_applies_under_a_namespace_and_another_name(tmp_
 
 
 class _StandInBuffer:
-    """What the node asks of a tf2 buffer: ``lookup_transform(target, source, time, timeout)``,
-    the transform taking ``source`` points into ``target``; unknown pairs raise as tf2 does."""
+    """What the node asks of a tf2 buffer: ``lookup_transform(target, source, time, timeout)``.
+
+    That is the transform taking ``source`` points into ``target``; unknown pairs raise as tf2
+    does.
+    """
 
     def __init__(self, transforms):
         self.transforms = transforms
@@ -394,9 +428,12 @@ class _StandInBuffer:
 
 
 def test_the_start_from_the_tf_tree(monkeypatch):
-    """initial_extrinsic_from_tf: the node asks the buffer for camera_frame <- lidar_frame
-    and starts there (T_cl: LiDAR points into the camera frame); a missing transform is a clear
-    start-up error naming both frames; without both frame parameters the parameters refuse it."""
+    """initial_extrinsic_from_tf: the node starts from the TF tree's transform.
+
+    The node asks the buffer for camera_frame <- lidar_frame and starts there (T_cl: LiDAR
+    points into the camera frame); a missing transform is a clear start-up error naming both
+    frames; without both frame parameters the parameters refuse it.
+    """
     import rclpy
     from geometry_msgs.msg import TransformStamped
     from rclpy.context import Context
@@ -422,7 +459,7 @@ def test_the_start_from_the_tf_tree(monkeypatch):
             Parameter(k, value=v) for k, v in params.items()])
         assert buffer.asked == [("cam_optical", "velo", 2.0)]
         expected = np.array([[0, -1, 0, 0.05], [0, 0, -1, -0.3], [1, 0, 0, 0], [0, 0, 0, 1.0]])
-        np.testing.assert_allclose(node.pipeline.T_initial, expected, atol=1e-12)
+        np.testing.assert_allclose(node.channel.pipeline.T_initial, expected, atol=1e-12)
         node.destroy_node()
         params["lidar_frame"] = "lidar_top"
         with pytest.raises(ValueError, match="'cam_optical' <- 'lidar_top'.*2 s"):
@@ -435,9 +472,12 @@ def test_the_start_from_the_tf_tree(monkeypatch):
 
 
 def test_lifecycle_transitions_through_the_lifecycle_services(tmp_path):
-    """autostart false: the node waits unconfigured and subscribes to nothing; configure (the
-    model loads) leaves it inactive and still unsubscribed; activate subscribes; deactivate
-    unsubscribes; the states come back from ~/get_state."""
+    """With autostart false, the node goes through its lifecycle on the lifecycle services.
+
+    It waits unconfigured and subscribes to nothing; configure (the model loads) leaves it
+    inactive and still unsubscribed; activate subscribes; deactivate unsubscribes; the states
+    come back from ~/get_state.
+    """
     from lifecycle_msgs.msg import Transition
     from lifecycle_msgs.srv import ChangeState, GetState
 
@@ -482,3 +522,42 @@ def test_lifecycle_transitions_through_the_lifecycle_services(tmp_path):
         client.close()
         rc = proc.stop()
         assert rc == 0, proc.log_path.read_text(errors="replace")[-3000:]
+
+
+def test_descriptors_carry_ranges_and_read_only():
+    """What ``ros2 param describe`` shows: ranges and read_only.
+
+    The range of a bounded parameter, read_only for a start-up one; ROS refuses a value outside
+    the range at run time, and the node refuses one at start, naming the parameter and the
+    range.
+    """
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.parameter import Parameter
+
+    from ros2_projfusion.calibration_node import CalibrationNode
+    from ros2_projfusion.node_process import pick_domain_id
+
+    context = Context()
+    rclpy.init(context=context, domain_id=pick_domain_id(),
+               signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    try:
+        node = CalibrationNode(context=context, parameter_overrides=[
+            Parameter("refine.network", value="never")])
+        conf = node.describe_parameter("min_confidence")
+        rng = conf.floating_point_range[0]
+        assert (rng.from_value, rng.to_value) == (0.0, 1.0) and not conf.read_only
+        steps = node.describe_parameter("refine.window_size").integer_range[0]
+        assert (steps.from_value, steps.to_value) == (1, 1000)
+        assert node.describe_parameter("checkpoint").read_only
+        assert "Read at start-up only" in node.describe_parameter("checkpoint").description
+        refused = node.set_parameters([Parameter("min_confidence", value=1.5)])[0]
+        assert not refused.successful
+        assert node.channel.pipeline.min_confidence == 0.5
+        node.destroy_node()
+        with pytest.raises(ValueError, match=r"'refine.window_size'.*\[1, 1000\].*5000"):
+            CalibrationNode(context=context, parameter_overrides=[
+                Parameter("refine.network", value="never"),
+                Parameter("refine.window_size", value=5000)])
+    finally:
+        rclpy.try_shutdown(context=context)
