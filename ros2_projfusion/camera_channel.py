@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import math
 import threading
 import time
-from typing import Any
+from typing import Any, Callable
 
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
@@ -211,31 +211,30 @@ class CameraChannel:
 
     def on_image(self, msg: Image) -> None:
         """Take a sensor_msgs/Image of this camera."""
-        self._arrived("image")
-        try:
-            rgb = image_to_rgb(msg)
-        except ValueError as exc:
-            self.reject_message("image", exc)
-            return
-        self._add_image(rgb, msg)
+        self._take_image(msg, image_to_rgb)
 
     def on_compressed_image(self, msg: CompressedImage) -> None:
         """Take a sensor_msgs/CompressedImage of this camera."""
-        self._arrived("image")
+        self._take_image(msg, compressed_image_to_rgb)
+
+    def _convert(self, kind: str, convert: Callable[[Any], Any], msg: Any) -> Any:
+        """Count a ``kind`` message and convert it; None (counted, logged) when it is malformed."""
+        self._arrived(kind)
         try:
-            rgb = compressed_image_to_rgb(msg)
+            return convert(msg)
         except ValueError as exc:
-            self.reject_message("image", exc)
-            return
-        self._add_image(rgb, msg)
+            self.reject_message(kind, exc)
+            return None
+
+    def _take_image(self, msg: Any, to_rgb: Callable[[Any], np.ndarray]) -> None:
+        rgb = self._convert("image", to_rgb, msg)
+        if rgb is not None:
+            self._add_image(rgb, msg)
 
     def on_camera_info(self, msg: CameraInfo) -> None:
         """Take this camera's CameraInfo (the latest one is used)."""
-        self._arrived("camera_info")
-        try:
-            intr = camera_info_to_intrinsics(msg)
-        except ValueError as exc:
-            self.reject_message("camera_info", exc)
+        intr = self._convert("camera_info", camera_info_to_intrinsics, msg)
+        if intr is None:
             return
         self._note_message("camera_info")
         self.sync.set_camera_info(intr)
