@@ -6,6 +6,8 @@ sweep) from a foreign process to a real node process.
 from __future__ import annotations
 
 import math
+import signal
+import time
 
 from conftest import require_shared
 import numpy as np
@@ -199,6 +201,23 @@ def test_two_nuscenes_cameras_calibrated_in_one_process(tmp_path, nuscenes_frame
         log = proc.log()
         assert log.count("2 cameras, one model") == 1, log[-3000:]
         assert "[projfusion_calibrator.CAM_BACK]: calibrating every 0.3 s" in log
+
+        # SIGTERM while the node calibrates new frames (two cameras, ~0.6 s each here): a
+        # clean exit within 2 s (launch escalates after 5 s)
+        n_raw = {cam: len(c.raw) for cam, c in clients.items()}
+        stamp = 9 * 100_000_000
+        for cam, client in clients.items():
+            client.image_pub.publish(image_msg(nuscenes_frames[cam][0], stamp, cam))
+        clients[CAMERAS[0]].points_pub.publish(
+            pointcloud_msg(nuscenes_frames[CAMERAS[0]][2], stamp, "LIDAR_TOP"))
+        front = clients[CAMERAS[0]]
+        assert front.spin_until(lambda: len(front.raw) > n_raw[CAMERAS[0]], TIMEOUT, proc.alive)
+        busy_since = time.monotonic()   # the front camera is done: the back one calibrates now
+        proc.proc.send_signal(signal.SIGTERM)
+        rc = proc.proc.wait(10)
+        took = time.monotonic() - busy_since
+        assert rc == 0 and took < 2.0, (rc, took, proc.log()[-3000:])
+        assert "Traceback" not in proc.log()
     finally:
         for client in clients.values():
             client.close()
