@@ -88,7 +88,13 @@ def iter_drives(dataset: str, root: str | None, seed: int, drives: int, window: 
             return
         from .data.synthetic import SyntheticConfig
         cfg = getattr(SyntheticConfig, preset)()
-        with futures.ProcessPoolExecutor(max_workers=workers) as pool:
+        # not fork: a fork of a process whose BLAS / OpenMP threads have run can hang in the
+        # child (seen: the suite hung here after other tests had run numpy and torch)
+        import multiprocessing
+        method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() \
+            else "spawn"
+        with futures.ProcessPoolExecutor(max_workers=workers,
+                                         mp_context=multiprocessing.get_context(method)) as pool:
             pending = [pool.submit(_render_frames, s, window, preset, rig_offset)
                        for s in seeds[:workers + 1]]
             for k, s in enumerate(seeds):
