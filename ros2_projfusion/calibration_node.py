@@ -518,6 +518,13 @@ def main(argv: list[str] | None = None) -> int:
             executor.add_node(node)
             try:
                 executor.spin()
+            except (KeyboardInterrupt, ExternalShutdownException):
+                pass
+            except Exception:  # noqa: BLE001 - see below
+                # SIGINT/SIGTERM shut the context down; an executor between two waits then
+                # fails to make its wait set (RCLError) instead of raising the shutdown
+                if rclpy.ok():
+                    raise
             finally:
                 executor.shutdown()
                 for line in node.save_calibrations(only_on_shutdown=True):
