@@ -204,8 +204,13 @@ def lidar_rings(points: np.ndarray, method: str = "auto") -> np.ndarray:
     like one, else elevation). Ring indices are arbitrary labels (not laser ids). A cloud whose
     elevations show more than :data:`MAX_RING_PEAKS` candidate beams has none: one label.
     """
-    P = np.asarray(points, dtype=np.float64)[:, :3]
-    az = np.degrees(np.arctan2(P[:, 1], P[:, 0]))
+    P = np.asarray(np.asarray(points)[:, :3], dtype=np.float64)
+    return _lidar_rings(P, method, np.arctan2(P[:, 1], P[:, 0]))
+
+
+def _lidar_rings(P: np.ndarray, method: str, az_rad: np.ndarray) -> np.ndarray:
+    """Return :func:`lidar_rings` of float64 ``P`` (N, 3) whose azimuths (rad) are known."""
+    az = np.degrees(az_rad)
     if method in ("auto", "scan_order"):
         rings = _scan_order_rings(az)
         if rings is not None:
@@ -232,13 +237,20 @@ def scan_continuity(points: np.ndarray, rings: np.ndarray | None = None,
     cube). ``points``: N×3+, LiDAR frame, finite; ``rings``: labels (default
     :func:`lidar_rings`). 0.0 for fewer than 3 points.
     """
-    P = np.asarray(points, dtype=np.float64)[:, :3]
+    P = np.asarray(np.asarray(points)[:, :3], dtype=np.float64)
     if len(P) < 3:
         return 0.0
-    rings = lidar_rings(P) if rings is None else np.asarray(rings)
-    r = np.linalg.norm(P, axis=1)
     az = np.arctan2(P[:, 1], P[:, 0])
-    order = np.lexsort((az, rings))
+    rings = _lidar_rings(P, "auto", az) if rings is None else np.asarray(rings)
+    r = np.sqrt(np.einsum("ij,ij->i", P, P))
+    # ring-major, then azimuth: one integer key (azimuth in 2^-20 turns) sorts faster than a
+    # lexsort of the two
+    turn = np.minimum(((az + np.pi) * (2.0 ** 20 / (2.0 * np.pi))).astype(np.int64), 2 ** 20 - 1)
+    if np.issubdtype(rings.dtype, np.integer) and rings.size and rings.min() >= 0:
+        labels = rings.astype(np.int64)
+    else:
+        labels = np.unique(rings, return_inverse=True)[1].reshape(-1).astype(np.int64)
+    order = np.argsort((labels << 20) | turn, kind="stable")
     same_ring = rings[order][1:] == rings[order][:-1]
     rr = r[order]
     near = np.maximum(np.minimum(rr[1:], rr[:-1]), 0.1)

@@ -482,26 +482,30 @@ def format_table(result: dict) -> str:
     lines.append(f"PointCloud2 120k → xyzi {result['conversion_ms_120k']:.2f} ms; Image bgr8 "
                  f"1242×375 → RGB {conv['image_to_rgb']:.2f} ms; rectify {conv['rectify']:.2f} ms; "
                  f"FPS+kNN 8192 pts {result['fps_knn_ms_8192']:.2f} ms")
-    lines.append("")
-    hdr = (f"{'config':<12} {'prec':<8} {'B':>2} {'1 step':>8} {'3 steps':>8} {'3/1':>5} "
-           f"{'cpu 3st':>8} {'GFLOP':>6} {'GFLOP/s':>8} {'eff':>5} {'RSS MB':>7} {'conf/3st':>8}")
-    lines.append("per frame (ms)")
-    lines.append(hdr)
-    for r in result["runs"]:
-        prec = r["precision"] if r["precision"] != "auto" else f"auto={r['precision_run']}"
-        lines.append(f"{r['config']:<12} {prec:<8} {r['batch']:>2} "
-                     f"{r['frame_ms_1step']:>8.1f} {r['frame_ms_3step']:>8.1f} "
-                     f"{r['ratio_3step_1step']:>5.2f} {r['frame_cpu_ms_3step']:>8.1f} "
-                     f"{r['gflop']:>6.1f} {r['gflops_achieved']:>8.0f} {r['efficiency']:>5.2f} "
-                     f"{r['peak_rss_mb']:>7.0f} {_fmt(r.get('confidence_ratio_3step'), 2):>8}")
-    lines.append("")
-    lines.append("stages (ms for the whole batch; preprocessing per frame)")
-    names = [s for s in STAGE_ORDER if any(s in r["stages_ms"] for r in result["runs"])]
-    label = {"confidence": "conf", "confidence_extra": "conf_xtra"}
-    lines.append(f"{'config/prec/B':<23} " + " ".join(f"{label.get(s, s)[:9]:>9}" for s in names))
-    for r in result["runs"]:
-        tag = f"{r['config'][:10]}/{r['precision']}/{r['batch']}"
-        lines.append(f"{tag:<23} " + " ".join(f"{_fmt(r['stages_ms'].get(s)):>9}" for s in names))
+    if result["runs"]:   # none with --refine / --pipeline alone
+        lines.append("")
+        hdr = (f"{'config':<12} {'prec':<8} {'B':>2} {'1 step':>8} {'3 steps':>8} {'3/1':>5} "
+               f"{'cpu 3st':>8} {'GFLOP':>6} {'GFLOP/s':>8} {'eff':>5} {'RSS MB':>7} "
+               f"{'conf/3st':>8}")
+        lines.append("per frame (ms)")
+        lines.append(hdr)
+        for r in result["runs"]:
+            prec = r["precision"] if r["precision"] != "auto" else f"auto={r['precision_run']}"
+            lines.append(f"{r['config']:<12} {prec:<8} {r['batch']:>2} "
+                         f"{r['frame_ms_1step']:>8.1f} {r['frame_ms_3step']:>8.1f} "
+                         f"{r['ratio_3step_1step']:>5.2f} {r['frame_cpu_ms_3step']:>8.1f} "
+                         f"{r['gflop']:>6.1f} {r['gflops_achieved']:>8.0f} {r['efficiency']:>5.2f} "
+                         f"{r['peak_rss_mb']:>7.0f} {_fmt(r.get('confidence_ratio_3step'), 2):>8}")
+        lines.append("")
+        lines.append("stages (ms for the whole batch; preprocessing per frame)")
+        names = [s for s in STAGE_ORDER if any(s in r["stages_ms"] for r in result["runs"])]
+        label = {"confidence": "conf", "confidence_extra": "conf_xtra"}
+        lines.append(f"{'config/prec/B':<23} "
+                     + " ".join(f"{label.get(s, s)[:9]:>9}" for s in names))
+        for r in result["runs"]:
+            tag = f"{r['config'][:10]}/{r['precision']}/{r['batch']}"
+            lines.append(f"{tag:<23} "
+                         + " ".join(f"{_fmt(r['stages_ms'].get(s)):>9}" for s in names))
     ref = result.get("refinement")
     if ref:
         f32 = mm["fp32"]
@@ -520,6 +524,12 @@ def format_table(result: dict) -> str:
         lines.append(f"  (numpy; ratio to one 2048³ fp32 matmul of this run, {mm_ms:.0f} ms: add a "
                      f"frame {ref['add_frame_ms'] / mm_ms:.1f}×, global update "
                      f"{ref['window_update_global_ms'] / mm_ms:.1f}×)")
+    pipe = result.get("pipeline")
+    if pipe:
+        from ros2_projfusion.bench_pipeline import format_pipeline
+        lines += ["", format_pipeline(pipe),
+                  f"  (median = {pipe['ratio_to_fp32_matmul_2048']:.1f}× one 2048³ fp32 matmul "
+                  "of this run)"]
     return "\n".join(lines)
 
 
@@ -527,7 +537,12 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="projfusion-bench", description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", nargs="+", default=None, choices=CONFIGS,
-                    help="network configurations (default: all, or none with --refine)")
+                    help="network configurations (default: all, or none with --refine or "
+                         "--pipeline)")
+    ap.add_argument("--pipeline", action="store_true",
+                    help="time the node's pipeline with the shipped defaults per frame, by "
+                         "stage, on a synthetic 20-frame 1242×375 drive "
+                         "(ros2_projfusion.bench_pipeline)")
     ap.add_argument("--refine", action="store_true",
                     help="time the windowed refinement: adding a frame and a 20-view window update")
     ap.add_argument("--precision", nargs="+", default=["fp32", "auto"],
@@ -555,7 +570,7 @@ def main(argv=None) -> int:
         return _worker(args)
 
     if args.config is None:
-        args.config = [] if args.refine else list(CONFIGS)
+        args.config = [] if args.refine or args.pipeline else list(CONFIGS)
     torch = _torch()
     torch.set_num_threads(args.threads)
     busy0, steal0 = _cpu_times()
@@ -564,6 +579,10 @@ def main(argv=None) -> int:
     conv = bench_conversions(args.repeats * 4, 2)
     g = bench_grouping(8192, 128, 64, 1, args.repeats * 2, 2)
     refine = bench_refinement(repeats=args.repeats) if args.refine else None
+    pipeline = None
+    if args.pipeline:   # the node's pipeline lives in the ROS shell (a known layering defect)
+        from ros2_projfusion.bench_pipeline import bench_pipeline
+        pipeline = bench_pipeline()
     runs = []
     for name in args.config:
         for prec in args.precision:
@@ -603,6 +622,10 @@ def main(argv=None) -> int:
     }
     if refine is not None:
         result["refinement"] = refine
+    if pipeline is not None:
+        mm_ms = 2.0 * 2048 ** 3 / (peak["fp32"] * 1e9) * 1e3
+        pipeline["ratio_to_fp32_matmul_2048"] = pipeline["median_ms"] / mm_ms
+        result["pipeline"] = pipeline
     print(format_table(result))
     if args.json:
         with open(args.json, "w") as f:

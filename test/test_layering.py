@@ -40,10 +40,11 @@ CORE_FORBIDDEN = (*ROS_PACKAGES, "ros2_projfusion")
 #: the test fails when the module no longer makes them, so that the entry is removed.
 KNOWN_CORE_EXCEPTIONS = {
     "projfusion_core.bench": (
-        {"ros2_projfusion.conversions"},
+        {"ros2_projfusion.conversions", "ros2_projfusion.bench_pipeline"},
         "projfusion-bench times the ROS-side conversions (bench_conversions, "
-        "pointcloud2_message) with lazy imports of ros2_projfusion.conversions: a known "
-        "layering defect, filed separately"),
+        "pointcloud2_message) and the node's pipeline (--pipeline) with lazy imports of "
+        "ros2_projfusion: a known layering defect, filed separately (issue 17: benchmarks out "
+        "of the core)"),
 }
 
 #: The modules of the ROS shell that need ROS: the node and its per-camera channel. The others

@@ -288,8 +288,10 @@ def test_bad_parameters_stop_the_node_process_with_a_reason(tmp_path):
 ])
 def test_bad_parameters_stop_the_node_with_a_reason(tmp_path, monkeypatch, capfd, params,
                                                     needle):
-    """The entry point of ``ros2 run`` (here in this process, on loopback): exit code 1 and one
-    line naming the parameter."""
+    """Stop the entry point of ``ros2 run`` with exit code 1 and a line naming the parameter.
+
+    Here in this process, on loopback.
+    """
     from ros2_projfusion.calibration_node import main
 
     monkeypatch.setenv("ROS_DOMAIN_ID", str(pick_domain_id()))

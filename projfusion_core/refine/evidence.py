@@ -19,6 +19,7 @@ frame's scores are comparable for every extrinsic within that margin of ``T_ref`
 from __future__ import annotations
 
 from dataclasses import dataclass
+import time
 
 import numpy as np
 
@@ -139,8 +140,10 @@ class FrameEvidence:
         if any(lv.cross_weight > 0 for lv in self.levels):
             kw.update(cross_ring=True, cross_weight=1.0)    # weighted per level below
         kw.update(lidar_kw or {})
+        t0 = time.perf_counter()
         self.edges = view_edges(points, self.T_ref, self.K, self.width, self.height,
                                 crop_margin_deg, rings, kw)
+        t1 = time.perf_counter()
         self.descriptor = view_descriptor(gray)
         cv2 = _cv2()
         self.maps: list[np.ndarray] = []          # per level (2, H_l, W_l) uint8, D·255
@@ -154,6 +157,9 @@ class FrameEvidence:
             # a quarter of the memory of float32 and faster look-ups; the 1/255 steps average
             # out over the thousands of points a score sums
             self.maps.append(np.rint(D * 255.0).astype(np.uint8))
+        #: milliseconds: LiDAR edges (rings included), image edge maps (all levels, descriptor)
+        self.timings = {"lidar_edges_ms": (t1 - t0) * 1e3,
+                        "edge_maps_ms": (time.perf_counter() - t1) * 1e3}
         self.level_points: list[np.ndarray] = []   # per level: indices into the edges
         self.level_weights: list[np.ndarray] = []  # and their weights at that level
         for lv in self.levels:

@@ -333,6 +333,7 @@ class WindowedCalibrator:
             self._forget_progress()
         frames = self.window.frames
         timings["evidence_ms"] = (time.perf_counter() - t0) * 1e3
+        timings.update(getattr(ev, "timings", {}))
         if not frames:
             raise NoEvidence("no frame of the window has LiDAR edges near the camera's view "
                              "and image edges (dark or washed-out images, or no points in view)")
@@ -353,6 +354,9 @@ class WindowedCalibrator:
             try:
                 res = self.network.calibrate(image, points, K, T_current, steps=steps)
                 T_net = np.asarray(getattr(res, "T_cl", res), dtype=np.float64)
+                for k, v in (getattr(res, "timings", None) or {}).items():
+                    if k.endswith("_ms"):   # preprocess, encoders, steps (a list), total
+                        timings[f"network.{k}"] = float(np.sum(v))
                 if not np.all(np.isfinite(T_net)):
                     T_net = None
             except FloatingPointError:
