@@ -13,6 +13,8 @@ frames give more curvature.
 """
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+import os
 from typing import Sequence
 
 import numpy as np
@@ -22,6 +24,27 @@ from projfusion_core.geometry import so3_exp_np
 from .evidence import FrameEvidence
 
 __all__ = ["perturbation_matrices", "WindowObjective"]
+
+#: candidates × points from which one evaluation is split between threads (numpy releases the
+#: GIL in the projection and the look-ups: 1.2-1.6× on 2 cores for 12 candidates × 8.8 k
+#: points, the same values)
+PARALLEL_MIN_WORK = 40_000
+_POOLS: dict[int, ThreadPoolExecutor] = {}
+
+
+def _threads() -> int:
+    """Threads an evaluation may use: this process's CPUs, at most 2 (the target machine)."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        n = os.cpu_count() or 1
+    return max(1, min(2, n))
+
+
+def _pool(threads: int) -> ThreadPoolExecutor:
+    if threads not in _POOLS:
+        _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="objective")
+    return _POOLS[threads]
 
 
 def perturbation_matrices(delta: np.ndarray) -> np.ndarray:
@@ -117,44 +140,59 @@ class WindowObjective:
         G = np.asarray(G, dtype=np.float64).reshape(-1, 4, 4)
         B = G.shape[0]
         self.evaluations += B
-        F = self.n_frames
-        out = np.zeros((B, F)) if per_frame else np.zeros(B)
+        out = np.zeros((B, self.n_frames)) if per_frame else np.zeros(B)
         if self._w.size == 0:
             return out
+        spans = [(s0, min(s0 + chunk, B)) for s0 in range(0, B, chunk)]
+        threads = _threads()
+        if threads > 1 and len(spans) < threads and B * self._w.size >= PARALLEL_MIN_WORK:
+            per = -(-B // threads)      # split one chunk between the threads
+            spans = [(s0, min(s0 + per, B)) for s0 in range(0, B, per)]
+        if threads > 1 and len(spans) > 1 and B * self._w.size >= PARALLEL_MIN_WORK:
+            list(_pool(threads).map(lambda span: self._evaluate_span(G, span, per_frame, out),
+                                    spans))
+        else:
+            for span in spans:
+                self._evaluate_span(G, span, per_frame, out)
+        return out
+
+    def _evaluate_span(self, G: np.ndarray, span: tuple[int, int], per_frame: bool,
+                       out: np.ndarray) -> None:
+        """Write the values of candidates ``G[span[0]:span[1]]`` into ``out`` (same rows)."""
+        F = self.n_frames
         W = self.width
         W1, H1 = self.width - 1, self.height - 1
         p, M = self._p, self._maps
         base = self._row0 * W
-        for s0 in range(0, B, chunk):
-            Gb = G[s0:s0 + chunk]
-            b = Gb.shape[0]
-            pc = p[None] @ Gb[:, :3, :3].transpose(0, 2, 1) + Gb[:, None, :3, 3]   # (b, M, 3)
-            z = pc[..., 2]
-            front = z > 1e-3
-            inv = 1.0 / np.where(front, z, 1.0)
-            x = pc[..., 0] * inv
-            y = pc[..., 1] * inv
-            u = self._fx * x + self._skew * y + self._cx
-            v = self._fy * y + self._cy
-            inside = front & (u >= 0) & (u <= W1) & (v >= 0) & (v <= H1)
-            np.clip(u, 0, W1, out=u)
-            np.clip(v, 0, H1, out=v)
-            u0 = np.minimum(u.astype(np.int64), W1 - 1)
-            v0 = np.minimum(v.astype(np.int64), H1 - 1)
-            du = u - u0
-            dv = v - v0
-            i00 = base + v0 * W + u0
-            a = M.take(i00).astype(np.float32)
-            bb = M.take(i00 + 1).astype(np.float32)
-            c = M.take(i00 + W).astype(np.float32)
-            d = M.take(i00 + W + 1).astype(np.float32)
-            val = (a + (bb - a) * du) * (1 - dv) + (c + (d - c) * du) * dv
-            val *= inside
-            val *= self._w * (1.0 / 255.0)
-            if per_frame:
-                key = np.arange(b)[:, None] * F + self._owner[None]
-                out[s0:s0 + b] = np.bincount(key.ravel(), weights=val.ravel(),
-                                             minlength=b * F).reshape(b, F)
-            else:
-                out[s0:s0 + b] = val.sum(axis=1)
-        return out
+        s0 = span[0]
+        Gb = G[s0:span[1]]
+        b = Gb.shape[0]
+        pc = p[None] @ Gb[:, :3, :3].transpose(0, 2, 1) + Gb[:, None, :3, 3]   # (b, M, 3)
+        z = pc[..., 2]
+        front = z > 1e-3
+        inv = 1.0 / np.where(front, z, 1.0)
+        x = pc[..., 0] * inv
+        y = pc[..., 1] * inv
+        u = self._fx * x + self._skew * y + self._cx
+        v = self._fy * y + self._cy
+        inside = front & (u >= 0) & (u <= W1) & (v >= 0) & (v <= H1)
+        np.clip(u, 0, W1, out=u)
+        np.clip(v, 0, H1, out=v)
+        u0 = np.minimum(u.astype(np.int64), W1 - 1)
+        v0 = np.minimum(v.astype(np.int64), H1 - 1)
+        du = u - u0
+        dv = v - v0
+        i00 = base + v0 * W + u0
+        a = M.take(i00).astype(np.float32)
+        bb = M.take(i00 + 1).astype(np.float32)
+        c = M.take(i00 + W).astype(np.float32)
+        d = M.take(i00 + W + 1).astype(np.float32)
+        val = (a + (bb - a) * du) * (1 - dv) + (c + (d - c) * du) * dv
+        val *= inside
+        val *= self._w * (1.0 / 255.0)
+        if per_frame:
+            key = np.arange(b)[:, None] * F + self._owner[None]
+            out[s0:s0 + b] = np.bincount(key.ravel(), weights=val.ravel(),
+                                         minlength=b * F).reshape(b, F)
+        else:
+            out[s0:s0 + b] = val.sum(axis=1)

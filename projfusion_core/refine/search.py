@@ -226,13 +226,17 @@ class _Problem:
         delta = np.asarray(delta, dtype=np.float64).reshape(-1, 6)
         G = perturbation_matrices(delta)
         out = np.full(len(delta), -np.inf)
-        to_start = _rt_of(G @ self.B_start)
+        n = len(G)
+        # one rotation log for the bound (against the start) and the prior: each costs ~0.4 ms
+        # of torch dispatch for a dozen matrices, a sizeable part of a polish
+        rt = _rt_of(np.concatenate([G @ self.B_start, G @ self.B_prior]))
+        to_start, to_prior = rt[:n], rt[n:]
         ok = (np.linalg.norm(to_start[:, :3], axis=1) <= self.max_rot + 1e-12) & \
              (np.linalg.norm(to_start[:, 3:], axis=1) <= self.max_trans + 1e-12)
         if ok.any():
             v = self.obj.values_of(G[ok])
             if self.w > 0:
-                xi = _rt_of(G[ok] @ self.B_prior) / self.sigma
+                xi = to_prior[ok] / self.sigma
                 v = v - 0.5 * self.w * np.einsum("bi,bi->b", xi, xi)
             out[ok] = v
         return out
