@@ -383,8 +383,9 @@ def test_the_shipped_params_file_applies_under_a_namespace_and_another_name(tmp_
     """A '/**' params file (the shipped file's form) reaches a renamed, namespaced node.
 
     The node is started as /sensing/front/cal_front (its start-up line reports the period and
-    topics of the file), and replay's loader reads the same values for that name; the section
-    named after the node wins over '/**' in both.
+    the topics it subscribes: remapped, relative ones in its namespace), and replay's loader
+    reads the same values for that name; the section named after the node wins over '/**' in
+    both.
     """
     from ros2_projfusion.params import load_params_file
 
@@ -392,17 +393,21 @@ def test_the_shipped_params_file_applies_under_a_namespace_and_another_name(tmp_
     params = tmp_path / "p.yaml"
     params.write_text(yaml.safe_dump({
         "/**": {"ros__parameters": {"checkpoint": str(ckpt), "period_s": 0.7,
-                                    "image_topic": "/ns_test/image", "steps": 2}},
+                                    "image_topic": "/ns_test/image", "steps": 2,
+                                    "camera_info_topic": "camera_info"}},
         "/sensing/front/cal_front": {"ros__parameters": {"period_s": 0.9}}}))
     proc = NodeProcess(params, pick_domain_id(), tmp_path / "node.log",
-                       ("-r", "__ns:=/sensing/front", "-r", "__node:=cal_front"))
+                       ("-r", "__ns:=/sensing/front", "-r", "__node:=cal_front",
+                        "-r", "/ns_test/image:=/remapped/image"))
     try:
         import time
         end = time.monotonic() + 60.0
         while time.monotonic() < end and proc.alive() and "calibrating every" not in proc.log():
             time.sleep(0.2)
         log = proc.log()
-        assert "calibrating every 0.9 s: image '/ns_test/image'" in log, log[-3000:]
+        # the names as subscribed: remapped, and a relative one resolved in the namespace
+        assert ("calibrating every 0.9 s: image '/remapped/image', camera info "
+                "'/sensing/front/camera_info'") in log, log[-3000:]
     finally:
         rc = proc.stop()
         assert rc == 0, proc.log_path.read_text(errors="replace")[-3000:]
