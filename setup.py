@@ -19,8 +19,10 @@ setup(
         ("share/" + package_name + "/launch", sorted(glob("launch/*.launch.py"))),
     ],
     python_requires=">=3.10",
+    # torch: satisfied by the CPU build scripts/setup_env.sh installs first (torch==2.13.0
+    # from the local index); installed alone, a plain torch requirement would pull a CUDA build
     install_requires=["numpy", "pyyaml", "opencv-python-headless", "rosbags", "mcap",
-                      "mcap-ros2-support"],
+                      "mcap-ros2-support", "torch>=2.4"],
     extras_require={
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],
         "test": ["pytest", "colcon-core", "colcon-ros", "colcon-python-setup-py",

@@ -347,3 +347,21 @@ def test_paper_config_on_a_real_kitti_frame():
     res = cal.calibrate(frame.image, frame.points, frame.K, frame.T_gt, steps=3)
     assert len(res.per_step) == 3 and np.all(np.isfinite(res.T_cl))
     assert set(res.timings) >= {"encoders_ms", "steps_ms", "total_ms"}
+
+
+def test_the_package_offers_the_calibrator_api():
+    from pathlib import Path
+    import subprocess
+    import sys
+
+    import projfusion_core
+    from projfusion_core import CalibrationResult as Result, Calibrator as Cal
+    from projfusion_core.calibrator import CalibrationResult, Calibrator
+
+    assert Cal is Calibrator and Result is CalibrationResult
+    with pytest.raises(AttributeError, match="no attribute 'Calibratr'"):
+        projfusion_core.Calibratr
+    # importing the package alone does not load torch (the ROS shell's pure modules use it)
+    code = "import sys, projfusion_core; assert 'torch' not in sys.modules"
+    repo = Path(__file__).resolve().parents[1]
+    assert subprocess.run([sys.executable, "-c", code], cwd=repo).returncode == 0
