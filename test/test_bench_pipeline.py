@@ -27,7 +27,8 @@ def test_every_frame_goes_through_conversion_sync_and_the_pipeline(result):
         assert st[stage] > 0, stage
     assert "network_ms" not in st and result["network_frames"] == 0   # refine.network never
     # the parts fit in their wholes (medians over the same frames)
-    assert st["lidar_edges_ms"] + st["edge_maps_ms"] <= st["evidence_ms"] * 1.05
+    # (the LiDAR edges run in a worker thread beside the edge maps: each fits in the evidence)
+    assert max(st["lidar_edges_ms"], st["edge_maps_ms"]) <= st["evidence_ms"] * 1.05
     assert st["refine_ms"] <= st["window_update_ms"]
     assert st["pipeline_ms"] <= st["frame_ms"]
     assert result["median_ms"] <= max(result["per_frame_ms"])

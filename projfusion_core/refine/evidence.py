@@ -25,6 +25,8 @@ import numpy as np
 
 from projfusion_core.alignment_score import image_edge_map, view_edges
 
+from . import parallel
+
 __all__ = ["PyramidLevel", "DEFAULT_LEVELS", "REFINE_LIDAR_KW", "FrameEvidence",
            "view_descriptor", "descriptor_similarity"]
 
@@ -140,9 +142,16 @@ class FrameEvidence:
         if any(lv.cross_weight > 0 for lv in self.levels):
             kw.update(cross_ring=True, cross_weight=1.0)    # weighted per level below
         kw.update(lidar_kw or {})
-        t0 = time.perf_counter()
-        self.edges = view_edges(points, self.T_ref, self.K, self.width, self.height,
-                                crop_margin_deg, rings, kw)
+
+        def lidar_side():
+            t0 = time.perf_counter()
+            edges = view_edges(points, self.T_ref, self.K, self.width, self.height,
+                               crop_margin_deg, rings, kw)
+            return edges, (time.perf_counter() - t0) * 1e3
+
+        # the LiDAR edges in a worker thread beside the image side here (numpy and OpenCV
+        # release the GIL): the frame's evidence costs about the larger of the two
+        lidar = parallel.pool().submit(lidar_side) if parallel.threads() > 1 else None
         t1 = time.perf_counter()
         self.descriptor = view_descriptor(gray)
         cv2 = _cv2()
@@ -157,9 +166,11 @@ class FrameEvidence:
             # a quarter of the memory of float32 and faster look-ups; the 1/255 steps average
             # out over the thousands of points a score sums
             self.maps.append(np.rint(D * 255.0).astype(np.uint8))
-        #: milliseconds: LiDAR edges (rings included), image edge maps (all levels, descriptor)
-        self.timings = {"lidar_edges_ms": (t1 - t0) * 1e3,
-                        "edge_maps_ms": (time.perf_counter() - t1) * 1e3}
+        edge_maps_ms = (time.perf_counter() - t1) * 1e3
+        self.edges, lidar_edges_ms = lidar.result() if lidar is not None else lidar_side()
+        #: milliseconds: LiDAR edges (rings included), image edge maps (all levels, descriptor);
+        #: they overlap on 2 threads
+        self.timings = {"lidar_edges_ms": lidar_edges_ms, "edge_maps_ms": edge_maps_ms}
         self.level_points: list[np.ndarray] = []   # per level: indices into the edges
         self.level_weights: list[np.ndarray] = []  # and their weights at that level
         for lv in self.levels:

@@ -13,14 +13,13 @@ frames give more curvature.
 """
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
-import os
 from typing import Sequence
 
 import numpy as np
 
 from projfusion_core.geometry import so3_exp_np
 
+from . import parallel
 from .evidence import FrameEvidence
 
 __all__ = ["perturbation_matrices", "WindowObjective"]
@@ -29,22 +28,6 @@ __all__ = ["perturbation_matrices", "WindowObjective"]
 #: GIL in the projection and the look-ups: 1.2-1.6× on 2 cores for 12 candidates × 8.8 k
 #: points, the same values)
 PARALLEL_MIN_WORK = 40_000
-_POOLS: dict[int, ThreadPoolExecutor] = {}
-
-
-def _threads() -> int:
-    """Threads an evaluation may use: this process's CPUs, at most 2 (the target machine)."""
-    try:
-        n = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        n = os.cpu_count() or 1
-    return max(1, min(2, n))
-
-
-def _pool(threads: int) -> ThreadPoolExecutor:
-    if threads not in _POOLS:
-        _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="objective")
-    return _POOLS[threads]
 
 
 def perturbation_matrices(delta: np.ndarray) -> np.ndarray:
@@ -144,13 +127,13 @@ class WindowObjective:
         if self._w.size == 0:
             return out
         spans = [(s0, min(s0 + chunk, B)) for s0 in range(0, B, chunk)]
-        threads = _threads()
+        threads = parallel.threads()
         if threads > 1 and len(spans) < threads and B * self._w.size >= PARALLEL_MIN_WORK:
             per = -(-B // threads)      # split one chunk between the threads
             spans = [(s0, min(s0 + per, B)) for s0 in range(0, B, per)]
         if threads > 1 and len(spans) > 1 and B * self._w.size >= PARALLEL_MIN_WORK:
-            list(_pool(threads).map(lambda span: self._evaluate_span(G, span, per_frame, out),
-                                    spans))
+            list(parallel.pool(threads).map(
+                lambda span: self._evaluate_span(G, span, per_frame, out), spans))
         else:
             for span in spans:
                 self._evaluate_span(G, span, per_frame, out)
