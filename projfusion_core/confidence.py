@@ -157,8 +157,9 @@ class ConfidenceEstimator:
             in the batch of the main run's first step and compared with its result (same cost);
             ``"initial"``: around ``T_init``, each refined the full ``steps`` like the main run
             (K × the refinement cost). A fitted mapping records the estimator settings it was
-            fitted with (``fit.estimator``); its origin is the default here. Held-out AUROC(L2) of
-            the shipped model's fitted mappings: first_step 0.77, initial 0.76, estimate 0.46.
+            fitted with (``fit.estimator``); its origin is the default here. The held-out AUROC(L2)
+            of each origin's fitted mapping is in the shipped model's card and JSON
+            (``projfusion_core/weights/``), not here: measured figures go stale in docstrings.
         use_alignment: compute the alignment signal (costs one edge map per frame).
         probe_precision: the precision (a key of ``calibrator.PRECISIONS``) of the K − 1 other
             starts' step with the ``estimate`` and ``first_step`` origins; the main run keeps the

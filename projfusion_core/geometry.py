@@ -459,15 +459,11 @@ def _np_wrap(fn):
     return wrapped
 
 
-hat_np = _np_wrap(hat)
 so3_exp_np = _np_wrap(so3_exp)
 so3_log_np = _np_wrap(so3_log)
-so3_left_jacobian_np = _np_wrap(so3_left_jacobian)
 so3_left_jacobian_inv_np = _np_wrap(so3_left_jacobian_inv)
 se3_exp_np = _np_wrap(se3_exp)
 se3_log_np = _np_wrap(se3_log)
-se3_inverse_np = _np_wrap(se3_inverse)
-transform_points_np = _np_wrap(transform_points)
 euler_xyz_from_matrix_np = _np_wrap(euler_xyz_from_matrix)
 matrix_from_euler_xyz_np = _np_wrap(matrix_from_euler_xyz)
 quaternion_from_matrix_np = _np_wrap(quaternion_from_matrix)

@@ -364,8 +364,6 @@ def test_numpy_wrappers_are_float64():
     T = g.se3_exp_np(xi)
     assert isinstance(T, np.ndarray) and T.dtype == np.float64
     np.testing.assert_allclose(g.se3_log_np(T), xi.astype(np.float64), atol=1e-15)
-    np.testing.assert_allclose(g.se3_inverse_np(T) @ T, np.eye(4), atol=1e-14)
-    np.testing.assert_allclose(g.transform_points_np(T, np.zeros((1, 3))), T[None, :3, 3])
 
 
 def test_se3_exp_matches_reference_fixture():

@@ -33,7 +33,12 @@ def active(module: nn.Module) -> bool:
     return ENABLED and not module.training and not torch.is_grad_enabled()
 
 
-def _version_of(t: torch.Tensor) -> int:
+def version_of(t: torch.Tensor) -> int:
+    """Return the in-place modification counter of ``t``; -1 for inference tensors.
+
+    They have none, so only ``load_state_dict``/``train()``/a new storage invalidates a cache
+    for them.
+    """
     try:
         return t._version
     except RuntimeError:  # inference tensors have no version counter
@@ -41,7 +46,7 @@ def _version_of(t: torch.Tensor) -> int:
 
 
 def key_of(*tensors) -> tuple:
-    return tuple((t.data_ptr(), _version_of(t), t.dtype, t.device) if t is not None else None
+    return tuple((t.data_ptr(), version_of(t), t.dtype, t.device) if t is not None else None
                  for t in tensors)
 
 

@@ -190,18 +190,6 @@ class Block(nn.Module):
         return x + fast.linear(h, m, "fc2_ls", m.fc2.weight, m.fc2.bias, scale=self.ls2.gamma)
 
 
-def _version_of(t: torch.Tensor) -> int:
-    """In-place modification counter of ``t``; -1 for inference tensors.
-
-    They have none, so only ``load_state_dict``/``train()``/a new storage invalidates the cache
-    for them.
-    """
-    try:
-        return t._version
-    except RuntimeError:
-        return -1
-
-
 class DinoVisionTransformer(nn.Module):
     """DINOv2 Vision Transformer (no register tokens, flat block list) returning patch tokens.
 
@@ -294,8 +282,8 @@ class DinoVisionTransformer(nn.Module):
         use_cache = not self.training and not (
             torch.is_grad_enabled() and self.pos_embed.requires_grad
         )
-        key = (h, w, _version_of(self.pos_embed), self.pos_embed.data_ptr(), self.pos_embed.dtype,
-               self.pos_embed.device, torch.is_inference_mode_enabled())
+        key = (h, w, fast.version_of(self.pos_embed), self.pos_embed.data_ptr(),
+               self.pos_embed.dtype, self.pos_embed.device, torch.is_inference_mode_enabled())
         if use_cache:
             cached = self._pos_cache.get(key)
             if cached is not None:

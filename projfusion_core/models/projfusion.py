@@ -16,8 +16,9 @@ from torch import nn
 from .aggregation import Aggregation
 from .alignment import CoordinateAlignment, HarmonicEmbedding, patch_grid_coordinates
 from .cross_attention import ExtrinsicCrossAttention
+from .fast import version_of
 from .heads import MLPHead
-from .image_encoder import _version_of, build_image_encoder, normalize_image
+from .image_encoder import build_image_encoder, normalize_image
 from .point_encoder import PointEncoder
 from ..config import ModelConfig
 from ..geometry import se3_exp
@@ -137,7 +138,7 @@ class ProjFusion(nn.Module):
         reuse = not torch.is_grad_enabled()
         if reuse:
             w = attention.q_proj.weight
-            key = (prefix, w.data_ptr(), _version_of(w), w.dtype,
+            key = (prefix, w.data_ptr(), version_of(w), w.dtype,
                    torch.is_autocast_enabled(w.device.type))
             hit = cache.derived.get(key)
             if hit is not None:
