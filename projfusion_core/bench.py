@@ -155,9 +155,12 @@ def image_message(rgb: np.ndarray) -> SimpleNamespace:
                            is_bigendian=0, step=rgb.shape[1] * 3, data=bgr.tobytes())
 
 
-def camera_info_message() -> SimpleNamespace:
-    return SimpleNamespace(k=K_RAW.reshape(-1).tolist(), d=D_RAW.tolist(),
-                           distortion_model="plumb_bob", width=RAW_W, height=RAW_H,
+def camera_info_message(K: np.ndarray = K_RAW, D: np.ndarray | None = D_RAW, width: int = RAW_W,
+                        height: int = RAW_H) -> SimpleNamespace:
+    """Return a CameraInfo stand-in (plumb bob; ``D`` None = a pinhole camera)."""
+    d = [] if D is None else np.asarray(D).tolist()
+    return SimpleNamespace(k=np.asarray(K).reshape(-1).tolist(), d=d,
+                           distortion_model="plumb_bob" if d else "", width=width, height=height,
                            header=SimpleNamespace(frame_id="camera"))
 
 

@@ -16,13 +16,12 @@ import argparse
 import json
 import sys
 import time
-from types import SimpleNamespace
-from typing import Any
 
 import numpy as np
 
-from .conversions import (camera_info_to_intrinsics, image_to_rgb, make_pointcloud2_dict,
-                          pointcloud2_to_xyzi)
+from projfusion_core.bench import camera_info_message, image_message, pointcloud2_message
+
+from .conversions import camera_info_to_intrinsics, image_to_rgb, pointcloud2_to_xyzi
 from .params import PipelineParams, pose_values
 from .pipeline import CalibrationPipeline, PipelineFrame
 from .sync import FrameSynchronizer
@@ -36,25 +35,6 @@ STAGES = ("conversion_ms", "sync_ms", "validate_ms", "rectify_ms", "lidar_edges_
           "edge_maps_ms", "evidence_ms", "detector_ms", "network.preprocess_ms",
           "network.encoders_ms", "network.steps_ms", "network_ms", "refine_ms",
           "confidence_ms", "window_update_ms", "gate_ms", "pipeline_ms", "frame_ms")
-
-
-def _messages(frame: Any, stamp_ns: int) -> tuple[Any, Any, Any]:
-    """Return Image (bgr8), CameraInfo and PointCloud2 stand-ins of a frame (the fields only)."""
-    sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
-    header = SimpleNamespace(stamp=SimpleNamespace(sec=sec, nanosec=nsec), frame_id="camera")
-    h, w = frame.image.shape[:2]
-    bgr = np.ascontiguousarray(frame.image[:, :, ::-1])
-    image = SimpleNamespace(header=header, height=h, width=w, encoding="bgr8", is_bigendian=0,
-                            step=3 * w, data=bgr.tobytes())
-    info = SimpleNamespace(header=header, height=h, width=w, k=frame.K.reshape(-1).tolist(),
-                           d=[], distortion_model="", p=[], r=[])
-    d = make_pointcloud2_dict(frame.points, frame_id="lidar", stamp=stamp_ns)
-    fields = [SimpleNamespace(name=n, offset=o, datatype=t, count=c) for n, o, t, c in d["fields"]]
-    cloud = SimpleNamespace(header=SimpleNamespace(stamp=header.stamp, frame_id="lidar"),
-                            height=d["height"], width=d["width"], fields=fields,
-                            is_bigendian=d["is_bigendian"], point_step=d["point_step"],
-                            row_step=d["row_step"], data=d["data"], is_dense=d["is_dense"])
-    return image, info, cloud
 
 
 def bench_pipeline(frames: int = 20, seed: int = 7, params: PipelineParams | None = None,
@@ -86,7 +66,9 @@ def bench_pipeline(frames: int = 20, seed: int = 7, params: PipelineParams | Non
     global_stages = 0
     for i, scene in enumerate(scenes):
         stamp = drive.stamp_ns(i)
-        image_msg, info_msg, cloud_msg = _messages(scene, stamp)
+        h, w = scene.image.shape[:2]
+        image_msg, cloud_msg = image_message(scene.image), pointcloud2_message(scene.points)
+        info_msg = camera_info_message(scene.K, None, w, h)
         t_frame = time.perf_counter()
         rgb = image_to_rgb(image_msg)
         intr = camera_info_to_intrinsics(info_msg)
