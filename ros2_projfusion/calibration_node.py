@@ -255,9 +255,6 @@ class CalibrationNode(LifecycleNode):
         self.params = PipelineParams.from_dict(
             {k: v for k, v in values.items() if k in _SPECS}, source=source)
         by_camera = camera_params(values, source=source)
-        self._overrides = {camera: {k[len(camera) + 1:] for k in values
-                                    if camera and k.startswith(camera + ".")}
-                           for camera in by_camera}
         self._warn_unknown_overrides()
         for camera, p in by_camera.items():
             if p.initial_extrinsic_from_tf:
@@ -368,6 +365,10 @@ class CalibrationNode(LifecycleNode):
             return head, rest
         return None, name
 
+    def _overrides(self, camera: str, name: str) -> bool:
+        """Tell whether ``camera`` sets parameter ``name`` itself (``<camera>.<name>`` is set)."""
+        return bool(camera) and self.get_parameter(f"{camera}.{name}").value is not None
+
     def _changes_by_channel(self, params: list[Parameter]) -> dict[str, dict[str, Any]]:
         """Sort runtime changes by the channel they reach.
 
@@ -384,8 +385,7 @@ class CalibrationNode(LifecycleNode):
                                  f"runs (only {', '.join(sorted(RUNTIME_PARAMS))} can); "
                                  "restart the node")
             for key in self.channels:
-                mine = camera == key or (camera is None
-                                         and name not in self._overrides.get(key, set()))
+                mine = camera == key or (camera is None and not self._overrides(key, name))
                 if mine and (camera is not None or param.value is not None):
                     out.setdefault(key, {})[name] = param.value
         return out
@@ -427,9 +427,6 @@ class CalibrationNode(LifecycleNode):
         for camera, change in self._changes_by_channel(params).items():
             channel = self.channels[camera]
             channel.apply(channel.params.replace(**change), set(change))
-            if camera:
-                self._overrides[camera] |= {p.name.partition(".")[2] for p in params
-                                            if p.name.startswith(camera + ".")}
             channel.logger.info("parameters changed: " + ", ".join(
                 f"{k}={v!r}" for k, v in change.items()))
         top = {p.name: p.value for p in params if p.name in RUNTIME_PARAMS}
