@@ -126,12 +126,10 @@ class WindowObjective:
         out = np.zeros((B, self.n_frames)) if per_frame else np.zeros(B)
         if self._w.size == 0:
             return out
-        spans = [(s0, min(s0 + chunk, B)) for s0 in range(0, B, chunk)]
-        threads = parallel.threads()
-        if threads > 1 and len(spans) < threads and B * self._w.size >= PARALLEL_MIN_WORK:
-            per = -(-B // threads)      # split one chunk between the threads
-            spans = [(s0, min(s0 + per, B)) for s0 in range(0, B, per)]
-        if threads > 1 and len(spans) > 1 and B * self._w.size >= PARALLEL_MIN_WORK:
+        threads = parallel.threads() if B * self._w.size >= PARALLEL_MIN_WORK else 1
+        step = min(chunk, -(-B // threads))   # spans of <= ``chunk``, enough for every thread
+        spans = [(s0, min(s0 + step, B)) for s0 in range(0, B, step)]
+        if threads > 1 and len(spans) > 1:
             list(parallel.pool(threads).map(
                 lambda span: self._evaluate_span(G, span, per_frame, out), spans))
         else:
