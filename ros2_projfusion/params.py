@@ -17,7 +17,6 @@ No rclpy import here: this module is pure Python (PyYAML, numpy).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-import math
 import os
 from pathlib import Path
 import re
@@ -442,7 +441,11 @@ class PipelineParams:
 
     # ------------------------------------------------------------------ checks
     def validate(self) -> None:
-        """Raise ValueError naming the first parameter out of its range."""
+        """Raise ValueError naming the first parameter out of its range.
+
+        Every bounded parameter (``ParamSpec.bounds``: also non-finite values) first, then what
+        a range cannot say: choices, combinations, names.
+        """
         for spec in PARAM_SPECS:  # types, in case the dataclass was built by hand
             value = _coerce(spec, getattr(self, spec.attr), "")
             setattr(self, spec.attr, value)
@@ -462,10 +465,6 @@ class PipelineParams:
         if self.precision not in PRECISION_CHOICES:
             raise ValueError(f"parameter 'precision': expected one of {PRECISION_CHOICES}, got "
                              f"{self.precision!r}")
-        if self.steps < 1:
-            raise ValueError(f"parameter 'steps': expected >= 1, got {self.steps}")
-        if not (math.isfinite(self.period_s) and self.period_s > 0):
-            raise ValueError(f"parameter 'period_s': expected > 0 seconds, got {self.period_s}")
         if self.initial_extrinsic_from_tf and self.initial_extrinsic_file:
             raise ValueError("parameters 'initial_extrinsic_from_tf' and "
                              "'initial_extrinsic_file': give one start, not both")
@@ -473,63 +472,12 @@ class PipelineParams:
             raise ValueError("parameter 'initial_extrinsic_from_tf': needs camera_frame and "
                              "lidar_frame (the frames to look up), got "
                              f"{self.camera_frame!r} and {self.lidar_frame!r}")
-        if not (math.isfinite(self.tf_timeout_s) and self.tf_timeout_s > 0):
-            raise ValueError(f"parameter 'tf_timeout_s': expected > 0 seconds, got "
-                             f"{self.tf_timeout_s}")
-        if self.log_every_n_estimates < 0:
-            raise ValueError("parameter 'log_every_n_estimates': expected >= 0, got "
-                             f"{self.log_every_n_estimates}")
-        if not (math.isfinite(self.stale_after_s) and self.stale_after_s > 0):
-            raise ValueError(f"parameter 'stale_after_s': expected > 0 seconds, got "
-                             f"{self.stale_after_s}")
-        if not (0.0 <= self.min_confidence <= 1.0):
-            raise ValueError(f"parameter 'min_confidence': expected a value in [0, 1], got "
-                             f"{self.min_confidence}")
-        if self.confidence_hypotheses < 1:
-            raise ValueError(f"parameter 'confidence_hypotheses': expected >= 1, got "
-                             f"{self.confidence_hypotheses}")
-        if self.fusion_window_size < 1:
-            raise ValueError(f"parameter 'fusion.window_size': expected >= 1, got "
-                             f"{self.fusion_window_size}")
-        if self.fusion_min_agree < 1 or (self.fusion_window_size > 1
-                                         and self.fusion_min_agree > self.fusion_window_size):
+        if self.fusion_window_size > 1 and self.fusion_min_agree > self.fusion_window_size:
             raise ValueError(f"parameter 'fusion.min_agree': expected 1..fusion.window_size "
                              f"({self.fusion_window_size}), got {self.fusion_min_agree}")
-        for name in ("max_age_s", "max_step_rot_deg", "max_step_trans_m", "agree_rot_deg",
-                     "agree_trans_m"):
-            v = getattr(self, f"fusion_{name}")
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"parameter 'fusion.{name}': expected > 0, got {v}")
-        if self.refine_window_size < 1:
-            raise ValueError(f"parameter 'refine.window_size': expected >= 1, got "
-                             f"{self.refine_window_size}")
-        if not (-1.0 < self.refine_diversity_threshold):
-            raise ValueError(f"parameter 'refine.diversity_threshold': expected > -1, got "
-                             f"{self.refine_diversity_threshold}")
-        for name in ("max_rot_deg", "max_trans_m", "prior_rot_deg", "prior_trans_m"):
-            v = getattr(self, f"refine_{name}")
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"parameter 'refine.{name}': expected > 0, got {v}")
-        if not (math.isfinite(self.refine_prior_weight) and self.refine_prior_weight > 0):
-            raise ValueError(f"parameter 'refine.prior_weight': expected > 0, got "
-                             f"{self.refine_prior_weight}")
-        if not (math.isfinite(self.refine_deadband_sigma) and self.refine_deadband_sigma >= 0):
-            raise ValueError(f"parameter 'refine.deadband_sigma': expected >= 0, got "
-                             f"{self.refine_deadband_sigma}")
-        if self.refine_min_views < 1:
-            raise ValueError(f"parameter 'refine.min_views': expected >= 1, got "
-                             f"{self.refine_min_views}")
         if self.refine_network not in REFINE_NETWORK_CHOICES:
             raise ValueError(f"parameter 'refine.network': expected one of "
                              f"{REFINE_NETWORK_CHOICES}, got {self.refine_network!r}")
-        if not math.isfinite(self.refine_detector_margin):
-            raise ValueError("parameter 'refine.detector_margin': expected a finite number")
-        if not (math.isfinite(self.sync_slop_s) and self.sync_slop_s >= 0):
-            raise ValueError(f"parameter 'sync.slop_s': expected >= 0 seconds, got "
-                             f"{self.sync_slop_s}")
-        if self.sync_queue_size < 1:
-            raise ValueError(f"parameter 'sync.queue_size': expected >= 1, got "
-                             f"{self.sync_queue_size}")
         for name in ("image_topic", "camera_info_topic", "points_topic"):
             if not getattr(self, name).strip():
                 raise ValueError(f"parameter {name!r}: expected a topic name, got ''")
