@@ -46,21 +46,13 @@ def has_avx512_bf16() -> bool:
 
 
 def bf16_is_fast(device) -> bool:
-    """Tell whether bfloat16 matmuls beat float32 on ``device`` (a ``torch.device`` or its string).
+    """Tell whether bfloat16 pays off on ``device`` (a ``torch.device`` or its string).
 
-    They do on a CUDA device that supports bf16, or a CPU with AMX (on other CPUs bf16 is emulated
-    or runs at the float32 rate, and autocast's casts make it slower).
+    The rule of ``precision: auto`` (:func:`resolve_precision`): native bf16 (CUDA compute
+    capability ≥ 8; AMX or AVX512-BF16 with a matmul measured faster in bf16). On other CPUs bf16
+    is emulated, and autocast's casts make it slower.
     """
-    import torch  # noqa: PLC0415
-
-    device = torch.device(device)
-    if device.type == "cuda":
-        if not torch.cuda.is_available():
-            return False
-        # native bf16 tensor cores from compute capability 8 (Ampere) on; older GPUs emulate it
-        major, _ = torch.cuda.get_device_capability(device)
-        return major >= 8
-    return device.type == "cpu" and has_amx()
+    return resolve_precision("auto", device)[0] == "bf16"
 
 
 def bf16_matmul_speedup(size: int = 256, repeats: int = 3) -> float:

@@ -78,3 +78,13 @@ def test_auto_on_this_machine_gives_the_fp32_results_or_agrees_with_them():
     else:
         angle, dist = transform_distance(a, b)
         assert np.degrees(angle) < 0.05 and dist < 0.001
+
+
+def test_the_confidence_probes_use_the_same_rule(monkeypatch):
+    """``bf16_is_fast`` (the confidence probes' choice) is ``auto``'s rule, not a second one."""
+    _cpu(monkeypatch, {"avx512_bf16"}, speedup=2.0)
+    assert hardware.bf16_is_fast("cpu")
+    _cpu(monkeypatch, {"amx_bf16", "amx_tile"}, speedup=1.1)
+    assert not hardware.bf16_is_fast("cpu")
+    _cpu(monkeypatch, {"avx2"})
+    assert not hardware.bf16_is_fast("cpu")
