@@ -357,19 +357,6 @@ def project_points(points_cam: Tensor, K: Tensor, min_depth: float = 1e-3) -> tu
     return uv, valid
 
 
-def scale_intrinsics(K: Tensor, sx: float, sy: float) -> Tensor:
-    """Camera matrix after resizing an image from (W, H) to (W·sx, H·sy): ``diag(sx, sy, 1)·K``.
-
-    This is exact in the pixel-corner convention (pixel ``i`` covers ``[i, i+1)``, its centre is at
-    ``i + 0.5``): a resize maps continuous coordinates ``u → sx·u``, so corners map to corners and
-    centres to centres. (For a K in the "centre at integer" convention the exact map would be
-    ``cx' = sx·(cx + 0.5) − 0.5``; the reference implementation — and this function — use
-    ``diag(sx, sy, 1)·K``, a difference of ``0.5·(sx − 1)`` px.)
-    """
-    S = torch.diag(torch.tensor([sx, sy, 1.0], dtype=K.dtype, device=K.device))
-    return S @ K
-
-
 # ---------------------------------------------------------------------------------------------
 # calibration errors
 # ---------------------------------------------------------------------------------------------

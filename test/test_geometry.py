@@ -272,24 +272,27 @@ def test_project_points_known_values():
     np.testing.assert_allclose(uv_np[:2], [[370.0, 320.0], [320.0, 240.0]])
 
 
-def test_scale_intrinsics():
-    K = torch.tensor([[700.0, 0.0, 600.0], [0.0, 710.0, 180.0], [0.0, 0.0, 1.0]],
-                     dtype=torch.float64)
-    Ks = g.scale_intrinsics(K, 0.5, 0.25)
-    expected = torch.tensor([[350.0, 0.0, 300.0], [0.0, 177.5, 45.0], [0.0, 0.0, 1.0]],
-                            dtype=torch.float64)
-    assert torch.equal(Ks, expected)
-    # the numpy twin used by preprocessing agrees
+def test_scale_K_pixel_centres():
+    """Resized K in the pixel-centre convention: a pixel centre maps to the resized pixel centre.
+
+    Independent expectation: resizing W → W·s maps the continuous coordinate of pixel centre i
+    (at i) to (i + 0.5)·s − 0.5, so the principal point obeys the same rule and the focal lengths
+    scale by s.
+    """
     from projfusion_core.data.preprocessing import scale_K
-    np.testing.assert_array_equal(scale_K(K.numpy(), 0.5, 0.25), expected.numpy())
-    # a point projects to the scaled pixel coordinate
-    p = torch.tensor([[1.0, -0.5, 4.0]], dtype=torch.float64)
-    uv, _ = g.project_points(p, K)
-    uvs, _ = g.project_points(p, Ks)
-    assert torch.allclose(uvs, uv * torch.tensor([0.5, 0.25], dtype=torch.float64))
+    K = np.array([[700.0, 0.0, 600.0], [0.0, 710.0, 180.0], [0.0, 0.0, 1.0]])
+    Ks = scale_K(K, 0.5, 0.25)
+    np.testing.assert_allclose(Ks, [[350.0, 0.0, 299.75], [0.0, 177.5, 44.625], [0.0, 0.0, 1.0]],
+                               rtol=0, atol=1e-12)
+    # a point projecting to pixel centre (u, v) at full size lands on ((u+.5)s−.5, (v+.5)s−.5)
+    p = np.array([[1.0, -0.5, 4.0]])
+    uv = p[:, :2] / p[:, 2:] @ K[:2, :2].T + K[:2, 2]
+    uvs = p[:, :2] / p[:, 2:] @ Ks[:2, :2].T + Ks[:2, 2]
+    np.testing.assert_allclose(uvs, (uv + 0.5) * [0.5, 0.25] - 0.5, rtol=0, atol=1e-12)
+    # the identity resize keeps K, and scaling back undoes the scaling
+    np.testing.assert_allclose(scale_K(K, 1.0, 1.0), K, rtol=0, atol=0)
+    np.testing.assert_allclose(scale_K(Ks, 2.0, 4.0), K, rtol=0, atol=1e-12)
 
-
-# --- calibration errors ----------------------------------------------------------------------
 
 def test_calibration_errors_known_delta():
     T_gt = g.se3_exp_np(np.array([0.2, -1.4, 0.5, 0.1, -0.3, 1.2]))
@@ -378,5 +381,7 @@ def test_se3_exp_matches_reference_fixture():
         assert torch.allclose(T, d["T_steps"][:, k], atol=2e-6, rtol=0)
     raw = d["camera_info_raw"]
     (h0, w0), (h1, w1) = raw["raw_hw"], raw["resized_hw"]
-    K = g.scale_intrinsics(raw["K_raw_1242x375"], w1 / w0, h1 / h0)
+    # the authors' resize rule (fixtures README): K' = diag(448/1242, 224/375, 1)·K
+    S = torch.diag(torch.tensor([w1 / w0, h1 / h0, 1.0], dtype=torch.float64))
+    K = S @ raw["K_raw_1242x375"]
     assert torch.allclose(K, raw["K_resized_float64"], atol=1e-9, rtol=0)

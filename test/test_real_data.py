@@ -485,11 +485,11 @@ def test_scale_K_consistent_with_resize(frames):
     assert img.shape == (224, 448, 3) and img.dtype == np.uint8
     assert sx == pytest.approx(448 / f.width) and sy == pytest.approx(224 / f.height)
     Ks = pp.scale_K(f.K, sx, sy)
-    assert np.allclose(Ks, np.diag([sx, sy, 1.0]) @ f.K)
     uv, z = pp.project_points(f.points, f.T_gt, f.K)
     uvs, _ = pp.project_points(f.points, f.T_gt, Ks)
     pos = z > 0
-    assert np.allclose(uv[pos] * [sx, sy], uvs[pos], rtol=0, atol=1e-6)
+    # pixel centres: u' = (u + 0.5)·sx − 0.5 (as cv2.resize samples)
+    assert np.allclose((uv[pos] + 0.5) * [sx, sy] - 0.5, uvs[pos], rtol=0, atol=1e-6)
     # fractions in the image are the same at both sizes
     ins = pos & (uv[:, 0] >= 0) & (uv[:, 0] < f.width) & (uv[:, 1] >= 0) & (uv[:, 1] < f.height)
     ins_s = pos & (uvs[:, 0] >= 0) & (uvs[:, 0] < 448) & (uvs[:, 1] >= 0) & (uvs[:, 1] < 224)

@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from projfusion_core.data.frame import Frame
+from projfusion_core.data.preprocessing import scale_K
 from projfusion_core.data.synthetic import (generate_frame, MAT_MARKING, MAT_ROAD, MAT_VERGE,
-                                            nominal_extrinsic, scale_intrinsics, SyntheticConfig,
+                                            nominal_extrinsic, SyntheticConfig,
                                             SyntheticWorld)
 
 # 320×96 image with K scaled from the KITTI-like default, HDL-64 beams at a coarse 0.5° azimuth step
@@ -226,7 +227,7 @@ def test_any_resolution_same_scene_and_scan():
     small = full.with_image_size(224, 112)
     assert np.isclose(small.fx, full.fx * 224 / 1242) and np.isclose(small.fy, full.fy * 112 / 375)
     assert np.allclose(small.camera_matrix(),
-                       scale_intrinsics(full.camera_matrix(), 224 / 1242, 112 / 375))
+                       scale_K(full.camera_matrix(), 224 / 1242, 112 / 375))
     sc_small = SyntheticWorld(dataclasses.replace(small, lidar_azimuth_step_deg=1.0)).scene(9)
     sc_full = SyntheticWorld(dataclasses.replace(full, lidar_azimuth_step_deg=1.0)).scene(9)
     assert np.array_equal(sc_small.T_cl, sc_full.T_cl)

@@ -89,14 +89,19 @@ def resize_image(image: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, 
 
 
 def scale_K(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
-    """Camera matrix of a resized image: ``diag(sx, sy, 1) · K``.
+    """Camera matrix of an image resized by ``(sx, sy)`` (new size / old size per axis).
 
-    This is the ProjFusion authors' convention (it scales ``fx, cx`` by ``sx`` and ``fy, cy`` by
-    ``sy``), which treats pixel coordinates as continuous with the origin at the image corner;
-    the model is trained with it, so keep it (do not add the ±0.5 half-pixel correction).
+    Pixel centres at integer coordinates (OpenCV's and ROS's ``CameraInfo`` convention, and the
+    sampling of :func:`resize_image`, the patch grid and the synthetic renderer): ``fx, s`` scale
+    by ``sx``, ``fy`` by ``sy``, and ``c' = s·(c + 0.5) − 0.5``. (The ProjFusion authors use
+    ``diag(sx, sy, 1)·K``, which is ``0.5·(1 − s)`` px off: 0.4 px at 1242 → 224 columns.)
     """
-    S = np.diag([float(sx), float(sy), 1.0])
-    return S @ np.asarray(K, dtype=np.float64)
+    K2 = np.array(K, dtype=np.float64, copy=True)
+    K2[0, :2] *= float(sx)
+    K2[1, 1] *= float(sy)
+    K2[0, 2] = (K2[0, 2] + 0.5) * float(sx) - 0.5
+    K2[1, 2] = (K2[1, 2] + 0.5) * float(sy) - 0.5
+    return K2
 
 
 def _dist_array(D) -> np.ndarray:

@@ -33,7 +33,7 @@ shared with other jobs; CPU time, wall time in brackets): 1242×375 image + HDL-
 Public API: ``SyntheticConfig`` (+ ``.kitti()``, ``.nuscenes()``, ``.with_image_size()``),
 ``SyntheticWorld(config).frame(seed)`` / ``.scene(seed)``, ``generate_frame(seed, config)``,
 ``StreetScene.render(...)`` / ``.scan()`` / ``.cast(...)``, ``nominal_extrinsic()``,
-``scale_intrinsics()``, material codes ``MAT_*`` and ``MATERIAL_NAMES``.
+material codes ``MAT_*`` and ``MATERIAL_NAMES``.
 """
 from __future__ import annotations
 
@@ -44,10 +44,11 @@ import math
 import numpy as np
 
 from .frame import Frame
+from .preprocessing import scale_K
 
 __all__ = [
     "SyntheticConfig", "SyntheticWorld", "StreetScene", "generate_frame", "rig_extrinsic",
-    "nominal_extrinsic", "scale_intrinsics", "rotvec_to_matrix", "matrix_to_rotvec",
+    "nominal_extrinsic", "rotvec_to_matrix", "matrix_to_rotvec",
     "BEAM_PRESETS", "MATERIAL_NAMES",
     "MAT_NONE", "MAT_ROAD", "MAT_MARKING", "MAT_VERGE", "MAT_SIDEWALK", "MAT_FACADE",
     "MAT_WINDOW", "MAT_CAR", "MAT_CAR_GLASS", "MAT_POLE", "MAT_TRUNK", "MAT_FOLIAGE",
@@ -154,7 +155,7 @@ class SyntheticConfig:
 
         K is scaled to match.
         """
-        K = scale_intrinsics(self.camera_matrix(), width / self.width, height / self.height)
+        K = scale_K(self.camera_matrix(), width / self.width, height / self.height)
         return dataclasses.replace(self, width=int(width), height=int(height),
                                    fx=float(K[0, 0]), fy=float(K[1, 1]),
                                    cx=float(K[0, 2]), cy=float(K[1, 2]))
@@ -177,17 +178,6 @@ class SyntheticConfig:
     @property
     def n_azimuth(self) -> int:
         return max(1, int(round(360.0 / self.lidar_azimuth_step_deg)))
-
-
-def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
-    """K for an image resized by (sx, sy), pixel centres at integer coordinates (OpenCV)."""
-    K2 = np.array(K, dtype=np.float64, copy=True)
-    K2[0, 0] *= sx
-    K2[0, 1] *= sx
-    K2[1, 1] *= sy
-    K2[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
-    K2[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
-    return K2
 
 
 # ----------------------------------------------------------------------------- geometry helpers
