@@ -226,14 +226,9 @@ class Calibrator:
             return contextlib.nullcontext()
         return torch.autocast(device_type=self.device.type, dtype=dtype)
 
-    def prepare(self, image_rgb: np.ndarray, points: np.ndarray, K: np.ndarray,
-                T_init: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Resize the image to the model size (K scaled) and pick the model's number of points.
-
-        Returns (image H×W×3 uint8, points n×3 float32 metres, K of the resized image). A frame
-        with exactly the model's number of points is used as given, in order; with more, points
-        inside the INITIAL extrinsic's widened frustum are preferred; with fewer, some repeat.
-        """
+    def _checked(self, image_rgb: np.ndarray, points: np.ndarray, K: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Validate a frame; return (image, finite xyz n×3 float32, K float64)."""
         image_rgb = np.asarray(image_rgb)
         if image_rgb.ndim != 3 or image_rgb.shape[2] != 3 or image_rgb.dtype != np.uint8:
             raise ValueError(f"image_rgb must be H×W×3 uint8, "
@@ -245,7 +240,6 @@ class Calibrator:
         if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
             raise ValueError(f"K must be a finite 3×3 camera matrix with fx, fy > 0, "
                              f"got {K.tolist()}")
-        h, w = self.config.image_size
         xyz = points[:, :3]
         if np.isfinite(xyz).all():  # the usual case: one contiguous copy, no row mask
             xyz = np.ascontiguousarray(xyz)
@@ -254,24 +248,53 @@ class Calibrator:
         if len(xyz) < self.config.point_encoder.group_size:
             raise ValueError(f"points: need at least {self.config.point_encoder.group_size} finite "
                              f"points, got {len(xyz)}")
-        xyz = select_model_points(xyz, T_init, K, (image_rgb.shape[1], image_rgb.shape[0]),
-                                  self.config, np.random.default_rng(self.seed))
+        return image_rgb, xyz, K
+
+    def _model_points(self, xyz: np.ndarray, T_init: np.ndarray, K: np.ndarray,
+                      image_wh: tuple[int, int]) -> np.ndarray:
+        """Choose the model's points for one start (seeded per call: the same start, the same)."""
+        chosen = select_model_points(xyz, T_init, K, image_wh, self.config,
+                                     np.random.default_rng(self.seed))
+        return np.ascontiguousarray(chosen[:, :3], dtype=np.float32)
+
+    def _model_image(self, image_rgb: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Return the image at the model size and its K (pixel centres, ``scale_K``)."""
+        h, w = self.config.image_size
         if image_rgb.shape[:2] == (h, w):
-            image, K_model = image_rgb, K
-        else:
-            image, sx, sy = resize_image(image_rgb, (w, h))
-            K_model = scale_K(K, sx, sy)
-        return image, np.ascontiguousarray(xyz[:, :3], dtype=np.float32), K_model
+            return image_rgb, K
+        image, sx, sy = resize_image(image_rgb, (w, h))
+        return image, scale_K(K, sx, sy)
+
+    def prepare(self, image_rgb: np.ndarray, points: np.ndarray, K: np.ndarray,
+                T_init: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Resize the image to the model size (K scaled) and pick the model's number of points.
+
+        Returns (image H×W×3 uint8, points n×3 float32 metres, K of the resized image). A frame
+        with exactly the model's number of points is used as given, in order; with more, points
+        inside the INITIAL extrinsic's widened frustum are preferred; with fewer, some repeat.
+        """
+        image_rgb, xyz, K = self._checked(image_rgb, points, K)
+        xyz = self._model_points(xyz, T_init, K, (image_rgb.shape[1], image_rgb.shape[0]))
+        image, K_model = self._model_image(image_rgb, K)
+        return image, xyz, K_model
 
     # ------------------------------------------------------------------ inference
     @torch.inference_mode()
-    def encode(self, images: Sequence[np.ndarray], points: Sequence[np.ndarray]) -> EncoderCache:
-        """Encode prepared frames (model-size images, n×3 points) as one batch."""
+    def encode(self, images: Sequence[np.ndarray], points: Sequence[np.ndarray],
+               image_index: Sequence[int] | None = None) -> EncoderCache:
+        """Encode prepared frames (model-size images, n×3 points) as one batch.
+
+        ``image_index``: for each point set, the index of its image (several point sets may share
+        one image, which is encoded once); default one image each.
+        """
         img = torch.from_numpy(np.stack(images)).to(self.device)
         pts = torch.from_numpy(np.stack(points)).to(self.device)
+        index = (None if image_index is None
+                 else torch.as_tensor(list(image_index), dtype=torch.long, device=self.device))
         with self.precision_context("image_encoder"):
             cache = self.model.encode_uint8(
-                img, pts, point_encoder_fp32=part_dtype(self.precision, "point_encoder") is None)
+                img, pts, point_encoder_fp32=part_dtype(self.precision, "point_encoder") is None,
+                image_index=index)
         return cache
 
     def calibrate(self, image_rgb: np.ndarray, points: np.ndarray, K: np.ndarray,
@@ -283,10 +306,16 @@ class Calibrator:
         return self.calibrate_hypotheses(image_rgb, points, K, np.asarray(T_init)[None], steps)[0]
 
     def calibrate_hypotheses(self, image_rgb: np.ndarray, points: np.ndarray, K: np.ndarray,
-                             T_inits: np.ndarray, steps: int = 3) -> list[CalibrationResult]:
-        """Refine M extrinsic hypotheses (M×4×4) of one frame; the encoders run once."""
+                             T_inits: np.ndarray, steps: int = 3, shared_crop: bool = False
+                             ) -> list[CalibrationResult]:
+        """Refine M extrinsic hypotheses (M×4×4) of one frame; the image is encoded once.
+
+        Each hypothesis is calibrated as ``calibrate`` would calibrate it alone (its own point
+        choice); ``shared_crop``: all take the first one's points (one point-encoder row) — for
+        auxiliary hypotheses around one start, such as confidence probes.
+        """
         T_inits = np.asarray(T_inits, dtype=np.float64).reshape(-1, 4, 4)
-        return self.calibrate_batch([(image_rgb, points, K, T_inits)], steps)[0]
+        return self.calibrate_batch([(image_rgb, points, K, T_inits)], steps, shared_crop)[0]
 
     def _refine(self, cache: EncoderCache, T_inits: np.ndarray, K_model: np.ndarray, steps: int,
                 precision: str | None = None) -> tuple[list[np.ndarray], np.ndarray, list[float]]:
@@ -367,40 +396,55 @@ class Calibrator:
         return main, probes
 
     @torch.inference_mode()
-    def calibrate_batch(self, frames: Sequence[tuple],
-                        steps: int = 3) -> list[list[CalibrationResult]]:
+    def calibrate_batch(self, frames: Sequence[tuple], steps: int = 3,
+                        shared_crop: bool = False) -> list[list[CalibrationResult]]:
         """Frames ``(image_rgb, points, K, T_inits M×4×4)`` → per frame, a result per hypothesis.
 
         All frames are encoded in one batch; all hypotheses of all frames refine in one batch.
+        Each hypothesis gets the points ``calibrate`` would choose for it alone, unless
+        ``shared_crop`` (a frame's hypotheses share its first one's).
         """
         t0 = time.perf_counter()
-        cache, owners, T_all, K_all, timings = self._prepare_encode(frames)
+        cache, owners, T_all, K_all, timings = self._prepare_encode(frames, shared_crop)
         per_step, xi_last, step_ms = self._refine(cache, T_all, K_all, steps)
         timings.update(steps_ms=step_ms, total_ms=(time.perf_counter() - t0) * 1e3)
         return self._results(owners, len(frames), T_all, per_step, xi_last, timings)
 
-    def _prepare_encode(self, frames: Sequence[tuple]):
+    def _prepare_encode(self, frames: Sequence[tuple], shared_crop: bool = True):
         """Prepare and encode frames ``(image_rgb, points, K, T_inits)``.
 
-        Returns (the cache with one row per hypothesis, the owning frame of each, T_inits
-        (M, 4, 4), model-size K (M, 3, 3), timings).
+        Each frame's image is resized and encoded once; its hypotheses get their own point
+        choice (``shared_crop`` False; hypotheses whose choice is the same share one row) or the
+        first one's. Returns (the cache with one row per hypothesis, the owning frame of each,
+        T_inits (M, 4, 4), model-size K (M, 3, 3), timings).
         """
         t0 = time.perf_counter()
-        prepared, owners, T_list, K_list = [], [], [], []
+        images, clouds, image_of_cloud, rows, owners, T_list, K_list = [], [], [], [], [], [], []
         for i, (image_rgb, points, K, T_inits) in enumerate(frames):
             T_inits = np.asarray(T_inits, dtype=np.float64).reshape(-1, 4, 4)
             if not np.all(np.isfinite(T_inits)):
                 raise ValueError("T_init must be finite")
-            image, xyz, K_model = self.prepare(image_rgb, points, K, T_inits[0])
-            prepared.append((image, xyz))
+            image_rgb, xyz, K = self._checked(image_rgb, points, K)
+            image, K_model = self._model_image(image_rgb, K)
+            images.append(image)
+            size = (image_rgb.shape[1], image_rgb.shape[0])
+            first = len(clouds)
+            for j, T in enumerate(T_inits):
+                chosen = None if (shared_crop and j) else self._model_points(xyz, T, K, size)
+                if chosen is None or (j and np.array_equal(chosen, clouds[first])):
+                    rows.append(first)
+                    continue
+                rows.append(len(clouds))
+                clouds.append(chosen)
+                image_of_cloud.append(i)
             owners += [i] * len(T_inits)
             T_list.append(T_inits)
             K_list += [K_model] * len(T_inits)
         t1 = time.perf_counter()
-        cache = self.encode([p[0] for p in prepared], [p[1] for p in prepared])
+        cache = self.encode(images, clouds, image_of_cloud)
         t2 = time.perf_counter()
-        if len(owners) != len(frames):
-            cache = cache.select(torch.tensor(owners, device=self.device))
+        if rows != list(range(len(clouds))):
+            cache = cache.select(torch.tensor(rows, device=self.device))
         timings = {"preprocess_ms": (t1 - t0) * 1e3, "encoders_ms": (t2 - t1) * 1e3}
         return cache, owners, np.concatenate(T_list), np.stack(K_list), timings
 

@@ -221,8 +221,10 @@ class ConfidenceEstimator:
                                                             probe_precision=self.probe_precision)
             ref = main.per_step[k - 1] if main.per_step else main.T_cl   # main's result of step k
         else:
+            # probes around one start: they share its points, as its main run's batch does
             results = self.calibrator.calibrate_hypotheses(image, points, K,
-                                                           self.offsets @ T_init, steps)
+                                                           self.offsets @ T_init, steps,
+                                                           shared_crop=True)
             main, others = results[0], results[1:]
             ref = main.T_cl
         results = [main, *others]

@@ -61,7 +61,7 @@ class DisagreeingCalibrator:
                                   xi_last=np.zeros(6))
                 for D in self.disagreements]
 
-    def calibrate_hypotheses(self, image, points, K, T_inits, steps=3):
+    def calibrate_hypotheses(self, image, points, K, T_inits, steps=3, shared_crop=False):
         main = self._main(T_inits[0], steps)
         return [main, *self._landed(main.T_cl, len(T_inits) - 1)]
 
@@ -184,7 +184,7 @@ def test_probes_run_with_the_last_step():
     # probe 1 started at G_1·T_prev: one step from there, as a plain 1-step run from that start
     start = offsets[1] @ plain.per_step[1]
     # (the points are chosen with T_init's crop, so compare with a run that shares that crop)
-    shared = cal.calibrate_hypotheses(image, pts, K, np.stack([T0, start]), 1)[1]
+    shared = cal.calibrate_hypotheses(image, pts, K, np.stack([T0, start]), 1, shared_crop=True)[1]
     np.testing.assert_allclose(probes[1].T_cl, shared.T_cl, atol=1e-5)
     # probes in the first step's batch: the identity probe is the main run's first step
     main1, probes1 = cal.calibrate_probed(image, pts, K, T0, 3, offsets, probe_step=1)

@@ -284,7 +284,7 @@ class StationaryCalibrator:
 
     metadata: dict = {}
 
-    def calibrate_hypotheses(self, image, points, K, T_inits, steps=3):
+    def calibrate_hypotheses(self, image, points, K, T_inits, steps=3, shared_crop=False):
         from projfusion_core.calibrator import CalibrationResult
         return [CalibrationResult(T_cl=np.array(T, dtype=np.float64), per_step=[T] * steps,
                                   confidence=1.0, xi_last=np.zeros(6)) for T in T_inits]

@@ -176,6 +176,42 @@ def test_encoders_run_once_for_three_steps_and_hypotheses():
     np.testing.assert_allclose(out[0].T_cl, res.T_cl, atol=2e-5)
 
 
+def test_hypotheses_are_calibrated_as_single_starts():
+    """Batched starts of one frame (``--draws``) each get the points a single calibration picks.
+
+    Starts 10° / 0.5 m apart crop different points from the cloud (the frustum of each start):
+    every batched result equals ``calibrate`` from that start alone, with the image encoded
+    once. With ``shared_crop`` (the first start's points for all, the old behaviour) the other
+    starts do not.
+    """
+    model = ProjFusion(tiny_config()).eval()
+    calls = {"image": 0}
+    model.image_encoder.register_forward_hook(
+        lambda *a: calls.__setitem__("image", calls["image"] + 1))
+    cal = Calibrator(model)
+    image, pts, K = random_frame(np.random.default_rng(3), n=6000)
+    T0 = kitti_like_T()
+    moves = ([0, 0, 0, 0, 0, 0], [0.0, 0.17, 0, 0.5, 0, 0], [0.1, -0.1, 0.05, 0, 0.3, 0.3])
+    starts = np.stack([se3_exp(torch.tensor(xi, dtype=torch.float64)).numpy() @ T0
+                       for xi in moves])
+    crops = [cal.prepare(image, pts, K, T)[1] for T in starts]
+    assert not np.array_equal(crops[0], crops[1]) and not np.array_equal(crops[0], crops[2])
+    batched = cal.calibrate_hypotheses(image, pts, K, starts, steps=2)
+    assert calls["image"] == 1
+    shared = cal.calibrate_hypotheses(image, pts, K, starts, steps=2, shared_crop=True)
+    for j, T in enumerate(starts):
+        alone = cal.calibrate(image, pts, K, T, steps=2)
+        np.testing.assert_allclose(batched[j].T_cl, alone.T_cl, atol=2e-5, err_msg=f"start {j}")
+        if j:
+            assert np.abs(shared[j].T_cl - alone.T_cl).max() > 1e-4, j
+    # a batch of two frames: each frame's starts against their own image
+    image2, pts2, _ = random_frame(np.random.default_rng(4), n=6000)
+    out = cal.calibrate_batch([(image, pts, K, starts[:2]), (image2, pts2, K, starts[1:])], 2)
+    np.testing.assert_allclose(out[0][1].T_cl, batched[1].T_cl, atol=2e-5)
+    np.testing.assert_allclose(out[1][1].T_cl, cal.calibrate(image2, pts2, K, starts[2], 2).T_cl,
+                               atol=2e-5)
+
+
 def test_T_init_enters_only_through_the_positional_embedding():
     """Changing T_init changes the step's inputs only in the harmonic embedding of the keys."""
     model = ProjFusion(tiny_config()).eval()

@@ -95,15 +95,20 @@ class ProjFusion(nn.Module):
 
     # ------------------------------------------------------------------ encoders (once a frame)
     def encode(self, images: torch.Tensor, points: torch.Tensor,
-               point_encoder_fp32: bool = False) -> EncoderCache:
+               point_encoder_fp32: bool = False,
+               image_index: torch.Tensor | None = None) -> EncoderCache:
         """Encode images and points into an :class:`EncoderCache`.
 
-        images (B, 3, H, W) ImageNet-normalised at the model size; points (B, N, 3) metres.
+        images (F, 3, H, W) ImageNet-normalised at the model size; points (B, N, 3) metres.
 
         ``point_encoder_fp32``: run the point encoder in float32 even under autocast.
+        ``image_index`` (B,) long: the image of each point set (an image shared by several is
+        encoded once); default ``None``: F = B, one each.
         """
         H, W = images.shape[-2:]
         image_tokens = self.image_encoder(images)
+        if image_index is not None:
+            image_tokens = image_tokens[image_index]
         fp32 = (torch.autocast(points.device.type, enabled=False) if point_encoder_fp32
                 else nullcontext())
         with fp32:
@@ -113,12 +118,15 @@ class ProjFusion(nn.Module):
                             self.image_encoder.patch_grid(H, W), (H, W))
 
     def encode_uint8(self, images_uint8: torch.Tensor, points: torch.Tensor,
-                     point_encoder_fp32: bool = False) -> EncoderCache:
+                     point_encoder_fp32: bool = False,
+                     image_index: torch.Tensor | None = None) -> EncoderCache:
         """Encode uint8 images and points into an :class:`EncoderCache`.
 
-        images (B, H, W, 3) uint8 RGB at the model size; points (B, N, 3) metres.
+        images (F, H, W, 3) uint8 RGB at the model size; points (B, N, 3) metres;
+        ``image_index`` as in :meth:`encode`.
         """
-        return self.encode(normalize_image(images_uint8), points, point_encoder_fp32)
+        return self.encode(normalize_image(images_uint8), points, point_encoder_fp32,
+                           image_index)
 
     # ------------------------------------------------------------------ one refinement step
     def grid_embedding(self, grid_hw: tuple[int, int], like: torch.Tensor) -> torch.Tensor:
