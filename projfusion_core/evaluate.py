@@ -19,6 +19,7 @@ import numpy as np
 from .calibrator import Calibrator, PRECISIONS
 from .data.frame import Frame
 from .data.perturbation import perturb, read_perturbation_file, sample_perturbation
+from .data.preprocessing import undistort_frame
 from .geometry import calibration_errors, summarize_errors
 
 EVAL_SEED_OFFSET = 1 << 32   # synthetic evaluation scenes: offset + seed·100000 + i
@@ -41,12 +42,11 @@ def iter_frames(dataset: str, root: str | None, frames: int | None, seed: int,
     jitter.
     """
     if dataset == "synthetic":
-        from .data.synthetic import SyntheticConfig, generate_frame, rig_extrinsic
+        from .data.rigs import offset_rig
+        from .data.synthetic import generate_frame, SyntheticConfig
         cfg = getattr(SyntheticConfig, preset)()
         for s in synthetic_eval_seeds(seed, frames or 200):
-            T_rig = None
-            if any(rig_offset):
-                T_rig = rig_extrinsic(np.random.default_rng([s, 0x816]), cfg, *rig_offset)
+            T_rig = offset_rig(s, cfg, *rig_offset) if any(rig_offset) else None
             yield generate_frame(s, cfg, T_rig)
         return
     if not root:
@@ -111,8 +111,12 @@ def evaluate(calibrator: Calibrator, frames: Iterable[Frame], steps: int,
              confidence: bool = False) -> dict:
     """Calibrate every frame (``draws`` perturbations each) and summarise per step.
 
-    With ``confidence``, each sample goes through the ``ConfidenceEstimator`` (K hypotheses and
-    the alignment signal) and the result gains the ``"confidence"`` block.
+    Distorted images are rectified first (``undistort_frame``), as the pipeline does; each draw
+    is calibrated as a single start (its own point choice). With ``confidence``, each sample goes
+    through the ``ConfidenceEstimator`` (K hypotheses and the alignment signal), one at a time,
+    and the result gains the ``"confidence"`` block. ``latency_ms.median_per_frame``: wall-clock
+    milliseconds of one start's calibration (with ``confidence``: everything the estimator does
+    for it; without: a batch's time shared among its starts).
     """
     estimator = None
     confidences: list[float] = []
@@ -135,15 +139,22 @@ def evaluate(calibrator: Calibrator, frames: Iterable[Frame], steps: int,
         if estimator is not None:
             results = []
             for f, Ts in pending:
-                res = [estimator(f.image, f.points, f.K, T, steps, f.D, f.distortion_model)
-                       for T in Ts]
+                res = []
+                for T in Ts:     # one start at a time, as the node calibrates
+                    t_start = time.perf_counter()
+                    res.append(estimator(f.image, f.points, f.K, T, steps, f.D,
+                                         f.distortion_model))
+                    latencies.append((time.perf_counter() - t_start) * 1e3)
                 for r in res:
                     confidences.append(r.confidence)
                     labels.append(bool(calibration_errors(r.result.T_cl, f.T_gt)["L2"][0]))
                 results.append([r.result for r in res])
         else:
+            t_start = time.perf_counter()
             results = calibrator.calibrate_batch(
                 [(f.image, f.points, f.K, T) for f, T in pending], steps)
+            per_sample = (time.perf_counter() - t_start) * 1e3 / sum(len(T) for _, T in pending)
+            latencies.extend([per_sample] * sum(len(T) for _, T in pending))
         for (frame, T_inits), res in zip(pending, results):
             initial.append(calibration_errors(T_inits, np.broadcast_to(frame.T_gt, T_inits.shape)))
             T_nom = frame.meta.get("T_nominal") if isinstance(frame.meta, dict) else None
@@ -153,13 +164,13 @@ def evaluate(calibrator: Calibrator, frames: Iterable[Frame], steps: int,
                 for s in range(steps):
                     errors[s].append(calibration_errors(r.per_step[s], frame.T_gt))
                 n_samples += 1
-            latencies.append(res[0].timings["total_ms"] / max(len(pending), 1))
         pending.clear()
 
     for frame in frames:
         if frame.T_gt is None:
             raise ValueError(f"frame {frame.frame_id}: no ground-truth extrinsic to evaluate "
                              "against")
+        frame = undistort_frame(frame)   # the network is a pinhole model; the pipeline does it too
         if perturb_rows is not None:
             if row + draws > len(perturb_rows):
                 raise ValueError(f"perturbation file has {len(perturb_rows)} rows, "
@@ -180,7 +191,7 @@ def evaluate(calibrator: Calibrator, frames: Iterable[Frame], steps: int,
         raise ValueError("no frames to evaluate")
     out = {"frames": n_frames, "samples": n_samples, "per_step": per_step_summary(errors),
            "initial": baseline_summary(initial),
-           "latency_ms": {"median_per_frame": float(np.median(latencies))}}
+           "latency_ms": {"median_per_frame": float(np.median(latencies))}}   # per start
     if nominal:
         out["nominal_baseline"] = baseline_summary(nominal)
     if estimator is not None:

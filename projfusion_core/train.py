@@ -49,6 +49,19 @@ class DataConfig:
     synthetic_preset: str = "kitti"
     synthetic_image_size: tuple[int, ...] = ()   # (width, height) to render smaller frames
     synthetic_azimuth_step_deg: float = 0.0      # > 0: a coarser LiDAR azimuth step
+    # Training scenes only (rig-agnostic training, ``data/rigs.py``), each drawn per scene seed:
+    # the mount moved up to (metres, degrees) from nominal, uniformly, in random directions;
+    synthetic_rig_range: tuple[float, float] = (0.0, 0.0)
+    # fx = fy, image width and height scaled by factors uniform in these ranges ((): keep);
+    synthetic_focal_scale: tuple[float, ...] = ()
+    synthetic_width_scale: tuple[float, ...] = ()
+    synthetic_height_scale: tuple[float, ...] = ()
+    # and the principal point moved by up to this fraction of the image size.
+    synthetic_principal_jitter: float = 0.0
+    # Validation scenes: the mount moved by exactly (metres, degrees), as ``projfusion-eval
+    # --rig-offset`` draws it (same seeded rule), with the preset's intrinsics.
+    val_rig_offset: tuple[float, float] = (0.0, 0.0)
+    # A cache holds one data configuration: give each its own directory.
     cache_dir: str = ""
 
 
@@ -74,6 +87,9 @@ class TrainConfig:
     lr_floor: float = 0.05
     rot_weight: float = 1.0
     trans_weight: float = 1.0
+    # (max degrees, max metres): every training sample's LiDAR frame moved by a random rigid
+    # motion, the ground truth with it (``PerturbedSamples.lidar_motion``); (0, 0): off
+    lidar_motion: tuple[float, float] = (0.0, 0.0)
     # fp32 | bf16 (autocast on every part, as inference's "bf16-all")
     precision: str = "fp32"
     freeze_image_encoder: bool = True
@@ -128,16 +144,40 @@ def lr_factor(step: int, cfg: TrainConfig) -> float:
 
 
 def frame_maker(data: DataConfig, model_cfg: ModelConfig):
-    """(seeds or indices, make(i) → Frame) for the training and validation sets."""
+    """(training keys, validation keys, make(key) → Frame).
+
+    Synthetic keys are scene seeds; a training seed's rig and camera are drawn from it
+    (``data.synthetic_rig_range`` and the intrinsics ranges), a validation seed's rig is the
+    nominal one moved by ``data.val_rig_offset``.
+    """
     if data.source == "synthetic":
-        from .data.synthetic import SyntheticConfig, generate_frame
+        from .data.rigs import offset_rig, random_camera, random_rig
+        from .data.synthetic import generate_frame, SyntheticConfig
         overrides = ({"lidar_azimuth_step_deg": data.synthetic_azimuth_step_deg}
                      if data.synthetic_azimuth_step_deg > 0 else {})
         preset = getattr(SyntheticConfig, data.synthetic_preset)(**overrides)
         if data.synthetic_image_size:
             preset = preset.with_image_size(*data.synthetic_image_size)
-        return (range(*data.train_seeds), range(*data.val_seeds),
-                lambda s: generate_frame(s, preset))
+        val_keys = range(*data.val_seeds)
+        vary_camera = bool(data.synthetic_focal_scale or data.synthetic_width_scale
+                           or data.synthetic_height_scale or data.synthetic_principal_jitter)
+
+        def make(seed: int):
+            if seed in val_keys:
+                T_rig = (offset_rig(seed, preset, *data.val_rig_offset)
+                         if any(data.val_rig_offset) else None)
+                return generate_frame(seed, preset, T_rig)
+            rng = np.random.default_rng([seed, 0x816A])
+            cfg = preset
+            if vary_camera:
+                cfg = random_camera(rng, preset, data.synthetic_focal_scale or (1.0, 1.0),
+                                    data.synthetic_width_scale or (1.0, 1.0),
+                                    data.synthetic_height_scale or (1.0, 1.0),
+                                    data.synthetic_principal_jitter)
+            T_rig = random_rig(rng, cfg, *data.synthetic_rig_range) if any(
+                data.synthetic_rig_range) else None
+            return generate_frame(seed, cfg, T_rig)
+        return range(*data.train_seeds), val_keys, make
     from .data.real import open_dataset
     if data.source == "kitti_odometry":
         train = [(s, i) for s in data.sequences
@@ -365,13 +405,15 @@ def train(cfg: TrainConfig, resume: bool = True, log=print) -> dict:
                                seed=cfg.seed * 1000 + rank,
                                perturbations=per_frame,
                                small_range=(cfg.small_max_rot_deg, cfg.small_max_trans_m),
-                               small_count=cfg.small_perturbations)
+                               small_count=cfg.small_perturbations,
+                               lidar_motion=cfg.lidar_motion)
     # A fixed set of training items for precise-BN (seeded apart from the training draws).
     bn_samples = PerturbedSamples(frames, model_cfg, cfg.max_rot_deg, cfg.max_trans_m,
                                   length=cfg.bn_recalibration_batches * frames_per_batch,
                                   seed=cfg.seed * 1000 + 999, perturbations=per_frame,
                                   small_range=(cfg.small_max_rot_deg, cfg.small_max_trans_m),
-                                  small_count=cfg.small_perturbations)
+                                  small_count=cfg.small_perturbations,
+                                  lidar_motion=cfg.lidar_motion)
     bn_order = np.random.default_rng(cfg.seed).permutation(len(frames))
     bn_batches = [torch.utils.data.default_collate(
         [bn_samples[int(bn_order[j % len(frames)])] for j in range(i, i + frames_per_batch)])

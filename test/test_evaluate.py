@@ -100,3 +100,78 @@ def test_window_mode_stages_baselines_and_json(tmp_path):
     assert set(res["confidence"]) == {"auroc_L2", "threshold", "L2_above_threshold",
                                       "fraction_above_threshold"}
     assert stages["refined"]["rot_rmse_deg"]["mean"] < stages["initial"]["rot_rmse_deg"]["mean"]
+
+
+class _Recorder:
+    """Calibrates nothing (returns the start); records the images and crops it was given."""
+
+    def __init__(self):
+        self.images = []
+
+    def calibrate_batch(self, items, steps):
+        out = []
+        for image, _, _, T_inits in items:
+            self.images.append(np.array(image))
+            out.append([SimpleNamespace(per_step=[T] * steps, T_cl=T, timings={"total_ms": 0.0})
+                        for T in np.asarray(T_inits)])
+        return out
+
+
+def test_distorted_frames_reach_the_network_rectified():
+    """A frame with plumb_bob distortion is rectified before the (pinhole) network sees it.
+
+    Expected image: OpenCV's own undistortion of the frame, K kept as the new camera matrix (what
+    the pipeline does); an undistorted frame passes untouched.
+    """
+    cv2 = __import__("cv2")
+    rng = np.random.default_rng(5)
+    image = np.zeros((120, 160, 3), np.uint8)
+    for r in range(0, 120, 12):                 # a grid: distortion bends its lines
+        image[r:r + 2] = 255
+    for c in range(0, 160, 16):
+        image[:, c:c + 2] = 200
+    K = np.array([[100.0, 0, 80], [0, 100.0, 60], [0, 0, 1]])
+    D = np.array([-0.3, 0.1, 0.001, -0.002, 0.0])
+    T_gt = nominal_extrinsic()
+    frames = [Frame(image=image, points=rng.normal(size=(50, 4)), K=K, D=D, T_gt=T_gt,
+                    frame_id="distorted", distortion_model="plumb_bob"),
+              Frame(image=image, points=rng.normal(size=(50, 4)), K=K, D=np.zeros(5), T_gt=T_gt,
+                    frame_id="pinhole", distortion_model="plumb_bob")]
+    cal = _Recorder()
+    evaluate(cal, frames, steps=1, perturb_range=(1.0, 0.1), perturb_rows=None, seed=0,
+             progress=False)
+    expected = cv2.undistort(image, K, D, None, K)
+    assert np.abs(expected.astype(int) - image).mean() > 5       # the rectification matters here
+    np.testing.assert_array_equal(cal.images[0], expected)
+    np.testing.assert_array_equal(cal.images[1], image)
+
+
+def test_confidence_latency_is_the_whole_per_start_time(monkeypatch):
+    """With ``confidence`` the latency is the wall time of everything done for one start.
+
+    A stand-in estimator takes ≥ 40 ms a call (its network part reports 1 ms, as the old
+    latency counted, divided by the batch): the reported median must be ≥ 40 ms.
+    """
+    import time as _time
+
+    import projfusion_core.confidence as conf_mod
+
+    class _SlowEstimator:
+        mapping = SimpleNamespace(threshold=0.5, fit={"auroc": 1.0})
+
+        def __init__(self, calibrator):
+            pass
+
+        def __call__(self, image, points, K, T, steps, D, model):
+            _time.sleep(0.04)
+            res = SimpleNamespace(per_step=[T] * steps, T_cl=T, timings={"total_ms": 1.0})
+            return SimpleNamespace(result=res, confidence=0.7)
+
+    monkeypatch.setattr(conf_mod, "ConfidenceEstimator", _SlowEstimator)
+    rng = np.random.default_rng(1)
+    frames = [Frame(image=np.zeros((4, 4, 3), np.uint8), points=rng.normal(size=(10, 4)),
+                    K=np.eye(3), T_gt=nominal_extrinsic(), frame_id=str(i)) for i in range(4)]
+    out = evaluate(_Recorder(), frames, steps=1, perturb_range=(1.0, 0.1), perturb_rows=None,
+                   seed=0, batch=4, progress=False, confidence=True, draws=2)
+    assert out["samples"] == 8
+    assert out["latency_ms"]["median_per_frame"] >= 40.0

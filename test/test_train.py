@@ -151,6 +151,82 @@ def test_training_targets_take_the_start_to_the_ground_truth(fixed_batch):
     assert len({tuple(np.round(t, 5)) for t in target}) == BATCH
 
 
+def test_lidar_motion_moves_the_ground_truth_not_the_camera_view(fixed_batch):
+    """``lidar_motion``: each item's cloud and extrinsics are in a randomly moved LiDAR frame.
+
+    Same seed with and without the motion: the points seen from the camera through ``T_init``
+    and ``T_gt`` are the same (to float32 rounding), the target is the same, exp(ξ*)·T_init = T_gt
+    still holds (own exp map), and ``T_gt`` differs from the frame's — by a rigid motion within
+    the bounds (15°, 0.5 m) — and from item to item.
+    """
+    cfg, frames, _ = fixed_batch
+    plain = PerturbedSamples(frames, cfg, 10.0, 0.5, length=BATCH, seed=1)
+    moved = PerturbedSamples(frames, cfg, 10.0, 0.5, length=BATCH, seed=1,
+                             lidar_motion=(15.0, 0.5))
+    gts = []
+    for i in range(BATCH):
+        a, b = plain[i], moved[i]
+        np.testing.assert_array_equal(a["target"].numpy(), b["target"].numpy())
+        T_a, T_b = a["T_init"].double().numpy(), b["T_init"].double().numpy()
+        G_a, G_b = a["T_gt"].double().numpy(), b["T_gt"].double().numpy()
+        p_a = np.c_[a["points"].double().numpy(), np.ones(len(a["points"]))]
+        p_b = np.c_[b["points"].double().numpy(), np.ones(len(b["points"]))]
+        np.testing.assert_allclose(p_b @ T_b.T, p_a @ T_a.T, atol=2e-4)
+        np.testing.assert_allclose(p_b @ G_b.T, p_a @ G_a.T, atol=2e-4)
+        np.testing.assert_allclose(_se3_exp(b["target"].double().numpy()) @ T_b, G_b, atol=2e-5)
+        # T_gt' = T_gt·M⁻¹: M = T_gt'⁻¹·T_gt is a rigid motion within the bounds, not identity
+        M = np.linalg.inv(G_b) @ G_a
+        angle = np.degrees(np.arccos(np.clip((np.trace(M[:3, :3]) - 1) / 2, -1, 1)))
+        assert 0 < angle <= 15.0 + 1e-3 and 0 < np.linalg.norm(M[:3, 3]) <= 0.5 + 1e-4, i
+        assert np.abs(a["points"].numpy() - b["points"].numpy()).max() > 1e-3
+        gts.append(G_b)
+    assert min(np.abs(gts[i] - gts[j]).max() for i in range(BATCH) for j in range(i)) > 1e-3
+    with pytest.raises(ValueError, match="lidar_motion"):
+        PerturbedSamples(frames, cfg, 10.0, 0.5, lidar_motion=(-1.0, 0.5))
+
+
+def test_rig_agnostic_synthetic_frames(tiny_model_yaml):
+    """``data.synthetic_rig_range`` and the intrinsics ranges: each training scene its own rig.
+
+    Mounts away from nominal by at most the range (plus the preset's jitter), cameras within the
+    ranges and consistent with the rendered image (K's principal point inside it); validation
+    scenes are at exactly ``val_rig_offset`` (no camera change), training and validation frames
+    reproducible from the seed.
+    """
+    from projfusion_core.data.synthetic import nominal_extrinsic
+    from projfusion_core.fusion import transform_distance
+    from projfusion_core.train import DataConfig, frame_maker
+    data = DataConfig(source="synthetic", synthetic_image_size=(200, 60), train_seeds=(0, 6),
+                      val_seeds=(100, 102), synthetic_rig_range=(0.6, 10.0),
+                      synthetic_focal_scale=(0.8, 1.25), synthetic_width_scale=(0.9, 1.1),
+                      synthetic_height_scale=(0.9, 1.5), synthetic_principal_jitter=0.03,
+                      val_rig_offset=(0.3, 5.0), synthetic_azimuth_step_deg=2.0)
+    train_keys, val_keys, make = frame_maker(data, load_model_config(tiny_model_yaml))
+    nominal = nominal_extrinsic()
+    jitter_m, jitter_deg = 0.1 * np.sqrt(3), 3.0 * np.sqrt(3)   # the kitti preset's, at most
+    sizes, moves = set(), []
+    for s in train_keys:
+        f = make(s)
+        fx_ratio = f.K[0, 0] / (721.5377 * 200 / 1242)
+        assert 0.8 - 1e-9 <= fx_ratio <= 1.25 + 1e-9 and np.isclose(f.K[0, 0], f.K[1, 1], rtol=0.02)
+        assert 180 <= f.width <= 220 and 54 <= f.height <= 90, (f.width, f.height)
+        assert abs(f.K[0, 2] - (f.width - 1) / 2) <= 0.03 * f.width + 1e-9
+        assert abs(f.K[1, 2] - (f.height - 1) / 2) <= 0.03 * f.height + 1e-9
+        assert f.image.shape == (f.height, f.width, 3)
+        rot, trans = transform_distance(f.T_gt, nominal)
+        assert trans <= 0.6 + jitter_m and np.degrees(rot) <= 10.0 + jitter_deg
+        sizes.add((f.width, f.height))
+        moves.append(trans)
+    assert len(sizes) == 6 and max(moves) > 0.25       # not one camera, not the nominal rig
+    np.testing.assert_array_equal(make(3).T_gt, make(3).T_gt)
+    for s in val_keys:
+        f = make(s)
+        assert (f.width, f.height) == (200, 60)
+        rot, trans = transform_distance(f.T_gt, nominal)
+        assert 0.3 - jitter_m <= trans <= 0.3 + jitter_m
+        assert 5.0 - jitter_deg <= np.degrees(rot) <= 5.0 + jitter_deg
+
+
 def test_schedule_warmup_cosine_floor():
     cfg = TrainConfig(epochs=10, steps_per_epoch=100, warmup_epochs=2, warmup_start=0.1,
                       lr_floor=0.05)

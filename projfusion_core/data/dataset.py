@@ -19,6 +19,7 @@ import torch
 from .frame import Frame
 from .perturbation import perturb, sample_perturbation
 from .preprocessing import crop_to_frustum, resize_image, sample_points, scale_K
+from .rigs import move_lidar_frame, random_rigid_motion
 from ..config import ModelConfig
 from ..geometry import se3_log_np
 
@@ -98,12 +99,16 @@ class PerturbedSamples(torch.utils.data.Dataset):
         small_range: ``(max_rot_deg, max_trans_m)`` of a narrower range, or ``None``.
         small_count: how many of the ``perturbations`` (the last ones) are drawn from
             ``small_range`` — residuals like those the 2nd and 3rd refinement steps see.
+        lidar_motion: ``(max_deg, max_m)``: each item's LiDAR frame is moved by a random rigid
+            motion of up to that angle and distance (``rigs.random_rigid_motion``), its points
+            and extrinsics with it (``rigs.move_lidar_frame``): the camera-frame geometry and
+            the target are unchanged, ``T_gt`` differs per item. ``(0, 0)``: off.
     """
 
     def __init__(self, frames: Sequence[PreparedFrame], config: ModelConfig, max_rot_deg: float,
                  max_trans_m: float, length: int | None = None, seed: int = 0,
                  perturbations: int = 1, small_range: tuple[float, float] | None = None,
-                 small_count: int = 0) -> None:
+                 small_count: int = 0, lidar_motion: tuple[float, float] = (0.0, 0.0)) -> None:
         if small_count and small_range is None:
             raise ValueError("PerturbedSamples: small_count > 0 needs small_range "
                              "(max_rot_deg, max_trans_m)")
@@ -111,8 +116,12 @@ class PerturbedSamples(torch.utils.data.Dataset):
             raise ValueError(f"PerturbedSamples: small_count must be in [0, perturbations), got "
                              f"{small_count} of {perturbations} "
                              "(the first one sets the point crop)")
+        if len(lidar_motion) != 2 or not all(v >= 0 for v in lidar_motion):
+            raise ValueError(f"PerturbedSamples: lidar_motion must be (max_deg >= 0, max_m >= 0), "
+                             f"got {lidar_motion}")
         self.small_range = small_range
         self.small_count = small_count
+        self.lidar_motion = tuple(float(v) for v in lidar_motion)
         self.frames = frames
         self.config = config
         self.max_rot_deg = max_rot_deg
@@ -139,13 +148,17 @@ class PerturbedSamples(torch.utils.data.Dataset):
         T_init = perturb(frame.T_gt, xi_g)                      # (P, 4, 4)
         points = choose_points(frame, T_init[0], self.config, rng)
         target = se3_log_np(frame.T_gt @ np.linalg.inv(T_init))  # (P, 6)
+        T_gt = frame.T_gt
+        if any(self.lidar_motion):   # drawn last: items without it are those of before
+            M = random_rigid_motion(rng, *self.lidar_motion)
+            points, T_init, T_gt = move_lidar_frame(M, points, T_init, T_gt)
         if self.perturbations == 1:
             T_init, target = T_init[0], target[0]
         return {"image": torch.from_numpy(np.ascontiguousarray(frame.image)),
                 "points": torch.from_numpy(np.ascontiguousarray(points, dtype=np.float32)),
                 "K": torch.from_numpy(frame.K.astype(np.float32)),
                 "T_init": torch.from_numpy(T_init.astype(np.float32)),
-                "T_gt": torch.from_numpy(frame.T_gt.astype(np.float32)),
+                "T_gt": torch.from_numpy(T_gt.astype(np.float32)),
                 "target": torch.from_numpy(target.astype(np.float32))}
 
 
