@@ -1,0 +1,114 @@
+"""The settings of a synthetic frame: ``SyntheticConfig`` and the LiDAR beam presets."""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..preprocessing import scale_K
+
+
+# Beam elevations (degrees, ascending).  HDL-64E-like: an upper block of 32 lasers from +2° to
+# −8.33° (1/3° apart) and a lower block of 32 from −8.83° to −24.8° (≈1/2° apart); HDL-32E-like:
+# 32 lasers evenly from −30.67° to +10.67° (4/3° apart).
+BEAM_PRESETS = {
+    "hdl64": tuple(np.round(np.concatenate([np.linspace(-24.8, -8.83, 32),
+                                            np.linspace(-8.33, 2.0, 32)]), 4)),
+    "hdl32": tuple(np.round(np.linspace(-30.67, 10.67, 32), 4)),
+}
+
+
+# ----------------------------------------------------------------------------- config
+@dataclass(frozen=True)
+class SyntheticConfig:
+    """Everything that shapes a synthetic frame.  Defaults are KITTI-like.
+
+    Image: ``width`` × ``height`` through the pinhole (fx, fy, cx, cy); cx/cy default to the
+    image centre.  Use :meth:`with_image_size` to render small images with a scaled K.
+    LiDAR: ``lidar_beams`` preset ("hdl64" / "hdl32") or explicit ``lidar_elevations_deg``;
+    ``lidar_azimuth_step_deg`` sets the column count (round(360 / step)).
+    Extrinsic: nominal camera position ``cam_offset_m`` in the LiDAR frame, per-scene jitter
+    uniform in ±``rot_jitter_deg`` (each rotation-vector component, camera frame) and
+    ±``trans_jitter_m`` (each translation component).
+    """
+
+    width: int = 1242
+    height: int = 375
+    fx: float = 721.5377
+    fy: float = 721.5377
+    cx: float | None = None
+    cy: float | None = None
+    # LiDAR
+    lidar_beams: str = "hdl64"
+    lidar_elevations_deg: tuple[float, ...] | None = None
+    lidar_azimuth_step_deg: float = 360.0 / 2083
+    lidar_max_range: float = 100.0
+    lidar_min_range: float = 1.0
+    lidar_height: float = 1.73
+    lidar_range_noise: float = 0.015
+    lidar_dropout: float = 0.03
+    lidar_intensity_noise: float = 0.03
+    # beam footprint (full width) along the scan and across rings: at a depth discontinuity the
+    # nearer surface returns when it covers enough of the footprint, so foreground points bleed
+    # past the silhouette (HDL-64E: ~2 mrad); 0 = infinitely thin rays. Across rings it is 0 by
+    # default: real KITTI scans show no such bleeding (no vertical bias of edge alignment)
+    lidar_beam_divergence_deg: float = 0.12
+    lidar_vertical_divergence_deg: float = 0.0
+    # camera
+    image_noise_std: float = 2.0  # in 0..255 units
+    cam_offset_m: tuple[float, float, float] = (0.27, 0.0, -0.08)
+    # extrinsic jitter
+    rot_jitter_deg: float = 3.0
+    trans_jitter_m: float = 0.10
+    # scene
+    density: float = 1.0
+    max_vehicle_yaw_deg: float = 4.0
+    # outputs
+    render_image: bool = True
+    scan_lidar: bool = True
+    return_depth: bool = False
+
+    # ---- presets
+    @classmethod
+    def kitti(cls, **overrides) -> "SyntheticConfig":
+        """KITTI-like: 1242×375, fx=fy≈721, HDL-64 at 1.73 m, camera 0.27 m ahead, 0.08 m below."""
+        return cls(**overrides)
+
+    @classmethod
+    def nuscenes(cls, **overrides) -> "SyntheticConfig":
+        """nuScenes-like: 1600×900 front camera (fx≈1266), HDL-32 at 1.84 m."""
+        base = {"width": 1600, "height": 900, "fx": 1266.417, "fy": 1266.417, "cx": 816.267,
+                "cy": 491.507, "lidar_beams": "hdl32", "lidar_azimuth_step_deg": 1.0 / 3.0,
+                "lidar_height": 1.84, "cam_offset_m": (0.76, 0.0, -0.33)}
+        base.update(overrides)
+        return cls(**base)
+
+    def with_image_size(self, width: int, height: int) -> "SyntheticConfig":
+        """Return the same scene/LiDAR settings with the image resized to width×height.
+
+        K is scaled to match.
+        """
+        K = scale_K(self.camera_matrix(), width / self.width, height / self.height)
+        return dataclasses.replace(self, width=int(width), height=int(height),
+                                   fx=float(K[0, 0]), fy=float(K[1, 1]),
+                                   cx=float(K[0, 2]), cy=float(K[1, 2]))
+
+    # ---- derived
+    def camera_matrix(self) -> np.ndarray:
+        cx = self.width / 2.0 if self.cx is None else self.cx
+        cy = self.height / 2.0 if self.cy is None else self.cy
+        return np.array([[self.fx, 0.0, cx], [0.0, self.fy, cy], [0.0, 0.0, 1.0]])
+
+    def beam_elevations_deg(self) -> np.ndarray:
+        """Beam elevations in degrees, ascending."""
+        if self.lidar_elevations_deg is not None:
+            return np.sort(np.asarray(self.lidar_elevations_deg, dtype=np.float64))
+        if self.lidar_beams not in BEAM_PRESETS:
+            raise ValueError(f"unknown lidar_beams {self.lidar_beams!r}; "
+                             f"use {sorted(BEAM_PRESETS)}")
+        return np.array(BEAM_PRESETS[self.lidar_beams], dtype=np.float64)
+
+    @property
+    def n_azimuth(self) -> int:
+        return max(1, int(round(360.0 / self.lidar_azimuth_step_deg)))
