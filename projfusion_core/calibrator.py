@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import contextlib
-import copy
 from dataclasses import dataclass, field
 from pathlib import Path
 import time
@@ -10,17 +9,14 @@ from typing import Sequence
 
 import numpy as np
 import torch
-from torch import nn
 
 from .data.dataset import select_model_points
 from .data.preprocessing import resize_image, scale_K
 from .geometry import se3_exp
 from .hardware import resolve_precision
-from .models.heads import MLPHead
+from .models.inference import cast_for_inference, inference_modules, PARTS
 from .models.projfusion import EncoderCache, ProjFusion
 
-#: the parts of the network a reduced precision can apply to
-PARTS = ("image_encoder", "point_encoder", "step")
 #: precision name → (autocast dtype or None, the parts that run in it; the rest run float32).
 #: "bf16" reduces only the image encoder: with the shipped model, the point encoder and the
 #: refinement step in bf16 moved results by ~0.4 cm each (point tokens and the aggregation's
@@ -114,51 +110,13 @@ def set_numpy_blas_threads(n: int) -> int | None:
     return previous
 
 
-def cast_for_inference(model: nn.Module, dtype: torch.dtype,
-                       parts: Sequence[str] = PARTS) -> nn.Module:
-    """Return a copy of ``model`` for reduced-precision inference.
-
-    Its matrix-product weights (``nn.Linear``/``nn.Conv*`` weights and biases, attention
-    ``in_proj_*``) in ``parts`` (of :data:`PARTS`; "step" = everything outside the two encoders)
-    are stored in ``dtype``.
-
-    Under autocast these weights are then used as they are instead of being converted on every
-    call (those conversions were the largest cost of bf16 autocast inference). Norms, the
-    position tables, the attention gains and the MLP heads (which produce ξ) stay float32;
-    the geometry (projection, harmonic embedding, the embedding part of the key projection and
-    the attention itself) runs in float32 regardless (see the model modules). State-dict key
-    names are unchanged; only the dtypes of those tensors differ. ``model`` is not modified.
-    """
-    unknown = set(parts) - set(PARTS)
-    if unknown:
-        raise ValueError(f"cast_for_inference: unknown parts {sorted(unknown)}; "
-                         f"expected some of {PARTS}")
-    out = copy.deepcopy(model)
-    keep = {id(p) for m in out.modules() if isinstance(m, MLPHead) for p in m.parameters()}
-    encoders = {"image_encoder": out.image_encoder, "point_encoder": out.point_encoder}
-    for name, module in encoders.items():
-        if name not in parts:
-            keep |= {id(p) for p in module.parameters()}
-    if "step" not in parts:
-        inside = {id(p) for module in encoders.values() for p in module.parameters()}
-        keep |= {id(p) for p in out.parameters() if id(p) not in inside}
-    for m in out.modules():
-        if isinstance(m, (nn.Linear, nn.Conv1d, nn.Conv2d, nn.Conv3d)):
-            names = ("weight", "bias")
-        else:
-            names = ("in_proj_weight", "in_proj_bias")
-        for name in names:
-            p = getattr(m, name, None)
-            if isinstance(p, nn.Parameter) and p.is_floating_point() and id(p) not in keep:
-                p.data = p.data.to(dtype)
-    return out
-
-
 class Calibrator:
     """Runs a ``ProjFusion`` model on frames: preprocessing, encoders once, refinement steps.
 
     Args:
-        model: the network (set to eval mode here).
+        model: the network (set to eval mode here; its modules become their inference classes,
+            :func:`~projfusion_core.models.inference.inference_modules`, which compute as the
+            training ones in training mode).
         device: "cpu", "cuda", "cuda:1", ….
         precision: a key of :data:`PRECISIONS`: "fp32"; "bf16" (autocast on the image encoder
             only, results as fp32's); "bf16-all" or "fp16" (autocast on all parts); or "auto":
@@ -169,7 +127,7 @@ class Calibrator:
         seed: seed of the point sub-sampling, so that a frame always gives the same result.
         cast_weights: for a reduced precision, run a copy of the model whose matrix-product
             weights in the reduced parts are stored in that precision (see
-            :func:`cast_for_inference`; ``model`` itself is left alone) instead of converting
+            :func:`cast_for_inference`; ``model``'s weights are left alone) instead of converting
             them on every call; False = plain autocast.
         numpy_blas_threads: threads of numpy's OpenBLAS, set process-wide when the calibrator
             is made (see :func:`set_numpy_blas_threads`); None leaves them alone.
@@ -185,7 +143,7 @@ class Calibrator:
         if numpy_blas_threads is not None:
             set_numpy_blas_threads(numpy_blas_threads)
         self.device = torch.device(device)
-        model = model.to(self.device).eval()
+        model = inference_modules(model.to(self.device).eval())
         dtype, parts = PRECISIONS[precision]
         if dtype is not None and cast_weights:
             model = cast_for_inference(model, dtype, parts).eval()

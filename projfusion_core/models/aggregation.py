@@ -23,8 +23,7 @@ def _fold_conv_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> tuple[torch.Tensor, to
 class BasicBlock(nn.Module):
     """3×3 conv–BN–SiLU–3×3 conv–BN plus a 1×1 conv–BN shortcut (always, as the reference), SiLU.
 
-    In eval mode without autograd the BatchNorms are folded into the convolutions (weights
-    cached until a parameter or statistic changes), which removes three normalisation passes.
+    Inference uses :class:`InferenceBasicBlock` (BatchNorms folded).
     """
 
     def __init__(self, in_channels: int, out_channels: int) -> None:
@@ -36,6 +35,21 @@ class BasicBlock(nn.Module):
         self.shortcut = nn.Sequential(nn.Conv2d(in_channels, out_channels, 1, bias=False),
                                       nn.BatchNorm2d(out_channels))
         self.act = nn.SiLU()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = self.act(self.bn1(self.conv1(x)))
+        y = self.bn2(self.conv2(y))
+        return self.act(y + self.shortcut(x))
+
+
+class InferenceBasicBlock(BasicBlock):
+    """:class:`BasicBlock` for inference (``models.inference``), same parameters and state dict.
+
+    In eval mode without autograd (``fast.active``): the BatchNorms folded into the
+    convolutions (:meth:`folded`; weights cached until a parameter or statistic changes, which
+    removes three normalisation passes), oneDNN pre-packed bf16 weights, Winograd for wide
+    float32 3×3 ones, the SiLU fused. Otherwise :class:`BasicBlock`'s computation.
+    """
 
     def _pairs(self):
         return ((self.conv1, self.bn1), (self.conv2, self.bn2),
@@ -67,9 +81,7 @@ class BasicBlock(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not fast.active(self):
-            y = self.act(self.bn1(self.conv1(x)))
-            y = self.bn2(self.conv2(y))
-            return self.act(y + self.shortcut(x))
+            return super().forward(x)
         (w1, b1, p1, u1), (w2, b2, p2, u2), (ws, bs, ps, _) = self.folded(x)
         y = fast.conv2d(x, w1, p1, b1, 1, silu=True, winograd=u1)
         y = fast.conv2d(y, w2, p2, b2, 1, winograd=u2)

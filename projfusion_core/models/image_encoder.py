@@ -168,18 +168,21 @@ class Block(nn.Module):
         self.ls2 = LayerScale(dim, init_values)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if fast.active(self) and self.attn.qkv.weight.dtype == torch.bfloat16:
-            return self._forward_inference(x)
         x = x + self.ls1(self.attn(self.norm1(x)))
         return x + self.ls2(self.mlp(self.norm2(x)))
 
-    def _forward_inference(self, x: torch.Tensor) -> torch.Tensor:
-        """Run the same block without autograd for bf16 weights.
 
-        LayerScales folded into attn.proj / mlp.fc2, the bias and the GELU fused into oneDNN's
-        packed products (``fast.linear``).
-        (fp32 keeps the plain path: no faster there, and it stays bit-identical.)
-        """
+class InferenceBlock(Block):
+    """:class:`Block` for inference (``models.inference``), same parameters and state dict.
+
+    With bf16 weights in eval mode without autograd (``fast.active``): the LayerScales folded
+    into attn.proj / mlp.fc2, the bias and the GELU fused into oneDNN's packed products
+    (``fast.linear``). Otherwise, fp32 included (no faster there), :class:`Block`'s computation.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not (fast.active(self) and self.attn.qkv.weight.dtype == torch.bfloat16):
+            return super().forward(x)
         a, m = self.attn, self.mlp
         B, N, C = x.shape
         qkv = fast.linear(self.norm1(x), a, "qkv", a.qkv.weight, a.qkv.bias)

@@ -324,37 +324,42 @@ class MiniPointNet(nn.Module):
     def forward(self, neighborhood: torch.Tensor) -> torch.Tensor:
         B, G, k, _ = neighborhood.shape
         x = neighborhood.reshape(B * G * k, 3)
-        if self.training:
-            f = self.conv2(F.relu(self.bn1(self.conv1(x))))
-            f = f.view(B * G, k, 256)
-            g = f.amax(dim=1)  # (BG, 256)
-            w_g, w_f = self.conv3.weight[:, :256], self.conv3.weight[:, 256:]
-            y = F.linear(f, w_f) + F.linear(g, w_g, self.conv3.bias).unsqueeze(1)  # (BG, k, 512)
-            y = F.relu(self.bn2(y.view(B * G * k, 512)))
-            y = self.conv4(y).view(B * G, k, self.out_dim).amax(dim=1)
-            return y.view(B, G, self.out_dim)
-        if fast.active(self) and self.conv2.weight.dtype == torch.bfloat16:
+        f = self.conv2(F.relu(self.bn1(self.conv1(x))))
+        f = f.view(B * G, k, 256)
+        g = f.amax(dim=1)  # (BG, 256)
+        w_g, w_f = self.conv3.weight[:, :256], self.conv3.weight[:, 256:]
+        y = F.linear(f, w_f) + F.linear(g, w_g, self.conv3.bias).unsqueeze(1)  # (BG, k, 512)
+        y = F.relu(self.bn2(y.view(B * G * k, 512)))
+        y = self.conv4(y).view(B * G, k, self.out_dim).amax(dim=1)
+        return y.view(B, G, self.out_dim)
+
+
+class InferenceMiniPointNet(MiniPointNet):
+    """:class:`MiniPointNet` for inference (``models.inference``), same parameters and state dict.
+
+    In eval mode without autograd (``fast.active``): bn1 and bn2 (running statistics) folded
+    into conv1 and conv3 (bn2's fold moves the tokens by ~2e-6 and saves a pass over the
+    (B·G·k, 512) activations), conv3 as one GEMM on the per-point half plus the per-group global
+    half, conv4's bias added after the max (exact: rounding is monotonic); with bf16 weights,
+    oneDNN packed products with the ReLUs fused. Otherwise :class:`MiniPointNet`'s computation.
+    """
+
+    def forward(self, neighborhood: torch.Tensor) -> torch.Tensor:
+        if not fast.active(self):
+            return super().forward(neighborhood)
+        B, G, k, _ = neighborhood.shape
+        x = neighborhood.reshape(B * G * k, 3)
+        if self.conv2.weight.dtype == torch.bfloat16:
             return self._forward_bf16(x, B, G, k)
-        # Eval: bn1 and bn2 (running statistics) folded into conv1 and conv3 (bn2's fold moves
-        # the tokens by ~2e-6, and saves a pass over the (B·G·k, 512) activations); conv3 as
-        # one GEMM on the per-point half plus the per-group global half; conv4's bias added
-        # after the max (exact: rounding is monotonic).
-        folded = fast.active(self)
-        w1, b1, w3f, w3g, b3 = self._folded_fp32() if folded else self._folded_plain()
+        w1, b1, w3f, w3g, b3 = self._folded_fp32()
         f = self.conv2(F.linear(x, w1, b1).relu_()).view(B * G, k, 256)
         g = f.amax(dim=1)
         # (A batched GEMM against the expanded weight materialised a (BG, 256, 512) copy of it.)
         y = F.linear(f, w3f).add_(F.linear(g, w3g, b3).unsqueeze(1)).view(B * G * k, 512)
-        y = (y if folded else self.bn2(y)).relu_()
+        y = y.relu_()
         y = (F.linear(y, self.conv4.weight).view(B * G, k, self.out_dim).amax(dim=1)
              + self.conv4.bias)
         return y.view(B, G, self.out_dim)
-
-    def _folded_plain(self) -> tuple:
-        """(w1, b1, conv3's per-point and global halves, conv3's bias): bn1 folded only."""
-        w1, b1 = _fold_bn(self.conv1, self.bn1)
-        w3 = self.conv3.weight
-        return w1, b1, w3[:, 256:], w3[:, :256], self.conv3.bias
 
     def _fold_norms(self) -> tuple:
         """Fold the BatchNorms: the eval fast paths' weights.
@@ -513,13 +518,21 @@ class GPTBlock(nn.Module):
 
     def forward(self, h: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
         x = self.ln_1(h + pos)
-        if fast.active(self) and self.attn.in_proj_weight.dtype == torch.bfloat16:
-            return self._forward_bf16(x)
         x = x + self.attn(x)
         return x + self.mlp(self.ln_2(x))
 
-    def _forward_bf16(self, x: torch.Tensor) -> torch.Tensor:
-        """Eval with bf16 weights (no autograd): packed products, bias and GELU fused."""
+
+class InferenceGPTBlock(GPTBlock):
+    """:class:`GPTBlock` for inference (``models.inference``), same parameters and state dict.
+
+    With bf16 weights in eval mode without autograd (``fast.active``): packed products, bias and
+    GELU fused. Otherwise :class:`GPTBlock`'s computation.
+    """
+
+    def forward(self, h: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+        if not (fast.active(self) and self.attn.in_proj_weight.dtype == torch.bfloat16):
+            return super().forward(h, pos)
+        x = self.ln_1(h + pos)
         a, fc1, fc2 = self.attn, self.mlp[0], self.mlp[2]
         B, L, C = x.shape
         qkv = fast.linear(x, a, "in_proj", a.in_proj_weight, a.in_proj_bias)
