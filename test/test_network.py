@@ -12,7 +12,7 @@ import torch
 from projfusion_core.calibrator import Calibrator
 from projfusion_core.config import load_model_config, ModelConfig
 from projfusion_core.geometry import se3_exp
-from projfusion_core.models.alignment import (CoordinateAlignment, HarmonicEmbedding,
+from projfusion_core.models.projection import (CoordinateAlignment, HarmonicEmbedding,
                                               patch_grid_coordinates)
 from projfusion_core.models.projfusion import ProjFusion
 

@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from .aggregation import Aggregation
-from .alignment import CoordinateAlignment, HarmonicEmbedding, patch_grid_coordinates
+from .projection import CoordinateAlignment, HarmonicEmbedding, patch_grid_coordinates
 from .cross_attention import ExtrinsicCrossAttention
 from .fast import version_of
 from .heads import MLPHead
