@@ -283,58 +283,50 @@ def euler_xyz_from_matrix(R: Tensor) -> Tensor:
     return torch.stack((a, b, c), -1)
 
 
-def quaternion_from_matrix(R: Tensor) -> Tensor:
-    """Return the unit quaternion ``(x, y, z, w)`` (..., 4), ``w ≥ 0``, of a rotation (..., 3, 3).
+def quaternion_from_matrix_np(R: np.ndarray) -> np.ndarray:
+    """Return the unit quaternion ``(x, y, z, w)`` (..., 4), ``w ≥ 0``, of rotations (..., 3, 3).
 
-    Shepperd's method: of the four algebraically equivalent formulas, each sample uses the one with
-    the largest pivot, so the result is accurate for every rotation.
+    Shepperd's method: of the four algebraically equivalent formulas, each rotation uses the one
+    with the largest pivot, so the result is accurate for every rotation. numpy float64.
     """
-    r = R
+    r = np.asarray(R, dtype=np.float64)[..., :3, :3]
     m00, m11, m22 = r[..., 0, 0], r[..., 1, 1], r[..., 2, 2]
-    tr = m00 + m11 + m22
     # candidate k uses pivot 4·q_k² (q ordered x, y, z, w)
-    piv = torch.stack((1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22, 1 + tr), -1)
+    piv = np.stack((1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22,
+                    1 + m00 + m11 + m22), -1)
     d21 = r[..., 2, 1] - r[..., 1, 2]
     d02 = r[..., 0, 2] - r[..., 2, 0]
     d10 = r[..., 1, 0] - r[..., 0, 1]
     s01 = r[..., 0, 1] + r[..., 1, 0]
     s02 = r[..., 0, 2] + r[..., 2, 0]
     s12 = r[..., 1, 2] + r[..., 2, 1]
-    cands = torch.stack(
-        (
-            torch.stack((piv[..., 0], s01, s02, d21), -1),
-            torch.stack((s01, piv[..., 1], s12, d02), -1),
-            torch.stack((s02, s12, piv[..., 2], d10), -1),
-            torch.stack((d21, d02, d10, piv[..., 3]), -1),
-        ),
-        -2,
-    )  # (..., 4 candidates, 4 components), candidate k = 4·q_k·q
+    cands = np.stack((np.stack((piv[..., 0], s01, s02, d21), -1),
+                      np.stack((s01, piv[..., 1], s12, d02), -1),
+                      np.stack((s02, s12, piv[..., 2], d10), -1),
+                      np.stack((d21, d02, d10, piv[..., 3]), -1)), -2)  # candidate k = 4·q_k·q
     k = piv.argmax(-1)
-    q = torch.gather(cands, -2, k[..., None, None].expand(*k.shape, 1, 4)).squeeze(-2)
-    q = q / torch.sqrt((q * q).sum(-1, keepdim=True).clamp_min(torch.finfo(R.dtype).tiny))
-    return torch.where(q[..., 3:] < 0, -q, q)
+    q = np.take_along_axis(cands, k[..., None, None], -2)[..., 0, :]
+    q = q / np.sqrt(np.maximum((q * q).sum(-1, keepdims=True), np.finfo(np.float64).tiny))
+    return np.where(q[..., 3:] < 0, -q, q)
 
 
-def matrix_from_quaternion(q: Tensor) -> Tensor:
-    """Rotation matrix (..., 3, 3) of a quaternion ``(x, y, z, w)`` (..., 4).
+def matrix_from_quaternion_np(q: np.ndarray) -> np.ndarray:
+    """Rotation matrix (..., 3, 3) of quaternions ``(x, y, z, w)`` (..., 4), normalised first.
 
-    ``q`` is normalised first. Raises ``ValueError`` if any quaternion has zero (or non-finite)
-    norm.
+    numpy float64. Raises ``ValueError`` unless every quaternion has 4 finite components and a
+    norm above 1e-12.
     """
-    n2 = (q * q).sum(-1, keepdim=True)
-    bad = ~torch.isfinite(n2) | (n2 == 0)
-    if bool(bad.any()):
-        raise ValueError("matrix_from_quaternion: quaternion with zero or non-finite norm")
-    q = q / torch.sqrt(n2)
-    x, y, z, w = q.unbind(-1)
-    return torch.stack(
-        (
-            torch.stack((1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)), -1),
-            torch.stack((2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)), -1),
-            torch.stack((2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)), -1),
-        ),
-        -2,
-    )
+    q = np.asarray(q, dtype=np.float64)
+    if q.shape[-1:] != (4,) or not np.all(np.isfinite(q)):
+        raise ValueError(f"quaternion: expected 4 finite values (x, y, z, w), got {q.tolist()}")
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    if np.any(n < 1e-12):
+        raise ValueError("quaternion has zero norm; expected a unit quaternion (x, y, z, w)")
+    x, y, z, w = np.moveaxis(q / n, -1, 0)
+    rows = ((1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)),
+            (2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)),
+            (2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)))
+    return np.stack([np.stack(row, -1) for row in rows], -2)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -453,8 +445,6 @@ se3_exp_np = _np_wrap(se3_exp)
 se3_log_np = _np_wrap(se3_log)
 euler_xyz_from_matrix_np = _np_wrap(euler_xyz_from_matrix)
 matrix_from_euler_xyz_np = _np_wrap(matrix_from_euler_xyz)
-quaternion_from_matrix_np = _np_wrap(quaternion_from_matrix)
-matrix_from_quaternion_np = _np_wrap(matrix_from_quaternion)
 
 
 def project_points_np(points_cam: np.ndarray, K: np.ndarray,

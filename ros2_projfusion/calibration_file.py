@@ -26,7 +26,9 @@ from typing import Any
 
 import numpy as np
 
-from .conversions import matrix_from_quaternion, matrix_to_transform_fields
+from projfusion_core.geometry import matrix_from_quaternion_np
+
+from .conversions import matrix_to_transform_fields
 
 __all__ = ["CALIBRATION_FILE_VERSION", "write_calibration", "read_calibration", "urdf_origin",
            "calibration_dict"]
@@ -120,7 +122,7 @@ def read_calibration(path: str | Path) -> np.ndarray:
             raise ValueError(f"calibration file {path}: 'rotation_xyzw' {list(q)} is not a "
                              "unit quaternion")
         T_q = np.eye(4)
-        T_q[:3, :3] = matrix_from_quaternion(q)
+        T_q[:3, :3] = matrix_from_quaternion_np(q)
         T_q[:3, 3] = t
     if "matrix" not in data:
         if T_q is None:

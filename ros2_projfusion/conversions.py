@@ -21,6 +21,8 @@ import threading
 
 import numpy as np
 
+from projfusion_core.geometry import matrix_from_quaternion_np, quaternion_from_matrix_np
+
 __all__ = [
     "INT8", "UINT8", "INT16", "UINT16", "INT32", "UINT32", "FLOAT32", "FLOAT64",
     "CameraIntrinsics", "Rectifier",
@@ -28,7 +30,6 @@ __all__ = [
     "camera_info_to_intrinsics", "intrinsics_problem", "FOCAL_RANGE_WIDTHS",
     "pointcloud2_to_xyzi", "xyzi_to_pointcloud2_fields", "make_pointcloud2_dict",
     "transform_to_matrix", "matrix_to_transform_fields",
-    "matrix_from_quaternion", "quaternion_from_matrix",
     "stamp_to_ns", "stamp_from_ns",
 ]
 
@@ -672,47 +673,6 @@ def make_pointcloud2_dict(points, frame_id: str = "", stamp=0) -> dict:
 # --------------------------------------------------------------------------- #
 # transforms
 # --------------------------------------------------------------------------- #
-def matrix_from_quaternion(q) -> np.ndarray:
-    """3×3 rotation matrix of the quaternion ``q = (x, y, z, w)`` (normalised here)."""
-    q = np.asarray(q, dtype=np.float64).reshape(-1)
-    if q.size != 4 or not np.all(np.isfinite(q)):
-        raise ValueError(f"quaternion: expected 4 finite values (x, y, z, w), got {q}")
-    n = float(np.linalg.norm(q))
-    if n < 1e-12:
-        raise ValueError("quaternion has zero norm; expected a unit quaternion (x, y, z, w)")
-    x, y, z, w = q / n
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-
-
-def quaternion_from_matrix(R) -> np.ndarray:
-    """Return the unit quaternion (x, y, z, w), w >= 0, of a 3×3 rotation matrix.
-
-    By Shepperd's method.
-    """
-    R = np.asarray(R, dtype=np.float64)[:3, :3]
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
-    diag = (R[0, 0], R[1, 1], R[2, 2])
-    if tr >= max(diag):
-        s = 2.0 * np.sqrt(max(1.0 + tr, 0.0))
-        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, s / 4]
-    elif diag[0] >= diag[1] and diag[0] >= diag[2]:
-        s = 2.0 * np.sqrt(max(1.0 + R[0, 0] - R[1, 1] - R[2, 2], 0.0))
-        q = [s / 4, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s, (R[2, 1] - R[1, 2]) / s]
-    elif diag[1] >= diag[2]:
-        s = 2.0 * np.sqrt(max(1.0 - R[0, 0] + R[1, 1] - R[2, 2], 0.0))
-        q = [(R[0, 1] + R[1, 0]) / s, s / 4, (R[1, 2] + R[2, 1]) / s, (R[0, 2] - R[2, 0]) / s]
-    else:
-        s = 2.0 * np.sqrt(max(1.0 - R[0, 0] - R[1, 1] + R[2, 2], 0.0))
-        q = [(R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, s / 4, (R[1, 0] - R[0, 1]) / s]
-    q = np.asarray(q, dtype=np.float64)
-    q /= np.linalg.norm(q)
-    return -q if q[3] < 0 else q
-
-
 def transform_to_matrix(msg) -> np.ndarray:
     """4×4 float64 homogeneous matrix of a ``TransformStamped`` or ``Transform``.
 
@@ -735,7 +695,7 @@ def transform_to_matrix(msg) -> np.ndarray:
         raise ValueError("Transform.rotation quaternion has zero norm; expected a unit "
                          "quaternion (x, y, z, w)")
     T = np.eye(4)
-    T[:3, :3] = matrix_from_quaternion(quat)
+    T[:3, :3] = matrix_from_quaternion_np(quat)
     T[:3, 3] = trans
     return T
 
@@ -759,4 +719,4 @@ def matrix_to_transform_fields(T) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError("transform matrix rotation block is not a proper rotation matrix")
     u, _, vt = np.linalg.svd(R)
     R = u @ vt
-    return M[:3, 3].copy(), quaternion_from_matrix(R)
+    return M[:3, 3].copy(), quaternion_from_matrix_np(R)

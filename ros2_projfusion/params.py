@@ -24,6 +24,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from projfusion_core.geometry import matrix_from_quaternion_np
+
 __all__ = ["NODE_NAME", "ParamSpec", "PARAM_SPECS", "RUNTIME_PARAMS", "CAMERA_PARAMS",
            "PipelineParams", "camera_params", "pose_matrix", "load_params_file",
            "load_camera_params_file", "DEFAULT_INITIAL_EXTRINSIC"]
@@ -562,11 +564,8 @@ def pose_matrix(name: str, values: list[float], alternative: str = "") -> np.nda
     n = float(np.linalg.norm(q))
     if n < 1e-9:
         raise ValueError(f"parameter {name!r}: the quaternion qx qy qz qw has zero norm")
-    x, y, z, w = q / n
     T = np.eye(4)
-    T[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                 [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                 [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
+    T[:3, :3] = matrix_from_quaternion_np(q)
     T[:3, 3] = v[:3]
     return T
 

@@ -478,11 +478,11 @@ def message_finite(msg: Any) -> bool:
 
 def transform_error(msg: Any, T_gt: np.ndarray) -> tuple[float, float]:
     """(rotation error in degrees, translation error in metres) of a TransformStamped."""
-    from ros2_projfusion.conversions import matrix_from_quaternion
+    from projfusion_core.geometry import matrix_from_quaternion_np
 
     t, q = msg.transform.translation, msg.transform.rotation
     T = np.eye(4)
-    T[:3, :3] = matrix_from_quaternion([q.x, q.y, q.z, q.w])
+    T[:3, :3] = matrix_from_quaternion_np([q.x, q.y, q.z, q.w])
     T[:3, 3] = [t.x, t.y, t.z]
     E = T @ np.linalg.inv(T_gt)
     c = float(np.clip((np.trace(E[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))

@@ -233,18 +233,23 @@ def test_quaternion_round_trip_and_normalisation():
     w = torch.randn(500, 3, generator=gen, dtype=torch.float64)
     w = (w / w.norm(dim=-1, keepdim=True)
          * torch.rand(500, 1, generator=gen, dtype=torch.float64) * math.pi)
-    R = g.so3_exp(w)
-    q = g.quaternion_from_matrix(R)
+    R = g.so3_exp(w).numpy()
+    q = g.quaternion_from_matrix_np(R)
     assert (q[:, 3] >= 0).all()
-    assert torch.allclose(q.norm(dim=-1), torch.ones(500, dtype=torch.float64), atol=1e-15)
+    np.testing.assert_allclose(np.linalg.norm(q, axis=-1), 1.0, atol=1e-15)
     # independent: q = (sin(θ/2) n, cos(θ/2))
-    th = w.norm(dim=-1, keepdim=True)
-    q_expected = torch.cat([torch.sin(th / 2) * w / th, torch.cos(th / 2)], -1)
-    assert torch.allclose(q, q_expected, atol=1e-14)
-    assert torch.allclose(g.matrix_from_quaternion(q), R, atol=1e-14)
-    assert torch.allclose(g.matrix_from_quaternion(-3.0 * q), R, atol=1e-14)
-    with pytest.raises(ValueError):
-        g.matrix_from_quaternion(torch.zeros(4))
+    wn = w.numpy()
+    th = np.linalg.norm(wn, axis=-1, keepdims=True)
+    q_expected = np.concatenate([np.sin(th / 2) * wn / th, np.cos(th / 2)], -1)
+    np.testing.assert_allclose(q, q_expected, atol=1e-14)
+    np.testing.assert_allclose(g.matrix_from_quaternion_np(q), R, atol=1e-14)
+    np.testing.assert_allclose(g.matrix_from_quaternion_np(-3.0 * q), R, atol=1e-14)
+    # one at a time as in a batch
+    np.testing.assert_allclose(g.quaternion_from_matrix_np(R[7]), q[7], atol=0)
+    with pytest.raises(ValueError, match="zero norm"):
+        g.matrix_from_quaternion_np(np.zeros(4))
+    with pytest.raises(ValueError, match="4 finite"):
+        g.matrix_from_quaternion_np([0.0, 0.0, np.nan, 1.0])
     with pytest.raises(ValueError):
         g.matrix_from_quaternion_np(np.array([[0, 0, 0, 1.0], [0, 0, 0, 0]]))
 

@@ -69,7 +69,7 @@ def is_rigid(T) -> bool:
 
 
 def mat_to_quat(R) -> list[float]:
-    """[w, x, y, z] of a rotation matrix (test-side inverse of quaternion_to_matrix)."""
+    """[w, x, y, z] of a rotation matrix (test-side inverse of nuScenes' rotation records)."""
     R = np.asarray(R, dtype=np.float64)
     tr = np.trace(R)
     if tr > 0:

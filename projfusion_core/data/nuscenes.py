@@ -20,11 +20,11 @@ from pathlib import Path
 import numpy as np
 
 from .frame import Frame
+from ..geometry import matrix_from_quaternion_np
 
 __all__ = [
     "CAMERAS",
     "read_nuscenes_bin",
-    "quaternion_to_matrix",
     "pose_matrix",
     "NuScenesSample",
     "NuScenesDevkit",
@@ -51,20 +51,11 @@ def _xyzi(raw: np.ndarray) -> np.ndarray:
     return pts
 
 
-def quaternion_to_matrix(q) -> np.ndarray:
-    """3×3 rotation of a unit quaternion given as ``[w, x, y, z]`` (nuScenes' order)."""
-    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
-
-
 def pose_matrix(translation, rotation) -> np.ndarray:
     """4×4 transform from a nuScenes record's ``translation`` and ``rotation`` (w, x, y, z)."""
     T = np.eye(4)
-    T[:3, :3] = quaternion_to_matrix(rotation)
+    w, x, y, z = np.asarray(rotation, dtype=np.float64)
+    T[:3, :3] = matrix_from_quaternion_np([x, y, z, w])
     T[:3, 3] = np.asarray(translation, dtype=np.float64)
     return T
 
