@@ -23,7 +23,8 @@ from typing import Sequence
 
 import numpy as np
 
-from .synthetic import rig_extrinsic, rotvec_to_matrix, SyntheticConfig
+from .synthetic import rig_extrinsic, SyntheticConfig
+from ..geometry import so3_exp_np
 
 __all__ = ["random_camera", "random_rig", "offset_rig", "random_rigid_motion",
            "move_lidar_frame"]
@@ -108,7 +109,7 @@ def random_rigid_motion(rng: np.random.Generator, max_deg: float, max_m: float) 
     direction = rng.normal(size=3)
     length = rng.uniform(0.0, float(max_m))
     M = np.eye(4)
-    M[:3, :3] = rotvec_to_matrix(axis / np.linalg.norm(axis) * angle)
+    M[:3, :3] = so3_exp_np(axis / np.linalg.norm(axis) * angle)
     M[:3, 3] = direction / np.linalg.norm(direction) * length
     return M
 

@@ -36,15 +36,15 @@ Public API: ``SyntheticConfig`` (+ ``.kitti()``, ``.nuscenes()``, ``.with_image_
 material codes ``MAT_*`` and ``MATERIAL_NAMES``.
 
 Layout: ``config`` (``SyntheticConfig``, ``BEAM_PRESETS``), ``materials`` (``MAT_*``,
-``MATERIAL_NAMES``, per-material LiDAR dropout), ``extrinsic`` (rotation vectors,
-``nominal_extrinsic``, ``rig_extrinsic``), ``noise`` (hash and value noise of the surface
+``MATERIAL_NAMES``, per-material LiDAR dropout), ``extrinsic``
+(``nominal_extrinsic``, ``rig_extrinsic``), ``noise`` (hash and value noise of the surface
 patterns), ``raycast`` (primitive intersection kernels, the ray grid), ``shading`` (the surface
 shaders), ``scene`` (``StreetScene``, ``SyntheticWorld``, ``generate_frame``).
 """
 from __future__ import annotations
 
 from .config import BEAM_PRESETS, SyntheticConfig
-from .extrinsic import matrix_to_rotvec, nominal_extrinsic, rig_extrinsic, rotvec_to_matrix
+from .extrinsic import nominal_extrinsic, rig_extrinsic
 from .materials import (MAT_CAR, MAT_CAR_GLASS, MAT_CAR_LIGHT, MAT_FACADE, MAT_FOLIAGE,
                         MAT_MARKING, MAT_NONE, MAT_POLE, MAT_ROAD, MAT_ROOF, MAT_SIDEWALK,
                         MAT_SIGN, MAT_TRUNK, MAT_VERGE, MAT_WINDOW, MATERIAL_NAMES)
@@ -52,7 +52,7 @@ from .scene import generate_frame, StreetScene, SyntheticWorld
 
 __all__ = [
     "SyntheticConfig", "SyntheticWorld", "StreetScene", "generate_frame", "rig_extrinsic",
-    "nominal_extrinsic", "rotvec_to_matrix", "matrix_to_rotvec",
+    "nominal_extrinsic",
     "BEAM_PRESETS", "MATERIAL_NAMES",
     "MAT_NONE", "MAT_ROAD", "MAT_MARKING", "MAT_VERGE", "MAT_SIDEWALK", "MAT_FACADE",
     "MAT_WINDOW", "MAT_CAR", "MAT_CAR_GLASS", "MAT_POLE", "MAT_TRUNK", "MAT_FOLIAGE",

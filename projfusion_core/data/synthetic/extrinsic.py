@@ -1,4 +1,4 @@
-"""The LiDAR → camera mount: rotation-vector helpers, the nominal extrinsic, drawn rigs.
+"""The LiDAR → camera mount: the nominal extrinsic and drawn rigs.
 
 ``nominal_extrinsic`` is the axis swap LiDAR (x fwd, y left, z up) → camera optical frame with
 the camera at an offset; ``rig_extrinsic`` draws a rig away from it; ``_rot_z`` is the yaw of the
@@ -11,29 +11,10 @@ import math
 import numpy as np
 
 from .config import SyntheticConfig
+from ...geometry import so3_exp_np
 
 # ----------------------------------------------------------------------------- geometry helpers
 _R_OPTICAL_FROM_LIDAR = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
-
-
-def rotvec_to_matrix(rv) -> np.ndarray:
-    rv = np.asarray(rv, dtype=np.float64)
-    th = float(np.linalg.norm(rv))
-    if th < 1e-15:
-        return np.eye(3)
-    k = rv / th
-    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + math.sin(th) * Kx + (1.0 - math.cos(th)) * (Kx @ Kx)
-
-
-def matrix_to_rotvec(R) -> np.ndarray:
-    R = np.asarray(R, dtype=np.float64)
-    c = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
-    th = math.acos(c)
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    if th < 1e-7:
-        return w / 2.0
-    return w * (th / (2.0 * math.sin(th)))
 
 
 def nominal_extrinsic(cam_offset_m=(0.27, 0.0, -0.08)) -> np.ndarray:
@@ -67,9 +48,9 @@ def rig_extrinsic(rng: np.random.Generator, config: SyntheticConfig | None = Non
     axis = rng.normal(size=3)
     direction = rng.normal(size=3)
     T_off = np.eye(4)
-    T_off[:3, :3] = rotvec_to_matrix(axis / np.linalg.norm(axis) * math.radians(offset_deg))
+    T_off[:3, :3] = so3_exp_np(axis / np.linalg.norm(axis) * math.radians(offset_deg))
     T_off[:3, 3] = direction / np.linalg.norm(direction) * float(offset_m)
     J = np.eye(4)
-    J[:3, :3] = rotvec_to_matrix(rng.uniform(-1.0, 1.0, 3) * math.radians(cfg.rot_jitter_deg))
+    J[:3, :3] = so3_exp_np(rng.uniform(-1.0, 1.0, 3) * math.radians(cfg.rot_jitter_deg))
     J[:3, 3] = rng.uniform(-1.0, 1.0, 3) * cfg.trans_jitter_m
     return J @ T_off @ nominal_extrinsic(cfg.cam_offset_m)

@@ -13,12 +13,13 @@ import math
 import numpy as np
 
 from .config import SyntheticConfig
-from .extrinsic import _rot_z, matrix_to_rotvec, nominal_extrinsic, rotvec_to_matrix
+from .extrinsic import _rot_z, nominal_extrinsic
 from .materials import _MAT_DROPOUT, MAT_ROAD, MATERIAL_NAMES
 from .raycast import _K_BOX, _K_CYL, _K_ELL, _RayGrid
 from .shading import (_C_BUILDING, _C_CABIN, _C_CAR, _C_CROWN, _C_HEDGE, _C_POLE, _C_SIDEWALK,
                       _C_SIGN, _C_TRUNK, _SHADERS)
 from ..frame import Frame
+from ...geometry import so3_exp_np, so3_log_np
 
 _EDGES = np.array([(a, a | bit) for a in range(8) for bit in (1, 2, 4) if not a & bit])
 
@@ -42,11 +43,11 @@ class StreetScene:
         rv = rng.uniform(-1.0, 1.0, 3) * math.radians(cfg.rot_jitter_deg)
         dt = rng.uniform(-1.0, 1.0, 3) * cfg.trans_jitter_m
         Td = np.eye(4)
-        Td[:3, :3] = rotvec_to_matrix(rv)
+        Td[:3, :3] = so3_exp_np(rv)
         Td[:3, 3] = dt
         if T_cl is not None:   # a given rig (a drive's): its offset from the nominal mount
             Td = np.asarray(T_cl, dtype=np.float64) @ np.linalg.inv(self.T_nominal)
-            rv, dt = matrix_to_rotvec(Td[:3, :3]), Td[:3, 3].copy()
+            rv, dt = so3_log_np(Td[:3, :3]), Td[:3, 3].copy()
         self.perturbation_rotvec = rv
         self.perturbation_translation = dt
         self.T_cl = Td @ self.T_nominal
