@@ -30,7 +30,7 @@ train:
   small_perturbations: 1
   small_max_rot_deg: 2.0
   small_max_trans_m: 0.1
-  epochs: 16                     # 4,000 steps
+  epochs: 24                     # 6,000 steps (~70 min at 1.46 it/s on 2 idle AVX2 cores)
   steps_per_epoch: 250
   lr: 3.0e-4
   weight_decay: 1.0e-2
