@@ -12,7 +12,6 @@ import torch
 
 from .data.dataset import select_model_points
 from .data.preprocessing import resize_image, scale_K
-from .geometry import se3_exp
 from .hardware import resolve_precision
 from .models.inference import cast_for_inference, inference_modules, PARTS
 from .models.projfusion import EncoderCache, ProjFusion
@@ -288,12 +287,11 @@ class Calibrator:
         per_step, step_ms = [], []
         xi = torch.zeros(T.shape[0], 6, device=self.device)
         with self.precision_context("step", precision):
-            for _ in range(steps):
-                ts = time.perf_counter()
-                xi = self.model.step(cache, T, K_t).float()
-                T = se3_exp(xi) @ T
+            ts = time.perf_counter()
+            for T, xi in self.model.iterate(cache, T, K_t, steps):
                 per_step.append(T.double().cpu().numpy())
                 step_ms.append((time.perf_counter() - ts) * 1e3)
+                ts = time.perf_counter()
         return per_step, xi.double().cpu().numpy(), step_ms
 
     @torch.inference_mode()

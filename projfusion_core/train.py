@@ -28,7 +28,7 @@ import yaml
 from .checkpoint import load_checkpoint, load_state_dict_strict, save_checkpoint
 from .config import from_dict, load_model_config, ModelConfig
 from .data.dataset import load_or_make_frames, PerturbedSamples
-from .geometry import calibration_errors, se3_exp, summarize_errors
+from .geometry import calibration_errors, summarize_errors
 from .models.image_encoder import normalize_image
 from .models.projfusion import ProjFusion
 
@@ -298,10 +298,8 @@ def validate(model: ProjFusion, samples: PerturbedSamples, steps: int, batch_siz
         batch = {k: v.to(device) for k, v in batch.items()}
         with amp:
             cache = model.encode_uint8(batch["image"], batch["points"])
-            T = batch["T_init"]
-            for s in range(steps):
-                xi = model.step(cache, T, batch["K"]).float()
-                T = se3_exp(xi) @ T
+            for s, (T, _) in enumerate(model.iterate(cache, batch["T_init"].float(), batch["K"],
+                                                     steps)):
                 per_step[s].append(calibration_errors(T, batch["T_gt"]))
     model.train(was_training)
     out = []

@@ -9,17 +9,18 @@ from __future__ import annotations
 
 from contextlib import nullcontext
 from dataclasses import dataclass, field
+from typing import Iterator
 
 import torch
 from torch import nn
 
 from .aggregation import Aggregation
-from .projection import CoordinateAlignment, HarmonicEmbedding, patch_grid_coordinates
 from .cross_attention import ExtrinsicCrossAttention
 from .fast import version_of
 from .heads import MLPHead
 from .image_encoder import build_image_encoder, normalize_image
 from .point_encoder import PointEncoder
+from .projection import CoordinateAlignment, HarmonicEmbedding, patch_grid_coordinates
 from ..config import ModelConfig
 from ..geometry import se3_exp
 
@@ -193,16 +194,23 @@ class ProjFusion(nn.Module):
         xi = torch.cat(outputs, dim=-1)
         return (xi, inter) if return_intermediates else xi
 
+    def iterate(self, cache: EncoderCache, T_init: torch.Tensor, K: torch.Tensor,
+                steps: int = 3) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+        """Yield ``(T, ξ)`` after each of ``steps`` updates ``T ← exp(ξ)·T`` (the refinement).
+
+        ``ξ`` (B, 6) is the step's update in T's dtype; ``T`` (B, 4, 4) the extrinsic after it.
+        The one refinement loop: :meth:`refine`, the calibrator and training validation use it.
+        """
+        T = T_init
+        for _ in range(steps):
+            xi = self.step(cache, T, K).to(T.dtype)
+            T = se3_exp(xi) @ T
+            yield T, xi
+
     def refine(self, cache: EncoderCache, T_init: torch.Tensor, K: torch.Tensor,
                steps: int = 3) -> list[torch.Tensor]:
         """Apply ``steps`` updates ``T ← exp(ξ)·T``; returns the extrinsic after each step."""
-        T = T_init
-        out = []
-        for _ in range(steps):
-            xi = self.step(cache, T, K)
-            T = se3_exp(xi.to(T.dtype)) @ T
-            out.append(T)
-        return out
+        return [T for T, _ in self.iterate(cache, T_init, K, steps)]
 
     def forward(self, images: torch.Tensor, points: torch.Tensor, K: torch.Tensor,
                 T_init: torch.Tensor) -> torch.Tensor:
