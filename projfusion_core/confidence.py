@@ -20,10 +20,11 @@ import sys
 
 import numpy as np
 
-from .alignment_score import AlignmentScorer, auroc
 from .calibrator import CalibrationResult, Calibrator, part_dtype, PRECISIONS
 from .geometry import calibration_errors, se3_exp_np
 from .hardware import bf16_is_fast
+from .metrics import auroc
+from .signal.scorer import AlignmentScorer
 
 ORIGINS = ("estimate", "first_step", "initial")
 # the probes' step precision where bf16 is fast (ConfidenceEstimator's probe_precision="auto")

@@ -310,7 +310,7 @@ def _write_json(path: str | None, result: dict) -> None:
 
 def detect_main(args: argparse.Namespace) -> int:
     """``--detect-miscalibration DEG M``: AUROC of the alignment detector per dataset."""
-    from .alignment_score import miscalibration_auroc
+    from .signal.detector import miscalibration_auroc
     deg, m = args.detect_miscalibration
     try:
         if args.dataset == "synthetic":

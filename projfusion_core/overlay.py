@@ -98,10 +98,10 @@ def edge_points(points: np.ndarray) -> np.ndarray:
     """Return the LiDAR depth-edge points of a cloud (M×3, LiDAR frame).
 
     The foreground side of each range discontinuity along the rings
-    (``alignment_score.lidar_edges``), where a calibration error shows as an offset from the
+    (``signal.depth_edges.lidar_edges``), where a calibration error shows as an offset from the
     image's edge.
     """
-    from projfusion_core.alignment_score import lidar_edges
+    from projfusion_core.signal.depth_edges import lidar_edges
 
     pts = np.asarray(points, dtype=np.float64)
     pts = pts[np.all(np.isfinite(pts[:, :3]), axis=1)]

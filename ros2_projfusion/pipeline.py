@@ -605,9 +605,9 @@ def usable_points(points: np.ndarray) -> np.ndarray:
     FrameRejected when none is (``points_out_of_range``) or when a cloud of at least
     ``MIN_SCAN_POINTS`` does not look like a scan of surfaces (``points_no_scan_structure``:
     ranges that jump between most azimuth neighbours of a ring, see
-    ``projfusion_core.alignment_score.scan_continuity``).
+    ``projfusion_core.signal.rings.scan_continuity``).
     """
-    from projfusion_core.alignment_score import scan_continuity
+    from projfusion_core.signal.rings import scan_continuity
 
     pts = np.asarray(points)
     xyz = pts[:, :3].astype(np.float64)

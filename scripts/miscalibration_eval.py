@@ -4,7 +4,7 @@
 For every real frame (``load_real_frames``) the reference extrinsic is the positive and
 ``--trials`` seeded perturbations of exactly ``--deg`` degrees (random axis) and ``--m`` metres
 (random direction) are the negatives; the detector statistic is the normalised local-optimality
-margin (see ``projfusion_core.alignment_score``). Prints the AUROC per data set (nuScenes front
+margin (see ``projfusion_core.signal.detector``). Prints the AUROC per data set (nuScenes front
 cameras, back cameras and all six separately) and per frame; ``--json`` writes them to a file.
 
     python scripts/miscalibration_eval.py --root ../shared/data/real --deg 2 --m 0.05 --trials 20
@@ -34,9 +34,10 @@ import time
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from projfusion_core.alignment_score import (  # noqa: E402
-    auroc, DETECTOR_STATISTICS, miscalibration_auroc, PROBE_DEG, PROBE_M, PROBE_N)
 from projfusion_core.data.real import load_real_frames  # noqa: E402
+from projfusion_core.metrics import auroc  # noqa: E402
+from projfusion_core.signal.detector import DETECTOR_STATISTICS, miscalibration_auroc  # noqa: E402
+from projfusion_core.signal.probes import PROBE_DEG, PROBE_M, PROBE_N  # noqa: E402
 
 
 def _group(frame) -> list[str]:

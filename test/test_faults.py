@@ -217,7 +217,7 @@ def test_real_clouds_look_like_scans(real_frames):
 
     The same number of points scattered over the same bounding box does not.
     """
-    from projfusion_core.alignment_score import scan_continuity
+    from projfusion_core.signal.rings import scan_continuity
     from ros2_projfusion.pipeline import MIN_SCAN_CONTINUITY, usable_points
 
     rng = np.random.default_rng(2)

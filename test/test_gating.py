@@ -314,7 +314,7 @@ def corrupted_inputs(frame):
 
 
 def test_alignment_signal_is_lower_on_corrupted_inputs(synthetic_frame_448):
-    from projfusion_core.alignment_score import AlignmentScorer
+    from projfusion_core.signal.scorer import AlignmentScorer
 
     f = synthetic_frame_448
     clean = AlignmentScorer(f.image, f.points, f.K).local_optimality(f.T_gt)

@@ -11,7 +11,6 @@ from conftest import require_shared
 import numpy as np
 import pytest
 
-from projfusion_core.alignment_score import AlignmentScorer
 from projfusion_core.data.drives import spread_indices, synthetic_drive
 from projfusion_core.data.perturbation import perturb
 from projfusion_core.data.synthetic import SyntheticConfig
@@ -23,6 +22,7 @@ from projfusion_core.refine.search import (_hessian_from, hessian_stencil, refin
                                            relative_error, SearchSettings)
 from projfusion_core.refine.window import EvidenceWindow
 from projfusion_core.refine.windowed import RefineSettings, window_optimality, WindowedCalibrator
+from projfusion_core.signal.scorer import AlignmentScorer
 
 
 def errors(T, T_gt):

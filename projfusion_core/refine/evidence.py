@@ -23,7 +23,8 @@ import time
 
 import numpy as np
 
-from projfusion_core.alignment_score import image_edge_map, view_edges
+from projfusion_core.signal.depth_edges import view_edges
+from projfusion_core.signal.image_edges import image_edge_map
 
 from . import parallel
 

@@ -8,7 +8,7 @@ applied on the left in the camera frame as in the project's error convention:
 so that ``δ`` is exactly the error ``ΔT = T(δ)·T_base⁻¹`` (rotation vector, translation) of
 ``T(δ)`` against ``T_base``. The value of a candidate is the sum over the window's frames of
 each frame's normalised edge score ``J_f`` (``Σ_i w_i·D(π(T·p_i)) / Σ_i w_i`` over its LiDAR
-edge points, see ``projfusion_core.alignment_score``), so every frame counts equally and more
+edge points, see ``projfusion_core.signal.scorer``), so every frame counts equally and more
 frames give more curvature.
 """
 from __future__ import annotations

@@ -44,8 +44,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from projfusion_core.alignment_score import probe_perturbations
 from projfusion_core.confidence import ConfidenceMapping
+from projfusion_core.signal.probes import probe_perturbations
 from .evidence import DEFAULT_LEVELS, FrameEvidence
 from .objective import WindowObjective
 from .search import refine_extrinsic, RefinementResult, relative_error, SearchSettings

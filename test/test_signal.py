@@ -1,4 +1,4 @@
-"""The Levinson-style alignment score (projfusion_core.alignment_score).
+"""The Levinson-style alignment signal (projfusion_core.signal, projfusion_core.metrics).
 
 Synthetic analytic case, AUROC, ring recovery, and the real frames in ../shared/data/real.
 """
@@ -9,12 +9,13 @@ import math
 import numpy as np
 import pytest
 
-from projfusion_core.alignment_score import (alignment_score, AlignmentScorer, auroc,
-                                             fixed_magnitude_perturbations, lidar_edges,
-                                             lidar_rings, local_optimality, miscalibration_auroc,
-                                             probe_perturbations, scan_continuity)
 from projfusion_core.data.frame import Frame
 from projfusion_core.geometry import so3_exp_np, so3_log_np
+from projfusion_core.metrics import auroc
+from projfusion_core.signal import (alignment_score, AlignmentScorer,
+                                    fixed_magnitude_perturbations, lidar_edges, lidar_rings,
+                                    local_optimality, miscalibration_auroc, probe_perturbations,
+                                    scan_continuity)
 
 # LiDAR (x forward, y left, z up) -> camera optical (z forward, x right, y down)
 R_CL = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
@@ -299,7 +300,7 @@ def test_miscalibration_auroc_per_real_dataset(real_frames, real_scorers):
 
 
 def test_max_decay_transform_matches_brute_force_for_one_map_and_a_stack():
-    from projfusion_core.alignment_score import _max_decay_transform
+    from projfusion_core.signal.image_edges import _max_decay_transform
     rng = np.random.default_rng(3)
     maps = (rng.random((2, 9, 13)) ** 6).astype(np.float32)      # sparse-ish edges
     maps[1, :, :] = 0.0
@@ -328,7 +329,7 @@ def test_max_decay_transform_range_and_borders():
     # A pure cone from one edge pixel near a corner of a wide, short image: the transform is
     # γ^d∞ up to the range where it falls below the tolerance (paths that run diagonally out of
     # the image and back must not be lost), and below the tolerance beyond it.
-    from projfusion_core.alignment_score import DECAY_TOLERANCE, _max_decay_transform
+    from projfusion_core.signal.image_edges import DECAY_TOLERANCE, _max_decay_transform
     gamma = 0.8
     E = np.zeros((7, 300), np.float32)
     E[1, 2] = 1.0
@@ -345,7 +346,7 @@ def test_max_decay_transform_range_and_borders():
 
 @pytest.mark.parametrize("shape", [(1, 1), (1, 7), (7, 1), (2, 2), (11, 3), (13, 4)])
 def test_max_decay_transform_small_and_tall_images(shape):
-    from projfusion_core.alignment_score import _max_decay_transform
+    from projfusion_core.signal.image_edges import _max_decay_transform
     rng = np.random.default_rng(sum(shape))
     E = (rng.random(shape) ** 4).astype(np.float32)
     yy, xx = np.mgrid[0:shape[0], 0:shape[1]]

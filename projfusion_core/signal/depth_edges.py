@@ -1,0 +1,236 @@
+"""LiDAR depth-edge points: depth discontinuities along and across the scan rings.
+
+* :func:`lidar_edges` — depth discontinuities ALONG each ring (points sorted by azimuth; jump
+  ``max(r[i−1] − r[i], r[i+1] − r[i], 0)``, positive on the FOREGROUND side) and ACROSS
+  adjacent rings (same rule between the nearest-azimuth points of the rings above/below, with a
+  test that rejects the steady range growth of the ground, and the point moved halfway towards
+  the background ray). Weight ``min(jump, max_jump)^0.5``.
+* :func:`view_edges` — the same edges, only within a widened camera view
+  (:func:`in_widened_view`): the ``T_ref`` crop of
+  :class:`~projfusion_core.signal.scorer.AlignmentScorer`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+import math
+
+import numpy as np
+
+from projfusion_core.signal.rings import lidar_rings
+
+__all__ = [
+    "lidar_edges",
+    "LidarEdges",
+    "in_widened_view",
+    "view_edges",
+]
+
+
+@dataclass
+class LidarEdges:
+    """LiDAR edge points.
+
+    ``xyz`` (M, 3) float64 (LiDAR frame), ``weight`` (M,) and ``kind`` (M,) int: 0 = a
+    discontinuity ALONG a ring (scan lines are roughly horizontal in the image, so it lies on a
+    mostly vertical image edge: matched with the horizontal image gradient), 1 = a discontinuity
+    ACROSS rings (a mostly horizontal image edge: vertical gradient).
+    """
+
+    xyz: np.ndarray
+    weight: np.ndarray
+    kind: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.weight.size)
+
+
+def _ring_order(ring: np.ndarray, el: np.ndarray) -> np.ndarray:
+    """Rank (0 = lowest) of each point's ring by the ring's median elevation."""
+    labels, inv = np.unique(ring, return_inverse=True)
+    counts = np.bincount(inv, minlength=labels.size)
+    # elevations grouped by ring, ascending within each (|el| ≤ π/2 < 2: one sort of ring·4 + el)
+    sorted_el = el[np.argsort(inv * 4.0 + el)]
+    start = np.concatenate(([0], np.cumsum(counts)[:-1]))
+    med = 0.5 * (sorted_el[start + (counts - 1) // 2] + sorted_el[start + counts // 2])
+    rank = np.empty(labels.size, np.int64)
+    rank[np.argsort(med, kind="mergesort")] = np.arange(labels.size)
+    return rank[inv]
+
+
+def _halfway(p_fg: np.ndarray, r_fg: np.ndarray, p_bg: np.ndarray, r_bg: np.ndarray) -> np.ndarray:
+    """Point at the foreground range on the ray halfway between a point and its neighbour.
+
+    The ray is halfway (in angle) between a foreground point and its background neighbour: the
+    occluding contour lies somewhere between the two rays.
+    """
+    d = p_fg / r_fg[:, None] + p_bg / r_bg[:, None]
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    return d * r_fg[:, None]
+
+
+def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_range_m: float = 1.0,
+                min_jump_m: float = 0.3, rel_jump: float = 0.03, max_jump_m: float = 10.0,
+                gamma: float = 0.5, max_gap_deg: float = 2.0, cross_ring: bool = True,
+                cross_ratio: float = 3.0, cross_weight: float = 0.3,
+                cross_midpoint: bool = True, along_midpoint: bool = False,
+                within: np.ndarray | None = None) -> LidarEdges:
+    """Return the LiDAR depth-discontinuity points (Levinson & Thrun), along and across scan rings.
+
+    Along a ring (kind 0): points sorted by azimuth; with ranges ``r`` the jump of point ``i`` is
+    ``max(r[i−1] − r[i], r[i+1] − r[i], 0)`` — only the near (foreground) side of a discontinuity
+    gets one. Neighbours more than ``max_gap_deg`` apart in azimuth are not compared (a gap is
+    missing data, not a measured jump); the ring wraps around at ±180°. A point is an edge point
+    when its jump exceeds ``max(min_jump_m, rel_jump·r)``; its weight is
+    ``min(jump, max_jump_m) ** gamma``.
+
+    Across rings (kind 1, ``cross_ring``): rings ordered by median elevation; each point's
+    neighbours are the nearest-azimuth points of the rings just above and below. Point ``i`` is
+    the foreground side of a vertical discontinuity when the range jumps by more than the
+    threshold to one of them (``r_above − r_i``, say) AND that jump is more than ``cross_ratio``
+    times the range step to the other side (``|r_i − r_below|``): a flat ground, where ranges grow
+    steadily from ring to ring, gives no edge, a car roof in front of a wall does. Rings are
+    ~0.4–1.3° apart, so the occluding contour may lie anywhere between the two rays: with
+    ``cross_midpoint`` the edge point is placed on the ray halfway between them (at the
+    foreground range), which removes a bias of half a ring spacing. Weights as above, times
+    ``cross_weight`` (these edges are less precise than the ones along a ring).
+
+    ``along_midpoint``: place the along-ring edge points on the ray halfway to their background
+    neighbour too (half an azimuth step outwards, where the silhouette lies on average).
+
+    ``within`` (N,) bool: search only these points for edges; rings are still labelled and
+    ranked on the whole cloud, so ring adjacency does not depend on the selection (used to
+    extract just the edges near a camera's view).
+    """
+    P = np.asarray(points)[:, :3].astype(np.float64)
+    ok = np.isfinite(P).all(axis=1)
+    r_all = np.linalg.norm(np.where(ok[:, None], P, 0.0), axis=1)
+    ok &= r_all >= min_range_m
+    empty = LidarEdges(np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int64))
+    if rings is None:
+        rings = np.full(P.shape[0], -1, np.int64)
+        if ok.any():
+            rings[ok] = lidar_rings(P[ok])
+    rings = np.asarray(rings, dtype=np.int64)
+    idx = np.flatnonzero(ok)
+    if idx.size < 3:
+        return empty
+    P, r, ring = P[idx], r_all[idx], rings[idx]
+    ring = _ring_order(ring, np.arcsin(np.clip(P[:, 2] / r, -1.0, 1.0)))
+    if within is not None:
+        sub = np.asarray(within, dtype=bool)[idx]
+        if sub.sum() < 3:
+            return empty
+        P, r, ring = P[sub], r[sub], ring[sub]
+    az = np.arctan2(P[:, 1], P[:, 0])
+    order = np.lexsort((az, ring))
+    P, r, ring, az = P[order], r[order], ring[order], az[order]
+    n = r.size
+    ar = np.arange(n)
+    max_gap = math.radians(max_gap_deg)
+    thr = np.maximum(min_jump_m, rel_jump * r)
+
+    def azgap(j):
+        d = np.abs(az - az[j])
+        return np.minimum(d, 2 * math.pi - d)
+
+    # --- along the ring: neighbours wrap around (first <-> last point of each ring)
+    starts = np.flatnonzero(np.concatenate(([True], ring[1:] != ring[:-1])))
+    ends = np.concatenate((starts[1:], [n])) - 1
+    prev, nxt = ar - 1, ar + 1
+    prev[starts] = ends
+    nxt[ends] = starts
+    near_p = (azgap(prev) <= max_gap) & (prev != ar)
+    near_n = (azgap(nxt) <= max_gap) & (nxt != ar)
+    jp = np.where(near_p, r[prev] - r, 0.0)
+    jn = np.where(near_n, r[nxt] - r, 0.0)
+    jump = np.maximum(np.maximum(jp, jn), 0.0)
+    keep = jump > thr
+    w_along = np.minimum(jump, max_jump_m) ** gamma
+    p_along = P[keep]
+    if along_midpoint and keep.any():
+        # the silhouette lies between the foreground point and its background neighbour
+        bg = np.where(jp >= jn, prev, nxt)[keep]
+        p_along = _halfway(p_along, r[keep], P[bg], r[bg])
+    out_p, out_w, out_k = [p_along], [w_along[keep]], [np.zeros(int(keep.sum()), np.int64)]
+
+    # --- across rings
+    if cross_ring and starts.size >= 3:
+        key = ring * 10.0 + (az + math.pi)  # sorted ascending (az + π ∈ [0, 2π] < 10)
+
+        def nearest_in_ring(target_ring):
+            valid = (target_ring >= 0) & (target_ring <= ring[-1])
+            q = target_ring * 10.0 + (az + math.pi)
+            pos = np.searchsorted(key, q)
+            lo = np.clip(pos - 1, 0, n - 1)
+            hi = np.clip(pos, 0, n - 1)
+            d_lo = np.where(ring[lo] == target_ring, np.abs(key[lo] - q), np.inf)
+            d_hi = np.where(ring[hi] == target_ring, np.abs(key[hi] - q), np.inf)
+            j = np.where(d_lo <= d_hi, lo, hi)
+            good = valid & (np.minimum(d_lo, d_hi) <= max_gap)
+            return j, good
+
+        up, up_ok = nearest_in_ring(ring + 1)
+        dn, dn_ok = nearest_in_ring(ring - 1)
+        ju = np.where(up_ok, r[up] - r, np.nan)
+        jd = np.where(dn_ok, r[dn] - r, np.nan)
+        both = up_ok & dn_ok
+        with np.errstate(invalid="ignore"):
+            e_up = both & (ju > thr) & (ju > cross_ratio * np.abs(jd))
+            e_dn = both & (jd > thr) & (jd > cross_ratio * np.abs(ju))
+        cj = np.where(e_up, ju, np.where(e_dn, jd, 0.0))
+        ck = (e_up | e_dn) & ~keep
+        # the occluding contour lies between the two rings: put the edge point on the ray
+        # halfway to the background neighbour, at the foreground range
+        other = np.where(e_up, up, dn)[ck]
+        out_p.append(_halfway(P[ck], r[ck], P[other], r[other]) if cross_midpoint else P[ck])
+        out_w.append(cross_weight * np.minimum(cj[ck], max_jump_m) ** gamma)
+        out_k.append(np.ones(int(ck.sum()), np.int64))
+
+    return LidarEdges(np.concatenate(out_p), np.concatenate(out_w), np.concatenate(out_k))
+
+
+# ---------------------------------------------------------------------------------------------
+# the camera's view
+# ---------------------------------------------------------------------------------------------
+
+def in_widened_view(xyz: np.ndarray, T_cl: np.ndarray, K: np.ndarray, width: int, height: int,
+                    margin_deg: float) -> np.ndarray:
+    """Mask (N,) of the LiDAR points ``xyz`` (N, 3) that lie within a widened camera view.
+
+    The points whose viewing angles under ``T_cl`` (``atan2(x, z)``, ``atan2(y, z)`` in the
+    camera frame) lie within the angular extent of a ``width`` × ``height`` image with camera
+    matrix ``K``, widened by ``margin_deg`` degrees.
+    """
+    T = np.asarray(T_cl, dtype=np.float64)
+    pc = np.asarray(xyz, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
+    K = np.asarray(K, dtype=np.float64)
+    m = math.radians(margin_deg)
+    ux = np.arctan(np.array([0.0 - K[0, 2], width - 1 - K[0, 2]]) / K[0, 0]) + [-m, m]
+    vy = np.arctan(np.array([0.0 - K[1, 2], height - 1 - K[1, 2]]) / K[1, 1]) + [-m, m]
+    if np.abs(np.concatenate([ux, vy])).max() < math.radians(89.0):
+        # every bound within ±89°: atan2(x, z) ∈ [a, b] ⇔ z > 0 and x ∈ [z·tan a, z·tan b]
+        x, y, z = pc[:, 0], pc[:, 1], pc[:, 2]
+        tx, ty = np.tan(ux), np.tan(vy)
+        return (z > 0) & (x >= z * tx[0]) & (x <= z * tx[1]) & (y >= z * ty[0]) & (y <= z * ty[1])
+    ax = np.arctan2(pc[:, 0], pc[:, 2])
+    ay = np.arctan2(pc[:, 1], pc[:, 2])
+    return (ax >= ux[0]) & (ax <= ux[1]) & (ay >= vy[0]) & (ay <= vy[1])
+
+
+def view_edges(points: np.ndarray, T_ref: np.ndarray, K: np.ndarray, width: int, height: int,
+               margin_deg: float = 15.0, rings: np.ndarray | None = None,
+               lidar_kw: dict | None = None) -> LidarEdges:
+    """Return the :func:`lidar_edges` of a cloud within ``margin_deg`` of the camera's view.
+
+    The view under ``T_ref`` (:func:`in_widened_view`). Only the points a few degrees beyond that
+    crop are searched (the along-/across-ring neighbours of a kept point lie that close); rings are
+    labelled and ranked on the whole cloud, so the edges equal those of the whole cloud there.
+    """
+    lidar_kw = dict(lidar_kw or {})
+    P = np.asarray(points)[:, :3].astype(np.float64)
+    P = np.where(np.isfinite(P).all(axis=1, keepdims=True), P, 0.0)
+    extra = 3.0 * lidar_kw.get("max_gap_deg", 2.0) + 5.0
+    lidar_kw["within"] = in_widened_view(P, T_ref, K, width, height, margin_deg + extra)
+    edges = lidar_edges(points, rings, **lidar_kw)
+    keep = in_widened_view(edges.xyz, T_ref, K, width, height, margin_deg)
+    return LidarEdges(edges.xyz[keep], edges.weight[keep], edges.kind[keep])

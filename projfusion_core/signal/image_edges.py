@@ -1,0 +1,133 @@
+"""Image edge maps: oriented gradients with Levinson's inverse distance transform.
+
+* :func:`image_edge_map` — grayscale → Gaussian blur → Sobel; two ORIENTED maps, ``|gx|`` for
+  the along-ring LiDAR edges (scan lines run roughly horizontally through the image, so a
+  discontinuity along a ring sits on a mostly vertical image edge) and ``|gy|`` for the
+  across-ring ones; each normalised by a high percentile of the gradient magnitude, then
+  Levinson's inverse distance transform ``D = α·E + (1 − α)·max_q E(q)·γ^{‖p − q‖_∞}`` (for the
+  chessboard distance, exactly up to the range where ``γ^d`` falls below 1e-5: diagonal passes).
+  The fall-off length is an angle (``decay_deg``) turned into pixels with the focal length, so
+  the map has the same angular width on every camera.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.lib.stride_tricks import as_strided
+
+__all__ = [
+    "image_edge_map",
+]
+
+
+def _cv2():
+    import cv2  # noqa: PLC0415  (OpenCV is needed for the image filters only)
+
+    return cv2
+
+
+DECAY_TOLERANCE = 1e-5   # _max_decay_transform drops contributions E(q)·γ^d below this
+
+
+def _max_decay_transform(E: np.ndarray, gamma: float, tol: float = DECAY_TOLERANCE) -> np.ndarray:
+    """Return ``max_q E(q)·γ^{‖p − q‖_∞}`` of ``E`` (H, W) or of a stack (C, H, W) of maps.
+
+    Levinson's inverse distance transform for the chessboard distance; the maps of a stack are
+    transformed independently, for ``E`` in [0, 1]: exact for every pair ``p, q`` up to
+    ``n = ⌈log(tol)/log(γ)⌉`` pixels apart; farther pairs, whose term is below ``tol``, are
+    dropped (absolute error < ``tol``).
+
+    In the log domain it is a generalised distance transform, ``−log D(p) = min_q (c(q) +
+    λ·‖p − q‖_∞)`` with ``c = −log E`` and ``λ = −log γ``. The chessboard cone is not separable
+    along the image axes, but it is along the diagonals: ``‖d‖_∞ = (|d_x + d_y| + |d_x − d_y|)/2``,
+    so a displacement of even parity is ``a`` diagonal plus ``b`` anti-diagonal moves at ``λ`` each
+    with ``max(|d_x|, |d_y|) = |a| + |b|``, and one of odd parity needs one axis move first (its
+    cost λ keeps the total exact). So: one relaxation by the four axis neighbours, then a 1-D
+    min-plus propagation (``b[k] = min(b[k], b[k ∓ 1] + λ)``, both ways) along every diagonal and
+    then along every anti-diagonal. The image is sheared (a strided view of a wider buffer) so
+    that diagonals become columns: each pass is a loop over rows with whole-row operations. The
+    border is padded by ``n`` so that no path within range leaves the buffer.
+    """
+    single = E.ndim == 2
+    # float32: ≤ 1e-5 relative
+    C = -np.log(np.maximum(np.asarray(E, dtype=np.float32), np.float32(1e-30)))
+    if single:
+        C = C[None]
+    maps, H, W = C.shape
+    if not (0.0 < gamma <= 1.0 and 0.0 < tol < 1.0):
+        raise ValueError("_max_decay_transform: needs 0 < gamma <= 1 and 0 < tol < 1, "
+                         f"got {gamma}, {tol}")
+    lam = np.float32(-math.log(gamma))
+    # farther than max(H, W) − 1 no two pixels are; γ = 1 (no decay) needs that whole range
+    reach = int(math.ceil(-math.log(tol) / float(lam))) if lam > 0 else max(H, W)
+    pad = max(1, min(reach, max(H, W) - 1))
+    Hp, Wp = H + 2 * pad, W + 2 * pad
+    # one axis move (cost λ) before the diagonal ones
+    r = C.copy()
+    np.minimum(r[:, 1:], C[:, :-1] + lam, out=r[:, 1:])
+    np.minimum(r[:, :-1], C[:, 1:] + lam, out=r[:, :-1])
+    np.minimum(r[:, :, 1:], C[:, :, :-1] + lam, out=r[:, :, 1:])
+    np.minimum(r[:, :, :-1], C[:, :, 1:] + lam, out=r[:, :, :-1])
+    P = np.full((Hp, maps, Wp), np.inf, np.float32)                 # rows outermost: one op a row
+    P[pad:pad + H, :, pad:pad + W] = r.transpose(1, 0, 2)
+    row = Wp + Hp - 1
+    tmp = np.empty((maps, row), np.float32)
+    for sheared_by in (1, -1):
+        B = np.full((Hp, maps, row), np.inf, np.float32)
+        flat = B.reshape(-1)
+        it = flat.itemsize
+        if sheared_by > 0:    # V[y, :, x] = B[y, :, x + y]: a column of B is an anti-diagonal
+            V = as_strided(flat, shape=(Hp, maps, Wp),
+                           strides=((maps * row + 1) * it, row * it, it))
+        else:                 # V[y, :, x] = B[y, :, x − y + Hp − 1]: a column is a diagonal
+            V = as_strided(flat[Hp - 1:], shape=(Hp, maps, Wp),
+                           strides=((maps * row - 1) * it, row * it, it))
+        V[...] = P
+        for y in range(1, Hp):
+            np.add(B[y - 1], lam, out=tmp)
+            np.minimum(B[y], tmp, out=B[y])
+        for y in range(Hp - 2, -1, -1):
+            np.add(B[y + 1], lam, out=tmp)
+            np.minimum(B[y], tmp, out=B[y])
+        P = V.copy()
+    out = np.exp(-P[pad:pad + H, :, pad:pad + W].transpose(1, 0, 2))
+    return out[0] if single else np.ascontiguousarray(out)
+
+
+def image_edge_map(image: np.ndarray, fx: float, *, blur_px: float = 1.0,
+                   decay_deg: float = 0.5, alpha: float = 1.0 / 3.0, norm_percentile: float = 99.0,
+                   oriented: bool = True) -> np.ndarray:
+    """Image edge maps (2, H, W) float32 in [0, 1] with a smooth fall-off around edges.
+
+    Grayscale → Gaussian blur (``blur_px``) → Sobel derivatives ``gx``, ``gy``. Map 0 is built
+    from ``|gx|`` (vertical image edges, for LiDAR edges of kind 0), map 1 from ``|gy|``
+    (horizontal edges, kind 1); with ``oriented=False`` both are the gradient magnitude. Each is
+    normalised by the ``norm_percentile`` of the gradient magnitude, clipped to 1 and passed
+    through Levinson's inverse distance transform
+    ``D = α·E + (1 − α)·max_q E(q)·γ^{d_∞(p, q)}`` with ``γ = exp(−1/L)``, ``L = fx·tan(decay_deg)``
+    pixels (the e-folding length, so the fall-off has the same angular width on every camera).
+    """
+    cv2 = _cv2()
+    img = np.asarray(image)
+    if img.ndim == 3:
+        gray = cv2.cvtColor(np.ascontiguousarray(img[:, :, :3]), cv2.COLOR_RGB2GRAY)
+    else:
+        gray = img
+    g = gray.astype(np.float32)
+    if blur_px > 0:
+        g = cv2.GaussianBlur(g, (0, 0), blur_px)
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
+    mag = np.sqrt(gx * gx + gy * gy)
+    scale = float(np.percentile(mag, norm_percentile))
+    if scale <= 0:
+        return np.zeros((2,) + mag.shape, np.float32)
+    L = max(float(fx) * math.tan(math.radians(decay_deg)), 1e-3)
+    gam = math.exp(-1.0 / L)
+    comps = np.stack((np.abs(gx), np.abs(gy)) if oriented else (mag,))
+    E = np.clip(comps / scale, 0.0, 1.0)
+    maps = alpha * E + (1.0 - alpha) * _max_decay_transform(E, gam)
+    if maps.shape[0] == 1:
+        maps = np.concatenate([maps, maps])
+    return maps.astype(np.float32)
