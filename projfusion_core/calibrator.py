@@ -12,7 +12,7 @@ import torch
 
 from .data.dataset import select_model_points
 from .data.preprocessing import resize_image, scale_K
-from .hardware import resolve_precision
+from .hardware import PRECISION_NAMES, resolve_precision
 from .models.inference import cast_for_inference, inference_modules, PARTS
 from .models.projfusion import EncoderCache, ProjFusion
 
@@ -23,6 +23,7 @@ from .models.projfusion import EncoderCache, ProjFusion
 #: "bf16-all" is the fastest mode and does not keep that agreement.
 PRECISIONS = {"fp32": (None, ()), "bf16": (torch.bfloat16, ("image_encoder",)),
               "bf16-all": (torch.bfloat16, PARTS), "fp16": (torch.float16, PARTS)}
+assert tuple(PRECISIONS) == PRECISION_NAMES
 # Calibrator.encode runs both encoders inside the image encoder's context and can only switch
 # autocast off for the point encoder: a policy may not reduce the point encoder alone.
 assert all("image_encoder" in parts for _, parts in PRECISIONS.values()

@@ -10,7 +10,11 @@ import functools
 import time
 
 __all__ = ["cpu_flags", "has_amx", "has_avx512_bf16", "bf16_is_fast", "bf16_matmul_speedup",
-           "resolve_precision", "AUTO_BF16_MIN_SPEEDUP"]
+           "resolve_precision", "AUTO_BF16_MIN_SPEEDUP", "PRECISION_NAMES"]
+
+#: The inference precisions (``Calibrator``'s ``PRECISIONS`` says what each reduces); ``auto``
+#: resolves to one of them (:func:`resolve_precision`).
+PRECISION_NAMES = ("fp32", "bf16", "bf16-all", "fp16")
 
 #: ``auto`` takes bf16 on a CPU only when bfloat16 matmuls measure at least this much faster
 #: than float32 (the image encoder's casts cost some of the gain)

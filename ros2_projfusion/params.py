@@ -25,6 +25,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from projfusion_core.geometry import matrix_from_quaternion_np
+from projfusion_core.hardware import PRECISION_NAMES
 
 __all__ = ["NODE_NAME", "ParamSpec", "PARAM_SPECS", "RUNTIME_PARAMS", "CAMERA_PARAMS",
            "PipelineParams", "camera_params", "pose_matrix", "load_params_file",
@@ -41,7 +42,7 @@ DEFAULT_INITIAL_EXTRINSIC = (0.0, 0.0, 0.0, 0.5, -0.5, 0.5, 0.5)
 _IGNORED_KEYS = frozenset({"use_sim_time", "start_type_description_service"})
 
 QOS_CHOICES = ("best_effort", "reliable")
-PRECISION_CHOICES = ("auto", "fp32", "bf16", "bf16-all", "fp16")
+PRECISION_CHOICES = ("auto", *PRECISION_NAMES)
 REFINE_NETWORK_CHOICES = ("auto", "always", "never")
 
 

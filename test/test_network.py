@@ -13,7 +13,7 @@ from projfusion_core.calibrator import Calibrator
 from projfusion_core.config import load_model_config, ModelConfig
 from projfusion_core.geometry import se3_exp
 from projfusion_core.models.projection import (CoordinateAlignment, HarmonicEmbedding,
-                                              patch_grid_coordinates)
+                                               patch_grid_coordinates)
 from projfusion_core.models.projfusion import ProjFusion
 
 TSV = "fixtures/reference_checkpoint_keys.tsv"
