@@ -29,8 +29,8 @@ from typing import Iterator
 
 import numpy as np
 
-from .bag_io import (BagError, BagWriter, build_camera_info, build_image, build_pointcloud2,
-                     build_tf_message, CAMERA_INFO, IMAGE, POINTCLOUD2, STORAGE_CHOICES, TF_MESSAGE)
+from .bags import (BagError, BagWriter, build_camera_info, build_image, build_pointcloud2,
+                   build_tf_message, CAMERA_INFO, IMAGE, POINTCLOUD2, STORAGE_CHOICES, TF_MESSAGE)
 
 __all__ = ["main", "build_parser", "write_bag", "synthetic_frames", "kitti_frames"]
 

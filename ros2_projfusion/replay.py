@@ -57,8 +57,8 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from .bag_io import (BagError, BagReader, CAMERA_INFO, COMPRESSED_IMAGE, IMAGE, open_bag,
-                     POINTCLOUD2, StaticTfBuffer, TF_MESSAGE)
+from .bags import (BagError, BagReader, CAMERA_INFO, COMPRESSED_IMAGE, IMAGE, open_bag,
+                   POINTCLOUD2, StaticTfBuffer, TF_MESSAGE)
 from .conversions import (camera_info_to_intrinsics, compressed_image_to_rgb, image_to_rgb,
                           pointcloud2_to_xyzi, stamp_to_ns)
 from .params import load_params_file, PipelineParams, pose_values

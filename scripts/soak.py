@@ -67,7 +67,7 @@ def read_bag(path: Path) -> list[dict[str, Any]]:
 
     Deserialised messages, converted on every replay, paired by index in stamp order.
     """
-    from ros2_projfusion.bag_io import open_bag
+    from ros2_projfusion.bags import open_bag
     from ros2_projfusion.make_bag import CAMERA_INFO_TOPIC, IMAGE_TOPIC, POINTS_TOPIC
 
     by_topic: dict[str, list[Any]] = {CAMERA_INFO_TOPIC: [], IMAGE_TOPIC: [], POINTS_TOPIC: []}

@@ -15,7 +15,7 @@ import yaml
 
 from projfusion_core.data.synthetic import generate_frame, SyntheticConfig
 from ros2_projfusion import make_bag
-from ros2_projfusion.bag_io import open_bag, StaticTfBuffer
+from ros2_projfusion.bags import open_bag, StaticTfBuffer
 from ros2_projfusion.conversions import (camera_info_to_intrinsics, image_to_rgb,
                                          pointcloud2_to_xyzi, stamp_to_ns)
 
