@@ -313,6 +313,7 @@ def fit_main(argv: list[str] | None = None) -> int:
     """
     import torch
     from .checkpoint import load_checkpoint, save_checkpoint
+    from .data.rigs import offset_rig
     from .data.synthetic import SyntheticConfig, generate_frame
     p = argparse.ArgumentParser(prog="python -m projfusion_core.confidence",
                                 description=fit_main.__doc__)
@@ -323,6 +324,9 @@ def fit_main(argv: list[str] | None = None) -> int:
                    help="synthetic scene seeds [first, first+frames): disjoint from training and "
                         "evaluation")
     p.add_argument("--perturb", type=float, nargs=2, default=(10.0, 0.5))
+    p.add_argument("--rig-offset", type=float, nargs=2, metavar=("M", "DEG"), default=(0.0, 0.0),
+                   help="each scene's rig is the nominal one moved by M metres and DEG degrees "
+                        "(as projfusion-eval --rig-offset)")
     p.add_argument("--origin", choices=ORIGINS, default="first_step",
                    help="where the hypotheses start (see ConfidenceEstimator)")
     p.add_argument("--rows", default=None, help="write the per-frame features as JSON here")
@@ -332,10 +336,14 @@ def fit_main(argv: list[str] | None = None) -> int:
                                     origin=args.origin)
     world = SyntheticConfig.kitti()
     seeds = range(args.first_scene, args.first_scene + args.frames)
-    frames = (generate_frame(s, world) for s in seeds)
+    offset = tuple(args.rig_offset)
+    frames = (generate_frame(s, world, offset_rig(s, world, *offset) if any(offset) else None)
+              for s in seeds)
     x, y, rows = collect(estimator, frames, tuple(args.perturb), args.seed, progress=True)
     mapping = ConfidenceMapping.fit_logistic(
-        x, y, fit_info={"data": f"synthetic kitti scenes {seeds.start}..{seeds.stop - 1}",
+        x, y, fit_info={"data": f"synthetic kitti scenes {seeds.start}..{seeds.stop - 1}"
+                                + (f", rig offset {offset[0]} m / {offset[1]}°" if any(offset)
+                                   else ""),
                         "perturbation": list(args.perturb), "seed": args.seed,
                         "estimator": estimator.settings,
                         "command": ("python -m projfusion_core.confidence "
