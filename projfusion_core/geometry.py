@@ -444,14 +444,3 @@ so3_left_jacobian_inv_np = _np_wrap(so3_left_jacobian_inv)
 se3_exp_np = _np_wrap(se3_exp)
 se3_log_np = _np_wrap(se3_log)
 euler_xyz_from_matrix_np = _np_wrap(euler_xyz_from_matrix)
-matrix_from_euler_xyz_np = _np_wrap(matrix_from_euler_xyz)
-
-
-def project_points_np(points_cam: np.ndarray, K: np.ndarray,
-                      min_depth: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
-    """Run :func:`project_points` in numpy float64.
-
-    Returns ``(uv (..., N, 2), valid (..., N))``.
-    """
-    uv, valid = project_points(_np_in(points_cam), _np_in(K), min_depth)
-    return uv.numpy(), valid.numpy()

@@ -188,7 +188,7 @@ def test_euler_closed_forms():
         np.testing.assert_allclose(R.numpy(), expected, atol=1e-15)
         np.testing.assert_allclose(g.euler_xyz_from_matrix(R).numpy(), angles, atol=1e-14)
     # extrinsic xyz: rotating e_x about x does nothing, then about z by 90° maps it to e_y
-    R = g.matrix_from_euler_xyz_np(np.array([0.7, 0.0, math.pi / 2]))
+    R = g.matrix_from_euler_xyz(torch.tensor([0.7, 0.0, math.pi / 2], dtype=torch.float64)).numpy()
     np.testing.assert_allclose(R @ [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], atol=1e-15)
     # a 1° rotation about x gives Euler angles (1°, 0, 0)
     R = g.so3_exp_np(np.array([math.radians(1.0), 0.0, 0.0]))
@@ -207,10 +207,11 @@ def test_euler_round_trip_and_gimbal_lock():
     assert f32.dtype == torch.float32
     np.testing.assert_allclose(f32.numpy(), ang, atol=1e-4)
     for b in (math.pi / 2, -math.pi / 2):
-        R = g.matrix_from_euler_xyz_np(np.array([0.4, b, 0.25]))
+        R = g.matrix_from_euler_xyz(torch.tensor([0.4, b, 0.25], dtype=torch.float64)).numpy()
         e = g.euler_xyz_from_matrix_np(R)
         assert abs(e[1] - b) < 1e-7 and e[2] == 0.0
-        np.testing.assert_allclose(g.matrix_from_euler_xyz_np(e), R, atol=1e-12)
+        np.testing.assert_allclose(g.matrix_from_euler_xyz(torch.from_numpy(e)).numpy(), R,
+                                   atol=1e-12)
 
 
 def test_known_quaternions():
@@ -272,9 +273,6 @@ def test_project_points_known_values():
     Kb[1, 2, 2] = 1.0
     uvb, vb = g.project_points(p[:2].expand(2, 2, 3), Kb)
     np.testing.assert_allclose(uvb[1].numpy(), [[740.0, 640.0], [640.0, 480.0]], atol=1e-12)
-    uv_np, valid_np = g.project_points_np(p.numpy(), K.numpy())
-    assert uv_np.dtype == np.float64 and valid_np.dtype == bool
-    np.testing.assert_allclose(uv_np[:2], [[370.0, 320.0], [320.0, 240.0]])
 
 
 def test_scale_K_pixel_centres():
