@@ -1,0 +1,40 @@
+"""The counters of a pipeline (:class:`PipelineStats`), as ``~/diagnostics`` reports them."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass
+class PipelineStats:
+    """Counters of a pipeline (read a consistent copy with ``CalibrationPipeline.stats``)."""
+
+    frames_processed: int = 0  # frames given to process()
+    estimates: int = 0  # finite estimates produced
+    accepted: int = 0  # estimates the fusion accepted
+    rejected: dict[str, int] = field(default_factory=dict)  # frames/messages by reason
+    not_accepted: dict[str, int] = field(default_factory=dict)  # estimates refused by the fusion
+    last_error: str = ""  # the latest rejection, "<reason>: <detail>"
+    last_reason: str = ""  # reason of the latest processed frame ("" = accepted)
+    last_confidence: float | None = None
+    last_stamp_ns: int | None = None
+    last_latency_ms: float | None = None
+    mean_latency_ms: float | None = None
+    max_latency_ms: float | None = None
+    resets: int = 0
+
+    @property
+    def rejected_total(self) -> int:
+        return int(sum(self.rejected.values()))
+
+    def copy(self) -> "PipelineStats":
+        c = PipelineStats(**self.__dict__)
+        c.rejected = dict(self.rejected)
+        c.not_accepted = dict(self.not_accepted)
+        return c
+
+    def as_dict(self) -> dict:
+        d = dict(self.__dict__)
+        d["rejected"] = dict(self.rejected)
+        d["not_accepted"] = dict(self.not_accepted)
+        d["rejected_total"] = self.rejected_total
+        return d
