@@ -41,7 +41,8 @@ from typing import Callable
 
 import numpy as np
 
-from projfusion_core.geometry import se3_exp_np, se3_log_np, so3_exp_np, so3_log_np
+from projfusion_core.geometry import (rigidity_problem, se3_exp_np, se3_log_np, so3_exp_np,
+                                      so3_log_np)
 
 __all__ = ["FusionUpdate", "TemporalFusion", "RefinementGate", "robust_se3_mean",
            "karcher_mean_rotation", "chordal_mean_rotation", "weighted_median", "huber_mean",
@@ -273,14 +274,6 @@ class _Entry:
     stamp_s: float
 
 
-def _is_rigid(T: np.ndarray, atol: float = 1e-3) -> bool:
-    if T.shape != (4, 4) or not np.isfinite(T).all():
-        return False
-    R = T[:3, :3]
-    return (np.allclose(R @ R.T, np.eye(3), atol=atol) and np.linalg.det(R) > 0
-            and np.allclose(T[3], [0, 0, 0, 1], atol=atol))
-
-
 @dataclass
 class TemporalFusion:
     """Sliding-window fusion of per-frame extrinsic estimates with gating and hysteresis.
@@ -325,7 +318,7 @@ class TemporalFusion:
             self._accepted = None
         else:
             T = np.array(T_initial, dtype=np.float64)
-            if not _is_rigid(T):
+            if rigidity_problem(T) is not None:
                 raise ValueError("reset: T_initial must be a finite 4x4 rigid transform")
             self._accepted = T
 
@@ -370,7 +363,7 @@ class TemporalFusion:
 
         T = np.asarray(T, dtype=np.float64)
         conf = float(confidence)
-        if not _is_rigid(T) or not math.isfinite(conf):
+        if rigidity_problem(T) is not None or not math.isfinite(conf):
             return self._evaluate(gated=REASON_INVALID)
         if conf < self.min_confidence:
             return self._evaluate(gated=REASON_LOW_CONFIDENCE)
@@ -506,7 +499,8 @@ class RefinementGate:
         """
         T = np.asarray(T, dtype=np.float64)
         cov = np.asarray(covariance, dtype=np.float64).reshape(6, 6)
-        ok = _is_rigid(T) and math.isfinite(float(confidence)) and np.isfinite(cov).all()
+        ok = (rigidity_problem(T) is None and math.isfinite(float(confidence))
+              and np.isfinite(cov).all())
         if not ok:
             return FusionUpdate(self.accepted_T, False, REASON_INVALID, self._last_report(), 0, 1)
         if confidence < self.min_confidence:

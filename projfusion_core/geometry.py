@@ -283,6 +283,29 @@ def euler_xyz_from_matrix(R: Tensor) -> Tensor:
     return torch.stack((a, b, c), -1)
 
 
+def rigidity_problem(T, rotation_tol: float = 1e-3, row_tol: float = 1e-6) -> str | None:
+    """Say what keeps ``T`` from being a 4×4 rigid transform; ``None`` if it is one.
+
+    Rigid: finite, bottom row (0, 0, 0, 1) within ``row_tol``, rotation block orthonormal within
+    ``rotation_tol`` (max |RᵀR − I|) with det +1. The answer is a phrase such as "has shape
+    (3, 3); expected 4×4", for messages that name the matrix first.
+    """
+    try:
+        M = np.asarray(T, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        return f"is not a matrix: {exc}"
+    if M.shape != (4, 4):
+        return f"has shape {M.shape}; expected 4×4"
+    if not np.all(np.isfinite(M)):
+        return "contains non-finite values"
+    if not np.allclose(M[3], [0, 0, 0, 1], rtol=0, atol=row_tol):
+        return f"has bottom row {M[3].tolist()}; expected [0, 0, 0, 1]"
+    R = M[:3, :3]
+    if np.abs(R.T @ R - np.eye(3)).max() > rotation_tol or np.linalg.det(R) <= 0:
+        return "has a rotation block that is not a proper rotation (orthonormal, det +1)"
+    return None
+
+
 def quaternion_from_matrix_np(R: np.ndarray) -> np.ndarray:
     """Return the unit quaternion ``(x, y, z, w)`` (..., 4), ``w ≥ 0``, of rotations (..., 3, 3).
 

@@ -21,7 +21,8 @@ import threading
 
 import numpy as np
 
-from projfusion_core.geometry import matrix_from_quaternion_np, quaternion_from_matrix_np
+from projfusion_core.geometry import (matrix_from_quaternion_np, quaternion_from_matrix_np,
+                                      rigidity_problem)
 
 __all__ = [
     "INT8", "UINT8", "INT16", "UINT16", "INT32", "UINT32", "FLOAT32", "FLOAT64",
@@ -710,13 +711,11 @@ def matrix_to_transform_fields(T) -> tuple[np.ndarray, np.ndarray]:
     M = np.asarray(T, dtype=np.float64)
     if M.shape not in ((4, 4), (3, 4)):
         raise ValueError(f"transform matrix: expected shape 4x4 or 3x4, got {M.shape}")
-    if not np.all(np.isfinite(M)):
-        raise ValueError("transform matrix contains non-finite values")
-    if M.shape == (4, 4) and not np.allclose(M[3], [0, 0, 0, 1], atol=1e-6):
-        raise ValueError(f"transform matrix bottom row is {M[3].tolist()}; expected [0, 0, 0, 1]")
+    problem = rigidity_problem(np.vstack([M[:3], [0.0, 0.0, 0.0, 1.0]]) if M.shape == (3, 4)
+                               else M)
+    if problem is not None:
+        raise ValueError(f"transform matrix {problem}")
     R = M[:3, :3]
-    if np.abs(R.T @ R - np.eye(3)).max() > 1e-3 or np.linalg.det(R) <= 0:
-        raise ValueError("transform matrix rotation block is not a proper rotation matrix")
     u, _, vt = np.linalg.svd(R)
     R = u @ vt
     return M[:3, 3].copy(), quaternion_from_matrix_np(R)

@@ -388,3 +388,27 @@ def test_se3_exp_matches_reference_fixture():
     S = torch.diag(torch.tensor([w1 / w0, h1 / h0, 1.0], dtype=torch.float64))
     K = S @ raw["K_raw_1242x375"]
     assert torch.allclose(K, raw["K_resized_float64"], atol=1e-9, rtol=0)
+
+
+def test_rigidity_problem_names_what_is_wrong():
+    """One rigidity check (fusion, pipeline, conversions): each failure is named."""
+    T = np.eye(4)
+    T[:3, :3] = _rz(0.3)
+    T[:3, 3] = [1.0, -2.0, 0.5]
+    assert g.rigidity_problem(T) is None
+    near = T.copy()
+    near[0, 0] += 5e-4                                    # within the 1e-3 tolerance
+    assert g.rigidity_problem(near) is None
+    mirror = T @ np.diag([1.0, 1.0, -1.0, 1.0])
+    assert "proper rotation" in g.rigidity_problem(mirror)
+    sheared = T.copy()
+    sheared[0, 1] += 0.01
+    assert "proper rotation" in g.rigidity_problem(sheared)
+    assert "shape (3, 3)" in g.rigidity_problem(np.eye(3))
+    bad_row = T.copy()
+    bad_row[3, 0] = 1e-3
+    assert "bottom row" in g.rigidity_problem(bad_row)
+    nan = T.copy()
+    nan[1, 3] = np.nan
+    assert g.rigidity_problem(nan) == "contains non-finite values"
+    assert "not a matrix" in g.rigidity_problem([[1, 2], [3]])

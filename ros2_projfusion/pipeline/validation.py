@@ -13,6 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from projfusion_core.geometry import rigidity_problem
+
 from .data import PipelineFrame
 from ..conversions import CameraIntrinsics, intrinsics_problem
 
@@ -254,16 +256,9 @@ def check_transform(T: Any, what: str = "extrinsic") -> np.ndarray:
 
     Else raise FrameRejected (``non_finite_transform`` / ``invalid_transform``).
     """
-    try:
-        M = np.asarray(T, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise FrameRejected("invalid_transform", f"{what} is not a matrix: {exc}") from None
-    if M.shape != (4, 4):
-        raise FrameRejected("invalid_transform", f"{what} has shape {M.shape}; expected 4×4")
-    if not np.all(np.isfinite(M)):
-        raise FrameRejected("non_finite_transform", f"{what} contains non-finite values")
-    R = M[:3, :3]
-    if (np.abs(R.T @ R - np.eye(3)).max() > 1e-3 or np.linalg.det(R) <= 0
-            or not np.allclose(M[3], [0, 0, 0, 1], atol=1e-6)):
-        raise FrameRejected("invalid_transform", f"{what} is not a rigid transform")
-    return M.copy()
+    problem = rigidity_problem(T)
+    if problem is not None:
+        reason = ("non_finite_transform" if problem == "contains non-finite values"
+                  else "invalid_transform")
+        raise FrameRejected(reason, f"{what} {problem}")
+    return np.array(T, dtype=np.float64)
