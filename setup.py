@@ -50,7 +50,7 @@ setup(
             "projfusion-make-bag = ros2_projfusion.make_bag:main",
             "projfusion-train = projfusion_core.train:main",
             "projfusion-eval = projfusion_core.evaluate:main",
-            "projfusion-bench = projfusion_core.bench:main",
+            "projfusion-bench = ros2_projfusion.bench.cli:main",
             "projfusion-import-reference = projfusion_core.checkpoint:import_reference_main",
         ],
     },

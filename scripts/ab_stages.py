@@ -23,7 +23,10 @@ import json, sys, time, os
 import numpy as np, torch
 args = json.loads(sys.argv[1])
 torch.set_num_threads(args["threads"])
-from projfusion_core.bench import synthetic_cloud, synthetic_image, kitti_T, K_RAW
+try:
+    from ros2_projfusion.bench.inputs import synthetic_cloud, synthetic_image, kitti_T, K_RAW
+except ImportError:  # a tree from before the benchmarks left the core (issue 17)
+    from projfusion_core.bench import synthetic_cloud, synthetic_image, kitti_T, K_RAW
 from projfusion_core.calibrator import Calibrator
 from projfusion_core.config import load_model_config
 from projfusion_core.models.projfusion import ProjFusion

@@ -13,7 +13,7 @@ Figures, each the median of ``--repeats`` timed runs after ``--warmup`` untimed 
   trip (as replay reads them; needs rosbags), an rclpy ``sensor_msgs/PointCloud2`` (needs
   ROS 2);
 * the point encoder's grouping of 8192 points into 128 groups of 64: farthest point sampling,
-  kNN and chain order (``projfusion_core.bench.bench_grouping``).
+  kNN and chain order (``ros2_projfusion.bench.network.bench_grouping``).
 
 Each figure is in wall-clock milliseconds (median, with the minimum and the median process CPU
 time beside it) and in units of one 2048³ fp32 matmul of this run (``x_matmul``): on a slower
@@ -38,8 +38,9 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
-from projfusion_core.bench import (bench_grouping, cpu_model_name, matmul_peak,  # noqa: E402
-                                   pointcloud2_message, timed)
+from ros2_projfusion.bench.inputs import pointcloud2_message  # noqa: E402
+from ros2_projfusion.bench.machine import cpu_model_name, matmul_peak, timed  # noqa: E402
+from ros2_projfusion.bench.network import bench_grouping  # noqa: E402
 
 CLOUD_POINTS = 120_000
 ORGANISED = (64, 1875)            # rows × columns of the organised cloud (= CLOUD_POINTS)

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 
-from projfusion_core.bench import arithmetic_floor_ms
+from ros2_projfusion.bench.network import arithmetic_floor_ms
 
 STAGES = {"image_encoder": 20.0, "point_encoder": 8.0, "step_first": 7.0, "step": 6.0}
 PEAK = {"fp32": 200.0, "bf16": 800.0}

@@ -10,7 +10,7 @@ import pytest
 
 @pytest.fixture(scope="module")
 def result():
-    from ros2_projfusion.bench_pipeline import bench_pipeline
+    from ros2_projfusion.bench.pipeline import bench_pipeline
     from ros2_projfusion.params import PipelineParams
 
     # geometry only (no model load) on a small drive: the same code path, seconds not minutes
@@ -36,7 +36,7 @@ def test_every_frame_goes_through_conversion_sync_and_the_pipeline(result):
 
 
 def test_the_format_names_the_figures(result):
-    from ros2_projfusion.bench_pipeline import format_pipeline
+    from ros2_projfusion.bench.pipeline import format_pipeline
 
     text = format_pipeline(result)
     assert "3 frames 320x96" in text and f"median {result['median_ms']:.0f} ms" in text

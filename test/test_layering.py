@@ -38,14 +38,7 @@ CORE_FORBIDDEN = (*ROS_PACKAGES, "ros2_projfusion")
 #: Known layering defects of projfusion_core: module → (the forbidden imports it is allowed,
 #: why). An entry allows exactly those names (anything else still fails) and must stay true:
 #: the test fails when the module no longer makes them, so that the entry is removed.
-KNOWN_CORE_EXCEPTIONS = {
-    "projfusion_core.bench": (
-        {"ros2_projfusion.conversions", "ros2_projfusion.bench_pipeline"},
-        "projfusion-bench times the ROS-side conversions (bench_conversions, "
-        "pointcloud2_message) and the node's pipeline (--pipeline) with lazy imports of "
-        "ros2_projfusion: a known layering defect, filed separately (issue 17: benchmarks out "
-        "of the core)"),
-}
+KNOWN_CORE_EXCEPTIONS = {}
 
 #: The modules of the ROS shell that need ROS: the node and its per-camera channel. The others
 #: (conversions, sync, pipeline, params, bag I/O, replay, make_bag) run offline, without a ROS

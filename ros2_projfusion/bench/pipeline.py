@@ -1,6 +1,6 @@
 """Time the calibration pipeline as the node runs it, per frame and by stage.
 
-``projfusion-bench --pipeline`` (or ``python -m ros2_projfusion.bench_pipeline``): a synthetic
+``projfusion-bench --pipeline`` (or ``python -m ros2_projfusion.bench.pipeline``): a synthetic
 drive of 1242×375 frames with ~110–120 k points each (one rig 0.3 m / 5° off the nominal one,
 from a start 2° / 10 cm off it) goes message by message through what the node does to a frame:
 the ROS conversions (Image, CameraInfo, PointCloud2 → numpy), the synchroniser, and the one
@@ -19,12 +19,11 @@ import time
 
 import numpy as np
 
-from projfusion_core.bench import camera_info_message, image_message, pointcloud2_message
-
-from .conversions import camera_info_to_intrinsics, image_to_rgb, pointcloud2_to_xyzi
-from .params import PipelineParams, pose_values
-from .pipeline import CalibrationPipeline, PipelineFrame
-from .sync import FrameSynchronizer
+from .inputs import camera_info_message, image_message, pointcloud2_message
+from ..conversions import camera_info_to_intrinsics, image_to_rgb, pointcloud2_to_xyzi
+from ..params import PipelineParams, pose_values
+from ..pipeline import CalibrationPipeline, PipelineFrame
+from ..sync import FrameSynchronizer
 
 __all__ = ["bench_pipeline", "main"]
 
@@ -128,7 +127,7 @@ def format_pipeline(result: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``python -m ros2_projfusion.bench_pipeline``."""
+    """Entry point of ``python -m ros2_projfusion.bench.pipeline``."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--frames", type=int, default=20)
     ap.add_argument("--seed", type=int, default=7)

@@ -1,0 +1,75 @@
+"""The printed tables of ``projfusion-bench``: :func:`format_table` of a run's result."""
+from __future__ import annotations
+
+
+def _fmt(v, nd=1):
+    return "—" if v is None else f"{v:.{nd}f}"
+
+
+STAGE_ORDER = ("resize", "crop", "sample", "prepare", "fps", "knn", "chain_order",
+               "image_encoder", "point_encoder", "encode", "step_1", "step_2", "step_3",
+               "confidence", "confidence_extra")
+
+
+def format_table(result: dict) -> str:
+    lines = []
+    mm = result["matmul_gflops"]
+    lines.append(f"CPU {result['cpu']}  AMX {result['amx']}  threads {result['threads']}  "
+                 f"torch {result['torch']}")
+    la = result["load_avg"]
+    lines.append(f"load average {la[0]:.2f} {la[1]:.2f} {la[2]:.2f}; CPU steal during the run "
+                 f"{100 * result['steal_fraction']:.0f}%")
+    lines.append(f"matmul peak: fp32 {mm['fp32']:.0f} GFLOP/s, bf16 {mm['bf16']:.0f} GFLOP/s")
+    conv = result["conversions_ms"]
+    lines.append(f"PointCloud2 120k → xyzi {result['conversion_ms_120k']:.2f} ms; Image bgr8 "
+                 f"1242×375 → RGB {conv['image_to_rgb']:.2f} ms; rectify {conv['rectify']:.2f} ms; "
+                 f"FPS+kNN 8192 pts {result['fps_knn_ms_8192']:.2f} ms")
+    if result["runs"]:   # none with --refine / --pipeline alone
+        lines.append("")
+        hdr = (f"{'config':<12} {'prec':<8} {'B':>2} {'1 step':>8} {'3 steps':>8} {'3/1':>5} "
+               f"{'cpu 3st':>8} {'GFLOP':>6} {'GFLOP/s':>8} {'eff':>5} {'RSS MB':>7} "
+               f"{'conf/3st':>8}")
+        lines.append("per frame (ms)")
+        lines.append(hdr)
+        for r in result["runs"]:
+            prec = r["precision"] if r["precision"] != "auto" else f"auto={r['precision_run']}"
+            lines.append(f"{r['config']:<12} {prec:<8} {r['batch']:>2} "
+                         f"{r['frame_ms_1step']:>8.1f} {r['frame_ms_3step']:>8.1f} "
+                         f"{r['ratio_3step_1step']:>5.2f} {r['frame_cpu_ms_3step']:>8.1f} "
+                         f"{r['gflop']:>6.1f} {r['gflops_achieved']:>8.0f} {r['efficiency']:>5.2f} "
+                         f"{r['peak_rss_mb']:>7.0f} {_fmt(r.get('confidence_ratio_3step'), 2):>8}")
+        lines.append("")
+        lines.append("stages (ms for the whole batch; preprocessing per frame)")
+        names = [s for s in STAGE_ORDER if any(s in r["stages_ms"] for r in result["runs"])]
+        label = {"confidence": "conf", "confidence_extra": "conf_xtra"}
+        lines.append(f"{'config/prec/B':<23} "
+                     + " ".join(f"{label.get(s, s)[:9]:>9}" for s in names))
+        for r in result["runs"]:
+            tag = f"{r['config'][:10]}/{r['precision']}/{r['batch']}"
+            lines.append(f"{tag:<23} "
+                         + " ".join(f"{_fmt(r['stages_ms'].get(s)):>9}" for s in names))
+    ref = result.get("refinement")
+    if ref:
+        f32 = mm["fp32"]
+        lines.append("")
+        lines.append(f"windowed refinement: synthetic drive of {ref['frames']} frames at 1242×375, "
+                     f"{ref['points_per_frame'] / 1e3:.0f} k points, {ref['edges_per_frame']:.0f} "
+                     f"edge points a frame, {ref['window_views']} views "
+                     f"({ref['window_mb']:.0f} MB)")
+        lines.append(f"  add a frame {ref['add_frame_ms']:.0f} ms "
+                     f"(p95 {ref['add_frame_p95_ms']:.0f}); "
+                     f"window update: global stage {ref['window_update_global_ms']:.0f} ms, polish "
+                     f"{ref['window_update_polish_ms']:.0f} ms; per frame as the pipeline runs it: "
+                     f"median {ref['pipeline_update_median_ms']:.0f} ms, p95 "
+                     f"{ref['pipeline_update_p95_ms']:.0f} ms")
+        mm_ms = 2.0 * 2048 ** 3 / (f32 * 1e9) * 1e3
+        lines.append(f"  (numpy; ratio to one 2048³ fp32 matmul of this run, {mm_ms:.0f} ms: add a "
+                     f"frame {ref['add_frame_ms'] / mm_ms:.1f}×, global update "
+                     f"{ref['window_update_global_ms'] / mm_ms:.1f}×)")
+    pipe = result.get("pipeline")
+    if pipe:
+        from .pipeline import format_pipeline
+        lines += ["", format_pipeline(pipe),
+                  f"  (median = {pipe['ratio_to_fp32_matmul_2048']:.1f}× one 2048³ fp32 matmul "
+                  "of this run)"]
+    return "\n".join(lines)
