@@ -44,8 +44,8 @@ setup(
     entry_points={
         "console_scripts": [
             "calibration_node = ros2_projfusion.calibration_node:main",
-            "replay = ros2_projfusion.replay:main",
-            "projfusion-replay = ros2_projfusion.replay:main",
+            "replay = ros2_projfusion.replay.cli:main",
+            "projfusion-replay = ros2_projfusion.replay.cli:main",
             "make_bag = ros2_projfusion.make_bag:main",
             "projfusion-make-bag = ros2_projfusion.make_bag:main",
             "projfusion-train = projfusion_core.train:main",

@@ -1,0 +1,386 @@
+"""The runner: :class:`Replay` feeds a bag's messages through the node's pipeline, in bag time.
+
+Per bag: the three input topics are checked, ``/tf_static`` is read for the ground truth, and
+the messages, in log-time order, are converted and paired by the node's ``FrameSynchronizer``;
+every pair (or, with ``--node-timer``, the newest pair once per ``period_s`` of bag time) goes
+through one ``CalibrationPipeline`` a bag. The metrics, ``results.csv``, the overlays, the
+report and ``summary.json`` are written by the modules beside this one.
+"""
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass
+import json
+from pathlib import Path
+import sys
+from typing import Any, Iterable
+
+import numpy as np
+
+from projfusion_core.data import perturbation
+
+from .metrics import _Stats, add_frame, summarize
+from .options import GROUND_TRUTH_SOURCES, GT_PARAM, PERTURB_MODES, ReplayError, ReplayOptions
+from .overlays import _Record, remember_frame, write_overlay_pngs
+from .progress import _Progress
+from .report import write_report_png
+from .results_csv import results_row, ResultsCsv
+from ..bags import (BagError, BagReader, CAMERA_INFO, COMPRESSED_IMAGE, IMAGE, open_bag,
+                    POINTCLOUD2, StaticTfBuffer, TF_MESSAGE)
+from ..conversions import (camera_info_to_intrinsics, compressed_image_to_rgb, image_to_rgb,
+                           pointcloud2_to_xyzi, stamp_to_ns)
+from ..params import pose_values
+from ..pipeline import (CalibrationPipeline, load_calibrator, message_error_reason,
+                        PipelineFrame)
+from ..sync import FrameSynchronizer
+
+
+@dataclass
+class _Msg:
+    """A converted message in the synchroniser (as the node keeps it)."""
+
+    data: np.ndarray
+    frame_id: str
+
+
+class Replay:
+    """Runs :class:`ReplayOptions` (use :meth:`run`); writes the outputs as it goes."""
+
+    def __init__(self, options: ReplayOptions, calibrator: Any = None) -> None:
+        self.opt = options
+        self.params = options.params
+        self.gt_params = self.params.ground_truth_extrinsic_matrix()
+        if options.perturb_mode not in PERTURB_MODES:
+            raise ValueError(f"--perturb-mode: expected one of {PERTURB_MODES}")
+        if options.perturb_mode == "auto":   # a window refinement follows one start per bag
+            options.perturb_mode = "bag" if self.params.refine_enabled else "frame"
+        if options.ground_truth not in GROUND_TRUTH_SOURCES:
+            raise ValueError(f"--ground-truth: expected one of {GROUND_TRUTH_SOURCES}")
+        if options.ground_truth == "params" and self.gt_params is None:
+            raise ValueError(f"--ground-truth params: the params file has no {GT_PARAM}")
+        if options.perturb is not None and options.ground_truth == "none":
+            raise ValueError("--perturb needs a ground truth; not with --ground-truth none")
+        if options.perturb is not None and not (options.perturb[0] >= 0
+                                                and options.perturb[1] >= 0):
+            raise ValueError(f"--perturb: expected DEG >= 0 and M >= 0, got {options.perturb}")
+        self.calibrator = calibrator  # None: loaded by run(), once the bags look right
+        self.out = Path(options.out_dir)
+        self.rng = np.random.default_rng(options.seed)
+        self.stats = _Stats()
+        self.records: dict[str, _Record] = {}
+        self.error: str | None = None
+        self.complete = False
+        self.gt_sources: Counter = Counter()
+        self.bag_infos: list[dict] = []
+        self._csv: ResultsCsv | None = None
+
+    # -------------------------------------------------------------- topics
+    def _expected_topics(self) -> dict[str, tuple[str, str]]:
+        p = self.params
+        image_type = COMPRESSED_IMAGE if p.use_compressed else IMAGE
+        return {"image_topic": (p.image_topic_resolved, image_type),
+                "camera_info_topic": (p.camera_info_topic, CAMERA_INFO),
+                "points_topic": (p.points_topic, POINTCLOUD2)}
+
+    def check_bag(self, bag: BagReader) -> None:
+        """Raise ReplayError unless the bag has the three input topics with the right types."""
+        topics = bag.topics
+        listing = ", ".join(f"{t} ({m})" for t, m in sorted(topics.items())) or "none"
+        for param, (topic, msgtype) in self._expected_topics().items():
+            if topic not in topics:
+                hint = " (it is not written by the recorder; is it in another bag?)" \
+                    if param == "camera_info_topic" else ""
+                raise ReplayError(f"{bag.path}: topic {topic!r} ({param}) is not in the bag"
+                                  f"{hint}; topics in the bag: {listing}")
+            if topics[topic] != msgtype:
+                raise ReplayError(f"{bag.path}: topic {topic!r} ({param}) has type "
+                                  f"{topics[topic]}; expected {msgtype}")
+            if bag.counts.get(topic) == 0:
+                raise ReplayError(f"{bag.path}: topic {topic!r} ({param}) has no messages")
+
+    # -------------------------------------------------------------- outputs
+    def _open_outputs(self) -> None:
+        self.out.mkdir(parents=True, exist_ok=True)
+        self._csv = ResultsCsv(self.out / "results.csv")
+
+    # -------------------------------------------------------------- ground truth
+    def _read_tf(self, bag: BagReader) -> StaticTfBuffer:
+        buf = StaticTfBuffer()
+        topic = self.opt.tf_topic
+        if self.opt.ground_truth in ("params", "none") or topic not in bag.topics:
+            return buf
+        if bag.topics[topic] != TF_MESSAGE:
+            print(f"replay: warning: {bag.path}: {topic} has type {bag.topics[topic]}, not "
+                  f"{TF_MESSAGE}; ignored", file=sys.stderr)
+            return buf
+        try:
+            for m in bag.messages([topic]):
+                buf.add_message(m.msg, m.log_time_ns)
+        except BagError as exc:
+            if not len(buf):
+                raise
+            print(f"replay: warning: {exc} (while reading {topic})", file=sys.stderr)
+        return buf
+
+    def _ground_truth(self, tf: StaticTfBuffer, camera: str, lidar: str,
+                      stamp_ns: int) -> tuple[np.ndarray | None, str]:
+        mode = self.opt.ground_truth
+        if mode in ("auto", "params") and self.gt_params is not None:
+            return self.gt_params, "params"
+        if mode in ("auto", "tf_static"):
+            T = tf.lookup(camera, lidar, stamp_ns)
+            if T is not None:
+                return T, "tf_static"
+        return None, "none"
+
+    # -------------------------------------------------------------- frames
+    def _new_pipeline(self, T_initial: np.ndarray | None) -> Any:
+        """Return the bag's pipeline, starting from ``T_initial``.
+
+        ``T_initial`` None: from the params' ``initial_extrinsic``.
+        """
+        params = self.params
+        if T_initial is not None:
+            params = params.replace(initial_extrinsic=pose_values(T_initial))
+        return CalibrationPipeline.from_params(params, calibrator=self.calibrator)
+
+    def _draw_init(self, T_gt: np.ndarray) -> np.ndarray:
+        deg, m = self.opt.perturb
+        xi = perturbation.sample_perturbation(self.rng, deg, m, 1)[0]
+        return perturbation.perturb(T_gt, xi)
+
+    def _process(self, bag_state: dict, pair: Any) -> None:
+        intr = pair.camera_info
+        camera = pair.image.frame_id or (intr.frame_id if intr is not None else "") \
+            or self.params.camera_frame
+        lidar = pair.points.frame_id or self.params.lidar_frame
+        frame = PipelineFrame(image=pair.image.data, points=pair.points.data, intrinsics=intr,
+                              image_stamp_ns=pair.image_stamp_ns,
+                              points_stamp_ns=pair.points_stamp_ns, camera_frame=camera,
+                              lidar_frame=lidar)
+        T_gt, source = self._ground_truth(bag_state["tf"], camera, lidar, pair.image_stamp_ns)
+        self.gt_sources[source] += 1
+        if self.opt.perturb is not None and T_gt is None:
+            frames = ", ".join(bag_state["tf"].frames()) or "none"
+            raise ReplayError(f"{bag_state['path']}: --perturb needs the ground truth, but there "
+                              f"is no {self.opt.tf_topic} transform between {camera!r} and "
+                              f"{lidar!r} (frames in {self.opt.tf_topic}: {frames}) and no "
+                              f"{GT_PARAM} in the params file")
+        per_frame_draw = self.opt.perturb is not None and self.opt.perturb_mode == "frame"
+        pipeline = bag_state.get("pipeline")
+        if pipeline is None:  # one pipeline a bag: fusion, accepted extrinsic, stats go on
+            per_bag_draw = self.opt.perturb is not None and not per_frame_draw
+            pipeline = bag_state["pipeline"] = self._new_pipeline(
+                self._draw_init(T_gt) if per_bag_draw else None)
+        est = pipeline.process(frame, T_init=self._draw_init(T_gt) if per_frame_draw else None)
+
+        index = self.stats.frames
+        # the accepted extrinsic in effect after this frame: it starts at the initial extrinsic
+        T_acc = est.T_accepted if est.T_accepted is not None else pipeline.T_initial
+        acc_source = "accepted" if est.T_accepted is not None else "initial"
+        latency = est.timings.get("pipeline_ms")
+        init_err, est_err, acc_err, badness = add_frame(self.stats, index, est, T_gt, T_acc,
+                                                        acc_source, latency)
+        self._csv.write_row(results_row(bag_state["name"], index, pair, est, latency, T_gt,
+                                        init_err, est_err, acc_err, T_acc))
+        if est.T_raw is not None and est.image_rect is not None:
+            remember_frame(self.records, _Record(index, int(est.stamp_ns), est, T_gt, badness))
+
+    # -------------------------------------------------------------- one bag
+    def _replay_bag(self, path: str) -> None:
+        p = self.params
+        with open_bag(path) as bag:
+            self.check_bag(bag)
+            info = {"path": str(path), "kind": bag.kind, "frames": 0}
+            self.bag_infos.append(info)
+            tf = self._read_tf(bag)
+            info["tf_static_transforms"] = len(tf)
+            state: dict[str, Any] = {"path": str(path), "name": Path(path).name, "tf": tf}
+            sync = FrameSynchronizer(slop_s=p.sync_slop_s, queue_size=p.sync_queue_size)
+            topics = self._expected_topics()
+            image_topic = topics["image_topic"][0]
+            info_topic = topics["camera_info_topic"][0]
+            points_topic = topics["points_topic"][0]
+            period_ns = int(round(p.period_s * 1e9))
+            next_tick: int | None = None
+            frames_before = self.stats.frames
+
+            def handle(pairs: Iterable) -> None:
+                for pair in pairs:
+                    if self._done():
+                        return
+                    self._process(state, pair)
+                    self._progress.update(self.stats.images, self.stats.frames)
+
+            try:
+                for m in bag.messages([image_topic, info_topic, points_topic]):
+                    pairs: list = []
+                    if m.topic == info_topic:
+                        try:
+                            sync.set_camera_info(camera_info_to_intrinsics(m.msg))
+                        except ValueError as exc:
+                            self._reject_message("camera_info", exc)
+                    elif m.topic == image_topic:
+                        self.stats.images += 1
+                        try:
+                            rgb = (compressed_image_to_rgb(m.msg) if p.use_compressed
+                                   else image_to_rgb(m.msg))
+                            pairs = sync.add_image(stamp_to_ns(m.msg.header.stamp),
+                                                   _Msg(rgb, str(m.msg.header.frame_id)))
+                        except ValueError as exc:
+                            self._reject_message("image", exc)
+                    else:
+                        try:
+                            xyzi = pointcloud2_to_xyzi(m.msg)
+                            pairs = sync.add_points(stamp_to_ns(m.msg.header.stamp),
+                                                    _Msg(xyzi, str(m.msg.header.frame_id)))
+                        except ValueError as exc:
+                            self._reject_message("points", exc)
+                    if self.opt.node_timer:
+                        # the node's timer in bag time: the newest pair once per period_s
+                        if next_tick is None:
+                            next_tick = m.log_time_ns + period_ns
+                        while m.log_time_ns >= next_tick and not self._done():
+                            next_tick += period_ns
+                            pair = sync.pop_newest()
+                            if pair is not None:
+                                handle([pair])
+                    else:
+                        handle(pairs)
+                    if self._done():
+                        break
+                    self._progress.update(self.stats.images, self.stats.frames)
+                if not self._done():  # end of the bag: what the synchroniser still holds
+                    rest = sync.flush()
+                    if self.opt.node_timer:
+                        pair = sync.pop_newest()
+                        rest = [pair] if pair is not None else []
+                    handle(rest)
+            finally:
+                self.stats.sync = _add_counts(self.stats.sync, sync.stats())
+                info["frames"] = self.stats.frames - frames_before
+
+    def _reject_message(self, kind: str, exc: ValueError) -> None:
+        reason = message_error_reason(exc, kind)
+        if not self.stats.message_rejects[reason]:
+            print(f"replay: warning: skipping a malformed {kind} message ({reason}): {exc}",
+                  file=sys.stderr)
+        self.stats.message_rejects[reason] += 1
+
+    def _done(self) -> bool:
+        return self.opt.max_frames is not None and self.stats.frames >= self.opt.max_frames
+
+    # -------------------------------------------------------------- run
+    def run(self) -> dict:
+        """Replay every bag; return the summary (also written to ``summary.json``).
+
+        Raises ReplayError / BagError after writing what was done.
+        """
+        totals = []
+        for path in self.opt.bags:  # check every bag before the long work starts
+            with open_bag(path) as bag:
+                self.check_bag(bag)
+                totals.append(bag.counts.get(self._expected_topics()["image_topic"][0]))
+        total = None if any(t is None for t in totals) else int(sum(totals))
+        if self.opt.max_frames is not None and total is not None:
+            total = min(total, int(self.opt.max_frames))
+        if self.calibrator is None:  # the model is loaded once the bags look right
+            self.calibrator = load_calibrator(self.params)
+        self._progress = _Progress(total, self.opt.progress)
+        self._open_outputs()
+        try:
+            for path in self.opt.bags:
+                if self._done():
+                    break
+                self._replay_bag(path)
+            self.complete = True
+        except (BagError, ReplayError) as exc:
+            self.error = str(exc)
+            raise
+        except KeyboardInterrupt:
+            self.error = "interrupted"
+            raise
+        finally:
+            self._progress.close()
+            if self._csv is not None:
+                self._csv.close()
+            summary = self.summary()
+            with open(self.out / "summary.json", "w") as f:
+                json.dump(summary, f, indent=2)
+        return summary
+
+    # -------------------------------------------------------------- summary
+    def summary(self) -> dict:
+        metrics = summarize(self.stats, self.params.steps)
+        overlays = self.write_overlays() if self.opt.overlays else {}
+        report = self.write_report()
+        perturb = None
+        if self.opt.perturb is not None:
+            perturb = {"max_rot_deg": self.opt.perturb[0], "max_trans_m": self.opt.perturb[1],
+                       "mode": self.opt.perturb_mode, "seed": self.opt.seed,
+                       "draw": "one per frame" if self.opt.perturb_mode == "frame"
+                       else "one per bag"}
+        sources = dict(self.gt_sources)
+        s = self.stats
+        return {
+            **metrics,
+            "initial_extrinsic": ("perturbed ground truth" if perturb
+                                  else "params initial_extrinsic, then the accepted estimate"),
+            "perturbation": perturb,
+            "ground_truth": {"mode": self.opt.ground_truth, "frames_by_source": sources},
+            "steps": int(self.params.steps),
+            "min_confidence": float(self.params.min_confidence),
+            "confidence_hypotheses": int(self.params.confidence_hypotheses),
+            "fusion": self._fusion_summary(),
+            "node_timer": bool(self.opt.node_timer),
+            "bags": self.bag_infos,
+            "sync": s.sync,
+            "images": s.images,
+            "overlays": overlays,
+            "overlay_notes": list(getattr(self, "overlay_notes", [])),
+            "report": report,
+            "complete": bool(self.complete),
+            "error": self.error,
+        }
+
+    def _fusion_summary(self) -> dict:
+        p = self.params
+        if p.refine_enabled:
+            return {"kind": "refinement", "window_size": p.refine_window_size,
+                    "network": p.refine_network, "deadband_sigma": p.refine_deadband_sigma,
+                    "max_step_rot_deg": p.fusion_max_step_rot_deg,
+                    "max_step_trans_m": p.fusion_max_step_trans_m}
+        if p.fusion_window_size <= 1:
+            return {"kind": "threshold", "window_size": 1}
+        return {"kind": "temporal", "window_size": p.fusion_window_size,
+                "max_age_s": p.fusion_max_age_s, "min_agree": p.fusion_min_agree,
+                "max_step_rot_deg": p.fusion_max_step_rot_deg,
+                "max_step_trans_m": p.fusion_max_step_trans_m,
+                "agree_rot_deg": p.fusion_agree_rot_deg,
+                "agree_trans_m": p.fusion_agree_trans_m}
+
+    def write_report(self) -> str | None:
+        """Write ``report.png``; return its path (None without frames).
+
+        See :func:`~ros2_projfusion.replay.report.write_report_png`.
+        """
+        return write_report_png(self.out, self.stats.frame_log, self.params.min_confidence,
+                                self.opt.bags)
+
+    def write_overlays(self) -> dict[str, str]:
+        """Write ``overlay_{first,worst,last}.png``; return ``{which: path}``.
+
+        See :func:`~ros2_projfusion.replay.overlays.write_overlay_pngs`; ``overlay_notes`` says
+        which frame is two of them.
+        """
+        out, self.overlay_notes = write_overlay_pngs(self.out, self.records,
+                                                     self.opt.overlay_edges_only)
+        return out
+
+
+def _add_counts(a: dict, b: dict) -> dict:
+    out = dict(a)
+    for k, v in b.items():
+        if isinstance(v, (int, float)):
+            out[k] = out.get(k, 0) + v
+    return out
