@@ -8,6 +8,7 @@ with ``G`` drawn per the paper's protocol (``--perturb DEG M``) or read from a f
 from __future__ import annotations
 
 import argparse
+from dataclasses import dataclass
 import json
 from pathlib import Path
 import sys
@@ -19,6 +20,7 @@ import numpy as np
 from .calibrator import Calibrator, PRECISIONS
 from .data.frame import Frame
 from .data.perturbation import perturb, read_perturbation_file, sample_perturbation
+from .data.prefetch import prefetched
 from .data.preprocessing import undistort_frame
 from .geometry import calibration_errors, summarize_errors
 
@@ -32,22 +34,39 @@ def synthetic_eval_seeds(seed: int, frames: int) -> list[int]:
     return [EVAL_SEED_OFFSET + seed * 100_000 + i for i in range(frames)]
 
 
-def iter_frames(dataset: str, root: str | None, frames: int | None, seed: int,
-                sequence: str | None = None, preset: str = "kitti",
-                rig_offset: tuple[float, float] = (0.0, 0.0)) -> Iterator[Frame]:
-    """Frames of the evaluation set, in order.
+@dataclass(frozen=True)
+class SyntheticEvalFrame:
+    """``scene seed → Frame`` of a synthetic evaluation (picklable, for worker processes).
 
-    Synthetic with ``rig_offset = (M, DEG)`` other than zero: each scene's rig is the nominal one
-    moved by M metres and DEG degrees in random directions (seeded by the scene), plus the usual
-    jitter.
+    With ``rig_offset = (M, DEG)`` other than zero the scene's rig is the nominal one moved by
+    M metres and DEG degrees in random directions seeded by the scene (``rigs.offset_rig``),
+    plus the usual jitter. The frame keeps only ``meta["T_nominal"]`` (the baseline).
     """
-    if dataset == "synthetic":
+
+    preset: str = "kitti"
+    rig_offset: tuple[float, float] = (0.0, 0.0)
+
+    def __call__(self, seed: int) -> Frame:
         from .data.rigs import offset_rig
         from .data.synthetic import generate_frame, SyntheticConfig
-        cfg = getattr(SyntheticConfig, preset)()
-        for s in synthetic_eval_seeds(seed, frames or 200):
-            T_rig = offset_rig(s, cfg, *rig_offset) if any(rig_offset) else None
-            yield generate_frame(s, cfg, T_rig)
+        cfg = getattr(SyntheticConfig, self.preset)()
+        T_rig = offset_rig(seed, cfg, *self.rig_offset) if any(self.rig_offset) else None
+        frame = generate_frame(seed, cfg, T_rig)
+        frame.meta = {"T_nominal": frame.meta["T_nominal"]}
+        return frame
+
+
+def iter_frames(dataset: str, root: str | None, frames: int | None, seed: int,
+                sequence: str | None = None, preset: str = "kitti",
+                rig_offset: tuple[float, float] = (0.0, 0.0), workers: int = 0) -> Iterator[Frame]:
+    """Frames of the evaluation set, in order.
+
+    Synthetic scenes (:class:`SyntheticEvalFrame`) are rendered ``workers + 1`` ahead in
+    ``workers`` processes (0: in line), so that rendering overlaps the calibration.
+    """
+    if dataset == "synthetic":
+        yield from prefetched(SyntheticEvalFrame(preset, tuple(rig_offset)),
+                              synthetic_eval_seeds(seed, frames or 200), workers)
         return
     if not root:
         raise ValueError(f"--root is required for --dataset {dataset}")
@@ -249,8 +268,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="set a RefineSettings field (e.g. prior_weight=0.1); repeatable")
     w.add_argument("--refine-mapping", default=None,
                    help="confidence mapping JSON of the refinement (default: the shipped one)")
-    w.add_argument("--render-workers", type=int, default=1,
-                   help="processes rendering synthetic drives ahead (0: render in line)")
+    p.add_argument("--render-workers", type=int, default=1,
+                   help="processes rendering synthetic scenes (window mode: drives) ahead of the "
+                        "calibration (0: render in line)")
     w.add_argument("--rows", default=None, help="write the per-window rows as JSON here")
     w.add_argument("--keep-rows", action="store_true", help="keep the rows in --json too")
     w.add_argument("--rows-every-frame", action="store_true",
@@ -279,7 +299,7 @@ def main(argv: list[str] | None = None) -> int:
         rows = read_perturbation_file(args.perturb_file) if args.perturb_file else None
         rng_range = tuple(args.perturb) if args.perturb else (10.0, 0.5)
         frames = iter_frames(args.dataset, args.root, args.frames, args.seed, args.sequence,
-                             args.preset, tuple(args.rig_offset))
+                             args.preset, tuple(args.rig_offset), args.render_workers)
         result = evaluate(calibrator, frames, args.steps, None if rows is not None else rng_range,
                           rows, args.seed, args.draws, args.batch, progress=not args.quiet,
                           confidence=args.confidence)

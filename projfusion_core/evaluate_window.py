@@ -23,7 +23,7 @@ Synthetic scenes are rendered in a worker process while the previous drive is ca
 """
 from __future__ import annotations
 
-import concurrent.futures as futures
+from dataclasses import dataclass
 import sys
 import time
 from typing import Any, Iterator
@@ -32,6 +32,7 @@ import numpy as np
 
 from .data.drives import Drive, sequence_drive, spread_indices, synthetic_drive
 from .data.perturbation import perturb, sample_perturbation
+from .data.prefetch import prefetched
 from .geometry import calibration_errors
 
 __all__ = ["window_stage_summary", "evaluate_windows", "iter_drives", "format_window_table",
@@ -64,11 +65,19 @@ def _render_drive(seed: int, frames: int, preset: str, rig_offset) -> tuple[Driv
     return d, list(d)
 
 
-def _render_frames(seed: int, frames: int, preset: str, rig_offset) -> list:
-    d, fr = _render_drive(seed, frames, preset, rig_offset)
-    for f in fr:        # what crosses the process boundary: no scene metadata
-        f.meta = {}
-    return fr
+@dataclass(frozen=True)
+class _DriveFrames:
+    """``seed → the drive's frames`` (picklable, for rendering in worker processes)."""
+
+    frames: int
+    preset: str
+    rig_offset: tuple[float, float]
+
+    def __call__(self, seed: int) -> list:
+        _, fr = _render_drive(seed, self.frames, self.preset, self.rig_offset)
+        for f in fr:        # what crosses the process boundary: no scene metadata
+            f.meta = {}
+        return fr
 
 
 def iter_drives(dataset: str, root: str | None, seed: int, drives: int, window: int,
@@ -88,22 +97,9 @@ def iter_drives(dataset: str, root: str | None, seed: int, drives: int, window: 
             return
         from .data.synthetic import SyntheticConfig
         cfg = getattr(SyntheticConfig, preset)()
-        # not fork: a fork of a process whose BLAS / OpenMP threads have run can hang in the
-        # child (seen: the suite hung here after other tests had run numpy and torch)
-        import multiprocessing
-        method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() \
-            else "spawn"
-        with futures.ProcessPoolExecutor(max_workers=workers,
-                                         mp_context=multiprocessing.get_context(method)) as pool:
-            pending = [pool.submit(_render_frames, s, window, preset, rig_offset)
-                       for s in seeds[:workers + 1]]
-            for k, s in enumerate(seeds):
-                frames = pending[k].result()
-                pending[k] = None
-                if k + workers + 1 < len(seeds):
-                    pending.append(pool.submit(_render_frames, seeds[k + workers + 1], window,
-                                               preset, rig_offset))
-                yield synthetic_drive(s, window, cfg, tuple(rig_offset)), frames
+        rendered = prefetched(_DriveFrames(window, preset, tuple(rig_offset)), seeds, workers)
+        for s, frames in zip(seeds, rendered):
+            yield synthetic_drive(s, window, cfg, tuple(rig_offset)), frames
         return
     if not root:
         raise ValueError(f"--root is required for --dataset {dataset}")

@@ -175,3 +175,23 @@ def test_confidence_latency_is_the_whole_per_start_time(monkeypatch):
                    seed=0, batch=4, progress=False, confidence=True, draws=2)
     assert out["samples"] == 8
     assert out["latency_ms"]["median_per_frame"] >= 40.0
+
+
+def _square_and_pid(k: int) -> tuple[int, int]:
+    import os
+    return k * k, os.getpid()
+
+
+def test_prefetched_makes_items_ahead_in_another_process_in_order():
+    """Rendering overlaps calibration: items come in key order, made by a worker process."""
+    import os
+
+    from projfusion_core.data.prefetch import prefetched
+    keys = [3, 1, 4, 1, 5, 9, 2]
+    inline = list(prefetched(_square_and_pid, keys, workers=0))
+    assert [v for v, _ in inline] == [k * k for k in keys]
+    assert {pid for _, pid in inline} == {os.getpid()}
+    ahead = list(prefetched(_square_and_pid, keys, workers=1))
+    assert [v for v, _ in ahead] == [k * k for k in keys]
+    pids = {pid for _, pid in ahead}
+    assert len(pids) == 1 and os.getpid() not in pids
