@@ -30,7 +30,7 @@ train:
   small_perturbations: 1
   small_max_rot_deg: 2.0
   small_max_trans_m: 0.1
-  epochs: 24                     # 6,000 steps (~70 min at 1.46 it/s on 2 idle AVX2 cores)
+  epochs: 18                     # 4,500 steps (steps 1-1,400 ran with a 6,000-step schedule: lr up to 10 % higher)
   steps_per_epoch: 250
   lr: 3.0e-4
   weight_decay: 1.0e-2
