@@ -77,9 +77,13 @@ from sensor_msgs.msg import PointCloud2
 
 from .camera_channel import CameraChannel, ChannelQoS
 from .conversions import pointcloud2_to_xyzi, stamp_to_ns, transform_to_matrix
+from .node_outputs import camera_start_line, start_line, tf_start_line
+from .node_parameters import (changed_line, changes_by_channel, out_of_range_message,
+                              parameter_description, parameter_range, refuse_change, SPECS,
+                              unknown_overrides, unknown_parameter_warning)
 from .params import (CAMERA_PARAMS, camera_params, NODE_NAME, PARAM_SPECS, ParamSpec,
                      PipelineParams, pose_values, RUNTIME_PARAMS)
-from .pipeline import base_calibrator, camera_pipelines
+from .pipeline import base_calibrator, CalibrationPipeline, camera_pipelines
 
 try:  # optional: /tf_static and a start from the TF tree only where tf2_ros is installed
     from tf2_ros import Buffer, StaticTransformBroadcaster, TransformListener
@@ -87,7 +91,6 @@ except ImportError:  # pragma: no cover - depends on the installation
     Buffer = StaticTransformBroadcaster = TransformListener = None
 
 DIAGNOSTICS_PERIOD_S = 1.0
-_SPECS = {s.name: s for s in PARAM_SPECS}
 
 
 def tf_buffer(node: Node) -> Any:
@@ -120,20 +123,49 @@ def extrinsic_from_tf(buffer: Any, camera_frame: str, lidar_frame: str,
 
 def parameter_descriptor(spec: ParamSpec, name: str = "") -> ParameterDescriptor:
     """Return the ROS descriptor of a parameter: its description, range and ``read_only``."""
-    unit = f" Unit: {spec.unit}." if spec.unit and spec.unit != "-" else ""
-    when = "" if spec.runtime else " Read at start-up only."
     descriptor = ParameterDescriptor(name=name or spec.name,
-                                     description=spec.description + unit + when,
+                                     description=parameter_description(spec),
                                      read_only=not spec.runtime, dynamic_typing=True)
-    if spec.bounds is not None:
-        low, high = spec.bounds
-        if isinstance(spec.default, int) and not isinstance(spec.default, bool):
-            descriptor.integer_range = [IntegerRange(from_value=int(low), to_value=int(high),
-                                                     step=0)]
-        else:
-            descriptor.floating_point_range = [FloatingPointRange(
-                from_value=float(low), to_value=float(high), step=0.0)]
+    bounds = parameter_range(spec)
+    if bounds is not None and bounds[0] is int:
+        descriptor.integer_range = [IntegerRange(from_value=bounds[1], to_value=bounds[2],
+                                                 step=0)]
+    elif bounds is not None:
+        descriptor.floating_point_range = [FloatingPointRange(from_value=bounds[1],
+                                                              to_value=bounds[2], step=0.0)]
     return descriptor
+
+
+def input_qos(reliability: str, depth: int) -> QoSProfile:
+    """Return the inputs' QoS: KEEP_LAST ``depth``, volatile, ``reliable`` or best effort.
+
+    Best effort keeps at least sensor data's depth.
+    """
+    if reliability == "reliable":
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                          reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.VOLATILE)
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST,
+                      depth=max(depth, qos_profile_sensor_data.depth),
+                      reliability=ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+def output_qos() -> ChannelQoS:
+    """Return the outputs' QoS, all reliable.
+
+    The estimates and /diagnostics keep 10; ``~/extrinsic`` 1, transient local; the overlay 2.
+    """
+    return ChannelQoS(
+        out=QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                       reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE),
+        latched=QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                           reliability=ReliabilityPolicy.RELIABLE,
+                           durability=DurabilityPolicy.TRANSIENT_LOCAL),
+        overlay=QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2,
+                           reliability=ReliabilityPolicy.RELIABLE,
+                           durability=DurabilityPolicy.VOLATILE))
 
 
 class CalibrationNode(LifecycleNode):
@@ -149,13 +181,7 @@ class CalibrationNode(LifecycleNode):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        for spec in PARAM_SPECS:
-            self._declare(spec.name, spec.default, spec)
-        cameras = self.get_parameter("cameras").value or []
-        self._camera_names = [str(c) for c in cameras]
-        for camera in self._camera_names:  # unset = the top-level value
-            for name in CAMERA_PARAMS:
-                self._declare(f"{camera}.{name}", None, _SPECS[name])
+        self._camera_names = self._declare_parameters()
         self._configured = False
         self.channels: dict[str, CameraChannel] = {}
         self._inputs: list = []          # subscriptions while active
@@ -163,10 +189,20 @@ class CalibrationNode(LifecycleNode):
         self.add_on_set_parameters_callback(self._on_set_parameters)       # checks
         self.add_post_set_parameters_callback(self._on_parameters_set)     # applies
         if self.get_parameter("autostart").value:
-            self.trigger_configure()
-            if self._configure_error is not None:
-                raise self._configure_error
-            self.trigger_activate()
+            self._autostart()
+
+    def _declare_parameters(self) -> list[str]:
+        """Declare every parameter, and ``<camera>.<name>`` per camera; return the cameras.
+
+        A per-camera parameter left unset takes the top-level value.
+        """
+        for spec in PARAM_SPECS:
+            self._declare(spec.name, spec.default, spec)
+        cameras = [str(c) for c in self.get_parameter("cameras").value or []]
+        for camera in cameras:
+            for name in CAMERA_PARAMS:
+                self._declare(f"{camera}.{name}", None, SPECS[name])
+        return cameras
 
     def _declare(self, name: str, default: Any, spec: ParamSpec) -> None:
         """Declare a parameter; a value outside its range is a ValueError naming it."""
@@ -175,9 +211,15 @@ class CalibrationNode(LifecycleNode):
         except InvalidParameterValueException:
             if spec.bounds is None:
                 raise
-            low, high = spec.bounds
-            raise ValueError(f"parameter {name!r}: expected a value in [{low:g}, {high:g}], got "
-                             f"{self._parameter_overrides[name].value!r}") from None
+            raise ValueError(out_of_range_message(
+                name, spec, self._parameter_overrides[name].value)) from None
+
+    def _autostart(self) -> None:
+        """Configure and activate; raise what configure raised."""
+        self.trigger_configure()
+        if self._configure_error is not None:
+            raise self._configure_error
+        self.trigger_activate()
 
     @property
     def channel(self) -> CameraChannel:
@@ -238,6 +280,41 @@ class CalibrationNode(LifecycleNode):
         self.destroy_timer(self._diag_timer)
         self._configured = False
 
+    def _configure(self) -> None:
+        """Validate the parameters, load the model, make the channels and the diagnostics."""
+        by_camera = self._camera_parameters()
+        pipelines = camera_pipelines(by_camera)
+        # callback groups: inputs, the calibrations (timers + calibrate_now: one at a time, so
+        # the shared network never runs twice at once), everything else
+        self._inputs_group = MutuallyExclusiveCallbackGroup()
+        work_group = MutuallyExclusiveCallbackGroup()
+        misc_group = MutuallyExclusiveCallbackGroup()
+        self._in_qos = input_qos(self.params.qos_reliability,
+                                 max(1, max(c.sync_queue_size for c in by_camera.values())))
+        qos = output_qos()
+        broadcaster = self._static_broadcaster(by_camera)
+        self.channels = {camera: CameraChannel(self, camera, by_camera[camera], pipelines[camera],
+                                               qos, work_group, misc_group, broadcaster)
+                         for camera in by_camera}
+        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", qos.out)
+        self._diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics,
+                                             callback_group=misc_group)
+        self._log_start(pipelines)
+
+    def _camera_parameters(self) -> dict[str, PipelineParams]:
+        """Check the parameters (``self.params``: the top-level ones); return each camera's.
+
+        A camera with ``initial_extrinsic_from_tf`` starts from the TF tree's transform.
+        """
+        source = f"the parameters of node {self.get_fully_qualified_name()}"
+        values = self._parameter_values()
+        self.params = PipelineParams.from_dict(
+            {k: v for k, v in values.items() if k in SPECS}, source=source)
+        by_camera = camera_params(values, source=source)
+        self._warn_unknown_overrides()
+        return {camera: self._start_from_tf(camera, p) if p.initial_extrinsic_from_tf else p
+                for camera, p in by_camera.items()}
+
     def _parameter_values(self) -> dict[str, Any]:
         """Every parameter's value by ROS name; per-camera ones only where they are set."""
         values = {spec.name: self.get_parameter(spec.name).value for spec in PARAM_SPECS}
@@ -248,147 +325,52 @@ class CalibrationNode(LifecycleNode):
                     values[f"{camera}.{name}"] = value
         return values
 
-    def _configure(self) -> None:
-        """Validate the parameters, load the model, make the channels and the diagnostics."""
-        source = f"the parameters of node {self.get_fully_qualified_name()}"
-        values = self._parameter_values()
-        self.params = PipelineParams.from_dict(
-            {k: v for k, v in values.items() if k in _SPECS}, source=source)
-        by_camera = camera_params(values, source=source)
-        self._warn_unknown_overrides()
-        for camera, p in by_camera.items():
-            if p.initial_extrinsic_from_tf:
-                buffer = getattr(self, "_tf_buffer", None) or tf_buffer(self)
-                if buffer is None:
-                    raise ValueError("initial_extrinsic_from_tf: tf2_ros is not importable "
-                                     "here; give initial_extrinsic (or initial_extrinsic_file) "
-                                     "instead")
-                self._tf_buffer = buffer
-                T0 = extrinsic_from_tf(buffer, p.camera_frame, p.lidar_frame, p.tf_timeout_s)
-                by_camera[camera] = p = p.replace(initial_extrinsic=pose_values(T0),
-                                                  initial_extrinsic_from_tf=False)
-                self.get_logger().info(f"{camera or 'camera'}: starting from the TF tree's "
-                                       f"{p.camera_frame} <- {p.lidar_frame}: "
-                                       f"{p.initial_extrinsic}")
-        pipelines = camera_pipelines(by_camera)
+    def _start_from_tf(self, camera: str, p: PipelineParams) -> PipelineParams:
+        """Return ``p`` starting from the TF tree's ``camera_frame <- lidar_frame``."""
+        buffer = getattr(self, "_tf_buffer", None) or tf_buffer(self)
+        if buffer is None:
+            raise ValueError("initial_extrinsic_from_tf: tf2_ros is not importable here; give "
+                             "initial_extrinsic (or initial_extrinsic_file) instead")
+        self._tf_buffer = buffer
+        T0 = extrinsic_from_tf(buffer, p.camera_frame, p.lidar_frame, p.tf_timeout_s)
+        p = p.replace(initial_extrinsic=pose_values(T0), initial_extrinsic_from_tf=False)
+        self.get_logger().info(tf_start_line(camera, p))
+        return p
 
-        # callback groups: inputs, the calibrations (timers + calibrate_now: one at a time, so
-        # the shared network never runs twice at once), everything else
-        self._inputs_group = MutuallyExclusiveCallbackGroup()
-        work_group = MutuallyExclusiveCallbackGroup()
-        misc_group = MutuallyExclusiveCallbackGroup()
+    def _static_broadcaster(self, by_camera: dict[str, PipelineParams]) -> Any:
+        """Return a /tf_static broadcaster when a camera has ``publish_tf`` and tf2_ros is here."""
+        if not any(c.publish_tf for c in by_camera.values()):
+            return None
+        if StaticTransformBroadcaster is None:
+            self.get_logger().warning("publish_tf is true but tf2_ros is not importable; "
+                                      "not publishing /tf_static")
+            return None
+        return StaticTransformBroadcaster(self)
 
-        # ---------------------------------------------------------------- QoS, explicitly
-        p = self.params
-        depth = max(1, max(c.sync_queue_size for c in by_camera.values()))
-        if p.qos_reliability == "reliable":
-            self._in_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
-                                      reliability=ReliabilityPolicy.RELIABLE,
-                                      durability=DurabilityPolicy.VOLATILE)
-        else:
-            self._in_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST,
-                                      depth=max(depth, qos_profile_sensor_data.depth),
-                                      reliability=ReliabilityPolicy.BEST_EFFORT,
-                                      durability=DurabilityPolicy.VOLATILE)
-        out_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
-                             reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.VOLATILE)
-        qos = ChannelQoS(
-            out=out_qos,
-            latched=QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                               reliability=ReliabilityPolicy.RELIABLE,
-                               durability=DurabilityPolicy.TRANSIENT_LOCAL),
-            overlay=QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2,
-                               reliability=ReliabilityPolicy.RELIABLE,
-                               durability=DurabilityPolicy.VOLATILE))
-
-        broadcaster = None
-        if any(c.publish_tf for c in by_camera.values()):
-            if StaticTransformBroadcaster is None:
-                self.get_logger().warning("publish_tf is true but tf2_ros is not importable; "
-                                          "not publishing /tf_static")
-            else:
-                broadcaster = StaticTransformBroadcaster(self)
-        self.channels = {camera: CameraChannel(self, camera, by_camera[camera], pipelines[camera],
-                                               qos, work_group, misc_group, broadcaster)
-                         for camera in by_camera}
-        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", out_qos)
-        self._diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics,
-                                             callback_group=misc_group)
-        self._log_start(pipelines)
-
-    def _log_start(self, pipelines: dict) -> None:
-        p = self.params
-        first = next(iter(pipelines.values()))
-        network = base_calibrator(first.calibrator)
-        meta = getattr(network, "metadata", {}) or {}
-        precision = (f"{network.precision} ({network.precision_reason})"
-                     if hasattr(network, "precision_reason") else p.precision)
-        self.get_logger().info(
-            f"points {self.resolve_topic_name(p.points_topic)!r} ({p.qos_reliability}); model "
-            f"{p.checkpoint or 'shipped'} on {p.device}, precision {precision}"
-            f"{', trained on ' + str(meta['dataset']) if 'dataset' in meta else ''}"
-            + (f"; {len(pipelines)} cameras, one model" if len(pipelines) > 1 else ""))
-        for camera, channel in self.channels.items():
+    def _log_start(self, pipelines: dict[str, CalibrationPipeline]) -> None:
+        network = base_calibrator(next(iter(pipelines.values())).calibrator)
+        self.get_logger().info(start_line(self.params, self.resolve_topic_name(
+            self.params.points_topic), network, len(pipelines)))
+        for channel in self.channels.values():
             c = channel.params
-            fusion = (f"temporal fusion over {c.fusion_window_size} estimates"
-                      if c.fusion_window_size > 1 else "no temporal fusion")
-            if c.refine_enabled:
-                fusion = (f"windowed refinement over {c.refine_window_size} views (network: "
-                          f"{c.refine_network}), gate with a {c.refine_deadband_sigma:g}-sigma "
-                          "deadband")
-            channel.logger.info(
-                f"calibrating every {c.period_s:g} s: image "
-                f"{self.resolve_topic_name(c.image_topic_resolved)!r}"
-                f"{' (compressed)' if c.use_compressed else ''}, camera info "
-                f"{self.resolve_topic_name(c.camera_info_topic)!r}; "
-                + (f"confidence from {c.confidence_hypotheses} hypotheses, "
-                   if not c.refine_enabled else "") + fusion)
+            channel.logger.info(camera_start_line(
+                c, self.resolve_topic_name(c.image_topic_resolved),
+                self.resolve_topic_name(c.camera_info_topic)))
 
     # ------------------------------------------------------------------ parameters
     def _warn_unknown_overrides(self) -> None:
         overrides = getattr(self, "_parameter_overrides", {}) or {}
-        known = set(_SPECS) | {"use_sim_time", "start_type_description_service"}
-        known |= {f"{c}.{n}" for c in self._camera_names for n in CAMERA_PARAMS}
-        for name in sorted(set(overrides) - known):
-            self.get_logger().warning(f"ignoring unknown parameter {name!r} (known: "
-                                      f"{', '.join(s.name for s in PARAM_SPECS)})")
-
-    def _split_name(self, name: str) -> tuple[str | None, str]:
-        """Split a parameter name into its camera and its parameter.
-
-        ``"front.min_confidence"`` → ``("front", "min_confidence")``; a top-level one →
-        ``(None, name)``.
-        """
-        head, _, rest = name.partition(".")
-        if head in self._camera_names and rest in CAMERA_PARAMS:
-            return head, rest
-        return None, name
+        for name in unknown_overrides(overrides, self._camera_names):
+            self.get_logger().warning(unknown_parameter_warning(name))
 
     def _overrides(self, camera: str, name: str) -> bool:
         """Tell whether ``camera`` sets parameter ``name`` itself (``<camera>.<name>`` is set)."""
         return bool(camera) and self.get_parameter(f"{camera}.{name}").value is not None
 
     def _changes_by_channel(self, params: list[Parameter]) -> dict[str, dict[str, Any]]:
-        """Sort runtime changes by the channel they reach.
-
-        A camera's own, and top-level ones it does not override. ValueError for a start-up-only
-        parameter.
-        """
-        out: dict[str, dict[str, Any]] = {}
-        for param in params:
-            camera, name = self._split_name(param.name)
-            if name not in _SPECS:
-                continue  # e.g. use_sim_time: rclpy handles it
-            if name not in RUNTIME_PARAMS:
-                raise ValueError(f"parameter {param.name!r} cannot be changed while the node "
-                                 f"runs (only {', '.join(sorted(RUNTIME_PARAMS))} can); "
-                                 "restart the node")
-            for key in self.channels:
-                mine = camera == key or (camera is None and not self._overrides(key, name))
-                if mine and (camera is not None or param.value is not None):
-                    out.setdefault(key, {})[name] = param.value
-        return out
+        """Sort runtime changes by the channel they reach (ValueError: a start-up one)."""
+        return changes_by_channel(((p.name, p.value) for p in params), self._camera_names,
+                                  self.channels, self._overrides)
 
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
         try:
@@ -399,22 +381,11 @@ class CalibrationNode(LifecycleNode):
             return SetParametersResult(successful=True)
         for camera, change in changes.items():
             channel = self.channels[camera]
-            if any(v is None for v in change.values()):
-                return SetParametersResult(successful=False, reason=(
-                    f"camera {camera!r}: a per-camera parameter cannot be unset while the node "
-                    "runs"))
-            try:
-                new = channel.params.replace(**change)
-            except ValueError as exc:
-                where = f"camera {camera!r}: " if camera else ""
-                return SetParametersResult(successful=False, reason=where + str(exc))
             refiner = channel.pipeline.refiner
-            if (refiner is not None and refiner.network is None and new.refine_network != "never"
-                    and "refine.network" in change):
-                return SetParametersResult(
-                    successful=False,
-                    reason="refine.network: the node was started with 'never', so no model is "
-                           "loaded; restart it with refine.network auto or always")
+            reason = refuse_change(camera, channel.params, change,
+                                   network_missing=refiner is not None and refiner.network is None)
+            if reason:
+                return SetParametersResult(successful=False, reason=reason)
         return SetParametersResult(successful=True)
 
     def _on_parameters_set(self, params: list[Parameter]) -> None:
@@ -427,8 +398,7 @@ class CalibrationNode(LifecycleNode):
         for camera, change in self._changes_by_channel(params).items():
             channel = self.channels[camera]
             channel.apply(channel.params.replace(**change), set(change))
-            channel.logger.info("parameters changed: " + ", ".join(
-                f"{k}={v!r}" for k, v in change.items()))
+            channel.logger.info(changed_line(change))
         top = {p.name: p.value for p in params if p.name in RUNTIME_PARAMS}
         if top:
             self.params = self.params.replace(**top)

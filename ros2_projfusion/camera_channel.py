@@ -10,12 +10,11 @@ Every LiDAR cloud is converted once by the node and handed to each channel's syn
 from __future__ import annotations
 
 from dataclasses import dataclass
-import math
 import threading
 import time
 from typing import Any, Callable
 
-from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
 import numpy as np
 from rclpy.callback_groups import CallbackGroup
@@ -25,18 +24,22 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Float32
 from std_srvs.srv import Trigger
 
-from projfusion_core.fusion import transform_distance
-from projfusion_core.geometry import euler_xyz_from_matrix_np
 from projfusion_core.overlay import draw_overlay
 
 from .conversions import (camera_info_to_intrinsics, compressed_image_to_rgb, image_to_rgb,
-                          matrix_to_transform_fields, rgb_to_image_fields, stamp_from_ns,
                           stamp_to_ns)
-from .health import health, HealthMonitor
+from .health import HealthMonitor
+from .messages import diagnostic_status_msg, image_msg, pose_with_covariance_msg, transform_msg
+from .node_diagnostics import (channel_health, ChannelSnapshot, diagnostic_report, input_ages,
+                               INPUTS, network_precision)
+from .node_outputs import (calibrate_now_reply, calibrated_child_frame, calibration_record,
+                           estimate_outputs, estimate_pose, output_prefix, pose_with_covariance,
+                           RESET_REPLY, summary_line, update_line)
 from .params import PipelineParams
-from .pipeline import (base_calibrator, CalibrationPipeline, Estimate, message_error_reason,
-                       PipelineFrame, PRIOR_COVARIANCE)
+from .pipeline import CalibrationPipeline, Estimate, message_error_reason, PipelineFrame
 from .sync import FrameSynchronizer
+
+__all__ = ["ChannelQoS", "CameraChannel", "calibrated_tf", "update_line", "summary_line"]
 
 #: the same kind of warning is logged at most once per this many seconds
 WARN_PERIOD_S = 5.0
@@ -88,7 +91,7 @@ class CameraChannel:
         self.sync = FrameSynchronizer(slop_s=params.sync_slop_s, queue_size=params.sync_queue_size)
         self._work_group = work_group
         self._tf_broadcaster = tf_broadcaster
-        self.received = {"image": 0, "camera_info": 0, "points": 0}
+        self.received = dict.fromkeys(INPUTS, 0)
         self.received_at: dict[str, float] = {}  # monotonic time of the latest of each input
         self.started_at = time.monotonic()
         self.published = {"extrinsic_raw": 0, "extrinsic": 0, "extrinsic_cov": 0, "overlay": 0}
@@ -102,24 +105,28 @@ class CameraChannel:
         self._log_counts: dict[str, int] = {}   # outcomes since the last summary line
         self._logged_T: np.ndarray | None = None   # ~/extrinsic at the last update line
         self.timer = None
+        self._create_publishers(output_prefix(name), qos)
+        self._create_services(output_prefix(name), work_group, misc_group)
 
-        prefix = f"~/{name}/" if name else "~/"
-        self.raw_pub = node.create_publisher(TransformStamped, prefix + "extrinsic_raw", qos.out)
-        self.accepted_pub = node.create_publisher(TransformStamped, prefix + "extrinsic",
-                                                  qos.latched)
-        self.confidence_pub = node.create_publisher(Float32, prefix + "confidence", qos.out)
-        self.cov_pub = node.create_publisher(PoseWithCovarianceStamped, prefix + "extrinsic_cov",
-                                             qos.out)
-        self.overlay_pub = node.create_publisher(Image, prefix + "overlay", qos.overlay)
+    def _create_publishers(self, prefix: str, qos: ChannelQoS) -> None:
+        create = self.node.create_publisher
+        self.raw_pub = create(TransformStamped, prefix + "extrinsic_raw", qos.out)
+        self.accepted_pub = create(TransformStamped, prefix + "extrinsic", qos.latched)
+        self.confidence_pub = create(Float32, prefix + "confidence", qos.out)
+        self.cov_pub = create(PoseWithCovarianceStamped, prefix + "extrinsic_cov", qos.out)
+        self.overlay_pub = create(Image, prefix + "overlay", qos.overlay)
         self._publishers = [self.raw_pub, self.accepted_pub, self.confidence_pub, self.cov_pub,
                             self.overlay_pub]
+
+    def _create_services(self, prefix: str, work_group: CallbackGroup,
+                         misc_group: CallbackGroup) -> None:
+        create = self.node.create_service
         self._services = [
-            node.create_service(Trigger, prefix + "calibrate_now", self.on_calibrate_now,
-                                callback_group=work_group),
-            node.create_service(Trigger, prefix + "reset", self.on_reset,
-                                callback_group=misc_group),
-            node.create_service(Trigger, prefix + "save_calibration", self.on_save_calibration,
-                                callback_group=misc_group)]
+            create(Trigger, prefix + "calibrate_now", self.on_calibrate_now,
+                   callback_group=work_group),
+            create(Trigger, prefix + "reset", self.on_reset, callback_group=misc_group),
+            create(Trigger, prefix + "save_calibration", self.on_save_calibration,
+                   callback_group=misc_group)]
 
     # ------------------------------------------------------------------ life
     def subscribe(self, in_qos: QoSProfile, group: CallbackGroup) -> list:
@@ -324,18 +331,7 @@ class CameraChannel:
             self.pipeline.record_rejection("internal_error", f"{type(exc).__name__}: {exc}")
             response.success, response.message = False, f"calibration failed: {exc}"
             return response
-        if est is None:
-            response.success = False
-            response.message = "no synchronised image/point cloud frame received yet"
-        elif est.rejected:
-            response.success = False
-            response.message = f"frame rejected: {est.reason}: {est.detail}"
-        else:
-            response.success = True
-            state = "accepted" if est.accepted else f"not accepted ({est.reason})"
-            response.message = (f"estimate at stamp {est.stamp_ns * 1e-9:.3f} s: confidence "
-                                f"{est.confidence:.3f}, {state}, "
-                                f"{est.timings.get('pipeline_ms', float('nan')):.0f} ms")
+        response.success, response.message = calibrate_now_reply(est)
         return response
 
     def save_calibration(self) -> str:
@@ -347,23 +343,13 @@ class CameraChannel:
         from .calibration_file import write_calibration
         with self._state_lock:
             est = self._last_estimate
-        T_acc = self.pipeline.T_accepted
-        T_est = self.pipeline.T_estimate if self.pipeline.T_estimate is not None else (
-            est.T_raw if est is not None else None)
-        accepted = T_acc is not None
-        T = T_acc if accepted else (T_est if T_est is not None else self.pipeline.T_initial)
-        frames = (est.refinement or {}).get("frames") if est is not None else None
-        cov = est.covariance if est is not None and accepted else None
+        r = calibration_record(self.pipeline.T_accepted, self.pipeline.T_estimate,
+                               self.pipeline.T_initial, est, self.params)
         path = write_calibration(
-            self.params.output_file(), T, covariance=cov,
-            camera_frame=(est.camera_frame if est is not None else "") or self.params.camera_frame,
-            lidar_frame=(est.lidar_frame if est is not None else "") or self.params.lidar_frame,
-            stamp_ns=est.stamp_ns if est is not None else 0,
-            frames_used=frames if T_est is not None or accepted else 0,
-            confidence=est.confidence if est is not None else None, accepted=accepted)
-        what = ("the accepted extrinsic" if accepted else "the current estimate (not accepted)"
-                if T_est is not None else "the initial extrinsic (nothing estimated yet)")
-        return f"wrote {what} to {path}"
+            self.params.output_file(), r.T, covariance=r.covariance, camera_frame=r.camera_frame,
+            lidar_frame=r.lidar_frame, stamp_ns=r.stamp_ns, frames_used=r.frames_used,
+            confidence=r.confidence, accepted=r.accepted)
+        return f"wrote {r.what} to {path}"
 
     def on_save_calibration(self, request: Trigger.Request,
                             response: Trigger.Response) -> Trigger.Response:
@@ -381,228 +367,92 @@ class CameraChannel:
     def on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         """Serve ``reset``: back to the initial extrinsic."""
         self.pipeline.reset()
-        response.success = True
-        response.message = "extrinsic reset to initial_extrinsic; nothing accepted yet"
+        response.success, response.message = True, RESET_REPLY
         self.logger.info(response.message)
         return response
 
     # ------------------------------------------------------------------ outputs
-    def _transform_msg(self, T: np.ndarray, est: Estimate) -> TransformStamped | None:
+    def _publishable(self, build: Callable[..., Any], *args: Any) -> Any:
+        """``build(*args)``; None (counted ``publish_refused``) for a non-finite/non-rigid pose."""
         try:
-            t, q = matrix_to_transform_fields(T)
+            return build(*args)
         except ValueError as exc:  # never publish a non-finite / non-rigid transform
             self.pipeline.record_rejection("publish_refused", str(exc))
             return None
-        msg = TransformStamped()
-        msg.header.stamp.sec, msg.header.stamp.nanosec = stamp_from_ns(est.stamp_ns)
-        msg.header.frame_id = est.camera_frame
-        msg.child_frame_id = est.lidar_frame
-        msg.transform.translation.x, msg.transform.translation.y, \
-            msg.transform.translation.z = (float(v) for v in t)
-        msg.transform.rotation.x, msg.transform.rotation.y, msg.transform.rotation.z, \
-            msg.transform.rotation.w = (float(v) for v in q)
-        return msg
-
-    def _covariance_msg(self, est: Estimate) -> PoseWithCovarianceStamped | None:
-        """Build the accepted extrinsic's pose with covariance.
-
-        The initial extrinsic while none is accepted; a fixed prior when the fusion reports no
-        covariance.
-        """
-        T = est.T_accepted if est.T_accepted is not None else self.pipeline.T_initial
-        try:
-            t, q = matrix_to_transform_fields(T)
-        except ValueError as exc:
-            self.pipeline.record_rejection("publish_refused", str(exc))
-            return None
-        cov = PRIOR_COVARIANCE if est.covariance is None else np.asarray(est.covariance)
-        cov = np.asarray(cov, dtype=np.float64).reshape(6, 6)
-        if not np.all(np.isfinite(cov)):  # pragma: no cover - the pipeline drops those
-            cov = PRIOR_COVARIANCE
-        msg = PoseWithCovarianceStamped()
-        msg.header.stamp.sec, msg.header.stamp.nanosec = stamp_from_ns(est.stamp_ns)
-        msg.header.frame_id = est.camera_frame
-        pose = msg.pose.pose
-        pose.position.x, pose.position.y, pose.position.z = (float(v) for v in t)
-        pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = \
-            (float(v) for v in q)
-        msg.pose.covariance = [float(v) for v in cov.reshape(-1)]
-        return msg
 
     def _publish_estimate(self, est: Estimate) -> None:
-        if est.T_raw is not None and est.confidence is not None:
-            raw = self._transform_msg(est.T_raw, est)
+        outputs = estimate_outputs(est, self.params.publish_overlay)
+        if "extrinsic_raw" in outputs:
+            raw = self._publishable(estimate_pose, est.T_raw, est)
             if raw is not None:
-                self.raw_pub.publish(raw)
+                self.raw_pub.publish(transform_msg(raw))
                 self.published["extrinsic_raw"] += 1
                 self.confidence_pub.publish(Float32(data=float(est.confidence)))
-        if est.T_raw is not None:
-            cov = self._covariance_msg(est)
+        if "extrinsic_cov" in outputs:
+            cov = self._publishable(pose_with_covariance, est, self.pipeline.T_initial)
             if cov is not None:
-                self.cov_pub.publish(cov)
+                self.cov_pub.publish(pose_with_covariance_msg(cov))
                 self.published["extrinsic_cov"] += 1
-        if est.accepted and est.T_accepted is not None:
-            acc = self._transform_msg(est.T_accepted, est)
+        if "extrinsic" in outputs:
+            acc = self._publishable(estimate_pose, est.T_accepted, est)
             if acc is not None:
+                acc = transform_msg(acc)
                 self.accepted_pub.publish(acc)
                 self.published["extrinsic"] += 1
                 if self._tf_broadcaster is not None and self.params.publish_tf:
                     self._tf_broadcaster.sendTransform(calibrated_tf(acc, self.params,
                                                                      self.name))
-        if self.params.publish_overlay and est.image_rect is not None and est.K is not None:
-            try:
-                img = draw_overlay(est.image_rect, est.points, est.K, self.pipeline.T_current)
-                fields = rgb_to_image_fields(img, "rgb8", est.camera_frame, est.stamp_ns)
-            except ValueError as exc:
-                self.logger.warning(f"overlay failed: {exc}", throttle_duration_sec=5.0)
-                return
-            msg = Image()
-            msg.header.stamp.sec, msg.header.stamp.nanosec = fields["stamp_sec"], \
-                fields["stamp_nanosec"]
-            msg.header.frame_id = fields["frame_id"]
-            msg.height, msg.width = fields["height"], fields["width"]
-            msg.encoding, msg.is_bigendian = fields["encoding"], fields["is_bigendian"]
-            msg.step, msg.data = fields["step"], fields["data"]
-            self.overlay_pub.publish(msg)
-            self.published["overlay"] += 1
+        if "overlay" in outputs:
+            self._publish_overlay(est)
+
+    def _publish_overlay(self, est: Estimate) -> None:
+        try:
+            img = draw_overlay(est.image_rect, est.points, est.K, self.pipeline.T_current)
+            msg = image_msg(img, est.stamp_ns, est.camera_frame, "rgb8")
+        except ValueError as exc:
+            self.logger.warning(f"overlay failed: {exc}", throttle_duration_sec=5.0)
+            return
+        self.overlay_pub.publish(msg)
+        self.published["overlay"] += 1
 
     def diagnostic_status(self) -> DiagnosticStatus:
         """Return this camera's DiagnosticStatus (what /diagnostics carries for it)."""
-        s = self.pipeline.stats
-        sync = self.sync.stats()
+        stats, sync = self.pipeline.stats, self.sync.stats()
         with self._state_lock:
             last = self._last_estimate
         now = time.monotonic()
-        ages = {k: now - self.received_at.get(k, self.started_at)
-                for k in ("image", "camera_info", "points")}
-        stale = [k for k in ("image", "points") if ages[k] > self.params.stale_after_s]
-        stale_text = "; ".join(
-            (f"no {'point cloud' if k == 'points' else k} for {ages[k]:.1f} s"
-             if k in self.received_at else
-             f"no {'point cloud' if k == 'points' else k} received yet")
-            for k in stale) + f" (stale_after_s {self.params.stale_after_s:g})" if stale else ""
+        ages = input_ages(self.received_at, self.started_at, now)
+        seen = frozenset(k for k in INPUTS if k in self.received_at)
+        accepted_any = self.pipeline.T_accepted is not None
         with self._health_lock:
-            level, message = health(
-                self._health, now, stale=stale_text, period_s=self.params.period_s,
-                frames_processed=s.frames_processed,
-                last_rejected_reason=last.reason if last is not None and last.rejected else "",
-                last_gate_reason=(last.reason if last is not None and not last.rejected
-                                  and not last.accepted else ""),
-                accepted_any=self.pipeline.T_accepted is not None)
-            frame_hz, image_hz = self._health.rates(now)
-            frame_ids = dict(self._frame_ids)
-        dropped = (sync.get("unmatched_dropped", 0) + sync.get("queue_overflow", 0)
-                   + sync.get("late", 0) + sync.get("superseded", 0))
-        p = self.params
-        values = [
-            ("frames_processed", s.frames_processed), ("estimates", s.estimates),
-            ("accepted", s.accepted), ("rejected", s.rejected_total), ("dropped", dropped),
-            ("last_confidence", s.last_confidence), ("min_confidence", p.min_confidence),
-            ("last_reason", s.last_reason), ("last_error", s.last_error),
-            ("latency_ms.last", s.last_latency_ms), ("latency_ms.mean", s.mean_latency_ms),
-            ("latency_ms.max", s.max_latency_ms), ("resets", s.resets),
-            ("confidence_hypotheses", p.confidence_hypotheses),
-            ("fusion.window_size", p.fusion_window_size),
-            ("fusion.last_reason", last.fusion_reason if last is not None else ""),
-        ]
-        update = getattr(self.pipeline.fusion, "last_update", None)
-        if update is not None:
-            values += [("fusion.window", update.window), ("fusion.inliers", update.inliers),
-                       ("fusion.agree", update.agree)]
-        ref = last.refinement if last is not None else {}
-        if ref:
-            values += [("refine.window_frames", ref["frames"]),
-                       ("refine.window_size", p.refine_window_size),
-                       ("refine.last_outcome", ref["outcome"]),
-                       ("refine.std_xyz_m", " ".join(f"{v:.4g}" for v in ref["std_xyz_m"])),
-                       ("refine.std_rot_deg", " ".join(f"{v:.4g}" for v in ref["std_rot_deg"])),
-                       ("refine.constrained_xyz_rxyz",
-                        " ".join("1" if c else "0" for c in ref["constrained"])),
-                       ("refine.last_gain", ref["gain"]),
-                       ("refine.network_asked", ref["network_asked"]),
-                       ("refine.network_taken", ref["network_taken"]),
-                       ("refine.looked_off", ref["looked_off"])]
-        if last is not None and last.covariance is not None:
-            d = np.sqrt(np.clip(np.diag(last.covariance), 0.0, None))
-            values += [("extrinsic.std_xyz_m", " ".join(f"{v:.4g}" for v in d[:3])),
-                       ("extrinsic.std_rot_deg", " ".join(f"{v:.4g}" for v in np.degrees(d[3:])))]
-        values += [(f"rejected.{k}", v) for k, v in sorted(s.rejected.items())]
-        values += [(f"not_accepted.{k}", v) for k, v in sorted(s.not_accepted.items())]
-        values += [(f"received.{k}", v) for k, v in self.received.items()]
-        values += [(f"age_s.{k}", ages[k] if k in self.received_at else None) for k in ages]
-        values += [(f"published.{k}", v) for k, v in self.published.items()]
-        values += [(f"sync.{k}", v) for k, v in sorted(sync.items())]
-        try:
-            t, q = matrix_to_transform_fields(self.pipeline.T_current)
-            values.append(("extrinsic.xyz_qxyzw", " ".join(f"{v:.6f}" for v in (*t, *q))))
-        except ValueError:  # pragma: no cover - T_current is always checked
-            pass
-        values.append(("extrinsic.accepted", self.pipeline.T_accepted is not None))
-        network = base_calibrator(self.pipeline.calibrator)
-        if network is not None and hasattr(network, "precision"):
-            values += [("precision", network.precision),
-                       ("precision_reason", getattr(network, "precision_reason", ""))]
-        camera = p.camera_frame or frame_ids.get("image", "")
-        lidar = p.lidar_frame or frame_ids.get("points", "")
-        values += [("camera", self.name), ("camera_frame", camera), ("lidar_frame", lidar),
-                   ("image_topic", self.node.resolve_topic_name(p.image_topic_resolved)),
-                   ("camera_info_topic", self.node.resolve_topic_name(p.camera_info_topic)),
-                   ("points_topic", self.node.resolve_topic_name(p.points_topic)),
-                   ("rate_hz.estimates", frame_hz), ("rate_hz.images", image_hz),
-                   ("rate_hz.asked", 1.0 / p.period_s)]
-        title = f"{self.node.get_name()}: extrinsic calibration"
-        return DiagnosticStatus(
-            level=bytes([level]), name=f"{title} {self.name}" if self.name else title,
-            message=message, hardware_id=f"{camera} <- {lidar}" if camera or lidar else "",
-            values=[KeyValue(key=k, value=_diagnostic_value(v)) for k, v in values])
-
-
-def _diagnostic_value(v: Any) -> str:
-    if v is None:
-        return ""
-    if isinstance(v, float):
-        return f"{v:.6g}"
-    return str(v)
+            level, message = channel_health(
+                self._health, now, ages=ages, seen=seen, params=self.params,
+                frames_processed=stats.frames_processed, last=last, accepted_any=accepted_any)
+            rates, frame_ids = self._health.rates(now), dict(self._frame_ids)
+        p, resolve = self.params, self.node.resolve_topic_name
+        snapshot = ChannelSnapshot(
+            node_name=self.node.get_name(), camera=self.name, params=p, stats=stats, sync=sync,
+            last=last, fusion_update=getattr(self.pipeline.fusion, "last_update", None),
+            received=dict(self.received), ages=ages, seen=seen, published=dict(self.published),
+            T_current=self.pipeline.T_current, accepted_any=accepted_any,
+            precision=network_precision(self.pipeline.calibrator), frame_ids=frame_ids,
+            topics={"image_topic": resolve(p.image_topic_resolved),
+                    "camera_info_topic": resolve(p.camera_info_topic),
+                    "points_topic": resolve(p.points_topic)},
+            rates=rates)
+        return diagnostic_status_msg(diagnostic_report(snapshot, level, message))
 
 
 def calibrated_tf(acc: TransformStamped, params: PipelineParams,
                   camera: str = "") -> TransformStamped:
     """Return the /tf_static message of the accepted extrinsic ``acc``.
 
-    The same transform, from the camera optical frame to ``tf_child_frame`` (default
-    ``<lidar frame>_calibrated``, ``<lidar frame>_calibrated_<camera>`` for a named camera),
-    never to the LiDAR frame itself, which the vehicle's URDF may already give a parent.
+    The same transform, from the camera optical frame to
+    :func:`~ros2_projfusion.node_outputs.calibrated_child_frame` (``tf_child_frame``, default
+    ``<lidar frame>_calibrated[_<camera>]``), never to the LiDAR frame itself.
     """
     out = TransformStamped()
     out.header = acc.header
     out.transform = acc.transform
-    default = f"{acc.child_frame_id or 'lidar'}_calibrated" + (f"_{camera}" if camera else "")
-    out.child_frame_id = params.tf_child_frame or default
+    out.child_frame_id = calibrated_child_frame(acc.child_frame_id, params, camera)
     return out
-
-
-def update_line(est: Estimate, previous: np.ndarray | None) -> str:
-    """Return the log line of an update of ``~/extrinsic`` (``T_cl``: metres, degrees)."""
-    T = est.T_accepted
-    t = [round(float(v), 4) + 0.0 for v in T[:3, 3]]   # + 0.0: no "-0.0000"
-    rpy = [round(float(v), 3) + 0.0 for v in np.degrees(euler_xyz_from_matrix_np(T[:3, :3]))]
-    line = (f"~/extrinsic updated ({est.fusion_reason or 'accepted'}): t = "
-            f"[{t[0]:.4f}, {t[1]:.4f}, {t[2]:.4f}] m, rpy = "
-            f"[{rpy[0]:.3f}, {rpy[1]:.3f}, {rpy[2]:.3f}] deg")
-    if previous is not None:
-        angle, dist = transform_distance(T, previous)
-        line += f"; moved {math.degrees(float(angle)):.3f} deg / {100 * float(dist):.2f} cm"
-    if est.confidence is not None:
-        line += f"; confidence {est.confidence:.2f}"
-    views = (est.refinement or {}).get("frames")
-    if views is not None:
-        line += f", {views} views"
-    return line
-
-
-def summary_line(counts: dict[str, int], est: Estimate) -> str:
-    """Return the periodic summary: how many recent estimates were accepted, refused and why."""
-    total = sum(counts.values())
-    parts = ", ".join(f"{k} {v}" for k, v in sorted(counts.items(), key=lambda kv: -kv[1]))
-    conf = "" if est.confidence is None else f"; last confidence {est.confidence:.2f}"
-    return f"last {total} frames: {parts}{conf}"

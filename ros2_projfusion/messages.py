@@ -1,7 +1,16 @@
-"""rclpy messages of the node's inputs built from numpy arrays.
+"""rclpy messages of the node's inputs built from numpy arrays, and of its outputs.
 
-For the tests, the fuzzer, the soak run, any publisher of synthetic data. The field values come
-from :mod:`.conversions`, so a message built here converts back to the same arrays.
+Inputs (:func:`image_msg`, :func:`camera_info_msg`, :func:`pointcloud_msg`): for the tests, the
+fuzzer, the soak run, any publisher of synthetic data. The field values come from
+:mod:`.conversions`, so a message built here converts back to the same arrays.
+
+Outputs, from the plain contents of :mod:`.node_outputs` and :mod:`.node_diagnostics`:
+:func:`transform_msg` (``~/extrinsic``, ``~/extrinsic_raw``), :func:`pose_with_covariance_msg`
+(``~/extrinsic_cov``), :func:`diagnostic_status_msg` (``/diagnostics``); the overlay is an
+:func:`image_msg`.
+
+The message packages are imported by the functions that need them, so this module imports
+without ROS.
 """
 from __future__ import annotations
 
@@ -11,7 +20,8 @@ import numpy as np
 
 from .conversions import make_pointcloud2_dict, rgb_to_image_fields, stamp_from_ns
 
-__all__ = ["set_header", "image_msg", "camera_info_msg", "pointcloud_msg"]
+__all__ = ["set_header", "image_msg", "camera_info_msg", "pointcloud_msg", "transform_msg",
+           "pose_with_covariance_msg", "diagnostic_status_msg"]
 
 
 def set_header(msg: Any, stamp_ns: int, frame_id: str) -> Any:
@@ -63,3 +73,46 @@ def pointcloud_msg(points: np.ndarray, stamp_ns: int, frame_id: str = "lidar") -
         d["row_step"]
     msg.data, msg.is_dense = d["data"], d["is_dense"]
     return msg
+
+
+# ------------------------------------------------------------------------------ outputs
+def transform_msg(pose: Any) -> Any:
+    """Build a ``geometry_msgs/TransformStamped`` of a :class:`~.node_outputs.StampedPose`."""
+    from geometry_msgs.msg import TransformStamped
+
+    msg = TransformStamped()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = pose.sec, pose.nanosec
+    msg.header.frame_id = pose.frame_id
+    msg.child_frame_id = pose.child_frame_id
+    tr, rot = msg.transform.translation, msg.transform.rotation
+    tr.x, tr.y, tr.z = pose.translation
+    rot.x, rot.y, rot.z, rot.w = pose.rotation
+    return msg
+
+
+def pose_with_covariance_msg(content: Any) -> Any:
+    """Build a ``geometry_msgs/PoseWithCovarianceStamped`` of ``~/extrinsic_cov``.
+
+    ``content``: a :class:`~.node_outputs.PoseWithCovariance`; header.frame_id = the camera
+    optical frame (the pose of the LiDAR in it), covariance row-major 36.
+    """
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+
+    p = content.pose
+    msg = PoseWithCovarianceStamped()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = p.sec, p.nanosec
+    msg.header.frame_id = p.frame_id
+    pose = msg.pose.pose
+    pose.position.x, pose.position.y, pose.position.z = p.translation
+    pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = p.rotation
+    msg.pose.covariance = list(content.covariance)
+    return msg
+
+
+def diagnostic_status_msg(report: Any) -> Any:
+    """Build a ``diagnostic_msgs/DiagnosticStatus`` of a ``node_diagnostics.DiagnosticReport``."""
+    from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+
+    return DiagnosticStatus(level=bytes([report.level]), name=report.name,
+                            message=report.message, hardware_id=report.hardware_id,
+                            values=[KeyValue(key=k, value=v) for k, v in report.values])
