@@ -30,7 +30,10 @@ except ImportError:  # a tree from before the benchmarks left the core (issue 17
 from projfusion_core.calibrator import Calibrator
 from projfusion_core.config import load_model_config
 from projfusion_core.models.projfusion import ProjFusion
-from projfusion_core.models.point_encoder import knn_indices, farthest_point_sample
+try:
+    from projfusion_core.models.grouping import knn_indices, farthest_point_sample
+except ImportError:  # a tree from before the grouping left the point encoder (issue 17)
+    from projfusion_core.models.point_encoder import knn_indices, farthest_point_sample
 torch.manual_seed(0)
 cfg = load_model_config(args["config"])
 out = {}

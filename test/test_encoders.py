@@ -29,6 +29,11 @@ except ImportError:  # stand-alone fallback with the same behaviour
             pytest.skip(msg)
         return p
 
+from projfusion_core.models.grouping import (  # noqa: E402
+    chain_order,
+    farthest_point_sample,
+    knn_indices,
+)
 from projfusion_core.models.image_encoder import (  # noqa: E402
     build_image_encoder,
     convert_reference_image_encoder_state_dict,
@@ -38,17 +43,14 @@ from projfusion_core.models.image_encoder import (  # noqa: E402
     vit_small,
     vit_tiny_cpu,
 )
+from projfusion_core.models.layers import sine_position_embedding  # noqa: E402
 from projfusion_core.models.point_encoder import (  # noqa: E402
-    chain_order,
     convert_reference_point_encoder_state_dict,
-    farthest_point_sample,
     infer_point_encoder_config,
-    knn_indices,
     point_encoder_cpu,
     PointEncoder,
     pointgpt_tiny,
     REFERENCE_POINT_ENCODER_PREFIX,
-    sine_position_embedding,
 )
 
 ENC_ATOL = 2e-5

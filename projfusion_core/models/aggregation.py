@@ -6,18 +6,7 @@ from torch import nn
 import torch.nn.functional as F
 
 from . import fast
-from .point_encoder import bn_scale_shift
-
-
-def _fold_conv_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> tuple[torch.Tensor, torch.Tensor]:
-    """Weight and bias of ``bn(conv(x))`` with the BatchNorm in eval mode (running statistics).
-
-    Computed in float32 and stored in the conv weight's dtype, channels-last.
-    """
-    scale, shift = bn_scale_shift(bn)
-    dtype = conv.weight.dtype
-    w = (conv.weight.float() * scale[:, None, None, None]).to(dtype)
-    return w.contiguous(memory_format=torch.channels_last), shift.to(dtype)
+from .layers import fold_conv_bn
 
 
 class BasicBlock(nn.Module):
@@ -68,7 +57,7 @@ class InferenceBasicBlock(BasicBlock):
         def build():
             out = []
             for (conv, bn), pad in zip(self._pairs(), (1, 1, 0)):
-                w, b = _fold_conv_bn(conv, bn)
+                w, b = fold_conv_bn(conv, bn)
                 shape = [x.shape[0] if x is not None else 1, w.shape[1],
                          *(x.shape[-2:] if x is not None else (16, 32))]
                 out.append((w, b, fast.pack_conv2d(w, pad, shape), fast.winograd_weight(w)))

@@ -13,6 +13,10 @@ resized from its stored square grid with the explicit scale factors ``(h + 0.1) 
 Inputs of :meth:`DinoVisionTransformer.forward` are ImageNet-normalised images; use
 :func:`normalize_image` / :class:`ImageNormalizer` / :meth:`DinoVisionTransformer.preprocess`
 to go from uint8 (or [0, 1] float) images to that.
+
+The generic layers the blocks are made of (:class:`~.layers.PatchEmbed`,
+:class:`~.layers.Attention`, :class:`~.layers.Mlp`, :class:`~.layers.LayerScale`) are in
+``layers/``; the DINOv2 block (:class:`Block`, :class:`InferenceBlock`) and the ViT are here.
 """
 
 from __future__ import annotations
@@ -25,16 +29,13 @@ from torch import nn
 import torch.nn.functional as F
 
 from . import fast
+from .layers import Attention, LayerScale, Mlp, PatchEmbed
 
 __all__ = [
     "IMAGENET_MEAN",
     "IMAGENET_STD",
     "normalize_image",
     "ImageNormalizer",
-    "PatchEmbed",
-    "Attention",
-    "Mlp",
-    "LayerScale",
     "Block",
     "DinoVisionTransformer",
     "build_image_encoder",
@@ -92,67 +93,6 @@ class ImageNormalizer(nn.Module):
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         return normalize_image(images, self.channels_last)
-
-
-class PatchEmbed(nn.Module):
-    """Non-overlapping patches → tokens: Conv2d(in_chans → embed_dim, kernel = stride = patch).
-
-    Returns (B, h·w, C) with tokens in row-major grid order (index = row·w + col).
-    """
-
-    def __init__(self, patch_size: int, in_chans: int, embed_dim: int):
-        super().__init__()
-        self.patch_size = patch_size
-        self.proj = nn.Conv2d(in_chans, embed_dim, kernel_size=patch_size, stride=patch_size)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        H, W = x.shape[-2:]
-        p = self.patch_size
-        if H % p or W % p:
-            raise ValueError(f"image size {H}x{W} is not a multiple of the patch size {p}")
-        return self.proj(x).flatten(2).transpose(1, 2)
-
-
-class Attention(nn.Module):
-    """Multi-head self-attention with a fused qkv projection (q | k | v, each head-major)."""
-
-    def __init__(self, dim: int, num_heads: int):
-        super().__init__()
-        if dim % num_heads:
-            raise ValueError(f"embed_dim {dim} is not divisible by num_heads {num_heads}")
-        self.num_heads = num_heads
-        self.qkv = nn.Linear(dim, 3 * dim)
-        self.proj = nn.Linear(dim, dim)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        B, N, C = x.shape
-        qkv = self.qkv(x).view(B, N, 3, self.num_heads, C // self.num_heads).permute(2, 0, 3, 1, 4)
-        out = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2])  # scale 1/sqrt(head_dim)
-        return self.proj(out.transpose(1, 2).reshape(B, N, C))
-
-
-class Mlp(nn.Module):
-    """fc1 → exact GELU → fc2."""
-
-    def __init__(self, dim: int, hidden: int):
-        super().__init__()
-        self.fc1 = nn.Linear(dim, hidden)
-        self.act = nn.GELU()
-        self.fc2 = nn.Linear(hidden, dim)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.fc2(self.act(self.fc1(x)))
-
-
-class LayerScale(nn.Module):
-    """Per-channel learnable scale ``gamma`` (initialised to ``init_values``)."""
-
-    def __init__(self, dim: int, init_values: float):
-        super().__init__()
-        self.gamma = nn.Parameter(torch.full((dim,), float(init_values)))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return x * self.gamma
 
 
 class Block(nn.Module):

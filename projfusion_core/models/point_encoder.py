@@ -2,12 +2,14 @@
 
 Pipeline (numerics as ``../shared/fixtures/README.md`` section 2):
 
-1. Grouping: ``farthest_point_sample`` picks G centres, ``knn_indices`` takes each centre's k
-   nearest input points, ``chain_order`` orders the groups by a greedy nearest-neighbour
-   chain; neighbourhood = neighbour xyz − centre xyz (the centre is the FPS seed point).
+1. Grouping (``grouping.py``): ``farthest_point_sample`` picks G centres, ``knn_indices``
+   takes each centre's k nearest input points, ``chain_order`` orders the groups by a greedy
+   nearest-neighbour chain; neighbourhood = neighbour xyz − centre xyz (the centre is the FPS
+   seed point).
 2. :class:`MiniPointNet` turns each (k, 3) neighbourhood into one token.
-3. :func:`sine_position_embedding` of the centres is re-added before every :class:`GPTBlock`;
-   a final LayerNorm ``ln_f`` gives the features.
+3. :func:`~.layers.sine_position_embedding` of the centres (``layers/position.py``) is re-added
+   before every :class:`GPTBlock` (its attention: ``layers/attention.py``'s
+   :class:`~.layers.SelfAttention`); a final LayerNorm ``ln_f`` gives the features.
 
 **Units.** The encoder works in whatever units it is given. ProjFusion divides metric points by
 the maximum depth (50 m) *before* calling it, so the returned centres are in 1/50 m; the
@@ -30,27 +32,19 @@ maps the reference PointGPT names onto them)::
 
 from __future__ import annotations
 
-import math
-import os
 import re
 from typing import Dict, List, Mapping, Optional, Tuple
 
-import numpy as np
 import torch
 from torch import nn
 import torch.nn.functional as F
 
 from . import fast
+from .grouping import group_points
+from .layers import bn_scale_shift, fold_bn, SelfAttention, SinePositionEmbedding
 
 __all__ = [
-    "farthest_point_sample",
-    "knn_indices",
-    "chain_order",
-    "group_points",
     "MiniPointNet",
-    "sine_position_embedding",
-    "SinePositionEmbedding",
-    "SelfAttention",
     "GPTBlock",
     "PointEncoder",
     "pointgpt_tiny",
@@ -65,240 +59,6 @@ __all__ = [
 REFERENCE_POINT_ENCODER_PREFIX = "encoder.fnet_3d.module."
 #: Metric points are divided by this (metres) before the encoder, by the caller.
 MAX_DEPTH_M = 50.0
-
-_FPS_INIT = 1e10
-
-
-# ============================================================================ grouping
-def _fps_numpy(xyz: np.ndarray, n_samples: int) -> np.ndarray:
-    """FPS on a (B, N, 3) float32 array; per iteration six vector ops on planar (3, B, N) data."""
-    B, N, _ = xyz.shape
-    P = np.ascontiguousarray(xyz.transpose(2, 0, 1), dtype=np.float32)  # (3, B, N)
-    T = np.empty_like(P)
-    t = np.empty((B, N), dtype=np.float32)
-    dist = np.full((B, N), _FPS_INIT, dtype=np.float32)
-    out = np.empty((B, n_samples), dtype=np.int64)
-    rows = np.arange(B)
-    far = np.zeros(B, dtype=np.int64)
-    for i in range(n_samples):
-        out[:, i] = far
-        np.subtract(P, P[:, rows, far][:, :, None], out=T)
-        np.multiply(T, T, out=T)
-        np.add(T[0], T[1], out=t)  # squared distance accumulated x, then y, then z, in float32
-        t += T[2]
-        np.minimum(dist, t, out=dist)
-        far = dist.argmax(axis=1)  # first maximum on ties
-    return out
-
-
-def _fps_torch(xyz: torch.Tensor, n_samples: int) -> torch.Tensor:
-    """Run the same algorithm in torch ops (for non-CPU tensors)."""
-    B, N, _ = xyz.shape
-    planar = xyz.permute(2, 0, 1).contiguous()  # (3, B, N)
-    dist = torch.full((B, N), _FPS_INIT, dtype=torch.float32, device=xyz.device)
-    t = torch.empty_like(dist)
-    u = torch.empty_like(dist)
-    out = torch.empty(B, n_samples, dtype=torch.long, device=xyz.device)
-    far = torch.zeros(B, 1, dtype=torch.long, device=xyz.device)
-    for i in range(n_samples):
-        out[:, i:i + 1] = far
-        c = planar.gather(2, far.unsqueeze(0).expand(3, B, 1))  # (3, B, 1)
-        torch.sub(planar[0], c[0], out=t)
-        t.mul_(t)
-        torch.sub(planar[1], c[1], out=u)
-        t.add_(u.mul_(u))  # separate multiply and add (no FMA), as the numpy path
-        torch.sub(planar[2], c[2], out=u)
-        t.add_(u.mul_(u))
-        torch.minimum(dist, t, out=dist)
-        far = dist.argmax(dim=1, keepdim=True)
-    return out
-
-
-def farthest_point_sample(xyz: torch.Tensor, n_samples: int, backend: str = "auto") -> torch.Tensor:
-    """Farthest point sampling: (B, N, 3) → indices (B, n_samples) int64, in selection order.
-
-    Starts at index 0; keeps the running minimum (initial 1e10) of float32 squared distances
-    (accumulated x, y, z) to the chosen set; the next index is the argmax, ties to the lowest
-    index. ``backend`` is "numpy" (CPU, lowest per-iteration overhead), "torch", or "auto"
-    (numpy for CPU tensors).
-    """
-    if xyz.dim() != 3 or xyz.shape[-1] != 3:
-        raise ValueError(f"xyz must be (B, N, 3), got {tuple(xyz.shape)}")
-    B, N, _ = xyz.shape
-    if not 1 <= n_samples <= N:
-        raise ValueError(f"cannot sample {n_samples} of {N} points")
-    xyz = xyz.detach().to(torch.float32)
-    if backend == "auto":
-        backend = "numpy" if xyz.device.type == "cpu" else "torch"
-    if backend == "numpy":
-        return torch.from_numpy(_fps_numpy(xyz.cpu().numpy(), n_samples)).to(xyz.device)
-    if backend == "torch":
-        return _fps_torch(xyz, n_samples)
-    raise ValueError(f"unknown backend {backend!r}")
-
-
-def _squared_distances(query: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
-    """(B, G, 3), (B, N, 3) → (B, G, N) float32, sum of (q − r)² accumulated x, y, z."""
-    q = query.to(torch.float32)
-    r = ref.to(torch.float32).transpose(1, 2)  # (B, 3, N)
-    d = (q[:, :, 0:1] - r[:, 0:1, :]).square_()
-    u = torch.sub(q[:, :, 1:2], r[:, 1:2, :])
-    d.add_(u.square_())  # separate square and add (no FMA): (dx² + dy²) + dz²
-    torch.sub(q[:, :, 2:3], r[:, 2:3, :], out=u)
-    d.add_(u.square_())
-    return d
-
-
-_KNN_POOL: dict = {}
-
-
-def _knn_numpy(query: np.ndarray, ref: np.ndarray, k: int, workers: int = 1) -> np.ndarray:
-    """Run :func:`knn_indices` on float32 arrays.
-
-    The same distances (x, then y, then z, float32, no FMA), a partial selection of the k + 1
-    nearest, then an exact (distance, index) sort.
-
-    With ``workers`` > 1 the query rows are split over that many threads (numpy releases the
-    GIL in these loops; each row's result does not depend on the split).
-    """
-    B, G, _ = query.shape
-    if workers > 1 and G >= 2 * workers and G * ref.shape[1] >= (1 << 18):
-        from concurrent.futures import ThreadPoolExecutor
-        key = (workers, os.getpid())  # a pool inherited through fork has no threads
-        pool = _KNN_POOL.get(key)
-        if pool is None:
-            pool = _KNN_POOL[key] = ThreadPoolExecutor(workers, thread_name_prefix="knn")
-        bounds = np.linspace(0, G, workers + 1).astype(int)
-        parts = pool.map(lambda ab: _knn_numpy(query[:, ab[0]:ab[1]], ref, k),
-                         zip(bounds[:-1], bounds[1:]))
-        return np.concatenate(list(parts), axis=1)
-    N = ref.shape[1]
-    P = np.ascontiguousarray(ref.transpose(0, 2, 1))  # (B, 3, N)
-    kk = min(k + 1, N)
-    out = np.empty((B, G, k), dtype=np.int64)
-    d = np.empty((G, N), dtype=np.float32)
-    u = np.empty_like(d)
-    for b in range(B):
-        q = query[b]
-        np.subtract(q[:, 0:1], P[b, 0:1], out=d)
-        np.multiply(d, d, out=d)
-        np.subtract(q[:, 1:2], P[b, 1:2], out=u)
-        np.multiply(u, u, out=u)
-        np.add(d, u, out=d)
-        np.subtract(q[:, 2:3], P[b, 2:3], out=u)
-        np.multiply(u, u, out=u)
-        np.add(d, u, out=d)
-        sel = (np.argpartition(d, kk - 1, axis=1)[:, :kk] if kk < N
-               else np.tile(np.arange(N), (G, 1)))
-        vals = np.take_along_axis(d, sel, axis=1)
-        order = np.lexsort((sel, vals), axis=-1)  # by distance, ties by index
-        sel = np.take_along_axis(sel, order, axis=1)
-        vals = np.take_along_axis(vals, order, axis=1)
-        if kk > k:  # an unselected point as near as the k-th: a stable full sort of that row
-            for g in np.flatnonzero(vals[:, k - 1] == vals[:, k]):
-                sel[g, :k] = np.argsort(d[g], kind="stable")[:k]
-        out[b] = sel[:, :k]
-    return out
-
-
-def knn_indices(query: torch.Tensor, ref: torch.Tensor, k: int,
-                backend: str = "auto") -> torch.Tensor:
-    """Find the k nearest reference points of every query: (B, G, 3), (B, N, 3) → (B, G, k) int64.
-
-    Ascending squared distance; equal distances are ordered by index (lower first), also at the
-    k-th/(k+1)-th boundary — the result equals a stable ascending sort truncated to k.
-    ``backend``: "numpy" (partial selection; about 2× faster on a CPU), "torch" (top-k), or
-    "auto" (numpy for CPU tensors); both give identical indices.
-    """
-    N = ref.shape[1]
-    if not 1 <= k <= N:
-        raise ValueError(f"cannot take {k} neighbours of {N} points")
-    if backend == "auto":
-        backend = "numpy" if query.device.type == "cpu" and ref.device.type == "cpu" else "torch"
-    if backend == "numpy":
-        q = query.detach().to(torch.float32).cpu().numpy()
-        r = ref.detach().to(torch.float32).cpu().numpy()
-        return torch.from_numpy(_knn_numpy(q, r, k, torch.get_num_threads())).to(query.device)
-    if backend != "torch":
-        raise ValueError(f"unknown backend {backend!r}")
-    with torch.no_grad():
-        d = _squared_distances(query, ref)
-        kk = min(k + 1, N)  # one extra to detect a tie across the k-th/(k+1)-th boundary
-        vals, idx = d.topk(kk, dim=-1, largest=False, sorted=True)
-        boundary_tie = (vals[..., k - 1] == vals[..., k]) if kk > k else None
-        vals, idx = vals[..., :k], idx[..., :k]
-        # Ties inside the selection: re-sort by (distance, index).
-        if bool((vals[..., 1:] == vals[..., :-1]).any()):
-            idx, perm = idx.sort(dim=-1)
-            vals = vals.gather(-1, perm)
-            vals, perm = vals.sort(dim=-1, stable=True)
-            idx = idx.gather(-1, perm)
-        # An unselected point as near as the k-th: exact (stable full sort) for those rows.
-        if boundary_tie is not None and bool(boundary_tie.any()):
-            rows = boundary_tie.nonzero(as_tuple=True)
-            idx = idx.clone()
-            idx[rows] = d[rows].sort(dim=-1, stable=True)[1][:, :k]
-    return idx
-
-
-def chain_order(centers: torch.Tensor, backend: str = "auto") -> torch.Tensor:
-    """Greedy nearest-neighbour chain over the centres: (B, G, 3) → permutation (B, G) int64.
-
-    Starts at group 0; each next element is the not-yet-visited centre nearest (squared
-    Euclidean distance, argmin, ties to the lowest index) to the previous one. (The reference
-    calls this "Morton sorting".) ``backend``: "numpy", "torch" or "auto" (numpy on CPU).
-    """
-    B, G, _ = centers.shape
-    if backend == "auto":
-        backend = "numpy" if centers.device.type == "cpu" else "torch"
-    if backend not in ("numpy", "torch"):
-        raise ValueError(f"unknown backend {backend!r}")
-    with torch.no_grad():
-        d = _squared_distances(centers, centers)
-        if backend == "numpy":
-            D = d.cpu().numpy().copy()
-            rows = np.arange(B)
-            order = np.empty((B, G), dtype=np.int64)
-            cur = np.zeros(B, dtype=np.int64)
-            order[:, 0] = 0
-            for i in range(1, G):
-                D[rows, :, cur] = np.inf  # mark visited
-                cur = D[rows, cur].argmin(axis=1)
-                order[:, i] = cur
-            return torch.from_numpy(order).to(centers.device)
-        rows = torch.arange(B, device=centers.device)
-        order = torch.zeros(B, G, dtype=torch.long, device=centers.device)
-        cur = torch.zeros(B, dtype=torch.long, device=centers.device)
-        for i in range(1, G):
-            d[rows, :, cur] = float("inf")
-            cur = d[rows, cur].argmin(dim=1)
-            order[:, i] = cur
-        return order
-
-
-def group_points(points: torch.Tensor, num_groups: int, group_size: int):
-    """Group a point cloud: (B, N, 3) → (neighborhood, centers, fps_idx, knn_idx, order).
-
-    - ``fps_idx`` (B, G): FPS indices into ``points``, selection order.
-    - ``knn_idx`` (B, G, k): neighbour indices, groups in FPS order, ascending distance.
-    - ``order`` (B, G): chain order; final group j is FPS group ``order[:, j]``.
-    - ``centers`` (B, G, 3) = points[fps_idx[order]] (chain order).
-    - ``neighborhood`` (B, G, k, 3) = neighbours − centre, chain order.
-    """
-    if points.dim() != 3 or points.shape[-1] != 3:
-        raise ValueError(f"points must be (B, N, 3), got {tuple(points.shape)}")
-    B, N, _ = points.shape
-    if N < group_size:
-        raise ValueError(f"need at least group_size={group_size} points, got {N}")
-    fps_idx = farthest_point_sample(points, num_groups)
-    rows = torch.arange(B, device=points.device)[:, None]
-    fps_centers = points[rows, fps_idx]  # (B, G, 3), FPS order
-    knn_idx = knn_indices(fps_centers, points, group_size)
-    order = chain_order(fps_centers)
-    centers = fps_centers[rows, order]
-    neighbors = points[rows[:, :, None], knn_idx[rows, order]]  # (B, G, k, 3)
-    neighborhood = neighbors - centers.unsqueeze(2)
-    return neighborhood, centers, fps_idx, knn_idx, order
 
 
 # ============================================================================ tokens
@@ -367,7 +127,7 @@ class InferenceMiniPointNet(MiniPointNet):
         Returns (w1, b1, conv3's per-point and global halves, conv3's bias) with bn1 folded into
         conv1 and bn2 into conv3 (conv3's terms in float32).
         """
-        w1, b1 = _fold_bn(self.conv1, self.bn1)
+        w1, b1 = fold_bn(self.conv1, self.bn1)
         s2, t2 = bn_scale_shift(self.bn2)
         w3 = self.conv3.weight.float() * s2[:, None]
         return w1, b1, w3[:, 256:], w3[:, :256], self.conv3.bias.float() * s2 + t2
@@ -415,93 +175,7 @@ class InferenceMiniPointNet(MiniPointNet):
         return (y + self.conv4.bias.to(y.dtype)).view(B, G, self.out_dim)
 
 
-def bn_scale_shift(bn: nn.modules.batchnorm._BatchNorm) -> Tuple[torch.Tensor, torch.Tensor]:
-    """(scale, shift) float32 of an eval BatchNorm: bn(y) = y·scale + shift."""
-    scale = (bn.running_var.float() + bn.eps).rsqrt()
-    if bn.weight is not None:
-        scale = scale * bn.weight.float()
-    shift = -bn.running_mean.float() * scale
-    if bn.bias is not None:
-        shift = shift + bn.bias.float()
-    return scale, shift
-
-
-def _fold_bn(lin: nn.Linear, bn: nn.BatchNorm1d) -> Tuple[torch.Tensor, torch.Tensor]:
-    """Weight and bias of ``bn(lin(x))`` with the BatchNorm in eval mode (running statistics)."""
-    scale = bn.running_var.add(bn.eps).rsqrt()
-    if bn.weight is not None:
-        scale = scale * bn.weight
-    shift = -bn.running_mean * scale
-    if bn.bias is not None:
-        shift = shift + bn.bias
-    return lin.weight * scale.unsqueeze(1), lin.bias * scale + shift
-
-
-def sine_position_embedding(xyz: torch.Tensor, dim: int, temperature: float = 1.0) -> torch.Tensor:
-    """Sine embedding of 3-D coordinates: (..., 3) → (..., dim), no parameters.
-
-    With p = 2·floor(dim/6) channels per coordinate, coordinate c fills channels
-    [c·p, (c+1)·p): channel c·p + 2j is sin(2π·x_c / T^(2j/p)) and c·p + 2j + 1 the cos of the
-    same argument (T = temperature; with T = 1 every pair is [sin(2πx), cos(2πx)]). 2π·x is
-    one float32 multiply. For dim divisible by 6 (the reference: 384 → 128 per coordinate)
-    that is every channel; otherwise the last dim − 3p channels are zero (e.g. 2 of 128).
-    """
-    if dim < 6:
-        raise ValueError(f"dim must be at least 6, got {dim}")
-    per = 2 * (dim // 6)
-    x = xyz.to(torch.float32) * (2 * math.pi)  # (..., 3)
-    if temperature != 1.0:
-        j = torch.arange(per // 2, dtype=torch.float32, device=xyz.device)
-        x = x.unsqueeze(-1) / (temperature ** (2 * j / per))  # (..., 3, per/2)
-    else:
-        x = x.unsqueeze(-1).expand(*x.shape, per // 2)
-    emb = torch.stack([x.sin(), x.cos()], dim=-1).reshape(*xyz.shape[:-1], 3 * per)
-    if 3 * per != dim:
-        emb = F.pad(emb, (0, dim - 3 * per))
-    return emb
-
-
-class SinePositionEmbedding(nn.Module):
-    """Module form of :func:`sine_position_embedding` (no parameters)."""
-
-    def __init__(self, dim: int, temperature: float = 1.0):
-        super().__init__()
-        if dim < 6:
-            raise ValueError(f"dim must be at least 6, got {dim}")
-        self.dim = dim
-        self.temperature = temperature
-
-    def forward(self, xyz: torch.Tensor) -> torch.Tensor:
-        return sine_position_embedding(xyz, self.dim, self.temperature)
-
-
 # ============================================================================ transformer
-class SelfAttention(nn.Module):
-    """nn.MultiheadAttention-compatible self-attention (batch first, no mask, no dropout).
-
-    ``in_proj_weight`` rows [0:C] → q, [C:2C] → k, [2C:3C] → v; heads are head-major channel
-    slices; softmax scale 1/sqrt(C / num_heads); ``out_proj`` with bias.
-    """
-
-    def __init__(self, dim: int, num_heads: int):
-        super().__init__()
-        if dim % num_heads:
-            raise ValueError(f"width {dim} is not divisible by num_heads {num_heads}")
-        self.num_heads = num_heads
-        self.in_proj_weight = nn.Parameter(torch.empty(3 * dim, dim))
-        self.in_proj_bias = nn.Parameter(torch.zeros(3 * dim))
-        self.out_proj = nn.Linear(dim, dim)
-        nn.init.xavier_uniform_(self.in_proj_weight)
-        nn.init.zeros_(self.out_proj.bias)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        B, L, C = x.shape
-        qkv = F.linear(x, self.in_proj_weight, self.in_proj_bias)
-        qkv = qkv.view(B, L, 3, self.num_heads, C // self.num_heads).permute(2, 0, 3, 1, 4)
-        out = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2])
-        return self.out_proj(out.transpose(1, 2).reshape(B, L, C))
-
-
 class GPTBlock(nn.Module):
     """PointGPT block: x = ln_1(h + pos); x = x + attn(x); h = x + mlp(ln_2(x)).
 

@@ -35,8 +35,7 @@ PRECISIONS = ("fp32", "bf16", "bf16-all")
 def bench_grouping(num_points: int, num_groups: int, group_size: int, batch: int,
                    repeats: int, warmup: int) -> dict:
     torch = _torch()
-    from projfusion_core.models.point_encoder import (chain_order, farthest_point_sample,
-                                                      knn_indices)
+    from projfusion_core.models.grouping import chain_order, farthest_point_sample, knn_indices
     rng = np.random.default_rng(1)
     pts = np.stack([synthetic_cloud(num_points, seed=s)[:, :3] for s in range(batch)]) / 50.0
     pts = torch.from_numpy(np.ascontiguousarray(pts, dtype=np.float32))
