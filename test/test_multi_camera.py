@@ -181,8 +181,12 @@ def test_two_nuscenes_cameras_calibrated_in_one_process(tmp_path, nuscenes_frame
             assert math.degrees(transform_distance(transform_matrix(msg), other)[0]) > 90.0
 
             def counted(c=client):
+                # the status may be published before the last inputs are counted (the callbacks
+                # wait for the calibration thread): wait for all three, then check exactly three
                 d = c.latest_diagnostics()
-                return d if d and int(d.get("estimates", "0")) >= 1 else None
+                done = d and int(d.get("estimates", "0")) >= 1 and all(
+                    int(d.get(f"received.{k}", "0")) >= 3 for k in ("image", "points"))
+                return d if done else None
 
             d = client.spin_until(counted, TIMEOUT, proc.alive)
             assert d is not None, f"{cam}: no diagnostics"
