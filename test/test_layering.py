@@ -40,9 +40,9 @@ CORE_FORBIDDEN = (*ROS_PACKAGES, "ros2_projfusion")
 #: the test fails when the module no longer makes them, so that the entry is removed.
 KNOWN_CORE_EXCEPTIONS = {}
 
-#: The modules of the ROS shell that need ROS: the node and its per-camera channel. The others
-#: (conversions, sync, pipeline, params, bag I/O, replay, make_bag) run offline, without a ROS
-#: install.
+#: The modules of the ROS shell that need ROS: the node and its per-camera channel. All others
+#: (found by walking the package: conversions, sync, pipeline/, params, bags/, replay/, bench/,
+#: the node's pure node_* modules, make_bag, ...) run offline, without a ROS install.
 SHELL_NODE_MODULES = {"ros2_projfusion.calibration_node", "ros2_projfusion.camera_channel"}
 #: conversions and sync must not pull OpenCV in at import time either.
 NO_CV2_AT_IMPORT = ("ros2_projfusion.conversions", "ros2_projfusion.sync")
