@@ -313,8 +313,8 @@ def fit_main(argv: list[str] | None = None) -> int:
     """
     import torch
     from .checkpoint import load_checkpoint, save_checkpoint
-    from .data.rigs import offset_rig
-    from .data.synthetic import SyntheticConfig, generate_frame
+    from .data.prefetch import prefetched
+    from .evaluate import SyntheticEvalFrame
     p = argparse.ArgumentParser(prog="python -m projfusion_core.confidence",
                                 description=fit_main.__doc__)
     p.add_argument("--checkpoint", required=True)
@@ -334,11 +334,10 @@ def fit_main(argv: list[str] | None = None) -> int:
     model, meta = load_checkpoint(args.checkpoint)
     estimator = ConfidenceEstimator(Calibrator(model, metadata=meta), mapping=default_mapping(),
                                     origin=args.origin)
-    world = SyntheticConfig.kitti()
     seeds = range(args.first_scene, args.first_scene + args.frames)
     offset = tuple(args.rig_offset)
-    frames = (generate_frame(s, world, offset_rig(s, world, *offset) if any(offset) else None)
-              for s in seeds)
+    # the scenes of projfusion-eval's rule, rendered one ahead beside the calibration
+    frames = prefetched(SyntheticEvalFrame("kitti", offset), seeds, workers=1)
     x, y, rows = collect(estimator, frames, tuple(args.perturb), args.seed, progress=True)
     mapping = ConfidenceMapping.fit_logistic(
         x, y, fit_info={"data": f"synthetic kitti scenes {seeds.start}..{seeds.stop - 1}"

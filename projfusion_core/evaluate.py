@@ -172,8 +172,8 @@ def evaluate(calibrator: Calibrator, frames: Iterable[Frame], steps: int,
             t_start = time.perf_counter()
             results = calibrator.calibrate_batch(
                 [(f.image, f.points, f.K, T) for f, T in pending], steps)
-            per_sample = (time.perf_counter() - t_start) * 1e3 / sum(len(T) for _, T in pending)
-            latencies.extend([per_sample] * sum(len(T) for _, T in pending))
+            starts = sum(len(T) for _, T in pending)
+            latencies.extend([(time.perf_counter() - t_start) * 1e3 / starts] * starts)
         for (frame, T_inits), res in zip(pending, results):
             initial.append(calibration_errors(T_inits, np.broadcast_to(frame.T_gt, T_inits.shape)))
             T_nom = frame.meta.get("T_nominal") if isinstance(frame.meta, dict) else None

@@ -58,13 +58,6 @@ def window_stage_summary(stage: str, errors: list[dict]) -> dict:
             "L2": float(np.mean([bool(e["L2"][0]) for e in errors])), "n": int(rot.size)}
 
 
-def _render_drive(seed: int, frames: int, preset: str, rig_offset) -> tuple[Drive, list]:
-    from .data.synthetic import SyntheticConfig
-    cfg = getattr(SyntheticConfig, preset)()
-    d = synthetic_drive(seed, frames, cfg, tuple(rig_offset))
-    return d, list(d)
-
-
 @dataclass(frozen=True)
 class _DriveFrames:
     """``seed → the drive's frames`` (picklable, for rendering in worker processes)."""
@@ -74,7 +67,9 @@ class _DriveFrames:
     rig_offset: tuple[float, float]
 
     def __call__(self, seed: int) -> list:
-        _, fr = _render_drive(seed, self.frames, self.preset, self.rig_offset)
+        from .data.synthetic import SyntheticConfig
+        cfg = getattr(SyntheticConfig, self.preset)()
+        fr = list(synthetic_drive(seed, self.frames, cfg, self.rig_offset))
         for f in fr:        # what crosses the process boundary: no scene metadata
             f.meta = {}
         return fr
@@ -85,16 +80,12 @@ def iter_drives(dataset: str, root: str | None, seed: int, drives: int, window: 
                 preset: str = "kitti", workers: int = 1) -> Iterator[tuple[Drive, list]]:
     """Yield ``(drive, frames)`` of each window, in order.
 
-    Synthetic drives ``seed·1000 + d`` (rendered ``workers`` drives ahead in worker processes), or
-    for a real data set ``starts`` sets of ``window`` frames spread over it (``spread_indices``
-    with a generator seeded by ``seed``).
+    Synthetic drives ``seed·1000 + d`` (rendered ``workers`` drives ahead in worker processes; 0:
+    in line), or for a real data set ``starts`` sets of ``window`` frames spread over it
+    (``spread_indices`` with a generator seeded by ``seed``).
     """
     if dataset == "synthetic":
         seeds = [seed * 1000 + d for d in range(drives)]
-        if workers <= 0:
-            for s in seeds:
-                yield _render_drive(s, window, preset, rig_offset)
-            return
         from .data.synthetic import SyntheticConfig
         cfg = getattr(SyntheticConfig, preset)()
         rendered = prefetched(_DriveFrames(window, preset, tuple(rig_offset)), seeds, workers)
