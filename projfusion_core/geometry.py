@@ -283,6 +283,10 @@ def euler_xyz_from_matrix(R: Tensor) -> Tensor:
     return torch.stack((a, b, c), -1)
 
 
+#: :func:`rigidity_problem`'s answer for a matrix with NaN or infinite entries
+NON_FINITE = "contains non-finite values"
+
+
 def rigidity_problem(T, rotation_tol: float = 1e-3, row_tol: float = 1e-6) -> str | None:
     """Say what keeps ``T`` from being a 4×4 rigid transform; ``None`` if it is one.
 
@@ -297,7 +301,7 @@ def rigidity_problem(T, rotation_tol: float = 1e-3, row_tol: float = 1e-6) -> st
     if M.shape != (4, 4):
         return f"has shape {M.shape}; expected 4×4"
     if not np.all(np.isfinite(M)):
-        return "contains non-finite values"
+        return NON_FINITE
     if not np.allclose(M[3], [0, 0, 0, 1], rtol=0, atol=row_tol):
         return f"has bottom row {M[3].tolist()}; expected [0, 0, 0, 1]"
     R = M[:3, :3]

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from projfusion_core.geometry import rigidity_problem
+from projfusion_core.geometry import NON_FINITE, rigidity_problem
 
 from .data import PipelineFrame
 from ..conversions import CameraIntrinsics, intrinsics_problem
@@ -258,7 +258,6 @@ def check_transform(T: Any, what: str = "extrinsic") -> np.ndarray:
     """
     problem = rigidity_problem(T)
     if problem is not None:
-        reason = ("non_finite_transform" if problem == "contains non-finite values"
-                  else "invalid_transform")
+        reason = "non_finite_transform" if problem == NON_FINITE else "invalid_transform"
         raise FrameRejected(reason, f"{what} {problem}")
     return np.array(T, dtype=np.float64)
