@@ -24,7 +24,7 @@ from typing import Sequence
 import numpy as np
 
 from .synthetic import rig_extrinsic, SyntheticConfig
-from ..geometry import so3_exp_np
+from .synthetic.extrinsic import rigid_motion
 
 __all__ = ["random_camera", "random_rig", "offset_rig", "random_rigid_motion",
            "move_lidar_frame"]
@@ -108,10 +108,7 @@ def random_rigid_motion(rng: np.random.Generator, max_deg: float, max_m: float) 
     angle = math.radians(rng.uniform(0.0, float(max_deg)))
     direction = rng.normal(size=3)
     length = rng.uniform(0.0, float(max_m))
-    M = np.eye(4)
-    M[:3, :3] = so3_exp_np(axis / np.linalg.norm(axis) * angle)
-    M[:3, 3] = direction / np.linalg.norm(direction) * length
-    return M
+    return rigid_motion(axis, angle, direction, length)
 
 
 def move_lidar_frame(M: np.ndarray, points: np.ndarray, *extrinsics: np.ndarray

@@ -33,6 +33,18 @@ def _rot_z(a: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+def rigid_motion(axis: np.ndarray, angle_rad: float, direction: np.ndarray,
+                 length_m: float) -> np.ndarray:
+    """Return the 4×4 motion: ``angle_rad`` about ``axis``, ``length_m`` metres along ``direction``.
+
+    ``axis`` and ``direction`` need not be unit vectors (they are normalised).
+    """
+    M = np.eye(4)
+    M[:3, :3] = so3_exp_np(axis / np.linalg.norm(axis) * angle_rad)
+    M[:3, 3] = direction / np.linalg.norm(direction) * length_m
+    return M
+
+
 def rig_extrinsic(rng: np.random.Generator, config: SyntheticConfig | None = None,
                   offset_m: float = 0.0, offset_deg: float = 0.0) -> np.ndarray:
     """Draw a rig ``T_cl`` away from the nominal mount.
@@ -47,9 +59,7 @@ def rig_extrinsic(rng: np.random.Generator, config: SyntheticConfig | None = Non
     cfg = config if config is not None else SyntheticConfig()
     axis = rng.normal(size=3)
     direction = rng.normal(size=3)
-    T_off = np.eye(4)
-    T_off[:3, :3] = so3_exp_np(axis / np.linalg.norm(axis) * math.radians(offset_deg))
-    T_off[:3, 3] = direction / np.linalg.norm(direction) * float(offset_m)
+    T_off = rigid_motion(axis, math.radians(offset_deg), direction, float(offset_m))
     J = np.eye(4)
     J[:3, :3] = so3_exp_np(rng.uniform(-1.0, 1.0, 3) * math.radians(cfg.rot_jitter_deg))
     J[:3, 3] = rng.uniform(-1.0, 1.0, 3) * cfg.trans_jitter_m
