@@ -158,6 +158,10 @@
       # Nothing is accepted from a window of fewer views (>= 1): one view's edges do not fix
       # an extrinsic; the estimate still appears on ~/extrinsic_raw. Default: 3. (runtime)
       min_views: 3
+      # A window of fewer views refines the rotation only and keeps the current estimate's
+      # translation (>= 1; 1 = never): one view's edges trade translation for rotation.
+      # Default: 3. (runtime)
+      translation_min_views: 3
 
     # --- temporal fusion (with refine.enabled: false) -----------------------------------------
     # The accepted extrinsic starts at initial_extrinsic and follows the robust SE(3) mean of

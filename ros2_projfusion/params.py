@@ -241,6 +241,11 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "fix an extrinsic (on the 33 single real frames its confidence ranked nothing); "
               "the estimate still appears on ~/extrinsic_raw.", runtime=True,
               bounds=(1, 1000)),
+    ParamSpec("refine.translation_min_views", "refine_translation_min_views", 3, "views",
+              "A window of fewer views refines the rotation only and keeps the current "
+              "estimate's translation (>= 1; 1 = never): one view's edges trade translation "
+              "for rotation (on the 33 single real frames, 3.87 -> 4.26 cm).", runtime=True,
+              bounds=(1, 1000)),
     ParamSpec("publish_tf", "publish_tf", False, "",
               "Also broadcast the accepted extrinsic on /tf_static (needs tf2_ros), from the "
               "camera optical frame to tf_child_frame: a frame of its own, so that a LiDAR "
@@ -390,6 +395,7 @@ class PipelineParams:
     refine_detector_margin: float = 0.0
     refine_deadband_sigma: float = 3.5
     refine_min_views: int = 3
+    refine_translation_min_views: int = 3
     publish_tf: bool = False
     tf_child_frame: str = ""
     publish_overlay: bool = False
@@ -528,7 +534,8 @@ class PipelineParams:
             max_rot_deg=self.refine_max_rot_deg, max_trans_m=self.refine_max_trans_m,
             prior_rot_deg=self.refine_prior_rot_deg, prior_trans_m=self.refine_prior_trans_m,
             prior_weight=self.refine_prior_weight, network=self.refine_network,
-            detector_margin=self.refine_detector_margin)
+            detector_margin=self.refine_detector_margin,
+            translation_min_views=self.refine_translation_min_views)
 
     @property
     def image_topic_resolved(self) -> str:

@@ -181,6 +181,37 @@ def test_a_direction_without_data_keeps_the_prior_value(drive):
     np.testing.assert_allclose(res.T_cl, T0, atol=1e-12)
 
 
+def test_hold_translation_searches_the_rotation_only(drive):
+    """Rotation-only search (windows of too few views): the translation error is the start's.
+
+    A left rotation about the camera centre leaves |t(T·T_gt⁻¹)| unchanged, so the metric's
+    translation error must equal the start's to rounding, and the rotation still shrinks.
+    """
+    d, frames = drive
+    f = frames[0]
+    st = SearchSettings(hold_translation=True)
+    for xi in (np.r_[XI[:3], 0.0, 0.0, 0.0], XI):
+        T0 = perturb(d.T_gt, xi)
+        ev = [FrameEvidence(f.image, f.points, f.K, T0)]
+        res = refine_extrinsic(ev, T0, settings=st)
+        (r0, t0), (r1, t1) = errors(T0, d.T_gt), errors(res.T_cl, d.T_gt)
+        assert abs(t1 - t0) < 1e-9, (t0, t1)
+        assert r1 < r0, (r0, r1)
+        assert not res.constrained[:3].any()           # x y z: the prior's
+        assert res.constrained_directions <= 3
+    assert r1 < 1.0     # from 1.7° / 9.3 cm, one view, the translation left 9.3 cm off
+    # the policy: one view holds the translation, three views move it
+    wc = WindowedCalibrator(None, RefineSettings(network="never", translation_min_views=3))
+    T = T0
+    for i, fr in enumerate(frames[:3]):
+        est = wc.update(fr.image, fr.points, fr.K, i * 100_000_000, T)
+        moved = np.linalg.norm(relative_error(est.T_cl, T)[0, 3:])
+        assert (moved < 1e-12) == (i < 2), (i, moved)
+        T = est.T_cl
+    with pytest.raises(ValueError, match="translation_min_views"):
+        RefineSettings(translation_min_views=0)
+
+
 def test_bounds_hold_the_move(drive):
     d, frames = drive
     T0 = perturb(d.T_gt, XI)

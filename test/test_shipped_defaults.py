@@ -4,7 +4,9 @@ config/calibration_node.yaml unchanged (the shipped model, refinement with netwo
 at min_confidence 0.5) replaying a multi-frame bag of a rig off nominal, from an extrinsic 1°/4 cm
 off. The errors are computed here from the drive's known rig and the accepted extrinsic replay wrote
 per frame. (The shipped network answers its training rig, 0.3 m from this one: with the refinement's
-prior at a taken proposal, this drive stayed 20-35 cm off.)
+prior at a taken proposal, this drive stayed 20-35 cm off.) At KITTI's resolution: at half of it
+(621×188) the window's optimum on this drive lies in a flat valley 2.0-2.9 cm from the truth,
+so whether it ends inside L1 depended on the path the updates took, not on the calibration.
 """
 from __future__ import annotations
 
@@ -15,7 +17,7 @@ from conftest import REPO_ROOT
 import numpy as np
 import yaml
 
-SEED, FRAMES, SIZE = 500, 8, (621, 188)
+SEED, FRAMES, SIZE = 500, 8, (1242, 375)
 
 
 def _rot_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:

@@ -71,6 +71,11 @@ class SearchSettings:
         seed: of the global stage's start directions.
         first_level: the pyramid level ``level_steps[0]`` belongs to (a polish skips the
             coarse levels).
+        hold_translation: search the rotation only (left rotations about the camera centre):
+            the translation keeps ``T_start``'s and counts as not constrained by the window,
+            so the result keeps ``T_prior``'s translation. A left rotation leaves the norm of
+            the translation error ``t(T·T_gt⁻¹)`` unchanged. For windows of too few views, whose
+            edges fix the rotation but trade translation for it.
     """
 
     level_steps: tuple[tuple[float, float, float, float], ...] = (
@@ -92,6 +97,7 @@ class SearchSettings:
     min_std_trans_m: float = 0.01
     seed: int = 0
     first_level: int = 0
+    hold_translation: bool = False
 
     def __post_init__(self) -> None:
         for name in ("max_rot_deg", "max_trans_m", "prior_rot_deg", "prior_trans_m",
@@ -109,6 +115,17 @@ class SearchSettings:
                     or steps[3] > steps[1]:
                 raise ValueError(f"SearchSettings.level_steps: each level needs (rot_start, "
                                  f"trans_start, rot_end, trans_end) > 0, end <= start; got {steps}")
+
+    def steps(self, level: int) -> tuple[np.ndarray, np.ndarray]:
+        """Return the first and last pattern-search step, each `[ω (rad), δt (m)]` (6,), at a level.
+
+        Held axes have step 0 (the search does not move along them).
+        """
+        r0, t0, r1, t1 = self.level_steps[level]
+        if self.hold_translation:
+            t0 = t1 = 0.0
+        return (np.array([math.radians(r0)] * 3 + [t0] * 3),
+                np.array([math.radians(r1)] * 3 + [t1] * 3))
 
     @property
     def prior_sigma(self) -> np.ndarray:
@@ -251,18 +268,22 @@ def _pattern_search(prob: _Problem, x: np.ndarray, f: float, step: np.ndarray,
                     end: np.ndarray) -> tuple[np.ndarray, float]:
     x = np.array(x, dtype=np.float64)
     step = np.array(step, dtype=np.float64)
-    eye = np.eye(6)
+    axes = np.flatnonzero(step > 0)            # the others are held
+    eye = np.eye(6)[axes]
+    n = len(axes)
     for _ in range(200):                       # a bound; convergence takes far fewer rounds
-        if np.any(step < end * (1 - 1e-9)):
+        if n == 0 or np.any(step[axes] < end[axes] * (1 - 1e-9)):
             break
-        C = np.concatenate([x + eye * step, x - eye * step])   # (12, 6): +axis k, then −axis k
+        C = np.concatenate([x + eye * step, x - eye * step])   # (2n, 6): +axis k, then −axis k
         v = prob.phi(C)
         best = int(np.argmax(v))
         if not v[best] > f:
             step = step * 0.5
             continue
-        plus, minus = v[:6], v[6:]
-        move = np.where((plus > f) & (plus >= minus), step, np.where(minus > f, -step, 0.0))
+        plus, minus = v[:n], v[n:]
+        move = np.zeros(6)
+        move[axes] = np.where((plus > f) & (plus >= minus), step[axes],
+                              np.where(minus > f, -step[axes], 0.0))
         cand, cval = C[best], v[best]
         if np.count_nonzero(move) > 1:
             vc = prob.phi(x + move)[0]
@@ -281,7 +302,8 @@ def _start_offsets(settings: SearchSettings) -> np.ndarray:
     a = rng.normal(size=(n, 3))
     b = rng.normal(size=(n, 3))
     a *= math.radians(settings.start_rot_deg) / np.linalg.norm(a, axis=1, keepdims=True)
-    b *= settings.start_trans_m / np.linalg.norm(b, axis=1, keepdims=True)
+    b *= (0.0 if settings.hold_translation else settings.start_trans_m) / np.linalg.norm(
+        b, axis=1, keepdims=True)
     return np.concatenate([a, b], axis=1)
 
 
@@ -320,9 +342,7 @@ def refine_extrinsic(frames: Sequence[FrameEvidence], T_start: np.ndarray,
         starts = np.concatenate([starts, extra])
         v0 = np.concatenate([v0, prob.phi(extra)])
         order += list(range(len(starts) - len(extra), len(starts)))
-    r0, t0, r1, t1 = st.level_steps[0]
-    step0 = np.array([math.radians(r0)] * 3 + [t0] * 3)
-    end0 = np.array([math.radians(r1)] * 3 + [t1] * 3)
+    step0, end0 = st.steps(0)
     # the start itself goes on to the finer levels as it is too: the coarse level's optimum
     # may lie in another basin than the finer levels' (the finest Φ decides between them)
     candidates = [T_start] if n_levels > 1 else []
@@ -338,9 +358,7 @@ def refine_extrinsic(frames: Sequence[FrameEvidence], T_start: np.ndarray,
 
     # 2. coarse to fine
     for level in range(1, n_levels):
-        r0, t0, r1, t1 = st.level_steps[level]
-        step = np.array([math.radians(r0)] * 3 + [t0] * 3)
-        end = np.array([math.radians(r1)] * 3 + [t1] * 3)
+        step, end = st.steps(level)
         refined = []
         for T in candidates:
             prob = _Problem(frames, first + level, T, T_start, T_prior, st)
@@ -376,6 +394,9 @@ def refine_extrinsic(frames: Sequence[FrameEvidence], T_start: np.ndarray,
     S = np.diag(sigma)
     A = -S @ H @ S                                  # data information, whitened
     A = 0.5 * (A + A.T)
+    if st.hold_translation:                         # no information on the held axes
+        A[3:, :] = 0.0
+        A[:, 3:] = 0.0
     lam, V = np.linalg.eigh(A)
     lam = np.clip(lam, 0.0, None)
     w_prior = st.prior_weight

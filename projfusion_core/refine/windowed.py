@@ -102,6 +102,8 @@ class RefineSettings:
         min_information: see :class:`SearchSettings` (constrained directions).
         information_scale: see :class:`SearchSettings` (covariance scale).
         level_steps: the pattern search's steps per pyramid level (see :class:`SearchSettings`).
+        translation_min_views: a window of fewer views searches the rotation only and keeps the
+            current estimate's translation (``SearchSettings.hold_translation``); 1 = never.
     """
 
     window_size: int = 20
@@ -118,10 +120,14 @@ class RefineSettings:
     min_information: float = 4.0
     information_scale: float = 200.0
     level_steps: tuple = SearchSettings().level_steps
+    translation_min_views: int = 3
 
     def __post_init__(self) -> None:
         if self.window_size < 1:
             raise ValueError(f"refine.window_size: expected >= 1, got {self.window_size}")
+        if self.translation_min_views < 1:
+            raise ValueError(f"refine.translation_min_views: expected >= 1, got "
+                             f"{self.translation_min_views}")
         if self.network not in NETWORK_MODES:
             raise ValueError(f"refine.network: expected one of {NETWORK_MODES}, got "
                              f"{self.network!r}")
@@ -129,10 +135,11 @@ class RefineSettings:
             raise ValueError(f"refine.crop_margin_deg: expected > 0, got {self.crop_margin_deg}")
         self.search()   # the search settings check the rest
 
-    def search(self, global_stage: bool = True) -> SearchSettings:
-        """Return the :class:`SearchSettings` of an update.
+    def search(self, global_stage: bool = True, views: int | None = None) -> SearchSettings:
+        """Return the :class:`SearchSettings` of an update of a window of ``views`` views.
 
-        Of the global stage, or of the two finest levels.
+        Of the global stage, or of the two finest levels; rotation only below
+        ``translation_min_views`` views (``views`` None: not).
         """
         base = SearchSettings()
         steps = tuple(tuple(float(v) for v in lv) for lv in self.level_steps)
@@ -143,7 +150,8 @@ class RefineSettings:
             prior_rot_deg=self.prior_rot_deg, prior_trans_m=self.prior_trans_m,
             prior_weight=self.prior_weight, starts=self.starts if global_stage else 0,
             keep=base.keep if global_stage else 1, min_information=self.min_information,
-            information_scale=self.information_scale)
+            information_scale=self.information_scale,
+            hold_translation=views is not None and views < self.translation_min_views)
 
 
 @dataclass
@@ -379,7 +387,8 @@ class WindowedCalibrator:
             extra.append(T_net)
         # the prior stays at the current estimate: a proposal is a start, not a belief (the
         # network answers its training rig; a prior at its answer held a one-view window there)
-        ref = refine_extrinsic(frames, T_start, T_current, st.search(global_stage), extra)
+        search = st.search(global_stage, len(frames))
+        ref = refine_extrinsic(frames, T_start, T_current, search, extra)
         timings["refine_ms"] = (time.perf_counter() - t3) * 1e3
 
         t4 = time.perf_counter()
@@ -391,8 +400,8 @@ class WindowedCalibrator:
         feats["log_runner_up_gap"] = math.log(self._runner_up_gap)
         conf = float(self.mapping.predict(np.array([[feats[k] for k in REFINE_FEATURES]]))[0])
         timings["confidence_ms"] = (time.perf_counter() - t4) * 1e3
-        if conf >= self.mapping.threshold:
-            self._verified = True
+        if conf >= self.mapping.threshold and not search.hold_translation:
+            self._verified = True   # (a rotation-only update verified no translation)
         feats.update({"detector_margin": det["margin"], "looked_off": looked_off,
                       "network_taken": taken, "global_stage": global_stage,
                       "gain": ref.gain, "constrained_directions": ref.constrained_directions})
