@@ -68,6 +68,7 @@ def main(argv=None) -> int:
     ap.add_argument("--perturb", nargs=2, type=float, default=(10.0, 0.5), metavar=("DEG", "M"))
     ap.add_argument("--steps", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--device", default="cpu", help="torch device of both calibrators")
     ap.add_argument("--precision", default="bf16", choices=[p for p in PRECISIONS if p != "fp32"],
                     help="the reduced precision compared with fp32 (Calibrator precision names)")
     ap.add_argument("--autocast", action="store_true",
@@ -80,8 +81,9 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
 
     model, info = load_model(args)
-    fp32 = Calibrator(model, precision="fp32")
-    bf16 = Calibrator(model, precision=args.precision, cast_weights=not args.autocast)
+    fp32 = Calibrator(model, device=args.device, precision="fp32")
+    bf16 = Calibrator(model, device=args.device, precision=args.precision,
+                      cast_weights=not args.autocast)
     rng = np.random.default_rng(args.seed)
     cfg = SyntheticConfig.kitti()
     steps = args.steps
@@ -116,7 +118,7 @@ def main(argv=None) -> int:
         **info, "frames": args.frames, "steps": steps, "perturb": list(args.perturb),
         "precision": args.precision,
         "bf16_mode": "autocast" if args.autocast else "weight cast",
-        "threads": args.threads, "load_avg": list(os.getloadavg()),
+        "threads": args.threads, "device": args.device, "load_avg": list(os.getloadavg()),
         "duration_s": time.time() - t_start,
         "diff_rot_deg": {f"step_{k + 1}": summarize(d_rot[:, k]) for k in range(steps)},
         "diff_trans_cm": {f"step_{k + 1}": summarize(d_trans[:, k]) for k in range(steps)},

@@ -16,3 +16,26 @@ def test_arithmetic_floor_per_precision_policy():
     # "bf16": only the image encoder at the bf16 peak
     assert arithmetic_floor_ms(STAGES, "bf16", PEAK) == pytest.approx(
         (20.0 / 800.0 + (total - 20.0) / 200.0) * 1e3)
+
+
+def test_timed_waits_for_the_device_inside_the_timing():
+    import time
+
+    from ros2_projfusion.bench.machine import device_sync, timed
+    calls = []
+    # a "device" whose work finishes only at the sync: 20 ms that fn itself does not take
+    t = timed(lambda: calls.append("fn"), repeats=3, warmup=1,
+              sync=lambda: (calls.append("sync"), time.sleep(0.02)))
+    assert calls == ["fn", "sync"] * 4
+    assert t["ms"] >= 20.0 and t["cpu_ms"] < 10.0
+    assert device_sync("cpu")() is None       # the CPU has nothing queued
+
+
+def test_a_cuda_device_without_cuda_is_refused_with_a_message(capsys):
+    import torch
+
+    from ros2_projfusion.bench.cli import main
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA: the refusal is for machines without it")
+    assert main(["--device", "cuda", "--config", "small_cpu"]) == 2
+    assert "sees no CUDA device" in capsys.readouterr().err

@@ -46,6 +46,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--warmup", type=int, default=1, help="untimed runs before each measurement")
     ap.add_argument("--threads", type=int, default=min(2, os.cpu_count() or 1),
                     help="torch.set_num_threads (default 2, the target machine)")
+    ap.add_argument("--device", default="cpu",
+                    help="torch device of the network and its matmul peak (cpu, cuda, cuda:1); "
+                         "the preprocessing and the alignment run on the CPU as in the node")
     ap.add_argument("--json", metavar="OUT", help="write the result as JSON to OUT")
     ap.add_argument("--in-process", action="store_true",
                     help="measure every configuration in this process (peak RSS then covers all "
@@ -64,22 +67,28 @@ def main(argv: list[str] | None = None) -> int:
         args.config = [] if args.refine or args.pipeline else list(CONFIGS)
     torch = _torch()
     torch.set_num_threads(args.threads)
+    if args.device.startswith("cuda") and not torch.cuda.is_available():
+        print(f"projfusion-bench: --device {args.device}: this torch ({torch.__version__}) sees "
+              "no CUDA device", file=sys.stderr)
+        return 2
     busy0, steal0 = _cpu_times()
     t_start = time.time()
-    peak = {p: matmul_peak(p) for p in ("fp32", "bf16")}
+    peak = {p: matmul_peak(p, device=args.device) for p in ("fp32", "bf16")}
     conv = bench_conversions(args.repeats * 4, 2)
-    g = bench_grouping(8192, 128, 64, 1, args.repeats * 2, 2)
+    g = bench_grouping(8192, 128, 64, 1, args.repeats * 2, 2, args.device)
     refine = bench_refinement(repeats=args.repeats) if args.refine else None
     pipeline = None
     if args.pipeline:
+        from ..params import PipelineParams
         from .pipeline import bench_pipeline
-        pipeline = bench_pipeline()
+        pipeline = bench_pipeline(params=PipelineParams(device=args.device))
     runs = []
     for name in args.config:
         for prec in args.precision:
             if args.in_process:
                 args.worker_config, args.worker_precision = name, prec
-                rows = bench_config(name, prec, args.batch, args.repeats, args.warmup, args.threads)
+                rows = bench_config(name, prec, args.batch, args.repeats, args.warmup,
+                                    args.threads, args.device)
                 rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
                 for r in rows:
                     r["peak_rss_mb"] = rss
@@ -100,6 +109,9 @@ def main(argv: list[str] | None = None) -> int:
         "conversions_cpu_ms": {k: v["cpu_ms"] for k, v in conv.items()},
         "fps_knn_ms_8192": g["fps"]["ms"] + g["knn"]["ms"],
         "fps_knn_cpu_ms_8192": g["fps"]["cpu_ms"] + g["knn"]["cpu_ms"],
+        "device": args.device,
+        "gpu": torch.cuda.get_device_name(args.device) if args.device.startswith("cuda")
+        else None,
         "amx": has_amx(),
         "cpu": cpu_model_name(),
         "cores": os.cpu_count(),

@@ -21,7 +21,7 @@ from typing import Callable, TYPE_CHECKING
 import numpy as np
 
 from .inputs import K_RAW, kitti_T, RAW_H, RAW_W, synthetic_cloud, synthetic_image
-from .machine import _torch, timed
+from .machine import _torch, device_sync, timed
 
 if TYPE_CHECKING:
     from projfusion_core.calibrator import Calibrator
@@ -33,19 +33,22 @@ PRECISIONS = ("fp32", "bf16", "bf16-all")
 
 
 def bench_grouping(num_points: int, num_groups: int, group_size: int, batch: int,
-                   repeats: int, warmup: int) -> dict:
+                   repeats: int, warmup: int, device: str = "cpu") -> dict:
     torch = _torch()
     from projfusion_core.models.grouping import chain_order, farthest_point_sample, knn_indices
     rng = np.random.default_rng(1)
     pts = np.stack([synthetic_cloud(num_points, seed=s)[:, :3] for s in range(batch)]) / 50.0
-    pts = torch.from_numpy(np.ascontiguousarray(pts, dtype=np.float32))
-    rows = torch.arange(batch)[:, None]
+    pts = torch.from_numpy(np.ascontiguousarray(pts, dtype=np.float32)).to(device)
+    rows = torch.arange(batch, device=device)[:, None]
+    sync = device_sync(device)
     with torch.inference_mode():
         idx = farthest_point_sample(pts, num_groups)
         centers = pts[rows, idx]
-        out = {"fps": timed(lambda: farthest_point_sample(pts, num_groups), repeats, warmup),
-               "knn": timed(lambda: knn_indices(centers, pts, group_size), repeats, warmup),
-               "chain_order": timed(lambda: chain_order(centers), repeats, warmup)}
+        out = {"fps": timed(lambda: farthest_point_sample(pts, num_groups), repeats, warmup,
+                            sync),
+               "knn": timed(lambda: knn_indices(centers, pts, group_size), repeats, warmup,
+                            sync),
+               "chain_order": timed(lambda: chain_order(centers), repeats, warmup, sync)}
     del rng
     return out
 
@@ -79,7 +82,8 @@ def bench_confidence(calibrator: Calibrator, frame: tuple, repeats: int, warmup:
 
 
 def count_flops(model: ProjFusion, cfg: ModelConfig,
-                precision_ctx: Callable[[str], AbstractContextManager]) -> dict:
+                precision_ctx: Callable[[str], AbstractContextManager],
+                device: str = "cpu") -> dict:
     """Count the GFLOP at batch 1 (FlopCounterMode).
 
     Image encoder, point encoder, the first step (which also computes the per-frame attention
@@ -93,6 +97,7 @@ def count_flops(model: ProjFusion, cfg: ModelConfig,
     K = (torch.tensor(K_RAW, dtype=torch.float32)[None]
          * torch.tensor([[w / RAW_W], [h / RAW_H], [1.0]]))
     T = torch.from_numpy(kitti_T()).float()[None]
+    img, pts, K, T = (t.to(device) for t in (img, pts, K, T))
     out = {}
     # The fused oneDNN kernels of the bf16 fast paths are invisible to FlopCounterMode: count
     # the same arithmetic through the plain modules.
@@ -129,8 +134,11 @@ def _count(model, cfg, img, pts, K, T, out) -> dict:
 
 
 def bench_config(name: str, precision: str, batches: list[int], repeats: int,
-                 warmup: int, threads: int) -> list[dict]:
-    """All measurements of one configuration × precision (one row per batch size)."""
+                 warmup: int, threads: int, device: str = "cpu") -> list[dict]:
+    """All measurements of one configuration × precision (one row per batch size) on ``device``.
+
+    (Preprocessing runs on the CPU as in the node; grouping, encoders and steps on ``device``.)
+    """
     torch = _torch()
     from projfusion_core.calibrator import Calibrator
     from projfusion_core.config import load_model_config
@@ -140,12 +148,13 @@ def bench_config(name: str, precision: str, batches: list[int], repeats: int,
 
     torch.manual_seed(0)
     cfg = load_model_config(name)
-    calibrator = Calibrator(ProjFusion(cfg), precision=precision)
+    calibrator = Calibrator(ProjFusion(cfg), device=device, precision=precision)
     model = calibrator.model
     ctx = calibrator.precision_context
+    sync = device_sync(device)
     h, w = cfg.image_size
     pc = cfg.point_encoder
-    flops = count_flops(model, cfg, ctx)
+    flops = count_flops(model, cfg, ctx, device)
     T = kitti_T()
     frames = [(synthetic_image(s), synthetic_cloud(seed=s), K_RAW, T[None])
               for s in range(max(batches))]
@@ -162,11 +171,11 @@ def bench_config(name: str, precision: str, batches: list[int], repeats: int,
                                                    np.random.default_rng(0)), repeats, warmup)
         st["prepare"] = timed(lambda: calibrator.prepare(image0, cloud0, K_RAW, T), repeats, warmup)
         st.update(bench_grouping(pc.num_points, pc.num_groups, pc.group_size, batch, repeats,
-                                 warmup))
+                                 warmup, device))
         # -- encoders on prepared inputs, in the calibrator's precision
         prep = [calibrator.prepare(f[0], f[1], f[2], f[3][0]) for f in frames[:batch]]
-        img = torch.from_numpy(np.stack([p[0] for p in prep]))
-        pts = torch.from_numpy(np.stack([p[1] for p in prep]))
+        img = torch.from_numpy(np.stack([p[0] for p in prep])).to(device)
+        pts = torch.from_numpy(np.stack([p[1] for p in prep])).to(device)
 
         def image_encoder():
             with torch.inference_mode(), ctx("image_encoder"):
@@ -176,8 +185,8 @@ def bench_config(name: str, precision: str, batches: list[int], repeats: int,
             with torch.inference_mode(), ctx("point_encoder"):
                 return model.point_encoder(pts / pc.point_scale)
 
-        st["image_encoder"] = timed(image_encoder, repeats, warmup)
-        st["point_encoder"] = timed(point_encoder, repeats, warmup)
+        st["image_encoder"] = timed(image_encoder, repeats, warmup, sync)
+        st["point_encoder"] = timed(point_encoder, repeats, warmup, sync)
         # -- the real path, 1 and 3 steps
         batch_frames = frames[:batch]
         steps_ms: list[list[float]] = []
@@ -210,7 +219,8 @@ def bench_config(name: str, precision: str, batches: list[int], repeats: int,
         frame3 = total3["ms"] / batch
         frame1 = total1["ms"] / batch
         rows.append({
-            "config": name, "precision": precision, "precision_run": calibrator.precision,
+            "config": name, "device": str(device), "precision": precision,
+            "precision_run": calibrator.precision,
             "precision_reason": calibrator.precision_reason, "batch": batch, "threads": threads,
             "frame_ms_1step": frame1, "frame_ms_3step": frame3,
             "frame_cpu_ms_1step": total1["cpu_ms"] / batch,
@@ -251,7 +261,7 @@ def _worker(args) -> int:
     torch = _torch()
     torch.set_num_threads(args.threads)
     rows = bench_config(args.worker_config, args.worker_precision, args.batch, args.repeats,
-                        args.warmup, args.threads)
+                        args.warmup, args.threads, args.device)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB → MiB on Linux
     for r in rows:
         r["peak_rss_mb"] = peak
@@ -262,7 +272,8 @@ def _worker(args) -> int:
 def _run_worker(config: str, precision: str, args) -> list[dict]:
     cmd = [sys.executable, "-m", "ros2_projfusion.bench.cli", "--_worker", config, precision,
            "--repeats", str(args.repeats), "--warmup", str(args.warmup),
-           "--threads", str(args.threads), "--batch", *map(str, args.batch)]
+           "--threads", str(args.threads), "--device", args.device,
+           "--batch", *map(str, args.batch)]
     env = dict(os.environ)
     if args.omp_passive:
         env["OMP_WAIT_POLICY"] = "PASSIVE"

@@ -19,7 +19,10 @@ def format_table(result: dict) -> str:
     la = result["load_avg"]
     lines.append(f"load average {la[0]:.2f} {la[1]:.2f} {la[2]:.2f}; CPU steal during the run "
                  f"{100 * result['steal_fraction']:.0f}%")
-    lines.append(f"matmul peak: fp32 {mm['fp32']:.0f} GFLOP/s, bf16 {mm['bf16']:.0f} GFLOP/s")
+    if result.get("gpu"):
+        lines.append(f"device {result['device']}: {result['gpu']}")
+    lines.append(f"matmul peak ({result.get('device', 'cpu')}): fp32 {mm['fp32']:.0f} GFLOP/s, "
+                 f"bf16 {mm['bf16']:.0f} GFLOP/s")
     conv = result["conversions_ms"]
     lines.append(f"PointCloud2 120k → xyzi {result['conversion_ms_120k']:.2f} ms; Image bgr8 "
                  f"1242×375 → RGB {conv['image_to_rgb']:.2f} ms; rectify {conv['rectify']:.2f} ms; "
