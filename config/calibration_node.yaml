@@ -159,9 +159,10 @@
       # an extrinsic; the estimate still appears on ~/extrinsic_raw. Default: 3. (runtime)
       min_views: 3
       # A window of fewer views refines the rotation only and keeps the current estimate's
-      # translation (>= 1; 1 = never): one view's edges trade translation for rotation.
-      # Default: 3. (runtime)
-      translation_min_views: 3
+      # translation (>= 1; 1 = never). One view's edges trade translation for rotation, but on a
+      # drive the early translation moves helped the later windows (KITTI drive, 2 deg/10 cm:
+      # L2 90 % with 1, 87 % with 3). Default: 1. (runtime)
+      translation_min_views: 1
 
     # --- temporal fusion (with refine.enabled: false) -----------------------------------------
     # The accepted extrinsic starts at initial_extrinsic and follows the robust SE(3) mean of

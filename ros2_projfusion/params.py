@@ -241,10 +241,11 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "fix an extrinsic (on the 33 single real frames its confidence ranked nothing); "
               "the estimate still appears on ~/extrinsic_raw.", runtime=True,
               bounds=(1, 1000)),
-    ParamSpec("refine.translation_min_views", "refine_translation_min_views", 3, "views",
+    ParamSpec("refine.translation_min_views", "refine_translation_min_views", 1, "views",
               "A window of fewer views refines the rotation only and keeps the current "
               "estimate's translation (>= 1; 1 = never): one view's edges trade translation "
-              "for rotation (on the 33 single real frames, 3.87 -> 4.26 cm).", runtime=True,
+              "for rotation (33 single real frames: 3.87 -> 4.26 cm), yet on a drive those "
+              "early moves helped the later windows.", runtime=True,
               bounds=(1, 1000)),
     ParamSpec("publish_tf", "publish_tf", False, "",
               "Also broadcast the accepted extrinsic on /tf_static (needs tf2_ros), from the "
@@ -395,7 +396,7 @@ class PipelineParams:
     refine_detector_margin: float = 0.0
     refine_deadband_sigma: float = 3.5
     refine_min_views: int = 3
-    refine_translation_min_views: int = 3
+    refine_translation_min_views: int = 1
     publish_tf: bool = False
     tf_child_frame: str = ""
     publish_overlay: bool = False

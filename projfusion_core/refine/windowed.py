@@ -120,7 +120,7 @@ class RefineSettings:
     min_information: float = 4.0
     information_scale: float = 200.0
     level_steps: tuple = SearchSettings().level_steps
-    translation_min_views: int = 3
+    translation_min_views: int = 1
 
     def __post_init__(self) -> None:
         if self.window_size < 1:
