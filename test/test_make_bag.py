@@ -141,9 +141,13 @@ def test_errors_are_one_clear_line(tmp_path):
     cases = [([str(existing), "--synthetic", "1"], "already exists"),
              ([str(tmp_path / "b1"), "--kitti", str(empty)], "no frames"),
              ([str(tmp_path / "b2"), "--kitti", str(tmp_path / "nowhere")], "not a folder")]
-    for args, needle in cases:
-        r = subprocess.run([sys.executable, "-m", "ros2_projfusion.make_bag", *args],
-                           capture_output=True, text=True, timeout=60)
+    # the three command lines at once (each pays the interpreter's and torch's start-up)
+    procs = [subprocess.Popen([sys.executable, "-m", "ros2_projfusion.make_bag", *args],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for args, _ in cases]
+    for proc, (args, needle) in zip(procs, cases):
+        _, stderr = proc.communicate(timeout=60)
+        r = subprocess.CompletedProcess(proc.args, proc.returncode, "", stderr)
         assert r.returncode != 0, r
         lines = r.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("make_bag: error:") and needle in lines[0]
