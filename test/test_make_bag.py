@@ -147,9 +147,8 @@ def test_errors_are_one_clear_line(tmp_path):
              for args, _ in cases]
     for proc, (args, needle) in zip(procs, cases):
         _, stderr = proc.communicate(timeout=60)
-        r = subprocess.CompletedProcess(proc.args, proc.returncode, "", stderr)
-        assert r.returncode != 0, r
-        lines = r.stderr.strip().splitlines()
+        assert proc.returncode != 0, (args, stderr)
+        lines = stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("make_bag: error:") and needle in lines[0]
-        assert "Traceback" not in r.stderr
+        assert "Traceback" not in stderr
     assert not (tmp_path / "b1").exists() and not (tmp_path / "b2").exists()

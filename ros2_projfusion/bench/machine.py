@@ -49,7 +49,7 @@ def timed(fn: Callable[[], object], repeats: int, warmup: int,
 
     ``sync`` (see :func:`device_sync`) is called after each run, inside the timing.
     """
-    sync = sync or (lambda: None)
+    sync = sync or device_sync()
     for _ in range(warmup):
         fn()
         sync()
