@@ -157,7 +157,7 @@ def evaluate_windows(windowed_factory, network: Any, drives, perturb_range: tupl
             if every_frame and i < len(frames) - 1:
                 frame_rows.append({"window": w, "drive": drive.name, "frame": i,
                                    **_estimate_row(est, calibration_errors(T, T_gt),
-                                                   wc.settings.information_scale)})
+                                                   wc.settings)})
         e_init = calibration_errors(T0, T_gt)
         e_ref = calibration_errors(T, T_gt)
         errs["initial"].append(e_init)
@@ -166,7 +166,7 @@ def evaluate_windows(windowed_factory, network: Any, drives, perturb_range: tupl
             errs["accepted"].append(calibration_errors(gate.accepted_T, T_gt))
         row = {"window": w, "drive": drive.name, "frames": len(frames),
                "initial": _err_row(e_init),
-               **_estimate_row(est, e_ref, wc.settings.information_scale)}
+               **_estimate_row(est, e_ref, wc.settings)}
         if gate is not None:
             row["accepted"] = _err_row(errs["accepted"][-1])
         if network is not None:
@@ -207,20 +207,22 @@ def evaluate_windows(windowed_factory, network: Any, drives, perturb_range: tupl
     return out
 
 
-def _estimate_row(est: Any, e: dict, information_scale: float) -> dict:
+def _estimate_row(est: Any, e: dict, settings: Any) -> dict:
     """Return what a row keeps of an estimate.
 
     Confidence, window fill, errors, std (and its curvature part, the covariance scale and
-    systematic term it was made with), features.
+    systematic term it was made with: metres, degrees for this window's views), features.
+    ``settings``: the ``RefineSettings`` it was made with.
     """
-    from .refine.search import SearchSettings
-    st = SearchSettings()
+    information_scale = settings.information_scale
+    systematic_std = settings.search(views=est.window["frames"]).systematic_std(
+        est.window["frames"])
     return {"window_frames": est.window["frames"], "confidence": est.confidence,
             "refined": _err_row(e), "refined_error_vector": _err_vector(e),
             "std": [float(v) for v in est.refinement.std],
             "std_curvature": [float(v) for v in est.refinement.std_curvature],
             "information_scale": float(information_scale),
-            "systematic_std": [st.min_std_trans_m, st.min_std_rot_deg],
+            "systematic_std": list(systematic_std),
             "features": {k: (bool(v) if isinstance(v, (bool, np.bool_)) else float(v))
                          for k, v in est.features.items()}}
 

@@ -165,6 +165,17 @@ def test_refinement_of_a_synthetic_drive_shrinks_the_error(drive):
     few = refine_extrinsic(ev[:2], T0)
     assert np.all(few.std[:3] > res.std[:3]) and np.trace(few.covariance) > np.trace(
         res.covariance)
+    # each view's bias stays in the covariance as view_std²/n: without it the same search
+    # (the term does not steer it) reports variances smaller by exactly that
+    st = SearchSettings()
+    plain = refine_extrinsic(ev[:2], T0, settings=SearchSettings(view_std_rot_deg=0.0,
+                                                                  view_std_trans_m=0.0))
+    np.testing.assert_allclose(plain.T_cl, few.T_cl, atol=1e-12)
+    np.testing.assert_allclose(few.std ** 2 - plain.std ** 2,
+                               [st.view_std_trans_m ** 2 / 2] * 3
+                               + [math.radians(st.view_std_rot_deg) ** 2 / 2] * 3, rtol=1e-9)
+    assert st.systematic_std(1) == pytest.approx((math.hypot(0.01, 0.10), math.hypot(0.1, 0.5)))
+    assert np.all(res.std[:3] >= st.systematic_std(len(ev))[0])
 
 
 def test_a_direction_without_data_keeps_the_prior_value(drive):

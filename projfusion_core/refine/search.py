@@ -26,7 +26,8 @@
 The covariance (order x y z rot_x rot_y rot_z, m and rad, as ``geometry_msgs``) is
 ``(κ·(−H_data⁺ + w·diag(σ⁻²)))⁻¹`` with ``−H_data⁺`` the data information with negative
 eigenvalues clipped to 0 and ``κ`` = ``information_scale`` (objective units → log-likelihood),
-plus a systematic ``min_std`` per axis in quadrature.
+plus, per axis in quadrature, a systematic ``min_std`` and a per-view bias ``view_std / √n`` (``n``
+the window's views).
 """
 from __future__ import annotations
 
@@ -68,6 +69,14 @@ class SearchSettings:
         min_std_rot_deg / min_std_trans_m: a systematic error added in quadrature to every
             axis: the objective's optimum itself lies ~1 cm / ~0.1° from the truth on the
             drives measured (synthetic and real), which no curvature shows.
+        view_std_rot_deg / view_std_trans_m: each view's own optimum lies a random offset of
+            about this much from the truth (edges of the image that are not where the LiDAR's
+            depth discontinuities are: beam footprint, motion during the scan, texture); the
+            window's optimum keeps ``view_std / √n`` of it for ``n`` views, added in quadrature.
+            No curvature shows it, and it is what makes a partly filled window's estimate
+            wander: on the shared KITTI drive, 10 views put the optimum 7 cm from the reference
+            calibration with every view agreeing, 20 views 3 cm; single real frames' optima lie
+            0.16-1.7° from it. 0 = none.
         seed: of the global stage's start directions.
         first_level: the pyramid level ``level_steps[0]`` belongs to (a polish skips the
             coarse levels).
@@ -95,6 +104,8 @@ class SearchSettings:
     information_scale: float = 200.0
     min_std_rot_deg: float = 0.1
     min_std_trans_m: float = 0.01
+    view_std_rot_deg: float = 0.5
+    view_std_trans_m: float = 0.10
     seed: int = 0
     first_level: int = 0
     hold_translation: bool = False
@@ -106,6 +117,10 @@ class SearchSettings:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"SearchSettings.{name}: expected > 0, got {v}")
+        for name in ("view_std_rot_deg", "view_std_trans_m"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"SearchSettings.{name}: expected >= 0, got {v}")
         if not self.prior_weight > 0 or self.min_information < 0 or self.starts < 0 \
                 or self.keep < 1:
             raise ValueError("SearchSettings: prior_weight must be > 0, min_information and "
@@ -115,6 +130,15 @@ class SearchSettings:
                     or steps[3] > steps[1]:
                 raise ValueError(f"SearchSettings.level_steps: each level needs (rot_start, "
                                  f"trans_start, rot_end, trans_end) > 0, end <= start; got {steps}")
+
+    def systematic_std(self, views: int) -> tuple[float, float]:
+        """Return the systematic error of a window of ``views`` views: (metres, degrees) per axis.
+
+        ``min_std`` and ``view_std / √views`` in quadrature.
+        """
+        n = max(int(views), 1)
+        return (math.hypot(self.min_std_trans_m, self.view_std_trans_m / math.sqrt(n)),
+                math.hypot(self.min_std_rot_deg, self.view_std_rot_deg / math.sqrt(n)))
 
     def steps(self, level: int) -> tuple[np.ndarray, np.ndarray]:
         """Return the first and last pattern-search step, each `[ω (rad), δt (m)]` (6,), at a level.
@@ -410,8 +434,8 @@ def refine_extrinsic(frames: Sequence[FrameEvidence], T_start: np.ndarray,
     cov_rt = S @ cov_w @ S                                     # [ω, δt] order
     perm = [3, 4, 5, 0, 1, 2]                                   # → x y z rot_x rot_y rot_z
     std_curvature = np.sqrt(np.diag(cov_rt))[perm]
-    floor = np.array([math.radians(st.min_std_rot_deg)] * 3 + [st.min_std_trans_m] * 3)
-    cov_rt = cov_rt + np.diag(floor ** 2)
+    floor = st.systematic_std(len(frames))
+    cov_rt = cov_rt + np.diag(np.array([math.radians(floor[1])] * 3 + [floor[0]] * 3) ** 2)
     cov = cov_rt[np.ix_(perm, perm)]
     std = np.sqrt(np.diag(cov))
     prior_std = np.sqrt(np.diag(S @ S / (w_prior * st.information_scale)))[perm]

@@ -101,6 +101,8 @@ class RefineSettings:
         starts: extra starts of the global stage.
         min_information: see :class:`SearchSettings` (constrained directions).
         information_scale: see :class:`SearchSettings` (covariance scale).
+        view_std_rot_deg / view_std_trans_m: see :class:`SearchSettings` (each view's bias, of
+            which ``1/√n`` stays in the window's covariance).
         level_steps: the pattern search's steps per pyramid level (see :class:`SearchSettings`).
         translation_min_views: a window of fewer views searches the rotation only and keeps the
             current estimate's translation (``SearchSettings.hold_translation``); 1 = never.
@@ -119,6 +121,8 @@ class RefineSettings:
     starts: int = 8
     min_information: float = 4.0
     information_scale: float = 200.0
+    view_std_rot_deg: float = SearchSettings().view_std_rot_deg
+    view_std_trans_m: float = SearchSettings().view_std_trans_m
     level_steps: tuple = SearchSettings().level_steps
     translation_min_views: int = 1
 
@@ -151,6 +155,7 @@ class RefineSettings:
             prior_weight=self.prior_weight, starts=self.starts if global_stage else 0,
             keep=base.keep if global_stage else 1, min_information=self.min_information,
             information_scale=self.information_scale,
+            view_std_rot_deg=self.view_std_rot_deg, view_std_trans_m=self.view_std_trans_m,
             hold_translation=views is not None and views < self.translation_min_views)
 
 
