@@ -168,8 +168,8 @@ def test_refinement_of_a_synthetic_drive_shrinks_the_error(drive):
     # each view's bias stays in the covariance as view_std²/n: without it the same search
     # (the term does not steer it) reports variances smaller by exactly that
     st = SearchSettings()
-    plain = refine_extrinsic(ev[:2], T0, settings=SearchSettings(view_std_rot_deg=0.0,
-                                                                  view_std_trans_m=0.0))
+    no_view_bias = SearchSettings(view_std_rot_deg=0.0, view_std_trans_m=0.0)
+    plain = refine_extrinsic(ev[:2], T0, settings=no_view_bias)
     np.testing.assert_allclose(plain.T_cl, few.T_cl, atol=1e-12)
     np.testing.assert_allclose(few.std ** 2 - plain.std ** 2,
                                [st.view_std_trans_m ** 2 / 2] * 3
