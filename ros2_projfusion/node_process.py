@@ -13,7 +13,8 @@ import signal
 import subprocess
 import sys
 
-__all__ = ["REPO_ROOT", "ros_env", "pick_domain_id", "NodeProcess"]
+__all__ = ["REPO_ROOT", "ros_env", "domain_id_range", "in_domain_range", "pick_domain_id",
+           "NodeProcess"]
 
 #: The source tree this module belongs to (put first on the child's PYTHONPATH).
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -37,9 +38,35 @@ def ros_env(domain_id: int) -> dict[str, str]:
     return env
 
 
+#: Environment variable ``LO-HI``: the ROS domain ids :func:`pick_domain_id` draws from (default
+#: 1-200). Parallel test workers get disjoint ranges, so their nodes never share a domain.
+DOMAIN_RANGE_ENV = "PROJFUSION_DOMAIN_IDS"
+
+
+def domain_id_range() -> tuple[int, int]:
+    """Return the inclusive range of ROS domain ids to draw from (``PROJFUSION_DOMAIN_IDS``)."""
+    text = os.environ.get(DOMAIN_RANGE_ENV, "").strip()
+    if not text:
+        return 1, 200
+    try:
+        lo, hi = (int(v) for v in text.split("-"))
+    except ValueError:
+        raise ValueError(f"{DOMAIN_RANGE_ENV}={text!r}: expected LO-HI, e.g. 1-100") from None
+    if not 0 <= lo <= hi <= 232:
+        raise ValueError(f"{DOMAIN_RANGE_ENV}={text!r}: expected 0 <= LO <= HI <= 232")
+    return lo, hi
+
+
+def in_domain_range(n: int) -> int:
+    """Map any integer ``n`` into :func:`domain_id_range` (reproducible choices stay so)."""
+    lo, hi = domain_id_range()
+    return lo + int(n) % (hi - lo + 1)
+
+
 def pick_domain_id() -> int:
-    """Pick a random ROS_DOMAIN_ID in 1..200 (distinct processes rarely collide)."""
-    return random.SystemRandom().randint(1, 200)
+    """Pick a random ROS_DOMAIN_ID in :func:`domain_id_range` (processes rarely collide)."""
+    lo, hi = domain_id_range()
+    return random.SystemRandom().randint(lo, hi)
 
 
 class NodeProcess:

@@ -56,7 +56,7 @@ if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
 from ros2_projfusion.messages import set_header  # noqa: E402
-from ros2_projfusion.node_process import NodeProcess  # noqa: E402
+from ros2_projfusion.node_process import in_domain_range, NodeProcess  # noqa: E402
 from ros2_projfusion.params import pose_values  # noqa: E402
 
 TICK_NS = 100_000_000  # 10 Hz
@@ -563,7 +563,7 @@ def fuzz_in_process(n_messages: int, seed: int, width: int, height: int,
     T_gt = base[0].T_gt
     rep = Report(initial=pose_values(T_gt))
     context = Context()
-    rclpy.init(context=context, domain_id=int(rng.integers(100, 230)),
+    rclpy.init(context=context, domain_id=in_domain_range(int(rng.integers(100, 230))),
                signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     t0 = time.monotonic()
     try:
@@ -702,7 +702,7 @@ def fuzz_live(n_messages: int, seed: int, width: int, height: int, rate_hz: floa
     rng = np.random.default_rng(seed + 1)
     base = base_frames(4, 8000 + seed, width, height, azimuth_step_deg)
     T_gt = base[0].T_gt
-    domain = int(rng.integers(1, 100))
+    domain = in_domain_range(int(rng.integers(1, 100)))
     rep = Report(initial=pose_values(T_gt))
     tmp = Path(tempfile.mkdtemp(prefix="projfusion_fuzz_"))
     params = tmp / "params.yaml"

@@ -16,6 +16,23 @@ if str(REPO_ROOT) not in sys.path:  # import projfusion_core without installing 
     sys.path.insert(0, str(REPO_ROOT))
 
 
+def _worker_domain_range() -> None:
+    """Give each pytest-xdist worker (``gw0``, ``gw1``, ...) its own ROS domain ids.
+
+    Nodes of tests that run at the same time in two workers must not share a domain (they
+    publish the same topic names); ``ros2_projfusion.node_process.pick_domain_id`` draws from
+    ``PROJFUSION_DOMAIN_IDS``. Without xdist nothing changes (1-200).
+    """
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+    count = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1") or 1)
+    if worker.startswith("gw") and worker[2:].isdigit() and count > 1:
+        k, span = int(worker[2:]), 200 // count
+        os.environ["PROJFUSION_DOMAIN_IDS"] = f"{1 + k * span}-{(k + 1) * span}"
+
+
+_worker_domain_range()
+
+
 def shared_path() -> Path:
     """``<repo>/../shared`` (may not exist)."""
     return REPO_ROOT.parent / "shared"

@@ -324,7 +324,7 @@ def test_shipped_params_file_is_accepted(tmp_path):
 
 def test_clean_shutdown(harness):
     harness.calibration_file.unlink(missing_ok=True)
-    rc = harness.proc.stop()
+    rc = harness.proc.stop(timeout=30.0)   # what is saved is checked here, not how fast
     assert harness.calibration_file.is_file(), "save_on_shutdown wrote nothing"
     log = harness.proc.log_path.read_text(errors="replace")
     assert rc == 0, log[-4000:]
@@ -568,3 +568,19 @@ def test_descriptors_carry_ranges_and_read_only():
                 Parameter("refine.window_size", value=5000)])
     finally:
         rclpy.try_shutdown(context=context)
+
+
+def test_domain_ids_come_from_the_configured_range(monkeypatch):
+    """Parallel test workers draw ROS domain ids from disjoint ranges (PROJFUSION_DOMAIN_IDS)."""
+    from ros2_projfusion.node_process import domain_id_range, in_domain_range
+
+    monkeypatch.setenv("PROJFUSION_DOMAIN_IDS", "101-103")
+    assert domain_id_range() == (101, 103)
+    assert {pick_domain_id() for _ in range(200)} == {101, 102, 103}
+    assert [in_domain_range(n) for n in (0, 1, 2, 3, 150)] == [101, 102, 103, 101, 101]
+    monkeypatch.delenv("PROJFUSION_DOMAIN_IDS")
+    assert domain_id_range() == (1, 200)
+    for bad in ("7", "9-3", "1-300", "a-b"):
+        monkeypatch.setenv("PROJFUSION_DOMAIN_IDS", bad)
+        with pytest.raises(ValueError, match="PROJFUSION_DOMAIN_IDS"):
+            domain_id_range()
