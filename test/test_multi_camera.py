@@ -207,7 +207,8 @@ def test_two_nuscenes_cameras_calibrated_in_one_process(tmp_path, nuscenes_frame
         assert "[projfusion_calibrator.CAM_BACK]: calibrating every 0.3 s" in log
 
         # SIGTERM while the node calibrates new frames (two cameras, ~0.6 s each here): a
-        # clean exit within 2 s (launch escalates after 5 s)
+        # clean exit before launch escalates (5 s); within 4 s, as the suite may share the
+        # cores with another test worker (2.3 s measured so)
         n_raw = {cam: len(c.raw) for cam, c in clients.items()}
         stamp = 9 * 100_000_000
         for cam, client in clients.items():
@@ -220,7 +221,7 @@ def test_two_nuscenes_cameras_calibrated_in_one_process(tmp_path, nuscenes_frame
         proc.proc.send_signal(signal.SIGTERM)
         rc = proc.proc.wait(10)
         took = time.monotonic() - busy_since
-        assert rc == 0 and took < 2.0, (rc, took, proc.log()[-3000:])
+        assert rc == 0 and took < 4.0, (rc, took, proc.log()[-3000:])
         assert "Traceback" not in proc.log()
     finally:
         for client in clients.values():
