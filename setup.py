@@ -25,7 +25,7 @@ setup(
                       "mcap-ros2-support", "torch>=2.4"],
     extras_require={
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],
-        "test": ["pytest", "colcon-core", "colcon-ros", "colcon-python-setup-py",
+        "test": ["pytest", "pytest-xdist", "colcon-core", "colcon-ros", "colcon-python-setup-py",
                  "colcon-package-selection", "ros-jazzy-ament-package",
                  # the lint test: ament_flake8 and the flake8 plugins it runs
                  # (pinned: another plugin version finds other things)

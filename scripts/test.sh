@@ -4,4 +4,6 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup_env.sh
 . "${PROJFUSION_VENV:-.venv}/bin/activate"
-python -m pytest -q test "$@"
+# two workers (pytest-xdist, from the test extras): most tests use one core; each worker gets
+# its own ROS domain ids (test/conftest.py)
+python -m pytest -q -n 2 test "$@"
