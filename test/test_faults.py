@@ -217,19 +217,30 @@ def test_real_clouds_look_like_scans(real_frames):
 
     The same number of points scattered over the same bounding box does not.
     """
-    from projfusion_core.signal.rings import scan_continuity
+    from projfusion_core.signal.rings import lidar_rings, scan_continuity
     from ros2_projfusion.pipeline import MIN_SCAN_CONTINUITY, usable_points
 
     rng = np.random.default_rng(2)
     # nuScenes' six cameras see one cloud
     clouds = {(len(f.points), f.points[:1].tobytes()): f.points for f in real_frames}
     assert len(clouds) >= 6
+    stored = 0
     for points in clouds.values():
         pts = usable_points(points)
-        assert scan_continuity(pts) > 1.8 * MIN_SCAN_CONTINUITY
+        c = scan_continuity(pts)
+        assert c > 1.8 * MIN_SCAN_CONTINUITY
         lo, hi = pts[:, :3].min(axis=0), pts[:, :3].max(axis=0)
         scattered = rng.uniform(lo, hi, (len(pts), 3))
         assert scan_continuity(scattered) < MIN_SCAN_CONTINUITY
+        # a cloud stored ring after ring (KITTI) is measured in its storage order, without the
+        # azimuth sort that given rings get: the two agree
+        try:
+            rings = lidar_rings(pts, "scan_order")
+        except ValueError:          # not stored ring after ring (nuScenes, OpenCalib)
+            continue
+        stored += 1
+        assert c == pytest.approx(scan_continuity(pts, rings), abs=1e-3)
+    assert stored == 3      # the three KITTI object frames
 
 
 def test_a_half_clipped_image_is_rejected_and_real_frames_are_not_clipped(drive, real_frames):

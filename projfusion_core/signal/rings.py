@@ -159,8 +159,13 @@ def scan_continuity(points: np.ndarray, rings: np.ndarray | None = None,
     if len(P) < 3:
         return 0.0
     az = np.arctan2(P[:, 1], P[:, 0])
-    rings = _lidar_rings(P, "auto", az) if rings is None else np.asarray(rings)
     r = np.sqrt(np.einsum("ij,ij->i", P, P))
+    if rings is None:
+        stored = _scan_order_rings(np.degrees(az))
+        if stored is not None:   # ring after ring, one sweep each: no sort needed (KITTI .bin)
+            return _continuity(r, stored[1:] == stored[:-1], max_rel_jump)
+        rings = _lidar_rings(P, "elevation", az)
+    rings = np.asarray(rings)
     # ring-major, then azimuth: one integer key (azimuth in 2^-20 turns) sorts faster than a
     # lexsort of the two
     turn = np.minimum(((az + np.pi) * (2.0 ** 20 / (2.0 * np.pi))).astype(np.int64), 2 ** 20 - 1)
@@ -169,8 +174,11 @@ def scan_continuity(points: np.ndarray, rings: np.ndarray | None = None,
     else:
         labels = np.unique(rings, return_inverse=True)[1].reshape(-1).astype(np.int64)
     order = np.argsort((labels << 20) | turn, kind="stable")
-    same_ring = rings[order][1:] == rings[order][:-1]
-    rr = r[order]
+    return _continuity(r[order], rings[order][1:] == rings[order][:-1], max_rel_jump)
+
+
+def _continuity(rr: np.ndarray, same_ring: np.ndarray, max_rel_jump: float) -> float:
+    """Fraction of consecutive ranges ``rr`` (metres) on one ring that differ by < the jump."""
     near = np.maximum(np.minimum(rr[1:], rr[:-1]), 0.1)
     smooth = np.abs(np.diff(rr)) < max_rel_jump * near
     n = int(np.count_nonzero(same_ring))
