@@ -39,42 +39,46 @@ def _max_decay_transform(E: np.ndarray, gamma: float, tol: float = DECAY_TOLERAN
     dropped (absolute error < ``tol``).
 
     In the log domain it is a generalised distance transform, ``−log D(p) = min_q (c(q) +
-    λ·‖p − q‖_∞)`` with ``c = −log E`` and ``λ = −log γ``. The chessboard cone is not separable
-    along the image axes, but it is along the diagonals: ``‖d‖_∞ = (|d_x + d_y| + |d_x − d_y|)/2``,
-    so a displacement of even parity is ``a`` diagonal plus ``b`` anti-diagonal moves at ``λ`` each
-    with ``max(|d_x|, |d_y|) = |a| + |b|``, and one of odd parity needs one axis move first (its
-    cost λ keeps the total exact). So: one relaxation by the four axis neighbours, then a 1-D
-    min-plus propagation (``b[k] = min(b[k], b[k ∓ 1] + λ)``, both ways) along every diagonal and
-    then along every anti-diagonal. The image is sheared (a strided view of a wider buffer) so
-    that diagonals become columns: each pass is a loop over rows with whole-row operations. The
+    λ·‖p − q‖_∞)`` with ``c = −log E`` and ``λ = −log γ`` (computed as its max-times twin on
+    ``E``: a step adds ``λ`` to ``c``, multiplies ``E`` by ``γ``). The chessboard cone is not
+    separable along the image axes, but it is along the diagonals:
+    ``‖d‖_∞ = (|d_x + d_y| + |d_x − d_y|)/2``, so a displacement of even parity is ``a`` diagonal
+    plus ``b`` anti-diagonal moves at ``λ`` each with ``max(|d_x|, |d_y|) = |a| + |b|``, and one
+    of odd parity needs one axis move first (its cost λ keeps the total exact). So: one
+    relaxation by the four axis neighbours, then a 1-D min-plus propagation (``b[k] = min(b[k],
+    b[k ∓ 1] + λ)``, both ways) along every diagonal and then along every anti-diagonal. The
+    image is sheared (a strided view of a wider buffer) so that diagonals become columns: each
+    pass is a loop over rows with whole-row operations. The
     border is padded by ``n`` so that no path within range leaves the buffer.
     """
     single = E.ndim == 2
-    # float32: ≤ 1e-5 relative
-    C = -np.log(np.maximum(np.asarray(E, dtype=np.float32), np.float32(1e-30)))
-    if single:
-        C = C[None]
-    maps, H, W = C.shape
     if not (0.0 < gamma <= 1.0 and 0.0 < tol < 1.0):
         raise ValueError("_max_decay_transform: needs 0 < gamma <= 1 and 0 < tol < 1, "
                          f"got {gamma}, {tol}")
-    lam = np.float32(-math.log(gamma))
+    # the min-plus passes below run as max-times ones on E itself (exp(−(c + λ)) = E·γ): no log
+    # and exp of the whole map; float32, ≤ 1e-5 relative over the range
+    C = np.asarray(E, dtype=np.float32)
+    if single:
+        C = C[None]
+    maps, H, W = C.shape
+    lam = -math.log(gamma)
+    g = np.float32(gamma)
     # farther than max(H, W) − 1 no two pixels are; γ = 1 (no decay) needs that whole range
-    reach = int(math.ceil(-math.log(tol) / float(lam))) if lam > 0 else max(H, W)
+    reach = int(math.ceil(-math.log(tol) / lam)) if lam > 0 else max(H, W)
     pad = max(1, min(reach, max(H, W) - 1))
     Hp, Wp = H + 2 * pad, W + 2 * pad
-    # one axis move (cost λ) before the diagonal ones
+    # one axis move (factor γ) before the diagonal ones
     r = C.copy()
-    np.minimum(r[:, 1:], C[:, :-1] + lam, out=r[:, 1:])
-    np.minimum(r[:, :-1], C[:, 1:] + lam, out=r[:, :-1])
-    np.minimum(r[:, :, 1:], C[:, :, :-1] + lam, out=r[:, :, 1:])
-    np.minimum(r[:, :, :-1], C[:, :, 1:] + lam, out=r[:, :, :-1])
-    P = np.full((Hp, maps, Wp), np.inf, np.float32)                 # rows outermost: one op a row
+    np.maximum(r[:, 1:], C[:, :-1] * g, out=r[:, 1:])
+    np.maximum(r[:, :-1], C[:, 1:] * g, out=r[:, :-1])
+    np.maximum(r[:, :, 1:], C[:, :, :-1] * g, out=r[:, :, 1:])
+    np.maximum(r[:, :, :-1], C[:, :, 1:] * g, out=r[:, :, :-1])
+    P = np.zeros((Hp, maps, Wp), np.float32)                 # rows outermost: one op a row
     P[pad:pad + H, :, pad:pad + W] = r.transpose(1, 0, 2)
     row = Wp + Hp - 1
     tmp = np.empty((maps, row), np.float32)
     for sheared_by in (1, -1):
-        B = np.full((Hp, maps, row), np.inf, np.float32)
+        B = np.zeros((Hp, maps, row), np.float32)
         flat = B.reshape(-1)
         it = flat.itemsize
         if sheared_by > 0:    # V[y, :, x] = B[y, :, x + y]: a column of B is an anti-diagonal
@@ -85,13 +89,13 @@ def _max_decay_transform(E: np.ndarray, gamma: float, tol: float = DECAY_TOLERAN
                            strides=((maps * row - 1) * it, row * it, it))
         V[...] = P
         for y in range(1, Hp):
-            np.add(B[y - 1], lam, out=tmp)
-            np.minimum(B[y], tmp, out=B[y])
+            np.multiply(B[y - 1], g, out=tmp)
+            np.maximum(B[y], tmp, out=B[y])
         for y in range(Hp - 2, -1, -1):
-            np.add(B[y + 1], lam, out=tmp)
-            np.minimum(B[y], tmp, out=B[y])
+            np.multiply(B[y + 1], g, out=tmp)
+            np.maximum(B[y], tmp, out=B[y])
         P = V.copy()
-    out = np.exp(-P[pad:pad + H, :, pad:pad + W].transpose(1, 0, 2))
+    out = P[pad:pad + H, :, pad:pad + W].transpose(1, 0, 2)
     return out[0] if single else np.ascontiguousarray(out)
 
 
