@@ -88,6 +88,30 @@ def test_objective_equals_the_alignment_scorer_on_one_frame(drive):
     assert np.ptp(ref) > 0.02          # the candidates do differ
 
 
+def test_one_camera_float32_objective_equals_the_per_point_camera_path(drive):
+    """Frames of one K take the float32 path (K folded into each candidate's projection).
+
+    A window whose frames' K differ (here by 1e-9 px in fx: nothing the values can show) takes
+    the float64 per-point path; the two agree to float32 rounding at every level.
+    """
+    d, frames = drive
+    ev = [FrameEvidence(f.image, f.points, f.K, d.T_gt, stamp_ns=i)
+          for i, f in enumerate(frames[:3])]
+    K_other = ev[1].K.copy()
+    K_other[0, 0] += 1e-9
+    ev_mixed = [ev[0], FrameEvidence(frames[1].image, frames[1].points, K_other, d.T_gt,
+                                     stamp_ns=1), ev[2]]
+    delta = np.random.default_rng(7).normal(size=(9, 6)) * np.r_[[0.01] * 3, [0.05] * 3]
+    G = perturbation_matrices(delta)
+    for level in range(3):
+        fast = WindowObjective(ev, level, d.T_gt)
+        general = WindowObjective(ev_mixed, level, d.T_gt)
+        assert fast._K_level is not None and general._K_level is None   # the two paths
+        np.testing.assert_allclose(fast.per_frame_values(G), general.per_frame_values(G),
+                                   rtol=1e-5, atol=1e-6)
+        assert np.ptp(general.values_of(G)) > 0.01     # the candidates do differ
+
+
 def test_objective_sums_frames_and_per_frame_values_split_it(drive):
     d, frames = drive
     ev = [FrameEvidence(f.image, f.points, f.K, d.T_gt, stamp_ns=i) for i, f in

@@ -81,6 +81,7 @@ class WindowObjective:
             kk.append(np.broadcast_to(f.K[[0, 0, 1, 1, 0], [0, 2, 1, 2, 1]], (idx.size, 5)))
             owner.append(np.full(idx.size, k, np.int64))
         self._maps = np.concatenate(maps, axis=0).ravel()   # (frames·2·H·W,) uint8 = 255·D
+        self._K_level: np.ndarray | None = None      # the frames' common K at this level
         if pts:
             self._p = np.concatenate(pts).astype(np.float64)
             self._w = np.concatenate(wts)
@@ -94,6 +95,15 @@ class WindowObjective:
             self._fy = kk[:, 2] / sy
             self._cy = (kk[:, 3] + 0.5) / sy - 0.5
             self._skew = kk[:, 4] / sx
+            # one camera matrix for all frames (one camera, the usual window): it is folded into
+            # each candidate's 3×4 projection, and a point costs one float32 matrix product and
+            # a division
+            K0 = frames[0].K
+            if (all(np.array_equal(f.K, K0) for f in frames)
+                    and self._maps.size + W + 2 < 2 ** 31):     # int32 look-ups
+                self._K_level = np.array(
+                    [[K0[0, 0] / sx, K0[0, 1] / sx, (K0[0, 2] + 0.5) / sx - 0.5],
+                     [0.0, K0[1, 1] / sy, (K0[1, 2] + 0.5) / sy - 0.5], [0.0, 0.0, 1.0]])
         else:
             self._p = np.zeros((0, 3))
             self._w = np.zeros(0)
@@ -140,6 +150,8 @@ class WindowObjective:
     def _evaluate_span(self, G: np.ndarray, span: tuple[int, int], per_frame: bool,
                        out: np.ndarray) -> None:
         """Write the values of candidates ``G[span[0]:span[1]]`` into ``out`` (same rows)."""
+        if self._K_level is not None:
+            return self._evaluate_span_one_camera(G, span, per_frame, out)
         F = self.n_frames
         W = self.width
         W1, H1 = self.width - 1, self.height - 1
@@ -177,3 +189,49 @@ class WindowObjective:
                                          minlength=b * F).reshape(b, F)
         else:
             out[s0:s0 + b] = val.sum(axis=1)
+
+    def _evaluate_span_one_camera(self, G: np.ndarray, span: tuple[int, int], per_frame: bool,
+                                  out: np.ndarray) -> None:
+        """:meth:`_evaluate_span` for frames of one camera matrix, in float32.
+
+        Each candidate's projection ``K_l·G`` is one 3×4 matrix; float32 keeps ~1e-4 px at
+        these image sizes and halves the memory the (candidates × points) arrays pass through.
+        """
+        if not hasattr(self, "_p32"):
+            self._p32 = self._p.astype(np.float32)
+            self._base32 = (self._row0 * self.width).astype(np.int32)
+            self._w32 = (self._w * (1.0 / 255.0)).astype(np.float32)
+        W = self.width
+        W1, H1 = self.width - 1, self.height - 1
+        s0, s1 = span
+        P = (self._K_level[None] @ G[s0:s1, :3, :]).astype(np.float32)         # (b, 3, 4)
+        q = self._p32[None] @ P[:, :, :3].transpose(0, 2, 1) + P[:, None, :, 3]  # (b, M, 3)
+        z = q[..., 2]
+        front = z > 1e-3
+        inv = 1.0 / np.where(front, z, np.float32(1.0))
+        u = q[..., 0] * inv
+        v = q[..., 1] * inv
+        inside = front & (u >= 0) & (u <= W1) & (v >= 0) & (v <= H1)
+        np.clip(u, 0, W1, out=u)
+        np.clip(v, 0, H1, out=v)
+        u0 = np.minimum(u.astype(np.int32), W1 - 1)
+        v0 = np.minimum(v.astype(np.int32), H1 - 1)
+        du = u - u0
+        dv = v - v0
+        i00 = self._base32 + v0 * np.int32(W) + u0
+        M = self._maps
+        a = M.take(i00).astype(np.float32)
+        b = M.take(i00 + 1).astype(np.float32)
+        c = M.take(i00 + W).astype(np.float32)
+        d = M.take(i00 + (W + 1)).astype(np.float32)
+        val = (a + (b - a) * du) * (1 - dv) + (c + (d - c) * du) * dv
+        val *= inside
+        val *= self._w32
+        n = s1 - s0
+        if per_frame:
+            F = self.n_frames
+            key = np.arange(n)[:, None] * F + self._owner[None]
+            out[s0:s1] = np.bincount(key.ravel(), weights=val.ravel(),
+                                     minlength=n * F).reshape(n, F)
+        else:
+            out[s0:s1] = val.sum(axis=1, dtype=np.float64)
