@@ -166,7 +166,9 @@ class FrameEvidence:
             D = image_edge_map(g, self.K[0, 0] / s, decay_deg=lv.decay_deg, **(edge_kw or {}))
             # a quarter of the memory of float32 and faster look-ups; the 1/255 steps average
             # out over the thousands of points a score sums
-            self.maps.append(np.rint(D * 255.0).astype(np.uint8))
+            m = np.rint(D * 255.0).astype(np.uint8)
+            m.flags.writeable = False          # the window objective caches them by identity
+            self.maps.append(m)
         edge_maps_ms = (time.perf_counter() - t1) * 1e3
         self.edges, lidar_edges_ms = lidar.result() if lidar is not None else lidar_side()
         #: milliseconds: LiDAR edges (rings included), image edge maps (all levels, descriptor);

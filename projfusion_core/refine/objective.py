@@ -13,6 +13,8 @@ frames give more curvature.
 """
 from __future__ import annotations
 
+from collections import OrderedDict
+import threading
 from typing import Sequence
 
 import numpy as np
@@ -28,6 +30,32 @@ __all__ = ["perturbation_matrices", "WindowObjective"]
 #: GIL in the projection and the look-ups: 1.2-1.6× on 2 cores for 12 candidates × 8.8 k
 #: points, the same values)
 PARALLEL_MIN_WORK = 40_000
+
+
+#: concatenated edge maps of the latest windows, per level: the objectives of one update (the
+#: search's levels, the curvature, the final value, the detector, the support) share them. Each
+#: entry holds its frames' map arrays, so their ids cannot be reused while it is cached.
+_MAPS_CACHE: "OrderedDict[tuple, tuple[list, np.ndarray]]" = OrderedDict()
+_MAPS_CACHE_ENTRIES = 6            # three pyramid levels of two cameras' windows
+_MAPS_LOCK = threading.Lock()
+
+
+def _window_maps(frames: Sequence[FrameEvidence], level: int) -> np.ndarray:
+    """Return the frames' edge maps at ``level``, one after another: (frames·2·H·W,) uint8."""
+    arrays = [f.maps[level] for f in frames]
+    key = (int(level), tuple(id(m) for m in arrays))
+    with _MAPS_LOCK:
+        hit = _MAPS_CACHE.get(key)
+        if hit is not None:
+            _MAPS_CACHE.move_to_end(key)
+            return hit[1]
+    flat = np.concatenate([m.reshape(-1) for m in arrays])
+    flat.flags.writeable = False
+    with _MAPS_LOCK:
+        _MAPS_CACHE[key] = (arrays, flat)
+        while len(_MAPS_CACHE) > _MAPS_CACHE_ENTRIES:
+            _MAPS_CACHE.popitem(last=False)
+    return flat
 
 
 def perturbation_matrices(delta: np.ndarray) -> np.ndarray:
@@ -66,13 +94,11 @@ class WindowObjective:
         self.width, self.height = W, H
         R, t = self.T_base[:3, :3], self.T_base[:3, 3]
         pts, wts, rows, kk, owner = [], [], [], [], []
-        maps = []
         for k, f in enumerate(frames):
             idx = f.level_points[level]
             e = f.edges
             w = f.level_weights[level]
             total = float(w.sum())
-            maps.append(f.maps[level].reshape(-1, W))
             if total <= 0 or idx.size == 0:
                 continue
             pts.append(e.xyz[idx] @ R.T + t)
@@ -80,7 +106,7 @@ class WindowObjective:
             rows.append((2 * k + e.kind[idx]) * H)
             kk.append(np.broadcast_to(f.K[[0, 0, 1, 1, 0], [0, 2, 1, 2, 1]], (idx.size, 5)))
             owner.append(np.full(idx.size, k, np.int64))
-        self._maps = np.concatenate(maps, axis=0).ravel()   # (frames·2·H·W,) uint8 = 255·D
+        self._maps = _window_maps(frames, level)            # (frames·2·H·W,) uint8 = 255·D
         self._K_level: np.ndarray | None = None      # the frames' common K at this level
         if pts:
             self._p = np.concatenate(pts).astype(np.float64)
