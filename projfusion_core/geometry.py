@@ -465,8 +465,55 @@ def _np_wrap(fn):
     return wrapped
 
 
-so3_exp_np = _np_wrap(so3_exp)
-so3_log_np = _np_wrap(so3_log)
+def so3_exp_np(w) -> np.ndarray:
+    """Return :func:`so3_exp` in numpy float64, (..., 3) → (..., 3, 3): same formula and series.
+
+    In numpy, not through torch: the refinement calls it for a dozen candidates at a time, where
+    torch's per-operation dispatch cost ~0.4 ms a call (``test_geometry`` holds it to the torch
+    version).
+    """
+    w = np.array(w, dtype=np.float64)
+    t2 = np.einsum("...i,...i->...", w, w)
+    small = t2 < _TAYLOR_THETA ** 2
+    th = np.sqrt(np.where(small, 1.0, t2))
+    half = np.sin(0.5 * th)
+    t4 = t2 * t2
+    s1 = np.where(small, 1.0 - t2 / 6.0 + t4 / 120.0 - t4 * t2 / 5040.0, np.sin(th) / th)
+    s2 = np.where(small, 0.5 - t2 / 24.0 + t4 / 720.0 - t4 * t2 / 40320.0,
+                  2.0 * half * half / (th * th))
+    W = np.zeros(w.shape[:-1] + (3, 3))
+    W[..., 0, 1], W[..., 0, 2], W[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
+    W[..., 1, 0], W[..., 2, 0], W[..., 2, 1] = w[..., 2], -w[..., 1], w[..., 0]
+    return np.eye(3) + s1[..., None, None] * W + s2[..., None, None] * (W @ W)
+
+
+def so3_log_np(R) -> np.ndarray:
+    """Return :func:`so3_log` in numpy float64, (..., 3, 3) → (..., 3), radians: same branches.
+
+    (In numpy for the reason :func:`so3_exp_np` gives.)
+    """
+    R = np.array(R, dtype=np.float64)
+    a = 0.5 * np.stack((R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
+                        R[..., 1, 0] - R[..., 0, 1]), -1)
+    c = 0.5 * (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0)
+    s2 = np.einsum("...i,...i->...", a, a)
+    s = np.sqrt(s2)
+    theta = np.arctan2(s, c)
+    tiny = s2 < _LOG_SMALL_SIN ** 2
+    ratio = np.where(tiny, 1.0 + s2 / 6.0 + 3.0 * s2 * s2 / 40.0,
+                     theta / np.where(tiny, 1.0, s))
+    w_small = a * ratio[..., None]
+    # cos θ < 0: the axis from the symmetric part, the column of its largest diagonal
+    B = 0.5 * (R + np.swapaxes(R, -1, -2)) - c[..., None, None] * np.eye(3)
+    k = np.argmax(np.diagonal(B, axis1=-2, axis2=-1), axis=-1)
+    col = np.take_along_axis(B, k[..., None, None].repeat(3, axis=-2), axis=-1)[..., 0]
+    n = col / np.sqrt(np.maximum(np.einsum("...i,...i->...", col, col),
+                                 np.finfo(np.float64).tiny))[..., None]
+    sign = np.where(np.einsum("...i,...i->...", n, a) < 0, -1.0, 1.0)
+    w_large = n * (sign * theta)[..., None]
+    return np.where((c < 0)[..., None], w_large, w_small)
+
+
 so3_left_jacobian_inv_np = _np_wrap(so3_left_jacobian_inv)
 se3_exp_np = _np_wrap(se3_exp)
 se3_log_np = _np_wrap(se3_log)

@@ -412,3 +412,22 @@ def test_rigidity_problem_names_what_is_wrong():
     nan[1, 3] = np.nan
     assert g.rigidity_problem(nan) == "contains non-finite values"
     assert "not a matrix" in g.rigidity_problem([[1, 2], [3]])
+
+
+def test_numpy_so3_exp_and_log_equal_the_torch_ones():
+    """``so3_exp_np`` / ``so3_log_np`` are numpy (speed), held to the torch versions.
+
+    Over the Taylor ranges (θ from 1e-9), ordinary angles and θ → π (the symmetric-part branch),
+    for batches and single vectors.
+    """
+    rng = np.random.default_rng(11)
+    axes = rng.normal(size=(60, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    w = np.concatenate([rng.normal(size=(60, 3)) * s for s in (1e-9, 1e-4, 5e-3, 0.02, 0.5, 1.5)]
+                       + [axes * (math.pi - e) for e in (1e-9, 1e-5, 1e-2)])
+    R_t = g.so3_exp(torch.from_numpy(w)).numpy()
+    np.testing.assert_allclose(g.so3_exp_np(w), R_t, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(g.so3_log_np(R_t), g.so3_log(torch.from_numpy(R_t)).numpy(),
+                               rtol=0, atol=1e-12)
+    assert g.so3_exp_np(w[5]).shape == (3, 3) and g.so3_log_np(R_t[5]).shape == (3,)
+    np.testing.assert_allclose(g.so3_log_np(g.so3_exp_np(w[:300])), w[:300], rtol=0, atol=1e-12)
