@@ -39,3 +39,19 @@ def test_a_cuda_device_without_cuda_is_refused_with_a_message(capsys):
         pytest.skip("this machine has CUDA: the refusal is for machines without it")
     assert main(["--device", "cuda", "--config", "small_cpu"]) == 2
     assert "sees no CUDA device" in capsys.readouterr().err
+
+
+def test_auto_is_reported_against_fp32_per_config_and_batch():
+    from ros2_projfusion.bench.report import _auto_ratios, _beside
+
+    runs = [{"config": "paper_kitti", "batch": 1, "precision": "fp32", "frame_ms_3step": 500.0},
+            {"config": "paper_kitti", "batch": 1, "precision": "auto", "precision_run": "fp32",
+             "frame_ms_3step": 520.0},
+            {"config": "paper_kitti", "batch": 8, "precision": "auto", "precision_run": "bf16",
+             "frame_ms_3step": 90.0},
+            {"config": "paper_kitti", "batch": 8, "precision": "fp32", "frame_ms_3step": 300.0}]
+    lines = _auto_ratios(runs)
+    assert lines == ["auto/fp32 paper_kitti B1: 1.04 (the same path here: the ratio is run-to-run "
+                     "noise)", "auto/fp32 paper_kitti B8: 0.30"]
+    assert _beside({"matmul_gflops_fp32_beside": [100.0, 120.0]}) == 110.0
+    assert _beside({}) is None

@@ -85,6 +85,9 @@ def main(argv: list[str] | None = None) -> int:
     runs = []
     for name in args.config:
         for prec in args.precision:
+            # the machine's peak drifts between runs (shared hosts: 103-131 GFLOP/s within
+            # minutes): each block's floor uses the fp32 peak measured right before and after it
+            fp32_before = matmul_peak("fp32", device=args.device)
             if args.in_process:
                 args.worker_config, args.worker_precision = name, prec
                 rows = bench_config(name, prec, args.batch, args.repeats, args.warmup,
@@ -94,9 +97,13 @@ def main(argv: list[str] | None = None) -> int:
                     r["peak_rss_mb"] = rss
             else:
                 rows = _run_worker(name, prec, args)
+            beside = [fp32_before, matmul_peak("fp32", device=args.device)]
+            block_peak = dict(peak, fp32=0.5 * (beside[0] + beside[1]))
             for r in rows:
+                r["matmul_gflops_fp32_beside"] = beside
                 r["floor_ms_3step"] = arithmetic_floor_ms(r["gflop_stages"],
-                                                          r.get("precision_run", prec), peak)
+                                                          r.get("precision_run", prec),
+                                                          block_peak)
                 r["efficiency"] = r["floor_ms_3step"] / r["frame_ms_3step"]
             runs += rows
             print(f"[{name}/{prec}] done, load {os.getloadavg()[0]:.2f}", file=sys.stderr)

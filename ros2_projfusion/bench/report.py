@@ -11,6 +11,26 @@ STAGE_ORDER = ("resize", "crop", "sample", "prepare", "fps", "knn", "chain_order
                "confidence", "confidence_extra")
 
 
+def _beside(r: dict) -> float | None:
+    """Return the mean fp32 peak measured beside a run (GFLOP/s), if recorded."""
+    b = r.get("matmul_gflops_fp32_beside")
+    return None if not b else sum(b) / len(b)
+
+
+def _auto_ratios(runs: list[dict]) -> list[str]:
+    """One line per config and batch timed in both ``auto`` and ``fp32``: the time ratio."""
+    by = {(r["config"], r["batch"], r["precision"]): r for r in runs}
+    out = []
+    for (cfg, batch, prec), r in by.items():
+        fp32 = by.get((cfg, batch, "fp32"))
+        if prec == "auto" and fp32 is not None:
+            same = " (the same path here: the ratio is run-to-run noise)" if r.get(
+                "precision_run") == "fp32" else ""
+            out.append(f"auto/fp32 {cfg} B{batch}: "
+                       f"{r['frame_ms_3step'] / fp32['frame_ms_3step']:.2f}{same}")
+    return out
+
+
 def format_table(result: dict) -> str:
     lines = []
     mm = result["matmul_gflops"]
@@ -30,7 +50,7 @@ def format_table(result: dict) -> str:
     if result["runs"]:   # none with --refine / --pipeline alone
         lines.append("")
         hdr = (f"{'config':<12} {'prec':<8} {'B':>2} {'1 step':>8} {'3 steps':>8} {'3/1':>5} "
-               f"{'cpu 3st':>8} {'GFLOP':>6} {'GFLOP/s':>8} {'eff':>5} {'RSS MB':>7} "
+               f"{'cpu 3st':>8} {'GFLOP':>6} {'GFLOP/s':>8} {'eff':>5} {'peak':>5} {'RSS MB':>7} "
                f"{'conf/3st':>8}")
         lines.append("per frame (ms)")
         lines.append(hdr)
@@ -40,7 +60,11 @@ def format_table(result: dict) -> str:
                          f"{r['frame_ms_1step']:>8.1f} {r['frame_ms_3step']:>8.1f} "
                          f"{r['ratio_3step_1step']:>5.2f} {r['frame_cpu_ms_3step']:>8.1f} "
                          f"{r['gflop']:>6.1f} {r['gflops_achieved']:>8.0f} {r['efficiency']:>5.2f} "
+                         f"{_fmt(_beside(r), 0):>5} "
                          f"{r['peak_rss_mb']:>7.0f} {_fmt(r.get('confidence_ratio_3step'), 2):>8}")
+        lines.append("(eff: the arithmetic floor at the fp32 matmul peak measured just before and "
+                     "after the block ('peak', GFLOP/s) over the 3-step time)")
+        lines += _auto_ratios(result["runs"])
         lines.append("")
         lines.append("stages (ms for the whole batch; preprocessing per frame)")
         names = [s for s in STAGE_ORDER if any(s in r["stages_ms"] for r in result["runs"])]
