@@ -130,6 +130,10 @@ class WindowObjective:
                 self._K_level = np.array(
                     [[K0[0, 0] / sx, K0[0, 1] / sx, (K0[0, 2] + 0.5) / sx - 0.5],
                      [0.0, K0[1, 1] / sy, (K0[1, 2] + 0.5) / sy - 0.5], [0.0, 0.0, 1.0]])
+                # made here, not on first use: spans are evaluated in threads at once
+                self._p32 = self._p.astype(np.float32)
+                self._base32 = (self._row0 * W).astype(np.int32)
+                self._w32 = (self._w * (1.0 / 255.0)).astype(np.float32)
         else:
             self._p = np.zeros((0, 3))
             self._w = np.zeros(0)
@@ -223,10 +227,6 @@ class WindowObjective:
         Each candidate's projection ``K_l·G`` is one 3×4 matrix; float32 keeps ~1e-4 px at
         these image sizes and halves the memory the (candidates × points) arrays pass through.
         """
-        if not hasattr(self, "_p32"):
-            self._p32 = self._p.astype(np.float32)
-            self._base32 = (self._row0 * self.width).astype(np.int32)
-            self._w32 = (self._w * (1.0 / 255.0)).astype(np.float32)
         W = self.width
         W1, H1 = self.width - 1, self.height - 1
         s0, s1 = span
