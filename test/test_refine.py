@@ -200,6 +200,8 @@ def test_refinement_of_a_synthetic_drive_shrinks_the_error(drive):
                                + [math.radians(st.view_std_rot_deg) ** 2 / 2] * 3, rtol=1e-9)
     assert st.systematic_std(1) == pytest.approx((math.hypot(0.01, 0.10), math.hypot(0.1, 0.5)))
     assert np.all(res.std[:3] >= st.systematic_std(len(ev))[0])
+    # ... and it widens the covariance without making a direction less constrained
+    assert res.constrained.all() and plain.constrained.tolist() == few.constrained.tolist()
 
 
 def test_a_direction_without_data_keeps_the_prior_value(drive):

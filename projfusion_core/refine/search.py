@@ -439,7 +439,11 @@ def refine_extrinsic(frames: Sequence[FrameEvidence], T_start: np.ndarray,
     cov = cov_rt[np.ix_(perm, perm)]
     std = np.sqrt(np.diag(cov))
     prior_std = np.sqrt(np.diag(S @ S / (w_prior * st.information_scale)))[perm]
-    constrained = std < 0.5 * prior_std
+    # what the window's data pins down: the curvature and the constant systematic term (the views'
+    # bias widens the covariance, it does not make a direction less constrained)
+    pinned = np.hypot(std_curvature,
+                      [st.min_std_trans_m] * 3 + [math.radians(st.min_std_rot_deg)] * 3)
+    constrained = pinned < 0.5 * prior_std
 
     obj_final = WindowObjective(frames, fine, T_final)
     start_prior = relative_error(np.stack([T_start, T_prior]), T_final)
