@@ -34,7 +34,10 @@ PARALLEL_MIN_WORK = 40_000
 
 #: concatenated edge maps of the latest windows, per level: the objectives of one update (the
 #: search's levels, the curvature, the final value, the detector, the support) share them. Each
-#: entry holds its frames' map arrays, so their ids cannot be reused while it is cached.
+#: entry holds its frames' map arrays, so their ids cannot be reused while it is cached. Memory:
+#: up to six copies of a window's maps at one level (a 20-view 1242×375 window: 18.6 MB at full
+#: resolution, 25 MB for its three levels), outside ``EvidenceWindow.nbytes``; a node with more
+#: than two cameras re-concatenates (correct, slower).
 _MAPS_CACHE: "OrderedDict[tuple, tuple[list, np.ndarray]]" = OrderedDict()
 _MAPS_CACHE_ENTRIES = 6            # three pyramid levels of two cameras' windows
 _MAPS_LOCK = threading.Lock()
@@ -242,8 +245,8 @@ class WindowObjective:
         np.clip(v, 0, H1, out=v)
         u0 = np.minimum(u.astype(np.int32), W1 - 1)
         v0 = np.minimum(v.astype(np.int32), H1 - 1)
-        du = u - u0
-        dv = v - v0
+        du = u - u0.astype(np.float32)          # (float32 − int32 would promote to float64)
+        dv = v - v0.astype(np.float32)
         i00 = self._base32 + v0 * np.int32(W) + u0
         M = self._maps
         a = M.take(i00).astype(np.float32)
