@@ -6,6 +6,7 @@ with a params file, its output in a log file, and stops it with SIGINT.
 """
 from __future__ import annotations
 
+import itertools
 import os
 from pathlib import Path
 import random
@@ -39,15 +40,18 @@ def ros_env(domain_id: int) -> dict[str, str]:
 
 
 #: Environment variable ``LO-HI``: the ROS domain ids :func:`pick_domain_id` draws from (default
-#: 1-200). Parallel test workers get disjoint ranges, so their nodes never share a domain.
+#: 1-101, the ids whose DDS ports stay clear of Linux's ephemeral ports). Parallel test workers
+#: get disjoint ranges, so their nodes never share a domain.
 DOMAIN_RANGE_ENV = "PROJFUSION_DOMAIN_IDS"
+DEFAULT_DOMAIN_RANGE = (1, 101)
+_picks = itertools.count(random.SystemRandom().randrange(1 << 16))
 
 
 def domain_id_range() -> tuple[int, int]:
     """Return the inclusive range of ROS domain ids to draw from (``PROJFUSION_DOMAIN_IDS``)."""
     text = os.environ.get(DOMAIN_RANGE_ENV, "").strip()
     if not text:
-        return 1, 200
+        return DEFAULT_DOMAIN_RANGE
     try:
         lo, hi = (int(v) for v in text.split("-"))
     except ValueError:
@@ -64,9 +68,13 @@ def in_domain_range(n: int) -> int:
 
 
 def pick_domain_id() -> int:
-    """Pick a random ROS_DOMAIN_ID in :func:`domain_id_range` (processes rarely collide)."""
-    lo, hi = domain_id_range()
-    return random.SystemRandom().randint(lo, hi)
+    """Pick a ROS_DOMAIN_ID in :func:`domain_id_range`.
+
+    One after another from a random start: the picks of one process never repeat before the
+    range is used up (a module's long-lived test node and its later tests), and two processes
+    rarely start on the same id.
+    """
+    return in_domain_range(next(_picks))
 
 
 class NodeProcess:

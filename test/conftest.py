@@ -21,13 +21,20 @@ def _worker_domain_range() -> None:
 
     Nodes of tests that run at the same time in two workers must not share a domain (they
     publish the same topic names); ``ros2_projfusion.node_process.pick_domain_id`` draws from
-    ``PROJFUSION_DOMAIN_IDS``. Without xdist nothing changes (1-200).
+    ``PROJFUSION_DOMAIN_IDS`` (set by the user, or its default), which each worker gets a part
+    of. Without xdist nothing changes.
     """
+    from ros2_projfusion.node_process import domain_id_range
+
     worker = os.environ.get("PYTEST_XDIST_WORKER", "")
     count = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1") or 1)
     if worker.startswith("gw") and worker[2:].isdigit() and count > 1:
-        k, span = int(worker[2:]), 200 // count
-        os.environ["PROJFUSION_DOMAIN_IDS"] = f"{1 + k * span}-{(k + 1) * span}"
+        lo, hi = domain_id_range()          # the user's range (or the default), split
+        span = (hi - lo + 1) // count
+        if span < 1:
+            raise RuntimeError(f"{count} test workers cannot share ROS domain ids {lo}-{hi}")
+        k = int(worker[2:])
+        os.environ["PROJFUSION_DOMAIN_IDS"] = f"{lo + k * span}-{lo + (k + 1) * span - 1}"
 
 
 _worker_domain_range()

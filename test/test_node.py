@@ -574,12 +574,13 @@ def test_domain_ids_come_from_the_configured_range(monkeypatch):
     """Parallel test workers draw ROS domain ids from disjoint ranges (PROJFUSION_DOMAIN_IDS)."""
     from ros2_projfusion.node_process import domain_id_range, in_domain_range
 
-    monkeypatch.setenv("PROJFUSION_DOMAIN_IDS", "101-103")
-    assert domain_id_range() == (101, 103)
-    assert {pick_domain_id() for _ in range(200)} == {101, 102, 103}
-    assert [in_domain_range(n) for n in (0, 1, 2, 3, 150)] == [101, 102, 103, 101, 101]
+    monkeypatch.setenv("PROJFUSION_DOMAIN_IDS", "61-63")
+    assert domain_id_range() == (61, 63)
+    picks = [pick_domain_id() for _ in range(6)]
+    assert sorted(picks[:3]) == [61, 62, 63] and picks[3:] == picks[:3]   # no repeat before 3
+    assert [in_domain_range(n) for n in (0, 1, 2, 3, 150)] == [61, 62, 63, 61, 61]
     monkeypatch.delenv("PROJFUSION_DOMAIN_IDS")
-    assert domain_id_range() == (1, 200)
+    assert domain_id_range() == (1, 101)
     for bad in ("7", "9-3", "1-300", "a-b"):
         monkeypatch.setenv("PROJFUSION_DOMAIN_IDS", bad)
         with pytest.raises(ValueError, match="PROJFUSION_DOMAIN_IDS"):
