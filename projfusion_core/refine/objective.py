@@ -111,38 +111,39 @@ class WindowObjective:
             owner.append(np.full(idx.size, k, np.int64))
         self._maps = _window_maps(frames, level)            # (frames·2·H·W,) uint8 = 255·D
         self._K_level: np.ndarray | None = None      # the frames' common K at this level
-        if pts:
-            self._p = np.concatenate(pts).astype(np.float64)
-            self._w = np.concatenate(wts)
-            self._row0 = np.concatenate(rows).astype(np.int64)
-            self._owner = np.concatenate(owner)
+        if not pts:
+            self._p = np.zeros((0, 3))
+            self._w = np.zeros(0)
+            self._owner = np.zeros(0, np.int64)
+            self.evaluations = 0
+            return
+        self._p = np.concatenate(pts).astype(np.float64)
+        self._w = np.concatenate(wts)
+        self._owner = np.concatenate(owner)
+        rows0 = np.concatenate(rows).astype(np.int64) * W        # first map index of each row
+        K0 = frames[0].K
+        if (all(np.array_equal(f.K, K0) for f in frames)
+                and self._maps.size + W + 2 < 2 ** 31):          # int32 look-ups
+            # one camera matrix for all frames (one camera, the usual window): it is folded into
+            # each candidate's 3×4 projection, and a point costs one float32 matrix product and a
+            # division. u_l = (fx·x/z + cx + 0.5)/sx − 0.5 (pixel centres at integers)
+            self._K_level = np.array(
+                [[K0[0, 0] / sx, K0[0, 1] / sx, (K0[0, 2] + 0.5) / sx - 0.5],
+                 [0.0, K0[1, 1] / sy, (K0[1, 2] + 0.5) / sy - 0.5], [0.0, 0.0, 1.0]])
+            self._p32 = self._p.astype(np.float32)
+            self._base = rows0.astype(np.int32)
+            self._w255 = (self._w * (1.0 / 255.0)).astype(np.float32)
+        else:
+            # per point: u_l = (fx·x/z + skew·y/z + cx + 0.5)/sx − 0.5, the level's scale folded in
             kk = np.concatenate(kk)
-            # u_l = (fx·x/z + cx + 0.5)/sx − 0.5 (pixel centres at integers): fold the level's
-            # scale into K
             self._fx = kk[:, 0] / sx
             self._cx = (kk[:, 1] + 0.5) / sx - 0.5
             self._fy = kk[:, 2] / sy
             self._cy = (kk[:, 3] + 0.5) / sy - 0.5
             self._skew = kk[:, 4] / sx
-            # one camera matrix for all frames (one camera, the usual window): it is folded into
-            # each candidate's 3×4 projection, and a point costs one float32 matrix product and
-            # a division
-            K0 = frames[0].K
-            if (all(np.array_equal(f.K, K0) for f in frames)
-                    and self._maps.size + W + 2 < 2 ** 31):     # int32 look-ups
-                self._K_level = np.array(
-                    [[K0[0, 0] / sx, K0[0, 1] / sx, (K0[0, 2] + 0.5) / sx - 0.5],
-                     [0.0, K0[1, 1] / sy, (K0[1, 2] + 0.5) / sy - 0.5], [0.0, 0.0, 1.0]])
-                # made here, not on first use: spans are evaluated in threads at once
-                self._p32 = self._p.astype(np.float32)
-                self._base32 = (self._row0 * W).astype(np.int32)
-                self._w32 = (self._w * (1.0 / 255.0)).astype(np.float32)
-        else:
-            self._p = np.zeros((0, 3))
-            self._w = np.zeros(0)
-            self._row0 = np.zeros(0, np.int64)
-            self._owner = np.zeros(0, np.int64)
-            self._fx = self._cx = self._fy = self._cy = self._skew = np.zeros(0)
+            self._base = rows0
+            self._w255 = self._w * (1.0 / 255.0)
+        # (all made here, not on first use: spans are evaluated in threads at once)
         self.evaluations = 0
 
     @property
@@ -183,71 +184,47 @@ class WindowObjective:
     def _evaluate_span(self, G: np.ndarray, span: tuple[int, int], per_frame: bool,
                        out: np.ndarray) -> None:
         """Write the values of candidates ``G[span[0]:span[1]]`` into ``out`` (same rows)."""
+        Gb = G[span[0]:span[1]]
         if self._K_level is not None:
-            return self._evaluate_span_one_camera(G, span, per_frame, out)
-        F = self.n_frames
-        W = self.width
-        W1, H1 = self.width - 1, self.height - 1
-        p, M = self._p, self._maps
-        base = self._row0 * W
-        s0 = span[0]
-        Gb = G[s0:span[1]]
-        b = Gb.shape[0]
-        pc = p[None] @ Gb[:, :3, :3].transpose(0, 2, 1) + Gb[:, None, :3, 3]   # (b, M, 3)
-        z = pc[..., 2]
-        front = z > 1e-3
-        inv = 1.0 / np.where(front, z, 1.0)
-        x = pc[..., 0] * inv
-        y = pc[..., 1] * inv
-        u = self._fx * x + self._skew * y + self._cx
-        v = self._fy * y + self._cy
-        inside = front & (u >= 0) & (u <= W1) & (v >= 0) & (v <= H1)
-        np.clip(u, 0, W1, out=u)
-        np.clip(v, 0, H1, out=v)
-        u0 = np.minimum(u.astype(np.int64), W1 - 1)
-        v0 = np.minimum(v.astype(np.int64), H1 - 1)
-        du = u - u0
-        dv = v - v0
-        i00 = base + v0 * W + u0
-        a = M.take(i00).astype(np.float32)
-        bb = M.take(i00 + 1).astype(np.float32)
-        c = M.take(i00 + W).astype(np.float32)
-        d = M.take(i00 + W + 1).astype(np.float32)
-        val = (a + (bb - a) * du) * (1 - dv) + (c + (d - c) * du) * dv
-        val *= inside
-        val *= self._w * (1.0 / 255.0)
-        if per_frame:
-            key = np.arange(b)[:, None] * F + self._owner[None]
-            out[s0:s0 + b] = np.bincount(key.ravel(), weights=val.ravel(),
-                                         minlength=b * F).reshape(b, F)
+            # one camera: each candidate's projection K_l·G is one 3×4 matrix; float32 keeps
+            # ~1e-4 px at these image sizes and halves the memory the (candidates × points)
+            # arrays pass through
+            P = (self._K_level[None] @ Gb[:, :3, :]).astype(np.float32)          # (b, 3, 4)
+            q = self._p32[None] @ P[:, :, :3].transpose(0, 2, 1) + P[:, None, :, 3]
+            z = q[..., 2]
+            front = z > 1e-3
+            inv = 1.0 / np.where(front, z, np.float32(1.0))
+            u = q[..., 0] * inv
+            v = q[..., 1] * inv
         else:
-            out[s0:s0 + b] = val.sum(axis=1)
+            pc = self._p[None] @ Gb[:, :3, :3].transpose(0, 2, 1) + Gb[:, None, :3, 3]
+            z = pc[..., 2]
+            front = z > 1e-3
+            inv = 1.0 / np.where(front, z, 1.0)
+            x = pc[..., 0] * inv
+            y = pc[..., 1] * inv
+            u = self._fx * x + self._skew * y + self._cx
+            v = self._fy * y + self._cy
+        self._look_up(u, v, front, span[0], per_frame, out)
 
-    def _evaluate_span_one_camera(self, G: np.ndarray, span: tuple[int, int], per_frame: bool,
-                                  out: np.ndarray) -> None:
-        """:meth:`_evaluate_span` for frames of one camera matrix, in float32.
+    def _look_up(self, u: np.ndarray, v: np.ndarray, front: np.ndarray, s0: int, per_frame: bool,
+                 out: np.ndarray) -> None:
+        """Sum the maps' bilinear values at level pixels ``u, v`` (b, M) into ``out[s0:s0+b]``.
 
-        Each candidate's projection ``K_l·G`` is one 3×4 matrix; float32 keeps ~1e-4 px at
-        these image sizes and halves the memory the (candidates × points) arrays pass through.
+        Points behind the camera (not ``front``) or outside the map count 0; each point weighs
+        its frame-normalised weight. Index arithmetic in ``self._base``'s integer type.
         """
         W = self.width
         W1, H1 = self.width - 1, self.height - 1
-        s0, s1 = span
-        P = (self._K_level[None] @ G[s0:s1, :3, :]).astype(np.float32)         # (b, 3, 4)
-        q = self._p32[None] @ P[:, :, :3].transpose(0, 2, 1) + P[:, None, :, 3]  # (b, M, 3)
-        z = q[..., 2]
-        front = z > 1e-3
-        inv = 1.0 / np.where(front, z, np.float32(1.0))
-        u = q[..., 0] * inv
-        v = q[..., 1] * inv
         inside = front & (u >= 0) & (u <= W1) & (v >= 0) & (v <= H1)
         np.clip(u, 0, W1, out=u)
         np.clip(v, 0, H1, out=v)
-        u0 = np.minimum(u.astype(np.int32), W1 - 1)
-        v0 = np.minimum(v.astype(np.int32), H1 - 1)
-        du = u - u0.astype(np.float32)          # (float32 − int32 would promote to float64)
-        dv = v - v0.astype(np.float32)
-        i00 = self._base32 + v0 * np.int32(W) + u0
+        ints = self._base.dtype
+        u0 = np.minimum(u.astype(ints), W1 - 1)
+        v0 = np.minimum(v.astype(ints), H1 - 1)
+        du = u - u0.astype(u.dtype)          # (float32 − int32 would promote to float64)
+        dv = v - v0.astype(v.dtype)
+        i00 = self._base + v0 * ints.type(W) + u0
         M = self._maps
         a = M.take(i00).astype(np.float32)
         b = M.take(i00 + 1).astype(np.float32)
@@ -255,12 +232,12 @@ class WindowObjective:
         d = M.take(i00 + (W + 1)).astype(np.float32)
         val = (a + (b - a) * du) * (1 - dv) + (c + (d - c) * du) * dv
         val *= inside
-        val *= self._w32
-        n = s1 - s0
+        val *= self._w255
+        n = u.shape[0]
         if per_frame:
             F = self.n_frames
             key = np.arange(n)[:, None] * F + self._owner[None]
-            out[s0:s1] = np.bincount(key.ravel(), weights=val.ravel(),
-                                     minlength=n * F).reshape(n, F)
+            out[s0:s0 + n] = np.bincount(key.ravel(), weights=val.ravel(),
+                                         minlength=n * F).reshape(n, F)
         else:
-            out[s0:s1] = val.sum(axis=1, dtype=np.float64)
+            out[s0:s0 + n] = val.sum(axis=1, dtype=np.float64)
