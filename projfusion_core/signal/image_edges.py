@@ -48,8 +48,8 @@ def _max_decay_transform(E: np.ndarray, gamma: float, tol: float = DECAY_TOLERAN
     relaxation by the four axis neighbours, then a 1-D min-plus propagation (``b[k] = min(b[k],
     b[k ∓ 1] + λ)``, both ways) along every diagonal and then along every anti-diagonal. The
     image is sheared (a strided view of a wider buffer) so that diagonals become columns: each
-    pass is a loop over rows with whole-row operations. The
-    border is padded by ``n`` so that no path within range leaves the buffer.
+    pass is a loop over rows with whole-row operations. The border is padded by ``n`` so that no
+    path within range leaves the buffer.
     """
     single = E.ndim == 2
     if not (0.0 < gamma <= 1.0 and 0.0 < tol < 1.0):
