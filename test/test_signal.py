@@ -16,6 +16,7 @@ from projfusion_core.signal import (alignment_score, AlignmentScorer,
                                     fixed_magnitude_perturbations, lidar_edges, lidar_rings,
                                     local_optimality, miscalibration_auroc, probe_perturbations,
                                     scan_continuity)
+from projfusion_core.signal.depth_edges import intensity_edges, view_edges
 
 # LiDAR (x forward, y left, z up) -> camera optical (z forward, x right, y down)
 R_CL = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
@@ -148,6 +149,63 @@ def test_lidar_edges_are_the_foreground_side_of_the_wall_edge():
     # the wall's other, outer edge at the end of the azimuth range is a gap, not an edge; the
     # flat wall gives no edges across rings
     assert not np.any(e.kind == 1)
+
+
+def _striped_wall(scale=1.0):
+    """Build a flat wall at x = 10 m, reflectance 0.1 with a bright (0.8) stripe at 1 <= y <= 2 m.
+
+    Azimuths every 0.1° and 16 rings, stored ring by ring; the stripe's borders lie between
+    neighbours of a ring, at y = 1 and y = 2 (the wall's own end at y = ±7 is a gap).
+    """
+    el = np.radians(np.linspace(-8.0, 8.0, 16))
+    az = np.radians(np.arange(-35.0, 35.0, 0.1) + 0.05)
+    E, A = np.meshgrid(el, az, indexing="ij")
+    d = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3)
+    xyz = d * (10.0 / d[:, 0])[:, None]
+    refl = np.where((xyz[:, 1] >= 1.0) & (xyz[:, 1] <= 2.0), 0.8, 0.1) * scale
+    return np.concatenate([xyz, refl[:, None]], 1).astype(np.float32)
+
+
+def test_intensity_edges_are_the_stripe_borders_on_every_ring():
+    pts = _striped_wall()
+    e = intensity_edges(pts)
+    assert len(e) == 2 * 16                  # each ring crosses both borders once
+    y = np.sort(e.xyz[:, 1])
+    # halfway between the last dark and the first bright point: within half an azimuth step
+    # (0.1° at 10 m: 1.7 cm, more off-axis) of the border
+    np.testing.assert_allclose(y[:16], 1.0, atol=0.02)
+    np.testing.assert_allclose(y[16:], 2.0, atol=0.03)
+    np.testing.assert_allclose(e.xyz[:, 0], 10.0, atol=1e-3)
+    assert np.all(e.kind == 0) and np.all(e.weight == 1.0)
+    # free of the sensor's intensity unit (0-1 or 0-255), nothing without a reflectance column,
+    # and no reflectance edge where the contrast is small (0.1 against 0.15: 0.2 < 0.5)
+    np.testing.assert_allclose(intensity_edges(_striped_wall(255.0)).xyz, e.xyz, atol=1e-5)
+    assert len(intensity_edges(pts[:, :3])) == 0
+    low = pts.copy()
+    low[:, 3] = np.where(low[:, 3] > 0.5, 0.15, 0.1)
+    assert len(intensity_edges(low)) == 0
+
+
+def test_intensity_edges_ignore_depth_steps_and_join_view_edges_by_weight():
+    # the step scene has one reflectance everywhere: its depth edge is not a reflectance edge
+    _, step = _step_scene()
+    assert len(intensity_edges(step)) == 0
+    # the same scene with a bright stripe on the wall (1 m <= y <= 2 m): view_edges adds its
+    # borders after the depth edges, with a summed weight of the given fraction of theirs; the
+    # depth edges stay as they were
+    striped = step.copy()
+    on_stripe = (striped[:, 0] < 20.0) & (striped[:, 1] >= 1.0) & (striped[:, 1] <= 2.0)
+    striped[:, 3] = np.where(on_stripe, 0.8, 0.1)
+    T = _T()
+    depth = view_edges(striped, T, K, W, H, 15.0)
+    both = view_edges(striped, T, K, W, H, 15.0, intensity_weight=0.25)
+    assert len(depth) > 0
+    extra = both.xyz[len(depth):]
+    assert len(extra) == 2 * 16
+    assert np.all(np.minimum(np.abs(extra[:, 1] - 1.0), np.abs(extra[:, 1] - 2.0)) < 0.03)
+    np.testing.assert_array_equal(both.xyz[:len(depth)], depth.xyz)
+    np.testing.assert_array_equal(both.weight[:len(depth)], depth.weight)
+    assert both.weight[len(depth):].sum() == pytest.approx(0.25 * depth.weight.sum())
 
 
 def test_cross_ring_edges_reject_ground_and_find_a_box_top():

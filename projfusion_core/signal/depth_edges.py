@@ -1,10 +1,12 @@
-"""LiDAR depth-edge points: depth discontinuities along and across the scan rings.
+"""LiDAR edge points: depth discontinuities along and across the scan rings, reflectance edges.
 
 * :func:`lidar_edges` — depth discontinuities ALONG each ring (points sorted by azimuth; jump
   ``max(r[i−1] − r[i], r[i+1] − r[i], 0)``, positive on the FOREGROUND side) and ACROSS
   adjacent rings (same rule between the nearest-azimuth points of the rings above/below, with a
   test that rejects the steady range growth of the ground, and the point moved halfway towards
   the background ray). Weight ``min(jump, max_jump)^0.5``.
+* :func:`intensity_edges` — reflectance discontinuities along a ring on one surface (road
+  markings, signs), an option of the refinement (``refine.intensity_edges_weight``).
 * :func:`view_edges` — the same edges, only within a widened camera view
   (:func:`in_widened_view`): the ``T_ref`` crop of
   :class:`~projfusion_core.signal.scorer.AlignmentScorer`.
@@ -20,6 +22,8 @@ from projfusion_core.signal.rings import lidar_rings
 
 __all__ = [
     "lidar_edges",
+    "intensity_edges",
+    "ring_labels",
     "LidarEdges",
     "in_widened_view",
     "view_edges",
@@ -55,6 +59,52 @@ def _ring_order(ring: np.ndarray, el: np.ndarray) -> np.ndarray:
     rank = np.empty(labels.size, np.int64)
     rank[np.argsort(med, kind="mergesort")] = np.arange(labels.size)
     return rank[inv]
+
+
+def _empty_edges() -> LidarEdges:
+    return LidarEdges(np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int64))
+
+
+def ring_labels(points: np.ndarray, min_range_m: float = 1.0) -> np.ndarray:
+    """Ring index (N,) of each point of a cloud (−1: not finite or nearer than ``min_range_m``)."""
+    P = np.asarray(points)[:, :3].astype(np.float64)
+    ok = np.isfinite(P).all(axis=1)
+    ok &= np.linalg.norm(np.where(ok[:, None], P, 0.0), axis=1) >= min_range_m
+    rings = np.full(P.shape[0], -1, np.int64)
+    if ok.any():
+        rings[ok] = lidar_rings(P[ok])
+    return rings
+
+
+def _ring_scan(points: np.ndarray, rings: np.ndarray | None, min_range_m: float,
+               within: np.ndarray | None):
+    """Return the cloud's points in scan order: ``(source index, xyz, range, ring rank, azimuth)``.
+
+    Finite points at least ``min_range_m`` away (and in ``within``), sorted by ring (ranked by
+    median elevation over the whole cloud) and azimuth; None when fewer than three remain.
+    """
+    P = np.asarray(points)[:, :3].astype(np.float64)
+    ok = np.isfinite(P).all(axis=1)
+    r_all = np.linalg.norm(np.where(ok[:, None], P, 0.0), axis=1)
+    ok &= r_all >= min_range_m
+    if rings is None:
+        rings = np.full(P.shape[0], -1, np.int64)
+        if ok.any():
+            rings[ok] = lidar_rings(P[ok])
+    rings = np.asarray(rings, dtype=np.int64)
+    idx = np.flatnonzero(ok)
+    if idx.size < 3:
+        return None
+    P, r, ring = P[idx], r_all[idx], rings[idx]
+    ring = _ring_order(ring, np.arcsin(np.clip(P[:, 2] / r, -1.0, 1.0)))
+    if within is not None:
+        sub = np.asarray(within, dtype=bool)[idx]
+        if sub.sum() < 3:
+            return None
+        idx, P, r, ring = idx[sub], P[sub], r[sub], ring[sub]
+    az = np.arctan2(P[:, 1], P[:, 0])
+    order = np.lexsort((az, ring))
+    return idx[order], P[order], r[order], ring[order], az[order]
 
 
 def _halfway(p_fg: np.ndarray, r_fg: np.ndarray, p_bg: np.ndarray, r_bg: np.ndarray) -> np.ndarray:
@@ -101,29 +151,10 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
     ranked on the whole cloud, so ring adjacency does not depend on the selection (used to
     extract just the edges near a camera's view).
     """
-    P = np.asarray(points)[:, :3].astype(np.float64)
-    ok = np.isfinite(P).all(axis=1)
-    r_all = np.linalg.norm(np.where(ok[:, None], P, 0.0), axis=1)
-    ok &= r_all >= min_range_m
-    empty = LidarEdges(np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int64))
-    if rings is None:
-        rings = np.full(P.shape[0], -1, np.int64)
-        if ok.any():
-            rings[ok] = lidar_rings(P[ok])
-    rings = np.asarray(rings, dtype=np.int64)
-    idx = np.flatnonzero(ok)
-    if idx.size < 3:
-        return empty
-    P, r, ring = P[idx], r_all[idx], rings[idx]
-    ring = _ring_order(ring, np.arcsin(np.clip(P[:, 2] / r, -1.0, 1.0)))
-    if within is not None:
-        sub = np.asarray(within, dtype=bool)[idx]
-        if sub.sum() < 3:
-            return empty
-        P, r, ring = P[sub], r[sub], ring[sub]
-    az = np.arctan2(P[:, 1], P[:, 0])
-    order = np.lexsort((az, ring))
-    P, r, ring, az = P[order], r[order], ring[order], az[order]
+    scan = _ring_scan(points, rings, min_range_m, within)
+    if scan is None:
+        return _empty_edges()
+    _, P, r, ring, az = scan
     n = r.size
     ar = np.arange(n)
     max_gap = math.radians(max_gap_deg)
@@ -189,6 +220,39 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
     return LidarEdges(np.concatenate(out_p), np.concatenate(out_w), np.concatenate(out_k))
 
 
+def intensity_edges(points: np.ndarray, rings: np.ndarray | None = None, *,
+                    min_range_m: float = 2.0, max_range_m: float = 40.0,
+                    min_contrast: float = 0.5, max_gap_deg: float = 0.5,
+                    depth_tol: float = 0.05, within: np.ndarray | None = None) -> LidarEdges:
+    """Return the LiDAR reflectance edges along the scan rings (road markings, signs, plates).
+
+    Two neighbours of a ring (at most ``max_gap_deg`` apart in azimuth) on one surface (ranges
+    within ``max(5 cm, depth_tol·r)``) whose reflectances ``a, b`` (the cloud's fourth column,
+    clipped at 0) differ by ``|a − b| / (a + b) > min_contrast`` (0.5: one three times the
+    other; free of the sensor's intensity unit) give one edge point halfway between them.
+    Points nearer than ``min_range_m`` or farther than ``max_range_m`` are not used. Kind 0 (an
+    edge crossed along a ring, matched with the horizontal image gradient), weight 1. An N×3
+    cloud has none. ``rings`` and ``within`` as in :func:`lidar_edges`.
+    """
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape[1] < 4:
+        return _empty_edges()
+    scan = _ring_scan(pts, rings, min_range_m, within)
+    if scan is None:
+        return _empty_edges()
+    src, P, r, ring, az = scan
+    refl = np.maximum(pts[src, 3].astype(np.float64), 0.0)
+    a, b = refl[:-1], refl[1:]
+    gap = np.abs(az[1:] - az[:-1])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        contrast = np.abs(a - b) / (a + b)
+    pair = ((ring[1:] == ring[:-1]) & (gap <= math.radians(max_gap_deg))
+            & (np.abs(r[1:] - r[:-1]) <= np.maximum(0.05, depth_tol * r[:-1]))
+            & (np.maximum(r[1:], r[:-1]) <= max_range_m) & (contrast > min_contrast))
+    mid = 0.5 * (P[:-1][pair] + P[1:][pair])
+    return LidarEdges(mid, np.ones(mid.shape[0]), np.zeros(mid.shape[0], np.int64))
+
+
 # ---------------------------------------------------------------------------------------------
 # the camera's view
 # ---------------------------------------------------------------------------------------------
@@ -219,18 +283,36 @@ def in_widened_view(xyz: np.ndarray, T_cl: np.ndarray, K: np.ndarray, width: int
 
 def view_edges(points: np.ndarray, T_ref: np.ndarray, K: np.ndarray, width: int, height: int,
                margin_deg: float = 15.0, rings: np.ndarray | None = None,
-               lidar_kw: dict | None = None) -> LidarEdges:
+               lidar_kw: dict | None = None, intensity_weight: float = 0.0) -> LidarEdges:
     """Return the :func:`lidar_edges` of a cloud within ``margin_deg`` of the camera's view.
 
     The view under ``T_ref`` (:func:`in_widened_view`). Only the points a few degrees beyond that
     crop are searched (the along-/across-ring neighbours of a kept point lie that close); rings are
     labelled and ranked on the whole cloud, so the edges equal those of the whole cloud there.
+
+    ``intensity_weight`` > 0 (and a cloud with a reflectance column): the
+    :func:`intensity_edges` of the crop are appended, their summed weight that fraction of the
+    depth edges' (each weight ``intensity_weight`` where there are no depth edges).
     """
     lidar_kw = dict(lidar_kw or {})
     P = np.asarray(points)[:, :3].astype(np.float64)
     P = np.where(np.isfinite(P).all(axis=1, keepdims=True), P, 0.0)
     extra = 3.0 * lidar_kw.get("max_gap_deg", 2.0) + 5.0
     lidar_kw["within"] = in_widened_view(P, T_ref, K, width, height, margin_deg + extra)
+    with_intensity = intensity_weight > 0 and np.ndim(points) == 2 and np.shape(points)[1] >= 4
+    if with_intensity and rings is None:     # label the rings once for both kinds of edges
+        rings = ring_labels(points, lidar_kw.get("min_range_m", 1.0))
     edges = lidar_edges(points, rings, **lidar_kw)
     keep = in_widened_view(edges.xyz, T_ref, K, width, height, margin_deg)
-    return LidarEdges(edges.xyz[keep], edges.weight[keep], edges.kind[keep])
+    edges = LidarEdges(edges.xyz[keep], edges.weight[keep], edges.kind[keep])
+    if not with_intensity:
+        return edges
+    refl = intensity_edges(points, rings, within=lidar_kw["within"])
+    keep = in_widened_view(refl.xyz, T_ref, K, width, height, margin_deg)
+    n = int(keep.sum())
+    if n == 0:
+        return edges
+    w = intensity_weight * (float(edges.weight.sum()) / n if len(edges) else 1.0)
+    return LidarEdges(np.concatenate([edges.xyz, refl.xyz[keep]]),
+                      np.concatenate([edges.weight, np.full(n, w)]),
+                      np.concatenate([edges.kind, refl.kind[keep]]))
