@@ -163,6 +163,12 @@
       # drive the early translation moves helped the later windows (KITTI drive, 2 deg/10 cm:
       # L2 90 % with 1, 87 % with 3). Default: 1. (runtime)
       translation_min_views: 1
+      # LiDAR reflectance edges (road markings, signs; needs an intensity field) join each new
+      # frame's depth edges with this fraction of their summed weight (>= 0; 0 = none). Single
+      # frames (window_size 1): 0.25 cut the rotation error by 10-30 % (11 real frames, 99
+      # starts at 2 deg/10 cm); on a 20-view drive it pulled the estimate 3-5 cm off, so keep 0
+      # for windows. Default: 0.0. (runtime)
+      intensity_edges_weight: 0.0
 
     # --- temporal fusion (with refine.enabled: false) -----------------------------------------
     # The accepted extrinsic starts at initial_extrinsic and follows the robust SE(3) mean of

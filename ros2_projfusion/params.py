@@ -247,6 +247,13 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "for rotation (33 single real frames: 3.87 -> 4.26 cm), yet on a drive those "
               "early moves helped the later windows.", runtime=True,
               bounds=(1, 1000)),
+    ParamSpec("refine.intensity_edges_weight", "refine_intensity_edges_weight", 0.0, "",
+              "LiDAR reflectance edges (road markings, signs) join each new frame's depth edges "
+              "with this fraction of their summed weight (0 = none; needs an intensity field). "
+              "For single frames: 0.25 cut the rotation error of 99 single-frame starts by "
+              "10-30 %; on a 20-view drive it pulled the estimate 3-5 cm off (the ground's "
+              "texture), so keep 0 for windows.", runtime=True,
+              bounds=(0.0, 10.0)),
     ParamSpec("publish_tf", "publish_tf", False, "",
               "Also broadcast the accepted extrinsic on /tf_static (needs tf2_ros), from the "
               "camera optical frame to tf_child_frame: a frame of its own, so that a LiDAR "
@@ -397,6 +404,7 @@ class PipelineParams:
     refine_deadband_sigma: float = 3.5
     refine_min_views: int = 3
     refine_translation_min_views: int = 1
+    refine_intensity_edges_weight: float = 0.0
     publish_tf: bool = False
     tf_child_frame: str = ""
     publish_overlay: bool = False
@@ -536,7 +544,8 @@ class PipelineParams:
             prior_rot_deg=self.refine_prior_rot_deg, prior_trans_m=self.refine_prior_trans_m,
             prior_weight=self.refine_prior_weight, network=self.refine_network,
             detector_margin=self.refine_detector_margin,
-            translation_min_views=self.refine_translation_min_views)
+            translation_min_views=self.refine_translation_min_views,
+            intensity_edges_weight=self.refine_intensity_edges_weight)
 
     @property
     def image_topic_resolved(self) -> str:

@@ -125,12 +125,16 @@ class FrameEvidence:
         lidar_kw: overrides for ``lidar_edges``; by default only the edges ALONG the rings, at
             the foreground point (:data:`REFINE_LIDAR_KW`).
         edge_kw: overrides for ``image_edge_map``.
+        intensity_weight: LiDAR reflectance edges join the depth edges with this fraction of
+            their summed weight (:func:`~projfusion_core.signal.depth_edges.view_edges`);
+            0 = none.
     """
 
     def __init__(self, image: np.ndarray, points: np.ndarray, K: np.ndarray, T_ref: np.ndarray,
                  *, stamp_ns: int = 0, levels: tuple[PyramidLevel, ...] = DEFAULT_LEVELS,
                  crop_margin_deg: float = 15.0, rings: np.ndarray | None = None,
-                 lidar_kw: dict | None = None, edge_kw: dict | None = None) -> None:
+                 lidar_kw: dict | None = None, edge_kw: dict | None = None,
+                 intensity_weight: float = 0.0) -> None:
         if not levels:
             raise ValueError("FrameEvidence: needs at least one pyramid level")
         self.K = np.asarray(K, dtype=np.float64)
@@ -147,7 +151,7 @@ class FrameEvidence:
         def lidar_side():
             t0 = time.perf_counter()
             edges = view_edges(points, self.T_ref, self.K, self.width, self.height,
-                               crop_margin_deg, rings, kw)
+                               crop_margin_deg, rings, kw, intensity_weight)
             return edges, (time.perf_counter() - t0) * 1e3
 
         # the LiDAR edges in a worker thread beside the image side here (numpy and OpenCV

@@ -106,6 +106,9 @@ class RefineSettings:
         level_steps: the pattern search's steps per pyramid level (see :class:`SearchSettings`).
         translation_min_views: a window of fewer views searches the rotation only and keeps the
             current estimate's translation (``SearchSettings.hold_translation``); 1 = never.
+        intensity_edges_weight: LiDAR reflectance edges (road markings, signs) join each new
+            frame's depth edges with this fraction of their summed weight; 0 = none (see
+            :class:`FrameEvidence`).
     """
 
     window_size: int = 20
@@ -125,6 +128,7 @@ class RefineSettings:
     view_std_trans_m: float = SearchSettings().view_std_trans_m
     level_steps: tuple = SearchSettings().level_steps
     translation_min_views: int = 1
+    intensity_edges_weight: float = 0.0
 
     def __post_init__(self) -> None:
         if self.window_size < 1:
@@ -135,6 +139,9 @@ class RefineSettings:
         if self.network not in NETWORK_MODES:
             raise ValueError(f"refine.network: expected one of {NETWORK_MODES}, got "
                              f"{self.network!r}")
+        if not (self.intensity_edges_weight >= 0):
+            raise ValueError(f"refine.intensity_edges_weight: expected >= 0, got "
+                             f"{self.intensity_edges_weight}")
         if not (self.crop_margin_deg > 0):
             raise ValueError(f"refine.crop_margin_deg: expected > 0, got {self.crop_margin_deg}")
         self.search()   # the search settings check the rest
@@ -309,7 +316,8 @@ class WindowedCalibrator:
                  T_ref: np.ndarray, stamp_ns: int) -> FrameEvidence:
         """One frame's evidence, cropped around ``T_ref``."""
         return FrameEvidence(image, points, K, T_ref, stamp_ns=stamp_ns, levels=self.levels,
-                             crop_margin_deg=self.settings.crop_margin_deg)
+                             crop_margin_deg=self.settings.crop_margin_deg,
+                             intensity_weight=self.settings.intensity_edges_weight)
 
     def _proposal_wins(self, frames: list, T_current: np.ndarray, T_net: np.ndarray) -> bool:
         """Tell whether the network's proposal ``T_net`` wins over ``T_current``.
