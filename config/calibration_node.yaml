@@ -165,9 +165,9 @@
       translation_min_views: 1
       # LiDAR reflectance edges (road markings, signs; needs an intensity field) join each new
       # frame's depth edges with this fraction of their summed weight (>= 0; 0 = none). Single
-      # frames (window_size 1): 0.25 cut the rotation error by 10-30 % (11 real frames, 99
-      # starts at 2 deg/10 cm); on a 20-view drive it pulled the estimate 3-5 cm off, so keep 0
-      # for windows. Default: 0.0. (runtime)
+      # frames (window_size 1): 0.25 cut the rotation error by 15-19 % (11 real frames, 99
+      # starts at 2 deg/10 cm); on a 20-view drive the estimate ended 7.8 cm off instead of
+      # 2.7 cm, so keep 0 for windows. Default: 0.0. (runtime)
       intensity_edges_weight: 0.0
 
     # --- temporal fusion (with refine.enabled: false) -----------------------------------------

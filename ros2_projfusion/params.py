@@ -251,8 +251,8 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "LiDAR reflectance edges (road markings, signs) join each new frame's depth edges "
               "with this fraction of their summed weight (0 = none; needs an intensity field). "
               "For single frames: 0.25 cut the rotation error of 99 single-frame starts by "
-              "10-30 %; on a 20-view drive it pulled the estimate 3-5 cm off (the ground's "
-              "texture), so keep 0 for windows.", runtime=True,
+              "15-19 %; on a 20-view drive the estimate ended 7.8 cm off instead of 2.7 (the "
+              "ground's texture), so keep 0 for windows.", runtime=True,
               bounds=(0.0, 10.0)),
     ParamSpec("publish_tf", "publish_tf", False, "",
               "Also broadcast the accepted extrinsic on /tf_static (needs tf2_ros), from the "
