@@ -441,9 +441,11 @@ class RefinementGate:
     covariance) changes nothing. A passing one moves the accepted extrinsic — which starts at
     ``T_initial`` — only when it differs from it by more than ``deadband_sigma`` (Mahalanobis
     distance under the estimate's covariance; else ``within_deadband``: the accepted extrinsic
-    is confirmed as it is), by at most ``max_step_rot_deg`` / ``max_step_trans_m`` per update
-    (``moved_rate_limited``; a move goes on, deadband or not, until a step reaches the
-    estimate): a correct initial extrinsic is kept, not replaced by an estimate
+    is confirmed as it is), by at most ``max_step_rot_deg`` / ``max_step_trans_m`` per update,
+    or ``step_fraction`` of the way to the estimate where that is more (``moved_rate_limited``;
+    a move goes on, deadband or not, until a step reaches the estimate; a far estimate is
+    approached geometrically, a near one at the fixed rate): a correct initial extrinsic is
+    kept, not replaced by an estimate
     that agrees with it within its uncertainty. A move is made only when the ``support``
     given to :meth:`update` (if any) backs it (else ``views_disagree``: nothing moves). Without
     ``T_initial`` the first passing
@@ -459,6 +461,7 @@ class RefinementGate:
     min_std_trans_m: float = 0.002
     min_std_rot_deg: float = 0.02
     T_initial: np.ndarray | None = None
+    step_fraction: float = 0.25
     _accepted: np.ndarray | None = field(init=False, repr=False, default=None)
     _moving: bool = field(init=False, repr=False, default=False)
     _report: np.ndarray | None = field(init=False, repr=False, default=None)
@@ -466,6 +469,9 @@ class RefinementGate:
     def __post_init__(self):
         if self.max_step_rot_deg <= 0 or self.max_step_trans_m <= 0 or self.deadband_sigma < 0:
             raise ValueError("RefinementGate: max steps must be > 0 and deadband_sigma >= 0")
+        if not 0.0 <= self.step_fraction <= 1.0:
+            raise ValueError(f"RefinementGate: step_fraction must be in [0, 1], got "
+                             f"{self.step_fraction}")
         self.reset(self.T_initial)
 
     def reset(self, T_initial: np.ndarray | None = None) -> None:
@@ -516,7 +522,10 @@ class RefinementGate:
             return self._done(False, REASON_DEADBAND, est_cov, T)
         # once it moves, it follows the estimates until a step reaches one (hysteresis: a move
         # does not stop at the deadband's edge)
-        new, limited = step_towards(self._accepted, T, self.max_step_rot_deg, self.max_step_trans_m)
+        ang, tr = transform_distance(T, self._accepted)
+        new, limited = step_towards(
+            self._accepted, T, max(self.max_step_rot_deg, self.step_fraction * math.degrees(ang)),
+            max(self.max_step_trans_m, self.step_fraction * float(tr)))
         if support is not None and not support(new, self._accepted):
             return FusionUpdate(self.accepted_T, False, REASON_VIEWS_DISAGREE,
                                 self._last_report(), 0, 1, T.copy(), 0)

@@ -236,6 +236,13 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "covariance) away from it (>= 0; 3.5 = the 95 % region in 6 dimensions); "
               "fusion.max_step_* limit each move.", runtime=True,
               bounds=(0.0, 100.0)),
+    ParamSpec("refine.step_fraction", "refine_step_fraction", 0.25, "",
+              "Each move of the accepted extrinsic may cover this fraction of the way to the "
+              "estimate where that is more than fusion.max_step_* (0..1; 0 = the fixed rate "
+              "only): a far estimate is approached geometrically, a near one at the fixed rate. "
+              "Synthetic drives from 10 deg/50 cm: accepted within L2 after 20 frames 92 % "
+              "(0: 36 %); the KITTI drive unchanged (80 %).",
+              bounds=(0.0, 1.0)),
     ParamSpec("refine.min_views", "refine_min_views", 3, "views",
               "Nothing is accepted from a window of fewer views (>= 1): one view's edges do not "
               "fix an extrinsic (on the 33 single real frames its confidence ranked nothing); "
@@ -402,6 +409,7 @@ class PipelineParams:
     refine_network: str = "auto"
     refine_detector_margin: float = 0.0
     refine_deadband_sigma: float = 3.5
+    refine_step_fraction: float = 0.25
     refine_min_views: int = 3
     refine_translation_min_views: int = 1
     refine_intensity_edges_weight: float = 0.0

@@ -396,7 +396,7 @@ def test_refinement_gate_deadband_rate_limit_and_floor():
     T0 = np.eye(4)
     cov = np.diag([0.01 ** 2] * 3 + [math.radians(0.1) ** 2] * 3)
     g = RefinementGate(min_confidence=0.5, deadband_sigma=3.5, max_step_rot_deg=0.5,
-                       max_step_trans_m=0.02, T_initial=T0)
+                       max_step_trans_m=0.02, T_initial=T0, step_fraction=0.0)
     near = se3_exp_np(np.array([0, 0, 0, 0.02, 0, 0]))           # 2 sigma from T_initial
     assert g.update(near, 0.4, cov).reason == "low_confidence"
     np.testing.assert_array_equal(g.accepted_T, T0)
@@ -417,7 +417,7 @@ def test_refinement_gate_deadband_rate_limit_and_floor():
     assert np.diag(u.covariance)[3] == pytest.approx(math.radians(0.02) ** 2)
     # the covariance is the ACCEPTED extrinsic's: while a rate-limited move goes on it includes
     # the distance still to go; a refused estimate leaves the last report as it was
-    g = RefinementGate(T_initial=T0)
+    g = RefinementGate(T_initial=T0, step_fraction=0.0)
     u = g.update(far, 0.9, cov)
     assert u.reason == "moved_rate_limited"
     assert np.diag(u.covariance)[0] == pytest.approx(0.01 ** 2 + 0.18 ** 2)
@@ -426,6 +426,36 @@ def test_refinement_gate_deadband_rate_limit_and_floor():
     g = RefinementGate(min_confidence=0.5)
     assert g.update(near, 0.9, cov).reason == "initialized"
     np.testing.assert_allclose(g.accepted_T, near)
+
+
+def test_refinement_gate_approaches_a_far_estimate_geometrically():
+    """``step_fraction`` 0.25: each step covers a quarter of the way, at least the fixed rate."""
+    cov = np.diag([0.005 ** 2] * 3 + [math.radians(0.05) ** 2] * 3)
+    g = RefinementGate(T_initial=np.eye(4), step_fraction=0.25)      # 0.5° / 2 cm fixed rate
+    far = se3_exp_np(np.array([0, 0, 0, 0.4, 0, 0]))                 # 40 cm along x
+    x, expected = 0.0, []
+    while x < 0.4 - 1e-12:
+        x = min(0.4, x + max(0.02, 0.25 * (0.4 - x)))   # 10, 7.5, 5.6, ... cm, then 2 cm steps
+        expected.append(x)
+    got = []
+    for _ in expected:
+        g.update(far, 0.9, cov)
+        got.append(g.accepted_T[0, 3])
+    np.testing.assert_allclose(got, expected, atol=1e-9)
+    assert len(expected) == 10                          # the fixed rate alone: 20 updates
+    # a rotation of 8° about the optical axis: 2°, then 1.5°, ... (a quarter of what is left)
+    g = RefinementGate(T_initial=np.eye(4), step_fraction=0.25)
+    rot8 = se3_exp_np(np.array([0, 0, math.radians(8.0), 0, 0, 0]))
+    g.update(rot8, 0.9, cov)
+    assert math.degrees(so3_angle(g.accepted_T)) == pytest.approx(2.0, abs=1e-6)
+    g.update(rot8, 0.9, cov)
+    assert math.degrees(so3_angle(g.accepted_T)) == pytest.approx(3.5, abs=1e-6)
+    with pytest.raises(ValueError, match="step_fraction"):
+        RefinementGate(step_fraction=1.5)
+
+
+def so3_angle(T):
+    return math.acos(max(-1.0, min(1.0, (np.trace(T[:3, :3]) - 1.0) / 2.0)))
 
 
 def test_refinement_gate_moves_only_where_the_support_backs_the_step():
@@ -444,7 +474,7 @@ def test_refinement_gate_moves_only_where_the_support_backs_the_step():
         asked.append((T_new.copy(), T_old.copy()))
         return False
 
-    g = RefinementGate(T_initial=T0)
+    g = RefinementGate(T_initial=T0, step_fraction=0.0)
     u = g.update(far, 0.9, cov, support=refuse)
     assert u.reason == "views_disagree" and not u.changed
     np.testing.assert_array_equal(g.accepted_T, T0)

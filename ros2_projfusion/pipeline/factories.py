@@ -83,7 +83,8 @@ def fusion_from_params(params: Any, T_initial: np.ndarray | None = None) -> Fusi
     """Return the fusion of a ``PipelineParams``.
 
     With ``refine.enabled`` the :class:`RefinementGateAdapter` (``min_confidence``,
-    ``refine.deadband_sigma``, ``fusion.max_step_*``); else :class:`TemporalFusionAdapter`
+    ``refine.deadband_sigma``, ``refine.step_fraction``, ``fusion.max_step_*``);
+    else :class:`TemporalFusionAdapter`
     (``fusion.*``, ``min_confidence``, starting at ``T_initial``, default the params'
     ``initial_extrinsic``) when ``fusion.window_size`` > 1, else :class:`ThresholdFusion`
     (``min_confidence``).
@@ -93,7 +94,8 @@ def fusion_from_params(params: Any, T_initial: np.ndarray | None = None) -> Fusi
             params.initial_extrinsic_matrix() if T_initial is None else T_initial,
             min_confidence=params.min_confidence, deadband_sigma=params.refine_deadband_sigma,
             max_step_rot_deg=params.fusion_max_step_rot_deg,
-            max_step_trans_m=params.fusion_max_step_trans_m)
+            max_step_trans_m=params.fusion_max_step_trans_m,
+            step_fraction=params.refine_step_fraction)
     if int(params.fusion_window_size) <= 1:
         return ThresholdFusion(params.min_confidence)
     return TemporalFusionAdapter(

@@ -189,7 +189,7 @@ class RefinementGateAdapter(_FusionAdapter):
 
     def __init__(self, T_initial: np.ndarray | None = None, *, min_confidence: float = 0.5,
                  deadband_sigma: float = 3.5, max_step_rot_deg: float = 0.5,
-                 max_step_trans_m: float = 0.02) -> None:
+                 max_step_trans_m: float = 0.02, step_fraction: float = 0.25) -> None:
         from projfusion_core.fusion import RefinementGate
 
         self._start(T_initial)
@@ -197,6 +197,7 @@ class RefinementGateAdapter(_FusionAdapter):
                                      deadband_sigma=float(deadband_sigma),
                                      max_step_rot_deg=float(max_step_rot_deg),
                                      max_step_trans_m=float(max_step_trans_m),
+                                     step_fraction=float(step_fraction),
                                      T_initial=self._T_initial)
 
     @property
