@@ -50,6 +50,12 @@ def test_defaults_refine_with_the_network_unwrapped(tmp_path):
     assert p.refiner.settings.window_size == 20
     assert isinstance(p.fusion, RefinementGateAdapter)
     assert p.fusion.deadband_sigma == shipped.refine_deadband_sigma
+    assert p.fusion.fusion.step_fraction == shipped.refine_step_fraction == 0.25
+    other = CalibrationPipeline.from_params(params.replace(**{"refine.step_fraction": 0.0,
+                                                              "refine.network": "never"}))
+    assert other.fusion.fusion.step_fraction == 0.0
+    with pytest.raises(ValueError, match="refine.step_fraction"):
+        params.replace(**{"refine.step_fraction": 1.5})
     # geometry only: no model is loaded at all
     assert load_calibrator(params.replace(**{"refine.network": "never"})) is None
 
