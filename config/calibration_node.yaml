@@ -159,7 +159,7 @@
       # is more than fusion.max_step_* (0..1; 0 = the fixed rate only): a far estimate is
       # approached geometrically, a near one (a few cm) at the fixed rate. Synthetic drives
       # from 10 deg/50 cm: within L2 after 20 frames 92 % (0: 36 %); KITTI drive unchanged.
-      # Default: 0.25.
+      # Default: 0.25. (runtime)
       step_fraction: 0.25
       # Nothing is accepted from a window of fewer views (>= 1): one view's edges do not fix
       # an extrinsic; the estimate still appears on ~/extrinsic_raw. Default: 3. (runtime)

@@ -170,7 +170,7 @@ class CameraChannel:
         self.pipeline.steps = new.steps
         if any(k.startswith("refine.") for k in changed):
             self.pipeline.configure_refinement(new.refine_settings(), new.refine_deadband_sigma,
-                                               new.refine_min_views)
+                                               new.refine_min_views, new.refine_step_fraction)
         if "period_s" in changed and self.timer is not None:
             self.timer.timer_period_ns = int(round(new.period_s * 1e9))
 

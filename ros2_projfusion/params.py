@@ -241,7 +241,7 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "estimate where that is more than fusion.max_step_* (0..1; 0 = the fixed rate "
               "only): a far estimate is approached geometrically, a near one at the fixed rate. "
               "Synthetic drives from 10 deg/50 cm: accepted within L2 after 20 frames 92 % "
-              "(0: 36 %); the KITTI drive unchanged (80 %).",
+              "(0: 36 %); the KITTI drive unchanged (80 %).", runtime=True,
               bounds=(0.0, 1.0)),
     ParamSpec("refine.min_views", "refine_min_views", 3, "views",
               "Nothing is accepted from a window of fewer views (>= 1): one view's edges do not "

@@ -404,7 +404,7 @@ def test_params_defaults_match_the_shipped_yaml():
                               "publish_overlay"} | {
         f"refine.{k}" for k in ("window_size", "diversity_threshold", "max_rot_deg", "max_trans_m",
                                 "prior_rot_deg", "prior_trans_m", "prior_weight", "network",
-                                "detector_margin", "deadband_sigma", "min_views",
+                                "detector_margin", "deadband_sigma", "step_fraction", "min_views",
                                 "translation_min_views", "intensity_edges_weight")}
 
 

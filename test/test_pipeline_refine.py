@@ -167,8 +167,10 @@ def test_runtime_refinement_settings_apply(drive):
     pipe = geometry_pipeline(d.T_gt, min_confidence=0.0)
     for i, f in enumerate(frames[:4]):
         pipe.process(PipelineFrame.from_frame(f, stamp_ns=(i + 1) * S))
-    pipe.configure_refinement(replace(pipe.refiner.settings, window_size=2), deadband_sigma=1.0)
+    pipe.configure_refinement(replace(pipe.refiner.settings, window_size=2), deadband_sigma=1.0,
+                              step_fraction=0.1)
     assert len(pipe.refiner.window) == 2 and pipe.fusion.deadband_sigma == 1.0
+    assert pipe.fusion.fusion.step_fraction == 0.1
     est = pipe.process(PipelineFrame.from_frame(frames[4], stamp_ns=5 * S))
     assert est.refinement["frames"] == 2 and est.refinement["outcome"] == "evicted_oldest"
     with pytest.raises(ValueError, match="level_steps"):

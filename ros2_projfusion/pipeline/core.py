@@ -169,11 +169,12 @@ class CalibrationPipeline:
             return None if self._T_estimate is None else self._T_estimate.copy()
 
     def configure_refinement(self, settings: Any, deadband_sigma: float | None = None,
-                             min_views: int | None = None) -> None:
+                             min_views: int | None = None,
+                             step_fraction: float | None = None) -> None:
         """Apply new ``RefineSettings`` to a running pipeline.
 
-        Also a new gate deadband (``deadband_sigma``) and least number of window views
-        (``min_views``) when given.
+        Also a new gate deadband (``deadband_sigma``), least number of window views
+        (``min_views``) and step fraction of the gate's moves (``step_fraction``) when given.
         """
         if self.refiner is None:
             return
@@ -181,6 +182,8 @@ class CalibrationPipeline:
             self.refiner.configure(settings)
             if deadband_sigma is not None and hasattr(self.fusion, "deadband_sigma"):
                 self.fusion.deadband_sigma = float(deadband_sigma)
+            if step_fraction is not None and hasattr(self.fusion, "step_fraction"):
+                self.fusion.step_fraction = float(step_fraction)
             if min_views is not None:
                 self.min_views = int(min_views)
 

@@ -208,6 +208,14 @@ class RefinementGateAdapter(_FusionAdapter):
     def deadband_sigma(self, value: float) -> None:
         self.fusion.deadband_sigma = float(value)
 
+    @property
+    def step_fraction(self) -> float:
+        return float(self.fusion.step_fraction)
+
+    @step_fraction.setter
+    def step_fraction(self, value: float) -> None:
+        self.fusion.step_fraction = float(value)
+
     def update(self, estimate: np.ndarray, confidence: float, stamp_ns: int,
                covariance: np.ndarray | None = None,
                support: Callable[[np.ndarray, np.ndarray], bool] | None = None
