@@ -121,8 +121,8 @@
     # and its proposal is used only if it raises the window's alignment. The refinement's
     # confidence (local optimality of the window and of each view, predicted error) is published
     # and gated by min_confidence; ~/extrinsic_cov carries its covariance. With refine.enabled
-    # the fusion.* window is not used (its max_step_* still limit each move of ~/extrinsic), nor
-    # confidence_hypotheses.
+    # the fusion.* window is not used (its max_step_* still limit each move of ~/extrinsic, or
+    # refine.step_fraction of the way, whichever is more), nor confidence_hypotheses.
     refine:
       # true = the refinement decides (default); false = the network's per-frame estimates with
       # confidence_hypotheses and the temporal fusion below. Read at start-up only.
@@ -158,7 +158,7 @@
       # Each move of ~/extrinsic may cover this fraction of the way to the estimate where that
       # is more than fusion.max_step_* (0..1; 0 = the fixed rate only): a far estimate is
       # approached geometrically, a near one (a few cm) at the fixed rate. Synthetic drives
-      # from 10 deg/50 cm: within L2 after 20 frames 92 % (0: 36 %); KITTI drive unchanged.
+      # from 10 deg/50 cm: within L2 after 20 frames 88 % (0: 36 %); KITTI drive unchanged.
       # Default: 0.25. (runtime)
       step_fraction: 0.25
       # Nothing is accepted from a window of fewer views (>= 1): one view's edges do not fix
@@ -171,8 +171,8 @@
       translation_min_views: 1
       # LiDAR reflectance edges (road markings, signs; needs an intensity field) join each new
       # frame's depth edges with this fraction of their summed weight (>= 0; 0 = none). Single
-      # frames (window_size 1): 0.25 cut the rotation error by 15-19 % (11 real frames, 99
-      # starts at 2 deg/10 cm); on a 20-view drive the estimate ended 7.8 cm off instead of
+      # frames (window_size 1): 0.25 cut the rotation error by 16-28 % (11 real frames, 99
+      # starts at 2 deg/10 cm); on a 20-view drive the estimate ended 8.0 cm off instead of
       # 2.7 cm, so keep 0 for windows. Default: 0.0. (runtime)
       intensity_edges_weight: 0.0
 

@@ -175,10 +175,12 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "1..fusion.window_size.",
               bounds=(1, 1000)),
     ParamSpec("fusion.max_step_rot_deg", "fusion_max_step_rot_deg", 0.5, "deg",
-              "Rate limit: largest rotation of the accepted extrinsic per update (> 0).",
+              "Rate limit: largest rotation of the accepted extrinsic per update (> 0); with "
+              "refine.enabled, or refine.step_fraction of the way, whichever is more.",
               bounds=(0.001, 180.0)),
     ParamSpec("fusion.max_step_trans_m", "fusion_max_step_trans_m", 0.02, "m",
-              "Rate limit: largest translation of the accepted extrinsic per update (> 0).",
+              "Rate limit: largest translation of the accepted extrinsic per update (> 0); with "
+              "refine.enabled, or refine.step_fraction of the way, whichever is more.",
               bounds=(0.0001, 100.0)),
     ParamSpec("fusion.agree_rot_deg", "fusion_agree_rot_deg", 1.0, "deg",
               "An estimate agrees with the window's mean when its rotation differs by at most "
@@ -234,13 +236,13 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "The accepted extrinsic (starting at initial_extrinsic) moves only to an estimate "
               "more than this many standard deviations (Mahalanobis, under the refinement's "
               "covariance) away from it (>= 0; 3.5 = the 95 % region in 6 dimensions); "
-              "fusion.max_step_* limit each move.", runtime=True,
+              "fusion.max_step_* / refine.step_fraction limit each move.", runtime=True,
               bounds=(0.0, 100.0)),
     ParamSpec("refine.step_fraction", "refine_step_fraction", 0.25, "",
               "Each move of the accepted extrinsic may cover this fraction of the way to the "
               "estimate where that is more than fusion.max_step_* (0..1; 0 = the fixed rate "
               "only): a far estimate is approached geometrically, a near one at the fixed rate. "
-              "Synthetic drives from 10 deg/50 cm: accepted within L2 after 20 frames 92 % "
+              "Synthetic drives from 10 deg/50 cm: accepted within L2 after 20 frames 88 % "
               "(0: 36 %); the KITTI drive unchanged (80 %).", runtime=True,
               bounds=(0.0, 1.0)),
     ParamSpec("refine.min_views", "refine_min_views", 3, "views",
@@ -258,8 +260,8 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "LiDAR reflectance edges (road markings, signs) join each new frame's depth edges "
               "with this fraction of their summed weight (0 = none; needs an intensity field). "
               "For single frames: 0.25 cut the rotation error of 99 single-frame starts by "
-              "15-19 %; on a 20-view drive the estimate ended 7.8 cm off instead of 2.7 (the "
-              "ground's texture), so keep 0 for windows.", runtime=True,
+              "16-28 %; on a 20-view drive the estimate ended 8.0 cm off instead of 2.7, so "
+              "keep 0 for windows.", runtime=True,
               bounds=(0.0, 10.0)),
     ParamSpec("publish_tf", "publish_tf", False, "",
               "Also broadcast the accepted extrinsic on /tf_static (needs tf2_ros), from the "

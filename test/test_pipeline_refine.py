@@ -171,6 +171,8 @@ def test_runtime_refinement_settings_apply(drive):
                               step_fraction=0.1)
     assert len(pipe.refiner.window) == 2 and pipe.fusion.deadband_sigma == 1.0
     assert pipe.fusion.fusion.step_fraction == 0.1
+    with pytest.raises(ValueError, match="step_fraction"):
+        pipe.fusion.step_fraction = 1.5
     est = pipe.process(PipelineFrame.from_frame(frames[4], stamp_ns=5 * S))
     assert est.refinement["frames"] == 2 and est.refinement["outcome"] == "evicted_oldest"
     with pytest.raises(ValueError, match="level_steps"):

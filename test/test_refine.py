@@ -369,24 +369,28 @@ def test_the_refinement_from_the_reference_stays_on_the_real_drive():
     assert r < 0.5 and t < 5.0, (r, t)
 
 
-def test_reflectance_edges_hold_a_single_real_frame_at_its_reference(real_frames):
-    """``intensity_edges_weight``: a single real view refined from its reference stays there.
+def test_reflectance_edges_keep_a_single_real_view_nearer_its_reference(real_frames):
+    """``intensity_edges_weight``: a single real view refined from its reference moves less.
 
-    KITTI object frame 000001 with its reference calibration, one view (window 1, rotation and
-    translation refined): with the reflectance edges (road markings) at a quarter of the depth
-    edges' weight the optimum is the reference (measured 0.00° / 0.00 cm; with depth edges alone
-    it lies in another basin 2.3° away). The new edges are in the frame's evidence.
+    OpenCalib auto_calib_1 (strong lane markings) with its reference calibration, one view
+    (window 1, rotation and translation refined): with the depth edges alone the view's optimum
+    lies 1.7° from the reference (about the optical axis); with the reflectance edges at a
+    quarter of the depth edges' weight 0.74°. The new edges are in the frame's evidence, after
+    the unchanged depth edges.
     """
-    f = next(g for g in real_frames if g.frame_id == "kitti_object/000001")
-    settings = RefineSettings(window_size=1, network="never", intensity_edges_weight=0.25)
-    wc = WindowedCalibrator(None, settings)
-    est = wc.update(f.image, f.points, f.K, 0, f.T_gt)
-    r, t = errors(est.T_cl, f.T_gt)
-    assert r < 0.3 and t < 1.0, (r, t)
-    plain = WindowedCalibrator(None, RefineSettings(window_size=1, network="never"))
-    ev_plain = plain.evidence(f.image, f.points, f.K, f.T_gt, 0)
-    ev = wc.window.frames[0]
-    assert len(ev) > 1.3 * len(ev_plain)          # 2,055 depth edges + ~1,800 reflectance ones
+    from projfusion_core.data.preprocessing import undistort_frame
+    f = undistort_frame(next(g for g in real_frames if g.frame_id == "opencalib/auto_calib_1"))
+
+    def single_view(weight):
+        wc = WindowedCalibrator(None, RefineSettings(window_size=1, network="never",
+                                                     intensity_edges_weight=weight))
+        est = wc.update(f.image, f.points, f.K, 0, f.T_gt)
+        return errors(est.T_cl, f.T_gt)[0], wc.window.frames[0]
+
+    r_plain, ev_plain = single_view(0.0)
+    r, ev = single_view(0.25)
+    assert r < 1.0 and r < r_plain - 0.5, (r, r_plain)
+    assert len(ev) > len(ev_plain)
     np.testing.assert_array_equal(ev.edges.xyz[:len(ev_plain)], ev_plain.edges.xyz)
     with pytest.raises(ValueError, match="intensity_edges_weight"):
         RefineSettings(intensity_edges_weight=-0.1)

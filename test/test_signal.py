@@ -184,6 +184,14 @@ def test_intensity_edges_are_the_stripe_borders_on_every_ring():
     low = pts.copy()
     low[:, 3] = np.where(low[:, 3] > 0.5, 0.15, 0.1)
     assert len(intensity_edges(low)) == 0
+    # a reflectance that is not positive and finite is no measurement (KITTI's 0, a missing
+    # field): the dark side at 0, NaN or −1 gives no edges; extra columns (ring, time) are ignored
+    for missing in (0.0, np.nan, -1.0):
+        dark = pts.copy()
+        dark[:, 3] = np.where(dark[:, 3] > 0.5, 0.8, missing)
+        assert len(intensity_edges(dark)) == 0, missing
+    five = np.concatenate([pts, np.full((len(pts), 1), 7.0, np.float32)], 1)
+    np.testing.assert_array_equal(intensity_edges(five).xyz, e.xyz)
 
 
 def test_intensity_edges_ignore_depth_steps_and_join_view_edges_by_weight():
@@ -205,6 +213,9 @@ def test_intensity_edges_ignore_depth_steps_and_join_view_edges_by_weight():
     assert np.all(np.minimum(np.abs(extra[:, 1] - 1.0), np.abs(extra[:, 1] - 2.0)) < 0.03)
     np.testing.assert_array_equal(both.xyz[:len(depth)], depth.xyz)
     np.testing.assert_array_equal(both.weight[:len(depth)], depth.weight)
+    # no reflectance column: the depth edges alone
+    np.testing.assert_array_equal(view_edges(striped[:, :3], T, K, W, H, 15.0,
+                                             intensity_weight=0.25).xyz, depth.xyz)
     assert both.weight[len(depth):].sum() == pytest.approx(0.25 * depth.weight.sum())
 
 

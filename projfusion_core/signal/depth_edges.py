@@ -227,12 +227,15 @@ def intensity_edges(points: np.ndarray, rings: np.ndarray | None = None, *,
     """Return the LiDAR reflectance edges along the scan rings (road markings, signs, plates).
 
     Two neighbours of a ring (at most ``max_gap_deg`` apart in azimuth) on one surface (ranges
-    within ``max(5 cm, depth_tol·r)``) whose reflectances ``a, b`` (the cloud's fourth column,
-    clipped at 0) differ by ``|a − b| / (a + b) > min_contrast`` (0.5: one three times the
-    other; free of the sensor's intensity unit) give one edge point halfway between them.
-    Points nearer than ``min_range_m`` or farther than ``max_range_m`` are not used. Kind 0 (an
-    edge crossed along a ring, matched with the horizontal image gradient), weight 1. An N×3
-    cloud has none. ``rings`` and ``within`` as in :func:`lidar_edges`.
+    within ``max(5 cm, depth_tol·r)``) whose reflectances ``a, b`` (the cloud's fourth column)
+    differ by ``|a − b| / (a + b) > min_contrast`` (0.5: one three times the other; free of the
+    sensor's intensity unit) give one edge point halfway between them. A reflectance that is not
+    positive and finite is no measurement (KITTI stores weak returns as 0, the ROS conversion a
+    missing field as 0): such a point makes no edge. Points nearer than ``min_range_m`` or
+    farther than ``max_range_m`` are not used; the ring's two ends at ±180° are not paired
+    (unlike :func:`lidar_edges`: one pair per ring behind the sensor). Kind 0 (an edge crossed
+    along a ring, matched with the horizontal image gradient), weight 1. An N×3 cloud has none.
+    ``rings`` and ``within`` as in :func:`lidar_edges`.
     """
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] < 4:
@@ -241,12 +244,13 @@ def intensity_edges(points: np.ndarray, rings: np.ndarray | None = None, *,
     if scan is None:
         return _empty_edges()
     src, P, r, ring, az = scan
-    refl = np.maximum(pts[src, 3].astype(np.float64), 0.0)
+    refl = pts[src, 3].astype(np.float64)
     a, b = refl[:-1], refl[1:]
     gap = np.abs(az[1:] - az[:-1])
     with np.errstate(invalid="ignore", divide="ignore"):
-        contrast = np.abs(a - b) / (a + b)
-    pair = ((ring[1:] == ring[:-1]) & (gap <= math.radians(max_gap_deg))
+        measured = (a > 0) & (b > 0) & np.isfinite(a) & np.isfinite(b)
+        contrast = np.where(measured, np.abs(a - b) / np.where(measured, a + b, 1.0), 0.0)
+    pair = (measured & (ring[1:] == ring[:-1]) & (gap <= math.radians(max_gap_deg))
             & (np.abs(r[1:] - r[:-1]) <= np.maximum(0.05, depth_tol * r[:-1]))
             & (np.maximum(r[1:], r[:-1]) <= max_range_m) & (contrast > min_contrast))
     mid = 0.5 * (P[:-1][pair] + P[1:][pair])

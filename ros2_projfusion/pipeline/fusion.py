@@ -214,7 +214,10 @@ class RefinementGateAdapter(_FusionAdapter):
 
     @step_fraction.setter
     def step_fraction(self, value: float) -> None:
-        self.fusion.step_fraction = float(value)
+        value = float(value)
+        if not 0.0 <= value <= 1.0:
+            raise ValueError(f"refine.step_fraction: expected 0..1, got {value}")
+        self.fusion.step_fraction = value
 
     def update(self, estimate: np.ndarray, confidence: float, stamp_ns: int,
                covariance: np.ndarray | None = None,
