@@ -171,7 +171,7 @@
       translation_min_views: 1
       # LiDAR reflectance edges (road markings, signs; needs an intensity field) join each new
       # frame's depth edges with this fraction of their summed weight (>= 0; 0 = none). Single
-      # frames (window_size 1): 0.25 cut the rotation error by 16-28 % (11 real frames, 99
+      # frames (window_size 1): 0.25 cut the rotation error by 17-27 % (11 real frames, 99
       # starts at 2 deg/10 cm); on a 20-view drive the estimate ended 8.0 cm off instead of
       # 2.7 cm, so keep 0 for windows. Default: 0.0. (runtime)
       intensity_edges_weight: 0.0

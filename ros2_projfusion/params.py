@@ -260,7 +260,7 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "LiDAR reflectance edges (road markings, signs) join each new frame's depth edges "
               "with this fraction of their summed weight (0 = none; needs an intensity field). "
               "For single frames: 0.25 cut the rotation error of 99 single-frame starts by "
-              "16-28 %; on a 20-view drive the estimate ended 8.0 cm off instead of 2.7, so "
+              "17-27 %; on a 20-view drive the estimate ended 8.0 cm off instead of 2.7, so "
               "keep 0 for windows.", runtime=True,
               bounds=(0.0, 10.0)),
     ParamSpec("publish_tf", "publish_tf", False, "",

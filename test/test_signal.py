@@ -192,6 +192,15 @@ def test_intensity_edges_are_the_stripe_borders_on_every_ring():
         assert len(intensity_edges(dark)) == 0, missing
     five = np.concatenate([pts, np.full((len(pts), 1), 7.0, np.float32)], 1)
     np.testing.assert_array_equal(intensity_edges(five).xyz, e.xyz)
+    # a ring all around the sensor, bright on the left (y > 0): one border ahead, one behind it
+    # where the ring wraps from +180° to −180°
+    az = np.radians(np.arange(-180.0, 180.0, 0.1) + 0.05)
+    ring = np.stack([10 * np.cos(az), 10 * np.sin(az), np.zeros_like(az),
+                     np.where(az > 0, 0.8, 0.1)], -1)
+    around = intensity_edges(ring, rings=np.zeros(len(ring), np.int64))
+    assert len(around) == 2
+    np.testing.assert_allclose(np.sort(np.abs(around.xyz[:, 0])), [10.0, 10.0], atol=1e-3)
+    np.testing.assert_allclose(around.xyz[:, 1], 0.0, atol=1e-6)
 
 
 def test_intensity_edges_ignore_depth_steps_and_join_view_edges_by_weight():

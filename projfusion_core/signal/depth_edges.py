@@ -232,10 +232,9 @@ def intensity_edges(points: np.ndarray, rings: np.ndarray | None = None, *,
     sensor's intensity unit) give one edge point halfway between them. A reflectance that is not
     positive and finite is no measurement (KITTI stores weak returns as 0, the ROS conversion a
     missing field as 0): such a point makes no edge. Points nearer than ``min_range_m`` or
-    farther than ``max_range_m`` are not used; the ring's two ends at ±180° are not paired
-    (unlike :func:`lidar_edges`: one pair per ring behind the sensor). Kind 0 (an edge crossed
-    along a ring, matched with the horizontal image gradient), weight 1. An N×3 cloud has none.
-    ``rings`` and ``within`` as in :func:`lidar_edges`.
+    farther than ``max_range_m`` are not used; a ring wraps around at ±180°. Kind 0 (an edge
+    crossed along a ring, matched with the horizontal image gradient), weight 1. An N×3 cloud
+    has none. ``rings`` and ``within`` as in :func:`lidar_edges`.
     """
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] < 4:
@@ -245,15 +244,23 @@ def intensity_edges(points: np.ndarray, rings: np.ndarray | None = None, *,
         return _empty_edges()
     src, P, r, ring, az = scan
     refl = pts[src, 3].astype(np.float64)
-    a, b = refl[:-1], refl[1:]
-    gap = np.abs(az[1:] - az[:-1])
+    # neighbours along each ring: consecutive points, and its last and first (the ±180° seam)
+    inner = np.flatnonzero(ring[1:] == ring[:-1])
+    starts = np.flatnonzero(np.concatenate(([True], ring[1:] != ring[:-1])))
+    ends = np.concatenate((starts[1:], [r.size])) - 1
+    seam = ends > starts
+    i = np.concatenate((inner, ends[seam]))
+    j = np.concatenate((inner + 1, starts[seam]))
+    a, b = refl[i], refl[j]
+    gap = np.abs(az[j] - az[i])
+    gap = np.minimum(gap, 2 * math.pi - gap)
     with np.errstate(invalid="ignore", divide="ignore"):
         measured = (a > 0) & (b > 0) & np.isfinite(a) & np.isfinite(b)
         contrast = np.where(measured, np.abs(a - b) / np.where(measured, a + b, 1.0), 0.0)
-    pair = (measured & (ring[1:] == ring[:-1]) & (gap <= math.radians(max_gap_deg))
-            & (np.abs(r[1:] - r[:-1]) <= np.maximum(0.05, depth_tol * r[:-1]))
-            & (np.maximum(r[1:], r[:-1]) <= max_range_m) & (contrast > min_contrast))
-    mid = 0.5 * (P[:-1][pair] + P[1:][pair])
+    pair = (measured & (gap <= math.radians(max_gap_deg))
+            & (np.abs(r[j] - r[i]) <= np.maximum(0.05, depth_tol * r[i]))
+            & (np.maximum(r[i], r[j]) <= max_range_m) & (contrast > min_contrast))
+    mid = 0.5 * (P[i[pair]] + P[j[pair]])
     return LidarEdges(mid, np.ones(mid.shape[0]), np.zeros(mid.shape[0], np.int64))
 
 
