@@ -561,6 +561,13 @@ def test_descriptors_carry_ranges_and_read_only():
         refused = node.set_parameters([Parameter("min_confidence", value=1.5)])[0]
         assert not refused.successful
         assert node.channel.pipeline.min_confidence == 0.5
+        # a runtime refine.* parameter reaches the running gate; out of its range it is refused
+        gate = node.channel.pipeline.fusion.fusion
+        assert gate.step_fraction == 0.25
+        assert node.set_parameters([Parameter("refine.step_fraction", value=0.1)])[0].successful
+        assert node.channel.pipeline.fusion.fusion.step_fraction == 0.1
+        assert not node.set_parameters([Parameter("refine.step_fraction", value=1.5)])[0].successful
+        assert node.channel.pipeline.fusion.fusion.step_fraction == 0.1
         node.destroy_node()
         with pytest.raises(ValueError, match=r"'refine.window_size'.*\[1, 1000\].*5000"):
             CalibrationNode(context=context, parameter_overrides=[
