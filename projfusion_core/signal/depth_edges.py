@@ -65,15 +65,20 @@ def _empty_edges() -> LidarEdges:
     return LidarEdges(np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int64))
 
 
+def _label_rings(P: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """Ring index (N,) of the points ``P[ok]`` (N, 3), −1 for the others."""
+    rings = np.full(P.shape[0], -1, np.int64)
+    if ok.any():
+        rings[ok] = lidar_rings(P[ok])
+    return rings
+
+
 def ring_labels(points: np.ndarray, min_range_m: float = 1.0) -> np.ndarray:
     """Ring index (N,) of each point of a cloud (−1: not finite or nearer than ``min_range_m``)."""
     P = np.asarray(points)[:, :3].astype(np.float64)
     ok = np.isfinite(P).all(axis=1)
     ok &= np.linalg.norm(np.where(ok[:, None], P, 0.0), axis=1) >= min_range_m
-    rings = np.full(P.shape[0], -1, np.int64)
-    if ok.any():
-        rings[ok] = lidar_rings(P[ok])
-    return rings
+    return _label_rings(P, ok)
 
 
 def _ring_scan(points: np.ndarray, rings: np.ndarray | None, min_range_m: float,
@@ -87,11 +92,7 @@ def _ring_scan(points: np.ndarray, rings: np.ndarray | None, min_range_m: float,
     ok = np.isfinite(P).all(axis=1)
     r_all = np.linalg.norm(np.where(ok[:, None], P, 0.0), axis=1)
     ok &= r_all >= min_range_m
-    if rings is None:
-        rings = np.full(P.shape[0], -1, np.int64)
-        if ok.any():
-            rings[ok] = lidar_rings(P[ok])
-    rings = np.asarray(rings, dtype=np.int64)
+    rings = _label_rings(P, ok) if rings is None else np.asarray(rings, dtype=np.int64)
     idx = np.flatnonzero(ok)
     if idx.size < 3:
         return None
@@ -105,6 +106,27 @@ def _ring_scan(points: np.ndarray, rings: np.ndarray | None, min_range_m: float,
     az = np.arctan2(P[:, 1], P[:, 0])
     order = np.lexsort((az, ring))
     return idx[order], P[order], r[order], ring[order], az[order]
+
+
+def _along_ring(ring: np.ndarray, az: np.ndarray):
+    """Return ``(prev, next, gap_prev, gap_next)`` of a cloud in scan order (:func:`_ring_scan`).
+
+    Each point's previous and next point along its ring (a ring wraps around at ±180°: its last
+    and first points are neighbours; a point alone on its ring is its own) and their azimuth
+    gaps in radians.
+    """
+    ar = np.arange(ring.size)
+    starts = np.flatnonzero(np.concatenate(([True], ring[1:] != ring[:-1])))
+    ends = np.concatenate((starts[1:], [ring.size])) - 1
+    prev, nxt = ar - 1, ar + 1
+    prev[starts] = ends
+    nxt[ends] = starts
+
+    def gap(j):
+        d = np.abs(az - az[j])
+        return np.minimum(d, 2 * math.pi - d)
+
+    return prev, nxt, gap(prev), gap(nxt)
 
 
 def _halfway(p_fg: np.ndarray, r_fg: np.ndarray, p_bg: np.ndarray, r_bg: np.ndarray) -> np.ndarray:
@@ -160,18 +182,10 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
     max_gap = math.radians(max_gap_deg)
     thr = np.maximum(min_jump_m, rel_jump * r)
 
-    def azgap(j):
-        d = np.abs(az - az[j])
-        return np.minimum(d, 2 * math.pi - d)
-
     # --- along the ring: neighbours wrap around (first <-> last point of each ring)
-    starts = np.flatnonzero(np.concatenate(([True], ring[1:] != ring[:-1])))
-    ends = np.concatenate((starts[1:], [n])) - 1
-    prev, nxt = ar - 1, ar + 1
-    prev[starts] = ends
-    nxt[ends] = starts
-    near_p = (azgap(prev) <= max_gap) & (prev != ar)
-    near_n = (azgap(nxt) <= max_gap) & (nxt != ar)
+    prev, nxt, gap_p, gap_n = _along_ring(ring, az)
+    near_p = (gap_p <= max_gap) & (prev != ar)
+    near_n = (gap_n <= max_gap) & (nxt != ar)
     jp = np.where(near_p, r[prev] - r, 0.0)
     jn = np.where(near_n, r[nxt] - r, 0.0)
     jump = np.maximum(np.maximum(jp, jn), 0.0)
@@ -185,7 +199,7 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
     out_p, out_w, out_k = [p_along], [w_along[keep]], [np.zeros(int(keep.sum()), np.int64)]
 
     # --- across rings
-    if cross_ring and starts.size >= 3:
+    if cross_ring and np.count_nonzero(ring[1:] != ring[:-1]) >= 2:      # three rings or more
         key = ring * 10.0 + (az + math.pi)  # sorted ascending (az + π ∈ [0, 2π] < 10)
 
         def nearest_in_ring(target_ring):
@@ -244,16 +258,14 @@ def intensity_edges(points: np.ndarray, rings: np.ndarray | None = None, *,
         return _empty_edges()
     src, P, r, ring, az = scan
     refl = pts[src, 3].astype(np.float64)
-    # neighbours along each ring: consecutive points, and its last and first (the ±180° seam)
-    inner = np.flatnonzero(ring[1:] == ring[:-1])
-    starts = np.flatnonzero(np.concatenate(([True], ring[1:] != ring[:-1])))
-    ends = np.concatenate((starts[1:], [r.size])) - 1
-    seam = ends > starts
-    i = np.concatenate((inner, ends[seam]))
-    j = np.concatenate((inner + 1, starts[seam]))
+    # each point and the next along its ring: consecutive points, then the rings' last and first
+    # points (the ±180° seam)
+    _, nxt, _, gap_next = _along_ring(ring, az)
+    ar = np.arange(ring.size)
+    i = np.concatenate((np.flatnonzero(nxt > ar), np.flatnonzero(nxt < ar)))
+    j = nxt[i]
     a, b = refl[i], refl[j]
-    gap = np.abs(az[j] - az[i])
-    gap = np.minimum(gap, 2 * math.pi - gap)
+    gap = gap_next[i]
     with np.errstate(invalid="ignore", divide="ignore"):
         measured = (a > 0) & (b > 0) & np.isfinite(a) & np.isfinite(b)
         contrast = np.where(measured, np.abs(a - b) / np.where(measured, a + b, 1.0), 0.0)
