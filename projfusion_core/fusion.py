@@ -212,13 +212,18 @@ def robust_se3_mean(Ts: np.ndarray, w: np.ndarray | None = None,
 # ---------------------------------------------------------------------------------------------
 
 def step_towards(A: np.ndarray, M: np.ndarray, max_rot_deg: float,
-                 max_trans_m: float) -> tuple[np.ndarray, bool]:
+                 max_trans_m: float, fraction: float = 0.0) -> tuple[np.ndarray, bool]:
     """Step from ``A`` along the SE(3) geodesic towards ``M``.
 
     Returns ``(exp(s·log(M·A⁻¹))·A, limited)`` with the largest ``s ≤ 1`` whose step
     ``ΔT = A'·A⁻¹`` stays within the rotation (degrees) and translation (metres) limits;
-    ``limited`` when ``s < 1``.
+    ``limited`` when ``s < 1``. With ``fraction`` > 0 each limit is at least that fraction of
+    the rotation / translation of ``M·A⁻¹`` (far targets are approached geometrically).
     """
+    if fraction > 0:
+        ang, tr = transform_distance(M, A)
+        max_rot_deg = max(max_rot_deg, fraction * math.degrees(ang))
+        max_trans_m = max(max_trans_m, fraction * float(tr))
     xi = se3_log_np(M @ _inv(A))
     max_r = math.radians(max_rot_deg)
     max_t = max_trans_m
@@ -522,10 +527,8 @@ class RefinementGate:
             return self._done(False, REASON_DEADBAND, est_cov, T)
         # once it moves, it follows the estimates until a step reaches one (hysteresis: a move
         # does not stop at the deadband's edge)
-        ang, tr = transform_distance(T, self._accepted)
-        new, limited = step_towards(
-            self._accepted, T, max(self.max_step_rot_deg, self.step_fraction * math.degrees(ang)),
-            max(self.max_step_trans_m, self.step_fraction * float(tr)))
+        new, limited = step_towards(self._accepted, T, self.max_step_rot_deg,
+                                    self.max_step_trans_m, self.step_fraction)
         if support is not None and not support(new, self._accepted):
             return FusionUpdate(self.accepted_T, False, REASON_VIEWS_DISAGREE,
                                 self._last_report(), 0, 1, T.copy(), 0)
