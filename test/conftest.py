@@ -24,7 +24,7 @@ def _worker_domain_range() -> None:
     ``PROJFUSION_DOMAIN_IDS`` (set by the user, or its default), which each worker gets a part
     of. Without xdist nothing changes.
     """
-    from ros2_projfusion.node_process import domain_id_range
+    from ros2_projfusion.node_process import DOMAIN_RANGE_ENV, domain_id_range
 
     worker = os.environ.get("PYTEST_XDIST_WORKER", "")
     count = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1") or 1)
@@ -34,7 +34,7 @@ def _worker_domain_range() -> None:
         if span < 1:
             raise RuntimeError(f"{count} test workers cannot share ROS domain ids {lo}-{hi}")
         k = int(worker[2:])
-        os.environ["PROJFUSION_DOMAIN_IDS"] = f"{lo + k * span}-{lo + (k + 1) * span - 1}"
+        os.environ[DOMAIN_RANGE_ENV] = f"{lo + k * span}-{lo + (k + 1) * span - 1}"
 
 
 _worker_domain_range()
