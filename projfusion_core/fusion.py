@@ -474,10 +474,15 @@ class RefinementGate:
     def __post_init__(self):
         if self.max_step_rot_deg <= 0 or self.max_step_trans_m <= 0 or self.deadband_sigma < 0:
             raise ValueError("RefinementGate: max steps must be > 0 and deadband_sigma >= 0")
-        if not 0.0 <= self.step_fraction <= 1.0:
-            raise ValueError(f"RefinementGate: step_fraction must be in [0, 1], got "
-                             f"{self.step_fraction}")
+        self.set_step_fraction(self.step_fraction)
         self.reset(self.T_initial)
+
+    def set_step_fraction(self, value: float) -> None:
+        """Set ``step_fraction`` (checked: in [0, 1])."""
+        value = float(value)
+        if not 0.0 <= value <= 1.0:
+            raise ValueError(f"RefinementGate: step_fraction must be in [0, 1], got {value}")
+        self.step_fraction = value
 
     def reset(self, T_initial: np.ndarray | None = None) -> None:
         self._accepted = None if T_initial is None else np.array(T_initial, dtype=np.float64)

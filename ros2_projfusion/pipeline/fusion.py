@@ -214,10 +214,7 @@ class RefinementGateAdapter(_FusionAdapter):
 
     @step_fraction.setter
     def step_fraction(self, value: float) -> None:
-        value = float(value)
-        if not 0.0 <= value <= 1.0:
-            raise ValueError(f"refine.step_fraction: expected 0..1, got {value}")
-        self.fusion.step_fraction = value
+        self.fusion.set_step_fraction(value)
 
     def update(self, estimate: np.ndarray, confidence: float, stamp_ns: int,
                covariance: np.ndarray | None = None,
