@@ -164,11 +164,20 @@
       # Nothing is accepted from a window of fewer views (>= 1): one view's edges do not fix
       # an extrinsic; the estimate still appears on ~/extrinsic_raw. Default: 3. (runtime)
       min_views: 3
-      # A window of fewer views refines the rotation only and keeps the current estimate's
-      # translation (>= 1; 1 = never). One view's edges trade translation for rotation, but on a
-      # drive the early translation moves helped the later windows (KITTI drive, 2 deg/10 cm:
-      # L2 90 % with 1, 87 % with 3). Default: 1. (runtime)
+      # A window of fewer views (a few-view window) refines the rotation only, with the LiDAR
+      # edges across the rings (cross_ring_weight), and keeps the current estimate's
+      # translation (>= 1; 1 = none, but with window_size 1 every window is one). One view's
+      # edges trade translation for rotation; on a drive the first views' translation moves
+      # help the later windows (KITTI drive, 2 deg/10 cm: L2 90 % with 1, 87 % with 3).
+      # Default: 1. (runtime)
       translation_min_views: 1
+      # Weight of the LiDAR depth edges across the rings (roofs, tops of walls: horizontal image
+      # edges, which pin the pitch) relative to those along the rings in a few-view window's
+      # search (>= 0; 0 = none). Frames added while a window can be a few-view one carry them.
+      # Single real frames (99 starts at 2 deg/10 cm): rotation error 0.88-0.93 -> 0.65-0.71
+      # deg. Full windows never use them (on the KITTI drive they moved the optimum 6.8 cm).
+      # Default: 0.3. (runtime)
+      cross_ring_weight: 0.3
       # LiDAR reflectance edges (road markings, signs; needs an intensity field) join each new
       # frame's depth edges with this fraction of their summed weight (>= 0; 0 = none). Single
       # frames (window_size 1): 0.25 cut the rotation error by 17-27 % (11 real frames, 99

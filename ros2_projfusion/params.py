@@ -251,11 +251,21 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "the estimate still appears on ~/extrinsic_raw.", runtime=True,
               bounds=(1, 1000)),
     ParamSpec("refine.translation_min_views", "refine_translation_min_views", 1, "views",
-              "A window of fewer views refines the rotation only and keeps the current "
-              "estimate's translation (>= 1; 1 = never): one view's edges trade translation "
-              "for rotation (33 single real frames: 3.87 -> 4.26 cm), yet on a drive those "
-              "early moves helped the later windows.", runtime=True,
+              "A window of fewer views (a few-view window) refines the rotation only, with "
+              "the LiDAR edges across the rings (refine.cross_ring_weight), and keeps the "
+              "current estimate's translation (>= 1; 1 = none, but a window_size of 1 always "
+              "is one): one view's edges trade translation for rotation (33 single real "
+              "frames: 3.87 -> 4.26 cm without), yet on a drive the first views' translation "
+              "moves help the later windows (3: L2 87 % against 90 %).", runtime=True,
               bounds=(1, 1000)),
+    ParamSpec("refine.cross_ring_weight", "refine_cross_ring_weight", 0.3, "",
+              "Weight of the LiDAR depth edges across the rings (roofs, tops of walls: "
+              "horizontal image edges, which pin the pitch) relative to those along the rings "
+              "in a few-view window's search (>= 0; 0 = none); frames added while a "
+              "window can be a few-view one carry them. Single real frames: rotation "
+              "error of 99 starts 0.88-0.93 -> 0.65-0.71 deg. Full windows never use them (on "
+              "the KITTI drive they moved the optimum 6.8 cm).", runtime=True,
+              bounds=(0.0, 10.0)),
     ParamSpec("refine.intensity_edges_weight", "refine_intensity_edges_weight", 0.0, "",
               "LiDAR reflectance edges (road markings, signs) join each new frame's depth edges "
               "with this fraction of their summed weight (0 = none; needs an intensity field). "
@@ -414,6 +424,7 @@ class PipelineParams:
     refine_step_fraction: float = 0.25
     refine_min_views: int = 3
     refine_translation_min_views: int = 1
+    refine_cross_ring_weight: float = 0.3
     refine_intensity_edges_weight: float = 0.0
     publish_tf: bool = False
     tf_child_frame: str = ""
@@ -555,6 +566,7 @@ class PipelineParams:
             prior_weight=self.refine_prior_weight, network=self.refine_network,
             detector_margin=self.refine_detector_margin,
             translation_min_views=self.refine_translation_min_views,
+            cross_ring_weight=self.refine_cross_ring_weight,
             intensity_edges_weight=self.refine_intensity_edges_weight)
 
     @property

@@ -383,6 +383,7 @@ def test_reflectance_edges_keep_a_single_real_view_nearer_its_reference(real_fra
 
     def single_view(weight):
         wc = WindowedCalibrator(None, RefineSettings(window_size=1, network="never",
+                                                     translation_min_views=1,
                                                      intensity_edges_weight=weight))
         est = wc.update(f.image, f.points, f.K, 0, f.T_gt)
         return errors(est.T_cl, f.T_gt)[0], wc.window.frames[0]
@@ -394,6 +395,72 @@ def test_reflectance_edges_keep_a_single_real_view_nearer_its_reference(real_fra
     np.testing.assert_array_equal(ev.edges.xyz[:len(ev_plain)], ev_plain.edges.xyz)
     with pytest.raises(ValueError, match="intensity_edges_weight"):
         RefineSettings(intensity_edges_weight=-0.1)
+
+
+def test_few_view_selection_adds_the_across_ring_edges_and_keeps_the_rest(drive):
+    """A frame built with ``cross_ring_weight`` keeps the levels' selections as they were (the
+    along-ring edges, the same points and weights) and has a few-view selection with its
+    across-ring edges at that weight; at 0 the few-view selection is the levels' own."""
+    _, frames = drive
+    f = frames[0]
+    plain = FrameEvidence(f.image, f.points, f.K, f.T_gt)
+    ev = FrameEvidence(f.image, f.points, f.K, f.T_gt, cross_ring_weight=0.3)
+    for level in range(len(ev.levels)):
+        i0, w0 = plain.selection(level)
+        i1, w1 = ev.selection(level)
+        np.testing.assert_array_equal(ev.edges.xyz[i1], plain.edges.xyz[i0])
+        np.testing.assert_array_equal(w1, w0)
+        assert plain.selection(level, cross_ring=True)[0] is i0
+        j, w = ev.selection(level, cross_ring=True)
+        across = ev.edges.kind[j] == 1
+        assert across.sum() > 0.1 * j.size and (~across).any()
+        np.testing.assert_allclose(w[across], 0.3 * ev.edges.weight[j[across]])
+        np.testing.assert_array_equal(w[~across], ev.edges.weight[j[~across]])
+    assert ev.nbytes > plain.nbytes
+    with pytest.raises(ValueError, match="cross_ring_weight"):
+        FrameEvidence(f.image, f.points, f.K, f.T_gt, cross_ring_weight=-1.0)
+
+
+def test_few_view_policy_of_the_settings():
+    """Below ``translation_min_views`` views (and always with ``window_size`` 1) the search
+    holds the translation and scores the across-ring edges; from there on neither; where no
+    window can be a few-view one, no frame carries the across-ring edges."""
+    st = RefineSettings()
+    assert st.translation_min_views == 1 and st.cross_ring_weight == 0.3
+    assert not st.few_views(1) and st.frame_cross_ring_weight == 0.0
+    assert not st.search(True, 1).hold_translation and not st.search(True, 1).cross_ring
+    for st in (RefineSettings(window_size=1), RefineSettings(translation_min_views=2)):
+        one, two = st.search(True, 1), st.search(True, 2)
+        assert one.hold_translation and one.cross_ring
+        assert not two.hold_translation and not two.cross_ring
+        assert not st.search(True, None).cross_ring
+        assert st.frame_cross_ring_weight == 0.3
+    with pytest.raises(ValueError, match="cross_ring_weight"):
+        RefineSettings(cross_ring_weight=-0.1)
+
+
+def test_across_ring_edges_pin_the_pitch_of_a_single_real_view(real_frames):
+    """KITTI object 000001 (road, hedges, a guard rail: few vertical depth edges), one view.
+
+    From its reference calibration the edges along the rings alone put the view's optimum
+    1.2° away (about the camera's x axis, the pitch), with or without the translation held;
+    the default few-view search (across-ring edges at 0.3, translation held) keeps it within
+    0.25°. From a 1° pitch error it ends within 0.2° of the reference, the translation exactly
+    the start's.
+    """
+    f = next(g for g in real_frames if g.frame_id == "kitti_object/000001")
+
+    def single_view(T0, **kw):
+        wc = WindowedCalibrator(None, RefineSettings(window_size=1, network="never", **kw))
+        return wc.update(f.image, f.points, f.K, 0, T0).T_cl
+
+    r, t = errors(single_view(f.T_gt), f.T_gt)
+    assert r < 0.4 and t < 1e-6, (r, t)
+    r_along, t_along = errors(single_view(f.T_gt, cross_ring_weight=0.0), f.T_gt)
+    assert r_along > 0.9 and t_along < 1e-6, (r_along, t_along)
+    T0 = perturb(f.T_gt, np.array([-0.0175, 0.005, 0.0, 0.03, -0.02, 0.03]))
+    (r0, t0), (r1, t1) = errors(T0, f.T_gt), errors(single_view(T0), f.T_gt)
+    assert r0 > 1.0 and r1 < 0.35 and abs(t1 - t0) < 1e-9, (r0, r1, t0, t1)
 
 
 def test_refinement_gate_deadband_rate_limit_and_floor():

@@ -128,15 +128,22 @@ class FrameEvidence:
         intensity_weight: LiDAR reflectance edges join the depth edges with this fraction of
             their summed weight (:func:`~projfusion_core.signal.depth_edges.view_edges`);
             0 = none.
+        cross_ring_weight: weight of the depth edges ACROSS the rings (kind 1: the horizontal
+            image edges of roofs, walls' tops, the bottoms of vehicles) relative to those along
+            them in this frame's few-view selection (:meth:`selection`), at every level; 0 =
+            none (the selection is the levels' own).
     """
 
     def __init__(self, image: np.ndarray, points: np.ndarray, K: np.ndarray, T_ref: np.ndarray,
                  *, stamp_ns: int = 0, levels: tuple[PyramidLevel, ...] = DEFAULT_LEVELS,
                  crop_margin_deg: float = 15.0, rings: np.ndarray | None = None,
                  lidar_kw: dict | None = None, edge_kw: dict | None = None,
-                 intensity_weight: float = 0.0) -> None:
+                 intensity_weight: float = 0.0, cross_ring_weight: float = 0.0) -> None:
         if not levels:
             raise ValueError("FrameEvidence: needs at least one pyramid level")
+        if not (cross_ring_weight >= 0):
+            raise ValueError(f"FrameEvidence: cross_ring_weight must be >= 0, got "
+                             f"{cross_ring_weight}")
         self.K = np.asarray(K, dtype=np.float64)
         self.stamp_ns = int(stamp_ns)
         self.levels = tuple(levels)
@@ -144,8 +151,10 @@ class FrameEvidence:
         gray = _gray(image)
         self.height, self.width = int(gray.shape[0]), int(gray.shape[1])
         kw = dict(REFINE_LIDAR_KW)
-        if any(lv.cross_weight > 0 for lv in self.levels):
-            kw.update(cross_ring=True, cross_weight=1.0)    # weighted per level below
+        if cross_ring_weight > 0 or any(lv.cross_weight > 0 for lv in self.levels):
+            # weighted per level and selection below; they follow the along-ring edges in the
+            # list, so the along-ring points of a level are the same with and without them
+            kw.update(cross_ring=True, cross_weight=1.0)
         kw.update(lidar_kw or {})
 
         def lidar_side():
@@ -178,14 +187,37 @@ class FrameEvidence:
         #: milliseconds: LiDAR edges (rings included), image edge maps (all levels, descriptor);
         #: they overlap on 2 threads
         self.timings = {"lidar_edges_ms": lidar_edges_ms, "edge_maps_ms": edge_maps_ms}
+        self.cross_ring_weight = float(cross_ring_weight)
         self.level_points: list[np.ndarray] = []   # per level: indices into the edges
         self.level_weights: list[np.ndarray] = []  # and their weights at that level
+        self.few_view_points: list[np.ndarray] = []   # the same with the across-ring edges
+        self.few_view_weights: list[np.ndarray] = []  # at ``cross_ring_weight``
         for lv in self.levels:
-            idx = np.flatnonzero((self.edges.kind == 0) | (lv.cross_weight > 0))
-            idx = self._subsample(idx, lv.max_points)
-            w = self.edges.weight[idx] * np.where(self.edges.kind[idx] == 1, lv.cross_weight, 1.0)
+            idx, w = self._select(lv.max_points, lv.cross_weight)
             self.level_points.append(idx)
             self.level_weights.append(w)
+            if self.cross_ring_weight > 0:
+                idx, w = self._select(lv.max_points, self.cross_ring_weight)
+            self.few_view_points.append(idx)
+            self.few_view_weights.append(w)
+
+    def _select(self, max_points: int, cross_weight: float) -> tuple[np.ndarray, np.ndarray]:
+        """Indices into the edges and their weights: along-ring edges, across-ring ones at
+        ``cross_weight`` (0 = none), ``max_points`` of them evenly strided (0 = all)."""
+        idx = np.flatnonzero((self.edges.kind == 0) | (cross_weight > 0))
+        idx = self._subsample(idx, max_points)
+        w = self.edges.weight[idx] * np.where(self.edges.kind[idx] == 1, cross_weight, 1.0)
+        return idx, w
+
+    def selection(self, level: int, cross_ring: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Return the edge indices scored at ``level`` and their weights.
+
+        ``cross_ring``: the few-view selection (the across-ring edges at ``cross_ring_weight``
+        too; the level's own selection when that is 0).
+        """
+        if cross_ring:
+            return self.few_view_points[level], self.few_view_weights[level]
+        return self.level_points[level], self.level_weights[level]
 
     @staticmethod
     def _subsample(idx: np.ndarray, n: int) -> np.ndarray:
@@ -209,7 +241,11 @@ class FrameEvidence:
         return int(sum(m.nbytes for m in self.maps) + self.edges.xyz.nbytes
                    + self.edges.weight.nbytes + self.edges.kind.nbytes + self.descriptor.nbytes
                    + sum(i.nbytes for i in self.level_points)
-                   + sum(w.nbytes for w in self.level_weights))
+                   + sum(w.nbytes for w in self.level_weights)
+                   + sum(i.nbytes for i, j in zip(self.few_view_points, self.level_points)
+                         if i is not j)
+                   + sum(w.nbytes for w, v in zip(self.few_view_weights, self.level_weights)
+                         if w is not v))
 
     def level_scale(self, level: int) -> tuple[float, float, int, int]:
         """Return ``(sx, sy, W_l, H_l)`` of ``level``.

@@ -78,12 +78,15 @@ class WindowObjective:
         frames: the window's :class:`FrameEvidence` (all of one image size).
         level: index into the frames' pyramid.
         T_base: 4×4 ``T_cl`` the perturbations apply to.
+        cross_ring: score each frame's few-view selection (its across-ring edges too, see
+            :meth:`FrameEvidence.selection`).
 
     The frames' edge points are moved into the camera frame by ``T_base`` once; a candidate
     costs one rotation, projection and bilinear look-up per point.
     """
 
-    def __init__(self, frames: Sequence[FrameEvidence], level: int, T_base: np.ndarray) -> None:
+    def __init__(self, frames: Sequence[FrameEvidence], level: int, T_base: np.ndarray,
+                 cross_ring: bool = False) -> None:
         frames = list(frames)
         if not frames:
             raise ValueError("WindowObjective: no frames")
@@ -98,9 +101,8 @@ class WindowObjective:
         R, t = self.T_base[:3, :3], self.T_base[:3, 3]
         pts, wts, rows, kk, owner = [], [], [], [], []
         for k, f in enumerate(frames):
-            idx = f.level_points[level]
+            idx, w = f.selection(level, cross_ring)
             e = f.edges
-            w = f.level_weights[level]
             total = float(w.sum())
             if total <= 0 or idx.size == 0:
                 continue

@@ -85,6 +85,9 @@ class SearchSettings:
             so the result keeps ``T_prior``'s translation. A left rotation leaves the norm of
             the translation error ``t(T·T_gt⁻¹)`` unchanged. For windows of too few views, whose
             edges fix the rotation but trade translation for it.
+        cross_ring: score the frames' few-view selection (their across-ring edges too, which
+            pin the pitch where a view's edges along the rings do not; see
+            :meth:`FrameEvidence.selection`).
     """
 
     level_steps: tuple[tuple[float, float, float, float], ...] = (
@@ -109,6 +112,7 @@ class SearchSettings:
     seed: int = 0
     first_level: int = 0
     hold_translation: bool = False
+    cross_ring: bool = False
 
     def __post_init__(self) -> None:
         for name in ("max_rot_deg", "max_trans_m", "prior_rot_deg", "prior_trans_m",
@@ -250,7 +254,7 @@ class _Problem:
     """Φ at one level for candidates given as perturbations of the level's base extrinsic."""
 
     def __init__(self, frames, level, T_base, T_start, T_prior, settings: SearchSettings):
-        self.obj = WindowObjective(frames, level, T_base)
+        self.obj = WindowObjective(frames, level, T_base, settings.cross_ring)
         self.T_base = T_base
         self.sigma = settings.prior_sigma
         self.w = settings.prior_weight
@@ -408,7 +412,7 @@ def refine_extrinsic(frames: Sequence[FrameEvidence], T_start: np.ndarray,
 
     # 3. curvature of the data term at the result (finest level)
     h = np.array([math.radians(st.curvature_rot_deg)] * 3 + [st.curvature_trans_m] * 3)
-    obj = WindowObjective(frames, fine, T_best)
+    obj = WindowObjective(frames, fine, T_best, st.cross_ring)
     vals = obj.values(hessian_stencil(h))
     H = _hessian_from(vals, h)
     evaluations += obj.evaluations
@@ -445,7 +449,7 @@ def refine_extrinsic(frames: Sequence[FrameEvidence], T_start: np.ndarray,
                       [st.min_std_trans_m] * 3 + [math.radians(st.min_std_rot_deg)] * 3)
     constrained = pinned < 0.5 * prior_std
 
-    obj_final = WindowObjective(frames, fine, T_final)
+    obj_final = WindowObjective(frames, fine, T_final, st.cross_ring)
     start_prior = relative_error(np.stack([T_start, T_prior]), T_final)
     f_final, f_start, f_prior = obj_final.values(np.concatenate([np.zeros((1, 6)), start_prior]))
     evaluations += obj_final.evaluations

@@ -104,8 +104,16 @@ class RefineSettings:
         view_std_rot_deg / view_std_trans_m: see :class:`SearchSettings` (each view's bias, of
             which ``1/√n`` stays in the window's covariance).
         level_steps: the pattern search's steps per pyramid level (see :class:`SearchSettings`).
-        translation_min_views: a window of fewer views searches the rotation only and keeps the
-            current estimate's translation (``SearchSettings.hold_translation``); 1 = never.
+        translation_min_views: a window of fewer views is a few-view window (1 = none; a
+            ``window_size`` of 1, single-shot use, always is one): its search covers the
+            rotation only and keeps the current estimate's translation
+            (``SearchSettings.hold_translation``), with the across-ring edges at
+            ``cross_ring_weight``. On a drive the first views' translation moves help the
+            later windows, so the default is none there.
+        cross_ring_weight: weight of the LiDAR depth edges across the rings relative to those
+            along them in a few-view window's search (one view's edges along the rings leave
+            the pitch loose); 0 = none. New frames get them when some window can be a few-view
+            one.
         intensity_edges_weight: LiDAR reflectance edges (road markings, signs) join each new
             frame's depth edges with this fraction of their summed weight; 0 = none (see
             :class:`FrameEvidence`).
@@ -128,6 +136,7 @@ class RefineSettings:
     view_std_trans_m: float = SearchSettings().view_std_trans_m
     level_steps: tuple = SearchSettings().level_steps
     translation_min_views: int = 1
+    cross_ring_weight: float = 0.3
     intensity_edges_weight: float = 0.0
 
     def __post_init__(self) -> None:
@@ -139,6 +148,9 @@ class RefineSettings:
         if self.network not in NETWORK_MODES:
             raise ValueError(f"refine.network: expected one of {NETWORK_MODES}, got "
                              f"{self.network!r}")
+        if not (self.cross_ring_weight >= 0):
+            raise ValueError(f"refine.cross_ring_weight: expected >= 0, got "
+                             f"{self.cross_ring_weight}")
         if not (self.intensity_edges_weight >= 0):
             raise ValueError(f"refine.intensity_edges_weight: expected >= 0, got "
                              f"{self.intensity_edges_weight}")
@@ -149,10 +161,11 @@ class RefineSettings:
     def search(self, global_stage: bool = True, views: int | None = None) -> SearchSettings:
         """Return the :class:`SearchSettings` of an update of a window of ``views`` views.
 
-        Of the global stage, or of the two finest levels; rotation only below
-        ``translation_min_views`` views (``views`` None: not).
+        Of the global stage, or of the two finest levels; for a few-view window
+        (:meth:`few_views`; ``views`` None: not) rotation only, with the across-ring edges.
         """
         base = SearchSettings()
+        few = self.few_views(views)
         steps = tuple(tuple(float(v) for v in lv) for lv in self.level_steps)
         first = 0 if global_stage else max(len(steps) - 2, 0)
         return SearchSettings(
@@ -163,7 +176,23 @@ class RefineSettings:
             keep=base.keep if global_stage else 1, min_information=self.min_information,
             information_scale=self.information_scale,
             view_std_rot_deg=self.view_std_rot_deg, view_std_trans_m=self.view_std_trans_m,
-            hold_translation=views is not None and views < self.translation_min_views)
+            hold_translation=few, cross_ring=few)
+
+    @property
+    def few_view_limit(self) -> int:
+        """A window of fewer views than this is a few-view window (``translation_min_views``;
+        at least 2 for ``window_size`` 1, whose one view is all it ever has)."""
+        return max(self.translation_min_views, 2) if self.window_size == 1 \
+            else self.translation_min_views
+
+    def few_views(self, views: int | None) -> bool:
+        """Tell whether a window of ``views`` views is a few-view window (None: no)."""
+        return views is not None and views < self.few_view_limit
+
+    @property
+    def frame_cross_ring_weight(self) -> float:
+        """The across-ring weight new frames are built with (0 when no window is few-view)."""
+        return self.cross_ring_weight if self.few_view_limit > 1 else 0.0
 
 
 @dataclass
@@ -317,13 +346,15 @@ class WindowedCalibrator:
         """One frame's evidence, cropped around ``T_ref``."""
         return FrameEvidence(image, points, K, T_ref, stamp_ns=stamp_ns, levels=self.levels,
                              crop_margin_deg=self.settings.crop_margin_deg,
-                             intensity_weight=self.settings.intensity_edges_weight)
+                             intensity_weight=self.settings.intensity_edges_weight,
+                             cross_ring_weight=self.settings.frame_cross_ring_weight)
 
     def _proposal_wins(self, frames: list, T_current: np.ndarray, T_net: np.ndarray) -> bool:
         """Tell whether the network's proposal ``T_net`` wins over ``T_current``.
 
         It does when it lies within twice the move bounds of ``T_current`` and scores higher than
-        it at every pyramid level of the window's objective.
+        it at every pyramid level of the objective the window's search maximises (a few-view
+        window's with the across-ring edges).
         """
         st = self.settings
         move = relative_error(T_net[None], T_current)[0]
@@ -332,7 +363,8 @@ class WindowedCalibrator:
             return False
         pair = relative_error(np.stack([T_current, T_net]), T_current)
         for level in range(len(frames[0].levels)):
-            v = WindowObjective(frames, level, T_current).values(pair)
+            v = WindowObjective(frames, level, T_current,
+                                st.few_views(len(frames))).values(pair)
             if not v[1] > v[0]:
                 return False
         return True

@@ -315,7 +315,7 @@ def view_edges(points: np.ndarray, T_ref: np.ndarray, K: np.ndarray, width: int,
 
     ``intensity_weight`` > 0 (and a cloud with a reflectance column): the
     :func:`intensity_edges` of the crop are appended, their summed weight that fraction of the
-    depth edges' (each weight ``intensity_weight`` where there are no depth edges).
+    depth edges' along the rings (each weight ``intensity_weight`` where there are none).
     """
     lidar_kw = dict(lidar_kw or {})
     P = np.asarray(points)[:, :3].astype(np.float64)
@@ -335,7 +335,8 @@ def view_edges(points: np.ndarray, T_ref: np.ndarray, K: np.ndarray, width: int,
     n = int(keep.sum())
     if n == 0:
         return edges
-    w = intensity_weight * (float(edges.weight.sum()) / n if len(edges) else 1.0)
+    along = edges.weight[edges.kind == 0]      # (across-ring edges, where asked for, not)
+    w = intensity_weight * (float(along.sum()) / n if along.size else 1.0)
     return LidarEdges(np.concatenate([edges.xyz, refl.xyz[keep]]),
                       np.concatenate([edges.weight, np.full(n, w)]),
                       np.concatenate([edges.kind, refl.kind[keep]]))
