@@ -405,7 +405,8 @@ def test_params_defaults_match_the_shipped_yaml():
         f"refine.{k}" for k in ("window_size", "diversity_threshold", "max_rot_deg", "max_trans_m",
                                 "prior_rot_deg", "prior_trans_m", "prior_weight", "network",
                                 "detector_margin", "deadband_sigma", "step_fraction", "min_views",
-                                "translation_min_views", "cross_ring_weight", "intensity_edges_weight")}
+                                "translation_min_views", "cross_ring_weight",
+                                "intensity_edges_weight")}
 
 
 def test_load_params_file_sections_and_nesting(tmp_path):

@@ -398,9 +398,12 @@ def test_reflectance_edges_keep_a_single_real_view_nearer_its_reference(real_fra
 
 
 def test_few_view_selection_adds_the_across_ring_edges_and_keeps_the_rest(drive):
-    """A frame built with ``cross_ring_weight`` keeps the levels' selections as they were (the
-    along-ring edges, the same points and weights) and has a few-view selection with its
-    across-ring edges at that weight; at 0 the few-view selection is the levels' own."""
+    """``cross_ring_weight``: the levels' selections stay, the few-view one adds the across-ring.
+
+    A frame built with it keeps the levels' selections as they were (the along-ring edges, the
+    same points and weights) and has a few-view selection with its across-ring edges at that
+    weight; at 0 the few-view selection is the levels' own.
+    """
     _, frames = drive
     f = frames[0]
     plain = FrameEvidence(f.image, f.points, f.K, f.T_gt)
@@ -422,9 +425,12 @@ def test_few_view_selection_adds_the_across_ring_edges_and_keeps_the_rest(drive)
 
 
 def test_few_view_policy_of_the_settings():
-    """Below ``translation_min_views`` views (and always with ``window_size`` 1) the search
-    holds the translation and scores the across-ring edges; from there on neither; where no
-    window can be a few-view one, no frame carries the across-ring edges."""
+    """Few-view windows hold the translation and score the across-ring edges.
+
+    Below ``translation_min_views`` views (and always with ``window_size`` 1) the search holds
+    the translation and scores the across-ring edges; from there on neither; where no window can
+    be a few-view one, no frame carries the across-ring edges.
+    """
     st = RefineSettings()
     assert st.translation_min_views == 1 and st.cross_ring_weight == 0.3
     assert not st.few_views(1) and st.frame_cross_ring_weight == 0.0

@@ -202,8 +202,11 @@ class FrameEvidence:
             self.few_view_weights.append(w)
 
     def _select(self, max_points: int, cross_weight: float) -> tuple[np.ndarray, np.ndarray]:
-        """Indices into the edges and their weights: along-ring edges, across-ring ones at
-        ``cross_weight`` (0 = none), ``max_points`` of them evenly strided (0 = all)."""
+        """Return indices into the edges and their weights.
+
+        The along-ring edges, the across-ring ones at ``cross_weight`` (0 = none), ``max_points``
+        of them evenly strided (0 = all).
+        """
         idx = np.flatnonzero((self.edges.kind == 0) | (cross_weight > 0))
         idx = self._subsample(idx, max_points)
         w = self.edges.weight[idx] * np.where(self.edges.kind[idx] == 1, cross_weight, 1.0)

@@ -180,8 +180,11 @@ class RefineSettings:
 
     @property
     def few_view_limit(self) -> int:
-        """A window of fewer views than this is a few-view window (``translation_min_views``;
-        at least 2 for ``window_size`` 1, whose one view is all it ever has)."""
+        """Return the view count below which a window is a few-view window.
+
+        ``translation_min_views``; at least 2 for ``window_size`` 1, whose one view is all it
+        ever has.
+        """
         return max(self.translation_min_views, 2) if self.window_size == 1 \
             else self.translation_min_views
 
