@@ -126,6 +126,10 @@ def test_refine_parameters_default_to_the_settings_defaults():
     from projfusion_core.refine.windowed import RefineSettings
     p, r = PipelineParams(), RefineSettings()
     assert p.refine_settings() == r
+    few = PipelineParams(refine_window_size=1, refine_cross_ring_weight=0.5).refine_settings()
+    assert few.cross_ring_weight == 0.5 and few.search(True, 1).cross_ring
+    with pytest.raises(ValueError, match="refine.cross_ring_weight"):
+        PipelineParams(refine_cross_ring_weight=-1.0)
     with pytest.raises(ValueError, match="refine.network"):
         PipelineParams(refine_network="sometimes")
     with pytest.raises(ValueError, match="refine.window_size"):
