@@ -198,7 +198,8 @@ def diagnostic_values(s: ChannelSnapshot) -> list[tuple[str, Any]]:
                    ("refine.last_gain", ref["gain"]),
                    ("refine.network_asked", ref["network_asked"]),
                    ("refine.network_taken", ref["network_taken"]),
-                   ("refine.looked_off", ref["looked_off"])]
+                   ("refine.looked_off", ref["looked_off"]),
+                   ("refine.rotation_only", ref["rotation_only"])]
     if last is not None and last.covariance is not None:
         d = np.sqrt(np.clip(np.diag(last.covariance), 0.0, None))
         values += [("extrinsic.std_xyz_m", _numbers(d[:3], ".4g")),

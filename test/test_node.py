@@ -154,6 +154,7 @@ def test_publishes_finite_extrinsic_and_confidence(harness):
     std = [float(v) for v in d["refine.std_xyz_m"].split()]
     assert len(std) == 3 and all(v >= 0.01 for v in std)     # at least the systematic 1 cm
     assert len(d["refine.constrained_xyz_rxyz"].split()) == 6
+    assert d["refine.rotation_only"] == "False"      # a 20-view window is not a few-view one
 
 
 def test_survives_malformed_messages_and_reports_them(harness):

@@ -243,7 +243,7 @@ def test_hold_translation_searches_the_rotation_only(drive):
     for i, fr in enumerate(frames[:3]):
         est = wc.update(fr.image, fr.points, fr.K, i * 100_000_000, T)
         moved = np.linalg.norm(relative_error(est.T_cl, T)[0, 3:])
-        assert (moved < 1e-12) == (i < 2), (i, moved)
+        assert (moved < 1e-12) == (i < 2) == est.features["rotation_only"], (i, moved)
         T = est.T_cl
     with pytest.raises(ValueError, match="translation_min_views"):
         RefineSettings(translation_min_views=0)

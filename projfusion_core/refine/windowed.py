@@ -452,6 +452,7 @@ class WindowedCalibrator:
             self._verified = True   # (a rotation-only update verified no translation)
         feats.update({"detector_margin": det["margin"], "looked_off": looked_off,
                       "network_taken": taken, "global_stage": global_stage,
+                      "rotation_only": search.hold_translation,
                       "gain": ref.gain, "constrained_directions": ref.constrained_directions})
         timings["window_update_ms"] = (time.perf_counter() - t1) * 1e3
         est = WindowEstimate(T_cl=ref.T_cl, T_start=T_start, T_current=T_current, T_network=T_net,

@@ -129,7 +129,8 @@ def refinement_summary(result: Any) -> dict:
     ``frames`` (window fill), ``outcome`` (what the window did with the frame), ``std_xyz_m``
     and ``std_rot_deg`` (3 each), ``constrained`` (6 bools, x y z rot_x rot_y rot_z), ``gain``
     (objective gain of the update), ``network_asked``, ``network_taken``, ``looked_off``,
-    ``global_stage``, ``evaluations``.
+    ``global_stage``, ``rotation_only`` (a few-view window: the translation was held),
+    ``evaluations``.
     """
     ref = result.refinement
     return {"frames": int(result.window["frames"]), "outcome": str(result.window["outcome"]),
@@ -140,4 +141,5 @@ def refinement_summary(result: Any) -> dict:
             "network_asked": result.T_network is not None,
             "network_taken": bool(result.network_taken), "looked_off": bool(result.looked_off),
             "global_stage": bool(result.features.get("global_stage", False)),
+            "rotation_only": bool(result.features.get("rotation_only", False)),
             "evaluations": int(ref.evaluations)}
