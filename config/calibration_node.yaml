@@ -168,21 +168,25 @@
       # edges across the rings (cross_ring_weight), and keeps the current estimate's
       # translation (>= 1; 1 = none, but with window_size 1 every window is one). One view's
       # edges trade translation for rotation; on a drive the first views' translation moves
-      # help the later windows (KITTI drive, 2 deg/10 cm: L2 90 % with 1, 87 % with 3).
+      # help the later windows (KITTI drive, 2 deg/10 cm, before the across-ring edges: L2 90 %
+      # with 1, 87 % with 3). With network auto the network is asked on every few-view update.
       # Default: 1. (runtime)
       translation_min_views: 1
       # Weight of the LiDAR depth edges across the rings (roofs, tops of walls: horizontal image
       # edges, which pin the pitch) relative to those along the rings in a few-view window's
-      # search (>= 0; 0 = none). Frames added while a window can be a few-view one carry them.
-      # Single real frames (99 starts at 2 deg/10 cm): rotation error 0.88-0.93 -> 0.65-0.71
-      # deg. Full windows never use them (on the KITTI drive they moved the optimum 6.8 cm).
+      # search (>= 0; 0 = none). Frames added while a window can be a few-view one carry them,
+      # at the weight of then. Single real frames (99 starts at 2 deg/10 cm): rotation error
+      # 0.88-0.93 -> 0.65-0.71 deg. Full windows never use them (on the KITTI drive they moved
+      # the optimum 6.8 cm).
       # Default: 0.3. (runtime)
       cross_ring_weight: 0.3
       # LiDAR reflectance edges (road markings, signs; needs an intensity field) join each new
-      # frame's depth edges with this fraction of their summed weight (>= 0; 0 = none). Single
-      # frames (window_size 1): 0.25 cut the rotation error by 17-27 % (11 real frames, 99
-      # starts at 2 deg/10 cm); on a 20-view drive the estimate ended 8.0 cm off instead of
-      # 2.7 cm, so keep 0 for windows. Default: 0.0. (runtime)
+      # frame's depth edges with this fraction of the along-ring depth edges' summed weight
+      # (>= 0; 0 = none). Single frames (window_size 1): 0.25 cut the rotation error by 17-27 %
+      # (11 real frames, 99 starts at 2 deg/10 cm) before the across-ring edges, and did not
+      # help beside them (rotation reduced in 70/70/61 % of the starts against 76/76/64 %); on a
+      # 20-view drive the estimate ended 8.0 cm off instead of 2.7 cm, so keep 0.
+      # Default: 0.0. (runtime)
       intensity_edges_weight: 0.0
 
     # --- temporal fusion (with refine.enabled: false) -----------------------------------------

@@ -256,22 +256,26 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "current estimate's translation (>= 1; 1 = none, but a window_size of 1 always "
               "is one): one view's edges trade translation for rotation (33 single real "
               "frames: 3.87 -> 4.26 cm without), yet on a drive the first views' translation "
-              "moves help the later windows (3: L2 87 % against 90 %).", runtime=True,
+              "moves help the later windows (3, before the across-ring edges: L2 87 % against "
+              "90 %). With refine.network auto the network is asked on every few-view "
+              "update.", runtime=True,
               bounds=(1, 1000)),
     ParamSpec("refine.cross_ring_weight", "refine_cross_ring_weight", 0.3, "",
               "Weight of the LiDAR depth edges across the rings (roofs, tops of walls: "
               "horizontal image edges, which pin the pitch) relative to those along the rings "
               "in a few-view window's search (>= 0; 0 = none); frames added while a "
-              "window can be a few-view one carry them. Single real frames: rotation "
-              "error of 99 starts 0.88-0.93 -> 0.65-0.71 deg. Full windows never use them (on "
-              "the KITTI drive they moved the optimum 6.8 cm).", runtime=True,
+              "window can be a few-view one carry them at the weight of then. Single real "
+              "frames: rotation error of 99 starts 0.88-0.93 -> 0.65-0.71 deg. Full windows "
+              "never use them (on the KITTI drive they moved the optimum 6.8 cm).",
+              runtime=True,
               bounds=(0.0, 10.0)),
     ParamSpec("refine.intensity_edges_weight", "refine_intensity_edges_weight", 0.0, "",
               "LiDAR reflectance edges (road markings, signs) join each new frame's depth edges "
-              "with this fraction of their summed weight (0 = none; needs an intensity field). "
-              "For single frames: 0.25 cut the rotation error of 99 single-frame starts by "
-              "17-27 %; on a 20-view drive the estimate ended 8.0 cm off instead of 2.7, so "
-              "keep 0 for windows.", runtime=True,
+              "with this fraction of the along-ring depth edges' summed weight (0 = none; needs "
+              "an intensity field). Single frames: 0.25 cut the rotation error of 99 starts by "
+              "17-27 % before the across-ring edges, and did not help beside them (rotation "
+              "reduced in 70/70/61 % of the starts against 76/76/64 %); on a 20-view drive the "
+              "estimate ended 8.0 cm off instead of 2.7, so keep 0.", runtime=True,
               bounds=(0.0, 10.0)),
     ParamSpec("publish_tf", "publish_tf", False, "",
               "Also broadcast the accepted extrinsic on /tf_static (needs tf2_ros), from the "

@@ -179,6 +179,20 @@ def test_runtime_refinement_settings_apply(drive):
         pipe.fusion.step_fraction = 1.5
     est = pipe.process(PipelineFrame.from_frame(frames[4], stamp_ns=5 * S))
     assert est.refinement["frames"] == 2 and est.refinement["outcome"] == "evicted_oldest"
+    assert not est.refinement["rotation_only"]
+    # single-shot: every update is a few-view one, the translation held (frames added from
+    # now on carry the across-ring edges)
+    pipe.configure_refinement(replace(pipe.refiner.settings, window_size=1))
+    est = pipe.process(PipelineFrame.from_frame(frames[5], stamp_ns=6 * S))
+    assert est.refinement["frames"] == 1 and est.refinement["rotation_only"]
+    assert pipe.refiner.window.frames[0].cross_ring_weight == 0.3
+
+    def centre(T):               # the camera centre in the LiDAR frame, −Rᵀt
+        return -T[:3, :3].T @ T[:3, 3]
+
+    # a rotation about the camera centre: it stays where the update started
+    np.testing.assert_allclose(centre(est.T_raw), centre(est.T_init), atol=1e-9)
+    assert not np.allclose(est.T_raw[:3, :3], est.T_init[:3, :3])      # it did rotate
     with pytest.raises(ValueError, match="level_steps"):
         pipe.configure_refinement(replace(pipe.refiner.settings,
                                           level_steps=((1, 0.1, 0.5, 0.05),)))

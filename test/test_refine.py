@@ -372,20 +372,20 @@ def test_the_refinement_from_the_reference_stays_on_the_real_drive():
 def test_reflectance_edges_keep_a_single_real_view_nearer_its_reference(real_frames):
     """``intensity_edges_weight``: a single real view refined from its reference moves less.
 
-    OpenCalib auto_calib_1 (strong lane markings) with its reference calibration, one view
-    (window 1, rotation and translation refined): with the depth edges alone the view's optimum
-    lies 1.7° from the reference (about the optical axis); with the reflectance edges at a
-    quarter of the depth edges' weight 0.74°. The new edges are in the frame's evidence, after
-    the unchanged depth edges.
+    OpenCalib auto_calib_1 (strong lane markings) with its reference calibration, one view in a
+    window of two (not a few-view window: rotation and translation refined, the depth edges
+    along the rings): with those alone the view's optimum lies 1.7° from the reference (about
+    the optical axis); with the reflectance edges at a quarter of their weight 0.74°. The new
+    edges are in the frame's evidence, after the unchanged depth edges.
     """
     from projfusion_core.data.preprocessing import undistort_frame
     f = undistort_frame(next(g for g in real_frames if g.frame_id == "opencalib/auto_calib_1"))
 
     def single_view(weight):
-        wc = WindowedCalibrator(None, RefineSettings(window_size=1, network="never",
-                                                     translation_min_views=1,
+        wc = WindowedCalibrator(None, RefineSettings(window_size=2, network="never",
                                                      intensity_edges_weight=weight))
         est = wc.update(f.image, f.points, f.K, 0, f.T_gt)
+        assert not est.features["rotation_only"]
         return errors(est.T_cl, f.T_gt)[0], wc.window.frames[0]
 
     r_plain, ev_plain = single_view(0.0)
@@ -406,20 +406,31 @@ def test_few_view_selection_adds_the_across_ring_edges_and_keeps_the_rest(drive)
     """
     _, frames = drive
     f = frames[0]
-    plain = FrameEvidence(f.image, f.points, f.K, f.T_gt)
-    ev = FrameEvidence(f.image, f.points, f.K, f.T_gt, cross_ring_weight=0.3)
-    for level in range(len(ev.levels)):
-        i0, w0 = plain.selection(level)
-        i1, w1 = ev.selection(level)
-        np.testing.assert_array_equal(ev.edges.xyz[i1], plain.edges.xyz[i0])
-        np.testing.assert_array_equal(w1, w0)
-        assert plain.selection(level, cross_ring=True)[0] is i0
-        j, w = ev.selection(level, cross_ring=True)
-        across = ev.edges.kind[j] == 1
-        assert across.sum() > 0.1 * j.size and (~across).any()
-        np.testing.assert_allclose(w[across], 0.3 * ev.edges.weight[j[across]])
-        np.testing.assert_array_equal(w[~across], ev.edges.weight[j[~across]])
-    assert ev.nbytes > plain.nbytes
+    for refl in (0.0, 0.25):         # (reflectance edges come after the across-ring ones)
+        plain = FrameEvidence(f.image, f.points, f.K, f.T_gt, intensity_weight=refl)
+        ev = FrameEvidence(f.image, f.points, f.K, f.T_gt, intensity_weight=refl,
+                           cross_ring_weight=0.3)
+        assert (ev.edges.kind == 1).sum() > 100 and not (plain.edges.kind == 1).any()
+        for level in range(len(ev.levels)):
+            i0, w0 = plain.selection(level)
+            i1, w1 = ev.selection(level)
+            np.testing.assert_array_equal(ev.edges.xyz[i1], plain.edges.xyz[i0])
+            np.testing.assert_array_equal(w1, w0)
+            assert plain.selection(level, cross_ring=True)[0] is i0
+            j, w = ev.selection(level, cross_ring=True)
+            across = ev.edges.kind[j] == 1
+            assert across.sum() > 0.1 * j.size and (~across).any()
+            np.testing.assert_allclose(w[across], 0.3 * ev.edges.weight[j[across]])
+            np.testing.assert_array_equal(w[~across], ev.edges.weight[j[~across]])
+    # every distinct array the frame holds, once
+    for e in (plain, ev):
+        held = {id(a): a for a in [*e.maps, e.edges.xyz, e.edges.weight, e.edges.kind,
+                                   e.descriptor, *e.level_points, *e.level_weights,
+                                   *e.few_view_points, *e.few_view_weights]}
+        assert e.nbytes == sum(a.nbytes for a in held.values())
+    # the detector and the confidence features score the edges along the rings only
+    a, b = window_optimality([plain], f.T_gt), window_optimality([ev], f.T_gt)
+    assert a == b
     with pytest.raises(ValueError, match="cross_ring_weight"):
         FrameEvidence(f.image, f.points, f.K, f.T_gt, cross_ring_weight=-1.0)
 
@@ -449,24 +460,40 @@ def test_across_ring_edges_pin_the_pitch_of_a_single_real_view(real_frames):
     """KITTI object 000001 (road, hedges, a guard rail: few vertical depth edges), one view.
 
     From its reference calibration the edges along the rings alone put the view's optimum
-    1.2° away (about the camera's x axis, the pitch), with or without the translation held;
-    the default few-view search (across-ring edges at 0.3, translation held) keeps it within
-    0.25°. From a 1° pitch error it ends within 0.2° of the reference, the translation exactly
-    the start's.
+    ~1.2° away (about the camera's x axis, the pitch), 6-DoF (measured 1.17°, a view in a
+    window of two) or with the translation held (1.24°); the default few-view search
+    (across-ring edges at 0.3, translation held) keeps it within 0.4° (0.24°). From a 1° pitch
+    error it ends within 0.35° (0.20°), the translation exactly the start's. The network's
+    proposal is judged on the same objective: one at the along-ring optimum is taken by a
+    window without the across-ring edges and refused by the default one.
     """
     f = next(g for g in real_frames if g.frame_id == "kitti_object/000001")
 
-    def single_view(T0, **kw):
-        wc = WindowedCalibrator(None, RefineSettings(window_size=1, network="never", **kw))
-        return wc.update(f.image, f.points, f.K, 0, T0).T_cl
+    def single_view(T0, network=None, window_size=1, **kw):
+        wc = WindowedCalibrator(network, RefineSettings(
+            window_size=window_size, network="never" if network is None else "always", **kw))
+        return wc.update(f.image, f.points, f.K, 0, T0)
 
-    r, t = errors(single_view(f.T_gt), f.T_gt)
-    assert r < 0.4 and t < 1e-6, (r, t)
-    r_along, t_along = errors(single_view(f.T_gt, cross_ring_weight=0.0), f.T_gt)
+    est = single_view(f.T_gt)
+    r, t = errors(est.T_cl, f.T_gt)
+    assert r < 0.4 and t < 1e-6 and est.features["rotation_only"], (r, t)
+    along = single_view(f.T_gt, cross_ring_weight=0.0)
+    r_along, t_along = errors(along.T_cl, f.T_gt)
     assert r_along > 0.9 and t_along < 1e-6, (r_along, t_along)
+    r_6dof, _ = errors(single_view(f.T_gt, window_size=2).T_cl, f.T_gt)
+    assert r_6dof > 0.9, r_6dof
     T0 = perturb(f.T_gt, np.array([-0.0175, 0.005, 0.0, 0.03, -0.02, 0.03]))
-    (r0, t0), (r1, t1) = errors(T0, f.T_gt), errors(single_view(T0), f.T_gt)
+    (r0, t0), (r1, t1) = errors(T0, f.T_gt), errors(single_view(T0).T_cl, f.T_gt)
     assert r0 > 1.0 and r1 < 0.35 and abs(t1 - t0) < 1e-9, (r0, r1, t0, t1)
+
+    class Proposes:             # a network that answers the along-ring optimum
+
+        def calibrate(self, image, points, K, T_init, steps=3):
+            return along.T_cl
+
+    assert single_view(f.T_gt, Proposes(), cross_ring_weight=0.0).network_taken
+    est = single_view(f.T_gt, Proposes())
+    assert not est.network_taken and errors(est.T_cl, f.T_gt)[0] < 0.4
 
 
 def test_refinement_gate_deadband_rate_limit_and_floor():

@@ -126,8 +126,8 @@ class FrameEvidence:
             the foreground point (:data:`REFINE_LIDAR_KW`).
         edge_kw: overrides for ``image_edge_map``.
         intensity_weight: LiDAR reflectance edges join the depth edges with this fraction of
-            their summed weight (:func:`~projfusion_core.signal.depth_edges.view_edges`);
-            0 = none.
+            the along-ring depth edges' summed weight
+            (:func:`~projfusion_core.signal.depth_edges.view_edges`); 0 = none.
         cross_ring_weight: weight of the depth edges ACROSS the rings (kind 1: the horizontal
             image edges of roofs, walls' tops, the bottoms of vehicles) relative to those along
             them in this frame's few-view selection (:meth:`selection`), at every level; 0 =
@@ -152,8 +152,10 @@ class FrameEvidence:
         self.height, self.width = int(gray.shape[0]), int(gray.shape[1])
         kw = dict(REFINE_LIDAR_KW)
         if cross_ring_weight > 0 or any(lv.cross_weight > 0 for lv in self.levels):
-            # weighted per level and selection below; they follow the along-ring edges in the
-            # list, so the along-ring points of a level are the same with and without them
+            # weighted per level and selection below; a level's own points and weights are the
+            # same with and without them (the indices may differ: the across-ring edges sit
+            # between the depth edges along the rings and any reflectance edges, whose order
+            # among themselves is kept)
             kw.update(cross_ring=True, cross_weight=1.0)
         kw.update(lidar_kw or {})
 
@@ -235,8 +237,12 @@ class FrameEvidence:
 
     @property
     def has_evidence(self) -> bool:
-        """There are LiDAR edges near the view and image edges at the finest level."""
-        return len(self.edges) > 0 and bool(self.maps[-1].any())
+        """Tell whether the frame can be scored: edges and image edges at the finest level.
+
+        LiDAR edges near the view that every window scores (the finest level's own selection)
+        and image edges in the finest level's map.
+        """
+        return self.level_points[-1].size > 0 and bool(self.maps[-1].any())
 
     @property
     def nbytes(self) -> int:

@@ -109,14 +109,15 @@ class RefineSettings:
             rotation only and keeps the current estimate's translation
             (``SearchSettings.hold_translation``), with the across-ring edges at
             ``cross_ring_weight``. On a drive the first views' translation moves help the
-            later windows, so the default is none there.
+            later windows, so the default is none there. A rotation-only update verifies no
+            translation: with ``network`` "auto" the network is asked again on the next one.
         cross_ring_weight: weight of the LiDAR depth edges across the rings relative to those
             along them in a few-view window's search (one view's edges along the rings leave
-            the pitch loose); 0 = none. New frames get them when some window can be a few-view
-            one.
+            the pitch loose); 0 = none. New frames get them, at this weight, when some window
+            can be a few-view one; a frame keeps the weight it was added with.
         intensity_edges_weight: LiDAR reflectance edges (road markings, signs) join each new
-            frame's depth edges with this fraction of their summed weight; 0 = none (see
-            :class:`FrameEvidence`).
+            frame's depth edges with this fraction of the along-ring depth edges' summed
+            weight; 0 = none (see :class:`FrameEvidence`).
     """
 
     window_size: int = 20
