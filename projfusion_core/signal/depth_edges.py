@@ -73,11 +73,20 @@ def _label_rings(P: np.ndarray, ok: np.ndarray) -> np.ndarray:
     return rings
 
 
-def ring_labels(points: np.ndarray, min_range_m: float = 1.0) -> np.ndarray:
-    """Ring index (N,) of each point of a cloud (−1: not finite or nearer than ``min_range_m``)."""
+def _usable(points: np.ndarray, min_range_m: float):
+    """Return ``(xyz (N, 3) float64, range (N,), usable (N,) bool)`` of a cloud.
+
+    Usable: finite and at least ``min_range_m`` away (a non-finite point's range is 0).
+    """
     P = np.asarray(points)[:, :3].astype(np.float64)
     ok = np.isfinite(P).all(axis=1)
-    ok &= np.linalg.norm(np.where(ok[:, None], P, 0.0), axis=1) >= min_range_m
+    r = np.linalg.norm(np.where(ok[:, None], P, 0.0), axis=1)
+    return P, r, ok & (r >= min_range_m)
+
+
+def ring_labels(points: np.ndarray, min_range_m: float = 1.0) -> np.ndarray:
+    """Ring index (N,) of each point of a cloud (−1: not finite or nearer than ``min_range_m``)."""
+    P, _, ok = _usable(points, min_range_m)
     return _label_rings(P, ok)
 
 
@@ -88,10 +97,7 @@ def _ring_scan(points: np.ndarray, rings: np.ndarray | None, min_range_m: float,
     Finite points at least ``min_range_m`` away (and in ``within``), sorted by ring (ranked by
     median elevation over the whole cloud) and azimuth; None when fewer than three remain.
     """
-    P = np.asarray(points)[:, :3].astype(np.float64)
-    ok = np.isfinite(P).all(axis=1)
-    r_all = np.linalg.norm(np.where(ok[:, None], P, 0.0), axis=1)
-    ok &= r_all >= min_range_m
+    P, r_all, ok = _usable(points, min_range_m)
     rings = _label_rings(P, ok) if rings is None else np.asarray(rings, dtype=np.int64)
     idx = np.flatnonzero(ok)
     if idx.size < 3:
