@@ -1,0 +1,112 @@
+#!/usr/bin/env python3
+r"""How often a single view's rotation error CAN be reduced: the bound set by each view's optimum.
+
+A start is reduced by an estimate that lands exactly on its view's own optimum when the start's
+rotation error is larger than that optimum's. The optimum of each view is the refined estimate
+of a run started at the reference (``--perturb 0 0``, translation exact); the starts are the rows
+of perturbed runs. Both are ``projfusion-eval --keep-rows`` JSON files of the same frames:
+
+    projfusion-eval --dataset real --root ../shared/data/real --window 1 --starts 1 \
+        --perturb 0 0 --seed 1 --keep-rows --json ref.json
+    for s in $(seq 240 249); do projfusion-eval --dataset real --root ../shared/data/real \
+        --window 1 --starts 3 --perturb 2 0.1 --seed $s --keep-rows --json run_$s.json; done
+    python scripts/single_view_bound.py --reference ref.json run_*.json
+
+Prints, per view and per band of start error, the fraction of starts whose rotation error the
+runs reduced beside the fraction the view's optimum would reduce (errors: ``rot_rmse_deg``).
+Not a strict bound: a perturbed start holds a perturbed translation too, which moves a
+rotation-only optimum, and an estimate that stops short of a view's optimum can do better where
+that optimum is far from the reference (below: KITTI 000002, OpenCalib auto_calib_1).
+
+Measured (the commands above, the defaults of the few-view search, 11 frames × 3 starts × 10
+seeds = 330 starts at 2°/10 cm): reduced 63.3 %, bound 73.3 %; starts below 0.3° (20 % of
+them) 16.9 % / 23.1 %, from 1° up 89.1 % / 95.6 %. The views' optima lie 0.02–0.62° from their
+references (OpenCalib auto_calib_1 1.70°).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+import sys
+
+import numpy as np
+
+BANDS_DEG = (0.0, 0.3, 0.6, 1.0, float("inf"))
+
+
+def _rows(path: Path) -> list[dict]:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise SystemExit(f"{path}: not a readable JSON file ({e})")
+    rows = data.get("rows") if isinstance(data, dict) else None
+    if not rows:
+        raise SystemExit(f"{path}: no 'rows' (run projfusion-eval with --keep-rows)")
+    return rows
+
+
+def view_optima(reference_rows: list[dict]) -> dict[str, float]:
+    """Return each view's single-view optimum: its refined rotation error from the reference."""
+    optima: dict[str, float] = {}
+    for r in reference_rows:
+        if r["initial"]["rot"] > 1e-3 or r["initial"]["trans"] > 1e-3:   # ° and cm
+            raise SystemExit(f"{r['drive']}: the reference run must start at the reference "
+                             f"(--perturb 0 0), its start is {r['initial']['rot']:.3f}° / "
+                             f"{r['initial']['trans']:.3f} cm off")
+        optima[r["drive"]] = float(r["refined"]["rot"])
+    return optima
+
+
+def bound(optima: dict[str, float], rows: list[dict]) -> dict:
+    """Return the fractions reduced (``now``) and reducible (``bound``) per view and per band."""
+    drive = np.array([r["drive"] for r in rows])
+    missing = sorted(set(drive) - set(optima))
+    if missing:
+        raise SystemExit(f"the reference run has no view {missing[0]} (of {len(missing)} missing)")
+    start = np.array([r["initial"]["rot"] for r in rows])
+    now = np.array([r["refined"]["rot"] for r in rows]) < start
+    reducible = start > np.array([optima[d] for d in drive])
+
+    def stats(mask: np.ndarray) -> dict:
+        n = int(mask.sum())
+        return {"starts": n, "now": float(now[mask].mean()) if n else None,
+                "bound": float(reducible[mask].mean()) if n else None}
+
+    views = {d: dict(stats(drive == d), optimum_deg=optima[d]) for d in sorted(set(drive))}
+    bands = {f"[{lo:g}°, {hi:g}°)": stats((start >= lo) & (start < hi))
+             for lo, hi in zip(BANDS_DEG[:-1], BANDS_DEG[1:])}
+    return {"all": stats(np.ones(len(rows), bool)), "views": views, "bands": bands}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--reference", type=Path, required=True,
+                   help="projfusion-eval --keep-rows JSON of a run from the reference")
+    p.add_argument("runs", type=Path, nargs="+", help="JSON files of perturbed runs")
+    p.add_argument("--json", type=Path, help="write the figures to this file")
+    args = p.parse_args(argv)
+    optima = view_optima(_rows(args.reference))
+    result = bound(optima, [r for f in args.runs for r in _rows(f)])
+
+    def line(name: str, s: dict, extra: str = "") -> str:
+        if not s["starts"]:
+            return f"{name:34s} {0:5d}"
+        return (f"{name:34s} {s['starts']:5d}  {100 * s['now']:5.1f} %  "
+                f"{100 * s['bound']:5.1f} %{extra}")
+
+    print(f"{'view / start error band':34s} {'starts':>5s}  {'reduced':>7s}  {'bound':>7s}")
+    for d, s in result["views"].items():
+        parts = d.split("/")
+        name = d if len(d) <= 34 else f"{parts[0]}/…/{parts[-1]}"
+        print(line(name, s, f"   optimum {s['optimum_deg']:.2f}°"))
+    for b, s in result["bands"].items():
+        print(line(b, s))
+    print(line("all", result["all"]))
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
