@@ -261,16 +261,23 @@ def format_window_table(result: dict, title: str = "") -> str:
     return "\n".join(lines)
 
 
+#: RefineSettings fields that ``projfusion-eval`` sets from options of their own
+_OWN_OPTIONS = {"window_size": "--window", "network": "--refine-network"}
+
+
 def _settings_overrides(pairs: list[str]) -> dict:
     """``["prior_weight=0.1", ...]`` → ``{"prior_weight": 0.1}`` for ``RefineSettings``."""
     import dataclasses
     import json
 
     from .refine.windowed import RefineSettings
-    fields = {f.name for f in dataclasses.fields(RefineSettings)}
+    fields = {f.name for f in dataclasses.fields(RefineSettings)} - set(_OWN_OPTIONS)
     out = {}
     for item in pairs:
         key, sep, value = item.partition("=")
+        if key in _OWN_OPTIONS:
+            raise ValueError(f"--refine-set {item!r}: {key} has its own option, "
+                             f"{_OWN_OPTIONS[key]}")
         if not sep or key not in fields:
             raise ValueError(f"--refine-set {item!r}: expected KEY=VALUE with KEY one of "
                              f"{', '.join(sorted(fields))}")

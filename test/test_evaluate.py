@@ -195,3 +195,23 @@ def test_prefetched_makes_items_ahead_in_another_process_in_order():
     assert [v for v, _ in ahead] == [k * k for k in keys]
     pids = {pid for _, pid in ahead}
     assert len(pids) == 1 and os.getpid() not in pids
+
+
+def test_refine_set_reaches_the_settings_and_refuses_what_it_cannot_set(capsys):
+    """``--refine-set KEY=VALUE``: JSON values typed, unknown keys and keys with options named."""
+    from projfusion_core.evaluate import main
+    from projfusion_core.evaluate_window import _settings_overrides
+    got = _settings_overrides(["prior_weight=0.1", "starts=4", "level_steps=[[1, 2], [3]]",
+                               "cross_ring_weight=0"])
+    assert got == {"prior_weight": 0.1, "starts": 4, "level_steps": [[1, 2], [3]],
+                   "cross_ring_weight": 0}
+    assert isinstance(got["starts"], int)
+    base = ["--dataset", "synthetic", "--seed", "9", "--drives", "1", "--window", "2",
+            "--refine-network", "never", "--render-workers", "0", "--quiet"]
+    for item, says in (("network=never", "network has its own option, --refine-network"),
+                       ("window_size=3", "window_size has its own option, --window"),
+                       ("bogus=1", "expected KEY=VALUE with KEY one of"),
+                       ("prior_weight", "expected KEY=VALUE")):
+        assert main(base + ["--refine-set", item]) == 2
+        err = capsys.readouterr().err
+        assert says in err and item in err, err
