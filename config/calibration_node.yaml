@@ -188,6 +188,13 @@
       # 20-view drive the estimate ended 8.0 cm off instead of 2.7 cm, so keep 0.
       # Default: 0.0. (runtime)
       intensity_edges_weight: 0.0
+      # A global refinement also searches from 12 fine starts (+-0.3 deg, +-3 cm along each
+      # axis) that skip the coarsest pyramid level, whose wide fall-off can hold the estimate
+      # in a basin the full-resolution objective scores lower. KITTI drive (30 starts at
+      # 2 deg/10 cm): refined L2 90 -> 100 %, translation 3.4 -> 2.7 cm; about 3.5x the cost
+      # of a global update (a 20-view one 0.67 -> 2.3 s on a 2-core host, above a live node's
+      # 2 s), so for replay and offline use. Default: false. (runtime)
+      fine_starts: false
 
     # --- temporal fusion (with refine.enabled: false) -----------------------------------------
     # The accepted extrinsic starts at initial_extrinsic and follows the robust SE(3) mean of

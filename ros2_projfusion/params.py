@@ -277,6 +277,13 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "reduced in 70/70/61 % of the starts against 76/76/64 %); on a 20-view drive the "
               "estimate ended 8.0 cm off instead of 2.7, so keep 0.", runtime=True,
               bounds=(0.0, 10.0)),
+    ParamSpec("refine.fine_starts", "refine_fine_starts", False, "",
+              "A global refinement also searches from 12 fine starts (+-0.3 deg, +-3 cm along "
+              "each axis) that skip the coarsest pyramid level, whose wide fall-off can hold "
+              "the estimate in a basin the full-resolution objective scores lower. KITTI drive "
+              "(30 starts at 2 deg/10 cm): refined L2 90 -> 100 %, translation 3.4 -> 2.7 cm; "
+              "about 3.5x the cost of a global update (a 20-view one 0.67 -> 2.3 s on a 2-core "
+              "host, above the 2 s of a live node), so for replay and offline use.", runtime=True),
     ParamSpec("publish_tf", "publish_tf", False, "",
               "Also broadcast the accepted extrinsic on /tf_static (needs tf2_ros), from the "
               "camera optical frame to tf_child_frame: a frame of its own, so that a LiDAR "
@@ -430,6 +437,7 @@ class PipelineParams:
     refine_translation_min_views: int = 1
     refine_cross_ring_weight: float = 0.3
     refine_intensity_edges_weight: float = 0.0
+    refine_fine_starts: bool = False
     publish_tf: bool = False
     tf_child_frame: str = ""
     publish_overlay: bool = False
@@ -571,7 +579,8 @@ class PipelineParams:
             detector_margin=self.refine_detector_margin,
             translation_min_views=self.refine_translation_min_views,
             cross_ring_weight=self.refine_cross_ring_weight,
-            intensity_edges_weight=self.refine_intensity_edges_weight)
+            intensity_edges_weight=self.refine_intensity_edges_weight,
+            fine_starts=self.refine_fine_starts)
 
     @property
     def image_topic_resolved(self) -> str:

@@ -406,7 +406,7 @@ def test_params_defaults_match_the_shipped_yaml():
                                 "prior_rot_deg", "prior_trans_m", "prior_weight", "network",
                                 "detector_margin", "deadband_sigma", "step_fraction", "min_views",
                                 "translation_min_views", "cross_ring_weight",
-                                "intensity_edges_weight")}
+                                "intensity_edges_weight", "fine_starts")}
 
 
 def test_load_params_file_sections_and_nesting(tmp_path):

@@ -130,6 +130,11 @@ def test_refine_parameters_default_to_the_settings_defaults():
     assert few.cross_ring_weight == 0.5 and few.search(True, 1).cross_ring
     with pytest.raises(ValueError, match="refine.cross_ring_weight"):
         PipelineParams(refine_cross_ring_weight=-1.0)
+    fine = PipelineParams(refine_fine_starts=True).refine_settings()
+    assert fine.fine_starts and not r.fine_starts
+    assert (fine.search(True, 20).fine_start_rot_deg, fine.search(True, 20).fine_start_trans_m) \
+        == (0.3, 0.03)
+    assert r.search(True, 20).fine_start_rot_deg == 0.0
     with pytest.raises(ValueError, match="refine.network"):
         PipelineParams(refine_network="sometimes")
     with pytest.raises(ValueError, match="refine.window_size"):

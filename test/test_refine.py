@@ -5,6 +5,7 @@ gate.
 """
 from __future__ import annotations
 
+from dataclasses import replace
 import math
 
 from conftest import require_shared
@@ -367,6 +368,52 @@ def test_the_refinement_from_the_reference_stays_on_the_real_drive():
     assert r0 > 1.9 and t0 > 9.5, (r0, t0)
     r, t = errors(run(T_start), T_gt)
     assert r < 0.5 and t < 5.0, (r, t)
+
+
+def test_fine_starts_are_the_start_moved_along_each_searched_axis():
+    """The fine starts: ±0.3° about and ±3 cm along each camera axis (left perturbations).
+
+    Rotations only when the translation is held; none at 0.
+    """
+    from projfusion_core.refine.search import _fine_starts
+    T = se3_exp_np(np.array([0.1, -0.2, 0.05, 0.3, -0.1, 1.2]))
+    st = SearchSettings(fine_start_rot_deg=0.3, fine_start_trans_m=0.03)
+    offsets = relative_error(np.stack(_fine_starts(T, st)), T)
+    r, t = math.radians(0.3), 0.03
+    expected = np.array([s * v * np.eye(6)[k] for k, v in enumerate([r] * 3 + [t] * 3)
+                         for s in (1, -1)])
+    np.testing.assert_allclose(offsets, expected, atol=1e-12)
+    held = relative_error(np.stack(_fine_starts(T, replace(st, hold_translation=True))), T)
+    np.testing.assert_allclose(held, expected[:6], atol=1e-12)
+    assert _fine_starts(T, SearchSettings()) == []
+
+
+def test_fine_starts_leave_the_drive_optimum_the_coarse_levels_hold():
+    """The shared KITTI drive, 15 views: the fine starts leave the coarse levels' optimum.
+
+    From the optimum the coarse levels prefer (0.4° / 7 cm off, a pitch / vertical-translation
+    trade; three of 30 windows at 2°/10 cm ended there) a global stage stays; with the fine
+    starts, which skip the coarsest level, it moves to the one the full-resolution objective
+    scores higher, nearer the reference (measured 0.35° / 7.5 cm against 0.13° / 4.8 cm).
+    """
+    from projfusion_core.data.kitti import KittiOdometry
+    ds = KittiOdometry(require_shared("data/sequences/kitti_raw_2011_09_26"))
+    T_gt = ds.T_gt
+    maker = WindowedCalibrator(None, RefineSettings(network="never"))
+    T_crop = perturb(T_gt, np.array([0.021, -0.028, 0.0, 0.06, -0.06, 0.05]))
+    frames = [ds[i] for i in spread_indices(len(ds), 15, np.random.default_rng(0))]
+    evidence = [maker.evidence(f.image, f.points, f.K, T_crop, k) for k, f in enumerate(frames)]
+    T_held = perturb(T_gt, np.array([math.radians(-0.38), math.radians(-0.01),
+                                     math.radians(0.19), -0.019, -0.061, 0.030]))
+    results = {}
+    for fine in (False, True):
+        st = RefineSettings(network="never", fine_starts=fine).search(True, len(evidence))
+        ref = refine_extrinsic(evidence, T_held, T_held, st)
+        fine_value = WindowObjective(evidence, 2, ref.T_cl).values(np.zeros((1, 6)))[0]
+        results[fine] = (*errors(ref.T_cl, T_gt), fine_value)
+    (r0, t0, v0), (r1, t1, v1) = results[False], results[True]
+    assert r0 > 0.3 and t0 > 6.5, results
+    assert r1 < 0.2 and t1 < 5.5 and t0 - t1 > 2.0 and v1 > v0, results
 
 
 def test_reflectance_edges_keep_a_single_real_view_nearer_its_reference(real_frames):

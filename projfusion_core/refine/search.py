@@ -12,7 +12,12 @@
    the best ``keep`` are each refined by a pattern search.
 2. **Coarse to fine**: every kept candidate, and the start itself, is refined again at each
    finer level (the pattern search's steps shrink level by level); the best by the finest
-   level's Φ wins (a coarse level's optimum can lie in another basin than the finest's).
+   level's Φ wins (a coarse level's optimum can lie in another basin than the finest's). The
+   optional *fine starts* — ``T_start`` moved by ``±fine_start_rot_deg`` about and
+   ``±fine_start_trans_m`` along each axis — join them at the second level, skipping the
+   coarsest: its wide fall-off can hold every start in another basin than the finest's best
+   (on the shared KITTI drive the coarse levels preferred a pitch / vertical-translation
+   optimum 0.3–0.4° / 5.5–7 cm off, which the finest level scores lower than one ~3 cm off).
 3. **Pattern search** (per level): the 12 moves ±step along each axis of ``[ω, δt]`` (camera
    frame) are scored in one batch; the best improving move, or the sum of the improving ones
    when that is better, is taken; with none, the steps halve until the level's end steps.
@@ -60,6 +65,11 @@ class SearchSettings:
         starts: extra starts of the global stage (0 = only ``T_start``).
         start_rot_deg / start_trans_m: their distance from ``T_start``.
         keep: candidates of the global stage carried to the finer levels.
+        fine_start_rot_deg / fine_start_trans_m: the fine starts of a global stage (see the
+            module docstring; 12, or the 6 rotations when the translation is held); 0 = none
+            (the default: they cost ~3.5× the global stage). They do not count for
+            ``runner_up`` (the confidence's ambiguity feature keeps the coarse stage's meaning
+            it was fitted with).
         curvature_rot_deg / curvature_trans_m: central-difference steps of the Hessian.
         min_information: a direction is constrained when its data curvature is at least this
             many times the prior's (prior-whitened coordinates).
@@ -101,6 +111,8 @@ class SearchSettings:
     start_rot_deg: float = 1.5
     start_trans_m: float = 0.08
     keep: int = 2
+    fine_start_rot_deg: float = 0.0
+    fine_start_trans_m: float = 0.0
     curvature_rot_deg: float = 0.1
     curvature_trans_m: float = 0.01
     min_information: float = 4.0
@@ -121,7 +133,8 @@ class SearchSettings:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"SearchSettings.{name}: expected > 0, got {v}")
-        for name in ("view_std_rot_deg", "view_std_trans_m"):
+        for name in ("view_std_rot_deg", "view_std_trans_m", "fine_start_rot_deg",
+                     "fine_start_trans_m"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"SearchSettings.{name}: expected >= 0, got {v}")
@@ -335,6 +348,18 @@ def _start_offsets(settings: SearchSettings) -> np.ndarray:
     return np.concatenate([a, b], axis=1)
 
 
+def _fine_starts(T_start: np.ndarray, settings: SearchSettings) -> list[np.ndarray]:
+    """Return ``T_start`` moved ± the fine-start step along each searched axis (4×4 each)."""
+    steps = [math.radians(settings.fine_start_rot_deg)] * 3
+    if not settings.hold_translation:
+        steps += [settings.fine_start_trans_m] * 3
+    offsets = [sign * step * np.eye(6)[k] for k, step in enumerate(steps) if step > 0
+               for sign in (1.0, -1.0)]
+    if not offsets:
+        return []
+    return list(perturbation_matrices(np.array(offsets)) @ T_start)
+
+
 def refine_extrinsic(frames: Sequence[FrameEvidence], T_start: np.ndarray,
                      T_prior: np.ndarray | None = None,
                      settings: SearchSettings | None = None,
@@ -383,26 +408,35 @@ def refine_extrinsic(frames: Sequence[FrameEvidence], T_start: np.ndarray,
     found.sort(key=lambda t: -t[0])        # with one level, the best of the searches wins
     candidates += [T for _, T in found]
     evaluations += prob.obj.evaluations
+    # the fine starts skip the coarsest level; they are not runner-up candidates
+    fine_start = [False] * len(candidates)
+    if n_levels > 1 and st.starts > 0:
+        extra_fine = _fine_starts(T_start, st)
+        candidates += extra_fine
+        fine_start += [True] * len(extra_fine)
 
     # 2. coarse to fine
     for level in range(1, n_levels):
         step, end = st.steps(level)
         refined = []
-        for T in candidates:
+        for T, is_fine in zip(candidates, fine_start):
             prob = _Problem(frames, first + level, T, T_start, T_prior, st)
             f = float(prob.phi(np.zeros(6))[0])
             x, f = _pattern_search(prob, np.zeros(6), f, step, end)
-            refined.append((f, perturbation_matrices(x)[0] @ T))
+            refined.append((f, perturbation_matrices(x)[0] @ T, is_fine))
             evaluations += prob.obj.evaluations
         refined.sort(key=lambda t: -t[0])
-        candidates = [T for _, T in refined]
+        candidates = [T for _, T, _ in refined]
+        fine_start = [is_fine for _, _, is_fine in refined]
     T_best = candidates[0]
     fine = first + n_levels - 1
     # the best candidate of another basin: how much worse it is, per frame (an ambiguous window
     # has two optima of nearly the same value)
     runner_up = None
     if n_levels > 1:
-        for f, T in refined[1:]:
+        for f, T, is_fine in refined[1:]:
+            if is_fine:
+                continue
             d = relative_error(T, T_best)[0]
             if np.linalg.norm(d[:3]) > math.radians(0.1) or np.linalg.norm(d[3:]) > 0.01:
                 runner_up = {"gap": (refined[0][0] - f) / len(frames),

@@ -62,6 +62,11 @@ REFINE_FEATURES = ("window_margin", "log_frames", "log_std_trans_cm", "log_std_r
                    "log_runner_up_gap")
 #: log_runner_up_gap when no candidate of another basin was found (an unambiguous window)
 NO_RUNNER_UP_GAP = 1e-2
+#: the fine starts of ``RefineSettings.fine_starts``: degrees about, metres along each axis. On the
+#: shared KITTI drive the finest level's best lay 0.3-0.4° / 4-6 cm from where the coarse levels
+#: held the estimate (a pitch / vertical-translation trade)
+FINE_START_ROT_DEG = 0.3
+FINE_START_TRANS_M = 0.03
 #: updates over which the drift feature measures how far the estimate still moves
 DRIFT_UPDATES = 5
 #: :meth:`WindowedCalibrator.supports`: the least fraction of the window's views whose own score
@@ -118,6 +123,11 @@ class RefineSettings:
         intensity_edges_weight: LiDAR reflectance edges (road markings, signs) join each new
             frame's depth edges with this fraction of the along-ring depth edges' summed
             weight; 0 = none (see :class:`FrameEvidence`).
+        fine_starts: a global stage also refines the 12 fine starts (±0.3° about, ±3 cm along
+            each axis of the start; the 6 rotations in a few-view window) from the second
+            pyramid level on, skipping the coarsest, whose wide fall-off can prefer another
+            basin than the finest level's (see :mod:`~projfusion_core.refine.search`). About
+            3.5× the cost of a global stage; for offline use.
     """
 
     window_size: int = 20
@@ -139,6 +149,7 @@ class RefineSettings:
     translation_min_views: int = 1
     cross_ring_weight: float = 0.3
     intensity_edges_weight: float = 0.0
+    fine_starts: bool = False
 
     def __post_init__(self) -> None:
         if self.window_size < 1:
@@ -177,7 +188,9 @@ class RefineSettings:
             keep=base.keep if global_stage else 1, min_information=self.min_information,
             information_scale=self.information_scale,
             view_std_rot_deg=self.view_std_rot_deg, view_std_trans_m=self.view_std_trans_m,
-            hold_translation=few, cross_ring=few)
+            hold_translation=few, cross_ring=few,
+            fine_start_rot_deg=FINE_START_ROT_DEG if self.fine_starts else 0.0,
+            fine_start_trans_m=FINE_START_TRANS_M if self.fine_starts else 0.0)
 
     @property
     def few_view_limit(self) -> int:
