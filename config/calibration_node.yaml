@@ -191,7 +191,8 @@
       # A global refinement also searches from 12 fine starts (+-0.3 deg, +-3 cm along each
       # axis) that skip the coarsest pyramid level, whose wide fall-off can hold the estimate
       # in a basin the full-resolution objective scores lower. KITTI drive (30 starts at
-      # 2 deg/10 cm): refined L2 90 -> 100 %, translation 3.4 -> 2.7 cm; about 3.5x the cost
+      # 2 deg/10 cm): refined L2 90 -> 100 %, translation 3.4 -> 2.7 cm, but from the
+      # reference one window of ten ended 7 cm off (default: none); about 3.5x the cost
       # of a global update (a 20-view one 0.67 -> 2.3 s on a 2-core host, above a live node's
       # 2 s), so for replay and offline use. Default: false. (runtime)
       fine_starts: false
