@@ -135,6 +135,7 @@ def test_refine_parameters_default_to_the_settings_defaults():
     assert (fine.search(True, 20).fine_start_rot_deg, fine.search(True, 20).fine_start_trans_m) \
         == (0.3, 0.03)
     assert r.search(True, 20).fine_start_rot_deg == 0.0
+    assert fine.search(False, 20).fine_start_rot_deg == 0.0     # a polish has none
     with pytest.raises(ValueError, match="refine.network"):
         PipelineParams(refine_network="sometimes")
     with pytest.raises(ValueError, match="refine.window_size"):

@@ -65,11 +65,11 @@ class SearchSettings:
         starts: extra starts of the global stage (0 = only ``T_start``).
         start_rot_deg / start_trans_m: their distance from ``T_start``.
         keep: candidates of the global stage carried to the finer levels.
-        fine_start_rot_deg / fine_start_trans_m: the fine starts of a global stage (see the
-            module docstring; 12, or the 6 rotations when the translation is held); 0 = none
-            (the default: they cost ~3.5× the global stage). They do not count for
-            ``runner_up`` (the confidence's ambiguity feature keeps the coarse stage's meaning
-            it was fitted with).
+        fine_start_rot_deg / fine_start_trans_m: the fine starts (see the module docstring;
+            12, or the 6 rotations when the translation is held), for a search of two levels or
+            more; 0 = none (the default: they cost ~3.5× a global stage; a polish has none).
+            They do not count for ``runner_up`` (the confidence's ambiguity feature keeps the
+            coarse stage's meaning it was fitted with).
         curvature_rot_deg / curvature_trans_m: central-difference steps of the Hessian.
         min_information: a direction is constrained when its data curvature is at least this
             many times the prior's (prior-whitened coordinates).
@@ -398,7 +398,8 @@ def refine_extrinsic(frames: Sequence[FrameEvidence], T_start: np.ndarray,
     step0, end0 = st.steps(0)
     # the start itself goes on to the finer levels as it is too: the coarse level's optimum
     # may lie in another basin than the finer levels' (the finest Φ decides between them)
-    candidates = [T_start] if n_levels > 1 else []
+    # candidates: (T, whether a fine start: those are not runner-ups)
+    candidates = [(T_start, False)] if n_levels > 1 else []
     found = []
     for k in order:
         if not np.isfinite(v0[k]):
@@ -406,29 +407,24 @@ def refine_extrinsic(frames: Sequence[FrameEvidence], T_start: np.ndarray,
         x, f = _pattern_search(prob, starts[k], float(v0[k]), step0, end0)
         found.append((f, perturbation_matrices(x)[0] @ T_start))
     found.sort(key=lambda t: -t[0])        # with one level, the best of the searches wins
-    candidates += [T for _, T in found]
+    candidates += [(T, False) for _, T in found]
     evaluations += prob.obj.evaluations
-    # the fine starts skip the coarsest level; they are not runner-up candidates
-    fine_start = [False] * len(candidates)
-    if n_levels > 1 and st.starts > 0:
-        extra_fine = _fine_starts(T_start, st)
-        candidates += extra_fine
-        fine_start += [True] * len(extra_fine)
+    if n_levels > 1:                       # the fine starts skip the coarsest level
+        candidates += [(T, True) for T in _fine_starts(T_start, st)]
 
     # 2. coarse to fine
     for level in range(1, n_levels):
         step, end = st.steps(level)
         refined = []
-        for T, is_fine in zip(candidates, fine_start):
+        for T, is_fine in candidates:
             prob = _Problem(frames, first + level, T, T_start, T_prior, st)
             f = float(prob.phi(np.zeros(6))[0])
             x, f = _pattern_search(prob, np.zeros(6), f, step, end)
             refined.append((f, perturbation_matrices(x)[0] @ T, is_fine))
             evaluations += prob.obj.evaluations
         refined.sort(key=lambda t: -t[0])
-        candidates = [T for _, T, _ in refined]
-        fine_start = [is_fine for _, _, is_fine in refined]
-    T_best = candidates[0]
+        candidates = [(T, is_fine) for _, T, is_fine in refined]
+    T_best = candidates[0][0]
     fine = first + n_levels - 1
     # the best candidate of another basin: how much worse it is, per frame (an ambiguous window
     # has two optima of nearly the same value)

@@ -178,6 +178,7 @@ class RefineSettings:
         """
         base = SearchSettings()
         few = self.few_views(views)
+        fine = self.fine_starts and global_stage
         steps = tuple(tuple(float(v) for v in lv) for lv in self.level_steps)
         first = 0 if global_stage else max(len(steps) - 2, 0)
         return SearchSettings(
@@ -189,8 +190,8 @@ class RefineSettings:
             information_scale=self.information_scale,
             view_std_rot_deg=self.view_std_rot_deg, view_std_trans_m=self.view_std_trans_m,
             hold_translation=few, cross_ring=few,
-            fine_start_rot_deg=FINE_START_ROT_DEG if self.fine_starts else 0.0,
-            fine_start_trans_m=FINE_START_TRANS_M if self.fine_starts else 0.0)
+            fine_start_rot_deg=FINE_START_ROT_DEG if fine else 0.0,
+            fine_start_trans_m=FINE_START_TRANS_M if fine else 0.0)
 
     @property
     def few_view_limit(self) -> int:
