@@ -93,7 +93,7 @@ def mat_to_quat(R) -> list[float]:
 def test_load_real_frames_inventory(frames):
     ids = list(frames)
     assert sum(i.startswith("kitti_object/") for i in ids) == 3
-    assert sum(i.startswith("nuscenes/") for i in ids) == 6
+    assert sum(i.startswith("nuscenes_sample/") for i in ids) == 6
     assert sum(i.startswith("opencalib/") for i in ids) == 2
     for f in frames.values():
         assert f.image.dtype == np.uint8 and f.image.ndim == 3 and f.image.shape[2] == 3
@@ -114,13 +114,56 @@ def test_load_real_frames_camera_subset(real_root):
     assert [f.frame_id for f in only] == ["opencalib/auto_calib_1", "opencalib/manual_calib"]
 
 
+def test_frame_ids_name_their_folder_and_are_unique_across_real_and_rigs():
+    """``shared/data``: the frames of real/ and rigs/, each id its folder plus the frame.
+
+    The two KITTI-layout rigs used to give the same ids (``kitti_object/000000``...); the
+    KITTI odometry drive of sequences/ comes only when asked, projfusion_protocol/ gives nothing.
+    """
+    data = require_shared("data")
+    frames = real.load_real_frames(data)
+    ids = [f.frame_id for f in frames]
+    assert len(ids) == len(set(ids)) == 17
+    rigs = {}
+    for f in frames:
+        assert f.frame_id.startswith(f.meta["rig"] + "/")
+        rigs[f.meta["rig"]] = rigs.get(f.meta["rig"], 0) + 1
+    assert rigs == {"real/kitti_object": 3, "real/nuscenes_sample": 6, "real/opencalib": 2,
+                    "rigs/dgp_ddad_scene_01": 3, "rigs/sustech_points": 3}
+    assert {"rigs/dgp_ddad_scene_01/000000", "rigs/sustech_points/000000",
+            "real/kitti_object/000001", "real/nuscenes_sample/CAM_FRONT",
+            "real/opencalib/manual_calib"} <= set(ids)
+    # a single data-set folder as root: its name alone, as below its parent
+    one = real.load_real_frames(data / "rigs" / "dgp_ddad_scene_01")
+    assert [f.frame_id for f in one] == [f"dgp_ddad_scene_01/00000{i}" for i in range(3)]
+    assert real.find_real_datasets(data / "projfusion_protocol") == []
+    kinds = [k for k, _ in real.find_real_datasets(data)]
+    assert "kitti_odometry" not in kinds and len(kinds) == 6     # 2 OpenCalib sample folders
+    seq = [d for k, d in real.find_real_datasets(data, sequences=True) if k == "kitti_odometry"]
+    assert [d.name for d in seq] == ["kitti_raw_2011_09_26"]
+
+
+def test_sequence_folders_only_when_asked(tmp_path):
+    """A KITTI odometry folder below the root: left out by default, in when asked."""
+    for k in ("00", "01"):
+        d = tmp_path / "sequences" / k
+        (d / "velodyne").mkdir(parents=True)
+        (d / "image_2").mkdir()
+        (d / "calib.txt").write_text("P2: 1 0 0 0 0 1 0 0 0 0 1 0\n")
+    assert real.find_real_datasets(tmp_path) == []
+    assert [d.name for _, d in real.find_real_datasets(tmp_path, sequences=True)] == ["00", "01"]
+    assert [k for k, _ in real.find_real_datasets(tmp_path / "sequences" / "01")] == \
+        ["kitti_odometry"]                               # the folder itself: asked by name
+    assert real.find_real_datasets(tmp_path, sequences=False) == []
+
+
 # README: KITTI 30–33 % of the points with positive depth, nuScenes ≈ 25 % (front camera),
 # OpenCalib 23–26 % with distortion applied.
 EXPECTED_FRACTION = {
     "kitti_object/000000": (0.28, 0.35),
     "kitti_object/000001": (0.28, 0.35),
     "kitti_object/000002": (0.28, 0.35),
-    "nuscenes/ca9a282c9e77460f8360f564131a8af5/CAM_FRONT": (0.22, 0.28),
+    "nuscenes_sample/CAM_FRONT": (0.22, 0.28),
     "opencalib/auto_calib_1": (0.21, 0.28),
     "opencalib/manual_calib": (0.21, 0.28),
 }
@@ -223,7 +266,8 @@ def test_kitti_odometry_layout(tmp_path, real_root):
     assert 0.28 <= in_image_fraction(f) <= 0.35
     ds2 = real.open_dataset("kitti_odometry", seq)  # the sequence folder itself
     assert len(ds2) == 2
-    assert [k for k, _ in real.find_real_datasets(tmp_path)] == ["kitti_odometry"]
+    assert [k for k, _ in real.find_real_datasets(tmp_path, sequences=True)] == ["kitti_odometry"]
+    assert real.find_real_datasets(tmp_path) == []           # a search leaves drives out
 
 
 # ----------------------------------------------------------------------------------------------
