@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import array
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 import threading
 
 import numpy as np
@@ -29,7 +29,8 @@ __all__ = [
     "CameraIntrinsics", "Rectifier",
     "image_to_rgb", "compressed_image_to_rgb", "jpeg_seam", "rgb_to_image_fields",
     "camera_info_to_intrinsics", "intrinsics_problem", "FOCAL_RANGE_WIDTHS",
-    "pointcloud2_to_xyzi", "xyzi_to_pointcloud2_fields", "make_pointcloud2_dict",
+    "pointcloud2_to_xyzi", "pointcloud2_to_scan", "LidarScan", "MAX_RINGS", "RING_FIELD_NAMES",
+    "xyzi_to_pointcloud2_fields", "make_pointcloud2_dict",
     "transform_to_matrix", "matrix_to_transform_fields",
     "stamp_to_ns", "stamp_from_ns",
 ]
@@ -42,6 +43,12 @@ _POINTFIELD_NAMES = {INT8: "INT8", UINT8: "UINT8", INT16: "INT16", UINT16: "UINT
                      INT32: "INT32", UINT32: "UINT32", FLOAT32: "FLOAT32", FLOAT64: "FLOAT64"}
 #: Field names accepted as the intensity channel, in order of preference.
 _INTENSITY_NAMES = ("intensity", "i")
+#: Field names accepted as the ring (laser) index, in order of preference: ``ring`` (Velodyne,
+#: Ouster, Hesai, Robosense), ``channel`` (some drivers).
+RING_FIELD_NAMES = ("ring", "channel")
+#: Most rings a LiDAR has (the largest ring index + 1, and the most rows an organised cloud may
+#: have for its rows to be taken as rings); today's sensors have at most 128.
+MAX_RINGS = 1024
 
 
 # --------------------------------------------------------------------------- #
@@ -545,22 +552,112 @@ def _field_dtype(name: str, datatype: int) -> str:
     return code
 
 
-def pointcloud2_to_xyzi(msg) -> np.ndarray:
-    """Convert a ``sensor_msgs/PointCloud2`` to an N×4 float32 array (x, y, z, intensity).
+@dataclass
+class LidarScan:
+    """A converted ``PointCloud2``: the points and what the cloud says of its scan structure.
+
+    Attributes:
+        points: N×4 float32 (x, y, z in metres, LiDAR frame; intensity as stored, 0 where
+            missing or not finite).
+        rings: (N,) int64 ring (laser) index of each point, or None when the cloud tells none.
+            From the ``ring`` / ``channel`` field, else the row of an organised cloud (whether
+            those rows are rings is checked by the pipeline:
+            ``ros2_projfusion.pipeline.validation.ring_problem``).
+        ring_source: ``"field"``, ``"rows"`` or ``""`` (no rings).
+        notes: reason code → detail of the scan structure the conversion could not use (the
+            cloud itself is fine): ``ring_field_unsupported``, ``ring_out_of_range``,
+            ``rows_not_rings``, ``intensity_missing``, ``intensity_all_zero``,
+            ``intensity_not_finite``.
+    """
+
+    points: np.ndarray
+    rings: np.ndarray | None = None
+    ring_source: str = ""
+    notes: dict = field(default_factory=dict)
+
+
+def _ring_values(raw: np.ndarray, name: str, datatype: int,
+                 notes: dict) -> np.ndarray | None:
+    """Return the (H, W) int64 ring indices of a ring field's values, or None (with a note).
+
+    Integer datatypes as they are; a FLOAT32/FLOAT64 field when all its values are finite
+    integers. Indices must lie in ``0 .. MAX_RINGS - 1``.
+    """
+    if datatype in (FLOAT32, FLOAT64):
+        vals = np.asarray(raw, dtype=np.float64)
+        if not np.isfinite(vals).all():
+            notes["ring_out_of_range"] = (f"PointCloud2 field '{name}' has non-finite ring "
+                                          "values; rings are inferred from the points")
+            return None
+        if not np.array_equal(vals, np.round(vals)):
+            notes["ring_field_unsupported"] = (f"PointCloud2 field '{name}' "
+                                               f"({_POINTFIELD_NAMES[datatype]}) holds "
+                                               "non-integer values; rings are inferred from "
+                                               "the points")
+            return None
+        if vals.size and (vals.min() < 0 or vals.max() >= MAX_RINGS):
+            notes["ring_out_of_range"] = (f"PointCloud2 field '{name}' has ring values "
+                                          f"{vals.min():g}..{vals.max():g}; expected 0.."
+                                          f"{MAX_RINGS - 1}; rings are inferred from the points")
+            return None
+        return vals.astype(np.int64)
+    vals = np.asarray(raw).astype(np.int64)
+    if vals.size and (vals.min() < 0 or vals.max() >= MAX_RINGS):
+        notes["ring_out_of_range"] = (f"PointCloud2 field '{name}' has ring values "
+                                      f"{int(vals.min())}..{int(vals.max())}; expected 0.."
+                                      f"{MAX_RINGS - 1}; rings are inferred from the points")
+        return None
+    return vals
+
+
+def _intensity_notes(inten: np.ndarray, has_field: bool, notes: dict) -> None:
+    """Note an intensity column that carries nothing (absent, all 0 or all non-finite)."""
+    if not has_field:
+        notes["intensity_missing"] = "PointCloud2 has no intensity field; intensity is 0"
+    elif inten.size and not np.isfinite(inten).any():
+        notes["intensity_not_finite"] = ("PointCloud2 intensities are all NaN/inf; intensity "
+                                         "is treated as missing (0)")
+    elif inten.size and not np.any(inten):
+        notes["intensity_all_zero"] = ("PointCloud2 intensities are all 0; intensity is "
+                                       "treated as missing")
+
+
+def pointcloud2_to_scan(msg) -> LidarScan:
+    """Convert a ``sensor_msgs/PointCloud2`` to a :class:`LidarScan` (points, rings, notes).
 
     * x, y, z must be FLOAT32 or FLOAT64; ``intensity`` (or ``i``) may have any
       PointField datatype and is zero when absent.  Intensity is returned as
-      stored (not normalised).
+      stored (not normalised: nothing downstream uses its absolute scale).
+    * The ring index comes from the first of :data:`RING_FIELD_NAMES` present: any integer
+      datatype, or FLOAT32/FLOAT64 holding integers (nuScenes). A ring field of another
+      datatype (or ``count`` > 1) or with values outside ``0 .. MAX_RINGS - 1`` is ignored with
+      a note (``ring_field_unsupported``, ``ring_out_of_range``), never an error. Without a
+      usable one, an organised cloud (height > 1, at most :data:`MAX_RINGS` rows) gives its row
+      index (Ouster, Hesai: row = ring); an unorganised one gives None.
     * Any field offsets, ``point_step``, ``row_step`` (organised clouds with
       padded rows) and ``is_bigendian`` are honoured; the conversion is one
-      strided numpy view plus four column copies.
-    * Points with non-finite x, y or z are dropped; a non-finite intensity
+      strided numpy view plus column copies.
+    * Points with non-finite x, y or z are dropped (with their ring); a non-finite intensity
       becomes 0.  Organised clouds are flattened row-major.
-    * An empty cloud (width or height 0) gives a (0, 4) array.
+    * An empty cloud (width or height 0) gives (0, 4) points.
     """
+    return _convert_cloud(msg, with_rings=True)
+
+
+def pointcloud2_to_xyzi(msg) -> np.ndarray:
+    """Convert a ``sensor_msgs/PointCloud2`` to an N×4 float32 array (x, y, z, intensity).
+
+    The points of :func:`pointcloud2_to_scan` (same rules and errors), without the rings.
+    """
+    return _convert_cloud(msg, with_rings=False).points
+
+
+def _convert_cloud(msg, with_rings: bool) -> LidarScan:
+    """:func:`pointcloud2_to_scan`; ``with_rings=False`` skips the rings and the notes."""
+    notes: dict = {}
     height, width = int(msg.height), int(msg.width)
     if height * width == 0:
-        return np.zeros((0, 4), np.float32)
+        return LidarScan(np.zeros((0, 4), np.float32), None, "", notes)
     point_step, row_step = int(msg.point_step), int(msg.row_step)
     if point_step <= 0:
         raise ValueError(f"PointCloud2.point_step is {point_step}; expected > 0 bytes")
@@ -570,6 +667,14 @@ def pointcloud2_to_xyzi(msg) -> np.ndarray:
         name = str(f.name)
         datatype = int(f.datatype)
         offset, count = int(f.offset), max(1, int(f.count))
+        if name in RING_FIELD_NAMES and name not in fields and (
+                datatype not in _POINTFIELD_CODES or count != 1):
+            if with_rings:    # a ring field we cannot read: ignored, not the cloud's error
+                notes.setdefault("ring_field_unsupported",
+                                 f"PointCloud2 field '{name}' has datatype {datatype}, count "
+                                 f"{count}; expected one integer; rings are inferred from the "
+                                 "points")
+            continue
         code = _field_dtype(name, datatype)
         nbytes = np.dtype(code).itemsize * count
         if offset < 0 or offset + nbytes > point_step:
@@ -602,6 +707,9 @@ def pointcloud2_to_xyzi(msg) -> np.ndarray:
         if alias in fields:
             use["intensity"] = fields[alias]
             break
+    ring_name = next((n for n in RING_FIELD_NAMES if n in fields), None) if with_rings else None
+    if ring_name is not None:
+        use["__ring"] = fields[ring_name]
     names = list(use)
     dtype = np.dtype({"names": names,
                       "formats": [endian + use[n][2] for n in names],
@@ -619,6 +727,23 @@ def pointcloud2_to_xyzi(msg) -> np.ndarray:
             out[..., 3] = cloud["intensity"]
         else:
             out[..., 3] = 0.0
+    rings, source = None, ""
+    if with_rings:
+        _intensity_notes(out[..., 3], "intensity" in use, notes)
+        if ring_name is not None:
+            rings = _ring_values(cloud["__ring"], ring_name, use["__ring"][1], notes)
+            source = "field" if rings is not None else ""
+        if rings is None and height > 1:    # the rows (checked by the pipeline)
+            if height <= MAX_RINGS:
+                rings = np.broadcast_to(np.arange(height, dtype=np.int64)[:, None],
+                                        (height, width))
+                source = "rows"
+            else:
+                notes["rows_not_rings"] = (f"PointCloud2 is organised with {height} rows, more "
+                                           f"than {MAX_RINGS} rings; rings are inferred from "
+                                           "the points")
+        if rings is not None:
+            rings = rings.reshape(-1)
     out = out.reshape(-1, 4)
     finite = np.isfinite(out)
     if not finite.all():
@@ -626,7 +751,11 @@ def pointcloud2_to_xyzi(msg) -> np.ndarray:
         keep = finite[:, :3].all(axis=1)
         if not keep.all():
             out = out[keep]
-    return out
+            if rings is not None:
+                rings = rings[keep]
+    if rings is not None:
+        rings = np.ascontiguousarray(rings, dtype=np.int64)
+    return LidarScan(out, rings, source, notes)
 
 
 def xyzi_to_pointcloud2_fields() -> list[tuple[str, int, int, int]]:
