@@ -360,10 +360,15 @@ class WindowedCalibrator:
                 self.window.add(f)
 
     def evidence(self, image: np.ndarray, points: np.ndarray, K: np.ndarray,
-                 T_ref: np.ndarray, stamp_ns: int) -> FrameEvidence:
-        """One frame's evidence, cropped around ``T_ref``."""
+                 T_ref: np.ndarray, stamp_ns: int,
+                 rings: np.ndarray | None = None) -> FrameEvidence:
+        """One frame's evidence, cropped around ``T_ref``.
+
+        ``rings``: (N,) integer ring (laser) index of each of ``points`` (a driver's ``ring``
+        field), or None: inferred from the storage order / elevations.
+        """
         return FrameEvidence(image, points, K, T_ref, stamp_ns=stamp_ns, levels=self.levels,
-                             crop_margin_deg=self.settings.crop_margin_deg,
+                             crop_margin_deg=self.settings.crop_margin_deg, rings=rings,
                              intensity_weight=self.settings.intensity_edges_weight,
                              cross_ring_weight=self.settings.frame_cross_ring_weight)
 
@@ -388,17 +393,18 @@ class WindowedCalibrator:
         return True
 
     def update(self, image: np.ndarray, points: np.ndarray, K: np.ndarray, stamp_ns: int,
-               T_current: np.ndarray, steps: int = 3) -> WindowEstimate:
+               T_current: np.ndarray, steps: int = 3,
+               rings: np.ndarray | None = None) -> WindowEstimate:
         """Add the frame and refine the window's estimate from ``T_current``.
 
-        The frame: rectified ``image``, ``points`` in the LiDAR frame, ``K``. See the module
-        docstring.
+        The frame: rectified ``image``, ``points`` in the LiDAR frame, ``K``, and optionally
+        the points' ``rings`` (:meth:`evidence`). See the module docstring.
         """
         st = self.settings
         T_current = np.asarray(T_current, dtype=np.float64)
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
-        ev = self.evidence(image, points, K, T_current, stamp_ns)
+        ev = self.evidence(image, points, K, T_current, stamp_ns, rings)
         outcome = self.window.add(ev)
         if outcome == "camera_changed":       # another camera: what was verified was for the old
             self._forget_progress()
