@@ -18,8 +18,8 @@ from .factories import (base_calibrator, calibrator_for, fusion_from_params, loa
                         load_network, needs_network)
 from .fusion import Fusion, ThresholdFusion
 from .stats import PipelineStats
-from .validation import (check_transform, FrameRejected, usable_points, validate_frame,
-                         validate_image_content)
+from .validation import (check_transform, FrameRejected, ring_problem, usable_scan,
+                         validate_frame, validate_image_content)
 from ..conversions import Rectifier
 
 
@@ -258,10 +258,10 @@ class CalibrationPipeline:
         est = self._new_estimate(frame, T_init)
         timings: dict[str, Any] = {}
         try:
-            points = self._validated_points(frame, timings)
+            points, rings = self._validated_points(frame, timings, est)
             image, K = self._rectified_image(frame, timings)
             est.image_rect, est.points, est.K = image, points, K
-            result = self._calibrate(image, points, K, frame.stamp_ns, T_init, steps)
+            result = self._calibrate(image, points, K, frame.stamp_ns, T_init, steps, rings)
             self._note_reports(est, result, timings)
             T_raw, per_step = self._checked_estimate(result)
             conf = self._confidence(frame, result)
@@ -317,17 +317,45 @@ class CalibrationPipeline:
                         accepted=False, T_accepted=self.T_accepted, camera_frame=cam,
                         lidar_frame=lidar)
 
-    def _validated_points(self, frame: PipelineFrame, timings: dict) -> np.ndarray:
-        """Validate the frame and its order; return its usable points (N×3+, metres, LiDAR).
+    def _validated_points(self, frame: PipelineFrame, timings: dict,
+                          est: Estimate) -> tuple[np.ndarray, np.ndarray | None]:
+        """Validate the frame and its order; return its usable points and their rings.
 
-        Adds ``validate_ms`` to ``timings``; FrameRejected when the frame cannot be used.
+        Points N×3+ (metres, LiDAR frame); rings (N,) int64, one per returned point, or None
+        when the frame brings none or they are not rings (:meth:`_frame_rings`). Adds
+        ``validate_ms`` to ``timings``; FrameRejected when the frame cannot be used.
         """
         tv = time.perf_counter()
         self.validate(frame)
         self._check_order(frame)
-        points = usable_points(frame.points)
+        rings = self._frame_rings(frame, est)
+        points, rings = usable_scan(frame.points, rings)
         timings["validate_ms"] = (time.perf_counter() - tv) * 1e3
-        return points
+        return points, rings
+
+    def _frame_rings(self, frame: PipelineFrame, est: Estimate) -> np.ndarray | None:
+        """Return the frame's rings when they are the scan's (:func:`ring_problem`), else None.
+
+        Notes what was not used (the conversion's ``cloud_notes`` and the ring check's) on
+        ``est.cloud_notes`` and counts them in ``stats.cloud_notes``; the frame is used either
+        way (without rings the refinement infers them from the points).
+        """
+        notes = dict(frame.cloud_notes or {})
+        rings = frame.rings
+        if rings is not None:
+            code, detail = ring_problem(frame.points, rings, frame.ring_source or "field")
+            if code:
+                notes[code] = detail
+                rings = None
+            else:
+                est.ring_source = frame.ring_source or "field"
+        if notes:
+            est.cloud_notes = notes
+            with self._lock:
+                counts = self._stats.cloud_notes
+                for code in notes:
+                    counts[code] = counts.get(code, 0) + 1
+        return rings
 
     def _rectified_image(self, frame: PipelineFrame,
                          timings: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -350,14 +378,18 @@ class CalibrationPipeline:
         return image, K
 
     def _calibrate(self, image: np.ndarray, points: np.ndarray, K: np.ndarray, stamp_ns: int,
-                   T_init: np.ndarray, steps: int) -> Any:
+                   T_init: np.ndarray, steps: int, rings: np.ndarray | None = None) -> Any:
         """Return the refiner's update (or the calibrator's result) from the 4×4 ``T_init``.
 
-        Its errors are FrameRejected (``non_finite_transform``, ``no_evidence``,
-        ``calibration_error``).
+        ``rings`` (one per point, or None) go to the refiner's evidence (the network uses
+        x, y, z only). Its errors are FrameRejected (``non_finite_transform``,
+        ``no_evidence``, ``calibration_error``).
         """
         try:
             if self.refiner is not None:
+                if rings is not None:
+                    return self.refiner.update(image, points, K, stamp_ns, T_init, steps=steps,
+                                               rings=rings)
                 return self.refiner.update(image, points, K, stamp_ns, T_init, steps=steps)
             return self.calibrator.calibrate(image, points, K, T_init, steps=steps)
         except FloatingPointError as exc:

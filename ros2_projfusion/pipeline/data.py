@@ -24,6 +24,16 @@ class PipelineFrame:
         image_stamp_ns / points_stamp_ns: stamps (nanoseconds); ``points_stamp_ns=None`` = same
             as the image.
         camera_frame / lidar_frame: the messages' frame ids.
+        rings: (N,) integer ring (laser) index of each of ``points`` (same order and length), or
+            None: the refinement then infers the rings from the storage order / elevations.
+            ``conversions.pointcloud2_to_scan`` gives them from a ``ring`` / ``channel`` field
+            or an organised cloud's rows; the pipeline checks them (``ring_problem``) and
+            ignores them, with a counted note, when they do not look like rings.
+        ring_source: where ``rings`` came from: ``"field"``, ``"rows"`` (an organised cloud's
+            rows, also checked for an elevation monotonic in row order) or ``""``.
+        cloud_notes: reason code → detail of what the conversion could not use of the cloud
+            (``LidarScan.notes``: an unreadable ring field, intensities that carry nothing);
+            counted in ``PipelineStats.cloud_notes`` when the frame is processed.
     """
 
     image: np.ndarray
@@ -33,6 +43,9 @@ class PipelineFrame:
     points_stamp_ns: int | None = None
     camera_frame: str = ""
     lidar_frame: str = ""
+    rings: np.ndarray | None = field(default=None, repr=False)
+    ring_source: str = ""
+    cloud_notes: dict = field(default_factory=dict, repr=False)
 
     @property
     def stamp_ns(self) -> int:
@@ -94,6 +107,11 @@ class Estimate:
             ``ConfidenceEstimator``'s or the refinement's; empty otherwise).
         refinement: with a refiner, :func:`refinement_summary` of its update (window fill,
             per-axis standard deviations, objective gain, network use); empty otherwise.
+        cloud_notes: reason code → detail of the cloud's scan structure the pipeline did not
+            use (``PipelineFrame.cloud_notes`` and the pipeline's ring checks; codes in
+            ``validation.CLOUD_NOTES``); the frame itself was used.
+        ring_source: where the rings handed to the refinement came from (``"field"``,
+            ``"rows"``), ``""`` when none were (inferred from the points).
     """
 
     stamp_ns: int
@@ -116,6 +134,8 @@ class Estimate:
     covariance: np.ndarray | None = field(default=None, repr=False)
     confidence_features: dict = field(default_factory=dict, repr=False)
     refinement: dict = field(default_factory=dict, repr=False)
+    cloud_notes: dict = field(default_factory=dict, repr=False)
+    ring_source: str = ""
 
     @property
     def rejected(self) -> bool:

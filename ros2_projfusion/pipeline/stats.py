@@ -13,6 +13,8 @@ class PipelineStats:
     accepted: int = 0  # estimates the fusion accepted
     rejected: dict[str, int] = field(default_factory=dict)  # frames/messages by reason
     not_accepted: dict[str, int] = field(default_factory=dict)  # estimates refused by the fusion
+    # frames whose cloud's rings / intensity were not used (the frame was), by note code
+    cloud_notes: dict[str, int] = field(default_factory=dict)
     last_error: str = ""  # the latest rejection, "<reason>: <detail>"
     last_reason: str = ""  # reason of the latest processed frame ("" = accepted)
     last_confidence: float | None = None
@@ -30,11 +32,13 @@ class PipelineStats:
         c = PipelineStats(**self.__dict__)
         c.rejected = dict(self.rejected)
         c.not_accepted = dict(self.not_accepted)
+        c.cloud_notes = dict(self.cloud_notes)
         return c
 
     def as_dict(self) -> dict:
         d = dict(self.__dict__)
         d["rejected"] = dict(self.rejected)
         d["not_accepted"] = dict(self.not_accepted)
+        d["cloud_notes"] = dict(self.cloud_notes)
         d["rejected_total"] = self.rejected_total
         return d

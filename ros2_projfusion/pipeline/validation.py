@@ -3,7 +3,8 @@
 :data:`REJECT_REASONS` (the codes of ``PipelineStats.rejected``), :class:`FrameRejected` (what
 every check raises), :func:`message_error_reason` (codes of messages that fail to convert),
 the checks of the intrinsics, the image (size and content), the points (shape, range, scan
-structure), the stamps (:func:`validate_frame`: all of them) and of transforms
+structure), the rings a cloud brings (:func:`ring_problem`, :data:`CLOUD_NOTES`: ignored, never
+rejected), the stamps (:func:`validate_frame`: all of them) and of transforms
 (:func:`check_transform`: finite and rigid).
 """
 from __future__ import annotations
@@ -16,7 +17,7 @@ import numpy as np
 from projfusion_core.geometry import NON_FINITE, rigidity_problem
 
 from .data import PipelineFrame
-from ..conversions import CameraIntrinsics, intrinsics_problem
+from ..conversions import CameraIntrinsics, intrinsics_problem, MAX_RINGS
 
 
 #: Reason codes of rejected frames (the keys of ``PipelineStats.rejected``). Messages that fail
@@ -47,6 +48,25 @@ REJECT_REASONS = {
     "reset_during_calibration": "~/reset was called while the frame was being calibrated",
     "no_evidence": "no LiDAR edges in view / no image edges in any view of the refinement's "
                    "window (dark or washed-out images, or no points in the camera's view)",
+}
+
+
+#: Notes of a cloud whose scan structure the pipeline does not use (the frame is still used:
+#: the refinement infers the rings from the points, the reflectance edges skip a missing
+#: intensity); the keys of ``PipelineStats.cloud_notes``. The first six come from the
+#: conversion (``conversions.LidarScan.notes``), the others from :func:`ring_problem`.
+CLOUD_NOTES = {
+    "ring_field_unsupported": "the ring / channel field is not one integer (or integral float) "
+                              "value per point",
+    "ring_out_of_range": "ring indices negative, not finite or beyond the most rings a LiDAR has",
+    "rows_not_rings": "the organised cloud's rows are not rings (too many rows, an elevation "
+                      "not monotonic in row order, or rows mixing elevations)",
+    "intensity_missing": "the cloud has no intensity field",
+    "intensity_all_zero": "every intensity is 0: treated as missing",
+    "intensity_not_finite": "every intensity is NaN/inf: treated as missing",
+    "ring_length_mismatch": "the ring array is not one index per point",
+    "rings_not_scan": "the ring field's rings mix elevations (one ring spans several lasers) or "
+                      "hold too few points each: not the scan's rings",
 }
 
 
@@ -212,6 +232,11 @@ def usable_points(points: np.ndarray) -> np.ndarray:
     ranges that jump between most azimuth neighbours of a ring, see
     ``projfusion_core.signal.rings.scan_continuity``).
     """
+    return _usable_points(points)[0]
+
+
+def _usable_points(points: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """Return :func:`usable_points` and the mask (N,) of the kept points (None: all kept)."""
     from projfusion_core.signal.rings import scan_continuity
 
     pts = np.asarray(points)
@@ -225,7 +250,9 @@ def usable_points(points: np.ndarray) -> np.ndarray:
         raise FrameRejected("points_out_of_range", f"no finite point within {MAX_RANGE_M:g} m "
                             f"(nearest at {float(rng[finite].min()):.3g} m): not a LiDAR scan "
                             "in metres")
-    if not keep.all():
+    if keep.all():
+        keep = None
+    else:
         pts = pts[keep]
     if len(pts) >= MIN_SCAN_POINTS:
         c = scan_continuity(pts)
@@ -234,7 +261,102 @@ def usable_points(points: np.ndarray) -> np.ndarray:
                                 f"neighbours are at similar ranges (limit "
                                 f"{100 * MIN_SCAN_CONTINUITY:.0f} %): scattered points, not a "
                                 "scan of surfaces")
-    return pts
+    return pts, keep
+
+
+#: Limits of :func:`ring_problem`: the nearest points whose elevation is used (a sensor's
+#: beams leave a few cm from its origin), the least points of a ring that is measured, the
+#: least fraction of the points in such rings, the widest typical elevation spread (quartiles)
+#: of one ring — ``RING_SPREAD_MIN_DEG``, or ``RING_SPREAD_FRACTION`` of the rings' span of
+#: median elevations (a tilted mount spreads each ring; a ring holding several lasers, or
+#: labels that are not rings, spread nearly as wide as the span) — and the least fraction of
+#: an organised cloud's consecutive rows whose median elevations step the same way.
+RING_MIN_RANGE_M, RING_MIN_POINTS, RING_MIN_COVERED = 1.0, 5, 0.5
+RING_SPREAD_MIN_DEG, RING_SPREAD_FRACTION, ROWS_MIN_MONOTONIC = 1.0, 0.5, 0.8
+
+
+def ring_problem(points: np.ndarray, rings: Any, source: str = "field") -> tuple[str, str]:
+    """Return ``(note code, detail)`` when ``rings`` are not the rings of ``points``.
+
+    ``("", "")`` when they are (or when too few points are far enough to tell).
+
+    ``points`` N×3+ (metres, LiDAR frame, z up), ``rings`` one integer index per point. The
+    elevation ``atan2(z, hypot(x, y))`` of the points at least ``RING_MIN_RANGE_M`` away is
+    measured per ring (rings of at least ``RING_MIN_POINTS`` such points): the rings must
+    hold ``RING_MIN_COVERED`` of those points, and the median over rings of each ring's
+    interquartile elevation spread must stay within ``max(RING_SPREAD_MIN_DEG,
+    RING_SPREAD_FRACTION × the span of the rings' median elevations)`` (``rings_not_scan``).
+    With ``source="rows"`` (an organised cloud's rows) the rows' median elevations must also
+    step one way in row order for ``ROWS_MIN_MONOTONIC`` of consecutive rows, and any failure
+    is ``rows_not_rings``.
+    """
+    bad = "rows_not_rings" if source == "rows" else "rings_not_scan"
+    what = "rows" if source == "rows" else "rings"
+    pts = np.asarray(points)
+    r = np.asarray(rings) if rings is not None else np.zeros(0)
+    if r.ndim != 1 or r.shape[0] != pts.shape[0]:
+        return "ring_length_mismatch", (f"{r.shape} ring indices for {pts.shape[0]} points; "
+                                        "expected one per point")
+    if r.dtype.kind not in "uif" or (r.dtype.kind == "f" and not (
+            np.isfinite(r).all() and np.array_equal(r, np.round(r)))):
+        return "ring_out_of_range", f"ring indices of dtype {r.dtype} are not integers"
+    r = r.astype(np.int64)
+    if r.size and (r.min() < 0 or r.max() >= MAX_RINGS):
+        return "ring_out_of_range", (f"ring indices {int(r.min())}..{int(r.max())}; expected "
+                                     f"0..{MAX_RINGS - 1}")
+    xyz = pts[:, :3].astype(np.float64)
+    horiz = np.hypot(xyz[:, 0], xyz[:, 1])
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(horiz) & np.isfinite(xyz[:, 2]) & (
+            np.hypot(horiz, xyz[:, 2]) >= RING_MIN_RANGE_M)
+    if np.count_nonzero(ok) < RING_MIN_POINTS:
+        return "", ""                       # too few points to tell: the rings are kept
+    el = np.degrees(np.arctan2(xyz[ok, 2], horiz[ok]))          # -90..90
+    ring = r[ok]
+    key = np.sort(ring * 1000.0 + (el + 90.0))                  # by ring, then elevation
+    ring_sorted = np.floor(key / 1000.0).astype(np.int64)
+    el_sorted = key - ring_sorted * 1000.0 - 90.0
+    labels, starts, counts = np.unique(ring_sorted, return_index=True, return_counts=True)
+    big = counts >= RING_MIN_POINTS
+    covered = float(counts[big].sum()) / el.size
+    if covered < RING_MIN_COVERED:
+        return bad, (f"only {100 * covered:.0f} % of the points lie in {what} of at least "
+                     f"{RING_MIN_POINTS} points ({labels.size} {what} for {el.size} points)")
+    s, c = starts[big], counts[big]
+
+    def q(p: float) -> np.ndarray:
+        return el_sorted[s + np.floor(p * (c - 1)).astype(np.int64)]
+
+    med, spread = q(0.5), q(0.75) - q(0.25)
+    span = float(med.max() - med.min())
+    limit = max(RING_SPREAD_MIN_DEG, RING_SPREAD_FRACTION * span)
+    typical = float(np.median(spread))
+    if typical > limit:
+        return bad, (f"the {what} mix elevations: each spans {typical:.2f}° (median "
+                     f"interquartile range; limit {limit:.2f}°, the {what} span {span:.2f}°)")
+    if source == "rows" and med.size >= 3:
+        d = np.diff(med)                       # rows in row order (labels are sorted)
+        d = d[d != 0]
+        mono = max(float((d > 0).mean()), float((d < 0).mean())) if d.size else 0.0
+        if mono < ROWS_MIN_MONOTONIC:
+            return bad, (f"the rows' median elevations step one way between only "
+                         f"{100 * mono:.0f} % of consecutive rows (limit "
+                         f"{100 * ROWS_MIN_MONOTONIC:.0f} %)")
+    return "", ""
+
+
+def usable_scan(points: np.ndarray,
+                rings: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+    """Return :func:`usable_points` of ``points`` and the ``rings`` (N,) of those points.
+
+    ``rings`` (one per point, or None) are filtered with the points: the result's rings are
+    one int64 index per returned point (None stays None).
+    """
+    pts, keep = _usable_points(points)
+    if rings is None:
+        return pts, None
+    r = np.asarray(rings).astype(np.int64)
+    return pts, (r if keep is None else r[keep])
 
 
 def validate_frame(frame: PipelineFrame, max_stamp_diff_s: float | None = None,
