@@ -19,6 +19,11 @@ and, for synthetic drives, ``nominal_baseline``: the error of answering the nomi
 model that learnt the training rig would say). The confidence is the one the node would
 publish for the final estimate; its AUROC for L2 success is over the windows.
 
+For ``--dataset real`` each row names its data-set folder (``rig``: the frame's
+``meta["rig"]``, e.g. ``rigs/dgp_ddad_scene_01``) and the result's ``rigs`` holds, per folder,
+the stages, the fraction of windows whose rotation error the refinement reduced and the mean
+translation error before and after (:func:`rig_summaries`), printed below the pooled table.
+
 Synthetic scenes are rendered in a worker process while the previous drive is calibrated.
 """
 from __future__ import annotations
@@ -36,7 +41,7 @@ from .data.prefetch import prefetched
 from .geometry import calibration_errors
 
 __all__ = ["window_stage_summary", "evaluate_windows", "iter_drives", "format_window_table",
-           "STAGES"]
+           "rig_summaries", "format_rig_table", "STAGES"]
 
 STAGES = ("initial", "network", "refined", "accepted")
 
@@ -56,6 +61,40 @@ def window_stage_summary(stage: str, errors: list[dict]) -> dict:
     return {"stage": stage, "rot_rmse_deg": _stats(rot), "trans_rmse_cm": _stats(tr),
             "L1": float(np.mean([bool(e["L1"][0]) for e in errors])),
             "L2": float(np.mean([bool(e["L2"][0]) for e in errors])), "n": int(rot.size)}
+
+
+def _rows_stage_summary(stage: str, rows: list[dict]) -> dict:
+    """Build :func:`window_stage_summary`'s block from the rows' ``_err_row`` of ``stage``."""
+    rot = np.array([r[stage]["rot"] for r in rows], dtype=np.float64)
+    tr = np.array([r[stage]["trans"] for r in rows], dtype=np.float64)
+    return {"stage": stage, "rot_rmse_deg": _stats(rot), "trans_rmse_cm": _stats(tr),
+            "L1": float(np.mean([bool(r[stage]["L1"]) for r in rows])),
+            "L2": float(np.mean([bool(r[stage]["L2"]) for r in rows])), "n": int(rot.size)}
+
+
+def rig_summaries(rows: list[dict]) -> dict[str, dict]:
+    """Per data-set folder (``row["rig"]``, in first-seen order) figures of the window rows.
+
+    Each: ``windows``, ``drives`` (the frames / drives seen), ``stages`` (as the pooled ones:
+    initial, network, refined, accepted, those the rows hold), ``rotation_reduced`` (the
+    fraction of windows whose refined rotation error is below the start's; ``_count`` the
+    number) and ``translation_cm`` (mean ``before`` = start, ``after`` = refined). Rows without
+    a ``rig`` are left out (synthetic drives).
+    """
+    groups: dict[str, list[dict]] = {}
+    for r in rows:
+        if r.get("rig"):
+            groups.setdefault(str(r["rig"]), []).append(r)
+    out: dict[str, dict] = {}
+    for rig, rs in groups.items():
+        reduced = sum(r["refined"]["rot"] < r["initial"]["rot"] for r in rs)
+        out[rig] = {
+            "windows": len(rs), "drives": sorted({str(r["drive"]) for r in rs}),
+            "stages": [_rows_stage_summary(s, rs) for s in STAGES if all(s in r for r in rs)],
+            "rotation_reduced": reduced / len(rs), "rotation_reduced_count": int(reduced),
+            "translation_cm": {"before": float(np.mean([r["initial"]["trans"] for r in rs])),
+                               "after": float(np.mean([r["refined"]["trans"] for r in rs]))}}
+    return out
 
 
 @dataclass(frozen=True)
@@ -165,6 +204,7 @@ def evaluate_windows(windowed_factory, network: Any, drives, perturb_range: tupl
         if gate is not None:
             errs["accepted"].append(calibration_errors(gate.accepted_T, T_gt))
         row = {"window": w, "drive": drive.name, "frames": len(frames),
+               **({"rig": frames[-1].meta["rig"]} if frames[-1].meta.get("rig") else {}),
                "initial": _err_row(e_init),
                **_estimate_row(est, e_ref, wc.settings)}
         if gate is not None:
@@ -196,6 +236,9 @@ def evaluate_windows(windowed_factory, network: Any, drives, perturb_range: tupl
            "latency_ms": {"frame_update_median": float(np.median(update_ms)),
                           "frame_update_p95": float(np.percentile(update_ms, 95))},
            "rows": rows}
+    rigs = rig_summaries(rows)
+    if rigs:
+        out["rigs"] = rigs
     if every_frame:
         out["frame_rows"] = frame_rows
     if nominal:
@@ -258,6 +301,31 @@ def format_window_table(result: dict, title: str = "") -> str:
         lines.append(f"confidence: AUROC(L2) {au}; {100 * c['fraction_above_threshold']:.1f}% of "
                      f"windows at or above {c['threshold']:.2f}, "
                      + ("none" if above is None else f"{100 * above:.1f}% of them within L2"))
+    return "\n".join(lines)
+
+
+def format_rig_table(rigs: dict[str, dict]) -> str:
+    """Format one block a data-set folder (:func:`rig_summaries`).
+
+    Its stages, then a line: the fraction of windows whose rotation error was reduced and the
+    mean translation error of the start -> the refined estimate.
+    """
+    wk = max([len(k) for k in rigs] + [len("data-set folder")])
+    head = (f"{'data-set folder':<{wk}} | {'stage':>8} | {'rot (°) mean / median':>22} | "
+            f"{'trans (cm) mean / median':>25} | {'L1':>6} | {'L2':>6}")
+    lines = [head, "-" * len(head)]
+    for rig, g in rigs.items():
+        for i, b in enumerate(g["stages"]):
+            r, t = b["rot_rmse_deg"], b["trans_rmse_cm"]
+            name = rig if i == 0 else ""
+            lines.append(f"{name:<{wk}} | {b['stage']:>8} | {r['mean']:9.3f} / {r['median']:<10.3f}"
+                         f" | {t['mean']:10.2f} / {t['median']:<12.2f} | {100 * b['L1']:5.1f}% | "
+                         f"{100 * b['L2']:5.1f}%")
+        tc = g["translation_cm"]
+        lines.append(f"{'':<{wk}}   {g['windows']} windows of {len(g['drives'])} frames: "
+                     f"rotation reduced {g['rotation_reduced_count']}/{g['windows']} "
+                     f"({100 * g['rotation_reduced']:.1f}%), translation mean "
+                     f"{tc['before']:.2f} -> {tc['after']:.2f} cm")
     return "\n".join(lines)
 
 
@@ -331,6 +399,9 @@ def window_main(args) -> int:
              + (f", rig offset {args.rig_offset[0]:g} m / {args.rig_offset[1]:g}°"
                 if args.dataset == "synthetic" else ""))
     print(format_window_table(result, title))
+    if result.get("rigs"):
+        print("\nper data-set folder:")
+        print(format_rig_table(result["rigs"]))
     if args.rows:
         Path(args.rows).parent.mkdir(parents=True, exist_ok=True)
         Path(args.rows).write_text(json.dumps(result["rows"] + result.get("frame_rows", []),
