@@ -35,7 +35,12 @@ Public API: ``SyntheticConfig`` (+ ``.kitti()``, ``.nuscenes()``, ``.with_image_
 ``StreetScene.render(...)`` / ``.scan()`` / ``.cast(...)``, ``nominal_extrinsic()``,
 material codes ``MAT_*`` and ``MATERIAL_NAMES``.
 
-Layout: ``config`` (``SyntheticConfig``, ``BEAM_PRESETS``), ``materials`` (``MAT_*``,
+Sensors beyond the nominal ones: ``SyntheticConfig.with_lidar(kind)`` (``LIDAR_KINDS``:
+spinning64/32/16, rosette, raster; ``patterns``), ``.with_camera(width, height, fx)`` and
+``.with_condition(name)`` (clear, fog, night; ``conditions``); the defaults render as before.
+
+Layout: ``config`` (``SyntheticConfig``, ``BEAM_PRESETS``), ``patterns`` (``LidarPattern``:
+the rays of each LiDAR kind), ``conditions`` (``Condition``: fog, night), ``materials`` (``MAT_*``,
 ``MATERIAL_NAMES``, per-material LiDAR dropout), ``extrinsic``
 (``nominal_extrinsic``, ``rig_extrinsic``), ``noise`` (hash and value noise of the surface
 patterns), ``raycast`` (primitive intersection kernels, the ray grid), ``shading`` (the surface
@@ -43,16 +48,19 @@ shaders), ``scene`` (``StreetScene``, ``SyntheticWorld``, ``generate_frame``).
 """
 from __future__ import annotations
 
+from .conditions import Condition, CONDITIONS
 from .config import BEAM_PRESETS, SyntheticConfig
 from .extrinsic import nominal_extrinsic, rig_extrinsic
 from .materials import (MAT_CAR, MAT_CAR_GLASS, MAT_CAR_LIGHT, MAT_FACADE, MAT_FOLIAGE,
                         MAT_MARKING, MAT_NONE, MAT_POLE, MAT_ROAD, MAT_ROOF, MAT_SIDEWALK,
                         MAT_SIGN, MAT_TRUNK, MAT_VERGE, MAT_WINDOW, MATERIAL_NAMES)
+from .patterns import LIDAR_KINDS, lidar_pattern, LidarPattern
 from .scene import generate_frame, StreetScene, SyntheticWorld
 
 __all__ = [
     "SyntheticConfig", "SyntheticWorld", "StreetScene", "generate_frame", "rig_extrinsic",
-    "nominal_extrinsic",
+    "nominal_extrinsic", "LIDAR_KINDS", "LidarPattern", "lidar_pattern", "Condition",
+    "CONDITIONS",
     "BEAM_PRESETS", "MATERIAL_NAMES",
     "MAT_NONE", "MAT_ROAD", "MAT_MARKING", "MAT_VERGE", "MAT_SIDEWALK", "MAT_FACADE",
     "MAT_WINDOW", "MAT_CAR", "MAT_CAR_GLASS", "MAT_POLE", "MAT_TRUNK", "MAT_FOLIAGE",

@@ -27,7 +27,10 @@ class SyntheticConfig:
     Image: ``width`` × ``height`` through the pinhole (fx, fy, cx, cy); cx/cy default to the
     image centre.  Use :meth:`with_image_size` to render small images with a scaled K.
     LiDAR: ``lidar_beams`` preset ("hdl64" / "hdl32") or explicit ``lidar_elevations_deg``;
-    ``lidar_azimuth_step_deg`` sets the column count (round(360 / step)).
+    ``lidar_azimuth_step_deg`` sets the column count (round(360 / step)). ``lidar_pattern``
+    (None: that spinning grid, stored ring after ring) names a kind of
+    ``patterns.LIDAR_KINDS`` instead; set it with :meth:`with_lidar`.
+    Condition: ``condition`` ("clear", "fog", "night"; ``conditions.CONDITIONS``).
     Extrinsic: nominal camera position ``cam_offset_m`` in the LiDAR frame, per-scene jitter
     uniform in ±``rot_jitter_deg`` (each rotation-vector component, camera frame) and
     ±``trans_jitter_m`` (each translation component).
@@ -55,6 +58,10 @@ class SyntheticConfig:
     # default: real KITTI scans show no such bleeding (no vertical bias of edge alignment)
     lidar_beam_divergence_deg: float = 0.12
     lidar_vertical_divergence_deg: float = 0.0
+    # None: the spinning grid above; else a kind of patterns.LIDAR_KINDS (see with_lidar)
+    lidar_pattern: str | None = None
+    # clear / fog / night (conditions.CONDITIONS)
+    condition: str = "clear"
     # camera
     image_noise_std: float = 2.0  # in 0..255 units
     cam_offset_m: tuple[float, float, float] = (0.27, 0.0, -0.08)
@@ -94,7 +101,54 @@ class SyntheticConfig:
                                    fx=float(K[0, 0]), fy=float(K[1, 1]),
                                    cx=float(K[0, 2]), cy=float(K[1, 2]))
 
+    def with_camera(self, width: int, height: int, fx: float) -> "SyntheticConfig":
+        """Return the same scene/LiDAR settings seen by another camera.
+
+        A width×height image, focal length ``fx`` = ``fy`` (pixels), principal point at the
+        image centre (width/2, height/2).
+        """
+        if not (int(width) > 0 and int(height) > 0 and float(fx) > 0):
+            raise ValueError(f"camera: expected WIDTH, HEIGHT, FX > 0, got {width} {height} {fx}")
+        return dataclasses.replace(self, width=int(width), height=int(height), fx=float(fx),
+                                   fy=float(fx), cx=None, cy=None)
+
+    def with_lidar(self, kind: str) -> "SyntheticConfig":
+        """Return the same settings scanned by a LiDAR of ``kind`` (``patterns.LIDAR_KINDS``).
+
+        Spinning kinds also set ``lidar_elevations_deg`` and ``lidar_azimuth_step_deg`` (their
+        grid); the beam footprint model applies to them only.
+        """
+        from .patterns import lidar_pattern, SpinningPattern
+        pat = lidar_pattern(kind)
+        if isinstance(pat, SpinningPattern):
+            return dataclasses.replace(self, lidar_pattern=kind,
+                                       lidar_elevations_deg=tuple(pat.elevations_deg),
+                                       lidar_azimuth_step_deg=float(pat.azimuth_step_deg))
+        return dataclasses.replace(self, lidar_pattern=kind)
+
+    def with_condition(self, name: str) -> "SyntheticConfig":
+        """Return the same settings under condition ``name`` (clear, fog, night)."""
+        from .conditions import condition
+        return dataclasses.replace(self, condition=condition(name).name)
+
     # ---- derived
+    def lidar_scan_pattern(self):
+        """Return the :class:`patterns.LidarPattern` of this config (None: its spinning grid)."""
+        from .patterns import lidar_pattern, SpinningPattern
+        if self.lidar_pattern is None:
+            return SpinningPattern("grid", tuple(self.beam_elevations_deg()),
+                                   360.0 / self.n_azimuth, "ring")
+        pat = lidar_pattern(self.lidar_pattern)
+        if isinstance(pat, SpinningPattern):   # the grid as configured (e.g. a coarser step)
+            return SpinningPattern(pat.name, tuple(self.beam_elevations_deg()),
+                                   360.0 / self.n_azimuth, pat.order)
+        return pat
+
+    def sensing_condition(self):
+        """Return the :class:`conditions.Condition` of this config."""
+        from .conditions import condition
+        return condition(self.condition)
+
     def camera_matrix(self) -> np.ndarray:
         cx = self.width / 2.0 if self.cx is None else self.cx
         cy = self.height / 2.0 if self.cy is None else self.cy

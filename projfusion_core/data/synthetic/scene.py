@@ -14,7 +14,8 @@ import numpy as np
 
 from .config import SyntheticConfig
 from .extrinsic import _rot_z, nominal_extrinsic
-from .materials import _MAT_DROPOUT, MAT_ROAD, MATERIAL_NAMES
+from .materials import _MAT_DROPOUT, MAT_NONE, MAT_ROAD, MATERIAL_NAMES
+from .patterns import SpinningPattern
 from .raycast import _K_BOX, _K_CYL, _K_ELL, _RayGrid
 from .shading import (_C_BUILDING, _C_CABIN, _C_CAR, _C_CROWN, _C_HEDGE, _C_POLE, _C_SIDEWALK,
                       _C_SIGN, _C_TRUNK, _SHADERS)
@@ -325,8 +326,13 @@ class StreetScene:
             out.append((k + 1, [(slice(v0[k], v1[k]), slice(u0[k], u1[k]))]))
         return out
 
-    def _lidar_rects(self, o, yaw, elev, step, n_col, max_range):
-        """Per primitive the (beam slice, column slice) regions that can hit it."""
+    def _angular_bounds(self, o, max_range):
+        """Per primitive (not the ground) its angular box seen from ``o`` (world frame).
+
+        Returns (reach, inside, az_start, az_span, el_lo, el_hi): whether it is within
+        ``max_range``, whether ``o`` is inside its footprint (any azimuth), its world azimuth
+        interval [az_start, az_start + az_span] and elevation interval (radians).
+        """
         lo, hi = self.lo[1:], self.hi[1:]
         ox, oy, oz = o
         dxm = np.maximum(np.maximum(lo[:, 0] - ox, ox - hi[:, 0]), 0.0)
@@ -342,11 +348,16 @@ class StreetScene:
         cy = np.stack([lo[:, 1], lo[:, 1], hi[:, 1], hi[:, 1]], 1) - oy
         rel = np.mod(np.arctan2(cy, cx) - ac[:, None] + np.pi, 2 * np.pi) - np.pi
         amin, amax = rel.min(1), rel.max(1)
-        start = np.mod(ac + amin - yaw, 2 * np.pi) / step
-        span = (amax - amin) / step
         with np.errstate(divide="ignore"):
             el_hi = np.arctan2(hi[:, 2] - oz, np.where(hi[:, 2] > oz, dmin, dmax))
             el_lo = np.arctan2(lo[:, 2] - oz, np.where(lo[:, 2] < oz, dmin, dmax))
+        return reach, inside, ac + amin, amax - amin, el_lo, el_hi
+
+    def _lidar_rects(self, o, yaw, elev, step, n_col, max_range):
+        """Per primitive the (beam slice, column slice) regions that can hit it."""
+        reach, inside, az0, span, el_lo, el_hi = self._angular_bounds(o, max_range)
+        start = np.mod(az0 - yaw, 2 * np.pi) / step
+        span = span / step
         b0 = np.searchsorted(elev, el_lo - 1e-4, side="left")
         b1 = np.searchsorted(elev, el_hi + 1e-4, side="right")
         out = []
@@ -363,6 +374,43 @@ class StreetScene:
                 else:
                     regions = [(rows, slice(c0, n_col)), (rows, slice(0, c0 + nc - n_col))]
             out.append((k + 1, regions))
+        return out
+
+    def _ray_set_rects(self, o, band_starts, el0, band_deg, azw, max_range):
+        """Per primitive the slices of a ray set that can hit it.
+
+        The rays are sorted by elevation band (``band_deg`` wide from ``el0`` radians; band
+        ``j`` = rays ``band_starts[j]:band_starts[j + 1]``), within a band by world azimuth
+        ``azw`` in [0, 2π).
+        """
+        reach, inside, az0, span, el_lo, el_hi = self._angular_bounds(o, max_range)
+        step = math.radians(band_deg)
+        nb = len(band_starts) - 1
+        j0 = np.clip(np.floor((el_lo - 1e-6 - el0) / step), 0, nb).astype(int)
+        j1 = np.clip(np.floor((el_hi + 1e-6 - el0) / step) + 1, 0, nb).astype(int)
+        tau = 2 * np.pi
+        out = []
+        for k in np.flatnonzero(reach & (j1 > j0)):
+            full = bool(inside[k]) or span[k] >= tau - 1e-9
+            a0 = float(np.mod(az0[k], tau)) - 1e-6
+            a1 = a0 + float(span[k]) + 2e-6
+            spans = [(a0, min(a1, tau))] + ([(0.0, a1 - tau)] if a1 > tau else [])
+            regions = []
+            for j in range(int(j0[k]), int(j1[k])):
+                s0, s1 = int(band_starts[j]), int(band_starts[j + 1])
+                if s1 <= s0:
+                    continue
+                if full:
+                    regions.append(slice(s0, s1))
+                    continue
+                a = azw[s0:s1]
+                for lo, hi in spans:
+                    i0 = s0 + int(np.searchsorted(a, lo, side="left"))
+                    i1 = s0 + int(np.searchsorted(a, hi, side="right"))
+                    if i1 > i0:
+                        regions.append(slice(i0, i1))
+            if regions:
+                out.append((k + 1, regions))
         return out
 
     # ---- shading ------------------------------------------------------------------------
@@ -440,6 +488,10 @@ class StreetScene:
             grid.trace(self, k, regions)
         t = grid.t.reshape(-1)
         ids = grid.id.reshape(-1)
+        cond = cfg.sensing_condition()
+        fog_dist, fog_col = self.fog_dist, self.sky_horizon
+        if cond.visibility_m is not None:    # 5 % contrast left at the visibility
+            fog_dist, fog_col = cond.visibility_m / 3.0, np.asarray(cond.fog_rgb)
         img = np.empty((H * W, 3), np.float32)
         hit = np.flatnonzero(ids >= 0)
         if len(hit) < H * W:
@@ -448,6 +500,10 @@ class StreetScene:
             e = np.sqrt(np.clip(ds[:, 2] / np.sqrt(np.einsum("ij,ij->i", ds, ds)), 0.0, 1.0))
             hor = self.sky_horizon.astype(np.float32)
             img[sky] = hor + (self.sky_zenith.astype(np.float32) - hor) * e[:, None]
+            if cond.visibility_m is not None:
+                img[sky] = fog_col.astype(np.float32)
+            if cond.sky_gain != 1.0:
+                img[sky] *= np.float32(cond.sky_gain)
         if len(hit):
             th = t[hit]
             dh = np.stack([dx.reshape(-1)[hit], dy.reshape(-1)[hit], dz.reshape(-1)[hit]], 1)
@@ -461,19 +517,25 @@ class StreetScene:
             ndl = np.maximum(nrm @ self.sun_dir.astype(np.float32), 0.0)
             amb = 0.75 + 0.25 * nrm[:, 2]
             amb *= np.where(mat == MAT_ROAD, 1.0, 0.72 + 0.28 * np.minimum(p[:, 2] * 2.0, 1.0))
-            f = np.exp(dist * np.float32(-1.0 / self.fog_dist))
+            f = np.exp(dist * np.float32(-1.0 / fog_dist))
             light = (amb[:, None] * self.ambient.astype(np.float32)
                      + ndl[:, None] * self.sun_col.astype(np.float32))
             light *= f[:, None]
+            if cond.light_gain != 1.0:
+                light *= np.float32(cond.light_gain)
             alb *= light
-            alb += (1.0 - f)[:, None] * self.sky_horizon.astype(np.float32)
+            alb += (1.0 - f)[:, None] * (fog_col * cond.sky_gain).astype(np.float32)
             img[hit] = alb
+        if cond.haze > 0:
+            img *= np.float32(1.0 - cond.haze)
+            img += (cond.haze * np.asarray(cond.fog_rgb)).astype(np.float32)
         img *= (self.exposure * self.white_balance * 255.0).astype(np.float32)
         img = img.reshape(H, W, 3)
-        if add_noise and cfg.image_noise_std > 0:
+        noise_std = cfg.image_noise_std if cond.image_noise_std is None else cond.image_noise_std
+        if add_noise and noise_std > 0:
             rng = np.random.default_rng(self._image_seed(W, H))
             img += (rng.standard_normal((H, W, 3), dtype=np.float32)
-                    * np.float32(cfg.image_noise_std))
+                    * np.float32(noise_std))
         img += 0.5
         image = np.clip(img, 0, 255, out=img).astype(np.uint8)
         if return_depth:
@@ -492,9 +554,35 @@ class StreetScene:
         return el, az
 
     def scan(self):
-        """Scan with the LiDAR.
+        """Scan with the LiDAR (the config's pattern and condition).
 
-        Returns (points N×4 float32 in the LiDAR frame, ring N uint8, material N uint8).
+        Returns (points N×4 float32 in the LiDAR frame, ring N uint8 or None for kinds
+        without rings, material N uint8), in the pattern's storage order.
+        """
+        cfg = self.config
+        pat = cfg.lidar_scan_pattern()
+        cond = cfg.sensing_condition()
+        rmax = cfg.lidar_max_range
+        if cond.lidar_range_m is not None:
+            rmax = min(rmax, float(cond.lidar_range_m))
+        if isinstance(pat, SpinningPattern):
+            pts, ring, mat, key, n_rays, dirs = self._scan_grid(rmax, pat)
+        else:
+            pts, ring, mat, key, n_rays, dirs = self._scan_rays(pat.rays(self.seed), rmax)
+        if cond.clutter_fraction > 0:
+            pts, ring, mat, key = self._clutter(cond, pts, ring, mat, key, n_rays, dirs)
+        if not isinstance(pat, SpinningPattern) or pat.order != "ring" or \
+                cond.clutter_fraction > 0:
+            o = np.argsort(key, kind="stable")
+            pts, mat = pts[o], mat[o]
+            ring = None if ring is None else ring[o]
+        return pts, ring, mat
+
+    def _scan_grid(self, rmax: float, pat: SpinningPattern):
+        """Scan a spinning pattern's (beams, columns) grid (ring order as traced).
+
+        Returns (points, ring, material, storage key, number of rays, (direction, ring, key)
+        of flat ray indices: LiDAR-frame unit vectors (n, 3), rings (n,), storage keys (n,)).
         """
         cfg = self.config
         el, az = self.lidar_directions()
@@ -510,35 +598,117 @@ class StreetScene:
         dy = ce * saz_w
         dz = np.broadcast_to(se, (B, C)).copy()
         grid = _RayGrid(o, dx, dy, dz)
-        for k, regions in self._lidar_rects(o, self.ego_yaw, el, 2 * np.pi / C, C,
-                                            cfg.lidar_max_range):
+        for k, regions in self._lidar_rects(o, self.ego_yaw, el, 2 * np.pi / C, C, rmax):
             grid.trace(self, k, regions)
         t = grid.t.reshape(-1)
         ids = grid.id.reshape(-1)
         if cfg.lidar_beam_divergence_deg > 0 or cfg.lidar_vertical_divergence_deg > 0:
             t, ids = self._bleed(t.reshape(B, C), ids.reshape(B, C), np.degrees(el))
-        keep = (ids >= 0) & (t <= cfg.lidar_max_range) & (t >= cfg.lidar_min_range)
+        keep = (ids >= 0) & (t <= rmax) & (t >= cfg.lidar_min_range)
         idx = np.flatnonzero(keep)
-        th = t[idx]
-        ih = ids[idx].astype(np.intp)
         b, cidx = np.divmod(idx, C)
         dw = np.stack([dx.reshape(-1)[idx], dy.reshape(-1)[idx], dz.reshape(-1)[idx]], 1)
+        dl = np.stack([ce[b, 0] * caz_l[0, cidx], ce[b, 0] * saz_l[0, cidx], se[b, 0]], 1)
+        pts, mat, alive = self._returns(t[idx], ids[idx].astype(np.intp), dw, dl, o, rmax)
+        rank = pat.firing_rank() if pat.order == "firing" else None
+
+        def key_of(flat):
+            bb, cc = np.divmod(flat, C)
+            return flat if rank is None else cc * B + rank[bb]
+
+        def dirs(flat):
+            bb, cc = np.divmod(flat, C)
+            return np.stack([ce[bb, 0] * caz_l[0, cc], ce[bb, 0] * saz_l[0, cc], se[bb, 0]], 1)
+
+        return pts[alive], b[alive].astype(np.uint8), mat[alive], key_of(idx[alive]), B * C, \
+            (dirs, lambda flat: (flat // C).astype(np.uint8), key_of)
+
+    def _scan_rays(self, rays, rmax: float, band_deg: float = 2.0):
+        """Scan an arbitrary ray set (``patterns.LidarRays``): no rings, no beam footprint.
+
+        The rays are sorted by elevation band and world azimuth so that each primitive meets
+        only the contiguous slices it can reach; results come back in storage order.
+        """
+        cfg = self.config
+        o = self.T_wl[:3, 3]
+        el = np.asarray(rays.elevation_rad, np.float64)
+        n = el.size
+        azw = np.mod(np.asarray(rays.azimuth_rad, np.float64) + self.ego_yaw, 2 * np.pi)
+        el0 = float(el.min()) if n else 0.0
+        band = np.floor((el - el0) / math.radians(band_deg)).astype(np.int64)
+        order = np.lexsort((azw, band))
+        nb = int(band.max()) + 1 if n else 0
+        starts = np.searchsorted(band[order], np.arange(nb + 1))
+        ce = np.cos(el[order])
+        dx = (ce * np.cos(azw[order])).astype(np.float32)
+        dy = (ce * np.sin(azw[order])).astype(np.float32)
+        dz = np.sin(el[order]).astype(np.float32)
+        grid = _RayGrid(o, dx, dy, dz)
+        for k, regions in self._ray_set_rects(o, starts, el0, band_deg, azw[order], rmax):
+            grid.trace(self, k, regions)
+        t = np.empty(n, np.float32)
+        ids = np.empty(n, np.int16)
+        t[order], ids[order] = grid.t, grid.id
+        dl_all = rays.directions().astype(np.float32)
+        dw_all = np.empty_like(dl_all)
+        dw_all[order] = np.stack([dx, dy, dz], 1)
+        idx = np.flatnonzero((ids >= 0) & (t <= rmax) & (t >= cfg.lidar_min_range))
+        pts, mat, alive = self._returns(t[idx], ids[idx].astype(np.intp), dw_all[idx],
+                                        dl_all[idx], o, rmax)
+        return pts[alive], None, mat[alive], idx[alive], n, (lambda f: dl_all[f], None,
+                                                             lambda f: f)
+
+    def _returns(self, th, ih, dw, dl, o, rmax: float):
+        """Return the LiDAR returns of hits.
+
+        Ray parameters ``th``, primitive ids ``ih``, unit world and LiDAR-frame directions
+        ``dw``, ``dl`` (n, 3).
+
+        Range noise, intensity (reflectivity, incidence, range fall-off) and dropout (base,
+        per material, growing with range); returns (points n×4, material n, alive n).
+        """
+        cfg = self.config
         p = dw * th[:, None] + np.asarray(o, np.float32)
         alb, nrm, mat, refl = self.surface(p, ih)  # full detail
         cos_inc = np.abs(np.einsum("ij,ij->i", nrm, dw))
         rng = np.random.default_rng(self._seeds[2])
-        n = len(idx)
+        n = len(th)
         r = th + rng.standard_normal(n, dtype=np.float32) * np.float32(cfg.lidar_range_noise)
         inten = refl * (0.35 + 0.65 * cos_inc) * (1.0 - 0.25 * th / cfg.lidar_max_range)
         inten += rng.standard_normal(n, dtype=np.float32) * np.float32(cfg.lidar_intensity_noise)
         pdrop = cfg.lidar_dropout + _MAT_DROPOUT[mat] + 0.15 * (th / cfg.lidar_max_range) ** 2
         alive = rng.random(n, dtype=np.float32) >= pdrop
-        alive &= r <= cfg.lidar_max_range
-        dl = np.stack([ce[b, 0] * caz_l[0, cidx], ce[b, 0] * saz_l[0, cidx], se[b, 0]], 1)
+        alive &= r <= rmax
         pts = np.empty((n, 4), np.float32)
         pts[:, :3] = dl * r[:, None]
         pts[:, 3] = np.clip(inten, 0.0, 1.0)
-        return pts[alive], b[alive].astype(np.uint8), mat[alive]
+        return pts, mat, alive
+
+    def _clutter(self, cond, pts, ring, mat, key, n_rays, dirs):
+        """Near returns from fog droplets.
+
+        ``cond.clutter_fraction`` of all rays return at ``lidar_min_range`` +
+        Exp(``clutter_mean_m``) (at most ``clutter_max_m``) metres instead of their surface.
+        Returns (points, ring, material, storage key), unsorted.
+        """
+        cfg = self.config
+        rng = np.random.default_rng(np.random.SeedSequence(
+            [abs(self.seed), int(self.seed < 0), 0xF06]))
+        flat = np.flatnonzero(rng.random(n_rays) < cond.clutter_fraction)
+        lo = cfg.lidar_min_range
+        r = np.minimum(lo + rng.exponential(cond.clutter_mean_m, flat.size),
+                       max(lo, cond.clutter_max_m)).astype(np.float32)
+        dir_of, ring_of, key_of = dirs
+        cp = np.empty((flat.size, 4), np.float32)
+        cp[:, :3] = dir_of(flat) * r[:, None]
+        cp[:, 3] = rng.uniform(0.0, cond.clutter_intensity, flat.size)
+        ckey = key_of(flat)
+        keep = ~np.isin(key, ckey)        # the droplets hide the surface behind them
+        pts = np.concatenate([pts[keep], cp])
+        mat = np.concatenate([mat[keep], np.full(flat.size, MAT_NONE, np.uint8)])
+        if ring is not None:
+            ring = np.concatenate([ring[keep], ring_of(flat)])
+        return pts, ring, mat, np.concatenate([key[keep], ckey])
 
     def _bleed(self, T: np.ndarray, hit_ids: np.ndarray, el_deg: np.ndarray):
         """First-return footprint model on the (beams, columns) range image.
@@ -612,6 +782,7 @@ class StreetScene:
     def frame(self) -> Frame:
         cfg = self.config
         K = cfg.camera_matrix()
+        spinning = isinstance(cfg.lidar_scan_pattern(), SpinningPattern)
         meta = {
             "seed": self.seed,
             "source": "synthetic",
@@ -621,8 +792,10 @@ class StreetScene:
             "T_world_lidar": self.T_wl.copy(),
             "T_world_camera": self.T_wc.copy(),
             "lidar_height_m": cfg.lidar_height,
-            "beam_elevations_deg": cfg.beam_elevations_deg(),
-            "azimuth_step_deg": 360.0 / cfg.n_azimuth,
+            "beam_elevations_deg": cfg.beam_elevations_deg() if spinning else None,
+            "lidar_pattern": cfg.lidar_pattern,
+            "condition": cfg.condition,
+            "azimuth_step_deg": 360.0 / cfg.n_azimuth if spinning else None,
             "max_range_m": cfg.lidar_max_range,
             "sun_direction_world": self.sun_dir.copy(),
             "exposure": self.exposure,
@@ -641,7 +814,8 @@ class StreetScene:
         if cfg.scan_lidar:
             points, ring, mat = self.scan()
         else:
-            points, ring, mat = (np.zeros((0, 4), np.float32), np.zeros(0, np.uint8),
+            points, ring, mat = (np.zeros((0, 4), np.float32),
+                                 np.zeros(0, np.uint8) if spinning else None,
                                  np.zeros(0, np.uint8))
         meta["point_ring"] = ring
         meta["point_material"] = mat
