@@ -329,7 +329,10 @@ def _write_json(path: str | None, result: dict) -> None:
 
 
 def detect_main(args: argparse.Namespace) -> int:
-    """``--detect-miscalibration DEG M``: AUROC of the alignment detector per dataset."""
+    """``--detect-miscalibration DEG M``: AUROC of the alignment detector per dataset.
+
+    ``--dataset real``: per data-set folder (``rigs/dgp_ddad_scene_01``, ...).
+    """
     from .signal.detector import miscalibration_auroc
     deg, m = args.detect_miscalibration
     try:
@@ -342,8 +345,10 @@ def detect_main(args: argparse.Namespace) -> int:
                                       args.sequence))
             groups: dict[str, list] = {}
             for f in frames:
-                groups.setdefault(f.frame_id.split("/")[0] if args.dataset == "real"
-                                  else args.dataset, []).append(f)
+                key = args.dataset      # real: the data-set folder (load_real_frames' rig)
+                if args.dataset == "real":
+                    key = str(f.meta.get("rig") or f.frame_id.rsplit("/", 1)[0])
+                groups.setdefault(key, []).append(f)
         per_dataset = {name: miscalibration_auroc(fs, deg, m, args.trials, args.seed)
                        for name, fs in groups.items()}
     except (OSError, ValueError, ImportError) as exc:
@@ -352,8 +357,8 @@ def detect_main(args: argparse.Namespace) -> int:
     overall = miscalibration_auroc(frames, deg, m, args.trials, args.seed)
     print(f"miscalibration detection at {deg:g}°/{m:g} m, {args.trials} trials per frame:")
     for name, r in per_dataset.items():
-        print(f"  {name:<16} AUROC {r['auroc']:.3f} ({r['frames']} frames)")
-    print(f"  {'all':<16} AUROC {overall['auroc']:.3f} ({overall['frames']} frames)")
+        print(f"  {name:<24} AUROC {r['auroc']:.3f} ({r['frames']} frames)")
+    print(f"  {'all':<24} AUROC {overall['auroc']:.3f} ({overall['frames']} frames)")
     result = {"miscalibration": {"auroc": overall["auroc"], "frames": overall["frames"],
                                  "trials": args.trials,
                                  "per_dataset": {k: {"auroc": v["auroc"], "frames": v["frames"]}

@@ -147,3 +147,13 @@ def test_miscalibration_eval_reports_each_folder(tiny_data, tmp_path, capsys):
     assert list(res) == FOLDERS[:2] + ["real/nuscenes_sample front"] + FOLDERS[2:]
     assert all(r["frames"] == 1 for r in res.values())
     assert "rigs/sustech_points" in capsys.readouterr().out
+
+
+def test_detect_miscalibration_reports_each_folder(tiny_data, tmp_path):
+    pytest.importorskip("cv2")
+    from projfusion_core.evaluate import main
+    out = tmp_path / "d.json"
+    assert main(["--dataset", "real", "--root", str(tiny_data), "--detect-miscalibration", "2",
+                 "0.05", "--trials", "2", "--json", str(out)]) == 0
+    per = json.loads(out.read_text())["miscalibration"]["per_dataset"]
+    assert list(per) == FOLDERS and all(v["frames"] == 1 for v in per.values())
