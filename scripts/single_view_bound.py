@@ -91,14 +91,14 @@ def main(argv: list[str] | None = None) -> int:
 
     def line(name: str, s: dict, extra: str = "") -> str:
         if not s["starts"]:
-            return f"{name:34s} {0:5d}"
-        return (f"{name:34s} {s['starts']:5d}  {100 * s['now']:5.1f} %  "
+            return f"{name:40s} {0:5d}"
+        return (f"{name:40s} {s['starts']:5d}  {100 * s['now']:5.1f} %  "
                 f"{100 * s['bound']:5.1f} %{extra}")
 
-    print(f"{'view / start error band':34s} {'starts':>5s}  {'reduced':>7s}  {'bound':>7s}")
+    print(f"{'view / start error band':40s} {'starts':>5s}  {'reduced':>7s}  {'bound':>7s}")
     for d, s in result["views"].items():
-        parts = d.split("/")
-        name = d if len(d) <= 34 else f"{parts[0]}/…/{parts[-1]}"
+        parts = d.split("/")        # ids are folder/.../frame: keep the frame's folder
+        name = d if len(d) <= 40 else f"…/{'/'.join(parts[-2:])}"
         print(line(name, s, f"   optimum {s['optimum_deg']:.2f}°"))
     for b, s in result["bands"].items():
         print(line(b, s))
