@@ -48,8 +48,8 @@ class SyntheticEvalFrame:
 
     def __call__(self, seed: int) -> Frame:
         from .data.rigs import offset_rig
-        from .data.synthetic import generate_frame, SyntheticConfig
-        cfg = getattr(SyntheticConfig, self.preset)()
+        from .data.synthetic import generate_frame, synthetic_config
+        cfg = synthetic_config(self.preset)
         T_rig = offset_rig(seed, cfg, *self.rig_offset) if any(self.rig_offset) else None
         frame = generate_frame(seed, cfg, T_rig)
         frame.meta = {"T_nominal": frame.meta["T_nominal"]}
@@ -62,9 +62,12 @@ def iter_frames(dataset: str, root: str | None, frames: int | None, seed: int,
     """Frames of the evaluation set, in order.
 
     Synthetic scenes (:class:`SyntheticEvalFrame`) are rendered ``workers + 1`` ahead in
-    ``workers`` processes (0: in line), so that rendering overlaps the calibration.
+    ``workers`` processes (0: in line), so that rendering overlaps the calibration. ``preset``
+    is a sensor spec (``data.synthetic.spec``: ``kitti`` or e.g. ``kitti:lidar=rosette``).
     """
     if dataset == "synthetic":
+        from .data.synthetic import synthetic_config
+        synthetic_config(preset)        # a malformed spec fails here, not in a worker
         yield from prefetched(SyntheticEvalFrame(preset, tuple(rig_offset)),
                               synthetic_eval_seeds(seed, frames or 200), workers)
         return
@@ -221,13 +224,54 @@ def evaluate(calibrator: Calibrator, frames: Iterable[Frame], steps: int,
     return out
 
 
+class _EvalParser(argparse.ArgumentParser):
+    """The parser of ``projfusion-eval``, which folds the synthetic sensor options.
+
+    ``--lidar``, ``--camera`` and ``--condition`` become part of ``preset`` as a sensor spec
+    (``kitti:lidar=rosette,...``; ``kitti`` alone when none is given), which is what
+    :func:`iter_frames` and ``evaluate_window.iter_drives`` take.
+    """
+
+    def parse_known_args(self, args=None, namespace=None):
+        ns, rest = super().parse_known_args(args, namespace)
+        sensors = (ns.lidar, ns.camera, ns.condition)
+        if any(v is not None for v in sensors):
+            if ns.dataset != "synthetic":
+                self.error("--lidar / --camera / --condition: only with --dataset synthetic")
+            from .data.synthetic import sensor_spec
+            try:
+                ns.preset = sensor_spec(ns.preset, ns.lidar,
+                                        None if ns.camera is None else tuple(ns.camera),
+                                        ns.condition)
+            except ValueError as exc:
+                self.error(str(exc))
+        return ns, rest
+
+
+def _camera_arg(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"expected > 0, got {text}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="projfusion-eval", description=__doc__.splitlines()[0])
+    from .data.synthetic import CONDITIONS, LIDAR_KINDS
+    p = _EvalParser(prog="projfusion-eval", description=__doc__.splitlines()[0])
     p.add_argument("--checkpoint", default=None, help="checkpoint (default: the shipped model)")
     p.add_argument("--dataset", choices=DATASETS, default="synthetic")
     p.add_argument("--root", default=None, help="dataset root (not for synthetic)")
     p.add_argument("--sequence", default=None, help="KITTI odometry sequence, e.g. 13")
     p.add_argument("--preset", default="kitti", help="synthetic world preset: kitti or nuscenes")
+    p.add_argument("--lidar", choices=LIDAR_KINDS, default=None,
+                   help="synthetic LiDAR (default: the preset's spinning scanner, HDL-64 for "
+                        "kitti, HDL-32 for nuscenes)")
+    p.add_argument("--camera", type=_camera_arg, nargs=3, metavar=("WIDTH", "HEIGHT", "FX"),
+                   default=None, help="synthetic camera: image size and focal length in pixels "
+                                      "(fy = fx, principal point at the centre)")
+    p.add_argument("--condition", choices=tuple(CONDITIONS), default=None,
+                   help="synthetic conditions: clear (default), fog (LiDAR returns beyond 30 m "
+                        "lost, near clutter, 50 m visibility), night (dark, noisy image)")
     p.add_argument("--seed", type=int, default=12345)
     p.add_argument("--frames", type=int, default=None,
                    help="number of frames (synthetic default 200)")

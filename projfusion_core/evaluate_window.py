@@ -99,15 +99,18 @@ def rig_summaries(rows: list[dict]) -> dict[str, dict]:
 
 @dataclass(frozen=True)
 class _DriveFrames:
-    """``seed → the drive's frames`` (picklable, for rendering in worker processes)."""
+    """``seed → the drive's frames`` (picklable, for rendering in worker processes).
+
+    ``preset``: a sensor spec (``data.synthetic.spec``: ``kitti``, ``kitti:lidar=rosette``, ...).
+    """
 
     frames: int
     preset: str
     rig_offset: tuple[float, float]
 
     def __call__(self, seed: int) -> list:
-        from .data.synthetic import SyntheticConfig
-        cfg = getattr(SyntheticConfig, self.preset)()
+        from .data.synthetic import synthetic_config
+        cfg = synthetic_config(self.preset)
         fr = list(synthetic_drive(seed, self.frames, cfg, self.rig_offset))
         for f in fr:        # what crosses the process boundary: no scene metadata
             f.meta = {}
@@ -121,12 +124,13 @@ def iter_drives(dataset: str, root: str | None, seed: int, drives: int, window: 
 
     Synthetic drives ``seed·1000 + d`` (rendered ``workers`` drives ahead in worker processes; 0:
     in line), or for a real data set ``starts`` sets of ``window`` frames spread over it
-    (``spread_indices`` with a generator seeded by ``seed``).
+    (``spread_indices`` with a generator seeded by ``seed``). ``preset``: the synthetic sensor
+    spec (``kitti``, ``kitti:lidar=rosette,condition=fog``, ...; ``data.synthetic.spec``).
     """
     if dataset == "synthetic":
         seeds = [seed * 1000 + d for d in range(drives)]
-        from .data.synthetic import SyntheticConfig
-        cfg = getattr(SyntheticConfig, preset)()
+        from .data.synthetic import synthetic_config
+        cfg = synthetic_config(preset)
         rendered = prefetched(_DriveFrames(window, preset, tuple(rig_offset)), seeds, workers)
         for s, frames in zip(seeds, rendered):
             yield synthetic_drive(s, window, cfg, tuple(rig_offset)), frames

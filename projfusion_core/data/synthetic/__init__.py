@@ -38,6 +38,8 @@ material codes ``MAT_*`` and ``MATERIAL_NAMES``.
 Sensors beyond the nominal ones: ``SyntheticConfig.with_lidar(kind)`` (``LIDAR_KINDS``:
 spinning64/32/16, rosette, raster; ``patterns``), ``.with_camera(width, height, fx)`` and
 ``.with_condition(name)`` (clear, fog, night; ``conditions``); the defaults render as before.
+``synthetic_config("kitti:lidar=rosette,condition=fog")`` builds one from a spec string
+(``spec``: what the command lines pass on).
 
 Layout: ``config`` (``SyntheticConfig``, ``BEAM_PRESETS``), ``patterns`` (``LidarPattern``:
 the rays of each LiDAR kind), ``conditions`` (``Condition``: fog, night), ``materials`` (``MAT_*``,
@@ -56,11 +58,12 @@ from .materials import (MAT_CAR, MAT_CAR_GLASS, MAT_CAR_LIGHT, MAT_FACADE, MAT_F
                         MAT_SIGN, MAT_TRUNK, MAT_VERGE, MAT_WINDOW, MATERIAL_NAMES)
 from .patterns import LIDAR_KINDS, lidar_pattern, LidarPattern
 from .scene import generate_frame, StreetScene, SyntheticWorld
+from .spec import sensor_spec, synthetic_config
 
 __all__ = [
     "SyntheticConfig", "SyntheticWorld", "StreetScene", "generate_frame", "rig_extrinsic",
     "nominal_extrinsic", "LIDAR_KINDS", "LidarPattern", "lidar_pattern", "Condition",
-    "CONDITIONS",
+    "CONDITIONS", "sensor_spec", "synthetic_config",
     "BEAM_PRESETS", "MATERIAL_NAMES",
     "MAT_NONE", "MAT_ROAD", "MAT_MARKING", "MAT_VERGE", "MAT_SIDEWALK", "MAT_FACADE",
     "MAT_WINDOW", "MAT_CAR", "MAT_CAR_GLASS", "MAT_POLE", "MAT_TRUNK", "MAT_FOLIAGE",

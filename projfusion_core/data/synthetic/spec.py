@@ -1,0 +1,59 @@
+"""Sensor specs: a synthetic preset with its LiDAR kind, camera and condition as one string.
+
+``"kitti"`` is the preset as it is; ``"kitti:lidar=rosette,camera=2048x1536x1200,condition=fog"``
+the preset scanned by a rosette LiDAR, seen by a 2048×1536 camera of focal length 1200 px, in
+fog. A string crosses process boundaries and JSON unchanged, and the default spec is the preset
+name itself (what ``projfusion-eval --preset`` always took).
+"""
+from __future__ import annotations
+
+from .config import SyntheticConfig
+
+__all__ = ["PRESETS", "sensor_spec", "synthetic_config"]
+
+PRESETS = ("kitti", "nuscenes")
+
+
+def sensor_spec(preset: str = "kitti", lidar: str | None = None,
+                camera: tuple[int, int, float] | None = None,
+                condition: str | None = None) -> str:
+    """Return the spec string of a preset with optional LiDAR kind, camera and condition.
+
+    ``camera`` = (width px, height px, fx px); ``condition`` None or "clear" adds nothing.
+    The string is validated by building its config once.
+    """
+    parts = []
+    if lidar:
+        parts.append(f"lidar={lidar}")
+    if camera is not None:
+        w, h, fx = camera
+        parts.append(f"camera={int(w)}x{int(h)}x{float(fx):g}")
+    if condition and condition != "clear":
+        parts.append(f"condition={condition}")
+    spec = f"{preset}:{','.join(parts)}" if parts else str(preset)
+    synthetic_config(spec)
+    return spec
+
+
+def synthetic_config(spec: str) -> SyntheticConfig:
+    """Return the :class:`SyntheticConfig` of a spec string (ValueError when malformed)."""
+    preset, _, rest = str(spec).partition(":")
+    if preset not in PRESETS:
+        raise ValueError(f"synthetic preset {preset!r}: use one of {', '.join(PRESETS)}")
+    cfg = getattr(SyntheticConfig, preset)()
+    for item in filter(None, rest.split(",")):
+        key, _, value = item.partition("=")
+        if key == "lidar":
+            cfg = cfg.with_lidar(value)
+        elif key == "condition":
+            cfg = cfg.with_condition(value)
+        elif key == "camera":
+            try:
+                w, h, fx = value.split("x")
+                cfg = cfg.with_camera(int(w), int(h), float(fx))
+            except ValueError as exc:
+                raise ValueError(f"camera={value!r}: expected WIDTHxHEIGHTxFX ({exc})") from exc
+        else:
+            raise ValueError(f"sensor spec {spec!r}: unknown key {key!r} (lidar, camera, "
+                             "condition)")
+    return cfg
