@@ -9,6 +9,7 @@ Topics (the node's defaults)::
     /camera/image_raw     sensor_msgs/msg/Image        rgb8, frame_id camera_optical
     /camera/camera_info   sensor_msgs/msg/CameraInfo   K, D, size of the image
     /lidar/points         sensor_msgs/msg/PointCloud2  x, y, z, intensity FLOAT32, frame_id lidar
+                                                       (+ ring UINT16 with --lidar spinning*)
     /tf_static            tf2_msgs/msg/TFMessage       camera_optical <- lidar (T_cl, ground truth)
 
 Frame k is stamped ``start + k / rate`` (10 Hz by default) on the camera, the LiDAR
@@ -16,6 +17,11 @@ Frame k is stamped ``start + k / rate`` (10 Hz by default) on the camera, the Li
 time of every message is its header stamp. ``/tf_static`` is written once before the first
 frame and again whenever the ground truth changes (KITTI object frames carry their own
 calibration; ``--extrinsic per-scene`` synthetic scenes each have their own mount).
+
+Synthetic sensors: ``--lidar spinning64|spinning32|spinning16|rosette|raster`` (default: the
+preset's scanner; spinning kinds add a ``ring`` UINT16 field as Velodyne/Hesai drivers do),
+``--camera WIDTH HEIGHT FX`` (the image size and focal length; with KITTI ``--camera 2|3`` picks
+the camera) and ``--condition clear|fog|night`` (``projfusion_core.data.synthetic``).
 
 Storage: MCAP (default) or sqlite3 (``--storage sqlite3``), written with rosbags.
 """
@@ -47,19 +53,27 @@ def synthetic_frames(n: int, seed: int, width: int | None = None, height: int | 
                      preset: str = "kitti", azimuth_step_deg: float | None = None,
                      per_scene_extrinsic: bool = False,
                      rig_offset: tuple[float, float] | None = None,
-                     rig_extrinsic: np.ndarray | None = None) -> Iterator:
+                     rig_extrinsic: np.ndarray | None = None, lidar: str | None = None,
+                     camera: tuple[int, int, float] | None = None,
+                     condition: str | None = None) -> Iterator:
     """``n`` synthetic frames, scene seeds ``seed .. seed + n - 1``.
+
+    ``lidar`` (a kind of ``LIDAR_KINDS``), ``camera`` (width, height, fx in pixels; not with
+    ``width`` / ``height``) and ``condition`` (clear, fog, night) change the sensors; None keeps
+    the preset's.
 
     Without ``per_scene_extrinsic`` the rig is fixed, as one car recorded over time: the given
     ``rig_extrinsic`` (4×4 ``T_cl``), else one drawn ``rig_offset = (metres, degrees)`` away from
     the preset's nominal mount in random directions plus the usual jitter (seeded by ``seed``),
     else the nominal mount itself.
     """
-    from projfusion_core.data.synthetic import SyntheticConfig, generate_frame
+    from projfusion_core.data.synthetic import generate_frame, sensor_spec, synthetic_config
     from projfusion_core.data.synthetic import rig_extrinsic as draw_rig
     if preset not in ("kitti", "nuscenes"):
         raise ValueError(f"--preset: expected kitti or nuscenes, got {preset!r}")
-    cfg = getattr(SyntheticConfig, preset)()
+    if camera is not None and (width or height):
+        raise ValueError("--camera WIDTH HEIGHT FX sets the image size; not with --width/--height")
+    cfg = synthetic_config(sensor_spec(preset, lidar, camera, condition))
     if width or height:
         cfg = cfg.with_image_size(int(width or cfg.width), int(height or cfg.height))
     if azimuth_step_deg:
@@ -137,7 +151,8 @@ def write_bag(out: str | Path, frames, storage: str = "mcap", rate_hz: float = 1
                       (t_cam, IMAGE_TOPIC, IMAGE, build_image(ts, frame.image, camera_frame,
                                                               t_cam)),
                       (t_lidar, POINTS_TOPIC, POINTCLOUD2,
-                       build_pointcloud2(ts, frame.points, lidar_frame, t_lidar))]
+                       build_pointcloud2(ts, frame.points, lidar_frame, t_lidar,
+                                         ring=_ring_field(frame)))]
             for t, topic, msgtype, msg in sorted(events, key=lambda e: e[0]):
                 bag.write(topic, msgtype, t, msg)
             n += 1
@@ -151,7 +166,40 @@ def write_bag(out: str | Path, frames, storage: str = "mcap", rate_hz: float = 1
     return {"frames": n, "counts": counts, "path": str(out)}
 
 
+def _ring_field(frame) -> np.ndarray | None:
+    """Return the ``ring`` of a synthetic frame of an explicitly chosen spinning LiDAR, else None.
+
+    The default scanner's bags stay as they were (x, y, z, intensity only).
+    """
+    meta = frame.meta if isinstance(frame.meta, dict) else {}
+    if meta.get("lidar_pattern") is None or meta.get("point_ring") is None:
+        return None
+    return np.asarray(meta["point_ring"])
+
+
+def _camera_option(values: list[str] | None) -> tuple[int | None, tuple | None]:
+    """``--camera``: one value → the KITTI camera (2 or 3); three → synthetic WIDTH HEIGHT FX."""
+    if values is None:
+        return None, None
+    if len(values) == 1:
+        if values[0] not in ("2", "3"):
+            raise ValueError(f"--camera {values[0]}: the KITTI camera is 2 or 3")
+        return int(values[0]), None
+    if len(values) == 3:
+        try:
+            w, h, fx = int(values[0]), int(values[1]), float(values[2])
+        except ValueError as exc:
+            raise ValueError(f"--camera {' '.join(values)}: expected WIDTH HEIGHT FX "
+                             f"({exc})") from exc
+        if not (w > 0 and h > 0 and fx > 0):
+            raise ValueError(f"--camera {' '.join(values)}: expected positive values")
+        return None, (w, h, fx)
+    raise ValueError(f"--camera: expected 2|3 (KITTI) or WIDTH HEIGHT FX (synthetic), got "
+                     f"{' '.join(values)}")
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from projfusion_core.data.synthetic import CONDITIONS, LIDAR_KINDS
     p = argparse.ArgumentParser(
         prog="make_bag",
         description="Write a rosbag2 bag (MCAP or sqlite3) of the calibration node's inputs with "
@@ -184,7 +232,15 @@ def build_parser() -> argparse.ArgumentParser:
                      help="synthetic, fixed extrinsic: this T_cl (LiDAR -> camera optical, metres "
                           "and a unit quaternion) for every frame")
     p.add_argument("--sequence", default=None, help="KITTI odometry sequence (with sequences/)")
-    p.add_argument("--camera", type=int, default=2, choices=(2, 3), help="KITTI camera")
+    p.add_argument("--camera", nargs="+", default=None, metavar="V",
+                   help="KITTI: the camera, 2 (default) or 3; synthetic: WIDTH HEIGHT FX, the "
+                        "image size and focal length in pixels (principal point at the centre)")
+    p.add_argument("--lidar", choices=LIDAR_KINDS, default=None,
+                   help="synthetic LiDAR (default: the preset's, HDL-64 for kitti, HDL-32 for "
+                        "nuscenes); spinning kinds add a ring UINT16 field")
+    p.add_argument("--condition", choices=tuple(CONDITIONS), default=None,
+                   help="synthetic conditions: clear (default), fog (LiDAR returns beyond 30 m "
+                        "lost, near clutter, 50 m visibility), night (dark, noisy image)")
     p.add_argument("--max-frames", type=int, default=None, help="KITTI: at most this many")
     p.add_argument("--storage", choices=STORAGE_CHOICES, default="mcap",
                    help="rosbag2 storage plugin (default mcap)")
@@ -203,7 +259,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if out.exists():
             raise BagError(f"output {out} already exists; remove it or choose another path")
+        kitti_camera, synthetic_camera = _camera_option(args.camera)
         if args.synthetic is not None:
+            if kitti_camera is not None:
+                raise ValueError("--camera 2|3 picks a KITTI camera; synthetic: WIDTH HEIGHT FX")
             if args.synthetic < 1:
                 raise ValueError(f"--synthetic: expected at least 1 frame, got {args.synthetic}")
             if args.extrinsic == "per-scene" and (args.rig_offset or args.rig_extrinsic):
@@ -216,14 +275,23 @@ def main(argv: list[str] | None = None) -> int:
             frames = synthetic_frames(args.synthetic, args.seed, args.width, args.height,
                                       args.preset, args.azimuth_step,
                                       per_scene_extrinsic=args.extrinsic == "per-scene",
-                                      rig_offset=args.rig_offset, rig_extrinsic=T_rig)
+                                      rig_offset=args.rig_offset, rig_extrinsic=T_rig,
+                                      lidar=args.lidar, camera=synthetic_camera,
+                                      condition=args.condition)
             rig = ("one mount per scene" if args.extrinsic == "per-scene" else
                    "the given rig" if T_rig is not None else
                    f"a rig {args.rig_offset[0]:g} m / {args.rig_offset[1]:g}° off the nominal "
                    "mount" if args.rig_offset else "the nominal mount")
-            what = f"{args.synthetic} synthetic frames (seed {args.seed}, {rig})"
+            sensors = "".join(f", {v}" for v in (args.lidar, args.condition) if v)
+            if synthetic_camera is not None:
+                sensors += ", camera {}×{} fx {:g}".format(*synthetic_camera)
+            what = f"{args.synthetic} synthetic frames (seed {args.seed}, {rig}{sensors})"
         else:
-            frames = kitti_frames(args.kitti, args.sequence, args.max_frames, args.camera)
+            if synthetic_camera is not None or args.lidar or args.condition:
+                raise ValueError("--lidar, --condition and --camera WIDTH HEIGHT FX are "
+                                 "synthetic options")
+            frames = kitti_frames(args.kitti, args.sequence, args.max_frames,
+                                  2 if kitti_camera is None else kitti_camera)
             first = next(frames)  # raises for an empty / malformed folder before the bag exists
             frames = _chain(first, frames)
             what = f"KITTI frames from {args.kitti}"

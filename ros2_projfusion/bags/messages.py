@@ -79,11 +79,27 @@ def build_camera_info(ts: Any, K: np.ndarray, width: int, height: int, frame_id:
         binning_y=0, roi=roi)
 
 
-def build_pointcloud2(ts: Any, points: np.ndarray, frame_id: str, stamp_ns: int) -> Any:
-    """``sensor_msgs/msg/PointCloud2`` with x, y, z, intensity FLOAT32 of an N×4 array."""
+def build_pointcloud2(ts: Any, points: np.ndarray, frame_id: str, stamp_ns: int,
+                      ring: np.ndarray | None = None) -> Any:
+    """``sensor_msgs/msg/PointCloud2`` with x, y, z, intensity FLOAT32 of an N×4 array.
+
+    With ``ring`` (N,) also a ``ring`` UINT16 field at offset 16 (point step 20, two bytes of
+    padding), as Velodyne / Hesai drivers publish the laser of each point.
+    """
     d = make_pointcloud2_dict(points)
     PointField = ts.types["sensor_msgs/msg/PointField"]
     fields = [PointField(name=n, offset=o, datatype=t, count=c) for n, o, t, c in d["fields"]]
+    if ring is not None:
+        ring = np.asarray(ring).reshape(-1)
+        if ring.size != d["width"]:
+            raise ValueError(f"ring: {ring.size} labels for {d['width']} points")
+        rec = np.zeros(d["width"], np.dtype({"names": ["xyzi", "ring"],
+                                             "formats": [("<f4", 4), "<u2"],
+                                             "offsets": [0, 16], "itemsize": 20}))
+        rec["xyzi"] = np.frombuffer(d["data"], "<f4").reshape(-1, 4)
+        rec["ring"] = ring.astype(np.uint16)
+        fields.append(PointField(name="ring", offset=16, datatype=4, count=1))   # UINT16
+        d = {**d, "point_step": 20, "row_step": 20 * d["width"], "data": rec.tobytes()}
     return ts.types[POINTCLOUD2](
         header=build_header(ts, frame_id, stamp_ns), height=d["height"], width=d["width"],
         fields=fields, is_bigendian=bool(d["is_bigendian"]), point_step=d["point_step"],
