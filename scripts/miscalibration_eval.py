@@ -23,7 +23,7 @@ OpenCalib 0.988 / 0.988 / 0.925 for the three columns):
 |   front cameras (3)                   | 0.994          | 0.983          | 0.878          |
 |   back cameras (3)                    | 0.950          | 0.939          | 0.872          |
 | real/opencalib (2, distorted)         | 1.000          | 0.975          | 0.838          |
-| rigs/dgp_ddad_scene_01 (3, not rings) | 0.350          | 0.456          | 0.356          |
+| rigs/dgp_ddad_scene_01 (3, not rings) | 0.117          | 0.194          | 0.272          |
 | rigs/sustech_points (3)               | 1.000          | 0.989          | 1.000          |
 
 The method's settings were chosen on the 11 frames of ``real/`` (there is no held-out real
