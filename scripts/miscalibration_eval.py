@@ -28,8 +28,9 @@ OpenCalib 0.988 / 0.988 / 0.925 for the three columns):
 
 The method's settings were chosen on the 11 frames of ``real/`` (there is no held-out real
 set), so those numbers are optimistic for other scenes; ``rigs/`` were not used to choose them.
-On the DGP rig (an irregular, non-ring LiDAR) the detector does not separate calibrated from
-miscalibrated at all; the per-frame AUROCs show where it is weakest (also nuScenes CAM_BACK).
+On the DGP rig (an irregular, non-ring LiDAR) the detector fails: most perturbations score
+above the reference (AUROC below 0.5); the per-frame AUROCs show where else it is weakest
+(nuScenes CAM_BACK).
 """
 from __future__ import annotations
 
