@@ -24,6 +24,10 @@ Kinds (``LIDAR_KINDS``, ``lidar_pattern(kind)``):
   ±12.5°), 601 columns × 126 rows, 0.2° apart (75,726 rays); each row a straight line of
   constant elevation over the limited horizontal field, stored row after row (top row first,
   left to right); no rings (the sensor does not spin).
+
+Measured (kitti preset, 1242×375 image, 3 frames, 2-core CPU shared with other jobs; points a
+frame, wall seconds a frame with the image): spinning64 120k, 0.37 s; spinning32 64k, 0.36 s;
+spinning16 24k, 0.28 s; rosette 17k (of 24k rays; the rest see sky), 0.59 s; raster 65k, 0.32 s.
 """
 from __future__ import annotations
 
