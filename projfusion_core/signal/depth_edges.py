@@ -18,7 +18,8 @@ import math
 
 import numpy as np
 
-from projfusion_core.signal.rings import lidar_rings
+from projfusion_core.signal.range_image import grid_edges
+from projfusion_core.signal.rings import _continuity, _scan_order_rings, lidar_rings
 
 __all__ = [
     "lidar_edges",
@@ -46,6 +47,16 @@ class LidarEdges:
 
     def __len__(self) -> int:
         return int(self.weight.size)
+
+
+#: a cloud's inferred rings are walked when at least this fraction of the neighbours along them
+#: lie at nearly the same range (within :data:`SCAN_CONTINUITY_JUMP` of the nearer); measured:
+#: KITTI / nuScenes / OpenCalib / SUSTech 0.81–0.97, the DGP scene's non-ring LiDAR 0.28–0.31
+MIN_SCAN_CONTINUITY = 0.6
+SCAN_CONTINUITY_JUMP = 0.05
+#: inferred rings are a scanner's when their elevation spread (std) is below this fraction of
+#: the gap between adjacent rings
+MAX_RING_SPREAD = 0.15
 
 
 def _ring_order(ring: np.ndarray, el: np.ndarray) -> np.ndarray:
@@ -151,7 +162,9 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
                 gamma: float = 0.5, max_gap_deg: float = 2.0, cross_ring: bool = True,
                 cross_ratio: float = 3.0, cross_weight: float = 0.3,
                 cross_midpoint: bool = True, along_midpoint: bool = False,
-                within: np.ndarray | None = None) -> LidarEdges:
+                within: np.ndarray | None = None, scan: str = "auto",
+                view: np.ndarray | None = None,
+                min_continuity: float = MIN_SCAN_CONTINUITY) -> LidarEdges:
     """Return the LiDAR depth-discontinuity points (Levinson & Thrun), along and across scan rings.
 
     Along a ring (kind 0): points sorted by azimuth; with ranges ``r`` the jump of point ``i`` is
@@ -178,11 +191,40 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
     ``within`` (N,) bool: search only these points for edges; rings are still labelled and
     ranked on the whole cloud, so ring adjacency does not depend on the selection (used to
     extract just the edges near a camera's view).
+
+    Clouds without scan rings (``scan``): ``"rings"`` walks the rings (given or inferred);
+    ``"grid"`` takes the edges of an angular range image instead
+    (:func:`~projfusion_core.signal.range_image.grid_edges`, seen from ``view``: a 4×4
+    LiDAR → camera extrinsic, else the LiDAR's origin; same thresholds and weights, kind 1 along
+    the elevation); ``"auto"`` (default) walks given rings, and inferred ones only where they
+    look like a scanner's (:func:`_looks_like_rings`: three or more, each narrow in elevation
+    against the gaps between them, and at least ``min_continuity`` of the neighbours along them
+    at nearly the same range — :func:`scan_continuity`'s measure; real spinning LiDARs
+    0.81–0.97, the DGP scene's Luminar 0.28–0.31), else the grid.
     """
-    scan = _ring_scan(points, rings, min_range_m, within)
-    if scan is None:
+    if scan not in ("auto", "rings", "grid"):
+        raise ValueError(f"lidar_edges: scan must be 'auto', 'rings' or 'grid', got {scan!r}")
+    if scan == "grid":
+        return _grid(points, min_range_m, within, view, min_jump_m, rel_jump, max_jump_m,
+                     gamma, cross_ring, cross_weight)
+    check = scan == "auto" and rings is None
+    if check:
+        # rings from the storage order (one azimuth sweep after another) are a scan's; rings
+        # clustered from elevations are checked below
+        P0, _, ok0 = _usable(points, min_range_m)
+        stored = (_scan_order_rings(np.degrees(np.arctan2(P0[ok0, 1], P0[ok0, 0])))
+                  if ok0.any() else None)
+        if stored is not None:
+            rings = np.full(P0.shape[0], -1, np.int64)
+            rings[ok0] = stored
+            check = False
+    ordered = _ring_scan(points, rings, min_range_m, within)
+    if ordered is None:
         return _empty_edges()
-    _, P, r, ring, az = scan
+    _, P, r, ring, az = ordered
+    if check and not _looks_like_rings(P, r, ring, min_continuity):
+        return _grid(points, min_range_m, within, view, min_jump_m, rel_jump, max_jump_m,
+                     gamma, cross_ring, cross_weight)
     n = r.size
     ar = np.arange(n)
     max_gap = math.radians(max_gap_deg)
@@ -238,6 +280,44 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
         out_k.append(np.ones(int(ck.sum()), np.int64))
 
     return LidarEdges(np.concatenate(out_p), np.concatenate(out_w), np.concatenate(out_k))
+
+
+def _looks_like_rings(P: np.ndarray, r: np.ndarray, ring: np.ndarray,
+                      min_continuity: float) -> bool:
+    """Tell whether rings clustered from elevations (ranks, in scan order) are a scanner's.
+
+    Three rings or more, each narrow in elevation (the median of the rings' elevation spreads
+    below :data:`MAX_RING_SPREAD` of the median gap between adjacent rings: a beam's elevation
+    is nearly constant, while rings cut out of scattered directions are as wide as their gaps),
+    and at least ``min_continuity`` of the neighbours along them at nearly the same range.
+    """
+    n_rings = int(ring.max()) + 1 if ring.size else 0
+    if n_rings < 3:
+        return False
+    el = np.arcsin(np.clip(P[:, 2] / np.maximum(r, 1e-9), -1.0, 1.0))
+    count = np.bincount(ring, minlength=n_rings).astype(np.float64)
+    used = count >= 3
+    if used.sum() < 3:
+        return False
+    mean = np.bincount(ring, el, n_rings)[used] / count[used]
+    spread = np.sqrt(np.maximum(np.bincount(ring, el * el, n_rings)[used] / count[used]
+                                - mean * mean, 0.0))
+    gaps = np.diff(np.sort(mean))
+    if np.median(spread) >= MAX_RING_SPREAD * max(float(np.median(gaps)), 1e-9):
+        return False
+    return _continuity(r, ring[1:] == ring[:-1], SCAN_CONTINUITY_JUMP) >= min_continuity
+
+
+def _grid(points, min_range_m, within, view, min_jump_m, rel_jump, max_jump_m, gamma,
+          cross_ring, cross_weight) -> LidarEdges:
+    """:func:`grid_edges` of a cloud's usable points (``within`` a selection of the cloud)."""
+    P, r, ok = _usable(points, min_range_m)
+    idx = np.flatnonzero(ok)
+    sub = None if within is None else np.asarray(within, dtype=bool)[idx]
+    xyz, w, k, _ = grid_edges(P[idx], r[idx], view, min_jump_m=min_jump_m, rel_jump=rel_jump,
+                              max_jump_m=max_jump_m, gamma=gamma, cross_ring=cross_ring,
+                              cross_weight=cross_weight, within=sub)
+    return LidarEdges(xyz, w, k)
 
 
 def intensity_edges(points: np.ndarray, rings: np.ndarray | None = None, *,
@@ -328,6 +408,8 @@ def view_edges(points: np.ndarray, T_ref: np.ndarray, K: np.ndarray, width: int,
     P = np.where(np.isfinite(P).all(axis=1, keepdims=True), P, 0.0)
     extra = 3.0 * lidar_kw.get("max_gap_deg", 2.0) + 5.0
     lidar_kw["within"] = in_widened_view(P, T_ref, K, width, height, margin_deg + extra)
+    lidar_kw.setdefault("view", T_ref)      # a cloud without rings: its range image seen from
+    # the camera, whose occlusions the image shows
     with_intensity = intensity_weight > 0 and np.ndim(points) == 2 and np.shape(points)[1] >= 4
     if with_intensity and rings is None:     # label the rings once for both kinds of edges
         rings = ring_labels(points, lidar_kw.get("min_range_m", 1.0))

@@ -1,0 +1,168 @@
+"""Depth edges of clouds without scan rings (angular range image), score profiles, local mean.
+
+Analytic scene: a square plate 8 m ahead of a wall at 20 m, seen by a LiDAR whose rays point in
+random directions (no rings, no storage order: a Livox-like or merged cloud) and by a pinhole
+camera at the LiDAR's origin looking along its x axis; the image is the plate bright on a dark
+background, so every image edge is the plate's silhouette.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from projfusion_core.signal.depth_edges import lidar_edges, view_edges
+from projfusion_core.signal.image_edges import image_edge_map
+from projfusion_core.signal.range_image import angular_coordinates, angular_spacing_deg
+from projfusion_core.signal.scorer import AlignmentScorer
+from projfusion_core.signal.sweeps import score_profile, sweep_transforms
+
+PLATE_X, PLATE_HALF, WALL_X = 8.0, 0.7, 20.0
+PLATE_Y, PLATE_Z = 1.2, 0.4          # the plate's centre: left of and above the optical axis
+W, H, FX = 640, 480, 500.0
+K = np.array([[FX, 0.0, W / 2 - 0.5], [0.0, FX, H / 2 - 0.5], [0.0, 0.0, 1.0]])
+# LiDAR (x forward, y left, z up) -> camera optical frame (x right, y down, z forward)
+T_CL = np.array([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0],
+                 [0.0, 0.0, 0.0, 1.0]])
+
+
+def random_ray_cloud(n: int = 30000, seed: int = 0, ground: bool = False) -> np.ndarray:
+    """Return rays in random directions (±30° az, ±15° el) hitting the plate or the wall."""
+    rng = np.random.default_rng(seed)
+    az = np.radians(rng.uniform(-30, 30, n))
+    el = np.radians(rng.uniform(-15, 15, n))
+    d = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=1)
+    t_wall = WALL_X / d[:, 0]
+    t_plate = PLATE_X / d[:, 0]
+    hit = t_plate[:, None] * d
+    on_plate = ((np.abs(hit[:, 1] - PLATE_Y) < PLATE_HALF)
+                & (np.abs(hit[:, 2] - PLATE_Z) < PLATE_HALF))
+    t = np.where(on_plate, t_plate, t_wall)
+    if ground:    # a flat ground 1.6 m below, seen at grazing angles (no edge anywhere on it)
+        with np.errstate(divide="ignore"):
+            t_ground = np.where(d[:, 2] < 0, -1.6 / d[:, 2], np.inf)
+        t = np.minimum(t, t_ground)
+    P = t[:, None] * d
+    return np.concatenate([P, np.ones((n, 1))], axis=1).astype(np.float32)
+
+
+def plate_image() -> np.ndarray:
+    img = np.full((H, W), 40, np.uint8)
+    u0 = int(round(K[0, 2] + FX * (-PLATE_Y - PLATE_HALF) / PLATE_X))
+    u1 = int(round(K[0, 2] + FX * (-PLATE_Y + PLATE_HALF) / PLATE_X))
+    v0 = int(round(K[1, 2] + FX * (-PLATE_Z - PLATE_HALF) / PLATE_X))
+    v1 = int(round(K[1, 2] + FX * (-PLATE_Z + PLATE_HALF) / PLATE_X))
+    img[v0:v1 + 1, u0:u1 + 1] = 200
+    return np.repeat(img[:, :, None], 3, axis=2)
+
+
+def test_angular_spacing_of_a_regular_raster_is_the_geometric_mean_of_its_steps():
+    a, b = 0.2, 0.8     # degrees: azimuth and elevation steps
+    az, el = np.meshgrid(np.arange(-20, 20, a), np.arange(-10, 10, b))
+    got = angular_spacing_deg(np.radians(az.ravel()), np.radians(el.ravel()))
+    assert got == pytest.approx(math.sqrt(a * b), rel=0.05)
+
+
+def test_angular_coordinates_agree_between_the_lidar_origin_and_the_camera_view():
+    P = random_ray_cloud(500)[:, :3].astype(np.float64)
+    az0, el0, r0 = angular_coordinates(P, None)
+    az1, el1, r1 = angular_coordinates(P, T_CL)
+    np.testing.assert_allclose(az0, az1, atol=1e-12)
+    np.testing.assert_allclose(el0, el1, atol=1e-12)
+    np.testing.assert_allclose(r0, r1, atol=1e-12)
+    # azimuth grows to the right (negative LiDAR y), elevation upwards
+    right_up = np.array([[10.0, -1.0, 1.0]])
+    az, el, _ = angular_coordinates(right_up, None)
+    assert az[0] > 0 and el[0] > 0
+
+
+def test_grid_edges_lie_on_the_plate_silhouette_on_the_foreground_side():
+    P = random_ray_cloud()
+    e = lidar_edges(P, scan="grid")
+    assert len(e) > 50
+    xyz = e.xyz
+    # every edge point is a plate return (the foreground), not the wall behind it
+    np.testing.assert_allclose(xyz[:, 0], PLATE_X, atol=1e-3)
+    # ... within three grid cells of the silhouette (a neighbour up to two cells away, anywhere
+    # in its cell)
+    cell = 1.5 * angular_spacing_deg(*angular_coordinates(P[:, :3].astype(np.float64),
+                                                          None)[:2])
+    reach = PLATE_X * math.tan(math.radians(3 * cell)) + 1e-6
+    dy, dz = np.abs(xyz[:, 1] - PLATE_Y), np.abs(xyz[:, 2] - PLATE_Z)
+    assert np.all(PLATE_HALF - np.maximum(dy, dz) <= reach)
+    # left/right borders are found along the azimuth (kind 0), top/bottom along the elevation
+    # (away from the corners, where either can be)
+    side = (dy > PLATE_HALF - reach) & (dz < PLATE_HALF - reach)
+    top = (dz > PLATE_HALF - reach) & (dy < PLATE_HALF - reach)
+    assert side.sum() > 10 and top.sum() > 10
+    assert np.mean(e.kind[side] == 0) > 0.9
+    assert np.mean(e.kind[top] == 1) > 0.9
+
+
+def test_grid_edges_ignore_a_flat_ground_seen_at_grazing_angles():
+    P = random_ray_cloud(ground=True, seed=3)
+    e = lidar_edges(P, scan="grid")
+    on_ground = e.xyz[:, 2] < -1.5
+    assert on_ground.sum() <= 0.02 * len(e), (int(on_ground.sum()), len(e))
+
+
+def test_auto_takes_the_grid_for_a_cloud_without_rings_and_the_rings_for_a_scan():
+    P = random_ray_cloud(seed=1)
+    auto = lidar_edges(P)
+    grid = lidar_edges(P, scan="grid")
+    np.testing.assert_array_equal(auto.xyz, grid.xyz)
+    # the same scene scanned ring after ring (16 beams, 0.2° azimuth steps): rings are walked
+    az, el = np.meshgrid(np.radians(np.arange(-30, 30, 0.2)), np.radians(np.arange(-15, 15, 2)))
+    d = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1).reshape(-1, 3)
+    hit = (PLATE_X / d[:, 0])[:, None] * d
+    on = (np.abs(hit[:, 1] - PLATE_Y) < PLATE_HALF) & (np.abs(hit[:, 2] - PLATE_Z) < PLATE_HALF)
+    S = np.where(on[:, None], hit, (WALL_X / d[:, 0])[:, None] * d)
+    rings = np.repeat(np.arange(15), az.shape[1])
+    np.testing.assert_array_equal(lidar_edges(S).xyz, lidar_edges(S, scan="rings").xyz)
+    np.testing.assert_array_equal(lidar_edges(S, rings).xyz,
+                                  lidar_edges(S, rings, scan="rings").xyz)
+    with pytest.raises(ValueError, match="scan must be"):
+        lidar_edges(S, scan="spiral")
+
+
+def test_view_edges_of_a_cloud_without_rings_are_seen_from_the_camera():
+    P = random_ray_cloud(seed=2)
+    e = view_edges(P, T_CL, K, W, H, 5.0)
+    np.testing.assert_allclose(e.xyz[:, 0], PLATE_X, atol=1e-3)
+    assert len(e) > 50
+
+
+def test_score_profile_peaks_at_the_true_extrinsic_of_the_plate_scene():
+    sc = AlignmentScorer(plate_image(), random_ray_cloud(seed=4), K, T_ref=T_CL,
+                         crop_margin_deg=20.0)
+    sweeps = score_profile(sc, T_CL, max_deg=4.0, step_deg=0.25, max_m=0.2, step_m=0.01)
+    peaks = {s.axis: s.peak for s in sweeps}
+    for axis in ("rx", "ry", "rz"):
+        assert abs(peaks[axis]) <= 0.5, peaks
+    for axis in ("tx", "ty"):          # the plate's borders fix x and y (z: the scale, weakly)
+        assert abs(peaks[axis]) <= 0.03, peaks
+
+
+def test_sweep_transforms_rotate_about_and_move_along_the_camera_axes():
+    G = sweep_transforms("rx", [90.0])[0]
+    # +90° about the camera's x axis takes the optical axis (z) to −y (up in the image)
+    np.testing.assert_allclose(G[:3, :3] @ [0.0, 0.0, 1.0], [0.0, -1.0, 0.0], atol=1e-12)
+    G = sweep_transforms("tz", [0.1, -0.2])
+    np.testing.assert_allclose(G[:, :3, 3], [[0, 0, 0.1], [0, 0, -0.2]])
+    with pytest.raises(ValueError, match="axis must be one of"):
+        sweep_transforms("yaw", [1.0])
+
+
+def test_local_mean_removes_texture_and_keeps_an_isolated_edge():
+    rng = np.random.default_rng(0)
+    img = np.full((200, 400), 100, np.uint8)
+    img[:, :200] = rng.integers(0, 255, (200, 200))        # left half: fine texture
+    img[:, 300:] = 160                                     # an isolated edge at u = 300
+    plain = image_edge_map(img, 500.0)
+    norm = image_edge_map(img, 500.0, local_mean_deg=3.0)
+    assert norm.min() < 0 <= plain.min()
+    assert plain[0, 50:150, 50:150].mean() > 0.3          # texture scores high before ...
+    assert abs(norm[0, 50:150, 50:150].mean()) < 0.05     # ... about nothing after
+    # the isolated edge keeps most of its value
+    assert norm[0, 100, 299:301].max() > 0.6 * plain[0, 100, 299:301].max()
