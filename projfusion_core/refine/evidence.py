@@ -171,7 +171,10 @@ class FrameEvidence:
         t1 = time.perf_counter()
         self.descriptor = view_descriptor(gray)
         cv2 = _cv2()
-        self.maps: list[np.ndarray] = []          # per level (2, H_l, W_l) uint8, D·255
+        #: stored map value per unit of edge map: 255 (uint8, maps in [0, 1]) or 127 (int8,
+        #: signed maps of ``edge_kw`` ``local_mean_deg`` > 0)
+        self.map_scale = 127.0 if (edge_kw or {}).get("local_mean_deg", 0) > 0 else 255.0
+        self.maps: list[np.ndarray] = []          # per level (2, H_l, W_l) D·map_scale
         for lv in self.levels:
             s = int(lv.downsample)
             g = gray
@@ -180,8 +183,10 @@ class FrameEvidence:
                 g = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
             D = image_edge_map(g, self.K[0, 0] / s, decay_deg=lv.decay_deg, **(edge_kw or {}))
             # a quarter of the memory of float32 and faster look-ups; the 1/255 steps average
-            # out over the thousands of points a score sums
-            m = np.rint(D * 255.0).astype(np.uint8)
+            # out over the thousands of points a score sums. Maps with a local mean removed
+            # (``local_mean_deg``) are signed: int8 = 127·D
+            m = (np.rint(D * 255.0).astype(np.uint8) if self.map_scale == 255.0
+                 else np.rint(np.clip(D, -1.0, 1.0) * 127.0).astype(np.int8))
             m.flags.writeable = False          # the window objective caches them by identity
             self.maps.append(m)
         edge_maps_ms = (time.perf_counter() - t1) * 1e3

@@ -93,6 +93,11 @@ class WindowObjective:
         sizes = {(f.width, f.height) for f in frames}
         if len(sizes) != 1:
             raise ValueError(f"WindowObjective: frames of different image sizes {sorted(sizes)}")
+        scales = {float(getattr(f, "map_scale", 255.0)) for f in frames}
+        if len(scales) != 1:
+            raise ValueError(f"WindowObjective: frames with different edge-map scales "
+                             f"{sorted(scales)} (refine.edge_local_mean_deg changed?)")
+        inv_scale = 1.0 / scales.pop()
         self.T_base = np.asarray(T_base, dtype=np.float64).copy()
         self.level = int(level)
         self.n_frames = len(frames)
@@ -111,7 +116,7 @@ class WindowObjective:
             rows.append((2 * k + e.kind[idx]) * H)
             kk.append(np.broadcast_to(f.K[[0, 0, 1, 1, 0], [0, 2, 1, 2, 1]], (idx.size, 5)))
             owner.append(np.full(idx.size, k, np.int64))
-        self._maps = _window_maps(frames, level)            # (frames·2·H·W,) uint8 = 255·D
+        self._maps = _window_maps(frames, level)   # (frames·2·H·W,) uint8 = 255·D (int8 127·D)
         self._K_level: np.ndarray | None = None      # the frames' common K at this level
         if not pts:
             self._p = np.zeros((0, 3))
@@ -134,7 +139,7 @@ class WindowObjective:
                  [0.0, K0[1, 1] / sy, (K0[1, 2] + 0.5) / sy - 0.5], [0.0, 0.0, 1.0]])
             self._p32 = self._p.astype(np.float32)
             self._base = rows0.astype(np.int32)
-            self._w255 = (self._w * (1.0 / 255.0)).astype(np.float32)
+            self._w255 = (self._w * inv_scale).astype(np.float32)
         else:
             # per point: u_l = (fx·x/z + skew·y/z + cx + 0.5)/sx − 0.5, the level's scale folded in
             kk = np.concatenate(kk)
@@ -144,7 +149,7 @@ class WindowObjective:
             self._cy = (kk[:, 3] + 0.5) / sy - 0.5
             self._skew = kk[:, 4] / sx
             self._base = rows0
-            self._w255 = self._w * (1.0 / 255.0)
+            self._w255 = self._w * inv_scale
         # (all made here, not on first use: spans are evaluated in threads at once)
         self.evaluations = 0
 

@@ -128,6 +128,9 @@ class RefineSettings:
             pyramid level on, skipping the coarsest, whose wide fall-off can prefer another
             basin than the finest level's (see :mod:`~projfusion_core.refine.search`). About
             3.5× the cost of a global stage; for offline use.
+        edge_local_mean_deg: each image edge map minus its mean over a box this many degrees
+            wide (``image_edge_map``'s ``local_mean_deg``: points moved into foliage or facades
+            gain nothing on average); 0 = off.
     """
 
     window_size: int = 20
@@ -150,6 +153,7 @@ class RefineSettings:
     cross_ring_weight: float = 0.3
     intensity_edges_weight: float = 0.0
     fine_starts: bool = False
+    edge_local_mean_deg: float = 0.0
 
     def __post_init__(self) -> None:
         if self.window_size < 1:
@@ -166,6 +170,9 @@ class RefineSettings:
         if not (self.intensity_edges_weight >= 0):
             raise ValueError(f"refine.intensity_edges_weight: expected >= 0, got "
                              f"{self.intensity_edges_weight}")
+        if not (self.edge_local_mean_deg >= 0):
+            raise ValueError(f"refine.edge_local_mean_deg: expected >= 0, got "
+                             f"{self.edge_local_mean_deg}")
         if not (self.crop_margin_deg > 0):
             raise ValueError(f"refine.crop_margin_deg: expected > 0, got {self.crop_margin_deg}")
         self.search()   # the search settings check the rest
@@ -370,7 +377,9 @@ class WindowedCalibrator:
         return FrameEvidence(image, points, K, T_ref, stamp_ns=stamp_ns, levels=self.levels,
                              crop_margin_deg=self.settings.crop_margin_deg, rings=rings,
                              intensity_weight=self.settings.intensity_edges_weight,
-                             cross_ring_weight=self.settings.frame_cross_ring_weight)
+                             cross_ring_weight=self.settings.frame_cross_ring_weight,
+                             edge_kw=({"local_mean_deg": self.settings.edge_local_mean_deg}
+                                      if self.settings.edge_local_mean_deg > 0 else None))
 
     def _proposal_wins(self, frames: list, T_current: np.ndarray, T_net: np.ndarray) -> bool:
         """Tell whether the network's proposal ``T_net`` wins over ``T_current``.

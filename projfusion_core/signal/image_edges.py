@@ -101,7 +101,7 @@ def _max_decay_transform(E: np.ndarray, gamma: float, tol: float = DECAY_TOLERAN
 
 def image_edge_map(image: np.ndarray, fx: float, *, blur_px: float = 1.0,
                    decay_deg: float = 0.5, alpha: float = 1.0 / 3.0, norm_percentile: float = 99.0,
-                   oriented: bool = True) -> np.ndarray:
+                   oriented: bool = True, local_mean_deg: float = 0.0) -> np.ndarray:
     """Image edge maps (2, H, W) float32 in [0, 1] with a smooth fall-off around edges.
 
     Grayscale → Gaussian blur (``blur_px``) → Sobel derivatives ``gx``, ``gy``. Map 0 is built
@@ -111,6 +111,10 @@ def image_edge_map(image: np.ndarray, fx: float, *, blur_px: float = 1.0,
     through Levinson's inverse distance transform
     ``D = α·E + (1 − α)·max_q E(q)·γ^{d_∞(p, q)}`` with ``γ = exp(−1/L)``, ``L = fx·tan(decay_deg)``
     pixels (the e-folding length, so the fall-off has the same angular width on every camera).
+
+    ``local_mean_deg`` > 0: each map minus its mean over a box ``fx·tan(local_mean_deg)`` pixels
+    wide (values in [−1, 1]): a LiDAR point moved into a textured region (foliage, facades)
+    gains on average nothing, one moved onto an edge of a plain region gains the most.
     """
     cv2 = _cv2()
     img = np.asarray(image)
@@ -132,6 +136,10 @@ def image_edge_map(image: np.ndarray, fx: float, *, blur_px: float = 1.0,
     comps = np.stack((np.abs(gx), np.abs(gy)) if oriented else (mag,))
     E = np.clip(comps / scale, 0.0, 1.0)
     maps = alpha * E + (1.0 - alpha) * _max_decay_transform(E, gam)
+    if local_mean_deg > 0:
+        box = max(int(round(float(fx) * math.tan(math.radians(local_mean_deg)))) | 1, 3)
+        for k in range(maps.shape[0]):
+            maps[k] -= cv2.blur(maps[k], (box, box), borderType=cv2.BORDER_REFLECT)
     if maps.shape[0] == 1:
         maps = np.concatenate([maps, maps])
     return maps.astype(np.float32)
