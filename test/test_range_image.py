@@ -166,3 +166,23 @@ def test_local_mean_removes_texture_and_keeps_an_isolated_edge():
     assert abs(norm[0, 50:150, 50:150].mean()) < 0.05     # ... about nothing after
     # the isolated edge keeps most of its value
     assert norm[0, 100, 299:301].max() > 0.6 * plain[0, 100, 299:301].max()
+
+
+def test_signed_maps_of_the_evidence_score_as_the_float_scorer():
+    from projfusion_core.refine.evidence import FrameEvidence, REFINE_LIDAR_KW
+    from projfusion_core.refine.objective import WindowObjective
+
+    image, cloud = plate_image(), random_ray_cloud(seed=5)
+    signed = FrameEvidence(image, cloud, K, T_CL, edge_kw={"local_mean_deg": 3.0})
+    plain = FrameEvidence(image, cloud, K, T_CL)
+    assert signed.maps[-1].dtype == np.int8 and signed.map_scale == 127.0
+    assert plain.maps[-1].dtype == np.uint8 and plain.map_scale == 255.0
+    sc = AlignmentScorer(image, cloud, K, T_ref=T_CL, lidar_kw=dict(REFINE_LIDAR_KW),
+                         edge_kw={"local_mean_deg": 3.0})
+    top = len(signed.levels) - 1
+    np.testing.assert_array_equal(np.sort(signed.edges.xyz[signed.selection(top)[0]], axis=0),
+                                  np.sort(sc.edge_points, axis=0))
+    got = WindowObjective([signed], top, T_CL).values(np.zeros(6))[0]
+    assert got == pytest.approx(sc.score(T_CL), abs=2.0 / 127)
+    with pytest.raises(ValueError, match="edge-map scales"):
+        WindowObjective([signed, plain], top, T_CL)
