@@ -24,8 +24,8 @@ from .pipeline import base_calibrator, Estimate, PipelineStats
 
 __all__ = ["INPUTS", "WATCHED_INPUTS", "ChannelSnapshot", "DiagnosticReport", "input_ages",
            "stale_message", "last_rejected_reason", "last_gate_reason", "channel_health",
-           "network_precision", "output_frames", "diagnostic_values", "diagnostic_value",
-           "status_name", "hardware_id", "diagnostic_report"]
+           "ring_source", "network_precision", "output_frames", "diagnostic_values",
+           "diagnostic_value", "status_name", "hardware_id", "diagnostic_report"]
 
 #: the inputs of a camera, in the order /diagnostics lists them (``received.*``, ``age_s.*``)
 INPUTS = ("image", "camera_info", "points")
@@ -142,6 +142,21 @@ def channel_health(monitor: HealthMonitor, now: float, *, ages: Mapping[str, flo
                   last_gate_reason=last_gate_reason(last), accepted_any=accepted_any)
 
 
+def ring_source(last: Estimate | None) -> str:
+    """Where the latest frame's rings came from: ``field``, ``rows`` or ``inferred``.
+
+    ``field`` / ``rows``: the cloud's ring field / an organised cloud's rows reached the
+    refinement; ``inferred``: the refinement inferred them from the points (the cloud told
+    none, or ``cloud_notes`` say why they were not used); "" before the first frame and for
+    a frame rejected before its rings were looked at.
+    """
+    if last is None:
+        return ""
+    if last.ring_source:
+        return last.ring_source
+    return "" if last.rejected and not last.cloud_notes else "inferred"
+
+
 def network_precision(calibrator: Any) -> tuple[str, str] | None:
     """Return the (precision, reason) of the network behind ``calibrator``, if it has one."""
     network = base_calibrator(calibrator)
@@ -164,9 +179,11 @@ def diagnostic_values(s: ChannelSnapshot) -> list[tuple[str, Any]]:
     """Return the (key, raw value) pairs of a camera's status, in their published order.
 
     Counters, latencies (ms), the fusion's and the refinement's state (standard deviations in
-    metres and degrees), rejections by reason, inputs (``age_s.*``: seconds, None if never
-    received), outputs, the synchroniser, the current ``T_cl`` (x y z qx qy qz qw), the
-    network's precision, frames, topics and rates (Hz).
+    metres and degrees), rejections by reason, the LiDAR's scan structure (``ring_source``:
+    :func:`ring_source` of the latest frame; ``cloud_notes.<code>``: frames whose cloud's ring
+    field or intensity was not used, by ``pipeline.validation.CLOUD_NOTES`` code), inputs
+    (``age_s.*``: seconds, None if never received), outputs, the synchroniser, the current
+    ``T_cl`` (x y z qx qy qz qw), the network's precision, frames, topics and rates (Hz).
     """
     st, p, last = s.stats, s.params, s.last
     dropped = (s.sync.get("unmatched_dropped", 0) + s.sync.get("queue_overflow", 0)
@@ -206,6 +223,8 @@ def diagnostic_values(s: ChannelSnapshot) -> list[tuple[str, Any]]:
                    ("extrinsic.std_rot_deg", _numbers(np.degrees(d[3:]), ".4g"))]
     values += [(f"rejected.{k}", v) for k, v in sorted(st.rejected.items())]
     values += [(f"not_accepted.{k}", v) for k, v in sorted(st.not_accepted.items())]
+    values.append(("ring_source", ring_source(last)))
+    values += [(f"cloud_notes.{k}", v) for k, v in sorted(st.cloud_notes.items())]
     values += [(f"received.{k}", v) for k, v in s.received.items()]
     values += [(f"age_s.{k}", s.ages[k] if k in s.seen else None) for k in s.ages]
     values += [(f"published.{k}", v) for k, v in s.published.items()]

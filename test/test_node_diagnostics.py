@@ -113,6 +113,7 @@ def test_the_key_value_pairs_in_their_order():
         ("resets", 1), ("confidence_hypotheses", 4), ("fusion.window_size", 1),
         ("fusion.last_reason", ""),
         ("rejected.blurry", 2), ("rejected.no_points", 1), ("not_accepted.low_conf", 2),
+        ("ring_source", ""),
         ("received.image", 6), ("received.camera_info", 5), ("received.points", 7),
         ("age_s.image", 0.25), ("age_s.camera_info", 0.5), ("age_s.points", None),
         ("published.extrinsic_raw", 4), ("published.extrinsic", 2),
@@ -160,6 +161,23 @@ def test_fusion_refinement_covariance_and_precision_entries():
     assert keys[keys.index("extrinsic.accepted") + 1:][:2] == ["precision", "precision_reason"]
     assert (got["precision"], got["precision_reason"]) == ("bf16", "amx")
     assert (got["rate_hz.estimates"], got["rate_hz.images"]) == (1.5, 9.0)
+
+
+def test_ring_source_and_cloud_note_counts():
+    """``ring_source`` says where the latest frame's rings came from; ``cloud_notes.*`` count."""
+    stats = PipelineStats(frames_processed=3, cloud_notes={"ring_out_of_range": 2,
+                                                           "intensity_missing": 1})
+    values = diagnostic_values(snapshot(stats=stats, last=estimate(ring_source="field")))
+    keys = [k for k, _ in values]
+    start = keys.index("ring_source")
+    assert values[start:start + 3] == [("ring_source", "field"), (
+        "cloud_notes.intensity_missing", 1), ("cloud_notes.ring_out_of_range", 2)]
+    assert keys[start + 3] == "received.image"
+    noted = estimate(cloud_notes={"ring_out_of_range": "ring values 0..5000"})
+    assert dict(diagnostic_values(snapshot(last=noted)))["ring_source"] == "inferred"
+    assert dict(diagnostic_values(snapshot(last=estimate())))["ring_source"] == "inferred"
+    early = estimate(T_raw=None, reason="no_points", accepted=False)
+    assert dict(diagnostic_values(snapshot(last=early)))["ring_source"] == ""
 
 
 def test_the_report_name_level_hardware_id_and_formatted_values():
