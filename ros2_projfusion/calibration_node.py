@@ -26,7 +26,10 @@ Publishes
     ``/diagnostics`` (diagnostic_msgs/DiagnosticArray, 1 Hz): counters, rejections by reason,
         latency, last confidence, last error, synchroniser counters; the refinement's window
         fill, per-axis standard deviations, constrained axes, last gain and network use; the
-        age of each input (``age_s.*``); level STALE while no image or no point cloud has
+        age of each input (``age_s.*``); where the latest frame's LiDAR rings came from
+        (``ring_source``: ``field``, ``rows`` or ``inferred``) and the frames whose cloud's ring
+        field or intensity was not used, by reason (``cloud_notes.*``, logged once per reason
+        and then at most every 30 s); level STALE while no image or no point cloud has
         arrived for ``stale_after_s``;
     ``~/overlay`` (sensor_msgs/Image rgb8) when ``publish_overlay``: the points on the image;
     ``/tf_static`` when ``publish_tf`` and tf2_ros is importable: the accepted extrinsic.
@@ -76,7 +79,7 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, qos_profile_sensor_data,
 from sensor_msgs.msg import PointCloud2
 
 from .camera_channel import CameraChannel, ChannelQoS
-from .conversions import pointcloud2_to_xyzi, stamp_to_ns, transform_to_matrix
+from .conversions import pointcloud2_to_scan, stamp_to_ns, transform_to_matrix
 from .node_outputs import camera_start_line, start_line, tf_start_line
 from .node_parameters import (changed_line, changes_by_channel, out_of_range_message,
                               parameter_description, parameter_range, refuse_change, SPECS,
@@ -405,23 +408,23 @@ class CalibrationNode(LifecycleNode):
 
     # ------------------------------------------------------------------ inputs
     def _on_points(self, msg: PointCloud2) -> None:
-        """Convert a LiDAR cloud once and hand it to every camera."""
+        """Convert a LiDAR cloud once (points, rings, notes) and hand it to every camera."""
         channels = list(self.channels.values())
         for channel in channels:
             channel.points_arrived()
         try:
-            xyzi = pointcloud2_to_xyzi(msg)
+            scan = pointcloud2_to_scan(msg)
         except ValueError as exc:
             for channel in channels:
                 channel.reject_message("points", exc)
             return
-        if len(xyzi) == 0:
+        if len(scan.points) == 0:
             for channel in channels:
                 channel.reject_empty_cloud()
             return
         stamp_ns, frame_id = stamp_to_ns(msg.header.stamp), str(msg.header.frame_id)
         for channel in channels:
-            channel.add_points(xyzi, stamp_ns, frame_id)
+            channel.add_points(scan, stamp_ns, frame_id)
 
     # ------------------------------------------------------------------ outputs
     def _publish_diagnostics(self) -> None:

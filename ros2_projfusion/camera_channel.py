@@ -27,14 +27,15 @@ from std_srvs.srv import Trigger
 from projfusion_core.overlay import draw_overlay
 
 from .conversions import (camera_info_to_intrinsics, compressed_image_to_rgb, image_to_rgb,
-                          stamp_to_ns)
+                          LidarScan, stamp_to_ns)
 from .health import HealthMonitor
 from .messages import diagnostic_status_msg, image_msg, pose_with_covariance_msg, transform_msg
 from .node_diagnostics import (channel_health, ChannelSnapshot, diagnostic_report, input_ages,
                                INPUTS, network_precision)
 from .node_outputs import (calibrate_now_reply, calibrated_child_frame, calibration_record,
-                           estimate_outputs, estimate_pose, output_prefix, pose_with_covariance,
-                           RESET_REPLY, summary_line, update_line)
+                           cloud_input, cloud_note_line, estimate_outputs, estimate_pose,
+                           output_prefix, pipeline_frame, pose_with_covariance, RESET_REPLY,
+                           summary_line, SyncedInput, update_line)
 from .params import PipelineParams
 from .pipeline import CalibrationPipeline, Estimate, message_error_reason, PipelineFrame
 from .sync import FrameSynchronizer
@@ -43,14 +44,9 @@ __all__ = ["ChannelQoS", "CameraChannel", "calibrated_tf", "update_line", "summa
 
 #: the same kind of warning is logged at most once per this many seconds
 WARN_PERIOD_S = 5.0
-
-
-@dataclass(frozen=True)
-class _Stamped:
-    """A converted message waiting in the synchroniser."""
-
-    data: np.ndarray
-    frame_id: str
+#: a cloud note (a ring field or intensity the pipeline did not use) is logged the first time
+#: its reason is seen, then at most once per this many seconds
+CLOUD_NOTE_PERIOD_S = 30.0
 
 
 @dataclass(frozen=True)
@@ -175,13 +171,13 @@ class CameraChannel:
             self.timer.timer_period_ns = int(round(new.period_s * 1e9))
 
     # ------------------------------------------------------------------ inputs
-    def _warn(self, key: str, text: str) -> None:
-        """Log a warning, throttled per ``key`` (a reason code).
+    def _warn(self, key: str, text: str, period_s: float = WARN_PERIOD_S) -> None:
+        """Log a warning, throttled per ``key`` (a reason code): at most once per ``period_s``.
 
         Every kind of bad input is seen in the log without flooding it.
         """
         now = time.monotonic()
-        if now - self._last_warned.get(key, -np.inf) >= WARN_PERIOD_S:
+        if now - self._last_warned.get(key, -np.inf) >= period_s:
             self._last_warned[key] = now
             self.logger.warning(text)
 
@@ -214,7 +210,7 @@ class CameraChannel:
             return
         self._note_message("image", frame_id=str(msg.header.frame_id))
         self.sync.add_image(stamp_to_ns(msg.header.stamp),
-                            _Stamped(rgb, str(msg.header.frame_id)))
+                            SyncedInput(rgb, str(msg.header.frame_id)))
 
     def on_image(self, msg: Image) -> None:
         """Take a sensor_msgs/Image of this camera."""
@@ -256,22 +252,21 @@ class CameraChannel:
         self.pipeline.record_rejection("empty_cloud", "a PointCloud2 without finite points")
         self._warn("empty_cloud", "skipping a point cloud without finite points")
 
-    def add_points(self, xyzi: np.ndarray, stamp_ns: int, frame_id: str) -> None:
-        """Take a converted LiDAR cloud (N×4 x y z intensity, LiDAR frame, metres)."""
+    def add_points(self, scan: LidarScan, stamp_ns: int, frame_id: str) -> None:
+        """Take a converted LiDAR cloud (``pointcloud2_to_scan``).
+
+        Its points (N×4 x y z intensity, LiDAR frame, metres), rings and notes wait in the
+        synchroniser for an image.
+        """
         self._note_message("points", frame_id=frame_id)
-        self.sync.add_points(stamp_ns, _Stamped(xyzi, frame_id))
+        self.sync.add_points(stamp_ns, cloud_input(scan, frame_id))
 
     # ------------------------------------------------------------------ calibration
     def _next_frame(self, reuse_last: bool) -> PipelineFrame | None:
         pair = self.sync.pop_newest()
         if pair is None:
             return self._last_frame if reuse_last else None
-        intr = pair.camera_info
-        frame = PipelineFrame(
-            image=pair.image.data, points=pair.points.data, intrinsics=intr,
-            image_stamp_ns=pair.image_stamp_ns, points_stamp_ns=pair.points_stamp_ns,
-            camera_frame=pair.image.frame_id or (intr.frame_id if intr is not None else ""),
-            lidar_frame=pair.points.frame_id)
+        frame = pipeline_frame(pair)
         self._last_frame = frame
         return frame
 
@@ -290,6 +285,8 @@ class CameraChannel:
             self._health.frame(time.monotonic(), est.reason if est.rejected else "")
         if est.rejected:
             self._warn(est.reason, f"frame rejected ({est.reason}): {est.detail}")
+        for code, detail in est.cloud_notes.items():
+            self._warn(f"cloud_note.{code}", cloud_note_line(code, detail), CLOUD_NOTE_PERIOD_S)
         self._publish_estimate(est)
         self._log_estimate(est)
         return est

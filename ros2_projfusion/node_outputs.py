@@ -8,7 +8,11 @@
   (:func:`summary_line`), the start-up lines (:func:`start_line`, :func:`camera_start_line`,
   :func:`tf_start_line`);
 * the services' answers (:func:`calibrate_now_reply`, :data:`RESET_REPLY`) and what
-  ``save_calibration`` writes (:func:`calibration_record`).
+  ``save_calibration`` writes (:func:`calibration_record`);
+* what node and replay hand the pipeline: a converted message waiting in the synchroniser
+  (:class:`SyncedInput`, :func:`cloud_input` of a ``LidarScan``: its rings and notes ride along)
+  and the :class:`~ros2_projfusion.pipeline.PipelineFrame` of a synchronised pair
+  (:func:`pipeline_frame`); the log line of a cloud note (:func:`cloud_note_line`).
 
 Transforms are ``T_cl``: 4×4, LiDAR points into the camera optical frame, metres;
 messages carry header.frame_id = camera optical frame, child_frame_id = LiDAR frame. No rclpy
@@ -16,7 +20,7 @@ here: the messages are built from these contents by :mod:`ros2_projfusion.messag
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 import math
 from typing import Any, Mapping
 
@@ -25,14 +29,15 @@ import numpy as np
 from projfusion_core.fusion import transform_distance
 from projfusion_core.geometry import euler_xyz_from_matrix_np
 
-from .conversions import matrix_to_transform_fields, stamp_from_ns
+from .conversions import LidarScan, matrix_to_transform_fields, stamp_from_ns
 from .params import PipelineParams
-from .pipeline import Estimate, PRIOR_COVARIANCE
+from .pipeline import Estimate, PipelineFrame, PRIOR_COVARIANCE
 
 __all__ = ["StampedPose", "PoseWithCovariance", "CalibrationRecord", "output_prefix",
            "estimate_pose", "pose_with_covariance", "estimate_outputs", "calibrated_child_frame",
            "update_line", "summary_line", "start_line", "camera_start_line", "tf_start_line",
-           "calibrate_now_reply", "RESET_REPLY", "NO_FRAME_REPLY", "calibration_record"]
+           "calibrate_now_reply", "RESET_REPLY", "NO_FRAME_REPLY", "calibration_record",
+           "SyncedInput", "cloud_input", "pipeline_frame", "cloud_note_line"]
 
 #: the answer of ``~/reset``
 RESET_REPLY = "extrinsic reset to initial_extrinsic; nothing accepted yet"
@@ -253,3 +258,48 @@ def calibration_record(T_accepted: np.ndarray | None, T_estimate: np.ndarray | N
         stamp_ns=last.stamp_ns if last is not None else 0,
         frames_used=frames if T_est is not None or accepted else 0,
         confidence=last.confidence if last is not None else None, accepted=accepted, what=what)
+
+
+# ------------------------------------------------------------------ the pipeline's input
+@dataclass(frozen=True)
+class SyncedInput:
+    """A converted message waiting in the synchroniser (the node's and replay's).
+
+    ``data``: the RGB image (H×W×3 uint8) or the points (N×4 float32, LiDAR frame, metres);
+    ``frame_id``: the message's. A cloud also carries what ``pointcloud2_to_scan`` says of its
+    scan: ``rings`` ((N,) int64 or None), ``ring_source`` and ``notes`` (code → detail).
+    """
+
+    data: np.ndarray
+    frame_id: str
+    rings: np.ndarray | None = None
+    ring_source: str = ""
+    notes: Mapping[str, str] = field(default_factory=dict)
+
+
+def cloud_input(scan: LidarScan, frame_id: str) -> SyncedInput:
+    """Return the synchroniser's entry of a converted cloud: its points, rings and notes."""
+    return SyncedInput(scan.points, frame_id, scan.rings, scan.ring_source, dict(scan.notes))
+
+
+def pipeline_frame(pair: Any, camera_frame: str = "", lidar_frame: str = "") -> PipelineFrame:
+    """Return the :class:`PipelineFrame` of a synchronised pair (node and replay alike).
+
+    ``pair``: a ``FrameSynchronizer`` pair of :class:`SyncedInput` entries (image, points) and
+    its CameraInfo. The camera frame is the image's frame id, else the CameraInfo's, else
+    ``camera_frame``; the LiDAR frame the cloud's, else ``lidar_frame``. The cloud's rings,
+    ring source and notes go with the points (the pipeline checks and counts them).
+    """
+    intr, image, points = pair.camera_info, pair.image, pair.points
+    camera = image.frame_id or (intr.frame_id if intr is not None else "") or camera_frame
+    return PipelineFrame(
+        image=image.data, points=points.data, intrinsics=intr,
+        image_stamp_ns=pair.image_stamp_ns, points_stamp_ns=pair.points_stamp_ns,
+        camera_frame=camera, lidar_frame=points.frame_id or lidar_frame,
+        rings=getattr(points, "rings", None), ring_source=getattr(points, "ring_source", ""),
+        cloud_notes=dict(getattr(points, "notes", None) or {}))
+
+
+def cloud_note_line(code: str, detail: str) -> str:
+    """Return the log line of a cloud note (``Estimate.cloud_notes``: the frame was used)."""
+    return f"point cloud: {detail} ({code}; the frame is still used)"

@@ -919,3 +919,75 @@ def test_bad_arguments_are_one_line(work, bags, capsys):
         assert rc != 0
         lines = error_lines(cap)
         assert len(lines) == 1 and needle in lines[0]
+
+
+# ------------------------------------------------------------------------------ LiDAR rings
+def _ring_bag(work, name, monkeypatch=None, offset=0):
+    """Write a 2-frame bag of the synthetic 16-laser LiDAR (clouds with a ring UINT16 field).
+
+    ``offset`` is added to every ring index written (out of range from 1024 on).
+    """
+    if offset:
+        real = make_bag._ring_field
+        monkeypatch.setattr(make_bag, "_ring_field",
+                            lambda frame: real(frame).astype(np.int64) + offset)
+    bag = work / name
+    assert make_bag.main([str(bag), "--synthetic", "2", "--seed", "3", "--lidar", "spinning16",
+                          "--camera", "160", "48", "100", "--quiet"]) == 0
+    return bag
+
+
+def _ring_params(work, name):
+    from ros2_projfusion.params import load_params_file
+    return load_params_file(write_params(work / name, steps=1, **{
+        "refine.enabled": True, "refine.network": "never", "refine.min_views": 1}))
+
+
+@pytest.fixture
+def refiner_rings(monkeypatch):
+    """Return the (points, rings) the refinement's ``update`` got, frame by frame."""
+    from projfusion_core.refine.windowed import WindowedCalibrator
+    seen = []
+    real = WindowedCalibrator.update
+
+    def spy(self, image, points, K, stamp_ns, T_current, steps=3, rings=None):
+        seen.append((np.asarray(points), rings))
+        return real(self, image, points, K, stamp_ns, T_current, steps=steps, rings=rings)
+
+    monkeypatch.setattr(WindowedCalibrator, "update", spy)
+    return seen
+
+
+def test_replay_hands_the_ring_field_to_the_refinement(work, refiner_rings):
+    """A Velodyne-like ring field reaches the refinement: one ring per point, the point's laser."""
+    bag = _ring_bag(work, "bag_rings")
+    out = work / "out_rings"
+    opts = replay.ReplayOptions(bags=[str(bag)], params=_ring_params(work, "params_rings.yaml"),
+                                out_dir=str(out), overlays=False)
+    summary = replay.Replay(opts).run()
+    assert summary == read_summary(out) and summary["frames"] == 2
+    assert len(refiner_rings) == 2
+    for points, rings in refiner_rings:
+        assert rings is not None and rings.shape == (len(points),)
+        # spinning16: laser k looks at -15° + 2°·k
+        el = np.degrees(np.arctan2(points[:, 2], np.hypot(points[:, 0], points[:, 1])))
+        assert np.abs(el - (-15.0 + 2.0 * rings)).max() < 0.05
+        assert len(np.unique(rings)) > 8
+    assert summary["frames_by_ring_source"] == {"field": 2}
+    assert summary["cloud_notes"] == {} and summary["bags"][0]["cloud_notes"] == {}
+
+
+def test_replay_counts_a_ring_field_out_of_range(work, refiner_rings, monkeypatch):
+    """Ring indices beyond any LiDAR's: the frames are used, rings inferred, the note counted."""
+    bag = _ring_bag(work, "bag_bad_rings", monkeypatch, offset=2000)
+    out = work / "out_bad_rings"
+    opts = replay.ReplayOptions(bags=[str(bag)],
+                                params=_ring_params(work, "params_bad_rings.yaml"),
+                                out_dir=str(out), overlays=False)
+    summary = replay.Replay(opts).run()
+    assert summary["frames"] == 2 and len(refiner_rings) == 2
+    assert all(rings is None for _, rings in refiner_rings)
+    assert summary["frames_by_ring_source"] == {"inferred": 2}
+    assert summary["cloud_notes"] == {"ring_out_of_range": 2}
+    assert summary["bags"][0]["cloud_notes"] == {"ring_out_of_range": 2}
+    assert read_summary(out)["cloud_notes"] == {"ring_out_of_range": 2}

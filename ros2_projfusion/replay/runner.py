@@ -9,7 +9,6 @@ report and ``summary.json`` are written by the modules beside this one.
 from __future__ import annotations
 
 from collections import Counter
-from dataclasses import dataclass
 import json
 from pathlib import Path
 import sys
@@ -28,19 +27,12 @@ from .results_csv import results_row, ResultsCsv
 from ..bags import (BagError, BagReader, CAMERA_INFO, COMPRESSED_IMAGE, IMAGE, open_bag,
                     POINTCLOUD2, StaticTfBuffer, TF_MESSAGE)
 from ..conversions import (camera_info_to_intrinsics, compressed_image_to_rgb, image_to_rgb,
-                           pointcloud2_to_xyzi, stamp_to_ns)
+                           pointcloud2_to_scan, stamp_to_ns)
+from ..node_diagnostics import ring_source
+from ..node_outputs import cloud_input, pipeline_frame, SyncedInput
 from ..params import pose_values
-from ..pipeline import (CalibrationPipeline, load_calibrator, message_error_reason,
-                        PipelineFrame)
+from ..pipeline import CalibrationPipeline, load_calibrator, message_error_reason
 from ..sync import FrameSynchronizer
-
-
-@dataclass
-class _Msg:
-    """A converted message in the synchroniser (as the node keeps it)."""
-
-    data: np.ndarray
-    frame_id: str
 
 
 class Replay:
@@ -71,6 +63,8 @@ class Replay:
         self.error: str | None = None
         self.complete = False
         self.gt_sources: Counter = Counter()
+        self.ring_sources: Counter = Counter()   # processed frames by where their rings came from
+        self.cloud_notes: Counter = Counter()    # frames by cloud note (PipelineStats.cloud_notes)
         self.bag_infos: list[dict] = []
         self._csv: ResultsCsv | None = None
 
@@ -150,14 +144,8 @@ class Replay:
         return perturbation.perturb(T_gt, xi)
 
     def _process(self, bag_state: dict, pair: Any) -> None:
-        intr = pair.camera_info
-        camera = pair.image.frame_id or (intr.frame_id if intr is not None else "") \
-            or self.params.camera_frame
-        lidar = pair.points.frame_id or self.params.lidar_frame
-        frame = PipelineFrame(image=pair.image.data, points=pair.points.data, intrinsics=intr,
-                              image_stamp_ns=pair.image_stamp_ns,
-                              points_stamp_ns=pair.points_stamp_ns, camera_frame=camera,
-                              lidar_frame=lidar)
+        frame = pipeline_frame(pair, self.params.camera_frame, self.params.lidar_frame)
+        camera, lidar = frame.camera_frame, frame.lidar_frame
         T_gt, source = self._ground_truth(bag_state["tf"], camera, lidar, pair.image_stamp_ns)
         self.gt_sources[source] += 1
         if self.opt.perturb is not None and T_gt is None:
@@ -173,6 +161,7 @@ class Replay:
             pipeline = bag_state["pipeline"] = self._new_pipeline(
                 self._draw_init(T_gt) if per_bag_draw else None)
         est = pipeline.process(frame, T_init=self._draw_init(T_gt) if per_frame_draw else None)
+        self.ring_sources[ring_source(est) or "unknown"] += 1
 
         index = self.stats.frames
         # the accepted extrinsic in effect after this frame: it starts at the initial extrinsic
@@ -226,14 +215,14 @@ class Replay:
                             rgb = (compressed_image_to_rgb(m.msg) if p.use_compressed
                                    else image_to_rgb(m.msg))
                             pairs = sync.add_image(stamp_to_ns(m.msg.header.stamp),
-                                                   _Msg(rgb, str(m.msg.header.frame_id)))
+                                                   SyncedInput(rgb, str(m.msg.header.frame_id)))
                         except ValueError as exc:
                             self._reject_message("image", exc)
                     else:
                         try:
-                            xyzi = pointcloud2_to_xyzi(m.msg)
+                            scan = pointcloud2_to_scan(m.msg)
                             pairs = sync.add_points(stamp_to_ns(m.msg.header.stamp),
-                                                    _Msg(xyzi, str(m.msg.header.frame_id)))
+                                                    cloud_input(scan, str(m.msg.header.frame_id)))
                         except ValueError as exc:
                             self._reject_message("points", exc)
                     if self.opt.node_timer:
@@ -259,6 +248,10 @@ class Replay:
             finally:
                 self.stats.sync = _add_counts(self.stats.sync, sync.stats())
                 info["frames"] = self.stats.frames - frames_before
+                pipeline = state.get("pipeline")
+                notes = dict(pipeline.stats.cloud_notes) if pipeline is not None else {}
+                info["cloud_notes"] = notes
+                self.cloud_notes.update(notes)
 
     def _reject_message(self, kind: str, exc: ValueError) -> None:
         reason = message_error_reason(exc, kind)
@@ -311,6 +304,14 @@ class Replay:
 
     # -------------------------------------------------------------- summary
     def summary(self) -> dict:
+        """Return ``summary.json``: the metrics and what the run was.
+
+        Besides the metrics: ``frames_by_ring_source`` (processed frames by where the rings
+        handed to the refinement came from: ``field``, ``rows``, ``inferred``; ``unknown`` for
+        a frame rejected before its rings were looked at) and ``cloud_notes`` (frames whose
+        cloud's ring field or intensity was not used, by ``pipeline.validation.CLOUD_NOTES``
+        code; per bag in ``bags[].cloud_notes``).
+        """
         metrics = summarize(self.stats, self.params.steps)
         overlays = self.write_overlays() if self.opt.overlays else {}
         report = self.write_report()
@@ -336,6 +337,8 @@ class Replay:
             "bags": self.bag_infos,
             "sync": s.sync,
             "images": s.images,
+            "frames_by_ring_source": dict(self.ring_sources),
+            "cloud_notes": dict(self.cloud_notes),
             "overlays": overlays,
             "overlay_notes": list(getattr(self, "overlay_notes", [])),
             "report": report,
