@@ -20,6 +20,8 @@ from projfusion_core.signal.sweeps import score_profile, sweep_transforms
 
 PLATE_X, PLATE_HALF, WALL_X = 8.0, 0.7, 20.0
 PLATE_Y, PLATE_Z = 1.2, 0.4          # the plate's centre: left of and above the optical axis
+PLATE = (PLATE_Y, PLATE_Z, PLATE_HALF)
+SECOND_PLATE = (-2.2, -0.3, 0.5)     # right of and below the axis: the pair fixes the roll
 W, H, FX = 640, 480, 500.0
 K = np.array([[FX, 0.0, W / 2 - 0.5], [0.0, FX, H / 2 - 0.5], [0.0, 0.0, 1.0]])
 # LiDAR (x forward, y left, z up) -> camera optical frame (x right, y down, z forward)
@@ -27,8 +29,9 @@ T_CL = np.array([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0
                  [0.0, 0.0, 0.0, 1.0]])
 
 
-def random_ray_cloud(n: int = 30000, seed: int = 0, ground: bool = False) -> np.ndarray:
-    """Return rays in random directions (±30° az, ±15° el) hitting the plate or the wall."""
+def random_ray_cloud(n: int = 30000, seed: int = 0, ground: bool = False,
+                     plates=(PLATE,)) -> np.ndarray:
+    """Return rays in random directions (±30° az, ±15° el) hitting the plates or the wall."""
     rng = np.random.default_rng(seed)
     az = np.radians(rng.uniform(-30, 30, n))
     el = np.radians(rng.uniform(-15, 15, n))
@@ -36,8 +39,9 @@ def random_ray_cloud(n: int = 30000, seed: int = 0, ground: bool = False) -> np.
     t_wall = WALL_X / d[:, 0]
     t_plate = PLATE_X / d[:, 0]
     hit = t_plate[:, None] * d
-    on_plate = ((np.abs(hit[:, 1] - PLATE_Y) < PLATE_HALF)
-                & (np.abs(hit[:, 2] - PLATE_Z) < PLATE_HALF))
+    on_plate = np.zeros(n, bool)
+    for y, z, half in plates:
+        on_plate |= (np.abs(hit[:, 1] - y) < half) & (np.abs(hit[:, 2] - z) < half)
     t = np.where(on_plate, t_plate, t_wall)
     if ground:    # a flat ground 1.6 m below, seen at grazing angles (no edge anywhere on it)
         with np.errstate(divide="ignore"):
@@ -47,13 +51,14 @@ def random_ray_cloud(n: int = 30000, seed: int = 0, ground: bool = False) -> np.
     return np.concatenate([P, np.ones((n, 1))], axis=1).astype(np.float32)
 
 
-def plate_image() -> np.ndarray:
+def plate_image(plates=(PLATE,)) -> np.ndarray:
     img = np.full((H, W), 40, np.uint8)
-    u0 = int(round(K[0, 2] + FX * (-PLATE_Y - PLATE_HALF) / PLATE_X))
-    u1 = int(round(K[0, 2] + FX * (-PLATE_Y + PLATE_HALF) / PLATE_X))
-    v0 = int(round(K[1, 2] + FX * (-PLATE_Z - PLATE_HALF) / PLATE_X))
-    v1 = int(round(K[1, 2] + FX * (-PLATE_Z + PLATE_HALF) / PLATE_X))
-    img[v0:v1 + 1, u0:u1 + 1] = 200
+    for y, z, half in plates:
+        u0 = int(round(K[0, 2] + FX * (-y - half) / PLATE_X))
+        u1 = int(round(K[0, 2] + FX * (-y + half) / PLATE_X))
+        v0 = int(round(K[1, 2] + FX * (-z - half) / PLATE_X))
+        v1 = int(round(K[1, 2] + FX * (-z + half) / PLATE_X))
+        img[v0:v1 + 1, u0:u1 + 1] = 200
     return np.repeat(img[:, :, None], 3, axis=2)
 
 
@@ -82,11 +87,12 @@ def test_grid_edges_lie_on_the_plate_silhouette_on_the_foreground_side():
     e = lidar_edges(P, scan="grid")
     assert len(e) > 50
     xyz = e.xyz
-    # every edge point is a plate return (the foreground), not the wall behind it
-    np.testing.assert_allclose(xyz[:, 0], PLATE_X, atol=1e-3)
+    # every edge point is at the plate (the foreground: its range, on a ray halfway to the wall
+    # behind), not at the wall
+    np.testing.assert_allclose(xyz[:, 0], PLATE_X, atol=0.05)
     # ... within three grid cells of the silhouette (a neighbour up to two cells away, anywhere
     # in its cell)
-    cell = 1.5 * angular_spacing_deg(*angular_coordinates(P[:, :3].astype(np.float64),
+    cell = 1.0 * angular_spacing_deg(*angular_coordinates(P[:, :3].astype(np.float64),
                                                           None)[:2])
     reach = PLATE_X * math.tan(math.radians(3 * cell)) + 1e-6
     dy, dz = np.abs(xyz[:, 1] - PLATE_Y), np.abs(xyz[:, 2] - PLATE_Z)
@@ -129,18 +135,19 @@ def test_auto_takes_the_grid_for_a_cloud_without_rings_and_the_rings_for_a_scan(
 def test_view_edges_of_a_cloud_without_rings_are_seen_from_the_camera():
     P = random_ray_cloud(seed=2)
     e = view_edges(P, T_CL, K, W, H, 5.0)
-    np.testing.assert_allclose(e.xyz[:, 0], PLATE_X, atol=1e-3)
+    np.testing.assert_allclose(e.xyz[:, 0], PLATE_X, atol=0.05)
     assert len(e) > 50
 
 
 def test_score_profile_peaks_at_the_true_extrinsic_of_the_plate_scene():
-    sc = AlignmentScorer(plate_image(), random_ray_cloud(seed=4), K, T_ref=T_CL,
-                         crop_margin_deg=20.0)
+    plates = (PLATE, SECOND_PLATE)
+    sc = AlignmentScorer(plate_image(plates), random_ray_cloud(seed=4, plates=plates), K,
+                         T_ref=T_CL, crop_margin_deg=20.0)
     sweeps = score_profile(sc, T_CL, max_deg=4.0, step_deg=0.25, max_m=0.2, step_m=0.01)
     peaks = {s.axis: s.peak for s in sweeps}
     for axis in ("rx", "ry", "rz"):
         assert abs(peaks[axis]) <= 0.5, peaks
-    for axis in ("tx", "ty"):          # the plate's borders fix x and y (z: the scale, weakly)
+    for axis in ("tx", "ty"):          # the plates' borders fix x and y (z: the scale, weakly)
         assert abs(peaks[axis]) <= 0.03, peaks
 
 
@@ -186,3 +193,21 @@ def test_signed_maps_of_the_evidence_score_as_the_float_scorer():
     assert got == pytest.approx(sc.score(T_CL), abs=2.0 / 127)
     with pytest.raises(ValueError, match="edge-map scales"):
         WindowObjective([signed, plain], top, T_CL)
+
+
+def test_a_window_of_views_without_rings_never_reaches_the_gate():
+    from projfusion_core.refine.windowed import (REFINE_FEATURES, RefineSettings,
+                                                 UNFITTED_EVIDENCE_CONFIDENCE,
+                                                 WindowedCalibrator)
+
+    plates = (PLATE, SECOND_PLATE)
+    image = plate_image(plates)
+    wc = WindowedCalibrator(None, RefineSettings(network="never", window_size=3))
+    for k in range(3):        # three views of the plates, from the true extrinsic
+        est = wc.update(image, random_ray_cloud(seed=10 + k, plates=plates), K, k * 10 ** 8,
+                        T_CL)
+        assert all(f.edges.structure == "grid" for f in wc.window.frames)
+        assert est.features["confidence_capped_no_rings"]
+        assert est.confidence <= UNFITTED_EVIDENCE_CONFIDENCE < 0.5
+        fitted = wc.mapping.predict(np.array([[est.features[k] for k in REFINE_FEATURES]]))[0]
+        assert est.confidence == pytest.approx(min(fitted, UNFITTED_EVIDENCE_CONFIDENCE))

@@ -67,6 +67,11 @@ NO_RUNNER_UP_GAP = 1e-2
 #: held the estimate (a pitch / vertical-translation trade)
 FINE_START_ROT_DEG = 0.3
 FINE_START_TRANS_M = 0.03
+#: the confidence of a window holding a view whose LiDAR edges came from the angular range
+#: image (a cloud without scan rings: ``LidarEdges.structure`` "grid") is at most this: the
+#: mapping was fitted on ring-scanner windows only, and on synthetic rosette drives (seed 300,
+#: 6 drives) it gave 0.87-0.99 to windows 6-16 cm off (4 of 6 accepted outside L2)
+UNFITTED_EVIDENCE_CONFIDENCE = 0.25
 #: updates over which the drift feature measures how far the estimate still moves
 DRIFT_UPDATES = 5
 #: :meth:`WindowedCalibrator.supports`: the least fraction of the window's views whose own score
@@ -477,12 +482,16 @@ class WindowedCalibrator:
             self._runner_up_gap = NO_RUNNER_UP_GAP if ru is None else max(ru["gap"], 1e-6)
         feats["log_runner_up_gap"] = math.log(self._runner_up_gap)
         conf = float(self.mapping.predict(np.array([[feats[k] for k in REFINE_FEATURES]]))[0])
+        no_rings = any(getattr(f.edges, "structure", "rings") != "rings" for f in frames)
+        if no_rings:
+            conf = min(conf, UNFITTED_EVIDENCE_CONFIDENCE)
         timings["confidence_ms"] = (time.perf_counter() - t4) * 1e3
         if conf >= self.mapping.threshold and not search.hold_translation:
             self._verified = True   # (a rotation-only update verified no translation)
         feats.update({"detector_margin": det["margin"], "looked_off": looked_off,
                       "network_taken": taken, "global_stage": global_stage,
                       "rotation_only": search.hold_translation,
+                      "confidence_capped_no_rings": no_rings,
                       "gain": ref.gain, "constrained_directions": ref.constrained_directions})
         timings["window_update_ms"] = (time.perf_counter() - t1) * 1e3
         est = WindowEstimate(T_cl=ref.T_cl, T_start=T_start, T_current=T_current, T_network=T_net,

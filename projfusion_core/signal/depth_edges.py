@@ -38,12 +38,15 @@ class LidarEdges:
     ``xyz`` (M, 3) float64 (LiDAR frame), ``weight`` (M,) and ``kind`` (M,) int: 0 = a
     discontinuity ALONG a ring (scan lines are roughly horizontal in the image, so it lies on a
     mostly vertical image edge: matched with the horizontal image gradient), 1 = a discontinuity
-    ACROSS rings (a mostly horizontal image edge: vertical gradient).
+    ACROSS rings (a mostly horizontal image edge: vertical gradient). ``structure``: how they
+    were found — ``"rings"`` (walking scan rings) or ``"grid"`` (an angular range image, for a
+    cloud without rings).
     """
 
     xyz: np.ndarray
     weight: np.ndarray
     kind: np.ndarray
+    structure: str = "rings"
 
     def __len__(self) -> int:
         return int(self.weight.size)
@@ -164,7 +167,8 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
                 cross_midpoint: bool = True, along_midpoint: bool = False,
                 within: np.ndarray | None = None, scan: str = "auto",
                 view: np.ndarray | None = None,
-                min_continuity: float = MIN_SCAN_CONTINUITY) -> LidarEdges:
+                min_continuity: float = MIN_SCAN_CONTINUITY,
+                grid_kw: dict | None = None) -> LidarEdges:
     """Return the LiDAR depth-discontinuity points (Levinson & Thrun), along and across scan rings.
 
     Along a ring (kind 0): points sorted by azimuth; with ranges ``r`` the jump of point ``i`` is
@@ -200,13 +204,14 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
     look like a scanner's (:func:`_looks_like_rings`: three or more, each narrow in elevation
     against the gaps between them, and at least ``min_continuity`` of the neighbours along them
     at nearly the same range — :func:`scan_continuity`'s measure; real spinning LiDARs
-    0.81–0.97, the DGP scene's Luminar 0.28–0.31), else the grid.
+    0.81–0.97, the DGP scene's Luminar 0.28–0.31), else the grid. ``grid_kw``: further options
+    of :func:`~projfusion_core.signal.range_image.grid_edges` (``cell_factor``, ...).
     """
     if scan not in ("auto", "rings", "grid"):
         raise ValueError(f"lidar_edges: scan must be 'auto', 'rings' or 'grid', got {scan!r}")
     if scan == "grid":
         return _grid(points, min_range_m, within, view, min_jump_m, rel_jump, max_jump_m,
-                     gamma, cross_ring, cross_weight)
+                     gamma, cross_ring, cross_weight, grid_kw)
     check = scan == "auto" and rings is None
     if check:
         # rings from the storage order (one azimuth sweep after another) are a scan's; rings
@@ -224,7 +229,7 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
     _, P, r, ring, az = ordered
     if check and not _looks_like_rings(P, r, ring, min_continuity):
         return _grid(points, min_range_m, within, view, min_jump_m, rel_jump, max_jump_m,
-                     gamma, cross_ring, cross_weight)
+                     gamma, cross_ring, cross_weight, grid_kw)
     n = r.size
     ar = np.arange(n)
     max_gap = math.radians(max_gap_deg)
@@ -309,15 +314,15 @@ def _looks_like_rings(P: np.ndarray, r: np.ndarray, ring: np.ndarray,
 
 
 def _grid(points, min_range_m, within, view, min_jump_m, rel_jump, max_jump_m, gamma,
-          cross_ring, cross_weight) -> LidarEdges:
+          cross_ring, cross_weight, grid_kw=None) -> LidarEdges:
     """:func:`grid_edges` of a cloud's usable points (``within`` a selection of the cloud)."""
     P, r, ok = _usable(points, min_range_m)
     idx = np.flatnonzero(ok)
     sub = None if within is None else np.asarray(within, dtype=bool)[idx]
     xyz, w, k, _ = grid_edges(P[idx], r[idx], view, min_jump_m=min_jump_m, rel_jump=rel_jump,
                               max_jump_m=max_jump_m, gamma=gamma, cross_ring=cross_ring,
-                              cross_weight=cross_weight, within=sub)
-    return LidarEdges(xyz, w, k)
+                              cross_weight=cross_weight, within=sub, **(grid_kw or {}))
+    return LidarEdges(xyz, w, k, "grid")
 
 
 def intensity_edges(points: np.ndarray, rings: np.ndarray | None = None, *,
@@ -415,7 +420,7 @@ def view_edges(points: np.ndarray, T_ref: np.ndarray, K: np.ndarray, width: int,
         rings = ring_labels(points, lidar_kw.get("min_range_m", 1.0))
     edges = lidar_edges(points, rings, **lidar_kw)
     keep = in_widened_view(edges.xyz, T_ref, K, width, height, margin_deg)
-    edges = LidarEdges(edges.xyz[keep], edges.weight[keep], edges.kind[keep])
+    edges = LidarEdges(edges.xyz[keep], edges.weight[keep], edges.kind[keep], edges.structure)
     if not with_intensity:
         return edges
     refl = intensity_edges(points, rings, within=lidar_kw["within"])
@@ -427,4 +432,4 @@ def view_edges(points: np.ndarray, T_ref: np.ndarray, K: np.ndarray, width: int,
     w = intensity_weight * (float(along.sum()) / n if along.size else 1.0)
     return LidarEdges(np.concatenate([edges.xyz, refl.xyz[keep]]),
                       np.concatenate([edges.weight, np.full(n, w)]),
-                      np.concatenate([edges.kind, refl.kind[keep]]))
+                      np.concatenate([edges.kind, refl.kind[keep]]), edges.structure)

@@ -62,12 +62,24 @@ def angular_spacing_deg(az: np.ndarray, el: np.ndarray) -> float:
     return math.sqrt(area / az.size)
 
 
+def _halfway(fg: np.ndarray, bg: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """Points at the foreground range on the rays halfway between ``fg`` and ``bg`` (M, 3)."""
+    a = fg - origin
+    b = bg - origin
+    ra = np.linalg.norm(a, axis=1, keepdims=True)
+    d = a / np.maximum(ra, 1e-12) + b / np.maximum(np.linalg.norm(b, axis=1, keepdims=True),
+                                                   1e-12)
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    return origin + d * ra
+
+
 def grid_edges(P: np.ndarray, r_lidar: np.ndarray, T_view: np.ndarray | None = None, *,
-               cell_factor: float = 1.5, min_cell_deg: float = 0.05, max_cell_deg: float = 1.0,
+               cell_factor: float = 1.0, min_cell_deg: float = 0.05, max_cell_deg: float = 1.0,
                max_gap_cells: int = 2, min_jump_m: float = 0.3, rel_jump: float = 0.03,
                max_jump_m: float = 10.0, gamma: float = 0.5, cross_ring: bool = True,
                cross_weight: float = 0.3, cross_ratio: float = 3.0,
-               min_grazing_deg: float = 2.0, within: np.ndarray | None = None):
+               min_grazing_deg: float = 2.0, midpoint: bool = True,
+               within: np.ndarray | None = None):
     """Depth-discontinuity edges of a cloud without rings, from an angular range image.
 
     Args:
@@ -93,13 +105,23 @@ def grid_edges(P: np.ndarray, r_lidar: np.ndarray, T_view: np.ndarray | None = N
             weight ``min(jump, max_jump_m) ** gamma``.
         cross_ring, cross_weight: the elevation-direction edges (kind 1) are kept with their
             weights times ``cross_weight``, as the across-ring edges of a ring scanner.
+        midpoint: place each edge point on the ray halfway (in angle, from the viewpoint)
+            between the foreground point and its background neighbour, at the foreground
+            range: the silhouette lies between the two, while the foreground point itself lies
+            up to a cell inside the object (on synthetic rosette drives that made every object
+            look smaller: a 7-8 cm translation bias along the optical axis); else the
+            foreground point.
         within: (N,) bool: only these points are searched for edges (all are binned).
 
-    Returns ``(xyz (M, 3), weight (M,), kind (M,), cell_deg)``: the foreground cell's nearest
-    point, LiDAR frame.
+    Returns ``(xyz (M, 3), weight (M,), kind (M,), cell_deg)``, LiDAR frame.
     """
     del r_lidar
     n = P.shape[0]
+    if T_view is None:
+        origin = np.zeros(3)
+    else:
+        Tv = np.asarray(T_view, dtype=np.float64)
+        origin = -Tv[:3, :3].T @ Tv[:3, 3]          # the viewpoint in the LiDAR frame
     empty = (np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int64), 0.0)
     if n < 3:
         return empty
@@ -172,8 +194,8 @@ def grid_edges(P: np.ndarray, r_lidar: np.ndarray, T_view: np.ndarray | None = N
                 # angle Δα: larger steps between these two points are not a continuous surface
                 # steeper than min_grazing_deg
                 thr = np.maximum(thr, grid * dang / tan_grazing)
-            sides.append((rn - grid, np.maximum(dang, 1e-9), thr))
-        (j1, a1, t1), (j2, a2, t2) = sides
+            sides.append((rn - grid, np.maximum(dang, 1e-9), thr, who))
+        (j1, a1, t1, who1), (j2, a2, t2, who2) = sides
         with np.errstate(invalid="ignore"):
             # the jump beyond the surface extrapolated from the opposite side (its range slope
             # per radian; a missing opposite neighbour: no slope)
@@ -184,13 +206,17 @@ def grid_edges(P: np.ndarray, r_lidar: np.ndarray, T_view: np.ndarray | None = N
             e1 = (j1 > t1) & (x1 > t1) & (j1 > cross_ratio * np.nan_to_num(np.abs(j2), nan=0.0))
             e2 = (j2 > t2) & (x2 > t2) & (j2 > cross_ratio * np.nan_to_num(np.abs(j1), nan=0.0))
             j = np.where(e1, j1, np.where(e2, j2, 0.0))
+            behind = np.where(e1, who1, who2)
             edge = is_candidate & (e1 | e2) & ~taken
         taken |= edge
         pts = occupied[edge]
         w = np.minimum(j[edge], max_jump_m) ** gamma
         if kind == 1:
             w = cross_weight * w
-        xyz.append(P[pts])
+        if midpoint:
+            xyz.append(_halfway(P[pts], P[behind[edge]], origin))
+        else:
+            xyz.append(P[pts])
         wts.append(w)
         kinds.append(np.full(pts.size, kind, np.int64))
     return (np.concatenate(xyz), np.concatenate(wts), np.concatenate(kinds),
