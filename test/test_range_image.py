@@ -211,3 +211,34 @@ def test_a_window_of_views_without_rings_never_reaches_the_gate():
         assert est.confidence <= UNFITTED_EVIDENCE_CONFIDENCE < 0.5
         fitted = wc.mapping.predict(np.array([[est.features[k] for k in REFINE_FEATURES]]))[0]
         assert est.confidence == pytest.approx(min(fitted, UNFITTED_EVIDENCE_CONFIDENCE))
+
+
+def test_pyramid_levels_follow_the_camera_pixel_angle():
+    from projfusion_core.refine.evidence import DEFAULT_LEVELS, PIXEL_LEVELS
+
+    def expect(pixel_deg, fx):    # the camera's pixel angle, independently
+        return max(1, round(pixel_deg / math.degrees(math.atan(1.0 / fx))))
+
+    for fx in (707.0, 721.5, 1266.0, 2168.0):
+        got = [lv.factor(fx) for lv in DEFAULT_LEVELS]
+        assert got == [expect(lv.pixel_deg, fx) for lv in DEFAULT_LEVELS]
+        assert [lv.factor(fx) for lv in PIXEL_LEVELS] == [4, 2, 1]
+    assert [lv.factor(721.5) for lv in DEFAULT_LEVELS] == [4, 2, 1]     # KITTI: as before
+    assert [lv.factor(2168.0) for lv in DEFAULT_LEVELS] == [12, 6, 3]
+
+
+def test_a_scorer_at_a_coarser_pixel_angle_keeps_the_optimum():
+    import cv2
+
+    plates = (PLATE, SECOND_PLATE)
+    big = cv2.resize(plate_image(plates), (2 * W, 2 * H), interpolation=cv2.INTER_NEAREST)
+    K2 = np.array([[2 * FX, 0.0, W - 0.5], [0.0, 2 * FX, H - 0.5], [0.0, 0.0, 1.0]])
+    cloud = random_ray_cloud(seed=4, plates=plates)
+    sc = AlignmentScorer(big, cloud, K2, T_ref=T_CL, crop_margin_deg=20.0, pixel_deg=0.115)
+    assert sc.factor == 2 and sc.edge_maps.shape[1:] == (H, W)
+    full = AlignmentScorer(plate_image(plates), cloud, K, T_ref=T_CL, crop_margin_deg=20.0)
+    # the same angular maps as the camera of half the focal length (to the nearest-neighbour
+    # upsampling's half-pixel shift of the plates' borders)
+    assert sc.score(T_CL) == pytest.approx(full.score(T_CL), rel=0.1)
+    for s in score_profile(sc, T_CL, 4.0, 0.25, 0.2, 0.01):
+        assert abs(s.peak) <= (0.5 if s.is_rotation else 0.03) or s.axis == "tz", s.axis

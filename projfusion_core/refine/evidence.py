@@ -5,11 +5,12 @@ A :class:`FrameEvidence` holds, for one rectified (pinhole) frame,
 * the LiDAR depth-discontinuity points near the camera's view (:func:`view_edges`, LiDAR frame,
   with weights and kinds),
 * the image edge maps at every pyramid level (:class:`PyramidLevel`: the image area-downsampled
-  by ``downsample``, Levinson's inverse distance transform with an angular fall-off
-  ``decay_deg``, stored as uint8 = 255·D; a wide fall-off at a coarse level gives a wide
-  basin, a narrow one at full resolution a precise optimum), and
-* a view descriptor (a normalised thumbnail of the image gradient magnitude) that the window
-  uses to tell a new view from a repeated one (a standing car).
+  to the level's angle a pixel (``pixel_deg``; fixed factors ``downsample`` where 0),
+  Levinson's inverse distance transform with an angular fall-off ``decay_deg``, stored as
+  uint8 = 255·D; a wide fall-off at a coarse level gives a wide basin, a narrow one at the
+  finest level a precise optimum), and
+* a view descriptor (a normalised thumbnail of the gradient magnitude of the finest level's
+  image) that the window uses to tell a new view from a repeated one (a standing car).
 
 Scores use the full-resolution camera matrix ``K``: a level's pixel coordinates are
 ``(u + 0.5)/s − 0.5`` (pixel centres at integers, ``s`` the downsampling factor). The edge
@@ -19,6 +20,7 @@ frame's scores are comparable for every extrinsic within that margin of ``T_ref`
 from __future__ import annotations
 
 from dataclasses import dataclass
+import math
 import time
 
 import numpy as np
@@ -28,7 +30,7 @@ from projfusion_core.signal.image_edges import image_edge_map
 
 from . import parallel
 
-__all__ = ["PyramidLevel", "DEFAULT_LEVELS", "REFINE_LIDAR_KW", "FrameEvidence",
+__all__ = ["PyramidLevel", "DEFAULT_LEVELS", "PIXEL_LEVELS", "REFINE_LIDAR_KW", "FrameEvidence",
            "view_descriptor", "descriptor_similarity"]
 
 
@@ -37,28 +39,48 @@ class PyramidLevel:
     """One level of the coarse-to-fine objective.
 
     Attributes:
-        downsample: integer factor the image is area-downsampled by before its edge map.
+        downsample: integer factor the image is area-downsampled by before its edge map (used
+            when ``pixel_deg`` is 0).
         decay_deg: angular e-folding length of the edge map's fall-off, degrees.
         max_points: LiDAR edge points per frame scored at this level (evenly strided over the
             frame's edges, which are ordered by ring and azimuth); 0 = all.
         cross_weight: weight of the edges ACROSS rings (kind 1) relative to those along the
             rings at this level; 0 = not used.
+        pixel_deg: > 0: the level's pixel is about this angle on every camera: the factor is
+            ``max(1, round(pixel_deg / camera pixel angle))`` (:meth:`factor`), so a 1936×1216
+            camera at fx 2,170 px is scored at KITTI's angular resolution (and cost), not at
+            three times it.
     """
 
     downsample: int
     decay_deg: float
     max_points: int = 0
     cross_weight: float = 0.0
+    pixel_deg: float = 0.0
 
     def __post_init__(self) -> None:
-        if int(self.downsample) < 1 or not (self.decay_deg > 0) or int(self.max_points) < 0:
-            raise ValueError(f"PyramidLevel: needs downsample >= 1, decay_deg > 0 and "
-                             f"max_points >= 0, got {self}")
+        if (int(self.downsample) < 1 or not (self.decay_deg > 0) or int(self.max_points) < 0
+                or not (self.pixel_deg >= 0)):
+            raise ValueError(f"PyramidLevel: needs downsample >= 1, decay_deg > 0, "
+                             f"max_points >= 0 and pixel_deg >= 0, got {self}")
+
+    def factor(self, fx: float) -> int:
+        """Return the downsampling factor of this level for a camera of focal length ``fx`` px."""
+        if self.pixel_deg <= 0:
+            return int(self.downsample)
+        camera_pixel_deg = math.degrees(math.atan(1.0 / max(float(fx), 1e-9)))
+        return max(1, int(round(self.pixel_deg / camera_pixel_deg)))
 
 
-#: Coarse to fine: 1/4 resolution with a 2° fall-off, 1/2 with 1°, full resolution with 0.5°
-#: (the miscalibration detector's map).
-DEFAULT_LEVELS = (PyramidLevel(4, 2.0, 600), PyramidLevel(2, 1.0, 1500), PyramidLevel(1, 0.5, 0))
+#: Coarse to fine: pixels of 0.32° with a 2° fall-off, 0.16° with 1°, 0.08° with 0.5° (the
+#: miscalibration detector's map). On KITTI's cameras (fx 707-721 px: 0.080° a pixel) that is
+#: 1/4, 1/2 and full resolution; nuScenes' (fx 1,266) 1/7, 1/4, 1/2; a fx 2,170 camera 1/12,
+#: 1/6, 1/3.
+DEFAULT_LEVELS = (PyramidLevel(4, 2.0, 600, pixel_deg=0.32),
+                  PyramidLevel(2, 1.0, 1500, pixel_deg=0.16),
+                  PyramidLevel(1, 0.5, 0, pixel_deg=0.08))
+#: the levels before they followed the camera (fixed factors 4, 2, 1 on every camera)
+PIXEL_LEVELS = (PyramidLevel(4, 2.0, 600), PyramidLevel(2, 1.0, 1500), PyramidLevel(1, 0.5, 0))
 
 DESCRIPTOR_SIZE = (64, 20)   # width, height of the gradient thumbnail
 
@@ -169,18 +191,22 @@ class FrameEvidence:
         # release the GIL): the frame's evidence costs about the larger of the two
         lidar = parallel.pool().submit(lidar_side) if parallel.threads() > 1 else None
         t1 = time.perf_counter()
-        self.descriptor = view_descriptor(gray)
         cv2 = _cv2()
         #: stored map value per unit of edge map: 255 (uint8, maps in [0, 1]) or 127 (int8,
         #: signed maps of ``edge_kw`` ``local_mean_deg`` > 0)
         self.map_scale = 127.0 if (edge_kw or {}).get("local_mean_deg", 0) > 0 else 255.0
         self.maps: list[np.ndarray] = []          # per level (2, H_l, W_l) D·map_scale
+        fx = float(self.K[0, 0])
         for lv in self.levels:
-            s = int(lv.downsample)
+            s = lv.factor(fx)
             g = gray
             if s > 1:
                 size = (max(self.width // s, 2), max(self.height // s, 2))
                 g = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
+            if lv is self.levels[-1]:
+                # the view descriptor from the finest level's image: the same angular detail
+                # on every camera (KITTI's: its full resolution)
+                self.descriptor = view_descriptor(g)
             D = image_edge_map(g, self.K[0, 0] / s, decay_deg=lv.decay_deg, **(edge_kw or {}))
             # a quarter of the memory of float32 and faster look-ups; the 1/255 steps average
             # out over the thousands of points a score sums. Maps with a local mean removed

@@ -46,7 +46,7 @@ import numpy as np
 
 from projfusion_core.confidence import ConfidenceMapping
 from projfusion_core.signal.probes import probe_perturbations
-from .evidence import DEFAULT_LEVELS, FrameEvidence
+from .evidence import DEFAULT_LEVELS, FrameEvidence, PIXEL_LEVELS
 from .objective import WindowObjective
 from .search import refine_extrinsic, RefinementResult, relative_error, SearchSettings
 from .window import EvidenceWindow
@@ -56,6 +56,8 @@ __all__ = ["RefineSettings", "WindowEstimate", "WindowedCalibrator", "REFINE_FEA
            "load_refine_mapping", "SHIPPED_MAPPING", "SUPPORT_MIN_FRACTION"]
 
 NETWORK_MODES = ("auto", "always", "never")
+#: the evidence pyramids of ``RefineSettings.pyramid``
+PYRAMIDS = {"angular": DEFAULT_LEVELS, "pixel": PIXEL_LEVELS}
 #: features of the refinement's confidence (see :meth:`WindowedCalibrator.features`)
 REFINE_FEATURES = ("window_margin", "log_frames", "log_std_trans_cm", "log_std_rot_deg",
                    "log_move_trans_cm", "log_drift_trans_cm", "log_drift_rot_deg",
@@ -114,7 +116,8 @@ class RefineSettings:
         view_std_rot_deg / view_std_trans_m: see :class:`SearchSettings` (each view's bias, of
             which ``1/√n`` stays in the window's covariance).
         level_steps: the pattern search's steps per pyramid level (see :class:`SearchSettings`).
-        translation_min_views: a window of fewer views is a few-view window (1 = none; a
+        translation_min_views: a window of fewer views (its effective views:
+            ``EvidenceWindow.effective_views``) is a few-view window (1 = none; a
             ``window_size`` of 1, single-shot use, always is one): its search covers the
             rotation only and keeps the current estimate's translation
             (``SearchSettings.hold_translation``), with the across-ring edges at
@@ -133,6 +136,9 @@ class RefineSettings:
             pyramid level on, skipping the coarsest, whose wide fall-off can prefer another
             basin than the finest level's (see :mod:`~projfusion_core.refine.search`). About
             3.5× the cost of a global stage; for offline use.
+        pyramid: the evidence pyramid's pixels: ``"angular"`` (each level's pixel about the same
+            angle on every camera: :data:`~projfusion_core.refine.evidence.DEFAULT_LEVELS`) or
+            ``"pixel"`` (fixed factors 4, 2, 1 of the camera's pixels, as tuned on KITTI).
         edge_local_mean_deg: each image edge map minus its mean over a box this many degrees
             wide (``image_edge_map``'s ``local_mean_deg``: points moved into foliage or facades
             gain nothing on average); 0 = off.
@@ -159,8 +165,12 @@ class RefineSettings:
     intensity_edges_weight: float = 0.0
     fine_starts: bool = False
     edge_local_mean_deg: float = 0.0
+    pyramid: str = "angular"
 
     def __post_init__(self) -> None:
+        if self.pyramid not in PYRAMIDS:
+            raise ValueError(f"refine.pyramid: expected one of {sorted(PYRAMIDS)}, got "
+                             f"{self.pyramid!r}")
         if self.window_size < 1:
             raise ValueError(f"refine.window_size: expected >= 1, got {self.window_size}")
         if self.translation_min_views < 1:
@@ -182,7 +192,7 @@ class RefineSettings:
             raise ValueError(f"refine.crop_margin_deg: expected > 0, got {self.crop_margin_deg}")
         self.search()   # the search settings check the rest
 
-    def search(self, global_stage: bool = True, views: int | None = None) -> SearchSettings:
+    def search(self, global_stage: bool = True, views: float | None = None) -> SearchSettings:
         """Return the :class:`SearchSettings` of an update of a window of ``views`` views.
 
         Of the global stage, or of the two finest levels; for a few-view window
@@ -215,8 +225,12 @@ class RefineSettings:
         return max(self.translation_min_views, 2) if self.window_size == 1 \
             else self.translation_min_views
 
-    def few_views(self, views: int | None) -> bool:
-        """Tell whether a window of ``views`` views is a few-view window (None: no)."""
+    def few_views(self, views: float | None) -> bool:
+        """Tell whether a window of ``views`` views is a few-view window (None: no).
+
+        ``views``: the window's effective views (``EvidenceWindow.effective_views``: a standing
+        car's frames are one view), which may be fractional.
+        """
         return views is not None and views < self.few_view_limit
 
     @property
@@ -319,16 +333,16 @@ class WindowedCalibrator:
             None (geometry only).
         settings: :class:`RefineSettings`.
         mapping: confidence mapping over :data:`REFINE_FEATURES` (default: the shipped one).
-        levels: the evidence pyramid.
+        levels: the evidence pyramid (default: ``settings.pyramid``'s).
     """
 
     def __init__(self, network: NetworkCalibrator | None = None,
                  settings: RefineSettings | None = None, mapping: ConfidenceMapping | None = None,
-                 levels=DEFAULT_LEVELS) -> None:
+                 levels=None) -> None:
         self.network = network
         self.settings = settings or RefineSettings()
         self.mapping = mapping if mapping is not None else load_refine_mapping()
-        self.levels = tuple(levels)
+        self.levels = tuple(PYRAMIDS[self.settings.pyramid] if levels is None else levels)
         self._check_levels(self.settings)
         self.window = EvidenceWindow(self.settings.window_size, self.settings.diversity_threshold)
         self._verified = False
@@ -386,7 +400,8 @@ class WindowedCalibrator:
                              edge_kw=({"local_mean_deg": self.settings.edge_local_mean_deg}
                                       if self.settings.edge_local_mean_deg > 0 else None))
 
-    def _proposal_wins(self, frames: list, T_current: np.ndarray, T_net: np.ndarray) -> bool:
+    def _proposal_wins(self, frames: list, T_current: np.ndarray, T_net: np.ndarray,
+                       views: float | None = None) -> bool:
         """Tell whether the network's proposal ``T_net`` wins over ``T_current``.
 
         It does when it lies within twice the move bounds of ``T_current`` and scores higher than
@@ -401,7 +416,8 @@ class WindowedCalibrator:
         pair = relative_error(np.stack([T_current, T_net]), T_current)
         for level in range(len(frames[0].levels)):
             v = WindowObjective(frames, level, T_current,
-                                st.few_views(len(frames))).values(pair)
+                                st.few_views(len(frames) if views is None else views)
+                                ).values(pair)
             if not v[1] > v[0]:
                 return False
         return True
@@ -431,6 +447,9 @@ class WindowedCalibrator:
         if outcome == "no_edges":  # the window did not change: no estimate from this frame
             raise NoEvidence("this frame has no LiDAR edges near the camera's view or no image "
                              f"edges; it was not added to the window ({len(frames)} views)")
+        # the different viewpoints the frames give (a standing car's are one): what the
+        # few-view rule, the views' bias in the covariance and log_frames count
+        views = self.window.effective_views()
 
         t1 = time.perf_counter()
         det = window_optimality(frames, T_current)
@@ -454,7 +473,7 @@ class WindowedCalibrator:
                 T_net = None
             timings["network_ms"] = (time.perf_counter() - t2) * 1e3
             if T_net is not None:
-                taken = self._proposal_wins(frames, T_current, T_net)
+                taken = self._proposal_wins(frames, T_current, T_net, views)
                 if taken:
                     T_start = T_net
 
@@ -470,12 +489,12 @@ class WindowedCalibrator:
             extra.append(T_net)
         # the prior stays at the current estimate: a proposal is a start, not a belief (the
         # network answers its training rig; a prior at its answer held a one-view window there)
-        search = st.search(global_stage, len(frames))
-        ref = refine_extrinsic(frames, T_start, T_current, search, extra)
+        search = st.search(global_stage, views)
+        ref = refine_extrinsic(frames, T_start, T_current, search, extra, views=views)
         timings["refine_ms"] = (time.perf_counter() - t3) * 1e3
 
         t4 = time.perf_counter()
-        feats = self.features(frames, ref)
+        feats = self.features(frames, ref, views)
         feats.update(self._motion_features(ref.T_cl, T_current))
         if global_stage:       # a polish has one candidate: the last global stage's verdict holds
             ru = ref.objective.get("runner_up")
@@ -555,12 +574,20 @@ class WindowedCalibrator:
                                                   0.001))}
 
     @staticmethod
-    def features(frames, ref: RefinementResult) -> dict:
-        """Return the confidence features of a refinement (:data:`REFINE_FEATURES`)."""
+    def features(frames, ref: RefinementResult, views: float | None = None) -> dict:
+        """Return the confidence features of a refinement (:data:`REFINE_FEATURES`).
+
+        ``effective_views``: the window's effective views (``views``; None: its frames).
+        ``log_frames`` stays the log of the frames: the shipped mapping weighs it negatively
+        (fitted on windows of distinct views, where both are the same), so fewer effective views
+        would raise a standing window's confidence (measured: a synthetic standing window of 9
+        frames, 1 effective view, 0.979 at log 20, 0.992 at log 9, 0.9995 at log 1).
+        """
+        views = float(len(frames)) if views is None else float(views)
         opt = window_optimality(frames, ref.T_cl)
         std_t = max(float(np.max(ref.std_curvature[:3])) * 100.0, 1e-6)
         std_r = max(math.degrees(float(np.max(ref.std_curvature[3:]))), 1e-6)
         return {"window_margin": opt["margin"], "frame_fraction": opt["frame_fraction"],
                 "frame_margin_median": opt["frame_margin_median"],
-                "log_frames": math.log(max(len(frames), 1)),
+                "log_frames": math.log(max(len(frames), 1)), "effective_views": views,
                 "log_std_trans_cm": math.log(std_t), "log_std_rot_deg": math.log(std_r)}

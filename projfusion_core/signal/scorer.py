@@ -18,6 +18,8 @@ free of the distortion polynomial; the price is the few pixels cropped at the re
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from projfusion_core.data.preprocessing import undistort
@@ -69,6 +71,9 @@ class AlignmentScorer:
             scored: keep just the edge points that ``T_ref`` puts within the image's angular
             extent widened by ``crop_margin_deg`` (the others score 0 for every extrinsic within
             that margin, so scores change only by the constant normalisation).
+        pixel_deg: > 0: the edge maps are made at about this angle a pixel (the image area-
+            downsampled by ``max(1, round(pixel_deg / camera pixel angle))``, as the
+            refinement's ``PyramidLevel.pixel_deg``); 0: at the camera's resolution.
 
     Scores are normalised by the total weight of the scorer's edge points (all of them, or the
     ones the ``T_ref`` crop kept), a constant per scorer.
@@ -77,7 +82,7 @@ class AlignmentScorer:
     def __init__(self, image: np.ndarray, points: np.ndarray, K: np.ndarray, D=None,
                  model: str = "", rings: np.ndarray | None = None, edge_kw: dict | None = None,
                  lidar_kw: dict | None = None, T_ref: np.ndarray | None = None,
-                 crop_margin_deg: float = 15.0):
+                 crop_margin_deg: float = 15.0, pixel_deg: float = 0.0):
         self.K = np.asarray(K, dtype=np.float64)
         img = np.asarray(image)
         Darr = np.zeros(0) if D is None else np.asarray(D, dtype=np.float64).ravel()
@@ -85,7 +90,22 @@ class AlignmentScorer:
             img = undistort(img, self.K, Darr, model)
         self.height, self.width = int(img.shape[0]), int(img.shape[1])
         fx = float(self.K[0, 0])
-        self.edge_maps = image_edge_map(img, fx, **(edge_kw or {}))
+        self.factor = 1
+        if pixel_deg > 0:
+            camera_pixel_deg = math.degrees(math.atan(1.0 / max(fx, 1e-9)))
+            self.factor = max(1, int(round(pixel_deg / camera_pixel_deg)))
+        if self.factor > 1:
+            import cv2  # noqa: PLC0415  (OpenCV is needed for the image filters only)
+
+            size = (max(self.width // self.factor, 2), max(self.height // self.factor, 2))
+            small = cv2.resize(np.ascontiguousarray(img), size, interpolation=cv2.INTER_AREA)
+            self.edge_maps = image_edge_map(small, fx / self.factor, **(edge_kw or {}))
+        else:
+            self.edge_maps = image_edge_map(img, fx, **(edge_kw or {}))
+        # the maps' pixel (u_l, v_l) of a full-resolution pixel (u, v): (u + 0.5)·W_l/W − 0.5
+        self._map_h, self._map_w = int(self.edge_maps.shape[1]), int(self.edge_maps.shape[2])
+        self._sx = self._map_w / self.width
+        self._sy = self._map_h / self.height
         if T_ref is None:
             self.edges = lidar_edges(points, rings, **(lidar_kw or {}))
         else:
@@ -93,9 +113,9 @@ class AlignmentScorer:
                                     crop_margin_deg, rings, lidar_kw)
         self.edge_points, self.edge_weights = self.edges.xyz, self.edges.weight
         self.total_weight = float(self.edge_weights.sum())
-        # flat look-up table: kind k's map occupies rows [k·H, (k+1)·H)
-        self._flat_maps = self.edge_maps.reshape(-1, self.width)
-        self._row_offset = self.edges.kind * self.height
+        # flat look-up table: kind k's map occupies rows [k·H_l, (k+1)·H_l)
+        self._flat_maps = self.edge_maps.reshape(-1, self._map_w)
+        self._row_offset = self.edges.kind * self._map_h
 
     def scores(self, T: np.ndarray, chunk: int = 32) -> np.ndarray:
         """Scores (B,) of a batch of extrinsics ``T`` (B, 4, 4) (or one (4, 4) → shape (1,))."""
@@ -119,8 +139,11 @@ class AlignmentScorer:
             v = K[1, 1] * y + K[1, 2]
             inside = front & (u >= 0) & (u <= W1) & (v >= 0) & (v <= H1)
             bi, mi = np.nonzero(inside)
-            vals = _bilinear(self._flat_maps, u[bi, mi], v[bi, mi], self._row_offset[mi],
-                             self.height) * w[mi]
+            ub, vb = u[bi, mi], v[bi, mi]
+            if self.factor > 1:
+                ub = np.clip((ub + 0.5) * self._sx - 0.5, 0.0, self._map_w - 1.0)
+                vb = np.clip((vb + 0.5) * self._sy - 0.5, 0.0, self._map_h - 1.0)
+            vals = _bilinear(self._flat_maps, ub, vb, self._row_offset[mi], self._map_h) * w[mi]
             out[s:s + Tb.shape[0]] = np.bincount(bi, weights=vals, minlength=Tb.shape[0])
         return out / self.total_weight
 
