@@ -32,7 +32,8 @@ The covariance (order x y z rot_x rot_y rot_z, m and rad, as ``geometry_msgs``) 
 ``(κ·(−H_data⁺ + w·diag(σ⁻²)))⁻¹`` with ``−H_data⁺`` the data information with negative
 eigenvalues clipped to 0 and ``κ`` = ``information_scale`` (objective units → log-likelihood),
 plus, per axis in quadrature, a systematic ``min_std`` and a per-view bias ``view_std / √n`` (``n``
-the window's views).
+the window's views; ``WindowedCalibrator`` passes its effective views: a standing car's frames
+count once).
 """
 from __future__ import annotations
 
@@ -148,12 +149,13 @@ class SearchSettings:
                 raise ValueError(f"SearchSettings.level_steps: each level needs (rot_start, "
                                  f"trans_start, rot_end, trans_end) > 0, end <= start; got {steps}")
 
-    def systematic_std(self, views: int) -> tuple[float, float]:
+    def systematic_std(self, views: float) -> tuple[float, float]:
         """Return the systematic error of a window of ``views`` views: (metres, degrees) per axis.
 
-        ``min_std`` and ``view_std / √views`` in quadrature.
+        ``min_std`` and ``view_std / √views`` in quadrature (``views`` may be an effective,
+        fractional count; at least 1).
         """
-        n = max(int(views), 1)
+        n = max(float(views), 1.0)
         return (math.hypot(self.min_std_trans_m, self.view_std_trans_m / math.sqrt(n)),
                 math.hypot(self.min_std_rot_deg, self.view_std_rot_deg / math.sqrt(n)))
 
@@ -363,13 +365,16 @@ def _fine_starts(T_start: np.ndarray, settings: SearchSettings) -> list[np.ndarr
 def refine_extrinsic(frames: Sequence[FrameEvidence], T_start: np.ndarray,
                      T_prior: np.ndarray | None = None,
                      settings: SearchSettings | None = None,
-                     extra_starts: Sequence[np.ndarray] = ()) -> RefinementResult:
+                     extra_starts: Sequence[np.ndarray] = (),
+                     views: float | None = None) -> RefinementResult:
     """Maximise the windowed objective from ``T_start`` (see the module docstring).
 
     ``T_prior`` (default ``T_start``): the centre of the prior, and the value kept along the
     directions the window does not constrain. ``extra_starts``: further 4×4 hypotheses (e.g.
     the extrinsic the window started from) searched like the global stage's best ones; the
-    bounds stay relative to ``T_start``.
+    bounds stay relative to ``T_start``. ``views``: the ``n`` of the views' bias
+    ``view_std / √n`` (the window's effective views,
+    :meth:`~projfusion_core.refine.window.EvidenceWindow.effective_views`); None: the frames.
     """
     st = settings or SearchSettings()
     frames = list(frames)
@@ -468,7 +473,7 @@ def refine_extrinsic(frames: Sequence[FrameEvidence], T_start: np.ndarray,
     cov_rt = S @ cov_w @ S                                     # [ω, δt] order
     perm = [3, 4, 5, 0, 1, 2]                                   # → x y z rot_x rot_y rot_z
     std_curvature = np.sqrt(np.diag(cov_rt))[perm]
-    floor = st.systematic_std(len(frames))
+    floor = st.systematic_std(len(frames) if views is None else views)
     cov_rt = cov_rt + np.diag(np.array([math.radians(floor[1])] * 3 + [floor[0]] * 3) ** 2)
     cov = cov_rt[np.ix_(perm, perm)]
     std = np.sqrt(np.diag(cov))
