@@ -216,7 +216,8 @@ def diagnostic_values(s: ChannelSnapshot) -> list[tuple[str, Any]]:
                    ("refine.network_asked", ref["network_asked"]),
                    ("refine.network_taken", ref["network_taken"]),
                    ("refine.looked_off", ref["looked_off"]),
-                   ("refine.rotation_only", ref["rotation_only"])]
+                   ("refine.rotation_only", ref["rotation_only"]),
+                   ("refine.confidence_capped", ref.get("confidence_capped", ""))]
     if last is not None and last.covariance is not None:
         d = np.sqrt(np.clip(np.diag(last.covariance), 0.0, None))
         values += [("extrinsic.std_xyz_m", _numbers(d[:3], ".4g")),

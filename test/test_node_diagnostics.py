@@ -138,23 +138,25 @@ def test_fusion_refinement_covariance_and_precision_entries():
     last.refinement = {"frames": 7, "outcome": "added", "std_xyz_m": [0.01, 0.002, 0.5],
                        "std_rot_deg": [0.1, 0.25, 1.0], "constrained": [1, 1, 0, 1, 0, 1],
                        "gain": 0.3, "network_asked": 2, "network_taken": 1, "looked_off": 0,
-                       "rotation_only": True}
+                       "rotation_only": True, "confidence_capped": "sparse_rings"}
     values = diagnostic_values(snapshot(last=last, fusion_update=Update(),
                                         precision=("bf16", "amx"), rates=(1.5, 9.0)))
     keys = [k for k, _ in values]
     got = dict(values)
     # after fusion.last_reason: the fusion's window, the refinement, the covariance
     start = keys.index("fusion.last_reason")
-    assert keys[start:start + 17] == [
+    assert keys[start:start + 18] == [
         "fusion.last_reason", "fusion.window", "fusion.inliers", "fusion.agree",
         "refine.window_frames", "refine.window_size", "refine.last_outcome", "refine.std_xyz_m",
         "refine.std_rot_deg", "refine.constrained_xyz_rxyz", "refine.last_gain",
         "refine.network_asked", "refine.network_taken", "refine.looked_off",
-        "refine.rotation_only", "extrinsic.std_xyz_m", "extrinsic.std_rot_deg"]
+        "refine.rotation_only", "refine.confidence_capped", "extrinsic.std_xyz_m",
+        "extrinsic.std_rot_deg"]
     assert got["fusion.last_reason"] == "moved" and got["fusion.agree"] == 4
     assert got["refine.window_size"] == 10 and got["refine.std_xyz_m"] == "0.01 0.002 0.5"
     assert got["refine.constrained_xyz_rxyz"] == "1 1 0 1 0 1"
     assert got["refine.rotation_only"] is True
+    assert got["refine.confidence_capped"] == "sparse_rings"
     # standard deviations: metres and degrees; a negative variance counts as 0
     assert got["extrinsic.std_xyz_m"] == "0.01 0.02 0"
     assert got["extrinsic.std_rot_deg"] == "1 0.5 0"

@@ -126,6 +126,8 @@ def test_auto_takes_the_grid_for_a_cloud_without_rings_and_the_rings_for_a_scan(
     S = np.where(on[:, None], hit, (WALL_X / d[:, 0])[:, None] * d)
     rings = np.repeat(np.arange(15), az.shape[1])
     np.testing.assert_array_equal(lidar_edges(S).xyz, lidar_edges(S, scan="rings").xyz)
+    assert lidar_edges(S).structure == "rings" and auto.structure == "grid"
+    assert lidar_edges(S).ring_gap_deg == pytest.approx(2.0, abs=1e-6)    # beams 2° apart
     np.testing.assert_array_equal(lidar_edges(S, rings).xyz,
                                   lidar_edges(S, rings, scan="rings").xyz)
     with pytest.raises(ValueError, match="scan must be"):
@@ -196,6 +198,8 @@ def test_signed_maps_of_the_evidence_score_as_the_float_scorer():
 
 
 def test_a_window_of_views_without_rings_never_reaches_the_gate():
+    from ros2_projfusion.pipeline.data import refinement_summary
+
     from projfusion_core.refine.windowed import (REFINE_FEATURES, RefineSettings,
                                                  UNFITTED_EVIDENCE_CONFIDENCE,
                                                  WindowedCalibrator)
@@ -207,7 +211,8 @@ def test_a_window_of_views_without_rings_never_reaches_the_gate():
         est = wc.update(image, random_ray_cloud(seed=10 + k, plates=plates), K, k * 10 ** 8,
                         T_CL)
         assert all(f.edges.structure == "grid" for f in wc.window.frames)
-        assert est.features["confidence_capped_no_rings"]
+        assert est.confidence_capped == "no_rings" and est.features["confidence_capped"] == 1.0
+        assert refinement_summary(est)["confidence_capped"] == "no_rings"   # /diagnostics
         assert est.confidence <= UNFITTED_EVIDENCE_CONFIDENCE < 0.5
         fitted = wc.mapping.predict(np.array([[est.features[k] for k in REFINE_FEATURES]]))[0]
         assert est.confidence == pytest.approx(min(fitted, UNFITTED_EVIDENCE_CONFIDENCE))
@@ -242,3 +247,17 @@ def test_a_scorer_at_a_coarser_pixel_angle_keeps_the_optimum():
     assert sc.score(T_CL) == pytest.approx(full.score(T_CL), rel=0.1)
     for s in score_profile(sc, T_CL, 4.0, 0.25, 0.2, 0.01):
         assert abs(s.peak) <= (0.5 if s.is_rotation else 0.03) or s.axis == "tz", s.axis
+
+
+def test_evidence_the_confidence_was_not_fitted_on_is_named():
+    from types import SimpleNamespace
+
+    from projfusion_core.refine.windowed import MAX_FITTED_RING_GAP_DEG, unfitted_evidence
+
+    def frame(structure="rings", gap=0.4):
+        return SimpleNamespace(edges=SimpleNamespace(structure=structure, ring_gap_deg=gap))
+
+    assert unfitted_evidence([frame(), frame(gap=1.33)]) == ""
+    assert unfitted_evidence([frame(), frame("grid", 0.0)]) == "no_rings"
+    assert unfitted_evidence([frame(gap=MAX_FITTED_RING_GAP_DEG + 0.4), frame()]) == "sparse_rings"
+    assert 1.35 < MAX_FITTED_RING_GAP_DEG < 2.0     # 32 beams (nuScenes) pass, 16 beams do not

@@ -53,7 +53,8 @@ from .window import EvidenceWindow
 
 __all__ = ["RefineSettings", "WindowEstimate", "WindowedCalibrator", "REFINE_FEATURES",
            "NoEvidence", "NETWORK_MODES", "window_optimality", "default_refine_mapping",
-           "load_refine_mapping", "SHIPPED_MAPPING", "SUPPORT_MIN_FRACTION"]
+           "load_refine_mapping", "SHIPPED_MAPPING", "SUPPORT_MIN_FRACTION", "unfitted_evidence",
+           "UNFITTED_EVIDENCE_CONFIDENCE", "MAX_FITTED_RING_GAP_DEG"]
 
 NETWORK_MODES = ("auto", "always", "never")
 #: the evidence pyramids of ``RefineSettings.pyramid``
@@ -69,11 +70,18 @@ NO_RUNNER_UP_GAP = 1e-2
 #: held the estimate (a pitch / vertical-translation trade)
 FINE_START_ROT_DEG = 0.3
 FINE_START_TRANS_M = 0.03
-#: the confidence of a window holding a view whose LiDAR edges came from the angular range
-#: image (a cloud without scan rings: ``LidarEdges.structure`` "grid") is at most this: the
-#: mapping was fitted on ring-scanner windows only, and on synthetic rosette drives (seed 300,
-#: 6 drives) it gave 0.87-0.99 to windows 6-16 cm off (4 of 6 accepted outside L2)
+#: the confidence of a window holding a view whose LiDAR evidence is of a kind the mapping was
+#: not fitted on is at most this (:func:`unfitted_evidence`): edges from the angular range image
+#: (a cloud without scan rings: ``LidarEdges.structure`` "grid"; on synthetic rosette drives,
+#: seed 300, 6 drives, the mapping gave 0.87-0.99 to windows 6-16 cm off and 4 were accepted
+#: outside L2) or rings sparser than :data:`MAX_FITTED_RING_GAP_DEG` (synthetic 16-beam drives,
+#: seed 300: 0.80-0.85 to windows 17-18 cm off, 2 of 6 accepted outside L2, one of them from
+#: within L2; a mapping refitted with 16- and 32-beam drives did not separate them either)
 UNFITTED_EVIDENCE_CONFIDENCE = 0.25
+#: the sparsest rings of the confidence fit's data (KITTI's HDL-64 0.4°, synthetic 64 beams;
+#: checked on 32 beams: nuScenes' 0.9-1.35° in the cameras' views, synthetic 1.33°, no false
+#: accept in 6 drives), degrees between adjacent rings
+MAX_FITTED_RING_GAP_DEG = 1.6
 #: updates over which the drift feature measures how far the estimate still moves
 DRIFT_UPDATES = 5
 #: :meth:`WindowedCalibrator.supports`: the least fraction of the window's views whose own score
@@ -256,6 +264,8 @@ class WindowEstimate:
         features: the confidence features (:data:`REFINE_FEATURES`) and more.
         window: ``{"frames", "outcome", "bytes"}``.
         timings: milliseconds per stage.
+        confidence_capped: why ``confidence`` was capped at
+            :data:`UNFITTED_EVIDENCE_CONFIDENCE` (:func:`unfitted_evidence`), "" if it was not.
     """
 
     T_cl: np.ndarray
@@ -270,10 +280,27 @@ class WindowEstimate:
     features: dict
     window: dict
     timings: dict = field(default_factory=dict)
+    confidence_capped: str = ""
 
     @property
     def covariance(self) -> np.ndarray:
         return self.refinement.covariance
+
+
+def unfitted_evidence(frames) -> str:
+    """Say why the confidence mapping does not cover a window's LiDAR evidence ("" if it does).
+
+    ``"no_rings"``: a view's edges came from the angular range image (a cloud without scan
+    rings); ``"sparse_rings"``: a view's rings lie more than :data:`MAX_FITTED_RING_GAP_DEG`
+    apart. Such a window's confidence is at most :data:`UNFITTED_EVIDENCE_CONFIDENCE`.
+    """
+    for f in frames:
+        if getattr(f.edges, "structure", "rings") != "rings":
+            return "no_rings"
+    for f in frames:
+        if getattr(f.edges, "ring_gap_deg", 0.0) > MAX_FITTED_RING_GAP_DEG:
+            return "sparse_rings"
+    return ""
 
 
 def window_optimality(frames, T: np.ndarray, level: int = -1) -> dict:
@@ -501,8 +528,8 @@ class WindowedCalibrator:
             self._runner_up_gap = NO_RUNNER_UP_GAP if ru is None else max(ru["gap"], 1e-6)
         feats["log_runner_up_gap"] = math.log(self._runner_up_gap)
         conf = float(self.mapping.predict(np.array([[feats[k] for k in REFINE_FEATURES]]))[0])
-        no_rings = any(getattr(f.edges, "structure", "rings") != "rings" for f in frames)
-        if no_rings:
+        capped = unfitted_evidence(frames)
+        if capped:
             conf = min(conf, UNFITTED_EVIDENCE_CONFIDENCE)
         timings["confidence_ms"] = (time.perf_counter() - t4) * 1e3
         if conf >= self.mapping.threshold and not search.hold_translation:
@@ -510,7 +537,7 @@ class WindowedCalibrator:
         feats.update({"detector_margin": det["margin"], "looked_off": looked_off,
                       "network_taken": taken, "global_stage": global_stage,
                       "rotation_only": search.hold_translation,
-                      "confidence_capped_no_rings": no_rings,
+                      "confidence_capped": float(bool(capped)),
                       "gain": ref.gain, "constrained_directions": ref.constrained_directions})
         timings["window_update_ms"] = (time.perf_counter() - t1) * 1e3
         est = WindowEstimate(T_cl=ref.T_cl, T_start=T_start, T_current=T_current, T_network=T_net,
@@ -519,7 +546,7 @@ class WindowedCalibrator:
                              features=feats,
                              window={"frames": len(frames), "outcome": outcome,
                                      "bytes": self.window.nbytes},
-                             timings=timings)
+                             timings=timings, confidence_capped=capped)
         self.last = est
         return est
 

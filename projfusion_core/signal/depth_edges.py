@@ -40,13 +40,15 @@ class LidarEdges:
     mostly vertical image edge: matched with the horizontal image gradient), 1 = a discontinuity
     ACROSS rings (a mostly horizontal image edge: vertical gradient). ``structure``: how they
     were found — ``"rings"`` (walking scan rings) or ``"grid"`` (an angular range image, for a
-    cloud without rings).
+    cloud without rings). ``ring_gap_deg``: the median elevation gap between adjacent rings of
+    the searched points (degrees; 0 without rings).
     """
 
     xyz: np.ndarray
     weight: np.ndarray
     kind: np.ndarray
     structure: str = "rings"
+    ring_gap_deg: float = 0.0
 
     def __len__(self) -> int:
         return int(self.weight.size)
@@ -284,7 +286,21 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
         out_w.append(cross_weight * np.minimum(cj[ck], max_jump_m) ** gamma)
         out_k.append(np.ones(int(ck.sum()), np.int64))
 
-    return LidarEdges(np.concatenate(out_p), np.concatenate(out_w), np.concatenate(out_k))
+    return LidarEdges(np.concatenate(out_p), np.concatenate(out_w), np.concatenate(out_k),
+                      "rings", _ring_gap_deg(P, r, ring))
+
+
+def _ring_gap_deg(P: np.ndarray, r: np.ndarray, ring: np.ndarray) -> float:
+    """Median gap (degrees) between the mean elevations of adjacent rings (ranks) of points."""
+    if ring.size == 0:
+        return 0.0
+    n = int(ring.max()) + 1
+    count = np.bincount(ring, minlength=n)
+    el = np.degrees(np.arcsin(np.clip(P[:, 2] / np.maximum(r, 1e-9), -1.0, 1.0)))
+    present = count > 0
+    mean = np.bincount(ring, el, n)[present] / count[present]
+    gaps = np.diff(np.sort(mean))
+    return float(np.median(gaps)) if gaps.size else 0.0
 
 
 def _looks_like_rings(P: np.ndarray, r: np.ndarray, ring: np.ndarray,
@@ -420,7 +436,8 @@ def view_edges(points: np.ndarray, T_ref: np.ndarray, K: np.ndarray, width: int,
         rings = ring_labels(points, lidar_kw.get("min_range_m", 1.0))
     edges = lidar_edges(points, rings, **lidar_kw)
     keep = in_widened_view(edges.xyz, T_ref, K, width, height, margin_deg)
-    edges = LidarEdges(edges.xyz[keep], edges.weight[keep], edges.kind[keep], edges.structure)
+    edges = LidarEdges(edges.xyz[keep], edges.weight[keep], edges.kind[keep], edges.structure,
+                       edges.ring_gap_deg)
     if not with_intensity:
         return edges
     refl = intensity_edges(points, rings, within=lidar_kw["within"])
@@ -432,4 +449,5 @@ def view_edges(points: np.ndarray, T_ref: np.ndarray, K: np.ndarray, width: int,
     w = intensity_weight * (float(along.sum()) / n if along.size else 1.0)
     return LidarEdges(np.concatenate([edges.xyz, refl.xyz[keep]]),
                       np.concatenate([edges.weight, np.full(n, w)]),
-                      np.concatenate([edges.kind, refl.kind[keep]]), edges.structure)
+                      np.concatenate([edges.kind, refl.kind[keep]]), edges.structure,
+                      edges.ring_gap_deg)

@@ -150,7 +150,8 @@ def refinement_summary(result: Any) -> dict:
     and ``std_rot_deg`` (3 each), ``constrained`` (6 bools, x y z rot_x rot_y rot_z), ``gain``
     (objective gain of the update), ``network_asked``, ``network_taken``, ``looked_off``,
     ``global_stage``, ``rotation_only`` (a few-view window: the translation was held),
-    ``evaluations``.
+    ``confidence_capped`` (why the confidence was capped: ``no_rings`` / ``sparse_rings``, LiDAR
+    evidence the confidence mapping was not fitted on; "" when not), ``evaluations``.
     """
     ref = result.refinement
     return {"frames": int(result.window["frames"]), "outcome": str(result.window["outcome"]),
@@ -162,4 +163,5 @@ def refinement_summary(result: Any) -> dict:
             "network_taken": bool(result.network_taken), "looked_off": bool(result.looked_off),
             "global_stage": bool(result.features.get("global_stage", False)),
             "rotation_only": bool(result.features.get("rotation_only", False)),
+            "confidence_capped": str(getattr(result, "confidence_capped", "")),
             "evaluations": int(ref.evaluations)}
