@@ -196,6 +196,15 @@
       # of a global update (a 20-view one 0.67 -> 2.3 s on a 2-core host, above a live node's
       # 2 s), so for replay and offline use. Default: false. (runtime)
       fine_starts: false
+      # Pixels of the evidence pyramid: 'angular' (each level's pixel about 0.32 / 0.16 /
+      # 0.08 deg on every camera: KITTI's 1/4, 1/2 and full resolution, a fx 2,170 px camera's
+      # 1/12, 1/6, 1/3) or 'pixel' (1/4, 1/2 and full resolution on every camera).
+      # Default: angular.
+      pyramid: angular
+      # Each image edge map minus its mean over a box this wide (deg; 0 = off): LiDAR edges
+      # moved into foliage gain nothing on average. Helped single frames on KITTI and OpenCalib,
+      # hurt SUSTech, so off. Default: 0.0.
+      edge_local_mean_deg: 0.0
 
     # --- temporal fusion (with refine.enabled: false) -----------------------------------------
     # The accepted extrinsic starts at initial_extrinsic and follows the robust SE(3) mean of

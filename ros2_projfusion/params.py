@@ -285,6 +285,18 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "from the reference one window of ten ended 7 cm off (default: none); "
               "about 3.5x the cost of a global update (a 20-view one 0.67 -> 2.3 s on a 2-core "
               "host, above the 2 s of a live node), so for replay and offline use.", runtime=True),
+    ParamSpec("refine.pyramid", "refine_pyramid", "angular", "",
+              "Pixels of the evidence pyramid: 'angular' (each level's pixel is about 0.32 / "
+              "0.16 / 0.08 deg on every camera: KITTI's 1/4, 1/2 and full resolution, a fx "
+              "2,170 px camera's 1/12, 1/6, 1/3; single real frames of four rigs as accurate or "
+              "better, a 1936x1216 frame's evidence 194 -> 57 ms) or 'pixel' (1/4, 1/2 and full "
+              "resolution on every camera)."),
+    ParamSpec("refine.edge_local_mean_deg", "refine_edge_local_mean_deg", 0.0, "deg",
+              "Each image edge map minus its mean over a box this wide (0 = off), so that "
+              "LiDAR edges moved into foliage or facades gain nothing on average. Single real "
+              "frames: rotation reduced in 80 instead of 60 % of the starts on KITTI, 70 "
+              "instead of 40 % on OpenCalib, but 53 instead of 73 % on SUSTech, so off.",
+              bounds=(0.0, 20.0)),
     ParamSpec("publish_tf", "publish_tf", False, "",
               "Also broadcast the accepted extrinsic on /tf_static (needs tf2_ros), from the "
               "camera optical frame to tf_child_frame: a frame of its own, so that a LiDAR "
@@ -439,6 +451,8 @@ class PipelineParams:
     refine_cross_ring_weight: float = 0.3
     refine_intensity_edges_weight: float = 0.0
     refine_fine_starts: bool = False
+    refine_pyramid: str = "angular"
+    refine_edge_local_mean_deg: float = 0.0
     publish_tf: bool = False
     tf_child_frame: str = ""
     publish_overlay: bool = False
@@ -581,7 +595,8 @@ class PipelineParams:
             translation_min_views=self.refine_translation_min_views,
             cross_ring_weight=self.refine_cross_ring_weight,
             intensity_edges_weight=self.refine_intensity_edges_weight,
-            fine_starts=self.refine_fine_starts)
+            fine_starts=self.refine_fine_starts, pyramid=self.refine_pyramid,
+            edge_local_mean_deg=self.refine_edge_local_mean_deg)
 
     @property
     def image_topic_resolved(self) -> str:
