@@ -128,6 +128,23 @@ def test_auto_takes_the_grid_for_a_cloud_without_rings_and_the_rings_for_a_scan(
     np.testing.assert_array_equal(lidar_edges(S).xyz, lidar_edges(S, scan="rings").xyz)
     assert lidar_edges(S).structure == "rings" and auto.structure == "grid"
     assert lidar_edges(S).ring_gap_deg == pytest.approx(2.0, abs=1e-6)    # beams 2° apart
+    # the plate's borders have a neighbour on the plate: no lone returns; droplets in front of
+    # the wall (one return each, both ring neighbours behind) are
+    assert lidar_edges(S).isolated_fraction == 0.0
+    assert lidar_edges(S).azimuth_coverage == pytest.approx(60 / 360)    # ±30° of azimuth
+    fog = S.copy()
+    lone = np.flatnonzero(~on)[::40]            # every 40th wall return, 3 m away instead
+    fog[lone] *= (3.0 / np.linalg.norm(S[lone], axis=1))[:, None]
+    e = lidar_edges(fog)
+    n_plate = len(lidar_edges(S)) - int(np.sum(lidar_edges(S).kind))
+    assert e.isolated_fraction == pytest.approx(lone.size / (lone.size + n_plate), abs=0.05)
+    # without the lone returns the droplets leave (nearly) no edge along the rings (one at a
+    # ring's end has a single neighbour: not lone), the plate's borders remain
+    kept = lidar_edges(fog, lone_returns=False)
+    along = kept.xyz[kept.kind == 0]
+    droplets = np.linalg.norm(along, axis=1) < 3.5
+    assert droplets.sum() <= 0.05 * lone.size
+    assert abs(int((~droplets).sum()) - n_plate) <= 0.05 * n_plate
     np.testing.assert_array_equal(lidar_edges(S, rings).xyz,
                                   lidar_edges(S, rings, scan="rings").xyz)
     with pytest.raises(ValueError, match="scan must be"):
@@ -254,10 +271,15 @@ def test_evidence_the_confidence_was_not_fitted_on_is_named():
 
     from projfusion_core.refine.windowed import MAX_FITTED_RING_GAP_DEG, unfitted_evidence
 
-    def frame(structure="rings", gap=0.4):
-        return SimpleNamespace(edges=SimpleNamespace(structure=structure, ring_gap_deg=gap))
+    def frame(structure="rings", gap=0.4, lone=0.1, coverage=1.0):
+        return SimpleNamespace(edges=SimpleNamespace(structure=structure, ring_gap_deg=gap,
+                                                     isolated_fraction=lone,
+                                                     azimuth_coverage=coverage))
 
     assert unfitted_evidence([frame(), frame(gap=1.33)]) == ""
     assert unfitted_evidence([frame(), frame("grid", 0.0)]) == "no_rings"
     assert unfitted_evidence([frame(gap=MAX_FITTED_RING_GAP_DEG + 0.4), frame()]) == "sparse_rings"
     assert 1.35 < MAX_FITTED_RING_GAP_DEG < 2.0     # 32 beams (nuScenes) pass, 16 beams do not
+    assert unfitted_evidence([frame(lone=0.3), frame(lone=0.31)]) == ""       # nuScenes' worst
+    assert unfitted_evidence([frame(lone=0.55), frame(lone=0.45)]) == "lone_returns"   # fog
+    assert unfitted_evidence([frame(coverage=0.34), frame()]) == "not_spinning"    # a raster

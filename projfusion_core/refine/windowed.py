@@ -54,7 +54,8 @@ from .window import EvidenceWindow
 __all__ = ["RefineSettings", "WindowEstimate", "WindowedCalibrator", "REFINE_FEATURES",
            "NoEvidence", "NETWORK_MODES", "window_optimality", "default_refine_mapping",
            "load_refine_mapping", "SHIPPED_MAPPING", "SUPPORT_MIN_FRACTION", "unfitted_evidence",
-           "UNFITTED_EVIDENCE_CONFIDENCE", "MAX_FITTED_RING_GAP_DEG"]
+           "UNFITTED_EVIDENCE_CONFIDENCE", "MAX_FITTED_RING_GAP_DEG",
+           "MAX_FITTED_ISOLATED_FRACTION", "MIN_FITTED_AZIMUTH_COVERAGE"]
 
 NETWORK_MODES = ("auto", "always", "never")
 #: the evidence pyramids of ``RefineSettings.pyramid``
@@ -82,6 +83,17 @@ UNFITTED_EVIDENCE_CONFIDENCE = 0.25
 #: checked on 32 beams: nuScenes' 0.9-1.35° in the cameras' views, synthetic 1.33°, no false
 #: accept in 6 drives), degrees between adjacent rings
 MAX_FITTED_RING_GAP_DEG = 1.6
+#: the most lone returns among a window's along-ring edges (mean over its views) of the evidence
+#: the mapping covers (``LidarEdges.isolated_fraction`` in a view's evidence crop: real
+#: clear-weather frames of five rigs and the KITTI drive 0.05-0.29, synthetic clear 64 / 32
+#: beams 0-0.01 / 0.17-0.19; synthetic fog 0.60 (64 beams) and 0.33-0.38 (32 beams), where
+#: 32-beam drives, seed 300, had 3-4 of 6 windows accepted outside L2, 2 of them from within L2)
+MAX_FITTED_ISOLATED_FRACTION = 0.32
+#: the mapping was fitted on spinning LiDARs (full 360° sweeps): a cloud covering less of the
+#: azimuths (``LidarEdges.azimuth_coverage``: a solid-state raster; a driver cropping the cloud
+#: to the camera) is outside it. Synthetic 120° rasters (seed 300, 6 drives): confidence
+#: 0.76-0.96 at 4-12 cm off, 4 of 6 accepted outside L2, 1 from within L2
+MIN_FITTED_AZIMUTH_COVERAGE = 0.5
 #: updates over which the drift feature measures how far the estimate still moves
 DRIFT_UPDATES = 5
 #: :meth:`WindowedCalibrator.supports`: the least fraction of the window's views whose own score
@@ -298,8 +310,14 @@ def unfitted_evidence(frames) -> str:
         if getattr(f.edges, "structure", "rings") != "rings":
             return "no_rings"
     for f in frames:
+        if getattr(f.edges, "azimuth_coverage", 1.0) < MIN_FITTED_AZIMUTH_COVERAGE:
+            return "not_spinning"
+    for f in frames:
         if getattr(f.edges, "ring_gap_deg", 0.0) > MAX_FITTED_RING_GAP_DEG:
             return "sparse_rings"
+    lone = [getattr(f.edges, "isolated_fraction", 0.0) for f in frames]
+    if lone and float(np.mean(lone)) > MAX_FITTED_ISOLATED_FRACTION:
+        return "lone_returns"
     return ""
 
 

@@ -41,7 +41,11 @@ class LidarEdges:
     ACROSS rings (a mostly horizontal image edge: vertical gradient). ``structure``: how they
     were found — ``"rings"`` (walking scan rings) or ``"grid"`` (an angular range image, for a
     cloud without rings). ``ring_gap_deg``: the median elevation gap between adjacent rings of
-    the searched points (degrees; 0 without rings).
+    the searched points (degrees; 0 without rings). ``isolated_fraction``: the fraction of the
+    along-ring edges whose two neighbours both lie behind them — lone returns (fog droplets,
+    dust, spray; and thin poles): real clear-weather frames of five rigs 0.05–0.31, synthetic fog
+    0.42–0.61. ``azimuth_coverage``: the fraction of the 360 one-degree azimuth sectors the
+    whole cloud has points in (a spinning LiDAR's 1.0; a 120° solid-state raster 0.34).
     """
 
     xyz: np.ndarray
@@ -49,6 +53,8 @@ class LidarEdges:
     kind: np.ndarray
     structure: str = "rings"
     ring_gap_deg: float = 0.0
+    isolated_fraction: float = 0.0
+    azimuth_coverage: float = 1.0
 
     def __len__(self) -> int:
         return int(self.weight.size)
@@ -167,7 +173,7 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
                 gamma: float = 0.5, max_gap_deg: float = 2.0, cross_ring: bool = True,
                 cross_ratio: float = 3.0, cross_weight: float = 0.3,
                 cross_midpoint: bool = True, along_midpoint: bool = False,
-                within: np.ndarray | None = None, scan: str = "auto",
+                within: np.ndarray | None = None, scan: str = "auto", lone_returns: bool = True,
                 view: np.ndarray | None = None,
                 min_continuity: float = MIN_SCAN_CONTINUITY,
                 grid_kw: dict | None = None) -> LidarEdges:
@@ -190,6 +196,9 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
     ``cross_midpoint`` the edge point is placed on the ray halfway between them (at the
     foreground range), which removes a bias of half a ring spacing. Weights as above, times
     ``cross_weight`` (these edges are less precise than the ones along a ring).
+
+    ``lone_returns`` False: an along-ring edge point whose two neighbours both lie behind it (a
+    lone return: a fog droplet, dust, spray — or a thin pole) is not kept.
 
     ``along_midpoint``: place the along-ring edge points on the ray halfway to their background
     neighbour too (half an azimuth step outwards, where the silhouette lies on average).
@@ -245,6 +254,10 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
     jn = np.where(near_n, r[nxt] - r, 0.0)
     jump = np.maximum(np.maximum(jp, jn), 0.0)
     keep = jump > thr
+    lone = keep & (jp > thr) & (jn > thr)
+    isolated = float(np.count_nonzero(lone)) / max(int(keep.sum()), 1)
+    if not lone_returns:
+        keep &= ~lone
     w_along = np.minimum(jump, max_jump_m) ** gamma
     p_along = P[keep]
     if along_midpoint and keep.any():
@@ -287,7 +300,18 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
         out_k.append(np.ones(int(ck.sum()), np.int64))
 
     return LidarEdges(np.concatenate(out_p), np.concatenate(out_w), np.concatenate(out_k),
-                      "rings", _ring_gap_deg(P, r, ring))
+                      "rings", _ring_gap_deg(P, r, ring), isolated, _azimuth_coverage(points))
+
+
+def _azimuth_coverage(points: np.ndarray) -> float:
+    """Fraction of the 360 one-degree azimuth sectors holding a finite point of the cloud."""
+    P = np.asarray(points)[:, :3]
+    ok = np.isfinite(P).all(axis=1)
+    if not ok.any():
+        return 0.0
+    az = np.degrees(np.arctan2(P[ok, 1], P[ok, 0]))
+    sector = np.minimum(np.floor(az + 180.0).astype(np.int64), 359)
+    return float(np.count_nonzero(np.bincount(sector, minlength=360))) / 360.0
 
 
 def _ring_gap_deg(P: np.ndarray, r: np.ndarray, ring: np.ndarray) -> float:
@@ -437,7 +461,7 @@ def view_edges(points: np.ndarray, T_ref: np.ndarray, K: np.ndarray, width: int,
     edges = lidar_edges(points, rings, **lidar_kw)
     keep = in_widened_view(edges.xyz, T_ref, K, width, height, margin_deg)
     edges = LidarEdges(edges.xyz[keep], edges.weight[keep], edges.kind[keep], edges.structure,
-                       edges.ring_gap_deg)
+                       edges.ring_gap_deg, edges.isolated_fraction, edges.azimuth_coverage)
     if not with_intensity:
         return edges
     refl = intensity_edges(points, rings, within=lidar_kw["within"])
@@ -450,4 +474,4 @@ def view_edges(points: np.ndarray, T_ref: np.ndarray, K: np.ndarray, width: int,
     return LidarEdges(np.concatenate([edges.xyz, refl.xyz[keep]]),
                       np.concatenate([edges.weight, np.full(n, w)]),
                       np.concatenate([edges.kind, refl.kind[keep]]), edges.structure,
-                      edges.ring_gap_deg)
+                      edges.ring_gap_deg, edges.isolated_fraction, edges.azimuth_coverage)

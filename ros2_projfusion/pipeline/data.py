@@ -150,8 +150,9 @@ def refinement_summary(result: Any) -> dict:
     and ``std_rot_deg`` (3 each), ``constrained`` (6 bools, x y z rot_x rot_y rot_z), ``gain``
     (objective gain of the update), ``network_asked``, ``network_taken``, ``looked_off``,
     ``global_stage``, ``rotation_only`` (a few-view window: the translation was held),
-    ``confidence_capped`` (why the confidence was capped: ``no_rings`` / ``sparse_rings``, LiDAR
-    evidence the confidence mapping was not fitted on; "" when not), ``evaluations``.
+    ``confidence_capped`` (why the confidence was capped: ``no_rings`` / ``not_spinning`` /
+    ``sparse_rings`` / ``lone_returns``, LiDAR evidence the confidence mapping was not fitted
+    on; "" when not), ``evaluations``.
     """
     ref = result.refinement
     return {"frames": int(result.window["frames"]), "outcome": str(result.window["outcome"]),
