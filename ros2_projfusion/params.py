@@ -44,6 +44,8 @@ _IGNORED_KEYS = frozenset({"use_sim_time", "start_type_description_service"})
 QOS_CHOICES = ("best_effort", "reliable")
 PRECISION_CHOICES = ("auto", *PRECISION_NAMES)
 REFINE_NETWORK_CHOICES = ("auto", "always", "never")
+#: the evidence pyramids (``projfusion_core.refine.windowed.PYRAMIDS``)
+REFINE_PYRAMID_CHOICES = ("angular", "pixel")
 
 
 @dataclass(frozen=True)
@@ -544,6 +546,9 @@ class PipelineParams:
         if self.refine_network not in REFINE_NETWORK_CHOICES:
             raise ValueError(f"parameter 'refine.network': expected one of "
                              f"{REFINE_NETWORK_CHOICES}, got {self.refine_network!r}")
+        if self.refine_pyramid not in REFINE_PYRAMID_CHOICES:
+            raise ValueError(f"parameter 'refine.pyramid': expected one of "
+                             f"{REFINE_PYRAMID_CHOICES}, got {self.refine_pyramid!r}")
         for name in ("image_topic", "camera_info_topic", "points_topic"):
             if not getattr(self, name).strip():
                 raise ValueError(f"parameter {name!r}: expected a topic name, got ''")

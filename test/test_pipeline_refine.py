@@ -138,6 +138,20 @@ def test_refine_parameters_default_to_the_settings_defaults():
     assert fine.search(False, 20).fine_start_rot_deg == 0.0     # a polish has none
     with pytest.raises(ValueError, match="refine.network"):
         PipelineParams(refine_network="sometimes")
+    # the evidence pyramid: angular by default, the fixed pixel factors on request
+    from projfusion_core.refine.evidence import DEFAULT_LEVELS, PIXEL_LEVELS
+    from projfusion_core.refine.windowed import PYRAMIDS, WindowedCalibrator
+    from ros2_projfusion.params import REFINE_PYRAMID_CHOICES
+    assert set(REFINE_PYRAMID_CHOICES) == set(PYRAMIDS)
+    assert WindowedCalibrator(None, r).levels == DEFAULT_LEVELS
+    pixel = PipelineParams(refine_pyramid="pixel").refine_settings()
+    assert WindowedCalibrator(None, pixel).levels == PIXEL_LEVELS
+    assert PipelineParams(refine_edge_local_mean_deg=2.0).refine_settings().edge_local_mean_deg \
+        == 2.0
+    with pytest.raises(ValueError, match="refine.pyramid"):
+        PipelineParams(refine_pyramid="metres")
+    with pytest.raises(ValueError, match="refine.edge_local_mean_deg"):
+        PipelineParams(refine_edge_local_mean_deg=-1.0)
     with pytest.raises(ValueError, match="refine.window_size"):
         PipelineParams(refine_window_size=0)
     with pytest.raises(ValueError, match="refine.max_trans_m"):
