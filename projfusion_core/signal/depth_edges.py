@@ -224,12 +224,14 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
         return _grid(points, min_range_m, within, view, min_jump_m, rel_jump, max_jump_m,
                      gamma, cross_ring, cross_weight, grid_kw)
     check = scan == "auto" and rings is None
+    coverage = None
     if check:
         # rings from the storage order (one azimuth sweep after another) are a scan's; rings
         # clustered from elevations are checked below
         P0, _, ok0 = _usable(points, min_range_m)
-        stored = (_scan_order_rings(np.degrees(np.arctan2(P0[ok0, 1], P0[ok0, 0])))
-                  if ok0.any() else None)
+        az0 = np.degrees(np.arctan2(P0[ok0, 1], P0[ok0, 0]))
+        coverage = _sector_coverage(az0)
+        stored = _scan_order_rings(az0) if ok0.any() else None
         if stored is not None:
             rings = np.full(P0.shape[0], -1, np.int64)
             rings[ok0] = stored
@@ -300,7 +302,8 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
         out_k.append(np.ones(int(ck.sum()), np.int64))
 
     return LidarEdges(np.concatenate(out_p), np.concatenate(out_w), np.concatenate(out_k),
-                      "rings", _ring_gap_deg(P, r, ring), isolated, _azimuth_coverage(points))
+                      "rings", _ring_gap_deg(P, r, ring), isolated,
+                      _azimuth_coverage(points) if coverage is None else coverage)
 
 
 def _azimuth_coverage(points: np.ndarray) -> float:
@@ -309,8 +312,14 @@ def _azimuth_coverage(points: np.ndarray) -> float:
     ok = np.isfinite(P).all(axis=1)
     if not ok.any():
         return 0.0
-    az = np.degrees(np.arctan2(P[ok, 1], P[ok, 0]))
-    sector = np.minimum(np.floor(az + 180.0).astype(np.int64), 359)
+    return _sector_coverage(np.degrees(np.arctan2(P[ok, 1], P[ok, 0])))
+
+
+def _sector_coverage(az_deg: np.ndarray) -> float:
+    """Fraction of the 360 one-degree sectors holding one of these azimuths (degrees)."""
+    if az_deg.size == 0:
+        return 0.0
+    sector = np.clip(np.floor(az_deg + 180.0).astype(np.int64), 0, 359)
     return float(np.count_nonzero(np.bincount(sector, minlength=360))) / 360.0
 
 
