@@ -365,10 +365,10 @@ def _looks_like_rings(P: np.ndarray, r: np.ndarray, ring: np.ndarray,
 def _grid(points, min_range_m, within, view, min_jump_m, rel_jump, max_jump_m, gamma,
           cross_ring, cross_weight, grid_kw=None) -> LidarEdges:
     """:func:`grid_edges` of a cloud's usable points (``within`` a selection of the cloud)."""
-    P, r, ok = _usable(points, min_range_m)
+    P, _, ok = _usable(points, min_range_m)
     idx = np.flatnonzero(ok)
     sub = None if within is None else np.asarray(within, dtype=bool)[idx]
-    xyz, w, k, _ = grid_edges(P[idx], r[idx], view, min_jump_m=min_jump_m, rel_jump=rel_jump,
+    xyz, w, k, _ = grid_edges(P[idx], view, min_jump_m=min_jump_m, rel_jump=rel_jump,
                               max_jump_m=max_jump_m, gamma=gamma, cross_ring=cross_ring,
                               cross_weight=cross_weight, within=sub, **(grid_kw or {}))
     return LidarEdges(xyz, w, k, "grid")

@@ -73,7 +73,7 @@ def _halfway(fg: np.ndarray, bg: np.ndarray, origin: np.ndarray) -> np.ndarray:
     return origin + d * ra
 
 
-def grid_edges(P: np.ndarray, r_lidar: np.ndarray, T_view: np.ndarray | None = None, *,
+def grid_edges(P: np.ndarray, T_view: np.ndarray | None = None, *,
                cell_factor: float = 1.0, min_cell_deg: float = 0.05, max_cell_deg: float = 1.0,
                max_gap_cells: int = 2, min_jump_m: float = 0.3, rel_jump: float = 0.03,
                max_jump_m: float = 10.0, gamma: float = 0.5, cross_ring: bool = True,
@@ -84,8 +84,6 @@ def grid_edges(P: np.ndarray, r_lidar: np.ndarray, T_view: np.ndarray | None = N
 
     Args:
         P: (N, 3) float64 points, LiDAR frame, finite and usable (the caller's selection).
-        r_lidar: (N,) their ranges from the LiDAR (unused for the rule; kept for the caller's
-            range limits, which it has applied already).
         T_view: viewpoint of the range image (see :func:`angular_coordinates`).
         cell_factor: the grid's cell is this many times :func:`angular_spacing_deg` of the
             points, clipped to ``[min_cell_deg, max_cell_deg]`` degrees.
@@ -115,7 +113,6 @@ def grid_edges(P: np.ndarray, r_lidar: np.ndarray, T_view: np.ndarray | None = N
 
     Returns ``(xyz (M, 3), weight (M,), kind (M,), cell_deg)``, LiDAR frame.
     """
-    del r_lidar
     n = P.shape[0]
     if T_view is None:
         origin = np.zeros(3)
