@@ -20,13 +20,12 @@ frame's scores are comparable for every extrinsic within that margin of ``T_ref`
 from __future__ import annotations
 
 from dataclasses import dataclass
-import math
 import time
 
 import numpy as np
 
 from projfusion_core.signal.depth_edges import view_edges
-from projfusion_core.signal.image_edges import image_edge_map
+from projfusion_core.signal.image_edges import image_edge_map, pixel_factor
 
 from . import parallel
 
@@ -68,8 +67,7 @@ class PyramidLevel:
         """Return the downsampling factor of this level for a camera of focal length ``fx`` px."""
         if self.pixel_deg <= 0:
             return int(self.downsample)
-        camera_pixel_deg = math.degrees(math.atan(1.0 / max(float(fx), 1e-9)))
-        return max(1, int(round(self.pixel_deg / camera_pixel_deg)))
+        return pixel_factor(self.pixel_deg, fx)
 
 
 #: Coarse to fine: pixels of 0.32° with a 2° fall-off, 0.16° with 1°, 0.08° with 0.5° (the

@@ -18,6 +18,7 @@ from numpy.lib.stride_tricks import as_strided
 
 __all__ = [
     "image_edge_map",
+    "pixel_factor",
 ]
 
 
@@ -97,6 +98,18 @@ def _max_decay_transform(E: np.ndarray, gamma: float, tol: float = DECAY_TOLERAN
         P = V.copy()
     out = P[pad:pad + H, :, pad:pad + W].transpose(1, 0, 2)
     return out[0] if single else np.ascontiguousarray(out)
+
+
+def pixel_factor(pixel_deg: float, fx: float) -> int:
+    """Return the downsampling factor that makes a camera's pixel about ``pixel_deg`` degrees.
+
+    ``max(1, round(pixel_deg / camera pixel angle))`` with the camera's pixel angle
+    ``atan(1 / fx)`` (``fx`` in pixels); 1 for ``pixel_deg`` <= 0 (the camera's resolution).
+    """
+    if pixel_deg <= 0:
+        return 1
+    camera_pixel_deg = math.degrees(math.atan(1.0 / max(float(fx), 1e-9)))
+    return max(1, int(round(pixel_deg / camera_pixel_deg)))
 
 
 def image_edge_map(image: np.ndarray, fx: float, *, blur_px: float = 1.0,

@@ -18,13 +18,11 @@ free of the distortion polynomial; the price is the few pixels cropped at the re
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from projfusion_core.data.preprocessing import undistort
 from projfusion_core.signal.depth_edges import lidar_edges, view_edges
-from projfusion_core.signal.image_edges import image_edge_map
+from projfusion_core.signal.image_edges import image_edge_map, pixel_factor
 from projfusion_core.signal.probes import (_optimality_stats, PROBE_DEG, PROBE_M, PROBE_N,
                                            probe_perturbations)
 
@@ -90,10 +88,7 @@ class AlignmentScorer:
             img = undistort(img, self.K, Darr, model)
         self.height, self.width = int(img.shape[0]), int(img.shape[1])
         fx = float(self.K[0, 0])
-        self.factor = 1
-        if pixel_deg > 0:
-            camera_pixel_deg = math.degrees(math.atan(1.0 / max(fx, 1e-9)))
-            self.factor = max(1, int(round(pixel_deg / camera_pixel_deg)))
+        self.factor = pixel_factor(pixel_deg, fx)
         if self.factor > 1:
             import cv2  # noqa: PLC0415  (OpenCV is needed for the image filters only)
 
