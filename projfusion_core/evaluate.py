@@ -377,6 +377,7 @@ def detect_main(args: argparse.Namespace) -> int:
 
     ``--dataset real``: per data-set folder (``rigs/dgp_ddad_scene_01``, ...).
     """
+    from .data.real import frame_rig
     from .signal.detector import miscalibration_auroc
     deg, m = args.detect_miscalibration
     try:
@@ -389,9 +390,7 @@ def detect_main(args: argparse.Namespace) -> int:
                                       args.sequence))
             groups: dict[str, list] = {}
             for f in frames:
-                key = args.dataset      # real: the data-set folder (load_real_frames' rig)
-                if args.dataset == "real":
-                    key = str(f.meta.get("rig") or f.frame_id.rsplit("/", 1)[0])
+                key = frame_rig(f) if args.dataset == "real" else args.dataset
                 groups.setdefault(key, []).append(f)
         per_dataset = {name: miscalibration_auroc(fs, deg, m, args.trials, args.seed)
                        for name, fs in groups.items()}

@@ -42,22 +42,17 @@ import time
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from projfusion_core.data.real import load_real_frames  # noqa: E402
+from projfusion_core.data.real import frame_rig, load_real_frames  # noqa: E402
 from projfusion_core.metrics import auroc  # noqa: E402
 from projfusion_core.signal.detector import DETECTOR_STATISTICS, miscalibration_auroc  # noqa: E402
 from projfusion_core.signal.probes import PROBE_DEG, PROBE_M, PROBE_N  # noqa: E402
-
-
-def _rig(frame) -> str:
-    """Return the frame's data-set folder (``meta["rig"]``; else its id less the last part)."""
-    return str(frame.meta.get("rig") or str(frame.frame_id).rsplit("/", 1)[0])
 
 
 def _groups(frames) -> dict[str, list]:
     """Frames per data-set folder, each followed by its nuScenes front / back sub-groups."""
     groups: dict[str, list] = {}
     for f in frames:
-        rig = _rig(f)
+        rig = frame_rig(f)
         groups.setdefault(rig, []).append(f)
         if f.meta.get("dataset") == "nuscenes":
             cam = str(f.meta.get("camera", str(f.frame_id).rsplit("/", 1)[-1]))

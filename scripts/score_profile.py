@@ -25,7 +25,7 @@ import time
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from projfusion_core.data.real import load_real_frames  # noqa: E402
+from projfusion_core.data.real import frame_rig, load_real_frames  # noqa: E402
 from projfusion_core.signal.scorer import AlignmentScorer  # noqa: E402
 from projfusion_core.signal.sweeps import score_profile, SWEEP_AXES  # noqa: E402
 
@@ -41,12 +41,6 @@ def _pairs(items: list[str], option: str) -> dict:
         except json.JSONDecodeError:
             out[key] = value
     return out
-
-
-def rig_of(frame) -> str:
-    """Return the rig folder of a frame: ``meta["rig"]``, else its id without the last part."""
-    rig = frame.meta.get("rig") if isinstance(frame.meta, dict) else None
-    return str(rig) if rig else str(frame.frame_id).rsplit("/", 1)[0]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -87,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
             value = s.peak if s.is_rotation else 100.0 * s.peak
             cells.append(f"{value:+5.2f}{' ' if ok else '*'}")
         print(f"{str(f.frame_id):44s} " + " ".join(cells))
-        rows.append({"frame": str(f.frame_id), "rig": rig_of(f),
+        rows.append({"frame": str(f.frame_id), "rig": frame_rig(f),
                      "peaks": {s.axis: s.peak for s in sweeps}, "on": on,
                      "sweeps": {s.axis: {"offsets": s.offsets.tolist(),
                                          "scores": s.scores.tolist()} for s in sweeps}})

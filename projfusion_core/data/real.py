@@ -15,7 +15,7 @@ from .nuscenes import NuScenesDevkit, NuScenesSample
 from .opencalib import detect_opencalib_layout, OpenCalib
 
 __all__ = ["DATASETS", "SEQUENCE_KINDS", "open_dataset", "find_real_datasets", "load_real_frames",
-           "rig_key"]
+           "rig_key", "frame_rig"]
 
 DATASETS = ("kitti_odometry", "kitti_object", "nuscenes", "opencalib")
 
@@ -104,6 +104,15 @@ def rig_key(folder, root) -> str:
     """
     folder, root = Path(folder), Path(root)
     return folder.name if folder == root else folder.relative_to(root).as_posix()
+
+
+def frame_rig(frame: Frame) -> str:
+    """Return a frame's data-set folder, e.g. ``rigs/dgp_ddad_scene_01``.
+
+    ``meta["rig"]`` (set by :func:`load_real_frames`), else the frame id without its last part.
+    """
+    meta = frame.meta if isinstance(frame.meta, dict) else {}
+    return str(meta.get("rig") or str(frame.frame_id).rsplit("/", 1)[0])
 
 
 def _frame_part(kind: str, frame: Frame) -> str:
