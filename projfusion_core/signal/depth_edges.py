@@ -13,13 +13,14 @@
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 import math
 
 import numpy as np
 
 from projfusion_core.signal.range_image import grid_edges
-from projfusion_core.signal.rings import _continuity, _scan_order_rings, lidar_rings
+from projfusion_core.signal.rings import (_continuity, _lidar_rings, _scan_order_rings,
+                                          lidar_rings)
 
 __all__ = [
     "lidar_edges",
@@ -113,13 +114,14 @@ def ring_labels(points: np.ndarray, min_range_m: float = 1.0) -> np.ndarray:
 
 
 def _ring_scan(points: np.ndarray, rings: np.ndarray | None, min_range_m: float,
-               within: np.ndarray | None):
+               within: np.ndarray | None, usable=None):
     """Return the cloud's points in scan order: ``(source index, xyz, range, ring rank, azimuth)``.
 
     Finite points at least ``min_range_m`` away (and in ``within``), sorted by ring (ranked by
     median elevation over the whole cloud) and azimuth; None when fewer than three remain.
+    ``usable``: the cloud's :func:`_usable` when the caller has it.
     """
-    P, r_all, ok = _usable(points, min_range_m)
+    P, r_all, ok = _usable(points, min_range_m) if usable is None else usable
     rings = _label_rings(P, ok) if rings is None else np.asarray(rings, dtype=np.int64)
     idx = np.flatnonzero(ok)
     if idx.size < 3:
@@ -220,29 +222,31 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
     """
     if scan not in ("auto", "rings", "grid"):
         raise ValueError(f"lidar_edges: scan must be 'auto', 'rings' or 'grid', got {scan!r}")
+    usable = _usable(points, min_range_m)
     if scan == "grid":
-        return _grid(points, min_range_m, within, view, min_jump_m, rel_jump, max_jump_m,
-                     gamma, cross_ring, cross_weight, grid_kw)
+        return _grid(usable, within, view, min_jump_m, rel_jump, max_jump_m, gamma, cross_ring,
+                     cross_weight, grid_kw)
     check = scan == "auto" and rings is None
     coverage = None
     if check:
         # rings from the storage order (one azimuth sweep after another) are a scan's; rings
-        # clustered from elevations are checked below
-        P0, _, ok0 = _usable(points, min_range_m)
-        az0 = np.degrees(np.arctan2(P0[ok0, 1], P0[ok0, 0]))
-        coverage = _sector_coverage(az0)
-        stored = _scan_order_rings(az0) if ok0.any() else None
-        if stored is not None:
+        # clustered from elevations are checked below (labelled here once, as lidar_rings would)
+        P0, _, ok0 = usable
+        az0 = np.arctan2(P0[ok0, 1], P0[ok0, 0])
+        coverage = _sector_coverage(np.degrees(az0))
+        if ok0.any():
+            stored = _scan_order_rings(np.degrees(az0))
             rings = np.full(P0.shape[0], -1, np.int64)
-            rings[ok0] = stored
-            check = False
-    ordered = _ring_scan(points, rings, min_range_m, within)
+            rings[ok0] = stored if stored is not None else _lidar_rings(P0[ok0], "elevation",
+                                                                        az0)
+            check = stored is None
+    ordered = _ring_scan(points, rings, min_range_m, within, usable)
     if ordered is None:
         return _empty_edges()
     _, P, r, ring, az = ordered
     if check and not _looks_like_rings(P, r, ring, min_continuity):
-        return _grid(points, min_range_m, within, view, min_jump_m, rel_jump, max_jump_m,
-                     gamma, cross_ring, cross_weight, grid_kw)
+        return _grid(usable, within, view, min_jump_m, rel_jump, max_jump_m, gamma, cross_ring,
+                     cross_weight, grid_kw)
     n = r.size
     ar = np.arange(n)
     max_gap = math.radians(max_gap_deg)
@@ -323,17 +327,27 @@ def _sector_coverage(az_deg: np.ndarray) -> float:
     return float(np.count_nonzero(np.bincount(sector, minlength=360))) / 360.0
 
 
+def _ring_elevations(P: np.ndarray, r: np.ndarray, ring: np.ndarray,
+                     min_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """Return ``(mean, std)`` elevation (radians) of the rings (ranks ``ring``) of the points.
+
+    Of the rings with at least ``min_points`` points, in rank order; empty without points.
+    """
+    if ring.size == 0:
+        return np.zeros(0), np.zeros(0)
+    n = int(ring.max()) + 1
+    el = np.arcsin(np.clip(P[:, 2] / np.maximum(r, 1e-9), -1.0, 1.0))
+    count = np.bincount(ring, minlength=n).astype(np.float64)
+    used = count >= min_points
+    mean = np.bincount(ring, el, n)[used] / count[used]
+    var = np.bincount(ring, el * el, n)[used] / count[used] - mean * mean
+    return mean, np.sqrt(np.maximum(var, 0.0))
+
+
 def _ring_gap_deg(P: np.ndarray, r: np.ndarray, ring: np.ndarray) -> float:
     """Median gap (degrees) between the mean elevations of adjacent rings (ranks) of points."""
-    if ring.size == 0:
-        return 0.0
-    n = int(ring.max()) + 1
-    count = np.bincount(ring, minlength=n)
-    el = np.degrees(np.arcsin(np.clip(P[:, 2] / np.maximum(r, 1e-9), -1.0, 1.0)))
-    present = count > 0
-    mean = np.bincount(ring, el, n)[present] / count[present]
-    gaps = np.diff(np.sort(mean))
-    return float(np.median(gaps)) if gaps.size else 0.0
+    gaps = np.diff(np.sort(_ring_elevations(P, r, ring, 1)[0]))
+    return math.degrees(float(np.median(gaps))) if gaps.size else 0.0
 
 
 def _looks_like_rings(P: np.ndarray, r: np.ndarray, ring: np.ndarray,
@@ -345,27 +359,21 @@ def _looks_like_rings(P: np.ndarray, r: np.ndarray, ring: np.ndarray,
     is nearly constant, while rings cut out of scattered directions are as wide as their gaps),
     and at least ``min_continuity`` of the neighbours along them at nearly the same range.
     """
-    n_rings = int(ring.max()) + 1 if ring.size else 0
-    if n_rings < 3:
+    if ring.size == 0 or int(ring.max()) + 1 < 3:
         return False
-    el = np.arcsin(np.clip(P[:, 2] / np.maximum(r, 1e-9), -1.0, 1.0))
-    count = np.bincount(ring, minlength=n_rings).astype(np.float64)
-    used = count >= 3
-    if used.sum() < 3:
+    mean, spread = _ring_elevations(P, r, ring, 3)
+    if mean.size < 3:
         return False
-    mean = np.bincount(ring, el, n_rings)[used] / count[used]
-    spread = np.sqrt(np.maximum(np.bincount(ring, el * el, n_rings)[used] / count[used]
-                                - mean * mean, 0.0))
     gaps = np.diff(np.sort(mean))
     if np.median(spread) >= MAX_RING_SPREAD * max(float(np.median(gaps)), 1e-9):
         return False
     return _continuity(r, ring[1:] == ring[:-1], SCAN_CONTINUITY_JUMP) >= min_continuity
 
 
-def _grid(points, min_range_m, within, view, min_jump_m, rel_jump, max_jump_m, gamma,
-          cross_ring, cross_weight, grid_kw=None) -> LidarEdges:
-    """:func:`grid_edges` of a cloud's usable points (``within`` a selection of the cloud)."""
-    P, _, ok = _usable(points, min_range_m)
+def _grid(usable, within, view, min_jump_m, rel_jump, max_jump_m, gamma, cross_ring,
+          cross_weight, grid_kw=None) -> LidarEdges:
+    """:func:`grid_edges` of a cloud's :func:`_usable` points (``within``: a selection of it)."""
+    P, _, ok = usable
     idx = np.flatnonzero(ok)
     sub = None if within is None else np.asarray(within, dtype=bool)[idx]
     xyz, w, k, _ = grid_edges(P[idx], view, min_jump_m=min_jump_m, rel_jump=rel_jump,
@@ -469,8 +477,7 @@ def view_edges(points: np.ndarray, T_ref: np.ndarray, K: np.ndarray, width: int,
         rings = ring_labels(points, lidar_kw.get("min_range_m", 1.0))
     edges = lidar_edges(points, rings, **lidar_kw)
     keep = in_widened_view(edges.xyz, T_ref, K, width, height, margin_deg)
-    edges = LidarEdges(edges.xyz[keep], edges.weight[keep], edges.kind[keep], edges.structure,
-                       edges.ring_gap_deg, edges.isolated_fraction, edges.azimuth_coverage)
+    edges = replace(edges, xyz=edges.xyz[keep], weight=edges.weight[keep], kind=edges.kind[keep])
     if not with_intensity:
         return edges
     refl = intensity_edges(points, rings, within=lidar_kw["within"])
@@ -480,7 +487,6 @@ def view_edges(points: np.ndarray, T_ref: np.ndarray, K: np.ndarray, width: int,
         return edges
     along = edges.weight[edges.kind == 0]      # (across-ring edges, where asked for, not)
     w = intensity_weight * (float(along.sum()) / n if along.size else 1.0)
-    return LidarEdges(np.concatenate([edges.xyz, refl.xyz[keep]]),
-                      np.concatenate([edges.weight, np.full(n, w)]),
-                      np.concatenate([edges.kind, refl.kind[keep]]), edges.structure,
-                      edges.ring_gap_deg, edges.isolated_fraction, edges.azimuth_coverage)
+    return replace(edges, xyz=np.concatenate([edges.xyz, refl.xyz[keep]]),
+                   weight=np.concatenate([edges.weight, np.full(n, w)]),
+                   kind=np.concatenate([edges.kind, refl.kind[keep]]))
