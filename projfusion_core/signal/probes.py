@@ -15,6 +15,7 @@ import math
 import numpy as np
 
 from projfusion_core.geometry import so3_exp_np
+from projfusion_core.signal.sweeps import sweep_transforms
 
 __all__ = [
     "probe_perturbations",
@@ -57,21 +58,10 @@ def probe_perturbations(deltas_deg=(1.0,), deltas_m=(0.05,), n: int = 0,
     seeded random probes: a rotation of ``max(deltas_deg)`` about a random axis combined with a
     translation of ``max(deltas_m)`` in a random direction.
     """
-    Gs = []
-    for d in deltas_deg:
-        for k in range(3):
-            for sgn in (1.0, -1.0):
-                w = np.zeros(3)
-                w[k] = sgn * math.radians(d)
-                G = np.eye(4)
-                G[:3, :3] = so3_exp_np(w)
-                Gs.append(G)
-    for d in deltas_m:
-        for k in range(3):
-            for sgn in (1.0, -1.0):
-                G = np.eye(4)
-                G[k, 3] = sgn * d
-                Gs.append(G)
+    Gs = [G for d in deltas_deg for axis in ("rx", "ry", "rz")
+          for G in sweep_transforms(axis, [d, -d])]
+    Gs += [G for d in deltas_m for axis in ("tx", "ty", "tz")
+           for G in sweep_transforms(axis, [d, -d])]
     if n > 0:
         rng = np.random.default_rng(seed)
         dr = max(deltas_deg) if len(deltas_deg) else 0.0
