@@ -56,20 +56,21 @@ def window_stage_summary(stage: str, errors: list[dict]) -> dict:
     Rotation / translation error statistics and L1 / L2 rates over the windows (``errors``:
     ``calibration_errors`` dicts, one a window).
     """
-    rot = np.array([float(e["rot_rmse_deg"][0]) for e in errors])
-    tr = np.array([float(e["trans_rmse_cm"][0]) for e in errors])
-    return {"stage": stage, "rot_rmse_deg": _stats(rot), "trans_rmse_cm": _stats(tr),
-            "L1": float(np.mean([bool(e["L1"][0]) for e in errors])),
-            "L2": float(np.mean([bool(e["L2"][0]) for e in errors])), "n": int(rot.size)}
+    return _stage_block(stage, [_err_row(e) for e in errors])
 
 
 def _rows_stage_summary(stage: str, rows: list[dict]) -> dict:
     """Build :func:`window_stage_summary`'s block from the rows' ``_err_row`` of ``stage``."""
-    rot = np.array([r[stage]["rot"] for r in rows], dtype=np.float64)
-    tr = np.array([r[stage]["trans"] for r in rows], dtype=np.float64)
+    return _stage_block(stage, [r[stage] for r in rows])
+
+
+def _stage_block(stage: str, errs: list[dict]) -> dict:
+    """Return a stage's block from its windows' :func:`_err_row` entries."""
+    rot = np.array([e["rot"] for e in errs], dtype=np.float64)
+    tr = np.array([e["trans"] for e in errs], dtype=np.float64)
     return {"stage": stage, "rot_rmse_deg": _stats(rot), "trans_rmse_cm": _stats(tr),
-            "L1": float(np.mean([bool(r[stage]["L1"]) for r in rows])),
-            "L2": float(np.mean([bool(r[stage]["L2"]) for r in rows])), "n": int(rot.size)}
+            "L1": float(np.mean([e["L1"] for e in errs])),
+            "L2": float(np.mean([e["L2"] for e in errs])), "n": int(rot.size)}
 
 
 def rig_summaries(rows: list[dict]) -> dict[str, dict]:

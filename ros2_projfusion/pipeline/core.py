@@ -387,10 +387,8 @@ class CalibrationPipeline:
         """
         try:
             if self.refiner is not None:
-                if rings is not None:
-                    return self.refiner.update(image, points, K, stamp_ns, T_init, steps=steps,
-                                               rings=rings)
-                return self.refiner.update(image, points, K, stamp_ns, T_init, steps=steps)
+                return self.refiner.update(image, points, K, stamp_ns, T_init, steps=steps,
+                                           rings=rings)
             return self.calibrator.calibrate(image, points, K, T_init, steps=steps)
         except FloatingPointError as exc:
             raise FrameRejected("non_finite_transform", str(exc)) from None
