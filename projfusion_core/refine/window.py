@@ -23,8 +23,9 @@ different views. How different two viewpoints are is read from the LiDAR evidenc
 other's, averaged over both directions; above :data:`VIEW_OVERLAP` the two frames are one
 viewpoint. The effective count is the soft count ``Σ_f 1 / (frames f overlaps with, itself
 included)`` (:func:`effective_view_count`): the number of frames when all are distinct, 1 when
-all are one viewpoint. It is what the few-view rule, the covariance's ``view_std / √n`` and
-the confidence's ``log_frames`` count (``WindowedCalibrator``).
+all are one viewpoint. It is what the few-view rule and the covariance's ``view_std / √n``
+count (``WindowedCalibrator``; the confidence's ``log_frames`` still counts the frames, see
+``WindowedCalibrator.features``).
 """
 from __future__ import annotations
 

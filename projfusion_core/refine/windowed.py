@@ -71,13 +71,13 @@ NO_RUNNER_UP_GAP = 1e-2
 #: held the estimate (a pitch / vertical-translation trade)
 FINE_START_ROT_DEG = 0.3
 FINE_START_TRANS_M = 0.03
-#: the confidence of a window holding a view whose LiDAR evidence is of a kind the mapping was
-#: not fitted on is at most this (:func:`unfitted_evidence`): edges from the angular range image
-#: (a cloud without scan rings: ``LidarEdges.structure`` "grid"; on synthetic rosette drives,
-#: seed 300, 6 drives, the mapping gave 0.87-0.99 to windows 6-16 cm off and 4 were accepted
-#: outside L2) or rings sparser than :data:`MAX_FITTED_RING_GAP_DEG` (synthetic 16-beam drives,
-#: seed 300: 0.80-0.85 to windows 17-18 cm off, 2 of 6 accepted outside L2, one of them from
-#: within L2; a mapping refitted with 16- and 32-beam drives did not separate them either)
+#: the confidence of a window holding LiDAR evidence of a kind the mapping was not fitted on is
+#: at most this (:func:`unfitted_evidence`, the limits below): e.g. edges from the angular range
+#: image (a cloud without scan rings; on synthetic rosette drives, seed 300, 6 drives, the
+#: mapping gave 0.87-0.99 to windows 6-16 cm off and 4 were accepted outside L2) or rings
+#: sparser than :data:`MAX_FITTED_RING_GAP_DEG` (synthetic 16-beam drives, seed 300: 0.80-0.85
+#: to windows 17-18 cm off, 2 of 6 accepted outside L2, one of them from within L2; a mapping
+#: refitted with 16- and 32-beam drives did not separate them either)
 UNFITTED_EVIDENCE_CONFIDENCE = 0.25
 #: the sparsest rings of the confidence fit's data (KITTI's HDL-64 0.4°, synthetic 64 beams;
 #: checked on 32 beams: nuScenes' 0.9-1.35° in the cameras' views, synthetic 1.33°, no false
@@ -302,21 +302,23 @@ class WindowEstimate:
 def unfitted_evidence(frames) -> str:
     """Say why the confidence mapping does not cover a window's LiDAR evidence ("" if it does).
 
-    ``"no_rings"``: a view's edges came from the angular range image (a cloud without scan
-    rings); ``"sparse_rings"``: a view's rings lie more than :data:`MAX_FITTED_RING_GAP_DEG`
-    apart. Such a window's confidence is at most :data:`UNFITTED_EVIDENCE_CONFIDENCE`.
+    The first that holds, of: ``"no_rings"``: a view's edges came from the angular range image
+    (a cloud without scan rings); ``"not_spinning"``: a view's cloud covers less than
+    :data:`MIN_FITTED_AZIMUTH_COVERAGE` of the azimuths (a solid-state LiDAR);
+    ``"sparse_rings"``: a view's rings lie more than :data:`MAX_FITTED_RING_GAP_DEG` apart;
+    ``"lone_returns"``: more than :data:`MAX_FITTED_ISOLATED_FRACTION` of the views' along-ring
+    edges are lone returns on average (fog, dust). Such a window's confidence is at most
+    :data:`UNFITTED_EVIDENCE_CONFIDENCE`.
     """
-    for f in frames:
-        if getattr(f.edges, "structure", "rings") != "rings":
-            return "no_rings"
-    for f in frames:
-        if getattr(f.edges, "azimuth_coverage", 1.0) < MIN_FITTED_AZIMUTH_COVERAGE:
-            return "not_spinning"
-    for f in frames:
-        if getattr(f.edges, "ring_gap_deg", 0.0) > MAX_FITTED_RING_GAP_DEG:
-            return "sparse_rings"
-    lone = [getattr(f.edges, "isolated_fraction", 0.0) for f in frames]
-    if lone and float(np.mean(lone)) > MAX_FITTED_ISOLATED_FRACTION:
+    edges = [f.edges for f in frames]
+    if any(e.structure != "rings" for e in edges):
+        return "no_rings"
+    if any(e.azimuth_coverage < MIN_FITTED_AZIMUTH_COVERAGE for e in edges):
+        return "not_spinning"
+    if any(e.ring_gap_deg > MAX_FITTED_RING_GAP_DEG for e in edges):
+        return "sparse_rings"
+    if edges and float(np.mean([e.isolated_fraction for e in edges])) > \
+            MAX_FITTED_ISOLATED_FRACTION:
         return "lone_returns"
     return ""
 
@@ -493,7 +495,7 @@ class WindowedCalibrator:
             raise NoEvidence("this frame has no LiDAR edges near the camera's view or no image "
                              f"edges; it was not added to the window ({len(frames)} views)")
         # the different viewpoints the frames give (a standing car's are one): what the
-        # few-view rule, the views' bias in the covariance and log_frames count
+        # few-view rule and the views' bias in the covariance count
         views = self.window.effective_views()
 
         t1 = time.perf_counter()
