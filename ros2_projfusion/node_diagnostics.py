@@ -183,7 +183,10 @@ def diagnostic_values(s: ChannelSnapshot) -> list[tuple[str, Any]]:
     :func:`ring_source` of the latest frame; ``cloud_notes.<code>``: frames whose cloud's ring
     field or intensity was not used, by ``pipeline.validation.CLOUD_NOTES`` code), inputs
     (``age_s.*``: seconds, None if never received), outputs, the synchroniser, the current
-    ``T_cl`` (x y z qx qy qz qw), the network's precision, frames, topics and rates (Hz).
+    ``T_cl`` (x y z qx qy qz qw), the network's precision, frames, topics and rates (Hz);
+    after the first frame, the rectification: ``rectification.camera_model`` (the latest
+    CameraInfo's distortion model), ``rectification.ran`` (the latest frame's image was
+    undistorted: its ``D`` ≠ 0) and ``rectification.frames`` (frames undistorted so far).
     """
     st, p, last = s.stats, s.params, s.last
     dropped = (s.sync.get("unmatched_dropped", 0) + s.sync.get("queue_overflow", 0)
@@ -246,6 +249,10 @@ def diagnostic_values(s: ChannelSnapshot) -> list[tuple[str, Any]]:
                ("points_topic", s.topics["points_topic"]),
                ("rate_hz.estimates", frame_hz), ("rate_hz.images", image_hz),
                ("rate_hz.asked", 1.0 / p.period_s)]
+    if last is not None:  # the latest frame's camera model and whether it was undistorted
+        values += [("rectification.camera_model", last.camera_model),
+                   ("rectification.ran", bool(last.rectified)),
+                   ("rectification.frames", st.rectified)]
     return values
 
 

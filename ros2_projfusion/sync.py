@@ -3,11 +3,11 @@
 Pure Python (no rclpy, no message_filters) so the live node and offline bag
 replay share it.  :class:`FrameSynchronizer` serves both:
 
-* offline replay: every ``add_image`` / ``add_points`` call returns the pairs
-  it completed (sorted by image stamp), and :meth:`FrameSynchronizer.flush`
-  resolves what is left at the end of a bag, so *every* matched pair can be
-  processed; :meth:`FrameSynchronizer.iter_matched` wraps that for a stream of
-  events;
+* offline replay (``hold_pairs=False``): every ``add_image`` / ``add_points``
+  call returns the pairs it completed (sorted by image stamp), and
+  :meth:`FrameSynchronizer.flush` resolves what is left at the end of a bag, so
+  *every* matched pair can be processed (and counts as ``delivered``);
+  :meth:`FrameSynchronizer.iter_matched` wraps that for a stream of events;
 * the live node: subscription callbacks call ``add_*`` and ignore the result,
   a timer calls :meth:`FrameSynchronizer.pop_newest` to get the freshest pair.
 
@@ -26,10 +26,27 @@ messages delayed by up to ``max_lateness`` still find their partner.
 
 Counters (:meth:`FrameSynchronizer.stats`)
 -----------------------------------------
+Every message given to ``add_image`` / ``add_points`` ends in exactly one of: a pair
+(``matched``, two messages each), ``unmatched_dropped``, ``queue_overflow``, ``late``, or
+still queued (``pending_images`` / ``pending_points``)::
+
+    images_in + points_in == 2 * matched + unmatched_dropped + queue_overflow + late
+                             + pending_images + pending_points
+
+and every pair formed is either handed to the caller (``delivered``), dropped unread
+(``superseded``) or still held for :meth:`FrameSynchronizer.pop_newest` (``ready``)::
+
+    matched == delivered + superseded + ready
+
+``images_in``          images given to :meth:`FrameSynchronizer.add_image`.
+``points_in``          point clouds given to :meth:`FrameSynchronizer.add_points`.
 ``matched``            pairs formed.
+``delivered``          pairs handed to the caller: by ``pop_newest`` (the live node), or, with
+                       ``hold_pairs=False`` (offline replay, which processes every pair), every
+                       pair as ``add_*`` / ``flush`` return it.
 ``unmatched_dropped``  items discarded without ever getting a partner: aged out
                        (the other stream moved on), older than a pair taken by
-                       ``pop_newest``, left over at ``flush`` or cleared by a reset.
+                       ``pop_newest``, left over at ``flush``, cleared by a loop or a reset.
 ``queue_overflow``     items evicted because their queue exceeded ``queue_size``.
 ``out_of_order``       times a stamp jumped back by more than ``loop_threshold``
                        (a bag loop or clock reset): both queues are cleared and
@@ -37,12 +54,15 @@ Counters (:meth:`FrameSynchronizer.stats`)
                        stream jumps back too (or the looped stream has advanced
                        ``loop_threshold`` again), the other stream's pre-loop
                        stragglers are discarded as ``late``, so one loop costs
-                       no post-loop pairs and counts once.
+                       no post-loop pairs and counts once.  (An event count, not a
+                       message fate: the message that jumped back is queued as usual.)
 ``late``               items older than what had already been matched/consumed
                        (by less than ``loop_threshold``), or pre-loop stragglers:
                        discarded.
-``superseded``         matched pairs never taken by ``pop_newest`` (a newer pair
-                       was taken, or the ready list exceeded ``queue_size``).
+``superseded``         held pairs (``hold_pairs=True``) never taken by ``pop_newest``: a
+                       newer pair was taken, the held list exceeded ``queue_size``, or a loop
+                       or a reset cleared it. Always 0 with ``hold_pairs=False``.
+``ready``              (a queue length, not a counter) held pairs not yet taken.
 """
 from __future__ import annotations
 
@@ -99,12 +119,17 @@ class FrameSynchronizer:
         loop_threshold_s: a stamp this much older than the newest seen on its
             stream (or the last matched one) is taken as a bag loop / time
             reset: it is counted in ``out_of_order`` and the queues restart.
+        hold_pairs: keep matched pairs for :meth:`pop_newest` (the live node's timer takes
+            the newest; the others count as ``superseded``). ``False`` when the caller
+            processes every pair ``add_*`` / ``flush`` return (offline replay): each counts as
+            ``delivered`` as it is returned and none is held.
 
     All methods are thread-safe.
     """
 
     def __init__(self, slop_s: float = 0.05, queue_size: int = 10, *,
-                 max_lateness_s: float = 0.1, loop_threshold_s: float = 1.0):
+                 max_lateness_s: float = 0.1, loop_threshold_s: float = 1.0,
+                 hold_pairs: bool = True):
         if not slop_s >= 0:
             raise ValueError(f"slop_s must be >= 0, got {slop_s!r}")
         if int(queue_size) < 1:
@@ -117,11 +142,13 @@ class FrameSynchronizer:
         self.queue_size = int(queue_size)
         self.max_lateness_ns = int(round(max_lateness_s * 1e9))
         self.loop_threshold_ns = int(round(loop_threshold_s * 1e9))
+        self.hold_pairs = bool(hold_pairs)
         self._lock = threading.RLock()
         self._seq = itertools.count()
         self._camera_info = None
-        self._counters = {"matched": 0, "unmatched_dropped": 0, "queue_overflow": 0,
-                          "out_of_order": 0, "late": 0, "superseded": 0}
+        self._counters = {"images_in": 0, "points_in": 0, "matched": 0, "delivered": 0,
+                          "unmatched_dropped": 0, "queue_overflow": 0, "out_of_order": 0,
+                          "late": 0, "superseded": 0}
         self._clear_state()
 
     # ------------------------------------------------------------------ state
@@ -136,9 +163,18 @@ class FrameSynchronizer:
         # after a loop in one stream: (that stream is images?, stamp floor of the old epoch)
         self._stale: tuple[bool, int] | None = None
 
+    def _discard_all(self) -> None:
+        """Count what is queued or held as discarded (before a loop or reset clears it)."""
+        self._counters["unmatched_dropped"] += len(self._images) + len(self._points)
+        self._counters["superseded"] += len(self._ready)
+
     def reset(self) -> None:
-        """Forget queued items and stream positions (counters and camera info are kept)."""
+        """Forget queued items and stream positions (counters and camera info are kept).
+
+        Queued items count as ``unmatched_dropped``, held pairs as ``superseded``.
+        """
         with self._lock:
+            self._discard_all()
             self._clear_state()
 
     def set_camera_info(self, info: Any) -> None:
@@ -151,7 +187,10 @@ class FrameSynchronizer:
         return self._camera_info
 
     def stats(self) -> dict:
-        """Counters plus queue lengths (``pending_images``, ``pending_points``, ``ready``)."""
+        """Counters plus queue lengths (``pending_images``, ``pending_points``, ``ready``).
+
+        What each means and the two sums they satisfy: the module docstring.
+        """
         with self._lock:
             out = dict(self._counters)
             out.update(pending_images=len(self._images), pending_points=len(self._points),
@@ -179,6 +218,7 @@ class FrameSynchronizer:
 
     def _add(self, is_image: bool, stamp: int, item: Any) -> list[SyncedPair]:
         with self._lock:
+            self._counters["images_in" if is_image else "points_in"] += 1
             if self._stale is not None:
                 looped_is_image, old_epoch = self._stale
                 if is_image != looped_is_image:
@@ -193,7 +233,7 @@ class FrameSynchronizer:
             refs = [r for r in (own_wm, self._last_matched) if r is not None]
             if refs and stamp < max(refs) - self.loop_threshold_ns:
                 self._counters["out_of_order"] += 1
-                self._counters["unmatched_dropped"] += len(self._images) + len(self._points)
+                self._discard_all()
                 self._clear_state()
                 self._stale = (is_image, stamp + self.loop_threshold_ns)
             elif self._is_late(stamp):
@@ -255,6 +295,9 @@ class FrameSynchronizer:
                 progress = True
                 break
         pairs.sort(key=lambda p: (p.image_stamp_ns, p.points_stamp_ns))
+        if not self.hold_pairs:  # the caller takes every pair returned
+            self._counters["delivered"] += len(pairs)
+            return pairs
         for p in pairs:
             self._ready.append(p)
         while len(self._ready) > self.queue_size:
@@ -294,6 +337,7 @@ class FrameSynchronizer:
                 return None
             newest = max(self._ready, key=lambda p: (p.image_stamp_ns, p.points_stamp_ns))
             self._counters["superseded"] += len(self._ready) - 1
+            self._counters["delivered"] += 1
             self._ready.clear()
             cut = max(newest.image_stamp_ns, newest.points_stamp_ns)
             for queue in (self._images, self._points):

@@ -259,7 +259,7 @@ class CalibrationPipeline:
         timings: dict[str, Any] = {}
         try:
             points, rings = self._validated_points(frame, timings, est)
-            image, K = self._rectified_image(frame, timings)
+            image, K, est.rectified = self._rectified_image(frame, timings)
             est.image_rect, est.points, est.K = image, points, K
             result = self._calibrate(image, points, K, frame.stamp_ns, T_init, steps, rings)
             self._note_reports(est, result, timings)
@@ -313,9 +313,11 @@ class CalibrationPipeline:
     def _new_estimate(self, frame: PipelineFrame, T_init: np.ndarray) -> Estimate:
         """Return the frame's ``Estimate`` before anything is known: no estimate, not accepted."""
         cam, lidar = self._frame_ids(frame)
+        intr = frame.intrinsics
+        model = str(getattr(intr, "distortion_model", "") or "") if intr is not None else ""
         return Estimate(stamp_ns=frame.stamp_ns, T_init=T_init, T_raw=None, confidence=None,
                         accepted=False, T_accepted=self.T_accepted, camera_frame=cam,
-                        lidar_frame=lidar)
+                        lidar_frame=lidar, camera_model=model)
 
     def _validated_points(self, frame: PipelineFrame, timings: dict,
                           est: Estimate) -> tuple[np.ndarray, np.ndarray | None]:
@@ -358,11 +360,12 @@ class CalibrationPipeline:
         return rings
 
     def _rectified_image(self, frame: PipelineFrame,
-                         timings: dict) -> tuple[np.ndarray, np.ndarray]:
-        """Return the image the network sees (rectified when distorted) and its 3×3 K.
+                         timings: dict) -> tuple[np.ndarray, np.ndarray, bool]:
+        """Return the image the network sees, its 3×3 K and whether it was rectified.
 
-        Adds ``rectify_ms`` to ``timings`` when it rectifies; FrameRejected when rectification
-        fails or leaves nothing in view.
+        Rectified (undistorted with the CameraInfo's model) when ``D`` ≠ 0, counted in
+        ``stats.rectified``. Adds ``rectify_ms`` to ``timings`` when it rectifies;
+        FrameRejected when rectification fails or leaves nothing in view.
         """
         image = np.asarray(frame.image)
         intr = frame.intrinsics
@@ -374,8 +377,10 @@ class CalibrationPipeline:
                 raise FrameRejected("rectification_failed", str(exc)) from None
             validate_image_content(image)  # implausible D can leave nothing in view
             timings["rectify_ms"] = (time.perf_counter() - tr) * 1e3
+            with self._lock:
+                self._stats.rectified += 1
         K = np.asarray(intr.K, dtype=np.float64)
-        return image, K
+        return image, K, bool(intr.has_distortion)
 
     def _calibrate(self, image: np.ndarray, points: np.ndarray, K: np.ndarray, stamp_ns: int,
                    T_init: np.ndarray, steps: int, rings: np.ndarray | None = None) -> Any:

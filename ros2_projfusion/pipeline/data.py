@@ -112,6 +112,11 @@ class Estimate:
             ``validation.CLOUD_NOTES``); the frame itself was used.
         ring_source: where the rings handed to the refinement came from (``"field"``,
             ``"rows"``), ``""`` when none were (inferred from the points).
+        camera_model: the CameraInfo's distortion model (``plumb_bob``,
+            ``rational_polynomial``, ``equidistant``); ``""`` without intrinsics.
+        rectified: the image was undistorted with that model (its ``D`` ≠ 0) before the
+            network and the edges saw it (``image_rect``); False for ``D`` = 0 or a frame
+            rejected before rectification.
     """
 
     stamp_ns: int
@@ -136,6 +141,8 @@ class Estimate:
     refinement: dict = field(default_factory=dict, repr=False)
     cloud_notes: dict = field(default_factory=dict, repr=False)
     ring_source: str = ""
+    camera_model: str = ""
+    rectified: bool = False
 
     @property
     def rejected(self) -> bool:

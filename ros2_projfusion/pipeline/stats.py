@@ -9,6 +9,7 @@ class PipelineStats:
     """Counters of a pipeline (read a consistent copy with ``CalibrationPipeline.stats``)."""
 
     frames_processed: int = 0  # frames given to process()
+    rectified: int = 0  # frames whose image was undistorted (CameraInfo D ≠ 0) before use
     estimates: int = 0  # finite estimates produced
     accepted: int = 0  # estimates the fusion accepted
     rejected: dict[str, int] = field(default_factory=dict)  # frames/messages by reason

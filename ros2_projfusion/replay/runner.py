@@ -185,7 +185,9 @@ class Replay:
             tf = self._read_tf(bag)
             info["tf_static_transforms"] = len(tf)
             state: dict[str, Any] = {"path": str(path), "name": Path(path).name, "tf": tf}
-            sync = FrameSynchronizer(slop_s=p.sync_slop_s, queue_size=p.sync_queue_size)
+            # every pair is processed unless --node-timer takes the newest once a period
+            sync = FrameSynchronizer(slop_s=p.sync_slop_s, queue_size=p.sync_queue_size,
+                                     hold_pairs=bool(self.opt.node_timer))
             topics = self._expected_topics()
             image_topic = topics["image_topic"][0]
             info_topic = topics["camera_info_topic"][0]
