@@ -29,7 +29,9 @@ gets every message through its own subscription callbacks and calibrates every
 ``--calibrate-every`` ticks (the timer's job); its publishers are wrapped to check every
 outgoing message for non-finite values. Live, the node runs as its own process
 (``python -m ros2_projfusion.calibration_node``, reliable QoS so that nothing is lost on the way)
-and a publisher sends it the stream; its /diagnostics counters are read at the end.
+and a publisher sends it the stream; its /diagnostics counters are read at the end: it must
+have received every message sent, and counted at least as many rejections of each input kind
+(``reason_kind``) as malformed messages of that kind were sent.
 
 JSON (and the printed summary): ``{"messages", "crashes", "uncaught_exceptions",
 "nonfinite_published", "rejected_counted", "accepted_from_bad_input", ...}`` with the same
@@ -518,10 +520,11 @@ class Report:
     crashes: int = 0
     uncaught_exceptions: int = 0
     nonfinite_published: int = 0
-    rejected_counted: int = 0
+    rejected_counted: int = 0        # every rejection the node counted (frames too)
     accepted_from_bad_input: int = 0
-    expected_rejections: int = 0
-    uncounted_rejections: int = 0
+    expected_rejections: int = 0     # malformed messages sent
+    uncounted_rejections: int = 0    # malformed messages not counted, or messages lost
+    rejected_messages: int = 0       # rejections of messages (not of frames) the node counted
     benign_rejected: int = 0
     internal_errors: int = 0
     calibrations: int = 0
@@ -533,6 +536,10 @@ class Report:
     accepted_max_error: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0])
     by_label: dict[str, int] = dataclasses.field(default_factory=dict)
     rejected_by_reason: dict[str, int] = dataclasses.field(default_factory=dict)
+    #: per input kind (image, camera_info, points): malformed messages sent, and the message
+    #: rejections the node counted for that kind
+    expected_by_kind: dict[str, int] = dataclasses.field(default_factory=dict)
+    counted_by_kind: dict[str, int] = dataclasses.field(default_factory=dict)
     failures: list[str] = dataclasses.field(default_factory=list)
     seconds: float = 0.0
 
@@ -541,9 +548,58 @@ class Report:
         key = f"{m.kind}.{m.label}"
         self.by_label[key] = self.by_label.get(key, 0) + 1
 
+    def expect_rejection(self, m: Mutant) -> None:
+        """One more malformed message of ``m``'s kind sent."""
+        kind = input_kind(m.kind)
+        self.expected_rejections += 1
+        self.expected_by_kind[kind] = self.expected_by_kind.get(kind, 0) + 1
+
     def fail(self, text: str) -> None:
         if len(self.failures) < 50:
             self.failures.append(text)
+
+
+def input_kind(kind: str) -> str:
+    """Return the node's input a message kind goes to (a CompressedImage is an image)."""
+    return "image" if kind == "compressed" else kind
+
+
+def reason_kind(reason: str) -> str | None:
+    """Return the input (image, camera_info, points) a rejection reason is about.
+
+    The node counts a malformed message under the message field it names (``Image.encoding``,
+    ``CameraInfo.k``, ``PointCloud2.point_step``, ...), ``bad_<kind>``, ``image_size_mismatch``
+    or ``empty_cloud``; None for a reason about a frame (``no_points``, ``out_of_order``, ...).
+    """
+    if reason.startswith(("Image.", "CompressedImage.")) or reason in (
+            "bad_image", "image_size_mismatch"):
+        return "image"
+    if reason.startswith("CameraInfo.") or reason == "bad_camera_info":
+        return "camera_info"
+    if reason.startswith("PointCloud2.") or reason in ("bad_points", "empty_cloud"):
+        return "points"
+    return None
+
+
+def message_rejections(by_reason: dict[str, int]) -> dict[str, int]:
+    """Sum rejection counts by reason into counts of rejected messages per input kind."""
+    out: dict[str, int] = {}
+    for reason, n in by_reason.items():
+        kind = reason_kind(reason)
+        if kind is not None:
+            out[kind] = out.get(kind, 0) + int(n)
+    return out
+
+
+def check_counted(rep: Report) -> None:
+    """Fail ``rep`` for each input kind with fewer rejections counted than malformed sent."""
+    rep.rejected_messages = sum(rep.counted_by_kind.values())
+    for kind, expected in sorted(rep.expected_by_kind.items()):
+        counted = rep.counted_by_kind.get(kind, 0)
+        if counted < expected:
+            rep.uncounted_rejections += expected - counted
+            rep.fail(f"{kind}: {expected} malformed messages sent, {counted} rejections of "
+                     f"{kind} messages counted ({rep.rejected_by_reason})")
 
 
 # ------------------------------------------------------------------------------ in process
@@ -601,8 +657,11 @@ def fuzz_in_process(n_messages: int, seed: int, width: int, height: int,
                              + traceback.format_exc(limit=4))
                     continue
                 counted = channel.pipeline.stats.rejected_total - before
+                if counted:
+                    kind = input_kind(m.kind)
+                    rep.counted_by_kind[kind] = rep.counted_by_kind.get(kind, 0) + counted
                 if m.cls == "reject":
-                    rep.expected_rejections += 1
+                    rep.expect_rejection(m)
                     if counted == 0:
                         rep.uncounted_rejections += 1
                         rep.fail(f"{m.kind}.{m.label}: malformed but not counted as rejected")
@@ -631,6 +690,7 @@ def fuzz_in_process(n_messages: int, seed: int, width: int, height: int,
         rep.rejected_counted = stats.rejected_total
         rep.rejected_by_reason = dict(stats.rejected)
         rep.estimates = stats.estimates
+        rep.rejected_messages = sum(rep.counted_by_kind.values())  # checked per message above
         node.destroy_node()
     finally:
         rclpy.try_shutdown(context=context)
@@ -766,7 +826,7 @@ def fuzz_live(n_messages: int, seed: int, width: int, height: int, rate_hz: floa
                 sent[m.kind] += 1
                 rep.count(m)
                 if m.cls == "reject":
-                    rep.expected_rejections += 1
+                    rep.expect_rejection(m)
                 next_t += period
                 while time.monotonic() < next_t:
                     executor.spin_once(timeout_sec=max(0.0, next_t - time.monotonic()))
@@ -793,18 +853,15 @@ def fuzz_live(n_messages: int, seed: int, width: int, height: int, rate_hz: floa
             rep.calibrations = int(v.get("frames_processed", 0))
             rep.internal_errors = rep.rejected_by_reason.get("internal_error", 0)
             received = {k: int(v.get(f"received.{k}", 0)) for k in sent}
-            if received != dict(sent):
+            lost = {k: sent[k] - received[k] for k in sent if received[k] != sent[k]}
+            if lost:   # reliable QoS: every message sent must arrive (and be counted)
+                rep.uncounted_rejections += sum(abs(n) for n in lost.values())
                 rep.fail(f"sent {dict(sent)} but the node received {received}")
-            # every malformed message the node received must be counted
-            msg_reasons = sum(n for k, n in rep.rejected_by_reason.items()
-                              if not k.startswith(("no_", "out_of_order", "calibration",
-                                                   "rectification", "non_finite",
-                                                   "reset", "internal", "stale", "time")))
-            rep.uncounted_rejections = max(0, rep.expected_rejections - msg_reasons) \
-                if received == dict(sent) else 0
-            if rep.uncounted_rejections:
-                rep.fail(f"{rep.expected_rejections} malformed messages sent, "
-                         f"{msg_reasons} message rejections counted: {rep.rejected_by_reason}")
+            # every malformed message must be counted as a rejection of its kind
+            rep.counted_by_kind = message_rejections(rep.rejected_by_reason)
+            check_counted(rep)
+        else:
+            rep.fail("no /diagnostics from the node")
         for name, msg in outputs:
             _check_output(rep, name, msg, name == "extrinsic", T_gt, hostile_stamps)
         node.destroy_node()
@@ -822,8 +879,9 @@ def fuzz_live(n_messages: int, seed: int, width: int, height: int, rate_hz: floa
 
 # ------------------------------------------------------------------------------ CLI
 SUMMED = ("messages", "crashes", "uncaught_exceptions", "nonfinite_published", "rejected_counted",
-          "accepted_from_bad_input", "expected_rejections", "uncounted_rejections",
-          "benign_rejected", "internal_errors", "accepted_total", "confirmed_on_bad_input")
+          "rejected_messages", "accepted_from_bad_input", "expected_rejections",
+          "uncounted_rejections", "benign_rejected", "internal_errors", "accepted_total",
+          "confirmed_on_bad_input")
 
 
 def summary(parts: dict[str, Report]) -> dict[str, Any]:
@@ -869,8 +927,9 @@ def main(argv: list[str] | None = None) -> int:
     for name, rep in parts.items():
         print(f"{name}: {rep.messages} messages in {rep.seconds:.0f} s, {rep.crashes} crashes, "
               f"{rep.uncaught_exceptions} uncaught exceptions, {rep.nonfinite_published} "
-              f"non-finite outputs, {rep.rejected_counted} rejections counted "
-              f"({rep.expected_rejections} malformed sent, {rep.uncounted_rejections} uncounted), "
+              f"non-finite outputs, {rep.rejected_counted} rejections counted, "
+              f"{rep.rejected_messages} of messages ({rep.expected_rejections} malformed sent, "
+              f"{rep.uncounted_rejections} uncounted or lost), "
               f"{rep.benign_rejected} valid messages rejected, {rep.internal_errors} internal "
               f"errors; {rep.calibrations} calibrations, {rep.estimates} estimates, "
               f"{rep.accepted_total} accepted ({rep.accepted_from_bad_input} updates from bad "

@@ -23,12 +23,29 @@ def fuzz():
 
 
 def _assert_clean(rep, part: str) -> None:
+    """Nothing crashed, lost or uncounted; every note of a failure fails the test."""
+    assert not rep.failures, (part, rep.failures)
     assert rep.crashes == 0 and rep.uncaught_exceptions == 0, (part, rep.failures)
     assert rep.nonfinite_published == 0 and rep.internal_errors == 0, (part, rep.failures)
     assert rep.accepted_from_bad_input == 0, (part, rep.failures)
     assert rep.uncounted_rejections == 0 and rep.benign_rejected == 0, (part, rep.failures)
     assert rep.expected_rejections >= 8, part            # the stream did carry malformed input
-    assert rep.rejected_counted >= rep.expected_rejections, part
+    # rejections of messages only (frame rejections such as no_points do not make up for an
+    # uncounted malformed message), of each input kind
+    assert rep.rejected_messages >= rep.expected_rejections, (part, rep.rejected_by_reason)
+    assert set(rep.expected_by_kind) == {"image", "camera_info", "points"}, rep.expected_by_kind
+    for kind, expected in rep.expected_by_kind.items():
+        assert rep.counted_by_kind.get(kind, 0) >= expected, (part, kind, rep.counted_by_kind)
+
+
+def test_rejection_reasons_name_their_input(fuzz):
+    """The node's rejection reasons sort into the input they are about, or into none (frames)."""
+    got = fuzz.message_rejections({"Image.encoding": 2, "CompressedImage.data": 1,
+                                   "image_size_mismatch": 3, "bad_image": 1, "CameraInfo.k": 4,
+                                   "bad_camera_info": 1, "PointCloud2.point_step": 5,
+                                   "empty_cloud": 6, "no_points": 7, "out_of_order": 8,
+                                   "no_camera_info": 9, "internal_error": 10})
+    assert got == {"image": 7, "camera_info": 5, "points": 11}
 
 
 def test_fuzz_in_process(fuzz):
