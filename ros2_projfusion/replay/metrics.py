@@ -148,6 +148,7 @@ def summarize(s: _Stats, steps: int) -> dict:
             "final_error": over_time[-1] if over_time else None,
             "frames_within_L2": sum(e["L2"] for e in over_time) if over_time else None,
             "frames_until_L2": _frames_until_within(over_time),
+            "first_within_L2_frame": _first_within(over_time),
             "stays_within_L2_from": _stays_within_from(over_time),
             "max_rot_rmse_deg": max((e["rot_rmse_deg"] for e in over_time), default=None),
             "max_trans_rmse_cm": max((e["trans_rmse_cm"] for e in over_time), default=None),
@@ -167,8 +168,17 @@ def _frames_until_within(over_time: list[dict]) -> int | None:
     return None
 
 
+def _first_within(over_time: list[dict]) -> int | None:
+    """Return the 0-based index of the first frame after which the accepted extrinsic is within L2.
+
+    ``frames_until_L2`` is this plus one (frames processed); None when it never is.
+    """
+    k = _frames_until_within(over_time)
+    return None if k is None else k - 1
+
+
 def _stays_within_from(over_time: list[dict]) -> int | None:
-    """Return the first frame from which the accepted extrinsic stays within L2 to the end.
+    """Return the 0-based frame from which the accepted extrinsic stays within L2 to the end.
 
     None when it is not within L2 at the end.
     """

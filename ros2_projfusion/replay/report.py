@@ -8,20 +8,94 @@ import numpy as np
 from projfusion_core.plots import Panel, render_report, Series
 
 
+def _table_rows(summary: dict) -> tuple[list[dict], str]:
+    """Return the per-step rows relabelled by what they are, and a line that says what."""
+    per_step = summary["per_step"]
+    steps = summary.get("steps")
+    if summary.get("per_step_kind") == "refined" or (
+            summary.get("fusion", {}).get("kind") == "refinement" and len(per_step) == 1):
+        rows = [dict(r, step="refined") for r in per_step]
+        what = ("row 'refined': each frame's estimate of the windowed refinement (the network's "
+                f"{steps} steps, where it is asked, run inside it), against the ground truth")
+    else:
+        rows = [dict(r, step=f"network step {r['step']}") for r in per_step]
+        what = (f"one row per network step (of {len(per_step)}): each frame's estimate after "
+                "that step, against the ground truth")
+    return rows, what
+
+
+def _sync_line(sync: dict, frames: int) -> str | None:
+    """Return the synchroniser's line: messages in, pairs formed and processed, drops."""
+    if not sync or "matched" not in sync:
+        return None
+    ins = (f"{sync['images_in']} images and {sync['points_in']} clouds in, "
+           if "images_in" in sync else "")
+    line = (f"sync: {ins}{sync['matched']} pairs formed, {frames} processed")
+    drops = [(k, sync.get(k, 0)) for k in ("superseded", "unmatched_dropped", "late",
+                                           "queue_overflow")]
+    dropped = ", ".join(f"{k} {v}" for k, v in drops if v)
+    return line + (f"; not processed: {dropped}" if dropped else "; none dropped")
+
+
+def _frame_counts(ext: dict) -> str:
+    """Return how long the accepted extrinsic took to reach L2, frames 0-based."""
+    over = ext["error_over_time"]
+    n = len(over)
+    within = ext["frames_within_L2"]
+    first = ext.get("first_within_L2_frame")
+    stays = ext.get("stays_within_L2_from")
+    text = f"within L2 in {within}/{n} frames"
+    if first is None:
+        return text + ", never reached"
+    text += f"; first after frame #{first} (0-based: {first + 1} frames processed)"
+    if stays is None:
+        return text + ", not within L2 at the end"
+    if stays == first:
+        return text + f" and from then on to the last frame (#{n - 1})"
+    return text + f"; stays within L2 from frame #{stays} to the last (#{n - 1})"
+
+
 def _format_report(summary: dict) -> str:
     # lazy: projfusion_core.evaluate loads the network and data modules (not for --help)
     from projfusion_core.evaluate import format_table
     lines = []
     pert = summary["perturbation"]
-    what = (f"perturbation {pert['max_rot_deg']:g}°/{pert['max_trans_m']:g} m, {pert['draw']}"
-            if pert else "initial extrinsic from the params file")
-    title = f"replay: {summary['frames']} frames, {summary['samples']} with ground truth, {what}"
+    what = (f"start drawn within the bound {pert['max_rot_deg']:g}°/{pert['max_trans_m']:g} m, "
+            f"{pert['draw']} (a bound: the start's own error is below)"
+            if pert else "start: the params file's initial extrinsic")
+    title = f"replay: {summary['frames']} frames, {summary['samples']} with ground truth; {what}"
     if summary["samples"]:
-        lines.append(format_table(summary["per_step"], title))
+        rows, rows_are = _table_rows(summary)
+        table = format_table(rows, title + "\n" + rows_are).split("\n")
+        head = 2  # the title's two lines, then the header
+        wl = len(table[head].split(" | ")[0])
+        table[head] = f"{'row':>{wl}}" + table[head][wl:]
+        lines.extend(table)
+        lines.append("L1: rot < 1° and trans < 2.5 cm; L2: rot < 2° and trans < 5 cm (RMSE: the "
+                     "norm of the x-y-z rotation / translation error; MAE: the mean of its "
+                     "absolute values)")
     else:
         lines.append(title)
         lines.append("no ground truth (no ground_truth_extrinsic, no /tf_static path between "
                      "the frames): per-step metrics are null")
+    prec = summary.get("precision")
+    if prec:
+        ran = prec["chosen"] if prec["chosen"] is not None else "none"
+        lines.append(f"precision: asked {prec['asked']}, ran {ran} ({prec['reason']})")
+    rect = summary.get("rectification")
+    if rect is not None:
+        models = ", ".join(f"{m} {n}" for m, n in sorted(rect["camera_models"].items())) \
+            or "none"
+        if rect["ran"]:
+            by = ", ".join(f"{m}" for m in sorted(rect["by_model"]))
+            lines.append(f"rectification: ran on {rect['frames_rectified']}/{rect['frames']} "
+                         f"frames ({by} model); frames by camera model: {models}")
+        else:
+            lines.append(f"rectification: did not run (D = 0: images used as received); "
+                         f"frames by camera model: {models}")
+    sync = _sync_line(summary.get("sync", {}), summary["frames"])
+    if sync:
+        lines.append(sync)
     acc = summary["acceptance"]
     frac = acc["accepted_fraction"]
     lines.append(f"accepted: {acc['accepted']}/{summary['frames']}"
@@ -38,20 +112,19 @@ def _format_report(summary: dict) -> str:
     final = ext["final_error"]
     start = ext.get("start_error")
     if start:
-        lines.append(f"at the start (the first frame's initial extrinsic): rot "
-                     f"{start['rot_rmse_deg']:.3f}°, trans {start['trans_rmse_cm']:.2f} cm")
+        whose = ("frame #0's own draw (each frame has its own)"
+                 if pert and pert.get("mode") == "frame"
+                 else "the bag's start extrinsic" if pert else "the initial extrinsic")
+        lines.append(f"start ({whose}): rot {start['rot_rmse_deg']:.3f}°, trans "
+                     f"{start['trans_rmse_cm']:.2f} cm from the ground truth")
     if acc.get("false_accepts") is not None:
         lines.append(f"accepted estimates outside L2 (false accepts): {acc['false_accepts']}")
     if final:
         what = ("the accepted extrinsic" if final.get("source") == "accepted"
                 else "the initial extrinsic (nothing accepted)")
-        until = ext.get("frames_until_L2")
-        lines.append(f"at the end {what}: rot {final['rot_rmse_deg']:.3f}°, trans "
-                     f"{final['trans_rmse_cm']:.2f} cm; within L2 in "
-                     f"{ext['frames_within_L2']}/{len(ext['error_over_time'])} frames"
-                     + (f", first after {until} frames" if until is not None else ", never")
-                     + (f", from frame {ext['stays_within_L2_from']} to the end"
-                        if ext.get("stays_within_L2_from") is not None else ""))
+        lines.append(f"end (after frame #{final['frame']}, 0-based): {what}, rot "
+                     f"{final['rot_rmse_deg']:.3f}°, trans {final['trans_rmse_cm']:.2f} cm; "
+                     + _frame_counts(ext))
     lat = summary["latency_ms"]
     if lat["median_per_frame"] is not None:
         lines.append(f"latency per frame: median {lat['median_per_frame']:.0f} ms, p95 "

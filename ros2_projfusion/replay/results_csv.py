@@ -20,6 +20,7 @@ RESULTS_COLUMNS = (
     + [f"init_{f}" for f in ERROR_FIELDS] + [f"est_{f}" for f in ERROR_FIELDS]
     + ["est_L1", "est_L2"] + [f"accepted_{f}" for f in ERROR_FIELDS]
     + ["fusion_reason", "changed"] + [f"accepted_{f}" for f in POSE_FIELDS]
+    + ["camera_model", "rectified"]
 )
 
 
@@ -34,7 +35,9 @@ def results_row(bag: str, index: int, pair: Any, est: Any, latency: float | None
 
     ``pair``: the synchronised image/cloud pair, ``est``: the pipeline's estimate, ``*_err``:
     the ``calibration_errors`` of the initial, estimated and accepted extrinsics (None without
-    ground truth), ``T_acc``: the accepted extrinsic in effect after the frame.
+    ground truth), ``T_acc``: the accepted extrinsic in effect after the frame. The last two
+    columns: the CameraInfo's distortion model and whether the image was undistorted with it
+    (1) before the network saw it.
     """
     def err(e, key):
         return "" if e is None else float(e[key][0])
@@ -52,7 +55,8 @@ def results_row(bag: str, index: int, pair: Any, est: Any, latency: float | None
                "" if est_err is None else int(bool(est_err["L2"][0])),
                err(acc_err, "rot_rmse_deg"), err(acc_err, "trans_rmse_cm"),
                est.fusion_reason, int(bool(est.changed))]
-            + _pose(T_acc))
+            + _pose(T_acc)
+            + [est.camera_model, int(bool(est.rectified))])
 
 
 class ResultsCsv:

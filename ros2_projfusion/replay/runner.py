@@ -28,7 +28,7 @@ from ..bags import (BagError, BagReader, CAMERA_INFO, COMPRESSED_IMAGE, IMAGE, o
                     POINTCLOUD2, StaticTfBuffer, TF_MESSAGE)
 from ..conversions import (camera_info_to_intrinsics, compressed_image_to_rgb, image_to_rgb,
                            pointcloud2_to_scan, stamp_to_ns)
-from ..node_diagnostics import ring_source
+from ..node_diagnostics import network_precision, ring_source
 from ..node_outputs import cloud_input, pipeline_frame, SyncedInput
 from ..params import pose_values
 from ..pipeline import CalibrationPipeline, load_calibrator, message_error_reason
@@ -65,6 +65,8 @@ class Replay:
         self.gt_sources: Counter = Counter()
         self.ring_sources: Counter = Counter()   # processed frames by where their rings came from
         self.cloud_notes: Counter = Counter()    # frames by cloud note (PipelineStats.cloud_notes)
+        self.camera_models: Counter = Counter()  # processed frames by CameraInfo distortion model
+        self.rectified_models: Counter = Counter()  # frames undistorted, by model
         self.bag_infos: list[dict] = []
         self._csv: ResultsCsv | None = None
 
@@ -162,6 +164,10 @@ class Replay:
                 self._draw_init(T_gt) if per_bag_draw else None)
         est = pipeline.process(frame, T_init=self._draw_init(T_gt) if per_frame_draw else None)
         self.ring_sources[ring_source(est) or "unknown"] += 1
+        if est.camera_model:
+            self.camera_models[est.camera_model] += 1
+            if est.rectified:
+                self.rectified_models[est.camera_model] += 1
 
         index = self.stats.frames
         # the accepted extrinsic in effect after this frame: it starts at the initial extrinsic
@@ -173,7 +179,10 @@ class Replay:
         self._csv.write_row(results_row(bag_state["name"], index, pair, est, latency, T_gt,
                                         init_err, est_err, acc_err, T_acc))
         if est.T_raw is not None and est.image_rect is not None:
-            remember_frame(self.records, _Record(index, int(est.stamp_ns), est, T_gt, badness))
+            remember_frame(self.records, _Record(
+                index, int(est.stamp_ns), est, T_gt, badness,
+                T_start=None if per_frame_draw else np.array(pipeline.T_initial, copy=True),
+                T_accepted=np.array(T_acc, copy=True), accepted_source=acc_source))
 
     # -------------------------------------------------------------- one bag
     def _replay_bag(self, path: str) -> None:
@@ -332,6 +341,10 @@ class Replay:
             "perturbation": perturb,
             "ground_truth": {"mode": self.opt.ground_truth, "frames_by_source": sources},
             "steps": int(self.params.steps),
+            # what the per_step rows are: the network's steps, or the refinement's estimate
+            "per_step_kind": "refined" if self.params.refine_enabled else "network_steps",
+            "precision": self._precision_summary(),
+            "rectification": self._rectification_summary(),
             "min_confidence": float(self.params.min_confidence),
             "confidence_hypotheses": int(self.params.confidence_hypotheses),
             "fusion": self._fusion_summary(),
@@ -347,6 +360,32 @@ class Replay:
             "complete": bool(self.complete),
             "error": self.error,
         }
+
+    def _precision_summary(self) -> dict:
+        """Return ``precision``: ``asked`` (the params'), ``chosen`` (what ran) and ``reason``.
+
+        ``chosen`` is None when no network ran (``refine.network: never``, or a calibrator
+        that reports no precision); ``reason`` then says so.
+        """
+        got = network_precision(self.calibrator) if self.calibrator is not None else None
+        if got is None:
+            why = ("no network loaded" if self.calibrator is None
+                   else "the calibrator reports no precision")
+            return {"asked": str(self.params.precision), "chosen": None, "reason": why}
+        return {"asked": str(self.params.precision), "chosen": str(got[0]),
+                "reason": str(got[1])}
+
+    def _rectification_summary(self) -> dict:
+        """Return ``rectification``: whether images were undistorted, and with which model.
+
+        ``camera_models``: processed frames by the CameraInfo's distortion model;
+        ``frames_rectified``: frames whose image was undistorted (D ≠ 0) before the network
+        and the edges saw it, ``by_model`` the same by model; ``ran``: any was.
+        """
+        n = int(sum(self.rectified_models.values()))
+        return {"ran": n > 0, "frames_rectified": n, "frames": int(self.stats.frames),
+                "camera_models": dict(self.camera_models),
+                "by_model": dict(self.rectified_models)}
 
     def _fusion_summary(self) -> dict:
         p = self.params
