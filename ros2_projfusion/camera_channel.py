@@ -404,7 +404,9 @@ class CameraChannel:
 
     def _publish_overlay(self, est: Estimate) -> None:
         try:
-            img = draw_overlay(est.image_rect, est.points, est.K, self.pipeline.T_current)
+            # points sized for the image and the cloud's density (point_radius)
+            img = draw_overlay(est.image_rect, est.points, est.K, self.pipeline.T_current,
+                               radius=None)
             msg = image_msg(img, est.stamp_ns, est.camera_frame, "rgb8")
         except ValueError as exc:
             self.logger.warning(f"overlay failed: {exc}", throttle_duration_sec=5.0)

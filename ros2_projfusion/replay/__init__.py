@@ -36,9 +36,14 @@ effect after the frame ``accepted_*`` with its errors),
 were accepted, how many moved the accepted extrinsic, the fusion's outcomes — and the error of
 the accepted extrinsic after every frame: ``accepted_extrinsic.error_over_time``, which starts
 at the initial extrinsic until the fusion accepts one) and
-overlay PNGs of the first, worst and last frames (the initial extrinsic, the estimate and the
-ground truth one row each, with magnified crops of the strongest LiDAR depth edges) and
-``report.png`` (errors, confidence and the gate's decisions over the frames).
+overlay PNGs of the first, worst and last frames (first and worst: the frame's start, its
+estimate and the ground truth; last: the bag's start, the final accepted extrinsic and the
+ground truth; one row each, captioned with its rotation / translation error, with magnified
+crops of the strongest LiDAR depth edges and a depth colour bar) and ``report.png`` (errors,
+confidence and the gate's decisions over the frames). ``summary.json`` also says which
+``precision`` ran (asked, chosen, why), whether the images were ``rectification``-undistorted
+and with which camera model, and the synchroniser's counters (``sync``: every message in, each
+pair formed and processed; see ``ros2_projfusion.sync``).
 
 A bag that is corrupt, truncated, lacks a topic or has one of the wrong type stops the replay
 with one error line (exit code 1); the frames processed before stay in the outputs.
