@@ -252,7 +252,7 @@ def test_replay_sync_counters_match_the_frames_processed(work, frames):
 
 # ------------------------------------------------------------------------------ overlays
 def _gray_scene(w=320, h=96):
-    """A gray image, a wall of points 10 m ahead with a box 4 m ahead, and the LiDAR → optical T."""
+    """Return a gray image, a wall of points 10 m off with a box at 4 m, K and LiDAR → optical T."""
     K = np.array([[200.0, 0, w / 2], [0, 200.0, h / 2], [0, 0, 1]])
     T = np.array([[0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1.0]])
     el, az = np.radians(np.linspace(-12, 12, 24)), np.radians(np.linspace(-35, 35, 400))
