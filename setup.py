@@ -48,6 +48,7 @@ setup(
             "projfusion-replay = ros2_projfusion.replay.cli:main",
             "make_bag = ros2_projfusion.make_bag:main",
             "projfusion-make-bag = ros2_projfusion.make_bag:main",
+            "projfusion-play = ros2_projfusion.play:main",
             "projfusion-train = projfusion_core.train:main",
             "projfusion-eval = projfusion_core.evaluate:main",
             "projfusion-bench = ros2_projfusion.bench.cli:main",

@@ -55,7 +55,8 @@ model; every output and service above is per camera under ``~/<camera>/`` (``~/f
 writes its own calibration file (:class:`~ros2_projfusion.camera_channel.CameraChannel`).
 
 Malformed messages are counted (by reason, in /diagnostics), logged (throttled) and skipped; the
-node never publishes a non-finite transform.
+node never publishes a non-finite transform. ``stale_after_s`` after each activation it logs once
+(WARN) which of its input topics (resolved names) are still silent, if any.
 """
 from __future__ import annotations
 
@@ -171,6 +172,25 @@ def output_qos() -> ChannelQoS:
                            durability=DurabilityPolicy.VOLATILE))
 
 
+def silent_inputs_line(inputs: list[tuple[str, int]], stale_after_s: float,
+                       reliability: str) -> str:
+    """Return the warning of input topics silent ``stale_after_s`` (s) after activation.
+
+    ``inputs``: (resolved topic, messages received) of every input; "" when none is silent.
+    """
+    silent = [topic for topic, n in inputs if n == 0]
+    if not silent:
+        return ""
+    waiting = ", ".join(f"{topic} ({'silent' if n == 0 else f'{n} received'})"
+                        for topic, n in inputs)
+    hint = (" (qos_reliability reliable: best-effort publishers are not heard)"
+            if reliability == "reliable" else "")
+    what = "no input" if len(silent) == len(inputs) else f"no message on {', '.join(silent)}"
+    return (f"{what} within stale_after_s {stale_after_s:g} s of activation; waiting on "
+            f"{waiting}. Is a publisher (a driver, projfusion-play BAG) running with these "
+            f"topic names in this ROS_DOMAIN_ID?{hint}")
+
+
 class CalibrationNode(LifecycleNode):
     """The ``projfusion_calibrator`` node (see the module docstring): a managed node.
 
@@ -251,6 +271,7 @@ class CalibrationNode(LifecycleNode):
             PointCloud2, self.params.points_topic, self._on_points, self._in_qos,
             callback_group=self._inputs_group))
         self.get_logger().info("active: subscribed to the inputs, calibrating")
+        self._arm_silence_check()
         return TransitionCallbackReturn.SUCCESS
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -268,6 +289,7 @@ class CalibrationNode(LifecycleNode):
         return TransitionCallbackReturn.SUCCESS
 
     def _stop_inputs(self) -> None:
+        self._disarm_silence_check()
         for sub in self._inputs:
             self.destroy_subscription(sub)
         self._inputs = []
@@ -359,6 +381,44 @@ class CalibrationNode(LifecycleNode):
             channel.logger.info(camera_start_line(
                 c, self.resolve_topic_name(c.image_topic_resolved),
                 self.resolve_topic_name(c.camera_info_topic)))
+
+    # ------------------------------------------------------------------ silent inputs
+    def _arm_silence_check(self) -> None:
+        """Check once, ``stale_after_s`` after activation, that every input topic has spoken."""
+        self._disarm_silence_check()
+        self._silence_base = self._input_counts()   # messages before this activation
+        self._silence_timer = self.create_timer(self.params.stale_after_s, self._check_silence,
+                                                callback_group=self._inputs_group)
+
+    def _disarm_silence_check(self) -> None:
+        timer, self._silence_timer = getattr(self, "_silence_timer", None), None
+        if timer is not None:
+            self.destroy_timer(timer)
+
+    def _input_counts(self) -> dict[str, int]:
+        """Return the messages received so far on each input topic (resolved name)."""
+        counts: dict[str, int] = {}
+        for channel in self.channels.values():
+            c = channel.params
+            for topic, kind in ((c.image_topic_resolved, "image"),
+                                (c.camera_info_topic, "camera_info")):
+                name = self.resolve_topic_name(topic)
+                counts[name] = counts.get(name, 0) + channel.received[kind]
+        counts[self.resolve_topic_name(self.params.points_topic)] = max(
+            (ch.received["points"] for ch in self.channels.values()), default=0)
+        return counts
+
+    def _check_silence(self) -> None:
+        """Log once (WARN) which input topics have been silent since activation."""
+        timer = getattr(self, "_silence_timer", None)
+        if timer is None or timer.is_canceled():
+            return
+        timer.cancel()   # one check per activation (destroyed on deactivate / cleanup)
+        base = self._silence_base
+        since = [(t, n - base.get(t, 0)) for t, n in self._input_counts().items()]
+        line = silent_inputs_line(since, self.params.stale_after_s, self.params.qos_reliability)
+        if line:
+            self.get_logger().warning(line)
 
     # ------------------------------------------------------------------ parameters
     def _warn_unknown_overrides(self) -> None:
