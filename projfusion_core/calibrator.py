@@ -5,7 +5,7 @@ import contextlib
 from dataclasses import dataclass, field
 from pathlib import Path
 import time
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 import torch
@@ -13,6 +13,7 @@ import torch
 from .data.dataset import select_model_points
 from .data.preprocessing import resize_image, scale_K
 from .hardware import PRECISION_NAMES, resolve_precision
+from .models.fast_paths import choose_fast_paths
 from .models.inference import cast_for_inference, inference_modules, PARTS
 from .models.projfusion import EncoderCache, ProjFusion
 
@@ -131,11 +132,19 @@ class Calibrator:
             them on every call; False = plain autocast.
         numpy_blas_threads: threads of numpy's OpenBLAS, set process-wide when the calibrator
             is made (see :func:`set_numpy_blas_threads`); None leaves them alone.
+        fast_paths: "measure" (default): each alternative kernel path is timed on and off on
+            this model and precision and kept only where it measured faster
+            (:func:`~projfusion_core.models.fast_paths.choose_fast_paths`, a few hundred ms at
+            most, once per configuration × precision in a process); "default": the fixed
+            choices, nothing timed; or a mapping path/kind → bool forcing them. The
+            environment variable ``PROJFUSION_FAST_PATHS`` overrides either. The report
+            ``{name: {"on_ms", "off_ms", "used"}}`` is in ``fast_paths``.
     """
 
     def __init__(self, model: ProjFusion, device: str = "cpu", precision: str = "fp32",
                  metadata: dict | None = None, seed: int = 0, cast_weights: bool = True,
-                 numpy_blas_threads: int | None = 1) -> None:
+                 numpy_blas_threads: int | None = 1,
+                 fast_paths: str | Mapping[str, bool] = "measure") -> None:
         if precision != "auto" and precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {sorted(PRECISIONS)} or 'auto', got "
                              f"{precision!r}")
@@ -152,6 +161,12 @@ class Calibrator:
         self.metadata = metadata or {}
         self.seed = seed
         self.config = model.config
+        if fast_paths not in ("measure", "default") and not isinstance(fast_paths, Mapping):
+            raise ValueError(f"fast_paths must be 'measure', 'default' or a mapping of path "
+                             f"names to bools, got {fast_paths!r}")
+        self.fast_paths = choose_fast_paths(
+            model, self.precision_context,
+            None if fast_paths == "measure" else fast_paths) if self.device.type == "cpu" else {}
 
     @classmethod
     def from_checkpoint(cls, path: str | Path | None = None, device: str = "cpu",

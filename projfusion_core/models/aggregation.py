@@ -36,8 +36,9 @@ class InferenceBasicBlock(BasicBlock):
 
     In eval mode without autograd (``fast.active``): the BatchNorms folded into the
     convolutions (:meth:`folded`; weights cached until a parameter or statistic changes, which
-    removes three normalisation passes), oneDNN pre-packed bf16 weights, Winograd for wide
-    float32 3×3 ones, the SiLU fused. Otherwise :class:`BasicBlock`'s computation.
+    removes three normalisation passes), oneDNN pre-packed bf16 weights (the "onednn_conv"
+    path), Winograd for wide float32 3×3 ones (the "winograd" path), the SiLU fused; each path
+    where ``fast.path_on``. Otherwise :class:`BasicBlock`'s computation.
     """
 
     def _pairs(self):
@@ -72,6 +73,10 @@ class InferenceBasicBlock(BasicBlock):
         if not fast.active(self):
             return super().forward(x)
         (w1, b1, p1, u1), (w2, b2, p2, u2), (ws, bs, ps, _) = self.folded(x)
+        if not fast.path_on(self, "winograd"):
+            u1 = u2 = None
+        if not fast.path_on(self, "onednn_conv"):
+            p1 = p2 = ps = None
         y = fast.conv2d(x, w1, p1, b1, 1, silu=True, winograd=u1)
         y = fast.conv2d(y, w2, p2, b2, 1, winograd=u2)
         return F.silu(y + fast.conv2d(x, ws, ps, bs, 0))

@@ -11,7 +11,12 @@ MLPs the exact GELU) fused into the matrix product — ``torch.ops.mkldnn._linea
 the kernels that ``torch.compile`` emits for CPU. Where that operator is missing or refuses the
 arguments, the same arithmetic runs through ``F.linear`` / ``F.gelu``. Set ``ENABLED = False``
 (or the environment variable ``PROJFUSION_FAST=0``) to run the plain module code everywhere;
-``PROJFUSION_WINOGRAD_MAX_TILES=0`` turns off only the Winograd convolutions (for A/B timing).
+``PROJFUSION_WINOGRAD_MAX_TILES=0`` turns off only the Winograd convolutions.
+
+Each alternative kernel path (:data:`PATH_KINDS`) is a choice per module (:func:`path_on`,
+:func:`set_path`): ``fast_paths.choose_fast_paths`` times each with and without it on the
+configuration in use and keeps it only where it measured faster (``Calibrator`` does so at
+start); a module nobody chose for takes :func:`default_on`, the choice before measurement.
 """
 from __future__ import annotations
 
@@ -26,6 +31,41 @@ import torch.nn.functional as F
 ENABLED = os.environ.get("PROJFUSION_FAST", "1") != "0"
 _MKLDNN: dict = {}
 _CACHES: "weakref.WeakKeyDictionary[nn.Module, dict]" = weakref.WeakKeyDictionary()
+
+
+#: the alternative kernel paths an inference module may take (on) or leave (off: the plain
+#: computation of its base class, or for one convolution ``F.conv2d``):
+#: "fused_blocks" the transformer blocks' products through :func:`linear` (bias and GELU fused,
+#: LayerScale folded); "folded_pointnet" the mini-PointNet with its BatchNorms folded;
+#: "winograd" float32 wide 3×3 convolutions by Winograd F(2×2, 3×3); "onednn_conv" oneDNN's
+#: pre-packed bf16 convolutions with the SiLU fused.
+PATH_KINDS = ("fused_blocks", "folded_pointnet", "winograd", "onednn_conv")
+
+
+def default_on(kind: str, reduced: bool) -> bool:
+    """Return the choice of ``kind`` before any measurement (the fixed rule of earlier versions).
+
+    ``reduced``: the module's weights are stored in a reduced precision. Only the fused blocks
+    depend on it (they were used with bf16 weights only).
+    """
+    if kind not in PATH_KINDS:
+        raise ValueError(f"unknown fast path {kind!r}; expected one of {PATH_KINDS}")
+    return reduced if kind == "fused_blocks" else True
+
+
+def path_on(module: nn.Module, kind: str, reduced: bool = False) -> bool:
+    """Tell whether ``module`` takes the fast path ``kind`` (chosen, else :func:`default_on`)."""
+    choice = module.__dict__.get("_fast_paths")
+    if choice is not None and kind in choice:
+        return choice[kind]
+    return default_on(kind, reduced)
+
+
+def set_path(module: nn.Module, kind: str, on: bool) -> None:
+    """Choose whether ``module`` takes the fast path ``kind`` (kept on the module, not saved)."""
+    if kind not in PATH_KINDS:
+        raise ValueError(f"unknown fast path {kind!r}; expected one of {PATH_KINDS}")
+    module.__dict__.setdefault("_fast_paths", {})[kind] = bool(on)
 
 
 def active(module: nn.Module) -> bool:
@@ -275,7 +315,8 @@ def prepack_linear(weight: torch.Tensor, bias: torch.Tensor | None, rows_hint: i
 def run_linear(x: torch.Tensor, prepacked: tuple, act: str = "none") -> torch.Tensor:
     """Compute ``act(x @ W.T + b)`` with a :func:`prepack_linear` triple.
 
-    act is "none", "relu" or "gelu"; ``x`` is converted to the weight dtype.
+    act is "none", "relu" or "gelu"; ``x`` is converted to the weight dtype and the product runs
+    in it whether autocast is on or not (a float32 weight: a float32 product).
     """
     w, b, packed = prepacked
     x = x.to(w.dtype)
@@ -285,5 +326,6 @@ def run_linear(x: torch.Tensor, prepacked: tuple, act: str = "none") -> torch.Te
                                                       "none" if act == "gelu" else "")
         except Exception:  # noqa: BLE001
             pass
-    y = F.linear(x, w, b)
+    with torch.autocast(device_type=x.device.type, enabled=False):  # in the weight's dtype
+        y = F.linear(x, w, b)
     return {"none": lambda t: t, "relu": F.relu, "gelu": F.gelu}[act](y)

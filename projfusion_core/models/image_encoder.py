@@ -115,13 +115,15 @@ class Block(nn.Module):
 class InferenceBlock(Block):
     """:class:`Block` for inference (``models.inference``), same parameters and state dict.
 
-    With bf16 weights in eval mode without autograd (``fast.active``): the LayerScales folded
-    into attn.proj / mlp.fc2, the bias and the GELU fused into oneDNN's packed products
-    (``fast.linear``). Otherwise, fp32 included (no faster there), :class:`Block`'s computation.
+    In eval mode without autograd (``fast.active``) where the "fused_blocks" path is on
+    (``fast.path_on``; before measurement: with bf16 weights only): the LayerScales folded into
+    attn.proj / mlp.fc2, the bias and the GELU fused into oneDNN's packed products
+    (``fast.linear``). Otherwise :class:`Block`'s computation.
     """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if not (fast.active(self) and self.attn.qkv.weight.dtype == torch.bfloat16):
+        if not (fast.active(self) and fast.path_on(
+                self, "fused_blocks", self.attn.qkv.weight.dtype == torch.bfloat16)):
             return super().forward(x)
         a, m = self.attn, self.mlp
         B, N, C = x.shape

@@ -97,7 +97,8 @@ class MiniPointNet(nn.Module):
 class InferenceMiniPointNet(MiniPointNet):
     """:class:`MiniPointNet` for inference (``models.inference``), same parameters and state dict.
 
-    In eval mode without autograd (``fast.active``): bn1 and bn2 (running statistics) folded
+    In eval mode without autograd (``fast.active``) with the "folded_pointnet" path on
+    (``fast.path_on``): bn1 and bn2 (running statistics) folded
     into conv1 and conv3 (bn2's fold moves the tokens by ~2e-6 and saves a pass over the
     (B·G·k, 512) activations), conv3 as one GEMM on the per-point half plus the per-group global
     half, conv4's bias added after the max (exact: rounding is monotonic); with bf16 weights,
@@ -105,7 +106,7 @@ class InferenceMiniPointNet(MiniPointNet):
     """
 
     def forward(self, neighborhood: torch.Tensor) -> torch.Tensor:
-        if not fast.active(self):
+        if not (fast.active(self) and fast.path_on(self, "folded_pointnet")):
             return super().forward(neighborhood)
         B, G, k, _ = neighborhood.shape
         x = neighborhood.reshape(B * G * k, 3)
@@ -161,7 +162,9 @@ class InferenceMiniPointNet(MiniPointNet):
         def build():
             dt = self.conv2.weight.dtype
             w1, b1, w3f, w3g, b3 = self._fold_norms()
-            return {"c1": fast.prepack_linear(w1.to(dt), b1, rows),
+            # conv1 reads the coordinates themselves: it stays in its own dtype (float32 where
+            # cast_for_inference kept it so; bf16 rounds a 50 m-scaled offset by ~0.4 %).
+            return {"c1": fast.prepack_linear(w1.to(self.conv1.weight.dtype), b1, rows),
                     "c2": fast.prepack_linear(self.conv2.weight, self.conv2.bias, rows),
                     "c3f": fast.prepack_linear(w3f.to(dt), None, rows),
                     "c3g": fast.prepack_linear(w3g.to(dt), b3, B * G),
@@ -199,12 +202,14 @@ class GPTBlock(nn.Module):
 class InferenceGPTBlock(GPTBlock):
     """:class:`GPTBlock` for inference (``models.inference``), same parameters and state dict.
 
-    With bf16 weights in eval mode without autograd (``fast.active``): packed products, bias and
+    In eval mode without autograd (``fast.active``) where the "fused_blocks" path is on
+    (``fast.path_on``; before measurement: with bf16 weights only): packed products, bias and
     GELU fused. Otherwise :class:`GPTBlock`'s computation.
     """
 
     def forward(self, h: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
-        if not (fast.active(self) and self.attn.in_proj_weight.dtype == torch.bfloat16):
+        if not (fast.active(self) and fast.path_on(
+                self, "fused_blocks", self.attn.in_proj_weight.dtype == torch.bfloat16)):
             return super().forward(h, pos)
         x = self.ln_1(h + pos)
         a, fc1, fc2 = self.attn, self.mlp[0], self.mlp[2]

@@ -198,13 +198,17 @@ class ProjFusion(nn.Module):
                 steps: int = 3) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
         """Yield ``(T, ξ)`` after each of ``steps`` updates ``T ← exp(ξ)·T`` (the refinement).
 
-        ``ξ`` (B, 6) is the step's update in T's dtype; ``T`` (B, 4, 4) the extrinsic after it.
+        ``ξ`` (B, 6) is the step's update in T's dtype; ``T`` (B, 4, 4) the extrinsic after it,
+        composed in T's dtype with autocast off.
         The one refinement loop: :meth:`refine`, the calibrator and training validation use it.
         """
         T = T_init
         for _ in range(steps):
             xi = self.step(cache, T, K).to(T.dtype)
-            T = se3_exp(xi) @ T
+            # The update in T's dtype even under reduced-precision autocast: a bfloat16 product
+            # rounds T's translation by ~1 mm and its rotation entries by ~0.2°.
+            with torch.autocast(device_type=T.device.type, enabled=False):
+                T = se3_exp(xi) @ T
             yield T, xi
 
     def refine(self, cache: EncoderCache, T_init: torch.Tensor, K: torch.Tensor,

@@ -235,6 +235,7 @@ def bench_config(name: str, precision: str, batches: list[int], repeats: int,
             "gflop_stages": flops,
             "gflops_achieved": gflop_frame_3 / (frame3 * 1e-3),
             "image_size": list(cfg.image_size), "num_points": pc.num_points,
+            "fast_paths": calibrator.fast_paths,
         })
     return rows
 

@@ -75,6 +75,13 @@ def format_table(result: dict) -> str:
             tag = f"{r['config'][:10]}/{r['precision']}/{r['batch']}"
             lines.append(f"{tag:<23} "
                          + " ".join(f"{_fmt(r['stages_ms'].get(s)):>9}" for s in names))
+    if result.get("fast_paths"):
+        lines.append("")
+        lines.append("fast paths (timed on / off at start, ms per frame; used where faster)")
+        for name, e in result["fast_paths"].items():
+            times = ("forced" if e.get("on_ms") is None
+                     else f"{e['on_ms']:.1f} on / {e['off_ms']:.1f} off")
+            lines.append(f"  {name:<48} {'used' if e['used'] else 'not used':<9} {times}")
     ref = result.get("refinement")
     if ref:
         f32 = mm["fp32"]
