@@ -145,12 +145,24 @@ def _sections(text: str) -> dict[str, str]:
     key = ""
     for line in text.splitlines(keepends=True):
         m = re.match(r"### `([^`]+)`", line)
+        row = re.match(r"\| \[`([^`]+)`\]", line)
         if m:
             key = m.group(1)
         elif line.startswith("## "):
             key = "(page)"
+        if row:   # a row of the summary table: under its parameter's name
+            out["row:" + row.group(1)] = line
+            continue
         out[key] = out.get(key, "") + line
     return out
+
+
+def _label(key: str) -> str:
+    if key in ("", "(page)"):
+        return "the page's header or group text"
+    if key.startswith("row:"):
+        return f"parameter {key[4:]!r} (its row of the summary table)"
+    return f"parameter {key!r}"
 
 
 def differences(current: str, expected: str) -> list[str]:
@@ -159,15 +171,13 @@ def differences(current: str, expected: str) -> list[str]:
         return []
     have, want = _sections(current), _sections(expected)
     out = []
-    for name in want:
-        if name not in have:
-            out.append(f"parameter {name!r}: missing from the page")
-        elif have[name] != want[name]:
-            label = "the page's header or group text" if name in ("", "(page)") else \
-                f"parameter {name!r}"
-            out.append(f"{label}: differs from ros2_projfusion/params.py")
-    out += [f"parameter {name!r}: on the page but not in PARAM_SPECS"
-            for name in have if name not in want]
+    for key in want:
+        if key not in have:
+            out.append(f"{_label(key)}: missing from the page")
+        elif have[key] != want[key]:
+            out.append(f"{_label(key)}: differs from ros2_projfusion/params.py")
+    out += [f"{_label(key)}: on the page but not in PARAM_SPECS"
+            for key in have if key not in want]
     return out or ["the page differs from the generated one (whitespace or order)"]
 
 
