@@ -76,7 +76,10 @@ def test_a_drive_is_refined_and_accepted(drive):
         np.testing.assert_array_equal(pipe.T_estimate, est.T_raw)
     r, t = errors(pipe.T_estimate, d.T_gt)
     assert r < 0.5 and t < 4.0, (r, t)
-    assert errors(pipe.T_accepted, d.T_gt) < errors(T0, d.T_gt)
+    # the gate moved the accepted extrinsic towards the truth in rotation AND in translation
+    # (start 1.7 deg / 9.3 cm RMSE; a tuple comparison would let the rotation alone decide)
+    (r0, t0), (ra, ta) = errors(T0, d.T_gt), errors(pipe.T_accepted, d.T_gt)
+    assert ra < 0.5 * r0 and ta < 0.5 * t0, ((r0, t0), (ra, ta))
 
 
 def test_started_at_the_truth_the_accepted_extrinsic_stays(drive):

@@ -578,6 +578,154 @@ def test_replay_with_the_temporal_fusion_reports_the_accepted_extrinsic(work, ca
     assert "fusion: temporal (window 4)" in report and "within L2 in 8/8 frames" in report
 
 
+def accepted_over_time_expectations(rows, T_gt):
+    """Return what summary.json must say of the accepted extrinsic, recomputed from results.csv.
+
+    From the accepted pose of every row (the extrinsic in effect after the frame) against
+    ``T_gt``, with this file's error formula: the L2 flags, frames until L2 (1 = after the first
+    frame; None: never), the first frame from which it stays within L2 (None: not at the end).
+    """
+    l2 = [expected_errors(row_T(row, "accepted"), T_gt)["L2"] for row in rows]
+    until = next((k + 1 for k, ok in enumerate(l2) if ok), None)
+    stays = None
+    if l2 and l2[-1]:
+        stays = len(l2) - 1
+        while stays > 0 and l2[stays - 1]:
+            stays -= 1
+    return l2, until, stays
+
+
+def test_replay_default_refinement_path_summary(work):
+    """The shipped defaults (windowed refinement, the gate): the summary's figures from the CSV.
+
+    The shipped params file, geometry only (``refine.network: never``: a random tiny network's
+    proposals would make the run depend on the precision ``auto`` picks under load), every
+    estimate let through the confidence gate (``min_confidence`` 0, so that the gate's moves and
+    the false accepts are exercised) and a start of the test's choosing 2.5 deg / 1.4 cm off:
+    ``start_error`` is that start's error; ``false_accepts`` the accepted frames whose estimate
+    is outside L2, and the accepted extrinsic's frames until / stays within L2 and error over
+    time follow the accepted poses of results.csv; the latency figures are those of its latency
+    column.
+    """
+    from ros2_projfusion.params import load_params_file
+
+    n = 8
+    bag = work / "bag_default_path"
+    assert make_bag.main([str(bag), "--synthetic", str(n), "--seed", "5", "--quiet", *SMALL,
+                          *RIG_ARGS]) == 0
+    T0 = rigid((2.0, -1.5, 0.5), (1.0, 1.0, 0.0)) @ RIG_T
+    start = expected_errors(T0, RIG_T)
+    assert not start["L2"]                      # outside L2 (2.55 deg) by construction
+    shipped = load_params_file(REPO / "config" / "calibration_node.yaml")
+    assert shipped.refine_enabled                # the default path
+    params = shipped.replace(min_confidence=0.0, **{"refine.network": "never"},
+                             initial_extrinsic=[*map(float, T0[:3, 3]),
+                                                *map(float, R_quat(T0[:3, :3]))])
+    out = work / "out_default_path"
+    opts = replay.ReplayOptions(bags=[str(bag)], params=params, out_dir=str(out),
+                                overlays=False)
+    summary = replay.Replay(opts).run()
+    assert summary == read_summary(out) and summary["frames"] == n
+    assert summary["fusion"]["kind"] == "refinement"
+    rows = read_rows(out)
+    assert len(rows) == n and all(row["est_x"] != "" for row in rows)
+    ext, acc = summary["accepted_extrinsic"], summary["acceptance"]
+    # the start: the params' initial extrinsic (the first frame starts there)
+    assert_pose(rows[0], "init", T0, atol=1e-9)
+    assert ext["start_error"]["rot_rmse_deg"] == pytest.approx(start["rot_rmse_deg"], abs=1e-9)
+    assert ext["start_error"]["trans_rmse_cm"] == pytest.approx(start["trans_rmse_cm"],
+                                                                abs=1e-8)
+    # acceptance, and the false accepts recounted from the estimates' poses
+    accepted = [row["accepted"] == "1" for row in rows]
+    assert acc["estimates"] == n and acc["accepted"] == sum(accepted)
+    assert acc["changed"] == sum(row["changed"] == "1" for row in rows)
+    est_l2 = [expected_errors(row_T(row, "est"), RIG_T)["L2"] for row in rows]
+    assert acc["false_accepts"] == sum(a and not ok for a, ok in zip(accepted, est_l2))
+    for row, ok in zip(rows, est_l2):
+        assert row["est_L2"] == str(int(ok))
+    # the gate moved it (here from frame 6 on): the over-time figures are not a constant's
+    assert acc["changed"] >= 1, "the gate never moved: the run no longer exercises the figures"
+    # the accepted extrinsic: unmoved until the first accepted frame, then its errors by frame
+    first = accepted.index(True)
+    for row in rows[:first]:
+        assert_pose(row, "accepted", T0, atol=1e-9)
+    over_time = ext["error_over_time"]
+    assert [e["frame"] for e in over_time] == list(range(n))
+    assert [e["accepted"] for e in over_time] == accepted
+    l2, until, stays = accepted_over_time_expectations(rows, RIG_T)
+    for row, e, ok in zip(rows, over_time, l2):
+        want = expected_errors(row_T(row, "accepted"), RIG_T)
+        assert e["rot_rmse_deg"] == pytest.approx(want["rot_rmse_deg"], abs=1e-6)
+        assert e["trans_rmse_cm"] == pytest.approx(want["trans_rmse_cm"], abs=1e-5)
+        assert e["L2"] == ok
+    assert ext["frames_until_L2"] == until
+    assert ext["stays_within_L2_from"] == stays
+    assert ext["frames_within_L2"] == sum(l2)
+    assert ext["final_error"] == over_time[-1]
+    assert ext["max_rot_rmse_deg"] == pytest.approx(
+        max(expected_errors(row_T(row, "accepted"), RIG_T)["rot_rmse_deg"] for row in rows),
+        abs=1e-6)
+    # latency: the statistics of results.csv's latency column (the frames with an estimate)
+    lat = np.array([float(row["latency_ms"]) for row in rows])
+    assert lat.size == n and (lat > 0).all()
+    got = summary["latency_ms"]
+    assert got["median_per_frame"] == pytest.approx(np.median(lat), rel=1e-9)
+    assert got["mean"] == pytest.approx(lat.mean(), rel=1e-9)
+    assert got["p95"] == pytest.approx(np.percentile(lat, 95), rel=1e-9)
+    assert got["max"] == pytest.approx(lat.max(), rel=1e-9)
+
+
+def test_summary_figures_of_a_scripted_frame_sequence():
+    """Frames whose estimates and accepted extrinsics are known offsets of the truth.
+
+    The sequence goes into L2, out, in again, and accepts estimates within and outside L2: the
+    summary's false accepts, frames until / stays within L2, start error and latency follow from
+    the construction alone.
+    """
+    from types import SimpleNamespace
+
+    from ros2_projfusion.replay.metrics import _Stats, add_frame, summarize
+
+    T_gt = RIG_T
+    # per frame: (estimate's offset or None, accepted, accepted extrinsic's offset, latency ms);
+    # offsets as (Euler x-y-z deg, t cm): their errors are the vectors' norms
+    start = ((3.0, 0.0, 0.0), (1.0, 0.0, 0.0))                      # 3 deg: outside L2
+    script = [
+        (((3.0, 0.0, 0.0), (1.0, 0.0, 0.0)), False, start, 5.0),     # acc out
+        (((1.0, 0.0, 0.0), (1.0, 1.0, 0.0)), True, ((1.5, 0.0, 0.0), (1.0, 0.0, 0.0)), 40.0),
+        (((1.0, 0.0, 0.0), (6.0, 0.0, 0.0)), True, ((1.0, 0.0, 0.0), (2.0, 0.0, 0.0)), 10.0),
+        (None, False, ((2.2, 0.0, 0.0), (2.0, 0.0, 0.0)), None),     # no estimate; acc out
+        (((0.5, 0.0, 0.0), (1.0, 0.0, 0.0)), True, ((0.5, 0.0, 0.0), (1.0, 0.0, 0.0)), 20.0),
+        (((4.0, 0.0, 0.0), (0.0, 0.0, 0.0)), True, ((0.6, 0.0, 0.0), (1.0, 0.0, 0.0)), 80.0),
+    ]
+    s = _Stats()
+    T_init = rigid(*start) @ T_gt
+    for k, (est_off, ok, acc_off, latency) in enumerate(script):
+        T_raw = None if est_off is None else rigid(*est_off) @ T_gt
+        est = SimpleNamespace(T_raw=T_raw, T_init=T_init, per_step=[] if T_raw is None
+                              else [T_raw], accepted=ok, changed=ok, confidence=0.9,
+                              fusion_reason="", reason="" if ok else "gated",
+                              stamp_ns=(k + 1) * 100_000_000)
+        T_acc = rigid(*acc_off) @ T_gt
+        add_frame(s, k, est, T_gt, T_acc, "accepted", latency)
+        T_init = T_acc
+    summary = summarize(s, steps=1)
+    acc, ext = summary["acceptance"], summary["accepted_extrinsic"]
+    assert acc["accepted"] == 4 and acc["estimates"] == 5
+    assert acc["false_accepts"] == 2                 # frames 2 (6 cm) and 5 (4 deg)
+    assert ext["start_error"]["rot_rmse_deg"] == pytest.approx(3.0, abs=1e-9)
+    assert ext["start_error"]["trans_rmse_cm"] == pytest.approx(1.0, abs=1e-9)
+    assert [e["L2"] for e in ext["error_over_time"]] == [False, True, True, False, True, True]
+    assert ext["frames_until_L2"] == 2               # after frame 1: two frames processed
+    assert ext["stays_within_L2_from"] == 4          # frame 3 is outside again
+    assert ext["frames_within_L2"] == 4
+    assert ext["final_error"]["rot_rmse_deg"] == pytest.approx(0.6, abs=1e-9)
+    assert ext["max_rot_rmse_deg"] == pytest.approx(3.0, abs=1e-9)
+    lat = summary["latency_ms"]                      # of 5, 10, 20, 40, 80 (no estimate: none)
+    assert lat["median_per_frame"] == 20.0 and lat["max"] == 80.0
+    assert lat["mean"] == pytest.approx(31.0) and lat["p95"] == pytest.approx(72.0)
+
+
 def test_replay_without_ground_truth_gives_null_metrics(work, bags, checkpoint, capsys):
     out = work / "out_nogt"
     params = write_params(work / "params_nogt.yaml", steps=2)

@@ -20,7 +20,8 @@ from projfusion_core.plots import nice_ticks, Panel, render_report, Series
 from ros2_projfusion import make_bag, replay
 from ros2_projfusion.params import load_params_file, PipelineParams
 from ros2_projfusion.sweep import (aggregate, combination_name, expand_grid, parse_sweep, plan_runs,
-                                   rank, RANKING, Run, run_one, write_best_params)
+                                   rank, RANKING, Run, run_one, SWEEP_COLUMNS, write_best_params)
+from test_replay import expected_errors, row_T
 
 SHIPPED = REPO_ROOT / "config" / "calibration_node.yaml"
 
@@ -136,21 +137,53 @@ def sweep_setup(tmp_path_factory):
 
 
 def test_a_sweep_ranks_resumes_and_its_best_file_reproduces_the_row(sweep_setup, capsys):
+    """Two gates: every estimate accepted (min_confidence 0) or almost none (0.9).
+
+    The accepted estimates outside L2 (false accepts) are recounted here from each run's
+    results.csv; the sweep ranks the combination with fewer of them first.
+    """
     work, bags, params = sweep_setup
     out = work / "out"
-    argv = [*bags, "--params-file", str(params), "--sweep", "refine.min_views=1,3",
+    argv = [*bags, "--params-file", str(params), "--sweep", "min_confidence=0.0,0.9",
             "--perturb", "2", "0.1", "--seeds", "1", "--jobs", "1", "--out", str(out),
             "--no-progress"]
     assert replay.main(argv) == 0
     text = capsys.readouterr().out
     assert "4 runs" in text and "ranked by false_accepts" in text
     rows = list(csv.DictReader(open(out / "sweep.csv")))
-    assert [int(r["rank"]) for r in rows] == [1, 2] and {r["refine.min_views"] for r in rows} == {
-        "1", "3"}
-    keyed = sorted(rows, key=lambda r: [float(r[k]) if r[k] else math.inf for k in RANKING])
+    assert [int(r["rank"]) for r in rows] == [1, 2]
+    assert {float(r["min_confidence"]) for r in rows} == {0.0, 0.9}
+    # every ranking figure is there (an empty column would sort anywhere), and the rows are in
+    # the order of the ranking rule
+    assert all(r[k] not in ("", None) for r in rows for k in (*RANKING, *SWEEP_COLUMNS)), rows
+    keyed = sorted(rows, key=lambda r: [float(r[k]) for k in RANKING])
     assert keyed == rows
     summaries = sorted(out.glob("runs/*/*/summary.json"))
     assert len(summaries) == 4
+    # false_accepts: a row's is the sum over its runs of the accepted frames whose estimate is
+    # outside L2, recounted here from each run's results.csv with test_replay's error formula
+    counts = {}
+    for row in rows:
+        runs = sorted((out / "runs" / combination_name(
+            {"min_confidence": float(row["min_confidence"])})).glob("*/results.csv"))
+        assert len(runs) == 2
+        counted = 0
+        for path in runs:
+            with open(path, newline="") as f:
+                frames = list(csv.DictReader(f))
+            assert frames and all(fr["est_x"] != "" for fr in frames)
+            mine = sum(fr["accepted"] == "1"
+                       and not expected_errors(row_T(fr, "est"), row_T(fr, "gt"))["L2"]
+                       for fr in frames)
+            summary = json.loads((path.parent / "summary.json").read_text())
+            assert summary["acceptance"]["false_accepts"] == mine, path
+            counted += mine
+        assert int(row["false_accepts"]) == counted, row
+        counts[float(row["min_confidence"])] = counted
+    # the check has something to count: with every estimate accepted some are outside L2 (a
+    # 2 deg / 10 cm start on 320x96 images), and the stricter gate ranks first
+    assert counts[0.0] > counts[0.9], counts
+    assert float(rows[0]["min_confidence"]) == 0.9
     stamps = [p.stat().st_mtime_ns for p in summaries]
     # resumed: nothing is replayed again
     assert replay.main(argv) == 0
@@ -158,10 +191,10 @@ def test_a_sweep_ranks_resumes_and_its_best_file_reproduces_the_row(sweep_setup,
     assert [p.stat().st_mtime_ns for p in summaries] == stamps
     # best.yaml holds the first row's value and replay with it reproduces the row
     best = load_params_file(out / "best.yaml")
-    assert str(best.refine_min_views) == rows[0]["refine.min_views"]
+    assert best.min_confidence == float(rows[0]["min_confidence"])
     # the row is the mean of its runs, and replay with best.yaml gives a run's figures again
     best_runs = sorted((out / "runs" / combination_name(
-        {"refine.min_views": best.refine_min_views})).glob("*/summary.json"))
+        {"min_confidence": best.min_confidence})).glob("*/summary.json"))
     finals = [json.loads(p.read_text())["accepted_extrinsic"]["final_error"] for p in best_runs]
     assert len(finals) == 2
     assert float(rows[0]["final_rot_deg"]) == pytest.approx(
