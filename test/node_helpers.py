@@ -27,6 +27,30 @@ from ros2_projfusion.messages import camera_info_msg, image_msg, pointcloud_msg 
 from ros2_projfusion.node_process import NodeProcess, pick_domain_id, ros_env  # noqa: E402,F401
 
 
+# ------------------------------------------------------------------------------ imports
+def in_ci() -> bool:
+    """Tell whether the environment variable ``CI`` is ``true`` (a skip is then a failure)."""
+    return os.environ.get("CI", "").strip().lower() == "true"
+
+
+def require_module(name: str, reason: str) -> Any:
+    """Import and return module ``name``; without it skip the caller, or fail under ``CI=true``.
+
+    Like ``pytest.importorskip`` (at module level too), except that CI must have ROS.
+    """
+    import importlib
+
+    import pytest
+
+    try:
+        return importlib.import_module(name)
+    except ImportError as exc:
+        msg = f"{reason}: {name} is not importable ({exc})"
+        if in_ci():
+            pytest.fail(msg + "; CI=true, so a missing module is an error", pytrace=False)
+        pytest.skip(msg, allow_module_level=True)
+
+
 # ------------------------------------------------------------------------------ model
 def tiny_model_config():
     """``small_cpu`` shrunk to a few thousand weights: fast on CPU, random outputs."""

@@ -14,10 +14,10 @@ import pytest
 import yaml
 
 from node_helpers import (camera_info_msg, image_msg, make_tiny_checkpoint, NodeProcess,
-                          pick_domain_id, pointcloud_msg, RosClient, synthetic_frame,
-                          transform_matrix, write_params)
+                          pick_domain_id, pointcloud_msg, require_module, RosClient,
+                          synthetic_frame, transform_matrix, write_params)
 
-pytest.importorskip("rclpy", reason="the node tests need ROS 2 (rclpy)")
+require_module("rclpy", "the node tests need ROS 2 (rclpy)")
 
 TIMEOUT = 30.0  # seconds, per wait; every wait ends as soon as its condition holds
 
@@ -44,12 +44,34 @@ class Harness:
                 return m
         return None
 
-    def diag_at_least(self, minimum: dict[str, int]):
+    def diag_at_least(self, minimum: dict[str, int], since: dict[str, str] | None = None):
+        """Return the latest diagnostics if each counter grew by ``minimum`` since ``since``.
+
+        Without ``since``: if each counter is at least ``minimum``.
+        """
         d = self.client.latest_diagnostics()
         if d is None:
             return None
-        ok = all(int(float(d.get(k, "0") or 0)) >= v for k, v in minimum.items())
+        base = since or {}
+        ok = all(count(d, k) - count(base, k) >= v for k, v in minimum.items())
         return d if ok else None
+
+    def diagnostics_now(self) -> dict[str, str]:
+        """Return the node's diagnostics as they are now (what was sent so far counted).
+
+        The second status received from now on (1 Hz): published after everything handled so
+        far.
+        """
+        n = len(self.client.diagnostics)
+        assert self.wait(lambda: len(self.client.diagnostics) >= n + 2), "no /diagnostics"
+        d = self.client.latest_diagnostics()
+        assert d is not None, "no status of the node in /diagnostics"
+        return d
+
+
+def count(d: dict[str, str], key: str) -> int:
+    """Return the counter ``key`` of a diagnostics dict (0 when absent)."""
+    return int(float(d.get(key, "0") or 0))
 
 
 @pytest.fixture(scope="module")
@@ -158,11 +180,17 @@ def test_publishes_finite_extrinsic_and_confidence(harness):
 
 
 def test_survives_malformed_messages_and_reports_them(harness):
+    """Each malformed message is counted under its reason, and the node calibrates on.
+
+    Independent of the other tests: the counts are the growth over this test, and a valid frame
+    is calibrated first, so that the one 50 s older that follows goes back in time.
+    """
     h = harness
     c = h.client
     image, points, K = synthetic_frame(seed=3)
-    c.publish_camera_info(camera_info_msg(K, 160, 120, h.next_stamp()))
-    assert c.wait_camera_info_received(alive=h.proc.alive)
+    newest = send_synthetic(h, seed=3)      # the newest stamp the pipeline has seen
+    assert h.wait(lambda: h.raw_at(newest)) is not None, h.proc.log()[-4000:]
+    before = h.diagnostics_now()
 
     bad_step = pointcloud_msg(points, h.next_stamp())
     bad_step.point_step = 8  # fields need 16 bytes
@@ -178,18 +206,19 @@ def test_survives_malformed_messages_and_reports_them(harness):
                          (c.image_pub, bad_encoding), (c.info_pub, nan_k), (c.image_pub, small)):
             pub.publish(msg)
             c.info_sent += pub is c.info_pub
-    # a bag loop: a valid frame 50 s in the past
-    old = h.next_stamp() - 50_000_000_000
+    # a bag loop: a valid frame 50 s before the one calibrated above
+    old = newest - 50_000_000_000
     c.send_frame(image, points, K, old, alive=h.proc.alive)
 
-    d = h.wait(lambda: h.diag_at_least({
-        "rejected.PointCloud2.point_step": 2, "rejected.PointCloud2.fields": 2,
-        "rejected.empty_cloud": 2, "rejected.Image.encoding": 2, "rejected.CameraInfo.k": 2,
-        "rejected.image_size_mismatch": 2, "sync.out_of_order": 1,
-        "rejected.out_of_order": 1}))
+    grown = {"rejected.PointCloud2.point_step": 2, "rejected.PointCloud2.fields": 2,
+             "rejected.empty_cloud": 2, "rejected.Image.encoding": 2, "rejected.CameraInfo.k": 2,
+             "rejected.image_size_mismatch": 2, "rejected.out_of_order": 1,
+             "received.points": 7, "received.image": 5, "received.camera_info": 3}
+    d = h.wait(lambda: h.diag_at_least(grown, since=before))
     assert d is not None, f"diagnostics: {c.latest_diagnostics()}\n" + h.proc.log()[-4000:]
-    assert int(d["rejected"]) >= 13
-    assert "received.points" in d and int(d["received.points"]) >= 7
+    # exactly these: 12 malformed messages and the frame out of order, nothing else rejected
+    assert {k: count(d, k) - count(before, k) for k in grown} == grown, (before, d)
+    assert count(d, "rejected") - count(before, "rejected") == 13, (before, d)
     assert d["last_error"]
 
     # still calibrating, with the last good CameraInfo
@@ -229,21 +258,43 @@ def test_services_answer(harness):
 
 
 def test_runtime_parameters(harness):
+    """A runtime change reaches the running node; a start-up or out-of-range one is refused.
+
+    The harness runs at min_confidence 0 (every estimate passes); at 1 the next frame's estimate
+    is refused as low_confidence; period_s 0.25 makes the asked rate 4 Hz. Both are put back.
+    """
     h = harness
-    ok = h.client.set_parameter("min_confidence", 0.25)
-    assert ok is not None and ok.successful
-    refused = h.client.set_parameter("checkpoint", "/elsewhere.pt")   # read_only
-    assert refused is not None and not refused.successful
-    assert "checkpoint" in refused.reason and "read-only" in refused.reason, refused.reason
-    refused = h.client.set_parameter("image_topic", "/other")
-    assert refused is not None and not refused.successful
-    bad = h.client.set_parameter("steps", 0)
-    assert bad is not None and not bad.successful and "steps" in bad.reason
-    assert h.client.set_parameter("period_s", 0.25).successful
-    assert h.client.set_parameter("min_confidence", 0.0).successful
-    d = h.wait(lambda: (lambda v: v if v and v.get("min_confidence") == "0" else None)(
+    before = h.diagnostics_now()
+    assert before["min_confidence"] == "0" and before["rate_hz.asked"] == "5", before
+    try:
+        ok = h.client.set_parameter("min_confidence", 1.0)
+        assert ok is not None and ok.successful
+        refused = h.client.set_parameter("checkpoint", "/elsewhere.pt")   # read_only
+        assert refused is not None and not refused.successful
+        assert "checkpoint" in refused.reason and "read-only" in refused.reason, refused.reason
+        refused = h.client.set_parameter("image_topic", "/other")
+        assert refused is not None and not refused.successful
+        bad = h.client.set_parameter("steps", 0)
+        assert bad is not None and not bad.successful and "steps" in bad.reason
+        assert h.client.set_parameter("period_s", 0.25).successful
+        d = h.wait(lambda: (lambda v: v if v and v.get("min_confidence") == "1"
+                            and v.get("rate_hz.asked") == "4" else None)(
+            h.client.latest_diagnostics()))
+        assert d is not None, h.client.latest_diagnostics()
+        # what the node does with it: the next estimate is not accepted, for low confidence
+        stamp = send_synthetic(h, seed=6)
+        assert h.wait(lambda: h.raw_at(stamp)) is not None, h.proc.log()[-4000:]
+        d = h.wait(lambda: h.diag_at_least({"estimates": 1, "not_accepted.low_confidence": 1},
+                                           since=before))
+        assert d is not None, (before, h.client.latest_diagnostics())
+        assert count(d, "accepted") == count(before, "accepted"), (before, d)
+    finally:
+        assert h.client.set_parameter("min_confidence", 0.0).successful
+        assert h.client.set_parameter("period_s", 0.2).successful
+    d = h.wait(lambda: (lambda v: v if v and v.get("min_confidence") == "0"
+                        and v.get("rate_hz.asked") == "5" else None)(
         h.client.latest_diagnostics()))
-    assert d is not None
+    assert d is not None, h.client.latest_diagnostics()
 
 
 def test_kitti_frame_round_trip(harness):

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 
+from node_helpers import require_module
 import numpy as np
 import pytest
 
@@ -353,8 +354,8 @@ def test_a_running_channel_refuses_what_it_cannot_take():
 
 # ------------------------------------------------------------------------------ messages
 def test_the_rclpy_messages_carry_the_contents():
-    pytest.importorskip("geometry_msgs.msg")
-    pytest.importorskip("diagnostic_msgs.msg")
+    require_module("geometry_msgs.msg", "the message classes come with ROS 2")
+    require_module("diagnostic_msgs.msg", "the message classes come with ROS 2")
     from diagnostic_msgs.msg import DiagnosticStatus
 
     from ros2_projfusion.messages import (diagnostic_status_msg, pose_with_covariance_msg,
@@ -373,3 +374,18 @@ def test_the_rclpy_messages_carry_the_contents():
     assert st.level == DiagnosticStatus.STALE and st.name == "cal: extrinsic calibration"
     pairs = [(kv.key, kv.value) for kv in st.values]
     assert pairs[:2] == [("frames_processed", "5"), ("estimates", "4")]
+
+
+def test_a_missing_module_skips_but_fails_under_ci(monkeypatch):
+    """``require_module``: a module that is there is returned; one that is not skips the test.
+
+    Under ``CI=true`` it fails the test instead, naming the module and the reason.
+    """
+    assert require_module("math", "needed") is math
+    missing = "projfusion_no_such_module"
+    monkeypatch.delenv("CI", raising=False)
+    with pytest.raises(pytest.skip.Exception, match=f"the reason: {missing} is not importable"):
+        require_module(missing, "the reason")
+    monkeypatch.setenv("CI", "true")
+    with pytest.raises(pytest.fail.Exception, match=f"the reason: {missing}.*CI=true"):
+        require_module(missing, "the reason")
