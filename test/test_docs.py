@@ -18,6 +18,7 @@ import importlib.util
 import os
 from pathlib import Path
 import re
+import shlex
 import subprocess
 import sys
 
@@ -177,6 +178,26 @@ def test_readme_commands_exist(check_readme):
     text = README.read_text(encoding="utf-8")
     for script in re.findall(r"\b(scripts/[\w./-]+\.(?:sh|py))\b", text):
         assert (ROOT / script).is_file(), script
+
+
+def test_readme_command_options_parse(check_readme):
+    """Every README command of an entry point with an argparse parser parses (no stale option)."""
+    entry_points = _entry_points()
+    checked = set()
+    for cmd in check_readme.commands(README.read_text(encoding="utf-8")):
+        if cmd.program not in entry_points or cmd.program in NO_HELP:
+            continue
+        module_name = entry_points[cmd.program].split(":")[0]
+        module = importlib.import_module(module_name)
+        build = getattr(module, "build_parser", None)
+        assert build is not None, f"{module_name} has no build_parser to check {cmd.text!r}"
+        argv = shlex.split(cmd.text.rstrip("& "))[1:]
+        try:
+            build().parse_args(argv)
+        except SystemExit as exc:
+            raise AssertionError(f"README command {cmd.text!r} does not parse: exit {exc}")
+        checked.add(cmd.program)
+    assert {"make_bag", "replay", "projfusion-play"} <= checked, checked
 
 
 def test_readme_entry_points_answer_help(check_readme):
