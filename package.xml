@@ -19,6 +19,10 @@
   <exec_depend>python3-opencv</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-torch</exec_depend>
+  <!-- launch/calibration.launch.py -->
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
+  <exec_depend>ament_index_python</exec_depend>
   <!-- optional at run time (publish_tf): the Python tf2_ros module comes from tf2_ros_py -->
   <exec_depend condition="$ROS_VERSION == 2">tf2_ros_py</exec_depend>
 

@@ -10,6 +10,7 @@ Arguments: ``params_file`` (default: the package's ``config/calibration_node.yam
 remappings of the node's input topics (default: the topics of the params file).
 """
 import os
+from typing import Any
 
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
@@ -21,6 +22,8 @@ PACKAGE = "ros2_projfusion"
 #: the node's input topics as the shipped params file names them (remapped by the arguments)
 INPUT_TOPICS = {"image": "/camera/image_raw", "camera_info": "/camera/camera_info",
                 "points": "/lidar/points"}
+#: the launch arguments the node is made from
+ARGUMENTS = ("params_file", "namespace", "node_name", *INPUT_TOPICS)
 
 
 def default_params_file() -> str:
@@ -28,20 +31,25 @@ def default_params_file() -> str:
     return os.path.join(get_package_share_directory(PACKAGE), "config", "calibration_node.yaml")
 
 
-def _node(context, *_, **__):
-    remaps = []
-    for arg, topic in INPUT_TOPICS.items():
-        value = LaunchConfiguration(arg).perform(context)
-        if value:
-            remaps.append((topic, value))
-    return [Node(package=PACKAGE, executable="calibration_node",
-                 name=LaunchConfiguration("node_name").perform(context),
-                 namespace=LaunchConfiguration("namespace").perform(context),
-                 parameters=[LaunchConfiguration("params_file").perform(context)],
-                 remappings=remaps, output="screen", emulate_tty=True)]
+def node_options(values: dict[str, str]) -> dict[str, Any]:
+    """Return the keyword arguments of the node's ``launch_ros.actions.Node``.
+
+    ``values``: the launch arguments (``ARGUMENTS``) as text; an empty topic argument keeps the
+    params file's topic (no remapping).
+    """
+    remaps = [(topic, values[arg]) for arg, topic in INPUT_TOPICS.items() if values.get(arg)]
+    return {"package": PACKAGE, "executable": "calibration_node", "name": values["node_name"],
+            "namespace": values["namespace"], "parameters": [values["params_file"]],
+            "remappings": remaps, "output": "screen", "emulate_tty": True}
+
+
+def _node(context: Any, *_: Any, **__: Any) -> list:
+    values = {arg: LaunchConfiguration(arg).perform(context) for arg in ARGUMENTS}
+    return [Node(**node_options(values))]
 
 
 def generate_launch_description() -> LaunchDescription:
+    """Return the description: the arguments, and the node made from them when launched."""
     return LaunchDescription([
         DeclareLaunchArgument("params_file", default_value=default_params_file(),
                               description="the node's params file"),

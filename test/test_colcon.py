@@ -61,19 +61,23 @@ def test_colcon_build_installs_the_ros_layout(tmp_path):
 
 
 def test_package_xml_declares_every_ros_package_the_shell_imports():
-    """Every ROS package imported by ros2_projfusion is an exec_depend of package.xml.
+    """Every ROS package imported by ros2_projfusion or its launch file is an exec_depend.
 
-    Imported by import statements, at any depth; tf2_ros by its Python package tf2_ros_py; the
-    rosdep key of PyTorch is python3-torch (rosdistro has no python3-pytorch).
+    Of package.xml; imported by import statements, at any depth, in ros2_projfusion/ (every
+    sub-package) and launch/; tf2_ros by its Python package tf2_ros_py; the rosdep key of
+    PyTorch is python3-torch (rosdistro has no python3-pytorch).
     """
     import ast
     import xml.etree.ElementTree as ET
 
     ros_packages = {"rclpy", "sensor_msgs", "geometry_msgs", "std_msgs", "std_srvs",
                     "diagnostic_msgs", "builtin_interfaces", "rcl_interfaces", "tf2_ros",
-                    "tf2_msgs", "lifecycle_msgs", "launch", "launch_ros"}
+                    "tf2_msgs", "lifecycle_msgs", "launch", "launch_ros", "ament_index_python"}
     imported = set()
-    for path in (REPO_ROOT / "ros2_projfusion").glob("*.py"):
+    sources = [*(REPO_ROOT / "ros2_projfusion").rglob("*.py"),
+               *(REPO_ROOT / "launch").glob("*.py")]
+    assert REPO_ROOT / "launch" / "calibration.launch.py" in sources
+    for path in sources:
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.Import):
                 imported |= {a.name.split(".")[0] for a in node.names}
@@ -82,6 +86,7 @@ def test_package_xml_declares_every_ros_package_the_shell_imports():
     declared = {e.text for e in ET.parse(REPO_ROOT / "package.xml").getroot()
                 if e.tag.endswith("depend")}
     python_package = {"tf2_ros": "tf2_ros_py"}
+    assert {"rclpy", "launch", "launch_ros", "ament_index_python"} <= imported, imported
     missing = {python_package.get(p, p) for p in imported & ros_packages} - declared
     assert not missing, f"package.xml lacks {sorted(missing)}"
     assert "python3-torch" in declared and "python3-pytorch" not in declared
