@@ -5,6 +5,7 @@ reports are the pipeline's own and add up to the frame's time.
 """
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 
@@ -31,8 +32,14 @@ def test_every_frame_goes_through_conversion_sync_and_the_pipeline(result):
     assert max(st["lidar_edges_ms"], st["edge_maps_ms"]) <= st["evidence_ms"] * 1.05
     assert st["refine_ms"] <= st["window_update_ms"]
     assert st["pipeline_ms"] <= st["frame_ms"]
-    assert result["median_ms"] <= max(result["per_frame_ms"])
-    assert result["p95_ms"] >= result["median_ms"]
+    # the frame figures are the statistics of the per-frame times, and the stage table's frame
+    # time is their median too
+    per_frame = np.array(result["per_frame_ms"])
+    assert (per_frame > 0).all()
+    assert result["median_ms"] == pytest.approx(np.median(per_frame), rel=1e-12)
+    assert result["p95_ms"] == pytest.approx(np.percentile(per_frame, 95), rel=1e-12)
+    assert result["mean_ms"] == pytest.approx(per_frame.mean(), rel=1e-12)
+    assert st["frame_ms"] == pytest.approx(result["median_ms"], rel=1e-12)
 
 
 def test_the_format_names_the_figures(result):

@@ -574,10 +574,17 @@ def test_pointcloud_nan_inf_dropped(mk):
 def test_pointcloud_f64_overflow_dropped(mk):
     fields = [("x", 0, 8, 1), ("y", 8, 8, 1), ("z", 16, 8, 1)]
     values = _xyz(1, 4, np.float64)
-    values["x"][0, 2] = 1e300  # finite in float64, inf in float32
+    values["x"][0, 2] = 1e300   # finite in float64, inf in float32
+    values["z"][0, 0] = -1e300  # -inf in float32
     data, row_step = _encode_cloud(values, fields, 24, 1, 4)
     msg = mk.cloud(height=1, width=4, fields=fields, point_step=24, row_step=row_step, data=data)
-    assert C.pointcloud2_to_xyzi(msg).shape == (3, 4)
+    out = C.pointcloud2_to_xyzi(msg)
+    # the two overflowing points are dropped, the others kept in order as float32, intensity 0
+    kept = [1, 3]
+    want = np.stack([values[n][0, kept].astype(np.float32) for n in "xyz"]
+                    + [np.zeros(len(kept), np.float32)], axis=1)
+    assert out.dtype == np.float32
+    np.testing.assert_array_equal(out, want)
 
 
 def test_pointcloud_empty(mk):

@@ -174,7 +174,13 @@ def test_vit_small_official_keys_strict():
     g = torch.Generator().manual_seed(0)
     official = {k: torch.randn(shape, generator=g) for k, shape in rows}
     sd = convert_reference_image_encoder_state_dict(official, model=m)
-    assert m.load_state_dict(sd, strict=True) is not None
+    loaded = m.load_state_dict(sd, strict=True)
+    assert (loaded.missing_keys, loaded.unexpected_keys) == ([], [])
+    # every tensor arrived as it was (the names are DINOv2's: nothing renamed or reshaped)
+    got = m.state_dict()
+    assert set(got) == set(official)
+    changed = [k for k in official if not torch.equal(got[k], official[k])]
+    assert not changed, changed[:5]
     assert torch.equal(m.pos_embed, official["pos_embed"])
     missing = dict(official)
     del missing["blocks.11.ls2.gamma"]

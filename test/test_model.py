@@ -168,8 +168,11 @@ def test_checkpoint_round_trip_and_strict_errors(tmp_path):
     path = save_checkpoint(tmp_path / "m.pt", model, {"note": "unit test"})
     loaded, meta = load_checkpoint(path)
     assert meta["note"] == "unit test" and "git_commit" in meta
-    for (k, a), (k2, b) in zip(model.state_dict().items(), loaded.state_dict().items()):
-        assert k == k2 and torch.equal(a, b)
+    # the same names in the same order (zip alone would stop at the shorter one), then values
+    assert list(loaded.state_dict()) == list(model.state_dict())
+    for (k, a), (k2, b) in zip(model.state_dict().items(), loaded.state_dict().items(),
+                               strict=True):
+        assert k == k2 and torch.equal(a, b), k
     state = dict(model.state_dict())
     state.pop("rot_head.out.weight")
     state["bogus.key"] = torch.zeros(1)

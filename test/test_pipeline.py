@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import textwrap
 
 from conftest import REPO_ROOT
@@ -388,6 +389,57 @@ def test_from_params_defaults_fitted_confidence_and_temporal_fusion(tmp_path):
 
 
 # ------------------------------------------------------------------------------ params
+def yaml_documented_keys(text: str) -> dict[str, bool]:
+    """Map every key of a YAML text (dotted by its nesting) to whether a comment documents it.
+
+    Documented: the line before the key is a comment, or is a documented sibling's (keys
+    grouped under one comment). Nesting by indentation, as the shipped file is written.
+    """
+    out: dict[str, bool] = {}
+    stack: list[tuple[int, str]] = []       # (indent, name) of the enclosing keys
+    prev: str | None = None                 # "#" (a comment), the previous key, or None
+    for line in text.splitlines():
+        if not line.strip():
+            continue
+        if line.lstrip().startswith("#"):
+            prev = "#"
+            continue
+        m = re.match(r"(\s*)([^\s#:][^:]*):(\s.*)?$", line)
+        if not m:
+            prev = None
+            continue
+        while stack and stack[-1][0] >= len(m[1]):
+            stack.pop()
+        path = ".".join([n for _, n in stack] + [m[2]])
+        stack.append((len(m[1]), m[2]))
+        sibling = (prev is not None and out.get(prev, False)
+                   and prev.rpartition(".")[0] == path.rpartition(".")[0])
+        out[path] = prev == "#" or sibling
+        prev = path
+    return out
+
+
+def test_the_yaml_key_check_reads_sections():
+    """``refine.window_size`` and ``fusion.window_size`` are two keys; a bare one is not."""
+    keys = yaml_documented_keys(textwrap.dedent("""\
+        /**:
+          ros__parameters:
+            # the period
+            period_s: 1.0
+            other: 2
+            refine:
+              # views kept
+              window_size: 20
+              enabled: true
+            fusion:
+              max_age_s: 2.0
+        """))
+    p = "/**.ros__parameters."
+    assert keys[p + "period_s"] and keys[p + "other"]           # grouped under one comment
+    assert keys[p + "refine.window_size"] and keys[p + "refine.enabled"]
+    assert p + "fusion.window_size" not in keys and not keys[p + "fusion.max_age_s"]
+
+
 def test_params_defaults_match_the_shipped_yaml():
     shipped = load_params_file(REPO_ROOT / "config" / "calibration_node.yaml")
     assert shipped == PipelineParams()
@@ -397,8 +449,11 @@ def test_params_defaults_match_the_shipped_yaml():
         assert getattr(PipelineParams(), s.attr) == s.default, s.name
         assert s.description
     text = (REPO_ROOT / "config" / "calibration_node.yaml").read_text()
-    for s in PARAM_SPECS:  # every parameter is documented in the yaml
-        assert f"{s.name.split('.')[-1]}:" in text, s.name
+    keys = yaml_documented_keys(text)
+    for s in PARAM_SPECS:  # every parameter is in the yaml, in its section, under a comment
+        key = f"/**.ros__parameters.{s.name}"
+        assert key in keys, f"{s.name}: not in the shipped yaml (in its section)"
+        assert keys[key], f"{s.name}: no comment documents it in the shipped yaml"
     assert RUNTIME_PARAMS == {"min_confidence", "period_s", "stale_after_s", "steps",
                               "log_every_n_estimates",
                               "publish_overlay"} | {
