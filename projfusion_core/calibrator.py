@@ -21,10 +21,47 @@ from .models.projfusion import EncoderCache, ProjFusion
 #: "bf16" reduces only the image encoder: with the shipped model, the point encoder and the
 #: refinement step in bf16 moved results by ~0.4 cm each (point tokens and the aggregation's
 #: first block carry the translation in small differences), the image encoder by ~0.001 cm.
-#: "bf16-all" is the fastest mode and does not keep that agreement.
+#: "bf16-all" is the fastest mode and does not keep that agreement. "bf16-mixed": every part in
+#: bf16 but float32 where accuracy needs it — the mini-PointNet's first layer (it reads the
+#: coordinates: :data:`FP32_KEPT`), and as in every reduced mode the norms, the heads, the
+#: projection and harmonic embeddings, the attention logits and the extrinsic update (exp map);
+#: ``auto`` takes it only for a model whose metadata records its agreement with fp32
+#: (:func:`mixed_agreement`).
 PRECISIONS = {"fp32": (None, ()), "bf16": (torch.bfloat16, ("image_encoder",)),
-              "bf16-all": (torch.bfloat16, PARTS), "fp16": (torch.float16, PARTS)}
+              "bf16-all": (torch.bfloat16, PARTS), "fp16": (torch.float16, PARTS),
+              "bf16-mixed": (torch.bfloat16, PARTS)}
 assert tuple(PRECISIONS) == PRECISION_NAMES
+#: precision → modules whose weights stay float32 inside its reduced parts (cast_for_inference)
+FP32_KEPT = {"bf16-mixed": ("point_encoder.mini_pointnet.conv1",)}
+#: ``auto`` takes "bf16-mixed" instead of "bf16" only for a model whose metadata
+#: ``bf16_agreement["bf16-mixed"]`` (the record ``scripts/bf16_agreement.py`` prints) measured
+#: at least this many frames and a maximum deviation from fp32 within these bounds.
+MIXED_MIN_FRAMES = 100
+MIXED_MAX_ROT_DEG = 0.02
+MIXED_MAX_TRANS_CM = 0.1
+
+
+def mixed_agreement(metadata: Mapping | None) -> tuple[bool, str]:
+    """Tell whether a model's recorded bf16-mixed agreement lets ``auto`` take it, and why.
+
+    ``metadata["bf16_agreement"]["bf16-mixed"]`` = {"frames", "max_rot_deg", "max_trans_cm"}:
+    the maximum deviation of the 3-step result from fp32's over that many frames.
+    """
+    record = ((metadata or {}).get("bf16_agreement") or {}).get("bf16-mixed")
+    if not isinstance(record, Mapping):
+        return False, "no bf16-mixed agreement recorded for this model"
+    try:
+        frames = int(record["frames"])
+        rot, trans = float(record["max_rot_deg"]), float(record["max_trans_cm"])
+    except (KeyError, TypeError, ValueError):
+        return False, f"malformed bf16-mixed agreement record {dict(record)!r}"
+    what = f"bf16-mixed measured {rot:.3f} deg / {trans:.3f} cm off fp32 on {frames} frames"
+    if frames >= MIXED_MIN_FRAMES and rot <= MIXED_MAX_ROT_DEG and trans <= MIXED_MAX_TRANS_CM:
+        return True, what
+    return False, (f"{what} (needs >= {MIXED_MIN_FRAMES} frames within {MIXED_MAX_ROT_DEG} deg / "
+                   f"{MIXED_MAX_TRANS_CM} cm)")
+
+
 # Calibrator.encode runs both encoders inside the image encoder's context and can only switch
 # autocast off for the point encoder: a policy may not reduce the point encoder alone.
 assert all("image_encoder" in parts for _, parts in PRECISIONS.values()
@@ -120,10 +157,13 @@ class Calibrator:
             training ones in training mode).
         device: "cpu", "cuda", "cuda:1", ….
         precision: a key of :data:`PRECISIONS`: "fp32"; "bf16" (autocast on the image encoder
-            only, results as fp32's); "bf16-all" or "fp16" (autocast on all parts); or "auto":
-            bf16 where it is native and measured faster on ``device``, else fp32
-            (:func:`~projfusion_core.hardware.resolve_precision`; the choice is in
-            ``precision`` and why in ``precision_reason``).
+            only, results as fp32's); "bf16-all" or "fp16" (autocast on all parts);
+            "bf16-mixed" (all parts, float32 where accuracy needs it); or "auto": bf16 where it
+            is native and measured faster on ``device``, else fp32
+            (:func:`~projfusion_core.hardware.resolve_precision`), and there "bf16-mixed"
+            instead of "bf16" for a model whose metadata records that it agrees with fp32
+            (:func:`mixed_agreement`); the choice is in ``precision`` and why in
+            ``precision_reason``.
         metadata: what the checkpoint says about the model (training data, metrics, …).
         seed: seed of the point sub-sampling, so that a frame always gives the same result.
         cast_weights: for a reduced precision, run a copy of the model whose matrix-product
@@ -148,14 +188,23 @@ class Calibrator:
         if precision != "auto" and precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {sorted(PRECISIONS)} or 'auto', got "
                              f"{precision!r}")
+        if precision in FP32_KEPT and not cast_weights:
+            raise ValueError(f"precision {precision!r} keeps some weights float32 inside its "
+                             "reduced parts: it needs cast_weights=True")
+        auto = precision == "auto"
         precision, self.precision_reason = resolve_precision(precision, device)
+        if auto and precision == "bf16":
+            ok, why = mixed_agreement(metadata)
+            if ok:
+                precision = "bf16-mixed"
+            self.precision_reason += f"; {why}" + ("" if ok else ": the image encoder only")
         if numpy_blas_threads is not None:
             set_numpy_blas_threads(numpy_blas_threads)
         self.device = torch.device(device)
         model = inference_modules(model.to(self.device).eval())
         dtype, parts = PRECISIONS[precision]
         if dtype is not None and cast_weights:
-            model = cast_for_inference(model, dtype, parts).eval()
+            model = cast_for_inference(model, dtype, parts, FP32_KEPT.get(precision, ())).eval()
         self.model = model
         self.precision = precision
         self.metadata = metadata or {}

@@ -14,7 +14,7 @@ __all__ = ["cpu_flags", "has_amx", "has_avx512_bf16", "bf16_is_fast", "bf16_matm
 
 #: The inference precisions (``Calibrator``'s ``PRECISIONS`` says what each reduces); ``auto``
 #: resolves to one of them (:func:`resolve_precision`).
-PRECISION_NAMES = ("fp32", "bf16", "bf16-all", "fp16")
+PRECISION_NAMES = ("fp32", "bf16", "bf16-all", "fp16", "bf16-mixed")
 
 #: ``auto`` takes bf16 on a CPU only when bfloat16 matmuls measure at least this much faster
 #: than float32 (the image encoder's casts cost some of the gain)

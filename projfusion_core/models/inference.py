@@ -49,7 +49,8 @@ def inference_modules(model: nn.Module) -> nn.Module:
 
 
 def cast_for_inference(model: nn.Module, dtype: torch.dtype,
-                       parts: Sequence[str] = PARTS) -> nn.Module:
+                       parts: Sequence[str] = PARTS,
+                       fp32_modules: Sequence[str] = ()) -> nn.Module:
     """Return a copy of ``model`` for reduced-precision inference (inference modules swapped in).
 
     Its matrix-product weights (``nn.Linear``/``nn.Conv*`` weights and biases, attention
@@ -62,6 +63,9 @@ def cast_for_inference(model: nn.Module, dtype: torch.dtype,
     the geometry (projection, harmonic embedding, the embedding part of the key projection and
     the attention itself) runs in float32 regardless (see the model modules). State-dict key
     names are unchanged; only the dtypes of those tensors differ. ``model`` is not modified.
+    ``fp32_modules``: names of modules (``model.get_submodule`` paths) whose weights stay float32
+    inside the reduced parts — only where their inference code then computes in float32 (the
+    mini-PointNet's ``point_encoder.mini_pointnet.conv1``, which reads the coordinates).
     """
     unknown = set(parts) - set(PARTS)
     if unknown:
@@ -73,6 +77,8 @@ def cast_for_inference(model: nn.Module, dtype: torch.dtype,
     for name, module in encoders.items():
         if name not in parts:
             keep |= {id(p) for p in module.parameters()}
+    for name in fp32_modules:
+        keep |= {id(p) for p in out.get_submodule(name).parameters()}
     if "step" not in parts:
         inside = {id(p) for module in encoders.values() for p in module.parameters()}
         keep |= {id(p) for p in out.parameters() if id(p) not in inside}

@@ -29,7 +29,7 @@ if TYPE_CHECKING:
     from projfusion_core.models.projfusion import ProjFusion
 
 CONFIGS = ("paper_kitti", "small_cpu")
-PRECISIONS = ("fp32", "bf16", "bf16-all")
+PRECISIONS = ("fp32", "bf16", "bf16-all", "bf16-mixed")
 
 
 def bench_grouping(num_points: int, num_groups: int, group_size: int, batch: int,
