@@ -40,6 +40,10 @@ def _model(seed: int = 1) -> ProjFusion:
         if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
             m.running_mean.uniform_(-0.2, 0.2)
             m.running_var.uniform_(0.5, 2.0)
+    with torch.no_grad():  # LayerScales other than 1, so that folding them matters
+        for block in model.image_encoder.blocks:
+            block.ls1.gamma.uniform_(0.5, 1.5)
+            block.ls2.gamma.uniform_(0.5, 1.5)
     return model
 
 
@@ -97,7 +101,7 @@ def test_forced_paths_are_not_timed_and_the_environment_overrides(monkeypatch):
     assert report["step.winograd"] == {"on_ms": None, "off_ms": None, "used": False,
                                        "forced": True}
     assert not fast.path_on(cal.model.rot_aggregation.blocks[0], "winograd")
-    monkeypatch.setenv(fast_paths.ENV, "step.winograd=on, fused_blocks=off")
+    monkeypatch.setenv(fast_paths.ENV, "winograd=on, fused_blocks=off")  # over the argument
     seen.clear()
     report = fast_paths.choose_fast_paths(cal.model, cal.precision_context, {"winograd": False},
                                           timer=_fake_timer(times, seen))
