@@ -2,7 +2,9 @@
 
 :func:`resolve_precision` turns ``precision: auto`` into the precision this machine runs
 fastest without changing results: ``bf16`` (the image encoder in bfloat16, results as fp32's)
-where bfloat16 matmuls are native and measured faster, else ``fp32``.
+where bfloat16 matmuls are native and measured faster, else ``fp32``. Where it gives ``bf16``,
+``Calibrator`` takes ``bf16-mixed`` instead for a model whose metadata records that it agrees
+with fp32 (``calibrator.mixed_agreement``).
 """
 from __future__ import annotations
 

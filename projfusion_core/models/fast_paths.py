@@ -10,18 +10,20 @@ keeps it only where it measured faster. A path is named ``<part>.<kind>``:
   the number of blocks;
 * ``point_encoder.folded_pointnet``: the mini-PointNet of one frame (float32 weights);
 * ``step.winograd``, ``step.onednn_conv``: the aggregation blocks of one branch, times the
-  branches (Winograd where the step runs float32 with ≥ 256 channels, oneDNN's packed
-  convolutions where it runs bf16).
+  branches, i.e. per refinement step (Winograd where the step runs float32 with ≥ 256
+  channels, oneDNN's packed convolutions where it runs bf16).
 
 Only paths that change something on the model as it runs are timed (e.g. no Winograd where the
 step runs bf16 or the convolutions are narrow). Every choice gives the same results to float32
 rounding (``test/test_fast_paths.py``). Measured at batch 1 (one frame, the node's case); the
 Winograd path keeps its tile limit ``fast.WINOGRAD_MAX_TILES`` for larger batches.
 
-Cost: about 4 + 4 calls of each unit — on the small config ~30–60 ms, on ``paper_kitti`` in
-float32 ~0.4–0.6 s (2 cores; one ViT block ~12 ms, the mini-PointNet ~35 ms, the aggregation
-~12 ms). A process measures a configuration × precision once (:data:`_MEMO`, keyed by CPU, torch
-version, threads, configuration and weight dtypes); later calibrators of the same kind reuse it.
+Cost: 4 + 4 calls of each unit (one warm-up and 3 timed each way) — measured on a 2-core
+AVX512-BF16 host under load: small config ~0.1 s (the first calibrator of a process up to ~0.9 s:
+torch's own first-call set-up), ``paper_kitti`` ~0.5 s in fp32 and in bf16 (one ViT block
+~10 ms, the mini-PointNet ~30 ms, one branch's aggregation ~8 ms a call). A process measures
+a configuration × precision once (:data:`_MEMO`, keyed by CPU, torch version, threads,
+configuration and weight dtypes); later calibrators of the same kind reuse it.
 
 ``PROJFUSION_FAST_PATHS`` overrides: ``default`` (no measurement, the choices before it), or a
 comma-separated list of ``NAME=on|off`` with NAME a path (``step.winograd``) or a kind
@@ -218,8 +220,9 @@ def choose_fast_paths(model: nn.Module, context: Callable[[str], AbstractContext
     ``forced``: path or kind → on/off (not timed), or "default" (nothing timed: the choices
     before measurement, :func:`fast.default_on`); None reads ``PROJFUSION_FAST_PATHS``, whose
     entries also apply over a given mapping. ``timer``: (on_ms, off_ms) of a candidate
-    (default :func:`time_pair`). Returns ``{name: {"on_ms", "off_ms", "used"}}`` (ms per frame;
-    ``used`` == on_ms < off_ms; a forced path has null times and ``"forced": true``).
+    (default :func:`time_pair`). Returns ``{name: {"on_ms", "off_ms", "used"}}`` (ms per frame
+    for the encoders' paths, per refinement step for ``step.*``; ``used`` == on_ms < off_ms; a
+    forced path has null times and ``"forced": true``).
     """
     env = parse_overrides(os.environ.get(ENV))
     if forced is None or env == "default":

@@ -20,6 +20,11 @@ One run measures
   part runs in (``floor_ms_3step``) / the measured 3-step frame. FLOPs are those of the plain
   modules (direct convolutions): the fp32 Winograd path of the wide 3×3 convolutions does 2.25×
   fewer multiplications there, so it can beat that "floor";
+* the fast paths each configuration × precision's calibrator chose at start
+  (``projfusion_core.models.fast_paths``): ``"fast_paths"`` in each run and, for all runs, at the
+  top level as ``{"config/precision/path": {"on_ms", "off_ms", "used"}}`` (ms per frame, per
+  refinement step for ``step.*``; ``used`` == on_ms < off_ms, unless forced by
+  ``PROJFUSION_FAST_PATHS``);
 * the peak RSS of each configuration × precision, each measured in its own subprocess so that
   configurations do not inflate each other's figure.
 
