@@ -5,5 +5,6 @@ cd "$(dirname "$0")/.."
 bash scripts/setup_env.sh
 . "${PROJFUSION_VENV:-.venv}/bin/activate"
 # two workers (pytest-xdist, from the test extras): most tests use one core; each worker gets
-# its own ROS domain ids (test/conftest.py)
-python -m pytest -q -n 2 test "$@"
+# its own ROS domain ids (test/conftest.py); -rs lists every skip with its reason (under CI=true
+# a skip whose reason test/conftest.py does not allow fails instead)
+python -m pytest -q -n 2 -rs test "$@"

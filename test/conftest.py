@@ -1,12 +1,23 @@
-"""Shared test helpers: where the reference data lives (``../shared`` beside the repository).
+"""Shared test helpers and the suite's rules.
 
-Use the fixture ``shared_dir`` or, in any test module, ``from conftest import require_shared``.
-When the data is missing, tests skip with a reason — except under ``CI=true``, where they fail.
+Where the reference data lives (``../shared`` beside the repository): use the fixture
+``shared_dir`` or, in any test module, ``from conftest import require_shared``. When the data is
+missing, tests skip with a reason — except under ``CI=true``, where they fail.
+
+Skips under ``CI=true``: a skip whose reason does not match an entry of
+:data:`CI_ALLOWED_SKIPS` is turned into a failure (a test, a fixture, a ``skip`` mark, a
+module-level ``importorskip``), so that CI cannot pass by not running a test. Locally skips stay
+skips; ``scripts/test.sh`` lists their reasons (``-rs``).
+
+Seeds: every test starts with torch's, numpy's global and ``random``'s generators seeded, so a
+random model or input does not depend on the tests that ran before it in the same process.
 """
 from __future__ import annotations
 
 import os
 from pathlib import Path
+import random
+import re
 import sys
 
 import pytest
@@ -47,6 +58,98 @@ def shared_path() -> Path:
 
 def _in_ci() -> bool:
     return os.environ.get("CI", "").strip().lower() == "true"
+
+
+#: The skips CI allows, by name: the pattern a skip's reason must match. Each is a test whose
+#: premise cannot hold on CI's machine, not a test CI failed to set up.
+CI_ALLOWED_SKIPS: dict[str, re.Pattern] = {
+    # no wheels of ROS 2's launch / launch_ros: the launch file's paths are checked without them
+    "ROS launch not installed": re.compile(
+        r"\bROS( 2)? launch\b.*\bnot installed|could not import 'launch(_ros)?'"),
+    # the test is of the refusal on a machine without CUDA
+    "CUDA present": re.compile(r"^this machine has CUDA\b"),
+    # the test is of the message when the nuScenes devkit is missing
+    "nuScenes devkit present": re.compile(r"^the nuScenes devkit is installed\b"),
+}
+
+
+def allowed_skip(reason: str) -> str | None:
+    """Return the name of the :data:`CI_ALLOWED_SKIPS` entry ``reason`` matches, else None."""
+    for name, pattern in CI_ALLOWED_SKIPS.items():
+        if pattern.search(reason):
+            return name
+    return None
+
+
+def _skip_reason(report) -> str:
+    """Return the reason of a skipped test or collection report (without "Skipped: ")."""
+    longrepr = report.longrepr
+    text = str(longrepr[2]) if isinstance(longrepr, tuple) and len(longrepr) == 3 \
+        else str(longrepr)
+    return text[len("Skipped: "):] if text.startswith("Skipped: ") else text
+
+
+def _ci_refusal(reason: str) -> str:
+    return (f"CI=true: skipped ({reason}), and that reason is none of the skips CI allows "
+            f"(test/conftest.py CI_ALLOWED_SKIPS: {', '.join(CI_ALLOWED_SKIPS)})")
+
+
+class SkippedUnderCI(pytest.Item):
+    """Stand-in for a module whose collection was skipped under ``CI=true``: it fails."""
+
+    def __init__(self, *, reason: str, **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.reason = reason
+
+    def runtest(self) -> None:
+        """Fail with the skip's reason."""
+        pytest.fail(_ci_refusal(self.reason), pytrace=False)
+
+    def reportinfo(self):
+        """Name the module and the stand-in."""
+        return self.path, None, f"{self.name} (the module was skipped)"
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    """Under ``CI=true``, turn a test's skip that :data:`CI_ALLOWED_SKIPS` lacks into a failure."""
+    outcome = yield
+    report = outcome.get_result()
+    if _in_ci() and report.skipped and not hasattr(report, "wasxfail"):
+        reason = _skip_reason(report)
+        if allowed_skip(reason) is None:
+            report.outcome = "failed"
+            report.longrepr = _ci_refusal(reason)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_make_collect_report(collector):
+    """Under ``CI=true``, a module skipped at collection yields one failing item instead.
+
+    (A failed collection report would interrupt the whole run; an item fails like a test.)
+    """
+    outcome = yield
+    report = outcome.get_result()
+    if _in_ci() and report.skipped and isinstance(collector, pytest.Module):
+        reason = _skip_reason(report)
+        if allowed_skip(reason) is None:
+            report.outcome = "passed"
+            report.longrepr = None
+            report.result = [SkippedUnderCI.from_parent(collector, name="skipped_under_ci",
+                                                        reason=reason)]
+
+
+@pytest.fixture(autouse=True)
+def _seeded_generators():
+    """Seed torch (when installed), numpy's global generator and ``random`` before each test."""
+    random.seed(0)
+    import numpy as np
+    np.random.seed(0)
+    try:
+        import torch
+    except ImportError:
+        return
+    torch.manual_seed(0)
 
 
 def require_shared(relpath: str | os.PathLike = "") -> Path:

@@ -149,6 +149,7 @@ def test_confidence_report_by_hand():
 
 @pytest.mark.parametrize("origin", ["estimate", "first_step", "initial"])
 def test_estimator_runs_the_encoders_once_for_eight_hypotheses(origin):
+    torch.manual_seed(0)  # random weights / inputs: the same on every run, in any order
     model = ProjFusion(tiny_config())
     calls = {"image": 0}
     model.image_encoder.register_forward_hook(
@@ -229,6 +230,7 @@ def test_probes_in_their_own_reduced_precision_batch():
 
 
 def test_probe_precision_choice(monkeypatch):
+    torch.manual_seed(0)  # random weights / inputs: the same on every run, in any order
     import projfusion_core.confidence as confidence
     model = ProjFusion(tiny_config())
     fp32, all16 = Calibrator(model), Calibrator(model, precision="bf16-all")

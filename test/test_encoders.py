@@ -140,6 +140,7 @@ def test_image_preprocessing(dino):
 
 
 def test_pos_embed_cache_invalidation(dino, dino_model):
+    torch.manual_seed(0)  # random weights / inputs: the same on every run, in any order
     m = build_image_encoder(64, 1, 2).eval()
     with torch.no_grad():
         a = m.interpolate_pos_encoding(16, 32)
@@ -197,6 +198,7 @@ def test_vit_small_official_keys_strict():
 
 
 def test_vit_tiny_cpu_forward():
+    torch.manual_seed(0)  # random weights / inputs: the same on every run, in any order
     m = vit_tiny_cpu().eval()
     with torch.no_grad():
         y = m(torch.randn(2, 3, 112, 224))
@@ -397,6 +399,7 @@ def test_pointgpt_tiny_matches_reference_checkpoint_keys():
 
 
 def test_point_encoder_cpu_forward():
+    torch.manual_seed(0)  # random weights / inputs: the same on every run, in any order
     m = point_encoder_cpu().eval()
     with torch.no_grad():
         f, c = m(torch.rand(2, 4096, 3))

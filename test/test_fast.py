@@ -44,6 +44,7 @@ def test_winograd_weight_only_for_wide_float32_3x3():
 
 
 def test_conv2d_uses_winograd_only_where_it_applies(monkeypatch):
+    torch.manual_seed(0)  # random weights / inputs: the same on every run, in any order
     calls = []
     real = fast.conv3x3_winograd
     monkeypatch.setattr(fast, "conv3x3_winograd",

@@ -162,6 +162,7 @@ def test_done_when_reference_checkpoint_to_three_extrinsics(fixtures, tmp_path):
 
 
 def test_checkpoint_round_trip_and_strict_errors(tmp_path):
+    torch.manual_seed(0)  # random weights / inputs: the same on every run, in any order
     from projfusion_core.checkpoint import save_checkpoint
     cfg = load_model_config("small_cpu")
     model = ProjFusion(cfg)

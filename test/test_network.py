@@ -121,6 +121,7 @@ def test_paper_config_parameter_counts_equal_the_reference():
 
 
 def test_shapes_small_and_single_branch():
+    torch.manual_seed(0)  # random weights / inputs: the same on every run, in any order
     cfg = tiny_config()
     model = ProjFusion(cfg).eval()
     rng = np.random.default_rng(0)
@@ -142,6 +143,7 @@ def test_shapes_small_and_single_branch():
 
 
 def test_encoders_run_once_for_three_steps_and_hypotheses():
+    torch.manual_seed(0)  # random weights / inputs: the same on every run, in any order
     model = ProjFusion(tiny_config())
     calls = {"image": 0, "point": 0, "step": 0}
     model.image_encoder.register_forward_hook(
@@ -184,6 +186,7 @@ def test_hypotheses_are_calibrated_as_single_starts():
     once. With ``shared_crop`` (the first start's points for all, the old behaviour) the other
     starts do not.
     """
+    torch.manual_seed(0)  # random weights / inputs: the same on every run, in any order
     model = ProjFusion(tiny_config()).eval()
     calls = {"image": 0}
     model.image_encoder.register_forward_hook(
@@ -214,6 +217,7 @@ def test_hypotheses_are_calibrated_as_single_starts():
 
 def test_T_init_enters_only_through_the_positional_embedding():
     """Changing T_init changes the step's inputs only in the harmonic embedding of the keys."""
+    torch.manual_seed(0)  # random weights / inputs: the same on every run, in any order
     model = ProjFusion(tiny_config()).eval()
     rng = np.random.default_rng(2)
     img = torch.from_numpy(rng.integers(0, 255, (1, 56, 112, 3), dtype=np.uint8))
@@ -325,6 +329,7 @@ def test_reduced_precision_close_to_fp32(precision: str, max_fraction: float):
 
 
 def test_bf16_reduces_only_the_image_encoder():
+    torch.manual_seed(0)  # random weights / inputs: the same on every run, in any order
     model = ProjFusion(tiny_config())
     image, pts, K = random_frame(np.random.default_rng(4))
     fp32, bf16 = Calibrator(model, precision="fp32"), Calibrator(model, precision="bf16")
@@ -364,6 +369,7 @@ def test_missing_default_model_message(monkeypatch, tmp_path):
 
 
 def test_bad_inputs_are_named():
+    torch.manual_seed(0)  # random weights / inputs: the same on every run, in any order
     cal = Calibrator(ProjFusion(tiny_config()))
     image, pts, K = random_frame(np.random.default_rng(4))
     with pytest.raises(ValueError, match="K must be"):
@@ -377,6 +383,7 @@ def test_bad_inputs_are_named():
 
 
 def test_paper_config_on_a_real_kitti_frame():
+    torch.manual_seed(0)  # random weights / inputs: the same on every run, in any order
     from projfusion_core.data.kitti import KittiObject
     frame = KittiObject(require_shared("data/real/kitti_object"))[0]
     cal = Calibrator(ProjFusion(load_model_config("paper_kitti")))

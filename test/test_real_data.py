@@ -33,7 +33,8 @@ from projfusion_core.data import (kitti, nuscenes, opencalib, pcd,  # noqa: E402
                                   preprocessing as pp, real)
 from projfusion_core.data.frame import Frame  # noqa: E402
 
-cv2 = pytest.importorskip("cv2")  # the loaders read PNG/JPEG through OpenCV
+# the loaders read PNG/JPEG through OpenCV; a skip here fails under CI=true (test/conftest.py)
+cv2 = pytest.importorskip("cv2", reason="the loaders read PNG/JPEG through OpenCV (opencv-python)")
 
 
 # ----------------------------------------------------------------------------------------------
