@@ -18,6 +18,7 @@ Run::
     python scripts/check_readme.py --clone /tmp/fresh    # a fresh clone (git clone . /tmp/fresh)
     python scripts/check_readme.py --live --live-seconds 90
     python scripts/check_readme.py --list                # what would run or be skipped, and why
+    python scripts/check_readme.py --verbose             # also the output of the blocks that pass
 
 The ROS commands get a ROS domain of their own (``ROS_DOMAIN_ID``, from ``--domain-id`` or
 drawn in 180–230) and discovery on this host only. Exit codes: 0 every command that ran
@@ -99,9 +100,9 @@ def strip_comment(line: str) -> str:
 
 
 def blocks(text: str, languages: Iterable[str] = ("bash", "sh")) -> list[list[str]]:
-    """Return the fenced shell blocks of a Markdown text, each as its commands.
+    r"""Return the fenced shell blocks of a Markdown text, each as its commands.
 
-    Continued lines (ending with ``\\``) are joined; comments and blank lines are dropped;
+    Continued lines (ending with ``\``) are joined; comments and blank lines are dropped;
     blocks of other languages (``text``, ``yaml``, ...) are left out.
     """
     out: list[list[str]] = []
@@ -255,7 +256,7 @@ def run_block(steps: Sequence[Step], clone: Path, env: dict[str, str], timeout_s
                 rc = 124
             finally:
                 _stop_group(proc)
-        tail = log.read_text(errors="replace")[-3000:]
+        tail = log.read_text(errors="replace")[-6000:]
         if rc == 0:
             return 0, None, tail
         try:
@@ -284,6 +285,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--domain-id", type=int, default=None,
                    help="ROS_DOMAIN_ID of the commands (default: drawn in 180-230)")
     p.add_argument("--list", action="store_true", help="print the plan; run nothing")
+    p.add_argument("--verbose", action="store_true",
+                   help="print the tail of every block's output, not only of a failing one")
     args = p.parse_args(argv)
     clone = args.clone.resolve()
     readme = args.readme or clone / "README.md"
@@ -326,6 +329,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                   file=sys.stderr)
             return 1
         print(f"ok   [block {block}]")
+        if args.verbose:
+            print(f"--- output (tail) ---\n{tail}")
     if args.list:
         print(f"{len(steps) - skipped} to run, {skipped} to skip")
     else:

@@ -263,8 +263,8 @@ def test_check_readme_parses_blocks():
 def test_check_readme_runs_blocks_in_new_shells(check_readme, tmp_path, capsys, monkeypatch):
     readme = tmp_path / "README.md"
     monkeypatch.setenv("VIRTUAL_ENV", str(tmp_path / "venv"))   # a new shell has none active
-    readme.write_text("```bash\nexport FOO=1\ntest -z \"$VIRTUAL_ENV\"\necho a > made.txt\n```\n"
-                      "```bash\ntest -z \"$FOO\"   # a new shell\ntest -f made.txt\n```\n")
+    readme.write_text('```bash\nexport FOO=1\ntest -z "$VIRTUAL_ENV"\necho a > made.txt\n```\n'
+                      '```bash\ntest -z "$FOO"   # a new shell\ntest -f made.txt\n```\n')
     assert check_readme.main(["--readme", str(readme), "--clone", str(tmp_path)]) == 0
     readme.write_text("```bash\ntrue\n```\n```bash\necho one\nfalse   # fails\necho never\n```\n")
     assert check_readme.main(["--readme", str(readme), "--clone", str(tmp_path)]) == 1
