@@ -274,7 +274,8 @@ def test_windowed_calibrator_geometry_only_on_a_synthetic_drive(drive):
         assert 0.0 <= est.confidence <= 1.0 and np.isfinite(est.covariance).all()
     r1, t1 = errors(T, d.T_gt)
     assert r1 < 0.5 and t1 < 4.0, (r1, t1)
-    assert errors(T, d.T_gt) < errors(T0, d.T_gt)
+    r0, t0 = errors(T0, d.T_gt)          # better in both (a tuple compare: rotation decides)
+    assert r1 < r0 and t1 < t0, ((r0, t0), (r1, t1))
     # a repeated frame does not take a slot
     est = wc.update(frames[-1].image, frames[-1].points, frames[-1].K, 5 * 100_000_000, T)
     assert est.window["outcome"] == "duplicate" and est.window["frames"] == 6
