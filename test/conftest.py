@@ -9,14 +9,15 @@ Skips under ``CI=true``: a skip whose reason does not match an entry of
 module-level ``importorskip``), so that CI cannot pass by not running a test. Locally skips stay
 skips; ``scripts/test.sh`` lists their reasons (``-rs``).
 
-Seeds: every test starts with torch's, numpy's global and ``random``'s generators seeded, so a
-random model or input does not depend on the tests that ran before it in the same process.
+Seeds: every test starts with torch's generator seeded, so a random model or input does not
+depend on the tests that ran before it in the same process. (Not ``random``'s nor numpy's
+global generator: what draws from those — a ROS domain id, a port — must differ between
+processes.)
 """
 from __future__ import annotations
 
 import os
 from pathlib import Path
-import random
 import re
 import sys
 
@@ -140,11 +141,8 @@ def pytest_make_collect_report(collector):
 
 
 @pytest.fixture(autouse=True)
-def _seeded_generators():
-    """Seed torch (when installed), numpy's global generator and ``random`` before each test."""
-    random.seed(0)
-    import numpy as np
-    np.random.seed(0)
+def _seeded_torch():
+    """Seed torch's generator (when torch is installed) before each test."""
     try:
         import torch
     except ImportError:
