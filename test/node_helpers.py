@@ -140,6 +140,25 @@ def write_params(path: str | os.PathLike, params: dict,
     return path
 
 
+# ------------------------------------------------------------------------------ shutdown
+#: What the node may take to exit after SIGTERM beyond the calibration in flight (s): rclpy's
+#: teardown, the calibration file, the interpreter's exit with torch loaded. Measured on 2 cores
+#: (scripts of this test's steps, tiny model): 1.3 s idle alone, 2.0 s idle and 2.7 s while
+#: calibrating at a load average of 6; launch sends SIGKILL 5 s after SIGTERM.
+SHUTDOWN_TEARDOWN_S = 3.0
+
+
+def sigterm_bound_s(in_flight_ms: float) -> float:
+    """Return how long (s) a node may take to exit after SIGTERM.
+
+    ``in_flight_ms``: the calibrations that may be under way and must finish first (the
+    longest the node reported in /diagnostics, ``latency_ms.max``, so that the bound grows
+    with the load the test runs under), plus :data:`SHUTDOWN_TEARDOWN_S`. A node that starts
+    another calibration, waits on a timeout or hangs until it is killed exceeds it.
+    """
+    return float(in_flight_ms) * 1e-3 + SHUTDOWN_TEARDOWN_S
+
+
 # ------------------------------------------------------------------------------ test client
 class RosClient:
     """An rclpy node in the test process (own context, this domain).

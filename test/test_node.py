@@ -383,6 +383,55 @@ def test_clean_shutdown(harness):
     assert "Traceback" not in log, log[-4000:]
 
 
+def test_sigterm_while_calibrating_ends_the_node_cleanly_and_in_time(tmp_path):
+    """SIGTERM (launch's second signal) while a frame is being calibrated.
+
+    The node finishes that calibration (no new one), writes the calibration file
+    (save_on_shutdown) and exits 0 without a traceback, within the calibration in flight plus
+    the measured teardown (``node_helpers.sigterm_bound_s``).
+    """
+    import signal
+    import time
+
+    from node_helpers import sigterm_bound_s
+
+    ckpt = make_tiny_checkpoint(tmp_path / "tiny.pt", seed=0)
+    calibration = tmp_path / "calibration.yaml"
+    params = write_params(tmp_path / "p.yaml", {
+        "image_topic": "/test/image", "camera_info_topic": "/test/camera_info",
+        "points_topic": "/test/points", "qos_reliability": "reliable", "checkpoint": str(ckpt),
+        "period_s": 0.2, "min_confidence": 0.0, "refine": {"min_views": 1},
+        "output_path": str(calibration), "save_on_shutdown": True})
+    domain = pick_domain_id()
+    proc = NodeProcess(params, domain, tmp_path / "node.log")
+    client = RosClient(domain)
+    try:
+        assert client.wait_connected(60.0, alive=proc.alive), proc.log()[-3000:]
+        image, points, K = synthetic_frame(seed=1)
+        client.send_frame(image, points, K, 1_000_000_000, alive=proc.alive)
+        assert client.spin_until(lambda: client.raw, TIMEOUT, proc.alive), proc.log()[-3000:]
+        d = client.spin_until(lambda: (lambda v: v if v and v.get("latency_ms.max") else None)(
+            client.latest_diagnostics()), TIMEOUT, proc.alive)
+        assert d is not None
+        client.send_frame(image, points, K, 2_000_000_000, alive=proc.alive)
+        client.spin_until(lambda: False, 0.3)    # the timer (0.2 s) has taken it: calibrating
+        n_raw = len(client.raw)
+        t0 = time.monotonic()
+        proc.proc.send_signal(signal.SIGTERM)
+        rc = proc.proc.wait(30)
+        took = time.monotonic() - t0
+        client.spin_until(lambda: False, 0.3)
+    finally:
+        client.close()
+        proc.stop()
+    log = proc.log_path.read_text(errors="replace")
+    assert rc == 0 and "Traceback" not in log, log[-3000:]
+    assert calibration.is_file() and "save_on_shutdown: wrote" in log, log[-3000:]
+    assert len(client.raw) <= n_raw + 1      # at most the calibration in flight, none new
+    bound = sigterm_bound_s(float(d["latency_ms.max"]))
+    assert took < bound, (took, bound, d["latency_ms.max"])
+
+
 def test_the_update_and_summary_log_lines():
     """What the node logs when ~/extrinsic moves, and the periodic summary of outcomes.
 
