@@ -3,8 +3,9 @@
 A fast path (``fast.PATH_KINDS``) that is faster on one CPU can be slower on another (the
 Winograd convolutions: −2.3 ms a refinement step on a Skylake host, +4 ms on a Zen 5 one). So
 :func:`choose_fast_paths` times, on the model and configuration in use, the unit each path
-changes with the path on and off (interleaved, best of ``repeats`` after one warm-up each) and
-keeps it only where it measured faster. A path is named ``<part>.<kind>``:
+changes with the path on and off (interleaved, the best of 3 after one warm-up each, up to 9
+where the two are within 10 %: :func:`time_pair`) and keeps it only where it measured faster.
+A path is named ``<part>.<kind>``:
 
 * ``image_encoder.fused_blocks``, ``point_encoder.fused_blocks``: one transformer block, times
   the number of blocks;
@@ -14,16 +15,21 @@ keeps it only where it measured faster. A path is named ``<part>.<kind>``:
   channels, oneDNN's packed convolutions where it runs bf16).
 
 Only paths that change something on the model as it runs are timed (e.g. no Winograd where the
-step runs bf16 or the convolutions are narrow). Every choice gives the same results to float32
-rounding (``test/test_fast_paths.py``). Measured at batch 1 (one frame, the node's case); the
+step runs bf16 or the convolutions are narrow). Every choice gives the same results: in float32
+to float32 rounding (``test/test_fast_paths.py``), in a bf16 part the same bf16 products by
+another kernel. Measured at batch 1 (one frame, the node's case); the
 Winograd path keeps its tile limit ``fast.WINOGRAD_MAX_TILES`` for larger batches.
 
-Cost: 4 + 4 calls of each unit (one warm-up and 3 timed each way) — measured on a 2-core
-AVX512-BF16 host under load: small config ~0.1 s (the first calibrator of a process up to ~0.9 s:
-torch's own first-call set-up), ``paper_kitti`` ~0.5 s in fp32 and in bf16 (one ViT block
-~10 ms, the mini-PointNet ~30 ms, one branch's aggregation ~8 ms a call). A process measures
-a configuration × precision once (:data:`_MEMO`, keyed by CPU, torch version, threads,
-configuration and weight dtypes); later calibrators of the same kind reuse it.
+Cost: 4 + 4 calls of each unit (one warm-up and 3 timed each way; 10 + 10 for a close call),
+measured on a 2-core AVX512-BF16 host: small config ~0.1 s (the first calibrator of a process up
+to ~0.9 s: torch's own first-call set-up), ``paper_kitti`` ~0.5 s in fp32 and in bf16 on a quiet
+moment, 2–4 s with the machine loaded (one ViT block ~10 ms, the mini-PointNet ~30 ms, one
+branch's aggregation ~8 ms a call). A process measures a configuration × precision once
+(:data:`_MEMO`, keyed by CPU, torch version, threads, configuration and weight dtypes); later
+calibrators of the same kind reuse it. On a machine busy with other work at start the timings,
+and so the choices, can be wrong (seen: the folded mini-PointNet timed 129 ms on / 43 ms off
+with a load average of 3.7 on 2 cores, ~30 / 34 ms quiet): the bench JSON shows them, the
+environment variable below forces them.
 
 ``PROJFUSION_FAST_PATHS`` overrides: ``default`` (no measurement, the choices before it), or a
 comma-separated list of ``NAME=on|off`` with NAME a path (``step.winograd``) or a kind
@@ -165,21 +171,29 @@ def _autocast_in(context: Callable[[str], AbstractContextManager], part: str) ->
         return torch.is_autocast_enabled("cpu")
 
 
-def time_pair(candidate: Candidate, repeats: int = 3) -> tuple[float, float]:
-    """Return (on_ms, off_ms) of ``candidate`` per frame: best of ``repeats`` interleaved runs.
+def time_pair(candidate: Candidate, repeats: int = 3, rounds: int = 3,
+              clear: float = 0.1) -> tuple[float, float]:
+    """Return (on_ms, off_ms) of ``candidate`` per frame: the best of interleaved runs.
 
-    One untimed call each first (it builds the cached packed / transformed weights).
+    One untimed call each first (it builds the cached packed / transformed weights), then rounds
+    of ``repeats`` interleaved on/off calls until the two best times differ by more than
+    ``clear`` (a fraction) or ``rounds`` rounds are done: a close call gets more samples, so
+    that a burst of load on a shared machine is less likely to decide it.
     """
     best = {True: float("inf"), False: float("inf")}
     for on in (True, False):
         candidate.switch(on)
         candidate.run()
-    for _ in range(repeats):
-        for on in (True, False):
-            candidate.switch(on)
-            t0 = time.perf_counter()
-            candidate.run()
-            best[on] = min(best[on], (time.perf_counter() - t0) * 1e3)
+    for _ in range(rounds):
+        for _ in range(repeats):
+            for on in (True, False):
+                candidate.switch(on)
+                t0 = time.perf_counter()
+                candidate.run()
+                best[on] = min(best[on], (time.perf_counter() - t0) * 1e3)
+        low, high = sorted(best.values())
+        if high > low * (1.0 + clear):
+            break
     return best[True] * candidate.scale, best[False] * candidate.scale
 
 
