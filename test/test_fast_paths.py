@@ -164,7 +164,10 @@ def test_the_benchmark_reports_the_fast_paths_of_each_run(monkeypatch):
 
     monkeypatch.setattr(network, "bench_confidence", lambda *a, **k: {"ms": None})
     rows = network.bench_config("small_cpu", "fp32", [1], repeats=1, warmup=0, threads=2)
-    paths = fast_paths_of(rows)
+    pipeline = {"precision": "bf16", "fast_paths": {"step.winograd": {
+        "on_ms": 2.0, "off_ms": 1.0, "used": False}}}
+    paths = fast_paths_of(rows, pipeline)
+    assert paths.pop("pipeline/bf16/step.winograd") == pipeline["fast_paths"]["step.winograd"]
     assert paths and set(paths) == {f"small_cpu/fp32/{n}" for n in rows[0]["fast_paths"]}
     for name, e in paths.items():
         assert e["used"] == (e["on_ms"] < e["off_ms"]), name

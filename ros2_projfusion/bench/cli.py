@@ -23,16 +23,19 @@ from .refinement import bench_refinement
 from .report import format_table
 
 
-def fast_paths_of(runs: list[dict]) -> dict[str, dict]:
+def fast_paths_of(runs: list[dict], pipeline: dict | None = None) -> dict[str, dict]:
     """Return the fast-path choices of all runs: ``{"config/precision/path": {"on_ms", ...}}``.
 
     Each run's calibrator timed its paths on and off at start (``Calibrator.fast_paths``,
-    ms per frame); the batches of one configuration × precision share one calibrator.
+    ms per frame); the batches of one configuration × precision share one calibrator. The
+    ``--pipeline`` network's are ``"pipeline/<its precision>/path"``.
     """
     out: dict[str, dict] = {}
     for r in runs:
         for name, entry in (r.get("fast_paths") or {}).items():
             out.setdefault(f"{r['config']}/{r['precision']}/{name}", entry)
+    for name, entry in ((pipeline or {}).get("fast_paths") or {}).items():
+        out[f"pipeline/{pipeline.get('precision')}/{name}"] = entry
     return out
 
 
@@ -122,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"[{name}/{prec}] done, load {os.getloadavg()[0]:.2f}", file=sys.stderr)
     busy1, steal1 = _cpu_times()
     result = {
-        "fast_paths": fast_paths_of(runs),
+        "fast_paths": fast_paths_of(runs, pipeline),
         "matmul_gflops": peak,
         "runs": runs,
         "conversion_ms_120k": conv["pointcloud2_to_xyzi"]["ms"],

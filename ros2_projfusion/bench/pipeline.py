@@ -8,7 +8,8 @@ the ROS conversions (Image, CameraInfo, PointCloud2 → numpy), the synchroniser
 refinement deciding, the network asked when the window says so, the gate). Times are wall-clock
 milliseconds per frame (median and 95th percentile over the drive); ``stages_ms`` are the medians
 of each stage over the frames that ran it (``network.*`` only on the frames that asked the
-network; ``global_stage_frames`` says how many ran the refinement's global stage).
+network; ``global_stage_frames`` says how many ran the refinement's global stage). ``precision``
+and ``fast_paths`` are the network's (``Calibrator.fast_paths``, chosen at its start).
 """
 from __future__ import annotations
 
@@ -23,6 +24,7 @@ from .inputs import camera_info_message, image_message, pointcloud2_message
 from ..conversions import camera_info_to_intrinsics, image_to_rgb, pointcloud2_to_xyzi
 from ..params import PipelineParams, pose_values
 from ..pipeline import CalibrationPipeline, PipelineFrame
+from ..pipeline.factories import base_calibrator
 from ..sync import FrameSynchronizer
 
 __all__ = ["bench_pipeline", "main"]
@@ -59,6 +61,7 @@ def bench_pipeline(frames: int = 20, seed: int = 7, params: PipelineParams | Non
     T_start = perturb(drive.T_gt, START_ERROR)
     p = (params or PipelineParams()).replace(initial_extrinsic=pose_values(T_start))
     pipeline = CalibrationPipeline.from_params(p)
+    network = base_calibrator(pipeline.calibrator) if pipeline.calibrator is not None else None
     sync = FrameSynchronizer(slop_s=p.sync_slop_s, queue_size=p.sync_queue_size)
     per_frame: list[dict[str, float]] = []
     reasons: dict[str, int] = {}
@@ -112,6 +115,8 @@ def bench_pipeline(frames: int = 20, seed: int = 7, params: PipelineParams | Non
             "network_frames": int(sum("network_ms" in f for f in per_frame)),
             "outcomes": reasons, "render_s": render_s,
             "final_error": {"rot_deg": float(np.degrees(angle)), "trans_cm": float(100 * dist)},
+            "precision": getattr(network, "precision", None),
+            "fast_paths": dict(getattr(network, "fast_paths", None) or {}),
             "per_frame_ms": [float(v) for v in frame_ms]}
 
 
