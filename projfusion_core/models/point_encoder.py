@@ -150,7 +150,8 @@ class InferenceMiniPointNet(MiniPointNet):
         """Eval with bf16 weights (no autograd).
 
         Both BatchNorms folded (bn2 into both halves of conv3), oneDNN packed products with the
-        ReLUs fused where they follow a product.
+        ReLUs fused where they follow a product; conv1 in its own weight's dtype (float32 where
+        ``cast_for_inference`` kept it so), autocast or not (``fast.run_linear``).
         """
         rows = B * G * k
         sources = tuple(t for m in (self.conv1, self.bn1, self.conv2, self.conv3, self.bn2,
