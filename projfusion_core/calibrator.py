@@ -21,7 +21,13 @@ from .models.projfusion import EncoderCache, ProjFusion
 #: "bf16" reduces only the image encoder: with the shipped model, the point encoder and the
 #: refinement step in bf16 moved results by ~0.4 cm each (point tokens and the aggregation's
 #: first block carry the translation in small differences), the image encoder by ~0.001 cm.
-#: "bf16-all" is the fastest mode and does not keep that agreement. "bf16-mixed": every part in
+#: "bf16-all" is the fastest mode and does not keep that agreement. Measured with
+#: ``scripts/bf16_agreement.py`` (shipped model, 100 frames, 10° / 50 cm starts, 3 steps, the
+#: maximum / median deviation from fp32): bf16 0.010° / 0.010 cm and 0.002° / 0.002 cm;
+#: bf16-mixed 0.057° / 0.93 cm and 0.019° / 0.20 cm; bf16-all 0.17° / 8.5 cm and
+#: 0.07° / 2.5 cm (each alone, 10 frames: the GPT blocks 0.27 cm, the mini-PointNet's conv4
+#: 0.18 cm, the attention projections 0.31 cm, the first aggregation block 0.35 cm, the second
+#: 0.05 cm). "bf16-mixed": every part in
 #: bf16 but float32 where accuracy needs it — the mini-PointNet's first layer (it reads the
 #: coordinates: :data:`FP32_KEPT`), and as in every reduced mode the norms, the heads, the
 #: projection and harmonic embeddings, the attention logits and the extrinsic update (exp map);
