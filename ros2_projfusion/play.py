@@ -56,6 +56,8 @@ TF_STATIC_TOPIC = "/tf_static"
 DEPTH = 10
 #: the most /tf_static messages kept for late subscribers
 MAX_LATCHED = 100
+#: at the end, how long to wait for the subscribers' acknowledgements (reliable topics), s
+ACK_TIMEOUT_S = 10.0
 
 #: array.array type codes of the ROS primitive types (for numpy → rclpy sequences)
 _TYPECODES = {"float": "f", "double": "d", "int8": "b", "uint8": "B", "int16": "h",
@@ -362,7 +364,14 @@ class Player:
                 continue
             if offset:
                 shift_stamps(out, offset)
-            self.publishers[m.topic].publish(out)
+            if not rclpy.ok():   # shut down (SIGINT / SIGTERM) while sleeping
+                break
+            try:
+                self.publishers[m.topic].publish(out)
+            except Exception:  # noqa: BLE001 - rclpy's RCLError once the context is shut down
+                if rclpy.ok():
+                    raise
+                break
             self.published[m.topic] += 1
             n += 1
         return n, first, last
@@ -376,17 +385,36 @@ class Player:
             start = time.monotonic()
             n, first, last = self.play_once(gap_s)
             passes += 1
-            if n == 0 and not any(self.published.values()):
+            if n == 0 and not any(self.published.values()) and rclpy.ok():
                 raise BagError(f"{self.bag.path}: no messages on "
                                f"{', '.join(self.publishers)}")
-            if not self.options.quiet:
-                self.log.info(f"pass {passes}: {n} messages in {time.monotonic() - start:.1f} s")
+            if not self.options.quiet:   # with --loop: the first pass, then every 30 s
+                self.log.info(f"pass {passes}: {n} messages in {time.monotonic() - start:.1f} s",
+                              throttle_duration_sec=30.0)
             if not self.options.loop:
                 break
             # the next pass starts one mean message period of the busiest topic later
             busiest = max(self.bag.counts.get(t) or 1 for t in self.publishers)
             span_s = ((last or 0) - (first or 0)) * 1e-9 / self.options.rate
             gap_s = span_s / max(1, busiest - 1)
+
+    def drain(self, timeout_s: float = ACK_TIMEOUT_S) -> list[str]:
+        """Wait until the reliable topics' subscribers acknowledged every message; return the rest.
+
+        A process that exits at once drops what its reliable writers still hold (large images and
+        clouds were lost so before the readers had them all).
+        """
+        from rclpy.duration import Duration
+        end = time.monotonic() + timeout_s
+        late = []
+        for topic, pub in self.publishers.items():
+            left = max(0.0, end - time.monotonic())
+            if not pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))):
+                late.append(topic)
+        if late:
+            self.log.warning(f"not every message on {', '.join(late)} was acknowledged by the "
+                             f"subscribers within {timeout_s:g} s")
+        return late
 
     def summary(self) -> str:
         """Return the closing line: messages published (and skipped) per topic."""
@@ -441,13 +469,14 @@ def main(argv: list[str] | None = None) -> int:
                 if options.wait_s > 0:
                     player.wait_for_subscribers()
                 player.run()
+                player.drain()
             except BagError as exc:
                 rc = _fail(str(exc))
             except (KeyboardInterrupt, ExternalShutdownException):
                 pass
             finally:
-                if player is not None:
-                    node.get_logger().info(player.summary())
+                if player is not None:   # printed: the ROS logger is gone after a Ctrl-C
+                    print(f"{PROG}: {player.summary()}", file=sys.stderr)
                 node.destroy_node()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

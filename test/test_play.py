@@ -7,6 +7,7 @@ checkpoint (plumbing, not accuracy).
 from __future__ import annotations
 
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -110,6 +111,31 @@ def test_the_player_feeds_the_node_and_the_calibration_file_is_written(
         node.stop()
     log = node.log_path.read_text(errors="replace")
     assert "Traceback" not in log, log[-4000:]
+
+
+def test_ctrl_c_stops_a_loop_cleanly(bag, tmp_path):
+    log = tmp_path / "play.log"
+    with open(log, "w") as out:
+        proc = subprocess.Popen([sys.executable, "-m", "ros2_projfusion.play", str(bag),
+                                 "--loop", "--rate", "4"], cwd=str(REPO_ROOT),
+                                env=ros_env(pick_domain_id()), stdout=out, stderr=out)
+        try:
+            end = time.monotonic() + 60.0
+            while "pass 1:" not in log.read_text() and time.monotonic() < end:
+                assert proc.poll() is None, log.read_text()
+                time.sleep(0.1)
+            time.sleep(0.3)     # into the second pass
+            proc.send_signal(signal.SIGINT)
+            rc = proc.wait(15.0)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    text = log.read_text()
+    assert rc == 0, text
+    assert "Traceback" not in text, text
+    n = int(re.search(r"published /camera/camera_info (\d+)", text).group(1))
+    assert n > FRAMES, text     # the loop went past the first pass
 
 
 @pytest.mark.parametrize("make, problem", [
