@@ -255,11 +255,50 @@ def _camera_arg(text: str) -> float:
     return value
 
 
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """``--help`` with each option's default appended, where it has one the text does not say.
+
+    (None, False and empty defaults mean "not given" and are not shown; the epilog keeps its
+    line breaks.)
+    """
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if (default in (None, False, [], argparse.SUPPRESS) or "%(default)" in text
+                or "default" in text.lower() or not action.option_strings):
+            return text
+        return f"{text} (default: %(default)s)" if text else "default: %(default)s"
+
+
+_DESCRIPTION = """\
+the paper's metrics (Table I columns: rotation and translation RMSE / MAE, L1 / L2 success
+rates) of the network's estimate after each refinement step, on synthetic scenes or a data set;
+with --window, of drives through the windowed calibrator that the node runs."""
+
+_EPILOG = """examples:
+  # 200 synthetic scenes, each started 10 deg / 0.5 m (at most) off, 3 network steps
+  projfusion-eval --dataset synthetic --frames 200 --perturb 10 0.5 --steps 3
+
+  # the real frames beside the repository, summary written as JSON
+  projfusion-eval --dataset real --root ../shared/data/real --json out/eval_real.json
+
+RMSE / MAE of a sample: the norm / the mean absolute value of its 3 rotation errors (x-y-z
+Euler angles of T_pred T_gt^-1, deg) or translation errors (cm); the table: mean ± std.
+L1 / L2: the share of samples whose rotation error is below 1 deg and translation error below
+2.5 cm (L1), below 2 deg and 5 cm (L2)."""
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .data.synthetic import CONDITIONS, LIDAR_KINDS
-    p = _EvalParser(prog="projfusion-eval", description=__doc__.splitlines()[0])
+    p = _EvalParser(prog="projfusion-eval", description=_DESCRIPTION, epilog=_EPILOG,
+                    formatter_class=_HelpFormatter)
     p.add_argument("--checkpoint", default=None, help="checkpoint (default: the shipped model)")
-    p.add_argument("--dataset", choices=DATASETS, default="synthetic")
+    p.add_argument("--dataset", choices=DATASETS, default="synthetic",
+                   help="where the frames come from: synthetic scenes (rendered from --seed), "
+                        "a KITTI odometry sequence or object folder, a nuScenes sample or "
+                        "devkit root, OpenCalib samples, or real (the layout of "
+                        "../shared/data/real); all but synthetic need --root")
     p.add_argument("--root", default=None, help="dataset root (not for synthetic)")
     p.add_argument("--sequence", default=None, help="KITTI odometry sequence, e.g. 13")
     p.add_argument("--preset", default="kitti", help="synthetic world preset: kitti or nuscenes")
@@ -272,15 +311,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--condition", choices=tuple(CONDITIONS), default=None,
                    help="synthetic conditions: clear (default), fog (LiDAR returns beyond 30 m "
                         "lost, near clutter, 50 m visibility), night (dark, noisy image)")
-    p.add_argument("--seed", type=int, default=12345)
+    p.add_argument("--seed", type=int, default=12345,
+                   help="seed of the synthetic scenes (disjoint from the training scenes) and of "
+                        "the perturbation draws; the same seed gives the same samples")
     p.add_argument("--frames", type=int, default=None,
-                   help="number of frames (synthetic default 200)")
+                   help="number of frames (default: 200 synthetic scenes; every frame of a "
+                        "data set)")
     p.add_argument("--draws", type=int, default=1, help="perturbations per frame")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--perturb", type=float, nargs=2, metavar=("DEG", "M"), default=None)
+    g.add_argument("--perturb", type=float, nargs=2, metavar=("DEG", "M"), default=None,
+                   help="draw each sample's start T_init = G T_gt with rotation errors up to DEG "
+                        "degrees and translation errors up to M metres (the paper's protocol; "
+                        "default 10 0.5, with --window 2 0.1)")
     g.add_argument("--perturb-file", default=None, help="fixed perturbations, the authors' format")
-    p.add_argument("--steps", type=int, default=3)
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--steps", type=int, default=3,
+                   help="refinement steps of the network (each one re-projects with the previous "
+                        "estimate); the table has one row a step")
+    p.add_argument("--device", default="cpu",
+                   help="torch device of the network: cpu, cuda, cuda:1, ...")
     p.add_argument("--precision", default="auto", choices=[*PRECISIONS, "auto"],
                    help="inference precision (default auto: bf16 where it is native and "
                         "measured faster, else fp32; the choice is printed)")
@@ -292,7 +340,8 @@ def build_parser() -> argparse.ArgumentParser:
                    default=None,
                    help="run the network-free alignment detector on the frames: reference "
                         "extrinsic vs --trials perturbations of exactly DEG degrees and M metres")
-    p.add_argument("--trials", type=int, default=20)
+    p.add_argument("--trials", type=int, default=20,
+                   help="with --detect-miscalibration: perturbations scored per frame")
     w = p.add_argument_group("windows (drives through the windowed calibrator)")
     w.add_argument("--window", type=int, default=None, metavar="N",
                    help="window mode: N frames a drive (synthetic) or N frames spread over the "
@@ -303,7 +352,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rig-offset", type=float, nargs=2, metavar=("M", "DEG"), default=(0.0, 0.0),
                    help="synthetic: each scene's (window mode: each drive's) rig is the nominal "
                         "one moved by M metres and DEG degrees in random directions (plus the "
-                        "usual jitter)")
+                        "usual jitter) (default 0 0: the nominal rig)")
     w.add_argument("--refine-network", choices=("auto", "always", "never"), default="auto",
                    help="when the windowed calibrator asks the network (refine.network)")
     w.add_argument("--min-confidence", type=float, default=0.5,
@@ -321,7 +370,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="--rows also get the estimate after every earlier frame of each window "
                         "(partly filled windows: what the node publishes; for fitting)")
     p.add_argument("--json", default=None, help="write the summary as JSON here")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true",
+                   help="no progress and no precision line on stderr (the table is printed)")
     return p
 
 
