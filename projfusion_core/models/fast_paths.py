@@ -3,8 +3,9 @@
 A fast path (``fast.PATH_KINDS``) that is faster on one CPU can be slower on another (the
 Winograd convolutions: −2.3 ms a refinement step on a Skylake host, +4 ms on a Zen 5 one). So
 :func:`choose_fast_paths` times, on the model and configuration in use, the unit each path
-changes with the path on and off (interleaved, the best of 3 after one warm-up each, up to 9
-where the two are within 10 %: :func:`time_pair`) and keeps it only where it measured faster.
+changes with the path on and off (interleaved, the best of 3 after one warm-up each, more where
+the best is not confirmed or the two are within 10 %: :func:`time_pair`) and keeps it only
+where it measured faster.
 A path is named ``<part>.<kind>``:
 
 * ``image_encoder.fused_blocks``, ``point_encoder.fused_blocks``: one transformer block, times
@@ -20,7 +21,8 @@ to float32 rounding (``test/test_fast_paths.py``), in a bf16 part the same bf16 
 another kernel. Measured at batch 1 (one frame, the node's case); the
 Winograd path keeps its tile limit ``fast.WINOGRAD_MAX_TILES`` for larger batches.
 
-Cost: 4 + 4 calls of each unit (one warm-up and 3 timed each way; 10 + 10 for a close call),
+Cost: 4 + 4 calls of each unit (one warm-up and 3 timed each way; up to 19 + 19 or 2 s a unit
+for a close call or disturbed runs),
 measured on a 2-core AVX512-BF16 host: small config ~0.1 s (the first calibrator of a process up
 to ~0.9 s: torch's own first-call set-up), ``paper_kitti`` ~0.5 s in fp32 and in bf16 on a quiet
 moment, 2–4 s with the machine loaded (one ViT block ~10 ms, the mini-PointNet ~30 ms, one
@@ -171,28 +173,35 @@ def _autocast_in(context: Callable[[str], AbstractContextManager], part: str) ->
         return torch.is_autocast_enabled("cpu")
 
 
-def time_pair(candidate: Candidate, repeats: int = 3, rounds: int = 3,
-              clear: float = 0.1) -> tuple[float, float]:
+def time_pair(candidate: Candidate, repeats: int = 3, max_rounds: int = 6, clear: float = 0.1,
+              agree: float = 0.05, budget_s: float = 2.0) -> tuple[float, float]:
     """Return (on_ms, off_ms) of ``candidate`` per frame: the best of interleaved runs.
 
     One untimed call each first (it builds the cached packed / transformed weights), then rounds
-    of ``repeats`` interleaved on/off calls until the two best times differ by more than
-    ``clear`` (a fraction) or ``rounds`` rounds are done: a close call gets more samples, so
-    that a burst of load on a shared machine is less likely to decide it.
+    of ``repeats`` interleaved on/off calls. It stops when each side's best time is confirmed
+    (a second run within ``agree`` of it: a lone best, or none, means the runs were disturbed)
+    and the two differ by more than ``clear`` — a close call gets 3 rounds — or after
+    ``max_rounds`` rounds or ``budget_s`` seconds. On a quiet machine one round decides; a burst
+    of load on a shared one is then less likely to.
     """
-    best = {True: float("inf"), False: float("inf")}
+    samples: dict[bool, list[float]] = {True: [], False: []}
     for on in (True, False):
         candidate.switch(on)
         candidate.run()
-    for _ in range(rounds):
+    t_start = time.perf_counter()
+    for rounds in range(1, max_rounds + 1):
         for _ in range(repeats):
             for on in (True, False):
                 candidate.switch(on)
                 t0 = time.perf_counter()
                 candidate.run()
-                best[on] = min(best[on], (time.perf_counter() - t0) * 1e3)
+                samples[on].append((time.perf_counter() - t0) * 1e3)
+        best = {on: min(v) for on, v in samples.items()}
+        confirmed = all(sum(t <= best[on] * (1.0 + agree) for t in v) >= 2
+                        for on, v in samples.items())
         low, high = sorted(best.values())
-        if high > low * (1.0 + clear):
+        decided = high > low * (1.0 + clear) or rounds >= 3
+        if (confirmed and decided) or time.perf_counter() - t_start > budget_s:
             break
     return best[True] * candidate.scale, best[False] * candidate.scale
 
