@@ -21,12 +21,13 @@ to float32 rounding (``test/test_fast_paths.py``), in a bf16 part the same bf16 
 another kernel. Measured at batch 1 (one frame, the node's case); the
 Winograd path keeps its tile limit ``fast.WINOGRAD_MAX_TILES`` for larger batches.
 
-Cost: 4 + 4 calls of each unit (one warm-up and 3 timed each way; up to 19 + 19 or 2 s a unit
-for a close call or disturbed runs),
-measured on a 2-core AVX512-BF16 host: small config ~0.1 s (the first calibrator of a process up
-to ~0.9 s: torch's own first-call set-up), ``paper_kitti`` ~0.5 s in fp32 and in bf16 on a quiet
-moment, 2–4 s with the machine loaded (one ViT block ~10 ms, the mini-PointNet ~30 ms, one
-branch's aggregation ~8 ms a call). A process measures a configuration × precision once
+Cost: 4 + 4 calls of each unit (one warm-up and 3 timed each way; up to 13 + 13 or 0.75 s a
+unit for a close call or disturbed runs),
+measured on a 2-core AVX512-BF16 host: small config ~0.1 s quiet (the first calibrator of a
+process up to ~0.9 s: torch's own first-call set-up), ``paper_kitti`` ~0.5 s in fp32 and in bf16
+quiet (one ViT block ~10 ms, the mini-PointNet ~30 ms, one branch's aggregation ~8 ms a call);
+with the machine loaded (load average 4–5 on 2 cores) the runs disagree and each unit takes its
+whole budget: up to ~3 s. A process measures a configuration × precision once
 (:data:`_MEMO`, keyed by CPU, torch version, threads, configuration and weight dtypes); later
 calibrators of the same kind reuse it. On a machine busy with other work at start the timings,
 and so the choices, can be wrong (seen: the folded mini-PointNet timed 129 ms on / 43 ms off
@@ -173,8 +174,8 @@ def _autocast_in(context: Callable[[str], AbstractContextManager], part: str) ->
         return torch.is_autocast_enabled("cpu")
 
 
-def time_pair(candidate: Candidate, repeats: int = 3, max_rounds: int = 6, clear: float = 0.1,
-              agree: float = 0.05, budget_s: float = 2.0) -> tuple[float, float]:
+def time_pair(candidate: Candidate, repeats: int = 3, max_rounds: int = 4, clear: float = 0.1,
+              agree: float = 0.05, budget_s: float = 0.75) -> tuple[float, float]:
     """Return (on_ms, off_ms) of ``candidate`` per frame: the best of interleaved runs.
 
     One untimed call each first (it builds the cached packed / transformed weights), then rounds
