@@ -61,27 +61,31 @@ def bf16_is_fast(device) -> bool:
     return resolve_precision("auto", device)[0] == "bf16"
 
 
-def bf16_matmul_speedup(size: int = 256, repeats: int = 3) -> float:
-    """Measure float32 time / bfloat16 time of a ``size``² CPU matmul (median of ``repeats``).
+def bf16_matmul_speedup(size: int = 256, rounds: int = 7) -> float:
+    """Measure float32 time / bfloat16 time of a ``size``² CPU matmul (best of ``rounds``).
 
-    > 1: bfloat16 is faster here. Takes ~10 ms where bfloat16 is native, ~0.3 s where it is
-    emulated (~100× slower measured on an AVX2 machine).
+    > 1: bfloat16 is faster here. The two dtypes are timed in alternation and each keeps its
+    fastest round: other work on the machine only ever adds time, so the best rounds compare the
+    kernels and not the load (timed one dtype after the other with medians, two runs on a loaded
+    2-core machine measured 129x and 0.2x). Takes ~10 ms where bfloat16 is native; where it is
+    emulated (~100x slower measured on an AVX2 machine) it stops after two rounds (~0.2 s).
     """
     import torch  # noqa: PLC0415
 
-    def median_s(dtype) -> float:
-        a = torch.randn(size, size).to(dtype)
-        b = torch.randn(size, size).to(dtype)
+    operands = {dtype: (torch.randn(size, size).to(dtype), torch.randn(size, size).to(dtype))
+                for dtype in (torch.float32, torch.bfloat16)}
+    best = {dtype: float("inf") for dtype in operands}
+    for a, b in operands.values():
         torch.matmul(a, b)  # warm-up (kernel selection)
-        times = []
-        for _ in range(repeats):
+    for round_index in range(rounds):
+        for dtype, (a, b) in operands.items():
             t0 = time.perf_counter()
             for _ in range(4):
                 torch.matmul(a, b)
-            times.append(time.perf_counter() - t0)
-        return sorted(times)[len(times) // 2]
-
-    return median_s(torch.float32) / median_s(torch.bfloat16)
+            best[dtype] = min(best[dtype], time.perf_counter() - t0)
+        if round_index >= 1 and best[torch.bfloat16] > 4.0 * best[torch.float32]:
+            break  # emulated: clearly slower, more rounds would not change the choice
+    return best[torch.float32] / best[torch.bfloat16]
 
 
 def resolve_precision(precision: str, device="cpu") -> tuple[str, str]:

@@ -51,8 +51,37 @@ def test_a_configured_precision_is_kept():
 
 
 def test_the_speedup_measurement_is_a_ratio_of_real_timings():
-    ratio = hardware.bf16_matmul_speedup(size=64, repeats=3)
+    ratio = hardware.bf16_matmul_speedup(size=64, rounds=3)
     assert np.isfinite(ratio) and ratio > 0
+
+
+class _ScriptedClock:
+    """A ``time`` stand-in whose timed intervals are scripted per (round, dtype).
+
+    ``bf16_matmul_speedup`` reads the clock twice per timed dtype, fp32 first in each round.
+    """
+
+    def __init__(self, elapsed: dict[tuple[int, str], float]) -> None:
+        self.elapsed, self.calls, self.now = elapsed, 0, 0.0
+
+    def perf_counter(self) -> float:
+        pair = self.calls // 2
+        if self.calls % 2:
+            self.now += self.elapsed[(pair // 2, ("fp32", "bf16")[pair % 2])]
+        self.calls += 1
+        return self.now
+
+
+def test_a_load_burst_during_one_dtype_does_not_decide_the_speedup(monkeypatch):
+    # The kernels: fp32 1.0 s, bf16 0.25 s (4x). A burst of other work slows the fp32 timings
+    # of rounds 0-2 and the bf16 timings of rounds 3-5 by 100x; timing one dtype after the other
+    # would have seen the burst on one side only (measured on a loaded machine: 129x, then 0.2x).
+    elapsed = {}
+    for r in range(7):
+        elapsed[(r, "fp32")] = 100.0 if r < 3 else 1.0
+        elapsed[(r, "bf16")] = 25.0 if 3 <= r < 6 else 0.25
+    monkeypatch.setattr(hardware, "time", _ScriptedClock(elapsed))
+    assert hardware.bf16_matmul_speedup(size=8, rounds=7) == pytest.approx(4.0)
 
 
 def test_auto_on_this_machine_gives_the_fp32_results_or_agrees_with_them():
