@@ -52,9 +52,11 @@
     device: "cpu"
     # Inference precision: "auto" (default: bf16 where the device has native bf16 — AMX or
     # AVX512-BF16 on a CPU, compute capability >= 8 on CUDA — and a matmul measures >= 1.3x
-    # faster in it, else fp32; the choice is logged and in /diagnostics); "fp32"; "bf16" (image
-    # encoder in bf16, results as fp32's); "bf16-all" / "fp16" (every part reduced: faster,
-    # ~0.5 cm off fp32).
+    # faster in it, else fp32; "bf16-mixed" only for a model whose metadata records agreement
+    # within 0.02 deg / 0.1 cm of fp32 on 100 frames; the choice is logged and in /diagnostics);
+    # "fp32"; "bf16" (image encoder in bf16: shipped model <= 0.010 deg / 0.010 cm off fp32);
+    # "bf16-mixed" (point encoder and steps too: <= 0.057 deg / 0.93 cm); "bf16-all" (every
+    # part: 0.17 deg / 8.5 cm) / "fp16".
     precision: "auto"
     # Refinement iterations of the network per frame, >= 1. Default: 3. (runtime)
     steps: 3

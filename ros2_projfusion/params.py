@@ -99,9 +99,12 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               node_wide=True),
     ParamSpec("precision", "precision", "auto", "",
               "Inference precision: 'auto' (bf16 where the device has native bf16 and a matmul "
-              "measures faster in it, else fp32; the choice is logged and in /diagnostics); "
-              "'fp32'; 'bf16' (the image encoder in bf16, results as fp32's); 'bf16-all' or "
-              "'fp16' (every part reduced: faster, ~0.5 cm off fp32).",
+              "measures faster in it, else fp32; bf16-mixed instead only for a model whose "
+              "metadata records agreement with fp32 within 0.02 deg / 0.1 cm on 100 frames; the "
+              "choice is logged and in /diagnostics); 'fp32'; 'bf16' (the image encoder in bf16: "
+              "shipped model at most 0.010 deg / 0.010 cm off fp32 on 100 frames); 'bf16-mixed' "
+              "(also the point encoder and the steps, norms / heads / update in fp32: at most "
+              "0.057 deg / 0.93 cm off); 'bf16-all' (every part: 0.17 deg / 8.5 cm) or 'fp16'.",
               node_wide=True),
     ParamSpec("steps", "steps", 3, "",
               "Refinement iterations of the network per frame (>= 1).", runtime=True,
