@@ -26,8 +26,9 @@ end to end with the pip wheels alone (``make_bag`` → ``projfusion-play`` → `
   header stamp (and those inside ``/tf_static``) by one offset per pass, so the first message is
   stamped the time it is published and the spacing between topics is kept: for consumers that
   compare stamps with the clock (tf2 lookups at "now", message filters against the wall time).
-  With ``--loop`` and recorded stamps the stamps jump back at each pass (the node's synchroniser
-  counts that as ``out_of_order`` and starts matching again).
+  With ``--loop`` and recorded stamps, each later pass is stamped as recorded plus a whole
+  number of (bag length + one mean message period), so the stamps keep increasing (a jump back
+  makes the node's synchroniser and refinement window start over at every pass).
 
 Exit codes: 0 done (or stopped with Ctrl-C), 1 a bag problem (the message names the file and
 the problem; what preceded it was published), 2 bad arguments.
@@ -114,8 +115,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--topics", nargs="+", default=None, metavar="TOPIC",
                    help="publish only these topics (default: every topic of the bag)")
     p.add_argument("--stamps", choices=("recorded", "now"), default="recorded",
-                   help="header stamps as recorded, or shifted so the first message is stamped "
-                        "when it is published (the spacing kept) (default recorded)")
+                   help="header stamps as recorded (with --loop, later passes shifted by whole "
+                        "bag lengths, so stamps keep increasing), or shifted so the first "
+                        "message is stamped when it is published (the spacing kept) "
+                        "(default recorded)")
     p.add_argument("--qos", choices=("reliable", "best_effort"), default="reliable",
                    help="reliability of every topic but /tf_static (always reliable, transient "
                         "local); reliable also matches best-effort subscribers "
@@ -335,12 +338,17 @@ class Player:
                 return False
             time.sleep(0.05)
 
-    def play_once(self, gap_s: float = 0.0) -> tuple[int, int | None, int | None]:
-        """Publish one pass over the bag; return (messages, first and last log time in ns)."""
+    def play_once(self, gap_s: float = 0.0,
+                  shift_ns: int = 0) -> tuple[int, int | None, int | None]:
+        """Publish one pass over the bag; return (messages, first and last log time in ns).
+
+        ``gap_s``: wait before the first message (s); ``shift_ns``: added to the recorded header
+        stamps (``--stamps recorded``; with ``now`` the pass's own offset is used).
+        """
         import rclpy
         t0_wall = None
         first = last = None
-        offset = 0
+        offset = int(shift_ns)
         n = 0
         for m in self.bag.messages(self.publishers):
             if not rclpy.ok():
@@ -377,13 +385,20 @@ class Player:
         return n, first, last
 
     def run(self) -> None:
-        """Play the bag once, or until stopped with ``loop``."""
+        """Play the bag once, or until stopped with ``loop``.
+
+        With ``loop`` and recorded stamps, pass k's stamps are the recorded ones plus k times
+        (the bag's length + one gap), so they keep increasing: a jump back made the node's
+        synchroniser and refinement window start over at each pass (a 10-frame bag looped for a
+        minute gave 2 views and nothing accepted; increasing stamps gave 10 views, accepted).
+        """
         import rclpy
         passes = 0
         gap_s = 0.0
+        shift_ns = 0
         while rclpy.ok():
             start = time.monotonic()
-            n, first, last = self.play_once(gap_s)
+            n, first, last = self.play_once(gap_s, shift_ns)
             passes += 1
             if n == 0 and not any(self.published.values()) and rclpy.ok():
                 raise BagError(f"{self.bag.path}: no messages on "
@@ -395,8 +410,10 @@ class Player:
                 break
             # the next pass starts one mean message period of the busiest topic later
             busiest = max(self.bag.counts.get(t) or 1 for t in self.publishers)
-            span_s = ((last or 0) - (first or 0)) * 1e-9 / self.options.rate
-            gap_s = span_s / max(1, busiest - 1)
+            span_ns = (last or 0) - (first or 0)
+            gap_ns = span_ns // max(1, busiest - 1)
+            gap_s = gap_ns * 1e-9 / self.options.rate
+            shift_ns += span_ns + gap_ns
 
     def drain(self, timeout_s: float = ACK_TIMEOUT_S) -> list[str]:
         """Wait until the reliable topics' subscribers acknowledged every message; return the rest.

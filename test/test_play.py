@@ -73,8 +73,9 @@ def test_the_player_feeds_the_node_and_the_calibration_file_is_written(
     try:
         assert client.spin_until(client.save_calibration.service_is_ready, 60.0, node.alive), \
             "the node did not come up:\n" + node.log()[-4000:]
-        # --wait: the player starts when the node's three subscriptions have matched
-        res = run_player(bag, domain, "--wait", "30")
+        # --wait: the player starts when the node's three subscriptions have matched; at 50x
+        # the player is done within ms of its last publish (it must wait for the acks)
+        res = run_player(bag, domain, "--wait", "30", "--rate", "50")
         assert res.returncode == 0, res.stderr[-4000:]
         counts = ", ".join(f"{t} {len(stamps[t])}" for t in
                            ("/camera/camera_info", "/camera/image_raw", "/lidar/points"))
@@ -192,6 +193,52 @@ def test_messages_convert_to_rclpy_with_their_contents(bag):
     play.shift_stamps(info, 2_500_000_001)
     assert stamp_to_ns(info.header.stamp) == before + 2_500_000_001
     assert play.message_class("no_such_pkg/msg/Nothing") is None
+
+
+class _Recorder:
+    """A stand-in publisher: keeps the stamps; after ``stop_after`` messages shuts ROS down."""
+
+    def __init__(self, stamps: list, stop_after: int) -> None:
+        self.stamps, self.stop_after = stamps, stop_after
+
+    def publish(self, msg) -> None:
+        import rclpy
+        self.stamps.append(stamp_to_ns(msg.header.stamp))
+        if len(self.stamps) >= self.stop_after:
+            rclpy.shutdown()
+
+    acked = True
+
+    def wait_for_all_acked(self, timeout=None) -> bool:
+        return self.acked
+
+
+def test_a_loop_keeps_the_recorded_stamps_increasing(bag):
+    """Pass 1 is stamped as recorded, pass 2 the same shifted past the end of pass 1."""
+    import rclpy
+    recorded = bag_stamps(bag)["/camera/image_raw"]
+    rclpy.init(args=[])
+    try:
+        node = rclpy.create_node("play_loop_test")
+        with open_bag(bag) as b:
+            player = play.Player(node, b, play.PlayOptions(bag=str(bag), loop=True, rate=20.0,
+                                                           topics=("/camera/image_raw",)))
+            stamps: list[int] = []
+            recorder = _Recorder(stamps, 2 * len(recorded))
+            player.publishers["/camera/image_raw"] = recorder
+            player.run()
+            # at the end the player waits for the subscribers' acks and names the topics without
+            assert player.drain(0.1) == []
+            recorder.acked = False
+            assert player.drain(0.1) == ["/camera/image_raw"]
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown()
+    first, second = stamps[:len(recorded)], stamps[len(recorded):]
+    assert first == recorded
+    assert len(second) == len(recorded) and min(second) > max(first)
+    shift = second[0] - first[0]
+    assert [s - shift for s in second] == recorded      # the spacing kept
 
 
 def test_qos_is_explicit_and_tf_static_is_latched():
