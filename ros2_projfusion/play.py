@@ -97,14 +97,14 @@ def build_parser() -> argparse.ArgumentParser:
     """Return the command line parser of ``projfusion-play``."""
     p = argparse.ArgumentParser(
         prog=PROG, formatter_class=argparse.RawDescriptionHelpFormatter,
-        description="Publish a bag's topics live with their recorded spacing (rosbag2 sqlite3 "
-                    "/ MCAP, ROS 1 .bag, plain .mcap), e.g. to feed calibration_node without "
-                    "a ROS install.",
+        description="Publish a bag's topics live with their recorded spacing (rosbag2 "
+                    "sqlite3 / MCAP,\nROS 1 .bag, plain .mcap), e.g. to feed calibration_node "
+                    "without a ROS install.",
         epilog="Examples:\n"
                "  make_bag bags/synth --synthetic 20 --seed 1\n"
                "  projfusion-play bags/synth --loop --wait 30\n"
                "  projfusion-play bags/synth --rate 0.5 --topics /camera/image_raw "
-               "/camera/camera_info /lidar/points\n"
+               "/camera/camera_info /lidar/points\n\n"
                "ROS arguments go after --ros-args (e.g. --ros-args -r __ns:=/rig).\n"
                "Exit codes: 0 done or stopped (Ctrl-C), 1 a bag problem, 2 bad arguments.")
     p.add_argument("bag", metavar="BAG",
