@@ -60,9 +60,8 @@ node never publishes a non-finite transform. ``stale_after_s`` after each activa
 """
 from __future__ import annotations
 
-import contextlib
 import sys
-from typing import Any, Iterator
+from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
@@ -88,6 +87,7 @@ from .node_parameters import (changed_line, changes_by_channel, out_of_range_mes
 from .params import (CAMERA_PARAMS, camera_params, NODE_NAME, PARAM_SPECS, ParamSpec,
                      PipelineParams, pose_values, RUNTIME_PARAMS)
 from .pipeline import base_calibrator, CalibrationPipeline, camera_pipelines
+from .ros_session import ros_session
 
 try:  # optional: /tf_static and a start from the TF tree only where tf2_ros is installed
     from tf2_ros import Buffer, StaticTransformBroadcaster, TransformListener
@@ -512,20 +512,6 @@ class CalibrationNode(LifecycleNode):
         return lines
 
 
-@contextlib.contextmanager
-def _ros_session(argv: list[str] | None) -> Iterator[None]:
-    """``with rclpy.init(args=argv):`` where rclpy supports it, else init + try_shutdown."""
-    ctx = rclpy.init(args=argv)
-    if hasattr(ctx, "__enter__"):
-        with ctx:
-            yield
-        return
-    try:
-        yield
-    finally:
-        rclpy.try_shutdown()
-
-
 #: the GIL switch interval of the node process (seconds; Python's default is 0.005)
 GIL_SWITCH_INTERVAL_S = 0.0005
 
@@ -534,7 +520,7 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of ``ros2 run ros2_projfusion calibration_node``."""
     argv = sys.argv if argv is None else argv
     try:
-        with _ros_session(argv):
+        with ros_session(argv):
             try:
                 node = CalibrationNode()
             except Exception as exc:  # noqa: BLE001 - bad parameters, missing checkpoint, ...

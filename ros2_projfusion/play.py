@@ -36,12 +36,11 @@ the problem; what preceded it was published), 2 bad arguments.
 from __future__ import annotations
 
 import argparse
-import contextlib
 from dataclasses import dataclass
 import importlib
 import sys
 import time
-from typing import Any, Iterable, Iterator, Sequence
+from typing import Any, Iterable, Sequence
 
 import numpy as np
 
@@ -441,24 +440,6 @@ class Player:
                                       else "")
 
 
-@contextlib.contextmanager
-def _ros_session(argv: list[str]) -> Iterator[None]:
-    """``with rclpy.init(args=argv):`` where rclpy returns a context manager, else init + shutdown.
-
-    (Jazzy's rclpy 7.1 returns None from ``init``; later releases a context manager.)
-    """
-    import rclpy
-    ctx = rclpy.init(args=argv)
-    if hasattr(ctx, "__enter__"):
-        with ctx:
-            yield
-        return
-    try:
-        yield
-    finally:
-        rclpy.try_shutdown()
-
-
 def _fail(text: str) -> int:
     print(f"{PROG}: error: {text}", file=sys.stderr)
     return 1
@@ -468,6 +449,8 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of ``projfusion-play`` (see the module docstring for the exit codes)."""
     import rclpy
     from rclpy.executors import ExternalShutdownException
+
+    from .ros_session import ros_session
     from rclpy.utilities import remove_ros_args
 
     argv = list(sys.argv if argv is None else argv)
@@ -478,7 +461,7 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(str(exc))
     rc = 0
     try:
-        with bag, _ros_session(argv):
+        with bag, ros_session(argv):
             node = rclpy.create_node(NODE_NAME)
             player = None
             try:
