@@ -35,7 +35,7 @@ class Lifecycle:
 
     def _call(self, cli, req):
         fut = cli.call_async(req)
-        self.client.spin_until(fut.done, TIMEOUT, self.proc.alive)
+        self.client.spin_until(fut.done, 2 * TIMEOUT, self.proc.alive)  # configure loads a model
         assert fut.done(), "no reply:\n" + self.proc.log()[-3000:]
         return fut.result()
 
@@ -195,3 +195,29 @@ def test_a_transition_not_allowed_is_refused_and_the_node_lives(tmp_path):
         rc = proc.stop(timeout=30.0)
     log = proc.log_path.read_text(errors="replace")
     assert rc == 0 and "Traceback" not in log, log[-3000:]
+
+
+@pytest.mark.xfail(strict=True, reason="known bug: ~/calibrate_now is served from configure on, "
+                   "so an inactive node calibrates its last frame and publishes on it")
+def test_calibrate_now_is_refused_while_inactive(tmp_path):
+    """~/calibrate_now on an inactive node: refused, nothing calibrated, nothing published."""
+    from lifecycle_msgs.msg import Transition as T
+
+    proc, client = _node(tmp_path)
+    try:
+        life = Lifecycle(client, proc)
+        assert life.transition(T.TRANSITION_CONFIGURE) and life.transition(T.TRANSITION_ACTIVATE)
+        assert client.wait_connected(TIMEOUT, alive=proc.alive), proc.log()[-3000:]
+        image, points, K = synthetic_frame(seed=1)
+        client.send_frame(image, points, K, 1_000_000_000, alive=proc.alive)
+        assert client.spin_until(lambda: client.raw, TIMEOUT, proc.alive), proc.log()[-3000:]
+        assert life.transition(T.TRANSITION_DEACTIVATE) and life.state() == "inactive"
+        client.spin_until(lambda: False, 1.5, proc.alive)   # a calibration under way ends
+        before = _outputs(client)
+        reply = client.call(client.calibrate_now)
+        client.spin_until(lambda: False, 1.5, proc.alive)
+        assert reply is not None and not reply.success, reply
+        assert _outputs(client) == before, (before, _outputs(client))
+    finally:
+        client.close()
+        proc.stop(timeout=30.0)
