@@ -40,7 +40,9 @@ class SyntheticEvalFrame:
 
     With ``rig_offset = (M, DEG)`` other than zero the scene's rig is the nominal one moved by
     M metres and DEG degrees in random directions seeded by the scene (``rigs.offset_rig``),
-    plus the usual jitter. The frame keeps only ``meta["T_nominal"]`` (the baseline).
+    plus the usual jitter. The frame keeps only ``meta["T_nominal"]`` (the baseline) and the
+    sweep's timing and motion (``synthetic.sweep.MOTION_META_KEYS``: point times, image time,
+    ego twist).
     """
 
     preset: str = "kitti"
@@ -49,10 +51,11 @@ class SyntheticEvalFrame:
     def __call__(self, seed: int) -> Frame:
         from .data.rigs import offset_rig
         from .data.synthetic import generate_frame, synthetic_config
+        from .data.synthetic.sweep import motion_meta
         cfg = synthetic_config(self.preset)
         T_rig = offset_rig(seed, cfg, *self.rig_offset) if any(self.rig_offset) else None
         frame = generate_frame(seed, cfg, T_rig)
-        frame.meta = {"T_nominal": frame.meta["T_nominal"]}
+        frame.meta = {"T_nominal": frame.meta["T_nominal"], **motion_meta(frame.meta)}
         return frame
 
 
@@ -227,25 +230,37 @@ def evaluate(calibrator: Calibrator, frames: Iterable[Frame], steps: int,
 class _EvalParser(argparse.ArgumentParser):
     """The parser of ``projfusion-eval``, which folds the synthetic sensor options.
 
-    ``--lidar``, ``--camera`` and ``--condition`` become part of ``preset`` as a sensor spec
-    (``kitti:lidar=rosette,...``; ``kitti`` alone when none is given), which is what
-    :func:`iter_frames` and ``evaluate_window.iter_drives`` take.
+    ``--lidar``, ``--camera``, ``--condition``, ``--speed``, ``--yaw-rate`` and
+    ``--time-offset`` become part of ``preset`` as a sensor spec (``kitti:lidar=rosette,...``;
+    ``kitti`` alone when none is given), which is what :func:`iter_frames` and
+    ``evaluate_window.iter_drives`` take.
     """
 
     def parse_known_args(self, args=None, namespace=None):
         ns, rest = super().parse_known_args(args, namespace)
-        sensors = (ns.lidar, ns.camera, ns.condition)
+        sensors = (ns.lidar, ns.camera, ns.condition, ns.speed, ns.yaw_rate, ns.time_offset)
         if any(v is not None for v in sensors):
             if ns.dataset != "synthetic":
-                self.error("--lidar / --camera / --condition: only with --dataset synthetic")
+                self.error("--lidar / --camera / --condition / --speed / --yaw-rate / "
+                           "--time-offset: only with --dataset synthetic")
             from .data.synthetic import sensor_spec
             try:
                 ns.preset = sensor_spec(ns.preset, ns.lidar,
                                         None if ns.camera is None else tuple(ns.camera),
-                                        ns.condition)
+                                        ns.condition, ns.speed, ns.yaw_rate, ns.time_offset)
             except ValueError as exc:
                 self.error(str(exc))
         return ns, rest
+
+
+def _finite_arg(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not np.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text}")
+    return value
 
 
 def _camera_arg(text: str) -> float:
@@ -311,6 +326,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--condition", choices=tuple(CONDITIONS), default=None,
                    help="synthetic conditions: clear (default), fog (LiDAR returns beyond 30 m "
                         "lost, near clutter, 50 m visibility), night (dark, noisy image)")
+    p.add_argument("--speed", type=_finite_arg, default=None, metavar="M/S",
+                   help="synthetic: the vehicle's speed in m/s along its forward axis during "
+                        "the LiDAR's 0.1 s sweep; each point is measured from the pose at its "
+                        "own time and left uncompensated, as a real spinning LiDAR delivers "
+                        "it (default 0: static snapshots)")
+    p.add_argument("--yaw-rate", type=_finite_arg, default=None, metavar="RAD/S",
+                   help="synthetic: the vehicle's yaw rate in rad/s over the sweep, "
+                        "counter-clockwise seen from above positive (default 0)")
+    p.add_argument("--time-offset", type=_finite_arg, default=None, metavar="S",
+                   help="synthetic: the camera fires (and stamps its image) this many seconds "
+                        "after the LiDAR passes the trigger azimuth (the camera's optical axis); "
+                        "positive = camera later (default 0)")
     p.add_argument("--seed", type=int, default=12345,
                    help="seed of the synthetic scenes (disjoint from the training scenes) and of "
                         "the perturbation draws; the same seed gives the same samples")

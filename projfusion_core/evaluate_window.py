@@ -111,10 +111,11 @@ class _DriveFrames:
 
     def __call__(self, seed: int) -> list:
         from .data.synthetic import synthetic_config
+        from .data.synthetic.sweep import motion_meta
         cfg = synthetic_config(self.preset)
         fr = list(synthetic_drive(seed, self.frames, cfg, self.rig_offset))
-        for f in fr:        # what crosses the process boundary: no scene metadata
-            f.meta = {}
+        for f in fr:        # what crosses the process boundary: the sweep's timing only
+            f.meta = motion_meta(f.meta)
         return fr
 
 

@@ -9,7 +9,8 @@ Topics (the node's defaults)::
     /camera/image_raw     sensor_msgs/msg/Image        rgb8, frame_id camera_optical
     /camera/camera_info   sensor_msgs/msg/CameraInfo   K, D, size of the image
     /lidar/points         sensor_msgs/msg/PointCloud2  x, y, z, intensity FLOAT32, frame_id lidar
-                                                       (+ ring UINT16 with --lidar spinning*)
+                                                       (+ ring UINT16 with --lidar spinning*,
+                                                       + time FLOAT32 with --speed & co.)
     /tf_static            tf2_msgs/msg/TFMessage       camera_optical <- lidar (T_cl, ground truth)
 
 Frame k is stamped ``start + k / rate`` (10 Hz by default) on the camera, the LiDAR
@@ -22,6 +23,14 @@ Synthetic sensors: ``--lidar spinning64|spinning32|spinning16|rosette|raster`` (
 preset's scanner; spinning kinds add a ``ring`` UINT16 field as Velodyne/Hesai drivers do),
 ``--camera WIDTH HEIGHT FX`` (the image size and focal length; with KITTI ``--camera 2|3`` picks
 the camera) and ``--condition clear|fog|night`` (``projfusion_core.data.synthetic``).
+
+A sweeping LiDAR on a moving vehicle: ``--speed M/S`` (``--yaw-rate RAD/S``, ``--time-offset
+S``; ``projfusion_core.data.synthetic.sweep``) scans each column from the pose at its own time,
+uncompensated, as a real spinning LiDAR; the cloud then carries a ``time`` FLOAT32 field
+(seconds from the sweep start) and is stamped at the sweep start, as the Velodyne driver does,
+while the image is stamped at the instant it was taken (mid-sweep plus ``--time-offset``): the
+cloud stamp is the image stamp minus the frame's image time (50 ms + offset for a 0.1 s sweep),
+not ``--lidar-offset-ms``.
 
 Storage: MCAP (default) or sqlite3 (``--storage sqlite3``), written with rosbags.
 """
@@ -55,12 +64,15 @@ def synthetic_frames(n: int, seed: int, width: int | None = None, height: int | 
                      rig_offset: tuple[float, float] | None = None,
                      rig_extrinsic: np.ndarray | None = None, lidar: str | None = None,
                      camera: tuple[int, int, float] | None = None,
-                     condition: str | None = None) -> Iterator:
+                     condition: str | None = None, speed: float | None = None,
+                     yaw_rate: float | None = None,
+                     time_offset: float | None = None) -> Iterator:
     """``n`` synthetic frames, scene seeds ``seed .. seed + n - 1``.
 
     ``lidar`` (a kind of ``LIDAR_KINDS``), ``camera`` (width, height, fx in pixels; not with
     ``width`` / ``height``) and ``condition`` (clear, fog, night) change the sensors; None keeps
-    the preset's.
+    the preset's. ``speed`` (m/s), ``yaw_rate`` (rad/s) and ``time_offset`` (s) move the vehicle
+    during the sweep (``SyntheticConfig.with_motion``).
 
     Without ``per_scene_extrinsic`` the rig is fixed, as one car recorded over time: the given
     ``rig_extrinsic`` (4×4 ``T_cl``), else one drawn ``rig_offset = (metres, degrees)`` away from
@@ -73,7 +85,8 @@ def synthetic_frames(n: int, seed: int, width: int | None = None, height: int | 
         raise ValueError(f"--preset: expected kitti or nuscenes, got {preset!r}")
     if camera is not None and (width or height):
         raise ValueError("--camera WIDTH HEIGHT FX sets the image size; not with --width/--height")
-    cfg = synthetic_config(sensor_spec(preset, lidar, camera, condition))
+    cfg = synthetic_config(sensor_spec(preset, lidar, camera, condition, speed, yaw_rate,
+                                       time_offset))
     if width or height:
         cfg = cfg.with_image_size(int(width or cfg.width), int(height or cfg.height))
     if azimuth_step_deg:
@@ -116,8 +129,13 @@ def kitti_frames(root: str | Path, sequence: str | None = None, limit: int | Non
 def write_bag(out: str | Path, frames, storage: str = "mcap", rate_hz: float = 10.0,
               lidar_offset_ms: float = 4.0, start_s: float = DEFAULT_START_S,
               camera_frame: str = CAMERA_FRAME, lidar_frame: str = LIDAR_FRAME,
-              progress: bool = False) -> dict:
+              progress: bool = False, point_times: bool = False) -> dict:
     """Write ``frames`` (``projfusion_core`` Frames with ``T_gt``) into a rosbag2 bag.
+
+    With ``point_times`` the clouds of frames that carry their sweep's timing (synthetic
+    ``meta["point_time_s"]`` and ``meta["image_time_s"]``, seconds from the sweep start) get a
+    ``time`` FLOAT32 field and the stamp of the sweep start (the image stamp minus the image
+    time) instead of ``lidar_offset_ms`` after the image.
 
     Returns ``{"frames": n, "counts": {topic: n}, "path": str}``. When a frame fails to load,
     the bag is closed with the frames written so far and the error propagates.
@@ -137,6 +155,9 @@ def write_bag(out: str | Path, frames, storage: str = "mcap", rate_hz: float = 1
         for k, frame in enumerate(frames):
             t_cam = t0 + k * period_ns
             t_lidar = t_cam + offset_ns
+            times = _time_field(frame) if point_times else None
+            if times is not None:
+                t_lidar = t_cam - int(round(float(frame.meta["image_time_s"]) * 1e9))
             if frame.T_gt is not None and (last_gt is None
                                            or not np.array_equal(last_gt, frame.T_gt)):
                 t_tf = min(t_cam, t_lidar) - 1_000_000 if n else t0 - period_ns // 2
@@ -152,7 +173,7 @@ def write_bag(out: str | Path, frames, storage: str = "mcap", rate_hz: float = 1
                                                               t_cam)),
                       (t_lidar, POINTS_TOPIC, POINTCLOUD2,
                        build_pointcloud2(ts, frame.points, lidar_frame, t_lidar,
-                                         ring=_ring_field(frame)))]
+                                         ring=_ring_field(frame), time=times))]
             for t, topic, msgtype, msg in sorted(events, key=lambda e: e[0]):
                 bag.write(topic, msgtype, t, msg)
             n += 1
@@ -175,6 +196,14 @@ def _ring_field(frame) -> np.ndarray | None:
     if meta.get("lidar_pattern") is None or meta.get("point_ring") is None:
         return None
     return np.asarray(meta["point_ring"])
+
+
+def _time_field(frame) -> np.ndarray | None:
+    """Return the per-point times (s from the sweep start) of a synthetic frame, else None."""
+    meta = frame.meta if isinstance(frame.meta, dict) else {}
+    if meta.get("point_time_s") is None or meta.get("image_time_s") is None:
+        return None
+    return np.asarray(meta["point_time_s"], np.float32)
 
 
 def _camera_option(values: list[str] | None) -> tuple[int | None, tuple | None]:
@@ -241,12 +270,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--condition", choices=tuple(CONDITIONS), default=None,
                    help="synthetic conditions: clear (default), fog (LiDAR returns beyond 30 m "
                         "lost, near clutter, 50 m visibility), night (dark, noisy image)")
+    p.add_argument("--speed", type=float, default=None, metavar="M/S",
+                   help="synthetic: the vehicle's speed in m/s along its forward axis during "
+                        "the LiDAR's 0.1 s sweep (each point measured from the pose at its "
+                        "time, uncompensated); writes the time FLOAT32 field (s from the sweep "
+                        "start) and stamps the clouds at the sweep start")
+    p.add_argument("--yaw-rate", type=float, default=None, metavar="RAD/S",
+                   help="synthetic: the vehicle's yaw rate in rad/s, counter-clockwise seen "
+                        "from above positive (default 0); implies the time field")
+    p.add_argument("--time-offset", type=float, default=None, metavar="S",
+                   help="synthetic: the camera fires and stamps its image this many seconds "
+                        "after the LiDAR passes the camera's optical axis (default 0); implies "
+                        "the time field")
     p.add_argument("--max-frames", type=int, default=None, help="KITTI: at most this many")
     p.add_argument("--storage", choices=STORAGE_CHOICES, default="mcap",
                    help="rosbag2 storage plugin (default mcap)")
     p.add_argument("--rate", type=float, default=10.0, help="frame rate in Hz (default 10)")
-    p.add_argument("--lidar-offset-ms", type=float, default=4.0,
-                   help="LiDAR stamp minus camera stamp, milliseconds (default 4)")
+    p.add_argument("--lidar-offset-ms", type=float, default=None,
+                   help="LiDAR stamp minus camera stamp, milliseconds (default 4; not with "
+                        "--speed / --yaw-rate / --time-offset, whose clouds are stamped at "
+                        "their sweep start)")
     p.add_argument("--start", type=float, default=DEFAULT_START_S,
                    help="stamp of the first frame, seconds since the epoch")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
@@ -260,6 +303,16 @@ def main(argv: list[str] | None = None) -> int:
         if out.exists():
             raise BagError(f"output {out} already exists; remove it or choose another path")
         kitti_camera, synthetic_camera = _camera_option(args.camera)
+        motion = (args.speed, args.yaw_rate, args.time_offset)
+        point_times = any(v is not None for v in motion)
+        for flag, v in zip(("--speed", "--yaw-rate", "--time-offset"), motion):
+            if v is not None and not np.isfinite(v):
+                raise ValueError(f"{flag}: expected a finite number, got {v}")
+        if point_times and args.synthetic is None:
+            raise ValueError("--speed, --yaw-rate and --time-offset are synthetic options")
+        if point_times and args.lidar_offset_ms is not None:
+            raise ValueError("--lidar-offset-ms: not with --speed / --yaw-rate / --time-offset "
+                             "(the clouds are stamped at their sweep start)")
         if args.synthetic is not None:
             if kitti_camera is not None:
                 raise ValueError("--camera 2|3 picks a KITTI camera; synthetic: WIDTH HEIGHT FX")
@@ -277,12 +330,16 @@ def main(argv: list[str] | None = None) -> int:
                                       per_scene_extrinsic=args.extrinsic == "per-scene",
                                       rig_offset=args.rig_offset, rig_extrinsic=T_rig,
                                       lidar=args.lidar, camera=synthetic_camera,
-                                      condition=args.condition)
+                                      condition=args.condition, speed=args.speed,
+                                      yaw_rate=args.yaw_rate, time_offset=args.time_offset)
             rig = ("one mount per scene" if args.extrinsic == "per-scene" else
                    "the given rig" if T_rig is not None else
                    f"a rig {args.rig_offset[0]:g} m / {args.rig_offset[1]:g}° off the nominal "
                    "mount" if args.rig_offset else "the nominal mount")
             sensors = "".join(f", {v}" for v in (args.lidar, args.condition) if v)
+            if point_times:
+                sensors += (f", {args.speed or 0:g} m/s, {args.yaw_rate or 0:g} rad/s, "
+                            f"image {args.time_offset or 0:g} s after the trigger, time field")
             if synthetic_camera is not None:
                 sensors += ", camera {}×{} fx {:g}".format(*synthetic_camera)
             what = f"{args.synthetic} synthetic frames (seed {args.seed}, {rig}{sensors})"
@@ -296,8 +353,10 @@ def main(argv: list[str] | None = None) -> int:
             frames = _chain(first, frames)
             what = f"KITTI frames from {args.kitti}"
         result = write_bag(out, frames, storage=args.storage, rate_hz=args.rate,
-                           lidar_offset_ms=args.lidar_offset_ms, start_s=args.start,
-                           progress=not args.quiet and sys.stderr.isatty())
+                           lidar_offset_ms=4.0 if args.lidar_offset_ms is None
+                           else args.lidar_offset_ms, start_s=args.start,
+                           progress=not args.quiet and sys.stderr.isatty(),
+                           point_times=point_times)
     except (BagError, ValueError, OSError, KeyError) as exc:
         msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
         print(f"make_bag: error: {msg}", file=sys.stderr)

@@ -80,26 +80,42 @@ def build_camera_info(ts: Any, K: np.ndarray, width: int, height: int, frame_id:
 
 
 def build_pointcloud2(ts: Any, points: np.ndarray, frame_id: str, stamp_ns: int,
-                      ring: np.ndarray | None = None) -> Any:
+                      ring: np.ndarray | None = None, time: np.ndarray | None = None) -> Any:
     """``sensor_msgs/msg/PointCloud2`` with x, y, z, intensity FLOAT32 of an N×4 array.
 
-    With ``ring`` (N,) also a ``ring`` UINT16 field at offset 16 (point step 20, two bytes of
-    padding), as Velodyne / Hesai drivers publish the laser of each point.
+    With ``ring`` (N,) also a ``ring`` UINT16 field at offset 16, as Velodyne / Hesai drivers
+    publish the laser of each point; with ``time`` (N,, seconds from the sweep start, the
+    header stamp) a ``time`` FLOAT32 field after it, as the Velodyne driver publishes it.
+    Layouts: ring only — point step 20 (two bytes of padding); time only — time at 16, point
+    step 20; both — ring at 16, time at 18, point step 22 (Velodyne's packed XYZIRT).
     """
     d = make_pointcloud2_dict(points)
     PointField = ts.types["sensor_msgs/msg/PointField"]
     fields = [PointField(name=n, offset=o, datatype=t, count=c) for n, o, t, c in d["fields"]]
+    extra = []          # (name, numpy type, PointField datatype, values)
     if ring is not None:
-        ring = np.asarray(ring).reshape(-1)
-        if ring.size != d["width"]:
-            raise ValueError(f"ring: {ring.size} labels for {d['width']} points")
-        rec = np.zeros(d["width"], np.dtype({"names": ["xyzi", "ring"],
-                                             "formats": [("<f4", 4), "<u2"],
-                                             "offsets": [0, 16], "itemsize": 20}))
+        extra.append(("ring", "<u2", 4, ring))          # UINT16
+    if time is not None:
+        extra.append(("time", "<f4", 7, time))          # FLOAT32
+    if extra:
+        names, formats, offsets = ["xyzi"], [("<f4", 4)], [0]
+        off = 16
+        for name, fmt, _, values in extra:
+            if np.asarray(values).size != d["width"]:
+                raise ValueError(f"{name}: {np.asarray(values).size} values for {d['width']} "
+                                 "points")
+            names.append(name)
+            formats.append(fmt)
+            offsets.append(off)
+            off += np.dtype(fmt).itemsize
+        step = 20 if len(extra) == 1 else off
+        rec = np.zeros(d["width"], np.dtype({"names": names, "formats": formats,
+                                             "offsets": offsets, "itemsize": step}))
         rec["xyzi"] = np.frombuffer(d["data"], "<f4").reshape(-1, 4)
-        rec["ring"] = ring.astype(np.uint16)
-        fields.append(PointField(name="ring", offset=16, datatype=4, count=1))   # UINT16
-        d = {**d, "point_step": 20, "row_step": 20 * d["width"], "data": rec.tobytes()}
+        for (name, fmt, datatype, values), o in zip(extra, offsets[1:]):
+            rec[name] = np.asarray(values).reshape(-1).astype(fmt)
+            fields.append(PointField(name=name, offset=o, datatype=datatype, count=1))
+        d = {**d, "point_step": step, "row_step": step * d["width"], "data": rec.tobytes()}
     return ts.types[POINTCLOUD2](
         header=build_header(ts, frame_id, stamp_ns), height=d["height"], width=d["width"],
         fields=fields, is_bigendian=bool(d["is_bigendian"]), point_step=d["point_step"],

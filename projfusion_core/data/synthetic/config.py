@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+import math
 
 import numpy as np
 
@@ -31,6 +32,9 @@ class SyntheticConfig:
     (None: that spinning grid, stored ring after ring) names a kind of
     ``patterns.LIDAR_KINDS`` instead; set it with :meth:`with_lidar`.
     Condition: ``condition`` ("clear", "fog", "night"; ``conditions.CONDITIONS``).
+    Motion: ``ego_speed_mps``, ``ego_yaw_rate_rps``, ``camera_time_offset_s`` and the sweep's
+    timing (``lidar_sweep_period_s``, ``lidar_spin``, ``lidar_trigger_azimuth_deg``); set them
+    with :meth:`with_motion`, see ``sweep`` for the model.
     Extrinsic: nominal camera position ``cam_offset_m`` in the LiDAR frame, per-scene jitter
     uniform in ±``rot_jitter_deg`` (each rotation-vector component, camera frame) and
     ±``trans_jitter_m`` (each translation component).
@@ -62,6 +66,18 @@ class SyntheticConfig:
     lidar_pattern: str | None = None
     # clear / fog / night (conditions.CONDITIONS)
     condition: str = "clear"
+    # sweep timing and ego-motion (``sweep``): the spinning LiDAR measures its columns over
+    # ``lidar_sweep_period_s`` (s), turning "cw" (clockwise seen from above, as Velodyne) or
+    # "ccw", the camera triggered at ``lidar_trigger_azimuth_deg`` (None: its optical axis);
+    # the vehicle moves at ``ego_speed_mps`` (m/s along the LiDAR's x) and ``ego_yaw_rate_rps``
+    # (rad/s about z); the image is taken ``camera_time_offset_s`` (s) after the trigger.
+    # All zero (the default): the static snapshot, bit-identical to the world without them
+    lidar_sweep_period_s: float = 0.1
+    lidar_spin: str = "cw"
+    lidar_trigger_azimuth_deg: float | None = None
+    ego_speed_mps: float = 0.0
+    ego_yaw_rate_rps: float = 0.0
+    camera_time_offset_s: float = 0.0
     # camera
     image_noise_std: float = 2.0  # in 0..255 units
     cam_offset_m: tuple[float, float, float] = (0.27, 0.0, -0.08)
@@ -75,6 +91,13 @@ class SyntheticConfig:
     render_image: bool = True
     scan_lidar: bool = True
     return_depth: bool = False
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.lidar_sweep_period_s) and self.lidar_sweep_period_s > 0):
+            raise ValueError(f"lidar_sweep_period_s: expected > 0 s, got "
+                             f"{self.lidar_sweep_period_s}")
+        if self.lidar_spin not in ("cw", "ccw"):
+            raise ValueError(f"lidar_spin {self.lidar_spin!r}: expected cw or ccw")
 
     # ---- presets
     @classmethod
@@ -130,6 +153,26 @@ class SyntheticConfig:
         """Return the same settings under condition ``name`` (clear, fog, night)."""
         from .conditions import condition
         return dataclasses.replace(self, condition=condition(name).name)
+
+    def with_motion(self, speed_mps: float = 0.0, yaw_rate_rps: float = 0.0,
+                    time_offset_s: float = 0.0) -> "SyntheticConfig":
+        """Return the same settings on a vehicle moving during the LiDAR's sweep.
+
+        ``speed_mps`` (m/s along the LiDAR's x, forward), ``yaw_rate_rps`` (rad/s about z,
+        counter-clockwise seen from above positive), ``time_offset_s`` (s: the image is taken
+        and stamped that long after the camera trigger). See ``sweep``.
+        """
+        vals = (float(speed_mps), float(yaw_rate_rps), float(time_offset_s))
+        if not all(math.isfinite(v) for v in vals):
+            raise ValueError(f"motion: speed, yaw rate and time offset must be finite, got "
+                             f"{speed_mps} {yaw_rate_rps} {time_offset_s}")
+        return dataclasses.replace(self, ego_speed_mps=vals[0], ego_yaw_rate_rps=vals[1],
+                                   camera_time_offset_s=vals[2])
+
+    @property
+    def moving(self) -> bool:
+        """Whether the LiDAR moves during its sweep (a speed or a yaw rate other than 0)."""
+        return self.ego_speed_mps != 0.0 or self.ego_yaw_rate_rps != 0.0
 
     # ---- derived
     def lidar_scan_pattern(self):

@@ -91,10 +91,15 @@ def _ell_t(o, c, h, dx, dy, dz):
 
 
 class _RayGrid:
-    """A 2-D grid of rays from one origin, with its nearest-hit buffers."""
+    """A 2-D grid of rays from one origin, with its nearest-hit buffers.
 
-    def __init__(self, origin, dx, dy, dz):
+    ``ox``, ``oy`` (arrays of the grid's shape, world metres) give each ray its own origin in x
+    and y (a LiDAR moving during its sweep); ``origin[2]`` stays the height of all of them.
+    """
+
+    def __init__(self, origin, dx, dy, dz, ox=None, oy=None):
         self.o = tuple(float(v) for v in origin)
+        self.ox, self.oy = ox, oy
         self.dx, self.dy, self.dz = dx, dy, dz
         with np.errstate(divide="ignore"):
             self.ix = 1.0 / dx
@@ -114,6 +119,8 @@ class _RayGrid:
 
     def _trace(self, scene, k, kind, c, h, o, regions):
         for sl in regions:
+            if self.ox is not None:
+                o = (self.ox[sl], self.oy[sl], self.o[2])
             dx, dy, dz = self.dx[sl], self.dy[sl], self.dz[sl]
             if kind == _K_BOX:
                 t = _box_t(o, c, h, scene.cos[k], scene.sin[k], dx, dy, dz,

@@ -19,6 +19,7 @@ from .patterns import SpinningPattern
 from .raycast import _K_BOX, _K_CYL, _K_ELL, _RayGrid
 from .shading import (_C_BUILDING, _C_CABIN, _C_CAR, _C_CROWN, _C_HEDGE, _C_POLE, _C_SIDEWALK,
                       _C_SIGN, _C_TRUNK, _SHADERS)
+from .sweep import column_times, planar_motion, trigger_azimuth
 from ..frame import Frame
 from ...geometry import so3_exp_np, so3_log_np
 
@@ -57,6 +58,12 @@ class StreetScene:
         T_wl[:3, 3] = (0.0, self.ego_y, cfg.lidar_height)
         self.T_wl = T_wl
         self.T_wc = T_wl @ np.linalg.inv(self.T_cl)
+        # sweep timing (``sweep``): the trigger at mid-sweep, the image (and T_wl) at
+        # image_time_s from the sweep start
+        self.trigger_az = (trigger_azimuth(self.T_cl) if cfg.lidar_trigger_azimuth_deg is None
+                           else math.radians(float(cfg.lidar_trigger_azimuth_deg)))
+        self.trigger_time_s = 0.5 * float(cfg.lidar_sweep_period_s)
+        self.image_time_s = self.trigger_time_s + float(cfg.camera_time_offset_s)
 
     def _build(self, rng):
         cfg = self.config
@@ -326,14 +333,19 @@ class StreetScene:
             out.append((k + 1, [(slice(v0[k], v1[k]), slice(u0[k], u1[k]))]))
         return out
 
-    def _angular_bounds(self, o, max_range):
+    def _angular_bounds(self, o, max_range, pad_xy=None):
         """Per primitive (not the ground) its angular box seen from ``o`` (world frame).
 
         Returns (reach, inside, az_start, az_span, el_lo, el_hi): whether it is within
         ``max_range``, whether ``o`` is inside its footprint (any azimuth), its world azimuth
-        interval [az_start, az_start + az_span] and elevation interval (radians).
+        interval [az_start, az_start + az_span] and elevation interval (radians). ``pad_xy``
+        (m, m) grows each bounding box in x and y: the bounds then hold for any origin within
+        ``o`` ± ``pad_xy``.
         """
         lo, hi = self.lo[1:], self.hi[1:]
+        if pad_xy is not None:
+            pad = np.array([pad_xy[0], pad_xy[1], 0.0])
+            lo, hi = lo - pad, hi + pad
         ox, oy, oz = o
         dxm = np.maximum(np.maximum(lo[:, 0] - ox, ox - hi[:, 0]), 0.0)
         dym = np.maximum(np.maximum(lo[:, 1] - oy, oy - hi[:, 1]), 0.0)
@@ -353,9 +365,13 @@ class StreetScene:
             el_lo = np.arctan2(lo[:, 2] - oz, np.where(lo[:, 2] < oz, dmin, dmax))
         return reach, inside, ac + amin, amax - amin, el_lo, el_hi
 
-    def _lidar_rects(self, o, yaw, elev, step, n_col, max_range):
-        """Per primitive the (beam slice, column slice) regions that can hit it."""
-        reach, inside, az0, span, el_lo, el_hi = self._angular_bounds(o, max_range)
+    def _lidar_rects(self, o, yaw, elev, step, n_col, max_range, pad_xy=None, pad_col=0):
+        """Per primitive the (beam slice, column slice) regions that can hit it.
+
+        ``pad_xy`` (m): for origins within ``o`` ± ``pad_xy``; ``pad_col``: columns more on each
+        side (for yaws within ``yaw`` ± ``pad_col`` columns).
+        """
+        reach, inside, az0, span, el_lo, el_hi = self._angular_bounds(o, max_range, pad_xy)
         start = np.mod(az0 - yaw, 2 * np.pi) / step
         span = span / step
         b0 = np.searchsorted(elev, el_lo - 1e-4, side="left")
@@ -363,8 +379,8 @@ class StreetScene:
         out = []
         for k in np.flatnonzero(reach & (b1 > b0)):
             rows = slice(int(b0[k]), int(b1[k]))
-            c0 = int(math.floor(start[k])) - 1
-            nc = int(math.ceil(span[k])) + 3
+            c0 = int(math.floor(start[k])) - 1 - pad_col
+            nc = int(math.ceil(span[k])) + 3 + 2 * pad_col
             if inside[k] or nc >= n_col:
                 regions = [(rows, slice(0, n_col))]
             else:
@@ -375,6 +391,32 @@ class StreetScene:
                     regions = [(rows, slice(c0, n_col)), (rows, slice(0, c0 + nc - n_col))]
             out.append((k + 1, regions))
         return out
+
+    def _moving_lidar_rects(self, o_xy, oz, yaw_w, elev, n_col, max_range, chunks=32):
+        """Per primitive the regions that can hit it when each column has its own pose.
+
+        ``o_xy`` (C, 2) world origins and ``yaw_w`` (C,) world yaws of the columns. The sweep
+        is cut into ``chunks`` runs of columns, each culled from the centre of its origins'
+        bounding box with the boxes grown by its half-size and the columns padded by its half
+        yaw range, then clipped to the run's columns.
+        """
+        step = 2 * np.pi / n_col
+        edges = np.round(np.linspace(0, n_col, max(1, min(chunks, n_col)) + 1)).astype(int)
+        per: dict[int, list] = {}
+        for c0, c1 in zip(edges[:-1], edges[1:]):
+            if c1 <= c0:
+                continue
+            lo, hi = o_xy[c0:c1].min(0), o_xy[c0:c1].max(0)
+            ylo, yhi = float(yaw_w[c0:c1].min()), float(yaw_w[c0:c1].max())
+            pad_col = int(math.ceil((yhi - ylo) / 2 / step)) + 1
+            oc = ((lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, oz)
+            for k, regions in self._lidar_rects(oc, (ylo + yhi) / 2, elev, step, n_col,
+                                                max_range, (hi - lo) / 2, pad_col):
+                for rows, cols in regions:
+                    a, b = max(cols.start, int(c0)), min(cols.stop, int(c1))
+                    if b > a:
+                        per.setdefault(k, []).append((rows, slice(a, b)))
+        return sorted(per.items())
 
     def _ray_set_rects(self, o, band_starts, el0, band_deg, azw, max_range):
         """Per primitive the slices of a ray set that can hit it.
@@ -559,24 +601,57 @@ class StreetScene:
         Returns (points N×4 float32 in the LiDAR frame, ring N uint8 or None for kinds
         without rings, material N uint8), in the pattern's storage order.
         """
+        return self.scan_timed()[:3]
+
+    def column_times(self) -> np.ndarray:
+        """Return the time (s from the sweep start) of each column of the spinning grid."""
+        cfg = self.config
+        return column_times(self.lidar_directions()[1], cfg.lidar_sweep_period_s,
+                            cfg.lidar_spin, self.trigger_az)
+
+    def lidar_pose(self, t_s) -> tuple[np.ndarray, np.ndarray]:
+        """Return (world origins (…, 2) x, y in metres, world yaws (…,) rad) of the LiDAR at t_s.
+
+        ``t_s``: seconds from the sweep start (see ``sweep``); its height stays ``T_wl``'s.
+        """
+        cfg = self.config
+        x, y, yaw = planar_motion(float(cfg.ego_speed_mps), float(cfg.ego_yaw_rate_rps),
+                                  np.asarray(t_s, np.float64) - self.image_time_s)
+        R = self.T_wl[:2, :2]
+        o = np.stack([x, y], -1) @ R.T + self.T_wl[:2, 3]
+        return o, self.ego_yaw + yaw
+
+    def scan_timed(self):
+        """Scan with the LiDAR; also return each point's time (s from the sweep start, (N,)).
+
+        Spinning kinds: the time of the point's column, each column measured from the LiDAR
+        pose at its time and expressed in the LiDAR frame at that time (no compensation);
+        other kinds: a snapshot at the trigger time (``sweep``).
+        """
         cfg = self.config
         pat = cfg.lidar_scan_pattern()
         cond = cfg.sensing_condition()
         rmax = cfg.lidar_max_range
         if cond.lidar_range_m is not None:
             rmax = min(rmax, float(cond.lidar_range_m))
-        if isinstance(pat, SpinningPattern):
+        spinning = isinstance(pat, SpinningPattern)
+        if spinning:
             pts, ring, mat, key, n_rays, dirs = self._scan_grid(rmax, pat)
         else:
             pts, ring, mat, key, n_rays, dirs = self._scan_rays(pat.rays(self.seed), rmax)
         if cond.clutter_fraction > 0:
             pts, ring, mat, key = self._clutter(cond, pts, ring, mat, key, n_rays, dirs)
-        if not isinstance(pat, SpinningPattern) or pat.order != "ring" or \
-                cond.clutter_fraction > 0:
+        if not spinning or pat.order != "ring" or cond.clutter_fraction > 0:
             o = np.argsort(key, kind="stable")
-            pts, mat = pts[o], mat[o]
+            pts, mat, key = pts[o], mat[o], key[o]
             ring = None if ring is None else ring[o]
-        return pts, ring, mat
+        if spinning:
+            C = cfg.n_azimuth
+            col = key % C if pat.order == "ring" else key // len(pat.elevations_deg)
+            times = self.column_times()[col]
+        else:
+            times = np.full(len(pts), self.trigger_time_s)
+        return pts, ring, mat, times
 
     def _scan_grid(self, rmax: float, pat: SpinningPattern):
         """Scan a spinning pattern's (beams, columns) grid (ring order as traced).
@@ -592,13 +667,25 @@ class StreetScene:
         se = np.sin(el).astype(np.float32)[:, None]
         caz_l = np.cos(az).astype(np.float32)[None, :]
         saz_l = np.sin(az).astype(np.float32)[None, :]
-        caz_w = np.cos(az + self.ego_yaw).astype(np.float32)[None, :]
-        saz_w = np.sin(az + self.ego_yaw).astype(np.float32)[None, :]
+        if cfg.moving:      # each column from the pose at its own time
+            o_xy, yaw_w = self.lidar_pose(self.column_times())
+            caz_w = np.cos(az + yaw_w).astype(np.float32)[None, :]
+            saz_w = np.sin(az + yaw_w).astype(np.float32)[None, :]
+            ox = np.broadcast_to(o_xy[None, :, 0], (B, C))
+            oy = np.broadcast_to(o_xy[None, :, 1], (B, C))
+        else:
+            caz_w = np.cos(az + self.ego_yaw).astype(np.float32)[None, :]
+            saz_w = np.sin(az + self.ego_yaw).astype(np.float32)[None, :]
+            ox = oy = None
         dx = ce * caz_w
         dy = ce * saz_w
         dz = np.broadcast_to(se, (B, C)).copy()
-        grid = _RayGrid(o, dx, dy, dz)
-        for k, regions in self._lidar_rects(o, self.ego_yaw, el, 2 * np.pi / C, C, rmax):
+        grid = _RayGrid(o, dx, dy, dz, ox, oy)
+        if cfg.moving:
+            rects = self._moving_lidar_rects(o_xy, float(o[2]), yaw_w, el, C, rmax)
+        else:
+            rects = self._lidar_rects(o, self.ego_yaw, el, 2 * np.pi / C, C, rmax)
+        for k, regions in rects:
             grid.trace(self, k, regions)
         t = grid.t.reshape(-1)
         ids = grid.id.reshape(-1)
@@ -609,6 +696,8 @@ class StreetScene:
         b, cidx = np.divmod(idx, C)
         dw = np.stack([dx.reshape(-1)[idx], dy.reshape(-1)[idx], dz.reshape(-1)[idx]], 1)
         dl = np.stack([ce[b, 0] * caz_l[0, cidx], ce[b, 0] * saz_l[0, cidx], se[b, 0]], 1)
+        if cfg.moving:
+            o = np.stack([o_xy[cidx, 0], o_xy[cidx, 1], np.full(len(cidx), o[2])], 1)
         pts, mat, alive = self._returns(t[idx], ids[idx].astype(np.intp), dw, dl, o, rmax)
         rank = pat.firing_rank() if pat.order == "firing" else None
 
@@ -631,9 +720,13 @@ class StreetScene:
         """
         cfg = self.config
         o = self.T_wl[:3, 3]
+        yaw = self.ego_yaw
+        if cfg.moving:      # a snapshot at the trigger time (``sweep``)
+            o_xy, yaw = self.lidar_pose(self.trigger_time_s)
+            o, yaw = np.array([o_xy[0], o_xy[1], o[2]]), float(yaw)
         el = np.asarray(rays.elevation_rad, np.float64)
         n = el.size
-        azw = np.mod(np.asarray(rays.azimuth_rad, np.float64) + self.ego_yaw, 2 * np.pi)
+        azw = np.mod(np.asarray(rays.azimuth_rad, np.float64) + yaw, 2 * np.pi)
         el0 = float(el.min()) if n else 0.0
         band = np.floor((el - el0) / math.radians(band_deg)).astype(np.int64)
         order = np.lexsort((azw, band))
@@ -789,7 +882,7 @@ class StreetScene:
             "T_nominal": self.T_nominal.copy(),
             "perturbation_rotvec_rad": self.perturbation_rotvec.copy(),
             "perturbation_translation_m": self.perturbation_translation.copy(),
-            "T_world_lidar": self.T_wl.copy(),
+            "T_world_lidar": self.T_wl.copy(),     # at the image instant (``sweep``)
             "T_world_camera": self.T_wc.copy(),
             "lidar_height_m": cfg.lidar_height,
             "beam_elevations_deg": cfg.beam_elevations_deg() if spinning else None,
@@ -812,13 +905,22 @@ class StreetScene:
         else:
             image = np.zeros((cfg.height, cfg.width, 3), np.uint8)
         if cfg.scan_lidar:
-            points, ring, mat = self.scan()
+            points, ring, mat, times = self.scan_timed()
         else:
-            points, ring, mat = (np.zeros((0, 4), np.float32),
-                                 np.zeros(0, np.uint8) if spinning else None,
-                                 np.zeros(0, np.uint8))
+            points, ring, mat, times = (np.zeros((0, 4), np.float32),
+                                        np.zeros(0, np.uint8) if spinning else None,
+                                        np.zeros(0, np.uint8), np.zeros(0))
         meta["point_ring"] = ring
         meta["point_material"] = mat
+        # the sweep (``sweep``): point times and the image instant in s from the sweep start
+        # (the cloud's stamp), the LiDAR's twist (vx, vy, vz m/s, wx, wy, wz rad/s, LiDAR frame)
+        meta["point_time_s"] = times
+        meta["image_time_s"] = self.image_time_s
+        meta["sweep_period_s"] = float(cfg.lidar_sweep_period_s)
+        meta["lidar_spin"] = cfg.lidar_spin
+        meta["trigger_azimuth_rad"] = self.trigger_az
+        meta["ego_twist"] = np.array([cfg.ego_speed_mps, 0.0, 0.0, 0.0, 0.0,
+                                      cfg.ego_yaw_rate_rps])
         return Frame(image=image, points=points, K=K, D=np.zeros(5), T_gt=self.T_cl.copy(),
                      frame_id=f"synthetic/seed={self.seed}", distortion_model="plumb_bob",
                      meta=meta)

@@ -2,8 +2,10 @@
 
 ``"kitti"`` is the preset as it is; ``"kitti:lidar=rosette,camera=2048x1536x1200,condition=fog"``
 the preset scanned by a rosette LiDAR, seen by a 2048×1536 camera of focal length 1200 px, in
-fog. A string crosses process boundaries and JSON unchanged, and the default spec is the preset
-name itself (what ``projfusion-eval --preset`` always took).
+fog; ``"kitti:speed=15,yaw_rate=0.2,time_offset=0.02"`` on a vehicle at 15 m/s turning at
+0.2 rad/s, the image taken 20 ms after the camera trigger (``sweep``). A string crosses
+process boundaries and JSON unchanged, and the default spec is the preset name itself
+(what ``projfusion-eval --preset`` always took).
 """
 from __future__ import annotations
 
@@ -16,13 +18,17 @@ PRESETS = ("kitti", "nuscenes")
 
 def sensor_spec(preset: str = "kitti", lidar: str | None = None,
                 camera: tuple[int, int, float] | None = None,
-                condition: str | None = None) -> str:
-    """Return the spec string of a preset with optional LiDAR kind, camera and condition.
+                condition: str | None = None, speed: float | None = None,
+                yaw_rate: float | None = None, time_offset: float | None = None) -> str:
+    """Return the spec string of a preset with optional LiDAR kind, camera, condition and motion.
 
-    ``camera`` = (width px, height px, fx px); ``condition`` None or "clear" adds nothing.
+    ``camera`` = (width px, height px, fx px); ``condition`` None or "clear" adds nothing;
+    ``speed`` (m/s), ``yaw_rate`` (rad/s), ``time_offset`` (s; ``SyntheticConfig.with_motion``)
+    None or 0 add nothing. ``preset`` may itself be a spec: the new keys are appended.
     The string is validated by building its config once.
     """
-    parts = []
+    preset, _, rest = str(preset).partition(":")
+    parts = [p for p in rest.split(",") if p]
     if lidar:
         parts.append(f"lidar={lidar}")
     if camera is not None:
@@ -30,6 +36,9 @@ def sensor_spec(preset: str = "kitti", lidar: str | None = None,
         parts.append(f"camera={int(w)}x{int(h)}x{float(fx):g}")
     if condition and condition != "clear":
         parts.append(f"condition={condition}")
+    for key, value in (("speed", speed), ("yaw_rate", yaw_rate), ("time_offset", time_offset)):
+        if value is not None and float(value) != 0.0:
+            parts.append(f"{key}={float(value)!r}")
     spec = f"{preset}:{','.join(parts)}" if parts else str(preset)
     synthetic_config(spec)
     return spec
@@ -41,9 +50,15 @@ def synthetic_config(spec: str) -> SyntheticConfig:
     if preset not in PRESETS:
         raise ValueError(f"synthetic preset {preset!r}: use one of {', '.join(PRESETS)}")
     cfg = getattr(SyntheticConfig, preset)()
+    motion = {"speed": 0.0, "yaw_rate": 0.0, "time_offset": 0.0}
     for item in filter(None, rest.split(",")):
         key, _, value = item.partition("=")
-        if key == "lidar":
+        if key in motion:
+            try:
+                motion[key] = float(value)
+            except ValueError:
+                raise ValueError(f"{key}={value!r}: expected a number") from None
+        elif key == "lidar":
             cfg = cfg.with_lidar(value)
         elif key == "condition":
             cfg = cfg.with_condition(value)
@@ -55,5 +70,7 @@ def synthetic_config(spec: str) -> SyntheticConfig:
                 raise ValueError(f"camera={value!r}: expected WIDTHxHEIGHTxFX ({exc})") from exc
         else:
             raise ValueError(f"sensor spec {spec!r}: unknown key {key!r} (lidar, camera, "
-                             "condition)")
+                             "condition, speed, yaw_rate, time_offset)")
+    if any(motion.values()):
+        cfg = cfg.with_motion(motion["speed"], motion["yaw_rate"], motion["time_offset"])
     return cfg
