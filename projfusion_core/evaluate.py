@@ -429,8 +429,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     what = (f"perturbation file {args.perturb_file}" if rows is not None
             else f"perturbation {rng_range[0]:g}°/{rng_range[1]:g} m")
+    if args.dataset == "synthetic":
+        result["sensors"] = args.preset
     print(format_table(result["per_step"], f"{args.dataset}: {result['frames']} frames, "
-                                           f"{result['samples']} samples, {what}",
+                                           f"{result['samples']} samples, {what}"
+                                           f"{motion_note(args)}",
                        {"start": result["initial"],
                         "nominal rig": result.get("nominal_baseline")}))
     if "confidence" in result:
@@ -440,6 +443,18 @@ def main(argv: list[str] | None = None) -> int:
               f"{c['L2_above_threshold']}")
     _write_json(args.json, result)
     return 0
+
+
+def motion_note(args: argparse.Namespace) -> str:
+    """Return ", 15 m/s, 0.2 rad/s, image +0.02 s" for a synthetic run with motion, else ""."""
+    if args.dataset != "synthetic":
+        return ""
+    from .data.synthetic import synthetic_config
+    cfg = synthetic_config(args.preset)
+    parts = [f"{cfg.ego_speed_mps:g} m/s"] if cfg.ego_speed_mps else []
+    parts += [f"{cfg.ego_yaw_rate_rps:g} rad/s"] if cfg.ego_yaw_rate_rps else []
+    parts += [f"image {cfg.camera_time_offset_s:+g} s"] if cfg.camera_time_offset_s else []
+    return "".join(f", {p}" for p in parts)
 
 
 def _write_json(path: str | None, result: dict) -> None:

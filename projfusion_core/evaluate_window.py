@@ -400,10 +400,13 @@ def window_main(args) -> int:
                           "rig_offset": list(args.rig_offset), "dataset": args.dataset,
                           "drives" if args.dataset == "synthetic" else "starts":
                               args.drives if args.dataset == "synthetic" else args.starts}
+    from .evaluate import motion_note
+    if args.dataset == "synthetic":
+        result["settings"]["sensors"] = args.preset     # the spec: LiDAR, camera, motion
     title = (f"{args.dataset}: {result['windows']} windows of {args.window} frames, start "
              f"{perturb_range[0]:g}°/{perturb_range[1]:g} m"
              + (f", rig offset {args.rig_offset[0]:g} m / {args.rig_offset[1]:g}°"
-                if args.dataset == "synthetic" else ""))
+                if args.dataset == "synthetic" else "") + motion_note(args))
     print(format_window_table(result, title))
     if result.get("rigs"):
         print("\nper data-set folder:")

@@ -69,7 +69,7 @@ def test_each_point_is_measured_from_the_pose_at_its_time(speed, yaw_rate, offse
         frame.meta
     assert len(pts) > 500
     z0 = float(meta["T_world_lidar"][2, 3])
-    n_checked = 0
+    agree = []
     for t in np.unique(times)[::2]:          # every other column, all its beams
         sel = np.flatnonzero(times == t)
         xy, th = _euler_pose(meta, float(t), steps=400)
@@ -78,10 +78,30 @@ def test_each_point_is_measured_from_the_pose_at_its_time(speed, yaw_rate, offse
         R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
         d = pts[sel] @ R.T
         r = np.linalg.norm(d, axis=1)
-        hit, _ = sc.cast(np.array([xy[0], xy[1], z0]), d / r[:, None])   # no culling
+        o = np.array([xy[0], xy[1], z0])
+        hit, ids = sc.cast(o, d / r[:, None])   # no culling
         np.testing.assert_allclose(hit, r, atol=2e-3)
-        n_checked += len(sel)
-    assert n_checked > 200
+        # and shaded where it lies: the material of the surface at that world point
+        _, _, mat, _ = sc.surface((o + d).astype(np.float32), ids.astype(np.intp))
+        agree.append(mat == meta["point_material"][sel])
+    agree = np.concatenate(agree)
+    assert agree.size > 200 and agree.mean() > 0.999
+
+
+def test_culling_per_chunk_of_the_sweep_misses_nothing(monkeypatch):
+    """The moving scan culled chunk by chunk equals the same scan traced against everything."""
+    cfg = dataclasses.replace(_config(step_deg=1.0, speed_mps=40.0, yaw_rate_rps=1.0),
+                              lidar_beam_divergence_deg=0.12, lidar_range_noise=0.015)
+    culled = StreetScene(8, cfg).scan_timed()
+
+    def everything(self, o_xy, oz, yaw_w, elev, n_col, max_range, chunks=32):
+        return [(k, [(slice(None), slice(None))]) for k in range(1, self.n_primitives + 1)]
+
+    monkeypatch.setattr(StreetScene, "_moving_lidar_rects", everything)
+    full = StreetScene(8, cfg).scan_timed()
+    assert len(culled[0]) > 1000
+    for a, b in zip(culled, full):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_analytic_displacement_along_the_forward_axis():

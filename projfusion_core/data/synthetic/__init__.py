@@ -41,12 +41,21 @@ spinning64/32/16, rosette, raster; ``patterns``), ``.with_camera(width, height, 
 ``synthetic_config("kitti:lidar=rosette,condition=fog")`` builds one from a spec string
 (``spec``: what the command lines pass on).
 
+A vehicle moving during the LiDAR's sweep: ``.with_motion(speed_mps, yaw_rate_rps,
+time_offset_s)`` (spec keys ``speed``, ``yaw_rate``, ``time_offset``); each column of a spinning
+scan is then cast from the pose at its own time and delivered uncompensated, in the LiDAR frame
+at that time. Every frame's ``meta`` holds the sweep (``sweep``): ``point_time_s`` (s from the
+sweep start, the cloud's stamp), ``image_time_s``, ``ego_twist``, ``T_world_lidar`` (at the
+image instant); ``sweep.lidar_pose_at(meta, t)`` gives the pose at any time. Speed 0: the
+static snapshot, bit-identical to the world before the sweep existed.
+
 Layout: ``config`` (``SyntheticConfig``, ``BEAM_PRESETS``), ``patterns`` (``LidarPattern``:
 the rays of each LiDAR kind), ``conditions`` (``Condition``: fog, night), ``materials`` (``MAT_*``,
 ``MATERIAL_NAMES``, per-material LiDAR dropout), ``extrinsic``
 (``nominal_extrinsic``, ``rig_extrinsic``), ``noise`` (hash and value noise of the surface
 patterns), ``raycast`` (primitive intersection kernels, the ray grid), ``shading`` (the surface
-shaders), ``scene`` (``StreetScene``, ``SyntheticWorld``, ``generate_frame``).
+shaders), ``scene`` (``StreetScene``, ``SyntheticWorld``, ``generate_frame``), ``sweep`` (the
+sweep's timing and the vehicle's motion).
 """
 from __future__ import annotations
 
