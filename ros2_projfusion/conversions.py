@@ -30,6 +30,7 @@ __all__ = [
     "image_to_rgb", "compressed_image_to_rgb", "jpeg_seam", "rgb_to_image_fields",
     "camera_info_to_intrinsics", "intrinsics_problem", "FOCAL_RANGE_WIDTHS",
     "pointcloud2_to_xyzi", "pointcloud2_to_scan", "LidarScan", "MAX_RINGS", "RING_FIELD_NAMES",
+    "TIME_FIELDS", "TIME_NOTES", "MAX_SWEEP_S",
     "xyzi_to_pointcloud2_fields", "make_pointcloud2_dict",
     "transform_to_matrix", "matrix_to_transform_fields",
     "stamp_to_ns", "stamp_from_ns",
@@ -49,6 +50,34 @@ RING_FIELD_NAMES = ("ring", "channel")
 #: Most rings a LiDAR has (the largest ring index + 1, and the most rows an organised cloud may
 #: have for its rows to be taken as rings); today's sensors have at most 128.
 MAX_RINGS = 1024
+#: Per-point time fields, in order of preference: name -> (what it holds, the datatypes read).
+#: ``t``: Ouster, UINT32 ns after the header stamp; ``time``: Velodyne, FLOAT32 s relative to
+#: the header stamp (the sweep start; some drivers stamp the end, giving negative times);
+#: ``offset_time``: Livox (CustomMsg, and clouds converted from it), UINT32 ns after the header
+#: stamp (``timebase``); ``timestamp``: FLOAT64 absolute time, seconds (Hesai, Robosense) or
+#: nanoseconds (Livox ROS driver 2, whose PointCloud2 ``timestamp`` is the point's absolute time
+#: in ns as a double) — the unit is the one that puts the points within :data:`MAX_SWEEP_S`
+#: of the header stamp.
+TIME_FIELDS = {
+    "t": ("ns after the stamp", (UINT8, UINT16, UINT32, INT8, INT16, INT32)),
+    "time": ("s after the stamp", (FLOAT32, FLOAT64)),
+    "offset_time": ("ns after the stamp", (UINT8, UINT16, UINT32, INT8, INT16, INT32)),
+    "timestamp": ("absolute s or ns", (FLOAT64,)),
+}
+#: The longest sweep a per-point time field may span, and the farthest a point's time may lie
+#: from the header stamp, seconds; beyond it the field is not used.
+MAX_SWEEP_S = 1.0
+#: Reason codes of the time field notes in :attr:`LidarScan.notes` (times are then None: the
+#: caller falls back to times from the azimuth).
+TIME_NOTES = {
+    "time_field_unsupported": "the per-point time field has a datatype or count its driver "
+                              "does not write",
+    "time_not_finite": "a per-point time is NaN/inf",
+    "time_out_of_range": f"the per-point times span more than {MAX_SWEEP_S:g} s or lie farther "
+                         f"than {MAX_SWEEP_S:g} s from the header stamp (absolute times where "
+                         "relative ones were expected, or another unit)",
+    "time_constant": "every point has the same time: the field carries no sweep",
+}
 
 
 # --------------------------------------------------------------------------- #
@@ -567,13 +596,20 @@ class LidarScan:
         notes: reason code → detail of the scan structure the conversion could not use (the
             cloud itself is fine): ``ring_field_unsupported``, ``ring_out_of_range``,
             ``rows_not_rings``, ``intensity_missing``, ``intensity_all_zero``,
-            ``intensity_not_finite``.
+            ``intensity_not_finite``, and the time codes of :data:`TIME_NOTES`.
+        times: (N,) float64 time of each point, seconds relative to the cloud's header stamp
+            (negative before it), from the first usable field of :data:`TIME_FIELDS`; None
+            when the cloud has none or it was not usable (then with a note).
+        time_source: the name of the field ``times`` came from (``"t"``, ``"time"``,
+            ``"offset_time"``, ``"timestamp"``), or ``""``.
     """
 
     points: np.ndarray
     rings: np.ndarray | None = None
     ring_source: str = ""
     notes: dict = field(default_factory=dict)
+    times: np.ndarray | None = None
+    time_source: str = ""
 
 
 def _ring_values(raw: np.ndarray, name: str, datatype: int,
@@ -622,8 +658,51 @@ def _intensity_notes(inten: np.ndarray, has_field: bool, notes: dict) -> None:
                                        "treated as missing")
 
 
+def _time_values(raw: np.ndarray, name: str, datatype: int, stamp_s: float) -> np.ndarray:
+    """Return a time field's values as float64 seconds relative to the stamp (not yet checked).
+
+    ``timestamp`` (absolute) in seconds when its median lies within :data:`MAX_SWEEP_S` of the
+    stamp, else in nanoseconds when that does (values that fit neither are returned as
+    seconds and fail the range check).
+    """
+    vals = np.asarray(raw, dtype=np.float64)
+    if name in ("t", "offset_time"):
+        return vals * 1e-9
+    if name == "time":
+        return vals
+    with np.errstate(invalid="ignore"):
+        finite = vals[np.isfinite(vals)]
+        mid = float(np.median(finite)) if finite.size else 0.0
+    if abs(mid - stamp_s) > MAX_SWEEP_S and abs(mid * 1e-9 - stamp_s) <= MAX_SWEEP_S:
+        # ns since the epoch: subtract the stamp's whole seconds first (float64 keeps ~0.2 µs)
+        return (vals - np.floor(stamp_s) * 1e9) * 1e-9 - (stamp_s - np.floor(stamp_s))
+    return vals - stamp_s
+
+
+def _time_problem(rel: np.ndarray, name: str, notes: dict) -> bool:
+    """Note why times ``rel`` (s from the stamp, of the kept points) are unusable; True if so."""
+    if not rel.size:
+        return False
+    if not np.isfinite(rel).all():
+        bad = int((~np.isfinite(rel)).sum())
+        notes["time_not_finite"] = (f"PointCloud2 field '{name}' has {bad} non-finite times; "
+                                    "times are taken from the azimuth")
+        return True
+    lo, hi = float(rel.min()), float(rel.max())
+    if hi - lo > MAX_SWEEP_S or max(abs(lo), abs(hi)) > MAX_SWEEP_S:
+        notes["time_out_of_range"] = (f"PointCloud2 field '{name}' gives times {lo:.6g}..{hi:.6g}"
+                                      f" s from the header stamp; expected a sweep within "
+                                      f"{MAX_SWEEP_S:g} s of it; times are taken from the azimuth")
+        return True
+    if rel.size > 1 and hi == lo:
+        notes["time_constant"] = (f"PointCloud2 field '{name}' gives every point the same time; "
+                                  "times are taken from the azimuth")
+        return True
+    return False
+
+
 def pointcloud2_to_scan(msg) -> LidarScan:
-    """Convert a ``sensor_msgs/PointCloud2`` to a :class:`LidarScan` (points, rings, notes).
+    """Convert a ``sensor_msgs/PointCloud2`` to a :class:`LidarScan` (points, rings, times, notes).
 
     * x, y, z must be FLOAT32 or FLOAT64; ``intensity`` (or ``i``) may have any
       PointField datatype and is zero when absent.  Intensity is returned as
@@ -634,6 +713,12 @@ def pointcloud2_to_scan(msg) -> LidarScan:
       a note (``ring_field_unsupported``, ``ring_out_of_range``), never an error. Without a
       usable one, an organised cloud (height > 1, at most :data:`MAX_RINGS` rows) gives its row
       index (Ouster, Hesai: row = ring); an unorganised one gives None.
+    * Per-point times come from the first of :data:`TIME_FIELDS` present, as seconds relative
+      to ``header.stamp``. A time field of another datatype or count, or with times that are
+      not finite, span more than :data:`MAX_SWEEP_S`, lie farther than that from the stamp or
+      are all equal, gives ``times`` None with a note (:data:`TIME_NOTES`), never an error.
+      Storage order need not be time order (an organised Ouster cloud restarts each row), so
+      times are not required to be monotonic.
     * Any field offsets, ``point_step``, ``row_step`` (organised clouds with
       padded rows) and ``is_bigendian`` are honoured; the conversion is one
       strided numpy view plus column copies.
@@ -675,6 +760,15 @@ def _convert_cloud(msg, with_rings: bool) -> LidarScan:
                                  f"{count}; expected one integer; rings are inferred from the "
                                  "points")
             continue
+        if name in TIME_FIELDS and name not in fields and (
+                datatype not in TIME_FIELDS[name][1] or count != 1):
+            if with_rings:    # a time field we cannot read: ignored, not the cloud's error
+                wanted = ", ".join(_POINTFIELD_NAMES[d] for d in TIME_FIELDS[name][1])
+                notes.setdefault("time_field_unsupported",
+                                 f"PointCloud2 field '{name}' has datatype {datatype}, count "
+                                 f"{count}; expected one {wanted} ({TIME_FIELDS[name][0]}); "
+                                 "times are taken from the azimuth")
+            continue
         code = _field_dtype(name, datatype)
         nbytes = np.dtype(code).itemsize * count
         if offset < 0 or offset + nbytes > point_step:
@@ -710,6 +804,9 @@ def _convert_cloud(msg, with_rings: bool) -> LidarScan:
     ring_name = next((n for n in RING_FIELD_NAMES if n in fields), None) if with_rings else None
     if ring_name is not None:
         use["__ring"] = fields[ring_name]
+    time_name = next((n for n in TIME_FIELDS if n in fields), None) if with_rings else None
+    if time_name is not None:
+        use["__time"] = fields[time_name]
     names = list(use)
     dtype = np.dtype({"names": names,
                       "formats": [endian + use[n][2] for n in names],
@@ -744,6 +841,10 @@ def _convert_cloud(msg, with_rings: bool) -> LidarScan:
                                            "the points")
         if rings is not None:
             rings = rings.reshape(-1)
+    times = None
+    if time_name is not None:
+        times = _time_values(cloud["__time"], time_name, use["__time"][1],
+                             _header_stamp_s(msg)).reshape(-1)
     out = out.reshape(-1, 4)
     finite = np.isfinite(out)
     if not finite.all():
@@ -753,9 +854,26 @@ def _convert_cloud(msg, with_rings: bool) -> LidarScan:
             out = out[keep]
             if rings is not None:
                 rings = rings[keep]
+            if times is not None:
+                times = times[keep]
     if rings is not None:
         rings = np.ascontiguousarray(rings, dtype=np.int64)
-    return LidarScan(out, rings, source, notes)
+    time_source = ""
+    if times is not None:
+        if _time_problem(times, time_name, notes):
+            times = None
+        else:
+            times = np.ascontiguousarray(times, dtype=np.float64)
+            time_source = time_name
+    return LidarScan(out, rings, source, notes, times, time_source)
+
+
+def _header_stamp_s(msg) -> float:
+    """Return the cloud's ``header.stamp`` in seconds (0 when the message has none)."""
+    header = getattr(msg, "header", None)
+    if header is None or getattr(header, "stamp", None) is None:
+        return 0.0
+    return stamp_to_ns(header.stamp) * 1e-9
 
 
 def xyzi_to_pointcloud2_fields() -> list[tuple[str, int, int, int]]:
