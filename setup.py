@@ -22,7 +22,9 @@ setup(
     # torch: satisfied by the CPU build scripts/setup_env.sh installs first (torch==2.13.0
     # from the local index); installed alone, a plain torch requirement would pull a CUDA build
     install_requires=["numpy", "pyyaml", "opencv-python-headless", "rosbags", "mcap",
-                      "mcap-ros2-support", "torch>=2.4"],
+                      "mcap-ros2-support", "torch>=2.4",
+                      # scan-to-scan registration for the ego-motion (projfusion_core.motion)
+                      "small_gicp>=1.0"],
     extras_require={
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],
         "test": ["pytest", "pytest-xdist", "colcon-core", "colcon-ros", "colcon-python-setup-py",
