@@ -235,3 +235,29 @@ def test_ego_motion_estimator_on_distorted_scans_is_stable():
     assert len(out) == 5
     np.testing.assert_allclose(out[:, 3], v, atol=0.1)
     np.testing.assert_allclose(out[:, [0, 1, 2, 4, 5]], 0.0, atol=0.05)
+
+
+# kiss-icp 1.3.0 (scan-to-map odometry, its default configuration with max_range 100 m, run on
+# all 39 scans of the shared KITTI drive): its travel between scans 1 and 12, metres
+KISS_ICP_TRAVEL_1_12 = 2.46
+
+
+def test_ego_motion_on_the_kitti_drive_agrees_with_scan_to_map_odometry():
+    """Eleven real scan pairs: the travel within 10 % of kiss-icp's, the speed as smooth as a car.
+
+    With all points (``min_range_m=0``) the traffic beside and ahead pulls each pair towards
+    standing still: 1.88 m (−24 %), its speed jumping 0.5 m/s between pairs.
+    """
+    root = require_shared("data/sequences/kitti_raw_2011_09_26/velodyne")
+    est = M.EgoMotionEstimator()
+    speeds = []
+    for k in range(1, 13):
+        scan = np.fromfile(root / f"{k:06d}.bin", np.float32).reshape(-1, 4)[:, :3]
+        m = est.update(scan, 0.1 * k)
+        assert (m is None) == (k == 1), est.last_problem
+        if m is not None:
+            speeds.append(m.speed)
+    travel = 0.1 * sum(speeds)
+    assert abs(travel - KISS_ICP_TRAVEL_1_12) < 0.1 * KISS_ICP_TRAVEL_1_12, travel
+    # ≤ 0.5 m/s between scans 0.1 s apart: 5 m/s², a hard stop or start of a car
+    assert np.abs(np.diff(speeds)).max() < 0.5, np.round(speeds, 2)
