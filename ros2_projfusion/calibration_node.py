@@ -69,8 +69,9 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescr
                                 SetParametersResult)
 import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.exceptions import InvalidParameterValueException
+from rclpy.exceptions import InvalidHandle, InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -204,6 +205,12 @@ class CalibrationNode(LifecycleNode):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
+        # rclpy serves ~/change_state by triggering the transition id as given: one not allowed
+        # from the current state raises RCLError out of the service callback (no reply, and the
+        # executor re-raised it: the node died). Refused here instead, the state unchanged.
+        serve = self._service_change_state.callback
+        self._service_change_state.callback = (
+            lambda request, response: self._change_state_or_refuse(serve, request, response))
         self._camera_names = self._declare_parameters()
         self._configured = False
         self.channels: dict[str, CameraChannel] = {}
@@ -253,6 +260,18 @@ class CalibrationNode(LifecycleNode):
         return next(iter(self.channels.values()))
 
     # ------------------------------------------------------------------ lifecycle
+    def _change_state_or_refuse(self, serve, request, response):
+        """Serve ``~/change_state``; a transition not allowed from this state is refused."""
+        try:
+            return serve(request, response)
+        except _rclpy.RCLError as exc:
+            label = self._state_machine.current_state[1]
+            self.get_logger().warn(f"change_state: transition {request.transition.id} "
+                                   f"({request.transition.label or 'by id'}) is not allowed "
+                                   f"from state '{label}': refused ({exc})")
+            response.success = False
+            return response
+
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         try:
             self._configure()
@@ -533,7 +552,18 @@ def main(argv: list[str] | None = None) -> int:
             executor = MultiThreadedExecutor(num_threads=4)
             executor.add_node(node)
             try:
-                executor.spin()
+                while True:
+                    try:
+                        executor.spin()
+                        break
+                    except InvalidHandle as exc:
+                        # a lifecycle transition destroyed a subscription / timer / publisher
+                        # that the executor's wait set still held (an rclpy race, seen in ~1 of
+                        # 10 transitions under load): the node is fine, keep spinning
+                        if not rclpy.ok():
+                            break
+                        node.get_logger().warn(f"executor: {exc} (an entity destroyed by a "
+                                               "lifecycle transition); spinning on")
             except (KeyboardInterrupt, ExternalShutdownException):
                 pass
             except Exception:  # noqa: BLE001 - see below

@@ -321,7 +321,12 @@ class CameraChannel:
 
     def on_calibrate_now(self, request: Trigger.Request,
                          response: Trigger.Response) -> Trigger.Response:
-        """Serve ``calibrate_now``: calibrate the newest frame now."""
+        """Serve ``calibrate_now``: calibrate the newest frame now; refused unless active."""
+        if self.timer is None:   # between configure and activate, or after deactivate
+            response.success = False
+            response.message = ("refused: the node is not active (calibration runs only in the "
+                                "active lifecycle state; activate it first)")
+            return response
         try:
             est = self.calibrate(reuse_last=True)
         except Exception as exc:  # noqa: BLE001

@@ -4,8 +4,6 @@ from __future__ import annotations
 import contextlib
 from typing import Iterator
 
-import rclpy
-
 __all__ = ["ros_session"]
 
 
@@ -15,6 +13,8 @@ def ros_session(argv: list[str] | None) -> Iterator[None]:
 
     Jazzy's rclpy 7.1 returns None from ``init``; later releases return a context manager.
     """
+    import rclpy  # noqa: PLC0415 - here, so that importing this module needs no ROS
+
     ctx = rclpy.init(args=argv)
     if hasattr(ctx, "__enter__"):
         with ctx:

@@ -51,6 +51,13 @@ def _worker_domain_range() -> None:
 
 _worker_domain_range()
 
+# The fast kernel paths of every Calibrator (projfusion_core.models.fast_paths) are fixed for the
+# suite, in this process and the node processes it starts: timed at start-up on a loaded 2-core
+# machine, two calibrators of one test could choose differently (results equal only to rounding)
+# and every node start would spend up to seconds measuring. test_fast_paths.py removes this
+# setting to test the measurement itself.
+os.environ.setdefault("PROJFUSION_FAST_PATHS", "default")
+
 
 def shared_path() -> Path:
     """``<repo>/../shared`` (may not exist)."""

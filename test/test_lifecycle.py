@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import itertools
 
+import pytest
+
 from node_helpers import (make_tiny_checkpoint, NodeProcess, pick_domain_id, require_module,
                           RosClient, synthetic_frame, write_params)
-import pytest
 
 require_module("rclpy", "the lifecycle tests need ROS 2 (rclpy)")
 
@@ -184,9 +185,6 @@ def test_a_failing_configure_leaves_the_node_unconfigured(tmp_path):
     assert rc == 0 and "Traceback" not in log, log[-3000:]
 
 
-@pytest.mark.xfail(strict=True, reason="known bug: a transition id not allowed from the current "
-                   "state makes rclpy's ~/change_state raise RCLError: no reply, and the node "
-                   "dies when the executor re-raises it (seen both ways)")
 def test_a_transition_not_allowed_is_refused_and_the_node_lives(tmp_path):
     """Activate from unconfigured, deactivate from inactive: refused, the state unchanged."""
     from lifecycle_msgs.msg import Transition as T
@@ -205,8 +203,6 @@ def test_a_transition_not_allowed_is_refused_and_the_node_lives(tmp_path):
     assert rc == 0 and "Traceback" not in log, log[-3000:]
 
 
-@pytest.mark.xfail(strict=True, reason="known bug: ~/calibrate_now is served from configure on, "
-                   "so an inactive node calibrates its last frame and publishes on it")
 def test_calibrate_now_is_refused_while_inactive(tmp_path):
     """~/calibrate_now on an inactive node: refused, nothing calibrated, nothing published."""
     from lifecycle_msgs.msg import Transition as T
@@ -225,6 +221,7 @@ def test_calibrate_now_is_refused_while_inactive(tmp_path):
         reply = client.call(client.calibrate_now)
         client.spin_until(lambda: False, 1.5, proc.alive)
         assert reply is not None and not reply.success, reply
+        assert "not active" in reply.message, reply.message
         assert _outputs(client) == before, (before, _outputs(client))
     finally:
         client.close()

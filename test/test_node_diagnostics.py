@@ -9,10 +9,10 @@ from __future__ import annotations
 
 import math
 
-from node_helpers import require_module
 import numpy as np
 import pytest
 
+from node_helpers import require_module
 from ros2_projfusion.health import HealthMonitor, OK, STALE, WARN
 from ros2_projfusion.node_diagnostics import (channel_health, ChannelSnapshot, diagnostic_report,
                                               diagnostic_value, diagnostic_values, input_ages,

@@ -8,11 +8,11 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 
 from conftest import REPO_ROOT
 import numpy as np
 import pytest
+from test_replay import expected_errors, row_T
 import yaml
 
 from node_helpers import make_tiny_checkpoint
@@ -21,7 +21,6 @@ from ros2_projfusion import make_bag, replay
 from ros2_projfusion.params import load_params_file, PipelineParams
 from ros2_projfusion.sweep import (aggregate, combination_name, expand_grid, parse_sweep, plan_runs,
                                    rank, RANKING, Run, run_one, SWEEP_COLUMNS, write_best_params)
-from test_replay import expected_errors, row_T
 
 SHIPPED = REPO_ROOT / "config" / "calibration_node.yaml"
 
