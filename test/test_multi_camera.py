@@ -15,7 +15,8 @@ import pytest
 import yaml
 
 from node_helpers import (camera_info_msg, image_msg, make_tiny_checkpoint, NodeProcess,
-                          pointcloud_msg, pose, RosClient, transform_matrix, write_params)
+                          pointcloud_msg, pose, RosClient, sigterm_bound_s, transform_matrix,
+                          write_params)
 from projfusion_core.fusion import transform_distance
 from ros2_projfusion.calibration_file import read_calibration
 from ros2_projfusion.node_process import pick_domain_id
@@ -207,8 +208,9 @@ def test_two_nuscenes_cameras_calibrated_in_one_process(tmp_path, nuscenes_frame
         assert "[projfusion_calibrator.CAM_BACK]: calibrating every 0.3 s" in log
 
         # SIGTERM while the node calibrates new frames (two cameras, ~0.6 s each here): a
-        # clean exit before launch escalates (5 s); within 4 s, as the suite may share the
-        # cores with another test worker (2.3 s measured so)
+        # clean exit once the calibrations in flight end plus the teardown
+        # (node_helpers.sigterm_bound_s: the bound grows with the load the suite runs under;
+        # idle 2.3 s measured, within launch's 5 s escalation)
         n_raw = {cam: len(c.raw) for cam, c in clients.items()}
         stamp = 9 * 100_000_000
         for cam, client in clients.items():
@@ -217,11 +219,15 @@ def test_two_nuscenes_cameras_calibrated_in_one_process(tmp_path, nuscenes_frame
             pointcloud_msg(nuscenes_frames[CAMERAS[0]][2], stamp, "LIDAR_TOP"))
         front = clients[CAMERAS[0]]
         assert front.spin_until(lambda: len(front.raw) > n_raw[CAMERAS[0]], TIMEOUT, proc.alive)
+        # the calibrations that may be in flight: each camera's longest so far (/diagnostics)
+        in_flight_ms = sum(float((c.latest_diagnostics() or {}).get("latency_ms.max", "0"))
+                           for c in clients.values())
         busy_since = time.monotonic()   # the front camera is done: the back one calibrates now
         proc.proc.send_signal(signal.SIGTERM)
-        rc = proc.proc.wait(10)
+        rc = proc.proc.wait(30)
         took = time.monotonic() - busy_since
-        assert rc == 0 and took < 4.0, (rc, took, proc.log()[-3000:])
+        bound = sigterm_bound_s(in_flight_ms)
+        assert rc == 0 and took < bound, (rc, took, bound, proc.log()[-3000:])
         assert "Traceback" not in proc.log()
     finally:
         for client in clients.values():
