@@ -253,16 +253,6 @@ class _EvalParser(argparse.ArgumentParser):
         return ns, rest
 
 
-def _finite_arg(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not np.isfinite(value):
-        raise argparse.ArgumentTypeError(f"expected a finite number, got {text}")
-    return value
-
-
 def _camera_arg(text: str) -> float:
     value = float(text)
     if not value > 0:
@@ -306,6 +296,7 @@ L1 / L2: the share of samples whose rotation error is below 1 deg and translatio
 
 def build_parser() -> argparse.ArgumentParser:
     from .data.synthetic import CONDITIONS, LIDAR_KINDS
+    from .data.synthetic.sweep import add_motion_arguments
     p = _EvalParser(prog="projfusion-eval", description=_DESCRIPTION, epilog=_EPILOG,
                     formatter_class=_HelpFormatter)
     p.add_argument("--checkpoint", default=None, help="checkpoint (default: the shipped model)")
@@ -326,18 +317,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--condition", choices=tuple(CONDITIONS), default=None,
                    help="synthetic conditions: clear (default), fog (LiDAR returns beyond 30 m "
                         "lost, near clutter, 50 m visibility), night (dark, noisy image)")
-    p.add_argument("--speed", type=_finite_arg, default=None, metavar="M/S",
-                   help="synthetic: the vehicle's speed in m/s along its forward axis during "
-                        "the LiDAR's 0.1 s sweep; each point is measured from the pose at its "
-                        "own time and left uncompensated, as a real spinning LiDAR delivers "
-                        "it (default 0: static snapshots)")
-    p.add_argument("--yaw-rate", type=_finite_arg, default=None, metavar="RAD/S",
-                   help="synthetic: the vehicle's yaw rate in rad/s over the sweep, "
-                        "counter-clockwise seen from above positive (default 0)")
-    p.add_argument("--time-offset", type=_finite_arg, default=None, metavar="S",
-                   help="synthetic: the camera fires (and stamps its image) this many seconds "
-                        "after the LiDAR passes the trigger azimuth (the camera's optical axis); "
-                        "positive = camera later (default 0)")
+    add_motion_arguments(p)
     p.add_argument("--seed", type=int, default=12345,
                    help="seed of the synthetic scenes (disjoint from the training scenes) and of "
                         "the perturbation draws; the same seed gives the same samples")

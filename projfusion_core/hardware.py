@@ -9,9 +9,11 @@ with fp32 (``calibrator.mixed_agreement``).
 from __future__ import annotations
 
 import functools
+import platform
 import time
 
-__all__ = ["cpu_flags", "has_amx", "has_avx512_bf16", "bf16_is_fast", "bf16_matmul_speedup",
+__all__ = ["cpu_model_name",
+           "cpu_flags", "has_amx", "has_avx512_bf16", "bf16_is_fast", "bf16_matmul_speedup",
            "resolve_precision", "AUTO_BF16_MIN_SPEEDUP", "PRECISION_NAMES"]
 
 #: The inference precisions (``Calibrator``'s ``PRECISIONS`` says what each reduces); ``auto``
@@ -21,6 +23,18 @@ PRECISION_NAMES = ("fp32", "bf16", "bf16-all", "fp16", "bf16-mixed")
 #: ``auto`` takes bf16 on a CPU only when bfloat16 matmuls measure at least this much faster
 #: than float32 (the image encoder's casts cost some of the gain)
 AUTO_BF16_MIN_SPEEDUP = 1.3
+
+
+def cpu_model_name() -> str:
+    """Return this CPU's model name (``/proc/cpuinfo``), else what ``platform`` knows."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 @functools.lru_cache(maxsize=1)

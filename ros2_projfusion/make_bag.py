@@ -229,6 +229,7 @@ def _camera_option(values: list[str] | None) -> tuple[int | None, tuple | None]:
 
 def build_parser() -> argparse.ArgumentParser:
     from projfusion_core.data.synthetic import CONDITIONS, LIDAR_KINDS
+    from projfusion_core.data.synthetic.sweep import add_motion_arguments
     p = argparse.ArgumentParser(
         prog="make_bag",
         description="Write a rosbag2 bag (MCAP or sqlite3) of the calibration node's inputs with "
@@ -270,18 +271,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--condition", choices=tuple(CONDITIONS), default=None,
                    help="synthetic conditions: clear (default), fog (LiDAR returns beyond 30 m "
                         "lost, near clutter, 50 m visibility), night (dark, noisy image)")
-    p.add_argument("--speed", type=float, default=None, metavar="M/S",
-                   help="synthetic: the vehicle's speed in m/s along its forward axis during "
-                        "the LiDAR's 0.1 s sweep (each point measured from the pose at its "
-                        "time, uncompensated); writes the time FLOAT32 field (s from the sweep "
-                        "start) and stamps the clouds at the sweep start")
-    p.add_argument("--yaw-rate", type=float, default=None, metavar="RAD/S",
-                   help="synthetic: the vehicle's yaw rate in rad/s, counter-clockwise seen "
-                        "from above positive (default 0); implies the time field")
-    p.add_argument("--time-offset", type=float, default=None, metavar="S",
-                   help="synthetic: the camera fires and stamps its image this many seconds "
-                        "after the LiDAR passes the camera's optical axis (default 0); implies "
-                        "the time field")
+    add_motion_arguments(p, written="; with any of the three the clouds get the time "
+                         "FLOAT32 field (s from the sweep start) and are stamped at the "
+                         "sweep start")
     p.add_argument("--max-frames", type=int, default=None, help="KITTI: at most this many")
     p.add_argument("--storage", choices=STORAGE_CHOICES, default="mcap",
                    help="rosbag2 storage plugin (default mcap)")

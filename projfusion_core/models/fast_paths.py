@@ -44,7 +44,6 @@ from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 import logging
 import os
-import platform
 import time
 from typing import Callable, Mapping
 
@@ -55,6 +54,7 @@ from . import fast
 from .aggregation import InferenceBasicBlock
 from .image_encoder import InferenceBlock
 from .point_encoder import InferenceGPTBlock, InferenceMiniPointNet
+from ..hardware import cpu_model_name
 
 __all__ = ["Candidate", "candidates", "choose_fast_paths", "parse_overrides", "time_pair",
            "ENV", "summary_line"]
@@ -84,17 +84,6 @@ class Candidate:
         """Switch the path on or off on all its modules."""
         for m in self.modules:
             fast.set_path(m, self.kind, on)
-
-
-def _cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def candidates(model: nn.Module, context: Callable[[str], AbstractContextManager],
@@ -230,7 +219,7 @@ def _memo_key(model: nn.Module, context, batch: int, forced) -> tuple:
     dtypes = tuple(str(p.dtype) for p in model.parameters())
     parts = tuple(_autocast_in(context, part)
                   for part in ("image_encoder", "point_encoder", "step"))
-    return (_cpu_name(), torch.__version__, torch.get_num_threads(), repr(model.config), batch,
+    return (cpu_model_name(), torch.__version__, torch.get_num_threads(), repr(model.config), batch,
             dtypes, parts, fast.WINOGRAD_MAX_TILES, fast.ENABLED,
             tuple(sorted(forced.items())) if isinstance(forced, dict) else forced)
 

@@ -1,27 +1,17 @@
 """This machine, as the benchmarks see it: its CPU, its CPU times, a timer and its matmul peak."""
 from __future__ import annotations
 
-import platform
 import time
 from typing import Callable
 
 import numpy as np
 
+from projfusion_core.hardware import cpu_model_name  # noqa: F401 - part of this module's API
+
 
 def _torch():
     import torch
     return torch
-
-
-def cpu_model_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def _cpu_times() -> tuple[float, float]:

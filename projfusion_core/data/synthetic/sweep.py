@@ -31,11 +31,13 @@ a motion compensation needs to undo the sweep).
 """
 from __future__ import annotations
 
+import argparse
 import math
 
 import numpy as np
 
-__all__ = ["SPINS", "MOTION_META_KEYS", "trigger_azimuth", "column_times", "planar_motion",
+__all__ = ["add_motion_arguments",
+           "SPINS", "MOTION_META_KEYS", "trigger_azimuth", "column_times", "planar_motion",
            "lidar_pose_at", "motion_meta"]
 
 SPINS = ("cw", "ccw")
@@ -110,3 +112,34 @@ def lidar_pose_at(meta: dict, t_s) -> np.ndarray:
 def motion_meta(meta: dict) -> dict:
     """Return the sweep timing and motion entries of a frame's ``meta`` (those present)."""
     return {k: meta[k] for k in MOTION_META_KEYS if k in meta}
+
+
+def _finite_number(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text}")
+    return value
+
+
+def add_motion_arguments(parser: argparse.ArgumentParser, written: str = "") -> None:
+    """Add ``--speed`` (m/s), ``--yaw-rate`` (rad/s) and ``--time-offset`` (s) to ``parser``.
+
+    The synthetic vehicle's motion during the sweep and the camera's stamp offset (defaults None:
+    static snapshots); ``written``: what the caller writes differently with them, appended to
+    the help of ``--speed``.
+    """
+    parser.add_argument("--speed", type=_finite_number, default=None, metavar="M/S",
+                        help="synthetic: the vehicle's speed in m/s along its forward axis during "
+                             "the LiDAR's 0.1 s sweep; each point is measured from the pose at "
+                             "its own time and left uncompensated, as a real spinning LiDAR "
+                             "delivers it (default 0: static snapshots)" + written)
+    parser.add_argument("--yaw-rate", type=_finite_number, default=None, metavar="RAD/S",
+                        help="synthetic: the vehicle's yaw rate in rad/s over the sweep, "
+                             "counter-clockwise seen from above positive (default 0)")
+    parser.add_argument("--time-offset", type=_finite_number, default=None, metavar="S",
+                        help="synthetic: the camera fires (and stamps its image) this many "
+                             "seconds after the LiDAR passes the trigger azimuth (the camera's "
+                             "optical axis); positive = camera later (default 0)")
