@@ -243,6 +243,28 @@
     # on the camera image with the accepted extrinsic. Default: false. (runtime)
     publish_overlay: false
 
+    # --- motion compensation of a sweeping LiDAR --------------------------------------------
+    motion:
+      # 'off' (the points as they are) or 'registration': each point is moved to the image's
+      # stamp under the ego-motion from scan-to-scan registration (small_gicp) of consecutive
+      # clouds; per-point times from the cloud's time field, else from the azimuth. The first
+      # cloud or a failed registration leaves the points as they are (counted in /diagnostics).
+      # Default: off (not yet measured on real data).
+      compensation: "off"
+      # Camera minus LiDAR stamp correction added to the image's stamp when the points are
+      # moved to it, seconds ([-1, 1]; with compensation only; per camera). Default: 0.0.
+      time_offset_s: 0.0
+      # The registration uses the points beyond this horizontal range when both scans keep
+      # enough there, else all, metres (>= 0). Default: 15.0.
+      min_range_m: 15.0
+    lidar:
+      # One revolution of the LiDAR, seconds (0.1 at 10 Hz): times from the azimuth for a cloud
+      # without a time field; with compensation on a cloud is paired with the image nearest its
+      # sweep's middle (stamp + half this period). Default: 0.1.
+      sweep_period_s: 0.1
+      # 'cw' (azimuth falls with time, e.g. Velodyne) or 'ccw' (Ouster, Hesai). Default: cw.
+      sweep_direction: "cw"
+
     # --- synchronisation ----------------------------------------------------------------------
     sync:
       # Largest |t_points - t_image| of a synchronised frame, seconds (>= 0). Default: 0.05.

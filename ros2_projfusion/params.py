@@ -46,6 +46,10 @@ PRECISION_CHOICES = ("auto", *PRECISION_NAMES)
 REFINE_NETWORK_CHOICES = ("auto", "always", "never")
 #: the evidence pyramids (``projfusion_core.refine.windowed.PYRAMIDS``)
 REFINE_PYRAMID_CHOICES = ("angular", "pixel")
+#: motion compensation of a sweeping LiDAR (``projfusion_core.motion``)
+MOTION_COMPENSATION_CHOICES = ("off", "registration")
+#: sweep directions (``projfusion_core.motion.DIRECTIONS``)
+SWEEP_DIRECTION_CHOICES = ("cw", "ccw")
 
 
 @dataclass(frozen=True)
@@ -311,6 +315,34 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("publish_overlay", "publish_overlay", False, "",
               "Publish ~/overlay: the LiDAR points coloured by depth on the camera image, "
               "projected with the accepted extrinsic.", runtime=True),
+    ParamSpec("motion.compensation", "motion_compensation", "off", "",
+              "Motion compensation of a sweeping LiDAR: 'off' (the points as they are) or "
+              "'registration' (each point moved to the image's stamp under the ego-motion "
+              "from scan-to-scan registration of consecutive clouds, small_gicp; per-point "
+              "times from the cloud's time field, else from the azimuth). Off by default: not "
+              "yet measured on real data. The first cloud, or a failed registration, leaves "
+              "the points as they are (counted, with the reason, in /diagnostics).",
+              node_wide=True),
+    ParamSpec("motion.time_offset_s", "motion_time_offset_s", 0.0, "s",
+              "Camera minus LiDAR stamp correction added to the image's stamp when the points "
+              "are moved to it (the camera fired this long after its stamp says, relative to "
+              "the LiDAR clock); used with motion.compensation only.",
+              bounds=(-1.0, 1.0)),
+    ParamSpec("motion.min_range_m", "motion_min_range_m", 15.0, "m",
+              "The registration uses the points beyond this horizontal range when both scans "
+              "keep enough there (near traffic moving with the vehicle pulls it towards "
+              "standing still), else all (>= 0).",
+              bounds=(0.0, 1000.0), node_wide=True),
+    ParamSpec("lidar.sweep_period_s", "lidar_sweep_period_s", 0.1, "s",
+              "One revolution of the LiDAR (0.1 at 10 Hz): the per-point times of a cloud "
+              "without a time field are taken from the azimuth over this period, and with "
+              "motion.compensation on a cloud is paired with the image nearest to its sweep's "
+              "middle (stamp + half this period: clouds are stamped at the sweep start).",
+              bounds=(0.001, 10.0), node_wide=True),
+    ParamSpec("lidar.sweep_direction", "lidar_sweep_direction", "cw", "",
+              "Direction of the sweep seen from +z: 'cw' (azimuth falls with time, e.g. "
+              "Velodyne) or 'ccw' (e.g. Ouster, Hesai); for the times from the azimuth.",
+              node_wide=True),
     ParamSpec("sync.slop_s", "sync_slop_s", 0.05, "s",
               "Largest |t_points - t_image| of a synchronised frame (>= 0).",
               bounds=(0.0, 10.0)),
@@ -461,6 +493,11 @@ class PipelineParams:
     publish_tf: bool = False
     tf_child_frame: str = ""
     publish_overlay: bool = False
+    motion_compensation: str = "off"
+    motion_time_offset_s: float = 0.0
+    motion_min_range_m: float = 15.0
+    lidar_sweep_period_s: float = 0.1
+    lidar_sweep_direction: str = "cw"
     sync_slop_s: float = 0.05
     sync_queue_size: int = 10
 
@@ -552,6 +589,12 @@ class PipelineParams:
         if self.refine_pyramid not in REFINE_PYRAMID_CHOICES:
             raise ValueError(f"parameter 'refine.pyramid': expected one of "
                              f"{REFINE_PYRAMID_CHOICES}, got {self.refine_pyramid!r}")
+        if self.motion_compensation not in MOTION_COMPENSATION_CHOICES:
+            raise ValueError(f"parameter 'motion.compensation': expected one of "
+                             f"{MOTION_COMPENSATION_CHOICES}, got {self.motion_compensation!r}")
+        if self.lidar_sweep_direction not in SWEEP_DIRECTION_CHOICES:
+            raise ValueError(f"parameter 'lidar.sweep_direction': expected one of "
+                             f"{SWEEP_DIRECTION_CHOICES}, got {self.lidar_sweep_direction!r}")
         for name in ("image_topic", "camera_info_topic", "points_topic"):
             if not getattr(self, name).strip():
                 raise ValueError(f"parameter {name!r}: expected a topic name, got ''")
