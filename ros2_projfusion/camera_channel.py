@@ -33,9 +33,9 @@ from .messages import diagnostic_status_msg, image_msg, pose_with_covariance_msg
 from .node_diagnostics import (channel_health, ChannelSnapshot, diagnostic_report, input_ages,
                                INPUTS, network_precision)
 from .node_outputs import (calibrate_now_reply, calibrated_child_frame, calibration_record,
-                           cloud_input, cloud_note_line, estimate_outputs, estimate_pose,
-                           output_prefix, pipeline_frame, pose_with_covariance, RESET_REPLY,
-                           summary_line, SyncedInput, update_line)
+                           cloud_input, cloud_note_line, cloud_sync_stamp_ns, estimate_outputs,
+                           estimate_pose, output_prefix, pipeline_frame, pose_with_covariance,
+                           RESET_REPLY, summary_line, SyncedInput, update_line)
 from .params import PipelineParams
 from .pipeline import CalibrationPipeline, Estimate, message_error_reason, PipelineFrame
 from .sync import FrameSynchronizer
@@ -259,7 +259,8 @@ class CameraChannel:
         synchroniser for an image.
         """
         self._note_message("points", frame_id=frame_id)
-        self.sync.add_points(stamp_ns, cloud_input(scan, frame_id))
+        self.sync.add_points(cloud_sync_stamp_ns(stamp_ns, self.params),
+                             cloud_input(scan, frame_id, stamp_ns))
 
     # ------------------------------------------------------------------ calibration
     def _next_frame(self, reuse_last: bool) -> PipelineFrame | None:

@@ -187,6 +187,12 @@ def diagnostic_values(s: ChannelSnapshot) -> list[tuple[str, Any]]:
     after the first frame, the rectification: ``rectification.camera_model`` (the latest
     CameraInfo's distortion model), ``rectification.ran`` (the latest frame's image was
     undistorted: its ``D`` ≠ 0) and ``rectification.frames`` (frames undistorted so far).
+    Last, the motion compensation: ``motion.compensation`` (the mode), ``motion.compensated`` (frames
+    whose points were moved to the image's stamp), ``motion.ego_speed_mps`` (the latest
+    compensated frame's ego speed, m/s; None before one), ``motion.median_speed_mps``,
+    ``motion.max_speed_mps``, ``motion.time_offset_s`` (s, the offset used),
+    ``motion.last_reason`` (why the latest frame was not compensated, "" when it was) and
+    ``motion.not_compensated.<code>`` (frames left as they are, by reason).
     """
     st, p, last = s.stats, s.params, s.last
     dropped = (s.sync.get("unmatched_dropped", 0) + s.sync.get("queue_overflow", 0)
@@ -253,6 +259,15 @@ def diagnostic_values(s: ChannelSnapshot) -> list[tuple[str, Any]]:
         values += [("rectification.camera_model", last.camera_model),
                    ("rectification.ran", bool(last.rectified)),
                    ("rectification.frames", st.rectified)]
+    values += [("motion.compensation", st.motion_compensation),
+               ("motion.compensated", st.motion_compensated),
+               ("motion.ego_speed_mps", st.motion_last_speed_mps),
+               ("motion.median_speed_mps", st.motion_median_speed_mps),
+               ("motion.max_speed_mps", st.motion_max_speed_mps),
+               ("motion.time_offset_s", st.motion_time_offset_s),
+               ("motion.last_reason", st.motion_last_reason)]
+    values += [(f"motion.not_compensated.{k}", v)
+               for k, v in sorted(st.motion_not_compensated.items())]
     return values
 
 

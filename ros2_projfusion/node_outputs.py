@@ -12,7 +12,8 @@
 * what node and replay hand the pipeline: a converted message waiting in the synchroniser
   (:class:`SyncedInput`, :func:`cloud_input` of a ``LidarScan``: its rings and notes ride along)
   and the :class:`~ros2_projfusion.pipeline.PipelineFrame` of a synchronised pair
-  (:func:`pipeline_frame`); the log line of a cloud note (:func:`cloud_note_line`).
+  (:func:`pipeline_frame`); the stamp a cloud is paired by (:func:`cloud_sync_stamp_ns`); the
+  log line of a cloud note (:func:`cloud_note_line`).
 
 Transforms are ``T_cl``: 4×4, LiDAR points into the camera optical frame, metres;
 messages carry header.frame_id = camera optical frame, child_frame_id = LiDAR frame. No rclpy
@@ -37,7 +38,8 @@ __all__ = ["StampedPose", "PoseWithCovariance", "CalibrationRecord", "output_pre
            "estimate_pose", "pose_with_covariance", "estimate_outputs", "calibrated_child_frame",
            "update_line", "summary_line", "start_line", "camera_start_line", "tf_start_line",
            "calibrate_now_reply", "RESET_REPLY", "NO_FRAME_REPLY", "calibration_record",
-           "SyncedInput", "cloud_input", "pipeline_frame", "cloud_note_line"]
+           "SyncedInput", "cloud_input", "pipeline_frame", "cloud_note_line",
+           "cloud_sync_stamp_ns"]
 
 #: the answer of ``~/reset``
 RESET_REPLY = "extrinsic reset to initial_extrinsic; nothing accepted yet"
@@ -267,7 +269,9 @@ class SyncedInput:
 
     ``data``: the RGB image (H×W×3 uint8) or the points (N×4 float32, LiDAR frame, metres);
     ``frame_id``: the message's. A cloud also carries what ``pointcloud2_to_scan`` says of its
-    scan: ``rings`` ((N,) int64 or None), ``ring_source`` and ``notes`` (code → detail).
+    scan: ``rings`` ((N,) int64 or None), ``ring_source`` and ``notes`` (code → detail),
+    ``times`` ((N,) float64 s relative to its header stamp, or None) and that header stamp
+    ``stamp_ns`` (None: the stamp it was paired by).
     """
 
     data: np.ndarray
@@ -275,11 +279,31 @@ class SyncedInput:
     rings: np.ndarray | None = None
     ring_source: str = ""
     notes: Mapping[str, str] = field(default_factory=dict)
+    times: np.ndarray | None = None
+    stamp_ns: int | None = None
 
 
-def cloud_input(scan: LidarScan, frame_id: str) -> SyncedInput:
-    """Return the synchroniser's entry of a converted cloud: its points, rings and notes."""
-    return SyncedInput(scan.points, frame_id, scan.rings, scan.ring_source, dict(scan.notes))
+def cloud_input(scan: LidarScan, frame_id: str, stamp_ns: int | None = None) -> SyncedInput:
+    """Return the synchroniser's entry of a converted cloud: points, rings, notes, times.
+
+    ``stamp_ns``: the cloud's header stamp (nanoseconds), which its times are relative to.
+    """
+    return SyncedInput(scan.points, frame_id, scan.rings, scan.ring_source, dict(scan.notes),
+                       getattr(scan, "times", None), None if stamp_ns is None else int(stamp_ns))
+
+
+def cloud_sync_stamp_ns(stamp_ns: int, params: PipelineParams) -> int:
+    """Return the stamp a cloud stamped ``stamp_ns`` (ns, its header) is paired by.
+
+    The header stamp itself with ``motion.compensation`` off (as always). With it on, the
+    sweep's middle, ``stamp + lidar.sweep_period_s / 2``: drivers stamp a cloud at its sweep
+    start, half a sweep before the image it was triggered for, so at 10 Hz the previous image
+    (also 50 ms away, ``sync.slop_s`` 0.05) tied with the right one and won (earlier wins ties);
+    compensation would then move the points 100 ms instead of 0.
+    """
+    if getattr(params, "motion_compensation", "off") == "off":
+        return int(stamp_ns)
+    return int(stamp_ns) + int(round(float(params.lidar_sweep_period_s) * 0.5e9))
 
 
 def pipeline_frame(pair: Any, camera_frame: str = "", lidar_frame: str = "") -> PipelineFrame:
@@ -288,7 +312,8 @@ def pipeline_frame(pair: Any, camera_frame: str = "", lidar_frame: str = "") -> 
     ``pair``: a ``FrameSynchronizer`` pair of :class:`SyncedInput` entries (image, points) and
     its CameraInfo. The camera frame is the image's frame id, else the CameraInfo's, else
     ``camera_frame``; the LiDAR frame the cloud's, else ``lidar_frame``. The cloud's rings,
-    ring source and notes go with the points (the pipeline checks and counts them).
+    ring source and notes go with the points (the pipeline checks and counts them), and so do
+    its per-point times and header stamp (the pipeline's motion compensation uses them).
     """
     intr, image, points = pair.camera_info, pair.image, pair.points
     camera = image.frame_id or (intr.frame_id if intr is not None else "") or camera_frame
@@ -297,7 +322,9 @@ def pipeline_frame(pair: Any, camera_frame: str = "", lidar_frame: str = "") -> 
         image_stamp_ns=pair.image_stamp_ns, points_stamp_ns=pair.points_stamp_ns,
         camera_frame=camera, lidar_frame=points.frame_id or lidar_frame,
         rings=getattr(points, "rings", None), ring_source=getattr(points, "ring_source", ""),
-        cloud_notes=dict(getattr(points, "notes", None) or {}))
+        cloud_notes=dict(getattr(points, "notes", None) or {}),
+        point_times=getattr(points, "times", None),
+        cloud_stamp_ns=getattr(points, "stamp_ns", None))
 
 
 def cloud_note_line(code: str, detail: str) -> str:

@@ -127,7 +127,11 @@ def test_the_key_value_pairs_in_their_order():
         ("camera", ""), ("camera_frame", "cam_msg"), ("lidar_frame", "velo_msg"),
         ("image_topic", "/ns/img"), ("camera_info_topic", "/ns/info"),
         ("points_topic", "/ns/pts"), ("rate_hz.estimates", None), ("rate_hz.images", None),
-        ("rate_hz.asked", 2.0)]
+        ("rate_hz.asked", 2.0),
+        ("motion.compensation", "off"), ("motion.compensated", 0),
+        ("motion.ego_speed_mps", None), ("motion.median_speed_mps", None),
+        ("motion.max_speed_mps", None), ("motion.time_offset_s", 0.0),
+        ("motion.last_reason", "")]
 
 
 def test_fusion_refinement_covariance_and_precision_entries():

@@ -11,6 +11,8 @@ Per frame (:meth:`CalibrationPipeline.process`):
    :class:`FrameRejected` with a short ``reason`` code (see :data:`REJECT_REASONS`);
    :meth:`CalibrationPipeline.process` catches it, counts it and returns an ``Estimate`` with
    ``T_raw=None, accepted=False, reason=<code>``;
+   with ``motion.compensation`` on, the usable points are then moved to the image's stamp
+   (:class:`MotionCompensator`; a frame whose ego-motion is unknown keeps its points, counted);
 2. rectification when the camera has distortion (``conversions.Rectifier``, maps cached);
 3. calibration by the ``Calibrator``, starting from the current extrinsic (or the ``T_init``
    given to :meth:`CalibrationPipeline.process`);
@@ -37,6 +39,8 @@ One concept a file (each imports only those above it):
 * ``fusion.py``: how an estimate reaches ``~/extrinsic`` — the :class:`Fusion` protocol,
   :class:`ThresholdFusion`, :class:`TemporalFusionAdapter`, :class:`RefinementGateAdapter`,
   :data:`PRIOR_COVARIANCE`;
+* ``motion.py``: moving a frame's points to its image's stamp — :class:`MotionCompensator`
+  (ego-motion by scan-to-scan registration, ``motion.compensation``), :class:`MotionSettings`;
 * ``stats.py``: the counters, :class:`PipelineStats`;
 * ``factories.py``: building from a ``PipelineParams`` — the network (:func:`load_network`),
   the calibrator (:func:`load_calibrator`, :func:`with_confidence`, :func:`base_calibrator`)
@@ -53,6 +57,7 @@ from .factories import (base_calibrator, calibrator_for, fusion_from_params, loa
                         load_network, needs_network, with_confidence)
 from .fusion import (Fusion, FUSION_ACCEPT_REASONS, FUSION_REFUSE_REASONS, PRIOR_COVARIANCE,
                      RefinementGateAdapter, TemporalFusionAdapter, ThresholdFusion)
+from .motion import MotionCompensator, MotionSettings, NOT_COMPENSATED_REASONS
 from .stats import PipelineStats
 from .validation import (check_transform, CLIPPED_FRACTION, DARK_LEVEL, EXPOSURE_FRACTION,
                          FrameRejected, MAX_RANGE_M, message_error_reason, MIN_GREY_STD,
@@ -73,4 +78,5 @@ __all__ = ["FrameRejected", "PipelineFrame", "Estimate", "PipelineStats", "Fusio
            "camera_pipelines", "calibrator_for", "load_network", "needs_network",
            "PRIOR_COVARIANCE", "structure_ratio", "CLIPPED_FRACTION", "DARK_LEVEL",
            "EXPOSURE_FRACTION", "MAX_RANGE_M", "MIN_GREY_STD", "MIN_SCAN_CONTINUITY",
-           "MIN_SCAN_POINTS", "MIN_STRUCTURE_RATIO", "WHITE_LEVEL"]
+           "MIN_SCAN_POINTS", "MIN_STRUCTURE_RATIO", "WHITE_LEVEL",
+           "MotionCompensator", "MotionSettings", "NOT_COMPENSATED_REASONS"]

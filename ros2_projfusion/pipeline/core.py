@@ -17,8 +17,9 @@ from .data import Estimate, PipelineFrame, refinement_summary
 from .factories import (base_calibrator, calibrator_for, fusion_from_params, load_calibrator,
                         load_network, needs_network)
 from .fusion import Fusion, ThresholdFusion
+from .motion import MotionCompensator, MotionSettings
 from .stats import PipelineStats
-from .validation import (check_transform, FrameRejected, ring_problem, usable_scan,
+from .validation import (check_transform, FrameRejected, ring_problem, usable_scan_times,
                          validate_frame, validate_image_content)
 from ..conversions import Rectifier
 
@@ -44,6 +45,8 @@ class CalibrationPipeline:
             (:class:`TemporalFusionAdapter`) is bound to ``T_initial``: its accepted extrinsic
             starts there and returns there on reset.
         camera_frame / lidar_frame: frame ids of the outputs; "" = the frame's own ids.
+        motion: the :class:`~ros2_projfusion.pipeline.motion.MotionCompensator` of the frames'
+            points (default: compensation off, the points as they are).
 
     The calibration of frame k starts from ``T_current``: the accepted extrinsic, or
     ``T_initial`` while none has been accepted — with a refiner, from its latest estimate
@@ -57,7 +60,8 @@ class CalibrationPipeline:
                  min_confidence: float = 0.5, max_stamp_diff_s: float | None = 0.05,
                  confidence_fn: Callable[[PipelineFrame, Any], float] | None = None,
                  fusion: Fusion | None = None, rectifier: Rectifier | None = None,
-                 camera_frame: str = "", lidar_frame: str = "", refiner: Any = None) -> None:
+                 camera_frame: str = "", lidar_frame: str = "", refiner: Any = None,
+                 motion: MotionCompensator | None = None) -> None:
         self.calibrator = calibrator
         self.refiner = refiner
         #: with a refiner: nothing is accepted from a window of fewer views (``too_few_views``)
@@ -79,6 +83,7 @@ class CalibrationPipeline:
         self.rectifier = rectifier or Rectifier()
         self.camera_frame = camera_frame
         self.lidar_frame = lidar_frame
+        self.motion = motion if motion is not None else MotionCompensator()
         self._lock = threading.RLock()
         self._process_lock = threading.Lock()
         self._generation = 0
@@ -87,6 +92,7 @@ class CalibrationPipeline:
         self._T_estimate: np.ndarray | None = None   # the refinement's latest estimate
         self._refiner_generation = 0                  # the reset the refiner's state is of
         self._stats = PipelineStats()
+        self._note_motion()
         self._latency_sum = 0.0
         self._latency_n = 0
 
@@ -111,6 +117,8 @@ class CalibrationPipeline:
             from projfusion_core.refine.windowed import WindowedCalibrator
             network = None if params.refine_network == "never" else base_calibrator(calibrator)
             kwargs["refiner"] = WindowedCalibrator(network, params.refine_settings())
+        if kwargs.get("motion") is None:
+            kwargs["motion"] = MotionCompensator(MotionSettings.from_params(params))
         pipe = cls(calibrator, T_initial, steps=params.steps,
                    min_confidence=params.min_confidence, max_stamp_diff_s=params.sync_slop_s,
                    camera_frame=params.camera_frame, lidar_frame=params.lidar_frame, **kwargs)
@@ -325,15 +333,57 @@ class CalibrationPipeline:
 
         Points N×3+ (metres, LiDAR frame); rings (N,) int64, one per returned point, or None
         when the frame brings none or they are not rings (:meth:`_frame_rings`). Adds
-        ``validate_ms`` to ``timings``; FrameRejected when the frame cannot be used.
+        ``validate_ms`` to ``timings``; FrameRejected when the frame cannot be used. With
+        motion compensation on the points are moved to the image's stamp (:meth:`_compensated`,
+        ``motion_ms``).
         """
         tv = time.perf_counter()
         self.validate(frame)
         self._check_order(frame)
         rings = self._frame_rings(frame, est)
-        points, rings = usable_scan(frame.points, rings)
+        times = frame.point_times if self.motion.settings.enabled else None
+        bad_times = ""
+        if times is not None and np.asarray(times).reshape(-1).shape[0] != len(frame.points):
+            bad_times = (f"{np.asarray(times).size} point times for {len(frame.points)} "
+                         "points")
+            times = None
+        points, rings, times = usable_scan_times(frame.points, rings, times)
         timings["validate_ms"] = (time.perf_counter() - tv) * 1e3
+        if self.motion.settings.enabled:
+            tm = time.perf_counter()
+            points = self._compensated(frame, points, times, bad_times, est)
+            timings["motion_ms"] = (time.perf_counter() - tm) * 1e3
         return points, rings
+
+    def _compensated(self, frame: PipelineFrame, points: np.ndarray, times: np.ndarray | None,
+                     bad_times: str, est: Estimate) -> np.ndarray:
+        """Return ``points`` moved to the image's stamp, or as they are (the reason counted).
+
+        ``times``: (N,) s relative to the cloud's stamp, one per point of ``points`` (None:
+        from the azimuth); ``bad_times``: why the frame's times could not be used ("" = they
+        could), counted as ``bad_times`` and the frame left as it is.
+        """
+        if bad_times:
+            reason = self.motion.skip("bad_times", bad_times)
+        else:
+            points, reason = self.motion.compensate(points, times, frame.cloud_stamp,
+                                                    frame.stamp_ns)
+        est.motion = {"compensated": not reason, "reason": reason,
+                      "speed_mps": None if reason else self.motion.last_speed_mps}
+        with self._lock:
+            self._note_motion()
+        return points
+
+    def _note_motion(self) -> None:
+        """Copy the motion compensator's counters into the stats (under ``_lock``)."""
+        r, s = self.motion.report(), self._stats
+        s.motion_compensation, s.motion_time_offset_s = r["compensation"], r["time_offset_s"]
+        s.motion_compensated = r["frames_compensated"]
+        s.motion_not_compensated = dict(r["not_compensated"])
+        s.motion_last_reason = r["last_reason"]
+        s.motion_last_speed_mps = r["last_speed_mps"]
+        s.motion_median_speed_mps = r["median_speed_mps"]
+        s.motion_max_speed_mps = r["max_speed_mps"]
 
     def _frame_rings(self, frame: PipelineFrame, est: Estimate) -> np.ndarray | None:
         """Return the frame's rings when they are the scan's (:func:`ring_problem`), else None.

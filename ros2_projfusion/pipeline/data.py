@@ -34,6 +34,12 @@ class PipelineFrame:
         cloud_notes: reason code → detail of what the conversion could not use of the cloud
             (``LidarScan.notes``: an unreadable ring field, intensities that carry nothing);
             counted in ``PipelineStats.cloud_notes`` when the frame is processed.
+        point_times: (N,) float64 time of each of ``points``, seconds relative to
+            ``cloud_stamp_ns`` (``LidarScan.times``), or None (motion compensation then takes
+            them from the azimuth).
+        cloud_stamp_ns: the cloud's header stamp, nanoseconds, that ``point_times`` are relative
+            to; None = ``points_stamp_ns`` (which, with motion compensation on, is the stamp the
+            synchroniser paired: the sweep's middle).
     """
 
     image: np.ndarray
@@ -46,10 +52,19 @@ class PipelineFrame:
     rings: np.ndarray | None = field(default=None, repr=False)
     ring_source: str = ""
     cloud_notes: dict = field(default_factory=dict, repr=False)
+    point_times: np.ndarray | None = field(default=None, repr=False)
+    cloud_stamp_ns: int | None = None
 
     @property
     def stamp_ns(self) -> int:
         return int(self.image_stamp_ns)
+
+    @property
+    def cloud_stamp(self) -> int:
+        """Return the cloud's header stamp, nanoseconds (``point_times`` are relative to it)."""
+        if self.cloud_stamp_ns is not None:
+            return int(self.cloud_stamp_ns)
+        return int(self.image_stamp_ns if self.points_stamp_ns is None else self.points_stamp_ns)
 
     @property
     def dt_ns(self) -> int:
@@ -117,6 +132,9 @@ class Estimate:
         rectified: the image was undistorted with that model (its ``D`` ≠ 0) before the
             network and the edges saw it (``image_rect``); False for ``D`` = 0 or a frame
             rejected before rectification.
+        motion: with motion compensation on, ``{"compensated": bool, "reason": code or "",
+            "speed_mps": the ego speed used or None}``; empty when it is off or the frame was
+            rejected before it.
     """
 
     stamp_ns: int
@@ -143,6 +161,7 @@ class Estimate:
     ring_source: str = ""
     camera_model: str = ""
     rectified: bool = False
+    motion: dict = field(default_factory=dict, repr=False)
 
     @property
     def rejected(self) -> bool:

@@ -24,6 +24,17 @@ class PipelineStats:
     mean_latency_ms: float | None = None
     max_latency_ms: float | None = None
     resets: int = 0
+    # motion compensation (``motion.py``): the mode, frames whose points were moved to the
+    # image's stamp, frames left as they are by reason, the time offset used (s) and the
+    # ego speed (m/s) of the latest compensated frame, median and max over them
+    motion_compensation: str = "off"
+    motion_compensated: int = 0
+    motion_not_compensated: dict[str, int] = field(default_factory=dict)
+    motion_last_reason: str = ""  # why the latest frame was not compensated ("" = it was)
+    motion_time_offset_s: float = 0.0
+    motion_last_speed_mps: float | None = None
+    motion_median_speed_mps: float | None = None
+    motion_max_speed_mps: float | None = None
 
     @property
     def rejected_total(self) -> int:
@@ -34,6 +45,7 @@ class PipelineStats:
         c.rejected = dict(self.rejected)
         c.not_accepted = dict(self.not_accepted)
         c.cloud_notes = dict(self.cloud_notes)
+        c.motion_not_compensated = dict(self.motion_not_compensated)
         return c
 
     def as_dict(self) -> dict:
@@ -41,5 +53,6 @@ class PipelineStats:
         d["rejected"] = dict(self.rejected)
         d["not_accepted"] = dict(self.not_accepted)
         d["cloud_notes"] = dict(self.cloud_notes)
+        d["motion_not_compensated"] = dict(self.motion_not_compensated)
         d["rejected_total"] = self.rejected_total
         return d

@@ -352,11 +352,30 @@ def usable_scan(points: np.ndarray,
     ``rings`` (one per point, or None) are filtered with the points: the result's rings are
     one int64 index per returned point (None stays None).
     """
+    pts, rings, _ = usable_scan_times(points, rings)
+    return pts, rings
+
+
+def usable_scan_times(points: np.ndarray, rings: np.ndarray | None = None,
+                      times: np.ndarray | None = None
+                      ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """Return :func:`usable_scan` and the ``times`` (N,) float64 s of the returned points.
+
+    ``times`` (one per point of ``points``, or None) are filtered with the points, as the
+    rings are (None stays None); ValueError when there is not one per point.
+    """
+    if times is not None and np.asarray(times).reshape(-1).shape[0] != np.asarray(points).shape[0]:
+        raise ValueError(f"{np.asarray(times).size} times for {np.asarray(points).shape[0]} "
+                         "points; expected one per point")
     pts, keep = _usable_points(points)
-    if rings is None:
-        return pts, None
-    r = np.asarray(rings).astype(np.int64)
-    return pts, (r if keep is None else r[keep])
+    r = t = None
+    if rings is not None:
+        r = np.asarray(rings).astype(np.int64)
+        r = r if keep is None else r[keep]
+    if times is not None:
+        t = np.asarray(times, dtype=np.float64).reshape(-1)
+        t = t if keep is None else t[keep]
+    return pts, r, t
 
 
 def validate_frame(frame: PipelineFrame, max_stamp_diff_s: float | None = None,
