@@ -8,6 +8,7 @@ expectations are independent of the code under test: the synthetic world's groun
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 
 import numpy as np
@@ -233,3 +234,107 @@ def test_params_refuse_unknown_modes():
     assert settings == MotionSettings("registration", 0.05, "ccw", 0.021, 15.0)
     assert math.isclose(cloud_sync_stamp_ns(0, PipelineParams().replace(
         **{"motion.compensation": "registration", "lidar.sweep_period_s": 0.05})), 25_000_000)
+
+
+# ------------------------------------------------------------------------------ replay
+def _drive(n: int, seed: int = 0) -> list:
+    """Return ``n`` consecutive sweeps of one street at 15 m/s (each 0.1 s after the last)."""
+    cfg = synthetic_config("kitti").with_image_size(320, 96).with_motion(SPEED)
+    scene = StreetScene(seed, cfg)
+    frames = [scene.frame()]
+    for _ in range(n - 1):
+        meta = frames[-1].meta
+        scene.T_wl = lidar_pose_at(meta, float(meta["sweep_period_s"])
+                                   + float(meta["image_time_s"]))
+        scene.T_wc = scene.T_wl @ np.linalg.inv(scene.T_cl)
+        frames.append(scene.frame())
+    return frames
+
+
+@pytest.fixture(scope="module")
+def replay_params(tmp_path_factory):
+    """Return the shipped defaults, geometry only (no network: refine.network never)."""
+    pytest.importorskip("small_gicp", reason="registration needs small_gicp")
+    pytest.importorskip("rosbags", reason="bags need rosbags")
+    return PipelineParams().replace(**{"refine.network": "never", "min_confidence": 0.0})
+
+
+def test_replay_of_a_drive_at_15_mps_reports_the_motion(tmp_path, replay_params, monkeypatch):
+    """A bag with a per-point time field, clouds stamped at the sweep start, as a driver's.
+
+    Replay reads the time field and the stamps from the bag, pairs each cloud with its own
+    image and moves its points to the image's instant: where the ground truth puts them.
+    """
+    from ros2_projfusion import make_bag, replay
+    from ros2_projfusion.replay.report import _format_report
+    bag = tmp_path / "drive"
+    frames = _drive(4)
+    make_bag.write_bag(bag, frames, point_times=True)
+    seen = []
+    real = CalibrationPipeline.process
+
+    def spy(self, frame, T_init=None):
+        est = real(self, frame, T_init=T_init)
+        seen.append(est)
+        return est
+
+    monkeypatch.setattr(CalibrationPipeline, "process", spy)
+    out = {}
+    for mode in ("registration", "off"):
+        opts = replay.ReplayOptions(bags=[str(bag)], out_dir=str(tmp_path / mode),
+                                    params=replay_params.replace(
+                                        **{"motion.compensation": mode}), overlays=False)
+        summary = replay.Replay(opts).run()
+        assert summary == json.loads((tmp_path / mode / "summary.json").read_text())
+        assert summary["frames"] == 4
+        out[mode] = summary
+    on, off = out["registration"]["motion"], out["off"]["motion"]
+    assert on["compensation"] == "registration" and on["time_offset_s"] == 0.0
+    assert on["frames_compensated"] == 3
+    assert on["frames_not_compensated"] == {"no_ego_motion_yet": 1}
+    assert on["median_speed_mps"] == pytest.approx(SPEED, rel=0.2)
+    assert on["median_speed_mps"] <= on["max_speed_mps"] < 1.2 * SPEED
+    assert off == {"compensation": "off", "frames_compensated": 0,
+                   "frames_not_compensated": {}, "median_speed_mps": None,
+                   "max_speed_mps": None, "time_offset_s": 0.0}
+    for frame, est in zip(frames[1:], seen[1:4]):     # compensated: the image instant's points
+        raw = usable_points(frame.points)
+        truth, border = _truth_at_image(frame, raw), _border(raw)
+        assert est.motion["compensated"] and len(est.points) == len(raw)
+        err = np.linalg.norm(est.points[border, :3] - truth[border], axis=1)
+        assert np.median(err) < 0.03
+    line = [ln for ln in _format_report(out["registration"]).splitlines()
+            if ln.startswith("motion compensation")]
+    assert len(line) == 1 and "3 frames compensated" in line[0] and "m/s" in line[0]
+
+
+def test_replay_cli_overrides_the_compensation_of_a_make_bag_bag(tmp_path, replay_params, capsys):
+    """``make_bag --synthetic 3 --speed 15`` and ``replay --motion-compensation registration``.
+
+    make_bag's synthetic frames are three different streets (seeds 5, 6, 7), not one drive,
+    so scan-to-scan registration has nothing true to find between them: the summary reports
+    the compensation and accounts for every frame, whatever the registrations made of them.
+    """
+    from ros2_projfusion import make_bag, replay
+    bag = tmp_path / "bag"
+    assert make_bag.main([str(bag), "--synthetic", "3", "--speed", "15", "--seed", "5",
+                          "--quiet", "--width", "320", "--height", "96"]) == 0
+    params = tmp_path / "p.yaml"
+    params.write_text("projfusion_calibrator:\n  ros__parameters:\n"
+                      "    refine.network: never\n    min_confidence: 0.0\n")
+    for mode in ("registration", "off"):
+        out = tmp_path / mode
+        assert replay.main([str(bag), "--params-file", str(params), "--out", str(out),
+                            "--motion-compensation", mode, "--no-overlays",
+                            "--no-progress"]) == 0
+        printed = capsys.readouterr().out
+        motion = json.loads((out / "summary.json").read_text())["motion"]
+        assert motion["compensation"] == mode
+        if mode == "off":
+            assert motion["frames_compensated"] == 0 and not motion["frames_not_compensated"]
+            assert "motion compensation: off" in printed
+            continue
+        nots = motion["frames_not_compensated"]
+        assert motion["frames_compensated"] + sum(nots.values()) == 3
+        assert nots["no_ego_motion_yet"] == 1
+        assert "motion compensation: registration" in printed

@@ -39,6 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", default=None, help="override the params file's checkpoint")
     p.add_argument("--device", default=None, help="override the params file's device")
     p.add_argument("--steps", type=int, default=None, help="override the params file's steps")
+    p.add_argument("--motion-compensation", choices=("off", "registration"), default=None,
+                   help="override the params file's motion.compensation ('off' gives the "
+                        "baseline of points used as measured)")
     p.add_argument("--perturb", type=float, nargs=2, metavar=("DEG", "M"), default=None,
                    help="start from the ground truth perturbed by the paper's protocol "
                         "(rotation up to DEG degrees, translation up to M metres); a new draw "
@@ -86,7 +89,9 @@ def main(argv: list[str] | None = None) -> int:
         params = (load_params_file(args.params_file, camera=args.camera)
                   if args.params_file is not None else PipelineParams())
         overrides = {k: v for k, v in (("checkpoint", args.checkpoint), ("device", args.device),
-                                       ("steps", args.steps)) if v is not None}
+                                       ("steps", args.steps),
+                                       ("motion.compensation", args.motion_compensation))
+                     if v is not None}
         if overrides:
             params = params.replace(**overrides)
         if args.max_frames is not None and args.max_frames < 1:

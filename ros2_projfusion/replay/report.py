@@ -93,6 +93,9 @@ def _format_report(summary: dict) -> str:
         else:
             lines.append(f"rectification: did not run (D = 0: images used as received); "
                          f"frames by camera model: {models}")
+    motion = _motion_line(summary.get("motion"))
+    if motion:
+        lines.append(motion)
     sync = _sync_line(summary.get("sync", {}), summary["frames"])
     if sync:
         lines.append(sync)
@@ -180,3 +183,21 @@ def write_report_png(out_dir: Path, log: list[dict], min_confidence: float,
     if not cv2.imwrite(str(path), np.ascontiguousarray(img[..., ::-1])):
         return None
     return str(path)
+
+
+def _motion_line(motion: dict | None) -> str:
+    """Return the report's line of the motion compensation ("" for a summary without one)."""
+    if not motion:
+        return ""
+    if motion["compensation"] == "off":
+        return "motion compensation: off (points used as measured)"
+    line = (f"motion compensation: {motion['compensation']}, {motion['frames_compensated']} "
+            f"frames compensated")
+    if motion["median_speed_mps"] is not None:
+        line += (f", ego speed median {motion['median_speed_mps']:.2f} / max "
+                 f"{motion['max_speed_mps']:.2f} m/s")
+    line += f", time offset {motion['time_offset_s']:g} s"
+    nots = motion.get("frames_not_compensated") or {}
+    if nots:
+        line += "; not compensated: " + ", ".join(f"{k} {v}" for k, v in sorted(nots.items()))
+    return line

@@ -29,7 +29,7 @@ from ..bags import (BagError, BagReader, CAMERA_INFO, COMPRESSED_IMAGE, IMAGE, o
 from ..conversions import (camera_info_to_intrinsics, compressed_image_to_rgb, image_to_rgb,
                            pointcloud2_to_scan, stamp_to_ns)
 from ..node_diagnostics import network_precision, ring_source
-from ..node_outputs import cloud_input, pipeline_frame, SyncedInput
+from ..node_outputs import cloud_input, cloud_sync_stamp_ns, pipeline_frame, SyncedInput
 from ..params import pose_values
 from ..pipeline import CalibrationPipeline, load_calibrator, message_error_reason
 from ..sync import FrameSynchronizer
@@ -67,6 +67,8 @@ class Replay:
         self.cloud_notes: Counter = Counter()    # frames by cloud note (PipelineStats.cloud_notes)
         self.camera_models: Counter = Counter()  # processed frames by CameraInfo distortion model
         self.rectified_models: Counter = Counter()  # frames undistorted, by model
+        self.motion_speeds: list[float] = []     # ego speed (m/s) of each compensated frame
+        self.motion_not: Counter = Counter()     # frames not compensated (compensation on)
         self.bag_infos: list[dict] = []
         self._csv: ResultsCsv | None = None
 
@@ -164,6 +166,11 @@ class Replay:
                 self._draw_init(T_gt) if per_bag_draw else None)
         est = pipeline.process(frame, T_init=self._draw_init(T_gt) if per_frame_draw else None)
         self.ring_sources[ring_source(est) or "unknown"] += 1
+        if est.motion:
+            if est.motion["compensated"]:
+                self.motion_speeds.append(float(est.motion["speed_mps"]))
+            else:
+                self.motion_not[est.motion["reason"]] += 1
         if est.camera_model:
             self.camera_models[est.camera_model] += 1
             if est.rectified:
@@ -232,8 +239,10 @@ class Replay:
                     else:
                         try:
                             scan = pointcloud2_to_scan(m.msg)
-                            pairs = sync.add_points(stamp_to_ns(m.msg.header.stamp),
-                                                    cloud_input(scan, str(m.msg.header.frame_id)))
+                            cloud_ns = stamp_to_ns(m.msg.header.stamp)
+                            pairs = sync.add_points(cloud_sync_stamp_ns(cloud_ns, p),
+                                                    cloud_input(scan, str(m.msg.header.frame_id),
+                                                                cloud_ns))
                         except ValueError as exc:
                             self._reject_message("points", exc)
                     if self.opt.node_timer:
@@ -345,6 +354,7 @@ class Replay:
             "per_step_kind": "refined" if self.params.refine_enabled else "network_steps",
             "precision": self._precision_summary(),
             "rectification": self._rectification_summary(),
+            "motion": self._motion_summary(),
             "min_confidence": float(self.params.min_confidence),
             "confidence_hypotheses": int(self.params.confidence_hypotheses),
             "fusion": self._fusion_summary(),
@@ -360,6 +370,22 @@ class Replay:
             "complete": bool(self.complete),
             "error": self.error,
         }
+
+    def _motion_summary(self) -> dict:
+        """Return ``motion``: the compensation and the ego-motion of the frames it moved.
+
+        ``compensation`` (``motion.compensation``), ``frames_compensated``,
+        ``frames_not_compensated`` (by reason, ``pipeline.NOT_COMPENSATED_REASONS``),
+        ``median_speed_mps`` / ``max_speed_mps`` over the compensated frames (None without one)
+        and ``time_offset_s`` (``motion.time_offset_s``).
+        """
+        v = np.asarray(self.motion_speeds, dtype=np.float64)
+        return {"compensation": str(self.params.motion_compensation),
+                "frames_compensated": int(v.size),
+                "frames_not_compensated": dict(self.motion_not),
+                "median_speed_mps": float(np.median(v)) if v.size else None,
+                "max_speed_mps": float(v.max()) if v.size else None,
+                "time_offset_s": float(self.params.motion_time_offset_s)}
 
     def _precision_summary(self) -> dict:
         """Return ``precision``: ``asked`` (the params'), ``chosen`` (what ran) and ``reason``.
