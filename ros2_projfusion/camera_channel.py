@@ -255,12 +255,15 @@ class CameraChannel:
     def add_points(self, scan: LidarScan, stamp_ns: int, frame_id: str) -> None:
         """Take a converted LiDAR cloud (``pointcloud2_to_scan``).
 
-        Its points (N×4 x y z intensity, LiDAR frame, metres), rings and notes wait in the
-        synchroniser for an image.
+        Its points (N×4 x y z intensity, LiDAR frame, metres), rings, notes and times wait in
+        the synchroniser for an image; with motion compensation on it is also registered onto
+        the cloud before it (the ego-motion, ``pipeline.observe_cloud``).
         """
         self._note_message("points", frame_id=frame_id)
         self.sync.add_points(cloud_sync_stamp_ns(stamp_ns, self.params),
                              cloud_input(scan, frame_id, stamp_ns))
+        # the ego-motion needs every cloud, not only those of the frames calibrated
+        self.pipeline.observe_cloud(scan.points, scan.times, stamp_ns)
 
     # ------------------------------------------------------------------ calibration
     def _next_frame(self, reuse_last: bool) -> PipelineFrame | None:

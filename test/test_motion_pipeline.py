@@ -23,6 +23,7 @@ from ros2_projfusion.node_outputs import cloud_input, cloud_sync_stamp_ns, pipel
 from ros2_projfusion.params import PipelineParams
 from ros2_projfusion.pipeline import (CalibrationPipeline, MotionCompensator, MotionSettings,
                                       PipelineFrame, usable_points)
+from ros2_projfusion.pipeline import motion as motion_module
 from ros2_projfusion.sync import FrameSynchronizer
 
 SPEED = 15.0
@@ -187,6 +188,38 @@ def _snapshot(pipe: CalibrationPipeline):
     return ChannelSnapshot(**{k: v for k, v in base.items() if k in fields})
 
 
+def test_every_cloud_observed_gives_the_frames_calibrated_their_ego_motion(calibrator,
+                                                                           monkeypatch):
+    """The node calibrates once a period_s: the clouds between still feed the ego-motion."""
+    frames = _drive(3)
+    pipe = _pipeline(calibrator, "registration")
+    pf = [_pipeline_frame(f, k) for k, f in enumerate(frames)]
+    for f in pf:                                   # every cloud, as it arrives
+        pipe.observe_cloud(f.points, f.point_times, f.cloud_stamp)
+    est = pipe.process(pf[2])                      # only the newest is calibrated
+    assert est.motion.get("compensated"), (est.reason, est.detail)
+    assert est.motion["speed_mps"] == pytest.approx(SPEED, rel=0.05)
+    raw = usable_points(frames[2].points)
+    truth, border = _truth_at_image(frames[2], raw), _border(raw)
+    assert np.median(np.linalg.norm(est.points[border, :3] - truth[border], axis=1)) < 0.03
+    assert pipe.stats.motion_compensated == 1 and pipe.stats.motion_not_compensated == {}
+    # a frame whose cloud is no longer remembered (one cloud kept here), older than the newest
+    # observed, uses the latest ego-motion and leaves the estimator where it was (no step back
+    # in time, which would restart it)
+    monkeypatch.setattr(motion_module, "SEEN_CLOUDS", 1)
+    late = _pipeline(calibrator, "registration")
+    for f in pf:
+        late.observe_cloud(f.points, f.point_times, f.cloud_stamp)
+    est = late.process(pf[1])
+    assert est.motion.get("compensated"), (est.reason, est.detail, est.motion)
+    assert est.motion["speed_mps"] == pytest.approx(SPEED, rel=0.05)
+    assert late.motion.estimator._prev_stamp == pf[2].cloud_stamp * 1e-9
+    # off: observing does nothing
+    off = _pipeline(calibrator, "off")
+    off.observe_cloud(pf[0].points, pf[0].point_times, pf[0].cloud_stamp)
+    assert off.motion.estimator._prev is None
+
+
 def test_clouds_stamped_at_the_sweep_start_pair_with_their_image():
     """The 10 Hz trap: a cloud 50 ms before its image ties with the previous image and loses.
 
@@ -288,6 +321,16 @@ def test_replay_of_a_drive_at_15_mps_reports_the_motion(tmp_path, replay_params,
         assert summary == json.loads((tmp_path / mode / "summary.json").read_text())
         assert summary["frames"] == 4
         out[mode] = summary
+    # the node's timer (a frame every 0.2 s): the clouds between still feed the ego-motion
+    opts = replay.ReplayOptions(bags=[str(bag)], out_dir=str(tmp_path / "timer"),
+                                params=replay_params.replace(
+                                    **{"motion.compensation": "registration", "period_s": 0.2}),
+                                overlays=False, node_timer=True)
+    timed = replay.Replay(opts).run()["motion"]
+    # (the first frame's pipeline is made with it: the clouds before it were not seen)
+    assert timed["frames_compensated"] >= 1
+    assert timed["frames_not_compensated"] in ({}, {"no_ego_motion_yet": 1})
+    assert timed["median_speed_mps"] == pytest.approx(SPEED, rel=0.2)
     on, off = out["registration"]["motion"], out["off"]["motion"]
     assert on["compensation"] == "registration" and on["time_offset_s"] == 0.0
     assert on["frames_compensated"] == 3
@@ -297,6 +340,7 @@ def test_replay_of_a_drive_at_15_mps_reports_the_motion(tmp_path, replay_params,
     assert off == {"compensation": "off", "frames_compensated": 0,
                    "frames_not_compensated": {}, "median_speed_mps": None,
                    "max_speed_mps": None, "time_offset_s": 0.0}
+    seen = seen[:4]                                   # the compensated run's
     for frame, est in zip(frames[1:], seen[1:4]):     # compensated: the image instant's points
         raw = usable_points(frame.points)
         truth, border = _truth_at_image(frame, raw), _border(raw)

@@ -221,6 +221,17 @@ class CalibrationPipeline:
             # the refiner is reset by the next process() (under the process lock: a frame
             # being refined right now must not see its window cleared under it)
 
+    def observe_cloud(self, points: np.ndarray, times: np.ndarray | None,
+                      stamp_ns: int) -> None:
+        """Feed an arriving cloud to the motion compensation's ego-motion (no-op when off).
+
+        ``points`` (N, ≥3) metres, LiDAR frame; ``times`` (N,) s relative to its header stamp
+        ``stamp_ns`` (ns) or None. Call it for every cloud (the node's subscription, replay's
+        reader): a frame calibrated later uses its cloud's ego-motion, which needs the cloud
+        before it. Thread-safe.
+        """
+        self.motion.observe(points, times, stamp_ns)
+
     def record_rejection(self, reason: str, detail: str = "") -> None:
         """Count something rejected outside ``process`` (e.g. a message that failed to convert)."""
         with self._lock:

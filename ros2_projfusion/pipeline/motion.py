@@ -18,8 +18,9 @@ poor registration) keeps its points as they are, and the reason is counted
 """
 from __future__ import annotations
 
-from collections import deque
+from collections import deque, OrderedDict
 from dataclasses import dataclass
+import threading
 from typing import Any
 
 import numpy as np
@@ -43,6 +44,8 @@ NOT_COMPENSATED_REASONS = {
 
 #: speeds kept for the median (the latest ones)
 SPEED_HISTORY = 10_000
+#: clouds whose ego-motion is remembered for the frames that use them
+SEEN_CLOUDS = 16
 
 
 @dataclass(frozen=True)
@@ -97,8 +100,11 @@ def _reason(problem: str) -> str:
 class MotionCompensator:
     """Moves a frame's points to its image's stamp; keeps the ego-motion and the counters.
 
-    Not thread-safe on its own: the pipeline calls :meth:`compensate` under its process lock
-    and reads :meth:`report` under its state lock.
+    The ego-motion estimator should see every cloud, not only those of the frames calibrated
+    (the node calibrates once a ``period_s``, longer than the estimator's largest scan gap):
+    :meth:`observe` registers a cloud as it arrives, and :meth:`compensate` of a frame whose
+    cloud was observed uses that cloud's ego-motion instead of registering it again. Both may
+    be called from different threads.
     """
 
     def __init__(self, settings: MotionSettings | None = None,
@@ -111,10 +117,47 @@ class MotionCompensator:
         self.last_detail = ""
         self.last_speed_mps: float | None = None
         self._speeds: deque[float] = deque(maxlen=SPEED_HISTORY)
+        self._lock = threading.Lock()
+        # the latest clouds the estimator saw: stamp ns → (its EgoMotion or None, the problem)
+        self._seen: OrderedDict[int, tuple[Any, str]] = OrderedDict()
 
     def reset(self) -> None:
         """Forget the previous scan and the ego-motion (the counters stay)."""
-        self.estimator.reset()
+        with self._lock:
+            self.estimator.reset()
+            self._seen.clear()
+
+    def observe(self, points: np.ndarray, times: np.ndarray | None, cloud_stamp_ns: int) -> None:
+        """Feed one arriving cloud to the ego-motion estimator (nothing with the mode ``off``).
+
+        ``points`` (N, ≥3) metres, LiDAR frame; ``times`` (N,) s relative to ``cloud_stamp_ns``
+        or None (from the azimuth; also for times that are not one per point). A cloud already
+        seen (same stamp) is not registered again.
+        """
+        if not self.settings.enabled:
+            return
+        pts = np.asarray(points)
+        if pts.ndim != 2 or pts.shape[1] < 3 or not len(pts):
+            return
+        if times is not None and np.asarray(times).reshape(-1).shape[0] != pts.shape[0]:
+            times = None
+        self._update(pts, self.point_times(pts, times), int(cloud_stamp_ns))
+
+    def _update(self, pts: np.ndarray, t: np.ndarray, stamp_ns: int) -> tuple[Any, str]:
+        """Return (EgoMotion or None, problem) of the cloud stamped ``stamp_ns``, registered once."""
+        with self._lock:
+            if stamp_ns in self._seen:
+                return self._seen[stamp_ns]
+            if self._seen and stamp_ns < next(reversed(self._seen)):
+                # older than the newest cloud registered (one arrived while this frame waited):
+                # the latest ego-motion, without moving the estimator back in time
+                last = self.estimator.last
+                return last, "" if last is not None else self.estimator.last_problem
+            motion = self.estimator.update(pts, stamp_ns * 1e-9, t)
+            self._seen[stamp_ns] = (motion, self.estimator.last_problem)
+            while len(self._seen) > SEEN_CLOUDS:
+                self._seen.popitem(last=False)
+            return self._seen[stamp_ns]
 
     def point_times(self, points: np.ndarray, times: np.ndarray | None) -> np.ndarray:
         """Return each point's time (N,) s relative to the cloud's stamp: ``times`` or azimuth's."""
@@ -131,7 +174,8 @@ class MotionCompensator:
         relative to ``cloud_stamp_ns`` (None: from the azimuth). ``reason`` is ``""`` when the
         points were moved, else a :data:`NOT_COMPENSATED_REASONS` code (counted). The
         ego-motion estimator sees every cloud given here. With the mode ``off`` the points come
-        back untouched (the same array) and nothing is counted.
+        back untouched (the same array) and nothing is counted. Not to be called from two
+        threads at once (the pipeline's process lock); :meth:`observe` may run meanwhile.
         """
         if not self.settings.enabled:
             return points, ""
@@ -140,9 +184,8 @@ class MotionCompensator:
             return points, self.skip("bad_times", f"{np.asarray(times).size} times for "
                                                   f"{pts.shape[0]} points")
         t = self.point_times(pts, times)
-        motion = self.estimator.update(pts, int(cloud_stamp_ns) * 1e-9, t)
+        motion, problem = self._update(pts, t, int(cloud_stamp_ns))
         if motion is None:
-            problem = self.estimator.last_problem
             return points, self.skip(_reason(problem), problem)
         target = (int(image_stamp_ns) - int(cloud_stamp_ns)) * 1e-9 + self.settings.time_offset_s
         out = deskew(pts, t, target, motion.twist).astype(pts.dtype, copy=False)

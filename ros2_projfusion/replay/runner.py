@@ -222,6 +222,7 @@ class Replay:
             try:
                 for m in bag.messages([image_topic, info_topic, points_topic]):
                     pairs: list = []
+                    cloud = None     # (points, times, header stamp ns) of a converted cloud
                     if m.topic == info_topic:
                         try:
                             sync.set_camera_info(camera_info_to_intrinsics(m.msg))
@@ -243,6 +244,7 @@ class Replay:
                             pairs = sync.add_points(cloud_sync_stamp_ns(cloud_ns, p),
                                                     cloud_input(scan, str(m.msg.header.frame_id),
                                                                 cloud_ns))
+                            cloud = (scan.points, scan.times, cloud_ns)
                         except ValueError as exc:
                             self._reject_message("points", exc)
                     if self.opt.node_timer:
@@ -256,6 +258,9 @@ class Replay:
                                 handle([pair])
                     else:
                         handle(pairs)
+                    if cloud is not None and state.get("pipeline") is not None:
+                        # as the node: the ego-motion sees every cloud, calibrated or not
+                        state["pipeline"].observe_cloud(*cloud)
                     if self._done():
                         break
                     self._progress.update(self.stats.images, self.stats.frames)
