@@ -187,8 +187,8 @@ def diagnostic_values(s: ChannelSnapshot) -> list[tuple[str, Any]]:
     after the first frame, the rectification: ``rectification.camera_model`` (the latest
     CameraInfo's distortion model), ``rectification.ran`` (the latest frame's image was
     undistorted: its ``D`` ≠ 0) and ``rectification.frames`` (frames undistorted so far).
-    Last, the motion compensation: ``motion.compensation`` (the mode), ``motion.compensated`` (frames
-    whose points were moved to the image's stamp), ``motion.ego_speed_mps`` (the latest
+    Last, the motion compensation: ``motion.compensation`` (the mode), ``motion.compensated``
+    (frames whose points were moved to the image's stamp), ``motion.ego_speed_mps`` (the latest
     compensated frame's ego speed, m/s; None before one), ``motion.median_speed_mps``,
     ``motion.max_speed_mps``, ``motion.time_offset_s`` (s, the offset used),
     ``motion.last_reason`` (why the latest frame was not compensated, "" when it was) and

@@ -144,7 +144,7 @@ class MotionCompensator:
         self._update(pts, self.point_times(pts, times), int(cloud_stamp_ns))
 
     def _update(self, pts: np.ndarray, t: np.ndarray, stamp_ns: int) -> tuple[Any, str]:
-        """Return (EgoMotion or None, problem) of the cloud stamped ``stamp_ns``, registered once."""
+        """Return (EgoMotion | None, problem) of the cloud at ``stamp_ns``, registered once."""
         with self._lock:
             if stamp_ns in self._seen:
                 return self._seen[stamp_ns]
