@@ -567,12 +567,17 @@ class PipelineParams:
                                  f"{', '.join(sorted(_RESERVED_PREFIXES))})")
         if len(set(self.cameras)) != len(self.cameras):
             raise ValueError(f"parameter 'cameras': names repeat in {self.cameras}")
-        if self.qos_reliability not in QOS_CHOICES:
-            raise ValueError(f"parameter 'qos_reliability': expected one of {QOS_CHOICES}, got "
-                             f"{self.qos_reliability!r}")
-        if self.precision not in PRECISION_CHOICES:
-            raise ValueError(f"parameter 'precision': expected one of {PRECISION_CHOICES}, got "
-                             f"{self.precision!r}")
+        choice_params = (("qos_reliability", self.qos_reliability, QOS_CHOICES),
+                         ("precision", self.precision, PRECISION_CHOICES),
+                         ("refine.network", self.refine_network, REFINE_NETWORK_CHOICES),
+                         ("refine.pyramid", self.refine_pyramid, REFINE_PYRAMID_CHOICES),
+                         ("motion.compensation", self.motion_compensation,
+                          MOTION_COMPENSATION_CHOICES),
+                         ("lidar.sweep_direction", self.lidar_sweep_direction,
+                          SWEEP_DIRECTION_CHOICES))
+        for name, value, choices in choice_params:
+            if value not in choices:
+                raise ValueError(f"parameter {name!r}: expected one of {choices}, got {value!r}")
         if self.initial_extrinsic_from_tf and self.initial_extrinsic_file:
             raise ValueError("parameters 'initial_extrinsic_from_tf' and "
                              "'initial_extrinsic_file': give one start, not both")
@@ -583,18 +588,6 @@ class PipelineParams:
         if self.fusion_window_size > 1 and self.fusion_min_agree > self.fusion_window_size:
             raise ValueError(f"parameter 'fusion.min_agree': expected 1..fusion.window_size "
                              f"({self.fusion_window_size}), got {self.fusion_min_agree}")
-        if self.refine_network not in REFINE_NETWORK_CHOICES:
-            raise ValueError(f"parameter 'refine.network': expected one of "
-                             f"{REFINE_NETWORK_CHOICES}, got {self.refine_network!r}")
-        if self.refine_pyramid not in REFINE_PYRAMID_CHOICES:
-            raise ValueError(f"parameter 'refine.pyramid': expected one of "
-                             f"{REFINE_PYRAMID_CHOICES}, got {self.refine_pyramid!r}")
-        if self.motion_compensation not in MOTION_COMPENSATION_CHOICES:
-            raise ValueError(f"parameter 'motion.compensation': expected one of "
-                             f"{MOTION_COMPENSATION_CHOICES}, got {self.motion_compensation!r}")
-        if self.lidar_sweep_direction not in SWEEP_DIRECTION_CHOICES:
-            raise ValueError(f"parameter 'lidar.sweep_direction': expected one of "
-                             f"{SWEEP_DIRECTION_CHOICES}, got {self.lidar_sweep_direction!r}")
         for name in ("image_topic", "camera_info_topic", "points_topic"):
             if not getattr(self, name).strip():
                 raise ValueError(f"parameter {name!r}: expected a topic name, got ''")
