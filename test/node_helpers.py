@@ -271,6 +271,26 @@ class RosClient:
         self.spin_until(future.done, timeout)
         return future.result() if future.done() else None
 
+    def call_idempotent(self, client: Any, request: Any, timeout: float = 60.0,
+                        alive=None, attempt_s: float = 5.0):
+        """Call a service whose request may be repeated (a query); return the reply or None.
+
+        A server's first replies can be lost: ``service_is_ready()`` turns true once the client
+        sees the server's request reader, possibly before the server has matched the client's
+        reply reader (a reply sent then never arrives: seen as a 30 s silence from a freshly
+        started node on a loaded machine). So the request is sent again every ``attempt_s``
+        until a reply comes or ``timeout`` (s) has passed.
+        """
+        alive = alive or (lambda: True)
+        end = time.monotonic() + timeout
+        while True:
+            future = client.call_async(request)
+            self.spin_until(future.done, min(attempt_s, max(0.0, end - time.monotonic())), alive)
+            if future.done():
+                return future.result()
+            if time.monotonic() >= end or not alive():
+                return None
+
     def set_parameter(self, name: str, value: Any, timeout: float = 10.0):
         """Set one parameter of the node; return the SetParametersResult (None on timeout)."""
         from rcl_interfaces.srv import SetParameters

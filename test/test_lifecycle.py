@@ -49,8 +49,14 @@ class Lifecycle:
         return fut.result()
 
     def state(self) -> str:
+        """Return the node's state label (a query: sent again while first replies are lost)."""
         from lifecycle_msgs.srv import GetState
-        return self._call(self.get, GetState.Request()).current_state.label
+        reply = self.client.call_idempotent(self.get, GetState.Request(), self.timeout,
+                                            self.proc.alive)
+        if reply is None and not self.proc.alive() and KNOWN_CRASH in self.proc.log():
+            pytest.xfail(KNOWN_CRASH_REASON)
+        assert reply is not None, "no reply:\n" + self.proc.log()[-3000:]
+        return reply.current_state.label
 
     def transition(self, transition_id: int) -> bool:
         from lifecycle_msgs.srv import ChangeState
@@ -226,3 +232,36 @@ def test_calibrate_now_is_refused_while_inactive(tmp_path):
     finally:
         client.close()
         proc.stop(timeout=30.0)
+
+
+def test_a_query_is_sent_again_when_its_first_reply_is_lost():
+    """``RosClient.call_idempotent`` repeats a request whose reply never came, and stops."""
+
+    class Future:
+        def __init__(self, reply):
+            self.reply = reply
+
+        def done(self) -> bool:
+            return self.reply is not None
+
+        def result(self):
+            return self.reply
+
+    class Server:           # the first reply is lost, the second arrives
+        def __init__(self, replies):
+            self.replies, self.calls = list(replies), 0
+
+        def call_async(self, request):
+            self.calls += 1
+            return Future(self.replies.pop(0) if self.replies else None)
+
+    class Spinner:          # spin_until without waiting: the condition as it stands
+        def spin_until(self, cond, timeout, alive):
+            return cond() or None
+
+    server = Server([None, "reply"])
+    assert RosClient.call_idempotent(Spinner(), server, object(), 5.0, attempt_s=0.01) == "reply"
+    assert server.calls == 2
+    silent = Server([])
+    assert RosClient.call_idempotent(Spinner(), silent, object(), 0.05, attempt_s=0.01) is None
+    assert silent.calls >= 2

@@ -609,8 +609,10 @@ def test_lifecycle_transitions_through_the_lifecycle_services(tmp_path):
             client.spin_until(fut.done, 30.0, proc.alive)
             return fut.result()
 
-        def state() -> str:
-            return call(get, GetState.Request()).current_state.label
+        def state() -> str:   # a query: sent again while a fresh node's first replies are lost
+            reply = client.call_idempotent(get, GetState.Request(), alive=proc.alive)
+            assert reply is not None, "no reply:\n" + proc.log()[-3000:]
+            return reply.current_state.label
 
         def subscribed() -> bool:
             return client.image_pub.get_subscription_count() > 0
