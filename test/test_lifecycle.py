@@ -238,6 +238,7 @@ def test_a_query_is_sent_again_when_its_first_reply_is_lost():
     """``RosClient.call_idempotent`` repeats a request whose reply never came, and stops."""
 
     class Future:
+
         def __init__(self, reply):
             self.reply = reply
 
@@ -248,6 +249,7 @@ def test_a_query_is_sent_again_when_its_first_reply_is_lost():
             return self.reply
 
     class Server:           # the first reply is lost, the second arrives
+
         def __init__(self, replies):
             self.replies, self.calls = list(replies), 0
 
@@ -256,6 +258,7 @@ def test_a_query_is_sent_again_when_its_first_reply_is_lost():
             return Future(self.replies.pop(0) if self.replies else None)
 
     class Spinner:          # spin_until without waiting: the condition as it stands
+
         def spin_until(self, cond, timeout, alive):
             return cond() or None
 
