@@ -376,11 +376,13 @@ def test_shipped_params_file_is_accepted(tmp_path):
 
 def test_clean_shutdown(harness):
     harness.calibration_file.unlink(missing_ok=True)
+    alive = harness.proc.alive()           # (once seen: no file and no shutdown line at all)
     rc = harness.proc.stop(timeout=30.0)   # what is saved is checked here, not how fast
-    assert harness.calibration_file.is_file(), "save_on_shutdown wrote nothing"
     log = harness.proc.log_path.read_text(errors="replace")
+    assert alive, f"the node had already exited (rc {rc}) before SIGINT:\n" + log[-4000:]
     assert rc == 0, log[-4000:]
     assert "Traceback" not in log, log[-4000:]
+    assert harness.calibration_file.is_file(), "save_on_shutdown wrote nothing:\n" + log[-2000:]
 
 
 def test_sigterm_while_calibrating_ends_the_node_cleanly_and_in_time(tmp_path):
