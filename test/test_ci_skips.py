@@ -66,6 +66,7 @@ def run_suite(tmp_path: Path, ci: bool) -> tuple[dict[str, str], subprocess.Comp
     if ci:
         env["CI"] = "true"
     env["PYTHONPATH"] = os.pathsep.join([str(HERE), env.get("PYTHONPATH", "")])
+    env["PYTEST_DISABLE_PLUGIN_AUTOLOAD"] = "1"   # conftest's hooks need no plugin: ~2 s less a run
     xml = tmp_path / "junit.xml"
     run = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "conftest", "-p",
                           "no:cacheprovider", "-rs", f"--junitxml={xml}", "--rootdir",

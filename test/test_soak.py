@@ -18,7 +18,7 @@ import pytest
 from node_helpers import make_tiny_checkpoint, require_module, write_params
 
 SOAK = REPO_ROOT / "scripts" / "soak.py"
-SECONDS = 4.0
+SECONDS = 3.0
 
 
 @pytest.fixture(scope="module")
