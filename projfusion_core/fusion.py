@@ -41,8 +41,8 @@ from typing import Callable
 
 import numpy as np
 
-from projfusion_core.geometry import (rigidity_problem, se3_exp_np, se3_log_np, so3_exp_np,
-                                      so3_log_np)
+from projfusion_core.geometry import (rigidity_problem, se3_exp_np, se3_inverse_np, se3_log_np,
+                                      so3_exp_np, so3_log_np)
 
 __all__ = ["FusionUpdate", "TemporalFusion", "RefinementGate", "robust_se3_mean",
            "karcher_mean_rotation", "chordal_mean_rotation", "weighted_median", "huber_mean",
@@ -65,23 +65,12 @@ REASON_VIEWS_DISAGREE = "views_disagree"
 # SE(3) helpers (numpy float64)
 # ---------------------------------------------------------------------------------------------
 
-def _inv(T: np.ndarray) -> np.ndarray:
-    R = T[..., :3, :3]
-    t = T[..., :3, 3]
-    out = np.zeros_like(T)
-    Rt = np.swapaxes(R, -1, -2)
-    out[..., :3, :3] = Rt
-    out[..., :3, 3] = -(Rt @ t[..., None])[..., 0]
-    out[..., 3, 3] = 1.0
-    return out
-
-
 def transform_distance(T1: np.ndarray, T2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Return ``(rotation angle in rad, translation norm in m)`` of ``ΔT = T1·T2⁻¹``.
 
     Broadcasts over leading dimensions.
     """
-    D = np.asarray(T1, dtype=np.float64) @ _inv(np.asarray(T2, dtype=np.float64))
+    D = np.asarray(T1, dtype=np.float64) @ se3_inverse_np(np.asarray(T2, dtype=np.float64))
     R = D[..., :3, :3]
     c = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
     a = 0.5 * np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
@@ -224,7 +213,7 @@ def step_towards(A: np.ndarray, M: np.ndarray, max_rot_deg: float,
         ang, tr = transform_distance(M, A)
         max_rot_deg = max(max_rot_deg, fraction * math.degrees(ang))
         max_trans_m = max(max_trans_m, fraction * float(tr))
-    xi = se3_log_np(M @ _inv(A))
+    xi = se3_log_np(M @ se3_inverse_np(A))
     max_r = math.radians(max_rot_deg)
     max_t = max_trans_m
 
@@ -432,7 +421,7 @@ def error_vector(T: np.ndarray, T_ref: np.ndarray) -> np.ndarray:
     Its translation and the rotation vector of its rotation (the covariance order of
     ``geometry_msgs``).
     """
-    D = np.asarray(T, dtype=np.float64) @ _inv(np.asarray(T_ref, dtype=np.float64))
+    D = np.asarray(T, dtype=np.float64) @ se3_inverse_np(np.asarray(T_ref, dtype=np.float64))
     return np.concatenate([D[:3, 3], so3_log_np(D[:3, :3]).reshape(3)])
 
 

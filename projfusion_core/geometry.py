@@ -518,3 +518,14 @@ so3_left_jacobian_inv_np = _np_wrap(so3_left_jacobian_inv)
 se3_exp_np = _np_wrap(se3_exp)
 se3_log_np = _np_wrap(se3_log)
 euler_xyz_from_matrix_np = _np_wrap(euler_xyz_from_matrix)
+
+
+def se3_inverse_np(T) -> np.ndarray:
+    """Return the inverse ``[Rᵀ, −Rᵀ t]`` of rigid (..., 4, 4) transforms, numpy float64."""
+    T = np.asarray(T, dtype=np.float64)
+    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
+    out = np.zeros_like(T)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3] = -(Rt @ T[..., :3, 3][..., None])[..., 0]
+    out[..., 3, 3] = 1.0
+    return out

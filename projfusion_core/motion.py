@@ -30,7 +30,7 @@ import math
 
 import numpy as np
 
-from projfusion_core.geometry import se3_exp_np, se3_log_np
+from projfusion_core.geometry import se3_exp_np, se3_inverse_np, se3_log_np
 
 __all__ = ["azimuth_times", "deskew", "twist_from_poses", "register_scans", "EgoMotion",
            "EgoMotionEstimator", "RegistrationError", "DIRECTIONS", "translation_conditioning",
@@ -162,17 +162,8 @@ def twist_from_poses(T_prev: np.ndarray, T_curr: np.ndarray, dt: float) -> np.nd
     A, B = np.asarray(T_prev, np.float64), np.asarray(T_curr, np.float64)
     if A.shape != (4, 4) or B.shape != (4, 4):
         raise ValueError(f"T_prev, T_curr have shapes {A.shape}, {B.shape}; expected 4x4")
-    rel = _inverse_np(A) @ B
+    rel = se3_inverse_np(A) @ B
     return se3_log_np(rel) / float(dt)
-
-
-def _inverse_np(T: np.ndarray) -> np.ndarray:
-    """Return the inverse ``[Rᵀ, −Rᵀ t]`` of a rigid 4×4 transform (as ``geometry.se3_inverse``)."""
-    R, t = T[:3, :3], T[:3, 3]
-    out = np.eye(4)
-    out[:3, :3] = R.T
-    out[:3, 3] = -R.T @ t
-    return out
 
 
 #: Least :func:`translation_conditioning` of a registration that is used. Measured: the shared

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from .frame import Frame
-from ..geometry import matrix_from_quaternion_np
+from ..geometry import matrix_from_quaternion_np, se3_inverse_np
 
 __all__ = [
     "CAMERAS",
@@ -58,14 +58,6 @@ def pose_matrix(translation, rotation) -> np.ndarray:
     T[:3, :3] = matrix_from_quaternion_np([x, y, z, w])
     T[:3, 3] = np.asarray(translation, dtype=np.float64)
     return T
-
-
-def _inv(T: np.ndarray) -> np.ndarray:
-    R, t = T[:3, :3], T[:3, 3]
-    out = np.eye(4)
-    out[:3, :3] = R.T
-    out[:3, 3] = -R.T @ t
-    return out
 
 
 def _read_rgb(path) -> np.ndarray:
@@ -223,7 +215,7 @@ class NuScenesDevkit:
         ego2global_l = pose_matrix(ep_l["translation"], ep_l["rotation"])
         ego2global_c = pose_matrix(ep_c["translation"], ep_c["rotation"])
         cam2ego = pose_matrix(cs_c["translation"], cs_c["rotation"])
-        return _inv(cam2ego) @ _inv(ego2global_c) @ ego2global_l @ lidar2ego
+        return se3_inverse_np(cam2ego) @ se3_inverse_np(ego2global_c) @ ego2global_l @ lidar2ego
 
     def __getitem__(self, idx) -> Frame:
         i = int(idx)
