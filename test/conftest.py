@@ -186,3 +186,19 @@ def real_frames():
 def shared_dir() -> Path:
     """Return the ``../shared`` directory (skip-or-fail like :func:`require_shared` if absent)."""
     return require_shared()
+
+
+@pytest.fixture
+def estimates(monkeypatch):
+    """Return the estimates of every frame, as the pipeline returned them."""
+    from ros2_projfusion.pipeline import CalibrationPipeline
+    seen = []
+    real = CalibrationPipeline.process
+
+    def spy(self, frame, T_init=None):
+        est = real(self, frame, T_init=T_init)
+        seen.append(est)
+        return est
+
+    monkeypatch.setattr(CalibrationPipeline, "process", spy)
+    return seen

@@ -25,11 +25,13 @@ NP = {C.INT8: "i1", C.UINT8: "u1", C.INT16: "i2", C.UINT16: "u2", C.INT32: "i4",
 
 
 def cloud_msg(columns: dict, height: int = 1, datatypes: dict | None = None,
-              counts: dict | None = None, row_pad: int = 0) -> "sm.PointCloud2":
+              counts: dict | None = None, row_pad: int = 0, point_pad: int = 0,
+              stamp: tuple[int, int] = (0, 0)) -> "sm.PointCloud2":
     """Return a PointCloud2 of ``columns`` (name -> H·W values), packed in order, little-endian.
 
     ``datatypes`` gives a field's PointField datatype (default FLOAT32); a datatype outside
-    1..8 is written as 4 junk bytes.
+    1..8 is written as 4 junk bytes. ``point_pad`` bytes end each point (as drivers align),
+    ``row_pad`` bytes each row; ``stamp``: the header stamp (sec, nanosec).
     """
     datatypes = dict(datatypes or {})
     counts = dict(counts or {})
@@ -45,7 +47,7 @@ def cloud_msg(columns: dict, height: int = 1, datatypes: dict | None = None,
         fields.append(sm.PointField(name=name, offset=off, datatype=dt,
                                     count=counts.get(name, 1)))
         off += np.dtype(fmt).itemsize
-    point_step = off
+    point_step = off + point_pad
     rec = np.zeros(n, np.dtype({"names": names, "formats": formats, "offsets": offsets,
                                 "itemsize": point_step}))
     for name, values in columns.items():
@@ -55,6 +57,7 @@ def cloud_msg(columns: dict, height: int = 1, datatypes: dict | None = None,
     msg = sm.PointCloud2(height=height, width=width, fields=fields, is_bigendian=False,
                          point_step=point_step, row_step=width * point_step + row_pad,
                          is_dense=False)
+    msg.header.stamp.sec, msg.header.stamp.nanosec = stamp
     msg.data = rows.tobytes()
     return msg
 

@@ -292,7 +292,7 @@ def replay_params(tmp_path_factory):
     return PipelineParams().replace(**{"refine.network": "never", "min_confidence": 0.0})
 
 
-def test_replay_of_a_drive_at_15_mps_reports_the_motion(tmp_path, replay_params, monkeypatch):
+def test_replay_of_a_drive_at_15_mps_reports_the_motion(tmp_path, replay_params, estimates):
     """A bag with a per-point time field, clouds stamped at the sweep start, as a driver's.
 
     Replay reads the time field and the stamps from the bag, pairs each cloud with its own
@@ -303,15 +303,6 @@ def test_replay_of_a_drive_at_15_mps_reports_the_motion(tmp_path, replay_params,
     bag = tmp_path / "drive"
     frames = _drive(4)
     make_bag.write_bag(bag, frames, point_times=True)
-    seen = []
-    real = CalibrationPipeline.process
-
-    def spy(self, frame, T_init=None):
-        est = real(self, frame, T_init=T_init)
-        seen.append(est)
-        return est
-
-    monkeypatch.setattr(CalibrationPipeline, "process", spy)
     out = {}
     for mode in ("registration", "off"):
         opts = replay.ReplayOptions(bags=[str(bag)], out_dir=str(tmp_path / mode),
@@ -340,7 +331,7 @@ def test_replay_of_a_drive_at_15_mps_reports_the_motion(tmp_path, replay_params,
     assert off == {"compensation": "off", "frames_compensated": 0,
                    "frames_not_compensated": {}, "median_speed_mps": None,
                    "max_speed_mps": None, "time_offset_s": 0.0}
-    seen = seen[:4]                                   # the compensated run's
+    seen = estimates[:4]                              # the compensated run's
     for frame, est in zip(frames[1:], seen[1:4]):     # compensated: the image instant's points
         raw = usable_points(frame.points)
         truth, border = _truth_at_image(frame, raw), _border(raw)

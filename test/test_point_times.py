@@ -9,45 +9,23 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_cloud_structure import cloud_msg as structured_cloud
 
 from ros2_projfusion import conversions as C
 
 sm = pytest.importorskip("sensor_msgs.msg")
 
-# PointField datatype -> numpy type, written independently of the conversion's table
-NP = {C.INT8: "i1", C.UINT8: "u1", C.INT16: "i2", C.UINT16: "u2", C.INT32: "i4",
-      C.UINT32: "u4", C.FLOAT32: "f4", C.FLOAT64: "f8"}
 STAMP = (1_700_000_123, 456_789_000)          # a header stamp in 2023, (sec, nanosec)
 STAMP_S = STAMP[0] + STAMP[1] * 1e-9
 
 
 def cloud_msg(columns: dict, datatypes: dict, height: int = 1, stamp=STAMP,
               pad: int = 0) -> "sm.PointCloud2":
-    """Return a little-endian PointCloud2 of ``columns`` (name -> H·W values) packed in order.
+    """Return ``test_cloud_structure.cloud_msg`` of ``columns`` stamped ``stamp``.
 
-    ``datatypes`` gives each field's PointField datatype (FLOAT32 when absent); a datatype
-    outside 1..8 is written as 4 junk bytes. ``pad`` bytes end each point (as drivers align).
+    ``pad`` bytes end each point (as drivers align).
     """
-    n = len(next(iter(columns.values())))
-    names, formats, offsets, fields, off = [], [], [], [], 0
-    for name in columns:
-        dt = datatypes.get(name, C.FLOAT32)
-        fmt = "<" + NP.get(dt, "u4")
-        names.append(name)
-        formats.append(fmt)
-        offsets.append(off)
-        fields.append(sm.PointField(name=name, offset=off, datatype=dt, count=1))
-        off += np.dtype(fmt).itemsize
-    step = off + pad
-    rec = np.zeros(n, np.dtype({"names": names, "formats": formats, "offsets": offsets,
-                                "itemsize": step}))
-    for name, values in columns.items():
-        rec[name] = values
-    msg = sm.PointCloud2(height=height, width=n // height, fields=fields, is_bigendian=False,
-                         point_step=step, row_step=(n // height) * step, is_dense=False)
-    msg.header.stamp.sec, msg.header.stamp.nanosec = stamp
-    msg.data = rec.tobytes()
-    return msg
+    return structured_cloud(columns, height, datatypes, point_pad=pad, stamp=stamp)
 
 
 def sweep(n: int = 600, period: float = 0.1, seed: int = 0):

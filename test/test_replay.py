@@ -208,22 +208,6 @@ def bags(work):
     return out
 
 
-@pytest.fixture
-def estimates(monkeypatch):
-    """Return the estimates of every frame, as the pipeline returned them to replay."""
-    from ros2_projfusion.pipeline import CalibrationPipeline
-    seen = []
-    real = CalibrationPipeline.process
-
-    def spy(self, frame, T_init=None):
-        est = real(self, frame, T_init=T_init)
-        seen.append(est)
-        return est
-
-    monkeypatch.setattr(CalibrationPipeline, "process", spy)
-    return seen
-
-
 def small_frames(n, seed=20):
     cfg = SyntheticConfig.kitti().with_image_size(320, 96)
     cfg = dataclasses.replace(cfg, lidar_azimuth_step_deg=2.0, rot_jitter_deg=0.0,
