@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from node_helpers import make_tiny_checkpoint, T_LIDAR_TO_CAM
+from projfusion_core import compensation as motion_module
 from projfusion_core.calibrator import Calibrator
 from projfusion_core.data.synthetic import StreetScene, synthetic_config
 from projfusion_core.data.synthetic.sweep import lidar_pose_at
@@ -23,7 +24,6 @@ from ros2_projfusion.node_outputs import cloud_input, cloud_sync_stamp_ns, pipel
 from ros2_projfusion.params import PipelineParams
 from ros2_projfusion.pipeline import (CalibrationPipeline, MotionCompensator, MotionSettings,
                                       PipelineFrame, usable_points)
-from ros2_projfusion.pipeline import motion as motion_module
 from ros2_projfusion.sync import FrameSynchronizer
 
 SPEED = 15.0

@@ -45,7 +45,7 @@ class CalibrationPipeline:
             (:class:`TemporalFusionAdapter`) is bound to ``T_initial``: its accepted extrinsic
             starts there and returns there on reset.
         camera_frame / lidar_frame: frame ids of the outputs; "" = the frame's own ids.
-        motion: the :class:`~ros2_projfusion.pipeline.motion.MotionCompensator` of the frames'
+        motion: the :class:`~projfusion_core.compensation.MotionCompensator` of the frames'
             points (default: compensation off, the points as they are).
 
     The calibration of frame k starts from ``T_current``: the accepted extrinsic, or

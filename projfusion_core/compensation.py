@@ -1,0 +1,217 @@
+"""Motion compensation of a frame's points (:class:`MotionCompensator`), one per pipeline.
+
+Used by the ROS pipeline of node and replay (``ros2_projfusion.pipeline``, which re-exports it)
+and by ``projfusion-eval --motion-compensation`` alike.
+
+A spinning LiDAR measures its points over a sweep while the camera exposes at one instant; with
+``motion.compensation: registration`` each point is moved from the LiDAR frame at its own time
+into the LiDAR frame at the image's stamp (``projfusion_core.motion.deskew``), under the
+ego-motion that scan-to-scan registration of consecutive clouds gives
+(``projfusion_core.motion.EgoMotionEstimator``, small_gicp).
+
+Times: a cloud's per-point times (``LidarScan.times``, seconds relative to the cloud's header
+stamp) when it has them, else from each point's azimuth over ``lidar.sweep_period_s`` in
+``lidar.sweep_direction`` (``projfusion_core.motion.azimuth_times``: the sweep taken to start
+behind the sensor, azimuth π, at the cloud's stamp, as the Velodyne driver stamps its clouds).
+
+The target time is ``image stamp − cloud stamp + motion.time_offset_s`` seconds (relative to the
+cloud's stamp). A frame whose ego-motion is not known (the first cloud, a gap, a failed or
+poor registration) keeps its points as they are, and the reason is counted
+(:data:`NOT_COMPENSATED_REASONS`).
+"""
+from __future__ import annotations
+
+from collections import deque, OrderedDict
+from dataclasses import dataclass
+import threading
+from typing import Any
+
+import numpy as np
+
+from projfusion_core.motion import azimuth_times, deskew, EgoMotionEstimator
+
+__all__ = ["MotionSettings", "MotionCompensator", "NOT_COMPENSATED_REASONS", "COMPENSATION_MODES"]
+
+#: ``motion.compensation`` values
+COMPENSATION_MODES = ("off", "registration")
+
+#: Why a frame's points were used as they are with compensation on.
+NOT_COMPENSATED_REASONS = {
+    "no_ego_motion_yet": "the first cloud: no previous scan to register onto",
+    "scan_gap": "the interval to the previous cloud is outside (0, max gap]",
+    "registration_failed": "scan-to-scan registration failed (too few points, a featureless "
+                           "scene, no convergence)",
+    "poor_registration": "the registration's fitness or speed was implausible",
+    "bad_times": "the per-point times do not match the points",
+}
+
+#: speeds kept for the median (the latest ones)
+SPEED_HISTORY = 10_000
+#: clouds whose ego-motion is remembered for the frames that use them
+SEEN_CLOUDS = 16
+
+
+@dataclass(frozen=True)
+class MotionSettings:
+    """The motion parameters of a pipeline (``motion.*``, ``lidar.sweep_*``).
+
+    ``mode``: ``"off"`` or ``"registration"``; ``sweep_period_s`` (s), ``sweep_direction``
+    (``"cw"`` / ``"ccw"``), ``time_offset_s`` (s, camera minus LiDAR, added to the target
+    time), ``min_range_m`` (m, the registration's least horizontal range).
+    """
+
+    mode: str = "off"
+    sweep_period_s: float = 0.1
+    sweep_direction: str = "cw"
+    time_offset_s: float = 0.0
+    min_range_m: float = 15.0
+
+    def __post_init__(self) -> None:
+        if self.mode not in COMPENSATION_MODES:
+            raise ValueError(f"motion compensation {self.mode!r}: expected one of "
+                             f"{COMPENSATION_MODES}")
+
+    @property
+    def enabled(self) -> bool:
+        """Return whether the points are compensated."""
+        return self.mode != "off"
+
+    @classmethod
+    def from_params(cls, params: Any) -> "MotionSettings":
+        """Return the settings of a ``PipelineParams`` (defaults where it has none)."""
+        d = cls()
+        return cls(mode=str(getattr(params, "motion_compensation", d.mode)),
+                   sweep_period_s=float(getattr(params, "lidar_sweep_period_s",
+                                                d.sweep_period_s)),
+                   sweep_direction=str(getattr(params, "lidar_sweep_direction",
+                                               d.sweep_direction)),
+                   time_offset_s=float(getattr(params, "motion_time_offset_s", d.time_offset_s)),
+                   min_range_m=float(getattr(params, "motion_min_range_m", d.min_range_m)))
+
+
+def _reason(problem: str) -> str:
+    """Return the :data:`NOT_COMPENSATED_REASONS` code of an estimator's ``last_problem``."""
+    if not problem:
+        return "no_ego_motion_yet"
+    if problem.startswith("scan interval"):
+        return "scan_gap"
+    if problem.startswith("registration failed"):
+        return "registration_failed"
+    return "poor_registration"
+
+
+class MotionCompensator:
+    """Moves a frame's points to its image's stamp; keeps the ego-motion and the counters.
+
+    The ego-motion estimator should see every cloud, not only those of the frames calibrated
+    (the node calibrates once a ``period_s``, longer than the estimator's largest scan gap):
+    :meth:`observe` registers a cloud as it arrives, and :meth:`compensate` of a frame whose
+    cloud was observed uses that cloud's ego-motion instead of registering it again. Both may
+    be called from different threads.
+    """
+
+    def __init__(self, settings: MotionSettings | None = None,
+                 estimator: EgoMotionEstimator | None = None) -> None:
+        self.settings = settings or MotionSettings()
+        self.estimator = estimator or EgoMotionEstimator(min_range_m=self.settings.min_range_m)
+        self.compensated = 0
+        self.not_compensated: dict[str, int] = {}
+        self.last_reason = ""
+        self.last_detail = ""
+        self.last_speed_mps: float | None = None
+        self._speeds: deque[float] = deque(maxlen=SPEED_HISTORY)
+        self._lock = threading.Lock()
+        # the latest clouds the estimator saw: stamp ns → (its EgoMotion or None, the problem)
+        self._seen: OrderedDict[int, tuple[Any, str]] = OrderedDict()
+
+    def reset(self) -> None:
+        """Forget the previous scan and the ego-motion (the counters stay)."""
+        with self._lock:
+            self.estimator.reset()
+            self._seen.clear()
+
+    def observe(self, points: np.ndarray, times: np.ndarray | None, cloud_stamp_ns: int) -> None:
+        """Feed one arriving cloud to the ego-motion estimator (nothing with the mode ``off``).
+
+        ``points`` (N, ≥3) metres, LiDAR frame; ``times`` (N,) s relative to ``cloud_stamp_ns``
+        or None (from the azimuth; also for times that are not one per point). A cloud already
+        seen (same stamp) is not registered again.
+        """
+        if not self.settings.enabled:
+            return
+        pts = np.asarray(points)
+        if pts.ndim != 2 or pts.shape[1] < 3 or not len(pts):
+            return
+        if times is not None and np.asarray(times).reshape(-1).shape[0] != pts.shape[0]:
+            times = None
+        self._update(pts, self.point_times(pts, times), int(cloud_stamp_ns))
+
+    def _update(self, pts: np.ndarray, t: np.ndarray, stamp_ns: int) -> tuple[Any, str]:
+        """Return (EgoMotion | None, problem) of the cloud at ``stamp_ns``, registered once."""
+        with self._lock:
+            if stamp_ns in self._seen:
+                return self._seen[stamp_ns]
+            if self._seen and stamp_ns < next(reversed(self._seen)):
+                # older than the newest cloud registered (one arrived while this frame waited):
+                # the latest ego-motion, without moving the estimator back in time
+                last = self.estimator.last
+                return last, "" if last is not None else self.estimator.last_problem
+            motion = self.estimator.update(pts, stamp_ns * 1e-9, t)
+            self._seen[stamp_ns] = (motion, self.estimator.last_problem)
+            while len(self._seen) > SEEN_CLOUDS:
+                self._seen.popitem(last=False)
+            return self._seen[stamp_ns]
+
+    def point_times(self, points: np.ndarray, times: np.ndarray | None) -> np.ndarray:
+        """Return each point's time (N,) s relative to the cloud's stamp: ``times`` or azimuth's."""
+        if times is not None:
+            return np.asarray(times, dtype=np.float64).reshape(-1)
+        s = self.settings
+        return azimuth_times(points, s.sweep_period_s, s.sweep_direction)
+
+    def compensate(self, points: np.ndarray, times: np.ndarray | None, cloud_stamp_ns: int,
+                   image_stamp_ns: int) -> tuple[np.ndarray, str]:
+        """Return ``(points, reason)``: the points moved to the image's stamp, or as they are.
+
+        ``points`` (N, ≥3) metres, LiDAR frame, each at its own time; ``times`` (N,) seconds
+        relative to ``cloud_stamp_ns`` (None: from the azimuth). ``reason`` is ``""`` when the
+        points were moved, else a :data:`NOT_COMPENSATED_REASONS` code (counted). The
+        ego-motion estimator sees every cloud given here. With the mode ``off`` the points come
+        back untouched (the same array) and nothing is counted. Not to be called from two
+        threads at once (the pipeline's process lock); :meth:`observe` may run meanwhile.
+        """
+        if not self.settings.enabled:
+            return points, ""
+        pts = np.asarray(points)
+        if times is not None and np.asarray(times).reshape(-1).shape[0] != pts.shape[0]:
+            return points, self.skip("bad_times", f"{np.asarray(times).size} times for "
+                                                  f"{pts.shape[0]} points")
+        t = self.point_times(pts, times)
+        motion, problem = self._update(pts, t, int(cloud_stamp_ns))
+        if motion is None:
+            return points, self.skip(_reason(problem), problem)
+        target = (int(image_stamp_ns) - int(cloud_stamp_ns)) * 1e-9 + self.settings.time_offset_s
+        out = deskew(pts, t, target, motion.twist).astype(pts.dtype, copy=False)
+        self.compensated += 1
+        self.last_reason, self.last_detail = "", ""
+        self.last_speed_mps = motion.speed
+        self._speeds.append(motion.speed)
+        return out, ""
+
+    def skip(self, reason: str, detail: str) -> str:
+        """Count a frame whose points are used as they are (``reason``); return ``reason``."""
+        self.not_compensated[reason] = self.not_compensated.get(reason, 0) + 1
+        self.last_reason, self.last_detail = reason, detail
+        return reason
+
+    def report(self) -> dict:
+        """Return the counters: mode, frames compensated / not (by reason), speeds (m/s)."""
+        speeds = np.asarray(self._speeds, dtype=np.float64)
+        return {"compensation": self.settings.mode,
+                "time_offset_s": self.settings.time_offset_s,
+                "frames_compensated": self.compensated,
+                "not_compensated": dict(self.not_compensated),
+                "last_reason": self.last_reason, "last_detail": self.last_detail,
+                "last_speed_mps": self.last_speed_mps,
+                "median_speed_mps": float(np.median(speeds)) if speeds.size else None,
+                "max_speed_mps": float(speeds.max()) if speeds.size else None}
