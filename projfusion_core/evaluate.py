@@ -238,16 +238,20 @@ class _EvalParser(argparse.ArgumentParser):
 
     def parse_known_args(self, args=None, namespace=None):
         ns, rest = super().parse_known_args(args, namespace)
-        sensors = (ns.lidar, ns.camera, ns.condition, ns.speed, ns.yaw_rate, ns.time_offset)
+        sensors = (ns.lidar, ns.camera, ns.condition, ns.speed, ns.yaw_rate, ns.time_offset,
+                   ns.instant_scans)
+        if ns.street and (ns.dataset != "synthetic" or ns.window is None):
+            self.error("--street: only with --dataset synthetic and --window")
         if any(v is not None for v in sensors):
             if ns.dataset != "synthetic":
                 self.error("--lidar / --camera / --condition / --speed / --yaw-rate / "
-                           "--time-offset: only with --dataset synthetic")
+                           "--time-offset / --instant-scans: only with --dataset synthetic")
             from .data.synthetic import sensor_spec
             try:
                 ns.preset = sensor_spec(ns.preset, ns.lidar,
                                         None if ns.camera is None else tuple(ns.camera),
-                                        ns.condition, ns.speed, ns.yaw_rate, ns.time_offset)
+                                        ns.condition, ns.speed, ns.yaw_rate, ns.time_offset,
+                                        bool(ns.instant_scans))
             except ValueError as exc:
                 self.error(str(exc))
         return ns, rest
@@ -318,6 +322,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="synthetic conditions: clear (default), fog (LiDAR returns beyond 30 m "
                         "lost, near clutter, 50 m visibility), night (dark, noisy image)")
     add_motion_arguments(p)
+    p.add_argument("--instant-scans", action="store_true", default=None,
+                   help="synthetic: each scan measured at its image's instant whatever --speed "
+                        "and --yaw-rate (no motion within the sweep): with --street, the same "
+                        "drive's views without the sweep's distortion (the baseline)")
     p.add_argument("--seed", type=int, default=12345,
                    help="seed of the synthetic scenes (disjoint from the training scenes) and of "
                         "the perturbation draws; the same seed gives the same samples")
@@ -355,6 +363,14 @@ def build_parser() -> argparse.ArgumentParser:
                         "sequence for each start (real), fed in order from one perturbed start "
                         "through the windowed calibrator (default perturbation 2°/0.1 m)")
     w.add_argument("--drives", type=int, default=50, help="synthetic drives (window mode)")
+    w.add_argument("--street", action="store_true",
+                   help="synthetic window mode: each drive is ONE street driven through at "
+                        "--speed / --yaw-rate, a frame every 0.1 s (consecutive scans overlap, "
+                        "as a real drive's do) instead of a new street a frame")
+    w.add_argument("--motion-compensation", choices=("off", "registration"), default="off",
+                   help="window mode: move each frame's points to its image's instant under "
+                        "the ego-motion from scan-to-scan registration (motion.compensation, "
+                        "as node and replay do); off: the points as delivered (the baseline)")
     w.add_argument("--starts", type=int, default=30, help="starts on a real sequence (window mode)")
     p.add_argument("--rig-offset", type=float, nargs=2, metavar=("M", "DEG"), default=(0.0, 0.0),
                    help="synthetic: each scene's (window mode: each drive's) rig is the nominal "
@@ -426,14 +442,22 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def motion_note(args: argparse.Namespace) -> str:
-    """Return ", 15 m/s, 0.2 rad/s, image +0.02 s" for a synthetic run with motion, else ""."""
-    if args.dataset != "synthetic":
-        return ""
-    from .data.synthetic import synthetic_config
-    cfg = synthetic_config(args.preset)
-    parts = [f"{cfg.ego_speed_mps:g} m/s"] if cfg.ego_speed_mps else []
-    parts += [f"{cfg.ego_yaw_rate_rps:g} rad/s"] if cfg.ego_yaw_rate_rps else []
-    parts += [f"image {cfg.camera_time_offset_s:+g} s"] if cfg.camera_time_offset_s else []
+    """Return ", 15 m/s, 0.2 rad/s, image +0.02 s, ..." for a run with motion, else "".
+
+    The synthetic vehicle's motion, instant scans, street drives, and (any data set) the motion
+    compensation when it is on.
+    """
+    parts = []
+    if args.dataset == "synthetic":
+        from .data.synthetic import synthetic_config
+        cfg = synthetic_config(args.preset)
+        parts += [f"{cfg.ego_speed_mps:g} m/s"] if cfg.ego_speed_mps else []
+        parts += [f"{cfg.ego_yaw_rate_rps:g} rad/s"] if cfg.ego_yaw_rate_rps else []
+        parts += [f"image {cfg.camera_time_offset_s:+g} s"] if cfg.camera_time_offset_s else []
+        parts += ["instant scans"] if cfg.lidar_instant_scans else []
+        parts += ["one street a drive"] if getattr(args, "street", False) else []
+    mode = getattr(args, "motion_compensation", "off")
+    parts += [f"motion compensation {mode}"] if mode != "off" else []
     return "".join(f", {p}" for p in parts)
 
 

@@ -108,12 +108,13 @@ class _DriveFrames:
     frames: int
     preset: str
     rig_offset: tuple[float, float]
+    street: bool = False
 
     def __call__(self, seed: int) -> list:
         from .data.synthetic import synthetic_config
         from .data.synthetic.sweep import motion_meta
         cfg = synthetic_config(self.preset)
-        fr = list(synthetic_drive(seed, self.frames, cfg, self.rig_offset))
+        fr = list(synthetic_drive(seed, self.frames, cfg, self.rig_offset, self.street))
         for f in fr:        # what crosses the process boundary: the sweep's timing only
             f.meta = motion_meta(f.meta)
         return fr
@@ -121,21 +122,24 @@ class _DriveFrames:
 
 def iter_drives(dataset: str, root: str | None, seed: int, drives: int, window: int,
                 starts: int, rig_offset=(0.0, 0.0), sequence: str | None = None,
-                preset: str = "kitti", workers: int = 1) -> Iterator[tuple[Drive, list]]:
+                preset: str = "kitti", workers: int = 1,
+                street: bool = False) -> Iterator[tuple[Drive, list]]:
     """Yield ``(drive, frames)`` of each window, in order.
 
     Synthetic drives ``seed·1000 + d`` (rendered ``workers`` drives ahead in worker processes; 0:
     in line), or for a real data set ``starts`` sets of ``window`` frames spread over it
     (``spread_indices`` with a generator seeded by ``seed``). ``preset``: the synthetic sensor
-    spec (``kitti``, ``kitti:lidar=rosette,condition=fog``, ...; ``data.synthetic.spec``).
+    spec (``kitti``, ``kitti:lidar=rosette,condition=fog``, ...; ``data.synthetic.spec``);
+    ``street``: each synthetic drive one street driven through (``synthetic_drive``).
     """
     if dataset == "synthetic":
         seeds = [seed * 1000 + d for d in range(drives)]
         from .data.synthetic import synthetic_config
         cfg = synthetic_config(preset)
-        rendered = prefetched(_DriveFrames(window, preset, tuple(rig_offset)), seeds, workers)
+        rendered = prefetched(_DriveFrames(window, preset, tuple(rig_offset), bool(street)),
+                              seeds, workers)
         for s, frames in zip(seeds, rendered):
-            yield synthetic_drive(s, window, cfg, tuple(rig_offset)), frames
+            yield synthetic_drive(s, window, cfg, tuple(rig_offset), bool(street)), frames
         return
     if not root:
         raise ValueError(f"--root is required for --dataset {dataset}")
@@ -154,14 +158,71 @@ def iter_drives(dataset: str, root: str | None, seed: int, drives: int, window: 
     rng = np.random.default_rng([int(seed), 0x5EC])
     for _ in range(starts):
         idx = spread_indices(len(ds), window, rng)
-        d = sequence_drive(ds, idx)
+        d = sequence_drive(ds, idx, consecutive=dataset == "kitti_odometry")
         yield d, [undistort_frame(f) for f in d]
+
+
+def frame_clock(drive: Drive, i: int, frame) -> tuple[int, int]:
+    """Return (cloud stamp ns, image stamp ns) of frame ``i`` of a drive.
+
+    Synthetic frames: the cloud stamped at its sweep's start (``drive.stamp_ns(i)``), the image
+    ``meta["image_time_s"]`` later. Recorded frames (``meta["index"]``, one every
+    ``drive.period_s``): the image at ``index·period_s`` and the cloud half a sweep before it —
+    KITTI's camera is triggered when the LiDAR faces forward, mid-sweep.
+    """
+    meta = frame.meta or {}
+    if "image_time_s" in meta:
+        cloud = drive.stamp_ns(i)
+        return cloud, cloud + int(round(float(meta["image_time_s"]) * 1e9))
+    index = meta.get("index", i)
+    try:
+        index = int(index)
+    except (TypeError, ValueError):
+        index = i
+    image = int(round(index * drive.period_s * 1e9))
+    return image - int(round(0.5 * drive.period_s * 1e9)), image
+
+
+def _compensated_points(compensator, drive: Drive, i: int, frame) -> np.ndarray:
+    """Return frame ``i``'s points moved to its image's instant (as they are when unknown).
+
+    The recording's scan just before the frame (``drive.previous``) is registered first when
+    the drive has one, as a node sees every cloud.
+    """
+    if drive.previous is not None:
+        prev = drive.previous(i)
+        if prev is not None:
+            if "image_time_s" in (prev.meta or {}):     # synthetic: the sweep before frame i
+                c_prev = drive.stamp_ns(i) - int(round(drive.period_s * 1e9))
+            else:                                       # recorded: by its own index
+                c_prev, _ = frame_clock(drive, i, prev)
+            compensator.observe(prev.points, (prev.meta or {}).get("point_time_s"), c_prev)
+    cloud, image = frame_clock(drive, i, frame)
+    pts, _ = compensator.compensate(frame.points, (frame.meta or {}).get("point_time_s"),
+                                    cloud, image)
+    return pts
+
+
+def _motion_block(reports: list[dict]) -> dict:
+    """Sum the windows' ``MotionCompensator.report()`` dicts into the result's ``"motion"``."""
+    reasons: dict[str, int] = {}
+    for r in reports:
+        for k, v in r["not_compensated"].items():
+            reasons[k] = reasons.get(k, 0) + int(v)
+    med = [r["median_speed_mps"] for r in reports if r["median_speed_mps"] is not None]
+    mx = [r["max_speed_mps"] for r in reports if r["max_speed_mps"] is not None]
+    return {"compensation": reports[0]["compensation"] if reports else "off",
+            "frames_compensated": int(sum(r["frames_compensated"] for r in reports)),
+            "not_compensated": reasons,
+            "median_speed_mps": float(np.median(med)) if med else None,
+            "max_speed_mps": float(max(mx)) if mx else None}
 
 
 def evaluate_windows(windowed_factory, network: Any, drives, perturb_range: tuple[float, float],
                      seed: int, steps: int = 3, progress: bool = True,
                      every_frame: bool = False, gate_factory=None,
-                     confidence_threshold: float = 0.5, min_views: int = 3) -> dict:
+                     confidence_threshold: float = 0.5, min_views: int = 3,
+                     compensator_factory=None) -> dict:
     """Run every window (see the module docstring).
 
     ``windowed_factory()`` makes a fresh ``WindowedCalibrator`` per window; ``network`` (or None)
@@ -172,9 +233,12 @@ def evaluate_windows(windowed_factory, network: Any, drives, perturb_range: tupl
     ``min_views`` views (``refine.min_views``) and moves only where the window's views back the move
     (``WindowedCalibrator.supports``). With ``every_frame`` the result's ``frame_rows`` hold the
     estimate after every earlier frame of each window too (partly filled windows, as the node
-    publishes them).
+    publishes them). ``compensator_factory()`` (or None: the points as delivered) makes a
+    fresh :class:`projfusion_core.compensation.MotionCompensator` per window, whose output the
+    calibrator sees (the network stage too); the result's ``"motion"`` sums their counters.
     """
     rng = np.random.default_rng([int(seed), 0xA11])
+    motion_reports: list[dict] = []
     errs: dict[str, list] = {s: [] for s in STAGES}
     nominal: list = []
     rows: list[dict] = []
@@ -192,8 +256,12 @@ def evaluate_windows(windowed_factory, network: Any, drives, perturb_range: tupl
         gate = gate_factory(T0) if gate_factory is not None else None
         T = T0
         est = None
+        comp = compensator_factory() if compensator_factory is not None else None
+        points = []
         for i, f in enumerate(frames):
-            est = wc.update(f.image, f.points, f.K, drive.stamp_ns(i), T, steps=steps)
+            pts = f.points if comp is None else _compensated_points(comp, drive, i, f)
+            points.append(pts)
+            est = wc.update(f.image, pts, f.K, drive.stamp_ns(i), T, steps=steps)
             T = est.T_cl
             if gate is not None and est.window["frames"] >= min_views:
                 gate.update(T, est.confidence, est.covariance, drive.stamp_ns(i) * 1e-9,
@@ -215,9 +283,11 @@ def evaluate_windows(windowed_factory, network: Any, drives, perturb_range: tupl
                **_estimate_row(est, e_ref, wc.settings)}
         if gate is not None:
             row["accepted"] = _err_row(errs["accepted"][-1])
+        if comp is not None:
+            motion_reports.append(comp.report())
         if network is not None:
             last = frames[-1]
-            res = network.calibrate(last.image, last.points, last.K, T0, steps=steps)
+            res = network.calibrate(last.image, points[-1], last.K, T0, steps=steps)
             e_net = calibration_errors(res.T_cl, T_gt)
             errs["network"].append(e_net)
             row["network"] = _err_row(e_net)
@@ -245,6 +315,8 @@ def evaluate_windows(windowed_factory, network: Any, drives, perturb_range: tupl
     rigs = rig_summaries(rows)
     if rigs:
         out["rigs"] = rigs
+    if motion_reports:
+        out["motion"] = _motion_block(motion_reports)
     if every_frame:
         out["frame_rows"] = frame_rows
     if nominal:
@@ -380,10 +452,18 @@ def window_main(args) -> int:
         def factory():
             return WindowedCalibrator(network, settings, mapping)
 
+        compensator_factory = None
+        if args.motion_compensation != "off":
+            from functools import partial
+
+            from .compensation import MotionCompensator, MotionSettings
+            compensator_factory = partial(MotionCompensator,
+                                          MotionSettings(mode=args.motion_compensation))
+
         perturb_range = tuple(args.perturb) if args.perturb else (2.0, 0.1)
         drives = iter_drives(args.dataset, args.root, args.seed, args.drives, args.window,
                              args.starts, tuple(args.rig_offset), args.sequence, args.preset,
-                             workers=args.render_workers)
+                             workers=args.render_workers, street=args.street)
         from .fusion import RefinementGate
 
         def gate(T0):      # the node's gate with the shipped defaults (min_confidence 0.5, ...)
@@ -392,7 +472,8 @@ def window_main(args) -> int:
         result = evaluate_windows(factory, network, drives, perturb_range, args.seed,
                                   args.steps, progress=not args.quiet,
                                   every_frame=args.rows_every_frame, gate_factory=gate,
-                                  confidence_threshold=args.min_confidence)
+                                  confidence_threshold=args.min_confidence,
+                                  compensator_factory=compensator_factory)
     except (OSError, ValueError, ImportError) as exc:
         print(f"projfusion-eval: error: {exc}", file=sys.stderr)
         return 2
@@ -408,6 +489,13 @@ def window_main(args) -> int:
              + (f", rig offset {args.rig_offset[0]:g} m / {args.rig_offset[1]:g}°"
                 if args.dataset == "synthetic" else "") + motion_note(args))
     print(format_window_table(result, title))
+    if result.get("motion"):
+        m = result["motion"]
+        speed = ("" if m["median_speed_mps"] is None else
+                 f", ego speed median {m['median_speed_mps']:.2f} / max "
+                 f"{m['max_speed_mps']:.2f} m/s")
+        print(f"motion compensation {m['compensation']}: {m['frames_compensated']} frames "
+              f"compensated, not: {m['not_compensated'] or 'none'}{speed}")
     if result.get("rigs"):
         print("\nper data-set folder:")
         print(format_rig_table(result["rigs"]))

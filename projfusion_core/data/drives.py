@@ -12,6 +12,7 @@ render.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Callable, Iterator, Sequence
 
@@ -37,6 +38,9 @@ class Drive:
             nominal mount), or None: the "answer the training rig" baseline.
         period_s: time between frames (stamps are ``i·period_s``).
         load: ``load(i) -> Frame`` for ``i`` in ``range(len(self))``.
+        previous: ``previous(i) -> Frame | None``: the recording's frame just before frame
+            ``i`` when it is not frame ``i − 1`` (what a motion compensation registers frame
+            ``i``'s scan onto), or None when there is none; None: not known.
     """
 
     name: str
@@ -45,6 +49,7 @@ class Drive:
     length: int
     load: Callable[[int], Frame] = field(repr=False)
     period_s: float = 0.1
+    previous: Callable[[int], Frame | None] | None = field(default=None, repr=False)
 
     def __len__(self) -> int:
         return self.length
@@ -58,13 +63,17 @@ class Drive:
 
 
 def synthetic_drive(seed: int, frames: int, config=None,
-                    rig_offset: tuple[float, float] = (0.0, 0.0)) -> Drive:
+                    rig_offset: tuple[float, float] = (0.0, 0.0), street: bool = False) -> Drive:
     """Make a synthetic drive: ``frames`` scenes, one rig.
 
     ``rig_offset`` = metres, degrees away from the nominal mount in random directions, plus the
-    config's jitter; see ``synthetic.rig_extrinsic``. Same arguments → the same drive.
+    config's jitter; see ``synthetic.rig_extrinsic``. ``street``: the frames are one street
+    driven through every ``period_s`` (0.1 s) at the config's speed and yaw rate
+    (``synthetic.sweep.street_poses``; consecutive scans overlap, as a real drive's do) instead
+    of a new street each. Same arguments → the same drive.
     """
     from .synthetic import SyntheticConfig, SyntheticWorld, nominal_extrinsic, rig_extrinsic
+    from .synthetic.sweep import DrivePose, planar_motion, street_poses
 
     if frames < 1:
         raise ValueError(f"synthetic_drive: needs frames >= 1, got {frames}")
@@ -73,14 +82,31 @@ def synthetic_drive(seed: int, frames: int, config=None,
     T_rig = rig_extrinsic(rng, cfg, float(rig_offset[0]), float(rig_offset[1]))
     world = SyntheticWorld(cfg)
     base = DRIVE_SEED_OFFSET + int(seed) * 1000
+    period_s = 0.1
+    poses = (street_poses(frames, period_s, cfg.ego_speed_mps, cfg.ego_yaw_rate_rps)
+             if street else None)
 
     def load(i: int) -> Frame:
         if not 0 <= i < frames:
             raise IndexError(i)
+        if poses is not None:
+            return world.frame(base, T_rig, poses[i])
         return world.frame(base + i, T_rig)
 
-    return Drive(name=f"synthetic/drive={seed}", T_gt=T_rig.copy(),
-                 T_nominal=nominal_extrinsic(cfg.cam_offset_m), length=int(frames), load=load)
+    def previous(i: int) -> Frame | None:
+        # the sweep before a street drive's first frame (its scan; the rest follow each other)
+        if poses is None or i != 0:
+            return None
+        x, y, yaw = planar_motion(cfg.ego_speed_mps, cfg.ego_yaw_rate_rps, -period_s)
+        p0 = poses[0]
+        c, s = np.cos(p0.yaw), np.sin(p0.yaw)
+        lead = DrivePose(-1, p0.x + c * float(x) - s * float(y), p0.y + s * float(x) + c * float(y),
+                         p0.yaw + float(yaw), p0.reach_m, p0.bulge_m)
+        return SyntheticWorld(dataclasses.replace(cfg, render_image=False)).frame(base, T_rig, lead)
+
+    return Drive(name=f"synthetic/{'street' if street else 'drive'}={seed}", T_gt=T_rig.copy(),
+                 T_nominal=nominal_extrinsic(cfg.cam_offset_m), length=int(frames), load=load,
+                 period_s=period_s, previous=previous if street else None)
 
 
 def spread_indices(total: int, n: int, rng: np.random.Generator) -> list[int]:
@@ -101,8 +127,13 @@ def spread_indices(total: int, n: int, rng: np.random.Generator) -> list[int]:
 
 
 def sequence_drive(dataset: Sequence[Frame], indices: Sequence[int], name: str = "",
-                   T_nominal: np.ndarray | None = None, period_s: float = 0.1) -> Drive:
-    """Make a drive of some frames (``indices``, in order) of an indexable data set of one rig."""
+                   T_nominal: np.ndarray | None = None, period_s: float = 0.1,
+                   consecutive: bool = False) -> Drive:
+    """Make a drive of some frames (``indices``, in order) of an indexable data set of one rig.
+
+    ``consecutive``: the data set's frames follow each other every ``period_s`` (a recorded
+    sequence), so the drive's ``previous(k)`` is frame ``indices[k] − 1``.
+    """
     idx = [int(i) for i in indices]
     if not idx:
         raise ValueError("sequence_drive: no frame indices")
@@ -113,6 +144,11 @@ def sequence_drive(dataset: Sequence[Frame], indices: Sequence[int], name: str =
         i = idx[k]
         return cache.pop(i) if i in cache else dataset[i]
 
+    def previous(k: int) -> Frame | None:
+        i = idx[k] - 1
+        return dataset[i] if i >= 0 and (k == 0 or idx[k - 1] != i) else None
+
     return Drive(name=name or f"{first.frame_id.rsplit('/', 1)[0]}{idx}",
                  T_gt=None if first.T_gt is None else np.asarray(first.T_gt).copy(),
-                 T_nominal=T_nominal, length=len(idx), load=load, period_s=period_s)
+                 T_nominal=T_nominal, length=len(idx), load=load, period_s=period_s,
+                 previous=previous if consecutive else None)

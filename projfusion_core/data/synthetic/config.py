@@ -78,6 +78,9 @@ class SyntheticConfig:
     ego_speed_mps: float = 0.0
     ego_yaw_rate_rps: float = 0.0
     camera_time_offset_s: float = 0.0
+    # True: every scan measured at its image's instant whatever the motion (no distortion within
+    # the sweep): the baseline of a moving street drive, the same views without the sweep
+    lidar_instant_scans: bool = False
     # camera
     image_noise_std: float = 2.0  # in 0..255 units
     cam_offset_m: tuple[float, float, float] = (0.27, 0.0, -0.08)
@@ -171,8 +174,12 @@ class SyntheticConfig:
 
     @property
     def moving(self) -> bool:
-        """Whether the LiDAR moves during its sweep (a speed or a yaw rate other than 0)."""
-        return self.ego_speed_mps != 0.0 or self.ego_yaw_rate_rps != 0.0
+        """Whether the LiDAR moves during its sweep (a speed or a yaw rate other than 0).
+
+        False for instant scans (``lidar_instant_scans``) whatever the motion.
+        """
+        return ((self.ego_speed_mps != 0.0 or self.ego_yaw_rate_rps != 0.0)
+                and not self.lidar_instant_scans)
 
     # ---- derived
     def lidar_scan_pattern(self):

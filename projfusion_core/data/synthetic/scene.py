@@ -19,7 +19,7 @@ from .patterns import SpinningPattern
 from .raycast import _K_BOX, _K_CYL, _K_ELL, _RayGrid
 from .shading import (_C_BUILDING, _C_CABIN, _C_CAR, _C_CROWN, _C_HEDGE, _C_POLE, _C_SIDEWALK,
                       _C_SIGN, _C_TRUNK, _SHADERS)
-from .sweep import column_times, planar_motion, trigger_azimuth
+from .sweep import _planar_T, column_times, DrivePose, planar_motion, trigger_azimuth
 from ..frame import Frame
 from ...geometry import so3_exp_np, so3_log_np
 
@@ -30,11 +30,21 @@ _EDGES = np.array([(a, a | bit) for a in range(8) for bit in (1, 2, 4) if not a 
 class StreetScene:
     """One procedurally generated street with its sensors' poses; renders and scans itself."""
 
-    def __init__(self, seed: int, config: SyntheticConfig, T_cl: np.ndarray | None = None):
+    def __init__(self, seed: int, config: SyntheticConfig, T_cl: np.ndarray | None = None,
+                 drive_pose: DrivePose | None = None):
         self.seed = int(seed)
         self.config = config
+        self.drive_pose = drive_pose
         ss = np.random.SeedSequence([abs(self.seed), int(self.seed < 0), 0x5EED, 2024])
         self._seeds = ss.spawn(5)  # scene, extrinsic, lidar noise, image noise, beam footprint
+        self._pattern_seed = self.seed
+        if drive_pose is not None:
+            # a frame of a street drive: the same street, its own sensor noise and (for
+            # non-repetitive patterns) its own scan pattern
+            own = np.random.SeedSequence([abs(self.seed), int(self.seed < 0), 0xD21E,
+                                          int(drive_pose.frame) % 2 ** 32]).spawn(3)
+            self._seeds[2:] = own
+            self._pattern_seed = int(own[0].generate_state(1)[0])
         self._build(np.random.default_rng(self._seeds[0]))
         self._extrinsic(np.random.default_rng(self._seeds[1]), T_cl)
 
@@ -56,6 +66,10 @@ class StreetScene:
         T_wl = np.eye(4)
         T_wl[:3, :3] = _rot_z(self.ego_yaw)
         T_wl[:3, 3] = (0.0, self.ego_y, cfg.lidar_height)
+        if self.drive_pose is not None:      # moved along the street (``sweep.street_poses``)
+            p = self.drive_pose
+            T_wl = T_wl @ _planar_T(p.x, p.y, p.yaw)
+            self.ego_yaw += p.yaw
         self.T_wl = T_wl
         self.T_wc = T_wl @ np.linalg.inv(self.T_cl)
         # sweep timing (``sweep``): the trigger at mid-sweep, the image (and T_wl) at
@@ -163,9 +177,12 @@ class StreetScene:
 
         def blocked(c, h):
             # keep the space around the sensors (ego vehicle, incl. the camera jitter) free
+            # (and a street drive's whole corridor)
             r = max(h[0], h[1])
-            return (c[0] + r > -3.0 and c[0] - r < 3.5 and abs(c[1] - self.ego_y) < r + 1.4
-                    and c[2] - h[2] < 3.0)
+            reach = 0.0 if self.drive_pose is None else self.drive_pose.reach_m
+            bulge = 0.0 if self.drive_pose is None else self.drive_pose.bulge_m
+            return (c[0] + r > -3.0 - reach and c[0] - r < 3.5 + reach
+                    and abs(c[1] - self.ego_y) < r + 1.4 + bulge and c[2] - h[2] < 3.0)
 
         def add_car(xc, yc, yaw):
             if blocked((xc, yc, 0.7), (2.5, 1.0, 0.6)):
@@ -586,7 +603,8 @@ class StreetScene:
         return image
 
     def _image_seed(self, W, H):
-        return np.random.SeedSequence([abs(self.seed), int(self.seed < 0), 0x1A6E, W, H])
+        own = [] if self.drive_pose is None else [int(self.drive_pose.frame) % 2 ** 32]
+        return np.random.SeedSequence([abs(self.seed), int(self.seed < 0), 0x1A6E, W, H] + own)
 
     def lidar_directions(self):
         """(elevations rad (B,), azimuths rad (C,)) of the scan grid in the LiDAR frame."""
@@ -615,7 +633,8 @@ class StreetScene:
         ``t_s``: seconds from the sweep start (see ``sweep``); its height stays ``T_wl``'s.
         """
         cfg = self.config
-        x, y, yaw = planar_motion(float(cfg.ego_speed_mps), float(cfg.ego_yaw_rate_rps),
+        v, w = (cfg.ego_speed_mps, cfg.ego_yaw_rate_rps) if cfg.moving else (0.0, 0.0)
+        x, y, yaw = planar_motion(float(v), float(w),
                                   np.asarray(t_s, np.float64) - self.image_time_s)
         R = self.T_wl[:2, :2]
         o = np.stack([x, y], -1) @ R.T + self.T_wl[:2, 3]
@@ -638,7 +657,7 @@ class StreetScene:
         if spinning:
             pts, ring, mat, key, n_rays, dirs = self._scan_grid(rmax, pat)
         else:
-            pts, ring, mat, key, n_rays, dirs = self._scan_rays(pat.rays(self.seed), rmax)
+            pts, ring, mat, key, n_rays, dirs = self._scan_rays(pat.rays(self._pattern_seed), rmax)
         if cond.clutter_fraction > 0:
             pts, ring, mat, key = self._clutter(cond, pts, ring, mat, key, n_rays, dirs)
         if not spinning or pat.order != "ring" or cond.clutter_fraction > 0:
@@ -785,8 +804,9 @@ class StreetScene:
         Returns (points, ring, material, storage key), unsorted.
         """
         cfg = self.config
+        own = [] if self.drive_pose is None else [int(self.drive_pose.frame) % 2 ** 32]
         rng = np.random.default_rng(np.random.SeedSequence(
-            [abs(self.seed), int(self.seed < 0), 0xF06]))
+            [abs(self.seed), int(self.seed < 0), 0xF06] + own))
         flat = np.flatnonzero(rng.random(n_rays) < cond.clutter_fraction)
         lo = cfg.lidar_min_range
         r = np.minimum(lo + rng.exponential(cond.clutter_mean_m, flat.size),
@@ -919,10 +939,15 @@ class StreetScene:
         meta["sweep_period_s"] = float(cfg.lidar_sweep_period_s)
         meta["lidar_spin"] = cfg.lidar_spin
         meta["trigger_azimuth_rad"] = self.trigger_az
-        meta["ego_twist"] = np.array([cfg.ego_speed_mps, 0.0, 0.0, 0.0, 0.0,
-                                      cfg.ego_yaw_rate_rps])
+        # (zero for instant scans: what the sweep saw, not what the vehicle did)
+        meta["ego_twist"] = (np.array([cfg.ego_speed_mps, 0.0, 0.0, 0.0, 0.0,
+                                       cfg.ego_yaw_rate_rps]) if cfg.moving else np.zeros(6))
+        fid = f"synthetic/seed={self.seed}"
+        if self.drive_pose is not None:
+            meta["drive_pose"] = dataclasses.asdict(self.drive_pose)
+            fid += f"/frame={self.drive_pose.frame}"
         return Frame(image=image, points=points, K=K, D=np.zeros(5), T_gt=self.T_cl.copy(),
-                     frame_id=f"synthetic/seed={self.seed}", distortion_model="plumb_bob",
+                     frame_id=fid, distortion_model="plumb_bob",
                      meta=meta)
 
 
@@ -933,15 +958,18 @@ class SyntheticWorld:
     def __init__(self, config: SyntheticConfig | None = None):
         self.config = config if config is not None else SyntheticConfig()
 
-    def scene(self, seed: int, T_cl: np.ndarray | None = None) -> StreetScene:
+    def scene(self, seed: int, T_cl: np.ndarray | None = None,
+              drive_pose: DrivePose | None = None) -> StreetScene:
         """Return the scene of ``seed``.
 
-        ``T_cl`` (4×4) fixes the rig instead of drawing its jitter.
+        ``T_cl`` (4×4) fixes the rig instead of drawing its jitter; ``drive_pose`` moves the
+        vehicle along the street (a frame of a street drive, ``sweep.street_poses``).
         """
-        return StreetScene(seed, self.config, T_cl)
+        return StreetScene(seed, self.config, T_cl, drive_pose)
 
-    def frame(self, seed: int, T_cl: np.ndarray | None = None) -> Frame:
-        return self.scene(seed, T_cl).frame()
+    def frame(self, seed: int, T_cl: np.ndarray | None = None,
+              drive_pose: DrivePose | None = None) -> Frame:
+        return self.scene(seed, T_cl, drive_pose).frame()
 
     __call__ = frame
 

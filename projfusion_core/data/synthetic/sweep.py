@@ -32,11 +32,12 @@ a motion compensation needs to undo the sweep).
 from __future__ import annotations
 
 import argparse
+from dataclasses import dataclass
 import math
 
 import numpy as np
 
-__all__ = ["add_motion_arguments",
+__all__ = ["add_motion_arguments", "DrivePose", "street_poses",
            "SPINS", "MOTION_META_KEYS", "trigger_azimuth", "column_times", "planar_motion",
            "lidar_pose_at", "motion_meta"]
 
@@ -96,6 +97,42 @@ def _planar_T(x, y, yaw) -> np.ndarray:
     T[..., 2, 2] = T[..., 3, 3] = 1.0
     T[..., 0, 3], T[..., 1, 3] = x, y
     return T
+
+
+@dataclass(frozen=True)
+class DrivePose:
+    """Where one frame of a street drive (:func:`street_poses`) is on its street.
+
+    ``x``, ``y`` (m) and ``yaw`` (rad) of the LiDAR at the frame's image instant, in the LiDAR
+    frame of the scene's own pose (the drive's middle); ``frame`` is the frame's index (it seeds
+    the frame's sensor noise); ``reach_m`` / ``bulge_m``: the largest ``|x|`` / ``|y|`` of the
+    whole drive (the scene keeps that corridor free of cars).
+    """
+
+    frame: int
+    x: float
+    y: float
+    yaw: float
+    reach_m: float = 0.0
+    bulge_m: float = 0.0
+
+
+def street_poses(frames: int, period_s: float, speed: float, yaw_rate: float) -> list[DrivePose]:
+    """Return the poses of ``frames`` frames every ``period_s`` s along one constant-twist arc.
+
+    The vehicle moves at ``speed`` m/s and ``yaw_rate`` rad/s (:func:`planar_motion`); the
+    drive's middle instant is the scene's own pose and heading, so the arc's chord runs along
+    the street and a curve bends at most ``speed·yaw_rate·(T/2)²/2`` m off it (T the drive's
+    length in s: 1.4 m for 20 frames at 15 m/s and 0.2 rad/s).
+    """
+    if frames < 1 or not period_s > 0:
+        raise ValueError(f"street_poses: needs frames >= 1 and period_s > 0, got {frames}, "
+                         f"{period_s}")
+    t = (np.arange(frames) - (frames - 1) / 2.0) * float(period_s)
+    x, y, yaw = planar_motion(float(speed), float(yaw_rate), t)
+    reach, bulge = float(np.abs(x).max()), float(np.abs(y).max())
+    return [DrivePose(i, float(x[i]), float(y[i]), float(yaw[i]), reach, bulge)
+            for i in range(frames)]
 
 
 def lidar_pose_at(meta: dict, t_s) -> np.ndarray:
