@@ -187,12 +187,14 @@ def _compensated_points(compensator, drive: Drive, i: int, frame) -> np.ndarray:
     """Return frame ``i``'s points moved to its image's instant (as they are when unknown).
 
     The recording's scan just before the frame (``drive.previous``) is registered first when
-    the drive has one, as a node sees every cloud.
+    the drive has one, as a node sees every cloud (a synthetic frame's own previous sweep: the
+    scans of the frames before, other streets, are forgotten first).
     """
     if drive.previous is not None:
         prev = drive.previous(i)
         if prev is not None:
             if "image_time_s" in (prev.meta or {}):     # synthetic: the sweep before frame i
+                compensator.reset()
                 c_prev = drive.stamp_ns(i) - int(round(drive.period_s * 1e9))
             else:                                       # recorded: by its own index
                 c_prev, _ = frame_clock(drive, i, prev)

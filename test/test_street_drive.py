@@ -127,9 +127,15 @@ def test_the_lead_in_sweep_is_one_period_before_the_first_frame():
     chord = 2 * 12.0 / 0.1 * math.sin(0.1 * PERIOD / 2)
     assert math.hypot(x, y) == pytest.approx(chord, abs=1e-9)
     assert math.atan2(y, x) == pytest.approx(0.1 * PERIOD / 2, abs=1e-9)
-    # scenes of separate drives are different streets (no corridor, a new scene a frame)
+    # a drive of separate streets: each frame's previous sweep is in its own street, and that
+    # street is the frame's (no corridor cleared for it: the same primitives)
     plain = synthetic_drive(3, 2, cfg)
-    assert plain.previous is None and plain.load(0).meta["seed"] != plain.load(1).meta["seed"]
+    f1, p1 = plain.load(1), plain.previous(1)
+    assert plain.load(0).meta["seed"] != f1.meta["seed"] == p1.meta["seed"]
+    rel = np.linalg.inv(p1.meta["T_world_lidar"]) @ f1.meta["T_world_lidar"]
+    assert math.hypot(*_planar(rel)[:2]) == pytest.approx(chord, abs=1e-9)
+    assert (StreetScene(f1.meta["seed"], cfg, plain.T_gt).n_primitives
+            == f1.meta["num_primitives"] == p1.meta["num_primitives"])
 
 
 def test_frame_clock_synthetic_and_recorded():

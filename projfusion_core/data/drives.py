@@ -70,7 +70,9 @@ def synthetic_drive(seed: int, frames: int, config=None,
     config's jitter; see ``synthetic.rig_extrinsic``. ``street``: the frames are one street
     driven through every ``period_s`` (0.1 s) at the config's speed and yaw rate
     (``synthetic.sweep.street_poses``; consecutive scans overlap, as a real drive's do) instead
-    of a new street each. Same arguments → the same drive.
+    of a new street each. ``previous(i)`` is the sweep just before frame ``i`` (what a motion
+    compensation registers onto): a street drive's lead-in before its first frame, else the
+    sweep before each frame in its own street. Same arguments → the same drive.
     """
     from .synthetic import SyntheticConfig, SyntheticWorld, nominal_extrinsic, rig_extrinsic
     from .synthetic.sweep import DrivePose, planar_motion, street_poses
@@ -93,20 +95,23 @@ def synthetic_drive(seed: int, frames: int, config=None,
             return world.frame(base, T_rig, poses[i])
         return world.frame(base + i, T_rig)
 
+    scans_only = SyntheticWorld(dataclasses.replace(cfg, render_image=False))
+
     def previous(i: int) -> Frame | None:
-        # the sweep before a street drive's first frame (its scan; the rest follow each other)
-        if poses is None or i != 0:
+        # the sweep just before frame i (its scan only): a street drive's first frame (the rest
+        # follow each other); every frame of a drive of separate streets (in its own street)
+        if poses is not None and i != 0:
             return None
         x, y, yaw = planar_motion(cfg.ego_speed_mps, cfg.ego_yaw_rate_rps, -period_s)
-        p0 = poses[0]
+        p0 = poses[0] if poses is not None else DrivePose(0, 0.0, 0.0, 0.0)
         c, s = np.cos(p0.yaw), np.sin(p0.yaw)
         lead = DrivePose(-1, p0.x + c * float(x) - s * float(y), p0.y + s * float(x) + c * float(y),
                          p0.yaw + float(yaw), p0.reach_m, p0.bulge_m)
-        return SyntheticWorld(dataclasses.replace(cfg, render_image=False)).frame(base, T_rig, lead)
+        return scans_only.frame(base if poses is not None else base + i, T_rig, lead)
 
     return Drive(name=f"synthetic/{'street' if street else 'drive'}={seed}", T_gt=T_rig.copy(),
                  T_nominal=nominal_extrinsic(cfg.cam_offset_m), length=int(frames), load=load,
-                 period_s=period_s, previous=previous if street else None)
+                 period_s=period_s, previous=previous)
 
 
 def spread_indices(total: int, n: int, rng: np.random.Generator) -> list[int]:
