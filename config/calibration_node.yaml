@@ -260,10 +260,13 @@
     lidar:
       # One revolution of the LiDAR, seconds (0.1 at 10 Hz): times from the azimuth for a cloud
       # without a time field; with compensation on a cloud is paired with the image nearest its
-      # sweep's middle (stamp + half this period). Default: 0.1.
+      # sweep's middle (see stamp_position). Default: 0.1.
       sweep_period_s: 0.1
       # 'cw' (azimuth falls with time, e.g. Velodyne) or 'ccw' (Ouster, Hesai). Default: cw.
       sweep_direction: "cw"
+      # Where the driver stamps a cloud in its sweep: start, middle or end (for clouds without
+      # a time field, with compensation on). Default: start.
+      stamp_position: "start"
 
     # --- synchronisation ----------------------------------------------------------------------
     sync:

@@ -12,7 +12,8 @@ ego-motion that scan-to-scan registration of consecutive clouds gives
 Times: a cloud's per-point times (``LidarScan.times``, seconds relative to the cloud's header
 stamp) when it has them, else from each point's azimuth over ``lidar.sweep_period_s`` in
 ``lidar.sweep_direction`` (``projfusion_core.motion.azimuth_times``: the sweep taken to start
-behind the sensor, azimuth π, at the cloud's stamp, as the Velodyne driver stamps its clouds).
+behind the sensor, azimuth π), placed so that the cloud's stamp is at the sweep's start, middle
+or end (``lidar.stamp_position``: drivers differ; the Velodyne driver stamps the start).
 
 The target time is ``image stamp − cloud stamp + motion.time_offset_s`` seconds (relative to the
 cloud's stamp). A frame whose ego-motion is not known (the first cloud, a gap, a failed or
@@ -30,10 +31,33 @@ import numpy as np
 
 from projfusion_core.motion import azimuth_times, deskew, EgoMotionEstimator
 
-__all__ = ["MotionSettings", "MotionCompensator", "NOT_COMPENSATED_REASONS", "COMPENSATION_MODES"]
+__all__ = ["MotionSettings", "MotionCompensator", "NOT_COMPENSATED_REASONS", "COMPENSATION_MODES",
+           "STAMP_POSITIONS", "sweep_middle_s"]
 
 #: ``motion.compensation`` values
 COMPENSATION_MODES = ("off", "registration")
+
+#: ``lidar.stamp_position``: where a cloud's header stamp is in its sweep, as a fraction of it
+STAMP_POSITIONS = {"start": 0.0, "middle": 0.5, "end": 1.0}
+
+
+def sweep_middle_s(sweep_period_s: float, stamp_position: str = "start",
+                   times: np.ndarray | None = None) -> float:
+    """Return the middle of a cloud's sweep, seconds relative to its header stamp.
+
+    From its per-point ``times`` (s relative to the stamp: the middle of their range) when
+    given and finite, else from ``stamp_position`` (:data:`STAMP_POSITIONS`) and the period:
+    ``+T/2`` for a cloud stamped at its sweep's start, 0 in the middle, ``−T/2`` at the end.
+    """
+    if times is not None:
+        t = np.asarray(times, dtype=np.float64).reshape(-1)
+        t = t[np.isfinite(t)]
+        if t.size:
+            return 0.5 * float(t.min() + t.max())
+    if stamp_position not in STAMP_POSITIONS:
+        raise ValueError(f"lidar stamp position {stamp_position!r}: expected one of "
+                         f"{tuple(STAMP_POSITIONS)}")
+    return (0.5 - STAMP_POSITIONS[stamp_position]) * float(sweep_period_s)
 
 #: Why a frame's points were used as they are with compensation on.
 NOT_COMPENSATED_REASONS = {
@@ -57,7 +81,8 @@ class MotionSettings:
 
     ``mode``: ``"off"`` or ``"registration"``; ``sweep_period_s`` (s), ``sweep_direction``
     (``"cw"`` / ``"ccw"``), ``time_offset_s`` (s, camera minus LiDAR, added to the target
-    time), ``min_range_m`` (m, the registration's least horizontal range).
+    time), ``min_range_m`` (m, the registration's least horizontal range), ``stamp_position``
+    (:data:`STAMP_POSITIONS`: where a cloud without a time field is stamped in its sweep).
     """
 
     mode: str = "off"
@@ -65,11 +90,15 @@ class MotionSettings:
     sweep_direction: str = "cw"
     time_offset_s: float = 0.0
     min_range_m: float = 15.0
+    stamp_position: str = "start"
 
     def __post_init__(self) -> None:
         if self.mode not in COMPENSATION_MODES:
             raise ValueError(f"motion compensation {self.mode!r}: expected one of "
                              f"{COMPENSATION_MODES}")
+        if self.stamp_position not in STAMP_POSITIONS:
+            raise ValueError(f"lidar stamp position {self.stamp_position!r}: expected one of "
+                             f"{tuple(STAMP_POSITIONS)}")
 
     @property
     def enabled(self) -> bool:
@@ -86,7 +115,9 @@ class MotionSettings:
                    sweep_direction=str(getattr(params, "lidar_sweep_direction",
                                                d.sweep_direction)),
                    time_offset_s=float(getattr(params, "motion_time_offset_s", d.time_offset_s)),
-                   min_range_m=float(getattr(params, "motion_min_range_m", d.min_range_m)))
+                   min_range_m=float(getattr(params, "motion_min_range_m", d.min_range_m)),
+                   stamp_position=str(getattr(params, "lidar_stamp_position",
+                                              d.stamp_position)))
 
 
 def _reason(problem: str) -> str:
@@ -167,7 +198,8 @@ class MotionCompensator:
         if times is not None:
             return np.asarray(times, dtype=np.float64).reshape(-1)
         s = self.settings
-        return azimuth_times(points, s.sweep_period_s, s.sweep_direction)
+        return (azimuth_times(points, s.sweep_period_s, s.sweep_direction)
+                - STAMP_POSITIONS[s.stamp_position] * s.sweep_period_s)
 
     def compensate(self, points: np.ndarray, times: np.ndarray | None, cloud_stamp_ns: int,
                    image_stamp_ns: int) -> tuple[np.ndarray, str]:

@@ -260,7 +260,7 @@ class CameraChannel:
         the cloud before it (the ego-motion, ``pipeline.observe_cloud``).
         """
         self._note_message("points", frame_id=frame_id)
-        self.sync.add_points(cloud_sync_stamp_ns(stamp_ns, self.params),
+        self.sync.add_points(cloud_sync_stamp_ns(stamp_ns, self.params, scan.times),
                              cloud_input(scan, frame_id, stamp_ns))
         # the ego-motion needs every cloud, not only those of the frames calibrated
         self.pipeline.observe_cloud(scan.points, scan.times, stamp_ns)

@@ -27,6 +27,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from projfusion_core.compensation import sweep_middle_s
 from projfusion_core.fusion import transform_distance
 from projfusion_core.geometry import euler_xyz_from_matrix_np
 
@@ -292,18 +293,23 @@ def cloud_input(scan: LidarScan, frame_id: str, stamp_ns: int | None = None) -> 
                        getattr(scan, "times", None), None if stamp_ns is None else int(stamp_ns))
 
 
-def cloud_sync_stamp_ns(stamp_ns: int, params: PipelineParams) -> int:
+def cloud_sync_stamp_ns(stamp_ns: int, params: PipelineParams,
+                        times: np.ndarray | None = None) -> int:
     """Return the stamp a cloud stamped ``stamp_ns`` (ns, its header) is paired by.
 
     The header stamp itself with ``motion.compensation`` off (as always). With it on, the
-    sweep's middle, ``stamp + lidar.sweep_period_s / 2``: drivers stamp a cloud at its sweep
-    start, half a sweep before the image it was triggered for, so at 10 Hz the previous image
-    (also 50 ms away, ``sync.slop_s`` 0.05) tied with the right one and won (earlier wins ties);
-    compensation would then move the points 100 ms instead of 0.
+    sweep's middle: a cloud stamped at its sweep start is half a sweep before the image it was
+    triggered for, so at 10 Hz the previous image (also 50 ms away, ``sync.slop_s`` 0.05) tied
+    with the right one and won (earlier wins ties); compensation would then move the points
+    100 ms instead of 0. The middle is that of the per-point ``times`` (s relative to the
+    stamp) when the cloud has them, else ``lidar.stamp_position`` places the stamp in the sweep
+    (``projfusion_core.compensation.sweep_middle_s``).
     """
     if getattr(params, "motion_compensation", "off") == "off":
         return int(stamp_ns)
-    return int(stamp_ns) + int(round(float(params.lidar_sweep_period_s) * 0.5e9))
+    middle = sweep_middle_s(float(params.lidar_sweep_period_s),
+                            str(getattr(params, "lidar_stamp_position", "start")), times)
+    return int(stamp_ns) + int(round(middle * 1e9))
 
 
 def pipeline_frame(pair: Any, camera_frame: str = "", lidar_frame: str = "") -> PipelineFrame:

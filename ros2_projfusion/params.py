@@ -50,6 +50,8 @@ REFINE_PYRAMID_CHOICES = ("angular", "pixel")
 MOTION_COMPENSATION_CHOICES = ("off", "registration")
 #: sweep directions (``projfusion_core.motion.DIRECTIONS``)
 SWEEP_DIRECTION_CHOICES = ("cw", "ccw")
+#: where in its sweep a cloud's header stamp is (``projfusion_core.compensation.STAMP_POSITIONS``)
+STAMP_POSITION_CHOICES = ("start", "middle", "end")
 
 
 @dataclass(frozen=True)
@@ -337,8 +339,16 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "One revolution of the LiDAR (0.1 at 10 Hz): the per-point times of a cloud "
               "without a time field are taken from the azimuth over this period, and with "
               "motion.compensation on a cloud is paired with the image nearest to its sweep's "
-              "middle (stamp + half this period: clouds are stamped at the sweep start).",
+              "middle (see lidar.stamp_position).",
               bounds=(0.001, 10.0), node_wide=True),
+    ParamSpec("lidar.stamp_position", "lidar_stamp_position", "start", "",
+              "Where in its sweep the driver stamps a cloud: 'start' (e.g. the Velodyne and "
+              "Ouster drivers), 'middle' or 'end'. With motion.compensation on, a cloud WITHOUT "
+              "a per-point time field is paired by its sweep's middle (stamp + half a period "
+              "for 'start', the stamp for 'middle', stamp - half for 'end') and its times from "
+              "the azimuth are placed in the sweep accordingly; a cloud with a time field is "
+              "paired by the middle of its times, whatever this says.",
+              node_wide=True),
     ParamSpec("lidar.sweep_direction", "lidar_sweep_direction", "cw", "",
               "Direction of the sweep seen from +z: 'cw' (azimuth falls with time, e.g. "
               "Velodyne) or 'ccw' (e.g. Ouster, Hesai); for the times from the azimuth.",
@@ -498,6 +508,7 @@ class PipelineParams:
     motion_min_range_m: float = 15.0
     lidar_sweep_period_s: float = 0.1
     lidar_sweep_direction: str = "cw"
+    lidar_stamp_position: str = "start"
     sync_slop_s: float = 0.05
     sync_queue_size: int = 10
 
@@ -574,7 +585,9 @@ class PipelineParams:
                          ("motion.compensation", self.motion_compensation,
                           MOTION_COMPENSATION_CHOICES),
                          ("lidar.sweep_direction", self.lidar_sweep_direction,
-                          SWEEP_DIRECTION_CHOICES))
+                          SWEEP_DIRECTION_CHOICES),
+                         ("lidar.stamp_position", self.lidar_stamp_position,
+                          STAMP_POSITION_CHOICES))
         for name, value, choices in choice_params:
             if value not in choices:
                 raise ValueError(f"parameter {name!r}: expected one of {choices}, got {value!r}")

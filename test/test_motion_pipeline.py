@@ -16,6 +16,7 @@ import pytest
 
 from node_helpers import make_tiny_checkpoint, T_LIDAR_TO_CAM
 from projfusion_core import compensation as motion_module
+from projfusion_core.compensation import STAMP_POSITIONS, sweep_middle_s
 from projfusion_core.calibrator import Calibrator
 from projfusion_core.data.synthetic import StreetScene, synthetic_config
 from projfusion_core.data.synthetic.sweep import lidar_pose_at
@@ -139,6 +140,49 @@ def test_compensated_points_lie_where_they_are_at_the_image_instant(calibrator, 
     assert st.motion_not_compensated == {"no_ego_motion_yet": 1}
     assert st.motion_last_speed_mps == pytest.approx(SPEED, rel=0.05)
     assert st.motion_median_speed_mps == st.motion_max_speed_mps == st.motion_last_speed_mps
+
+
+@pytest.mark.parametrize("position", ["middle", "end"])
+def test_clouds_stamped_later_in_the_sweep_compensate_alike(calibrator, sweep_pair, position):
+    """A driver stamping the sweep's middle or end, no time field: ``lidar.stamp_position``.
+
+    The same sweeps with their stamps moved half / one period later land within 3 cm of where
+    they are at the image instant; told 'start' instead, the points are moved by the wrong time
+    (a half / whole period of travel, 7.5 / 15 cm, the wrong way).
+    """
+    first, second = sweep_pair
+    shift_ns = int(round(STAMP_POSITIONS[position] * float(first.meta["sweep_period_s"]) * 1e9))
+    raw = usable_points(second.points)
+    truth = _truth_at_image(second, raw)
+    errors = {}
+    for told in (position, "start"):
+        pipe = _pipeline(calibrator, "registration", stamp_position=told)
+        for k, frame in enumerate((first, second)):
+            f = _pipeline_frame(frame, k, times=False)
+            f.cloud_stamp_ns += shift_ns
+            est = pipe.process(f)
+        assert est.motion["compensated"]
+        errors[told] = np.median(np.linalg.norm(est.points[:, :3] - truth, axis=1))
+    assert errors[position] < 0.03, errors
+    assert errors["start"] > 0.06, errors
+
+
+def test_the_sweep_middle_from_the_times_or_the_stamp_position():
+    assert sweep_middle_s(0.1, "start") == pytest.approx(0.05)
+    assert sweep_middle_s(0.1, "middle") == 0.0
+    assert sweep_middle_s(0.1, "end") == pytest.approx(-0.05)
+    # a time field wins (its span's middle), its non-finite entries ignored
+    assert sweep_middle_s(0.1, "start", np.array([-0.1, np.nan, -0.02, 0.0])) == \
+        pytest.approx(-0.05)
+    assert sweep_middle_s(0.1, "end", np.array([np.nan])) == pytest.approx(-0.05)
+    params = PipelineParams().replace(**{"motion.compensation": "registration",
+                                         "lidar.stamp_position": "end"})
+    assert cloud_sync_stamp_ns(10**9, params) == 10**9 - 50_000_000
+    assert cloud_sync_stamp_ns(10**9, params, np.array([0.0, 0.1])) == 10**9 + 50_000_000
+    with pytest.raises(ValueError, match="lidar.stamp_position"):
+        PipelineParams().replace(**{"lidar.stamp_position": "first"})
+    with pytest.raises(ValueError, match="stamp position 'first'"):
+        MotionSettings(stamp_position="first")
 
 
 def test_time_offset_moves_the_target(calibrator, sweep_pair):

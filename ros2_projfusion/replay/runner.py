@@ -241,7 +241,7 @@ class Replay:
                         try:
                             scan = pointcloud2_to_scan(m.msg)
                             cloud_ns = stamp_to_ns(m.msg.header.stamp)
-                            pairs = sync.add_points(cloud_sync_stamp_ns(cloud_ns, p),
+                            pairs = sync.add_points(cloud_sync_stamp_ns(cloud_ns, p, scan.times),
                                                     cloud_input(scan, str(m.msg.header.frame_id),
                                                                 cloud_ns))
                             cloud = (scan.points, scan.times, cloud_ns)
