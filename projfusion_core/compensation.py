@@ -59,6 +59,7 @@ def sweep_middle_s(sweep_period_s: float, stamp_position: str = "start",
                          f"{tuple(STAMP_POSITIONS)}")
     return (0.5 - STAMP_POSITIONS[stamp_position]) * float(sweep_period_s)
 
+
 #: Why a frame's points were used as they are with compensation on.
 NOT_COMPENSATED_REASONS = {
     "no_ego_motion_yet": "the first cloud: no previous scan to register onto",

@@ -16,8 +16,8 @@ import pytest
 
 from node_helpers import make_tiny_checkpoint, T_LIDAR_TO_CAM
 from projfusion_core import compensation as motion_module
-from projfusion_core.compensation import STAMP_POSITIONS, sweep_middle_s
 from projfusion_core.calibrator import Calibrator
+from projfusion_core.compensation import STAMP_POSITIONS, sweep_middle_s
 from projfusion_core.data.synthetic import StreetScene, synthetic_config
 from projfusion_core.data.synthetic.sweep import lidar_pose_at
 from ros2_projfusion.node_diagnostics import diagnostic_values
