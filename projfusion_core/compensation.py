@@ -30,9 +30,10 @@ from typing import Any
 import numpy as np
 
 from projfusion_core.motion import azimuth_times, deskew, EgoMotionEstimator
+from projfusion_core.signal.depth_edges import SCAN_RING_STRIDE, scan_rings
 
-__all__ = ["MotionSettings", "MotionCompensator", "NOT_COMPENSATED_REASONS", "COMPENSATION_MODES",
-           "STAMP_POSITIONS", "sweep_middle_s"]
+__all__ = ["MotionSettings", "MotionCompensator", "CompensatedView", "NOT_COMPENSATED_REASONS",
+           "COMPENSATION_MODES", "STAMP_POSITIONS", "MAX_ACCUMULATED_SCANS", "sweep_middle_s"]
 
 #: ``motion.compensation`` values
 COMPENSATION_MODES = ("off", "registration")
@@ -70,6 +71,12 @@ NOT_COMPENSATED_REASONS = {
     "bad_times": "the per-point times do not match the points",
 }
 
+#: the most scans one view may accumulate (``accumulate_scans``)
+MAX_ACCUMULATED_SCANS = 10
+#: an earlier scan joins a view only if it is at most this many sweep periods per scan back
+#: (a dropped cloud or a gap ends the run of consecutive scans)
+ACCUMULATE_MAX_PERIODS = 1.5
+
 #: speeds kept for the median (the latest ones)
 SPEED_HISTORY = 10_000
 #: clouds whose ego-motion is remembered for the frames that use them
@@ -83,7 +90,9 @@ class MotionSettings:
     ``mode``: ``"off"`` or ``"registration"``; ``sweep_period_s`` (s), ``sweep_direction``
     (``"cw"`` / ``"ccw"``), ``time_offset_s`` (s, camera minus LiDAR, added to the target
     time), ``min_range_m`` (m, the registration's least horizontal range), ``stamp_position``
-    (:data:`STAMP_POSITIONS`: where a cloud without a time field is stamped in its sweep).
+    (:data:`STAMP_POSITIONS`: where a cloud without a time field is stamped in its sweep),
+    ``accumulate_scans`` (≥ 1: a view's points are this many consecutive scans, the earlier ones
+    moved to the image's instant too; 1 = the frame's own scan).
     """
 
     mode: str = "off"
@@ -92,6 +101,7 @@ class MotionSettings:
     time_offset_s: float = 0.0
     min_range_m: float = 15.0
     stamp_position: str = "start"
+    accumulate_scans: int = 1
 
     def __post_init__(self) -> None:
         if self.mode not in COMPENSATION_MODES:
@@ -100,6 +110,10 @@ class MotionSettings:
         if self.stamp_position not in STAMP_POSITIONS:
             raise ValueError(f"lidar stamp position {self.stamp_position!r}: expected one of "
                              f"{tuple(STAMP_POSITIONS)}")
+        if not (isinstance(self.accumulate_scans, (int, np.integer))
+                and 1 <= int(self.accumulate_scans) <= MAX_ACCUMULATED_SCANS):
+            raise ValueError(f"accumulate scans {self.accumulate_scans!r}: expected an integer "
+                             f"in [1, {MAX_ACCUMULATED_SCANS}]")
 
     @property
     def enabled(self) -> bool:
@@ -118,7 +132,37 @@ class MotionSettings:
                    time_offset_s=float(getattr(params, "motion_time_offset_s", d.time_offset_s)),
                    min_range_m=float(getattr(params, "motion_min_range_m", d.min_range_m)),
                    stamp_position=str(getattr(params, "lidar_stamp_position",
-                                              d.stamp_position)))
+                                              d.stamp_position)),
+                   accumulate_scans=int(getattr(params, "lidar_accumulate_scans",
+                                                d.accumulate_scans)))
+
+
+@dataclass(frozen=True)
+class CompensatedView:
+    """A frame's points as the calibration sees them (:meth:`MotionCompensator.compensate_view`).
+
+    ``points`` (M, ≥3) metres in the LiDAR frame at the image's instant (as delivered when
+    ``reason`` is not ""), ``rings`` (M,) or None, ``scans``: how many scans it holds.
+    """
+
+    points: np.ndarray
+    rings: np.ndarray | None
+    reason: str
+    scans: int = 1
+
+
+def _offset_rings(parts: list) -> np.ndarray | None:
+    """Return the rings of an accumulated view: ``scan·SCAN_RING_STRIDE + ring`` (−1 stays −1).
+
+    None when a scan has no rings (or rings beyond the stride): the view is a merged cloud.
+    """
+    if any(r is None or (np.size(r) and int(np.max(r)) >= SCAN_RING_STRIDE) for r in parts):
+        return None
+    out = []
+    for k, r in enumerate(parts):
+        r = np.asarray(r, dtype=np.int64).reshape(-1)
+        out.append(np.where(r >= 0, r + k * SCAN_RING_STRIDE, -1))
+    return np.concatenate(out)
 
 
 def _reason(problem: str) -> str:
@@ -155,19 +199,24 @@ class MotionCompensator:
         self._lock = threading.Lock()
         # the latest clouds the estimator saw: stamp ns → (its EgoMotion or None, the problem)
         self._seen: OrderedDict[int, tuple[Any, str]] = OrderedDict()
+        # the latest scans for accumulated views: stamp ns → (points, times s, rings or None)
+        self._scans: OrderedDict[int, tuple[np.ndarray, np.ndarray, np.ndarray | None]] = \
+            OrderedDict()
 
     def reset(self) -> None:
-        """Forget the previous scan and the ego-motion (the counters stay)."""
+        """Forget the previous scans and the ego-motion (the counters stay)."""
         with self._lock:
             self.estimator.reset()
             self._seen.clear()
+            self._scans.clear()
 
     def observe(self, points: np.ndarray, times: np.ndarray | None, cloud_stamp_ns: int) -> None:
         """Feed one arriving cloud to the ego-motion estimator (nothing with the mode ``off``).
 
         ``points`` (N, ≥3) metres, LiDAR frame; ``times`` (N,) s relative to ``cloud_stamp_ns``
         or None (from the azimuth; also for times that are not one per point). A cloud already
-        seen (same stamp) is not registered again.
+        seen (same stamp) is not registered again; with ``accumulate_scans`` > 1 it is kept
+        (its rings labelled on it alone) for the views after it.
         """
         if not self.settings.enabled:
             return
@@ -176,7 +225,47 @@ class MotionCompensator:
             return
         if times is not None and np.asarray(times).reshape(-1).shape[0] != pts.shape[0]:
             times = None
-        self._update(pts, self.point_times(pts, times), int(cloud_stamp_ns))
+        t = self.point_times(pts, times)
+        self._remember(pts, t, None, int(cloud_stamp_ns))
+        self._update(pts, t, int(cloud_stamp_ns))
+
+    def _remember(self, pts: np.ndarray, t: np.ndarray, rings: np.ndarray | None,
+                  stamp_ns: int) -> None:
+        """Keep a scan (its finite points) for the views that accumulate the scans before them."""
+        keep = self.settings.accumulate_scans
+        if keep <= 1:
+            return
+        ok = np.isfinite(pts[:, :3]).all(axis=1) & np.isfinite(t)
+        if rings is not None and np.asarray(rings).reshape(-1).shape[0] == pts.shape[0]:
+            r = np.asarray(rings, dtype=np.int64).reshape(-1)[ok]
+        else:                   # labelled on the scan alone (None: a cloud without rings)
+            r = scan_rings(pts[ok])
+        with self._lock:
+            if stamp_ns in self._scans:
+                return
+            self._scans[stamp_ns] = (pts[ok], t[ok], r)
+            while len(self._scans) > keep:
+                self._scans.popitem(last=False)
+
+    def earlier_scans(self, stamp_ns: int) -> list[tuple[int, np.ndarray, np.ndarray,
+                                                         np.ndarray | None]]:
+        """Return the kept scans just before ``stamp_ns``, newest first, for an accumulated view.
+
+        At most ``accumulate_scans − 1``, each within :data:`ACCUMULATE_MAX_PERIODS` sweep
+        periods of the one after it (a gap ends the run): (stamp ns, points, times s relative
+        to that stamp, rings or None).
+        """
+        gap_ns = ACCUMULATE_MAX_PERIODS * self.settings.sweep_period_s * 1e9
+        out = []
+        with self._lock:
+            stamps = sorted((s for s in self._scans if s < stamp_ns), reverse=True)
+            last = stamp_ns
+            for s in stamps[:self.settings.accumulate_scans - 1]:
+                if last - s > gap_ns:
+                    break
+                out.append((s, *self._scans[s]))
+                last = s
+        return out
 
     def _update(self, pts: np.ndarray, t: np.ndarray, stamp_ns: int) -> tuple[Any, str]:
         """Return (EgoMotion | None, problem) of the cloud at ``stamp_ns``, registered once."""
@@ -206,30 +295,66 @@ class MotionCompensator:
                    image_stamp_ns: int) -> tuple[np.ndarray, str]:
         """Return ``(points, reason)``: the points moved to the image's stamp, or as they are.
 
+        :meth:`compensate_view` without rings (with ``accumulate_scans`` > 1 the points are the
+        accumulated view's).
+        """
+        view = self.compensate_view(points, times, cloud_stamp_ns, image_stamp_ns)
+        return view.points, view.reason
+
+    def compensate_view(self, points: np.ndarray, times: np.ndarray | None,
+                        cloud_stamp_ns: int, image_stamp_ns: int,
+                        rings: np.ndarray | None = None) -> "CompensatedView":
+        """Return the frame's view: its points moved to the image's stamp, or as they are.
+
         ``points`` (N, ≥3) metres, LiDAR frame, each at its own time; ``times`` (N,) seconds
-        relative to ``cloud_stamp_ns`` (None: from the azimuth). ``reason`` is ``""`` when the
-        points were moved, else a :data:`NOT_COMPENSATED_REASONS` code (counted). The
-        ego-motion estimator sees every cloud given here. With the mode ``off`` the points come
-        back untouched (the same array) and nothing is counted. Not to be called from two
-        threads at once (the pipeline's process lock); :meth:`observe` may run meanwhile.
+        relative to ``cloud_stamp_ns`` (None: from the azimuth); ``rings`` (N,) or None (then
+        labelled on the points as delivered, :func:`~projfusion_core.signal.depth_edges.
+        scan_rings`: None for a cloud without scan rings). The view's ``reason`` is ``""``
+        when the points were moved, else a
+        :data:`NOT_COMPENSATED_REASONS` code (counted). The ego-motion estimator sees every
+        cloud given here. With ``accumulate_scans`` > 1 the scans kept just before this one
+        (:meth:`earlier_scans`) are moved to the same instant under the same twist and follow
+        the frame's points; the view's rings are ``scan·SCAN_RING_STRIDE + ring``
+        (``signal.depth_edges``: each scan's edges found on its own; None unless every scan
+        has rings). With the mode ``off`` the points come back untouched (the same array) and
+        nothing is counted. Not to be called from two threads at once (the pipeline's process
+        lock); :meth:`observe` may run meanwhile.
         """
         if not self.settings.enabled:
-            return points, ""
+            return CompensatedView(points, rings, "")
         pts = np.asarray(points)
         if times is not None and np.asarray(times).reshape(-1).shape[0] != pts.shape[0]:
-            return points, self.skip("bad_times", f"{np.asarray(times).size} times for "
-                                                  f"{pts.shape[0]} points")
+            return CompensatedView(points, rings, self.skip(
+                "bad_times", f"{np.asarray(times).size} times for {pts.shape[0]} points"))
         t = self.point_times(pts, times)
-        motion, problem = self._update(pts, t, int(cloud_stamp_ns))
+        stamp = int(cloud_stamp_ns)
+        if rings is None:
+            # labelled on the scan as delivered: a deskewed sparse scan's storage order no
+            # longer reads as one sweep after another (16 beams at 15 m/s: 748 edges from the
+            # raw scan's rings, 429 from the deskewed scan's own inference)
+            rings = scan_rings(pts)
+        earlier = self.earlier_scans(stamp) if self.settings.accumulate_scans > 1 else []
+        self._remember(pts, t, rings, stamp)
+        motion, problem = self._update(pts, t, stamp)
         if motion is None:
-            return points, self.skip(_reason(problem), problem)
-        target = (int(image_stamp_ns) - int(cloud_stamp_ns)) * 1e-9 + self.settings.time_offset_s
+            return CompensatedView(points, rings, self.skip(_reason(problem), problem))
+        target = (int(image_stamp_ns) - stamp) * 1e-9 + self.settings.time_offset_s
         out = deskew(pts, t, target, motion.twist).astype(pts.dtype, copy=False)
         self.compensated += 1
         self.last_reason, self.last_detail = "", ""
         self.last_speed_mps = motion.speed
         self._speeds.append(motion.speed)
-        return out, ""
+        if not earlier:
+            return CompensatedView(out, rings, "")
+        parts, ring_parts, cols = [out], [rings], pts.shape[1]
+        for s_ns, p_k, t_k, r_k in earlier:
+            moved = deskew(p_k, t_k + (s_ns - stamp) * 1e-9, target, motion.twist)
+            view = np.zeros((len(moved), cols), dtype=pts.dtype)   # the frame's columns
+            view[:, :min(cols, moved.shape[1])] = moved[:, :cols]
+            parts.append(view)
+            ring_parts.append(r_k)
+        return CompensatedView(np.concatenate(parts), _offset_rings(ring_parts), "",
+                               scans=len(parts))
 
     def skip(self, reason: str, detail: str) -> str:
         """Count a frame whose points are used as they are (``reason``); return ``reason``."""

@@ -371,6 +371,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="window mode: move each frame's points to its image's instant under "
                         "the ego-motion from scan-to-scan registration (motion.compensation, "
                         "as node and replay do); off: the points as delivered (the baseline)")
+    w.add_argument("--accumulate-scans", type=int, default=1, metavar="N",
+                   help="window mode with --motion-compensation: each view's points are N "
+                        "consecutive scans, the earlier ones moved to the image's instant too "
+                        "(lidar.accumulate_scans; synthetic drives render the sweeps before "
+                        "each frame)")
     w.add_argument("--starts", type=int, default=30, help="starts on a real sequence (window mode)")
     p.add_argument("--rig-offset", type=float, nargs=2, metavar=("M", "DEG"), default=(0.0, 0.0),
                    help="synthetic: each scene's (window mode: each drive's) rig is the nominal "
@@ -458,6 +463,8 @@ def motion_note(args: argparse.Namespace) -> str:
         parts += ["one street a drive"] if getattr(args, "street", False) else []
     mode = getattr(args, "motion_compensation", "off")
     parts += [f"motion compensation {mode}"] if mode != "off" else []
+    n = getattr(args, "accumulate_scans", 1)
+    parts += [f"{n} scans a view"] if n != 1 else []
     return "".join(f", {p}" for p in parts)
 
 

@@ -183,26 +183,33 @@ def frame_clock(drive: Drive, i: int, frame) -> tuple[int, int]:
     return image - int(round(0.5 * drive.period_s * 1e9)), image
 
 
-def _compensated_points(compensator, drive: Drive, i: int, frame) -> np.ndarray:
-    """Return frame ``i``'s points moved to its image's instant (as they are when unknown).
+def _compensated_view(compensator, drive: Drive, i: int, frame):
+    """Return frame ``i``'s ``CompensatedView``, the points moved to its image's instant.
 
-    The recording's scan just before the frame (``drive.previous``) is registered first when
-    the drive has one, as a node sees every cloud (a synthetic frame's own previous sweep: the
-    scans of the frames before, other streets, are forgotten first).
+    (As they are when the ego-motion is unknown; with ``accumulate_scans`` > 1 the scans before
+    it too.)
+
+    The recording's scans just before the frame (``drive.previous``) are registered first when
+    the drive has them, oldest first, as a node sees every cloud (a synthetic frame's own
+    previous sweeps: the scans of the frames before, other streets, are forgotten first).
     """
     if drive.previous is not None:
-        prev = drive.previous(i)
-        if prev is not None:
-            if "image_time_s" in (prev.meta or {}):     # synthetic: the sweep before frame i
-                compensator.reset()
-                c_prev = drive.stamp_ns(i) - int(round(drive.period_s * 1e9))
+        reset = False
+        for back in range(max(1, compensator.settings.accumulate_scans - 1), 0, -1):
+            prev = drive.previous(i, back)
+            if prev is None:
+                continue
+            if "image_time_s" in (prev.meta or {}):     # synthetic: a sweep before frame i
+                if not reset:
+                    compensator.reset()
+                    reset = True
+                c_prev = drive.stamp_ns(i) - int(round(back * drive.period_s * 1e9))
             else:                                       # recorded: by its own index
                 c_prev, _ = frame_clock(drive, i, prev)
             compensator.observe(prev.points, (prev.meta or {}).get("point_time_s"), c_prev)
     cloud, image = frame_clock(drive, i, frame)
-    pts, _ = compensator.compensate(frame.points, (frame.meta or {}).get("point_time_s"),
-                                    cloud, image)
-    return pts
+    return compensator.compensate_view(frame.points, (frame.meta or {}).get("point_time_s"),
+                                       cloud, image)
 
 
 def _motion_block(reports: list[dict]) -> dict:
@@ -261,9 +268,13 @@ def evaluate_windows(windowed_factory, network: Any, drives, perturb_range: tupl
         comp = compensator_factory() if compensator_factory is not None else None
         points = []
         for i, f in enumerate(frames):
-            pts = f.points if comp is None else _compensated_points(comp, drive, i, f)
+            pts, rings = f.points, None
+            if comp is not None:
+                view = _compensated_view(comp, drive, i, f)
+                # (the rings of the scans as delivered: see ``compensate_view``)
+                pts, rings = view.points, view.rings
             points.append(pts)
-            est = wc.update(f.image, pts, f.K, drive.stamp_ns(i), T, steps=steps)
+            est = wc.update(f.image, pts, f.K, drive.stamp_ns(i), T, steps=steps, rings=rings)
             T = est.T_cl
             if gate is not None and est.window["frames"] >= min_views:
                 gate.update(T, est.confidence, est.covariance, drive.stamp_ns(i) * 1e-9,
@@ -460,7 +471,11 @@ def window_main(args) -> int:
 
             from .compensation import MotionCompensator, MotionSettings
             compensator_factory = partial(MotionCompensator,
-                                          MotionSettings(mode=args.motion_compensation))
+                                          MotionSettings(mode=args.motion_compensation,
+                                                         accumulate_scans=args.accumulate_scans))
+        elif args.accumulate_scans != 1:
+            raise ValueError("--accumulate-scans: needs --motion-compensation registration "
+                             "(the earlier scans are placed by the ego-motion)")
 
         perturb_range = tuple(args.perturb) if args.perturb else (2.0, 0.1)
         drives = iter_drives(args.dataset, args.root, args.seed, args.drives, args.window,

@@ -341,6 +341,12 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "motion.compensation on a cloud is paired with the image nearest to its sweep's "
               "middle (see lidar.stamp_position).",
               bounds=(0.001, 10.0), node_wide=True),
+    ParamSpec("lidar.accumulate_scans", "lidar_accumulate_scans", 1, "scans",
+              "A view's points are this many consecutive scans: the frame's and the ones before "
+              "it, each moved to the image's stamp under the registered ego-motion (for sparse "
+              "LiDARs; 1 = the frame's scan alone). More than 1 needs motion.compensation "
+              "registration.",
+              bounds=(1, 10), node_wide=True),
     ParamSpec("lidar.stamp_position", "lidar_stamp_position", "start", "",
               "Where in its sweep the driver stamps a cloud: 'start' (e.g. the Velodyne and "
               "Ouster drivers), 'middle' or 'end'. With motion.compensation on, a cloud WITHOUT "
@@ -509,6 +515,7 @@ class PipelineParams:
     lidar_sweep_period_s: float = 0.1
     lidar_sweep_direction: str = "cw"
     lidar_stamp_position: str = "start"
+    lidar_accumulate_scans: int = 1
     sync_slop_s: float = 0.05
     sync_queue_size: int = 10
 
@@ -591,6 +598,10 @@ class PipelineParams:
         for name, value, choices in choice_params:
             if value not in choices:
                 raise ValueError(f"parameter {name!r}: expected one of {choices}, got {value!r}")
+        if self.lidar_accumulate_scans > 1 and self.motion_compensation == "off":
+            raise ValueError("parameter 'lidar.accumulate_scans': more than 1 scan a view needs "
+                             "motion.compensation 'registration' (the earlier scans are placed "
+                             "by the ego-motion)")
         if self.initial_extrinsic_from_tf and self.initial_extrinsic_file:
             raise ValueError("parameters 'initial_extrinsic_from_tf' and "
                              "'initial_extrinsic_file': give one start, not both")

@@ -20,6 +20,7 @@ from projfusion_core.calibrator import Calibrator
 from projfusion_core.compensation import STAMP_POSITIONS, sweep_middle_s
 from projfusion_core.data.synthetic import StreetScene, synthetic_config
 from projfusion_core.data.synthetic.sweep import lidar_pose_at
+from projfusion_core.signal.depth_edges import SCAN_RING_STRIDE, view_edges
 from ros2_projfusion.node_diagnostics import diagnostic_values
 from ros2_projfusion.node_outputs import cloud_input, cloud_sync_stamp_ns, pipeline_frame
 from ros2_projfusion.params import PipelineParams
@@ -112,7 +113,7 @@ def test_compensated_points_lie_where_they_are_at_the_image_instant(calibrator, 
     est1 = pipe.process(_pipeline_frame(first, 0, times))
     # the first cloud: no ego-motion yet, the points as they are, the reason counted
     assert est1.motion == {"compensated": False, "reason": "no_ego_motion_yet",
-                           "speed_mps": None}
+                           "speed_mps": None, "scans": 1}
     assert np.array_equal(est1.points, usable_points(first.points))
     # the second: as many points as it has that the validation drops (not finite) lead the
     # cloud, so its times must follow the mask (else each kept point gets the time of a point
@@ -326,6 +327,60 @@ def _drive(n: int, seed: int = 0) -> list:
         scene.T_wc = scene.T_wl @ np.linalg.inv(scene.T_cl)
         frames.append(scene.frame())
     return frames
+
+
+def _sweep_clock(frame, k: int) -> tuple[int, int]:
+    """(cloud stamp, image stamp) ns of sweep ``k`` of a :func:`_drive`."""
+    cloud = T0_NS + int(round(k * float(frame.meta["sweep_period_s"]) * 1e9))
+    return cloud, cloud + int(round(float(frame.meta["image_time_s"]) * 1e9))
+
+
+def test_an_accumulated_view_holds_the_scans_before_at_the_image_instant():
+    """``accumulate_scans`` 3: a view is the frame's scan and the two before it.
+
+    All where they are at the frame's image instant (within 3 cm; 1.5 m a sweep apart as
+    delivered); each scan's rings numbered ``scan·SCAN_RING_STRIDE + ring`` and its edges its
+    own; a gap in the scans ends the run.
+    """
+    pytest.importorskip("small_gicp", reason="registration needs small_gicp")
+    frames = _drive(4, seed=2)
+    comp = MotionCompensator(MotionSettings("registration", accumulate_scans=3))
+    views = [comp.compensate_view(f.points, f.meta["point_time_s"], *_sweep_clock(f, k))
+             for k, f in enumerate(frames)]
+    assert [v.scans for v in views] == [1, 2, 3, 3]    # the first: no ego-motion yet
+    view, last = views[3], frames[3]
+    to_image = np.linalg.inv(lidar_pose_at(last.meta, float(last.meta["image_time_s"])))
+    start = 0
+    for k in (3, 2, 1):
+        f = frames[k]
+        n = len(f.points)
+        T_i = lidar_pose_at(f.meta, np.asarray(f.meta["point_time_s"], np.float64))
+        world = np.einsum("nij,nj->ni", T_i[:, :3, :3], f.points[:, :3].astype(np.float64)) \
+            + T_i[:, :3, 3]
+        truth = world @ to_image[:3, :3].T + to_image[:3, 3]
+        got = view.points[start:start + n, :3]
+        assert np.median(np.linalg.norm(got - truth, axis=1)) < 0.03, k
+        assert np.all(view.rings[start:start + n] // SCAN_RING_STRIDE == 3 - k)
+        start += n
+    assert start == len(view.points)
+    # each scan's edges found on its own: the view's edges are the scans' edges joined
+    K, W, H = last.K, last.image.shape[1], last.image.shape[0]
+    joined = view_edges(view.points, last.T_gt, K, W, H, rings=view.rings)
+    parts = [view_edges(view.points[view.rings // SCAN_RING_STRIDE == s], last.T_gt, K, W, H,
+                        rings=view.rings[view.rings // SCAN_RING_STRIDE == s] % SCAN_RING_STRIDE)
+             for s in range(3)]
+    assert np.array_equal(joined.xyz, np.concatenate([p.xyz for p in parts]))
+    assert len(joined) > 2 * len(parts[0])
+    # a dropped cloud: scan 0 is 0.3 s before scan 3's neighbour 2 — only scan 2 joins
+    gap = MotionCompensator(MotionSettings("registration", accumulate_scans=3))
+    for k in (0, 2, 3):
+        v = gap.compensate_view(frames[k].points, frames[k].meta["point_time_s"],
+                                *_sweep_clock(frames[k], k))
+    assert v.scans == 2
+    with pytest.raises(ValueError, match="accumulate scans"):
+        MotionSettings("registration", accumulate_scans=0)
+    with pytest.raises(ValueError, match="lidar.accumulate_scans"):
+        PipelineParams().replace(**{"lidar.accumulate_scans": 2})
 
 
 @pytest.fixture(scope="module")

@@ -14,12 +14,12 @@ import math
 import numpy as np
 import pytest
 
-from projfusion_core.compensation import MotionCompensator, MotionSettings
+from projfusion_core.compensation import CompensatedView, MotionCompensator, MotionSettings
 from projfusion_core.data.drives import Drive, synthetic_drive
 from projfusion_core.data.frame import Frame
 from projfusion_core.data.synthetic import StreetScene, synthetic_config, SyntheticConfig
 from projfusion_core.data.synthetic.sweep import lidar_pose_at, street_poses
-from projfusion_core.evaluate_window import _compensated_points, frame_clock
+from projfusion_core.evaluate_window import _compensated_view, frame_clock
 
 PERIOD = 0.1
 
@@ -187,9 +187,9 @@ def test_a_recorded_drive_registers_each_frame_on_the_scan_before_it():
         def observe(self, points, times, stamp_ns):
             seen.append(("observe", stamp_ns))
 
-        def compensate(self, points, times, cloud_ns, image_ns):
+        def compensate_view(self, points, times, cloud_ns, image_ns, rings=None):
             seen.append(("compensate", cloud_ns))
-            return points, ""
+            return CompensatedView(points, rings, "")
 
     frames = [Frame(image=np.zeros((2, 2, 3), np.uint8), points=np.zeros((1, 4)), K=np.eye(3),
                     meta={"index": i}) for i in range(10)]
@@ -197,7 +197,7 @@ def test_a_recorded_drive_registers_each_frame_on_the_scan_before_it():
     drive = sequence_drive(frames, [3, 4, 8], consecutive=True)
     spy = Spy(MotionSettings(mode="registration"))
     for k in range(3):
-        _compensated_points(spy, drive, k, drive.load(k))
+        _compensated_view(spy, drive, k, drive.load(k))
     ms = 1_000_000
     assert seen == [("observe", 150 * ms), ("compensate", 250 * ms), ("compensate", 350 * ms),
                     ("observe", 650 * ms), ("compensate", 750 * ms)]

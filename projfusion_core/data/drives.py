@@ -38,9 +38,10 @@ class Drive:
             nominal mount), or None: the "answer the training rig" baseline.
         period_s: time between frames (stamps are ``i·period_s``).
         load: ``load(i) -> Frame`` for ``i`` in ``range(len(self))``.
-        previous: ``previous(i) -> Frame | None``: the recording's frame just before frame
-            ``i`` when it is not frame ``i − 1`` (what a motion compensation registers frame
-            ``i``'s scan onto), or None when there is none; None: not known.
+        previous: ``previous(i, back=1) -> Frame | None``: the recording's frame ``back``
+            frames (sweeps) before frame ``i`` when it is not a frame of the drive (what a
+            motion compensation registers frame ``i``'s scan onto, or accumulates), or None
+            when there is none; None: not known.
     """
 
     name: str
@@ -97,17 +98,22 @@ def synthetic_drive(seed: int, frames: int, config=None,
 
     scans_only = SyntheticWorld(dataclasses.replace(cfg, render_image=False))
 
-    def previous(i: int) -> Frame | None:
-        # the sweep just before frame i (its scan only): a street drive's first frame (the rest
-        # follow each other); every frame of a drive of separate streets (in its own street)
-        if poses is not None and i != 0:
-            return None
-        x, y, yaw = planar_motion(cfg.ego_speed_mps, cfg.ego_yaw_rate_rps, -period_s)
-        p0 = poses[0] if poses is not None else DrivePose(0, 0.0, 0.0, 0.0)
-        c, s = np.cos(p0.yaw), np.sin(p0.yaw)
-        lead = DrivePose(-1, p0.x + c * float(x) - s * float(y), p0.y + s * float(x) + c * float(y),
-                         p0.yaw + float(yaw), p0.reach_m, p0.bulge_m)
-        return scans_only.frame(base if poses is not None else base + i, T_rig, lead)
+    def previous(i: int, back: int = 1) -> Frame | None:
+        # the sweep ``back`` periods before frame i (its scan only): for a street drive only
+        # before its first frame (the others are frames of the drive); for a drive of separate
+        # streets, in frame i's own street
+        v, w = cfg.ego_speed_mps, cfg.ego_yaw_rate_rps
+        if poses is not None:
+            j = i - back
+            if j >= 0:
+                return None
+            x, y, yaw = planar_motion(v, w, (j - (frames - 1) / 2.0) * period_s)
+            lead = DrivePose(j, float(x), float(y), float(yaw), poses[0].reach_m,
+                             poses[0].bulge_m)
+            return scans_only.frame(base, T_rig, lead)
+        x, y, yaw = planar_motion(v, w, -back * period_s)
+        return scans_only.frame(base + i, T_rig,
+                                DrivePose(-back, float(x), float(y), float(yaw)))
 
     return Drive(name=f"synthetic/{'street' if street else 'drive'}={seed}", T_gt=T_rig.copy(),
                  T_nominal=nominal_extrinsic(cfg.cam_offset_m), length=int(frames), load=load,
@@ -137,7 +143,7 @@ def sequence_drive(dataset: Sequence[Frame], indices: Sequence[int], name: str =
     """Make a drive of some frames (``indices``, in order) of an indexable data set of one rig.
 
     ``consecutive``: the data set's frames follow each other every ``period_s`` (a recorded
-    sequence), so the drive's ``previous(k)`` is frame ``indices[k] − 1``.
+    sequence), so the drive's ``previous(k, back)`` is frame ``indices[k] − back``.
     """
     idx = [int(i) for i in indices]
     if not idx:
@@ -149,9 +155,9 @@ def sequence_drive(dataset: Sequence[Frame], indices: Sequence[int], name: str =
         i = idx[k]
         return cache.pop(i) if i in cache else dataset[i]
 
-    def previous(k: int) -> Frame | None:
-        i = idx[k] - 1
-        return dataset[i] if i >= 0 and (k == 0 or idx[k - 1] != i) else None
+    def previous(k: int, back: int = 1) -> Frame | None:
+        i = idx[k] - back
+        return dataset[i] if i >= 0 and i not in idx[:k] else None
 
     return Drive(name=name or f"{first.frame_id.rsplit('/', 1)[0]}{idx}",
                  T_gt=None if first.T_gt is None else np.asarray(first.T_gt).copy(),

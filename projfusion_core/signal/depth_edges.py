@@ -25,6 +25,8 @@ from projfusion_core.signal.rings import (_continuity, _lidar_rings, _scan_order
 __all__ = [
     "lidar_edges",
     "intensity_edges",
+    "scan_rings",
+    "SCAN_RING_STRIDE",
     "ring_labels",
     "LidarEdges",
     "in_widened_view",
@@ -60,6 +62,11 @@ class LidarEdges:
     def __len__(self) -> int:
         return int(self.weight.size)
 
+
+#: a view accumulated from several scans numbers its rings ``scan·SCAN_RING_STRIDE + ring``
+#: (``projfusion_core.compensation``): :func:`view_edges` finds each scan's edges on its own
+#: (adjacent beams are adjacent rings only within one scan) and joins them
+SCAN_RING_STRIDE = 1024
 
 #: a cloud's inferred rings are walked when at least this fraction of the neighbours along them
 #: lie at nearly the same range (within :data:`SCAN_CONTINUITY_JUMP` of the nearer); measured:
@@ -111,6 +118,32 @@ def ring_labels(points: np.ndarray, min_range_m: float = 1.0) -> np.ndarray:
     """Ring index (N,) of each point of a cloud (−1: not finite or nearer than ``min_range_m``)."""
     P, _, ok = _usable(points, min_range_m)
     return _label_rings(P, ok)
+
+
+def scan_rings(points: np.ndarray, min_range_m: float = 1.0,
+               min_continuity: float | None = None) -> np.ndarray | None:
+    """Return the ring index (N,) of a cloud's points as ``lidar_edges(scan="auto")`` finds them.
+
+    The storage order's rings (one azimuth sweep after another), else rings clustered from the
+    elevations if they look like a scanner's (:func:`_looks_like_rings`); None for a cloud
+    without scan rings (non-repetitive, solid-state, merged). −1: not finite or nearer than
+    ``min_range_m``. For views built of several scans, whose storage order restarts: each
+    scan's rings labelled on its own.
+    """
+    P, r_all, ok = usable = _usable(points, min_range_m)
+    if not ok.any():
+        return None
+    az = np.arctan2(P[ok, 1], P[ok, 0])
+    stored = _scan_order_rings(np.degrees(az))
+    rings = np.full(P.shape[0], -1, np.int64)
+    rings[ok] = stored if stored is not None else _lidar_rings(P[ok], "elevation", az)
+    if stored is None:
+        ordered = _ring_scan(points, rings, min_range_m, None, usable)
+        if ordered is None or not _looks_like_rings(
+                ordered[1], ordered[2], ordered[3],
+                MIN_SCAN_CONTINUITY if min_continuity is None else min_continuity):
+            return None
+    return rings
 
 
 def _ring_scan(points: np.ndarray, rings: np.ndarray | None, min_range_m: float,
@@ -464,7 +497,23 @@ def view_edges(points: np.ndarray, T_ref: np.ndarray, K: np.ndarray, width: int,
     ``intensity_weight`` > 0 (and a cloud with a reflectance column): the
     :func:`intensity_edges` of the crop are appended, their summed weight that fraction of the
     depth edges' along the rings (each weight ``intensity_weight`` where there are none).
+
+    Rings of :data:`SCAN_RING_STRIDE` and beyond: an accumulated view; each scan's edges are
+    found on its own and joined (the measures of the first scan's edges kept).
     """
+    if rings is not None and len(rings) and int(np.max(rings)) >= SCAN_RING_STRIDE:
+        scan = np.asarray(rings, dtype=np.int64) // SCAN_RING_STRIDE
+        parts = []
+        for k in np.unique(scan[scan >= 0]):
+            sel = scan == k
+            parts.append(view_edges(np.asarray(points)[sel], T_ref, K, width, height,
+                                    margin_deg, np.asarray(rings)[sel] % SCAN_RING_STRIDE,
+                                    lidar_kw, intensity_weight))
+        if not parts:
+            return _empty_edges()
+        return replace(parts[0], xyz=np.concatenate([e.xyz for e in parts]),
+                       weight=np.concatenate([e.weight for e in parts]),
+                       kind=np.concatenate([e.kind for e in parts]))
     lidar_kw = dict(lidar_kw or {})
     P = np.asarray(points)[:, :3].astype(np.float64)
     P = np.where(np.isfinite(P).all(axis=1, keepdims=True), P, 0.0)

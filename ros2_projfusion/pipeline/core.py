@@ -362,28 +362,36 @@ class CalibrationPipeline:
         timings["validate_ms"] = (time.perf_counter() - tv) * 1e3
         if self.motion.settings.enabled:
             tm = time.perf_counter()
-            points = self._compensated(frame, points, times, bad_times, est)
+            points, rings = self._compensated(frame, points, times, bad_times, est, rings)
             timings["motion_ms"] = (time.perf_counter() - tm) * 1e3
         return points, rings
 
     def _compensated(self, frame: PipelineFrame, points: np.ndarray, times: np.ndarray | None,
-                     bad_times: str, est: Estimate) -> np.ndarray:
-        """Return ``points`` moved to the image's stamp, or as they are (the reason counted).
+                     bad_times: str, est: Estimate,
+                     rings: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+        """Return the view: ``points`` moved to the image's stamp, and their rings.
+
+        (As they are when not compensated, the reason counted.)
 
         ``times``: (N,) s relative to the cloud's stamp, one per point of ``points`` (None:
         from the azimuth); ``bad_times``: why the frame's times could not be used ("" = they
-        could), counted as ``bad_times`` and the frame left as it is.
+        could), counted as ``bad_times`` and the frame left as it is. With
+        ``lidar.accumulate_scans`` > 1 the view holds the scans before it too
+        (``MotionCompensator.compensate_view``); ``est.motion["scans"]`` says how many.
         """
+        scans = 1
         if bad_times:
             reason = self.motion.skip("bad_times", bad_times)
         else:
-            points, reason = self.motion.compensate(points, times, frame.cloud_stamp,
-                                                    frame.stamp_ns)
+            view = self.motion.compensate_view(points, times, frame.cloud_stamp,
+                                               frame.stamp_ns, rings)
+            points, rings, reason, scans = view.points, view.rings, view.reason, view.scans
         est.motion = {"compensated": not reason, "reason": reason,
-                      "speed_mps": None if reason else self.motion.last_speed_mps}
+                      "speed_mps": None if reason else self.motion.last_speed_mps,
+                      "scans": scans}
         with self._lock:
             self._note_motion()
-        return points
+        return points, rings
 
     def _note_motion(self) -> None:
         """Copy the motion compensator's counters into the stats (under ``_lock``)."""
