@@ -190,6 +190,13 @@ def translation_conditioning(H: np.ndarray) -> float:
     return float(ev[0] / ev[-1]) if ev[-1] > 0 else 0.0
 
 
+#: forward speeds (m/s, along the LiDAR's x) a registration without a previous twist starts
+#: from when the one from rest fails: GICP from rest can stall short of the motion in a street
+#: of parallel façades (synthetic streets at 15 m/s: 2 of 6 scan pairs, both registered from
+#: 15 m/s); a vehicle moves along its x
+START_SPEEDS_MPS = (10.0, 20.0, 30.0)
+
+
 class RegistrationError(RuntimeError):
     """Scan-to-scan registration failed (too few points, no convergence, library missing)."""
 
@@ -202,8 +209,9 @@ def register_scans(prev_xyz: np.ndarray, curr_xyz: np.ndarray, initial_twist=Non
 
     GICP of ``small_gicp`` (both scans voxel-downsampled at ``voxel_m``, correspondences up to
     ``max_corr_m`` metres), on the points beyond ``min_range_m`` (horizontal range) when both
-    scans keep ``min_points`` there, else on all: near objects that move with the vehicle
-    (traffic beside and ahead) pull a scan-to-scan registration towards standing still — on the
+    scans keep ``min_points`` there and they constrain the motion, else on all: near objects
+    that move with the vehicle (traffic beside and ahead) pull a scan-to-scan registration
+    towards standing still — on the
     shared KITTI drive all points gave 4.7 m of travel over 38 intervals, beyond 15 m 6.7 m,
     which kiss-icp's scan-to-map odometry (6.75 m) confirms. ``T_prev_curr`` (4×4) maps
     current-scan points into the previous scan's frame (``p_prev = T·p_curr``; see the
@@ -236,11 +244,22 @@ def register_scans(prev_xyz: np.ndarray, curr_xyz: np.ndarray, initial_twist=Non
             raise RegistrationError(f"{name} has {len(a)} finite points; registration needs "
                                     f"at least {min_points}")
         clouds.append(np.ascontiguousarray(a))
+    init = np.eye(4) if initial_twist is None else se3_exp_np(float(dt) * _twist(initial_twist))
     if min_range_m > 0:
         far = [a[np.hypot(a[:, 0], a[:, 1]) > min_range_m] for a in clouds]
         if min(len(a) for a in far) >= min_points:
-            clouds = far
-    init = np.eye(4) if initial_twist is None else se3_exp_np(float(dt) * _twist(initial_twist))
+            try:
+                return _gicp(far, init, voxel_m, max_corr_m, threads, min_points, small_gicp)
+            except RegistrationError:
+                # the far points alone leave the motion open (a street of parallel façades:
+                # what constrains it along the street is near, poles and parked cars): all
+                pass
+    return _gicp(clouds, init, voxel_m, max_corr_m, threads, min_points, small_gicp)
+
+
+def _gicp(clouds: list, init: np.ndarray, voxel_m: float, max_corr_m: float, threads: int,
+          min_points: int, small_gicp) -> tuple[np.ndarray, float]:
+    """GICP of ``clouds[1]`` onto ``clouds[0]`` from ``init``: ``(T, fitness)`` (see above)."""
     target, target_tree = small_gicp.preprocess_points(clouds[0], downsampling_resolution=voxel_m,
                                                        num_threads=threads)
     source, _ = small_gicp.preprocess_points(clouds[1], downsampling_resolution=voxel_m,
@@ -295,9 +314,11 @@ class EgoMotion:
 class EgoMotionEstimator:
     """Ego-motion from consecutive scans by scan-to-scan registration (:func:`register_scans`).
 
-    ``update(xyz, stamp_s, times_s)`` registers each scan onto the one before and returns the
-    twist between them (None for the first scan, a gap longer than ``max_gap_s``, a time step
-    ≤ 0, or a failed / poor registration: ``last_problem`` then says why). The last good twist
+    ``update(xyz, stamp_s, times_s)`` registers each scan onto the one before (from the last
+    twist; without one from rest, and where that fails from :data:`START_SPEEDS_MPS` forward)
+    and returns the twist between them (None for the first scan, a gap longer than
+    ``max_gap_s``, a time step ≤ 0, or a failed / poor registration: ``last_problem`` then
+    says why). The last good twist
     starts the next registration. With per-point ``times_s`` (seconds relative to
     ``stamp_s``) both scans are first de-skewed to their stamps with the last twist — the same
     twist for both: de-skewing them with different twists makes the estimate oscillate (on
@@ -340,13 +361,26 @@ class EgoMotionEstimator:
                                  "ego-motion restarts")
             self.last = None
             return None
-        init = None if self.last is None else self.last.twist
-        try:
-            T, fitness = register_scans(prev, pts, init, dt, **self.register_kw)
-        except RegistrationError as e:
-            self.last_problem = f"registration failed: {e}"
+        # without a previous twist: from rest, and if that fails from a few forward speeds
+        # (the one of best fitness)
+        guesses = ([self.last.twist] if self.last is not None
+                   else [None] + [np.array([0.0, 0.0, 0.0, v, 0.0, 0.0]) for v in START_SPEEDS_MPS])
+        found, failure = None, None
+        for guess in guesses:
+            try:
+                T, fitness = register_scans(prev, pts, guess, dt, **self.register_kw)
+            except RegistrationError as e:
+                failure = failure or e
+                continue
+            if found is None or fitness > found[1]:
+                found = (T, fitness)
+            if guess is None:
+                break
+        if found is None:
+            self.last_problem = f"registration failed: {failure}"
             self.last = None
             return None
+        T, fitness = found
         twist = twist_from_poses(np.eye(4), T, dt)
         motion = EgoMotion(twist, dt, fitness, "registration")
         if fitness < self.min_fitness:
