@@ -55,3 +55,19 @@ def test_auto_is_reported_against_fp32_per_config_and_batch():
                      "noise)", "auto/fp32 paper_kitti B8: 0.30"]
     assert _beside({"matmul_gflops_fp32_beside": [100.0, 120.0]}) == 110.0
     assert _beside({}) is None
+
+
+def test_the_motion_benchmark_registers_the_drive_speed_and_accumulates():
+    """``projfusion-bench --motion`` times a frame that is really compensated.
+
+    The registered speed is the synthetic drive's 15 m/s, and the accumulated view holds three
+    scans.
+    """
+    pytest.importorskip("small_gicp", reason="registration needs small_gicp")
+    from ros2_projfusion.bench.motion import bench_motion
+    m = bench_motion(repeats=1)
+    assert m["registered_speed_mps"] == pytest.approx(15.0, rel=0.02)
+    assert m["compensate_points"] == pytest.approx(m["points_per_scan"], rel=0.05)
+    assert m["compensate_accumulate_3_points"] == pytest.approx(3 * m["points_per_scan"],
+                                                                rel=0.05)
+    assert m["compensate_ms"] > 0 and m["compensate_accumulate_3_ms"] > 0

@@ -17,6 +17,7 @@ from projfusion_core.hardware import has_amx
 from . import __doc__ as BENCH_DOC
 from .conversions import bench_conversions
 from .machine import _cpu_times, _torch, cpu_model_name, matmul_peak
+from .motion import bench_motion
 from .network import (_run_worker, _worker, arithmetic_floor_ms, bench_config, bench_grouping,
                       CONFIGS, PRECISIONS)
 from .refinement import bench_refinement
@@ -52,6 +53,9 @@ def main(argv: list[str] | None = None) -> int:
                          "(ros2_projfusion.bench.pipeline)")
     ap.add_argument("--refine", action="store_true",
                     help="time the windowed refinement: adding a frame and a 20-view window update")
+    ap.add_argument("--motion", action="store_true",
+                    help="time the motion compensation of one frame at 15 m/s (scan-to-scan "
+                         "registration and deskew of ~120 k points; also 3 scans a view)")
     ap.add_argument("--precision", nargs="+", default=["fp32", "auto"],
                     choices=[*PRECISIONS, "auto"],
                     help="precisions to time (default fp32 auto; auto = what the node runs by "
@@ -80,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
         return _worker(args)
 
     if args.config is None:
-        args.config = [] if args.refine or args.pipeline else list(CONFIGS)
+        args.config = [] if args.refine or args.pipeline or args.motion else list(CONFIGS)
     torch = _torch()
     torch.set_num_threads(args.threads)
     if args.device.startswith("cuda") and not torch.cuda.is_available():
@@ -93,6 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     conv = bench_conversions(args.repeats * 4, 2)
     g = bench_grouping(8192, 128, 64, 1, args.repeats * 2, 2, args.device)
     refine = bench_refinement(repeats=args.repeats) if args.refine else None
+    motion = bench_motion(repeats=args.repeats) if args.motion else None
     pipeline = None
     if args.pipeline:
         from ..params import PipelineParams
@@ -149,6 +154,10 @@ def main(argv: list[str] | None = None) -> int:
     }
     if refine is not None:
         result["refinement"] = refine
+    if motion is not None:
+        mm_ms = 2.0 * 2048 ** 3 / (peak["fp32"] * 1e9) * 1e3
+        motion["ratio_to_fp32_matmul_2048"] = motion["compensate_ms"] / mm_ms
+        result["motion"] = motion
     if pipeline is not None:
         mm_ms = 2.0 * 2048 ** 3 / (peak["fp32"] * 1e9) * 1e3
         pipeline["ratio_to_fp32_matmul_2048"] = pipeline["median_ms"] / mm_ms

@@ -100,6 +100,18 @@ def format_table(result: dict) -> str:
         lines.append(f"  (numpy; ratio to one 2048³ fp32 matmul of this run, {mm_ms:.0f} ms: add a "
                      f"frame {ref['add_frame_ms'] / mm_ms:.1f}×, global update "
                      f"{ref['window_update_global_ms'] / mm_ms:.1f}×)")
+    mot = result.get("motion")
+    if mot:
+        acc = [k for k in mot if k.startswith("compensate_accumulate_") and k.endswith("_ms")
+               and not k.endswith("cpu_ms")]
+        lines.append(f"motion compensation at {mot['speed_mps']:g} m/s, "
+                     f"{mot['points_per_scan']:.0f} points a scan: registration + deskew "
+                     f"{mot['compensate_ms']:.1f} ms a frame (CPU {mot['compensate_cpu_ms']:.1f}"
+                     f" ms; {mot['ratio_to_fp32_matmul_2048']:.2f}x one fp32 2048^3 matmul)"
+                     + "".join(f", {k[len('compensate_accumulate_'):-3]} scans a view "
+                               f"{mot[k]:.1f} ms" for k in acc)
+                     + (f"; registered {mot['registered_speed_mps']:.2f} m/s"
+                        if mot["registered_speed_mps"] is not None else ""))
     pipe = result.get("pipeline")
     if pipe:
         from .pipeline import format_pipeline
