@@ -66,8 +66,13 @@ def synthetic_frames(n: int, seed: int, width: int | None = None, height: int | 
                      camera: tuple[int, int, float] | None = None,
                      condition: str | None = None, speed: float | None = None,
                      yaw_rate: float | None = None,
-                     time_offset: float | None = None) -> Iterator:
+                     time_offset: float | None = None, street: bool = False,
+                     period_s: float = 0.1) -> Iterator:
     """``n`` synthetic frames, scene seeds ``seed .. seed + n - 1``.
+
+    ``street``: the frames are ONE street (scene ``seed``) driven through at ``speed`` /
+    ``yaw_rate``, a frame every ``period_s`` (``synthetic.sweep.street_poses``), so consecutive
+    scans overlap as a real drive's do and a replay's scan registration has true motion to find.
 
     ``lidar`` (a kind of ``LIDAR_KINDS``), ``camera`` (width, height, fx in pixels; not with
     ``width`` / ``height``) and ``condition`` (clear, fog, night) change the sensors; None keeps
@@ -99,6 +104,14 @@ def synthetic_frames(n: int, seed: int, width: int | None = None, height: int | 
             T_rig = draw_rig(np.random.default_rng([int(seed), 0x816]), cfg,
                              float(rig_offset[0]), float(rig_offset[1]))
         cfg = dataclasses.replace(cfg, rot_jitter_deg=0.0, trans_jitter_m=0.0)
+    if street:
+        from projfusion_core.data.synthetic import SyntheticWorld
+        from projfusion_core.data.synthetic.sweep import street_poses
+        world = SyntheticWorld(cfg)
+        for pose in street_poses(int(n), float(period_s), cfg.ego_speed_mps,
+                                 cfg.ego_yaw_rate_rps):
+            yield world.frame(int(seed), T_rig, pose)
+        return
     for i in range(int(n)):
         yield generate_frame(int(seed) + i, cfg, T_rig)
 
@@ -239,6 +252,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("out", help="output bag directory (must not exist)")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--synthetic", type=int, metavar="N", help="N synthetic frames")
+    p.add_argument("--street", action="store_true",
+                   help="synthetic: the N frames are one street driven through at --speed / "
+                        "--yaw-rate, a frame every 1/--rate s (a new street a frame without it)")
     src.add_argument("--kitti", metavar="DIR", help="a folder of KITTI frames (object layout "
                                                     "or odometry sequence)")
     p.add_argument("--seed", type=int, default=0, help="first synthetic scene seed (default 0)")
@@ -305,7 +321,11 @@ def main(argv: list[str] | None = None) -> int:
         if point_times and args.lidar_offset_ms is not None:
             raise ValueError("--lidar-offset-ms: not with --speed / --yaw-rate / --time-offset "
                              "(the clouds are stamped at their sweep start)")
+        if args.street and args.synthetic is None:
+            raise ValueError("--street is a synthetic option (with --synthetic N)")
         if args.synthetic is not None:
+            if not args.rate > 0:
+                raise ValueError(f"--rate: expected > 0 Hz, got {args.rate}")
             if kitti_camera is not None:
                 raise ValueError("--camera 2|3 picks a KITTI camera; synthetic: WIDTH HEIGHT FX")
             if args.synthetic < 1:
@@ -323,7 +343,8 @@ def main(argv: list[str] | None = None) -> int:
                                       rig_offset=args.rig_offset, rig_extrinsic=T_rig,
                                       lidar=args.lidar, camera=synthetic_camera,
                                       condition=args.condition, speed=args.speed,
-                                      yaw_rate=args.yaw_rate, time_offset=args.time_offset)
+                                      yaw_rate=args.yaw_rate, time_offset=args.time_offset,
+                                      street=args.street, period_s=1.0 / args.rate)
             rig = ("one mount per scene" if args.extrinsic == "per-scene" else
                    "the given rig" if T_rig is not None else
                    f"a rig {args.rig_offset[0]:g} m / {args.rig_offset[1]:g}° off the nominal "

@@ -201,3 +201,16 @@ def test_a_recorded_drive_registers_each_frame_on_the_scan_before_it():
     ms = 1_000_000
     assert seen == [("observe", 150 * ms), ("compensate", 250 * ms), ("compensate", 350 * ms),
                     ("observe", 650 * ms), ("compensate", 750 * ms)]
+
+
+def test_make_bag_street_frames_are_one_street_a_sweep_apart(tmp_path, capsys):
+    from ros2_projfusion import make_bag
+    frames = list(make_bag.synthetic_frames(3, 40, lidar="spinning16", camera=(64, 32, 50),
+                                            azimuth_step_deg=3, speed=15, street=True,
+                                            period_s=0.1))
+    assert len({f.meta["seed"] for f in frames}) == 1
+    for a, b in zip(frames, frames[1:]):
+        x, y, yaw = _planar(np.linalg.inv(a.meta["T_world_lidar"]) @ b.meta["T_world_lidar"])
+        assert (x, y, yaw) == pytest.approx((1.5, 0.0, 0.0), abs=1e-9)
+    rc = make_bag.main([str(tmp_path / "bad"), "--kitti", str(tmp_path), "--street"])
+    assert rc == 2 and "--street is a synthetic option" in capsys.readouterr().err
