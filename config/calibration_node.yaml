@@ -264,12 +264,13 @@
       sweep_period_s: 0.1
       # 'cw' (azimuth falls with time, e.g. Velodyne) or 'ccw' (Ouster, Hesai). Default: cw.
       sweep_direction: "cw"
+      # Consecutive scans a view's points are made of, each moved to the image's stamp (1-10;
+      # more than 1 needs motion.compensation registration; 3 helps 16-beam and non-repetitive
+      # LiDARs on a moving vehicle). Default: 1.
+      accumulate_scans: 1
       # Where the driver stamps a cloud in its sweep: start, middle or end (for clouds without
       # a time field, with compensation on). Default: start.
       stamp_position: "start"
-      # Consecutive scans a view's points are made of, each moved to the image's stamp (1-10;
-      # more than 1 needs motion.compensation registration). Default: 1.
-      accumulate_scans: 1
 
     # --- synchronisation ----------------------------------------------------------------------
     sync:

@@ -341,6 +341,10 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "motion.compensation on a cloud is paired with the image nearest to its sweep's "
               "middle (see lidar.stamp_position).",
               bounds=(0.001, 10.0), node_wide=True),
+    ParamSpec("lidar.sweep_direction", "lidar_sweep_direction", "cw", "",
+              "Direction of the sweep seen from +z: 'cw' (azimuth falls with time, e.g. "
+              "Velodyne) or 'ccw' (e.g. Ouster, Hesai); for the times from the azimuth.",
+              node_wide=True),
     ParamSpec("lidar.accumulate_scans", "lidar_accumulate_scans", 1, "scans",
               "A view's points are this many consecutive scans: the frame's and the ones before "
               "it, each moved to the image's stamp under the registered ego-motion (for sparse "
@@ -354,10 +358,6 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "for 'start', the stamp for 'middle', stamp - half for 'end') and its times from "
               "the azimuth are placed in the sweep accordingly; a cloud with a time field is "
               "paired by the middle of its times, whatever this says.",
-              node_wide=True),
-    ParamSpec("lidar.sweep_direction", "lidar_sweep_direction", "cw", "",
-              "Direction of the sweep seen from +z: 'cw' (azimuth falls with time, e.g. "
-              "Velodyne) or 'ccw' (e.g. Ouster, Hesai); for the times from the azimuth.",
               node_wide=True),
     ParamSpec("sync.slop_s", "sync_slop_s", 0.05, "s",
               "Largest |t_points - t_image| of a synchronised frame (>= 0).",
@@ -514,8 +514,8 @@ class PipelineParams:
     motion_min_range_m: float = 15.0
     lidar_sweep_period_s: float = 0.1
     lidar_sweep_direction: str = "cw"
-    lidar_stamp_position: str = "start"
     lidar_accumulate_scans: int = 1
+    lidar_stamp_position: str = "start"
     sync_slop_s: float = 0.05
     sync_queue_size: int = 10
 
