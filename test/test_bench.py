@@ -65,7 +65,7 @@ def test_the_motion_benchmark_registers_the_drive_speed_and_accumulates():
     """
     pytest.importorskip("small_gicp", reason="registration needs small_gicp")
     from ros2_projfusion.bench.motion import bench_motion
-    m = bench_motion(repeats=1)
+    m = bench_motion(repeats=1, spec="kitti:lidar=spinning32,camera=320x96x250,speed=15.0")
     assert m["registered_speed_mps"] == pytest.approx(15.0, rel=0.02)
     assert m["compensate_points"] == pytest.approx(m["points_per_scan"], rel=0.05)
     assert m["compensate_accumulate_3_points"] == pytest.approx(3 * m["points_per_scan"],

@@ -6,7 +6,8 @@ import time
 import numpy as np
 
 
-def bench_motion(repeats: int = 5, seed: int = 3, accumulate: int = 3) -> dict:
+def bench_motion(repeats: int = 5, seed: int = 3, accumulate: int = 3,
+                 spec: str = "kitti:speed=15.0") -> dict:
     """Time one frame's motion compensation at 15 m/s on full synthetic HDL-64 sweeps.
 
     Consecutive sweeps of one street (~115–120 k points each, 0.1 s apart): a fresh
@@ -14,17 +15,19 @@ def bench_motion(repeats: int = 5, seed: int = 3, accumulate: int = 3) -> dict:
     the last (untimed), then ``compensate_view`` of the last is timed — the scan-to-scan
     registration (small_gicp) and the deskew of every point to the image's stamp: what a
     compensated frame costs the pipeline. Also with ``accumulate`` scans a view (the earlier
-    ones moved too). Median of ``repeats`` (one untimed run first).
+    ones moved too). Median of ``repeats`` (one untimed run first). ``spec``: the synthetic
+    sensors and motion (``data.synthetic.spec``; the default is the benchmark's).
     """
     from projfusion_core.compensation import MotionCompensator, MotionSettings
     from projfusion_core.data.drives import synthetic_drive
     from projfusion_core.data.synthetic import synthetic_config
     from projfusion_core.evaluate_window import frame_clock
-    drive = synthetic_drive(seed, accumulate, synthetic_config("kitti:speed=15.0"), street=True)
+    cfg = synthetic_config(spec)
+    drive = synthetic_drive(seed, accumulate, cfg, street=True)
     frames = list(drive)
     last = len(frames) - 1
     out: dict = {"points_per_scan": float(np.mean([len(f.points) for f in frames])),
-                 "speed_mps": 15.0}
+                 "speed_mps": cfg.ego_speed_mps}
     speeds = []
     for name, n in (("compensate", 1), (f"compensate_accumulate_{accumulate}", accumulate)):
         wall, cpu = [], []
