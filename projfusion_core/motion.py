@@ -204,15 +204,15 @@ class RegistrationError(RuntimeError):
 def register_scans(prev_xyz: np.ndarray, curr_xyz: np.ndarray, initial_twist=None,
                    dt: float = 0.1, *, voxel_m: float = 0.5, max_corr_m: float = 1.0,
                    min_range_m: float = 15.0, threads: int = 2,
-                   min_points: int = 200) -> tuple[np.ndarray, float]:
+                   min_points: int = 200, times=None,
+                   deskew_twist=None) -> tuple[np.ndarray, float]:
     """Register the current scan onto the previous one: ``(T_prev_curr, fitness)``.
 
     GICP of ``small_gicp`` (both scans voxel-downsampled at ``voxel_m``, correspondences up to
     ``max_corr_m`` metres), on the points beyond ``min_range_m`` (horizontal range) when both
     scans keep ``min_points`` there and they constrain the motion, else on all: near objects
     that move with the vehicle (traffic beside and ahead) pull a scan-to-scan registration
-    towards standing still — on the
-    shared KITTI drive all points gave 4.7 m of travel over 38 intervals, beyond 15 m 6.7 m,
+    towards standing still — on the shared KITTI drive all points gave 4.7 m of travel over 38 intervals, beyond 15 m 6.7 m,
     which kiss-icp's scan-to-map odometry (6.75 m) confirms. ``T_prev_curr`` (4×4) maps
     current-scan points into the previous scan's frame (``p_prev = T·p_curr``; see the
     module's conventions). ``fitness`` is the fraction of the current scan's downsampled points
@@ -223,6 +223,9 @@ def register_scans(prev_xyz: np.ndarray, curr_xyz: np.ndarray, initial_twist=Non
         initial_twist: the twist expected between the scans (6,), e.g. the last estimate: the
             start is ``exp(dt·initial_twist)``; None starts at the identity.
         dt: seconds between the scans (only used with ``initial_twist``).
+        times, deskew_twist: ``(prev_times, curr_times)`` (s relative to each scan's stamp)
+            and a twist: each scan is first de-skewed to its stamp under that twist — only the
+            points the registration uses (the far ones are a sixth of a street scan).
 
     Raises:
         RegistrationError: too few finite points, the optimiser did not converge, the scene
@@ -233,28 +236,40 @@ def register_scans(prev_xyz: np.ndarray, curr_xyz: np.ndarray, initial_twist=Non
         import small_gicp
     except ImportError as e:                       # a clear reason instead of a traceback
         raise RegistrationError(f"scan registration needs the small_gicp package ({e})") from e
-    clouds = []
-    for name, xyz in (("prev_xyz", prev_xyz), ("curr_xyz", curr_xyz)):
+    clouds, clocks = [], []
+    for k, (name, xyz) in enumerate((("prev_xyz", prev_xyz), ("curr_xyz", curr_xyz))):
         a = np.asarray(xyz)
         if a.ndim != 2 or a.shape[1] < 3:
             raise ValueError(f"{name} has shape {a.shape}; expected (N, >=3)")
         a = np.asarray(a[:, :3], dtype=np.float64)
-        a = a[np.isfinite(a).all(axis=1)]
+        ok = np.isfinite(a).all(axis=1)
+        a = a[ok]
         if len(a) < min_points:
             raise RegistrationError(f"{name} has {len(a)} finite points; registration needs "
                                     f"at least {min_points}")
         clouds.append(np.ascontiguousarray(a))
+        if deskew_twist is not None and times is not None:
+            clocks.append(np.asarray(times[k], dtype=np.float64).reshape(-1)[ok])
+
+    def straight(sel):            # the chosen points, de-skewed to their stamps when asked
+        if not clocks:
+            return [clouds[k][sel[k]] for k in (0, 1)]
+        return [np.ascontiguousarray(deskew(clouds[k][sel[k]], clocks[k][sel[k]], 0.0,
+                                            deskew_twist)) for k in (0, 1)]
+
     init = np.eye(4) if initial_twist is None else se3_exp_np(float(dt) * _twist(initial_twist))
     if min_range_m > 0:
-        far = [a[np.hypot(a[:, 0], a[:, 1]) > min_range_m] for a in clouds]
-        if min(len(a) for a in far) >= min_points:
+        far = [np.hypot(a[:, 0], a[:, 1]) > min_range_m for a in clouds]
+        if min(int(m.sum()) for m in far) >= min_points:
             try:
-                return _gicp(far, init, voxel_m, max_corr_m, threads, min_points, small_gicp)
+                return _gicp(straight(far), init, voxel_m, max_corr_m, threads, min_points,
+                             small_gicp)
             except RegistrationError:
                 # the far points alone leave the motion open (a street of parallel façades:
                 # what constrains it along the street is near, poles and parked cars): all
                 pass
-    return _gicp(clouds, init, voxel_m, max_corr_m, threads, min_points, small_gicp)
+    every = [slice(None), slice(None)]
+    return _gicp(straight(every), init, voxel_m, max_corr_m, threads, min_points, small_gicp)
 
 
 def _gicp(clouds: list, init: np.ndarray, voxel_m: float, max_corr_m: float, threads: int,
@@ -352,9 +367,10 @@ class EgoMotionEstimator:
         self.last_problem = ""
         if prev is None:
             return None
+        straighten = {}
         if self.last is not None and times is not None and prev_times is not None:
-            prev = deskew(prev, prev_times, 0.0, self.last.twist)
-            pts = deskew(pts, times, 0.0, self.last.twist)
+            # (register_scans de-skews only the points it uses)
+            straighten = {"times": (prev_times, times), "deskew_twist": self.last.twist}
         dt = float(stamp_s) - prev_stamp
         if not (0.0 < dt <= self.max_gap_s):
             self.last_problem = (f"scan interval {dt:.3f} s is outside (0, {self.max_gap_s}] s; "
@@ -368,7 +384,8 @@ class EgoMotionEstimator:
         found, failure = None, None
         for guess in guesses:
             try:
-                T, fitness = register_scans(prev, pts, guess, dt, **self.register_kw)
+                T, fitness = register_scans(prev, pts, guess, dt, **straighten,
+                                            **self.register_kw)
             except RegistrationError as e:
                 failure = failure or e
                 continue
