@@ -213,9 +213,9 @@ def register_scans(prev_xyz: np.ndarray, curr_xyz: np.ndarray, initial_twist=Non
     scans keep ``min_points`` there and they constrain the motion, else on all: near objects
     that move with the vehicle (traffic beside and ahead) pull a scan-to-scan registration
     towards standing still — on the shared KITTI drive all points gave 4.7 m of travel over 38
-    intervals, beyond 15 m 6.7 m, which kiss-icp's scan-to-map odometry (6.75 m) confirms. ``T_prev_curr`` (4×4) maps
-    current-scan points into the previous scan's frame (``p_prev = T·p_curr``; see the
-    module's conventions). ``fitness`` is the fraction of the current scan's downsampled points
+    intervals, beyond 15 m 6.7 m, which kiss-icp's scan-to-map odometry (6.75 m) confirms.
+    ``T_prev_curr`` (4×4) maps current-scan points into the previous scan's frame
+    (``p_prev = T·p_curr``; see the module's conventions). ``fitness`` is the fraction of the current scan's downsampled points
     with a correspondence (0..1).
 
     Args:
