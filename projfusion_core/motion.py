@@ -215,8 +215,8 @@ def register_scans(prev_xyz: np.ndarray, curr_xyz: np.ndarray, initial_twist=Non
     towards standing still — on the shared KITTI drive all points gave 4.7 m of travel over 38
     intervals, beyond 15 m 6.7 m, which kiss-icp's scan-to-map odometry (6.75 m) confirms.
     ``T_prev_curr`` (4×4) maps current-scan points into the previous scan's frame
-    (``p_prev = T·p_curr``; see the module's conventions). ``fitness`` is the fraction of the current scan's downsampled points
-    with a correspondence (0..1).
+    (``p_prev = T·p_curr``; see the module's conventions). ``fitness`` is the fraction of the
+    current scan's downsampled points with a correspondence (0..1).
 
     Args:
         prev_xyz, curr_xyz: (N, ≥3) metres, each in its LiDAR frame (columns x, y, z used).
