@@ -399,6 +399,17 @@ class EgoMotionEstimator:
             return None
         T, fitness = found
         twist = twist_from_poses(np.eye(4), T, dt)
+        if not straighten and times is not None and prev_times is not None:
+            # registered without a twist to de-skew the scans with: once more, both scans
+            # de-skewed by the twist just found (at 15 m/s, 0.2 rad/s the first pass is 0.2-0.7 %
+            # off in speed, the second within 0.3 %)
+            try:
+                T2, fit2 = register_scans(prev, pts, twist, dt, times=(prev_times, times),
+                                          deskew_twist=twist, **self.register_kw)
+                T, fitness = T2, fit2
+                twist = twist_from_poses(np.eye(4), T, dt)
+            except RegistrationError:
+                pass                        # the first pass stands
         motion = EgoMotion(twist, dt, fitness, "registration")
         if fitness < self.min_fitness:
             self.last_problem = (f"registration fitness {fitness:.2f} is below "
