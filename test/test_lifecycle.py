@@ -89,7 +89,7 @@ def _outputs(client: RosClient) -> tuple[int, ...]:
 def test_inactive_takes_nothing_cleanup_undoes_configure_and_shutdown_finalizes(tmp_path):
     from lifecycle_msgs.msg import Transition as T
 
-    proc, client = _node(tmp_path, period_s=2.0)
+    proc, client = _node(tmp_path, period_s=1.0)
     stamps = (k * 100_000_000 for k in itertools.count(10))
     try:
         life = Lifecycle(client, proc)
@@ -105,7 +105,7 @@ def test_inactive_takes_nothing_cleanup_undoes_configure_and_shutdown_finalizes(
         client.send_frame(image, points, K, first, alive=proc.alive)
         assert client.spin_until(lambda: any(_stamp_of(m) == first for m in client.raw),
                                  TIMEOUT, proc.alive), proc.log()[-3000:]
-        # a frame that arrives while active, deactivated before the timer (every 2 s) takes it;
+        # a frame that arrives while active, deactivated before the timer (every 1 s) takes it;
         # again with a new frame if the timer was faster than the test
         for attempt in range(3):
             waiting = next(stamps)
@@ -130,7 +130,7 @@ def test_inactive_takes_nothing_cleanup_undoes_configure_and_shutdown_finalizes(
         before = _outputs(client)
         processed = client.latest_diagnostics()["frames_processed"]
         n_diag = len(client.diagnostics)
-        client.spin_until(lambda: False, 4.5, proc.alive)     # > 2 periods of 2 s
+        client.spin_until(lambda: False, 2.5, proc.alive)     # > 2 periods of 1 s
         assert _outputs(client) == before, (before, _outputs(client))
         assert len(client.diagnostics) > n_diag               # alive, reporting
         assert client.latest_diagnostics()["frames_processed"] == processed
