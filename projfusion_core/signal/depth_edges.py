@@ -130,20 +130,32 @@ def scan_rings(points: np.ndarray, min_range_m: float = 1.0,
     ``min_range_m``. For views built of several scans, whose storage order restarts: each
     scan's rings labelled on its own.
     """
-    P, r_all, ok = usable = _usable(points, min_range_m)
+    P, _, ok = usable = _usable(points, min_range_m)
     if not ok.any():
         return None
-    az = np.arctan2(P[ok, 1], P[ok, 0])
-    stored = _scan_order_rings(np.degrees(az))
-    rings = np.full(P.shape[0], -1, np.int64)
-    rings[ok] = stored if stored is not None else _lidar_rings(P[ok], "elevation", az)
-    if stored is None:
+    rings, stored = _inferred_rings(usable, np.arctan2(P[ok, 1], P[ok, 0]))
+    if not stored:
         ordered = _ring_scan(points, rings, min_range_m, None, usable)
         if ordered is None or not _looks_like_rings(
                 ordered[1], ordered[2], ordered[3],
                 MIN_SCAN_CONTINUITY if min_continuity is None else min_continuity):
             return None
     return rings
+
+
+def _inferred_rings(usable, az_rad: np.ndarray) -> tuple[np.ndarray, bool]:
+    """Return the rings (N,) of a cloud without a ring field; whether its storage order gave them.
+
+    ``usable``: the cloud's :func:`_usable`; ``az_rad``: the azimuths of its usable points. The
+    storage order's rings (one azimuth sweep after another: a scan's), else rings clustered
+    from the elevations (to be checked by the caller, :func:`_looks_like_rings`); −1 for the
+    points that are not usable.
+    """
+    P, _, ok = usable
+    stored = _scan_order_rings(np.degrees(az_rad))
+    rings = np.full(P.shape[0], -1, np.int64)
+    rings[ok] = stored if stored is not None else _lidar_rings(P[ok], "elevation", az_rad)
+    return rings, stored is not None
 
 
 def _ring_scan(points: np.ndarray, rings: np.ndarray | None, min_range_m: float,
@@ -268,11 +280,8 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
         az0 = np.arctan2(P0[ok0, 1], P0[ok0, 0])
         coverage = _sector_coverage(np.degrees(az0))
         if ok0.any():
-            stored = _scan_order_rings(np.degrees(az0))
-            rings = np.full(P0.shape[0], -1, np.int64)
-            rings[ok0] = stored if stored is not None else _lidar_rings(P0[ok0], "elevation",
-                                                                        az0)
-            check = stored is None
+            rings, stored = _inferred_rings(usable, az0)
+            check = not stored
     ordered = _ring_scan(points, rings, min_range_m, within, usable)
     if ordered is None:
         return _empty_edges()
