@@ -181,7 +181,7 @@ class MotionCompensator:
 
     The ego-motion estimator should see every cloud, not only those of the frames calibrated
     (the node calibrates once a ``period_s``, longer than the estimator's largest scan gap):
-    :meth:`observe` registers a cloud as it arrives, and :meth:`compensate` of a frame whose
+    :meth:`observe` registers a cloud as it arrives, and :meth:`compensate_view` of a frame whose
     cloud was observed uses that cloud's ego-motion instead of registering it again. Both may
     be called from different threads.
     """
@@ -235,6 +235,9 @@ class MotionCompensator:
         keep = self.settings.accumulate_scans
         if keep <= 1:
             return
+        with self._lock:
+            if stamp_ns in self._scans:         # (observed already: its rings are labelled)
+                return
         ok = np.isfinite(pts[:, :3]).all(axis=1) & np.isfinite(t)
         if rings is not None and np.asarray(rings).reshape(-1).shape[0] == pts.shape[0]:
             r = np.asarray(rings, dtype=np.int64).reshape(-1)[ok]
@@ -290,16 +293,6 @@ class MotionCompensator:
         s = self.settings
         return (azimuth_times(points, s.sweep_period_s, s.sweep_direction)
                 - STAMP_POSITIONS[s.stamp_position] * s.sweep_period_s)
-
-    def compensate(self, points: np.ndarray, times: np.ndarray | None, cloud_stamp_ns: int,
-                   image_stamp_ns: int) -> tuple[np.ndarray, str]:
-        """Return ``(points, reason)``: the points moved to the image's stamp, or as they are.
-
-        :meth:`compensate_view` without rings (with ``accumulate_scans`` > 1 the points are the
-        accumulated view's).
-        """
-        view = self.compensate_view(points, times, cloud_stamp_ns, image_stamp_ns)
-        return view.points, view.reason
 
     def compensate_view(self, points: np.ndarray, times: np.ndarray | None,
                         cloud_stamp_ns: int, image_stamp_ns: int,
