@@ -245,12 +245,17 @@
 
     # --- motion compensation of a sweeping LiDAR --------------------------------------------
     motion:
-      # 'off' (the points as they are) or 'registration': each point is moved to the image's
-      # stamp under the ego-motion from scan-to-scan registration (small_gicp) of consecutive
-      # clouds; per-point times from the cloud's time field, else from the azimuth. The first
-      # cloud or a failed registration leaves the points as they are (counted in /diagnostics).
-      # Default: off (not yet measured on real data).
+      # 'off' (the points as they are), 'registration' (each point is moved to the image's
+      # stamp under the ego-motion from scan-to-scan registration, small_gicp, of consecutive
+      # clouds) or 'tf' (the same under the LiDAR's TF poses in odom_frame: needs tf2_ros and
+      # lidar_frame; replay reads the bag's /tf); per-point times from the cloud's time field,
+      # else from the azimuth. The first cloud, a failed registration or a missing pose leaves
+      # the points as they are (counted in /diagnostics). Default: off (on the KITTI drive
+      # registration lowers the confidence).
       compensation: "off"
+      # The fixed frame of compensation 'tf': the LiDAR's pose is odom_frame <- the LiDAR frame
+      # from TF. Default: odom.
+      odom_frame: "odom"
       # Camera minus LiDAR stamp correction added to the image's stamp when the points are
       # moved to it, seconds ([-1, 1]; with compensation only; per camera). Default: 0.0.
       time_offset_s: 0.0
@@ -265,7 +270,7 @@
       # 'cw' (azimuth falls with time, e.g. Velodyne) or 'ccw' (Ouster, Hesai). Default: cw.
       sweep_direction: "cw"
       # Consecutive scans a view's points are made of, each moved to the image's stamp (1-10;
-      # more than 1 needs motion.compensation registration; 3 helps 16-beam and non-repetitive
+      # more than 1 needs motion.compensation registration or tf; 3 helps 16-beam and non-repetitive
       # LiDARs on a moving vehicle). Default: 1.
       accumulate_scans: 1
       # Where the driver stamps a cloud in its sweep: start, middle or end (for clouds without

@@ -7,7 +7,9 @@ A spinning LiDAR measures its points over a sweep while the camera exposes at on
 ``motion.compensation: registration`` each point is moved from the LiDAR frame at its own time
 into the LiDAR frame at the image's stamp (``projfusion_core.motion.deskew``), under the
 ego-motion that scan-to-scan registration of consecutive clouds gives
-(``projfusion_core.motion.EgoMotionEstimator``, small_gicp).
+(``projfusion_core.motion.EgoMotionEstimator``, small_gicp); with ``motion.compensation: tf``
+under the twist between the LiDAR's poses at its first and last point times, from a pose source
+(``projfusion_core.motion.PoseEgoMotion``: the node's tf2 buffer, replay's bag ``/tf``).
 
 Times: a cloud's per-point times (``LidarScan.times``, seconds relative to the cloud's header
 stamp) when it has them, else from each point's azimuth over ``lidar.sweep_period_s`` in
@@ -29,14 +31,14 @@ from typing import Any
 
 import numpy as np
 
-from projfusion_core.motion import azimuth_times, deskew, EgoMotionEstimator
+from projfusion_core.motion import azimuth_times, deskew, EgoMotionEstimator, PoseEgoMotion
 from projfusion_core.signal.depth_edges import SCAN_RING_STRIDE, scan_rings
 
 __all__ = ["MotionSettings", "MotionCompensator", "CompensatedView", "NOT_COMPENSATED_REASONS",
            "COMPENSATION_MODES", "STAMP_POSITIONS", "MAX_ACCUMULATED_SCANS", "sweep_middle_s"]
 
 #: ``motion.compensation`` values
-COMPENSATION_MODES = ("off", "registration")
+COMPENSATION_MODES = ("off", "registration", "tf")
 
 #: ``lidar.stamp_position``: where a cloud's header stamp is in its sweep, as a fraction of it
 STAMP_POSITIONS = {"start": 0.0, "middle": 0.5, "end": 1.0}
@@ -69,6 +71,8 @@ NOT_COMPENSATED_REASONS = {
                            "scene, no convergence)",
     "poor_registration": "the registration's fitness or speed was implausible",
     "bad_times": "the per-point times do not match the points",
+    "tf_unavailable": "the pose source (TF odom_frame <- LiDAR) had no pose at a point time",
+    "implausible_poses": "the poses give a speed above the limit (a jump in the odometry)",
 }
 
 #: the most scans one view may accumulate (``accumulate_scans``)
@@ -87,12 +91,14 @@ SEEN_CLOUDS = 16
 class MotionSettings:
     """The motion parameters of a pipeline (``motion.*``, ``lidar.sweep_*``).
 
-    ``mode``: ``"off"`` or ``"registration"``; ``sweep_period_s`` (s), ``sweep_direction``
-    (``"cw"`` / ``"ccw"``), ``time_offset_s`` (s, camera minus LiDAR, added to the target
-    time), ``min_range_m`` (m, the registration's least horizontal range), ``stamp_position``
-    (:data:`STAMP_POSITIONS`: where a cloud without a time field is stamped in its sweep),
-    ``accumulate_scans`` (≥ 1: a view's points are this many consecutive scans, the earlier ones
-    moved to the image's instant too; 1 = the frame's own scan).
+    ``mode``: ``"off"``, ``"registration"`` (ego-motion from scan-to-scan registration) or
+    ``"tf"`` (from the LiDAR's poses, :class:`~projfusion_core.motion.PoseEgoMotion`);
+    ``sweep_period_s`` (s), ``sweep_direction`` (``"cw"`` / ``"ccw"``), ``time_offset_s`` (s,
+    camera minus LiDAR, added to the target time), ``min_range_m`` (m, the registration's least
+    horizontal range), ``stamp_position`` (:data:`STAMP_POSITIONS`: where a cloud without a time
+    field is stamped in its sweep), ``accumulate_scans`` (≥ 1: a view's points are this many
+    consecutive scans, the earlier ones moved to the image's instant too; 1 = the frame's own
+    scan).
     """
 
     mode: str = "off"
@@ -173,6 +179,10 @@ def _reason(problem: str) -> str:
         return "scan_gap"
     if problem.startswith("registration failed"):
         return "registration_failed"
+    if problem.startswith("pose lookup failed"):
+        return "tf_unavailable"
+    if problem.startswith("the poses give"):
+        return "implausible_poses"
     return "poor_registration"
 
 
@@ -187,8 +197,11 @@ class MotionCompensator:
     """
 
     def __init__(self, settings: MotionSettings | None = None,
-                 estimator: EgoMotionEstimator | None = None) -> None:
+                 estimator: EgoMotionEstimator | PoseEgoMotion | None = None) -> None:
         self.settings = settings or MotionSettings()
+        if estimator is None and self.settings.mode == "tf":
+            raise ValueError("motion compensation 'tf' needs a pose source (the LiDAR's poses in "
+                             "motion.odom_frame from TF); none was given")
         self.estimator = estimator or EgoMotionEstimator(min_range_m=self.settings.min_range_m)
         self.compensated = 0
         self.not_compensated: dict[str, int] = {}
@@ -275,9 +288,11 @@ class MotionCompensator:
         with self._lock:
             if stamp_ns in self._seen:
                 return self._seen[stamp_ns]
-            if self._seen and stamp_ns < next(reversed(self._seen)):
+            if (self._seen and stamp_ns < next(reversed(self._seen))
+                    and not isinstance(self.estimator, PoseEgoMotion)):
                 # older than the newest cloud registered (one arrived while this frame waited):
-                # the latest ego-motion, without moving the estimator back in time
+                # the latest ego-motion, without moving the estimator back in time (poses are
+                # looked up at any time)
                 last = self.estimator.last
                 return last, "" if last is not None else self.estimator.last_problem
             motion = self.estimator.update(pts, stamp_ns * 1e-9, t)

@@ -20,6 +20,9 @@ first; transforms are named ``T_<to><from>``):
   of the current scan's LiDAR frame in the previous one, i.e. ``T_WL(t_prev)⁻¹ · T_WL(t_curr)``,
   so :func:`twist_from_poses` ``(I, T_prev_curr, dt)`` is the twist between the scans.
 
+:class:`PoseEgoMotion` takes the ego-motion from poses instead (the ROS shell's TF
+``odom_frame ← LiDAR``): the twist between the LiDAR's poses at the first and last point times.
+
 No ROS import; numpy only, plus ``small_gicp`` (MIT, imported when a registration runs) for
 scan-to-scan registration.
 """
@@ -27,14 +30,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 import math
+from typing import Callable
 
 import numpy as np
 
 from projfusion_core.geometry import se3_exp_np, se3_inverse_np, se3_log_np
 
 __all__ = ["azimuth_times", "deskew", "twist_from_poses", "register_scans", "EgoMotion",
-           "EgoMotionEstimator", "RegistrationError", "DIRECTIONS", "translation_conditioning",
-           "MIN_TRANSLATION_CONDITIONING"]
+           "EgoMotionEstimator", "PoseEgoMotion", "PoseLookupError", "RegistrationError",
+           "DIRECTIONS", "translation_conditioning", "MIN_TRANSLATION_CONDITIONING"]
 
 #: Sweep directions of :func:`azimuth_times`: ``"ccw"`` (azimuth ``atan2(y, x)`` grows with
 #: time, counter-clockwise seen from +z, e.g. Ouster, Hesai) and ``"cw"`` (azimuth falls with
@@ -418,6 +422,69 @@ class EgoMotionEstimator:
             return None
         if motion.speed > self.max_speed_mps:
             self.last_problem = (f"registration gives {motion.speed:.1f} m/s, above "
+                                 f"{self.max_speed_mps} m/s")
+            self.last = None
+            return None
+        self.last = motion
+        return motion
+
+
+class PoseLookupError(LookupError):
+    """A pose source has no pose of the LiDAR at a time (no data yet, beyond it, no such frame)."""
+
+
+#: least time span (s) between the two poses of :class:`PoseEgoMotion` (shorter spans, e.g. a
+#: cloud whose points share one time, use ``span_s`` before the last point instead)
+MIN_POSE_SPAN_S = 1e-3
+
+
+class PoseEgoMotion:
+    """Ego-motion from a pose source: the LiDAR's poses in a fixed frame at two times.
+
+    ``pose_at(t_s)`` returns ``T_WL`` (4×4, LiDAR → the fixed frame, e.g. TF's ``odom``) at
+    ``t_s`` seconds (the clock of the stamps), or raises :class:`PoseLookupError`. ``update``
+    has :class:`EgoMotionEstimator`'s interface: the twist is
+    :func:`twist_from_poses` between the poses at the scan's first and last point time
+    (``stamp_s + min/max(times_s)``; without times, or all at one instant, the ``span_s``
+    seconds up to the last one), so it is the motion over the very sweep it de-skews. Returns
+    None, with ``last_problem`` saying why, when a pose is missing or the speed is above
+    ``max_speed_mps``.
+    """
+
+    def __init__(self, pose_at: Callable[[float], np.ndarray], span_s: float = 0.1,
+                 max_speed_mps: float = 70.0) -> None:
+        if not (math.isfinite(span_s) and span_s > 0):
+            raise ValueError(f"span_s is {span_s}; expected a time span > 0 s")
+        self.pose_at = pose_at
+        self.span_s = float(span_s)
+        self.max_speed_mps = float(max_speed_mps)
+        self.last: EgoMotion | None = None
+        self.last_problem = ""
+
+    def reset(self) -> None:
+        """Forget the last twist (poses are looked up afresh each time)."""
+        self.last, self.last_problem = None, ""
+
+    def update(self, xyz: np.ndarray, stamp_s: float,
+               times_s: np.ndarray | None = None) -> EgoMotion | None:
+        """Return the twist over the sweep of a scan stamped ``stamp_s`` (``xyz`` is not used)."""
+        self.last_problem = ""
+        t = None if times_s is None else np.asarray(times_s, dtype=np.float64).reshape(-1)
+        t = None if t is None else t[np.isfinite(t)]
+        if t is not None and t.size and float(t.max() - t.min()) >= MIN_POSE_SPAN_S:
+            t_lo, t_hi = float(stamp_s) + float(t.min()), float(stamp_s) + float(t.max())
+        else:
+            t_hi = float(stamp_s) + (float(t.max()) if t is not None and t.size else 0.0)
+            t_lo = t_hi - self.span_s
+        try:
+            T_lo, T_hi = self.pose_at(t_lo), self.pose_at(t_hi)
+        except PoseLookupError as exc:
+            self.last_problem = f"pose lookup failed: {exc}"
+            self.last = None
+            return None
+        motion = EgoMotion(twist_from_poses(T_lo, T_hi, t_hi - t_lo), t_hi - t_lo, 1.0, "tf")
+        if not np.all(np.isfinite(motion.twist)) or motion.speed > self.max_speed_mps:
+            self.last_problem = (f"the poses give {motion.speed:.1f} m/s, above "
                                  f"{self.max_speed_mps} m/s")
             self.last = None
             return None

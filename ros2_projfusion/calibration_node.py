@@ -61,7 +61,7 @@ node never publishes a non-finite transform. ``stale_after_s`` after each activa
 from __future__ import annotations
 
 import sys
-from typing import Any
+from typing import Any, Callable
 
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
@@ -88,6 +88,7 @@ from .node_parameters import (changed_line, changes_by_channel, out_of_range_mes
 from .params import (CAMERA_PARAMS, camera_params, NODE_NAME, PARAM_SPECS, ParamSpec,
                      PipelineParams, pose_values, RUNTIME_PARAMS)
 from .pipeline import base_calibrator, CalibrationPipeline, camera_pipelines
+from .pipeline.motion import PoseLookupError
 from .ros_session import ros_session
 
 try:  # optional: /tf_static and a start from the TF tree only where tf2_ros is installed
@@ -124,6 +125,63 @@ def extrinsic_from_tf(buffer: Any, camera_frame: str, lidar_frame: str,
                          f"{lidar_frame!r} in the TF tree within {timeout_s:g} s "
                          f"({type(exc).__name__}: {exc})") from None
     return transform_to_matrix(msg)
+
+
+#: how long one odometry lookup of ``motion.compensation: tf`` waits for the pose (s): a cloud
+#: arrives just after its sweep's end, the odometry's pose of that instant a little later
+ODOMETRY_LOOKUP_TIMEOUT_S = 0.05
+
+
+def odometry_source(buffer: Any, odom_frame: str, lidar_frame: str,
+                    timeout_s: float = ODOMETRY_LOOKUP_TIMEOUT_S) -> Callable[[float], np.ndarray]:
+    """Return ``pose_at(t_s) -> T_odom_lidar`` (4×4) looked up in a tf2 buffer.
+
+    ``t_s``: seconds on the stamps' clock; a lookup that fails (no data at that time yet, an
+    extrapolation, a broken tree) raises ``PoseLookupError`` naming the frames, which the
+    motion compensation counts (``tf_unavailable``) and the frame is used uncompensated.
+    """
+    from rclpy.duration import Duration
+    from rclpy.time import Time
+
+    def pose_at(t_s: float) -> np.ndarray:
+        try:
+            msg = buffer.lookup_transform(odom_frame, lidar_frame,
+                                          Time(nanoseconds=int(round(t_s * 1e9))),
+                                          timeout=Duration(seconds=float(timeout_s)))
+        except Exception as exc:  # noqa: BLE001 - tf2's Lookup/Connectivity/Extrapolation errors
+            raise PoseLookupError(f"{odom_frame!r} <- {lidar_frame!r} at {t_s:.3f} s "
+                                  f"({type(exc).__name__}: {exc})") from None
+        return transform_to_matrix(msg)
+    return pose_at
+
+
+def check_odometry(buffer: Any, odom_frame: str, lidar_frame: str, timeout_s: float) -> None:
+    """Raise ValueError naming the known frames unless ``odom_frame <- lidar_frame`` exists.
+
+    Waits up to ``timeout_s`` for the transform at any time (``can_transform`` at time 0).
+    """
+    from rclpy.duration import Duration
+    from rclpy.time import Time
+    if buffer.can_transform(odom_frame, lidar_frame, Time(),
+                            timeout=Duration(seconds=float(timeout_s))):
+        return
+    try:
+        frames = ", ".join(sorted(_frame_names(buffer.all_frames_as_string()))) or "none"
+    except Exception:  # noqa: BLE001 - only for the message
+        frames = "unknown"
+    raise ValueError(f"motion.compensation 'tf': no transform motion.odom_frame {odom_frame!r} "
+                     f"<- lidar_frame {lidar_frame!r} in the TF tree within {timeout_s:g} s "
+                     f"(frames: {frames})")
+
+
+def _frame_names(listing: str) -> set[str]:
+    """Frame names of tf2's ``all_frames_as_string`` ("Frame A exists with parent B.")."""
+    names = set()
+    for line in listing.splitlines():
+        words = line.strip().rstrip(".").split()
+        if len(words) >= 6 and words[0] == "Frame" and words[2] == "exists":
+            names.update((words[1], words[-1]))
+    return names
 
 
 def parameter_descriptor(spec: ParamSpec, name: str = "") -> ParameterDescriptor:
@@ -327,7 +385,7 @@ class CalibrationNode(LifecycleNode):
     def _configure(self) -> None:
         """Validate the parameters, load the model, make the channels and the diagnostics."""
         by_camera = self._camera_parameters()
-        pipelines = camera_pipelines(by_camera)
+        pipelines = camera_pipelines(by_camera, self._odometry())
         # callback groups: inputs, the calibrations (timers + calibrate_now: one at a time, so
         # the shared network never runs twice at once), everything else
         self._inputs_group = MutuallyExclusiveCallbackGroup()
@@ -380,6 +438,27 @@ class CalibrationNode(LifecycleNode):
         p = p.replace(initial_extrinsic=pose_values(T0), initial_extrinsic_from_tf=False)
         self.get_logger().info(tf_start_line(camera, p))
         return p
+
+    def _odometry(self) -> Callable[[float], np.ndarray] | None:
+        """Return the TF pose source of ``motion.compensation: tf`` (None with another mode).
+
+        ValueError (configure fails) without tf2_ros, without ``lidar_frame`` or when the TF
+        tree has no ``motion.odom_frame <- lidar_frame`` within ``tf_timeout_s``.
+        """
+        p = self.params
+        if p.motion_compensation != "tf":
+            return None
+        if not p.lidar_frame:
+            raise ValueError("motion.compensation 'tf': set lidar_frame (the frame whose poses "
+                             "are looked up in motion.odom_frame)")
+        buffer = getattr(self, "_tf_buffer", None) or tf_buffer(self)
+        if buffer is None:
+            raise ValueError("motion.compensation 'tf': tf2_ros is not importable here (the pip "
+                             "wheels have none); use 'registration', or a ROS install with "
+                             "tf2_ros")
+        self._tf_buffer = buffer
+        check_odometry(buffer, p.motion_odom_frame, p.lidar_frame, p.tf_timeout_s)
+        return odometry_source(buffer, p.motion_odom_frame, p.lidar_frame)
 
     def _static_broadcaster(self, by_camera: dict[str, PipelineParams]) -> Any:
         """Return a /tf_static broadcaster when a camera has ``publish_tf`` and tf2_ros is here."""

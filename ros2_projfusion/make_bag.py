@@ -12,6 +12,10 @@ Topics (the node's defaults)::
                                                        (+ ring UINT16 with --lidar spinning*,
                                                        + time FLOAT32 with --speed & co.)
     /tf_static            tf2_msgs/msg/TFMessage       camera_optical <- lidar (T_cl, ground truth)
+                                                       (with --odometry: base_link -> lidar and
+                                                       base_link -> camera_optical)
+    /tf                   tf2_msgs/msg/TFMessage       with --odometry: odom -> base_link every
+                                                       10 ms (the vehicle's true poses)
 
 Frame k is stamped ``start + k / rate`` (10 Hz by default) on the camera, the LiDAR
 ``--lidar-offset-ms`` later (a few milliseconds, as from two unsynchronised drivers); the log
@@ -31,6 +35,12 @@ uncompensated, as a real spinning LiDAR; the cloud then carries a ``time`` FLOAT
 while the image is stamped at the instant it was taken (mid-sweep plus ``--time-offset``): the
 cloud stamp is the image stamp minus the frame's image time (50 ms + offset for a 0.1 s sweep),
 not ``--lidar-offset-ms``.
+
+``--odometry`` (with ``--street``, a continuous drive) adds the vehicle's odometry as a real
+stack publishes it: ``/tf`` ``odom → base_link`` every 10 ms over every sweep (the true poses of
+the drive) under a static ``base_link → lidar`` mount (:data:`BASE_T_LIDAR`), the camera placed
+by ``base_link → camera_optical`` so that the ground truth ``camera_optical ← lidar`` is the same
+chain; ``replay`` with ``motion.compensation: tf`` takes the ego-motion from it.
 
 Storage: MCAP (default) or sqlite3 (``--storage sqlite3``), written with rosbags.
 """
@@ -53,8 +63,17 @@ IMAGE_TOPIC = "/camera/image_raw"
 CAMERA_INFO_TOPIC = "/camera/camera_info"
 POINTS_TOPIC = "/lidar/points"
 TF_STATIC_TOPIC = "/tf_static"
+TF_TOPIC = "/tf"
 CAMERA_FRAME = "camera_optical"
 LIDAR_FRAME = "lidar"
+ODOM_FRAME = "odom"
+BASE_FRAME = "base_link"
+#: ``T_base_lidar`` of ``--odometry`` bags: the LiDAR 1.2 m ahead of and 1.73 m above base_link
+BASE_T_LIDAR = np.array([[1.0, 0.0, 0.0, 1.2], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 1.73],
+                         [0.0, 0.0, 0.0, 1.0]])
+#: the odometry's sample period (ns) and how far beyond each sweep it is written
+ODOMETRY_STEP_NS = 10_000_000
+ODOMETRY_MARGIN_NS = 20_000_000
 DEFAULT_START_S = 1_700_000_000.0
 
 
@@ -142,13 +161,19 @@ def kitti_frames(root: str | Path, sequence: str | None = None, limit: int | Non
 def write_bag(out: str | Path, frames, storage: str = "mcap", rate_hz: float = 10.0,
               lidar_offset_ms: float = 4.0, start_s: float = DEFAULT_START_S,
               camera_frame: str = CAMERA_FRAME, lidar_frame: str = LIDAR_FRAME,
-              progress: bool = False, point_times: bool = False) -> dict:
+              progress: bool = False, point_times: bool = False,
+              odometry: bool = False) -> dict:
     """Write ``frames`` (``projfusion_core`` Frames with ``T_gt``) into a rosbag2 bag.
 
     With ``point_times`` the clouds of frames that carry their sweep's timing (synthetic
     ``meta["point_time_s"]`` and ``meta["image_time_s"]``, seconds from the sweep start) get a
     ``time`` FLOAT32 field and the stamp of the sweep start (the image stamp minus the image
     time) instead of ``lidar_offset_ms`` after the image.
+
+    With ``odometry`` (frames of one continuous synthetic drive with ``point_times``) the
+    ``/tf`` odometry ``odom → base_link`` over each sweep (:func:`_odometry`) and the static
+    tree ``base_link → lidar``, ``base_link → camera`` are written instead of
+    ``camera ← lidar``.
 
     Returns ``{"frames": n, "counts": {topic: n}, "path": str}``. When a frame fails to load,
     the bag is closed with the frames written so far and the error propagates.
@@ -171,11 +196,16 @@ def write_bag(out: str | Path, frames, storage: str = "mcap", rate_hz: float = 1
             times = _time_field(frame) if point_times else None
             if times is not None:
                 t_lidar = t_cam - int(round(float(frame.meta["image_time_s"]) * 1e9))
+            if odometry and times is None:
+                raise ValueError(f"frame {frame.frame_id}: --odometry needs the sweep's timing "
+                                 "(a synthetic drive with --speed)")
             if frame.T_gt is not None and (last_gt is None
                                            or not np.array_equal(last_gt, frame.T_gt)):
                 t_tf = min(t_cam, t_lidar) - 1_000_000 if n else t0 - period_ns // 2
-                bag.write(TF_STATIC_TOPIC, TF_MESSAGE, t_tf,
-                          build_tf_message(ts, [(camera_frame, lidar_frame, frame.T_gt)], t_tf))
+                tree = ([(BASE_FRAME, lidar_frame, BASE_T_LIDAR),
+                         (BASE_FRAME, camera_frame, BASE_T_LIDAR @ np.linalg.inv(frame.T_gt))]
+                        if odometry else [(camera_frame, lidar_frame, frame.T_gt)])
+                bag.write(TF_STATIC_TOPIC, TF_MESSAGE, t_tf, build_tf_message(ts, tree, t_tf))
                 last_gt = np.array(frame.T_gt, copy=True)
             h, w = frame.image.shape[:2]
             D = np.asarray(frame.D, dtype=np.float64).reshape(-1)
@@ -187,6 +217,9 @@ def write_bag(out: str | Path, frames, storage: str = "mcap", rate_hz: float = 1
                       (t_lidar, POINTS_TOPIC, POINTCLOUD2,
                        build_pointcloud2(ts, frame.points, lidar_frame, t_lidar,
                                          ring=_ring_field(frame), time=times))]
+            if odometry:
+                events += [(t, TF_TOPIC, TF_MESSAGE, build_tf_message(
+                    ts, [(ODOM_FRAME, BASE_FRAME, T)], t)) for t, T in _odometry(frame, t_lidar)]
             for t, topic, msgtype, msg in sorted(events, key=lambda e: e[0]):
                 bag.write(topic, msgtype, t, msg)
             n += 1
@@ -240,6 +273,20 @@ def _camera_option(values: list[str] | None) -> tuple[int | None, tuple | None]:
                      f"{' '.join(values)}")
 
 
+def _odometry(frame, sweep_start_ns: int) -> list[tuple[int, np.ndarray]]:
+    """Return ``(stamp ns, T_odom_base)`` every :data:`ODOMETRY_STEP_NS` over a frame's sweep.
+
+    From :data:`ODOMETRY_MARGIN_NS` before the sweep's start to as long after its end (the
+    sweep lasts ``meta["sweep_period_s"]``, default 0.1 s); ``odom`` is the synthetic world.
+    """
+    from projfusion_core.data.synthetic.sweep import lidar_pose_at
+    period_ns = int(round(float(frame.meta.get("sweep_period_s", 0.1)) * 1e9))
+    offsets = np.arange(-ODOMETRY_MARGIN_NS, period_ns + ODOMETRY_MARGIN_NS + 1, ODOMETRY_STEP_NS)
+    base_T_lidar_inv = np.linalg.inv(BASE_T_LIDAR)
+    return [(int(sweep_start_ns + dt), lidar_pose_at(frame.meta, dt * 1e-9) @ base_T_lidar_inv)
+            for dt in offsets]
+
+
 def build_parser() -> argparse.ArgumentParser:
     from projfusion_core.data.synthetic import CONDITIONS, LIDAR_KINDS
     from projfusion_core.data.synthetic.sweep import add_motion_arguments
@@ -255,6 +302,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--street", action="store_true",
                    help="synthetic: the N frames are one street driven through at --speed / "
                         "--yaw-rate, a frame every 1/--rate s (a new street a frame without it)")
+    p.add_argument("--odometry", action="store_true",
+                   help="with --street: also the vehicle's odometry, /tf odom -> base_link every "
+                        "10 ms, under /tf_static base_link -> lidar and -> camera_optical")
     src.add_argument("--kitti", metavar="DIR", help="a folder of KITTI frames (object layout "
                                                     "or odometry sequence)")
     p.add_argument("--seed", type=int, default=0, help="first synthetic scene seed (default 0)")
@@ -323,6 +373,9 @@ def main(argv: list[str] | None = None) -> int:
                              "(the clouds are stamped at their sweep start)")
         if args.street and args.synthetic is None:
             raise ValueError("--street is a synthetic option (with --synthetic N)")
+        if args.odometry and not (args.street and point_times):
+            raise ValueError("--odometry needs --street and --speed (one continuous drive "
+                             "whose poses the odometry gives)")
         if args.synthetic is not None:
             if not args.rate > 0:
                 raise ValueError(f"--rate: expected > 0 Hz, got {args.rate}")
@@ -369,7 +422,7 @@ def main(argv: list[str] | None = None) -> int:
                            lidar_offset_ms=4.0 if args.lidar_offset_ms is None
                            else args.lidar_offset_ms, start_s=args.start,
                            progress=not args.quiet and sys.stderr.isatty(),
-                           point_times=point_times)
+                           point_times=point_times, odometry=args.odometry)
     except (BagError, ValueError, OSError, KeyError) as exc:
         msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
         print(f"make_bag: error: {msg}", file=sys.stderr)

@@ -47,7 +47,7 @@ REFINE_NETWORK_CHOICES = ("auto", "always", "never")
 #: the evidence pyramids (``projfusion_core.refine.windowed.PYRAMIDS``)
 REFINE_PYRAMID_CHOICES = ("angular", "pixel")
 #: motion compensation of a sweeping LiDAR (``projfusion_core.motion``)
-MOTION_COMPENSATION_CHOICES = ("off", "registration")
+MOTION_COMPENSATION_CHOICES = ("off", "registration", "tf")
 #: sweep directions (``projfusion_core.motion.DIRECTIONS``)
 SWEEP_DIRECTION_CHOICES = ("cw", "ccw")
 #: where in its sweep a cloud's header stamp is (``projfusion_core.compensation.STAMP_POSITIONS``)
@@ -142,7 +142,8 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "Start from the TF tree's camera_frame <- lidar_frame transform (needs tf2_ros and "
               "both frame parameters) instead of initial_extrinsic."),
     ParamSpec("tf_timeout_s", "tf_timeout_s", 5.0, "s",
-              "How long initial_extrinsic_from_tf waits for the transform at start-up (> 0).",
+              "How long initial_extrinsic_from_tf, and motion.compensation 'tf' for its "
+              "odometry, wait for the transform at start-up (> 0).",
               bounds=(0.01, 600.0)),
     ParamSpec("output_path", "output_path", "", "",
               "Where ~/save_calibration (and save_on_shutdown) write the calibration YAML; "
@@ -318,12 +319,21 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "Publish ~/overlay: the LiDAR points coloured by depth on the camera image, "
               "projected with the accepted extrinsic.", runtime=True),
     ParamSpec("motion.compensation", "motion_compensation", "off", "",
-              "Motion compensation of a sweeping LiDAR: 'off' (the points as they are) or "
+              "Motion compensation of a sweeping LiDAR: 'off' (the points as they are), "
               "'registration' (each point moved to the image's stamp under the ego-motion "
-              "from scan-to-scan registration of consecutive clouds, small_gicp; per-point "
-              "times from the cloud's time field, else from the azimuth). Off by default: not "
-              "yet measured on real data. The first cloud, or a failed registration, leaves "
-              "the points as they are (counted, with the reason, in /diagnostics).",
+              "from scan-to-scan registration of consecutive clouds, small_gicp) or 'tf' (the "
+              "same under the twist between the LiDAR's TF poses in motion.odom_frame at the "
+              "sweep's first and last point: the node needs tf2_ros and lidar_frame, replay "
+              "reads the bag's /tf). Per-point times from the cloud's time field, else from "
+              "the azimuth. Off by default: on the KITTI drive registration lowers the "
+              "confidence (docs/evaluation.md). The first cloud, a failed registration or a "
+              "missing pose leaves the points as they are (counted, with the reason, in "
+              "/diagnostics).",
+              node_wide=True),
+    ParamSpec("motion.odom_frame", "motion_odom_frame", "odom", "",
+              "The fixed frame of motion.compensation 'tf': the LiDAR's pose is the TF "
+              "transform odom_frame <- the LiDAR frame (through base_link or whatever the "
+              "tree has) at each time looked up.",
               node_wide=True),
     ParamSpec("motion.time_offset_s", "motion_time_offset_s", 0.0, "s",
               "Camera minus LiDAR stamp correction added to the image's stamp when the points "
@@ -510,6 +520,7 @@ class PipelineParams:
     tf_child_frame: str = ""
     publish_overlay: bool = False
     motion_compensation: str = "off"
+    motion_odom_frame: str = "odom"
     motion_time_offset_s: float = 0.0
     motion_min_range_m: float = 15.0
     lidar_sweep_period_s: float = 0.1
@@ -600,8 +611,17 @@ class PipelineParams:
                 raise ValueError(f"parameter {name!r}: expected one of {choices}, got {value!r}")
         if self.lidar_accumulate_scans > 1 and self.motion_compensation == "off":
             raise ValueError("parameter 'lidar.accumulate_scans': more than 1 scan a view needs "
-                             "motion.compensation 'registration' (the earlier scans are placed "
-                             "by the ego-motion)")
+                             "motion.compensation 'registration' or 'tf' (the earlier scans "
+                             "are placed by the ego-motion)")
+        odom = self.motion_odom_frame
+        if self.motion_compensation == "tf" and (not odom.strip() or odom.startswith("/")
+                                                 or any(c.isspace() for c in odom)):
+            raise ValueError(f"parameter 'motion.odom_frame': expected a TF frame name (no "
+                             f"leading '/', no spaces) for motion.compensation 'tf', got "
+                             f"{odom!r}")
+        if self.motion_compensation == "tf" and odom == self.lidar_frame:
+            raise ValueError(f"parameter 'motion.odom_frame': {odom!r} is the lidar_frame; "
+                             "expected the fixed (odometry) frame the LiDAR moves in")
         if self.initial_extrinsic_from_tf and self.initial_extrinsic_file:
             raise ValueError("parameters 'initial_extrinsic_from_tf' and "
                              "'initial_extrinsic_file': give one start, not both")

@@ -303,7 +303,7 @@ def test_pipeline_frame_carries_the_times_and_the_cloud_stamp():
 
 def test_params_refuse_unknown_modes():
     with pytest.raises(ValueError, match="motion.compensation"):
-        PipelineParams().replace(**{"motion.compensation": "tf"})
+        PipelineParams().replace(**{"motion.compensation": "imu"})
     with pytest.raises(ValueError, match="lidar.sweep_direction"):
         PipelineParams().replace(**{"lidar.sweep_direction": "up"})
     settings = MotionSettings.from_params(PipelineParams().replace(

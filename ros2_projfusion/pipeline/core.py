@@ -17,7 +17,7 @@ from .data import Estimate, PipelineFrame, refinement_summary
 from .factories import (base_calibrator, calibrator_for, fusion_from_params, load_calibrator,
                         load_network, needs_network)
 from .fusion import Fusion, ThresholdFusion
-from .motion import MotionCompensator, MotionSettings
+from .motion import MotionCompensator, MotionSettings, PoseEgoMotion
 from .stats import PipelineStats
 from .validation import (check_transform, FrameRejected, ring_problem, usable_scan_times,
                          validate_frame, validate_image_content)
@@ -98,6 +98,7 @@ class CalibrationPipeline:
 
     @classmethod
     def from_params(cls, params: Any, calibrator: Any = None,
+                    pose_source: Callable[[float], np.ndarray] | None = None,
                     **kwargs: Any) -> "CalibrationPipeline":
         """Build a pipeline from a ``PipelineParams``.
 
@@ -106,7 +107,9 @@ class CalibrationPipeline:
         (wrap it with :func:`with_confidence` for the fitted confidence). The fusion is
         :func:`fusion_from_params` unless ``fusion=`` is given; with ``refine.enabled`` the
         refiner is a ``projfusion_core.refine.WindowedCalibrator`` over the calibrator (none
-        with ``refine.network: never``) unless ``refiner=`` is given.
+        with ``refine.network: never``) unless ``refiner=`` is given. ``pose_source``: the
+        LiDAR's pose ``T_odom_lidar`` (4×4) at a time in seconds (raising
+        ``projfusion_core.motion.PoseLookupError``), needed by ``motion.compensation: tf``.
         """
         if calibrator is None:
             calibrator = load_calibrator(params)
@@ -118,7 +121,11 @@ class CalibrationPipeline:
             network = None if params.refine_network == "never" else base_calibrator(calibrator)
             kwargs["refiner"] = WindowedCalibrator(network, params.refine_settings())
         if kwargs.get("motion") is None:
-            kwargs["motion"] = MotionCompensator(MotionSettings.from_params(params))
+            settings = MotionSettings.from_params(params)
+            estimator = None
+            if settings.mode == "tf" and pose_source is not None:
+                estimator = PoseEgoMotion(pose_source, span_s=settings.sweep_period_s)
+            kwargs["motion"] = MotionCompensator(settings, estimator)
         pipe = cls(calibrator, T_initial, steps=params.steps,
                    min_confidence=params.min_confidence, max_stamp_diff_s=params.sync_slop_s,
                    camera_frame=params.camera_frame, lidar_frame=params.lidar_frame, **kwargs)
@@ -633,15 +640,18 @@ class CalibrationPipeline:
         return timings
 
 
-def camera_pipelines(params_by_camera: Mapping[str, Any]) -> dict[str, "CalibrationPipeline"]:
+def camera_pipelines(params_by_camera: Mapping[str, Any],
+                     pose_source: Callable[[float], np.ndarray] | None = None
+                     ) -> dict[str, "CalibrationPipeline"]:
     """Build one pipeline per camera over one network (loaded once, when any camera needs it).
 
     ``params_by_camera`` as :func:`ros2_projfusion.params.camera_params` gives it; every
     camera's ``checkpoint``, ``device`` and ``precision`` are the node's. Each pipeline keeps
     its own fusion and refinement windows; callers run them one at a time (the network is
-    shared).
+    shared). ``pose_source``: as in :meth:`CalibrationPipeline.from_params`, for them all.
     """
     wanting = [p for p in params_by_camera.values() if needs_network(p)]
     network = load_network(wanting[0]) if wanting else None
-    return {name: CalibrationPipeline.from_params(p, calibrator=calibrator_for(p, network))
+    return {name: CalibrationPipeline.from_params(p, calibrator=calibrator_for(p, network),
+                                                  pose_source=pose_source)
             for name, p in params_by_camera.items()}

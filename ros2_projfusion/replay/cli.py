@@ -11,7 +11,7 @@ from .options import GROUND_TRUTH_SOURCES, GT_PARAM, PERTURB_MODES, ReplayError,
 from .report import _format_report
 from .runner import Replay
 from ..bags import BagError
-from ..params import load_params_file, PipelineParams
+from ..params import load_params_file, MOTION_COMPENSATION_CHOICES, PipelineParams
 from ..sweep import run_sweep
 
 
@@ -39,9 +39,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", default=None, help="override the params file's checkpoint")
     p.add_argument("--device", default=None, help="override the params file's device")
     p.add_argument("--steps", type=int, default=None, help="override the params file's steps")
-    p.add_argument("--motion-compensation", choices=("off", "registration"), default=None,
+    p.add_argument("--motion-compensation", choices=MOTION_COMPENSATION_CHOICES, default=None,
                    help="override the params file's motion.compensation ('off' gives the "
-                        "baseline of points used as measured)")
+                        "baseline of points used as measured; 'tf' reads the odometry from "
+                        "the bag's /tf)")
     p.add_argument("--perturb", type=float, nargs=2, metavar=("DEG", "M"), default=None,
                    help="start from the ground truth perturbed by the paper's protocol "
                         "(rotation up to DEG degrees, translation up to M metres); a new draw "
@@ -58,6 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"'auto' (default): the params file's {GT_PARAM}, else the bag's "
                         "/tf_static, else none")
     p.add_argument("--tf-topic", default="/tf_static", help="static transforms topic")
+    p.add_argument("--dynamic-tf-topic", default="/tf",
+                   help="moving transforms topic: the odometry (motion.odom_frame <- the LiDAR) "
+                        "of motion.compensation 'tf'")
     p.add_argument("--node-timer", action="store_true",
                    help="like the live node: calibrate the newest pair once per period_s of bag "
                         "time (default: every synchronised pair)")
@@ -108,7 +112,8 @@ def main(argv: list[str] | None = None) -> int:
                              perturb=tuple(args.perturb) if args.perturb else None,
                              perturb_mode=args.perturb_mode, seed=args.seed,
                              max_frames=args.max_frames, node_timer=args.node_timer,
-                             tf_topic=args.tf_topic, overlays=not args.no_overlays,
+                             tf_topic=args.tf_topic, dynamic_tf_topic=args.dynamic_tf_topic,
+                             overlays=not args.no_overlays,
                              overlay_edges_only=args.overlay_edges_only,
                              progress=progress)
         replay = Replay(opts)

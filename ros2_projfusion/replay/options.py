@@ -27,6 +27,7 @@ class ReplayOptions:
     max_frames: int | None = None
     node_timer: bool = False
     tf_topic: str = "/tf_static"
+    dynamic_tf_topic: str = "/tf"
     overlays: bool = True
     overlay_edges_only: bool = False
     progress: bool = False

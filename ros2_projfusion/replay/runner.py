@@ -1,6 +1,7 @@
 """The runner: :class:`Replay` feeds a bag's messages through the node's pipeline, in bag time.
 
-Per bag: the three input topics are checked, ``/tf_static`` is read for the ground truth, and
+Per bag: the three input topics are checked, ``/tf_static`` is read for the ground truth (and,
+with ``motion.compensation: tf``, ``/tf`` for the LiDAR's odometry poses), and
 the messages, in log-time order, are converted and paired by the node's ``FrameSynchronizer``;
 every pair (or, with ``--node-timer``, the newest pair once per ``period_s`` of bag time) goes
 through one ``CalibrationPipeline`` a bag. The metrics, ``results.csv``, the overlays, the
@@ -25,7 +26,7 @@ from .progress import _Progress
 from .report import write_report_png
 from .results_csv import results_row, ResultsCsv
 from ..bags import (BagError, BagReader, CAMERA_INFO, COMPRESSED_IMAGE, IMAGE, open_bag,
-                    POINTCLOUD2, StaticTfBuffer, TF_MESSAGE)
+                    POINTCLOUD2, StaticTfBuffer, TF_MESSAGE, TfTimeline)
 from ..conversions import (camera_info_to_intrinsics, compressed_image_to_rgb, image_to_rgb,
                            pointcloud2_to_scan, stamp_to_ns)
 from ..node_diagnostics import network_precision, ring_source
@@ -120,6 +121,50 @@ class Replay:
             print(f"replay: warning: {exc} (while reading {topic})", file=sys.stderr)
         return buf
 
+    def _read_transforms(self, bag: BagReader, topic: str, buf: Any) -> Any:
+        """Add every message of ``topic`` (a TFMessage topic) to ``buf``; return ``buf``."""
+        if bag.topics[topic] != TF_MESSAGE:
+            raise ReplayError(f"{bag.path}: {topic} has type {bag.topics[topic]}; expected "
+                              f"{TF_MESSAGE}")
+        for m in bag.messages([topic]):
+            buf.add_message(m.msg, m.log_time_ns)
+        return buf
+
+    def _read_odometry(self, bag: BagReader) -> TfTimeline | None:
+        """Return the bag's moving and static transforms for ``motion.compensation: tf``.
+
+        None with another mode. ReplayError when the bag has no moving transforms or none of
+        ``motion.odom_frame`` (naming the frames it has).
+        """
+        if self.params.motion_compensation != "tf":
+            return None
+        topic, odom = self.opt.dynamic_tf_topic, self.params.motion_odom_frame
+        if topic not in bag.topics:
+            raise ReplayError(f"{bag.path}: motion.compensation 'tf' reads the odometry from "
+                              f"{topic}, which is not in the bag (topics: "
+                              f"{', '.join(sorted(bag.topics))})")
+        static = StaticTfBuffer()
+        if self.opt.tf_topic in bag.topics:
+            self._read_transforms(bag, self.opt.tf_topic, static)
+        timeline = self._read_transforms(bag, topic, TfTimeline(static))
+        if odom not in timeline.frames():
+            raise ReplayError(f"{bag.path}: motion.odom_frame {odom!r} is in no transform of "
+                              f"{topic} / {self.opt.tf_topic} (frames: "
+                              f"{', '.join(timeline.frames()) or 'none'})")
+        return timeline
+
+    def _pose_source(self, timeline: TfTimeline, lidar: str, path: str) -> Any:
+        """Return ``t_s -> T_odom_lidar`` of the bag's transforms; ReplayError if unjoined."""
+        odom = self.params.motion_odom_frame
+        if not timeline.connected(odom, lidar):
+            raise ReplayError(f"{path}: motion.compensation 'tf': no chain of transforms joins "
+                              f"motion.odom_frame {odom!r} and the LiDAR frame {lidar!r} "
+                              f"(frames: {', '.join(timeline.frames())})")
+
+        def pose_at(t_s: float) -> np.ndarray:
+            return timeline.lookup(odom, lidar, int(round(t_s * 1e9)))
+        return pose_at
+
     def _ground_truth(self, tf: StaticTfBuffer, camera: str, lidar: str,
                       stamp_ns: int) -> tuple[np.ndarray | None, str]:
         mode = self.opt.ground_truth
@@ -132,15 +177,17 @@ class Replay:
         return None, "none"
 
     # -------------------------------------------------------------- frames
-    def _new_pipeline(self, T_initial: np.ndarray | None) -> Any:
+    def _new_pipeline(self, T_initial: np.ndarray | None, pose_source: Any = None) -> Any:
         """Return the bag's pipeline, starting from ``T_initial``.
 
-        ``T_initial`` None: from the params' ``initial_extrinsic``.
+        ``T_initial`` None: from the params' ``initial_extrinsic``; ``pose_source``: the
+        LiDAR's odometry of ``motion.compensation: tf``.
         """
         params = self.params
         if T_initial is not None:
             params = params.replace(initial_extrinsic=pose_values(T_initial))
-        return CalibrationPipeline.from_params(params, calibrator=self.calibrator)
+        return CalibrationPipeline.from_params(params, calibrator=self.calibrator,
+                                               pose_source=pose_source)
 
     def _draw_init(self, T_gt: np.ndarray) -> np.ndarray:
         deg, m = self.opt.perturb
@@ -162,8 +209,11 @@ class Replay:
         pipeline = bag_state.get("pipeline")
         if pipeline is None:  # one pipeline a bag: fusion, accepted extrinsic, stats go on
             per_bag_draw = self.opt.perturb is not None and not per_frame_draw
+            odometry = bag_state.get("odometry")
+            pose_source = (None if odometry is None
+                           else self._pose_source(odometry, lidar, bag_state["path"]))
             pipeline = bag_state["pipeline"] = self._new_pipeline(
-                self._draw_init(T_gt) if per_bag_draw else None)
+                self._draw_init(T_gt) if per_bag_draw else None, pose_source)
         est = pipeline.process(frame, T_init=self._draw_init(T_gt) if per_frame_draw else None)
         self.ring_sources[ring_source(est) or "unknown"] += 1
         if est.motion:
@@ -200,7 +250,8 @@ class Replay:
             self.bag_infos.append(info)
             tf = self._read_tf(bag)
             info["tf_static_transforms"] = len(tf)
-            state: dict[str, Any] = {"path": str(path), "name": Path(path).name, "tf": tf}
+            state: dict[str, Any] = {"path": str(path), "name": Path(path).name, "tf": tf,
+                                     "odometry": self._read_odometry(bag)}
             # every pair is processed unless --node-timer takes the newest once a period
             sync = FrameSynchronizer(slop_s=p.sync_slop_s, queue_size=p.sync_queue_size,
                                      hold_pairs=bool(self.opt.node_timer))
