@@ -367,10 +367,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="synthetic window mode: each drive is ONE street driven through at "
                         "--speed / --yaw-rate, a frame every 0.1 s (consecutive scans overlap, "
                         "as a real drive's do) instead of a new street a frame")
-    w.add_argument("--motion-compensation", choices=("off", "registration"), default="off",
+    w.add_argument("--motion-compensation", choices=("off", "registration", "tf"),
+                   default="off",
                    help="window mode: move each frame's points to its image's instant under "
                         "the ego-motion from scan-to-scan registration (motion.compensation, "
-                        "as node and replay do); off: the points as delivered (the baseline)")
+                        "as node and replay do) or, 'tf', from the synthetic world's poses (an "
+                        "exact odometry); off: the points as delivered (the baseline)")
     w.add_argument("--accumulate-scans", type=int, default=1, metavar="N",
                    help="window mode with --motion-compensation: each view's points are N "
                         "consecutive scans, the earlier ones moved to the image's instant too "

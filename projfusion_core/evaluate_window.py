@@ -39,6 +39,7 @@ from .data.drives import Drive, sequence_drive, spread_indices, synthetic_drive
 from .data.perturbation import perturb, sample_perturbation
 from .data.prefetch import prefetched
 from .geometry import calibration_errors
+from .motion import PoseEgoMotion, PoseLookupError
 
 __all__ = ["window_stage_summary", "evaluate_windows", "iter_drives", "format_window_table",
            "rig_summaries", "format_rig_table", "STAGES"]
@@ -206,10 +207,40 @@ def _compensated_view(compensator, drive: Drive, i: int, frame):
                 c_prev = drive.stamp_ns(i) - int(round(back * drive.period_s * 1e9))
             else:                                       # recorded: by its own index
                 c_prev, _ = frame_clock(drive, i, prev)
+            _world_odometry(compensator, prev, c_prev)
             compensator.observe(prev.points, (prev.meta or {}).get("point_time_s"), c_prev)
     cloud, image = frame_clock(drive, i, frame)
+    _world_odometry(compensator, frame, cloud)
     return compensator.compensate_view(frame.points, (frame.meta or {}).get("point_time_s"),
                                        cloud, image)
+
+
+def _no_pose(t_s: float) -> np.ndarray:
+    raise PoseLookupError("no frame's poses yet")
+
+
+def _world_odometry(compensator, frame, cloud_ns: int) -> None:
+    """With ``motion.compensation: tf``: the poses of ``frame``'s synthetic world (exact odometry).
+
+    The compensator's :class:`~projfusion_core.motion.PoseEgoMotion` looks the LiDAR up in the
+    world of the frame (each synthetic frame of a drive of separate streets has its own), its
+    sweep starting at ``cloud_ns``. ValueError for a frame without the world's poses.
+    """
+    if compensator.settings.mode != "tf":
+        return
+    meta = frame.meta or {}
+    if "T_world_lidar" not in meta:
+        raise ValueError("--motion-compensation tf: needs the synthetic world's poses (the "
+                         "frames of a recorded drive have no odometry here)")
+    from projfusion_core.data.synthetic.sweep import lidar_pose_at
+    start_s = cloud_ns * 1e-9
+    compensator.estimator.pose_at = lambda t_s: lidar_pose_at(meta, t_s - start_s)
+
+
+def tf_compensator(settings):
+    """Return a ``MotionCompensator`` of ``settings`` whose ego-motion comes from poses."""
+    from .compensation import MotionCompensator
+    return MotionCompensator(settings, PoseEgoMotion(_no_pose, span_s=settings.sweep_period_s))
 
 
 def _motion_block(reports: list[dict]) -> dict:
@@ -470,11 +501,12 @@ def window_main(args) -> int:
             from functools import partial
 
             from .compensation import MotionCompensator, MotionSettings
-            compensator_factory = partial(MotionCompensator,
-                                          MotionSettings(mode=args.motion_compensation,
-                                                         accumulate_scans=args.accumulate_scans))
+            motion = MotionSettings(mode=args.motion_compensation,
+                                    accumulate_scans=args.accumulate_scans)
+            compensator_factory = (partial(tf_compensator, motion) if motion.mode == "tf"
+                                   else partial(MotionCompensator, motion))
         elif args.accumulate_scans != 1:
-            raise ValueError("--accumulate-scans: needs --motion-compensation registration "
+            raise ValueError("--accumulate-scans: needs --motion-compensation registration or tf "
                              "(the earlier scans are placed by the ego-motion)")
 
         perturb_range = tuple(args.perturb) if args.perturb else (2.0, 0.1)

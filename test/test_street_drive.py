@@ -167,6 +167,32 @@ def test_compensation_in_the_evaluation_recovers_the_drive_speed(tmp_path):
     assert m["median_speed_mps"] == pytest.approx(15.0, rel=0.02)
 
 
+def test_the_evaluations_tf_odometry_compensates_every_frame_exactly():
+    """``--motion-compensation tf``: the poses of each frame's own street (separate streets).
+
+    Each frame's points, compensated, lie where the world puts them at its image instant (each
+    point's own pose, independently of the compensation's twist); a recorded frame is refused.
+    """
+    from projfusion_core.evaluate_window import tf_compensator
+    cfg = _config(step_deg=3.0).with_motion(15.0, 0.2)
+    drive = synthetic_drive(7, 2, cfg)
+    comp = tf_compensator(MotionSettings("tf"))
+    for i in range(2):
+        frame = drive.load(i)
+        view = _compensated_view(comp, drive, i, frame)
+        meta = frame.meta
+        T_i = lidar_pose_at(meta, np.asarray(meta["point_time_s"], np.float64))
+        world = np.einsum("nij,nj->ni", T_i[:, :3, :3], frame.points[:, :3].astype(np.float64))
+        inv = np.linalg.inv(lidar_pose_at(meta, float(meta["image_time_s"])))
+        truth = (world + T_i[:, :3, 3]) @ inv[:3, :3].T + inv[:3, 3]
+        assert view.reason == "" and np.max(np.linalg.norm(view.points[:, :3] - truth,
+                                                           axis=1)) < 2e-3
+    assert comp.report()["frames_compensated"] == 2
+    recorded = dataclasses.replace(frame, meta={"index": "000001"})
+    with pytest.raises(ValueError, match="needs the synthetic world's poses"):
+        _compensated_view(tf_compensator(MotionSettings("tf")), drive, 1, recorded)
+
+
 def test_street_needs_window_mode(capsys):
     from projfusion_core.evaluate import main
     with pytest.raises(SystemExit):
