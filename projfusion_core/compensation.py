@@ -193,7 +193,9 @@ class MotionCompensator:
     (the node calibrates once a ``period_s``, longer than the estimator's largest scan gap):
     :meth:`observe` registers a cloud as it arrives, and :meth:`compensate_view` of a frame whose
     cloud was observed uses that cloud's ego-motion instead of registering it again. Both may
-    be called from different threads.
+    be called from different threads. A :class:`~projfusion_core.motion.PoseEgoMotion` (TF
+    odometry) is asked only by :meth:`compensate_view`, which runs after the cloud arrived, so
+    that the odometry of the sweep's end has come in (and a cloud's arrival never waits on it).
     """
 
     def __init__(self, settings: MotionSettings | None = None,
@@ -240,7 +242,8 @@ class MotionCompensator:
             times = None
         t = self.point_times(pts, times)
         self._remember(pts, t, None, int(cloud_stamp_ns))
-        self._update(pts, t, int(cloud_stamp_ns))
+        if not isinstance(self.estimator, PoseEgoMotion):   # poses are looked up when used,
+            self._update(pts, t, int(cloud_stamp_ns))      # when the odometry has caught up
 
     def _remember(self, pts: np.ndarray, t: np.ndarray, rings: np.ndarray | None,
                   stamp_ns: int) -> None:
@@ -286,13 +289,14 @@ class MotionCompensator:
     def _update(self, pts: np.ndarray, t: np.ndarray, stamp_ns: int) -> tuple[Any, str]:
         """Return (EgoMotion | None, problem) of the cloud at ``stamp_ns``, registered once."""
         with self._lock:
+            if isinstance(self.estimator, PoseEgoMotion):   # any time, nothing kept
+                return self.estimator.update(pts, stamp_ns * 1e-9, t), \
+                    self.estimator.last_problem
             if stamp_ns in self._seen:
                 return self._seen[stamp_ns]
-            if (self._seen and stamp_ns < next(reversed(self._seen))
-                    and not isinstance(self.estimator, PoseEgoMotion)):
+            if self._seen and stamp_ns < next(reversed(self._seen)):
                 # older than the newest cloud registered (one arrived while this frame waited):
-                # the latest ego-motion, without moving the estimator back in time (poses are
-                # looked up at any time)
+                # the latest ego-motion, without moving the estimator back in time
                 last = self.estimator.last
                 return last, "" if last is not None else self.estimator.last_problem
             motion = self.estimator.update(pts, stamp_ns * 1e-9, t)

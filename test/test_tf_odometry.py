@@ -62,6 +62,15 @@ def test_a_missing_pose_is_counted_and_the_points_kept():
                                 int(T_START * 1e9)).reason == "implausible_poses"
     with pytest.raises(ValueError, match="needs a pose source"):
         MotionCompensator(MotionSettings("tf"))
+    # a cloud's arrival does not wait on the odometry: poses are looked up when the frame is
+    # compensated (later, when the pose of its sweep's end has come in)
+    asked = []
+    late = MotionCompensator(MotionSettings("tf"), PoseEgoMotion(
+        lambda t: asked.append(t) or _track(t)))
+    late.observe(pts, np.linspace(0, 0.1, 200), int(T_START * 1e9))
+    assert asked == []
+    assert late.compensate_view(pts, np.linspace(0, 0.1, 200), int(T_START * 1e9),
+                                int(T_START * 1e9)).reason == "" and len(asked) == 2
 
 
 def test_tf_compensation_puts_the_points_where_they_are_at_the_image_instant():
