@@ -119,7 +119,7 @@ def test_inactive_takes_nothing_cleanup_undoes_configure_and_shutdown_finalizes(
 
             assert client.spin_until(received, TIMEOUT, proc.alive), client.latest_diagnostics()
             assert life.transition(T.TRANSITION_DEACTIVATE) and life.state() == "inactive"
-            client.spin_until(lambda: False, 1.5, proc.alive)  # a calibration under way ends
+            client.spin_until(lambda: False, 1.0, proc.alive)  # a calibration under way ends
             if not any(_stamp_of(m) == waiting for m in client.raw):
                 break
             assert life.transition(T.TRANSITION_ACTIVATE), proc.log()[-3000:]
@@ -130,7 +130,7 @@ def test_inactive_takes_nothing_cleanup_undoes_configure_and_shutdown_finalizes(
         before = _outputs(client)
         processed = client.latest_diagnostics()["frames_processed"]
         n_diag = len(client.diagnostics)
-        client.spin_until(lambda: False, 2.5, proc.alive)     # > 2 periods of 1 s
+        client.spin_until(lambda: False, 1.6, proc.alive)     # > 1.5 periods of 1 s
         assert _outputs(client) == before, (before, _outputs(client))
         assert len(client.diagnostics) > n_diag               # alive, reporting
         assert client.latest_diagnostics()["frames_processed"] == processed
@@ -148,9 +148,9 @@ def test_inactive_takes_nothing_cleanup_undoes_configure_and_shutdown_finalizes(
                                  and client.node.count_publishers(
                                      "/projfusion_calibrator/extrinsic_raw") == 0,
                                  TIMEOUT, proc.alive)
-        client.spin_until(lambda: False, 1.5, proc.alive)  # a status already under way
+        client.spin_until(lambda: False, 1.0, proc.alive)  # a status already under way
         n_diag = len(client.diagnostics)
-        client.spin_until(lambda: False, 2.5, proc.alive)
+        client.spin_until(lambda: False, 1.6, proc.alive)  # > 1.5 diagnostics periods of 1 s
         assert len(client.diagnostics) == n_diag, "an unconfigured node publishes /diagnostics"
         assert life.transition(T.TRANSITION_CONFIGURE) and life.state() == "inactive"
         assert client.spin_until(client.calibrate_now.service_is_ready, TIMEOUT, proc.alive)
@@ -222,10 +222,10 @@ def test_calibrate_now_is_refused_while_inactive(tmp_path):
         client.send_frame(image, points, K, 1_000_000_000, alive=proc.alive)
         assert client.spin_until(lambda: client.raw, TIMEOUT, proc.alive), proc.log()[-3000:]
         assert life.transition(T.TRANSITION_DEACTIVATE) and life.state() == "inactive"
-        client.spin_until(lambda: False, 1.5, proc.alive)   # a calibration under way ends
+        client.spin_until(lambda: False, 1.0, proc.alive)   # a calibration under way ends
         before = _outputs(client)
         reply = client.call(client.calibrate_now)
-        client.spin_until(lambda: False, 1.5, proc.alive)
+        client.spin_until(lambda: False, 1.0, proc.alive)
         assert reply is not None and not reply.success, reply
         assert "not active" in reply.message, reply.message
         assert _outputs(client) == before, (before, _outputs(client))
