@@ -11,8 +11,8 @@ Conventions (see DESIGN.md "Conventions"):
   left: ``T ← se3_exp(xi) · T``.
 * Batched torch functions work on trailing dimensions (``(..., 3)``, ``(..., 6)``, ``(..., 3, 3)``,
   ``(..., 4, 4)``), in float32 or float64, on any device, and are differentiable (no in-place
-  writes, no NaN gradients at θ = 0). Functions with the suffix ``_np`` are float64 numpy
-  wrappers for the ROS side.
+  writes, no NaN gradients at θ = 0). Functions with the suffix ``_np`` are their float64
+  numpy twins (:mod:`projfusion_core.rotations`, without torch, re-exported here).
 * Euler angles: ``matrix_from_euler_xyz([a, b, c]) = Rz(c)·Ry(b)·Rx(a)``, i.e. rotations about the
   fixed x, then y, then z axes — what scipy calls extrinsic ``"xyz"``
   (``Rotation.from_euler("xyz", [a, b, c])``). ``euler_xyz_from_matrix`` inverts it with
@@ -25,6 +25,12 @@ from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 import torch
+
+# the numpy float64 twins (no torch in them), re-exported here
+from .rotations import (  # noqa: F401
+    euler_xyz_from_matrix_np, matrix_from_quaternion_np, NON_FINITE, quaternion_from_matrix_np,
+    rigidity_problem, se3_exp_np, se3_inverse_np, se3_log_np, so3_exp_np, so3_left_jacobian_inv_np,
+    so3_log_np)
 
 Tensor = torch.Tensor
 
@@ -283,79 +289,6 @@ def euler_xyz_from_matrix(R: Tensor) -> Tensor:
     return torch.stack((a, b, c), -1)
 
 
-#: :func:`rigidity_problem`'s answer for a matrix with NaN or infinite entries
-NON_FINITE = "contains non-finite values"
-
-
-def rigidity_problem(T, rotation_tol: float = 1e-3, row_tol: float = 1e-6) -> str | None:
-    """Say what keeps ``T`` from being a 4×4 rigid transform; ``None`` if it is one.
-
-    Rigid: finite, bottom row (0, 0, 0, 1) within ``row_tol``, rotation block orthonormal within
-    ``rotation_tol`` (max |RᵀR − I|) with det +1. The answer is a phrase such as "has shape
-    (3, 3); expected 4×4", for messages that name the matrix first.
-    """
-    try:
-        M = np.asarray(T, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        return f"is not a matrix: {exc}"
-    if M.shape != (4, 4):
-        return f"has shape {M.shape}; expected 4×4"
-    if not np.all(np.isfinite(M)):
-        return NON_FINITE
-    if not np.allclose(M[3], [0, 0, 0, 1], rtol=0, atol=row_tol):
-        return f"has bottom row {M[3].tolist()}; expected [0, 0, 0, 1]"
-    R = M[:3, :3]
-    if np.abs(R.T @ R - np.eye(3)).max() > rotation_tol or np.linalg.det(R) <= 0:
-        return "has a rotation block that is not a proper rotation (orthonormal, det +1)"
-    return None
-
-
-def quaternion_from_matrix_np(R: np.ndarray) -> np.ndarray:
-    """Return the unit quaternion ``(x, y, z, w)`` (..., 4), ``w ≥ 0``, of rotations (..., 3, 3).
-
-    Shepperd's method: of the four algebraically equivalent formulas, each rotation uses the one
-    with the largest pivot, so the result is accurate for every rotation. numpy float64.
-    """
-    r = np.asarray(R, dtype=np.float64)[..., :3, :3]
-    m00, m11, m22 = r[..., 0, 0], r[..., 1, 1], r[..., 2, 2]
-    # candidate k uses pivot 4·q_k² (q ordered x, y, z, w)
-    piv = np.stack((1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22,
-                    1 + m00 + m11 + m22), -1)
-    d21 = r[..., 2, 1] - r[..., 1, 2]
-    d02 = r[..., 0, 2] - r[..., 2, 0]
-    d10 = r[..., 1, 0] - r[..., 0, 1]
-    s01 = r[..., 0, 1] + r[..., 1, 0]
-    s02 = r[..., 0, 2] + r[..., 2, 0]
-    s12 = r[..., 1, 2] + r[..., 2, 1]
-    cands = np.stack((np.stack((piv[..., 0], s01, s02, d21), -1),
-                      np.stack((s01, piv[..., 1], s12, d02), -1),
-                      np.stack((s02, s12, piv[..., 2], d10), -1),
-                      np.stack((d21, d02, d10, piv[..., 3]), -1)), -2)  # candidate k = 4·q_k·q
-    k = piv.argmax(-1)
-    q = np.take_along_axis(cands, k[..., None, None], -2)[..., 0, :]
-    q = q / np.sqrt(np.maximum((q * q).sum(-1, keepdims=True), np.finfo(np.float64).tiny))
-    return np.where(q[..., 3:] < 0, -q, q)
-
-
-def matrix_from_quaternion_np(q: np.ndarray) -> np.ndarray:
-    """Rotation matrix (..., 3, 3) of quaternions ``(x, y, z, w)`` (..., 4), normalised first.
-
-    numpy float64. Raises ``ValueError`` unless every quaternion has 4 finite components and a
-    norm above 1e-12.
-    """
-    q = np.asarray(q, dtype=np.float64)
-    if q.shape[-1:] != (4,) or not np.all(np.isfinite(q)):
-        raise ValueError(f"quaternion: expected 4 finite values (x, y, z, w), got {q.tolist()}")
-    n = np.linalg.norm(q, axis=-1, keepdims=True)
-    if np.any(n < 1e-12):
-        raise ValueError("quaternion has zero norm; expected a unit quaternion (x, y, z, w)")
-    x, y, z, w = np.moveaxis(q / n, -1, 0)
-    rows = ((1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)),
-            (2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)),
-            (2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)))
-    return np.stack([np.stack(row, -1) for row in rows], -2)
-
-
 # ---------------------------------------------------------------------------------------------
 # camera
 # ---------------------------------------------------------------------------------------------
@@ -443,89 +376,4 @@ def summarize_errors(errors: Mapping[str, np.ndarray] | Iterable[Mapping[str, np
     out["L1"] = float(cat["L1"].mean())
     out["L2"] = float(cat["L2"].mean())
     out["n"] = n
-    return out
-
-
-# ---------------------------------------------------------------------------------------------
-# numpy float64 wrappers (ROS side)
-# ---------------------------------------------------------------------------------------------
-
-def _np_in(a) -> Tensor:
-    return torch.from_numpy(np.array(a, dtype=np.float64))  # a copy: inputs may be read-only views
-
-
-def _np_wrap(fn):
-    def wrapped(*arrays):
-        out = fn(*(_np_in(a) for a in arrays))
-        return out.numpy()
-
-    wrapped.__name__ = fn.__name__ + "_np"
-    wrapped.__qualname__ = wrapped.__name__
-    wrapped.__doc__ = f"numpy float64 version of :func:`{fn.__name__}`.\n\n{fn.__doc__}"
-    return wrapped
-
-
-def so3_exp_np(w) -> np.ndarray:
-    """Return :func:`so3_exp` in numpy float64, (..., 3) → (..., 3, 3): same formula and series.
-
-    In numpy, not through torch: the refinement calls it for a dozen candidates at a time, where
-    torch's per-operation dispatch cost ~0.4 ms a call (``test_geometry`` holds it to the torch
-    version).
-    """
-    w = np.array(w, dtype=np.float64)
-    t2 = np.einsum("...i,...i->...", w, w)
-    small = t2 < _TAYLOR_THETA ** 2
-    th = np.sqrt(np.where(small, 1.0, t2))
-    half = np.sin(0.5 * th)
-    t4 = t2 * t2
-    s1 = np.where(small, 1.0 - t2 / 6.0 + t4 / 120.0 - t4 * t2 / 5040.0, np.sin(th) / th)
-    s2 = np.where(small, 0.5 - t2 / 24.0 + t4 / 720.0 - t4 * t2 / 40320.0,
-                  2.0 * half * half / (th * th))
-    W = np.zeros(w.shape[:-1] + (3, 3))
-    W[..., 0, 1], W[..., 0, 2], W[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
-    W[..., 1, 0], W[..., 2, 0], W[..., 2, 1] = w[..., 2], -w[..., 1], w[..., 0]
-    return np.eye(3) + s1[..., None, None] * W + s2[..., None, None] * (W @ W)
-
-
-def so3_log_np(R) -> np.ndarray:
-    """Return :func:`so3_log` in numpy float64, (..., 3, 3) → (..., 3), radians: same branches.
-
-    (In numpy for the reason :func:`so3_exp_np` gives.)
-    """
-    R = np.array(R, dtype=np.float64)
-    a = 0.5 * np.stack((R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
-                        R[..., 1, 0] - R[..., 0, 1]), -1)
-    c = 0.5 * (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0)
-    s2 = np.einsum("...i,...i->...", a, a)
-    s = np.sqrt(s2)
-    theta = np.arctan2(s, c)
-    tiny = s2 < _LOG_SMALL_SIN ** 2
-    ratio = np.where(tiny, 1.0 + s2 / 6.0 + 3.0 * s2 * s2 / 40.0,
-                     theta / np.where(tiny, 1.0, s))
-    w_small = a * ratio[..., None]
-    # cos θ < 0: the axis from the symmetric part, the column of its largest diagonal
-    B = 0.5 * (R + np.swapaxes(R, -1, -2)) - c[..., None, None] * np.eye(3)
-    k = np.argmax(np.diagonal(B, axis1=-2, axis2=-1), axis=-1)
-    col = np.take_along_axis(B, k[..., None, None].repeat(3, axis=-2), axis=-1)[..., 0]
-    n = col / np.sqrt(np.maximum(np.einsum("...i,...i->...", col, col),
-                                 np.finfo(np.float64).tiny))[..., None]
-    sign = np.where(np.einsum("...i,...i->...", n, a) < 0, -1.0, 1.0)
-    w_large = n * (sign * theta)[..., None]
-    return np.where((c < 0)[..., None], w_large, w_small)
-
-
-so3_left_jacobian_inv_np = _np_wrap(so3_left_jacobian_inv)
-se3_exp_np = _np_wrap(se3_exp)
-se3_log_np = _np_wrap(se3_log)
-euler_xyz_from_matrix_np = _np_wrap(euler_xyz_from_matrix)
-
-
-def se3_inverse_np(T) -> np.ndarray:
-    """Return the inverse ``[Rᵀ, −Rᵀ t]`` of rigid (..., 4, 4) transforms, numpy float64."""
-    T = np.asarray(T, dtype=np.float64)
-    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
-    out = np.zeros_like(T)
-    out[..., :3, :3] = Rt
-    out[..., :3, 3] = -(Rt @ T[..., :3, 3][..., None])[..., 0]
-    out[..., 3, 3] = 1.0
     return out

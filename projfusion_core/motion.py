@@ -34,7 +34,7 @@ from typing import Callable
 
 import numpy as np
 
-from projfusion_core.geometry import se3_exp_np, se3_inverse_np, se3_log_np
+from projfusion_core.rotations import se3_exp_np, se3_inverse_np, se3_log_np
 
 __all__ = ["azimuth_times", "deskew", "twist_from_poses", "register_scans", "EgoMotion",
            "EgoMotionEstimator", "PoseEgoMotion", "PoseLookupError", "RegistrationError",

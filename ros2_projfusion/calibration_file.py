@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from projfusion_core.geometry import matrix_from_quaternion_np
+from projfusion_core.rotations import matrix_from_quaternion_np
 
 from .conversions import matrix_to_transform_fields
 
@@ -42,7 +42,7 @@ def urdf_origin(T: np.ndarray) -> str:
     For a joint whose parent is the camera optical frame and whose child is the LiDAR, ``T_cl`` is
     its origin. URDF's rpy are extrinsic x-y-z angles (``R = Rz(yaw)·Ry(pitch)·Rx(roll)``).
     """
-    from projfusion_core.geometry import euler_xyz_from_matrix_np
+    from projfusion_core.rotations import euler_xyz_from_matrix_np
 
     T = np.asarray(T, dtype=np.float64)
     xyz = " ".join(f"{v:.6f}" for v in T[:3, 3])

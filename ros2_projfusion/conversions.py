@@ -21,8 +21,8 @@ import threading
 
 import numpy as np
 
-from projfusion_core.geometry import (matrix_from_quaternion_np, quaternion_from_matrix_np,
-                                      rigidity_problem)
+from projfusion_core.rotations import (matrix_from_quaternion_np, quaternion_from_matrix_np,
+                                       rigidity_problem)
 
 __all__ = [
     "INT8", "UINT8", "INT16", "UINT16", "INT32", "UINT32", "FLOAT32", "FLOAT64",

@@ -29,7 +29,7 @@ import numpy as np
 
 from projfusion_core.compensation import sweep_middle_s
 from projfusion_core.fusion import transform_distance
-from projfusion_core.geometry import euler_xyz_from_matrix_np
+from projfusion_core.rotations import euler_xyz_from_matrix_np
 
 from .conversions import LidarScan, matrix_to_transform_fields, stamp_from_ns
 from .params import PipelineParams

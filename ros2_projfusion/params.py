@@ -24,8 +24,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from projfusion_core.geometry import matrix_from_quaternion_np
 from projfusion_core.hardware import PRECISION_NAMES
+from projfusion_core.rotations import matrix_from_quaternion_np
 
 __all__ = ["NODE_NAME", "ParamSpec", "PARAM_SPECS", "RUNTIME_PARAMS", "CAMERA_PARAMS",
            "PipelineParams", "camera_params", "pose_matrix", "load_params_file",

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 from conftest import require_shared
 import numpy as np
@@ -431,3 +432,47 @@ def test_numpy_so3_exp_and_log_equal_the_torch_ones():
                                rtol=0, atol=1e-12)
     assert g.so3_exp_np(w[5]).shape == (3, 3) and g.so3_log_np(R_t[5]).shape == (3,)
     np.testing.assert_allclose(g.so3_log_np(g.so3_exp_np(w[:300])), w[:300], rtol=0, atol=1e-12)
+
+
+def test_numpy_se3_twins_equal_the_torch_ones():
+    """The numpy SE(3) and Euler twins (:mod:`projfusion_core.rotations`) against the torch ones.
+
+    ``se3_exp_np``, ``se3_log_np``, ``so3_left_jacobian_inv_np``, ``euler_xyz_from_matrix_np``.
+
+    Rotations over the Taylor ranges, ordinary angles and θ → π; Euler also at gimbal lock
+    (b = ±90°), where the torch version's convention (c = 0) must be kept.
+    """
+    rng = np.random.default_rng(12)
+    axes = rng.normal(size=(40, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    w = np.concatenate([rng.normal(size=(40, 3)) * s for s in (1e-9, 1e-4, 5e-3, 0.02, 0.5, 1.5)]
+                       + [axes * (math.pi - e) for e in (1e-5, 1e-2)])
+    xi = np.concatenate([w, rng.normal(scale=3.0, size=w.shape)], axis=1)
+    T_t = g.se3_exp(torch.from_numpy(xi)).numpy()
+    np.testing.assert_allclose(g.se3_exp_np(xi), T_t, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(g.se3_log_np(T_t), g.se3_log(torch.from_numpy(T_t)).numpy(),
+                               rtol=0, atol=1e-10)
+    np.testing.assert_allclose(g.so3_left_jacobian_inv_np(w),
+                               g.so3_left_jacobian_inv(torch.from_numpy(w)).numpy(),
+                               rtol=0, atol=1e-12)
+    assert g.se3_exp_np(xi[3]).shape == (4, 4) and g.se3_log_np(T_t[3]).shape == (6,)
+    R = T_t[:, :3, :3]
+    lock = np.stack([g.matrix_from_euler_xyz(
+        torch.tensor([a, s * math.pi / 2, c], dtype=torch.float64)).numpy()
+        for a, c in rng.uniform(-3, 3, size=(5, 2)) for s in (-1, 1)])
+    for M in (R, lock):
+        np.testing.assert_allclose(g.euler_xyz_from_matrix_np(M),
+                                   g.euler_xyz_from_matrix(torch.from_numpy(M)).numpy(),
+                                   rtol=0, atol=1e-12)
+
+
+def test_the_rotations_module_and_the_bag_tools_import_without_torch():
+    """make_bag, projfusion-play and the conversions load no torch (their start-up: ~1.5 s less)."""
+    import subprocess
+    import sys
+    code = ("import sys; sys.modules['torch'] = None\n"
+            "import projfusion_core.rotations, projfusion_core.motion, ros2_projfusion.bags\n"
+            "import ros2_projfusion.make_bag, ros2_projfusion.play, ros2_projfusion.conversions\n")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120, cwd=str(Path(__file__).resolve().parents[1]))
+    assert run.returncode == 0, run.stderr[-2000:]

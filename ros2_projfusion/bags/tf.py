@@ -11,8 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from projfusion_core.geometry import so3_exp_np, so3_log_np
 from projfusion_core.motion import PoseLookupError
+from projfusion_core.rotations import so3_exp_np, so3_log_np
 
 from ..conversions import stamp_to_ns, transform_to_matrix
 

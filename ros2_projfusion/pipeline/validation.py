@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from projfusion_core.geometry import NON_FINITE, rigidity_problem
+from projfusion_core.rotations import NON_FINITE, rigidity_problem
 
 from .data import PipelineFrame
 from ..conversions import CameraIntrinsics, intrinsics_problem, MAX_RINGS

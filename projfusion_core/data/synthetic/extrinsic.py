@@ -11,7 +11,7 @@ import math
 import numpy as np
 
 from .config import SyntheticConfig
-from ...geometry import so3_exp_np
+from ...rotations import so3_exp_np
 
 # ----------------------------------------------------------------------------- geometry helpers
 _R_OPTICAL_FROM_LIDAR = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])

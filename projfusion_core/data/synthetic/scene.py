@@ -21,7 +21,7 @@ from .shading import (_C_BUILDING, _C_CABIN, _C_CAR, _C_CROWN, _C_HEDGE, _C_POLE
                       _C_SIGN, _C_TRUNK, _SHADERS)
 from .sweep import _planar_T, column_times, DrivePose, planar_motion, trigger_azimuth
 from ..frame import Frame
-from ...geometry import so3_exp_np, so3_log_np
+from ...rotations import so3_exp_np, so3_log_np
 
 _EDGES = np.array([(a, a | bit) for a in range(8) for bit in (1, 2, 4) if not a & bit])
 
