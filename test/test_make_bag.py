@@ -141,7 +141,7 @@ def test_errors_are_one_clear_line(tmp_path):
     cases = [([str(existing), "--synthetic", "1"], "already exists"),
              ([str(tmp_path / "b1"), "--kitti", str(empty)], "no frames"),
              ([str(tmp_path / "b2"), "--kitti", str(tmp_path / "nowhere")], "not a folder")]
-    # the three command lines at once (each pays the interpreter's and torch's start-up)
+    # the three command lines at once (each pays the interpreter's start-up)
     procs = [subprocess.Popen([sys.executable, "-m", "ros2_projfusion.make_bag", *args],
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
              for args, _ in cases]

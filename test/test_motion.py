@@ -6,6 +6,7 @@ exponential, twists from poses, scan-to-scan registration of known motions.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 from conftest import require_shared
 import numpy as np
@@ -261,3 +262,34 @@ def test_ego_motion_on_the_kitti_drive_agrees_with_scan_to_map_odometry():
     assert abs(travel - KISS_ICP_TRAVEL_1_12) < 0.1 * KISS_ICP_TRAVEL_1_12, travel
     # ≤ 0.5 m/s between scans 0.1 s apart: 5 m/s², a hard stop or start of a car
     assert np.abs(np.diff(speeds)).max() < 0.5, np.round(speeds, 2)
+
+
+def test_the_sweep_seam_of_a_raw_scan_is_the_travel_and_de_skewing_closes_it():
+    """``scripts/sweep_seam.py``: a wall behind a LiDAR driving forward at 1.5 m/s.
+
+    A clockwise sweep starts just left of straight behind (azimuth +180°) and ends just right of
+    it a period later, 15 cm further forward: the wall there reads 15 cm farther (x −10.15
+    instead of −10 m), a seam of −v·T. De-skewed to mid-sweep: no seam.
+    """
+    import importlib.util
+    spec = importlib.util.spec_from_file_location(
+        "sweep_seam", Path(__file__).resolve().parents[1] / "scripts" / "sweep_seam.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    v, T = 1.5, 0.1
+    az = np.radians(np.concatenate([np.linspace(179.0, 179.9, 10),
+                                    np.linspace(-179.9, -179.0, 10)]))
+    pts, rings = [], []
+    for ring, z in enumerate((-0.5, 0.0, 0.5)):
+        y = 10.0 * np.tan(np.pi - az)                          # on the wall x = −10 (world)
+        p = np.stack([np.full_like(az, -10.0), -y, np.full_like(az, z)], 1)
+        pts.append(p)
+        rings.append(np.full(len(az), ring))
+    world = np.concatenate(pts)
+    rings = np.concatenate(rings)
+    t = M.azimuth_times(world, T, "cw")
+    raw = world - np.stack([v * t, 0 * t, 0 * t], 1)             # seen from where the LiDAR was
+    assert t.min() < 0.01 and t.max() > 0.09
+    assert mod.frame_seam(raw, rings) == pytest.approx(-v * T, abs=0.01)
+    fixed = M.deskew(raw, t, 0.5 * T, np.array([0, 0, 0, v, 0, 0]))
+    assert abs(mod.frame_seam(fixed, rings)) < 1e-6
