@@ -300,3 +300,58 @@ def test_nuscenes_ring_column_passes_through():
     msg = cloud_msg({"x": raw[:, 0], "y": raw[:, 1], "z": raw[:, 2],
                      "ring": raw[:, 4].astype(np.uint16)}, datatypes={"ring": C.UINT16})
     np.testing.assert_array_equal(C.pointcloud2_to_scan(msg).rings, scan.rings)
+
+
+def _spiral_scan(start_deg: float, rising: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Return a 16-ring scan (−15…15°, 2° apart) of a room, each ring stored from ``start_deg``.
+
+    Rings one after another, each a full turn from the same azimuth (as the synthetic world's
+    from 0°, a driver's from anywhere): returns the points and each one's true ring.
+    """
+    turn = np.radians(np.arange(0.0, 360.0, 0.2))
+    az = np.radians(start_deg) + (turn if rising else -turn)
+    pts, truth = [], []
+    for k, el in enumerate(np.radians(np.arange(-15.0, 16.0, 2.0))):
+        d = np.stack([np.cos(az) * np.cos(el), np.sin(az) * np.cos(el),
+                      np.full_like(az, np.sin(el))], 1)
+        # a 30 × 16 m room around the sensor, a 4 m box in it ahead
+        t = np.min(np.stack([15.0 / np.maximum(np.abs(d[:, 0]), 1e-9),
+                             8.0 / np.maximum(np.abs(d[:, 1]), 1e-9),
+                             2.0 / np.maximum(np.abs(d[:, 2]), 1e-9)], 1), 1)
+        box = (np.abs(np.degrees(np.arctan2(d[:, 1], d[:, 0])) - 20.0) < 8.0)
+        t = np.where(box, np.minimum(t, 6.0 / np.maximum(d[:, 0], 1e-9)), t)
+        pts.append(d * t[:, None])
+        truth.append(np.full(len(az), k))
+    return np.concatenate(pts).astype(np.float32), np.concatenate(truth)
+
+
+@pytest.mark.parametrize("start_deg, rising", [(0.0, True), (37.0, True), (-100.0, False),
+                                               (180.0, False), (-179.9, True)])
+def test_rings_stored_from_any_azimuth_are_found(start_deg, rising):
+    """The storage order's rings are found wherever the scanner starts them.
+
+    (Issue 31: the synthetic rings start ahead, at 0°, and each inferred ring used to join two
+    there, at the image's centre.)
+    """
+    from projfusion_core.signal.depth_edges import scan_rings
+    P, truth = _spiral_scan(start_deg, rising)
+    rings = scan_rings(P)
+    assert len(np.unique(rings)) == 16
+    pairs = set(zip(rings.tolist(), truth.tolist()))
+    assert len(pairs) == 16, "a label holds points of two rings"
+
+
+def test_synthetic_scans_have_no_seam_of_edges_ahead():
+    """No column of depth edges lies on the flat road straight ahead.
+
+    Every synthetic ring starts there (before: 18-31 edge points in that band, a median of 1-3
+    in other bands as wide).
+    """
+    from projfusion_core.data.synthetic import StreetScene, synthetic_config
+    from projfusion_core.signal.depth_edges import view_edges
+    for seed in (1, 2):
+        f = StreetScene(seed, synthetic_config("kitti")).frame()
+        e = view_edges(f.points, f.T_gt, f.K, f.width, f.height)
+        az = np.degrees(np.arctan2(e.xyz[:, 1], e.xyz[:, 0]))
+        road = e.xyz[:, 2] < -1.5
+        assert ((az > -0.6) & (az < 0.1) & road).sum() <= 4

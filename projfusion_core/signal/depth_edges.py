@@ -151,8 +151,9 @@ def _inferred_rings(usable, az_rad: np.ndarray) -> tuple[np.ndarray, bool]:
     from the elevations (to be checked by the caller, :func:`_looks_like_rings`); −1 for the
     points that are not usable.
     """
-    P, _, ok = usable
-    stored = _scan_order_rings(np.degrees(az_rad))
+    P, r, ok = usable
+    el = np.degrees(np.arcsin(np.clip(P[ok, 2] / np.maximum(r[ok], 1e-9), -1.0, 1.0)))
+    stored = _scan_order_rings(np.degrees(az_rad), el=el)
     rings = np.full(P.shape[0], -1, np.int64)
     rings[ok] = stored if stored is not None else _lidar_rings(P[ok], "elevation", az_rad)
     return rings, stored is not None

@@ -18,13 +18,71 @@ __all__ = [
 ]
 
 
+#: the least change (degrees) of the mean elevation at a ring boundary inside a storage segment
+#: (synthetic rings are 0.4-2° apart)
+RING_STEP_DEG = 0.15
+#: how close (degrees of azimuth) a segment's step must lie to the storage's first point
+RING_START_TOLERANCE_DEG = 3.0
+#: the least fraction of the segments between two wraps that must step there
+MIN_STEPPED_SEGMENTS = 0.5
+
+
+def _ring_steps(az: np.ndarray, el: np.ndarray, breaks: np.ndarray) -> np.ndarray | None:
+    """Return the ring boundaries of a cloud stored ring after ring from another azimuth.
+
+    A scanner whose rings start elsewhere than behind (±180°, where the azimuth wraps: the
+    synthetic world's start straight ahead, at 0°) stores each ring's second half and the
+    next ring's first half between two wraps, the two rings joined where the storage's first
+    point lies (the first ring's start). Detected when at least :data:`MIN_STEPPED_SEGMENTS`
+    of the segments between two wraps have their largest step of the mean elevation (more
+    than :data:`RING_STEP_DEG`) there (segments whose upper ring sees the sky there step
+    elsewhere). Then each ring starts at the first point of a segment past that azimuth (less
+    half the azimuth step) in the sweep's direction. ``az``, ``el``: degrees, storage order;
+    ``breaks``: the wraps (:func:`_scan_order_rings`). None when not detected (KITTI's HDL-64: the wraps are the
+    boundaries; a ring's own elevation changes with the range by up to 0.8°, at no one azimuth).
+    """
+    bounds = np.concatenate(([0], breaks + 1, [el.size]))
+    if bounds.size < 4:
+        return None
+    start_az = az[0]
+    stepped = 0
+    for s, e in zip(bounds[1:-2], bounds[2:-1]):          # the segments between two wraps
+        seg = el[s:e]
+        k = max(3, seg.size // 20)
+        if seg.size < 4 * k:
+            continue
+        c = np.cumsum(seg)
+        i = np.arange(k, seg.size - k)
+        step = (c[-1] - c[i - 1]) / (seg.size - i) - c[i - 1] / i
+        best = int(np.argmax(np.abs(step)))
+        off = abs((az[s + int(i[best])] - start_az + 180.0) % 360.0 - 180.0)
+        stepped += bool(abs(step[best]) > RING_STEP_DEG and off < RING_START_TOLERANCE_DEG)
+    if stepped < MIN_STEPPED_SEGMENTS * (bounds.size - 3):
+        return None
+    step_az = np.median(np.diff(az))
+    rising = step_az > 0
+    half = 0.5 * abs(step_az)                 # the azimuths of a ring's start scatter a little
+    starts = []
+    for s, e in zip(bounds[1:-1], bounds[2:]):
+        past = az[s:e] >= start_az - half if rising else az[s:e] <= start_az + half
+        first = int(np.argmax(past))
+        if past[first] and first > 0:
+            starts.append(s + first)
+    return np.asarray(starts, np.int64)
+
+
 def _scan_order_rings(az: np.ndarray, min_rings: int = 8, max_rings: int = 256,
-                      min_monotonic: float = 0.8) -> np.ndarray | None:
+                      min_monotonic: float = 0.8,
+                      el: np.ndarray | None = None) -> np.ndarray | None:
     """Rings from the storage order when the cloud is stored ring after ring.
 
     One azimuth sweep per ring, as KITTI's ``.bin``: a new ring starts where the azimuth wraps by
     more than 180°. Returns None when the order does not look like that (too few / many segments,
     azimuth not monotonic within segments, short segments, or segments spanning less than 180°).
+    With the elevations ``el`` (degrees, storage order) a scan whose rings start at another
+    azimuth than the wrap (every segment holds the end of one
+    ring and the start of the next, the steps at the azimuth where the storage starts) is split
+    where the elevation steps instead (:func:`_ring_steps`).
     """
     n = az.size
     if n < 2 * min_rings:
@@ -57,6 +115,12 @@ def _scan_order_rings(az: np.ndarray, min_rings: int = 8, max_rings: int = 256,
         spans.append(360.0 - gaps.max())
     if np.median(spans) < 180.0:
         return None
+    if el is not None:
+        starts = _ring_steps(az, np.asarray(el, np.float64), breaks)
+        if starts is not None:
+            ring = np.zeros(n, np.int64)
+            ring[starts] = 1
+            ring = np.cumsum(ring)
     return ring
 
 
@@ -129,16 +193,16 @@ def lidar_rings(points: np.ndarray, method: str = "auto") -> np.ndarray:
 def _lidar_rings(P: np.ndarray, method: str, az_rad: np.ndarray) -> np.ndarray:
     """Return :func:`lidar_rings` of float64 ``P`` (N, 3) whose azimuths (rad) are known."""
     az = np.degrees(az_rad)
+    r = np.linalg.norm(P, axis=1)
+    el = np.degrees(np.arcsin(np.clip(P[:, 2] / np.maximum(r, 1e-9), -1.0, 1.0)))
     if method in ("auto", "scan_order"):
-        rings = _scan_order_rings(az)
+        rings = _scan_order_rings(az, el=el)
         if rings is not None:
             return rings
         if method == "scan_order":
             raise ValueError("lidar_rings: the point order does not look like ring-by-ring scans")
     elif method != "elevation":
         raise ValueError(f"lidar_rings: unknown method {method!r} (auto, scan_order, elevation)")
-    r = np.linalg.norm(P, axis=1)
-    el = np.degrees(np.arcsin(np.clip(P[:, 2] / np.maximum(r, 1e-9), -1.0, 1.0)))
     return _elevation_rings(el, r)
 
 
@@ -161,7 +225,8 @@ def scan_continuity(points: np.ndarray, rings: np.ndarray | None = None,
     az = np.arctan2(P[:, 1], P[:, 0])
     r = np.sqrt(np.einsum("ij,ij->i", P, P))
     if rings is None:
-        stored = _scan_order_rings(np.degrees(az))
+        stored = _scan_order_rings(np.degrees(az), el=np.degrees(np.arcsin(
+            np.clip(P[:, 2] / np.maximum(r, 1e-9), -1.0, 1.0))))
         if stored is not None:   # ring after ring, one sweep each: no sort needed (KITTI .bin)
             return _continuity(r, stored[1:] == stored[:-1], max_rel_jump)
         rings = _lidar_rings(P, "elevation", az)
