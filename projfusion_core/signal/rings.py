@@ -38,8 +38,9 @@ def _ring_steps(az: np.ndarray, el: np.ndarray, breaks: np.ndarray) -> np.ndarra
     than :data:`RING_STEP_DEG`) there (segments whose upper ring sees the sky there step
     elsewhere). Then each ring starts at the first point of a segment past that azimuth (less
     half the azimuth step) in the sweep's direction. ``az``, ``el``: degrees, storage order;
-    ``breaks``: the wraps (:func:`_scan_order_rings`). None when not detected (KITTI's HDL-64: the wraps are the
-    boundaries; a ring's own elevation changes with the range by up to 0.8°, at no one azimuth).
+    ``breaks``: the wraps (:func:`_scan_order_rings`). None when not detected (KITTI's HDL-64:
+    the wraps are the boundaries; a ring's own elevation changes with the range by up to 0.8°,
+    at no one azimuth).
     """
     bounds = np.concatenate(([0], breaks + 1, [el.size]))
     if bounds.size < 4:
