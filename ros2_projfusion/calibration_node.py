@@ -61,6 +61,7 @@ node never publishes a non-finite transform. ``stale_after_s`` after each activa
 from __future__ import annotations
 
 import sys
+import textwrap
 from typing import Any, Callable
 
 from diagnostic_msgs.msg import DiagnosticArray
@@ -614,9 +615,32 @@ class CalibrationNode(LifecycleNode):
 GIL_SWITCH_INTERVAL_S = 0.0005
 
 
+def usage() -> str:
+    """Return the ``--help`` text: how to start the node, its topics, every parameter's default."""
+    about = textwrap.fill(
+        f"Node {NODE_NAME} (a lifecycle node that configures and activates itself): online "
+        "camera-LiDAR extrinsic recalibration. Subscribes to image_topic, camera_info_topic and "
+        "points_topic; publishes ~/extrinsic (the accepted T_cl), ~/extrinsic_raw, "
+        "~/confidence, ~/extrinsic_cov and /diagnostics; services ~/calibrate_now, ~/reset, "
+        "~/save_calibration. Parameters come after --ros-args (a params file such as "
+        "config/calibration_node.yaml, under /** or the node's name); docs/parameters.md "
+        "describes each one.", width=100, break_on_hyphens=False)
+    lines = ["usage: calibration_node [-h] [--ros-args [--params-file FILE] [-p NAME:=VALUE ...]"
+             " [-r FROM:=TO ...]]", "", about, "",
+             "parameters (name = default [unit], * = can be changed while running):"]
+    for spec in PARAM_SPECS:
+        unit = f" [{spec.unit}]" if spec.unit else ""
+        lines.append(f"  {spec.name} = {spec.default!r}{unit}{' *' if spec.runtime else ''}")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``ros2 run ros2_projfusion calibration_node``."""
+    """Entry point of ``ros2 run ros2_projfusion calibration_node`` (``-h``: the usage)."""
     argv = sys.argv if argv is None else argv
+    own = argv[1:argv.index("--ros-args")] if "--ros-args" in argv else argv[1:]
+    if "-h" in own or "--help" in own:
+        print(usage())
+        return 0
     try:
         with ros_session(argv):
             try:

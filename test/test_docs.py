@@ -31,7 +31,7 @@ PAGE = ROOT / "docs" / "parameters.md"
 #: programs a README command may run that are not this package's (shell, coreutils, ROS tools)
 SHELL_PROGRAMS = {".", "source", "cd", "cat", "kill", "rm", "mkdir", "ls", "export", "git",
                   "ros2", "colcon", "python", "bash", "torchrun"}
-#: entry points whose --help is not an option: the node starts (rclpy parses its arguments)
+#: entry points without an argparse parser (rclpy parses the node's --ros-args arguments)
 NO_HELP = {"calibration_node"}
 
 
@@ -204,18 +204,16 @@ def test_readme_entry_points_answer_help(check_readme):
     """``--help`` of every entry point the README names: exit 0 and a usage line.
 
     The venv's binary where it is installed; an entry point added to setup.py since the venv
-    was made runs as ``python -c`` of its ``module:function``. The node has no ``--help``
-    (it would start): its function is imported instead.
+    was made runs as ``python -c`` of its ``module:function``. The node's ``--help`` prints its
+    usage and every parameter instead of starting.
     """
+    from ros2_projfusion.params import PARAM_SPECS
     entry_points = _entry_points()
     bindir = Path(sys.executable).parent
     jobs = {}
     for name in sorted(_readme_programs(check_readme) & set(entry_points)):
         module, func = entry_points[name].split(":")
-        if name in NO_HELP:
-            jobs[name] = [sys.executable, "-c", f"from {module} import {func}; "
-                          f"assert callable({func}); print('usage: {name} --ros-args ...')"]
-        elif (bindir / name).is_file():
+        if (bindir / name).is_file():
             jobs[name] = [str(bindir / name), "--help"]
         else:
             jobs[name] = [sys.executable, "-c", f"import sys; sys.argv = ['{name}', '--help']; "
@@ -231,6 +229,8 @@ def test_readme_entry_points_answer_help(check_readme):
         out = proc.stdout + proc.stderr
         assert proc.returncode == 0, f"{name} --help: exit {proc.returncode}\n{out[-2000:]}"
         assert "usage:" in out, f"{name} --help printed no usage:\n{out[-2000:]}"
+    node = results["calibration_node"].stdout
+    assert all(f"  {spec.name} = " in node for spec in PARAM_SPECS), node
 
 
 # ---------------------------------------------------------------------- check_readme.py
