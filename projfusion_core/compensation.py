@@ -193,33 +193,46 @@ class MotionCompensator:
     (the node calibrates once a ``period_s``, longer than the estimator's largest scan gap):
     :meth:`observe` registers a cloud as it arrives, and :meth:`compensate_view` of a frame whose
     cloud was observed uses that cloud's ego-motion instead of registering it again. Both may
-    be called from different threads. A :class:`~projfusion_core.motion.PoseEgoMotion` (TF
+    be called from different threads. The cameras of one LiDAR share one ego-motion
+    (``share_with``: the compensator of another camera), so that each cloud is registered once
+    whatever the number of cameras. A :class:`~projfusion_core.motion.PoseEgoMotion` (TF
     odometry) is asked only by :meth:`compensate_view`, which runs after the cloud arrived, so
     that the odometry of the sweep's end has come in (and a cloud's arrival never waits on it).
     """
 
     def __init__(self, settings: MotionSettings | None = None,
-                 estimator: EgoMotionEstimator | PoseEgoMotion | None = None) -> None:
+                 estimator: EgoMotionEstimator | PoseEgoMotion | None = None,
+                 share_with: "MotionCompensator | None" = None) -> None:
         self.settings = settings or MotionSettings()
-        if estimator is None and self.settings.mode == "tf":
-            raise ValueError("motion compensation 'tf' needs a pose source (the LiDAR's poses in "
-                             "motion.odom_frame from TF); none was given")
-        self.estimator = estimator or EgoMotionEstimator(min_range_m=self.settings.min_range_m)
+        if share_with is not None:
+            # another camera of the same LiDAR: one ego-motion (each cloud registered once),
+            # one set of kept scans; the counters and the time offset stay this camera's
+            self.estimator = share_with.estimator
+            self._lock = share_with._lock
+            self._seen = share_with._seen
+            self._scans = share_with._scans
+        else:
+            if estimator is None and self.settings.mode == "tf":
+                raise ValueError("motion compensation 'tf' needs a pose source (the LiDAR's "
+                                 "poses in motion.odom_frame from TF); none was given")
+            self.estimator = estimator or EgoMotionEstimator(
+                min_range_m=self.settings.min_range_m)
+            self._lock = threading.Lock()
+            # the latest clouds the estimator saw: stamp ns → (its EgoMotion or None, the
+            # problem)
+            self._seen: OrderedDict[int, tuple[Any, str]] = OrderedDict()
+            # the latest scans for accumulated views: stamp ns → (points, times s, rings or None)
+            self._scans: OrderedDict[int, tuple[np.ndarray, np.ndarray, np.ndarray | None]] = \
+                OrderedDict()
         self.compensated = 0
         self.not_compensated: dict[str, int] = {}
         self.last_reason = ""
         self.last_detail = ""
         self.last_speed_mps: float | None = None
         self._speeds: deque[float] = deque(maxlen=SPEED_HISTORY)
-        self._lock = threading.Lock()
-        # the latest clouds the estimator saw: stamp ns → (its EgoMotion or None, the problem)
-        self._seen: OrderedDict[int, tuple[Any, str]] = OrderedDict()
-        # the latest scans for accumulated views: stamp ns → (points, times s, rings or None)
-        self._scans: OrderedDict[int, tuple[np.ndarray, np.ndarray, np.ndarray | None]] = \
-            OrderedDict()
 
     def reset(self) -> None:
-        """Forget the previous scans and the ego-motion (the counters stay)."""
+        """Forget the previous scans and the ego-motion (the counters stay; shared: for all)."""
         with self._lock:
             self.estimator.reset()
             self._seen.clear()
@@ -375,10 +388,11 @@ class MotionCompensator:
         return reason
 
     def report(self) -> dict:
-        """Return the counters: mode, frames compensated / not (by reason), speeds (m/s)."""
+        """Return the counters: mode, offset, scans a view, frames (not) compensated, speeds."""
         speeds = np.asarray(self._speeds, dtype=np.float64)
         return {"compensation": self.settings.mode,
                 "time_offset_s": self.settings.time_offset_s,
+                "accumulate_scans": self.settings.accumulate_scans,
                 "frames_compensated": self.compensated,
                 "not_compensated": dict(self.not_compensated),
                 "last_reason": self.last_reason, "last_detail": self.last_detail,

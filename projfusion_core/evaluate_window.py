@@ -252,6 +252,7 @@ def _motion_block(reports: list[dict]) -> dict:
     med = [r["median_speed_mps"] for r in reports if r["median_speed_mps"] is not None]
     mx = [r["max_speed_mps"] for r in reports if r["max_speed_mps"] is not None]
     return {"compensation": reports[0]["compensation"] if reports else "off",
+            "accumulate_scans": reports[0]["accumulate_scans"] if reports else 1,
             "frames_compensated": int(sum(r["frames_compensated"] for r in reports)),
             "not_compensated": reasons,
             "median_speed_mps": float(np.median(med)) if med else None,

@@ -348,6 +348,7 @@ def test_an_accumulated_view_holds_the_scans_before_at_the_image_instant():
     views = [comp.compensate_view(f.points, f.meta["point_time_s"], *_sweep_clock(f, k))
              for k, f in enumerate(frames)]
     assert [v.scans for v in views] == [1, 2, 3, 3]    # the first: no ego-motion yet
+    assert comp.report()["accumulate_scans"] == 3
     view, last = views[3], frames[3]
     to_image = np.linalg.inv(lidar_pose_at(last.meta, float(last.meta["image_time_s"])))
     start = 0
@@ -427,7 +428,7 @@ def test_replay_of_a_drive_at_15_mps_reports_the_motion(tmp_path, replay_params,
     assert on["frames_not_compensated"] == {"no_ego_motion_yet": 1}
     assert on["median_speed_mps"] == pytest.approx(SPEED, rel=0.2)
     assert on["median_speed_mps"] <= on["max_speed_mps"] < 1.2 * SPEED
-    assert off == {"compensation": "off", "frames_compensated": 0,
+    assert off == {"compensation": "off", "accumulate_scans": 1, "frames_compensated": 0,
                    "frames_not_compensated": {}, "median_speed_mps": None,
                    "max_speed_mps": None, "time_offset_s": 0.0}
     seen = estimates[:4]                              # the compensated run's
@@ -472,3 +473,39 @@ def test_replay_cli_overrides_the_compensation_of_a_make_bag_bag(tmp_path, repla
         assert motion["frames_compensated"] + sum(nots.values()) == 3
         assert nots["no_ego_motion_yet"] == 1
         assert "motion compensation: registration" in printed
+
+
+def test_the_cameras_of_one_lidar_register_each_cloud_once(monkeypatch):
+    """Two cameras' pipelines (camera_pipelines) share the LiDAR's ego-motion.
+
+    Each cloud is registered once whatever the number of cameras (six cameras at 40 ms a
+    registration would otherwise need 2.4 cores at 10 Hz); each camera keeps its own time
+    offset and counters, and both get the drive's 15 m/s.
+    """
+    from projfusion_core.motion import EgoMotionEstimator
+    from ros2_projfusion.pipeline import camera_pipelines
+    frames = _drive(3)
+    calls = []
+    real = EgoMotionEstimator.update
+    monkeypatch.setattr(EgoMotionEstimator, "update",
+                        lambda self, *a, **k: calls.append(a[1]) or real(self, *a, **k))
+    params = PipelineParams().replace(**{"refine.network": "never",
+                                         "motion.compensation": "registration"})
+    by_camera = {"a": params, "b": params.replace(**{"motion.time_offset_s": 0.02})}
+    pipes = camera_pipelines(by_camera)
+    a, b = pipes["a"].motion, pipes["b"].motion
+    assert a.estimator is b.estimator and b.settings.time_offset_s == 0.02
+    views = {}
+    for k, f in enumerate(frames):
+        cloud, image = _sweep_clock(f, k)
+        for name, comp in (("a", a), ("b", b)):
+            comp.observe(f.points, f.meta["point_time_s"], cloud)
+            views[name, k] = comp.compensate_view(f.points, f.meta["point_time_s"], cloud, image)
+    assert len(calls) == 3                       # once a cloud, not once a camera
+    for comp in (a, b):
+        r = comp.report()
+        assert r["frames_compensated"] == 2 and r["not_compensated"] == {"no_ego_motion_yet": 1}
+        assert r["median_speed_mps"] == pytest.approx(SPEED, rel=0.02)
+    # the 20 ms offset moves camera b's points 30 cm further along the drive than a's
+    shift = np.median(views["b", 2].points[:, 0] - views["a", 2].points[:, 0])
+    assert shift == pytest.approx(-SPEED * 0.02, abs=0.02)

@@ -648,10 +648,18 @@ def camera_pipelines(params_by_camera: Mapping[str, Any],
     ``params_by_camera`` as :func:`ros2_projfusion.params.camera_params` gives it; every
     camera's ``checkpoint``, ``device`` and ``precision`` are the node's. Each pipeline keeps
     its own fusion and refinement windows; callers run them one at a time (the network is
-    shared). ``pose_source``: as in :meth:`CalibrationPipeline.from_params`, for them all.
+    shared). ``pose_source``: as in :meth:`CalibrationPipeline.from_params`, for them all. The
+    cameras share one ego-motion of the LiDAR (``MotionCompensator(share_with=...)``): each
+    cloud is registered once, not once a camera.
     """
     wanting = [p for p in params_by_camera.values() if needs_network(p)]
     network = load_network(wanting[0]) if wanting else None
-    return {name: CalibrationPipeline.from_params(p, calibrator=calibrator_for(p, network),
-                                                  pose_source=pose_source)
-            for name, p in params_by_camera.items()}
+    pipelines: dict[str, CalibrationPipeline] = {}
+    first = None
+    for name, p in params_by_camera.items():
+        motion = (None if first is None else
+                  MotionCompensator(MotionSettings.from_params(p), share_with=first.motion))
+        pipelines[name] = CalibrationPipeline.from_params(
+            p, calibrator=calibrator_for(p, network), pose_source=pose_source, motion=motion)
+        first = first or pipelines[name]
+    return pipelines

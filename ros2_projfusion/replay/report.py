@@ -197,6 +197,8 @@ def _motion_line(motion: dict | None) -> str:
         line += (f", ego speed median {motion['median_speed_mps']:.2f} / max "
                  f"{motion['max_speed_mps']:.2f} m/s")
     line += f", time offset {motion['time_offset_s']:g} s"
+    if motion.get("accumulate_scans", 1) > 1:
+        line += f", {motion['accumulate_scans']} scans a view"
     nots = motion.get("frames_not_compensated") or {}
     if nots:
         line += "; not compensated: " + ", ".join(f"{k} {v}" for k, v in sorted(nots.items()))

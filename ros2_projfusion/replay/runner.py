@@ -433,10 +433,12 @@ class Replay:
         ``compensation`` (``motion.compensation``), ``frames_compensated``,
         ``frames_not_compensated`` (by reason, ``pipeline.NOT_COMPENSATED_REASONS``),
         ``median_speed_mps`` / ``max_speed_mps`` over the compensated frames (None without one)
-        and ``time_offset_s`` (``motion.time_offset_s``).
+        , ``time_offset_s`` (``motion.time_offset_s``) and ``accumulate_scans``
+        (``lidar.accumulate_scans``: the scans a view holds).
         """
         v = np.asarray(self.motion_speeds, dtype=np.float64)
         return {"compensation": str(self.params.motion_compensation),
+                "accumulate_scans": int(self.params.lidar_accumulate_scans),
                 "frames_compensated": int(v.size),
                 "frames_not_compensated": dict(self.motion_not),
                 "median_speed_mps": float(np.median(v)) if v.size else None,
