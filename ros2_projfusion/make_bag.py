@@ -21,9 +21,9 @@ Frame k is stamped ``start + k / rate`` (10 Hz by default) on the camera, the Li
 ``--lidar-offset-ms`` later (a few milliseconds, as from two unsynchronised drivers); the log
 time of every message is its header stamp. KITTI's camera fires when the LiDAR faces forward,
 mid-sweep, so a KITTI bag's cloud stamp is (about) its sweep's middle: replay it with
-``motion.compensation`` on and ``lidar.stamp_position: middle``. ``/tf_static`` is written once before the first
-frame and again whenever the ground truth changes (KITTI object frames carry their own
-calibration; ``--extrinsic per-scene`` synthetic scenes each have their own mount).
+``motion.compensation`` on and ``lidar.stamp_position: middle``. ``/tf_static`` is written once
+before the first frame and again whenever the ground truth changes (KITTI object frames carry
+their own calibration; ``--extrinsic per-scene`` synthetic scenes each have their own mount).
 
 Synthetic sensors: ``--lidar spinning64|spinning32|spinning16|rosette|raster`` (default: the
 preset's scanner; spinning kinds add a ``ring`` UINT16 field as Velodyne/Hesai drivers do),
