@@ -577,9 +577,14 @@ class WindowedCalibrator:
 
         Returns ``{"views", "fraction"`` (of views whose own score is higher at ``T_new``),
         ``"gain_without_newest"`` (the summed score change of all views but the newest: the
-        frame an update is published on), ``"backed"``: a fraction of at least
+        frame an update is published on), ``"older_fraction"`` (the fraction of those views
+        whose own score is higher), ``"backed"``: a fraction of at least
         :data:`SUPPORT_MIN_FRACTION` and, from two views on, a positive gain without the
-        newest view}``. (How many views an accepted estimate needs is the pipeline's
+        newest view and at least that fraction of the views before it}``: the newest view and
+        one other of four do not move it (synthetic drive 11: three good views and one whose
+        points claim 8-12 cm, 5 of 6 such moves of 2.8-4.7 cm were backed by the fraction and the
+        summed gain alone once the synthetic rings stopped joining at 0° and the views' spurious
+        edges there stopped holding them; none with the older views' fraction). (How many views an accepted estimate needs is the pipeline's
         ``refine.min_views``: a one-view window is judged by its view alone.)
         """
         frames = self.window.frames
@@ -592,8 +597,13 @@ class WindowedCalibrator:
         newest = int(np.argmax([f.stamp_ns for f in frames]))
         without = float(gain.sum() - gain[newest])
         fraction = float(np.mean(gain > 0))
+        older = np.delete(gain, newest)
+        older_fraction = float(np.mean(older > 0)) if older.size else 1.0
         return {"views": len(frames), "fraction": fraction, "gain_without_newest": without,
-                "backed": fraction >= SUPPORT_MIN_FRACTION and (len(frames) < 2 or without > 0)}
+                "older_fraction": older_fraction,
+                "backed": fraction >= SUPPORT_MIN_FRACTION and (
+                    len(frames) < 2 or (without > 0
+                                        and older_fraction >= SUPPORT_MIN_FRACTION))}
 
     def supports(self, T_new: np.ndarray, T_old: np.ndarray) -> bool:
         """Tell whether the window backs moving the extrinsic from ``T_old`` to ``T_new``.
