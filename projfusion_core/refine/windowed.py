@@ -584,8 +584,9 @@ class WindowedCalibrator:
         one other of four do not move it (synthetic drive 11: three good views and one whose
         points claim 8-12 cm, 5 of 6 such moves of 2.8-4.7 cm were backed by the fraction and the
         summed gain alone once the synthetic rings stopped joining at 0° and the views' spurious
-        edges there stopped holding them; none with the older views' fraction). (How many views an accepted estimate needs is the pipeline's
-        ``refine.min_views``: a one-view window is judged by its view alone.)
+        edges there stopped holding them; none with the older views' fraction). (How many views
+        an accepted estimate needs is the pipeline's ``refine.min_views``: a one-view window is
+        judged by its view alone.)
         """
         frames = self.window.frames
         if not frames:
