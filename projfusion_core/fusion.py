@@ -41,8 +41,8 @@ from typing import Callable
 
 import numpy as np
 
-from projfusion_core.geometry import (rigidity_problem, se3_exp_np, se3_inverse_np, se3_log_np,
-                                      so3_exp_np, so3_log_np)
+from projfusion_core.rotations import (rigidity_problem, se3_exp_np, se3_inverse_np,
+                                       se3_log_np, so3_exp_np, so3_log_np)
 
 __all__ = ["FusionUpdate", "TemporalFusion", "RefinementGate", "robust_se3_mean",
            "karcher_mean_rotation", "chordal_mean_rotation", "weighted_median", "huber_mean",

@@ -467,12 +467,16 @@ def test_numpy_se3_twins_equal_the_torch_ones():
 
 
 def test_the_rotations_module_and_the_bag_tools_import_without_torch():
-    """make_bag, projfusion-play and the conversions load no torch (their start-up: ~1.5 s less)."""
+    """make_bag, projfusion-play, the conversions and the node's modules load no torch.
+
+    (~1.5 s less start-up; the node imports torch only when it loads its network.)
+    """
     import subprocess
     import sys
     code = ("import sys; sys.modules['torch'] = None\n"
             "import projfusion_core.rotations, projfusion_core.motion, ros2_projfusion.bags\n"
-            "import ros2_projfusion.make_bag, ros2_projfusion.play, ros2_projfusion.conversions\n")
+            "import ros2_projfusion.make_bag, ros2_projfusion.play, ros2_projfusion.conversions\n"
+            "import ros2_projfusion.calibration_node  # the network loads torch when it loads\n")
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=120, cwd=str(Path(__file__).resolve().parents[1]))
     assert run.returncode == 0, run.stderr[-2000:]

@@ -14,9 +14,8 @@ import os
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from projfusion_core.geometry import se3_exp, se3_exp_np, so3_left_jacobian_inv_np
+from projfusion_core.rotations import se3_exp_np, so3_left_jacobian_inv_np
 
 # name → (max rotation in degrees, max translation in metres), as in the paper.
 PAPER_RANGES: dict[str, tuple[float, float]] = {
@@ -51,12 +50,18 @@ def sample_perturbation(rng: np.random.Generator, max_rot_deg: float, max_trans_
     return np.concatenate([w, v], axis=-1).astype(np.float64)
 
 
+def _is_tensor(x) -> bool:
+    return type(x).__module__.split(".")[0] == "torch" and hasattr(x, "dtype")
+
+
 def perturb(T_gt, xi):
     """``T_init = se3_exp(xi) · T_gt``. ``T_gt`` (..., 4, 4), ``xi`` (..., 6), broadcast together.
 
     Torch tensors in → torch out (dtype of ``T_gt``); anything else → numpy float64.
     """
-    if isinstance(T_gt, torch.Tensor) or isinstance(xi, torch.Tensor):
+    if _is_tensor(T_gt) or _is_tensor(xi):       # (torch only where a caller has it)
+        import torch
+        from projfusion_core.geometry import se3_exp
         T_gt = torch.as_tensor(T_gt)
         xi = torch.as_tensor(xi, dtype=T_gt.dtype, device=T_gt.device)
         return se3_exp(xi) @ T_gt

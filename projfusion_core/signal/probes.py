@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from projfusion_core.geometry import so3_exp_np
+from projfusion_core.rotations import so3_exp_np
 from projfusion_core.signal.sweeps import sweep_transforms
 
 __all__ = [

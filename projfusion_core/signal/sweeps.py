@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from projfusion_core.geometry import so3_exp_np
+from projfusion_core.rotations import so3_exp_np
 
 __all__ = ["SWEEP_AXES", "Sweep", "sweep_transforms", "score_profile"]
 
