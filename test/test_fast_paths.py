@@ -180,14 +180,17 @@ def test_the_benchmark_reports_the_fast_paths_of_each_run(monkeypatch):
         assert name in text
 
 
-def test_timing_samples_on_until_a_disturbed_start_no_longer_decides():
+def test_timing_samples_on_until_a_disturbed_start_no_longer_decides(monkeypatch):
     """The path off takes 8 ms, on 20 ms; the first timed runs off were slowed by other work.
 
     One round's best would have kept the path (20 ms on < 26 ms off); the unconfirmed bests
-    make it sample on until the off side's real time shows.
+    make it sample on until the off side's real time shows. (On a clock of the test's own, which
+    each run advances by its time: real sleeps overshot by 30 ms on a loaded machine.)
     """
-    import time
+    from types import SimpleNamespace
 
+    clock = {"now": 0.0}
+    monkeypatch.setattr(fast_paths, "time", SimpleNamespace(perf_counter=lambda: clock["now"]))
     delays = {False: [0.018, 0.030, 0.025]}   # extra seconds of the first timed runs off
     calls = {True: 0, False: 0}
     state = {"on": True}
@@ -197,10 +200,10 @@ def test_timing_samples_on_until_a_disturbed_start_no_longer_decides():
         calls[on] += 1
         extra = delays.get(on, [])
         n = calls[on] - 2          # the first call of each side is the untimed warm-up
-        time.sleep((0.020 if on else 0.008) + (extra[n] if 0 <= n < len(extra) else 0.0))
+        clock["now"] += (0.020 if on else 0.008) + (extra[n] if 0 <= n < len(extra) else 0.0)
 
     cand = fast_paths.Candidate("x.winograd", "winograd", [], run)
     cand.switch = lambda on: state.update(on=on)
     on_ms, off_ms = fast_paths.time_pair(cand)
-    assert on_ms >= 20.0 and 8.0 <= off_ms < 20.0
+    assert on_ms == pytest.approx(20.0) and off_ms == pytest.approx(8.0)
     assert calls[False] > 1 + 3        # more than one round
