@@ -356,8 +356,12 @@ class MotionCompensator:
         if rings is None:
             # labelled on the scan as delivered: a deskewed sparse scan's storage order no
             # longer reads as one sweep after another (16 beams at 15 m/s: 748 edges from the
-            # raw scan's rings, 429 from the deskewed scan's own inference)
-            rings = scan_rings(pts)
+            # raw scan's rings, 429 from the deskewed scan's own inference); a scan observe()
+            # kept for accumulated views is labelled already (all of its points finite)
+            with self._lock:
+                kept = self._scans.get(stamp)
+            rings = (kept[2] if kept is not None and kept[2] is not None
+                     and len(kept[0]) == len(pts) else scan_rings(pts))
         earlier = self.earlier_scans(stamp) if self.settings.accumulate_scans > 1 else []
         self._remember(pts, t, rings, stamp)
         motion, problem = self._update(pts, t, stamp)

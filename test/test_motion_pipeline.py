@@ -509,3 +509,19 @@ def test_the_cameras_of_one_lidar_register_each_cloud_once(monkeypatch):
     # the 20 ms offset moves camera b's points 30 cm further along the drive than a's
     shift = np.median(views["b", 2].points[:, 0] - views["a", 2].points[:, 0])
     assert shift == pytest.approx(-SPEED * 0.02, abs=0.02)
+
+
+def test_a_scan_observed_for_accumulation_is_labelled_once(monkeypatch):
+    """``observe`` labels a kept scan's rings; ``compensate_view`` of its frame reuses them."""
+    frames = _drive(2, seed=2)
+    comp = MotionCompensator(MotionSettings("registration", accumulate_scans=2))
+    calls = []
+    real = motion_module.scan_rings
+    monkeypatch.setattr(motion_module, "scan_rings", lambda p: calls.append(len(p)) or real(p))
+    for k, f in enumerate(frames):
+        cloud, image = _sweep_clock(f, k)
+        comp.observe(f.points, f.meta["point_time_s"], cloud)
+        view = comp.compensate_view(f.points, f.meta["point_time_s"], cloud, image)
+    assert len(calls) == 2                     # one a scan, not two
+    assert view.scans == 2 and np.array_equal(view.rings[:len(frames[1].points)],
+                                              real(frames[1].points))
