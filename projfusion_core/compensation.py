@@ -301,10 +301,12 @@ class MotionCompensator:
 
     def _update(self, pts: np.ndarray, t: np.ndarray, stamp_ns: int) -> tuple[Any, str]:
         """Return (EgoMotion | None, problem) of the cloud at ``stamp_ns``, registered once."""
+        if isinstance(self.estimator, PoseEgoMotion):
+            # poses at any time, nothing kept: looked up outside the lock, so that a cloud
+            # arriving meanwhile (observe) does not wait on the odometry's lookups (compensate_view
+            # is the only caller, one frame at a time)
+            return self.estimator.update(pts, stamp_ns * 1e-9, t), self.estimator.last_problem
         with self._lock:
-            if isinstance(self.estimator, PoseEgoMotion):   # any time, nothing kept
-                return self.estimator.update(pts, stamp_ns * 1e-9, t), \
-                    self.estimator.last_problem
             if stamp_ns in self._seen:
                 return self._seen[stamp_ns]
             if self._seen and stamp_ns < next(reversed(self._seen)):
@@ -360,8 +362,8 @@ class MotionCompensator:
             # kept for accumulated views is labelled already (all of its points finite)
             with self._lock:
                 kept = self._scans.get(stamp)
-            rings = (kept[2] if kept is not None and kept[2] is not None
-                     and len(kept[0]) == len(pts) else scan_rings(pts))
+            rings = (kept[2] if kept is not None and len(kept[0]) == len(pts)
+                     else scan_rings(pts))
         earlier = self.earlier_scans(stamp) if self.settings.accumulate_scans > 1 else []
         self._remember(pts, t, rings, stamp)
         motion, problem = self._update(pts, t, stamp)
