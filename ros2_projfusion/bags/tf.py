@@ -7,7 +7,7 @@ time (e.g. the odometry ``odom → base_link`` of motion compensation). Both ans
 from __future__ import annotations
 
 import bisect
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -68,29 +68,32 @@ class StaticTfBuffer:
             return None
         if target == source:
             return np.eye(4)
-        tree = self._tree(time_ns)
+        return _join(self._tree(time_ns).get, target, source)
 
-        def chain(frame: str) -> dict[str, np.ndarray]:
-            """{ancestor: T_ancestor_frame} for frame and all its ancestors."""
-            out = {frame: np.eye(4)}
-            T = np.eye(4)
-            seen = {frame}
-            while frame in tree:
-                parent, T_pc = tree[frame]
-                if parent in seen:  # a loop: stop
-                    break
-                T = T_pc @ T
-                frame = parent
-                seen.add(frame)
-                out[frame] = T
-            return out
 
-        up_t, up_s = chain(target), chain(source)
-        common = [f for f in up_s if f in up_t]
-        if not common:
-            return None
-        root = common[0]
-        return np.linalg.inv(up_t[root]) @ up_s[root]
+def _join(link: Callable[[str], tuple[str, np.ndarray] | None], target: str,
+          source: str) -> np.ndarray | None:
+    """``T_target_source`` through the frames' nearest common ancestor, or None (no chain).
+
+    ``link(frame)``: ``(parent, T_parent_frame)``, or None for a root; a loop stops the walk.
+    """
+    def chain(frame: str) -> dict[str, np.ndarray]:
+        """{ancestor: T_ancestor_frame} for frame and all its ancestors."""
+        out, T, seen = {frame: np.eye(4)}, np.eye(4), {frame}
+        while (step := link(frame)) is not None and step[0] not in seen:
+            parent, T_pc = step
+            T = T_pc @ T
+            frame = parent
+            seen.add(frame)
+            out[frame] = T
+        return out
+
+    up_t, up_s = chain(target), chain(source)
+    common = [f for f in up_s if f in up_t]
+    if not common:
+        return None
+    root = common[0]
+    return np.linalg.inv(up_t[root]) @ up_s[root]
 
 
 class TfTimeline:
@@ -148,21 +151,15 @@ class TfTimeline:
             names.update((child, parent))
         return sorted(names)
 
-    def _parent(self, frame: str) -> str | None:
-        if frame in self._links:
-            return self._links[frame][0]
-        link = self.static._tree(None).get(frame)
-        return link[0] if link is not None else None
-
     def connected(self, target: str, source: str) -> bool:
         """Return whether a chain of transforms (at some time) joins the two frames."""
-        def ancestors(frame: str) -> list[str]:
-            out = [frame]
-            while (parent := self._parent(out[-1])) is not None and parent not in out:
-                out.append(parent)
-            return out
-        target, source = str(target).lstrip("/"), str(source).lstrip("/")
-        return bool(set(ancestors(target)) & set(ancestors(source)))
+        static_tree = self.static._tree(None)
+
+        def parent(frame: str) -> tuple[str, np.ndarray] | None:     # the links, not their poses
+            if frame in self._links:
+                return self._links[frame][0], np.eye(4)
+            return static_tree.get(frame)
+        return _join(parent, str(target).lstrip("/"), str(source).lstrip("/")) is not None
 
     def _link_at(self, child: str, time_ns: int) -> tuple[str, np.ndarray]:
         parent, stamps, Ts = self._links[child]
@@ -198,26 +195,11 @@ class TfTimeline:
                                       f"{', '.join(known) or 'none'})")
         static_tree = self.static._tree(None)
 
-        def chain(frame: str) -> dict[str, np.ndarray]:
-            """{ancestor: T_ancestor_frame} for the frame and its ancestors at time_ns."""
-            out, T, seen = {frame: np.eye(4)}, np.eye(4), {frame}
-            while True:
-                if frame in self._links:
-                    parent, T_pc = self._link_at(frame, int(time_ns))
-                elif frame in static_tree:
-                    parent, T_pc = static_tree[frame]
-                else:
-                    return out
-                if parent in seen:
-                    return out
-                T = T_pc @ T
-                frame = parent
-                seen.add(frame)
-                out[frame] = T
-
-        up_t, up_s = chain(target), chain(source)
-        common = [f for f in up_s if f in up_t]
-        if not common:
+        def link(frame: str) -> tuple[str, np.ndarray] | None:      # at time_ns
+            if frame in self._links:
+                return self._link_at(frame, int(time_ns))
+            return static_tree.get(frame)
+        T = _join(link, target, source)
+        if T is None:
             raise PoseLookupError(f"no chain of transforms joins {target!r} and {source!r}")
-        root = common[0]
-        return np.linalg.inv(up_t[root]) @ up_s[root]
+        return T
