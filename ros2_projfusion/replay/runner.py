@@ -130,11 +130,12 @@ class Replay:
             buf.add_message(m.msg, m.log_time_ns)
         return buf
 
-    def _read_odometry(self, bag: BagReader) -> TfTimeline | None:
+    def _read_odometry(self, bag: BagReader, static: StaticTfBuffer) -> TfTimeline | None:
         """Return the bag's moving and static transforms for ``motion.compensation: tf``.
 
-        None with another mode. ReplayError when the bag has no moving transforms or none of
-        ``motion.odom_frame`` (naming the frames it has).
+        ``static``: the ground truth's ``/tf_static`` as read (read here when it is empty: the
+        ground truth from the params). None with another mode. ReplayError when the bag has no
+        moving transforms or none of ``motion.odom_frame`` (naming the frames it has).
         """
         if self.params.motion_compensation != "tf":
             return None
@@ -143,9 +144,8 @@ class Replay:
             raise ReplayError(f"{bag.path}: motion.compensation 'tf' reads the odometry from "
                               f"{topic}, which is not in the bag (topics: "
                               f"{', '.join(sorted(bag.topics))})")
-        static = StaticTfBuffer()
-        if self.opt.tf_topic in bag.topics:
-            self._read_transforms(bag, self.opt.tf_topic, static)
+        if not len(static) and self.opt.tf_topic in bag.topics:
+            static = self._read_transforms(bag, self.opt.tf_topic, StaticTfBuffer())
         timeline = self._read_transforms(bag, topic, TfTimeline(static))
         if odom not in timeline.frames():
             raise ReplayError(f"{bag.path}: motion.odom_frame {odom!r} is in no transform of "
@@ -251,7 +251,7 @@ class Replay:
             tf = self._read_tf(bag)
             info["tf_static_transforms"] = len(tf)
             state: dict[str, Any] = {"path": str(path), "name": Path(path).name, "tf": tf,
-                                     "odometry": self._read_odometry(bag)}
+                                     "odometry": self._read_odometry(bag, tf)}
             # every pair is processed unless --node-timer takes the newest once a period
             sync = FrameSynchronizer(slop_s=p.sync_slop_s, queue_size=p.sync_queue_size,
                                      hold_pairs=bool(self.opt.node_timer))
