@@ -116,15 +116,28 @@ def extrinsic_from_tf(buffer: Any, camera_frame: str, lidar_frame: str,
     ``lookup_transform(target=camera_frame, source=lidar_frame)``; ValueError naming the frames
     when there is none within ``timeout_s``.
     """
+    try:
+        return tf_lookup(buffer, camera_frame, lidar_frame, 0, timeout_s)
+    except PoseLookupError as exc:
+        raise ValueError(f"initial_extrinsic_from_tf: no transform {camera_frame!r} <- "
+                         f"{lidar_frame!r} in the TF tree within {timeout_s:g} s ({exc})") \
+            from None
+
+
+def tf_lookup(buffer: Any, target: str, source: str, time_ns: int,
+              timeout_s: float) -> np.ndarray:
+    """Return ``T_target_source`` (4×4) at ``time_ns`` (0: the latest) from a tf2 buffer.
+
+    Waits up to ``timeout_s``; tf2's Lookup / Connectivity / Extrapolation errors come out as
+    ``PoseLookupError("<error type>: <message>")``.
+    """
     from rclpy.duration import Duration
     from rclpy.time import Time
     try:
-        msg = buffer.lookup_transform(camera_frame, lidar_frame, Time(),
+        msg = buffer.lookup_transform(target, source, Time(nanoseconds=int(time_ns)),
                                       timeout=Duration(seconds=float(timeout_s)))
     except Exception as exc:  # noqa: BLE001 - tf2's Lookup/Connectivity/Extrapolation errors
-        raise ValueError(f"initial_extrinsic_from_tf: no transform {camera_frame!r} <- "
-                         f"{lidar_frame!r} in the TF tree within {timeout_s:g} s "
-                         f"({type(exc).__name__}: {exc})") from None
+        raise PoseLookupError(f"{type(exc).__name__}: {exc}") from None
     return transform_to_matrix(msg)
 
 
@@ -141,18 +154,12 @@ def odometry_source(buffer: Any, odom_frame: str, lidar_frame: str,
     extrapolation, a broken tree) raises ``PoseLookupError`` naming the frames, which the
     motion compensation counts (``tf_unavailable``) and the frame is used uncompensated.
     """
-    from rclpy.duration import Duration
-    from rclpy.time import Time
-
     def pose_at(t_s: float) -> np.ndarray:
         try:
-            msg = buffer.lookup_transform(odom_frame, lidar_frame,
-                                          Time(nanoseconds=int(round(t_s * 1e9))),
-                                          timeout=Duration(seconds=float(timeout_s)))
-        except Exception as exc:  # noqa: BLE001 - tf2's Lookup/Connectivity/Extrapolation errors
+            return tf_lookup(buffer, odom_frame, lidar_frame, int(round(t_s * 1e9)), timeout_s)
+        except PoseLookupError as exc:
             raise PoseLookupError(f"{odom_frame!r} <- {lidar_frame!r} at {t_s:.3f} s "
-                                  f"({type(exc).__name__}: {exc})") from None
-        return transform_to_matrix(msg)
+                                  f"({exc})") from None
     return pose_at
 
 
