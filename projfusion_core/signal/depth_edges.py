@@ -19,8 +19,8 @@ import math
 import numpy as np
 
 from projfusion_core.signal.range_image import grid_edges
-from projfusion_core.signal.rings import (_continuity, _lidar_rings, _scan_order_rings,
-                                          lidar_rings)
+from projfusion_core.signal.rings import (_continuity, _elevations_deg, _lidar_rings,
+                                          _scan_order_rings, lidar_rings)
 
 __all__ = [
     "lidar_edges",
@@ -152,10 +152,10 @@ def _inferred_rings(usable, az_rad: np.ndarray) -> tuple[np.ndarray, bool]:
     points that are not usable.
     """
     P, r, ok = usable
-    el = np.degrees(np.arcsin(np.clip(P[ok, 2] / np.maximum(r[ok], 1e-9), -1.0, 1.0)))
+    el = _elevations_deg(P[ok], r[ok])
     stored = _scan_order_rings(np.degrees(az_rad), el=el)
     rings = np.full(P.shape[0], -1, np.int64)
-    rings[ok] = stored if stored is not None else _lidar_rings(P[ok], "elevation", az_rad)
+    rings[ok] = stored if stored is not None else _lidar_rings(P[ok], "elevation", az_rad, el)
     return rings, stored is not None
 
 

@@ -191,11 +191,20 @@ def lidar_rings(points: np.ndarray, method: str = "auto") -> np.ndarray:
     return _lidar_rings(P, method, np.arctan2(P[:, 1], P[:, 0]))
 
 
-def _lidar_rings(P: np.ndarray, method: str, az_rad: np.ndarray) -> np.ndarray:
-    """Return :func:`lidar_rings` of float64 ``P`` (N, 3) whose azimuths (rad) are known."""
+def _elevations_deg(P: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Return the elevations (degrees) of points ``P`` (N, 3) at their ranges ``r`` (N,)."""
+    return np.degrees(np.arcsin(np.clip(P[:, 2] / np.maximum(r, 1e-9), -1.0, 1.0)))
+
+
+def _lidar_rings(P: np.ndarray, method: str, az_rad: np.ndarray,
+                 el_deg: np.ndarray | None = None) -> np.ndarray:
+    """Return :func:`lidar_rings` of float64 ``P`` (N, 3) whose azimuths (rad) are known.
+
+    ``el_deg``: their elevations (:func:`_elevations_deg`) when the caller has them.
+    """
     az = np.degrees(az_rad)
     r = np.linalg.norm(P, axis=1)
-    el = np.degrees(np.arcsin(np.clip(P[:, 2] / np.maximum(r, 1e-9), -1.0, 1.0)))
+    el = _elevations_deg(P, r) if el_deg is None else el_deg
     if method in ("auto", "scan_order"):
         rings = _scan_order_rings(az, el=el)
         if rings is not None:
@@ -226,11 +235,11 @@ def scan_continuity(points: np.ndarray, rings: np.ndarray | None = None,
     az = np.arctan2(P[:, 1], P[:, 0])
     r = np.sqrt(np.einsum("ij,ij->i", P, P))
     if rings is None:
-        stored = _scan_order_rings(np.degrees(az), el=np.degrees(np.arcsin(
-            np.clip(P[:, 2] / np.maximum(r, 1e-9), -1.0, 1.0))))
+        el = _elevations_deg(P, r)
+        stored = _scan_order_rings(np.degrees(az), el=el)
         if stored is not None:   # ring after ring, one sweep each: no sort needed (KITTI .bin)
             return _continuity(r, stored[1:] == stored[:-1], max_rel_jump)
-        rings = _lidar_rings(P, "elevation", az)
+        rings = _lidar_rings(P, "elevation", az, el)
     rings = np.asarray(rings)
     # ring-major, then azimuth: one integer key (azimuth in 2^-20 turns) sorts faster than a
     # lexsort of the two
