@@ -16,7 +16,7 @@ from projfusion_core.hardware import has_amx
 
 from . import __doc__ as BENCH_DOC
 from .conversions import bench_conversions
-from .machine import _cpu_times, _torch, cpu_model_name, matmul_peak
+from .machine import _cpu_times, _torch, cpu_model_name, matmul_2048_ms, matmul_peak
 from .motion import bench_motion
 from .network import (_run_worker, _worker, arithmetic_floor_ms, bench_config, bench_grouping,
                       CONFIGS, PRECISIONS)
@@ -154,12 +154,11 @@ def main(argv: list[str] | None = None) -> int:
     }
     if refine is not None:
         result["refinement"] = refine
+    mm_ms = matmul_2048_ms(peak["fp32"])
     if motion is not None:
-        mm_ms = 2.0 * 2048 ** 3 / (peak["fp32"] * 1e9) * 1e3
         motion["ratio_to_fp32_matmul_2048"] = motion["compensate_ms"] / mm_ms
         result["motion"] = motion
     if pipeline is not None:
-        mm_ms = 2.0 * 2048 ** 3 / (peak["fp32"] * 1e9) * 1e3
         pipeline["ratio_to_fp32_matmul_2048"] = pipeline["median_ms"] / mm_ms
         result["pipeline"] = pipeline
     print(format_table(result))

@@ -54,6 +54,11 @@ def timed(fn: Callable[[], object], repeats: int, warmup: int,
             "cpu_ms": float(np.median(cpu))}
 
 
+def matmul_2048_ms(gflops: float) -> float:
+    """Return how long one 2048³ matmul takes at ``gflops`` GFLOP/s (ms): timings' yardstick."""
+    return 2.0 * 2048 ** 3 / (gflops * 1e9) * 1e3
+
+
 def matmul_peak(dtype_name: str, n: int = 2048, repeats: int = 5, device: str = "cpu",
                 budget_s: float = 3.0) -> float:
     """Median GFLOP/s of an n×n×n torch matmul in fp32 or bf16 on ``device``.

@@ -1,6 +1,8 @@
 """The printed tables of ``projfusion-bench``: :func:`format_table` of a run's result."""
 from __future__ import annotations
 
+from .machine import matmul_2048_ms
+
 
 def _fmt(v, nd=1):
     return "—" if v is None else f"{v:.{nd}f}"
@@ -96,7 +98,7 @@ def format_table(result: dict) -> str:
                      f"{ref['window_update_polish_ms']:.0f} ms; per frame as the pipeline runs it: "
                      f"median {ref['pipeline_update_median_ms']:.0f} ms, p95 "
                      f"{ref['pipeline_update_p95_ms']:.0f} ms")
-        mm_ms = 2.0 * 2048 ** 3 / (f32 * 1e9) * 1e3
+        mm_ms = matmul_2048_ms(f32)
         lines.append(f"  (numpy; ratio to one 2048³ fp32 matmul of this run, {mm_ms:.0f} ms: add a "
                      f"frame {ref['add_frame_ms'] / mm_ms:.1f}×, global update "
                      f"{ref['window_update_global_ms'] / mm_ms:.1f}×)")
