@@ -357,9 +357,9 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               node_wide=True),
     ParamSpec("lidar.accumulate_scans", "lidar_accumulate_scans", 1, "scans",
               "A view's points are this many consecutive scans: the frame's and the ones before "
-              "it, each moved to the image's stamp under the registered ego-motion (for sparse "
-              "LiDARs; 1 = the frame's scan alone). More than 1 needs motion.compensation "
-              "registration.",
+              "it, each moved to the image's stamp under the ego-motion (for sparse LiDARs; 1 = "
+              "the frame's scan alone). More than 1 needs motion.compensation registration or "
+              "tf.",
               bounds=(1, 10), node_wide=True),
     ParamSpec("lidar.stamp_position", "lidar_stamp_position", "start", "",
               "Where in its sweep the driver stamps a cloud: 'start' (e.g. the Velodyne and "
