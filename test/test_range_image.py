@@ -14,7 +14,8 @@ import pytest
 
 from projfusion_core.signal.depth_edges import lidar_edges, view_edges
 from projfusion_core.signal.image_edges import image_edge_map
-from projfusion_core.signal.range_image import angular_coordinates, angular_spacing_deg
+from projfusion_core.signal.range_image import (_next_occupied, angular_coordinates,
+                                                angular_spacing_deg, grid_edges)
 from projfusion_core.signal.scorer import AlignmentScorer
 from projfusion_core.signal.sweeps import score_profile, sweep_transforms
 
@@ -104,6 +105,44 @@ def test_grid_edges_lie_on_the_plate_silhouette_on_the_foreground_side():
     assert side.sum() > 10 and top.sum() > 10
     assert np.mean(e.kind[side] == 0) > 0.9
     assert np.mean(e.kind[top] == 1) > 0.9
+
+
+def test_next_occupied_is_the_first_owner_within_reach_along_each_axis():
+    rng = np.random.default_rng(3)
+    for _ in range(40):
+        h, w = (int(v) for v in rng.integers(1, 9, 2))
+        occupied = np.where(rng.random((h, w)) < 0.3, rng.integers(0, 50, (h, w)), -1)
+        reach = int(rng.integers(1, 5))
+        for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+            owner, cells = _next_occupied(occupied, dy, dx, reach)
+            for y in range(h):
+                for x in range(w):
+                    want, steps = -1, 0
+                    for k in range(1, reach + 1):
+                        yy, xx = y + k * dy, x + k * dx
+                        if 0 <= yy < h and 0 <= xx < w and occupied[yy, xx] >= 0:
+                            want, steps = occupied[yy, xx], k
+                            break
+                    assert (owner[y, x], cells[y, x]) == (want, steps)
+
+
+def test_a_silhouette_beside_a_lidar_shadow_lies_at_the_foreground_not_across_the_shadow():
+    # the camera 0.5 m left of the LiDAR: seen from it, the wall beside the plate's left border
+    # is hidden from the LiDAR over 4.0 < y < 4.75 m (2.1°, ~9 cells of empty range image)
+    P = random_ray_cloud()[:, :3].astype(np.float64)
+    T_view = T_CL.copy()
+    T_view[:3, 3] = -T_CL[:3, :3] @ np.array([0.0, 0.5, 0.0])
+    xyz, _, kind, cell_deg = grid_edges(P, T_view, max_gap_cells=12)
+    left = (kind == 0) & (xyz[:, 1] > PLATE_Y) & (np.abs(xyz[:, 2] - PLATE_Z) < PLATE_HALF - 0.1)
+    assert left.sum() > 10
+    # at the border (a cell holds its point anywhere in it, the nearest occupied one may be two
+    # cells in; the edge turns half a cell towards the shadow), not halfway across the 2.1°
+    # shadow (~15 cm out)
+    cell_m = PLATE_X * math.tan(math.radians(cell_deg))
+    off = xyz[left, 1] - (PLATE_Y + PLATE_HALF)
+    assert np.all((off > -3.0 * cell_m) & (off < 1.2 * cell_m)), off
+    assert abs(np.median(off)) < cell_m
+    np.testing.assert_allclose(xyz[left, 0], PLATE_X, atol=0.05)
 
 
 def test_grid_edges_ignore_a_flat_ground_seen_at_grazing_angles():

@@ -62,15 +62,64 @@ def angular_spacing_deg(az: np.ndarray, el: np.ndarray) -> float:
     return math.sqrt(area / az.size)
 
 
-def _halfway(fg: np.ndarray, bg: np.ndarray, origin: np.ndarray) -> np.ndarray:
-    """Points at the foreground range on the rays halfway between ``fg`` and ``bg`` (M, 3)."""
+def _halfway(fg: np.ndarray, bg: np.ndarray, origin: np.ndarray,
+             max_step: float | None = None) -> np.ndarray:
+    """Points at the foreground range on the rays halfway between ``fg`` and ``bg`` (M, 3).
+
+    ``max_step`` (radians): the rays turn from ``fg`` towards ``bg`` by at most half of it, i.e.
+    never farther than halfway to the neighbouring cell of a grid with that cell: across an empty
+    stretch (a LiDAR shadow seen from the camera, a surface that returned nothing) the silhouette
+    lies at the foreground point's cell, not in the middle of the stretch.
+    """
     a = fg - origin
     b = bg - origin
     ra = np.linalg.norm(a, axis=1, keepdims=True)
-    d = a / np.maximum(ra, 1e-12) + b / np.maximum(np.linalg.norm(b, axis=1, keepdims=True),
-                                                   1e-12)
-    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    ua = a / np.maximum(ra, 1e-12)
+    ub = b / np.maximum(np.linalg.norm(b, axis=1, keepdims=True), 1e-12)
+    if max_step is None:
+        d = ua + ub
+        d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+        return origin + d * ra
+    cos_t = np.clip(np.sum(ua * ub, axis=1, keepdims=True), -1.0, 1.0)
+    theta = np.arccos(cos_t)
+    turn = np.minimum(0.5 * theta, 0.5 * float(max_step))
+    # the unit vector in the plane of ua, ub orthogonal to ua (ua itself where they coincide)
+    ortho = ub - cos_t * ua
+    on = np.linalg.norm(ortho, axis=1, keepdims=True)
+    ortho = np.where(on > 1e-12, ortho / np.maximum(on, 1e-12), 0.0)
+    d = np.cos(turn) * ua + np.sin(turn) * ortho
     return origin + d * ra
+
+
+def _next_occupied(occupied: np.ndarray, dy: int, dx: int, max_cells: int
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Per cell, the first occupied cell along ``(dy, dx)`` (one of the four axis directions).
+
+    ``occupied`` (H, W): the point index owning each cell, −1 where empty. Returns ``(owner,
+    cells)``: that cell's owner (−1 where none lies within ``max_cells``) and how many cells away
+    it is. O(H·W) whatever ``max_cells``: a running minimum of occupied positions along the axis.
+    """
+    grid = occupied if dx else occupied.T
+    step = dx if dx else dy
+    if step < 0:
+        grid = grid[:, ::-1]
+    H, W = grid.shape
+    pos = np.where(grid >= 0, np.arange(W)[None, :], W)
+    # the nearest occupied position strictly after each cell: a reversed running minimum, shifted
+    after = np.minimum.accumulate(pos[:, ::-1], axis=1)[:, ::-1]
+    nxt = np.full((H, W), W, np.int64)
+    nxt[:, :-1] = after[:, 1:]
+    cells = nxt - np.arange(W)[None, :]
+    found = (nxt < W) & (cells <= max_cells)
+    owner = np.full((H, W), -1, np.int64)
+    rows = np.nonzero(found)
+    owner[rows] = grid[rows[0], nxt[rows]]
+    cells = np.where(found, cells, 0)
+    if step < 0:
+        owner, cells = owner[:, ::-1], cells[:, ::-1]
+    if not dx:
+        owner, cells = owner.T, cells.T
+    return np.ascontiguousarray(owner), np.ascontiguousarray(cells)
 
 
 def grid_edges(P: np.ndarray, T_view: np.ndarray | None = None, *,
@@ -128,8 +177,9 @@ def grid_edges(P: np.ndarray, T_view: np.ndarray | None = None, *,
     if spacing <= 0:
         return empty
     cell = math.radians(min(max(cell_factor * spacing, min_cell_deg), max_cell_deg))
+    max_cells = max(1, int(max_gap_cells))
     # the grid spans the searched points' directions and the cells around them
-    pad = (max_gap_cells + 1) * cell
+    pad = (max_cells + 1) * cell
     a0, a1 = float(az[sel].min()) - pad, float(az[sel].max()) + pad
     e0, e1 = float(el[sel].min()) - pad, float(el[sel].max()) + pad
     near = (az >= a0) & (az <= a1) & (el >= e0) & (el <= e1) & (r > 0)
@@ -150,22 +200,9 @@ def grid_edges(P: np.ndarray, T_view: np.ndarray | None = None, *,
     occupied = owner.reshape(H, W)
 
     def neighbour(dy: int, dx: int) -> tuple[np.ndarray, np.ndarray]:
-        """Range and point of the first occupied cell within ``max_gap_cells`` along (dy, dx)."""
-        out = np.full((H, W), np.nan)
-        who = np.full((H, W), -1, np.int64)
-        for step in range(1, max_gap_cells + 1):
-            ys, yd = (slice(step * dy, None), slice(None, H - step * dy)) if dy >= 0 else (
-                slice(None, H + step * dy), slice(-step * dy, None))
-            xs, xd = (slice(step * dx, None), slice(None, W - step * dx)) if dx >= 0 else (
-                slice(None, W + step * dx), slice(-step * dx, None))
-            shifted = np.full((H, W), np.nan)
-            shifted[yd, xd] = grid[ys, xs]
-            owners = np.full((H, W), -1, np.int64)
-            owners[yd, xd] = occupied[ys, xs]
-            fill = np.isnan(out) & ~np.isnan(shifted)
-            out[fill] = shifted[fill]
-            who[fill] = owners[fill]
-        return out, who
+        """Range and point of the first occupied cell within ``max_cells`` along (dy, dx)."""
+        who, _ = _next_occupied(occupied, dy, dx, max_cells)
+        return np.where(who >= 0, r[np.maximum(who, 0)], np.nan), who
 
     cos_el = np.cos(el)
     tan_grazing = math.tan(math.radians(min_grazing_deg)) if min_grazing_deg > 0 else 0.0
@@ -211,7 +248,7 @@ def grid_edges(P: np.ndarray, T_view: np.ndarray | None = None, *,
         if kind == 1:
             w = cross_weight * w
         if midpoint:
-            xyz.append(_halfway(P[pts], P[behind[edge]], origin))
+            xyz.append(_halfway(P[pts], P[behind[edge]], origin, max_step=cell))
         else:
             xyz.append(P[pts])
         wts.append(w)
