@@ -62,27 +62,22 @@ def angular_spacing_deg(az: np.ndarray, el: np.ndarray) -> float:
     return math.sqrt(area / az.size)
 
 
-def _halfway(fg: np.ndarray, bg: np.ndarray, origin: np.ndarray,
-             max_step: float | None = None) -> np.ndarray:
+def _halfway(fg: np.ndarray, bg: np.ndarray, origin: np.ndarray, cell: float) -> np.ndarray:
     """Points at the foreground range on the rays halfway between ``fg`` and ``bg`` (M, 3).
 
-    ``max_step`` (radians): the rays turn from ``fg`` towards ``bg`` by at most half of it, i.e.
-    never farther than halfway to the neighbouring cell of a grid with that cell: across an empty
-    stretch (a LiDAR shadow seen from the camera, a surface that returned nothing) the silhouette
-    lies at the foreground point's cell, not in the middle of the stretch.
+    The rays turn from ``fg`` towards ``bg`` by at most half a grid ``cell`` (radians), i.e.
+    never farther than halfway to the neighbouring cell: across an empty stretch (a LiDAR shadow
+    seen from the camera, a surface that returned nothing) the silhouette lies at the foreground
+    point's cell, not in the middle of the stretch.
     """
     a = fg - origin
     b = bg - origin
     ra = np.linalg.norm(a, axis=1, keepdims=True)
     ua = a / np.maximum(ra, 1e-12)
     ub = b / np.maximum(np.linalg.norm(b, axis=1, keepdims=True), 1e-12)
-    if max_step is None:
-        d = ua + ub
-        d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
-        return origin + d * ra
     cos_t = np.clip(np.sum(ua * ub, axis=1, keepdims=True), -1.0, 1.0)
     theta = np.arccos(cos_t)
-    turn = np.minimum(0.5 * theta, 0.5 * float(max_step))
+    turn = np.minimum(0.5 * theta, 0.5 * float(cell))
     # the unit vector in the plane of ua, ub orthogonal to ua (ua itself where they coincide)
     ortho = ub - cos_t * ua
     on = np.linalg.norm(ortho, axis=1, keepdims=True)
@@ -177,9 +172,8 @@ def grid_edges(P: np.ndarray, T_view: np.ndarray | None = None, *,
     if spacing <= 0:
         return empty
     cell = math.radians(min(max(cell_factor * spacing, min_cell_deg), max_cell_deg))
-    max_cells = max(1, int(max_gap_cells))
     # the grid spans the searched points' directions and the cells around them
-    pad = (max_cells + 1) * cell
+    pad = (max_gap_cells + 1) * cell
     a0, a1 = float(az[sel].min()) - pad, float(az[sel].max()) + pad
     e0, e1 = float(el[sel].min()) - pad, float(el[sel].max()) + pad
     near = (az >= a0) & (az <= a1) & (el >= e0) & (el <= e1) & (r > 0)
@@ -200,8 +194,8 @@ def grid_edges(P: np.ndarray, T_view: np.ndarray | None = None, *,
     occupied = owner.reshape(H, W)
 
     def neighbour(dy: int, dx: int) -> tuple[np.ndarray, np.ndarray]:
-        """Range and point of the first occupied cell within ``max_cells`` along (dy, dx)."""
-        who, _ = _next_occupied(occupied, dy, dx, max_cells)
+        """Range and point of the first occupied cell within ``max_gap_cells`` along (dy, dx)."""
+        who, _ = _next_occupied(occupied, dy, dx, max_gap_cells)
         return np.where(who >= 0, r[np.maximum(who, 0)], np.nan), who
 
     cos_el = np.cos(el)
@@ -248,7 +242,7 @@ def grid_edges(P: np.ndarray, T_view: np.ndarray | None = None, *,
         if kind == 1:
             w = cross_weight * w
         if midpoint:
-            xyz.append(_halfway(P[pts], P[behind[edge]], origin, max_step=cell))
+            xyz.append(_halfway(P[pts], P[behind[edge]], origin, cell))
         else:
             xyz.append(P[pts])
         wts.append(w)
