@@ -310,10 +310,11 @@ def test_evidence_the_confidence_was_not_fitted_on_is_named():
 
     from projfusion_core.refine.windowed import MAX_FITTED_RING_GAP_DEG, unfitted_evidence
 
-    def frame(structure="rings", gap=0.4, lone=0.1, coverage=1.0):
+    def frame(structure="rings", gap=0.4, lone=0.1, coverage=1.0, snr=200.0):
         return SimpleNamespace(edges=SimpleNamespace(structure=structure, ring_gap_deg=gap,
                                                      isolated_fraction=lone,
-                                                     azimuth_coverage=coverage))
+                                                     azimuth_coverage=coverage),
+                               image_snr=snr)
 
     assert unfitted_evidence([frame(), frame(gap=1.33)]) == ""
     assert unfitted_evidence([frame(), frame("grid", 0.0)]) == "no_rings"
@@ -322,3 +323,6 @@ def test_evidence_the_confidence_was_not_fitted_on_is_named():
     assert unfitted_evidence([frame(lone=0.3), frame(lone=0.31)]) == ""       # nuScenes' worst
     assert unfitted_evidence([frame(lone=0.55), frame(lone=0.45)]) == "lone_returns"   # fog
     assert unfitted_evidence([frame(coverage=0.34), frame()]) == "not_spinning"    # a raster
+    # night: the median view decides (one dark view, a tunnel, among clear ones does not)
+    assert unfitted_evidence([frame(snr=5.0), frame(snr=4.5), frame()]) == "noisy_image"
+    assert unfitted_evidence([frame(snr=5.0), frame(), frame()]) == ""

@@ -281,6 +281,22 @@ def test_windowed_calibrator_geometry_only_on_a_synthetic_drive(drive):
     assert est.window["outcome"] == "duplicate" and est.window["frames"] == 6
 
 
+def test_a_night_view_caps_the_confidence_and_says_why(drive):
+    # the same view as a dark, noisy night image (the scene at 8 %, sensor noise 6 grey levels)
+    from projfusion_core.refine.windowed import UNFITTED_EVIDENCE_CONFIDENCE
+    d, frames = drive
+    f = frames[0]
+    rng = np.random.default_rng(0)
+    night = np.clip(0.08 * f.image + rng.normal(0.0, 6.0, f.image.shape), 0, 255).astype(np.uint8)
+    got = {}
+    for name, image in (("clear", f.image), ("night", night)):
+        wc = WindowedCalibrator(None, RefineSettings(network="never", window_size=1))
+        got[name] = wc.update(image, f.points, f.K, 0, d.T_gt)
+    assert got["clear"].confidence_capped == ""
+    assert got["night"].confidence_capped == "noisy_image"
+    assert got["night"].confidence <= UNFITTED_EVIDENCE_CONFIDENCE
+
+
 class _WrongNetwork:
     """A 'network' that always answers 3° / 20 cm away from where it starts."""
 

@@ -451,3 +451,65 @@ def test_t_ref_crop_matches_the_whole_cloud_on_real_frames(real_frames, real_sco
         worst[f.frame_id] = float(np.abs(a - b).max() / np.abs(a).max())
     assert max(worst.values()) < 1e-2, worst
     assert sorted(worst.values())[len(worst) // 2] < 1e-9, worst   # exact on most frames
+
+
+def _smooth_image() -> np.ndarray:
+    import cv2
+    yy, xx = np.mgrid[0:200, 0:300].astype(np.float32)
+    img = 40.0 + 0.3 * xx + 0.2 * yy + 60.0 * (((xx - 150) ** 2 + (yy - 100) ** 2) < 50 ** 2)
+    return cv2.GaussianBlur(img.astype(np.float32), (0, 0), 2.0)
+
+
+@pytest.mark.parametrize("sigma", [1.0, 3.0, 6.0])
+def test_noise_sigma_reads_the_std_of_added_white_noise(sigma):
+    from projfusion_core.signal.image_edges import noise_sigma
+    smooth = _smooth_image()
+    noisy = smooth + np.random.default_rng(int(sigma)).normal(0.0, sigma, smooth.shape)
+    assert noise_sigma(noisy) == pytest.approx(sigma, rel=0.05)
+    assert noise_sigma(smooth) < 0.05            # planes, ramps and blurred edges are not noise
+    with pytest.raises(ValueError, match="2-D image"):
+        noise_sigma(np.zeros((2, 5)))
+
+
+def test_image_snr_is_contrast_over_noise():
+    from projfusion_core.signal.image_edges import image_snr
+    rng = np.random.default_rng(0)
+    img = _smooth_image() + rng.normal(0.0, 2.0, (200, 300))
+    snr = image_snr(img)
+    # a camera gain scales edges and noise alike; more noise on the same scene lowers it
+    assert image_snr(3.0 * img) == pytest.approx(snr, rel=1e-4)
+    assert image_snr(_smooth_image() + rng.normal(0.0, 8.0, (200, 300))) < 0.5 * snr
+    assert image_snr(np.full((20, 30), 7.0)) == 0.0
+
+
+def test_night_frames_fall_below_the_image_snr_the_confidence_was_fitted_on():
+    import cv2
+    import dataclasses
+
+    from projfusion_core.data.synthetic import generate_frame, SyntheticConfig
+    from projfusion_core.refine.windowed import MIN_FITTED_IMAGE_SNR
+    from projfusion_core.signal.image_edges import image_snr
+    base = dataclasses.replace(SyntheticConfig.kitti().with_image_size(192, 64), scan_lidar=False)
+
+    def snr(f):
+        return image_snr(cv2.cvtColor(np.ascontiguousarray(f.image), cv2.COLOR_RGB2GRAY))
+
+    for seed in (6, 7):
+        clear, fog, night = (generate_frame(seed, base.with_condition(c))
+                             for c in ("clear", "fog", "night"))
+        assert snr(night) < MIN_FITTED_IMAGE_SNR / 2
+        assert snr(fog) > 1.5 * MIN_FITTED_IMAGE_SNR      # fog is the LiDAR-side cap's
+        assert snr(clear) > 2 * MIN_FITTED_IMAGE_SNR
+
+
+def test_clear_real_frames_stand_well_above_the_noisy_image_limit(real_frames):
+    import cv2
+
+    from projfusion_core.refine.windowed import MIN_FITTED_IMAGE_SNR
+    from projfusion_core.signal.image_edges import image_snr, pixel_factor
+    for f in real_frames:
+        gray = cv2.cvtColor(np.ascontiguousarray(f.image[:, :, :3]), cv2.COLOR_RGB2GRAY)
+        s = pixel_factor(0.08, f.K[0, 0])       # the refinement's finest level
+        small = cv2.resize(gray, (gray.shape[1] // s, gray.shape[0] // s),
+                           interpolation=cv2.INTER_AREA) if s > 1 else gray
+        assert image_snr(small) > 5 * MIN_FITTED_IMAGE_SNR, f.frame_id

@@ -10,7 +10,8 @@ A :class:`FrameEvidence` holds, for one rectified (pinhole) frame,
   uint8 = 255·D; a wide fall-off at a coarse level gives a wide basin, a narrow one at the
   finest level a precise optimum), and
 * a view descriptor (a normalised thumbnail of the gradient magnitude of the finest level's
-  image) that the window uses to tell a new view from a repeated one (a standing car).
+  image) that the window uses to tell a new view from a repeated one (a standing car), and the
+  image's edge contrast over its noise (``image_snr``).
 
 Scores use the full-resolution camera matrix ``K``: a level's pixel coordinates are
 ``(u + 0.5)/s − 0.5`` (pixel centres at integers, ``s`` the downsampling factor). The edge
@@ -25,7 +26,7 @@ import time
 import numpy as np
 
 from projfusion_core.signal.depth_edges import view_edges
-from projfusion_core.signal.image_edges import image_edge_map, pixel_factor
+from projfusion_core.signal.image_edges import image_edge_map, image_snr, pixel_factor
 
 from . import parallel
 
@@ -205,6 +206,9 @@ class FrameEvidence:
                 # the view descriptor from the finest level's image: the same angular detail
                 # on every camera (KITTI's: its full resolution)
                 self.descriptor = view_descriptor(g)
+                #: the edge contrast over the noise of the finest level's image
+                #: (:func:`~projfusion_core.signal.image_edges.image_snr`; a night image's is low)
+                self.image_snr = image_snr(g)
             D = image_edge_map(g, self.K[0, 0] / s, decay_deg=lv.decay_deg, **(edge_kw or {}))
             # a quarter of the memory of float32 and faster look-ups; the 1/255 steps average
             # out over the thousands of points a score sums. Maps with a local mean removed

@@ -55,7 +55,7 @@ __all__ = ["RefineSettings", "WindowEstimate", "WindowedCalibrator", "REFINE_FEA
            "NoEvidence", "NETWORK_MODES", "window_optimality", "default_refine_mapping",
            "load_refine_mapping", "SHIPPED_MAPPING", "SUPPORT_MIN_FRACTION", "unfitted_evidence",
            "UNFITTED_EVIDENCE_CONFIDENCE", "MAX_FITTED_RING_GAP_DEG",
-           "MAX_FITTED_ISOLATED_FRACTION", "MIN_FITTED_AZIMUTH_COVERAGE"]
+           "MAX_FITTED_ISOLATED_FRACTION", "MIN_FITTED_AZIMUTH_COVERAGE", "MIN_FITTED_IMAGE_SNR"]
 
 NETWORK_MODES = ("auto", "always", "never")
 #: the evidence pyramids of ``RefineSettings.pyramid``
@@ -94,6 +94,11 @@ MAX_FITTED_ISOLATED_FRACTION = 0.32
 #: to the camera) is outside it. Synthetic 120° rasters (seed 300, 6 drives): confidence
 #: 0.76-0.96 at 4-12 cm off, 4 of 6 accepted outside L2, 1 from within L2
 MIN_FITTED_AZIMUTH_COVERAGE = 0.5
+#: the least image contrast over noise (the window's median view; ``FrameEvidence.image_snr``)
+#: of the evidence the mapping covers: real clear frames of five rigs and the KITTI drive
+#: 113-440, synthetic clear 70-103 and fog 37-93; synthetic night (the scene lit at 8 %, sensor
+#: noise) 4.3-5.4, where 64-beam drives (seed 300) had one of 6 windows accepted outside L2
+MIN_FITTED_IMAGE_SNR = 15.0
 #: updates over which the drift feature measures how far the estimate still moves
 DRIFT_UPDATES = 5
 #: :meth:`WindowedCalibrator.supports`: the least fraction of the window's views whose own score
@@ -307,8 +312,9 @@ def unfitted_evidence(frames) -> str:
     :data:`MIN_FITTED_AZIMUTH_COVERAGE` of the azimuths (a solid-state LiDAR);
     ``"sparse_rings"``: a view's rings lie more than :data:`MAX_FITTED_RING_GAP_DEG` apart;
     ``"lone_returns"``: more than :data:`MAX_FITTED_ISOLATED_FRACTION` of the views' along-ring
-    edges are lone returns on average (fog, dust). Such a window's confidence is at most
-    :data:`UNFITTED_EVIDENCE_CONFIDENCE`.
+    edges are lone returns on average (fog, dust); ``"noisy_image"``: the median view's image
+    edges stand less than :data:`MIN_FITTED_IMAGE_SNR` times above its noise (night). Such a
+    window's confidence is at most :data:`UNFITTED_EVIDENCE_CONFIDENCE`.
     """
     edges = [f.edges for f in frames]
     if any(e.structure != "rings" for e in edges):
@@ -320,6 +326,8 @@ def unfitted_evidence(frames) -> str:
     if edges and float(np.mean([e.isolated_fraction for e in edges])) > \
             MAX_FITTED_ISOLATED_FRACTION:
         return "lone_returns"
+    if frames and float(np.median([f.image_snr for f in frames])) < MIN_FITTED_IMAGE_SNR:
+        return "noisy_image"
     return ""
 
 

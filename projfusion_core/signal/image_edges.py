@@ -8,6 +8,8 @@
   chessboard distance, exactly up to the range where ``γ^d`` falls below 1e-5: diagonal passes).
   The fall-off length is an angle (``decay_deg``) turned into pixels with the focal length, so
   the map has the same angular width on every camera.
+* :func:`image_snr` — how far an image's strongest edges stand above its sensor noise (a dark,
+  noisy night image's edge map is mostly noise).
 """
 from __future__ import annotations
 
@@ -18,6 +20,8 @@ from numpy.lib.stride_tricks import as_strided
 
 __all__ = [
     "image_edge_map",
+    "image_snr",
+    "noise_sigma",
     "pixel_factor",
 ]
 
@@ -110,6 +114,51 @@ def pixel_factor(pixel_deg: float, fx: float) -> int:
         return 1
     camera_pixel_deg = math.degrees(math.atan(1.0 / max(float(fx), 1e-9)))
     return max(1, int(round(pixel_deg / camera_pixel_deg)))
+
+
+#: Immerkær's noise-estimation mask: the difference of two Laplacians, which cancels planes and
+#: linear ramps; for white noise of std σ, E|mask * I| = 6·σ·√(2/π)
+_NOISE_MASK = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
+
+
+def noise_sigma(gray: np.ndarray) -> float:
+    """Estimate the std (grey levels) of an image's additive white noise.
+
+    Immerkær (CVIU 1996, "Fast noise variance estimation"): ``σ = √(π/2)·mean|N * I| / 6`` over
+    the interior, ``N`` the mask above. Fine texture counts as noise too, so on clear real
+    images it reads 0.4-2.5 grey levels.
+    """
+    g = np.asarray(gray, dtype=np.float32)
+    if g.ndim != 2 or min(g.shape) < 3:
+        raise ValueError(f"noise_sigma: expected a 2-D image of at least 3×3 pixels, got shape "
+                         f"{g.shape}")
+    response = _cv2().filter2D(g, -1, _NOISE_MASK)[1:-1, 1:-1]
+    return math.sqrt(math.pi / 2.0) * float(np.mean(np.abs(response))) / 6.0
+
+
+def image_snr(gray: np.ndarray, blur_px: float = 1.0, percentile: float = 99.0) -> float:
+    """Return the image's edge contrast over its noise: ``P(|∇I|) / σ`` (unitless).
+
+    ``P`` is the ``percentile`` of the gradient magnitude after the Gaussian blur and Sobel of
+    :func:`image_edge_map` (the value its maps are normalised by), ``σ`` the
+    :func:`noise_sigma` of the unblurred image. Measured at the refinement's finest level
+    (0.08° a pixel): clear real frames of five rigs 113-440, synthetic clear 70-103, synthetic
+    fog 37-93, synthetic night 4.3-5.4 (the scene lit at 8 %, sensor noise). Infinite for a
+    noise-free image with edges, 0 for a flat one.
+    """
+    cv2 = _cv2()
+    g = np.asarray(gray, dtype=np.float32)
+    sigma = noise_sigma(g)
+    if blur_px > 0:
+        g = cv2.GaussianBlur(g, (0, 0), blur_px)
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
+    mag = cv2.magnitude(gx, gy).ravel()
+    rank = int(round(percentile / 100.0 * (mag.size - 1)))     # nearest rank: a tenth of the
+    contrast = float(np.partition(mag, rank)[rank])            # time of np.percentile
+    if contrast <= 1e-3:          # a thousandth of a grey level: the blur's rounding, no edge
+        return 0.0
+    return contrast / sigma if sigma > 0 else math.inf
 
 
 def image_edge_map(image: np.ndarray, fx: float, *, blur_px: float = 1.0,

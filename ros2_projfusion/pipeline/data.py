@@ -178,7 +178,8 @@ def refinement_summary(result: Any) -> dict:
     ``global_stage``, ``rotation_only`` (a few-view window: the translation was held),
     ``confidence_capped`` (why the confidence was capped: ``no_rings`` / ``not_spinning`` /
     ``sparse_rings`` / ``lone_returns``, LiDAR evidence the confidence mapping was not fitted
-    on; "" when not), ``evaluations``.
+    on, or ``noisy_image``, images whose edges barely stand above their noise; "" when not),
+    ``evaluations``.
     """
     ref = result.refinement
     return {"frames": int(result.window["frames"]), "outcome": str(result.window["outcome"]),
