@@ -253,6 +253,46 @@ def test_signed_maps_of_the_evidence_score_as_the_float_scorer():
         WindowObjective([signed, plain], top, T_CL)
 
 
+def test_a_range_image_window_pins_pitch_and_height_with_its_edges_along_the_elevation(
+        monkeypatch):
+    import projfusion_core.refine.evidence as evidence
+    from projfusion_core.refine.objective import WindowObjective
+
+    plates = (PLATE, SECOND_PLATE)
+    image = plate_image(plates)
+    pitch = np.zeros((3, 6))
+    pitch[:, 0] = np.radians([-0.6, 0.0, 0.6])
+    lift = np.zeros((3, 6))
+    lift[:, 4] = [-0.05, 0.0, 0.05]
+
+    def drops(frames):
+        ob = WindowObjective(frames, len(frames[0].levels) - 1, T_CL)   # a window's selection
+        p, t = ob.values(pitch), ob.values(lift)
+        return min(p[1] - p[0], p[1] - p[2]), min(t[1] - t[0], t[1] - t[2])
+
+    def views():
+        return [evidence.FrameEvidence(image, random_ray_cloud(seed=20 + k, plates=plates), K,
+                                       T_CL, stamp_ns=k) for k in range(2)]
+
+    cloud = random_ray_cloud(seed=20, plates=plates)
+    assert not (lidar_edges(cloud, cross_ring=False).kind == 1).any()
+    assert (lidar_edges(cloud, cross_ring=False, grid_cross=True).kind == 1).any()
+    frames = views()
+    top = len(frames[0].levels) - 1
+    idx, w = frames[0].selection(top)
+    kind = frames[0].edges.kind[idx]
+    assert frames[0].edges.structure == "grid" and (kind == 1).sum() > 0.5 * (kind == 0).sum()
+    np.testing.assert_allclose(w, frames[0].edges.weight[idx]
+                               * np.where(kind == 1, evidence.GRID_CROSS_WEIGHT, 1.0))
+    # the plates' tops and bottoms fix the pitch and the camera's height; their left and right
+    # sides alone (the along-azimuth edges) barely do: points slide along the vertical edges
+    with_tops = drops(frames)
+    monkeypatch.setattr(evidence, "GRID_CROSS_WEIGHT", 0.0)
+    sides_only = drops(views())
+    assert with_tops[0] > 0.2 and with_tops[1] > 0.1, with_tops
+    assert sides_only[0] < 0.1 * with_tops[0] and sides_only[1] < 0.1 * with_tops[1], sides_only
+
+
 def test_a_window_of_views_without_rings_never_reaches_the_gate():
     from ros2_projfusion.pipeline.data import refinement_summary
 

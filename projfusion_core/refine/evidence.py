@@ -30,8 +30,8 @@ from projfusion_core.signal.image_edges import image_edge_map, image_snr, pixel_
 
 from . import parallel
 
-__all__ = ["PyramidLevel", "DEFAULT_LEVELS", "PIXEL_LEVELS", "REFINE_LIDAR_KW", "FrameEvidence",
-           "view_descriptor", "descriptor_similarity"]
+__all__ = ["PyramidLevel", "DEFAULT_LEVELS", "PIXEL_LEVELS", "REFINE_LIDAR_KW", "GRID_CROSS_WEIGHT",
+           "FrameEvidence", "view_descriptor", "descriptor_similarity"]
 
 
 @dataclass(frozen=True)
@@ -91,7 +91,17 @@ DESCRIPTOR_SIZE = (64, 20)   # width, height of the gradient thumbnail
 #: thin rays) gave 6.2 cm: a real beam's footprint makes the foreground bleed about as far as
 #: half a scan step. Weights jump^γ: γ = 0 / 0.25 / 0.5 gave KITTI rotation medians 0.16 / 0.18
 #: / 0.21° and translations 3.4 / 3.1 / 2.7 cm, synthetic L1 75 / 78 / 69 %.
-REFINE_LIDAR_KW = {"cross_ring": False, "along_midpoint": False, "gamma": 0.25}
+#: A cloud without rings (an angular range image, ``grid_cross``) keeps its edges along the
+#: elevation, unit-weighted here and weighted :data:`GRID_CROSS_WEIGHT` in every selection.
+REFINE_LIDAR_KW = {"cross_ring": False, "along_midpoint": False, "gamma": 0.25,
+                   "grid_cross": True, "cross_weight": 1.0}
+#: weight of a range image's edges along the elevation (kind 1) relative to those along the
+#: azimuth, at every level and in the few-view selection: both are made alike, from
+#: neighbouring cells, so neither has the across-ring edges' ring-spacing ambiguity. Without
+#: them a window's vertical translation rests on the ends of vertical edges: synthetic rosette
+#: drives (seed 300, 6 windows, 2°/10 cm) refined to 0.296° / 7.96 cm with every window's
+#: camera-frame y error positive (1.6-17 cm)
+GRID_CROSS_WEIGHT = 1.0
 
 
 def _cv2():
@@ -152,7 +162,8 @@ class FrameEvidence:
         cross_ring_weight: weight of the depth edges ACROSS the rings (kind 1: the horizontal
             image edges of roofs, walls' tops, the bottoms of vehicles) relative to those along
             them in this frame's few-view selection (:meth:`selection`), at every level; 0 =
-            none (the selection is the levels' own).
+            none (the selection is the levels' own). A cloud without rings (edges of the
+            angular range image) has one selection, its kind 1 at :data:`GRID_CROSS_WEIGHT`.
     """
 
     def __init__(self, image: np.ndarray, points: np.ndarray, K: np.ndarray, T_ref: np.ndarray,
@@ -227,11 +238,12 @@ class FrameEvidence:
         self.level_weights: list[np.ndarray] = []  # and their weights at that level
         self.few_view_points: list[np.ndarray] = []   # the same with the across-ring edges
         self.few_view_weights: list[np.ndarray] = []  # at ``cross_ring_weight``
+        grid = self.edges.structure == "grid"      # a range image's: one selection for all
         for lv in self.levels:
-            idx, w = self._select(lv.max_points, lv.cross_weight)
+            idx, w = self._select(lv.max_points, GRID_CROSS_WEIGHT if grid else lv.cross_weight)
             self.level_points.append(idx)
             self.level_weights.append(w)
-            if self.cross_ring_weight > 0:
+            if self.cross_ring_weight > 0 and not grid:
                 idx, w = self._select(lv.max_points, self.cross_ring_weight)
             self.few_view_points.append(idx)
             self.few_view_weights.append(w)

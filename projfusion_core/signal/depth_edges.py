@@ -224,7 +224,7 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
                 within: np.ndarray | None = None, scan: str = "auto", lone_returns: bool = True,
                 view: np.ndarray | None = None,
                 min_continuity: float = MIN_SCAN_CONTINUITY,
-                grid_kw: dict | None = None) -> LidarEdges:
+                grid_kw: dict | None = None, grid_cross: bool | None = None) -> LidarEdges:
     """Return the LiDAR depth-discontinuity points (Levinson & Thrun), along and across scan rings.
 
     Along a ring (kind 0): points sorted by azimuth; with ranges ``r`` the jump of point ``i`` is
@@ -264,13 +264,17 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
     against the gaps between them, and at least ``min_continuity`` of the neighbours along them
     at nearly the same range — :func:`scan_continuity`'s measure; real spinning LiDARs
     0.81–0.97, the DGP scene's Luminar 0.28–0.31), else the grid. ``grid_kw``: further options
-    of :func:`~projfusion_core.signal.range_image.grid_edges` (``cell_factor``, ...).
+    of :func:`~projfusion_core.signal.range_image.grid_edges` (``cell_factor``, ...);
+    ``grid_cross``: whether the grid's edges along the elevation (kind 1) are kept (None: as
+    ``cross_ring``). They are made like those along the azimuth, from neighbouring cells, with
+    none of the across-ring edges' ring-spacing ambiguity.
     """
     if scan not in ("auto", "rings", "grid"):
         raise ValueError(f"lidar_edges: scan must be 'auto', 'rings' or 'grid', got {scan!r}")
     usable = _usable(points, min_range_m)
+    grid_cross = cross_ring if grid_cross is None else bool(grid_cross)
     if scan == "grid":
-        return _grid(usable, within, view, min_jump_m, rel_jump, max_jump_m, gamma, cross_ring,
+        return _grid(usable, within, view, min_jump_m, rel_jump, max_jump_m, gamma, grid_cross,
                      cross_weight, grid_kw)
     check = scan == "auto" and rings is None
     coverage = None
@@ -288,7 +292,7 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
         return _empty_edges()
     _, P, r, ring, az = ordered
     if check and not _looks_like_rings(P, r, ring, min_continuity):
-        return _grid(usable, within, view, min_jump_m, rel_jump, max_jump_m, gamma, cross_ring,
+        return _grid(usable, within, view, min_jump_m, rel_jump, max_jump_m, gamma, grid_cross,
                      cross_weight, grid_kw)
     n = r.size
     ar = np.arange(n)
