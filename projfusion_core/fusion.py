@@ -440,7 +440,13 @@ class RefinementGate:
     a move goes on, deadband or not, until a step reaches the estimate; a far estimate is
     approached geometrically, a near one at the fixed rate): a correct initial extrinsic is
     kept, not replaced by an estimate
-    that agrees with it within its uncertainty. A move is made only when the ``support``
+    that agrees with it within its uncertainty. Once a window's estimate has moved the accepted
+    extrinsic (or set it: no ``T_initial``), the deadband is ``moved_deadband_sigma`` (at most
+    ``deadband_sigma``): what a
+    partly filled window set, a fuller window that disagrees with it by more than that replaces
+    (on the KITTI drive a window at 10–14 views was accepted 7.5 cm off and its 16-view estimate,
+    3.7 cm off, lay within the 3.5σ deadband, ≈ 9 cm there). A move is made only when the
+    ``support``
     given to :meth:`update` (if any) backs it (else ``views_disagree``: nothing moves). Without
     ``T_initial`` the first passing
     estimate is adopted (``initialized``). The reported covariance is the accepted
@@ -456,13 +462,17 @@ class RefinementGate:
     min_std_rot_deg: float = 0.02
     T_initial: np.ndarray | None = None
     step_fraction: float = 0.25
+    moved_deadband_sigma: float = 1.0
     _accepted: np.ndarray | None = field(init=False, repr=False, default=None)
     _moving: bool = field(init=False, repr=False, default=False)
+    _left_initial: bool = field(init=False, repr=False, default=False)
     _report: np.ndarray | None = field(init=False, repr=False, default=None)
 
     def __post_init__(self):
-        if self.max_step_rot_deg <= 0 or self.max_step_trans_m <= 0 or self.deadband_sigma < 0:
-            raise ValueError("RefinementGate: max steps must be > 0 and deadband_sigma >= 0")
+        if self.max_step_rot_deg <= 0 or self.max_step_trans_m <= 0 or self.deadband_sigma < 0 \
+                or not self.moved_deadband_sigma >= 0:
+            raise ValueError("RefinementGate: max steps must be > 0, deadband_sigma and "
+                             "moved_deadband_sigma >= 0")
         self.set_step_fraction(self.step_fraction)
         self.reset(self.T_initial)
 
@@ -476,6 +486,7 @@ class RefinementGate:
     def reset(self, T_initial: np.ndarray | None = None) -> None:
         self._accepted = None if T_initial is None else np.array(T_initial, dtype=np.float64)
         self._moving = False
+        self._left_initial = False
         self._report = None
 
     @property
@@ -514,10 +525,13 @@ class RefinementGate:
         est_cov = self.floored(cov)
         if self._accepted is None:
             self._accepted = T.copy()
+            self._left_initial = True
             return self._done(True, REASON_INITIALIZED, est_cov, T)
         e = error_vector(T, self._accepted)
         d2 = float(e @ np.linalg.solve(est_cov, e))
-        if d2 <= self.deadband_sigma ** 2 and not self._moving:
+        band = (min(self.moved_deadband_sigma, self.deadband_sigma) if self._left_initial
+                else self.deadband_sigma)
+        if d2 <= band ** 2 and not self._moving:
             return self._done(False, REASON_DEADBAND, est_cov, T)
         # once it moves, it follows the estimates until a step reaches one (hysteresis: a move
         # does not stop at the deadband's edge)
@@ -528,6 +542,7 @@ class RefinementGate:
                                 self._last_report(), 0, 1, T.copy(), 0)
         self._accepted = new
         self._moving = limited
+        self._left_initial = True
         return self._done(True, REASON_MOVED_LIMITED if limited else REASON_MOVED, est_cov, T)
 
     def _done(self, changed: bool, reason: str, est_cov: np.ndarray,

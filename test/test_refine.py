@@ -596,6 +596,28 @@ def test_refinement_gate_deadband_rate_limit_and_floor():
     np.testing.assert_allclose(g.accepted_T, near)
 
 
+def test_a_fuller_window_replaces_what_a_partly_filled_one_moved_the_gate_to():
+    # the user's initial extrinsic is protected by the 3.5-sigma deadband; what a window's
+    # estimate put there only by moved_deadband_sigma (1): a later estimate 2 sigma away replaces it
+    cov = np.diag([0.01 ** 2] * 3 + [math.radians(0.1) ** 2] * 3)
+    g = RefinementGate(T_initial=np.eye(4), step_fraction=1.0)
+    two_sigma = se3_exp_np(np.array([0, 0, 0, 0.02, 0, 0]))
+    assert g.update(two_sigma, 0.9, cov).reason == "within_deadband"       # the initial is kept
+    early = se3_exp_np(np.array([0, 0, 0, 0.07, 0, 0]))                    # 7 sigma: moves
+    assert g.update(early, 0.9, cov).reason == "moved"
+    np.testing.assert_allclose(g.accepted_T, early, atol=1e-12)
+    later = se3_exp_np(np.array([0, 0, 0, 0.05, 0, 0]))                    # 2 sigma from it
+    assert g.update(later, 0.9, cov).reason == "moved"
+    np.testing.assert_allclose(g.accepted_T, later, atol=1e-12)
+    within = se3_exp_np(np.array([0, 0, 0, 0.055, 0, 0]))                  # half a sigma
+    assert g.update(within, 0.9, cov).reason == "within_deadband"
+    np.testing.assert_allclose(g.accepted_T, later, atol=1e-12)
+    g.reset(np.eye(4))                                  # a reset protects the initial again
+    assert g.update(two_sigma, 0.9, cov).reason == "within_deadband"
+    with pytest.raises(ValueError, match="moved_deadband_sigma"):
+        RefinementGate(moved_deadband_sigma=-1.0)
+
+
 def test_refinement_gate_approaches_a_far_estimate_geometrically():
     """``step_fraction`` 0.25: each step covers a quarter of the way, at least the fixed rate."""
     cov = np.diag([0.005 ** 2] * 3 + [math.radians(0.05) ** 2] * 3)
