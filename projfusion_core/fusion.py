@@ -442,14 +442,12 @@ class RefinementGate:
     kept, not replaced by an estimate
     that agrees with it within its uncertainty. Once a window's estimate has moved the accepted
     extrinsic (or set it: no ``T_initial``), the deadband is ``moved_deadband_sigma`` (at most
-    ``deadband_sigma``): what a
-    partly filled window set, a fuller window that disagrees with it by more than that replaces
-    (on the KITTI drive a window at 10–14 views was accepted 7.5 cm off and its 16-view estimate,
-    3.7 cm off, lay within the 3.5σ deadband, ≈ 9 cm there). A move is made only when the
-    ``support``
-    given to :meth:`update` (if any) backs it (else ``views_disagree``: nothing moves). Without
-    ``T_initial`` the first passing
-    estimate is adopted (``initialized``). The reported covariance is the accepted
+    ``deadband_sigma``): a fuller window replaces what a partly filled one set when they disagree
+    by more than that (on the KITTI drive a window at 10–14 views was accepted 7.5 cm off, and
+    its 16-view estimate, 3.7 cm off, lay within the 3.5σ deadband: ≈ 9 cm there). A move is
+    made only when the ``support`` given to :meth:`update` (if any) backs it (else
+    ``views_disagree``: nothing moves). Without ``T_initial`` the first passing estimate is
+    adopted (``initialized``). The reported covariance is the accepted
     extrinsic's (see :meth:`update`), the estimate's part floored at ``min_std_trans_m`` /
     ``min_std_rot_deg`` per axis; before any estimate passed, a "barely known" 5 cm / 2°.
     """
