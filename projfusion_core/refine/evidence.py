@@ -187,8 +187,8 @@ class FrameEvidence:
             # weighted per level and selection below; a level's own points and weights are the
             # same with and without them (the indices may differ: the across-ring edges sit
             # between the depth edges along the rings and any reflectance edges, whose order
-            # among themselves is kept)
-            kw.update(cross_ring=True, cross_weight=1.0)
+            # among themselves is kept); unit-weighted, as REFINE_LIDAR_KW's ``cross_weight``
+            kw.update(cross_ring=True)
         kw.update(lidar_kw or {})
 
         def lidar_side():

@@ -116,6 +116,15 @@ def pixel_factor(pixel_deg: float, fx: float) -> int:
     return max(1, int(round(pixel_deg / camera_pixel_deg)))
 
 
+def _gradients(gray: np.ndarray, blur_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Sobel derivatives ``(gx, gy)`` (float32) of a grey image after a Gaussian blur (0: none)."""
+    cv2 = _cv2()
+    g = np.asarray(gray, dtype=np.float32)
+    if blur_px > 0:
+        g = cv2.GaussianBlur(g, (0, 0), blur_px)
+    return cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
+
+
 #: Immerkær's noise-estimation mask: the difference of two Laplacians, which cancels planes and
 #: linear ramps; for white noise of std σ, E|mask * I| = 6·σ·√(2/π)
 _NOISE_MASK = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
@@ -146,14 +155,9 @@ def image_snr(gray: np.ndarray, blur_px: float = 1.0, percentile: float = 99.0) 
     fog 37-93, synthetic night 4.3-5.4 (the scene lit at 8 %, sensor noise). Infinite for a
     noise-free image with edges, 0 for a flat one.
     """
-    cv2 = _cv2()
-    g = np.asarray(gray, dtype=np.float32)
-    sigma = noise_sigma(g)
-    if blur_px > 0:
-        g = cv2.GaussianBlur(g, (0, 0), blur_px)
-    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
-    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
-    mag = cv2.magnitude(gx, gy).ravel()
+    sigma = noise_sigma(gray)
+    gx, gy = _gradients(gray, blur_px)
+    mag = _cv2().magnitude(gx, gy).ravel()
     rank = int(round(percentile / 100.0 * (mag.size - 1)))     # nearest rank: a tenth of the
     contrast = float(np.partition(mag, rank)[rank])            # time of np.percentile
     if contrast <= 1e-3:          # a thousandth of a grey level: the blur's rounding, no edge
@@ -184,11 +188,7 @@ def image_edge_map(image: np.ndarray, fx: float, *, blur_px: float = 1.0,
         gray = cv2.cvtColor(np.ascontiguousarray(img[:, :, :3]), cv2.COLOR_RGB2GRAY)
     else:
         gray = img
-    g = gray.astype(np.float32)
-    if blur_px > 0:
-        g = cv2.GaussianBlur(g, (0, 0), blur_px)
-    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
-    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
+    gx, gy = _gradients(gray, blur_px)
     mag = np.sqrt(gx * gx + gy * gy)
     scale = float(np.percentile(mag, norm_percentile))
     if scale <= 0:
