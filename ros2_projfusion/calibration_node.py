@@ -60,6 +60,7 @@ node never publishes a non-finite transform. ``stale_after_s`` after each activa
 """
 from __future__ import annotations
 
+import faulthandler
 import sys
 import textwrap
 from typing import Any, Callable
@@ -648,6 +649,10 @@ def main(argv: list[str] | None = None) -> int:
     if "-h" in own or "--help" in own:
         print(usage())
         return 0
+    # a fatal signal (a native crash in a ROS, torch or OpenCV extension) prints every thread's
+    # Python stack to stderr, the node's log: a test saw one SIGSEGV at SIGINT, after the
+    # calibration file was written, and left nothing else to go on
+    faulthandler.enable()
     try:
         with ros_session(argv):
             try:
