@@ -22,6 +22,21 @@ Measured (the commands above, the defaults of the few-view search, 11 frames × 
 seeds = 330 starts at 2°/10 cm): reduced 63.3 %, bound 73.3 %; starts below 0.3° (20 % of
 them) 16.9 % / 23.1 %, from 1° up 89.1 % / 95.6 %. The views' optima lie 0.02–0.62° from their
 references (OpenCalib auto_calib_1 1.70°).
+
+``--paired``: a bound per start that keeps the start's translation error. The reference is a
+run of the same frames, ``--starts`` and ``--seed`` with no rotation perturbation
+(``--perturb 0 M``: the draws are made in the same order, so each start gets the same translation
+error and no rotation error); its refined rotation error is where a rotation-only search lands
+with that translation held, and a start is reducible when its own rotation error is larger. One
+run file, its rows matched one to one:
+
+    projfusion-eval --dataset real --root ../shared/data --window 1 --starts 5 \
+        --perturb 0 0.1 --seed 240 --keep-rows --json ref0.json
+    projfusion-eval --dataset real --root ../shared/data --window 1 --starts 5 \
+        --perturb 2 0.1 --seed 240 --keep-rows --json run.json
+    python scripts/single_view_bound.py --paired --reference ref0.json run.json
+
+Results per rig folder as well (the rows' ``rig``).
 """
 from __future__ import annotations
 
@@ -58,25 +73,73 @@ def view_optima(reference_rows: list[dict]) -> dict[str, float]:
     return optima
 
 
-def bound(optima: dict[str, float], rows: list[dict]) -> dict:
-    """Return the fractions reduced (``now``) and reducible (``bound``) per view and per band."""
+#: cm: a paired reference row's start translation error must match its run row's this closely
+#: (the same draw; the rotation draw changes it only through the left Jacobian, ~1e-7 cm)
+PAIRED_TRANS_TOL_CM = 1e-3
+
+
+def paired_optima(reference_rows: list[dict], rows: list[dict]) -> np.ndarray:
+    """Return each start's rotation-only optimum (°): its paired reference row's refined error.
+
+    ``reference_rows``: a ``--perturb 0 M`` run of the same frames, starts and seed as ``rows``
+    (row ``i`` of each is the same view and start translation; the reference starts with no
+    rotation error).
+    """
+    if len(reference_rows) != len(rows):
+        raise SystemExit(f"--paired: the reference has {len(reference_rows)} rows, the run "
+                         f"{len(rows)}; run both with the same frames, --starts and --seed")
+    optima = np.empty(len(rows))
+    for i, (ref, run) in enumerate(zip(reference_rows, rows)):
+        if ref["drive"] != run["drive"]:
+            raise SystemExit(f"--paired: row {i} is view {run['drive']} in the run but "
+                             f"{ref['drive']} in the reference")
+        if ref["initial"]["rot"] > 1e-3:
+            raise SystemExit(f"--paired: row {i} ({ref['drive']}) of the reference starts "
+                             f"{ref['initial']['rot']:.3f}° off; it must have no rotation "
+                             f"perturbation (--perturb 0 M)")
+        if abs(ref["initial"]["trans"] - run["initial"]["trans"]) > PAIRED_TRANS_TOL_CM:
+            raise SystemExit(f"--paired: row {i} ({run['drive']}) starts "
+                             f"{run['initial']['trans']:.4f} cm off in the run but "
+                             f"{ref['initial']['trans']:.4f} cm in the reference; use the same "
+                             f"--seed, --starts and translation range")
+        optima[i] = float(ref["refined"]["rot"])
+    return optima
+
+
+def bound(optima: dict[str, float] | np.ndarray, rows: list[dict]) -> dict:
+    """Return the fractions reduced (``now``) and reducible (``bound``) per view, rig and band.
+
+    ``optima``: each view's optimum (°, by view id), or each start's (an array, one per row:
+    :func:`paired_optima`).
+    """
     drive = np.array([r["drive"] for r in rows])
-    missing = sorted(set(drive) - set(optima))
-    if missing:
-        raise SystemExit(f"the reference run has no view {missing[0]} (of {len(missing)} missing)")
+    if isinstance(optima, dict):
+        missing = sorted(set(drive) - set(optima))
+        if missing:
+            raise SystemExit(f"the reference run has no view {missing[0]} "
+                             f"(of {len(missing)} missing)")
+        per_row = np.array([optima[d] for d in drive], dtype=np.float64)
+    else:
+        per_row = np.asarray(optima, dtype=np.float64)
+    rig = np.array([str(r.get("rig", "")) for r in rows])
     start = np.array([r["initial"]["rot"] for r in rows])
     now = np.array([r["refined"]["rot"] for r in rows]) < start
-    reducible = start > np.array([optima[d] for d in drive])
+    reducible = start > per_row
 
     def stats(mask: np.ndarray) -> dict:
         n = int(mask.sum())
         return {"starts": n, "now": float(now[mask].mean()) if n else None,
                 "bound": float(reducible[mask].mean()) if n else None}
 
-    views = {d: dict(stats(drive == d), optimum_deg=optima[d]) for d in sorted(set(drive))}
+    views = {d: dict(stats(drive == d), optimum_deg=(float(optima[d]) if isinstance(optima, dict)
+                                                     else float(per_row[drive == d].mean())))
+             for d in sorted(set(drive))}
+    rigs = {g: dict(stats(rig == g), optimum_deg=float(per_row[rig == g].mean()))
+            for g in sorted(set(rig)) if g}
     bands = {f"[{lo:g}°, {hi:g}°)": stats((start >= lo) & (start < hi))
              for lo, hi in zip(BANDS_DEG[:-1], BANDS_DEG[1:])}
-    return {"all": stats(np.ones(len(rows), bool)), "views": views, "bands": bands}
+    return {"all": stats(np.ones(len(rows), bool)), "views": views, "rigs": rigs,
+            "bands": bands}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -84,10 +147,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--reference", type=Path, required=True,
                    help="projfusion-eval --keep-rows JSON of a run from the reference")
     p.add_argument("runs", type=Path, nargs="+", help="JSON files of perturbed runs")
+    p.add_argument("--paired", action="store_true",
+                   help="the reference is a --perturb 0 M run of the same starts: a bound per "
+                        "start, with the start's translation error held")
     p.add_argument("--json", type=Path, help="write the figures to this file")
     args = p.parse_args(argv)
-    optima = view_optima(_rows(args.reference))
-    result = bound(optima, [r for f in args.runs for r in _rows(f)])
+    rows = [r for f in args.runs for r in _rows(f)]
+    if args.paired:
+        if len(args.runs) != 1:
+            raise SystemExit("--paired: give one run file (its rows are matched one to one)")
+        optima = paired_optima(_rows(args.reference), rows)
+    else:
+        optima = view_optima(_rows(args.reference))
+    result = bound(optima, rows)
 
     def line(name: str, s: dict, extra: str = "") -> str:
         if not s["starts"]:
@@ -100,6 +172,8 @@ def main(argv: list[str] | None = None) -> int:
         parts = d.split("/")        # ids are folder/.../frame: keep the frame's folder
         name = d if len(d) <= 40 else f"…/{'/'.join(parts[-2:])}"
         print(line(name, s, f"   optimum {s['optimum_deg']:.2f}°"))
+    for g, s in result["rigs"].items():
+        print(line(g, s, f"   optimum {s['optimum_deg']:.2f}° (mean)"))
     for b, s in result["bands"].items():
         print(line(b, s))
     print(line("all", result["all"]))

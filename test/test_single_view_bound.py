@@ -61,3 +61,38 @@ def test_bad_inputs_name_the_file_or_the_view(svb, tmp_path):
     (tmp_path / "broken.json").write_text("{")
     with pytest.raises(SystemExit, match="broken.json: not a readable JSON"):
         svb.main(["--reference", str(tmp_path / "broken.json"), str(tmp_path / "run.json")])
+
+
+def test_paired_mode_bounds_each_start_with_its_own_translation_held(svb, tmp_path):
+    def row(drive, rig, start, refined, trans):
+        return dict(_row(drive, start, refined, trans), rig=rig)
+
+    # the same view twice: the start with 8 cm of translation error has its rotation-only
+    # optimum 0.9° away, the one with 1 cm 0.1° (a per-view bound would give both one optimum)
+    reference = {"rows": [row("r1/a", "r1", 0.0, 0.9, 8.0), row("r1/a", "r1", 0.0, 0.1, 1.0),
+                          row("r2/b", "r2", 0.0, 0.3, 5.0)]}
+    run = {"rows": [row("r1/a", "r1", 0.5, 0.6, 8.0),     # below its optimum 0.9: not reducible
+                    row("r1/a", "r1", 0.5, 0.2, 1.0),     # reducible; reduced
+                    row("r2/b", "r2", 1.2, 1.3, 5.0)]}    # reducible; not reduced
+    (tmp_path / "ref.json").write_text(json.dumps(reference))
+    (tmp_path / "run.json").write_text(json.dumps(run))
+    out = tmp_path / "bound.json"
+    assert svb.main(["--paired", "--reference", str(tmp_path / "ref.json"),
+                     str(tmp_path / "run.json"), "--json", str(out)]) == 0
+    got = json.loads(out.read_text())
+    assert got["all"] == {"starts": 3, "now": pytest.approx(1 / 3), "bound": pytest.approx(2 / 3)}
+    assert got["rigs"]["r1"] == {"starts": 2, "now": 0.5, "bound": 0.5,
+                                 "optimum_deg": pytest.approx(0.5)}
+    assert got["rigs"]["r2"]["now"] == 0.0 and got["rigs"]["r2"]["bound"] == 1.0
+
+    def fails(ref_rows, match):
+        (tmp_path / "bad.json").write_text(json.dumps({"rows": ref_rows}))
+        with pytest.raises(SystemExit, match=match):
+            svb.main(["--paired", "--reference", str(tmp_path / "bad.json"),
+                      str(tmp_path / "run.json")])
+
+    rows = reference["rows"]
+    fails(rows[:2], "reference has 2 rows, the run 3")
+    fails([rows[0], row("r1/a", "r1", 0.0, 0.1, 1.5), rows[2]], "row 1 .* 1.5000 cm in the ref")
+    fails([rows[0], rows[1], row("r2/b", "r2", 0.4, 0.3, 5.0)], "row 2 .* starts 0.400° off")
+    fails(rows[:2] + [row("r3/c", "r3", 0.0, 0.3, 5.0)], "row 2 is view r2/b in the run but r3/c")
