@@ -418,14 +418,25 @@ class Player:
         """Wait until the reliable topics' subscribers acknowledged every message; return the rest.
 
         A process that exits at once drops what its reliable writers still hold (large images and
-        clouds were lost so before the readers had them all).
+        clouds were lost so before the readers had them all). After a Ctrl-C / SIGTERM (the ROS
+        context shut down) nothing more can be acknowledged: the topics left are returned.
         """
+        import rclpy
         from rclpy.duration import Duration
         end = time.monotonic() + timeout_s
         late = []
-        for topic, pub in self.publishers.items():
+        topics = list(self.publishers)
+        for k, topic in enumerate(topics):
             left = max(0.0, end - time.monotonic())
-            if not pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))):
+            try:
+                acked = self.publishers[topic].wait_for_all_acked(
+                    Duration(nanoseconds=int(left * 1e9)))
+            except Exception:  # noqa: BLE001 - rclpy's RCLError once the context is shut down
+                # (a Ctrl-C that stopped a --loop left the context invalid before the drain)
+                if rclpy.ok():
+                    raise
+                return late + topics[k:]
+            if not acked:
                 late.append(topic)
         if late:
             self.log.warning(f"not every message on {', '.join(late)} was acknowledged by the "

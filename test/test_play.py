@@ -241,6 +241,25 @@ def test_a_loop_keeps_the_recorded_stamps_increasing(bag):
     assert [s - shift for s in second] == recorded      # the spacing kept
 
 
+def test_a_drain_after_ctrl_c_names_the_topics_instead_of_raising(bag):
+    """A drain on a shut-down context names every topic as not acknowledged.
+
+    A Ctrl-C that ends a ``--loop`` shuts the context down before the drain (seen once in the
+    suite: RCLError "publisher's context is invalid", exit 1).
+    """
+    import rclpy
+    rclpy.init(args=[])
+    try:
+        node = rclpy.create_node("play_drain_test")
+        with open_bag(bag) as b:
+            player = play.Player(node, b, play.PlayOptions(bag=str(bag)))
+            rclpy.shutdown()                  # what the SIGINT handler does
+            assert sorted(player.drain(0.1)) == sorted(player.publishers) == sorted(INPUTS)
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown()
+
+
 def test_qos_is_explicit_and_tf_static_is_latched():
     from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
     latched = play.topic_qos("/tf_static", "best_effort", latched_depth=3)
