@@ -513,3 +513,39 @@ def test_clear_real_frames_stand_well_above_the_noisy_image_limit(real_frames):
         small = cv2.resize(gray, (gray.shape[1] // s, gray.shape[0] // s),
                            interpolation=cv2.INTER_AREA) if s > 1 else gray
         assert image_snr(small) > 5 * MIN_FITTED_IMAGE_SNR, f.frame_id
+
+
+def _sph(xyz):
+    """Azimuth, elevation (degrees) and range (m) of LiDAR-frame points."""
+    x, y, z = np.asarray(xyz, dtype=np.float64).T
+    rho = np.hypot(x, y)
+    return np.degrees(np.arctan2(y, x)), np.degrees(np.arctan2(z, rho)), np.hypot(rho, z)
+
+
+def test_along_ring_edges_halfway_in_azimuth_keep_the_foreground_elevation_and_range():
+    # the wall's right edge: its last points at azimuth 0°, the background's first at -0.1°
+    _, pts = _step_scene()
+    fg = lidar_edges(pts)
+    half = lidar_edges(pts, along_midpoint="azimuth")
+    a0, e0, r0 = _sph(fg.xyz[fg.kind == 0])
+    a1, e1, r1 = _sph(half.xyz[half.kind == 0])
+    np.testing.assert_allclose(a0, 0.0, atol=1e-6)
+    np.testing.assert_allclose(a1, -0.05, atol=1e-6)      # half an azimuth step outwards
+    np.testing.assert_allclose(np.sort(e1), np.sort(e0), atol=1e-9)
+    np.testing.assert_allclose(np.sort(r1), np.sort(r0), rtol=1e-6)
+    # one ring whose background neighbour lies 0.4° higher (a ring that is not one level laser):
+    # the ray halfway lifts the edge by 0.2°, the azimuth rule keeps the wall's elevation
+    az = np.radians(np.arange(-10.0, 10.0, 0.1).round(6))
+    el = np.where(az >= 0, 0.0, np.radians(0.4))
+    rng_ = np.where(az >= 0, 10.0, 30.0) / np.cos(az)
+    xyz = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], 1)
+    xyz *= rng_[:, None]
+    pts = np.concatenate([xyz, np.full((len(az), 1), 0.5)], 1).astype(np.float32)
+    rings = np.zeros(len(az), np.int64)
+    ray = lidar_edges(pts, rings, along_midpoint=True, cross_ring=False)
+    azi = lidar_edges(pts, rings, along_midpoint="azimuth", cross_ring=False)
+    assert len(ray) == len(azi) == 1
+    assert abs(_sph(ray.xyz)[1][0] - 0.2) < 0.01
+    assert abs(_sph(azi.xyz)[1][0]) < 1e-6 and abs(_sph(azi.xyz)[0][0] + 0.05) < 1e-4
+    with pytest.raises(ValueError, match="along_midpoint must be False, True or 'azimuth'"):
+        lidar_edges(pts, rings, along_midpoint="ray")

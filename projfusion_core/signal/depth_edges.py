@@ -216,11 +216,23 @@ def _halfway(p_fg: np.ndarray, r_fg: np.ndarray, p_bg: np.ndarray, r_bg: np.ndar
     return d * r_fg[:, None]
 
 
+def _halfway_azimuth(p_fg: np.ndarray, az_fg: np.ndarray, az_bg: np.ndarray) -> np.ndarray:
+    """Turn foreground points about the LiDAR's z axis halfway to their neighbours' azimuths.
+
+    Their elevations and ranges stay: the neighbour along a ring is one azimuth step away, but
+    where a ring is not one laser (or the lasers are not level) it also lies at another
+    elevation, which the ray halfway (:func:`_halfway`) would mix into the edge's height.
+    """
+    a = az_fg + 0.5 * np.angle(np.exp(1j * (az_bg - az_fg)))      # the shorter way round
+    rho = np.hypot(p_fg[:, 0], p_fg[:, 1])
+    return np.stack([rho * np.cos(a), rho * np.sin(a), p_fg[:, 2]], axis=1)
+
+
 def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_range_m: float = 1.0,
                 min_jump_m: float = 0.3, rel_jump: float = 0.03, max_jump_m: float = 10.0,
                 gamma: float = 0.5, max_gap_deg: float = 2.0, cross_ring: bool = True,
                 cross_ratio: float = 3.0, cross_weight: float = 0.3,
-                cross_midpoint: bool = True, along_midpoint: bool = False,
+                cross_midpoint: bool = True, along_midpoint: bool | str = False,
                 within: np.ndarray | None = None, scan: str = "auto", lone_returns: bool = True,
                 view: np.ndarray | None = None,
                 min_continuity: float = MIN_SCAN_CONTINUITY,
@@ -248,8 +260,10 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
     ``lone_returns`` False: an along-ring edge point whose two neighbours both lie behind it (a
     lone return: a fog droplet, dust, spray — or a thin pole) is not kept.
 
-    ``along_midpoint``: place the along-ring edge points on the ray halfway to their background
-    neighbour too (half an azimuth step outwards, where the silhouette lies on average).
+    ``along_midpoint``: place the along-ring edge points halfway to their background neighbour
+    too (half an azimuth step outwards, where the silhouette lies on average): ``True`` on the
+    ray halfway between the two, ``"azimuth"`` at the foreground point's elevation and range,
+    turned halfway to the neighbour's azimuth; ``False``: the foreground point.
 
     ``within`` (N,) bool: search only these points for edges; rings are still labelled and
     ranked on the whole cloud, so ring adjacency does not depend on the selection (used to
@@ -313,10 +327,14 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
         keep &= ~lone
     w_along = np.minimum(jump, max_jump_m) ** gamma
     p_along = P[keep]
+    if along_midpoint not in (False, True, "azimuth"):
+        raise ValueError(f"lidar_edges: along_midpoint must be False, True or 'azimuth', got "
+                         f"{along_midpoint!r}")
     if along_midpoint and keep.any():
         # the silhouette lies between the foreground point and its background neighbour
         bg = np.where(jp >= jn, prev, nxt)[keep]
-        p_along = _halfway(p_along, r[keep], P[bg], r[bg])
+        p_along = (_halfway_azimuth(p_along, az[keep], az[bg]) if along_midpoint == "azimuth"
+                   else _halfway(p_along, r[keep], P[bg], r[bg]))
     out_p, out_w, out_k = [p_along], [w_along[keep]], [np.zeros(int(keep.sum()), np.int64)]
 
     # --- across rings
