@@ -122,6 +122,61 @@ def test_ray_set_culling_finds_every_hit():
     assert np.allclose(np.sort(t[keep]), np.sort(got["t"]), atol=1e-4)
 
 
+def test_raster_beams_have_the_spinning_rings_footprint_without_wrapping_around():
+    """A raster's foreground bleeds past its silhouettes like a spinning ring's (first return).
+
+    The exact range image of the raster's rays against what the scan uses: a changed ray took
+    the nearer range of its left or right neighbour in its row — never of the column at the
+    field's other edge — and about δ/(2Δ) of the rays beside a nearer object do (δ 0.12°,
+    Δ 0.2°: 0.3).
+    """
+    cfg = SyntheticConfig.kitti().with_lidar("raster")
+    scene = SyntheticWorld(cfg).scene(4)
+    pat = lidar_pattern("raster")
+    rays = pat.rays()
+    seen = {}
+    bleed = scene._bleed
+
+    def capture(T, ids, el_deg, **kw):
+        seen.update(kw, T=T.copy(), ids=ids.copy())
+        out = bleed(T, ids, el_deg, **kw)
+        seen["out"] = out
+        return out
+
+    scene._bleed = capture
+    scene._scan_rays(rays, cfg.lidar_max_range, raster=(pat.rows, pat.cols, 0.2))
+    assert seen["az_step_deg"] == 0.2 and seen["wrap"] is False
+    T0, I0 = seen["T"], seen["ids"]
+    d = rays.directions()
+    c, s = np.cos(scene.ego_yaw), np.sin(scene.ego_yaw)
+    dw = np.stack([c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1], d[:, 2]], 1)
+    t_exact, ids_exact = scene.cast(scene.T_wl[:3, 3], dw)
+    # the scan's image is the exact one (within the range it traces)
+    hit = (ids_exact >= 0) & (t_exact <= cfg.lidar_max_range)
+    assert hit.sum() > 10000 and np.all(I0.reshape(-1)[hit] >= 0)
+    assert np.allclose(T0.reshape(-1)[hit], t_exact[hit], atol=1e-3)
+    T1 = seen["out"][0].reshape(T0.shape)
+    changed = T1 != T0
+    assert changed.any() and np.all(T1[changed] < T0[changed])
+    left = np.pad(T0, ((0, 0), (1, 0)), constant_values=np.inf)[:, :-1]
+    right = np.pad(T0, ((0, 0), (0, 1)), constant_values=np.inf)[:, 1:]
+    assert np.all((T1[changed] == left[changed]) | (T1[changed] == right[changed]))
+    ids_left = np.pad(I0, ((0, 0), (1, 0)), constant_values=-1)[:, :-1]
+    ids_right = np.pad(I0, ((0, 0), (0, 1)), constant_values=-1)[:, 1:]
+
+    def occludes(N, NI):     # another object (not the ground), clearly nearer, or sky behind
+        with np.errstate(invalid="ignore"):
+            return (NI > 0) & (NI != I0) & np.isfinite(N) & (N < T0 - np.maximum(0.3, 0.03 * N))
+
+    beside = occludes(left, ids_left) | occludes(right, ids_right)
+    frac = changed.sum() / beside.sum()
+    assert 0.2 < frac < 0.45, frac
+    # without a footprint the raster's scan is the exact one
+    thin = SyntheticWorld(dataclasses.replace(cfg, lidar_beam_divergence_deg=0.0)).scene(4)
+    thin._bleed = lambda *a, **k: pytest.fail("no footprint to model")
+    thin._scan_rays(rays, cfg.lidar_max_range, raster=(pat.rows, pat.cols, 0.2))
+
+
 @pytest.mark.parametrize("kind", ["spinning16", "rosette"])
 def test_fog_drops_far_returns_and_adds_clutter(kind):
     base = SyntheticConfig.kitti().with_lidar(kind).with_image_size(96, 32)

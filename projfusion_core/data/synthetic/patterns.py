@@ -23,7 +23,8 @@ Kinds (``LIDAR_KINDS``, ``lidar_pattern(kind)``):
 * ``raster`` — solid-state (RoboSense-M1-like) grid: 120° × 25° (azimuth ±60°, elevation
   ±12.5°), 601 columns × 126 rows, 0.2° apart (75,726 rays); each row a straight line of
   constant elevation over the limited horizontal field, stored row after row (top row first,
-  left to right); no rings (the sensor does not spin).
+  left to right); no rings (the sensor does not spin). Its beams have the spinning kinds'
+  footprint along the rows (``lidar_beam_divergence_deg``; the rosette's none).
 
 Measured (kitti preset, 1242×375 image, 3 frames, 2-core CPU shared with other jobs; points a
 frame, wall seconds a frame with the image): spinning64 120k, 0.37 s; spinning32 64k, 0.36 s;

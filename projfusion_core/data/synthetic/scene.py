@@ -15,7 +15,7 @@ import numpy as np
 from .config import SyntheticConfig
 from .extrinsic import _rot_z, nominal_extrinsic
 from .materials import _MAT_DROPOUT, MAT_NONE, MAT_ROAD, MATERIAL_NAMES
-from .patterns import SpinningPattern
+from .patterns import RasterPattern, SpinningPattern
 from .raycast import _K_BOX, _K_CYL, _K_ELL, _RayGrid
 from .shading import (_C_BUILDING, _C_CABIN, _C_CAR, _C_CROWN, _C_HEDGE, _C_POLE, _C_SIDEWALK,
                       _C_SIGN, _C_TRUNK, _SHADERS)
@@ -657,7 +657,11 @@ class StreetScene:
         if spinning:
             pts, ring, mat, key, n_rays, dirs = self._scan_grid(rmax, pat)
         else:
-            pts, ring, mat, key, n_rays, dirs = self._scan_rays(pat.rays(self._pattern_seed), rmax)
+            # a raster's rays form a (rows, columns) grid: the beam footprint as a spinning ring's
+            raster = (pat.rows, pat.cols, pat.h_fov_deg / max(pat.cols - 1, 1)) \
+                if isinstance(pat, RasterPattern) else None
+            pts, ring, mat, key, n_rays, dirs = self._scan_rays(pat.rays(self._pattern_seed), rmax,
+                                                                raster=raster)
         if cond.clutter_fraction > 0:
             pts, ring, mat, key = self._clutter(cond, pts, ring, mat, key, n_rays, dirs)
         if not spinning or pat.order != "ring" or cond.clutter_fraction > 0:
@@ -731,11 +735,15 @@ class StreetScene:
         return pts[alive], b[alive].astype(np.uint8), mat[alive], key_of(idx[alive]), B * C, \
             (dirs, lambda flat: (flat // C).astype(np.uint8), key_of)
 
-    def _scan_rays(self, rays, rmax: float, band_deg: float = 2.0):
-        """Scan an arbitrary ray set (``patterns.LidarRays``): no rings, no beam footprint.
+    def _scan_rays(self, rays, rmax: float, band_deg: float = 2.0,
+                   raster: tuple[int, int, float] | None = None):
+        """Scan an arbitrary ray set (``patterns.LidarRays``): no rings.
 
         The rays are sorted by elevation band and world azimuth so that each primitive meets
         only the contiguous slices it can reach; results come back in storage order.
+        ``raster``: ``(rows, columns, column step in degrees)`` when the rays, in storage order,
+        are a grid row after row: its beams get the spinning rings' footprint (:meth:`_bleed`,
+        without wrapping around); other ray sets (a rosette) none.
         """
         cfg = self.config
         o = self.T_wl[:3, 3]
@@ -761,6 +769,13 @@ class StreetScene:
         t = np.empty(n, np.float32)
         ids = np.empty(n, np.int16)
         t[order], ids[order] = grid.t, grid.id
+        if raster is not None and (cfg.lidar_beam_divergence_deg > 0
+                                   or cfg.lidar_vertical_divergence_deg > 0):
+            rows, cols, step = raster
+            if rows * cols == n:
+                el_rows = np.degrees(el.reshape(rows, cols)[:, 0])
+                t, ids = self._bleed(t.reshape(rows, cols), ids.reshape(rows, cols), el_rows,
+                                     az_step_deg=step, wrap=False)
         dl_all = rays.directions().astype(np.float32)
         dw_all = np.empty_like(dl_all)
         dw_all[order] = np.stack([dx, dy, dz], 1)
@@ -823,11 +838,14 @@ class StreetScene:
             ring = np.concatenate([ring[keep], ring_of(flat)])
         return pts, ring, mat, np.concatenate([key[keep], ckey])
 
-    def _bleed(self, T: np.ndarray, hit_ids: np.ndarray, el_deg: np.ndarray):
+    def _bleed(self, T: np.ndarray, hit_ids: np.ndarray, el_deg: np.ndarray,
+               az_step_deg: float | None = None, wrap: bool = True):
         """First-return footprint model on the (beams, columns) range image.
 
         The range image is ``T``, its hit ids ``hit_ids`` (``lidar_beam_divergence_deg`` along a
-        ring, ``lidar_vertical_divergence_deg`` across).
+        ring, ``lidar_vertical_divergence_deg`` across); ``az_step_deg`` the columns' spacing
+        (None: 360° / columns), ``wrap``: whether the first and last columns are neighbours (a
+        full sweep; not a solid-state raster's field of view).
 
         A beam of full width δ next to a nearer neighbour (a depth discontinuity, or the sky
         behind) returns the nearer surface when that surface covers its footprint's edge: with
@@ -855,9 +873,14 @@ class StreetScene:
             T[sel], hit_ids[sel] = N[sel], NI[sel]
             taken[sel] = True
 
-        p_az = min(1.0, div / (2.0 * 360.0 / C))
+        step = 360.0 / C if az_step_deg is None else float(az_step_deg)
+        p_az = min(1.0, div / (2.0 * step))
         for shift in (1, -1):
-            take_from(np.roll(T0, shift, axis=1), np.roll(I0, shift, axis=1), p_az)
+            N, NI = np.roll(T0, shift, axis=1), np.roll(I0, shift, axis=1)
+            if not wrap:                      # the field's edge has no neighbour beyond it
+                edge = 0 if shift == 1 else C - 1
+                N[:, edge], NI[:, edge] = np.inf, -1
+            take_from(N, NI, p_az)
         if B > 1 and div_v > 0:
             gap = np.maximum(np.abs(np.diff(el_deg)), 1e-6)
             inf = np.full((1, C), np.inf, T0.dtype)
