@@ -119,8 +119,10 @@ def bound(optima: dict[str, float] | np.ndarray, rows: list[dict]) -> dict:
             raise SystemExit(f"the reference run has no view {missing[0]} "
                              f"(of {len(missing)} missing)")
         per_row = np.array([optima[d] for d in drive], dtype=np.float64)
+        view_optimum = {d: float(optima[d]) for d in set(drive)}
     else:
         per_row = np.asarray(optima, dtype=np.float64)
+        view_optimum = {d: float(per_row[drive == d].mean()) for d in set(drive)}
     rig = np.array([str(r.get("rig", "")) for r in rows])
     start = np.array([r["initial"]["rot"] for r in rows])
     now = np.array([r["refined"]["rot"] for r in rows]) < start
@@ -131,9 +133,7 @@ def bound(optima: dict[str, float] | np.ndarray, rows: list[dict]) -> dict:
         return {"starts": n, "now": float(now[mask].mean()) if n else None,
                 "bound": float(reducible[mask].mean()) if n else None}
 
-    views = {d: dict(stats(drive == d), optimum_deg=(float(optima[d]) if isinstance(optima, dict)
-                                                     else float(per_row[drive == d].mean())))
-             for d in sorted(set(drive))}
+    views = {d: dict(stats(drive == d), optimum_deg=view_optimum[d]) for d in sorted(set(drive))}
     rigs = {g: dict(stats(rig == g), optimum_deg=float(per_row[rig == g].mean()))
             for g in sorted(set(rig)) if g}
     bands = {f"[{lo:g}°, {hi:g}°)": stats((start >= lo) & (start < hi))

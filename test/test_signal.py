@@ -549,3 +549,5 @@ def test_along_ring_edges_halfway_in_azimuth_keep_the_foreground_elevation_and_r
     assert abs(_sph(azi.xyz)[1][0]) < 1e-6 and abs(_sph(azi.xyz)[0][0] + 0.05) < 1e-4
     with pytest.raises(ValueError, match="along_midpoint must be False, True or 'azimuth'"):
         lidar_edges(pts, rings, along_midpoint="ray")
+    with pytest.raises(ValueError, match="along_midpoint must be False, True or 'azimuth'"):
+        lidar_edges(pts, along_midpoint="ray", scan="grid")     # a cloud without rings too

@@ -285,6 +285,9 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
     """
     if scan not in ("auto", "rings", "grid"):
         raise ValueError(f"lidar_edges: scan must be 'auto', 'rings' or 'grid', got {scan!r}")
+    if along_midpoint not in (False, True, "azimuth"):
+        raise ValueError(f"lidar_edges: along_midpoint must be False, True or 'azimuth', got "
+                         f"{along_midpoint!r}")
     usable = _usable(points, min_range_m)
     grid_cross = cross_ring if grid_cross is None else bool(grid_cross)
     if scan == "grid":
@@ -327,9 +330,6 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
         keep &= ~lone
     w_along = np.minimum(jump, max_jump_m) ** gamma
     p_along = P[keep]
-    if along_midpoint not in (False, True, "azimuth"):
-        raise ValueError(f"lidar_edges: along_midpoint must be False, True or 'azimuth', got "
-                         f"{along_midpoint!r}")
     if along_midpoint and keep.any():
         # the silhouette lies between the foreground point and its background neighbour
         bg = np.where(jp >= jn, prev, nxt)[keep]

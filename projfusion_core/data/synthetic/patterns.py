@@ -158,6 +158,11 @@ class RasterPattern(LidarPattern):
     rows: int = 126
     cols: int = 601
 
+    @property
+    def column_step_deg(self) -> float:
+        """Degrees between neighbouring columns of a row."""
+        return self.h_fov_deg / max(self.cols - 1, 1)
+
     def rays(self, frame_seed: int = 0) -> LidarRays:
         el = np.radians(np.linspace(self.v_fov_deg / 2, -self.v_fov_deg / 2, self.rows))
         az = np.radians(np.linspace(self.h_fov_deg / 2, -self.h_fov_deg / 2, self.cols))

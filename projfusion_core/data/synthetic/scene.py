@@ -658,7 +658,7 @@ class StreetScene:
             pts, ring, mat, key, n_rays, dirs = self._scan_grid(rmax, pat)
         else:
             # a raster's rays form a (rows, columns) grid: the beam footprint as a spinning ring's
-            raster = (pat.rows, pat.cols, pat.h_fov_deg / max(pat.cols - 1, 1)) \
+            raster = (pat.rows, pat.cols, pat.column_step_deg) \
                 if isinstance(pat, RasterPattern) else None
             pts, ring, mat, key, n_rays, dirs = self._scan_rays(pat.rays(self._pattern_seed), rmax,
                                                                 raster=raster)
@@ -772,10 +772,11 @@ class StreetScene:
         if raster is not None and (cfg.lidar_beam_divergence_deg > 0
                                    or cfg.lidar_vertical_divergence_deg > 0):
             rows, cols, step = raster
-            if rows * cols == n:
-                el_rows = np.degrees(el.reshape(rows, cols)[:, 0])
-                t, ids = self._bleed(t.reshape(rows, cols), ids.reshape(rows, cols), el_rows,
-                                     az_step_deg=step, wrap=False)
+            if rows * cols != n:
+                raise ValueError(f"_scan_rays: a raster of {rows} × {cols} rays, got {n} rays")
+            el_rows = np.degrees(el.reshape(rows, cols)[:, 0])
+            t, ids = self._bleed(t.reshape(rows, cols), ids.reshape(rows, cols), el_rows,
+                                 az_step_deg=step, wrap=False)
         dl_all = rays.directions().astype(np.float32)
         dw_all = np.empty_like(dl_all)
         dw_all[order] = np.stack([dx, dy, dz], 1)
