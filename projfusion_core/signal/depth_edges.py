@@ -23,6 +23,7 @@ from projfusion_core.signal.rings import (_continuity, _elevations_deg, _lidar_r
                                           _scan_order_rings, lidar_rings)
 
 __all__ = [
+    "edge_clutter",
     "lidar_edges",
     "intensity_edges",
     "scan_rings",
@@ -236,7 +237,8 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
                 within: np.ndarray | None = None, scan: str = "auto", lone_returns: bool = True,
                 view: np.ndarray | None = None,
                 min_continuity: float = MIN_SCAN_CONTINUITY,
-                grid_kw: dict | None = None, grid_cross: bool | None = None) -> LidarEdges:
+                grid_kw: dict | None = None, grid_cross: bool | None = None,
+                clutter_k: int = 0, clutter_scale: float = 0.3) -> LidarEdges:
     """Return the LiDAR depth-discontinuity points (Levinson & Thrun), along and across scan rings.
 
     Along a ring (kind 0): points sorted by azimuth; with ranges ``r`` the jump of point ``i`` is
@@ -282,6 +284,11 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
     ``grid_cross``: whether the grid's edges along the elevation (kind 1) are kept (None: as
     ``cross_ring``). They are made like those along the azimuth, from neighbouring cells, with
     none of the across-ring edges' ring-spacing ambiguity.
+
+    ``clutter_k`` > 0: each edge's weight is multiplied by ``exp(−c / clutter_scale)``, ``c`` its
+    :func:`edge_clutter` among its ``clutter_k`` nearest points (seen from ``view``, else the
+    LiDAR's origin): foliage, where most points are edges of one another, weighs little; an
+    object's silhouette, one line of edges through a surface, keeps most of its weight.
     """
     if scan not in ("auto", "rings", "grid"):
         raise ValueError(f"lidar_edges: scan must be 'auto', 'rings' or 'grid', got {scan!r}")
@@ -290,9 +297,23 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
                          f"{along_midpoint!r}")
     usable = _usable(points, min_range_m)
     grid_cross = cross_ring if grid_cross is None else bool(grid_cross)
+
+    def finish(edges: LidarEdges) -> LidarEdges:
+        """Return the edges, down-weighted by their clutter (``clutter_k`` > 0)."""
+        if clutter_k <= 0 or not len(edges):
+            return edges
+        P_all, _, ok_all = usable
+        near = ok_all if within is None else ok_all & np.asarray(within, dtype=bool)
+        origin = np.zeros(3)
+        if view is not None:
+            Tv = np.asarray(view, dtype=np.float64)
+            origin = -Tv[:3, :3].T @ Tv[:3, 3]
+        c = edge_clutter(edges.xyz, P_all[near], origin, clutter_k)
+        return replace(edges, weight=edges.weight * np.exp(-c / clutter_scale))
+
     if scan == "grid":
-        return _grid(usable, within, view, min_jump_m, rel_jump, max_jump_m, gamma, grid_cross,
-                     cross_weight, grid_kw)
+        return finish(_grid(usable, within, view, min_jump_m, rel_jump, max_jump_m, gamma,
+                            grid_cross, cross_weight, grid_kw))
     check = scan == "auto" and rings is None
     coverage = None
     if check:
@@ -309,8 +330,8 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
         return _empty_edges()
     _, P, r, ring, az = ordered
     if check and not _looks_like_rings(P, r, ring, min_continuity):
-        return _grid(usable, within, view, min_jump_m, rel_jump, max_jump_m, gamma, grid_cross,
-                     cross_weight, grid_kw)
+        return finish(_grid(usable, within, view, min_jump_m, rel_jump, max_jump_m, gamma,
+                            grid_cross, cross_weight, grid_kw))
     n = r.size
     ar = np.arange(n)
     max_gap = math.radians(max_gap_deg)
@@ -370,9 +391,44 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
         out_w.append(cross_weight * np.minimum(cj[ck], max_jump_m) ** gamma)
         out_k.append(np.ones(int(ck.sum()), np.int64))
 
-    return LidarEdges(np.concatenate(out_p), np.concatenate(out_w), np.concatenate(out_k),
-                      "rings", _ring_gap_deg(P, r, ring), isolated,
-                      _azimuth_coverage(points) if coverage is None else coverage)
+    return finish(LidarEdges(np.concatenate(out_p), np.concatenate(out_w),
+                             np.concatenate(out_k), "rings", _ring_gap_deg(P, r, ring), isolated,
+                             _azimuth_coverage(points) if coverage is None else coverage))
+
+
+def _directions(P: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """Return the unit vectors (N, 3) from ``origin`` to the points ``P`` (N, 3)."""
+    d = np.asarray(P, dtype=np.float64) - origin
+    return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+
+
+def edge_clutter(edge_xyz: np.ndarray, points: np.ndarray, origin: np.ndarray,
+                 k: int = 16) -> np.ndarray:
+    """Return, per edge point, the fraction of its neighbourhood that is edges too (M,) in [0, 1].
+
+    Directions are seen from ``origin`` (LiDAR frame, metres), so the neighbourhood is a cone:
+    the smallest one around the edge's direction holding ``k + 1`` of the cloud's ``points``
+    (the edge's own point and ``k`` others), whatever the sensor's angular resolution. The
+    clutter is the number of OTHER edge points within that cone over ``k``: an edge on an
+    object's silhouette, a line through a sampled surface, has a few (about ``2/√(πk)`` of the
+    cone on a uniform sampling: 0.28 for ``k`` = 16), an edge among leaves, whose returns are
+    foreground and background of one another, has many.
+    """
+    import small_gicp  # noqa: PLC0415  (the registration's k-d tree; imported where used)
+
+    E = np.asarray(edge_xyz, dtype=np.float64).reshape(-1, 3)
+    P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if E.shape[0] == 0 or P.shape[0] == 0 or k < 1:
+        return np.zeros(E.shape[0])
+    origin = np.asarray(origin, dtype=np.float64).reshape(3)
+    ue, up = _directions(E, origin), _directions(P, origin)
+    kk = min(k + 1, P.shape[0])
+    _, d_cloud = small_gicp.KdTree(up, num_threads=1).batch_knn_search(ue, kk)
+    radius_sq = d_cloud[:, kk - 1]
+    ke = min(k + 1, E.shape[0])
+    _, d_edges = small_gicp.KdTree(ue, num_threads=1).batch_knn_search(ue, ke)
+    others = np.count_nonzero(d_edges <= radius_sq[:, None], axis=1) - 1    # not itself
+    return np.clip(others, 0, k) / float(k)
 
 
 def _azimuth_coverage(points: np.ndarray) -> float:

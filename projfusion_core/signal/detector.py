@@ -6,16 +6,22 @@ higher = more likely calibrated; :func:`miscalibration_auroc` measures how well 
 calibrated from miscalibrated extrinsics.
 
 Miscalibration detection (:func:`miscalibration_auroc`). Probe defaults: ±1° about each camera
-axis, ±5 cm along each, plus 24 seeded random 1°/5 cm probes; statistic: the normalised margin
-``(J(T) − mean_probes J)/J(T)``. On ``../shared/data/real`` at 2°/5 cm with 20 trials per frame
-(``scripts/miscalibration_eval.py``, whose docstring has the full table) the AUROC is 1.000 on
-KITTI (3 frames), 0.994 on the nuScenes front cameras (0.974 on all six), 0.988 on OpenCalib
-(2 distorted frames). Design choices that mattered, each measured on these frames (so the
-numbers are optimistic for unseen scenes): oriented edge maps instead of the gradient
-magnitude; across-ring edges placed halfway between the rings (without the halfway placement
-they hurt); full image resolution (downsampling hurt). Tried and dropped: a "clean
-discontinuity" filter on the LiDAR edges, structure-tensor coherence weighting of the image
-edges, reflectance edges — none helped.
+axis, ±5 cm along each, plus 24 seeded random 1°/5 cm probes; statistic: the z-score
+``(J(T) − mean_probes J)/std_probes J`` of the score against its probes'; the LiDAR edges
+down-weighted by their clutter (:data:`DETECTOR_LIDAR_KW`, ``lidar_edges(clutter_k=...)``). On
+``../shared/data`` at 2°/5 cm, seeds 0–3 × 50 trials a frame (``scripts/miscalibration_eval.py``,
+whose docstring has the table): KITTI object 1.000, nuScenes 0.941, OpenCalib 0.995, DGP scene 01
+(no rings) 0.917, SUSTech 0.999 — against 1.000 / 0.956 / 0.980 / 0.787 / 0.998 with the
+statistic of before, the margin ``(J − mean)/J`` on unweighted edges. The margin is small
+wherever the score is high everywhere (textured images: the DGP scene's foliage scores about as
+much at the reference as 2° off), the z-score measures the peak against the score's own local
+spread; the clutter weighting takes most of the weight off edges among leaves, whose returns are
+foreground and background of one another. Design choices that mattered before, each measured on
+the real frames (so the numbers are optimistic for unseen scenes): oriented edge maps instead of
+the gradient magnitude; across-ring edges placed halfway between the rings; full image
+resolution (downsampling hurt). Tried and dropped: a "clean discontinuity" filter on the LiDAR
+edges, structure-tensor coherence weighting of the image edges, reflectance edges, the image
+maps minus their local mean (``local_mean_deg``: worse on every rig with either statistic).
 """
 from __future__ import annotations
 
@@ -30,6 +36,8 @@ from projfusion_core.signal.probes import (_optimality_stats, fixed_magnitude_pe
 from projfusion_core.signal.scorer import AlignmentScorer
 
 __all__ = [
+    "DETECTOR_LIDAR_KW",
+    "DETECTOR_STATISTIC",
     "detector_statistic",
     "miscalibration_auroc",
 ]
@@ -37,13 +45,28 @@ __all__ = [
 
 DETECTOR_STATISTICS = ("margin", "fraction", "max_margin", "zscore", "fraction+margin")
 
+#: the detector's default statistic (:func:`detector_statistic`)
+DETECTOR_STATISTIC = "zscore"
 
-def detector_statistic(stats: dict, statistic: str = "margin") -> float:
+#: ``lidar_edges`` options of the detector's scorer: each edge weighted by
+#: ``exp(−clutter / 0.3)`` among its 16 nearest points. Chosen on the five rig folders of
+#: ``../shared/data`` (2°/5 cm, seeds 0–3 × 50 trials, with the z-score; KITTI / nuScenes /
+#: OpenCalib / DGP / SUSTech): none 1.000 / 0.945 / 0.992 / 0.877 / 0.994; k 16, scale 0.3:
+#: 1.000 / 0.941 / 0.995 / 0.917 / 0.999; k 16, 0.2: 0.999 / 0.933 / 0.988 / 0.919 / 0.999;
+#: k 12, 0.2: 0.999 / 0.918 / 0.982 / 0.943 / 0.998; k 24, 0.2: 0.999 / 0.941 / 0.981 / 0.915 /
+#: 1.000; k 16, 0.1: 0.979 / 0.927 / 0.877 / 0.902 / 0.989. Not in the refinement: its single
+#: views got worse on KITTI, nuScenes and DGP with it (k 16, 0.2: 0.61 → 0.83°, 0.68 → 0.83°,
+#: 1.38 → 1.60°; better on OpenCalib and SUSTech)
+DETECTOR_LIDAR_KW = {"clutter_k": 16, "clutter_scale": 0.3}
+
+
+def detector_statistic(stats: dict, statistic: str = DETECTOR_STATISTIC) -> float:
     """Return the calibrated-vs-miscalibrated statistic (higher = more likely calibrated).
 
-    From the dict of :meth:`AlignmentScorer.local_optimality`: ``"margin"`` (default:
-    ``(J − mean J_probes)/J``), ``"fraction"`` (Levinson's F_c), ``"max_margin"``, ``"zscore"`` or
-    ``"fraction+margin"`` (F_c with ties broken by the margin: ``F_c + 1e-3·tanh(margin)``).
+    From the dict of :meth:`AlignmentScorer.local_optimality`: ``"zscore"`` (default:
+    ``(J − mean J_probes)/std J_probes``), ``"margin"`` (``(J − mean J_probes)/J``),
+    ``"fraction"`` (Levinson's F_c), ``"max_margin"`` or ``"fraction+margin"`` (F_c with ties
+    broken by the margin: ``F_c + 1e-3·tanh(margin)``).
     """
     if statistic == "fraction+margin":
         return stats["fraction_lower"] + 1e-3 * math.tanh(stats["margin"])
@@ -55,9 +78,10 @@ def detector_statistic(stats: dict, statistic: str = "margin") -> float:
 
 
 def miscalibration_auroc(frames, deg: float = 2.0, m: float = 0.05, trials: int = 20,
-                         seed: int = 0, statistic: str = "margin", probe_deg=PROBE_DEG,
-                         probe_m=PROBE_M, probe_n: int = PROBE_N, scorer_kw: dict | None = None,
-                         return_scores: bool = False, scorers=None) -> dict:
+                         seed: int = 0, statistic: str = DETECTOR_STATISTIC,
+                         probe_deg=PROBE_DEG, probe_m=PROBE_M, probe_n: int = PROBE_N,
+                         scorer_kw: dict | None = None, return_scores: bool = False,
+                         scorers=None) -> dict:
     """AUROC of the local-optimality detector for "calibrated" (positive) vs "miscalibrated".
 
     For each frame with a reference extrinsic ``T_gt``: the positive is the detector statistic
@@ -70,7 +94,9 @@ def miscalibration_auroc(frames, deg: float = 2.0, m: float = 0.05, trials: int 
     other frames are evaluated. Every extrinsic is probed with the same probes
     (:func:`probe_perturbations` with ``probe_deg``, ``probe_m``, ``probe_n``, ``seed``). For
     speed the scorer keeps only the edge points within ``max(15°, 3·(deg + probe))`` of the
-    image's view under ``T_gt`` (``T_ref`` crop; it does not change any comparison).
+    image's view under ``T_gt`` (``T_ref`` crop; it does not change any comparison); its LiDAR
+    edges are weighted by their clutter (:data:`DETECTOR_LIDAR_KW`; ``scorer_kw={"lidar_kw":
+    {}}`` scores them unweighted).
 
     The AUROC pools all frames: each frame contributes ``trials`` negatives and its positive
     counted ``trials`` times (the same AUROC as counting it once per frame, with every frame
@@ -97,7 +123,7 @@ def miscalibration_auroc(frames, deg: float = 2.0, m: float = 0.05, trials: int 
         if scorers is not None:
             sc = scorers[i]
         else:
-            kw = {"T_ref": T_gt,
+            kw = {"T_ref": T_gt, "lidar_kw": dict(DETECTOR_LIDAR_KW),
                   "crop_margin_deg": max(15.0, 3.0 * (deg + max(probe_deg, default=0)))}
             kw.update(scorer_kw or {})
             sc = AlignmentScorer(f.image, f.points, f.K, f.D, f.distortion_model, **kw)
