@@ -3,17 +3,18 @@
 
 For every frame under FOLDER (any layout ``load_real_frames`` reads: ``../shared/data/real``,
 ``../shared/data/rigs/dgp_ddad_scene_01``, ``../shared/data``, ...) the score of the
-miscalibration detector (:class:`projfusion_core.signal.scorer.AlignmentScorer`, its defaults)
-is evaluated along ±6° about each camera axis and ±20 cm along each (left perturbations of the
-reference, camera frame: rx pitch, ry yaw, rz roll; tx right, ty down, tz forward). Prints, per
-frame, where each sweep peaks, then per rig folder and sweep the fraction of frames whose peak
-lies within ``--tol-deg`` / ``--tol-m`` of the reference.
+miscalibration detector (:class:`projfusion_core.signal.scorer.AlignmentScorer` with the
+detector's clutter-weighted LiDAR edges, ``DETECTOR_LIDAR_KW``) is evaluated along ±6° about
+each camera axis and ±20 cm along each (left perturbations of the reference, camera frame:
+rx pitch, ry yaw, rz roll; tx right, ty down, tz forward). Prints, per frame, where each sweep
+peaks, then per rig folder and sweep the fraction of frames whose peak lies within ``--tol-deg`` / ``--tol-m`` of the reference.
 
     python scripts/score_profile.py ../shared/data/rigs/dgp_ddad_scene_01
     python scripts/score_profile.py ../shared/data --json profile.json
 
 ``--edge-set KEY=VALUE`` / ``--lidar-set KEY=VALUE`` pass options to ``image_edge_map`` /
-``lidar_edges`` (values parsed as JSON, e.g. ``--edge-set local_norm_deg=0``).
+``lidar_edges`` (values parsed as JSON, e.g. ``--edge-set local_mean_deg=2``; ``--lidar-set
+clutter_k=0``: the unweighted edges).
 """
 from __future__ import annotations
 
@@ -26,6 +27,7 @@ import time
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from projfusion_core.data.real import frame_rig, load_real_frames  # noqa: E402
+from projfusion_core.signal.detector import DETECTOR_LIDAR_KW  # noqa: E402
 from projfusion_core.signal.scorer import AlignmentScorer  # noqa: E402
 from projfusion_core.signal.sweeps import score_profile, SWEEP_AXES  # noqa: E402
 
@@ -58,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", default="", help="write the profiles here")
     a = ap.parse_args(argv)
     edge_kw = _pairs(a.edge_set, "--edge-set")
-    lidar_kw = _pairs(a.lidar_set, "--lidar-set")
+    lidar_kw = {**DETECTOR_LIDAR_KW, **_pairs(a.lidar_set, "--lidar-set")}
     try:
         frames = [f for f in load_real_frames(a.folder) if f.T_gt is not None]
     except (OSError, ValueError) as e:
@@ -72,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     for f in frames:
         sc = AlignmentScorer(f.image, f.points, f.K, f.D, f.distortion_model, T_ref=f.T_gt,
                              crop_margin_deg=15.0 + a.max_deg, edge_kw=edge_kw or None,
-                             lidar_kw=lidar_kw or None)
+                             lidar_kw=lidar_kw)
         sweeps = score_profile(sc, f.T_gt, a.max_deg, a.step_deg, a.max_m, a.step_m)
         cells, on = [], {}
         for s in sweeps:
