@@ -7,7 +7,8 @@ miscalibration detector (:class:`projfusion_core.signal.scorer.AlignmentScorer` 
 detector's clutter-weighted LiDAR edges, ``DETECTOR_LIDAR_KW``) is evaluated along ±6° about
 each camera axis and ±20 cm along each (left perturbations of the reference, camera frame:
 rx pitch, ry yaw, rz roll; tx right, ty down, tz forward). Prints, per frame, where each sweep
-peaks, then per rig folder and sweep the fraction of frames whose peak lies within ``--tol-deg`` / ``--tol-m`` of the reference.
+peaks, then per rig folder and sweep the fraction of frames whose peak lies within
+``--tol-deg`` / ``--tol-m`` of the reference.
 
     python scripts/score_profile.py ../shared/data/rigs/dgp_ddad_scene_01
     python scripts/score_profile.py ../shared/data --json profile.json
