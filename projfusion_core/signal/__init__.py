@@ -4,8 +4,9 @@ Depth discontinuities seen by the LiDAR should project onto intensity edges of t
 correct extrinsic ``T_cl`` the weighted sum "LiDAR edge strength × image edge value" over the
 projected LiDAR edge points is a local maximum; after a miscalibration it is not, and a small
 step in some direction raises it. Comparing the score at ``T`` with the scores at small probe
-perturbations of ``T`` (Levinson's ``F_c``: the fraction of probes that score lower; or the
-normalised margin) gives a per-frame normalised miscalibration detector that needs no network
+perturbations of ``T`` (Levinson's ``F_c``: the fraction of probes that score lower; the
+normalised margin; or, the detector's default, the z-score against the probes' spread) gives a
+per-frame normalised miscalibration detector that needs no network
 and no training.
 
 Pieces (numpy, vectorised; OpenCV for the image filters), one file each; each file's docstring
@@ -15,7 +16,8 @@ describes its piece:
   storage order or by clustering elevation angles), :func:`scan_continuity`.
 * ``depth_edges.py`` — LiDAR depth-edge points, along and across the rings:
   :func:`lidar_edges`, :class:`LidarEdges`; within a camera's view: :func:`view_edges`,
-  :func:`in_widened_view`.
+  :func:`in_widened_view`; how much of an edge's neighbourhood is edges too (leaves):
+  :func:`edge_clutter`.
 * ``image_edges.py`` — image edge maps: :func:`image_edge_map` (oriented Sobel gradients and
   Levinson's inverse distance transform).
 * ``probes.py`` — the probes of the local-optimality test: :func:`probe_perturbations`,
