@@ -483,7 +483,7 @@ def detect_main(args: argparse.Namespace) -> int:
     ``--dataset real``: per data-set folder (``rigs/dgp_ddad_scene_01``, ...).
     """
     from .data.real import frame_rig
-    from .signal.detector import miscalibration_auroc
+    from .signal.detector import DETECTOR_LIDAR_KW, DETECTOR_STATISTIC, miscalibration_auroc
     deg, m = args.detect_miscalibration
     try:
         if args.dataset == "synthetic":
@@ -503,12 +503,14 @@ def detect_main(args: argparse.Namespace) -> int:
         print(f"projfusion-eval: error: {exc}", file=sys.stderr)
         return 2
     overall = miscalibration_auroc(frames, deg, m, args.trials, args.seed)
-    print(f"miscalibration detection at {deg:g}°/{m:g} m, {args.trials} trials per frame:")
+    print(f"miscalibration detection at {deg:g}°/{m:g} m, {args.trials} trials per frame "
+          f"(statistic {DETECTOR_STATISTIC}, LiDAR edges {DETECTOR_LIDAR_KW}):")
     for name, r in per_dataset.items():
         print(f"  {name:<24} AUROC {r['auroc']:.3f} ({r['frames']} frames)")
     print(f"  {'all':<24} AUROC {overall['auroc']:.3f} ({overall['frames']} frames)")
     result = {"miscalibration": {"auroc": overall["auroc"], "frames": overall["frames"],
-                                 "trials": args.trials,
+                                 "trials": args.trials, "statistic": DETECTOR_STATISTIC,
+                                 "lidar_kw": dict(DETECTOR_LIDAR_KW),
                                  "per_dataset": {k: {"auroc": v["auroc"], "frames": v["frames"]}
                                                  for k, v in per_dataset.items()}}}
     _write_json(args.json, result)

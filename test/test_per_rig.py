@@ -155,5 +155,8 @@ def test_detect_miscalibration_reports_each_folder(tiny_data, tmp_path):
     out = tmp_path / "d.json"
     assert main(["--dataset", "real", "--root", str(tiny_data), "--detect-miscalibration", "2",
                  "0.05", "--trials", "2", "--json", str(out)]) == 0
-    per = json.loads(out.read_text())["miscalibration"]["per_dataset"]
+    res = json.loads(out.read_text())["miscalibration"]
+    per = res["per_dataset"]
     assert list(per) == FOLDERS and all(v["frames"] == 1 for v in per.values())
+    # the report says which detector it measured
+    assert res["statistic"] == "zscore" and res["lidar_kw"]["clutter_k"] > 0
