@@ -101,7 +101,9 @@ def test_raster_rows_and_columns():
 
 
 def test_ray_set_culling_finds_every_hit():
-    cfg = SyntheticConfig.kitti().with_lidar("rosette")
+    # thin beams: the traced ranges themselves (the footprint model changes some, below)
+    cfg = dataclasses.replace(SyntheticConfig.kitti().with_lidar("rosette"),
+                              lidar_beam_divergence_deg=0.0)
     scene = SyntheticWorld(cfg).scene(5)
     rays = lidar_pattern("rosette").rays(5)
     got = {}
@@ -175,6 +177,68 @@ def test_raster_beams_have_the_spinning_rings_footprint_without_wrapping_around(
     thin = SyntheticWorld(dataclasses.replace(cfg, lidar_beam_divergence_deg=0.0)).scene(4)
     thin._bleed = lambda *a, **k: pytest.fail("no footprint to model")
     thin._scan_rays(rays, cfg.lidar_max_range, raster=(pat.rows, pat.cols, 0.2))
+
+
+def test_rosette_beams_take_an_occluding_nearest_ray_with_the_footprints_probability():
+    """A rosette's foreground bleeds past its silhouettes too, from its nearest rays.
+
+    Its rays lie in no grid: a changed ray took the range of one of its nearest rays, a nearer
+    one; and the share of the rays beside an occluder that changed is the model's: ray i keeps
+    its range with probability ``Π_j (1 − p_j)`` over its occluding neighbours, ``p_j`` the
+    footprint's width towards j (δ·|cos φ|, δ 0.12° along the azimuth, none along the
+    elevation) over twice their angle.
+    """
+    from projfusion_core.data.synthetic.scene import FOOTPRINT_NEIGHBOURS
+
+    cfg = SyntheticConfig.kitti().with_lidar("rosette")
+    scene = SyntheticWorld(cfg).scene(4)
+    rays = lidar_pattern("rosette").rays()
+    seen = {}
+    bleed = scene._bleed_scattered
+
+    def capture(T, ids, az, el, **kw):
+        out = bleed(T, ids, az, el, **kw)
+        seen.update(T=T.copy(), ids=ids.copy(), az=az, el=el, out=out)
+        return out
+
+    scene._bleed_scattered = capture
+    scene._scan_rays(rays, cfg.lidar_max_range)
+    T0, I0, az, el = seen["T"], seen["ids"], seen["az"], seen["el"]
+    T1 = seen["out"][0]
+    changed = T1 != T0
+    assert changed.sum() > 100 and np.all(T1[changed] < T0[changed])
+    # the nearest rays by brute force, among the rays within 1.5° in elevation (checked below)
+    d = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], 1)
+    k = FOOTPRINT_NEIGHBOURS
+    by_el = np.argsort(el)
+    el_sorted = el[by_el]
+    nbr = np.empty((d.shape[0], k), np.int64)
+    reach = np.radians(1.5)
+    for s0 in range(0, d.shape[0], 500):
+        rows = by_el[s0:s0 + 500]
+        lo, hi = np.searchsorted(el_sorted, [el_sorted[s0] - reach,
+                                             el_sorted[min(s0 + 499, d.shape[0] - 1)] + reach])
+        cand = by_el[lo:hi]
+        cos = d[rows] @ d[cand].T
+        top = np.argpartition(-cos, k, axis=1)[:, :k + 1]
+        order = np.argsort(-np.take_along_axis(cos, top, axis=1), axis=1)
+        nbr[rows] = cand[np.take_along_axis(top, order, axis=1)[:, 1:]]
+    assert np.all(np.einsum("ij,ij->i", d, d[nbr[:, -1]]) > np.cos(reach))    # all within reach
+    assert np.all(np.any(T1[changed, None] == T0[nbr[changed]], axis=1))
+    with np.errstate(invalid="ignore"):
+        N, NI = T0[nbr], I0[nbr]
+        occ = (NI > 0) & (NI != I0[:, None]) & np.isfinite(N) \
+            & (N < T0[:, None] - np.maximum(0.3, 0.03 * N))
+    d_az = np.angle(np.exp(1j * (az[nbr] - az[:, None]))) * np.cos(el)[:, None]
+    gap = np.hypot(d_az, el[nbr] - el[:, None])
+    p = np.minimum(1.0, np.radians(cfg.lidar_beam_divergence_deg) * np.abs(d_az)
+                   / (2.0 * gap ** 2))
+    beside = occ.any(axis=1)
+    expected = 1.0 - np.prod(np.where(occ, 1.0 - p, 1.0), axis=1)
+    assert beside.sum() > 500
+    assert abs(changed[beside].mean() - expected[beside].mean()) < 0.03, (
+        changed[beside].mean(), expected[beside].mean())
+    assert not changed[~beside].any()
 
 
 @pytest.mark.parametrize("kind", ["spinning16", "rosette"])

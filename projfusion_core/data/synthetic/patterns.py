@@ -19,12 +19,14 @@ Kinds (``LIDAR_KINDS``, ``lidar_pattern(kind)``):
 * ``rosette`` — Livox-Avia-like non-repetitive pattern: a 70.4° circular field of view looking
   along +x, 24,000 points a frame (240 kHz × 100 ms) along a rose curve r = R·|cos(k·φ)|
   (two counter-rotating Risley prisms at 1520.3 Hz and 1379.1 Hz, k ≈ 20.5), stored in firing
-  time order; no rings. The phase of the prisms depends on the frame, so frames differ.
+  time order; no rings. The phase of the prisms depends on the frame, so frames differ. Its
+  beams have the spinning kinds' footprint too, towards their nearest rays
+  (``Scene._bleed_scattered``).
 * ``raster`` — solid-state (RoboSense-M1-like) grid: 120° × 25° (azimuth ±60°, elevation
   ±12.5°), 601 columns × 126 rows, 0.2° apart (75,726 rays); each row a straight line of
   constant elevation over the limited horizontal field, stored row after row (top row first,
   left to right); no rings (the sensor does not spin). Its beams have the spinning kinds'
-  footprint along the rows (``lidar_beam_divergence_deg``; the rosette's none).
+  footprint along the rows (``lidar_beam_divergence_deg``).
 
 Measured (kitti preset, 1242×375 image, 3 frames, 2-core CPU shared with other jobs; points a
 frame, wall seconds a frame with the image): spinning64 120k, 0.37 s; spinning32 64k, 0.36 s;

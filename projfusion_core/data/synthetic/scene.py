@@ -23,6 +23,10 @@ from .sweep import _planar_T, column_times, DrivePose, planar_motion, trigger_az
 from ..frame import Frame
 from ...rotations import so3_exp_np, so3_log_np
 
+#: the nearest rays a ray in no grid (a rosette's) compares its footprint with
+#: (``Scene._bleed_scattered``): about the neighbours around it on a hexagonal sampling
+FOOTPRINT_NEIGHBOURS = 6
+
 _EDGES = np.array([(a, a | bit) for a in range(8) for bit in (1, 2, 4) if not a & bit])
 
 
@@ -743,7 +747,8 @@ class StreetScene:
         only the contiguous slices it can reach; results come back in storage order.
         ``raster``: ``(rows, columns, column step in degrees)`` when the rays, in storage order,
         are a grid row after row: its beams get the spinning rings' footprint (:meth:`_bleed`,
-        without wrapping around); other ray sets (a rosette) none.
+        without wrapping around); other ray sets (a rosette) the same from their nearest rays
+        (:meth:`_bleed_scattered`).
         """
         cfg = self.config
         o = self.T_wl[:3, 3]
@@ -777,6 +782,9 @@ class StreetScene:
             el_rows = np.degrees(el.reshape(rows, cols)[:, 0])
             t, ids = self._bleed(t.reshape(rows, cols), ids.reshape(rows, cols), el_rows,
                                  az_step_deg=step, wrap=False)
+        elif raster is None and (cfg.lidar_beam_divergence_deg > 0
+                                 or cfg.lidar_vertical_divergence_deg > 0):
+            t, ids = self._bleed_scattered(t, ids, np.asarray(rays.azimuth_rad, np.float64), el)
         dl_all = rays.directions().astype(np.float32)
         dw_all = np.empty_like(dl_all)
         dw_all[order] = np.stack([dx, dy, dz], 1)
@@ -860,19 +868,8 @@ class StreetScene:
         div = float(self.config.lidar_beam_divergence_deg)
         div_v = float(self.config.lidar_vertical_divergence_deg)
         B, C = T.shape
-        rng = np.random.default_rng(self._seeds[4])
         T0, I0 = T, hit_ids
-        T, hit_ids = T0.copy(), I0.copy()
-        taken = np.zeros(T.shape, bool)
-
-        def take_from(N, NI, p):
-            # an occluding neighbour: another primitive, not the ground (which never occludes
-            # the beam above or beside it), clearly nearer (or the sky behind)
-            with np.errstate(invalid="ignore"):   # inf − inf where both rays miss
-                fg = (NI > 0) & (NI != I0) & np.isfinite(N) & (N < T0 - np.maximum(0.3, 0.03 * N))
-            sel = fg & ~taken & (rng.random(T.shape, dtype=np.float32) < p)
-            T[sel], hit_ids[sel] = N[sel], NI[sel]
-            taken[sel] = True
+        take_from, T, hit_ids = self._first_return(T0, I0)
 
         step = 360.0 / C if az_step_deg is None else float(az_step_deg)
         p_az = min(1.0, div / (2.0 * step))
@@ -892,6 +889,62 @@ class StreetScene:
             p_up = np.concatenate([np.minimum(1.0, div_v / (2.0 * gap)), [0.0]])[:, None]
             take_from(np.concatenate([T0[1:], inf]), np.concatenate([I0[1:], none]), p_up)
         return T.reshape(-1), hit_ids.reshape(-1)
+
+    def _first_return(self, T0: np.ndarray, I0: np.ndarray):
+        """Return ``(take_from, T, ids)``: the footprint model's update of a range image.
+
+        ``T``, ``ids`` are copies of the ranges ``T0`` and hit ids ``I0`` (any shape);
+        ``take_from(N, NI, p)`` lets each ray not yet changed take its neighbour's range ``N``
+        and id ``NI`` (arrays of ``T0``'s shape) with probability ``p``, where that neighbour
+        occludes it: another primitive, not the ground (which never occludes the beam above or
+        beside it), clearly nearer (or the sky behind).
+        """
+        rng = np.random.default_rng(self._seeds[4])
+        T, hit_ids = T0.copy(), I0.copy()
+        taken = np.zeros(T.shape, bool)
+
+        def take_from(N, NI, p):
+            with np.errstate(invalid="ignore"):   # inf − inf where both rays miss
+                fg = (NI > 0) & (NI != I0) & np.isfinite(N) & (N < T0 - np.maximum(0.3, 0.03 * N))
+            sel = fg & ~taken & (rng.random(T.shape, dtype=np.float32) < p)
+            T[sel], hit_ids[sel] = N[sel], NI[sel]
+            taken[sel] = True
+
+        return take_from, T, hit_ids
+
+    def _bleed_scattered(self, T: np.ndarray, hit_ids: np.ndarray, az: np.ndarray,
+                         el: np.ndarray, neighbours: int = FOOTPRINT_NEIGHBOURS):
+        """First-return footprint model of rays in no grid (a rosette's), flat ``(t, ids)``.
+
+        As :meth:`_bleed`, with each ray's ``neighbours`` nearest rays in direction (azimuth
+        ``az``, elevation ``el``, radians, LiDAR frame) for its row and column neighbours: a
+        beam of width δ_h = ``lidar_beam_divergence_deg`` along the azimuth and δ_v =
+        ``lidar_vertical_divergence_deg`` along the elevation takes an occluding neighbour's
+        range with probability ``w/(2Δ)``, ``Δ`` the angle between the two rays and ``w`` the
+        footprint's width in that direction (``√((δ_h cos φ)² + (δ_v sin φ)²)``, ``φ`` the
+        direction's angle above the horizontal), nearest neighbours first.
+        """
+        import small_gicp  # noqa: PLC0415  (the registration's k-d tree; imported where used)
+
+        div_h = math.radians(float(self.config.lidar_beam_divergence_deg))
+        div_v = math.radians(float(self.config.lidar_vertical_divergence_deg))
+        take_from, T_out, ids_out = self._first_return(T, hit_ids)
+        n = T.size
+        k = min(int(neighbours) + 1, n)
+        if k < 2:
+            return T_out, ids_out
+        d = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], 1)
+        nbr, _ = small_gicp.KdTree(d.astype(np.float64), num_threads=1).batch_knn_search(
+            d.astype(np.float64), k)
+        nbr = nbr.astype(np.int64)
+        for j in range(1, k):                       # rank 0: the ray itself
+            m = nbr[:, j]
+            d_az = np.angle(np.exp(1j * (az[m] - az))) * np.cos(el)
+            d_el = el[m] - el
+            gap = np.maximum(np.hypot(d_az, d_el), 1e-9)
+            width = np.hypot(div_h * d_az / gap, div_v * d_el / gap)
+            take_from(T[m], hit_ids[m], np.minimum(1.0, width / (2.0 * gap)))
+        return T_out, ids_out
 
     def cast(self, origin, dirs):
         """Cast arbitrary rays (world frame) against the scene, no culling.
