@@ -170,8 +170,11 @@ def test_time_offset_shifts_only_the_image_instant():
 
 
 def test_non_spinning_scans_are_snapshots_at_the_trigger():
+    # thin beams: every return is its own ray's exact hit (the footprint lends a ray its
+    # neighbour's nearer range)
     cfg = dataclasses.replace(synthetic_config("kitti:lidar=rosette").with_image_size(64, 32),
-                              lidar_range_noise=0.0, lidar_dropout=0.0)
+                              lidar_range_noise=0.0, lidar_dropout=0.0,
+                              lidar_beam_divergence_deg=0.0)
     sc = StreetScene(6, cfg.with_motion(15.0, 0.0, 0.02))
     f = sc.frame()
     assert np.all(f.meta["point_time_s"] == PERIOD / 2)
