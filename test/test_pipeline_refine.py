@@ -249,15 +249,19 @@ def _lying(frame, T_gt, T_claim):
 
 
 @pytest.mark.parametrize("backed", [True, False])
-def test_views_that_lie_do_not_move_the_accepted_extrinsic(drive, backed):
-    """A view that lies does not move the accepted extrinsic: the other views do not back it.
+def test_a_view_that_lies_does_not_pull_the_window_or_the_accepted_extrinsic(drive, backed):
+    """A view whose points claim an extrinsic 8 cm off pulls neither estimate towards its claim.
 
-    Started at the truth, three good views, then a view whose points claim an extrinsic 8 cm off,
-    the gate without a deadband: the window's estimate leans towards it, but the other views do
-    not back the move — the accepted extrinsic stays exactly where it was (views_disagree).
-    With the support check bypassed (``backed=False``: every move backed) the same frame moves
-    it: the check is what holds it. (A small move backed by half of the views passes: the check
-    stops a single frame and a minority, not noise.)
+    Started at the truth, three good views, the gate without a deadband, then the lying view
+    (its points moved so that an extrinsic 8 cm along the camera's x aligns them). Each view's
+    evidence peaks within a few centimetres of its own extrinsic, so one view's peak 8 cm away
+    adds nearly nothing where the three others peak: the window's estimate moves less than
+    0.5 cm towards the claim (a mean of the views' answers would move 2 cm), and so does the
+    accepted extrinsic — with the gate's support check and without it (``backed=False``: every
+    move backed). (On this drive the three good views' own optimum lies ~2.6 cm off in camera y;
+    what the gate does with the moves between such estimates, ``views_disagree`` included, is
+    tested in ``test_refine``. A liar 2-4 cm off, whose peak overlaps the others', pulls the
+    estimate 0.4-0.9 cm and is accepted: the window cannot tell it from noise.)
     """
     d, frames = drive
     pipe = geometry_pipeline(d.T_gt, min_confidence=0.0, refine_deadband_sigma=0.0)
@@ -265,18 +269,17 @@ def test_views_that_lie_do_not_move_the_accepted_extrinsic(drive, backed):
         pipe.refiner.supports = lambda T_new, T_old: True
     for i, f in enumerate(frames[:3]):
         assert not pipe.process(PipelineFrame.from_frame(f, stamp_ns=(i + 1) * S)).rejected
-    before = pipe.T_accepted.copy()
+    claim = np.array([0.08, 0.0, 0.0])           # camera frame: along x (right)
+
+    def towards_claim(T):                        # metres along the claim, camera frame
+        return float((T @ np.linalg.inv(d.T_gt))[:3, 3] @ claim / np.linalg.norm(claim))
+
+    est_before, acc_before = pipe.T_estimate.copy(), pipe.T_accepted.copy()
     T_claim = d.T_gt.copy()
-    T_claim[:3, 3] += [0.08, 0.0, 0.0]
-    reasons = []
-    for i, f in enumerate(frames[3:4]):
-        frame = PipelineFrame.from_frame(f, stamp_ns=(i + 4) * S)
-        frame.points = _lying(f, d.T_gt, T_claim)
-        est = pipe.process(frame)
-        reasons.append(est.reason or est.fusion_reason)
-    if backed:
-        assert reasons == ["views_disagree"], reasons
-        assert np.array_equal(pipe.T_accepted, before)
-        assert "views" in est.detail and "newest" in est.detail
-    else:
-        assert not np.array_equal(pipe.T_accepted, before), reasons
+    T_claim[:3, 3] += claim
+    frame = PipelineFrame.from_frame(frames[3], stamp_ns=4 * S)
+    frame.points = _lying(frames[3], d.T_gt, T_claim)
+    est = pipe.process(frame)
+    assert not est.rejected
+    assert towards_claim(pipe.T_estimate) - towards_claim(est_before) < 0.005
+    assert towards_claim(pipe.T_accepted) - towards_claim(acc_before) < 0.005
