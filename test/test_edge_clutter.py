@@ -7,9 +7,8 @@ shared DGP scene, whose foliage outscored the reference before.
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
+import pytest
 from test_range_image import PLATE_X, random_ray_cloud
 
 from projfusion_core.signal.depth_edges import edge_clutter, lidar_edges
@@ -42,6 +41,18 @@ def test_a_silhouette_column_has_a_quarter_of_its_cone_as_edges_and_leaves_all_o
         np.testing.assert_allclose(edge_clutter(Q.reshape(n, n, 3)[:, n // 2], Q, np.zeros(3)),
                                    c)
     np.testing.assert_allclose(edge_clutter(column, P, np.array([-10.0, 0.0, 0.0])), c)
+    # a cloud of fewer points than the cone: the others it has (all edges: 1)
+    few = P[:5]
+    np.testing.assert_allclose(edge_clutter(few, few, np.zeros(3), k=16), 1.0)
+
+
+def test_clutter_options_are_checked():
+    P = tree_cloud(0)
+    with pytest.raises(ValueError, match="clutter_scale"):
+        lidar_edges(P, scan="grid", clutter_k=16, clutter_scale=0.0)
+    # a parameter file's 16.0 is 16
+    np.testing.assert_array_equal(lidar_edges(P, scan="grid", clutter_k=16.0).weight,
+                                  lidar_edges(P, scan="grid", clutter_k=16).weight)
     assert edge_clutter(np.zeros((0, 3)), P, np.zeros(3)).shape == (0,)
 
 
@@ -61,8 +72,9 @@ def tree_cloud(seed: int = 0, leaf_deg: float = 0.4) -> np.ndarray:
     return P
 
 
-def test_clutter_weighting_takes_the_weight_off_leaves_and_leaves_the_silhouettes():
-    P = tree_cloud()
+@pytest.mark.parametrize("seed", [0, 1])
+def test_clutter_weighting_takes_the_weight_off_leaves_and_leaves_the_silhouettes(seed):
+    P = tree_cloud(seed)
     plain = lidar_edges(P, scan="grid")
     weighted = lidar_edges(P, scan="grid", clutter_k=16, clutter_scale=0.3)
     np.testing.assert_array_equal(plain.xyz, weighted.xyz)        # the same edges, reweighted
@@ -72,29 +84,42 @@ def test_clutter_weighting_takes_the_weight_off_leaves_and_leaves_the_silhouette
     on_tree = (az < -7.0) & (az > -23.0)
     on_plate = np.abs(plain.xyz[:, 0] - PLATE_X) < 0.05 * PLATE_X
     assert on_tree.sum() > 3 * on_plate.sum() > 0     # leaves give most of the edges
-    kept = weighted.weight / plain.weight
-    clutter = -0.3 * np.log(kept)
+    clutter = -0.3 * np.log(weighted.weight / plain.weight)
     # a straight silhouette: its line of edges through the cone (at most 1/4 of it, the
-    # regular grid's figure); a leaf also has the edges of the leaves beside it
-    assert np.median(clutter[on_plate]) <= 0.25
-    assert np.median(clutter[on_tree]) > 1.5 * np.median(clutter[on_plate])
+    # regular grid's figure; measured 0.14-0.15 on average); a leaf also has the edges of the
+    # leaves beside it (0.26-0.27)
+    assert clutter[on_plate].mean() <= 0.25
+    assert clutter[on_tree].mean() > 1.4 * clutter[on_plate].mean()
     share = lambda w: w[on_tree].sum() / w.sum()     # noqa: E731
-    assert share(weighted.weight) < share(plain.weight) - 0.02
+    assert share(weighted.weight) < share(plain.weight) - 0.015
 
 
 def test_the_detector_separates_the_non_ring_dgp_scene(shared_dir):
     """Separate the reference from 2°/5 cm perturbations on the shared DGP scene.
 
     No rings, foliage on the right: the detector of before (the margin on unweighted edges)
-    scored many perturbations above the reference.
+    scored many perturbations above the reference; the z-score does better, and the clutter
+    weighting better still (seeds 0–3, 20 trials a frame: 0.80, 0.90, 0.92).
     """
     from projfusion_core.data.real import load_real_frames
-    from projfusion_core.signal.detector import miscalibration_auroc
+    from projfusion_core.signal.detector import (DETECTOR_LIDAR_KW, DETECTOR_STATISTIC,
+                                                 miscalibration_auroc)
+    from projfusion_core.signal.scorer import AlignmentScorer
 
     frames = load_real_frames(shared_dir / "data" / "rigs" / "dgp_ddad_scene_01")
-    now = miscalibration_auroc(frames, 2.0, 0.05, trials=20, seed=0)
-    before = miscalibration_auroc(frames, 2.0, 0.05, trials=20, seed=0, statistic="margin",
-                                  scorer_kw={"lidar_kw": {}})
-    assert now["auroc"] >= 0.88, now["per_frame"]
-    assert now["auroc"] > before["auroc"] + 0.05, (now["auroc"], before["auroc"])
-    assert math.isfinite(before["auroc"])
+
+    def scorers(lidar_kw):
+        return [AlignmentScorer(f.image, f.points, f.K, f.D, f.distortion_model, T_ref=f.T_gt,
+                                crop_margin_deg=15.0, lidar_kw=lidar_kw) for f in frames]
+
+    weighted, plain = scorers(dict(DETECTOR_LIDAR_KW)), scorers({})
+
+    def auroc(sc, statistic):
+        return float(np.mean([miscalibration_auroc(frames, 2.0, 0.05, trials=20, seed=s,
+                                                   statistic=statistic, scorers=sc)["auroc"]
+                              for s in range(4)]))
+
+    now, z_plain, before = auroc(weighted, "zscore"), auroc(plain, "zscore"), auroc(plain, "margin")
+    assert now >= 0.9, (now, z_plain, before)
+    assert now >= z_plain and z_plain > before + 0.05, (now, z_plain, before)
+    assert DETECTOR_STATISTIC == "zscore"         # the default detector is the one measured

@@ -295,6 +295,9 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
     if along_midpoint not in (False, True, "azimuth"):
         raise ValueError(f"lidar_edges: along_midpoint must be False, True or 'azimuth', got "
                          f"{along_midpoint!r}")
+    if clutter_k and not clutter_scale > 0:
+        raise ValueError(f"lidar_edges: clutter_scale must be > 0, got {clutter_scale!r}")
+    clutter_k = int(clutter_k)
     usable = _usable(points, min_range_m)
     grid_cross = cross_ring if grid_cross is None else bool(grid_cross)
 
@@ -409,10 +412,15 @@ def edge_clutter(edge_xyz: np.ndarray, points: np.ndarray, origin: np.ndarray,
     Directions are seen from ``origin`` (LiDAR frame, metres), so the neighbourhood is a cone:
     the smallest one around the edge's direction holding ``k + 1`` of the cloud's ``points``
     (the edge's own point and ``k`` others), whatever the sensor's angular resolution. The
-    clutter is the number of OTHER edge points within that cone over ``k``: an edge on an
-    object's silhouette, a line through a sampled surface, has a few (about ``2/√(πk)`` of the
-    cone on a uniform sampling: 0.28 for ``k`` = 16), an edge among leaves, whose returns are
-    foreground and background of one another, has many.
+    clutter is the number of OTHER edge points within that cone over the ``k`` others (fewer
+    where the cloud has fewer points): an edge on an object's silhouette, a line through a
+    sampled surface, has a few (about ``2/√(πk)`` of the cone on a uniform sampling: 0.28 for
+    ``k`` = 16), an edge among leaves, whose returns are foreground and background of one
+    another, has many. On a ring scanner the cone is stretched along the rings (points are
+    dense along a ring, sparse across), so a silhouette along a ring (the across-ring edges of
+    a roof) counts more of its own edges than one across the rings: measured on synthetic
+    64-beam frames, across-ring edges keep 29 % of their weight at ``clutter_scale`` 0.3,
+    along-ring ones 46 %.
     """
     import small_gicp  # noqa: PLC0415  (the registration's k-d tree; imported where used)
 
@@ -422,13 +430,15 @@ def edge_clutter(edge_xyz: np.ndarray, points: np.ndarray, origin: np.ndarray,
         return np.zeros(E.shape[0])
     origin = np.asarray(origin, dtype=np.float64).reshape(3)
     ue, up = _directions(E, origin), _directions(P, origin)
+    k = int(k)
     kk = min(k + 1, P.shape[0])
     _, d_cloud = small_gicp.KdTree(up, num_threads=1).batch_knn_search(ue, kk)
     radius_sq = d_cloud[:, kk - 1]
     ke = min(k + 1, E.shape[0])
     _, d_edges = small_gicp.KdTree(ue, num_threads=1).batch_knn_search(ue, ke)
     others = np.count_nonzero(d_edges <= radius_sq[:, None], axis=1) - 1    # not itself
-    return np.clip(others, 0, k) / float(k)
+    n_others = max(kk - 1, 1)
+    return np.clip(others, 0, n_others) / float(n_others)
 
 
 def _azimuth_coverage(points: np.ndarray) -> float:

@@ -94,9 +94,12 @@ def miscalibration_auroc(frames, deg: float = 2.0, m: float = 0.05, trials: int 
     other frames are evaluated. Every extrinsic is probed with the same probes
     (:func:`probe_perturbations` with ``probe_deg``, ``probe_m``, ``probe_n``, ``seed``). For
     speed the scorer keeps only the edge points within ``max(15°, 3·(deg + probe))`` of the
-    image's view under ``T_gt`` (``T_ref`` crop; it does not change any comparison); its LiDAR
-    edges are weighted by their clutter (:data:`DETECTOR_LIDAR_KW`; ``scorer_kw={"lidar_kw":
-    {}}`` scores them unweighted).
+    image's view under ``T_gt`` (``T_ref`` crop: the scores of the extrinsics compared are
+    those of the whole cloud's edges, up to the constant normalisation); its LiDAR edges are
+    weighted by their clutter, measured from the camera's centre under ``T_gt``
+    (:data:`DETECTOR_LIDAR_KW`). A ``scorer_kw`` ``"lidar_kw"`` replaces those options whole:
+    ``{}`` scores the edges unweighted, and options of one's own keep the weighting only with
+    ``clutter_k`` among them.
 
     The AUROC pools all frames: each frame contributes ``trials`` negatives and its positive
     counted ``trials`` times (the same AUROC as counting it once per frame, with every frame

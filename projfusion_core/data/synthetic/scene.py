@@ -922,7 +922,10 @@ class StreetScene:
         ``lidar_vertical_divergence_deg`` along the elevation takes an occluding neighbour's
         range with probability ``w/(2Δ)``, ``Δ`` the angle between the two rays and ``w`` the
         footprint's width in that direction (``√((δ_h cos φ)² + (δ_v sin φ)²)``, ``φ`` the
-        direction's angle above the horizontal), nearest neighbours first.
+        direction's angle above the horizontal), nearest neighbours first. Each occluding
+        neighbour is a chance of its own: a ray with two occluders on one side takes one with
+        probability ``1 − (1 − p₁)(1 − p₂)``, a little more than a row neighbour's in
+        :meth:`_bleed`.
         """
         import small_gicp  # noqa: PLC0415  (the registration's k-d tree; imported where used)
 
