@@ -79,6 +79,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, qos_profile_sensor_data, QoSProfile,
                        ReliabilityPolicy)
+from rclpy.signals import uninstall_signal_handlers
 from sensor_msgs.msg import PointCloud2
 
 from .camera_channel import CameraChannel, ChannelQoS
@@ -687,6 +688,16 @@ def main(argv: list[str] | None = None) -> int:
                 if rclpy.ok():
                     raise
             finally:
+                # rclpy's signal-handling thread may still be waking the executors' SIGINT guard
+                # conditions when spin returns; uninstalling the handlers waits for it, so that
+                # executor.shutdown() does not destroy a guard condition it is touching (a native
+                # crash there, rc -11 after SIGINT, once in ~40 runs of test_clean_shutdown; its
+                # faulthandler dump had no Python thread current). A second Ctrl-C from here on
+                # is Python's KeyboardInterrupt.
+                try:
+                    uninstall_signal_handlers()
+                except Exception:  # noqa: BLE001 - none installed (signal_handler_options)
+                    pass
                 executor.shutdown()
                 for line in node.save_calibrations(only_on_shutdown=True):
                     node.get_logger().info(f"save_on_shutdown: {line}")
