@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from projfusion_core.signal.range_image import grid_edges
+from projfusion_core.signal.range_image import grid_edges, viewpoint
 from projfusion_core.signal.rings import (_continuity, _elevations_deg, _lidar_rings,
                                           _scan_order_rings, lidar_rings)
 
@@ -307,11 +307,7 @@ def lidar_edges(points: np.ndarray, rings: np.ndarray | None = None, *, min_rang
             return edges
         P_all, _, ok_all = usable
         near = ok_all if within is None else ok_all & np.asarray(within, dtype=bool)
-        origin = np.zeros(3)
-        if view is not None:
-            Tv = np.asarray(view, dtype=np.float64)
-            origin = -Tv[:3, :3].T @ Tv[:3, 3]
-        c = edge_clutter(edges.xyz, P_all[near], origin, clutter_k)
+        c = edge_clutter(edges.xyz, P_all[near], viewpoint(view), clutter_k)
         return replace(edges, weight=edges.weight * np.exp(-c / clutter_scale))
 
     if scan == "grid":

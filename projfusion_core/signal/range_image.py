@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-__all__ = ["angular_coordinates", "angular_spacing_deg", "grid_edges"]
+__all__ = ["angular_coordinates", "angular_spacing_deg", "grid_edges", "viewpoint"]
 
 #: coarse cells (degrees) within which the occupied solid angle is measured
 _COVER_CELL_DEG = 1.0
@@ -41,6 +41,18 @@ def angular_coordinates(P: np.ndarray, T_view: np.ndarray | None) -> tuple[np.nd
         x, y, z = q[:, 0], q[:, 1], q[:, 2]
     horiz = np.hypot(x, z)
     return np.arctan2(x, z), np.arctan2(-y, horiz), np.sqrt(horiz * horiz + y * y)
+
+
+def viewpoint(T_view: np.ndarray | None) -> np.ndarray:
+    """Return the centre (3,) of the viewpoint ``T_view`` in the LiDAR frame (metres).
+
+    ``T_view``: 4×4 LiDAR → camera extrinsic (the camera's centre ``−Rᵀt``); None: the LiDAR's
+    origin.
+    """
+    if T_view is None:
+        return np.zeros(3)
+    T = np.asarray(T_view, dtype=np.float64)
+    return -T[:3, :3].T @ T[:3, 3]
 
 
 def angular_spacing_deg(az: np.ndarray, el: np.ndarray) -> float:
@@ -158,11 +170,7 @@ def grid_edges(P: np.ndarray, T_view: np.ndarray | None = None, *,
     Returns ``(xyz (M, 3), weight (M,), kind (M,), cell_deg)``, LiDAR frame.
     """
     n = P.shape[0]
-    if T_view is None:
-        origin = np.zeros(3)
-    else:
-        Tv = np.asarray(T_view, dtype=np.float64)
-        origin = -Tv[:3, :3].T @ Tv[:3, 3]          # the viewpoint in the LiDAR frame
+    origin = viewpoint(T_view)
     empty = (np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int64), 0.0)
     if n < 3:
         return empty

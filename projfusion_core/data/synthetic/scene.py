@@ -716,7 +716,7 @@ class StreetScene:
             grid.trace(self, k, regions)
         t = grid.t.reshape(-1)
         ids = grid.id.reshape(-1)
-        if cfg.lidar_beam_divergence_deg > 0 or cfg.lidar_vertical_divergence_deg > 0:
+        if self._has_footprint:
             t, ids = self._bleed(t.reshape(B, C), ids.reshape(B, C), np.degrees(el))
         keep = (ids >= 0) & (t <= rmax) & (t >= cfg.lidar_min_range)
         idx = np.flatnonzero(keep)
@@ -774,18 +774,18 @@ class StreetScene:
         t = np.empty(n, np.float32)
         ids = np.empty(n, np.int16)
         t[order], ids[order] = grid.t, grid.id
-        if raster is not None and (cfg.lidar_beam_divergence_deg > 0
-                                   or cfg.lidar_vertical_divergence_deg > 0):
+        directions = rays.directions()
+        if self._has_footprint and raster is not None:
             rows, cols, step = raster
             if rows * cols != n:
                 raise ValueError(f"_scan_rays: a raster of {rows} × {cols} rays, got {n} rays")
             el_rows = np.degrees(el.reshape(rows, cols)[:, 0])
             t, ids = self._bleed(t.reshape(rows, cols), ids.reshape(rows, cols), el_rows,
                                  az_step_deg=step, wrap=False)
-        elif raster is None and (cfg.lidar_beam_divergence_deg > 0
-                                 or cfg.lidar_vertical_divergence_deg > 0):
-            t, ids = self._bleed_scattered(t, ids, np.asarray(rays.azimuth_rad, np.float64), el)
-        dl_all = rays.directions().astype(np.float32)
+        elif self._has_footprint:
+            t, ids = self._bleed_scattered(t, ids, np.asarray(rays.azimuth_rad, np.float64), el,
+                                           directions=directions)
+        dl_all = directions.astype(np.float32)
         dw_all = np.empty_like(dl_all)
         dw_all[order] = np.stack([dx, dy, dz], 1)
         idx = np.flatnonzero((ids >= 0) & (t <= rmax) & (t >= cfg.lidar_min_range))
@@ -912,12 +912,20 @@ class StreetScene:
 
         return take_from, T, hit_ids
 
+    @property
+    def _has_footprint(self) -> bool:
+        """Tell whether the LiDAR's beams have a width (the first-return footprint model)."""
+        cfg = self.config
+        return cfg.lidar_beam_divergence_deg > 0 or cfg.lidar_vertical_divergence_deg > 0
+
     def _bleed_scattered(self, T: np.ndarray, hit_ids: np.ndarray, az: np.ndarray,
-                         el: np.ndarray, neighbours: int = FOOTPRINT_NEIGHBOURS):
+                         el: np.ndarray, *, directions: np.ndarray,
+                         neighbours: int = FOOTPRINT_NEIGHBOURS):
         """First-return footprint model of rays in no grid (a rosette's), flat ``(t, ids)``.
 
         As :meth:`_bleed`, with each ray's ``neighbours`` nearest rays in direction (azimuth
-        ``az``, elevation ``el``, radians, LiDAR frame) for its row and column neighbours: a
+        ``az``, elevation ``el``, radians, LiDAR frame; ``directions`` their unit vectors (N, 3),
+        ``LidarRays.directions()``) for its row and column neighbours: a
         beam of width δ_h = ``lidar_beam_divergence_deg`` along the azimuth and δ_v =
         ``lidar_vertical_divergence_deg`` along the elevation takes an occluding neighbour's
         range with probability ``w/(2Δ)``, ``Δ`` the angle between the two rays and ``w`` the
@@ -936,9 +944,8 @@ class StreetScene:
         k = min(int(neighbours) + 1, n)
         if k < 2:
             return T_out, ids_out
-        d = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], 1)
-        nbr, _ = small_gicp.KdTree(d.astype(np.float64), num_threads=1).batch_knn_search(
-            d.astype(np.float64), k)
+        d = np.asarray(directions, np.float64)
+        nbr, _ = small_gicp.KdTree(d, num_threads=1).batch_knn_search(d, k)
         nbr = nbr.astype(np.int64)
         for j in range(1, k):                       # rank 0: the ray itself
             m = nbr[:, j]
