@@ -124,6 +124,16 @@ def test_ray_set_culling_finds_every_hit():
     assert np.allclose(np.sort(t[keep]), np.sort(got["t"]), atol=1e-4)
 
 
+def _occludes(N, NI, T0, I0):
+    """Tell where a neighbour (range ``N``, id ``NI``) occludes a ray (``T0``, ``I0``).
+
+    Another object (not the ground), clearly nearer, or the sky behind: the footprint model's
+    rule, written out independently of the scene.
+    """
+    with np.errstate(invalid="ignore"):
+        return (NI > 0) & (NI != I0) & np.isfinite(N) & (N < T0 - np.maximum(0.3, 0.03 * N))
+
+
 def test_raster_beams_have_the_spinning_rings_footprint_without_wrapping_around():
     """A raster's foreground bleeds past its silhouettes like a spinning ring's (first return).
 
@@ -165,12 +175,7 @@ def test_raster_beams_have_the_spinning_rings_footprint_without_wrapping_around(
     assert np.all((T1[changed] == left[changed]) | (T1[changed] == right[changed]))
     ids_left = np.pad(I0, ((0, 0), (1, 0)), constant_values=-1)[:, :-1]
     ids_right = np.pad(I0, ((0, 0), (0, 1)), constant_values=-1)[:, 1:]
-
-    def occludes(N, NI):     # another object (not the ground), clearly nearer, or sky behind
-        with np.errstate(invalid="ignore"):
-            return (NI > 0) & (NI != I0) & np.isfinite(N) & (N < T0 - np.maximum(0.3, 0.03 * N))
-
-    beside = occludes(left, ids_left) | occludes(right, ids_right)
+    beside = _occludes(left, ids_left, T0, I0) | _occludes(right, ids_right, T0, I0)
     frac = changed.sum() / beside.sum()
     assert 0.2 < frac < 0.45, frac
     # without a footprint the raster's scan is the exact one
@@ -225,10 +230,7 @@ def test_rosette_beams_take_an_occluding_nearest_ray_with_the_footprints_probabi
         nbr[rows] = cand[np.take_along_axis(top, order, axis=1)[:, 1:]]
     assert np.all(np.einsum("ij,ij->i", d, d[nbr[:, -1]]) > np.cos(reach))    # all within reach
     assert np.all(np.any(T1[changed, None] == T0[nbr[changed]], axis=1))
-    with np.errstate(invalid="ignore"):
-        N, NI = T0[nbr], I0[nbr]
-        occ = (NI > 0) & (NI != I0[:, None]) & np.isfinite(N) \
-            & (N < T0[:, None] - np.maximum(0.3, 0.03 * N))
+    occ = _occludes(T0[nbr], I0[nbr], T0[:, None], I0[:, None])
     d_az = np.angle(np.exp(1j * (az[nbr] - az[:, None]))) * np.cos(el)[:, None]
     gap = np.hypot(d_az, el[nbr] - el[:, None])
     p = np.minimum(1.0, np.radians(cfg.lidar_beam_divergence_deg) * np.abs(d_az)
